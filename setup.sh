@@ -1,0 +1,76 @@
+#!/usr/bin/env bash
+# cubeqc setup: installs what building, running and testing the product needs, then optionally
+# starts the application or runs the whole test suite.
+#
+#   bash setup.sh          install only (idempotent: installs just what is missing)
+#   bash setup.sh start    install, build, start the operator application (simulated station)
+#   bash setup.sh test     install, then formatting check, clippy and every test
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")"
+
+# System packages (Debian 12). Each line: package — what needs it.
+SYSTEM_PACKAGES=(
+  libopencv-dev   # the opencv crate links OpenCV 4.6
+  clang           # the opencv crate generates its bindings with libclang
+  libclang-dev
+  pkg-config
+  xvfb            # headless window for screenshots
+  xauth
+  imagemagick     # screenshots of the Xvfb window
+  mesa-vulkan-drivers # software Vulkan for egui_kittest GUI tests
+  gcc-avr         # Arduino (ATmega328P) firmware
+  avr-libc
+  libelf-dev      # simavr, which runs the firmware in tests
+  python3-venv    # venv for the official xArm SDK used as a protocol test client
+)
+
+log() { printf '\033[1;34m[setup]\033[0m %s\n' "$*" >&2; }
+
+install_system_packages() {
+  local missing=()
+  for p in "${SYSTEM_PACKAGES[@]}"; do
+    dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+  done
+  if ((${#missing[@]})); then
+    local sudo=""
+    [ "$(id -u)" -eq 0 ] || sudo="sudo"
+    log "installing system packages: ${missing[*]}"
+    $sudo apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+  else
+    log "system packages present"
+  fi
+}
+
+check_rust() {
+  if ! command -v cargo >/dev/null 2>&1; then
+    log "cargo not found: install a Rust toolchain (1.85 or newer, e.g. with rustup) and run again"
+    exit 1
+  fi
+  if command -v rustup >/dev/null 2>&1; then
+    for c in rustfmt clippy; do
+      rustup component list --installed 2>/dev/null | grep -q "^$c" || rustup component add "$c" >/dev/null 2>&1 || true
+    done
+  fi
+}
+
+install_system_packages
+check_rust
+
+case "${1:-}" in
+  "") log "setup done" ;;
+  start)
+    shift
+    log "building and starting cubeqc (simulated station unless config/station.toml names hardware)"
+    exec cargo run --release --quiet -- "$@"
+    ;;
+  test)
+    log "cargo fmt --check"
+    cargo fmt --all -- --check
+    log "cargo clippy --all-targets -- -D warnings"
+    cargo clippy --all-targets --quiet -- -D warnings
+    log "cargo test"
+    cargo test --all-targets --quiet
+    ;;
+  *) echo "usage: bash setup.sh [start|test]" >&2; exit 2 ;;
+esac

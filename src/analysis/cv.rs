@@ -1,0 +1,220 @@
+//! The one place that speaks OpenCV. Everything here takes and returns the product's own types
+//! (`Frame`, `Gray8`, plain vectors); no `Mat` leaves this module.
+
+use crate::frame::{Frame, FrameData};
+use opencv::core::{self, Mat, Point, Scalar, Size, Vec3f, Vec4i, Vector};
+use opencv::prelude::*;
+use opencv::{imgcodecs, imgproc};
+use std::path::Path;
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum CvError {
+    #[error("OpenCV: {0}")]
+    OpenCv(#[from] opencv::Error),
+    #[error("cannot read {path}: not an image OpenCV can decode (or the file is truncated)")]
+    Unreadable { path: String },
+    #[error("unsupported image type: {0}")]
+    Unsupported(String),
+}
+
+type Result<T> = std::result::Result<T, CvError>;
+
+/// An 8-bit single-channel image.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Gray8 {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<u8>,
+}
+
+impl Gray8 {
+    pub fn at(&self, x: usize, y: usize) -> u8 {
+        self.data[y * self.width + x]
+    }
+}
+
+/// A contour found in a binary image, with its parent in the two-level hierarchy.
+#[derive(Clone, Debug)]
+pub struct Contour {
+    /// Boundary pixel centres (pixel-centre convention of [`crate::frame`]).
+    pub points: Vec<[i32; 2]>,
+    pub area_px: f64,
+    /// Index of the enclosing contour, for holes.
+    pub parent: Option<usize>,
+    /// Bounding box: x, y, width, height.
+    pub bbox: [i32; 4],
+}
+
+fn mat_of(data: &[u8], width: usize, height: usize) -> Result<opencv::boxed_ref::BoxedRef<'_, Mat>> {
+    Ok(Mat::new_rows_cols_with_data(height as i32, width as i32, data)?)
+}
+
+fn gray_of(m: &Mat) -> Result<Gray8> {
+    let m = if m.is_continuous() { m.clone() } else { m.try_clone()? };
+    Ok(Gray8 { width: m.cols() as usize, height: m.rows() as usize, data: m.data_bytes()?.to_vec() })
+}
+
+/// Reads an image file as stored (8 or 16 bit, grey or colour).
+pub fn imread(path: &Path) -> Result<Frame> {
+    let unreadable = || CvError::Unreadable { path: path.display().to_string() };
+    let p = path.to_str().ok_or_else(unreadable)?;
+    let m = imgcodecs::imread(p, imgcodecs::IMREAD_UNCHANGED)?;
+    if m.empty() || m.rows() < 1 || m.cols() < 1 {
+        return Err(unreadable());
+    }
+    let (w, h, ch) = (m.cols() as usize, m.rows() as usize, m.channels() as usize);
+    let m = if m.is_continuous() { m } else { m.try_clone()? };
+    let data = match m.depth() {
+        core::CV_8U => FrameData::U8(m.data_bytes()?.to_vec()),
+        core::CV_16U => FrameData::U16(m.data_typed::<u16>().map(|s| s.to_vec()).or_else(|_| {
+            // Multi-channel 16-bit: reinterpret the bytes.
+            m.data_bytes().map(|b| b.chunks_exact(2).map(|c| u16::from_ne_bytes([c[0], c[1]])).collect())
+        })?),
+        d => return Err(CvError::Unsupported(format!("pixel depth {d} (8- and 16-bit images are supported)"))),
+    };
+    Frame::new(w, h, ch, data).map_err(|e| CvError::Unsupported(e.to_string()))
+}
+
+/// Converts any frame to 8-bit grey (BGR luma weights; 16-bit scaled by 1/257).
+pub fn to_gray8(frame: &Frame) -> Result<Gray8> {
+    let (w, h, ch) = (frame.width(), frame.height(), frame.channels());
+    let m: Mat = match frame.data() {
+        FrameData::U8(v) => {
+            if ch == 1 {
+                return Ok(Gray8 { width: w, height: h, data: v.clone() });
+            }
+            mat_of(v, w * ch, h)?.reshape(ch as i32, h as i32)?.try_clone()?
+        }
+        FrameData::U16(v) => {
+            let flat = Mat::new_rows_cols_with_data(h as i32, (w * ch) as i32, v.as_slice())?;
+            let shaped = flat.reshape(ch as i32, h as i32)?;
+            let mut eight = Mat::default();
+            shaped.convert_to(&mut eight, core::CV_MAKETYPE(core::CV_8U, ch as i32), 1.0 / 257.0, 0.0)?;
+            eight
+        }
+    };
+    if ch == 1 {
+        return gray_of(&m);
+    }
+    let mut g = Mat::default();
+    let code = if ch == 4 { imgproc::COLOR_BGRA2GRAY } else { imgproc::COLOR_BGR2GRAY };
+    imgproc::cvt_color_def(&m, &mut g, code)?;
+    gray_of(&g)
+}
+
+/// Shrinks by an integer factor, averaging each block (INTER_AREA).
+pub fn downscale(img: &Gray8, factor: usize) -> Result<Gray8> {
+    let src = mat_of(&img.data, img.width, img.height)?;
+    let mut dst = Mat::default();
+    let size = Size::new((img.width / factor).max(1) as i32, (img.height / factor).max(1) as i32);
+    imgproc::resize(&src, &mut dst, size, 0.0, 0.0, imgproc::INTER_AREA)?;
+    gray_of(&dst)
+}
+
+/// A rectangular copy of part of an image.
+pub fn crop(img: &Gray8, x: usize, y: usize, w: usize, h: usize) -> Gray8 {
+    let mut data = Vec::with_capacity(w * h);
+    for row in y..y + h {
+        data.extend_from_slice(&img.data[row * img.width + x..row * img.width + x + w]);
+    }
+    Gray8 { width: w, height: h, data }
+}
+
+/// Gaussian smoothing with an odd kernel size (sigma derived by OpenCV).
+pub fn gaussian_blur(img: &Gray8, ksize: i32) -> Result<Gray8> {
+    let src = mat_of(&img.data, img.width, img.height)?;
+    let mut dst = Mat::default();
+    imgproc::gaussian_blur_def(&src, &mut dst, Size::new(ksize, ksize), 0.0)?;
+    gray_of(&dst)
+}
+
+/// Otsu's threshold of an image.
+pub fn otsu_threshold(img: &Gray8) -> Result<f64> {
+    let src = mat_of(&img.data, img.width, img.height)?;
+    let mut dst = Mat::default();
+    Ok(imgproc::threshold(&src, &mut dst, 0.0, 255.0, imgproc::THRESH_BINARY | imgproc::THRESH_OTSU)?)
+}
+
+/// 255 where the value is above `level`, else 0.
+pub fn binarize(img: &Gray8, level: f64) -> Result<Gray8> {
+    let src = mat_of(&img.data, img.width, img.height)?;
+    let mut dst = Mat::default();
+    imgproc::threshold(&src, &mut dst, level, 255.0, imgproc::THRESH_BINARY)?;
+    gray_of(&dst)
+}
+
+/// Contours of a binary image: outer boundaries and, with `holes`, the boundaries of holes in them.
+pub fn find_contours(binary: &Gray8, holes: bool) -> Result<Vec<Contour>> {
+    let src = mat_of(&binary.data, binary.width, binary.height)?;
+    let mut contours: Vector<Vector<Point>> = Vector::new();
+    let mut hierarchy: Vector<Vec4i> = Vector::new();
+    let mode = if holes { imgproc::RETR_CCOMP } else { imgproc::RETR_EXTERNAL };
+    imgproc::find_contours_with_hierarchy_def(&src, &mut contours, &mut hierarchy, mode, imgproc::CHAIN_APPROX_NONE)?;
+    let mut out = Vec::with_capacity(contours.len());
+    for (i, c) in contours.iter().enumerate() {
+        let area_px = imgproc::contour_area_def(&c)?;
+        let r = imgproc::bounding_rect(&c)?;
+        let parent = hierarchy.get(i).ok().and_then(|h| usize::try_from(h[3]).ok());
+        out.push(Contour {
+            points: c.iter().map(|p| [p.x, p.y]).collect(),
+            area_px,
+            parent,
+            bbox: [r.x, r.y, r.width, r.height],
+        });
+    }
+    Ok(out)
+}
+
+/// Standard Hough lines `(rho_px, theta_rad)` through the given points drawn into a `width × height`
+/// image, strongest first.
+pub fn hough_lines(
+    points: &[[i32; 2]],
+    width: usize,
+    height: usize,
+    theta_step_rad: f64,
+    min_votes: i32,
+) -> Result<Vec<(f64, f64)>> {
+    let mut img = Mat::new_rows_cols_with_default(height as i32, width as i32, core::CV_8UC1, Scalar::all(0.0))?;
+    {
+        let data = img.data_bytes_mut()?;
+        for p in points {
+            if p[0] >= 0 && p[1] >= 0 && (p[0] as usize) < width && (p[1] as usize) < height {
+                data[p[1] as usize * width + p[0] as usize] = 255;
+            }
+        }
+    }
+    let mut lines: Vector<core::Vec2f> = Vector::new();
+    imgproc::hough_lines_def(&img, &mut lines, 1.0, theta_step_rad, min_votes)?;
+    Ok(lines.iter().map(|l| (l[0] as f64, l[1] as f64)).collect())
+}
+
+/// Hough circles `(x, y, r)` in px, strongest first, with radius in `r_min‥r_max`.
+pub fn hough_circles(img: &Gray8, r_min: i32, r_max: i32, edge_threshold: f64, votes: f64) -> Result<Vec<[f64; 3]>> {
+    let src = mat_of(&img.data, img.width, img.height)?;
+    let mut circles: Vector<Vec3f> = Vector::new();
+    let min_dist = (img.width.max(img.height)) as f64;
+    imgproc::hough_circles(
+        &src,
+        &mut circles,
+        imgproc::HOUGH_GRADIENT,
+        1.0,
+        min_dist,
+        edge_threshold,
+        votes,
+        r_min,
+        r_max,
+    )?;
+    Ok(circles.iter().map(|c| [c[0] as f64, c[1] as f64, c[2] as f64]).collect())
+}
+
+/// Writes an 8-bit grey image (format from the extension).
+pub fn imwrite(path: &Path, img: &Gray8) -> Result<()> {
+    let src = mat_of(&img.data, img.width, img.height)?;
+    let p = path.to_str().ok_or_else(|| CvError::Unsupported(format!("path {}", path.display())))?;
+    if imgcodecs::imwrite_def(p, &src)? {
+        Ok(())
+    } else {
+        Err(CvError::Unsupported(format!("cannot write {}", path.display())))
+    }
+}

@@ -1,0 +1,15 @@
+//! cubeqc: dimensional screening of plastic scintillator cubes.
+//!
+//! The library holds everything: the image type ([`frame`]), the simulated world ([`sim`]) and the
+//! command-line front end ([`cli`]). The `cubeqc` binary only calls [`cli::main`].
+#![warn(clippy::unwrap_used, clippy::expect_used)]
+
+pub mod analysis;
+pub mod cli;
+pub mod frame;
+pub mod sim;
+
+pub use frame::Frame;
+
+/// The software version recorded in outputs.
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");

@@ -1,0 +1,810 @@
+//! The face renderer: what a camera sees of one face of a simulated cube.
+//!
+//! The image is formed the way a real one is, in this order:
+//! 1. exact area coverage of every pixel by the face rectangle (pixel square clipped against the
+//!    tilted, possibly anisotropically scaled rectangle), minus the hole (half-plane coverage against
+//!    the local tangent with a curvature correction), plus protrusions and dust (8×8 supersampling);
+//! 2. grey levels: black platform, etched face with slow texture, fine grain and (with systematics) a
+//!    darker rim along the unlit edges, dark hole, grey dust;
+//! 3. lens blur (separable Gaussian, sigma given at the object so it scales with the pixel size);
+//! 4. read and shot noise, quantisation to 8 bits.
+//!
+//! Only a region of interest around the face is rasterised and blurred; the rest of the frame is
+//! background noise drawn from a table. Rows use independent random streams, so a frame is the same
+//! bytes for the same seed however many threads render it.
+
+use super::config::CameraConfig;
+use super::cube::{FaceLayout, LayoutBump, Side};
+use crate::frame::Frame;
+use rand::{Rng, RngCore, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::sync::OnceLock;
+
+/// Station systematics for one render: what calibration must remove. [`Systematics::none`] for
+/// accuracy studies.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Systematics {
+    /// Image magnification along the image x and y axes relative to the nominal pixel scale.
+    pub scale_x: f64,
+    pub scale_y: f64,
+    /// Extra in-plane rotation (added to the face's own tilt).
+    pub rotation_rad: f64,
+    /// Offset of the face centre in the image.
+    pub offset_mm: [f64; 2],
+    /// Image sides (top, right, bottom, left) whose edges are not lit.
+    pub unlit_sides: [bool; 4],
+    /// Depth of the darker rim along unlit edges (fraction of the face level) and its width.
+    pub rim_depth: f64,
+    pub rim_width_mm: f64,
+}
+
+impl Systematics {
+    pub fn none() -> Self {
+        Self {
+            scale_x: 1.0,
+            scale_y: 1.0,
+            rotation_rad: 0.0,
+            offset_mm: [0.0, 0.0],
+            unlit_sides: [false; 4],
+            rim_depth: 0.0,
+            rim_width_mm: 0.045,
+        }
+    }
+}
+
+impl Default for Systematics {
+    fn default() -> Self {
+        Self::none()
+    }
+}
+
+/// Dust on the face, straddling an edge. Not a defect: it is grey, not bright.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum Dust {
+    /// A round speck.
+    Speck { centre_mm: [f64; 2], radius_mm: f64, level: f64 },
+    /// A straight fibre from `a_mm` to `b_mm`.
+    Fibre { a_mm: [f64; 2], b_mm: [f64; 2], width_mm: f64, level: f64 },
+}
+
+impl Dust {
+    fn bbox_mm(&self) -> [f64; 4] {
+        match self {
+            Dust::Speck { centre_mm: c, radius_mm: r, .. } => [c[0] - r, c[1] - r, c[0] + r, c[1] + r],
+            Dust::Fibre { a_mm: a, b_mm: b, width_mm: w, .. } => {
+                [a[0].min(b[0]) - w, a[1].min(b[1]) - w, a[0].max(b[0]) + w, a[1].max(b[1]) + w]
+            }
+        }
+    }
+    fn level(&self) -> f64 {
+        match self {
+            Dust::Speck { level, .. } | Dust::Fibre { level, .. } => *level,
+        }
+    }
+    fn contains(&self, p: [f64; 2]) -> bool {
+        match self {
+            Dust::Speck { centre_mm: c, radius_mm: r, .. } => (p[0] - c[0]).hypot(p[1] - c[1]) <= *r,
+            Dust::Fibre { a_mm: a, b_mm: b, width_mm: w, .. } => {
+                let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+                let len2 = (dx * dx + dy * dy).max(1e-12);
+                let t = (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / len2).clamp(0.0, 1.0);
+                (p[0] - a[0] - t * dx).hypot(p[1] - a[1] - t * dy) <= w / 2.0
+            }
+        }
+    }
+}
+
+/// Everything that defines one rendered face image.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FaceScene {
+    pub layout: FaceLayout,
+    /// Rotation of the face in the image; positive turns it clockwise as seen (y down).
+    pub tilt_rad: f64,
+    /// Image position of the face centre.
+    pub centre_px: [f64; 2],
+    pub dust: Vec<Dust>,
+    pub systematics: Systematics,
+    /// Seed of the face's surface texture (a property of the cube face).
+    pub texture_seed: u64,
+    /// Seed of the sensor noise (new for every exposure).
+    pub noise_seed: u64,
+}
+
+/// Switches for parts of the image model, all on for realistic renders. Tests of the geometry turn
+/// the stochastic parts off.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RenderOptions {
+    pub noise: bool,
+    pub texture: bool,
+    pub blur: bool,
+}
+
+impl Default for RenderOptions {
+    fn default() -> Self {
+        Self { noise: true, texture: true, blur: true }
+    }
+}
+
+/// The map between the image-aligned face layout (mm) and the image (px).
+#[derive(Clone, Debug)]
+pub struct FaceTransform {
+    mm_per_px: f64,
+    cos: f64,
+    sin: f64,
+    scale: [f64; 2],
+    layout_centre_mm: [f64; 2],
+    image_centre_px: [f64; 2],
+}
+
+impl FaceTransform {
+    pub fn new(scene: &FaceScene, cam: &CameraConfig) -> Self {
+        let s = &scene.systematics;
+        let mm_per_px = cam.um_per_px / 1000.0;
+        let angle = scene.tilt_rad + s.rotation_rad;
+        Self {
+            mm_per_px,
+            cos: angle.cos(),
+            sin: angle.sin(),
+            scale: [s.scale_x, s.scale_y],
+            layout_centre_mm: [scene.layout.size_x_mm / 2.0, scene.layout.size_y_mm / 2.0],
+            image_centre_px: [
+                scene.centre_px[0] + s.offset_mm[0] / mm_per_px,
+                scene.centre_px[1] + s.offset_mm[1] / mm_per_px,
+            ],
+        }
+    }
+
+    pub fn image_from_layout(&self, p_mm: [f64; 2]) -> [f64; 2] {
+        let x = (p_mm[0] - self.layout_centre_mm[0]) * self.scale[0] / self.mm_per_px;
+        let y = (p_mm[1] - self.layout_centre_mm[1]) * self.scale[1] / self.mm_per_px;
+        [self.image_centre_px[0] + self.cos * x - self.sin * y, self.image_centre_px[1] + self.sin * x + self.cos * y]
+    }
+
+    pub fn layout_from_image(&self, q_px: [f64; 2]) -> [f64; 2] {
+        let dx = q_px[0] - self.image_centre_px[0];
+        let dy = q_px[1] - self.image_centre_px[1];
+        let x = self.cos * dx + self.sin * dy;
+        let y = -self.sin * dx + self.cos * dy;
+        [
+            self.layout_centre_mm[0] + x * self.mm_per_px / self.scale[0],
+            self.layout_centre_mm[1] + y * self.mm_per_px / self.scale[1],
+        ]
+    }
+}
+
+/// A rectangular region of a frame with one `f32` per pixel.
+#[derive(Clone, Debug)]
+pub struct Roi {
+    pub x0: usize,
+    pub y0: usize,
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<f32>,
+}
+
+impl Roi {
+    fn zeros(x0: usize, y0: usize, width: usize, height: usize) -> Self {
+        Self { x0, y0, width, height, data: vec![0.0; width * height] }
+    }
+    pub fn sum(&self) -> f64 {
+        self.data.iter().map(|&v| v as f64).sum()
+    }
+}
+
+/// Coverage maps of one face over its region of interest.
+#[derive(Clone, Debug)]
+pub struct Coverage {
+    /// Fraction of each pixel covered by the cube outline (face rectangle and protrusions).
+    pub outline: Roi,
+    /// Fraction covered by the hole.
+    pub hole: Roi,
+    /// Fraction covered by dust, and the dust's relative grey level there.
+    pub dust: Roi,
+    pub dust_level: Roi,
+}
+
+const HALF_DIAG: f64 = std::f64::consts::FRAC_1_SQRT_2 + 1e-9;
+
+/// Area of the unit pixel square centred at the origin where `n · p ≤ d` (`n` a unit vector).
+pub fn halfplane_coverage(nx: f64, ny: f64, d: f64) -> f64 {
+    let (a, b) = {
+        let (a, b) = (nx.abs(), ny.abs());
+        if a >= b {
+            (a, b)
+        } else {
+            (b, a)
+        }
+    };
+    let t = d + (a + b) / 2.0;
+    if t <= 0.0 {
+        return 0.0;
+    }
+    if t >= a + b {
+        return 1.0;
+    }
+    if b < 1e-12 {
+        return (t / a).clamp(0.0, 1.0);
+    }
+    if t <= b {
+        t * t / (2.0 * a * b)
+    } else if t <= a {
+        (t - b / 2.0) / a
+    } else {
+        let u = a + b - t;
+        1.0 - u * u / (2.0 * a * b)
+    }
+}
+
+/// Area of the unit square centred at `(cx, cy)` inside the convex polygon given by half-planes
+/// `n · p ≤ d`, by clipping.
+fn clipped_square_area(cx: f64, cy: f64, planes: &[([f64; 2], f64)]) -> f64 {
+    let mut poly: Vec<[f64; 2]> =
+        vec![[cx - 0.5, cy - 0.5], [cx + 0.5, cy - 0.5], [cx + 0.5, cy + 0.5], [cx - 0.5, cy + 0.5]];
+    for &(n, d) in planes {
+        let mut out = Vec::with_capacity(poly.len() + 2);
+        for i in 0..poly.len() {
+            let p = poly[i];
+            let q = poly[(i + 1) % poly.len()];
+            let fp = n[0] * p[0] + n[1] * p[1] - d;
+            let fq = n[0] * q[0] + n[1] * q[1] - d;
+            if fp <= 0.0 {
+                out.push(p);
+            }
+            if (fp < 0.0 && fq > 0.0) || (fp > 0.0 && fq < 0.0) {
+                let t = fp / (fp - fq);
+                out.push([p[0] + t * (q[0] - p[0]), p[1] + t * (q[1] - p[1])]);
+            }
+        }
+        poly = out;
+        if poly.len() < 3 {
+            return 0.0;
+        }
+    }
+    let mut area = 0.0;
+    for i in 0..poly.len() {
+        let p = poly[i];
+        let q = poly[(i + 1) % poly.len()];
+        area += p[0] * q[1] - q[0] * p[1];
+    }
+    (area / 2.0).abs()
+}
+
+/// Whether a layout point lies inside a protrusion.
+fn in_bump(b: &LayoutBump, layout: &FaceLayout, p: [f64; 2]) -> bool {
+    let (along, out) = match b.side {
+        Side::Top => (p[0], -p[1]),
+        Side::Bottom => (p[0], p[1] - layout.size_y_mm),
+        Side::Left => (p[1], -p[0]),
+        Side::Right => (p[1], p[0] - layout.size_x_mm),
+    };
+    let t = (along - b.along_mm) / (b.width_mm / 2.0);
+    if t.abs() >= 1.0 || out < -1e-9 {
+        return false;
+    }
+    out <= b.height_mm * (1.0 - t * t).sqrt()
+}
+
+fn bump_bbox_mm(b: &LayoutBump, layout: &FaceLayout) -> [f64; 4] {
+    let (w, h) = (b.width_mm / 2.0, b.height_mm);
+    // Include a little of the face so the seam between exact and supersampled coverage is smooth.
+    let inner = 0.02;
+    match b.side {
+        Side::Top => [b.along_mm - w, -h, b.along_mm + w, inner],
+        Side::Bottom => [b.along_mm - w, layout.size_y_mm - inner, b.along_mm + w, layout.size_y_mm + h],
+        Side::Left => [-h, b.along_mm - w, inner, b.along_mm + w],
+        Side::Right => [layout.size_x_mm - inner, b.along_mm - w, layout.size_x_mm + h, b.along_mm + w],
+    }
+}
+
+/// Pixel bounding box (inclusive) of a layout-space box, clamped to the region.
+fn px_box(t: &FaceTransform, bb: [f64; 4], roi: &Roi) -> Option<(usize, usize, usize, usize)> {
+    let corners = [[bb[0], bb[1]], [bb[2], bb[1]], [bb[2], bb[3]], [bb[0], bb[3]]].map(|c| t.image_from_layout(c));
+    let xmin = corners.iter().map(|c| c[0]).fold(f64::INFINITY, f64::min).floor() - 1.0;
+    let xmax = corners.iter().map(|c| c[0]).fold(f64::NEG_INFINITY, f64::max).ceil() + 1.0;
+    let ymin = corners.iter().map(|c| c[1]).fold(f64::INFINITY, f64::min).floor() - 1.0;
+    let ymax = corners.iter().map(|c| c[1]).fold(f64::NEG_INFINITY, f64::max).ceil() + 1.0;
+    let (rx0, ry0) = (roi.x0 as f64, roi.y0 as f64);
+    let (rx1, ry1) = ((roi.x0 + roi.width - 1) as f64, (roi.y0 + roi.height - 1) as f64);
+    if xmax < rx0 || ymax < ry0 || xmin > rx1 || ymin > ry1 {
+        return None;
+    }
+    Some((
+        xmin.max(rx0) as usize - roi.x0,
+        ymin.max(ry0) as usize - roi.y0,
+        xmax.min(rx1) as usize - roi.x0,
+        ymax.min(ry1) as usize - roi.y0,
+    ))
+}
+
+const SUPERSAMPLE: usize = 8;
+
+/// Exact (outline, hole) and supersampled (protrusions, dust) coverage of every pixel of the
+/// region of interest around the face.
+pub fn coverage(scene: &FaceScene, cam: &CameraConfig) -> Coverage {
+    let t = FaceTransform::new(scene, cam);
+    let l = &scene.layout;
+    let corners_mm = [[0.0, 0.0], [l.size_x_mm, 0.0], [l.size_x_mm, l.size_y_mm], [0.0, l.size_y_mm]];
+    let corners = corners_mm.map(|c| t.image_from_layout(c));
+    // Outward half-planes n·p ≤ d of the four edges (top, right, bottom, left), in image px.
+    let planes: Vec<([f64; 2], f64)> = (0..4)
+        .map(|i| {
+            let a = corners[i];
+            let b = corners[(i + 1) % 4];
+            let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+            let len = dx.hypot(dy);
+            // Corners run clockwise on screen (y down), so the outward normal is (dy, −dx).
+            let n = [dy / len, -dx / len];
+            (n, n[0] * a[0] + n[1] * a[1])
+        })
+        .collect();
+    let sigma_px = cam.blur_sigma_um / cam.um_per_px;
+    let mut extra_mm = l.bumps.iter().map(|b| b.height_mm).fold(0.0, f64::max);
+    for d in &scene.dust {
+        let bb = d.bbox_mm();
+        extra_mm = extra_mm.max(-bb[0]).max(-bb[1]).max(bb[2] - l.size_x_mm).max(bb[3] - l.size_y_mm);
+    }
+    let margin = (4.0 * sigma_px).ceil() + 4.0 + extra_mm / t.mm_per_px * 1.1;
+    let xmin = (corners.iter().map(|c| c[0]).fold(f64::INFINITY, f64::min) - margin).floor().max(0.0);
+    let ymin = (corners.iter().map(|c| c[1]).fold(f64::INFINITY, f64::min) - margin).floor().max(0.0);
+    let xmax =
+        (corners.iter().map(|c| c[0]).fold(f64::NEG_INFINITY, f64::max) + margin).ceil().min(cam.width_px as f64 - 1.0);
+    let ymax = (corners.iter().map(|c| c[1]).fold(f64::NEG_INFINITY, f64::max) + margin)
+        .ceil()
+        .min(cam.height_px as f64 - 1.0);
+    let (x0, y0) = (xmin.max(0.0) as usize, ymin.max(0.0) as usize);
+    let width = (xmax - xmin + 1.0).max(1.0) as usize;
+    let height = (ymax - ymin + 1.0).max(1.0) as usize;
+
+    let hole_c = t.image_from_layout(l.hole_centre_mm);
+    let hole_r = l.hole_d_mm / 2.0 / t.mm_per_px * (t.scale[0] * t.scale[1]).sqrt();
+    // The tangent half-plane overestimates a convex disk by 1/(24 r) px² per boundary pixel on average.
+    let curvature = 1.0 / (24.0 * hole_r.max(1.0));
+
+    let mut outline = Roi::zeros(x0, y0, width, height);
+    let mut hole = Roi::zeros(x0, y0, width, height);
+    outline.data.par_chunks_mut(width).zip(hole.data.par_chunks_mut(width)).enumerate().for_each(
+        |(j, (orow, hrow))| {
+            let cy = (y0 + j) as f64;
+            let mut near: Vec<([f64; 2], f64)> = Vec::with_capacity(4);
+            for i in 0..width {
+                let cx = (x0 + i) as f64;
+                near.clear();
+                let mut outside = false;
+                for &(n, d) in &planes {
+                    let s = n[0] * cx + n[1] * cy - d; // > 0 outside
+                    if s >= HALF_DIAG {
+                        outside = true;
+                        break;
+                    }
+                    if s > -HALF_DIAG {
+                        near.push((n, d));
+                    }
+                }
+                orow[i] = if outside {
+                    0.0
+                } else {
+                    match near.len() {
+                        0 => 1.0,
+                        1 => {
+                            let (n, d) = near[0];
+                            halfplane_coverage(n[0], n[1], d - (n[0] * cx + n[1] * cy)) as f32
+                        }
+                        _ => clipped_square_area(cx, cy, &near) as f32,
+                    }
+                };
+                let (dx, dy) = (cx - hole_c[0], cy - hole_c[1]);
+                let rho = dx.hypot(dy);
+                let dist = rho - hole_r;
+                hrow[i] = if dist >= HALF_DIAG {
+                    0.0
+                } else if dist <= -HALF_DIAG {
+                    1.0
+                } else {
+                    halfplane_coverage(dx / rho, dy / rho, -dist - curvature) as f32
+                };
+            }
+        },
+    );
+
+    // Protrusions: supersample the union of face and bump inside each bump's box.
+    for b in &l.bumps {
+        if let Some((i0, j0, i1, j1)) = px_box(&t, bump_bbox_mm(b, l), &outline) {
+            for j in j0..=j1 {
+                for i in i0..=i1 {
+                    let frac = supersample(x0 + i, y0 + j, |q| {
+                        let p = t.layout_from_image(q);
+                        in_bump(b, l, p) || (p[0] >= 0.0 && p[1] >= 0.0 && p[0] <= l.size_x_mm && p[1] <= l.size_y_mm)
+                    });
+                    let k = j * width + i;
+                    outline.data[k] = outline.data[k].max(frac);
+                }
+            }
+        }
+    }
+
+    let mut dust = Roi::zeros(x0, y0, width, height);
+    let mut dust_level = Roi::zeros(x0, y0, width, height);
+    for d in &scene.dust {
+        if let Some((i0, j0, i1, j1)) = px_box(&t, d.bbox_mm(), &dust) {
+            for j in j0..=j1 {
+                for i in i0..=i1 {
+                    let frac = supersample(x0 + i, y0 + j, |q| d.contains(t.layout_from_image(q)));
+                    let k = j * width + i;
+                    if frac > 0.0 {
+                        dust.data[k] = (dust.data[k] + frac).min(1.0);
+                        dust_level.data[k] = d.level() as f32;
+                    }
+                }
+            }
+        }
+    }
+    Coverage { outline, hole, dust, dust_level }
+}
+
+fn supersample(col: usize, row: usize, inside: impl Fn([f64; 2]) -> bool) -> f32 {
+    let mut n = 0;
+    for sy in 0..SUPERSAMPLE {
+        for sx in 0..SUPERSAMPLE {
+            let q = [
+                col as f64 - 0.5 + (sx as f64 + 0.5) / SUPERSAMPLE as f64,
+                row as f64 - 0.5 + (sy as f64 + 0.5) / SUPERSAMPLE as f64,
+            ];
+            if inside(q) {
+                n += 1;
+            }
+        }
+    }
+    n as f32 / (SUPERSAMPLE * SUPERSAMPLE) as f32
+}
+
+/// Standard normal quantiles of 65536 equiprobable bins, indexed by 16 random bits.
+fn normal_table() -> &'static [f32] {
+    static TABLE: OnceLock<Vec<f32>> = OnceLock::new();
+    TABLE.get_or_init(|| (0..65536).map(|k| inverse_normal_cdf((k as f64 + 0.5) / 65536.0) as f32).collect())
+}
+
+/// Acklam's rational approximation of the standard normal quantile (relative error < 1.2e-9).
+pub fn inverse_normal_cdf(p: f64) -> f64 {
+    const A: [f64; 6] = [
+        -3.969683028665376e1,
+        2.209460984245205e2,
+        -2.759285104469687e2,
+        1.383577518672690e2,
+        -3.066479806614716e1,
+        2.506628277459239,
+    ];
+    const B: [f64; 5] =
+        [-5.447609879822406e1, 1.615858368580409e2, -1.556989798598866e2, 6.680131188771972e1, -1.328068155288572e1];
+    const C: [f64; 6] = [
+        -7.784894002430293e-3,
+        -3.223964580411365e-1,
+        -2.400758277161838,
+        -2.549732539343734,
+        4.374664141464968,
+        2.938163982698783,
+    ];
+    const D: [f64; 4] = [7.784695709041462e-3, 3.224671290700398e-1, 2.445134137142996, 3.754408661907416];
+    let tail = |q: f64| {
+        (((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5])
+            / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
+    };
+    if p < 0.02425 {
+        tail((-2.0 * p.ln()).sqrt())
+    } else if p > 1.0 - 0.02425 {
+        -tail((-2.0 * (1.0 - p).ln()).sqrt())
+    } else {
+        let q = p - 0.5;
+        let r = q * q;
+        (((((A[0] * r + A[1]) * r + A[2]) * r + A[3]) * r + A[4]) * r + A[5]) * q
+            / (((((B[0] * r + B[1]) * r + B[2]) * r + B[3]) * r + B[4]) * r + 1.0)
+    }
+}
+
+/// A smooth random field: a sum of plane waves with wavelengths of 0.8–4 mm, unit variance.
+struct Texture {
+    waves: Vec<([f64; 2], f64, f64)>,
+}
+
+impl Texture {
+    fn new(seed: u64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7e57_u64);
+        let n = 8;
+        let waves = (0..n)
+            .map(|_| {
+                let lambda = rng.random_range(0.8..4.0);
+                let angle: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+                let k = std::f64::consts::TAU / lambda;
+                (
+                    [k * angle.cos(), k * angle.sin()],
+                    rng.random_range(0.0..std::f64::consts::TAU),
+                    (2.0 / n as f64).sqrt(),
+                )
+            })
+            .collect();
+        Self { waves }
+    }
+    fn at(&self, p: [f64; 2]) -> f64 {
+        self.waves.iter().map(|(k, phase, a)| a * (k[0] * p[0] + k[1] * p[1] + phase).cos()).sum()
+    }
+}
+
+/// Renders the face into a full camera frame (8-bit grey).
+pub fn render_face(scene: &FaceScene, cam: &CameraConfig, opts: RenderOptions) -> Frame {
+    let cov = coverage(scene, cam);
+    let t = FaceTransform::new(scene, cam);
+    let (x0, y0, rw, rh) = (cov.outline.x0, cov.outline.y0, cov.outline.width, cov.outline.height);
+    let table = normal_table();
+
+    // Slow texture on a coarse grid, bilinearly interpolated.
+    const STEP: usize = 8;
+    let gw = rw / STEP + 2;
+    let gh = rh / STEP + 2;
+    let tex = Texture::new(scene.texture_seed);
+    let amp = if opts.texture { cam.texture_amplitude } else { 0.0 };
+    let grid: Vec<f32> = (0..gw * gh)
+        .map(|k| {
+            let q = [(x0 + (k % gw) * STEP) as f64, (y0 + (k / gw) * STEP) as f64];
+            (1.0 + amp * tex.at(t.layout_from_image(q))) as f32
+        })
+        .collect();
+
+    let s = &scene.systematics;
+    let corners_mm = [
+        [0.0, 0.0],
+        [scene.layout.size_x_mm, 0.0],
+        [scene.layout.size_x_mm, scene.layout.size_y_mm],
+        [0.0, scene.layout.size_y_mm],
+    ];
+    let corners = corners_mm.map(|c| t.image_from_layout(c));
+    let rim_edges: Vec<([f64; 2], f64)> = (0..4)
+        .filter(|&i| s.unlit_sides[i] && s.rim_depth > 0.0)
+        .map(|i| {
+            let a = corners[i];
+            let b = corners[(i + 1) % 4];
+            let len = (b[0] - a[0]).hypot(b[1] - a[1]);
+            let n = [(b[1] - a[1]) / len, -(b[0] - a[0]) / len];
+            (n, n[0] * a[0] + n[1] * a[1])
+        })
+        .collect();
+    let rim_width_px = s.rim_width_mm / t.mm_per_px;
+
+    let (bg, face, hole) = (cam.background_level as f32, cam.face_level as f32, cam.hole_level as f32);
+    let grain_sd = if opts.texture { cam.grain_sd as f32 } else { 0.0 };
+    let mut ideal = vec![0.0f32; rw * rh];
+    ideal.par_chunks_mut(rw).enumerate().for_each(|(j, row)| {
+        let mut rng = ChaCha8Rng::seed_from_u64(scene.texture_seed);
+        rng.set_stream(1_000_000 + (y0 + j) as u64);
+        let gy = j / STEP;
+        let fy = (j % STEP) as f32 / STEP as f32;
+        let cy = (y0 + j) as f64;
+        for (i, v) in row.iter_mut().enumerate() {
+            let k = j * rw + i;
+            let c_out = cov.outline.data[k];
+            let c_hole = cov.hole.data[k];
+            let c_face = (c_out - c_hole).max(0.0);
+            let mut face_v = 0.0;
+            if c_face > 0.0 {
+                let gx = i / STEP;
+                let fx = (i % STEP) as f32 / STEP as f32;
+                let g = |a: usize, b: usize| grid[b * gw + a];
+                let tx = (1.0 - fx) * ((1.0 - fy) * g(gx, gy) + fy * g(gx, gy + 1))
+                    + fx * ((1.0 - fy) * g(gx + 1, gy) + fy * g(gx + 1, gy + 1));
+                let grain =
+                    if grain_sd > 0.0 { 1.0 + grain_sd * table[(rng.next_u32() & 0xffff) as usize] } else { 1.0 };
+                let mut rim = 1.0f32;
+                for &(n, d) in &rim_edges {
+                    let inside_px = d - (n[0] * (x0 + i) as f64 + n[1] * cy);
+                    if inside_px > -1.0 && inside_px < 8.0 * rim_width_px {
+                        rim *= 1.0 - (s.rim_depth * (-inside_px.max(0.0) / rim_width_px).exp()) as f32;
+                    }
+                }
+                face_v = face * tx * grain * rim;
+            }
+            let base = bg * (1.0 - c_out) + hole * c_hole + face_v * c_face;
+            let c_dust = cov.dust.data[k];
+            *v = if c_dust > 0.0 { base * (1.0 - c_dust) + face * cov.dust_level.data[k] * c_dust } else { base };
+        }
+    });
+
+    let blurred = if opts.blur { gaussian_blur(&ideal, rw, rh, cam.blur_sigma_um / cam.um_per_px) } else { ideal };
+
+    // Sensor: background everywhere from a quantised table, then the region of interest.
+    let (w, h) = (cam.width_px, cam.height_px);
+    let read = if opts.noise { cam.read_noise as f32 } else { 0.0 };
+    let shot = if opts.noise { cam.shot_noise_at_face as f32 } else { 0.0 };
+    let bg_sd = (read * read + shot * shot * bg / face).sqrt();
+    let bg_table: Vec<u8> = table.iter().map(|z| (bg + bg_sd * z).round().clamp(0.0, 255.0) as u8).collect();
+    let mut pixels = vec![0u8; w * h];
+    pixels.par_chunks_mut(w).enumerate().for_each(|(row, out)| {
+        let mut rng = ChaCha8Rng::seed_from_u64(scene.noise_seed);
+        rng.set_stream(row as u64);
+        let mut bits = 0u32;
+        for (col, px) in out.iter_mut().enumerate() {
+            let z = if col % 2 == 0 {
+                bits = rng.next_u32();
+                (bits & 0xffff) as usize
+            } else {
+                (bits >> 16) as usize
+            };
+            let in_roi = row >= y0 && row < y0 + rh && col >= x0 && col < x0 + rw;
+            *px = if in_roi {
+                let v = blurred[(row - y0) * rw + (col - x0)];
+                let sd = (read * read + shot * shot * v.max(0.0) / face).sqrt();
+                (v + sd * table[z]).round().clamp(0.0, 255.0) as u8
+            } else {
+                bg_table[z]
+            };
+        }
+    });
+    // The dimensions match the buffer by construction.
+    Frame::gray8(w, h, pixels).unwrap_or_else(|_| unreachable!("frame buffer sized from its dimensions"))
+}
+
+/// Separable Gaussian blur with clamped borders.
+pub fn gaussian_blur(src: &[f32], w: usize, h: usize, sigma_px: f64) -> Vec<f32> {
+    if sigma_px <= 0.05 {
+        return src.to_vec();
+    }
+    let r = (3.5 * sigma_px).ceil() as isize;
+    let mut k: Vec<f32> = (-r..=r).map(|i| (-(i * i) as f64 / (2.0 * sigma_px * sigma_px)).exp() as f32).collect();
+    let sum: f32 = k.iter().sum();
+    k.iter_mut().for_each(|v| *v /= sum);
+    let mut tmp = vec![0.0f32; w * h];
+    tmp.par_chunks_mut(w).enumerate().for_each(|(j, row)| {
+        let s = &src[j * w..(j + 1) * w];
+        for (i, out) in row.iter_mut().enumerate() {
+            let mut acc = 0.0;
+            for (t, kv) in k.iter().enumerate() {
+                let x = (i as isize + t as isize - r).clamp(0, w as isize - 1) as usize;
+                acc += kv * s[x];
+            }
+            *out = acc;
+        }
+    });
+    let mut dst = vec![0.0f32; w * h];
+    dst.par_chunks_mut(w).enumerate().for_each(|(j, row)| {
+        for (t, kv) in k.iter().enumerate() {
+            let y = (j as isize + t as isize - r).clamp(0, h as isize - 1) as usize;
+            let s = &tmp[y * w..(y + 1) * w];
+            for (out, v) in row.iter_mut().zip(s) {
+                *out += kv * v;
+            }
+        }
+    });
+    dst
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::cube::{CubeSpec, HoleSpec};
+
+    fn cube() -> CubeSpec {
+        let hole = HoleSpec { diameter_mm: 1.5, entry_mm: [2.92, 2.95], exit_mm: [2.9, 2.93], machine: 0 };
+        CubeSpec {
+            id: "t".into(),
+            lengths_mm: [10.2, 10.23, 10.21],
+            holes: [hole.clone(), hole.clone(), hole],
+            bumps: vec![],
+        }
+    }
+
+    fn scene(tilt_deg: f64, centre_px: [f64; 2]) -> FaceScene {
+        FaceScene {
+            layout: cube().face_in_orientation(1, 0),
+            tilt_rad: tilt_deg.to_radians(),
+            centre_px,
+            dust: vec![],
+            systematics: Systematics::none(),
+            texture_seed: 3,
+            noise_seed: 4,
+        }
+    }
+
+    #[test]
+    fn halfplane_matches_supersampling() {
+        let n = 400;
+        for &(angle, d) in &[(0.0f64, 0.1), (0.3, -0.2), (0.785, 0.05), (1.2, 0.6), (2.5, -0.45), (4.0, 0.0)] {
+            let (nx, ny) = (angle.cos(), angle.sin());
+            let mut inside = 0;
+            for j in 0..n {
+                for i in 0..n {
+                    let x = -0.5 + (i as f64 + 0.5) / n as f64;
+                    let y = -0.5 + (j as f64 + 0.5) / n as f64;
+                    if nx * x + ny * y <= d {
+                        inside += 1;
+                    }
+                }
+            }
+            let expected = inside as f64 / (n * n) as f64;
+            let got = halfplane_coverage(nx, ny, d);
+            assert!((got - expected).abs() < 3e-3, "angle {angle} d {d}: {got} vs {expected}");
+            assert!((got + halfplane_coverage(-nx, -ny, -d) - 1.0).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn summed_coverage_is_face_minus_hole_area() {
+        let cam = CameraConfig::default();
+        for &tilt in &[0.0, 0.73, -1.4] {
+            let s = scene(tilt, [1631.3, 1223.8]);
+            let cov = coverage(&s, &cam);
+            let mm_per_px = cam.um_per_px / 1000.0;
+            let face_px = s.layout.size_x_mm * s.layout.size_y_mm / (mm_per_px * mm_per_px);
+            let r_px = s.layout.hole_d_mm / 2.0 / mm_per_px;
+            let hole_px = std::f64::consts::PI * r_px * r_px;
+            let face_err = cov.outline.sum() - face_px;
+            let hole_err = cov.hole.sum() - hole_px;
+            assert!(face_err.abs() < 0.05, "tilt {tilt}: outline area off by {face_err} px²");
+            assert!(hole_err.abs() < 0.5, "tilt {tilt}: hole area off by {hole_err} px²");
+        }
+    }
+
+    #[test]
+    fn edge_profile_crosses_midpoint_at_true_edge() {
+        let cam = CameraConfig::default();
+        let opts = RenderOptions { noise: false, texture: false, blur: true };
+        for &cx in &[1631.5, 1631.27, 1630.91] {
+            let s = scene(0.0, [cx, 1223.5]);
+            let frame = render_face(&s, &cam, opts);
+            let t = FaceTransform::new(&s, &cam);
+            let row_y = t.image_from_layout([0.0, s.layout.size_y_mm / 2.0])[1].round();
+            let edge_x = t.image_from_layout([0.0, s.layout.size_y_mm / 2.0])[0];
+            let roi = crate::analysis::subpixel::GrayRoi {
+                x0: 0,
+                y0: row_y as usize,
+                width: frame.width(),
+                height: 1,
+                data: (0..frame.width()).map(|c| frame.gray_at(c, row_y as usize)).collect(),
+            };
+            let c = crate::analysis::subpixel::crossing(
+                &roi,
+                crate::analysis::subpixel::Axis::Row,
+                row_y as i64,
+                edge_x,
+                10,
+                3,
+                true,
+                50.0,
+            )
+            .unwrap();
+            let crossing = c.point[0];
+            assert!((crossing - edge_x).abs() < 0.02, "centre {cx}: crossing {crossing}, edge {edge_x}");
+        }
+    }
+
+    #[test]
+    fn same_seed_same_bytes() {
+        let cam = CameraConfig::default();
+        let mut s = scene(0.4, [1600.2, 1200.7]);
+        s.dust = vec![Dust::Speck { centre_mm: [5.0, 0.0], radius_mm: 0.05, level: 0.3 }];
+        let a = render_face(&s, &cam, RenderOptions::default());
+        let b = render_face(&s, &cam, RenderOptions::default());
+        assert_eq!(a, b);
+        s.noise_seed += 1;
+        let c = render_face(&s, &cam, RenderOptions::default());
+        assert_ne!(a, c);
+    }
+
+    #[test]
+    fn protrusion_extends_outline_beyond_edge() {
+        let cam = CameraConfig::default();
+        let mut s = scene(0.0, [1631.5, 1223.5]);
+        s.layout.bumps.push(LayoutBump { side: Side::Top, along_mm: 5.0, width_mm: 0.6, height_mm: 0.1 });
+        let cov = coverage(&s, &cam);
+        let plain = coverage(&scene(0.0, [1631.5, 1223.5]), &cam);
+        let extra_px = cov.outline.sum() - plain.outline.sum();
+        // Half-ellipse area π/4·w·h.
+        let expected = std::f64::consts::FRAC_PI_4 * 0.6 * 0.1 / (0.015f64 * 0.015);
+        assert!((extra_px - expected).abs() / expected < 0.02, "bump area {extra_px} px², expected {expected}");
+    }
+
+    #[test]
+    fn inverse_normal_cdf_is_accurate() {
+        assert!(inverse_normal_cdf(0.5).abs() < 1e-12);
+        assert!((inverse_normal_cdf(0.975) - 1.959963985).abs() < 1e-6);
+        assert!((inverse_normal_cdf(0.001) + 3.090232306).abs() < 1e-6);
+    }
+}

@@ -1,0 +1,122 @@
+//! Integration tests that run the real `cubeqc` binary.
+
+use std::path::Path;
+use std::process::Command;
+
+fn cubeqc() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_cubeqc"));
+    c.current_dir(env!("CARGO_MANIFEST_DIR"));
+    c
+}
+
+#[test]
+fn help_lists_subcommands() {
+    let out = cubeqc().arg("--help").output().unwrap();
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("simulate"), "{text}");
+}
+
+#[test]
+fn unknown_option_is_a_usage_error() {
+    let out = cubeqc().arg("--no-such-option").output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--no-such-option"), "{err}");
+}
+
+#[test]
+fn bad_config_names_file_line_and_key() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("bad.toml");
+    std::fs::write(&cfg, "[camera]\num_per_px = 15.0\nblur = 3\n").unwrap();
+    let out = cubeqc()
+        .args(["simulate", "--cubes", "1", "--out"])
+        .arg(dir.path().join("o"))
+        .arg("--config")
+        .arg(&cfg)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("bad.toml") && err.contains("line 3") && err.contains("blur"), "{err}");
+}
+
+fn read_csv(path: &Path) -> (Vec<String>, Vec<Vec<String>>) {
+    let mut r = csv::Reader::from_path(path).unwrap();
+    let header = r.headers().unwrap().iter().map(String::from).collect();
+    let rows = r.records().map(|rec| rec.unwrap().iter().map(String::from).collect()).collect();
+    (header, rows)
+}
+
+#[test]
+fn simulate_writes_the_batch_layout_with_truth() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("set");
+    let status = cubeqc()
+        .args(["simulate", "--cubes", "3", "--seed", "11", "--jpeg", "90", "--out"])
+        .arg(&out)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    for i in 1..=3 {
+        for f in 1..=6 {
+            let p = out.join(format!("cube{i:05}/face{f}.jpg"));
+            assert!(p.is_file(), "missing {}", p.display());
+        }
+    }
+    let img = image::open(out.join("cube00001/face1.jpg")).unwrap();
+    assert_eq!((img.width(), img.height()), (3264, 2448));
+
+    let (header, rows) = read_csv(&out.join("manifest.csv"));
+    assert_eq!(header, ["cube_id", "face", "file", "camera", "platform", "orientation"]);
+    assert_eq!(rows.len(), 18);
+    for cube in rows.chunks(6) {
+        let mut cams: Vec<u32> = cube.iter().map(|r| r[3].parse().unwrap()).collect();
+        cams.sort();
+        assert_eq!(cams, [1, 2, 3, 4, 5, 6], "each camera sees one face of each cube");
+    }
+    let (header, rows) = read_csv(&out.join("truth.csv"));
+    assert_eq!(
+        header,
+        [
+            "cube_id",
+            "face",
+            "file",
+            "size_x_mm",
+            "size_y_mm",
+            "x_hole_mm",
+            "y_hole_mm",
+            "hole_d_mm",
+            "tilt_deg",
+            "bump",
+            "dust"
+        ]
+    );
+    assert_eq!(rows.len(), 18);
+    for r in &rows {
+        let v = |k: usize| r[k].parse::<f64>().unwrap();
+        assert!((v(3) - 10.215).abs() < 0.15 && (v(4) - 10.215).abs() < 0.15);
+        assert!((v(5) - 2.92).abs() < 0.4 && (v(6) - 2.92).abs() < 0.4);
+        assert!(v(8).abs() <= 1.5);
+    }
+    assert!(out.join("cubes_truth.csv").is_file());
+}
+
+#[test]
+fn simulate_is_deterministic() {
+    let dir = tempfile::tempdir().unwrap();
+    for name in ["a", "b"] {
+        let status = cubeqc()
+            .args(["simulate", "--cubes", "1", "--seed", "5", "--out"])
+            .arg(dir.path().join(name))
+            .status()
+            .unwrap();
+        assert!(status.success());
+    }
+    for f in ["cube00001/face3.png", "truth.csv", "manifest.csv"] {
+        let a = std::fs::read(dir.path().join("a").join(f)).unwrap();
+        let b = std::fs::read(dir.path().join("b").join(f)).unwrap();
+        assert!(a == b, "{f} differs between runs with the same seed");
+    }
+}
