@@ -1,6 +1,9 @@
 //! The command line: subcommands over the library. Exit codes follow ripgrep: 0 success, 1 some
 //! inputs failed, 2 usage or configuration error.
 
+use crate::analysis::{AnalysisConfig, Method};
+use crate::batch::{BatchOptions, FaceRow};
+use crate::classify::Criteria;
 use crate::sim::dataset::{simulate, SimulateOptions};
 use crate::sim::SimConfig;
 use anyhow::Context;
@@ -13,14 +16,85 @@ use std::process::ExitCode;
 #[derive(Debug, Parser)]
 #[command(name = "cubeqc", version, about = "Dimensional screening of plastic scintillator cubes", long_about = None)]
 pub struct Cli {
+    /// Analyse a folder in the batch input layout headless (the same as `cubeqc batch DIR`).
+    #[arg(long, value_name = "DIR")]
+    pub batch: Option<PathBuf>,
+    #[command(flatten)]
+    pub batch_flags: BatchFlags,
     #[command(subcommand)]
     pub command: Option<Command>,
+}
+
+/// Options of a batch run.
+#[derive(Debug, Clone, clap::Args, Default)]
+pub struct BatchFlags {
+    /// Output folder (default DIR/results).
+    #[arg(long, value_name = "OUT")]
+    pub out: Option<PathBuf>,
+    /// Pixel scale at the face, overriding the analysis configuration.
+    #[arg(long, value_name = "X")]
+    pub um_per_px: Option<f64>,
+    /// Classification criteria (TOML).
+    #[arg(long, value_name = "FILE")]
+    pub criteria: Option<PathBuf>,
+    /// Analysis parameters (TOML).
+    #[arg(long, value_name = "FILE")]
+    pub analysis_config: Option<PathBuf>,
+    /// Measurement method: subpixel (default) or paper.
+    #[arg(long)]
+    pub method: Option<Method>,
+    /// Second look: cubes still needing reinspection count as defective.
+    #[arg(long)]
+    pub reinspection_pass: bool,
+    /// Worker threads (default: all cores).
+    #[arg(long, value_name = "N")]
+    pub jobs: Option<usize>,
 }
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Render a simulated data set with known truth in the batch input layout.
     Simulate(SimulateArgs),
+    /// Analyse and classify a folder in the batch input layout (faces.csv, cubes.csv, summary.json).
+    Batch {
+        /// The batch folder.
+        dir: PathBuf,
+        #[command(flatten)]
+        flags: BatchFlags,
+    },
+    /// Measure one face image and print the measurement as JSON.
+    Analyze {
+        /// The image file.
+        file: PathBuf,
+        #[arg(long)]
+        um_per_px: Option<f64>,
+        #[arg(long)]
+        method: Option<Method>,
+        /// Include the overlay geometry.
+        #[arg(long)]
+        overlay: bool,
+    },
+    /// Compare measured faces with a reference table (calipers or a simulated truth.csv).
+    Compare {
+        /// Reference table with cube_id, face and quantity columns (x_hole_mm, size_x_mm, …).
+        #[arg(long)]
+        reference: PathBuf,
+        /// faces.csv of a batch run.
+        #[arg(long)]
+        faces: PathBuf,
+        /// Plot of difference against value (default: next to faces.csv, compare.png).
+        #[arg(long)]
+        plot: Option<PathBuf>,
+    },
+    /// Derive hole-position cuts that fill the 48 robot categories evenly.
+    Cuts {
+        /// faces.csv of a batch run.
+        #[arg(long = "from")]
+        from: PathBuf,
+        /// Criteria the other limits are taken from.
+        #[arg(long)]
+        criteria: Option<PathBuf>,
+    },
 }
 
 #[derive(Debug, clap::Args)]
@@ -59,9 +133,17 @@ pub fn main() -> ExitCode {
         }
     };
     init_tracing();
-    let result = match cli.command {
-        Some(Command::Simulate(args)) => run_simulate(args),
-        None => run_default(),
+    let result = match (cli.command, cli.batch) {
+        (Some(_), Some(_)) => Err(anyhow::anyhow!("--batch cannot be combined with a subcommand")),
+        (None, Some(dir)) => run_batch(dir, cli.batch_flags),
+        (Some(Command::Batch { dir, flags }), None) => run_batch(dir, flags),
+        (Some(Command::Simulate(args)), None) => run_simulate(args),
+        (Some(Command::Analyze { file, um_per_px, method, overlay }), None) => {
+            run_analyze(file, um_per_px, method, overlay)
+        }
+        (Some(Command::Compare { reference, faces, plot }), None) => run_compare(reference, faces, plot),
+        (Some(Command::Cuts { from, criteria }), None) => run_cuts(from, criteria),
+        (None, None) => run_default(),
     };
     match result {
         Ok(code) => code,
@@ -140,4 +222,93 @@ fn run_default() -> anyhow::Result<ExitCode> {
         systematics: true,
         config: PathBuf::from("config/sim.toml"),
     })
+}
+
+fn load_or_default<T: Default>(
+    path: Option<&std::path::Path>,
+    default_path: &str,
+    load: impl Fn(&std::path::Path) -> Result<T, crate::config::ConfigError>,
+) -> anyhow::Result<T> {
+    match path {
+        Some(p) => Ok(load(p)?),
+        None if std::path::Path::new(default_path).is_file() => Ok(load(std::path::Path::new(default_path))?),
+        None => Ok(T::default()),
+    }
+}
+
+fn analysis_config(flags: &BatchFlags) -> anyhow::Result<AnalysisConfig> {
+    let mut cfg = load_or_default(flags.analysis_config.as_deref(), "config/analysis.toml", AnalysisConfig::load)?;
+    if let Some(s) = flags.um_per_px {
+        anyhow::ensure!((0.5..=100.0).contains(&s), "--um-per-px {s}: must lie in 0.5‥100");
+        cfg.um_per_px = s;
+    }
+    if let Some(m) = flags.method {
+        cfg.method = m;
+    }
+    Ok(cfg)
+}
+
+fn run_batch(dir: PathBuf, flags: BatchFlags) -> anyhow::Result<ExitCode> {
+    let analysis = analysis_config(&flags)?;
+    let criteria = load_or_default(flags.criteria.as_deref(), "config/criteria.toml", Criteria::load)?;
+    let jobs = flags.jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+    anyhow::ensure!(jobs >= 1, "--jobs must be at least 1");
+    anyhow::ensure!(dir.is_dir(), "{}: not a folder", dir.display());
+    let out = flags.out.clone().unwrap_or_else(|| dir.join("results"));
+    let opts =
+        BatchOptions { dir: dir.clone(), out, analysis, criteria, reinspection_pass: flags.reinspection_pass, jobs };
+    let bar = progress_bar(0, "analysing");
+    let summary = crate::batch::run(&opts, &|done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    })
+    .with_context(|| format!("batch {}", dir.display()))?;
+    bar.finish_and_clear();
+    eprintln!("{}", summary.paragraph());
+    Ok(ExitCode::from(summary.exit_code()))
+}
+
+fn run_analyze(
+    file: PathBuf,
+    um_per_px: Option<f64>,
+    method: Option<Method>,
+    overlay: bool,
+) -> anyhow::Result<ExitCode> {
+    let cfg = analysis_config(&BatchFlags { um_per_px, method, ..Default::default() })?;
+    let frame = crate::analysis::cv::imread(&file).with_context(|| format!("reading {}", file.display()))?;
+    match crate::analysis::analyze_face(&frame, &cfg) {
+        Ok(mut m) => {
+            if !overlay {
+                m.overlay = Default::default();
+            }
+            println!("{}", serde_json::to_string_pretty(&m)?);
+            Ok(ExitCode::SUCCESS)
+        }
+        Err(e) => {
+            eprintln!("cubeqc: {}: {e}", file.display());
+            Ok(ExitCode::from(1))
+        }
+    }
+}
+
+fn run_compare(reference: PathBuf, faces: PathBuf, plot: Option<PathBuf>) -> anyhow::Result<ExitCode> {
+    let stats = crate::compare::compare(&reference, &faces)?;
+    print!("{}", crate::compare::table(&stats));
+    let plot = plot.unwrap_or_else(|| faces.with_file_name("compare.png"));
+    crate::compare::plot(&stats, &plot)?;
+    eprintln!("plot: {}", plot.display());
+    Ok(ExitCode::SUCCESS)
+}
+
+fn run_cuts(from: PathBuf, criteria: Option<PathBuf>) -> anyhow::Result<ExitCode> {
+    let criteria = load_or_default(criteria.as_deref(), "config/criteria.toml", Criteria::load)?;
+    let rows: Vec<FaceRow> = csv::Reader::from_path(&from)
+        .with_context(|| format!("reading {}", from.display()))?
+        .deserialize()
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("reading {}", from.display()))?;
+    let cubes = crate::batch::records_by_cube(&rows);
+    let report = crate::classify::derive_cuts(&cubes, &criteria);
+    print!("{}", report.text());
+    Ok(ExitCode::SUCCESS)
 }

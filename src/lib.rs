@@ -5,7 +5,11 @@
 #![warn(clippy::unwrap_used, clippy::expect_used)]
 
 pub mod analysis;
+pub mod batch;
+pub mod classify;
 pub mod cli;
+pub mod compare;
+pub mod config;
 pub mod frame;
 pub mod sim;
 

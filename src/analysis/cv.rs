@@ -218,3 +218,60 @@ pub fn imwrite(path: &Path, img: &Gray8) -> Result<()> {
         Err(CvError::Unsupported(format!("cannot write {}", path.display())))
     }
 }
+
+/// One scatter plot panel.
+#[derive(Clone, Debug)]
+pub struct ScatterPanel {
+    pub title: String,
+    pub x_label: String,
+    pub y_label: String,
+    pub points: Vec<(f64, f64)>,
+}
+
+/// Draws scatter panels stacked vertically (white background, axes with tick labels, zero line) into a
+/// PNG file.
+pub fn plot_panels(panels: &[ScatterPanel], path: &Path) -> Result<()> {
+    let (pw, ph) = (900, 320);
+    let mut img =
+        Mat::new_rows_cols_with_default(ph * panels.len().max(1) as i32, pw, core::CV_8UC3, Scalar::all(255.0))?;
+    let black = Scalar::new(0.0, 0.0, 0.0, 0.0);
+    let grey = Scalar::new(200.0, 200.0, 200.0, 0.0);
+    let blue = Scalar::new(200.0, 90.0, 20.0, 0.0);
+    let font = imgproc::FONT_HERSHEY_SIMPLEX;
+    for (k, p) in panels.iter().enumerate() {
+        let top = k as i32 * ph;
+        let (l, r, t, b) = (90, pw - 20, top + 40, top + ph - 50);
+        let (mut x0, mut x1) =
+            p.points.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, q| (a.0.min(q.0), a.1.max(q.0)));
+        let ymax = p.points.iter().fold(1e-6f64, |a, q| a.max(q.1.abs())) * 1.1;
+        if !(x1 > x0) {
+            x0 -= 0.5;
+            x1 += 0.5;
+        }
+        let px = |x: f64| l + ((x - x0) / (x1 - x0) * (r - l) as f64) as i32;
+        let py = |y: f64| (t + b) / 2 - (y / ymax * ((b - t) / 2) as f64) as i32;
+        imgproc::rectangle_points(&mut img, Point::new(l, t), Point::new(r, b), black, 1, imgproc::LINE_8, 0)?;
+        imgproc::line(&mut img, Point::new(l, py(0.0)), Point::new(r, py(0.0)), grey, 1, imgproc::LINE_8, 0)?;
+        for q in &p.points {
+            imgproc::circle(&mut img, Point::new(px(q.0), py(q.1)), 2, blue, -1, imgproc::LINE_AA, 0)?;
+        }
+        let text = |img: &mut Mat, s: &str, x: i32, y: i32, scale: f64| {
+            imgproc::put_text(img, s, Point::new(x, y), font, scale, black, 1, imgproc::LINE_AA, false)
+        };
+        text(&mut img, &p.title, l, top + 25, 0.55)?;
+        text(&mut img, &p.x_label, (l + r) / 2 - 80, b + 40, 0.45)?;
+        text(&mut img, &p.y_label, 5, t - 8, 0.4)?;
+        for (v, y) in [(ymax, t + 5), (0.0, py(0.0) + 4), (-ymax, b)] {
+            text(&mut img, &format!("{v:+.1}"), 20, y, 0.4)?;
+        }
+        for (v, x) in [(x0, l), (x1, r - 50)] {
+            text(&mut img, &format!("{v:.3}"), x, b + 18, 0.4)?;
+        }
+    }
+    let p = path.to_str().ok_or_else(|| CvError::Unsupported(format!("path {}", path.display())))?;
+    if imgcodecs::imwrite_def(p, &img)? {
+        Ok(())
+    } else {
+        Err(CvError::Unsupported(format!("cannot write {}", path.display())))
+    }
+}

@@ -99,6 +99,26 @@ impl Default for AnalysisConfig {
 }
 
 impl AnalysisConfig {
+    pub fn load(path: &std::path::Path) -> Result<Self, crate::config::ConfigError> {
+        let c: Self = crate::config::load_toml(path)?;
+        let bad = |key: &'static str, v: f64, why: &'static str| crate::config::ConfigError::Invalid {
+            path: path.display().to_string(),
+            key,
+            value: v.to_string(),
+            why,
+        };
+        if !(0.5..=100.0).contains(&c.um_per_px) {
+            return Err(bad("um_per_px", c.um_per_px, "must lie in 0.5‥100"));
+        }
+        if c.coarse_factor == 0 || c.coarse_factor > 16 {
+            return Err(bad("coarse_factor", c.coarse_factor as f64, "must lie in 1‥16"));
+        }
+        if !(0.05..=0.95).contains(&c.binarize_level) || !(0.05..=0.95).contains(&c.bright_level) {
+            return Err(bad("binarize_level", c.binarize_level, "levels must lie in 0.05‥0.95"));
+        }
+        Ok(c)
+    }
+
     fn mm_per_px(&self) -> f64 {
         self.um_per_px / 1000.0
     }
@@ -202,7 +222,7 @@ pub struct FitQuality {
 }
 
 /// Everything measured on one face.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct FaceMeasurement {
     pub method: Method,
     /// Hole centre from the nearer vertical and the nearer horizontal edge.

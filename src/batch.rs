@@ -1,0 +1,434 @@
+//! Headless batch analysis of a folder in the batch input layout (see the README): every face
+//! analysed on all cores, every cube classified, results streamed to `faces.csv`, `cubes.csv` and
+//! `summary.json`. A bad input never stops the batch: it becomes a flagged row.
+
+use crate::analysis::{analyze_face, cv, AnalysisConfig, FaceMeasurement};
+use crate::classify::{classify, Criteria, CubeResult, FaceRecord, Verdict};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum BatchError {
+    #[error("{path}: not a folder")]
+    NotAFolder { path: PathBuf },
+    #[error("cannot read {path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: {source}")]
+    Csv { path: PathBuf, source: csv::Error },
+    #[error("{path}: line {line}: {message}")]
+    Manifest { path: PathBuf, line: u64, message: String },
+    #[error("cannot start worker threads: {0}")]
+    Threads(String),
+}
+
+/// Where a face was imaged, from `manifest.csv`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Placement {
+    pub camera: Option<usize>,
+    pub platform: Option<usize>,
+    pub orientation: Option<u8>,
+}
+
+/// One face file found in the folder.
+#[derive(Clone, Debug)]
+pub struct FaceInput {
+    pub face: u8,
+    pub path: PathBuf,
+    /// Path relative to the batch folder, as written to the outputs.
+    pub file: String,
+    pub placement: Placement,
+}
+
+/// One cube folder.
+#[derive(Clone, Debug)]
+pub struct CubeInput {
+    pub id: String,
+    pub faces: Vec<FaceInput>,
+}
+
+/// Parses `faceN` (any case) with N in 1‥6 from a file stem.
+fn face_label(stem: &str) -> Option<u8> {
+    let s = stem.to_ascii_lowercase();
+    let n = s.strip_prefix("face")?;
+    match n.parse::<u8>() {
+        Ok(k @ 1..=6) => Some(k),
+        _ => None,
+    }
+}
+
+#[derive(Debug, Deserialize)]
+struct ManifestRow {
+    cube_id: String,
+    face: u8,
+    #[serde(default)]
+    camera: Option<usize>,
+    #[serde(default)]
+    platform: Option<usize>,
+    #[serde(default)]
+    orientation: Option<u8>,
+}
+
+/// Reads `manifest.csv` when present: placement per (cube, face).
+pub fn read_manifest(dir: &Path) -> Result<HashMap<(String, u8), Placement>, BatchError> {
+    let path = dir.join("manifest.csv");
+    let mut out = HashMap::new();
+    if !path.is_file() {
+        return Ok(out);
+    }
+    let mut r = csv::Reader::from_path(&path).map_err(|source| BatchError::Csv { path: path.clone(), source })?;
+    for rec in r.deserialize::<ManifestRow>() {
+        let row = rec.map_err(|e| BatchError::Manifest {
+            path: path.clone(),
+            line: e.position().map(|p| p.line()).unwrap_or(0),
+            message: e.to_string(),
+        })?;
+        out.insert(
+            (row.cube_id, row.face),
+            Placement { camera: row.camera, platform: row.platform, orientation: row.orientation },
+        );
+    }
+    Ok(out)
+}
+
+/// Lists the cube folders of `dir` (sorted), each with its face files. `skip` is left out (the
+/// output folder when it lies inside).
+pub fn discover(dir: &Path, skip: Option<&Path>) -> Result<Vec<CubeInput>, BatchError> {
+    if !dir.is_dir() {
+        return Err(BatchError::NotAFolder { path: dir.to_path_buf() });
+    }
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| BatchError::Io { path: path.clone(), source }
+    };
+    let manifest = read_manifest(dir)?;
+    let skip = skip.and_then(|s| s.canonicalize().ok());
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(io(dir))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_dir())
+        .filter(|p| skip.as_ref().is_none_or(|s| p.canonicalize().ok().as_ref() != Some(s)))
+        .collect();
+    dirs.sort();
+    let mut cubes = Vec::with_capacity(dirs.len());
+    for d in dirs {
+        let id = d.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let mut files: Vec<PathBuf> = std::fs::read_dir(&d)
+            .map_err(io(&d))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.is_file())
+            .collect();
+        files.sort();
+        let mut faces: Vec<FaceInput> = Vec::new();
+        for path in files {
+            let Some(face) = path.file_stem().and_then(|s| s.to_str()).and_then(face_label) else { continue };
+            if faces.iter().any(|f| f.face == face) {
+                continue; // the first file of a label (in name order) is used
+            }
+            let file = format!("{id}/{}", path.file_name().map(|n| n.to_string_lossy()).unwrap_or_default());
+            let placement = manifest.get(&(id.clone(), face)).copied().unwrap_or_default();
+            faces.push(FaceInput { face, path, file, placement });
+        }
+        if faces.is_empty() && id == "results" {
+            continue; // an earlier run's output folder
+        }
+        cubes.push(CubeInput { id, faces });
+    }
+    Ok(cubes)
+}
+
+/// Settings of a batch run.
+#[derive(Clone, Debug, Serialize)]
+pub struct BatchOptions {
+    pub dir: PathBuf,
+    pub out: PathBuf,
+    pub analysis: AnalysisConfig,
+    pub criteria: Criteria,
+    pub reinspection_pass: bool,
+    pub jobs: usize,
+}
+
+/// The analysis of one face file.
+#[derive(Clone, Debug)]
+pub struct FaceOutcome {
+    pub input: FaceInput,
+    pub result: Result<FaceMeasurement, String>,
+}
+
+/// Loads and analyses one face; every failure becomes a message naming the problem.
+pub fn analyze_file(input: &FaceInput, cfg: &AnalysisConfig) -> Result<FaceMeasurement, String> {
+    let frame = cv::imread(&input.path).map_err(|e| format!("{e:#}"))?;
+    analyze_face(&frame, cfg).map_err(|e| e.to_string())
+}
+
+/// One row of `faces.csv`.
+#[derive(Debug, Serialize, Deserialize, Default, Clone)]
+pub struct FaceRow {
+    pub cube_id: String,
+    pub face: u8,
+    pub file: String,
+    pub status: String,
+    pub reason: String,
+    pub x_hole_mm: Option<f64>,
+    pub y_hole_mm: Option<f64>,
+    pub size_x_mm: Option<f64>,
+    pub size_y_mm: Option<f64>,
+    pub extent_x_mm: Option<f64>,
+    pub extent_y_mm: Option<f64>,
+    pub p_bump: Option<f64>,
+    pub hole_d_mm: Option<f64>,
+    pub tilt_deg: Option<f64>,
+    pub orientation: Option<u8>,
+    pub camera: Option<usize>,
+    pub platform: Option<usize>,
+    pub edge_rms_px: Option<f64>,
+    pub circle_rms_px: Option<f64>,
+}
+
+impl FaceRow {
+    fn of(cube_id: &str, o: &FaceOutcome) -> Self {
+        let base = FaceRow {
+            cube_id: cube_id.to_string(),
+            face: o.input.face,
+            file: o.input.file.clone(),
+            camera: o.input.placement.camera,
+            platform: o.input.placement.platform,
+            ..Default::default()
+        };
+        let r = |v: f64| (v * 1e5).round() / 1e5;
+        match &o.result {
+            Ok(m) => FaceRow {
+                status: "ok".into(),
+                x_hole_mm: Some(r(m.x_hole_mm)),
+                y_hole_mm: Some(r(m.y_hole_mm)),
+                size_x_mm: Some(r(m.size_x_mm)),
+                size_y_mm: Some(r(m.size_y_mm)),
+                extent_x_mm: Some(r(m.extent_x_mm)),
+                extent_y_mm: Some(r(m.extent_y_mm)),
+                p_bump: Some((m.p_bump * 1e4).round() / 1e4),
+                hole_d_mm: Some(r(m.hole_d_mm)),
+                tilt_deg: Some((m.tilt_rad.to_degrees() * 1e4).round() / 1e4),
+                orientation: Some(m.orientation),
+                edge_rms_px: Some((m.quality.edge_rms_px.iter().sum::<f64>() / 4.0 * 1e4).round() / 1e4),
+                circle_rms_px: Some((m.quality.circle_rms_px * 1e4).round() / 1e4),
+                ..base
+            },
+            Err(e) => FaceRow { status: "error".into(), reason: e.clone(), ..base },
+        }
+    }
+}
+
+/// One row of `cubes.csv`.
+#[derive(Debug, Serialize, Deserialize, Clone)]
+pub struct CubeRow {
+    pub cube_id: String,
+    pub verdict: String,
+    pub reasons: String,
+    pub z_face: Option<u8>,
+    pub category: Option<u8>,
+}
+
+impl From<&CubeResult> for CubeRow {
+    fn from(c: &CubeResult) -> Self {
+        CubeRow {
+            cube_id: c.cube_id.clone(),
+            verdict: c.verdict.to_string(),
+            reasons: c.reasons.iter().map(|r| r.text.as_str()).collect::<Vec<_>>().join("; "),
+            z_face: c.z_face,
+            category: c.category,
+        }
+    }
+}
+
+/// Counts and settings of a finished batch (`summary.json`).
+#[derive(Debug, Serialize, Clone)]
+pub struct BatchSummary {
+    pub version: String,
+    pub cubes: usize,
+    pub faces: usize,
+    pub faces_ok: usize,
+    pub faces_failed: usize,
+    pub missing_faces: usize,
+    pub verdicts: BTreeMap<String, usize>,
+    pub reasons: BTreeMap<String, usize>,
+    pub categories: BTreeMap<u8, usize>,
+    pub elapsed_s: f64,
+    pub faces_per_s: f64,
+    pub settings: BatchOptions,
+}
+
+impl BatchSummary {
+    /// One paragraph for the end of a run.
+    pub fn paragraph(&self) -> String {
+        let v = |k: &str| self.verdicts.get(k).copied().unwrap_or(0);
+        let mut reasons: Vec<(&String, &usize)> = self.reasons.iter().collect();
+        reasons.sort_by(|a, b| b.1.cmp(a.1));
+        let top: Vec<String> = reasons.iter().take(4).map(|(k, n)| format!("{k} {n}")).collect();
+        format!(
+            "{} cubes ({} faces, {} unusable, {} missing) in {:.1} s, {:.1} faces/s: {} acceptable, {} reinspect, {} defective{}{}. Results in {}.",
+            self.cubes,
+            self.faces,
+            self.faces_failed,
+            self.missing_faces,
+            self.elapsed_s,
+            self.faces_per_s,
+            v("acceptable"),
+            v("reinspect"),
+            v("defective"),
+            if top.is_empty() { String::new() } else { format!("; most frequent reasons: {}", top.join(", ")) },
+            if self.settings.reinspection_pass { " (reinspection pass: reinspect counted as defective)" } else { "" },
+            self.settings.out.display()
+        )
+    }
+
+    /// Exit code: 0 when every face was usable, 1 otherwise.
+    pub fn exit_code(&self) -> u8 {
+        if self.faces_failed > 0 || self.missing_faces > 0 {
+            1
+        } else {
+            0
+        }
+    }
+}
+
+/// Cubes analysed together; bounds memory to a few frames per worker.
+const CHUNK_CUBES: usize = 8;
+
+/// Runs a batch; `progress(done, total)` is called after each face.
+pub fn run(opts: &BatchOptions, progress: &(dyn Fn(usize, usize) + Sync)) -> Result<BatchSummary, BatchError> {
+    let started = Instant::now();
+    std::fs::create_dir_all(&opts.out).map_err(|source| BatchError::Io { path: opts.out.clone(), source })?;
+    let cubes = discover(&opts.dir, Some(&opts.out))?;
+    let total: usize = cubes.iter().map(|c| c.faces.len()).sum();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(opts.jobs)
+        .thread_name(|i| format!("batch-worker-{i}"))
+        .build()
+        .map_err(|e| BatchError::Threads(e.to_string()))?;
+    let csv_err = |path: PathBuf| move |source| BatchError::Csv { path: path.clone(), source };
+    let faces_path = opts.out.join("faces.csv");
+    let cubes_path = opts.out.join("cubes.csv");
+    let mut faces_w = csv::Writer::from_path(&faces_path).map_err(csv_err(faces_path.clone()))?;
+    let mut cubes_w = csv::Writer::from_path(&cubes_path).map_err(csv_err(cubes_path.clone()))?;
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let mut summary = BatchSummary {
+        version: crate::VERSION.to_string(),
+        cubes: cubes.len(),
+        faces: total,
+        faces_ok: 0,
+        faces_failed: 0,
+        missing_faces: 0,
+        verdicts: BTreeMap::new(),
+        reasons: BTreeMap::new(),
+        categories: BTreeMap::new(),
+        elapsed_s: 0.0,
+        faces_per_s: 0.0,
+        settings: opts.clone(),
+    };
+    for verdict in [Verdict::Acceptable, Verdict::Reinspect, Verdict::Defective] {
+        summary.verdicts.insert(verdict.to_string(), 0);
+    }
+    for chunk in cubes.chunks(CHUNK_CUBES) {
+        let jobs: Vec<(usize, &FaceInput)> =
+            chunk.iter().enumerate().flat_map(|(i, c)| c.faces.iter().map(move |f| (i, f))).collect();
+        let outcomes: Vec<(usize, FaceOutcome)> = pool.install(|| {
+            jobs.par_iter()
+                .map(|(i, f)| {
+                    let result = analyze_file(f, &opts.analysis);
+                    let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+                    progress(n, total);
+                    (*i, FaceOutcome { input: (*f).clone(), result })
+                })
+                .collect()
+        });
+        for (i, cube) in chunk.iter().enumerate() {
+            let mine: Vec<&FaceOutcome> = outcomes.iter().filter(|(k, _)| *k == i).map(|(_, o)| o).collect();
+            for o in &mine {
+                faces_w.serialize(FaceRow::of(&cube.id, o)).map_err(csv_err(faces_path.clone()))?;
+                if o.result.is_ok() {
+                    summary.faces_ok += 1;
+                } else {
+                    summary.faces_failed += 1;
+                }
+            }
+            for label in 1..=6u8 {
+                if !cube.faces.iter().any(|f| f.face == label) {
+                    summary.missing_faces += 1;
+                    let row = FaceRow {
+                        cube_id: cube.id.clone(),
+                        face: label,
+                        status: "missing".into(),
+                        reason: format!("no face{label}.* file"),
+                        ..Default::default()
+                    };
+                    faces_w.serialize(row).map_err(csv_err(faces_path.clone()))?;
+                }
+            }
+            let records: Vec<FaceRecord> = mine
+                .iter()
+                .map(|o| FaceRecord { face: o.input.face, camera: o.input.placement.camera, result: o.result.clone() })
+                .collect();
+            let result = classify(&cube.id, &records, &opts.criteria, opts.reinspection_pass);
+            *summary.verdicts.entry(result.verdict.to_string()).or_insert(0) += 1;
+            for r in &result.reasons {
+                *summary.reasons.entry(r.key.clone()).or_insert(0) += 1;
+            }
+            if let Some(c) = result.category {
+                *summary.categories.entry(c).or_insert(0) += 1;
+            }
+            cubes_w.serialize(CubeRow::from(&result)).map_err(csv_err(cubes_path.clone()))?;
+        }
+        faces_w.flush().map_err(|source| BatchError::Io { path: faces_path.clone(), source })?;
+        cubes_w.flush().map_err(|source| BatchError::Io { path: cubes_path.clone(), source })?;
+    }
+    summary.elapsed_s = started.elapsed().as_secs_f64();
+    summary.faces_per_s = total as f64 / summary.elapsed_s.max(1e-9);
+    let json_path = opts.out.join("summary.json");
+    let json = serde_json::to_string_pretty(&summary).unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"));
+    std::fs::write(&json_path, json).map_err(|source| BatchError::Io { path: json_path, source })?;
+    Ok(summary)
+}
+
+impl FaceRow {
+    /// The face as the classifier sees it, rebuilt from a `faces.csv` row.
+    pub fn to_record(&self) -> FaceRecord {
+        let result = match (self.status.as_str(), self.x_hole_mm, self.y_hole_mm, self.size_x_mm, self.size_y_mm) {
+            ("ok", Some(x), Some(y), Some(sx), Some(sy)) => Ok(FaceMeasurement {
+                x_hole_mm: x,
+                y_hole_mm: y,
+                size_x_mm: sx,
+                size_y_mm: sy,
+                extent_x_mm: self.extent_x_mm.unwrap_or(sx),
+                extent_y_mm: self.extent_y_mm.unwrap_or(sy),
+                p_bump: self.p_bump.unwrap_or(0.0),
+                hole_d_mm: self.hole_d_mm.unwrap_or(0.0),
+                tilt_rad: self.tilt_deg.unwrap_or(0.0).to_radians(),
+                orientation: self.orientation.unwrap_or(0),
+                ..Default::default()
+            }),
+            ("ok", ..) => Err("incomplete measurement row".to_string()),
+            _ => Err(if self.reason.is_empty() { self.status.clone() } else { self.reason.clone() }),
+        };
+        FaceRecord { face: self.face, camera: self.camera, result }
+    }
+}
+
+/// Groups `faces.csv` rows into per-cube face records, in file order.
+pub fn records_by_cube(rows: &[FaceRow]) -> Vec<Vec<FaceRecord>> {
+    let mut order: Vec<&str> = Vec::new();
+    let mut map: HashMap<&str, Vec<FaceRecord>> = HashMap::new();
+    for r in rows {
+        if !map.contains_key(r.cube_id.as_str()) {
+            order.push(&r.cube_id);
+        }
+        if r.status != "missing" {
+            map.entry(&r.cube_id).or_default().push(r.to_record());
+        } else {
+            map.entry(&r.cube_id).or_default();
+        }
+    }
+    order.iter().map(|id| map.remove(id).unwrap_or_default()).collect()
+}
