@@ -1,7 +1,9 @@
 //! Renderer speed: one 3264×2448 face, and the six faces of a station cycle rendered in parallel.
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use cubeqc::sim::{mix_seed, render_face, scene_for, CubeSpec, RenderOptions, SimConfig, StationSystematics, View};
+use cubeqc::sim::{
+    mix_seed, render_face, scene_for, CubeSpec, ExposureSeeds, RenderOptions, SimConfig, StationSystematics, View,
+};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -14,7 +16,15 @@ fn scenes(cfg: &SimConfig) -> Vec<cubeqc::sim::FaceScene> {
     (1..=6u8)
         .map(|f| {
             let view = View { camera: f as usize, platform: 1, orientation: f % 4 };
-            scene_for(&cube, f, view, cfg, &sys, mix_seed(&[f as u64]), mix_seed(&[f as u64, 1]), &mut rng)
+            scene_for(
+                &cube,
+                f,
+                view,
+                cfg,
+                &sys,
+                ExposureSeeds { texture: mix_seed(&[f as u64]), noise: mix_seed(&[f as u64, 1]) },
+                &mut rng,
+            )
         })
         .collect()
 }

@@ -132,7 +132,7 @@ pub fn discover(dir: &Path, skip: Option<&Path>) -> Result<Vec<CubeInput>, Batch
             let placement = manifest.get(&(id.clone(), face)).copied().unwrap_or_default();
             faces.push(FaceInput { face, path, file, placement });
         }
-        if faces.is_empty() && id == "results" {
+        if faces.is_empty() && (d.join("cubes.csv").is_file() || d.join("summary.json").is_file()) {
             continue; // an earlier run's output folder
         }
         cubes.push(CubeInput { id, faces });

@@ -237,7 +237,7 @@ fn pair_of(face: u8) -> usize {
 }
 
 /// The face of a pair that gives the hole position: imaged at point 2 when known, else label 4‥6.
-fn reading_face<'a>(faces: &'a [FaceRecord], pair: usize) -> Option<(&'a FaceRecord, &'a FaceMeasurement)> {
+fn reading_face(faces: &[FaceRecord], pair: usize) -> Option<(&FaceRecord, &FaceMeasurement)> {
     let ok: Vec<(&FaceRecord, &FaceMeasurement)> = faces
         .iter()
         .filter(|f| pair_of(f.face) == pair)

@@ -166,15 +166,16 @@ pub fn find_contours(binary: &Gray8, holes: bool) -> Result<Vec<Contour>> {
     Ok(out)
 }
 
-/// Standard Hough lines `(rho_px, theta_rad)` through the given points drawn into a `width × height`
-/// image, strongest first.
+/// Standard Hough lines `(rho_px, theta_rad, votes)` through the given points drawn into a
+/// `width × height` image, for angles in the given `[min, max]` ranges (radians in `0‥π`), strongest first.
 pub fn hough_lines(
     points: &[[i32; 2]],
     width: usize,
     height: usize,
     theta_step_rad: f64,
     min_votes: i32,
-) -> Result<Vec<(f64, f64)>> {
+    theta_ranges: &[(f64, f64)],
+) -> Result<Vec<(f64, f64, f64)>> {
     let mut img = Mat::new_rows_cols_with_default(height as i32, width as i32, core::CV_8UC1, Scalar::all(0.0))?;
     {
         let data = img.data_bytes_mut()?;
@@ -184,9 +185,14 @@ pub fn hough_lines(
             }
         }
     }
-    let mut lines: Vector<core::Vec2f> = Vector::new();
-    imgproc::hough_lines_def(&img, &mut lines, 1.0, theta_step_rad, min_votes)?;
-    Ok(lines.iter().map(|l| (l[0] as f64, l[1] as f64)).collect())
+    let mut out = Vec::new();
+    for &(lo, hi) in theta_ranges {
+        let mut lines: Vector<Vec3f> = Vector::new();
+        imgproc::hough_lines(&img, &mut lines, 1.0, theta_step_rad, min_votes, 0.0, 0.0, lo, hi)?;
+        out.extend(lines.iter().map(|l| (l[0] as f64, l[1] as f64, l[2] as f64)));
+    }
+    out.sort_by(|a, b| b.2.total_cmp(&a.2));
+    Ok(out)
 }
 
 /// Hough circles `(x, y, r)` in px, strongest first, with radius in `r_min‥r_max`.
@@ -244,7 +250,7 @@ pub fn plot_panels(panels: &[ScatterPanel], path: &Path) -> Result<()> {
         let (mut x0, mut x1) =
             p.points.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, q| (a.0.min(q.0), a.1.max(q.0)));
         let ymax = p.points.iter().fold(1e-6f64, |a, q| a.max(q.1.abs())) * 1.1;
-        if !(x1 > x0) {
+        if !(x1 - x0).is_finite() || x1 <= x0 {
             x0 -= 0.5;
             x1 += 0.5;
         }

@@ -19,7 +19,7 @@ use crate::frame::Frame;
 use cv::{Contour, CvError, Gray8};
 use fit::{Circle, Fit, Line};
 use serde::{Deserialize, Serialize};
-use subpixel::{crossing, Axis, GrayRoi};
+use subpixel::{crossing, Axis, GrayRoi, ProfileParams};
 use thiserror::Error;
 
 /// How hole and edges are measured.
@@ -365,10 +365,14 @@ fn hough_edges(outer: &Contour, roi: [usize; 4], cfg: &AnalysisConfig) -> Result
     let [x0, y0, w, h] = roi;
     let local: Vec<[i32; 2]> = outer.points.iter().map(|p| [p[0] - x0 as i32, p[1] - y0 as i32]).collect();
     let edge_px = cfg.nominal_size_mm / cfg.mm_per_px();
-    let lines = cv::hough_lines(&local, w, h, 0.25f64.to_radians(), (0.3 * edge_px) as i32)?;
+    let r = |deg: f64| deg.to_radians();
+    let ranges = [(0.0, r(20.0)), (r(160.0), std::f64::consts::PI), (r(70.0), r(110.0))];
+    // Angle bins fine enough that an edge's points stay within about one rho bin.
+    let theta_step = (2.0 / edge_px).clamp(r(0.05), r(0.25));
+    let lines = cv::hough_lines(&local, w, h, theta_step, (0.2 * edge_px) as i32, &ranges)?;
     let (cx, cy) = (w as f64 / 2.0, h as f64 / 2.0);
     let mut found: [Option<Line>; 4] = [None; 4];
-    for (rho, theta) in lines {
+    for (rho, theta, _votes) in lines {
         let l = Line::from_hough(rho, theta);
         let deg = theta.to_degrees();
         let side = if !(20.0..=160.0).contains(&deg) {
@@ -583,9 +587,7 @@ fn edge_points(
     corners: &[[f64; 2]; 4],
     skip: &[[f64; 2]],
     corner_px: f64,
-    half_window: usize,
-    n_level: usize,
-    min_contrast: f32,
+    params: ProfileParams,
 ) -> (Vec<[f64; 2]>, Vec<f64>) {
     let (a, b) = (corners[side], corners[(side + 1) % 4]);
     let vertical = side % 2 == 1;
@@ -602,7 +604,7 @@ fn edge_points(
             let t = edge.along(p_line);
             if !skip.iter().any(|r| t >= r[0] && t <= r[1]) {
                 let axis = if vertical { Axis::Row } else { Axis::Column };
-                if let Some(c) = crossing(img, axis, s, pred, half_window, n_level, dark_first, min_contrast) {
+                if let Some(c) = crossing(img, axis, s, pred, dark_first, params) {
                     pts.push(c.point);
                     if c.width_px.is_finite() {
                         widths.push(c.width_px);
@@ -617,7 +619,7 @@ fn edge_points(
 
 /// Sub-pixel points around the hole rim: row cuts where the rim is closer to vertical, column cuts
 /// where it is closer to horizontal.
-fn hole_points(img: &GrayRoi, c: Circle, half_window: usize, n_level: usize, min_contrast: f32) -> Vec<[f64; 2]> {
+fn hole_points(img: &GrayRoi, c: Circle, params: ProfileParams) -> Vec<[f64; 2]> {
     let mut pts = Vec::new();
     let reach = (c.r * std::f64::consts::FRAC_1_SQRT_2).floor() as i64;
     let (cx, cy) = (c.centre[0], c.centre[1]);
@@ -627,10 +629,10 @@ fn hole_points(img: &GrayRoi, c: Circle, half_window: usize, n_level: usize, min
         let dy = y as f64 - cy;
         if dy.abs() < c.r {
             let dx = (c.r * c.r - dy * dy).sqrt();
-            if let Some(p) = crossing(img, Axis::Row, y, cx + dx, half_window, n_level, true, min_contrast) {
+            if let Some(p) = crossing(img, Axis::Row, y, cx + dx, true, params) {
                 pts.push(p.point);
             }
-            if let Some(p) = crossing(img, Axis::Row, y, cx - dx, half_window, n_level, false, min_contrast) {
+            if let Some(p) = crossing(img, Axis::Row, y, cx - dx, false, params) {
                 pts.push(p.point);
             }
         }
@@ -638,10 +640,10 @@ fn hole_points(img: &GrayRoi, c: Circle, half_window: usize, n_level: usize, min
         let dx = x as f64 - cx;
         if dx.abs() < c.r {
             let dy = (c.r * c.r - dx * dx).sqrt();
-            if let Some(p) = crossing(img, Axis::Column, x, cy + dy, half_window, n_level, true, min_contrast) {
+            if let Some(p) = crossing(img, Axis::Column, x, cy + dy, true, params) {
                 pts.push(p.point);
             }
-            if let Some(p) = crossing(img, Axis::Column, x, cy - dy, half_window, n_level, false, min_contrast) {
+            if let Some(p) = crossing(img, Axis::Column, x, cy - dy, false, params) {
                 pts.push(p.point);
             }
         }
@@ -736,6 +738,7 @@ pub fn analyze_face(frame: &Frame, cfg: &AnalysisConfig) -> Result<FaceMeasureme
     let half_window = (3.0 * sigma0 + 6.0).ceil() as usize;
     let n_level = 3usize.max((sigma0 * 0.8) as usize);
     let min_contrast = (0.4 * (face - bg)) as f32;
+    let params = ProfileParams { half_window, n_level, min_contrast };
     let fg_level = bin_level as f32;
     let bright_level = (bg + cfg.bright_level * (face - bg)) as f32;
 
@@ -755,17 +758,7 @@ pub fn analyze_face(frame: &Frame, cfg: &AnalysisConfig) -> Result<FaceMeasureme
             for side in 0..4 {
                 let skip: Vec<[f64; 2]> =
                     cands.iter().filter(|c| c.side == side).map(|c| [c.along[0] - 6.0, c.along[1] + 6.0]).collect();
-                let (pts, widths) = edge_points(
-                    &img,
-                    side,
-                    &hough[side],
-                    &hough_corners,
-                    &skip,
-                    corner_px,
-                    half_window,
-                    n_level,
-                    min_contrast,
-                );
+                let (pts, widths) = edge_points(&img, side, &hough[side], &hough_corners, &skip, corner_px, params);
                 widths_all.extend(widths);
                 let f = fit::fit_line_robust(&pts, Some(hough[side]), cfg.reject_sigmas, cfg.reject_floor_px)
                     .filter(|f| f.used >= 20)
@@ -781,7 +774,7 @@ pub fn analyze_face(frame: &Frame, cfg: &AnalysisConfig) -> Result<FaceMeasureme
             }
             widths_all.sort_by(|a, b| a.total_cmp(b));
             let sigma = widths_all.get(widths_all.len() / 2).map(|w| w / 1.349).unwrap_or(sigma0);
-            let pts = hole_points(&img, hough_circle, half_window, n_level, min_contrast);
+            let pts = hole_points(&img, hough_circle, params);
             let mut fit = fit::fit_circle_robust(&pts, Some(hough_circle), cfg.reject_sigmas, cfg.reject_floor_px)
                 .filter(|f| f.used >= 24)
                 .ok_or(FaceError::FitFailed("hole circle"))?;

@@ -50,19 +50,26 @@ pub struct Crossing {
     pub width_px: f64,
 }
 
-/// Finds the midpoint crossing of a profile through `(fixed, predicted)`: along `axis` at row/column
-/// `fixed`, around the predicted coordinate, `half_window` px either side. `dark_first` says whether the
-/// dark side lies at smaller coordinates. Levels are the means of the `n_level` samples at each end.
+/// How profiles are read: `half_window` px either side of the predicted crossing, side levels from the
+/// `n_level` samples at each end, profiles with less than `min_contrast` between them ignored.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ProfileParams {
+    pub half_window: usize,
+    pub n_level: usize,
+    pub min_contrast: f32,
+}
+
+/// Finds the midpoint crossing of a profile along `axis` at row/column `fixed`, around the
+/// `predicted` coordinate. `dark_first` says whether the dark side lies at smaller coordinates.
 pub fn crossing(
     img: &GrayRoi,
     axis: Axis,
     fixed: i64,
     predicted: f64,
-    half_window: usize,
-    n_level: usize,
     dark_first: bool,
-    min_contrast: f32,
+    p: ProfileParams,
 ) -> Option<Crossing> {
+    let ProfileParams { half_window, n_level, min_contrast } = p;
     let start = predicted.round() as i64 - half_window as i64;
     let len = 2 * half_window + 1;
     let mut v: Vec<f32> = Vec::with_capacity(len);
@@ -143,6 +150,8 @@ fn refine(v: &[f32], k: usize, level: f32) -> f64 {
 mod tests {
     use super::*;
 
+    const P: ProfileParams = ProfileParams { half_window: 12, n_level: 3, min_contrast: 20.0 };
+
     fn erf_edge(x_edge: f64, sigma: f64) -> GrayRoi {
         // Area-integrated blurred step along x, constant along y.
         let (w, h) = (40usize, 3usize);
@@ -176,7 +185,7 @@ mod tests {
         for &x_edge in &[19.0, 19.25, 19.5, 19.8] {
             for &sigma in &[0.8, 1.2, 3.0] {
                 let img = erf_edge(x_edge, sigma);
-                let c = crossing(&img, Axis::Row, 1, 19.0, 12, 3, true, 20.0).unwrap();
+                let c = crossing(&img, Axis::Row, 1, 19.0, true, P).unwrap();
                 // Below one pixel of blur the profile is nearly a step and the cubic is less exact.
                 let tol = if sigma < 1.0 { 0.015 } else { 0.01 };
                 assert!((c.point[0] - x_edge).abs() < tol, "edge {x_edge} sigma {sigma}: {:?}", c.point);
@@ -184,7 +193,7 @@ mod tests {
                 // Reading the same edge from the other side.
                 let mut flipped = img.clone();
                 flipped.data.iter_mut().for_each(|v| *v = 210.0 - *v);
-                let c2 = crossing(&flipped, Axis::Row, 1, 19.0, 12, 3, false, 20.0).unwrap();
+                let c2 = crossing(&flipped, Axis::Row, 1, 19.0, false, P).unwrap();
                 assert!((c2.point[0] - x_edge).abs() < tol);
             }
         }
@@ -193,7 +202,7 @@ mod tests {
     #[test]
     fn low_contrast_or_outside_gives_none() {
         let img = erf_edge(19.0, 1.0);
-        assert!(crossing(&img, Axis::Row, 1, 19.0, 12, 3, true, 500.0).is_none());
-        assert!(crossing(&img, Axis::Row, 1, 35.0, 12, 3, true, 20.0).is_none());
+        assert!(crossing(&img, Axis::Row, 1, 19.0, true, ProfileParams { min_contrast: 500.0, ..P }).is_none());
+        assert!(crossing(&img, Axis::Row, 1, 35.0, true, P).is_none());
     }
 }

@@ -114,7 +114,7 @@ impl Default for DefectConfig {
             bump_height_mm: [0.03, 0.2],
             bump_width_mm: [0.2, 1.0],
             dust_face_fraction: 0.1,
-            dust_level: [0.25, 0.45],
+            dust_level: [0.3, 0.6],
         }
     }
 }

@@ -10,7 +10,7 @@
 use super::config::SimConfig;
 use super::cube::{opposite_face, CubeSpec};
 use super::render::{render_face, RenderOptions};
-use super::{mix_seed, scene_for, FaceTruth, StationSystematics, View, PLATFORMS};
+use super::{mix_seed, scene_for, ExposureSeeds, FaceTruth, StationSystematics, View, PLATFORMS};
 use crate::frame::Frame;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
@@ -170,8 +170,10 @@ pub fn simulate(
                 view,
                 cfg,
                 &systematics,
-                mix_seed(&[opts.seed, i as u64, face as u64, 3]),
-                mix_seed(&[opts.seed, i as u64, face as u64, 4]),
+                ExposureSeeds {
+                    texture: mix_seed(&[opts.seed, i as u64, face as u64, 3]),
+                    noise: mix_seed(&[opts.seed, i as u64, face as u64, 4]),
+                },
                 &mut face_rng,
             );
             let file = format!("{id}/face{face}.{ext}");

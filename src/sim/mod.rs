@@ -170,6 +170,14 @@ pub struct View {
     pub orientation: u8,
 }
 
+/// Seeds of one exposure: the face's surface texture (a property of the cube face) and the sensor
+/// noise (new for every exposure).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ExposureSeeds {
+    pub texture: u64,
+    pub noise: u64,
+}
+
 /// Builds the scene of `face` of `cube` seen in `view`, with tilt, jitter and dust drawn from `rng`.
 pub fn scene_for<R: Rng>(
     cube: &CubeSpec,
@@ -177,8 +185,7 @@ pub fn scene_for<R: Rng>(
     view: View,
     cfg: &SimConfig,
     systematics: &StationSystematics,
-    texture_seed: u64,
-    noise_seed: u64,
+    seeds: ExposureSeeds,
     rng: &mut R,
 ) -> FaceScene {
     let cam = &cfg.camera;
@@ -195,7 +202,7 @@ pub fn scene_for<R: Rng>(
         centre_px,
         dust,
         systematics: systematics.view(view.camera, view.platform),
-        texture_seed,
-        noise_seed,
+        texture_seed: seeds.texture,
+        noise_seed: seeds.noise,
     }
 }

@@ -465,6 +465,7 @@ fn normal_table() -> &'static [f32] {
     TABLE.get_or_init(|| (0..65536).map(|k| inverse_normal_cdf((k as f64 + 0.5) / 65536.0) as f32).collect())
 }
 
+#[allow(clippy::excessive_precision)] // the published coefficients, kept as printed
 /// Acklam's rational approximation of the standard normal quantile (relative error < 1.2e-9).
 pub fn inverse_normal_cdf(p: f64) -> f64 {
     const A: [f64; 6] = [
@@ -679,6 +680,7 @@ pub fn gaussian_blur(src: &[f32], w: usize, h: usize, sigma_px: f64) -> Vec<f32>
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::analysis::subpixel::{crossing, Axis, ProfileParams};
     use crate::sim::cube::{CubeSpec, HoleSpec};
 
     fn cube() -> CubeSpec {
@@ -759,17 +761,8 @@ mod tests {
                 height: 1,
                 data: (0..frame.width()).map(|c| frame.gray_at(c, row_y as usize)).collect(),
             };
-            let c = crate::analysis::subpixel::crossing(
-                &roi,
-                crate::analysis::subpixel::Axis::Row,
-                row_y as i64,
-                edge_x,
-                10,
-                3,
-                true,
-                50.0,
-            )
-            .unwrap();
+            let params = ProfileParams { half_window: 10, n_level: 3, min_contrast: 50.0 };
+            let c = crossing(&roi, Axis::Row, row_y as i64, edge_x, true, params).unwrap();
             let crossing = c.point[0];
             assert!((crossing - edge_x).abs() < 0.02, "centre {cx}: crossing {crossing}, edge {edge_x}");
         }
