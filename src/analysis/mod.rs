@@ -265,6 +265,13 @@ fn locate(gray: &Gray8, cfg: &AnalysisConfig) -> Result<Located, FaceError> {
     }
     let blurred = cv::gaussian_blur(&small, 3)?;
     let t = cv::otsu_threshold(&blurred)?;
+    // A face on the platform gives two well separated grey-level classes; noise or a blank frame does not.
+    let (lo_mean, lo_sd, hi_mean, hi_sd) = class_stats(&blurred, t);
+    if hi_mean - lo_mean < 4.0 * (lo_sd + hi_sd) {
+        return Err(FaceError::NoObject(format!(
+            "grey levels are not bimodal (classes {lo_mean:.0}±{lo_sd:.0} and {hi_mean:.0}±{hi_sd:.0}): no face on a dark platform"
+        )));
+    }
     let bin = cv::binarize(&blurred, t)?;
     let contours = cv::find_contours(&bin, false)?;
     let expected_px = cfg.nominal_size_mm / cfg.mm_per_px() / k as f64;
@@ -321,6 +328,25 @@ fn locate(gray: &Gray8, cfg: &AnalysisConfig) -> Result<Located, FaceError> {
     let x1 = (((bx + bw) * k as i32 + margin) as usize).min(gray.width);
     let y1 = (((by + bh) * k as i32 + margin) as usize).min(gray.height);
     Ok(Located { roi: [x0, y0, x1 - x0, y1 - y0] })
+}
+
+/// Mean and standard deviation of the two classes split at `t`.
+fn class_stats(img: &Gray8, t: f64) -> (f64, f64, f64, f64) {
+    let mut acc = [[0.0f64; 3]; 2];
+    for &v in &img.data {
+        let k = ((v as f64) >= t) as usize;
+        acc[k][0] += 1.0;
+        acc[k][1] += v as f64;
+        acc[k][2] += (v as f64) * (v as f64);
+    }
+    let stats = |a: [f64; 3]| {
+        let n = a[0].max(1.0);
+        let m = a[1] / n;
+        (m, (a[2] / n - m * m).max(0.0).sqrt())
+    };
+    let (lm, ls) = stats(acc[0]);
+    let (hm, hs) = stats(acc[1]);
+    (lm, ls, hm, hs)
 }
 
 /// Float grey samples of the region, at full bit depth.
