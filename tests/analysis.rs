@@ -1,7 +1,7 @@
 //! The face analysis on synthetic renders with known truth: each step, the end-to-end accuracy with
 //! stated tolerances, a property test over tilt, position and scale, and every failure kind.
 
-use cubeqc::analysis::{analyze_face, AnalysisConfig, FaceError, Method};
+use cubeqc::analysis::{analyze_face, AnalysisConfig, Method};
 use cubeqc::frame::{Frame, FrameData};
 use cubeqc::sim::cube::{HoleSpec, LayoutBump};
 use cubeqc::sim::render::FaceTransform;
