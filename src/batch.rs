@@ -149,13 +149,38 @@ pub struct BatchOptions {
     pub criteria: Criteria,
     pub reinspection_pass: bool,
     pub jobs: usize,
+    /// Correction applied to every face whose camera and platform the manifest gives.
+    #[serde(skip)]
+    pub calibration: Option<crate::calibration::Calibration>,
 }
 
 /// The analysis of one face file.
 #[derive(Clone, Debug)]
 pub struct FaceOutcome {
     pub input: FaceInput,
+    /// The measurement, corrected when a calibration is in force.
     pub result: Result<FaceMeasurement, String>,
+    /// Raw `[x_hole, y_hole, size_x, size_y]` when a calibration corrected them.
+    pub raw: Option<[f64; 4]>,
+}
+
+/// Applies a calibration to a measurement in place; returns the raw values it replaced.
+pub fn apply_calibration(
+    m: &mut FaceMeasurement,
+    placement: Placement,
+    cal: &crate::calibration::Calibration,
+) -> Result<[f64; 4], String> {
+    let raw = [m.x_hole_mm, m.y_hole_mm, m.size_x_mm, m.size_y_mm];
+    let (Some(camera), Some(platform)) = (placement.camera, placement.platform) else {
+        return Err("camera and platform unknown (no manifest.csv row): the calibration cannot be applied".into());
+    };
+    let key = crate::calibration::ConfigKey { camera, platform, orientation: m.orientation };
+    let c = cal.correct(key, raw).ok_or_else(|| format!("{key} is not calibrated"))?;
+    m.x_hole_mm = c[0];
+    m.y_hole_mm = c[1];
+    m.size_x_mm = c[2];
+    m.size_y_mm = c[3];
+    Ok(raw)
 }
 
 /// Loads and analyses one face; every failure becomes a message naming the problem.
@@ -186,6 +211,11 @@ pub struct FaceRow {
     pub platform: Option<usize>,
     pub edge_rms_px: Option<f64>,
     pub circle_rms_px: Option<f64>,
+    /// Raw values beside the corrected ones when a calibration was applied.
+    pub x_hole_raw_mm: Option<f64>,
+    pub y_hole_raw_mm: Option<f64>,
+    pub size_x_raw_mm: Option<f64>,
+    pub size_y_raw_mm: Option<f64>,
 }
 
 impl FaceRow {
@@ -214,6 +244,10 @@ impl FaceRow {
                 orientation: Some(m.orientation),
                 edge_rms_px: Some((m.quality.edge_rms_px.iter().sum::<f64>() / 4.0 * 1e4).round() / 1e4),
                 circle_rms_px: Some((m.quality.circle_rms_px * 1e4).round() / 1e4),
+                x_hole_raw_mm: o.raw.map(|q| r(q[0])),
+                y_hole_raw_mm: o.raw.map(|q| r(q[1])),
+                size_x_raw_mm: o.raw.map(|q| r(q[2])),
+                size_y_raw_mm: o.raw.map(|q| r(q[3])),
                 ..base
             },
             Err(e) => FaceRow { status: "error".into(), reason: e.clone(), ..base },
@@ -258,6 +292,8 @@ pub struct BatchSummary {
     pub elapsed_s: f64,
     pub faces_per_s: f64,
     pub settings: BatchOptions,
+    /// Header of the calibration applied, if any.
+    pub calibration: Option<crate::calibration::CalibrationInfo>,
 }
 
 impl BatchSummary {
@@ -327,6 +363,7 @@ pub fn run(opts: &BatchOptions, progress: &(dyn Fn(usize, usize) + Sync)) -> Res
         elapsed_s: 0.0,
         faces_per_s: 0.0,
         settings: opts.clone(),
+        calibration: opts.calibration.as_ref().map(|c| c.calibration.clone()),
     };
     for verdict in [Verdict::Acceptable, Verdict::Reinspect, Verdict::Defective] {
         summary.verdicts.insert(verdict.to_string(), 0);
@@ -337,10 +374,17 @@ pub fn run(opts: &BatchOptions, progress: &(dyn Fn(usize, usize) + Sync)) -> Res
         let outcomes: Vec<(usize, FaceOutcome)> = pool.install(|| {
             jobs.par_iter()
                 .map(|(i, f)| {
-                    let result = analyze_file(f, &opts.analysis);
+                    let mut result = analyze_file(f, &opts.analysis);
+                    let mut raw = None;
+                    if let (Ok(m), Some(cal)) = (&mut result, &opts.calibration) {
+                        match apply_calibration(m, f.placement, cal) {
+                            Ok(r) => raw = Some(r),
+                            Err(e) => result = Err(e),
+                        }
+                    }
                     let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
                     progress(n, total);
-                    (*i, FaceOutcome { input: (*f).clone(), result })
+                    (*i, FaceOutcome { input: (*f).clone(), result, raw })
                 })
                 .collect()
         });

@@ -6,6 +6,7 @@
 
 pub mod analysis;
 pub mod batch;
+pub mod calibration;
 pub mod classify;
 pub mod cli;
 pub mod compare;

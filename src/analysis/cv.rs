@@ -281,3 +281,102 @@ pub fn plot_panels(panels: &[ScatterPanel], path: &Path) -> Result<()> {
         Err(CvError::Unsupported(format!("cannot write {}", path.display())))
     }
 }
+
+/// Draws overlaid histograms of several series into a PNG file.
+pub fn plot_histograms(title: &str, x_label: &str, series: &[(&str, &[f64])], path: &Path) -> Result<()> {
+    let (w, h) = (900, 420);
+    let mut img = Mat::new_rows_cols_with_default(h, w, core::CV_8UC3, Scalar::all(255.0))?;
+    let black = Scalar::new(0.0, 0.0, 0.0, 0.0);
+    let colours =
+        [Scalar::new(40.0, 40.0, 220.0, 0.0), Scalar::new(200.0, 90.0, 20.0, 0.0), Scalar::new(40.0, 160.0, 40.0, 0.0)];
+    let (l, r, t, b) = (70, w - 20, 50, h - 60);
+    let xmax = series.iter().flat_map(|(_, v)| v.iter()).fold(1e-9f64, |a, v| a.max(*v)) * 1.05;
+    let bins = 40usize;
+    let counts: Vec<Vec<usize>> = series
+        .iter()
+        .map(|(_, v)| {
+            let mut c = vec![0usize; bins];
+            for x in v.iter() {
+                c[((x / xmax * bins as f64) as usize).min(bins - 1)] += 1;
+            }
+            c
+        })
+        .collect();
+    let cmax = counts.iter().flatten().copied().max().unwrap_or(1).max(1);
+    let font = imgproc::FONT_HERSHEY_SIMPLEX;
+    imgproc::rectangle_points(&mut img, Point::new(l, t), Point::new(r, b), black, 1, imgproc::LINE_8, 0)?;
+    for (k, c) in counts.iter().enumerate() {
+        let colour = colours[k % colours.len()];
+        for (i, n) in c.iter().enumerate() {
+            if *n == 0 {
+                continue;
+            }
+            let x0 = l + (i as f64 / bins as f64 * (r - l) as f64) as i32;
+            let x1 = l + ((i + 1) as f64 / bins as f64 * (r - l) as f64) as i32;
+            let y = b - (*n as f64 / cmax as f64 * (b - t) as f64) as i32;
+            imgproc::rectangle_points(
+                &mut img,
+                Point::new(x0 + 1, y),
+                Point::new(x1 - 1, b),
+                colour,
+                2,
+                imgproc::LINE_8,
+                0,
+            )?;
+        }
+        let label = series[k].0;
+        imgproc::put_text(
+            &mut img,
+            label,
+            Point::new(r - 260, t + 25 + 22 * k as i32),
+            font,
+            0.55,
+            colour,
+            2,
+            imgproc::LINE_AA,
+            false,
+        )?;
+    }
+    imgproc::put_text(&mut img, title, Point::new(l, 30), font, 0.6, black, 1, imgproc::LINE_AA, false)?;
+    imgproc::put_text(
+        &mut img,
+        x_label,
+        Point::new((l + r) / 2 - 40, h - 20),
+        font,
+        0.5,
+        black,
+        1,
+        imgproc::LINE_AA,
+        false,
+    )?;
+    for (v, x) in [(0.0, l), (xmax / 2.0, (l + r) / 2), (xmax, r - 40)] {
+        imgproc::put_text(
+            &mut img,
+            &format!("{v:.1}"),
+            Point::new(x, b + 18),
+            font,
+            0.45,
+            black,
+            1,
+            imgproc::LINE_AA,
+            false,
+        )?;
+    }
+    imgproc::put_text(
+        &mut img,
+        &format!("{cmax}"),
+        Point::new(20, t + 10),
+        font,
+        0.45,
+        black,
+        1,
+        imgproc::LINE_AA,
+        false,
+    )?;
+    let p = path.to_str().ok_or_else(|| CvError::Unsupported(format!("path {}", path.display())))?;
+    if imgcodecs::imwrite_def(p, &img)? {
+        Ok(())
+    } else {
+        Err(CvError::Unsupported(format!("cannot write {}", path.display())))
+    }
+}

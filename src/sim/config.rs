@@ -176,6 +176,8 @@ pub struct SystematicsConfig {
     /// Depth (fraction of the face level) and width of the darker rim along the unlit edges.
     pub rim_depth: f64,
     pub rim_width_um: f64,
+    /// Apparent shift of the hole away from the lit sides (rim shadow cast into the hole).
+    pub hole_shift_um: f64,
     /// Per-camera magnification error and x/y anisotropy (relative sd).
     pub camera_scale_sd: f64,
     pub camera_anisotropy_sd: f64,
@@ -191,8 +193,9 @@ impl Default for SystematicsConfig {
     fn default() -> Self {
         Self {
             enabled: false,
-            rim_depth: 0.35,
-            rim_width_um: 45.0,
+            rim_depth: 0.6,
+            rim_width_um: 80.0,
+            hole_shift_um: 15.0,
             camera_scale_sd: 0.0015,
             camera_anisotropy_sd: 0.0008,
             platform_scale_sd: 0.0010,

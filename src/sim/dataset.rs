@@ -255,3 +255,22 @@ pub fn write_csv<T: Serialize>(path: &Path, rows: &[T]) -> Result<(), DatasetErr
     }
     w.flush().map_err(|source| DatasetError::Io { path: path.to_path_buf(), source })
 }
+
+/// Encodes and decodes a frame as JPEG, as an MJPEG camera delivers it. On an encoder failure the
+/// frame is returned unchanged.
+pub fn jpeg_round_trip(frame: &Frame, quality: u8) -> Frame {
+    use image::codecs::jpeg::JpegEncoder;
+    use image::{ExtendedColorType, ImageEncoder};
+    let Some(pixels) = frame.as_gray8() else { return frame.clone() };
+    let mut buf = Vec::new();
+    let enc = JpegEncoder::new_with_quality(&mut buf, quality.clamp(1, 100));
+    if enc.write_image(pixels, frame.width() as u32, frame.height() as u32, ExtendedColorType::L8).is_err() {
+        return frame.clone();
+    }
+    match image::load_from_memory_with_format(&buf, image::ImageFormat::Jpeg) {
+        Ok(img) => {
+            Frame::gray8(frame.width(), frame.height(), img.to_luma8().into_raw()).unwrap_or_else(|_| frame.clone())
+        }
+        Err(_) => frame.clone(),
+    }
+}

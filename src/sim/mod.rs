@@ -116,6 +116,8 @@ pub struct StationSystematics {
     pub platforms: Vec<[f64; 5]>,
     pub rim_depth: f64,
     pub rim_width_mm: f64,
+    #[serde(default)]
+    pub hole_shift_mm: f64,
 }
 
 impl StationSystematics {
@@ -133,7 +135,14 @@ impl StationSystematics {
         };
         let cameras = (0..CAMERAS).map(|_| draw(s.camera_scale_sd, s.camera_anisotropy_sd)).collect();
         let platforms = (0..PLATFORMS).map(|_| draw(s.platform_scale_sd, s.platform_anisotropy_sd)).collect();
-        Self { enabled: s.enabled, cameras, platforms, rim_depth: s.rim_depth, rim_width_mm: s.rim_width_um / 1000.0 }
+        Self {
+            enabled: s.enabled,
+            cameras,
+            platforms,
+            rim_depth: s.rim_depth,
+            rim_width_mm: s.rim_width_um / 1000.0,
+            hole_shift_mm: s.hole_shift_um / 1000.0,
+        }
     }
 
     /// Image sides (top, right, bottom, left) that camera `camera` (1‥6) does not light: each camera's
@@ -150,7 +159,21 @@ impl StationSystematics {
         }
         let c = self.cameras[(camera.max(1) - 1) % CAMERAS];
         let p = self.platforms[(platform.max(1) - 1) % PLATFORMS];
+        // Oblique light casts the shadow of the hole's lit-side rim into the hole: its apparent centre
+        // moves away from the lit sides.
+        let unlit = Self::unlit_sides(camera);
+        let outward = [[0.0, -1.0], [1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]];
+        let mut dir = [0.0f64, 0.0];
+        for (i, o) in outward.iter().enumerate() {
+            if unlit[i] {
+                dir[0] += o[0];
+                dir[1] += o[1];
+            }
+        }
+        let norm = dir[0].hypot(dir[1]).max(1e-12);
+        let hole_shift_mm = [self.hole_shift_mm * dir[0] / norm, self.hole_shift_mm * dir[1] / norm];
         Systematics {
+            hole_shift_mm,
             scale_x: (1.0 + c[0] + c[1]) * (1.0 + p[0] + p[1]),
             scale_y: (1.0 + c[0] - c[1]) * (1.0 + p[0] - p[1]),
             rotation_rad: c[2] + p[2],

@@ -38,6 +38,9 @@ pub struct Systematics {
     /// Depth of the darker rim along unlit edges (fraction of the face level) and its width.
     pub rim_depth: f64,
     pub rim_width_mm: f64,
+    /// Apparent shift of the hole in the image (x, y) from the asymmetric lighting (rim shadow).
+    #[serde(default)]
+    pub hole_shift_mm: [f64; 2],
 }
 
 impl Systematics {
@@ -50,6 +53,7 @@ impl Systematics {
             unlit_sides: [false; 4],
             rim_depth: 0.0,
             rim_width_mm: 0.045,
+            hole_shift_mm: [0.0, 0.0],
         }
     }
 }
@@ -357,7 +361,9 @@ pub fn coverage(scene: &FaceScene, cam: &CameraConfig) -> Coverage {
     let width = (xmax - xmin + 1.0).max(1.0) as usize;
     let height = (ymax - ymin + 1.0).max(1.0) as usize;
 
-    let hole_c = t.image_from_layout(l.hole_centre_mm);
+    let hole_true = t.image_from_layout(l.hole_centre_mm);
+    let shift = scene.systematics.hole_shift_mm;
+    let hole_c = [hole_true[0] + shift[0] / t.mm_per_px, hole_true[1] + shift[1] / t.mm_per_px];
     let hole_r = l.hole_d_mm / 2.0 / t.mm_per_px * (t.scale[0] * t.scale[1]).sqrt();
     // The tangent half-plane overestimates a convex disk by 1/(24 r) px² per boundary pixel on average.
     let curvature = 1.0 / (24.0 * hole_r.max(1.0));

@@ -1,0 +1,187 @@
+//! Calibration on the simulated station: a campaign with systematics, the fit, the spread before and
+//! after correction, agreement with truth, the drift check, and applying a calibration in batch mode.
+
+use cubeqc::analysis::AnalysisConfig;
+use cubeqc::calibration::campaign::{acquire, write_rows, AcquireOptions};
+use cubeqc::calibration::{drift_check, fit, reproducibility, Calibration, ConfigKey, FitOptions};
+use cubeqc::sim::SimConfig;
+use std::process::Command;
+
+fn station() -> SimConfig {
+    let mut cfg = SimConfig::default();
+    cfg.systematics.enabled = true;
+    cfg
+}
+
+fn campaign(cubes: usize, seed: u64, configs_per_face: Option<usize>) -> Vec<cubeqc::calibration::CampaignRow> {
+    let opts = AcquireOptions {
+        cubes,
+        seed,
+        station_seed: 3,
+        cameras: vec![1, 2],
+        platforms: vec![1],
+        configs_per_face,
+        images_dir: None,
+    };
+    acquire(&opts, &station(), &AnalysisConfig::default(), &|| {}).unwrap()
+}
+
+fn fit_opts() -> FitOptions {
+    FitOptions {
+        reference: ConfigKey { camera: 1, platform: 1, orientation: 0 },
+        station: "test".into(),
+        cameras: 2,
+        platforms: 1,
+        min_points: 6,
+        max_residual_um: 5.0,
+        max_slope_dev: 0.05,
+        reference_cube: Some("ref5".into()),
+    }
+}
+
+#[test]
+fn correction_removes_the_station_systematics() {
+    let rows = campaign(8, 5, None);
+    assert!(rows.iter().all(|r| r.status == "ok"), "{:?}", rows.iter().find(|r| r.status != "ok"));
+    // The measured orientation (hole corner) matches how the face was placed.
+    assert!(rows.iter().all(|r| r.orientation == r.placed_orientation));
+    let cal = fit(&rows, &fit_opts()).unwrap();
+    assert_eq!(cal.configs.len(), 8, "problems: {:?}", cal.problems);
+    assert!(cal.calibration.spread_before_um > 10.0, "before {}", cal.calibration.spread_before_um);
+    assert!(cal.calibration.spread_after_um < 2.0, "after {}", cal.calibration.spread_after_um);
+
+    // Independent cubes measured in random configurations of the same station.
+    let test_rows = campaign(4, 77, Some(5));
+    let r = reproducibility(&test_rows, &cal);
+    assert!(r.mean_before_um > 10.0 && r.mean_after_um < 2.0, "before {} after {}", r.mean_before_um, r.mean_after_um);
+    let [hole_rms, size_rms] = r.corrected_rms_um.unwrap();
+    assert!(hole_rms < 3.0 && size_rms < 3.0, "corrected vs truth: holes {hole_rms} µm, sizes {size_rms} µm");
+    let [raw_hole, _] = r.raw_rms_um.unwrap();
+    assert!(raw_hole > 3.0 * hole_rms, "raw {raw_hole} µm");
+
+    // The reference cube measured again: the calibration holds.
+    let again = campaign(1, 5, Some(4));
+    let d = drift_check(&cal, &again, 3.0).unwrap();
+    assert!(!d.recalibrate, "{}", d.text());
+    // On another station (different systematics), recalibration is due.
+    let opts = AcquireOptions {
+        cubes: 1,
+        seed: 5,
+        station_seed: 4,
+        cameras: vec![1, 2],
+        platforms: vec![1],
+        configs_per_face: Some(8),
+        images_dir: None,
+    };
+    let elsewhere = acquire(&opts, &station(), &AnalysisConfig::default(), &|| {}).unwrap();
+    let d = drift_check(&cal, &elsewhere, 3.0).unwrap();
+    assert!(d.recalibrate, "{}", d.text());
+
+    // Round trip of the file.
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("cal.toml");
+    cal.save(&p).unwrap();
+    assert_eq!(Calibration::load(&p, Some((2, 1))).unwrap(), cal);
+}
+
+#[test]
+fn configurations_without_data_are_reported_not_kept() {
+    let rows = campaign(3, 9, None);
+    let opts = FitOptions { cameras: 3, reference_cube: None, min_points: 6, ..fit_opts() };
+    let cal = fit(&rows, &opts).unwrap();
+    // Camera 3 was never used; three cubes × six faces = 18 points for the others.
+    assert_eq!(cal.configs.len(), 8);
+    assert_eq!(cal.problems.len(), 4);
+    assert!(cal.problems.iter().all(|p| p.camera == 3 && p.reason.contains("0 points")), "{:?}", cal.problems);
+    let too_few = FitOptions { min_points: 40, ..opts };
+    assert!(fit(&rows, &too_few).unwrap().configs.is_empty());
+}
+
+#[test]
+fn cli_fit_and_reproducibility() {
+    let dir = tempfile::tempdir().unwrap();
+    let rows = campaign(6, 5, None);
+    write_rows(&dir.path().join("campaign.csv"), &rows).unwrap();
+    let exe = env!("CARGO_BIN_EXE_cubeqc");
+    let cal = dir.path().join("cal.toml");
+    let out = Command::new(exe)
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .args(["calibrate", "fit"])
+        .arg(dir.path())
+        .args(["--reference", "1,1,0", "--cameras", "2", "--platforms", "1", "--min-points", "6", "--out"])
+        .arg(&cal)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = std::fs::read_to_string(&cal).unwrap();
+    assert!(text.contains("reference") && text.contains("slope") && text.contains("software"));
+    let out = Command::new(exe)
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .args(["reproducibility", "--calibration"])
+        .arg(&cal)
+        .arg("--campaign")
+        .arg(dir.path().join("campaign.csv"))
+        .arg("--out")
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let last = stdout.lines().last().unwrap();
+    assert!(
+        last.starts_with("hole-position sd: before ")
+            && last.contains("um, after ")
+            && last.contains("6 cubes, 8 configurations"),
+        "{last}"
+    );
+    assert!(dir.path().join("reproducibility.png").is_file());
+
+    // A malformed calibration is a configuration error naming the file.
+    std::fs::write(&cal, "[calibration]\nversion = 1\nstation = 3\n").unwrap();
+    let out = Command::new(exe).args(["reproducibility", "--calibration"]).arg(&cal).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("cal.toml"));
+}
+
+#[test]
+fn batch_applies_a_calibration_and_keeps_raw_values() {
+    let dir = tempfile::tempdir().unwrap();
+    let set = dir.path().join("set");
+    let opts = cubeqc::sim::dataset::SimulateOptions { cubes: 1, seed: 2, out: set.clone(), jpeg_quality: Some(90) };
+    cubeqc::sim::dataset::simulate(&opts, &SimConfig::default(), &|| {}).unwrap();
+    let cal = Calibration::identity(6, 8, ConfigKey { camera: 1, platform: 1, orientation: 0 });
+    let cal_path = dir.path().join("identity.toml");
+    cal.save(&cal_path).unwrap();
+    let exe = env!("CARGO_BIN_EXE_cubeqc");
+    let run = |extra: &[&str], out: &str| {
+        let mut c = Command::new(exe);
+        c.current_dir(env!("CARGO_MANIFEST_DIR")).arg("--batch").arg(&set).arg("--out").arg(dir.path().join(out));
+        c.args(extra);
+        c.status().unwrap()
+    };
+    assert!(run(&[], "plain").success());
+    assert!(run(&["--calibration", cal_path.to_str().unwrap()], "identity").success());
+    let read = |out: &str| -> Vec<csv::StringRecord> {
+        csv::Reader::from_path(dir.path().join(out).join("faces.csv")).unwrap().records().map(|r| r.unwrap()).collect()
+    };
+    let header: Vec<String> = csv::Reader::from_path(dir.path().join("identity/faces.csv"))
+        .unwrap()
+        .headers()
+        .unwrap()
+        .iter()
+        .map(String::from)
+        .collect();
+    let col = |name: &str| header.iter().position(|h| h == name).unwrap();
+    for (a, b) in read("plain").iter().zip(read("identity")) {
+        // The identity calibration changes nothing, and the raw values are stored beside.
+        assert_eq!(a.get(col("x_hole_mm")), b.get(col("x_hole_mm")));
+        assert_eq!(b.get(col("x_hole_mm")), b.get(col("x_hole_raw_mm")));
+        assert_eq!(a.get(col("size_y_mm")), b.get(col("size_y_raw_mm")));
+    }
+    // Without a manifest the configuration is unknown: flagged, not silently uncorrected.
+    std::fs::remove_file(set.join("manifest.csv")).unwrap();
+    let status = run(&["--calibration", cal_path.to_str().unwrap()], "nomanifest");
+    assert_eq!(status.code(), Some(1));
+    let rows = read("nomanifest");
+    assert!(rows.iter().all(|r| r.get(col("reason")).unwrap().contains("manifest")));
+}
