@@ -440,19 +440,19 @@ fn run_cuts(from: PathBuf, criteria: Option<PathBuf>) -> anyhow::Result<ExitCode
     Ok(ExitCode::SUCCESS)
 }
 
-fn campaign_config(path: &std::path::Path) -> anyhow::Result<SimConfig> {
-    let mut cfg = load_sim_config(path)?;
-    cfg.systematics.enabled = true;
-    Ok(cfg)
+/// The simulated station of a campaign (systematics always on) and the analysis at its pixel scale.
+fn campaign_config(path: &std::path::Path) -> anyhow::Result<(SimConfig, AnalysisConfig)> {
+    let mut sim = load_sim_config(path)?;
+    sim.systematics.enabled = true;
+    let analysis = analysis_config(&BatchFlags { um_per_px: Some(sim.camera.um_per_px), ..Default::default() })?;
+    Ok((sim, analysis))
 }
 
 fn run_calibrate(cmd: CalibrateCommand) -> anyhow::Result<ExitCode> {
     use crate::calibration::{self as cal, campaign};
     match cmd {
         CalibrateCommand::Acquire(a) => {
-            let sim = campaign_config(&a.config)?;
-            let analysis =
-                analysis_config(&BatchFlags { um_per_px: Some(sim.camera.um_per_px), ..Default::default() })?;
+            let (sim, analysis) = campaign_config(&a.config)?;
             let opts = campaign::AcquireOptions {
                 cubes: a.cubes,
                 seed: a.seed,
@@ -574,9 +574,7 @@ fn run_reproducibility(a: ReproArgs) -> anyhow::Result<ExitCode> {
     let rows = match &a.campaign {
         Some(p) => campaign::read_rows(p)?,
         None => {
-            let sim = campaign_config(&a.config)?;
-            let analysis =
-                analysis_config(&BatchFlags { um_per_px: Some(sim.camera.um_per_px), ..Default::default() })?;
+            let (sim, analysis) = campaign_config(&a.config)?;
             let opts = campaign::AcquireOptions {
                 cubes: a.cubes,
                 seed: a.seed,

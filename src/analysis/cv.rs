@@ -217,12 +217,22 @@ pub fn hough_circles(img: &Gray8, r_min: i32, r_max: i32, edge_threshold: f64, v
 /// Writes an 8-bit grey image (format from the extension).
 pub fn imwrite(path: &Path, img: &Gray8) -> Result<()> {
     let src = mat_of(&img.data, img.width, img.height)?;
+    write_mat(path, &src)
+}
+
+fn write_mat(path: &Path, m: &impl core::ToInputArray) -> Result<()> {
     let p = path.to_str().ok_or_else(|| CvError::Unsupported(format!("path {}", path.display())))?;
-    if imgcodecs::imwrite_def(p, &src)? {
+    if imgcodecs::imwrite_def(p, m)? {
         Ok(())
     } else {
         Err(CvError::Unsupported(format!("cannot write {}", path.display())))
     }
+}
+
+/// Anti-aliased Hershey text at `(x, y)`.
+fn text(img: &mut Mat, s: &str, x: i32, y: i32, scale: f64, colour: Scalar, thickness: i32) -> Result<()> {
+    let font = imgproc::FONT_HERSHEY_SIMPLEX;
+    Ok(imgproc::put_text(img, s, Point::new(x, y), font, scale, colour, thickness, imgproc::LINE_AA, false)?)
 }
 
 /// One scatter plot panel.
@@ -243,7 +253,6 @@ pub fn plot_panels(panels: &[ScatterPanel], path: &Path) -> Result<()> {
     let black = Scalar::new(0.0, 0.0, 0.0, 0.0);
     let grey = Scalar::new(200.0, 200.0, 200.0, 0.0);
     let blue = Scalar::new(200.0, 90.0, 20.0, 0.0);
-    let font = imgproc::FONT_HERSHEY_SIMPLEX;
     for (k, p) in panels.iter().enumerate() {
         let top = k as i32 * ph;
         let (l, r, t, b) = (90, pw - 20, top + 40, top + ph - 50);
@@ -261,25 +270,17 @@ pub fn plot_panels(panels: &[ScatterPanel], path: &Path) -> Result<()> {
         for q in &p.points {
             imgproc::circle(&mut img, Point::new(px(q.0), py(q.1)), 2, blue, -1, imgproc::LINE_AA, 0)?;
         }
-        let text = |img: &mut Mat, s: &str, x: i32, y: i32, scale: f64| {
-            imgproc::put_text(img, s, Point::new(x, y), font, scale, black, 1, imgproc::LINE_AA, false)
-        };
-        text(&mut img, &p.title, l, top + 25, 0.55)?;
-        text(&mut img, &p.x_label, (l + r) / 2 - 80, b + 40, 0.45)?;
-        text(&mut img, &p.y_label, 5, t - 8, 0.4)?;
+        text(&mut img, &p.title, l, top + 25, 0.55, black, 1)?;
+        text(&mut img, &p.x_label, (l + r) / 2 - 80, b + 40, 0.45, black, 1)?;
+        text(&mut img, &p.y_label, 5, t - 8, 0.4, black, 1)?;
         for (v, y) in [(ymax, t + 5), (0.0, py(0.0) + 4), (-ymax, b)] {
-            text(&mut img, &format!("{v:+.1}"), 20, y, 0.4)?;
+            text(&mut img, &format!("{v:+.1}"), 20, y, 0.4, black, 1)?;
         }
         for (v, x) in [(x0, l), (x1, r - 50)] {
-            text(&mut img, &format!("{v:.3}"), x, b + 18, 0.4)?;
+            text(&mut img, &format!("{v:.3}"), x, b + 18, 0.4, black, 1)?;
         }
     }
-    let p = path.to_str().ok_or_else(|| CvError::Unsupported(format!("path {}", path.display())))?;
-    if imgcodecs::imwrite_def(p, &img)? {
-        Ok(())
-    } else {
-        Err(CvError::Unsupported(format!("cannot write {}", path.display())))
-    }
+    write_mat(path, &img)
 }
 
 /// Draws overlaid histograms of several series into a PNG file.
@@ -303,7 +304,6 @@ pub fn plot_histograms(title: &str, x_label: &str, series: &[(&str, &[f64])], pa
         })
         .collect();
     let cmax = counts.iter().flatten().copied().max().unwrap_or(1).max(1);
-    let font = imgproc::FONT_HERSHEY_SIMPLEX;
     imgproc::rectangle_points(&mut img, Point::new(l, t), Point::new(r, b), black, 1, imgproc::LINE_8, 0)?;
     for (k, c) in counts.iter().enumerate() {
         let colour = colours[k % colours.len()];
@@ -324,59 +324,13 @@ pub fn plot_histograms(title: &str, x_label: &str, series: &[(&str, &[f64])], pa
                 0,
             )?;
         }
-        let label = series[k].0;
-        imgproc::put_text(
-            &mut img,
-            label,
-            Point::new(r - 260, t + 25 + 22 * k as i32),
-            font,
-            0.55,
-            colour,
-            2,
-            imgproc::LINE_AA,
-            false,
-        )?;
+        text(&mut img, series[k].0, r - 260, t + 25 + 22 * k as i32, 0.55, colour, 2)?;
     }
-    imgproc::put_text(&mut img, title, Point::new(l, 30), font, 0.6, black, 1, imgproc::LINE_AA, false)?;
-    imgproc::put_text(
-        &mut img,
-        x_label,
-        Point::new((l + r) / 2 - 40, h - 20),
-        font,
-        0.5,
-        black,
-        1,
-        imgproc::LINE_AA,
-        false,
-    )?;
+    text(&mut img, title, l, 30, 0.6, black, 1)?;
+    text(&mut img, x_label, (l + r) / 2 - 40, h - 20, 0.5, black, 1)?;
     for (v, x) in [(0.0, l), (xmax / 2.0, (l + r) / 2), (xmax, r - 40)] {
-        imgproc::put_text(
-            &mut img,
-            &format!("{v:.1}"),
-            Point::new(x, b + 18),
-            font,
-            0.45,
-            black,
-            1,
-            imgproc::LINE_AA,
-            false,
-        )?;
+        text(&mut img, &format!("{v:.1}"), x, b + 18, 0.45, black, 1)?;
     }
-    imgproc::put_text(
-        &mut img,
-        &format!("{cmax}"),
-        Point::new(20, t + 10),
-        font,
-        0.45,
-        black,
-        1,
-        imgproc::LINE_AA,
-        false,
-    )?;
-    let p = path.to_str().ok_or_else(|| CvError::Unsupported(format!("path {}", path.display())))?;
-    if imgcodecs::imwrite_def(p, &img)? {
-        Ok(())
-    } else {
-        Err(CvError::Unsupported(format!("cannot write {}", path.display())))
-    }
+    text(&mut img, &format!("{cmax}"), 20, t + 10, 0.45, black, 1)?;
+    write_mat(path, &img)
 }
