@@ -271,8 +271,8 @@ pub fn plot_panels(panels: &[ScatterPanel], path: &Path) -> Result<()> {
             imgproc::circle(&mut img, Point::new(px(q.0), py(q.1)), 2, blue, -1, imgproc::LINE_AA, 0)?;
         }
         text(&mut img, &p.title, l, top + 25, 0.55, black, 1)?;
+        text(&mut img, &p.y_label, l + 6, t + 16, 0.4, black, 1)?;
         text(&mut img, &p.x_label, (l + r) / 2 - 80, b + 40, 0.45, black, 1)?;
-        text(&mut img, &p.y_label, 5, t - 8, 0.4, black, 1)?;
         for (v, y) in [(ymax, t + 5), (0.0, py(0.0) + 4), (-ymax, b)] {
             text(&mut img, &format!("{v:+.1}"), 20, y, 0.4, black, 1)?;
         }
