@@ -103,12 +103,13 @@ pub fn to_gray8(frame: &Frame) -> Result<Gray8> {
     gray_of(&g)
 }
 
-/// Shrinks by an integer factor, averaging each block (INTER_AREA).
+/// Shrinks by an integer factor, keeping one pixel of each block (nearest: reads only 1/factor² of
+/// the frame; the coarse pass needs location, not grey-level precision).
 pub fn downscale(img: &Gray8, factor: usize) -> Result<Gray8> {
     let src = mat_of(&img.data, img.width, img.height)?;
     let mut dst = Mat::default();
     let size = Size::new((img.width / factor).max(1) as i32, (img.height / factor).max(1) as i32);
-    imgproc::resize(&src, &mut dst, size, 0.0, 0.0, imgproc::INTER_AREA)?;
+    imgproc::resize(&src, &mut dst, size, 0.0, 0.0, imgproc::INTER_NEAREST)?;
     gray_of(&dst)
 }
 
