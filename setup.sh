@@ -61,7 +61,7 @@ case "${1:-}" in
   "") log "setup done" ;;
   start)
     shift
-    log "building and starting cubeqc (simulated station unless config/station.toml names hardware)"
+    log "building and starting cubeqc on the simulated station"
     exec cargo run --release --quiet -- "$@"
     ;;
   test)

@@ -259,6 +259,9 @@ pub fn main() -> ExitCode {
         (Some(Command::Cuts { from, criteria }), None) => run_cuts(from, criteria),
         (Some(Command::Calibrate(c)), None) => run_calibrate(c),
         (Some(Command::Reproducibility(a)), None) => run_reproducibility(a),
+        (None, None) if cli.batch_flags.is_set() => {
+            Err(anyhow::anyhow!("batch options (--out, --criteria, …) need --batch DIR"))
+        }
         (None, None) => run_default(),
     };
     match result {
@@ -340,6 +343,19 @@ fn run_default() -> anyhow::Result<ExitCode> {
     })
 }
 
+impl BatchFlags {
+    fn is_set(&self) -> bool {
+        self.out.is_some()
+            || self.um_per_px.is_some()
+            || self.criteria.is_some()
+            || self.analysis_config.is_some()
+            || self.method.is_some()
+            || self.reinspection_pass
+            || self.jobs.is_some()
+            || self.calibration.is_some()
+    }
+}
+
 fn load_or_default<T: Default>(
     path: Option<&std::path::Path>,
     default_path: &str,
@@ -402,7 +418,13 @@ fn run_analyze(
     overlay: bool,
 ) -> anyhow::Result<ExitCode> {
     let cfg = analysis_config(&BatchFlags { um_per_px, method, ..Default::default() })?;
-    let frame = crate::analysis::cv::imread(&file).with_context(|| format!("reading {}", file.display()))?;
+    let frame = match crate::analysis::cv::imread(&file) {
+        Ok(f) => f,
+        Err(e) => {
+            eprintln!("cubeqc: {}: {e}", file.display());
+            return Ok(ExitCode::from(1));
+        }
+    };
     match crate::analysis::analyze_face(&frame, &cfg) {
         Ok(mut m) => {
             if !overlay {

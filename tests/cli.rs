@@ -26,6 +26,28 @@ fn unknown_option_is_a_usage_error() {
 }
 
 #[test]
+fn batch_options_without_batch_are_a_usage_error() {
+    let out = cubeqc().args(["--out", "x"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--batch"));
+}
+
+#[test]
+fn analyze_prints_a_measurement() {
+    let dir = tempfile::tempdir().unwrap();
+    let status = cubeqc().args(["simulate", "--cubes", "1", "--seed", "2", "--out"]).arg(dir.path()).status().unwrap();
+    assert!(status.success());
+    let out = cubeqc().arg("analyze").arg(dir.path().join("cube00001/face2.png")).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let m: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let x = m["x_hole_mm"].as_f64().unwrap();
+    assert!((x - 2.92).abs() < 0.4, "{m}");
+    let out = cubeqc().arg("analyze").arg(dir.path().join("truth.csv")).output().unwrap();
+    assert_eq!(out.status.code(), Some(1), "an unreadable image is an unusable input");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("cannot read"));
+}
+
+#[test]
 fn bad_config_names_file_line_and_key() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = dir.path().join("bad.toml");
