@@ -65,12 +65,17 @@ case "${1:-}" in
     exec cargo run --release --quiet -- "$@"
     ;;
   test)
+    fw=assets/firmware/simtest/Cargo.toml
     log "cargo fmt --check"
     cargo fmt --all -- --check
+    cargo fmt --manifest-path "$fw" -- --check
     log "cargo clippy --all-targets -- -D warnings"
     cargo clippy --all-targets --quiet -- -D warnings
+    cargo clippy --manifest-path "$fw" --all-targets --quiet -- -D warnings
     log "cargo test"
     cargo test --all-targets --quiet
+    log "firmware tests in simavr"
+    cargo test --manifest-path "$fw" --quiet
     ;;
   *) echo "usage: bash setup.sh [start|test]" >&2; exit 2 ;;
 esac

@@ -1,0 +1,1 @@
+//! Firmware tests live in `tests/`; the crate itself is empty.
