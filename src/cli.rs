@@ -280,10 +280,9 @@ fn init_tracing() {
 
 /// Loads the simulation configuration; a missing default file means built-in defaults.
 fn load_sim_config(path: &std::path::Path) -> anyhow::Result<SimConfig> {
-    if !path.exists() && path == std::path::Path::new("config/sim.toml") {
-        return Ok(SimConfig::default());
-    }
-    Ok(SimConfig::load(path)?)
+    const DEFAULT: &str = "config/sim.toml";
+    let explicit = (path != std::path::Path::new(DEFAULT)).then_some(path);
+    load_or_default(explicit, DEFAULT, SimConfig::load)
 }
 
 fn progress_bar(len: u64, what: &str) -> ProgressBar {

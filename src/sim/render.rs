@@ -322,6 +322,26 @@ fn px_box(t: &FaceTransform, bb: [f64; 4], roi: &Roi) -> Option<(usize, usize, u
     ))
 }
 
+/// A half-plane `n · p ≤ d`: unit normal `n` and offset `d`, image px.
+type HalfPlane = ([f64; 2], f64);
+
+/// The face's corners in image px (top-left, top-right, bottom-right, bottom-left) and the outward
+/// half-planes `n · p ≤ d` of its four edges (top, right, bottom, left).
+fn face_edges(t: &FaceTransform, l: &FaceLayout) -> ([[f64; 2]; 4], [HalfPlane; 4]) {
+    let corners_mm = [[0.0, 0.0], [l.size_x_mm, 0.0], [l.size_x_mm, l.size_y_mm], [0.0, l.size_y_mm]];
+    let corners = corners_mm.map(|c| t.image_from_layout(c));
+    let planes = [0, 1, 2, 3].map(|i| {
+        let a = corners[i];
+        let b = corners[(i + 1) % 4];
+        let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+        let len = dx.hypot(dy);
+        // Corners run clockwise on screen (y down), so the outward normal is (dy, −dx).
+        let n = [dy / len, -dx / len];
+        (n, n[0] * a[0] + n[1] * a[1])
+    });
+    (corners, planes)
+}
+
 const SUPERSAMPLE: usize = 8;
 
 /// Exact (outline, hole) and supersampled (protrusions, dust) coverage of every pixel of the
@@ -329,20 +349,7 @@ const SUPERSAMPLE: usize = 8;
 pub fn coverage(scene: &FaceScene, cam: &CameraConfig) -> Coverage {
     let t = FaceTransform::new(scene, cam);
     let l = &scene.layout;
-    let corners_mm = [[0.0, 0.0], [l.size_x_mm, 0.0], [l.size_x_mm, l.size_y_mm], [0.0, l.size_y_mm]];
-    let corners = corners_mm.map(|c| t.image_from_layout(c));
-    // Outward half-planes n·p ≤ d of the four edges (top, right, bottom, left), in image px.
-    let planes: Vec<([f64; 2], f64)> = (0..4)
-        .map(|i| {
-            let a = corners[i];
-            let b = corners[(i + 1) % 4];
-            let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
-            let len = dx.hypot(dy);
-            // Corners run clockwise on screen (y down), so the outward normal is (dy, −dx).
-            let n = [dy / len, -dx / len];
-            (n, n[0] * a[0] + n[1] * a[1])
-        })
-        .collect();
+    let (corners, planes) = face_edges(&t, l);
     let sigma_px = cam.blur_sigma_um / cam.um_per_px;
     let mut extra_mm = l.bumps.iter().map(|b| b.height_mm).fold(0.0, f64::max);
     for d in &scene.dust {
@@ -558,23 +565,9 @@ pub fn render_face(scene: &FaceScene, cam: &CameraConfig, opts: RenderOptions) -
         .collect();
 
     let s = &scene.systematics;
-    let corners_mm = [
-        [0.0, 0.0],
-        [scene.layout.size_x_mm, 0.0],
-        [scene.layout.size_x_mm, scene.layout.size_y_mm],
-        [0.0, scene.layout.size_y_mm],
-    ];
-    let corners = corners_mm.map(|c| t.image_from_layout(c));
-    let rim_edges: Vec<([f64; 2], f64)> = (0..4)
-        .filter(|&i| s.unlit_sides[i] && s.rim_depth > 0.0)
-        .map(|i| {
-            let a = corners[i];
-            let b = corners[(i + 1) % 4];
-            let len = (b[0] - a[0]).hypot(b[1] - a[1]);
-            let n = [(b[1] - a[1]) / len, -(b[0] - a[0]) / len];
-            (n, n[0] * a[0] + n[1] * a[1])
-        })
-        .collect();
+    let (_, planes) = face_edges(&t, &scene.layout);
+    let rim_edges: Vec<([f64; 2], f64)> =
+        (0..4).filter(|&i| s.unlit_sides[i] && s.rim_depth > 0.0).map(|i| planes[i]).collect();
     let rim_width_px = s.rim_width_mm / t.mm_per_px;
 
     let (bg, face, hole) = (cam.background_level as f32, cam.face_level as f32, cam.hole_level as f32);
