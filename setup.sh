@@ -54,6 +54,15 @@ check_rust() {
   fi
 }
 
+# The simulated station board: the firmware in simavr behind a pseudo-terminal (a program of the
+# firmware test crate, see assets/firmware/README.md).
+FW=assets/firmware/simtest/Cargo.toml
+build_simboard() {
+  log "building the simulated station board (firmware in simavr)"
+  cargo build --release --quiet --manifest-path "$FW" --bin cubeqc-simboard
+  export CUBEQC_SIMBOARD="$PWD/assets/firmware/simtest/target/release/cubeqc-simboard"
+}
+
 install_system_packages
 check_rust
 
@@ -61,21 +70,23 @@ case "${1:-}" in
   "") log "setup done" ;;
   start)
     shift
+    build_simboard
     log "building and starting cubeqc on the simulated station"
     exec cargo run --release --quiet -- "$@"
     ;;
   test)
-    fw=assets/firmware/simtest/Cargo.toml
+    fw=$FW
     log "cargo fmt --check"
     cargo fmt --all -- --check
     cargo fmt --manifest-path "$fw" -- --check
     log "cargo clippy --all-targets -- -D warnings"
     cargo clippy --all-targets --quiet -- -D warnings
     cargo clippy --manifest-path "$fw" --all-targets --quiet -- -D warnings
-    log "cargo test"
-    cargo test --all-targets --quiet
     log "firmware tests in simavr"
     cargo test --manifest-path "$fw" --quiet
+    build_simboard
+    log "cargo test"
+    cargo test --all-targets --quiet
     ;;
   *) echo "usage: bash setup.sh [start|test]" >&2; exit 2 ;;
 esac

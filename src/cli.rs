@@ -94,6 +94,8 @@ pub enum Command {
     Calibrate(CalibrateCommand),
     /// Spread of repeated measurements of the same cubes over configurations, before and after correction.
     Reproducibility(ReproArgs),
+    /// Run the station headless: triggers itself, prints a line per cube and a summary line.
+    Run(RunArgs),
     /// Derive hole-position cuts that fill the 48 robot categories evenly.
     Cuts {
         /// faces.csv of a batch run.
@@ -103,6 +105,42 @@ pub enum Command {
         #[arg(long)]
         criteria: Option<PathBuf>,
     },
+}
+
+/// Options of `cubeqc run`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RunArgs {
+    /// Run the simulated station (the default when config/station.toml configures no hardware).
+    #[arg(long)]
+    pub sim: bool,
+    /// Cubes to load.
+    #[arg(long, default_value_t = 20)]
+    pub cubes: usize,
+    /// Simulated seconds per wall second (motion and timeouts run this much faster).
+    #[arg(long)]
+    pub speed: Option<f64>,
+    /// Results database (default: storage.database of the station configuration).
+    #[arg(long)]
+    pub db: Option<PathBuf>,
+    /// Folder for archived images (default: storage.images).
+    #[arg(long)]
+    pub images: Option<PathBuf>,
+    /// Inject a simulated fault before a cycle: FAULT@CYCLE with FAULT one of serial, silent, stall,
+    /// camera, black, db. Repeatable.
+    #[arg(long, value_name = "FAULT@CYCLE")]
+    pub inject: Vec<String>,
+    /// Seed of the simulated cubes.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Fraction of simulated cubes that do not roll between the imaging points.
+    #[arg(long)]
+    pub no_roll: Option<f64>,
+    /// The station configuration.
+    #[arg(long, default_value = "config/station.toml")]
+    pub config: PathBuf,
+    /// Only the summary line.
+    #[arg(long, short)]
+    pub quiet: bool,
 }
 
 #[derive(Debug, Subcommand)]
@@ -257,6 +295,7 @@ pub fn main() -> ExitCode {
         }
         (Some(Command::Compare { reference, faces, plot }), None) => run_compare(reference, faces, plot),
         (Some(Command::Cuts { from, criteria }), None) => run_cuts(from, criteria),
+        (Some(Command::Run(args)), None) => run_station(args),
         (Some(Command::Calibrate(c)), None) => run_calibrate(c),
         (Some(Command::Reproducibility(a)), None) => run_reproducibility(a),
         (None, None) if cli.batch_flags.is_set() => {
@@ -325,6 +364,77 @@ fn run_simulate(args: SimulateArgs) -> anyhow::Result<ExitCode> {
         args.jpeg.map(|q| format!(", JPEG quality {q}")).unwrap_or_default(),
     );
     Ok(ExitCode::SUCCESS)
+}
+
+fn station_config(path: &std::path::Path) -> anyhow::Result<crate::station::StationConfig> {
+    const DEFAULT: &str = "config/station.toml";
+    let explicit = (path != std::path::Path::new(DEFAULT)).then_some(path);
+    load_or_default(explicit, DEFAULT, crate::station::StationConfig::load)
+}
+
+fn run_station(a: RunArgs) -> anyhow::Result<ExitCode> {
+    use crate::station::runner;
+    let mut cfg = station_config(&a.config)?;
+    if a.sim {
+        cfg.simulate = true;
+    }
+    if !cfg.simulate {
+        anyhow::bail!("headless runs drive the simulated station (--sim); hardware runs are operated from the window");
+    }
+    if let Some(s) = a.speed {
+        anyhow::ensure!(s > 0.0 && s.is_finite(), "--speed must be a positive factor, not {s}");
+        cfg.sim.speed = s;
+    }
+    if let Some(s) = a.seed {
+        cfg.sim.seed = s;
+    }
+    if let Some(f) = a.no_roll {
+        anyhow::ensure!((0.0..=1.0).contains(&f), "--no-roll is a fraction 0..1, not {f}");
+        cfg.sim.no_roll_fraction = f;
+    }
+    if let Some(i) = a.images {
+        cfg.storage.images = i;
+    }
+    let inject = a
+        .inject
+        .iter()
+        .map(|s| crate::sim::station::parse_injection(s))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| anyhow::anyhow!("--inject {e}"))?;
+    let db = a.db.unwrap_or_else(|| cfg.storage.database.clone());
+    let opts = runner::RunOptions { cubes: a.cubes, db, inject, verbose: !a.quiet };
+    let report = runner::run(&cfg, &opts)?;
+    for m in &report.misplaced {
+        eprintln!("misplaced: {m}");
+    }
+    if report.truth_total > 0 {
+        eprintln!(
+            "verdicts agree with the simulated truth for {}/{} cubes; {} did not roll (station found {}: {})",
+            report.truth_agree,
+            report.truth_total,
+            report.no_roll_truth.len(),
+            report.no_roll_flagged,
+            report.no_roll_detected.join(" ")
+        );
+    }
+    if !report.timings.is_empty() {
+        let mean = |f: fn(&crate::station::CycleTiming) -> f64| {
+            report.timings.iter().map(f).sum::<f64>() / report.timings.len() as f64
+        };
+        eprintln!(
+            "{} cycles in {:.1} s wall at ×{} speed: mean cycle {:.0} ms, trigger to motion {:.0} ms, capture {:.0} ms, capture to verdict {:.0} ms, move {:.0} ms",
+            report.timings.len(),
+            report.wall_s,
+            cfg.sim.speed,
+            mean(|t| t.cycle_ms),
+            mean(|t| t.trigger_to_motion_ms),
+            mean(|t| t.capture_ms),
+            mean(|t| t.capture_to_verdict_ms),
+            mean(|t| t.move_ms)
+        );
+    }
+    println!("{}", report.line());
+    Ok(ExitCode::from(if report.unaccounted() == 0 { 0 } else { 1 }))
 }
 
 fn run_default() -> anyhow::Result<ExitCode> {

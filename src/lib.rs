@@ -14,6 +14,7 @@ pub mod config;
 pub mod frame;
 pub mod hardware;
 pub mod sim;
+pub mod station;
 
 pub use frame::Frame;
 

@@ -4,7 +4,7 @@
 use crate::frame::{Frame, FrameData};
 use opencv::core::{self, Mat, Point, Scalar, Size, Vec3f, Vec4i, Vector};
 use opencv::prelude::*;
-use opencv::{imgcodecs, imgproc};
+use opencv::{imgcodecs, imgproc, videoio};
 use std::path::Path;
 use thiserror::Error;
 
@@ -63,8 +63,13 @@ pub fn imread(path: &Path) -> Result<Frame> {
     if m.empty() || m.rows() < 1 || m.cols() < 1 {
         return Err(unreadable());
     }
+    frame_of(&m)
+}
+
+/// Copies a `Mat` (8- or 16-bit, 1, 3 or 4 channels) into a [`Frame`].
+fn frame_of(m: &Mat) -> Result<Frame> {
     let (w, h, ch) = (m.cols() as usize, m.rows() as usize, m.channels() as usize);
-    let m = if m.is_continuous() { m } else { m.try_clone()? };
+    let m = if m.is_continuous() { m.clone() } else { m.try_clone()? };
     let data = match m.depth() {
         core::CV_8U => FrameData::U8(m.data_bytes()?.to_vec()),
         core::CV_16U => FrameData::U16(m.data_typed::<u16>().map(|s| s.to_vec()).or_else(|_| {
@@ -74,6 +79,83 @@ pub fn imread(path: &Path) -> Result<Frame> {
         d => return Err(CvError::Unsupported(format!("pixel depth {d} (8- and 16-bit images are supported)"))),
     };
     Frame::new(w, h, ch, data).map_err(|e| CvError::Unsupported(e.to_string()))
+}
+
+/// A video source: a camera by device index or path, a video file, or an image sequence
+/// (`img_%04d.png`), read with OpenCV's VideoCapture.
+pub struct VideoSource {
+    cap: videoio::VideoCapture,
+    live: bool,
+    buffered: usize,
+    name: String,
+}
+
+impl VideoSource {
+    /// Opens `source`: a number is a device index, `/dev/…` a device path, anything else a file or
+    /// image-sequence pattern. Live devices are asked for `width`×`height` in `fourcc` (e.g. MJPG)
+    /// with the smallest buffer the driver allows.
+    pub fn open(source: &str, width: u32, height: u32, fourcc: &str) -> Result<Self> {
+        let live_index = source.parse::<i32>().ok();
+        let live = live_index.is_some() || source.starts_with("/dev/");
+        let cap = match live_index {
+            Some(i) => videoio::VideoCapture::new(i, videoio::CAP_ANY)?,
+            None => videoio::VideoCapture::from_file(source, videoio::CAP_ANY)?,
+        };
+        let mut v = Self { cap, live, buffered: 4, name: source.to_string() };
+        if !v.cap.is_opened()? {
+            return Err(CvError::Unreadable { path: format!("{source} (no such camera, video or image sequence)") });
+        }
+        if live {
+            let code: Vec<char> = fourcc.chars().chain("    ".chars()).take(4).collect();
+            let f = videoio::VideoWriter::fourcc(code[0], code[1], code[2], code[3])?;
+            v.cap.set(videoio::CAP_PROP_FOURCC, f as f64)?;
+            v.cap.set(videoio::CAP_PROP_FRAME_WIDTH, width as f64)?;
+            v.cap.set(videoio::CAP_PROP_FRAME_HEIGHT, height as f64)?;
+            if v.cap.set(videoio::CAP_PROP_BUFFERSIZE, 1.0)? {
+                v.buffered = 1;
+            }
+        }
+        Ok(v)
+    }
+
+    /// A fresh frame: on a live camera the frames the driver buffered before this call are dropped;
+    /// a file gives its next frame and starts again after the last.
+    pub fn read(&mut self) -> Result<Frame> {
+        if self.live {
+            for _ in 0..self.buffered {
+                self.cap.grab()?;
+            }
+        }
+        let mut m = Mat::default();
+        if !self.cap.read(&mut m)? || m.empty() {
+            if self.live {
+                return Err(CvError::Unreadable { path: format!("{}: the camera delivered no frame", self.name) });
+            }
+            self.cap.set(videoio::CAP_PROP_POS_FRAMES, 0.0)?;
+            if !self.cap.read(&mut m)? || m.empty() {
+                return Err(CvError::Unreadable { path: format!("{}: no frame in the file", self.name) });
+            }
+        }
+        frame_of(&m)
+    }
+}
+
+/// Writes frames as an MJPG AVI (for test sources and for recording).
+pub fn write_mjpg(path: &Path, frames: &[Gray8], fps: f64) -> Result<()> {
+    let p = path.to_str().ok_or_else(|| CvError::Unreadable { path: path.display().to_string() })?;
+    let first = frames.first().ok_or_else(|| CvError::Unsupported("no frames to write".into()))?;
+    let fourcc = videoio::VideoWriter::fourcc('M', 'J', 'P', 'G')?;
+    let size = Size::new(first.width as i32, first.height as i32);
+    let mut w = videoio::VideoWriter::new(p, fourcc, fps, size, false)?;
+    if !w.is_opened()? {
+        return Err(CvError::Unreadable { path: format!("{p} (cannot open for writing)") });
+    }
+    for f in frames {
+        let m = mat_of(&f.data, f.width, f.height)?;
+        w.write(&m)?;
+    }
+    w.release()?;
+    Ok(())
 }
 
 /// Converts any frame to 8-bit grey (BGR luma weights; 16-bit scaled by 1/257).

@@ -155,7 +155,11 @@ impl<P: Read + Write> BoardClient<P> {
 
     /// Firmware name and version; fails unless the board speaks this protocol version.
     pub fn version(&mut self) -> Result<String, BoardError> {
-        let d = self.call("VER", Duration::from_millis(500))?;
+        self.version_within(Duration::from_millis(500))
+    }
+
+    pub fn version_within(&mut self, timeout: Duration) -> Result<String, BoardError> {
+        let d = self.call("VER", timeout)?;
         let found: u32 = d.get(2).and_then(|v| v.parse().ok()).ok_or_else(|| BoardError::Malformed(d.join(" ")))?;
         if found != PROTOCOL_VERSION {
             return Err(BoardError::Version { found, expected: PROTOCOL_VERSION });
@@ -166,7 +170,13 @@ impl<P: Read + Write> BoardClient<P> {
     /// Runs stored motor operation `op` and waits for it to finish; returns the move time in ms.
     pub fn move_op(&mut self, op: u8, timeout: Duration) -> Result<u64, BoardError> {
         let board_ms = timeout.as_millis().max(1) as u64;
-        let d = self.call(&format!("MOVE {op} {board_ms}"), timeout + Duration::from_millis(500))?;
+        self.move_op_within(op, board_ms, timeout + Duration::from_millis(500))
+    }
+
+    /// As [`Self::move_op`] with the board's own limit `board_ms` (board time) and the wall time to
+    /// wait for its reply given separately (they differ on a sped-up simulated board).
+    pub fn move_op_within(&mut self, op: u8, board_ms: u64, wait: Duration) -> Result<u64, BoardError> {
+        let d = self.call(&format!("MOVE {op} {board_ms}"), wait)?;
         d.get(1).and_then(|v| v.parse().ok()).ok_or_else(|| BoardError::Malformed(d.join(" ")))
     }
 
@@ -175,7 +185,11 @@ impl<P: Read + Write> BoardClient<P> {
     }
 
     pub fn inputs(&mut self) -> Result<Inputs, BoardError> {
-        let d = self.call("IN", Duration::from_millis(500))?;
+        self.inputs_within(Duration::from_millis(500))
+    }
+
+    pub fn inputs_within(&mut self, timeout: Duration) -> Result<Inputs, BoardError> {
+        let d = self.call("IN", timeout)?;
         let field = |k: &str| d.iter().find_map(|w| w.strip_prefix(k)).and_then(|v| v.parse::<u32>().ok());
         Ok(Inputs {
             ready: field("READY=") == Some(1),

@@ -1,4 +1,73 @@
-//! Devices of the station behind narrow traits, each with a real and a simulated implementation.
-//! So far: the station board's serial protocol (`board`).
+//! Devices of the station behind narrow traits, each with a real implementation here and a simulated
+//! one in [`crate::sim::station`] that runs through the same code paths:
+//!
+//! | trait | real | simulated |
+//! |---|---|---|
+//! | [`Board`] (stepper driver + sorting servo) | [`serial::SerialBoard`] over `serialport` | the firmware in simavr behind a pseudo-terminal, reached through the same `SerialBoard` |
+//! | [`Camera`] | [`camera::OpenCvCamera`] (device index, device path, video file or image sequence) | renders the cube on the platform at the camera's imaging point |
+//! | [`Loader`] (puts a cube on the load platform) | [`ManualLoader`]: the operator did it before pressing Trigger | takes the next cube of the simulated population |
+//! | [`clock::Clock`] | [`clock::SystemClock`] | [`clock::ScaledClock`] (simulated time faster than wall time) |
 
 pub mod board;
+pub mod camera;
+pub mod clock;
+pub mod serial;
+
+pub use board::{BoardError, Inputs};
+pub use camera::{CameraError, CameraSource};
+
+use crate::frame::Frame;
+use std::time::Duration;
+
+/// The station board: stored stepper operations and the sorting servo.
+pub trait Board: Send {
+    /// Firmware name and version (checks the protocol version).
+    fn version(&mut self) -> Result<String, BoardError>;
+    /// Runs stored operation `op` (0 = 45°, 1 = 22.5°) and waits until the driver reports READY;
+    /// `timeout_ms` is the board's own limit in board (simulated) time. Returns the move time in ms.
+    fn move_op(&mut self, op: u8, timeout_ms: u64) -> Result<u64, BoardError>;
+    /// Turns the sorting valve.
+    fn set_servo(&mut self, angle_deg: u32) -> Result<(), BoardError>;
+    fn inputs(&mut self) -> Result<Inputs, BoardError>;
+    /// Abandons any move and drops START.
+    fn stop(&mut self) -> Result<(), BoardError>;
+    /// Reopens the connection after a fault (cable pulled, board reset) and checks the version.
+    fn reconnect(&mut self) -> Result<String, BoardError>;
+    /// Wall time since the board was last heard (any line, heartbeats included).
+    fn silent_for(&self) -> Option<Duration>;
+}
+
+/// One camera: a fresh frame per call.
+pub trait Camera: Send {
+    fn capture(&mut self) -> Result<Frame, CameraError>;
+    /// Where frames come from, for messages.
+    fn describe(&self) -> String;
+}
+
+/// A cube just put on the load platform.
+#[derive(Clone, Debug, Default)]
+pub struct Loaded {
+    /// An identifier of the physical cube when the loader knows one (the simulation's cube id).
+    pub tag: Option<String>,
+    /// The verdict its true geometry gives (simulation only).
+    pub truth: Option<crate::classify::Verdict>,
+}
+
+/// Puts the next cube on the platform at the load position, and takes cubes off the carousel.
+pub trait Loader: Send {
+    /// None when there is nothing left to load.
+    fn load(&mut self, platform: usize) -> Option<Loaded>;
+    /// After a fault that left the stage position unknown: every cube is taken off the carousel
+    /// for reinspection.
+    fn clear_carousel(&mut self);
+}
+
+/// The operator loads by hand before pressing Trigger and clears the carousel when told to.
+pub struct ManualLoader;
+
+impl Loader for ManualLoader {
+    fn load(&mut self, _platform: usize) -> Option<Loaded> {
+        Some(Loaded::default())
+    }
+    fn clear_carousel(&mut self) {}
+}

@@ -5,6 +5,7 @@ pub mod config;
 pub mod cube;
 pub mod dataset;
 pub mod render;
+pub mod station;
 
 pub use config::SimConfig;
 pub use cube::{CubeSpec, FaceLayout, Side};

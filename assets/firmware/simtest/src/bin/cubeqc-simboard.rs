@@ -77,10 +77,79 @@ fn open_pty() -> Result<Pty, String> {
     Ok(Pty { master, _slave: slave })
 }
 
+/// The motor driver: START rising edge → operation from M0/M1 → READY low 2 ms later → READY
+/// high after the operation's move time (for a stalled move never: the driver gives up after 5 s
+/// without having moved).
+struct Driver {
+    move_ms: [u64; 4],
+    start_was_high: bool,
+    stall_next: bool,
+    state: DriverState,
+}
+
 enum DriverState {
     Idle,
     Starting { op: u8, ready_low_at_us: u64 },
-    Moving { op: u8, started_us: u64, done_at_us: Option<u64> },
+    Moving { op: u8, done_at_us: u64, stalled: bool },
+}
+
+impl Driver {
+    /// Looks at the pins at simulated time `now_us`.
+    fn tick(&mut self, avr: &mut AvrTester, now_us: u64) {
+        let start_high = avr.pins().pd2().is_high();
+        if start_high && !self.start_was_high && matches!(self.state, DriverState::Idle) && avr.pins().pd6().is_low()
+        {
+            let op = u8::from(avr.pins().pd3().is_high()) | (u8::from(avr.pins().pd4().is_high()) << 1);
+            say(&format!("START {op}"));
+            self.state = DriverState::Starting { op, ready_low_at_us: now_us + 2000 };
+        }
+        self.start_was_high = start_high;
+        match self.state {
+            DriverState::Starting { op, ready_low_at_us } if now_us >= ready_low_at_us => {
+                avr.pins().pd5().set_low();
+                let stalled = std::mem::take(&mut self.stall_next);
+                let ms = if stalled { 5000 } else { self.move_ms[op as usize] };
+                self.state = DriverState::Moving { op, done_at_us: now_us + ms * 1000, stalled };
+            }
+            DriverState::Moving { op, done_at_us, stalled } if now_us >= done_at_us => {
+                avr.pins().pd5().set_high();
+                if stalled {
+                    say(&format!("STALLED {op}"));
+                } else {
+                    say(&format!("MOVED {op} {}", self.move_ms[op as usize]));
+                }
+                self.state = DriverState::Idle;
+            }
+            _ => {}
+        }
+    }
+}
+
+/// Runs single instructions until PB1 (the servo output) has completed one high pulse, keeping the
+/// driver model going; returns the pulse width in µs and advances `now_us`.
+fn measure_servo(avr: &mut AvrTester, driver: &mut Driver, now_us: &mut u64) -> Option<u64> {
+    let mut cycles: u64 = 0;
+    let mut rise: Option<u64> = None;
+    let mut was_high = avr.pins().pb1().is_high();
+    // A 50 Hz signal completes a pulse within 25 ms.
+    while cycles < 16 * 25_000 {
+        cycles += avr.run().as_cycles();
+        if cycles % 1024 < 4 {
+            driver.tick(avr, *now_us + cycles / 16);
+        }
+        let high = avr.pins().pb1().is_high();
+        match (was_high, high, rise) {
+            (false, true, _) => rise = Some(cycles),
+            (true, false, Some(r)) => {
+                *now_us += cycles / 16;
+                return Some((cycles - r) / 16);
+            }
+            _ => {}
+        }
+        was_high = high;
+    }
+    *now_us += cycles / 16;
+    None
 }
 
 fn main() {
@@ -112,13 +181,11 @@ fn main() {
             std::process::exit(1);
         }
     };
+    let mut driver = Driver { move_ms: args.move_ms, start_was_high: false, stall_next: false, state: DriverState::Idle };
     let wall0 = Instant::now();
     let mut sim_us: u64 = 0;
-    let step_us = 50;
+    let step_us = 250;
     let mut silent = false;
-    let mut stall_next = false;
-    let mut driver = DriverState::Idle;
-    let mut start_was_high = false;
     let mut last_servo_us: Option<u64> = None;
     let mut next_servo_check_us = 0;
     let mut buf = [0u8; 256];
@@ -129,7 +196,7 @@ fn main() {
             match cmd.as_str() {
                 "silent" => silent = true,
                 "talk" => silent = false,
-                "stall" => stall_next = true,
+                "stall" => driver.stall_next = true,
                 "alarm" => avr.pins().pd6().set_high(),
                 "clear" => avr.pins().pd6().set_low(),
                 "unplug" => pty = None,
@@ -154,60 +221,23 @@ fn main() {
         }
         avr.run_for_us(step_us);
         sim_us += step_us;
+        driver.tick(&mut avr, sim_us);
+        // The servo: one pulse measured every 200 ms of simulated time (the valve itself needs about
+        // that long to turn).
+        if sim_us >= next_servo_check_us {
+            next_servo_check_us = sim_us + 200_000;
+            if let Some(us) = measure_servo(&mut avr, &mut driver, &mut sim_us) {
+                if last_servo_us.is_none_or(|l| l.abs_diff(us) > 4) {
+                    last_servo_us = Some(us);
+                    say(&format!("SERVO {us}"));
+                }
+            }
+        }
         // Bytes board → PC.
         let out: Vec<u8> = avr.uart0().read();
         if !out.is_empty() && !silent {
             if let Some(p) = pty.as_mut() {
                 let _ = p.master.write_all(&out);
-            }
-        }
-        // The motor driver.
-        let start_high = avr.pins().pd2().is_high();
-        if start_high && !start_was_high {
-            let op = u8::from(avr.pins().pd3().is_high()) | (u8::from(avr.pins().pd4().is_high()) << 1);
-            if matches!(driver, DriverState::Idle) && avr.pins().pd6().is_low() {
-                say(&format!("START {op}"));
-                driver = DriverState::Starting { op, ready_low_at_us: sim_us + 2000 };
-            }
-        }
-        start_was_high = start_high;
-        driver = match driver {
-            DriverState::Starting { op, ready_low_at_us } if sim_us >= ready_low_at_us => {
-                avr.pins().pd5().set_low();
-                let done_at_us = if stall_next {
-                    stall_next = false;
-                    None
-                } else {
-                    Some(sim_us + args.move_ms[op as usize] * 1000)
-                };
-                DriverState::Moving { op, started_us: sim_us, done_at_us }
-            }
-            DriverState::Moving { op, started_us, done_at_us: Some(t) } if sim_us >= t => {
-                avr.pins().pd5().set_high();
-                say(&format!("MOVED {op} {}", (sim_us - started_us) / 1000));
-                DriverState::Idle
-            }
-            // A stalled move ends when the firmware gives up (STOP drops START) and the PC moves again:
-            // the driver is reset by an ALARM clear or a new START after 5 s.
-            DriverState::Moving { op, started_us, done_at_us: None } if sim_us > started_us + 5_000_000 => {
-                avr.pins().pd5().set_high();
-                say(&format!("STALLED {op}"));
-                DriverState::Idle
-            }
-            d => d,
-        };
-        // The servo: measure one pulse every 100 ms of simulated time.
-        if sim_us >= next_servo_check_us {
-            next_servo_check_us = sim_us + 100_000;
-            let mut pins = avr.pins();
-            let mut pb1 = pins.pb1();
-            let t0 = pb1.wait_while_high() + pb1.wait_while_low();
-            let width = pb1.pulse_in();
-            sim_us += (t0 + width).as_micros();
-            let us = width.as_micros();
-            if last_servo_us.is_none_or(|l| l.abs_diff(us) > 4) {
-                last_servo_us = Some(us);
-                say(&format!("SERVO {us}"));
             }
         }
         // Pace simulated time to `speed` × wall time.

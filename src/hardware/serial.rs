@@ -1,0 +1,120 @@
+//! The real station board: an Arduino on a serial port (USB CDC or a pseudo-terminal), reached with
+//! `serialport` and spoken to with the protocol of [`super::board`].
+
+use super::board::{BoardClient, BoardError, Inputs};
+use super::Board;
+use serialport::SerialPort;
+use std::time::{Duration, Instant};
+
+/// A board on a serial port.
+pub struct SerialBoard {
+    path: String,
+    baud: u32,
+    client: Option<BoardClient<Box<dyn SerialPort>>>,
+    /// Wall seconds per board second (1 on hardware; 1/speed for a sped-up simulated board).
+    time_scale: f64,
+    /// Extra wall time allowed on every reply.
+    reply_margin: Duration,
+}
+
+impl SerialBoard {
+    /// Opens the port and checks the firmware's protocol version.
+    pub fn open(path: &str, baud: u32, time_scale: f64) -> Result<Self, BoardError> {
+        let mut b = Self {
+            path: path.to_string(),
+            baud,
+            client: None,
+            time_scale: time_scale.clamp(1e-3, 1.0),
+            reply_margin: Duration::from_millis(500),
+        };
+        b.reconnect()?;
+        Ok(b)
+    }
+
+    /// Extra wall time allowed on every reply beyond the board's own time (default 0.5 s).
+    pub fn set_reply_margin(&mut self, margin: Duration) {
+        self.reply_margin = margin;
+    }
+
+    pub fn path(&self) -> &str {
+        &self.path
+    }
+
+    /// Points the board at another port path (a re-enumerated USB device, a new pty).
+    pub fn set_path(&mut self, path: &str) {
+        self.path = path.to_string();
+    }
+
+    fn client(&mut self) -> Result<&mut BoardClient<Box<dyn SerialPort>>, BoardError> {
+        self.client.as_mut().ok_or_else(|| {
+            BoardError::Io(std::io::Error::new(std::io::ErrorKind::NotConnected, "serial port is closed"))
+        })
+    }
+
+    fn board_time(&self, board_ms: u64) -> Duration {
+        Duration::from_millis(board_ms).mul_f64(self.time_scale) + self.reply_margin
+    }
+
+    /// Closes the port on an I/O error, so that the next command fails fast and `reconnect` reopens it.
+    fn guard<T>(&mut self, r: Result<T, BoardError>) -> Result<T, BoardError> {
+        if let Err(BoardError::Io(_)) = &r {
+            self.client = None;
+        }
+        r
+    }
+}
+
+impl Board for SerialBoard {
+    fn version(&mut self) -> Result<String, BoardError> {
+        let t = self.board_time(500);
+        let r = self.client().and_then(|c| c.version_within(t));
+        self.guard(r)
+    }
+
+    fn move_op(&mut self, op: u8, timeout_ms: u64) -> Result<u64, BoardError> {
+        let t = self.board_time(timeout_ms + 200);
+        let r = self.client().and_then(|c| c.move_op_within(op, timeout_ms, t));
+        self.guard(r)
+    }
+
+    fn set_servo(&mut self, angle_deg: u32) -> Result<(), BoardError> {
+        let t = self.board_time(200);
+        let r = self.client().and_then(|c| c.call(&format!("SERVO {angle_deg}"), t).map(|_| ()));
+        self.guard(r)
+    }
+
+    fn inputs(&mut self) -> Result<Inputs, BoardError> {
+        let t = self.board_time(200);
+        let r = self.client().and_then(|c| c.inputs_within(t));
+        self.guard(r)
+    }
+
+    fn stop(&mut self) -> Result<(), BoardError> {
+        let t = self.board_time(200);
+        let r = self.client().and_then(|c| c.call("STOP", t).map(|_| ()));
+        self.guard(r)
+    }
+
+    fn reconnect(&mut self) -> Result<String, BoardError> {
+        self.client = None;
+        let port = serialport::new(&self.path, self.baud)
+            .timeout(Duration::from_millis(5))
+            .open()
+            .map_err(|e| BoardError::Io(std::io::Error::other(format!("{}: {e}", self.path))))?;
+        self.client = Some(BoardClient::new(port));
+        // A USB Arduino resets when the port opens; its bootloader needs up to 2 s before the
+        // firmware greets. Ask until it answers.
+        let deadline = Instant::now() + Duration::from_secs(3);
+        loop {
+            match self.version() {
+                Ok(v) => return Ok(v),
+                Err(BoardError::Timeout { .. }) if Instant::now() < deadline && self.client.is_some() => {}
+                Err(e) => return Err(e),
+            }
+        }
+    }
+
+    fn silent_for(&self) -> Option<Duration> {
+        self.client.as_ref().and_then(|c| c.last_heard).map(|t| t.elapsed())
+    }
+}

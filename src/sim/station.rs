@@ -1,0 +1,613 @@
+//! The simulated station: the physical world of the carousel (which cube sits on which platform,
+//! whether it rolled, which box it fell into) and the simulated devices that act on it.
+//!
+//! - [`SimBoard`] starts `cubeqc-simboard` (the real firmware in simavr, see
+//!   `assets/firmware/simtest`), opens the slave end of its pseudo-terminal with the real
+//!   [`SerialBoard`], and turns the board's motor-driver and servo events into carousel motion.
+//! - [`SimCamera`] renders the face of the cube on the platform at its imaging point, with the
+//!   station's systematics (the same ones the calibration in `calibration/` was fitted to).
+//! - [`SimLoader`] is the simulated operator: it puts the next cube of the population on the load
+//!   platform.
+//! - [`SimFaults`] arms faults (cable pulled, board silent, move stalled, camera timeout or black
+//!   frame, database not writable) that the devices act out once.
+
+use super::cube::CubeSpec;
+use super::dataset::{jpeg_round_trip, place_cube};
+use super::render::{render_face, RenderOptions};
+use super::{mix_seed, scene_for, ExposureSeeds, SimConfig, StationSystematics, View, PLATFORMS};
+use crate::analysis::FaceMeasurement;
+use crate::classify::{classify, Criteria, FaceRecord, Verdict};
+use crate::frame::Frame;
+use crate::hardware::serial::SerialBoard;
+use crate::hardware::{Board, BoardError, Camera, CameraError, Inputs, Loader};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::collections::{BTreeMap, HashSet};
+use std::io::{BufRead, BufReader, Write};
+use std::path::PathBuf;
+use std::process::{Child, ChildStdin, Command, Stdio};
+use std::str::FromStr;
+use std::sync::mpsc;
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::time::Duration;
+
+/// Carousel positions, counted in 45° steps from the load position in the direction of motion.
+pub const LOAD_POSITION: usize = 0;
+pub const POINT1_POSITION: usize = 1;
+pub const POINT2_POSITION: usize = 2;
+/// A cube arriving here falls off its platform into the funnel of the sorting valve.
+pub const DROP_POSITION: usize = 3;
+
+/// The station's die label of the face camera `camera` (1‥6) sees: cameras 1‥3 at point 1 see
+/// faces 1‥3, cameras 4‥6 at point 2 see their opposites 6, 5, 4.
+pub fn station_face(camera: usize) -> u8 {
+    match camera {
+        1..=3 => camera as u8,
+        4 => 6,
+        5 => 5,
+        _ => 4,
+    }
+}
+
+/// A fault the simulated devices act out once.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum FaultKind {
+    /// The serial cable is pulled just before a move command.
+    Serial,
+    /// The board stops answering (a hung firmware) at the next servo command.
+    Silent,
+    /// The next move never ends (READY stays low): the firmware reports a timeout.
+    Stall,
+    /// Camera 2 delivers no frame.
+    CameraTimeout,
+    /// Camera 5 delivers a black frame.
+    BlackFrame,
+    /// The results database becomes read-only.
+    Database,
+}
+
+impl FaultKind {
+    pub const ALL: [FaultKind; 6] = [
+        FaultKind::Serial,
+        FaultKind::Silent,
+        FaultKind::Stall,
+        FaultKind::CameraTimeout,
+        FaultKind::BlackFrame,
+        FaultKind::Database,
+    ];
+    pub fn name(self) -> &'static str {
+        match self {
+            FaultKind::Serial => "serial",
+            FaultKind::Silent => "silent",
+            FaultKind::Stall => "stall",
+            FaultKind::CameraTimeout => "camera",
+            FaultKind::BlackFrame => "black",
+            FaultKind::Database => "db",
+        }
+    }
+}
+
+impl FromStr for FaultKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        FaultKind::ALL.into_iter().find(|k| k.name() == s).ok_or_else(|| {
+            let names: Vec<&str> = FaultKind::ALL.iter().map(|k| k.name()).collect();
+            format!("unknown fault {s:?} (one of {})", names.join(", "))
+        })
+    }
+}
+
+/// `FAULT@CYCLE`, as given to `cubeqc run --inject`.
+pub fn parse_injection(s: &str) -> Result<(FaultKind, u64), String> {
+    let (k, c) = s.split_once('@').ok_or_else(|| format!("{s:?}: expected FAULT@CYCLE, e.g. stall@12"))?;
+    Ok((k.parse()?, c.parse().map_err(|_| format!("{s:?}: the cycle must be a number"))?))
+}
+
+/// Faults armed for the simulated devices; each is taken once.
+#[derive(Default)]
+pub struct SimFaults {
+    armed: Mutex<HashSet<FaultKind>>,
+}
+
+impl SimFaults {
+    pub fn arm(&self, k: FaultKind) {
+        lock(&self.armed).insert(k);
+    }
+    pub fn take(&self, k: FaultKind) -> bool {
+        lock(&self.armed).remove(&k)
+    }
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+/// A cube on the simulated carousel.
+#[derive(Clone, Debug)]
+pub struct SimCube {
+    pub index: usize,
+    pub spec: CubeSpec,
+    /// Views of the six physical faces (`views[face - 1]`) once it rolled as it should.
+    pub views: [View; 6],
+    /// None until it passes from point 1 to point 2.
+    pub rolled: Option<bool>,
+}
+
+/// Where a cube ended up.
+#[derive(Clone, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Place {
+    /// In a box under the valve.
+    Box(String),
+    /// Missed every box (valve between positions).
+    Floor,
+    /// Taken off the carousel by the operator after a fault.
+    ClearedForReinspection,
+}
+
+/// Servo angle per box, shared by the controller's configuration and the world.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ValveGeometry {
+    pub boxes: Vec<(String, u32)>,
+    /// A pulse within this many degrees of a box's angle lands in that box.
+    pub capture_deg: f64,
+}
+
+impl ValveGeometry {
+    pub fn box_at(&self, pulse_us: u64) -> Option<String> {
+        let deg = (pulse_us as f64 - 500.0) / 2000.0 * 180.0;
+        self.boxes
+            .iter()
+            .map(|(name, a)| (name, (deg - *a as f64).abs()))
+            .filter(|(_, d)| *d <= self.capture_deg)
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .map(|(n, _)| n.clone())
+    }
+}
+
+/// The physical state of the simulated station.
+pub struct World {
+    pub cfg: SimConfig,
+    pub systematics: StationSystematics,
+    seed: u64,
+    population: ChaCha8Rng,
+    roll_rng: ChaCha8Rng,
+    pub no_roll_fraction: f64,
+    /// Cube on each platform (index 0‥7 = platform 1‥8).
+    pub platforms: [Option<SimCube>; PLATFORMS],
+    /// Stage position in 22.5° half-steps since start.
+    pub half_steps: u64,
+    pub servo_pulse_us: u64,
+    pub valve: ValveGeometry,
+    /// Where every cube that left the carousel ended up, by simulated cube id.
+    pub places: BTreeMap<String, Place>,
+    /// Cubes that did not roll between the imaging points (ids).
+    pub not_rolled: Vec<String>,
+    loaded: usize,
+    pub limit: usize,
+    /// Exposures taken per camera (seeds each exposure's noise, tilt and dust deterministically
+    /// whatever order the cameras fire in).
+    exposures: [u64; 7],
+    moves: u64,
+}
+
+impl World {
+    pub fn new(mut cfg: SimConfig, seed: u64, station_seed: u64, valve: ValveGeometry) -> Self {
+        cfg.systematics.enabled = true;
+        let systematics = StationSystematics::draw(&cfg, station_seed);
+        Self {
+            cfg,
+            systematics,
+            seed,
+            population: ChaCha8Rng::seed_from_u64(mix_seed(&[seed, 0x57A7])),
+            roll_rng: ChaCha8Rng::seed_from_u64(mix_seed(&[seed, 0x2011])),
+            no_roll_fraction: 0.004,
+            platforms: Default::default(),
+            half_steps: 0,
+            servo_pulse_us: 1500,
+            valve,
+            places: BTreeMap::new(),
+            not_rolled: Vec::new(),
+            loaded: 0,
+            limit: usize::MAX,
+            exposures: [0; 7],
+            moves: 0,
+        }
+    }
+
+    /// Platform (1‥8) at a carousel position (only meaningful on whole 45° steps).
+    pub fn platform_at(&self, position: usize) -> usize {
+        let steps = (self.half_steps / 2) as usize;
+        (position + PLATFORMS * 8 - steps % PLATFORMS) % PLATFORMS + 1
+    }
+
+    pub fn cube_at(&self, position: usize) -> Option<&SimCube> {
+        self.platforms[self.platform_at(position) - 1].as_ref()
+    }
+
+    /// The simulated operator puts the next cube of the population on `platform`.
+    pub fn load(&mut self, platform: usize) -> Option<&SimCube> {
+        if self.loaded >= self.limit {
+            return None;
+        }
+        let index = self.loaded;
+        self.loaded += 1;
+        let id = format!("sim{:05}", index + 1);
+        let spec = CubeSpec::sample(id, &self.cfg.population, &self.cfg.defects, &mut self.population);
+        let views = place_cube(platform, &mut self.population);
+        let slot = &mut self.platforms[(platform.max(1) - 1) % PLATFORMS];
+        if let Some(old) = slot.take() {
+            // Never happens with a correct controller: a second cube on an occupied platform.
+            self.places.insert(old.spec.id.clone(), Place::Floor);
+        }
+        *slot = Some(SimCube { index, spec, views, rolled: None });
+        slot.as_ref()
+    }
+
+    /// The stage finished operation `op` (0 = 45°, 1 = 22.5°).
+    pub fn moved(&mut self, op: u8) {
+        self.moves += 1;
+        self.half_steps += if op == 1 { 1 } else { 2 };
+        if self.half_steps % 2 != 0 {
+            return;
+        }
+        // The cube that reached point 2 rolls (or not) on the way.
+        let p2 = self.platform_at(POINT2_POSITION) - 1;
+        if let Some(c) = self.platforms[p2].as_mut() {
+            if c.rolled.is_none() {
+                let rolled = !self.roll_rng.random_bool(self.no_roll_fraction.clamp(0.0, 1.0));
+                c.rolled = Some(rolled);
+                if !rolled {
+                    self.not_rolled.push(c.spec.id.clone());
+                }
+            }
+        }
+        // The cube that reached the drop falls into whatever box the valve points at.
+        let drop = self.platform_at(DROP_POSITION) - 1;
+        if let Some(c) = self.platforms[drop].take() {
+            let place = self.valve.box_at(self.servo_pulse_us).map(Place::Box).unwrap_or(Place::Floor);
+            self.places.insert(c.spec.id, place);
+        }
+    }
+
+    /// The operator takes every cube off the carousel (after a fault left its state unknown).
+    pub fn clear_carousel(&mut self) {
+        for slot in self.platforms.iter_mut() {
+            if let Some(c) = slot.take() {
+                self.places.insert(c.spec.id, Place::ClearedForReinspection);
+            }
+        }
+    }
+
+    pub fn moves(&self) -> u64 {
+        self.moves
+    }
+
+    /// What camera `camera` sees now: the cube's physical face and its view, or None (empty platform).
+    fn shot(&mut self, camera: usize) -> Option<(CubeSpec, usize, u8, View, u64)> {
+        let position = if camera <= 3 { POINT1_POSITION } else { POINT2_POSITION };
+        let platform = self.platform_at(position);
+        self.exposures[camera.min(6)] += 1;
+        let exposure = mix_seed(&[camera as u64, self.exposures[camera.min(6)]]);
+        let c = self.platforms[platform - 1].as_ref()?;
+        let (face, mut view) = if camera <= 3 || c.rolled != Some(false) {
+            let f = (1..=6u8).find(|&f| c.views[f as usize - 1].camera == camera)?;
+            (f, c.views[f as usize - 1])
+        } else {
+            // It did not roll: the camera sees the face its partner at point 1 saw, turned.
+            let f = (1..=6u8).find(|&f| c.views[f as usize - 1].camera == camera - 3)?;
+            let mut v = c.views[f as usize - 1];
+            v.orientation = (v.orientation + 1 + (mix_seed(&[self.seed, exposure]) % 3) as u8) % 4;
+            (f, v)
+        };
+        view.camera = camera;
+        view.platform = platform;
+        Some((c.spec.clone(), c.index, face, view, exposure))
+    }
+
+    /// Renders the frame camera `camera` (1‥6) takes now.
+    pub fn render(world: &Mutex<World>, camera: usize) -> Result<Frame, String> {
+        let (shot, cfg, systematics, seed) = {
+            let mut w = lock(world);
+            let shot = w.shot(camera);
+            (shot, w.cfg.clone(), w.systematics.clone(), w.seed)
+        };
+        let Some((spec, index, face, view, exposure)) = shot else {
+            let (wd, ht) = (cfg.camera.width_px, cfg.camera.height_px);
+            let level = cfg.camera.background_level.round().clamp(0.0, 255.0) as u8;
+            return Frame::gray8(wd, ht, vec![level; wd * ht]).map_err(|e| e.to_string());
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(mix_seed(&[seed, exposure, 0x5407]));
+        let seeds = ExposureSeeds {
+            texture: mix_seed(&[seed, index as u64, face as u64, 3]),
+            noise: mix_seed(&[seed, exposure, 4]),
+        };
+        let scene = scene_for(&spec, face, view, &cfg, &systematics, seeds, &mut rng);
+        let frame = render_face(&scene, &cfg.camera, RenderOptions::default());
+        Ok(match cfg.camera.jpeg_quality {
+            q @ 1..=100 => jpeg_round_trip(&frame, q),
+            _ => frame,
+        })
+    }
+}
+
+/// The verdict the criteria give on the true geometry of a cube, in the station's labels, as if
+/// it had rolled (the batch step's truth verdict).
+pub fn truth_verdict(cube: &SimCube, c: &Criteria) -> Verdict {
+    let records: Vec<FaceRecord> = (1..=6u8)
+        .map(|face| {
+            let view = cube.views[face as usize - 1];
+            let l = cube.spec.face_in_orientation(face, view.orientation);
+            let bump = l.bumps.iter().map(|b| b.height_mm).fold(0.0, f64::max);
+            FaceRecord {
+                face: station_face(view.camera),
+                camera: Some(view.camera),
+                result: Ok(FaceMeasurement {
+                    x_hole_mm: l.x_hole_mm(),
+                    y_hole_mm: l.y_hole_mm(),
+                    size_x_mm: l.size_x_mm,
+                    size_y_mm: l.size_y_mm,
+                    p_bump: if bump >= 0.03 { 1.0 } else { 0.0 },
+                    orientation: view.orientation,
+                    ..Default::default()
+                }),
+            }
+        })
+        .collect();
+    classify(&cube.spec.id, &records, c, false).verdict
+}
+
+/// The simulated operator.
+pub struct SimLoader {
+    pub world: Arc<Mutex<World>>,
+    pub criteria: Criteria,
+}
+
+impl Loader for SimLoader {
+    fn load(&mut self, platform: usize) -> Option<crate::hardware::Loaded> {
+        let mut w = lock(&self.world);
+        let c = w.load(platform)?;
+        Some(crate::hardware::Loaded { tag: Some(c.spec.id.clone()), truth: Some(truth_verdict(c, &self.criteria)) })
+    }
+
+    fn clear_carousel(&mut self) {
+        lock(&self.world).clear_carousel();
+    }
+}
+
+/// A simulated camera.
+pub struct SimCamera {
+    pub camera: usize,
+    pub world: Arc<Mutex<World>>,
+    pub faults: Arc<SimFaults>,
+    /// Wall time a timed-out capture blocks (the real camera's timeout).
+    pub timeout: Duration,
+}
+
+impl Camera for SimCamera {
+    fn capture(&mut self) -> Result<Frame, CameraError> {
+        let name = "simulated".to_string();
+        if self.camera == 2 && self.faults.take(FaultKind::CameraTimeout) {
+            std::thread::sleep(self.timeout);
+            return Err(CameraError::Timeout {
+                camera: self.camera,
+                source_name: name,
+                timeout_ms: self.timeout.as_millis() as u64,
+            });
+        }
+        let frame = World::render(&self.world, self.camera)
+            .map_err(|message| CameraError::Failed { camera: self.camera, source_name: name.clone(), message })?;
+        let frame = if self.camera == 5 && self.faults.take(FaultKind::BlackFrame) {
+            Frame::gray8(frame.width(), frame.height(), vec![0; frame.width() * frame.height()]).unwrap_or(frame)
+        } else {
+            frame
+        };
+        crate::hardware::camera::check_frame(self.camera, &name, frame)
+    }
+
+    fn describe(&self) -> String {
+        format!("camera {} (simulated)", self.camera)
+    }
+}
+
+/// Where to find the simulated board's executable: `$CUBEQC_SIMBOARD`, next to this executable, or
+/// in the firmware crate's build folder.
+pub fn simboard_path() -> Option<PathBuf> {
+    if let Some(p) = std::env::var_os("CUBEQC_SIMBOARD") {
+        return Some(PathBuf::from(p));
+    }
+    let mut candidates = Vec::new();
+    if let Ok(exe) = std::env::current_exe() {
+        if let Some(dir) = exe.parent() {
+            candidates.push(dir.join("cubeqc-simboard"));
+            if let Some(up) = dir.parent() {
+                candidates.push(up.join("cubeqc-simboard"));
+            }
+        }
+    }
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets/firmware/simtest/target");
+    candidates.push(root.join("release/cubeqc-simboard"));
+    candidates.push(root.join("debug/cubeqc-simboard"));
+    candidates.into_iter().find(|p| p.is_file())
+}
+
+struct BridgeState {
+    moves: u64,
+    ptys: Vec<String>,
+    exited: bool,
+}
+
+/// The simulated board: firmware in simavr behind a pseudo-terminal, spoken to by [`SerialBoard`].
+pub struct SimBoard {
+    inner: SerialBoard,
+    child: Child,
+    stdin: ChildStdin,
+    state: Arc<(Mutex<BridgeState>, Condvar)>,
+    faults: Arc<SimFaults>,
+    unplugged: bool,
+    silenced: bool,
+    speed: f64,
+}
+
+impl SimBoard {
+    /// Starts the simulated board; `move_ms` are the driver's move times per operation (board time).
+    pub fn start(
+        world: Arc<Mutex<World>>,
+        faults: Arc<SimFaults>,
+        speed: f64,
+        move_ms: [u64; 4],
+    ) -> Result<Self, BoardError> {
+        let missing = || {
+            BoardError::Io(std::io::Error::new(
+                std::io::ErrorKind::NotFound,
+                "the simulated board (cubeqc-simboard) is not built: run `bash setup.sh` or \
+                 `cargo build --release --manifest-path assets/firmware/simtest/Cargo.toml`, or set CUBEQC_SIMBOARD",
+            ))
+        };
+        let path = simboard_path().ok_or_else(missing)?;
+        let moves: Vec<String> = move_ms.iter().map(|m| m.to_string()).collect();
+        let mut child = Command::new(&path)
+            .args(["--speed", &speed.to_string(), "--move-ms", &moves.join(",")])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .map_err(|e| BoardError::Io(std::io::Error::other(format!("{}: {e}", path.display()))))?;
+        let stdin = child.stdin.take().ok_or_else(missing)?;
+        let stdout = child.stdout.take().ok_or_else(missing)?;
+        let state = Arc::new((Mutex::new(BridgeState { moves: 0, ptys: Vec::new(), exited: false }), Condvar::new()));
+        let (tx, rx) = mpsc::channel::<String>();
+        let st = state.clone();
+        std::thread::Builder::new()
+            .name("simboard-events".into())
+            .spawn(move || {
+                for line in BufReader::new(stdout).lines() {
+                    let Ok(line) = line else { break };
+                    let mut w = line.split(' ');
+                    match (w.next(), w.next()) {
+                        (Some("PTY"), Some(p)) => {
+                            lock(&st.0).ptys.push(p.to_string());
+                            let _ = tx.send(p.to_string());
+                        }
+                        (Some("MOVED"), Some(op)) => {
+                            lock(&world).moved(op.parse().unwrap_or(0));
+                            lock(&st.0).moves += 1;
+                        }
+                        (Some("SERVO"), Some(us)) => {
+                            if let Ok(us) = us.parse() {
+                                lock(&world).servo_pulse_us = us;
+                            }
+                        }
+                        _ => {}
+                    }
+                    st.1.notify_all();
+                }
+                lock(&st.0).exited = true;
+                st.1.notify_all();
+            })
+            .map_err(BoardError::Io)?;
+        let pty = rx.recv_timeout(Duration::from_secs(20)).map_err(|_| {
+            BoardError::Io(std::io::Error::other("the simulated board did not open its pseudo-terminal"))
+        })?;
+        let mut inner = SerialBoard::open(&pty, 115_200, 1.0 / speed.max(1.0))?;
+        // simavr reaches about 4× real time on one core; on a loaded machine the board's time can
+        // fall behind the requested speed, so replies get a generous wall-time margin.
+        inner.set_reply_margin(Duration::from_secs(2));
+        Ok(Self { inner, child, stdin, state, faults, unplugged: false, silenced: false, speed })
+    }
+
+    fn tell(&mut self, cmd: &str) {
+        let _ = writeln!(self.stdin, "{cmd}");
+        let _ = self.stdin.flush();
+    }
+
+    /// Waits until the bridge reported `n` completed moves (so the world has moved).
+    fn wait_moves(&self, n: u64) {
+        let (m, cv) = &*self.state;
+        let mut g = lock(m);
+        let deadline = std::time::Instant::now() + Duration::from_secs(2);
+        while g.moves < n && !g.exited {
+            let left = deadline.saturating_duration_since(std::time::Instant::now());
+            if left.is_zero() {
+                break;
+            }
+            g = cv.wait_timeout(g, left).map(|r| r.0).unwrap_or_else(|p| p.into_inner().0);
+        }
+    }
+}
+
+impl Board for SimBoard {
+    fn version(&mut self) -> Result<String, BoardError> {
+        self.inner.version().map(|v| format!("{v} (simulated in simavr, ×{} time)", self.speed))
+    }
+
+    fn move_op(&mut self, op: u8, timeout_ms: u64) -> Result<u64, BoardError> {
+        if self.faults.take(FaultKind::Serial) {
+            self.tell("unplug");
+            self.unplugged = true;
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        if self.faults.take(FaultKind::Stall) {
+            self.tell("stall");
+        }
+        let before = lock(&self.state.0).moves;
+        let r = self.inner.move_op(op, timeout_ms);
+        if r.is_ok() {
+            self.wait_moves(before + 1);
+        }
+        r
+    }
+
+    fn set_servo(&mut self, angle_deg: u32) -> Result<(), BoardError> {
+        if self.faults.take(FaultKind::Silent) {
+            self.tell("silent");
+            self.silenced = true;
+        }
+        self.inner.set_servo(angle_deg)
+    }
+
+    fn inputs(&mut self) -> Result<Inputs, BoardError> {
+        self.inner.inputs()
+    }
+
+    fn stop(&mut self) -> Result<(), BoardError> {
+        self.inner.stop()
+    }
+
+    fn reconnect(&mut self) -> Result<String, BoardError> {
+        if self.unplugged {
+            // The operator plugs the cable back in: a new pseudo-terminal appears.
+            let known = lock(&self.state.0).ptys.len();
+            self.tell("replug");
+            let (m, cv) = &*self.state;
+            let mut g = lock(m);
+            let deadline = std::time::Instant::now() + Duration::from_secs(5);
+            while g.ptys.len() <= known && std::time::Instant::now() < deadline {
+                g = cv.wait_timeout(g, Duration::from_millis(100)).map(|r| r.0).unwrap_or_else(|p| p.into_inner().0);
+            }
+            if let Some(p) = g.ptys.last().cloned() {
+                drop(g);
+                self.inner.set_path(&p);
+            }
+            self.unplugged = false;
+        }
+        if self.silenced {
+            // The operator resets the board.
+            self.tell("talk");
+            self.silenced = false;
+        }
+        self.inner.reconnect().map(|v| format!("{v} (simulated)"))
+    }
+
+    fn silent_for(&self) -> Option<Duration> {
+        self.inner.silent_for()
+    }
+}
+
+impl Drop for SimBoard {
+    fn drop(&mut self) {
+        self.tell("quit");
+        std::thread::sleep(Duration::from_millis(20));
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}

@@ -1,0 +1,236 @@
+//! `config/station.toml`: the station's devices, motion, sorting and storage. Every key is
+//! optional; the defaults describe the simulated station, which runs when no hardware is configured.
+
+use crate::config::{load_toml, ConfigError};
+use crate::hardware::CameraSource;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct StationConfig {
+    /// Run every device simulated (true unless a board port and cameras are configured).
+    pub simulate: bool,
+    pub platforms: usize,
+    pub board: BoardConfig,
+    pub valve: ValveConfig,
+    pub cameras: CamerasConfig,
+    pub storage: StorageConfig,
+    pub analysis: AnalysisFiles,
+    pub sim: SimStationConfig,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BoardConfig {
+    /// Serial port of the Arduino (`/dev/ttyACM0`, `/dev/serial/by-id/…`).
+    pub port: String,
+    pub baud: u32,
+    /// Stored driver operation that turns the stage by 45° (and by 22.5°, for the robot).
+    pub step_op: u8,
+    pub half_step_op: u8,
+    /// The board reports a timeout when READY is not back within this (board time).
+    pub move_timeout_ms: u64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ValveConfig {
+    pub acceptable_deg: u32,
+    pub reinspect_deg: u32,
+    pub defective_deg: u32,
+    /// The valve rests here between cubes (the safe box).
+    pub rest: String,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CamerasConfig {
+    /// Cameras 1‥6 in order: 1‥3 at imaging point 1, 4‥6 at point 2.
+    pub sources: Vec<CameraSource>,
+    pub timeout_ms: u64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct StorageConfig {
+    pub database: PathBuf,
+    /// Images of every non-acceptable cube are saved here as PNG.
+    pub images: PathBuf,
+    /// Save the images of every cube, not only the non-acceptable ones.
+    pub save_all_images: bool,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AnalysisFiles {
+    pub analysis: PathBuf,
+    pub criteria: PathBuf,
+    /// Calibration per camera × platform × orientation (empty: none).
+    pub calibration: PathBuf,
+    /// Two faces of a pair within this (µm, every quantity) are the same face seen twice: the cube
+    /// did not roll between the imaging points.
+    pub same_face_um: f64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SimStationConfig {
+    /// The simulated world (population, cameras, systematics).
+    pub world: PathBuf,
+    /// Seed of the simulated cubes.
+    pub seed: u64,
+    /// Seed of the station's systematics (the calibration was fitted to station 1).
+    pub station_seed: u64,
+    /// Fraction of cubes that fail to roll between the imaging points (the paper: < 0.5 %).
+    pub no_roll_fraction: f64,
+    /// Move time of each stored operation (45°, 22.5°, spare, spare) in ms.
+    pub move_ms: [u64; 4],
+    /// Simulated seconds per wall second.
+    pub speed: f64,
+}
+
+impl Default for StationConfig {
+    fn default() -> Self {
+        Self {
+            simulate: true,
+            platforms: 8,
+            board: BoardConfig::default(),
+            valve: ValveConfig::default(),
+            cameras: CamerasConfig::default(),
+            storage: StorageConfig::default(),
+            analysis: AnalysisFiles::default(),
+            sim: SimStationConfig::default(),
+        }
+    }
+}
+
+impl Default for BoardConfig {
+    fn default() -> Self {
+        Self { port: "/dev/ttyACM0".into(), baud: 115_200, step_op: 0, half_step_op: 1, move_timeout_ms: 3000 }
+    }
+}
+
+impl Default for ValveConfig {
+    fn default() -> Self {
+        Self { acceptable_deg: 30, reinspect_deg: 90, defective_deg: 150, rest: "reinspect".into() }
+    }
+}
+
+impl Default for CamerasConfig {
+    fn default() -> Self {
+        Self { sources: vec![CameraSource::sim(); 6], timeout_ms: 2000 }
+    }
+}
+
+impl Default for StorageConfig {
+    fn default() -> Self {
+        Self { database: "out/station.sqlite".into(), images: "out/images".into(), save_all_images: false }
+    }
+}
+
+impl Default for AnalysisFiles {
+    fn default() -> Self {
+        Self {
+            analysis: "config/analysis.toml".into(),
+            criteria: "config/criteria.toml".into(),
+            calibration: "calibration/sim-station-1.toml".into(),
+            same_face_um: 12.0,
+        }
+    }
+}
+
+impl Default for SimStationConfig {
+    fn default() -> Self {
+        Self {
+            world: "config/sim.toml".into(),
+            seed: 1,
+            station_seed: 1,
+            no_roll_fraction: 0.004,
+            move_ms: [1000, 600, 1000, 1000],
+            speed: 1.0,
+        }
+    }
+}
+
+impl StationConfig {
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let cfg: Self = load_toml(path)?;
+        cfg.validate(&path.display().to_string())?;
+        Ok(cfg)
+    }
+
+    pub fn validate(&self, origin: &str) -> Result<(), ConfigError> {
+        let bad = |key: &'static str, value: String, why: &'static str| {
+            Err(ConfigError::Invalid { path: origin.to_string(), key, value, why })
+        };
+        if self.platforms != 8 {
+            return bad("platforms", self.platforms.to_string(), "the carousel has 8 platforms");
+        }
+        if self.cameras.sources.len() != 6 {
+            return bad("cameras.sources", self.cameras.sources.len().to_string(), "six cameras, 1‥3 then 4‥6");
+        }
+        for (k, v) in
+            [("valve.acceptable_deg", self.valve.acceptable_deg), ("valve.reinspect_deg", self.valve.reinspect_deg)]
+                .into_iter()
+                .chain([("valve.defective_deg", self.valve.defective_deg)])
+        {
+            if v > 180 {
+                return bad(k, v.to_string(), "servo angles are 0‥180°");
+            }
+        }
+        if !["acceptable", "reinspect", "defective"].contains(&self.valve.rest.as_str()) {
+            return bad("valve.rest", self.valve.rest.clone(), "one of acceptable, reinspect, defective");
+        }
+        if !(0.0..=1.0).contains(&self.sim.no_roll_fraction) {
+            return bad("sim.no_roll_fraction", self.sim.no_roll_fraction.to_string(), "a fraction 0‥1");
+        }
+        if self.sim.speed <= 0.0 || !self.sim.speed.is_finite() {
+            return bad("sim.speed", self.sim.speed.to_string(), "a positive factor");
+        }
+        if self.board.move_timeout_ms < 100 {
+            return bad("board.move_timeout_ms", self.board.move_timeout_ms.to_string(), "at least 100 ms");
+        }
+        Ok(())
+    }
+
+    /// Servo angle of a box.
+    pub fn valve_deg(&self, verdict: crate::classify::Verdict) -> u32 {
+        match verdict {
+            crate::classify::Verdict::Acceptable => self.valve.acceptable_deg,
+            crate::classify::Verdict::Reinspect => self.valve.reinspect_deg,
+            crate::classify::Verdict::Defective => self.valve.defective_deg,
+        }
+    }
+
+    pub fn valve_geometry(&self) -> crate::sim::station::ValveGeometry {
+        crate::sim::station::ValveGeometry {
+            boxes: vec![
+                ("acceptable".into(), self.valve.acceptable_deg),
+                ("reinspect".into(), self.valve.reinspect_deg),
+                ("defective".into(), self.valve.defective_deg),
+            ],
+            capture_deg: 20.0,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::parse_toml;
+
+    #[test]
+    fn shipped_file_parses_and_mistakes_are_named() {
+        let shipped = StationConfig::load(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/config/station.toml")));
+        let shipped = shipped.unwrap();
+        assert!(shipped.simulate);
+        assert_eq!(shipped.cameras.sources.len(), 6);
+        let e = parse_toml::<StationConfig>("[valve]\nacceptable = 3\n", "s.toml").unwrap_err().to_string();
+        assert!(e.contains("s.toml") && e.contains("line 2") && e.contains("acceptable"), "{e}");
+        let mut c = StationConfig::default();
+        c.valve.defective_deg = 200;
+        let e = c.validate("s.toml").unwrap_err().to_string();
+        assert!(e.contains("valve.defective_deg = 200"), "{e}");
+    }
+}

@@ -1,0 +1,84 @@
+//! The station: one controller thread (`station-controller`) owns the devices, takes [`Command`]s
+//! and sends [`Event`]s over channels. The GUI and the headless runner ([`runner`]) are its clients.
+//!
+//! A cycle (one Trigger): load a cube on the platform at the load position (the operator did it, or
+//! the simulated operator does) → capture at both imaging points at once → analyse the three
+//! point-2 faces, classify the cube at point 2 with its point-1 faces of the cycle before, commit
+//! its result → set the valve → start the 45° move → analyse the point-1 faces and archive images
+//! while the stage turns → the cube at point 2 reaches the drop and falls into the box the valve
+//! points at. The valve is set before the move starts because the dropping cube leaves during the
+//! move; only its three point-2 faces stand between the trigger and the motion command.
+
+pub mod carousel;
+pub mod config;
+pub mod controller;
+pub mod db;
+pub mod devices;
+pub mod runner;
+
+pub use carousel::{Carousel, CubeRef, FaceResult, Slot};
+pub use config::StationConfig;
+pub use controller::{spawn, Station};
+
+use crate::classify::{CubeResult, Verdict};
+use crate::frame::Frame;
+use crate::sim::station::FaultKind;
+use std::sync::Arc;
+
+/// What clients ask of the controller.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Command {
+    /// Run one cycle; `load` puts a cube on the load platform first (when it is empty).
+    Trigger { load: bool },
+    /// Refuse triggers until Resume.
+    Pause,
+    Resume,
+    /// The operator fixed the cause of a fault: reconnect, re-establish the stage, carry on.
+    AcknowledgeFault,
+    /// Take every cube off the carousel for reinspection and check the driver is ready.
+    Home,
+    /// Arm a simulated fault (simulated station only).
+    Inject(FaultKind),
+    /// End the run and the controller thread.
+    Stop,
+}
+
+/// The controller's mode.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Mode {
+    Ready,
+    Busy,
+    Paused,
+    /// Stopped by a fault; `state_known` is false when the stage may have moved.
+    Faulted { kind: String, text: String, state_known: bool },
+    Stopped,
+}
+
+/// Timings of one cycle, wall milliseconds.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct CycleTiming {
+    /// Trigger to the motion command (load, capture, point-2 analysis, commit, valve).
+    pub trigger_to_motion_ms: f64,
+    pub capture_ms: f64,
+    /// End of capture to the dropping cube's verdict committed.
+    pub capture_to_verdict_ms: f64,
+    pub move_ms: f64,
+    pub cycle_ms: f64,
+}
+
+/// What the controller reports.
+#[derive(Clone, Debug)]
+pub enum Event {
+    Status { mode: Mode, run: i64, cycle: u64, board: String, carousel: Vec<Option<String>> },
+    FramesCaptured { cycle: u64, frames: Vec<(usize, Arc<Frame>)> },
+    FaceAnalysed { cycle: u64, label: String, face: Box<FaceResult> },
+    CubeClassified { label: String, result: Box<CubeResult>, no_roll: bool, box_name: String, truth: Option<Verdict> },
+    CubeSorted { label: String, box_name: String },
+    CubeFlagged { label: String, note: String },
+    CycleDone { cycle: u64, timing: CycleTiming },
+    Fault { cycle: u64, kind: String, text: String, state_known: bool },
+    Recovered { labels: Vec<String> },
+    Refused { why: String },
+    Log { text: String },
+    Stopped { run: i64, counts: db::RunCounts },
+}
