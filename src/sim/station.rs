@@ -394,8 +394,11 @@ impl Camera for SimCamera {
                 timeout_ms: self.timeout.as_millis() as u64,
             });
         }
-        let frame = World::render(&self.world, self.camera)
-            .map_err(|message| CameraError::Failed { camera: self.camera, source_name: name.clone(), message })?;
+        let frame = World::render(&self.world, self.camera).map_err(|message| CameraError::Failed {
+            camera: self.camera,
+            source_name: name.clone(),
+            message,
+        })?;
         let frame = if self.camera == 5 && self.faults.take(FaultKind::BlackFrame) {
             Frame::gray8(frame.width(), frame.height(), vec![0; frame.width() * frame.height()]).unwrap_or(frame)
         } else {

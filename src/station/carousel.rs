@@ -143,15 +143,7 @@ mod tests {
 
     fn slot(label: &str) -> Slot {
         Slot {
-            cube: CubeRef {
-                db_id: 0,
-                run: 1,
-                seq: 0,
-                label: label.into(),
-                platform: 0,
-                tag: None,
-                truth: None,
-            },
+            cube: CubeRef { db_id: 0, run: 1, seq: 0, label: label.into(), platform: 0, tag: None, truth: None },
             point1: Vec::new(),
             frames: Vec::new(),
         }

@@ -159,7 +159,9 @@ pub fn analyse_frame(
             };
             FaceResult { face, camera, platform, result, raw_mm, status }
         }
-        Err(e) => FaceResult { face, camera, platform, result: Err(e.to_string()), raw_mm: None, status: e.kind().into() },
+        Err(e) => {
+            FaceResult { face, camera, platform, result: Err(e.to_string()), raw_mm: None, status: e.kind().into() }
+        }
     }
 }
 
@@ -227,7 +229,9 @@ impl Controller {
                         f.arm(k);
                         self.log("inject", &format!("simulated fault armed: {}", k.name()));
                     }
-                    None => self.send(Event::Refused { why: "fault injection exists on the simulated station only".into() }),
+                    None => {
+                        self.send(Event::Refused { why: "fault injection exists on the simulated station only".into() })
+                    }
                 },
                 Command::Stop => break,
             }
@@ -245,10 +249,10 @@ impl Controller {
     }
 
     fn fault(&mut self, kind: &str, text: &str, state_known: bool) {
-        let _ = self.db.fault(Some(self.run), self.cycle, kind, text, state_known);
+        let _ = self.db.fault(Some(self.run), self.cycle + 1, kind, text, state_known);
         self.mode = Mode::Faulted { kind: kind.into(), text: text.into(), state_known };
-        tracing::warn!("cycle {}: {kind} fault: {text}", self.cycle);
-        self.send(Event::Fault { cycle: self.cycle, kind: kind.into(), text: text.into(), state_known });
+        tracing::info!("cycle {}: {kind} fault: {text}", self.cycle + 1);
+        self.send(Event::Fault { cycle: self.cycle + 1, kind: kind.into(), text: text.into(), state_known });
     }
 
     fn faults_armed(&self, k: FaultKind) -> bool {
@@ -259,7 +263,8 @@ impl Controller {
     /// acknowledgement (what was done is not redone: the loaded cube stays loaded).
     fn cycle(&mut self, load: bool) {
         self.mode = Mode::Busy;
-        self.cycle += 1;
+        // `cycle` counts completed cycles; events of this one carry the next number, also when it
+        // is triggered again after a fault.
         let t0 = Instant::now();
 
         // Load.
@@ -274,15 +279,8 @@ impl Controller {
                 match self.db.insert_cube(self.run, seq, &label, platform, l.tag.as_deref(), truth) {
                     Ok(db_id) => {
                         self.seq = seq;
-                        let cube = CubeRef {
-                            db_id,
-                            run: self.run,
-                            seq,
-                            label,
-                            platform,
-                            tag: l.tag.clone(),
-                            truth: l.truth,
-                        };
+                        let cube =
+                            CubeRef { db_id, run: self.run, seq, label, platform, tag: l.tag.clone(), truth: l.truth };
                         let slot = Slot { cube, point1: Vec::new(), frames: Vec::new() };
                         if !self.carousel.put(LOAD_POSITION, slot) {
                             return self.fault("carousel", "load platform already occupied", true);
@@ -329,12 +327,13 @@ impl Controller {
                 match r {
                     Ok(f) => frames.push((camera, Arc::new(f))),
                     Err(e) => {
-                        let kind = if matches!(e, crate::hardware::CameraError::Black { .. }) { "black" } else { "camera" };
+                        let kind =
+                            if matches!(e, crate::hardware::CameraError::Black { .. }) { "black" } else { "camera" };
                         return self.fault(kind, &e.to_string(), true);
                     }
                 }
             }
-            self.send(Event::FramesCaptured { cycle: self.cycle, frames: frames.clone() });
+            self.send(Event::FramesCaptured { cycle: self.cycle + 1, frames: frames.clone() });
         }
         let t_captured = Instant::now();
 
@@ -348,11 +347,18 @@ impl Controller {
                 .map(|(c, f)| analyse_frame(f, *c, platform, &self.analysis, self.calibration.as_ref()))
                 .collect();
             for f in &p2_faces {
-                self.send(Event::FaceAnalysed { cycle: self.cycle, label: slot.cube.label.clone(), face: Box::new(f.clone()) });
+                self.send(Event::FaceAnalysed {
+                    cycle: self.cycle + 1,
+                    label: slot.cube.label.clone(),
+                    face: Box::new(f.clone()),
+                });
             }
             let no_roll = did_not_roll(&slot.point1, &p2_faces, self.cfg.analysis.same_face_um / 1000.0);
-            let faces: Vec<&FaceResult> =
-                if no_roll { slot.point1.iter().collect() } else { slot.point1.iter().chain(p2_faces.iter()).collect() };
+            let faces: Vec<&FaceResult> = if no_roll {
+                slot.point1.iter().collect()
+            } else {
+                slot.point1.iter().chain(p2_faces.iter()).collect()
+            };
             let records: Vec<FaceRecord> = faces
                 .iter()
                 .map(|f| FaceRecord { face: f.face, camera: Some(f.camera), result: f.result.clone() })
@@ -440,9 +446,9 @@ impl Controller {
                 .map(|(c, f)| analyse_frame(f, *c, p1_platform, analysis, calibration))
                 .collect();
             let saved = archive.as_ref().map(|(id, label, fr)| (*id, save_images(&images_root, label, fr)));
-            let moved = mover.join().unwrap_or_else(|_| {
-                Err(crate::hardware::BoardError::Malformed("the move thread panicked".into()))
-            });
+            let moved = mover
+                .join()
+                .unwrap_or_else(|_| Err(crate::hardware::BoardError::Malformed("the move thread panicked".into())));
             (moved, p1_faces, saved)
         });
         let t_moved = Instant::now();
@@ -459,7 +465,11 @@ impl Controller {
         if let Some(slot) = self.carousel.at(POINT1_POSITION) {
             let label = slot.cube.label.clone();
             for f in &p1_faces {
-                self.send(Event::FaceAnalysed { cycle: self.cycle, label: label.clone(), face: Box::new(f.clone()) });
+                self.send(Event::FaceAnalysed {
+                    cycle: self.cycle + 1,
+                    label: label.clone(),
+                    face: Box::new(f.clone()),
+                });
             }
         }
         if let Some(slot) = self.carousel.at_mut(POINT1_POSITION) {
@@ -500,6 +510,7 @@ impl Controller {
             cycle_ms: ms(t0.elapsed()),
         };
         self.mode = Mode::Ready;
+        self.cycle += 1;
         self.send(Event::CycleDone { cycle: self.cycle, timing });
     }
 

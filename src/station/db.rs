@@ -24,8 +24,7 @@ pub enum DbError {
 }
 
 /// Forward migrations; entry `i` takes the schema from version `i` to `i + 1`.
-const MIGRATIONS: &[&str] = &[
-    "CREATE TABLE runs (
+const MIGRATIONS: &[&str] = &["CREATE TABLE runs (
         id INTEGER PRIMARY KEY,
         started_utc TEXT NOT NULL,
         ended_utc TEXT,
@@ -87,8 +86,7 @@ const MIGRATIONS: &[&str] = &[
         text TEXT NOT NULL,
         state_known INTEGER NOT NULL,
         acknowledged_utc TEXT
-    );",
-];
+    );"];
 
 /// One face as stored.
 #[derive(Clone, Debug, Default, Serialize)]
@@ -338,7 +336,10 @@ impl Database {
 
     pub fn set_face_image(&self, cube: i64, camera: usize, image: &str) -> Result<(), DbError> {
         self.conn
-            .execute("UPDATE faces SET image = ?3 WHERE cube_id = ?1 AND camera = ?2", params![cube, camera as i64, image])
+            .execute(
+                "UPDATE faces SET image = ?3 WHERE cube_id = ?1 AND camera = ?2",
+                params![cube, camera as i64, image],
+            )
             .map_err(self.err())?;
         Ok(())
     }
@@ -371,7 +372,14 @@ impl Database {
         Ok(())
     }
 
-    pub fn fault(&self, run: Option<i64>, cycle: u64, kind: &str, text: &str, state_known: bool) -> Result<i64, DbError> {
+    pub fn fault(
+        &self,
+        run: Option<i64>,
+        cycle: u64,
+        kind: &str,
+        text: &str,
+        state_known: bool,
+    ) -> Result<i64, DbError> {
         self.conn
             .execute(
                 "INSERT INTO faults (run_id, utc, cycle, kind, text, state_known) VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
@@ -465,7 +473,11 @@ impl Database {
     }
 
     pub fn last_run(&self) -> Result<Option<i64>, DbError> {
-        self.conn.query_row("SELECT MAX(id) FROM runs", [], |r| r.get(0)).optional().map(|o| o.flatten()).map_err(self.err())
+        self.conn
+            .query_row("SELECT MAX(id) FROM runs", [], |r| r.get(0))
+            .optional()
+            .map(|o| o.flatten())
+            .map_err(self.err())
     }
 }
 

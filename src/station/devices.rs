@@ -64,8 +64,7 @@ pub fn open(cfg: &StationConfig, sim: &SimOptions) -> Result<Devices, DeviceErro
 }
 
 fn open_simulated(cfg: &StationConfig, sim: &SimOptions) -> Result<Devices, DeviceError> {
-    let world_cfg =
-        if cfg.sim.world.is_file() { SimConfig::load(&cfg.sim.world)? } else { SimConfig::default() };
+    let world_cfg = if cfg.sim.world.is_file() { SimConfig::load(&cfg.sim.world)? } else { SimConfig::default() };
     let mut world = World::new(world_cfg, cfg.sim.seed, cfg.sim.station_seed, cfg.valve_geometry());
     world.no_roll_fraction = cfg.sim.no_roll_fraction;
     world.limit = sim.cubes.unwrap_or(usize::MAX);

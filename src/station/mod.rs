@@ -29,7 +29,9 @@ use std::sync::Arc;
 #[derive(Clone, Debug, PartialEq)]
 pub enum Command {
     /// Run one cycle; `load` puts a cube on the load platform first (when it is empty).
-    Trigger { load: bool },
+    Trigger {
+        load: bool,
+    },
     /// Refuse triggers until Resume.
     Pause,
     Resume,
@@ -50,7 +52,11 @@ pub enum Mode {
     Busy,
     Paused,
     /// Stopped by a fault; `state_known` is false when the stage may have moved.
-    Faulted { kind: String, text: String, state_known: bool },
+    Faulted {
+        kind: String,
+        text: String,
+        state_known: bool,
+    },
     Stopped,
 }
 

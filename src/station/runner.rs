@@ -169,8 +169,7 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
     report.counts = counts;
     // Where did the cubes physically go?
     if let Some(world) = world {
-        let (places, not_rolled) =
-            world.lock().map(|w| (w.places.clone(), w.not_rolled.clone())).unwrap_or_default();
+        let (places, not_rolled) = world.lock().map(|w| (w.places.clone(), w.not_rolled.clone())).unwrap_or_default();
         let db = Database::open(&opts.db)?;
         for c in db.cubes(Some(run))? {
             let Some(tag) = &c.tag else { continue };
