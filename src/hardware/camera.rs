@@ -150,3 +150,32 @@ impl Camera for OpenCvCamera {
         format!("camera {} ({})", self.camera, self.source.source)
     }
 }
+
+/// A camera that hands out a fixed set of frames in turn (replays, benchmarks, demonstrations).
+pub struct StillCamera {
+    pub camera: usize,
+    pub frames: Vec<std::sync::Arc<Frame>>,
+    next: usize,
+}
+
+impl StillCamera {
+    pub fn new(camera: usize, frames: Vec<std::sync::Arc<Frame>>) -> Self {
+        Self { camera, frames, next: 0 }
+    }
+}
+
+impl Camera for StillCamera {
+    fn capture(&mut self) -> Result<Frame, CameraError> {
+        let f = self.frames.get(self.next % self.frames.len().max(1)).ok_or_else(|| CameraError::Failed {
+            camera: self.camera,
+            source_name: "still frames".into(),
+            message: "no frames to hand out".into(),
+        })?;
+        self.next += 1;
+        Ok(Frame::clone(f))
+    }
+
+    fn describe(&self) -> String {
+        format!("camera {} ({} still frames)", self.camera, self.frames.len())
+    }
+}
