@@ -97,8 +97,7 @@ impl Driver {
     /// Looks at the pins at simulated time `now_us`.
     fn tick(&mut self, avr: &mut AvrTester, now_us: u64) {
         let start_high = avr.pins().pd2().is_high();
-        if start_high && !self.start_was_high && matches!(self.state, DriverState::Idle) && avr.pins().pd6().is_low()
-        {
+        if start_high && !self.start_was_high && matches!(self.state, DriverState::Idle) && avr.pins().pd6().is_low() {
             let op = u8::from(avr.pins().pd3().is_high()) | (u8::from(avr.pins().pd4().is_high()) << 1);
             say(&format!("START {op}"));
             self.state = DriverState::Starting { op, ready_low_at_us: now_us + 2000 };
@@ -181,7 +180,8 @@ fn main() {
             std::process::exit(1);
         }
     };
-    let mut driver = Driver { move_ms: args.move_ms, start_was_high: false, stall_next: false, state: DriverState::Idle };
+    let mut driver =
+        Driver { move_ms: args.move_ms, start_was_high: false, stall_next: false, state: DriverState::Idle };
     let wall0 = Instant::now();
     let mut sim_us: u64 = 0;
     let step_us = 250;
