@@ -60,7 +60,7 @@ FW=assets/firmware/simtest/Cargo.toml
 build_simboard() {
   log "building the simulated station board (firmware in simavr)"
   cargo build --release --quiet --manifest-path "$FW" --bin cubeqc-simboard
-  export CUBEQC_SIMBOARD="$PWD/assets/firmware/simtest/target/release/cubeqc-simboard"
+  export CUBEQC_SIMBOARD="${CARGO_TARGET_DIR:-$PWD/assets/firmware/simtest/target}/release/cubeqc-simboard"
 }
 
 install_system_packages
