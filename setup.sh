@@ -71,6 +71,10 @@ case "${1:-}" in
   start)
     shift
     build_simboard
+    if [ -z "${DISPLAY:-}" ] && [ -z "${WAYLAND_DISPLAY:-}" ] && [ $# -eq 0 ]; then
+      log "no display: running the simulated station headless instead of the window (cubeqc run --sim)"
+      exec cargo run --release --quiet -- run --sim --cubes 20 --speed 4
+    fi
     log "building and starting cubeqc on the simulated station"
     exec cargo run --release --quiet -- "$@"
     ;;

@@ -96,6 +96,26 @@ pub enum Command {
     Reproducibility(ReproArgs),
     /// Run the station headless: triggers itself, prints a line per cube and a summary line.
     Run(RunArgs),
+    /// Open the operator application (the default without arguments).
+    Gui {
+        /// The station configuration.
+        #[arg(long, default_value = "config/station.toml")]
+        config: PathBuf,
+        /// Results database (default: storage.database of the configuration).
+        #[arg(long)]
+        db: Option<PathBuf>,
+        /// Simulation: trigger continuously from the start.
+        #[arg(long)]
+        auto_trigger: bool,
+    },
+    /// Run the simulated station in the window and save a PNG of every screen (under Xvfb when
+    /// there is no display).
+    Screenshots {
+        #[arg(long, default_value = "screenshots")]
+        out: PathBuf,
+        #[arg(long, default_value = "config/station.toml")]
+        config: PathBuf,
+    },
     /// Derive hole-position cuts that fill the 48 robot categories evenly.
     Cuts {
         /// faces.csv of a batch run.
@@ -296,12 +316,14 @@ pub fn main() -> ExitCode {
         (Some(Command::Compare { reference, faces, plot }), None) => run_compare(reference, faces, plot),
         (Some(Command::Cuts { from, criteria }), None) => run_cuts(from, criteria),
         (Some(Command::Run(args)), None) => run_station(args),
+        (Some(Command::Gui { config, db, auto_trigger }), None) => run_gui(&config, db, auto_trigger),
+        (Some(Command::Screenshots { out, config }), None) => run_screenshots(out, &config),
         (Some(Command::Calibrate(c)), None) => run_calibrate(c),
         (Some(Command::Reproducibility(a)), None) => run_reproducibility(a),
         (None, None) if cli.batch_flags.is_set() => {
             Err(anyhow::anyhow!("batch options (--out, --criteria, …) need --batch DIR"))
         }
-        (None, None) => run_default(),
+        (None, None) => run_gui(std::path::Path::new("config/station.toml"), None, false),
     };
     match result {
         Ok(code) => code,
@@ -437,19 +459,49 @@ fn run_station(a: RunArgs) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::from(if report.unaccounted() == 0 { 0 } else { 1 }))
 }
 
-fn run_default() -> anyhow::Result<ExitCode> {
-    let out = PathBuf::from("out/demo");
-    eprintln!("cubeqc {}: no hardware configured, simulated station.", crate::VERSION);
-    eprintln!("Rendering one cycle of the simulated station (8 cubes, 48 faces) into {} …", out.display());
-    run_simulate(SimulateArgs {
-        cubes: 8,
-        seed: 1,
-        out,
-        um_per_px: None,
-        jpeg: None,
-        systematics: true,
-        config: PathBuf::from("config/sim.toml"),
-    })
+fn run_gui(config: &std::path::Path, db: Option<PathBuf>, auto_trigger: bool) -> anyhow::Result<ExitCode> {
+    let mut opts = crate::gui::AppOptions::from_config_file(config)?;
+    if let Some(db) = db {
+        opts.db = db;
+    }
+    if opts.config.simulate {
+        eprintln!("cubeqc {}: no hardware configured, running the simulated station.", crate::VERSION);
+    }
+    crate::gui::run_native_with(opts, None, auto_trigger)?;
+    Ok(ExitCode::SUCCESS)
+}
+
+fn run_screenshots(out: PathBuf, config: &std::path::Path) -> anyhow::Result<ExitCode> {
+    if std::env::var_os("DISPLAY").is_none() {
+        // No display: run again inside a virtual one.
+        let exe = std::env::current_exe()?;
+        let status = std::process::Command::new("xvfb-run")
+            .args(["-a", "-s", "-screen 0 1600x1000x24"])
+            .arg(exe)
+            .arg("screenshots")
+            .arg("--out")
+            .arg(&out)
+            .arg("--config")
+            .arg(config)
+            .status()
+            .context("xvfb-run (package xvfb, installed by setup.sh)")?;
+        return Ok(ExitCode::from(status.code().unwrap_or(2).clamp(0, 255) as u8));
+    }
+    std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+    let mut opts = crate::gui::AppOptions::from_config_file(config)?;
+    anyhow::ensure!(opts.config.simulate, "screenshots are taken on the simulated station");
+    let db = std::env::temp_dir().join(format!("cubeqc-screenshots-{}.sqlite", std::process::id()));
+    opts.db = db.clone();
+    opts.config.sim.speed = opts.config.sim.speed.max(4.0);
+    opts.config.storage.images = std::env::temp_dir().join(format!("cubeqc-screenshots-{}", std::process::id()));
+    crate::gui::run_native(opts, Some(out.clone()))?;
+    for ext in ["", "-wal", "-shm"] {
+        let _ = std::fs::remove_file(format!("{}{ext}", db.display()));
+    }
+    let shots = ["live", "reinspection", "history", "calibration", "settings"];
+    let missing: Vec<&str> = shots.iter().copied().filter(|s| !out.join(format!("{s}.png")).is_file()).collect();
+    anyhow::ensure!(missing.is_empty(), "screenshots not written: {}", missing.join(", "));
+    Ok(ExitCode::SUCCESS)
 }
 
 impl BatchFlags {

@@ -97,6 +97,44 @@ impl Frame {
     }
 }
 
+/// A small 8-bit grey copy of a frame for display: every `step`-th pixel of every `step`-th row.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Preview {
+    pub width: usize,
+    pub height: usize,
+    /// Frame pixels per preview pixel.
+    pub step: usize,
+    pub pixels: Vec<u8>,
+}
+
+impl Frame {
+    /// A preview whose longer side is at most `max_side` pixels.
+    pub fn preview(&self, max_side: usize) -> Preview {
+        let step = self.width.max(self.height).div_ceil(max_side.max(1)).max(1);
+        let (w, h) = (self.width.div_ceil(step), self.height.div_ceil(step));
+        let mut pixels = Vec::with_capacity(w * h);
+        for r in 0..h {
+            for c in 0..w {
+                pixels.push(self.gray_at(c * step, r * step).round().clamp(0.0, 255.0) as u8);
+            }
+        }
+        Preview { width: w, height: h, step, pixels }
+    }
+
+    /// An 8-bit grey crop `[x0, x0 + w) × [y0, y0 + h)`, clipped to the frame (for magnifiers).
+    pub fn crop_gray8(&self, x0: usize, y0: usize, w: usize, h: usize) -> Preview {
+        let (x1, y1) = ((x0 + w).min(self.width), (y0 + h).min(self.height));
+        let (x0, y0) = (x0.min(x1), y0.min(y1));
+        let mut pixels = Vec::with_capacity((x1 - x0) * (y1 - y0));
+        for r in y0..y1 {
+            for c in x0..x1 {
+                pixels.push(self.gray_at(c, r).round().clamp(0.0, 255.0) as u8);
+            }
+        }
+        Preview { width: x1 - x0, height: y1 - y0, step: 1, pixels }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -107,5 +145,16 @@ mod tests {
         assert!(Frame::new(2, 2, 2, FrameData::U8(vec![0; 8])).is_err());
         let f = Frame::new(2, 1, 3, FrameData::U16(vec![0, 0, 65535, 0, 0, 0])).unwrap();
         assert!((f.gray_at(0, 0) - 0.299 * 255.0).abs() < 1e-3);
+    }
+
+    #[test]
+    fn previews_and_crops() {
+        let f = Frame::gray8(10, 4, (0..40).collect()).unwrap();
+        let p = f.preview(5);
+        assert_eq!((p.width, p.height, p.step), (5, 2, 2));
+        assert_eq!(p.pixels, [0, 2, 4, 6, 8, 20, 22, 24, 26, 28]);
+        let c = f.crop_gray8(8, 2, 5, 5);
+        assert_eq!((c.width, c.height), (2, 2));
+        assert_eq!(c.pixels, [28, 29, 38, 39]);
     }
 }

@@ -12,6 +12,7 @@ pub mod cli;
 pub mod compare;
 pub mod config;
 pub mod frame;
+pub mod gui;
 pub mod hardware;
 pub mod sim;
 pub mod station;

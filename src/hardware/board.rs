@@ -87,6 +87,8 @@ pub struct Inputs {
 /// A client of the board over a byte stream with a read timeout.
 pub struct BoardClient<P: Read + Write> {
     port: P,
+    /// When set while a MOVE is awaited, the client sends STOP once (emergency stop).
+    pub abort: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
     seq: u32,
     buf: Vec<u8>,
     /// When the last line (any line, heartbeats included) arrived.
@@ -95,7 +97,7 @@ pub struct BoardClient<P: Read + Write> {
 
 impl<P: Read + Write> BoardClient<P> {
     pub fn new(port: P) -> Self {
-        Self { port, seq: 0, buf: Vec::new(), last_heard: None }
+        Self { port, abort: None, seq: 0, buf: Vec::new(), last_heard: None }
     }
 
     /// Sends a command, returns its sequence number.
@@ -134,7 +136,23 @@ impl<P: Read + Write> BoardClient<P> {
     /// Waits for the final reply (DONE or ERR) to `seq`; ACKs and heartbeats are passed over.
     pub fn wait(&mut self, seq: u32, command: &str, timeout: Duration) -> Result<Vec<String>, BoardError> {
         let deadline = Instant::now() + timeout;
-        while let Some(line) = self.next_line(deadline)? {
+        let mut stop_sent = false;
+        loop {
+            if command.starts_with("MOVE") && !stop_sent {
+                if let Some(a) = &self.abort {
+                    if a.load(std::sync::atomic::Ordering::SeqCst) {
+                        stop_sent = true;
+                        self.send("STOP")?;
+                    }
+                }
+            }
+            let step = (Instant::now() + Duration::from_millis(20)).min(deadline);
+            let Some(line) = self.next_line(step)? else {
+                if Instant::now() >= deadline {
+                    break;
+                }
+                continue;
+            };
             match parse(&line) {
                 Ok(Message::Done { seq: s, data, .. }) if s == seq => return Ok(data),
                 Ok(Message::Err { seq: s, code, text }) if s == seq || s == 0 => {

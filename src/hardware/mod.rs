@@ -35,6 +35,8 @@ pub trait Board: Send {
     fn reconnect(&mut self) -> Result<String, BoardError>;
     /// Wall time since the board was last heard (any line, heartbeats included).
     fn silent_for(&self) -> Option<Duration>;
+    /// A flag that, once set, makes a move in progress stop at once (emergency stop).
+    fn set_abort(&mut self, _flag: std::sync::Arc<std::sync::atomic::AtomicBool>) {}
 }
 
 /// One camera: a fresh frame per call.

@@ -15,6 +15,7 @@ pub struct SerialBoard {
     time_scale: f64,
     /// Extra wall time allowed on every reply.
     reply_margin: Duration,
+    abort: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
 }
 
 impl SerialBoard {
@@ -26,6 +27,7 @@ impl SerialBoard {
             client: None,
             time_scale: time_scale.clamp(1e-3, 1.0),
             reply_margin: Duration::from_millis(500),
+            abort: None,
         };
         b.reconnect()?;
         Ok(b)
@@ -101,7 +103,9 @@ impl Board for SerialBoard {
             .timeout(Duration::from_millis(5))
             .open()
             .map_err(|e| BoardError::Io(std::io::Error::other(format!("{}: {e}", self.path))))?;
-        self.client = Some(BoardClient::new(port));
+        let mut client = BoardClient::new(port);
+        client.abort = self.abort.clone();
+        self.client = Some(client);
         // A USB Arduino resets when the port opens; its bootloader needs up to 2 s before the
         // firmware greets. Ask until it answers.
         let deadline = Instant::now() + Duration::from_secs(3);
@@ -116,5 +120,12 @@ impl Board for SerialBoard {
 
     fn silent_for(&self) -> Option<Duration> {
         self.client.as_ref().and_then(|c| c.last_heard).map(|t| t.elapsed())
+    }
+
+    fn set_abort(&mut self, flag: std::sync::Arc<std::sync::atomic::AtomicBool>) {
+        if let Some(c) = self.client.as_mut() {
+            c.abort = Some(flag.clone());
+        }
+        self.abort = Some(flag);
     }
 }

@@ -180,6 +180,9 @@ pub struct World {
     pub valve: ValveGeometry,
     /// Where every cube that left the carousel ended up, by simulated cube id.
     pub places: BTreeMap<String, Place>,
+    /// The true geometry of the last frame each camera took (`[x_hole, y_hole, size_x, size_y,
+    /// hole_d]` mm), None for an empty platform.
+    pub last_truth: [Option<[f64; 5]>; 7],
     /// Cubes that did not roll between the imaging points (ids).
     pub not_rolled: Vec<String>,
     loaded: usize,
@@ -207,6 +210,7 @@ impl World {
             valve,
             places: BTreeMap::new(),
             not_rolled: Vec::new(),
+            last_truth: [None; 7],
             loaded: 0,
             limit: usize::MAX,
             exposures: [0; 7],
@@ -311,6 +315,12 @@ impl World {
             let shot = w.shot(camera);
             (shot, w.cfg.clone(), w.systematics.clone(), w.seed)
         };
+        if let Ok(mut w) = world.lock() {
+            w.last_truth[camera.min(6)] = shot.as_ref().map(|(spec, _, face, view, _)| {
+                let l = spec.face_in_orientation(*face, view.orientation);
+                [l.x_hole_mm(), l.y_hole_mm(), l.size_x_mm, l.size_y_mm, l.hole_d_mm]
+            });
+        }
         let Some((spec, index, face, view, exposure)) = shot else {
             let (wd, ht) = (cfg.camera.width_px, cfg.camera.height_px);
             let level = cfg.camera.background_level.round().clamp(0.0, 255.0) as u8;
@@ -603,6 +613,10 @@ impl Board for SimBoard {
 
     fn silent_for(&self) -> Option<Duration> {
         self.inner.silent_for()
+    }
+
+    fn set_abort(&mut self, flag: Arc<std::sync::atomic::AtomicBool>) {
+        self.inner.set_abort(flag);
     }
 }
 

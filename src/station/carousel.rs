@@ -40,6 +40,8 @@ pub struct FaceResult {
     /// Raw `[x_hole, y_hole, size_x, size_y]` when a calibration corrected them.
     pub raw_mm: Option<[f64; 4]>,
     pub status: String,
+    /// The true `[x_hole, y_hole, size_x, size_y, hole_d]` (mm) of the simulated face.
+    pub truth_mm: Option<[f64; 5]>,
 }
 
 /// A cube on a platform with what is known of it so far.
@@ -181,7 +183,7 @@ mod tests {
             orientation,
             ..Default::default()
         };
-        FaceResult { face: 0, camera, platform: 1, result: Ok(m), raw_mm: None, status: "ok".into() }
+        FaceResult { face: 0, camera, platform: 1, result: Ok(m), raw_mm: None, status: "ok".into(), truth_mm: None }
     }
 
     #[test]

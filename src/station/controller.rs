@@ -16,6 +16,7 @@ use crate::frame::Frame;
 use crate::sim::station::{station_face, FaultKind};
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{self, Receiver, Sender};
 use std::sync::Arc;
 use std::thread::JoinHandle;
@@ -38,12 +39,38 @@ pub enum StationError {
 pub struct Station {
     pub commands: Sender<Command>,
     pub events: Receiver<Event>,
+    estop: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
+}
+
+/// Called after every event (a GUI passes its repaint request).
+pub type Waker = Box<dyn Fn() + Send>;
+
+/// Sends events and wakes the client.
+struct EventSender {
+    tx: Sender<Event>,
+    waker: Option<Waker>,
+}
+
+impl EventSender {
+    fn send(&self, e: Event) {
+        let _ = self.tx.send(e);
+        if let Some(w) = &self.waker {
+            w();
+        }
+    }
 }
 
 impl Station {
     pub fn send(&self, c: Command) {
         let _ = self.commands.send(c);
+    }
+
+    /// Stops a move in progress at once (the board is told STOP while the controller waits for the
+    /// move) and faults the station with the stage position unknown.
+    pub fn emergency_stop(&self) {
+        self.estop.store(true, Ordering::SeqCst);
+        let _ = self.commands.send(Command::EmergencyStop);
     }
 
     /// Waits for the controller thread to end (after Stop).
@@ -76,6 +103,16 @@ fn load_or_default<T: Default>(
 
 /// Opens the database (recovering what a crashed run left), starts a run and the controller thread.
 pub fn spawn(cfg: StationConfig, devices: Devices, db_path: &Path) -> Result<Station, StationError> {
+    spawn_with_waker(cfg, devices, db_path, None)
+}
+
+/// As [`spawn`], with a function called after every event.
+pub fn spawn_with_waker(
+    cfg: StationConfig,
+    mut devices: Devices,
+    db_path: &Path,
+    waker: Option<Waker>,
+) -> Result<Station, StationError> {
     let analysis = load_or_default(&cfg.analysis.analysis, AnalysisConfig::load)?;
     let criteria = load_or_default(&cfg.analysis.criteria, Criteria::load)?;
     let calibration = if cfg.analysis.calibration.as_os_str().is_empty() {
@@ -89,9 +126,12 @@ pub fn spawn(cfg: StationConfig, devices: Devices, db_path: &Path) -> Result<Sta
     let run = db.start_run(devices.mode, &config_json)?;
     let (cmd_tx, cmd_rx) = mpsc::channel();
     let (ev_tx, ev_rx) = mpsc::channel();
+    let ev_tx = EventSender { tx: ev_tx, waker };
     if !recovered.is_empty() {
-        let _ = ev_tx.send(Event::Recovered { labels: recovered });
+        ev_tx.send(Event::Recovered { labels: recovered });
     }
+    let estop = Arc::new(AtomicBool::new(false));
+    devices.board.set_abort(estop.clone());
     let controller = Controller {
         cfg,
         analysis,
@@ -108,12 +148,13 @@ pub fn spawn(cfg: StationConfig, devices: Devices, db_path: &Path) -> Result<Sta
         board_version: String::new(),
         unsorted: Vec::new(),
         pending_load: None,
+        estop: estop.clone(),
     };
     let thread = std::thread::Builder::new()
         .name("station-controller".into())
         .spawn(move || controller.run(cmd_rx))
         .map_err(StationError::Thread)?;
-    Ok(Station { commands: cmd_tx, events: ev_rx, thread: Some(thread) })
+    Ok(Station { commands: cmd_tx, events: ev_rx, estop, thread: Some(thread) })
 }
 
 struct Controller {
@@ -123,7 +164,7 @@ struct Controller {
     calibration: Option<Calibration>,
     dev: Devices,
     db: Database,
-    events: Sender<Event>,
+    events: EventSender,
     run: i64,
     seq: u64,
     cycle: u64,
@@ -133,6 +174,7 @@ struct Controller {
     /// Cubes that dropped while the database could not record it.
     unsorted: Vec<(i64, String, String)>,
     pending_load: Option<crate::hardware::Loaded>,
+    estop: Arc<AtomicBool>,
 }
 
 /// Analyses one frame and applies the calibration of its configuration.
@@ -157,13 +199,25 @@ pub fn analyse_frame(
                     }
                 }
             };
-            FaceResult { face, camera, platform, result, raw_mm, status }
+            FaceResult { face, camera, platform, result, raw_mm, status, truth_mm: None }
         }
-        Err(e) => {
-            FaceResult { face, camera, platform, result: Err(e.to_string()), raw_mm: None, status: e.kind().into() }
-        }
+        Err(e) => FaceResult {
+            face,
+            camera,
+            platform,
+            result: Err(e.to_string()),
+            raw_mm: None,
+            status: e.kind().into(),
+            truth_mm: None,
+        },
     }
 }
+
+/// Longer side of the previews sent with captured frames.
+pub const PREVIEW_SIDE_PX: usize = 480;
+
+/// One camera's capture: the frame and its preview, or the error.
+type Shot = (usize, Result<(Frame, crate::frame::Preview), crate::hardware::CameraError>);
 
 /// A cube's frames to save: its database id, label and frames by camera.
 type Archive = (i64, String, Vec<(usize, Arc<Frame>)>);
@@ -174,7 +228,7 @@ fn ms(d: Duration) -> f64 {
 
 impl Controller {
     fn send(&self, e: Event) {
-        let _ = self.events.send(e);
+        self.events.send(e);
     }
 
     fn log(&self, kind: &str, text: &str) {
@@ -221,6 +275,14 @@ impl Controller {
                 Command::Resume if self.mode == Mode::Paused => self.mode = Mode::Ready,
                 Command::Pause | Command::Resume => {}
                 Command::AcknowledgeFault => self.acknowledge(),
+                Command::EmergencyStop => {
+                    // A move in progress was already stopped through the shared flag.
+                    let _ = self.dev.board.stop();
+                    self.estop.store(false, Ordering::SeqCst);
+                    if !matches!(self.mode, Mode::Faulted { .. }) {
+                        self.fault("emergency stop", "the operator pressed EMERGENCY STOP", false);
+                    }
+                }
                 Command::Home => {
                     self.home("taken off the carousel at a Home command: reinspect");
                 }
@@ -262,6 +324,9 @@ impl Controller {
     /// One cycle; on a fault the mode becomes Faulted and the cycle can be triggered again after
     /// acknowledgement (what was done is not redone: the loaded cube stays loaded).
     fn cycle(&mut self, load: bool) {
+        if self.estop.load(Ordering::SeqCst) {
+            return;
+        }
         self.mode = Mode::Busy;
         // `cycle` counts completed cycles; events of this one carry the next number, also when it
         // is triggered again after a fault.
@@ -300,14 +365,24 @@ impl Controller {
         let mut frames: Vec<(usize, Arc<Frame>)> = Vec::new();
         if p1.is_some() || p2.is_some() {
             let want = |camera: usize| if camera <= 3 { p1.is_some() } else { p2.is_some() };
-            let shots: Vec<(usize, Result<Frame, crate::hardware::CameraError>)> = std::thread::scope(|s| {
+            let shots: Vec<Shot> = std::thread::scope(|s| {
                 let handles: Vec<_> = self
                     .dev
                     .cameras
                     .iter_mut()
                     .enumerate()
                     .filter(|(i, _)| want(i + 1))
-                    .map(|(i, cam)| (i + 1, s.spawn(move || cam.capture())))
+                    .map(|(i, cam)| {
+                        (
+                            i + 1,
+                            s.spawn(move || {
+                                cam.capture().map(|f| {
+                                    let p = f.preview(PREVIEW_SIDE_PX);
+                                    (f, p)
+                                })
+                            }),
+                        )
+                    })
                     .collect();
                 handles
                     .into_iter()
@@ -323,9 +398,13 @@ impl Controller {
                     })
                     .collect()
             });
+            let mut previews = Vec::new();
             for (camera, r) in shots {
                 match r {
-                    Ok(f) => frames.push((camera, Arc::new(f))),
+                    Ok((f, p)) => {
+                        frames.push((camera, Arc::new(f)));
+                        previews.push((camera, Arc::new(p)));
+                    }
                     Err(e) => {
                         let kind =
                             if matches!(e, crate::hardware::CameraError::Black { .. }) { "black" } else { "camera" };
@@ -333,8 +412,10 @@ impl Controller {
                     }
                 }
             }
-            self.send(Event::FramesCaptured { cycle: self.cycle + 1, frames: frames.clone() });
+            self.send(Event::FramesCaptured { cycle: self.cycle + 1, frames: frames.clone(), previews });
         }
+        let truths: [Option<[f64; 5]>; 7] =
+            self.dev.world.as_ref().and_then(|w| w.lock().ok().map(|w| w.last_truth)).unwrap_or([None; 7]);
         let t_captured = Instant::now();
 
         // The cube at point 2: analyse, classify, commit, set the valve.
@@ -344,7 +425,11 @@ impl Controller {
             let p2_faces: Vec<FaceResult> = frames
                 .par_iter()
                 .filter(|(c, _)| *c >= 4)
-                .map(|(c, f)| analyse_frame(f, *c, platform, &self.analysis, self.calibration.as_ref()))
+                .map(|(c, f)| {
+                    let mut r = analyse_frame(f, *c, platform, &self.analysis, self.calibration.as_ref());
+                    r.truth_mm = truths[*c];
+                    r
+                })
                 .collect();
             for f in &p2_faces {
                 self.send(Event::FaceAnalysed {
@@ -443,7 +528,11 @@ impl Controller {
             let p1_faces: Vec<FaceResult> = frames
                 .par_iter()
                 .filter(|(c, _)| *c <= 3 && p1.is_some())
-                .map(|(c, f)| analyse_frame(f, *c, p1_platform, analysis, calibration))
+                .map(|(c, f)| {
+                    let mut r = analyse_frame(f, *c, p1_platform, analysis, calibration);
+                    r.truth_mm = truths[*c];
+                    r
+                })
                 .collect();
             let saved = archive.as_ref().map(|(id, label, fr)| (*id, save_images(&images_root, label, fr)));
             let moved = mover

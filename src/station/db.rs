@@ -24,7 +24,8 @@ pub enum DbError {
 }
 
 /// Forward migrations; entry `i` takes the schema from version `i` to `i + 1`.
-const MIGRATIONS: &[&str] = &["CREATE TABLE runs (
+const MIGRATIONS: &[&str] = &[
+    "CREATE TABLE runs (
         id INTEGER PRIMARY KEY,
         started_utc TEXT NOT NULL,
         ended_utc TEXT,
@@ -86,7 +87,57 @@ const MIGRATIONS: &[&str] = &["CREATE TABLE runs (
         text TEXT NOT NULL,
         state_known INTEGER NOT NULL,
         acknowledged_utc TEXT
-    );"];
+    );",
+    "CREATE TABLE decisions (
+        id INTEGER PRIMARY KEY,
+        cube_id INTEGER NOT NULL REFERENCES cubes(id),
+        utc TEXT NOT NULL,
+        user TEXT NOT NULL,
+        decision TEXT NOT NULL,          -- remeasure, accept, reject
+        note TEXT NOT NULL
+    );
+    CREATE INDEX decisions_cube ON decisions(cube_id);",
+];
+
+/// A cube waiting in the reinspection queue (flagged, or sorted into the reinspection box).
+#[derive(Clone, Debug, Serialize)]
+pub struct QueueRow {
+    pub label: String,
+    pub run: i64,
+    pub state: String,
+    pub verdict: Option<String>,
+    pub reasons: String,
+    pub note: Option<String>,
+    pub loaded_utc: String,
+    /// Latest decision, if any: `decision by user at utc: note`.
+    pub decision: Option<String>,
+}
+
+/// A stored face (for the review screen).
+#[derive(Clone, Debug, Serialize)]
+pub struct StoredFace {
+    pub face: u8,
+    pub camera: usize,
+    pub platform: usize,
+    pub status: String,
+    pub reason: Option<String>,
+    pub values_mm: Option<[f64; 4]>,
+    pub raw_mm: Option<[f64; 4]>,
+    pub p_bump: Option<f64>,
+    pub hole_d_mm: Option<f64>,
+    pub image: Option<String>,
+}
+
+/// A run with its counts.
+#[derive(Clone, Debug, Serialize)]
+pub struct RunRow {
+    pub id: i64,
+    pub started_utc: String,
+    pub ended_utc: Option<String>,
+    pub status: String,
+    pub mode: String,
+    pub counts: RunCounts,
+}
 
 /// One face as stored.
 #[derive(Clone, Debug, Default, Serialize)]
@@ -472,6 +523,181 @@ impl Database {
             .map_err(self.err())
     }
 
+    /// Cubes for the shift lead, newest first; `filter` matches reasons and notes (empty: all).
+    pub fn reinspection_queue(&self, filter: &str) -> Result<Vec<QueueRow>, DbError> {
+        let mut st = self
+            .conn
+            .prepare(
+                "SELECT c.label, c.run_id, c.state, c.verdict, COALESCE(c.reasons, ''), c.note, c.loaded_utc,
+                   (SELECT d.decision || ' by ' || d.user || ' at ' || d.utc || ': ' || d.note FROM decisions d
+                     WHERE d.cube_id = c.id ORDER BY d.id DESC LIMIT 1)
+                 FROM cubes c
+                 WHERE (c.state = 'flagged' OR (c.state = 'sorted' AND c.box = 'reinspect'))
+                   AND (?1 = '' OR instr(lower(COALESCE(c.reasons, '') || ' ' || COALESCE(c.note, '')), lower(?1)) > 0)
+                 ORDER BY c.id DESC",
+            )
+            .map_err(self.err())?;
+        let rows = st
+            .query_map([filter], |r| {
+                Ok(QueueRow {
+                    label: r.get(0)?,
+                    run: r.get(1)?,
+                    state: r.get(2)?,
+                    verdict: r.get(3)?,
+                    reasons: r.get(4)?,
+                    note: r.get(5)?,
+                    loaded_utc: r.get(6)?,
+                    decision: r.get(7)?,
+                })
+            })
+            .map_err(self.err())?;
+        rows.collect::<Result<_, _>>().map_err(self.err())
+    }
+
+    /// The stored faces of a cube by label.
+    pub fn cube_faces(&self, label: &str) -> Result<Vec<StoredFace>, DbError> {
+        let mut st = self
+            .conn
+            .prepare(
+                "SELECT f.face, f.camera, f.platform, f.status, f.reason, f.x_hole_mm, f.y_hole_mm, f.size_x_mm,
+                   f.size_y_mm, f.raw_x_hole_mm, f.raw_y_hole_mm, f.raw_size_x_mm, f.raw_size_y_mm, f.p_bump,
+                   f.hole_d_mm, f.image
+                 FROM faces f JOIN cubes c ON c.id = f.cube_id WHERE c.label = ?1 ORDER BY f.camera",
+            )
+            .map_err(self.err())?;
+        let quad = |r: &rusqlite::Row, i: usize| -> rusqlite::Result<Option<[f64; 4]>> {
+            let v: [Option<f64>; 4] = [r.get(i)?, r.get(i + 1)?, r.get(i + 2)?, r.get(i + 3)?];
+            Ok(match v {
+                [Some(a), Some(b), Some(c), Some(d)] => Some([a, b, c, d]),
+                _ => None,
+            })
+        };
+        let rows = st
+            .query_map([label], |r| {
+                Ok(StoredFace {
+                    face: r.get(0)?,
+                    camera: r.get::<_, i64>(1)? as usize,
+                    platform: r.get::<_, i64>(2)? as usize,
+                    status: r.get(3)?,
+                    reason: r.get(4)?,
+                    values_mm: quad(r, 5)?,
+                    raw_mm: quad(r, 9)?,
+                    p_bump: r.get(13)?,
+                    hole_d_mm: r.get(14)?,
+                    image: r.get(15)?,
+                })
+            })
+            .map_err(self.err())?;
+        rows.collect::<Result<_, _>>().map_err(self.err())
+    }
+
+    /// Records a shift lead's decision on a cube; the original result stays as it was.
+    pub fn record_decision(&self, label: &str, user: &str, decision: &str, note: &str) -> Result<(), DbError> {
+        let n = self
+            .conn
+            .execute(
+                "INSERT INTO decisions (cube_id, utc, user, decision, note)
+                 SELECT id, ?2, ?3, ?4, ?5 FROM cubes WHERE label = ?1",
+                params![label, now_utc(), user, decision, note],
+            )
+            .map_err(self.err())?;
+        if n == 0 {
+            return Err(DbError::Sql { path: self.path.clone(), source: rusqlite::Error::QueryReturnedNoRows });
+        }
+        Ok(())
+    }
+
+    /// Every decision recorded on a cube, oldest first: (utc, user, decision, note).
+    pub fn decisions(&self, label: &str) -> Result<Vec<(String, String, String, String)>, DbError> {
+        let mut st = self
+            .conn
+            .prepare(
+                "SELECT d.utc, d.user, d.decision, d.note FROM decisions d JOIN cubes c ON c.id = d.cube_id
+                 WHERE c.label = ?1 ORDER BY d.id",
+            )
+            .map_err(self.err())?;
+        let rows = st.query_map([label], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?))).map_err(self.err())?;
+        rows.collect::<Result<_, _>>().map_err(self.err())
+    }
+
+    /// Runs, newest first, with their counts.
+    pub fn runs(&self) -> Result<Vec<RunRow>, DbError> {
+        let mut st = self
+            .conn
+            .prepare("SELECT id, started_utc, ended_utc, status, mode FROM runs ORDER BY id DESC")
+            .map_err(self.err())?;
+        let rows: Vec<(i64, String, Option<String>, String, String)> = st
+            .query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?)))
+            .map_err(self.err())?
+            .collect::<Result<_, _>>()
+            .map_err(self.err())?;
+        rows.into_iter()
+            .map(|(id, started_utc, ended_utc, status, mode)| {
+                Ok(RunRow { id, started_utc, ended_utc, status, mode, counts: self.counts(id)? })
+            })
+            .collect()
+    }
+
+    /// Writes a run's cubes with their faces as CSV (one row per face).
+    pub fn export_run_csv(&self, run: i64, path: &Path) -> Result<usize, DbError> {
+        let io = |e: std::io::Error| DbError::Folder { path: path.display().to_string(), source: e };
+        let mut st = self
+            .conn
+            .prepare(
+                "SELECT c.label, c.platform, c.state, c.verdict, c.box, COALESCE(c.reasons, ''), c.no_roll,
+                   f.face, f.camera, f.orientation, f.status, f.x_hole_mm, f.y_hole_mm, f.size_x_mm, f.size_y_mm,
+                   f.raw_x_hole_mm, f.raw_y_hole_mm, f.raw_size_x_mm, f.raw_size_y_mm, f.p_bump, f.hole_d_mm,
+                   COALESCE(f.image, '')
+                 FROM cubes c LEFT JOIN faces f ON f.cube_id = c.id WHERE c.run_id = ?1 ORDER BY c.id, f.camera",
+            )
+            .map_err(self.err())?;
+        let mut w = csv::Writer::from_path(path).map_err(|e| io(std::io::Error::other(e.to_string())))?;
+        let header = [
+            "label",
+            "platform",
+            "state",
+            "verdict",
+            "box",
+            "reasons",
+            "no_roll",
+            "face",
+            "camera",
+            "orientation",
+            "status",
+            "x_hole_mm",
+            "y_hole_mm",
+            "size_x_mm",
+            "size_y_mm",
+            "raw_x_hole_mm",
+            "raw_y_hole_mm",
+            "raw_size_x_mm",
+            "raw_size_y_mm",
+            "p_bump",
+            "hole_d_mm",
+            "image",
+        ];
+        w.write_record(header).map_err(|e| io(std::io::Error::other(e.to_string())))?;
+        let mut rows = st.query([run]).map_err(self.err())?;
+        let mut n = 0;
+        while let Some(r) = rows.next().map_err(self.err())? {
+            let mut rec = Vec::with_capacity(header.len());
+            for i in 0..header.len() {
+                let v: rusqlite::types::Value = r.get(i).map_err(self.err())?;
+                rec.push(match v {
+                    rusqlite::types::Value::Null => String::new(),
+                    rusqlite::types::Value::Integer(i) => i.to_string(),
+                    rusqlite::types::Value::Real(f) => format!("{f:.6}"),
+                    rusqlite::types::Value::Text(t) => t,
+                    rusqlite::types::Value::Blob(_) => String::new(),
+                });
+            }
+            w.write_record(&rec).map_err(|e| io(std::io::Error::other(e.to_string())))?;
+            n += 1;
+        }
+        w.flush().map_err(io)?;
+        Ok(n)
+    }
+
     pub fn last_run(&self) -> Result<Option<i64>, DbError> {
         self.conn
             .query_row("SELECT MAX(id) FROM runs", [], |r| r.get(0))
@@ -516,5 +742,24 @@ mod tests {
         assert_eq!(counts, RunCounts { cubes: 3, acceptable: 1, reinspect: 2, defective: 0, unaccounted: 0 });
         let _ = c;
         assert!(db.recover().unwrap().is_empty(), "recovery runs once");
+        // The shift lead's queue and decisions.
+        let q = db.reinspection_queue("").unwrap();
+        assert_eq!(q.iter().map(|r| r.label.as_str()).collect::<Vec<_>>(), ["1-00003", "1-00002"]);
+        assert!(
+            db.reinspection_queue("crash").unwrap().len() == 2 && db.reinspection_queue("bump").unwrap().is_empty()
+        );
+        db.record_decision("1-00002", "lead", "accept", "edge chip only").unwrap();
+        db.record_decision("1-00002", "lead", "reject", "second look: crack").unwrap();
+        assert!(db.record_decision("9-99999", "lead", "accept", "").is_err());
+        let q = db.reinspection_queue("").unwrap();
+        assert!(q[1].decision.as_deref().unwrap().starts_with("reject by lead"), "{q:?}");
+        assert_eq!(db.decisions("1-00002").unwrap().len(), 2);
+        assert_eq!(db.cubes(Some(run)).unwrap()[1].state, "flagged", "the original result is kept");
+        assert_eq!(db.cube_faces("1-00001").unwrap().len(), 2);
+        let runs = db.runs().unwrap();
+        assert_eq!((runs.len(), runs[0].counts.cubes), (1, 3));
+        let csv = dir.path().join("run.csv");
+        assert_eq!(db.export_run_csv(run, &csv).unwrap(), 4, "two face rows of a, one row each for b and c");
+        assert!(std::fs::read_to_string(&csv).unwrap().starts_with("label,platform,state"));
     }
 }

@@ -18,7 +18,7 @@ pub mod runner;
 
 pub use carousel::{Carousel, CubeRef, FaceResult, Slot};
 pub use config::StationConfig;
-pub use controller::{spawn, Station};
+pub use controller::{spawn, spawn_with_waker, Station};
 
 use crate::classify::{CubeResult, Verdict};
 use crate::frame::Frame;
@@ -41,6 +41,8 @@ pub enum Command {
     Home,
     /// Arm a simulated fault (simulated station only).
     Inject(FaultKind),
+    /// Stop at once (sent by [`Station::emergency_stop`], which also stops a move in progress).
+    EmergencyStop,
     /// End the run and the controller thread.
     Stop,
 }
@@ -76,7 +78,7 @@ pub struct CycleTiming {
 #[derive(Clone, Debug)]
 pub enum Event {
     Status { mode: Mode, run: i64, cycle: u64, board: String, carousel: Vec<Option<String>> },
-    FramesCaptured { cycle: u64, frames: Vec<(usize, Arc<Frame>)> },
+    FramesCaptured { cycle: u64, frames: Vec<(usize, Arc<Frame>)>, previews: Vec<(usize, Arc<crate::frame::Preview>)> },
     FaceAnalysed { cycle: u64, label: String, face: Box<FaceResult> },
     CubeClassified { label: String, result: Box<CubeResult>, no_roll: bool, box_name: String, truth: Option<Verdict> },
     CubeSorted { label: String, box_name: String },

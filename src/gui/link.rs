@@ -1,0 +1,291 @@
+//! What the GUI knows of the station: everything folded from the controller's events. Pure state
+//! with an `apply(event)`; the UI reads it and never blocks.
+
+use crate::analysis::FaceMeasurement;
+use crate::classify::{classify, Criteria, CubeResult, FaceRecord, Verdict};
+use crate::frame::{Frame, Preview};
+use crate::station::db::RunCounts;
+use crate::station::{CycleTiming, Event, FaceResult, Mode};
+use std::collections::{BTreeMap, VecDeque};
+use std::sync::Arc;
+use std::time::Instant;
+
+/// The last cube classified, with its faces.
+#[derive(Clone, Debug)]
+pub struct CubeView {
+    pub label: String,
+    pub result: CubeResult,
+    pub no_roll: bool,
+    pub box_name: String,
+    pub truth: Option<Verdict>,
+    pub faces: Vec<FaceResult>,
+}
+
+/// One face's values for the run histograms, with its cube's verdict.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct HistEntry {
+    pub verdict: Verdict,
+    /// `[x_hole, y_hole, size_x, size_y]` mm.
+    pub values_mm: [f64; 4],
+}
+
+#[derive(Clone, Debug)]
+pub struct Fault {
+    pub kind: String,
+    pub text: String,
+    pub state_known: bool,
+}
+
+pub struct StationLink {
+    pub mode: Mode,
+    pub run: i64,
+    pub cycle: u64,
+    pub board: String,
+    /// Cube labels by carousel position 0‥7.
+    pub carousel: Vec<Option<String>>,
+    /// Latest frame, preview and analysis per camera (index camera − 1), and the cycle of the frame.
+    pub frames: [Option<Arc<Frame>>; 6],
+    pub previews: [Option<Arc<Preview>>; 6],
+    pub frame_cycle: [u64; 6],
+    /// Latest analysis per camera: cube label, result and the cycle of the frame it measured.
+    pub faces: [Option<(String, FaceResult, u64)>; 6],
+    pub last_cube: Option<CubeView>,
+    pub counts: RunCounts,
+    /// Acceptable cubes per robot category 1‥48 (index category − 1).
+    pub categories: [u32; 48],
+    pub hist: Vec<HistEntry>,
+    pub fault: Option<Fault>,
+    pub log: VecDeque<String>,
+    pub timings: VecDeque<CycleTiming>,
+    pub refused: Option<String>,
+    pub stopped: bool,
+    sorted_at: VecDeque<Instant>,
+    pending: BTreeMap<String, Vec<FaceResult>>,
+}
+
+impl Default for StationLink {
+    fn default() -> Self {
+        Self {
+            mode: Mode::Busy,
+            run: 0,
+            cycle: 0,
+            board: String::new(),
+            carousel: vec![None; 8],
+            frames: Default::default(),
+            previews: Default::default(),
+            frame_cycle: [0; 6],
+            faces: Default::default(),
+            last_cube: None,
+            counts: RunCounts::default(),
+            categories: [0; 48],
+            hist: Vec::new(),
+            fault: None,
+            log: VecDeque::new(),
+            timings: VecDeque::new(),
+            refused: None,
+            stopped: false,
+            sorted_at: VecDeque::new(),
+            pending: BTreeMap::new(),
+        }
+    }
+}
+
+/// The verdict one face alone gives under the criteria.
+pub fn face_verdict(m: &FaceMeasurement, c: &Criteria) -> Verdict {
+    let rec = FaceRecord { face: 1, camera: None, result: Ok(m.clone()) };
+    let r = classify("face", &[rec], c, false);
+    r.reasons.iter().filter(|r| r.key != "missing_face").map(|r| r.verdict).max().unwrap_or(Verdict::Acceptable)
+}
+
+impl StationLink {
+    fn note(&mut self, s: String) {
+        self.log.push_front(s);
+        self.log.truncate(200);
+    }
+
+    pub fn apply(&mut self, e: Event) {
+        match e {
+            Event::Status { mode, run, cycle, board, carousel } => {
+                self.mode = mode;
+                self.run = run;
+                self.cycle = cycle;
+                self.board = board;
+                self.carousel = carousel;
+                if !matches!(self.mode, Mode::Faulted { .. }) {
+                    self.fault = None;
+                }
+            }
+            Event::FramesCaptured { cycle, frames, previews } => {
+                for (c, f) in frames {
+                    if (1..=6).contains(&c) {
+                        self.frames[c - 1] = Some(f);
+                        self.frame_cycle[c - 1] = cycle;
+                    }
+                }
+                for (c, p) in previews {
+                    if (1..=6).contains(&c) {
+                        self.previews[c - 1] = Some(p);
+                    }
+                }
+            }
+            Event::FaceAnalysed { label, face, cycle } => {
+                let c = face.camera;
+                self.pending.entry(label.clone()).or_default().push((*face).clone());
+                if (1..=6).contains(&c) {
+                    self.faces[c - 1] = Some((label, *face, cycle));
+                }
+            }
+            Event::CubeClassified { label, result, no_roll, box_name, truth } => {
+                let faces = self.pending.remove(&label).unwrap_or_default();
+                for f in &faces {
+                    if let Ok(m) = &f.result {
+                        self.hist.push(HistEntry {
+                            verdict: result.verdict,
+                            values_mm: [m.x_hole_mm, m.y_hole_mm, m.size_x_mm, m.size_y_mm],
+                        });
+                    }
+                }
+                if result.verdict == Verdict::Acceptable {
+                    if let Some(cat) = result.category.filter(|c| (1..=48).contains(c)) {
+                        self.categories[cat as usize - 1] += 1;
+                    }
+                }
+                self.note(format!("{label}: {} → {box_name}", result.verdict));
+                self.last_cube = Some(CubeView { label, result: *result, no_roll, box_name, truth, faces });
+            }
+            Event::CubeSorted { label, box_name } => {
+                self.counts.cubes += 1;
+                match box_name.as_str() {
+                    "acceptable" => self.counts.acceptable += 1,
+                    "defective" => self.counts.defective += 1,
+                    _ => self.counts.reinspect += 1,
+                }
+                self.sorted_at.push_back(Instant::now());
+                while self.sorted_at.len() > 50 {
+                    self.sorted_at.pop_front();
+                }
+                self.note(format!("{label} fell into the {box_name} box"));
+            }
+            Event::CubeFlagged { label, note } => {
+                self.pending.remove(&label);
+                self.counts.cubes += 1;
+                self.counts.reinspect += 1;
+                self.note(format!("{label} flagged: {note}"));
+            }
+            Event::CycleDone { timing, .. } => {
+                self.timings.push_back(timing);
+                while self.timings.len() > 50 {
+                    self.timings.pop_front();
+                }
+                self.refused = None;
+            }
+            Event::Fault { cycle, kind, text, state_known } => {
+                self.note(format!("cycle {cycle}: {kind} fault: {text}"));
+                self.fault = Some(Fault { kind, text, state_known });
+            }
+            Event::Recovered { labels } => self.note(format!(
+                "{} cube(s) left on the carousel by an interrupted run are flagged for reinspection: {}",
+                labels.len(),
+                labels.join(" ")
+            )),
+            Event::Refused { why } => self.refused = Some(why),
+            Event::Log { text } => self.note(text),
+            Event::Stopped { counts, .. } => {
+                self.counts = counts;
+                self.stopped = true;
+                self.mode = Mode::Stopped;
+            }
+        }
+    }
+
+    /// Mean cycle time over the last cycles, ms.
+    pub fn mean_cycle_ms(&self) -> Option<f64> {
+        (!self.timings.is_empty())
+            .then(|| self.timings.iter().map(|t| t.cycle_ms).sum::<f64>() / self.timings.len() as f64)
+    }
+
+    /// Cubes per hour over the last sorted cubes (wall time).
+    pub fn cubes_per_hour(&self) -> Option<f64> {
+        let (first, last) = (self.sorted_at.front()?, self.sorted_at.back()?);
+        let s = last.duration_since(*first).as_secs_f64();
+        (self.sorted_at.len() >= 2 && s > 0.0).then(|| (self.sorted_at.len() - 1) as f64 * 3600.0 / s)
+    }
+
+    pub fn ready(&self) -> bool {
+        self.mode == Mode::Ready
+    }
+
+    /// Why Trigger is not possible now, for the button.
+    pub fn not_ready_reason(&self) -> Option<String> {
+        match &self.mode {
+            Mode::Ready => None,
+            Mode::Busy => Some("cycle in progress".into()),
+            Mode::Paused => Some("paused".into()),
+            Mode::Faulted { kind, .. } => Some(format!("{kind} fault: acknowledge it")),
+            Mode::Stopped => Some("run stopped".into()),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::classify::Reason;
+
+    fn face(camera: usize, x: f64) -> FaceResult {
+        let m =
+            FaceMeasurement { x_hole_mm: x, y_hole_mm: 2.92, size_x_mm: 10.2, size_y_mm: 10.2, ..Default::default() };
+        FaceResult {
+            face: camera as u8,
+            camera,
+            platform: 1,
+            result: Ok(m),
+            raw_mm: None,
+            status: "ok".into(),
+            truth_mm: None,
+        }
+    }
+
+    #[test]
+    fn events_fold_into_views_counts_and_histograms() {
+        let mut l = StationLink::default();
+        l.apply(Event::FaceAnalysed { cycle: 2, label: "1-00001".into(), face: Box::new(face(1, 2.9)) });
+        l.apply(Event::FaceAnalysed { cycle: 3, label: "1-00001".into(), face: Box::new(face(4, 2.95)) });
+        let result = CubeResult {
+            cube_id: "1-00001".into(),
+            verdict: Verdict::Acceptable,
+            reasons: vec![],
+            z_face: Some(1),
+            category: Some(7),
+        };
+        l.apply(Event::CubeClassified {
+            label: "1-00001".into(),
+            result: Box::new(result),
+            no_roll: false,
+            box_name: "acceptable".into(),
+            truth: Some(Verdict::Acceptable),
+        });
+        l.apply(Event::CubeSorted { label: "1-00001".into(), box_name: "acceptable".into() });
+        assert_eq!(l.hist.len(), 2);
+        assert_eq!(l.categories[6], 1);
+        assert_eq!((l.counts.cubes, l.counts.acceptable), (1, 1));
+        assert_eq!(l.last_cube.as_ref().unwrap().faces.len(), 2);
+        assert!(l.faces[3].is_some() && l.faces[0].is_some());
+        l.apply(Event::Fault { cycle: 4, kind: "board".into(), text: "silent".into(), state_known: true });
+        assert!(l.fault.is_some());
+        l.apply(Event::Status { mode: Mode::Ready, run: 1, cycle: 4, board: "fw".into(), carousel: vec![None; 8] });
+        assert!(l.fault.is_none() && l.ready());
+        let _ = Reason { verdict: Verdict::Reinspect, key: String::new(), text: String::new() };
+    }
+
+    #[test]
+    fn a_face_alone_is_judged_by_its_cuts() {
+        let c = Criteria::default();
+        let ok = face(1, 2.92).result.unwrap();
+        assert_eq!(face_verdict(&ok, &c), Verdict::Acceptable);
+        let far = face(1, 2.92 + 0.2).result.unwrap();
+        assert_eq!(face_verdict(&far, &c), Verdict::Reinspect);
+        let worse = face(1, 2.92 + 0.25).result.unwrap();
+        assert_eq!(face_verdict(&worse, &c), Verdict::Defective);
+    }
+}

@@ -1,0 +1,612 @@
+//! The live station view: six face views with overlays and a magnifier, per-face readouts, the
+//! cube's verdict, the controls, the carousel, box counters, the 48-slot fill map and the run
+//! histograms.
+
+use super::{colour_image, image_options, verdict_colour, CubeqcApp, UiCommand};
+use crate::analysis::FaceMeasurement;
+use crate::classify::{Criteria, Verdict};
+use crate::frame::Preview;
+use crate::station::{Command, Mode};
+use egui::{Color32, Pos2, Rect, RichText, Sense, Stroke, Vec2};
+use std::sync::Arc;
+
+/// Textures of the face views, re-uploaded when a new preview arrives.
+#[derive(Default)]
+pub struct LiveState {
+    textures: [Option<(Arc<Preview>, egui::TextureHandle)>; 6],
+    magnifier: Option<egui::TextureHandle>,
+}
+
+pub fn live_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+    upload_textures(app, ui.ctx());
+    egui::Panel::right("station_panel").default_size(380.0).show(ui, |ui| {
+        egui::ScrollArea::vertical().show(ui, |ui| {
+            verdict_ui(app, ui);
+            ui.separator();
+            controls_ui(app, ui);
+            ui.separator();
+            carousel_ui(app, ui);
+            ui.separator();
+            boxes_ui(app, ui);
+            ui.separator();
+            fill_map_ui(app, ui);
+        });
+    });
+    egui::CentralPanel::default_margins().show(ui, |ui| {
+        egui::ScrollArea::vertical().show(ui, |ui| {
+            overlay_toggles_ui(app, ui);
+            let w = ((ui.available_width() - 16.0) / 3.0).max(120.0);
+            let size = Vec2::new(w, w * 0.62);
+            for row in 0..2 {
+                ui.horizontal(|ui| {
+                    for k in 0..3 {
+                        face_view_ui(app, ui, row * 3 + k + 1, size);
+                    }
+                });
+            }
+            ui.add_space(6.0);
+            readouts_ui(app, ui);
+            ui.add_space(6.0);
+            histograms_ui(app, ui);
+        });
+    });
+}
+
+fn upload_textures(app: &mut CubeqcApp, ctx: &egui::Context) {
+    for c in 0..6 {
+        let Some(p) = app.link.previews[c].clone() else { continue };
+        let fresh = app.live.textures[c].as_ref().is_none_or(|(old, _)| !Arc::ptr_eq(old, &p));
+        if fresh {
+            let tex = ctx.load_texture(format!("camera{}", c + 1), colour_image(&p), image_options());
+            app.live.textures[c] = Some((p, tex));
+        }
+    }
+}
+
+fn overlay_toggles_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+    ui.horizontal_wrapped(|ui| {
+        ui.label("Overlays:");
+        let o = &mut app.prefs.overlays;
+        ui.checkbox(&mut o.contour, "contour");
+        ui.checkbox(&mut o.hough, "Hough lines");
+        ui.checkbox(&mut o.edges, "fitted edges");
+        ui.checkbox(&mut o.circle, "hole circle");
+        ui.checkbox(&mut o.protrusions, "protrusions");
+        ui.separator();
+        ui.checkbox(&mut app.prefs.magnifier, "magnifier");
+        ui.add(egui::Slider::new(&mut app.prefs.zoom, 1.0..=4.0).text("zoom"));
+        if app.cfg.simulate {
+            ui.checkbox(&mut app.prefs.show_truth, "show true values");
+        }
+    });
+}
+
+/// The band a value falls in against its cuts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Band {
+    Within,
+    Reinspect,
+    Defect,
+}
+
+impl Band {
+    pub fn colour(self, ui: &egui::Ui) -> Color32 {
+        match self {
+            Band::Within => ui.visuals().text_color(),
+            Band::Reinspect => verdict_colour(Verdict::Reinspect),
+            Band::Defect => verdict_colour(Verdict::Defective),
+        }
+    }
+}
+
+pub fn hole_band(v_mm: f64, c: &Criteria) -> Band {
+    let d = (v_mm - c.hole.nominal_mm).abs();
+    if d > c.hole.defect_mm {
+        Band::Defect
+    } else if d > c.hole.reinspect_mm {
+        Band::Reinspect
+    } else {
+        Band::Within
+    }
+}
+
+pub fn size_band(v_mm: f64, c: &Criteria) -> Band {
+    if (v_mm - c.size.nominal_mm).abs() > c.size.reinspect_mm {
+        Band::Reinspect
+    } else {
+        Band::Within
+    }
+}
+
+pub fn bump_band(p: f64, c: &Criteria) -> Band {
+    if p > c.bump.defect {
+        Band::Defect
+    } else if p > c.bump.reinspect {
+        Band::Reinspect
+    } else {
+        Band::Within
+    }
+}
+
+fn face_view_ui(app: &mut CubeqcApp, ui: &mut egui::Ui, camera: usize, size: Vec2) {
+    let (rect, resp) = ui.allocate_exact_size(size, Sense::hover());
+    let painter = ui.painter_at(rect);
+    painter.rect_filled(rect, 2.0, Color32::from_gray(16));
+    // Only the analysis of the frame on screen is drawn (point 1 is analysed while the stage turns).
+    let face = app.link.faces[camera - 1].clone().filter(|(_, _, cycle)| *cycle == app.link.frame_cycle[camera - 1]);
+    let face = face.map(|(l, f, _)| (l, f));
+    let measurement = face.as_ref().and_then(|(_, f)| f.result.as_ref().ok().cloned());
+    let verdict = measurement.as_ref().map(|m| super::link::face_verdict(m, &app.criteria));
+    let Some((preview, tex)) = app.live.textures[camera - 1].as_ref().map(|(p, t)| (p.clone(), t.clone())) else {
+        painter.text(
+            rect.center(),
+            egui::Align2::CENTER_CENTER,
+            format!("camera {camera}: no frame yet"),
+            egui::FontId::proportional(14.0),
+            Color32::GRAY,
+        );
+        return;
+    };
+    let frame_size = [(preview.width * preview.step) as f32, (preview.height * preview.step) as f32];
+    let region = super::view_region(frame_size[0], frame_size[1], rect.size(), app.prefs.zoom);
+    let to_screen = super::paint_region(&painter, &tex, rect, frame_size, region);
+    let scale = rect.width() / region[2].max(1.0);
+    if let Some(m) = &measurement {
+        draw_overlays(&painter, m, &app.prefs.overlays, &to_screen, scale);
+    }
+    let border = match (&face, verdict) {
+        (_, Some(v)) => verdict_colour(v),
+        (Some(_), None) => Color32::from_rgb(150, 80, 200),
+        _ => Color32::DARK_GRAY,
+    };
+    painter.rect_stroke(rect, 2.0, Stroke::new(3.0, border), egui::StrokeKind::Inside);
+    let caption = match &face {
+        Some((label, f)) => format!("camera {camera} · face {} · platform {} · {label}", f.face, f.platform),
+        None => format!("camera {camera} · analysing"),
+    };
+    painter.text(
+        rect.min + Vec2::new(6.0, 4.0),
+        egui::Align2::LEFT_TOP,
+        caption,
+        egui::FontId::proportional(13.0),
+        Color32::WHITE,
+    );
+    if let Some((_, f)) = &face {
+        if let Err(e) = &f.result {
+            painter.text(
+                rect.left_bottom() + Vec2::new(6.0, -6.0),
+                egui::Align2::LEFT_BOTTOM,
+                e,
+                egui::FontId::proportional(12.0),
+                Color32::from_rgb(230, 120, 240),
+            );
+        }
+    }
+    // Magnifier: the full-resolution region under the pointer.
+    if app.prefs.magnifier {
+        if let (Some(pos), Some(frame)) = (resp.hover_pos(), app.link.frames[camera - 1].clone()) {
+            let half = 120usize;
+            let fx = (region[0] + (pos.x - rect.min.x) / scale).max(0.0) as usize;
+            let fy = (region[1] + (pos.y - rect.min.y) / scale).max(0.0) as usize;
+            let crop = frame.crop_gray8(fx.saturating_sub(half), fy.saturating_sub(half), 2 * half, 2 * half);
+            if crop.width > 0 && crop.height > 0 {
+                let tex = ui.ctx().load_texture("magnifier", colour_image(&crop), egui::TextureOptions::NEAREST);
+                let side = rect.height() * 0.6;
+                let r = Rect::from_min_size(rect.right_top() + Vec2::new(-side - 4.0, 4.0), Vec2::splat(side));
+                painter.image(tex.id(), r, Rect::from_min_max(Pos2::ZERO, Pos2::new(1.0, 1.0)), Color32::WHITE);
+                painter.rect_stroke(r, 0.0, Stroke::new(1.5, Color32::YELLOW), egui::StrokeKind::Outside);
+                app.live.magnifier = Some(tex);
+            }
+        }
+    }
+}
+
+fn draw_overlays(
+    painter: &egui::Painter,
+    m: &FaceMeasurement,
+    o: &super::Overlays,
+    to_screen: &dyn Fn([f64; 2]) -> Pos2,
+    scale: f32,
+) {
+    let ov = &m.overlay;
+    let poly = |pts: Vec<Pos2>, c: Color32, closed: bool| {
+        if pts.len() >= 2 {
+            if closed {
+                painter.add(egui::Shape::closed_line(pts, Stroke::new(1.2, c)));
+            } else {
+                painter.add(egui::Shape::line(pts, Stroke::new(1.2, c)));
+            }
+        }
+    };
+    if o.contour {
+        let step = (ov.contour.len() / 2000).max(1);
+        poly(
+            ov.contour.iter().step_by(step).map(|p| to_screen([p[0] as f64, p[1] as f64])).collect(),
+            Color32::from_rgb(0, 200, 255),
+            true,
+        );
+        poly(
+            ov.hole_contour.iter().map(|p| to_screen([p[0] as f64, p[1] as f64])).collect(),
+            Color32::from_rgb(0, 200, 255),
+            true,
+        );
+    }
+    if o.hough {
+        for s in &ov.hough_lines {
+            painter.line_segment([to_screen(s.a), to_screen(s.b)], Stroke::new(1.0, Color32::from_rgb(255, 0, 200)));
+        }
+        if let Some(c) = &ov.hough_circle {
+            painter.circle_stroke(
+                to_screen(c.centre),
+                c.r as f32 * scale,
+                Stroke::new(1.0, Color32::from_rgb(255, 0, 200)),
+            );
+        }
+    }
+    if o.edges {
+        for s in &ov.edge_lines {
+            painter.line_segment([to_screen(s.a), to_screen(s.b)], Stroke::new(1.5, Color32::from_rgb(60, 255, 60)));
+        }
+    }
+    if o.circle {
+        if let Some(c) = &ov.hole_circle {
+            painter.circle_stroke(
+                to_screen(c.centre),
+                c.r as f32 * scale,
+                Stroke::new(1.5, Color32::from_rgb(255, 230, 0)),
+            );
+            let p = to_screen(c.centre);
+            painter.line_segment([p - Vec2::new(5.0, 0.0), p + Vec2::new(5.0, 0.0)], Stroke::new(1.0, Color32::YELLOW));
+            painter.line_segment([p - Vec2::new(0.0, 5.0), p + Vec2::new(0.0, 5.0)], Stroke::new(1.0, Color32::YELLOW));
+        }
+    }
+    if o.protrusions {
+        for r in &ov.protrusions {
+            poly(r.iter().map(|p| to_screen(*p)).collect(), Color32::from_rgb(255, 60, 60), true);
+        }
+    }
+}
+
+fn value_cell(ui: &mut egui::Ui, v: Option<f64>, band: Band, raw: Option<f64>, truth: Option<f64>, digits: usize) {
+    ui.vertical(|ui| {
+        match v {
+            Some(v) => ui.label(RichText::new(format!("{v:.digits$}")).monospace().color(band.colour(ui))),
+            None => ui.label("—"),
+        };
+        if let Some(r) = raw {
+            ui.label(RichText::new(format!("raw {r:.digits$}")).small().weak());
+        }
+        if let Some(t) = truth {
+            ui.label(RichText::new(format!("true {t:.digits$}")).small().color(Color32::from_rgb(120, 170, 255)));
+        }
+    });
+}
+
+fn readouts_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+    let c = app.criteria.clone();
+    let truth_on = app.prefs.show_truth && app.cfg.simulate;
+    egui::Grid::new("readouts").striped(true).min_col_width(70.0).show(ui, |ui| {
+        for h in [
+            "camera",
+            "face",
+            "cube",
+            "x_hole mm",
+            "y_hole mm",
+            "size_x mm",
+            "size_y mm",
+            "P_bump",
+            "hole Ø mm",
+            "status",
+        ] {
+            ui.label(RichText::new(h).strong());
+        }
+        ui.end_row();
+        for cam in 1..=6 {
+            let Some((label, f, _)) = app.link.faces[cam - 1].clone() else { continue };
+            ui.label(cam.to_string());
+            ui.label(f.face.to_string());
+            ui.label(label);
+            let m = f.result.as_ref().ok();
+            let raw = |i: usize| f.raw_mm.map(|r| r[i]);
+            let tr = |i: usize| f.truth_mm.filter(|_| truth_on).map(|t| t[i]);
+            value_cell(
+                ui,
+                m.map(|m| m.x_hole_mm),
+                m.map_or(Band::Within, |m| hole_band(m.x_hole_mm, &c)),
+                raw(0),
+                tr(0),
+                4,
+            );
+            value_cell(
+                ui,
+                m.map(|m| m.y_hole_mm),
+                m.map_or(Band::Within, |m| hole_band(m.y_hole_mm, &c)),
+                raw(1),
+                tr(1),
+                4,
+            );
+            value_cell(
+                ui,
+                m.map(|m| m.size_x_mm),
+                m.map_or(Band::Within, |m| size_band(m.size_x_mm, &c)),
+                raw(2),
+                tr(2),
+                4,
+            );
+            value_cell(
+                ui,
+                m.map(|m| m.size_y_mm),
+                m.map_or(Band::Within, |m| size_band(m.size_y_mm, &c)),
+                raw(3),
+                tr(3),
+                4,
+            );
+            value_cell(ui, m.map(|m| m.p_bump), m.map_or(Band::Within, |m| bump_band(m.p_bump, &c)), None, None, 2);
+            value_cell(ui, m.map(|m| m.hole_d_mm), Band::Within, None, tr(4), 3);
+            match &f.result {
+                Ok(_) => ui.label(f.status.clone()),
+                Err(e) => ui.label(RichText::new(e).color(Color32::from_rgb(230, 120, 240))),
+            };
+            ui.end_row();
+        }
+    });
+}
+
+fn verdict_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+    match &app.link.last_cube {
+        None => {
+            ui.label(RichText::new("no cube classified yet").size(20.0).weak());
+        }
+        Some(cube) => {
+            ui.label(RichText::new(&cube.label).size(18.0));
+            ui.label(
+                RichText::new(cube.result.verdict.as_str().to_uppercase())
+                    .size(44.0)
+                    .strong()
+                    .color(verdict_colour(cube.result.verdict)),
+            );
+            ui.label(RichText::new(format!("into the {} box", cube.box_name)).size(16.0));
+            match cube.result.category {
+                Some(cat) => ui.label(RichText::new(format!("category {cat}, slot {cat}")).size(18.0)),
+                None => ui.label("no category"),
+            };
+            if let (Some(t), true) = (cube.truth, app.prefs.show_truth) {
+                ui.label(RichText::new(format!("truth: {t}")).color(Color32::from_rgb(120, 170, 255)));
+            }
+            for r in &cube.result.reasons {
+                ui.label(RichText::new(&r.text).color(verdict_colour(r.verdict)));
+            }
+        }
+    }
+}
+
+fn controls_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+    if let Some(f) = app.link.fault.clone() {
+        egui::Frame::new().fill(Color32::from_rgb(90, 20, 20)).inner_margin(8.0).show(ui, |ui| {
+            ui.label(RichText::new(format!("{} fault", f.kind)).strong().color(Color32::WHITE));
+            ui.label(RichText::new(&f.text).color(Color32::WHITE));
+            if !f.state_known {
+                ui.label(RichText::new("The stage position is unknown: acknowledging clears the carousel (every cube on it goes to reinspection).").color(Color32::from_rgb(255, 200, 120)));
+            }
+            if ui.button(RichText::new("Acknowledge fault").size(16.0)).clicked() {
+                app.push(UiCommand::Station(Command::AcknowledgeFault));
+            }
+        });
+    }
+    let ready = app.link.ready();
+    let trigger =
+        egui::Button::new(RichText::new("TRIGGER").size(30.0).strong()).min_size(Vec2::new(ui.available_width(), 64.0));
+    let resp = ui.add_enabled(ready, trigger);
+    let space = ui.input(|i| i.key_pressed(egui::Key::Space)) && ui.ctx().memory(|m| m.focused().is_none());
+    if (resp.clicked() || space) && ready {
+        app.push(UiCommand::Station(Command::Trigger { load: true }));
+    }
+    match app.link.not_ready_reason() {
+        Some(why) => ui.label(RichText::new(format!("Trigger unavailable: {why}")).weak()),
+        None => ui.label(RichText::new("Load a cube, then Trigger (or press space)").weak()),
+    };
+    if let Some(r) = &app.link.refused {
+        ui.label(RichText::new(format!("refused: {r}")).color(verdict_colour(Verdict::Reinspect)));
+    }
+    ui.horizontal(|ui| {
+        if app.link.mode == Mode::Paused {
+            if ui.button("Resume").clicked() {
+                app.push(UiCommand::Station(Command::Resume));
+            }
+        } else if ui.add_enabled(ready, egui::Button::new("Pause")).clicked() {
+            app.push(UiCommand::Station(Command::Pause));
+        }
+        if ui
+            .add_enabled(ready || app.link.mode == Mode::Paused, egui::Button::new("Home"))
+            .on_hover_text("Take every cube off the carousel for reinspection")
+            .clicked()
+        {
+            app.push(UiCommand::Station(Command::Home));
+        }
+        if ui.add_enabled(!app.link.stopped, egui::Button::new("Stop run")).clicked() {
+            app.push(UiCommand::Station(Command::Stop));
+        }
+    });
+    if app.cfg.simulate {
+        ui.checkbox(&mut app.prefs.auto_trigger, "simulation: trigger continuously");
+        ui.horizontal(|ui| {
+            ui.label("inject:");
+            for k in crate::sim::station::FaultKind::ALL {
+                if ui.small_button(k.name()).on_hover_text("arm this simulated fault for the next cycle").clicked() {
+                    app.push(UiCommand::Station(Command::Inject(k)));
+                }
+            }
+        });
+    }
+}
+
+fn carousel_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+    ui.label(RichText::new("Carousel").strong());
+    let side = ui.available_width().min(300.0);
+    let (rect, _) = ui.allocate_exact_size(Vec2::new(side, side * 0.8), Sense::hover());
+    let p = ui.painter_at(rect);
+    let c = rect.center();
+    let r = rect.height() * 0.36;
+    p.circle_stroke(c, r * 0.35, Stroke::new(1.0, Color32::GRAY));
+    let names = ["load", "point 1", "point 2", "drop", "", "", "", ""];
+    for (pos, name) in names.iter().enumerate() {
+        // Position 0 at the left, the stage turns clockwise.
+        let a = std::f32::consts::PI + pos as f32 * std::f32::consts::FRAC_PI_4;
+        let q = c + Vec2::new(a.cos(), a.sin()) * r;
+        p.line_segment([c + Vec2::new(a.cos(), a.sin()) * r * 0.35, q], Stroke::new(1.0, Color32::GRAY));
+        let label = app.link.carousel.get(pos).cloned().flatten();
+        let fill = if label.is_some() { Color32::from_rgb(220, 220, 210) } else { Color32::from_gray(40) };
+        let b = Rect::from_center_size(q, Vec2::new(54.0, 24.0));
+        p.rect_filled(b, 3.0, fill);
+        if let Some(l) = label {
+            let short = l.rsplit('-').next().unwrap_or(&l).to_string();
+            p.text(q, egui::Align2::CENTER_CENTER, short, egui::FontId::monospace(11.0), Color32::BLACK);
+        }
+        if !name.is_empty() {
+            p.text(
+                q + Vec2::new(0.0, 20.0),
+                egui::Align2::CENTER_CENTER,
+                *name,
+                egui::FontId::proportional(11.0),
+                Color32::LIGHT_GRAY,
+            );
+        }
+    }
+    let state = match &app.link.mode {
+        Mode::Ready => "stage: ready".to_string(),
+        Mode::Busy => "stage: cycle running".into(),
+        Mode::Paused => "stage: paused".into(),
+        Mode::Faulted { state_known, .. } => {
+            format!("stage: stopped by a fault{}", if *state_known { "" } else { " (position unknown)" })
+        }
+        Mode::Stopped => "stage: run stopped".into(),
+    };
+    p.text(
+        c,
+        egui::Align2::CENTER_CENTER,
+        format!("cycle {}", app.link.cycle),
+        egui::FontId::proportional(12.0),
+        Color32::WHITE,
+    );
+    ui.label(state);
+}
+
+fn boxes_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+    ui.label(RichText::new("Boxes").strong());
+    ui.horizontal(|ui| {
+        for (name, n, v) in [
+            ("acceptable", app.link.counts.acceptable, Verdict::Acceptable),
+            ("reinspection", app.link.counts.reinspect, Verdict::Reinspect),
+            ("defective", app.link.counts.defective, Verdict::Defective),
+        ] {
+            ui.vertical(|ui| {
+                ui.label(RichText::new(n.to_string()).size(30.0).strong().color(verdict_colour(v)));
+                ui.label(name);
+            });
+            ui.add_space(12.0);
+        }
+    });
+}
+
+fn fill_map_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+    ui.label(RichText::new("48-slot sorting box (3 axes × 4 × 4)").strong());
+    let cap = app.prefs.slot_capacity.max(1);
+    let cell = 18.0;
+    ui.horizontal(|ui| {
+        for axis in 0..3 {
+            let (rect, _) = ui.allocate_exact_size(Vec2::splat(cell * 4.0 + 2.0), Sense::hover());
+            let p = ui.painter_at(rect);
+            for i in 0..16 {
+                let cat = axis * 16 + i;
+                let n = app.link.categories[cat];
+                let frac = (n as f32 / cap as f32).min(1.0);
+                let fill = if frac >= 0.9 {
+                    Color32::from_rgb(215, 60, 50)
+                } else {
+                    Color32::from_rgb((40.0 + 180.0 * frac) as u8, (60.0 + 140.0 * frac) as u8, 60)
+                };
+                let r = Rect::from_min_size(
+                    rect.min + Vec2::new((i % 4) as f32 * cell, (i / 4) as f32 * cell),
+                    Vec2::splat(cell - 1.0),
+                );
+                p.rect_filled(r, 1.0, fill);
+                if n > 0 {
+                    p.text(
+                        r.center(),
+                        egui::Align2::CENTER_CENTER,
+                        n.to_string(),
+                        egui::FontId::monospace(9.0),
+                        Color32::WHITE,
+                    );
+                }
+            }
+            ui.add_space(4.0);
+        }
+    });
+    let warn = ((cap as f32) * 0.9).ceil() as u32;
+    let nearly: Vec<String> = app
+        .link
+        .categories
+        .iter()
+        .enumerate()
+        .filter(|(_, n)| **n >= warn)
+        .map(|(i, n)| format!("slot {} ({n}/{cap})", i + 1))
+        .collect();
+    if !nearly.is_empty() {
+        ui.label(
+            RichText::new(format!("nearly full: {}", nearly.join(", "))).color(verdict_colour(Verdict::Defective)),
+        );
+    }
+}
+
+fn histograms_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+    use egui_plot::{Bar, BarChart, Plot, VLine};
+    let c = app.criteria.clone();
+    let quantities = [
+        ("x_hole mm", 0usize, c.hole.nominal_mm, 0.01, [c.hole.reinspect_mm, c.hole.defect_mm]),
+        ("y_hole mm", 1, c.hole.nominal_mm, 0.01, [c.hole.reinspect_mm, c.hole.defect_mm]),
+        ("size_x mm", 2, c.size.nominal_mm, 0.005, [c.size.reinspect_mm, f64::NAN]),
+        ("size_y mm", 3, c.size.nominal_mm, 0.005, [c.size.reinspect_mm, f64::NAN]),
+    ];
+    ui.label(RichText::new(format!("This run: {} faces", app.link.hist.len())).strong());
+    let w = ((ui.available_width() - 24.0) / 4.0).max(120.0);
+    ui.horizontal(|ui| {
+        for (name, q, nominal, bin, cuts) in quantities {
+            ui.vertical(|ui| {
+                ui.label(name);
+                let mut charts: Vec<BarChart> = Vec::new();
+                for v in [Verdict::Acceptable, Verdict::Reinspect, Verdict::Defective] {
+                    let mut counts: std::collections::BTreeMap<i64, f64> = Default::default();
+                    for e in app.link.hist.iter().filter(|e| e.verdict == v) {
+                        *counts.entry((e.values_mm[q] / bin).floor() as i64).or_default() += 1.0;
+                    }
+                    let bars: Vec<Bar> =
+                        counts.into_iter().map(|(k, n)| Bar::new((k as f64 + 0.5) * bin, n).width(bin)).collect();
+                    let mut chart = BarChart::new(v.as_str(), bars).color(verdict_colour(v));
+                    let below: Vec<&BarChart> = charts.iter().collect();
+                    if !below.is_empty() {
+                        chart = chart.stack_on(&below);
+                    }
+                    charts.push(chart);
+                }
+                Plot::new(format!("hist_{q}")).width(w).height(150.0).allow_scroll(false).show(ui, |p| {
+                    for ch in charts {
+                        p.bar_chart(ch);
+                    }
+                    p.vline(VLine::new("nominal", nominal).color(Color32::GRAY));
+                    for (k, cut) in cuts.iter().enumerate() {
+                        if cut.is_finite() {
+                            let col = if k == 0 {
+                                verdict_colour(Verdict::Reinspect)
+                            } else {
+                                verdict_colour(Verdict::Defective)
+                            };
+                            p.vline(VLine::new("cut", nominal - cut).color(col));
+                            p.vline(VLine::new("cut", nominal + cut).color(col));
+                        }
+                    }
+                });
+            });
+        }
+    });
+}

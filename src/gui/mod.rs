@@ -1,0 +1,524 @@
+//! The operator application (eframe/egui): a client of the station controller. The UI thread only
+//! draws and sends commands; frames and results arrive as events ([`link::StationLink`]). The
+//! whole UI is [`CubeqcApp::show`], which eframe and the GUI tests both call.
+//!
+//! Panels emit [`UiCommand`]s into a queue that the app applies at the end of the frame. Only
+//! operator preferences ([`Prefs`]) persist; the station configuration stays in the TOML files.
+
+pub mod link;
+pub mod live;
+pub mod screens;
+
+use crate::calibration::Calibration;
+use crate::classify::{Criteria, Verdict};
+use crate::station::devices::{self, SimOptions};
+use crate::station::{controller, Command, StationConfig};
+use link::StationLink;
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
+
+/// The screens of the application.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Screen {
+    #[default]
+    Live,
+    Reinspection,
+    History,
+    Calibration,
+    Settings,
+}
+
+impl Screen {
+    pub const ALL: [Screen; 5] =
+        [Screen::Live, Screen::Reinspection, Screen::History, Screen::Calibration, Screen::Settings];
+    pub fn title(self) -> &'static str {
+        match self {
+            Screen::Live => "Live",
+            Screen::Reinspection => "Reinspection queue",
+            Screen::History => "History",
+            Screen::Calibration => "Calibration",
+            Screen::Settings => "Settings",
+        }
+    }
+}
+
+/// Which overlays are drawn on the face views.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Overlays {
+    pub contour: bool,
+    pub hough: bool,
+    pub edges: bool,
+    pub circle: bool,
+    pub protrusions: bool,
+}
+
+impl Default for Overlays {
+    fn default() -> Self {
+        Self { contour: false, hough: false, edges: true, circle: true, protrusions: true }
+    }
+}
+
+/// Operator preferences, persisted between runs.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Prefs {
+    pub screen: Screen,
+    pub overlays: Overlays,
+    /// Simulation: show the true values beside the measured ones.
+    pub show_truth: bool,
+    pub magnifier: bool,
+    /// Simulation: trigger the next cycle as soon as the station is ready.
+    pub auto_trigger: bool,
+    /// Name recorded with reinspection decisions.
+    pub user: String,
+    /// Cubes one slot of the 48-slot sorting box holds.
+    pub slot_capacity: u32,
+    /// Magnification of the face views around the frame centre (the cube fills about a quarter
+    /// of the frame width).
+    pub zoom: f32,
+}
+
+impl Default for Prefs {
+    fn default() -> Self {
+        Self {
+            screen: Screen::Live,
+            overlays: Overlays::default(),
+            show_truth: false,
+            magnifier: true,
+            auto_trigger: false,
+            user: std::env::var("USER").unwrap_or_else(|_| "operator".into()),
+            slot_capacity: 50,
+            zoom: 2.5,
+        }
+    }
+}
+
+/// What panels ask for; applied at the end of the frame.
+#[derive(Clone, Debug, PartialEq)]
+pub enum UiCommand {
+    Station(Command),
+    EmergencyStop,
+    Show(Screen),
+}
+
+/// Startup options of the application.
+#[derive(Clone, Debug)]
+pub struct AppOptions {
+    pub config: StationConfig,
+    pub db: PathBuf,
+    /// Stop loading after this many simulated cubes (tests, screenshots).
+    pub sim_cubes: Option<usize>,
+}
+
+impl AppOptions {
+    /// From a station configuration file (a missing default file means built-in defaults).
+    pub fn from_config_file(path: &std::path::Path) -> anyhow::Result<Self> {
+        let config = if path.is_file() { StationConfig::load(path)? } else { StationConfig::default() };
+        let db = config.storage.database.clone();
+        Ok(Self { config, db, sim_cubes: None })
+    }
+}
+
+/// Frames-per-second meter of the UI thread.
+#[derive(Default)]
+pub struct FpsMeter {
+    last: Option<Instant>,
+    dts: std::collections::VecDeque<f32>,
+    /// Time spent building each frame's UI (s).
+    costs: std::collections::VecDeque<f32>,
+    logged: Option<Instant>,
+}
+
+impl FpsMeter {
+    pub fn cost(&mut self, s: f32) {
+        self.costs.push_back(s);
+        while self.costs.len() > 120 {
+            self.costs.pop_front();
+        }
+        if self.logged.is_none_or(|t| t.elapsed().as_secs() >= 10) {
+            self.logged = Some(Instant::now());
+            if let (Some((fps, worst)), Some((mean_ms, max_ms))) = (self.stats(), self.cost_stats()) {
+                tracing::info!("UI: {fps:.1} frames/s, worst interval {worst:.0} ms; building a frame {mean_ms:.1} ms mean, {max_ms:.1} ms max");
+            }
+        }
+    }
+
+    /// Mean and worst time to build a frame (ms).
+    pub fn cost_stats(&self) -> Option<(f32, f32)> {
+        if self.costs.len() < 5 {
+            return None;
+        }
+        let mean = self.costs.iter().sum::<f32>() / self.costs.len() as f32;
+        Some((mean * 1000.0, self.costs.iter().cloned().fold(0.0, f32::max) * 1000.0))
+    }
+
+    pub fn tick(&mut self) {
+        let now = Instant::now();
+        if let Some(l) = self.last {
+            self.dts.push_back(now.duration_since(l).as_secs_f32());
+            while self.dts.len() > 120 {
+                self.dts.pop_front();
+            }
+        }
+        self.last = Some(now);
+    }
+    /// Mean rate and worst frame time (ms) over the last frames.
+    pub fn stats(&self) -> Option<(f32, f32)> {
+        if self.dts.len() < 5 {
+            return None;
+        }
+        let mean = self.dts.iter().sum::<f32>() / self.dts.len() as f32;
+        let worst = self.dts.iter().cloned().fold(0.0, f32::max);
+        Some((1.0 / mean.max(1e-6), worst * 1000.0))
+    }
+}
+
+pub struct CubeqcApp {
+    pub prefs: Prefs,
+    pub link: StationLink,
+    pub cfg: StationConfig,
+    pub criteria: Criteria,
+    pub calibration: Option<(PathBuf, Calibration)>,
+    pub db_path: PathBuf,
+    pub start_error: Option<String>,
+    station: Option<controller::Station>,
+    commands: Vec<UiCommand>,
+    pub live: live::LiveState,
+    pub review: screens::ReviewState,
+    pub history: screens::HistoryState,
+    pub settings: screens::SettingsState,
+    pub fps: FpsMeter,
+    /// Events applied since start (tests wait on it).
+    pub events_seen: u64,
+}
+
+impl CubeqcApp {
+    /// Starts the station (simulated unless configured otherwise) and the application around it.
+    pub fn new(opts: AppOptions, prefs: Prefs, waker: Option<controller::Waker>) -> Self {
+        let cfg = opts.config.clone();
+        let criteria = if cfg.analysis.criteria.is_file() {
+            Criteria::load(&cfg.analysis.criteria).unwrap_or_default()
+        } else {
+            Criteria::default()
+        };
+        let calibration = (!cfg.analysis.calibration.as_os_str().is_empty())
+            .then(|| {
+                Calibration::load(&cfg.analysis.calibration, Some((6, 8)))
+                    .ok()
+                    .map(|c| (cfg.analysis.calibration.clone(), c))
+            })
+            .flatten();
+        let mut app = Self {
+            prefs,
+            link: StationLink::default(),
+            cfg,
+            criteria,
+            calibration,
+            db_path: opts.db.clone(),
+            start_error: None,
+            station: None,
+            commands: Vec::new(),
+            live: live::LiveState::default(),
+            review: screens::ReviewState::default(),
+            history: screens::HistoryState::default(),
+            settings: screens::SettingsState::default(),
+            fps: FpsMeter::default(),
+            events_seen: 0,
+        };
+        match devices::open(&opts.config, &SimOptions { cubes: opts.sim_cubes })
+            .map_err(anyhow::Error::from)
+            .and_then(|d| controller::spawn_with_waker(opts.config.clone(), d, &opts.db, waker).map_err(Into::into))
+        {
+            Ok(s) => app.station = Some(s),
+            Err(e) => app.start_error = Some(format!("{e:#}")),
+        }
+        app
+    }
+
+    pub fn simulated(&self) -> bool {
+        self.cfg.simulate
+    }
+
+    pub fn push(&mut self, c: UiCommand) {
+        self.commands.push(c);
+    }
+
+    fn poll_events(&mut self) {
+        let Some(s) = &self.station else { return };
+        for _ in 0..500 {
+            match s.events.try_recv() {
+                Ok(e) => {
+                    self.link.apply(e);
+                    self.events_seen += 1;
+                }
+                Err(_) => break,
+            }
+        }
+    }
+
+    fn apply_commands(&mut self) {
+        for c in std::mem::take(&mut self.commands) {
+            match c {
+                UiCommand::Show(s) => self.prefs.screen = s,
+                UiCommand::EmergencyStop => {
+                    if let Some(s) = &self.station {
+                        s.emergency_stop();
+                    }
+                }
+                UiCommand::Station(cmd) => {
+                    if let Some(s) = &self.station {
+                        if matches!(cmd, Command::Trigger { .. }) {
+                            // Until the controller answers, the station is busy.
+                            self.link.mode = crate::station::Mode::Busy;
+                        }
+                        s.send(cmd);
+                    }
+                }
+            }
+        }
+    }
+
+    /// The whole UI, called by eframe and by the GUI tests.
+    pub fn show(&mut self, ui: &mut egui::Ui) {
+        let started = Instant::now();
+        self.show_inner(ui);
+        self.fps.cost(started.elapsed().as_secs_f32());
+    }
+
+    fn show_inner(&mut self, ui: &mut egui::Ui) {
+        self.fps.tick();
+        self.poll_events();
+        if self.prefs.auto_trigger && self.simulated() && self.link.ready() && !self.link.stopped {
+            self.push(UiCommand::Station(Command::Trigger { load: true }));
+        }
+        self.top_bar_ui(ui);
+        self.status_bar_ui(ui);
+        if let Some(e) = self.start_error.clone() {
+            egui::CentralPanel::default_margins().show(ui, |ui| {
+                ui.heading("The station could not be started");
+                ui.label(egui::RichText::new(e).color(egui::Color32::from_rgb(220, 80, 60)));
+                ui.label("Check config/station.toml (on the simulated station: run `bash setup.sh` to build the simulated board).");
+            });
+            return;
+        }
+        match self.prefs.screen {
+            Screen::Live => live::live_ui(self, ui),
+            Screen::Reinspection => screens::reinspection_ui(self, ui),
+            Screen::History => screens::history_ui(self, ui),
+            Screen::Calibration => screens::calibration_ui(self, ui),
+            Screen::Settings => screens::settings_ui(self, ui),
+        }
+        self.apply_commands();
+        // Frames keep arriving while the station runs: keep drawing at a steady rate.
+        if !self.link.stopped {
+            ui.ctx().request_repaint_after(std::time::Duration::from_millis(50));
+        }
+    }
+
+    fn top_bar_ui(&mut self, ui: &mut egui::Ui) {
+        egui::Panel::top("top_bar").show(ui, |ui| {
+            ui.horizontal(|ui| {
+                ui.heading("cubeqc");
+                ui.separator();
+                for s in Screen::ALL {
+                    if ui.selectable_label(self.prefs.screen == s, s.title()).clicked() {
+                        self.push(UiCommand::Show(s));
+                    }
+                }
+                ui.with_layout(egui::Layout::right_to_left(egui::Align::Center), |ui| {
+                    let estop = egui::Button::new(
+                        egui::RichText::new("EMERGENCY STOP").strong().size(18.0).color(egui::Color32::WHITE),
+                    )
+                    .fill(egui::Color32::from_rgb(200, 20, 20))
+                    .min_size(egui::vec2(180.0, 34.0));
+                    if ui.add(estop).on_hover_text("Stops the stage at once; the carousel is then cleared").clicked() {
+                        self.push(UiCommand::EmergencyStop);
+                    }
+                });
+            });
+        });
+    }
+
+    fn status_bar_ui(&mut self, ui: &mut egui::Ui) {
+        egui::Panel::bottom("status_bar").show(ui, |ui| {
+            ui.horizontal_wrapped(|ui| {
+                let mode = if self.simulated() { "simulation" } else { "hardware" };
+                ui.label(egui::RichText::new(mode).strong());
+                ui.separator();
+                let board = if self.link.board.is_empty() {
+                    "board: not connected".into()
+                } else {
+                    format!("board: {}", self.link.board)
+                };
+                ui.label(board);
+                ui.separator();
+                let delivering = self.link.frames.iter().filter(|f| f.is_some()).count();
+                let simulated = self.cfg.cameras.sources.iter().filter(|s| s.is_sim()).count();
+                ui.label(format!("cameras: {delivering}/6 delivering ({simulated} simulated)"));
+                ui.separator();
+                match &self.calibration {
+                    Some((p, c)) => {
+                        let age = calibration_age_days(&c.calibration.created)
+                            .map(|d| format!(", {d:.0} days old"))
+                            .unwrap_or_default();
+                        ui.label(format!("calibration {}{age}", p.display()))
+                    }
+                    None => {
+                        ui.label(egui::RichText::new("no calibration").color(egui::Color32::from_rgb(230, 150, 40)))
+                    }
+                };
+                ui.separator();
+                if let Some(ms) = self.link.mean_cycle_ms() {
+                    ui.label(format!("cycle {:.2} s", ms / 1000.0));
+                }
+                if let Some(h) = self.link.cubes_per_hour() {
+                    ui.label(format!("{h:.0} cubes/h"));
+                }
+                ui.separator();
+                ui.label(format!("db {}", self.db_path.display()));
+                if let (Some((fps, _)), Some((mean, max))) = (self.fps.stats(), self.fps.cost_stats()) {
+                    ui.separator();
+                    ui.label(format!("UI {fps:.0} fps, frame {mean:.1} ms (max {max:.0})"));
+                }
+            });
+        });
+    }
+}
+
+/// Days since an ISO-8601 UTC time like `2026-12-14T03:20:52Z`.
+pub fn calibration_age_days(created: &str) -> Option<f64> {
+    let date = created.get(..10)?;
+    let mut p = date.split('-').map(|x| x.parse::<i64>().ok());
+    let (y, m, d) = (p.next()??, p.next()??, p.next()??);
+    // Days from civil (Howard Hinnant's algorithm).
+    let days = |y: i64, m: i64, d: i64| {
+        let y = if m <= 2 { y - 1 } else { y };
+        let era = y.div_euclid(400);
+        let yoe = y - era * 400;
+        let doy = (153 * (m + if m > 2 { -3 } else { 9 }) + 2) / 5 + d - 1;
+        let doe = yoe * 365 + yoe / 4 - yoe / 100 + doy;
+        era * 146_097 + doe - 719_468
+    };
+    let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).ok()?.as_secs_f64() / 86_400.0;
+    Some(now - days(y, m, d) as f64)
+}
+
+/// Colour of a verdict.
+pub fn verdict_colour(v: Verdict) -> egui::Color32 {
+    match v {
+        Verdict::Acceptable => egui::Color32::from_rgb(60, 180, 90),
+        Verdict::Reinspect => egui::Color32::from_rgb(235, 160, 40),
+        Verdict::Defective => egui::Color32::from_rgb(215, 60, 50),
+    }
+}
+
+const PREFS_KEY: &str = "cubeqc_prefs";
+
+/// eframe's wrapper: persistence and the frame loop.
+pub struct EframeApp {
+    pub app: CubeqcApp,
+    tour: Option<screens::Tour>,
+}
+
+impl eframe::App for EframeApp {
+    fn ui(&mut self, ui: &mut egui::Ui, _frame: &mut eframe::Frame) {
+        if let Some(t) = self.tour.as_mut() {
+            t.step(&mut self.app, ui.ctx());
+        }
+        self.app.show(ui);
+    }
+
+    fn save(&mut self, storage: &mut dyn eframe::Storage) {
+        if self.tour.is_none() {
+            eframe::set_value(storage, PREFS_KEY, &self.app.prefs);
+        }
+    }
+}
+
+/// Opens the window. With `tour`, runs the simulated station, saves a screenshot of every screen
+/// into the folder and closes.
+pub fn run_native(opts: AppOptions, tour: Option<PathBuf>) -> anyhow::Result<()> {
+    run_native_with(opts, tour, false)
+}
+
+/// As [`run_native`]; `auto_trigger` starts the simulated station triggering continuously.
+pub fn run_native_with(opts: AppOptions, tour: Option<PathBuf>, auto_trigger: bool) -> anyhow::Result<()> {
+    let native = eframe::NativeOptions {
+        renderer: eframe::Renderer::Glow,
+        viewport: egui::ViewportBuilder::default().with_inner_size([1600.0, 1000.0]).with_title("cubeqc"),
+        persist_window: tour.is_none(),
+        ..Default::default()
+    };
+    let result = eframe::run_native(
+        "cubeqc",
+        native,
+        Box::new(move |cc| {
+            let mut prefs: Prefs = if tour.is_some() {
+                Prefs::default()
+            } else {
+                cc.storage.and_then(|s| eframe::get_value(s, PREFS_KEY)).unwrap_or_default()
+            };
+            let mut opts = opts;
+            if auto_trigger {
+                prefs.auto_trigger = true;
+            }
+            let tour = tour.map(|dir| {
+                prefs.auto_trigger = true;
+                prefs.show_truth = true;
+                prefs.magnifier = false;
+                opts.sim_cubes = Some(screens::TOUR_CUBES);
+                screens::Tour::new(dir)
+            });
+            let ctx = cc.egui_ctx.clone();
+            let waker: controller::Waker = Box::new(move || ctx.request_repaint());
+            Ok(Box::new(EframeApp { app: CubeqcApp::new(opts, prefs, Some(waker)), tour }))
+        }),
+    );
+    result.map_err(|e| anyhow::anyhow!("the window could not be opened: {e}"))
+}
+
+/// The part of a frame a view shows: `zoom` × around the frame centre, with the view's aspect.
+/// Returns the region in frame px `[x0, y0, w, h]`.
+pub fn view_region(frame_w: f32, frame_h: f32, view: egui::Vec2, zoom: f32) -> [f32; 4] {
+    let zoom = zoom.max(1.0);
+    let mut w = frame_w / zoom;
+    let mut h = w * view.y / view.x.max(1.0);
+    if h > frame_h {
+        h = frame_h;
+        w = h * view.x / view.y.max(1.0);
+    }
+    [(frame_w - w) / 2.0, (frame_h - h) / 2.0, w, h]
+}
+
+/// Paints a frame texture showing `region` (frame px) in `rect`; returns the frame px → screen map.
+pub fn paint_region(
+    painter: &egui::Painter,
+    tex: &egui::TextureHandle,
+    rect: egui::Rect,
+    frame_size: [f32; 2],
+    region: [f32; 4],
+) -> impl Fn([f64; 2]) -> egui::Pos2 + use<> {
+    let uv = egui::Rect::from_min_size(
+        egui::pos2(region[0] / frame_size[0], region[1] / frame_size[1]),
+        egui::vec2(region[2] / frame_size[0], region[3] / frame_size[1]),
+    );
+    painter.image(tex.id(), rect, uv, egui::Color32::WHITE);
+    let scale = rect.width() / region[2].max(1.0);
+    let (min, r0) = (rect.min, [region[0], region[1]]);
+    move |p: [f64; 2]| egui::pos2(min.x + (p[0] as f32 - r0[0]) * scale, min.y + (p[1] as f32 - r0[1]) * scale)
+}
+
+/// Texture options of face images.
+pub fn image_options() -> egui::TextureOptions {
+    egui::TextureOptions::LINEAR
+}
+
+/// An egui image of a grey preview.
+pub fn colour_image(p: &crate::frame::Preview) -> egui::ColorImage {
+    egui::ColorImage::from_gray([p.width, p.height], &p.pixels)
+}
+
+pub type SharedFrame = Arc<crate::frame::Frame>;

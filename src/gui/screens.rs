@@ -1,0 +1,662 @@
+//! The other screens: the shift lead's reinspection queue, run history with CSV export, the
+//! calibration in use with its drift chart, settings with a batch runner; and the screenshot tour.
+
+use super::{colour_image, image_options, verdict_colour, CubeqcApp, Screen, UiCommand};
+use crate::analysis::FaceMeasurement;
+use crate::classify::Verdict;
+use crate::station::db::{Database, QueueRow, RunRow, StoredFace};
+use egui::{Color32, RichText};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::mpsc;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// A stored face image loaded (and measured again for its overlay) off the UI thread.
+pub struct LoadedImage {
+    pub camera: usize,
+    pub preview: Option<crate::frame::Preview>,
+    pub measurement: Option<FaceMeasurement>,
+    pub error: Option<String>,
+}
+
+#[derive(Default)]
+pub struct ReviewState {
+    pub filter: String,
+    pub rows: Vec<QueueRow>,
+    pub selected: Option<String>,
+    pub faces: Vec<StoredFace>,
+    pub images: Vec<(LoadedImage, Option<egui::TextureHandle>)>,
+    pub note: String,
+    pub message: Option<String>,
+    loaded: Option<Instant>,
+    loading: Option<mpsc::Receiver<LoadedImage>>,
+}
+
+#[derive(Default)]
+pub struct HistoryState {
+    pub runs: Vec<RunRow>,
+    pub export_path: String,
+    pub message: Option<String>,
+    loaded: Option<Instant>,
+}
+
+#[derive(Default)]
+pub struct SettingsState {
+    pub batch_dir: String,
+    batch: Option<BatchJob>,
+    pub batch_message: Option<String>,
+}
+
+struct BatchJob {
+    done: Arc<AtomicUsize>,
+    total: Arc<AtomicUsize>,
+    result: mpsc::Receiver<Result<String, String>>,
+}
+
+fn open_db(app: &CubeqcApp) -> Result<Database, String> {
+    Database::open(&app.db_path).map_err(|e| e.to_string())
+}
+
+impl ReviewState {
+    pub fn refresh(&mut self, app_db: Result<Database, String>) {
+        self.loaded = Some(Instant::now());
+        match app_db.and_then(|db| db.reinspection_queue(&self.filter).map_err(|e| e.to_string())) {
+            Ok(rows) => self.rows = rows,
+            Err(e) => self.message = Some(e),
+        }
+    }
+
+    /// Selects a cube: its stored faces now, its images (with overlays measured again) in the background.
+    pub fn select(&mut self, label: &str, db: Result<Database, String>, analysis: crate::analysis::AnalysisConfig) {
+        self.selected = Some(label.to_string());
+        self.images.clear();
+        self.faces = db.and_then(|db| db.cube_faces(label).map_err(|e| e.to_string())).unwrap_or_default();
+        let (tx, rx) = mpsc::channel();
+        let jobs: Vec<(usize, Option<String>)> = self.faces.iter().map(|f| (f.camera, f.image.clone())).collect();
+        let spawned = std::thread::Builder::new().name("review-loader".into()).spawn(move || {
+            for (camera, image) in jobs {
+                let loaded = match image {
+                    None => LoadedImage {
+                        camera,
+                        preview: None,
+                        measurement: None,
+                        error: Some(
+                            "no image stored (acceptable cubes are not archived unless storage.save_all_images)".into(),
+                        ),
+                    },
+                    Some(p) => match crate::analysis::cv::imread(std::path::Path::new(&p)) {
+                        Ok(frame) => LoadedImage {
+                            camera,
+                            preview: Some(frame.preview(640)),
+                            measurement: crate::analysis::analyze_face(&frame, &analysis).ok(),
+                            error: None,
+                        },
+                        Err(e) => LoadedImage { camera, preview: None, measurement: None, error: Some(e.to_string()) },
+                    },
+                };
+                if tx.send(loaded).is_err() {
+                    break;
+                }
+            }
+        });
+        if spawned.is_ok() {
+            self.loading = Some(rx);
+        }
+    }
+
+    fn poll(&mut self, ctx: &egui::Context) {
+        let Some(rx) = &self.loading else { return };
+        while let Ok(img) = rx.try_recv() {
+            let tex = img
+                .preview
+                .as_ref()
+                .map(|p| ctx.load_texture(format!("review{}", img.camera), colour_image(p), image_options()));
+            self.images.push((img, tex));
+        }
+    }
+
+    pub fn images_done(&self) -> bool {
+        self.images.len() >= self.faces.len()
+    }
+}
+
+fn analysis_config(app: &CubeqcApp) -> crate::analysis::AnalysisConfig {
+    if app.cfg.analysis.analysis.is_file() {
+        crate::analysis::AnalysisConfig::load(&app.cfg.analysis.analysis).unwrap_or_default()
+    } else {
+        Default::default()
+    }
+}
+
+pub fn reinspection_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+    if app.review.loaded.is_none_or(|t| t.elapsed() > Duration::from_secs(3)) {
+        let db = open_db(app);
+        app.review.refresh(db);
+    }
+    app.review.poll(ui.ctx());
+    egui::Panel::left("queue").default_size(460.0).show(ui, |ui| {
+        ui.heading("Reinspection queue");
+        ui.horizontal(|ui| {
+            ui.label("filter by reason:");
+            if ui.text_edit_singleline(&mut app.review.filter).changed() {
+                let db = open_db(app);
+                app.review.refresh(db);
+            }
+        });
+        ui.label(format!("{} cubes", app.review.rows.len()));
+        egui::ScrollArea::vertical().show(ui, |ui| {
+            let rows = app.review.rows.clone();
+            for r in rows {
+                let text = format!(
+                    "{}  {}  {}{}",
+                    r.label,
+                    r.verdict.as_deref().unwrap_or(&r.state),
+                    if r.reasons.is_empty() { r.note.clone().unwrap_or_default() } else { r.reasons.clone() },
+                    r.decision.as_ref().map(|d| format!("  [{d}]")).unwrap_or_default()
+                );
+                let selected = app.review.selected.as_deref() == Some(r.label.as_str());
+                if ui.selectable_label(selected, RichText::new(text).monospace()).clicked() {
+                    let db = open_db(app);
+                    let cfg = analysis_config(app);
+                    app.review.select(&r.label, db, cfg);
+                }
+            }
+        });
+    });
+    egui::CentralPanel::default_margins().show(ui, |ui| {
+        let Some(label) = app.review.selected.clone() else {
+            ui.label("Select a cube to see its six stored faces and record a decision.");
+            return;
+        };
+        ui.heading(format!("Cube {label}"));
+        egui::ScrollArea::vertical().show(ui, |ui| {
+            let w = ((ui.available_width() - 16.0) / 3.0).max(120.0);
+            ui.horizontal_wrapped(|ui| {
+                for (img, tex) in &app.review.images {
+                    ui.vertical(|ui| {
+                        ui.label(format!("camera {}", img.camera));
+                        match (tex, &img.preview) {
+                            (Some(t), Some(p)) => {
+                                let size = egui::vec2(w, w * 0.75);
+                                let (rect, _) = ui.allocate_exact_size(size, egui::Sense::hover());
+                                let painter = ui.painter_at(rect);
+                                let frame_size = [(p.width * p.step) as f32, (p.height * p.step) as f32];
+                                let region = super::view_region(frame_size[0], frame_size[1], size, app.prefs.zoom);
+                                let f = super::paint_region(&painter, t, rect, frame_size, region);
+                                let scale = rect.width() / region[2].max(1.0);
+                                if let Some(m) = &img.measurement {
+                                    for s in &m.overlay.edge_lines {
+                                        painter.line_segment(
+                                            [f(s.a), f(s.b)],
+                                            egui::Stroke::new(1.5, Color32::from_rgb(60, 255, 60)),
+                                        );
+                                    }
+                                    if let Some(c) = &m.overlay.hole_circle {
+                                        painter.circle_stroke(
+                                            f(c.centre),
+                                            c.r as f32 * scale,
+                                            egui::Stroke::new(1.5, Color32::YELLOW),
+                                        );
+                                    }
+                                    for r in &m.overlay.protrusions {
+                                        let pts: Vec<egui::Pos2> = r.iter().map(|q| f(*q)).collect();
+                                        painter
+                                            .add(egui::Shape::closed_line(pts, egui::Stroke::new(1.5, Color32::RED)));
+                                    }
+                                }
+                            }
+                            _ => {
+                                ui.label(RichText::new(img.error.clone().unwrap_or_default()).weak());
+                            }
+                        }
+                    });
+                }
+                if !app.review.images_done() {
+                    ui.spinner();
+                }
+            });
+            ui.separator();
+            egui::Grid::new("stored_faces").striped(true).show(ui, |ui| {
+                for h in [
+                    "camera",
+                    "face",
+                    "platform",
+                    "status",
+                    "x_hole",
+                    "y_hole",
+                    "size_x",
+                    "size_y",
+                    "raw x_hole",
+                    "raw y_hole",
+                    "P_bump",
+                    "hole Ø",
+                ] {
+                    ui.label(RichText::new(h).strong());
+                }
+                ui.end_row();
+                for f in &app.review.faces {
+                    ui.label(f.camera.to_string());
+                    ui.label(f.face.to_string());
+                    ui.label(f.platform.to_string());
+                    ui.label(if f.status == "ok" {
+                        f.status.clone()
+                    } else {
+                        format!("{}: {}", f.status, f.reason.clone().unwrap_or_default())
+                    });
+                    for i in 0..4 {
+                        ui.label(f.values_mm.map(|v| format!("{:.4}", v[i])).unwrap_or_default());
+                    }
+                    for i in 0..2 {
+                        ui.label(f.raw_mm.map(|v| format!("{:.4}", v[i])).unwrap_or_default());
+                    }
+                    ui.label(f.p_bump.map(|v| format!("{v:.2}")).unwrap_or_default());
+                    ui.label(f.hole_d_mm.map(|v| format!("{v:.3}")).unwrap_or_default());
+                    ui.end_row();
+                }
+            });
+            ui.separator();
+            ui.horizontal(|ui| {
+                ui.label("user:");
+                ui.text_edit_singleline(&mut app.prefs.user);
+                ui.label("note:");
+                ui.text_edit_singleline(&mut app.review.note);
+            });
+            ui.horizontal(|ui| {
+                for (decision, text) in [("remeasure", "Re-measure"), ("accept", "Accept"), ("reject", "Reject")] {
+                    if ui.button(RichText::new(text).size(16.0)).clicked() {
+                        let r = open_db(app).and_then(|db| {
+                            db.record_decision(&label, &app.prefs.user, decision, &app.review.note)
+                                .map_err(|e| e.to_string())
+                        });
+                        app.review.message = Some(match r {
+                            Ok(()) => format!("{label}: {decision} recorded by {}", app.prefs.user),
+                            Err(e) => e,
+                        });
+                        app.review.note.clear();
+                        let db = open_db(app);
+                        app.review.refresh(db);
+                    }
+                }
+            });
+            if let Some(m) = &app.review.message {
+                ui.label(m);
+            }
+            if let Ok(db) = open_db(app) {
+                for (utc, user, decision, note) in db.decisions(&label).unwrap_or_default() {
+                    ui.label(RichText::new(format!("{utc}  {user}: {decision}  {note}")).monospace());
+                }
+            }
+        });
+    });
+}
+
+pub fn history_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+    if app.history.loaded.is_none_or(|t| t.elapsed() > Duration::from_secs(3)) {
+        app.history.loaded = Some(Instant::now());
+        match open_db(app).and_then(|db| db.runs().map_err(|e| e.to_string())) {
+            Ok(r) => app.history.runs = r,
+            Err(e) => app.history.message = Some(e),
+        }
+    }
+    egui::CentralPanel::default_margins().show(ui, |ui| {
+        ui.heading("Runs");
+        ui.horizontal(|ui| {
+            ui.label("export folder:");
+            if app.history.export_path.is_empty() {
+                app.history.export_path = "out".into();
+            }
+            ui.text_edit_singleline(&mut app.history.export_path);
+        });
+        egui::Grid::new("runs").striped(true).show(ui, |ui| {
+            for h in [
+                "run",
+                "started",
+                "ended",
+                "status",
+                "mode",
+                "cubes",
+                "acceptable",
+                "reinspect",
+                "defective",
+                "unaccounted",
+                "",
+            ] {
+                ui.label(RichText::new(h).strong());
+            }
+            ui.end_row();
+            for r in app.history.runs.clone() {
+                ui.label(r.id.to_string());
+                ui.label(&r.started_utc);
+                ui.label(r.ended_utc.clone().unwrap_or_default());
+                ui.label(&r.status);
+                ui.label(&r.mode);
+                ui.label(r.counts.cubes.to_string());
+                ui.label(RichText::new(r.counts.acceptable.to_string()).color(verdict_colour(Verdict::Acceptable)));
+                ui.label(RichText::new(r.counts.reinspect.to_string()).color(verdict_colour(Verdict::Reinspect)));
+                ui.label(RichText::new(r.counts.defective.to_string()).color(verdict_colour(Verdict::Defective)));
+                ui.label(r.counts.unaccounted.to_string());
+                ui.horizontal(|ui| {
+                    if ui.button("Export CSV…").clicked() {
+                        let picked = rfd::FileDialog::new().set_file_name(format!("run-{}.csv", r.id)).save_file();
+                        if let Some(p) = picked {
+                            app.history.message = Some(export(app, r.id, p));
+                        } else {
+                            app.history.message =
+                                Some("no file chosen (without a file dialog use Export to folder)".into());
+                        }
+                    }
+                    if ui.button("Export to folder").clicked() {
+                        let p = PathBuf::from(&app.history.export_path).join(format!("run-{}.csv", r.id));
+                        app.history.message = Some(export(app, r.id, p));
+                    }
+                });
+                ui.end_row();
+            }
+        });
+        if let Some(m) = &app.history.message {
+            ui.label(m);
+        }
+    });
+}
+
+fn export(app: &CubeqcApp, run: i64, path: PathBuf) -> String {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        let _ = std::fs::create_dir_all(dir);
+    }
+    match open_db(app).and_then(|db| db.export_run_csv(run, &path).map_err(|e| e.to_string())) {
+        Ok(n) => format!("run {run}: {n} rows written to {}", path.display()),
+        Err(e) => e,
+    }
+}
+
+pub fn calibration_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+    egui::CentralPanel::default_margins().show(ui, |ui| {
+        ui.heading("Calibration");
+        match &app.calibration {
+            None => {
+                ui.label("No calibration in use: measurements are raw (analysis.calibration in config/station.toml).");
+            }
+            Some((path, c)) => {
+                let i = &c.calibration;
+                egui::Grid::new("cal").show(ui, |ui| {
+                    let rows = [
+                        ("file", path.display().to_string()),
+                        ("station", i.station.clone()),
+                        (
+                            "created",
+                            format!(
+                                "{}{}",
+                                i.created,
+                                super::calibration_age_days(&i.created)
+                                    .map(|d| format!(" ({d:.1} days ago)"))
+                                    .unwrap_or_default()
+                            ),
+                        ),
+                        ("software", i.software.clone()),
+                        (
+                            "reference configuration",
+                            format!(
+                                "camera {}, platform {}, orientation {}",
+                                i.reference.camera, i.reference.platform, i.reference.orientation
+                            ),
+                        ),
+                        (
+                            "configurations",
+                            format!(
+                                "{} ({} cameras × {} platforms × 4 orientations), {} not kept",
+                                c.configs.len(),
+                                i.cameras,
+                                i.platforms,
+                                c.problems.len()
+                            ),
+                        ),
+                        ("campaign", format!("{} cubes", i.cubes)),
+                        (
+                            "reproducibility (hole positions)",
+                            format!(
+                                "{:.1} µm before, {:.2} µm after correction",
+                                i.spread_before_um, i.spread_after_um
+                            ),
+                        ),
+                    ];
+                    for (k, v) in rows {
+                        ui.label(RichText::new(k).strong());
+                        ui.label(v);
+                        ui.end_row();
+                    }
+                });
+            }
+        }
+        ui.separator();
+        ui.heading("Reference-cube drift checks");
+        let log = std::path::Path::new("calibration/drift.csv");
+        match read_drift(log) {
+            Ok(rows) if !rows.is_empty() => {
+                use egui_plot::{Line, Plot, PlotPoints};
+                Plot::new("drift").height(260.0).legend(egui_plot::Legend::default()).show(ui, |p| {
+                    for (k, name) in ["hole_u_um", "hole_v_um", "size_u_um", "size_v_um"].iter().enumerate() {
+                        let pts: PlotPoints = rows.iter().enumerate().map(|(i, r)| [i as f64, r[k]]).collect();
+                        p.line(Line::new(*name, pts));
+                    }
+                });
+            }
+            Ok(_) | Err(_) => {
+                ui.label(format!(
+                    "No checks logged yet in {} (cubeqc calibrate check … --log {}).",
+                    log.display(),
+                    log.display()
+                ));
+            }
+        }
+    });
+}
+
+fn read_drift(path: &std::path::Path) -> Result<Vec<[f64; 4]>, String> {
+    let mut r = csv::Reader::from_path(path).map_err(|e| e.to_string())?;
+    let mut out = Vec::new();
+    for rec in r.records() {
+        let rec = rec.map_err(|e| e.to_string())?;
+        let v = |i: usize| rec.get(i).and_then(|s| s.parse::<f64>().ok()).unwrap_or(f64::NAN);
+        out.push([v(3), v(4), v(5), v(6)]);
+    }
+    Ok(out)
+}
+
+pub fn settings_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+    egui::CentralPanel::default_margins().show(ui, |ui| {
+        egui::ScrollArea::vertical().show(ui, |ui| {
+            ui.heading("Criteria in force");
+            let c = &app.criteria;
+            egui::Grid::new("criteria").show(ui, |ui| {
+                let rows = [
+                    (
+                        "hole position",
+                        format!(
+                            "nominal {} mm; reinspect beyond ±{} mm, defective beyond ±{} mm",
+                            c.hole.nominal_mm, c.hole.reinspect_mm, c.hole.defect_mm
+                        ),
+                    ),
+                    ("size", format!("nominal {} mm; reinspect beyond ±{} mm", c.size.nominal_mm, c.size.reinspect_mm)),
+                    (
+                        "protrusion P_bump",
+                        format!("reinspect above {}, defective above {}", c.bump.reinspect, c.bump.defect),
+                    ),
+                    (
+                        "category cuts",
+                        format!(
+                            "X face {:?} mm, Y face {:?} mm, limit ±{} mm",
+                            c.categories.x_face_cuts_mm, c.categories.y_face_cuts_mm, c.categories.xy_limit_mm
+                        ),
+                    ),
+                ];
+                for (k, v) in rows {
+                    ui.label(RichText::new(k).strong());
+                    ui.label(v);
+                    ui.end_row();
+                }
+            });
+            ui.label(RichText::new(format!("from {}", app.cfg.analysis.criteria.display())).weak());
+            ui.separator();
+            ui.heading("Operator preferences");
+            ui.horizontal(|ui| {
+                ui.label("cubes per sorting-box slot:");
+                ui.add(egui::DragValue::new(&mut app.prefs.slot_capacity).range(1..=10_000));
+            });
+            ui.separator();
+            ui.heading("Batch analysis of a folder");
+            ui.horizontal(|ui| {
+                ui.text_edit_singleline(&mut app.settings.batch_dir);
+                if ui.button("Choose…").clicked() {
+                    if let Some(p) = rfd::FileDialog::new().pick_folder() {
+                        app.settings.batch_dir = p.display().to_string();
+                    }
+                }
+                let running = app.settings.batch.is_some();
+                if ui
+                    .add_enabled(!running && !app.settings.batch_dir.is_empty(), egui::Button::new("Run batch"))
+                    .clicked()
+                {
+                    start_batch(app);
+                }
+            });
+            poll_batch(app, ui);
+            ui.separator();
+            ui.heading("Station configuration (config/station.toml)");
+            let text = toml::to_string_pretty(&app.cfg).unwrap_or_else(|e| e.to_string());
+            ui.label(RichText::new(text).monospace().small());
+        });
+    });
+}
+
+fn start_batch(app: &mut CubeqcApp) {
+    let dir = PathBuf::from(&app.settings.batch_dir);
+    let analysis = analysis_config(app);
+    let criteria = app.criteria.clone();
+    let calibration = app.calibration.as_ref().map(|(_, c)| c.clone());
+    let (done, total) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)));
+    let (d, t) = (done.clone(), total.clone());
+    let (tx, rx) = mpsc::channel();
+    let spawned = std::thread::Builder::new().name("gui-batch".into()).spawn(move || {
+        let opts = crate::batch::BatchOptions {
+            out: dir.join("results"),
+            dir,
+            analysis,
+            criteria,
+            reinspection_pass: false,
+            jobs: 0,
+            calibration,
+        };
+        let r = crate::batch::run(&opts, &|n, of| {
+            d.store(n, Ordering::Relaxed);
+            t.store(of, Ordering::Relaxed);
+        });
+        let _ = tx.send(r.map(|s| s.paragraph()).map_err(|e| e.to_string()));
+    });
+    match spawned {
+        Ok(_) => app.settings.batch = Some(BatchJob { done, total, result: rx }),
+        Err(e) => app.settings.batch_message = Some(e.to_string()),
+    }
+}
+
+fn poll_batch(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+    if let Some(job) = &app.settings.batch {
+        let (n, of) = (job.done.load(Ordering::Relaxed), job.total.load(Ordering::Relaxed).max(1));
+        ui.add(egui::ProgressBar::new(n as f32 / of as f32).text(format!("{n}/{of} faces")));
+        if let Ok(r) = job.result.try_recv() {
+            app.settings.batch_message = Some(r.unwrap_or_else(|e| e));
+            app.settings.batch = None;
+        }
+        ui.ctx().request_repaint_after(Duration::from_millis(200));
+    }
+    if let Some(m) = &app.settings.batch_message {
+        ui.label(m);
+    }
+}
+
+/// Cubes the screenshot tour runs before it photographs the screens.
+pub const TOUR_CUBES: usize = 14;
+
+/// The screenshot tour: runs the simulated station, then saves each screen as PNG and closes.
+pub struct Tour {
+    dir: PathBuf,
+    step: usize,
+    wait_until: Option<Instant>,
+    started: Instant,
+    pending: Arc<AtomicUsize>,
+}
+
+const TOUR_SCREENS: [(Screen, &str); 5] = [
+    (Screen::Live, "live"),
+    (Screen::Reinspection, "reinspection"),
+    (Screen::History, "history"),
+    (Screen::Calibration, "calibration"),
+    (Screen::Settings, "settings"),
+];
+
+impl Tour {
+    pub fn new(dir: PathBuf) -> Self {
+        Self { dir, step: 0, wait_until: None, started: Instant::now(), pending: Arc::new(AtomicUsize::new(0)) }
+    }
+
+    pub fn step(&mut self, app: &mut CubeqcApp, ctx: &egui::Context) {
+        ctx.request_repaint();
+        // Phase 1: let the station sort a few cubes (or give up waiting after two minutes).
+        if self.step == 0 {
+            let enough = app.link.counts.cubes >= TOUR_CUBES.saturating_sub(6);
+            if !enough && self.started.elapsed() < Duration::from_secs(120) {
+                return;
+            }
+            app.prefs.auto_trigger = false;
+            app.prefs.magnifier = false;
+            self.step = 1;
+        }
+        let k = self.step - 1;
+        if k >= TOUR_SCREENS.len() {
+            if self.pending.load(Ordering::SeqCst) == 0 {
+                ctx.send_viewport_cmd(egui::ViewportCommand::Close);
+            }
+            return;
+        }
+        let (screen, name) = TOUR_SCREENS[k];
+        match self.wait_until {
+            None => {
+                app.push(UiCommand::Show(screen));
+                if screen == Screen::Reinspection {
+                    let db = open_db(app);
+                    app.review.refresh(db);
+                    if let Some(first) = app.review.rows.first().map(|r| r.label.clone()) {
+                        let db = open_db(app);
+                        let cfg = analysis_config(app);
+                        app.review.select(&first, db, cfg);
+                    }
+                }
+                self.wait_until = Some(
+                    Instant::now() + Duration::from_millis(if screen == Screen::Reinspection { 15_000 } else { 800 }),
+                );
+            }
+            Some(t)
+                if Instant::now() >= t
+                    || (screen == Screen::Reinspection && app.review.images_done() && !app.review.faces.is_empty()) =>
+            {
+                let path = self.dir.join(format!("{name}.png"));
+                let pending = self.pending.clone();
+                pending.fetch_add(1, Ordering::SeqCst);
+                ctx.request_screenshot(move |img| {
+                    let rgba: Vec<u8> = img.pixels.iter().flat_map(|c| c.to_array()).collect();
+                    match image::RgbaImage::from_raw(img.size[0] as u32, img.size[1] as u32, rgba) {
+                        Some(buf) => match buf.save(&path) {
+                            Ok(()) => eprintln!("wrote {}", path.display()),
+                            Err(e) => eprintln!("cannot write {}: {e}", path.display()),
+                        },
+                        None => eprintln!("screenshot of unexpected size"),
+                    }
+                    pending.fetch_sub(1, Ordering::SeqCst);
+                });
+                self.wait_until = None;
+                self.step += 1;
+            }
+            Some(_) => {}
+        }
+    }
+}

@@ -1,0 +1,101 @@
+//! The operator application driven through egui_kittest on the simulated station: Trigger by its
+//! label and by the space bar, the verdict and readouts of the new cube, the emergency stop reaching
+//! the controller, and a decision recorded in the reinspection queue.
+
+use cubeqc::gui::{AppOptions, CubeqcApp, Prefs};
+use cubeqc::station::db::Database;
+use cubeqc::station::{Mode, StationConfig};
+use egui_kittest::kittest::Queryable;
+use egui_kittest::Harness;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+fn app(dir: &Path, cubes: usize) -> (CubeqcApp, PathBuf) {
+    std::env::set_current_dir(env!("CARGO_MANIFEST_DIR")).unwrap();
+    let mut config = StationConfig::load(Path::new("config/station.toml")).unwrap();
+    config.sim.speed = 4.0;
+    config.storage.images = dir.join("images");
+    let db = dir.join("gui.sqlite");
+    let opts = AppOptions { config, db: db.clone(), sim_cubes: Some(cubes) };
+    let prefs = Prefs { user: "lead".into(), ..Prefs::default() };
+    (CubeqcApp::new(opts, prefs, None), db)
+}
+
+/// Steps the UI in real time until `done` holds.
+fn wait(h: &mut Harness<'_, CubeqcApp>, what: &str, done: impl Fn(&CubeqcApp) -> bool) {
+    let deadline = Instant::now() + Duration::from_secs(90);
+    while !done(h.state()) {
+        assert!(Instant::now() < deadline, "timed out waiting for {what}; log: {:?}", h.state().link.log);
+        h.step();
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    h.step();
+}
+
+fn harness(app: CubeqcApp) -> Harness<'static, CubeqcApp> {
+    Harness::builder().with_size([1600.0, 1000.0]).build_ui_state(|ui, app: &mut CubeqcApp| app.show(ui), app)
+}
+
+#[test]
+fn trigger_shows_the_new_cube_and_space_triggers_too() {
+    let dir = tempfile::tempdir().unwrap();
+    let (app, _) = app(dir.path(), 6);
+    assert!(app.start_error.is_none(), "{:?}", app.start_error);
+    let mut h = harness(app);
+    wait(&mut h, "the station to be ready", |a| a.link.ready());
+    // Three cycles bring the first cube to point 2, where it is classified.
+    for k in 1..=3u64 {
+        if k == 2 {
+            h.key_press(egui::Key::Space);
+        } else {
+            h.get_by_label("TRIGGER").click();
+        }
+        wait(&mut h, "the cycle", |a| a.link.cycle == k && a.link.ready());
+    }
+    let cube = h.state().link.last_cube.clone().expect("a classified cube");
+    assert_eq!(cube.label, "1-00001");
+    // Its verdict, large, and its readouts on screen.
+    h.get_by_label(&cube.result.verdict.as_str().to_uppercase());
+    h.get_all_by_label("1-00001").next().expect("the cube's label on screen");
+    let (_, f, _) = h.state().link.faces[3].clone().expect("camera 4 analysed");
+    let m = f.result.expect("camera 4 measured");
+    h.get_by_label(&format!("{:.4}", m.x_hole_mm));
+    h.get_by_label(&format!("{:.4}", m.size_y_mm));
+    assert!(h.state().link.frames.iter().all(|f| f.is_some()), "all six cameras delivered");
+}
+
+#[test]
+fn emergency_stop_reaches_the_controller_and_review_records_a_decision() {
+    let dir = tempfile::tempdir().unwrap();
+    let (app, db) = app(dir.path(), 6);
+    let mut h = harness(app);
+    wait(&mut h, "the station to be ready", |a| a.link.ready());
+    for k in 1..=2u64 {
+        h.get_by_label("TRIGGER").click();
+        wait(&mut h, "the cycle", |a| a.link.cycle == k && a.link.ready());
+    }
+    h.get_by_label("EMERGENCY STOP").click();
+    wait(
+        &mut h,
+        "the controller's emergency-stop fault",
+        |a| matches!(&a.link.mode, Mode::Faulted { kind, state_known: false, .. } if kind == "emergency stop"),
+    );
+    h.get_by_label("Trigger unavailable: emergency stop fault: acknowledge it");
+    // Acknowledging clears the carousel: both cubes on it go to reinspection.
+    h.get_by_label("Acknowledge fault").click();
+    wait(&mut h, "the station to be ready again", |a| a.link.ready() && a.link.counts.reinspect == 2);
+
+    h.get_by_label("Reinspection queue").click();
+    wait(&mut h, "the queue", |a| a.review.rows.len() == 2);
+    let first = h.state().review.rows[0].label.clone();
+    h.get_by_label_contains(&first).click();
+    wait(&mut h, "the stored faces", |a| a.review.selected.as_deref() == Some(first.as_str()));
+    h.get_by_label("Accept").click();
+    h.step();
+    let d = Database::open(&db).unwrap();
+    let decisions = d.decisions(&first).unwrap();
+    assert_eq!(decisions.len(), 1, "{decisions:?}");
+    assert_eq!((decisions[0].1.as_str(), decisions[0].2.as_str()), ("lead", "accept"));
+    let c = d.cubes(None).unwrap().into_iter().find(|c| c.label == first).unwrap();
+    assert_eq!(c.state, "flagged", "the original result is kept");
+}
