@@ -12,6 +12,7 @@ pub mod board;
 pub mod camera;
 pub mod clock;
 pub mod serial;
+pub mod xarm;
 
 pub use board::{BoardError, Inputs};
 pub use camera::{CameraError, CameraSource};

@@ -167,10 +167,11 @@ mod tests {
         assert_eq!(c.at(POINT1_POSITION).unwrap().cube.label, "b");
         assert_eq!(c.advance().unwrap().cube.label, "a", "a drops after three steps");
         assert_eq!(c.occupied(), 1);
-        for _ in 0..5 {
-            assert!(c.advance().is_some_and(|s| s.cube.label == "b") || c.occupied() == 1);
-        }
+        assert_eq!(c.advance().unwrap().cube.label, "b");
         assert_eq!(c.occupied(), 0);
+        for _ in 0..4 {
+            assert!(c.advance().is_none());
+        }
         assert_eq!(c.platform_at(LOAD_POSITION), 1, "eight steps are a full turn");
     }
 
