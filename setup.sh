@@ -63,6 +63,16 @@ build_simboard() {
   export CUBEQC_SIMBOARD="${CARGO_TARGET_DIR:-$PWD/assets/firmware/simtest/target}/release/cubeqc-simboard"
 }
 
+# The official xArm Python SDK, used by the tests as a protocol client of the simulated arm.
+setup_xarm_sdk() {
+  if [ ! -x .venv-xarm/bin/python ] || ! .venv-xarm/bin/python -c "import xarm" 2>/dev/null; then
+    log "creating .venv-xarm with xarm-python-sdk 1.18.4"
+    python3 -m venv .venv-xarm
+    .venv-xarm/bin/pip install --quiet --disable-pip-version-check xarm-python-sdk==1.18.4
+  fi
+  export CUBEQC_XARM_PYTHON="$PWD/.venv-xarm/bin/python"
+}
+
 install_system_packages
 check_rust
 
@@ -89,6 +99,7 @@ case "${1:-}" in
     log "firmware tests in simavr"
     cargo test --manifest-path "$fw" --quiet
     build_simboard
+    setup_xarm_sdk
     log "cargo test"
     cargo test --all-targets --quiet
     ;;

@@ -96,6 +96,22 @@ pub enum Command {
     Reproducibility(ReproArgs),
     /// Run the station headless: triggers itself, prints a line per cube and a summary line.
     Run(RunArgs),
+    /// Run the simulated xArm alone on 127.0.0.1 until stopped (the SDK expects reports on 30002).
+    SimArm {
+        #[arg(long, default_value_t = crate::hardware::xarm::SIM_CONTROL_PORT)]
+        control_port: u16,
+        #[arg(long, default_value_t = crate::hardware::xarm::REPORT_PORT)]
+        report_port: u16,
+        /// Simulated seconds per wall second for motion.
+        #[arg(long, default_value_t = 1.0)]
+        speed: f64,
+        /// Fault to act out once: collision, estop, joint-limit, suction, drop. Repeatable.
+        #[arg(long)]
+        inject: Vec<String>,
+    },
+    /// The robot arm.
+    #[command(subcommand)]
+    Arm(ArmCommand),
     /// Open the operator application (the default without arguments).
     Gui {
         /// The station configuration.
@@ -124,6 +140,20 @@ pub enum Command {
         /// Criteria the other limits are taken from.
         #[arg(long)]
         criteria: Option<PathBuf>,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum ArmCommand {
+    /// Connect, read version, state and errors, enable, move to home and back, switch the vacuum on and
+    /// off reading the suction sensor; exit 0 only when every step succeeds.
+    Check {
+        #[arg(long, default_value = "127.0.0.1")]
+        host: String,
+        #[arg(long, default_value_t = 502)]
+        control_port: u16,
+        #[arg(long, default_value_t = crate::hardware::xarm::REPORT_PORT)]
+        report_port: u16,
     },
 }
 
@@ -316,6 +346,12 @@ pub fn main() -> ExitCode {
         (Some(Command::Compare { reference, faces, plot }), None) => run_compare(reference, faces, plot),
         (Some(Command::Cuts { from, criteria }), None) => run_cuts(from, criteria),
         (Some(Command::Run(args)), None) => run_station(args),
+        (Some(Command::SimArm { control_port, report_port, speed, inject }), None) => {
+            run_sim_arm(control_port, report_port, speed, &inject)
+        }
+        (Some(Command::Arm(ArmCommand::Check { host, control_port, report_port })), None) => {
+            run_arm_check(&host, control_port, report_port)
+        }
         (Some(Command::Gui { config, db, auto_trigger }), None) => run_gui(&config, db, auto_trigger),
         (Some(Command::Screenshots { out, config }), None) => run_screenshots(out, &config),
         (Some(Command::Calibrate(c)), None) => run_calibrate(c),
@@ -386,6 +422,98 @@ fn run_simulate(args: SimulateArgs) -> anyhow::Result<ExitCode> {
         args.jpeg.map(|q| format!(", JPEG quality {q}")).unwrap_or_default(),
     );
     Ok(ExitCode::SUCCESS)
+}
+
+fn run_sim_arm(control_port: u16, report_port: u16, speed: f64, inject: &[String]) -> anyhow::Result<ExitCode> {
+    use crate::sim::arm::{ArmFault, SimArm};
+    let faults =
+        inject.iter().map(|s| s.parse::<ArmFault>()).collect::<Result<Vec<_>, _>>().map_err(|e| anyhow::anyhow!(e))?;
+    let arm = SimArm::start(control_port, report_port, speed, std::sync::Arc::new(|_| true))
+        .with_context(|| format!("cannot listen on 127.0.0.1:{control_port} and :{report_port}"))?;
+    for f in faults {
+        arm.inject(f);
+    }
+    println!(
+        "simulated xArm 6 on 127.0.0.1:{} (reports on {}); a cube is always under the cup",
+        arm.control_port, arm.report_port
+    );
+    loop {
+        std::thread::sleep(std::time::Duration::from_secs(3600));
+    }
+}
+
+fn run_arm_check(host: &str, control_port: u16, report_port: u16) -> anyhow::Result<ExitCode> {
+    use crate::hardware::xarm::{protocol, XArm};
+    use std::time::Duration;
+    let mut ok = true;
+    let mut step = |name: &str, r: Result<String, crate::hardware::xarm::ArmError>| match r {
+        Ok(s) => println!("ok    {name}: {s}"),
+        Err(e) => {
+            ok = false;
+            println!("FAIL  {name}: {e}");
+        }
+    };
+    let mut arm = match XArm::connect(host, control_port, Some(report_port), Duration::from_secs(2)) {
+        Ok(a) => a,
+        Err(e) => {
+            println!("FAIL  connect {host}:{control_port}: {e}");
+            return Ok(ExitCode::from(1));
+        }
+    };
+    step("connect", Ok(format!("{host}:{control_port}, version {}", arm.version)));
+    let st = arm.state();
+    step("state", st.map(|s| s.to_string()));
+    let ew = arm.error_warn();
+    step(
+        "error/warning",
+        ew.map(|(e, w)| format!("{e} ({}), {w} ({})", protocol::error_text(e), protocol::warning_text(w))),
+    );
+    let r = arm.clean_error().and_then(|_| arm.enable());
+    step("enable", r.map(|_| "motors on, position mode, ready".to_string()));
+    let start = arm.pose();
+    step(
+        "pose",
+        start
+            .as_ref()
+            .map(|p| format!("{p:.1?}"))
+            .map_err(|e| crate::hardware::xarm::ArmError::Protocol(e.to_string())),
+    );
+    let home = crate::sim::arm::HOME_POSE;
+    let r = arm.move_line(home, 100.0, 1000.0).and_then(|_| arm.wait_motion(Duration::from_secs(30)));
+    step("move to home", r.map(|_| format!("{home:.1?}")));
+    if let Ok(p) = start {
+        let r = arm.move_line(p, 100.0, 1000.0).and_then(|_| arm.wait_motion(Duration::from_secs(30)));
+        step("move back", r.map(|_| format!("{p:.1?}")));
+    }
+    let r = arm.set_vacuum(true).and_then(|_| {
+        std::thread::sleep(Duration::from_millis(300));
+        arm.suction()
+    });
+    step(
+        "vacuum on",
+        r.map(|s| format!("suction sensor {}", if s { "on (object held)" } else { "off (nothing held)" })),
+    );
+    let r = arm.set_vacuum(false).and_then(|_| arm.suction());
+    step(
+        "vacuum off",
+        r.and_then(|s| {
+            if s {
+                Err(crate::hardware::xarm::ArmError::Protocol("suction still on".into()))
+            } else {
+                Ok("suction sensor off".into())
+            }
+        }),
+    );
+    match arm.report() {
+        Some((r, age)) => step(
+            "report stream",
+            Ok(format!("state {}, error {}, {:.0} ms old", r.state, r.error, age.as_secs_f64() * 1e3)),
+        ),
+        None => {
+            step("report stream", Err(crate::hardware::xarm::ArmError::Protocol("no report frame received".into())))
+        }
+    }
+    Ok(ExitCode::from(if ok { 0 } else { 1 }))
 }
 
 fn station_config(path: &std::path::Path) -> anyhow::Result<crate::station::StationConfig> {

@@ -1,6 +1,7 @@
 //! The simulated world: a population of cubes with known truth, a station with systematics, and a
 //! renderer of what each camera sees. Everything is deterministic for a seed.
 
+pub mod arm;
 pub mod config;
 pub mod cube;
 pub mod dataset;

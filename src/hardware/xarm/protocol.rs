@@ -299,7 +299,7 @@ mod tests {
             mode: 0,
             cmdnum: 1,
             joints_rad: [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.0],
-            pose: [200.0, 0.0, 150.0, 3.14, 0.0, 0.0],
+            pose: [200.0, 0.0, 150.0, 3.0, 0.0, 0.0],
             motors_enabled: 0x3F,
             error: 31,
             warn: 0,

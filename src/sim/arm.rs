@@ -1,0 +1,455 @@
+//! The simulated xArm 6: a server on 127.0.0.1 speaking the controller's private protocol on a
+//! control port and streaming rich reports (587-byte frames, 10 Hz) on a report port, with a motion
+//! model (moves take time; the state is 1 while moving, then 2), the vacuum gripper (the suction
+//! sensor TI0 comes on 100 ms after TO0 = 1, TO1 = 0 when a cube is under the cup) and injectable
+//! faults. The official Python SDK connects to it (see `tests/sdk/`).
+
+use crate::hardware::xarm::protocol::{self, reg, state, Report, Response};
+use std::collections::HashSet;
+use std::io::{Read, Write};
+use std::net::{TcpListener, TcpStream};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+/// Faults the simulated arm acts out once.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum ArmFault {
+    /// The next move stops with error 31 (collision caused abnormal current).
+    Collision,
+    /// The controller's emergency-stop button (error 1) at the next move.
+    EmergencyStop,
+    /// The next joint move is refused with error 23 (joint limit).
+    JointLimit,
+    /// The suction sensor never comes on at the next grip.
+    SuctionFail,
+    /// Every connection is dropped at the next command.
+    Drop,
+}
+
+impl std::str::FromStr for ArmFault {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Ok(match s {
+            "collision" => ArmFault::Collision,
+            "estop" => ArmFault::EmergencyStop,
+            "joint-limit" => ArmFault::JointLimit,
+            "suction" => ArmFault::SuctionFail,
+            "drop" => ArmFault::Drop,
+            _ => return Err(format!("unknown arm fault {s:?} (collision, estop, joint-limit, suction, drop)")),
+        })
+    }
+}
+
+/// Whether a cube is under the cup at a pose (the station's world answers; standalone: always).
+pub type Presence = Arc<dyn Fn([f32; 6]) -> bool + Send + Sync>;
+
+struct Motion {
+    from: [f32; 6],
+    to: [f32; 6],
+    joints_to: [f32; 7],
+    start: Instant,
+    duration: Duration,
+}
+
+struct ArmState {
+    state: u8,
+    mode: u8,
+    enabled: bool,
+    error: u8,
+    warn: u8,
+    pose: [f32; 6],
+    joints: [f32; 7],
+    motion: Option<Motion>,
+    to0: bool,
+    to1: bool,
+    sensor_on_at: Option<Instant>,
+    faults: HashSet<ArmFault>,
+    moves: u64,
+}
+
+/// Home pose of the simulated arm (mm, rad).
+pub const HOME_POSE: [f32; 6] = [207.0, 0.0, 112.0, std::f32::consts::PI, 0.0, 0.0];
+
+impl ArmState {
+    fn tick(&mut self, now: Instant) {
+        if let Some(m) = &self.motion {
+            let f = (now.duration_since(m.start).as_secs_f32() / m.duration.as_secs_f32().max(1e-6)).min(1.0);
+            for i in 0..6 {
+                self.pose[i] = m.from[i] + (m.to[i] - m.from[i]) * f;
+            }
+            if f >= 1.0 {
+                self.pose = m.to;
+                self.joints = m.joints_to;
+                self.motion = None;
+                if self.state == state::MOVING {
+                    self.state = state::READY;
+                }
+            }
+        }
+    }
+
+    fn status(&self) -> u8 {
+        let mut s = 0;
+        if self.error != 0 {
+            s |= protocol::STATUS_ERROR;
+        }
+        if self.warn != 0 {
+            s |= protocol::STATUS_WARNING;
+        }
+        if !self.enabled || self.state >= state::STOPPED {
+            s |= protocol::STATUS_NOT_READY;
+        }
+        s
+    }
+
+    fn report(&self) -> Report {
+        Report {
+            state: self.state,
+            mode: self.mode,
+            cmdnum: u16::from(self.motion.is_some()),
+            joints_rad: self.joints,
+            pose: self.pose,
+            motors_enabled: if self.enabled { 0x3F } else { 0 },
+            error: self.error,
+            warn: self.warn,
+        }
+    }
+
+    fn fail(&mut self, code: u8) {
+        self.error = code;
+        self.state = state::STOPPED;
+        self.motion = None;
+    }
+}
+
+/// A running simulated arm.
+pub struct SimArm {
+    pub control_port: u16,
+    pub report_port: u16,
+    state: Arc<Mutex<ArmState>>,
+    stop: Arc<AtomicBool>,
+    drop_all: Arc<AtomicBool>,
+    /// Simulated seconds per wall second for motion.
+    pub speed: f64,
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+impl SimArm {
+    /// Starts the arm on 127.0.0.1 (port 0 picks a free port).
+    pub fn start(control_port: u16, report_port: u16, speed: f64, presence: Presence) -> std::io::Result<Self> {
+        let control = TcpListener::bind(("127.0.0.1", control_port))?;
+        let report = TcpListener::bind(("127.0.0.1", report_port))?;
+        let (control_port, report_port) = (control.local_addr()?.port(), report.local_addr()?.port());
+        let st = Arc::new(Mutex::new(ArmState {
+            state: state::STOPPED,
+            mode: 0,
+            enabled: false,
+            error: 0,
+            warn: 0,
+            pose: HOME_POSE,
+            joints: [0.0; 7],
+            motion: None,
+            to0: false,
+            to1: false,
+            sensor_on_at: None,
+            faults: HashSet::new(),
+            moves: 0,
+        }));
+        let stop = Arc::new(AtomicBool::new(false));
+        let drop_all = Arc::new(AtomicBool::new(false));
+        control.set_nonblocking(true)?;
+        report.set_nonblocking(true)?;
+        let speed = if speed > 0.0 { speed } else { 1.0 };
+        {
+            let (st, stop, drop_all) = (st.clone(), stop.clone(), drop_all.clone());
+            std::thread::Builder::new().name("sim-arm-control".into()).spawn(move || {
+                accept_loop(control, &stop, |s| {
+                    let (st, stop, drop_all, presence) = (st.clone(), stop.clone(), drop_all.clone(), presence.clone());
+                    let _ = std::thread::Builder::new()
+                        .name("sim-arm-session".into())
+                        .spawn(move || serve_control(s, st, stop, drop_all, presence, speed));
+                })
+            })?;
+        }
+        {
+            let (st, stop, drop_all) = (st.clone(), stop.clone(), drop_all.clone());
+            std::thread::Builder::new().name("sim-arm-report".into()).spawn(move || {
+                accept_loop(report, &stop, |s| {
+                    let (st, stop, drop_all) = (st.clone(), stop.clone(), drop_all.clone());
+                    let _ = std::thread::Builder::new()
+                        .name("sim-arm-reporter".into())
+                        .spawn(move || serve_report(s, st, stop, drop_all));
+                })
+            })?;
+        }
+        Ok(Self { control_port, report_port, state: st, stop, drop_all, speed })
+    }
+
+    pub fn inject(&self, f: ArmFault) {
+        lock(&self.state).faults.insert(f);
+    }
+
+    /// Where the tool is now.
+    pub fn pose(&self) -> [f32; 6] {
+        let mut s = lock(&self.state);
+        s.tick(Instant::now());
+        s.pose
+    }
+
+    pub fn suction_on(&self) -> bool {
+        let s = lock(&self.state);
+        s.to0 && !s.to1
+    }
+
+    pub fn moves(&self) -> u64 {
+        lock(&self.state).moves
+    }
+
+    pub fn error(&self) -> u8 {
+        lock(&self.state).error
+    }
+}
+
+impl Drop for SimArm {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+        self.drop_all.store(true, Ordering::SeqCst);
+    }
+}
+
+fn accept_loop(l: TcpListener, stop: &AtomicBool, mut on: impl FnMut(TcpStream)) {
+    while !stop.load(Ordering::SeqCst) {
+        match l.accept() {
+            Ok((s, _)) => {
+                let _ = s.set_nonblocking(false);
+                let _ = s.set_nodelay(true);
+                on(s)
+            }
+            Err(_) => std::thread::sleep(Duration::from_millis(10)),
+        }
+    }
+}
+
+fn serve_report(mut s: TcpStream, st: Arc<Mutex<ArmState>>, stop: Arc<AtomicBool>, drop_all: Arc<AtomicBool>) {
+    while !stop.load(Ordering::SeqCst) && !drop_all.load(Ordering::SeqCst) {
+        let frame = {
+            let mut a = lock(&st);
+            a.tick(Instant::now());
+            protocol::encode_report(&a.report())
+        };
+        if s.write_all(&frame).is_err() {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn f32_at(p: &[u8], i: usize) -> f32 {
+    p.get(4 * i..4 * i + 4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).unwrap_or(0.0)
+}
+
+fn serve_control(
+    mut s: TcpStream,
+    st: Arc<Mutex<ArmState>>,
+    stop: Arc<AtomicBool>,
+    drop_all: Arc<AtomicBool>,
+    presence: Presence,
+    speed: f64,
+) {
+    let _ = s.set_read_timeout(Some(Duration::from_millis(50)));
+    let mut buf = Vec::new();
+    let mut chunk = [0u8; 2048];
+    loop {
+        if stop.load(Ordering::SeqCst) || drop_all.load(Ordering::SeqCst) {
+            return;
+        }
+        match s.read(&mut chunk) {
+            Ok(0) => return,
+            Ok(n) => buf.extend_from_slice(&chunk[..n]),
+            Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => continue,
+            Err(_) => return,
+        }
+        loop {
+            let n = match protocol::frame_len(&buf) {
+                Ok(Some(n)) => n,
+                Ok(None) => break,
+                Err(_) => {
+                    buf.clear();
+                    break;
+                }
+            };
+            let frame: Vec<u8> = buf.drain(..n).collect();
+            let Ok(req) = protocol::decode_request(&frame) else { continue };
+            if req.protocol == 1 {
+                continue; // client heartbeat
+            }
+            {
+                let mut a = lock(&st);
+                if a.faults.remove(&ArmFault::Drop) {
+                    drop(a);
+                    drop_all.store(true, Ordering::SeqCst);
+                    std::thread::sleep(Duration::from_millis(150));
+                    drop_all.store(false, Ordering::SeqCst);
+                    return;
+                }
+            }
+            let (status, params) = handle(&st, req.register, &req.params, &presence, speed);
+            let reply = Response {
+                transaction: req.transaction,
+                protocol: req.protocol,
+                register: req.register,
+                status,
+                params,
+            };
+            if s.write_all(&protocol::encode_response(&reply)).is_err() {
+                return;
+            }
+        }
+    }
+}
+
+fn handle(st: &Mutex<ArmState>, register: u8, p: &[u8], presence: &Presence, speed: f64) -> (u8, Vec<u8>) {
+    let now = Instant::now();
+    let mut a = lock(st);
+    a.tick(now);
+    let params: Vec<u8> = match register {
+        reg::GET_VERSION => {
+            let mut v = b"6,6,XI1300,AC1300,v2.5.0".to_vec();
+            v.resize(40, 0);
+            v
+        }
+        reg::MOTION_EN => {
+            let on = p.get(1).copied().unwrap_or(0) == 1;
+            a.enabled = on;
+            a.motion = None;
+            if !on {
+                a.state = state::STOPPED;
+            }
+            vec![]
+        }
+        reg::SET_STATE => {
+            match p.first().copied().unwrap_or(0) {
+                0 if a.enabled && a.error == 0 => {
+                    a.state = if a.motion.is_some() { state::MOVING } else { state::READY }
+                }
+                3 => a.state = state::PAUSED,
+                4 | 6 => {
+                    a.state = state::STOPPED;
+                    a.motion = None;
+                }
+                _ => {}
+            }
+            vec![]
+        }
+        reg::GET_STATE => vec![a.state],
+        reg::GET_CMDNUM => u16::from(a.motion.is_some()).to_be_bytes().to_vec(),
+        reg::GET_ERROR => vec![a.error, a.warn],
+        reg::CLEAN_ERR => {
+            if a.error != 0 {
+                a.error = 0;
+                a.enabled = false;
+                a.state = state::STOPPED;
+            }
+            vec![]
+        }
+        reg::CLEAN_WAR => {
+            a.warn = 0;
+            vec![]
+        }
+        reg::SET_MODE => {
+            a.mode = p.first().copied().unwrap_or(0);
+            a.state = state::CONFIG_CHANGED;
+            vec![]
+        }
+        reg::MOVE_LINE | reg::MOVE_JOINT | reg::MOVE_HOME => {
+            if !a.enabled || a.state >= state::STOPPED || a.error != 0 {
+                let s = a.status() | protocol::STATUS_NOT_READY;
+                return (s, vec![0, 0]);
+            }
+            a.moves += 1;
+            if a.faults.remove(&ArmFault::EmergencyStop) {
+                a.fail(1);
+            } else if a.faults.remove(&ArmFault::Collision) {
+                // It starts, hits something and stops.
+                a.fail(31);
+            } else if register == reg::MOVE_JOINT && a.faults.remove(&ArmFault::JointLimit) {
+                a.fail(23);
+            } else {
+                let from = a.pose;
+                let (to, joints_to, secs) = match register {
+                    reg::MOVE_LINE => {
+                        let mut to = from;
+                        for (i, t) in to.iter_mut().enumerate() {
+                            let v = f32_at(p, i);
+                            if v.is_finite() {
+                                *t = v;
+                            }
+                        }
+                        let v = f32_at(p, 6).max(1.0);
+                        let d =
+                            ((to[0] - from[0]).powi(2) + (to[1] - from[1]).powi(2) + (to[2] - from[2]).powi(2)).sqrt();
+                        (to, a.joints, (d / v) as f64)
+                    }
+                    reg::MOVE_JOINT => {
+                        let mut j = [0.0f32; 7];
+                        for (i, v) in j.iter_mut().enumerate() {
+                            *v = f32_at(p, i);
+                        }
+                        let v = f32_at(p, 7).max(0.01);
+                        let d = j.iter().zip(a.joints.iter()).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
+                        (from, j, (d / v) as f64)
+                    }
+                    _ => (HOME_POSE, [0.0; 7], 1.0),
+                };
+                let duration = Duration::from_secs_f64((secs.clamp(0.05, 20.0)) / speed);
+                a.motion = Some(Motion { from, to, joints_to, start: now, duration });
+                a.state = state::MOVING;
+            }
+            vec![0, 0]
+        }
+        reg::GET_TCP_POSE => protocol::f32s_le(&a.pose),
+        reg::GET_JOINT_POS => protocol::f32s_le(&a.joints),
+        reg::TGPIO_W16B => {
+            let addr = u16::from_be_bytes([p.get(1).copied().unwrap_or(0), p.get(2).copied().unwrap_or(0)]) & 0x0FFF;
+            if addr == protocol::TOOL_DIGITAL_OUT {
+                let word = p.get(3..7).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).unwrap_or(0.0) as u16;
+                let was_sucking = a.to0 && !a.to1;
+                let (mask, level) = ((word >> 8) as u8, word as u8);
+                if mask & 0x01 != 0 {
+                    a.to0 = level & 0x01 != 0;
+                }
+                if mask & 0x02 != 0 {
+                    a.to1 = level & 0x02 != 0;
+                }
+                let sucking = a.to0 && !a.to1;
+                // The sensor is decided when suction starts and holds until it stops.
+                if sucking && !was_sucking {
+                    let fail = a.faults.remove(&ArmFault::SuctionFail);
+                    a.sensor_on_at = (!fail && presence(a.pose)).then(|| now + Duration::from_millis(100));
+                } else if !sucking {
+                    a.sensor_on_at = None;
+                }
+            }
+            vec![]
+        }
+        reg::TGPIO_R16B => {
+            let addr = u16::from_be_bytes([p.get(1).copied().unwrap_or(0), p.get(2).copied().unwrap_or(0)]) & 0x0FFF;
+            let v: i32 = match addr {
+                protocol::TOOL_DIGITAL_IN => i32::from(a.sensor_on_at.is_some_and(|t| now >= t)),
+                protocol::TOOL_DIGITAL_OUT_READBACK => i32::from(a.to0) | (i32::from(a.to1) << 1),
+                _ => 0,
+            };
+            v.to_be_bytes().to_vec()
+        }
+        reg::SET_FEEDBACK_TYPE | 253 => vec![],
+        _ => {
+            a.warn = 13;
+            vec![]
+        }
+    };
+    (a.status(), params)
+}

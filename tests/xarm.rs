@@ -1,0 +1,153 @@
+//! The xArm client against the simulated arm over 127.0.0.1: version, enable, moves, vacuum and
+//! suction sensor, report stream, every injected fault; `cubeqc arm check` against `cubeqc sim-arm`;
+//! and the official Python SDK against the simulated arm.
+
+use cubeqc::hardware::xarm::{protocol, ArmError, XArm};
+use cubeqc::sim::arm::{ArmFault, SimArm, HOME_POSE};
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::time::Duration;
+
+fn arm(speed: f64) -> (SimArm, XArm) {
+    let sim = SimArm::start(0, 0, speed, Arc::new(|_| true)).unwrap();
+    let client = XArm::connect("127.0.0.1", sim.control_port, Some(sim.report_port), Duration::from_secs(2)).unwrap();
+    (sim, client)
+}
+
+#[test]
+fn client_enables_moves_grips_and_reads_reports() {
+    let (sim, mut a) = arm(4.0);
+    assert!(a.version.contains("v2.5.0"), "{}", a.version);
+    assert_eq!(a.state().unwrap(), protocol::state::STOPPED, "a fresh arm is not enabled");
+    assert!(
+        matches!(a.move_line(HOME_POSE, 100.0, 1000.0), Err(ArmError::NotReady { .. })),
+        "moves need enabling first"
+    );
+    a.enable().unwrap();
+    let target = [300.0, 50.0, 120.0, std::f32::consts::PI, 0.0, 0.0];
+    let t = std::time::Instant::now();
+    a.move_line(target, 200.0, 2000.0).unwrap();
+    assert_eq!(a.state().unwrap(), protocol::state::MOVING);
+    a.wait_motion(Duration::from_secs(10)).unwrap();
+    // 106 mm at 200 mm/s is 0.53 s of arm time, 0.13 s at ×4.
+    assert!(t.elapsed() >= Duration::from_millis(120), "{:?}", t.elapsed());
+    let p = a.pose().unwrap();
+    assert!((p[0] - 300.0).abs() < 1e-3 && (p[1] - 50.0).abs() < 1e-3, "{p:?}");
+    a.grip(Duration::from_secs(1)).unwrap();
+    assert!(sim.suction_on() && a.suction().unwrap());
+    a.set_vacuum(false).unwrap();
+    assert!(!a.suction().unwrap());
+    std::thread::sleep(Duration::from_millis(250));
+    let (r, age) = a.report().expect("report frames arrive");
+    assert!(age < Duration::from_millis(500) && r.state == protocol::state::READY && r.error == 0, "{r:?}");
+    assert!((r.pose[0] - 300.0).abs() < 1e-3);
+}
+
+#[test]
+fn every_arm_fault_is_an_error_with_its_code_and_recovers() {
+    let (sim, mut a) = arm(10.0);
+    a.enable().unwrap();
+    for (fault, code) in [(ArmFault::Collision, 31u8), (ArmFault::EmergencyStop, 1)] {
+        sim.inject(fault);
+        a.move_line([250.0, 0.0, 150.0, 3.0, 0.0, 0.0], 200.0, 2000.0).ok();
+        match a.wait_motion(Duration::from_secs(5)) {
+            Err(ArmError::Controller { code: c, text }) => assert_eq!(c, code, "{text}"),
+            other => panic!("{fault:?}: expected error {code}, got {other:?}"),
+        }
+        assert!(matches!(a.move_line(HOME_POSE, 100.0, 1000.0), Err(ArmError::Controller { .. })));
+        a.clean_error().unwrap();
+        a.enable().unwrap();
+        a.move_line(HOME_POSE, 200.0, 2000.0).unwrap();
+        a.wait_motion(Duration::from_secs(5)).unwrap();
+    }
+    sim.inject(ArmFault::JointLimit);
+    a.move_joint([0.0, 0.5, 0.0, 0.0, 0.0, 0.0], 1.0, 10.0).ok();
+    assert!(matches!(a.wait_motion(Duration::from_secs(5)), Err(ArmError::Controller { code: 23, .. })));
+    a.clean_error().unwrap();
+    a.enable().unwrap();
+    sim.inject(ArmFault::SuctionFail);
+    let g = a.grip(Duration::from_millis(300));
+    assert!(matches!(g, Err(ArmError::Suction(300))), "{g:?}");
+    a.set_vacuum(false).unwrap();
+    a.emergency_stop().unwrap();
+    assert_eq!(a.state().unwrap(), protocol::state::STOPPED);
+    sim.inject(ArmFault::Drop);
+    assert!(
+        matches!(a.state(), Err(ArmError::Io(_)) | Err(ArmError::Timeout { .. })),
+        "a dropped connection is an error, not a hang"
+    );
+}
+
+fn cubeqc() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_cubeqc"));
+    c.current_dir(env!("CARGO_MANIFEST_DIR"));
+    c
+}
+
+struct Killed(Child);
+impl Drop for Killed {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn sim_arm(control: u16, report: u16) -> Killed {
+    let child = cubeqc()
+        .args(["sim-arm", "--control-port", &control.to_string(), "--report-port", &report.to_string(), "--speed", "5"])
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    // Wait until it listens.
+    for _ in 0..100 {
+        if std::net::TcpStream::connect(("127.0.0.1", control)).is_ok() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    Killed(child)
+}
+
+#[test]
+fn arm_check_passes_against_the_simulated_arm_and_fails_without_one() {
+    let _arm = sim_arm(5041, 30041);
+    let out = cubeqc().args(["arm", "check", "--control-port", "5041", "--report-port", "30041"]).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(0), "{text}");
+    for step in [
+        "connect",
+        "enable",
+        "move to home",
+        "move back",
+        "vacuum on: suction sensor on",
+        "vacuum off",
+        "report stream",
+    ] {
+        assert!(text.contains(&format!("ok    {step}")), "{step}: {text}");
+    }
+    let out = cubeqc().args(["arm", "check", "--control-port", "5049", "--report-port", "30049"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("FAIL  connect"));
+}
+
+#[test]
+fn the_official_python_sdk_drives_the_simulated_arm() {
+    let python = std::env::var("CUBEQC_XARM_PYTHON")
+        .unwrap_or_else(|_| concat!(env!("CARGO_MANIFEST_DIR"), "/.venv-xarm/bin/python").to_string());
+    assert!(
+        Path::new(&python).exists(),
+        "{python} missing: `bash setup.sh test` creates the venv with xarm-python-sdk"
+    );
+    // The SDK reads its report stream from port 30002.
+    let _arm = sim_arm(5020, 30002);
+    let out = Command::new(&python)
+        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/sdk/xarm_sdk_check.py"))
+        .arg("5020")
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(0), "{text}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(text.contains("ok    vacuum sensor holds"), "{text}");
+}
+
+use std::path::Path;
