@@ -50,6 +50,8 @@ fn station(dir: &std::path::Path) -> controller::Station {
         clock: Arc::new(ScaledClock::new(cfg.sim.speed)),
         faults: Some(faults),
         world: Some(world),
+        arm: None,
+        sim_arm: None,
         mode: "simulated",
     };
     controller::spawn(cfg, devices, &dir.join("bench.sqlite")).expect("station")

@@ -176,7 +176,7 @@ pub struct RunArgs {
     #[arg(long)]
     pub images: Option<PathBuf>,
     /// Inject a simulated fault before a cycle: FAULT@CYCLE with FAULT one of serial, silent, stall,
-    /// camera, black, db. Repeatable.
+    /// camera, black, db, or (with --robot) arm-collision, arm-estop, arm-suction, arm-drop. Repeatable.
     #[arg(long, value_name = "FAULT@CYCLE")]
     pub inject: Vec<String>,
     /// Seed of the simulated cubes.
@@ -188,6 +188,9 @@ pub struct RunArgs {
     /// The station configuration.
     #[arg(long, default_value = "config/station.toml")]
     pub config: PathBuf,
+    /// Sort with the xArm into the 48-slot box instead of the valve (simulated arm on 127.0.0.1).
+    #[arg(long)]
+    pub robot: bool,
     /// Only the summary line.
     #[arg(long, short)]
     pub quiet: bool,
@@ -545,14 +548,32 @@ fn run_station(a: RunArgs) -> anyhow::Result<ExitCode> {
     if let Some(i) = a.images {
         cfg.storage.images = i;
     }
-    let inject = a
-        .inject
+    if a.robot {
+        cfg.robot.enabled = true;
+    }
+    let (arm_inject, station_inject): (Vec<&String>, Vec<&String>) =
+        a.inject.iter().partition(|s| s.starts_with("arm-"));
+    let inject = station_inject
         .iter()
         .map(|s| crate::sim::station::parse_injection(s))
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| anyhow::anyhow!("--inject {e}"))?;
+    let inject_arm = arm_inject
+        .iter()
+        .map(|s| {
+            let (k, c) = s
+                .trim_start_matches("arm-")
+                .split_once('@')
+                .ok_or_else(|| format!("{s:?}: expected arm-FAULT@CYCLE"))?;
+            Ok::<_, String>((
+                k.parse::<crate::sim::arm::ArmFault>()?,
+                c.parse::<u64>().map_err(|_| format!("{s:?}: the cycle must be a number"))?,
+            ))
+        })
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| anyhow::anyhow!("--inject {e}"))?;
     let db = a.db.unwrap_or_else(|| cfg.storage.database.clone());
-    let opts = runner::RunOptions { cubes: a.cubes, db, inject, verbose: !a.quiet };
+    let opts = runner::RunOptions { cubes: a.cubes, db, inject, inject_arm, verbose: !a.quiet };
     let report = runner::run(&cfg, &opts)?;
     for m in &report.misplaced {
         eprintln!("misplaced: {m}");
@@ -581,6 +602,15 @@ fn run_station(a: RunArgs) -> anyhow::Result<ExitCode> {
             mean(|t| t.capture_ms),
             mean(|t| t.capture_to_verdict_ms),
             mean(|t| t.move_ms)
+        );
+    }
+    if cfg.robot.enabled {
+        let picked: u32 = report.slots.iter().sum();
+        let used = report.slots.iter().filter(|n| **n > 0).count();
+        eprintln!(
+            "robot: {picked} cubes placed into {used} of 48 slots; {} rejected into the defective box ({:.1} %)",
+            report.counts.defective,
+            100.0 * report.counts.defective as f64 / report.counts.cubes.max(1) as f64
         );
     }
     println!("{}", report.line());

@@ -88,7 +88,7 @@ fn every_fault_stops_safely_and_no_cube_is_lost_or_missorted() {
         (FaultKind::BlackFrame, 17),
         (FaultKind::Database, 20),
     ];
-    let opts = RunOptions { cubes: 22, db: dir.path().join("s.sqlite"), inject, verbose: false };
+    let opts = RunOptions { cubes: 22, db: dir.path().join("s.sqlite"), inject, inject_arm: vec![], verbose: false };
     let r = runner::run(&cfg, &opts).unwrap();
     assert_eq!(r.faults.len(), 6, "{:#?}", r.faults);
     for (k, word) in [
@@ -119,7 +119,8 @@ fn cubes_that_do_not_roll_are_found_and_sent_to_reinspection() {
     let mut cfg = station_config();
     cfg.sim.no_roll_fraction = 0.3;
     cfg.sim.seed = 9;
-    let opts = RunOptions { cubes: 16, db: dir.path().join("s.sqlite"), inject: vec![], verbose: false };
+    let opts =
+        RunOptions { cubes: 16, db: dir.path().join("s.sqlite"), inject: vec![], inject_arm: vec![], verbose: false };
     let r = runner::run(&cfg, &opts).unwrap();
     assert!(r.no_roll_truth.len() >= 2, "{:?}", r.no_roll_truth);
     assert_eq!(r.no_roll_detected, r.no_roll_truth, "detected vs true");
@@ -175,4 +176,29 @@ fn kill_minus_nine_loses_nothing_committed_and_restart_flags_the_carousel() {
     assert!((1..=4).contains(&flagged.len()), "{flagged:?}");
     assert!(flagged.iter().all(|c| c.note.as_deref().unwrap_or("").contains("crash")), "{flagged:?}");
     check_database(&db, 1, rows.len());
+}
+
+#[test]
+fn the_robot_puts_every_picked_cube_into_the_slot_of_its_category_through_arm_faults() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = station_config();
+    cfg.robot.enabled = true;
+    cfg.sim.seed = 4;
+    let inject_arm = vec![(cubeqc::sim::arm::ArmFault::Collision, 6), (cubeqc::sim::arm::ArmFault::SuctionFail, 9)];
+    let opts = RunOptions { cubes: 14, db: dir.path().join("s.sqlite"), inject: vec![], inject_arm, verbose: false };
+    let r = runner::run(&cfg, &opts).unwrap();
+    assert!(r.faults.iter().any(|f| f.contains("arm error 31")), "{:#?}", r.faults);
+    assert!(r.misplaced.is_empty(), "{:#?}", r.misplaced);
+    assert_eq!(r.unaccounted(), 0, "{}", r.line());
+    assert!(r.slots.iter().sum::<u32>() >= 5, "{:?}", r.slots);
+    let d = Database::open(&opts.db).unwrap();
+    for c in d.cubes(Some(r.run)).unwrap() {
+        match (c.state.as_str(), c.box_name.as_deref()) {
+            ("sorted", Some(b)) if b.starts_with("slot ") => {
+                assert_ne!(c.verdict.as_deref(), Some("defective"), "{c:?}")
+            }
+            ("sorted", Some("defective")) | ("flagged", _) => {}
+            other => panic!("{other:?}: {c:?}"),
+        }
+    }
 }

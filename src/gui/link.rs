@@ -54,6 +54,10 @@ pub struct StationLink {
     /// Acceptable cubes per robot category 1‥48 (index category − 1).
     pub categories: [u32; 48],
     pub hist: Vec<HistEntry>,
+    /// Robot mode: cubes the arm placed per slot (index category − 1).
+    pub slots_placed: [u32; 48],
+    /// Robot mode: the arm as last reported.
+    pub arm: Option<String>,
     pub fault: Option<Fault>,
     pub log: VecDeque<String>,
     pub timings: VecDeque<CycleTiming>,
@@ -79,6 +83,8 @@ impl Default for StationLink {
             counts: RunCounts::default(),
             categories: [0; 48],
             hist: Vec::new(),
+            slots_placed: [0; 48],
+            arm: None,
             fault: None,
             log: VecDeque::new(),
             timings: VecDeque::new(),
@@ -155,8 +161,14 @@ impl StationLink {
             }
             Event::CubeSorted { label, box_name } => {
                 self.counts.cubes += 1;
+                if let Some(n) = box_name.strip_prefix("slot ").and_then(|n| n.parse::<usize>().ok()) {
+                    if (1..=48).contains(&n) {
+                        self.slots_placed[n - 1] += 1;
+                    }
+                }
                 match box_name.as_str() {
                     "acceptable" => self.counts.acceptable += 1,
+                    b if b.starts_with("slot ") => self.counts.acceptable += 1,
                     "defective" => self.counts.defective += 1,
                     _ => self.counts.reinspect += 1,
                 }
@@ -189,7 +201,12 @@ impl StationLink {
                 labels.join(" ")
             )),
             Event::Refused { why } => self.refused = Some(why),
-            Event::Log { text } => self.note(text),
+            Event::Log { text } => {
+                if let Some(v) = text.strip_prefix("arm ready: ") {
+                    self.arm = Some(v.to_string());
+                }
+                self.note(text)
+            }
             Event::Stopped { counts, .. } => {
                 self.counts = counts;
                 self.stopped = true;

@@ -495,7 +495,11 @@ fn boxes_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
     ui.label(RichText::new("Boxes").strong());
     ui.horizontal(|ui| {
         for (name, n, v) in [
-            ("acceptable", app.link.counts.acceptable, Verdict::Acceptable),
+            (
+                if app.cfg.robot.enabled { "in slots" } else { "acceptable" },
+                app.link.counts.acceptable,
+                Verdict::Acceptable,
+            ),
             ("reinspection", app.link.counts.reinspect, Verdict::Reinspect),
             ("defective", app.link.counts.defective, Verdict::Defective),
         ] {
@@ -509,8 +513,17 @@ fn boxes_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
 }
 
 fn fill_map_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
-    ui.label(RichText::new("48-slot sorting box (3 axes × 4 × 4)").strong());
-    let cap = app.prefs.slot_capacity.max(1);
+    let robot = app.cfg.robot.enabled;
+    let counts = if robot { app.link.slots_placed } else { app.link.categories };
+    ui.label(
+        RichText::new(if robot {
+            "48-slot sorting box: cubes placed by the arm (3 axes × 4 × 4)"
+        } else {
+            "48-slot sorting box: categories of acceptable cubes (3 axes × 4 × 4)"
+        })
+        .strong(),
+    );
+    let cap = if robot { app.cfg.robot.slot_capacity } else { app.prefs.slot_capacity }.max(1);
     let cell = 18.0;
     ui.horizontal(|ui| {
         for axis in 0..3 {
@@ -518,7 +531,7 @@ fn fill_map_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
             let p = ui.painter_at(rect);
             for i in 0..16 {
                 let cat = axis * 16 + i;
-                let n = app.link.categories[cat];
+                let n = counts[cat];
                 let frac = (n as f32 / cap as f32).min(1.0);
                 let fill = if frac >= 0.9 {
                     Color32::from_rgb(215, 60, 50)
@@ -544,9 +557,7 @@ fn fill_map_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
         }
     });
     let warn = ((cap as f32) * 0.9).ceil() as u32;
-    let nearly: Vec<String> = app
-        .link
-        .categories
+    let nearly: Vec<String> = counts
         .iter()
         .enumerate()
         .filter(|(_, n)| **n >= warn)

@@ -355,6 +355,15 @@ impl CubeqcApp {
                 };
                 ui.label(board);
                 ui.separator();
+                if self.cfg.robot.enabled {
+                    match &self.link.arm {
+                        Some(v) => ui.label(format!("arm: {v}")),
+                        None => {
+                            ui.label(egui::RichText::new("arm: not ready").color(egui::Color32::from_rgb(230, 150, 40)))
+                        }
+                    };
+                    ui.separator();
+                }
                 let delivering = self.link.frames.iter().filter(|f| f.is_some()).count();
                 let simulated = self.cfg.cameras.sources.iter().filter(|s| s.is_sim()).count();
                 ui.label(format!("cameras: {delivering}/6 delivering ({simulated} simulated)"));

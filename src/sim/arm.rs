@@ -66,6 +66,14 @@ struct ArmState {
     sensor_on_at: Option<Instant>,
     faults: HashSet<ArmFault>,
     moves: u64,
+    hooks: Option<Hooks>,
+}
+
+/// Called (with the tool pose) when the suction sensor comes on and when suction stops holding.
+#[derive(Clone)]
+pub struct Hooks {
+    pub gripped: Arc<dyn Fn([f32; 6]) + Send + Sync>,
+    pub released: Arc<dyn Fn([f32; 6]) + Send + Sync>,
 }
 
 /// Home pose of the simulated arm (mm, rad).
@@ -158,6 +166,7 @@ impl SimArm {
             sensor_on_at: None,
             faults: HashSet::new(),
             moves: 0,
+            hooks: None,
         }));
         let stop = Arc::new(AtomicBool::new(false));
         let drop_all = Arc::new(AtomicBool::new(false));
@@ -187,6 +196,11 @@ impl SimArm {
             })?;
         }
         Ok(Self { control_port, report_port, state: st, stop, drop_all, speed })
+    }
+
+    /// Tells the world when a cube is gripped and released.
+    pub fn set_hooks(&self, hooks: Hooks) {
+        lock(&self.state).hooks = Some(hooks);
     }
 
     pub fn inject(&self, f: ArmFault) {
@@ -430,8 +444,15 @@ fn handle(st: &Mutex<ArmState>, register: u8, p: &[u8], presence: &Presence, spe
                 if sucking && !was_sucking {
                     let fail = a.faults.remove(&ArmFault::SuctionFail);
                     a.sensor_on_at = (!fail && presence(a.pose)).then(|| now + Duration::from_millis(100));
-                } else if !sucking {
-                    a.sensor_on_at = None;
+                    if a.sensor_on_at.is_some() {
+                        if let Some(h) = &a.hooks {
+                            (h.gripped)(a.pose);
+                        }
+                    }
+                } else if !sucking && a.sensor_on_at.take().is_some() {
+                    if let Some(h) = &a.hooks {
+                        (h.released)(a.pose);
+                    }
                 }
             }
             vec![]

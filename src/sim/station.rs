@@ -142,6 +142,8 @@ pub enum Place {
     Floor,
     /// Taken off the carousel by the operator after a fault.
     ClearedForReinspection,
+    /// Put into a slot (1‥48) of the sorting box by the arm.
+    Slot(u8),
 }
 
 /// Servo angle per box, shared by the controller's configuration and the world.
@@ -183,6 +185,10 @@ pub struct World {
     /// The true geometry of the last frame each camera took (`[x_hole, y_hole, size_x, size_y,
     /// hole_d]` mm), None for an empty platform.
     pub last_truth: [Option<[f64; 5]>; 7],
+    /// The cube in the arm's gripper.
+    pub held: Option<SimCube>,
+    /// The arm's geometry (robot mode).
+    pub robot: Option<crate::station::config::RobotConfig>,
     /// Cubes that did not roll between the imaging points (ids).
     pub not_rolled: Vec<String>,
     loaded: usize,
@@ -210,6 +216,8 @@ impl World {
             valve,
             places: BTreeMap::new(),
             not_rolled: Vec::new(),
+            held: None,
+            robot: None,
             last_truth: [None; 7],
             loaded: 0,
             limit: usize::MAX,
@@ -273,8 +281,33 @@ impl World {
         }
     }
 
+    /// Whether a cube is under the arm's cup at `pose`: at the pick position, 22.5° after point 2.
+    pub fn cube_under(&self, pose: [f32; 6]) -> bool {
+        let at_pick = self.robot.as_ref().is_some_and(|r| r.at_pick(pose));
+        at_pick && self.half_steps % 2 == 1 && self.cube_at(POINT2_POSITION).is_some()
+    }
+
+    /// The arm's suction took the cube at the pick position.
+    pub fn gripped(&mut self) {
+        let p = self.platform_at(POINT2_POSITION) - 1;
+        if let Some(c) = self.platforms[p].take() {
+            self.held = Some(c);
+        }
+    }
+
+    /// The arm let go at `pose`: into the slot there, or onto the floor.
+    pub fn released(&mut self, pose: [f32; 6]) {
+        if let Some(c) = self.held.take() {
+            let slot = self.robot.as_ref().and_then(|r| r.slot_at(pose));
+            self.places.insert(c.spec.id, slot.map(Place::Slot).unwrap_or(Place::Floor));
+        }
+    }
+
     /// The operator takes every cube off the carousel (after a fault left its state unknown).
     pub fn clear_carousel(&mut self) {
+        if let Some(c) = self.held.take() {
+            self.places.insert(c.spec.id, Place::ClearedForReinspection);
+        }
         for slot in self.platforms.iter_mut() {
             if let Some(c) = slot.take() {
                 self.places.insert(c.spec.id, Place::ClearedForReinspection);

@@ -97,6 +97,17 @@ impl Carousel {
         self.slots.iter_mut().filter_map(Option::take).collect()
     }
 
+    /// Takes off the cubes `which` selects.
+    pub fn clear_where(&mut self, which: impl Fn(&Slot) -> bool) -> Vec<Slot> {
+        let mut out = Vec::new();
+        for slot in self.slots.iter_mut() {
+            if slot.as_ref().is_some_and(&which) {
+                out.extend(slot.take());
+            }
+        }
+        out
+    }
+
     pub fn occupied(&self) -> usize {
         self.slots.iter().flatten().count()
     }

@@ -18,6 +18,84 @@ pub struct StationConfig {
     pub storage: StorageConfig,
     pub analysis: AnalysisFiles,
     pub sim: SimStationConfig,
+    pub robot: RobotConfig,
+}
+
+/// The xArm 6 that picks good cubes at the stage and places them into the 48-slot box.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RobotConfig {
+    /// Sort with the arm instead of the valve (cubes not picked fall into the defective box).
+    pub enabled: bool,
+    pub host: String,
+    pub control_port: u16,
+    pub report_port: u16,
+    pub speed_mm_s: f32,
+    pub acc_mm_s2: f32,
+    /// Tool pose over a cube at the pick position (x, y, z mm; roll, pitch, yaw rad).
+    pub pick_pose: [f32; 6],
+    /// Height of the approach above the pick and place poses.
+    pub approach_mm: f32,
+    /// Where the arm waits, clear of the stage.
+    pub standby_pose: [f32; 6],
+    pub grip_timeout_ms: u64,
+    pub motion_timeout_ms: u64,
+    /// Sorting box: pose of slot 1 (category 1); slots in 3 blocks (the Z hole's axis) of 4 × 4.
+    pub box_origin_mm: [f32; 3],
+    /// Distance between slots along x and y within a block, and between blocks along x.
+    pub slot_pitch_mm: [f32; 2],
+    pub block_gap_mm: f32,
+    /// Cubes one slot holds.
+    pub slot_capacity: u32,
+}
+
+impl Default for RobotConfig {
+    fn default() -> Self {
+        let pi = std::f32::consts::PI;
+        Self {
+            enabled: false,
+            host: "127.0.0.1".into(),
+            control_port: 502,
+            report_port: 30002,
+            speed_mm_s: 400.0,
+            acc_mm_s2: 4000.0,
+            pick_pose: [330.0, -120.0, 60.0, pi, 0.0, 0.0],
+            approach_mm: 40.0,
+            standby_pose: [250.0, 100.0, 200.0, pi, 0.0, 0.0],
+            grip_timeout_ms: 1500,
+            motion_timeout_ms: 10_000,
+            box_origin_mm: [150.0, 200.0, 40.0],
+            slot_pitch_mm: [14.0, 14.0],
+            block_gap_mm: 20.0,
+            slot_capacity: 50,
+        }
+    }
+}
+
+impl RobotConfig {
+    /// Tool pose over slot `category` (1‥48).
+    pub fn slot_pose(&self, category: u8) -> [f32; 6] {
+        let i = (category.clamp(1, 48) - 1) as usize;
+        let (block, row, col) = (i / 16, (i % 16) / 4, i % 4);
+        let [px, py] = self.slot_pitch_mm;
+        let x = self.box_origin_mm[0] + block as f32 * (4.0 * px + self.block_gap_mm) + col as f32 * px;
+        let y = self.box_origin_mm[1] + row as f32 * py;
+        let [_, _, _, r, p, w] = self.pick_pose;
+        [x, y, self.box_origin_mm[2], r, p, w]
+    }
+
+    /// The slot under a pose (within 3 mm in x and y), if any.
+    pub fn slot_at(&self, pose: [f32; 6]) -> Option<u8> {
+        (1..=48u8).find(|&c| {
+            let s = self.slot_pose(c);
+            (s[0] - pose[0]).abs() < 3.0 && (s[1] - pose[1]).abs() < 3.0
+        })
+    }
+
+    /// True when a pose is at the pick position (within 3 mm).
+    pub fn at_pick(&self, pose: [f32; 6]) -> bool {
+        (0..3).all(|i| (self.pick_pose[i] - pose[i]).abs() < 3.0)
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -101,6 +179,7 @@ impl Default for StationConfig {
             storage: StorageConfig::default(),
             analysis: AnalysisFiles::default(),
             sim: SimStationConfig::default(),
+            robot: RobotConfig::default(),
         }
     }
 }
@@ -232,5 +311,15 @@ mod tests {
         c.valve.defective_deg = 200;
         let e = c.validate("s.toml").unwrap_err().to_string();
         assert!(e.contains("valve.defective_deg = 200"), "{e}");
+    }
+
+    #[test]
+    fn slots_have_distinct_poses_and_are_found_again() {
+        let r = RobotConfig::default();
+        for c in 1..=48u8 {
+            assert_eq!(r.slot_at(r.slot_pose(c)), Some(c));
+        }
+        assert_eq!(r.slot_at(r.pick_pose), None);
+        assert!(r.at_pick(r.pick_pose));
     }
 }

@@ -149,6 +149,8 @@ pub fn spawn_with_waker(
         unsorted: Vec::new(),
         pending_load: None,
         estop: estop.clone(),
+        half_done: false,
+        arm_cube: None,
     };
     let thread = std::thread::Builder::new()
         .name("station-controller".into())
@@ -175,6 +177,10 @@ struct Controller {
     unsorted: Vec<(i64, String, String)>,
     pending_load: Option<crate::hardware::Loaded>,
     estop: Arc<AtomicBool>,
+    /// Robot mode: the stage stands at the pick position, half way through its turn.
+    half_done: bool,
+    /// Robot mode: the cube the arm is picking or holding.
+    arm_cube: Option<(i64, String)>,
 }
 
 /// Analyses one frame and applies the calibration of its configuration.
@@ -260,6 +266,15 @@ impl Controller {
                 self.fault("board", &e.to_string(), true);
             }
         }
+        if let Some(arm) = self.dev.arm.as_mut() {
+            match super::robot::prepare(arm, &self.cfg.robot) {
+                Ok(()) => {
+                    let v = arm.version.clone();
+                    self.log("arm", &format!("arm ready: {v}"));
+                }
+                Err(e) => self.fault("arm", &e.to_string(), true),
+            }
+        }
         self.status();
         while let Ok(cmd) = rx.recv() {
             match cmd {
@@ -286,6 +301,18 @@ impl Controller {
                 Command::Home => {
                     self.home("taken off the carousel at a Home command: reinspect");
                 }
+                Command::InjectArm(f) => match &self.dev.sim_arm {
+                    Some(a) => {
+                        a.inject(f);
+                        self.log("inject", &format!("simulated arm fault armed: {f:?}"));
+                    }
+                    None => self
+                        .send(Event::Refused { why: "no simulated arm (robot mode on the simulated station)".into() }),
+                },
+                Command::ReplaceBox => match self.db.reset_slots() {
+                    Ok(()) => self.log("box_replaced", "an empty 48-slot sorting box was put in: slot counts reset"),
+                    Err(e) => self.fault("database", &e.to_string(), true),
+                },
                 Command::Inject(k) => match &self.dev.faults {
                     Some(f) => {
                         f.arm(k);
@@ -420,6 +447,7 @@ impl Controller {
 
         // The cube at point 2: analyse, classify, commit, set the valve.
         let mut archive: Option<Archive> = None;
+        let mut pick_plan: Option<(i64, String, u8)> = None;
         if let Some(slot) = self.carousel.at(POINT2_POSITION).cloned() {
             let platform = slot.cube.platform;
             let p2_faces: Vec<FaceResult> = frames
@@ -460,7 +488,27 @@ impl Controller {
                 result.category = None;
             }
             let verdict = result.verdict;
-            let box_name = verdict.as_str().to_string();
+            // Robot mode: the arm takes cubes with a category that are not defective; the rest drop
+            // into the defective box.
+            let robot_mode = self.dev.arm.is_some();
+            let pick =
+                if robot_mode { result.category.filter(|_| verdict != Verdict::Defective && !no_roll) } else { None };
+            let box_name = if robot_mode {
+                pick.map(|c| format!("slot {c}")).unwrap_or_else(|| "defective".into())
+            } else {
+                verdict.as_str().to_string()
+            };
+            if let Some(c) = pick {
+                let n = self.db.slot_count(c).unwrap_or(0);
+                if n >= self.cfg.robot.slot_capacity {
+                    return self.fault(
+                        "box full",
+                        &format!("slot {c} holds {n} cubes and is full: put in an empty sorting box (Replace box), then acknowledge"),
+                        true,
+                    );
+                }
+            }
+            pick_plan = pick.map(|c| (slot.cube.db_id, slot.cube.label.clone(), c));
             let keep_images = verdict != Verdict::Acceptable || self.cfg.storage.save_all_images;
             let all_frames: Vec<(usize, Arc<Frame>)> =
                 slot.frames.iter().cloned().chain(frames.iter().filter(|(c, _)| *c >= 4).cloned()).collect();
@@ -508,7 +556,8 @@ impl Controller {
                 box_name: box_name.clone(),
                 truth: slot.cube.truth,
             });
-            if let Err(e) = self.dev.board.set_servo(self.cfg.valve_deg(verdict)) {
+            let valve_deg = if robot_mode { self.cfg.valve.defective_deg } else { self.cfg.valve_deg(verdict) };
+            if let Err(e) = self.dev.board.set_servo(valve_deg) {
                 return self.fault("board", &e.to_string(), true);
             }
             if keep_images {
@@ -517,8 +566,10 @@ impl Controller {
         }
         let t_motion = Instant::now();
 
-        // Turn the stage; meanwhile analyse point 1 and archive images.
-        let op = self.cfg.board.step_op;
+        // Turn the stage (robot mode: half way, to the pick position); meanwhile analyse point 1 and
+        // archive images.
+        let robot_mode = self.dev.arm.is_some();
+        let op = if robot_mode { self.cfg.board.half_step_op } else { self.cfg.board.step_op };
         let timeout_ms = self.cfg.board.move_timeout_ms;
         let p1_platform = p1.unwrap_or(0);
         let (board, analysis, calibration) = (&mut self.dev.board, &self.analysis, self.calibration.as_ref());
@@ -574,18 +625,33 @@ impl Controller {
                 return self.fault(kind, &format!("during the move: {e}"), false);
             }
             Ok(_) => {
+                let mut placed: Option<(i64, String, u8)> = None;
+                if robot_mode {
+                    self.half_done = true;
+                    match self.robot_half(pick_plan, timeout_ms) {
+                        Ok(p) => placed = p,
+                        Err(()) => return,
+                    }
+                }
                 if let Some(dropped) = self.carousel.advance() {
-                    let box_name = self
-                        .db
-                        .cubes_box(dropped.cube.db_id)
-                        .ok()
-                        .flatten()
-                        .unwrap_or_else(|| self.cfg.valve.rest.clone());
-                    match self.db.mark_sorted(dropped.cube.db_id) {
-                        Ok(()) => self.send(Event::CubeSorted { label: dropped.cube.label.clone(), box_name }),
-                        Err(e) => {
-                            self.unsorted.push((dropped.cube.db_id, dropped.cube.label.clone(), box_name));
-                            return self.fault("database", &e.to_string(), true);
+                    if let Some((id, label, cat)) = placed.filter(|(id, _, _)| *id == dropped.cube.db_id) {
+                        match self.db.sort_into_slot(id, cat) {
+                            Ok(()) => self.send(Event::CubeSorted { label, box_name: format!("slot {cat}") }),
+                            Err(e) => return self.fault("database", &e.to_string(), true),
+                        }
+                    } else {
+                        let box_name = self
+                            .db
+                            .cubes_box(dropped.cube.db_id)
+                            .ok()
+                            .flatten()
+                            .unwrap_or_else(|| self.cfg.valve.rest.clone());
+                        match self.db.mark_sorted(dropped.cube.db_id) {
+                            Ok(()) => self.send(Event::CubeSorted { label: dropped.cube.label.clone(), box_name }),
+                            Err(e) => {
+                                self.unsorted.push((dropped.cube.db_id, dropped.cube.label.clone(), box_name));
+                                return self.fault("database", &e.to_string(), true);
+                            }
                         }
                     }
                 }
@@ -603,6 +669,62 @@ impl Controller {
         self.send(Event::CycleDone { cycle: self.cycle, timing });
     }
 
+    /// Robot mode, the stage at the pick position: pick the planned cube, then turn the second
+    /// half while the arm places it. Returns the cube placed (id, label, slot), or Err(()) after
+    /// raising a fault.
+    fn robot_half(
+        &mut self,
+        plan: Option<(i64, String, u8)>,
+        timeout_ms: u64,
+    ) -> Result<Option<(i64, String, u8)>, ()> {
+        let r = self.cfg.robot.clone();
+        let mut held = None;
+        if let Some((id, label, cat)) = plan {
+            let Some(arm) = self.dev.arm.as_mut() else { return Ok(None) };
+            self.arm_cube = Some((id, label.clone()));
+            match super::robot::pick(arm, &r) {
+                Ok(true) => held = Some((id, label, cat)),
+                Ok(false) => {
+                    self.arm_cube = None;
+                    let note = "not picked: suction not reached in two attempts; dropped into the defective box";
+                    let _ = self.db.set_box(id, "defective", note);
+                    self.log("pick", &format!("{label}: {note}"));
+                }
+                Err(e) => {
+                    self.fault("arm", &format!("picking {label}: {e}"), false);
+                    return Err(());
+                }
+            }
+        }
+        let half_op = self.cfg.board.half_step_op;
+        let (board, arm) = (&mut self.dev.board, self.dev.arm.as_mut());
+        let (moved, placed) = std::thread::scope(|s| {
+            let mover = s.spawn(move || board.move_op(half_op, timeout_ms));
+            let placed = match (&held, arm) {
+                (Some((_, _, cat)), Some(arm)) => Some(super::robot::place(arm, &r, *cat)),
+                _ => None,
+            };
+            let moved = mover
+                .join()
+                .unwrap_or_else(|_| Err(crate::hardware::BoardError::Malformed("the move thread panicked".into())));
+            (moved, placed)
+        });
+        if let Err(e) = moved {
+            self.fault("move", &format!("during the second half of the turn: {e}"), false);
+            return Err(());
+        }
+        self.half_done = false;
+        if let Some(Err(e)) = placed {
+            // The stage turned; the cube is in the gripper, in its slot or fell: the operator decides.
+            let _ = self.carousel.advance();
+            let label = held.as_ref().map(|h| h.1.clone()).unwrap_or_default();
+            self.fault("arm", &format!("placing {label}: {e}; the cube may still be in the gripper"), false);
+            return Err(());
+        }
+        self.arm_cube = None;
+        Ok(held)
+    }
+
     fn acknowledge(&mut self) {
         let Mode::Faulted { kind, state_known, .. } = self.mode.clone() else {
             return;
@@ -610,6 +732,13 @@ impl Controller {
         if kind == "database" {
             if let Err(e) = self.db.set_read_only(false) {
                 return self.fault("database", &e.to_string(), state_known);
+            }
+        }
+        if kind == "arm" {
+            if let Some(arm) = self.dev.arm.as_mut() {
+                if let Err(e) = super::robot::prepare(arm, &self.cfg.robot) {
+                    return self.fault("arm", &format!("still in error: {e}"), state_known);
+                }
             }
         }
         if matches!(kind.as_str(), "board" | "move") {
@@ -639,11 +768,34 @@ impl Controller {
     /// Clears the carousel (every cube flagged for reinspection) and waits for the driver's READY.
     fn home(&mut self, note: &str) {
         let _ = self.dev.board.stop();
+        if let Some((id, label)) = self.arm_cube.take() {
+            let n = "in the arm's gripper (or dropped) at an arm fault: the operator took it for reinspection";
+            let _ = self.db.flag(id, n);
+            self.send(Event::CubeFlagged { label, note: n.to_string() });
+            // Not flagged again below.
+            for s in self.carousel.clear_where(|s| s.cube.db_id == id) {
+                drop(s);
+            }
+        }
         for slot in self.carousel.clear() {
             let _ = self.db.flag(slot.cube.db_id, note);
             self.send(Event::CubeFlagged { label: slot.cube.label, note: note.to_string() });
         }
         self.dev.loader.clear_carousel();
+        if self.half_done {
+            // Robot mode, stopped at the pick position: finish the turn with the carousel empty.
+            let _ = self.wait_ready();
+            match self.dev.board.move_op(self.cfg.board.half_step_op, self.cfg.board.move_timeout_ms) {
+                Ok(_) => {
+                    self.half_done = false;
+                    let _ = self.carousel.advance();
+                }
+                Err(e) => return self.fault("move", &format!("finishing the half turn: {e}"), false),
+            }
+        }
+        if let Some(arm) = self.dev.arm.as_mut() {
+            let _ = arm.set_vacuum(false);
+        }
         let deadline = Instant::now() + self.dev.clock.to_wall(Duration::from_secs(10)) + Duration::from_secs(1);
         loop {
             match self.dev.board.inputs() {
@@ -658,6 +810,18 @@ impl Controller {
         }
         let _ = self.dev.board.set_servo(self.rest_deg());
         self.log("home", "carousel cleared, driver ready");
+    }
+
+    /// Waits (up to 10 s of station time) for the driver's READY.
+    fn wait_ready(&mut self) -> bool {
+        let deadline = Instant::now() + self.dev.clock.to_wall(Duration::from_secs(10)) + Duration::from_secs(1);
+        while Instant::now() < deadline {
+            if self.dev.board.inputs().is_ok_and(|i| i.ready && !i.alarm) {
+                return true;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        false
     }
 
     fn finish(&mut self) {

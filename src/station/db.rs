@@ -97,6 +97,10 @@ const MIGRATIONS: &[&str] = &[
         note TEXT NOT NULL
     );
     CREATE INDEX decisions_cube ON decisions(cube_id);",
+    "CREATE TABLE slots (
+        category INTEGER PRIMARY KEY,    -- 1..48: the slot of the sorting box
+        count INTEGER NOT NULL
+    );",
 ];
 
 /// A cube waiting in the reinspection queue (flagged, or sorted into the reinspection box).
@@ -469,6 +473,7 @@ impl Database {
                 ("sorted", Some("acceptable")) => c.acceptable += n,
                 ("sorted", Some("reinspect")) => c.reinspect += n,
                 ("sorted", Some("defective")) => c.defective += n,
+                ("sorted", Some(b)) if b.starts_with("slot ") => c.acceptable += n,
                 _ => c.unaccounted += n,
             }
         }
@@ -696,6 +701,60 @@ impl Database {
         }
         w.flush().map_err(io)?;
         Ok(n)
+    }
+
+    /// Cubes in a slot of the sorting box now.
+    pub fn slot_count(&self, category: u8) -> Result<u32, DbError> {
+        self.conn
+            .query_row("SELECT count FROM slots WHERE category = ?1", [category], |r| r.get::<_, u32>(0))
+            .optional()
+            .map(|o| o.unwrap_or(0))
+            .map_err(self.err())
+    }
+
+    /// Marks a cube sorted into slot `category` and counts it, in one transaction.
+    pub fn sort_into_slot(&mut self, cube: i64, category: u8) -> Result<(), DbError> {
+        let path = self.path.clone();
+        let e = |source| DbError::Sql { path: path.clone(), source };
+        let tx = self.conn.transaction().map_err(e)?;
+        tx.execute(
+            "INSERT INTO slots (category, count) VALUES (?1, 1) ON CONFLICT(category) DO UPDATE SET count = count + 1",
+            [category],
+        )
+        .map_err(e)?;
+        tx.execute(
+            "UPDATE cubes SET state = 'sorted', box = ?2, sorted_utc = ?3 WHERE id = ?1",
+            params![cube, format!("slot {category}"), now_utc()],
+        )
+        .map_err(e)?;
+        tx.commit().map_err(e)
+    }
+
+    /// Records where a cube goes when its planned box changed (e.g. a failed pick).
+    pub fn set_box(&self, cube: i64, box_name: &str, note: &str) -> Result<(), DbError> {
+        self.conn
+            .execute("UPDATE cubes SET box = ?2, note = ?3 WHERE id = ?1", params![cube, box_name, note])
+            .map_err(self.err())?;
+        Ok(())
+    }
+
+    /// A new, empty sorting box: every slot count back to zero.
+    pub fn reset_slots(&self) -> Result<(), DbError> {
+        self.conn.execute("DELETE FROM slots", []).map_err(self.err())?;
+        Ok(())
+    }
+
+    pub fn slot_counts(&self) -> Result<[u32; 48], DbError> {
+        let mut out = [0u32; 48];
+        let mut st = self.conn.prepare("SELECT category, count FROM slots").map_err(self.err())?;
+        let rows = st.query_map([], |r| Ok((r.get::<_, u8>(0)?, r.get::<_, u32>(1)?))).map_err(self.err())?;
+        for row in rows {
+            let (c, n) = row.map_err(self.err())?;
+            if (1..=48).contains(&c) {
+                out[c as usize - 1] = n;
+            }
+        }
+        Ok(out)
     }
 
     pub fn last_run(&self) -> Result<Option<i64>, DbError> {

@@ -20,6 +20,10 @@ pub enum DeviceError {
     Camera(#[from] crate::hardware::CameraError),
     #[error("{0}")]
     Config(#[from] crate::config::ConfigError),
+    #[error("robot arm: {0}")]
+    Arm(#[from] crate::hardware::xarm::ArmError),
+    #[error("simulated robot arm: {0}")]
+    SimArm(std::io::Error),
 }
 
 /// Everything the controller owns.
@@ -32,6 +36,9 @@ pub struct Devices {
     pub faults: Option<Arc<SimFaults>>,
     /// The simulated world, for checking where cubes physically went.
     pub world: Option<Arc<Mutex<World>>>,
+    /// The robot arm (robot mode) and, on the simulated station, the simulated arm it talks to.
+    pub arm: Option<crate::hardware::xarm::XArm>,
+    pub sim_arm: Option<crate::sim::arm::SimArm>,
     pub mode: &'static str,
 }
 
@@ -48,6 +55,17 @@ pub fn open(cfg: &StationConfig, sim: &SimOptions) -> Result<Devices, DeviceErro
     }
     let timeout = Duration::from_millis(cfg.cameras.timeout_ms);
     let board: Box<dyn Board> = Box::new(SerialBoard::open(&cfg.board.port, cfg.board.baud, 1.0)?);
+    let arm = if cfg.robot.enabled {
+        let r = &cfg.robot;
+        Some(crate::hardware::xarm::XArm::connect(
+            &r.host,
+            r.control_port,
+            Some(r.report_port),
+            Duration::from_secs(3),
+        )?)
+    } else {
+        None
+    };
     let mut cameras: Vec<Box<dyn Camera>> = Vec::new();
     for (i, src) in cfg.cameras.sources.iter().enumerate() {
         cameras.push(Box::new(OpenCvCamera::open(i + 1, src, timeout)?));
@@ -59,6 +77,8 @@ pub fn open(cfg: &StationConfig, sim: &SimOptions) -> Result<Devices, DeviceErro
         clock: Arc::new(SystemClock::new()),
         faults: None,
         world: None,
+        arm,
+        sim_arm: None,
         mode: "hardware",
     })
 }
@@ -67,6 +87,9 @@ fn open_simulated(cfg: &StationConfig, sim: &SimOptions) -> Result<Devices, Devi
     let world_cfg = if cfg.sim.world.is_file() { SimConfig::load(&cfg.sim.world)? } else { SimConfig::default() };
     let mut world = World::new(world_cfg, cfg.sim.seed, cfg.sim.station_seed, cfg.valve_geometry());
     world.no_roll_fraction = cfg.sim.no_roll_fraction;
+    if cfg.robot.enabled {
+        world.robot = Some(cfg.robot.clone());
+    }
     world.limit = sim.cubes.unwrap_or(usize::MAX);
     let world = Arc::new(Mutex::new(world));
     let faults = Arc::new(SimFaults::default());
@@ -86,6 +109,34 @@ fn open_simulated(cfg: &StationConfig, sim: &SimOptions) -> Result<Devices, Devi
     } else {
         crate::classify::Criteria::default()
     };
+    let (arm, sim_arm) = if cfg.robot.enabled {
+        let w = world.clone();
+        let presence: crate::sim::arm::Presence =
+            Arc::new(move |pose| w.lock().map(|w| w.cube_under(pose)).unwrap_or(false));
+        let sim = crate::sim::arm::SimArm::start(0, 0, speed, presence).map_err(DeviceError::SimArm)?;
+        let (w1, w2) = (world.clone(), world.clone());
+        sim.set_hooks(crate::sim::arm::Hooks {
+            gripped: Arc::new(move |_| {
+                if let Ok(mut w) = w1.lock() {
+                    w.gripped();
+                }
+            }),
+            released: Arc::new(move |pose| {
+                if let Ok(mut w) = w2.lock() {
+                    w.released(pose);
+                }
+            }),
+        });
+        let client = crate::hardware::xarm::XArm::connect(
+            "127.0.0.1",
+            sim.control_port,
+            Some(sim.report_port),
+            Duration::from_secs(3),
+        )?;
+        (Some(client), Some(sim))
+    } else {
+        (None, None)
+    };
     Ok(Devices {
         board: Box::new(board),
         cameras,
@@ -93,6 +144,8 @@ fn open_simulated(cfg: &StationConfig, sim: &SimOptions) -> Result<Devices, Devi
         clock: Arc::new(ScaledClock::new(speed)),
         faults: Some(faults),
         world: Some(world),
+        arm,
+        sim_arm,
         mode: "simulated",
     })
 }

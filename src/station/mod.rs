@@ -14,6 +14,7 @@ pub mod config;
 pub mod controller;
 pub mod db;
 pub mod devices;
+pub mod robot;
 pub mod runner;
 
 pub use carousel::{Carousel, CubeRef, FaceResult, Slot};
@@ -41,6 +42,10 @@ pub enum Command {
     Home,
     /// Arm a simulated fault (simulated station only).
     Inject(FaultKind),
+    /// Arm a simulated robot-arm fault (simulated station in robot mode only).
+    InjectArm(crate::sim::arm::ArmFault),
+    /// The operator put in an empty 48-slot sorting box: every slot count back to zero.
+    ReplaceBox,
     /// Stop at once (sent by [`Station::emergency_stop`], which also stops a move in progress).
     EmergencyStop,
     /// End the run and the controller thread.

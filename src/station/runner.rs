@@ -18,6 +18,8 @@ pub struct RunOptions {
     pub db: PathBuf,
     /// Faults to inject before the given cycle (1-based).
     pub inject: Vec<(FaultKind, u64)>,
+    /// Simulated arm faults to inject before the given cycle.
+    pub inject_arm: Vec<(crate::sim::arm::ArmFault, u64)>,
     /// Print a line per cube.
     pub verbose: bool,
 }
@@ -41,6 +43,8 @@ pub struct RunReport {
     pub timings: Vec<CycleTiming>,
     pub wall_s: f64,
     pub recovered: Vec<String>,
+    /// Robot mode: cubes placed per slot (index category − 1).
+    pub slots: Vec<u32>,
 }
 
 impl RunReport {
@@ -97,6 +101,9 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                     for k in inject.remove(&next).unwrap_or_default() {
                         station.send(Command::Inject(k));
                     }
+                    for (f, _) in opts.inject_arm.iter().filter(|(_, c)| *c == next) {
+                        station.send(Command::InjectArm(*f));
+                    }
                 }
                 station.send(Command::Trigger { load: next <= opts.cubes as u64 });
                 ready_for_trigger = false;
@@ -124,6 +131,10 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                 if retries > 3 {
                     station.send(Command::Stop);
                     anyhow::bail!("cycle {} failed {retries} times; giving up", cycle + 1);
+                }
+                if kind == "box full" {
+                    // The simulated operator puts in an empty sorting box.
+                    station.send(Command::ReplaceBox);
                 }
                 station.send(Command::AcknowledgeFault);
                 ready_for_trigger = true;
@@ -178,6 +189,8 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
             }
             let place = places.get(tag);
             let ok = match (c.state.as_str(), place) {
+                ("sorted", Some(Place::Slot(n))) => c.box_name.as_deref() == Some(format!("slot {n}").as_str()),
+                ("flagged", Some(Place::Slot(n))) => c.box_name.as_deref() == Some(format!("slot {n}").as_str()),
                 ("sorted", Some(Place::Box(b))) => Some(b) == c.box_name.as_ref(),
                 ("flagged", Some(Place::ClearedForReinspection)) => true,
                 ("flagged", Some(Place::Box(b))) => Some(b) == c.box_name.as_ref(),
@@ -190,6 +203,18 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                     c.state,
                     c.box_name.as_deref().unwrap_or("-")
                 ));
+            }
+        }
+    }
+    report.slots = vec![0; 48];
+    if let Ok(db) = Database::open(&opts.db) {
+        for c in db.cubes(Some(run)).unwrap_or_default() {
+            if let Some(n) =
+                c.box_name.as_deref().and_then(|b| b.strip_prefix("slot ")).and_then(|n| n.parse::<usize>().ok())
+            {
+                if c.state == "sorted" && (1..=48).contains(&n) {
+                    report.slots[n - 1] += 1;
+                }
             }
         }
     }
