@@ -184,10 +184,15 @@ fn the_robot_puts_every_picked_cube_into_the_slot_of_its_category_through_arm_fa
     let mut cfg = station_config();
     cfg.robot.enabled = true;
     cfg.sim.seed = 4;
-    let inject_arm = vec![(cubeqc::sim::arm::ArmFault::Collision, 6), (cubeqc::sim::arm::ArmFault::SuctionFail, 9)];
-    let opts = RunOptions { cubes: 14, db: dir.path().join("s.sqlite"), inject: vec![], inject_arm, verbose: false };
+    let inject_arm = vec![
+        (cubeqc::sim::arm::ArmFault::Collision, 6),
+        (cubeqc::sim::arm::ArmFault::SuctionFail, 9),
+        (cubeqc::sim::arm::ArmFault::Drop, 12),
+    ];
+    let opts = RunOptions { cubes: 16, db: dir.path().join("s.sqlite"), inject: vec![], inject_arm, verbose: false };
     let r = runner::run(&cfg, &opts).unwrap();
     assert!(r.faults.iter().any(|f| f.contains("arm error 31")), "{:#?}", r.faults);
+    assert!(r.faults.iter().any(|f| f.contains("arm connection")), "the dropped connection: {:#?}", r.faults);
     assert!(r.misplaced.is_empty(), "{:#?}", r.misplaced);
     assert_eq!(r.unaccounted(), 0, "{}", r.line());
     assert!(r.slots.iter().sum::<u32>() >= 5, "{:?}", r.slots);

@@ -426,6 +426,15 @@ fn controls_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
         if ui.add_enabled(!app.link.stopped, egui::Button::new("Stop run")).clicked() {
             app.push(UiCommand::Station(Command::Stop));
         }
+        if app.cfg.robot.enabled
+            && ui
+                .button("Replace box")
+                .on_hover_text("An empty 48-slot sorting box was put in: reset the slot counts")
+                .clicked()
+        {
+            app.push(UiCommand::Station(Command::ReplaceBox));
+            app.link.slots_placed = [0; 48];
+        }
     });
     if app.cfg.simulate {
         ui.checkbox(&mut app.prefs.auto_trigger, "simulation: trigger continuously");

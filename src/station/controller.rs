@@ -736,7 +736,15 @@ impl Controller {
         }
         if kind == "arm" {
             if let Some(arm) = self.dev.arm.as_mut() {
-                if let Err(e) = super::robot::prepare(arm, &self.cfg.robot) {
+                let mut r = super::robot::prepare(arm, &self.cfg.robot);
+                if matches!(
+                    r,
+                    Err(crate::hardware::xarm::ArmError::Io(_) | crate::hardware::xarm::ArmError::Timeout { .. })
+                ) {
+                    // The connection was lost: connect again.
+                    r = arm.reconnect().and_then(|_| super::robot::prepare(arm, &self.cfg.robot));
+                }
+                if let Err(e) = r {
                     return self.fault("arm", &format!("still in error: {e}"), state_known);
                 }
             }

@@ -45,6 +45,7 @@ pub struct XArm {
     pub version: String,
     report: Arc<Mutex<Option<(Report, Instant)>>>,
     report_stop: Arc<AtomicBool>,
+    endpoint: (String, u16, Option<u16>),
 }
 
 impl Drop for XArm {
@@ -88,6 +89,7 @@ impl XArm {
             version: String::new(),
             report,
             report_stop,
+            endpoint: (host.to_string(), control_port, report_port),
         };
         arm.version = arm.read_version()?;
         // Firmware 1.8.6 and later: protocol id 3 for every later request.
@@ -95,6 +97,13 @@ impl XArm {
             arm.protocol = 3;
         }
         Ok(arm)
+    }
+
+    /// Connects again to the same controller (after a dropped connection).
+    pub fn reconnect(&mut self) -> Result<(), ArmError> {
+        let (host, control, report) = self.endpoint.clone();
+        *self = Self::connect(&host, control, report, self.timeout)?;
+        Ok(())
     }
 
     /// The latest report frame and its age.
