@@ -611,6 +611,14 @@ impl Tour {
             app.prefs.magnifier = false;
             self.step = 1;
         }
+        // Let the cycle in progress finish, so that every view shows its analysis.
+        if self.step == 1
+            && self.wait_until.is_none()
+            && !app.link.ready()
+            && self.started.elapsed() < Duration::from_secs(150)
+        {
+            return;
+        }
         let k = self.step - 1;
         if k >= TOUR_SCREENS.len() {
             if self.pending.load(Ordering::SeqCst) == 0 {
