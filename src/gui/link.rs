@@ -58,6 +58,10 @@ pub struct StationLink {
     pub slots_placed: [u32; 48],
     /// Robot mode: the arm as last reported.
     pub arm: Option<String>,
+    /// Steps of the last arm check.
+    pub arm_check: Vec<(String, Result<String, String>)>,
+    /// After an arm fault: the cube whose whereabouts the operator must confirm, and its slot.
+    pub held_question: Option<(String, u8)>,
     pub fault: Option<Fault>,
     pub log: VecDeque<String>,
     pub timings: VecDeque<CycleTiming>,
@@ -85,6 +89,8 @@ impl Default for StationLink {
             hist: Vec::new(),
             slots_placed: [0; 48],
             arm: None,
+            arm_check: Vec::new(),
+            held_question: None,
             fault: None,
             log: VecDeque::new(),
             timings: VecDeque::new(),
@@ -201,6 +207,13 @@ impl StationLink {
                 labels.join(" ")
             )),
             Event::Refused { why } => self.refused = Some(why),
+            Event::ArmCheck { step, result } => {
+                if step == "version" {
+                    self.arm_check.clear();
+                }
+                self.arm_check.push((step, result));
+            }
+            Event::HeldCubeQuestion { label, slot } => self.held_question = Some((label, slot)),
             Event::Log { text } => {
                 if let Some(v) = text.strip_prefix("arm ready: ") {
                     self.arm = Some(v.to_string());

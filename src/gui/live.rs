@@ -388,7 +388,19 @@ fn controls_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
             if !f.state_known {
                 ui.label(RichText::new("The stage position is unknown: acknowledging clears the carousel (every cube on it goes to reinspection).").color(Color32::from_rgb(255, 200, 120)));
             }
-            if ui.button(RichText::new("Acknowledge fault").size(16.0)).clicked() {
+            if let Some((label, slot)) = app.link.held_question.clone() {
+                ui.label(RichText::new(format!("The arm was handling {label}. Where is it?")).strong().color(Color32::WHITE));
+                ui.horizontal(|ui| {
+                    if ui.button(format!("In slot {slot}")).clicked() {
+                        app.push(UiCommand::Station(Command::HeldCubeWas(crate::station::HeldCube::InSlot)));
+                        app.link.held_question = None;
+                    }
+                    if ui.button("Elsewhere: taken out for reinspection").clicked() {
+                        app.push(UiCommand::Station(Command::HeldCubeWas(crate::station::HeldCube::Removed)));
+                        app.link.held_question = None;
+                    }
+                });
+            } else if ui.button(RichText::new("Acknowledge fault").size(16.0)).clicked() {
                 app.push(UiCommand::Station(Command::AcknowledgeFault));
             }
         });

@@ -503,6 +503,25 @@ pub fn settings_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
                 ui.label("cubes per sorting-box slot:");
                 ui.add(egui::DragValue::new(&mut app.prefs.slot_capacity).range(1..=10_000));
             });
+            if app.cfg.robot.enabled {
+                ui.separator();
+                ui.heading("Robot arm");
+                if ui
+                    .add_enabled(app.link.ready(), egui::Button::new("Check arm"))
+                    .on_hover_text("version, state, errors, enable, home and back, vacuum on and off")
+                    .clicked()
+                {
+                    app.push(UiCommand::Station(crate::station::Command::CheckArm));
+                }
+                for (step, r) in &app.link.arm_check {
+                    match r {
+                        Ok(v) => ui.label(format!("ok    {step}: {v}")),
+                        Err(e) => ui.label(
+                            RichText::new(format!("FAIL  {step}: {e}")).color(verdict_colour(Verdict::Defective)),
+                        ),
+                    };
+                }
+            }
             ui.separator();
             ui.heading("Batch analysis of a folder");
             ui.horizontal(|ui| {

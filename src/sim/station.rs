@@ -187,6 +187,8 @@ pub struct World {
     pub last_truth: [Option<[f64; 5]>; 7],
     /// The cube in the arm's gripper.
     pub held: Option<SimCube>,
+    /// The slot of the last release (robot mode).
+    pub last_released_slot: Option<u8>,
     /// The arm's geometry (robot mode).
     pub robot: Option<crate::station::config::RobotConfig>,
     /// Cubes that did not roll between the imaging points (ids).
@@ -217,6 +219,7 @@ impl World {
             places: BTreeMap::new(),
             not_rolled: Vec::new(),
             held: None,
+            last_released_slot: None,
             robot: None,
             last_truth: [None; 7],
             loaded: 0,
@@ -292,6 +295,7 @@ impl World {
         let p = self.platform_at(POINT2_POSITION) - 1;
         if let Some(c) = self.platforms[p].take() {
             self.held = Some(c);
+            self.last_released_slot = None;
         }
     }
 
@@ -299,6 +303,7 @@ impl World {
     pub fn released(&mut self, pose: [f32; 6]) {
         if let Some(c) = self.held.take() {
             let slot = self.robot.as_ref().and_then(|r| r.slot_at(pose));
+            self.last_released_slot = slot;
             self.places.insert(c.spec.id, slot.map(Place::Slot).unwrap_or(Place::Floor));
         }
     }

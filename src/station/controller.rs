@@ -151,6 +151,7 @@ pub fn spawn_with_waker(
         estop: estop.clone(),
         half_done: false,
         arm_cube: None,
+        arm_slot: None,
     };
     let thread = std::thread::Builder::new()
         .name("station-controller".into())
@@ -179,8 +180,9 @@ struct Controller {
     estop: Arc<AtomicBool>,
     /// Robot mode: the stage stands at the pick position, half way through its turn.
     half_done: bool,
-    /// Robot mode: the cube the arm is picking or holding.
+    /// Robot mode: the cube the arm is picking or holding, and its slot.
     arm_cube: Option<(i64, String)>,
+    arm_slot: Option<u8>,
 }
 
 /// Analyses one frame and applies the calibration of its configuration.
@@ -309,6 +311,16 @@ impl Controller {
                     None => self
                         .send(Event::Refused { why: "no simulated arm (robot mode on the simulated station)".into() }),
                 },
+                Command::CheckArm => match (&self.mode, self.dev.arm.as_mut()) {
+                    (Mode::Ready | Mode::Paused, Some(arm)) => {
+                        for (step, result) in super::robot::check(arm, &self.cfg.robot) {
+                            self.send(Event::ArmCheck { step, result });
+                        }
+                    }
+                    (_, None) => self.send(Event::Refused { why: "no arm: robot mode is off".into() }),
+                    (m, _) => self.send(Event::Refused { why: format!("the arm check needs an idle station ({m:?})") }),
+                },
+                Command::HeldCubeWas(where_) => self.held_cube_was(where_),
                 Command::ReplaceBox => match self.db.reset_slots() {
                     Ok(()) => self.log("box_replaced", "an empty 48-slot sorting box was put in: slot counts reset"),
                     Err(e) => self.fault("database", &e.to_string(), true),
@@ -682,15 +694,19 @@ impl Controller {
         if let Some((id, label, cat)) = plan {
             let Some(arm) = self.dev.arm.as_mut() else { return Ok(None) };
             self.arm_cube = Some((id, label.clone()));
+            self.arm_slot = Some(cat);
             match super::robot::pick(arm, &r) {
                 Ok(true) => held = Some((id, label, cat)),
                 Ok(false) => {
                     self.arm_cube = None;
+                    self.arm_slot = None;
                     let note = "not picked: suction not reached in two attempts; dropped into the defective box";
                     let _ = self.db.set_box(id, "defective", note);
                     self.log("pick", &format!("{label}: {note}"));
                 }
                 Err(e) => {
+                    // The question first, so that a client answers it before acknowledging the fault.
+                    self.send(Event::HeldCubeQuestion { label: label.clone(), slot: cat });
                     self.fault("arm", &format!("picking {label}: {e}"), false);
                     return Err(());
                 }
@@ -717,12 +733,32 @@ impl Controller {
         if let Some(Err(e)) = placed {
             // The stage turned; the cube is in the gripper, in its slot or fell: the operator decides.
             let _ = self.carousel.advance();
-            let label = held.as_ref().map(|h| h.1.clone()).unwrap_or_default();
-            self.fault("arm", &format!("placing {label}: {e}; the cube may still be in the gripper"), false);
+            let (label, cat) = held.as_ref().map(|h| (h.1.clone(), h.2)).unwrap_or_default();
+            self.send(Event::HeldCubeQuestion { label: label.clone(), slot: cat });
+            self.fault("arm", &format!("placing {label} into slot {cat}: {e}; where is the cube?"), false);
             return Err(());
         }
         self.arm_cube = None;
+        self.arm_slot = None;
         Ok(held)
+    }
+
+    /// The operator says where the cube the arm was handling ended up.
+    fn held_cube_was(&mut self, where_: super::HeldCube) {
+        let Some((id, label)) = self.arm_cube.take() else { return };
+        let slot = self.arm_slot.take();
+        let _ = self.carousel.clear_where(|s| s.cube.db_id == id);
+        match (where_, slot) {
+            (super::HeldCube::InSlot, Some(cat)) => match self.db.sort_into_slot(id, cat) {
+                Ok(()) => self.send(Event::CubeSorted { label, box_name: format!("slot {cat}") }),
+                Err(e) => self.fault("database", &e.to_string(), true),
+            },
+            _ => {
+                let n = "the arm faulted while handling it; the operator took it out for reinspection";
+                let _ = self.db.flag(id, n);
+                self.send(Event::CubeFlagged { label, note: n.into() });
+            }
+        }
     }
 
     fn acknowledge(&mut self) {

@@ -46,10 +46,24 @@ pub enum Command {
     InjectArm(crate::sim::arm::ArmFault),
     /// The operator put in an empty 48-slot sorting box: every slot count back to zero.
     ReplaceBox,
+    /// Robot mode, idle: read the arm's version, state and errors, move home and back, switch the
+    /// vacuum on and off; each step comes back as an `ArmCheck` event.
+    CheckArm,
+    /// After an arm fault: where the operator found the cube the arm was handling.
+    HeldCubeWas(HeldCube),
     /// Stop at once (sent by [`Station::emergency_stop`], which also stops a move in progress).
     EmergencyStop,
     /// End the run and the controller thread.
     Stop,
+}
+
+/// Where the cube in the gripper ended up after an arm fault, as the operator saw it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum HeldCube {
+    /// It lies in the slot of its category.
+    InSlot,
+    /// Anywhere else (gripper, floor, stage): taken out for reinspection.
+    Removed,
 }
 
 /// The controller's mode.
@@ -82,16 +96,69 @@ pub struct CycleTiming {
 /// What the controller reports.
 #[derive(Clone, Debug)]
 pub enum Event {
-    Status { mode: Mode, run: i64, cycle: u64, board: String, carousel: Vec<Option<String>> },
-    FramesCaptured { cycle: u64, frames: Vec<(usize, Arc<Frame>)>, previews: Vec<(usize, Arc<crate::frame::Preview>)> },
-    FaceAnalysed { cycle: u64, label: String, face: Box<FaceResult> },
-    CubeClassified { label: String, result: Box<CubeResult>, no_roll: bool, box_name: String, truth: Option<Verdict> },
-    CubeSorted { label: String, box_name: String },
-    CubeFlagged { label: String, note: String },
-    CycleDone { cycle: u64, timing: CycleTiming },
-    Fault { cycle: u64, kind: String, text: String, state_known: bool },
-    Recovered { labels: Vec<String> },
-    Refused { why: String },
-    Log { text: String },
-    Stopped { run: i64, counts: db::RunCounts },
+    Status {
+        mode: Mode,
+        run: i64,
+        cycle: u64,
+        board: String,
+        carousel: Vec<Option<String>>,
+    },
+    FramesCaptured {
+        cycle: u64,
+        frames: Vec<(usize, Arc<Frame>)>,
+        previews: Vec<(usize, Arc<crate::frame::Preview>)>,
+    },
+    FaceAnalysed {
+        cycle: u64,
+        label: String,
+        face: Box<FaceResult>,
+    },
+    CubeClassified {
+        label: String,
+        result: Box<CubeResult>,
+        no_roll: bool,
+        box_name: String,
+        truth: Option<Verdict>,
+    },
+    CubeSorted {
+        label: String,
+        box_name: String,
+    },
+    CubeFlagged {
+        label: String,
+        note: String,
+    },
+    CycleDone {
+        cycle: u64,
+        timing: CycleTiming,
+    },
+    Fault {
+        cycle: u64,
+        kind: String,
+        text: String,
+        state_known: bool,
+    },
+    Recovered {
+        labels: Vec<String>,
+    },
+    Refused {
+        why: String,
+    },
+    Log {
+        text: String,
+    },
+    /// One step of an arm check: name, and what it read or why it failed.
+    ArmCheck {
+        step: String,
+        result: Result<String, String>,
+    },
+    /// An arm fault left a cube unaccounted: the operator is asked where it is.
+    HeldCubeQuestion {
+        label: String,
+        slot: u8,
+    },
+    Stopped {
+        run: i64,
+        counts: db::RunCounts,
+    },
 }

@@ -56,3 +56,33 @@ pub fn prepare(arm: &mut XArm, r: &RobotConfig) -> Result<(), ArmError> {
     arm.set_vacuum(false)?;
     go(arm, r, r.standby_pose)
 }
+
+/// The arm check of `cubeqc arm check`, step by step.
+pub fn check(arm: &mut XArm, r: &RobotConfig) -> Vec<(String, Result<String, String>)> {
+    use crate::hardware::xarm::protocol;
+    let mut out: Vec<(String, Result<String, String>)> = Vec::new();
+    let mut step =
+        |name: &str, res: Result<String, ArmError>| out.push((name.to_string(), res.map_err(|e| e.to_string())));
+    step("version", Ok(arm.version.clone()));
+    step("state", arm.state().map(|s| s.to_string()));
+    step(
+        "error/warning",
+        arm.error_warn()
+            .map(|(e, w)| format!("{e} ({}), {w} ({})", protocol::error_text(e), protocol::warning_text(w))),
+    );
+    step("enable", prepare(arm, r).map(|_| "ready, at standby".into()));
+    step("move to home", go(arm, r, crate::sim::arm::HOME_POSE).map(|_| "home".into()));
+    step("move back", go(arm, r, r.standby_pose).map(|_| "standby".into()));
+    let on = arm.set_vacuum(true).and_then(|_| {
+        std::thread::sleep(Duration::from_millis(300));
+        arm.suction()
+    });
+    step("vacuum on", on.map(|s| format!("suction sensor {}", if s { "on" } else { "off (nothing under the cup)" })));
+    step(
+        "vacuum off",
+        arm.set_vacuum(false)
+            .and_then(|_| arm.suction())
+            .map(|s| format!("suction sensor {}", if s { "on" } else { "off" })),
+    );
+    out
+}

@@ -139,6 +139,21 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                 station.send(Command::AcknowledgeFault);
                 ready_for_trigger = true;
             }
+            Event::HeldCubeQuestion { label, slot } => {
+                // The simulated operator looks: is the cube in its slot?
+                let in_slot = world
+                    .as_ref()
+                    .is_some_and(|w| w.lock().is_ok_and(|w| w.held.is_none() && w.last_released_slot == Some(slot)));
+                let answer = if in_slot { super::HeldCube::InSlot } else { super::HeldCube::Removed };
+                out(
+                    opts.verbose,
+                    &format!(
+                        "{label}: the operator finds it {}",
+                        if in_slot { "in its slot" } else { "outside the slot and takes it out" }
+                    ),
+                );
+                station.send(Command::HeldCubeWas(answer));
+            }
             Event::Refused { why } => {
                 // An acknowledgement that did not clear the fault: the next event is that fault.
                 out(opts.verbose, &format!("refused: {why}"));
