@@ -493,6 +493,13 @@ fn carousel_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
             );
         }
     }
+    if app.cfg.robot.enabled {
+        // The arm picks at 22.5° past point 2.
+        let a = std::f32::consts::PI + 2.5 * std::f32::consts::FRAC_PI_4;
+        let q = c + Vec2::new(a.cos(), a.sin()) * r * 1.32;
+        let arm = if app.link.arm.is_some() { "xArm" } else { "xArm (not ready)" };
+        p.text(q, egui::Align2::CENTER_CENTER, arm, egui::FontId::proportional(12.0), Color32::from_rgb(120, 170, 255));
+    }
     let state = match &app.link.mode {
         Mode::Ready => "stage: ready".to_string(),
         Mode::Busy => "stage: cycle running".into(),
