@@ -309,38 +309,13 @@ fn readouts_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
             let m = f.result.as_ref().ok();
             let raw = |i: usize| f.raw_mm.map(|r| r[i]);
             let tr = |i: usize| f.truth_mm.filter(|_| truth_on).map(|t| t[i]);
-            value_cell(
-                ui,
-                m.map(|m| m.x_hole_mm),
-                m.map_or(Band::Within, |m| hole_band(m.x_hole_mm, &c)),
-                raw(0),
-                tr(0),
-                4,
-            );
-            value_cell(
-                ui,
-                m.map(|m| m.y_hole_mm),
-                m.map_or(Band::Within, |m| hole_band(m.y_hole_mm, &c)),
-                raw(1),
-                tr(1),
-                4,
-            );
-            value_cell(
-                ui,
-                m.map(|m| m.size_x_mm),
-                m.map_or(Band::Within, |m| size_band(m.size_x_mm, &c)),
-                raw(2),
-                tr(2),
-                4,
-            );
-            value_cell(
-                ui,
-                m.map(|m| m.size_y_mm),
-                m.map_or(Band::Within, |m| size_band(m.size_y_mm, &c)),
-                raw(3),
-                tr(3),
-                4,
-            );
+            // x_hole, y_hole against the hole cuts; size_x, size_y against the size cut.
+            let quad = m.map(|m| [m.x_hole_mm, m.y_hole_mm, m.size_x_mm, m.size_y_mm]);
+            for i in 0..4 {
+                let v = quad.map(|q| q[i]);
+                let band = v.map_or(Band::Within, |v| if i < 2 { hole_band(v, &c) } else { size_band(v, &c) });
+                value_cell(ui, v, band, raw(i), tr(i), 4);
+            }
             value_cell(ui, m.map(|m| m.p_bump), m.map_or(Band::Within, |m| bump_band(m.p_bump, &c)), None, None, 2);
             value_cell(ui, m.map(|m| m.hole_d_mm), Band::Within, None, tr(4), 3);
             match &f.result {
