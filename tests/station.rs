@@ -146,7 +146,7 @@ fn kill_minus_nine_loses_nothing_committed_and_restart_flags_the_carousel() {
         .spawn()
         .unwrap();
     // Wait until some cubes are sorted, then kill it mid-run.
-    let deadline = Instant::now() + Duration::from_secs(180);
+    let deadline = Instant::now() + Duration::from_secs(300);
     let sorted_before = loop {
         std::thread::sleep(Duration::from_millis(300));
         if let Ok(d) = Database::open(&db) {

@@ -250,8 +250,14 @@ impl Database {
         if version > supported {
             return Err(DbError::TooNew { path, found: version, supported });
         }
+        // Each step under a write lock, the version read again inside it: two processes opening a
+        // new database at once (a station and a reader) do not both migrate.
         for (i, sql) in MIGRATIONS.iter().enumerate().skip(version as usize) {
-            let tx = self.conn.transaction().map_err(e)?;
+            let tx = self.conn.transaction_with_behavior(rusqlite::TransactionBehavior::Immediate).map_err(e)?;
+            let now: i64 = tx.pragma_query_value(None, "user_version", |r| r.get(0)).map_err(e)?;
+            if now > i as i64 {
+                continue;
+            }
             tx.execute_batch(sql).map_err(e)?;
             tx.pragma_update(None, "user_version", (i + 1) as i64).map_err(e)?;
             tx.commit().map_err(e)?;
@@ -769,6 +775,21 @@ impl Database {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn concurrent_opens_of_a_new_database_migrate_once() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("race.sqlite");
+        let handles: Vec<_> = (0..4)
+            .map(|_| {
+                let p = path.clone();
+                std::thread::spawn(move || Database::open(&p).map(|d| d.schema_version().unwrap()))
+            })
+            .collect();
+        for h in handles {
+            assert_eq!(h.join().unwrap().unwrap(), MIGRATIONS.len() as i64);
+        }
+    }
 
     #[test]
     fn cube_lifecycle_counts_and_recovery() {
