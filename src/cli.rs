@@ -446,74 +446,23 @@ fn run_sim_arm(control_port: u16, report_port: u16, speed: f64, inject: &[String
 }
 
 fn run_arm_check(host: &str, control_port: u16, report_port: u16) -> anyhow::Result<ExitCode> {
-    use crate::hardware::xarm::{protocol, XArm};
-    use std::time::Duration;
-    let mut ok = true;
-    let mut step = |name: &str, r: Result<String, crate::hardware::xarm::ArmError>| match r {
-        Ok(s) => println!("ok    {name}: {s}"),
-        Err(e) => {
-            ok = false;
-            println!("FAIL  {name}: {e}");
-        }
-    };
-    let mut arm = match XArm::connect(host, control_port, Some(report_port), Duration::from_secs(2)) {
+    use crate::hardware::xarm::XArm;
+    let mut arm = match XArm::connect(host, control_port, Some(report_port), std::time::Duration::from_secs(2)) {
         Ok(a) => a,
         Err(e) => {
             println!("FAIL  connect {host}:{control_port}: {e}");
             return Ok(ExitCode::from(1));
         }
     };
-    step("connect", Ok(format!("{host}:{control_port}, version {}", arm.version)));
-    let st = arm.state();
-    step("state", st.map(|s| s.to_string()));
-    let ew = arm.error_warn();
-    step(
-        "error/warning",
-        ew.map(|(e, w)| format!("{e} ({}), {w} ({})", protocol::error_text(e), protocol::warning_text(w))),
-    );
-    let r = arm.clean_error().and_then(|_| arm.enable());
-    step("enable", r.map(|_| "motors on, position mode, ready".to_string()));
-    let start = arm.pose();
-    step(
-        "pose",
-        start
-            .as_ref()
-            .map(|p| format!("{p:.1?}"))
-            .map_err(|e| crate::hardware::xarm::ArmError::Protocol(e.to_string())),
-    );
-    let home = crate::sim::arm::HOME_POSE;
-    let r = arm.move_line(home, 100.0, 1000.0).and_then(|_| arm.wait_motion(Duration::from_secs(30)));
-    step("move to home", r.map(|_| format!("{home:.1?}")));
-    if let Ok(p) = start {
-        let r = arm.move_line(p, 100.0, 1000.0).and_then(|_| arm.wait_motion(Duration::from_secs(30)));
-        step("move back", r.map(|_| format!("{p:.1?}")));
-    }
-    let r = arm.set_vacuum(true).and_then(|_| {
-        std::thread::sleep(Duration::from_millis(300));
-        arm.suction()
-    });
-    step(
-        "vacuum on",
-        r.map(|s| format!("suction sensor {}", if s { "on (object held)" } else { "off (nothing held)" })),
-    );
-    let r = arm.set_vacuum(false).and_then(|_| arm.suction());
-    step(
-        "vacuum off",
-        r.and_then(|s| {
-            if s {
-                Err(crate::hardware::xarm::ArmError::Protocol("suction still on".into()))
-            } else {
-                Ok("suction sensor off".into())
+    println!("ok    connect: {host}:{control_port}, version {}", arm.version);
+    let mut ok = true;
+    for (step, r) in crate::station::robot::check(&mut arm) {
+        match r {
+            Ok(s) => println!("ok    {step}: {s}"),
+            Err(e) => {
+                ok = false;
+                println!("FAIL  {step}: {e}");
             }
-        }),
-    );
-    match arm.report() {
-        Some((r, age)) => step(
-            "report stream",
-            Ok(format!("state {}, error {}, {:.0} ms old", r.state, r.error, age.as_secs_f64() * 1e3)),
-        ),
-        None => {
-            step("report stream", Err(crate::hardware::xarm::ArmError::Protocol("no report frame received".into())))
         }
     }
     Ok(ExitCode::from(if ok { 0 } else { 1 }))
@@ -682,8 +631,7 @@ fn load_or_default<T: Default>(
 ) -> anyhow::Result<T> {
     match path {
         Some(p) => Ok(load(p)?),
-        None if std::path::Path::new(default_path).is_file() => Ok(load(std::path::Path::new(default_path))?),
-        None => Ok(T::default()),
+        None => Ok(crate::config::load_or_default(std::path::Path::new(default_path), load)?),
     }
 }
 

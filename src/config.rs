@@ -21,6 +21,18 @@ pub fn load_toml<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, Confi
     parse_toml(&text, &path.display().to_string())
 }
 
+/// Loads `path` with `load` when the file exists; a missing file means the built-in defaults.
+pub fn load_or_default<T: Default>(
+    path: &Path,
+    load: impl Fn(&Path) -> Result<T, ConfigError>,
+) -> Result<T, ConfigError> {
+    if path.is_file() {
+        load(path)
+    } else {
+        Ok(T::default())
+    }
+}
+
 /// Parses TOML text; `origin` names the text in error messages.
 pub fn parse_toml<T: serde::de::DeserializeOwned>(text: &str, origin: &str) -> Result<T, ConfigError> {
     toml::from_str(text).map_err(|e| {

@@ -99,33 +99,28 @@ impl Band {
     }
 }
 
-pub fn hole_band(v_mm: f64, c: &Criteria) -> Band {
-    let d = (v_mm - c.hole.nominal_mm).abs();
-    if d > c.hole.defect_mm {
+/// The band of a deviation against a reinspection and a defect cut.
+fn band(deviation: f64, reinspect: f64, defect: f64) -> Band {
+    if deviation > defect {
         Band::Defect
-    } else if d > c.hole.reinspect_mm {
+    } else if deviation > reinspect {
         Band::Reinspect
     } else {
         Band::Within
     }
 }
 
+pub fn hole_band(v_mm: f64, c: &Criteria) -> Band {
+    band((v_mm - c.hole.nominal_mm).abs(), c.hole.reinspect_mm, c.hole.defect_mm)
+}
+
+/// Sizes have a reinspection cut only.
 pub fn size_band(v_mm: f64, c: &Criteria) -> Band {
-    if (v_mm - c.size.nominal_mm).abs() > c.size.reinspect_mm {
-        Band::Reinspect
-    } else {
-        Band::Within
-    }
+    band((v_mm - c.size.nominal_mm).abs(), c.size.reinspect_mm, f64::INFINITY)
 }
 
 pub fn bump_band(p: f64, c: &Criteria) -> Band {
-    if p > c.bump.defect {
-        Band::Defect
-    } else if p > c.bump.reinspect {
-        Band::Reinspect
-    } else {
-        Band::Within
-    }
+    band(p, c.bump.reinspect, c.bump.defect)
 }
 
 fn face_view_ui(app: &mut CubeqcApp, ui: &mut egui::Ui, camera: usize, size: Vec2) {
@@ -190,7 +185,15 @@ fn face_view_ui(app: &mut CubeqcApp, ui: &mut egui::Ui, camera: usize, size: Vec
             let fy = (region[1] + (pos.y - rect.min.y) / scale).max(0.0) as usize;
             let crop = frame.crop_gray8(fx.saturating_sub(half), fy.saturating_sub(half), 2 * half, 2 * half);
             if crop.width > 0 && crop.height > 0 {
-                let tex = ui.ctx().load_texture("magnifier", colour_image(&crop), egui::TextureOptions::NEAREST);
+                // One texture, refilled while the pointer moves.
+                let image = colour_image(&crop);
+                let tex = match app.live.magnifier.as_mut() {
+                    Some(t) => {
+                        t.set(image, egui::TextureOptions::NEAREST);
+                        t.clone()
+                    }
+                    None => ui.ctx().load_texture("magnifier", image, egui::TextureOptions::NEAREST),
+                };
                 let side = rect.height() * 0.6;
                 let r = Rect::from_min_size(rect.right_top() + Vec2::new(-side - 4.0, 4.0), Vec2::splat(side));
                 painter.image(tex.id(), r, Rect::from_min_max(Pos2::ZERO, Pos2::new(1.0, 1.0)), Color32::WHITE);

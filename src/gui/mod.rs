@@ -116,7 +116,7 @@ pub struct AppOptions {
 impl AppOptions {
     /// From a station configuration file (a missing default file means built-in defaults).
     pub fn from_config_file(path: &std::path::Path) -> anyhow::Result<Self> {
-        let config = if path.is_file() { StationConfig::load(path)? } else { StationConfig::default() };
+        let config = crate::config::load_or_default(path, StationConfig::load)?;
         let db = config.storage.database.clone();
         Ok(Self { config, db, sim_cubes: None })
     }
@@ -199,11 +199,7 @@ impl CubeqcApp {
     /// Starts the station (simulated unless configured otherwise) and the application around it.
     pub fn new(opts: AppOptions, prefs: Prefs, waker: Option<controller::Waker>) -> Self {
         let cfg = opts.config.clone();
-        let criteria = if cfg.analysis.criteria.is_file() {
-            Criteria::load(&cfg.analysis.criteria).unwrap_or_default()
-        } else {
-            Criteria::default()
-        };
+        let criteria = crate::config::load_or_default(&cfg.analysis.criteria, Criteria::load).unwrap_or_default();
         let calibration = (!cfg.analysis.calibration.as_os_str().is_empty())
             .then(|| {
                 Calibration::load(&cfg.analysis.calibration, Some((6, 8)))

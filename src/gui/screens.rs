@@ -122,11 +122,8 @@ impl ReviewState {
 }
 
 fn analysis_config(app: &CubeqcApp) -> crate::analysis::AnalysisConfig {
-    if app.cfg.analysis.analysis.is_file() {
-        crate::analysis::AnalysisConfig::load(&app.cfg.analysis.analysis).unwrap_or_default()
-    } else {
-        Default::default()
-    }
+    crate::config::load_or_default(&app.cfg.analysis.analysis, crate::analysis::AnalysisConfig::load)
+        .unwrap_or_default()
 }
 
 pub fn reinspection_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {

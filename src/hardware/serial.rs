@@ -47,18 +47,22 @@ impl SerialBoard {
         self.path = path.to_string();
     }
 
-    fn client(&mut self) -> Result<&mut BoardClient<Box<dyn SerialPort>>, BoardError> {
-        self.client.as_mut().ok_or_else(|| {
-            BoardError::Io(std::io::Error::new(std::io::ErrorKind::NotConnected, "serial port is closed"))
-        })
-    }
-
     fn board_time(&self, board_ms: u64) -> Duration {
         Duration::from_millis(board_ms).mul_f64(self.time_scale) + self.reply_margin
     }
 
-    /// Closes the port on an I/O error, so that the next command fails fast and `reconnect` reopens it.
-    fn guard<T>(&mut self, r: Result<T, BoardError>) -> Result<T, BoardError> {
+    /// Runs `f` on the open client with a reply wait of `board_ms` board time; an I/O error closes
+    /// the port, so that the next command fails fast and `reconnect` reopens it.
+    fn with_client<T>(
+        &mut self,
+        board_ms: u64,
+        f: impl FnOnce(&mut BoardClient<Box<dyn SerialPort>>, Duration) -> Result<T, BoardError>,
+    ) -> Result<T, BoardError> {
+        let wait = self.board_time(board_ms);
+        let client = self.client.as_mut().ok_or_else(|| {
+            BoardError::Io(std::io::Error::new(std::io::ErrorKind::NotConnected, "serial port is closed"))
+        })?;
+        let r = f(client, wait);
         if let Err(BoardError::Io(_)) = &r {
             self.client = None;
         }
@@ -68,33 +72,23 @@ impl SerialBoard {
 
 impl Board for SerialBoard {
     fn version(&mut self) -> Result<String, BoardError> {
-        let t = self.board_time(500);
-        let r = self.client().and_then(|c| c.version_within(t));
-        self.guard(r)
+        self.with_client(500, |c, t| c.version_within(t))
     }
 
     fn move_op(&mut self, op: u8, timeout_ms: u64) -> Result<u64, BoardError> {
-        let t = self.board_time(timeout_ms + 200);
-        let r = self.client().and_then(|c| c.move_op_within(op, timeout_ms, t));
-        self.guard(r)
+        self.with_client(timeout_ms + 200, |c, t| c.move_op_within(op, timeout_ms, t))
     }
 
     fn set_servo(&mut self, angle_deg: u32) -> Result<(), BoardError> {
-        let t = self.board_time(200);
-        let r = self.client().and_then(|c| c.call(&format!("SERVO {angle_deg}"), t).map(|_| ()));
-        self.guard(r)
+        self.with_client(200, |c, t| c.call(&format!("SERVO {angle_deg}"), t).map(|_| ()))
     }
 
     fn inputs(&mut self) -> Result<Inputs, BoardError> {
-        let t = self.board_time(200);
-        let r = self.client().and_then(|c| c.inputs_within(t));
-        self.guard(r)
+        self.with_client(200, |c, t| c.inputs_within(t))
     }
 
     fn stop(&mut self) -> Result<(), BoardError> {
-        let t = self.board_time(200);
-        let r = self.client().and_then(|c| c.call("STOP", t).map(|_| ()));
-        self.guard(r)
+        self.with_client(200, |c, t| c.call("STOP", t).map(|_| ()))
     }
 
     fn reconnect(&mut self) -> Result<String, BoardError> {

@@ -21,6 +21,12 @@ use serde::{Deserialize, Serialize};
 pub const CAMERAS: usize = 6;
 pub const PLATFORMS: usize = 8;
 
+/// Locks a mutex, carrying on with the data when another thread panicked while holding it (the
+/// simulated world stays usable for reporting).
+pub(crate) fn lock<T>(m: &std::sync::Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
 /// Mixes seed parts into one well-spread 64-bit seed (SplitMix64 finaliser over the parts).
 pub fn mix_seed(parts: &[u64]) -> u64 {
     let mut h: u64 = 0x9E37_79B9_7F4A_7C15;

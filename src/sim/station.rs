@@ -28,7 +28,7 @@ use std::path::PathBuf;
 use std::process::{Child, ChildStdin, Command, Stdio};
 use std::str::FromStr;
 use std::sync::mpsc;
-use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::sync::{Arc, Condvar, Mutex};
 use std::time::Duration;
 
 /// Carousel positions, counted in 45° steps from the load position in the direction of motion.
@@ -118,9 +118,7 @@ impl SimFaults {
     }
 }
 
-fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(|p| p.into_inner())
-}
+use super::lock;
 
 /// A cube on the simulated carousel.
 #[derive(Clone, Debug)]
@@ -351,14 +349,12 @@ impl World {
         let (shot, cfg, systematics, seed) = {
             let mut w = lock(world);
             let shot = w.shot(camera);
-            (shot, w.cfg.clone(), w.systematics.clone(), w.seed)
-        };
-        if let Ok(mut w) = world.lock() {
             w.last_truth[camera.min(6)] = shot.as_ref().map(|(spec, _, face, view, _)| {
                 let l = spec.face_in_orientation(*face, view.orientation);
                 [l.x_hole_mm(), l.y_hole_mm(), l.size_x_mm, l.size_y_mm, l.hole_d_mm]
             });
-        }
+            (shot, w.cfg.clone(), w.systematics.clone(), w.seed)
+        };
         let Some((spec, index, face, view, exposure)) = shot else {
             let (wd, ht) = (cfg.camera.width_px, cfg.camera.height_px);
             let level = cfg.camera.background_level.round().clamp(0.0, 255.0) as u8;

@@ -12,6 +12,7 @@ use crate::analysis::{analyze_face, AnalysisConfig};
 use crate::batch::{apply_calibration, Placement};
 use crate::calibration::Calibration;
 use crate::classify::{classify, Criteria, FaceRecord, Reason, Verdict};
+use crate::config::load_or_default;
 use crate::frame::Frame;
 use crate::sim::station::{station_face, FaultKind};
 use rayon::prelude::*;
@@ -87,17 +88,6 @@ impl Drop for Station {
             let _ = self.commands.send(Command::Stop);
             let _ = t.join();
         }
-    }
-}
-
-fn load_or_default<T: Default>(
-    path: &Path,
-    load: impl Fn(&Path) -> Result<T, crate::config::ConfigError>,
-) -> Result<T, crate::config::ConfigError> {
-    if path.is_file() {
-        load(path)
-    } else {
-        Ok(T::default())
     }
 }
 
@@ -313,7 +303,7 @@ impl Controller {
                 },
                 Command::CheckArm => match (&self.mode, self.dev.arm.as_mut()) {
                     (Mode::Ready | Mode::Paused, Some(arm)) => {
-                        for (step, result) in super::robot::check(arm, &self.cfg.robot) {
+                        for (step, result) in super::robot::check(arm) {
                             self.send(Event::ArmCheck { step, result });
                         }
                     }
@@ -817,9 +807,7 @@ impl Controller {
             let _ = self.db.flag(id, n);
             self.send(Event::CubeFlagged { label, note: n.to_string() });
             // Not flagged again below.
-            for s in self.carousel.clear_where(|s| s.cube.db_id == id) {
-                drop(s);
-            }
+            self.carousel.clear_where(|s| s.cube.db_id == id);
         }
         for slot in self.carousel.clear() {
             let _ = self.db.flag(slot.cube.db_id, note);
@@ -840,32 +828,29 @@ impl Controller {
         if let Some(arm) = self.dev.arm.as_mut() {
             let _ = arm.set_vacuum(false);
         }
-        let deadline = Instant::now() + self.dev.clock.to_wall(Duration::from_secs(10)) + Duration::from_secs(1);
-        loop {
-            match self.dev.board.inputs() {
-                Ok(i) if i.ready && !i.alarm => break,
-                Ok(_) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(10)),
-                Ok(i) => {
-                    let why = if i.alarm { "the driver signals ALARM" } else { "the driver is not READY" };
-                    return self.fault("move", &format!("after homing: {why}"), true);
-                }
-                Err(e) => return self.fault("board", &e.to_string(), true),
-            }
+        if let Err((kind, why)) = self.wait_ready() {
+            let text = if kind == "move" { format!("after homing: {why}") } else { why };
+            return self.fault(kind, &text, true);
         }
         let _ = self.dev.board.set_servo(self.rest_deg());
         self.log("home", "carousel cleared, driver ready");
     }
 
-    /// Waits (up to 10 s of station time) for the driver's READY.
-    fn wait_ready(&mut self) -> bool {
+    /// Waits (up to 10 s of station time) for the driver's READY without ALARM; otherwise the
+    /// fault kind and why.
+    fn wait_ready(&mut self) -> Result<(), (&'static str, String)> {
         let deadline = Instant::now() + self.dev.clock.to_wall(Duration::from_secs(10)) + Duration::from_secs(1);
-        while Instant::now() < deadline {
-            if self.dev.board.inputs().is_ok_and(|i| i.ready && !i.alarm) {
-                return true;
+        loop {
+            match self.dev.board.inputs() {
+                Ok(i) if i.ready && !i.alarm => return Ok(()),
+                Ok(_) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(10)),
+                Ok(i) => {
+                    let why = if i.alarm { "the driver signals ALARM" } else { "the driver is not READY" };
+                    return Err(("move", why.to_string()));
+                }
+                Err(e) => return Err(("board", e.to_string())),
             }
-            std::thread::sleep(Duration::from_millis(10));
         }
-        false
     }
 
     fn finish(&mut self) {

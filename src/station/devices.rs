@@ -2,6 +2,7 @@
 //! cameras, manual loading) or the simulated station.
 
 use super::config::StationConfig;
+use crate::config::load_or_default;
 use crate::hardware::camera::OpenCvCamera;
 use crate::hardware::clock::{Clock, ScaledClock, SystemClock};
 use crate::hardware::serial::SerialBoard;
@@ -84,7 +85,7 @@ pub fn open(cfg: &StationConfig, sim: &SimOptions) -> Result<Devices, DeviceErro
 }
 
 fn open_simulated(cfg: &StationConfig, sim: &SimOptions) -> Result<Devices, DeviceError> {
-    let world_cfg = if cfg.sim.world.is_file() { SimConfig::load(&cfg.sim.world)? } else { SimConfig::default() };
+    let world_cfg = load_or_default(&cfg.sim.world, SimConfig::load)?;
     let mut world = World::new(world_cfg, cfg.sim.seed, cfg.sim.station_seed, cfg.valve_geometry());
     world.no_roll_fraction = cfg.sim.no_roll_fraction;
     if cfg.robot.enabled {
@@ -104,11 +105,7 @@ fn open_simulated(cfg: &StationConfig, sim: &SimOptions) -> Result<Devices, Devi
             cameras.push(Box::new(OpenCvCamera::open(i + 1, src, timeout)?));
         }
     }
-    let criteria = if cfg.analysis.criteria.is_file() {
-        crate::classify::Criteria::load(&cfg.analysis.criteria)?
-    } else {
-        crate::classify::Criteria::default()
-    };
+    let criteria = load_or_default(&cfg.analysis.criteria, crate::classify::Criteria::load)?;
     let (arm, sim_arm) = if cfg.robot.enabled {
         let w = world.clone();
         let presence: crate::sim::arm::Presence =

@@ -57,9 +57,14 @@ pub fn prepare(arm: &mut XArm, r: &RobotConfig) -> Result<(), ArmError> {
     go(arm, r, r.standby_pose)
 }
 
-/// The arm check of `cubeqc arm check`, step by step.
-pub fn check(arm: &mut XArm, r: &RobotConfig) -> Vec<(String, Result<String, String>)> {
+/// The arm check of `cubeqc arm check` and the GUI, step by step: version, state and errors,
+/// enable, home and back to where it stood (slowly), vacuum on and off with the suction sensor,
+/// the report stream.
+pub fn check(arm: &mut XArm) -> Vec<(String, Result<String, String>)> {
     use crate::hardware::xarm::protocol;
+    const SPEED_MM_S: f32 = 100.0;
+    const ACC_MM_S2: f32 = 1000.0;
+    let slow = Duration::from_secs(30);
     let mut out: Vec<(String, Result<String, String>)> = Vec::new();
     let mut step =
         |name: &str, res: Result<String, ArmError>| out.push((name.to_string(), res.map_err(|e| e.to_string())));
@@ -70,19 +75,37 @@ pub fn check(arm: &mut XArm, r: &RobotConfig) -> Vec<(String, Result<String, Str
         arm.error_warn()
             .map(|(e, w)| format!("{e} ({}), {w} ({})", protocol::error_text(e), protocol::warning_text(w))),
     );
-    step("enable", prepare(arm, r).map(|_| "ready, at standby".into()));
-    step("move to home", go(arm, r, crate::sim::arm::HOME_POSE).map(|_| "home".into()));
-    step("move back", go(arm, r, r.standby_pose).map(|_| "standby".into()));
+    let enabled = arm.clean_error().and_then(|_| arm.enable());
+    step("enable", enabled.map(|_| "motors on, position mode, ready".into()));
+    let start = arm.pose();
+    step("pose", start.as_ref().map(|p| format!("{p:.1?}")).map_err(|e| ArmError::Protocol(e.to_string())));
+    let home = crate::sim::arm::HOME_POSE;
+    let r = arm.move_line(home, SPEED_MM_S, ACC_MM_S2).and_then(|_| arm.wait_motion(slow));
+    step("move to home", r.map(|_| format!("{home:.1?}")));
+    if let Ok(p) = start {
+        let r = arm.move_line(p, SPEED_MM_S, ACC_MM_S2).and_then(|_| arm.wait_motion(slow));
+        step("move back", r.map(|_| format!("{p:.1?}")));
+    }
     let on = arm.set_vacuum(true).and_then(|_| {
         std::thread::sleep(Duration::from_millis(300));
         arm.suction()
     });
-    step("vacuum on", on.map(|s| format!("suction sensor {}", if s { "on" } else { "off (nothing under the cup)" })));
     step(
-        "vacuum off",
-        arm.set_vacuum(false)
-            .and_then(|_| arm.suction())
-            .map(|s| format!("suction sensor {}", if s { "on" } else { "off" })),
+        "vacuum on",
+        on.map(|s| format!("suction sensor {}", if s { "on (object held)" } else { "off (nothing held)" })),
     );
+    let off = arm.set_vacuum(false).and_then(|_| arm.suction()).and_then(|s| {
+        if s {
+            Err(ArmError::Protocol("suction still on".into()))
+        } else {
+            Ok("suction sensor off".into())
+        }
+    });
+    step("vacuum off", off);
+    let report = match arm.report() {
+        Some((r, age)) => Ok(format!("state {}, error {}, {:.0} ms old", r.state, r.error, age.as_secs_f64() * 1e3)),
+        None => Err(ArmError::Protocol("no report frame received".into())),
+    };
+    step("report stream", report);
     out
 }
