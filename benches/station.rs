@@ -48,10 +48,14 @@ fn station(dir: &std::path::Path) -> controller::Station {
         cameras,
         loader: Box::new(SimLoader { world: world.clone(), criteria: Default::default() }),
         clock: Arc::new(ScaledClock::new(cfg.sim.speed)),
-        faults: Some(faults),
-        world: Some(world),
         arm: None,
-        sim_arm: None,
+        sim: Some(Box::new(cubeqc::sim::station::SimHooks {
+            faults,
+            world,
+            arm: None,
+            db: None,
+            db_lock_hold: Duration::ZERO,
+        })),
         mode: "simulated",
     };
     controller::spawn(cfg, devices, &dir.join("bench.sqlite")).expect("station")

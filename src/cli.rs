@@ -176,7 +176,9 @@ pub struct RunArgs {
     #[arg(long)]
     pub images: Option<PathBuf>,
     /// Inject a simulated fault before a cycle: FAULT@CYCLE with FAULT one of serial, silent, stall,
-    /// camera, black, db, or (with --robot) arm-collision, arm-estop, arm-suction, arm-drop. Repeatable.
+    /// camera, black, db (another connection holds the database's write lock past the busy
+    /// timeout), estop (the operator presses EMERGENCY STOP while the arm or the stage moves), or
+    /// (with --robot) arm-collision, arm-estop, arm-suction, arm-drop. Repeatable.
     #[arg(long, value_name = "FAULT@CYCLE")]
     pub inject: Vec<String>,
     /// Seed of the simulated cubes.
@@ -475,7 +477,7 @@ fn station_config(path: &std::path::Path) -> anyhow::Result<crate::station::Stat
 }
 
 fn run_station(a: RunArgs) -> anyhow::Result<ExitCode> {
-    use crate::station::runner;
+    use crate::sim::runner;
     let mut cfg = station_config(&a.config)?;
     if a.sim {
         cfg.simulate = true;
@@ -500,29 +502,14 @@ fn run_station(a: RunArgs) -> anyhow::Result<ExitCode> {
     if a.robot {
         cfg.robot.enabled = true;
     }
-    let (arm_inject, station_inject): (Vec<&String>, Vec<&String>) =
-        a.inject.iter().partition(|s| s.starts_with("arm-"));
-    let inject = station_inject
+    let inject = a
+        .inject
         .iter()
-        .map(|s| crate::sim::station::parse_injection(s))
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(|e| anyhow::anyhow!("--inject {e}"))?;
-    let inject_arm = arm_inject
-        .iter()
-        .map(|s| {
-            let (k, c) = s
-                .trim_start_matches("arm-")
-                .split_once('@')
-                .ok_or_else(|| format!("{s:?}: expected arm-FAULT@CYCLE"))?;
-            Ok::<_, String>((
-                k.parse::<crate::sim::arm::ArmFault>()?,
-                c.parse::<u64>().map_err(|_| format!("{s:?}: the cycle must be a number"))?,
-            ))
-        })
+        .map(|s| runner::parse_run_injection(s))
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| anyhow::anyhow!("--inject {e}"))?;
     let db = a.db.unwrap_or_else(|| cfg.storage.database.clone());
-    let opts = runner::RunOptions { cubes: a.cubes, db, inject, inject_arm, verbose: !a.quiet };
+    let opts = runner::RunOptions { cubes: a.cubes, db, inject, verbose: !a.quiet };
     let report = runner::run(&cfg, &opts)?;
     for m in &report.misplaced {
         eprintln!("misplaced: {m}");
@@ -554,7 +541,7 @@ fn run_station(a: RunArgs) -> anyhow::Result<ExitCode> {
         );
     }
     if cfg.robot.enabled {
-        let picked: u32 = report.slots.iter().sum();
+        let picked: usize = report.slots.iter().sum();
         let used = report.slots.iter().filter(|n| **n > 0).count();
         eprintln!(
             "robot: {picked} cubes placed into {used} of 48 slots; {} rejected into the defective box ({:.1} %)",

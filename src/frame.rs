@@ -135,6 +135,34 @@ impl Frame {
     }
 }
 
+/// Why a frame could not be written.
+#[derive(Debug, Error)]
+pub enum WriteError {
+    #[error("{0}")]
+    Io(#[from] std::io::Error),
+    #[error("{0}")]
+    Encode(String),
+}
+
+/// Writes an 8-bit grey frame as PNG (fast compression) or, with a quality, JPEG.
+pub fn write_image(frame: &Frame, path: &std::path::Path, jpeg_quality: Option<u8>) -> Result<(), WriteError> {
+    use image::codecs::jpeg::JpegEncoder;
+    use image::codecs::png::{CompressionType, FilterType, PngEncoder};
+    use image::{ExtendedColorType, ImageEncoder};
+    let enc_err = |e: image::ImageError| WriteError::Encode(e.to_string());
+    let pixels = frame.as_gray8().ok_or_else(|| WriteError::Encode("only 8-bit grey frames are written".into()))?;
+    let w = std::io::BufWriter::new(std::fs::File::create(path)?);
+    let (width, height) = (frame.width() as u32, frame.height() as u32);
+    match jpeg_quality {
+        Some(q) => JpegEncoder::new_with_quality(w, q.clamp(1, 100))
+            .write_image(pixels, width, height, ExtendedColorType::L8)
+            .map_err(enc_err),
+        None => PngEncoder::new_with_quality(w, CompressionType::Fast, FilterType::Sub)
+            .write_image(pixels, width, height, ExtendedColorType::L8)
+            .map_err(enc_err),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -4,7 +4,7 @@
 
 use cubeqc::gui::{AppOptions, CubeqcApp, Prefs};
 use cubeqc::station::db::Database;
-use cubeqc::station::{Mode, StationConfig};
+use cubeqc::station::{CubeState, Decision, FaultKind, Mode, StationConfig};
 use egui_kittest::kittest::Queryable;
 use egui_kittest::Harness;
 use std::path::{Path, PathBuf};
@@ -67,35 +67,48 @@ fn trigger_shows_the_new_cube_and_space_triggers_too() {
 #[test]
 fn emergency_stop_reaches_the_controller_and_review_records_a_decision() {
     let dir = tempfile::tempdir().unwrap();
-    let (app, db) = app(dir.path(), 6);
-    let mut h = harness(app);
+    let (first_app, db) = app(dir.path(), 6);
+    let mut h = harness(first_app);
     wait(&mut h, "the station to be ready", |a| a.link.ready());
     for k in 1..=2u64 {
         h.get_by_label("TRIGGER").click();
         wait(&mut h, "the cycle", |a| a.link.cycle == k && a.link.ready());
     }
+    // The third cycle: as soon as its frames are in, the stage is about to turn (or turning).
+    h.get_by_label("TRIGGER").click();
+    wait(&mut h, "the third cycle's frames", |a| a.link.frame_cycle[0] == 3);
     h.get_by_label("EMERGENCY STOP").click();
-    wait(
-        &mut h,
-        "the controller's emergency-stop fault",
-        |a| matches!(&a.link.mode, Mode::Faulted { kind, state_known: false, .. } if kind == "emergency stop"),
-    );
+    wait(&mut h, "the controller's emergency-stop fault", |a| {
+        matches!(&a.link.mode, Mode::Faulted { kind: FaultKind::EmergencyStop, state_known: false, .. })
+    });
+    assert_eq!(h.state().link.cycle, 2, "the stopped cycle did not complete");
     h.get_by_label("Trigger unavailable: emergency stop fault: acknowledge it");
-    // Acknowledging clears the carousel: both cubes on it go to reinspection.
+    // Acknowledging clears the carousel: the three cubes on it go to reinspection.
     h.get_by_label("Acknowledge fault").click();
-    wait(&mut h, "the station to be ready again", |a| a.link.ready() && a.link.counts.reinspect == 2);
+    wait(&mut h, "the station to be ready again", |a| a.link.ready() && a.link.counts.flagged == 3);
 
     h.get_by_label("Reinspection queue").click();
-    wait(&mut h, "the queue", |a| a.review.rows.len() == 2);
+    wait(&mut h, "the queue", |a| a.review.rows.len() == 3);
     let first = h.state().review.rows[0].label.clone();
     h.get_by_label_contains(&first).click();
     wait(&mut h, "the stored faces", |a| a.review.selected.as_deref() == Some(first.as_str()));
     h.get_by_label("Accept").click();
     h.step();
-    let d = Database::open(&db).unwrap();
+    let d = Database::open_read_only(&db).unwrap();
     let decisions = d.decisions(&first).unwrap();
     assert_eq!(decisions.len(), 1, "{decisions:?}");
-    assert_eq!((decisions[0].1.as_str(), decisions[0].2.as_str()), ("lead", "accept"));
+    assert_eq!((decisions[0].1.as_str(), decisions[0].2), ("lead", Decision::Accept));
     let c = d.cubes(None).unwrap().into_iter().find(|c| c.label == first).unwrap();
-    assert_eq!(c.state, "flagged", "the original result is kept");
+    assert_eq!(c.state, CubeState::Flagged, "the original result is kept");
+    let faults = d.faults(1).unwrap();
+    assert!(faults.iter().any(|(cycle, kind, _)| (*cycle, *kind) == (3, FaultKind::EmergencyStop)), "{faults:?}");
+
+    // A second window on the database in use opens it read-only, says so and runs no station.
+    let (second, _) = app(dir.path(), 1);
+    let owner = second.read_only.clone().expect("read-only");
+    assert!(owner.contains(&format!("pid {}", std::process::id())), "{owner}");
+    assert!(second.station.is_none());
+    let mut h2 = harness(second);
+    h2.step();
+    h2.get_by_label_contains("READ-ONLY: in use by pid");
 }

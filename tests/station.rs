@@ -2,10 +2,11 @@
 //! the firmware in simavr behind a real pseudo-terminal, rendered cameras and a SQLite database.
 //! Needs the simulated board (`bash setup.sh test` builds it first).
 
-use cubeqc::sim::station::FaultKind;
+use cubeqc::classify::Verdict;
+use cubeqc::sim::runner::{self, RunInjection, RunOptions};
 use cubeqc::station::db::Database;
-use cubeqc::station::runner::{self, RunOptions};
-use cubeqc::station::StationConfig;
+use cubeqc::station::hooks::{ArmFault, Injection};
+use cubeqc::station::{CubeState, Destination, Detour, FaultKind, StationConfig};
 use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -23,18 +24,29 @@ fn station_config() -> StationConfig {
     cfg
 }
 
-/// Every cube of the run is either sorted into the box of its committed verdict or flagged.
+/// Valve station: every cube of the run is either sorted into the box of its committed verdict or
+/// flagged.
 fn check_database(db: &Path, run: i64, cubes: usize) {
-    let db = Database::open(db).unwrap();
+    let db = Database::open_read_only(db).unwrap();
     let rows = db.cubes(Some(run)).unwrap();
     assert_eq!(rows.len(), cubes);
     for c in &rows {
-        match c.state.as_str() {
-            "sorted" => assert_eq!(c.box_name, c.verdict, "{c:?}"),
-            "flagged" => assert!(c.note.is_some(), "{c:?}"),
+        match c.state {
+            CubeState::Sorted => assert_eq!(c.destination, c.verdict.map(Destination::Box), "{c:?}"),
+            CubeState::Flagged => assert!(c.note.is_some() && c.detour == Some(Detour::TakenOff), "{c:?}"),
             _ => panic!("cube neither sorted nor flagged: {c:?}"),
         }
     }
+}
+
+fn device(i: Injection, cycle: u64) -> (RunInjection, u64) {
+    (RunInjection::Device(i), cycle)
+}
+
+/// The numbers of the summary line `run R: N cubes, A acceptable, S reinspect, D defective, L unaccounted`.
+fn summary(stdout: &str) -> Vec<usize> {
+    let last = stdout.lines().rfind(|l| l.starts_with("run ")).unwrap_or_else(|| panic!("no summary: {stdout}"));
+    last.split([' ', ',', ':']).filter_map(|w| w.parse().ok()).collect()
 }
 
 #[test]
@@ -60,7 +72,7 @@ fn a_run_sorts_every_cube_as_its_truth_says() {
     assert_eq!(nums[1] + nums[2] + nums[3], 24, "{last}");
 
     check_database(&db, 1, 24);
-    let d = Database::open(&db).unwrap();
+    let d = Database::open_read_only(&db).unwrap();
     let rows = d.cubes(Some(1)).unwrap();
     // Verdicts against the simulated truth (cubes that rolled).
     let judged: Vec<_> = rows.iter().filter(|c| !c.no_roll).collect();
@@ -68,7 +80,7 @@ fn a_run_sorts_every_cube_as_its_truth_says() {
     assert!(agree as f64 >= 0.9 * judged.len() as f64, "{agree}/{}: {rows:?}", judged.len());
     assert_eq!(d.face_count(1).unwrap(), 6 * 24, "every face of every cube is stored");
     // Images of every non-acceptable cube, six per cube, with their paths in the database.
-    for c in rows.iter().filter(|c| c.verdict.as_deref() != Some("acceptable")) {
+    for c in rows.iter().filter(|c| c.verdict != Some(Verdict::Acceptable)) {
         let folder = images.join("run-1").join(&c.label);
         let n = std::fs::read_dir(&folder).map(|d| d.count()).unwrap_or(0);
         assert_eq!(n, 6, "{}: {n} images in {}", c.label, folder.display());
@@ -79,16 +91,18 @@ fn a_run_sorts_every_cube_as_its_truth_says() {
 #[test]
 fn every_fault_stops_safely_and_no_cube_is_lost_or_missorted() {
     let dir = tempfile::tempdir().unwrap();
-    let cfg = station_config();
+    let mut cfg = station_config();
+    // The `db` fault: another connection holds the write lock 1.5 s past this busy timeout.
+    cfg.storage.busy_timeout_ms = 1000;
     let inject = vec![
-        (FaultKind::Serial, 5),
-        (FaultKind::Silent, 8),
-        (FaultKind::Stall, 11),
-        (FaultKind::CameraTimeout, 14),
-        (FaultKind::BlackFrame, 17),
-        (FaultKind::Database, 20),
+        device(Injection::Serial, 5),
+        device(Injection::Silent, 8),
+        device(Injection::Stall, 11),
+        device(Injection::CameraTimeout, 14),
+        device(Injection::BlackFrame, 17),
+        device(Injection::DatabaseLocked, 20),
     ];
-    let opts = RunOptions { cubes: 22, db: dir.path().join("s.sqlite"), inject, inject_arm: vec![], verbose: false };
+    let opts = RunOptions { cubes: 22, db: dir.path().join("s.sqlite"), inject, verbose: false };
     let r = runner::run(&cfg, &opts).unwrap();
     assert_eq!(r.faults.len(), 6, "{:#?}", r.faults);
     for (k, word) in [
@@ -97,7 +111,7 @@ fn every_fault_stops_safely_and_no_cube_is_lost_or_missorted() {
         ("move", "TIMEOUT"),
         ("camera", "no frame"),
         ("black", "black frame"),
-        ("database", "readonly"),
+        ("database", "database is locked"),
     ] {
         assert!(r.faults.iter().any(|f| f.contains(k) && f.contains(word)), "{k}/{word} missing: {:#?}", r.faults);
     }
@@ -108,9 +122,15 @@ fn every_fault_stops_safely_and_no_cube_is_lost_or_missorted() {
     check_database(&opts.db, r.run, 22);
     // The two faults that leave the stage position unknown flag the cubes on the carousel; the
     // others lose nothing: the retried cycle sorts them.
-    let d = Database::open(&opts.db).unwrap();
-    let flagged = d.cubes(Some(r.run)).unwrap().into_iter().filter(|c| c.state == "flagged").count();
+    let d = Database::open_read_only(&opts.db).unwrap();
+    let flagged = d.cubes(Some(r.run)).unwrap().into_iter().filter(|c| c.state == CubeState::Flagged).count();
     assert!((2..=8).contains(&flagged), "{flagged} flagged");
+    let kinds: Vec<FaultKind> = d.faults(r.run).unwrap().into_iter().map(|f| f.1).collect();
+    assert_eq!(
+        kinds,
+        [FaultKind::Board, FaultKind::Board, FaultKind::Move, FaultKind::Camera, FaultKind::BlackFrame],
+        "the database fault itself could not be written into the locked database"
+    );
 }
 
 #[test]
@@ -119,14 +139,14 @@ fn cubes_that_do_not_roll_are_found_and_sent_to_reinspection() {
     let mut cfg = station_config();
     cfg.sim.no_roll_fraction = 0.3;
     cfg.sim.seed = 9;
-    let opts =
-        RunOptions { cubes: 16, db: dir.path().join("s.sqlite"), inject: vec![], inject_arm: vec![], verbose: false };
+    let opts = RunOptions { cubes: 16, db: dir.path().join("s.sqlite"), inject: vec![], verbose: false };
     let r = runner::run(&cfg, &opts).unwrap();
     assert!(r.no_roll_truth.len() >= 2, "{:?}", r.no_roll_truth);
     assert_eq!(r.no_roll_detected, r.no_roll_truth, "detected vs true");
-    let d = Database::open(&opts.db).unwrap();
+    let d = Database::open_read_only(&opts.db).unwrap();
     for c in d.cubes(Some(r.run)).unwrap().iter().filter(|c| c.no_roll) {
-        assert_ne!(c.box_name.as_deref(), Some("acceptable"), "{c:?}");
+        assert_ne!(c.verdict, Some(Verdict::Acceptable), "{c:?}");
+        assert_ne!(c.destination, Some(Destination::Box(Verdict::Acceptable)), "{c:?}");
         assert!(c.reasons.as_deref().unwrap_or("").contains("did not roll"), "{c:?}");
     }
     assert!(r.misplaced.is_empty() && r.unaccounted() == 0, "{}", r.line());
@@ -149,9 +169,10 @@ fn kill_minus_nine_loses_nothing_committed_and_restart_flags_the_carousel() {
     let deadline = Instant::now() + Duration::from_secs(300);
     let sorted_before = loop {
         std::thread::sleep(Duration::from_millis(300));
-        if let Ok(d) = Database::open(&db) {
+        if let Ok(d) = Database::open_read_only(&db) {
             let rows = d.cubes(Some(1)).unwrap_or_default();
-            let sorted: Vec<String> = rows.iter().filter(|c| c.state == "sorted").map(|c| c.label.clone()).collect();
+            let sorted: Vec<String> =
+                rows.iter().filter(|c| c.state == CubeState::Sorted).map(|c| c.label.clone()).collect();
             if sorted.len() >= 6 {
                 break sorted;
             }
@@ -166,13 +187,13 @@ fn kill_minus_nine_loses_nothing_committed_and_restart_flags_the_carousel() {
     assert_eq!(out.status.code(), Some(0), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
     assert!(stdout.contains("recovered: "), "{stdout}");
 
-    let d = Database::open(&db).unwrap();
+    let d = Database::open_read_only(&db).unwrap();
     let rows = d.cubes(Some(1)).unwrap();
     for label in &sorted_before {
         let c = rows.iter().find(|c| &c.label == label).unwrap();
-        assert_eq!(c.state, "sorted", "a committed sort was lost: {c:?}");
+        assert_eq!(c.state, CubeState::Sorted, "a committed sort was lost: {c:?}");
     }
-    let flagged: Vec<_> = rows.iter().filter(|c| c.state == "flagged").collect();
+    let flagged: Vec<_> = rows.iter().filter(|c| c.state == CubeState::Flagged).collect();
     assert!((1..=4).contains(&flagged.len()), "{flagged:?}");
     assert!(flagged.iter().all(|c| c.note.as_deref().unwrap_or("").contains("crash")), "{flagged:?}");
     check_database(&db, 1, rows.len());
@@ -184,26 +205,242 @@ fn the_robot_puts_every_picked_cube_into_the_slot_of_its_category_through_arm_fa
     let mut cfg = station_config();
     cfg.robot.enabled = true;
     cfg.sim.seed = 4;
-    let inject_arm = vec![
-        (cubeqc::sim::arm::ArmFault::Collision, 6),
-        (cubeqc::sim::arm::ArmFault::SuctionFail, 9),
-        (cubeqc::sim::arm::ArmFault::Drop, 12),
+    let inject = vec![
+        device(Injection::Arm(ArmFault::Collision), 6),
+        device(Injection::Arm(ArmFault::SuctionFail), 9),
+        device(Injection::Arm(ArmFault::Drop), 12),
     ];
-    let opts = RunOptions { cubes: 16, db: dir.path().join("s.sqlite"), inject: vec![], inject_arm, verbose: false };
+    let opts = RunOptions { cubes: 16, db: dir.path().join("s.sqlite"), inject, verbose: false };
     let r = runner::run(&cfg, &opts).unwrap();
     assert!(r.faults.iter().any(|f| f.contains("arm error 31")), "{:#?}", r.faults);
     assert!(r.faults.iter().any(|f| f.contains("arm connection")), "the dropped connection: {:#?}", r.faults);
     assert!(r.misplaced.is_empty(), "{:#?}", r.misplaced);
     assert_eq!(r.unaccounted(), 0, "{}", r.line());
-    assert!(r.slots.iter().sum::<u32>() >= 5, "{:?}", r.slots);
-    let d = Database::open(&opts.db).unwrap();
+    assert!(r.slots.iter().sum::<usize>() >= 5, "{:?}", r.slots);
+    let d = Database::open_read_only(&opts.db).unwrap();
+    let mut suction = 0;
     for c in d.cubes(Some(r.run)).unwrap() {
-        match (c.state.as_str(), c.box_name.as_deref()) {
-            ("sorted", Some(b)) if b.starts_with("slot ") => {
-                assert_ne!(c.verdict.as_deref(), Some("defective"), "{c:?}")
+        match (c.state, c.destination, c.detour) {
+            (CubeState::Sorted, Some(Destination::Slot(n)), None) => {
+                assert_ne!(c.verdict, Some(Verdict::Defective), "{c:?}");
+                assert_eq!(c.category, Some(n), "the slot is the category: {c:?}");
             }
-            ("sorted", Some("defective")) | ("flagged", _) => {}
+            (CubeState::Sorted, Some(Destination::Box(Verdict::Defective)), Some(Detour::SuctionNotReached)) => {
+                assert_ne!(c.verdict, Some(Verdict::Defective), "{c:?}");
+                suction += 1;
+            }
+            (CubeState::Sorted, Some(Destination::Box(Verdict::Defective)), _) | (CubeState::Flagged, _, _) => {}
             other => panic!("{other:?}: {c:?}"),
         }
     }
+    assert_eq!(suction, 1, "the cube the arm could not pick fell into the defective box, its verdict kept");
+}
+
+/// The case: a robot run whose record says what each cube is and, separately, where it went,
+/// with EMERGENCY STOP pressed while the arm moves, and cubes that do not roll.
+#[test]
+fn a_robot_run_records_verdicts_and_destinations_and_survives_an_emergency_stop() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("r.sqlite");
+    let out = cubeqc()
+        .args(["run", "--sim", "--robot", "--cubes", "40", "--speed", "8", "--seed", "3", "--no-roll", "0.08"])
+        .args(["--inject", "estop@12", "--db"])
+        .arg(&db)
+        .arg("--images")
+        .arg(dir.path().join("img"))
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "{stdout}\n{stderr}");
+    let estop = stdout.lines().find(|l| l.starts_with("emergency stop: ")).unwrap_or_else(|| panic!("{stdout}"));
+    let ms: f64 = estop
+        .strip_prefix("emergency stop: board stopped, arm stopped in ")
+        .and_then(|r| r.strip_suffix(" ms"))
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("{estop}"));
+    assert!(ms < 1000.0, "{estop}");
+    let n = summary(&stdout);
+    assert_eq!((n[1], n[5]), (40, 0), "40 cubes, 0 unaccounted: {stdout}");
+    assert_eq!(n[2] + n[3] + n[4], 40);
+
+    let d = Database::open_read_only(&db).unwrap();
+    // Reading every row through the typed columns: a verdict column holding `slot 47` would fail.
+    let rows = d.cubes(Some(1)).unwrap();
+    let faults = d.faults(1).unwrap();
+    assert!(faults.iter().any(|f| f.0 == 12 && f.1 == FaultKind::EmergencyStop), "{faults:?}");
+    let sorted_acceptable =
+        rows.iter().filter(|c| c.state == CubeState::Sorted && c.verdict == Some(Verdict::Acceptable));
+    assert_eq!(sorted_acceptable.count(), n[2], "the summary counts verdicts, not slot placements");
+    let mut no_roll = 0;
+    let mut placed_reinspect = 0;
+    for c in &rows {
+        if c.no_roll && c.state == CubeState::Sorted {
+            no_roll += 1;
+            assert_eq!(c.verdict, Some(Verdict::Reinspect), "a cube that did not roll is reinspect: {c:?}");
+            assert_eq!(c.destination, Some(Destination::Box(Verdict::Defective)), "{c:?}");
+            assert_eq!(c.detour, Some(Detour::NoRoll), "{c:?}");
+        }
+        if let (CubeState::Sorted, Some(Destination::Slot(_))) = (c.state, c.destination) {
+            placed_reinspect += usize::from(c.verdict == Some(Verdict::Reinspect));
+        }
+    }
+    assert!(no_roll >= 1, "seed 3 with 8 % no-roll gives cubes that did not roll: {rows:?}");
+    // The cubes on the carousel and in the gripper at the stop went to reinspection.
+    let flagged = rows.iter().filter(|c| c.state == CubeState::Flagged).count();
+    assert!((1..=5).contains(&flagged), "{flagged} flagged");
+    let _ = placed_reinspect;
+}
+
+/// One writer per database: a second station on a database in use is refused and names the owner;
+/// the first run is not disturbed.
+#[test]
+fn a_second_station_on_a_database_in_use_is_refused_and_the_first_loses_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("x.sqlite");
+    let first = cubeqc()
+        .args(["run", "--sim", "--cubes", "14", "--speed", "4", "-q", "--db"])
+        .arg(&db)
+        .arg("--images")
+        .arg(dir.path().join("img"))
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let pid = first.id();
+    // Wait until the first run has cubes on its carousel.
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        std::thread::sleep(Duration::from_millis(200));
+        let n = Database::open_read_only(&db).and_then(|d| d.cubes(Some(1))).map(|r| r.len()).unwrap_or(0);
+        if n >= 3 {
+            break;
+        }
+        assert!(Instant::now() < deadline, "the first run did not get going");
+    }
+    let second = cubeqc().args(["run", "--sim", "--cubes", "5", "--db"]).arg(&db).output().unwrap();
+    let err = String::from_utf8_lossy(&second.stderr);
+    assert_eq!(second.status.code(), Some(2), "{err}");
+    assert!(err.contains("x.sqlite is in use by") && err.contains(&format!("pid {pid} on ")), "{err}");
+    let out = first.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(0), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.trim_end().ends_with("14 cubes, ") || stdout.contains(", 0 unaccounted"), "{stdout}");
+    let n = summary(&stdout);
+    assert_eq!((n[1], n[5]), (14, 0), "{stdout}");
+    let d = Database::open_read_only(&db).unwrap();
+    assert_eq!(d.runs().unwrap().len(), 1, "the refused station started no run");
+    assert!(d.cubes(Some(1)).unwrap().iter().all(|c| c.note.as_deref().is_none_or(|n| !n.contains("crash"))));
+}
+
+/// Removes the immutable attribute again, whatever the test did.
+struct Immutable(std::path::PathBuf);
+
+impl Immutable {
+    fn set(path: &Path) -> Option<Self> {
+        let ok = Command::new("chattr").arg("+i").arg(path).status().map(|s| s.success()).unwrap_or(false);
+        ok.then(|| Self(path.to_path_buf()))
+    }
+}
+
+impl Drop for Immutable {
+    fn drop(&mut self) {
+        let _ = Command::new("chattr").arg("-i").arg(&self.0).status();
+    }
+}
+
+/// A database file that cannot be written (immutable, so that root cannot write it either): the
+/// station refuses to start and says why.
+#[test]
+fn a_database_file_that_cannot_be_written_is_refused_with_its_name() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("ro.sqlite");
+    let out = cubeqc().args(["run", "--sim", "--cubes", "0", "--db"]).arg(&db).output().unwrap();
+    assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stderr));
+    let guard = match Immutable::set(&db) {
+        Some(g) => g,
+        None => {
+            // Without chattr (another file system, no capability) a plain user's read-only bit does.
+            use std::os::unix::fs::PermissionsExt;
+            std::fs::set_permissions(&db, std::fs::Permissions::from_mode(0o444)).unwrap();
+            if unsafe_is_root() {
+                eprintln!("skipped: neither chattr nor permissions can make the file read-only for root here");
+                return;
+            }
+            Immutable(db.clone())
+        }
+    };
+    let out = cubeqc().args(["run", "--sim", "--cubes", "2", "--db"]).arg(&db).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("ro.sqlite") && err.contains("readonly"), "{err}");
+    drop(guard);
+}
+
+fn unsafe_is_root() -> bool {
+    Command::new("id").arg("-u").output().map(|o| String::from_utf8_lossy(&o.stdout).trim() == "0").unwrap_or(false)
+}
+
+/// A small file system, mounted for the test and unmounted after it.
+struct SmallFs(std::path::PathBuf);
+
+impl SmallFs {
+    fn mount(at: &Path, size: &str) -> Option<Self> {
+        std::fs::create_dir_all(at).ok()?;
+        let ok = Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
+            .arg(at)
+            .status()
+            .map(|s| s.success())
+            .unwrap_or(false);
+        ok.then(|| Self(at.to_path_buf()))
+    }
+}
+
+impl Drop for SmallFs {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg("-l").arg(&self.0).status();
+    }
+}
+
+/// The disk fills up in the middle of a run: the station faults on the database error, stops in a
+/// safe state and says why; after space is freed, the next station flags what was on the carousel
+/// and no cube of the first run is left unaccounted.
+#[test]
+fn a_full_disk_stops_the_station_and_nothing_is_lost() {
+    let dir = tempfile::tempdir().unwrap();
+    let Some(fs) = SmallFs::mount(&dir.path().join("small"), "2m") else {
+        eprintln!("skipped: mounting a small file system needs root");
+        return;
+    };
+    let db = fs.0.join("full.sqlite");
+    // Leave about 160 kB free: enough for the schema and a few cubes' rows.
+    let filler = fs.0.join("filler");
+    let out = cubeqc().args(["run", "--sim", "--cubes", "0", "--db"]).arg(&db).output().unwrap();
+    assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stderr));
+    let used: u64 = std::fs::read_dir(&fs.0).unwrap().map(|e| e.unwrap().metadata().unwrap().len()).sum();
+    std::fs::write(&filler, vec![0u8; (2 * 1024 * 1024 - 160 * 1024 - used as usize).max(0)]).unwrap();
+    let out = cubeqc()
+        .args(["run", "--sim", "--cubes", "40", "--speed", "4", "--db"])
+        .arg(&db)
+        .arg("--images")
+        .arg(dir.path().join("img"))
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_ne!(out.status.code(), Some(0), "the disk never filled: {stdout}");
+    assert!(stdout.contains("database fault") || stdout.contains(": database: "), "{stdout}");
+    assert!(stdout.contains("full"), "the fault says the disk is full: {stdout}\n{stderr}");
+    // The operator frees space; the next station recovers the carousel.
+    std::fs::remove_file(&filler).unwrap();
+    let out = cubeqc().args(["run", "--sim", "--cubes", "0", "--db"]).arg(&db).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(0), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    let d = Database::open_read_only(&db).unwrap();
+    let c = d.counts(Some(2)).unwrap();
+    assert!(c.cubes >= 3, "some cubes were recorded before the disk filled: {c:?}");
+    assert_eq!(c.unaccounted, 0, "every recorded cube is sorted or flagged: {c:?}");
+    drop(d);
+    drop(fs);
 }

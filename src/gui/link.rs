@@ -5,7 +5,7 @@ use crate::analysis::FaceMeasurement;
 use crate::classify::{classify, Criteria, CubeResult, FaceRecord, Verdict};
 use crate::frame::{Frame, Preview};
 use crate::station::db::RunCounts;
-use crate::station::{CycleTiming, Event, FaceResult, Mode};
+use crate::station::{CycleTiming, Destination, Detour, Event, FaceResult, FaultKind, Mode};
 use std::collections::{BTreeMap, VecDeque};
 use std::sync::Arc;
 use std::time::Instant;
@@ -16,7 +16,8 @@ pub struct CubeView {
     pub label: String,
     pub result: CubeResult,
     pub no_roll: bool,
-    pub box_name: String,
+    pub destination: Destination,
+    pub detour: Option<Detour>,
     pub truth: Option<Verdict>,
     pub faces: Vec<FaceResult>,
 }
@@ -31,7 +32,7 @@ pub struct HistEntry {
 
 #[derive(Clone, Debug)]
 pub struct Fault {
-    pub kind: String,
+    pub kind: FaultKind,
     pub text: String,
     pub state_known: bool,
 }
@@ -50,6 +51,7 @@ pub struct StationLink {
     /// Latest analysis per camera: cube label, result and the cycle of the frame it measured.
     pub faces: [Option<(String, FaceResult, u64)>; 6],
     pub last_cube: Option<CubeView>,
+    /// The run's counts as the controller read them from the database after the last cycle.
     pub counts: RunCounts,
     /// Acceptable cubes per robot category 1‥48 (index category − 1).
     pub categories: [u32; 48],
@@ -62,6 +64,8 @@ pub struct StationLink {
     pub arm_check: Vec<(String, Result<String, String>)>,
     /// After an arm fault: the cube whose whereabouts the operator must confirm, and its slot.
     pub held_question: Option<(String, u8)>,
+    /// Robot mode: the cube the arm last started to pick.
+    pub arm_moving: Option<String>,
     pub fault: Option<Fault>,
     pub log: VecDeque<String>,
     pub timings: VecDeque<CycleTiming>,
@@ -91,6 +95,7 @@ impl Default for StationLink {
             arm: None,
             arm_check: Vec::new(),
             held_question: None,
+            arm_moving: None,
             fault: None,
             log: VecDeque::new(),
             timings: VecDeque::new(),
@@ -147,7 +152,7 @@ impl StationLink {
                     self.faces[c - 1] = Some((label, *face, cycle));
                 }
             }
-            Event::CubeClassified { label, result, no_roll, box_name, truth } => {
+            Event::CubeClassified { label, result, no_roll, destination, detour, truth } => {
                 let faces = self.pending.remove(&label).unwrap_or_default();
                 for f in &faces {
                     if let Ok(m) = &f.result {
@@ -162,34 +167,27 @@ impl StationLink {
                         self.categories[cat as usize - 1] += 1;
                     }
                 }
-                self.note(format!("{label}: {} → {box_name}", result.verdict));
-                self.last_cube = Some(CubeView { label, result: *result, no_roll, box_name, truth, faces });
+                let why = detour.map(|d| format!(" ({d})")).unwrap_or_default();
+                self.note(format!("{label}: {} → {destination}{why}", result.verdict));
+                self.last_cube = Some(CubeView { label, result: *result, no_roll, destination, detour, truth, faces });
             }
-            Event::CubeSorted { label, box_name } => {
-                self.counts.cubes += 1;
-                if let Some(n) = box_name.strip_prefix("slot ").and_then(|n| n.parse::<usize>().ok()) {
-                    if (1..=48).contains(&n) {
-                        self.slots_placed[n - 1] += 1;
-                    }
-                }
-                match box_name.as_str() {
-                    "acceptable" => self.counts.acceptable += 1,
-                    b if b.starts_with("slot ") => self.counts.acceptable += 1,
-                    "defective" => self.counts.defective += 1,
-                    _ => self.counts.reinspect += 1,
-                }
+            Event::CubeSorted { label, destination } => {
                 self.sorted_at.push_back(Instant::now());
                 while self.sorted_at.len() > 50 {
                     self.sorted_at.pop_front();
                 }
-                self.note(format!("{label} fell into the {box_name} box"));
+                match destination {
+                    Destination::Slot(n) => self.note(format!("{label} placed into slot {n}")),
+                    Destination::Box(_) => self.note(format!("{label} fell into the {destination} box")),
+                }
             }
             Event::CubeFlagged { label, note } => {
                 self.pending.remove(&label);
-                self.counts.cubes += 1;
-                self.counts.reinspect += 1;
                 self.note(format!("{label} flagged: {note}"));
             }
+            Event::Counts(c) => self.set_counts(c),
+            Event::ArmMoving { label, .. } => self.arm_moving = Some(label),
+            Event::EmergencyStopped(r) => self.note(r.line()),
             Event::CycleDone { timing, .. } => {
                 self.timings.push_back(timing);
                 while self.timings.len() > 50 {
@@ -221,11 +219,20 @@ impl StationLink {
                 self.note(text)
             }
             Event::Stopped { counts, .. } => {
-                self.counts = counts;
+                if let Some(c) = counts {
+                    self.set_counts(c);
+                }
                 self.stopped = true;
                 self.mode = Mode::Stopped;
             }
         }
+    }
+
+    fn set_counts(&mut self, c: RunCounts) {
+        for (i, n) in self.slots_placed.iter_mut().enumerate() {
+            *n = c.in_slot.get(i).copied().unwrap_or(0) as u32;
+        }
+        self.counts = c;
     }
 
     /// Mean cycle time over the last cycles, ms.
@@ -292,16 +299,22 @@ mod tests {
             label: "1-00001".into(),
             result: Box::new(result),
             no_roll: false,
-            box_name: "acceptable".into(),
+            destination: Destination::Box(Verdict::Acceptable),
+            detour: None,
             truth: Some(Verdict::Acceptable),
         });
-        l.apply(Event::CubeSorted { label: "1-00001".into(), box_name: "acceptable".into() });
+        l.apply(Event::CubeSorted { label: "1-00001".into(), destination: Destination::Box(Verdict::Acceptable) });
         assert_eq!(l.hist.len(), 2);
         assert_eq!(l.categories[6], 1);
-        assert_eq!((l.counts.cubes, l.counts.acceptable), (1, 1));
+        let mut in_slot = vec![0; 48];
+        in_slot[4] = 2;
+        let counts = RunCounts { cubes: 3, acceptable: 1, reinspect: 2, in_slot, ..Default::default() };
+        l.apply(Event::Counts(counts));
+        assert_eq!((l.counts.cubes, l.counts.acceptable), (3, 1), "the counts are the database's");
+        assert_eq!(l.slots_placed[4], 2);
         assert_eq!(l.last_cube.as_ref().unwrap().faces.len(), 2);
         assert!(l.faces[3].is_some() && l.faces[0].is_some());
-        l.apply(Event::Fault { cycle: 4, kind: "board".into(), text: "silent".into(), state_known: true });
+        l.apply(Event::Fault { cycle: 4, kind: FaultKind::Board, text: "silent".into(), state_known: true });
         assert!(l.fault.is_some());
         l.apply(Event::Status { mode: Mode::Ready, run: 1, cycle: 4, board: "fw".into(), carousel: vec![None; 8] });
         assert!(l.fault.is_none() && l.ready());

@@ -343,7 +343,12 @@ fn verdict_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
                     .strong()
                     .color(verdict_colour(cube.result.verdict)),
             );
-            ui.label(RichText::new(format!("into the {} box", cube.box_name)).size(16.0));
+            let to = match cube.destination {
+                crate::station::Destination::Slot(n) => format!("into slot {n}"),
+                d => format!("into the {d} box"),
+            };
+            let why = cube.detour.map(|d| format!(" ({d})")).unwrap_or_default();
+            ui.label(RichText::new(format!("{to}{why}")).size(16.0));
             match cube.result.category {
                 Some(cat) => ui.label(RichText::new(format!("category {cat}, slot {cat}")).size(18.0)),
                 None => ui.label("no category"),
@@ -430,8 +435,13 @@ fn controls_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
         ui.checkbox(&mut app.prefs.auto_trigger, "simulation: trigger continuously");
         ui.horizontal(|ui| {
             ui.label("inject:");
-            for k in crate::sim::station::FaultKind::ALL {
-                if ui.small_button(k.name()).on_hover_text("arm this simulated fault for the next cycle").clicked() {
+            let arm = app.cfg.robot.enabled.then_some(crate::station::hooks::ArmFault::ALL).into_iter().flatten();
+            let all = crate::station::hooks::Injection::STATION
+                .into_iter()
+                .chain(arm.map(crate::station::hooks::Injection::Arm));
+            for k in all {
+                if ui.small_button(k.to_string()).on_hover_text("arm this simulated fault for the next cycle").clicked()
+                {
                     app.push(UiCommand::Station(Command::Inject(k)));
                 }
             }
@@ -500,15 +510,18 @@ fn carousel_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
 fn boxes_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
     ui.label(RichText::new("Boxes").strong());
     ui.horizontal(|ui| {
-        for (name, n, v) in [
-            (
-                if app.cfg.robot.enabled { "in slots" } else { "acceptable" },
-                app.link.counts.acceptable,
-                Verdict::Acceptable,
-            ),
-            ("reinspection", app.link.counts.reinspect, Verdict::Reinspect),
-            ("defective", app.link.counts.defective, Verdict::Defective),
-        ] {
+        // What the cubes are (their verdicts) and, in robot mode, how many the arm placed: both
+        // from the run's counts in the database.
+        let c = &app.link.counts;
+        let mut tiles = vec![
+            ("acceptable", c.acceptable, Verdict::Acceptable),
+            ("reinspection", c.reinspect, Verdict::Reinspect),
+            ("defective", c.defective, Verdict::Defective),
+        ];
+        if app.cfg.robot.enabled {
+            tiles.push(("in slots", c.placed(), Verdict::Acceptable));
+        }
+        for (name, n, v) in tiles {
             ui.vertical(|ui| {
                 ui.label(RichText::new(n.to_string()).size(30.0).strong().color(verdict_colour(v)));
                 ui.label(name);

@@ -11,7 +11,7 @@ pub mod screens;
 
 use crate::calibration::Calibration;
 use crate::classify::{Criteria, Verdict};
-use crate::station::devices::{self, SimOptions};
+use crate::sim::station::{open_devices, SimOptions};
 use crate::station::{controller, Command, StationConfig};
 use link::StationLink;
 use serde::{Deserialize, Serialize};
@@ -184,7 +184,10 @@ pub struct CubeqcApp {
     pub calibration: Option<(PathBuf, Calibration)>,
     pub db_path: PathBuf,
     pub start_error: Option<String>,
-    station: Option<controller::Station>,
+    /// Another process holds the database's lease (named here): the window shows it read-only and
+    /// runs no station.
+    pub read_only: Option<String>,
+    pub station: Option<controller::Station>,
     commands: Vec<UiCommand>,
     pub live: live::LiveState,
     pub review: screens::ReviewState,
@@ -215,6 +218,7 @@ impl CubeqcApp {
             calibration,
             db_path: opts.db.clone(),
             start_error: None,
+            read_only: None,
             station: None,
             commands: Vec::new(),
             live: live::LiveState::default(),
@@ -224,10 +228,14 @@ impl CubeqcApp {
             fps: FpsMeter::default(),
             events_seen: 0,
         };
-        match devices::open(&opts.config, &SimOptions { cubes: opts.sim_cubes })
-            .map_err(anyhow::Error::from)
-            .and_then(|d| controller::spawn_with_waker(opts.config.clone(), d, &opts.db, waker).map_err(Into::into))
-        {
+        if let Some(owner) = crate::station::lease::Lease::holder(&opts.db) {
+            app.read_only = Some(owner.to_string());
+            return app;
+        }
+        let sim = SimOptions { cubes: opts.sim_cubes, db: Some(opts.db.clone()) };
+        match open_devices(&opts.config, &sim).map_err(anyhow::Error::from).and_then(|(d, _)| {
+            controller::spawn_with_waker(opts.config.clone(), d, &opts.db, waker).map_err(Into::into)
+        }) {
             Ok(s) => app.station = Some(s),
             Err(e) => app.start_error = Some(format!("{e:#}")),
         }
@@ -261,7 +269,14 @@ impl CubeqcApp {
                 UiCommand::Show(s) => self.prefs.screen = s,
                 UiCommand::EmergencyStop => {
                     if let Some(s) = &self.station {
-                        s.emergency_stop();
+                        // Pressed on a thread of its own: the UI thread never waits on a device.
+                        let handle = s.emergency_stop_handle();
+                        let pressed = std::thread::Builder::new().name("emergency-stop".into()).spawn(move || {
+                            handle.press();
+                        });
+                        if let Err(e) = pressed {
+                            self.link.refused = Some(format!("EMERGENCY STOP could not start its thread: {e}"));
+                        }
                     }
                 }
                 UiCommand::Station(cmd) => {
@@ -383,7 +398,16 @@ impl CubeqcApp {
                     ui.label(format!("{h:.0} cubes/h"));
                 }
                 ui.separator();
-                ui.label(format!("db {}", self.db_path.display()));
+                match &self.read_only {
+                    None => ui.label(format!("db {}", self.db_path.display())),
+                    Some(owner) => ui.label(
+                        egui::RichText::new(format!(
+                            "db {} READ-ONLY: in use by {owner}; no station runs in this window",
+                            self.db_path.display()
+                        ))
+                        .color(egui::Color32::from_rgb(230, 170, 40)),
+                    ),
+                };
                 if let (Some((fps, _)), Some((mean, max))) = (self.fps.stats(), self.fps.cost_stats()) {
                     ui.separator();
                     ui.label(format!("UI {fps:.0} fps, frame {mean:.1} ms (max {max:.0})"));

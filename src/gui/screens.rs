@@ -5,6 +5,7 @@ use super::{colour_image, image_options, verdict_colour, CubeqcApp, Screen, UiCo
 use crate::analysis::FaceMeasurement;
 use crate::classify::Verdict;
 use crate::station::db::{Database, QueueRow, RunRow, StoredFace};
+use crate::station::Decision;
 use egui::{Color32, RichText};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -54,7 +55,16 @@ struct BatchJob {
     result: mpsc::Receiver<Result<String, String>>,
 }
 
+/// The database for the screens' views: read-only, whoever writes it.
 fn open_db(app: &CubeqcApp) -> Result<Database, String> {
+    Database::open_read_only(&app.db_path).map_err(|e| e.to_string())
+}
+
+/// The database for recording a decision: only while this window's station holds its lease.
+fn open_db_for_writing(app: &CubeqcApp) -> Result<Database, String> {
+    if let Some(owner) = &app.read_only {
+        return Err(format!("read-only: the database is in use by {owner}; record decisions there"));
+    }
     Database::open(&app.db_path).map_err(|e| e.to_string())
 }
 
@@ -148,7 +158,7 @@ pub fn reinspection_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
                 let text = format!(
                     "{}  {}  {}{}",
                     r.label,
-                    r.verdict.as_deref().unwrap_or(&r.state),
+                    r.verdict.map(|v| v.as_str()).unwrap_or(r.state.as_str()),
                     if r.reasons.is_empty() { r.note.clone().unwrap_or_default() } else { r.reasons.clone() },
                     r.decision.as_ref().map(|d| format!("  [{d}]")).unwrap_or_default()
                 );
@@ -260,9 +270,11 @@ pub fn reinspection_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
                 ui.text_edit_singleline(&mut app.review.note);
             });
             ui.horizontal(|ui| {
-                for (decision, text) in [("remeasure", "Re-measure"), ("accept", "Accept"), ("reject", "Reject")] {
+                for (decision, text) in
+                    [(Decision::Remeasure, "Re-measure"), (Decision::Accept, "Accept"), (Decision::Reject, "Reject")]
+                {
                     if ui.button(RichText::new(text).size(16.0)).clicked() {
-                        let r = open_db(app).and_then(|db| {
+                        let r = open_db_for_writing(app).and_then(|db| {
                             db.record_decision(&label, &app.prefs.user, decision, &app.review.note)
                                 .map_err(|e| e.to_string())
                         });
@@ -326,7 +338,7 @@ pub fn history_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
                 ui.label(r.id.to_string());
                 ui.label(&r.started_utc);
                 ui.label(r.ended_utc.clone().unwrap_or_default());
-                ui.label(&r.status);
+                ui.label(r.status.as_str());
                 ui.label(&r.mode);
                 ui.label(r.counts.cubes.to_string());
                 ui.label(RichText::new(r.counts.acceptable.to_string()).color(verdict_colour(Verdict::Acceptable)));

@@ -12,34 +12,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-/// Faults the simulated arm acts out once.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum ArmFault {
-    /// The next move stops with error 31 (collision caused abnormal current).
-    Collision,
-    /// The controller's emergency-stop button (error 1) at the next move.
-    EmergencyStop,
-    /// The next joint move is refused with error 23 (joint limit).
-    JointLimit,
-    /// The suction sensor never comes on at the next grip.
-    SuctionFail,
-    /// Every connection is dropped at the next command.
-    Drop,
-}
-
-impl std::str::FromStr for ArmFault {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        Ok(match s {
-            "collision" => ArmFault::Collision,
-            "estop" => ArmFault::EmergencyStop,
-            "joint-limit" => ArmFault::JointLimit,
-            "suction" => ArmFault::SuctionFail,
-            "drop" => ArmFault::Drop,
-            _ => return Err(format!("unknown arm fault {s:?} (collision, estop, joint-limit, suction, drop)")),
-        })
-    }
-}
+pub use crate::hardware::xarm::HOME_POSE;
+pub use crate::station::hooks::ArmFault;
 
 /// Whether a cube is under the cup at a pose (the station's world answers; standalone: always).
 pub type Presence = Arc<dyn Fn([f32; 6]) -> bool + Send + Sync>;
@@ -75,9 +49,6 @@ pub struct Hooks {
     pub gripped: Arc<dyn Fn([f32; 6]) + Send + Sync>,
     pub released: Arc<dyn Fn([f32; 6]) + Send + Sync>,
 }
-
-/// Home pose of the simulated arm (mm, rad).
-pub const HOME_POSE: [f32; 6] = [207.0, 0.0, 112.0, std::f32::consts::PI, 0.0, 0.0];
 
 impl ArmState {
     fn tick(&mut self, now: Instant) {

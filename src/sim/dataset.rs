@@ -17,8 +17,6 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::Serialize;
-use std::fs::File;
-use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 use thiserror::Error;
 
@@ -113,25 +111,10 @@ pub fn place_cube<R: Rng>(platform: usize, rng: &mut R) -> [View; 6] {
 
 /// Encodes a frame as PNG (fast compression) or JPEG.
 pub fn write_image(frame: &Frame, path: &Path, jpeg_quality: Option<u8>) -> Result<(), DatasetError> {
-    use image::codecs::jpeg::JpegEncoder;
-    use image::codecs::png::{CompressionType, FilterType, PngEncoder};
-    use image::{ExtendedColorType, ImageEncoder};
-    let enc_err = |e: image::ImageError| DatasetError::Encode { path: path.to_path_buf(), message: e.to_string() };
-    let pixels = frame.as_gray8().ok_or_else(|| DatasetError::Encode {
-        path: path.to_path_buf(),
-        message: "only 8-bit grey frames are written".into(),
-    })?;
-    let file = File::create(path).map_err(|source| DatasetError::Io { path: path.to_path_buf(), source })?;
-    let w = BufWriter::new(file);
-    let (width, height) = (frame.width() as u32, frame.height() as u32);
-    match jpeg_quality {
-        Some(q) => JpegEncoder::new_with_quality(w, q.clamp(1, 100))
-            .write_image(pixels, width, height, ExtendedColorType::L8)
-            .map_err(enc_err),
-        None => PngEncoder::new_with_quality(w, CompressionType::Fast, FilterType::Sub)
-            .write_image(pixels, width, height, ExtendedColorType::L8)
-            .map_err(enc_err),
-    }
+    crate::frame::write_image(frame, path, jpeg_quality).map_err(|e| match e {
+        crate::frame::WriteError::Io(source) => DatasetError::Io { path: path.to_path_buf(), source },
+        crate::frame::WriteError::Encode(message) => DatasetError::Encode { path: path.to_path_buf(), message },
+    })
 }
 
 /// Renders and writes a whole data set; `progress` is called once per finished face.

@@ -6,6 +6,7 @@ pub mod config;
 pub mod cube;
 pub mod dataset;
 pub mod render;
+pub mod runner;
 pub mod station;
 
 pub use config::SimConfig;

@@ -9,7 +9,11 @@
 //! - [`SimLoader`] is the simulated operator: it puts the next cube of the population on the load
 //!   platform.
 //! - [`SimFaults`] arms faults (cable pulled, board silent, move stalled, camera timeout or black
-//!   frame, database not writable) that the devices act out once.
+//!   frame) that the devices act out once; [`SimHooks`] is the simulation's side of the
+//!   controller's `SimulationHooks`: it arms those, the arm's faults, and takes the results
+//!   database's write lock from a connection of its own for longer than the station's busy timeout.
+//! - [`open_devices`] builds the simulated station's `Devices` (or the hardware's, when the
+//!   configuration asks for it).
 
 use super::cube::CubeSpec;
 use super::dataset::{jpeg_round_trip, place_cube};
@@ -17,88 +21,32 @@ use super::render::{render_face, RenderOptions};
 use super::{mix_seed, scene_for, ExposureSeeds, SimConfig, StationSystematics, View, PLATFORMS};
 use crate::analysis::FaceMeasurement;
 use crate::classify::{classify, Criteria, FaceRecord, Verdict};
+use crate::config::load_or_default;
 use crate::frame::Frame;
+use crate::hardware::camera::OpenCvCamera;
+use crate::hardware::clock::ScaledClock;
 use crate::hardware::serial::SerialBoard;
 use crate::hardware::{Board, BoardError, Camera, CameraError, Inputs, Loader};
+use crate::station::devices::{DeviceError, Devices};
+use crate::station::StationConfig;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::collections::{BTreeMap, HashSet};
 use std::io::{BufRead, BufReader, Write};
 use std::path::PathBuf;
 use std::process::{Child, ChildStdin, Command, Stdio};
-use std::str::FromStr;
 use std::sync::mpsc;
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::Duration;
 
-/// Carousel positions, counted in 45° steps from the load position in the direction of motion.
-pub const LOAD_POSITION: usize = 0;
-pub const POINT1_POSITION: usize = 1;
-pub const POINT2_POSITION: usize = 2;
-/// A cube arriving here falls off its platform into the funnel of the sorting valve.
-pub const DROP_POSITION: usize = 3;
+pub use crate::station::geometry::{
+    station_face, ValveGeometry, DROP_POSITION, LOAD_POSITION, POINT1_POSITION, POINT2_POSITION,
+};
 
-/// The station's die label of the face camera `camera` (1‥6) sees: cameras 1‥3 at point 1 see
-/// faces 1‥3, cameras 4‥6 at point 2 see their opposites 6, 5, 4.
-pub fn station_face(camera: usize) -> u8 {
-    match camera {
-        1..=3 => camera as u8,
-        4 => 6,
-        5 => 5,
-        _ => 4,
-    }
-}
-
-/// A fault the simulated devices act out once.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum FaultKind {
-    /// The serial cable is pulled just before a move command.
-    Serial,
-    /// The board stops answering (a hung firmware) at the next servo command.
-    Silent,
-    /// The next move never ends (READY stays low): the firmware reports a timeout.
-    Stall,
-    /// Camera 2 delivers no frame.
-    CameraTimeout,
-    /// Camera 5 delivers a black frame.
-    BlackFrame,
-    /// The results database becomes read-only.
-    Database,
-}
-
-impl FaultKind {
-    pub const ALL: [FaultKind; 6] = [
-        FaultKind::Serial,
-        FaultKind::Silent,
-        FaultKind::Stall,
-        FaultKind::CameraTimeout,
-        FaultKind::BlackFrame,
-        FaultKind::Database,
-    ];
-    pub fn name(self) -> &'static str {
-        match self {
-            FaultKind::Serial => "serial",
-            FaultKind::Silent => "silent",
-            FaultKind::Stall => "stall",
-            FaultKind::CameraTimeout => "camera",
-            FaultKind::BlackFrame => "black",
-            FaultKind::Database => "db",
-        }
-    }
-}
-
-impl FromStr for FaultKind {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        FaultKind::ALL.into_iter().find(|k| k.name() == s).ok_or_else(|| {
-            let names: Vec<&str> = FaultKind::ALL.iter().map(|k| k.name()).collect();
-            format!("unknown fault {s:?} (one of {})", names.join(", "))
-        })
-    }
-}
+use crate::station::hooks::{Injection, SimulationHooks, Truths};
 
 /// `FAULT@CYCLE`, as given to `cubeqc run --inject`.
-pub fn parse_injection(s: &str) -> Result<(FaultKind, u64), String> {
+pub fn parse_injection(s: &str) -> Result<(Injection, u64), String> {
     let (k, c) = s.split_once('@').ok_or_else(|| format!("{s:?}: expected FAULT@CYCLE, e.g. stall@12"))?;
     Ok((k.parse()?, c.parse().map_err(|_| format!("{s:?}: the cycle must be a number"))?))
 }
@@ -106,14 +54,14 @@ pub fn parse_injection(s: &str) -> Result<(FaultKind, u64), String> {
 /// Faults armed for the simulated devices; each is taken once.
 #[derive(Default)]
 pub struct SimFaults {
-    armed: Mutex<HashSet<FaultKind>>,
+    armed: Mutex<HashSet<Injection>>,
 }
 
 impl SimFaults {
-    pub fn arm(&self, k: FaultKind) {
+    pub fn arm(&self, k: Injection) {
         lock(&self.armed).insert(k);
     }
-    pub fn take(&self, k: FaultKind) -> bool {
+    pub fn take(&self, k: Injection) -> bool {
         lock(&self.armed).remove(&k)
     }
 }
@@ -144,33 +92,12 @@ pub enum Place {
     Slot(u8),
 }
 
-/// Servo angle per box, shared by the controller's configuration and the world.
-#[derive(Clone, Debug, PartialEq)]
-pub struct ValveGeometry {
-    pub boxes: Vec<(String, u32)>,
-    /// A pulse within this many degrees of a box's angle lands in that box.
-    pub capture_deg: f64,
-}
-
-impl ValveGeometry {
-    pub fn box_at(&self, pulse_us: u64) -> Option<String> {
-        let deg = (pulse_us as f64 - 500.0) / 2000.0 * 180.0;
-        self.boxes
-            .iter()
-            .map(|(name, a)| (name, (deg - *a as f64).abs()))
-            .filter(|(_, d)| *d <= self.capture_deg)
-            .min_by(|a, b| a.1.total_cmp(&b.1))
-            .map(|(n, _)| n.clone())
-    }
-}
-
 /// The physical state of the simulated station.
 pub struct World {
     pub cfg: SimConfig,
     pub systematics: StationSystematics,
     seed: u64,
     population: ChaCha8Rng,
-    roll_rng: ChaCha8Rng,
     pub no_roll_fraction: f64,
     /// Cube on each platform (index 0‥7 = platform 1‥8).
     pub platforms: [Option<SimCube>; PLATFORMS],
@@ -208,7 +135,6 @@ impl World {
             systematics,
             seed,
             population: ChaCha8Rng::seed_from_u64(mix_seed(&[seed, 0x57A7])),
-            roll_rng: ChaCha8Rng::seed_from_u64(mix_seed(&[seed, 0x2011])),
             no_roll_fraction: 0.004,
             platforms: Default::default(),
             half_steps: 0,
@@ -267,7 +193,7 @@ impl World {
         let p2 = self.platform_at(POINT2_POSITION) - 1;
         if let Some(c) = self.platforms[p2].as_mut() {
             if c.rolled.is_none() {
-                let rolled = !self.roll_rng.random_bool(self.no_roll_fraction.clamp(0.0, 1.0));
+                let rolled = rolls(self.seed, c.index, self.no_roll_fraction);
                 c.rolled = Some(rolled);
                 if !rolled {
                     self.not_rolled.push(c.spec.id.clone());
@@ -374,6 +300,13 @@ impl World {
     }
 }
 
+/// Whether cube `index` of the population of `seed` rolls between the imaging points: one draw per
+/// cube, keyed by its index (not by the order of draws, so the run's history does not matter).
+pub fn rolls(seed: u64, index: usize, no_roll_fraction: f64) -> bool {
+    let mut rng = ChaCha8Rng::seed_from_u64(mix_seed(&[seed, index as u64, 0x2011]));
+    !rng.random_bool(no_roll_fraction.clamp(0.0, 1.0))
+}
+
 /// The verdict the criteria give on the true geometry of a cube, in the station's labels, as if
 /// it had rolled (the batch step's truth verdict).
 pub fn truth_verdict(cube: &SimCube, c: &Criteria) -> Verdict {
@@ -430,7 +363,7 @@ pub struct SimCamera {
 impl Camera for SimCamera {
     fn capture(&mut self) -> Result<Frame, CameraError> {
         let name = "simulated".to_string();
-        if self.camera == 2 && self.faults.take(FaultKind::CameraTimeout) {
+        if self.camera == 2 && self.faults.take(Injection::CameraTimeout) {
             std::thread::sleep(self.timeout);
             return Err(CameraError::Timeout {
                 camera: self.camera,
@@ -443,7 +376,7 @@ impl Camera for SimCamera {
             source_name: name.clone(),
             message,
         })?;
-        let frame = if self.camera == 5 && self.faults.take(FaultKind::BlackFrame) {
+        let frame = if self.camera == 5 && self.faults.take(Injection::BlackFrame) {
             Frame::gray8(frame.width(), frame.height(), vec![0; frame.width() * frame.height()]).unwrap_or(frame)
         } else {
             frame
@@ -588,12 +521,12 @@ impl Board for SimBoard {
     }
 
     fn move_op(&mut self, op: u8, timeout_ms: u64) -> Result<u64, BoardError> {
-        if self.faults.take(FaultKind::Serial) {
+        if self.faults.take(Injection::Serial) {
             self.tell("unplug");
             self.unplugged = true;
             std::thread::sleep(Duration::from_millis(50));
         }
-        if self.faults.take(FaultKind::Stall) {
+        if self.faults.take(Injection::Stall) {
             self.tell("stall");
         }
         let before = lock(&self.state.0).moves;
@@ -605,7 +538,7 @@ impl Board for SimBoard {
     }
 
     fn set_servo(&mut self, angle_deg: u32) -> Result<(), BoardError> {
-        if self.faults.take(FaultKind::Silent) {
+        if self.faults.take(Injection::Silent) {
             self.tell("silent");
             self.silenced = true;
         }
@@ -660,5 +593,163 @@ impl Drop for SimBoard {
         std::thread::sleep(Duration::from_millis(20));
         let _ = self.child.kill();
         let _ = self.child.wait();
+    }
+}
+
+/// Options of a simulated station beyond its configuration file.
+#[derive(Clone, Debug, Default)]
+pub struct SimOptions {
+    /// Stop loading after this many cubes.
+    pub cubes: Option<usize>,
+    /// The results database the station writes (the `db` fault takes its write lock).
+    pub db: Option<PathBuf>,
+}
+
+/// The simulation's side of the controller's hooks.
+pub struct SimHooks {
+    pub faults: Arc<SimFaults>,
+    pub world: Arc<Mutex<World>>,
+    /// The simulated arm (robot mode); dropped with the hooks, which stops it.
+    pub arm: Option<crate::sim::arm::SimArm>,
+    pub db: Option<PathBuf>,
+    /// How long the `db` fault holds the write lock (beyond the station's busy timeout).
+    pub db_lock_hold: Duration,
+}
+
+impl SimulationHooks for SimHooks {
+    fn inject(&self, fault: Injection) -> Result<(), String> {
+        match fault {
+            Injection::Arm(a) => match &self.arm {
+                Some(arm) => {
+                    arm.inject(a);
+                    Ok(())
+                }
+                None => Err("no simulated arm (robot mode on the simulated station)".into()),
+            },
+            Injection::DatabaseLocked => {
+                let db = self.db.clone().ok_or("no results database to lock")?;
+                hold_write_lock(&db, self.db_lock_hold)
+            }
+            k => {
+                self.faults.arm(k);
+                Ok(())
+            }
+        }
+    }
+
+    fn last_truths(&self) -> Truths {
+        lock(&self.world).last_truth
+    }
+}
+
+/// Another connection (a backup tool, a careless reader) takes the database's write lock and
+/// holds it for `hold` on a thread of its own; returns once the lock is taken.
+pub fn hold_write_lock(db: &std::path::Path, hold: Duration) -> Result<(), String> {
+    let conn = rusqlite::Connection::open(db).map_err(|e| format!("{}: {e}", db.display()))?;
+    conn.busy_timeout(Duration::from_secs(10)).map_err(|e| e.to_string())?;
+    conn.execute_batch("BEGIN IMMEDIATE").map_err(|e| format!("{}: cannot take the write lock: {e}", db.display()))?;
+    std::thread::Builder::new()
+        .name("sim-db-locker".into())
+        .spawn(move || {
+            std::thread::sleep(hold);
+            let _ = conn.execute_batch("ROLLBACK");
+        })
+        .map_err(|e| e.to_string())?;
+    Ok(())
+}
+
+/// The station's devices: the simulated station when the configuration says `simulate = true`,
+/// otherwise the hardware (`station::devices::open`). The world comes back for checks of where
+/// the cubes physically went.
+pub fn open_devices(
+    cfg: &StationConfig,
+    sim: &SimOptions,
+) -> Result<(Devices, Option<Arc<Mutex<World>>>), DeviceError> {
+    if !cfg.simulate {
+        return crate::station::devices::open(cfg).map(|d| (d, None));
+    }
+    let world_cfg = load_or_default(&cfg.sim.world, SimConfig::load)?;
+    let mut world = World::new(world_cfg, cfg.sim.seed, cfg.sim.station_seed, cfg.valve_geometry());
+    world.no_roll_fraction = cfg.sim.no_roll_fraction;
+    if cfg.robot.enabled {
+        world.robot = Some(cfg.robot.clone());
+    }
+    world.limit = sim.cubes.unwrap_or(usize::MAX);
+    let world = Arc::new(Mutex::new(world));
+    let faults = Arc::new(SimFaults::default());
+    let speed = cfg.sim.speed;
+    let board = SimBoard::start(world.clone(), faults.clone(), speed, cfg.sim.move_ms)?;
+    let timeout = Duration::from_millis(cfg.cameras.timeout_ms).div_f64(speed.max(1.0));
+    let mut cameras: Vec<Box<dyn Camera>> = Vec::new();
+    for (i, src) in cfg.cameras.sources.iter().enumerate() {
+        if src.is_sim() {
+            cameras.push(Box::new(SimCamera { camera: i + 1, world: world.clone(), faults: faults.clone(), timeout }));
+        } else {
+            cameras.push(Box::new(OpenCvCamera::open(i + 1, src, timeout)?));
+        }
+    }
+    let criteria = load_or_default(&cfg.analysis.criteria, crate::classify::Criteria::load)?;
+    let (arm, sim_arm) = if cfg.robot.enabled {
+        let w = world.clone();
+        let presence: crate::sim::arm::Presence =
+            Arc::new(move |pose| w.lock().map(|w| w.cube_under(pose)).unwrap_or(false));
+        let sim = crate::sim::arm::SimArm::start(0, 0, speed, presence).map_err(DeviceError::SimArm)?;
+        let (w1, w2) = (world.clone(), world.clone());
+        sim.set_hooks(crate::sim::arm::Hooks {
+            gripped: Arc::new(move |_| {
+                if let Ok(mut w) = w1.lock() {
+                    w.gripped();
+                }
+            }),
+            released: Arc::new(move |pose| {
+                if let Ok(mut w) = w2.lock() {
+                    w.released(pose);
+                }
+            }),
+        });
+        let client = crate::hardware::xarm::XArm::connect(
+            "127.0.0.1",
+            sim.control_port,
+            Some(sim.report_port),
+            Duration::from_secs(3),
+        )?;
+        (Some(client), Some(sim))
+    } else {
+        (None, None)
+    };
+    let hooks = SimHooks {
+        faults,
+        world: world.clone(),
+        arm: sim_arm,
+        db: sim.db.clone(),
+        db_lock_hold: Duration::from_millis(cfg.storage.busy_timeout_ms) + Duration::from_millis(1500),
+    };
+    let devices = Devices {
+        board: Box::new(board),
+        cameras,
+        loader: Box::new(SimLoader { world: world.clone(), criteria }),
+        clock: Arc::new(ScaledClock::new(speed)),
+        arm,
+        sim: Some(Box::new(hooks)),
+        mode: "simulated",
+    };
+    Ok((devices, Some(world)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_first_cube_rolls_and_the_paper_fraction_does_not() {
+        // config/station.toml: seed 1, no_roll_fraction 0.004 (the paper: < 0.5 %).
+        assert!(rolls(1, 0, 0.004), "the first thing a new user sees is not a reinspection");
+        for seed in 1..=5 {
+            let n = 50_000;
+            let failed = (0..n).filter(|&i| !rolls(seed, i, 0.004)).count();
+            // Binomial(50 000, 0.004): mean 200, sd 14.
+            assert!((140..=260).contains(&failed), "seed {seed}: {failed} of {n} did not roll");
+        }
+        assert!((0..1000).all(|i| rolls(3, i, 0.0)) && (0..1000).all(|i| !rolls(3, i, 1.0)));
     }
 }

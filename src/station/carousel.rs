@@ -8,8 +8,8 @@ use crate::analysis::FaceMeasurement;
 use crate::frame::Frame;
 use std::sync::Arc;
 
-pub const PLATFORMS: usize = 8;
-pub use crate::sim::station::{DROP_POSITION, LOAD_POSITION, POINT1_POSITION, POINT2_POSITION};
+pub use super::geometry::PLATFORMS;
+pub use super::geometry::{DROP_POSITION, LOAD_POSITION, POINT1_POSITION, POINT2_POSITION};
 
 /// A cube's identity on the station: run and sequence number, and its database row.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -44,20 +44,22 @@ pub struct FaceResult {
     pub truth_mm: Option<[f64; 5]>,
 }
 
-/// A cube on a platform with what is known of it so far.
+/// A cube on a platform of the carousel with what is known of it so far.
 #[derive(Clone, Debug)]
-pub struct Slot {
+pub struct Occupant {
     pub cube: CubeRef,
     /// Faces 1‥3 once analysed at point 1.
     pub point1: Vec<FaceResult>,
     /// Frames kept until the verdict decides whether they are archived.
     pub frames: Vec<(usize, Arc<Frame>)>,
+    /// Where it goes, once its classification is committed.
+    pub planned: Option<crate::station::record::Destination>,
 }
 
 #[derive(Clone, Debug, Default)]
 pub struct Carousel {
     steps: u64,
-    slots: [Option<Slot>; PLATFORMS],
+    platforms: [Option<Occupant>; PLATFORMS],
 }
 
 impl Carousel {
@@ -66,41 +68,41 @@ impl Carousel {
         (position + PLATFORMS * 8 - (self.steps as usize) % PLATFORMS) % PLATFORMS + 1
     }
 
-    pub fn at(&self, position: usize) -> Option<&Slot> {
-        self.slots[self.platform_at(position) - 1].as_ref()
+    pub fn at(&self, position: usize) -> Option<&Occupant> {
+        self.platforms[self.platform_at(position) - 1].as_ref()
     }
 
-    pub fn at_mut(&mut self, position: usize) -> Option<&mut Slot> {
+    pub fn at_mut(&mut self, position: usize) -> Option<&mut Occupant> {
         let p = self.platform_at(position);
-        self.slots[p - 1].as_mut()
+        self.platforms[p - 1].as_mut()
     }
 
     /// Puts a cube on the platform at `position`; false (and nothing changes) when it is occupied.
-    pub fn put(&mut self, position: usize, slot: Slot) -> bool {
+    pub fn put(&mut self, position: usize, occupant: Occupant) -> bool {
         let p = self.platform_at(position);
-        if self.slots[p - 1].is_some() {
+        if self.platforms[p - 1].is_some() {
             return false;
         }
-        self.slots[p - 1] = Some(slot);
+        self.platforms[p - 1] = Some(occupant);
         true
     }
 
     /// The stage turned one 45° step: returns the cube that reached the drop (and fell off).
-    pub fn advance(&mut self) -> Option<Slot> {
+    pub fn advance(&mut self) -> Option<Occupant> {
         self.steps += 1;
         let p = self.platform_at(DROP_POSITION);
-        self.slots[p - 1].take()
+        self.platforms[p - 1].take()
     }
 
     /// Takes every cube off (the operator clears the carousel).
-    pub fn clear(&mut self) -> Vec<Slot> {
-        self.slots.iter_mut().filter_map(Option::take).collect()
+    pub fn clear(&mut self) -> Vec<Occupant> {
+        self.platforms.iter_mut().filter_map(Option::take).collect()
     }
 
     /// Takes off the cubes `which` selects.
-    pub fn clear_where(&mut self, which: impl Fn(&Slot) -> bool) -> Vec<Slot> {
+    pub fn clear_where(&mut self, which: impl Fn(&Occupant) -> bool) -> Vec<Occupant> {
         let mut out = Vec::new();
-        for slot in self.slots.iter_mut() {
+        for slot in self.platforms.iter_mut() {
             if slot.as_ref().is_some_and(&which) {
                 out.extend(slot.take());
             }
@@ -108,8 +110,13 @@ impl Carousel {
         out
     }
 
+    /// The cubes on the carousel, by platform.
+    pub fn occupants(&self) -> impl Iterator<Item = &Occupant> {
+        self.platforms.iter().flatten()
+    }
+
     pub fn occupied(&self) -> usize {
-        self.slots.iter().flatten().count()
+        self.platforms.iter().flatten().count()
     }
 
     pub fn steps(&self) -> u64 {
@@ -154,11 +161,12 @@ pub fn did_not_roll(point1: &[FaceResult], point2: &[FaceResult], tol_mm: f64) -
 mod tests {
     use super::*;
 
-    fn slot(label: &str) -> Slot {
-        Slot {
+    fn slot(label: &str) -> Occupant {
+        Occupant {
             cube: CubeRef { db_id: 0, run: 1, seq: 0, label: label.into(), platform: 0, tag: None, truth: None },
             point1: Vec::new(),
             frames: Vec::new(),
+            planned: None,
         }
     }
 

@@ -137,6 +137,8 @@ pub struct StorageConfig {
     pub images: PathBuf,
     /// Save the images of every cube, not only the non-acceptable ones.
     pub save_all_images: bool,
+    /// How long a database write waits for another connection's lock before the station faults.
+    pub busy_timeout_ms: u64,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -204,7 +206,12 @@ impl Default for CamerasConfig {
 
 impl Default for StorageConfig {
     fn default() -> Self {
-        Self { database: "out/station.sqlite".into(), images: "out/images".into(), save_all_images: false }
+        Self {
+            database: "out/station.sqlite".into(),
+            images: "out/images".into(),
+            save_all_images: false,
+            busy_timeout_ms: 5000,
+        }
     }
 }
 
@@ -282,8 +289,8 @@ impl StationConfig {
         }
     }
 
-    pub fn valve_geometry(&self) -> crate::sim::station::ValveGeometry {
-        crate::sim::station::ValveGeometry {
+    pub fn valve_geometry(&self) -> super::geometry::ValveGeometry {
+        super::geometry::ValveGeometry {
             boxes: vec![
                 ("acceptable".into(), self.valve.acceptable_deg),
                 ("reinspect".into(), self.valve.reinspect_deg),

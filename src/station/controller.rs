@@ -1,12 +1,22 @@
 //! The controller thread. It alone touches the devices and the database; everything else talks to
-//! it through [`Command`]s and [`Event`]s. See the module documentation of [`crate::station`] for
-//! the cycle.
+//! it through [`Command`]s and [`Event`]s (and presses [`EmergencyStop`], which acts from the
+//! pressing thread). See the module documentation of [`crate::station`] for the cycle.
+//!
+//! A cycle is a chain of named steps ([`Controller::cycle`]): load → capture → classify the cube
+//! at point 2 → turn (and analyse point 1 meanwhile) → robot half-turn with pick and place →
+//! account for the cube that dropped. A step that fails raises a fault and returns [`Stop`]; every
+//! database error on the way a cube is accounted for is such a fault, never a silently wrong count.
 
-use super::carousel::{cube_label, did_not_roll, Carousel, CubeRef, FaceResult, Slot};
+use super::carousel::{cube_label, did_not_roll, Carousel, CubeRef, FaceResult, Occupant};
 use super::carousel::{LOAD_POSITION, POINT1_POSITION, POINT2_POSITION};
 use super::config::StationConfig;
 use super::db::{Classification, Database, DbError, FaceRow};
 use super::devices::Devices;
+use super::estop::{EmergencyStop, EstopReport};
+use super::geometry::station_face;
+use super::hooks::Truths;
+use super::lease::Lease;
+use super::record::{plan_destination, Destination, Detour, FaultKind};
 use super::{Command, CycleTiming, Event, Mode};
 use crate::analysis::{analyze_face, AnalysisConfig};
 use crate::batch::{apply_calibration, Placement};
@@ -14,12 +24,11 @@ use crate::calibration::Calibration;
 use crate::classify::{classify, Criteria, FaceRecord, Reason, Verdict};
 use crate::config::load_or_default;
 use crate::frame::Frame;
-use crate::sim::station::{station_face, FaultKind};
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{self, Receiver, Sender};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 use thiserror::Error;
@@ -32,6 +41,10 @@ pub enum StationError {
     Calibration(#[from] crate::calibration::CalibrationError),
     #[error(transparent)]
     Db(#[from] DbError),
+    #[error(transparent)]
+    Lease(#[from] super::lease::LeaseError),
+    #[error("robot arm: cannot open the emergency-stop connection: {0}")]
+    Arm(#[from] crate::hardware::xarm::ArmError),
     #[error("cannot start the controller thread: {0}")]
     Thread(std::io::Error),
 }
@@ -40,7 +53,7 @@ pub enum StationError {
 pub struct Station {
     pub commands: Sender<Command>,
     pub events: Receiver<Event>,
-    estop: Arc<AtomicBool>,
+    estop: EmergencyStop,
     thread: Option<JoinHandle<()>>,
 }
 
@@ -67,11 +80,15 @@ impl Station {
         let _ = self.commands.send(c);
     }
 
-    /// Stops a move in progress at once (the board is told STOP while the controller waits for the
-    /// move) and faults the station with the stage position unknown.
-    pub fn emergency_stop(&self) {
-        self.estop.store(true, Ordering::SeqCst);
-        let _ = self.commands.send(Command::EmergencyStop);
+    /// EMERGENCY STOP from the calling thread: stops the board's move and the arm at once, then
+    /// faults the station (see [`EmergencyStop`]).
+    pub fn emergency_stop(&self) -> EstopReport {
+        self.estop.press()
+    }
+
+    /// A handle for pressing EMERGENCY STOP from another thread.
+    pub fn emergency_stop_handle(&self) -> EmergencyStop {
+        self.estop.clone()
     }
 
     /// Waits for the controller thread to end (after Stop).
@@ -91,7 +108,8 @@ impl Drop for Station {
     }
 }
 
-/// Opens the database (recovering what a crashed run left), starts a run and the controller thread.
+/// Takes the database's lease, opens it (recovering what a crashed run left), starts a run and the
+/// controller thread.
 pub fn spawn(cfg: StationConfig, devices: Devices, db_path: &Path) -> Result<Station, StationError> {
     spawn_with_waker(cfg, devices, db_path, None)
 }
@@ -110,18 +128,24 @@ pub fn spawn_with_waker(
     } else {
         Some(Calibration::load(&cfg.analysis.calibration, Some((6, 8)))?)
     };
-    let mut db = Database::open(db_path)?;
-    let recovered = db.recover()?;
+    let lease = Lease::acquire(db_path)?;
+    let mut db = Database::open_with_timeout(db_path, Duration::from_millis(cfg.storage.busy_timeout_ms))?;
+    let recovered = db.recover(&lease)?;
     let config_json = serde_json::to_string(&cfg).unwrap_or_default();
-    let run = db.start_run(devices.mode, &config_json)?;
+    let run = db.start_run(devices.mode, &config_json, &lease.owner.to_string())?;
     let (cmd_tx, cmd_rx) = mpsc::channel();
     let (ev_tx, ev_rx) = mpsc::channel();
     let ev_tx = EventSender { tx: ev_tx, waker };
     if !recovered.is_empty() {
         ev_tx.send(Event::Recovered { labels: recovered });
     }
-    let estop = Arc::new(AtomicBool::new(false));
-    devices.board.set_abort(estop.clone());
+    let board_abort = Arc::new(AtomicBool::new(false));
+    devices.board.set_abort(board_abort.clone());
+    let arm_stop = match devices.arm.as_ref() {
+        Some(a) => Some(Arc::new(Mutex::new(a.second_connection()?))),
+        None => None,
+    };
+    let estop = EmergencyStop { board_abort: board_abort.clone(), arm: arm_stop, commands: cmd_tx.clone() };
     let controller = Controller {
         cfg,
         analysis,
@@ -129,6 +153,7 @@ pub fn spawn_with_waker(
         calibration,
         dev: devices,
         db,
+        _lease: lease,
         events: ev_tx,
         run,
         seq: 0,
@@ -138,16 +163,29 @@ pub fn spawn_with_waker(
         board_version: String::new(),
         unsorted: Vec::new(),
         pending_load: None,
-        estop: estop.clone(),
+        estop: board_abort,
         half_done: false,
         arm_cube: None,
         arm_slot: None,
+        box_full_for: None,
     };
     let thread = std::thread::Builder::new()
         .name("station-controller".into())
         .spawn(move || controller.run(cmd_rx))
         .map_err(StationError::Thread)?;
     Ok(Station { commands: cmd_tx, events: ev_rx, estop, thread: Some(thread) })
+}
+
+/// A step raised a fault; the cycle ends there.
+struct Stop;
+
+type Step<T> = Result<T, Stop>;
+
+/// The cube at point 2 once classified: what the turn and the drop need.
+struct Point2 {
+    archive: Option<Archive>,
+    /// Robot mode: the cube the arm is to pick and its slot.
+    pick: Option<(i64, String, u8)>,
 }
 
 struct Controller {
@@ -157,6 +195,8 @@ struct Controller {
     calibration: Option<Calibration>,
     dev: Devices,
     db: Database,
+    /// Held for the controller's life: no other station writes this database.
+    _lease: Lease,
     events: EventSender,
     run: i64,
     seq: u64,
@@ -164,15 +204,18 @@ struct Controller {
     carousel: Carousel,
     mode: Mode,
     board_version: String,
-    /// Cubes that dropped while the database could not record it.
-    unsorted: Vec<(i64, String, String)>,
+    /// Cubes that reached their destination while the database could not record it.
+    unsorted: Vec<(i64, String, Destination)>,
     pending_load: Option<crate::hardware::Loaded>,
+    /// The board's abort flag, raised by EMERGENCY STOP.
     estop: Arc<AtomicBool>,
     /// Robot mode: the stage stands at the pick position, half way through its turn.
     half_done: bool,
     /// Robot mode: the cube the arm is picking or holding, and its slot.
     arm_cube: Option<(i64, String)>,
     arm_slot: Option<u8>,
+    /// The cube whose slot was full at the last try (a second try sends it to the defective box).
+    box_full_for: Option<i64>,
 }
 
 /// Analyses one frame and applies the calibration of its configuration.
@@ -224,13 +267,40 @@ fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1000.0
 }
 
+/// The database rows of a cube's analysed faces.
+fn face_rows<'a>(faces: impl Iterator<Item = &'a FaceResult>) -> Vec<FaceRow> {
+    faces
+        .map(|f| {
+            let m = f.result.as_ref().ok();
+            FaceRow {
+                face: f.face,
+                camera: f.camera,
+                platform: f.platform,
+                orientation: m.map(|m| m.orientation),
+                status: f.status.clone(),
+                reason: f.result.as_ref().err().cloned().unwrap_or_default(),
+                values_mm: m.map(|m| [m.x_hole_mm, m.y_hole_mm, m.size_x_mm, m.size_y_mm]),
+                raw_mm: f.raw_mm,
+                p_bump: m.map(|m| m.p_bump),
+                hole_d_mm: m.map(|m| m.hole_d_mm),
+                tilt_rad: m.map(|m| m.tilt_rad),
+                image: None,
+            }
+        })
+        .collect()
+}
+
 impl Controller {
     fn send(&self, e: Event) {
         self.events.send(e);
     }
 
+    /// An event for the record and the clients. Events are the station's log, not its accounting:
+    /// a failed write is reported but does not stop the station.
     fn log(&self, kind: &str, text: &str) {
-        let _ = self.db.event(Some(self.run), self.dev.clock.elapsed().as_millis() as u64, kind, text);
+        if let Err(e) = self.db.event(Some(self.run), self.dev.clock.elapsed().as_millis() as u64, kind, text) {
+            tracing::warn!("cannot record event {kind}: {e}");
+        }
         self.send(Event::Log { text: text.to_string() });
     }
 
@@ -244,6 +314,13 @@ impl Controller {
         });
     }
 
+    fn send_counts(&self) {
+        match self.db.counts(Some(self.run)) {
+            Ok(c) => self.send(Event::Counts(c)),
+            Err(e) => tracing::warn!("cannot count the run's cubes: {e}"),
+        }
+    }
+
     fn run(mut self, rx: Receiver<Command>) {
         match self.dev.board.version() {
             Ok(v) => {
@@ -251,11 +328,11 @@ impl Controller {
                 let text = format!("run {} started: board {}", self.run, self.board_version);
                 self.log("start", &text);
             }
-            Err(e) => self.fault("board", &e.to_string(), true),
+            Err(e) => self.fault(FaultKind::Board, &e.to_string(), true),
         }
         if let Err(e) = self.dev.board.set_servo(self.rest_deg()) {
             if !matches!(self.mode, Mode::Faulted { .. }) {
-                self.fault("board", &e.to_string(), true);
+                self.fault(FaultKind::Board, &e.to_string(), true);
             }
         }
         if let Some(arm) = self.dev.arm.as_mut() {
@@ -264,10 +341,11 @@ impl Controller {
                     let v = arm.version.clone();
                     self.log("arm", &format!("arm ready: {v}"));
                 }
-                Err(e) => self.fault("arm", &e.to_string(), true),
+                Err(e) => self.fault(FaultKind::Arm, &e.to_string(), true),
             }
         }
         self.status();
+        self.send_counts();
         while let Ok(cmd) = rx.recv() {
             match cmd {
                 Command::Trigger { load } => match &self.mode {
@@ -282,25 +360,10 @@ impl Controller {
                 Command::Resume if self.mode == Mode::Paused => self.mode = Mode::Ready,
                 Command::Pause | Command::Resume => {}
                 Command::AcknowledgeFault => self.acknowledge(),
-                Command::EmergencyStop => {
-                    // A move in progress was already stopped through the shared flag.
-                    let _ = self.dev.board.stop();
-                    self.estop.store(false, Ordering::SeqCst);
-                    if !matches!(self.mode, Mode::Faulted { .. }) {
-                        self.fault("emergency stop", "the operator pressed EMERGENCY STOP", false);
-                    }
-                }
+                Command::EmergencyStop(report) => self.emergency_stopped(report),
                 Command::Home => {
                     self.home("taken off the carousel at a Home command: reinspect");
                 }
-                Command::InjectArm(f) => match &self.dev.sim_arm {
-                    Some(a) => {
-                        a.inject(f);
-                        self.log("inject", &format!("simulated arm fault armed: {f:?}"));
-                    }
-                    None => self
-                        .send(Event::Refused { why: "no simulated arm (robot mode on the simulated station)".into() }),
-                },
                 Command::CheckArm => match (&self.mode, self.dev.arm.as_mut()) {
                     (Mode::Ready | Mode::Paused, Some(arm)) => {
                         for (step, result) in super::robot::check(arm) {
@@ -312,14 +375,15 @@ impl Controller {
                 },
                 Command::HeldCubeWas(where_) => self.held_cube_was(where_),
                 Command::ReplaceBox => match self.db.reset_slots() {
-                    Ok(()) => self.log("box_replaced", "an empty 48-slot sorting box was put in: slot counts reset"),
-                    Err(e) => self.fault("database", &e.to_string(), true),
-                },
-                Command::Inject(k) => match &self.dev.faults {
-                    Some(f) => {
-                        f.arm(k);
-                        self.log("inject", &format!("simulated fault armed: {}", k.name()));
+                    Ok(()) => {
+                        self.box_full_for = None;
+                        self.log("box_replaced", "an empty 48-slot sorting box was put in: slot counts reset")
                     }
+                    Err(e) => self.fault(FaultKind::Database, &e.to_string(), true),
+                },
+                Command::Inject(k) => match self.dev.sim.as_ref().map(|s| s.inject(k)) {
+                    Some(Ok(())) => self.log("inject", &format!("simulated fault armed: {k}")),
+                    Some(Err(why)) => self.send(Event::Refused { why }),
                     None => {
                         self.send(Event::Refused { why: "fault injection exists on the simulated station only".into() })
                     }
@@ -339,15 +403,40 @@ impl Controller {
         }
     }
 
-    fn fault(&mut self, kind: &str, text: &str, state_known: bool) {
-        let _ = self.db.fault(Some(self.run), self.cycle + 1, kind, text, state_known);
-        self.mode = Mode::Faulted { kind: kind.into(), text: text.into(), state_known };
+    fn fault(&mut self, kind: FaultKind, text: &str, state_known: bool) {
+        if let Err(e) = self.db.fault(Some(self.run), self.cycle + 1, kind, text, state_known) {
+            // A database that refuses writes cannot record its own fault; the clients are told.
+            tracing::warn!("cannot record the {kind} fault: {e}");
+        }
+        self.mode = Mode::Faulted { kind, text: text.into(), state_known };
         tracing::info!("cycle {}: {kind} fault: {text}", self.cycle + 1);
-        self.send(Event::Fault { cycle: self.cycle + 1, kind: kind.into(), text: text.into(), state_known });
+        self.send(Event::Fault { cycle: self.cycle + 1, kind, text: text.into(), state_known });
+        self.send_counts();
     }
 
-    fn faults_armed(&self, k: FaultKind) -> bool {
-        self.dev.faults.as_ref().is_some_and(|f| f.take(k))
+    /// Raises a fault and ends the step.
+    fn stop(&mut self, kind: FaultKind, text: &str, state_known: bool) -> Stop {
+        self.fault(kind, text, state_known);
+        Stop
+    }
+
+    fn db_stop(&mut self, e: DbError, state_known: bool) -> Stop {
+        self.stop(FaultKind::Database, &e.to_string(), state_known)
+    }
+
+    fn emergency_stopped(&mut self, report: EstopReport) {
+        // A move in progress was already stopped through the abort flag, the arm by the press.
+        let board = self.dev.board.stop();
+        self.estop.store(false, Ordering::SeqCst);
+        let mut text = format!("the operator pressed EMERGENCY STOP: {}", report.line());
+        if let Err(e) = board {
+            text.push_str(&format!("; the board did not confirm STOP: {e}"));
+        }
+        self.log("emergency_stop", &text);
+        self.send(Event::EmergencyStopped(report));
+        // Whatever fault the stop caused in the cycle in progress, the station now stands in an
+        // emergency stop with the stage position unknown.
+        self.fault(FaultKind::EmergencyStop, &text, false);
     }
 
     /// One cycle; on a fault the mode becomes Faulted and the cycle can be triggered again after
@@ -360,40 +449,82 @@ impl Controller {
         // `cycle` counts completed cycles; events of this one carry the next number, also when it
         // is triggered again after a fault.
         let t0 = Instant::now();
+        let Ok(timing) = self.cycle_steps(load, t0) else { return };
+        self.mode = Mode::Ready;
+        self.cycle += 1;
+        self.send(Event::CycleDone { cycle: self.cycle, timing });
+        self.send_counts();
+    }
 
-        // Load.
-        if load && self.carousel.at(LOAD_POSITION).is_none() {
-            let platform = self.carousel.platform_at(LOAD_POSITION);
-            // A cube loaded in a cycle whose database write failed is still on the platform.
-            let loaded = self.pending_load.take().or_else(|| self.dev.loader.load(platform));
-            if let Some(l) = loaded {
-                let seq = self.seq + 1;
-                let label = cube_label(self.run, seq);
-                let truth = l.truth.map(|v| v.as_str());
-                match self.db.insert_cube(self.run, seq, &label, platform, l.tag.as_deref(), truth) {
-                    Ok(db_id) => {
-                        self.seq = seq;
-                        let cube =
-                            CubeRef { db_id, run: self.run, seq, label, platform, tag: l.tag.clone(), truth: l.truth };
-                        let slot = Slot { cube, point1: Vec::new(), frames: Vec::new() };
-                        if !self.carousel.put(LOAD_POSITION, slot) {
-                            return self.fault("carousel", "load platform already occupied", true);
-                        }
-                    }
-                    Err(e) => {
-                        self.pending_load = Some(l);
-                        return self.fault("database", &e.to_string(), true);
-                    }
+    fn cycle_steps(&mut self, load: bool, t0: Instant) -> Step<CycleTiming> {
+        if load {
+            self.load_cube()?;
+        }
+        let (frames, truths) = self.capture()?;
+        let t_captured = Instant::now();
+        let point2 = self.classify_point2(&frames, &truths)?;
+        let t_motion = Instant::now();
+        let robot_mode = self.dev.arm.is_some();
+        let op = if robot_mode { self.cfg.board.half_step_op } else { self.cfg.board.step_op };
+        let moved = self.turn_and_analyse_point1(op, &frames, &truths, point2.archive);
+        let t_moved = Instant::now();
+        if let Err(e) = moved {
+            let kind = match e {
+                crate::hardware::BoardError::Refused { code: 4, .. } => FaultKind::Move,
+                _ => FaultKind::Board,
+            };
+            return Err(self.stop(kind, &format!("during the move: {e}"), false));
+        }
+        let placed = if robot_mode {
+            self.half_done = true;
+            self.robot_half(point2.pick)?
+        } else {
+            None
+        };
+        self.account_for_drop(placed)?;
+        Ok(CycleTiming {
+            trigger_to_motion_ms: ms(t_motion - t0),
+            capture_ms: ms(t_captured - t0),
+            capture_to_verdict_ms: ms(t_motion - t_captured),
+            move_ms: ms(t_moved - t_motion),
+            cycle_ms: ms(t0.elapsed()),
+        })
+    }
+
+    /// Step 1: a cube onto the platform at the load position (when it is empty), recorded at once.
+    fn load_cube(&mut self) -> Step<()> {
+        if self.carousel.at(LOAD_POSITION).is_some() {
+            return Ok(());
+        }
+        let platform = self.carousel.platform_at(LOAD_POSITION);
+        // A cube loaded in a cycle whose database write failed is still on the platform.
+        let Some(l) = self.pending_load.take().or_else(|| self.dev.loader.load(platform)) else { return Ok(()) };
+        let seq = self.seq + 1;
+        let label = cube_label(self.run, seq);
+        match self.db.insert_cube(self.run, seq, &label, platform, l.tag.as_deref(), l.truth) {
+            Ok(db_id) => {
+                self.seq = seq;
+                let cube = CubeRef { db_id, run: self.run, seq, label, platform, tag: l.tag.clone(), truth: l.truth };
+                let occupant = Occupant { cube, point1: Vec::new(), frames: Vec::new(), planned: None };
+                if !self.carousel.put(LOAD_POSITION, occupant) {
+                    return Err(self.stop(FaultKind::Carousel, "load platform already occupied", true));
                 }
+                Ok(())
+            }
+            Err(e) => {
+                self.pending_load = Some(l);
+                Err(self.db_stop(e, true))
             }
         }
+    }
 
-        // Capture at both imaging points at once.
-        let p1 = self.carousel.at(POINT1_POSITION).map(|s| s.cube.platform);
-        let p2 = self.carousel.at(POINT2_POSITION).map(|s| s.cube.platform);
+    /// Step 2: both imaging points at once (only the cameras whose point has a cube).
+    fn capture(&mut self) -> Step<(Vec<(usize, Arc<Frame>)>, Truths)> {
+        let p1 = self.carousel.at(POINT1_POSITION).is_some();
+        let p2 = self.carousel.at(POINT2_POSITION).is_some();
         let mut frames: Vec<(usize, Arc<Frame>)> = Vec::new();
-        if p1.is_some() || p2.is_some() {
-            let want = |camera: usize| if camera <= 3 { p1.is_some() } else { p2.is_some() };
+        if p1 || p2 {
+            let want = |camera: usize| if camera <= 3 { p1 } else { p2 };
             let shots: Vec<Shot> = std::thread::scope(|s| {
                 let handles: Vec<_> = self
                     .dev
@@ -435,144 +566,135 @@ impl Controller {
                         previews.push((camera, Arc::new(p)));
                     }
                     Err(e) => {
-                        let kind =
-                            if matches!(e, crate::hardware::CameraError::Black { .. }) { "black" } else { "camera" };
-                        return self.fault(kind, &e.to_string(), true);
+                        let kind = if matches!(e, crate::hardware::CameraError::Black { .. }) {
+                            FaultKind::BlackFrame
+                        } else {
+                            FaultKind::Camera
+                        };
+                        return Err(self.stop(kind, &e.to_string(), true));
                     }
                 }
             }
             self.send(Event::FramesCaptured { cycle: self.cycle + 1, frames: frames.clone(), previews });
         }
-        let truths: [Option<[f64; 5]>; 7] =
-            self.dev.world.as_ref().and_then(|w| w.lock().ok().map(|w| w.last_truth)).unwrap_or([None; 7]);
-        let t_captured = Instant::now();
+        let truths = self.dev.sim.as_ref().map(|s| s.last_truths()).unwrap_or([None; 7]);
+        Ok((frames, truths))
+    }
 
-        // The cube at point 2: analyse, classify, commit, set the valve.
-        let mut archive: Option<Archive> = None;
-        let mut pick_plan: Option<(i64, String, u8)> = None;
-        if let Some(slot) = self.carousel.at(POINT2_POSITION).cloned() {
-            let platform = slot.cube.platform;
-            let p2_faces: Vec<FaceResult> = frames
-                .par_iter()
-                .filter(|(c, _)| *c >= 4)
-                .map(|(c, f)| {
-                    let mut r = analyse_frame(f, *c, platform, &self.analysis, self.calibration.as_ref());
-                    r.truth_mm = truths[*c];
-                    r
-                })
-                .collect();
-            for f in &p2_faces {
-                self.send(Event::FaceAnalysed {
-                    cycle: self.cycle + 1,
-                    label: slot.cube.label.clone(),
-                    face: Box::new(f.clone()),
-                });
-            }
-            let no_roll = did_not_roll(&slot.point1, &p2_faces, self.cfg.analysis.same_face_um / 1000.0);
-            let faces: Vec<&FaceResult> = if no_roll {
-                slot.point1.iter().collect()
-            } else {
-                slot.point1.iter().chain(p2_faces.iter()).collect()
-            };
-            let records: Vec<FaceRecord> = faces
-                .iter()
-                .map(|f| FaceRecord { face: f.face, camera: Some(f.camera), result: f.result.clone() })
-                .collect();
-            let mut result = classify(&slot.cube.label, &records, &self.criteria, false);
-            if no_roll {
-                result.reasons.retain(|r| r.key != "missing_face");
-                result.reasons.push(Reason {
-                    verdict: Verdict::Reinspect,
-                    key: "no_roll".into(),
-                    text: "did not roll between the imaging points: point 2 saw faces 1–3 again".into(),
-                });
-                result.verdict = result.verdict.max(Verdict::Reinspect);
-                result.category = None;
-            }
-            let verdict = result.verdict;
-            // Robot mode: the arm takes cubes with a category that are not defective; the rest drop
-            // into the defective box.
-            let robot_mode = self.dev.arm.is_some();
-            let pick =
-                if robot_mode { result.category.filter(|_| verdict != Verdict::Defective && !no_roll) } else { None };
-            let box_name = if robot_mode {
-                pick.map(|c| format!("slot {c}")).unwrap_or_else(|| "defective".into())
-            } else {
-                verdict.as_str().to_string()
-            };
-            if let Some(c) = pick {
-                let n = self.db.slot_count(c).unwrap_or(0);
-                if n >= self.cfg.robot.slot_capacity {
-                    return self.fault(
-                        "box full",
-                        &format!("slot {c} holds {n} cubes and is full: put in an empty sorting box (Replace box), then acknowledge"),
-                        true,
-                    );
-                }
-            }
-            pick_plan = pick.map(|c| (slot.cube.db_id, slot.cube.label.clone(), c));
-            let keep_images = verdict != Verdict::Acceptable || self.cfg.storage.save_all_images;
-            let all_frames: Vec<(usize, Arc<Frame>)> =
-                slot.frames.iter().cloned().chain(frames.iter().filter(|(c, _)| *c >= 4).cloned()).collect();
-            let rows: Vec<FaceRow> = slot
-                .point1
-                .iter()
-                .chain(p2_faces.iter())
-                .map(|f| {
-                    let m = f.result.as_ref().ok();
-                    FaceRow {
-                        face: f.face,
-                        camera: f.camera,
-                        platform: f.platform,
-                        orientation: m.map(|m| m.orientation),
-                        status: f.status.clone(),
-                        reason: f.result.as_ref().err().cloned().unwrap_or_default(),
-                        values_mm: m.map(|m| [m.x_hole_mm, m.y_hole_mm, m.size_x_mm, m.size_y_mm]),
-                        raw_mm: f.raw_mm,
-                        p_bump: m.map(|m| m.p_bump),
-                        hole_d_mm: m.map(|m| m.hole_d_mm),
-                        tilt_rad: m.map(|m| m.tilt_rad),
-                        image: None,
-                    }
-                })
-                .collect();
-            let reasons: Vec<String> = result.reasons.iter().map(|r| r.text.clone()).collect();
-            let cls = Classification {
-                verdict: box_name.clone(),
-                reasons: reasons.join("; "),
-                category: result.category,
-                z_face: result.z_face,
-                no_roll,
-                box_name: box_name.clone(),
-            };
-            if self.faults_armed(FaultKind::Database) {
-                let _ = self.db.set_read_only(true);
-            }
-            if let Err(e) = self.db.commit_classification(slot.cube.db_id, &rows, &cls) {
-                return self.fault("database", &e.to_string(), true);
-            }
-            self.send(Event::CubeClassified {
-                label: slot.cube.label.clone(),
-                result: Box::new(result),
-                no_roll,
-                box_name: box_name.clone(),
-                truth: slot.cube.truth,
+    /// Step 3: the cube at point 2 — analyse its three faces, classify it with its point-1 faces,
+    /// plan its destination, commit, set the valve. Only this stands between capture and motion.
+    fn classify_point2(&mut self, frames: &[(usize, Arc<Frame>)], truths: &Truths) -> Step<Point2> {
+        let Some(occ) = self.carousel.at(POINT2_POSITION).cloned() else {
+            return Ok(Point2 { archive: None, pick: None });
+        };
+        let platform = occ.cube.platform;
+        let p2_faces: Vec<FaceResult> = frames
+            .par_iter()
+            .filter(|(c, _)| *c >= 4)
+            .map(|(c, f)| {
+                let mut r = analyse_frame(f, *c, platform, &self.analysis, self.calibration.as_ref());
+                r.truth_mm = truths[*c];
+                r
+            })
+            .collect();
+        for f in &p2_faces {
+            self.send(Event::FaceAnalysed {
+                cycle: self.cycle + 1,
+                label: occ.cube.label.clone(),
+                face: Box::new(f.clone()),
             });
-            let valve_deg = if robot_mode { self.cfg.valve.defective_deg } else { self.cfg.valve_deg(verdict) };
-            if let Err(e) = self.dev.board.set_servo(valve_deg) {
-                return self.fault("board", &e.to_string(), true);
-            }
-            if keep_images {
-                archive = Some((slot.cube.db_id, slot.cube.label.clone(), all_frames));
+        }
+        let no_roll = did_not_roll(&occ.point1, &p2_faces, self.cfg.analysis.same_face_um / 1000.0);
+        let faces: Vec<&FaceResult> =
+            if no_roll { occ.point1.iter().collect() } else { occ.point1.iter().chain(p2_faces.iter()).collect() };
+        let records: Vec<FaceRecord> = faces
+            .iter()
+            .map(|f| FaceRecord { face: f.face, camera: Some(f.camera), result: f.result.clone() })
+            .collect();
+        let mut result = classify(&occ.cube.label, &records, &self.criteria, false);
+        if no_roll {
+            result.reasons.retain(|r| r.key != "missing_face");
+            result.reasons.push(Reason {
+                verdict: Verdict::Reinspect,
+                key: "no_roll".into(),
+                text: "did not roll between the imaging points: point 2 saw faces 1–3 again".into(),
+            });
+            result.verdict = result.verdict.max(Verdict::Reinspect);
+            result.category = None;
+        }
+        let verdict = result.verdict;
+        let robot_mode = self.dev.arm.is_some();
+        let (mut destination, mut detour) = plan_destination(verdict, result.category, no_roll, robot_mode);
+        if let Destination::Slot(c) = destination {
+            let n = match self.db.slot_count(c) {
+                Ok(n) => n,
+                Err(e) => return Err(self.db_stop(e, true)),
+            };
+            if n >= self.cfg.robot.slot_capacity {
+                if self.box_full_for != Some(occ.cube.db_id) {
+                    self.box_full_for = Some(occ.cube.db_id);
+                    let text = format!(
+                        "slot {c} holds {n} cubes and is full: put in an empty sorting box (Replace box), then acknowledge"
+                    );
+                    return Err(self.stop(FaultKind::BoxFull, &text, true));
+                }
+                // Acknowledged without a new box: this cube is not picked.
+                (destination, detour) = (Destination::Box(Verdict::Defective), Some(Detour::SlotFull));
             }
         }
-        let t_motion = Instant::now();
+        self.box_full_for = None;
+        let pick = destination.slot_number().map(|c| (occ.cube.db_id, occ.cube.label.clone(), c));
+        let keep_images = verdict != Verdict::Acceptable || self.cfg.storage.save_all_images;
+        let all_frames: Vec<(usize, Arc<Frame>)> =
+            occ.frames.iter().cloned().chain(frames.iter().filter(|(c, _)| *c >= 4).cloned()).collect();
+        let rows = face_rows(occ.point1.iter().chain(p2_faces.iter()));
+        let reasons: Vec<String> = result.reasons.iter().map(|r| r.text.clone()).collect();
+        let cls = Classification {
+            verdict,
+            reasons: reasons.join("; "),
+            category: result.category,
+            z_face: result.z_face,
+            no_roll,
+            destination,
+            detour,
+        };
+        if let Err(e) = self.db.commit_classification(occ.cube.db_id, &rows, &cls) {
+            return Err(self.db_stop(e, true));
+        }
+        if let Some(o) = self.carousel.at_mut(POINT2_POSITION) {
+            o.planned = Some(destination);
+        }
+        self.send(Event::CubeClassified {
+            label: occ.cube.label.clone(),
+            result: Box::new(result),
+            no_roll,
+            destination,
+            detour,
+            truth: occ.cube.truth,
+        });
+        // Robot mode: the valve catches what the arm does not take, in the defective box.
+        let valve_deg = match destination {
+            Destination::Box(v) => self.cfg.valve_deg(v),
+            Destination::Slot(_) => self.cfg.valve_deg(Verdict::Defective),
+        };
+        if let Err(e) = self.dev.board.set_servo(valve_deg) {
+            return Err(self.stop(FaultKind::Board, &e.to_string(), true));
+        }
+        let archive = keep_images.then(|| (occ.cube.db_id, occ.cube.label.clone(), all_frames));
+        Ok(Point2 { archive, pick })
+    }
 
-        // Turn the stage (robot mode: half way, to the pick position); meanwhile analyse point 1 and
-        // archive images.
-        let robot_mode = self.dev.arm.is_some();
-        let op = if robot_mode { self.cfg.board.half_step_op } else { self.cfg.board.step_op };
+    /// Step 4: turn the stage (robot mode: half way, to the pick position); meanwhile analyse
+    /// point 1 and archive images. Returns the move's result.
+    fn turn_and_analyse_point1(
+        &mut self,
+        op: u8,
+        frames: &[(usize, Arc<Frame>)],
+        truths: &Truths,
+        archive: Option<Archive>,
+    ) -> Result<u64, crate::hardware::BoardError> {
         let timeout_ms = self.cfg.board.move_timeout_ms;
+        let p1 = self.carousel.at(POINT1_POSITION).map(|o| o.cube.platform);
         let p1_platform = p1.unwrap_or(0);
         let (board, analysis, calibration) = (&mut self.dev.board, &self.analysis, self.calibration.as_ref());
         let images_root = self.cfg.storage.images.join(format!("run-{}", self.run));
@@ -593,19 +715,16 @@ impl Controller {
                 .unwrap_or_else(|_| Err(crate::hardware::BoardError::Malformed("the move thread panicked".into())));
             (moved, p1_faces, saved)
         });
-        let t_moved = Instant::now();
         if let Some((id, saved)) = saved {
             for (camera, r) in saved {
-                match r {
-                    Ok(path) => {
-                        let _ = self.db.set_face_image(id, camera, &path);
-                    }
-                    Err(e) => self.log("image", &e),
+                let r = r.and_then(|path| self.db.set_face_image(id, camera, &path).map_err(|e| e.to_string()));
+                if let Err(e) = r {
+                    self.log("image", &e);
                 }
             }
         }
-        if let Some(slot) = self.carousel.at(POINT1_POSITION) {
-            let label = slot.cube.label.clone();
+        if let Some(o) = self.carousel.at(POINT1_POSITION) {
+            let label = o.cube.label.clone();
             for f in &p1_faces {
                 self.send(Event::FaceAnalysed {
                     cycle: self.cycle + 1,
@@ -614,91 +733,44 @@ impl Controller {
                 });
             }
         }
-        if let Some(slot) = self.carousel.at_mut(POINT1_POSITION) {
-            slot.point1 = p1_faces;
-            slot.frames = frames.iter().filter(|(c, _)| *c <= 3).cloned().collect();
+        if let Some(o) = self.carousel.at_mut(POINT1_POSITION) {
+            o.point1 = p1_faces;
+            o.frames = frames.iter().filter(|(c, _)| *c <= 3).cloned().collect();
         }
-        match moved {
-            Err(e) => {
-                let kind = match e {
-                    crate::hardware::BoardError::Refused { code: 4, .. } => "move",
-                    _ => "board",
-                };
-                return self.fault(kind, &format!("during the move: {e}"), false);
-            }
-            Ok(_) => {
-                let mut placed: Option<(i64, String, u8)> = None;
-                if robot_mode {
-                    self.half_done = true;
-                    match self.robot_half(pick_plan, timeout_ms) {
-                        Ok(p) => placed = p,
-                        Err(()) => return,
-                    }
-                }
-                if let Some(dropped) = self.carousel.advance() {
-                    if let Some((id, label, cat)) = placed.filter(|(id, _, _)| *id == dropped.cube.db_id) {
-                        match self.db.sort_into_slot(id, cat) {
-                            Ok(()) => self.send(Event::CubeSorted { label, box_name: format!("slot {cat}") }),
-                            Err(e) => return self.fault("database", &e.to_string(), true),
-                        }
-                    } else {
-                        let box_name = self
-                            .db
-                            .cubes_box(dropped.cube.db_id)
-                            .ok()
-                            .flatten()
-                            .unwrap_or_else(|| self.cfg.valve.rest.clone());
-                        match self.db.mark_sorted(dropped.cube.db_id) {
-                            Ok(()) => self.send(Event::CubeSorted { label: dropped.cube.label.clone(), box_name }),
-                            Err(e) => {
-                                self.unsorted.push((dropped.cube.db_id, dropped.cube.label.clone(), box_name));
-                                return self.fault("database", &e.to_string(), true);
-                            }
-                        }
-                    }
-                }
-            }
-        }
-        let timing = CycleTiming {
-            trigger_to_motion_ms: ms(t_motion - t0),
-            capture_ms: ms(t_captured - t0),
-            capture_to_verdict_ms: ms(t_motion - t_captured),
-            move_ms: ms(t_moved - t_motion),
-            cycle_ms: ms(t0.elapsed()),
-        };
-        self.mode = Mode::Ready;
-        self.cycle += 1;
-        self.send(Event::CycleDone { cycle: self.cycle, timing });
+        moved
     }
 
-    /// Robot mode, the stage at the pick position: pick the planned cube, then turn the second
-    /// half while the arm places it. Returns the cube placed (id, label, slot), or Err(()) after
-    /// raising a fault.
-    fn robot_half(
-        &mut self,
-        plan: Option<(i64, String, u8)>,
-        timeout_ms: u64,
-    ) -> Result<Option<(i64, String, u8)>, ()> {
+    /// Step 5 (robot mode), the stage at the pick position: pick the planned cube, then turn the
+    /// second half while the arm places it. Returns the cube placed (id, label, slot).
+    fn robot_half(&mut self, plan: Option<(i64, String, u8)>) -> Step<Option<(i64, String, u8)>> {
         let r = self.cfg.robot.clone();
+        let timeout_ms = self.cfg.board.move_timeout_ms;
         let mut held = None;
         if let Some((id, label, cat)) = plan {
             let Some(arm) = self.dev.arm.as_mut() else { return Ok(None) };
             self.arm_cube = Some((id, label.clone()));
             self.arm_slot = Some(cat);
+            self.events.send(Event::ArmMoving { cycle: self.cycle + 1, label: label.clone() });
             match super::robot::pick(arm, &r) {
                 Ok(true) => held = Some((id, label, cat)),
                 Ok(false) => {
                     self.arm_cube = None;
                     self.arm_slot = None;
+                    let to = Destination::Box(Verdict::Defective);
                     let note = "not picked: suction not reached in two attempts; dropped into the defective box";
-                    let _ = self.db.set_box(id, "defective", note);
+                    if let Err(e) = self.db.set_destination(id, to, Detour::SuctionNotReached, note) {
+                        // The cube is still on the platform at the pick position.
+                        return Err(self.db_stop(e, false));
+                    }
+                    if let Some(o) = self.carousel.at_mut(POINT2_POSITION) {
+                        o.planned = Some(to);
+                    }
                     self.log("pick", &format!("{label}: {note}"));
                 }
                 Err(e) => {
                     // The question first, so that a client answers it before acknowledging the fault.
                     self.send(Event::HeldCubeQuestion { label: label.clone(), slot: cat });
-                    self.fault("arm", &format!("picking {label}: {e}"), false);
-                    return Err(());
+                    return Err(self.stop(FaultKind::Arm, &format!("picking {label}: {e}"), false));
                 }
             }
         }
@@ -716,8 +788,7 @@ impl Controller {
             (moved, placed)
         });
         if let Err(e) = moved {
-            self.fault("move", &format!("during the second half of the turn: {e}"), false);
-            return Err(());
+            return Err(self.stop(FaultKind::Move, &format!("during the second half of the turn: {e}"), false));
         }
         self.half_done = false;
         if let Some(Err(e)) = placed {
@@ -725,29 +796,70 @@ impl Controller {
             let _ = self.carousel.advance();
             let (label, cat) = held.as_ref().map(|h| (h.1.clone(), h.2)).unwrap_or_default();
             self.send(Event::HeldCubeQuestion { label: label.clone(), slot: cat });
-            self.fault("arm", &format!("placing {label} into slot {cat}: {e}; where is the cube?"), false);
-            return Err(());
+            let text = format!("placing {label} into slot {cat}: {e}; where is the cube?");
+            return Err(self.stop(FaultKind::Arm, &text, false));
         }
         self.arm_cube = None;
         self.arm_slot = None;
         Ok(held)
     }
 
+    /// Step 6: the stage completed its turn; the cube that reached the drop is in its destination
+    /// (robot mode: the one the arm placed is in its slot).
+    fn account_for_drop(&mut self, placed: Option<(i64, String, u8)>) -> Step<()> {
+        let Some(dropped) = self.carousel.advance() else { return Ok(()) };
+        let (id, label) = (dropped.cube.db_id, dropped.cube.label.clone());
+        if let Some((_, _, cat)) = placed.filter(|(pid, _, _)| *pid == id) {
+            return match self.db.sort_into_slot(id, cat) {
+                Ok(()) => {
+                    let destination = Destination::Slot(cat);
+                    self.send(Event::CubeSorted { label, destination });
+                    Ok(())
+                }
+                Err(e) => {
+                    self.unsorted.push((id, label, Destination::Slot(cat)));
+                    Err(self.db_stop(e, true))
+                }
+            };
+        }
+        // A cube dropping without a committed verdict (it never reached point 2 classified) would be
+        // a controller error; it goes to reinspection, which is what the valve's rest position is.
+        let destination = dropped.planned.unwrap_or(Destination::Box(Verdict::Reinspect));
+        match self.db.mark_sorted(id) {
+            Ok(()) => {
+                self.send(Event::CubeSorted { label, destination });
+                Ok(())
+            }
+            Err(e) => {
+                self.unsorted.push((id, label, destination));
+                Err(self.db_stop(e, true))
+            }
+        }
+    }
+
     /// The operator says where the cube the arm was handling ended up.
     fn held_cube_was(&mut self, where_: super::HeldCube) {
-        let Some((id, label)) = self.arm_cube.take() else { return };
-        let slot = self.arm_slot.take();
-        let _ = self.carousel.clear_where(|s| s.cube.db_id == id);
-        match (where_, slot) {
-            (super::HeldCube::InSlot, Some(cat)) => match self.db.sort_into_slot(id, cat) {
-                Ok(()) => self.send(Event::CubeSorted { label, box_name: format!("slot {cat}") }),
-                Err(e) => self.fault("database", &e.to_string(), true),
-            },
+        let Some((id, label)) = self.arm_cube.clone() else { return };
+        let slot = self.arm_slot;
+        let r = match (where_, slot) {
+            (super::HeldCube::InSlot, Some(cat)) => self
+                .db
+                .sort_into_slot(id, cat)
+                .map(|()| Event::CubeSorted { label: label.clone(), destination: Destination::Slot(cat) }),
             _ => {
                 let n = "the arm faulted while handling it; the operator took it out for reinspection";
-                let _ = self.db.flag(id, n);
-                self.send(Event::CubeFlagged { label, note: n.into() });
+                self.db.flag(id, n).map(|()| Event::CubeFlagged { label: label.clone(), note: n.into() })
             }
+        };
+        match r {
+            Ok(ev) => {
+                self.arm_cube = None;
+                self.arm_slot = None;
+                let _ = self.carousel.clear_where(|o| o.cube.db_id == id);
+                self.send(ev);
+            }
+            // The question stays open: answered again after the database is back.
+            Err(e) => self.fault(FaultKind::Database, &e.to_string(), false),
         }
     }
 
@@ -755,12 +867,7 @@ impl Controller {
         let Mode::Faulted { kind, state_known, .. } = self.mode.clone() else {
             return;
         };
-        if kind == "database" {
-            if let Err(e) = self.db.set_read_only(false) {
-                return self.fault("database", &e.to_string(), state_known);
-            }
-        }
-        if kind == "arm" {
+        if matches!(kind, FaultKind::Arm | FaultKind::EmergencyStop) {
             if let Some(arm) = self.dev.arm.as_mut() {
                 let mut r = super::robot::prepare(arm, &self.cfg.robot);
                 if matches!(
@@ -771,47 +878,66 @@ impl Controller {
                     r = arm.reconnect().and_then(|_| super::robot::prepare(arm, &self.cfg.robot));
                 }
                 if let Err(e) = r {
-                    return self.fault("arm", &format!("still in error: {e}"), state_known);
+                    return self.fault(FaultKind::Arm, &format!("still in error: {e}"), state_known);
                 }
             }
         }
-        if matches!(kind.as_str(), "board" | "move") {
+        if matches!(kind, FaultKind::Board | FaultKind::Move | FaultKind::EmergencyStop) {
             match self.dev.board.reconnect() {
                 Ok(v) => self.board_version = v,
-                Err(e) => return self.fault("board", &format!("still not answering: {e}"), state_known),
+                Err(e) => return self.fault(FaultKind::Board, &format!("still not answering: {e}"), state_known),
             }
         }
         let pending = std::mem::take(&mut self.unsorted);
-        for (id, label, box_name) in pending {
-            match self.db.mark_sorted(id) {
-                Ok(()) => self.send(Event::CubeSorted { label, box_name }),
+        for (i, (id, label, destination)) in pending.iter().enumerate() {
+            let r = match destination {
+                Destination::Slot(c) => self.db.sort_into_slot(*id, *c),
+                Destination::Box(_) => self.db.mark_sorted(*id),
+            };
+            match r {
+                Ok(()) => self.send(Event::CubeSorted { label: label.clone(), destination: *destination }),
                 Err(e) => {
-                    self.unsorted.push((id, label, box_name));
-                    return self.fault("database", &e.to_string(), state_known);
+                    self.unsorted.extend(pending[i..].iter().cloned());
+                    return self.fault(FaultKind::Database, &e.to_string(), state_known);
                 }
             }
         }
-        let _ = self.db.acknowledge_faults(Some(self.run));
+        if let Err(e) = self.db.acknowledge_faults(Some(self.run)) {
+            return self.fault(FaultKind::Database, &e.to_string(), state_known);
+        }
         self.log("acknowledge", &format!("{kind} fault acknowledged"));
         self.mode = Mode::Ready;
         if !state_known {
             self.home(&format!("on the carousel when a {kind} fault left the stage position unknown: reinspect"));
         }
+        self.send_counts();
     }
 
     /// Clears the carousel (every cube flagged for reinspection) and waits for the driver's READY.
+    /// Each cube is flagged in the database before the operator is told to take it off; a database
+    /// error leaves the rest on the carousel and faults the station.
     fn home(&mut self, note: &str) {
-        let _ = self.dev.board.stop();
-        if let Some((id, label)) = self.arm_cube.take() {
+        if let Err(e) = self.dev.board.stop() {
+            tracing::info!("STOP before homing: {e}");
+        }
+        if let Some((id, label)) = self.arm_cube.clone() {
             let n = "in the arm's gripper (or dropped) at an arm fault: the operator took it for reinspection";
-            let _ = self.db.flag(id, n);
+            if let Err(e) = self.db.flag(id, n) {
+                return self.fault(FaultKind::Database, &e.to_string(), false);
+            }
+            self.arm_cube = None;
+            self.arm_slot = None;
             self.send(Event::CubeFlagged { label, note: n.to_string() });
             // Not flagged again below.
-            self.carousel.clear_where(|s| s.cube.db_id == id);
+            self.carousel.clear_where(|o| o.cube.db_id == id);
         }
-        for slot in self.carousel.clear() {
-            let _ = self.db.flag(slot.cube.db_id, note);
-            self.send(Event::CubeFlagged { label: slot.cube.label, note: note.to_string() });
+        let ids: Vec<(i64, String)> = self.carousel.occupants().map(|o| (o.cube.db_id, o.cube.label.clone())).collect();
+        for (id, label) in ids {
+            if let Err(e) = self.db.flag(id, note) {
+                return self.fault(FaultKind::Database, &e.to_string(), false);
+            }
+            self.carousel.clear_where(|o| o.cube.db_id == id);
+            self.send(Event::CubeFlagged { label, note: note.to_string() });
         }
         self.dev.loader.clear_carousel();
         if self.half_done {
@@ -822,23 +948,27 @@ impl Controller {
                     self.half_done = false;
                     let _ = self.carousel.advance();
                 }
-                Err(e) => return self.fault("move", &format!("finishing the half turn: {e}"), false),
+                Err(e) => return self.fault(FaultKind::Move, &format!("finishing the half turn: {e}"), false),
             }
         }
         if let Some(arm) = self.dev.arm.as_mut() {
-            let _ = arm.set_vacuum(false);
+            if let Err(e) = arm.set_vacuum(false) {
+                return self.fault(FaultKind::Arm, &format!("switching the vacuum off: {e}"), true);
+            }
         }
         if let Err((kind, why)) = self.wait_ready() {
-            let text = if kind == "move" { format!("after homing: {why}") } else { why };
+            let text = if kind == FaultKind::Move { format!("after homing: {why}") } else { why };
             return self.fault(kind, &text, true);
         }
-        let _ = self.dev.board.set_servo(self.rest_deg());
+        if let Err(e) = self.dev.board.set_servo(self.rest_deg()) {
+            return self.fault(FaultKind::Board, &e.to_string(), true);
+        }
         self.log("home", "carousel cleared, driver ready");
     }
 
     /// Waits (up to 10 s of station time) for the driver's READY without ALARM; otherwise the
     /// fault kind and why.
-    fn wait_ready(&mut self) -> Result<(), (&'static str, String)> {
+    fn wait_ready(&mut self) -> Result<(), (FaultKind, String)> {
         let deadline = Instant::now() + self.dev.clock.to_wall(Duration::from_secs(10)) + Duration::from_secs(1);
         loop {
             match self.dev.board.inputs() {
@@ -846,26 +976,43 @@ impl Controller {
                 Ok(_) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(10)),
                 Ok(i) => {
                     let why = if i.alarm { "the driver signals ALARM" } else { "the driver is not READY" };
-                    return Err(("move", why.to_string()));
+                    return Err((FaultKind::Move, why.to_string()));
                 }
-                Err(e) => return Err(("board", e.to_string())),
+                Err(e) => return Err((FaultKind::Board, e.to_string())),
             }
         }
     }
 
     fn finish(&mut self) {
-        let left = self.carousel.clear();
-        if !left.is_empty() {
-            for slot in left {
-                let note = "on the carousel when the run was stopped: reinspect";
-                let _ = self.db.flag(slot.cube.db_id, note);
-                self.send(Event::CubeFlagged { label: slot.cube.label, note: note.into() });
+        let note = "on the carousel when the run was stopped: reinspect";
+        let ids: Vec<(i64, String)> = self.carousel.occupants().map(|o| (o.cube.db_id, o.cube.label.clone())).collect();
+        let mut left_on = 0;
+        for (id, label) in ids {
+            match self.db.flag(id, note) {
+                Ok(()) => self.send(Event::CubeFlagged { label, note: note.into() }),
+                Err(e) => {
+                    // Stays `on_carousel`/`classified`: the next station on this database flags it.
+                    left_on += 1;
+                    self.send(Event::Log { text: format!("{label}: cannot flag it at the end of the run: {e}") });
+                }
             }
+        }
+        if self.carousel.occupied() > 0 {
             self.dev.loader.clear_carousel();
         }
-        let _ = self.db.end_run(self.run);
+        self.carousel.clear();
+        let ended = if left_on == 0 { self.db.end_run(self.run).err() } else { None };
+        if let Some(e) = ended {
+            self.send(Event::Log { text: format!("cannot end run {}: {e}", self.run) });
+        }
         self.mode = Mode::Stopped;
-        let counts = self.db.counts(self.run).unwrap_or_default();
+        let counts = match self.db.counts(Some(self.run)) {
+            Ok(c) => Some(c),
+            Err(e) => {
+                self.send(Event::Log { text: format!("cannot count run {}: {e}", self.run) });
+                None
+            }
+        };
         self.send(Event::Stopped { run: self.run, counts });
     }
 }
@@ -880,7 +1027,7 @@ fn save_images(root: &Path, label: &str, frames: &[(usize, Arc<Frame>)]) -> Vec<
         .par_iter()
         .map(|(camera, f)| {
             let path = dir.join(format!("camera{camera}-face{}.png", station_face(*camera)));
-            let r = crate::sim::dataset::write_image(f, &path, None)
+            let r = crate::frame::write_image(f, &path, None)
                 .map(|_| path.display().to_string())
                 .map_err(|e| e.to_string());
             (*camera, r)

@@ -1,14 +1,18 @@
 //! The results database: SQLite in WAL mode with `synchronous = FULL`, schema versioned with
 //! `PRAGMA user_version` and migrated forward on open.
 //!
-//! Tables: `runs`, `cubes` (one row per loaded cube, written at load, updated with its verdict and
-//! then its sort), `faces` (raw and corrected values, configuration, status, reason, image path),
-//! `events` and `faults`. A cube's life: `on_carousel` → `classified` (verdict committed, before
-//! the valve moves) → `sorted` (it fell into its box), or `flagged` (taken off for reinspection
-//! after a fault or a crash). Opening the database finds cubes left `on_carousel`/`classified` by
-//! a run that did not end and flags them.
+//! Tables: `runs` (with their owner: pid@host), `cubes` (one row per loaded cube, written at load,
+//! updated with its verdict and then its sort), `faces` (raw and corrected values, configuration,
+//! status, reason, image path), `events`, `faults`, `decisions` and `slots`. A cube's `verdict` is
+//! what the classifier said (acceptable / reinspect / defective); its `destination` is where it
+//! went (a box or a slot 1‥48), with `destination_reason` when that differs from what the verdict
+//! alone gives. The lifecycle and its enums are in [`super::record`]. Only the holder of the
+//! database's [`Lease`] writes; readers use [`Database::open_read_only`].
 
-use rusqlite::{params, Connection, OptionalExtension};
+use super::lease::Lease;
+use super::record::{CubeState, Decision, Destination, Detour, FaultKind, RunStatus};
+use crate::classify::{classify, Criteria, FaceRecord, Verdict};
+use rusqlite::{params, Connection, OpenFlags, OptionalExtension, Transaction};
 use serde::Serialize;
 use std::path::Path;
 use thiserror::Error;
@@ -21,6 +25,19 @@ pub enum DbError {
     Folder { path: String, source: std::io::Error },
     #[error("results database {path} has schema version {found}, newer than this software ({supported})")]
     TooNew { path: String, found: i64, supported: i64 },
+    #[error("results database {path} has schema version {found}; a station opening it for writing migrates it to {supported} (read-only views cannot)")]
+    NeedsMigration { path: String, found: i64, supported: i64 },
+    #[error("results database {path}: no cube {what}")]
+    NoSuchCube { path: String, what: String },
+}
+
+impl DbError {
+    /// True when the database refused a write because it is opened read-only, on a read-only
+    /// file or folder, or the disk is full.
+    pub fn is_write_refused(&self) -> bool {
+        matches!(self, DbError::Sql { source: rusqlite::Error::SqliteFailure(e, _), .. }
+            if matches!(e.code, rusqlite::ErrorCode::ReadOnly | rusqlite::ErrorCode::DiskFull | rusqlite::ErrorCode::CannotOpen))
+    }
 }
 
 /// Forward migrations; entry `i` takes the schema from version `i` to `i + 1`.
@@ -101,15 +118,88 @@ const MIGRATIONS: &[&str] = &[
         category INTEGER PRIMARY KEY,    -- 1..48: the slot of the sorting box
         count INTEGER NOT NULL
     );",
+    // Version 4: what a cube is and where it went are separate columns (robot mode used to write
+    // the slot into `verdict`); runs name their owner. `fix_robot_verdicts` follows in the same
+    // transaction.
+    "ALTER TABLE cubes RENAME COLUMN box TO destination;
+    ALTER TABLE cubes ADD COLUMN destination_reason TEXT;  -- record::Detour, when it differs from the verdict
+    ALTER TABLE runs ADD COLUMN owner TEXT;                 -- pid@host of the process that ran it",
 ];
+
+/// Rust steps after a migration's SQL, by the version they lead to.
+fn migration_fixup(version: i64, tx: &Transaction) -> rusqlite::Result<()> {
+    match version {
+        4 => fix_robot_verdicts(tx),
+        _ => Ok(()),
+    }
+}
+
+/// Migration 4: where `verdict` holds a slot (`slot 47`) or robot mode stored a cube that did not
+/// roll as `defective`, the classifier's verdict is computed again from the stored faces with the
+/// paper's criteria (the criteria file in force then was not recorded per cube).
+fn fix_robot_verdicts(tx: &Transaction) -> rusqlite::Result<()> {
+    let cubes: Vec<(i64, String, bool)> = {
+        let mut st = tx.prepare(
+            "SELECT id, label, no_roll FROM cubes WHERE verdict IS NOT NULL
+               AND (verdict NOT IN ('acceptable', 'reinspect', 'defective') OR no_roll = 1)",
+        )?;
+        let rows = st.query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))?;
+        rows.collect::<Result<_, _>>()?
+    };
+    let criteria = Criteria::default();
+    for (id, label, no_roll) in cubes {
+        let records: Vec<FaceRecord> = {
+            let mut st = tx.prepare(
+                "SELECT face, camera, status, COALESCE(reason, ''), orientation,
+                   x_hole_mm, y_hole_mm, size_x_mm, size_y_mm, p_bump
+                 FROM faces WHERE cube_id = ?1 AND (?2 = 0 OR camera <= 3) ORDER BY camera",
+            )?;
+            let rows = st.query_map(params![id, no_roll], |r| {
+                let status: String = r.get(2)?;
+                let reason: String = r.get(3)?;
+                let v: [Option<f64>; 5] = [r.get(5)?, r.get(6)?, r.get(7)?, r.get(8)?, r.get(9)?];
+                let result = match (status.as_str(), v) {
+                    ("ok", [Some(x), Some(y), Some(sx), Some(sy), p]) => Ok(crate::analysis::FaceMeasurement {
+                        x_hole_mm: x,
+                        y_hole_mm: y,
+                        size_x_mm: sx,
+                        size_y_mm: sy,
+                        p_bump: p.unwrap_or(0.0),
+                        orientation: r.get::<_, Option<u8>>(4)?.unwrap_or(0),
+                        ..Default::default()
+                    }),
+                    _ => Err(if reason.is_empty() { status } else { reason }),
+                };
+                Ok(FaceRecord { face: r.get(0)?, camera: Some(r.get::<_, i64>(1)? as usize), result })
+            })?;
+            rows.collect::<Result<_, _>>()?
+        };
+        let mut verdict = classify(&label, &records, &criteria, false).verdict;
+        if no_roll {
+            verdict = verdict.max(Verdict::Reinspect);
+        }
+        tx.execute("UPDATE cubes SET verdict = ?2 WHERE id = ?1", params![id, verdict])?;
+    }
+    tx.execute(
+        "UPDATE cubes SET destination_reason = ?1 WHERE no_roll = 1 AND destination IS NOT NULL
+           AND destination <> verdict AND destination_reason IS NULL",
+        [Detour::NoRoll],
+    )?;
+    tx.execute(
+        "UPDATE cubes SET destination_reason = ?1 WHERE state = ?2 AND destination_reason IS NULL",
+        params![Detour::TakenOff, CubeState::Flagged],
+    )?;
+    Ok(())
+}
 
 /// A cube waiting in the reinspection queue (flagged, or sorted into the reinspection box).
 #[derive(Clone, Debug, Serialize)]
 pub struct QueueRow {
     pub label: String,
     pub run: i64,
-    pub state: String,
-    pub verdict: Option<String>,
+    pub state: CubeState,
+    pub verdict: Option<Verdict>,
+    pub destination: Option<Destination>,
     pub reasons: String,
     pub note: Option<String>,
     pub loaded_utc: String,
@@ -138,8 +228,9 @@ pub struct RunRow {
     pub id: i64,
     pub started_utc: String,
     pub ended_utc: Option<String>,
-    pub status: String,
+    pub status: RunStatus,
     pub mode: String,
+    pub owner: Option<String>,
     pub counts: RunCounts,
 }
 
@@ -162,18 +253,23 @@ pub struct FaceRow {
     pub image: Option<String>,
 }
 
-/// A cube's classification as committed.
-#[derive(Clone, Debug, Default)]
+/// A cube's classification as committed: what it is, and where it is sent.
+#[derive(Clone, Debug)]
 pub struct Classification {
-    pub verdict: String,
+    pub verdict: Verdict,
     pub reasons: String,
     pub category: Option<u8>,
     pub z_face: Option<u8>,
     pub no_roll: bool,
-    pub box_name: String,
+    pub destination: Destination,
+    /// Why the destination differs from what the verdict alone gives.
+    pub detour: Option<Detour>,
 }
 
-/// Counts of a run's cubes.
+/// Counts of cubes, the one place every summary (run line, window, history, export) takes them
+/// from. A sorted cube counts by its verdict; a flagged one as reinspect (it goes through
+/// reinspection whatever its verdict was); a cube neither sorted nor flagged is unaccounted.
+/// `cubes = acceptable + reinspect + defective + unaccounted`.
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct RunCounts {
     pub cubes: usize,
@@ -182,6 +278,45 @@ pub struct RunCounts {
     pub defective: usize,
     /// Loaded but neither sorted nor flagged.
     pub unaccounted: usize,
+    /// Of the reinspect count: cubes taken off for reinspection (flagged).
+    pub flagged: usize,
+    /// Sorted cubes by destination: the acceptable, reinspect and defective boxes …
+    pub in_box: [usize; 3],
+    /// … and the robot's slots (index category − 1).
+    pub in_slot: Vec<usize>,
+}
+
+impl RunCounts {
+    /// Cubes the arm placed into slots.
+    pub fn placed(&self) -> usize {
+        self.in_slot.iter().sum()
+    }
+
+    fn add(&mut self, state: CubeState, verdict: Option<Verdict>, destination: Option<Destination>, n: usize) {
+        self.cubes += n;
+        match (state, verdict) {
+            (CubeState::Sorted, Some(Verdict::Acceptable)) => self.acceptable += n,
+            (CubeState::Sorted, Some(Verdict::Reinspect)) => self.reinspect += n,
+            (CubeState::Sorted, Some(Verdict::Defective)) => self.defective += n,
+            (CubeState::Flagged, _) => {
+                self.reinspect += n;
+                self.flagged += n;
+            }
+            _ => self.unaccounted += n,
+        }
+        if state == CubeState::Sorted {
+            match destination {
+                Some(Destination::Box(v)) => self.in_box[v as usize] += n,
+                Some(Destination::Slot(k)) => {
+                    if self.in_slot.len() < Destination::SLOTS as usize {
+                        self.in_slot.resize(Destination::SLOTS as usize, 0);
+                    }
+                    self.in_slot[k as usize - 1] += n;
+                }
+                None => {}
+            }
+        }
+    }
 }
 
 /// A cube as stored (for reports and checks).
@@ -191,42 +326,74 @@ pub struct CubeRow {
     pub seq: i64,
     pub platform: i64,
     pub tag: Option<String>,
-    pub truth_verdict: Option<String>,
-    pub state: String,
-    pub verdict: Option<String>,
+    pub truth_verdict: Option<Verdict>,
+    pub state: CubeState,
+    pub verdict: Option<Verdict>,
     pub reasons: Option<String>,
+    pub category: Option<u8>,
     pub no_roll: bool,
-    pub box_name: Option<String>,
+    pub destination: Option<Destination>,
+    pub detour: Option<Detour>,
     pub note: Option<String>,
 }
 
 pub struct Database {
     conn: Connection,
     path: String,
+    read_only: bool,
 }
 
 pub fn now_utc() -> String {
     crate::calibration::now_utc()
 }
 
+/// How long a write waits for another connection's lock before it fails (a reader's
+/// transaction, a backup); beyond it the station faults with the database error.
+pub const DEFAULT_BUSY_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(5);
+
 impl Database {
-    /// Opens (creating it and its folder when needed) and migrates the database.
+    /// Opens for writing (creating it and its folder when needed) and migrates the database. The
+    /// caller holds the database's [`Lease`] (a station) or owns the file outright (a tool, a test).
     pub fn open(path: &Path) -> Result<Self, DbError> {
+        Self::open_with_timeout(path, DEFAULT_BUSY_TIMEOUT)
+    }
+
+    pub fn open_with_timeout(path: &Path, busy_timeout: std::time::Duration) -> Result<Self, DbError> {
         let p = path.display().to_string();
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(|source| DbError::Folder { path: p.clone(), source })?;
         }
         let conn = Connection::open(path).map_err(|source| DbError::Sql { path: p.clone(), source })?;
-        let mut db = Self { conn, path: p };
-        db.setup()?;
+        let mut db = Self { conn, path: p, read_only: false };
+        db.setup(busy_timeout)?;
         Ok(db)
+    }
+
+    /// Opens an existing database read-only (history, export, a window opened on a database that
+    /// another station writes). Never migrates, never writes.
+    pub fn open_read_only(path: &Path) -> Result<Self, DbError> {
+        let p = path.display().to_string();
+        let flags = OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX | OpenFlags::SQLITE_OPEN_URI;
+        let conn =
+            Connection::open_with_flags(path, flags).map_err(|source| DbError::Sql { path: p.clone(), source })?;
+        let e = |source| DbError::Sql { path: p.clone(), source };
+        conn.busy_timeout(DEFAULT_BUSY_TIMEOUT).map_err(e)?;
+        let found: i64 = conn.pragma_query_value(None, "user_version", |r| r.get(0)).map_err(e)?;
+        let supported = MIGRATIONS.len() as i64;
+        if found > supported {
+            return Err(DbError::TooNew { path: p, found, supported });
+        }
+        if found < supported {
+            return Err(DbError::NeedsMigration { path: p, found, supported });
+        }
+        Ok(Self { conn, path: p, read_only: true })
     }
 
     /// An in-memory database (tests).
     pub fn in_memory() -> Result<Self, DbError> {
         let conn = Connection::open_in_memory().map_err(|source| DbError::Sql { path: ":memory:".into(), source })?;
-        let mut db = Self { conn, path: ":memory:".into() };
-        db.setup()?;
+        let mut db = Self { conn, path: ":memory:".into(), read_only: false };
+        db.setup(DEFAULT_BUSY_TIMEOUT)?;
         Ok(db)
     }
 
@@ -234,14 +401,18 @@ impl Database {
         &self.path
     }
 
+    pub fn is_read_only(&self) -> bool {
+        self.read_only
+    }
+
     fn err(&self) -> impl Fn(rusqlite::Error) -> DbError + '_ {
         move |source| DbError::Sql { path: self.path.clone(), source }
     }
 
-    fn setup(&mut self) -> Result<(), DbError> {
+    fn setup(&mut self, busy_timeout: std::time::Duration) -> Result<(), DbError> {
         let path = self.path.clone();
         let e = |source| DbError::Sql { path: path.clone(), source };
-        self.conn.busy_timeout(std::time::Duration::from_secs(5)).map_err(e)?;
+        self.conn.busy_timeout(busy_timeout).map_err(e)?;
         self.conn.pragma_update(None, "journal_mode", "WAL").map_err(e)?;
         self.conn.pragma_update(None, "synchronous", "FULL").map_err(e)?;
         self.conn.pragma_update(None, "foreign_keys", "ON").map_err(e)?;
@@ -251,7 +422,7 @@ impl Database {
             return Err(DbError::TooNew { path, found: version, supported });
         }
         // Each step under a write lock, the version read again inside it: two processes opening a
-        // new database at once (a station and a reader) do not both migrate.
+        // new database at once (a station and a tool) do not both migrate.
         for (i, sql) in MIGRATIONS.iter().enumerate().skip(version as usize) {
             let tx = self.conn.transaction_with_behavior(rusqlite::TransactionBehavior::Immediate).map_err(e)?;
             let now: i64 = tx.pragma_query_value(None, "user_version", |r| r.get(0)).map_err(e)?;
@@ -259,6 +430,7 @@ impl Database {
                 continue;
             }
             tx.execute_batch(sql).map_err(e)?;
+            migration_fixup(i as i64 + 1, &tx).map_err(e)?;
             tx.pragma_update(None, "user_version", (i + 1) as i64).map_err(e)?;
             tx.commit().map_err(e)?;
         }
@@ -269,15 +441,11 @@ impl Database {
         self.conn.pragma_query_value(None, "user_version", |r| r.get(0)).map_err(self.err())
     }
 
-    /// Makes the connection refuse writes (fault injection: a database that is not writable) or
-    /// writable again.
-    pub fn set_read_only(&self, read_only: bool) -> Result<(), DbError> {
-        self.conn.pragma_update(None, "query_only", read_only).map_err(self.err())
-    }
-
-    /// Finds cubes a run that never ended left on the carousel and flags them for reinspection;
-    /// marks such runs interrupted. Returns the labels flagged.
-    pub fn recover(&mut self) -> Result<Vec<String>, DbError> {
+    /// Finds cubes that runs which never ended left on the carousel and flags them for
+    /// reinspection; marks such runs interrupted. Needs the database's lease: whoever holds it is
+    /// the only writer, so every run still `running` belongs to a process that is gone. Returns the
+    /// labels flagged.
+    pub fn recover(&mut self, _lease: &Lease) -> Result<Vec<String>, DbError> {
         let path = self.path.clone();
         let e = |source| DbError::Sql { path: path.clone(), source };
         let tx = self.conn.transaction().map_err(e)?;
@@ -285,32 +453,44 @@ impl Database {
             let mut st = tx
                 .prepare(
                     "SELECT c.label FROM cubes c JOIN runs r ON r.id = c.run_id
-                     WHERE r.status = 'running' AND c.state IN ('on_carousel', 'classified') ORDER BY c.id",
+                     WHERE r.status = ?1 AND c.state IN (?2, ?3) ORDER BY c.id",
                 )
                 .map_err(e)?;
-            let rows = st.query_map([], |r| r.get(0)).map_err(e)?;
+            let rows = st
+                .query_map(params![RunStatus::Running, CubeState::OnCarousel, CubeState::Classified], |r| r.get(0))
+                .map_err(e)?;
             rows.collect::<Result<_, _>>().map_err(e)?
         };
         let now = now_utc();
         tx.execute(
-            "UPDATE cubes SET state = 'flagged', box = 'reinspect',
+            "UPDATE cubes SET state = ?1, destination = CASE WHEN state = ?4 THEN destination ELSE ?5 END,
+               destination_reason = ?6,
                note = 'on the carousel when the station stopped without ending its run (crash or kill): reinspect'
-             WHERE state IN ('on_carousel', 'classified')
-               AND run_id IN (SELECT id FROM runs WHERE status = 'running')",
-            [],
+             WHERE state IN (?3, ?4) AND run_id IN (SELECT id FROM runs WHERE status = ?2)",
+            params![
+                CubeState::Flagged,
+                RunStatus::Running,
+                CubeState::OnCarousel,
+                CubeState::Classified,
+                Destination::Box(Verdict::Reinspect),
+                Detour::TakenOff
+            ],
         )
         .map_err(e)?;
-        tx.execute("UPDATE runs SET status = 'interrupted', ended_utc = ?1 WHERE status = 'running'", [&now])
-            .map_err(e)?;
+        tx.execute(
+            "UPDATE runs SET status = ?1, ended_utc = ?2 WHERE status = ?3",
+            params![RunStatus::Interrupted, now, RunStatus::Running],
+        )
+        .map_err(e)?;
         tx.commit().map_err(e)?;
         Ok(labels)
     }
 
-    pub fn start_run(&self, mode: &str, config_json: &str) -> Result<i64, DbError> {
+    pub fn start_run(&self, mode: &str, config_json: &str, owner: &str) -> Result<i64, DbError> {
         self.conn
             .execute(
-                "INSERT INTO runs (started_utc, status, mode, software, config) VALUES (?1, 'running', ?2, ?3, ?4)",
-                params![now_utc(), mode, format!("cubeqc {}", crate::VERSION), config_json],
+                "INSERT INTO runs (started_utc, status, mode, software, config, owner) VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+                params![now_utc(), RunStatus::Running, mode, format!("cubeqc {}", crate::VERSION), config_json, owner],
             )
             .map_err(self.err())?;
         Ok(self.conn.last_insert_rowid())
@@ -318,7 +498,10 @@ impl Database {
 
     pub fn end_run(&self, run: i64) -> Result<(), DbError> {
         self.conn
-            .execute("UPDATE runs SET status = 'ended', ended_utc = ?1 WHERE id = ?2", params![now_utc(), run])
+            .execute(
+                "UPDATE runs SET status = ?3, ended_utc = ?1 WHERE id = ?2",
+                params![now_utc(), run, RunStatus::Ended],
+            )
             .map_err(self.err())?;
         Ok(())
     }
@@ -331,13 +514,13 @@ impl Database {
         label: &str,
         platform: usize,
         tag: Option<&str>,
-        truth: Option<&str>,
+        truth: Option<Verdict>,
     ) -> Result<i64, DbError> {
         self.conn
             .execute(
                 "INSERT INTO cubes (run_id, seq, label, platform, tag, truth_verdict, state, loaded_utc)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, 'on_carousel', ?7)",
-                params![run, seq as i64, label, platform as i64, tag, truth, now_utc()],
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)",
+                params![run, seq as i64, label, platform as i64, tag, truth, CubeState::OnCarousel, now_utc()],
             )
             .map_err(self.err())?;
         Ok(self.conn.last_insert_rowid())
@@ -385,12 +568,27 @@ impl Database {
                 .map_err(e)?;
             }
         }
-        tx.execute(
-            "UPDATE cubes SET state = 'classified', verdict = ?2, reasons = ?3, category = ?4, z_face = ?5,
-               no_roll = ?6, box = ?7, classified_utc = ?8 WHERE id = ?1",
-            params![cube, c.verdict, c.reasons, c.category, c.z_face, c.no_roll, c.box_name, now_utc()],
-        )
-        .map_err(e)?;
+        let n = tx
+            .execute(
+                "UPDATE cubes SET state = ?9, verdict = ?2, reasons = ?3, category = ?4, z_face = ?5,
+                   no_roll = ?6, destination = ?7, destination_reason = ?10, classified_utc = ?8 WHERE id = ?1",
+                params![
+                    cube,
+                    c.verdict,
+                    c.reasons,
+                    c.category,
+                    c.z_face,
+                    c.no_roll,
+                    c.destination,
+                    now_utc(),
+                    CubeState::Classified,
+                    c.detour
+                ],
+            )
+            .map_err(e)?;
+        if n != 1 {
+            return Err(DbError::NoSuchCube { path, what: format!("with id {cube}") });
+        }
         tx.commit().map_err(e)?;
         Ok(())
     }
@@ -405,22 +603,45 @@ impl Database {
         Ok(())
     }
 
+    /// The cube reached the destination committed with its classification.
     pub fn mark_sorted(&self, cube: i64) -> Result<(), DbError> {
-        self.conn
-            .execute("UPDATE cubes SET state = 'sorted', sorted_utc = ?2 WHERE id = ?1", params![cube, now_utc()])
-            .map_err(self.err())?;
-        Ok(())
-    }
-
-    pub fn flag(&self, cube: i64, note: &str) -> Result<(), DbError> {
-        self.conn
+        let n = self
+            .conn
             .execute(
-                "UPDATE cubes SET state = 'flagged', note = ?2,
-                   box = CASE WHEN state = 'classified' THEN box ELSE 'reinspect' END WHERE id = ?1",
-                params![cube, note],
+                "UPDATE cubes SET state = ?3, sorted_utc = ?2 WHERE id = ?1",
+                params![cube, now_utc(), CubeState::Sorted],
             )
             .map_err(self.err())?;
-        Ok(())
+        self.one_cube(n, cube)
+    }
+
+    fn one_cube(&self, changed: usize, cube: i64) -> Result<(), DbError> {
+        if changed == 1 {
+            Ok(())
+        } else {
+            Err(DbError::NoSuchCube { path: self.path.clone(), what: format!("with id {cube}") })
+        }
+    }
+
+    /// Takes a cube off for reinspection. A classified cube keeps its destination (the valve may
+    /// already have sent it there); one without a verdict goes to reinspection.
+    pub fn flag(&self, cube: i64, note: &str) -> Result<(), DbError> {
+        let n = self
+            .conn
+            .execute(
+                "UPDATE cubes SET state = ?3, note = ?2, destination_reason = ?5,
+                   destination = CASE WHEN state = ?4 THEN destination ELSE ?6 END WHERE id = ?1",
+                params![
+                    cube,
+                    note,
+                    CubeState::Flagged,
+                    CubeState::Classified,
+                    Detour::TakenOff,
+                    Destination::Box(Verdict::Reinspect)
+                ],
+            )
+            .map_err(self.err())?;
+        self.one_cube(n, cube)
     }
 
     pub fn event(&self, run: Option<i64>, station_ms: u64, kind: &str, text: &str) -> Result<(), DbError> {
@@ -437,7 +658,7 @@ impl Database {
         &self,
         run: Option<i64>,
         cycle: u64,
-        kind: &str,
+        kind: FaultKind,
         text: &str,
         state_known: bool,
     ) -> Result<i64, DbError> {
@@ -450,6 +671,17 @@ impl Database {
         Ok(self.conn.last_insert_rowid())
     }
 
+    /// The faults recorded for a run: (cycle, kind, text).
+    pub fn faults(&self, run: i64) -> Result<Vec<(u64, FaultKind, String)>, DbError> {
+        let mut st = self
+            .conn
+            .prepare("SELECT cycle, kind, text FROM faults WHERE run_id = ?1 ORDER BY id")
+            .map_err(self.err())?;
+        let rows =
+            st.query_map([run], |r| Ok((r.get::<_, i64>(0)? as u64, r.get(1)?, r.get(2)?))).map_err(self.err())?;
+        rows.collect::<Result<_, _>>().map_err(self.err())
+    }
+
     pub fn acknowledge_faults(&self, run: Option<i64>) -> Result<(), DbError> {
         self.conn
             .execute(
@@ -460,28 +692,29 @@ impl Database {
         Ok(())
     }
 
-    /// Counts of a run by the box each cube went to (flagged cubes count as reinspect).
-    pub fn counts(&self, run: i64) -> Result<RunCounts, DbError> {
+    /// The counts of one run, or of every run with `None` (see [`RunCounts`]).
+    pub fn counts(&self, run: Option<i64>) -> Result<RunCounts, DbError> {
         let mut st = self
             .conn
-            .prepare("SELECT state, box, COUNT(*) FROM cubes WHERE run_id = ?1 GROUP BY state, box")
+            .prepare(
+                "SELECT state, verdict, destination, COUNT(*) FROM cubes WHERE ?1 IS NULL OR run_id = ?1
+                 GROUP BY state, verdict, destination",
+            )
             .map_err(self.err())?;
         let rows = st
-            .query_map([run], |r| Ok((r.get::<_, String>(0)?, r.get::<_, Option<String>>(1)?, r.get::<_, i64>(2)?)))
+            .query_map([run], |r| {
+                Ok((
+                    r.get::<_, CubeState>(0)?,
+                    r.get::<_, Option<Verdict>>(1)?,
+                    r.get::<_, Option<Destination>>(2)?,
+                    r.get::<_, i64>(3)?,
+                ))
+            })
             .map_err(self.err())?;
-        let mut c = RunCounts::default();
+        let mut c = RunCounts { in_slot: vec![0; Destination::SLOTS as usize], ..Default::default() };
         for row in rows {
-            let (state, b, n) = row.map_err(self.err())?;
-            let n = n as usize;
-            c.cubes += n;
-            match (state.as_str(), b.as_deref()) {
-                ("flagged", _) => c.reinspect += n,
-                ("sorted", Some("acceptable")) => c.acceptable += n,
-                ("sorted", Some("reinspect")) => c.reinspect += n,
-                ("sorted", Some("defective")) => c.defective += n,
-                ("sorted", Some(b)) if b.starts_with("slot ") => c.acceptable += n,
-                _ => c.unaccounted += n,
-            }
+            let (state, verdict, destination, n) = row.map_err(self.err())?;
+            c.add(state, verdict, destination, n as usize);
         }
         Ok(c)
     }
@@ -490,7 +723,8 @@ impl Database {
         let mut st = self
             .conn
             .prepare(
-                "SELECT label, seq, platform, tag, truth_verdict, state, verdict, reasons, no_roll, box, note
+                "SELECT label, seq, platform, tag, truth_verdict, state, verdict, reasons, no_roll, destination,
+                   destination_reason, note, category
                  FROM cubes WHERE ?1 IS NULL OR run_id = ?1 ORDER BY id",
             )
             .map_err(self.err())?;
@@ -506,8 +740,10 @@ impl Database {
                     verdict: r.get(6)?,
                     reasons: r.get(7)?,
                     no_roll: r.get(8)?,
-                    box_name: r.get(9)?,
-                    note: r.get(10)?,
+                    destination: r.get(9)?,
+                    detour: r.get(10)?,
+                    note: r.get(11)?,
+                    category: r.get(12)?,
                 })
             })
             .map_err(self.err())?;
@@ -525,10 +761,10 @@ impl Database {
             .map_err(self.err())
     }
 
-    /// The box recorded for a cube.
-    pub fn cubes_box(&self, cube: i64) -> Result<Option<String>, DbError> {
+    /// The destination recorded for a cube.
+    pub fn destination(&self, cube: i64) -> Result<Option<Destination>, DbError> {
         self.conn
-            .query_row("SELECT box FROM cubes WHERE id = ?1", [cube], |r| r.get::<_, Option<String>>(0))
+            .query_row("SELECT destination FROM cubes WHERE id = ?1", [cube], |r| r.get::<_, Option<Destination>>(0))
             .optional()
             .map(|o| o.flatten())
             .map_err(self.err())
@@ -541,26 +777,30 @@ impl Database {
             .prepare(
                 "SELECT c.label, c.run_id, c.state, c.verdict, COALESCE(c.reasons, ''), c.note, c.loaded_utc,
                    (SELECT d.decision || ' by ' || d.user || ' at ' || d.utc || ': ' || d.note FROM decisions d
-                     WHERE d.cube_id = c.id ORDER BY d.id DESC LIMIT 1)
+                     WHERE d.cube_id = c.id ORDER BY d.id DESC LIMIT 1), c.destination
                  FROM cubes c
-                 WHERE (c.state = 'flagged' OR (c.state = 'sorted' AND c.box = 'reinspect'))
+                 WHERE (c.state = ?2 OR (c.state = ?3 AND c.destination = ?4))
                    AND (?1 = '' OR instr(lower(COALESCE(c.reasons, '') || ' ' || COALESCE(c.note, '')), lower(?1)) > 0)
                  ORDER BY c.id DESC",
             )
             .map_err(self.err())?;
         let rows = st
-            .query_map([filter], |r| {
-                Ok(QueueRow {
-                    label: r.get(0)?,
-                    run: r.get(1)?,
-                    state: r.get(2)?,
-                    verdict: r.get(3)?,
-                    reasons: r.get(4)?,
-                    note: r.get(5)?,
-                    loaded_utc: r.get(6)?,
-                    decision: r.get(7)?,
-                })
-            })
+            .query_map(
+                params![filter, CubeState::Flagged, CubeState::Sorted, Destination::Box(Verdict::Reinspect)],
+                |r| {
+                    Ok(QueueRow {
+                        label: r.get(0)?,
+                        run: r.get(1)?,
+                        state: r.get(2)?,
+                        verdict: r.get(3)?,
+                        reasons: r.get(4)?,
+                        note: r.get(5)?,
+                        loaded_utc: r.get(6)?,
+                        decision: r.get(7)?,
+                        destination: r.get(8)?,
+                    })
+                },
+            )
             .map_err(self.err())?;
         rows.collect::<Result<_, _>>().map_err(self.err())
     }
@@ -603,7 +843,7 @@ impl Database {
     }
 
     /// Records a shift lead's decision on a cube; the original result stays as it was.
-    pub fn record_decision(&self, label: &str, user: &str, decision: &str, note: &str) -> Result<(), DbError> {
+    pub fn record_decision(&self, label: &str, user: &str, decision: Decision, note: &str) -> Result<(), DbError> {
         let n = self
             .conn
             .execute(
@@ -613,13 +853,13 @@ impl Database {
             )
             .map_err(self.err())?;
         if n == 0 {
-            return Err(DbError::Sql { path: self.path.clone(), source: rusqlite::Error::QueryReturnedNoRows });
+            return Err(DbError::NoSuchCube { path: self.path.clone(), what: format!("labelled {label}") });
         }
         Ok(())
     }
 
     /// Every decision recorded on a cube, oldest first: (utc, user, decision, note).
-    pub fn decisions(&self, label: &str) -> Result<Vec<(String, String, String, String)>, DbError> {
+    pub fn decisions(&self, label: &str) -> Result<Vec<(String, String, Decision, String)>, DbError> {
         let mut st = self
             .conn
             .prepare(
@@ -635,16 +875,17 @@ impl Database {
     pub fn runs(&self) -> Result<Vec<RunRow>, DbError> {
         let mut st = self
             .conn
-            .prepare("SELECT id, started_utc, ended_utc, status, mode FROM runs ORDER BY id DESC")
+            .prepare("SELECT id, started_utc, ended_utc, status, mode, owner FROM runs ORDER BY id DESC")
             .map_err(self.err())?;
-        let rows: Vec<(i64, String, Option<String>, String, String)> = st
-            .query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?)))
+        type Row = (i64, String, Option<String>, RunStatus, String, Option<String>);
+        let rows: Vec<Row> = st
+            .query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?, r.get(5)?)))
             .map_err(self.err())?
             .collect::<Result<_, _>>()
             .map_err(self.err())?;
         rows.into_iter()
-            .map(|(id, started_utc, ended_utc, status, mode)| {
-                Ok(RunRow { id, started_utc, ended_utc, status, mode, counts: self.counts(id)? })
+            .map(|(id, started_utc, ended_utc, status, mode, owner)| {
+                Ok(RunRow { id, started_utc, ended_utc, status, mode, owner, counts: self.counts(Some(id))? })
             })
             .collect()
     }
@@ -655,7 +896,8 @@ impl Database {
         let mut st = self
             .conn
             .prepare(
-                "SELECT c.label, c.platform, c.state, c.verdict, c.box, COALESCE(c.reasons, ''), c.no_roll,
+                "SELECT c.label, c.platform, c.state, c.verdict, c.destination, COALESCE(c.destination_reason, ''),
+                   COALESCE(c.reasons, ''), c.no_roll, c.category,
                    f.face, f.camera, f.orientation, f.status, f.x_hole_mm, f.y_hole_mm, f.size_x_mm, f.size_y_mm,
                    f.raw_x_hole_mm, f.raw_y_hole_mm, f.raw_size_x_mm, f.raw_size_y_mm, f.p_bump, f.hole_d_mm,
                    COALESCE(f.image, '')
@@ -668,9 +910,11 @@ impl Database {
             "platform",
             "state",
             "verdict",
-            "box",
+            "destination",
+            "destination_reason",
             "reasons",
             "no_roll",
+            "category",
             "face",
             "camera",
             "orientation",
@@ -722,26 +966,36 @@ impl Database {
     pub fn sort_into_slot(&mut self, cube: i64, category: u8) -> Result<(), DbError> {
         let path = self.path.clone();
         let e = |source| DbError::Sql { path: path.clone(), source };
+        let slot = Destination::slot(category)
+            .ok_or_else(|| DbError::NoSuchCube { path: path.clone(), what: format!("slot {category}") })?;
         let tx = self.conn.transaction().map_err(e)?;
         tx.execute(
             "INSERT INTO slots (category, count) VALUES (?1, 1) ON CONFLICT(category) DO UPDATE SET count = count + 1",
             [category],
         )
         .map_err(e)?;
-        tx.execute(
-            "UPDATE cubes SET state = 'sorted', box = ?2, sorted_utc = ?3 WHERE id = ?1",
-            params![cube, format!("slot {category}"), now_utc()],
-        )
-        .map_err(e)?;
+        let n = tx
+            .execute(
+                "UPDATE cubes SET state = ?4, destination = ?2, sorted_utc = ?3 WHERE id = ?1",
+                params![cube, slot, now_utc(), CubeState::Sorted],
+            )
+            .map_err(e)?;
+        if n != 1 {
+            return Err(DbError::NoSuchCube { path, what: format!("with id {cube}") });
+        }
         tx.commit().map_err(e)
     }
 
-    /// Records where a cube goes when its planned box changed (e.g. a failed pick).
-    pub fn set_box(&self, cube: i64, box_name: &str, note: &str) -> Result<(), DbError> {
-        self.conn
-            .execute("UPDATE cubes SET box = ?2, note = ?3 WHERE id = ?1", params![cube, box_name, note])
+    /// Records that a cube goes elsewhere than planned (a failed pick, a full slot), and why.
+    pub fn set_destination(&self, cube: i64, to: Destination, why: Detour, note: &str) -> Result<(), DbError> {
+        let n = self
+            .conn
+            .execute(
+                "UPDATE cubes SET destination = ?2, destination_reason = ?3, note = ?4 WHERE id = ?1",
+                params![cube, to, why, note],
+            )
             .map_err(self.err())?;
-        Ok(())
+        self.one_cube(n, cube)
     }
 
     /// A new, empty sorting box: every slot count back to zero.
@@ -791,55 +1045,200 @@ mod tests {
         }
     }
 
+    fn classification(verdict: Verdict, destination: Destination) -> Classification {
+        Classification {
+            verdict,
+            reasons: String::new(),
+            category: None,
+            z_face: None,
+            no_roll: false,
+            destination,
+            detour: None,
+        }
+    }
+
     #[test]
     fn cube_lifecycle_counts_and_recovery() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("sub/station.sqlite");
+        let lease = Lease::acquire(&path).unwrap();
         let mut db = Database::open(&path).unwrap();
         assert_eq!(db.schema_version().unwrap(), MIGRATIONS.len() as i64);
-        let run = db.start_run("simulated", "{}").unwrap();
-        let a = db.insert_cube(run, 1, "1-00001", 3, Some("sim00001"), Some("acceptable")).unwrap();
+        let run = db.start_run("simulated", "{}", "pid 1 on test").unwrap();
+        let a = db.insert_cube(run, 1, "1-00001", 3, Some("sim00001"), Some(Verdict::Acceptable)).unwrap();
         let b = db.insert_cube(run, 2, "1-00002", 2, None, None).unwrap();
         let c = db.insert_cube(run, 3, "1-00003", 1, None, None).unwrap();
+        let d = db.insert_cube(run, 4, "1-00004", 4, None, None).unwrap();
         let face = FaceRow { face: 1, camera: 1, platform: 3, status: "ok".into(), ..Default::default() };
-        let cls = Classification { verdict: "acceptable".into(), box_name: "acceptable".into(), ..Default::default() };
+        let cls = classification(Verdict::Acceptable, Destination::Box(Verdict::Acceptable));
         db.commit_classification(a, std::slice::from_ref(&face), &cls).unwrap();
         db.commit_classification(a, &[face.clone(), face], &cls).unwrap(); // a retry replaces the faces
         assert_eq!(db.face_count(run).unwrap(), 2);
         db.mark_sorted(a).unwrap();
-        db.commit_classification(b, &[], &Classification { box_name: "defective".into(), ..cls.clone() }).unwrap();
-        // A write while read-only fails with a clear message and changes nothing.
-        db.set_read_only(true).unwrap();
-        let e = db.mark_sorted(b).unwrap_err().to_string();
-        assert!(e.contains("station.sqlite") && e.contains("readonly"), "{e}");
-        db.set_read_only(false).unwrap();
+        db.commit_classification(b, &[], &classification(Verdict::Defective, Destination::Box(Verdict::Defective)))
+            .unwrap();
+        // Robot mode: a reinspect cube placed into slot 7 stays reinspect, and is counted so.
+        db.commit_classification(d, &[], &classification(Verdict::Reinspect, Destination::Slot(7))).unwrap();
+        db.sort_into_slot(d, 7).unwrap();
+        assert_eq!(db.slot_count(7).unwrap(), 1);
+        assert!(db.mark_sorted(999).is_err(), "no such cube is an error, not a silent no-op");
         drop(db);
+        drop(lease);
         // A crash: b (classified) and c (on the carousel) were not sorted.
+        let lease = Lease::acquire(&path).unwrap();
         let mut db = Database::open(&path).unwrap();
-        let flagged = db.recover().unwrap();
+        let flagged = db.recover(&lease).unwrap();
         assert_eq!(flagged, ["1-00002", "1-00003"]);
-        let counts = db.counts(run).unwrap();
-        assert_eq!(counts, RunCounts { cubes: 3, acceptable: 1, reinspect: 2, defective: 0, unaccounted: 0 });
+        let counts = db.counts(Some(run)).unwrap();
+        let mut in_slot = vec![0; 48];
+        in_slot[6] = 1;
+        let expected = RunCounts {
+            cubes: 4,
+            acceptable: 1,
+            reinspect: 3,
+            defective: 0,
+            unaccounted: 0,
+            flagged: 2,
+            in_box: [1, 0, 0],
+            in_slot,
+        };
+        assert_eq!(counts, expected);
+        assert_eq!(db.counts(None).unwrap(), expected, "one run: all runs count the same");
+        let rows = db.cubes(Some(run)).unwrap();
+        assert_eq!(rows[1].destination, Some(Destination::Box(Verdict::Defective)), "b keeps its committed box");
+        assert_eq!(rows[2].destination, Some(Destination::Box(Verdict::Reinspect)));
+        assert_eq!((rows[2].state, rows[2].detour), (CubeState::Flagged, Some(Detour::TakenOff)));
+        assert_eq!((rows[3].verdict, rows[3].destination), (Some(Verdict::Reinspect), Some(Destination::Slot(7))));
         let _ = c;
-        assert!(db.recover().unwrap().is_empty(), "recovery runs once");
+        assert!(db.recover(&lease).unwrap().is_empty(), "recovery runs once");
+        assert_eq!(db.runs().unwrap()[0].status, RunStatus::Interrupted);
         // The shift lead's queue and decisions.
         let q = db.reinspection_queue("").unwrap();
         assert_eq!(q.iter().map(|r| r.label.as_str()).collect::<Vec<_>>(), ["1-00003", "1-00002"]);
         assert!(
             db.reinspection_queue("crash").unwrap().len() == 2 && db.reinspection_queue("bump").unwrap().is_empty()
         );
-        db.record_decision("1-00002", "lead", "accept", "edge chip only").unwrap();
-        db.record_decision("1-00002", "lead", "reject", "second look: crack").unwrap();
-        assert!(db.record_decision("9-99999", "lead", "accept", "").is_err());
+        db.record_decision("1-00002", "lead", Decision::Accept, "edge chip only").unwrap();
+        db.record_decision("1-00002", "lead", Decision::Reject, "second look: crack").unwrap();
+        let e = db.record_decision("9-99999", "lead", Decision::Accept, "").unwrap_err().to_string();
+        assert!(e.contains("no cube labelled 9-99999"), "{e}");
         let q = db.reinspection_queue("").unwrap();
         assert!(q[1].decision.as_deref().unwrap().starts_with("reject by lead"), "{q:?}");
         assert_eq!(db.decisions("1-00002").unwrap().len(), 2);
-        assert_eq!(db.cubes(Some(run)).unwrap()[1].state, "flagged", "the original result is kept");
+        assert_eq!(db.cubes(Some(run)).unwrap()[1].state, CubeState::Flagged, "the original result is kept");
         assert_eq!(db.cube_faces("1-00001").unwrap().len(), 2);
         let runs = db.runs().unwrap();
-        assert_eq!((runs.len(), runs[0].counts.cubes), (1, 3));
+        assert_eq!((runs.len(), runs[0].counts.cubes), (1, 4));
         let csv = dir.path().join("run.csv");
-        assert_eq!(db.export_run_csv(run, &csv).unwrap(), 4, "two face rows of a, one row each for b and c");
-        assert!(std::fs::read_to_string(&csv).unwrap().starts_with("label,platform,state"));
+        assert_eq!(db.export_run_csv(run, &csv).unwrap(), 5, "two face rows of a, one row each for b, c and d");
+        let text = std::fs::read_to_string(&csv).unwrap();
+        assert!(text.starts_with("label,platform,state,verdict,destination,destination_reason"), "{text}");
+        assert!(text.contains("1-00004,4,sorted,reinspect,slot 7,"), "{text}");
+    }
+
+    #[test]
+    fn a_read_only_view_never_writes_and_says_why_it_cannot() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("ro.sqlite");
+        let db = Database::open(&path).unwrap();
+        let run = db.start_run("simulated", "{}", "pid 1 on test").unwrap();
+        let view = Database::open_read_only(&path).unwrap();
+        assert!(view.is_read_only());
+        assert_eq!(view.runs().unwrap().len(), 1);
+        let e = view.insert_cube(run, 1, "1-00001", 1, None, None).unwrap_err();
+        assert!(e.is_write_refused(), "{e}");
+        assert!(e.to_string().contains("ro.sqlite") && e.to_string().contains("readonly"), "{e}");
+        assert!(Database::open_read_only(&dir.path().join("none.sqlite")).is_err(), "a view creates nothing");
+    }
+
+    #[test]
+    fn a_write_waits_for_another_connections_lock_then_fails_with_database_locked() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("busy.sqlite");
+        let db = Database::open_with_timeout(&path, std::time::Duration::from_millis(200)).unwrap();
+        let other = Connection::open(&path).unwrap();
+        other.execute_batch("BEGIN IMMEDIATE").unwrap();
+        let t0 = std::time::Instant::now();
+        let e = db.start_run("simulated", "{}", "me").unwrap_err().to_string();
+        assert!(t0.elapsed() >= std::time::Duration::from_millis(190), "it waited the busy timeout");
+        assert!(e.contains("busy.sqlite") && e.contains("locked"), "{e}");
+        other.execute_batch("ROLLBACK").unwrap();
+        db.start_run("simulated", "{}", "me").unwrap();
+    }
+
+    #[test]
+    fn a_full_disk_is_an_error_on_the_write_that_hit_it() {
+        // SQLite's own limit on the file's pages stands in for a full file system here; the
+        // station test fills a real (small) file system.
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("full.sqlite");
+        let db = Database::open(&path).unwrap();
+        let run = db.start_run("simulated", "{}", "me").unwrap();
+        let pages: i64 = db.conn.pragma_query_value(None, "page_count", |r| r.get(0)).unwrap();
+        db.conn.pragma_update(None, "max_page_count", pages).unwrap();
+        let mut err = None;
+        for i in 0..10_000u64 {
+            if let Err(e) = db.insert_cube(run, i + 1, &format!("1-{i:05}"), 1, None, None) {
+                err = Some(e);
+                break;
+            }
+        }
+        let e = err.expect("the database filled up");
+        assert!(e.is_write_refused() && e.to_string().contains("full"), "{e}");
+    }
+
+    /// A database written by the version before the lifecycle enums (schema 3): robot mode stored
+    /// the slot as the verdict, and a cube that did not roll as defective.
+    #[test]
+    fn migration_4_separates_what_a_cube_is_from_where_it_went() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("old.sqlite");
+        {
+            let conn = Connection::open(&path).unwrap();
+            for sql in &MIGRATIONS[..3] {
+                conn.execute_batch(sql).unwrap();
+            }
+            conn.pragma_update(None, "user_version", 3).unwrap();
+            conn.execute_batch(
+                "INSERT INTO runs VALUES (1, 't', 't', 'ended', 'simulated', 'cubeqc 0.1.0', '{}');
+                 INSERT INTO cubes (id, run_id, seq, label, platform, state, verdict, category, no_roll, box, loaded_utc)
+                 VALUES (1, 1, 1, '1-00001', 1, 'sorted', 'slot 47', 47, 0, 'slot 47', 't'),
+                        (2, 1, 2, '1-00002', 2, 'sorted', 'slot 5', 5, 0, 'slot 5', 't'),
+                        (3, 1, 3, '1-00003', 3, 'sorted', 'defective', NULL, 1, 'defective', 't');",
+            )
+            .unwrap();
+            // Cube 1: every face nominal (acceptable). Cube 2: face 1's x hole 2.92 + 0.20 mm, in
+            // the reinspection band (0.19 < 0.20 ≤ 0.21). Cube 3: nominal faces 1–3, no roll.
+            let mut st = conn
+                .prepare(
+                    "INSERT INTO faces (cube_id, face, camera, platform, orientation, status,
+                       x_hole_mm, y_hole_mm, size_x_mm, size_y_mm, p_bump) VALUES (?1, ?2, ?3, 1, 0, 'ok', ?4, 2.92, 10.215, 10.215, 0.0)",
+                )
+                .unwrap();
+            for cube in 1..=3i64 {
+                for camera in 1..=6i64 {
+                    let face = [0, 1, 2, 3, 6, 5, 4][camera as usize];
+                    let x = if cube == 2 && camera == 1 { 3.12 } else { 2.92 };
+                    if cube == 3 && camera > 3 {
+                        continue;
+                    }
+                    st.execute(params![cube, face, camera, x]).unwrap();
+                }
+            }
+        }
+        let db = Database::open(&path).unwrap();
+        assert_eq!(db.schema_version().unwrap(), 4);
+        let rows = db.cubes(None).unwrap();
+        let got: Vec<_> = rows.iter().map(|c| (c.verdict, c.destination, c.detour)).collect();
+        assert_eq!(
+            got,
+            [
+                (Some(Verdict::Acceptable), Some(Destination::Slot(47)), None),
+                (Some(Verdict::Reinspect), Some(Destination::Slot(5)), None),
+                (Some(Verdict::Reinspect), Some(Destination::Box(Verdict::Defective)), Some(Detour::NoRoll)),
+            ]
+        );
+        let c = db.counts(Some(1)).unwrap();
+        assert_eq!((c.acceptable, c.reinspect, c.defective, c.placed()), (1, 2, 0, 2));
     }
 }

@@ -14,16 +14,22 @@ pub mod config;
 pub mod controller;
 pub mod db;
 pub mod devices;
+pub mod estop;
+pub mod geometry;
+pub mod hooks;
+pub mod lease;
+pub mod record;
 pub mod robot;
-pub mod runner;
 
-pub use carousel::{Carousel, CubeRef, FaceResult, Slot};
+pub use carousel::{Carousel, CubeRef, FaceResult, Occupant};
 pub use config::StationConfig;
 pub use controller::{spawn, spawn_with_waker, Station};
+pub use estop::{EmergencyStop, EstopReport};
+pub use record::{CubeState, Decision, Destination, Detour, FaultKind, RunStatus};
 
 use crate::classify::{CubeResult, Verdict};
 use crate::frame::Frame;
-use crate::sim::station::FaultKind;
+use hooks::Injection;
 use std::sync::Arc;
 
 /// What clients ask of the controller.
@@ -40,10 +46,8 @@ pub enum Command {
     AcknowledgeFault,
     /// Take every cube off the carousel for reinspection and check the driver is ready.
     Home,
-    /// Arm a simulated fault (simulated station only).
-    Inject(FaultKind),
-    /// Arm a simulated robot-arm fault (simulated station in robot mode only).
-    InjectArm(crate::sim::arm::ArmFault),
+    /// Arm a simulated fault (simulated station only; arm faults in robot mode only).
+    Inject(Injection),
     /// The operator put in an empty 48-slot sorting box: every slot count back to zero.
     ReplaceBox,
     /// Robot mode, idle: read the arm's version, state and errors, move home and back, switch the
@@ -51,8 +55,9 @@ pub enum Command {
     CheckArm,
     /// After an arm fault: where the operator found the cube the arm was handling.
     HeldCubeWas(HeldCube),
-    /// Stop at once (sent by [`Station::emergency_stop`], which also stops a move in progress).
-    EmergencyStop,
+    /// The operator pressed EMERGENCY STOP: [`EmergencyStop::press`] already stopped the board's
+    /// move and the arm from the pressing thread; the controller faults the station.
+    EmergencyStop(EstopReport),
     /// End the run and the controller thread.
     Stop,
 }
@@ -74,7 +79,7 @@ pub enum Mode {
     Paused,
     /// Stopped by a fault; `state_known` is false when the stage may have moved.
     Faulted {
-        kind: String,
+        kind: FaultKind,
         text: String,
         state_known: bool,
     },
@@ -117,13 +122,24 @@ pub enum Event {
         label: String,
         result: Box<CubeResult>,
         no_roll: bool,
-        box_name: String,
+        /// Where it is sent, and why when that is not what the verdict alone gives.
+        destination: Destination,
+        detour: Option<Detour>,
         truth: Option<Verdict>,
     },
     CubeSorted {
         label: String,
-        box_name: String,
+        destination: Destination,
     },
+    /// Robot mode: the arm starts to pick the cube at the pick position.
+    ArmMoving {
+        cycle: u64,
+        label: String,
+    },
+    /// The run's counts from the database, after every cycle and fault.
+    Counts(db::RunCounts),
+    /// EMERGENCY STOP was pressed and acted on.
+    EmergencyStopped(EstopReport),
     CubeFlagged {
         label: String,
         note: String,
@@ -134,7 +150,7 @@ pub enum Event {
     },
     Fault {
         cycle: u64,
-        kind: String,
+        kind: FaultKind,
         text: String,
         state_known: bool,
     },
@@ -157,8 +173,9 @@ pub enum Event {
         label: String,
         slot: u8,
     },
+    /// The run ended; its counts (None when the database could not count them: see the log).
     Stopped {
         run: i64,
-        counts: db::RunCounts,
+        counts: Option<db::RunCounts>,
     },
 }

@@ -79,7 +79,7 @@ pub fn check(arm: &mut XArm) -> Vec<(String, Result<String, String>)> {
     step("enable", enabled.map(|_| "motors on, position mode, ready".into()));
     let start = arm.pose();
     step("pose", start.as_ref().map(|p| format!("{p:.1?}")).map_err(|e| ArmError::Protocol(e.to_string())));
-    let home = crate::sim::arm::HOME_POSE;
+    let home = crate::hardware::xarm::HOME_POSE;
     let r = arm.move_line(home, SPEED_MM_S, ACC_MM_S2).and_then(|_| arm.wait_motion(slow));
     step("move to home", r.map(|_| format!("{home:.1?}")));
     if let Ok(p) = start {

@@ -30,6 +30,9 @@ pub enum ArmError {
     Suction(u64),
 }
 
+/// The xArm 6's home pose (mm, rad), where `MOVE_HOME` takes it.
+pub const HOME_POSE: [f32; 6] = [207.0, 0.0, 112.0, std::f32::consts::PI, 0.0, 0.0];
+
 /// Default unprivileged control port of the simulated arm (a real controller listens on 502).
 pub const SIM_CONTROL_PORT: u16 = 5020;
 /// The rich report port the SDK and this client read.
@@ -104,6 +107,30 @@ impl XArm {
         let (host, control, report) = self.endpoint.clone();
         *self = Self::connect(&host, control, report, self.timeout)?;
         Ok(())
+    }
+
+    /// A second control connection to the same controller, without a report stream: the
+    /// emergency stop's own line, so that a stop never waits behind a command in progress.
+    pub fn second_connection(&self) -> Result<XArm, ArmError> {
+        let (host, control, _) = &self.endpoint;
+        Self::connect(host, *control, None, self.timeout)
+    }
+
+    /// Sends the emergency stop (state 4) and waits until the controller reports the arm stopped;
+    /// returns how long that took.
+    pub fn stop_now(&mut self) -> Result<Duration, ArmError> {
+        let t0 = Instant::now();
+        self.emergency_stop()?;
+        let deadline = t0 + self.timeout;
+        loop {
+            if self.state()? >= protocol::state::STOPPED {
+                return Ok(t0.elapsed());
+            }
+            if Instant::now() >= deadline {
+                return Err(ArmError::MotionTimeout(self.timeout.as_millis() as u64));
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
     }
 
     /// The latest report frame and its age.

@@ -1,25 +1,42 @@
-//! The headless station: `cubeqc run --sim --cubes N`. It plays the operator: triggers a cycle
-//! whenever the station is ready, acknowledges faults after reporting them (and triggers the cycle
-//! again), drains the carousel at the end, and checks the database against where the simulated
-//! cubes physically went.
+//! The headless simulated station: `cubeqc run --sim --cubes N`. It plays the operator: triggers a
+//! cycle whenever the station is ready, presses EMERGENCY STOP when asked to, acknowledges faults
+//! after reporting them (and triggers the cycle again), answers where the arm's cube is by looking
+//! at the simulated world, drains the carousel at the end, and checks the database against where
+//! the simulated cubes physically went.
 
-use super::config::StationConfig;
-use super::db::{Database, RunCounts};
-use super::devices::{self, SimOptions};
-use super::{controller, Command, CycleTiming, Event};
-use crate::sim::station::{FaultKind, Place};
+use super::station::{open_devices, Place, SimOptions};
+use crate::classify::Verdict;
+use crate::station::db::{Database, RunCounts};
+use crate::station::hooks::Injection;
+use crate::station::{controller, Command, CubeState, CycleTiming, Destination, Event, StationConfig};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
+
+/// What the simulated operator does before a cycle.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RunInjection {
+    /// A device fault, armed before the cycle's trigger.
+    Device(Injection),
+    /// The operator presses EMERGENCY STOP during the cycle: while the arm moves (robot mode) or
+    /// while the stage turns.
+    EmergencyStop,
+}
+
+/// `FAULT@CYCLE` of `cubeqc run --inject`: a device fault or `estop`.
+pub fn parse_run_injection(s: &str) -> Result<(RunInjection, u64), String> {
+    let (k, c) = s.split_once('@').ok_or_else(|| format!("{s:?}: expected FAULT@CYCLE, e.g. stall@12"))?;
+    let cycle = c.parse().map_err(|_| format!("{s:?}: the cycle must be a number"))?;
+    let kind = if k == "estop" { RunInjection::EmergencyStop } else { RunInjection::Device(k.parse()?) };
+    Ok((kind, cycle))
+}
 
 #[derive(Clone, Debug)]
 pub struct RunOptions {
     pub cubes: usize,
     pub db: PathBuf,
-    /// Faults to inject before the given cycle (1-based).
-    pub inject: Vec<(FaultKind, u64)>,
-    /// Simulated arm faults to inject before the given cycle.
-    pub inject_arm: Vec<(crate::sim::arm::ArmFault, u64)>,
+    /// What to inject at the given cycle (1-based).
+    pub inject: Vec<(RunInjection, u64)>,
     /// Print a line per cube.
     pub verbose: bool,
 }
@@ -44,7 +61,9 @@ pub struct RunReport {
     pub wall_s: f64,
     pub recovered: Vec<String>,
     /// Robot mode: cubes placed per slot (index category − 1).
-    pub slots: Vec<u32>,
+    pub slots: Vec<usize>,
+    /// The `emergency stop: …` lines.
+    pub estops: Vec<String>,
 }
 
 impl RunReport {
@@ -76,14 +95,18 @@ fn out(verbose: bool, s: &str) {
 /// Runs the simulated station headless.
 pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> {
     let started = Instant::now();
-    let devices = devices::open(cfg, &SimOptions { cubes: Some(opts.cubes) })?;
-    let world = devices.world.clone();
+    let (devices, world) = open_devices(cfg, &SimOptions { cubes: Some(opts.cubes), db: Some(opts.db.clone()) })?;
     let station = controller::spawn(cfg.clone(), devices, &opts.db)?;
     let mut report = RunReport::default();
-    let mut inject: BTreeMap<u64, Vec<FaultKind>> = BTreeMap::new();
+    let mut inject: BTreeMap<u64, Vec<Injection>> = BTreeMap::new();
+    let mut estop_at: Vec<u64> = Vec::new();
     for (k, c) in &opts.inject {
-        inject.entry(*c).or_default().push(*k);
+        match k {
+            RunInjection::Device(d) => inject.entry(*c).or_default().push(*d),
+            RunInjection::EmergencyStop => estop_at.push(*c),
+        }
     }
+    let robot = cfg.robot.enabled;
     // The last cube needs three more cycles to reach the drop.
     let cycles = if opts.cubes == 0 { 0 } else { opts.cubes as u64 + 3 };
     let wait = Duration::from_secs(120);
@@ -101,9 +124,6 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                     for k in inject.remove(&next).unwrap_or_default() {
                         station.send(Command::Inject(k));
                     }
-                    for (f, _) in opts.inject_arm.iter().filter(|(_, c)| *c == next) {
-                        station.send(Command::InjectArm(*f));
-                    }
                 }
                 station.send(Command::Trigger { load: next <= opts.cubes as u64 });
                 ready_for_trigger = false;
@@ -114,6 +134,22 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
             Err(_) => anyhow::bail!("the station sent nothing for {} s (cycle {})", wait.as_secs(), cycle + 1),
         };
         match ev {
+            // The operator presses EMERGENCY STOP while the arm moves in that cycle …
+            Event::ArmMoving { cycle: c, .. } if estop_at.contains(&c) => {
+                estop_at.retain(|x| *x != c);
+                std::thread::sleep(Duration::from_millis(20));
+                let line = station.emergency_stop().line();
+                out(true, &line);
+                report.estops.push(line);
+            }
+            // … or, without an arm, while the stage turns (the frames are in: the move is next).
+            Event::FramesCaptured { cycle: c, .. } if !robot && estop_at.contains(&c) => {
+                estop_at.retain(|x| *x != c);
+                std::thread::sleep(Duration::from_millis(60));
+                let line = station.emergency_stop().line();
+                out(true, &line);
+                report.estops.push(line);
+            }
             Event::CycleDone { timing, .. } => {
                 cycle += 1;
                 retries = 0;
@@ -132,7 +168,7 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                     station.send(Command::Stop);
                     anyhow::bail!("cycle {} failed {retries} times; giving up", cycle + 1);
                 }
-                if kind == "box full" {
+                if kind == crate::station::FaultKind::BoxFull {
                     // The simulated operator puts in an empty sorting box.
                     station.send(Command::ReplaceBox);
                 }
@@ -140,11 +176,17 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                 ready_for_trigger = true;
             }
             Event::HeldCubeQuestion { label, slot } => {
-                // The simulated operator looks: is the cube in its slot?
-                let in_slot = world
-                    .as_ref()
-                    .is_some_and(|w| w.lock().is_ok_and(|w| w.held.is_none() && w.last_released_slot == Some(slot)));
-                let answer = if in_slot { super::HeldCube::InSlot } else { super::HeldCube::Removed };
+                // The simulated operator looks: is that cube in its slot?
+                let tag = Database::open_read_only(&opts.db)
+                    .and_then(|db| db.cubes(None))
+                    .ok()
+                    .and_then(|rows| rows.into_iter().find(|c| c.label == label))
+                    .and_then(|c| c.tag);
+                let in_slot = match (&world, tag) {
+                    (Some(w), Some(tag)) => w.lock().is_ok_and(|w| w.places.get(&tag) == Some(&Place::Slot(slot))),
+                    _ => false,
+                };
+                let answer = if in_slot { crate::station::HeldCube::InSlot } else { crate::station::HeldCube::Removed };
                 out(
                     opts.verbose,
                     &format!(
@@ -158,7 +200,7 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                 // An acknowledgement that did not clear the fault: the next event is that fault.
                 out(opts.verbose, &format!("refused: {why}"));
             }
-            Event::CubeClassified { label, result, no_roll, truth: t, .. } => {
+            Event::CubeClassified { label, result, no_roll, truth: t, destination, detour } => {
                 if no_roll {
                     report.no_roll_flagged += 1;
                     report.no_roll_detected.push(label.clone());
@@ -170,9 +212,14 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                     }
                 }
                 let first = result.reasons.first().map(|r| format!(" ({})", r.text)).unwrap_or_default();
-                out(opts.verbose, &format!("{label} {}{first}", result.verdict));
+                let to = match (destination, detour) {
+                    (Destination::Box(v), None) if v == result.verdict => String::new(),
+                    (d, None) => format!(", sent to {d}"),
+                    (d, Some(why)) => format!(", sent to {d}: {why}"),
+                };
+                out(opts.verbose, &format!("{label} {}{first}{to}", result.verdict));
             }
-            Event::CubeSorted { label, box_name } => out(opts.verbose, &format!("{label} → {box_name} box")),
+            Event::CubeSorted { label, destination } => out(opts.verbose, &format!("{label} → {destination} box")),
             Event::CubeFlagged { label, note } => out(opts.verbose, &format!("{label} flagged: {note}")),
             Event::Recovered { labels } => {
                 out(
@@ -185,7 +232,11 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                 );
                 report.recovered = labels;
             }
-            Event::Stopped { run, counts } => break (run, counts),
+            Event::Stopped { run, counts: Some(counts) } => break (run, counts),
+            Event::Stopped { run, counts: None } => {
+                anyhow::bail!("run {run} ended but its database could not count its cubes (see the messages above)")
+            }
+            Event::Log { text } if text.starts_with("cannot ") => out(true, &text),
             _ => {}
         }
     };
@@ -196,19 +247,23 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
     // Where did the cubes physically go?
     if let Some(world) = world {
         let (places, not_rolled) = world.lock().map(|w| (w.places.clone(), w.not_rolled.clone())).unwrap_or_default();
-        let db = Database::open(&opts.db)?;
+        let db = Database::open_read_only(&opts.db)?;
         for c in db.cubes(Some(run))? {
             let Some(tag) = &c.tag else { continue };
             if not_rolled.contains(tag) {
                 report.no_roll_truth.push(c.label.clone());
             }
             let place = places.get(tag);
-            let ok = match (c.state.as_str(), place) {
-                ("sorted", Some(Place::Slot(n))) => c.box_name.as_deref() == Some(format!("slot {n}").as_str()),
-                ("flagged", Some(Place::Slot(n))) => c.box_name.as_deref() == Some(format!("slot {n}").as_str()),
-                ("sorted", Some(Place::Box(b))) => Some(b) == c.box_name.as_ref(),
-                ("flagged", Some(Place::ClearedForReinspection)) => true,
-                ("flagged", Some(Place::Box(b))) => Some(b) == c.box_name.as_ref(),
+            let physically = match place {
+                Some(Place::Slot(n)) => Destination::slot(*n),
+                Some(Place::Box(b)) => b.parse::<Verdict>().ok().map(Destination::Box),
+                _ => None,
+            };
+            let ok = match (c.state, place) {
+                (CubeState::Flagged, Some(Place::ClearedForReinspection)) => true,
+                (CubeState::Sorted | CubeState::Flagged, Some(Place::Slot(_) | Place::Box(_))) => {
+                    physically.is_some() && physically == c.destination
+                }
                 _ => false,
             };
             if !ok {
@@ -216,23 +271,12 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                     "{} ({tag}): database {} / {}, physically {place:?}",
                     c.label,
                     c.state,
-                    c.box_name.as_deref().unwrap_or("-")
+                    c.destination.map(|d| d.to_string()).unwrap_or_else(|| "-".into())
                 ));
             }
         }
     }
-    report.slots = vec![0; 48];
-    if let Ok(db) = Database::open(&opts.db) {
-        for c in db.cubes(Some(run)).unwrap_or_default() {
-            if let Some(n) =
-                c.box_name.as_deref().and_then(|b| b.strip_prefix("slot ")).and_then(|n| n.parse::<usize>().ok())
-            {
-                if c.state == "sorted" && (1..=48).contains(&n) {
-                    report.slots[n - 1] += 1;
-                }
-            }
-        }
-    }
+    report.slots = report.counts.in_slot.clone();
     report.wall_s = started.elapsed().as_secs_f64();
     Ok(report)
 }

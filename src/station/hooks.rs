@@ -1,0 +1,139 @@
+//! The narrow door through which a simulation reaches the controller: fault injection and the
+//! simulated truth of the last frames. The controller knows only this trait; the simulated station
+//! (`sim::station::SimHooks`) implements it. A station on hardware has no hooks.
+
+use std::fmt;
+use std::str::FromStr;
+
+/// The true `[x_hole, y_hole, size_x, size_y, hole_d]` (mm) of the face each camera (index 1‥6)
+/// saw in its last frame; None for an empty platform or a station without a simulation.
+pub type Truths = [Option<[f64; 5]>; 7];
+
+/// Faults of the simulated robot arm, each acted out once.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum ArmFault {
+    /// The next move stops with error 31 (collision caused abnormal current).
+    Collision,
+    /// The controller's emergency-stop button (error 1) at the next move.
+    EmergencyStop,
+    /// The next joint move is refused with error 23 (joint limit).
+    JointLimit,
+    /// The suction sensor never comes on at the next grip.
+    SuctionFail,
+    /// Every connection is dropped at the next command.
+    Drop,
+}
+
+impl ArmFault {
+    pub const ALL: [ArmFault; 5] =
+        [ArmFault::Collision, ArmFault::EmergencyStop, ArmFault::JointLimit, ArmFault::SuctionFail, ArmFault::Drop];
+    pub fn name(self) -> &'static str {
+        match self {
+            ArmFault::Collision => "collision",
+            ArmFault::EmergencyStop => "estop",
+            ArmFault::JointLimit => "joint-limit",
+            ArmFault::SuctionFail => "suction",
+            ArmFault::Drop => "drop",
+        }
+    }
+}
+
+impl FromStr for ArmFault {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        ArmFault::ALL.into_iter().find(|k| k.name() == s).ok_or_else(|| {
+            let names: Vec<&str> = ArmFault::ALL.iter().map(|k| k.name()).collect();
+            format!("unknown arm fault {s:?} (one of {})", names.join(", "))
+        })
+    }
+}
+
+/// A fault the simulated station acts out once, with a real cause where the software is concerned:
+/// a closed pseudo-terminal, a firmware that stops answering, a driver that never signals READY, a
+/// camera that delivers nothing or black, another connection holding the database's write lock
+/// beyond the busy timeout, an arm that errors or drops its connection.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Injection {
+    /// The serial cable is pulled just before a move command.
+    Serial,
+    /// The board stops answering (a hung firmware) at the next servo command.
+    Silent,
+    /// The next move never ends (READY stays low): the firmware reports a timeout.
+    Stall,
+    /// Camera 2 delivers no frame.
+    CameraTimeout,
+    /// Camera 5 delivers a black frame.
+    BlackFrame,
+    /// Another connection takes the database's write lock and holds it past the busy timeout.
+    DatabaseLocked,
+    Arm(ArmFault),
+}
+
+impl Injection {
+    /// The station's injections (the arm's come from [`ArmFault::ALL`]).
+    pub const STATION: [Injection; 6] = [
+        Injection::Serial,
+        Injection::Silent,
+        Injection::Stall,
+        Injection::CameraTimeout,
+        Injection::BlackFrame,
+        Injection::DatabaseLocked,
+    ];
+
+    /// Every injection.
+    pub fn all() -> impl Iterator<Item = Injection> {
+        Self::STATION.into_iter().chain(ArmFault::ALL.into_iter().map(Injection::Arm))
+    }
+}
+
+impl fmt::Display for Injection {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Injection::Serial => f.write_str("serial"),
+            Injection::Silent => f.write_str("silent"),
+            Injection::Stall => f.write_str("stall"),
+            Injection::CameraTimeout => f.write_str("camera"),
+            Injection::BlackFrame => f.write_str("black"),
+            Injection::DatabaseLocked => f.write_str("db"),
+            Injection::Arm(a) => write!(f, "arm-{}", a.name()),
+        }
+    }
+}
+
+impl FromStr for Injection {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        if let Some(a) = s.strip_prefix("arm-") {
+            return a.parse().map(Injection::Arm);
+        }
+        Injection::STATION.into_iter().find(|k| k.to_string() == s).ok_or_else(|| {
+            let names: Vec<String> = Injection::all().map(|k| k.to_string()).collect();
+            format!("unknown fault {s:?} (one of {})", names.join(", "))
+        })
+    }
+}
+
+/// What the controller may ask of a simulation.
+pub trait SimulationHooks: Send {
+    /// Arms a fault; Err says why it cannot be (e.g. an arm fault without a simulated arm).
+    fn inject(&self, fault: Injection) -> Result<(), String>;
+    /// The truth of the frames just taken.
+    fn last_truths(&self) -> Truths;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn injections_parse_from_their_names() {
+        for i in Injection::all() {
+            assert_eq!(i.to_string().parse::<Injection>().unwrap(), i);
+        }
+        assert_eq!("db".parse::<Injection>().unwrap(), Injection::DatabaseLocked);
+        assert_eq!("arm-collision".parse::<Injection>().unwrap(), Injection::Arm(ArmFault::Collision));
+        let e = "smoke".parse::<Injection>().unwrap_err();
+        assert!(e.contains("stall") && e.contains("arm-drop"), "{e}");
+        assert!("arm-smoke".parse::<Injection>().is_err());
+    }
+}
