@@ -44,7 +44,7 @@ install_system_packages() {
 
 check_rust() {
   if ! command -v cargo >/dev/null 2>&1; then
-    log "cargo not found: install a Rust toolchain (1.85 or newer, e.g. with rustup) and run again"
+    log "cargo not found: install a Rust toolchain (1.89 or newer, e.g. with rustup) and run again"
     exit 1
   fi
   if command -v rustup >/dev/null 2>&1; then

@@ -432,7 +432,8 @@ pub fn run(opts: &BatchOptions, progress: &(dyn Fn(usize, usize) + Sync)) -> Res
     summary.faces_per_s = total as f64 / summary.elapsed_s.max(1e-9);
     let json_path = opts.out.join("summary.json");
     let json = serde_json::to_string_pretty(&summary).unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"));
-    std::fs::write(&json_path, json).map_err(|source| BatchError::Io { path: json_path, source })?;
+    crate::config::write_atomic(&json_path, json.as_bytes())
+        .map_err(|source| BatchError::Io { path: json_path, source })?;
     Ok(summary)
 }
 

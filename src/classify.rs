@@ -152,7 +152,7 @@ pub struct CubeResult {
 
 /// The hole's distances from its two near edges in the face's own frame.
 pub fn face_frame_hole(m: &FaceMeasurement) -> [f64; 2] {
-    if m.orientation % 2 == 0 {
+    if m.orientation.is_multiple_of(2) {
         [m.x_hole_mm, m.y_hole_mm]
     } else {
         [m.y_hole_mm, m.x_hole_mm]

@@ -205,7 +205,7 @@ pub type Quad = [f64; 4];
 
 /// The index of the reference quantity paired with quantity `q` of a configuration in `orientation`.
 pub fn paired_quantity(q: usize, orientation: u8, reference_orientation: u8) -> usize {
-    if (orientation + reference_orientation) % 2 == 0 {
+    if (orientation + reference_orientation).is_multiple_of(2) {
         q
     } else {
         // x ↔ y within holes and within sizes.
@@ -303,11 +303,7 @@ impl Calibration {
             .map_err(|e| CalibrationError::Invalid { path: path.display().to_string(), message: e.to_string() })?;
         let header =
             "# cubeqc calibration: per configuration, measured = intercept + slope × reference-configuration value.\n";
-        if let Some(dir) = path.parent() {
-            std::fs::create_dir_all(dir)
-                .map_err(|source| CalibrationError::Write { path: path.display().to_string(), source })?;
-        }
-        std::fs::write(path, format!("{header}{text}"))
+        crate::config::write_atomic(path, format!("{header}{text}").as_bytes())
             .map_err(|source| CalibrationError::Write { path: path.display().to_string(), source })
     }
 
@@ -378,7 +374,7 @@ impl CampaignRow {
 
 /// Image quantities to face-frame quantities for a face in `orientation`.
 pub fn to_face_frame(q: Quad, orientation: u8) -> Quad {
-    if orientation % 2 == 0 {
+    if orientation.is_multiple_of(2) {
         q
     } else {
         [q[1], q[0], q[3], q[2]]

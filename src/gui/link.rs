@@ -122,7 +122,7 @@ impl StationLink {
 
     pub fn apply(&mut self, e: Event) {
         match e {
-            Event::Status { mode, run, cycle, board, carousel } => {
+            Event::Status { mode, run, cycle, board, carousel, .. } => {
                 self.mode = mode;
                 self.run = run;
                 self.cycle = cycle;
@@ -316,7 +316,14 @@ mod tests {
         assert!(l.faces[3].is_some() && l.faces[0].is_some());
         l.apply(Event::Fault { cycle: 4, kind: FaultKind::Board, text: "silent".into(), state_known: true });
         assert!(l.fault.is_some());
-        l.apply(Event::Status { mode: Mode::Ready, run: 1, cycle: 4, board: "fw".into(), carousel: vec![None; 8] });
+        l.apply(Event::Status {
+            mode: Mode::Ready,
+            run: 1,
+            cycle: 4,
+            board: "fw".into(),
+            carousel: vec![None; 8],
+            acknowledged: 0,
+        });
         assert!(l.fault.is_none() && l.ready());
         let _ = Reason { verdict: Verdict::Reinspect, key: String::new(), text: String::new() };
     }

@@ -113,6 +113,11 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
     let mut cycle = 0u64;
     let mut retries = 0;
     let mut ready_for_trigger = true;
+    // Acknowledgements sent, and whether the station waits for one: a fault is acknowledged once
+    // the station's status says every earlier acknowledgement was processed, so that two faults of
+    // one cycle (an arm error and the EMERGENCY STOP that caused it) cost one retry, not two.
+    let mut acks_sent = 0u64;
+    let mut after_fault = false;
     let stopped: (i64, RunCounts) = loop {
         if ready_for_trigger {
             if cycle >= cycles {
@@ -134,17 +139,18 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
             Err(_) => anyhow::bail!("the station sent nothing for {} s (cycle {})", wait.as_secs(), cycle + 1),
         };
         match ev {
-            // The operator presses EMERGENCY STOP while the arm moves in that cycle …
-            Event::ArmMoving { cycle: c, .. } if estop_at.contains(&c) => {
-                estop_at.retain(|x| *x != c);
+            // The operator presses EMERGENCY STOP while the arm moves (in that cycle, or the first
+            // one after it in which the arm picks) …
+            Event::ArmMoving { cycle: c, .. } if estop_at.iter().any(|at| *at <= c) => {
+                estop_at.retain(|at| *at > c);
                 std::thread::sleep(Duration::from_millis(20));
                 let line = station.emergency_stop().line();
                 out(true, &line);
                 report.estops.push(line);
             }
             // … or, without an arm, while the stage turns (the frames are in: the move is next).
-            Event::FramesCaptured { cycle: c, .. } if !robot && estop_at.contains(&c) => {
-                estop_at.retain(|x| *x != c);
+            Event::FramesCaptured { cycle: c, .. } if !robot && estop_at.iter().any(|at| *at <= c) => {
+                estop_at.retain(|at| *at > c);
                 std::thread::sleep(Duration::from_millis(60));
                 let line = station.emergency_stop().line();
                 out(true, &line);
@@ -164,7 +170,7 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                 out(opts.verbose, &line);
                 report.faults.push(line);
                 retries += 1;
-                if retries > 3 {
+                if retries > 4 {
                     station.send(Command::Stop);
                     anyhow::bail!("cycle {} failed {retries} times; giving up", cycle + 1);
                 }
@@ -172,9 +178,19 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                     // The simulated operator puts in an empty sorting box.
                     station.send(Command::ReplaceBox);
                 }
-                station.send(Command::AcknowledgeFault);
-                ready_for_trigger = true;
+                after_fault = true;
             }
+            Event::Status { mode, acknowledged, .. } if acknowledged == acks_sent => match mode {
+                crate::station::Mode::Faulted { .. } => {
+                    station.send(Command::AcknowledgeFault);
+                    acks_sent += 1;
+                }
+                crate::station::Mode::Ready if after_fault => {
+                    after_fault = false;
+                    ready_for_trigger = true;
+                }
+                _ => {}
+            },
             Event::HeldCubeQuestion { label, slot } => {
                 // The simulated operator looks: is that cube in its slot?
                 let tag = Database::open_read_only(&opts.db)
@@ -218,6 +234,9 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                     (d, Some(why)) => format!(", sent to {d}: {why}"),
                 };
                 out(opts.verbose, &format!("{label} {}{first}{to}", result.verdict));
+            }
+            Event::CubeSorted { label, destination: Destination::Slot(n) } => {
+                out(opts.verbose, &format!("{label} → slot {n}"))
             }
             Event::CubeSorted { label, destination } => out(opts.verbose, &format!("{label} → {destination} box")),
             Event::CubeFlagged { label, note } => out(opts.verbose, &format!("{label} flagged: {note}")),

@@ -186,7 +186,7 @@ impl World {
     pub fn moved(&mut self, op: u8) {
         self.moves += 1;
         self.half_steps += if op == 1 { 1 } else { 2 };
-        if self.half_steps % 2 != 0 {
+        if !self.half_steps.is_multiple_of(2) {
             return;
         }
         // The cube that reached point 2 rolls (or not) on the way.
@@ -605,6 +605,9 @@ pub struct SimOptions {
     pub db: Option<PathBuf>,
 }
 
+/// The simulated world, shared by the simulated devices and the checks of a run.
+pub type SharedWorld = Arc<Mutex<World>>;
+
 /// The simulation's side of the controller's hooks.
 pub struct SimHooks {
     pub faults: Arc<SimFaults>,
@@ -661,10 +664,7 @@ pub fn hold_write_lock(db: &std::path::Path, hold: Duration) -> Result<(), Strin
 /// The station's devices: the simulated station when the configuration says `simulate = true`,
 /// otherwise the hardware (`station::devices::open`). The world comes back for checks of where
 /// the cubes physically went.
-pub fn open_devices(
-    cfg: &StationConfig,
-    sim: &SimOptions,
-) -> Result<(Devices, Option<Arc<Mutex<World>>>), DeviceError> {
+pub fn open_devices(cfg: &StationConfig, sim: &SimOptions) -> Result<(Devices, Option<SharedWorld>), DeviceError> {
     if !cfg.simulate {
         return crate::station::devices::open(cfg).map(|d| (d, None));
     }

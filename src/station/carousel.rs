@@ -132,7 +132,7 @@ impl Carousel {
 /// A face's four quantities in the face's own frame (independent of the orientation it lay in):
 /// `[size_u, size_v, hole_u, hole_v]`.
 pub fn face_frame_quad(m: &FaceMeasurement) -> [f64; 4] {
-    if m.orientation % 2 == 0 {
+    if m.orientation.is_multiple_of(2) {
         [m.size_x_mm, m.size_y_mm, m.x_hole_mm, m.y_hole_mm]
     } else {
         [m.size_y_mm, m.size_x_mm, m.y_hole_mm, m.x_hole_mm]

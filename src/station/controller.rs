@@ -168,6 +168,7 @@ pub fn spawn_with_waker(
         arm_cube: None,
         arm_slot: None,
         box_full_for: None,
+        acknowledged: 0,
     };
     let thread = std::thread::Builder::new()
         .name("station-controller".into())
@@ -216,6 +217,8 @@ struct Controller {
     arm_slot: Option<u8>,
     /// The cube whose slot was full at the last try (a second try sends it to the defective box).
     box_full_for: Option<i64>,
+    /// AcknowledgeFault commands processed.
+    acknowledged: u64,
 }
 
 /// Analyses one frame and applies the calibration of its configuration.
@@ -259,6 +262,9 @@ pub const PREVIEW_SIDE_PX: usize = 480;
 
 /// One camera's capture: the frame and its preview, or the error.
 type Shot = (usize, Result<(Frame, crate::frame::Preview), crate::hardware::CameraError>);
+
+/// The frames of one capture, by camera.
+type Frames = Vec<(usize, Arc<Frame>)>;
 
 /// A cube's frames to save: its database id, label and frames by camera.
 type Archive = (i64, String, Vec<(usize, Arc<Frame>)>);
@@ -311,6 +317,7 @@ impl Controller {
             cycle: self.cycle,
             board: self.board_version.clone(),
             carousel: self.carousel.labels_by_position(),
+            acknowledged: self.acknowledged,
         });
     }
 
@@ -359,7 +366,10 @@ impl Controller {
                 Command::Pause if self.mode == Mode::Ready => self.mode = Mode::Paused,
                 Command::Resume if self.mode == Mode::Paused => self.mode = Mode::Ready,
                 Command::Pause | Command::Resume => {}
-                Command::AcknowledgeFault => self.acknowledge(),
+                Command::AcknowledgeFault => {
+                    self.acknowledged += 1;
+                    self.acknowledge()
+                }
                 Command::EmergencyStop(report) => self.emergency_stopped(report),
                 Command::Home => {
                     self.home("taken off the carousel at a Home command: reinspect");
@@ -519,7 +529,7 @@ impl Controller {
     }
 
     /// Step 2: both imaging points at once (only the cameras whose point has a cube).
-    fn capture(&mut self) -> Step<(Vec<(usize, Arc<Frame>)>, Truths)> {
+    fn capture(&mut self) -> Step<(Frames, Truths)> {
         let p1 = self.carousel.at(POINT1_POSITION).is_some();
         let p2 = self.carousel.at(POINT2_POSITION).is_some();
         let mut frames: Vec<(usize, Arc<Frame>)> = Vec::new();

@@ -1,5 +1,5 @@
 //! The station: one controller thread (`station-controller`) owns the devices, takes [`Command`]s
-//! and sends [`Event`]s over channels. The GUI and the headless runner ([`runner`]) are its clients.
+//! and sends [`Event`]s over channels. The GUI and the headless runner (`sim::runner`) are its clients.
 //!
 //! A cycle (one Trigger): load a cube on the platform at the load position (the operator did it, or
 //! the simulated operator does) → capture at both imaging points at once → analyse the three
@@ -107,6 +107,9 @@ pub enum Event {
         cycle: u64,
         board: String,
         carousel: Vec<Option<String>>,
+        /// AcknowledgeFault commands processed so far (a client that acknowledges knows which
+        /// status answers its acknowledgement).
+        acknowledged: u64,
     },
     FramesCaptured {
         cycle: u64,
