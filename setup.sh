@@ -22,6 +22,7 @@ SYSTEM_PACKAGES=(
   avr-libc
   libelf-dev      # simavr, which runs the firmware in tests
   python3-venv    # venv for the official xArm SDK used as a protocol test client
+  postgresql      # the fleet's central database; the tests start throwaway clusters of it
 )
 
 log() { printf '\033[1;34m[setup]\033[0m %s\n' "$*" >&2; }

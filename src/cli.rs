@@ -112,6 +112,9 @@ pub enum Command {
     /// The robot arm.
     #[command(subcommand)]
     Arm(ArmCommand),
+    /// The fleet's central PostgreSQL database: create it, push a station's record, report.
+    #[command(subcommand)]
+    Fleet(FleetCommand),
     /// Open the operator application (the default without arguments).
     Gui {
         /// The station configuration.
@@ -140,6 +143,50 @@ pub enum Command {
         /// Criteria the other limits are taken from.
         #[arg(long)]
         criteria: Option<PathBuf>,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum FleetCommand {
+    /// Create the central database's schema, the group roles and a login role per station; print
+    /// the grants made.
+    Init {
+        /// An administrator's URL (postgres://USER@HOST:PORT/DATABASE); the database is created if missing.
+        #[arg(long, value_name = "URL")]
+        central: String,
+        /// A station to create a role for. Repeatable.
+        #[arg(long)]
+        station: Vec<String>,
+        /// host:port:database:user:password lines: the URL's password and each station role's.
+        #[arg(long)]
+        passfile: Option<PathBuf>,
+    },
+    /// Push what a station's database holds that the central one has not; exit 0 when nothing is
+    /// left, 1 when the server cannot be reached.
+    Sync {
+        #[arg(long)]
+        db: PathBuf,
+        #[arg(long, value_name = "URL")]
+        central: String,
+        #[arg(long)]
+        passfile: Option<PathBuf>,
+    },
+    /// A line per station (cubes, verdicts, last seen, pending) and a fleet total.
+    Status {
+        #[arg(long, value_name = "URL")]
+        central: String,
+        #[arg(long)]
+        passfile: Option<PathBuf>,
+    },
+    /// Cubes available for assembly in each of the 48 categories across the fleet.
+    Inventory {
+        #[arg(long, value_name = "URL")]
+        central: String,
+        #[arg(long)]
+        passfile: Option<PathBuf>,
+        /// Also write category,cubes as CSV.
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
 }
 
@@ -193,6 +240,12 @@ pub struct RunArgs {
     /// Sort with the xArm into the 48-slot box instead of the valve (simulated arm on 127.0.0.1).
     #[arg(long)]
     pub robot: bool,
+    /// This station's name in the fleet (default: [station] name).
+    #[arg(long)]
+    pub station: Option<String>,
+    /// Forward the record to this central PostgreSQL database (default: [central] url).
+    #[arg(long, value_name = "URL")]
+    pub central: Option<String>,
     /// Only the summary line.
     #[arg(long, short)]
     pub quiet: bool,
@@ -354,6 +407,7 @@ pub fn main() -> ExitCode {
         (Some(Command::SimArm { control_port, report_port, speed, inject }), None) => {
             run_sim_arm(control_port, report_port, speed, &inject)
         }
+        (Some(Command::Fleet(f)), None) => run_fleet(f),
         (Some(Command::Arm(ArmCommand::Check { host, control_port, report_port })), None) => {
             run_arm_check(&host, control_port, report_port)
         }
@@ -508,8 +562,21 @@ fn run_station(a: RunArgs) -> anyhow::Result<ExitCode> {
         .map(|s| runner::parse_run_injection(s))
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| anyhow::anyhow!("--inject {e}"))?;
+    if let Some(s) = a.station {
+        cfg.station.name = s;
+    }
+    crate::fleet::check_station_name(&cfg.station.name)?;
+    if let Some(u) = a.central {
+        cfg.central.url = u;
+    }
+    let central = if cfg.central.url.is_empty() {
+        None
+    } else {
+        let passfile = (!cfg.central.passfile.as_os_str().is_empty()).then_some(cfg.central.passfile.as_path());
+        Some(crate::fleet::Central::parse(&cfg.central.url, passfile)?)
+    };
     let db = a.db.unwrap_or_else(|| cfg.storage.database.clone());
-    let opts = runner::RunOptions { cubes: a.cubes, db, inject, verbose: !a.quiet };
+    let opts = runner::RunOptions { cubes: a.cubes, db, inject, verbose: !a.quiet, central };
     let report = runner::run(&cfg, &opts)?;
     for m in &report.misplaced {
         eprintln!("misplaced: {m}");
@@ -545,8 +612,15 @@ fn run_station(a: RunArgs) -> anyhow::Result<ExitCode> {
         let used = report.slots.iter().filter(|n| **n > 0).count();
         eprintln!(
             "robot: {picked} cubes placed into {used} of 48 slots; {} rejected into the defective box ({:.1} %)",
-            report.counts.defective,
-            100.0 * report.counts.defective as f64 / report.counts.cubes.max(1) as f64
+            report.counts.in_box[2],
+            100.0 * report.counts.in_box[2] as f64 / report.counts.cubes.max(1) as f64
+        );
+    }
+    if let Some(c) = &report.central {
+        let why = c.last_error.as_deref().map(|e| format!(" (last error: {e})")).unwrap_or_default();
+        println!(
+            "central: {} rows sent, {} pending (at most {} during the run){why}",
+            c.rows_sent, c.pending, c.max_pending
         );
     }
     println!("{}", report.line());
@@ -893,4 +967,67 @@ fn run_reproducibility(a: ReproArgs) -> anyhow::Result<ExitCode> {
         r.mean_before_um, r.mean_after_um, r.cubes, r.configurations
     );
     Ok(ExitCode::SUCCESS)
+}
+
+fn run_fleet(f: FleetCommand) -> anyhow::Result<ExitCode> {
+    use crate::fleet::{Central, Forwarder};
+    match f {
+        FleetCommand::Init { central, station, passfile } => {
+            let c = Central::parse(&central, passfile.as_deref())?;
+            let grants = crate::fleet::init(&c, &station, passfile.as_deref())?;
+            println!("central database {} ready: schema, roles cubeqc_station and cubeqc_reader", c.shown);
+            for g in grants {
+                println!("{};", g.split_whitespace().collect::<Vec<_>>().join(" "));
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        FleetCommand::Sync { db, central, passfile } => {
+            let c = Central::parse(&central, passfile.as_deref())?;
+            let local = crate::station::db::Database::open_read_only(&db)?;
+            let station = local.station_name()?.ok_or_else(|| {
+                anyhow::anyhow!("{}: no station has run on this database yet: nothing to push", db.display())
+            })?;
+            drop(local);
+            let mut fw = Forwarder::new(&station, &db, c)?;
+            match fw.sync(None) {
+                Ok(rows) => {
+                    println!("station {station}: {rows} rows pushed, 0 pending");
+                    Ok(ExitCode::SUCCESS)
+                }
+                Err(e @ (crate::fleet::FleetError::Server { .. } | crate::fleet::FleetError::WrongRole { .. })) => {
+                    let pending = fw.pending().unwrap_or(0);
+                    eprintln!("cubeqc: {e}");
+                    println!("station {station}: {pending} rows pending");
+                    Ok(ExitCode::from(1))
+                }
+                Err(e) => Err(e.into()),
+            }
+        }
+        FleetCommand::Status { central, passfile } => {
+            let c = Central::parse(&central, passfile.as_deref())?;
+            let rows = crate::fleet::fleet_status(&c)?;
+            for s in &rows {
+                println!(
+                    "station {}: {} cubes, {} acceptable, {} reinspect, {} defective, last seen {}, pending {}",
+                    s.name, s.cubes, s.acceptable, s.reinspect, s.defective, s.last_seen, s.pending
+                );
+            }
+            println!("fleet: {} stations, {} cubes", rows.len(), rows.iter().map(|s| s.cubes).sum::<i64>());
+            Ok(ExitCode::SUCCESS)
+        }
+        FleetCommand::Inventory { central, passfile, out } => {
+            let c = Central::parse(&central, passfile.as_deref())?;
+            let inv = crate::fleet::fleet_inventory(&c)?;
+            let mut csv = String::from("category,cubes\n");
+            for (i, n) in inv.iter().enumerate() {
+                println!("category {:2}: {n}", i + 1);
+                csv.push_str(&format!("{},{n}\n", i + 1));
+            }
+            println!("inventory: {} cubes in 48 categories", inv.iter().sum::<i64>());
+            if let Some(p) = out {
+                crate::config::write_atomic(&p, csv.as_bytes()).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+    }
 }

@@ -11,6 +11,7 @@ pub mod classify;
 pub mod cli;
 pub mod compare;
 pub mod config;
+pub mod fleet;
 pub mod frame;
 pub mod gui;
 pub mod hardware;

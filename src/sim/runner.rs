@@ -39,6 +39,8 @@ pub struct RunOptions {
     pub inject: Vec<(RunInjection, u64)>,
     /// Print a line per cube.
     pub verbose: bool,
+    /// Forward the record to the fleet's central database while the run goes on.
+    pub central: Option<crate::fleet::Central>,
 }
 
 /// What a headless run did.
@@ -64,6 +66,8 @@ pub struct RunReport {
     pub slots: Vec<usize>,
     /// The `emergency stop: …` lines.
     pub estops: Vec<String>,
+    /// Replication to the central database, when configured: its state at the end.
+    pub central: Option<crate::fleet::ReplicationStatus>,
 }
 
 impl RunReport {
@@ -97,6 +101,15 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
     let started = Instant::now();
     let (devices, world) = open_devices(cfg, &SimOptions { cubes: Some(opts.cubes), db: Some(opts.db.clone()) })?;
     let station = controller::spawn(cfg.clone(), devices, &opts.db)?;
+    let replication = match &opts.central {
+        Some(c) => Some(crate::fleet::Replication::start(crate::fleet::Forwarder::new(
+            &cfg.station.name,
+            &opts.db,
+            c.clone(),
+        )?)?),
+        None => None,
+    };
+    let mut last_pending_shown = Instant::now();
     let mut report = RunReport::default();
     let mut inject: BTreeMap<u64, Vec<Injection>> = BTreeMap::new();
     let mut estop_at: Vec<u64> = Vec::new();
@@ -138,6 +151,14 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
             Ok(e) => e,
             Err(_) => anyhow::bail!("the station sent nothing for {} s (cycle {})", wait.as_secs(), cycle + 1),
         };
+        if let Some(r) = replication.as_ref().filter(|_| last_pending_shown.elapsed() > Duration::from_secs(5)) {
+            last_pending_shown = Instant::now();
+            let s = r.status();
+            if s.pending > 0 || !s.connected {
+                let why = s.last_error.as_deref().map(|e| format!(" ({e})")).unwrap_or_default();
+                out(opts.verbose, &format!("central: {} rows pending{why}", s.pending));
+            }
+        }
         match ev {
             // The operator presses EMERGENCY STOP while the arm moves (in that cycle, or the first
             // one after it in which the arm picks) …
@@ -260,6 +281,7 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
         }
     };
     station.join();
+    report.central = replication.map(|r| r.finish());
     let (run, counts) = stopped;
     report.run = run;
     report.counts = counts;

@@ -19,6 +19,32 @@ pub struct StationConfig {
     pub analysis: AnalysisFiles,
     pub sim: SimStationConfig,
     pub robot: RobotConfig,
+    pub station: StationIdentity,
+    pub central: CentralConfig,
+}
+
+/// Who this station is in a fleet.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct StationIdentity {
+    /// The station's name: part of every cube's key in the central database, and its role there.
+    pub name: String,
+}
+
+impl Default for StationIdentity {
+    fn default() -> Self {
+        Self { name: "station1".into() }
+    }
+}
+
+/// The fleet's central PostgreSQL database (none: the station keeps its record locally only).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CentralConfig {
+    /// `postgres://ROLE[:PASSWORD]@HOST[:PORT]/DATABASE`; empty: no central database.
+    pub url: String,
+    /// A `PGPASSFILE`-style file for the password when the URL has none.
+    pub passfile: std::path::PathBuf,
 }
 
 /// The xArm 6 that picks good cubes at the stage and places them into the 48-slot box.
@@ -182,6 +208,8 @@ impl Default for StationConfig {
             analysis: AnalysisFiles::default(),
             sim: SimStationConfig::default(),
             robot: RobotConfig::default(),
+            station: StationIdentity::default(),
+            central: CentralConfig::default(),
         }
     }
 }

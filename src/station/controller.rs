@@ -130,6 +130,7 @@ pub fn spawn_with_waker(
     };
     let lease = Lease::acquire(db_path)?;
     let mut db = Database::open_with_timeout(db_path, Duration::from_millis(cfg.storage.busy_timeout_ms))?;
+    db.claim_station(&cfg.station.name)?;
     let recovered = db.recover(&lease)?;
     let config_json = serde_json::to_string(&cfg).unwrap_or_default();
     let run = db.start_run(devices.mode, &config_json, &lease.owner.to_string())?;

@@ -29,6 +29,8 @@ pub enum DbError {
     NeedsMigration { path: String, found: i64, supported: i64 },
     #[error("results database {path}: no cube {what}")]
     NoSuchCube { path: String, what: String },
+    #[error("results database {path} belongs to station {owner}, not {wanted}: give each station its own database")]
+    OtherStation { path: String, owner: String, wanted: String },
 }
 
 impl DbError {
@@ -124,6 +126,60 @@ const MIGRATIONS: &[&str] = &[
     "ALTER TABLE cubes RENAME COLUMN box TO destination;
     ALTER TABLE cubes ADD COLUMN destination_reason TEXT;  -- record::Detour, when it differs from the verdict
     ALTER TABLE runs ADD COLUMN owner TEXT;                 -- pid@host of the process that ran it",
+    // Version 5: change tracking for the central database (`fleet`): one counter, a `change_seq`
+    // on every replicated row set by triggers in the writing transaction; the station's name.
+    "CREATE TABLE sync_counter (n INTEGER NOT NULL);
+    INSERT INTO sync_counter VALUES (0);
+    CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+    ALTER TABLE runs ADD COLUMN change_seq INTEGER;
+    UPDATE runs SET change_seq = id + (SELECT n FROM sync_counter);
+    UPDATE sync_counter SET n = n + (SELECT COALESCE(MAX(id), 0) FROM runs);
+    CREATE INDEX runs_change_seq ON runs(change_seq);
+    CREATE TRIGGER runs_seq_insert AFTER INSERT ON runs BEGIN
+        UPDATE sync_counter SET n = n + 1;
+        UPDATE runs SET change_seq = (SELECT n FROM sync_counter) WHERE id = NEW.id;
+    END;
+    CREATE TRIGGER runs_seq_update AFTER UPDATE ON runs WHEN NEW.change_seq IS OLD.change_seq BEGIN
+        UPDATE sync_counter SET n = n + 1;
+        UPDATE runs SET change_seq = (SELECT n FROM sync_counter) WHERE id = NEW.id;
+    END;
+    ALTER TABLE cubes ADD COLUMN change_seq INTEGER;
+    UPDATE cubes SET change_seq = id + (SELECT n FROM sync_counter);
+    UPDATE sync_counter SET n = n + (SELECT COALESCE(MAX(id), 0) FROM cubes);
+    CREATE INDEX cubes_change_seq ON cubes(change_seq);
+    CREATE TRIGGER cubes_seq_insert AFTER INSERT ON cubes BEGIN
+        UPDATE sync_counter SET n = n + 1;
+        UPDATE cubes SET change_seq = (SELECT n FROM sync_counter) WHERE id = NEW.id;
+    END;
+    CREATE TRIGGER cubes_seq_update AFTER UPDATE ON cubes WHEN NEW.change_seq IS OLD.change_seq BEGIN
+        UPDATE sync_counter SET n = n + 1;
+        UPDATE cubes SET change_seq = (SELECT n FROM sync_counter) WHERE id = NEW.id;
+    END;
+    ALTER TABLE decisions ADD COLUMN change_seq INTEGER;
+    UPDATE decisions SET change_seq = id + (SELECT n FROM sync_counter);
+    UPDATE sync_counter SET n = n + (SELECT COALESCE(MAX(id), 0) FROM decisions);
+    CREATE INDEX decisions_change_seq ON decisions(change_seq);
+    CREATE TRIGGER decisions_seq_insert AFTER INSERT ON decisions BEGIN
+        UPDATE sync_counter SET n = n + 1;
+        UPDATE decisions SET change_seq = (SELECT n FROM sync_counter) WHERE id = NEW.id;
+    END;
+    CREATE TRIGGER decisions_seq_update AFTER UPDATE ON decisions WHEN NEW.change_seq IS OLD.change_seq BEGIN
+        UPDATE sync_counter SET n = n + 1;
+        UPDATE decisions SET change_seq = (SELECT n FROM sync_counter) WHERE id = NEW.id;
+    END;
+    ALTER TABLE events ADD COLUMN change_seq INTEGER;
+    UPDATE events SET change_seq = id + (SELECT n FROM sync_counter);
+    UPDATE sync_counter SET n = n + (SELECT COALESCE(MAX(id), 0) FROM events);
+    CREATE INDEX events_change_seq ON events(change_seq);
+    CREATE TRIGGER events_seq_insert AFTER INSERT ON events BEGIN
+        UPDATE sync_counter SET n = n + 1;
+        UPDATE events SET change_seq = (SELECT n FROM sync_counter) WHERE id = NEW.id;
+    END;
+    CREATE TRIGGER events_seq_update AFTER UPDATE ON events WHEN NEW.change_seq IS OLD.change_seq BEGIN
+        UPDATE sync_counter SET n = n + 1;
+        UPDATE events SET change_seq = (SELECT n FROM sync_counter) WHERE id = NEW.id;
+    END;
+    ",
 ];
 
 /// Rust steps after a migration's SQL, by the version they lead to.
@@ -335,6 +391,84 @@ pub struct CubeRow {
     pub destination: Option<Destination>,
     pub detour: Option<Detour>,
     pub note: Option<String>,
+}
+
+/// A run as replicated.
+#[derive(Clone, Debug)]
+pub struct SyncRun {
+    pub id: i64,
+    pub started_utc: String,
+    pub ended_utc: Option<String>,
+    pub status: RunStatus,
+    pub mode: String,
+    pub software: String,
+    pub owner: Option<String>,
+    pub config: String,
+}
+
+/// A cube as replicated, with its faces.
+#[derive(Clone, Debug)]
+pub struct SyncCube {
+    pub id: i64,
+    pub run: i64,
+    pub label: String,
+    pub seq: i64,
+    pub platform: i64,
+    pub tag: Option<String>,
+    pub state: CubeState,
+    pub verdict: Option<Verdict>,
+    pub reasons: Option<String>,
+    pub category: Option<u8>,
+    pub z_face: Option<u8>,
+    pub no_roll: bool,
+    pub destination: Option<Destination>,
+    pub detour: Option<Detour>,
+    pub note: Option<String>,
+    pub loaded_utc: String,
+    pub classified_utc: Option<String>,
+    pub sorted_utc: Option<String>,
+    pub faces: Vec<FaceRow>,
+}
+
+#[derive(Clone, Debug)]
+pub struct SyncDecision {
+    pub id: i64,
+    pub cube: i64,
+    pub utc: String,
+    pub user: String,
+    pub decision: Decision,
+    pub note: String,
+}
+
+#[derive(Clone, Debug)]
+pub struct SyncEvent {
+    pub id: i64,
+    pub run: Option<i64>,
+    pub utc: String,
+    pub station_ms: i64,
+    pub kind: String,
+    pub text: String,
+}
+
+/// The rows changed after a mark, complete up to `up_to` (every change with a sequence number
+/// ≤ `up_to` is in the batch or was in an earlier one).
+#[derive(Clone, Debug, Default)]
+pub struct SyncBatch {
+    pub runs: Vec<SyncRun>,
+    pub cubes: Vec<SyncCube>,
+    pub decisions: Vec<SyncDecision>,
+    pub events: Vec<SyncEvent>,
+    pub up_to: i64,
+}
+
+impl SyncBatch {
+    pub fn len(&self) -> usize {
+        self.runs.len() + self.cubes.len() + self.decisions.len() + self.events.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
 }
 
 pub struct Database {
@@ -953,6 +1087,235 @@ impl Database {
         Ok(n)
     }
 
+    /// The station this database belongs to, once one has claimed it.
+    pub fn station_name(&self) -> Result<Option<String>, DbError> {
+        self.conn
+            .query_row("SELECT value FROM meta WHERE key = 'station'", [], |r| r.get(0))
+            .optional()
+            .map_err(self.err())
+    }
+
+    /// Records `name` as this database's station, or refuses when another station owns it.
+    pub fn claim_station(&self, name: &str) -> Result<(), DbError> {
+        match self.station_name()? {
+            Some(owner) if owner != name => {
+                Err(DbError::OtherStation { path: self.path.clone(), owner, wanted: name.to_string() })
+            }
+            Some(_) => Ok(()),
+            None => {
+                self.conn
+                    .execute("INSERT INTO meta (key, value) VALUES ('station', ?1)", [name])
+                    .map_err(self.err())?;
+                Ok(())
+            }
+        }
+    }
+
+    /// Replicated rows changed after `mark` (see [`SyncBatch`]); at most `limit` per table.
+    pub fn changes_since(&self, mark: i64, limit: usize) -> Result<SyncBatch, DbError> {
+        let e = self.err();
+        let lim = limit as i64;
+        let mut seqs: Vec<(i64, bool)> = Vec::new(); // (last seq, table hit the limit)
+        let mut b = SyncBatch::default();
+        let runs = {
+            let mut st = self
+                .conn
+                .prepare(
+                    "SELECT id, started_utc, ended_utc, status, mode, software, owner, config, change_seq FROM runs
+                     WHERE change_seq > ?1 ORDER BY change_seq LIMIT ?2",
+                )
+                .map_err(&e)?;
+            let rows = st
+                .query_map(params![mark, lim], |r| {
+                    Ok((
+                        SyncRun {
+                            id: r.get(0)?,
+                            started_utc: r.get(1)?,
+                            ended_utc: r.get(2)?,
+                            status: r.get(3)?,
+                            mode: r.get(4)?,
+                            software: r.get(5)?,
+                            owner: r.get(6)?,
+                            config: r.get(7)?,
+                        },
+                        r.get::<_, i64>(8)?,
+                    ))
+                })
+                .map_err(&e)?;
+            let rows: Vec<(SyncRun, i64)> = rows.collect::<Result<_, _>>().map_err(&e)?;
+            if let Some(last) = rows.last() {
+                seqs.push((last.1, rows.len() as i64 == lim));
+            }
+            rows
+        };
+        let cubes: Vec<(SyncCube, i64)> = {
+            let mut st = self
+                .conn
+                .prepare(
+                    "SELECT id, run_id, label, seq, platform, tag, state, verdict, reasons, category, z_face, no_roll,
+                       destination, destination_reason, note, loaded_utc, classified_utc, sorted_utc, change_seq
+                     FROM cubes WHERE change_seq > ?1 ORDER BY change_seq LIMIT ?2",
+                )
+                .map_err(&e)?;
+            let rows = st
+                .query_map(params![mark, lim], |r| {
+                    Ok((
+                        SyncCube {
+                            id: r.get(0)?,
+                            run: r.get(1)?,
+                            label: r.get(2)?,
+                            seq: r.get(3)?,
+                            platform: r.get(4)?,
+                            tag: r.get(5)?,
+                            state: r.get(6)?,
+                            verdict: r.get(7)?,
+                            reasons: r.get(8)?,
+                            category: r.get(9)?,
+                            z_face: r.get(10)?,
+                            no_roll: r.get(11)?,
+                            destination: r.get(12)?,
+                            detour: r.get(13)?,
+                            note: r.get(14)?,
+                            loaded_utc: r.get(15)?,
+                            classified_utc: r.get(16)?,
+                            sorted_utc: r.get(17)?,
+                            faces: Vec::new(),
+                        },
+                        r.get::<_, i64>(18)?,
+                    ))
+                })
+                .map_err(&e)?;
+            rows.collect::<Result<_, _>>().map_err(&e)?
+        };
+        if let Some(last) = cubes.last() {
+            seqs.push((last.1, cubes.len() as i64 == lim));
+        }
+        let decisions: Vec<(SyncDecision, i64)> = {
+            let mut st = self
+                .conn
+                .prepare(
+                    "SELECT id, cube_id, utc, user, decision, note, change_seq FROM decisions
+                     WHERE change_seq > ?1 ORDER BY change_seq LIMIT ?2",
+                )
+                .map_err(&e)?;
+            let rows = st
+                .query_map(params![mark, lim], |r| {
+                    Ok((
+                        SyncDecision {
+                            id: r.get(0)?,
+                            cube: r.get(1)?,
+                            utc: r.get(2)?,
+                            user: r.get(3)?,
+                            decision: r.get(4)?,
+                            note: r.get(5)?,
+                        },
+                        r.get::<_, i64>(6)?,
+                    ))
+                })
+                .map_err(&e)?;
+            rows.collect::<Result<_, _>>().map_err(&e)?
+        };
+        if let Some(last) = decisions.last() {
+            seqs.push((last.1, decisions.len() as i64 == lim));
+        }
+        let events: Vec<(SyncEvent, i64)> = {
+            let mut st = self
+                .conn
+                .prepare(
+                    "SELECT id, run_id, utc, station_ms, kind, text, change_seq FROM events
+                     WHERE change_seq > ?1 ORDER BY change_seq LIMIT ?2",
+                )
+                .map_err(&e)?;
+            let rows = st
+                .query_map(params![mark, lim], |r| {
+                    Ok((
+                        SyncEvent {
+                            id: r.get(0)?,
+                            run: r.get(1)?,
+                            utc: r.get(2)?,
+                            station_ms: r.get(3)?,
+                            kind: r.get(4)?,
+                            text: r.get(5)?,
+                        },
+                        r.get::<_, i64>(6)?,
+                    ))
+                })
+                .map_err(&e)?;
+            rows.collect::<Result<_, _>>().map_err(&e)?
+        };
+        if let Some(last) = events.last() {
+            seqs.push((last.1, events.len() as i64 == lim));
+        }
+        // Complete up to the smallest last sequence of a table that hit its limit, else everything.
+        let up_to = seqs
+            .iter()
+            .filter(|(_, full)| *full)
+            .map(|(s, _)| *s)
+            .min()
+            .unwrap_or_else(|| seqs.iter().map(|(s, _)| *s).max().unwrap_or(mark));
+        b.runs = runs.into_iter().filter(|(_, s)| *s <= up_to).map(|(r, _)| r).collect();
+        b.cubes = cubes.into_iter().filter(|(_, s)| *s <= up_to).map(|(c, _)| c).collect();
+        b.decisions = decisions.into_iter().filter(|(_, s)| *s <= up_to).map(|(d, _)| d).collect();
+        b.events = events.into_iter().filter(|(_, s)| *s <= up_to).map(|(v, _)| v).collect();
+        b.up_to = up_to;
+        for c in b.cubes.iter_mut() {
+            c.faces = self.face_rows(c.id)?;
+        }
+        Ok(b)
+    }
+
+    /// The stored faces of a cube as rows.
+    fn face_rows(&self, cube: i64) -> Result<Vec<FaceRow>, DbError> {
+        let mut st = self
+            .conn
+            .prepare(
+                "SELECT face, camera, platform, orientation, status, COALESCE(reason, ''), x_hole_mm, y_hole_mm,
+                   size_x_mm, size_y_mm, raw_x_hole_mm, raw_y_hole_mm, raw_size_x_mm, raw_size_y_mm, p_bump,
+                   hole_d_mm, tilt_rad, image
+                 FROM faces WHERE cube_id = ?1 ORDER BY camera",
+            )
+            .map_err(self.err())?;
+        let quad = |r: &rusqlite::Row, i: usize| -> rusqlite::Result<Option<[f64; 4]>> {
+            let v: [Option<f64>; 4] = [r.get(i)?, r.get(i + 1)?, r.get(i + 2)?, r.get(i + 3)?];
+            Ok(match v {
+                [Some(a), Some(b), Some(c), Some(d)] => Some([a, b, c, d]),
+                _ => None,
+            })
+        };
+        let rows = st
+            .query_map([cube], |r| {
+                Ok(FaceRow {
+                    face: r.get(0)?,
+                    camera: r.get::<_, i64>(1)? as usize,
+                    platform: r.get::<_, i64>(2)? as usize,
+                    orientation: r.get(3)?,
+                    status: r.get(4)?,
+                    reason: r.get(5)?,
+                    values_mm: quad(r, 6)?,
+                    raw_mm: quad(r, 10)?,
+                    p_bump: r.get(14)?,
+                    hole_d_mm: r.get(15)?,
+                    tilt_rad: r.get(16)?,
+                    image: r.get(17)?,
+                })
+            })
+            .map_err(self.err())?;
+        rows.collect::<Result<_, _>>().map_err(self.err())
+    }
+
+    /// Replicated rows changed after `mark`.
+    pub fn changes_pending(&self, mark: i64) -> Result<u64, DbError> {
+        self.conn
+            .query_row(
+                "SELECT (SELECT COUNT(*) FROM runs WHERE change_seq > ?1) + (SELECT COUNT(*) FROM cubes WHERE change_seq > ?1)
+                   + (SELECT COUNT(*) FROM decisions WHERE change_seq > ?1) + (SELECT COUNT(*) FROM events WHERE change_seq > ?1)",
+                [mark],
+                |r| r.get::<_, i64>(0),
+            )
+            .map(|n| n as u64)
+            .map_err(self.err())
+    }
+
     /// Cubes in a slot of the sorting box now.
     pub fn slot_count(&self, category: u8) -> Result<u32, DbError> {
         self.conn
@@ -1227,7 +1590,7 @@ mod tests {
             }
         }
         let db = Database::open(&path).unwrap();
-        assert_eq!(db.schema_version().unwrap(), 4);
+        assert_eq!(db.schema_version().unwrap(), MIGRATIONS.len() as i64);
         let rows = db.cubes(None).unwrap();
         let got: Vec<_> = rows.iter().map(|c| (c.verdict, c.destination, c.detour)).collect();
         assert_eq!(
@@ -1240,5 +1603,36 @@ mod tests {
         );
         let c = db.counts(Some(1)).unwrap();
         assert_eq!((c.acceptable, c.reinspect, c.defective, c.placed()), (1, 2, 0, 2));
+    }
+
+    #[test]
+    fn changes_are_numbered_in_commit_order_and_batches_are_complete_up_to_their_mark() {
+        let db = Database::in_memory().unwrap();
+        let run = db.start_run("simulated", "{}", "me").unwrap();
+        let a = db.insert_cube(run, 1, "1-00001", 1, None, None).unwrap();
+        let b = db.insert_cube(run, 2, "1-00002", 2, None, None).unwrap();
+        db.event(Some(run), 5, "start", "hello").unwrap();
+        // run, a, b, event: four changes.
+        let all = db.changes_since(0, 100).unwrap();
+        assert_eq!((all.runs.len(), all.cubes.len(), all.events.len(), all.up_to), (1, 2, 1, 4));
+        assert_eq!(db.changes_pending(0).unwrap(), 4);
+        assert_eq!(db.changes_pending(all.up_to).unwrap(), 0);
+        // An update renumbers the row: it is pending again, once.
+        db.flag(a, "test").unwrap();
+        assert_eq!(db.changes_pending(4).unwrap(), 1);
+        let next = db.changes_since(4, 100).unwrap();
+        assert_eq!((next.cubes.len(), next.cubes[0].state, next.up_to), (1, CubeState::Flagged, 5));
+        // With one row per table the batch stops at the smallest last number of a full table: the
+        // run (1), so that nothing numbered ≤ up_to is left out.
+        let small = db.changes_since(0, 1).unwrap();
+        assert_eq!((small.up_to, small.runs.len(), small.cubes.len(), small.events.len()), (1, 1, 0, 0));
+        let rest = db.changes_since(small.up_to, 1).unwrap();
+        assert_eq!((rest.up_to, rest.cubes.len()), (3, 1), "b (3) comes before a's new number (5)");
+        assert_eq!(rest.cubes[0].id, b);
+        // The station's name is claimed once.
+        db.claim_station("st1").unwrap();
+        db.claim_station("st1").unwrap();
+        let e = db.claim_station("st2").unwrap_err().to_string();
+        assert!(e.contains("belongs to station st1, not st2"), "{e}");
     }
 }

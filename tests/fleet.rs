@@ -1,0 +1,168 @@
+//! The fleet against a real PostgreSQL server that the tests start themselves (a throwaway cluster
+//! in a temporary folder on 127.0.0.1, see `cubeqc::fleet::throwaway`): three simulated stations
+//! forwarding to one server through an outage of it, and least privilege (a wrong password, a role
+//! that is not the station's own, rows of another station).
+
+use cubeqc::fleet::throwaway::Cluster;
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn cubeqc() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_cubeqc"));
+    c.current_dir(env!("CARGO_MANIFEST_DIR"));
+    c
+}
+
+fn output(c: &mut Command) -> (Option<i32>, String, String) {
+    let o = c.output().unwrap();
+    (o.status.code(), String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())
+}
+
+/// A cluster with the fleet's database made by `cubeqc fleet init` for stations st1‥st3 (passwords
+/// from a pass file) and a dashboard role `dash` in `cubeqc_reader`.
+fn fleet(dir: &Path) -> Cluster {
+    let pg = Cluster::start_new().expect("a throwaway PostgreSQL cluster");
+    let passfile = dir.join("pgpass");
+    std::fs::write(&passfile, "*:*:*:st1:pw-one\n*:*:*:st2:pw-two\n*:*:*:st3:pw-three\n").unwrap();
+    let (code, out, err) = output(
+        cubeqc().args(["fleet", "init", "--central", &pg.admin_url("cubeqc"), "--passfile"]).arg(&passfile).args([
+            "--station",
+            "st1",
+            "--station",
+            "st2",
+            "--station",
+            "st3",
+        ]),
+    );
+    assert_eq!(code, Some(0), "{out}{err}");
+    assert!(out.contains("GRANT cubeqc_station TO \"st2\";"), "{out}");
+    assert!(out.contains("CREATE POLICY own_rows ON cubes TO cubeqc_station"), "{out}");
+    assert!(!out.contains("pw-one") && !err.contains("pw-one"), "no password is printed");
+    let mut admin = postgres::Client::connect(&pg.admin_url("cubeqc"), postgres::NoTls).unwrap();
+    admin.batch_execute("CREATE ROLE dash LOGIN PASSWORD 'dash-pw' IN ROLE cubeqc_reader").unwrap();
+    pg
+}
+
+#[test]
+fn three_stations_forward_through_an_outage_and_the_fleet_adds_up() {
+    let dir = tempfile::tempdir().unwrap();
+    let pg = fleet(dir.path());
+    let pw = ["pw-one", "pw-two", "pw-three"];
+    let started = Instant::now();
+    let children: Vec<_> = (1..=3)
+        .map(|k| {
+            let name = format!("st{k}");
+            cubeqc()
+                .args(["run", "--sim", "--cubes", "20", "--speed", "2", "-q", "--seed", &k.to_string()])
+                .args(["--station", &name, "--central", &pg.url(&name, pw[k - 1], "cubeqc"), "--db"])
+                .arg(dir.path().join(format!("{name}.sqlite")))
+                .arg("--images")
+                .arg(dir.path().join(format!("img{k}")))
+                .stdout(Stdio::piped())
+                .stderr(Stdio::piped())
+                .spawn()
+                .unwrap()
+        })
+        .collect();
+    // The central server crashes 15 s into the runs and comes back 8 s later.
+    std::thread::sleep(Duration::from_secs(15).saturating_sub(started.elapsed()));
+    pg.kill().unwrap();
+    let down = Instant::now();
+    std::thread::sleep(Duration::from_secs(8));
+    pg.start().unwrap();
+    let up = Instant::now();
+    let mut lines = Vec::new();
+    for (k, c) in children.into_iter().enumerate() {
+        let o = c.wait_with_output().unwrap();
+        let out = String::from_utf8_lossy(&o.stdout).into_owned();
+        assert_eq!(o.status.code(), Some(0), "st{}: {out}{}", k + 1, String::from_utf8_lossy(&o.stderr));
+        let last = out.lines().last().unwrap_or("").to_string();
+        assert!(last.starts_with("run 1: 20 cubes, ") && last.ends_with(", 0 unaccounted"), "st{}: {out}", k + 1);
+        lines.push(out);
+    }
+    let outage_s = up.duration_since(down).as_secs_f64();
+    eprintln!("outage {outage_s:.1} s; runs ended {:.1} s after it", up.elapsed().as_secs_f64());
+    for out in &lines {
+        eprintln!("{}", out.lines().find(|l| l.starts_with("central: ")).unwrap_or("(no central line)"));
+    }
+    // Whatever a run could not send before it ended, `fleet sync` sends.
+    for k in 1..=3 {
+        let name = format!("st{k}");
+        let (code, out, err) = output(
+            cubeqc()
+                .args(["fleet", "sync", "--central", &pg.url(&name, pw[k - 1], "cubeqc"), "--db"])
+                .arg(dir.path().join(format!("{name}.sqlite"))),
+        );
+        assert_eq!(code, Some(0), "{out}{err}");
+        assert!(out.trim_end().ends_with("0 pending"), "{out}");
+    }
+    // The central record, read by the dashboard role.
+    let mut dash = postgres::Client::connect(&pg.url("dash", "dash-pw", "cubeqc"), postgres::NoTls).unwrap();
+    let row = dash.query_one("SELECT count(*), count(DISTINCT (station, label)) FROM cubes", &[]).unwrap();
+    assert_eq!((row.get::<_, i64>(0), row.get::<_, i64>(1)), (60, 60));
+    let faces: i64 = dash.query_one("SELECT count(*) FROM faces", &[]).unwrap().get(0);
+    assert_eq!(faces, 6 * 60, "every face of every cube");
+    let open: i64 =
+        dash.query_one("SELECT count(*) FROM cubes WHERE state NOT IN ('sorted', 'flagged')", &[]).unwrap().get(0);
+    assert_eq!(open, 0, "the central record has every cube's final state");
+    let (code, out, err) =
+        output(cubeqc().args(["fleet", "status", "--central", &pg.url("dash", "dash-pw", "cubeqc")]));
+    assert_eq!(code, Some(0), "{out}{err}");
+    assert_eq!(out.lines().filter(|l| l.starts_with("station st") && l.contains(": 20 cubes, ")).count(), 3, "{out}");
+    assert!(out.trim_end().ends_with("fleet: 3 stations, 60 cubes"), "{out}");
+    let csv = dir.path().join("inventory.csv");
+    let (code, out, _) = output(
+        cubeqc().args(["fleet", "inventory", "--central", &pg.url("dash", "dash-pw", "cubeqc"), "--out"]).arg(&csv),
+    );
+    assert_eq!(code, Some(0), "{out}");
+    let text = std::fs::read_to_string(&csv).unwrap();
+    assert_eq!(text.lines().count(), 49, "{text}");
+    let total: i64 = text.lines().skip(1).map(|l| l.split(',').nth(1).unwrap().parse::<i64>().unwrap()).sum();
+    assert!(total > 30 && total <= 60, "{text}");
+}
+
+#[test]
+fn a_station_may_write_only_its_own_rows() {
+    let dir = tempfile::tempdir().unwrap();
+    let pg = fleet(dir.path());
+    let db1 = dir.path().join("st1.sqlite");
+    let (code, out, err) = output(
+        cubeqc()
+            .args(["run", "--sim", "--cubes", "3", "--speed", "4", "-q", "--station", "st1", "--db"])
+            .arg(&db1)
+            .arg("--images")
+            .arg(dir.path().join("img"))
+            .args(["--central", &pg.url("st1", "pw-one", "cubeqc")]),
+    );
+    assert_eq!(code, Some(0), "{out}{err}");
+    // A wrong password: refused by the server, with its reason; the password is not shown.
+    let (code, out, err) =
+        output(cubeqc().args(["fleet", "sync", "--central", &pg.url("st1", "not-it", "cubeqc"), "--db"]).arg(&db1));
+    assert_eq!(code, Some(1), "{out}{err}");
+    assert!(err.contains("password authentication failed for user \"st1\""), "{err}");
+    assert!(!err.contains("not-it"), "{err}");
+    // Another station's role for this station's database: refused before anything is written.
+    let (code, out, err) =
+        output(cubeqc().args(["fleet", "sync", "--central", &pg.url("st2", "pw-two", "cubeqc"), "--db"]).arg(&db1));
+    assert_eq!(code, Some(1), "{out}{err}");
+    assert!(err.contains("role st2 writes only rows of station st2, but this station is st1"), "{err}");
+    // And on the server itself, st2 can neither see nor change nor forge st1's rows.
+    let mut st2 = postgres::Client::connect(&pg.url("st2", "pw-two", "cubeqc"), postgres::NoTls).unwrap();
+    let seen: i64 = st2.query_one("SELECT count(*) FROM cubes", &[]).unwrap().get(0);
+    assert_eq!(seen, 0, "row-level security hides st1's cubes");
+    let changed = st2.execute("UPDATE cubes SET verdict = 'acceptable' WHERE station = 'st1'", &[]).unwrap();
+    assert_eq!(changed, 0);
+    let e = st2
+        .execute(
+            "INSERT INTO runs (station, local_id, started, status, mode, software, config)
+             VALUES ('st1', 99, now(), 'ended', 'simulated', 'x', '{}')",
+            &[],
+        )
+        .unwrap_err();
+    assert!(e.as_db_error().unwrap().message().contains("row-level security"), "{e}");
+    let mut dash = postgres::Client::connect(&pg.url("dash", "dash-pw", "cubeqc"), postgres::NoTls).unwrap();
+    let n: i64 = dash.query_one("SELECT count(*) FROM cubes WHERE station = 'st1'", &[]).unwrap().get(0);
+    assert_eq!(n, 3, "the run's three cubes arrived");
+    assert!(dash.execute("DELETE FROM cubes", &[]).is_err(), "the reader role only reads");
+}
