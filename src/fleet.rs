@@ -939,3 +939,78 @@ pub mod throwaway {
         Command::new("id").arg("-u").output().map(|o| String::from_utf8_lossy(&o.stdout).trim() == "0").unwrap_or(false)
     }
 }
+
+/// What a fleet overview shows, refreshed in the background.
+#[derive(Clone, Debug, Default)]
+pub struct FleetSnapshot {
+    pub stations: Vec<StationStatus>,
+    pub inventory: Vec<i64>,
+    /// Cubes per hour per station between the last two refreshes.
+    pub throughput_per_h: Vec<(String, f64)>,
+    pub error: Option<String>,
+    pub refreshed: Option<Instant>,
+}
+
+/// Polls the central database on a `fleet-view` thread (every `every`), for screens that must
+/// never wait on it.
+pub struct FleetWatch {
+    snapshot: Arc<Mutex<FleetSnapshot>>,
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl FleetWatch {
+    pub fn start(central: Central, every: Duration) -> std::io::Result<Self> {
+        let snapshot = Arc::new(Mutex::new(FleetSnapshot::default()));
+        let stop = Arc::new(AtomicBool::new(false));
+        let (snap, sp) = (snapshot.clone(), stop.clone());
+        let thread = std::thread::Builder::new().name("fleet-view".into()).spawn(move || {
+            let mut last: Option<(Instant, Vec<StationStatus>)> = None;
+            while !sp.load(Ordering::SeqCst) {
+                let now = Instant::now();
+                let r = fleet_status(&central).and_then(|s| fleet_inventory(&central).map(|i| (s, i)));
+                let mut g = snap.lock().unwrap_or_else(|p| p.into_inner());
+                match r {
+                    Ok((stations, inventory)) => {
+                        g.throughput_per_h = match &last {
+                            Some((t, prev)) => stations
+                                .iter()
+                                .map(|s| {
+                                    let before = prev.iter().find(|p| p.name == s.name).map(|p| p.cubes).unwrap_or(0);
+                                    let h = now.duration_since(*t).as_secs_f64() / 3600.0;
+                                    (s.name.clone(), (s.cubes - before) as f64 / h.max(1e-9))
+                                })
+                                .collect(),
+                            None => Vec::new(),
+                        };
+                        last = Some((now, stations.clone()));
+                        g.stations = stations;
+                        g.inventory = inventory.to_vec();
+                        g.error = None;
+                    }
+                    Err(e) => g.error = Some(e.to_string()),
+                }
+                g.refreshed = Some(now);
+                drop(g);
+                let until = now + every;
+                while Instant::now() < until && !sp.load(Ordering::SeqCst) {
+                    std::thread::sleep(Duration::from_millis(100));
+                }
+            }
+        })?;
+        Ok(Self { snapshot, stop, thread: Some(thread) })
+    }
+
+    pub fn snapshot(&self) -> FleetSnapshot {
+        self.snapshot.lock().map(|s| s.clone()).unwrap_or_default()
+    }
+}
+
+impl Drop for FleetWatch {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}

@@ -166,3 +166,38 @@ fn a_station_may_write_only_its_own_rows() {
     assert_eq!(n, 3, "the run's three cubes arrived");
     assert!(dash.execute("DELETE FROM cubes", &[]).is_err(), "the reader role only reads");
 }
+
+/// The window forwards its station's record and shows the fleet (egui_kittest on the simulated
+/// station, the central database a throwaway cluster).
+#[test]
+fn the_window_forwards_and_shows_the_fleet_screen() {
+    use cubeqc::gui::{AppOptions, CubeqcApp, Prefs};
+    use egui_kittest::kittest::Queryable;
+    let dir = tempfile::tempdir().unwrap();
+    let pg = fleet(dir.path());
+    std::env::set_current_dir(env!("CARGO_MANIFEST_DIR")).unwrap();
+    let mut config = cubeqc::station::StationConfig::load(Path::new("config/station.toml")).unwrap();
+    config.sim.speed = 4.0;
+    config.storage.images = dir.path().join("images");
+    config.station.name = "st1".into();
+    config.central.url = pg.url("st1", "pw-one", "cubeqc");
+    let opts = AppOptions { config, db: dir.path().join("gui.sqlite"), sim_cubes: Some(2) };
+    let prefs = Prefs { auto_trigger: true, ..Prefs::default() };
+    let app = CubeqcApp::new(opts, prefs, None);
+    assert!(app.start_error.is_none() && app.fleet.is_some(), "{:?}", app.start_error);
+    let mut h = egui_kittest::Harness::builder()
+        .with_size([1600.0, 1000.0])
+        .build_ui_state(|ui, app: &mut CubeqcApp| app.show(ui), app);
+    let deadline = Instant::now() + Duration::from_secs(120);
+    // Both cubes sorted, forwarded, and seen by the fleet view.
+    while !h.state().fleet.as_ref().unwrap().snapshot().stations.iter().any(|s| s.cubes == 2 && s.pending == 0) {
+        assert!(Instant::now() < deadline, "the fleet view never showed st1's two cubes: {:?}", h.state().link.log);
+        h.step();
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    h.get_by_label("Fleet").click();
+    h.step();
+    h.step();
+    h.get_by_label("fleet: 1 stations, 2 cubes");
+    h.get_by_label_contains("central: ");
+}

@@ -28,11 +28,13 @@ pub enum Screen {
     History,
     Calibration,
     Settings,
+    /// The fleet's central database (only when one is configured).
+    Fleet,
 }
 
 impl Screen {
-    pub const ALL: [Screen; 5] =
-        [Screen::Live, Screen::Reinspection, Screen::History, Screen::Calibration, Screen::Settings];
+    pub const ALL: [Screen; 6] =
+        [Screen::Live, Screen::Reinspection, Screen::History, Screen::Calibration, Screen::Settings, Screen::Fleet];
     pub fn title(self) -> &'static str {
         match self {
             Screen::Live => "Live",
@@ -40,6 +42,7 @@ impl Screen {
             Screen::History => "History",
             Screen::Calibration => "Calibration",
             Screen::Settings => "Settings",
+            Screen::Fleet => "Fleet",
         }
     }
 }
@@ -187,6 +190,10 @@ pub struct CubeqcApp {
     /// Another process holds the database's lease (named here): the window shows it read-only and
     /// runs no station.
     pub read_only: Option<String>,
+    /// Forwarding this station's record to the fleet's central database, when configured.
+    pub replication: Option<crate::fleet::Replication>,
+    /// The fleet overview, polled in the background.
+    pub fleet: Option<crate::fleet::FleetWatch>,
     pub station: Option<controller::Station>,
     commands: Vec<UiCommand>,
     pub live: live::LiveState,
@@ -219,6 +226,8 @@ impl CubeqcApp {
             db_path: opts.db.clone(),
             start_error: None,
             read_only: None,
+            replication: None,
+            fleet: None,
             station: None,
             commands: Vec::new(),
             live: live::LiveState::default(),
@@ -238,6 +247,31 @@ impl CubeqcApp {
         }) {
             Ok(s) => app.station = Some(s),
             Err(e) => app.start_error = Some(format!("{e:#}")),
+        }
+        if !opts.config.central.url.is_empty() {
+            let passfile = (!opts.config.central.passfile.as_os_str().is_empty())
+                .then_some(opts.config.central.passfile.as_path());
+            let started = crate::fleet::Central::parse(&opts.config.central.url, passfile)
+                .map_err(anyhow::Error::from)
+                .and_then(|c| {
+                    let watch = crate::fleet::FleetWatch::start(c.clone(), std::time::Duration::from_secs(5))?;
+                    let repl = match &app.station {
+                        Some(_) => Some(crate::fleet::Replication::start(crate::fleet::Forwarder::new(
+                            &opts.config.station.name,
+                            &opts.db,
+                            c,
+                        )?)?),
+                        None => None,
+                    };
+                    Ok((watch, repl))
+                });
+            match started {
+                Ok((watch, repl)) => {
+                    app.fleet = Some(watch);
+                    app.replication = repl;
+                }
+                Err(e) => app.link.log.push_back(format!("central database: {e:#}")),
+            }
         }
         app
     }
@@ -321,6 +355,7 @@ impl CubeqcApp {
             Screen::History => screens::history_ui(self, ui),
             Screen::Calibration => screens::calibration_ui(self, ui),
             Screen::Settings => screens::settings_ui(self, ui),
+            Screen::Fleet => screens::fleet_ui(self, ui),
         }
         self.apply_commands();
         // Frames keep arriving while the station runs: keep drawing at a steady rate.
@@ -334,7 +369,8 @@ impl CubeqcApp {
             ui.horizontal(|ui| {
                 ui.heading("cubeqc");
                 ui.separator();
-                for s in Screen::ALL {
+                let with_fleet = self.fleet.is_some();
+                for s in Screen::ALL.into_iter().filter(|s| *s != Screen::Fleet || with_fleet) {
                     if ui.selectable_label(self.prefs.screen == s, s.title()).clicked() {
                         self.push(UiCommand::Show(s));
                     }
@@ -408,6 +444,18 @@ impl CubeqcApp {
                         .color(egui::Color32::from_rgb(230, 170, 40)),
                     ),
                 };
+                if let Some(r) = &self.replication {
+                    let st = r.status();
+                    ui.separator();
+                    let text = match (st.connected, st.pending) {
+                        (true, 0) => "central: up to date".to_string(),
+                        (true, n) => format!("central: {n} pending"),
+                        (false, n) => format!("central: unreachable, {n} pending"),
+                    };
+                    let colour = if st.connected { egui::Color32::GRAY } else { egui::Color32::from_rgb(230, 170, 40) };
+                    ui.label(egui::RichText::new(text).color(colour))
+                        .on_hover_text(st.last_error.unwrap_or_else(|| format!("{} rows sent", st.rows_sent)));
+                }
                 if let (Some((fps, _)), Some((mean, max))) = (self.fps.stats(), self.fps.cost_stats()) {
                     ui.separator();
                     ui.label(format!("UI {fps:.0} fps, frame {mean:.1} ms (max {max:.0})"));
