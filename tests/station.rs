@@ -337,20 +337,24 @@ fn a_second_station_on_a_database_in_use_is_refused_and_the_first_loses_nothing(
     assert!(d.cubes(Some(1)).unwrap().iter().all(|c| c.note.as_deref().is_none_or(|n| !n.contains("crash"))));
 }
 
-/// Removes the immutable attribute again, whatever the test did.
-struct Immutable(std::path::PathBuf);
+/// Runs a command when dropped (undoes what a test did to the machine, whatever the test did).
+struct OnDrop(Command);
 
-impl Immutable {
-    fn set(path: &Path) -> Option<Self> {
-        let ok = Command::new("chattr").arg("+i").arg(path).status().map(|s| s.success()).unwrap_or(false);
-        ok.then(|| Self(path.to_path_buf()))
+impl Drop for OnDrop {
+    fn drop(&mut self) {
+        let _ = self.0.status();
     }
 }
 
-impl Drop for Immutable {
-    fn drop(&mut self) {
-        let _ = Command::new("chattr").arg("-i").arg(&self.0).status();
-    }
+/// Runs `cmd`; on success, returns the command that undoes it.
+fn undoable(mut cmd: Command, undo: Command) -> Option<OnDrop> {
+    cmd.status().map(|s| s.success()).unwrap_or(false).then_some(OnDrop(undo))
+}
+
+fn command(program: &str, args: &[&std::ffi::OsStr]) -> Command {
+    let mut c = Command::new(program);
+    c.args(args);
+    c
 }
 
 /// A database file that cannot be written (immutable, so that root cannot write it either): the
@@ -361,7 +365,11 @@ fn a_database_file_that_cannot_be_written_is_refused_with_its_name() {
     let db = dir.path().join("ro.sqlite");
     let out = cubeqc().args(["run", "--sim", "--cubes", "0", "--db"]).arg(&db).output().unwrap();
     assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stderr));
-    let guard = match Immutable::set(&db) {
+    let immutable = undoable(
+        command("chattr", &["+i".as_ref(), db.as_os_str()]),
+        command("chattr", &["-i".as_ref(), db.as_os_str()]),
+    );
+    let guard = match immutable {
         Some(g) => g,
         None => {
             // Without chattr (another file system, no capability) a plain user's read-only bit does.
@@ -371,7 +379,7 @@ fn a_database_file_that_cannot_be_written_is_refused_with_its_name() {
                 eprintln!("skipped: neither chattr nor permissions can make the file read-only for root here");
                 return;
             }
-            Immutable(db.clone())
+            OnDrop(command("true", &[]))
         }
     };
     let out = cubeqc().args(["run", "--sim", "--cubes", "2", "--db"]).arg(&db).output().unwrap();
@@ -385,44 +393,29 @@ fn unsafe_is_root() -> bool {
     Command::new("id").arg("-u").output().map(|o| String::from_utf8_lossy(&o.stdout).trim() == "0").unwrap_or(false)
 }
 
-/// A small file system, mounted for the test and unmounted after it.
-struct SmallFs(std::path::PathBuf);
-
-impl SmallFs {
-    fn mount(at: &Path, size: &str) -> Option<Self> {
-        std::fs::create_dir_all(at).ok()?;
-        let ok = Command::new("mount")
-            .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
-            .arg(at)
-            .status()
-            .map(|s| s.success())
-            .unwrap_or(false);
-        ok.then(|| Self(at.to_path_buf()))
-    }
-}
-
-impl Drop for SmallFs {
-    fn drop(&mut self) {
-        let _ = Command::new("umount").arg("-l").arg(&self.0).status();
-    }
-}
-
 /// The disk fills up in the middle of a run: the station faults on the database error, stops in a
 /// safe state and says why; after space is freed, the next station flags what was on the carousel
 /// and no cube of the first run is left unaccounted.
 #[test]
 fn a_full_disk_stops_the_station_and_nothing_is_lost() {
     let dir = tempfile::tempdir().unwrap();
-    let Some(fs) = SmallFs::mount(&dir.path().join("small"), "2m") else {
+    // A small file system, mounted for the test and unmounted after it.
+    let small = dir.path().join("small");
+    std::fs::create_dir_all(&small).unwrap();
+    let mount = command(
+        "mount",
+        &["-t".as_ref(), "tmpfs".as_ref(), "-o".as_ref(), "size=2m".as_ref(), "tmpfs".as_ref(), small.as_os_str()],
+    );
+    let Some(fs) = undoable(mount, command("umount", &["-l".as_ref(), small.as_os_str()])) else {
         eprintln!("skipped: mounting a small file system needs root");
         return;
     };
-    let db = fs.0.join("full.sqlite");
+    let db = small.join("full.sqlite");
     // Leave about 160 kB free: enough for the schema and a few cubes' rows.
-    let filler = fs.0.join("filler");
+    let filler = small.join("filler");
     let out = cubeqc().args(["run", "--sim", "--cubes", "0", "--db"]).arg(&db).output().unwrap();
     assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stderr));
-    let used: u64 = std::fs::read_dir(&fs.0).unwrap().map(|e| e.unwrap().metadata().unwrap().len()).sum();
+    let used: u64 = std::fs::read_dir(&small).unwrap().map(|e| e.unwrap().metadata().unwrap().len()).sum();
     std::fs::write(&filler, vec![0u8; (2 * 1024 * 1024usize).saturating_sub(160 * 1024 + used as usize)]).unwrap();
     let out = cubeqc()
         .args(["run", "--sim", "--cubes", "40", "--speed", "4", "--db"])

@@ -127,60 +127,39 @@ const MIGRATIONS: &[&str] = &[
     ALTER TABLE cubes ADD COLUMN destination_reason TEXT;  -- record::Detour, when it differs from the verdict
     ALTER TABLE runs ADD COLUMN owner TEXT;                 -- pid@host of the process that ran it",
     // Version 5: change tracking for the central database (`fleet`): one counter, a `change_seq`
-    // on every replicated row set by triggers in the writing transaction; the station's name.
+    // on every replicated row set by triggers in the writing transaction (see `change_tracking`);
+    // the station's name.
     "CREATE TABLE sync_counter (n INTEGER NOT NULL);
     INSERT INTO sync_counter VALUES (0);
-    CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
-    ALTER TABLE runs ADD COLUMN change_seq INTEGER;
-    UPDATE runs SET change_seq = id + (SELECT n FROM sync_counter);
-    UPDATE sync_counter SET n = n + (SELECT COALESCE(MAX(id), 0) FROM runs);
-    CREATE INDEX runs_change_seq ON runs(change_seq);
-    CREATE TRIGGER runs_seq_insert AFTER INSERT ON runs BEGIN
-        UPDATE sync_counter SET n = n + 1;
-        UPDATE runs SET change_seq = (SELECT n FROM sync_counter) WHERE id = NEW.id;
-    END;
-    CREATE TRIGGER runs_seq_update AFTER UPDATE ON runs WHEN NEW.change_seq IS OLD.change_seq BEGIN
-        UPDATE sync_counter SET n = n + 1;
-        UPDATE runs SET change_seq = (SELECT n FROM sync_counter) WHERE id = NEW.id;
-    END;
-    ALTER TABLE cubes ADD COLUMN change_seq INTEGER;
-    UPDATE cubes SET change_seq = id + (SELECT n FROM sync_counter);
-    UPDATE sync_counter SET n = n + (SELECT COALESCE(MAX(id), 0) FROM cubes);
-    CREATE INDEX cubes_change_seq ON cubes(change_seq);
-    CREATE TRIGGER cubes_seq_insert AFTER INSERT ON cubes BEGIN
-        UPDATE sync_counter SET n = n + 1;
-        UPDATE cubes SET change_seq = (SELECT n FROM sync_counter) WHERE id = NEW.id;
-    END;
-    CREATE TRIGGER cubes_seq_update AFTER UPDATE ON cubes WHEN NEW.change_seq IS OLD.change_seq BEGIN
-        UPDATE sync_counter SET n = n + 1;
-        UPDATE cubes SET change_seq = (SELECT n FROM sync_counter) WHERE id = NEW.id;
-    END;
-    ALTER TABLE decisions ADD COLUMN change_seq INTEGER;
-    UPDATE decisions SET change_seq = id + (SELECT n FROM sync_counter);
-    UPDATE sync_counter SET n = n + (SELECT COALESCE(MAX(id), 0) FROM decisions);
-    CREATE INDEX decisions_change_seq ON decisions(change_seq);
-    CREATE TRIGGER decisions_seq_insert AFTER INSERT ON decisions BEGIN
-        UPDATE sync_counter SET n = n + 1;
-        UPDATE decisions SET change_seq = (SELECT n FROM sync_counter) WHERE id = NEW.id;
-    END;
-    CREATE TRIGGER decisions_seq_update AFTER UPDATE ON decisions WHEN NEW.change_seq IS OLD.change_seq BEGIN
-        UPDATE sync_counter SET n = n + 1;
-        UPDATE decisions SET change_seq = (SELECT n FROM sync_counter) WHERE id = NEW.id;
-    END;
-    ALTER TABLE events ADD COLUMN change_seq INTEGER;
-    UPDATE events SET change_seq = id + (SELECT n FROM sync_counter);
-    UPDATE sync_counter SET n = n + (SELECT COALESCE(MAX(id), 0) FROM events);
-    CREATE INDEX events_change_seq ON events(change_seq);
-    CREATE TRIGGER events_seq_insert AFTER INSERT ON events BEGIN
-        UPDATE sync_counter SET n = n + 1;
-        UPDATE events SET change_seq = (SELECT n FROM sync_counter) WHERE id = NEW.id;
-    END;
-    CREATE TRIGGER events_seq_update AFTER UPDATE ON events WHEN NEW.change_seq IS OLD.change_seq BEGIN
-        UPDATE sync_counter SET n = n + 1;
-        UPDATE events SET change_seq = (SELECT n FROM sync_counter) WHERE id = NEW.id;
-    END;
-    ",
+    CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);",
 ];
+
+/// Tables whose rows the fleet replicates, numbered by `change_seq`.
+pub const REPLICATED_TABLES: [&str; 4] = ["runs", "cubes", "decisions", "events"];
+
+/// The SQL of migration `i`: the fixed text, and for version 5 the change tracking of every
+/// replicated table (existing rows numbered in id order, then a trigger per insert and update).
+fn migration_sql(i: usize) -> String {
+    let mut sql = MIGRATIONS[i].to_string();
+    if i + 1 == 5 {
+        for t in REPLICATED_TABLES {
+            let bump = format!(
+                "UPDATE sync_counter SET n = n + 1;
+                 UPDATE {t} SET change_seq = (SELECT n FROM sync_counter) WHERE id = NEW.id;"
+            );
+            sql.push_str(&format!(
+                "ALTER TABLE {t} ADD COLUMN change_seq INTEGER;
+                 UPDATE {t} SET change_seq = id + (SELECT n FROM sync_counter);
+                 UPDATE sync_counter SET n = n + (SELECT COALESCE(MAX(id), 0) FROM {t});
+                 CREATE INDEX {t}_change_seq ON {t}(change_seq);
+                 CREATE TRIGGER {t}_seq_insert AFTER INSERT ON {t} BEGIN {bump} END;
+                 CREATE TRIGGER {t}_seq_update AFTER UPDATE ON {t} WHEN NEW.change_seq IS OLD.change_seq
+                   BEGIN {bump} END;"
+            ));
+        }
+    }
+    sql
+}
 
 /// Rust steps after a migration's SQL, by the version they lead to.
 fn migration_fixup(version: i64, tx: &Transaction) -> rusqlite::Result<()> {
@@ -557,13 +536,13 @@ impl Database {
         }
         // Each step under a write lock, the version read again inside it: two processes opening a
         // new database at once (a station and a tool) do not both migrate.
-        for (i, sql) in MIGRATIONS.iter().enumerate().skip(version as usize) {
+        for i in (version as usize)..MIGRATIONS.len() {
             let tx = self.conn.transaction_with_behavior(rusqlite::TransactionBehavior::Immediate).map_err(e)?;
             let now: i64 = tx.pragma_query_value(None, "user_version", |r| r.get(0)).map_err(e)?;
             if now > i as i64 {
                 continue;
             }
-            tx.execute_batch(sql).map_err(e)?;
+            tx.execute_batch(&migration_sql(i)).map_err(e)?;
             migration_fixup(i as i64 + 1, &tx).map_err(e)?;
             tx.pragma_update(None, "user_version", (i + 1) as i64).map_err(e)?;
             tx.commit().map_err(e)?;
@@ -1558,8 +1537,8 @@ mod tests {
         let path = dir.path().join("old.sqlite");
         {
             let conn = Connection::open(&path).unwrap();
-            for sql in &MIGRATIONS[..3] {
-                conn.execute_batch(sql).unwrap();
+            for i in 0..3 {
+                conn.execute_batch(&migration_sql(i)).unwrap();
             }
             conn.pragma_update(None, "user_version", 3).unwrap();
             conn.execute_batch(
