@@ -63,11 +63,12 @@ fn main() {
     cubeqc::fleet::init(&admin, &names, Some(&passfile)).expect("fleet init");
     let per_station = 2000u64;
     let mut rates = Vec::new();
-    for n in [1usize, 2, 4, 8] {
+    // The first round warms the server's caches and plans; it is not reported.
+    for (round, n) in [1usize, 1, 2, 4, 8].into_iter().enumerate() {
         let stations: Vec<(String, std::path::PathBuf)> = names[..n]
             .iter()
             .map(|s| {
-                let db = dir.path().join(format!("{s}-{n}.sqlite"));
+                let db = dir.path().join(format!("{s}-{round}.sqlite"));
                 fill(&db, s, per_station);
                 (s.clone(), db)
             })
@@ -93,13 +94,17 @@ fn main() {
         let cubes = (n as u64 * per_station) as f64;
         let got: i64 = c.query_one("SELECT count(*) FROM cubes WHERE station LIKE 'b%'", &[]).expect("count").get(0);
         assert_eq!(got as f64, cubes, "every cube arrived");
+        if round == 0 {
+            continue;
+        }
         println!(
             "central ingest, {n} station(s) at once: {cubes:.0} cubes (6 faces each) in {secs:.2} s = {:.0} cubes/s",
             cubes / secs
         );
         rates.push(cubes / secs);
     }
-    let best = rates.iter().cloned().fold(0.0, f64::max);
+    // The projection takes the rate with the most stations at once (the fleet's case), not the best.
+    let best = rates.last().copied().unwrap_or(1.0);
     let total = 20.0 * 2.0e6;
     println!(
         "projection: 20 stations x 2 M cubes = {total:.0} cubes; at {best:.0} cubes/s the server needs {:.1} h of ingest in all \

@@ -357,6 +357,8 @@ pub struct Forwarder {
     mark: Option<i64>,
     last_slots: Option<[u32; 48]>,
     batch: usize,
+    /// When the server last heard from this station (an idle station reports every 5 s).
+    last_push: Option<Instant>,
 }
 
 impl Forwarder {
@@ -371,6 +373,7 @@ impl Forwarder {
             mark: None,
             last_slots: None,
             batch: 500,
+            last_push: None,
         })
     }
 
@@ -431,6 +434,10 @@ impl Forwarder {
         let slots = self.local()?.slot_counts()?;
         let pending_after = self.local()?.changes_pending(batch.up_to)?;
         let send_slots = self.last_slots != Some(slots);
+        let heartbeat_due = self.last_push.is_none_or(|t| t.elapsed() >= Duration::from_secs(5));
+        if batch.is_empty() && !send_slots && !heartbeat_due {
+            return Ok(Pushed { rows: 0, pending: pending_after });
+        }
         let station = self.station.clone();
         let central = self.central.clone();
         let e = |x: postgres::Error| central.err(&x);
@@ -461,6 +468,7 @@ impl Forwarder {
         )
         .map_err(e)?;
         tx.commit().map_err(e)?;
+        self.last_push = Some(Instant::now());
         self.mark = Some(batch.up_to);
         if send_slots {
             self.last_slots = Some(slots);
