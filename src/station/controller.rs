@@ -919,7 +919,7 @@ impl Controller {
         self.log("acknowledge", &format!("{kind} fault acknowledged"));
         self.mode = Mode::Ready;
         if !state_known {
-            self.home(&format!("on the carousel when a {kind} fault left the stage position unknown: reinspect"));
+            self.home(&format!("on the carousel when the {kind} fault left the stage position unknown: reinspect"));
         }
         self.send_counts();
     }

@@ -31,7 +31,7 @@ impl EstopReport {
     pub fn line(&self) -> String {
         let board = if self.board_stopped { "board stopped" } else { "board not reached" };
         match (&self.arm_stopped_ms, &self.arm_error) {
-            (Some(ms), _) => format!("emergency stop: {board}, arm stopped in {ms:.1} ms"),
+            (Some(ms), _) => format!("emergency stop: {board}, arm stopped in {ms:.2} ms"),
             (None, Some(e)) => format!("emergency stop: {board}, arm NOT confirmed stopped: {e}"),
             (None, None) => format!("emergency stop: {board} (no arm)"),
         }
