@@ -273,6 +273,11 @@ pub enum CalibrateCommand {
         /// Cube of known dimensions for the absolute stage (default: the campaign's ref* cube).
         #[arg(long)]
         reference_cube: Option<String>,
+        /// The reference cube's certified values (cube_id,face,x_hole_mm,y_hole_mm,size_x_mm,size_y_mm,
+        /// each face in orientation 0, e.g. from a coordinate-measuring machine) instead of a
+        /// simulated truth; recorded in the calibration file with the file's SHA-256.
+        #[arg(long, value_name = "FILE")]
+        reference_values: Option<PathBuf>,
         /// Station name recorded in the file.
         #[arg(long)]
         station: Option<String>,
@@ -294,6 +299,9 @@ pub enum CalibrateCommand {
         /// campaign.csv with rows of the reference cube.
         #[arg(long)]
         campaign: PathBuf,
+        /// The certified values the calibration was fitted with (checked against its SHA-256).
+        #[arg(long, value_name = "FILE")]
+        reference_values: Option<PathBuf>,
         /// Largest acceptable deviation (µm).
         #[arg(long, default_value_t = 3.0)]
         tolerance_um: f64,
@@ -863,6 +871,7 @@ fn run_calibrate(cmd: CalibrateCommand) -> anyhow::Result<ExitCode> {
             reference,
             out,
             reference_cube,
+            reference_values,
             station,
             cameras,
             platforms,
@@ -871,7 +880,9 @@ fn run_calibrate(cmd: CalibrateCommand) -> anyhow::Result<ExitCode> {
         } => {
             let path = if dir.is_dir() { dir.join("campaign.csv") } else { dir.clone() };
             let rows = campaign::read_rows(&path)?;
+            let reference_values = reference_values.as_deref().map(cal::load_reference_values).transpose()?;
             let reference_cube = reference_cube
+                .or_else(|| reference_values.as_ref().map(|v| v.cube_id.clone()))
                 .or_else(|| rows.iter().find(|r| r.cube_id.starts_with("ref")).map(|r| r.cube_id.clone()));
             let opts = cal::FitOptions {
                 reference,
@@ -882,6 +893,7 @@ fn run_calibrate(cmd: CalibrateCommand) -> anyhow::Result<ExitCode> {
                 max_residual_um,
                 max_slope_dev: 0.05,
                 reference_cube,
+                reference_values,
             };
             let c = cal::fit(&rows, &opts)?;
             c.save(&out)?;
@@ -905,8 +917,20 @@ fn run_calibrate(cmd: CalibrateCommand) -> anyhow::Result<ExitCode> {
             );
             Ok(ExitCode::from(u8::from(!c.problems.is_empty())))
         }
-        CalibrateCommand::Check { calibration, campaign: path, tolerance_um, log } => {
+        CalibrateCommand::Check { calibration, campaign: path, tolerance_um, log, reference_values } => {
             let c = cal::Calibration::load(&calibration, None)?;
+            if let Some(f) = reference_values {
+                let v = cal::load_reference_values(&f)?;
+                let recorded = c.reference_cube.as_ref().and_then(|r| r.values_sha256.clone());
+                anyhow::ensure!(
+                    recorded.as_deref() == Some(v.sha256.as_str()),
+                    "{}: these reference values are not the ones {} was fitted with (SHA-256 {} vs {})",
+                    f.display(),
+                    calibration.display(),
+                    v.sha256,
+                    recorded.unwrap_or_else(|| "none recorded".into())
+                );
+            }
             let rows = campaign::read_rows(&path)?;
             let report = cal::drift_check(&c, &rows, tolerance_um)?;
             println!("{}", report.text());

@@ -36,6 +36,7 @@ fn fit_opts() -> FitOptions {
         max_residual_um: 5.0,
         max_slope_dev: 0.05,
         reference_cube: Some("ref5".into()),
+        reference_values: None,
     }
 }
 
@@ -184,4 +185,53 @@ fn batch_applies_a_calibration_and_keeps_raw_values() {
     assert_eq!(status.code(), Some(1));
     let rows = read("nomanifest");
     assert!(rows.iter().all(|r| r.get(col("reason")).unwrap().contains("manifest")));
+}
+
+/// A real station's absolute calibration: the reference cube's certified values come from a file
+/// (here written from the simulated truth, which stands in for a coordinate-measuring machine), and
+/// the campaign's rows carry no truth at all.
+#[test]
+fn certified_reference_values_give_the_absolute_stage_without_any_truth() {
+    use cubeqc::calibration::{load_reference_values, to_face_frame};
+    let rows = campaign(8, 5, None);
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("ref5-cmm.csv");
+    let mut csv = String::from("cube_id,face,x_hole_mm,y_hole_mm,size_x_mm,size_y_mm\n");
+    let mut seen = std::collections::BTreeSet::new();
+    for r in rows.iter().filter(|r| r.cube_id == "ref5") {
+        if seen.insert(r.face) {
+            let q = to_face_frame(r.truth().unwrap(), r.orientation.unwrap());
+            csv.push_str(&format!("ref5,{},{:.6},{:.6},{:.6},{:.6}\n", r.face, q[0], q[1], q[2], q[3]));
+        }
+    }
+    std::fs::write(&file, &csv).unwrap();
+    let values = load_reference_values(&file).unwrap();
+    let blind: Vec<_> = rows
+        .iter()
+        .cloned()
+        .map(|mut r| {
+            (r.true_x_hole_mm, r.true_y_hole_mm, r.true_size_x_mm, r.true_size_y_mm) = (None, None, None, None);
+            r
+        })
+        .collect();
+    let opts = FitOptions { reference_values: Some(values.clone()), ..fit_opts() };
+    let cal = fit(&blind, &opts).unwrap();
+    let rc = cal.reference_cube.as_ref().unwrap();
+    assert_eq!(rc.values_sha256.as_deref(), Some(values.sha256.as_str()));
+    assert!(rc.values_file.as_deref().unwrap().ends_with("ref5-cmm.csv"));
+    // Held-out cubes in random configurations: corrected values against their truth.
+    let test_rows = campaign(4, 77, Some(5));
+    let r = reproducibility(&test_rows, &cal);
+    let [hole_rms, size_rms] = r.corrected_rms_um.unwrap();
+    eprintln!(
+        "certified values: corrected vs truth on held-out cubes: holes {hole_rms:.2} µm, sizes {size_rms:.2} µm RMS"
+    );
+    assert!(hole_rms < 2.0 && size_rms < 2.0, "corrected vs truth: holes {hole_rms} µm, sizes {size_rms} µm");
+    // The drift check reads the same values from the calibration file.
+    let d = drift_check(&cal, &rows, 3.0).unwrap();
+    assert!(!d.recalibrate, "{}", d.text());
+    // Values of another cube than the reference cube named.
+    let other = FitOptions { reference_cube: Some("ref9".into()), reference_values: Some(values), ..fit_opts() };
+    let e = fit(&blind, &other).unwrap_err().to_string();
+    assert!(e.contains("the values are for cube ref5, but the reference cube is ref9"), "{e}");
 }

@@ -157,6 +157,83 @@ pub struct ReferenceCube {
     pub cube_id: String,
     /// Known values per die label: `[u_hole, v_hole, size_u, size_v]` in mm.
     pub known_mm: BTreeMap<String, [f64; 4]>,
+    /// The certified values' file (a coordinate-measuring machine's report), when the values came
+    /// from one rather than from the simulated truth, and its SHA-256.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub values_file: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub values_sha256: Option<String>,
+}
+
+/// A reference cube's certified values (`cube_id,face,x_hole_mm,y_hole_mm,size_x_mm,size_y_mm`,
+/// each face as seen in orientation 0: hole top-left, x to the right, y down — the face frame).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ReferenceValues {
+    pub cube_id: String,
+    /// Per die label 1‥6: `[x_hole, y_hole, size_x, size_y]` mm in the face frame.
+    pub known_mm: BTreeMap<u8, Quad>,
+    pub file: String,
+    pub sha256: String,
+}
+
+/// Reads and checks a reference cube's certified values: one cube, every face 1‥6 exactly once,
+/// numbers that a SuperFGD cube can have (holes within 1 mm of 2.92 mm, sizes within 0.5 mm of
+/// 10.215 mm).
+pub fn load_reference_values(path: &Path) -> Result<ReferenceValues, CalibrationError> {
+    use sha2::Digest;
+    let p = path.display().to_string();
+    let invalid = |message: String| CalibrationError::Invalid { path: p.clone(), message };
+    let bytes = std::fs::read(path).map_err(|e| invalid(format!("cannot read it: {e}")))?;
+    let sha256: String = sha2::Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect();
+    let mut r = csv::ReaderBuilder::new().trim(csv::Trim::All).from_reader(bytes.as_slice());
+    let header: Vec<String> = r.headers().map_err(|e| invalid(e.to_string()))?.iter().map(str::to_string).collect();
+    let want = ["cube_id", "face", "x_hole_mm", "y_hole_mm", "size_x_mm", "size_y_mm"];
+    if header != want {
+        return Err(invalid(format!("the header must be {}, not {}", want.join(","), header.join(","))));
+    }
+    let mut cube_id: Option<String> = None;
+    let mut known = BTreeMap::new();
+    for (i, rec) in r.records().enumerate() {
+        let line = i + 2;
+        let rec = rec.map_err(|e| invalid(format!("line {line}: {e}")))?;
+        let id = rec.get(0).unwrap_or("").to_string();
+        match &cube_id {
+            None => cube_id = Some(id.clone()),
+            Some(c) if *c != id => {
+                return Err(invalid(format!(
+                    "line {line}: cube {id}, but the file is for cube {c} (one cube per file)"
+                )))
+            }
+            Some(_) => {}
+        }
+        let face: u8 = rec.get(1).and_then(|f| f.parse().ok()).filter(|f| (1..=6).contains(f)).ok_or_else(|| {
+            invalid(format!("line {line}: face {:?} is not a die label 1–6", rec.get(1).unwrap_or("")))
+        })?;
+        let mut q = [0.0; 4];
+        for (k, v) in q.iter_mut().enumerate() {
+            let text = rec.get(k + 2).unwrap_or("");
+            *v = text
+                .parse::<f64>()
+                .ok()
+                .filter(|v| v.is_finite())
+                .ok_or_else(|| invalid(format!("line {line}: {} = {text:?} is not a number", want[k + 2])))?;
+            let (nominal, tol) = if k < 2 { (2.92, 1.0) } else { (10.215, 0.5) };
+            if (*v - nominal).abs() > tol {
+                return Err(invalid(format!(
+                    "line {line}: {} = {v} mm is not plausible (expected {nominal} ± {tol} mm)",
+                    want[k + 2]
+                )));
+            }
+        }
+        if known.insert(face, q).is_some() {
+            return Err(invalid(format!("line {line}: face {face} is given twice")));
+        }
+    }
+    let cube_id = cube_id.ok_or_else(|| invalid("no values".into()))?;
+    if let Some(missing) = (1..=6u8).find(|f| !known.contains_key(f)) {
+        return Err(invalid(format!("face {missing} of cube {cube_id} is missing (every face 1–6 is needed)")));
+    }
+    Ok(ReferenceValues { cube_id, known_mm: known, file: p, sha256 })
 }
 
 /// Header of a calibration file.
@@ -395,6 +472,8 @@ pub struct FitOptions {
     pub max_slope_dev: f64,
     /// The reference cube (its rows must carry true values), if any.
     pub reference_cube: Option<String>,
+    /// The reference cube's certified values (a real station): used instead of true values.
+    pub reference_values: Option<ReferenceValues>,
 }
 
 /// Fits a calibration on campaign rows.
@@ -468,11 +547,40 @@ pub fn fit(rows: &[CampaignRow], opts: &FitOptions) -> Result<Calibration, Calib
     let mut absolute: BTreeMap<String, Absolute> =
         QUANTITIES.iter().map(|q| (q.to_string(), Absolute::IDENTITY)).collect();
     let mut reference_cube = None;
-    if let Some(id) = &opts.reference_cube {
+    let values = opts.reference_values.as_ref();
+    if let (Some(v), Some(id)) = (values, &opts.reference_cube) {
+        if *id != v.cube_id {
+            return Err(CalibrationError::Invalid {
+                path: v.file.clone(),
+                message: format!("the values are for cube {}, but the reference cube is {id}", v.cube_id),
+            });
+        }
+    }
+    if let Some(v) = values {
+        if !ok.iter().any(|row| row.cube_id == v.cube_id) {
+            return Err(CalibrationError::Invalid {
+                path: v.file.clone(),
+                message: format!("the values are for cube {}, which the campaign has not measured", v.cube_id),
+            });
+        }
+    }
+    if let Some(id) = values.map(|v| &v.cube_id).or(opts.reference_cube.as_ref()) {
         let mut known = BTreeMap::new();
         let mut pairs: [Vec<(f64, f64)>; 4] = Default::default();
         for row in ok.iter().filter(|row| &row.cube_id == id) {
-            let (Some(t), Some(o)) = (row.truth(), row.orientation) else { continue };
+            let Some(o) = row.orientation else { continue };
+            // The known values in the image's quantities for this orientation (the face-frame
+            // swap is its own inverse).
+            let t = match values {
+                Some(v) => match v.known_mm.get(&row.face) {
+                    Some(k) => to_face_frame(*k, o),
+                    None => continue,
+                },
+                None => match row.truth() {
+                    Some(t) => t,
+                    None => continue,
+                },
+            };
             known.insert(row.face.to_string(), to_face_frame(t, o));
             if row.key() == Some(r) {
                 if let Some(m) = row.quad() {
@@ -497,7 +605,12 @@ pub fn fit(rows: &[CampaignRow], opts: &FitOptions) -> Result<Calibration, Calib
             };
             absolute.insert(QUANTITIES[q].to_string(), a);
         }
-        reference_cube = Some(ReferenceCube { cube_id: id.clone(), known_mm: known });
+        reference_cube = Some(ReferenceCube {
+            cube_id: id.clone(),
+            known_mm: known,
+            values_file: values.map(|v| v.file.clone()),
+            values_sha256: values.map(|v| v.sha256.clone()),
+        });
     }
     let mut cal = Calibration {
         calibration: CalibrationInfo {
@@ -621,6 +734,37 @@ pub fn reproducibility(rows: &[CampaignRow], cal: &Calibration) -> Reproducibili
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn reference_values_are_checked_with_the_line_that_is_wrong() {
+        let dir = tempfile::tempdir().unwrap();
+        let f = dir.path().join("ref.csv");
+        let head = "cube_id,face,x_hole_mm,y_hole_mm,size_x_mm,size_y_mm\n";
+        let face = |k: u8| format!("ref1,{k},2.93,2.91,10.21,10.22\n");
+        let all: String = (1..=6).map(face).collect();
+        std::fs::write(&f, format!("{head}{all}")).unwrap();
+        let v = load_reference_values(&f).unwrap();
+        assert_eq!((v.cube_id.as_str(), v.known_mm.len(), v.known_mm[&3]), ("ref1", 6, [2.93, 2.91, 10.21, 10.22]));
+        assert_eq!(v.sha256.len(), 64);
+        let cases = [
+            ((1..=5).map(face).collect::<String>(), "face 6 of cube ref1 is missing"),
+            (all.replace("ref1,4,2.93", "ref1,4,2.9x3"), "line 5: x_hole_mm = \"2.9x3\" is not a number"),
+            (all.replace("ref1,2,", "ref2,2,"), "line 3: cube ref2, but the file is for cube ref1"),
+            (
+                all.replace("ref1,5,2.93,2.91,10.21", "ref1,5,2.93,2.91,12.21"),
+                "line 6: size_x_mm = 12.21 mm is not plausible",
+            ),
+            (format!("{all}{}", face(2)), "line 8: face 2 is given twice"),
+            (all.replace("ref1,6,", "ref1,7,"), "line 7: face \"7\" is not a die label 1–6"),
+        ];
+        for (body, want) in cases {
+            std::fs::write(&f, format!("{head}{body}")).unwrap();
+            let e = load_reference_values(&f).unwrap_err().to_string();
+            assert!(e.contains("ref.csv") && e.contains(want), "{want}: {e}");
+        }
+        std::fs::write(&f, format!("cube,face,x,y,sx,sy\n{all}")).unwrap();
+        assert!(load_reference_values(&f).unwrap_err().to_string().contains("the header must be"));
+    }
 
     #[test]
     fn line_fit_recovers_slope_and_intercept() {
