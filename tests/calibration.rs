@@ -137,6 +137,62 @@ fn cli_fit_and_reproducibility() {
     );
     assert!(dir.path().join("reproducibility.png").is_file());
 
+    // Certified values of the reference cube from a file (written here from its simulated truth).
+    let mut csv = String::from("cube_id,face,x_hole_mm,y_hole_mm,size_x_mm,size_y_mm\n");
+    let mut seen = std::collections::BTreeSet::new();
+    for r in rows.iter().filter(|r| r.cube_id == "ref5") {
+        if seen.insert(r.face) {
+            let q = cubeqc::calibration::to_face_frame(r.truth().unwrap(), r.orientation.unwrap());
+            csv.push_str(&format!("ref5,{},{:.6},{:.6},{:.6},{:.6}\n", r.face, q[0], q[1], q[2], q[3]));
+        }
+    }
+    let values = dir.path().join("cmm.csv");
+    let fit_with = |file: &std::path::Path| {
+        Command::new(exe)
+            .current_dir(env!("CARGO_MANIFEST_DIR"))
+            .args(["calibrate", "fit"])
+            .arg(dir.path())
+            .args(["--cameras", "2", "--platforms", "1", "--min-points", "6", "--out"])
+            .arg(&cal)
+            .arg("--reference-values")
+            .arg(file)
+            .output()
+            .unwrap()
+    };
+    let without_face_4: String = csv.lines().filter(|l| !l.starts_with("ref5,4,")).map(|l| format!("{l}\n")).collect();
+    std::fs::write(&values, &without_face_4).unwrap();
+    let out = fit_with(&values);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("cmm.csv") && err.contains("face 4 of cube ref5 is missing"), "{err}");
+    std::fs::write(&values, &csv).unwrap();
+    let out = fit_with(&values);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(std::fs::read_to_string(&cal).unwrap().contains("values_sha256"));
+    let check = |file: &std::path::Path| {
+        Command::new(exe)
+            .current_dir(env!("CARGO_MANIFEST_DIR"))
+            .args(["calibrate", "check", "--calibration"])
+            .arg(&cal)
+            .arg("--campaign")
+            .arg(dir.path().join("campaign.csv"))
+            .arg("--reference-values")
+            .arg(file)
+            .output()
+            .unwrap()
+    };
+    let out = check(&values);
+    assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stderr));
+    // The same numbers written differently are another file: the check refuses it.
+    let edited = dir.path().join("edited.csv");
+    let mut lines: Vec<String> = csv.lines().map(str::to_string).collect();
+    lines[1].push('0');
+    std::fs::write(&edited, lines.join("\n") + "\n").unwrap();
+    let out = check(&edited);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("not the ones") && err.contains("was fitted with"), "{err}");
+
     // A malformed calibration is a configuration error naming the file.
     std::fs::write(&cal, "[calibration]\nversion = 1\nstation = 3\n").unwrap();
     let out = Command::new(exe).args(["reproducibility", "--calibration"]).arg(&cal).output().unwrap();
