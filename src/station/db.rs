@@ -1090,141 +1090,106 @@ impl Database {
         }
     }
 
+    /// Rows of `table` changed after `mark` (at most `limit`), each with its change number; notes
+    /// the last number read and whether the limit was hit in `seqs`.
+    fn changed<T>(
+        &self,
+        table: &str,
+        columns: &str,
+        (mark, limit): (i64, i64),
+        seqs: &mut Vec<(i64, bool)>,
+        mut row: impl FnMut(&rusqlite::Row) -> rusqlite::Result<T>,
+    ) -> Result<Vec<(T, i64)>, DbError> {
+        let e = self.err();
+        let mut st = self
+            .conn
+            .prepare(&format!(
+                "SELECT {columns}, change_seq FROM {table} WHERE change_seq > ?1 ORDER BY change_seq LIMIT ?2"
+            ))
+            .map_err(&e)?;
+        let seq_column = st.column_count() - 1;
+        let rows = st.query_map(params![mark, limit], |r| Ok((row(r)?, r.get::<_, i64>(seq_column)?))).map_err(&e)?;
+        let rows: Vec<(T, i64)> = rows.collect::<Result<_, _>>().map_err(&e)?;
+        if let Some(last) = rows.last() {
+            seqs.push((last.1, rows.len() as i64 == limit));
+        }
+        Ok(rows)
+    }
+
     /// Replicated rows changed after `mark` (see [`SyncBatch`]); at most `limit` per table.
     pub fn changes_since(&self, mark: i64, limit: usize) -> Result<SyncBatch, DbError> {
-        let e = self.err();
-        let lim = limit as i64;
-        let mut seqs: Vec<(i64, bool)> = Vec::new(); // (last seq, table hit the limit)
+        let window = (mark, limit as i64);
+        let mut seqs: Vec<(i64, bool)> = Vec::new(); // (last number, table hit the limit)
         let mut b = SyncBatch::default();
-        let runs = {
-            let mut st = self
-                .conn
-                .prepare(
-                    "SELECT id, started_utc, ended_utc, status, mode, software, owner, config, change_seq FROM runs
-                     WHERE change_seq > ?1 ORDER BY change_seq LIMIT ?2",
-                )
-                .map_err(&e)?;
-            let rows = st
-                .query_map(params![mark, lim], |r| {
-                    Ok((
-                        SyncRun {
-                            id: r.get(0)?,
-                            started_utc: r.get(1)?,
-                            ended_utc: r.get(2)?,
-                            status: r.get(3)?,
-                            mode: r.get(4)?,
-                            software: r.get(5)?,
-                            owner: r.get(6)?,
-                            config: r.get(7)?,
-                        },
-                        r.get::<_, i64>(8)?,
-                    ))
+        let runs = self.changed(
+            "runs",
+            "id, started_utc, ended_utc, status, mode, software, owner, config",
+            window,
+            &mut seqs,
+            |r| {
+                Ok(SyncRun {
+                    id: r.get(0)?,
+                    started_utc: r.get(1)?,
+                    ended_utc: r.get(2)?,
+                    status: r.get(3)?,
+                    mode: r.get(4)?,
+                    software: r.get(5)?,
+                    owner: r.get(6)?,
+                    config: r.get(7)?,
                 })
-                .map_err(&e)?;
-            let rows: Vec<(SyncRun, i64)> = rows.collect::<Result<_, _>>().map_err(&e)?;
-            if let Some(last) = rows.last() {
-                seqs.push((last.1, rows.len() as i64 == lim));
-            }
-            rows
-        };
-        let cubes: Vec<(SyncCube, i64)> = {
-            let mut st = self
-                .conn
-                .prepare(
-                    "SELECT id, run_id, label, seq, platform, tag, state, verdict, reasons, category, z_face, no_roll,
-                       destination, destination_reason, note, loaded_utc, classified_utc, sorted_utc, change_seq
-                     FROM cubes WHERE change_seq > ?1 ORDER BY change_seq LIMIT ?2",
-                )
-                .map_err(&e)?;
-            let rows = st
-                .query_map(params![mark, lim], |r| {
-                    Ok((
-                        SyncCube {
-                            id: r.get(0)?,
-                            run: r.get(1)?,
-                            label: r.get(2)?,
-                            seq: r.get(3)?,
-                            platform: r.get(4)?,
-                            tag: r.get(5)?,
-                            state: r.get(6)?,
-                            verdict: r.get(7)?,
-                            reasons: r.get(8)?,
-                            category: r.get(9)?,
-                            z_face: r.get(10)?,
-                            no_roll: r.get(11)?,
-                            destination: r.get(12)?,
-                            detour: r.get(13)?,
-                            note: r.get(14)?,
-                            loaded_utc: r.get(15)?,
-                            classified_utc: r.get(16)?,
-                            sorted_utc: r.get(17)?,
-                            faces: Vec::new(),
-                        },
-                        r.get::<_, i64>(18)?,
-                    ))
+            },
+        )?;
+        let cubes = self.changed(
+            "cubes",
+            "id, run_id, label, seq, platform, tag, state, verdict, reasons, category, z_face, no_roll,
+             destination, destination_reason, note, loaded_utc, classified_utc, sorted_utc",
+            window,
+            &mut seqs,
+            |r| {
+                Ok(SyncCube {
+                    id: r.get(0)?,
+                    run: r.get(1)?,
+                    label: r.get(2)?,
+                    seq: r.get(3)?,
+                    platform: r.get(4)?,
+                    tag: r.get(5)?,
+                    state: r.get(6)?,
+                    verdict: r.get(7)?,
+                    reasons: r.get(8)?,
+                    category: r.get(9)?,
+                    z_face: r.get(10)?,
+                    no_roll: r.get(11)?,
+                    destination: r.get(12)?,
+                    detour: r.get(13)?,
+                    note: r.get(14)?,
+                    loaded_utc: r.get(15)?,
+                    classified_utc: r.get(16)?,
+                    sorted_utc: r.get(17)?,
+                    faces: Vec::new(),
                 })
-                .map_err(&e)?;
-            rows.collect::<Result<_, _>>().map_err(&e)?
-        };
-        if let Some(last) = cubes.last() {
-            seqs.push((last.1, cubes.len() as i64 == lim));
-        }
-        let decisions: Vec<(SyncDecision, i64)> = {
-            let mut st = self
-                .conn
-                .prepare(
-                    "SELECT id, cube_id, utc, user, decision, note, change_seq FROM decisions
-                     WHERE change_seq > ?1 ORDER BY change_seq LIMIT ?2",
-                )
-                .map_err(&e)?;
-            let rows = st
-                .query_map(params![mark, lim], |r| {
-                    Ok((
-                        SyncDecision {
-                            id: r.get(0)?,
-                            cube: r.get(1)?,
-                            utc: r.get(2)?,
-                            user: r.get(3)?,
-                            decision: r.get(4)?,
-                            note: r.get(5)?,
-                        },
-                        r.get::<_, i64>(6)?,
-                    ))
+            },
+        )?;
+        let decisions =
+            self.changed("decisions", "id, cube_id, utc, user, decision, note", window, &mut seqs, |r| {
+                Ok(SyncDecision {
+                    id: r.get(0)?,
+                    cube: r.get(1)?,
+                    utc: r.get(2)?,
+                    user: r.get(3)?,
+                    decision: r.get(4)?,
+                    note: r.get(5)?,
                 })
-                .map_err(&e)?;
-            rows.collect::<Result<_, _>>().map_err(&e)?
-        };
-        if let Some(last) = decisions.last() {
-            seqs.push((last.1, decisions.len() as i64 == lim));
-        }
-        let events: Vec<(SyncEvent, i64)> = {
-            let mut st = self
-                .conn
-                .prepare(
-                    "SELECT id, run_id, utc, station_ms, kind, text, change_seq FROM events
-                     WHERE change_seq > ?1 ORDER BY change_seq LIMIT ?2",
-                )
-                .map_err(&e)?;
-            let rows = st
-                .query_map(params![mark, lim], |r| {
-                    Ok((
-                        SyncEvent {
-                            id: r.get(0)?,
-                            run: r.get(1)?,
-                            utc: r.get(2)?,
-                            station_ms: r.get(3)?,
-                            kind: r.get(4)?,
-                            text: r.get(5)?,
-                        },
-                        r.get::<_, i64>(6)?,
-                    ))
-                })
-                .map_err(&e)?;
-            rows.collect::<Result<_, _>>().map_err(&e)?
-        };
-        if let Some(last) = events.last() {
-            seqs.push((last.1, events.len() as i64 == lim));
-        }
+            })?;
+        let events = self.changed("events", "id, run_id, utc, station_ms, kind, text", window, &mut seqs, |r| {
+            Ok(SyncEvent {
+                id: r.get(0)?,
+                run: r.get(1)?,
+                utc: r.get(2)?,
+                station_ms: r.get(3)?,
+                kind: r.get(4)?,
+                text: r.get(5)?,
+            })
+        })?;
         // Complete up to the smallest last sequence of a table that hit its limit, else everything.
         let up_to = seqs
             .iter()
