@@ -456,6 +456,16 @@ pub struct Database {
     read_only: bool,
 }
 
+/// Four REAL columns from `i` on as one value (`[x_hole, y_hole, size_x, size_y]` mm), None
+/// unless all four are set.
+fn quad_at(r: &rusqlite::Row, i: usize) -> rusqlite::Result<Option<[f64; 4]>> {
+    let v: [Option<f64>; 4] = [r.get(i)?, r.get(i + 1)?, r.get(i + 2)?, r.get(i + 3)?];
+    Ok(match v {
+        [Some(a), Some(b), Some(c), Some(d)] => Some([a, b, c, d]),
+        _ => None,
+    })
+}
+
 pub fn now_utc() -> String {
     crate::calibration::now_utc()
 }
@@ -929,13 +939,6 @@ impl Database {
                  FROM faces f JOIN cubes c ON c.id = f.cube_id WHERE c.label = ?1 ORDER BY f.camera",
             )
             .map_err(self.err())?;
-        let quad = |r: &rusqlite::Row, i: usize| -> rusqlite::Result<Option<[f64; 4]>> {
-            let v: [Option<f64>; 4] = [r.get(i)?, r.get(i + 1)?, r.get(i + 2)?, r.get(i + 3)?];
-            Ok(match v {
-                [Some(a), Some(b), Some(c), Some(d)] => Some([a, b, c, d]),
-                _ => None,
-            })
-        };
         let rows = st
             .query_map([label], |r| {
                 Ok(StoredFace {
@@ -944,8 +947,8 @@ impl Database {
                     platform: r.get::<_, i64>(2)? as usize,
                     status: r.get(3)?,
                     reason: r.get(4)?,
-                    values_mm: quad(r, 5)?,
-                    raw_mm: quad(r, 9)?,
+                    values_mm: quad_at(r, 5)?,
+                    raw_mm: quad_at(r, 9)?,
                     p_bump: r.get(13)?,
                     hole_d_mm: r.get(14)?,
                     image: r.get(15)?,
@@ -1219,13 +1222,6 @@ impl Database {
                  FROM faces WHERE cube_id = ?1 ORDER BY camera",
             )
             .map_err(self.err())?;
-        let quad = |r: &rusqlite::Row, i: usize| -> rusqlite::Result<Option<[f64; 4]>> {
-            let v: [Option<f64>; 4] = [r.get(i)?, r.get(i + 1)?, r.get(i + 2)?, r.get(i + 3)?];
-            Ok(match v {
-                [Some(a), Some(b), Some(c), Some(d)] => Some([a, b, c, d]),
-                _ => None,
-            })
-        };
         let rows = st
             .query_map([cube], |r| {
                 Ok(FaceRow {
@@ -1235,8 +1231,8 @@ impl Database {
                     orientation: r.get(3)?,
                     status: r.get(4)?,
                     reason: r.get(5)?,
-                    values_mm: quad(r, 6)?,
-                    raw_mm: quad(r, 10)?,
+                    values_mm: quad_at(r, 6)?,
+                    raw_mm: quad_at(r, 10)?,
                     p_bump: r.get(14)?,
                     hole_d_mm: r.get(15)?,
                     tilt_rad: r.get(16)?,
