@@ -129,6 +129,40 @@ pub struct FaceRecord {
     pub result: Result<FaceMeasurement, String>,
 }
 
+impl FaceRecord {
+    /// A face rebuilt from stored columns (a database row): `ok` with its four measured values
+    /// (x_hole, y_hole, size_x, size_y) is a measurement, anything else the stored error.
+    #[allow(clippy::too_many_arguments)]
+    pub fn from_stored(
+        face: u8,
+        camera: Option<usize>,
+        status: &str,
+        reason: Option<&str>,
+        orientation: Option<u8>,
+        values_mm: Option<[f64; 4]>,
+        p_bump: Option<f64>,
+        hole_d_mm: Option<f64>,
+    ) -> Self {
+        let result = match (status, values_mm) {
+            ("ok", Some([x, y, sx, sy])) => Ok(FaceMeasurement {
+                x_hole_mm: x,
+                y_hole_mm: y,
+                size_x_mm: sx,
+                size_y_mm: sy,
+                extent_x_mm: sx,
+                extent_y_mm: sy,
+                p_bump: p_bump.unwrap_or(0.0),
+                hole_d_mm: hole_d_mm.unwrap_or(0.0),
+                orientation: orientation.unwrap_or(0),
+                ..Default::default()
+            }),
+            ("ok", None) => Err("incomplete measurement row".to_string()),
+            (s, _) => Err(reason.filter(|r| !r.is_empty()).unwrap_or(s).to_string()),
+        };
+        FaceRecord { face, camera, result }
+    }
+}
+
 /// A reason for a verdict, with the severity it implies.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Reason {

@@ -15,7 +15,7 @@
 //! (row-level security), and `cubeqc_reader`, which may read everything. Passwords come from the URL
 //! or a `PGPASSFILE`-style file and are never printed: URLs are shown without them.
 
-use crate::classify::Verdict;
+use crate::classify::{FaceRecord, Verdict};
 use crate::station::db::{Database, DbError, SyncBatch};
 use crate::station::{CubeState, Destination};
 use postgres::{Client, NoTls};
@@ -40,6 +40,8 @@ pub enum FleetError {
     WrongRole { url: String, role: String, station: String },
     #[error("station name {0:?}: use letters, digits, '-' and '_' (it is also the station's database role)")]
     StationName(String),
+    #[error("central database: {what}")]
+    Data { what: String },
     #[error(transparent)]
     Local(#[from] DbError),
 }
@@ -766,6 +768,63 @@ pub fn fleet_inventory(central: &Central) -> Result<[i64; 48], FleetError> {
     for r in rows {
         let cat: i16 = r.get(0);
         out[cat as usize - 1] = r.get(1);
+    }
+    Ok(out)
+}
+
+/// Every station's cubes waiting for assembly (sorted, with a verdict), with their faces, for the
+/// assembly planner: station, label, verdict, category, destination, faces.
+#[allow(clippy::type_complexity)]
+pub fn inventory_faces(
+    central: &Central,
+) -> Result<Vec<(String, String, Verdict, Option<u8>, Option<Destination>, Vec<FaceRecord>)>, FleetError> {
+    let mut c = central.connect()?;
+    let rows = c
+        .query(
+            "SELECT c.station, c.label, c.verdict, c.category, c.destination, f.face, f.camera, f.status, f.reason,
+               f.orientation, f.x_hole_mm, f.y_hole_mm, f.size_x_mm, f.size_y_mm, f.p_bump, f.hole_d_mm, c.local_id
+             FROM cubes c JOIN faces f ON f.station = c.station AND f.cube_local_id = c.local_id
+             WHERE c.state = $1 AND c.verdict IS NOT NULL ORDER BY c.station, c.local_id, f.camera",
+            &[&CubeState::Sorted.as_str()],
+        )
+        .map_err(|e| central.err(&e))?;
+    let mut out: Vec<(String, String, Verdict, Option<u8>, Option<Destination>, Vec<FaceRecord>)> = Vec::new();
+    let mut last: Option<(String, i64)> = None;
+    for r in rows {
+        let key = (r.get::<_, String>(0), r.get::<_, i64>(16));
+        if last.as_ref() != Some(&key) {
+            let verdict_text: String = r.get(2);
+            let verdict = verdict_text.parse::<Verdict>().map_err(|_| FleetError::Data {
+                what: format!("cube {}/{}: verdict '{verdict_text}'", key.0, r.get::<_, String>(1)),
+            })?;
+            let destination = r.get::<_, Option<String>>(4).as_deref().and_then(parse_destination);
+            out.push((
+                key.0.clone(),
+                r.get(1),
+                verdict,
+                r.get::<_, Option<i16>>(3).map(|v| v as u8),
+                destination,
+                Vec::new(),
+            ));
+            last = Some(key);
+        }
+        let quad = match [r.get(10), r.get(11), r.get(12), r.get(13)] {
+            [Some(a), Some(b), Some(c), Some(d)] => Some([a, b, c, d]),
+            _ => None,
+        };
+        let face = FaceRecord::from_stored(
+            r.get::<_, i16>(5) as u8,
+            Some(r.get::<_, i16>(6) as usize),
+            &r.get::<_, String>(7),
+            r.get::<_, Option<String>>(8).as_deref(),
+            r.get::<_, Option<i16>>(9).map(|v| v as u8),
+            quad,
+            r.get(14),
+            r.get(15),
+        );
+        if let Some(l) = out.last_mut() {
+            l.5.push(face);
+        }
     }
     Ok(out)
 }

@@ -5,6 +5,7 @@
 #![warn(clippy::unwrap_used, clippy::expect_used)]
 
 pub mod analysis;
+pub mod assembly;
 pub mod batch;
 pub mod calibration;
 pub mod classify;

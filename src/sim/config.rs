@@ -76,6 +76,26 @@ pub struct PopulationConfig {
     pub hole_machine_sd_mm: f64,
     /// Difference between the hole position on the entry and on the exit face.
     pub hole_wander_sd_mm: f64,
+    /// Fraction of hole coordinates drawn instead from a wide component around nominal (a drill
+    /// that slipped, a worn bit): the tail that the double peak alone does not have. 0 by default.
+    pub hole_wide_fraction: f64,
+    pub hole_wide_sd_mm: f64,
+}
+
+impl PopulationConfig {
+    /// The population the fibre-insertion Monte Carlo draws from: the paper's spreads (size sd 23 µm,
+    /// hole positions double-peaked with an overall sd of 80 µm) with the tail that makes the
+    /// prototype's cuts reject 20 % of the cubes, as the paper reports (§6.1); the double peak alone
+    /// would reject 8 %.
+    pub fn paper_with_tails() -> Self {
+        Self {
+            hole_machine_offsets_mm: vec![-0.04, 0.04],
+            hole_machine_sd_mm: 0.0337,
+            hole_wide_fraction: 0.14,
+            hole_wide_sd_mm: 0.17,
+            ..Self::default()
+        }
+    }
 }
 
 impl Default for PopulationConfig {
@@ -89,6 +109,8 @@ impl Default for PopulationConfig {
             hole_machine_offsets_mm: vec![-0.06, 0.06],
             hole_machine_sd_mm: 0.053,
             hole_wander_sd_mm: 0.015,
+            hole_wide_fraction: 0.0,
+            hole_wide_sd_mm: 0.0,
         }
     }
 }

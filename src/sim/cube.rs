@@ -169,7 +169,13 @@ impl CubeSpec {
             };
             let offset = pop.hole_machine_offsets_mm.get(machine).copied().unwrap_or(0.0);
             let peak_mm = pop.hole_nominal_mm + offset;
-            let entry_mm = [(); 2].map(|_| gauss(rng, peak_mm, pop.hole_machine_sd_mm));
+            let entry_mm = [(); 2].map(|_| {
+                if pop.hole_wide_fraction > 0.0 && rng.random_bool(pop.hole_wide_fraction.min(1.0)) {
+                    gauss(rng, pop.hole_nominal_mm, pop.hole_wide_sd_mm)
+                } else {
+                    gauss(rng, peak_mm, pop.hole_machine_sd_mm)
+                }
+            });
             let exit_mm = entry_mm.map(|e| e + gauss(rng, 0.0, pop.hole_wander_sd_mm));
             HoleSpec { diameter_mm: gauss(rng, pop.hole_d_mean_mm, pop.hole_d_sd_mm), entry_mm, exit_mm, machine }
         };

@@ -928,6 +928,57 @@ impl Database {
         rows.collect::<Result<_, _>>().map_err(self.err())
     }
 
+    /// The cubes waiting for assembly: sorted into a box or slot, with a verdict, with their faces
+    /// (corrected values), in the order they were loaded.
+    #[allow(clippy::type_complexity)]
+    pub fn inventory_faces(
+        &self,
+    ) -> Result<Vec<(String, Verdict, Option<u8>, Option<Destination>, Vec<FaceRecord>)>, DbError> {
+        let mut st = self
+            .conn
+            .prepare(
+                "SELECT c.id, c.label, c.verdict, c.category, c.destination, f.face, f.camera, f.status, f.reason,
+                   f.orientation, f.x_hole_mm, f.y_hole_mm, f.size_x_mm, f.size_y_mm, f.p_bump, f.hole_d_mm
+                 FROM cubes c JOIN faces f ON f.cube_id = c.id
+                 WHERE c.state = ?1 AND c.verdict IS NOT NULL ORDER BY c.id, f.camera",
+            )
+            .map_err(self.err())?;
+        let mut rows = st.query([CubeState::Sorted]).map_err(self.err())?;
+        let mut out: Vec<(String, Verdict, Option<u8>, Option<Destination>, Vec<FaceRecord>)> = Vec::new();
+        let mut last_id = None;
+        while let Some(r) = rows.next().map_err(self.err())? {
+            let id: i64 = r.get(0).map_err(self.err())?;
+            let face = (|| -> rusqlite::Result<FaceRecord> {
+                let reason: Option<String> = r.get(8)?;
+                Ok(FaceRecord::from_stored(
+                    r.get(5)?,
+                    Some(r.get::<_, i64>(6)? as usize),
+                    &r.get::<_, String>(7)?,
+                    reason.as_deref(),
+                    r.get(9)?,
+                    quad_at(r, 10)?,
+                    r.get(14)?,
+                    r.get(15)?,
+                ))
+            })()
+            .map_err(self.err())?;
+            if last_id != Some(id) {
+                last_id = Some(id);
+                out.push((
+                    r.get(1).map_err(self.err())?,
+                    r.get(2).map_err(self.err())?,
+                    r.get(3).map_err(self.err())?,
+                    r.get(4).map_err(self.err())?,
+                    Vec::new(),
+                ));
+            }
+            if let Some(last) = out.last_mut() {
+                last.4.push(face);
+            }
+        }
+        Ok(out)
+    }
+
     /// The stored faces of a cube by label.
     pub fn cube_faces(&self, label: &str) -> Result<Vec<StoredFace>, DbError> {
         let mut st = self

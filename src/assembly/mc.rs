@@ -1,0 +1,380 @@
+//! The fibre-insertion Monte Carlo: cubes drawn from the simulated population, screened by a
+//! [`Strategy`], laid into fibre lines and threaded under the [`FibreModel`](super::FibreModel).
+//!
+//! Each line is an interior X line of a plane: every cube is pressed against a neighbour of the
+//! previous row (drawn from the same screened stream) and rests on the base plate. Cubes are
+//! "measured" at their true values: the Monte Carlo asks what screening does, not how well the
+//! station measures (that is the station's own tests).
+//!
+//! Every cube `i` is drawn with its own generator seeded from `(seed, i)`, so a run is the same on
+//! any number of threads.
+
+use super::inventory::{InventoryCube, Origin};
+use super::{Axis, FibreModel, LineCube};
+use crate::classify::{classify, Criteria, FaceRecord, Verdict};
+use crate::sim::config::{DefectConfig, PopulationConfig};
+use crate::sim::cube::CubeSpec;
+use crate::sim::mix_seed;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use std::collections::VecDeque;
+
+/// How cubes are screened before they are laid into a line.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Strategy {
+    /// Every cube as it comes.
+    None,
+    /// The prototype's cuts (§3.8): only acceptable cubes.
+    Prototype,
+    /// The 48 categories (§6.1): a line is laid from cubes of one category.
+    Categories,
+}
+
+impl Strategy {
+    pub const ALL: [Strategy; 3] = [Strategy::None, Strategy::Prototype, Strategy::Categories];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Strategy::None => "none",
+            Strategy::Prototype => "prototype",
+            Strategy::Categories => "categories",
+        }
+    }
+}
+
+impl std::fmt::Display for Strategy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl std::str::FromStr for Strategy {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Strategy::ALL
+            .into_iter()
+            .find(|k| k.as_str() == s)
+            .ok_or_else(|| format!("unknown strategy '{s}': none, prototype or categories"))
+    }
+}
+
+/// What a Monte Carlo run is asked.
+#[derive(Clone, Debug)]
+pub struct McOptions {
+    pub strategy: Strategy,
+    pub fibre_cubes: usize,
+    pub lines: usize,
+    pub seed: u64,
+}
+
+/// What it found.
+#[derive(Clone, Debug, PartialEq)]
+pub struct McReport {
+    pub strategy: Strategy,
+    pub fibre_cubes: usize,
+    pub lines: usize,
+    pub passed: usize,
+    /// Cubes drawn from the population and how many the strategy accepted.
+    pub drawn: usize,
+    pub accepted: usize,
+}
+
+impl McReport {
+    pub fn pass_percent(&self) -> f64 {
+        100.0 * self.passed as f64 / self.lines.max(1) as f64
+    }
+
+    pub fn used_percent(&self) -> f64 {
+        100.0 * self.accepted as f64 / self.drawn.max(1) as f64
+    }
+
+    /// The line scripts read.
+    pub fn line(&self) -> String {
+        format!(
+            "strategy {}: {} of {} fibre lines pass ({:.1} %), cubes used {:.1} %",
+            self.strategy,
+            self.passed,
+            self.lines,
+            self.pass_percent(),
+            self.used_percent()
+        )
+    }
+}
+
+/// A simulated cube after screening: its planner view and its category.
+struct Screened {
+    cube: InventoryCube,
+    accepted: bool,
+    category: Option<u8>,
+}
+
+/// The faces of a simulated cube as an ideal station measures them.
+pub fn measured_faces(spec: &CubeSpec) -> Vec<FaceRecord> {
+    (1..=6u8)
+        .map(|label| {
+            let l = spec.face(label);
+            FaceRecord {
+                face: label,
+                camera: None,
+                result: Ok(crate::analysis::FaceMeasurement {
+                    x_hole_mm: l.x_hole_mm(),
+                    y_hole_mm: l.y_hole_mm(),
+                    size_x_mm: l.size_x_mm,
+                    size_y_mm: l.size_y_mm,
+                    extent_x_mm: l.size_x_mm,
+                    extent_y_mm: l.size_y_mm,
+                    hole_d_mm: l.hole_d_mm,
+                    orientation: 0,
+                    ..Default::default()
+                }),
+            }
+        })
+        .collect()
+}
+
+/// Draws cube `index` of the stream and screens it.
+fn draw(index: u64, seed: u64, pop: &PopulationConfig, criteria: &Criteria, strategy: Strategy) -> Option<Screened> {
+    let mut rng = ChaCha8Rng::seed_from_u64(mix_seed(&[seed, index, 0xA55E]));
+    let defects = DefectConfig { bump_cube_fraction: 0.0, ..DefectConfig::default() };
+    let spec = CubeSpec::sample(format!("mc-{index}"), pop, &defects, &mut rng);
+    let faces = measured_faces(&spec);
+    let result = classify(&spec.id, &faces, criteria, false);
+    let accepted = match strategy {
+        Strategy::None => true,
+        Strategy::Prototype => result.verdict == Verdict::Acceptable,
+        Strategy::Categories => result.category.is_some(),
+    };
+    // The model reads holes and sizes; a verdict of defective would refuse the cube, so the planner
+    // view is built as if it were acceptable and the strategy decides.
+    let cube =
+        InventoryCube::from_faces(&spec.id, Verdict::Acceptable, result.category, Origin::Batch, &faces, criteria)
+            .ok()?;
+    Some(Screened { cube, accepted, category: result.category })
+}
+
+/// A stream of screened cubes, drawn in parallel chunks, consumed in order.
+struct Stream<'a> {
+    next: u64,
+    buffer: VecDeque<Screened>,
+    seed: u64,
+    pop: &'a PopulationConfig,
+    criteria: &'a Criteria,
+    strategy: Strategy,
+    drawn: usize,
+    accepted: usize,
+}
+
+impl Stream<'_> {
+    const CHUNK: u64 = 4096;
+
+    /// The next cube the strategy accepts.
+    fn next_accepted(&mut self) -> Screened {
+        loop {
+            if self.buffer.is_empty() {
+                let start = self.next;
+                self.next += Self::CHUNK;
+                let (seed, pop, criteria, strategy) = (self.seed, self.pop, self.criteria, self.strategy);
+                let chunk: Vec<Option<Screened>> = (start..start + Self::CHUNK)
+                    .into_par_iter()
+                    .map(|i| draw(i, seed, pop, criteria, strategy))
+                    .collect();
+                self.buffer.extend(chunk.into_iter().flatten());
+            }
+            if let Some(s) = self.buffer.pop_front() {
+                self.drawn += 1;
+                if s.accepted {
+                    self.accepted += 1;
+                    return s;
+                }
+            }
+        }
+    }
+}
+
+/// The cubes of one line with the shifts their neighbours give them.
+pub fn x_line(model: &FibreModel, cubes: &[&InventoryCube], below: &[&InventoryCube]) -> Vec<LineCube> {
+    cubes
+        .iter()
+        .zip(below)
+        .map(|(c, n)| LineCube {
+            hole: *c.hole(Axis::X),
+            shift_mm: [n.size_mm[Axis::X.index()][0] - model.cube_nominal_mm as f32, 0.0],
+        })
+        .collect()
+}
+
+/// Runs the Monte Carlo.
+pub fn run(opts: &McOptions, model: &FibreModel, criteria: &Criteria, pop: &PopulationConfig) -> McReport {
+    let mut stream = Stream {
+        next: 0,
+        buffer: VecDeque::new(),
+        seed: opts.seed,
+        pop,
+        criteria,
+        strategy: opts.strategy,
+        drawn: 0,
+        accepted: 0,
+    };
+    let n = opts.fibre_cubes.max(1);
+    let mut pools: Vec<Vec<InventoryCube>> = vec![Vec::new(); 49];
+    let mut passed = 0;
+    for _ in 0..opts.lines {
+        let (line, below): (Vec<InventoryCube>, Vec<InventoryCube>) = match opts.strategy {
+            Strategy::None | Strategy::Prototype => {
+                let line = (0..n).map(|_| stream.next_accepted().cube).collect();
+                let below = (0..n).map(|_| stream.next_accepted().cube).collect();
+                (line, below)
+            }
+            Strategy::Categories => {
+                // The line's category: that of the next accepted cube; the row below is a line of its own.
+                let line = fill_from_category(&mut stream, &mut pools, n);
+                let below = fill_from_category(&mut stream, &mut pools, n);
+                (line, below)
+            }
+        };
+        let refs: Vec<&InventoryCube> = line.iter().collect();
+        let below_refs: Vec<&InventoryCube> = below.iter().collect();
+        if model.check_line(&x_line(model, &refs, &below_refs)).pass {
+            passed += 1;
+        }
+    }
+    McReport {
+        strategy: opts.strategy,
+        fibre_cubes: n,
+        lines: opts.lines,
+        passed,
+        drawn: stream.drawn,
+        accepted: stream.accepted,
+    }
+}
+
+/// `n` cubes of one category: the category of the next accepted cube, completed from what earlier
+/// draws left in that category's slot and from new draws (cubes of other categories go to their slots).
+fn fill_from_category(stream: &mut Stream, pools: &mut [Vec<InventoryCube>], n: usize) -> Vec<InventoryCube> {
+    let first = stream.next_accepted();
+    let cat = first.category.unwrap_or(0) as usize;
+    let mut line = vec![first.cube];
+    while line.len() < n {
+        if let Some(c) = pools[cat].pop() {
+            line.push(c);
+            continue;
+        }
+        let s = stream.next_accepted();
+        let k = s.category.unwrap_or(0) as usize;
+        if k == cat {
+            line.push(s.cube);
+        } else {
+            pools[k].push(s.cube);
+        }
+    }
+    line
+}
+
+/// Pass fraction against line length for every strategy: rows of (length, [reports per strategy]).
+pub fn sweep(
+    lengths: &[usize],
+    lines: usize,
+    seed: u64,
+    model: &FibreModel,
+    criteria: &Criteria,
+    pop: &PopulationConfig,
+) -> Vec<(usize, Vec<McReport>)> {
+    lengths
+        .iter()
+        .map(|&len| {
+            let reports = Strategy::ALL
+                .iter()
+                .map(|&strategy| run(&McOptions { strategy, fibre_cubes: len, lines, seed }, model, criteria, pop))
+                .collect();
+            (len, reports)
+        })
+        .collect()
+}
+
+/// An SVG chart of a [`sweep`]: pass fraction (%) against line length (cubes), one polyline a strategy.
+pub fn sweep_svg(rows: &[(usize, Vec<McReport>)]) -> String {
+    let (w, h, left, right, top, bottom) = (640.0, 400.0, 60.0, 150.0, 20.0, 50.0);
+    let max_len = rows.iter().map(|r| r.0).max().unwrap_or(1).max(1) as f64;
+    let px = |len: f64| left + (w - left - right) * len / max_len;
+    let py = |pct: f64| top + (h - top - bottom) * (1.0 - pct / 100.0);
+    let mut s = format!(
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"12\">\n\
+         <rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n"
+    );
+    for pct in [0.0, 25.0, 50.0, 75.0, 100.0] {
+        s += &format!(
+            "<line x1=\"{left}\" y1=\"{y:.1}\" x2=\"{x2:.1}\" y2=\"{y:.1}\" stroke=\"#ddd\"/><text x=\"{tx:.1}\" y=\"{ty:.1}\" text-anchor=\"end\">{pct:.0} %</text>\n",
+            y = py(pct),
+            x2 = w - right,
+            tx = left - 6.0,
+            ty = py(pct) + 4.0
+        );
+    }
+    for (len, _) in rows {
+        s += &format!(
+            "<text x=\"{x:.1}\" y=\"{y:.1}\" text-anchor=\"middle\">{len}</text>\n",
+            x = px(*len as f64),
+            y = h - bottom + 18.0
+        );
+    }
+    s += &format!(
+        "<text x=\"{x:.1}\" y=\"{y:.1}\" text-anchor=\"middle\">cubes in the fibre line</text>\n\
+         <text x=\"14\" y=\"{ym:.1}\" transform=\"rotate(-90 14 {ym:.1})\" text-anchor=\"middle\">fibre lines that pass</text>\n",
+        x = (left + w - right) / 2.0,
+        y = h - 12.0,
+        ym = (top + h - bottom) / 2.0
+    );
+    let colours = ["#c0392b", "#2471a3", "#229954"];
+    for (k, strategy) in Strategy::ALL.iter().enumerate() {
+        let pts: Vec<String> = rows
+            .iter()
+            .filter_map(|(len, reps)| {
+                reps.get(k).map(|r| format!("{:.1},{:.1}", px(*len as f64), py(r.pass_percent())))
+            })
+            .collect();
+        s += &format!(
+            "<polyline fill=\"none\" stroke=\"{c}\" stroke-width=\"2\" points=\"{p}\"/>\n",
+            c = colours[k],
+            p = pts.join(" ")
+        );
+        for p in &pts {
+            let (x, y) = p.split_once(',').unwrap_or(("0", "0"));
+            s += &format!("<circle cx=\"{x}\" cy=\"{y}\" r=\"3\" fill=\"{c}\"/>\n", c = colours[k]);
+        }
+        let used = rows.last().and_then(|r| r.1.get(k)).map(|r| r.used_percent()).unwrap_or(0.0);
+        s += &format!(
+            "<rect x=\"{x:.1}\" y=\"{y:.1}\" width=\"12\" height=\"3\" fill=\"{c}\"/><text x=\"{tx:.1}\" y=\"{ty:.1}\">{strategy} ({used:.0} % used)</text>\n",
+            x = w - right + 12.0,
+            y = top + 10.0 + 20.0 * k as f64,
+            c = colours[k],
+            tx = w - right + 30.0,
+            ty = top + 15.0 + 20.0 * k as f64
+        );
+    }
+    s += "</svg>\n";
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn strategies_parse_from_their_names_only() {
+        for s in Strategy::ALL {
+            assert_eq!(s.as_str().parse::<Strategy>(), Ok(s));
+        }
+        assert!("all".parse::<Strategy>().is_err());
+    }
+
+    #[test]
+    fn the_same_seed_gives_the_same_answer() {
+        let o = McOptions { strategy: Strategy::None, fibre_cubes: 24, lines: 30, seed: 7 };
+        let pop = PopulationConfig::paper_with_tails();
+        let a = run(&o, &FibreModel::default(), &Criteria::default(), &pop);
+        let b = run(&o, &FibreModel::default(), &Criteria::default(), &pop);
+        assert_eq!(a, b);
+        assert_eq!(a.drawn, 2 * 24 * 30, "no screening: every cube drawn is laid");
+    }
+}

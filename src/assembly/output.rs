@@ -1,0 +1,172 @@
+//! The planner's files: `placement.csv`, `fibres.csv`, `unplaced.csv`, a picking list and a PNG map
+//! per plane. Written to a temporary name and renamed, so a folder never holds half a plan.
+
+use super::inventory::{InventoryCube, Unplaced};
+use super::plan::{FibreLine, Plan};
+use super::Axis;
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, thiserror::Error)]
+pub enum OutputError {
+    #[error("{path}: {source}")]
+    Io { path: String, source: std::io::Error },
+    #[error("{path}: {message}")]
+    Image { path: String, message: String },
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> OutputError + '_ {
+    move |source| OutputError::Io { path: path.display().to_string(), source }
+}
+
+/// Writes `text` through a temporary file and a rename.
+fn write_text(path: &Path, text: &str) -> Result<(), OutputError> {
+    crate::config::write_atomic(path, text.as_bytes()).map_err(io(path))
+}
+
+/// A CSV field: quoted when it holds a separator, a quote or a line break.
+fn field(s: &str) -> String {
+    if s.contains([',', '"', '\n']) {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_string()
+    }
+}
+
+fn opt(v: Option<usize>) -> String {
+    v.map(|v| v.to_string()).unwrap_or_default()
+}
+
+/// Everything a plan writes; returns the files written.
+pub fn write_plan(
+    dir: &Path,
+    plan: &Plan,
+    inv: &[InventoryCube],
+    lines: &[FibreLine],
+    refused: &[Unplaced],
+) -> Result<Vec<PathBuf>, OutputError> {
+    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    let mut written = Vec::new();
+    let (cols, rows) = (plan.shape.cols, plan.shape.rows);
+
+    let mut placement = String::from("cube_id,plane,row,col,z_face,x_face,verdict,category,from\n");
+    for k in 0..plan.planes {
+        for r in 0..rows {
+            for c in 0..cols {
+                let cube = &inv[plan.at(k, r, c) as usize];
+                placement += &format!(
+                    "{},{k},{r},{c},{},{},{},{},{}\n",
+                    field(&cube.id),
+                    cube.z_face,
+                    cube.x_face,
+                    cube.verdict,
+                    cube.category.map(|v| v.to_string()).unwrap_or_default(),
+                    field(&cube.origin.text())
+                );
+            }
+        }
+    }
+    let p = dir.join("placement.csv");
+    write_text(&p, &placement)?;
+    written.push(p);
+
+    let mut fibres = String::from("line,axis,plane,row,col,pass,worst_um,margin_um\n");
+    for (i, l) in lines.iter().enumerate() {
+        fibres += &format!(
+            "{i},{},{},{},{},{},{:.1},{:.1}\n",
+            l.axis,
+            opt(l.plane),
+            opt(l.row),
+            opt(l.col),
+            l.check.pass,
+            l.check.worst_um,
+            l.check.margin_um
+        );
+    }
+    let p = dir.join("fibres.csv");
+    write_text(&p, &fibres)?;
+    written.push(p);
+
+    let mut unplaced = String::from("cube_id,reason\n");
+    for u in refused.iter().chain(&plan.left_out) {
+        unplaced += &format!("{},{}\n", field(&u.id), field(&u.reason));
+    }
+    let p = dir.join("unplaced.csv");
+    write_text(&p, &unplaced)?;
+    written.push(p);
+
+    for k in 0..plan.planes {
+        // Laying order: row by row from the base, each row from column 0.
+        let mut pick = String::from("order,row,col,cube_id,from,z_face,x_face\n");
+        for r in 0..rows {
+            for c in 0..cols {
+                let cube = &inv[plan.at(k, r, c) as usize];
+                pick += &format!(
+                    "{},{r},{c},{},{},{},{}\n",
+                    r * cols + c + 1,
+                    field(&cube.id),
+                    field(&cube.origin.text()),
+                    cube.z_face,
+                    cube.x_face
+                );
+            }
+        }
+        let p = dir.join(format!("picking_plane_{k:02}.csv"));
+        write_text(&p, &pick)?;
+        written.push(p);
+        let p = dir.join(format!("plane_{k:02}.png"));
+        write_map(&p, plan, k, lines)?;
+        written.push(p);
+    }
+    Ok(written)
+}
+
+/// A map of plane `k`: one square per cube, green where its three lines pass; failing X lines as red
+/// rows, failing Y lines as red columns, cubes of a failing Z line red.
+fn write_map(path: &Path, plan: &Plan, k: usize, lines: &[FibreLine]) -> Result<(), OutputError> {
+    let (cols, rows) = (plan.shape.cols, plan.shape.rows);
+    let cell = (1200 / cols.max(rows)).clamp(3, 24) as u32;
+    let (w, h) = (cols as u32 * cell, rows as u32 * cell);
+    let mut x_fail = vec![false; rows];
+    let mut y_fail = vec![false; cols];
+    let mut z_fail = vec![false; rows * cols];
+    for l in lines.iter().filter(|l| !l.check.pass) {
+        match (l.axis, l.plane, l.row, l.col) {
+            (Axis::X, Some(p), Some(r), _) if p == k => x_fail[r] = true,
+            (Axis::Y, Some(p), _, Some(c)) if p == k => y_fail[c] = true,
+            (Axis::Z, _, Some(r), Some(c)) => z_fail[r * cols + c] = true,
+            _ => {}
+        }
+    }
+    let mut img = image::RgbImage::new(w, h);
+    for (px, py, p) in img.enumerate_pixels_mut() {
+        let (c, r) = ((px / cell) as usize, (py / cell) as usize);
+        // Plane rows grow upwards from the base: row 0 at the bottom of the picture.
+        let r = rows - 1 - r;
+        let border = px % cell == 0 || py % cell == 0;
+        let colour = if z_fail[r * cols + c] {
+            [200, 40, 40]
+        } else if x_fail[r] || y_fail[c] {
+            [235, 140, 120]
+        } else {
+            [90, 170, 100]
+        };
+        *p = image::Rgb(if border && cell >= 4 { [40, 40, 40] } else { colour });
+    }
+    let mut png = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut png, image::ImageFormat::Png)
+        .map_err(|e| OutputError::Image { path: path.display().to_string(), message: e.to_string() })?;
+    crate::config::write_atomic(path, png.get_ref()).map_err(io(path))
+}
+
+/// The summary lines of a plan.
+pub fn summary(plan: &Plan, lines: &[FibreLine], random: &[FibreLine]) -> String {
+    format!(
+        "plan: {} planes, {} cubes placed, {} of {} fibre lines pass\nrandom fill: {} of {} fibre lines pass\n",
+        plan.planes,
+        plan.grid.len(),
+        super::plan::passing(lines),
+        lines.len(),
+        super::plan::passing(random),
+        random.len()
+    )
+}
