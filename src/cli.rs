@@ -171,6 +171,9 @@ pub enum AssemblyCommand {
         /// Line lengths of the chart.
         #[arg(long, value_delimiter = ',', default_value = "12,24,48,96,144,192")]
         lengths: Vec<usize>,
+        /// Leave a part of the model out (size, tails, wander) to see what it contributes. Repeatable.
+        #[arg(long)]
+        without: Vec<crate::assembly::mc::Without>,
     },
     /// Place the measured, non-defective cubes of an inventory into planes so that their fibre
     /// lines pass; writes placement.csv, fibres.csv, unplaced.csv, a picking list and a map per plane.
@@ -843,7 +846,7 @@ fn run_assembly(cmd: AssemblyCommand) -> anyhow::Result<ExitCode> {
     use crate::assembly::{inventory, mc, output, plan, FibreModel};
     let model = FibreModel::default();
     match cmd {
-        AssemblyCommand::Mc { strategy, fibre_cubes, lines, seed, plot, lengths } => {
+        AssemblyCommand::Mc { strategy, fibre_cubes, lines, seed, plot, lengths, without } => {
             let criteria = Criteria::default();
             let pop = crate::sim::config::PopulationConfig::paper_with_tails();
             if lines == 0 || fibre_cubes < 2 {
@@ -869,7 +872,7 @@ fn run_assembly(cmd: AssemblyCommand) -> anyhow::Result<ExitCode> {
                 println!("chart: {}", path.display());
                 return Ok(ExitCode::SUCCESS);
             }
-            let report = mc::run(&mc::McOptions { strategy, fibre_cubes, lines, seed }, &model, &criteria, &pop);
+            let report = mc::run(&mc::McOptions { strategy, fibre_cubes, lines, seed, without }, &model, &criteria, &pop);
             println!("{}", report.line());
             Ok(ExitCode::SUCCESS)
         }

@@ -215,3 +215,63 @@ fn transform_round_trips() {
     let q = t.layout_from_image(t.image_from_layout(p));
     assert!((p[0] - q[0]).abs() < 1e-9 && (p[1] - q[1]).abs() < 1e-9);
 }
+
+/// At 4.2 µm/px a 10.2 mm face is about 2430 px in a 3264 × 2448 frame: a few pixels of platform
+/// above and below it. Faces placed around the middle with up to ±12 px of offset: every face wholly
+/// inside (by the renderer's own corners, pixel-centre convention) with at least 3 px to spare is
+/// measured within 0.5 µm RMS; every face with a corner outside is `cut off` on that side.
+#[test]
+fn faces_that_fill_the_frame_are_measured_or_cut_off() {
+    let c = cam(4.2);
+    let (w, h) = (c.width_px as f64, c.height_px as f64);
+    let cases: Vec<(u8, f64, [f64; 2])> = (0..16)
+        .map(|i| {
+            let dy = [-11.7, -6.3, -2.1, 0.4, 3.2, 7.9, 12.4, -9.4][i % 8];
+            let tilt = [0.0, 0.08, -0.12, 0.05][i % 4];
+            ((i % 4) as u8, tilt, [(w - 1.0) / 2.0 + 37.0 * (i as f64 - 8.0), (h - 1.0) / 2.0 + dy])
+        })
+        .collect();
+    let mut sq = [0.0f64; 4];
+    let (mut measured, mut cut) = (0, 0);
+    for (o, tilt, centre) in cases {
+        let s = scene(o, tilt, centre);
+        let t = FaceTransform::new(&s, &c);
+        let (sx, sy) = (s.layout.size_x_mm, s.layout.size_y_mm);
+        let corners = [[0.0, 0.0], [sx, 0.0], [sx, sy], [0.0, sy]].map(|p| t.image_from_layout(p));
+        let margin = |k: usize| {
+            corners
+                .iter()
+                .map(|q| match k {
+                    0 => q[1] + 0.5,
+                    1 => w - 0.5 - q[0],
+                    2 => h - 0.5 - q[1],
+                    _ => q[0] + 0.5,
+                })
+                .fold(f64::INFINITY, f64::min)
+        };
+        let margins = [margin(0), margin(1), margin(2), margin(3)];
+        let frame = render_face(&s, &c, RenderOptions::default());
+        let r = analyze_face(&frame, &analysis(4.2));
+        let least = margins.iter().copied().fold(f64::INFINITY, f64::min);
+        if least >= 3.0 {
+            let m = r.unwrap_or_else(|e| panic!("orientation {o}, centre {centre:?}, margins {margins:?}: {e}"));
+            let e = errors_um(&s, &m);
+            for k in 0..4 {
+                sq[k] += e[k] * e[k];
+            }
+            assert!(e[..4].iter().all(|v| v.abs() < 1.5), "margins {margins:?}: errors {e:?} µm");
+            measured += 1;
+        } else if least < 0.0 {
+            let side = ["top", "right", "bottom", "left"][(0..4).find(|&k| margins[k] < 0.0).unwrap()];
+            match r {
+                Err(cubeqc::analysis::FaceError::CutOff(s)) => assert_eq!(s, side, "margins {margins:?}"),
+                other => panic!("margins {margins:?}: expected cut off at the {side}, got {other:?}"),
+            }
+            cut += 1;
+        }
+    }
+    let rms: Vec<f64> = sq.iter().map(|s| (s / measured.max(1) as f64).sqrt()).collect();
+    eprintln!("4.2 µm/px: {measured} faces measured, {cut} cut off; RMS x_hole, y_hole, size_x, size_y {rms:.3?} µm");
+    assert!(measured >= 6 && cut >= 4, "{measured} measured, {cut} cut off");
+    assert!(rms.iter().all(|&v| v <= 0.5), "RMS {rms:?} µm");
+}

@@ -120,6 +120,25 @@ fn three_stations_forward_through_an_outage_and_the_fleet_adds_up() {
     assert_eq!(text.lines().count(), 49, "{text}");
     let total: i64 = text.lines().skip(1).map(|l| l.split(',').nth(1).unwrap().parse::<i64>().unwrap()).sum();
     assert!(total > 30 && total <= 60, "{text}");
+    // The assembly planner reads the same record: the fleet's good cubes, named by station and box.
+    let good: i64 = dash
+        .query_one("SELECT count(*) FROM cubes WHERE state = 'sorted' AND verdict <> 'defective'", &[])
+        .unwrap()
+        .get(0);
+    assert!(good >= 36, "{good} good cubes in the fleet");
+    let plan = dir.path().join("plan");
+    let (code, out, err) = output(
+        cubeqc()
+            .args(["assembly", "plan", "--plane", "6x6", "--inventory", &pg.url("dash", "dash-pw", "cubeqc"), "--out"])
+            .arg(&plan),
+    );
+    assert_eq!(code, Some(0), "{out}{err}");
+    assert!(out.starts_with("plan: 1 planes, 36 cubes placed, "), "{out}");
+    let placement = std::fs::read_to_string(plan.join("placement.csv")).unwrap();
+    let stations: std::collections::BTreeSet<&str> =
+        placement.lines().skip(1).filter_map(|l| l.split(',').next()?.split('/').next()).collect();
+    assert_eq!(stations.len(), 3, "cubes from every station: {stations:?}");
+    assert!(placement.lines().skip(1).all(|l| l.contains(",st1 box ") || l.contains(",st2 box ") || l.contains(",st3 box ")));
 }
 
 #[test]

@@ -293,7 +293,36 @@ fn locate(gray: &Gray8, cfg: &AnalysisConfig) -> Result<Located, FaceError> {
         (by + bh >= small.height as i32 - 1, "bottom"),
         (bx <= 1, "left"),
     ];
-    if let Some((_, side)) = touches.iter().find(|(t, _)| *t) {
+    // The coarse image says the region reaches a border; the full-resolution border row or column
+    // says whether the face really touches it or lies a few pixels inside.
+    let touching = |side: usize| -> bool {
+        let k = k as i32;
+        let (w, h) = (gray.width as i32, gray.height as i32);
+        let span = |a: i32, b: i32, n: i32| ((a * k).max(0), ((a + b) * k).min(n));
+        let run = |samples: &mut dyn Iterator<Item = u8>| {
+            let mut longest = 0;
+            let mut cur = 0;
+            for v in samples {
+                cur = if v as f64 >= t { cur + 1 } else { 0 };
+                longest = longest.max(cur);
+            }
+            longest >= 3
+        };
+        match side {
+            0 | 2 => {
+                let y = if side == 0 { 0 } else { h - 1 };
+                let (x0, x1) = span(bx, bw, w);
+                run(&mut (x0..x1).map(|x| gray.at(x as usize, y as usize)))
+            }
+            _ => {
+                let x = if side == 3 { 0 } else { w - 1 };
+                let (y0, y1) = span(by, bh, h);
+                run(&mut (y0..y1).map(|y| gray.at(x as usize, y as usize)))
+            }
+        }
+    };
+    let cut = touches.iter().enumerate().find(|(i, (t, _))| *t && touching(*i)).map(|(_, s)| s);
+    if let Some((_, side)) = cut {
         if fill < 0.6 {
             return Err(FaceError::NoObject(format!(
                 "no cube-like object (bright region fills {:.0} % of its box)",
@@ -686,7 +715,10 @@ fn line_distance(a: &Line, b: &Line, mid_a: [f64; 2], mid_b: [f64; 2]) -> f64 {
 pub fn analyze_face(frame: &Frame, cfg: &AnalysisConfig) -> Result<FaceMeasurement, FaceError> {
     let mm = cfg.mm_per_px();
     let face_px = cfg.nominal_size_mm / mm;
-    let min_px = (face_px * 1.05) as usize;
+    // A face may fill the frame: a few pixels of platform around it are enough (edge profiles cut
+    // short by the border are fitted, see `subpixel::crossing`); whether it lies wholly inside is
+    // decided on the image itself.
+    let min_px = (face_px + 4.0) as usize;
     if frame.width() < min_px || frame.height() < min_px {
         return Err(FaceError::ImageTooSmall { width: frame.width(), height: frame.height(), min_px });
     }

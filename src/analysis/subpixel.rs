@@ -73,13 +73,22 @@ pub fn crossing(
     let start = predicted.round() as i64 - half_window as i64;
     let len = 2 * half_window + 1;
     let mut v: Vec<f32> = Vec::with_capacity(len);
+    // Samples of the window before the region begins (a face close to the frame's border).
+    let mut lead = 0usize;
     for k in 0..len as i64 {
         let c = start + k;
         let s = match axis {
             Axis::Row => img.get(c, fixed),
             Axis::Column => img.get(fixed, c),
-        }?;
-        v.push(s);
+        };
+        match s {
+            Some(s) => v.push(s),
+            None if v.is_empty() => lead += 1,
+            None => break,
+        }
+    }
+    if v.len() < len {
+        return truncated_crossing(v, start + lead as i64, predicted, axis, fixed, dark_first, p);
     }
     if !dark_first {
         v.reverse();
@@ -118,6 +127,94 @@ pub fn crossing(
         Axis::Column => [fixed as f64, along],
     };
     Some(Crossing { point, contrast, width_px })
+}
+
+/// The crossing of a profile that the region's border cuts short (`v` starts at coordinate `first`):
+/// the side levels cannot be read at the window's ends, so a blurred step
+/// `dark + contrast · Φ((t − t0)/σ)` is fitted to the samples there are (Levenberg–Marquardt on the
+/// four parameters). Symmetric like the level crossing, so unbiased for a symmetric point-spread
+/// function. At least 2 px beyond the predicted crossing and 3 px more on the other side are needed.
+fn truncated_crossing(
+    v: Vec<f32>,
+    first: i64,
+    predicted: f64,
+    axis: Axis,
+    fixed: i64,
+    dark_first: bool,
+    p: ProfileParams,
+) -> Option<Crossing> {
+    let (before, after) = (predicted - first as f64, (first + v.len() as i64 - 1) as f64 - predicted);
+    if before.min(after) < 2.0 || before.max(after) < p.half_window as f64 / 2.0 + 3.0 {
+        return None;
+    }
+    let t: Vec<f64> = (0..v.len()).map(|k| (first + k as i64) as f64).collect();
+    let y: Vec<f64> = v.iter().map(|&s| s as f64).collect();
+    let n = p.n_level.min(v.len() / 3).max(1);
+    let end_lo = y[..n].iter().sum::<f64>() / n as f64;
+    let end_hi = y[y.len() - n..].iter().sum::<f64>() / n as f64;
+    let (dark0, bright0) = if dark_first { (end_lo, end_hi) } else { (end_hi, end_lo) };
+    // Parameters: dark level, signed contrast along the profile, position, σ.
+    let sign = if dark_first { 1.0 } else { -1.0 };
+    let mut q = [if dark_first { dark0 } else { bright0 }, sign * (bright0 - dark0), predicted, 1.5];
+    let model = |q: &[f64; 4], x: f64| {
+        let z = (x - q[2]) / q[3];
+        (q[0] + q[1] * phi(z), z)
+    };
+    let cost = |q: &[f64; 4]| t.iter().zip(&y).map(|(&x, &yv)| (model(q, x).0 - yv).powi(2)).sum::<f64>();
+    let mut lambda = 1e-3;
+    let mut c = cost(&q);
+    for _ in 0..60 {
+        let mut jtj = nalgebra::Matrix4::<f64>::zeros();
+        let mut jtr = nalgebra::Vector4::<f64>::zeros();
+        for (&x, &yv) in t.iter().zip(&y) {
+            let (f, z) = model(&q, x);
+            let g = (-0.5 * z * z).exp() / (2.0 * std::f64::consts::PI).sqrt();
+            let j = nalgebra::Vector4::new(1.0, phi(z), -q[1] * g / q[3], -q[1] * g * z / q[3]);
+            jtj += j * j.transpose();
+            jtr += j * (yv - f);
+        }
+        let mut damped = jtj;
+        for k in 0..4 {
+            damped[(k, k)] *= 1.0 + lambda;
+        }
+        let Some(step) = damped.lu().solve(&jtr) else { break };
+        let trial = [q[0] + step[0], q[1] + step[1], q[2] + step[2], (q[3] + step[3]).clamp(0.3, 20.0)];
+        let ct = cost(&trial);
+        if ct < c {
+            let small = step[2].abs() < 1e-6;
+            q = trial;
+            c = ct;
+            lambda = (lambda / 3.0).max(1e-9);
+            if small {
+                break;
+            }
+        } else {
+            lambda *= 4.0;
+            if lambda > 1e8 {
+                break;
+            }
+        }
+    }
+    let contrast = (q[1] * sign) as f32;
+    if contrast < p.min_contrast || (q[2] - predicted).abs() > p.half_window as f64 || !q[3].is_finite() {
+        return None;
+    }
+    let point = match axis {
+        Axis::Row => [q[2], fixed as f64],
+        Axis::Column => [fixed as f64, q[2]],
+    };
+    Some(Crossing { point, contrast, width_px: 2.0 * 0.674_49 * q[3] })
+}
+
+/// The standard normal distribution function (Abramowitz–Stegun 7.1.26 for erf, |error| < 1.5e-7).
+fn phi(z: f64) -> f64 {
+    let x = z / std::f64::consts::SQRT_2;
+    let t = 1.0 / (1.0 + 0.327_591_1 * x.abs());
+    let e = 1.0
+        - (((((1.061_405_429 * t - 1.453_152_027) * t) + 1.421_413_741) * t - 0.284_496_736) * t + 0.254_829_592)
+            * t
+            * (-x * x).exp();
+    0.5 * (1.0 + if x >= 0.0 { e } else { -e })
 }
 
 /// Sub-sample position in `[0, 1]` after sample `k` where the profile reaches `level`: linear between
@@ -178,6 +275,31 @@ mod tests {
             })
             .collect();
         GrayRoi { x0: 0, y0: 0, width: w, height: h, data }
+    }
+
+    #[test]
+    fn a_profile_cut_short_by_the_border_is_fitted_to_hundredths() {
+        // The edge 4.3 px from the region's start: the window (12 px either side) loses 8 px of its
+        // dark side. σ = 2 px, as at the station's blur.
+        for (x_edge, dark_first) in [(4.3, true), (6.8, true), (3.6, true)] {
+            let img = erf_edge(x_edge, 2.0);
+            let c = crossing(&img, Axis::Row, 1, x_edge.round(), dark_first, P).expect("fitted");
+            assert!((c.point[0] - x_edge).abs() < 0.02, "edge {x_edge}: {:?}", c.point);
+            assert!((c.contrast - 190.0).abs() < 3.0, "{}", c.contrast);
+        }
+        // Cut on the bright side: the same edge seen from the other end of a mirrored region.
+        let img = erf_edge(40.0 - 1.0 - 4.3, 2.0);
+        let mut mirrored = img.clone();
+        for y in 0..img.height {
+            for x in 0..img.width {
+                mirrored.data[y * img.width + x] = img.data[y * img.width + (img.width - 1 - x)];
+            }
+        }
+        let c = crossing(&mirrored, Axis::Row, 1, 4.0, false, P).expect("fitted");
+        assert!((c.point[0] - 4.3).abs() < 0.02, "{:?}", c.point);
+        // Less than 2 px left beyond the edge: no crossing rather than a guess.
+        let img = erf_edge(1.4, 2.0);
+        assert!(crossing(&img, Axis::Row, 1, 1.0, true, P).is_none());
     }
 
     #[test]

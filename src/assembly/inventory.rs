@@ -42,7 +42,11 @@ impl Origin {
     pub fn text(&self) -> String {
         match self {
             Origin::Station { station, destination } => {
-                let place = destination.map(|d| d.to_string()).unwrap_or_else(|| "not sorted".into());
+                let place = match destination {
+                    Some(Destination::Box(v)) => format!("box {v}"),
+                    Some(Destination::Slot(n)) => format!("slot {n}"),
+                    None => "not sorted".into(),
+                };
                 match station {
                     Some(s) => format!("{s} {place}"),
                     None => place,

@@ -21,9 +21,10 @@ use rayon::prelude::*;
 use std::collections::VecDeque;
 
 /// How cubes are screened before they are laid into a line.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
 pub enum Strategy {
     /// Every cube as it comes.
+    #[default]
     None,
     /// The prototype's cuts (§3.8): only acceptable cubes.
     Prototype,
@@ -45,7 +46,7 @@ impl Strategy {
 
 impl std::fmt::Display for Strategy {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.as_str())
+        f.pad(self.as_str())
     }
 }
 
@@ -59,14 +60,64 @@ impl std::str::FromStr for Strategy {
     }
 }
 
+/// A part of the model left out, to show what each part contributes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Without {
+    /// No shift from the pressed neighbour's size.
+    Size,
+    /// The paper's double peak without its tail.
+    Tails,
+    /// Entry and exit of a hole at the same place.
+    Wander,
+}
+
+impl Without {
+    pub const ALL: [Without; 3] = [Without::Size, Without::Tails, Without::Wander];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Without::Size => "size",
+            Without::Tails => "tails",
+            Without::Wander => "wander",
+        }
+    }
+
+    /// The population with this part left out.
+    pub fn population(parts: &[Without], pop: &PopulationConfig) -> PopulationConfig {
+        let mut p = pop.clone();
+        if parts.contains(&Without::Tails) {
+            let d = PopulationConfig::default();
+            p.hole_machine_offsets_mm = d.hole_machine_offsets_mm;
+            p.hole_machine_sd_mm = d.hole_machine_sd_mm;
+            p.hole_wide_fraction = 0.0;
+        }
+        if parts.contains(&Without::Wander) {
+            p.hole_wander_sd_mm = 0.0;
+        }
+        p
+    }
+}
+
+impl std::str::FromStr for Without {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Without::ALL
+            .into_iter()
+            .find(|k| k.as_str() == s)
+            .ok_or_else(|| format!("unknown part '{s}': size, tails or wander"))
+    }
+}
+
 /// What a Monte Carlo run is asked.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Default)]
 pub struct McOptions {
     pub strategy: Strategy,
     pub fibre_cubes: usize,
     pub lines: usize,
     pub seed: u64,
+    pub without: Vec<Without>,
 }
+
 
 /// What it found.
 #[derive(Clone, Debug, PartialEq)]
@@ -107,6 +158,7 @@ struct Screened {
     cube: InventoryCube,
     accepted: bool,
     category: Option<u8>,
+    verdict: Verdict,
 }
 
 /// The faces of a simulated cube as an ideal station measures them.
@@ -150,7 +202,31 @@ fn draw(index: u64, seed: u64, pop: &PopulationConfig, criteria: &Criteria, stra
     let cube =
         InventoryCube::from_faces(&spec.id, Verdict::Acceptable, result.category, Origin::Batch, &faces, criteria)
             .ok()?;
-    Some(Screened { cube, accepted, category: result.category })
+    Some(Screened { cube, accepted, category: result.category, verdict: result.verdict })
+}
+
+/// A simulated screened inventory of `n` non-defective cubes as the planner sees them, with their
+/// real verdicts and categories: cubes drawn in order (in parallel chunks, seeded per cube) and
+/// classified, the defective ones left aside.
+pub fn simulated_inventory(n: usize, seed: u64, pop: &PopulationConfig, criteria: &Criteria) -> Vec<InventoryCube> {
+    const CHUNK: u64 = 65_536;
+    let mut out = Vec::with_capacity(n);
+    let mut next = 0u64;
+    while out.len() < n {
+        let chunk: Vec<InventoryCube> = (next..next + CHUNK)
+            .into_par_iter()
+            .filter_map(|i| draw(i, seed, pop, criteria, Strategy::None))
+            .filter(|s| s.verdict != Verdict::Defective)
+            .map(|mut s| {
+                s.cube.verdict = s.verdict;
+                s.cube
+            })
+            .collect();
+        next += CHUNK;
+        let room = n - out.len();
+        out.extend(chunk.into_iter().take(room));
+    }
+    out
 }
 
 /// A stream of screened cubes, drawn in parallel chunks, consumed in order.
@@ -193,19 +269,24 @@ impl Stream<'_> {
 }
 
 /// The cubes of one line with the shifts their neighbours give them.
-pub fn x_line(model: &FibreModel, cubes: &[&InventoryCube], below: &[&InventoryCube]) -> Vec<LineCube> {
+pub fn x_line(model: &FibreModel, cubes: &[&InventoryCube], below: &[&InventoryCube], size_shift: bool) -> Vec<LineCube> {
     cubes
         .iter()
         .zip(below)
         .map(|(c, n)| LineCube {
             hole: *c.hole(Axis::X),
-            shift_mm: [n.size_mm[Axis::X.index()][0] - model.cube_nominal_mm as f32, 0.0],
+            shift_mm: [
+                if size_shift { n.size_mm[Axis::X.index()][0] - model.cube_nominal_mm as f32 } else { 0.0 },
+                0.0,
+            ],
         })
         .collect()
 }
 
 /// Runs the Monte Carlo.
 pub fn run(opts: &McOptions, model: &FibreModel, criteria: &Criteria, pop: &PopulationConfig) -> McReport {
+    let pop = &Without::population(&opts.without, pop);
+    let size_shift = !opts.without.contains(&Without::Size);
     let mut stream = Stream {
         next: 0,
         buffer: VecDeque::new(),
@@ -235,7 +316,7 @@ pub fn run(opts: &McOptions, model: &FibreModel, criteria: &Criteria, pop: &Popu
         };
         let refs: Vec<&InventoryCube> = line.iter().collect();
         let below_refs: Vec<&InventoryCube> = below.iter().collect();
-        if model.check_line(&x_line(model, &refs, &below_refs)).pass {
+        if model.check_line(&x_line(model, &refs, &below_refs, size_shift)).pass {
             passed += 1;
         }
     }
@@ -285,7 +366,9 @@ pub fn sweep(
         .map(|&len| {
             let reports = Strategy::ALL
                 .iter()
-                .map(|&strategy| run(&McOptions { strategy, fibre_cubes: len, lines, seed }, model, criteria, pop))
+                .map(|&strategy| {
+                    run(&McOptions { strategy, fibre_cubes: len, lines, seed, without: vec![] }, model, criteria, pop)
+                })
                 .collect();
             (len, reports)
         })
@@ -370,7 +453,7 @@ mod tests {
 
     #[test]
     fn the_same_seed_gives_the_same_answer() {
-        let o = McOptions { strategy: Strategy::None, fibre_cubes: 24, lines: 30, seed: 7 };
+        let o = McOptions { strategy: Strategy::None, fibre_cubes: 24, lines: 30, seed: 7, without: vec![] };
         let pop = PopulationConfig::paper_with_tails();
         let a = run(&o, &FibreModel::default(), &Criteria::default(), &pop);
         let b = run(&o, &FibreModel::default(), &Criteria::default(), &pop);

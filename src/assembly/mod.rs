@@ -33,11 +33,17 @@
 //!    coordinate of X and Y lines is set by the flat base plate (no shift).
 //!
 //! Parameters ([`FibreModel`]): fibre diameter 1.0 mm (Kuraray Y11, §1), nominal cube size 10.215 mm.
-//! With the paper's distributions the model gives, for lines of 192 cubes (`cubeqc assembly mc`,
-//! README): without screening fewer than half of the lines pass; with the prototype's cuts or the
-//! 48 categories nearly all do. Hole offsets alone (without assumption 3's size term) do not reach the
-//! paper's statement, and neither does the paper's double peak without its tail (see
-//! [`crate::sim::config::PopulationConfig::paper_with_tails`]).
+//!
+//! The population ([`crate::sim::config::PopulationConfig::paper_with_tails`]): sizes sd 23 µm; hole
+//! positions double-peaked with an overall sd of 80 µm, as the paper reports, and a tail (14 % of the
+//! coordinates from a component of sd 170 µm) chosen so that the prototype's cuts reject 20 % of the
+//! cubes and the 48 categories 3 %, the paper's figures (§6.1); the double peak alone would reject 8 %.
+//!
+//! What the model gives (`cubeqc assembly mc`, 2000 lines of 192 cubes, README): without screening
+//! 22 % of the lines pass — the paper's "more than half unusable"; with the prototype's cuts or the
+//! 48 categories all do. Leaving parts out (`--without`): the tail is what blocks fibres (without
+//! it 99 % pass: a smooth 80 µm distribution almost never puts neighbours 0.5 mm apart); the
+//! neighbour's size and the drill's wander each cost about one point.
 
 pub mod inventory;
 pub mod mc;
