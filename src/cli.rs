@@ -872,7 +872,8 @@ fn run_assembly(cmd: AssemblyCommand) -> anyhow::Result<ExitCode> {
                 println!("chart: {}", path.display());
                 return Ok(ExitCode::SUCCESS);
             }
-            let report = mc::run(&mc::McOptions { strategy, fibre_cubes, lines, seed, without }, &model, &criteria, &pop);
+            let report =
+                mc::run(&mc::McOptions { strategy, fibre_cubes, lines, seed, without }, &model, &criteria, &pop);
             println!("{}", report.line());
             Ok(ExitCode::SUCCESS)
         }

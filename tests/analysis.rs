@@ -224,11 +224,11 @@ fn transform_round_trips() {
 fn faces_that_fill_the_frame_are_measured_or_cut_off() {
     let c = cam(4.2);
     let (w, h) = (c.width_px as f64, c.height_px as f64);
-    let cases: Vec<(u8, f64, [f64; 2])> = (0..16)
+    let cases: Vec<(u8, f64, [f64; 2])> = (0..20)
         .map(|i| {
-            let dy = [-11.7, -6.3, -2.1, 0.4, 3.2, 7.9, 12.4, -9.4][i % 8];
+            let dy = [-11.7, -6.3, -2.1, 0.4, 3.2, 7.9, 12.4, -9.4, -4.6, 4.4][i % 10];
             let tilt = [0.0, 0.08, -0.12, 0.05][i % 4];
-            ((i % 4) as u8, tilt, [(w - 1.0) / 2.0 + 37.0 * (i as f64 - 8.0), (h - 1.0) / 2.0 + dy])
+            ((i % 4) as u8, tilt, [(w - 1.0) / 2.0 + 29.0 * (i as f64 - 10.0), (h - 1.0) / 2.0 + dy])
         })
         .collect();
     let mut sq = [0.0f64; 4];
@@ -268,6 +268,22 @@ fn faces_that_fill_the_frame_are_measured_or_cut_off() {
                 other => panic!("margins {margins:?}: expected cut off at the {side}, got {other:?}"),
             }
             cut += 1;
+        } else {
+            // Within 3 px of the border: measured (as well) or cut off on the nearest side, nothing else.
+            let side =
+                ["top", "right", "bottom", "left"][(0..4).min_by(|&a, &b| margins[a].total_cmp(&margins[b])).unwrap()];
+            match r {
+                Ok(m) => {
+                    let e = errors_um(&s, &m);
+                    assert!(e[..4].iter().all(|v| v.abs() < 1.5), "margins {margins:?}: errors {e:?} µm");
+                    eprintln!("margin {least:.1} px: measured, errors {:.2?} µm", &e[..4]);
+                }
+                Err(cubeqc::analysis::FaceError::CutOff(s)) => {
+                    assert_eq!(s, side, "margins {margins:?}");
+                    eprintln!("margin {least:.1} px: cut off at the {s}");
+                }
+                Err(e) => panic!("margins {margins:?}: {e}"),
+            }
         }
     }
     let rms: Vec<f64> = sq.iter().map(|s| (s / measured.max(1) as f64).sqrt()).collect();

@@ -81,14 +81,22 @@ fn a_bad_strategy_or_shape_is_refused_with_exit_2() {
 }
 
 /// The plan's files agree with each other and with the inventory.
-fn check_plan(out_dir: &Path, stdout: &str, verdicts: &HashMap<String, String>, planes: usize, cols: usize, rows_n: usize) {
+fn check_plan(
+    out_dir: &Path,
+    stdout: &str,
+    verdicts: &HashMap<String, String>,
+    planes: usize,
+    cols: usize,
+    rows_n: usize,
+) {
     let placement = rows(&out_dir.join("placement.csv"));
     assert_eq!(placement.len(), planes * cols * rows_n);
     let mut cubes = HashSet::new();
     let mut positions = HashSet::new();
     for p in &placement {
         assert!(cubes.insert(p["cube_id"].clone()), "cube {} placed twice", p["cube_id"]);
-        let pos: (usize, usize, usize) = (p["plane"].parse().unwrap(), p["row"].parse().unwrap(), p["col"].parse().unwrap());
+        let pos: (usize, usize, usize) =
+            (p["plane"].parse().unwrap(), p["row"].parse().unwrap(), p["col"].parse().unwrap());
         assert!(pos.0 < planes && pos.1 < rows_n && pos.2 < cols, "{pos:?}");
         assert!(positions.insert(pos), "position {pos:?} twice");
         let v = &verdicts[&p["cube_id"]];

@@ -138,7 +138,10 @@ fn three_stations_forward_through_an_outage_and_the_fleet_adds_up() {
     let stations: std::collections::BTreeSet<&str> =
         placement.lines().skip(1).filter_map(|l| l.split(',').next()?.split('/').next()).collect();
     assert_eq!(stations.len(), 3, "cubes from every station: {stations:?}");
-    assert!(placement.lines().skip(1).all(|l| l.contains(",st1 box ") || l.contains(",st2 box ") || l.contains(",st3 box ")));
+    assert!(placement
+        .lines()
+        .skip(1)
+        .all(|l| l.contains(",st1 box ") || l.contains(",st2 box ") || l.contains(",st3 box ")));
 }
 
 #[test]

@@ -118,7 +118,6 @@ pub struct McOptions {
     pub without: Vec<Without>,
 }
 
-
 /// What it found.
 #[derive(Clone, Debug, PartialEq)]
 pub struct McReport {
@@ -269,7 +268,12 @@ impl Stream<'_> {
 }
 
 /// The cubes of one line with the shifts their neighbours give them.
-pub fn x_line(model: &FibreModel, cubes: &[&InventoryCube], below: &[&InventoryCube], size_shift: bool) -> Vec<LineCube> {
+pub fn x_line(
+    model: &FibreModel,
+    cubes: &[&InventoryCube],
+    below: &[&InventoryCube],
+    size_shift: bool,
+) -> Vec<LineCube> {
     cubes
         .iter()
         .zip(below)
