@@ -3,7 +3,9 @@
 //! the controller, and a decision recorded in the reinspection queue.
 
 use cubeqc::gui::{AppOptions, CubeqcApp, Prefs};
+use cubeqc::station::access::Actor;
 use cubeqc::station::db::Database;
+use cubeqc::station::record::Role;
 use cubeqc::station::{CubeState, Decision, FaultKind, Mode, StationConfig};
 use egui_kittest::kittest::Queryable;
 use egui_kittest::Harness;
@@ -17,15 +19,20 @@ fn app(dir: &Path, cubes: usize) -> (CubeqcApp, PathBuf) {
     config.storage.images = dir.join("images");
     let db = dir.join("gui.sqlite");
     let opts = AppOptions { config, db: db.clone(), sim_cubes: Some(cubes) };
-    let prefs = Prefs { user: "lead".into(), ..Prefs::default() };
-    (CubeqcApp::new(opts, prefs, None), db)
+    (CubeqcApp::new(opts, Prefs::default(), None), db)
 }
 
 /// Steps the UI in real time until `done` holds.
 fn wait(h: &mut Harness<'_, CubeqcApp>, what: &str, done: impl Fn(&CubeqcApp) -> bool) {
     let deadline = Instant::now() + Duration::from_secs(90);
     while !done(h.state()) {
-        assert!(Instant::now() < deadline, "timed out waiting for {what}; log: {:?}", h.state().link.log);
+        assert!(
+            Instant::now() < deadline,
+            "timed out waiting for {what}; session: {:?}, review: {:?}, log: {:?}",
+            h.state().session.message,
+            h.state().review.message,
+            h.state().link.log
+        );
         h.step();
         std::thread::sleep(Duration::from_millis(20));
     }
@@ -92,12 +99,51 @@ fn emergency_stop_reaches_the_controller_and_review_records_a_decision() {
     let first = h.state().review.rows[0].label.clone();
     h.get_by_label_contains(&first).click();
     wait(&mut h, "the stored faces", |a| a.review.selected.as_deref() == Some(first.as_str()));
+    // The operator at the keyboard may not accept a reinspection cube.
     h.get_by_label("Accept").click();
-    h.step();
+    wait(&mut h, "the refusal", |a| a.review.message.is_some());
+    assert_eq!(h.state().review.message.as_deref(), Some("Accept needs a lead (or higher): sign in as one"));
+    assert!(Database::open_read_only(&db).unwrap().decisions(&first).unwrap().is_empty());
+    // A lead, added from the command line's side, signs in through the dialog.
+    let phc = cubeqc::station::access::hash_password("lead-one-pw").unwrap();
+    Database::open(&db).unwrap().add_user(&Actor::command_line(), "lead1", Role::Lead, &phc).unwrap();
+    h.get_by_label("Sign in").click();
+    wait(&mut h, "the sign-in dialog", |a| a.session.dialog_open);
+    for _ in 0..3 {
+        h.step(); // a new window is sized on its first frames before it takes clicks
+    }
+    assert_eq!(h.get_all_by_label("Sign in").count(), 2, "the top bar's button and the dialog's");
+    h.state_mut().session.name = "lead1".into();
+    h.state_mut().session.password = "wrong".into();
+    h.get_all_by_label("Sign in").last().unwrap().click();
+    wait(&mut h, "the refusal of a wrong password", |a| {
+        a.session.message.as_deref() == Some("unknown user or wrong password")
+    });
+    h.state_mut().session.password = "lead-one-pw".into();
+    h.get_all_by_label("Sign in").last().unwrap().click();
+    wait(&mut h, "the lead's session", |a| a.session.actor.role == Role::Lead);
+    h.get_by_label("lead1 (lead)");
+    h.get_by_label("Accept").click();
+    wait(&mut h, "the decision", |a| a.review.message.as_deref().is_some_and(|m| m.contains("recorded by lead1")));
     let d = Database::open_read_only(&db).unwrap();
     let decisions = d.decisions(&first).unwrap();
     assert_eq!(decisions.len(), 1, "{decisions:?}");
-    assert_eq!((decisions[0].1.as_str(), decisions[0].2), ("lead", Decision::Accept));
+    assert_eq!((decisions[0].1.as_str(), decisions[0].2), ("lead1", Decision::Accept));
+    // The trail: the user added, a refused and a good sign-in, the decision, chained.
+    let trail = d.audit_rows().unwrap();
+    let actions: Vec<(&str, &str)> = trail.iter().map(|r| (r.action.as_str(), r.user.as_str())).collect();
+    assert_eq!(
+        actions[1..],
+        [("sign in refused", "lead1"), ("sign in", "lead1"), ("decision", "lead1")],
+        "{actions:?}"
+    );
+    assert_eq!(actions[0].0, "user added");
+    assert_eq!(trail[3].object, first);
+    assert!(cubeqc::station::access::verify_chain(&trail).is_ok());
+    // The audit screen shows it to the lead.
+    h.get_by_label("Audit trail").click();
+    wait(&mut h, "the audit view", |a| a.audit.rows.len() == 4);
+    h.get_by_label_contains("hash chain intact: 4 rows");
     let c = d.cubes(None).unwrap().into_iter().find(|c| c.label == first).unwrap();
     assert_eq!(c.state, CubeState::Flagged, "the original result is kept");
     let faults = d.faults(1).unwrap();

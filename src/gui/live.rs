@@ -374,13 +374,21 @@ fn controls_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
             if let Some((label, slot)) = app.link.held_question.clone() {
                 ui.label(RichText::new(format!("The arm was handling {label}. Where is it?")).strong().color(Color32::WHITE));
                 ui.horizontal(|ui| {
+                    let mut answer = None;
                     if ui.button(format!("In slot {slot}")).clicked() {
-                        app.push(UiCommand::Station(Command::HeldCubeWas(crate::station::HeldCube::InSlot)));
-                        app.link.held_question = None;
+                        answer = Some(crate::station::HeldCube::InSlot);
                     }
                     if ui.button("Elsewhere: taken out for reinspection").clicked() {
-                        app.push(UiCommand::Station(Command::HeldCubeWas(crate::station::HeldCube::Removed)));
-                        app.link.held_question = None;
+                        answer = Some(crate::station::HeldCube::Removed);
+                    }
+                    if let Some(a) = answer {
+                        match app.session.refuse(crate::station::record::Role::Lead, "Answering the arm's question") {
+                            Some(why) => app.link.refused = Some(why),
+                            None => {
+                                app.push(UiCommand::Station(Command::HeldCubeWas(a, app.session.actor.clone())));
+                                app.link.held_question = None;
+                            }
+                        }
                     }
                 });
             } else if ui.button(RichText::new("Acknowledge fault").size(16.0)).clicked() {
@@ -427,8 +435,13 @@ fn controls_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
                 .on_hover_text("An empty 48-slot sorting box was put in: reset the slot counts")
                 .clicked()
         {
-            app.push(UiCommand::Station(Command::ReplaceBox));
-            app.link.slots_placed = [0; 48];
+            match app.session.refuse(crate::station::record::Role::Lead, "Replace box") {
+                Some(why) => app.link.refused = Some(why),
+                None => {
+                    app.push(UiCommand::Station(Command::ReplaceBox { by: app.session.actor.clone() }));
+                    app.link.slots_placed = [0; 48];
+                }
+            }
         }
     });
     if app.cfg.simulate {

@@ -8,6 +8,7 @@
 pub mod link;
 pub mod live;
 pub mod screens;
+pub mod session;
 
 use crate::calibration::Calibration;
 use crate::classify::{Criteria, Verdict};
@@ -30,11 +31,20 @@ pub enum Screen {
     Settings,
     /// The fleet's central database (only when one is configured).
     Fleet,
+    /// The audit trail (leads and admins).
+    Audit,
 }
 
 impl Screen {
-    pub const ALL: [Screen; 6] =
-        [Screen::Live, Screen::Reinspection, Screen::History, Screen::Calibration, Screen::Settings, Screen::Fleet];
+    pub const ALL: [Screen; 7] = [
+        Screen::Live,
+        Screen::Reinspection,
+        Screen::History,
+        Screen::Calibration,
+        Screen::Settings,
+        Screen::Fleet,
+        Screen::Audit,
+    ];
     pub fn title(self) -> &'static str {
         match self {
             Screen::Live => "Live",
@@ -43,6 +53,7 @@ impl Screen {
             Screen::Calibration => "Calibration",
             Screen::Settings => "Settings",
             Screen::Fleet => "Fleet",
+            Screen::Audit => "Audit trail",
         }
     }
 }
@@ -75,8 +86,6 @@ pub struct Prefs {
     pub magnifier: bool,
     /// Simulation: trigger the next cycle as soon as the station is ready.
     pub auto_trigger: bool,
-    /// Name recorded with reinspection decisions.
-    pub user: String,
     /// Cubes one slot of the 48-slot sorting box holds.
     pub slot_capacity: u32,
     /// Magnification of the face views around the frame centre (the cube fills about a quarter
@@ -92,7 +101,6 @@ impl Default for Prefs {
             show_truth: false,
             magnifier: true,
             auto_trigger: false,
-            user: std::env::var("USER").unwrap_or_else(|_| "operator".into()),
             slot_capacity: 50,
             zoom: 2.5,
         }
@@ -200,6 +208,9 @@ pub struct CubeqcApp {
     pub review: screens::ReviewState,
     pub history: screens::HistoryState,
     pub settings: screens::SettingsState,
+    pub audit: screens::AuditState,
+    /// Who is at the keyboard (operator until a lead or admin signs in).
+    pub session: session::Session,
     pub fps: FpsMeter,
     /// Events applied since start (tests wait on it).
     pub events_seen: u64,
@@ -234,6 +245,8 @@ impl CubeqcApp {
             review: screens::ReviewState::default(),
             history: screens::HistoryState::default(),
             settings: screens::SettingsState::default(),
+            audit: screens::AuditState::default(),
+            session: session::Session::default(),
             fps: FpsMeter::default(),
             events_seen: 0,
         };
@@ -336,6 +349,7 @@ impl CubeqcApp {
     fn show_inner(&mut self, ui: &mut egui::Ui) {
         self.fps.tick();
         self.poll_events();
+        session::update(self, ui.ctx());
         if self.prefs.auto_trigger && self.simulated() && self.link.ready() && !self.link.stopped {
             self.push(UiCommand::Station(Command::Trigger { load: true }));
         }
@@ -356,7 +370,9 @@ impl CubeqcApp {
             Screen::Calibration => screens::calibration_ui(self, ui),
             Screen::Settings => screens::settings_ui(self, ui),
             Screen::Fleet => screens::fleet_ui(self, ui),
+            Screen::Audit => screens::audit_ui(self, ui),
         }
+        session::sign_in_window_ui(self, ui.ctx());
         self.apply_commands();
         // Frames keep arriving while the station runs: keep drawing at a steady rate.
         if !self.link.stopped {
@@ -384,6 +400,8 @@ impl CubeqcApp {
                     if ui.add(estop).on_hover_text("Stops the stage at once; the carousel is then cleared").clicked() {
                         self.push(UiCommand::EmergencyStop);
                     }
+                    ui.separator();
+                    session::session_ui(self, ui);
                 });
             });
         });

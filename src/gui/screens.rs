@@ -32,6 +32,17 @@ pub struct ReviewState {
     pub message: Option<String>,
     loaded: Option<Instant>,
     loading: Option<mpsc::Receiver<LoadedImage>>,
+    /// A decision being written on the `gui-decision` thread.
+    recording: Option<mpsc::Receiver<Result<String, String>>>,
+}
+
+/// The audit trail as last read, with the verdict of its hash chain.
+#[derive(Default)]
+pub struct AuditState {
+    pub rows: Vec<crate::station::access::AuditRow>,
+    pub verdict: Option<Result<String, String>>,
+    loading: Option<mpsc::Receiver<Result<Vec<crate::station::access::AuditRow>, String>>>,
+    loaded: Option<Instant>,
 }
 
 #[derive(Default)]
@@ -60,12 +71,94 @@ fn open_db(app: &CubeqcApp) -> Result<Database, String> {
     Database::open_read_only(&app.db_path).map_err(|e| e.to_string())
 }
 
-/// The database for recording a decision: only while this window's station holds its lease.
-fn open_db_for_writing(app: &CubeqcApp) -> Result<Database, String> {
+/// Writes a decision (and its audit row) on the `gui-decision` thread; the answer comes by channel.
+fn record_decision_in_background(
+    app: &mut CubeqcApp,
+    label: &str,
+    decision: Decision,
+) -> Option<mpsc::Receiver<Result<String, String>>> {
     if let Some(owner) = &app.read_only {
-        return Err(format!("read-only: the database is in use by {owner}; record decisions there"));
+        app.review.message = Some(format!("read-only: the database is in use by {owner}; record decisions there"));
+        return None;
     }
-    Database::open(&app.db_path).map_err(|e| e.to_string())
+    let (tx, rx) = mpsc::channel();
+    let (path, who, label, note) =
+        (app.db_path.clone(), app.session.actor.clone(), label.to_string(), app.review.note.clone());
+    let spawned = std::thread::Builder::new().name("gui-decision".into()).spawn(move || {
+        let r = Database::open(&path)
+            .and_then(|mut db| db.record_decision_by(&who, &label, decision, &note))
+            .map(|()| format!("{label}: {decision} recorded by {}", who.name))
+            .map_err(|e| e.to_string());
+        let _ = tx.send(r); // the window may have closed meanwhile
+    });
+    match spawned {
+        Ok(_) => Some(rx),
+        Err(e) => {
+            app.review.message = Some(format!("decision thread did not start: {e}"));
+            None
+        }
+    }
+}
+
+/// The audit trail (leads and admins): its rows and whether its hash chain holds, read on the
+/// `gui-audit-view` thread when the screen opens and on Refresh.
+pub fn audit_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+    egui::CentralPanel::default_margins().show(ui, |ui| {
+        ui.heading("Audit trail");
+        if let Some(why) = app.session.refuse(crate::station::record::Role::Lead, "The audit trail") {
+            ui.label(why);
+            return;
+        }
+        if let Some(rx) = &app.audit.loading {
+            if let Ok(r) = rx.try_recv() {
+                match r {
+                    Ok(rows) => {
+                        app.audit.verdict = Some(match crate::station::access::verify_chain(&rows) {
+                            Ok((n, head)) => Ok(format!("intact: {n} rows, head {}", &head[..16])),
+                            Err(b) => Err(b.to_string()),
+                        });
+                        app.audit.rows = rows;
+                    }
+                    Err(e) => app.audit.verdict = Some(Err(e)),
+                }
+                app.audit.loading = None;
+            }
+        }
+        let stale = app.audit.loaded.is_none_or(|t| t.elapsed() > Duration::from_secs(5));
+        if (ui.button("Refresh").clicked() || stale) && app.audit.loading.is_none() {
+            let (tx, rx) = mpsc::channel();
+            let path = app.db_path.clone();
+            let spawned = std::thread::Builder::new().name("gui-audit-view".into()).spawn(move || {
+                let r = Database::open_read_only(&path).and_then(|db| db.audit_rows()).map_err(|e| e.to_string());
+                let _ = tx.send(r); // the window may have closed meanwhile
+            });
+            if spawned.is_ok() {
+                app.audit.loading = Some(rx);
+            }
+            app.audit.loaded = Some(Instant::now());
+        }
+        match &app.audit.verdict {
+            Some(Ok(t)) => {
+                ui.label(RichText::new(format!("hash chain {t}")).color(egui::Color32::from_rgb(90, 170, 100)))
+            }
+            Some(Err(e)) => ui.label(RichText::new(e).strong().color(egui::Color32::from_rgb(220, 80, 60))),
+            None => ui.label("reading…"),
+        };
+        egui::ScrollArea::vertical().show(ui, |ui| {
+            egui::Grid::new("audit_rows").striped(true).show(ui, |ui| {
+                for h in ["#", "time (UTC)", "user", "role", "action", "object", "before", "after"] {
+                    ui.label(RichText::new(h).strong());
+                }
+                ui.end_row();
+                for r in app.audit.rows.iter().rev().take(500) {
+                    for v in [&r.id.to_string(), &r.utc, &r.user, &r.role, &r.action, &r.object, &r.before, &r.after] {
+                        ui.label(v.as_str());
+                    }
+                    ui.end_row();
+                }
+            });
+        });
+    });
 }
 
 impl ReviewState {
@@ -264,27 +357,30 @@ pub fn reinspection_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
             });
             ui.separator();
             ui.horizontal(|ui| {
-                ui.label("user:");
-                ui.text_edit_singleline(&mut app.prefs.user);
+                ui.label(format!("decision by {} ({})", app.session.actor.name, app.session.actor.role));
                 ui.label("note:");
                 ui.text_edit_singleline(&mut app.review.note);
             });
+            if let Some(rx) = &app.review.recording {
+                if let Ok(r) = rx.try_recv() {
+                    app.review.message = Some(r.unwrap_or_else(|e| e));
+                    app.review.recording = None;
+                    let db = open_db(app);
+                    app.review.refresh(db);
+                }
+            }
             ui.horizontal(|ui| {
                 for (decision, text) in
                     [(Decision::Remeasure, "Re-measure"), (Decision::Accept, "Accept"), (Decision::Reject, "Reject")]
                 {
-                    if ui.button(RichText::new(text).size(16.0)).clicked() {
-                        let r = open_db_for_writing(app).and_then(|db| {
-                            db.record_decision(&label, &app.prefs.user, decision, &app.review.note)
-                                .map_err(|e| e.to_string())
-                        });
-                        app.review.message = Some(match r {
-                            Ok(()) => format!("{label}: {decision} recorded by {}", app.prefs.user),
-                            Err(e) => e,
-                        });
+                    let busy = app.review.recording.is_some();
+                    if ui.add_enabled(!busy, egui::Button::new(RichText::new(text).size(16.0))).clicked() {
+                        if let Some(why) = app.session.refuse(crate::station::record::Role::Lead, text) {
+                            app.review.message = Some(why);
+                            continue;
+                        }
+                        app.review.recording = record_decision_in_background(app, &label, decision);
                         app.review.note.clear();
-                        let db = open_db(app);
-                        app.review.refresh(db);
                     }
                 }
             });
@@ -614,13 +710,33 @@ pub struct Tour {
     pending: Arc<AtomicUsize>,
 }
 
-const TOUR_SCREENS: [(Screen, &str); 5] = [
+const TOUR_SCREENS: [(Screen, &str); 6] = [
     (Screen::Live, "live"),
     (Screen::Reinspection, "reinspection"),
     (Screen::History, "history"),
     (Screen::Calibration, "calibration"),
     (Screen::Settings, "settings"),
+    (Screen::Audit, "audit"),
 ];
+
+/// For the audit screenshot: a demonstration lead signs in (with a real password check) and
+/// records a decision, so that the trail shows what a shift leaves in it. Runs once, in the
+/// screenshot tour only.
+fn tour_lead(app: &mut CubeqcApp) -> Result<(), String> {
+    use crate::station::access::{hash_password, Actor};
+    let mut db = Database::open(&app.db_path).map_err(|e| e.to_string())?;
+    let password = "screenshot-lead-pw";
+    let phc = hash_password(password).map_err(|e| e.to_string())?;
+    db.add_user(&Actor::command_line(), "lead1", crate::station::record::Role::Lead, &phc)
+        .map_err(|e| e.to_string())?;
+    let lead = db.sign_in("lead1", password).map_err(|e| e.to_string())?.map_err(|e| e.to_string())?;
+    if let Some(first) = app.review.rows.first().map(|r| r.label.clone()) {
+        db.record_decision_by(&lead, &first, Decision::Accept, "chip at an edge, within the cuts")
+            .map_err(|e| e.to_string())?;
+    }
+    app.session.actor = lead;
+    Ok(())
+}
 
 impl Tour {
     pub fn new(dir: PathBuf) -> Self {
@@ -658,6 +774,11 @@ impl Tour {
         match self.wait_until {
             None => {
                 app.push(UiCommand::Show(screen));
+                if screen == Screen::Audit {
+                    if let Err(e) = tour_lead(app) {
+                        eprintln!("audit screenshot without a signed-in lead: {e}");
+                    }
+                }
                 if screen == Screen::Reinspection {
                     let db = open_db(app);
                     app.review.refresh(db);

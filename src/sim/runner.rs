@@ -197,7 +197,7 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                 }
                 if kind == crate::station::FaultKind::BoxFull {
                     // The simulated operator puts in an empty sorting box.
-                    station.send(Command::ReplaceBox);
+                    station.send(Command::ReplaceBox { by: crate::station::access::Actor::simulated_lead() });
                 }
                 after_fault = true;
             }
@@ -231,7 +231,7 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                         if in_slot { "in its slot" } else { "outside the slot and takes it out" }
                     ),
                 );
-                station.send(Command::HeldCubeWas(answer));
+                station.send(Command::HeldCubeWas(answer, crate::station::access::Actor::simulated_lead()));
             }
             Event::Refused { why } => {
                 // An acknowledgement that did not clear the fault: the next event is that fault.

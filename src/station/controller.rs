@@ -384,14 +384,27 @@ impl Controller {
                     (_, None) => self.send(Event::Refused { why: "no arm: robot mode is off".into() }),
                     (m, _) => self.send(Event::Refused { why: format!("the arm check needs an idle station ({m:?})") }),
                 },
-                Command::HeldCubeWas(where_) => self.held_cube_was(where_),
-                Command::ReplaceBox => match self.db.reset_slots() {
-                    Ok(()) => {
-                        self.box_full_for = None;
-                        self.log("box_replaced", "an empty 48-slot sorting box was put in: slot counts reset")
+                Command::HeldCubeWas(where_, by) => self.held_cube_was(where_, &by),
+                Command::ReplaceBox { by } => {
+                    let before = self.db.slot_counts().map(|c| c.iter().sum::<u32>());
+                    let r = before.and_then(|n| {
+                        self.db.reset_slots()?;
+                        self.db.audit(
+                            &by,
+                            crate::station::record::AuditAction::BoxReplaced,
+                            "48-slot box",
+                            &format!("{n} cubes in the slots"),
+                            "empty",
+                        )
+                    });
+                    match r {
+                        Ok(()) => {
+                            self.box_full_for = None;
+                            self.log("box_replaced", "an empty 48-slot sorting box was put in: slot counts reset")
+                        }
+                        Err(e) => self.fault(FaultKind::Database, &e.to_string(), true),
                     }
-                    Err(e) => self.fault(FaultKind::Database, &e.to_string(), true),
-                },
+                }
                 Command::Inject(k) => match self.dev.sim.as_ref().map(|s| s.inject(k)) {
                     Some(Ok(())) => self.log("inject", &format!("simulated fault armed: {k}")),
                     Some(Err(why)) => self.send(Event::Refused { why }),
@@ -849,7 +862,7 @@ impl Controller {
     }
 
     /// The operator says where the cube the arm was handling ended up.
-    fn held_cube_was(&mut self, where_: super::HeldCube) {
+    fn held_cube_was(&mut self, where_: super::HeldCube, by: &super::access::Actor) {
         let Some((id, label)) = self.arm_cube.clone() else { return };
         let slot = self.arm_slot;
         let r = match (where_, slot) {
@@ -862,6 +875,21 @@ impl Controller {
                 self.db.flag(id, n).map(|()| Event::CubeFlagged { label: label.clone(), note: n.into() })
             }
         };
+        let r = r.and_then(|ev| {
+            let after = match &ev {
+                Event::CubeSorted { destination, .. } => format!("in {destination}"),
+                _ => "taken out for reinspection".to_string(),
+            };
+            self.db
+                .audit(
+                    by,
+                    crate::station::record::AuditAction::FaultAcknowledged,
+                    &label,
+                    "held by the arm at a fault",
+                    &after,
+                )
+                .map(|()| ev)
+        });
         match r {
             Ok(ev) => {
                 self.arm_cube = None;

@@ -9,6 +9,7 @@
 //! points at. The valve is set before the move starts because the dropping cube leaves during the
 //! move; only its three point-2 faces stand between the trigger and the motion command.
 
+pub mod access;
 pub mod carousel;
 pub mod config;
 pub mod controller;
@@ -48,13 +49,15 @@ pub enum Command {
     Home,
     /// Arm a simulated fault (simulated station only; arm faults in robot mode only).
     Inject(Injection),
-    /// The operator put in an empty 48-slot sorting box: every slot count back to zero.
-    ReplaceBox,
+    /// A lead put in an empty 48-slot sorting box: every slot count back to zero (audited).
+    ReplaceBox {
+        by: access::Actor,
+    },
     /// Robot mode, idle: read the arm's version, state and errors, move home and back, switch the
     /// vacuum on and off; each step comes back as an `ArmCheck` event.
     CheckArm,
-    /// After an arm fault: where the operator found the cube the arm was handling.
-    HeldCubeWas(HeldCube),
+    /// After an arm fault: where a lead found the cube the arm was handling (audited).
+    HeldCubeWas(HeldCube, access::Actor),
     /// The operator pressed EMERGENCY STOP: [`EmergencyStop::press`] already stopped the board's
     /// move and the arm from the pressing thread; the controller faults the station.
     EmergencyStop(EstopReport),

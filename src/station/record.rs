@@ -176,6 +176,53 @@ text_enum!(Decision, "decision", {
     Reject => "reject",
 });
 
+/// What a signed-in person may do. Ordered: a lead may do what an operator may, an admin what a lead may.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize)]
+pub enum Role {
+    /// Trigger, pause, emergency stop: the window without signing in.
+    Operator,
+    /// Reinspection decisions, box replacement, arm faults with a cube question, calibration.
+    Lead,
+    /// Settings and users.
+    Admin,
+}
+text_enum!(Role, "role", {
+    Operator => "operator",
+    Lead => "lead",
+    Admin => "admin",
+});
+
+/// What an audit-trail row records.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize)]
+pub enum AuditAction {
+    UserAdded,
+    UserDisabled,
+    UserEnabled,
+    RoleChanged,
+    SignIn,
+    SignInRefused,
+    SignOut,
+    Decision,
+    SettingsChanged,
+    CalibrationChanged,
+    BoxReplaced,
+    FaultAcknowledged,
+}
+text_enum!(AuditAction, "audit action", {
+    UserAdded => "user added",
+    UserDisabled => "user disabled",
+    UserEnabled => "user enabled",
+    RoleChanged => "role changed",
+    SignIn => "sign in",
+    SignInRefused => "sign in refused",
+    SignOut => "sign out",
+    Decision => "decision",
+    SettingsChanged => "settings changed",
+    CalibrationChanged => "calibration changed",
+    BoxReplaced => "box replaced",
+    FaultAcknowledged => "fault acknowledged",
+});
+
 /// Why a cube's destination differs from what its verdict alone would give.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize)]
 pub enum Detour {
