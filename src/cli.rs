@@ -793,11 +793,12 @@ fn run_screenshots(out: PathBuf, config: &std::path::Path) -> anyhow::Result<Exi
     opts.db = db.clone();
     opts.config.sim.speed = opts.config.sim.speed.max(4.0);
     opts.config.storage.images = std::env::temp_dir().join(format!("cubeqc-screenshots-{}", std::process::id()));
+    opts.config.storage.save_all_images = true;
     crate::gui::run_native(opts, Some(out.clone()))?;
     for ext in ["", "-wal", "-shm"] {
         let _ = std::fs::remove_file(format!("{}{ext}", db.display()));
     }
-    let shots = ["live", "reinspection", "history", "calibration", "settings"];
+    let shots = ["live", "reinspection", "history", "calibration", "settings", "audit"];
     let missing: Vec<&str> = shots.iter().copied().filter(|s| !out.join(format!("{s}.png")).is_file()).collect();
     anyhow::ensure!(missing.is_empty(), "screenshots not written: {}", missing.join(", "));
     Ok(ExitCode::SUCCESS)

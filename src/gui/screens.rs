@@ -699,7 +699,7 @@ fn poll_batch(app: &mut CubeqcApp, ui: &mut egui::Ui) {
 }
 
 /// Cubes the screenshot tour runs before it photographs the screens.
-pub const TOUR_CUBES: usize = 14;
+pub const TOUR_CUBES: usize = 40;
 
 /// The screenshot tour: runs the simulated station, then saves each screen as PNG and closes.
 pub struct Tour {
@@ -747,7 +747,8 @@ impl Tour {
         ctx.request_repaint();
         // Phase 1: let the station sort a few cubes (or give up waiting after two minutes).
         if self.step == 0 {
-            let enough = app.link.counts.cubes >= TOUR_CUBES.saturating_sub(6);
+            // Enough cubes, and one in the reinspection box to show with its six faces.
+            let enough = app.link.counts.cubes >= 8 && app.link.counts.reinspect >= 1;
             if !enough && self.started.elapsed() < Duration::from_secs(120) {
                 return;
             }
@@ -782,7 +783,8 @@ impl Tour {
                 if screen == Screen::Reinspection {
                     let db = open_db(app);
                     app.review.refresh(db);
-                    if let Some(first) = app.review.rows.first().map(|r| r.label.clone()) {
+                    let six_faces = app.review.rows.iter().find(|r| r.verdict == Some(crate::classify::Verdict::Reinspect));
+                    if let Some(first) = six_faces.or(app.review.rows.first()).map(|r| r.label.clone()) {
                         let db = open_db(app);
                         let cfg = analysis_config(app);
                         app.review.select(&first, db, cfg);
