@@ -69,6 +69,20 @@ fn trigger_shows_the_new_cube_and_space_triggers_too() {
     h.get_by_label(&format!("{:.4}", m.x_hole_mm));
     h.get_by_label(&format!("{:.4}", m.size_y_mm));
     assert!(h.state().link.frames.iter().all(|f| f.is_some()), "all six cameras delivered");
+    // The calibration in use as a heat map of its 6 × 8 × 4 configurations, by quantity and parameter.
+    h.get_by_label("Calibration").click();
+    h.step();
+    h.step(); // the click asks for the screen; the next frame draws it
+    h.get_by_label_contains("192 configurations; colour scale ±");
+    h.get_by_label("residual (µm)").click();
+    h.step();
+    assert_eq!(h.state().cal_view.metric, cubeqc::gui::screens::HeatMetric::Residual);
+    h.get_by_label_contains("192 configurations; colour scale ±");
+    // The audit trail is for leads and admins.
+    h.get_by_label("Audit trail").click();
+    h.step();
+    h.step();
+    h.get_by_label("The audit trail needs a lead (or higher): sign in as one");
 }
 
 #[test]

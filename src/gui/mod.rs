@@ -209,6 +209,7 @@ pub struct CubeqcApp {
     pub history: screens::HistoryState,
     pub settings: screens::SettingsState,
     pub audit: screens::AuditState,
+    pub cal_view: screens::CalibrationView,
     /// Who is at the keyboard (operator until a lead or admin signs in).
     pub session: session::Session,
     pub fps: FpsMeter,
@@ -246,6 +247,7 @@ impl CubeqcApp {
             history: screens::HistoryState::default(),
             settings: screens::SettingsState::default(),
             audit: screens::AuditState::default(),
+            cal_view: screens::CalibrationView::default(),
             session: session::Session::default(),
             fps: FpsMeter::default(),
             events_seen: 0,

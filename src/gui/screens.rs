@@ -271,9 +271,14 @@ pub fn reinspection_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
         };
         ui.heading(format!("Cube {label}"));
         egui::ScrollArea::vertical().show(ui, |ui| {
-            let w = ((ui.available_width() - 16.0) / 3.0).max(120.0);
-            ui.horizontal_wrapped(|ui| {
-                for (img, tex) in &app.review.images {
+            let w = ((ui.available_width() - 32.0) / 3.0).max(120.0);
+            // Two rows of three (point 1's cameras above point 2's), in a grid so that both rows
+            // keep their place while the images arrive.
+            egui::Grid::new("review_images").num_columns(3).spacing([8.0, 8.0]).show(ui, |ui| {
+                for (k, (img, tex)) in app.review.images.iter().enumerate() {
+                    if k > 0 && k % 3 == 0 {
+                        ui.end_row();
+                    }
                     ui.vertical(|ui| {
                         ui.label(format!("camera {}", img.camera));
                         match (tex, &img.preview) {
@@ -315,6 +320,7 @@ pub fn reinspection_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
                 if !app.review.images_done() {
                     ui.spinner();
                 }
+                ui.end_row();
             });
             ui.separator();
             egui::Grid::new("stored_faces").striped(true).show(ui, |ui| {
@@ -533,6 +539,10 @@ pub fn calibration_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
                 });
             }
         }
+        if let Some((_, c)) = &app.calibration {
+            ui.separator();
+            heat_map_ui(ui, c, &mut app.cal_view);
+        }
         ui.separator();
         ui.heading("Reference-cube drift checks");
         let log = std::path::Path::new("calibration/drift.csv");
@@ -555,6 +565,144 @@ pub fn calibration_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
             }
         }
     });
+}
+
+/// What the calibration heat map colours.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum HeatMetric {
+    /// Slope of the line fit, as parts per million off 1.
+    #[default]
+    Slope,
+    /// Intercept, µm.
+    Offset,
+    /// Residual RMS of the fit, µm.
+    Residual,
+}
+
+/// The heat map's choices.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct CalibrationView {
+    pub quantity: usize,
+    pub metric: HeatMetric,
+}
+
+const QUANTITIES: [&str; 4] = ["x_hole", "y_hole", "size_x", "size_y"];
+
+/// The value a cell shows: the selected quantity's fit in the selected metric.
+fn heat_value(c: &crate::calibration::ConfigCorrection, quantity: usize, metric: HeatMetric) -> f64 {
+    let fit = [&c.x_hole, &c.y_hole, &c.size_x, &c.size_y][quantity.min(3)];
+    match metric {
+        HeatMetric::Slope => (fit.slope - 1.0) * 1e6,
+        HeatMetric::Offset => fit.intercept_mm * 1000.0,
+        HeatMetric::Residual => fit.residual_um,
+    }
+}
+
+/// Blue (negative) – white – red (positive), or white – red for a residual.
+fn heat_colour(v: f64, scale: f64, diverging: bool) -> Color32 {
+    let t = if scale > 0.0 { (v / scale).clamp(-1.0, 1.0) } else { 0.0 };
+    let lerp = |a: u8, b: u8, t: f64| (a as f64 + (b as f64 - a as f64) * t).round() as u8;
+    if diverging && t < 0.0 {
+        let t = -t;
+        Color32::from_rgb(lerp(245, 40, t), lerp(245, 90, t), lerp(245, 200, t))
+    } else {
+        let t = t.abs();
+        Color32::from_rgb(lerp(245, 200, t), lerp(245, 40, t), lerp(245, 40, t))
+    }
+}
+
+/// The 6 × 8 × 4 configurations as a grid: a row per camera, a column per platform and
+/// orientation, coloured by the selected fit parameter; hover a cell for its numbers.
+fn heat_map_ui(ui: &mut egui::Ui, cal: &crate::calibration::Calibration, view: &mut CalibrationView) {
+    ui.heading("Configurations");
+    ui.horizontal(|ui| {
+        for (q, name) in QUANTITIES.iter().enumerate() {
+            ui.selectable_value(&mut view.quantity, q, *name);
+        }
+        ui.separator();
+        for (m, name) in [
+            (HeatMetric::Slope, "slope − 1 (ppm)"),
+            (HeatMetric::Offset, "offset (µm)"),
+            (HeatMetric::Residual, "residual (µm)"),
+        ] {
+            ui.selectable_value(&mut view.metric, m, name);
+        }
+    });
+    let cameras = cal.calibration.cameras.max(1);
+    let platforms = cal.calibration.platforms.max(1);
+    let values: Vec<f64> = cal.configs.iter().map(|c| heat_value(c, view.quantity, view.metric)).collect();
+    let scale = values.iter().map(|v| v.abs()).fold(0.0, f64::max);
+    let diverging = view.metric != HeatMetric::Residual;
+    let cell = egui::vec2(((ui.available_width() - 90.0) / (platforms * 4) as f32).clamp(8.0, 30.0), 22.0);
+    let size = egui::vec2(80.0 + cell.x * (platforms * 4) as f32, 20.0 + cell.y * cameras as f32);
+    let (rect, response) = ui.allocate_exact_size(size, egui::Sense::hover());
+    let painter = ui.painter_at(rect);
+    let origin = rect.min + egui::vec2(80.0, 20.0);
+    let text = ui.visuals().text_color();
+    for p in 0..platforms {
+        painter.text(
+            origin + egui::vec2(cell.x * (4 * p) as f32 + 2.0 * cell.x, -10.0),
+            egui::Align2::CENTER_CENTER,
+            format!("platform {}", p + 1),
+            egui::FontId::proportional(11.0),
+            text,
+        );
+    }
+    for cam in 0..cameras {
+        painter.text(
+            rect.min + egui::vec2(4.0, 20.0 + cell.y * (cam as f32 + 0.5)),
+            egui::Align2::LEFT_CENTER,
+            format!("camera {}", cam + 1),
+            egui::FontId::proportional(12.0),
+            text,
+        );
+    }
+    for cam in 0..cameras {
+        for col in 0..platforms * 4 {
+            let r = egui::Rect::from_min_size(
+                origin + egui::vec2(cell.x * col as f32, cell.y * cam as f32),
+                cell - egui::vec2(1.0, 1.0),
+            );
+            painter.rect_filled(r, 0.0, Color32::from_gray(90));
+        }
+    }
+    let mut hovered = None;
+    for (c, v) in cal.configs.iter().zip(&values) {
+        let col = (c.platform.saturating_sub(1)) * 4 + c.orientation as usize;
+        let r = egui::Rect::from_min_size(
+            origin + egui::vec2(cell.x * col as f32, cell.y * c.camera.saturating_sub(1) as f32),
+            cell - egui::vec2(1.0, 1.0),
+        );
+        painter.rect_filled(r, 0.0, heat_colour(*v, scale, diverging));
+        if response.hover_pos().is_some_and(|p| r.contains(p)) {
+            hovered = Some((c, *v));
+        }
+    }
+    let unit = match view.metric {
+        HeatMetric::Slope => "ppm",
+        _ => "µm",
+    };
+    ui.label(format!(
+        "{} configurations; colour scale ±{scale:.2} {unit}{}",
+        cal.configs.len(),
+        if cal.problems.is_empty() { String::new() } else { format!(", {} not kept (grey)", cal.problems.len()) }
+    ));
+    if let Some((c, v)) = hovered {
+        let fit = [&c.x_hole, &c.y_hole, &c.size_x, &c.size_y][view.quantity.min(3)];
+        response.on_hover_text(format!(
+            "camera {}, platform {}, orientation {}: {} {v:.2} {unit}\nslope {:.6} ± {:.6}, offset {:.2} ± {:.2} µm, residual {:.2} µm, {} points",
+            c.camera,
+            c.platform,
+            c.orientation,
+            QUANTITIES[view.quantity.min(3)],
+            fit.slope,
+            fit.slope_err,
+            fit.intercept_mm * 1000.0,
+            fit.intercept_err_mm * 1000.0,
+            fit.residual_um,
+            fit.points
+        ));
+    }
 }
 
 fn read_drift(path: &std::path::Path) -> Result<Vec<[f64; 4]>, String> {
@@ -783,7 +931,8 @@ impl Tour {
                 if screen == Screen::Reinspection {
                     let db = open_db(app);
                     app.review.refresh(db);
-                    let six_faces = app.review.rows.iter().find(|r| r.verdict == Some(crate::classify::Verdict::Reinspect));
+                    let six_faces =
+                        app.review.rows.iter().find(|r| r.verdict == Some(crate::classify::Verdict::Reinspect));
                     if let Some(first) = six_faces.or(app.review.rows.first()).map(|r| r.label.clone()) {
                         let db = open_db(app);
                         let cfg = analysis_config(app);
@@ -791,7 +940,7 @@ impl Tour {
                     }
                 }
                 self.wait_until = Some(
-                    Instant::now() + Duration::from_millis(if screen == Screen::Reinspection { 15_000 } else { 800 }),
+                    Instant::now() + Duration::from_millis(if screen == Screen::Reinspection { 40_000 } else { 800 }),
                 );
             }
             Some(t)

@@ -27,7 +27,7 @@ pub struct Actor {
 impl Actor {
     /// The command line acts as an administrator: it has the database file.
     pub fn command_line() -> Self {
-        let who = std::env::var("USER").unwrap_or_else(|_| "unknown".into());
+        let who = std::env::var("USER").or_else(|_| std::env::var("LOGNAME")).unwrap_or_else(|_| "unknown".into());
         Actor { name: format!("{who} (command line)"), role: Role::Admin }
     }
 
