@@ -79,8 +79,16 @@ impl Default for CategoryCuts {
 impl Criteria {
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
         let c: Self = load_toml(path)?;
+        c.validate(&path.display().to_string())?;
+        Ok(c)
+    }
+
+    /// The checks of [`Criteria::load`] on criteria already in memory (a form being edited);
+    /// `origin` names them in the message.
+    pub fn validate(&self, origin: &str) -> Result<(), ConfigError> {
+        let c = self;
         let bad = |key: &'static str, v: f64, why: &'static str| ConfigError::Invalid {
-            path: path.display().to_string(),
+            path: origin.to_string(),
             key,
             value: v.to_string(),
             why,
@@ -91,7 +99,20 @@ impl Criteria {
         if c.bump.reinspect > c.bump.defect {
             return Err(bad("bump.reinspect", c.bump.reinspect, "must not exceed bump.defect"));
         }
-        Ok(c)
+        for (key, v) in [
+            ("hole.nominal_mm", c.hole.nominal_mm),
+            ("hole.reinspect_mm", c.hole.reinspect_mm),
+            ("hole.defect_mm", c.hole.defect_mm),
+            ("size.nominal_mm", c.size.nominal_mm),
+            ("size.reinspect_mm", c.size.reinspect_mm),
+            ("bump.reinspect", c.bump.reinspect),
+            ("categories.xy_limit_mm", c.categories.xy_limit_mm),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(bad(key, v, "must be a positive number"));
+            }
+        }
+        Ok(())
     }
 }
 

@@ -39,6 +39,21 @@ fn wait(h: &mut Harness<'_, CubeqcApp>, what: &str, done: impl Fn(&CubeqcApp) ->
     h.step();
 }
 
+/// Adds a user from the command line's side and signs them in through the window's dialog.
+fn sign_in(h: &mut Harness<'_, CubeqcApp>, db: &Path, name: &str, role: Role, password: &str) {
+    let phc = cubeqc::station::access::hash_password(password).unwrap();
+    Database::open(db).unwrap().add_user(&Actor::command_line(), name, role, &phc).unwrap();
+    h.get_by_label("Sign in").click();
+    wait(h, "the sign-in dialog", |a| a.session.dialog_open);
+    for _ in 0..3 {
+        h.step(); // a new window is sized on its first frames before it takes clicks
+    }
+    h.state_mut().session.name = name.into();
+    h.state_mut().session.password = password.into();
+    h.get_all_by_label("Sign in").last().unwrap().click();
+    wait(h, "the session", |a| a.session.actor.role == role);
+}
+
 fn harness(app: CubeqcApp) -> Harness<'static, CubeqcApp> {
     Harness::builder().with_size([1600.0, 1000.0]).build_ui_state(|ui, app: &mut CubeqcApp| app.show(ui), app)
 }
@@ -171,4 +186,51 @@ fn emergency_stop_reaches_the_controller_and_review_records_a_decision() {
     let mut h2 = harness(second);
     h2.step();
     h2.get_by_label_contains("READ-ONLY: in use by pid");
+}
+
+#[test]
+fn the_criteria_form_checks_on_the_spot_and_an_admin_saves_it_audited() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut app, db) = app(dir.path(), 1);
+    let criteria = dir.path().join("criteria.toml");
+    std::fs::copy("config/criteria.toml", &criteria).unwrap();
+    app.cfg.analysis.criteria = criteria.clone();
+    let mut h = harness(app);
+    wait(&mut h, "the station to be ready", |a| a.link.ready());
+    h.get_by_label("Settings").click();
+    h.step();
+    h.step();
+    h.get_by_label("Edit criteria").click();
+    h.step();
+    h.get_by_label("Changing the criteria needs an admin (or higher): sign in as one");
+    assert!(h.state().settings.draft.is_none());
+
+    sign_in(&mut h, &db, "admin1", Role::Admin, "admin-one-pw");
+    h.get_by_label("Edit criteria").click();
+    h.step();
+    assert!(h.state().settings.draft.is_some());
+    // A value the loader would refuse: refused on the spot with the loader's message.
+    h.state_mut().settings.draft.as_mut().unwrap().hole.reinspect_mm = 0.3;
+    h.step();
+    h.step();
+    let expected = format!("{}: hole.reinspect_mm = 0.3: must not exceed hole.defect_mm", criteria.display());
+    h.get_by_label(&expected);
+    let before = std::fs::read_to_string(&criteria).unwrap();
+    h.get_by_label("Save criteria").click();
+    h.step();
+    assert_eq!(std::fs::read_to_string(&criteria).unwrap(), before, "nothing saved");
+    // A valid change: its diff, saved atomically, the window's criteria updated, the change audited.
+    h.state_mut().settings.draft.as_mut().unwrap().hole.reinspect_mm = 0.18;
+    h.step();
+    h.step();
+    h.get_by_label_contains("+ reinspect_mm = 0.18");
+    h.get_by_label("Save criteria").click();
+    wait(&mut h, "the save", |a| a.settings.settings_message.as_deref().is_some_and(|m| m.starts_with("saved to ")));
+    let saved = cubeqc::classify::Criteria::load(&criteria).unwrap();
+    assert_eq!(saved.hole.reinspect_mm, 0.18);
+    assert_eq!(h.state().criteria.hole.reinspect_mm, 0.18);
+    let trail = Database::open_read_only(&db).unwrap().audit_rows().unwrap();
+    let last = trail.last().unwrap();
+    assert_eq!((last.action.as_str(), last.user.as_str(), last.role.as_str()), ("settings changed", "admin1", "admin"));
+    assert!(last.before.contains("reinspect_mm = 0.19") && last.after.contains("reinspect_mm = 0.18"), "{last:?}");
 }

@@ -1,9 +1,10 @@
 //! The other screens: the shift lead's reinspection queue, run history with CSV export, the
-//! calibration in use with its drift chart, settings with a batch runner; and the screenshot tour.
+//! calibration in use with its heat map and drift chart, settings (the criteria as a form) with a
+//! batch runner, the audit trail; and the screenshot tour.
 
 use super::{colour_image, image_options, verdict_colour, CubeqcApp, Screen, UiCommand};
 use crate::analysis::FaceMeasurement;
-use crate::classify::Verdict;
+use crate::classify::{Criteria, Verdict};
 use crate::station::db::{Database, QueueRow, RunRow, StoredFace};
 use crate::station::Decision;
 use egui::{Color32, RichText};
@@ -55,6 +56,13 @@ pub struct HistoryState {
 
 #[derive(Default)]
 pub struct SettingsState {
+    /// The criteria being edited (admins), checked on every change with the loader's checks.
+    pub draft: Option<Criteria>,
+    pub draft_check: Option<Result<(), String>>,
+    pub draft_diff: Vec<String>,
+    checked_for: Option<Criteria>,
+    saving: Option<mpsc::Receiver<Result<(Criteria, String), String>>>,
+    pub settings_message: Option<String>,
     pub batch_dir: String,
     batch: Option<BatchJob>,
     pub batch_message: Option<String>,
@@ -716,6 +724,151 @@ fn read_drift(path: &std::path::Path) -> Result<Vec<[f64; 4]>, String> {
     Ok(out)
 }
 
+/// The criteria's lines that differ between two versions, as `- old` / `+ new`.
+fn toml_diff(old: &Criteria, new: &Criteria) -> Vec<String> {
+    let text = |c: &Criteria| toml::to_string_pretty(c).unwrap_or_default();
+    let (a, b) = (text(old), text(new));
+    let (a, b): (Vec<&str>, Vec<&str>) = (a.lines().collect(), b.lines().collect());
+    let mut out = Vec::new();
+    let mut section = "";
+    for (la, lb) in a.iter().zip(&b) {
+        if la.starts_with('[') {
+            section = la;
+        }
+        if la != lb {
+            out.push(format!("{section} - {la}"));
+            out.push(format!("{section} + {lb}"));
+        }
+    }
+    out
+}
+
+/// The criteria as a form: admins edit a copy, checked on the spot with the loader's own checks,
+/// see the diff, and save it (atomically, on a `gui-settings` thread, with an audit row).
+fn criteria_form_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+    if let Some(rx) = &app.settings.saving {
+        if let Ok(r) = rx.try_recv() {
+            match r {
+                Ok((saved, msg)) => {
+                    app.criteria = saved;
+                    app.settings.draft = None;
+                    app.settings.settings_message = Some(msg);
+                }
+                Err(e) => app.settings.settings_message = Some(e),
+            }
+            app.settings.saving = None;
+        }
+    }
+    let Some(mut draft) = app.settings.draft.clone() else {
+        if ui.button("Edit criteria").clicked() {
+            match app.session.refuse(crate::station::record::Role::Admin, "Changing the criteria") {
+                Some(why) => app.settings.settings_message = Some(why),
+                None => app.settings.draft = Some(app.criteria.clone()),
+            }
+        }
+        if let Some(m) = &app.settings.settings_message {
+            ui.label(m);
+        }
+        return;
+    };
+    egui::Grid::new("criteria_form").num_columns(2).show(ui, |ui| {
+        let row = |ui: &mut egui::Ui, name: &str, v: &mut f64| {
+            ui.label(name);
+            ui.add(egui::DragValue::new(v).speed(0.001).fixed_decimals(3));
+            ui.end_row();
+        };
+        row(ui, "hole.nominal_mm", &mut draft.hole.nominal_mm);
+        row(ui, "hole.reinspect_mm", &mut draft.hole.reinspect_mm);
+        row(ui, "hole.defect_mm", &mut draft.hole.defect_mm);
+        row(ui, "size.nominal_mm", &mut draft.size.nominal_mm);
+        row(ui, "size.reinspect_mm", &mut draft.size.reinspect_mm);
+        row(ui, "bump.reinspect", &mut draft.bump.reinspect);
+        row(ui, "bump.defect", &mut draft.bump.defect);
+        row(ui, "categories.xy_limit_mm", &mut draft.categories.xy_limit_mm);
+    });
+    if app.settings.checked_for.as_ref() != Some(&draft) {
+        let origin = app.cfg.analysis.criteria.display().to_string();
+        app.settings.draft_check = Some(draft.validate(&origin).map_err(|e| e.to_string()));
+        app.settings.draft_diff = toml_diff(&app.criteria, &draft);
+        app.settings.checked_for = Some(draft.clone());
+    }
+    match &app.settings.draft_check {
+        Some(Err(e)) => {
+            ui.label(RichText::new(e).color(Color32::from_rgb(220, 80, 60)));
+        }
+        _ if app.settings.draft_diff.is_empty() => {
+            ui.label(RichText::new("no change").weak());
+        }
+        _ => {
+            for l in &app.settings.draft_diff {
+                ui.label(RichText::new(l).monospace());
+            }
+        }
+    }
+    let valid = matches!(app.settings.draft_check, Some(Ok(()))) && !app.settings.draft_diff.is_empty();
+    ui.horizontal(|ui| {
+        if ui.add_enabled(valid && app.settings.saving.is_none(), egui::Button::new("Save criteria")).clicked() {
+            match app.session.refuse(crate::station::record::Role::Admin, "Changing the criteria") {
+                Some(why) => app.settings.settings_message = Some(why),
+                None => save_criteria_in_background(app, draft.clone()),
+            }
+        }
+        if ui.button("Cancel").clicked() {
+            app.settings.draft = None;
+            app.settings.checked_for = None;
+            return;
+        }
+        if app.settings.draft.is_some() {
+            app.settings.draft = Some(draft);
+        }
+    });
+    if let Some(m) = &app.settings.settings_message {
+        ui.label(m);
+    }
+}
+
+fn save_criteria_in_background(app: &mut CubeqcApp, draft: Criteria) {
+    let (tx, rx) = mpsc::channel();
+    let path = app.cfg.analysis.criteria.clone();
+    let db_path = app.db_path.clone();
+    let who = app.session.actor.clone();
+    let diff = app.settings.draft_diff.clone();
+    let spawned = std::thread::Builder::new().name("gui-settings".into()).spawn(move || {
+        let r = (|| -> Result<(Criteria, String), String> {
+            let text = toml::to_string_pretty(&draft).map_err(|e| e.to_string())?;
+            // What is written must load: the same checks once more, on the text itself.
+            let back: Criteria = crate::config::parse_toml(&text, &path.display().to_string()).map_err(|e| e.to_string())?;
+            back.validate(&path.display().to_string()).map_err(|e| e.to_string())?;
+            crate::config::write_atomic(&path, text.as_bytes()).map_err(|e| format!("{}: {e}", path.display()))?;
+            let before: Vec<&str> = diff.iter().filter(|l| l.contains(" - ")).map(String::as_str).collect();
+            let after: Vec<&str> = diff.iter().filter(|l| l.contains(" + ")).map(String::as_str).collect();
+            Database::open(&db_path)
+                .and_then(|mut db| {
+                    db.audit(
+                        &who,
+                        crate::station::record::AuditAction::SettingsChanged,
+                        &path.display().to_string(),
+                        &before.join("; "),
+                        &after.join("; "),
+                    )
+                })
+                .map_err(|e| format!("saved, but the audit row was not written: {e}"))?;
+            Ok((
+                back,
+                format!(
+                    "saved to {}; the station classifies with the new criteria after a restart (the window's readouts use them now)",
+                    path.display()
+                ),
+            ))
+        })();
+        let _ = tx.send(r); // the window may have closed meanwhile
+    });
+    match spawned {
+        Ok(_) => app.settings.saving = Some(rx),
+        Err(e) => app.settings.settings_message = Some(format!("settings thread did not start: {e}")),
+    }
+}
+
 pub fn settings_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
     egui::CentralPanel::default_margins().show(ui, |ui| {
         egui::ScrollArea::vertical().show(ui, |ui| {
@@ -750,6 +903,7 @@ pub fn settings_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
                 }
             });
             ui.label(RichText::new(format!("from {}", app.cfg.analysis.criteria.display())).weak());
+            criteria_form_ui(app, ui);
             ui.separator();
             ui.heading("Operator preferences");
             ui.horizontal(|ui| {
@@ -867,17 +1021,20 @@ const TOUR_SCREENS: [(Screen, &str); 6] = [
     (Screen::Audit, "audit"),
 ];
 
-/// For the audit screenshot: a demonstration lead signs in (with a real password check) and
-/// records a decision, so that the trail shows what a shift leaves in it. Runs once, in the
-/// screenshot tour only.
-fn tour_lead(app: &mut CubeqcApp) -> Result<(), String> {
+/// For the settings and audit screenshots: a demonstration admin signs in (with a real password
+/// check) and records a decision, so that the trail shows what a shift leaves in it, and the
+/// criteria form is opened with one value changed (not saved). Runs once, in the screenshot tour only.
+fn tour_admin(app: &mut CubeqcApp) -> Result<(), String> {
     use crate::station::access::{hash_password, Actor};
     let mut db = Database::open(&app.db_path).map_err(|e| e.to_string())?;
-    let password = "screenshot-lead-pw";
+    let password = "screenshot-admin-pw";
     let phc = hash_password(password).map_err(|e| e.to_string())?;
-    db.add_user(&Actor::command_line(), "lead1", crate::station::record::Role::Lead, &phc)
+    db.add_user(&Actor::command_line(), "admin1", crate::station::record::Role::Admin, &phc)
         .map_err(|e| e.to_string())?;
-    let lead = db.sign_in("lead1", password).map_err(|e| e.to_string())?.map_err(|e| e.to_string())?;
+    let lead = db.sign_in("admin1", password).map_err(|e| e.to_string())?.map_err(|e| e.to_string())?;
+    let mut draft = app.criteria.clone();
+    draft.hole.reinspect_mm = 0.18;
+    app.settings.draft = Some(draft);
     if let Some(first) = app.review.rows.first().map(|r| r.label.clone()) {
         db.record_decision_by(&lead, &first, Decision::Accept, "chip at an edge, within the cuts")
             .map_err(|e| e.to_string())?;
@@ -923,9 +1080,9 @@ impl Tour {
         match self.wait_until {
             None => {
                 app.push(UiCommand::Show(screen));
-                if screen == Screen::Audit {
-                    if let Err(e) = tour_lead(app) {
-                        eprintln!("audit screenshot without a signed-in lead: {e}");
+                if screen == Screen::Settings {
+                    if let Err(e) = tour_admin(app) {
+                        eprintln!("settings and audit screenshots without a signed-in admin: {e}");
                     }
                 }
                 if screen == Screen::Reinspection {

@@ -53,10 +53,18 @@ pub enum AccessError {
     Refused,
     #[error("user {0} is disabled")]
     Disabled(String),
-    #[error("{action} needs a {needed} (or higher): sign in as one")]
+    #[error("{action} needs {} (or higher): sign in as one", with_article(*needed))]
     NotAllowed { action: String, needed: Role },
     #[error("password: {0}")]
     Password(String),
+}
+
+/// "a lead", "an admin".
+pub fn with_article(role: Role) -> String {
+    match role {
+        Role::Admin | Role::Operator => format!("an {role}"),
+        Role::Lead => format!("a {role}"),
+    }
 }
 
 /// Refuses `action` unless `who` has at least `needed`.
