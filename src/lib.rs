@@ -17,6 +17,7 @@ pub mod frame;
 pub mod gui;
 pub mod hardware;
 pub mod sim;
+pub mod spc;
 pub mod station;
 
 pub use frame::Frame;

@@ -491,6 +491,12 @@ fn export(app: &CubeqcApp, run: i64, path: PathBuf) -> String {
 
 pub fn calibration_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
     egui::CentralPanel::default_margins().show(ui, |ui| {
+        egui::ScrollArea::vertical().show(ui, |ui| calibration_contents_ui(app, ui));
+    });
+}
+
+fn calibration_contents_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+    {
         ui.heading("Calibration");
         match &app.calibration {
             None => {
@@ -552,6 +558,8 @@ pub fn calibration_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
             heat_map_ui(ui, c, &mut app.cal_view);
         }
         ui.separator();
+        control_chart_ui(app, ui);
+        ui.separator();
         ui.heading("Reference-cube drift checks");
         let log = std::path::Path::new("calibration/drift.csv");
         match read_drift(log) {
@@ -572,7 +580,7 @@ pub fn calibration_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
                 ));
             }
         }
-    });
+    }
 }
 
 /// What the calibration heat map colours.
@@ -587,11 +595,125 @@ pub enum HeatMetric {
     Residual,
 }
 
-/// The heat map's choices.
-#[derive(Clone, Copy, Debug, Default)]
+/// The heat map's and the control chart's choices, and the chart's data as last read.
+#[derive(Default)]
 pub struct CalibrationView {
     pub quantity: usize,
     pub metric: HeatMetric,
+    /// Camera 1‥6 of the control chart.
+    pub spc_camera: usize,
+    pub spc_quantity: usize,
+    pub spc_values: Vec<[f64; 4]>,
+    spc_loaded: Option<(Instant, usize)>,
+    spc_loading: Option<mpsc::Receiver<Result<Vec<[f64; 4]>, String>>>,
+    pub spc_message: Option<String>,
+}
+
+/// Faces per subgroup of the control chart, and subgroups that set its limits.
+const SPC_SUBGROUP: usize = 5;
+const SPC_BASELINE: usize = 20;
+
+/// A camera's control chart: means of consecutive subgroups of its corrected measurements, centre
+/// and limits from the first subgroups (the run's in-control baseline), Western Electric rules
+/// flagged. The measurements are read on a `gui-spc` thread.
+fn control_chart_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+    let v = &mut app.cal_view;
+    v.spc_camera = v.spc_camera.clamp(1, 6);
+    ui.heading("Control chart");
+    ui.horizontal(|ui| {
+        for cam in 1..=6 {
+            ui.selectable_value(&mut v.spc_camera, cam, format!("camera {cam}"));
+        }
+        ui.separator();
+        for (q, name) in QUANTITIES.iter().enumerate() {
+            ui.selectable_value(&mut v.spc_quantity, q, *name);
+        }
+    });
+    if let Some(rx) = &v.spc_loading {
+        if let Ok(r) = rx.try_recv() {
+            match r {
+                Ok(values) => {
+                    v.spc_values = values;
+                    v.spc_message = None;
+                }
+                Err(e) => v.spc_message = Some(e),
+            }
+            v.spc_loading = None;
+        }
+    }
+    let stale = v.spc_loaded.is_none_or(|(t, cam)| cam != v.spc_camera || t.elapsed() > Duration::from_secs(5));
+    if stale && v.spc_loading.is_none() {
+        let (tx, rx) = mpsc::channel();
+        let (path, camera) = (app.db_path.clone(), v.spc_camera);
+        let spawned = std::thread::Builder::new().name("gui-spc".into()).spawn(move || {
+            let r = Database::open_read_only(&path)
+                .and_then(|db| db.camera_values(camera, 2000))
+                .map_err(|e| e.to_string());
+            let _ = tx.send(r); // the window may have closed meanwhile
+        });
+        if spawned.is_ok() {
+            v.spc_loading = Some(rx);
+        }
+        v.spc_loaded = Some((Instant::now(), v.spc_camera));
+    }
+    let q = v.spc_quantity.min(3);
+    let values: Vec<f64> = v.spc_values.iter().map(|m| m[q] * 1000.0).collect();
+    let means = crate::spc::subgroup_means(&values, SPC_SUBGROUP);
+    let Some(limits) = crate::spc::xbar_limits(&values, SPC_SUBGROUP, SPC_BASELINE) else {
+        ui.label(format!(
+            "camera {}: {} measurements; the chart needs at least {} ({} subgroups of {})",
+            v.spc_camera,
+            values.len(),
+            2 * SPC_SUBGROUP,
+            2,
+            SPC_SUBGROUP
+        ));
+        return;
+    };
+    let violations = crate::spc::western_electric(&means, limits);
+    use egui_plot::{HLine, Line, Plot, PlotPoints, Points};
+    Plot::new("spc").height(240.0).legend(egui_plot::Legend::default()).show(ui, |p| {
+        p.line(Line::new(
+            format!("{} mean of {SPC_SUBGROUP} (µm)", QUANTITIES[q]),
+            PlotPoints::from_iter(means.iter().enumerate().map(|(i, m)| [i as f64, *m])),
+        ));
+        p.hline(HLine::new("centre", limits.centre).color(Color32::GRAY));
+        for (k, name) in [(3.0, "±3σ"), (-3.0, "±3σ")] {
+            p.hline(HLine::new(name, limits.centre + k * limits.sigma).color(Color32::from_rgb(220, 80, 60)));
+        }
+        for k in [-2.0, -1.0, 1.0, 2.0] {
+            p.hline(HLine::new("zones (1σ, 2σ)", limits.centre + k * limits.sigma).color(Color32::from_gray(70)));
+        }
+        if !violations.is_empty() {
+            p.points(
+                Points::new(
+                    "Western Electric rule",
+                    PlotPoints::from_iter(violations.iter().map(|w| [w.index as f64, means[w.index]])),
+                )
+                .radius(4.0)
+                .color(Color32::from_rgb(230, 60, 60)),
+            );
+        }
+    });
+    ui.label(format!(
+        "camera {}: {} measurements, {} subgroups; centre {:.1} µm, σ(mean) {:.1} µm from the first {} subgroups",
+        v.spc_camera,
+        values.len(),
+        means.len(),
+        limits.centre,
+        limits.sigma,
+        SPC_BASELINE.min(means.len())
+    ));
+    if violations.is_empty() {
+        ui.label("no Western Electric rule met");
+    } else {
+        let list: Vec<String> =
+            violations.iter().map(|w| format!("subgroup {}: {}", w.index + 1, w.rule.as_str())).collect();
+        ui.label(RichText::new(list.join("; ")).color(Color32::from_rgb(230, 150, 40)));
+    }
+    if let Some(m) = &v.spc_message {
+        ui.label(m);
+    }
 }
 
 const QUANTITIES: [&str; 4] = ["x_hole", "y_hole", "size_x", "size_y"];

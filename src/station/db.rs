@@ -1052,6 +1052,28 @@ impl Database {
         Ok(out)
     }
 
+    /// The last `limit` measurements of one camera (corrected x_hole, y_hole, size_x, size_y, mm),
+    /// oldest first: the input of its control chart.
+    pub fn camera_values(&self, camera: usize, limit: usize) -> Result<Vec<[f64; 4]>, DbError> {
+        let mut st = self
+            .conn
+            .prepare(
+                "SELECT x_hole_mm, y_hole_mm, size_x_mm, size_y_mm FROM
+                   (SELECT id, x_hole_mm, y_hole_mm, size_x_mm, size_y_mm FROM faces
+                    WHERE camera = ?1 AND status = 'ok' ORDER BY id DESC LIMIT ?2)
+                 ORDER BY id",
+            )
+            .map_err(self.err())?;
+        let rows = st.query_map(params![camera as i64, limit as i64], |r| quad_at(r, 0)).map_err(self.err())?;
+        let mut out = Vec::new();
+        for r in rows {
+            if let Some(q) = r.map_err(self.err())? {
+                out.push(q);
+            }
+        }
+        Ok(out)
+    }
+
     /// The stored faces of a cube by label.
     pub fn cube_faces(&self, label: &str) -> Result<Vec<StoredFace>, DbError> {
         let mut st = self
