@@ -1175,7 +1175,7 @@ impl Tour {
         // Phase 1: let the station sort a few cubes (or give up waiting after two minutes).
         if self.step == 0 {
             // Enough cubes, and one in the reinspection box to show with its six faces.
-            let enough = app.link.counts.cubes >= 8 && app.link.counts.reinspect >= 1;
+            let enough = app.link.counts.cubes >= 30 && app.link.counts.reinspect >= 1;
             if !enough && self.started.elapsed() < Duration::from_secs(120) {
                 return;
             }
