@@ -291,3 +291,99 @@ fn certified_reference_values_give_the_absolute_stage_without_any_truth() {
     let e = fit(&blind, &other).unwrap_err().to_string();
     assert!(e.contains("the values are for cube ref5, but the reference cube is ref9"), "{e}");
 }
+
+/// A real station's path end to end: images on disk and their manifest (here rendered by the
+/// simulated station), `calibrate measure` of the images, and `calibrate fit` with the reference
+/// cube's certified values from a CSV — the truth never reaches the fit. Bad value files are refused.
+#[test]
+fn calibrate_measure_of_images_then_fit_with_certified_values() {
+    let dir = tempfile::tempdir().unwrap();
+    let set = dir.path().join("set");
+    let exe = env!("CARGO_BIN_EXE_cubeqc");
+    let run = |args: &[&std::ffi::OsStr]| {
+        Command::new(exe).current_dir(env!("CARGO_MANIFEST_DIR")).args(args).output().unwrap()
+    };
+    let os = |s: &str| std::ffi::OsString::from(s);
+    let out = run(&[
+        &os("calibrate"),
+        &os("acquire"),
+        &os("--cubes"),
+        &os("6"),
+        &os("--seed"),
+        &os("5"),
+        &os("--cameras"),
+        &os("1"),
+        &os("--platforms"),
+        &os("1"),
+        &os("--images"),
+        &os("--out"),
+        set.as_os_str(),
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(set.join("manifest.csv").is_file());
+    // The certified values come from outside the campaign: here the renderer's truth of ref5, taken
+    // before the campaign file is replaced by one measured from the images alone.
+    let truth = cubeqc::calibration::campaign::read_rows(&set.join("campaign.csv")).unwrap();
+    let mut cmm = String::from("cube_id,face,x_hole_mm,y_hole_mm,size_x_mm,size_y_mm\n");
+    let mut seen = std::collections::BTreeSet::new();
+    for r in truth.iter().filter(|r| r.cube_id == "ref5") {
+        if seen.insert(r.face) {
+            let q = cubeqc::calibration::to_face_frame(r.truth().unwrap(), r.orientation.unwrap());
+            cmm.push_str(&format!("ref5,{},{:.6},{:.6},{:.6},{:.6}\n", r.face, q[0], q[1], q[2], q[3]));
+        }
+    }
+    assert_eq!(seen.len(), 6);
+    let values = dir.path().join("ref5-cmm.csv");
+    std::fs::write(&values, &cmm).unwrap();
+    std::fs::remove_file(set.join("campaign.csv")).unwrap();
+    let out = run(&[&os("calibrate"), &os("measure"), set.as_os_str()]);
+    assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stderr));
+    let measured = cubeqc::calibration::campaign::read_rows(&set.join("campaign.csv")).unwrap();
+    assert_eq!(measured.len(), 6 * 6 * 4, "every face in the four orientations of camera 1, platform 1");
+    assert!(measured.iter().all(|r| r.truth().is_none()), "measured from images: no truth in the campaign");
+    let cal = dir.path().join("cal.toml");
+    let fit = |values: &std::path::Path| {
+        run(&[
+            &os("calibrate"),
+            &os("fit"),
+            set.as_os_str(),
+            &os("--cameras"),
+            &os("1"),
+            &os("--platforms"),
+            &os("1"),
+            &os("--min-points"),
+            &os("6"),
+            &os("--reference-values"),
+            values.as_os_str(),
+            &os("--out"),
+            cal.as_os_str(),
+        ])
+    };
+    let out = fit(&values);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = std::fs::read_to_string(&cal).unwrap();
+    assert!(text.contains("ref5-cmm.csv") && text.contains("values_sha256"), "{text}");
+    // A file without face 4, with a malformed value, or for another cube: refused with exit 2.
+    let without_4: String = cmm.lines().filter(|l| !l.starts_with("ref5,4,")).map(|l| format!("{l}\n")).collect();
+    let malformed: String = cmm
+        .lines()
+        .map(|l| {
+            let mut f: Vec<&str> = l.split(',').collect();
+            if l.starts_with("ref5,2,") {
+                f[2] = "2.9x1";
+            }
+            format!("{}\n", f.join(","))
+        })
+        .collect();
+    let other_cube = cmm.replace("ref5,", "ref9,");
+    for (name, body, expected) in
+        [("no4.csv", without_4, "face 4"), ("bad.csv", malformed, "2.9x1"), ("ref9.csv", other_cube, "ref9")]
+    {
+        let p = dir.path().join(name);
+        std::fs::write(&p, body).unwrap();
+        let out = fit(&p);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{name}: {err}");
+        assert!(err.contains(expected), "{name}: {err}");
+    }
+}
