@@ -22,12 +22,34 @@ pub struct CubeView {
     pub faces: Vec<FaceResult>,
 }
 
-/// One face's values for the run histograms, with its cube's verdict.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct HistEntry {
-    pub verdict: Verdict,
-    /// `[x_hole, y_hole, size_x, size_y]` mm.
-    pub values_mm: [f64; 4],
+/// Bin widths of the run histograms: x_hole, y_hole, size_x, size_y (mm).
+pub const HIST_BIN_MM: [f64; 4] = [0.01, 0.01, 0.005, 0.005];
+
+/// The run's histograms, binned as faces arrive: per quantity and verdict, a count per bin. The
+/// memory is bounded by the measured range (a few dozen bins), not by the run's length, and drawing
+/// a frame never re-bins the run.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct RunHistograms {
+    pub faces: usize,
+    counts: [[std::collections::BTreeMap<i64, u32>; 3]; 4],
+}
+
+impl RunHistograms {
+    /// One face's `[x_hole, y_hole, size_x, size_y]` (mm), with its cube's verdict.
+    pub fn add(&mut self, verdict: Verdict, values_mm: [f64; 4]) {
+        self.faces += 1;
+        for (q, v) in values_mm.iter().enumerate() {
+            if v.is_finite() {
+                *self.counts[q][verdict as usize].entry((v / HIST_BIN_MM[q]).floor() as i64).or_default() += 1;
+            }
+        }
+    }
+
+    /// (bin centre mm, count) of quantity `q` for cubes of `verdict`, in order.
+    pub fn bins(&self, q: usize, verdict: Verdict) -> impl Iterator<Item = (f64, u32)> + '_ {
+        let bin = HIST_BIN_MM[q.min(3)];
+        self.counts[q.min(3)][verdict as usize].iter().map(move |(&k, &n)| ((k as f64 + 0.5) * bin, n))
+    }
 }
 
 #[derive(Clone, Debug)]
@@ -55,7 +77,7 @@ pub struct StationLink {
     pub counts: RunCounts,
     /// Acceptable cubes per robot category 1‥48 (index category − 1).
     pub categories: [u32; 48],
-    pub hist: Vec<HistEntry>,
+    pub hist: RunHistograms,
     /// Robot mode: cubes the arm placed per slot (index category − 1).
     pub slots_placed: [u32; 48],
     /// Robot mode: the arm as last reported.
@@ -90,7 +112,7 @@ impl Default for StationLink {
             last_cube: None,
             counts: RunCounts::default(),
             categories: [0; 48],
-            hist: Vec::new(),
+            hist: RunHistograms::default(),
             slots_placed: [0; 48],
             arm: None,
             arm_check: Vec::new(),
@@ -156,10 +178,7 @@ impl StationLink {
                 let faces = self.pending.remove(&label).unwrap_or_default();
                 for f in &faces {
                     if let Ok(m) = &f.result {
-                        self.hist.push(HistEntry {
-                            verdict: result.verdict,
-                            values_mm: [m.x_hole_mm, m.y_hole_mm, m.size_x_mm, m.size_y_mm],
-                        });
+                        self.hist.add(result.verdict, [m.x_hole_mm, m.y_hole_mm, m.size_x_mm, m.size_y_mm]);
                     }
                 }
                 if result.verdict == Verdict::Acceptable {
@@ -304,7 +323,11 @@ mod tests {
             truth: Some(Verdict::Acceptable),
         });
         l.apply(Event::CubeSorted { label: "1-00001".into(), destination: Destination::Box(Verdict::Acceptable) });
-        assert_eq!(l.hist.len(), 2);
+        assert_eq!(l.hist.faces, 2);
+        // Both faces land in the bins of their values, under their cube's verdict.
+        let x: Vec<(f64, u32)> = l.hist.bins(0, Verdict::Acceptable).collect();
+        assert_eq!(x.iter().map(|b| b.1).sum::<u32>(), 2, "{x:?}");
+        assert_eq!(l.hist.bins(0, Verdict::Defective).count(), 0);
         assert_eq!(l.categories[6], 1);
         let mut in_slot = vec![0; 48];
         in_slot[4] = 2;

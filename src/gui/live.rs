@@ -606,25 +606,22 @@ fn histograms_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
     use egui_plot::{Bar, BarChart, Plot, VLine};
     let c = app.criteria.clone();
     let quantities = [
-        ("x_hole mm", 0usize, c.hole.nominal_mm, 0.01, [c.hole.reinspect_mm, c.hole.defect_mm]),
-        ("y_hole mm", 1, c.hole.nominal_mm, 0.01, [c.hole.reinspect_mm, c.hole.defect_mm]),
-        ("size_x mm", 2, c.size.nominal_mm, 0.005, [c.size.reinspect_mm, f64::NAN]),
-        ("size_y mm", 3, c.size.nominal_mm, 0.005, [c.size.reinspect_mm, f64::NAN]),
+        ("x_hole mm", 0usize, c.hole.nominal_mm, [c.hole.reinspect_mm, c.hole.defect_mm]),
+        ("y_hole mm", 1, c.hole.nominal_mm, [c.hole.reinspect_mm, c.hole.defect_mm]),
+        ("size_x mm", 2, c.size.nominal_mm, [c.size.reinspect_mm, f64::NAN]),
+        ("size_y mm", 3, c.size.nominal_mm, [c.size.reinspect_mm, f64::NAN]),
     ];
-    ui.label(RichText::new(format!("This run: {} faces", app.link.hist.len())).strong());
+    ui.label(RichText::new(format!("This run: {} faces", app.link.hist.faces)).strong());
     let w = ((ui.available_width() - 24.0) / 4.0).max(120.0);
     ui.horizontal(|ui| {
-        for (name, q, nominal, bin, cuts) in quantities {
+        for (name, q, nominal, cuts) in quantities {
+            let bin = crate::gui::link::HIST_BIN_MM[q];
             ui.vertical(|ui| {
                 ui.label(name);
                 let mut charts: Vec<BarChart> = Vec::new();
                 for v in [Verdict::Acceptable, Verdict::Reinspect, Verdict::Defective] {
-                    let mut counts: std::collections::BTreeMap<i64, f64> = Default::default();
-                    for e in app.link.hist.iter().filter(|e| e.verdict == v) {
-                        *counts.entry((e.values_mm[q] / bin).floor() as i64).or_default() += 1.0;
-                    }
                     let bars: Vec<Bar> =
-                        counts.into_iter().map(|(k, n)| Bar::new((k as f64 + 0.5) * bin, n).width(bin)).collect();
+                        app.link.hist.bins(q, v).map(|(centre, n)| Bar::new(centre, n as f64).width(bin)).collect();
                     let mut chart = BarChart::new(v.as_str(), bars).color(verdict_colour(v));
                     let below: Vec<&BarChart> = charts.iter().collect();
                     if !below.is_empty() {
