@@ -35,6 +35,9 @@ pub struct ReviewState {
     loading: Option<mpsc::Receiver<LoadedImage>>,
     /// A decision being written on the `gui-decision` thread.
     recording: Option<mpsc::Receiver<Result<String, String>>>,
+    /// The selected cube's decisions (utc, user, decision, note), read when it is selected and
+    /// after a decision is written.
+    pub decisions: Vec<(String, String, Decision, String)>,
 }
 
 /// The audit trail as last read, with the verdict of its hash chain.
@@ -63,6 +66,7 @@ pub struct SettingsState {
     checked_for: Option<Criteria>,
     saving: Option<mpsc::Receiver<Result<(Criteria, String), String>>>,
     pub settings_message: Option<String>,
+    station_text: Option<String>,
     pub batch_dir: String,
     batch: Option<BatchJob>,
     pub batch_message: Option<String>,
@@ -182,7 +186,13 @@ impl ReviewState {
     pub fn select(&mut self, label: &str, db: Result<Database, String>, analysis: crate::analysis::AnalysisConfig) {
         self.selected = Some(label.to_string());
         self.images.clear();
-        self.faces = db.and_then(|db| db.cube_faces(label).map_err(|e| e.to_string())).unwrap_or_default();
+        let (faces, decisions) = db
+            .and_then(|db| {
+                Ok((db.cube_faces(label).map_err(|e| e.to_string())?, db.decisions(label).map_err(|e| e.to_string())?))
+            })
+            .unwrap_or_default();
+        self.faces = faces;
+        self.decisions = decisions;
         let (tx, rx) = mpsc::channel();
         let jobs: Vec<(usize, Option<String>)> = self.faces.iter().map(|f| (f.camera, f.image.clone())).collect();
         let spawned = std::thread::Builder::new().name("review-loader".into()).spawn(move || {
@@ -381,6 +391,9 @@ pub fn reinspection_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
                     app.review.recording = None;
                     let db = open_db(app);
                     app.review.refresh(db);
+                    if let Ok(d) = open_db(app).and_then(|db| db.decisions(&label).map_err(|e| e.to_string())) {
+                        app.review.decisions = d;
+                    }
                 }
             }
             ui.horizontal(|ui| {
@@ -401,10 +414,8 @@ pub fn reinspection_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
             if let Some(m) = &app.review.message {
                 ui.label(m);
             }
-            if let Ok(db) = open_db(app) {
-                for (utc, user, decision, note) in db.decisions(&label).unwrap_or_default() {
-                    ui.label(RichText::new(format!("{utc}  {user}: {decision}  {note}")).monospace());
-                }
+            for (utc, user, decision, note) in &app.review.decisions {
+                ui.label(RichText::new(format!("{utc}  {user}: {decision}  {note}")).monospace());
             }
         });
     });
@@ -562,7 +573,26 @@ fn calibration_contents_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
         ui.separator();
         ui.heading("Reference-cube drift checks");
         let log = std::path::Path::new("calibration/drift.csv");
-        match read_drift(log) {
+        // Read on a `gui-drift` thread when the screen opens and every 5 s after.
+        let v = &mut app.cal_view;
+        if let Some(rx) = &v.drift_loading {
+            if let Ok(r) = rx.try_recv() {
+                v.drift = Some(r);
+                v.drift_loading = None;
+            }
+        }
+        if v.drift_loaded.is_none_or(|t| t.elapsed() > Duration::from_secs(5)) && v.drift_loading.is_none() {
+            let (tx, rx) = mpsc::channel();
+            let path = log.to_path_buf();
+            let spawned = std::thread::Builder::new().name("gui-drift".into()).spawn(move || {
+                let _ = tx.send(read_drift(&path)); // the window may have closed meanwhile
+            });
+            if spawned.is_ok() {
+                v.drift_loading = Some(rx);
+            }
+            v.drift_loaded = Some(Instant::now());
+        }
+        match app.cal_view.drift.as_ref().unwrap_or(&Ok(Vec::new())) {
             Ok(rows) if !rows.is_empty() => {
                 use egui_plot::{Line, Plot, PlotPoints};
                 Plot::new("drift").height(260.0).legend(egui_plot::Legend::default()).show(ui, |p| {
@@ -595,7 +625,7 @@ pub enum HeatMetric {
     Residual,
 }
 
-/// The heat map's and the control chart's choices, and the chart's data as last read.
+/// The heat map's and the control chart's choices, and the chart's and drift log's data as last read.
 #[derive(Default)]
 pub struct CalibrationView {
     pub quantity: usize,
@@ -607,6 +637,10 @@ pub struct CalibrationView {
     spc_loaded: Option<(Instant, usize)>,
     spc_loading: Option<mpsc::Receiver<Result<Vec<[f64; 4]>, String>>>,
     pub spc_message: Option<String>,
+    /// The drift log's rows as last read.
+    drift: Option<Result<Vec<[f64; 4]>, String>>,
+    drift_loaded: Option<Instant>,
+    drift_loading: Option<mpsc::Receiver<Result<Vec<[f64; 4]>, String>>>,
 }
 
 /// Faces per subgroup of the control chart, and subgroups that set its limits.
@@ -1071,8 +1105,11 @@ pub fn settings_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
             poll_batch(app, ui);
             ui.separator();
             ui.heading("Station configuration (config/station.toml)");
-            let text = toml::to_string_pretty(&app.cfg).unwrap_or_else(|e| e.to_string());
-            ui.label(RichText::new(text).monospace().small());
+            if app.settings.station_text.is_none() {
+                // The configuration does not change while the window runs: rendered once.
+                app.settings.station_text = Some(toml::to_string_pretty(&app.cfg).unwrap_or_else(|e| e.to_string()));
+            }
+            ui.label(RichText::new(app.settings.station_text.as_deref().unwrap_or_default()).monospace().small());
         });
     });
 }
