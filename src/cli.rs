@@ -115,6 +115,15 @@ pub enum Command {
     /// The fleet's central PostgreSQL database: create it, push a station's record, report.
     #[command(subcommand)]
     Fleet(FleetCommand),
+    /// Measure the cubes a lead sent to re-measure again from their stored images (second pass);
+    /// exit 1 when some are left in the queue (their images were not all stored).
+    Remeasure {
+        #[arg(long, default_value = "config/station.toml")]
+        config: PathBuf,
+        /// Results database (default: storage.database of the configuration).
+        #[arg(long)]
+        db: Option<PathBuf>,
+    },
     /// Users and roles of a station database: add, list, disable, enable, change a role.
     #[command(subcommand)]
     User(UserCommand),
@@ -538,6 +547,7 @@ pub fn main() -> ExitCode {
         (Some(Command::Fleet(f)), None) => run_fleet(f),
         (Some(Command::Assembly(a)), None) => run_assembly(a),
         (Some(Command::User(u)), None) => run_user(u),
+        (Some(Command::Remeasure { config, db }), None) => run_remeasure(&config, db),
         (Some(Command::Audit(a)), None) => run_audit(a),
         (Some(Command::Arm(ArmCommand::Check { host, control_port, report_port })), None) => {
             run_arm_check(&host, control_port, report_port)
@@ -907,6 +917,28 @@ fn run_compare(reference: PathBuf, faces: PathBuf, plot: Option<PathBuf>) -> any
     crate::compare::plot(&stats, &plot)?;
     eprintln!("plot: {}", plot.display());
     Ok(ExitCode::SUCCESS)
+}
+
+fn run_remeasure(config: &std::path::Path, db: Option<PathBuf>) -> anyhow::Result<ExitCode> {
+    use crate::station::StationConfig;
+    let cfg = crate::config::load_or_default(config, StationConfig::load)?;
+    let analysis = crate::config::load_or_default(&cfg.analysis.analysis, AnalysisConfig::load)?;
+    let criteria = crate::config::load_or_default(&cfg.analysis.criteria, Criteria::load)?;
+    let calibration = if cfg.analysis.calibration.as_os_str().is_empty() {
+        None
+    } else {
+        Some(crate::calibration::Calibration::load(&cfg.analysis.calibration, Some((6, cfg.platforms)))?)
+    };
+    let db = crate::station::db::Database::open(&db.unwrap_or(cfg.storage.database.clone()))?;
+    let report = crate::station::second_pass::measure_queue(&db, &analysis, &criteria, calibration.as_ref())?;
+    for (label, verdict) in &report.measured {
+        println!("{label}: {verdict}");
+    }
+    for (label, why) in &report.left {
+        println!("{label}: left in the queue: {why}");
+    }
+    println!("{}", report.line());
+    Ok(ExitCode::from(u8::from(!report.left.is_empty())))
 }
 
 fn run_user(cmd: UserCommand) -> anyhow::Result<ExitCode> {

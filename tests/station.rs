@@ -6,7 +6,7 @@ use cubeqc::classify::Verdict;
 use cubeqc::sim::runner::{self, RunInjection, RunOptions};
 use cubeqc::station::db::Database;
 use cubeqc::station::hooks::{ArmFault, Injection};
-use cubeqc::station::{CubeState, Destination, Detour, FaultKind, StationConfig};
+use cubeqc::station::{CubeState, Decision, Destination, Detour, FaultKind, StationConfig};
 use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -440,4 +440,53 @@ fn a_full_disk_stops_the_station_and_nothing_is_lost() {
     assert_eq!(c.unaccounted, 0, "every recorded cube is sorted or flagged: {c:?}");
     drop(d);
     drop(fs);
+}
+
+/// The second look: a lead sends a non-acceptable cube to re-measure; `cubeqc remeasure` measures
+/// its stored images again (second-pass rules) and links the result to the cube, whose first result
+/// stays; a cube whose images were not stored stays in the queue with the reason (exit 1).
+#[test]
+fn remeasure_measures_the_stored_images_again_and_links_the_result() {
+    use cubeqc::station::access::Actor;
+    use cubeqc::station::record::Role;
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("r.sqlite");
+    let out = cubeqc()
+        .args(["run", "--sim", "--cubes", "24", "--speed", "8", "--seed", "5", "-q", "--db"])
+        .arg(&db)
+        .arg("--images")
+        .arg(dir.path().join("img"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stderr));
+    let mut d = Database::open(&db).unwrap();
+    let cubes = d.cubes(None).unwrap();
+    let archived = cubes
+        .iter()
+        .find(|c| c.verdict.is_some_and(|v| v != Verdict::Acceptable) && !c.no_roll)
+        .expect("a non-acceptable cube (its images are archived)")
+        .label
+        .clone();
+    let acceptable = cubes.iter().find(|c| c.verdict == Some(Verdict::Acceptable)).unwrap().label.clone();
+    let lead = Actor { name: "lead1".into(), role: Role::Lead };
+    d.record_decision_by(&lead, &archived, Decision::Remeasure, "second look").unwrap();
+    d.record_decision_by(&lead, &acceptable, Decision::Remeasure, "").unwrap();
+    assert_eq!(d.remeasure_queue().unwrap().len(), 2);
+    drop(d);
+    let out = cubeqc().args(["remeasure", "--db"]).arg(&db).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(1), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains(&format!("{acceptable}: left in the queue: no stored image for camera")), "{stdout}");
+    assert!(stdout.trim_end().ends_with("1 left in the queue"), "{stdout}");
+    let d = Database::open_read_only(&db).unwrap();
+    let second = d.remeasurements(&archived).unwrap();
+    assert_eq!(second.len(), 1);
+    let (_, by, measured, verdict, _) = &second[0];
+    assert_eq!(by, "lead1");
+    assert!(measured.is_some(), "measured again");
+    // The second pass has no reinspect: what still needs it counts as defective.
+    assert!(matches!(verdict, Some(Verdict::Acceptable) | Some(Verdict::Defective)), "{verdict:?}");
+    let first = d.cubes(None).unwrap().into_iter().find(|c| c.label == archived).unwrap();
+    assert_ne!(first.verdict, Some(Verdict::Acceptable), "the first result is kept");
+    assert_eq!(d.remeasure_queue().unwrap().len(), 1, "the cube without images waits");
 }

@@ -38,6 +38,12 @@ pub struct ReviewState {
     /// The selected cube's decisions (utc, user, decision, note), read when it is selected and
     /// after a decision is written.
     pub decisions: Vec<(String, String, Decision, String)>,
+    /// The selected cube's second looks (queued, by, measured, verdict, reasons).
+    #[allow(clippy::type_complexity)]
+    pub second_looks: Vec<(String, String, Option<String>, Option<Verdict>, Option<String>)>,
+    /// Cubes waiting in the second-pass queue.
+    pub second_pass_waiting: usize,
+    second_pass: Option<mpsc::Receiver<Result<String, String>>>,
 }
 
 /// The audit trail as last read, with the verdict of its hash chain.
@@ -81,6 +87,49 @@ struct BatchJob {
 /// The database for the screens' views: read-only, whoever writes it.
 fn open_db(app: &CubeqcApp) -> Result<Database, String> {
     Database::open_read_only(&app.db_path).map_err(|e| e.to_string())
+}
+
+/// The second-pass queue's size and the button that measures it from the stored images (leads),
+/// on a `gui-second-pass` thread.
+fn second_pass_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+    if let Some(rx) = &app.review.second_pass {
+        if let Ok(r) = rx.try_recv() {
+            app.review.message = Some(r.unwrap_or_else(|e| e));
+            app.review.second_pass = None;
+            app.review.loaded = None; // read the queue again
+        }
+    }
+    let waiting = app.review.second_pass_waiting;
+    let busy = app.review.second_pass.is_some();
+    let button = egui::Button::new(format!("Measure the second-pass queue ({waiting})"));
+    if ui
+        .add_enabled(waiting > 0 && !busy, button)
+        .on_hover_text("Measures the stored images of the cubes sent to re-measure again")
+        .clicked()
+    {
+        if let Some(why) = app.session.refuse(crate::station::record::Role::Lead, "The second pass") {
+            app.review.message = Some(why);
+            return;
+        }
+        let (tx, rx) = mpsc::channel();
+        let (path, analysis, criteria) = (app.db_path.clone(), analysis_config(app), app.criteria.clone());
+        let calibration = app.calibration.as_ref().map(|(_, c)| c.clone());
+        let spawned = std::thread::Builder::new().name("gui-second-pass".into()).spawn(move || {
+            let r = Database::open(&path)
+                .and_then(|db| {
+                    crate::station::second_pass::measure_queue(&db, &analysis, &criteria, calibration.as_ref())
+                })
+                .map(|report| report.line())
+                .map_err(|e| e.to_string());
+            let _ = tx.send(r); // the window may have closed meanwhile
+        });
+        if spawned.is_ok() {
+            app.review.second_pass = Some(rx);
+        }
+    }
+    if busy {
+        ui.spinner();
+    }
 }
 
 /// Writes a decision (and its audit row) on the `gui-decision` thread; the answer comes by channel.
@@ -176,8 +225,21 @@ pub fn audit_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
 impl ReviewState {
     pub fn refresh(&mut self, app_db: Result<Database, String>) {
         self.loaded = Some(Instant::now());
-        match app_db.and_then(|db| db.reinspection_queue(&self.filter).map_err(|e| e.to_string())) {
-            Ok(rows) => self.rows = rows,
+        let read = app_db.and_then(|db| {
+            let rows = db.reinspection_queue(&self.filter).map_err(|e| e.to_string())?;
+            let waiting = db.remeasure_queue().map_err(|e| e.to_string())?.len();
+            let looks = match &self.selected {
+                Some(label) => db.remeasurements(label).map_err(|e| e.to_string())?,
+                None => Vec::new(),
+            };
+            Ok((rows, waiting, looks))
+        });
+        match read {
+            Ok((rows, waiting, looks)) => {
+                self.rows = rows;
+                self.second_pass_waiting = waiting;
+                self.second_looks = looks;
+            }
             Err(e) => self.message = Some(e),
         }
     }
@@ -263,6 +325,7 @@ pub fn reinspection_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
             }
         });
         ui.label(format!("{} cubes", app.review.rows.len()));
+        second_pass_ui(app, ui);
         egui::ScrollArea::vertical().show(ui, |ui| {
             let rows = app.review.rows.clone();
             for r in rows {
@@ -416,6 +479,16 @@ pub fn reinspection_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
             }
             for (utc, user, decision, note) in &app.review.decisions {
                 ui.label(RichText::new(format!("{utc}  {user}: {decision}  {note}")).monospace());
+            }
+            for (queued, by, measured, verdict, reasons) in &app.review.second_looks {
+                let text = match (measured, verdict) {
+                    (Some(t), Some(v)) => format!(
+                        "second look {t} (asked by {by} {queued}): {v}{}",
+                        reasons.as_deref().filter(|r| !r.is_empty()).map(|r| format!(": {r}")).unwrap_or_default()
+                    ),
+                    _ => format!("in the second-pass queue since {queued} (asked by {by})"),
+                };
+                ui.label(RichText::new(text).monospace());
             }
         });
     });

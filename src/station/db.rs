@@ -159,6 +159,19 @@ const MIGRATIONS: &[&str] = &[
       BEGIN SELECT RAISE(ABORT, 'the audit trail is append-only'); END;
     CREATE TRIGGER audit_no_delete BEFORE DELETE ON audit
       BEGIN SELECT RAISE(ABORT, 'the audit trail is append-only'); END;",
+    // Version 7: the second-pass queue. A re-measure decision queues the cube; measuring its
+    // stored images again fills the row, linked to the cube whose first result stays as it was.
+    "CREATE TABLE remeasurements (
+        id INTEGER PRIMARY KEY,
+        cube_id INTEGER NOT NULL REFERENCES cubes(id),
+        queued_utc TEXT NOT NULL,
+        queued_by TEXT NOT NULL,
+        measured_utc TEXT,
+        verdict TEXT,                    -- the second look's verdict (reinspect counts as defective)
+        reasons TEXT,
+        faces INTEGER                    -- faces measured again
+    );
+    CREATE INDEX remeasurements_cube ON remeasurements(cube_id);",
 ];
 
 /// Tables whose rows the fleet replicates, numbered by `change_seq`.
@@ -1074,6 +1087,55 @@ impl Database {
         Ok(out)
     }
 
+    /// The second-pass queue: (queue row, cube label) of every cube waiting to be measured again.
+    pub fn remeasure_queue(&self) -> Result<Vec<(i64, String)>, DbError> {
+        let mut st = self
+            .conn
+            .prepare(
+                "SELECT r.id, c.label FROM remeasurements r JOIN cubes c ON c.id = r.cube_id
+                 WHERE r.measured_utc IS NULL ORDER BY r.id",
+            )
+            .map_err(self.err())?;
+        let rows = st.query_map([], |r| Ok((r.get(0)?, r.get(1)?))).map_err(self.err())?;
+        rows.collect::<Result<_, _>>().map_err(self.err())
+    }
+
+    /// Records the second look at a queued cube.
+    pub fn record_remeasurement(
+        &self,
+        queue_id: i64,
+        verdict: Verdict,
+        reasons: &str,
+        faces: usize,
+    ) -> Result<(), DbError> {
+        self.conn
+            .execute(
+                "UPDATE remeasurements SET measured_utc = ?2, verdict = ?3, reasons = ?4, faces = ?5 WHERE id = ?1",
+                params![queue_id, now_utc(), verdict, reasons, faces as i64],
+            )
+            .map_err(self.err())?;
+        Ok(())
+    }
+
+    /// A cube's second looks: (queued, by, measured, verdict, reasons), oldest first.
+    #[allow(clippy::type_complexity)]
+    pub fn remeasurements(
+        &self,
+        label: &str,
+    ) -> Result<Vec<(String, String, Option<String>, Option<Verdict>, Option<String>)>, DbError> {
+        let mut st = self
+            .conn
+            .prepare(
+                "SELECT r.queued_utc, r.queued_by, r.measured_utc, r.verdict, r.reasons
+                 FROM remeasurements r JOIN cubes c ON c.id = r.cube_id WHERE c.label = ?1 ORDER BY r.id",
+            )
+            .map_err(self.err())?;
+        let rows = st
+            .query_map([label], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?)))
+            .map_err(self.err())?;
+        rows.collect::<Result<_, _>>().map_err(self.err())
+    }
+
     /// The stored faces of a cube by label.
     pub fn cube_faces(&self, label: &str) -> Result<Vec<StoredFace>, DbError> {
         let mut st = self
@@ -1151,6 +1213,14 @@ impl Database {
             .map_err(&e)?;
         let after = if note.is_empty() { decision.to_string() } else { format!("{decision}: {note}") };
         append_audit(&tx, by, AuditAction::Decision, label, &before, &after).map_err(&e)?;
+        if decision == Decision::Remeasure {
+            tx.execute(
+                "INSERT INTO remeasurements (cube_id, queued_utc, queued_by)
+                 SELECT id, ?2, ?3 FROM cubes WHERE label = ?1",
+                params![label, now_utc(), by.name],
+            )
+            .map_err(&e)?;
+        }
         tx.commit().map_err(&e)
     }
 

@@ -21,6 +21,7 @@ pub mod hooks;
 pub mod lease;
 pub mod record;
 pub mod robot;
+pub mod second_pass;
 
 pub use carousel::{Carousel, CubeRef, FaceResult, Occupant};
 pub use config::StationConfig;
