@@ -1950,6 +1950,39 @@ mod tests {
     }
 
     #[test]
+    fn a_version_5_database_gains_users_audit_and_the_second_pass_queue_and_keeps_its_cubes() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("v5.sqlite");
+        {
+            let conn = Connection::open(&path).unwrap();
+            for i in 0..5 {
+                conn.execute_batch(&migration_sql(i)).unwrap();
+            }
+            conn.pragma_update(None, "user_version", 5).unwrap();
+            conn.execute_batch(
+                "INSERT INTO runs (id, started_utc, ended_utc, status, mode, software, config)
+                   VALUES (1, 't', 't', 'ended', 'simulated', 'cubeqc 0.1.0', '{}');
+                 INSERT INTO cubes (id, run_id, seq, label, platform, state, verdict, no_roll, destination, loaded_utc)
+                   VALUES (1, 1, 1, '1-00001', 1, 'sorted', 'reinspect', 0, 'reinspect', 't');",
+            )
+            .unwrap();
+        }
+        let mut db = Database::open(&path).unwrap();
+        assert_eq!(db.schema_version().unwrap(), 7);
+        assert_eq!(db.cubes(None).unwrap()[0].verdict, Some(Verdict::Reinspect), "the old cube is kept");
+        assert!(db.users().unwrap().is_empty() && db.audit_rows().unwrap().is_empty());
+        // The old cube can be decided on: the decision is audited and queues a second look.
+        let lead = Actor { name: "lead1".into(), role: Role::Lead };
+        db.record_decision_by(&lead, "1-00001", Decision::Remeasure, "").unwrap();
+        assert_eq!(db.remeasure_queue().unwrap(), vec![(1, "1-00001".to_string())]);
+        let trail = db.audit_rows().unwrap();
+        assert_eq!(
+            (trail.len(), trail[0].action.as_str(), trail[0].before.as_str()),
+            (1, "decision", "reinspect sorted")
+        );
+    }
+
+    #[test]
     fn changes_are_numbered_in_commit_order_and_batches_are_complete_up_to_their_mark() {
         let db = Database::in_memory().unwrap();
         let run = db.start_run("simulated", "{}", "me").unwrap();
