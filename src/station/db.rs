@@ -618,11 +618,33 @@ impl Database {
         move |source| DbError::Sql { path: self.path.clone(), source }
     }
 
+    /// Sets the connection up and migrates. Switching a new file to WAL and the first reads of a
+    /// database that another connection is creating or recovering can fail with `SQLITE_BUSY`
+    /// without SQLite calling the busy handler; those are retried here, up to `busy_timeout`.
     fn setup(&mut self, busy_timeout: std::time::Duration) -> Result<(), DbError> {
+        let deadline = std::time::Instant::now() + busy_timeout;
+        let mut pause = std::time::Duration::from_millis(2);
+        loop {
+            match self.setup_once(busy_timeout) {
+                Err(DbError::Sql { source: rusqlite::Error::SqliteFailure(f, _), .. })
+                    if f.code == rusqlite::ErrorCode::DatabaseBusy && std::time::Instant::now() < deadline =>
+                {
+                    std::thread::sleep(pause);
+                    pause = (pause * 2).min(std::time::Duration::from_millis(50));
+                }
+                other => return other,
+            }
+        }
+    }
+
+    fn setup_once(&mut self, busy_timeout: std::time::Duration) -> Result<(), DbError> {
         let path = self.path.clone();
         let e = |source| DbError::Sql { path: path.clone(), source };
         self.conn.busy_timeout(busy_timeout).map_err(e)?;
-        self.conn.pragma_update(None, "journal_mode", "WAL").map_err(e)?;
+        let mode: String = self.conn.pragma_query_value(None, "journal_mode", |r| r.get(0)).map_err(e)?;
+        if !mode.eq_ignore_ascii_case("wal") && !mode.eq_ignore_ascii_case("memory") {
+            self.conn.pragma_update(None, "journal_mode", "WAL").map_err(e)?;
+        }
         self.conn.pragma_update(None, "synchronous", "FULL").map_err(e)?;
         self.conn.pragma_update(None, "foreign_keys", "ON").map_err(e)?;
         let version: i64 = self.conn.pragma_query_value(None, "user_version", |r| r.get(0)).map_err(e)?;
@@ -1739,16 +1761,20 @@ mod tests {
 
     #[test]
     fn concurrent_opens_of_a_new_database_migrate_once() {
+        // Twenty new files, each opened by four threads at once: the WAL switch and the first reads
+        // race (SQLITE_BUSY without the busy handler) about one time in ten.
         let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("race.sqlite");
-        let handles: Vec<_> = (0..4)
-            .map(|_| {
-                let p = path.clone();
-                std::thread::spawn(move || Database::open(&p).map(|d| d.schema_version().unwrap()))
-            })
-            .collect();
-        for h in handles {
-            assert_eq!(h.join().unwrap().unwrap(), MIGRATIONS.len() as i64);
+        for round in 0..20 {
+            let path = dir.path().join(format!("race{round}.sqlite"));
+            let handles: Vec<_> = (0..4)
+                .map(|_| {
+                    let p = path.clone();
+                    std::thread::spawn(move || Database::open(&p).map(|d| d.schema_version().unwrap()))
+                })
+                .collect();
+            for h in handles {
+                assert_eq!(h.join().unwrap().unwrap(), MIGRATIONS.len() as i64, "round {round}");
+            }
         }
     }
 
