@@ -23,6 +23,8 @@ SYSTEM_PACKAGES=(
   libelf-dev      # simavr, which runs the firmware in tests
   python3-venv    # venv for the official xArm SDK used as a protocol test client
   postgresql      # the fleet's central database; the tests start throwaway clusters of it
+  cmake           # turbojpeg-sys builds libjpeg-turbo 3 from its bundled source
+  nasm            # … with its SIMD decoders
 )
 
 log() { printf '\033[1;34m[setup]\033[0m %s\n' "$*" >&2; }

@@ -2,7 +2,7 @@
 //! analysed on all cores, every cube classified, results streamed to `faces.csv`, `cubes.csv` and
 //! `summary.json`. A bad input never stops the batch: it becomes a flagged row.
 
-use crate::analysis::{analyze_face, cv, AnalysisConfig, FaceMeasurement};
+use crate::analysis::{analyze_face, AnalysisConfig, FaceMeasurement};
 use crate::classify::{classify, Criteria, CubeResult, FaceRecord, Verdict};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -185,8 +185,10 @@ pub fn apply_calibration(
 
 /// Loads and analyses one face; every failure becomes a message naming the problem.
 pub fn analyze_file(input: &FaceInput, cfg: &AnalysisConfig) -> Result<FaceMeasurement, String> {
-    let frame = cv::imread(&input.path).map_err(|e| format!("{e:#}"))?;
-    analyze_face(&frame, cfg).map_err(|e| e.to_string())
+    let frame = crate::codec::read_gray(&input.path).map_err(|e| format!("{e:#}"))?;
+    let result = analyze_face(&frame, cfg).map_err(|e| e.to_string());
+    crate::codec::recycle(frame);
+    result
 }
 
 /// One row of `faces.csv`.

@@ -888,7 +888,7 @@ fn run_analyze(
     overlay: bool,
 ) -> anyhow::Result<ExitCode> {
     let cfg = analysis_config(&BatchFlags { um_per_px, method, ..Default::default() })?;
-    let frame = match crate::analysis::cv::imread(&file) {
+    let frame = match crate::codec::read_gray(&file) {
         Ok(f) => f,
         Err(e) => {
             eprintln!("cubeqc: {}: {e}", file.display());

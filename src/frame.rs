@@ -67,6 +67,11 @@ impl Frame {
     pub fn data(&self) -> &FrameData {
         &self.data
     }
+
+    /// The samples, giving the frame up (to reuse its buffer).
+    pub fn into_data(self) -> FrameData {
+        self.data
+    }
     pub fn bit_depth(&self) -> u32 {
         match self.data {
             FrameData::U8(_) => 8,

@@ -10,6 +10,7 @@ pub mod batch;
 pub mod calibration;
 pub mod classify;
 pub mod cli;
+pub mod codec;
 pub mod compare;
 pub mod config;
 pub mod fleet;

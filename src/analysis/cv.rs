@@ -32,6 +32,33 @@ impl Gray8 {
     pub fn at(&self, x: usize, y: usize) -> u8 {
         self.data[y * self.width + x]
     }
+
+    pub fn view(&self) -> GrayRef<'_> {
+        GrayRef { width: self.width, height: self.height, data: &self.data }
+    }
+}
+
+/// A borrowed 8-bit single-channel image: a frame's own samples when the frame is 8-bit grey, so
+/// a full frame is never copied just to be looked at.
+#[derive(Clone, Copy, Debug)]
+pub struct GrayRef<'a> {
+    pub width: usize,
+    pub height: usize,
+    pub data: &'a [u8],
+}
+
+impl GrayRef<'_> {
+    pub fn at(&self, x: usize, y: usize) -> u8 {
+        self.data[y * self.width + x]
+    }
+}
+
+/// The frame's 8-bit grey samples: borrowed when it is 8-bit grey, converted otherwise.
+pub fn gray8_samples(frame: &Frame) -> Result<std::borrow::Cow<'_, [u8]>> {
+    match frame.as_gray8() {
+        Some(v) => Ok(std::borrow::Cow::Borrowed(v)),
+        None => Ok(std::borrow::Cow::Owned(to_gray8(frame)?.data)),
+    }
 }
 
 /// A contour found in a binary image, with its parent in the two-level hierarchy.
@@ -64,6 +91,31 @@ pub fn imread(path: &Path) -> Result<Frame> {
         return Err(unreadable());
     }
     frame_of(&m)
+}
+
+/// How OpenCV's `imread` is asked to decode, for comparisons with the product's codec.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ImreadMode {
+    /// `IMREAD_COLOR`, the default of `cv2.imread(path)`: always 8-bit BGR.
+    Color,
+    /// `IMREAD_UNCHANGED`: as stored (grey stays grey).
+    Unchanged,
+}
+
+/// Decodes a file with OpenCV's `imread` and drops the result; returns its width and height.
+/// The reference for the codec's speed (benchmarks).
+pub fn imread_only(path: &Path, mode: ImreadMode) -> Result<[usize; 2]> {
+    let unreadable = || CvError::Unreadable { path: path.display().to_string() };
+    let p = path.to_str().ok_or_else(unreadable)?;
+    let flag = match mode {
+        ImreadMode::Color => imgcodecs::IMREAD_COLOR,
+        ImreadMode::Unchanged => imgcodecs::IMREAD_UNCHANGED,
+    };
+    let m = imgcodecs::imread(p, flag)?;
+    if m.empty() {
+        return Err(unreadable());
+    }
+    Ok([m.cols() as usize, m.rows() as usize])
 }
 
 /// Copies a `Mat` (8- or 16-bit, 1, 3 or 4 channels) into a [`Frame`].
@@ -114,13 +166,19 @@ impl VideoSource {
             if v.cap.set(videoio::CAP_PROP_BUFFERSIZE, 1.0)? {
                 v.buffered = 1;
             }
+            // An MJPG camera's compressed frame is asked for as it is (V4L2 hands the buffer over
+            // when conversion is off), so that it is decoded straight to grey by the product's
+            // codec rather than to BGR by OpenCV. A backend that ignores this keeps converting.
+            if fourcc.eq_ignore_ascii_case("MJPG") {
+                let _ = v.cap.set(videoio::CAP_PROP_CONVERT_RGB, 0.0)?;
+            }
         }
         Ok(v)
     }
 
     /// A fresh frame: on a live camera the frames the driver buffered before this call are dropped;
     /// a file gives its next frame and starts again after the last.
-    pub fn read(&mut self) -> Result<Frame> {
+    pub fn read(&mut self) -> Result<Captured> {
         if self.live {
             for _ in 0..self.buffered {
                 self.cap.grab()?;
@@ -136,8 +194,22 @@ impl VideoSource {
                 return Err(CvError::Unreadable { path: format!("{}: no frame in the file", self.name) });
             }
         }
-        frame_of(&m)
+        // A single row of bytes starting with a JPEG marker is the camera's compressed frame.
+        if m.rows() == 1 && m.depth() == core::CV_8U && m.channels() == 1 {
+            let bytes = m.data_bytes()?;
+            if bytes.starts_with(&[0xFF, 0xD8, 0xFF]) {
+                return Ok(Captured::Jpeg(bytes.to_vec()));
+            }
+        }
+        Ok(Captured::Frame(frame_of(&m)?))
     }
+}
+
+/// What a video source delivered: a decoded frame, or an MJPG camera's compressed frame.
+#[derive(Debug)]
+pub enum Captured {
+    Frame(Frame),
+    Jpeg(Vec<u8>),
 }
 
 /// Writes frames as an MJPG AVI (for test sources and for recording).
@@ -187,8 +259,8 @@ pub fn to_gray8(frame: &Frame) -> Result<Gray8> {
 
 /// Shrinks by an integer factor, keeping one pixel of each block (nearest: reads only 1/factor² of
 /// the frame; the coarse pass needs location, not grey-level precision).
-pub fn downscale(img: &Gray8, factor: usize) -> Result<Gray8> {
-    let src = mat_of(&img.data, img.width, img.height)?;
+pub fn downscale(img: GrayRef<'_>, factor: usize) -> Result<Gray8> {
+    let src = mat_of(img.data, img.width, img.height)?;
     let mut dst = Mat::default();
     let size = Size::new((img.width / factor).max(1) as i32, (img.height / factor).max(1) as i32);
     imgproc::resize(&src, &mut dst, size, 0.0, 0.0, imgproc::INTER_NEAREST)?;
@@ -196,7 +268,7 @@ pub fn downscale(img: &Gray8, factor: usize) -> Result<Gray8> {
 }
 
 /// A rectangular copy of part of an image.
-pub fn crop(img: &Gray8, x: usize, y: usize, w: usize, h: usize) -> Gray8 {
+pub fn crop(img: GrayRef<'_>, x: usize, y: usize, w: usize, h: usize) -> Gray8 {
     let mut data = Vec::with_capacity(w * h);
     for row in y..y + h {
         data.extend_from_slice(&img.data[row * img.width + x..row * img.width + x + w]);

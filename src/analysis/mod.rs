@@ -16,7 +16,7 @@ pub mod fit;
 pub mod subpixel;
 
 use crate::frame::Frame;
-use cv::{Contour, CvError, Gray8};
+use cv::{Contour, CvError, Gray8, GrayRef};
 use fit::{Circle, Fit, Line};
 use serde::{Deserialize, Serialize};
 use subpixel::{crossing, Axis, GrayRoi, ProfileParams};
@@ -255,7 +255,7 @@ struct Located {
     roi: [usize; 4],
 }
 
-fn locate(gray: &Gray8, cfg: &AnalysisConfig) -> Result<Located, FaceError> {
+fn locate(gray: GrayRef<'_>, cfg: &AnalysisConfig) -> Result<Located, FaceError> {
     let k = cfg.coarse_factor.max(1);
     let small = cv::downscale(gray, k)?;
     let lo = small.data.iter().copied().min().unwrap_or(0);
@@ -379,7 +379,7 @@ fn class_stats(img: &Gray8, t: f64) -> (f64, f64, f64, f64) {
 }
 
 /// Float grey samples of the region, at full bit depth.
-fn float_roi(frame: &Frame, gray: &Gray8, roi: [usize; 4]) -> GrayRoi {
+fn float_roi(frame: &Frame, gray: GrayRef<'_>, roi: [usize; 4]) -> GrayRoi {
     let [x0, y0, w, h] = roi;
     let mut data = Vec::with_capacity(w * h);
     let direct = frame.as_gray8().is_some();
@@ -723,10 +723,11 @@ pub fn analyze_face(frame: &Frame, cfg: &AnalysisConfig) -> Result<FaceMeasureme
         return Err(FaceError::ImageTooSmall { width: frame.width(), height: frame.height(), min_px });
     }
     // 1. Preprocessing and coarse location.
-    let gray = cv::to_gray8(frame)?;
-    let located = locate(&gray, cfg)?;
+    let samples = cv::gray8_samples(frame)?;
+    let gray = GrayRef { width: frame.width(), height: frame.height(), data: &samples };
+    let located = locate(gray, cfg)?;
     let [x0, y0, rw, rh] = located.roi;
-    let roi8 = cv::crop(&gray, x0, y0, rw, rh);
+    let roi8 = cv::crop(gray, x0, y0, rw, rh);
     let smooth = cv::gaussian_blur(&roi8, cfg.gaussian_ksize.max(1) | 1)?;
     let otsu = cv::otsu_threshold(&smooth)?;
     let (bg, face) = class_levels(&smooth, otsu);
@@ -779,7 +780,7 @@ pub fn analyze_face(frame: &Frame, cfg: &AnalysisConfig) -> Result<FaceMeasureme
     let pad = (0.3 * hw.max(hh) as f64) as i32 + 4;
     let (cx0, cy0) = ((hx - pad).max(x0 as i32) as usize, (hy - pad).max(y0 as i32) as usize);
     let (cx1, cy1) = (((hx + hw + pad) as usize).min(x0 + rw), ((hy + hh + pad) as usize).min(y0 + rh));
-    let crop = cv::crop(&smooth, cx0 - x0, cy0 - y0, cx1 - cx0, cy1 - cy0);
+    let crop = cv::crop(smooth.view(), cx0 - x0, cy0 - y0, cx1 - cx0, cy1 - cy0);
     let r_nom = cfg.nominal_hole_d_mm / 2.0 / mm;
     let circles = cv::hough_circles(&crop, (0.75 * r_nom) as i32, (1.25 * r_nom).ceil() as i32, 100.0, 15.0)?;
     let hough_circle = match circles.first() {
@@ -791,7 +792,7 @@ pub fn analyze_face(frame: &Frame, cfg: &AnalysisConfig) -> Result<FaceMeasureme
         }
     };
 
-    let img = float_roi(frame, &gray, located.roi);
+    let img = float_roi(frame, gray, located.roi);
     let sigma0 = cfg.blur_px();
     let half_window = (3.0 * sigma0 + 6.0).ceil() as usize;
     let n_level = 3usize.max((sigma0 * 0.8) as usize);

@@ -4,7 +4,7 @@
 //! light off, sensor dead).
 
 use super::Camera;
-use crate::analysis::cv::VideoSource;
+use crate::analysis::cv::{Captured, VideoSource};
 use crate::frame::Frame;
 use serde::{Deserialize, Serialize};
 use std::sync::mpsc;
@@ -112,8 +112,16 @@ impl OpenCvCamera {
                         return;
                     }
                 };
+                let name = s.source.clone();
                 for reply in req_rx {
-                    let _ = reply.send(video.read().map_err(|e| e.to_string()));
+                    let frame = match video.read() {
+                        Ok(Captured::Frame(f)) => Ok(f),
+                        Ok(Captured::Jpeg(bytes)) => {
+                            crate::codec::decode_jpeg_gray(&bytes, &name).map_err(|e| e.to_string())
+                        }
+                        Err(e) => Err(e.to_string()),
+                    };
+                    let _ = reply.send(frame);
                 }
             })
             .map_err(|e| failed(format!("cannot start its thread: {e}")))?;

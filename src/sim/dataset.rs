@@ -250,10 +250,6 @@ pub fn jpeg_round_trip(frame: &Frame, quality: u8) -> Frame {
     if enc.write_image(pixels, frame.width() as u32, frame.height() as u32, ExtendedColorType::L8).is_err() {
         return frame.clone();
     }
-    match image::load_from_memory_with_format(&buf, image::ImageFormat::Jpeg) {
-        Ok(img) => {
-            Frame::gray8(frame.width(), frame.height(), img.to_luma8().into_raw()).unwrap_or_else(|_| frame.clone())
-        }
-        Err(_) => frame.clone(),
-    }
+    // Decoded by the same codec that decodes a real MJPG camera's frames.
+    crate::codec::decode_jpeg_gray(&buf, "simulated MJPG frame").unwrap_or_else(|_| frame.clone())
 }
