@@ -338,6 +338,10 @@ const CHUNK_CUBES: usize = 8;
 /// Runs a batch; `progress(done, total)` is called after each face.
 pub fn run(opts: &BatchOptions, progress: &(dyn Fn(usize, usize) + Sync)) -> Result<BatchSummary, BatchError> {
     let started = Instant::now();
+    if opts.jobs > 1 {
+        // One face per worker keeps the cores busy; OpenCV's own threads would compete with them.
+        crate::analysis::cv::set_threads(1).map_err(|e| BatchError::Threads(e.to_string()))?;
+    }
     std::fs::create_dir_all(&opts.out).map_err(|source| BatchError::Io { path: opts.out.clone(), source })?;
     let cubes = discover(&opts.dir, Some(&opts.out))?;
     let total: usize = cubes.iter().map(|c| c.faces.len()).sum();

@@ -489,3 +489,11 @@ pub fn plot_histograms(title: &str, x_label: &str, series: &[(&str, &[f64])], pa
     text(&mut img, &format!("{cmax}"), 20, t + 10, 0.45, black, 1)?;
     write_mat(path, &img)
 }
+
+/// How many threads OpenCV's own parallel loops may use (0: its default, one per core). A batch
+/// that already keeps every core busy with one face per worker sets 1: OpenCV's threads would only
+/// compete with the workers.
+pub fn set_threads(n: usize) -> Result<()> {
+    core::set_num_threads(if n == 0 { -1 } else { n as i32 })?;
+    Ok(())
+}

@@ -13,6 +13,7 @@
 
 pub mod cv;
 pub mod fit;
+pub mod hough;
 pub mod subpixel;
 
 use crate::frame::Frame;
@@ -424,10 +425,15 @@ fn hough_edges(outer: &Contour, roi: [usize; 4], cfg: &AnalysisConfig) -> Result
     let ranges = [(0.0, r(20.0)), (r(160.0), std::f64::consts::PI), (r(70.0), r(110.0))];
     // Angle bins fine enough that an edge's points stay within about one rho bin.
     let theta_step = (2.0 / edge_px).clamp(r(0.05), r(0.25));
-    let lines = cv::hough_lines(&local, w, h, theta_step, (0.2 * edge_px) as i32, &ranges)?;
+    let mut lines: Vec<hough::HoughLine> = ranges
+        .iter()
+        .flat_map(|&(lo, hi)| hough::lines(&local, w, h, theta_step, (0.2 * edge_px) as i32, lo, hi))
+        .collect();
+    lines.sort_by(|a, b| b.votes.cmp(&a.votes)); // stable: ties keep the order of the ranges
     let (cx, cy) = (w as f64 / 2.0, h as f64 / 2.0);
     let mut found: [Option<Line>; 4] = [None; 4];
-    for (rho, theta, _votes) in lines {
+    for hl in lines {
+        let (rho, theta) = (hl.rho_px as f64, hl.theta_rad as f64);
         let l = Line::from_hough(rho, theta);
         let deg = theta.to_degrees();
         let side = if !(20.0..=160.0).contains(&deg) {
