@@ -332,8 +332,10 @@ impl BatchSummary {
     }
 }
 
-/// Cubes analysed together; bounds memory to a few frames per worker.
-const CHUNK_CUBES: usize = 8;
+/// Cubes analysed together before their rows are written. Frames live only inside a worker (one
+/// per worker at a time); a chunk holds just the measurements, so it can be large enough that the
+/// wait for a chunk's last face (one worker idle) costs under 1 % of the run.
+const CHUNK_CUBES: usize = 32;
 
 /// Runs a batch; `progress(done, total)` is called after each face.
 pub fn run(opts: &BatchOptions, progress: &(dyn Fn(usize, usize) + Sync)) -> Result<BatchSummary, BatchError> {

@@ -259,7 +259,34 @@ pub fn to_gray8(frame: &Frame) -> Result<Gray8> {
 
 /// Shrinks by an integer factor, keeping one pixel of each block (nearest: reads only 1/factor² of
 /// the frame; the coarse pass needs location, not grey-level precision).
+///
+/// The pixels kept are those of OpenCV's `resize` with `INTER_NEAREST` (source index
+/// `⌊i / (dst/src)⌋`, clamped), read straight from the borrowed frame without a copy.
 pub fn downscale(img: GrayRef<'_>, factor: usize) -> Result<Gray8> {
+    let (w, h) = ((img.width / factor.max(1)).max(1), (img.height / factor.max(1)).max(1));
+    if img.data.len() < img.width * img.height || img.width == 0 || img.height == 0 {
+        return Err(CvError::Unsupported(format!(
+            "{}×{} image with {} samples",
+            img.width,
+            img.height,
+            img.data.len()
+        )));
+    }
+    let index = |dst: usize, src: usize| -> Vec<usize> {
+        let inverse = 1.0 / (dst as f64 / src as f64);
+        (0..dst).map(|i| ((i as f64 * inverse).floor() as usize).min(src - 1)).collect()
+    };
+    let (xs, ys) = (index(w, img.width), index(h, img.height));
+    let mut data = Vec::with_capacity(w * h);
+    for &y in &ys {
+        let row = &img.data[y * img.width..(y + 1) * img.width];
+        data.extend(xs.iter().map(|&x| row[x]));
+    }
+    Ok(Gray8 { width: w, height: h, data })
+}
+
+/// OpenCV's nearest-neighbour `resize` by the same factor (the reference for [`downscale`]).
+pub fn downscale_opencv(img: GrayRef<'_>, factor: usize) -> Result<Gray8> {
     let src = mat_of(img.data, img.width, img.height)?;
     let mut dst = Mat::default();
     let size = Size::new((img.width / factor).max(1) as i32, (img.height / factor).max(1) as i32);
@@ -496,4 +523,19 @@ pub fn plot_histograms(title: &str, x_label: &str, series: &[(&str, &[f64])], pa
 pub fn set_threads(n: usize) -> Result<()> {
     core::set_num_threads(if n == 0 { -1 } else { n as i32 })?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn downscale_keeps_the_pixels_opencv_keeps() {
+        // Sizes divisible by the factor and not (the last partial block is dropped by both).
+        for (w, h, k) in [(3264, 2448, 4), (1001, 777, 4), (640, 480, 3), (97, 13, 8), (5, 5, 1)] {
+            let data: Vec<u8> = (0..w * h).map(|i| ((i * 2654435761usize) >> 13) as u8).collect();
+            let img = GrayRef { width: w, height: h, data: &data };
+            assert_eq!(downscale(img, k).unwrap(), downscale_opencv(img, k).unwrap(), "{w}×{h} by {k}");
+        }
+    }
 }

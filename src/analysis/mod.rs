@@ -362,12 +362,19 @@ fn locate(gray: GrayRef<'_>, cfg: &AnalysisConfig) -> Result<Located, FaceError>
 
 /// Mean and standard deviation of the two classes split at `t`.
 fn class_stats(img: &Gray8, t: f64) -> (f64, f64, f64, f64) {
-    let mut acc = [[0.0f64; 3]; 2];
+    // From the histogram: the sums of integer grey levels and their squares are exact in f64, so
+    // this equals summing pixel by pixel, at a fraction of the cost.
+    let mut hist = [0u64; 256];
     for &v in &img.data {
-        let k = ((v as f64) >= t) as usize;
-        acc[k][0] += 1.0;
-        acc[k][1] += v as f64;
-        acc[k][2] += (v as f64) * (v as f64);
+        hist[v as usize] += 1;
+    }
+    let mut acc = [[0.0f64; 3]; 2];
+    for (v, &n) in hist.iter().enumerate() {
+        let (v, n) = (v as f64, n as f64);
+        let k = (v >= t) as usize;
+        acc[k][0] += n;
+        acc[k][1] += n * v;
+        acc[k][2] += n * v * v;
     }
     let stats = |a: [f64; 3]| {
         let n = a[0].max(1.0);
