@@ -74,7 +74,10 @@ print(best)
 }
 
 fn main() {
-    let cubes: usize = std::env::args().skip(1).find_map(|a| a.parse().ok()).unwrap_or(12);
+    // `cargo bench` passes `--bench`; `cargo test --all-targets` runs this once without it, as a
+    // smoke test on one cube.
+    let benching = std::env::args().any(|a| a == "--bench");
+    let cubes: usize = std::env::args().skip(1).find_map(|a| a.parse().ok()).unwrap_or(if benching { 12 } else { 1 });
     let threads = rayon::current_num_threads();
     let tmp = tempfile::tempdir().expect("temporary folder");
     println!("decode vs analysis: {cubes} cubes per format, 3264×2448 at 15 µm/px, {threads} threads");

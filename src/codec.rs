@@ -279,14 +279,8 @@ impl Decompressor {
             tj::tj3SetCroppingRegion(self.0, tj::tjregion { x: 0, y: 0, w: 0, h: 0 });
             let (wu, hu) = (w as usize, h as usize);
             let mut data = sample_buffer(wu * hu);
-            let r = tj::tj3Decompress8(
-                self.0,
-                bytes.as_ptr(),
-                bytes.len() as _,
-                data.as_mut_ptr(),
-                w,
-                tj::TJPF_TJPF_GRAY as i32,
-            );
+            let r =
+                tj::tj3Decompress8(self.0, bytes.as_ptr(), bytes.len() as _, data.as_mut_ptr(), w, tj::TJPF_TJPF_GRAY);
             if r != 0 {
                 // A warning is a damaged stream too (a truncated file comes back grey-filled):
                 // a measurement on it would be wrong, so it is refused like an error.

@@ -57,7 +57,7 @@ pub fn lines(
     theta_max: f64,
 ) -> Vec<HoughLine> {
     let step = theta_step_rad as f32;
-    if !(step > 0.0) || theta_max < theta_min {
+    if step.is_nan() || step <= 0.0 || theta_max < theta_min {
         return Vec::new();
     }
     let numangle = ((theta_max - theta_min) / step as f64).round_ties_even() as i64;

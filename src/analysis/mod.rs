@@ -436,7 +436,7 @@ fn hough_edges(outer: &Contour, roi: [usize; 4], cfg: &AnalysisConfig) -> Result
         .iter()
         .flat_map(|&(lo, hi)| hough::lines(&local, w, h, theta_step, (0.2 * edge_px) as i32, lo, hi))
         .collect();
-    lines.sort_by(|a, b| b.votes.cmp(&a.votes)); // stable: ties keep the order of the ranges
+    lines.sort_by_key(|l| std::cmp::Reverse(l.votes)); // stable: ties keep the order of the ranges
     let (cx, cy) = (w as f64 / 2.0, h as f64 / 2.0);
     let mut found: [Option<Line>; 4] = [None; 4];
     for hl in lines {
