@@ -5,6 +5,7 @@
 //! Panels emit [`UiCommand`]s into a queue that the app applies at the end of the frame. Only
 //! operator preferences ([`Prefs`]) persist; the station configuration stays in the TOML files.
 
+pub mod db_worker;
 pub mod link;
 pub mod live;
 pub mod screens;
@@ -215,6 +216,8 @@ pub struct CubeqcApp {
     pub fps: FpsMeter,
     /// Events applied since start (tests wait on it).
     pub events_seen: u64,
+    /// Every database read of the screens, on the `gui-db` thread.
+    pub db: db_worker::DbWorker,
 }
 
 impl CubeqcApp {
@@ -251,6 +254,7 @@ impl CubeqcApp {
             session: session::Session::default(),
             fps: FpsMeter::default(),
             events_seen: 0,
+            db: db_worker::DbWorker::start(opts.db.clone()),
         };
         if let Some(owner) = crate::station::lease::Lease::holder(&opts.db) {
             app.read_only = Some(owner.to_string());
@@ -351,6 +355,9 @@ impl CubeqcApp {
     fn show_inner(&mut self, ui: &mut egui::Ui) {
         self.fps.tick();
         self.poll_events();
+        for answer in self.db.answers(ui.ctx()) {
+            screens::apply_answer(self, answer);
+        }
         session::update(self, ui.ctx());
         if self.prefs.auto_trigger && self.simulated() && self.link.ready() && !self.link.stopped {
             self.push(UiCommand::Station(Command::Trigger { load: true }));

@@ -2,6 +2,7 @@
 //! calibration in use with its heat map and drift chart, settings (the criteria as a form) with a
 //! batch runner, the audit trail; and the screenshot tour.
 
+use super::db_worker::{Answer, DbWorker, Query};
 use super::{colour_image, image_options, verdict_colour, CubeqcApp, Screen, UiCommand};
 use crate::analysis::FaceMeasurement;
 use crate::classify::{Criteria, Verdict};
@@ -28,6 +29,8 @@ pub struct ReviewState {
     pub rows: Vec<QueueRow>,
     pub selected: Option<String>,
     pub faces: Vec<StoredFace>,
+    /// The cube whose faces `faces` holds (the worker's answer for the selection has arrived).
+    pub faces_of: Option<String>,
     pub images: Vec<(LoadedImage, Option<egui::TextureHandle>)>,
     pub note: String,
     pub message: Option<String>,
@@ -85,8 +88,37 @@ struct BatchJob {
 }
 
 /// The database for the screens' views: read-only, whoever writes it.
-fn open_db(app: &CubeqcApp) -> Result<Database, String> {
-    Database::open_read_only(&app.db_path).map_err(|e| e.to_string())
+/// Applies an answer of the database worker to the screen that asked.
+pub fn apply_answer(app: &mut CubeqcApp, answer: Answer) {
+    match answer {
+        Answer::ReviewQueue(Ok((rows, waiting, looks))) => {
+            app.review.rows = rows;
+            app.review.second_pass_waiting = waiting;
+            app.review.second_looks = looks;
+        }
+        Answer::ReviewQueue(Err(e)) => app.review.message = Some(e),
+        Answer::Cube { label, result } => {
+            if app.review.selected.as_deref() != Some(label.as_str()) {
+                return; // another cube was selected meanwhile
+            }
+            match result {
+                Ok((faces, decisions)) => {
+                    let first = app.review.faces_of.as_deref() != Some(label.as_str());
+                    app.review.decisions = decisions;
+                    if first {
+                        app.review.faces = faces;
+                        app.review.faces_of = Some(label);
+                        let analysis_file = app.cfg.analysis.analysis.clone();
+                        app.review.load_images(analysis_file);
+                    }
+                }
+                Err(e) => app.review.message = Some(e),
+            }
+        }
+        Answer::Runs(Ok(runs)) => app.history.runs = runs,
+        Answer::Runs(Err(e)) => app.history.message = Some(e),
+        Answer::Exported(m) => app.history.message = Some(m),
+    }
 }
 
 /// The second-pass queue's size and the button that measures it from the stored images (leads),
@@ -112,9 +144,11 @@ fn second_pass_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
             return;
         }
         let (tx, rx) = mpsc::channel();
-        let (path, analysis, criteria) = (app.db_path.clone(), analysis_config(app), app.criteria.clone());
+        let (path, analysis_file, criteria) =
+            (app.db_path.clone(), app.cfg.analysis.analysis.clone(), app.criteria.clone());
         let calibration = app.calibration.as_ref().map(|(_, c)| c.clone());
         let spawned = std::thread::Builder::new().name("gui-second-pass".into()).spawn(move || {
+            let analysis = analysis_config(&analysis_file);
             let r = Database::open(&path)
                 .and_then(|db| {
                     crate::station::second_pass::measure_queue(&db, &analysis, &criteria, calibration.as_ref())
@@ -223,41 +257,32 @@ pub fn audit_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
 }
 
 impl ReviewState {
-    pub fn refresh(&mut self, app_db: Result<Database, String>) {
+    /// Asks for the queue again (the answer replaces the rows when it arrives).
+    pub fn refresh(&mut self, db: &mut DbWorker) {
         self.loaded = Some(Instant::now());
-        let read = app_db.and_then(|db| {
-            let rows = db.reinspection_queue(&self.filter).map_err(|e| e.to_string())?;
-            let waiting = db.remeasure_queue().map_err(|e| e.to_string())?.len();
-            let looks = match &self.selected {
-                Some(label) => db.remeasurements(label).map_err(|e| e.to_string())?,
-                None => Vec::new(),
-            };
-            Ok((rows, waiting, looks))
-        });
-        match read {
-            Ok((rows, waiting, looks)) => {
-                self.rows = rows;
-                self.second_pass_waiting = waiting;
-                self.second_looks = looks;
-            }
-            Err(e) => self.message = Some(e),
-        }
+        db.ask(Query::ReviewQueue { filter: self.filter.clone(), selected: self.selected.clone() });
     }
 
-    /// Selects a cube: its stored faces now, its images (with overlays measured again) in the background.
-    pub fn select(&mut self, label: &str, db: Result<Database, String>, analysis: crate::analysis::AnalysisConfig) {
+    /// Selects a cube: its stored faces and decisions come from the database worker, then its images
+    /// (with overlays measured again) load in the background.
+    pub fn select(&mut self, label: &str, db: &mut DbWorker) {
         self.selected = Some(label.to_string());
+        self.faces_of = None;
+        self.faces.clear();
+        self.decisions.clear();
         self.images.clear();
-        let (faces, decisions) = db
-            .and_then(|db| {
-                Ok((db.cube_faces(label).map_err(|e| e.to_string())?, db.decisions(label).map_err(|e| e.to_string())?))
-            })
-            .unwrap_or_default();
-        self.faces = faces;
-        self.decisions = decisions;
+        self.loading = None;
+        db.ask(Query::Cube { label: label.to_string() });
+        self.refresh(db);
+    }
+
+    /// Starts loading the images of the faces read for the selected cube.
+    fn load_images(&mut self, analysis_file: PathBuf) {
+        self.images.clear();
         let (tx, rx) = mpsc::channel();
         let jobs: Vec<(usize, Option<String>)> = self.faces.iter().map(|f| (f.camera, f.image.clone())).collect();
         let spawned = std::thread::Builder::new().name("review-loader".into()).spawn(move || {
+            let analysis = analysis_config(&analysis_file);
             for (camera, image) in jobs {
                 let loaded = match image {
                     None => LoadedImage {
@@ -304,15 +329,14 @@ impl ReviewState {
     }
 }
 
-fn analysis_config(app: &CubeqcApp) -> crate::analysis::AnalysisConfig {
-    crate::config::load_or_default(&app.cfg.analysis.analysis, crate::analysis::AnalysisConfig::load)
-        .unwrap_or_default()
+/// The analysis parameters of the station's file (read on the worker thread that needs them).
+fn analysis_config(file: &std::path::Path) -> crate::analysis::AnalysisConfig {
+    crate::config::load_or_default(file, crate::analysis::AnalysisConfig::load).unwrap_or_default()
 }
 
 pub fn reinspection_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
     if app.review.loaded.is_none_or(|t| t.elapsed() > Duration::from_secs(3)) {
-        let db = open_db(app);
-        app.review.refresh(db);
+        app.review.refresh(&mut app.db);
     }
     app.review.poll(ui.ctx());
     egui::Panel::left("queue").default_size(460.0).show(ui, |ui| {
@@ -320,8 +344,7 @@ pub fn reinspection_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
         ui.horizontal(|ui| {
             ui.label("filter by reason:");
             if ui.text_edit_singleline(&mut app.review.filter).changed() {
-                let db = open_db(app);
-                app.review.refresh(db);
+                app.review.refresh(&mut app.db);
             }
         });
         ui.label(format!("{} cubes", app.review.rows.len()));
@@ -338,9 +361,7 @@ pub fn reinspection_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
                 );
                 let selected = app.review.selected.as_deref() == Some(r.label.as_str());
                 if ui.selectable_label(selected, RichText::new(text).monospace()).clicked() {
-                    let db = open_db(app);
-                    let cfg = analysis_config(app);
-                    app.review.select(&r.label, db, cfg);
+                    app.review.select(&r.label, &mut app.db);
                 }
             }
         });
@@ -452,11 +473,9 @@ pub fn reinspection_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
                 if let Ok(r) = rx.try_recv() {
                     app.review.message = Some(r.unwrap_or_else(|e| e));
                     app.review.recording = None;
-                    let db = open_db(app);
-                    app.review.refresh(db);
-                    if let Ok(d) = open_db(app).and_then(|db| db.decisions(&label).map_err(|e| e.to_string())) {
-                        app.review.decisions = d;
-                    }
+                    // The queue and the cube's decisions as they are now, read on the worker.
+                    app.review.refresh(&mut app.db);
+                    app.db.ask(Query::Cube { label: label.clone() });
                 }
             }
             ui.horizontal(|ui| {
@@ -497,10 +516,7 @@ pub fn reinspection_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
 pub fn history_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
     if app.history.loaded.is_none_or(|t| t.elapsed() > Duration::from_secs(3)) {
         app.history.loaded = Some(Instant::now());
-        match open_db(app).and_then(|db| db.runs().map_err(|e| e.to_string())) {
-            Ok(r) => app.history.runs = r,
-            Err(e) => app.history.message = Some(e),
-        }
+        app.db.ask(Query::Runs);
     }
     egui::CentralPanel::default_margins().show(ui, |ui| {
         ui.heading("Runs");
@@ -542,16 +558,18 @@ pub fn history_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
                 ui.horizontal(|ui| {
                     if ui.button("Export CSV…").clicked() {
                         let picked = rfd::FileDialog::new().set_file_name(format!("run-{}.csv", r.id)).save_file();
-                        if let Some(p) = picked {
-                            app.history.message = Some(export(app, r.id, p));
+                        if let Some(path) = picked {
+                            app.db.ask(Query::ExportRun { run: r.id, path });
+                            app.history.message = Some(format!("exporting run {}…", r.id));
                         } else {
                             app.history.message =
                                 Some("no file chosen (without a file dialog use Export to folder)".into());
                         }
                     }
                     if ui.button("Export to folder").clicked() {
-                        let p = PathBuf::from(&app.history.export_path).join(format!("run-{}.csv", r.id));
-                        app.history.message = Some(export(app, r.id, p));
+                        let path = PathBuf::from(&app.history.export_path).join(format!("run-{}.csv", r.id));
+                        app.db.ask(Query::ExportRun { run: r.id, path });
+                        app.history.message = Some(format!("exporting run {}…", r.id));
                     }
                 });
                 ui.end_row();
@@ -561,16 +579,6 @@ pub fn history_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
             ui.label(m);
         }
     });
-}
-
-fn export(app: &CubeqcApp, run: i64, path: PathBuf) -> String {
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        let _ = std::fs::create_dir_all(dir);
-    }
-    match open_db(app).and_then(|db| db.export_run_csv(run, &path).map_err(|e| e.to_string())) {
-        Ok(n) => format!("run {run}: {n} rows written to {}", path.display()),
-        Err(e) => e,
-    }
 }
 
 pub fn calibration_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
@@ -1189,13 +1197,14 @@ pub fn settings_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
 
 fn start_batch(app: &mut CubeqcApp) {
     let dir = PathBuf::from(&app.settings.batch_dir);
-    let analysis = analysis_config(app);
+    let analysis_file = app.cfg.analysis.analysis.clone();
     let criteria = app.criteria.clone();
     let calibration = app.calibration.as_ref().map(|(_, c)| c.clone());
     let (done, total) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)));
     let (d, t) = (done.clone(), total.clone());
     let (tx, rx) = mpsc::channel();
     let spawned = std::thread::Builder::new().name("gui-batch".into()).spawn(move || {
+        let analysis = analysis_config(&analysis_file);
         let opts = crate::batch::BatchOptions {
             out: dir.join("results"),
             dir,
@@ -1242,6 +1251,8 @@ pub struct Tour {
     wait_until: Option<Instant>,
     started: Instant,
     pending: Arc<AtomicUsize>,
+    /// On the reinspection screen: a cube is to be selected once the queue has been read.
+    select_pending: bool,
 }
 
 const TOUR_SCREENS: [(Screen, &str); 6] = [
@@ -1277,7 +1288,14 @@ fn tour_admin(app: &mut CubeqcApp) -> Result<(), String> {
 
 impl Tour {
     pub fn new(dir: PathBuf) -> Self {
-        Self { dir, step: 0, wait_until: None, started: Instant::now(), pending: Arc::new(AtomicUsize::new(0)) }
+        Self {
+            dir,
+            step: 0,
+            wait_until: None,
+            started: Instant::now(),
+            pending: Arc::new(AtomicUsize::new(0)),
+            select_pending: false,
+        }
     }
 
     pub fn step(&mut self, app: &mut CubeqcApp, ctx: &egui::Context) {
@@ -1309,6 +1327,14 @@ impl Tour {
             return;
         }
         let (screen, name) = TOUR_SCREENS[k];
+        if self.select_pending && !app.review.rows.is_empty() {
+            // A cube with its six faces in the reinspection box, else the first of the queue.
+            self.select_pending = false;
+            let six_faces = app.review.rows.iter().find(|r| r.verdict == Some(crate::classify::Verdict::Reinspect));
+            if let Some(first) = six_faces.or(app.review.rows.first()).map(|r| r.label.clone()) {
+                app.review.select(&first, &mut app.db);
+            }
+        }
         match self.wait_until {
             None => {
                 app.push(UiCommand::Show(screen));
@@ -1318,15 +1344,8 @@ impl Tour {
                     }
                 }
                 if screen == Screen::Reinspection {
-                    let db = open_db(app);
-                    app.review.refresh(db);
-                    let six_faces =
-                        app.review.rows.iter().find(|r| r.verdict == Some(crate::classify::Verdict::Reinspect));
-                    if let Some(first) = six_faces.or(app.review.rows.first()).map(|r| r.label.clone()) {
-                        let db = open_db(app);
-                        let cfg = analysis_config(app);
-                        app.review.select(&first, db, cfg);
-                    }
+                    self.select_pending = true;
+                    app.review.refresh(&mut app.db);
                 }
                 self.wait_until = Some(
                     Instant::now() + Duration::from_millis(if screen == Screen::Reinspection { 40_000 } else { 800 }),
