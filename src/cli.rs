@@ -1047,8 +1047,7 @@ fn run_assembly(cmd: AssemblyCommand) -> anyhow::Result<ExitCode> {
                         println!("{}", r.line());
                     }
                 }
-                crate::config::write_atomic(&path, mc::sweep_svg(&rows).as_bytes())
-                    .with_context(|| format!("writing {}", path.display()))?;
+                mc::sweep_chart(&rows, &path)?;
                 println!("chart: {}", path.display());
                 return Ok(ExitCode::SUCCESS);
             }
@@ -1272,9 +1271,9 @@ fn run_reproducibility(a: ReproArgs) -> anyhow::Result<ExitCode> {
     let png = a.out.join("reproducibility.png");
     let before: Vec<f64> = r.per_face.iter().map(|p| p.2).collect();
     let after: Vec<f64> = r.per_face.iter().map(|p| p.3).collect();
-    crate::analysis::cv::plot_histograms(
+    crate::plot::histograms(
         &format!("hole-position sd per face over configurations ({} faces)", r.per_face.len()),
-        "sd [um]",
+        "sd [µm]",
         &[("before correction", &before), ("after correction", &after)],
         png.as_path(),
     )?;

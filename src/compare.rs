@@ -3,7 +3,7 @@
 //! differences, and a plot of difference against value. This is how the project's accuracy figures
 //! are produced.
 
-use crate::analysis::cv::{self, ScatterPanel};
+use crate::plot::ScatterPanel;
 use serde::Serialize;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -142,16 +142,16 @@ pub fn plot(stats: &[QuantityStats], path: &Path) -> Result<(), CompareError> {
         .iter()
         .map(|q| ScatterPanel {
             title: format!(
-                "{}: bias {:.2} um, sd {:.2} um, rms {:.2} um",
+                "{}: bias {:.2} µm, sd {:.2} µm, rms {:.2} µm",
                 q.quantity.trim_end_matches("_mm"),
                 q.bias_um,
                 q.sd_um,
                 q.rms_um
             ),
             x_label: format!("reference {} [mm]", q.quantity.trim_end_matches("_mm")),
-            y_label: "measured - reference [um]".into(),
+            y_label: "measured − reference [µm]".into(),
             points: q.points.clone(),
         })
         .collect();
-    cv::plot_panels(&panels, path).map_err(|e| CompareError::Plot(e.to_string()))
+    crate::plot::scatter_panels(&panels, path).map_err(|e| CompareError::Plot(e.to_string()))
 }

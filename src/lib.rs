@@ -17,6 +17,7 @@ pub mod fleet;
 pub mod frame;
 pub mod gui;
 pub mod hardware;
+pub mod plot;
 pub mod sim;
 pub mod spc;
 pub mod station;

@@ -379,68 +379,27 @@ pub fn sweep(
         .collect()
 }
 
-/// An SVG chart of a [`sweep`]: pass fraction (%) against line length (cubes), one polyline a strategy.
-pub fn sweep_svg(rows: &[(usize, Vec<McReport>)]) -> String {
-    let (w, h, left, right, top, bottom) = (640.0, 400.0, 60.0, 150.0, 20.0, 50.0);
-    let max_len = rows.iter().map(|r| r.0).max().unwrap_or(1).max(1) as f64;
-    let px = |len: f64| left + (w - left - right) * len / max_len;
-    let py = |pct: f64| top + (h - top - bottom) * (1.0 - pct / 100.0);
-    let mut s = format!(
-        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"12\">\n\
-         <rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n"
-    );
-    for pct in [0.0, 25.0, 50.0, 75.0, 100.0] {
-        s += &format!(
-            "<line x1=\"{left}\" y1=\"{y:.1}\" x2=\"{x2:.1}\" y2=\"{y:.1}\" stroke=\"#ddd\"/><text x=\"{tx:.1}\" y=\"{ty:.1}\" text-anchor=\"end\">{pct:.0} %</text>\n",
-            y = py(pct),
-            x2 = w - right,
-            tx = left - 6.0,
-            ty = py(pct) + 4.0
-        );
-    }
-    for (len, _) in rows {
-        s += &format!(
-            "<text x=\"{x:.1}\" y=\"{y:.1}\" text-anchor=\"middle\">{len}</text>\n",
-            x = px(*len as f64),
-            y = h - bottom + 18.0
-        );
-    }
-    s += &format!(
-        "<text x=\"{x:.1}\" y=\"{y:.1}\" text-anchor=\"middle\">cubes in the fibre line</text>\n\
-         <text x=\"14\" y=\"{ym:.1}\" transform=\"rotate(-90 14 {ym:.1})\" text-anchor=\"middle\">fibre lines that pass</text>\n",
-        x = (left + w - right) / 2.0,
-        y = h - 12.0,
-        ym = (top + h - bottom) / 2.0
-    );
-    let colours = ["#c0392b", "#2471a3", "#229954"];
-    for (k, strategy) in Strategy::ALL.iter().enumerate() {
-        let pts: Vec<String> = rows
-            .iter()
-            .filter_map(|(len, reps)| {
-                reps.get(k).map(|r| format!("{:.1},{:.1}", px(*len as f64), py(r.pass_percent())))
-            })
-            .collect();
-        s += &format!(
-            "<polyline fill=\"none\" stroke=\"{c}\" stroke-width=\"2\" points=\"{p}\"/>\n",
-            c = colours[k],
-            p = pts.join(" ")
-        );
-        for p in &pts {
-            let (x, y) = p.split_once(',').unwrap_or(("0", "0"));
-            s += &format!("<circle cx=\"{x}\" cy=\"{y}\" r=\"3\" fill=\"{c}\"/>\n", c = colours[k]);
-        }
-        let used = rows.last().and_then(|r| r.1.get(k)).map(|r| r.used_percent()).unwrap_or(0.0);
-        s += &format!(
-            "<rect x=\"{x:.1}\" y=\"{y:.1}\" width=\"12\" height=\"3\" fill=\"{c}\"/><text x=\"{tx:.1}\" y=\"{ty:.1}\">{strategy} ({used:.0} % used)</text>\n",
-            x = w - right + 12.0,
-            y = top + 10.0 + 20.0 * k as f64,
-            c = colours[k],
-            tx = w - right + 30.0,
-            ty = top + 15.0 + 20.0 * k as f64
-        );
-    }
-    s += "</svg>\n";
-    s
+/// The chart of a [`sweep`]: pass fraction (%) against line length (cubes), one line a strategy,
+/// as SVG or PNG by the path's extension.
+pub fn sweep_chart(rows: &[(usize, Vec<McReport>)], path: &std::path::Path) -> Result<(), crate::plot::PlotError> {
+    let series: Vec<crate::plot::Series> = Strategy::ALL
+        .iter()
+        .enumerate()
+        .map(|(k, s)| crate::plot::Series {
+            name: format!("screening: {s}"),
+            points: rows
+                .iter()
+                .filter_map(|(len, reps)| reps.get(k).map(|r| (*len as f64, r.pass_percent())))
+                .collect(),
+        })
+        .collect();
+    crate::plot::lines(
+        "Fibre lines that pass, by screening strategy",
+        ("cubes per fibre line", "lines passing [%]"),
+        Some((0.0, 102.0)),
+        &series,
+        path,
+    )
 }
 
 #[cfg(test)]

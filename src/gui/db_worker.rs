@@ -230,7 +230,7 @@ mod tests {
         }
         // The station writes a run; the next query sees it.
         let lease = Lease::acquire(&path).unwrap();
-        let mut db = Database::open(&path).unwrap();
+        let db = Database::open(&path).unwrap();
         db.start_run("simulated", "{}", "test").unwrap();
         drop(lease);
         w.ask(Query::Runs);
