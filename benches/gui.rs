@@ -13,7 +13,9 @@ fn frame(ctx: &egui::Context, app: &mut CubeqcApp) -> usize {
         screen_rect: Some(egui::Rect::from_min_size(egui::Pos2::ZERO, egui::vec2(1600.0, 1000.0))),
         ..Default::default()
     };
-    let out = ctx.run_ui(input, |ui| app.show(ui));
+    let mut out = ctx.run_ui(input, |ui| app.show(ui));
+    // No painter uploads the textures here: the image updates are dropped on purpose.
+    out.textures_delta.clear();
     ctx.tessellate(out.shapes, out.pixels_per_point).len()
 }
 

@@ -100,6 +100,34 @@ fn e2s<E: std::fmt::Display>(e: E) -> String {
     e.to_string()
 }
 
+type Chart<'a, DB> =
+    ChartContext<'a, DB, Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>>;
+
+/// Axes with their descriptions and a light grid, in the plots' font.
+fn mesh<'a, DB: DrawingBackend + 'a>(chart: &mut Chart<'a, DB>, x_desc: &str, y_desc: &str) -> Result<(), String> {
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .y_desc(y_desc)
+        .label_style((FONT, 14))
+        .axis_desc_style((FONT, 15))
+        .light_line_style(RGBColor(235, 235, 235))
+        .draw()
+        .map_err(e2s)
+}
+
+/// The legend of the series drawn with labels.
+fn legend<'a, DB: DrawingBackend + 'a>(chart: &mut Chart<'a, DB>, position: SeriesLabelPosition) -> Result<(), String> {
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK.mix(0.3))
+        .label_font((FONT, 14))
+        .position(position)
+        .draw()
+        .map_err(e2s)
+}
+
 fn scatter_into<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, panels: &[ScatterPanel]) -> Result<(), String> {
     root.fill(&WHITE).map_err(e2s)?;
     for (area, p) in root.split_evenly((panels.len(), 1)).iter().zip(panels) {
@@ -112,29 +140,14 @@ fn scatter_into<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, panels: &[Sca
             .y_label_area_size(70)
             .build_cartesian_2d(x0..x1, -ymax..ymax)
             .map_err(e2s)?;
-        chart
-            .configure_mesh()
-            .x_desc(&p.x_label)
-            .y_desc(&p.y_label)
-            .label_style((FONT, 14))
-            .axis_desc_style((FONT, 15))
-            .light_line_style(RGBColor(235, 235, 235))
-            .draw()
-            .map_err(e2s)?;
+        mesh(&mut chart, &p.x_label, &p.y_label)?;
         chart.draw_series(LineSeries::new([(x0, 0.0), (x1, 0.0)], BLACK.mix(0.5))).map_err(e2s)?;
         chart
             .draw_series(p.points.iter().map(|&(x, y)| Circle::new((x, y), 2, PALETTE[0].mix(0.7).filled())))
             .map_err(e2s)?
             .label(format!("{} faces", p.points.len()))
             .legend(|(x, y)| Circle::new((x + 8, y), 3, PALETTE[0].filled()));
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK.mix(0.3))
-            .label_font((FONT, 14))
-            .position(SeriesLabelPosition::UpperRight)
-            .draw()
-            .map_err(e2s)?;
+        legend(&mut chart, SeriesLabelPosition::UpperRight)?;
     }
     Ok(())
 }
@@ -177,15 +190,7 @@ fn histograms_into<DB: DrawingBackend>(
         .y_label_area_size(60)
         .build_cartesian_2d(lo..hi, 0.0..top)
         .map_err(e2s)?;
-    chart
-        .configure_mesh()
-        .x_desc(x_label)
-        .y_desc("faces")
-        .label_style((FONT, 14))
-        .axis_desc_style((FONT, 15))
-        .light_line_style(RGBColor(235, 235, 235))
-        .draw()
-        .map_err(e2s)?;
+    mesh(&mut chart, x_label, "faces")?;
     for (k, ((name, values), c)) in series.iter().zip(&counts).enumerate() {
         let colour = PALETTE[k % PALETTE.len()];
         let mean = values.iter().sum::<f64>() / values.len().max(1) as f64;
@@ -198,14 +203,7 @@ fn histograms_into<DB: DrawingBackend>(
             .label(format!("{name} (mean {mean:.2}, {} faces)", values.len()))
             .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 14, y + 5)], colour.mix(0.6).filled()));
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK.mix(0.3))
-        .label_font((FONT, 15))
-        .position(SeriesLabelPosition::UpperRight)
-        .draw()
-        .map_err(e2s)?;
+    legend(&mut chart, SeriesLabelPosition::UpperRight)?;
     Ok(())
 }
 
@@ -241,15 +239,7 @@ fn lines_into<DB: DrawingBackend>(
         .y_label_area_size(60)
         .build_cartesian_2d(x0..x1, y0..y1)
         .map_err(e2s)?;
-    chart
-        .configure_mesh()
-        .x_desc(axes.0)
-        .y_desc(axes.1)
-        .label_style((FONT, 14))
-        .axis_desc_style((FONT, 15))
-        .light_line_style(RGBColor(235, 235, 235))
-        .draw()
-        .map_err(e2s)?;
+    mesh(&mut chart, axes.0, axes.1)?;
     for (k, s) in series.iter().enumerate() {
         let colour = PALETTE[k % PALETTE.len()];
         chart
@@ -259,14 +249,7 @@ fn lines_into<DB: DrawingBackend>(
             .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], colour.stroke_width(2)));
         chart.draw_series(s.points.iter().map(|&p| Circle::new(p, 3, colour.filled()))).map_err(e2s)?;
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK.mix(0.3))
-        .label_font((FONT, 15))
-        .position(SeriesLabelPosition::LowerLeft)
-        .draw()
-        .map_err(e2s)?;
+    legend(&mut chart, SeriesLabelPosition::LowerLeft)?;
     Ok(())
 }
 

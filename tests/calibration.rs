@@ -50,6 +50,10 @@ fn correction_removes_the_station_systematics() {
     assert_eq!(cal.configs.len(), 8, "problems: {:?}", cal.problems);
     assert!(cal.calibration.spread_before_um > 10.0, "before {}", cal.calibration.spread_before_um);
     assert!(cal.calibration.spread_after_um < 2.0, "after {}", cal.calibration.spread_after_um);
+    // The per-face spreads behind the histogram: one pair per face of the campaign (8 cubes × 6),
+    // every face tighter after correction than the 10 µm the systematics give it before.
+    assert_eq!(cal.spread_per_face_um.len(), 48);
+    assert!(cal.spread_per_face_um.iter().all(|[b, a]| *b > *a && *a < 2.0), "{:?}", cal.spread_per_face_um);
 
     // Independent cubes measured in random configurations of the same station.
     let test_rows = campaign(4, 77, Some(5));

@@ -89,6 +89,7 @@ fn trigger_shows_the_new_cube_and_space_triggers_too() {
     h.step();
     h.step(); // the click asks for the screen; the next frame draws it
     h.get_by_label_contains("192 configurations; colour scale ±");
+    h.get_by_label("Reproducibility over configurations");
     h.get_by_label("residual (µm)").click();
     h.step();
     assert_eq!(h.state().cal_view.metric, cubeqc::gui::screens::HeatMetric::Residual);

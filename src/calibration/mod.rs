@@ -272,6 +272,10 @@ pub struct Calibration {
     #[serde(default)]
     pub problems: Vec<Problem>,
     pub configs: Vec<ConfigCorrection>,
+    /// Per face of the campaign: hole-position sd over configurations before and after correction
+    /// (µm), for the reproducibility histogram. Empty in files written before it was kept.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub spread_per_face_um: Vec<[f64; 2]>,
 }
 
 /// The file format version written and read.
@@ -327,6 +331,7 @@ impl Calibration {
             reference_cube: None,
             problems: vec![],
             configs,
+            spread_per_face_um: Vec::new(),
         }
     }
 
@@ -629,10 +634,13 @@ pub fn fit(rows: &[CampaignRow], opts: &FitOptions) -> Result<Calibration, Calib
         reference_cube,
         problems,
         configs,
+        spread_per_face_um: Vec::new(),
     };
     let spread = reproducibility(rows, &cal);
     cal.calibration.spread_before_um = spread.mean_before_um;
     cal.calibration.spread_after_um = spread.mean_after_um;
+    cal.spread_per_face_um =
+        spread.per_face.iter().map(|(_, _, b, a)| [(b * 100.0).round() / 100.0, (a * 100.0).round() / 100.0]).collect();
     Ok(cal)
 }
 

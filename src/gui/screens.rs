@@ -648,6 +648,8 @@ fn calibration_contents_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
         if let Some((_, c)) = &app.calibration {
             ui.separator();
             heat_map_ui(ui, c, &mut app.cal_view);
+            ui.separator();
+            reproducibility_ui(ui, c);
         }
         ui.separator();
         control_chart_ui(app, ui);
@@ -858,6 +860,49 @@ fn heat_colour(v: f64, scale: f64, diverging: bool) -> Color32 {
 
 /// The 6 × 8 × 4 configurations as a grid: a row per camera, a column per platform and
 /// orientation, coloured by the selected fit parameter; hover a cell for its numbers.
+/// The campaign's reproducibility: per face, the hole-position sd over configurations before and
+/// after correction, as two histograms on one axis.
+fn reproducibility_ui(ui: &mut egui::Ui, cal: &crate::calibration::Calibration) {
+    ui.heading("Reproducibility over configurations");
+    let spreads = &cal.spread_per_face_um;
+    if spreads.is_empty() {
+        ui.label("This calibration file keeps no per-face spreads (written before they were kept): fit it again to see them.");
+        return;
+    }
+    let hi = spreads.iter().map(|s| s[0].max(s[1])).fold(1.0, f64::max);
+    let bins = 30usize;
+    let width = hi / bins as f64;
+    let bars = |k: usize, name: &str, colour: Color32| {
+        let mut counts = vec![0usize; bins];
+        for s in spreads {
+            counts[((s[k] / width) as usize).min(bins - 1)] += 1;
+        }
+        let bars: Vec<egui_plot::Bar> = counts
+            .iter()
+            .enumerate()
+            .filter(|(_, &n)| n > 0)
+            .map(|(i, &n)| egui_plot::Bar::new((i as f64 + 0.5) * width, n as f64).width(width * 0.9))
+            .collect();
+        let mean = spreads.iter().map(|s| s[k]).sum::<f64>() / spreads.len() as f64;
+        egui_plot::BarChart::new(format!("{name} (mean {mean:.2} µm)"), bars).color(colour)
+    };
+    ui.label(format!(
+        "{} faces of the calibration campaign: hole-position sd over the configurations each was imaged in",
+        spreads.len()
+    ));
+    egui_plot::Plot::new("reproducibility")
+        .height(200.0)
+        .x_axis_label("sd over configurations (µm)")
+        .y_axis_label("faces")
+        .legend(egui_plot::Legend::default())
+        .allow_drag(false)
+        .allow_zoom(false)
+        .show(ui, |p| {
+            p.bar_chart(bars(0, "before correction", Color32::from_rgb(214, 90, 60)));
+            p.bar_chart(bars(1, "after correction", Color32::from_rgb(60, 150, 220)));
+        });
+}
+
 fn heat_map_ui(ui: &mut egui::Ui, cal: &crate::calibration::Calibration, view: &mut CalibrationView) {
     ui.heading("Configurations");
     ui.horizontal(|ui| {
