@@ -340,10 +340,6 @@ const CHUNK_CUBES: usize = 32;
 /// Runs a batch; `progress(done, total)` is called after each face.
 pub fn run(opts: &BatchOptions, progress: &(dyn Fn(usize, usize) + Sync)) -> Result<BatchSummary, BatchError> {
     let started = Instant::now();
-    if opts.jobs > 1 {
-        // One face per worker keeps the cores busy; OpenCV's own threads would compete with them.
-        crate::analysis::cv::set_threads(1).map_err(|e| BatchError::Threads(e.to_string()))?;
-    }
     std::fs::create_dir_all(&opts.out).map_err(|source| BatchError::Io { path: opts.out.clone(), source })?;
     let cubes = discover(&opts.dir, Some(&opts.out))?;
     let total: usize = cubes.iter().map(|c| c.faces.len()).sum();
@@ -352,6 +348,11 @@ pub fn run(opts: &BatchOptions, progress: &(dyn Fn(usize, usize) + Sync)) -> Res
         .thread_name(|i| format!("batch-worker-{i}"))
         .build()
         .map_err(|e| BatchError::Threads(e.to_string()))?;
+    if pool.current_num_threads() > 1 {
+        // One face per worker keeps the cores busy (`jobs` 0 means one worker per core); OpenCV's
+        // own threads would compete with them.
+        crate::analysis::cv::set_threads(1).map_err(|e| BatchError::Threads(e.to_string()))?;
+    }
     let csv_err = |path: PathBuf| move |source| BatchError::Csv { path: path.clone(), source };
     let faces_path = opts.out.join("faces.csv");
     let cubes_path = opts.out.join("cubes.csv");

@@ -10,7 +10,7 @@
 //! - **JPEG** with libjpeg-turbo's TurboJPEG 3 API, to the luma plane directly (`TJPF_GRAY`: a colour
 //!   JPEG's chroma is never upsampled or converted). This is the same library OpenCV uses, minus the
 //!   colour conversion and the copies.
-//! - anything else (TIFF, BMP, …) through [`crate::analysis::cv::imread`].
+//! - anything else (TIFF, BMP, …) through OpenCV ([`crate::analysis::cv::imdecode`] of the bytes read).
 //!
 //! Decoding only a region was measured and rejected for JPEG: on the standard faces (quality 95,
 //! sensor noise) a 1/8-scaled decode still costs two thirds of a full one (the entropy decoding of
@@ -67,7 +67,10 @@ pub fn read_gray(path: &Path) -> Result<Frame, CodecError> {
     let result = match Format::sniff(&bytes) {
         Format::Png => decode_png_gray(&bytes, &name),
         Format::Jpeg => decode_jpeg_gray(&bytes, &name),
-        Format::Other => crate::analysis::cv::imread(path).map(|f| gray_of_frame(&f)).map_err(CodecError::from),
+        // The bytes are in memory already: OpenCV decodes them there instead of reading the file again.
+        Format::Other => {
+            crate::analysis::cv::imdecode(&bytes, &name).map(|f| gray_of_frame(&f)).map_err(CodecError::from)
+        }
     };
     FILE_BUFFER.with(|b| *b.borrow_mut() = bytes);
     result
@@ -365,6 +368,20 @@ mod tests {
             FrameData::U16(v) => assert_eq!(v, img.as_raw()),
             other => panic!("{other:?}"),
         }
+    }
+
+    #[test]
+    fn a_tiff_file_is_read_through_opencv_and_a_text_file_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let img = gradient(31, 17);
+        let tif = dir.path().join("g.tif");
+        img.save_with_format(&tif, image::ImageFormat::Tiff).unwrap();
+        let f = read_gray(&tif).unwrap();
+        assert_eq!(f.as_gray8().unwrap(), img.as_raw().as_slice());
+        let txt = dir.path().join("n.png");
+        std::fs::write(&txt, "this is not an image\n").unwrap();
+        let e = read_gray(&txt).unwrap_err().to_string();
+        assert!(e.contains("cannot read") && e.contains("n.png"), "{e}");
     }
 
     #[test]

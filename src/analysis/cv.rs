@@ -93,6 +93,17 @@ pub fn imread(path: &Path) -> Result<Frame> {
     frame_of(&m)
 }
 
+/// Decodes an image file's bytes already in memory, as stored (`name` for messages).
+pub fn imdecode(bytes: &[u8], name: &str) -> Result<Frame> {
+    let unreadable = || CvError::Unreadable { path: name.to_string() };
+    let buf = Mat::from_slice(bytes)?;
+    let m = imgcodecs::imdecode(&buf, imgcodecs::IMREAD_UNCHANGED)?;
+    if m.empty() || m.rows() < 1 || m.cols() < 1 {
+        return Err(unreadable());
+    }
+    frame_of(&m)
+}
+
 /// How OpenCV's `imread` is asked to decode, for comparisons with the product's codec.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ImreadMode {
