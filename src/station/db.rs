@@ -1920,6 +1920,17 @@ mod tests {
         assert!(e.is_write_refused() && e.to_string().contains("full"), "{e}");
     }
 
+    /// A database as a release with schema `version` left it: its migrations' SQL only, none of
+    /// the later ones.
+    fn database_at_version(path: &Path, version: usize) -> Connection {
+        let conn = Connection::open(path).unwrap();
+        for i in 0..version {
+            conn.execute_batch(&migration_sql(i)).unwrap();
+        }
+        conn.pragma_update(None, "user_version", version as i64).unwrap();
+        conn
+    }
+
     /// A database written by the version before the lifecycle enums (schema 3): robot mode stored
     /// the slot as the verdict, and a cube that did not roll as defective.
     #[test]
@@ -1927,11 +1938,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("old.sqlite");
         {
-            let conn = Connection::open(&path).unwrap();
-            for i in 0..3 {
-                conn.execute_batch(&migration_sql(i)).unwrap();
-            }
-            conn.pragma_update(None, "user_version", 3).unwrap();
+            let conn = database_at_version(&path, 3);
             conn.execute_batch(
                 "INSERT INTO runs VALUES (1, 't', 't', 'ended', 'simulated', 'cubeqc 0.1.0', '{}');
                  INSERT INTO cubes (id, run_id, seq, label, platform, state, verdict, category, no_roll, box, loaded_utc)
@@ -1980,11 +1987,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("v5.sqlite");
         {
-            let conn = Connection::open(&path).unwrap();
-            for i in 0..5 {
-                conn.execute_batch(&migration_sql(i)).unwrap();
-            }
-            conn.pragma_update(None, "user_version", 5).unwrap();
+            let conn = database_at_version(&path, 5);
             conn.execute_batch(
                 "INSERT INTO runs (id, started_utc, ended_utc, status, mode, software, config)
                    VALUES (1, 't', 't', 'ended', 'simulated', 'cubeqc 0.1.0', '{}');
