@@ -42,6 +42,7 @@ fn fill(db: &Path, station: &str, cubes: u64) {
             no_roll: false,
             destination: Destination::Box(Verdict::Acceptable),
             detour: None,
+            remeasures: None,
         };
         d.commit_classification(id, &faces, &cls).expect("commit");
         d.mark_sorted(id).expect("sorted");

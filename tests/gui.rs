@@ -182,6 +182,44 @@ fn emergency_stop_reaches_the_controller_and_review_records_a_decision() {
     let faults = d.faults(1).unwrap();
     assert!(faults.iter().any(|(cycle, kind, _)| (*cycle, *kind) == (3, FaultKind::EmergencyStop)), "{faults:?}");
 
+    // Re-measure: the lead sends the second cube to a second look, and it is put back on the
+    // station; the next trigger loads it, and two more bring it to point 2, where it is measured as
+    // a second pass under a new label that the queue row links to.
+    h.get_by_label("Reinspection queue").click();
+    h.step();
+    h.step();
+    let second = h.state().review.rows.iter().map(|r| r.label.clone()).find(|l| *l != first).unwrap();
+    h.get_by_label_contains(&second).click();
+    wait(&mut h, "the second cube", |a| a.review.faces_of.as_deref() == Some(second.as_str()));
+    h.get_by_label("Re-measure").click();
+    wait(&mut h, "the second-pass queue", |a| a.review.second_looks.iter().any(|l| l.measured_utc.is_none()));
+    h.get_by_label("Load on the station").click();
+    wait(&mut h, "the station armed", |a| a.link.second_pass_next.as_deref() == Some(second.as_str()));
+    h.get_by_label("Live").click();
+    h.step();
+    h.step();
+    h.get_by_label(&format!("Put cube {second} back on the load platform, then Trigger: its second look"));
+    let cycle = h.state().link.cycle;
+    for k in 1..=3u64 {
+        h.get_by_label("TRIGGER").click();
+        wait(&mut h, "the cycle", |a| a.link.cycle == cycle + k && a.link.ready());
+    }
+    assert!(h.state().link.second_pass_next.is_none(), "armed for one load only");
+    let looks = d.remeasurements(&second).unwrap();
+    assert_eq!(looks.len(), 1, "{looks:?}");
+    let new_label = looks[0].measured_as.clone().expect("measured on the station");
+    assert_eq!(looks[0].queued_by, "lead1");
+    assert!(
+        matches!(looks[0].verdict, Some(cubeqc::classify::Verdict::Acceptable | cubeqc::classify::Verdict::Defective)),
+        "{looks:?}"
+    );
+    let cubes = d.cubes(None).unwrap();
+    let old = cubes.iter().find(|c| c.label == second).unwrap();
+    let new = cubes.iter().find(|c| c.label == new_label).unwrap();
+    assert_eq!(old.state, CubeState::Flagged, "the first result is kept");
+    assert!(new.tag.is_some() && new.tag == old.tag, "the same physical cube: {:?} {:?}", new.tag, old.tag);
+    assert_eq!(new.verdict, looks[0].verdict);
+
     // A second window on the database in use opens it read-only, says so and runs no station.
     let (second, _) = app(dir.path(), 1);
     let owner = second.read_only.clone().expect("read-only");

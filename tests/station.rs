@@ -481,9 +481,10 @@ fn remeasure_measures_the_stored_images_again_and_links_the_result() {
     let d = Database::open_read_only(&db).unwrap();
     let second = d.remeasurements(&archived).unwrap();
     assert_eq!(second.len(), 1);
-    let (_, by, measured, verdict, _) = &second[0];
+    let (by, measured, verdict) = (&second[0].queued_by, &second[0].measured_utc, &second[0].verdict);
     assert_eq!(by, "lead1");
     assert!(measured.is_some(), "measured again");
+    assert_eq!(second[0].measured_as, None, "from its stored images, not on the station");
     // The second pass has no reinspect: what still needs it counts as defective.
     assert!(matches!(verdict, Some(Verdict::Acceptable) | Some(Verdict::Defective)), "{verdict:?}");
     let first = d.cubes(None).unwrap().into_iter().find(|c| c.label == archived).unwrap();

@@ -4,15 +4,12 @@
 //! and asks again when something changed (an event of the station, a decision written, a filter
 //! edited) or when the answer is a few seconds old. One query of each kind is in flight at a time.
 
-use crate::classify::Verdict;
-use crate::station::db::{Database, QueueRow, RunRow, StoredFace};
+use crate::station::db::{Database, QueueRow, RunRow, SecondLook, StoredFace};
 use crate::station::Decision;
 use std::path::PathBuf;
 use std::sync::mpsc;
 use std::sync::{Arc, Mutex};
 
-/// A cube's second looks: (queued, by, measured, verdict, reasons).
-pub type SecondLook = (String, String, Option<String>, Option<Verdict>, Option<String>);
 /// A decision: (utc, user, decision, note).
 pub type DecisionRow = (String, String, Decision, String);
 

@@ -88,6 +88,8 @@ pub struct StationLink {
     pub held_question: Option<(String, u8)>,
     /// Robot mode: the cube the arm last started to pick.
     pub arm_moving: Option<String>,
+    /// The queued cube the next trigger loads for its second look.
+    pub second_pass_next: Option<String>,
     pub fault: Option<Fault>,
     pub log: VecDeque<String>,
     pub timings: VecDeque<CycleTiming>,
@@ -118,6 +120,7 @@ impl Default for StationLink {
             arm_check: Vec::new(),
             held_question: None,
             arm_moving: None,
+            second_pass_next: None,
             fault: None,
             log: VecDeque::new(),
             timings: VecDeque::new(),
@@ -144,7 +147,8 @@ impl StationLink {
 
     pub fn apply(&mut self, e: Event) {
         match e {
-            Event::Status { mode, run, cycle, board, carousel, .. } => {
+            Event::Status { mode, run, cycle, board, carousel, second_pass_next, .. } => {
+                self.second_pass_next = second_pass_next;
                 self.mode = mode;
                 self.run = run;
                 self.cycle = cycle;
@@ -346,6 +350,7 @@ mod tests {
             board: "fw".into(),
             carousel: vec![None; 8],
             acknowledged: 0,
+            second_pass_next: None,
         });
         assert!(l.fault.is_none() && l.ready());
         let _ = Reason { verdict: Verdict::Reinspect, key: String::new(), text: String::new() };

@@ -404,10 +404,23 @@ fn controls_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
     if (resp.clicked() || space) && ready {
         app.push(UiCommand::Station(Command::Trigger { load: true }));
     }
-    match app.link.not_ready_reason() {
-        Some(why) => ui.label(RichText::new(format!("Trigger unavailable: {why}")).weak()),
-        None => ui.label(RichText::new("Load a cube, then Trigger (or press space)").weak()),
-    };
+    match (app.link.not_ready_reason(), app.link.second_pass_next.clone()) {
+        (Some(why), _) => {
+            ui.label(RichText::new(format!("Trigger unavailable: {why}")).weak());
+        }
+        (None, Some(label)) => {
+            ui.horizontal(|ui| {
+                let text = format!("Put cube {label} back on the load platform, then Trigger: its second look");
+                ui.label(RichText::new(text).strong().color(verdict_colour(Verdict::Reinspect)));
+                if ui.small_button("Cancel").clicked() {
+                    app.push(UiCommand::Station(Command::SecondPassNext { label: None }));
+                }
+            });
+        }
+        (None, None) => {
+            ui.label(RichText::new("Load a cube, then Trigger (or press space)").weak());
+        }
+    }
     if let Some(r) = &app.link.refused {
         ui.label(RichText::new(format!("refused: {r}")).color(verdict_colour(Verdict::Reinspect)));
     }

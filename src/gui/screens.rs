@@ -41,9 +41,8 @@ pub struct ReviewState {
     /// The selected cube's decisions (utc, user, decision, note), read when it is selected and
     /// after a decision is written.
     pub decisions: Vec<(String, String, Decision, String)>,
-    /// The selected cube's second looks (queued, by, measured, verdict, reasons).
-    #[allow(clippy::type_complexity)]
-    pub second_looks: Vec<(String, String, Option<String>, Option<Verdict>, Option<String>)>,
+    /// The selected cube's second looks.
+    pub second_looks: Vec<crate::station::db::SecondLook>,
     /// Cubes waiting in the second-pass queue.
     pub second_pass_waiting: usize,
     second_pass: Option<mpsc::Receiver<Result<String, String>>>,
@@ -164,6 +163,27 @@ fn second_pass_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
     if busy {
         ui.spinner();
     }
+}
+
+/// A waiting cube put back on the station: the next trigger loads and measures it as a second
+/// pass (the station answers with its status; the Live screen shows what is armed).
+fn second_pass_load_ui(app: &mut CubeqcApp, ui: &mut egui::Ui, label: &str) {
+    let armed = app.link.second_pass_next.as_deref() == Some(label);
+    ui.horizontal(|ui| {
+        if armed {
+            ui.label(RichText::new(format!("the next trigger loads {label} again")).strong());
+            if ui.button("Cancel").clicked() {
+                app.push(super::UiCommand::Station(crate::station::Command::SecondPassNext { label: None }));
+            }
+        } else if ui
+            .button("Load on the station")
+            .on_hover_text("Put the cube on the load platform: the next trigger measures it again, as a second pass")
+            .clicked()
+        {
+            let label = Some(label.to_string());
+            app.push(super::UiCommand::Station(crate::station::Command::SecondPassNext { label }));
+        }
+    });
 }
 
 /// Writes a decision (and its audit row) on the `gui-decision` thread; the answer comes by channel.
@@ -499,15 +519,24 @@ pub fn reinspection_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
             for (utc, user, decision, note) in &app.review.decisions {
                 ui.label(RichText::new(format!("{utc}  {user}: {decision}  {note}")).monospace());
             }
-            for (queued, by, measured, verdict, reasons) in &app.review.second_looks {
-                let text = match (measured, verdict) {
+            let mut waiting = false;
+            for look in &app.review.second_looks {
+                let (queued, by) = (&look.queued_utc, &look.queued_by);
+                let text = match (&look.measured_utc, look.verdict) {
                     (Some(t), Some(v)) => format!(
-                        "second look {t} (asked by {by} {queued}): {v}{}",
-                        reasons.as_deref().filter(|r| !r.is_empty()).map(|r| format!(": {r}")).unwrap_or_default()
+                        "second look {t} (asked by {by} {queued}){}: {v}{}",
+                        look.measured_as.as_deref().map(|l| format!(" on the station as {l}")).unwrap_or_default(),
+                        look.reasons.as_deref().filter(|r| !r.is_empty()).map(|r| format!(": {r}")).unwrap_or_default()
                     ),
-                    _ => format!("in the second-pass queue since {queued} (asked by {by})"),
+                    _ => {
+                        waiting = true;
+                        format!("in the second-pass queue since {queued} (asked by {by})")
+                    }
                 };
                 ui.label(RichText::new(text).monospace());
+            }
+            if waiting {
+                second_pass_load_ui(app, ui, &label);
             }
         });
     });

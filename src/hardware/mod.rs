@@ -60,6 +60,9 @@ pub struct Loaded {
 pub trait Loader: Send {
     /// None when there is nothing left to load.
     fn load(&mut self, platform: usize) -> Option<Loaded>;
+    /// The operator puts a cube back from the reinspection bin for its second look; `tag` is what
+    /// the loader said of it the first time. None when that cube cannot be loaded.
+    fn load_again(&mut self, platform: usize, tag: Option<&str>) -> Option<Loaded>;
     /// After a fault that left the stage position unknown: every cube is taken off the carousel
     /// for reinspection.
     fn clear_carousel(&mut self);
@@ -71,6 +74,9 @@ pub struct ManualLoader;
 impl Loader for ManualLoader {
     fn load(&mut self, _platform: usize) -> Option<Loaded> {
         Some(Loaded::default())
+    }
+    fn load_again(&mut self, _platform: usize, tag: Option<&str>) -> Option<Loaded> {
+        Some(Loaded { tag: tag.map(str::to_string), truth: None })
     }
     fn clear_carousel(&mut self) {}
 }

@@ -71,7 +71,10 @@ use super::lock;
 /// A cube on the simulated carousel.
 #[derive(Clone, Debug)]
 pub struct SimCube {
+    /// Its place in the population (seeds its surface texture).
     pub index: usize,
+    /// How often it was loaded before (0 the first time; a second look loads it again).
+    pub pass: u64,
     pub spec: CubeSpec,
     /// Views of the six physical faces (`views[face - 1]`) once it rolled as it should.
     pub views: [View; 6],
@@ -119,6 +122,11 @@ pub struct World {
     /// Cubes that did not roll between the imaging points (ids).
     pub not_rolled: Vec<String>,
     loaded: usize,
+    /// Every cube loaded so far, by id, as it was sampled (index, spec): what a second look puts
+    /// back on the carousel.
+    sampled: BTreeMap<String, (usize, CubeSpec)>,
+    /// Cubes loaded again so far (seeds their new placements apart from the population's draw).
+    reloads: u64,
     pub limit: usize,
     /// Exposures taken per camera (seeds each exposure's noise, tilt and dust deterministically
     /// whatever order the cameras fire in).
@@ -134,7 +142,7 @@ impl World {
             cfg,
             systematics,
             seed,
-            population: ChaCha8Rng::seed_from_u64(mix_seed(&[seed, 0x57A7])),
+            population: population_rng(seed),
             no_roll_fraction: 0.004,
             platforms: Default::default(),
             half_steps: 0,
@@ -147,6 +155,8 @@ impl World {
             robot: None,
             last_truth: [None; 7],
             loaded: 0,
+            sampled: BTreeMap::new(),
+            reloads: 0,
             limit: usize::MAX,
             exposures: [0; 7],
             moves: 0,
@@ -173,12 +183,52 @@ impl World {
         let id = format!("sim{:05}", index + 1);
         let spec = CubeSpec::sample(id, &self.cfg.population, &self.cfg.defects, &mut self.population);
         let views = place_cube(platform, &mut self.population);
+        self.sampled.insert(spec.id.clone(), (index, spec.clone()));
+        self.put(platform, SimCube { index, pass: 0, spec, views, rolled: None })
+    }
+
+    /// The simulated operator puts cube `id` back on `platform` for its second look, in a new
+    /// placement (drawn from its own sequence, so the population that follows is unchanged).
+    /// A cube of an earlier run with the same seed is drawn again: the population is a function of
+    /// the seed, so an id names the same cube in every such run. None for an id it never draws.
+    pub fn load_again(&mut self, platform: usize, id: &str) -> Option<&SimCube> {
+        let (index, spec) = match self.sampled.get(id) {
+            Some(known) => known.clone(),
+            None => self.draw_again(id)?,
+        };
+        self.reloads += 1;
+        let mut rng = ChaCha8Rng::seed_from_u64(mix_seed(&[self.seed, self.reloads, 0x5ECD]));
+        let views = place_cube(platform, &mut rng);
+        self.places.remove(id);
+        self.put(platform, SimCube { index, pass: self.reloads, spec, views, rolled: None })
+    }
+
+    /// Cube `id` (`simNNNNN`) as the population draws it, from the start of the seed's sequence.
+    fn draw_again(&self, id: &str) -> Option<(usize, CubeSpec)> {
+        let index = id.strip_prefix("sim")?.parse::<usize>().ok()?.checked_sub(1)?;
+        // Far beyond any run, and the draw is linear in the index.
+        if index > 1_000_000 {
+            return None;
+        }
+        let mut population = population_rng(self.seed);
+        for i in 0..=index {
+            let spec =
+                CubeSpec::sample(format!("sim{:05}", i + 1), &self.cfg.population, &self.cfg.defects, &mut population);
+            place_cube(1, &mut population);
+            if i == index {
+                return Some((index, spec));
+            }
+        }
+        None
+    }
+
+    fn put(&mut self, platform: usize, cube: SimCube) -> Option<&SimCube> {
         let slot = &mut self.platforms[(platform.max(1) - 1) % PLATFORMS];
         if let Some(old) = slot.take() {
             // Never happens with a correct controller: a second cube on an occupied platform.
             self.places.insert(old.spec.id.clone(), Place::Floor);
         }
-        *slot = Some(SimCube { index, spec, views, rolled: None });
+        *slot = Some(cube);
         slot.as_ref()
     }
 
@@ -193,7 +243,7 @@ impl World {
         let p2 = self.platform_at(POINT2_POSITION) - 1;
         if let Some(c) = self.platforms[p2].as_mut() {
             if c.rolled.is_none() {
-                let rolled = rolls(self.seed, c.index, self.no_roll_fraction);
+                let rolled = rolls(self.seed, c.index, c.pass, self.no_roll_fraction);
                 c.rolled = Some(rolled);
                 if !rolled {
                     self.not_rolled.push(c.spec.id.clone());
@@ -302,8 +352,15 @@ impl World {
 
 /// Whether cube `index` of the population of `seed` rolls between the imaging points: one draw per
 /// cube, keyed by its index (not by the order of draws, so the run's history does not matter).
-pub fn rolls(seed: u64, index: usize, no_roll_fraction: f64) -> bool {
-    let mut rng = ChaCha8Rng::seed_from_u64(mix_seed(&[seed, index as u64, 0x2011]));
+/// The sequence the population of cubes is drawn from.
+fn population_rng(seed: u64) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(mix_seed(&[seed, 0x57A7]))
+}
+
+pub fn rolls(seed: u64, index: usize, pass: u64, no_roll_fraction: f64) -> bool {
+    let key =
+        if pass == 0 { mix_seed(&[seed, index as u64, 0x2011]) } else { mix_seed(&[seed, index as u64, pass, 0x2012]) };
+    let mut rng = ChaCha8Rng::seed_from_u64(key);
     !rng.random_bool(no_roll_fraction.clamp(0.0, 1.0))
 }
 
@@ -343,6 +400,12 @@ impl Loader for SimLoader {
     fn load(&mut self, platform: usize) -> Option<crate::hardware::Loaded> {
         let mut w = lock(&self.world);
         let c = w.load(platform)?;
+        Some(crate::hardware::Loaded { tag: Some(c.spec.id.clone()), truth: Some(truth_verdict(c, &self.criteria)) })
+    }
+
+    fn load_again(&mut self, platform: usize, tag: Option<&str>) -> Option<crate::hardware::Loaded> {
+        let mut w = lock(&self.world);
+        let c = w.load_again(platform, tag?)?;
         Some(crate::hardware::Loaded { tag: Some(c.spec.id.clone()), truth: Some(truth_verdict(c, &self.criteria)) })
     }
 
@@ -743,13 +806,38 @@ mod tests {
     #[test]
     fn the_first_cube_rolls_and_the_paper_fraction_does_not() {
         // config/station.toml: seed 1, no_roll_fraction 0.004 (the paper: < 0.5 %).
-        assert!(rolls(1, 0, 0.004), "the first thing a new user sees is not a reinspection");
+        assert!(rolls(1, 0, 0, 0.004), "the first thing a new user sees is not a reinspection");
         for seed in 1..=5 {
             let n = 50_000;
-            let failed = (0..n).filter(|&i| !rolls(seed, i, 0.004)).count();
+            let failed = (0..n).filter(|&i| !rolls(seed, i, 0, 0.004)).count();
             // Binomial(50 000, 0.004): mean 200, sd 14.
             assert!((140..=260).contains(&failed), "seed {seed}: {failed} of {n} did not roll");
         }
-        assert!((0..1000).all(|i| rolls(3, i, 0.0)) && (0..1000).all(|i| !rolls(3, i, 1.0)));
+        assert!((0..1000).all(|i| rolls(3, i, 0, 0.0)) && (0..1000).all(|i| !rolls(3, i, 0, 1.0)));
+    }
+
+    fn world(seed: u64) -> World {
+        let cfg = StationConfig::default();
+        World::new(SimConfig::default(), seed, 1, cfg.valve_geometry())
+    }
+
+    #[test]
+    fn a_cube_loaded_again_is_the_same_cube_and_the_population_goes_on_unchanged() {
+        let mut straight = world(7);
+        let specs: Vec<CubeSpec> = (1..=4).map(|p| straight.load(p).unwrap().spec.clone()).collect();
+        assert_eq!(specs[3].id, "sim00004");
+        // Three loaded, the second put back (on another platform), then the fourth.
+        let mut w = world(7);
+        for p in 1..=3 {
+            w.load(p).unwrap();
+        }
+        let again = w.load_again(5, "sim00002").unwrap();
+        assert_eq!((again.spec.clone(), again.index, again.pass), (specs[1].clone(), 1, 1));
+        assert_eq!(w.load(6).unwrap().spec, specs[3], "the population's draw is not disturbed");
+        // A world of a later run with the same seed draws an earlier run's cube again.
+        let mut later = world(7);
+        assert_eq!(later.load_again(2, "sim00004").unwrap().spec, specs[3]);
+        assert!(later.load_again(2, "sim00000").is_none() && later.load_again(2, "cube9").is_none());
+        assert_ne!(world(8).load_again(1, "sim00004").unwrap().spec, specs[3], "another seed, another cube");
     }
 }

@@ -22,6 +22,8 @@ pub struct CubeRef {
     pub platform: usize,
     pub tag: Option<String>,
     pub truth: Option<crate::classify::Verdict>,
+    /// The second-pass queue row it answers when it was loaded again for its second look.
+    pub remeasures: Option<i64>,
 }
 
 pub fn cube_label(run: i64, seq: u64) -> String {
@@ -163,7 +165,16 @@ mod tests {
 
     fn slot(label: &str) -> Occupant {
         Occupant {
-            cube: CubeRef { db_id: 0, run: 1, seq: 0, label: label.into(), platform: 0, tag: None, truth: None },
+            cube: CubeRef {
+                db_id: 0,
+                run: 1,
+                seq: 0,
+                label: label.into(),
+                platform: 0,
+                tag: None,
+                truth: None,
+                remeasures: None,
+            },
             point1: Vec::new(),
             frames: Vec::new(),
             planned: None,

@@ -164,6 +164,7 @@ pub fn spawn_with_waker(
         board_version: String::new(),
         unsorted: Vec::new(),
         pending_load: None,
+        second_pass_next: None,
         estop: board_abort,
         half_done: false,
         arm_cube: None,
@@ -208,7 +209,10 @@ struct Controller {
     board_version: String,
     /// Cubes that reached their destination while the database could not record it.
     unsorted: Vec<(i64, String, Destination)>,
-    pending_load: Option<crate::hardware::Loaded>,
+    /// With the second-pass queue row it answers, if any.
+    pending_load: Option<(crate::hardware::Loaded, Option<i64>)>,
+    /// The queued cube the next load puts back for its second look.
+    second_pass_next: Option<SecondPassLoad>,
     /// The board's abort flag, raised by EMERGENCY STOP.
     estop: Arc<AtomicBool>,
     /// Robot mode: the stage stands at the pick position, half way through its turn.
@@ -220,6 +224,14 @@ struct Controller {
     box_full_for: Option<i64>,
     /// AcknowledgeFault commands processed.
     acknowledged: u64,
+}
+
+/// A queued cube the operator puts back on the load platform for its second look.
+struct SecondPassLoad {
+    queue_id: i64,
+    label: String,
+    /// What the loader said of it the first time.
+    tag: Option<String>,
 }
 
 /// Analyses one frame and applies the calibration of its configuration.
@@ -319,6 +331,7 @@ impl Controller {
             board: self.board_version.clone(),
             carousel: self.carousel.labels_by_position(),
             acknowledged: self.acknowledged,
+            second_pass_next: self.second_pass_next.as_ref().map(|s| s.label.clone()),
         });
     }
 
@@ -412,6 +425,7 @@ impl Controller {
                         self.send(Event::Refused { why: "fault injection exists on the simulated station only".into() })
                     }
                 },
+                Command::SecondPassNext { label } => self.second_pass_next(label),
                 Command::Stop => break,
             }
             self.status();
@@ -515,6 +529,27 @@ impl Controller {
         })
     }
 
+    /// Arms (or, with None, disarms) the second look of a queued cube at the next load.
+    fn second_pass_next(&mut self, label: Option<String>) {
+        let Some(label) = label else {
+            if let Some(s) = self.second_pass_next.take() {
+                self.log("second_pass", &format!("{}: no longer loaded at the next trigger", s.label));
+            }
+            return;
+        };
+        match self.db.waiting_second_look(&label) {
+            Ok(Some((queue_id, tag))) => {
+                self.log(
+                    "second_pass",
+                    &format!("{label}: put it on the load platform; the next trigger measures it again"),
+                );
+                self.second_pass_next = Some(SecondPassLoad { queue_id, label, tag });
+            }
+            Ok(None) => self.send(Event::Refused { why: format!("{label} is not waiting in the second-pass queue") }),
+            Err(e) => self.send(Event::Refused { why: format!("cannot read the second-pass queue: {e}") }),
+        }
+    }
+
     /// Step 1: a cube onto the platform at the load position (when it is empty), recorded at once.
     fn load_cube(&mut self) -> Step<()> {
         if self.carousel.at(LOAD_POSITION).is_some() {
@@ -522,13 +557,42 @@ impl Controller {
         }
         let platform = self.carousel.platform_at(LOAD_POSITION);
         // A cube loaded in a cycle whose database write failed is still on the platform.
-        let Some(l) = self.pending_load.take().or_else(|| self.dev.loader.load(platform)) else { return Ok(()) };
+        let (l, remeasures) = match self.pending_load.take() {
+            Some(pending) => pending,
+            None => match self.second_pass_next.take() {
+                Some(s) => match self.dev.loader.load_again(platform, s.tag.as_deref()) {
+                    Some(l) => {
+                        self.log("second_pass", &format!("{} loaded again for its second look", s.label));
+                        (l, Some(s.queue_id))
+                    }
+                    None => {
+                        let text =
+                            format!("{}: the loader cannot put it back; it stays in the second-pass queue", s.label);
+                        self.send(Event::Refused { why: text });
+                        return Ok(());
+                    }
+                },
+                None => match self.dev.loader.load(platform) {
+                    Some(l) => (l, None),
+                    None => return Ok(()),
+                },
+            },
+        };
         let seq = self.seq + 1;
         let label = cube_label(self.run, seq);
         match self.db.insert_cube(self.run, seq, &label, platform, l.tag.as_deref(), l.truth) {
             Ok(db_id) => {
                 self.seq = seq;
-                let cube = CubeRef { db_id, run: self.run, seq, label, platform, tag: l.tag.clone(), truth: l.truth };
+                let cube = CubeRef {
+                    db_id,
+                    run: self.run,
+                    seq,
+                    label,
+                    platform,
+                    tag: l.tag.clone(),
+                    truth: l.truth,
+                    remeasures,
+                };
                 let occupant = Occupant { cube, point1: Vec::new(), frames: Vec::new(), planned: None };
                 if !self.carousel.put(LOAD_POSITION, occupant) {
                     return Err(self.stop(FaultKind::Carousel, "load platform already occupied", true));
@@ -536,7 +600,7 @@ impl Controller {
                 Ok(())
             }
             Err(e) => {
-                self.pending_load = Some(l);
+                self.pending_load = Some((l, remeasures));
                 Err(self.db_stop(e, true))
             }
         }
@@ -635,7 +699,7 @@ impl Controller {
             .iter()
             .map(|f| FaceRecord { face: f.face, camera: Some(f.camera), result: f.result.clone() })
             .collect();
-        let mut result = classify(&occ.cube.label, &records, &self.criteria, false);
+        let mut result = classify(&occ.cube.label, &records, &self.criteria, occ.cube.remeasures.is_some());
         if no_roll {
             result.reasons.retain(|r| r.key != "missing_face");
             result.reasons.push(Reason {
@@ -681,6 +745,7 @@ impl Controller {
             no_roll,
             destination,
             detour,
+            remeasures: occ.cube.remeasures,
         };
         if let Err(e) = self.db.commit_classification(occ.cube.db_id, &rows, &cls) {
             return Err(self.db_stop(e, true));

@@ -172,6 +172,9 @@ const MIGRATIONS: &[&str] = &[
         faces INTEGER                    -- faces measured again
     );
     CREATE INDEX remeasurements_cube ON remeasurements(cube_id);",
+    // Version 8: a second look taken on the station (the cube loaded again and triggered) is a
+    // cube row of its own; the queue row links to it.
+    "ALTER TABLE remeasurements ADD COLUMN new_cube_id INTEGER REFERENCES cubes(id);",
 ];
 
 /// Tables whose rows the fleet replicates, numbered by `change_seq`.
@@ -339,6 +342,24 @@ pub struct Classification {
     pub destination: Destination,
     /// Why the destination differs from what the verdict alone gives.
     pub detour: Option<Detour>,
+    /// The second-pass queue row this cube's measurement answers (a cube loaded again for its
+    /// second look): committed with it.
+    pub remeasures: Option<i64>,
+}
+
+/// A cube's second look: queued by a lead's re-measure decision, measured from its stored images
+/// or on the station.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SecondLook {
+    pub queued_utc: String,
+    pub queued_by: String,
+    pub measured_utc: Option<String>,
+    /// The second look's verdict (reinspect counts as defective).
+    pub verdict: Option<Verdict>,
+    pub reasons: Option<String>,
+    /// The label the cube was measured under when it was loaded on the station again (None when
+    /// its stored images were measured).
+    pub measured_as: Option<String>,
 }
 
 /// Counts of cubes, the one place every summary (run line, window, history, export) takes them
@@ -820,6 +841,17 @@ impl Database {
         if n != 1 {
             return Err(DbError::NoSuchCube { path, what: format!("with id {cube}") });
         }
+        if let Some(queue_id) = c.remeasures {
+            // Measured meanwhile from its stored images: the earlier second look stands, and this
+            // cube row still says what the station saw.
+            tx.execute(
+                "UPDATE remeasurements SET measured_utc = ?2, verdict = ?3, reasons = ?4,
+                   faces = (SELECT COUNT(*) FROM faces WHERE cube_id = ?5), new_cube_id = ?5
+                 WHERE id = ?1 AND measured_utc IS NULL",
+                params![queue_id, now_utc(), c.verdict, c.reasons, cube],
+            )
+            .map_err(e)?;
+        }
         tx.commit().map_err(e)?;
         Ok(())
     }
@@ -1139,23 +1171,43 @@ impl Database {
         Ok(())
     }
 
-    /// A cube's second looks: (queued, by, measured, verdict, reasons), oldest first.
-    #[allow(clippy::type_complexity)]
-    pub fn remeasurements(
-        &self,
-        label: &str,
-    ) -> Result<Vec<(String, String, Option<String>, Option<Verdict>, Option<String>)>, DbError> {
+    /// A cube's second looks, oldest first.
+    pub fn remeasurements(&self, label: &str) -> Result<Vec<SecondLook>, DbError> {
         let mut st = self
             .conn
             .prepare(
-                "SELECT r.queued_utc, r.queued_by, r.measured_utc, r.verdict, r.reasons
-                 FROM remeasurements r JOIN cubes c ON c.id = r.cube_id WHERE c.label = ?1 ORDER BY r.id",
+                "SELECT r.queued_utc, r.queued_by, r.measured_utc, r.verdict, r.reasons, n.label
+                 FROM remeasurements r JOIN cubes c ON c.id = r.cube_id LEFT JOIN cubes n ON n.id = r.new_cube_id
+                 WHERE c.label = ?1 ORDER BY r.id",
             )
             .map_err(self.err())?;
         let rows = st
-            .query_map([label], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?)))
+            .query_map([label], |r| {
+                Ok(SecondLook {
+                    queued_utc: r.get(0)?,
+                    queued_by: r.get(1)?,
+                    measured_utc: r.get(2)?,
+                    verdict: r.get(3)?,
+                    reasons: r.get(4)?,
+                    measured_as: r.get(5)?,
+                })
+            })
             .map_err(self.err())?;
         rows.collect::<Result<_, _>>().map_err(self.err())
+    }
+
+    /// The waiting second-pass queue row of a cube, with the tag it was loaded with: what the
+    /// station needs to measure it again at the next trigger. None when it is not waiting.
+    pub fn waiting_second_look(&self, label: &str) -> Result<Option<(i64, Option<String>)>, DbError> {
+        self.conn
+            .query_row(
+                "SELECT r.id, c.tag FROM remeasurements r JOIN cubes c ON c.id = r.cube_id
+                 WHERE c.label = ?1 AND r.measured_utc IS NULL ORDER BY r.id LIMIT 1",
+                [label],
+                |r| Ok((r.get(0)?, r.get(1)?)),
+            )
+            .optional()
+            .map_err(self.err())
     }
 
     /// The stored faces of a cube by label.
@@ -1787,6 +1839,7 @@ mod tests {
             no_roll: false,
             destination,
             detour: None,
+            remeasures: None,
         }
     }
 
@@ -1997,7 +2050,7 @@ mod tests {
             .unwrap();
         }
         let mut db = Database::open(&path).unwrap();
-        assert_eq!(db.schema_version().unwrap(), 7);
+        assert_eq!(db.schema_version().unwrap(), MIGRATIONS.len() as i64);
         assert_eq!(db.cubes(None).unwrap()[0].verdict, Some(Verdict::Reinspect), "the old cube is kept");
         assert!(db.users().unwrap().is_empty() && db.audit_rows().unwrap().is_empty());
         // The old cube can be decided on: the decision is audited and queues a second look.

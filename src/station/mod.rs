@@ -62,6 +62,12 @@ pub enum Command {
     /// The operator pressed EMERGENCY STOP: [`EmergencyStop::press`] already stopped the board's
     /// move and the arm from the pressing thread; the controller faults the station.
     EmergencyStop(EstopReport),
+    /// The next cube loaded is queued cube `label`, put back from the reinspection bin for its
+    /// second look: measured as a second pass, and its result linked to the queue row. None goes
+    /// back to loading new cubes.
+    SecondPassNext {
+        label: Option<String>,
+    },
     /// End the run and the controller thread.
     Stop,
 }
@@ -114,6 +120,8 @@ pub enum Event {
         /// AcknowledgeFault commands processed so far (a client that acknowledges knows which
         /// status answers its acknowledgement).
         acknowledged: u64,
+        /// The queued cube the next trigger loads for its second look.
+        second_pass_next: Option<String>,
     },
     FramesCaptured {
         cycle: u64,
