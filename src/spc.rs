@@ -77,6 +77,14 @@ pub fn xbar_limits(values: &[f64], n: usize, baseline: usize) -> Option<Limits> 
     (sigma > 0.0 && sigma.is_finite()).then_some(Limits { centre, sigma })
 }
 
+/// X̄-chart limits for subgroups of `n` from an in-control baseline known beforehand (the
+/// calibration campaign): its mean, and the standard deviation `sd` of one value; None without
+/// spread.
+pub fn baseline_limits(mean: f64, sd: f64, n: usize) -> Option<Limits> {
+    let sigma = sd / (n.max(1) as f64).sqrt();
+    (sigma > 0.0 && sigma.is_finite() && mean.is_finite()).then_some(Limits { centre: mean, sigma })
+}
+
 /// The points at which a Western Electric rule is met (each point once, for its first rule).
 pub fn western_electric(points: &[f64], l: Limits) -> Vec<Violation> {
     let z: Vec<f64> = points.iter().map(|p| (p - l.centre) / l.sigma).collect();
@@ -132,6 +140,16 @@ mod tests {
             *v = 10.4;
         }
         assert_eq!(western_electric(&s, L), vec![Violation { index: 12, rule: WeRule::EightOnOneSide }]);
+    }
+
+    #[test]
+    fn limits_from_a_known_baseline_shrink_with_the_subgroup() {
+        // σ of one value 0.010 mm, subgroups of 4: σ(mean) = 0.005, limits 5.000 ± 0.015.
+        let l = baseline_limits(5.0, 0.010, 4).unwrap();
+        assert!(
+            (l.sigma - 0.005).abs() < 1e-15 && (l.upper() - 5.015).abs() < 1e-12 && (l.lower() - 4.985).abs() < 1e-12
+        );
+        assert!(baseline_limits(5.0, 0.0, 4).is_none() && baseline_limits(f64::NAN, 0.01, 4).is_none());
     }
 
     #[test]

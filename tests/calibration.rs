@@ -54,6 +54,20 @@ fn correction_removes_the_station_systematics() {
     // every face tighter after correction than the 10 µm the systematics give it before.
     assert_eq!(cal.spread_per_face_um.len(), 48);
     assert!(cal.spread_per_face_um.iter().all(|[b, a]| *b > *a && *a < 2.0), "{:?}", cal.spread_per_face_um);
+    // The control charts' baseline per camera: the corrected measurements agree with the true
+    // geometry the simulation drew (its mean within 1 µm, its spread within 2 %).
+    assert_eq!(cal.baseline.iter().map(|b| b.camera).collect::<Vec<_>>(), [1, 2]);
+    for b in &cal.baseline {
+        let truths: Vec<[f64; 4]> = rows.iter().filter(|r| r.camera == b.camera).filter_map(|r| r.truth()).collect();
+        assert_eq!(b.measurements, truths.len(), "every face of camera {} in every configuration", b.camera);
+        for q in 0..4 {
+            let v: Vec<f64> = truths.iter().map(|t| t[q]).collect();
+            let mean = v.iter().sum::<f64>() / v.len() as f64;
+            let sd = (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (v.len() - 1) as f64).sqrt();
+            assert!((b.mean_mm[q] - mean).abs() < 0.001, "camera {} quantity {q}: {b:?} vs {mean}", b.camera);
+            assert!((b.sd_mm[q] / sd - 1.0).abs() < 0.02, "camera {} quantity {q}: {b:?} vs sd {sd}", b.camera);
+        }
+    }
 
     // Independent cubes measured in random configurations of the same station.
     let test_rows = campaign(4, 77, Some(5));

@@ -96,7 +96,7 @@ fn trigger_shows_the_new_cube_and_space_triggers_too() {
     h.get_by_label_contains("192 configurations; colour scale ±");
     // The control chart reads camera 1's measurements off the UI thread: three cycles are too few.
     wait(&mut h, "the control chart's data", |a| !a.cal_view.spc_values.is_empty());
-    h.get_by_label_contains("measurements; the chart needs at least 10 (2 subgroups of 5)");
+    h.get_by_label_contains("measurements; the chart needs at least 5 (1 subgroup of 5)");
     // The audit trail is for leads and admins.
     h.get_by_label("Audit trail").click();
     h.step();

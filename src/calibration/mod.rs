@@ -276,6 +276,51 @@ pub struct Calibration {
     /// (µm), for the reproducibility histogram. Empty in files written before it was kept.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub spread_per_face_um: Vec<[f64; 2]>,
+    /// Per camera, the campaign's measurements after correction: the in-control baseline its
+    /// control chart takes its centre line and limits from. Empty in files written before it was
+    /// kept.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub baseline: Vec<CameraBaseline>,
+}
+
+/// What one camera measured on the calibration campaign after correction (image frame, as the
+/// station stores its faces): every face of every cube, in each of its platforms and orientations.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CameraBaseline {
+    pub camera: usize,
+    /// Measurements behind it.
+    pub measurements: usize,
+    /// Mean of `[x_hole, y_hole, size_x, size_y]`, mm.
+    pub mean_mm: Quad,
+    /// Standard deviation of one measurement about that mean (cube-to-cube spread and the
+    /// measurement's own), mm.
+    pub sd_mm: Quad,
+}
+
+/// Per camera, the mean and spread of the corrected campaign measurements.
+pub fn camera_baselines(rows: &[CampaignRow], cal: &Calibration) -> Vec<CameraBaseline> {
+    let mut by_camera: BTreeMap<usize, Vec<Quad>> = BTreeMap::new();
+    for r in rows.iter().filter(|r| r.status == "ok") {
+        let (Some(key), Some(raw)) = (r.key(), r.quad()) else { continue };
+        if let Some(c) = cal.correct(key, raw) {
+            by_camera.entry(key.camera).or_default().push(c);
+        }
+    }
+    by_camera
+        .into_iter()
+        .filter(|(_, v)| v.len() >= 2)
+        .map(|(camera, v)| {
+            let column = |k: usize| v.iter().map(|q| q[k]).collect::<Vec<f64>>();
+            let mean = |k: usize| column(k).iter().sum::<f64>() / v.len() as f64;
+            let round = |x: f64| (x * 1e7).round() / 1e7;
+            CameraBaseline {
+                camera,
+                measurements: v.len(),
+                mean_mm: [0, 1, 2, 3].map(|k| round(mean(k))),
+                sd_mm: [0, 1, 2, 3].map(|k| round(sd(&column(k)))),
+            }
+        })
+        .collect()
 }
 
 /// The file format version written and read.
@@ -332,6 +377,7 @@ impl Calibration {
             problems: vec![],
             configs,
             spread_per_face_um: Vec::new(),
+            baseline: Vec::new(),
         }
     }
 
@@ -635,7 +681,9 @@ pub fn fit(rows: &[CampaignRow], opts: &FitOptions) -> Result<Calibration, Calib
         problems,
         configs,
         spread_per_face_um: Vec::new(),
+        baseline: Vec::new(),
     };
+    cal.baseline = camera_baselines(rows, &cal);
     let spread = reproducibility(rows, &cal);
     cal.calibration.spread_before_um = spread.mean_before_um;
     cal.calibration.spread_after_um = spread.mean_after_um;

@@ -805,13 +805,28 @@ fn control_chart_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
     let q = v.spc_quantity.min(3);
     let values: Vec<f64> = v.spc_values.iter().map(|m| m[q] * 1000.0).collect();
     let means = crate::spc::subgroup_means(&values, SPC_SUBGROUP);
-    let Some(limits) = crate::spc::xbar_limits(&values, SPC_SUBGROUP, SPC_BASELINE) else {
+    // The centre and limits of the calibration campaign when the file in force has them; without,
+    // the first subgroups of the data shown stand in.
+    let campaign =
+        app.calibration.as_ref().and_then(|(_, c)| c.baseline.iter().find(|b| b.camera == v.spc_camera)).and_then(
+            |b| {
+                crate::spc::baseline_limits(b.mean_mm[q] * 1000.0, b.sd_mm[q] * 1000.0, SPC_SUBGROUP)
+                    .map(|l| (l, b.measurements))
+            },
+        );
+    let needed = if campaign.is_some() { 1 } else { 2 };
+    let limits = match campaign {
+        Some((l, _)) if !means.is_empty() => Some(l),
+        Some(_) => None,
+        None => crate::spc::xbar_limits(&values, SPC_SUBGROUP, SPC_BASELINE),
+    };
+    let Some(limits) = limits else {
         ui.label(format!(
-            "camera {}: {} measurements; the chart needs at least {} ({} subgroups of {})",
+            "camera {}: {} measurements; the chart needs at least {} ({needed} subgroup{} of {})",
             v.spc_camera,
             values.len(),
-            2 * SPC_SUBGROUP,
-            2,
+            needed * SPC_SUBGROUP,
+            if needed == 1 { "" } else { "s" },
             SPC_SUBGROUP
         ));
         return;
@@ -841,14 +856,20 @@ fn control_chart_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
             );
         }
     });
+    let source = match campaign {
+        Some((_, n)) => format!("from the calibration campaign ({n} measurements)"),
+        None => format!(
+            "from the first {} subgroups (the calibration file has no campaign baseline: fit it again)",
+            SPC_BASELINE.min(means.len())
+        ),
+    };
     ui.label(format!(
-        "camera {}: {} measurements, {} subgroups; centre {:.1} µm, σ(mean) {:.1} µm from the first {} subgroups",
+        "camera {}: {} measurements, {} subgroups; centre {:.1} µm, σ(mean) {:.1} µm {source}",
         v.spc_camera,
         values.len(),
         means.len(),
         limits.centre,
         limits.sigma,
-        SPC_BASELINE.min(means.len())
     ));
     if violations.is_empty() {
         ui.label("no Western Electric rule met");
