@@ -25,7 +25,12 @@ fn bench(c: &mut Criterion) {
     let mut config = StationConfig::load(Path::new("config/station.toml")).expect("station configuration");
     config.sim.speed = 8.0;
     config.storage.images = dir.path().join("images");
-    let opts = AppOptions { config, db: dir.path().join("bench.sqlite"), sim_cubes: Some(40) };
+    let opts = AppOptions {
+        config,
+        config_path: "config/station.toml".into(),
+        db: dir.path().join("bench.sqlite"),
+        sim_cubes: Some(40),
+    };
     let prefs = Prefs { auto_trigger: true, ..Prefs::default() };
     let mut app = CubeqcApp::new(opts, prefs, None);
     assert!(app.start_error.is_none(), "{:?}", app.start_error);

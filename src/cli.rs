@@ -841,7 +841,7 @@ fn load_or_default<T: Default>(
 fn analysis_config(flags: &BatchFlags) -> anyhow::Result<AnalysisConfig> {
     let mut cfg = load_or_default(flags.analysis_config.as_deref(), "config/analysis.toml", AnalysisConfig::load)?;
     if let Some(s) = flags.um_per_px {
-        anyhow::ensure!((0.5..=100.0).contains(&s), "--um-per-px {s}: must lie in 0.5‥100");
+        anyhow::ensure!((0.5..=100.0).contains(&s), "--um-per-px {s}: must lie in 0.5–100");
         cfg.um_per_px = s;
     }
     if let Some(m) = flags.method {

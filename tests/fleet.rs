@@ -203,7 +203,12 @@ fn the_window_forwards_and_shows_the_fleet_screen() {
     config.storage.images = dir.path().join("images");
     config.station.name = "st1".into();
     config.central.url = pg.url("st1", "pw-one", "cubeqc");
-    let opts = AppOptions { config, db: dir.path().join("gui.sqlite"), sim_cubes: Some(2) };
+    let opts = AppOptions {
+        config,
+        config_path: "config/station.toml".into(),
+        db: dir.path().join("gui.sqlite"),
+        sim_cubes: Some(2),
+    };
     let prefs = Prefs { auto_trigger: true, ..Prefs::default() };
     let app = CubeqcApp::new(opts, prefs, None);
     assert!(app.start_error.is_none() && app.fleet.is_some(), "{:?}", app.start_error);

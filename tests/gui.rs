@@ -18,7 +18,7 @@ fn app(dir: &Path, cubes: usize) -> (CubeqcApp, PathBuf) {
     config.sim.speed = 4.0;
     config.storage.images = dir.join("images");
     let db = dir.join("gui.sqlite");
-    let opts = AppOptions { config, db: db.clone(), sim_cubes: Some(cubes) };
+    let opts = AppOptions { config, config_path: "config/station.toml".into(), db: db.clone(), sim_cubes: Some(cubes) };
     (CubeqcApp::new(opts, Prefs::default(), None), db)
 }
 
@@ -265,7 +265,7 @@ fn the_criteria_form_checks_on_the_spot_and_an_admin_saves_it_audited() {
     h.state_mut().settings.draft.as_mut().unwrap().hole.reinspect_mm = 0.18;
     h.step();
     h.step();
-    h.get_by_label_contains("+ reinspect_mm = 0.18");
+    h.get_by_label("hole.reinspect_mm: 0.19 → 0.18");
     h.get_by_label("Save criteria").click();
     wait(&mut h, "the save", |a| a.settings.settings_message.as_deref().is_some_and(|m| m.starts_with("saved to ")));
     let saved = cubeqc::classify::Criteria::load(&criteria).unwrap();
@@ -275,4 +275,88 @@ fn the_criteria_form_checks_on_the_spot_and_an_admin_saves_it_audited() {
     let last = trail.last().unwrap();
     assert_eq!((last.action.as_str(), last.user.as_str(), last.role.as_str()), ("settings changed", "admin1", "admin"));
     assert!(last.before.contains("reinspect_mm = 0.19") && last.after.contains("reinspect_mm = 0.18"), "{last:?}");
+    let text = std::fs::read_to_string(&criteria).unwrap();
+    let shipped = std::fs::read_to_string("config/criteria.toml").unwrap();
+    assert_eq!(text.matches('#').count(), shipped.matches('#').count(), "the file's comments are kept: {text}");
+    // The running station reads the criteria again: from the next cube on it classifies with them.
+    wait(&mut h, "the station's reload", |a| a.link.reloaded.is_some());
+    let (applied, restart) = h.state().link.reloaded.clone().unwrap();
+    assert_eq!(
+        (applied, restart),
+        (vec!["analysis.criteria".to_string()], vec![]),
+        "the window's criteria file, read again"
+    );
+}
+
+#[test]
+fn the_station_form_refuses_what_the_loader_refuses_and_a_save_reloads_the_running_station() {
+    use cubeqc::config::{value_at_mut, Seg};
+    let dir = tempfile::tempdir().unwrap();
+    let (mut app, db) = app(dir.path(), 1);
+    let station = dir.path().join("station.toml");
+    std::fs::copy("config/station.toml", &station).unwrap();
+    app.config_path = station.clone();
+    let mut h = harness(app);
+    wait(&mut h, "the station to be ready", |a| a.link.ready());
+    h.get_by_label("Settings").click();
+    h.step();
+    h.step();
+    // Everyone reads the configuration; only an admin edits it.
+    h.get_by_label("valve");
+    h.get_by_label("Edit station configuration").click();
+    h.step();
+    h.get_by_label("Changing the station configuration needs an admin (or higher): sign in as one");
+    assert!(h.state().settings.station_draft.is_none());
+    sign_in(&mut h, &db, "admin1", Role::Admin, "admin-one-pw");
+    h.get_by_label("Edit station configuration").click();
+    h.step();
+    let key = |section: &str, name: &str| [Seg::Key(section.into()), Seg::Key(name.into())];
+    let set = |h: &mut Harness<'_, CubeqcApp>, k: [Seg; 2], v: toml::Value| {
+        let draft = h.state_mut().settings.station_draft.as_mut().expect("the form is open");
+        *value_at_mut(draft, &k).unwrap() = v;
+        h.step();
+        h.step();
+    };
+    // A value the loader refuses: refused on the spot with the loader's message, nothing saved.
+    set(&mut h, key("valve", "acceptable_deg"), toml::Value::Integer(200));
+    h.get_by_label(&format!("{}: valve.acceptable_deg = 200: servo angles are 0–180°", station.display()));
+    let before = std::fs::read_to_string(&station).unwrap();
+    h.get_by_label("Save station configuration").click();
+    h.step();
+    assert_eq!(std::fs::read_to_string(&station).unwrap(), before, "nothing saved");
+    // One key the station takes on while it runs, one that waits for a restart.
+    set(&mut h, key("valve", "acceptable_deg"), toml::Value::Integer(35));
+    set(&mut h, key("sim", "speed"), toml::Value::Float(2.0));
+    h.get_by_label("valve.acceptable_deg: 30 → 35");
+    h.get_by_label("sim.speed: 4.0 → 2.0");
+    h.get_by_label("a restart takes on: sim.speed");
+    h.get_by_label("Save station configuration").click();
+    wait(&mut h, "the save", |a| a.settings.station_message.is_some());
+    let m = h.state().settings.station_message.clone().unwrap();
+    assert!(m.starts_with("saved to "), "{m}");
+    let saved = StationConfig::load(&station).unwrap();
+    assert_eq!((saved.valve.acceptable_deg, saved.sim.speed), (35, 2.0));
+    let text = std::fs::read_to_string(&station).unwrap();
+    assert_eq!(text.lines().zip(before.lines()).filter(|(a, b)| a != b).count(), 2, "two lines rewritten: {text}");
+    assert_eq!(text.matches('#').count(), before.matches('#').count(), "the comments are kept");
+    wait(&mut h, "the station's reload", |a| a.link.reloaded.is_some());
+    let (applied, restart) = h.state().link.reloaded.clone().unwrap();
+    assert_eq!((applied, restart), (vec!["valve.acceptable_deg".to_string()], vec!["sim.speed".to_string()]));
+    assert_eq!(
+        (h.state().cfg.valve.acceptable_deg, h.state().cfg.sim.speed),
+        (35, 4.0),
+        "the window runs what the station runs"
+    );
+    h.get_by_label("saved, taken on at the next start: sim.speed");
+    assert!(h.state().link.log.iter().any(|l| l.starts_with("configuration reloaded")), "{:?}", h.state().link.log);
+    let trail = Database::open_read_only(&db).unwrap().audit_rows().unwrap();
+    let last = trail.last().unwrap();
+    assert_eq!(
+        (last.action.as_str(), last.user.as_str(), last.object.as_str()),
+        ("settings changed", "admin1", station.to_str().unwrap())
+    );
+    assert_eq!(
+        (last.before.as_str(), last.after.as_str()),
+        ("valve.acceptable_deg = 30; sim.speed = 4.0", "valve.acceptable_deg = 35; sim.speed = 2.0")
+    );
 }

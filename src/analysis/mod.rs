@@ -109,13 +109,13 @@ impl AnalysisConfig {
             why,
         };
         if !(0.5..=100.0).contains(&c.um_per_px) {
-            return Err(bad("um_per_px", c.um_per_px, "must lie in 0.5‥100"));
+            return Err(bad("um_per_px", c.um_per_px, "must lie in 0.5–100"));
         }
         if c.coarse_factor == 0 || c.coarse_factor > 16 {
-            return Err(bad("coarse_factor", c.coarse_factor as f64, "must lie in 1‥16"));
+            return Err(bad("coarse_factor", c.coarse_factor as f64, "must lie in 1–16"));
         }
         if !(0.05..=0.95).contains(&c.binarize_level) || !(0.05..=0.95).contains(&c.bright_level) {
-            return Err(bad("binarize_level", c.binarize_level, "levels must lie in 0.05‥0.95"));
+            return Err(bad("binarize_level", c.binarize_level, "levels must lie in 0.05–0.95"));
         }
         Ok(c)
     }
@@ -262,7 +262,7 @@ fn locate(gray: GrayRef<'_>, cfg: &AnalysisConfig) -> Result<Located, FaceError>
     let lo = small.data.iter().copied().min().unwrap_or(0);
     let hi = small.data.iter().copied().max().unwrap_or(0);
     if hi.saturating_sub(lo) < 40 {
-        return Err(FaceError::NoObject(format!("no contrast in the frame (grey levels {lo}‥{hi})")));
+        return Err(FaceError::NoObject(format!("no contrast in the frame (grey levels {lo}–{hi})")));
     }
     let blurred = cv::gaussian_blur(&small, 3)?;
     let t = cv::otsu_threshold(&blurred)?;

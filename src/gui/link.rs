@@ -90,6 +90,8 @@ pub struct StationLink {
     pub arm_moving: Option<String>,
     /// The queued cube the next trigger loads for its second look.
     pub second_pass_next: Option<String>,
+    /// The last reload's keys taken on and keys waiting for a restart.
+    pub reloaded: Option<(Vec<String>, Vec<String>)>,
     pub fault: Option<Fault>,
     pub log: VecDeque<String>,
     pub timings: VecDeque<CycleTiming>,
@@ -121,6 +123,7 @@ impl Default for StationLink {
             held_question: None,
             arm_moving: None,
             second_pass_next: None,
+            reloaded: None,
             fault: None,
             log: VecDeque::new(),
             timings: VecDeque::new(),
@@ -228,6 +231,7 @@ impl StationLink {
                 labels.join(" ")
             )),
             Event::Refused { why } => self.refused = Some(why),
+            Event::Reloaded { applied, restart } => self.reloaded = Some((applied, restart)),
             Event::ArmCheck { step, result } => {
                 if step == "version" {
                     self.arm_check.clear();

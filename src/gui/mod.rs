@@ -10,6 +10,7 @@ pub mod link;
 pub mod live;
 pub mod screens;
 pub mod session;
+pub mod settings;
 
 use crate::calibration::Calibration;
 use crate::classify::{Criteria, Verdict};
@@ -120,6 +121,8 @@ pub enum UiCommand {
 #[derive(Clone, Debug)]
 pub struct AppOptions {
     pub config: StationConfig,
+    /// The file the configuration came from (the settings form saves to it).
+    pub config_path: PathBuf,
     pub db: PathBuf,
     /// Stop loading after this many simulated cubes (tests, screenshots).
     pub sim_cubes: Option<usize>,
@@ -130,7 +133,7 @@ impl AppOptions {
     pub fn from_config_file(path: &std::path::Path) -> anyhow::Result<Self> {
         let config = crate::config::load_or_default(path, StationConfig::load)?;
         let db = config.storage.database.clone();
-        Ok(Self { config, db, sim_cubes: None })
+        Ok(Self { config, config_path: path.to_path_buf(), db, sim_cubes: None })
     }
 }
 
@@ -192,6 +195,8 @@ pub struct CubeqcApp {
     pub prefs: Prefs,
     pub link: StationLink,
     pub cfg: StationConfig,
+    /// Where `cfg` came from.
+    pub config_path: PathBuf,
     pub criteria: Criteria,
     pub calibration: Option<(PathBuf, Calibration)>,
     pub db_path: PathBuf,
@@ -208,7 +213,7 @@ pub struct CubeqcApp {
     pub live: live::LiveState,
     pub review: screens::ReviewState,
     pub history: screens::HistoryState,
-    pub settings: screens::SettingsState,
+    pub settings: settings::SettingsState,
     pub audit: screens::AuditState,
     pub cal_view: screens::CalibrationView,
     /// Who is at the keyboard (operator until a lead or admin signs in).
@@ -236,6 +241,7 @@ impl CubeqcApp {
             prefs,
             link: StationLink::default(),
             cfg,
+            config_path: opts.config_path.clone(),
             criteria,
             calibration,
             db_path: opts.db.clone(),
@@ -248,7 +254,7 @@ impl CubeqcApp {
             live: live::LiveState::default(),
             review: screens::ReviewState::default(),
             history: screens::HistoryState::default(),
-            settings: screens::SettingsState::default(),
+            settings: settings::SettingsState::default(),
             audit: screens::AuditState::default(),
             cal_view: screens::CalibrationView::default(),
             session: session::Session::default(),
@@ -377,7 +383,7 @@ impl CubeqcApp {
             Screen::Reinspection => screens::reinspection_ui(self, ui),
             Screen::History => screens::history_ui(self, ui),
             Screen::Calibration => screens::calibration_ui(self, ui),
-            Screen::Settings => screens::settings_ui(self, ui),
+            Screen::Settings => settings::settings_ui(self, ui),
             Screen::Fleet => screens::fleet_ui(self, ui),
             Screen::Audit => screens::audit_ui(self, ui),
         }

@@ -5,7 +5,7 @@
 use super::db_worker::{Answer, DbWorker, Query};
 use super::{colour_image, image_options, verdict_colour, CubeqcApp, Screen, UiCommand};
 use crate::analysis::FaceMeasurement;
-use crate::classify::{Criteria, Verdict};
+use crate::classify::Verdict;
 use crate::station::db::{Database, QueueRow, RunRow, StoredFace};
 use crate::station::Decision;
 use egui::{Color32, RichText};
@@ -63,27 +63,6 @@ pub struct HistoryState {
     pub export_path: String,
     pub message: Option<String>,
     loaded: Option<Instant>,
-}
-
-#[derive(Default)]
-pub struct SettingsState {
-    /// The criteria being edited (admins), checked on every change with the loader's checks.
-    pub draft: Option<Criteria>,
-    pub draft_check: Option<Result<(), String>>,
-    pub draft_diff: Vec<String>,
-    checked_for: Option<Criteria>,
-    saving: Option<mpsc::Receiver<Result<(Criteria, String), String>>>,
-    pub settings_message: Option<String>,
-    station_text: Option<String>,
-    pub batch_dir: String,
-    batch: Option<BatchJob>,
-    pub batch_message: Option<String>,
-}
-
-struct BatchJob {
-    done: Arc<AtomicUsize>,
-    total: Arc<AtomicUsize>,
-    result: mpsc::Receiver<Result<String, String>>,
 }
 
 /// The database for the screens' views: read-only, whoever writes it.
@@ -350,7 +329,7 @@ impl ReviewState {
 }
 
 /// The analysis parameters of the station's file (read on the worker thread that needs them).
-fn analysis_config(file: &std::path::Path) -> crate::analysis::AnalysisConfig {
+pub(super) fn analysis_config(file: &std::path::Path) -> crate::analysis::AnalysisConfig {
     crate::config::load_or_default(file, crate::analysis::AnalysisConfig::load).unwrap_or_default()
 }
 
@@ -1056,286 +1035,6 @@ fn read_drift(path: &std::path::Path) -> Result<Vec<[f64; 4]>, String> {
     Ok(out)
 }
 
-/// The criteria's lines that differ between two versions, as `- old` / `+ new`.
-fn toml_diff(old: &Criteria, new: &Criteria) -> Vec<String> {
-    let text = |c: &Criteria| toml::to_string_pretty(c).unwrap_or_default();
-    let (a, b) = (text(old), text(new));
-    let (a, b): (Vec<&str>, Vec<&str>) = (a.lines().collect(), b.lines().collect());
-    let mut out = Vec::new();
-    let mut section = "";
-    for (la, lb) in a.iter().zip(&b) {
-        if la.starts_with('[') {
-            section = la;
-        }
-        if la != lb {
-            out.push(format!("{section} - {la}"));
-            out.push(format!("{section} + {lb}"));
-        }
-    }
-    out
-}
-
-/// The criteria as a form: admins edit a copy, checked on the spot with the loader's own checks,
-/// see the diff, and save it (atomically, on a `gui-settings` thread, with an audit row).
-fn criteria_form_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
-    if let Some(rx) = &app.settings.saving {
-        if let Ok(r) = rx.try_recv() {
-            match r {
-                Ok((saved, msg)) => {
-                    app.criteria = saved;
-                    app.settings.draft = None;
-                    app.settings.settings_message = Some(msg);
-                }
-                Err(e) => app.settings.settings_message = Some(e),
-            }
-            app.settings.saving = None;
-        }
-    }
-    let Some(mut draft) = app.settings.draft.clone() else {
-        if ui.button("Edit criteria").clicked() {
-            match app.session.refuse(crate::station::record::Role::Admin, "Changing the criteria") {
-                Some(why) => app.settings.settings_message = Some(why),
-                None => app.settings.draft = Some(app.criteria.clone()),
-            }
-        }
-        if let Some(m) = &app.settings.settings_message {
-            ui.label(m);
-        }
-        return;
-    };
-    egui::Grid::new("criteria_form").num_columns(2).show(ui, |ui| {
-        let row = |ui: &mut egui::Ui, name: &str, v: &mut f64| {
-            ui.label(name);
-            ui.add(egui::DragValue::new(v).speed(0.001).fixed_decimals(3));
-            ui.end_row();
-        };
-        row(ui, "hole.nominal_mm", &mut draft.hole.nominal_mm);
-        row(ui, "hole.reinspect_mm", &mut draft.hole.reinspect_mm);
-        row(ui, "hole.defect_mm", &mut draft.hole.defect_mm);
-        row(ui, "size.nominal_mm", &mut draft.size.nominal_mm);
-        row(ui, "size.reinspect_mm", &mut draft.size.reinspect_mm);
-        row(ui, "bump.reinspect", &mut draft.bump.reinspect);
-        row(ui, "bump.defect", &mut draft.bump.defect);
-        row(ui, "categories.xy_limit_mm", &mut draft.categories.xy_limit_mm);
-    });
-    if app.settings.checked_for.as_ref() != Some(&draft) {
-        let origin = app.cfg.analysis.criteria.display().to_string();
-        app.settings.draft_check = Some(draft.validate(&origin).map_err(|e| e.to_string()));
-        app.settings.draft_diff = toml_diff(&app.criteria, &draft);
-        app.settings.checked_for = Some(draft.clone());
-    }
-    match &app.settings.draft_check {
-        Some(Err(e)) => {
-            ui.label(RichText::new(e).color(Color32::from_rgb(220, 80, 60)));
-        }
-        _ if app.settings.draft_diff.is_empty() => {
-            ui.label(RichText::new("no change").weak());
-        }
-        _ => {
-            for l in &app.settings.draft_diff {
-                ui.label(RichText::new(l).monospace());
-            }
-        }
-    }
-    let valid = matches!(app.settings.draft_check, Some(Ok(()))) && !app.settings.draft_diff.is_empty();
-    ui.horizontal(|ui| {
-        if ui.add_enabled(valid && app.settings.saving.is_none(), egui::Button::new("Save criteria")).clicked() {
-            match app.session.refuse(crate::station::record::Role::Admin, "Changing the criteria") {
-                Some(why) => app.settings.settings_message = Some(why),
-                None => save_criteria_in_background(app, draft.clone()),
-            }
-        }
-        if ui.button("Cancel").clicked() {
-            app.settings.draft = None;
-            app.settings.checked_for = None;
-            return;
-        }
-        if app.settings.draft.is_some() {
-            app.settings.draft = Some(draft);
-        }
-    });
-    if let Some(m) = &app.settings.settings_message {
-        ui.label(m);
-    }
-}
-
-fn save_criteria_in_background(app: &mut CubeqcApp, draft: Criteria) {
-    let (tx, rx) = mpsc::channel();
-    let path = app.cfg.analysis.criteria.clone();
-    let db_path = app.db_path.clone();
-    let who = app.session.actor.clone();
-    let diff = app.settings.draft_diff.clone();
-    let spawned = std::thread::Builder::new().name("gui-settings".into()).spawn(move || {
-        let r = (|| -> Result<(Criteria, String), String> {
-            let text = toml::to_string_pretty(&draft).map_err(|e| e.to_string())?;
-            // What is written must load: the same checks once more, on the text itself.
-            let back: Criteria = crate::config::parse_toml(&text, &path.display().to_string()).map_err(|e| e.to_string())?;
-            back.validate(&path.display().to_string()).map_err(|e| e.to_string())?;
-            crate::config::write_atomic(&path, text.as_bytes()).map_err(|e| format!("{}: {e}", path.display()))?;
-            let before: Vec<&str> = diff.iter().filter(|l| l.contains(" - ")).map(String::as_str).collect();
-            let after: Vec<&str> = diff.iter().filter(|l| l.contains(" + ")).map(String::as_str).collect();
-            Database::open(&db_path)
-                .and_then(|mut db| {
-                    db.audit(
-                        &who,
-                        crate::station::record::AuditAction::SettingsChanged,
-                        &path.display().to_string(),
-                        &before.join("; "),
-                        &after.join("; "),
-                    )
-                })
-                .map_err(|e| format!("saved, but the audit row was not written: {e}"))?;
-            Ok((
-                back,
-                format!(
-                    "saved to {}; the station classifies with the new criteria after a restart (the window's readouts use them now)",
-                    path.display()
-                ),
-            ))
-        })();
-        let _ = tx.send(r); // the window may have closed meanwhile
-    });
-    match spawned {
-        Ok(_) => app.settings.saving = Some(rx),
-        Err(e) => app.settings.settings_message = Some(format!("settings thread did not start: {e}")),
-    }
-}
-
-pub fn settings_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
-    egui::CentralPanel::default_margins().show(ui, |ui| {
-        egui::ScrollArea::vertical().show(ui, |ui| {
-            ui.heading("Criteria in force");
-            let c = &app.criteria;
-            egui::Grid::new("criteria").show(ui, |ui| {
-                let rows = [
-                    (
-                        "hole position",
-                        format!(
-                            "nominal {} mm; reinspect beyond ±{} mm, defective beyond ±{} mm",
-                            c.hole.nominal_mm, c.hole.reinspect_mm, c.hole.defect_mm
-                        ),
-                    ),
-                    ("size", format!("nominal {} mm; reinspect beyond ±{} mm", c.size.nominal_mm, c.size.reinspect_mm)),
-                    (
-                        "protrusion P_bump",
-                        format!("reinspect above {}, defective above {}", c.bump.reinspect, c.bump.defect),
-                    ),
-                    (
-                        "category cuts",
-                        format!(
-                            "X face {:?} mm, Y face {:?} mm, limit ±{} mm",
-                            c.categories.x_face_cuts_mm, c.categories.y_face_cuts_mm, c.categories.xy_limit_mm
-                        ),
-                    ),
-                ];
-                for (k, v) in rows {
-                    ui.label(RichText::new(k).strong());
-                    ui.label(v);
-                    ui.end_row();
-                }
-            });
-            ui.label(RichText::new(format!("from {}", app.cfg.analysis.criteria.display())).weak());
-            criteria_form_ui(app, ui);
-            ui.separator();
-            ui.heading("Operator preferences");
-            ui.horizontal(|ui| {
-                ui.label("cubes per sorting-box slot:");
-                ui.add(egui::DragValue::new(&mut app.prefs.slot_capacity).range(1..=10_000));
-            });
-            if app.cfg.robot.enabled {
-                ui.separator();
-                ui.heading("Robot arm");
-                if ui
-                    .add_enabled(app.link.ready(), egui::Button::new("Check arm"))
-                    .on_hover_text("version, state, errors, enable, home and back, vacuum on and off")
-                    .clicked()
-                {
-                    app.push(UiCommand::Station(crate::station::Command::CheckArm));
-                }
-                for (step, r) in &app.link.arm_check {
-                    match r {
-                        Ok(v) => ui.label(format!("ok    {step}: {v}")),
-                        Err(e) => ui.label(
-                            RichText::new(format!("FAIL  {step}: {e}")).color(verdict_colour(Verdict::Defective)),
-                        ),
-                    };
-                }
-            }
-            ui.separator();
-            ui.heading("Batch analysis of a folder");
-            ui.horizontal(|ui| {
-                ui.text_edit_singleline(&mut app.settings.batch_dir);
-                if ui.button("Choose…").clicked() {
-                    if let Some(p) = rfd::FileDialog::new().pick_folder() {
-                        app.settings.batch_dir = p.display().to_string();
-                    }
-                }
-                let running = app.settings.batch.is_some();
-                if ui
-                    .add_enabled(!running && !app.settings.batch_dir.is_empty(), egui::Button::new("Run batch"))
-                    .clicked()
-                {
-                    start_batch(app);
-                }
-            });
-            poll_batch(app, ui);
-            ui.separator();
-            ui.heading("Station configuration (config/station.toml)");
-            if app.settings.station_text.is_none() {
-                // The configuration does not change while the window runs: rendered once.
-                app.settings.station_text = Some(toml::to_string_pretty(&app.cfg).unwrap_or_else(|e| e.to_string()));
-            }
-            ui.label(RichText::new(app.settings.station_text.as_deref().unwrap_or_default()).monospace().small());
-        });
-    });
-}
-
-fn start_batch(app: &mut CubeqcApp) {
-    let dir = PathBuf::from(&app.settings.batch_dir);
-    let analysis_file = app.cfg.analysis.analysis.clone();
-    let criteria = app.criteria.clone();
-    let calibration = app.calibration.as_ref().map(|(_, c)| c.clone());
-    let (done, total) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)));
-    let (d, t) = (done.clone(), total.clone());
-    let (tx, rx) = mpsc::channel();
-    let spawned = std::thread::Builder::new().name("gui-batch".into()).spawn(move || {
-        let analysis = analysis_config(&analysis_file);
-        let opts = crate::batch::BatchOptions {
-            out: dir.join("results"),
-            dir,
-            analysis,
-            criteria,
-            reinspection_pass: false,
-            jobs: 0,
-            calibration,
-        };
-        let r = crate::batch::run(&opts, &|n, of| {
-            d.store(n, Ordering::Relaxed);
-            t.store(of, Ordering::Relaxed);
-        });
-        let _ = tx.send(r.map(|s| s.paragraph()).map_err(|e| e.to_string()));
-    });
-    match spawned {
-        Ok(_) => app.settings.batch = Some(BatchJob { done, total, result: rx }),
-        Err(e) => app.settings.batch_message = Some(e.to_string()),
-    }
-}
-
-fn poll_batch(app: &mut CubeqcApp, ui: &mut egui::Ui) {
-    if let Some(job) = &app.settings.batch {
-        let (n, of) = (job.done.load(Ordering::Relaxed), job.total.load(Ordering::Relaxed).max(1));
-        ui.add(egui::ProgressBar::new(n as f32 / of as f32).text(format!("{n}/{of} faces")));
-        if let Ok(r) = job.result.try_recv() {
-            app.settings.batch_message = Some(r.unwrap_or_else(|e| e));
-            app.settings.batch = None;
-        }
-        ui.ctx().request_repaint_after(Duration::from_millis(200));
-    }
-    if let Some(m) = &app.settings.batch_message {
-        ui.label(m);
-    }
-}
-
 /// Cubes the screenshot tour runs before it photographs the screens.
 pub const TOUR_CUBES: usize = 40;
 
@@ -1348,6 +1047,8 @@ pub struct Tour {
     pending: Arc<AtomicUsize>,
     /// On the reinspection screen: a cube is to be selected once the queue has been read.
     select_pending: bool,
+    /// The demonstration admin being signed in.
+    admin: Option<mpsc::Receiver<Result<crate::station::access::Actor, String>>>,
 }
 
 const TOUR_SCREENS: [(Screen, &str); 6] = [
@@ -1359,26 +1060,45 @@ const TOUR_SCREENS: [(Screen, &str); 6] = [
     (Screen::Audit, "audit"),
 ];
 
-/// For the settings and audit screenshots: a demonstration admin signs in (with a real password
-/// check) and records a decision, so that the trail shows what a shift leaves in it, and the
-/// criteria form is opened with one value changed (not saved). Runs once, in the screenshot tour only.
-fn tour_admin(app: &mut CubeqcApp) -> Result<(), String> {
+/// For the settings and audit screenshots: a demonstration admin is added and signs in (with a
+/// real password check) and records a decision, on the `gui-tour` thread, so that the trail shows
+/// what a shift leaves in it; the criteria and station forms are opened with one value changed
+/// each (not saved). Runs once, in the screenshot tour only.
+fn tour_admin(app: &mut CubeqcApp) -> mpsc::Receiver<Result<crate::station::access::Actor, String>> {
+    use crate::config::{to_value, value_at_mut, Seg};
     use crate::station::access::{hash_password, Actor};
-    let mut db = Database::open(&app.db_path).map_err(|e| e.to_string())?;
-    let password = "screenshot-admin-pw";
-    let phc = hash_password(password).map_err(|e| e.to_string())?;
-    db.add_user(&Actor::command_line(), "admin1", crate::station::record::Role::Admin, &phc)
-        .map_err(|e| e.to_string())?;
-    let lead = db.sign_in("admin1", password).map_err(|e| e.to_string())?.map_err(|e| e.to_string())?;
     let mut draft = app.criteria.clone();
     draft.hole.reinspect_mm = 0.18;
     app.settings.draft = Some(draft);
-    if let Some(first) = app.review.rows.first().map(|r| r.label.clone()) {
-        db.record_decision_by(&lead, &first, Decision::Accept, "chip at an edge, within the cuts")
-            .map_err(|e| e.to_string())?;
+    if let Ok(mut v) = to_value(&app.cfg) {
+        let key = [Seg::Key("storage".into()), Seg::Key("save_all_images".into())];
+        if let Some(x) = value_at_mut(&mut v, &key) {
+            *x = toml::Value::Boolean(true);
+        }
+        app.settings.station_draft = Some(v);
     }
-    app.session.actor = lead;
-    Ok(())
+    let (path, first) = (app.db_path.clone(), app.review.rows.first().map(|r| r.label.clone()));
+    let (tx, rx) = mpsc::channel();
+    let spawned = std::thread::Builder::new().name("gui-tour".into()).spawn(move || {
+        let r = (|| -> Result<Actor, String> {
+            let mut db = Database::open(&path).map_err(|e| e.to_string())?;
+            let password = "screenshot-admin-pw";
+            let phc = hash_password(password).map_err(|e| e.to_string())?;
+            db.add_user(&Actor::command_line(), "admin1", crate::station::record::Role::Admin, &phc)
+                .map_err(|e| e.to_string())?;
+            let admin = db.sign_in("admin1", password).map_err(|e| e.to_string())?.map_err(|e| e.to_string())?;
+            if let Some(first) = first {
+                db.record_decision_by(&admin, &first, Decision::Accept, "chip at an edge, within the cuts")
+                    .map_err(|e| e.to_string())?;
+            }
+            Ok(admin)
+        })();
+        let _ = tx.send(r); // the tour may have ended meanwhile
+    });
+    if let Err(e) = spawned {
+        eprintln!("settings and audit screenshots without a signed-in admin: {e}");
+    }
+    rx
 }
 
 impl Tour {
@@ -1390,6 +1110,7 @@ impl Tour {
             started: Instant::now(),
             pending: Arc::new(AtomicUsize::new(0)),
             select_pending: false,
+            admin: None,
         }
     }
 
@@ -1430,13 +1151,24 @@ impl Tour {
                 app.review.select(&first, &mut app.db);
             }
         }
+        if let Some(rx) = &self.admin {
+            match rx.try_recv() {
+                Ok(r) => {
+                    match r {
+                        Ok(admin) => app.session.actor = admin,
+                        Err(e) => eprintln!("settings and audit screenshots without a signed-in admin: {e}"),
+                    }
+                    self.admin = None;
+                }
+                Err(mpsc::TryRecvError::Disconnected) => self.admin = None,
+                Err(mpsc::TryRecvError::Empty) => {}
+            }
+        }
         match self.wait_until {
             None => {
                 app.push(UiCommand::Show(screen));
                 if screen == Screen::Settings {
-                    if let Err(e) = tour_admin(app) {
-                        eprintln!("settings and audit screenshots without a signed-in admin: {e}");
-                    }
+                    self.admin = Some(tour_admin(app));
                 }
                 if screen == Screen::Reinspection {
                     self.select_pending = true;
@@ -1447,7 +1179,7 @@ impl Tour {
                 );
             }
             Some(t)
-                if Instant::now() >= t
+                if (Instant::now() >= t && self.admin.is_none())
                     || (screen == Screen::Reinspection && app.review.images_done() && !app.review.faces.is_empty()) =>
             {
                 let path = self.dir.join(format!("{name}.png"));

@@ -35,13 +35,13 @@ impl SimConfig {
         };
         let c = &self.camera;
         if !(0.5..=100.0).contains(&c.um_per_px) {
-            return Err(bad("camera.um_per_px", c.um_per_px, "must lie in 0.5‥100"));
+            return Err(bad("camera.um_per_px", c.um_per_px, "must lie in 0.5–100"));
         }
         if c.width_px < 16 || c.height_px < 16 {
             return Err(bad("camera.width_px", c.width_px as f64, "frame too small"));
         }
         if !(0.0..=20.0).contains(&c.max_tilt_deg) {
-            return Err(bad("camera.max_tilt_deg", c.max_tilt_deg, "must lie in 0‥20"));
+            return Err(bad("camera.max_tilt_deg", c.max_tilt_deg, "must lie in 0–20"));
         }
         let p = &self.population;
         if p.size_mean_mm <= 0.0 || p.hole_d_mean_mm <= 0.0 || p.hole_d_mean_mm >= p.size_mean_mm / 2.0 {
@@ -52,7 +52,7 @@ impl SimConfig {
             [("defects.bump_cube_fraction", d.bump_cube_fraction), ("defects.dust_face_fraction", d.dust_face_fraction)]
         {
             if !(0.0..=1.0).contains(&v) {
-                return Err(bad(key, v, "a fraction must lie in 0‥1"));
+                return Err(bad(key, v, "a fraction must lie in 0–1"));
             }
         }
         Ok(())

@@ -274,6 +274,13 @@ impl StationConfig {
         Ok(cfg)
     }
 
+    /// Reads a configuration's text as [`Self::load`] reads the file: parsed, then checked.
+    pub fn parse_and_check(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        let cfg: Self = crate::config::parse_toml(text, origin)?;
+        cfg.validate(origin)?;
+        Ok(cfg)
+    }
+
     pub fn validate(&self, origin: &str) -> Result<(), ConfigError> {
         let bad = |key: &'static str, value: String, why: &'static str| {
             Err(ConfigError::Invalid { path: origin.to_string(), key, value, why })
@@ -282,7 +289,7 @@ impl StationConfig {
             return bad("platforms", self.platforms.to_string(), "the carousel has 8 platforms");
         }
         if self.cameras.sources.len() != 6 {
-            return bad("cameras.sources", self.cameras.sources.len().to_string(), "six cameras, 1‥3 then 4‥6");
+            return bad("cameras.sources", self.cameras.sources.len().to_string(), "six cameras, 1–3 then 4–6");
         }
         for (k, v) in
             [("valve.acceptable_deg", self.valve.acceptable_deg), ("valve.reinspect_deg", self.valve.reinspect_deg)]
@@ -290,14 +297,14 @@ impl StationConfig {
                 .chain([("valve.defective_deg", self.valve.defective_deg)])
         {
             if v > 180 {
-                return bad(k, v.to_string(), "servo angles are 0‥180°");
+                return bad(k, v.to_string(), "servo angles are 0–180°");
             }
         }
         if !["acceptable", "reinspect", "defective"].contains(&self.valve.rest.as_str()) {
             return bad("valve.rest", self.valve.rest.clone(), "one of acceptable, reinspect, defective");
         }
         if !(0.0..=1.0).contains(&self.sim.no_roll_fraction) {
-            return bad("sim.no_roll_fraction", self.sim.no_roll_fraction.to_string(), "a fraction 0‥1");
+            return bad("sim.no_roll_fraction", self.sim.no_roll_fraction.to_string(), "a fraction 0–1");
         }
         if self.sim.speed <= 0.0 || !self.sim.speed.is_finite() {
             return bad("sim.speed", self.sim.speed.to_string(), "a positive factor");
@@ -306,6 +313,32 @@ impl StationConfig {
             return bad("board.move_timeout_ms", self.board.move_timeout_ms.to_string(), "at least 100 ms");
         }
         Ok(())
+    }
+
+    /// Keys a running station takes on without a restart (a prefix ending in `.` covers its
+    /// section): what it reads at every cycle, and the analysis files, which it reads again. The
+    /// rest builds the devices, the database connection or the simulation at start.
+    pub const LIVE_KEYS: [&'static str; 6] = [
+        "analysis.",
+        "valve.",
+        "storage.images",
+        "storage.save_all_images",
+        "board.move_timeout_ms",
+        "robot.slot_capacity",
+    ];
+
+    pub fn is_live_key(key: &str) -> bool {
+        Self::LIVE_KEYS.iter().any(|k| if k.ends_with('.') { key.starts_with(k) } else { key == *k })
+    }
+
+    /// Takes on the live keys of `new` (see [`Self::LIVE_KEYS`]), leaving the others as they are.
+    pub fn apply_live(&mut self, new: &StationConfig) {
+        self.analysis = new.analysis.clone();
+        self.valve = new.valve.clone();
+        self.storage.images = new.storage.images.clone();
+        self.storage.save_all_images = new.storage.save_all_images;
+        self.board.move_timeout_ms = new.board.move_timeout_ms;
+        self.robot.slot_capacity = new.robot.slot_capacity;
     }
 
     /// Servo angle of a box.
@@ -346,6 +379,33 @@ mod tests {
         c.valve.defective_deg = 200;
         let e = c.validate("s.toml").unwrap_err().to_string();
         assert!(e.contains("valve.defective_deg = 200"), "{e}");
+    }
+
+    #[test]
+    fn live_keys_are_applied_and_the_others_wait_for_a_restart() {
+        let path = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/config/station.toml"));
+        let text = std::fs::read_to_string(path).unwrap();
+        let old = StationConfig::load(path).unwrap();
+        let mut new = old.clone();
+        new.valve.acceptable_deg = 35;
+        new.storage.save_all_images = true;
+        new.sim.speed = 2.0;
+        new.cameras.sources[1].source = "/dev/video2".into();
+        let changes = crate::config::changes(&old, &new).unwrap();
+        let (live, restart): (Vec<_>, Vec<_>) =
+            changes.iter().map(|c| c.key.as_str()).partition(|k| StationConfig::is_live_key(k));
+        assert_eq!(live, ["valve.acceptable_deg", "storage.save_all_images"]);
+        assert_eq!(restart, ["cameras.sources[1].source", "sim.speed"]);
+        let mut running = old.clone();
+        running.apply_live(&new);
+        assert!(running.storage.save_all_images && running.valve.acceptable_deg == 35);
+        assert_eq!((running.sim.speed, running.cameras.sources[1].source.as_str()), (1.0, "sim"));
+        // Saved into the shipped file: four lines change, every comment stays.
+        let edited = crate::config::edit_document(&text, &old, &new, "station.toml").unwrap();
+        assert_eq!(parse_toml::<StationConfig>(&edited, "station.toml").unwrap(), new);
+        let differ = text.lines().zip(edited.lines()).filter(|(a, b)| a != b).count();
+        assert_eq!((differ, edited.lines().count()), (4, text.lines().count()), "{edited}");
+        assert_eq!(edited.matches('#').count(), text.matches('#').count());
     }
 
     #[test]

@@ -121,13 +121,7 @@ pub fn spawn_with_waker(
     db_path: &Path,
     waker: Option<Waker>,
 ) -> Result<Station, StationError> {
-    let analysis = load_or_default(&cfg.analysis.analysis, AnalysisConfig::load)?;
-    let criteria = load_or_default(&cfg.analysis.criteria, Criteria::load)?;
-    let calibration = if cfg.analysis.calibration.as_os_str().is_empty() {
-        None
-    } else {
-        Some(Calibration::load(&cfg.analysis.calibration, Some((6, 8)))?)
-    };
+    let (analysis, criteria, calibration) = load_analysis_files(&cfg.analysis)?;
     let lease = Lease::acquire(db_path)?;
     let mut db = Database::open_with_timeout(db_path, Duration::from_millis(cfg.storage.busy_timeout_ms))?;
     db.claim_station(&cfg.station.name)?;
@@ -177,6 +171,21 @@ pub fn spawn_with_waker(
         .spawn(move || controller.run(cmd_rx))
         .map_err(StationError::Thread)?;
     Ok(Station { commands: cmd_tx, events: ev_rx, estop, thread: Some(thread) })
+}
+
+/// The analysis parameters, the criteria and the calibration (none when its path is empty) the
+/// configuration names.
+pub fn load_analysis_files(
+    files: &super::config::AnalysisFiles,
+) -> Result<(AnalysisConfig, Criteria, Option<Calibration>), StationError> {
+    let analysis = load_or_default(&files.analysis, AnalysisConfig::load)?;
+    let criteria = load_or_default(&files.criteria, Criteria::load)?;
+    let calibration = if files.calibration.as_os_str().is_empty() {
+        None
+    } else {
+        Some(Calibration::load(&files.calibration, Some((6, 8)))?)
+    };
+    Ok((analysis, criteria, calibration))
 }
 
 /// A step raised a fault; the cycle ends there.
@@ -426,6 +435,7 @@ impl Controller {
                     }
                 },
                 Command::SecondPassNext { label } => self.second_pass_next(label),
+                Command::Reload(new) => self.reload(*new),
                 Command::Stop => break,
             }
             self.status();
@@ -527,6 +537,31 @@ impl Controller {
             move_ms: ms(t_moved - t_motion),
             cycle_ms: ms(t0.elapsed()),
         })
+    }
+
+    /// A saved configuration: the live keys (and the analysis files, read again) are taken on
+    /// between cycles; the keys that need a restart are named. Nothing changes when a file the new
+    /// configuration names does not load.
+    fn reload(&mut self, new: StationConfig) {
+        let changes = match crate::config::changes(&self.cfg, &new) {
+            Ok(c) => c,
+            Err(e) => return self.send(Event::Refused { why: format!("reload: {e}") }),
+        };
+        let (analysis, criteria, calibration) = match load_analysis_files(&new.analysis) {
+            Ok(files) => files,
+            Err(e) => return self.send(Event::Refused { why: format!("reload refused, nothing changed: {e}") }),
+        };
+        let (applied, restart): (Vec<String>, Vec<String>) =
+            changes.into_iter().map(|c| c.key).partition(|k| StationConfig::is_live_key(k));
+        self.cfg.apply_live(&new);
+        (self.analysis, self.criteria, self.calibration) = (analysis, criteria, calibration);
+        let text = format!(
+            "configuration reloaded: analysis files read again{}{}",
+            if applied.is_empty() { String::new() } else { format!("; applied {}", applied.join(", ")) },
+            if restart.is_empty() { String::new() } else { format!("; a restart takes on {}", restart.join(", ")) }
+        );
+        self.log("reload", &text);
+        self.send(Event::Reloaded { applied, restart });
     }
 
     /// Arms (or, with None, disarms) the second look of a queued cube at the next load.

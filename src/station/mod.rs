@@ -68,6 +68,9 @@ pub enum Command {
     SecondPassNext {
         label: Option<String>,
     },
+    /// The configuration was saved: take on what can change while running (see
+    /// [`StationConfig::LIVE_KEYS`]), read the analysis files again, name what needs a restart.
+    Reload(Box<StationConfig>),
     /// End the run and the controller thread.
     Stop,
 }
@@ -187,6 +190,11 @@ pub enum Event {
     HeldCubeQuestion {
         label: String,
         slot: u8,
+    },
+    /// A reload was done: the keys taken on, and the changed keys that wait for a restart.
+    Reloaded {
+        applied: Vec<String>,
+        restart: Vec<String>,
     },
     /// The run ended; its counts (None when the database could not count them: see the log).
     Stopped {

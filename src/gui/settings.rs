@@ -1,0 +1,559 @@
+//! The Settings screen: the criteria and the station configuration as forms (admins edit, everyone
+//! reads), checked on every change with the loader's own checks, a diff before saving, an atomic
+//! write that keeps the file's comments, an audit row, and the running station told to reload (it
+//! names what waits for a restart); the operator's preferences, the arm check and a batch runner.
+
+use super::{verdict_colour, CubeqcApp, UiCommand};
+use crate::calibration::Calibration;
+use crate::classify::{Criteria, Verdict};
+use crate::config::{Change, ConfigError, Leaf};
+use crate::station::db::Database;
+use crate::station::record::{AuditAction, Role};
+use crate::station::{Command, StationConfig};
+use egui::{Color32, RichText};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::mpsc;
+use std::sync::Arc;
+use std::time::Duration;
+
+#[derive(Default)]
+pub struct SettingsState {
+    /// The criteria being edited (admins), checked on every change with the loader's checks.
+    pub draft: Option<Criteria>,
+    pub draft_check: Option<Result<(), String>>,
+    pub draft_diff: Vec<Change>,
+    checked_for: Option<Criteria>,
+    pub settings_message: Option<String>,
+    /// The station configuration being edited (admins), as a tree of values.
+    pub station_draft: Option<toml::Value>,
+    /// The draft as the loader reads it, or the loader's message.
+    pub station_check: Option<Result<StationConfig, String>>,
+    pub station_diff: Vec<Change>,
+    station_checked_for: Option<toml::Value>,
+    /// What the configuration file holds since the last save (the station runs `app.cfg`, which
+    /// differs from it in the keys that wait for a restart).
+    pub station_saved: Option<StationConfig>,
+    /// The configuration shown when nobody edits: rendered once per change.
+    station_view: Option<(toml::Value, Vec<Leaf>)>,
+    pub station_message: Option<String>,
+    /// A save in progress on the `gui-settings` thread, and its form.
+    saving: Option<mpsc::Receiver<Result<Saved, String>>>,
+    saving_form: Option<Form>,
+    pub batch_dir: String,
+    batch: Option<BatchJob>,
+    pub batch_message: Option<String>,
+}
+
+struct BatchJob {
+    done: Arc<AtomicUsize>,
+    total: Arc<AtomicUsize>,
+    result: mpsc::Receiver<Result<String, String>>,
+}
+
+/// What a save brings back to the window.
+struct Saved {
+    /// The station configuration as saved (None when the criteria were saved).
+    station: Option<StationConfig>,
+    criteria: Criteria,
+    calibration: Option<(PathBuf, Calibration)>,
+    message: String,
+}
+
+/// Which form a message belongs to.
+#[derive(Clone, Copy, PartialEq)]
+enum Form {
+    Criteria,
+    Station,
+}
+
+pub fn settings_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+    poll_save(app);
+    egui::CentralPanel::default_margins().show(ui, |ui| {
+        ui.columns(2, |cols| {
+            egui::ScrollArea::vertical().id_salt("settings_left").show(&mut cols[0], |ui| {
+                criteria_ui(app, ui);
+                ui.separator();
+                preferences_ui(app, ui);
+            });
+            egui::ScrollArea::vertical().id_salt("settings_right").show(&mut cols[1], |ui| {
+                station_form_ui(app, ui);
+            });
+        });
+    });
+}
+
+fn criteria_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+    ui.heading("Criteria in force");
+    let c = &app.criteria;
+    egui::Grid::new("criteria").show(ui, |ui| {
+        let rows = [
+            (
+                "hole position",
+                format!(
+                    "nominal {} mm; reinspect beyond ±{} mm, defective beyond ±{} mm",
+                    c.hole.nominal_mm, c.hole.reinspect_mm, c.hole.defect_mm
+                ),
+            ),
+            ("size", format!("nominal {} mm; reinspect beyond ±{} mm", c.size.nominal_mm, c.size.reinspect_mm)),
+            ("protrusion P_bump", format!("reinspect above {}, defective above {}", c.bump.reinspect, c.bump.defect)),
+            (
+                "category cuts",
+                format!(
+                    "X face {:?} mm, Y face {:?} mm, limit ±{} mm",
+                    c.categories.x_face_cuts_mm, c.categories.y_face_cuts_mm, c.categories.xy_limit_mm
+                ),
+            ),
+        ];
+        for (k, v) in rows {
+            ui.label(RichText::new(k).strong());
+            ui.label(v);
+            ui.end_row();
+        }
+    });
+    ui.label(RichText::new(format!("from {}", app.cfg.analysis.criteria.display())).weak());
+    criteria_form_ui(app, ui);
+}
+
+/// The criteria as a form: admins edit a copy, checked on the spot with the loader's own checks,
+/// see the diff, and save it.
+fn criteria_form_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+    let Some(mut draft) = app.settings.draft.clone() else {
+        if ui.button("Edit criteria").clicked() {
+            match app.session.refuse(Role::Admin, "Changing the criteria") {
+                Some(why) => app.settings.settings_message = Some(why),
+                None => {
+                    app.settings.draft = Some(app.criteria.clone());
+                    app.settings.settings_message = None;
+                }
+            }
+        }
+        if let Some(m) = &app.settings.settings_message {
+            ui.label(m);
+        }
+        return;
+    };
+    egui::Grid::new("criteria_form").num_columns(2).show(ui, |ui| {
+        let row = |ui: &mut egui::Ui, name: &str, v: &mut f64| {
+            ui.label(name);
+            ui.add(egui::DragValue::new(v).speed(0.001).fixed_decimals(3));
+            ui.end_row();
+        };
+        row(ui, "hole.nominal_mm", &mut draft.hole.nominal_mm);
+        row(ui, "hole.reinspect_mm", &mut draft.hole.reinspect_mm);
+        row(ui, "hole.defect_mm", &mut draft.hole.defect_mm);
+        row(ui, "size.nominal_mm", &mut draft.size.nominal_mm);
+        row(ui, "size.reinspect_mm", &mut draft.size.reinspect_mm);
+        row(ui, "bump.reinspect", &mut draft.bump.reinspect);
+        row(ui, "bump.defect", &mut draft.bump.defect);
+        row(ui, "categories.xy_limit_mm", &mut draft.categories.xy_limit_mm);
+    });
+    if app.settings.checked_for.as_ref() != Some(&draft) {
+        let origin = app.cfg.analysis.criteria.display().to_string();
+        app.settings.draft_check = Some(draft.validate(&origin).map_err(|e| e.to_string()));
+        app.settings.draft_diff = crate::config::changes(&app.criteria, &draft).unwrap_or_default();
+        app.settings.checked_for = Some(draft.clone());
+    }
+    let error = app.settings.draft_check.as_ref().and_then(|c| c.as_ref().err());
+    check_ui(ui, error.map(String::as_str), &app.settings.draft_diff);
+    let valid = matches!(app.settings.draft_check, Some(Ok(()))) && !app.settings.draft_diff.is_empty();
+    ui.horizontal(|ui| {
+        if ui.add_enabled(valid && app.settings.saving.is_none(), egui::Button::new("Save criteria")).clicked() {
+            match app.session.refuse(Role::Admin, "Changing the criteria") {
+                Some(why) => app.settings.settings_message = Some(why),
+                None => {
+                    let path = app.cfg.analysis.criteria.clone();
+                    save_in_background(app, Form::Criteria, path, app.criteria.clone(), draft.clone(), None);
+                }
+            }
+        }
+        if ui.button("Cancel").clicked() {
+            app.settings.draft = None;
+            app.settings.checked_for = None;
+            return;
+        }
+        if app.settings.draft.is_some() {
+            app.settings.draft = Some(draft);
+        }
+    });
+    if let Some(m) = &app.settings.settings_message {
+        ui.label(m);
+    }
+}
+
+/// The loader's message, or the diff (`key: before → after`).
+fn check_ui(ui: &mut egui::Ui, error: Option<&str>, diff: &[Change]) {
+    match error {
+        Some(e) => {
+            ui.label(RichText::new(e).color(Color32::from_rgb(220, 80, 60)));
+        }
+        None if diff.is_empty() => {
+            ui.label(RichText::new("no change").weak());
+        }
+        None => {
+            for c in diff {
+                ui.label(RichText::new(c.text()).monospace());
+            }
+        }
+    }
+}
+
+/// The station configuration: every key of `config/station.toml` as a field, grouped by section;
+/// read-only until an admin edits it.
+fn station_form_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+    ui.heading(format!("Station configuration ({})", app.config_path.display()));
+    let saved = app.settings.station_saved.clone().unwrap_or_else(|| app.cfg.clone());
+    let waiting = crate::config::changes(&app.cfg, &saved).unwrap_or_default();
+    if !waiting.is_empty() {
+        let keys: Vec<&str> = waiting.iter().map(|c| c.key.as_str()).collect();
+        ui.label(
+            RichText::new(format!("saved, taken on at the next start: {}", keys.join(", ")))
+                .color(verdict_colour(Verdict::Reinspect)),
+        );
+    }
+    if let Some((applied, restart)) = &app.link.reloaded {
+        let list = |v: &[String]| if v.is_empty() { "nothing".to_string() } else { v.join(", ") };
+        ui.label(format!(
+            "the station's last reload: took on {}; waits for a restart: {}",
+            list(applied),
+            list(restart)
+        ));
+    }
+    let Some(mut draft) = app.settings.station_draft.take() else {
+        if ui.button("Edit station configuration").clicked() {
+            match app.session.refuse(Role::Admin, "Changing the station configuration") {
+                Some(why) => app.settings.station_message = Some(why),
+                None => match crate::config::to_value(&saved) {
+                    Ok(v) => {
+                        app.settings.station_draft = Some(v);
+                        app.settings.station_message = None;
+                    }
+                    Err(e) => app.settings.station_message = Some(e.to_string()),
+                },
+            }
+        }
+        if let Some(m) = &app.settings.station_message {
+            ui.label(m);
+        }
+        if app.settings.station_view.is_none() {
+            app.settings.station_view = crate::config::to_value(&saved).ok().map(|v| {
+                let leaves = crate::config::leaves(&v);
+                (v, leaves)
+            });
+        }
+        if let Some((mut v, leaves)) = app.settings.station_view.take() {
+            value_form_ui(ui, "station_view", &mut v, &leaves, false);
+            app.settings.station_view = Some((v, leaves));
+        }
+        return;
+    };
+    let origin = app.config_path.display().to_string();
+    if app.settings.station_checked_for.as_ref() != Some(&draft) {
+        // The loader's own path: the text it would read, parsed and checked.
+        let check = toml::to_string(&draft)
+            .map_err(|e| e.to_string())
+            .and_then(|text| StationConfig::parse_and_check(&text, &origin).map_err(|e| e.to_string()));
+        app.settings.station_diff = match &check {
+            Ok(new) => crate::config::changes(&saved, new).unwrap_or_default(),
+            Err(_) => Vec::new(),
+        };
+        app.settings.station_check = Some(check);
+        app.settings.station_checked_for = Some(draft.clone());
+    }
+    let error = app.settings.station_check.as_ref().and_then(|c| c.as_ref().err());
+    check_ui(ui, error.map(String::as_str), &app.settings.station_diff);
+    let live: Vec<&str> =
+        app.settings.station_diff.iter().map(|c| c.key.as_str()).filter(|k| !StationConfig::is_live_key(k)).collect();
+    if !live.is_empty() {
+        ui.label(RichText::new(format!("a restart takes on: {}", live.join(", "))).weak());
+    }
+    let new = app.settings.station_check.as_ref().and_then(|c| c.as_ref().ok()).cloned();
+    let valid = new.is_some() && !app.settings.station_diff.is_empty();
+    let mut keep = true;
+    ui.horizontal(|ui| {
+        let save = egui::Button::new("Save station configuration");
+        if ui.add_enabled(valid && app.settings.saving.is_none(), save).clicked() {
+            match (app.session.refuse(Role::Admin, "Changing the station configuration"), new) {
+                (Some(why), _) => app.settings.station_message = Some(why),
+                (None, Some(new)) => {
+                    let path = app.config_path.clone();
+                    save_in_background(app, Form::Station, path, saved.clone(), new.clone(), Some(new));
+                }
+                (None, None) => {}
+            }
+        }
+        if ui.button("Cancel").clicked() {
+            keep = false;
+        }
+    });
+    // The fields below the check and the buttons: the diff and Save stay in view.
+    if let Some(m) = &app.settings.station_message {
+        ui.label(m);
+    }
+    let leaves = crate::config::leaves(&draft);
+    value_form_ui(ui, "station_form", &mut draft, &leaves, true);
+    if keep {
+        app.settings.station_draft = Some(draft);
+    } else {
+        app.settings.station_checked_for = None;
+    }
+}
+
+/// A tree of settings as fields: one collapsible section per table, a row per leaf (booleans as
+/// check boxes, numbers as drag values, text as text). Returns whether a value changed.
+fn value_form_ui(ui: &mut egui::Ui, id: &str, value: &mut toml::Value, leaves: &[Leaf], enabled: bool) -> bool {
+    let mut changed = false;
+    let mut sections: Vec<(&str, Vec<&Leaf>)> = Vec::new();
+    for l in leaves {
+        let section = match (l.path.len(), l.name.split_once('.')) {
+            (1, _) | (_, None) => "",
+            (_, Some((s, _))) => s,
+        };
+        match sections.iter_mut().find(|(s, _)| *s == section) {
+            Some((_, v)) => v.push(l),
+            None => sections.push((section, vec![l])),
+        }
+    }
+    ui.add_enabled_ui(enabled, |ui| {
+        for (section, fields) in sections {
+            let title = if section.is_empty() { "station" } else { section };
+            egui::CollapsingHeader::new(RichText::new(title).strong()).id_salt((id, section)).default_open(true).show(
+                ui,
+                |ui| {
+                    egui::Grid::new((id, section, "grid")).num_columns(2).striped(true).show(ui, |ui| {
+                        for l in fields {
+                            let name =
+                                l.name.strip_prefix(section).and_then(|n| n.strip_prefix('.')).unwrap_or(&l.name);
+                            ui.label(RichText::new(name).monospace());
+                            if let Some(v) = crate::config::value_at_mut(value, &l.path) {
+                                changed |= leaf_ui(ui, v);
+                            }
+                            ui.end_row();
+                        }
+                    });
+                },
+            );
+        }
+    });
+    changed
+}
+
+fn leaf_ui(ui: &mut egui::Ui, v: &mut toml::Value) -> bool {
+    match v {
+        toml::Value::Boolean(b) => ui.checkbox(b, "").changed(),
+        toml::Value::Integer(i) => ui.add(egui::DragValue::new(i)).changed(),
+        toml::Value::Float(f) => ui.add(egui::DragValue::new(f).speed(0.01).max_decimals(6)).changed(),
+        toml::Value::String(s) => ui.add(egui::TextEdit::singleline(s).desired_width(280.0)).changed(),
+        other => {
+            ui.label(other.to_string());
+            false
+        }
+    }
+}
+
+/// Saves a settings file on the `gui-settings` thread: the file's text with the changed values
+/// rewritten (comments kept), checked once more as the loader reads it, written atomically, the
+/// change audited, and the analysis files read again for the window.
+fn save_in_background<T>(app: &mut CubeqcApp, form: Form, path: PathBuf, old: T, new: T, station: Option<StationConfig>)
+where
+    T: serde::Serialize + serde::de::DeserializeOwned + Send + 'static,
+    T: Checked,
+{
+    let (tx, rx) = mpsc::channel();
+    let db_path = app.db_path.clone();
+    let who = app.session.actor.clone();
+    let files = station.as_ref().map(|s| s.analysis.clone()).unwrap_or_else(|| app.cfg.analysis.clone());
+    let spawned = std::thread::Builder::new().name("gui-settings".into()).spawn(move || {
+        let r = (|| -> Result<Saved, String> {
+            let origin = path.display().to_string();
+            let text = match std::fs::read_to_string(&path) {
+                Ok(t) => t,
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => String::new(),
+                Err(e) => return Err(format!("{origin}: {e}")),
+            };
+            let edited = crate::config::edit_document(&text, &old, &new, &origin).map_err(|e| e.to_string())?;
+            // What is written must load: the same checks once more, on the text itself.
+            T::parse_and_check(&edited, &origin).map_err(|e| e.to_string())?;
+            crate::config::write_atomic(&path, edited.as_bytes()).map_err(|e| format!("{origin}: {e}"))?;
+            let changes = crate::config::changes(&old, &new).map_err(|e| e.to_string())?;
+            let side = |f: fn(&Change) -> &String| {
+                changes.iter().map(|c| format!("{} = {}", c.key, f(c))).collect::<Vec<_>>().join("; ")
+            };
+            Database::open(&db_path)
+                .and_then(|mut db| {
+                    db.audit(&who, AuditAction::SettingsChanged, &origin, &side(|c| &c.before), &side(|c| &c.after))
+                })
+                .map_err(|e| format!("saved, but the audit row was not written: {e}"))?;
+            let (_, criteria, calibration) = crate::station::controller::load_analysis_files(&files)
+                .map_err(|e| format!("saved, but the analysis files do not load: {e}"))?;
+            Ok(Saved {
+                station,
+                criteria,
+                calibration: calibration.map(|c| (files.calibration.clone(), c)),
+                message: format!("saved to {origin}"),
+            })
+        })();
+        let _ = tx.send(r); // the window may have closed meanwhile
+    });
+    let message = match spawned {
+        Ok(_) => {
+            app.settings.saving = Some(rx);
+            None
+        }
+        Err(e) => Some(format!("settings thread did not start: {e}")),
+    };
+    let target = match form {
+        Form::Criteria => &mut app.settings.settings_message,
+        Form::Station => &mut app.settings.station_message,
+    };
+    *target = message;
+    app.settings.saving_form = Some(form);
+}
+
+/// A settings type read as its loader reads it.
+pub trait Checked: Sized {
+    fn parse_and_check(text: &str, origin: &str) -> Result<Self, ConfigError>;
+}
+
+impl Checked for Criteria {
+    fn parse_and_check(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        let c: Criteria = crate::config::parse_toml(text, origin)?;
+        c.validate(origin)?;
+        Ok(c)
+    }
+}
+
+impl Checked for StationConfig {
+    fn parse_and_check(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        StationConfig::parse_and_check(text, origin)
+    }
+}
+
+/// A finished save: the window takes on what it saved and tells the station to reload.
+fn poll_save(app: &mut CubeqcApp) {
+    let Some(rx) = &app.settings.saving else { return };
+    let Ok(r) = rx.try_recv() else { return };
+    app.settings.saving = None;
+    let form = app.settings.saving_form.take().unwrap_or(Form::Criteria);
+    let message = match r {
+        Ok(saved) => {
+            let running = match &saved.station {
+                Some(new) => {
+                    app.cfg.apply_live(new);
+                    app.settings.station_saved = Some(new.clone());
+                    app.settings.station_draft = None;
+                    app.settings.station_checked_for = None;
+                    app.settings.station_view = None;
+                    new.clone()
+                }
+                None => {
+                    app.settings.draft = None;
+                    app.settings.checked_for = None;
+                    app.settings.station_saved.clone().unwrap_or_else(|| app.cfg.clone())
+                }
+            };
+            app.criteria = saved.criteria;
+            app.calibration = saved.calibration;
+            app.link.reloaded = None;
+            if app.station.is_some() {
+                app.push(UiCommand::Station(Command::Reload(Box::new(running))));
+                format!("{}; the running station was told to reload", saved.message)
+            } else {
+                format!("{}; no station runs in this window: the next start takes it on", saved.message)
+            }
+        }
+        Err(e) => e,
+    };
+    match form {
+        Form::Criteria => app.settings.settings_message = Some(message),
+        Form::Station => app.settings.station_message = Some(message),
+    }
+}
+
+fn preferences_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+    ui.heading("Operator preferences");
+    ui.horizontal(|ui| {
+        ui.label("cubes per sorting-box slot:");
+        ui.add(egui::DragValue::new(&mut app.prefs.slot_capacity).range(1..=10_000));
+    });
+    if app.cfg.robot.enabled {
+        ui.separator();
+        ui.heading("Robot arm");
+        if ui
+            .add_enabled(app.link.ready(), egui::Button::new("Check arm"))
+            .on_hover_text("version, state, errors, enable, home and back, vacuum on and off")
+            .clicked()
+        {
+            app.push(UiCommand::Station(Command::CheckArm));
+        }
+        for (step, r) in &app.link.arm_check {
+            match r {
+                Ok(v) => ui.label(format!("ok    {step}: {v}")),
+                Err(e) => {
+                    ui.label(RichText::new(format!("FAIL  {step}: {e}")).color(verdict_colour(Verdict::Defective)))
+                }
+            };
+        }
+    }
+    ui.separator();
+    ui.heading("Batch analysis of a folder");
+    ui.horizontal(|ui| {
+        ui.text_edit_singleline(&mut app.settings.batch_dir);
+        if ui.button("Choose…").clicked() {
+            if let Some(p) = rfd::FileDialog::new().pick_folder() {
+                app.settings.batch_dir = p.display().to_string();
+            }
+        }
+        let running = app.settings.batch.is_some();
+        if ui.add_enabled(!running && !app.settings.batch_dir.is_empty(), egui::Button::new("Run batch")).clicked() {
+            start_batch(app);
+        }
+    });
+    poll_batch(app, ui);
+}
+
+fn start_batch(app: &mut CubeqcApp) {
+    let dir = PathBuf::from(&app.settings.batch_dir);
+    let analysis_file = app.cfg.analysis.analysis.clone();
+    let criteria = app.criteria.clone();
+    let calibration = app.calibration.as_ref().map(|(_, c)| c.clone());
+    let (done, total) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)));
+    let (d, t) = (done.clone(), total.clone());
+    let (tx, rx) = mpsc::channel();
+    let spawned = std::thread::Builder::new().name("gui-batch".into()).spawn(move || {
+        let analysis = super::screens::analysis_config(&analysis_file);
+        let opts = crate::batch::BatchOptions {
+            out: dir.join("results"),
+            dir,
+            analysis,
+            criteria,
+            reinspection_pass: false,
+            jobs: 0,
+            calibration,
+        };
+        let r = crate::batch::run(&opts, &|n, of| {
+            d.store(n, Ordering::Relaxed);
+            t.store(of, Ordering::Relaxed);
+        });
+        let _ = tx.send(r.map(|s| s.paragraph()).map_err(|e| e.to_string()));
+    });
+    match spawned {
+        Ok(_) => app.settings.batch = Some(BatchJob { done, total, result: rx }),
+        Err(e) => app.settings.batch_message = Some(e.to_string()),
+    }
+}
+
+fn poll_batch(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+    if let Some(job) = &app.settings.batch {
+        let (n, of) = (job.done.load(Ordering::Relaxed), job.total.load(Ordering::Relaxed).max(1));
+        ui.add(egui::ProgressBar::new(n as f32 / of as f32).text(format!("{n}/{of} faces")));
+        if let Ok(r) = job.result.try_recv() {
+            app.settings.batch_message = Some(r.unwrap_or_else(|e| e));
+            app.settings.batch = None;
+        }
+        ui.ctx().request_repaint_after(Duration::from_millis(200));
+    }
+    if let Some(m) = &app.settings.batch_message {
+        ui.label(m);
+    }
+}
