@@ -327,9 +327,21 @@ fn the_station_form_refuses_what_the_loader_refuses_and_a_save_reloads_the_runni
     // One key the station takes on while it runs, one that waits for a restart.
     set(&mut h, key("valve", "acceptable_deg"), toml::Value::Integer(35));
     set(&mut h, key("sim", "speed"), toml::Value::Float(2.0));
+    // A calibration file that does not exist: the form's checks pass, the save loads the analysis
+    // files first and refuses.
+    let missing = dir.path().join("missing-calibration.toml");
+    set(&mut h, key("analysis", "calibration"), toml::Value::String(missing.display().to_string()));
+    h.get_by_label("Save station configuration").click();
+    wait(&mut h, "the refusal", |a| a.settings.station_message.is_some());
+    let m = h.state().settings.station_message.clone().unwrap();
+    assert!(m.starts_with("not saved: ") && m.contains("missing-calibration.toml"), "{m}");
+    assert_eq!(std::fs::read_to_string(&station).unwrap(), before, "nothing saved");
+    let calibration = h.state().cfg.analysis.calibration.display().to_string();
+    set(&mut h, key("analysis", "calibration"), toml::Value::String(calibration));
     h.get_by_label("valve.acceptable_deg: 30 → 35");
     h.get_by_label("sim.speed: 4.0 → 2.0");
     h.get_by_label("a restart takes on: sim.speed");
+    h.state_mut().settings.station_message = None; // the refusal above, read
     h.get_by_label("Save station configuration").click();
     wait(&mut h, "the save", |a| a.settings.station_message.is_some());
     let m = h.state().settings.station_message.clone().unwrap();

@@ -352,8 +352,9 @@ fn leaf_ui(ui: &mut egui::Ui, v: &mut toml::Value) -> bool {
 }
 
 /// Saves a settings file on the `gui-settings` thread: the file's text with the changed values
-/// rewritten (comments kept), checked once more as the loader reads it, written atomically, the
-/// change audited, and the analysis files read again for the window.
+/// rewritten (comments kept), checked once more as the loader reads it, the analysis files it
+/// names loaded (for the window, and so that nothing is saved that the station could not load),
+/// written atomically, and the change audited.
 fn save_in_background<T>(app: &mut CubeqcApp, form: Form, path: PathBuf, old: T, new: T, station: Option<StationConfig>)
 where
     T: serde::Serialize + serde::de::DeserializeOwned + Send + 'static,
@@ -372,8 +373,11 @@ where
                 Err(e) => return Err(format!("{origin}: {e}")),
             };
             let edited = crate::config::edit_document(&text, &old, &new, &origin).map_err(|e| e.to_string())?;
-            // What is written must load: the same checks once more, on the text itself.
+            // What is written must load: the same checks once more, on the text itself, and the
+            // analysis files it names.
             T::parse_and_check(&edited, &origin).map_err(|e| e.to_string())?;
+            let (_, criteria, calibration) =
+                crate::station::controller::load_analysis_files(&files).map_err(|e| format!("not saved: {e}"))?;
             crate::config::write_atomic(&path, edited.as_bytes()).map_err(|e| format!("{origin}: {e}"))?;
             let changes = crate::config::changes(&old, &new).map_err(|e| e.to_string())?;
             let side = |f: fn(&Change) -> &String| {
@@ -384,8 +388,6 @@ where
                     db.audit(&who, AuditAction::SettingsChanged, &origin, &side(|c| &c.before), &side(|c| &c.after))
                 })
                 .map_err(|e| format!("saved, but the audit row was not written: {e}"))?;
-            let (_, criteria, calibration) = crate::station::controller::load_analysis_files(&files)
-                .map_err(|e| format!("saved, but the analysis files do not load: {e}"))?;
             Ok(Saved {
                 station,
                 criteria,
