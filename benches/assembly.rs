@@ -45,7 +45,7 @@ fn main() {
     let t = Instant::now();
     let lines = plan::check(&p, &inv, &model);
     let t_check = t.elapsed().as_secs_f64();
-    let random = plan::random_fill(&inv, shape, planes, model.cube_nominal_mm, 1).expect("random fill");
+    let random = plan::random_fill(&p, 1);
     let random_lines = plan::check(&random, &inv, &model);
     let mem_peak = peak_rss_mib().unwrap_or(f64::NAN);
 

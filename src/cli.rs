@@ -1063,7 +1063,7 @@ fn run_assembly(cmd: AssemblyCommand) -> anyhow::Result<ExitCode> {
             let k = plan::planes_for(inv.cubes.len(), plane, planes)?;
             let p = plan::plan(&inv.cubes, plane, k, model.cube_nominal_mm)?;
             let lines = plan::check(&p, &inv.cubes, &model);
-            let random = plan::random_fill(&inv.cubes, plane, k, model.cube_nominal_mm, seed)?;
+            let random = plan::random_fill(&p, seed);
             let random_lines = plan::check(&random, &inv.cubes, &model);
             output::write_plan(&out, &p, &inv.cubes, &lines, &inv.unplaced)?;
             print!("{}", output::summary(&p, &lines, &random_lines));

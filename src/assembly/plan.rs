@@ -194,21 +194,11 @@ pub fn plan(inv: &[InventoryCube], shape: PlaneShape, planes: usize, nominal_mm:
     Ok(plan)
 }
 
-/// The same cubes the planner would choose, placed at random (seeded): the comparison a plan must beat.
-pub fn random_fill(
-    inv: &[InventoryCube],
-    shape: PlaneShape,
-    planes: usize,
-    nominal_mm: f64,
-    seed: u64,
-) -> Result<Plan, PlanError> {
-    let needed = planes * shape.cols * shape.rows;
-    if inv.len() < needed {
-        return Err(PlanError::TooFew { available: inv.len(), planes, cols: shape.cols, rows: shape.rows, needed });
-    }
-    let (mut chosen, left_out) = choose(inv, needed, nominal_mm as f32);
-    chosen.shuffle(&mut ChaCha8Rng::seed_from_u64(seed));
-    Ok(Plan { shape, planes, grid: chosen, left_out })
+/// The cubes a plan chose, placed at random (seeded): the comparison the plan must beat.
+pub fn random_fill(plan: &Plan, seed: u64) -> Plan {
+    let mut grid = plan.grid.clone();
+    grid.shuffle(&mut ChaCha8Rng::seed_from_u64(seed));
+    Plan { grid, ..plan.clone() }
 }
 
 /// Every fibre line of a plan, checked: X lines (plane, row), then Y lines (plane, col), then Z
@@ -333,7 +323,11 @@ mod tests {
         let p = plan(&inv, shape, 1, 10.215).expect("plan");
         let lines = check(&p, &inv, &FibreModel::default());
         assert_eq!(passing(&lines), lines.len(), "rows of one family each");
-        let r = random_fill(&inv, shape, 1, 10.215, 3).expect("fill");
+        let r = random_fill(&p, 3);
+        let (mut a, mut b) = (r.grid.clone(), p.grid.clone());
+        a.sort_unstable();
+        b.sort_unstable();
+        assert_eq!(a, b, "the plan's cubes, placed elsewhere");
         let x_failing =
             check(&r, &inv, &FibreModel::default()).iter().filter(|l| l.axis == Axis::X && !l.check.pass).count();
         assert!(x_failing >= 6, "random fill mixes the families in most rows: {x_failing} of 8 fail");

@@ -541,6 +541,12 @@ impl eframe::App for EframeApp {
         self.app.show(ui);
     }
 
+    /// The screenshot tour neither keeps nor leaves the window's remembered state (folded
+    /// sections, scroll positions): its pictures are the same on every machine.
+    fn persist_egui_memory(&self) -> bool {
+        self.tour.is_none()
+    }
+
     fn save(&mut self, storage: &mut dyn eframe::Storage) {
         if self.tour.is_none() {
             eframe::set_value(storage, PREFS_KEY, &self.app.prefs);
@@ -576,6 +582,7 @@ pub fn run_native_with(opts: AppOptions, tour: Option<PathBuf>, auto_trigger: bo
                 prefs.auto_trigger = true;
             }
             let tour = tour.map(|dir| {
+                cc.egui_ctx.memory_mut(|m| *m = egui::Memory::default());
                 prefs.auto_trigger = true;
                 prefs.show_truth = true;
                 prefs.magnifier = false;

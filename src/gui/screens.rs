@@ -728,6 +728,8 @@ pub struct CalibrationView {
     spc_loaded: Option<(Instant, usize)>,
     spc_loading: Option<mpsc::Receiver<Result<Vec<[f64; 4]>, String>>>,
     pub spc_message: Option<String>,
+    /// Scroll the screen to the control chart on the next frame (the screenshot tour).
+    pub scroll_to_chart: bool,
     /// The drift log's rows as last read.
     drift: Option<Result<Vec<[f64; 4]>, String>>,
     drift_loaded: Option<Instant>,
@@ -739,11 +741,14 @@ const SPC_SUBGROUP: usize = 5;
 const SPC_BASELINE: usize = 20;
 
 /// A camera's control chart: means of consecutive subgroups of its corrected measurements, centre
-/// and limits from the first subgroups (the run's in-control baseline), Western Electric rules
-/// flagged. The measurements are read on a `gui-spc` thread.
+/// and limits from the calibration campaign (the first subgroups when the file has no baseline),
+/// Western Electric rules flagged. The measurements are read on a `gui-spc` thread.
 fn control_chart_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
     let v = &mut app.cal_view;
     v.spc_camera = v.spc_camera.clamp(1, 6);
+    if std::mem::take(&mut v.scroll_to_chart) {
+        ui.scroll_to_cursor(Some(egui::Align::TOP));
+    }
     ui.heading("Control chart");
     ui.horizontal(|ui| {
         for cam in 1..=6 {
@@ -813,10 +818,13 @@ fn control_chart_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
     let violations = crate::spc::western_electric(&means, limits);
     use egui_plot::{HLine, Line, Plot, PlotPoints, Points};
     Plot::new("spc").height(240.0).legend(egui_plot::Legend::default()).show(ui, |p| {
-        p.line(Line::new(
-            format!("{} mean of {SPC_SUBGROUP} (µm)", QUANTITIES[q]),
-            PlotPoints::from_iter(means.iter().enumerate().map(|(i, m)| [i as f64, *m])),
-        ));
+        p.line(
+            Line::new(
+                format!("{} mean of {SPC_SUBGROUP} (µm)", QUANTITIES[q]),
+                PlotPoints::from_iter(means.iter().enumerate().map(|(i, m)| [i as f64, *m])),
+            )
+            .color(Color32::from_rgb(90, 170, 255)),
+        );
         p.hline(HLine::new("centre", limits.centre).color(Color32::GRAY));
         for (k, name) in [(3.0, "±3σ"), (-3.0, "±3σ")] {
             p.hline(HLine::new(name, limits.centre + k * limits.sigma).color(Color32::from_rgb(220, 80, 60)));
@@ -1051,11 +1059,12 @@ pub struct Tour {
     admin: Option<mpsc::Receiver<Result<crate::station::access::Actor, String>>>,
 }
 
-const TOUR_SCREENS: [(Screen, &str); 6] = [
+const TOUR_SCREENS: [(Screen, &str); 7] = [
     (Screen::Live, "live"),
     (Screen::Reinspection, "reinspection"),
     (Screen::History, "history"),
     (Screen::Calibration, "calibration"),
+    (Screen::Calibration, "spc"),
     (Screen::Settings, "settings"),
     (Screen::Audit, "audit"),
 ];
@@ -1071,9 +1080,12 @@ fn tour_admin(app: &mut CubeqcApp) -> mpsc::Receiver<Result<crate::station::acce
     draft.hole.reinspect_mm = 0.18;
     app.settings.draft = Some(draft);
     if let Ok(mut v) = to_value(&app.cfg) {
-        let key = [Seg::Key("storage".into()), Seg::Key("save_all_images".into())];
-        if let Some(x) = value_at_mut(&mut v, &key) {
-            *x = toml::Value::Boolean(true);
+        let key = |a: &str, b: &str| [Seg::Key(a.into()), Seg::Key(b.into())];
+        if let Some(x) = value_at_mut(&mut v, &key("valve", "acceptable_deg")) {
+            *x = toml::Value::Integer(32);
+        }
+        if let Some(x) = value_at_mut(&mut v, &key("board", "port")) {
+            *x = toml::Value::String("/dev/serial/by-id/usb-Arduino_Uno-if00".into());
         }
         app.settings.station_draft = Some(v);
     }
@@ -1169,6 +1181,9 @@ impl Tour {
                 app.push(UiCommand::Show(screen));
                 if screen == Screen::Settings {
                     self.admin = Some(tour_admin(app));
+                }
+                if name == "spc" {
+                    app.cal_view.scroll_to_chart = true;
                 }
                 if screen == Screen::Reinspection {
                     self.select_pending = true;

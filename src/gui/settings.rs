@@ -316,8 +316,10 @@ fn value_form_ui(ui: &mut egui::Ui, id: &str, value: &mut toml::Value, leaves: &
     }
     ui.add_enabled_ui(enabled, |ui| {
         for (section, fields) in sections {
-            let title = if section.is_empty() { "station" } else { section };
-            egui::CollapsingHeader::new(RichText::new(title).strong()).id_salt((id, section)).default_open(true).show(
+            let title = if section.is_empty() { "general" } else { section };
+            // Long sections (the six camera sources, the arm's poses) start folded.
+            let open = fields.len() <= 12;
+            egui::CollapsingHeader::new(RichText::new(title).strong()).id_salt((id, section)).default_open(open).show(
                 ui,
                 |ui| {
                     egui::Grid::new((id, section, "grid")).num_columns(2).striped(true).show(ui, |ui| {

@@ -228,27 +228,28 @@ fn fix_robot_verdicts(tx: &Transaction) -> rusqlite::Result<()> {
     for (id, label, no_roll) in cubes {
         let records: Vec<FaceRecord> = {
             let mut st = tx.prepare(
-                "SELECT face, camera, status, COALESCE(reason, ''), orientation,
+                "SELECT face, camera, status, reason, orientation,
                    x_hole_mm, y_hole_mm, size_x_mm, size_y_mm, p_bump
                  FROM faces WHERE cube_id = ?1 AND (?2 = 0 OR camera <= 3) ORDER BY camera",
             )?;
             let rows = st.query_map(params![id, no_roll], |r| {
                 let status: String = r.get(2)?;
-                let reason: String = r.get(3)?;
-                let v: [Option<f64>; 5] = [r.get(5)?, r.get(6)?, r.get(7)?, r.get(8)?, r.get(9)?];
-                let result = match (status.as_str(), v) {
-                    ("ok", [Some(x), Some(y), Some(sx), Some(sy), p]) => Ok(crate::analysis::FaceMeasurement {
-                        x_hole_mm: x,
-                        y_hole_mm: y,
-                        size_x_mm: sx,
-                        size_y_mm: sy,
-                        p_bump: p.unwrap_or(0.0),
-                        orientation: r.get::<_, Option<u8>>(4)?.unwrap_or(0),
-                        ..Default::default()
-                    }),
-                    _ => Err(if reason.is_empty() { status } else { reason }),
+                let reason: Option<String> = r.get(3)?;
+                let v: [Option<f64>; 4] = [r.get(5)?, r.get(6)?, r.get(7)?, r.get(8)?];
+                let values = match v {
+                    [Some(x), Some(y), Some(sx), Some(sy)] => Some([x, y, sx, sy]),
+                    _ => None,
                 };
-                Ok(FaceRecord { face: r.get(0)?, camera: Some(r.get::<_, i64>(1)? as usize), result })
+                Ok(FaceRecord::from_stored(
+                    r.get(0)?,
+                    Some(r.get::<_, i64>(1)? as usize),
+                    &status,
+                    reason.as_deref(),
+                    r.get(4)?,
+                    values,
+                    r.get(9)?,
+                    None,
+                ))
             })?;
             rows.collect::<Result<_, _>>()?
         };
