@@ -52,13 +52,13 @@ fn register_font() {
     });
 }
 
-/// Draws into `path` (SVG by extension, else PNG) on a canvas of `size` pixels.
-fn render(
-    path: &Path,
-    size: (u32, u32),
-    draw: impl Fn(&DrawingArea<SVGBackend, Shift>) -> Result<(), String> + Copy,
-    draw_bitmap: impl Fn(&DrawingArea<BitMapBackend, Shift>) -> Result<(), String>,
-) -> Result<(), PlotError> {
+/// A picture that draws itself on any plotters backend (SVG text or an RGB bitmap).
+trait Drawing {
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), String>;
+}
+
+/// Draws `chart` into `path` (SVG by extension, else PNG) on a canvas of `size` pixels.
+fn render(path: &Path, size: (u32, u32), chart: &impl Drawing) -> Result<(), PlotError> {
     register_font();
     let name = path.display().to_string();
     let draw_err = |message: String| PlotError::Draw { path: name.clone(), message };
@@ -69,7 +69,7 @@ fn render(
         let mut text = String::new();
         {
             let root = SVGBackend::with_string(&mut text, size).into_drawing_area();
-            draw(&root).map_err(draw_err)?;
+            chart.draw(&root).map_err(draw_err)?;
             root.present().map_err(|e| draw_err(e.to_string()))?;
         }
         std::fs::write(&tmp, text).map_err(|e| write_err(e.to_string()))?;
@@ -77,7 +77,7 @@ fn render(
         let mut rgb = vec![0u8; (size.0 * size.1 * 3) as usize];
         {
             let root = BitMapBackend::with_buffer(&mut rgb, size).into_drawing_area();
-            draw_bitmap(&root).map_err(draw_err)?;
+            chart.draw(&root).map_err(draw_err)?;
             root.present().map_err(|e| draw_err(e.to_string()))?;
         }
         let img = image::RgbImage::from_raw(size.0, size.1, rgb).ok_or_else(|| write_err("canvas size".into()))?;
@@ -158,7 +158,13 @@ pub fn scatter_panels(panels: &[ScatterPanel], path: &Path) -> Result<(), PlotEr
         return Err(PlotError::Empty("no quantity to compare".into()));
     }
     let size = (1000, 300 * panels.len() as u32);
-    render(path, size, |r| scatter_into(r, panels), |r| scatter_into(r, panels))
+    struct Scatter<'a>(&'a [ScatterPanel]);
+    impl Drawing for Scatter<'_> {
+        fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), String> {
+            scatter_into(root, self.0)
+        }
+    }
+    render(path, size, &Scatter(panels))
 }
 
 fn histograms_into<DB: DrawingBackend>(
@@ -213,12 +219,13 @@ pub fn histograms(title: &str, x_label: &str, series: &[(&str, &[f64])], path: &
     if series.iter().all(|(_, v)| v.is_empty()) {
         return Err(PlotError::Empty(format!("{title}: no values")));
     }
-    render(
-        path,
-        (1000, 500),
-        |r| histograms_into(r, title, x_label, series),
-        |r| histograms_into(r, title, x_label, series),
-    )
+    struct Histograms<'a>(&'a str, &'a str, &'a [(&'a str, &'a [f64])]);
+    impl Drawing for Histograms<'_> {
+        fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), String> {
+            histograms_into(root, self.0, self.1, self.2)
+        }
+    }
+    render(path, (1000, 500), &Histograms(title, x_label, series))
 }
 
 fn lines_into<DB: DrawingBackend>(
@@ -264,12 +271,13 @@ pub fn lines(
     if series.iter().all(|s| s.points.is_empty()) {
         return Err(PlotError::Empty(format!("{title}: no points")));
     }
-    render(
-        path,
-        (1000, 560),
-        |r| lines_into(r, title, axes, y_range, series),
-        |r| lines_into(r, title, axes, y_range, series),
-    )
+    struct Lines<'a>(&'a str, (&'a str, &'a str), Option<(f64, f64)>, &'a [Series]);
+    impl Drawing for Lines<'_> {
+        fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), String> {
+            lines_into(root, self.0, self.1, self.2, self.3)
+        }
+    }
+    render(path, (1000, 560), &Lines(title, axes, y_range, series))
 }
 
 #[cfg(test)]

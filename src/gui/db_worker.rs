@@ -153,48 +153,51 @@ fn answer(path: &std::path::Path, db: &mut Option<Database>, q: Query) -> Answer
             Err(e) => Err(e.to_string()),
         },
     };
+    match conn.and_then(|d| ask(d, &q)) {
+        Ok(a) => a,
+        Err(e) => {
+            *db = None;
+            failure(&q, e)
+        }
+    }
+}
+
+/// A query answered from the database; Err is the database's message.
+fn ask(d: &Database, q: &Query) -> Result<Answer, String> {
     let s = |e: crate::station::db::DbError| e.to_string();
-    let out = match (&q, conn) {
-        (Query::ReviewQueue { filter, selected }, Ok(d)) => Answer::ReviewQueue((|| {
+    Ok(match q {
+        Query::ReviewQueue { filter, selected } => {
             let rows = d.reinspection_queue(filter).map_err(s)?;
             let waiting = d.remeasure_queue().map_err(s)?.len();
             let looks = match selected {
                 Some(label) => d.remeasurements(label).map_err(s)?,
                 None => Vec::new(),
             };
-            Ok((rows, waiting, looks))
-        })()),
-        (Query::Cube { label }, Ok(d)) => Answer::Cube {
+            Answer::ReviewQueue(Ok((rows, waiting, looks)))
+        }
+        Query::Cube { label } => Answer::Cube {
             label: label.clone(),
-            result: d.cube_faces(label).map_err(s).and_then(|f| Ok((f, d.decisions(label).map_err(s)?))),
+            result: Ok((d.cube_faces(label).map_err(s)?, d.decisions(label).map_err(s)?)),
         },
-        (Query::Runs, Ok(d)) => Answer::Runs(d.runs().map_err(s)),
-        (Query::ExportRun { run, path }, Ok(d)) => {
+        Query::Runs => Answer::Runs(Ok(d.runs().map_err(s)?)),
+        Query::ExportRun { run, path } => {
             if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
                 let _ = std::fs::create_dir_all(dir);
             }
-            Answer::Exported(match d.export_run_csv(*run, path) {
-                Ok(n) => format!("run {run}: {n} rows written to {}", path.display()),
-                Err(e) => e.to_string(),
-            })
+            let n = d.export_run_csv(*run, path).map_err(s)?;
+            Answer::Exported(format!("run {run}: {n} rows written to {}", path.display()))
         }
-        (q, Err(e)) => match q {
-            Query::ReviewQueue { .. } => Answer::ReviewQueue(Err(e)),
-            Query::Cube { label } => Answer::Cube { label: label.clone(), result: Err(e) },
-            Query::Runs => Answer::Runs(Err(e)),
-            Query::ExportRun { .. } => Answer::Exported(e),
-        },
-    };
-    let failed = match &out {
-        Answer::ReviewQueue(r) => r.is_err(),
-        Answer::Cube { result, .. } => result.is_err(),
-        Answer::Runs(r) => r.is_err(),
-        Answer::Exported(_) => false,
-    };
-    if failed {
-        *db = None;
+    })
+}
+
+/// The answer of a query the database could not answer.
+fn failure(q: &Query, e: String) -> Answer {
+    match q {
+        Query::ReviewQueue { .. } => Answer::ReviewQueue(Err(e)),
+        Query::Cube { label } => Answer::Cube { label: label.clone(), result: Err(e) },
+        Query::Runs => Answer::Runs(Err(e)),
+        Query::ExportRun { .. } => Answer::Exported(e),
     }
-    out
 }
 
 #[cfg(test)]
