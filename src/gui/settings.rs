@@ -375,12 +375,20 @@ where
                 Err(e) => return Err(format!("{origin}: {e}")),
             };
             let edited = crate::config::edit_document(&text, &old, &new, &origin).map_err(|e| e.to_string())?;
-            // What is written must load: the same checks once more, on the text itself, and the
-            // analysis files it names.
+            // What is written must load: the same checks once more, on the text itself, and (a
+            // station configuration) the analysis files it names.
             T::parse_and_check(&edited, &origin).map_err(|e| e.to_string())?;
-            let (_, criteria, calibration) =
-                crate::station::controller::load_analysis_files(&files).map_err(|e| format!("not saved: {e}"))?;
+            let load = || crate::station::controller::load_analysis_files(&files);
+            let checked = match &station {
+                Some(_) => Some(load().map_err(|e| format!("not saved: {e}"))?),
+                None => None,
+            };
             crate::config::write_atomic(&path, edited.as_bytes()).map_err(|e| format!("{origin}: {e}"))?;
+            // The criteria file just written is one of the analysis files: read after the write.
+            let (_, criteria, calibration) = match checked {
+                Some(files) => files,
+                None => load().map_err(|e| format!("saved, but the analysis files do not load: {e}"))?,
+            };
             let changes = crate::config::changes(&old, &new).map_err(|e| e.to_string())?;
             let side = |f: fn(&Change) -> &String| {
                 changes.iter().map(|c| format!("{} = {}", c.key, f(c))).collect::<Vec<_>>().join("; ")
