@@ -54,6 +54,13 @@ fn sign_in(h: &mut Harness<'_, CubeqcApp>, db: &Path, name: &str, role: Role, pa
     wait(h, "the session", |a| a.session.actor.role == role);
 }
 
+/// Sets a `[hole]` value of the criteria form's draft, as typing it would.
+fn set_criteria(h: &mut Harness<'_, CubeqcApp>, key: &str, value: f64) {
+    use cubeqc::config::{value_at_mut, Seg};
+    let draft = h.state_mut().settings.criteria.draft.as_mut().expect("the form is open");
+    *value_at_mut(draft, &[Seg::Key("hole".into()), Seg::Key(key.into())]).unwrap() = toml::Value::Float(value);
+}
+
 fn harness(app: CubeqcApp) -> Harness<'static, CubeqcApp> {
     Harness::builder().with_size([1600.0, 1000.0]).build_ui_state(|ui, app: &mut CubeqcApp| app.show(ui), app)
 }
@@ -245,14 +252,17 @@ fn the_criteria_form_checks_on_the_spot_and_an_admin_saves_it_audited() {
     h.get_by_label("Edit criteria").click();
     h.step();
     h.get_by_label("Changing the criteria needs an admin (or higher): sign in as one");
-    assert!(h.state().settings.draft.is_none());
+    assert!(h.state().settings.criteria.draft.is_none());
 
     sign_in(&mut h, &db, "admin1", Role::Admin, "admin-one-pw");
     h.get_by_label("Edit criteria").click();
     h.step();
-    assert!(h.state().settings.draft.is_some());
+    assert!(h.state().settings.criteria.draft.is_some());
+    h.step();
+    // Every key of the file is a field, the category cuts' elements too.
+    h.get_by_label("x_face_cuts_mm[1]");
     // A value the loader would refuse: refused on the spot with the loader's message.
-    h.state_mut().settings.draft.as_mut().unwrap().hole.reinspect_mm = 0.3;
+    set_criteria(&mut h, "reinspect_mm", 0.3);
     h.step();
     h.step();
     let expected = format!("{}: hole.reinspect_mm = 0.3: must not exceed hole.defect_mm", criteria.display());
@@ -262,12 +272,12 @@ fn the_criteria_form_checks_on_the_spot_and_an_admin_saves_it_audited() {
     h.step();
     assert_eq!(std::fs::read_to_string(&criteria).unwrap(), before, "nothing saved");
     // A valid change: its diff, saved atomically, the window's criteria updated, the change audited.
-    h.state_mut().settings.draft.as_mut().unwrap().hole.reinspect_mm = 0.18;
+    set_criteria(&mut h, "reinspect_mm", 0.18);
     h.step();
     h.step();
     h.get_by_label("hole.reinspect_mm: 0.19 → 0.18");
     h.get_by_label("Save criteria").click();
-    wait(&mut h, "the save", |a| a.settings.settings_message.as_deref().is_some_and(|m| m.starts_with("saved to ")));
+    wait(&mut h, "the save", |a| a.settings.criteria.message.as_deref().is_some_and(|m| m.starts_with("saved to ")));
     let saved = cubeqc::classify::Criteria::load(&criteria).unwrap();
     assert_eq!(saved.hole.reinspect_mm, 0.18);
     assert_eq!(h.state().criteria.hole.reinspect_mm, 0.18);
@@ -306,13 +316,13 @@ fn the_station_form_refuses_what_the_loader_refuses_and_a_save_reloads_the_runni
     h.get_by_label("Edit station configuration").click();
     h.step();
     h.get_by_label("Changing the station configuration needs an admin (or higher): sign in as one");
-    assert!(h.state().settings.station_draft.is_none());
+    assert!(h.state().settings.station.draft.is_none());
     sign_in(&mut h, &db, "admin1", Role::Admin, "admin-one-pw");
     h.get_by_label("Edit station configuration").click();
     h.step();
     let key = |section: &str, name: &str| [Seg::Key(section.into()), Seg::Key(name.into())];
     let set = |h: &mut Harness<'_, CubeqcApp>, k: [Seg; 2], v: toml::Value| {
-        let draft = h.state_mut().settings.station_draft.as_mut().expect("the form is open");
+        let draft = h.state_mut().settings.station.draft.as_mut().expect("the form is open");
         *value_at_mut(draft, &k).unwrap() = v;
         h.step();
         h.step();
@@ -332,8 +342,8 @@ fn the_station_form_refuses_what_the_loader_refuses_and_a_save_reloads_the_runni
     let missing = dir.path().join("missing-calibration.toml");
     set(&mut h, key("analysis", "calibration"), toml::Value::String(missing.display().to_string()));
     h.get_by_label("Save station configuration").click();
-    wait(&mut h, "the refusal", |a| a.settings.station_message.is_some());
-    let m = h.state().settings.station_message.clone().unwrap();
+    wait(&mut h, "the refusal", |a| a.settings.station.message.is_some());
+    let m = h.state().settings.station.message.clone().unwrap();
     assert!(m.starts_with("not saved: ") && m.contains("missing-calibration.toml"), "{m}");
     assert_eq!(std::fs::read_to_string(&station).unwrap(), before, "nothing saved");
     let calibration = h.state().cfg.analysis.calibration.display().to_string();
@@ -341,10 +351,10 @@ fn the_station_form_refuses_what_the_loader_refuses_and_a_save_reloads_the_runni
     h.get_by_label("valve.acceptable_deg: 30 → 35");
     h.get_by_label("sim.speed: 4.0 → 2.0");
     h.get_by_label("a restart takes on: sim.speed");
-    h.state_mut().settings.station_message = None; // the refusal above, read
+    h.state_mut().settings.station.message = None; // the refusal above, read
     h.get_by_label("Save station configuration").click();
-    wait(&mut h, "the save", |a| a.settings.station_message.is_some());
-    let m = h.state().settings.station_message.clone().unwrap();
+    wait(&mut h, "the save", |a| a.settings.station.message.is_some());
+    let m = h.state().settings.station.message.clone().unwrap();
     assert!(m.starts_with("saved to "), "{m}");
     let saved = StationConfig::load(&station).unwrap();
     assert_eq!((saved.valve.acceptable_deg, saved.sim.speed), (35, 2.0));

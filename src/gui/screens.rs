@@ -1076,18 +1076,21 @@ const TOUR_SCREENS: [(Screen, &str); 7] = [
 fn tour_admin(app: &mut CubeqcApp) -> mpsc::Receiver<Result<crate::station::access::Actor, String>> {
     use crate::config::{to_value, value_at_mut, Seg};
     use crate::station::access::{hash_password, Actor};
-    let mut draft = app.criteria.clone();
-    draft.hole.reinspect_mm = 0.18;
-    app.settings.draft = Some(draft);
+    let key = |a: &str, b: &str| [Seg::Key(a.into()), Seg::Key(b.into())];
+    if let Ok(mut v) = to_value(&app.criteria) {
+        if let Some(x) = value_at_mut(&mut v, &key("hole", "reinspect_mm")) {
+            *x = toml::Value::Float(0.18);
+        }
+        app.settings.criteria.draft = Some(v);
+    }
     if let Ok(mut v) = to_value(&app.cfg) {
-        let key = |a: &str, b: &str| [Seg::Key(a.into()), Seg::Key(b.into())];
         if let Some(x) = value_at_mut(&mut v, &key("valve", "acceptable_deg")) {
             *x = toml::Value::Integer(32);
         }
         if let Some(x) = value_at_mut(&mut v, &key("board", "port")) {
             *x = toml::Value::String("/dev/serial/by-id/usb-Arduino_Uno-if00".into());
         }
-        app.settings.station_draft = Some(v);
+        app.settings.station.draft = Some(v);
     }
     let (path, first) = (app.db_path.clone(), app.review.rows.first().map(|r| r.label.clone()));
     let (tx, rx) = mpsc::channel();

@@ -19,30 +19,44 @@ use std::time::Duration;
 
 #[derive(Default)]
 pub struct SettingsState {
-    /// The criteria being edited (admins), checked on every change with the loader's checks.
-    pub draft: Option<Criteria>,
-    pub draft_check: Option<Result<(), String>>,
-    pub draft_diff: Vec<Change>,
-    checked_for: Option<Criteria>,
-    pub settings_message: Option<String>,
-    /// The station configuration being edited (admins), as a tree of values.
-    pub station_draft: Option<toml::Value>,
-    /// The draft as the loader reads it, or the loader's message.
-    pub station_check: Option<Result<StationConfig, String>>,
-    pub station_diff: Vec<Change>,
-    station_checked_for: Option<toml::Value>,
+    pub criteria: SettingsForm<Criteria>,
+    pub station: SettingsForm<StationConfig>,
     /// What the configuration file holds since the last save (the station runs `app.cfg`, which
     /// differs from it in the keys that wait for a restart).
     pub station_saved: Option<StationConfig>,
-    /// The configuration shown when nobody edits: rendered once per change.
-    station_view: Option<(toml::Value, Vec<Leaf>)>,
-    pub station_message: Option<String>,
     /// A save in progress on the `gui-settings` thread, and its form.
     saving: Option<mpsc::Receiver<Result<Saved, String>>>,
     saving_form: Option<Form>,
     pub batch_dir: String,
     batch: Option<BatchJob>,
     pub batch_message: Option<String>,
+}
+
+/// One settings file as a form: every key a field, read-only until an admin edits a draft, which
+/// is checked on every change as the loader reads the file.
+pub struct SettingsForm<T> {
+    /// The draft being edited, as a tree of values.
+    pub draft: Option<toml::Value>,
+    /// The draft as the loader reads it, or the loader's message.
+    pub check: Option<Result<T, String>>,
+    pub diff: Vec<Change>,
+    checked_for: Option<toml::Value>,
+    /// The values shown when nobody edits, rendered once per change.
+    view: Option<(toml::Value, Vec<Leaf>)>,
+    pub message: Option<String>,
+}
+
+impl<T> Default for SettingsForm<T> {
+    fn default() -> Self {
+        Self { draft: None, check: None, diff: Vec::new(), checked_for: None, view: None, message: None }
+    }
+}
+
+impl<T> SettingsForm<T> {
+    /// After a save: back to the read-only view of what was saved.
+    fn close(&mut self) {
+        (self.draft, self.checked_for, self.view) = (None, None, None);
+    }
 }
 
 struct BatchJob {
@@ -112,73 +126,118 @@ fn criteria_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
         }
     });
     ui.label(RichText::new(format!("from {}", app.cfg.analysis.criteria.display())).weak());
-    criteria_form_ui(app, ui);
+    let text = FormText {
+        id: "criteria_form",
+        noun: "criteria",
+        origin: app.cfg.analysis.criteria.display().to_string(),
+        view: false,
+    };
+    let saving = app.settings.saving.is_some();
+    let form = &mut app.settings.criteria;
+    if let Some(new) = form_ui(ui, text, form, &app.criteria, &app.session, saving, |_| None) {
+        let path = app.cfg.analysis.criteria.clone();
+        save_in_background(app, Form::Criteria, path, app.criteria.clone(), new, None);
+    }
 }
 
-/// The criteria as a form: admins edit a copy, checked on the spot with the loader's own checks,
-/// see the diff, and save it.
-fn criteria_form_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
-    let Some(mut draft) = app.settings.draft.clone() else {
-        if ui.button("Edit criteria").clicked() {
-            match app.session.refuse(Role::Admin, "Changing the criteria") {
-                Some(why) => app.settings.settings_message = Some(why),
-                None => {
-                    app.settings.draft = Some(app.criteria.clone());
-                    app.settings.settings_message = None;
-                }
+/// What a form is about, for its buttons and refusals.
+struct FormText<'a> {
+    id: &'a str,
+    /// "criteria", "station configuration".
+    noun: &'a str,
+    /// The file the form saves to (the loader's messages name it).
+    origin: String,
+    /// Show the values read-only when nobody edits (the criteria have their summary instead).
+    view: bool,
+}
+
+/// A settings form: the read-only values (or nothing) and Edit, refused below an admin; while
+/// editing, the loader's message or the diff, Save and Cancel above the fields (so they stay in
+/// view). Returns the checked, changed value when Save was clicked by an admin.
+fn form_ui<T>(
+    ui: &mut egui::Ui,
+    text: FormText,
+    form: &mut SettingsForm<T>,
+    saved: &T,
+    session: &super::session::Session,
+    saving: bool,
+    note: impl Fn(&[Change]) -> Option<String>,
+) -> Option<T>
+where
+    T: Checked + serde::Serialize + Clone,
+{
+    let action = format!("Changing the {}", text.noun);
+    let Some(mut draft) = form.draft.take() else {
+        if ui.button(format!("Edit {}", text.noun)).clicked() {
+            match session.refuse(Role::Admin, &action) {
+                Some(why) => form.message = Some(why),
+                None => match crate::config::to_value(saved) {
+                    Ok(v) => {
+                        form.draft = Some(v);
+                        form.message = None;
+                    }
+                    Err(e) => form.message = Some(e.to_string()),
+                },
             }
         }
-        if let Some(m) = &app.settings.settings_message {
+        if let Some(m) = &form.message {
             ui.label(m);
         }
-        return;
+        if text.view {
+            if form.view.is_none() {
+                form.view = crate::config::to_value(saved).ok().map(|v| {
+                    let leaves = crate::config::leaves(&v);
+                    (v, leaves)
+                });
+            }
+            if let Some((v, leaves)) = form.view.as_mut() {
+                value_form_ui(ui, &format!("{}_view", text.id), v, leaves, false);
+            }
+        }
+        return None;
     };
-    egui::Grid::new("criteria_form").num_columns(2).show(ui, |ui| {
-        let row = |ui: &mut egui::Ui, name: &str, v: &mut f64| {
-            ui.label(name);
-            ui.add(egui::DragValue::new(v).speed(0.001).fixed_decimals(3));
-            ui.end_row();
+    if form.checked_for.as_ref() != Some(&draft) {
+        // The loader's own path: the text it would read, parsed and checked.
+        let check = toml::to_string(&draft)
+            .map_err(|e| e.to_string())
+            .and_then(|t| T::parse_and_check(&t, &text.origin).map_err(|e| e.to_string()));
+        form.diff = match &check {
+            Ok(new) => crate::config::changes(saved, new).unwrap_or_default(),
+            Err(_) => Vec::new(),
         };
-        row(ui, "hole.nominal_mm", &mut draft.hole.nominal_mm);
-        row(ui, "hole.reinspect_mm", &mut draft.hole.reinspect_mm);
-        row(ui, "hole.defect_mm", &mut draft.hole.defect_mm);
-        row(ui, "size.nominal_mm", &mut draft.size.nominal_mm);
-        row(ui, "size.reinspect_mm", &mut draft.size.reinspect_mm);
-        row(ui, "bump.reinspect", &mut draft.bump.reinspect);
-        row(ui, "bump.defect", &mut draft.bump.defect);
-        row(ui, "categories.xy_limit_mm", &mut draft.categories.xy_limit_mm);
-    });
-    if app.settings.checked_for.as_ref() != Some(&draft) {
-        let origin = app.cfg.analysis.criteria.display().to_string();
-        app.settings.draft_check = Some(draft.validate(&origin).map_err(|e| e.to_string()));
-        app.settings.draft_diff = crate::config::changes(&app.criteria, &draft).unwrap_or_default();
-        app.settings.checked_for = Some(draft.clone());
+        form.check = Some(check);
+        form.checked_for = Some(draft.clone());
     }
-    let error = app.settings.draft_check.as_ref().and_then(|c| c.as_ref().err());
-    check_ui(ui, error.map(String::as_str), &app.settings.draft_diff);
-    let valid = matches!(app.settings.draft_check, Some(Ok(()))) && !app.settings.draft_diff.is_empty();
+    let error = form.check.as_ref().and_then(|c| c.as_ref().err());
+    check_ui(ui, error.map(String::as_str), &form.diff);
+    if let Some(n) = note(&form.diff) {
+        ui.label(RichText::new(n).weak());
+    }
+    let new = form.check.as_ref().and_then(|c| c.as_ref().ok()).filter(|_| !form.diff.is_empty()).cloned();
+    let (mut keep, mut save) = (true, None);
     ui.horizontal(|ui| {
-        if ui.add_enabled(valid && app.settings.saving.is_none(), egui::Button::new("Save criteria")).clicked() {
-            match app.session.refuse(Role::Admin, "Changing the criteria") {
-                Some(why) => app.settings.settings_message = Some(why),
-                None => {
-                    let path = app.cfg.analysis.criteria.clone();
-                    save_in_background(app, Form::Criteria, path, app.criteria.clone(), draft.clone(), None);
-                }
+        let button = egui::Button::new(format!("Save {}", text.noun));
+        if ui.add_enabled(new.is_some() && !saving, button).clicked() {
+            match session.refuse(Role::Admin, &action) {
+                Some(why) => form.message = Some(why),
+                None => save = new.clone(),
             }
         }
         if ui.button("Cancel").clicked() {
-            app.settings.draft = None;
-            app.settings.checked_for = None;
-            return;
-        }
-        if app.settings.draft.is_some() {
-            app.settings.draft = Some(draft);
+            keep = false;
         }
     });
-    if let Some(m) = &app.settings.settings_message {
+    if let Some(m) = &form.message {
         ui.label(m);
     }
+    let leaves = crate::config::leaves(&draft);
+    value_form_ui(ui, text.id, &mut draft, &leaves, true);
+    if keep {
+        form.draft = Some(draft);
+    } else {
+        form.checked_for = None;
+    }
+    save
 }
 
 /// The loader's message, or the diff (`key: before → after`).
@@ -219,83 +278,21 @@ fn station_form_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
             list(restart)
         ));
     }
-    let Some(mut draft) = app.settings.station_draft.take() else {
-        if ui.button("Edit station configuration").clicked() {
-            match app.session.refuse(Role::Admin, "Changing the station configuration") {
-                Some(why) => app.settings.station_message = Some(why),
-                None => match crate::config::to_value(&saved) {
-                    Ok(v) => {
-                        app.settings.station_draft = Some(v);
-                        app.settings.station_message = None;
-                    }
-                    Err(e) => app.settings.station_message = Some(e.to_string()),
-                },
-            }
-        }
-        if let Some(m) = &app.settings.station_message {
-            ui.label(m);
-        }
-        if app.settings.station_view.is_none() {
-            app.settings.station_view = crate::config::to_value(&saved).ok().map(|v| {
-                let leaves = crate::config::leaves(&v);
-                (v, leaves)
-            });
-        }
-        if let Some((mut v, leaves)) = app.settings.station_view.take() {
-            value_form_ui(ui, "station_view", &mut v, &leaves, false);
-            app.settings.station_view = Some((v, leaves));
-        }
-        return;
+    let text = FormText {
+        id: "station_form",
+        noun: "station configuration",
+        origin: app.config_path.display().to_string(),
+        view: true,
     };
-    let origin = app.config_path.display().to_string();
-    if app.settings.station_checked_for.as_ref() != Some(&draft) {
-        // The loader's own path: the text it would read, parsed and checked.
-        let check = toml::to_string(&draft)
-            .map_err(|e| e.to_string())
-            .and_then(|text| StationConfig::parse_and_check(&text, &origin).map_err(|e| e.to_string()));
-        app.settings.station_diff = match &check {
-            Ok(new) => crate::config::changes(&saved, new).unwrap_or_default(),
-            Err(_) => Vec::new(),
-        };
-        app.settings.station_check = Some(check);
-        app.settings.station_checked_for = Some(draft.clone());
-    }
-    let error = app.settings.station_check.as_ref().and_then(|c| c.as_ref().err());
-    check_ui(ui, error.map(String::as_str), &app.settings.station_diff);
-    let live: Vec<&str> =
-        app.settings.station_diff.iter().map(|c| c.key.as_str()).filter(|k| !StationConfig::is_live_key(k)).collect();
-    if !live.is_empty() {
-        ui.label(RichText::new(format!("a restart takes on: {}", live.join(", "))).weak());
-    }
-    let new = app.settings.station_check.as_ref().and_then(|c| c.as_ref().ok()).cloned();
-    let valid = new.is_some() && !app.settings.station_diff.is_empty();
-    let mut keep = true;
-    ui.horizontal(|ui| {
-        let save = egui::Button::new("Save station configuration");
-        if ui.add_enabled(valid && app.settings.saving.is_none(), save).clicked() {
-            match (app.session.refuse(Role::Admin, "Changing the station configuration"), new) {
-                (Some(why), _) => app.settings.station_message = Some(why),
-                (None, Some(new)) => {
-                    let path = app.config_path.clone();
-                    save_in_background(app, Form::Station, path, saved.clone(), new.clone(), Some(new));
-                }
-                (None, None) => {}
-            }
-        }
-        if ui.button("Cancel").clicked() {
-            keep = false;
-        }
-    });
-    // The fields below the check and the buttons: the diff and Save stay in view.
-    if let Some(m) = &app.settings.station_message {
-        ui.label(m);
-    }
-    let leaves = crate::config::leaves(&draft);
-    value_form_ui(ui, "station_form", &mut draft, &leaves, true);
-    if keep {
-        app.settings.station_draft = Some(draft);
-    } else {
-        app.settings.station_checked_for = None;
+    let restart = |diff: &[Change]| {
+        let keys: Vec<&str> = diff.iter().map(|c| c.key.as_str()).filter(|k| !StationConfig::is_live_key(k)).collect();
+        (!keys.is_empty()).then(|| format!("a restart takes on: {}", keys.join(", ")))
+    };
+    let saving = app.settings.saving.is_some();
+    let form = &mut app.settings.station;
+    if let Some(new) = form_ui(ui, text, form, &saved, &app.session, saving, restart) {
+        let path = app.config_path.clone();
+        save_in_background(app, Form::Station, path, saved, new.clone(), Some(new));
     }
 }
 
@@ -415,8 +412,8 @@ where
         Err(e) => Some(format!("settings thread did not start: {e}")),
     };
     let target = match form {
-        Form::Criteria => &mut app.settings.settings_message,
-        Form::Station => &mut app.settings.station_message,
+        Form::Criteria => &mut app.settings.criteria.message,
+        Form::Station => &mut app.settings.station.message,
     };
     *target = message;
     app.settings.saving_form = Some(form);
@@ -453,14 +450,11 @@ fn poll_save(app: &mut CubeqcApp) {
                 Some(new) => {
                     app.cfg.apply_live(new);
                     app.settings.station_saved = Some(new.clone());
-                    app.settings.station_draft = None;
-                    app.settings.station_checked_for = None;
-                    app.settings.station_view = None;
+                    app.settings.station.close();
                     new.clone()
                 }
                 None => {
-                    app.settings.draft = None;
-                    app.settings.checked_for = None;
+                    app.settings.criteria.close();
                     app.settings.station_saved.clone().unwrap_or_else(|| app.cfg.clone())
                 }
             };
@@ -477,8 +471,8 @@ fn poll_save(app: &mut CubeqcApp) {
         Err(e) => e,
     };
     match form {
-        Form::Criteria => app.settings.settings_message = Some(message),
-        Form::Station => app.settings.station_message = Some(message),
+        Form::Criteria => app.settings.criteria.message = Some(message),
+        Form::Station => app.settings.station.message = Some(message),
     }
 }
 
