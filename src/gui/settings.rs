@@ -341,7 +341,11 @@ fn leaf_ui(ui: &mut egui::Ui, v: &mut toml::Value) -> bool {
     match v {
         toml::Value::Boolean(b) => ui.checkbox(b, "").changed(),
         toml::Value::Integer(i) => ui.add(egui::DragValue::new(i)).changed(),
-        toml::Value::Float(f) => ui.add(egui::DragValue::new(f).speed(0.01).max_decimals(6)).changed(),
+        toml::Value::Float(f) => {
+            // A thousandth of the value per pixel dragged (criteria in mm move by µm); typed exactly.
+            let speed = f.abs().max(0.01) * 1e-3;
+            ui.add(egui::DragValue::new(f).speed(speed).max_decimals(6)).changed()
+        }
         toml::Value::String(s) => ui.add(egui::TextEdit::singleline(s).desired_width(280.0)).changed(),
         other => {
             ui.label(other.to_string());
