@@ -149,22 +149,22 @@ impl Change {
     }
 }
 
+/// The leaves whose values differ between trees `a` and `b`: those of `b` in its order, then
+/// those of `a` that `b` no longer has (array elements that went away).
+fn changed_leaves(a: &toml::Value, b: &toml::Value) -> Vec<Leaf> {
+    let mut out: Vec<Leaf> = leaves(b).into_iter().filter(|l| value_at(a, &l.path) != value_at(b, &l.path)).collect();
+    out.extend(leaves(a).into_iter().filter(|l| value_at(b, &l.path).is_none()));
+    out
+}
+
 /// The leaves that differ between `old` and `new` (values written as in TOML).
 pub fn changes<T: serde::Serialize>(old: &T, new: &T) -> Result<Vec<Change>, ConfigError> {
     let (a, b) = (to_value(old)?, to_value(new)?);
     let text = |v: Option<&toml::Value>| v.map(|v| v.to_string()).unwrap_or_else(|| "(none)".into());
-    let mut out: Vec<Change> = leaves(&b)
+    Ok(changed_leaves(&a, &b)
         .into_iter()
-        .filter(|l| value_at(&a, &l.path) != value_at(&b, &l.path))
         .map(|l| Change { before: text(value_at(&a, &l.path)), after: text(value_at(&b, &l.path)), key: l.name })
-        .collect();
-    // Array elements that went away.
-    for l in leaves(&a) {
-        if value_at(&b, &l.path).is_none() {
-            out.push(Change { before: text(value_at(&a, &l.path)), after: "(none)".into(), key: l.name });
-        }
-    }
-    Ok(out)
+        .collect())
 }
 
 /// The text of a settings file with the values that differ between `old` and `new` rewritten, and
@@ -177,10 +177,7 @@ pub fn edit_document<T: serde::Serialize>(text: &str, old: &T, new: &T, origin: 
     let (a, b) = (to_value(old)?, to_value(new)?);
     // The items to rewrite: each changed leaf's path up to its first array index.
     let mut items: Vec<Vec<String>> = Vec::new();
-    for l in leaves(&b).into_iter().chain(leaves(&a)) {
-        if value_at(&a, &l.path) == value_at(&b, &l.path) {
-            continue;
-        }
+    for l in changed_leaves(&a, &b) {
         let keys: Vec<String> = l
             .path
             .iter()

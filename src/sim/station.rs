@@ -180,7 +180,7 @@ impl World {
         }
         let index = self.loaded;
         self.loaded += 1;
-        let id = format!("sim{:05}", index + 1);
+        let id = sim_cube_id(index);
         let spec = CubeSpec::sample(id, &self.cfg.population, &self.cfg.defects, &mut self.population);
         let views = place_cube(platform, &mut self.population);
         self.sampled.insert(spec.id.clone(), (index, spec.clone()));
@@ -203,7 +203,8 @@ impl World {
         self.put(platform, SimCube { index, pass: self.reloads, spec, views, rolled: None })
     }
 
-    /// Cube `id` (`simNNNNN`) as the population draws it, from the start of the seed's sequence.
+    /// Cube `id` (see [`sim_cube_id`]) as the population draws it, from the start of the seed's
+    /// sequence.
     fn draw_again(&self, id: &str) -> Option<(usize, CubeSpec)> {
         let index = id.strip_prefix("sim")?.parse::<usize>().ok()?.checked_sub(1)?;
         // Far beyond any run, and the draw is linear in the index.
@@ -212,8 +213,7 @@ impl World {
         }
         let mut population = population_rng(self.seed);
         for i in 0..=index {
-            let spec =
-                CubeSpec::sample(format!("sim{:05}", i + 1), &self.cfg.population, &self.cfg.defects, &mut population);
+            let spec = CubeSpec::sample(sim_cube_id(i), &self.cfg.population, &self.cfg.defects, &mut population);
             place_cube(1, &mut population);
             if i == index {
                 return Some((index, spec));
@@ -352,6 +352,11 @@ impl World {
 
 /// Whether cube `index` of the population of `seed` rolls between the imaging points: one draw per
 /// cube, keyed by its index (not by the order of draws, so the run's history does not matter).
+/// The id of the population's cube `index` (0-based): `sim00001` for the first.
+fn sim_cube_id(index: usize) -> String {
+    format!("sim{:05}", index + 1)
+}
+
 /// The sequence the population of cubes is drawn from.
 fn population_rng(seed: u64) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(mix_seed(&[seed, 0x57A7]))

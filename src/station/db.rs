@@ -235,18 +235,13 @@ fn fix_robot_verdicts(tx: &Transaction) -> rusqlite::Result<()> {
             let rows = st.query_map(params![id, no_roll], |r| {
                 let status: String = r.get(2)?;
                 let reason: Option<String> = r.get(3)?;
-                let v: [Option<f64>; 4] = [r.get(5)?, r.get(6)?, r.get(7)?, r.get(8)?];
-                let values = match v {
-                    [Some(x), Some(y), Some(sx), Some(sy)] => Some([x, y, sx, sy]),
-                    _ => None,
-                };
                 Ok(FaceRecord::from_stored(
                     r.get(0)?,
                     Some(r.get::<_, i64>(1)? as usize),
                     &status,
                     reason.as_deref(),
                     r.get(4)?,
-                    values,
+                    quad_at(r, 5)?,
                     r.get(9)?,
                     None,
                 ))
