@@ -24,9 +24,8 @@ pub struct SettingsState {
     /// What the configuration file holds since the last save (the station runs `app.cfg`, which
     /// differs from it in the keys that wait for a restart).
     pub station_saved: Option<StationConfig>,
-    /// A save in progress on the `gui-settings` thread, and its form.
-    saving: Option<mpsc::Receiver<Result<Saved, String>>>,
-    saving_form: Option<Form>,
+    /// A save in progress on the `gui-settings` thread: its form, and then its outcome.
+    saving: Option<mpsc::Receiver<(Form, Result<Saved, String>)>>,
     pub batch_dir: String,
     batch: Option<BatchJob>,
     pub batch_message: Option<String>,
@@ -49,6 +48,16 @@ pub struct SettingsForm<T> {
 impl<T> Default for SettingsForm<T> {
     fn default() -> Self {
         Self { draft: None, check: None, diff: Vec::new(), checked_for: None, view: None, message: None }
+    }
+}
+
+impl SettingsState {
+    /// Where a form's messages go.
+    fn message(&mut self, form: Form) -> &mut Option<String> {
+        match form {
+            Form::Criteria => &mut self.criteria.message,
+            Form::Station => &mut self.station.message,
+        }
     }
 }
 
@@ -136,7 +145,7 @@ fn criteria_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
     let form = &mut app.settings.criteria;
     if let Some(new) = form_ui(ui, text, form, &app.criteria, &app.session, saving, |_| None) {
         let path = app.cfg.analysis.criteria.clone();
-        save_in_background(app, Form::Criteria, path, app.criteria.clone(), new, None);
+        save_in_background(app, path, app.criteria.clone(), new, None);
     }
 }
 
@@ -167,75 +176,79 @@ where
     T: Checked + serde::Serialize + Clone,
 {
     let action = format!("Changing the {}", text.noun);
-    let Some(mut draft) = form.draft.take() else {
+    // The saved values as a tree, and its leaves: built once per save; a draft has the same leaves.
+    if form.view.is_none() {
+        match crate::config::to_value(saved) {
+            Ok(v) => {
+                let leaves = crate::config::leaves(&v);
+                form.view = Some((v, leaves));
+            }
+            Err(e) => {
+                ui.label(e.to_string());
+                return None;
+            }
+        }
+    }
+    let SettingsForm { draft, check, diff, checked_for, view: Some((view, leaves)), message } = form else {
+        return None;
+    };
+    let Some(mut edited) = draft.take() else {
         if ui.button(format!("Edit {}", text.noun)).clicked() {
             match session.refuse(Role::Admin, &action) {
-                Some(why) => form.message = Some(why),
-                None => match crate::config::to_value(saved) {
-                    Ok(v) => {
-                        form.draft = Some(v);
-                        form.message = None;
-                    }
-                    Err(e) => form.message = Some(e.to_string()),
-                },
+                Some(why) => *message = Some(why),
+                None => {
+                    *draft = Some(view.clone());
+                    *message = None;
+                }
             }
         }
-        if let Some(m) = &form.message {
-            ui.label(m);
+        if let Some(m) = message {
+            ui.label(m.as_str());
         }
         if text.view {
-            if form.view.is_none() {
-                form.view = crate::config::to_value(saved).ok().map(|v| {
-                    let leaves = crate::config::leaves(&v);
-                    (v, leaves)
-                });
-            }
-            if let Some((v, leaves)) = form.view.as_mut() {
-                value_form_ui(ui, &format!("{}_view", text.id), v, leaves, false);
-            }
+            value_form_ui(ui, &format!("{}_view", text.id), view, leaves, false);
         }
         return None;
     };
-    if form.checked_for.as_ref() != Some(&draft) {
+    if checked_for.as_ref() != Some(&edited) {
         // The loader's own path: the text it would read, parsed and checked.
-        let check = toml::to_string(&draft)
+        let c = toml::to_string(&edited)
             .map_err(|e| e.to_string())
             .and_then(|t| T::parse_and_check(&t, &text.origin).map_err(|e| e.to_string()));
-        form.diff = match &check {
+        *diff = match &c {
             Ok(new) => crate::config::changes(saved, new).unwrap_or_default(),
             Err(_) => Vec::new(),
         };
-        form.check = Some(check);
-        form.checked_for = Some(draft.clone());
+        *check = Some(c);
+        *checked_for = Some(edited.clone());
     }
-    let error = form.check.as_ref().and_then(|c| c.as_ref().err());
-    check_ui(ui, error.map(String::as_str), &form.diff);
-    if let Some(n) = note(&form.diff) {
+    let error = check.as_ref().and_then(|c| c.as_ref().err());
+    check_ui(ui, error.map(String::as_str), diff);
+    if let Some(n) = note(diff) {
         ui.label(RichText::new(n).weak());
     }
-    let new = form.check.as_ref().and_then(|c| c.as_ref().ok()).filter(|_| !form.diff.is_empty()).cloned();
+    let valid = matches!(check, Some(Ok(_))) && !diff.is_empty();
     let (mut keep, mut save) = (true, None);
     ui.horizontal(|ui| {
         let button = egui::Button::new(format!("Save {}", text.noun));
-        if ui.add_enabled(new.is_some() && !saving, button).clicked() {
+        if ui.add_enabled(valid && !saving, button).clicked() {
             match session.refuse(Role::Admin, &action) {
-                Some(why) => form.message = Some(why),
-                None => save = new.clone(),
+                Some(why) => *message = Some(why),
+                None => save = check.as_ref().and_then(|c| c.as_ref().ok()).cloned(),
             }
         }
         if ui.button("Cancel").clicked() {
             keep = false;
         }
     });
-    if let Some(m) = &form.message {
-        ui.label(m);
+    if let Some(m) = message {
+        ui.label(m.as_str());
     }
-    let leaves = crate::config::leaves(&draft);
-    value_form_ui(ui, text.id, &mut draft, &leaves, true);
+    value_form_ui(ui, text.id, &mut edited, leaves, true);
     if keep {
-        form.draft = Some(draft);
+        *draft = Some(edited);
     } else {
-        form.checked_for = None;
+        *checked_for = None;
     }
     save
 }
@@ -292,7 +305,7 @@ fn station_form_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
     let form = &mut app.settings.station;
     if let Some(new) = form_ui(ui, text, form, &saved, &app.session, saving, restart) {
         let path = app.config_path.clone();
-        save_in_background(app, Form::Station, path, saved, new.clone(), Some(new));
+        save_in_background(app, path, saved, new.clone(), Some(new));
     }
 }
 
@@ -357,12 +370,14 @@ fn leaf_ui(ui: &mut egui::Ui, v: &mut toml::Value) -> bool {
 /// Saves a settings file on the `gui-settings` thread: the file's text with the changed values
 /// rewritten (comments kept), checked once more as the loader reads it, the analysis files it
 /// names loaded (for the window, and so that nothing is saved that the station could not load),
-/// written atomically, and the change audited.
-fn save_in_background<T>(app: &mut CubeqcApp, form: Form, path: PathBuf, old: T, new: T, station: Option<StationConfig>)
+/// written atomically, and the change audited. `station` is the configuration when it is the one
+/// saved (None: the criteria).
+fn save_in_background<T>(app: &mut CubeqcApp, path: PathBuf, old: T, new: T, station: Option<StationConfig>)
 where
     T: serde::Serialize + serde::de::DeserializeOwned + Send + 'static,
     T: Checked,
 {
+    let form = if station.is_some() { Form::Station } else { Form::Criteria };
     let (tx, rx) = mpsc::channel();
     let db_path = app.db_path.clone();
     let who = app.session.actor.clone();
@@ -406,7 +421,7 @@ where
                 message: format!("saved to {origin}"),
             })
         })();
-        let _ = tx.send(r); // the window may have closed meanwhile
+        let _ = tx.send((form, r)); // the window may have closed meanwhile
     });
     let message = match spawned {
         Ok(_) => {
@@ -415,12 +430,7 @@ where
         }
         Err(e) => Some(format!("settings thread did not start: {e}")),
     };
-    let target = match form {
-        Form::Criteria => &mut app.settings.criteria.message,
-        Form::Station => &mut app.settings.station.message,
-    };
-    *target = message;
-    app.settings.saving_form = Some(form);
+    *app.settings.message(form) = message;
 }
 
 /// A settings type read as its loader reads it.
@@ -445,9 +455,8 @@ impl Checked for StationConfig {
 /// A finished save: the window takes on what it saved and tells the station to reload.
 fn poll_save(app: &mut CubeqcApp) {
     let Some(rx) = &app.settings.saving else { return };
-    let Ok(r) = rx.try_recv() else { return };
+    let Ok((form, r)) = rx.try_recv() else { return };
     app.settings.saving = None;
-    let form = app.settings.saving_form.take().unwrap_or(Form::Criteria);
     let message = match r {
         Ok(saved) => {
             let running = match &saved.station {
@@ -474,10 +483,7 @@ fn poll_save(app: &mut CubeqcApp) {
         }
         Err(e) => e,
     };
-    match form {
-        Form::Criteria => app.settings.criteria.message = Some(message),
-        Form::Station => app.settings.station.message = Some(message),
-    }
+    *app.settings.message(form) = Some(message);
 }
 
 fn preferences_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
