@@ -2031,6 +2031,41 @@ mod tests {
         assert_eq!((c.acceptable, c.reinspect, c.defective, c.placed()), (1, 2, 0, 2));
     }
 
+    /// A database of the release before the station's second look (schema 7) with a cube waiting
+    /// in the second-pass queue: migration 8 keeps the row, and the station can still take it.
+    #[test]
+    fn a_version_7_second_pass_queue_is_kept_and_can_be_measured_on_the_station() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("v7.sqlite");
+        {
+            let conn = database_at_version(&path, 7);
+            conn.execute_batch(
+                "INSERT INTO runs (id, started_utc, ended_utc, status, mode, software, config)
+                   VALUES (1, 't', 't', 'ended', 'simulated', 'cubeqc 0.1.0', '{}');
+                 INSERT INTO cubes (id, run_id, seq, label, platform, tag, state, verdict, no_roll, destination, loaded_utc)
+                   VALUES (1, 1, 1, '1-00001', 1, 'sim00001', 'sorted', 'reinspect', 0, 'reinspect', 't');
+                 INSERT INTO remeasurements (id, cube_id, queued_utc, queued_by) VALUES (1, 1, 'q', 'lead1');",
+            )
+            .unwrap();
+        }
+        let mut db = Database::open(&path).unwrap();
+        assert_eq!(db.schema_version().unwrap(), 8);
+        let looks = db.remeasurements("1-00001").unwrap();
+        assert_eq!((looks.len(), looks[0].queued_by.as_str(), looks[0].measured_as.clone()), (1, "lead1", None));
+        assert_eq!(db.waiting_second_look("1-00001").unwrap(), Some((1, Some("sim00001".to_string()))));
+        // Loaded again under a new label: its verdict fills the old queue row.
+        let run = db.start_run("simulated", "{}", "me").unwrap();
+        let again = db.insert_cube(run, 1, "2-00001", 3, Some("sim00001"), None).unwrap();
+        let c = Classification {
+            remeasures: Some(1),
+            ..classification(Verdict::Defective, Destination::Box(Verdict::Defective))
+        };
+        db.commit_classification(again, &[], &c).unwrap();
+        let looks = db.remeasurements("1-00001").unwrap();
+        assert_eq!((looks[0].verdict, looks[0].measured_as.as_deref()), (Some(Verdict::Defective), Some("2-00001")));
+        assert_eq!(db.waiting_second_look("1-00001").unwrap(), None);
+    }
+
     #[test]
     fn a_version_5_database_gains_users_audit_and_the_second_pass_queue_and_keeps_its_cubes() {
         let dir = tempfile::tempdir().unwrap();
