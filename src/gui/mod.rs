@@ -7,10 +7,9 @@
 
 pub mod db_worker;
 pub mod link;
-pub mod live;
 pub mod screens;
 pub mod session;
-pub mod settings;
+pub mod tour;
 
 use crate::calibration::Calibration;
 use crate::classify::{Criteria, Verdict};
@@ -115,6 +114,26 @@ pub enum UiCommand {
     Station(Command),
     EmergencyStop,
     Show(Screen),
+    /// A query for the database worker.
+    Ask(db_worker::Query),
+    /// The preferences as a screen's widgets left them.
+    Prefs(Box<Prefs>),
+    /// A refusal to show in the Live screen's message line.
+    Refused(String),
+    /// Settings saved from the Settings screen: the window takes them on and, when a station runs,
+    /// tells it to reload `running`.
+    TakeOn(Box<TakeOn>),
+}
+
+/// What the window takes on after a settings save.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TakeOn {
+    /// The station configuration saved (None: only the criteria were).
+    pub station: Option<StationConfig>,
+    pub criteria: Criteria,
+    pub calibration: Option<(PathBuf, Calibration)>,
+    /// The configuration the running station is told to reload.
+    pub running: StationConfig,
 }
 
 /// Startup options of the application.
@@ -209,11 +228,11 @@ pub struct CubeqcApp {
     /// The fleet overview, polled in the background.
     pub fleet: Option<crate::fleet::FleetWatch>,
     pub station: Option<controller::Station>,
-    commands: Vec<UiCommand>,
-    pub live: live::LiveState,
+    commands: screens::Outbox,
+    pub live: screens::LiveState,
     pub review: screens::ReviewState,
     pub history: screens::HistoryState,
-    pub settings: settings::SettingsState,
+    pub settings: screens::SettingsState,
     pub audit: screens::AuditState,
     pub cal_view: screens::CalibrationView,
     /// Who is at the keyboard (operator until a lead or admin signs in).
@@ -250,11 +269,11 @@ impl CubeqcApp {
             replication: None,
             fleet: None,
             station: None,
-            commands: Vec::new(),
-            live: live::LiveState::default(),
+            commands: screens::Outbox::default(),
+            live: screens::LiveState::default(),
             review: screens::ReviewState::default(),
             history: screens::HistoryState::default(),
-            settings: settings::SettingsState::default(),
+            settings: screens::SettingsState::default(),
             audit: screens::AuditState::default(),
             cal_view: screens::CalibrationView::default(),
             session: session::Session::default(),
@@ -323,9 +342,23 @@ impl CubeqcApp {
     }
 
     fn apply_commands(&mut self) {
-        for c in std::mem::take(&mut self.commands) {
+        for c in self.commands.take() {
             match c {
                 UiCommand::Show(s) => self.prefs.screen = s,
+                UiCommand::Ask(q) => self.db.ask(q),
+                UiCommand::Prefs(p) => self.prefs = *p,
+                UiCommand::Refused(why) => self.link.refused = Some(why),
+                UiCommand::TakeOn(t) => {
+                    if let Some(new) = &t.station {
+                        self.cfg.apply_live(new);
+                    }
+                    self.criteria = t.criteria;
+                    self.calibration = t.calibration;
+                    self.link.reloaded = None;
+                    if let Some(s) = &self.station {
+                        s.send(Command::Reload(Box::new(t.running)));
+                    }
+                }
                 UiCommand::EmergencyStop => {
                     if let Some(s) = &self.station {
                         // Pressed on a thread of its own: the UI thread never waits on a device.
@@ -340,9 +373,12 @@ impl CubeqcApp {
                 }
                 UiCommand::Station(cmd) => {
                     if let Some(s) = &self.station {
-                        if matches!(cmd, Command::Trigger { .. }) {
-                            // Until the controller answers, the station is busy.
-                            self.link.mode = crate::station::Mode::Busy;
+                        // What the command changes shows at once, before the controller answers.
+                        match &cmd {
+                            Command::Trigger { .. } => self.link.mode = crate::station::Mode::Busy,
+                            Command::HeldCubeWas(..) => self.link.held_question = None,
+                            Command::ReplaceBox { .. } => self.link.slots_placed = [0; 48],
+                            _ => {}
                         }
                         s.send(cmd);
                     }
@@ -362,7 +398,7 @@ impl CubeqcApp {
         self.fps.tick();
         self.poll_events();
         for answer in self.db.answers(ui.ctx()) {
-            screens::apply_answer(self, answer);
+            screens::apply_answer(&mut self.review, &mut self.history, &self.cfg.analysis.analysis, answer);
         }
         session::update(self, ui.ctx());
         if self.prefs.auto_trigger && self.simulated() && self.link.ready() && !self.link.stopped {
@@ -378,20 +414,40 @@ impl CubeqcApp {
             });
             return;
         }
-        match self.prefs.screen {
-            Screen::Live => live::live_ui(self, ui),
-            Screen::Reinspection => screens::reinspection_ui(self, ui),
-            Screen::History => screens::history_ui(self, ui),
-            Screen::Calibration => screens::calibration_ui(self, ui),
-            Screen::Settings => settings::settings_ui(self, ui),
-            Screen::Fleet => screens::fleet_ui(self, ui),
-            Screen::Audit => screens::audit_ui(self, ui),
-        }
+        self.screen_ui(ui);
         session::sign_in_window_ui(self, ui.ctx());
         self.apply_commands();
         // Frames keep arriving while the station runs: keep drawing at a steady rate.
         if !self.link.stopped {
             ui.ctx().request_repaint_after(std::time::Duration::from_millis(50));
+        }
+    }
+
+    /// The current screen, drawn from a read-only view of the window and its own state.
+    fn screen_ui(&mut self, ui: &mut egui::Ui) {
+        use screens::*;
+        let v = View {
+            link: &self.link,
+            session: &self.session,
+            prefs: &self.prefs,
+            cfg: &self.cfg,
+            config_path: &self.config_path,
+            criteria: &self.criteria,
+            calibration: self.calibration.as_ref(),
+            db_path: &self.db_path,
+            read_only: self.read_only.as_deref(),
+            fleet: self.fleet.as_ref(),
+            station_running: self.station.is_some(),
+        };
+        let out = &mut self.commands;
+        match self.prefs.screen {
+            Screen::Live => live::live_ui(ui, &v, &mut self.live, out),
+            Screen::Reinspection => reinspection::reinspection_ui(ui, &v, &mut self.review, out),
+            Screen::History => history::history_ui(ui, &mut self.history, out),
+            Screen::Calibration => calibration::calibration_ui(ui, &v, &mut self.cal_view),
+            Screen::Settings => settings::settings_ui(ui, &v, &mut self.settings, out),
+            Screen::Fleet => fleet::fleet_ui(ui, &v),
+            Screen::Audit => audit::audit_ui(ui, &v, &mut self.audit),
         }
     }
 
@@ -530,7 +586,7 @@ const PREFS_KEY: &str = "cubeqc_prefs";
 /// eframe's wrapper: persistence and the frame loop.
 pub struct EframeApp {
     pub app: CubeqcApp,
-    tour: Option<screens::Tour>,
+    tour: Option<tour::Tour>,
 }
 
 impl eframe::App for EframeApp {
@@ -586,8 +642,8 @@ pub fn run_native_with(opts: AppOptions, tour: Option<PathBuf>, auto_trigger: bo
                 prefs.auto_trigger = true;
                 prefs.show_truth = true;
                 prefs.magnifier = false;
-                opts.sim_cubes = Some(screens::TOUR_CUBES);
-                screens::Tour::new(dir)
+                opts.sim_cubes = Some(tour::TOUR_CUBES);
+                tour::Tour::new(dir)
             });
             let ctx = cc.egui_ctx.clone();
             let waker: controller::Waker = Box::new(move || ctx.request_repaint());

@@ -2,7 +2,7 @@
 //! cube's verdict, the controls, the carousel, box counters, the 48-slot fill map and the run
 //! histograms.
 
-use super::{colour_image, image_options, verdict_colour, CubeqcApp, UiCommand};
+use super::{colour_image, image_options, verdict_colour, Outbox, UiCommand, View};
 use crate::analysis::FaceMeasurement;
 use crate::classify::{Criteria, Verdict};
 use crate::frame::Preview;
@@ -17,67 +17,69 @@ pub struct LiveState {
     magnifier: Option<egui::TextureHandle>,
 }
 
-pub fn live_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
-    upload_textures(app, ui.ctx());
+pub fn live_ui(ui: &mut egui::Ui, v: &View, s: &mut LiveState, out: &mut Outbox) {
+    upload_textures(ui.ctx(), v, s);
     egui::Panel::right("station_panel").default_size(380.0).show(ui, |ui| {
         egui::ScrollArea::vertical().show(ui, |ui| {
-            verdict_ui(app, ui);
+            verdict_ui(ui, v);
             ui.separator();
-            controls_ui(app, ui);
+            controls_ui(ui, v, out);
             ui.separator();
-            carousel_ui(app, ui);
+            carousel_ui(ui, v);
             ui.separator();
-            boxes_ui(app, ui);
+            boxes_ui(ui, v);
             ui.separator();
-            fill_map_ui(app, ui);
+            fill_map_ui(ui, v);
         });
     });
     egui::CentralPanel::default_margins().show(ui, |ui| {
         egui::ScrollArea::vertical().show(ui, |ui| {
-            overlay_toggles_ui(app, ui);
+            overlay_toggles_ui(ui, v, out);
             let w = ((ui.available_width() - 16.0) / 3.0).max(120.0);
             let size = Vec2::new(w, w * 0.62);
             for row in 0..2 {
                 ui.horizontal(|ui| {
                     for k in 0..3 {
-                        face_view_ui(app, ui, row * 3 + k + 1, size);
+                        face_view_ui(ui, v, s, row * 3 + k + 1, size);
                     }
                 });
             }
             ui.add_space(6.0);
-            readouts_ui(app, ui);
+            readouts_ui(ui, v);
             ui.add_space(6.0);
-            histograms_ui(app, ui);
+            histograms_ui(ui, v);
         });
     });
 }
 
-fn upload_textures(app: &mut CubeqcApp, ctx: &egui::Context) {
+fn upload_textures(ctx: &egui::Context, v: &View, s: &mut LiveState) {
     for c in 0..6 {
-        let Some(p) = app.link.previews[c].clone() else { continue };
-        let fresh = app.live.textures[c].as_ref().is_none_or(|(old, _)| !Arc::ptr_eq(old, &p));
+        let Some(p) = v.link.previews[c].clone() else { continue };
+        let fresh = s.textures[c].as_ref().is_none_or(|(old, _)| !Arc::ptr_eq(old, &p));
         if fresh {
             let tex = ctx.load_texture(format!("camera{}", c + 1), colour_image(&p), image_options());
-            app.live.textures[c] = Some((p, tex));
+            s.textures[c] = Some((p, tex));
         }
     }
 }
 
-fn overlay_toggles_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+fn overlay_toggles_ui(ui: &mut egui::Ui, v: &View, out: &mut Outbox) {
     ui.horizontal_wrapped(|ui| {
         ui.label("Overlays:");
-        let o = &mut app.prefs.overlays;
+        let mut p = v.prefs.clone();
+        let o = &mut p.overlays;
         ui.checkbox(&mut o.contour, "contour");
         ui.checkbox(&mut o.hough, "Hough lines");
         ui.checkbox(&mut o.edges, "fitted edges");
         ui.checkbox(&mut o.circle, "hole circle");
         ui.checkbox(&mut o.protrusions, "protrusions");
         ui.separator();
-        ui.checkbox(&mut app.prefs.magnifier, "magnifier");
-        ui.add(egui::Slider::new(&mut app.prefs.zoom, 1.0..=4.0).text("zoom"));
-        if app.cfg.simulate {
-            ui.checkbox(&mut app.prefs.show_truth, "show true values");
+        ui.checkbox(&mut p.magnifier, "magnifier");
+        ui.add(egui::Slider::new(&mut p.zoom, 1.0..=4.0).text("zoom"));
+        if v.cfg.simulate {
+            ui.checkbox(&mut p.show_truth, "show true values");
         }
+        out.prefs(v.prefs, p);
     });
 }
 
@@ -123,16 +125,16 @@ pub fn bump_band(p: f64, c: &Criteria) -> Band {
     band(p, c.bump.reinspect, c.bump.defect)
 }
 
-fn face_view_ui(app: &mut CubeqcApp, ui: &mut egui::Ui, camera: usize, size: Vec2) {
+fn face_view_ui(ui: &mut egui::Ui, v: &View, s: &mut LiveState, camera: usize, size: Vec2) {
     let (rect, resp) = ui.allocate_exact_size(size, Sense::hover());
     let painter = ui.painter_at(rect);
     painter.rect_filled(rect, 2.0, Color32::from_gray(16));
     // Only the analysis of the frame on screen is drawn (point 1 is analysed while the stage turns).
-    let face = app.link.faces[camera - 1].clone().filter(|(_, _, cycle)| *cycle == app.link.frame_cycle[camera - 1]);
+    let face = v.link.faces[camera - 1].clone().filter(|(_, _, cycle)| *cycle == v.link.frame_cycle[camera - 1]);
     let face = face.map(|(l, f, _)| (l, f));
     let measurement = face.as_ref().and_then(|(_, f)| f.result.as_ref().ok().cloned());
-    let verdict = measurement.as_ref().map(|m| super::link::face_verdict(m, &app.criteria));
-    let Some((preview, tex)) = app.live.textures[camera - 1].as_ref().map(|(p, t)| (p.clone(), t.clone())) else {
+    let verdict = measurement.as_ref().map(|m| crate::gui::link::face_verdict(m, v.criteria));
+    let Some((preview, tex)) = s.textures[camera - 1].as_ref().map(|(p, t)| (p.clone(), t.clone())) else {
         painter.text(
             rect.center(),
             egui::Align2::CENTER_CENTER,
@@ -143,11 +145,11 @@ fn face_view_ui(app: &mut CubeqcApp, ui: &mut egui::Ui, camera: usize, size: Vec
         return;
     };
     let frame_size = [(preview.width * preview.step) as f32, (preview.height * preview.step) as f32];
-    let region = super::view_region(frame_size[0], frame_size[1], rect.size(), app.prefs.zoom);
-    let to_screen = super::paint_region(&painter, &tex, rect, frame_size, region);
+    let region = crate::gui::view_region(frame_size[0], frame_size[1], rect.size(), v.prefs.zoom);
+    let to_screen = crate::gui::paint_region(&painter, &tex, rect, frame_size, region);
     let scale = rect.width() / region[2].max(1.0);
     if let Some(m) = &measurement {
-        draw_overlays(&painter, m, &app.prefs.overlays, &to_screen, scale);
+        draw_overlays(&painter, m, &v.prefs.overlays, &to_screen, scale);
     }
     let border = match (&face, verdict) {
         (_, Some(v)) => verdict_colour(v),
@@ -178,8 +180,8 @@ fn face_view_ui(app: &mut CubeqcApp, ui: &mut egui::Ui, camera: usize, size: Vec
         }
     }
     // Magnifier: the full-resolution region under the pointer.
-    if app.prefs.magnifier {
-        if let (Some(pos), Some(frame)) = (resp.hover_pos(), app.link.frames[camera - 1].clone()) {
+    if v.prefs.magnifier {
+        if let (Some(pos), Some(frame)) = (resp.hover_pos(), v.link.frames[camera - 1].clone()) {
             let half = 120usize;
             let fx = (region[0] + (pos.x - rect.min.x) / scale).max(0.0) as usize;
             let fy = (region[1] + (pos.y - rect.min.y) / scale).max(0.0) as usize;
@@ -187,7 +189,7 @@ fn face_view_ui(app: &mut CubeqcApp, ui: &mut egui::Ui, camera: usize, size: Vec
             if crop.width > 0 && crop.height > 0 {
                 // One texture, refilled while the pointer moves.
                 let image = colour_image(&crop);
-                let tex = match app.live.magnifier.as_mut() {
+                let tex = match s.magnifier.as_mut() {
                     Some(t) => {
                         t.set(image, egui::TextureOptions::NEAREST);
                         t.clone()
@@ -198,7 +200,7 @@ fn face_view_ui(app: &mut CubeqcApp, ui: &mut egui::Ui, camera: usize, size: Vec
                 let r = Rect::from_min_size(rect.right_top() + Vec2::new(-side - 4.0, 4.0), Vec2::splat(side));
                 painter.image(tex.id(), r, Rect::from_min_max(Pos2::ZERO, Pos2::new(1.0, 1.0)), Color32::WHITE);
                 painter.rect_stroke(r, 0.0, Stroke::new(1.5, Color32::YELLOW), egui::StrokeKind::Outside);
-                app.live.magnifier = Some(tex);
+                s.magnifier = Some(tex);
             }
         }
     }
@@ -207,7 +209,7 @@ fn face_view_ui(app: &mut CubeqcApp, ui: &mut egui::Ui, camera: usize, size: Vec
 fn draw_overlays(
     painter: &egui::Painter,
     m: &FaceMeasurement,
-    o: &super::Overlays,
+    o: &crate::gui::Overlays,
     to_screen: &dyn Fn([f64; 2]) -> Pos2,
     scale: f32,
 ) {
@@ -285,9 +287,9 @@ fn value_cell(ui: &mut egui::Ui, v: Option<f64>, band: Band, raw: Option<f64>, t
     });
 }
 
-fn readouts_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
-    let c = app.criteria.clone();
-    let truth_on = app.prefs.show_truth && app.cfg.simulate;
+fn readouts_ui(ui: &mut egui::Ui, v: &View) {
+    let c = v.criteria.clone();
+    let truth_on = v.prefs.show_truth && v.cfg.simulate;
     egui::Grid::new("readouts").striped(true).min_col_width(70.0).show(ui, |ui| {
         for h in [
             "camera",
@@ -305,7 +307,7 @@ fn readouts_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
         }
         ui.end_row();
         for cam in 1..=6 {
-            let Some((label, f, _)) = app.link.faces[cam - 1].clone() else { continue };
+            let Some((label, f, _)) = v.link.faces[cam - 1].clone() else { continue };
             ui.label(cam.to_string());
             ui.label(f.face.to_string());
             ui.label(label);
@@ -330,8 +332,8 @@ fn readouts_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
     });
 }
 
-fn verdict_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
-    match &app.link.last_cube {
+fn verdict_ui(ui: &mut egui::Ui, v: &View) {
+    match &v.link.last_cube {
         None => {
             ui.label(RichText::new("no cube classified yet").size(20.0).weak());
         }
@@ -353,7 +355,7 @@ fn verdict_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
                 Some(cat) => ui.label(RichText::new(format!("category {cat}, slot {cat}")).size(18.0)),
                 None => ui.label("no category"),
             };
-            if let (Some(t), true) = (cube.truth, app.prefs.show_truth) {
+            if let (Some(t), true) = (cube.truth, v.prefs.show_truth) {
                 ui.label(RichText::new(format!("truth: {t}")).color(Color32::from_rgb(120, 170, 255)));
             }
             for r in &cube.result.reasons {
@@ -363,15 +365,15 @@ fn verdict_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
     }
 }
 
-fn controls_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
-    if let Some(f) = app.link.fault.clone() {
+fn controls_ui(ui: &mut egui::Ui, v: &View, out: &mut Outbox) {
+    if let Some(f) = v.link.fault.clone() {
         egui::Frame::new().fill(Color32::from_rgb(90, 20, 20)).inner_margin(8.0).show(ui, |ui| {
             ui.label(RichText::new(format!("{} fault", f.kind)).strong().color(Color32::WHITE));
             ui.label(RichText::new(&f.text).color(Color32::WHITE));
             if !f.state_known {
                 ui.label(RichText::new("The stage position is unknown: acknowledging clears the carousel (every cube on it goes to reinspection).").color(Color32::from_rgb(255, 200, 120)));
             }
-            if let Some((label, slot)) = app.link.held_question.clone() {
+            if let Some((label, slot)) = v.link.held_question.clone() {
                 ui.label(RichText::new(format!("The arm was handling {label}. Where is it?")).strong().color(Color32::WHITE));
                 ui.horizontal(|ui| {
                     let mut answer = None;
@@ -382,29 +384,26 @@ fn controls_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
                         answer = Some(crate::station::HeldCube::Removed);
                     }
                     if let Some(a) = answer {
-                        match app.session.refuse(crate::station::record::Role::Lead, "Answering the arm's question") {
-                            Some(why) => app.link.refused = Some(why),
-                            None => {
-                                app.push(UiCommand::Station(Command::HeldCubeWas(a, app.session.actor.clone())));
-                                app.link.held_question = None;
-                            }
+                        match v.session.refuse(crate::station::record::Role::Lead, "Answering the arm's question") {
+                            Some(why) => out.push(UiCommand::Refused(why)),
+                            None => out.station(Command::HeldCubeWas(a, v.session.actor.clone())),
                         }
                     }
                 });
             } else if ui.button(RichText::new("Acknowledge fault").size(16.0)).clicked() {
-                app.push(UiCommand::Station(Command::AcknowledgeFault));
+                out.station(Command::AcknowledgeFault);
             }
         });
     }
-    let ready = app.link.ready();
+    let ready = v.link.ready();
     let trigger =
         egui::Button::new(RichText::new("TRIGGER").size(30.0).strong()).min_size(Vec2::new(ui.available_width(), 64.0));
     let resp = ui.add_enabled(ready, trigger);
     let space = ui.input(|i| i.key_pressed(egui::Key::Space)) && ui.ctx().memory(|m| m.focused().is_none());
     if (resp.clicked() || space) && ready {
-        app.push(UiCommand::Station(Command::Trigger { load: true }));
+        out.station(Command::Trigger { load: true });
     }
-    match (app.link.not_ready_reason(), app.link.second_pass_next.clone()) {
+    match (v.link.not_ready_reason(), v.link.second_pass_next.clone()) {
         (Some(why), _) => {
             ui.label(RichText::new(format!("Trigger unavailable: {why}")).weak());
         }
@@ -413,7 +412,7 @@ fn controls_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
                 let text = format!("Put cube {label} back on the load platform, then Trigger: its second look");
                 ui.label(RichText::new(text).strong().color(verdict_colour(Verdict::Reinspect)));
                 if ui.small_button("Cancel").clicked() {
-                    app.push(UiCommand::Station(Command::SecondPassNext { label: None }));
+                    out.station(Command::SecondPassNext { label: None });
                 }
             });
         }
@@ -421,61 +420,60 @@ fn controls_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
             ui.label(RichText::new("Load a cube, then Trigger (or press space)").weak());
         }
     }
-    if let Some(r) = &app.link.refused {
+    if let Some(r) = &v.link.refused {
         ui.label(RichText::new(format!("refused: {r}")).color(verdict_colour(Verdict::Reinspect)));
     }
     ui.horizontal(|ui| {
-        if app.link.mode == Mode::Paused {
+        if v.link.mode == Mode::Paused {
             if ui.button("Resume").clicked() {
-                app.push(UiCommand::Station(Command::Resume));
+                out.station(Command::Resume);
             }
         } else if ui.add_enabled(ready, egui::Button::new("Pause")).clicked() {
-            app.push(UiCommand::Station(Command::Pause));
+            out.station(Command::Pause);
         }
         if ui
-            .add_enabled(ready || app.link.mode == Mode::Paused, egui::Button::new("Home"))
+            .add_enabled(ready || v.link.mode == Mode::Paused, egui::Button::new("Home"))
             .on_hover_text("Take every cube off the carousel for reinspection")
             .clicked()
         {
-            app.push(UiCommand::Station(Command::Home));
+            out.station(Command::Home);
         }
-        if ui.add_enabled(!app.link.stopped, egui::Button::new("Stop run")).clicked() {
-            app.push(UiCommand::Station(Command::Stop));
+        if ui.add_enabled(!v.link.stopped, egui::Button::new("Stop run")).clicked() {
+            out.station(Command::Stop);
         }
-        if app.cfg.robot.enabled
+        if v.cfg.robot.enabled
             && ui
                 .button("Replace box")
                 .on_hover_text("An empty 48-slot sorting box was put in: reset the slot counts")
                 .clicked()
         {
-            match app.session.refuse(crate::station::record::Role::Lead, "Replace box") {
-                Some(why) => app.link.refused = Some(why),
-                None => {
-                    app.push(UiCommand::Station(Command::ReplaceBox { by: app.session.actor.clone() }));
-                    app.link.slots_placed = [0; 48];
-                }
+            match v.session.refuse(crate::station::record::Role::Lead, "Replace box") {
+                Some(why) => out.push(UiCommand::Refused(why)),
+                None => out.station(Command::ReplaceBox { by: v.session.actor.clone() }),
             }
         }
     });
-    if app.cfg.simulate {
-        ui.checkbox(&mut app.prefs.auto_trigger, "simulation: trigger continuously");
+    if v.cfg.simulate {
+        let mut p = v.prefs.clone();
+        ui.checkbox(&mut p.auto_trigger, "simulation: trigger continuously");
+        out.prefs(v.prefs, p);
         ui.horizontal(|ui| {
             ui.label("inject:");
-            let arm = app.cfg.robot.enabled.then_some(crate::station::hooks::ArmFault::ALL).into_iter().flatten();
+            let arm = v.cfg.robot.enabled.then_some(crate::station::hooks::ArmFault::ALL).into_iter().flatten();
             let all = crate::station::hooks::Injection::STATION
                 .into_iter()
                 .chain(arm.map(crate::station::hooks::Injection::Arm));
             for k in all {
                 if ui.small_button(k.to_string()).on_hover_text("arm this simulated fault for the next cycle").clicked()
                 {
-                    app.push(UiCommand::Station(Command::Inject(k)));
+                    out.station(Command::Inject(k));
                 }
             }
         });
     }
 }
 
-fn carousel_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+fn carousel_ui(ui: &mut egui::Ui, v: &View) {
     ui.label(RichText::new("Carousel").strong());
     let side = ui.available_width().min(300.0);
     let (rect, _) = ui.allocate_exact_size(Vec2::new(side, side * 0.8), Sense::hover());
@@ -489,7 +487,7 @@ fn carousel_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
         let a = std::f32::consts::PI + pos as f32 * std::f32::consts::FRAC_PI_4;
         let q = c + Vec2::new(a.cos(), a.sin()) * r;
         p.line_segment([c + Vec2::new(a.cos(), a.sin()) * r * 0.35, q], Stroke::new(1.0, Color32::GRAY));
-        let label = app.link.carousel.get(pos).cloned().flatten();
+        let label = v.link.carousel.get(pos).cloned().flatten();
         let fill = if label.is_some() { Color32::from_rgb(220, 220, 210) } else { Color32::from_gray(40) };
         let b = Rect::from_center_size(q, Vec2::new(54.0, 24.0));
         p.rect_filled(b, 3.0, fill);
@@ -507,14 +505,14 @@ fn carousel_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
             );
         }
     }
-    if app.cfg.robot.enabled {
+    if v.cfg.robot.enabled {
         // The arm picks at 22.5° past point 2.
         let a = std::f32::consts::PI + 2.5 * std::f32::consts::FRAC_PI_4;
         let q = c + Vec2::new(a.cos(), a.sin()) * r * 1.32;
-        let arm = if app.link.arm.is_some() { "xArm" } else { "xArm (not ready)" };
+        let arm = if v.link.arm.is_some() { "xArm" } else { "xArm (not ready)" };
         p.text(q, egui::Align2::CENTER_CENTER, arm, egui::FontId::proportional(12.0), Color32::from_rgb(120, 170, 255));
     }
-    let state = match &app.link.mode {
+    let state = match &v.link.mode {
         Mode::Ready => "stage: ready".to_string(),
         Mode::Busy => "stage: cycle running".into(),
         Mode::Paused => "stage: paused".into(),
@@ -526,25 +524,25 @@ fn carousel_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
     p.text(
         c,
         egui::Align2::CENTER_CENTER,
-        format!("cycle {}", app.link.cycle),
+        format!("cycle {}", v.link.cycle),
         egui::FontId::proportional(12.0),
         Color32::WHITE,
     );
     ui.label(state);
 }
 
-fn boxes_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+fn boxes_ui(ui: &mut egui::Ui, v: &View) {
     ui.label(RichText::new("Boxes").strong());
     ui.horizontal(|ui| {
         // What the cubes are (their verdicts) and, in robot mode, how many the arm placed: both
         // from the run's counts in the database.
-        let c = &app.link.counts;
+        let c = &v.link.counts;
         let mut tiles = vec![
             ("acceptable", c.acceptable, Verdict::Acceptable),
             ("reinspection", c.reinspect, Verdict::Reinspect),
             ("defective", c.defective, Verdict::Defective),
         ];
-        if app.cfg.robot.enabled {
+        if v.cfg.robot.enabled {
             tiles.push(("in slots", c.placed(), Verdict::Acceptable));
         }
         for (name, n, v) in tiles {
@@ -557,9 +555,9 @@ fn boxes_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
     });
 }
 
-fn fill_map_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
-    let robot = app.cfg.robot.enabled;
-    let counts = if robot { app.link.slots_placed } else { app.link.categories };
+fn fill_map_ui(ui: &mut egui::Ui, v: &View) {
+    let robot = v.cfg.robot.enabled;
+    let counts = if robot { v.link.slots_placed } else { v.link.categories };
     ui.label(
         RichText::new(if robot {
             "48-slot sorting box: cubes placed by the arm (3 axes × 4 × 4)"
@@ -568,7 +566,7 @@ fn fill_map_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
         })
         .strong(),
     );
-    let cap = if robot { app.cfg.robot.slot_capacity } else { app.prefs.slot_capacity }.max(1);
+    let cap = if robot { v.cfg.robot.slot_capacity } else { v.prefs.slot_capacity }.max(1);
     let cell = 18.0;
     ui.horizontal(|ui| {
         for axis in 0..3 {
@@ -615,16 +613,16 @@ fn fill_map_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
     }
 }
 
-fn histograms_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+fn histograms_ui(ui: &mut egui::Ui, v: &View) {
     use egui_plot::{Bar, BarChart, Plot, VLine};
-    let c = app.criteria.clone();
+    let c = v.criteria.clone();
     let quantities = [
         ("x_hole mm", 0usize, c.hole.nominal_mm, [c.hole.reinspect_mm, c.hole.defect_mm]),
         ("y_hole mm", 1, c.hole.nominal_mm, [c.hole.reinspect_mm, c.hole.defect_mm]),
         ("size_x mm", 2, c.size.nominal_mm, [c.size.reinspect_mm, f64::NAN]),
         ("size_y mm", 3, c.size.nominal_mm, [c.size.reinspect_mm, f64::NAN]),
     ];
-    ui.label(RichText::new(format!("This run: {} faces", app.link.hist.faces)).strong());
+    ui.label(RichText::new(format!("This run: {} faces", v.link.hist.faces)).strong());
     let w = ((ui.available_width() - 24.0) / 4.0).max(120.0);
     ui.horizontal(|ui| {
         for (name, q, nominal, cuts) in quantities {
@@ -632,10 +630,10 @@ fn histograms_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
             ui.vertical(|ui| {
                 ui.label(name);
                 let mut charts: Vec<BarChart> = Vec::new();
-                for v in [Verdict::Acceptable, Verdict::Reinspect, Verdict::Defective] {
+                for verdict in [Verdict::Acceptable, Verdict::Reinspect, Verdict::Defective] {
                     let bars: Vec<Bar> =
-                        app.link.hist.bins(q, v).map(|(centre, n)| Bar::new(centre, n as f64).width(bin)).collect();
-                    let mut chart = BarChart::new(v.as_str(), bars).color(verdict_colour(v));
+                        v.link.hist.bins(q, verdict).map(|(centre, n)| Bar::new(centre, n as f64).width(bin)).collect();
+                    let mut chart = BarChart::new(verdict.as_str(), bars).color(verdict_colour(verdict));
                     let below: Vec<&BarChart> = charts.iter().collect();
                     if !below.is_empty() {
                         chart = chart.stack_on(&below);

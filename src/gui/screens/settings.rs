@@ -3,10 +3,11 @@
 //! write that keeps the file's comments, an audit row, and the running station told to reload (it
 //! names what waits for a restart); the operator's preferences, the arm check and a batch runner.
 
-use super::{verdict_colour, CubeqcApp, UiCommand};
+use super::{verdict_colour, Outbox, View};
 use crate::calibration::Calibration;
 use crate::classify::{Criteria, Verdict};
 use crate::config::{Change, ConfigError, Leaf};
+use crate::gui::{TakeOn, UiCommand};
 use crate::station::db::Database;
 use crate::station::record::{AuditAction, Role};
 use crate::station::{Command, StationConfig};
@@ -21,7 +22,7 @@ use std::time::Duration;
 pub struct SettingsState {
     pub criteria: SettingsForm<Criteria>,
     pub station: SettingsForm<StationConfig>,
-    /// What the configuration file holds since the last save (the station runs `app.cfg`, which
+    /// What the configuration file holds since the last save (the station runs `v.cfg`, which
     /// differs from it in the keys that wait for a restart).
     pub station_saved: Option<StationConfig>,
     /// A save in progress on the `gui-settings` thread: its form, and then its outcome.
@@ -90,25 +91,25 @@ enum Form {
     Station,
 }
 
-pub fn settings_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
-    poll_save(app);
+pub fn settings_ui(ui: &mut egui::Ui, v: &View, s: &mut SettingsState, out: &mut Outbox) {
+    poll_save(v, s, out);
     egui::CentralPanel::default_margins().show(ui, |ui| {
         ui.columns(2, |cols| {
             egui::ScrollArea::vertical().id_salt("settings_left").show(&mut cols[0], |ui| {
-                criteria_ui(app, ui);
+                criteria_ui(ui, v, s);
                 ui.separator();
-                preferences_ui(app, ui);
+                preferences_ui(ui, v, s, out);
             });
             egui::ScrollArea::vertical().id_salt("settings_right").show(&mut cols[1], |ui| {
-                station_form_ui(app, ui);
+                station_form_ui(ui, v, s);
             });
         });
     });
 }
 
-fn criteria_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+fn criteria_ui(ui: &mut egui::Ui, v: &View, s: &mut SettingsState) {
     ui.heading("Criteria in force");
-    let c = &app.criteria;
+    let c = v.criteria;
     egui::Grid::new("criteria").show(ui, |ui| {
         let rows = [
             (
@@ -134,18 +135,18 @@ fn criteria_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
             ui.end_row();
         }
     });
-    ui.label(RichText::new(format!("from {}", app.cfg.analysis.criteria.display())).weak());
+    ui.label(RichText::new(format!("from {}", v.cfg.analysis.criteria.display())).weak());
     let text = FormText {
         id: "criteria_form",
         noun: "criteria",
-        origin: app.cfg.analysis.criteria.display().to_string(),
+        origin: v.cfg.analysis.criteria.display().to_string(),
         view: false,
     };
-    let saving = app.settings.saving.is_some();
-    let form = &mut app.settings.criteria;
-    if let Some(new) = form_ui(ui, text, form, &app.criteria, &app.session, saving, |_| None) {
-        let path = app.cfg.analysis.criteria.clone();
-        save_in_background(app, path, app.criteria.clone(), new, None);
+    let saving = s.saving.is_some();
+    let form = &mut s.criteria;
+    if let Some(new) = form_ui(ui, text, form, v.criteria, v.session, saving, |_| None) {
+        let path = v.cfg.analysis.criteria.clone();
+        save_in_background(v, s, path, v.criteria.clone(), new, None);
     }
 }
 
@@ -168,7 +169,7 @@ fn form_ui<T>(
     text: FormText,
     form: &mut SettingsForm<T>,
     saved: &T,
-    session: &super::session::Session,
+    session: &crate::gui::session::Session,
     saving: bool,
     note: impl Fn(&[Change]) -> Option<String>,
 ) -> Option<T>
@@ -272,10 +273,10 @@ fn check_ui(ui: &mut egui::Ui, error: Option<&str>, diff: &[Change]) {
 
 /// The station configuration: every key of `config/station.toml` as a field, grouped by section;
 /// read-only until an admin edits it.
-fn station_form_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
-    ui.heading(format!("Station configuration ({})", app.config_path.display()));
-    let saved = app.settings.station_saved.clone().unwrap_or_else(|| app.cfg.clone());
-    let waiting = crate::config::changes(&app.cfg, &saved).unwrap_or_default();
+fn station_form_ui(ui: &mut egui::Ui, v: &View, s: &mut SettingsState) {
+    ui.heading(format!("Station configuration ({})", v.config_path.display()));
+    let saved = s.station_saved.clone().unwrap_or_else(|| v.cfg.clone());
+    let waiting = crate::config::changes(v.cfg, &saved).unwrap_or_default();
     if !waiting.is_empty() {
         let keys: Vec<&str> = waiting.iter().map(|c| c.key.as_str()).collect();
         ui.label(
@@ -283,7 +284,7 @@ fn station_form_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
                 .color(verdict_colour(Verdict::Reinspect)),
         );
     }
-    if let Some((applied, restart)) = &app.link.reloaded {
+    if let Some((applied, restart)) = &v.link.reloaded {
         let list = |v: &[String]| if v.is_empty() { "nothing".to_string() } else { v.join(", ") };
         ui.label(format!(
             "the station's last reload: took on {}; waits for a restart: {}",
@@ -294,18 +295,18 @@ fn station_form_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
     let text = FormText {
         id: "station_form",
         noun: "station configuration",
-        origin: app.config_path.display().to_string(),
+        origin: v.config_path.display().to_string(),
         view: true,
     };
     let restart = |diff: &[Change]| {
         let keys: Vec<&str> = diff.iter().map(|c| c.key.as_str()).filter(|k| !StationConfig::is_live_key(k)).collect();
         (!keys.is_empty()).then(|| format!("a restart takes on: {}", keys.join(", ")))
     };
-    let saving = app.settings.saving.is_some();
-    let form = &mut app.settings.station;
-    if let Some(new) = form_ui(ui, text, form, &saved, &app.session, saving, restart) {
-        let path = app.config_path.clone();
-        save_in_background(app, path, saved, new.clone(), Some(new));
+    let saving = s.saving.is_some();
+    let form = &mut s.station;
+    if let Some(new) = form_ui(ui, text, form, &saved, v.session, saving, restart) {
+        let path = v.config_path.to_path_buf();
+        save_in_background(v, s, path, saved, new.clone(), Some(new));
     }
 }
 
@@ -372,16 +373,16 @@ fn leaf_ui(ui: &mut egui::Ui, v: &mut toml::Value) -> bool {
 /// names loaded (for the window, and so that nothing is saved that the station could not load),
 /// written atomically, and the change audited. `station` is the configuration when it is the one
 /// saved (None: the criteria).
-fn save_in_background<T>(app: &mut CubeqcApp, path: PathBuf, old: T, new: T, station: Option<StationConfig>)
+fn save_in_background<T>(v: &View, s: &mut SettingsState, path: PathBuf, old: T, new: T, station: Option<StationConfig>)
 where
     T: serde::Serialize + serde::de::DeserializeOwned + Send + 'static,
     T: Checked,
 {
     let form = if station.is_some() { Form::Station } else { Form::Criteria };
     let (tx, rx) = mpsc::channel();
-    let db_path = app.db_path.clone();
-    let who = app.session.actor.clone();
-    let files = station.as_ref().map(|s| s.analysis.clone()).unwrap_or_else(|| app.cfg.analysis.clone());
+    let db_path = v.db_path.to_path_buf();
+    let who = v.session.actor.clone();
+    let files = station.as_ref().map(|s| s.analysis.clone()).unwrap_or_else(|| v.cfg.analysis.clone());
     let spawned = std::thread::Builder::new().name("gui-settings".into()).spawn(move || {
         let r = (|| -> Result<Saved, String> {
             let origin = path.display().to_string();
@@ -425,12 +426,12 @@ where
     });
     let message = match spawned {
         Ok(_) => {
-            app.settings.saving = Some(rx);
+            s.saving = Some(rx);
             None
         }
         Err(e) => Some(format!("settings thread did not start: {e}")),
     };
-    *app.settings.message(form) = message;
+    *s.message(form) = message;
 }
 
 /// A settings type read as its loader reads it.
@@ -453,56 +454,60 @@ impl Checked for StationConfig {
 }
 
 /// A finished save: the window takes on what it saved and tells the station to reload.
-fn poll_save(app: &mut CubeqcApp) {
-    let Some(rx) = &app.settings.saving else { return };
+fn poll_save(v: &View, s: &mut SettingsState, out: &mut Outbox) {
+    let Some(rx) = &s.saving else { return };
     let Ok((form, r)) = rx.try_recv() else { return };
-    app.settings.saving = None;
+    s.saving = None;
     let message = match r {
         Ok(saved) => {
             let running = match &saved.station {
                 Some(new) => {
-                    app.cfg.apply_live(new);
-                    app.settings.station_saved = Some(new.clone());
-                    app.settings.station.close();
+                    s.station_saved = Some(new.clone());
+                    s.station.close();
                     new.clone()
                 }
                 None => {
-                    app.settings.criteria.close();
-                    app.settings.station_saved.clone().unwrap_or_else(|| app.cfg.clone())
+                    s.criteria.close();
+                    s.station_saved.clone().unwrap_or_else(|| v.cfg.clone())
                 }
             };
-            app.criteria = saved.criteria;
-            app.calibration = saved.calibration;
-            app.link.reloaded = None;
-            if app.station.is_some() {
-                app.push(UiCommand::Station(Command::Reload(Box::new(running))));
+            let message = if v.station_running {
                 format!("{}; the running station was told to reload", saved.message)
             } else {
                 format!("{}; no station runs in this window: the next start takes it on", saved.message)
-            }
+            };
+            out.push(UiCommand::TakeOn(Box::new(TakeOn {
+                station: saved.station,
+                criteria: saved.criteria,
+                calibration: saved.calibration,
+                running,
+            })));
+            message
         }
         Err(e) => e,
     };
-    *app.settings.message(form) = Some(message);
+    *s.message(form) = Some(message);
 }
 
-fn preferences_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
+fn preferences_ui(ui: &mut egui::Ui, v: &View, s: &mut SettingsState, out: &mut Outbox) {
     ui.heading("Operator preferences");
     ui.horizontal(|ui| {
         ui.label("cubes per sorting-box slot:");
-        ui.add(egui::DragValue::new(&mut app.prefs.slot_capacity).range(1..=10_000));
+        let mut p = v.prefs.clone();
+        ui.add(egui::DragValue::new(&mut p.slot_capacity).range(1..=10_000));
+        out.prefs(v.prefs, p);
     });
-    if app.cfg.robot.enabled {
+    if v.cfg.robot.enabled {
         ui.separator();
         ui.heading("Robot arm");
         if ui
-            .add_enabled(app.link.ready(), egui::Button::new("Check arm"))
+            .add_enabled(v.link.ready(), egui::Button::new("Check arm"))
             .on_hover_text("version, state, errors, enable, home and back, vacuum on and off")
             .clicked()
         {
-            app.push(UiCommand::Station(Command::CheckArm));
+            out.push(UiCommand::Station(Command::CheckArm));
         }
-        for (step, r) in &app.link.arm_check {
+        for (step, r) in &v.link.arm_check {
             match r {
                 Ok(v) => ui.label(format!("ok    {step}: {v}")),
                 Err(e) => {
@@ -514,30 +519,30 @@ fn preferences_ui(app: &mut CubeqcApp, ui: &mut egui::Ui) {
     ui.separator();
     ui.heading("Batch analysis of a folder");
     ui.horizontal(|ui| {
-        ui.text_edit_singleline(&mut app.settings.batch_dir);
+        ui.text_edit_singleline(&mut s.batch_dir);
         if ui.button("Choose…").clicked() {
             if let Some(p) = rfd::FileDialog::new().pick_folder() {
-                app.settings.batch_dir = p.display().to_string();
+                s.batch_dir = p.display().to_string();
             }
         }
-        let running = app.settings.batch.is_some();
-        if ui.add_enabled(!running && !app.settings.batch_dir.is_empty(), egui::Button::new("Run batch")).clicked() {
-            start_batch(app);
+        let running = s.batch.is_some();
+        if ui.add_enabled(!running && !s.batch_dir.is_empty(), egui::Button::new("Run batch")).clicked() {
+            start_batch(v, s);
         }
     });
-    poll_batch(app, ui);
+    poll_batch(ui, s);
 }
 
-fn start_batch(app: &mut CubeqcApp) {
-    let dir = PathBuf::from(&app.settings.batch_dir);
-    let analysis_file = app.cfg.analysis.analysis.clone();
-    let criteria = app.criteria.clone();
-    let calibration = app.calibration.as_ref().map(|(_, c)| c.clone());
+fn start_batch(v: &View, s: &mut SettingsState) {
+    let dir = PathBuf::from(&s.batch_dir);
+    let analysis_file = v.cfg.analysis.analysis.clone();
+    let criteria = v.criteria.clone();
+    let calibration = v.calibration.map(|(_, c)| c.clone());
     let (done, total) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)));
     let (d, t) = (done.clone(), total.clone());
     let (tx, rx) = mpsc::channel();
     let spawned = std::thread::Builder::new().name("gui-batch".into()).spawn(move || {
-        let analysis = super::screens::analysis_config(&analysis_file);
+        let analysis = super::reinspection::analysis_config(&analysis_file);
         let opts = crate::batch::BatchOptions {
             out: dir.join("results"),
             dir,
@@ -554,22 +559,22 @@ fn start_batch(app: &mut CubeqcApp) {
         let _ = tx.send(r.map(|s| s.paragraph()).map_err(|e| e.to_string()));
     });
     match spawned {
-        Ok(_) => app.settings.batch = Some(BatchJob { done, total, result: rx }),
-        Err(e) => app.settings.batch_message = Some(e.to_string()),
+        Ok(_) => s.batch = Some(BatchJob { done, total, result: rx }),
+        Err(e) => s.batch_message = Some(e.to_string()),
     }
 }
 
-fn poll_batch(app: &mut CubeqcApp, ui: &mut egui::Ui) {
-    if let Some(job) = &app.settings.batch {
+fn poll_batch(ui: &mut egui::Ui, s: &mut SettingsState) {
+    if let Some(job) = &s.batch {
         let (n, of) = (job.done.load(Ordering::Relaxed), job.total.load(Ordering::Relaxed).max(1));
         ui.add(egui::ProgressBar::new(n as f32 / of as f32).text(format!("{n}/{of} faces")));
         if let Ok(r) = job.result.try_recv() {
-            app.settings.batch_message = Some(r.unwrap_or_else(|e| e));
-            app.settings.batch = None;
+            s.batch_message = Some(r.unwrap_or_else(|e| e));
+            s.batch = None;
         }
         ui.ctx().request_repaint_after(Duration::from_millis(200));
     }
-    if let Some(m) = &app.settings.batch_message {
+    if let Some(m) = &s.batch_message {
         ui.label(m);
     }
 }

@@ -1,0 +1,76 @@
+//! `gui` (the default without arguments) and `screenshots`.
+
+use super::*;
+
+/// Options of `cubeqc gui`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct GuiArgs {
+    /// The station configuration.
+    #[arg(long, default_value = "config/station.toml")]
+    pub config: PathBuf,
+    /// Results database (default: storage.database of the configuration).
+    #[arg(long)]
+    pub db: Option<PathBuf>,
+    /// Simulation: trigger continuously from the start.
+    #[arg(long)]
+    pub auto_trigger: bool,
+}
+
+pub(super) fn run_gui(a: GuiArgs) -> anyhow::Result<ExitCode> {
+    let GuiArgs { config, db, auto_trigger } = a;
+    let config = config.as_path();
+    let mut opts = crate::gui::AppOptions::from_config_file(config)?;
+    if let Some(db) = db {
+        opts.db = db;
+    }
+    if opts.config.simulate {
+        eprintln!("cubeqc {}: no hardware configured, running the simulated station.", crate::VERSION);
+    }
+    crate::gui::run_native_with(opts, None, auto_trigger)?;
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Options of `cubeqc screenshots`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ScreenshotArgs {
+    #[arg(long, default_value = "screenshots")]
+    pub out: PathBuf,
+    #[arg(long, default_value = "config/station.toml")]
+    pub config: PathBuf,
+}
+
+pub(super) fn run_screenshots(a: ScreenshotArgs) -> anyhow::Result<ExitCode> {
+    let ScreenshotArgs { out, config } = a;
+    let config = config.as_path();
+    if std::env::var_os("DISPLAY").is_none() {
+        // No display: run again inside a virtual one.
+        let exe = std::env::current_exe()?;
+        let status = std::process::Command::new("xvfb-run")
+            .args(["-a", "-s", "-screen 0 1600x1000x24"])
+            .arg(exe)
+            .arg("screenshots")
+            .arg("--out")
+            .arg(&out)
+            .arg("--config")
+            .arg(config)
+            .status()
+            .context("xvfb-run (package xvfb, installed by setup.sh)")?;
+        return Ok(ExitCode::from(status.code().unwrap_or(2).clamp(0, 255) as u8));
+    }
+    std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+    let mut opts = crate::gui::AppOptions::from_config_file(config)?;
+    anyhow::ensure!(opts.config.simulate, "screenshots are taken on the simulated station");
+    let db = std::env::temp_dir().join(format!("cubeqc-screenshots-{}.sqlite", std::process::id()));
+    opts.db = db.clone();
+    opts.config.sim.speed = opts.config.sim.speed.max(4.0);
+    opts.config.storage.images = std::env::temp_dir().join(format!("cubeqc-screenshots-{}", std::process::id()));
+    opts.config.storage.save_all_images = true;
+    crate::gui::run_native(opts, Some(out.clone()))?;
+    for ext in ["", "-wal", "-shm"] {
+        let _ = std::fs::remove_file(format!("{}{ext}", db.display()));
+    }
+    let shots = ["live", "reinspection", "history", "calibration", "settings", "audit"];
+    let missing: Vec<&str> = shots.iter().copied().filter(|s| !out.join(format!("{s}.png")).is_file()).collect();
+    anyhow::ensure!(missing.is_empty(), "screenshots not written: {}", missing.join(", "));
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,192 @@
+//! The command line: subcommands over the library. Exit codes follow ripgrep: 0 success, 1 some
+//! inputs failed, 2 usage or configuration error.
+
+mod assembly;
+mod batch;
+mod calibrate;
+mod fleet;
+mod gui;
+mod run;
+mod simulate;
+mod users;
+
+pub use assembly::AssemblyCommand;
+pub use batch::{AnalyzeArgs, BatchFlags, CompareArgs, CutsArgs};
+pub use calibrate::{AcquireArgs, CalibrateCommand, ReproArgs};
+pub use fleet::FleetCommand;
+pub use gui::{GuiArgs, ScreenshotArgs};
+pub use run::{ArmCommand, RemeasureArgs, RunArgs, SimArmArgs};
+pub use simulate::SimulateArgs;
+pub use users::{AuditCommand, UserCommand};
+
+use assembly::run_assembly;
+use batch::{analysis_config, run_analyze, run_batch, run_compare, run_cuts};
+use calibrate::{run_calibrate, run_reproducibility};
+use fleet::run_fleet;
+use gui::{run_gui, run_screenshots};
+use run::{run_arm_check, run_remeasure, run_sim_arm, run_station};
+use simulate::run_simulate;
+use users::{run_audit, run_user};
+
+use crate::analysis::{AnalysisConfig, Method};
+use crate::batch::{BatchOptions, FaceRow};
+use crate::classify::Criteria;
+use crate::sim::dataset::{simulate, SimulateOptions};
+use crate::sim::SimConfig;
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[derive(Debug, Parser)]
+#[command(name = "cubeqc", version, about = "Dimensional screening of plastic scintillator cubes", long_about = None)]
+pub struct Cli {
+    /// Analyse a folder in the batch input layout headless (the same as `cubeqc batch DIR`).
+    #[arg(long, value_name = "DIR")]
+    pub batch: Option<PathBuf>,
+    #[command(flatten)]
+    pub batch_flags: BatchFlags,
+    #[command(subcommand)]
+    pub command: Option<Command>,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Render a simulated data set with known truth in the batch input layout.
+    Simulate(SimulateArgs),
+    /// Analyse and classify a folder in the batch input layout (faces.csv, cubes.csv, summary.json).
+    Batch {
+        /// The batch folder.
+        dir: PathBuf,
+        #[command(flatten)]
+        flags: BatchFlags,
+    },
+    /// Measure one face image and print the measurement as JSON.
+    Analyze(AnalyzeArgs),
+    /// Compare measured faces with a reference table (calipers or a simulated truth.csv).
+    Compare(CompareArgs),
+    /// Calibration per camera × platform × orientation: acquire a campaign, fit, check drift.
+    #[command(subcommand)]
+    Calibrate(CalibrateCommand),
+    /// Spread of repeated measurements of the same cubes over configurations, before and after correction.
+    Reproducibility(ReproArgs),
+    /// Run the station headless: triggers itself, prints a line per cube and a summary line.
+    Run(RunArgs),
+    /// Run the simulated xArm alone on 127.0.0.1 until stopped (the SDK expects reports on 30002).
+    SimArm(SimArmArgs),
+    /// The robot arm.
+    #[command(subcommand)]
+    Arm(ArmCommand),
+    /// The fleet's central PostgreSQL database: create it, push a station's record, report.
+    #[command(subcommand)]
+    Fleet(FleetCommand),
+    /// Measure the cubes a lead sent to re-measure again from their stored images (second pass);
+    /// exit 1 when some are left in the queue (their images were not all stored).
+    Remeasure(RemeasureArgs),
+    /// Users and roles of a station database: add, list, disable, enable, change a role.
+    #[command(subcommand)]
+    User(UserCommand),
+    /// The audit trail of a station database: verify its hash chain, export it.
+    #[command(subcommand)]
+    Audit(AuditCommand),
+    /// From the screened inventory to detector planes: the fibre-insertion Monte Carlo and the planner.
+    #[command(subcommand)]
+    Assembly(AssemblyCommand),
+    /// Open the operator application (the default without arguments).
+    Gui(GuiArgs),
+    /// Run the simulated station in the window and save a PNG of every screen (under Xvfb when
+    /// there is no display).
+    Screenshots(ScreenshotArgs),
+    /// Derive hole-position cuts that fill the 48 robot categories evenly.
+    Cuts(CutsArgs),
+}
+
+/// Runs the command line and maps errors to exit codes.
+pub fn main() -> ExitCode {
+    let cli = match Cli::try_parse() {
+        Ok(c) => c,
+        Err(e) => {
+            // clap prints help/version to stdout with code 0 and usage errors to stderr with code 2.
+            let _ = e.print();
+            return ExitCode::from(e.exit_code().clamp(0, 255) as u8);
+        }
+    };
+    init_tracing();
+    let result = match (cli.command, cli.batch) {
+        (Some(_), Some(_)) => Err(anyhow::anyhow!("--batch cannot be combined with a subcommand")),
+        (None, Some(dir)) => run_batch(dir, cli.batch_flags),
+        (Some(Command::Batch { dir, flags }), None) => run_batch(dir, flags),
+        (Some(Command::Simulate(args)), None) => run_simulate(args),
+        (Some(Command::Analyze(a)), None) => run_analyze(a),
+        (Some(Command::Compare(a)), None) => run_compare(a),
+        (Some(Command::Cuts(a)), None) => run_cuts(a),
+        (Some(Command::Run(args)), None) => run_station(args),
+        (Some(Command::SimArm(a)), None) => run_sim_arm(a),
+        (Some(Command::Fleet(f)), None) => run_fleet(f),
+        (Some(Command::Assembly(a)), None) => run_assembly(a),
+        (Some(Command::User(u)), None) => run_user(u),
+        (Some(Command::Remeasure(a)), None) => run_remeasure(a),
+        (Some(Command::Audit(a)), None) => run_audit(a),
+        (Some(Command::Arm(ArmCommand::Check { host, control_port, report_port })), None) => {
+            run_arm_check(&host, control_port, report_port)
+        }
+        (Some(Command::Gui(a)), None) => run_gui(a),
+        (Some(Command::Screenshots(a)), None) => run_screenshots(a),
+        (Some(Command::Calibrate(c)), None) => run_calibrate(c),
+        (Some(Command::Reproducibility(a)), None) => run_reproducibility(a),
+        (None, None) if cli.batch_flags.is_set() => {
+            Err(anyhow::anyhow!("batch options (--out, --criteria, …) need --batch DIR"))
+        }
+        (None, None) => run_gui(GuiArgs { config: "config/station.toml".into(), db: None, auto_trigger: false }),
+    };
+    match result {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("cubeqc: error: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_env("CUBEQC_LOG").unwrap_or_else(|_| "warn".into());
+    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
+}
+
+/// Loads the simulation configuration; a missing default file means built-in defaults.
+fn load_sim_config(path: &std::path::Path) -> anyhow::Result<SimConfig> {
+    const DEFAULT: &str = "config/sim.toml";
+    let explicit = (path != std::path::Path::new(DEFAULT)).then_some(path);
+    load_or_default(explicit, DEFAULT, SimConfig::load)
+}
+
+fn progress_bar(len: u64, what: &str) -> ProgressBar {
+    if !std::io::stderr().is_terminal() {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(len);
+    if let Ok(style) = ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} ({per_sec}, {eta})") {
+        bar.set_style(style.progress_chars("=> "));
+    }
+    bar.set_message(what.to_string());
+    bar
+}
+
+fn station_config(path: &std::path::Path) -> anyhow::Result<crate::station::StationConfig> {
+    const DEFAULT: &str = "config/station.toml";
+    let explicit = (path != std::path::Path::new(DEFAULT)).then_some(path);
+    load_or_default(explicit, DEFAULT, crate::station::StationConfig::load)
+}
+
+fn load_or_default<T: Default>(
+    path: Option<&std::path::Path>,
+    default_path: &str,
+    load: impl Fn(&std::path::Path) -> Result<T, crate::config::ConfigError>,
+) -> anyhow::Result<T> {
+    match path {
+        Some(p) => Ok(load(p)?),
+        None => Ok(crate::config::load_or_default(std::path::Path::new(default_path), load)?),
+    }
+}

@@ -1,0 +1,252 @@
+//! `run` (the headless station), `sim-arm`, `arm check` and `remeasure`.
+
+use super::*;
+
+#[derive(Debug, Subcommand)]
+pub enum ArmCommand {
+    /// Connect, read version, state and errors, enable, move to home and back, switch the vacuum on and
+    /// off reading the suction sensor; exit 0 only when every step succeeds.
+    Check {
+        #[arg(long, default_value = "127.0.0.1")]
+        host: String,
+        #[arg(long, default_value_t = 502)]
+        control_port: u16,
+        #[arg(long, default_value_t = crate::hardware::xarm::REPORT_PORT)]
+        report_port: u16,
+    },
+}
+
+/// Options of `cubeqc run`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RunArgs {
+    /// Run the simulated station (the default when config/station.toml configures no hardware).
+    #[arg(long)]
+    pub sim: bool,
+    /// Cubes to load.
+    #[arg(long, default_value_t = 20)]
+    pub cubes: usize,
+    /// Simulated seconds per wall second (motion and timeouts run this much faster).
+    #[arg(long)]
+    pub speed: Option<f64>,
+    /// Results database (default: storage.database of the station configuration).
+    #[arg(long)]
+    pub db: Option<PathBuf>,
+    /// Folder for archived images (default: storage.images).
+    #[arg(long)]
+    pub images: Option<PathBuf>,
+    /// Inject a simulated fault before a cycle: FAULT@CYCLE with FAULT one of serial, silent, stall,
+    /// camera, black, db (another connection holds the database's write lock past the busy
+    /// timeout), estop (the operator presses EMERGENCY STOP while the arm or the stage moves), or
+    /// (with --robot) arm-collision, arm-estop, arm-suction, arm-drop. Repeatable.
+    #[arg(long, value_name = "FAULT@CYCLE")]
+    pub inject: Vec<String>,
+    /// Seed of the simulated cubes.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Fraction of simulated cubes that do not roll between the imaging points.
+    #[arg(long)]
+    pub no_roll: Option<f64>,
+    /// The station configuration.
+    #[arg(long, default_value = "config/station.toml")]
+    pub config: PathBuf,
+    /// Sort with the xArm into the 48-slot box instead of the valve (simulated arm on 127.0.0.1).
+    #[arg(long)]
+    pub robot: bool,
+    /// This station's name in the fleet (default: [station] name).
+    #[arg(long)]
+    pub station: Option<String>,
+    /// Forward the record to this central PostgreSQL database (default: [central] url).
+    #[arg(long, value_name = "URL")]
+    pub central: Option<String>,
+    /// Only the summary line.
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+/// Options of `cubeqc sim-arm`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct SimArmArgs {
+    #[arg(long, default_value_t = crate::hardware::xarm::SIM_CONTROL_PORT)]
+    pub control_port: u16,
+    #[arg(long, default_value_t = crate::hardware::xarm::REPORT_PORT)]
+    pub report_port: u16,
+    /// Simulated seconds per wall second for motion.
+    #[arg(long, default_value_t = 1.0)]
+    pub speed: f64,
+    /// Fault to act out once: collision, estop, joint-limit, suction, drop. Repeatable.
+    #[arg(long)]
+    pub inject: Vec<String>,
+}
+
+pub(super) fn run_sim_arm(a: SimArmArgs) -> anyhow::Result<ExitCode> {
+    let SimArmArgs { control_port, report_port, speed, inject } = a;
+    use crate::sim::arm::{ArmFault, SimArm};
+    let faults =
+        inject.iter().map(|s| s.parse::<ArmFault>()).collect::<Result<Vec<_>, _>>().map_err(|e| anyhow::anyhow!(e))?;
+    let arm = SimArm::start(control_port, report_port, speed, std::sync::Arc::new(|_| true))
+        .with_context(|| format!("cannot listen on 127.0.0.1:{control_port} and :{report_port}"))?;
+    for f in faults {
+        arm.inject(f);
+    }
+    println!(
+        "simulated xArm 6 on 127.0.0.1:{} (reports on {}); a cube is always under the cup",
+        arm.control_port, arm.report_port
+    );
+    loop {
+        std::thread::sleep(std::time::Duration::from_secs(3600));
+    }
+}
+
+pub(super) fn run_arm_check(host: &str, control_port: u16, report_port: u16) -> anyhow::Result<ExitCode> {
+    use crate::hardware::xarm::XArm;
+    let mut arm = match XArm::connect(host, control_port, Some(report_port), std::time::Duration::from_secs(2)) {
+        Ok(a) => a,
+        Err(e) => {
+            println!("FAIL  connect {host}:{control_port}: {e}");
+            return Ok(ExitCode::from(1));
+        }
+    };
+    println!("ok    connect: {host}:{control_port}, version {}", arm.version);
+    let mut ok = true;
+    for (step, r) in crate::station::robot::check(&mut arm) {
+        match r {
+            Ok(s) => println!("ok    {step}: {s}"),
+            Err(e) => {
+                ok = false;
+                println!("FAIL  {step}: {e}");
+            }
+        }
+    }
+    Ok(ExitCode::from(if ok { 0 } else { 1 }))
+}
+
+pub(super) fn run_station(a: RunArgs) -> anyhow::Result<ExitCode> {
+    use crate::sim::runner;
+    let mut cfg = station_config(&a.config)?;
+    if a.sim {
+        cfg.simulate = true;
+    }
+    if !cfg.simulate {
+        anyhow::bail!("headless runs drive the simulated station (--sim); hardware runs are operated from the window");
+    }
+    if let Some(s) = a.speed {
+        anyhow::ensure!(s > 0.0 && s.is_finite(), "--speed must be a positive factor, not {s}");
+        cfg.sim.speed = s;
+    }
+    if let Some(s) = a.seed {
+        cfg.sim.seed = s;
+    }
+    if let Some(f) = a.no_roll {
+        anyhow::ensure!((0.0..=1.0).contains(&f), "--no-roll is a fraction 0..1, not {f}");
+        cfg.sim.no_roll_fraction = f;
+    }
+    if let Some(i) = a.images {
+        cfg.storage.images = i;
+    }
+    if a.robot {
+        cfg.robot.enabled = true;
+    }
+    let inject = a
+        .inject
+        .iter()
+        .map(|s| runner::parse_run_injection(s))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| anyhow::anyhow!("--inject {e}"))?;
+    if let Some(s) = a.station {
+        cfg.station.name = s;
+    }
+    crate::fleet::check_station_name(&cfg.station.name)?;
+    if let Some(u) = a.central {
+        cfg.central.url = u;
+    }
+    let central = if cfg.central.url.is_empty() {
+        None
+    } else {
+        let passfile = (!cfg.central.passfile.as_os_str().is_empty()).then_some(cfg.central.passfile.as_path());
+        Some(crate::fleet::Central::parse(&cfg.central.url, passfile)?)
+    };
+    let db = a.db.unwrap_or_else(|| cfg.storage.database.clone());
+    let opts = runner::RunOptions { cubes: a.cubes, db, inject, verbose: !a.quiet, central };
+    let report = runner::run(&cfg, &opts)?;
+    for m in &report.misplaced {
+        eprintln!("misplaced: {m}");
+    }
+    if report.truth_total > 0 {
+        eprintln!(
+            "verdicts agree with the simulated truth for {}/{} cubes; {} did not roll (station found {}: {})",
+            report.truth_agree,
+            report.truth_total,
+            report.no_roll_truth.len(),
+            report.no_roll_flagged,
+            report.no_roll_detected.join(" ")
+        );
+    }
+    if !report.timings.is_empty() {
+        let mean = |f: fn(&crate::station::CycleTiming) -> f64| {
+            report.timings.iter().map(f).sum::<f64>() / report.timings.len() as f64
+        };
+        eprintln!(
+            "{} cycles in {:.1} s wall at ×{} speed: mean cycle {:.0} ms, trigger to motion {:.0} ms, capture {:.0} ms, capture to verdict {:.0} ms, move {:.0} ms",
+            report.timings.len(),
+            report.wall_s,
+            cfg.sim.speed,
+            mean(|t| t.cycle_ms),
+            mean(|t| t.trigger_to_motion_ms),
+            mean(|t| t.capture_ms),
+            mean(|t| t.capture_to_verdict_ms),
+            mean(|t| t.move_ms)
+        );
+    }
+    if cfg.robot.enabled {
+        let picked: usize = report.slots.iter().sum();
+        let used = report.slots.iter().filter(|n| **n > 0).count();
+        eprintln!(
+            "robot: {picked} cubes placed into {used} of 48 slots; {} rejected into the defective box ({:.1} %)",
+            report.counts.in_box[2],
+            100.0 * report.counts.in_box[2] as f64 / report.counts.cubes.max(1) as f64
+        );
+    }
+    if let Some(c) = &report.central {
+        let why = c.last_error.as_deref().map(|e| format!(" (last error: {e})")).unwrap_or_default();
+        println!(
+            "central: {} rows sent, {} pending (at most {} during the run){why}",
+            c.rows_sent, c.pending, c.max_pending
+        );
+    }
+    println!("{}", report.line());
+    Ok(ExitCode::from(if report.unaccounted() == 0 { 0 } else { 1 }))
+}
+
+/// Options of `cubeqc remeasure`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RemeasureArgs {
+    #[arg(long, default_value = "config/station.toml")]
+    pub config: PathBuf,
+    /// Results database (default: storage.database of the configuration).
+    #[arg(long)]
+    pub db: Option<PathBuf>,
+}
+
+pub(super) fn run_remeasure(a: RemeasureArgs) -> anyhow::Result<ExitCode> {
+    let RemeasureArgs { config, db } = a;
+    let config = config.as_path();
+    use crate::station::StationConfig;
+    let cfg = crate::config::load_or_default(config, StationConfig::load)?;
+    let analysis = crate::config::load_or_default(&cfg.analysis.analysis, AnalysisConfig::load)?;
+    let criteria = crate::config::load_or_default(&cfg.analysis.criteria, Criteria::load)?;
+    let calibration = if cfg.analysis.calibration.as_os_str().is_empty() {
+        None
+    } else {
+        Some(crate::calibration::Calibration::load(&cfg.analysis.calibration, Some((6, cfg.platforms)))?)
+    };
+    let db = crate::station::db::Database::open(&db.unwrap_or(cfg.storage.database.clone()))?;
+    let report = crate::station::second_pass::measure_queue(&db, &analysis, &criteria, calibration.as_ref())?;
+    for (label, verdict) in &report.measured {
+        println!("{label}: {verdict}");
+    }
+    for (label, why) in &report.left {
+        println!("{label}: left in the queue: {why}");
+    }
+    println!("{}", report.line());
+    Ok(ExitCode::from(u8::from(!report.left.is_empty())))
+}

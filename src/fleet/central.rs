@@ -1,0 +1,276 @@
+//! The central database: its URL and password, the schema, and the roles that keep each station
+//! to its own rows.
+
+use super::*;
+
+/// Where the central database is, with its credentials (never displayed).
+#[derive(Clone)]
+pub struct Central {
+    config: postgres::Config,
+    /// The URL without its password, for messages.
+    pub shown: String,
+    pub user: String,
+}
+
+impl std::fmt::Debug for Central {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.shown)
+    }
+}
+
+/// `postgres://user[:password]@host[:port]/database[?...]`, split by hand so that the password is
+/// known to be there or not (for the pass file) and never ends up in a message.
+pub(super) fn split_url(url: &str) -> Option<(String, Option<String>, String, u16, String)> {
+    let rest = url.strip_prefix("postgres://").or_else(|| url.strip_prefix("postgresql://"))?;
+    let (auth, hostpart) = rest.rsplit_once('@')?;
+    let (user, password) = match auth.split_once(':') {
+        Some((u, p)) => (u.to_string(), Some(p.to_string())),
+        None => (auth.to_string(), None),
+    };
+    let (hostport, db) = hostpart.split_once('/')?;
+    let db = db.split('?').next().unwrap_or("").to_string();
+    let (host, port) = match hostport.rsplit_once(':') {
+        Some((h, p)) => (h.to_string(), p.parse().ok()?),
+        None => (hostport.to_string(), 5432),
+    };
+    (!user.is_empty() && !host.is_empty() && !db.is_empty()).then_some((user, password, host, port, db))
+}
+
+/// The password for (host, port, database, user) from a `PGPASSFILE`-style file
+/// (`host:port:database:user:password`, `*` matches anything, `#` starts a comment).
+pub(super) fn password_from_file(
+    path: &Path,
+    host: &str,
+    port: u16,
+    db: &str,
+    user: &str,
+) -> Result<Option<String>, FleetError> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| FleetError::PassFile { path: path.display().to_string(), message: e.to_string() })?;
+    for line in text.lines().map(str::trim).filter(|l| !l.is_empty() && !l.starts_with('#')) {
+        let f: Vec<&str> = line.splitn(5, ':').collect();
+        if f.len() != 5 {
+            return Err(FleetError::PassFile {
+                path: path.display().to_string(),
+                message: "a line is host:port:database:user:password".into(),
+            });
+        }
+        let port = port.to_string();
+        let m = |pat: &str, v: &str| pat == "*" || pat == v;
+        if m(f[0], host) && m(f[1], &port) && m(f[2], db) && m(f[3], user) {
+            return Ok(Some(f[4].to_string()));
+        }
+    }
+    Ok(None)
+}
+
+impl Central {
+    /// From a URL; without a password in it, the pass file (`passfile`, else `$PGPASSFILE`)
+    /// supplies one when it has a matching line.
+    pub fn parse(url: &str, passfile: Option<&Path>) -> Result<Self, FleetError> {
+        let (user, password, host, port, db) = split_url(url).ok_or_else(|| FleetError::Url(redact(url)))?;
+        let password = match password {
+            Some(p) => Some(p),
+            None => {
+                let file =
+                    passfile.map(Path::to_path_buf).or_else(|| std::env::var_os("PGPASSFILE").map(PathBuf::from));
+                match file {
+                    Some(f) => password_from_file(&f, &host, port, &db, &user)?,
+                    None => None,
+                }
+            }
+        };
+        let mut config = postgres::Config::new();
+        config.user(&user).host(&host).port(port).dbname(&db).connect_timeout(Duration::from_secs(3));
+        config.application_name("cubeqc");
+        if let Some(p) = &password {
+            config.password(p);
+        }
+        Ok(Self { config, shown: format!("postgres://{user}@{host}:{port}/{db}"), user })
+    }
+
+    /// The same server and credentials, another database (for creating the fleet's database).
+    pub(super) fn with_db(&self, db: &str) -> Self {
+        let mut c = self.clone();
+        c.config.dbname(db);
+        c
+    }
+
+    pub fn connect(&self) -> Result<Client, FleetError> {
+        self.config.connect(NoTls).map_err(|e| self.err(&e))
+    }
+
+    pub(super) fn err(&self, e: &postgres::Error) -> FleetError {
+        FleetError::Server { url: self.shown.clone(), message: pg_message(e) }
+    }
+}
+
+/// A URL for messages: the password, if any, replaced.
+pub fn redact(url: &str) -> String {
+    match split_url(url) {
+        Some((user, _, host, port, db)) => format!("postgres://{user}@{host}:{port}/{db}"),
+        None => url.split('@').next_back().unwrap_or("").to_string(),
+    }
+}
+
+/// The central schema, version by version.
+pub(super) const CENTRAL_MIGRATIONS: &[&str] = &["
+    CREATE TABLE stations (
+        name TEXT PRIMARY KEY,
+        last_seen TIMESTAMPTZ NOT NULL DEFAULT now(),
+        pending BIGINT NOT NULL DEFAULT 0,
+        software TEXT NOT NULL DEFAULT ''
+    );
+    CREATE TABLE sync_state (station TEXT PRIMARY KEY, last_seq BIGINT NOT NULL);
+    CREATE TABLE runs (
+        station TEXT NOT NULL, local_id BIGINT NOT NULL,
+        started TIMESTAMPTZ NOT NULL, ended TIMESTAMPTZ, status TEXT NOT NULL, mode TEXT NOT NULL,
+        software TEXT NOT NULL, owner TEXT, config TEXT NOT NULL,
+        PRIMARY KEY (station, local_id)
+    );
+    CREATE TABLE cubes (
+        station TEXT NOT NULL, local_id BIGINT NOT NULL, run_local_id BIGINT NOT NULL,
+        label TEXT NOT NULL, seq BIGINT NOT NULL, platform SMALLINT NOT NULL, tag TEXT,
+        state TEXT NOT NULL, verdict TEXT, reasons TEXT, category SMALLINT, z_face SMALLINT,
+        no_roll BOOLEAN NOT NULL, destination TEXT, destination_reason TEXT, note TEXT,
+        loaded TIMESTAMPTZ NOT NULL, classified TIMESTAMPTZ, sorted TIMESTAMPTZ,
+        PRIMARY KEY (station, local_id), UNIQUE (station, label)
+    );
+    CREATE TABLE faces (
+        station TEXT NOT NULL, cube_local_id BIGINT NOT NULL, camera SMALLINT NOT NULL,
+        face SMALLINT NOT NULL, platform SMALLINT NOT NULL, orientation SMALLINT, status TEXT NOT NULL,
+        reason TEXT, x_hole_mm DOUBLE PRECISION, y_hole_mm DOUBLE PRECISION, size_x_mm DOUBLE PRECISION,
+        size_y_mm DOUBLE PRECISION, raw_x_hole_mm DOUBLE PRECISION, raw_y_hole_mm DOUBLE PRECISION,
+        raw_size_x_mm DOUBLE PRECISION, raw_size_y_mm DOUBLE PRECISION, p_bump DOUBLE PRECISION,
+        hole_d_mm DOUBLE PRECISION, tilt_rad DOUBLE PRECISION,
+        PRIMARY KEY (station, cube_local_id, camera)
+    );
+    CREATE TABLE decisions (
+        station TEXT NOT NULL, local_id BIGINT NOT NULL, cube_local_id BIGINT NOT NULL,
+        utc TIMESTAMPTZ NOT NULL, by_user TEXT NOT NULL, decision TEXT NOT NULL, note TEXT NOT NULL,
+        PRIMARY KEY (station, local_id)
+    );
+    CREATE TABLE events (
+        station TEXT NOT NULL, local_id BIGINT NOT NULL, run_local_id BIGINT,
+        utc TIMESTAMPTZ NOT NULL, station_ms BIGINT NOT NULL, kind TEXT NOT NULL, text TEXT NOT NULL,
+        PRIMARY KEY (station, local_id)
+    );
+    CREATE TABLE slots (
+        station TEXT NOT NULL, category SMALLINT NOT NULL, count INTEGER NOT NULL,
+        PRIMARY KEY (station, category)
+    );
+    CREATE INDEX cubes_category ON cubes (category) WHERE category IS NOT NULL;
+"];
+
+/// Tables a station writes (all carry `station`).
+pub(super) const STATION_TABLES: &[&str] =
+    &["stations", "sync_state", "runs", "cubes", "faces", "decisions", "events", "slots"];
+
+/// Creates the fleet's database (if missing), migrates its schema, creates the group roles
+/// `cubeqc_station` and `cubeqc_reader` and a login role per station with row-level security.
+/// Station passwords come from `passfile` (its line for the station's user). Returns the grants.
+pub fn init(central: &Central, stations: &[String], passfile: Option<&Path>) -> Result<Vec<String>, FleetError> {
+    for s in stations {
+        check_station_name(s)?;
+    }
+    let mut client = match central.connect() {
+        Ok(c) => c,
+        Err(FleetError::Server { message, .. }) if message.contains("does not exist") => {
+            let db = central.config.get_dbname().unwrap_or("cubeqc").to_string();
+            let mut admin = central.with_db("postgres").connect()?;
+            admin.batch_execute(&format!("CREATE DATABASE {}", ident(&db))).map_err(|e| central.err(&e))?;
+            central.connect()?
+        }
+        Err(e) => return Err(e),
+    };
+    let e = |x: postgres::Error| central.err(&x);
+    client.batch_execute("CREATE TABLE IF NOT EXISTS cubeqc_schema (version INTEGER NOT NULL)").map_err(e)?;
+    let mut tx = client.transaction().map_err(e)?;
+    tx.batch_execute("LOCK TABLE cubeqc_schema IN EXCLUSIVE MODE").map_err(e)?;
+    let version: i32 =
+        tx.query_opt("SELECT version FROM cubeqc_schema", &[]).map_err(e)?.map(|r| r.get(0)).unwrap_or(0);
+    for (i, sql) in CENTRAL_MIGRATIONS.iter().enumerate().skip(version.max(0) as usize) {
+        tx.batch_execute(sql).map_err(e)?;
+        tx.execute("DELETE FROM cubeqc_schema", &[]).map_err(e)?;
+        tx.execute("INSERT INTO cubeqc_schema VALUES ($1)", &[&(i as i32 + 1)]).map_err(e)?;
+    }
+    let mut grants = Vec::new();
+    let mut run = |tx: &mut postgres::Transaction, sql: String, show: bool| -> Result<(), FleetError> {
+        tx.batch_execute(&sql).map_err(e)?;
+        if show {
+            grants.push(sql);
+        }
+        Ok(())
+    };
+    run(
+        &mut tx,
+        "DO $$ BEGIN
+           IF NOT EXISTS (SELECT FROM pg_roles WHERE rolname = 'cubeqc_station') THEN CREATE ROLE cubeqc_station NOLOGIN; END IF;
+           IF NOT EXISTS (SELECT FROM pg_roles WHERE rolname = 'cubeqc_reader') THEN CREATE ROLE cubeqc_reader NOLOGIN; END IF;
+         END $$"
+            .into(),
+        false,
+    )?;
+    let all = STATION_TABLES.join(", ");
+    run(&mut tx, format!("GRANT SELECT, INSERT, UPDATE, DELETE ON {all} TO cubeqc_station"), true)?;
+    run(&mut tx, format!("GRANT SELECT ON {all}, cubeqc_schema TO cubeqc_reader"), true)?;
+    run(&mut tx, "GRANT SELECT ON cubeqc_schema TO cubeqc_station".into(), true)?;
+    for t in STATION_TABLES {
+        let key = if *t == "stations" { "name" } else { "station" };
+        run(&mut tx, format!("ALTER TABLE {t} ENABLE ROW LEVEL SECURITY"), false)?;
+        run(&mut tx, format!("DROP POLICY IF EXISTS own_rows ON {t}"), false)?;
+        run(&mut tx, format!("DROP POLICY IF EXISTS read_all ON {t}"), false)?;
+        run(
+            &mut tx,
+            format!(
+                "CREATE POLICY own_rows ON {t} TO cubeqc_station USING ({key} = current_user) WITH CHECK ({key} = current_user)"
+            ),
+            true,
+        )?;
+        run(&mut tx, format!("CREATE POLICY read_all ON {t} FOR SELECT TO cubeqc_reader USING (true)"), true)?;
+    }
+    let (host, port, db) = (
+        central.config.get_hosts().first().map(host_text).unwrap_or_default(),
+        central.config.get_ports().first().copied().unwrap_or(5432),
+        central.config.get_dbname().unwrap_or("").to_string(),
+    );
+    for s in stations {
+        let password = match passfile {
+            Some(f) => password_from_file(f, &host, port, &db, s)?,
+            None => None,
+        };
+        let pw = password.map(|p| format!(" PASSWORD {}", literal(&p))).unwrap_or_default();
+        run(
+            &mut tx,
+            format!(
+                "DO $$ BEGIN
+                   IF NOT EXISTS (SELECT FROM pg_roles WHERE rolname = {name}) THEN CREATE ROLE {role} LOGIN; END IF;
+                 END $$",
+                name = literal(s),
+                role = ident(s)
+            ),
+            false,
+        )?;
+        tx.batch_execute(&format!("ALTER ROLE {} LOGIN{pw}", ident(s))).map_err(e)?;
+        run(&mut tx, format!("GRANT cubeqc_station TO {}", ident(s)), true)?;
+    }
+    tx.commit().map_err(e)?;
+    Ok(grants)
+}
+
+pub(super) fn host_text(h: &postgres::config::Host) -> String {
+    match h {
+        postgres::config::Host::Tcp(s) => s.clone(),
+        postgres::config::Host::Unix(p) => p.display().to_string(),
+    }
+}
+
+/// A quoted SQL identifier.
+pub(super) fn ident(s: &str) -> String {
+    format!("\"{}\"", s.replace('"', "\"\""))
+}
+
+/// A quoted SQL string literal.
+pub(super) fn literal(s: &str) -> String {
+    format!("'{}'", s.replace('\'', "''"))
+}

@@ -1,0 +1,93 @@
+//! Many stations, one record: each station keeps writing its own SQLite database inside the cycle,
+//! and a replication thread (`central-replicator`) forwards what it committed to a central
+//! PostgreSQL server — in order, in batches, with idempotent upserts keyed by (station, local id),
+//! so that a retry never duplicates a row. The cycle never waits for it: when the server cannot be
+//! reached the thread backs off and tries again, and the number of rows still to send is shown.
+//!
+//! Change tracking: every row of `runs`, `cubes`, `decisions` and `events` carries a `change_seq`
+//! from one counter, set by triggers in the same transaction that writes the row (SQLite has one
+//! writer at a time, so sequence order is commit order). The central `sync_state` holds, per
+//! station, the last sequence number it has; a batch and its new mark commit in one central
+//! transaction. A cube's faces travel with the cube; slot counts travel as a snapshot.
+//!
+//! Least privilege: `cubeqc fleet init` makes a login role per station, member of
+//! `cubeqc_station`, that may insert and update only rows whose `station` is its own name
+//! (row-level security), and `cubeqc_reader`, which may read everything. Passwords come from the URL
+//! or a `PGPASSFILE`-style file and are never printed: URLs are shown without them.
+
+mod central;
+mod forward;
+pub mod throwaway;
+mod watch;
+
+pub use central::{init, redact, Central};
+pub use forward::{Forwarder, Pushed, Replication, ReplicationStatus};
+pub use watch::{fleet_inventory, fleet_status, inventory_faces, FleetSnapshot, FleetWatch, StationStatus};
+
+use crate::classify::{FaceRecord, Verdict};
+use crate::station::db::{Database, DbError, SyncBatch};
+use crate::station::{CubeState, Destination};
+use postgres::{Client, NoTls};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum FleetError {
+    #[error("central database {url}: {message}")]
+    Server { url: String, message: String },
+    #[error("central database URL {0:?}: not a postgres://user[:password]@host[:port]/database URL")]
+    Url(String),
+    #[error("{path}: {message}")]
+    PassFile { path: String, message: String },
+    #[error(
+        "central database {url}: role {role} writes only rows of station {role}, but this station is {station}: \
+         connect as {station} (or give the station the name of its role)"
+    )]
+    WrongRole { url: String, role: String, station: String },
+    #[error("station name {0:?}: use letters, digits, '-' and '_' (it is also the station's database role)")]
+    StationName(String),
+    #[error("central database: {what}")]
+    Data { what: String },
+    #[error(transparent)]
+    Local(#[from] DbError),
+}
+
+/// A station's name: also its PostgreSQL role, so it must be a plain identifier.
+pub fn check_station_name(name: &str) -> Result<(), FleetError> {
+    let ok = !name.is_empty()
+        && name.len() <= 48
+        && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+        && name.chars().next().is_some_and(|c| c.is_ascii_alphabetic());
+    if ok {
+        Ok(())
+    } else {
+        Err(FleetError::StationName(name.to_string()))
+    }
+}
+
+/// The server's own words when it said something, else the client's.
+fn pg_message(e: &postgres::Error) -> String {
+    match e.as_db_error() {
+        Some(d) => format!("{}: {}", d.severity(), d.message()),
+        None => {
+            let mut s = e.to_string();
+            let mut src = std::error::Error::source(e);
+            while let Some(x) = src {
+                s.push_str(&format!(": {x}"));
+                src = x.source();
+            }
+            s
+        }
+    }
+}
+
+/// The destination text a central row holds, parsed (for tools reading the central database).
+pub fn parse_destination(s: &str) -> Option<Destination> {
+    s.parse().ok()
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,202 @@
+//! Reading the fleet: each station's counts, the inventory per category, the faces for the
+//! assembly, and the `fleet-view` thread that polls them for the window.
+
+use super::*;
+
+/// One line of `cubeqc fleet status`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StationStatus {
+    pub name: String,
+    pub cubes: i64,
+    pub acceptable: i64,
+    pub reinspect: i64,
+    pub defective: i64,
+    pub last_seen: String,
+    pub pending: i64,
+}
+
+/// Per station: cubes counted as the station counts them (sorted by verdict, flagged as reinspect).
+pub fn fleet_status(central: &Central) -> Result<Vec<StationStatus>, FleetError> {
+    let mut c = central.connect()?;
+    let rows = c
+        .query(
+            "SELECT s.name, count(c.local_id),
+               count(*) FILTER (WHERE c.state = $1 AND c.verdict = $3),
+               count(*) FILTER (WHERE (c.state = $1 AND c.verdict = $4) OR c.state = $2),
+               count(*) FILTER (WHERE c.state = $1 AND c.verdict = $5),
+               to_char(s.last_seen AT TIME ZONE 'UTC', 'YYYY-MM-DD\"T\"HH24:MI:SS\"Z\"'), s.pending
+             FROM stations s LEFT JOIN cubes c ON c.station = s.name
+             GROUP BY s.name, s.last_seen, s.pending ORDER BY s.name",
+            &[
+                &CubeState::Sorted.as_str(),
+                &CubeState::Flagged.as_str(),
+                &Verdict::Acceptable.as_str(),
+                &Verdict::Reinspect.as_str(),
+                &Verdict::Defective.as_str(),
+            ],
+        )
+        .map_err(|e| central.err(&e))?;
+    Ok(rows
+        .iter()
+        .map(|r| StationStatus {
+            name: r.get(0),
+            cubes: r.get(1),
+            acceptable: r.get(2),
+            reinspect: r.get(3),
+            defective: r.get(4),
+            last_seen: r.get(5),
+            pending: r.get(6),
+        })
+        .collect())
+}
+
+/// Screened cubes available for assembly per category 1‥48 across the fleet: sorted, not
+/// defective, with a category.
+pub fn fleet_inventory(central: &Central) -> Result<[i64; 48], FleetError> {
+    let mut c = central.connect()?;
+    let rows = c
+        .query(
+            "SELECT category, count(*) FROM cubes WHERE state = $1 AND verdict <> $2 AND category BETWEEN 1 AND 48
+             GROUP BY category",
+            &[&CubeState::Sorted.as_str(), &Verdict::Defective.as_str()],
+        )
+        .map_err(|e| central.err(&e))?;
+    let mut out = [0i64; 48];
+    for r in rows {
+        let cat: i16 = r.get(0);
+        out[cat as usize - 1] = r.get(1);
+    }
+    Ok(out)
+}
+
+/// Every station's cubes waiting for assembly (sorted, with a verdict), with their faces, for the
+/// assembly planner: station, label, verdict, category, destination, faces.
+#[allow(clippy::type_complexity)]
+pub fn inventory_faces(
+    central: &Central,
+) -> Result<Vec<(String, String, Verdict, Option<u8>, Option<Destination>, Vec<FaceRecord>)>, FleetError> {
+    let mut c = central.connect()?;
+    let rows = c
+        .query(
+            "SELECT c.station, c.label, c.verdict, c.category, c.destination, f.face, f.camera, f.status, f.reason,
+               f.orientation, f.x_hole_mm, f.y_hole_mm, f.size_x_mm, f.size_y_mm, f.p_bump, f.hole_d_mm, c.local_id
+             FROM cubes c JOIN faces f ON f.station = c.station AND f.cube_local_id = c.local_id
+             WHERE c.state = $1 AND c.verdict IS NOT NULL ORDER BY c.station, c.local_id, f.camera",
+            &[&CubeState::Sorted.as_str()],
+        )
+        .map_err(|e| central.err(&e))?;
+    let mut out: Vec<(String, String, Verdict, Option<u8>, Option<Destination>, Vec<FaceRecord>)> = Vec::new();
+    let mut last: Option<(String, i64)> = None;
+    for r in rows {
+        let key = (r.get::<_, String>(0), r.get::<_, i64>(16));
+        if last.as_ref() != Some(&key) {
+            let verdict_text: String = r.get(2);
+            let verdict = verdict_text.parse::<Verdict>().map_err(|_| FleetError::Data {
+                what: format!("cube {}/{}: verdict '{verdict_text}'", key.0, r.get::<_, String>(1)),
+            })?;
+            let destination = r.get::<_, Option<String>>(4).as_deref().and_then(parse_destination);
+            out.push((
+                key.0.clone(),
+                r.get(1),
+                verdict,
+                r.get::<_, Option<i16>>(3).map(|v| v as u8),
+                destination,
+                Vec::new(),
+            ));
+            last = Some(key);
+        }
+        let quad = match [r.get(10), r.get(11), r.get(12), r.get(13)] {
+            [Some(a), Some(b), Some(c), Some(d)] => Some([a, b, c, d]),
+            _ => None,
+        };
+        let face = FaceRecord::from_stored(
+            r.get::<_, i16>(5) as u8,
+            Some(r.get::<_, i16>(6) as usize),
+            &r.get::<_, String>(7),
+            r.get::<_, Option<String>>(8).as_deref(),
+            r.get::<_, Option<i16>>(9).map(|v| v as u8),
+            quad,
+            r.get(14),
+            r.get(15),
+        );
+        if let Some(l) = out.last_mut() {
+            l.5.push(face);
+        }
+    }
+    Ok(out)
+}
+
+/// What a fleet overview shows, refreshed in the background.
+#[derive(Clone, Debug, Default)]
+pub struct FleetSnapshot {
+    pub stations: Vec<StationStatus>,
+    pub inventory: Vec<i64>,
+    /// Cubes per hour per station between the last two refreshes.
+    pub throughput_per_h: Vec<(String, f64)>,
+    pub error: Option<String>,
+    pub refreshed: Option<Instant>,
+}
+
+/// Polls the central database on a `fleet-view` thread (every `every`), for screens that must
+/// never wait on it.
+pub struct FleetWatch {
+    snapshot: Arc<Mutex<FleetSnapshot>>,
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl FleetWatch {
+    pub fn start(central: Central, every: Duration) -> std::io::Result<Self> {
+        let snapshot = Arc::new(Mutex::new(FleetSnapshot::default()));
+        let stop = Arc::new(AtomicBool::new(false));
+        let (snap, sp) = (snapshot.clone(), stop.clone());
+        let thread = std::thread::Builder::new().name("fleet-view".into()).spawn(move || {
+            let mut last: Option<(Instant, Vec<StationStatus>)> = None;
+            while !sp.load(Ordering::SeqCst) {
+                let now = Instant::now();
+                let r = fleet_status(&central).and_then(|s| fleet_inventory(&central).map(|i| (s, i)));
+                let mut g = snap.lock().unwrap_or_else(|p| p.into_inner());
+                match r {
+                    Ok((stations, inventory)) => {
+                        g.throughput_per_h = match &last {
+                            Some((t, prev)) => stations
+                                .iter()
+                                .map(|s| {
+                                    let before = prev.iter().find(|p| p.name == s.name).map(|p| p.cubes).unwrap_or(0);
+                                    let h = now.duration_since(*t).as_secs_f64() / 3600.0;
+                                    (s.name.clone(), (s.cubes - before) as f64 / h.max(1e-9))
+                                })
+                                .collect(),
+                            None => Vec::new(),
+                        };
+                        last = Some((now, stations.clone()));
+                        g.stations = stations;
+                        g.inventory = inventory.to_vec();
+                        g.error = None;
+                    }
+                    Err(e) => g.error = Some(e.to_string()),
+                }
+                g.refreshed = Some(now);
+                drop(g);
+                let until = now + every;
+                while Instant::now() < until && !sp.load(Ordering::SeqCst) {
+                    std::thread::sleep(Duration::from_millis(100));
+                }
+            }
+        })?;
+        Ok(Self { snapshot, stop, thread: Some(thread) })
+    }
+
+    pub fn snapshot(&self) -> FleetSnapshot {
+        self.snapshot.lock().map(|s| s.clone()).unwrap_or_default()
+    }
+}
+
+impl Drop for FleetWatch {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}

@@ -1,0 +1,221 @@
+//! Faults and the way back: a fault stops the cycle, acknowledgement retries it or clears the
+//! carousel, Home takes every cube off, EMERGENCY STOP, a configuration reloaded between cycles,
+//! and the end of the run.
+
+use super::*;
+
+impl Controller {
+    pub(super) fn fault(&mut self, kind: FaultKind, text: &str, state_known: bool) {
+        if let Err(e) = self.db.fault(Some(self.run), self.cycle + 1, kind, text, state_known) {
+            // A database that refuses writes cannot record its own fault; the clients are told.
+            tracing::warn!("cannot record the {kind} fault: {e}");
+        }
+        self.mode = Mode::Faulted { kind, text: text.into(), state_known };
+        tracing::info!("cycle {}: {kind} fault: {text}", self.cycle + 1);
+        self.send(Event::Fault { cycle: self.cycle + 1, kind, text: text.into(), state_known });
+        self.send_counts();
+    }
+
+    /// Raises a fault and ends the step.
+    pub(super) fn stop(&mut self, kind: FaultKind, text: &str, state_known: bool) -> Stop {
+        self.fault(kind, text, state_known);
+        Stop
+    }
+
+    pub(super) fn db_stop(&mut self, e: DbError, state_known: bool) -> Stop {
+        self.stop(FaultKind::Database, &e.to_string(), state_known)
+    }
+
+    pub(super) fn emergency_stopped(&mut self, report: EstopReport) {
+        // A move in progress was already stopped through the abort flag, the arm by the press.
+        let board = self.dev.board.stop();
+        self.estop.store(false, Ordering::SeqCst);
+        let mut text = format!("the operator pressed EMERGENCY STOP: {}", report.line());
+        if let Err(e) = board {
+            text.push_str(&format!("; the board did not confirm STOP: {e}"));
+        }
+        self.log("emergency_stop", &text);
+        self.send(Event::EmergencyStopped(report));
+        // Whatever fault the stop caused in the cycle in progress, the station now stands in an
+        // emergency stop with the stage position unknown.
+        self.fault(FaultKind::EmergencyStop, &text, false);
+    }
+
+    /// A saved configuration: the live keys (and the analysis files, read again) are taken on
+    /// between cycles; the keys that need a restart are named. Nothing changes when a file the new
+    /// configuration names does not load.
+    pub(super) fn reload(&mut self, new: StationConfig) {
+        let changes = match crate::config::changes(&self.cfg, &new) {
+            Ok(c) => c,
+            Err(e) => return self.send(Event::Refused { why: format!("reload: {e}") }),
+        };
+        let (analysis, criteria, calibration) = match load_analysis_files(&new.analysis) {
+            Ok(files) => files,
+            Err(e) => return self.send(Event::Refused { why: format!("reload refused, nothing changed: {e}") }),
+        };
+        let (applied, restart): (Vec<String>, Vec<String>) =
+            changes.into_iter().map(|c| c.key).partition(|k| StationConfig::is_live_key(k));
+        self.cfg.apply_live(&new);
+        (self.analysis, self.criteria, self.calibration) = (analysis, criteria, calibration);
+        let text = format!(
+            "configuration reloaded: analysis files read again{}{}",
+            if applied.is_empty() { String::new() } else { format!("; applied {}", applied.join(", ")) },
+            if restart.is_empty() { String::new() } else { format!("; a restart takes on {}", restart.join(", ")) }
+        );
+        self.log("reload", &text);
+        self.send(Event::Reloaded { applied, restart });
+    }
+
+    pub(super) fn acknowledge(&mut self) {
+        let Mode::Faulted { kind, state_known, .. } = self.mode.clone() else {
+            return;
+        };
+        if matches!(kind, FaultKind::Arm | FaultKind::EmergencyStop) {
+            if let Some(arm) = self.dev.arm.as_mut() {
+                let mut r = crate::station::robot::prepare(arm, &self.cfg.robot);
+                if matches!(
+                    r,
+                    Err(crate::hardware::xarm::ArmError::Io(_) | crate::hardware::xarm::ArmError::Timeout { .. })
+                ) {
+                    // The connection was lost: connect again.
+                    r = arm.reconnect().and_then(|_| crate::station::robot::prepare(arm, &self.cfg.robot));
+                }
+                if let Err(e) = r {
+                    return self.fault(FaultKind::Arm, &format!("still in error: {e}"), state_known);
+                }
+            }
+        }
+        if matches!(kind, FaultKind::Board | FaultKind::Move | FaultKind::EmergencyStop) {
+            match self.dev.board.reconnect() {
+                Ok(v) => self.board_version = v,
+                Err(e) => return self.fault(FaultKind::Board, &format!("still not answering: {e}"), state_known),
+            }
+        }
+        let pending = std::mem::take(&mut self.unsorted);
+        for (i, (id, label, destination)) in pending.iter().enumerate() {
+            let r = match destination {
+                Destination::Slot(c) => self.db.sort_into_slot(*id, *c),
+                Destination::Box(_) => self.db.mark_sorted(*id),
+            };
+            match r {
+                Ok(()) => self.send(Event::CubeSorted { label: label.clone(), destination: *destination }),
+                Err(e) => {
+                    self.unsorted.extend(pending[i..].iter().cloned());
+                    return self.fault(FaultKind::Database, &e.to_string(), state_known);
+                }
+            }
+        }
+        if let Err(e) = self.db.acknowledge_faults(Some(self.run)) {
+            return self.fault(FaultKind::Database, &e.to_string(), state_known);
+        }
+        self.log("acknowledge", &format!("{kind} fault acknowledged"));
+        self.mode = Mode::Ready;
+        if !state_known {
+            self.home(&format!("on the carousel when the {kind} fault left the stage position unknown: reinspect"));
+        }
+        self.send_counts();
+    }
+
+    /// Clears the carousel (every cube flagged for reinspection) and waits for the driver's READY.
+    /// Each cube is flagged in the database before the operator is told to take it off; a database
+    /// error leaves the rest on the carousel and faults the station.
+    pub(super) fn home(&mut self, note: &str) {
+        if let Err(e) = self.dev.board.stop() {
+            tracing::info!("STOP before homing: {e}");
+        }
+        if let Some((id, label)) = self.sorting.arm_cube.clone() {
+            let n = "in the arm's gripper (or dropped) at an arm fault: the operator took it for reinspection";
+            if let Err(e) = self.db.flag(id, n) {
+                return self.fault(FaultKind::Database, &e.to_string(), false);
+            }
+            self.sorting.arm_cube = None;
+            self.sorting.arm_slot = None;
+            self.send(Event::CubeFlagged { label, note: n.to_string() });
+            // Not flagged again below.
+            self.carousel.clear_where(|o| o.cube.db_id == id);
+        }
+        let ids: Vec<(i64, String)> = self.carousel.occupants().map(|o| (o.cube.db_id, o.cube.label.clone())).collect();
+        for (id, label) in ids {
+            if let Err(e) = self.db.flag(id, note) {
+                return self.fault(FaultKind::Database, &e.to_string(), false);
+            }
+            self.carousel.clear_where(|o| o.cube.db_id == id);
+            self.send(Event::CubeFlagged { label, note: note.to_string() });
+        }
+        self.dev.loader.clear_carousel();
+        if self.sorting.half_done {
+            // Robot mode, stopped at the pick position: finish the turn with the carousel empty.
+            let _ = self.wait_ready();
+            match self.dev.board.move_op(self.cfg.board.half_step_op, self.cfg.board.move_timeout_ms) {
+                Ok(_) => {
+                    self.sorting.half_done = false;
+                    let _ = self.carousel.advance();
+                }
+                Err(e) => return self.fault(FaultKind::Move, &format!("finishing the half turn: {e}"), false),
+            }
+        }
+        if let Some(arm) = self.dev.arm.as_mut() {
+            if let Err(e) = arm.set_vacuum(false) {
+                return self.fault(FaultKind::Arm, &format!("switching the vacuum off: {e}"), true);
+            }
+        }
+        if let Err((kind, why)) = self.wait_ready() {
+            let text = if kind == FaultKind::Move { format!("after homing: {why}") } else { why };
+            return self.fault(kind, &text, true);
+        }
+        if let Err(e) = self.dev.board.set_servo(self.rest_deg()) {
+            return self.fault(FaultKind::Board, &e.to_string(), true);
+        }
+        self.log("home", "carousel cleared, driver ready");
+    }
+
+    /// Waits (up to 10 s of station time) for the driver's READY without ALARM; otherwise the
+    /// fault kind and why.
+    pub(super) fn wait_ready(&mut self) -> Result<(), (FaultKind, String)> {
+        let deadline = Instant::now() + self.dev.clock.to_wall(Duration::from_secs(10)) + Duration::from_secs(1);
+        loop {
+            match self.dev.board.inputs() {
+                Ok(i) if i.ready && !i.alarm => return Ok(()),
+                Ok(_) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(10)),
+                Ok(i) => {
+                    let why = if i.alarm { "the driver signals ALARM" } else { "the driver is not READY" };
+                    return Err((FaultKind::Move, why.to_string()));
+                }
+                Err(e) => return Err((FaultKind::Board, e.to_string())),
+            }
+        }
+    }
+
+    pub(super) fn finish(&mut self) {
+        let note = "on the carousel when the run was stopped: reinspect";
+        let ids: Vec<(i64, String)> = self.carousel.occupants().map(|o| (o.cube.db_id, o.cube.label.clone())).collect();
+        let mut left_on = 0;
+        for (id, label) in ids {
+            match self.db.flag(id, note) {
+                Ok(()) => self.send(Event::CubeFlagged { label, note: note.into() }),
+                Err(e) => {
+                    // Stays `on_carousel`/`classified`: the next station on this database flags it.
+                    left_on += 1;
+                    self.send(Event::Log { text: format!("{label}: cannot flag it at the end of the run: {e}") });
+                }
+            }
+        }
+        if self.carousel.occupied() > 0 {
+            self.dev.loader.clear_carousel();
+        }
+        self.carousel.clear();
+        let ended = if left_on == 0 { self.db.end_run(self.run).err() } else { None };
+        if let Some(e) = ended {
+            self.send(Event::Log { text: format!("cannot end run {}: {e}", self.run) });
+        }
+        self.mode = Mode::Stopped;
+        let counts = match self.db.counts(Some(self.run)) {
+            Ok(c) => Some(c),
+            Err(e) => {
+                self.send(Event::Log { text: format!("cannot count run {}: {e}", self.run) });
+                None
+            }
+        };
+        self.send(Event::Stopped { run: self.run, counts });
+    }
+}

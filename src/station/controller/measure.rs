@@ -1,0 +1,329 @@
+//! Capture and measurement: both imaging points at once, the cube at point 2 classified and its
+//! destination planned before the turn, point 1 analysed while the stage turns.
+
+use super::*;
+
+/// The cube at point 2 once classified: what the turn and the drop need.
+pub(super) struct Point2 {
+    pub(super) archive: Option<Archive>,
+    /// Robot mode: the cube the arm is to pick and its slot.
+    pub(super) pick: Option<(i64, String, u8)>,
+}
+
+/// Analyses one frame and applies the calibration of its configuration.
+pub fn analyse_frame(
+    frame: &Frame,
+    camera: usize,
+    platform: usize,
+    cfg: &AnalysisConfig,
+    calibration: Option<&Calibration>,
+) -> FaceResult {
+    let face = station_face(camera);
+    match analyze_face(frame, cfg) {
+        Ok(mut m) => {
+            let (result, raw_mm, status) = match calibration {
+                None => (Ok(m), None, "ok".to_string()),
+                Some(cal) => {
+                    let placement =
+                        Placement { camera: Some(camera), platform: Some(platform), orientation: Some(m.orientation) };
+                    match apply_calibration(&mut m, placement, cal) {
+                        Ok(raw) => (Ok(m), Some(raw), "ok".to_string()),
+                        Err(e) => (Err(e), None, "not_calibrated".to_string()),
+                    }
+                }
+            };
+            FaceResult { face, camera, platform, result, raw_mm, status, truth_mm: None }
+        }
+        Err(e) => FaceResult {
+            face,
+            camera,
+            platform,
+            result: Err(e.to_string()),
+            raw_mm: None,
+            status: e.kind().into(),
+            truth_mm: None,
+        },
+    }
+}
+
+/// Longer side of the previews sent with captured frames.
+pub const PREVIEW_SIDE_PX: usize = 480;
+
+/// One camera's capture: the frame and its preview, or the error.
+pub(super) type Shot = (usize, Result<(Frame, crate::frame::Preview), crate::hardware::CameraError>);
+
+/// The frames of one capture, by camera.
+pub(super) type Frames = Vec<(usize, Arc<Frame>)>;
+
+/// A cube's frames to save: its database id, label and frames by camera.
+pub(super) type Archive = (i64, String, Vec<(usize, Arc<Frame>)>);
+
+/// The database rows of a cube's analysed faces.
+pub(super) fn face_rows<'a>(faces: impl Iterator<Item = &'a FaceResult>) -> Vec<FaceRow> {
+    faces
+        .map(|f| {
+            let m = f.result.as_ref().ok();
+            FaceRow {
+                face: f.face,
+                camera: f.camera,
+                platform: f.platform,
+                orientation: m.map(|m| m.orientation),
+                status: f.status.clone(),
+                reason: f.result.as_ref().err().cloned().unwrap_or_default(),
+                values_mm: m.map(|m| [m.x_hole_mm, m.y_hole_mm, m.size_x_mm, m.size_y_mm]),
+                raw_mm: f.raw_mm,
+                p_bump: m.map(|m| m.p_bump),
+                hole_d_mm: m.map(|m| m.hole_d_mm),
+                tilt_rad: m.map(|m| m.tilt_rad),
+                image: None,
+            }
+        })
+        .collect()
+}
+
+impl Controller {
+    /// Step 2: both imaging points at once (only the cameras whose point has a cube).
+    pub(super) fn capture(&mut self) -> Step<(Frames, Truths)> {
+        let p1 = self.carousel.at(POINT1_POSITION).is_some();
+        let p2 = self.carousel.at(POINT2_POSITION).is_some();
+        let mut frames: Vec<(usize, Arc<Frame>)> = Vec::new();
+        if p1 || p2 {
+            let want = |camera: usize| if camera <= 3 { p1 } else { p2 };
+            let shots: Vec<Shot> = std::thread::scope(|s| {
+                let handles: Vec<_> = self
+                    .dev
+                    .cameras
+                    .iter_mut()
+                    .enumerate()
+                    .filter(|(i, _)| want(i + 1))
+                    .map(|(i, cam)| {
+                        (
+                            i + 1,
+                            s.spawn(move || {
+                                cam.capture().map(|f| {
+                                    let p = f.preview(PREVIEW_SIDE_PX);
+                                    (f, p)
+                                })
+                            }),
+                        )
+                    })
+                    .collect();
+                handles
+                    .into_iter()
+                    .map(|(c, h)| {
+                        let r = h.join().unwrap_or_else(|_| {
+                            Err(crate::hardware::CameraError::Failed {
+                                camera: c,
+                                source_name: String::new(),
+                                message: "capture thread panicked".into(),
+                            })
+                        });
+                        (c, r)
+                    })
+                    .collect()
+            });
+            let mut previews = Vec::new();
+            for (camera, r) in shots {
+                match r {
+                    Ok((f, p)) => {
+                        frames.push((camera, Arc::new(f)));
+                        previews.push((camera, Arc::new(p)));
+                    }
+                    Err(e) => {
+                        let kind = if matches!(e, crate::hardware::CameraError::Black { .. }) {
+                            FaultKind::BlackFrame
+                        } else {
+                            FaultKind::Camera
+                        };
+                        return Err(self.stop(kind, &e.to_string(), true));
+                    }
+                }
+            }
+            self.send(Event::FramesCaptured { cycle: self.cycle + 1, frames: frames.clone(), previews });
+        }
+        let truths = self.dev.sim.as_ref().map(|s| s.last_truths()).unwrap_or([None; 7]);
+        Ok((frames, truths))
+    }
+
+    /// Step 3: the cube at point 2 — analyse its three faces, classify it with its point-1 faces,
+    /// plan its destination, commit, set the valve. Only this stands between capture and motion.
+    pub(super) fn classify_point2(&mut self, frames: &[(usize, Arc<Frame>)], truths: &Truths) -> Step<Point2> {
+        let Some(occ) = self.carousel.at(POINT2_POSITION).cloned() else {
+            return Ok(Point2 { archive: None, pick: None });
+        };
+        let platform = occ.cube.platform;
+        let p2_faces: Vec<FaceResult> = frames
+            .par_iter()
+            .filter(|(c, _)| *c >= 4)
+            .map(|(c, f)| {
+                let mut r = analyse_frame(f, *c, platform, &self.analysis, self.calibration.as_ref());
+                r.truth_mm = truths[*c];
+                r
+            })
+            .collect();
+        for f in &p2_faces {
+            self.send(Event::FaceAnalysed {
+                cycle: self.cycle + 1,
+                label: occ.cube.label.clone(),
+                face: Box::new(f.clone()),
+            });
+        }
+        let no_roll = did_not_roll(&occ.point1, &p2_faces, self.cfg.analysis.same_face_um / 1000.0);
+        let faces: Vec<&FaceResult> =
+            if no_roll { occ.point1.iter().collect() } else { occ.point1.iter().chain(p2_faces.iter()).collect() };
+        let records: Vec<FaceRecord> = faces
+            .iter()
+            .map(|f| FaceRecord { face: f.face, camera: Some(f.camera), result: f.result.clone() })
+            .collect();
+        let mut result = classify(&occ.cube.label, &records, &self.criteria, occ.cube.remeasures.is_some());
+        if no_roll {
+            result.reasons.retain(|r| r.key != "missing_face");
+            result.reasons.push(Reason {
+                verdict: Verdict::Reinspect,
+                key: "no_roll".into(),
+                text: "did not roll between the imaging points: point 2 saw faces 1–3 again".into(),
+            });
+            result.verdict = result.verdict.max(Verdict::Reinspect);
+            result.category = None;
+        }
+        let verdict = result.verdict;
+        let robot_mode = self.dev.arm.is_some();
+        let (mut destination, mut detour) = plan_destination(verdict, result.category, no_roll, robot_mode);
+        if let Destination::Slot(c) = destination {
+            let n = match self.db.slot_count(c) {
+                Ok(n) => n,
+                Err(e) => return Err(self.db_stop(e, true)),
+            };
+            if n >= self.cfg.robot.slot_capacity {
+                if self.sorting.box_full_for != Some(occ.cube.db_id) {
+                    self.sorting.box_full_for = Some(occ.cube.db_id);
+                    let text = format!(
+                        "slot {c} holds {n} cubes and is full: put in an empty sorting box (Replace box), then acknowledge"
+                    );
+                    return Err(self.stop(FaultKind::BoxFull, &text, true));
+                }
+                // Acknowledged without a new box: this cube is not picked.
+                (destination, detour) = (Destination::Box(Verdict::Defective), Some(Detour::SlotFull));
+            }
+        }
+        self.sorting.box_full_for = None;
+        let pick = destination.slot_number().map(|c| (occ.cube.db_id, occ.cube.label.clone(), c));
+        let keep_images = verdict != Verdict::Acceptable || self.cfg.storage.save_all_images;
+        let all_frames: Vec<(usize, Arc<Frame>)> =
+            occ.frames.iter().cloned().chain(frames.iter().filter(|(c, _)| *c >= 4).cloned()).collect();
+        let rows = face_rows(occ.point1.iter().chain(p2_faces.iter()));
+        let reasons: Vec<String> = result.reasons.iter().map(|r| r.text.clone()).collect();
+        let cls = Classification {
+            verdict,
+            reasons: reasons.join("; "),
+            category: result.category,
+            z_face: result.z_face,
+            no_roll,
+            destination,
+            detour,
+            remeasures: occ.cube.remeasures,
+        };
+        if let Err(e) = self.db.commit_classification(occ.cube.db_id, &rows, &cls) {
+            return Err(self.db_stop(e, true));
+        }
+        if let Some(o) = self.carousel.at_mut(POINT2_POSITION) {
+            o.planned = Some(destination);
+        }
+        self.send(Event::CubeClassified {
+            label: occ.cube.label.clone(),
+            result: Box::new(result),
+            no_roll,
+            destination,
+            detour,
+            truth: occ.cube.truth,
+        });
+        // Robot mode: the valve catches what the arm does not take, in the defective box.
+        let valve_deg = match destination {
+            Destination::Box(v) => self.cfg.valve_deg(v),
+            Destination::Slot(_) => self.cfg.valve_deg(Verdict::Defective),
+        };
+        if let Err(e) = self.dev.board.set_servo(valve_deg) {
+            return Err(self.stop(FaultKind::Board, &e.to_string(), true));
+        }
+        let archive = keep_images.then(|| (occ.cube.db_id, occ.cube.label.clone(), all_frames));
+        Ok(Point2 { archive, pick })
+    }
+
+    /// Step 4: turn the stage (robot mode: half way, to the pick position); meanwhile analyse
+    /// point 1 and archive images. Returns the move's result.
+    pub(super) fn turn_and_analyse_point1(
+        &mut self,
+        op: u8,
+        frames: &[(usize, Arc<Frame>)],
+        truths: &Truths,
+        archive: Option<Archive>,
+    ) -> Result<u64, crate::hardware::BoardError> {
+        let timeout_ms = self.cfg.board.move_timeout_ms;
+        let p1 = self.carousel.at(POINT1_POSITION).map(|o| o.cube.platform);
+        let p1_platform = p1.unwrap_or(0);
+        let (board, analysis, calibration) = (&mut self.dev.board, &self.analysis, self.calibration.as_ref());
+        let images_root = self.cfg.storage.images.join(format!("run-{}", self.run));
+        let (moved, p1_faces, saved) = std::thread::scope(|s| {
+            let mover = s.spawn(move || board.move_op(op, timeout_ms));
+            let p1_faces: Vec<FaceResult> = frames
+                .par_iter()
+                .filter(|(c, _)| *c <= 3 && p1.is_some())
+                .map(|(c, f)| {
+                    let mut r = analyse_frame(f, *c, p1_platform, analysis, calibration);
+                    r.truth_mm = truths[*c];
+                    r
+                })
+                .collect();
+            let saved = archive.as_ref().map(|(id, label, fr)| (*id, save_images(&images_root, label, fr)));
+            let moved = mover
+                .join()
+                .unwrap_or_else(|_| Err(crate::hardware::BoardError::Malformed("the move thread panicked".into())));
+            (moved, p1_faces, saved)
+        });
+        if let Some((id, saved)) = saved {
+            for (camera, r) in saved {
+                let r = r.and_then(|path| self.db.set_face_image(id, camera, &path).map_err(|e| e.to_string()));
+                if let Err(e) = r {
+                    self.log("image", &e);
+                }
+            }
+        }
+        if let Some(o) = self.carousel.at(POINT1_POSITION) {
+            let label = o.cube.label.clone();
+            for f in &p1_faces {
+                self.send(Event::FaceAnalysed {
+                    cycle: self.cycle + 1,
+                    label: label.clone(),
+                    face: Box::new(f.clone()),
+                });
+            }
+        }
+        if let Some(o) = self.carousel.at_mut(POINT1_POSITION) {
+            o.point1 = p1_faces;
+            o.frames = frames.iter().filter(|(c, _)| *c <= 3).cloned().collect();
+        }
+        moved
+    }
+}
+
+/// Writes a cube's frames as PNG under `root/LABEL/`; returns the path per camera.
+pub(super) fn save_images(
+    root: &Path,
+    label: &str,
+    frames: &[(usize, Arc<Frame>)],
+) -> Vec<(usize, Result<String, String>)> {
+    let dir: PathBuf = root.join(label);
+    if let Err(e) = std::fs::create_dir_all(&dir) {
+        return frames.iter().map(|(c, _)| (*c, Err(format!("{}: {e}", dir.display())))).collect();
+    }
+    frames
+        .par_iter()
+        .map(|(camera, f)| {
+            let path = dir.join(format!("camera{camera}-face{}.png", station_face(*camera)));
+            let r = crate::frame::write_image(f, &path, None)
+                .map(|_| path.display().to_string())
+                .map_err(|e| e.to_string());
+            (*camera, r)
+        })
+        .collect()
+}

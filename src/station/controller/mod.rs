@@ -1,0 +1,417 @@
+//! The controller thread. It alone touches the devices and the database; everything else talks to
+//! it through [`Command`]s and [`Event`]s (and presses [`EmergencyStop`], which acts from the
+//! pressing thread). See the module documentation of [`crate::station`] for the cycle.
+//!
+//! A cycle is a chain of named steps ([`Controller::cycle`]): load → capture → classify the cube
+//! at point 2 → turn (and analyse point 1 meanwhile) → robot half-turn with pick and place →
+//! account for the cube that dropped. A step that fails raises a fault and returns [`Stop`]; every
+//! database error on the way a cube is accounted for is such a fault, never a silently wrong count.
+
+mod faults;
+mod load;
+mod measure;
+mod sorting;
+
+use load::LoadState;
+pub use measure::{analyse_frame, PREVIEW_SIDE_PX};
+use sorting::SortingState;
+
+use super::{Command, CycleTiming, Event, Mode};
+use crate::analysis::{analyze_face, AnalysisConfig};
+use crate::batch::{apply_calibration, Placement};
+use crate::calibration::Calibration;
+use crate::classify::{classify, Criteria, FaceRecord, Reason, Verdict};
+use crate::config::load_or_default;
+use crate::frame::Frame;
+use crate::station::carousel::{cube_label, did_not_roll, Carousel, CubeRef, FaceResult, Occupant};
+use crate::station::carousel::{LOAD_POSITION, POINT1_POSITION, POINT2_POSITION};
+use crate::station::config::StationConfig;
+use crate::station::db::{Classification, Database, DbError, FaceRow};
+use crate::station::devices::Devices;
+use crate::station::estop::{EmergencyStop, EstopReport};
+use crate::station::geometry::station_face;
+use crate::station::hooks::Truths;
+use crate::station::lease::Lease;
+use crate::station::record::{plan_destination, Destination, Detour, FaultKind};
+use rayon::prelude::*;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{self, Receiver, Sender};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum StationError {
+    #[error(transparent)]
+    Config(#[from] crate::config::ConfigError),
+    #[error(transparent)]
+    Calibration(#[from] crate::calibration::CalibrationError),
+    #[error(transparent)]
+    Db(#[from] DbError),
+    #[error(transparent)]
+    Lease(#[from] crate::station::lease::LeaseError),
+    #[error("robot arm: cannot open the emergency-stop connection: {0}")]
+    Arm(#[from] crate::hardware::xarm::ArmError),
+    #[error("cannot start the controller thread: {0}")]
+    Thread(std::io::Error),
+}
+
+/// A running station: its command and event channels and its thread.
+pub struct Station {
+    pub commands: Sender<Command>,
+    pub events: Receiver<Event>,
+    estop: EmergencyStop,
+    thread: Option<JoinHandle<()>>,
+}
+
+/// Called after every event (a GUI passes its repaint request).
+pub type Waker = Box<dyn Fn() + Send>;
+
+/// Sends events and wakes the client.
+struct EventSender {
+    tx: Sender<Event>,
+    waker: Option<Waker>,
+}
+
+impl EventSender {
+    fn send(&self, e: Event) {
+        let _ = self.tx.send(e);
+        if let Some(w) = &self.waker {
+            w();
+        }
+    }
+}
+
+impl Station {
+    pub fn send(&self, c: Command) {
+        let _ = self.commands.send(c);
+    }
+
+    /// EMERGENCY STOP from the calling thread: stops the board's move and the arm at once, then
+    /// faults the station (see [`EmergencyStop`]).
+    pub fn emergency_stop(&self) -> EstopReport {
+        self.estop.press()
+    }
+
+    /// A handle for pressing EMERGENCY STOP from another thread.
+    pub fn emergency_stop_handle(&self) -> EmergencyStop {
+        self.estop.clone()
+    }
+
+    /// Waits for the controller thread to end (after Stop).
+    pub fn join(mut self) {
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for Station {
+    fn drop(&mut self) {
+        if let Some(t) = self.thread.take() {
+            let _ = self.commands.send(Command::Stop);
+            let _ = t.join();
+        }
+    }
+}
+
+/// Takes the database's lease, opens it (recovering what a crashed run left), starts a run and the
+/// controller thread.
+pub fn spawn(cfg: StationConfig, devices: Devices, db_path: &Path) -> Result<Station, StationError> {
+    spawn_with_waker(cfg, devices, db_path, None)
+}
+
+/// As [`spawn`], with a function called after every event.
+pub fn spawn_with_waker(
+    cfg: StationConfig,
+    mut devices: Devices,
+    db_path: &Path,
+    waker: Option<Waker>,
+) -> Result<Station, StationError> {
+    let (analysis, criteria, calibration) = load_analysis_files(&cfg.analysis)?;
+    let lease = Lease::acquire(db_path)?;
+    let mut db = Database::open_with_timeout(db_path, Duration::from_millis(cfg.storage.busy_timeout_ms))?;
+    db.claim_station(&cfg.station.name)?;
+    let recovered = db.recover(&lease)?;
+    let config_json = serde_json::to_string(&cfg).unwrap_or_default();
+    let run = db.start_run(devices.mode, &config_json, &lease.owner.to_string())?;
+    let (cmd_tx, cmd_rx) = mpsc::channel();
+    let (ev_tx, ev_rx) = mpsc::channel();
+    let ev_tx = EventSender { tx: ev_tx, waker };
+    if !recovered.is_empty() {
+        ev_tx.send(Event::Recovered { labels: recovered });
+    }
+    let board_abort = Arc::new(AtomicBool::new(false));
+    devices.board.set_abort(board_abort.clone());
+    let arm_stop = match devices.arm.as_ref() {
+        Some(a) => Some(Arc::new(Mutex::new(a.second_connection()?))),
+        None => None,
+    };
+    let estop = EmergencyStop { board_abort: board_abort.clone(), arm: arm_stop, commands: cmd_tx.clone() };
+    let controller = Controller {
+        cfg,
+        analysis,
+        criteria,
+        calibration,
+        dev: devices,
+        db,
+        _lease: lease,
+        events: ev_tx,
+        run,
+        seq: 0,
+        cycle: 0,
+        carousel: Carousel::default(),
+        mode: Mode::Ready,
+        board_version: String::new(),
+        unsorted: Vec::new(),
+        load: LoadState::default(),
+        estop: board_abort,
+        sorting: SortingState::default(),
+        acknowledged: 0,
+    };
+    let thread = std::thread::Builder::new()
+        .name("station-controller".into())
+        .spawn(move || controller.run(cmd_rx))
+        .map_err(StationError::Thread)?;
+    Ok(Station { commands: cmd_tx, events: ev_rx, estop, thread: Some(thread) })
+}
+
+/// The analysis parameters, the criteria and the calibration (none when its path is empty) the
+/// configuration names.
+pub fn load_analysis_files(
+    files: &crate::station::config::AnalysisFiles,
+) -> Result<(AnalysisConfig, Criteria, Option<Calibration>), StationError> {
+    let analysis = load_or_default(&files.analysis, AnalysisConfig::load)?;
+    let criteria = load_or_default(&files.criteria, Criteria::load)?;
+    let calibration = if files.calibration.as_os_str().is_empty() {
+        None
+    } else {
+        Some(Calibration::load(&files.calibration, Some((6, 8)))?)
+    };
+    Ok((analysis, criteria, calibration))
+}
+
+/// A step raised a fault; the cycle ends there.
+struct Stop;
+
+type Step<T> = Result<T, Stop>;
+
+struct Controller {
+    cfg: StationConfig,
+    analysis: AnalysisConfig,
+    criteria: Criteria,
+    calibration: Option<Calibration>,
+    dev: Devices,
+    db: Database,
+    /// Held for the controller's life: no other station writes this database.
+    _lease: Lease,
+    events: EventSender,
+    run: i64,
+    seq: u64,
+    cycle: u64,
+    carousel: Carousel,
+    mode: Mode,
+    board_version: String,
+    /// Cubes that reached their destination while the database could not record it.
+    unsorted: Vec<(i64, String, Destination)>,
+    /// What the next load puts on the platform.
+    load: LoadState,
+    /// The board's abort flag, raised by EMERGENCY STOP.
+    estop: Arc<AtomicBool>,
+    /// Where cubes go after point 2: the sorting arm's part of the cycle.
+    sorting: SortingState,
+    /// AcknowledgeFault commands processed.
+    acknowledged: u64,
+}
+
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1000.0
+}
+
+impl Controller {
+    fn send(&self, e: Event) {
+        self.events.send(e);
+    }
+
+    /// An event for the record and the clients. Events are the station's log, not its accounting:
+    /// a failed write is reported but does not stop the station.
+    fn log(&self, kind: &str, text: &str) {
+        if let Err(e) = self.db.event(Some(self.run), self.dev.clock.elapsed().as_millis() as u64, kind, text) {
+            tracing::warn!("cannot record event {kind}: {e}");
+        }
+        self.send(Event::Log { text: text.to_string() });
+    }
+
+    fn status(&self) {
+        self.send(Event::Status {
+            mode: self.mode.clone(),
+            run: self.run,
+            cycle: self.cycle,
+            board: self.board_version.clone(),
+            carousel: self.carousel.labels_by_position(),
+            acknowledged: self.acknowledged,
+            second_pass_next: self.load.second_pass_next.as_ref().map(|s| s.label.clone()),
+        });
+    }
+
+    fn send_counts(&self) {
+        match self.db.counts(Some(self.run)) {
+            Ok(c) => self.send(Event::Counts(c)),
+            Err(e) => tracing::warn!("cannot count the run's cubes: {e}"),
+        }
+    }
+
+    fn run(mut self, rx: Receiver<Command>) {
+        match self.dev.board.version() {
+            Ok(v) => {
+                self.board_version = v;
+                let text = format!("run {} started: board {}", self.run, self.board_version);
+                self.log("start", &text);
+            }
+            Err(e) => self.fault(FaultKind::Board, &e.to_string(), true),
+        }
+        if let Err(e) = self.dev.board.set_servo(self.rest_deg()) {
+            if !matches!(self.mode, Mode::Faulted { .. }) {
+                self.fault(FaultKind::Board, &e.to_string(), true);
+            }
+        }
+        if let Some(arm) = self.dev.arm.as_mut() {
+            match crate::station::robot::prepare(arm, &self.cfg.robot) {
+                Ok(()) => {
+                    let v = arm.version.clone();
+                    self.log("arm", &format!("arm ready: {v}"));
+                }
+                Err(e) => self.fault(FaultKind::Arm, &e.to_string(), true),
+            }
+        }
+        self.status();
+        self.send_counts();
+        while let Ok(cmd) = rx.recv() {
+            match cmd {
+                Command::Trigger { load } => match &self.mode {
+                    Mode::Ready => self.cycle(load),
+                    Mode::Paused => self.send(Event::Refused { why: "paused: resume first".into() }),
+                    Mode::Faulted { kind, .. } => {
+                        self.send(Event::Refused { why: format!("{kind} fault: acknowledge it first") })
+                    }
+                    m => self.send(Event::Refused { why: format!("not ready ({m:?})") }),
+                },
+                Command::Pause if self.mode == Mode::Ready => self.mode = Mode::Paused,
+                Command::Resume if self.mode == Mode::Paused => self.mode = Mode::Ready,
+                Command::Pause | Command::Resume => {}
+                Command::AcknowledgeFault => {
+                    self.acknowledged += 1;
+                    self.acknowledge()
+                }
+                Command::EmergencyStop(report) => self.emergency_stopped(report),
+                Command::Home => {
+                    self.home("taken off the carousel at a Home command: reinspect");
+                }
+                Command::CheckArm => match (&self.mode, self.dev.arm.as_mut()) {
+                    (Mode::Ready | Mode::Paused, Some(arm)) => {
+                        for (step, result) in crate::station::robot::check(arm) {
+                            self.send(Event::ArmCheck { step, result });
+                        }
+                    }
+                    (_, None) => self.send(Event::Refused { why: "no arm: robot mode is off".into() }),
+                    (m, _) => self.send(Event::Refused { why: format!("the arm check needs an idle station ({m:?})") }),
+                },
+                Command::HeldCubeWas(where_, by) => self.held_cube_was(where_, &by),
+                Command::ReplaceBox { by } => {
+                    let before = self.db.slot_counts().map(|c| c.iter().sum::<u32>());
+                    let r = before.and_then(|n| {
+                        self.db.reset_slots()?;
+                        self.db.audit(
+                            &by,
+                            crate::station::record::AuditAction::BoxReplaced,
+                            "48-slot box",
+                            &format!("{n} cubes in the slots"),
+                            "empty",
+                        )
+                    });
+                    match r {
+                        Ok(()) => {
+                            self.sorting.box_full_for = None;
+                            self.log("box_replaced", "an empty 48-slot sorting box was put in: slot counts reset")
+                        }
+                        Err(e) => self.fault(FaultKind::Database, &e.to_string(), true),
+                    }
+                }
+                Command::Inject(k) => match self.dev.sim.as_ref().map(|s| s.inject(k)) {
+                    Some(Ok(())) => self.log("inject", &format!("simulated fault armed: {k}")),
+                    Some(Err(why)) => self.send(Event::Refused { why }),
+                    None => {
+                        self.send(Event::Refused { why: "fault injection exists on the simulated station only".into() })
+                    }
+                },
+                Command::SecondPassNext { label } => self.second_pass_next(label),
+                Command::Reload(new) => self.reload(*new),
+                Command::Stop => break,
+            }
+            self.status();
+        }
+        self.finish();
+    }
+
+    fn rest_deg(&self) -> u32 {
+        match self.cfg.valve.rest.as_str() {
+            "acceptable" => self.cfg.valve.acceptable_deg,
+            "defective" => self.cfg.valve.defective_deg,
+            _ => self.cfg.valve.reinspect_deg,
+        }
+    }
+
+    /// One cycle; on a fault the mode becomes Faulted and the cycle can be triggered again after
+    /// acknowledgement (what was done is not redone: the loaded cube stays loaded).
+    fn cycle(&mut self, load: bool) {
+        if self.estop.load(Ordering::SeqCst) {
+            return;
+        }
+        self.mode = Mode::Busy;
+        // `cycle` counts completed cycles; events of this one carry the next number, also when it
+        // is triggered again after a fault.
+        let t0 = Instant::now();
+        let Ok(timing) = self.cycle_steps(load, t0) else { return };
+        self.mode = Mode::Ready;
+        self.cycle += 1;
+        self.send(Event::CycleDone { cycle: self.cycle, timing });
+        self.send_counts();
+    }
+
+    fn cycle_steps(&mut self, load: bool, t0: Instant) -> Step<CycleTiming> {
+        if load {
+            self.load_cube()?;
+        }
+        let (frames, truths) = self.capture()?;
+        let t_captured = Instant::now();
+        let point2 = self.classify_point2(&frames, &truths)?;
+        let t_motion = Instant::now();
+        let robot_mode = self.dev.arm.is_some();
+        let op = if robot_mode { self.cfg.board.half_step_op } else { self.cfg.board.step_op };
+        let moved = self.turn_and_analyse_point1(op, &frames, &truths, point2.archive);
+        let t_moved = Instant::now();
+        if let Err(e) = moved {
+            let kind = match e {
+                crate::hardware::BoardError::Refused { code: 4, .. } => FaultKind::Move,
+                _ => FaultKind::Board,
+            };
+            return Err(self.stop(kind, &format!("during the move: {e}"), false));
+        }
+        let placed = if robot_mode {
+            self.sorting.half_done = true;
+            self.robot_half(point2.pick)?
+        } else {
+            None
+        };
+        self.account_for_drop(placed)?;
+        Ok(CycleTiming {
+            trigger_to_motion_ms: ms(t_motion - t0),
+            capture_ms: ms(t_captured - t0),
+            capture_to_verdict_ms: ms(t_motion - t_captured),
+            move_ms: ms(t_moved - t_motion),
+            cycle_ms: ms(t0.elapsed()),
+        })
+    }
+}

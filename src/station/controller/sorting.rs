@@ -1,0 +1,156 @@
+//! Where a cube goes after point 2: the sorting arm's half of the cycle (pick, place into its
+//! slot) and the accounting for the cube that reached its destination.
+
+use super::*;
+
+/// The sorting arm's part of the cycle, kept between cycles (robot mode).
+#[derive(Default)]
+pub(super) struct SortingState {
+    /// The stage stands at the pick position, half way through its turn.
+    pub(super) half_done: bool,
+    /// The cube the arm is picking or holding, and its slot.
+    pub(super) arm_cube: Option<(i64, String)>,
+    pub(super) arm_slot: Option<u8>,
+    /// The cube whose slot was full at the last try (a second try sends it to the defective box).
+    pub(super) box_full_for: Option<i64>,
+}
+
+impl Controller {
+    /// Step 5 (robot mode), the stage at the pick position: pick the planned cube, then turn the
+    /// second half while the arm places it. Returns the cube placed (id, label, slot).
+    pub(super) fn robot_half(&mut self, plan: Option<(i64, String, u8)>) -> Step<Option<(i64, String, u8)>> {
+        let r = self.cfg.robot.clone();
+        let timeout_ms = self.cfg.board.move_timeout_ms;
+        let mut held = None;
+        if let Some((id, label, cat)) = plan {
+            let Some(arm) = self.dev.arm.as_mut() else { return Ok(None) };
+            self.sorting.arm_cube = Some((id, label.clone()));
+            self.sorting.arm_slot = Some(cat);
+            self.events.send(Event::ArmMoving { cycle: self.cycle + 1, label: label.clone() });
+            match crate::station::robot::pick(arm, &r) {
+                Ok(true) => held = Some((id, label, cat)),
+                Ok(false) => {
+                    self.sorting.arm_cube = None;
+                    self.sorting.arm_slot = None;
+                    let to = Destination::Box(Verdict::Defective);
+                    let note = "not picked: suction not reached in two attempts; dropped into the defective box";
+                    if let Err(e) = self.db.set_destination(id, to, Detour::SuctionNotReached, note) {
+                        // The cube is still on the platform at the pick position.
+                        return Err(self.db_stop(e, false));
+                    }
+                    if let Some(o) = self.carousel.at_mut(POINT2_POSITION) {
+                        o.planned = Some(to);
+                    }
+                    self.log("pick", &format!("{label}: {note}"));
+                }
+                Err(e) => {
+                    // The question first, so that a client answers it before acknowledging the fault.
+                    self.send(Event::HeldCubeQuestion { label: label.clone(), slot: cat });
+                    return Err(self.stop(FaultKind::Arm, &format!("picking {label}: {e}"), false));
+                }
+            }
+        }
+        let half_op = self.cfg.board.half_step_op;
+        let (board, arm) = (&mut self.dev.board, self.dev.arm.as_mut());
+        let (moved, placed) = std::thread::scope(|s| {
+            let mover = s.spawn(move || board.move_op(half_op, timeout_ms));
+            let placed = match (&held, arm) {
+                (Some((_, _, cat)), Some(arm)) => Some(crate::station::robot::place(arm, &r, *cat)),
+                _ => None,
+            };
+            let moved = mover
+                .join()
+                .unwrap_or_else(|_| Err(crate::hardware::BoardError::Malformed("the move thread panicked".into())));
+            (moved, placed)
+        });
+        if let Err(e) = moved {
+            return Err(self.stop(FaultKind::Move, &format!("during the second half of the turn: {e}"), false));
+        }
+        self.sorting.half_done = false;
+        if let Some(Err(e)) = placed {
+            // The stage turned; the cube is in the gripper, in its slot or fell: the operator decides.
+            let _ = self.carousel.advance();
+            let (label, cat) = held.as_ref().map(|h| (h.1.clone(), h.2)).unwrap_or_default();
+            self.send(Event::HeldCubeQuestion { label: label.clone(), slot: cat });
+            let text = format!("placing {label} into slot {cat}: {e}; where is the cube?");
+            return Err(self.stop(FaultKind::Arm, &text, false));
+        }
+        self.sorting.arm_cube = None;
+        self.sorting.arm_slot = None;
+        Ok(held)
+    }
+
+    /// Step 6: the stage completed its turn; the cube that reached the drop is in its destination
+    /// (robot mode: the one the arm placed is in its slot).
+    pub(super) fn account_for_drop(&mut self, placed: Option<(i64, String, u8)>) -> Step<()> {
+        let Some(dropped) = self.carousel.advance() else { return Ok(()) };
+        let (id, label) = (dropped.cube.db_id, dropped.cube.label.clone());
+        if let Some((_, _, cat)) = placed.filter(|(pid, _, _)| *pid == id) {
+            return match self.db.sort_into_slot(id, cat) {
+                Ok(()) => {
+                    let destination = Destination::Slot(cat);
+                    self.send(Event::CubeSorted { label, destination });
+                    Ok(())
+                }
+                Err(e) => {
+                    self.unsorted.push((id, label, Destination::Slot(cat)));
+                    Err(self.db_stop(e, true))
+                }
+            };
+        }
+        // A cube dropping without a committed verdict (it never reached point 2 classified) would be
+        // a controller error; it goes to reinspection, which is what the valve's rest position is.
+        let destination = dropped.planned.unwrap_or(Destination::Box(Verdict::Reinspect));
+        match self.db.mark_sorted(id) {
+            Ok(()) => {
+                self.send(Event::CubeSorted { label, destination });
+                Ok(())
+            }
+            Err(e) => {
+                self.unsorted.push((id, label, destination));
+                Err(self.db_stop(e, true))
+            }
+        }
+    }
+
+    /// The operator says where the cube the arm was handling ended up.
+    pub(super) fn held_cube_was(&mut self, where_: crate::station::HeldCube, by: &crate::station::access::Actor) {
+        let Some((id, label)) = self.sorting.arm_cube.clone() else { return };
+        let slot = self.sorting.arm_slot;
+        let r = match (where_, slot) {
+            (crate::station::HeldCube::InSlot, Some(cat)) => self
+                .db
+                .sort_into_slot(id, cat)
+                .map(|()| Event::CubeSorted { label: label.clone(), destination: Destination::Slot(cat) }),
+            _ => {
+                let n = "the arm faulted while handling it; the operator took it out for reinspection";
+                self.db.flag(id, n).map(|()| Event::CubeFlagged { label: label.clone(), note: n.into() })
+            }
+        };
+        let r = r.and_then(|ev| {
+            let after = match &ev {
+                Event::CubeSorted { destination, .. } => format!("in {destination}"),
+                _ => "taken out for reinspection".to_string(),
+            };
+            self.db
+                .audit(
+                    by,
+                    crate::station::record::AuditAction::FaultAcknowledged,
+                    &label,
+                    "held by the arm at a fault",
+                    &after,
+                )
+                .map(|()| ev)
+        });
+        match r {
+            Ok(ev) => {
+                self.sorting.arm_cube = None;
+                self.sorting.arm_slot = None;
+                let _ = self.carousel.clear_where(|o| o.cube.db_id == id);
+                self.send(ev);
+            }
+            // The question stays open: answered again after the database is back.
+            Err(e) => self.fault(FaultKind::Database, &e.to_string(), false),
+        }
+    }
+}

@@ -1,0 +1,196 @@
+//! Faces: the rows written with a cube's verdict, and the readers of stored faces (a cube's faces,
+//! the inventory for the assembly, a camera's values for its control chart).
+
+use super::*;
+
+/// A stored face (for the review screen).
+#[derive(Clone, Debug, Serialize)]
+pub struct StoredFace {
+    pub face: u8,
+    pub camera: usize,
+    pub platform: usize,
+    pub status: String,
+    pub reason: Option<String>,
+    pub values_mm: Option<[f64; 4]>,
+    pub raw_mm: Option<[f64; 4]>,
+    pub p_bump: Option<f64>,
+    pub hole_d_mm: Option<f64>,
+    pub image: Option<String>,
+}
+
+/// One face as stored.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct FaceRow {
+    pub face: u8,
+    pub camera: usize,
+    pub platform: usize,
+    pub orientation: Option<u8>,
+    pub status: String,
+    pub reason: String,
+    /// Corrected `[x_hole, y_hole, size_x, size_y]` in mm.
+    pub values_mm: Option<[f64; 4]>,
+    /// Raw values when a calibration corrected them.
+    pub raw_mm: Option<[f64; 4]>,
+    pub p_bump: Option<f64>,
+    pub hole_d_mm: Option<f64>,
+    pub tilt_rad: Option<f64>,
+    pub image: Option<String>,
+}
+
+impl Database {
+    pub fn set_face_image(&self, cube: i64, camera: usize, image: &str) -> Result<(), DbError> {
+        self.conn
+            .execute(
+                "UPDATE faces SET image = ?3 WHERE cube_id = ?1 AND camera = ?2",
+                params![cube, camera as i64, image],
+            )
+            .map_err(self.err())?;
+        Ok(())
+    }
+
+    pub fn face_count(&self, run: i64) -> Result<usize, DbError> {
+        self.conn
+            .query_row(
+                "SELECT COUNT(*) FROM faces f JOIN cubes c ON c.id = f.cube_id WHERE c.run_id = ?1",
+                [run],
+                |r| r.get::<_, i64>(0),
+            )
+            .map(|n| n as usize)
+            .map_err(self.err())
+    }
+
+    /// The cubes waiting for assembly: sorted into a box or slot, with a verdict, with their faces
+    /// (corrected values), in the order they were loaded.
+    #[allow(clippy::type_complexity)]
+    pub fn inventory_faces(
+        &self,
+    ) -> Result<Vec<(String, Verdict, Option<u8>, Option<Destination>, Vec<FaceRecord>)>, DbError> {
+        let mut st = self
+            .conn
+            .prepare(
+                "SELECT c.id, c.label, c.verdict, c.category, c.destination, f.face, f.camera, f.status, f.reason,
+                   f.orientation, f.x_hole_mm, f.y_hole_mm, f.size_x_mm, f.size_y_mm, f.p_bump, f.hole_d_mm
+                 FROM cubes c JOIN faces f ON f.cube_id = c.id
+                 WHERE c.state = ?1 AND c.verdict IS NOT NULL ORDER BY c.id, f.camera",
+            )
+            .map_err(self.err())?;
+        let mut rows = st.query([CubeState::Sorted]).map_err(self.err())?;
+        let mut out: Vec<(String, Verdict, Option<u8>, Option<Destination>, Vec<FaceRecord>)> = Vec::new();
+        let mut last_id = None;
+        while let Some(r) = rows.next().map_err(self.err())? {
+            let id: i64 = r.get(0).map_err(self.err())?;
+            let face = (|| -> rusqlite::Result<FaceRecord> {
+                let reason: Option<String> = r.get(8)?;
+                Ok(FaceRecord::from_stored(
+                    r.get(5)?,
+                    Some(r.get::<_, i64>(6)? as usize),
+                    &r.get::<_, String>(7)?,
+                    reason.as_deref(),
+                    r.get(9)?,
+                    quad_at(r, 10)?,
+                    r.get(14)?,
+                    r.get(15)?,
+                ))
+            })()
+            .map_err(self.err())?;
+            if last_id != Some(id) {
+                last_id = Some(id);
+                out.push((
+                    r.get(1).map_err(self.err())?,
+                    r.get(2).map_err(self.err())?,
+                    r.get(3).map_err(self.err())?,
+                    r.get(4).map_err(self.err())?,
+                    Vec::new(),
+                ));
+            }
+            if let Some(last) = out.last_mut() {
+                last.4.push(face);
+            }
+        }
+        Ok(out)
+    }
+
+    /// The last `limit` measurements of one camera (corrected x_hole, y_hole, size_x, size_y, mm),
+    /// oldest first: the input of its control chart.
+    pub fn camera_values(&self, camera: usize, limit: usize) -> Result<Vec<[f64; 4]>, DbError> {
+        let mut st = self
+            .conn
+            .prepare(
+                "SELECT x_hole_mm, y_hole_mm, size_x_mm, size_y_mm FROM
+                   (SELECT id, x_hole_mm, y_hole_mm, size_x_mm, size_y_mm FROM faces
+                    WHERE camera = ?1 AND status = 'ok' ORDER BY id DESC LIMIT ?2)
+                 ORDER BY id",
+            )
+            .map_err(self.err())?;
+        let rows = st.query_map(params![camera as i64, limit as i64], |r| quad_at(r, 0)).map_err(self.err())?;
+        let mut out = Vec::new();
+        for r in rows {
+            if let Some(q) = r.map_err(self.err())? {
+                out.push(q);
+            }
+        }
+        Ok(out)
+    }
+
+    /// The stored faces of a cube by label.
+    pub fn cube_faces(&self, label: &str) -> Result<Vec<StoredFace>, DbError> {
+        let mut st = self
+            .conn
+            .prepare(
+                "SELECT f.face, f.camera, f.platform, f.status, f.reason, f.x_hole_mm, f.y_hole_mm, f.size_x_mm,
+                   f.size_y_mm, f.raw_x_hole_mm, f.raw_y_hole_mm, f.raw_size_x_mm, f.raw_size_y_mm, f.p_bump,
+                   f.hole_d_mm, f.image
+                 FROM faces f JOIN cubes c ON c.id = f.cube_id WHERE c.label = ?1 ORDER BY f.camera",
+            )
+            .map_err(self.err())?;
+        let rows = st
+            .query_map([label], |r| {
+                Ok(StoredFace {
+                    face: r.get(0)?,
+                    camera: r.get::<_, i64>(1)? as usize,
+                    platform: r.get::<_, i64>(2)? as usize,
+                    status: r.get(3)?,
+                    reason: r.get(4)?,
+                    values_mm: quad_at(r, 5)?,
+                    raw_mm: quad_at(r, 9)?,
+                    p_bump: r.get(13)?,
+                    hole_d_mm: r.get(14)?,
+                    image: r.get(15)?,
+                })
+            })
+            .map_err(self.err())?;
+        rows.collect::<Result<_, _>>().map_err(self.err())
+    }
+
+    /// The stored faces of a cube as rows.
+    pub(super) fn face_rows(&self, cube: i64) -> Result<Vec<FaceRow>, DbError> {
+        let mut st = self
+            .conn
+            .prepare(
+                "SELECT face, camera, platform, orientation, status, COALESCE(reason, ''), x_hole_mm, y_hole_mm,
+                   size_x_mm, size_y_mm, raw_x_hole_mm, raw_y_hole_mm, raw_size_x_mm, raw_size_y_mm, p_bump,
+                   hole_d_mm, tilt_rad, image
+                 FROM faces WHERE cube_id = ?1 ORDER BY camera",
+            )
+            .map_err(self.err())?;
+        let rows = st
+            .query_map([cube], |r| {
+                Ok(FaceRow {
+                    face: r.get(0)?,
+                    camera: r.get::<_, i64>(1)? as usize,
+                    platform: r.get::<_, i64>(2)? as usize,
+                    orientation: r.get(3)?,
+                    status: r.get(4)?,
+                    reason: r.get(5)?,
+                    values_mm: quad_at(r, 6)?,
+                    raw_mm: quad_at(r, 10)?,
+                    p_bump: r.get(14)?,
+                    hole_d_mm: r.get(15)?,
+                    tilt_rad: r.get(16)?,
+                    image: r.get(17)?,
+                })
+            })
+            .map_err(self.err())?;
+        rows.collect::<Result<_, _>>().map_err(self.err())
+    }
+}

@@ -1,0 +1,48 @@
+//! The schema's forward migrations: `NNNN_name.sql` takes the schema from version `NNNN − 1` to
+//! `NNNN` (`PRAGMA user_version`), included at compile time. Two migrations have a Rust side beside
+//! their SQL: 0005 writes the change-tracking triggers of every replicated table, 0004 computes
+//! robot-mode verdicts again from the stored faces.
+
+use rusqlite::Transaction;
+
+#[path = "0004_destination_and_owner.rs"]
+mod m0004;
+#[path = "0005_change_tracking.rs"]
+mod m0005;
+
+pub use m0005::REPLICATED_TABLES;
+
+/// The fixed SQL of every migration; entry `i` takes the schema from version `i` to `i + 1`.
+pub(super) const MIGRATIONS: &[&str] = &[
+    include_str!("0001_initial.sql"),
+    include_str!("0002_decisions.sql"),
+    include_str!("0003_slots.sql"),
+    include_str!("0004_destination_and_owner.sql"),
+    include_str!("0005_change_tracking.sql"),
+    include_str!("0006_users_and_audit.sql"),
+    include_str!("0007_second_pass_queue.sql"),
+    include_str!("0008_second_look_on_station.sql"),
+];
+
+/// The schema version this software writes.
+pub(super) fn latest() -> i64 {
+    MIGRATIONS.len() as i64
+}
+
+/// The SQL of migration `i`: its file, and for version 5 the change tracking of every replicated
+/// table.
+pub(super) fn migration_sql(i: usize) -> String {
+    let mut sql = MIGRATIONS[i].to_string();
+    if i + 1 == 5 {
+        sql.push_str(&m0005::change_tracking_sql());
+    }
+    sql
+}
+
+/// Rust steps after a migration's SQL, by the version they lead to.
+pub(super) fn migration_fixup(version: i64, tx: &Transaction) -> rusqlite::Result<()> {
+    match version {
+        4 => m0004::fix_robot_verdicts(tx),
+        _ => Ok(()),
+    }
+}

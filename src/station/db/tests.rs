@@ -1,0 +1,318 @@
+//! Tests of the results database.
+
+use super::migrations::{migration_sql, MIGRATIONS};
+use super::*;
+
+#[test]
+fn concurrent_opens_of_a_new_database_migrate_once() {
+    // Twenty new files, each opened by four threads at once: the WAL switch and the first reads
+    // race (SQLITE_BUSY without the busy handler) about one time in ten.
+    let dir = tempfile::tempdir().unwrap();
+    for round in 0..20 {
+        let path = dir.path().join(format!("race{round}.sqlite"));
+        let handles: Vec<_> = (0..4)
+            .map(|_| {
+                let p = path.clone();
+                std::thread::spawn(move || Database::open(&p).map(|d| d.schema_version().unwrap()))
+            })
+            .collect();
+        for h in handles {
+            assert_eq!(h.join().unwrap().unwrap(), MIGRATIONS.len() as i64, "round {round}");
+        }
+    }
+}
+
+fn classification(verdict: Verdict, destination: Destination) -> Classification {
+    Classification {
+        verdict,
+        reasons: String::new(),
+        category: None,
+        z_face: None,
+        no_roll: false,
+        destination,
+        detour: None,
+        remeasures: None,
+    }
+}
+
+#[test]
+fn cube_lifecycle_counts_and_recovery() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("sub/station.sqlite");
+    let lease = Lease::acquire(&path).unwrap();
+    let mut db = Database::open(&path).unwrap();
+    assert_eq!(db.schema_version().unwrap(), MIGRATIONS.len() as i64);
+    let run = db.start_run("simulated", "{}", "pid 1 on test").unwrap();
+    let a = db.insert_cube(run, 1, "1-00001", 3, Some("sim00001"), Some(Verdict::Acceptable)).unwrap();
+    let b = db.insert_cube(run, 2, "1-00002", 2, None, None).unwrap();
+    let c = db.insert_cube(run, 3, "1-00003", 1, None, None).unwrap();
+    let d = db.insert_cube(run, 4, "1-00004", 4, None, None).unwrap();
+    let face = FaceRow { face: 1, camera: 1, platform: 3, status: "ok".into(), ..Default::default() };
+    let cls = classification(Verdict::Acceptable, Destination::Box(Verdict::Acceptable));
+    db.commit_classification(a, std::slice::from_ref(&face), &cls).unwrap();
+    db.commit_classification(a, &[face.clone(), face], &cls).unwrap(); // a retry replaces the faces
+    assert_eq!(db.face_count(run).unwrap(), 2);
+    db.mark_sorted(a).unwrap();
+    db.commit_classification(b, &[], &classification(Verdict::Defective, Destination::Box(Verdict::Defective)))
+        .unwrap();
+    // Robot mode: a reinspect cube placed into slot 7 stays reinspect, and is counted so.
+    db.commit_classification(d, &[], &classification(Verdict::Reinspect, Destination::Slot(7))).unwrap();
+    db.sort_into_slot(d, 7).unwrap();
+    assert_eq!(db.slot_count(7).unwrap(), 1);
+    assert!(db.mark_sorted(999).is_err(), "no such cube is an error, not a silent no-op");
+    drop(db);
+    drop(lease);
+    // A crash: b (classified) and c (on the carousel) were not sorted.
+    let lease = Lease::acquire(&path).unwrap();
+    let mut db = Database::open(&path).unwrap();
+    let flagged = db.recover(&lease).unwrap();
+    assert_eq!(flagged, ["1-00002", "1-00003"]);
+    let counts = db.counts(Some(run)).unwrap();
+    let mut in_slot = vec![0; 48];
+    in_slot[6] = 1;
+    let expected = RunCounts {
+        cubes: 4,
+        acceptable: 1,
+        reinspect: 3,
+        defective: 0,
+        unaccounted: 0,
+        flagged: 2,
+        in_box: [1, 0, 0],
+        in_slot,
+    };
+    assert_eq!(counts, expected);
+    assert_eq!(db.counts(None).unwrap(), expected, "one run: all runs count the same");
+    let rows = db.cubes(Some(run)).unwrap();
+    assert_eq!(rows[1].destination, Some(Destination::Box(Verdict::Defective)), "b keeps its committed box");
+    assert_eq!(rows[2].destination, Some(Destination::Box(Verdict::Reinspect)));
+    assert_eq!((rows[2].state, rows[2].detour), (CubeState::Flagged, Some(Detour::TakenOff)));
+    assert_eq!((rows[3].verdict, rows[3].destination), (Some(Verdict::Reinspect), Some(Destination::Slot(7))));
+    let _ = c;
+    assert!(db.recover(&lease).unwrap().is_empty(), "recovery runs once");
+    assert_eq!(db.runs().unwrap()[0].status, RunStatus::Interrupted);
+    // The shift lead's queue and decisions.
+    let q = db.reinspection_queue("").unwrap();
+    assert_eq!(q.iter().map(|r| r.label.as_str()).collect::<Vec<_>>(), ["1-00003", "1-00002"]);
+    assert!(db.reinspection_queue("crash").unwrap().len() == 2 && db.reinspection_queue("bump").unwrap().is_empty());
+    db.record_decision("1-00002", "lead", Decision::Accept, "edge chip only").unwrap();
+    db.record_decision("1-00002", "lead", Decision::Reject, "second look: crack").unwrap();
+    let e = db.record_decision("9-99999", "lead", Decision::Accept, "").unwrap_err().to_string();
+    assert!(e.contains("no cube labelled 9-99999"), "{e}");
+    let q = db.reinspection_queue("").unwrap();
+    assert!(q[1].decision.as_deref().unwrap().starts_with("reject by lead"), "{q:?}");
+    assert_eq!(db.decisions("1-00002").unwrap().len(), 2);
+    assert_eq!(db.cubes(Some(run)).unwrap()[1].state, CubeState::Flagged, "the original result is kept");
+    assert_eq!(db.cube_faces("1-00001").unwrap().len(), 2);
+    let runs = db.runs().unwrap();
+    assert_eq!((runs.len(), runs[0].counts.cubes), (1, 4));
+    let csv = dir.path().join("run.csv");
+    assert_eq!(db.export_run_csv(run, &csv).unwrap(), 5, "two face rows of a, one row each for b, c and d");
+    let text = std::fs::read_to_string(&csv).unwrap();
+    assert!(text.starts_with("label,platform,state,verdict,destination,destination_reason"), "{text}");
+    assert!(text.contains("1-00004,4,sorted,reinspect,slot 7,"), "{text}");
+}
+
+#[test]
+fn a_read_only_view_never_writes_and_says_why_it_cannot() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("ro.sqlite");
+    let db = Database::open(&path).unwrap();
+    let run = db.start_run("simulated", "{}", "pid 1 on test").unwrap();
+    let view = Database::open_read_only(&path).unwrap();
+    assert!(view.is_read_only());
+    assert_eq!(view.runs().unwrap().len(), 1);
+    let e = view.insert_cube(run, 1, "1-00001", 1, None, None).unwrap_err();
+    assert!(e.is_write_refused(), "{e}");
+    assert!(e.to_string().contains("ro.sqlite") && e.to_string().contains("readonly"), "{e}");
+    assert!(Database::open_read_only(&dir.path().join("none.sqlite")).is_err(), "a view creates nothing");
+}
+
+#[test]
+fn a_write_waits_for_another_connections_lock_then_fails_with_database_locked() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("busy.sqlite");
+    let db = Database::open_with_timeout(&path, std::time::Duration::from_millis(200)).unwrap();
+    let other = Connection::open(&path).unwrap();
+    other.execute_batch("BEGIN IMMEDIATE").unwrap();
+    let t0 = std::time::Instant::now();
+    let e = db.start_run("simulated", "{}", "me").unwrap_err().to_string();
+    assert!(t0.elapsed() >= std::time::Duration::from_millis(190), "it waited the busy timeout");
+    assert!(e.contains("busy.sqlite") && e.contains("locked"), "{e}");
+    other.execute_batch("ROLLBACK").unwrap();
+    db.start_run("simulated", "{}", "me").unwrap();
+}
+
+#[test]
+fn a_full_disk_is_an_error_on_the_write_that_hit_it() {
+    // SQLite's own limit on the file's pages stands in for a full file system here; the
+    // station test fills a real (small) file system.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("full.sqlite");
+    let db = Database::open(&path).unwrap();
+    let run = db.start_run("simulated", "{}", "me").unwrap();
+    let pages: i64 = db.conn.pragma_query_value(None, "page_count", |r| r.get(0)).unwrap();
+    db.conn.pragma_update(None, "max_page_count", pages).unwrap();
+    let mut err = None;
+    for i in 0..10_000u64 {
+        if let Err(e) = db.insert_cube(run, i + 1, &format!("1-{i:05}"), 1, None, None) {
+            err = Some(e);
+            break;
+        }
+    }
+    let e = err.expect("the database filled up");
+    assert!(e.is_write_refused() && e.to_string().contains("full"), "{e}");
+}
+
+/// A database as a release with schema `version` left it: its migrations' SQL only, none of
+/// the later ones.
+fn database_at_version(path: &Path, version: usize) -> Connection {
+    let conn = Connection::open(path).unwrap();
+    for i in 0..version {
+        conn.execute_batch(&migration_sql(i)).unwrap();
+    }
+    conn.pragma_update(None, "user_version", version as i64).unwrap();
+    conn
+}
+
+/// A database written by the version before the lifecycle enums (schema 3): robot mode stored
+/// the slot as the verdict, and a cube that did not roll as defective.
+#[test]
+fn migration_4_separates_what_a_cube_is_from_where_it_went() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("old.sqlite");
+    {
+        let conn = database_at_version(&path, 3);
+        conn.execute_batch(
+            "INSERT INTO runs VALUES (1, 't', 't', 'ended', 'simulated', 'cubeqc 0.1.0', '{}');
+             INSERT INTO cubes (id, run_id, seq, label, platform, state, verdict, category, no_roll, box, loaded_utc)
+             VALUES (1, 1, 1, '1-00001', 1, 'sorted', 'slot 47', 47, 0, 'slot 47', 't'),
+                    (2, 1, 2, '1-00002', 2, 'sorted', 'slot 5', 5, 0, 'slot 5', 't'),
+                    (3, 1, 3, '1-00003', 3, 'sorted', 'defective', NULL, 1, 'defective', 't');",
+        )
+        .unwrap();
+        // Cube 1: every face nominal (acceptable). Cube 2: face 1's x hole 2.92 + 0.20 mm, in
+        // the reinspection band (0.19 < 0.20 ≤ 0.21). Cube 3: nominal faces 1–3, no roll.
+        let mut st = conn
+            .prepare(
+                "INSERT INTO faces (cube_id, face, camera, platform, orientation, status,
+                   x_hole_mm, y_hole_mm, size_x_mm, size_y_mm, p_bump) VALUES (?1, ?2, ?3, 1, 0, 'ok', ?4, 2.92, 10.215, 10.215, 0.0)",
+            )
+            .unwrap();
+        for cube in 1..=3i64 {
+            for camera in 1..=6i64 {
+                let face = [0, 1, 2, 3, 6, 5, 4][camera as usize];
+                let x = if cube == 2 && camera == 1 { 3.12 } else { 2.92 };
+                if cube == 3 && camera > 3 {
+                    continue;
+                }
+                st.execute(params![cube, face, camera, x]).unwrap();
+            }
+        }
+    }
+    let db = Database::open(&path).unwrap();
+    assert_eq!(db.schema_version().unwrap(), MIGRATIONS.len() as i64);
+    let rows = db.cubes(None).unwrap();
+    let got: Vec<_> = rows.iter().map(|c| (c.verdict, c.destination, c.detour)).collect();
+    assert_eq!(
+        got,
+        [
+            (Some(Verdict::Acceptable), Some(Destination::Slot(47)), None),
+            (Some(Verdict::Reinspect), Some(Destination::Slot(5)), None),
+            (Some(Verdict::Reinspect), Some(Destination::Box(Verdict::Defective)), Some(Detour::NoRoll)),
+        ]
+    );
+    let c = db.counts(Some(1)).unwrap();
+    assert_eq!((c.acceptable, c.reinspect, c.defective, c.placed()), (1, 2, 0, 2));
+}
+
+/// A database of the release before the station's second look (schema 7) with a cube waiting
+/// in the second-pass queue: migration 8 keeps the row, and the station can still take it.
+#[test]
+fn a_version_7_second_pass_queue_is_kept_and_can_be_measured_on_the_station() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("v7.sqlite");
+    {
+        let conn = database_at_version(&path, 7);
+        conn.execute_batch(
+            "INSERT INTO runs (id, started_utc, ended_utc, status, mode, software, config)
+               VALUES (1, 't', 't', 'ended', 'simulated', 'cubeqc 0.1.0', '{}');
+             INSERT INTO cubes (id, run_id, seq, label, platform, tag, state, verdict, no_roll, destination, loaded_utc)
+               VALUES (1, 1, 1, '1-00001', 1, 'sim00001', 'sorted', 'reinspect', 0, 'reinspect', 't');
+             INSERT INTO remeasurements (id, cube_id, queued_utc, queued_by) VALUES (1, 1, 'q', 'lead1');",
+        )
+        .unwrap();
+    }
+    let mut db = Database::open(&path).unwrap();
+    assert_eq!(db.schema_version().unwrap(), 8);
+    let looks = db.remeasurements("1-00001").unwrap();
+    assert_eq!((looks.len(), looks[0].queued_by.as_str(), looks[0].measured_as.clone()), (1, "lead1", None));
+    assert_eq!(db.waiting_second_look("1-00001").unwrap(), Some((1, Some("sim00001".to_string()))));
+    // Loaded again under a new label: its verdict fills the old queue row.
+    let run = db.start_run("simulated", "{}", "me").unwrap();
+    let again = db.insert_cube(run, 1, "2-00001", 3, Some("sim00001"), None).unwrap();
+    let c = Classification {
+        remeasures: Some(1),
+        ..classification(Verdict::Defective, Destination::Box(Verdict::Defective))
+    };
+    db.commit_classification(again, &[], &c).unwrap();
+    let looks = db.remeasurements("1-00001").unwrap();
+    assert_eq!((looks[0].verdict, looks[0].measured_as.as_deref()), (Some(Verdict::Defective), Some("2-00001")));
+    assert_eq!(db.waiting_second_look("1-00001").unwrap(), None);
+}
+
+#[test]
+fn a_version_5_database_gains_users_audit_and_the_second_pass_queue_and_keeps_its_cubes() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("v5.sqlite");
+    {
+        let conn = database_at_version(&path, 5);
+        conn.execute_batch(
+            "INSERT INTO runs (id, started_utc, ended_utc, status, mode, software, config)
+               VALUES (1, 't', 't', 'ended', 'simulated', 'cubeqc 0.1.0', '{}');
+             INSERT INTO cubes (id, run_id, seq, label, platform, state, verdict, no_roll, destination, loaded_utc)
+               VALUES (1, 1, 1, '1-00001', 1, 'sorted', 'reinspect', 0, 'reinspect', 't');",
+        )
+        .unwrap();
+    }
+    let mut db = Database::open(&path).unwrap();
+    assert_eq!(db.schema_version().unwrap(), MIGRATIONS.len() as i64);
+    assert_eq!(db.cubes(None).unwrap()[0].verdict, Some(Verdict::Reinspect), "the old cube is kept");
+    assert!(db.users().unwrap().is_empty() && db.audit_rows().unwrap().is_empty());
+    // The old cube can be decided on: the decision is audited and queues a second look.
+    let lead = Actor { name: "lead1".into(), role: Role::Lead };
+    db.record_decision_by(&lead, "1-00001", Decision::Remeasure, "").unwrap();
+    assert_eq!(db.remeasure_queue().unwrap(), vec![(1, "1-00001".to_string())]);
+    let trail = db.audit_rows().unwrap();
+    assert_eq!((trail.len(), trail[0].action.as_str(), trail[0].before.as_str()), (1, "decision", "reinspect sorted"));
+}
+
+#[test]
+fn changes_are_numbered_in_commit_order_and_batches_are_complete_up_to_their_mark() {
+    let db = Database::in_memory().unwrap();
+    let run = db.start_run("simulated", "{}", "me").unwrap();
+    let a = db.insert_cube(run, 1, "1-00001", 1, None, None).unwrap();
+    let b = db.insert_cube(run, 2, "1-00002", 2, None, None).unwrap();
+    db.event(Some(run), 5, "start", "hello").unwrap();
+    // run, a, b, event: four changes.
+    let all = db.changes_since(0, 100).unwrap();
+    assert_eq!((all.runs.len(), all.cubes.len(), all.events.len(), all.up_to), (1, 2, 1, 4));
+    assert_eq!(db.changes_pending(0).unwrap(), 4);
+    assert_eq!(db.changes_pending(all.up_to).unwrap(), 0);
+    // An update renumbers the row: it is pending again, once.
+    db.flag(a, "test").unwrap();
+    assert_eq!(db.changes_pending(4).unwrap(), 1);
+    let next = db.changes_since(4, 100).unwrap();
+    assert_eq!((next.cubes.len(), next.cubes[0].state, next.up_to), (1, CubeState::Flagged, 5));
+    // With one row per table the batch stops at the smallest last number of a full table: the
+    // run (1), so that nothing numbered ≤ up_to is left out.
+    let small = db.changes_since(0, 1).unwrap();
+    assert_eq!((small.up_to, small.runs.len(), small.cubes.len(), small.events.len()), (1, 1, 0, 0));
+    let rest = db.changes_since(small.up_to, 1).unwrap();
+    assert_eq!((rest.up_to, rest.cubes.len()), (3, 1), "b (3) comes before a's new number (5)");
+    assert_eq!(rest.cubes[0].id, b);
+    // The station's name is claimed once.
+    db.claim_station("st1").unwrap();
+    db.claim_station("st1").unwrap();
+    let e = db.claim_station("st2").unwrap_err().to_string();
+    assert!(e.contains("belongs to station st1, not st2"), "{e}");
+}
