@@ -49,10 +49,13 @@ fn station(dir: &std::path::Path) -> controller::Station {
         loader: Box::new(SimLoader { world: world.clone(), criteria: Default::default() }),
         clock: Arc::new(ScaledClock::new(cfg.sim.speed)),
         arm: None,
+        interlock: Default::default(),
         sim: Some(Box::new(cubeqc::sim::station::SimHooks {
             faults,
             world,
             arm: None,
+            loader_arm: None,
+            criteria: Default::default(),
             db: None,
             db_lock_hold: Duration::ZERO,
         })),

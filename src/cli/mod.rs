@@ -6,6 +6,7 @@ mod batch;
 mod calibrate;
 mod fleet;
 mod gui;
+mod input;
 mod run;
 mod simulate;
 mod users;
@@ -15,6 +16,7 @@ pub use batch::{AnalyzeArgs, BatchFlags, CompareArgs, CutsArgs};
 pub use calibrate::{AcquireArgs, CalibrateCommand, ReproArgs};
 pub use fleet::FleetCommand;
 pub use gui::{GuiArgs, ScreenshotArgs};
+pub use input::InputCommand;
 pub use run::{ArmCommand, RemeasureArgs, RunArgs, SimArmArgs};
 pub use simulate::SimulateArgs;
 pub use users::{AuditCommand, UserCommand};
@@ -24,6 +26,7 @@ use batch::{analysis_config, run_analyze, run_batch, run_compare, run_cuts};
 use calibrate::{run_calibrate, run_reproducibility};
 use fleet::run_fleet;
 use gui::{run_gui, run_screenshots};
+use input::run_input;
 use run::{run_arm_check, run_remeasure, run_sim_arm, run_station};
 use simulate::run_simulate;
 use users::{run_audit, run_user};
@@ -88,6 +91,9 @@ pub enum Command {
     /// Users and roles of a station database: add, list, disable, enable, change a role.
     #[command(subcommand)]
     User(UserCommand),
+    /// The unattended station's input box: what became of its positions.
+    #[command(subcommand)]
+    Input(InputCommand),
     /// The audit trail of a station database: verify its hash chain, export it.
     #[command(subcommand)]
     Audit(AuditCommand),
@@ -129,6 +135,7 @@ pub fn main() -> ExitCode {
         (Some(Command::User(u)), None) => run_user(u),
         (Some(Command::Remeasure(a)), None) => run_remeasure(a),
         (Some(Command::Audit(a)), None) => run_audit(a),
+        (Some(Command::Input(c)), None) => run_input(c),
         (Some(Command::Arm(ArmCommand::Check { host, control_port, report_port })), None) => {
             run_arm_check(&host, control_port, report_port)
         }

@@ -61,6 +61,19 @@ pub struct RunArgs {
     /// Only the summary line.
     #[arg(long, short)]
     pub quiet: bool,
+    /// The unattended station: a loading arm empties the input box ([loader]) in automatic mode
+    /// until every position is accounted for; no --cubes needed. Implies --robot.
+    #[arg(long)]
+    pub loader: bool,
+    /// The input box's shape, COLSxROWSxLAYERS (default: [loader] columns, rows, layers).
+    #[arg(long, value_name = "COLSxROWSxLAYERS")]
+    pub input_box: Option<crate::station::input_box::BoxShape>,
+    /// Simulation: fraction of the input box's positions that hold no cube.
+    #[arg(long, value_name = "FRAC")]
+    pub empty: Option<f64>,
+    /// Simulation: fraction of the input box's cubes the cup cannot hold.
+    #[arg(long, value_name = "FRAC")]
+    pub uncatchable: Option<f64>,
 }
 
 /// Options of `cubeqc sim-arm`.
@@ -143,9 +156,26 @@ pub(super) fn run_station(a: RunArgs) -> anyhow::Result<ExitCode> {
     if let Some(i) = a.images {
         cfg.storage.images = i;
     }
-    if a.robot {
+    if a.robot || a.loader {
         cfg.robot.enabled = true;
     }
+    if a.loader {
+        cfg.loader.enabled = true;
+    }
+    if let Some(shape) = a.input_box {
+        anyhow::ensure!(cfg.loader.enabled, "--input-box needs the loading arm (--loader)");
+        cfg.loader.set_shape(shape);
+    }
+    for (flag, v, key) in [
+        ("--empty", a.empty, &mut cfg.sim.input_empty_fraction),
+        ("--uncatchable", a.uncatchable, &mut cfg.sim.input_uncatchable_fraction),
+    ] {
+        if let Some(f) = v {
+            anyhow::ensure!((0.0..=1.0).contains(&f), "{flag} is a fraction 0..1, not {f}");
+            *key = f;
+        }
+    }
+    cfg.validate("the command line")?;
     let inject = a
         .inject
         .iter()
@@ -166,7 +196,8 @@ pub(super) fn run_station(a: RunArgs) -> anyhow::Result<ExitCode> {
         Some(crate::fleet::Central::parse(&cfg.central.url, passfile)?)
     };
     let db = a.db.unwrap_or_else(|| cfg.storage.database.clone());
-    let opts = runner::RunOptions { cubes: a.cubes, db, inject, verbose: !a.quiet, central };
+    let automatic = cfg.loader.enabled;
+    let opts = runner::RunOptions { cubes: a.cubes, db, inject, verbose: !a.quiet, central, automatic };
     let report = runner::run(&cfg, &opts)?;
     for m in &report.misplaced {
         eprintln!("misplaced: {m}");
@@ -212,6 +243,9 @@ pub(super) fn run_station(a: RunArgs) -> anyhow::Result<ExitCode> {
             "central: {} rows sent, {} pending (at most {} during the run){why}",
             c.rows_sent, c.pending, c.max_pending
         );
+    }
+    if let Some(line) = report.input_line() {
+        println!("{line}");
     }
     println!("{}", report.line());
     Ok(ExitCode::from(if report.unaccounted() == 0 { 0 } else { 1 }))

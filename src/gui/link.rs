@@ -97,6 +97,12 @@ pub struct StationLink {
     pub timings: VecDeque<CycleTiming>,
     pub refused: Option<String>,
     pub stopped: bool,
+    /// The unattended station: the input box in use and its counts.
+    pub input: Option<(String, crate::station::input_box::BoxShape, crate::station::input_box::BoxCounts)>,
+    /// The loading arm's cube whose place a lead is asked for.
+    pub loader_question: Option<crate::station::input_box::InputPosition>,
+    /// Automatic mode is on.
+    pub automatic: bool,
     sorted_at: VecDeque<Instant>,
     pending: BTreeMap<String, Vec<FaceResult>>,
 }
@@ -129,6 +135,9 @@ impl Default for StationLink {
             timings: VecDeque::new(),
             refused: None,
             stopped: false,
+            input: None,
+            loader_question: None,
+            automatic: false,
             sorted_at: VecDeque::new(),
             pending: BTreeMap::new(),
         }
@@ -239,6 +248,15 @@ impl StationLink {
                 self.arm_check.push((step, result));
             }
             Event::HeldCubeQuestion { label, slot } => self.held_question = Some((label, slot)),
+            Event::InputBox { id, shape, counts } => self.input = Some((id, shape, counts)),
+            Event::LoaderCubeQuestion { position } => self.loader_question = Some(position),
+            Event::Automatic { on, why } => {
+                self.automatic = on;
+                if let Some(w) = why {
+                    self.note(format!("automatic mode off: {w}"));
+                }
+            }
+            Event::Notified { kind, outcome, .. } => self.note(format!("notify ({kind}): {outcome}")),
             Event::Log { text } => {
                 if let Some(v) = text.strip_prefix("arm ready: ") {
                     self.arm = Some(v.to_string());

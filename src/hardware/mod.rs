@@ -54,29 +54,69 @@ pub struct Loaded {
     pub tag: Option<String>,
     /// The verdict its true geometry gives (simulation only).
     pub truth: Option<crate::classify::Verdict>,
+    /// Where in the input box it came from (a loading arm).
+    pub position: Option<crate::station::input_box::InputPosition>,
+    /// The reference cube, from its nest: measured for the drift check, never production.
+    pub reference: bool,
+}
+
+/// What one load did.
+#[derive(Clone, Debug)]
+pub enum LoadAttempt {
+    /// A cube is on the load platform.
+    Cube(Loaded),
+    /// A position of the input box gave no cube (empty, or the cup could not hold it): recorded,
+    /// and the next load tries the next position.
+    Skipped(crate::station::input_box::PositionOutcome),
+    /// Nothing left to load.
+    Done,
+    /// The loader failed (the loading arm's error): a fault.
+    Failed(String),
 }
 
 /// Puts the next cube on the platform at the load position, and takes cubes off the carousel.
 pub trait Loader: Send {
-    /// None when there is nothing left to load.
-    fn load(&mut self, platform: usize) -> Option<Loaded>;
+    /// Puts the next cube on `platform`.
+    fn load(&mut self, platform: usize) -> LoadAttempt;
     /// The operator puts a cube back from the reinspection bin for its second look; `tag` is what
     /// the loader said of it the first time. None when that cube cannot be loaded.
     fn load_again(&mut self, platform: usize, tag: Option<&str>) -> Option<Loaded>;
     /// After a fault that left the stage position unknown: every cube is taken off the carousel
     /// for reinspection.
     fn clear_carousel(&mut self);
+    /// The input box a loading arm takes cubes from: its name and shape (None: no input box).
+    fn input_box(&self) -> Option<(String, crate::station::input_box::BoxShape)> {
+        None
+    }
+    /// The position the next load takes a cube from (the controller records it as being picked
+    /// first).
+    fn next_position(&self) -> Option<crate::station::input_box::InputPosition> {
+        None
+    }
+    /// Positions the record accounts for (picked, empty, failed): never visited again, so that a
+    /// restarted station resumes at the first position not accounted for.
+    fn skip(&mut self, _accounted: &[crate::station::input_box::InputPosition]) {}
+    /// A new input box was put in: every position is to go again.
+    fn new_box(&mut self, _id: &str, _shape: crate::station::input_box::BoxShape) {}
+    /// After a fault: clear the loader's error and make it ready again.
+    fn recover(&mut self) -> Result<(), String> {
+        Ok(())
+    }
+    /// Puts the reference cube from its nest on `platform` (None: this loader cannot).
+    fn load_reference(&mut self, _platform: usize) -> Option<LoadAttempt> {
+        None
+    }
 }
 
 /// The operator loads by hand before pressing Trigger and clears the carousel when told to.
 pub struct ManualLoader;
 
 impl Loader for ManualLoader {
-    fn load(&mut self, _platform: usize) -> Option<Loaded> {
-        Some(Loaded::default())
+    fn load(&mut self, _platform: usize) -> LoadAttempt {
+        LoadAttempt::Cube(Loaded::default())
     }
     fn load_again(&mut self, _platform: usize, tag: Option<&str>) -> Option<Loaded> {
-        Some(Loaded { tag: tag.map(str::to_string), truth: None })
+        Some(Loaded { tag: tag.map(str::to_string), ..Default::default() })
     }
     fn clear_carousel(&mut self) {}
 }

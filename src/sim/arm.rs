@@ -18,6 +18,101 @@ pub use crate::station::hooks::ArmFault;
 /// Whether a cube is under the cup at a pose (the station's world answers; standalone: always).
 pub type Presence = Arc<dyn Fn([f32; 6]) -> bool + Send + Sync>;
 
+/// The space over the carousel that the simulated arms and the stage share. An arm that moves into
+/// it while the other arm is in it collides (error 31), and so does an arm the stage turns under:
+/// a broken interlock fails loudly instead of passing.
+#[derive(Default)]
+pub struct SharedZone {
+    arms: Mutex<Vec<Occupancy>>,
+    collisions: std::sync::atomic::AtomicU64,
+}
+
+#[derive(Clone, Copy)]
+struct Occupancy {
+    /// In the zone where the current (or last) move started and where it ends.
+    from_in: bool,
+    to_in: bool,
+    /// When that move ends.
+    until: Instant,
+    /// The stage turned under it: its next command finds it stopped with error 31.
+    hit: bool,
+}
+
+impl Occupancy {
+    fn inside(&self, now: Instant) -> bool {
+        if now < self.until {
+            self.from_in || self.to_in
+        } else {
+            self.to_in
+        }
+    }
+}
+
+impl SharedZone {
+    fn register(&self) -> usize {
+        let mut a = lock(&self.arms);
+        a.push(Occupancy { from_in: false, to_in: false, until: Instant::now(), hit: false });
+        a.len() - 1
+    }
+
+    /// Collisions so far (arm against arm, or stage against arm).
+    pub fn collisions(&self) -> u64 {
+        self.collisions.load(Ordering::SeqCst)
+    }
+
+    /// Whether any arm is in the zone now.
+    pub fn occupied(&self) -> bool {
+        let now = Instant::now();
+        lock(&self.arms).iter().any(|o| o.inside(now))
+    }
+
+    /// The stage starts to turn: every arm in the zone is hit.
+    pub fn stage_turns(&self) {
+        let now = Instant::now();
+        let mut hit = 0;
+        for o in lock(&self.arms).iter_mut().filter(|o| o.inside(now)) {
+            o.hit = true;
+            hit += 1;
+        }
+        self.collisions.fetch_add(hit, Ordering::SeqCst);
+    }
+
+    /// Arm `k` moves from `from_in` to `to_in` until `until`; false (a collision) when another arm
+    /// is in the zone and this move is in it too.
+    fn moves(&self, k: usize, from_in: bool, to_in: bool, until: Instant) -> bool {
+        let now = Instant::now();
+        let mut a = lock(&self.arms);
+        let other = a.iter().enumerate().any(|(i, o)| i != k && o.inside(now));
+        if (from_in || to_in) && other {
+            self.collisions.fetch_add(1, Ordering::SeqCst);
+            return false;
+        }
+        if let Some(o) = a.get_mut(k) {
+            *o = Occupancy { from_in, to_in, until, hit: o.hit };
+        }
+        true
+    }
+
+    fn take_hit(&self, k: usize) -> bool {
+        lock(&self.arms).get_mut(k).is_some_and(|o| std::mem::take(&mut o.hit))
+    }
+
+    /// Arm `k` stopped where it is (an error ended its move).
+    fn halted(&self, k: usize, inside: bool) {
+        if let Some(o) = lock(&self.arms).get_mut(k) {
+            *o = Occupancy { from_in: inside, to_in: inside, until: Instant::now(), hit: o.hit };
+        }
+    }
+}
+
+/// An arm's place in the shared zone: the zone, its index there, and which of its poses lie in it.
+#[derive(Clone)]
+struct ZoneLink {
+    zone: Arc<SharedZone>,
+    index: usize,
+    inside: Presence,
+}
+
 struct Motion {
     from: [f32; 6],
     to: [f32; 6],
@@ -39,8 +134,15 @@ struct ArmState {
     to1: bool,
     sensor_on_at: Option<Instant>,
     faults: HashSet<ArmFault>,
+    /// Grips still to fail (a cube the cup cannot hold).
+    suction_fails: u32,
+    /// A cube stuck on the cup after its release (a jam): the sensor stays on.
+    stuck: bool,
     moves: u64,
     hooks: Option<Hooks>,
+    /// The cup's proximity sensor (TI1): something under the cup, held or not.
+    proximity: Option<Presence>,
+    zone: Option<ZoneLink>,
 }
 
 /// Called (with the tool pose) when the suction sensor comes on and when suction stops holding.
@@ -134,8 +236,12 @@ impl SimArm {
             to1: false,
             sensor_on_at: None,
             faults: HashSet::new(),
+            suction_fails: 0,
+            stuck: false,
             moves: 0,
             hooks: None,
+            proximity: None,
+            zone: None,
         }));
         let stop = Arc::new(AtomicBool::new(false));
         let drop_all = Arc::new(AtomicBool::new(false));
@@ -174,6 +280,22 @@ impl SimArm {
 
     pub fn inject(&self, f: ArmFault) {
         lock(&self.state).faults.insert(f);
+    }
+
+    /// The next `n` grips do not reach suction (a cube the cup cannot hold).
+    pub fn fail_suction(&self, n: u32) {
+        lock(&self.state).suction_fails += n;
+    }
+
+    /// The cup's proximity sensor answers from the world.
+    pub fn set_proximity(&self, p: Presence) {
+        lock(&self.state).proximity = Some(p);
+    }
+
+    /// Joins the zone shared with the other arm and the stage; `inside` says which poses lie in it.
+    pub fn join_zone(&self, zone: Arc<SharedZone>, inside: Presence) {
+        let index = zone.register();
+        lock(&self.state).zone = Some(ZoneLink { zone, index, inside });
     }
 
     /// Where the tool is now.
@@ -354,7 +476,11 @@ fn handle(st: &Mutex<ArmState>, register: u8, p: &[u8], presence: &Presence, spe
                 return (s, vec![0, 0]);
             }
             a.moves += 1;
-            if a.faults.remove(&ArmFault::EmergencyStop) {
+            let hit = a.zone.as_ref().is_some_and(|z| z.zone.take_hit(z.index));
+            if hit {
+                // The stage turned under it.
+                a.fail(31);
+            } else if a.faults.remove(&ArmFault::EmergencyStop) {
                 a.fail(1);
             } else if a.faults.remove(&ArmFault::Collision) {
                 // It starts, hits something and stops.
@@ -389,8 +515,20 @@ fn handle(st: &Mutex<ArmState>, register: u8, p: &[u8], presence: &Presence, spe
                     _ => (HOME_POSE, [0.0; 7], 1.0),
                 };
                 let duration = Duration::from_secs_f64((secs.clamp(0.05, 20.0)) / speed);
-                a.motion = Some(Motion { from, to, joints_to, start: now, duration });
-                a.state = state::MOVING;
+                let clear = match &a.zone {
+                    Some(z) => z.zone.moves(z.index, (z.inside)(from), (z.inside)(to), now + duration),
+                    None => true,
+                };
+                if clear {
+                    a.motion = Some(Motion { from, to, joints_to, start: now, duration });
+                    a.state = state::MOVING;
+                } else {
+                    // It moves into the other arm.
+                    a.fail(31);
+                    if let Some(z) = &a.zone {
+                        z.zone.halted(z.index, (z.inside)(from));
+                    }
+                }
             }
             vec![0, 0]
         }
@@ -411,13 +549,25 @@ fn handle(st: &Mutex<ArmState>, register: u8, p: &[u8], presence: &Presence, spe
                 let sucking = a.to0 && !a.to1;
                 // The sensor is decided when suction starts and holds until it stops.
                 if sucking && !was_sucking {
-                    let fail = a.faults.remove(&ArmFault::SuctionFail);
-                    a.sensor_on_at = (!fail && presence(a.pose)).then(|| now + Duration::from_millis(100));
-                    if a.sensor_on_at.is_some() {
-                        if let Some(h) = &a.hooks {
-                            (h.gripped)(a.pose);
+                    let counted = a.suction_fails > 0;
+                    if counted {
+                        a.suction_fails -= 1;
+                    }
+                    let fail = a.faults.remove(&ArmFault::SuctionFail) || counted;
+                    if a.stuck {
+                        // The cube stuck on the cup is held again.
+                        a.stuck = false;
+                    } else {
+                        a.sensor_on_at = (!fail && presence(a.pose)).then(|| now + Duration::from_millis(100));
+                        if a.sensor_on_at.is_some() {
+                            if let Some(h) = &a.hooks {
+                                (h.gripped)(a.pose);
+                            }
                         }
                     }
+                } else if !sucking && was_sucking && a.sensor_on_at.is_some() && a.faults.remove(&ArmFault::Jam) {
+                    // The slot does not take it: it stays on the cup, the sensor still on.
+                    a.stuck = true;
                 } else if !sucking && a.sensor_on_at.take().is_some() {
                     if let Some(h) = &a.hooks {
                         (h.released)(a.pose);
@@ -429,7 +579,11 @@ fn handle(st: &Mutex<ArmState>, register: u8, p: &[u8], presence: &Presence, spe
         reg::TGPIO_R16B => {
             let addr = u16::from_be_bytes([p.get(1).copied().unwrap_or(0), p.get(2).copied().unwrap_or(0)]) & 0x0FFF;
             let v: i32 = match addr {
-                protocol::TOOL_DIGITAL_IN => i32::from(a.sensor_on_at.is_some_and(|t| now >= t)),
+                protocol::TOOL_DIGITAL_IN => {
+                    let held = a.sensor_on_at.is_some_and(|t| now >= t);
+                    let near = held || a.proximity.as_ref().is_some_and(|p| p(a.pose));
+                    i32::from(held) | (i32::from(near) << 1)
+                }
                 protocol::TOOL_DIGITAL_OUT_READBACK => i32::from(a.to0) | (i32::from(a.to1) << 1),
                 _ => 0,
             };

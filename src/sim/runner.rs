@@ -41,6 +41,9 @@ pub struct RunOptions {
     pub verbose: bool,
     /// Forward the record to the fleet's central database while the run goes on.
     pub central: Option<crate::fleet::Central>,
+    /// The unattended station: automatic mode until the input box is done (`cubes` is then not
+    /// used).
+    pub automatic: bool,
 }
 
 /// What a headless run did.
@@ -68,12 +71,21 @@ pub struct RunReport {
     pub estops: Vec<String>,
     /// Replication to the central database, when configured: its state at the end.
     pub central: Option<crate::fleet::ReplicationStatus>,
+    /// The input box (unattended station): its name and counts at the end.
+    pub input: Option<(String, crate::station::input_box::BoxCounts)>,
 }
 
 impl RunReport {
     /// Cubes not accounted for: not sorted or flagged in the database, or not where it says.
     pub fn unaccounted(&self) -> usize {
         self.counts.unaccounted + self.misplaced.len()
+    }
+
+    /// `input box: P picked, E empty, F failed` (unattended station).
+    pub fn input_line(&self) -> Option<String> {
+        self.input
+            .as_ref()
+            .map(|(_, c)| format!("input box: {} picked, {} empty, {} failed", c.picked, c.empty, c.failed))
     }
 
     /// The line for scripts.
@@ -131,8 +143,12 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
     // one cycle (an arm error and the EMERGENCY STOP that caused it) cost one retry, not two.
     let mut acks_sent = 0u64;
     let mut after_fault = false;
+    if opts.automatic {
+        station.send(Command::Automatic(true));
+        ready_for_trigger = false;
+    }
     let stopped: (i64, RunCounts) = loop {
-        if ready_for_trigger {
+        if ready_for_trigger && !opts.automatic {
             if cycle >= cycles {
                 station.send(Command::Stop);
                 ready_for_trigger = false;
@@ -182,6 +198,32 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                 retries = 0;
                 report.timings.push(timing);
                 ready_for_trigger = true;
+                if opts.automatic {
+                    // Faults armed for a cycle go in before it starts.
+                    for k in inject.remove(&(cycle + 1)).unwrap_or_default() {
+                        station.send(Command::Inject(k));
+                    }
+                }
+            }
+            Event::Automatic { on: false, why } => {
+                out(opts.verbose, &format!("automatic mode off: {}", why.unwrap_or_default()));
+                station.send(Command::Stop);
+            }
+            Event::LoaderCubeQuestion { position } => {
+                // The simulated operator looks into the input box.
+                let back = world.as_ref().is_some_and(|w| {
+                    w.lock().is_ok_and(|w| w.loader.input.as_ref().is_some_and(|b| b.has_cube(position)))
+                });
+                let answer =
+                    if back { crate::station::LoaderCube::BackInBox } else { crate::station::LoaderCube::Removed };
+                out(
+                    opts.verbose,
+                    &format!(
+                        "input position {position}: the operator finds its cube {}",
+                        if back { "back in the box" } else { "gone from the box and takes it out" }
+                    ),
+                );
+                station.send(Command::LoaderCubeWas(answer, crate::station::access::Actor::simulated_lead()));
             }
             Event::Fault { cycle: c, kind, text, state_known } => {
                 let line = format!(
@@ -209,6 +251,12 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                 crate::station::Mode::Ready if after_fault => {
                     after_fault = false;
                     ready_for_trigger = true;
+                }
+                crate::station::Mode::Ready if opts.automatic && cycle == 0 && retries == 0 => {
+                    // The first cycle's faults, once the station is up.
+                    for k in inject.remove(&1).unwrap_or_default() {
+                        station.send(Command::Inject(k));
+                    }
                 }
                 _ => {}
             },
@@ -318,6 +366,11 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
         }
     }
     report.slots = report.counts.in_slot.clone();
+    if let Ok(db) = Database::open_read_only(&opts.db) {
+        if let Ok(Some(b)) = db.input_box() {
+            report.input = db.input_counts(&b.id, b.shape).ok().map(|c| (b.id, c));
+        }
+    }
     report.wall_s = started.elapsed().as_secs_f64();
     Ok(report)
 }

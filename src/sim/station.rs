@@ -16,8 +16,10 @@
 //!   configuration asks for it).
 
 mod board;
+mod input;
 
 pub use board::{simboard_path, SimBoard};
+pub use input::{box_cube_id, LoaderWorld, SimInputBox};
 
 use super::cube::CubeSpec;
 use super::dataset::{jpeg_round_trip, place_cube};
@@ -30,7 +32,7 @@ use crate::frame::Frame;
 use crate::hardware::camera::OpenCvCamera;
 use crate::hardware::clock::ScaledClock;
 use crate::hardware::serial::SerialBoard;
-use crate::hardware::{Board, BoardError, Camera, CameraError, Inputs, Loader};
+use crate::hardware::{Board, BoardError, Camera, CameraError, Inputs, LoadAttempt, Loader};
 use crate::station::devices::{DeviceError, Devices};
 pub use crate::station::geometry::{
     station_face, ValveGeometry, DROP_POSITION, LOAD_POSITION, POINT1_POSITION, POINT2_POSITION,
@@ -135,6 +137,10 @@ pub struct World {
     /// whatever order the cameras fire in).
     exposures: [u64; 7],
     moves: u64,
+    /// The unattended station: the input box, the loading arm's cup, the reference cube.
+    pub loader: LoaderWorld,
+    /// The space over the carousel the arms share (robot mode).
+    pub zone: Option<Arc<crate::sim::arm::SharedZone>>,
 }
 
 impl World {
@@ -163,6 +169,8 @@ impl World {
             limit: usize::MAX,
             exposures: [0; 7],
             moves: 0,
+            loader: LoaderWorld::default(),
+            zone: None,
         }
     }
 
@@ -276,12 +284,19 @@ impl World {
         }
     }
 
-    /// The arm let go at `pose`: into the slot there, or onto the floor.
+    /// The arm let go at `pose`: into the slot there, into the reinspection box, or onto the floor.
     pub fn released(&mut self, pose: [f32; 6]) {
         if let Some(c) = self.held.take() {
             let slot = self.robot.as_ref().and_then(|r| r.slot_at(pose));
             self.last_released_slot = slot;
-            self.places.insert(c.spec.id, slot.map(Place::Slot).unwrap_or(Place::Floor));
+            let reinspect =
+                self.robot.as_ref().is_some_and(|r| (0..3).all(|i| (r.reinspect_pose[i] - pose[i]).abs() < 3.0));
+            let place = match slot {
+                Some(n) => Place::Slot(n),
+                None if reinspect => Place::Box(Verdict::Reinspect.as_str().to_string()),
+                None => Place::Floor,
+            };
+            self.places.insert(c.spec.id, place);
         }
     }
 
@@ -405,16 +420,26 @@ pub struct SimLoader {
 }
 
 impl Loader for SimLoader {
-    fn load(&mut self, platform: usize) -> Option<crate::hardware::Loaded> {
+    fn load(&mut self, platform: usize) -> LoadAttempt {
         let mut w = lock(&self.world);
-        let c = w.load(platform)?;
-        Some(crate::hardware::Loaded { tag: Some(c.spec.id.clone()), truth: Some(truth_verdict(c, &self.criteria)) })
+        match w.load(platform) {
+            Some(c) => LoadAttempt::Cube(crate::hardware::Loaded {
+                tag: Some(c.spec.id.clone()),
+                truth: Some(truth_verdict(c, &self.criteria)),
+                ..Default::default()
+            }),
+            None => LoadAttempt::Done,
+        }
     }
 
     fn load_again(&mut self, platform: usize, tag: Option<&str>) -> Option<crate::hardware::Loaded> {
         let mut w = lock(&self.world);
         let c = w.load_again(platform, tag?)?;
-        Some(crate::hardware::Loaded { tag: Some(c.spec.id.clone()), truth: Some(truth_verdict(c, &self.criteria)) })
+        Some(crate::hardware::Loaded {
+            tag: Some(c.spec.id.clone()),
+            truth: Some(truth_verdict(c, &self.criteria)),
+            ..Default::default()
+        })
     }
 
     fn clear_carousel(&mut self) {
@@ -478,6 +503,10 @@ pub struct SimHooks {
     pub world: Arc<Mutex<World>>,
     /// The simulated arm (robot mode); dropped with the hooks, which stops it.
     pub arm: Option<crate::sim::arm::SimArm>,
+    /// The simulated loading arm (unattended station).
+    pub loader_arm: Option<crate::sim::arm::SimArm>,
+    /// For the true verdict of a cube the loading arm put on the carousel.
+    pub criteria: Criteria,
     pub db: Option<PathBuf>,
     /// How long the `db` fault holds the write lock (beyond the station's busy timeout).
     pub db_lock_hold: Duration,
@@ -497,6 +526,21 @@ impl SimulationHooks for SimHooks {
                 let db = self.db.clone().ok_or("no results database to lock")?;
                 hold_write_lock(&db, self.db_lock_hold)
             }
+            Injection::Jam => match &self.arm {
+                Some(arm) => {
+                    arm.inject(crate::station::hooks::ArmFault::Jam);
+                    Ok(())
+                }
+                None => Err("no simulated sorting arm (robot mode on the simulated station)".into()),
+            },
+            Injection::LoaderMiss => match &self.loader_arm {
+                Some(arm) => {
+                    // A cube the cup cannot hold: the grip and its retry.
+                    arm.fail_suction(2);
+                    Ok(())
+                }
+                None => Err("no simulated loading arm ([loader] enabled on the simulated station)".into()),
+            },
             k => {
                 self.faults.arm(k);
                 Ok(())
@@ -506,6 +550,16 @@ impl SimulationHooks for SimHooks {
 
     fn last_truths(&self) -> Truths {
         lock(&self.world).last_truth
+    }
+
+    fn cube_loaded(&self, platform: usize) -> Option<(String, Option<Verdict>)> {
+        let mut w = lock(&self.world);
+        let id = w.loader.just_loaded.take()?;
+        let truth = w.platforms[(platform.max(1) - 1) % PLATFORMS]
+            .as_ref()
+            .filter(|c| c.spec.id == id)
+            .map(|c| truth_verdict(c, &self.criteria));
+        Some((id, truth))
     }
 }
 
@@ -525,6 +579,11 @@ pub fn hold_write_lock(db: &std::path::Path, hold: Duration) -> Result<(), Strin
     Ok(())
 }
 
+/// A pose over the carousel: within `radius` in x and y of `at` and below `height` above it.
+pub fn over(pose: [f32; 6], at: [f32; 6], radius: f32, height: f32) -> bool {
+    (pose[0] - at[0]).hypot(pose[1] - at[1]) < radius && pose[2] < at[2] + height
+}
+
 /// The station's devices: the simulated station when the configuration says `simulate = true`,
 /// otherwise the hardware (`station::devices::open`). The world comes back for checks of where
 /// the cubes physically went.
@@ -542,6 +601,8 @@ pub fn open_devices(cfg: &StationConfig, sim: &SimOptions) -> Result<(Devices, O
     let world = Arc::new(Mutex::new(world));
     let faults = Arc::new(SimFaults::default());
     let speed = cfg.sim.speed;
+    let zone = Arc::new(crate::sim::arm::SharedZone::default());
+    lock(&world).zone = Some(zone.clone());
     let board = SimBoard::start(world.clone(), faults.clone(), speed, cfg.sim.move_ms)?;
     let timeout = Duration::from_millis(cfg.cameras.timeout_ms).div_f64(speed.max(1.0));
     let mut cameras: Vec<Box<dyn Camera>> = Vec::new();
@@ -571,6 +632,9 @@ pub fn open_devices(cfg: &StationConfig, sim: &SimOptions) -> Result<(Devices, O
                 }
             }),
         });
+        let pick_pose = cfg.robot.pick_pose;
+        let (r, h) = (cfg.sim.zone_radius_mm, cfg.sim.zone_height_mm);
+        sim.join_zone(zone.clone(), Arc::new(move |p| over(p, pick_pose, r, h)));
         let client = crate::hardware::xarm::XArm::connect(
             "127.0.0.1",
             sim.control_port,
@@ -581,17 +645,27 @@ pub fn open_devices(cfg: &StationConfig, sim: &SimOptions) -> Result<(Devices, O
     } else {
         (None, None)
     };
+    let interlock = crate::station::interlock::Interlock::default();
+    let (loader, loader_arm): (Box<dyn Loader>, _) = if cfg.loader.enabled {
+        let (l, arm) = input::start_loading_arm(cfg, &world, &zone, &interlock, sim.db.as_deref())?;
+        (l, Some(arm))
+    } else {
+        (Box::new(SimLoader { world: world.clone(), criteria: criteria.clone() }), None)
+    };
     let hooks = SimHooks {
         faults,
         world: world.clone(),
         arm: sim_arm,
+        loader_arm,
+        criteria,
         db: sim.db.clone(),
         db_lock_hold: Duration::from_millis(cfg.storage.busy_timeout_ms) + Duration::from_millis(1500),
     };
     let devices = Devices {
         board: Box::new(board),
         cameras,
-        loader: Box::new(SimLoader { world: world.clone(), criteria }),
+        interlock,
+        loader,
         clock: Arc::new(ScaledClock::new(speed)),
         arm,
         sim: Some(Box::new(hooks)),

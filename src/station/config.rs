@@ -21,6 +21,137 @@ pub struct StationConfig {
     pub robot: RobotConfig,
     pub station: StationIdentity,
     pub central: CentralConfig,
+    pub loader: LoaderConfig,
+    pub notify: NotifyConfig,
+}
+
+/// The unattended station's second xArm 6: it takes cubes from the input box and puts them on the
+/// load platform while the stage is at rest, and fetches the reference cube from its nest for the
+/// periodic check. Poses are tool poses in the arm's base frame (x, y, z mm; roll, pitch, yaw rad).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LoaderConfig {
+    /// Load with the arm from the input box instead of by hand (needs the sorting arm, `robot`).
+    pub enabled: bool,
+    pub host: String,
+    pub control_port: u16,
+    pub report_port: u16,
+    pub speed_mm_s: f32,
+    pub acc_mm_s2: f32,
+    pub approach_mm: f32,
+    pub grip_timeout_ms: u64,
+    pub motion_timeout_ms: u64,
+    /// The input box's name in the record.
+    pub box_id: String,
+    pub columns: u32,
+    pub rows: u32,
+    pub layers: u32,
+    /// Distance between neighbouring cubes along x (columns) and y (rows).
+    pub pitch_mm: [f32; 2],
+    /// Centre of the cube at column 1, row 1 (x, y).
+    pub origin_mm: [f32; 2],
+    /// Pick height of each layer, the top layer first (one entry per layer).
+    pub layer_pick_z_mm: Vec<f32>,
+    /// Over the load platform, where the cube is released.
+    pub place_pose: [f32; 6],
+    /// Where the arm waits, clear of the stage.
+    pub standby_pose: [f32; 6],
+    /// The reference cube's nest (the sorting arm puts it back there: `robot.nest_pose`).
+    pub nest_pose: [f32; 6],
+    /// Measure the reference cube every this many production cubes (0: never).
+    pub reference_every_cubes: u32,
+    /// … and at least every this many hours (0: never).
+    pub reference_every_hours: f64,
+    /// The drift check's limit: the largest deviation of the reference cube from its calibrated
+    /// values before the station stops with `recalibration due`.
+    pub reference_tolerance_um: f64,
+}
+
+impl Default for LoaderConfig {
+    fn default() -> Self {
+        let pi = std::f32::consts::PI;
+        Self {
+            enabled: false,
+            host: "127.0.0.1".into(),
+            control_port: 503,
+            report_port: 30003,
+            speed_mm_s: 400.0,
+            acc_mm_s2: 4000.0,
+            approach_mm: 40.0,
+            grip_timeout_ms: 1500,
+            motion_timeout_ms: 10_000,
+            box_id: "B1".into(),
+            columns: 8,
+            rows: 6,
+            layers: 2,
+            pitch_mm: [10.5, 10.5],
+            origin_mm: [-200.0, 150.0],
+            layer_pick_z_mm: vec![60.0, 49.5],
+            place_pose: [300.0, 0.0, 60.0, pi, 0.0, 0.0],
+            standby_pose: [0.0, 250.0, 200.0, pi, 0.0, 0.0],
+            nest_pose: [-250.0, 0.0, 60.0, pi, 0.0, 0.0],
+            reference_every_cubes: 0,
+            reference_every_hours: 0.0,
+            reference_tolerance_um: 3.0,
+        }
+    }
+}
+
+impl LoaderConfig {
+    pub fn shape(&self) -> crate::station::input_box::BoxShape {
+        crate::station::input_box::BoxShape { columns: self.columns, rows: self.rows, layers: self.layers }
+    }
+
+    /// Takes on another box shape; the pick heights of added layers continue the step between the
+    /// first two given (one cube pitch when only one is given).
+    pub fn set_shape(&mut self, shape: crate::station::input_box::BoxShape) {
+        let top = self.layer_pick_z_mm.first().copied().unwrap_or(60.0);
+        let step = match self.layer_pick_z_mm[..] {
+            [a, b, ..] => a - b,
+            _ => self.pitch_mm[1],
+        };
+        self.layer_pick_z_mm = (0..shape.layers).map(|l| top - l as f32 * step).collect();
+        (self.columns, self.rows, self.layers) = (shape.columns, shape.rows, shape.layers);
+    }
+
+    /// The pick pose over an input position.
+    pub fn pick_pose(&self, p: crate::station::input_box::InputPosition) -> [f32; 6] {
+        let z = self.layer_pick_z_mm.get(p.layer as usize).copied().unwrap_or(f32::NAN);
+        let [_, _, _, r, pi, w] = self.place_pose;
+        [
+            self.origin_mm[0] + p.column as f32 * self.pitch_mm[0],
+            self.origin_mm[1] + p.row as f32 * self.pitch_mm[1],
+            z,
+            r,
+            pi,
+            w,
+        ]
+    }
+
+    /// The input position under a pose (within 3 mm in x and y and 2 mm of its layer's height).
+    pub fn position_at(&self, pose: [f32; 6]) -> Option<crate::station::input_box::InputPosition> {
+        self.shape().positions().find(|&p| {
+            let q = self.pick_pose(p);
+            (q[0] - pose[0]).abs() < 3.0 && (q[1] - pose[1]).abs() < 3.0 && (q[2] - pose[2]).abs() < 2.0
+        })
+    }
+}
+
+/// Calling someone when an unattended station stops.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct NotifyConfig {
+    /// Run through `sh -c` with the stop as one JSON object on its standard input (station, time,
+    /// kind, message, counts); empty: nobody is called.
+    pub command: String,
+    /// A command still running after this long is killed (and that is recorded).
+    pub timeout_ms: u64,
+}
+
+impl Default for NotifyConfig {
+    fn default() -> Self {
+        Self { command: String::new(), timeout_ms: 10_000 }
+    }
 }
 
 /// Who this station is in a fleet.
@@ -73,6 +204,12 @@ pub struct RobotConfig {
     pub block_gap_mm: f32,
     /// Cubes one slot holds.
     pub slot_capacity: u32,
+    /// Over the reinspection box: where a cube that a slot did not take is put instead.
+    pub reinspect_pose: [f32; 6],
+    /// The reference cube's nest, where the arm puts it back after its check (unattended station).
+    pub nest_pose: [f32; 6],
+    /// Cubes the reinspection and defective boxes hold (0: not counted).
+    pub box_capacity: u32,
 }
 
 impl Default for RobotConfig {
@@ -94,6 +231,9 @@ impl Default for RobotConfig {
             slot_pitch_mm: [14.0, 14.0],
             block_gap_mm: 20.0,
             slot_capacity: 50,
+            reinspect_pose: [150.0, -250.0, 80.0, pi, 0.0, 0.0],
+            nest_pose: [400.0, 100.0, 60.0, pi, 0.0, 0.0],
+            box_capacity: 0,
         }
     }
 }
@@ -194,6 +334,17 @@ pub struct SimStationConfig {
     pub move_ms: [u64; 4],
     /// Simulated seconds per wall second.
     pub speed: f64,
+    /// The simulated input box: fraction of its positions that hold no cube …
+    pub input_empty_fraction: f64,
+    /// … and of cubes the cup cannot hold (a chipped face).
+    pub input_uncatchable_fraction: f64,
+    /// A slow drift of every camera's scale, in parts per million per 1000 cubes loaded (the
+    /// periodic reference check finds it).
+    pub drift_ppm_per_1000_cubes: f64,
+    /// The space over the carousel that the arms share (the zone of the interlock): within this
+    /// distance in x and y of an arm's pose over the carousel, and below this height above it.
+    pub zone_radius_mm: f32,
+    pub zone_height_mm: f32,
 }
 
 impl Default for StationConfig {
@@ -210,6 +361,8 @@ impl Default for StationConfig {
             robot: RobotConfig::default(),
             station: StationIdentity::default(),
             central: CentralConfig::default(),
+            loader: LoaderConfig::default(),
+            notify: NotifyConfig::default(),
         }
     }
 }
@@ -263,6 +416,11 @@ impl Default for SimStationConfig {
             no_roll_fraction: 0.004,
             move_ms: [1000, 600, 1000, 1000],
             speed: 1.0,
+            input_empty_fraction: 0.0,
+            input_uncatchable_fraction: 0.0,
+            drift_ppm_per_1000_cubes: 0.0,
+            zone_radius_mm: 60.0,
+            zone_height_mm: 30.0,
         }
     }
 }
@@ -308,6 +466,39 @@ impl StationConfig {
         }
         if self.sim.speed <= 0.0 || !self.sim.speed.is_finite() {
             return bad("sim.speed", self.sim.speed.to_string(), "a positive factor");
+        }
+        for (k, v) in [
+            ("sim.input_empty_fraction", self.sim.input_empty_fraction),
+            ("sim.input_uncatchable_fraction", self.sim.input_uncatchable_fraction),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                return bad(k, v.to_string(), "a fraction 0–1");
+            }
+        }
+        let l = &self.loader;
+        if l.enabled && !self.robot.enabled {
+            return bad(
+                "loader.enabled",
+                "true".into(),
+                "the loading arm needs the sorting arm (robot.enabled = true)",
+            );
+        }
+        if l.columns == 0 || l.rows == 0 || l.layers == 0 {
+            let shape = format!("{}x{}x{}", l.columns, l.rows, l.layers);
+            return bad("loader.columns", shape, "an input box has at least one column, row and layer");
+        }
+        if l.layer_pick_z_mm.len() != l.layers as usize {
+            let v = format!("{} heights for {} layers", l.layer_pick_z_mm.len(), l.layers);
+            return bad("loader.layer_pick_z_mm", v, "one pick height per layer, the top layer first");
+        }
+        if l.box_id.is_empty()
+            || l.box_id.len() > 32
+            || !l.box_id.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
+        {
+            return bad("loader.box_id", l.box_id.clone(), "letters, digits, '-', '_' and '.' (at most 32)");
+        }
+        if !(l.reference_every_hours >= 0.0 && l.reference_every_hours.is_finite()) {
+            return bad("loader.reference_every_hours", l.reference_every_hours.to_string(), "0 (never) or more hours");
         }
         if self.board.move_timeout_ms < 100 {
             return bad("board.move_timeout_ms", self.board.move_timeout_ms.to_string(), "at least 100 ms");

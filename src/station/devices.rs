@@ -4,9 +4,12 @@
 
 use super::config::StationConfig;
 use super::hooks::SimulationHooks;
+use super::interlock::Interlock;
+use super::loading::ArmLoader;
 use crate::hardware::camera::OpenCvCamera;
 use crate::hardware::clock::{Clock, SystemClock};
 use crate::hardware::serial::SerialBoard;
+use crate::hardware::xarm::XArm;
 use crate::hardware::{Board, Camera, Loader, ManualLoader};
 use std::sync::Arc;
 use std::time::Duration;
@@ -22,6 +25,8 @@ pub enum DeviceError {
     Config(#[from] crate::config::ConfigError),
     #[error("robot arm: {0}")]
     Arm(#[from] crate::hardware::xarm::ArmError),
+    #[error("loading arm: {0}")]
+    LoaderArm(crate::hardware::xarm::ArmError),
     #[error("simulated robot arm: {0}")]
     SimArm(std::io::Error),
     #[error("{0}")]
@@ -38,6 +43,8 @@ pub struct Devices {
     pub arm: Option<crate::hardware::xarm::XArm>,
     /// Fault injection and truth (simulated station only).
     pub sim: Option<Box<dyn SimulationHooks>>,
+    /// The zone over the carousel that the stage and the arms share.
+    pub interlock: Interlock,
     pub mode: &'static str,
 }
 
@@ -65,10 +72,20 @@ pub fn open(cfg: &StationConfig) -> Result<Devices, DeviceError> {
     for (i, src) in cfg.cameras.sources.iter().enumerate() {
         cameras.push(Box::new(OpenCvCamera::open(i + 1, src, timeout)?));
     }
+    let interlock = Interlock::default();
+    let loader: Box<dyn Loader> = if cfg.loader.enabled {
+        let l = &cfg.loader;
+        let arm = XArm::connect(&l.host, l.control_port, Some(l.report_port), Duration::from_secs(3))
+            .map_err(DeviceError::LoaderArm)?;
+        Box::new(ArmLoader::new(arm, l.clone(), interlock.clone()).map_err(DeviceError::LoaderArm)?)
+    } else {
+        Box::new(ManualLoader)
+    };
     Ok(Devices {
         board,
         cameras,
-        loader: Box::new(ManualLoader),
+        interlock,
+        loader,
         clock: Arc::new(SystemClock::new()),
         arm,
         sim: None,

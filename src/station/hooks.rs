@@ -22,11 +22,19 @@ pub enum ArmFault {
     SuctionFail,
     /// Every connection is dropped at the next command.
     Drop,
+    /// The next release does not let go: the cube stays on the cup, the suction sensor on.
+    Jam,
 }
 
 impl ArmFault {
-    pub const ALL: [ArmFault; 5] =
-        [ArmFault::Collision, ArmFault::EmergencyStop, ArmFault::JointLimit, ArmFault::SuctionFail, ArmFault::Drop];
+    pub const ALL: [ArmFault; 6] = [
+        ArmFault::Collision,
+        ArmFault::EmergencyStop,
+        ArmFault::JointLimit,
+        ArmFault::SuctionFail,
+        ArmFault::Drop,
+        ArmFault::Jam,
+    ];
     pub fn name(self) -> &'static str {
         match self {
             ArmFault::Collision => "collision",
@@ -34,6 +42,7 @@ impl ArmFault {
             ArmFault::JointLimit => "joint-limit",
             ArmFault::SuctionFail => "suction",
             ArmFault::Drop => "drop",
+            ArmFault::Jam => "jam",
         }
     }
 }
@@ -67,6 +76,11 @@ pub enum Injection {
     /// Another connection takes the database's write lock and holds it past the busy timeout.
     DatabaseLocked,
     Arm(ArmFault),
+    /// The slot the sorting arm places the next cube in does not take it (a jam in the box).
+    Jam,
+    /// The loading arm's next grip is not held twice (a cube the cup cannot hold): the position
+    /// is recorded `failed`.
+    LoaderMiss,
 }
 
 impl Injection {
@@ -80,9 +94,12 @@ impl Injection {
         Injection::DatabaseLocked,
     ];
 
+    /// The unattended station's injections.
+    pub const UNATTENDED: [Injection; 2] = [Injection::Jam, Injection::LoaderMiss];
+
     /// Every injection.
     pub fn all() -> impl Iterator<Item = Injection> {
-        Self::STATION.into_iter().chain(ArmFault::ALL.into_iter().map(Injection::Arm))
+        Self::STATION.into_iter().chain(Self::UNATTENDED).chain(ArmFault::ALL.into_iter().map(Injection::Arm))
     }
 }
 
@@ -96,6 +113,8 @@ impl fmt::Display for Injection {
             Injection::BlackFrame => f.write_str("black"),
             Injection::DatabaseLocked => f.write_str("db"),
             Injection::Arm(a) => write!(f, "arm-{}", a.name()),
+            Injection::Jam => f.write_str("jam"),
+            Injection::LoaderMiss => f.write_str("loader-miss"),
         }
     }
 }
@@ -106,7 +125,7 @@ impl FromStr for Injection {
         if let Some(a) = s.strip_prefix("arm-") {
             return a.parse().map(Injection::Arm);
         }
-        Injection::STATION.into_iter().find(|k| k.to_string() == s).ok_or_else(|| {
+        Injection::STATION.into_iter().chain(Injection::UNATTENDED).find(|k| k.to_string() == s).ok_or_else(|| {
             let names: Vec<String> = Injection::all().map(|k| k.to_string()).collect();
             format!("unknown fault {s:?} (one of {})", names.join(", "))
         })
@@ -119,6 +138,10 @@ pub trait SimulationHooks: Send {
     fn inject(&self, fault: Injection) -> Result<(), String>;
     /// The truth of the frames just taken.
     fn last_truths(&self) -> Truths;
+    /// The simulated cube a loading arm just put on `platform`: its id and true verdict.
+    fn cube_loaded(&self, _platform: usize) -> Option<(String, Option<crate::classify::Verdict>)> {
+        None
+    }
 }
 
 #[cfg(test)]

@@ -18,7 +18,11 @@ pub mod devices;
 pub mod estop;
 pub mod geometry;
 pub mod hooks;
+pub mod input_box;
+pub mod interlock;
 pub mod lease;
+pub mod loading;
+pub mod notify;
 pub mod record;
 pub mod robot;
 pub mod second_pass;
@@ -71,8 +75,34 @@ pub enum Command {
     /// The configuration was saved: take on what can change while running (see
     /// [`StationConfig::LIVE_KEYS`]), read the analysis files again, name what needs a restart.
     Reload(Box<StationConfig>),
+    /// Automatic mode (the unattended station): the station runs cycle after cycle by itself
+    /// while it is ready. Off: no more cubes are loaded, the cubes on the carousel are finished,
+    /// then it waits (Trigger works again).
+    Automatic(bool),
+    /// Where a lead found the cube the loading arm was taking when it stopped (audited).
+    LoaderCubeWas(LoaderCube, access::Actor),
+    /// A lead put in a new input box (audited).
+    ReplaceInputBox {
+        id: String,
+        shape: input_box::BoxShape,
+        by: access::Actor,
+    },
+    /// A lead cleared a slot that was blocked after a jam (audited).
+    ClearSlot {
+        slot: u8,
+        by: access::Actor,
+    },
     /// End the run and the controller thread.
     Stop,
+}
+
+/// Where the cube the loading arm was taking ended up, as the operator found it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LoaderCube {
+    /// Back in its position in the input box: the position is to go again.
+    BackInBox,
+    /// Anywhere else: taken out for a person; the position is `failed`.
+    Removed,
 }
 
 /// Where the cube in the gripper ended up after an arm fault, as the operator saw it.
@@ -195,6 +225,28 @@ pub enum Event {
     Reloaded {
         applied: Vec<String>,
         restart: Vec<String>,
+    },
+    /// The input box in use and its counts, after every position the loading arm passes.
+    InputBox {
+        id: String,
+        shape: input_box::BoxShape,
+        counts: input_box::BoxCounts,
+    },
+    /// The loading arm stopped while taking the cube at `position`: where is it?
+    LoaderCubeQuestion {
+        position: input_box::InputPosition,
+    },
+    /// Automatic mode on or off (and, when it ended by itself, why).
+    Automatic {
+        on: bool,
+        why: Option<String>,
+    },
+    /// The unattended station stopped (fault, input box done, recalibration due, a full box) and
+    /// called someone (or was not configured to).
+    Notified {
+        kind: String,
+        message: String,
+        outcome: String,
     },
     /// The run ended; its counts (None when the database could not count them: see the log).
     Stopped {

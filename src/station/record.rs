@@ -150,6 +150,15 @@ pub enum FaultKind {
     EmergencyStop,
     /// The controller's model of the carousel disagrees with a command.
     Carousel,
+    /// The loading arm reported an error or lost its connection.
+    Loader,
+    /// The interlock refused a move: an arm over the carousel while the stage was to turn, or two
+    /// arms in the zone at once.
+    Interlock,
+    /// The periodic reference check found the calibration out of its limit.
+    RecalibrationDue,
+    /// The reinspection or defective box under the stage is full.
+    RejectBoxFull,
 }
 text_enum!(FaultKind, "fault kind", {
     Board => "board",
@@ -161,7 +170,39 @@ text_enum!(FaultKind, "fault kind", {
     BoxFull => "box full",
     EmergencyStop => "emergency stop",
     Carousel => "carousel",
+    Loader => "loader",
+    Interlock => "interlock",
+    RecalibrationDue => "recalibration due",
+    RejectBoxFull => "reject box full",
 });
+
+/// What became of a position of the input box.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+pub enum PositionState {
+    /// The loading arm is taking the cube there (written before the grip; a station that stopped
+    /// with a position in this state asks the operator where that cube is).
+    Picking,
+    /// Its cube was put on the load platform (the cube's row names the position).
+    Picked,
+    /// The cup found nothing there.
+    Empty,
+    /// A cube is there but suction was not reached twice, or the operator took it out: it stays
+    /// for a person.
+    Failed,
+}
+text_enum!(PositionState, "input position state", {
+    Picking => "picking",
+    Picked => "picked",
+    Empty => "empty",
+    Failed => "failed",
+});
+
+impl PositionState {
+    /// Accounted for: the loader does not come back to it.
+    pub fn is_final(self) -> bool {
+        !matches!(self, PositionState::Picking)
+    }
+}
 
 /// A shift lead's decision on a cube in the reinspection queue.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize)]
@@ -207,6 +248,9 @@ pub enum AuditAction {
     CalibrationChanged,
     BoxReplaced,
     FaultAcknowledged,
+    InputBoxReplaced,
+    SlotCleared,
+    LoaderCubeAnswered,
 }
 text_enum!(AuditAction, "audit action", {
     UserAdded => "user added",
@@ -221,6 +265,9 @@ text_enum!(AuditAction, "audit action", {
     CalibrationChanged => "calibration changed",
     BoxReplaced => "box replaced",
     FaultAcknowledged => "fault acknowledged",
+    InputBoxReplaced => "input box replaced",
+    SlotCleared => "slot cleared",
+    LoaderCubeAnswered => "loader cube answered",
 });
 
 /// Why a cube's destination differs from what its verdict alone would give.
@@ -237,6 +284,11 @@ pub enum Detour {
     /// Taken off the carousel for reinspection (fault with the stage unknown, crash, Home, end of
     /// run); the note says which.
     TakenOff,
+    /// Robot mode: its slot did not take it (the cube stayed on the cup after release); the slot
+    /// is blocked until a lead clears it.
+    SlotJammed,
+    /// Robot mode: the slot of its category is blocked after a jam.
+    SlotBlocked,
 }
 text_enum!(Detour, "destination reason", {
     NoRoll => "did not roll",
@@ -244,6 +296,8 @@ text_enum!(Detour, "destination reason", {
     SuctionNotReached => "arm did not reach suction",
     SlotFull => "slot full",
     TakenOff => "taken off for reinspection",
+    SlotJammed => "slot jammed",
+    SlotBlocked => "slot blocked",
 });
 
 /// Where a cube went (or goes): a box under the sorting valve, or a slot 1‥48 of the robot's

@@ -38,15 +38,46 @@ pub fn pick(arm: &mut XArm, r: &RobotConfig) -> Result<bool, ArmError> {
     Ok(false)
 }
 
-/// Places the held cube into slot `category`, orientation kept, and returns to standby.
-pub fn place(arm: &mut XArm, r: &RobotConfig, category: u8) -> Result<(), ArmError> {
+/// Where a placed cube went.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Placed {
+    /// Into its slot.
+    InSlot,
+    /// The slot did not take it (the suction sensor still showed it on the cup after release):
+    /// it was put into the reinspection box instead.
+    Jammed,
+}
+
+/// Places the held cube into slot `category`, orientation kept, and returns to standby. A cube
+/// still on the cup after the release goes into the reinspection box.
+pub fn place(arm: &mut XArm, r: &RobotConfig, category: u8) -> Result<Placed, ArmError> {
     let slot = r.slot_pose(category);
     go(arm, r, above(slot, r.approach_mm))?;
     go(arm, r, slot)?;
     arm.set_vacuum(false)?;
     std::thread::sleep(Duration::from_millis(50));
+    let stuck = arm.cup_sensor()?;
     go(arm, r, above(slot, r.approach_mm))?;
-    go(arm, r, r.standby_pose)
+    if stuck {
+        let bin = r.reinspect_pose;
+        go(arm, r, above(bin, r.approach_mm))?;
+        go(arm, r, bin)?;
+        // Suction on and off again: the cube is let go of over the box.
+        arm.set_vacuum(true)?;
+        std::thread::sleep(Duration::from_millis(50));
+        arm.set_vacuum(false)?;
+        std::thread::sleep(Duration::from_millis(50));
+        if arm.cup_sensor()? {
+            return Err(ArmError::Protocol(format!(
+                "the cube slot {category} did not take is still on the cup over the reinspection box"
+            )));
+        }
+        go(arm, r, above(bin, r.approach_mm))?;
+        go(arm, r, r.standby_pose)?;
+        return Ok(Placed::Jammed);
+    }
+    go(arm, r, r.standby_pose)?;
+    Ok(Placed::InSlot)
 }
 
 /// Enables the arm and sends it to standby.

@@ -327,6 +327,17 @@ impl XArm {
         Ok(self.tool_read(protocol::TOOL_DIGITAL_IN)? & 0x01 != 0)
     }
 
+    /// The suction sensor (TI0) as it reads, whatever the outputs: after a release it is still on
+    /// when the cube stayed on the cup.
+    pub fn cup_sensor(&mut self) -> Result<bool, ArmError> {
+        Ok(self.tool_read(protocol::TOOL_DIGITAL_IN)? & 0x01 != 0)
+    }
+
+    /// The cup's proximity sensor (TI1): true when something lies under the cup, held or not.
+    pub fn proximity(&mut self) -> Result<bool, ArmError> {
+        Ok(self.tool_read(protocol::TOOL_DIGITAL_IN)? & 0x02 != 0)
+    }
+
     /// Switches suction on and waits for the sensor.
     pub fn grip(&mut self, timeout: Duration) -> Result<(), ArmError> {
         self.set_vacuum(true)?;

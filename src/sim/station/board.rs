@@ -41,6 +41,8 @@ pub struct SimBoard {
     unplugged: bool,
     silenced: bool,
     speed: f64,
+    /// The space over the carousel the simulated arms share: the stage turning hits an arm in it.
+    zone: Option<Arc<crate::sim::arm::SharedZone>>,
 }
 
 impl SimBoard {
@@ -72,6 +74,7 @@ impl SimBoard {
         let state = Arc::new((Mutex::new(BridgeState { moves: 0, ptys: Vec::new(), exited: false }), Condvar::new()));
         let (tx, rx) = mpsc::channel::<String>();
         let st = state.clone();
+        let zone = lock(&world).zone.clone();
         std::thread::Builder::new()
             .name("simboard-events".into())
             .spawn(move || {
@@ -107,7 +110,7 @@ impl SimBoard {
         // simavr reaches about 4× real time on one core; on a loaded machine the board's time can
         // fall behind the requested speed, so replies get a generous wall-time margin.
         inner.set_reply_margin(Duration::from_secs(2));
-        Ok(Self { inner, child, stdin, state, faults, unplugged: false, silenced: false, speed })
+        Ok(Self { inner, child, stdin, state, faults, unplugged: false, silenced: false, speed, zone })
     }
 
     fn tell(&mut self, cmd: &str) {
@@ -143,6 +146,10 @@ impl Board for SimBoard {
         }
         if self.faults.take(Injection::Stall) {
             self.tell("stall");
+        }
+        // An arm still over the carousel is hit as the stage starts to turn.
+        if let Some(z) = &self.zone {
+            z.stage_turns();
         }
         let before = lock(&self.state.0).moves;
         let r = self.inner.move_op(op, timeout_ms);

@@ -14,6 +14,7 @@ impl Controller {
         tracing::info!("cycle {}: {kind} fault: {text}", self.cycle + 1);
         self.send(Event::Fault { cycle: self.cycle + 1, kind, text: text.into(), state_known });
         self.send_counts();
+        self.notify_fault(kind, text);
     }
 
     /// Raises a fault and ends the step.
@@ -85,6 +86,15 @@ impl Controller {
                 }
             }
         }
+        if matches!(kind, FaultKind::Loader | FaultKind::Interlock | FaultKind::EmergencyStop) {
+            if let Err(e) = self.dev.loader.recover() {
+                return self.fault(FaultKind::Loader, &format!("still in error: {e}"), state_known);
+            }
+        }
+        if matches!(kind, FaultKind::Interlock) || !state_known {
+            // The operator has looked: nothing is left in the zone over the carousel.
+            self.dev.interlock.reset();
+        }
         if matches!(kind, FaultKind::Board | FaultKind::Move | FaultKind::EmergencyStop) {
             match self.dev.board.reconnect() {
                 Ok(v) => self.board_version = v,
@@ -110,6 +120,9 @@ impl Controller {
         }
         self.log("acknowledge", &format!("{kind} fault acknowledged"));
         self.mode = Mode::Ready;
+        if let Some((_, position)) = self.load.question.clone() {
+            self.send(Event::LoaderCubeQuestion { position });
+        }
         if !state_known {
             self.home(&format!("on the carousel when the {kind} fault left the stage position unknown: reinspect"));
         }

@@ -2,6 +2,9 @@
 //! put back for its second look, recorded at once.
 
 use super::*;
+use crate::station::input_box::{BoxShape, InputPosition, PositionState};
+use crate::station::record::AuditAction;
+use crate::station::LoaderCube;
 
 /// The load step's state between cycles.
 #[derive(Default)]
@@ -11,6 +14,11 @@ pub(super) struct LoadState {
     pub(super) pending: Option<(crate::hardware::Loaded, Option<i64>)>,
     /// The queued cube the next load puts back for its second look.
     pub(super) second_pass_next: Option<SecondPassLoad>,
+    /// The input box gave its last cube.
+    pub(super) box_done: bool,
+    /// A position being picked when the loading arm stopped (or the station crashed): loading
+    /// waits for a lead's answer on where that cube is.
+    pub(super) question: Option<(String, InputPosition)>,
 }
 
 /// A queued cube the operator puts back on the load platform for its second look.
@@ -65,7 +73,7 @@ impl Controller {
                         return Ok(());
                     }
                 },
-                None => match self.dev.loader.load(platform) {
+                None => match self.take_from_loader(platform)? {
                     Some(l) => (l, None),
                     None => return Ok(()),
                 },
@@ -73,7 +81,13 @@ impl Controller {
         };
         let seq = self.seq + 1;
         let label = cube_label(self.run, seq);
-        match self.db.insert_cube(self.run, seq, &label, platform, l.tag.as_deref(), l.truth) {
+        let inserted = match (l.position, self.dev.loader.input_box()) {
+            (Some(p), Some((box_id, _))) => {
+                self.db.insert_cube_from(self.run, seq, &label, platform, l.tag.as_deref(), l.truth, (&box_id, p))
+            }
+            _ => self.db.insert_cube(self.run, seq, &label, platform, l.tag.as_deref(), l.truth),
+        };
+        match inserted {
             Ok(db_id) => {
                 self.seq = seq;
                 let cube = CubeRef {
@@ -96,6 +110,118 @@ impl Controller {
                 self.load.pending = Some((l, remeasures));
                 Err(self.db_stop(e, true))
             }
+        }
+    }
+
+    /// The loader's next cube, recording every position of the input box it passes: `picking`
+    /// before the arm grips, `empty` or `failed` when that position gives no cube. None when
+    /// there is nothing to load (the input box is done, or a held cube waits for an answer).
+    fn take_from_loader(&mut self, platform: usize) -> Step<Option<crate::hardware::Loaded>> {
+        use crate::hardware::LoadAttempt;
+        if let Some((_, p)) = &self.load.question {
+            let why = format!("the loading arm's cube from {p} is not accounted for: answer where it is first");
+            self.send(Event::Refused { why });
+            return Ok(None);
+        }
+        let input = self.dev.loader.input_box();
+        loop {
+            let next = self.dev.loader.next_position();
+            if let (Some((b, _)), Some(p)) = (&input, next) {
+                if let Err(e) = self.db.set_position(b, p, PositionState::Picking, "") {
+                    return Err(self.db_stop(e, true));
+                }
+            }
+            match self.dev.loader.load(platform) {
+                LoadAttempt::Cube(mut l) => {
+                    if l.tag.is_none() {
+                        if let Some((tag, truth)) = self.dev.sim.as_ref().and_then(|s| s.cube_loaded(platform)) {
+                            (l.tag, l.truth) = (Some(tag), truth);
+                        }
+                    }
+                    return Ok(Some(l));
+                }
+                LoadAttempt::Skipped(o) => {
+                    if let Some((b, _)) = &input {
+                        if let Err(e) = self.db.set_position(b, o.position, o.state, &o.note) {
+                            return Err(self.db_stop(e, true));
+                        }
+                    }
+                    self.log("input", &format!("input position {}: {}: {}", o.position, o.state, o.note));
+                    self.send_input_counts();
+                }
+                LoadAttempt::Done => {
+                    if !self.load.box_done {
+                        self.load.box_done = true;
+                        let text = match &input {
+                            Some((b, _)) => format!("input box {b} done: every position accounted for"),
+                            None => "nothing left to load".into(),
+                        };
+                        self.log("input_done", &text);
+                        self.send_input_counts();
+                    }
+                    return Ok(None);
+                }
+                LoadAttempt::Failed(why) => {
+                    if let (Some((b, _)), Some(p)) = (input, next) {
+                        self.load.question = Some((b, p));
+                        self.send(Event::LoaderCubeQuestion { position: p });
+                    }
+                    return Err(self.stop(FaultKind::Loader, &why, true));
+                }
+            }
+        }
+    }
+
+    /// The input box's counts to the clients.
+    pub(super) fn send_input_counts(&self) {
+        let Some((b, shape)) = self.dev.loader.input_box() else { return };
+        match self.db.input_counts(&b, shape) {
+            Ok(counts) => self.send(Event::InputBox { id: b, shape, counts }),
+            Err(e) => tracing::warn!("cannot count the input box: {e}"),
+        }
+    }
+
+    /// Where a lead found the cube the loading arm was taking when the station stopped (audited):
+    /// back in its position (to go again) or taken out (the position is `failed`).
+    pub(super) fn loader_cube_was(&mut self, answer: LoaderCube, by: &crate::station::access::Actor) {
+        let Some((b, p)) = self.load.question.clone() else {
+            return self.send(Event::Refused { why: "the loading arm holds no cube in question".into() });
+        };
+        let r = match answer {
+            LoaderCube::BackInBox => self.db.forget_position(&b, p),
+            LoaderCube::Removed => self.db.set_position(&b, p, PositionState::Failed, "taken out by the operator"),
+        };
+        let what = match answer {
+            LoaderCube::BackInBox => "back in its position",
+            LoaderCube::Removed => "taken out",
+        };
+        let audited = r.and_then(|()| {
+            self.db.audit(by, AuditAction::LoaderCubeAnswered, &format!("input {b} {p}"), "picking", what)
+        });
+        match audited {
+            Ok(()) => {
+                self.load.question = None;
+                if answer == LoaderCube::Removed {
+                    self.dev.loader.skip(&[p]);
+                }
+                self.log("input", &format!("input position {p}: the cube is {what} ({})", by.name));
+                self.send_input_counts();
+            }
+            Err(e) => self.fault(FaultKind::Database, &e.to_string(), true),
+        }
+    }
+
+    /// A lead put in a new input box (audited): every position is to go.
+    pub(super) fn replace_input_box(&mut self, id: &str, shape: BoxShape, by: &crate::station::access::Actor) {
+        match self.db.replace_input_box(by, id, shape) {
+            Ok(_) => {
+                self.dev.loader.new_box(id, shape);
+                self.load.box_done = false;
+                self.load.question = None;
+                self.log("input", &format!("input box {id} ({shape}) put in by {}", by.name));
+                self.send_input_counts();
+            }
+            Err(e) => self.send(Event::Refused { why: format!("replace input box: {e}") }),
         }
     }
 }

@@ -190,6 +190,15 @@ impl Controller {
         let robot_mode = self.dev.arm.is_some();
         let (mut destination, mut detour) = plan_destination(verdict, result.category, no_roll, robot_mode);
         if let Destination::Slot(c) = destination {
+            match self.db.slot_blocked(c) {
+                Ok(Some(_)) => {
+                    (destination, detour) = (Destination::Box(Verdict::Reinspect), Some(Detour::SlotBlocked))
+                }
+                Ok(None) => {}
+                Err(e) => return Err(self.db_stop(e, true)),
+            }
+        }
+        if let Destination::Slot(c) = destination {
             let n = match self.db.slot_count(c) {
                 Ok(n) => n,
                 Err(e) => return Err(self.db_stop(e, true)),
@@ -280,6 +289,7 @@ impl Controller {
                 .unwrap_or_else(|_| Err(crate::hardware::BoardError::Malformed("the move thread panicked".into())));
             (moved, p1_faces, saved)
         });
+        self.dev.interlock.end_turn();
         if let Some((id, saved)) = saved {
             for (camera, r) in saved {
                 let r = r.and_then(|path| self.db.set_face_image(id, camera, &path).map_err(|e| e.to_string()));

@@ -7,6 +7,7 @@
 //! account for the cube that dropped. A step that fails raises a fault and returns [`Stop`]; every
 //! database error on the way a cube is accounted for is such a fault, never a silently wrong count.
 
+mod automatic;
 mod faults;
 mod load;
 mod measure;
@@ -137,6 +138,18 @@ pub fn spawn_with_waker(
     let recovered = db.recover(&lease)?;
     let config_json = serde_json::to_string(&cfg).unwrap_or_default();
     let run = db.start_run(devices.mode, &config_json, &lease.owner.to_string())?;
+    // A loader with an input box resumes at the first position the record does not account for;
+    // a position left being picked waits for a lead's answer.
+    let mut load = LoadState::default();
+    if let Some((id, shape)) = devices.loader.input_box() {
+        db.use_input_box(&id, shape)?;
+        let rows = db.input_positions(&id)?;
+        let accounted: Vec<_> = rows.iter().filter(|r| r.state.is_final()).map(|r| r.position).collect();
+        devices.loader.skip(&accounted);
+        load.question = rows.iter().find(|r| !r.state.is_final()).map(|r| (id.clone(), r.position));
+    }
+    let notifier =
+        crate::station::notify::Notifier::new(&cfg.notify.command, Duration::from_millis(cfg.notify.timeout_ms));
     let (cmd_tx, cmd_rx) = mpsc::channel();
     let (ev_tx, ev_rx) = mpsc::channel();
     let ev_tx = EventSender { tx: ev_tx, waker };
@@ -166,10 +179,12 @@ pub fn spawn_with_waker(
         mode: Mode::Ready,
         board_version: String::new(),
         unsorted: Vec::new(),
-        load: LoadState::default(),
+        load,
         estop: board_abort,
         sorting: SortingState::default(),
         acknowledged: 0,
+        auto: AutoState::default(),
+        notifier,
     };
     let thread = std::thread::Builder::new()
         .name("station-controller".into())
@@ -191,6 +206,14 @@ pub fn load_analysis_files(
         Some(Calibration::load(&files.calibration, Some((6, 8)))?)
     };
     Ok((analysis, criteria, calibration))
+}
+
+/// Automatic mode: the station cycles by itself while it is ready.
+#[derive(Default)]
+struct AutoState {
+    on: bool,
+    /// Stop automatic was asked: no more loading, the carousel is finished first.
+    finishing: bool,
 }
 
 /// A step raised a fault; the cycle ends there.
@@ -222,6 +245,10 @@ struct Controller {
     estop: Arc<AtomicBool>,
     /// Where cubes go after point 2: the sorting arm's part of the cycle.
     sorting: SortingState,
+    /// Automatic mode.
+    auto: AutoState,
+    /// Calls someone when the unattended station stops.
+    notifier: crate::station::notify::Notifier,
     /// AcknowledgeFault commands processed.
     acknowledged: u64,
 }
@@ -288,7 +315,11 @@ impl Controller {
         }
         self.status();
         self.send_counts();
-        while let Ok(cmd) = rx.recv() {
+        self.send_input_counts();
+        if let Some((_, position)) = self.load.question.clone() {
+            self.send(Event::LoaderCubeQuestion { position });
+        }
+        while let Some(cmd) = self.next_command(&rx) {
             match cmd {
                 Command::Trigger { load } => match &self.mode {
                     Mode::Ready => self.cycle(load),
@@ -348,6 +379,10 @@ impl Controller {
                 },
                 Command::SecondPassNext { label } => self.second_pass_next(label),
                 Command::Reload(new) => self.reload(*new),
+                Command::Automatic(on) => self.set_automatic(on),
+                Command::LoaderCubeWas(answer, by) => self.loader_cube_was(answer, &by),
+                Command::ReplaceInputBox { id, shape, by } => self.replace_input_box(&id, shape, &by),
+                Command::ClearSlot { slot, by } => self.clear_slot(slot, &by),
                 Command::Stop => break,
             }
             self.status();
@@ -390,6 +425,9 @@ impl Controller {
         let t_motion = Instant::now();
         let robot_mode = self.dev.arm.is_some();
         let op = if robot_mode { self.cfg.board.half_step_op } else { self.cfg.board.step_op };
+        if let Err(e) = self.dev.interlock.begin_turn() {
+            return Err(self.stop(FaultKind::Interlock, &e.to_string(), true));
+        }
         let moved = self.turn_and_analyse_point1(op, &frames, &truths, point2.archive);
         let t_moved = Instant::now();
         if let Err(e) = moved {

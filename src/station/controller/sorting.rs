@@ -2,6 +2,7 @@
 //! slot) and the accounting for the cube that reached its destination.
 
 use super::*;
+use crate::station::interlock::Mover;
 
 /// The sorting arm's part of the cycle, kept between cycles (robot mode).
 #[derive(Default)]
@@ -27,7 +28,17 @@ impl Controller {
             self.sorting.arm_cube = Some((id, label.clone()));
             self.sorting.arm_slot = Some(cat);
             self.events.send(Event::ArmMoving { cycle: self.cycle + 1, label: label.clone() });
-            match crate::station::robot::pick(arm, &r) {
+            if let Err(e) = self.dev.interlock.enter(Mover::SortingArm) {
+                self.sorting.arm_cube = None;
+                self.sorting.arm_slot = None;
+                return Err(self.stop(FaultKind::Interlock, &e.to_string(), true));
+            }
+            let picked = crate::station::robot::pick(arm, &r);
+            if picked.is_ok() {
+                // The pick ends at the approach height, out of the zone.
+                self.dev.interlock.leave(Mover::SortingArm);
+            }
+            match picked {
                 Ok(true) => held = Some((id, label, cat)),
                 Ok(false) => {
                     self.sorting.arm_cube = None;
@@ -51,6 +62,9 @@ impl Controller {
             }
         }
         let half_op = self.cfg.board.half_step_op;
+        if let Err(e) = self.dev.interlock.begin_turn() {
+            return Err(self.stop(FaultKind::Interlock, &e.to_string(), true));
+        }
         let (board, arm) = (&mut self.dev.board, self.dev.arm.as_mut());
         let (moved, placed) = std::thread::scope(|s| {
             let mover = s.spawn(move || board.move_op(half_op, timeout_ms));
@@ -63,6 +77,7 @@ impl Controller {
                 .unwrap_or_else(|_| Err(crate::hardware::BoardError::Malformed("the move thread panicked".into())));
             (moved, placed)
         });
+        self.dev.interlock.end_turn();
         if let Err(e) = moved {
             return Err(self.stop(FaultKind::Move, &format!("during the second half of the turn: {e}"), false));
         }
@@ -77,6 +92,23 @@ impl Controller {
         }
         self.sorting.arm_cube = None;
         self.sorting.arm_slot = None;
+        if let (Some(Ok(crate::station::robot::Placed::Jammed)), Some((id, label, cat))) = (&placed, &held) {
+            // The slot did not take it: it went into the reinspection box, and the slot is blocked.
+            let to = Destination::Box(Verdict::Reinspect);
+            let note = format!("slot {cat} did not take it: put into the reinspection box; slot {cat} blocked");
+            let r = self
+                .db
+                .set_destination(*id, to, Detour::SlotJammed, &note)
+                .and_then(|()| self.db.block_slot(*cat, &format!("jammed: it did not take {label}")));
+            if let Err(e) = r {
+                return Err(self.db_stop(e, true));
+            }
+            if let Some(o) = self.carousel.at_mut(POINT2_POSITION) {
+                o.planned = Some(to);
+            }
+            self.log("jam", &format!("{label}: {note}; a lead clears it (Clear slot)"));
+            return Ok(None);
+        }
         Ok(held)
     }
 

@@ -18,6 +18,23 @@ pub struct StoredFace {
     pub image: Option<String>,
 }
 
+impl From<FaceRow> for StoredFace {
+    fn from(f: FaceRow) -> Self {
+        Self {
+            face: f.face,
+            camera: f.camera,
+            platform: f.platform,
+            status: f.status,
+            reason: (!f.reason.is_empty()).then_some(f.reason),
+            values_mm: f.values_mm,
+            raw_mm: f.raw_mm,
+            p_bump: f.p_bump,
+            hole_d_mm: f.hole_d_mm,
+            image: f.image,
+        }
+    }
+}
+
 /// One face as stored.
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct FaceRow {
@@ -132,34 +149,15 @@ impl Database {
         Ok(out)
     }
 
-    /// The stored faces of a cube by label.
+    /// The stored faces of a cube by label (none for an unknown label).
     pub fn cube_faces(&self, label: &str) -> Result<Vec<StoredFace>, DbError> {
-        let mut st = self
+        let id: Option<i64> = self
             .conn
-            .prepare(
-                "SELECT f.face, f.camera, f.platform, f.status, f.reason, f.x_hole_mm, f.y_hole_mm, f.size_x_mm,
-                   f.size_y_mm, f.raw_x_hole_mm, f.raw_y_hole_mm, f.raw_size_x_mm, f.raw_size_y_mm, f.p_bump,
-                   f.hole_d_mm, f.image
-                 FROM faces f JOIN cubes c ON c.id = f.cube_id WHERE c.label = ?1 ORDER BY f.camera",
-            )
+            .query_row("SELECT id FROM cubes WHERE label = ?1", [label], |r| r.get(0))
+            .optional()
             .map_err(self.err())?;
-        let rows = st
-            .query_map([label], |r| {
-                Ok(StoredFace {
-                    face: r.get(0)?,
-                    camera: r.get::<_, i64>(1)? as usize,
-                    platform: r.get::<_, i64>(2)? as usize,
-                    status: r.get(3)?,
-                    reason: r.get(4)?,
-                    values_mm: quad_at(r, 5)?,
-                    raw_mm: quad_at(r, 9)?,
-                    p_bump: r.get(13)?,
-                    hole_d_mm: r.get(14)?,
-                    image: r.get(15)?,
-                })
-            })
-            .map_err(self.err())?;
-        rows.collect::<Result<_, _>>().map_err(self.err())
+        let Some(id) = id else { return Ok(Vec::new()) };
+        Ok(self.face_rows(id)?.into_iter().map(StoredFace::from).collect())
     }
 
     /// The stored faces of a cube as rows.

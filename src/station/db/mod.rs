@@ -20,6 +20,7 @@ mod decisions;
 mod events;
 mod export;
 mod faces;
+mod input;
 mod migrations;
 mod runs;
 mod slots;
@@ -30,6 +31,7 @@ mod users;
 pub use changes::{SyncBatch, SyncCube, SyncDecision, SyncEvent, SyncRun};
 pub use decisions::{QueueRow, SecondLook};
 pub use faces::{FaceRow, StoredFace};
+pub use input::{InputBoxRow, PositionRow};
 pub use migrations::REPLICATED_TABLES;
 pub use runs::{Classification, CubeRow, RunCounts, RunRow};
 
@@ -60,6 +62,8 @@ pub enum DbError {
     OtherStation { path: String, owner: String, wanted: String },
     #[error("results database {path}: {message}")]
     Users { path: String, message: String },
+    #[error("results database {path}: {message}")]
+    InputBox { path: String, message: String },
 }
 
 impl DbError {

@@ -50,7 +50,7 @@ impl Database {
 
     /// A new, empty sorting box: every slot count back to zero.
     pub fn reset_slots(&self) -> Result<(), DbError> {
-        self.conn.execute("DELETE FROM slots", []).map_err(self.err())?;
+        self.conn.execute("UPDATE slots SET count = 0", []).map_err(self.err())?;
         Ok(())
     }
 
@@ -65,5 +65,65 @@ impl Database {
             }
         }
         Ok(out)
+    }
+
+    /// A slot that did not take its cube takes no more until a lead clears it.
+    pub fn block_slot(&self, category: u8, why: &str) -> Result<(), DbError> {
+        self.conn
+            .execute(
+                "INSERT INTO slots (category, count, blocked) VALUES (?1, 0, ?2)
+                 ON CONFLICT(category) DO UPDATE SET blocked = ?2",
+                params![category, why],
+            )
+            .map_err(self.err())?;
+        Ok(())
+    }
+
+    /// Why a slot is blocked, if it is.
+    pub fn slot_blocked(&self, category: u8) -> Result<Option<String>, DbError> {
+        self.conn
+            .query_row("SELECT blocked FROM slots WHERE category = ?1", [category], |r| r.get::<_, Option<String>>(0))
+            .optional()
+            .map(Option::flatten)
+            .map_err(self.err())
+    }
+
+    /// The blocked slots and why.
+    pub fn blocked_slots(&self) -> Result<Vec<(u8, String)>, DbError> {
+        let mut st = self
+            .conn
+            .prepare("SELECT category, blocked FROM slots WHERE blocked IS NOT NULL ORDER BY category")
+            .map_err(self.err())?;
+        let rows = st.query_map([], |r| Ok((r.get(0)?, r.get(1)?))).map_err(self.err())?;
+        rows.collect::<Result<_, _>>().map_err(self.err())
+    }
+
+    /// A lead cleared a blocked slot (audited in the same transaction).
+    pub fn clear_slot(&mut self, by: &Actor, category: u8) -> Result<(), DbError> {
+        let path = self.path.clone();
+        let e = |source| DbError::Sql { path: path.clone(), source };
+        let tx = self.conn.transaction().map_err(e)?;
+        let why: Option<String> = tx
+            .query_row("SELECT blocked FROM slots WHERE category = ?1", [category], |r| r.get(0))
+            .optional()
+            .map_err(e)?
+            .flatten();
+        let Some(why) = why else {
+            return Err(DbError::NoSuchCube { path, what: format!("blocked slot {category}") });
+        };
+        tx.execute("UPDATE slots SET blocked = NULL WHERE category = ?1", [category]).map_err(e)?;
+        append_audit(&tx, by, AuditAction::SlotCleared, &format!("slot {category}"), &why, "clear").map_err(e)?;
+        tx.commit().map_err(e)
+    }
+
+    /// Cubes that went into a box under the stage since its last replacement (for its capacity).
+    pub fn cubes_in_box(&self, verdict: Verdict) -> Result<u32, DbError> {
+        self.conn
+            .query_row(
+                "SELECT COUNT(*) FROM cubes WHERE state = ?1 AND destination = ?2",
+                params![CubeState::Sorted, Destination::Box(verdict)],
+                |r| r.get(0),
+            )
+            .map_err(self.err())
     }
 }

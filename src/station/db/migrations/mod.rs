@@ -22,6 +22,7 @@ pub(super) const MIGRATIONS: &[&str] = &[
     include_str!("0006_users_and_audit.sql"),
     include_str!("0007_second_pass_queue.sql"),
     include_str!("0008_second_look_on_station.sql"),
+    include_str!("0009_input_box.sql"),
 ];
 
 /// The schema version this software writes.

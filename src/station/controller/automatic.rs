@@ -1,0 +1,137 @@
+//! Automatic mode, the unattended station's way of running: cycle after cycle by itself while the
+//! station is ready, until the input box is done (then the carousel is finished) or a lead stops it;
+//! a fault holds it until acknowledged, and every stop calls someone (`[notify]`).
+
+use super::*;
+use crate::station::notify::{NoticeCounts, StopNotice};
+use std::sync::mpsc::{RecvTimeoutError, TryRecvError};
+
+impl Controller {
+    /// The next command; in automatic mode, while the station can cycle, a cycle runs whenever no
+    /// command is waiting. None when the clients are gone.
+    pub(super) fn next_command(&mut self, rx: &Receiver<Command>) -> Option<Command> {
+        loop {
+            self.record_notifications();
+            if self.auto_can_cycle() {
+                match rx.try_recv() {
+                    Ok(c) => return Some(c),
+                    Err(TryRecvError::Disconnected) => return None,
+                    Err(TryRecvError::Empty) => {
+                        self.auto_cycle();
+                        self.status();
+                        continue;
+                    }
+                }
+            }
+            if self.notifier.pending > 0 {
+                match rx.recv_timeout(Duration::from_millis(100)) {
+                    Ok(c) => return Some(c),
+                    Err(RecvTimeoutError::Timeout) => continue,
+                    Err(RecvTimeoutError::Disconnected) => return None,
+                }
+            }
+            return rx.recv().ok();
+        }
+    }
+
+    fn auto_can_cycle(&self) -> bool {
+        self.auto.on && self.mode == Mode::Ready && self.load.question.is_none()
+    }
+
+    pub(super) fn set_automatic(&mut self, on: bool) {
+        match (on, self.auto.on) {
+            (true, _) => {
+                if self.dev.loader.input_box().is_none() {
+                    return self.send(Event::Refused { why: "automatic mode needs the loading arm ([loader])".into() });
+                }
+                self.auto = AutoState { on: true, finishing: false };
+                self.log("automatic", "automatic mode on");
+                self.send(Event::Automatic { on: true, why: None });
+            }
+            (false, true) => {
+                self.auto.finishing = true;
+                self.log("automatic", "stop automatic: no more loading; finishing the cubes on the carousel");
+            }
+            (false, false) => {}
+        }
+    }
+
+    /// One automatic cycle, or the end of automatic mode when there is nothing left to do.
+    fn auto_cycle(&mut self) {
+        let empty = self.carousel.occupants().next().is_none();
+        let done = self.load.box_done || self.auto.finishing;
+        if done && empty {
+            let finishing = self.auto.finishing;
+            let why = if finishing { "stopped by the operator" } else { "input box done" };
+            self.auto = AutoState::default();
+            self.log("automatic", &format!("automatic mode off: {why}"));
+            self.send(Event::Automatic { on: false, why: Some(why.into()) });
+            if !finishing {
+                let text = self.input_line().unwrap_or_else(|| "nothing left to load".into());
+                self.notify_stop(why, &text);
+            }
+            return;
+        }
+        self.cycle(!done);
+    }
+
+    /// `input box B: …` for the box in use.
+    pub(super) fn input_line(&self) -> Option<String> {
+        let (b, shape) = self.dev.loader.input_box()?;
+        self.db.input_counts(&b, shape).ok().map(|c| c.line(&b))
+    }
+
+    /// The unattended station stopped: call someone. Only in automatic mode (an attended station
+    /// has its operator).
+    pub(super) fn notify_stop(&mut self, kind: &str, message: &str) {
+        let counts = self.db.counts(Some(self.run)).unwrap_or_default();
+        let input_to_go =
+            self.dev.loader.input_box().and_then(|(b, shape)| self.db.input_counts(&b, shape).ok()).map(|c| c.to_go);
+        let notice = StopNotice {
+            station: self.cfg.station.name.clone(),
+            time: crate::station::db::now_utc(),
+            kind: kind.to_string(),
+            message: message.to_string(),
+            counts: NoticeCounts {
+                cubes: counts.cubes,
+                acceptable: counts.acceptable,
+                reinspect: counts.reinspect,
+                defective: counts.defective,
+                unaccounted: counts.unaccounted,
+                input_to_go,
+            },
+        };
+        self.log("stop", &format!("{kind}: {message}"));
+        if !self.notifier.notify(notice) {
+            self.send(Event::Notified {
+                kind: kind.into(),
+                message: message.into(),
+                outcome: "no notify command configured".into(),
+            });
+        }
+    }
+
+    /// Outcomes of notify calls that came back, into the record.
+    fn record_notifications(&mut self) {
+        for o in self.notifier.finished() {
+            let text = format!("notify for {}: {}", o.kind, o.result);
+            self.log(if o.ok { "notify" } else { "notify_failed" }, &text);
+            self.send(Event::Notified { kind: o.kind, message: o.message, outcome: o.result });
+        }
+    }
+
+    /// A fault while unattended stops the station until someone acknowledges it: call them.
+    pub(super) fn notify_fault(&mut self, kind: FaultKind, text: &str) {
+        if self.auto.on {
+            self.notify_stop(kind.as_str(), text);
+        }
+    }
+
+    /// A lead cleared a blocked slot (audited).
+    pub(super) fn clear_slot(&mut self, slot: u8, by: &crate::station::access::Actor) {
+        match self.db.clear_slot(by, slot) {
+            Ok(()) => self.log("slot_cleared", &format!("slot {slot} cleared by {}", by.name)),
+            Err(e) => self.send(Event::Refused { why: format!("clear slot {slot}: {e}") }),
+        }
+    }
+}
