@@ -102,7 +102,14 @@ fn every_fault_stops_safely_and_no_cube_is_lost_or_missorted() {
         device(Injection::BlackFrame, 17),
         device(Injection::DatabaseLocked, 20),
     ];
-    let opts = RunOptions { cubes: 22, db: dir.path().join("s.sqlite"), inject, verbose: false, central: None, automatic: false };
+    let opts = RunOptions {
+        cubes: 22,
+        db: dir.path().join("s.sqlite"),
+        inject,
+        verbose: false,
+        central: None,
+        automatic: false,
+    };
     let r = runner::run(&cfg, &opts).unwrap();
     assert_eq!(r.faults.len(), 6, "{:#?}", r.faults);
     for (k, word) in [
@@ -141,7 +148,14 @@ fn cubes_that_do_not_roll_are_found_and_sent_to_reinspection() {
     let mut cfg = station_config();
     cfg.sim.no_roll_fraction = 0.3;
     cfg.sim.seed = 9;
-    let opts = RunOptions { cubes: 16, db: dir.path().join("s.sqlite"), inject: vec![], verbose: false, central: None, automatic: false };
+    let opts = RunOptions {
+        cubes: 16,
+        db: dir.path().join("s.sqlite"),
+        inject: vec![],
+        verbose: false,
+        central: None,
+        automatic: false,
+    };
     let r = runner::run(&cfg, &opts).unwrap();
     assert!(r.no_roll_truth.len() >= 2, "{:?}", r.no_roll_truth);
     assert_eq!(r.no_roll_detected, r.no_roll_truth, "detected vs true");
@@ -212,7 +226,14 @@ fn the_robot_puts_every_picked_cube_into_the_slot_of_its_category_through_arm_fa
         device(Injection::Arm(ArmFault::SuctionFail), 9),
         device(Injection::Arm(ArmFault::Drop), 12),
     ];
-    let opts = RunOptions { cubes: 16, db: dir.path().join("s.sqlite"), inject, verbose: false, central: None, automatic: false };
+    let opts = RunOptions {
+        cubes: 16,
+        db: dir.path().join("s.sqlite"),
+        inject,
+        verbose: false,
+        central: None,
+        automatic: false,
+    };
     let r = runner::run(&cfg, &opts).unwrap();
     assert!(r.faults.iter().any(|f| f.contains("arm error 31")), "{:#?}", r.faults);
     assert!(r.faults.iter().any(|f| f.contains("arm connection")), "the dropped connection: {:#?}", r.faults);

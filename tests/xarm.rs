@@ -78,6 +78,71 @@ fn every_arm_fault_is_an_error_with_its_code_and_recovers() {
     );
 }
 
+/// Two simulated arms that share the zone over the carousel, each over it below z = 100 mm near
+/// (300, 0): the second arm that moves in while the first is there collides (error 31), and the
+/// stage turning under an arm hits it; outside the zone both move freely.
+#[test]
+fn two_arms_in_the_shared_zone_collide_and_the_stage_hits_an_arm_in_it() {
+    use cubeqc::sim::arm::SharedZone;
+    let zone = Arc::new(SharedZone::default());
+    let over = |p: [f32; 6]| (p[0] - 300.0).hypot(p[1]) < 60.0 && p[2] < 100.0;
+    let (sa, mut a) = arm(20.0);
+    let (sb, mut b) = arm(20.0);
+    sa.join_zone(zone.clone(), Arc::new(over));
+    sb.join_zone(zone.clone(), Arc::new(over));
+    a.enable().unwrap();
+    b.enable().unwrap();
+    let pi = std::f32::consts::PI;
+    let (inside, outside) = ([300.0, 0.0, 60.0, pi, 0.0, 0.0], [100.0, 250.0, 200.0, pi, 0.0, 0.0]);
+    for arm in [&mut a, &mut b] {
+        arm.move_line(outside, 400.0, 4000.0).unwrap();
+        arm.wait_motion(Duration::from_secs(10)).unwrap();
+    }
+    a.move_line(inside, 400.0, 4000.0).unwrap();
+    a.wait_motion(Duration::from_secs(10)).unwrap();
+    assert!(zone.occupied());
+    b.move_line(inside, 400.0, 4000.0).ok();
+    match b.wait_motion(Duration::from_secs(5)) {
+        Err(ArmError::Controller { code, .. }) => assert_eq!(code, 31),
+        other => panic!("the second arm into the occupied zone: expected error 31, got {other:?}"),
+    }
+    assert_eq!(zone.collisions(), 1);
+    // A leaves, B (recovered) may enter; the stage turning now hits B.
+    a.move_line(outside, 400.0, 4000.0).unwrap();
+    a.wait_motion(Duration::from_secs(10)).unwrap();
+    b.clean_error().unwrap();
+    b.enable().unwrap();
+    b.move_line(inside, 400.0, 4000.0).unwrap();
+    b.wait_motion(Duration::from_secs(10)).unwrap();
+    assert_eq!(zone.collisions(), 1);
+    zone.stage_turns();
+    assert_eq!(zone.collisions(), 2);
+    b.move_line(outside, 400.0, 4000.0).ok();
+    assert!(matches!(b.wait_motion(Duration::from_secs(5)), Err(ArmError::Controller { code: 31, .. })));
+}
+
+/// The cup's proximity sensor sees a cube the suction cannot hold; a jammed release leaves the
+/// cube on the cup with the suction sensor still on, and the next release lets it go.
+#[test]
+fn the_cup_senses_what_it_cannot_hold_and_a_jam_keeps_the_cube_on_the_cup() {
+    let (sim, mut a) = arm(20.0);
+    sim.set_proximity(Arc::new(|_| true));
+    a.enable().unwrap();
+    assert!(a.proximity().unwrap());
+    sim.fail_suction(2);
+    for _ in 0..2 {
+        assert!(matches!(a.grip(Duration::from_millis(300)), Err(ArmError::Suction(_))));
+        a.set_vacuum(false).unwrap();
+    }
+    a.grip(Duration::from_secs(1)).unwrap();
+    sim.inject(ArmFault::Jam);
+    a.set_vacuum(false).unwrap();
+    assert!(a.cup_sensor().unwrap(), "the jammed cube is still on the cup");
+    a.set_vacuum(true).unwrap();
+    a.set_vacuum(false).unwrap();
+    assert!(!a.cup_sensor().unwrap(), "let go of the second time");
+}
+
 fn cubeqc() -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_cubeqc"));
     c.current_dir(env!("CARGO_MANIFEST_DIR"));

@@ -244,6 +244,9 @@ pub(super) fn run_station(a: RunArgs) -> anyhow::Result<ExitCode> {
             c.rows_sent, c.pending, c.max_pending
         );
     }
+    if cfg.robot.enabled {
+        println!("zone over the carousel: {} collisions", report.collisions);
+    }
     if let Some(line) = report.input_line() {
         println!("{line}");
     }

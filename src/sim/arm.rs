@@ -568,7 +568,7 @@ fn handle(st: &Mutex<ArmState>, register: u8, p: &[u8], presence: &Presence, spe
                 } else if !sucking && was_sucking && a.sensor_on_at.is_some() && a.faults.remove(&ArmFault::Jam) {
                     // The slot does not take it: it stays on the cup, the sensor still on.
                     a.stuck = true;
-                } else if !sucking && a.sensor_on_at.take().is_some() {
+                } else if !sucking && !a.stuck && a.sensor_on_at.take().is_some() {
                     if let Some(h) = &a.hooks {
                         (h.released)(a.pose);
                     }

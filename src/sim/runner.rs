@@ -73,6 +73,8 @@ pub struct RunReport {
     pub central: Option<crate::fleet::ReplicationStatus>,
     /// The input box (unattended station): its name and counts at the end.
     pub input: Option<(String, crate::station::input_box::BoxCounts)>,
+    /// Collisions in the zone over the carousel (arm against arm, stage against arm).
+    pub collisions: u64,
 }
 
 impl RunReport {
@@ -336,6 +338,7 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
     // Where did the cubes physically go?
     if let Some(world) = world {
         let (places, not_rolled) = world.lock().map(|w| (w.places.clone(), w.not_rolled.clone())).unwrap_or_default();
+        report.collisions = world.lock().ok().and_then(|w| w.zone.as_ref().map(|z| z.collisions())).unwrap_or(0);
         let db = Database::open_read_only(&opts.db)?;
         for c in db.cubes(Some(run))? {
             let Some(tag) = &c.tag else { continue };

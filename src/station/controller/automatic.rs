@@ -111,6 +111,16 @@ impl Controller {
         }
     }
 
+    /// At the end of the run: the calls still running come back (each is killed after its
+    /// timeout), so that what became of them is in the record.
+    pub(super) fn wait_for_notifications(&mut self) {
+        let deadline = Instant::now() + Duration::from_millis(self.cfg.notify.timeout_ms) + Duration::from_secs(2);
+        while self.notifier.pending > 0 && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(20));
+            self.record_notifications();
+        }
+    }
+
     /// Outcomes of notify calls that came back, into the record.
     fn record_notifications(&mut self) {
         for o in self.notifier.finished() {

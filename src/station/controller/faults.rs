@@ -200,6 +200,7 @@ impl Controller {
     }
 
     pub(super) fn finish(&mut self) {
+        self.wait_for_notifications();
         let note = "on the carousel when the run was stopped: reinspect";
         let ids: Vec<(i64, String)> = self.carousel.occupants().map(|o| (o.cube.db_id, o.cube.label.clone())).collect();
         let mut left_on = 0;

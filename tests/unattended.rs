@@ -1,0 +1,198 @@
+//! The unattended station end to end: the real binary with both simulated arms (the loading arm
+//! and the sorting arm) driven through the real xArm client over TCP, the firmware in simavr
+//! behind a pseudo-terminal, and the record in SQLite. Needs the simulated board (`bash setup.sh
+//! test` builds it first).
+
+use cubeqc::station::db::Database;
+use cubeqc::station::input_box::PositionState;
+use cubeqc::station::{CubeState, Destination, Detour};
+use std::collections::HashSet;
+use std::path::Path;
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+fn cubeqc() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_cubeqc"));
+    c.current_dir(env!("CARGO_MANIFEST_DIR"));
+    c
+}
+
+/// `cubeqc run --sim --robot --loader` on a small box, fast.
+fn unattended(db: &Path, extra: &[&str]) -> Command {
+    let mut c = cubeqc();
+    c.args(["run", "--sim", "--robot", "--loader", "--speed", "16", "-q", "--db"]).arg(db);
+    c.arg("--images").arg(db.with_extension("images"));
+    c.args(extra);
+    c
+}
+
+fn text(o: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+}
+
+/// The numbers of the first line starting with `prefix`.
+fn numbers(stdout: &str, prefix: &str) -> Vec<usize> {
+    let line = stdout.lines().find(|l| l.starts_with(prefix)).unwrap_or_else(|| panic!("no {prefix:?} line: {stdout}"));
+    line.split([' ', ',', ':']).filter_map(|w| w.parse().ok()).collect()
+}
+
+/// Every position of the box is in the record once, every picked one names a cube of its own, and
+/// every cube loaded from the box is sorted or flagged.
+fn check_box(db: &Path, positions: usize) -> (usize, usize, usize) {
+    let d = Database::open_read_only(db).unwrap();
+    let b = d.input_box().unwrap().expect("an input box in the record");
+    assert_eq!(b.shape.len(), positions);
+    let rows = d.input_positions(&b.id).unwrap();
+    assert_eq!(rows.len(), positions, "every position accounted for: {rows:#?}");
+    let distinct: HashSet<_> = rows.iter().map(|r| r.position).collect();
+    assert_eq!(distinct.len(), positions, "no position twice");
+    let cubes = d.cubes(None).unwrap();
+    let mut labels = HashSet::new();
+    for r in &rows {
+        assert_ne!(r.state, PositionState::Picking, "{r:?}");
+        if r.state == PositionState::Picked {
+            let label = r.label.clone().expect("a picked position names its cube");
+            assert!(labels.insert(label.clone()), "{label} from two positions");
+            let c = cubes.iter().find(|c| c.label == label).unwrap();
+            assert!(matches!(c.state, CubeState::Sorted | CubeState::Flagged), "{c:?}");
+            let (bx, p) = d.cube_position(&label).unwrap().unwrap();
+            assert_eq!((bx.as_str(), p), (b.id.as_str(), r.position));
+        } else {
+            assert!(r.label.is_none(), "{r:?}");
+        }
+    }
+    assert_eq!(labels.len(), cubes.len(), "every cube came from a position of the box");
+    let c = d.input_counts(&b.id, b.shape).unwrap();
+    assert_eq!(c.to_go, 0);
+    (c.picked, c.empty, c.failed)
+}
+
+#[test]
+fn an_unattended_run_empties_the_input_box_and_accounts_for_every_position() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("u.sqlite");
+    let args = ["--input-box", "4x3x2", "--empty", "0.3", "--uncatchable", "0.2", "--seed", "3"];
+    let out = unattended(&db, &args).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out));
+    let [picked, empty, failed] = numbers(&stdout, "input box: ")[..] else { panic!("{stdout}") };
+    assert_eq!(picked + empty + failed, 24, "{stdout}");
+    // With 30 % empty, all 24 positions full has a chance of 0.7^24 ≈ 2e-4; with 20 % of the cubes
+    // unholdable, none failing 0.8^17 ≈ 2 %.
+    assert!(empty >= 1 && failed >= 1, "{stdout}");
+    assert_eq!(numbers(&stdout, "run ").last(), Some(&0), "0 unaccounted: {stdout}");
+    // Both arms busy every cycle, and the interlock kept them apart.
+    assert_eq!(numbers(&stdout, "zone over the carousel"), vec![0], "{stdout}");
+    assert_eq!(check_box(&db, 24), (picked, empty, failed));
+    let status = cubeqc().args(["input", "status", "--db"]).arg(&db).output().unwrap();
+    let line = String::from_utf8_lossy(&status.stdout);
+    assert_eq!(line.trim(), format!("input box B1: {picked} picked, {empty} empty, {failed} failed, 0 to go"));
+}
+
+#[test]
+fn kill_minus_nine_and_a_restart_finish_the_box_with_no_position_twice() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("k.sqlite");
+    let args = ["--input-box", "4x3x2", "--empty", "0.05"];
+    let mut child = unattended(&db, &args).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    let deadline = Instant::now() + Duration::from_secs(300);
+    loop {
+        std::thread::sleep(Duration::from_millis(200));
+        let picked = Database::open_read_only(&db)
+            .and_then(|d| d.input_positions("B1"))
+            .map(|rows| rows.iter().filter(|r| r.state == PositionState::Picked).count())
+            .unwrap_or(0);
+        if picked >= 7 {
+            break;
+        }
+        assert!(Instant::now() < deadline, "the run did not get going");
+    }
+    child.kill().unwrap(); // SIGKILL, mid-run
+    child.wait().unwrap();
+    let mid = cubeqc().args(["input", "status", "--db"]).arg(&db).output().unwrap();
+    assert!(!String::from_utf8_lossy(&mid.stdout).contains(" 0 to go"), "{}", text(&mid));
+
+    let out = unattended(&db, &args).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out));
+    assert_eq!(numbers(&stdout, "run ").last(), Some(&0), "0 unaccounted: {stdout}");
+    let (p, e, f) = check_box(&db, 24);
+    assert_eq!(p + e + f, 24);
+    // The first run's cubes that were on the carousel when it was killed are flagged, not lost.
+    let d = Database::open_read_only(&db).unwrap();
+    let first = d.cubes(Some(1)).unwrap();
+    assert!(first.len() >= 7);
+    assert!(first.iter().all(|c| matches!(c.state, CubeState::Sorted | CubeState::Flagged)), "{first:#?}");
+    let status = cubeqc().args(["input", "status", "--db"]).arg(&db).output().unwrap();
+    assert!(String::from_utf8_lossy(&status.stdout).trim().ends_with(", 0 to go"), "{}", text(&status));
+}
+
+#[test]
+fn a_jammed_slot_sends_its_cube_to_reinspection_and_a_loader_miss_fails_its_position() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("j.sqlite");
+    let out =
+        unattended(&db, &["--input-box", "4x3x1", "--inject", "jam@5", "--inject", "loader-miss@3"]).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out));
+    let (picked, _, failed) = check_box(&db, 12);
+    assert_eq!(failed, 1, "the position the cup could not hold twice: {stdout}");
+    let d = Database::open_read_only(&db).unwrap();
+    let cubes = d.cubes(None).unwrap();
+    assert_eq!(cubes.len(), picked);
+    let jammed: Vec<_> = cubes.iter().filter(|c| c.detour == Some(Detour::SlotJammed)).collect();
+    assert_eq!(jammed.len(), 1, "{cubes:#?}");
+    assert_eq!(jammed[0].destination, Some(Destination::Box(cubeqc::classify::Verdict::Reinspect)));
+    assert_eq!(jammed[0].state, CubeState::Sorted, "it is in the reinspection box");
+    let blocked = d.blocked_slots().unwrap();
+    assert_eq!(blocked.len(), 1, "the slot stays blocked until a lead clears it: {blocked:?}");
+    // The run went on: the cubes after the jam were placed, none into the blocked slot.
+    let later: Vec<_> = cubes.iter().filter(|c| c.label > jammed[0].label).collect();
+    assert!(!later.is_empty());
+    assert!(later.iter().all(|c| c.destination != Destination::slot(blocked[0].0)), "{later:#?}");
+    assert_eq!(numbers(&stdout, "run ").last(), Some(&0), "{stdout}");
+}
+
+/// A configuration with a notify command, written beside the database.
+fn config_with_notify(dir: &Path, command: &str, timeout_ms: u64) -> std::path::PathBuf {
+    let base = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/station.toml")).unwrap();
+    let mut doc: toml_edit::DocumentMut = base.parse().unwrap();
+    doc["notify"]["command"] = toml_edit::value(command);
+    doc["notify"]["timeout_ms"] = toml_edit::value(timeout_ms as i64);
+    let path = dir.join("station.toml");
+    std::fs::write(&path, doc.to_string()).unwrap();
+    path
+}
+
+#[test]
+fn a_stop_calls_the_notify_command_with_one_json_line_and_a_hanging_one_is_killed() {
+    let dir = tempfile::tempdir().unwrap();
+    let calls = dir.path().join("calls.jsonl");
+    let cfg = config_with_notify(dir.path(), &format!("cat >> '{}'", calls.display()), 5000);
+    let db = dir.path().join("n.sqlite");
+    let out = unattended(&db, &["--input-box", "3x2x1", "--config"]).arg(&cfg).output().unwrap();
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out));
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&calls)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("one JSON object per line"))
+        .collect();
+    assert_eq!(lines.len(), 1, "one stop, one call: {lines:?}");
+    assert_eq!(lines[0]["kind"], "input box done");
+    assert_eq!(lines[0]["station"], "station1");
+    assert_eq!(lines[0]["counts"]["input_to_go"], 0);
+    assert!(lines[0]["message"].as_str().unwrap().contains("input box B1"), "{lines:?}");
+
+    // A notify command that hangs is killed after its timeout; the station finishes regardless.
+    let cfg = config_with_notify(dir.path(), "sleep 60", 400);
+    let db = dir.path().join("h.sqlite");
+    let t = Instant::now();
+    let out = unattended(&db, &["--input-box", "3x2x1", "--config"]).arg(&cfg).output().unwrap();
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out));
+    assert!(t.elapsed() < Duration::from_secs(50), "the run waited for the hanging command");
+    let conn = rusqlite::Connection::open(&db).unwrap();
+    let recorded: String = conn
+        .query_row("SELECT text FROM events WHERE kind = 'notify_failed'", [], |r| r.get(0))
+        .expect("the failed call is recorded");
+    assert_eq!(recorded, "notify for input box done: killed after 400 ms");
+}
