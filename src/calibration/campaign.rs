@@ -45,6 +45,14 @@ pub fn campaign_cube_id(seed: u64, i: usize) -> String {
     }
 }
 
+/// The reference cube of a campaign of `seed`: its first cube, drawn as `acquire` draws it (clean,
+/// no protrusions).
+pub fn reference_cube(seed: u64, sim: &SimConfig) -> CubeSpec {
+    let mut rng = ChaCha8Rng::seed_from_u64(mix_seed(&[seed, 0xCA1]));
+    let cube = CubeSpec::sample(campaign_cube_id(seed, 0), &sim.population, &sim.defects, &mut rng);
+    CubeSpec { bumps: vec![], ..cube }
+}
+
 fn row_of(
     cube_id: &str,
     face: u8,

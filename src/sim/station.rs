@@ -141,6 +141,10 @@ pub struct World {
     pub loader: LoaderWorld,
     /// The space over the carousel the arms share (robot mode).
     pub zone: Option<Arc<crate::sim::arm::SharedZone>>,
+    /// Every camera's scale creeps by this many parts per million per 1000 cubes put on the
+    /// carousel (`cubes_on`).
+    pub drift_ppm_per_1000_cubes: f64,
+    pub cubes_on: u64,
 }
 
 impl World {
@@ -171,6 +175,8 @@ impl World {
             moves: 0,
             loader: LoaderWorld::default(),
             zone: None,
+            drift_ppm_per_1000_cubes: 0.0,
+            cubes_on: 0,
         }
     }
 
@@ -240,6 +246,7 @@ impl World {
             self.places.insert(old.spec.id.clone(), Place::Floor);
         }
         *slot = Some(cube);
+        self.cubes_on += 1;
         slot.as_ref()
     }
 
@@ -289,8 +296,12 @@ impl World {
         if let Some(c) = self.held.take() {
             let slot = self.robot.as_ref().and_then(|r| r.slot_at(pose));
             self.last_released_slot = slot;
-            let reinspect =
-                self.robot.as_ref().is_some_and(|r| (0..3).all(|i| (r.reinspect_pose[i] - pose[i]).abs() < 3.0));
+            let at = |p: [f32; 6]| (0..3).all(|i| (p[i] - pose[i]).abs() < 3.0);
+            let reinspect = self.robot.as_ref().is_some_and(|r| at(r.reinspect_pose));
+            if self.robot.as_ref().is_some_and(|r| at(r.nest_pose)) && c.index == REFERENCE_INDEX {
+                self.loader.reference = Some(c);
+                return;
+            }
             let place = match slot {
                 Some(n) => Place::Slot(n),
                 None if reinspect => Place::Box(Verdict::Reinspect.as_str().to_string()),
@@ -347,7 +358,10 @@ impl World {
                 let l = spec.face_in_orientation(*face, view.orientation);
                 [l.x_hole_mm(), l.y_hole_mm(), l.size_x_mm, l.size_y_mm, l.hole_d_mm]
             });
-            (shot, w.cfg.clone(), w.systematics.clone(), w.seed)
+            let mut cfg = w.cfg.clone();
+            // The slow drift: the lens' scale creeps with the cubes the station has seen.
+            cfg.camera.um_per_px /= 1.0 + w.drift_ppm_per_1000_cubes * 1e-6 * w.cubes_on as f64 / 1000.0;
+            (shot, cfg, w.systematics.clone(), w.seed)
         };
         let Some((spec, index, face, view, exposure)) = shot else {
             let (wd, ht) = (cfg.camera.width_px, cfg.camera.height_px);
@@ -584,6 +598,9 @@ pub fn over(pose: [f32; 6], at: [f32; 6], radius: f32, height: f32) -> bool {
     (pose[0] - at[0]).hypot(pose[1] - at[1]) < radius && pose[2] < at[2] + height
 }
 
+/// The population index of the reference cube of the unattended station's nest.
+pub const REFERENCE_INDEX: usize = 2_000_000;
+
 /// The station's devices: the simulated station when the configuration says `simulate = true`,
 /// otherwise the hardware (`station::devices::open`). The world comes back for checks of where
 /// the cubes physically went.
@@ -594,6 +611,7 @@ pub fn open_devices(cfg: &StationConfig, sim: &SimOptions) -> Result<(Devices, O
     let world_cfg = load_or_default(&cfg.sim.world, SimConfig::load)?;
     let mut world = World::new(world_cfg, cfg.sim.seed, cfg.sim.station_seed, cfg.valve_geometry());
     world.no_roll_fraction = cfg.sim.no_roll_fraction;
+    world.drift_ppm_per_1000_cubes = cfg.sim.drift_ppm_per_1000_cubes;
     if cfg.robot.enabled {
         world.robot = Some(cfg.robot.clone());
     }

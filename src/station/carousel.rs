@@ -24,6 +24,9 @@ pub struct CubeRef {
     pub truth: Option<crate::classify::Verdict>,
     /// The second-pass queue row it answers when it was loaded again for its second look.
     pub remeasures: Option<i64>,
+    /// The reference cube of the periodic check: measured, never recorded as production, and
+    /// put back into its nest.
+    pub reference: bool,
 }
 
 pub fn cube_label(run: i64, seq: u64) -> String {
@@ -174,6 +177,7 @@ mod tests {
                 tag: None,
                 truth: None,
                 remeasures: None,
+                reference: false,
             },
             point1: Vec::new(),
             frames: Vec::new(),

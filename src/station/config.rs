@@ -305,6 +305,8 @@ pub struct StorageConfig {
     pub save_all_images: bool,
     /// How long a database write waits for another connection's lock before the station faults.
     pub busy_timeout_ms: u64,
+    /// The reference cube's drift checks (CSV; the Calibration screen charts it).
+    pub drift_log: PathBuf,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -392,6 +394,7 @@ impl Default for StorageConfig {
             images: "out/images".into(),
             save_all_images: false,
             busy_timeout_ms: 5000,
+            drift_log: "calibration/drift.csv".into(),
         }
     }
 }

@@ -80,6 +80,16 @@ pub fn place(arm: &mut XArm, r: &RobotConfig, category: u8) -> Result<Placed, Ar
     Ok(Placed::InSlot)
 }
 
+/// Puts the held cube down at `pose` (the reference cube into its nest) and returns to standby.
+pub fn place_at(arm: &mut XArm, r: &RobotConfig, pose: [f32; 6]) -> Result<(), ArmError> {
+    go(arm, r, above(pose, r.approach_mm))?;
+    go(arm, r, pose)?;
+    arm.set_vacuum(false)?;
+    std::thread::sleep(Duration::from_millis(50));
+    go(arm, r, above(pose, r.approach_mm))?;
+    go(arm, r, r.standby_pose)
+}
+
 /// Enables the arm and sends it to standby.
 pub fn prepare(arm: &mut XArm, r: &RobotConfig) -> Result<(), ArmError> {
     arm.clean_error()?;

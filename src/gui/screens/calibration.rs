@@ -77,7 +77,7 @@ fn calibration_contents_ui(ui: &mut egui::Ui, v: &View, s: &mut CalibrationView)
         control_chart_ui(ui, v, s);
         ui.separator();
         ui.heading("Reference-cube drift checks");
-        let log = std::path::Path::new("calibration/drift.csv");
+        let log = v.cfg.storage.drift_log.as_path();
         // Read on a `gui-drift` thread when the screen opens and every 5 s after.
         if let Some(rx) = &s.drift_loading {
             if let Ok(r) = rx.try_recv() {

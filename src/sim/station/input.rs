@@ -178,10 +178,11 @@ pub(super) fn start_loading_arm(
             .unwrap_or_default();
         input.take_accounted(&recorded.iter().map(|r| (r.position, r.state)).collect::<Vec<_>>());
         w.loader.input = Some(input);
+        // The reference cube in the nest is the calibration campaign's reference cube.
+        let spec = crate::calibration::campaign::reference_cube(reference_seed(cfg), &w.cfg);
         let mut rng = ChaCha8Rng::seed_from_u64(mix_seed(&[cfg.sim.seed, 0x4EF]));
-        let spec = CubeSpec::sample("ref-nest".into(), &w.cfg.population, &w.cfg.defects, &mut rng);
         let views = place_cube(1, &mut rng);
-        w.loader.reference = Some(SimCube { index: 2_000_000, pass: 0, spec, views, rolled: None });
+        w.loader.reference = Some(SimCube { index: REFERENCE_INDEX, pass: 0, spec, views, rolled: None });
     }
     let (w0, w1, w2, w3) = (world.clone(), world.clone(), world.clone(), world.clone());
     let holdable: crate::sim::arm::Presence = Arc::new(move |pose| lock(&w0).loader_senses(pose).1);
@@ -203,4 +204,13 @@ pub(super) fn start_loading_arm(
     .map_err(DeviceError::LoaderArm)?;
     let loader = ArmLoader::new(client, l.clone(), interlock.clone()).map_err(DeviceError::LoaderArm)?;
     Ok((Box::new(loader), sim))
+}
+
+/// The campaign seed of the calibration in force (its reference cube is `ref{seed}`); 1 without one.
+fn reference_seed(cfg: &StationConfig) -> u64 {
+    crate::calibration::Calibration::load(&cfg.analysis.calibration, None)
+        .ok()
+        .and_then(|c| c.reference_cube)
+        .and_then(|r| r.cube_id.strip_prefix("ref").and_then(|s| s.parse().ok()))
+        .unwrap_or(1)
 }

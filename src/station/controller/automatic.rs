@@ -62,6 +62,14 @@ impl Controller {
         let done = self.load.box_done || self.auto.finishing;
         if done && empty {
             let finishing = self.auto.finishing;
+            if let Some(why) = self.load.recalibration_due.take() {
+                // The carousel is finished: stop until someone recalibrates, and call them.
+                self.log("automatic", "automatic mode off: recalibration due");
+                self.fault(FaultKind::RecalibrationDue, &why, true);
+                self.auto = AutoState::default();
+                self.send(Event::Automatic { on: false, why: Some(FaultKind::RecalibrationDue.as_str().into()) });
+                return;
+            }
             let why = if finishing { "stopped by the operator" } else { "input box done" };
             self.auto = AutoState::default();
             self.log("automatic", &format!("automatic mode off: {why}"));

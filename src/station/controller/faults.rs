@@ -136,7 +136,8 @@ impl Controller {
         if let Err(e) = self.dev.board.stop() {
             tracing::info!("STOP before homing: {e}");
         }
-        if let Some((id, label)) = self.sorting.arm_cube.clone() {
+        self.take_off_reference();
+        if let Some((id, label)) = self.sorting.arm_cube.clone().filter(|(id, _)| *id != 0) {
             let n = "in the arm's gripper (or dropped) at an arm fault: the operator took it for reinspection";
             if let Err(e) = self.db.flag(id, n) {
                 return self.fault(FaultKind::Database, &e.to_string(), false);
@@ -201,6 +202,7 @@ impl Controller {
 
     pub(super) fn finish(&mut self) {
         self.wait_for_notifications();
+        self.take_off_reference();
         let note = "on the carousel when the run was stopped: reinspect";
         let ids: Vec<(i64, String)> = self.carousel.occupants().map(|o| (o.cube.db_id, o.cube.label.clone())).collect();
         let mut left_on = 0;
@@ -231,5 +233,16 @@ impl Controller {
             }
         };
         self.send(Event::Stopped { run: self.run, counts });
+    }
+
+    /// The reference cube, when it is on the carousel or in the sorting arm, is taken off and put
+    /// back into its nest by the operator (it has no row to flag). True when it was there.
+    pub(super) fn take_off_reference(&mut self) -> bool {
+        let held = self.sorting.arm_cube.as_ref().is_some_and(|(id, _)| *id == 0);
+        let on = !self.carousel.clear_where(|o| o.cube.reference).is_empty();
+        if held || on {
+            self.log("reference", "the reference cube was taken off: put it back into its nest");
+        }
+        held || on
     }
 }

@@ -19,6 +19,14 @@ pub(super) struct LoadState {
     /// A position being picked when the loading arm stopped (or the station crashed): loading
     /// waits for a lead's answer on where that cube is.
     pub(super) question: Option<(String, InputPosition)>,
+    /// Production cubes loaded since the reference cube's last check, and when (station time).
+    pub(super) since_reference: u32,
+    pub(super) last_reference: Option<Duration>,
+    /// Reference checks so far (labels them).
+    pub(super) references: u32,
+    /// A drift check found the calibration out of its limit: the station finishes its carousel,
+    /// then stops with `recalibration due`.
+    pub(super) recalibration_due: Option<String>,
 }
 
 /// A queued cube the operator puts back on the load platform for its second look.
@@ -79,6 +87,28 @@ impl Controller {
                 },
             },
         };
+        if l.reference {
+            // Measured for the drift check only: no row in the record.
+            self.load.references += 1;
+            let label = format!("REF-{}", self.load.references);
+            let cube = CubeRef {
+                db_id: 0,
+                run: self.run,
+                seq: 0,
+                label: label.clone(),
+                platform,
+                tag: l.tag.clone(),
+                truth: None,
+                remeasures: None,
+                reference: true,
+            };
+            let occupant = Occupant { cube, point1: Vec::new(), frames: Vec::new(), planned: None };
+            if !self.carousel.put(LOAD_POSITION, occupant) {
+                return Err(self.stop(FaultKind::Carousel, "load platform already occupied", true));
+            }
+            self.log("reference", &format!("{label}: the reference cube is on the carousel for its check"));
+            return Ok(());
+        }
         let seq = self.seq + 1;
         let label = cube_label(self.run, seq);
         let inserted = match (l.position, self.dev.loader.input_box()) {
@@ -99,7 +129,9 @@ impl Controller {
                     tag: l.tag.clone(),
                     truth: l.truth,
                     remeasures,
+                    reference: false,
                 };
+                self.load.since_reference += 1;
                 let occupant = Occupant { cube, point1: Vec::new(), frames: Vec::new(), planned: None };
                 if !self.carousel.put(LOAD_POSITION, occupant) {
                     return Err(self.stop(FaultKind::Carousel, "load platform already occupied", true));
@@ -124,6 +156,17 @@ impl Controller {
             return Ok(None);
         }
         let input = self.dev.loader.input_box();
+        if self.reference_due() {
+            if let Some(attempt) = self.dev.loader.load_reference(platform) {
+                self.load.since_reference = 0;
+                self.load.last_reference = Some(self.dev.clock.elapsed());
+                match attempt {
+                    LoadAttempt::Cube(l) => return Ok(Some(l)),
+                    LoadAttempt::Failed(why) => return Err(self.stop(FaultKind::Loader, &why, true)),
+                    LoadAttempt::Skipped(_) | LoadAttempt::Done => {}
+                }
+            }
+        }
         loop {
             let next = self.dev.loader.next_position();
             if let (Some((b, _)), Some(p)) = (&input, next) {
@@ -223,5 +266,20 @@ impl Controller {
             }
             Err(e) => self.send(Event::Refused { why: format!("replace input box: {e}") }),
         }
+    }
+
+    /// The reference cube is due: every `reference_every_cubes` production cubes, or when
+    /// `reference_every_hours` of station time passed since the last check (or the start). Never
+    /// while the reference cube is on the carousel or the station is to stop for recalibration.
+    fn reference_due(&self) -> bool {
+        let l = &self.cfg.loader;
+        let on_carousel = self.carousel.occupants().any(|o| o.cube.reference);
+        if on_carousel || self.load.recalibration_due.is_some() || self.calibration.is_none() {
+            return false;
+        }
+        let by_count = l.reference_every_cubes > 0 && self.load.since_reference >= l.reference_every_cubes;
+        let since = self.dev.clock.elapsed().saturating_sub(self.load.last_reference.unwrap_or_default());
+        let by_time = l.reference_every_hours > 0.0 && since.as_secs_f64() >= l.reference_every_hours * 3600.0;
+        by_count || by_time
     }
 }

@@ -168,6 +168,9 @@ impl Controller {
                 face: Box::new(f.clone()),
             });
         }
+        if occ.cube.reference {
+            return self.check_reference(&occ, &p2_faces);
+        }
         let no_roll = did_not_roll(&occ.point1, &p2_faces, self.cfg.analysis.same_face_um / 1000.0);
         let faces: Vec<&FaceResult> =
             if no_roll { occ.point1.iter().collect() } else { occ.point1.iter().chain(p2_faces.iter()).collect() };

@@ -11,6 +11,7 @@ mod automatic;
 mod faults;
 mod load;
 mod measure;
+mod reference;
 mod sorting;
 
 use load::LoadState;

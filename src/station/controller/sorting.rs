@@ -3,6 +3,7 @@
 
 use super::*;
 use crate::station::interlock::Mover;
+use crate::station::robot::Placed;
 
 /// The sorting arm's part of the cycle, kept between cycles (robot mode).
 #[derive(Default)]
@@ -23,6 +24,8 @@ impl Controller {
         let r = self.cfg.robot.clone();
         let timeout_ms = self.cfg.board.move_timeout_ms;
         let mut held = None;
+        // The reference cube goes back into its nest, never into a slot.
+        let reference = self.carousel.at(POINT2_POSITION).is_some_and(|o| o.cube.reference);
         if let Some((id, label, cat)) = plan {
             let Some(arm) = self.dev.arm.as_mut() else { return Ok(None) };
             self.sorting.arm_cube = Some((id, label.clone()));
@@ -40,6 +43,15 @@ impl Controller {
             }
             match picked {
                 Ok(true) => held = Some((id, label, cat)),
+                Ok(false) if reference => {
+                    self.sorting.arm_cube = None;
+                    let text = format!(
+                        "{label}: the reference cube was not picked (suction not reached twice): take it off the \
+                         carousel, put it into its nest, then acknowledge"
+                    );
+                    let _ = self.carousel.clear_where(|o| o.cube.reference);
+                    return Err(self.stop(FaultKind::Arm, &text, true));
+                }
                 Ok(false) => {
                     self.sorting.arm_cube = None;
                     self.sorting.arm_slot = None;
@@ -69,6 +81,9 @@ impl Controller {
         let (moved, placed) = std::thread::scope(|s| {
             let mover = s.spawn(move || board.move_op(half_op, timeout_ms));
             let placed = match (&held, arm) {
+                (Some(_), Some(arm)) if reference => {
+                    Some(crate::station::robot::place_at(arm, &r, r.nest_pose).map(|()| Placed::InSlot))
+                }
                 (Some((_, _, cat)), Some(arm)) => Some(crate::station::robot::place(arm, &r, *cat)),
                 _ => None,
             };
@@ -92,7 +107,13 @@ impl Controller {
         }
         self.sorting.arm_cube = None;
         self.sorting.arm_slot = None;
-        if let (Some(Ok(crate::station::robot::Placed::Jammed)), Some((id, label, cat))) = (&placed, &held) {
+        if reference {
+            if let Some((_, label, _)) = &held {
+                self.log("reference", &format!("{label}: the reference cube is back in its nest"));
+            }
+            return Ok(None);
+        }
+        if let (Some(Ok(Placed::Jammed)), Some((id, label, cat))) = (&placed, &held) {
             // The slot did not take it: it went into the reinspection box, and the slot is blocked.
             let to = Destination::Box(Verdict::Reinspect);
             let note = format!("slot {cat} did not take it: put into the reinspection box; slot {cat} blocked");
@@ -116,6 +137,9 @@ impl Controller {
     /// (robot mode: the one the arm placed is in its slot).
     pub(super) fn account_for_drop(&mut self, placed: Option<(i64, String, u8)>) -> Step<()> {
         let Some(dropped) = self.carousel.advance() else { return Ok(()) };
+        if dropped.cube.reference {
+            return Ok(()); // in its nest: no row in the record
+        }
         let (id, label) = (dropped.cube.db_id, dropped.cube.label.clone());
         if let Some((_, _, cat)) = placed.filter(|(pid, _, _)| *pid == id) {
             return match self.db.sort_into_slot(id, cat) {
@@ -148,6 +172,11 @@ impl Controller {
     /// The operator says where the cube the arm was handling ended up.
     pub(super) fn held_cube_was(&mut self, where_: crate::station::HeldCube, by: &crate::station::access::Actor) {
         let Some((id, label)) = self.sorting.arm_cube.clone() else { return };
+        if self.take_off_reference() {
+            self.sorting.arm_cube = None;
+            self.sorting.arm_slot = None;
+            return;
+        }
         let slot = self.sorting.arm_slot;
         let r = match (where_, slot) {
             (crate::station::HeldCube::InSlot, Some(cat)) => self

@@ -243,7 +243,7 @@ fn a_version_7_second_pass_queue_is_kept_and_can_be_measured_on_the_station() {
         .unwrap();
     }
     let mut db = Database::open(&path).unwrap();
-    assert_eq!(db.schema_version().unwrap(), 8);
+    assert_eq!(db.schema_version().unwrap(), MIGRATIONS.len() as i64, "migrated to the latest");
     let looks = db.remeasurements("1-00001").unwrap();
     assert_eq!((looks.len(), looks[0].queued_by.as_str(), looks[0].measured_as.clone()), (1, "lead1", None));
     assert_eq!(db.waiting_second_look("1-00001").unwrap(), Some((1, Some("sim00001".to_string()))));
