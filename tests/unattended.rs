@@ -196,3 +196,65 @@ fn a_stop_calls_the_notify_command_with_one_json_line_and_a_hanging_one_is_kille
         .expect("the failed call is recorded");
     assert_eq!(recorded, "notify for input box done: killed after 400 ms");
 }
+
+/// A configuration with some keys changed, written beside the database.
+fn config_with(dir: &Path, name: &str, keys: &[(&str, &str, toml_edit::Item)]) -> std::path::PathBuf {
+    let base = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/station.toml")).unwrap();
+    let mut doc: toml_edit::DocumentMut = base.parse().unwrap();
+    for (section, key, value) in keys {
+        doc[section][key] = value.clone();
+    }
+    let path = dir.join(name);
+    std::fs::write(&path, doc.to_string()).unwrap();
+    path
+}
+
+#[test]
+fn the_reference_cube_is_checked_periodically_and_a_drift_stops_the_station() {
+    use toml_edit::value;
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("drift.csv");
+    let cfg = config_with(
+        dir.path(),
+        "ref.toml",
+        &[("loader", "reference_every_cubes", value(5)), ("storage", "drift_log", value(log.display().to_string()))],
+    );
+    let db = dir.path().join("r.sqlite");
+    let out = unattended(&db, &["--input-box", "4x3x2", "--config"]).arg(&cfg).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out));
+    let (picked, ..) = check_box(&db, 24);
+    // A check after every 5 production cubes: at 5, 10, 15 and 20 of the 24.
+    let checks: Vec<String> = std::fs::read_to_string(&log).unwrap().lines().skip(1).map(String::from).collect();
+    assert!(checks.len() >= 4, "{checks:#?}");
+    assert!(checks.iter().all(|c| c.ends_with(",false")), "no drift on the simulated station: {checks:#?}");
+    // Never production: no row, no slot, no box.
+    let d = Database::open_read_only(&db).unwrap();
+    let cubes = d.cubes(None).unwrap();
+    assert_eq!(cubes.len(), picked, "only the box's cubes are in the record");
+    assert!(cubes.iter().all(|c| !c.label.starts_with("REF")));
+    assert_eq!(numbers(&stdout, "run ").last(), Some(&0), "{stdout}");
+
+    // A camera scale that creeps 60 000 ppm per 1000 cubes (600 ppm, 6 µm on a 10.2 mm face, after
+    // 10 cubes) trips the 3 µm limit: the carousel is finished and the station stops.
+    let cfg = config_with(
+        dir.path(),
+        "drift.toml",
+        &[
+            ("loader", "reference_every_cubes", value(5)),
+            ("storage", "drift_log", value(log.display().to_string())),
+            ("sim", "drift_ppm_per_1000_cubes", value(60_000.0)),
+        ],
+    );
+    let db = dir.path().join("d.sqlite");
+    let out = unattended(&db, &["--input-box", "4x3x2", "--config"]).arg(&cfg).output().unwrap();
+    let all = text(&out);
+    assert!(all.contains("recalibration due"), "{all}");
+    assert!(all.contains("automatic mode off: recalibration due"), "{all}");
+    let status = cubeqc().args(["input", "status", "--db"]).arg(&db).output().unwrap();
+    let line = String::from_utf8_lossy(&status.stdout).to_string();
+    assert!(!line.trim().ends_with(" 0 to go"), "the station stopped before the box was done: {line}");
+    let checks = std::fs::read_to_string(&log).unwrap();
+    assert!(checks.lines().last().unwrap().ends_with(",true"), "{checks}");
+    assert_eq!(numbers(&String::from_utf8_lossy(&out.stdout), "run ").last(), Some(&0), "{all}");
+}

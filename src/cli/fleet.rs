@@ -84,8 +84,9 @@ pub(super) fn run_fleet(f: FleetCommand) -> anyhow::Result<ExitCode> {
             let c = Central::parse(&central, passfile.as_deref())?;
             let rows = crate::fleet::fleet_status(&c)?;
             for s in &rows {
+                let stop = s.last_stop.as_deref().map(|t| format!(", last stop {t}")).unwrap_or_default();
                 println!(
-                    "station {}: {} cubes, {} acceptable, {} reinspect, {} defective, last seen {}, pending {}",
+                    "station {}: {} cubes, {} acceptable, {} reinspect, {} defective, last seen {}, pending {}{stop}",
                     s.name, s.cubes, s.acceptable, s.reinspect, s.defective, s.last_seen, s.pending
                 );
             }

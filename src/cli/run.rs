@@ -227,6 +227,13 @@ pub(super) fn run_station(a: RunArgs) -> anyhow::Result<ExitCode> {
             mean(|t| t.capture_to_verdict_ms),
             mean(|t| t.move_ms)
         );
+        if cfg.robot.enabled {
+            eprintln!(
+                "  of which load {:.0} ms, pick and half-turn with place {:.0} ms (wall)",
+                mean(|t| t.load_ms),
+                mean(|t| t.robot_ms)
+            );
+        }
     }
     if cfg.robot.enabled {
         let picked: usize = report.slots.iter().sum();

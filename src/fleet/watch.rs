@@ -13,6 +13,8 @@ pub struct StationStatus {
     pub defective: i64,
     pub last_seen: String,
     pub pending: i64,
+    /// The station's last stop (an unattended station's `stop` event): when and why.
+    pub last_stop: Option<String>,
 }
 
 /// Per station: cubes counted as the station counts them (sorted by verdict, flagged as reinspect).
@@ -24,7 +26,9 @@ pub fn fleet_status(central: &Central) -> Result<Vec<StationStatus>, FleetError>
                count(*) FILTER (WHERE c.state = $1 AND c.verdict = $3),
                count(*) FILTER (WHERE (c.state = $1 AND c.verdict = $4) OR c.state = $2),
                count(*) FILTER (WHERE c.state = $1 AND c.verdict = $5),
-               to_char(s.last_seen AT TIME ZONE 'UTC', 'YYYY-MM-DD\"T\"HH24:MI:SS\"Z\"'), s.pending
+               to_char(s.last_seen AT TIME ZONE 'UTC', 'YYYY-MM-DD\"T\"HH24:MI:SS\"Z\"'), s.pending,
+               (SELECT to_char(e.utc AT TIME ZONE 'UTC', 'YYYY-MM-DD\"T\"HH24:MI:SS\"Z\"') || ' ' || e.text
+                  FROM events e WHERE e.station = s.name AND e.kind = 'stop' ORDER BY e.utc DESC, e.local_id DESC LIMIT 1)
              FROM stations s LEFT JOIN cubes c ON c.station = s.name
              GROUP BY s.name, s.last_seen, s.pending ORDER BY s.name",
             &[
@@ -46,6 +50,7 @@ pub fn fleet_status(central: &Central) -> Result<Vec<StationStatus>, FleetError>
             defective: r.get(4),
             last_seen: r.get(5),
             pending: r.get(6),
+            last_stop: r.get(7),
         })
         .collect())
 }

@@ -98,7 +98,9 @@ pub struct StationLink {
     pub refused: Option<String>,
     pub stopped: bool,
     /// The unattended station: the input box in use and its counts.
-    pub input: Option<(String, crate::station::input_box::BoxShape, crate::station::input_box::BoxCounts)>,
+    pub input: Option<InputBoxView>,
+    /// Slots blocked after a jam, and why.
+    pub blocked_slots: Vec<(u8, String)>,
     /// The loading arm's cube whose place a lead is asked for.
     pub loader_question: Option<crate::station::input_box::InputPosition>,
     /// Automatic mode is on.
@@ -136,12 +138,23 @@ impl Default for StationLink {
             refused: None,
             stopped: false,
             input: None,
+            blocked_slots: Vec::new(),
             loader_question: None,
             automatic: false,
             sorted_at: VecDeque::new(),
             pending: BTreeMap::new(),
         }
     }
+}
+
+/// The input box as the Live screen draws it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct InputBoxView {
+    pub id: String,
+    pub shape: crate::station::input_box::BoxShape,
+    pub counts: crate::station::input_box::BoxCounts,
+    /// Every position's state in picking order (None: to go).
+    pub states: Vec<Option<crate::station::input_box::PositionState>>,
 }
 
 /// The verdict one face alone gives under the criteria.
@@ -248,7 +261,10 @@ impl StationLink {
                 self.arm_check.push((step, result));
             }
             Event::HeldCubeQuestion { label, slot } => self.held_question = Some((label, slot)),
-            Event::InputBox { id, shape, counts } => self.input = Some((id, shape, counts)),
+            Event::InputBox { id, shape, counts, states } => {
+                self.input = Some(InputBoxView { id, shape, counts, states })
+            }
+            Event::BlockedSlots(b) => self.blocked_slots = b,
             Event::LoaderCubeQuestion { position } => self.loader_question = Some(position),
             Event::Automatic { on, why } => {
                 self.automatic = on;

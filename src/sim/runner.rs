@@ -208,7 +208,7 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                 }
             }
             Event::Automatic { on: false, why } => {
-                out(opts.verbose, &format!("automatic mode off: {}", why.unwrap_or_default()));
+                out(true, &format!("automatic mode off: {}", why.unwrap_or_default()));
                 station.send(Command::Stop);
             }
             Event::LoaderCubeQuestion { position } => {

@@ -566,6 +566,14 @@ impl SimulationHooks for SimHooks {
         lock(&self.world).last_truth
     }
 
+    fn carousel_cleared(&self) {
+        let mut w = lock(&self.world);
+        w.clear_carousel();
+        if let Some(c) = w.loader.held.take() {
+            w.places.insert(c.spec.id, Place::ClearedForReinspection);
+        }
+    }
+
     fn cube_loaded(&self, platform: usize) -> Option<(String, Option<Verdict>)> {
         let mut w = lock(&self.world);
         let id = w.loader.just_loaded.take()?;

@@ -138,6 +138,9 @@ pub trait SimulationHooks: Send {
     fn inject(&self, fault: Injection) -> Result<(), String>;
     /// The truth of the frames just taken.
     fn last_truths(&self) -> Truths;
+    /// The operator took every cube off the carousel (and out of the arms' cups): the simulated
+    /// person does it in the world, whatever the loader.
+    fn carousel_cleared(&self) {}
     /// The simulated cube a loading arm just put on `platform`: its id and true verdict.
     fn cube_loaded(&self, _platform: usize) -> Option<(String, Option<crate::classify::Verdict>)> {
         None

@@ -139,6 +139,10 @@ pub struct CycleTiming {
     pub capture_to_verdict_ms: f64,
     pub move_ms: f64,
     pub cycle_ms: f64,
+    /// Putting the cube on the load platform (the loading arm's pick and place).
+    pub load_ms: f64,
+    /// Robot mode: the pick at the pick position and the second half-turn with the place.
+    pub robot_ms: f64,
 }
 
 /// What the controller reports.
@@ -231,7 +235,11 @@ pub enum Event {
         id: String,
         shape: input_box::BoxShape,
         counts: input_box::BoxCounts,
+        /// Every position's state in picking order (None: to go).
+        states: Vec<Option<record::PositionState>>,
     },
+    /// The slots blocked after a jam, and why (after every change).
+    BlockedSlots(Vec<(u8, String)>),
     /// The loading arm stopped while taking the cube at `position`: where is it?
     LoaderCubeQuestion {
         position: input_box::InputPosition,

@@ -30,6 +30,7 @@ pub fn fleet_ui(ui: &mut egui::Ui, v: &View) {
                 "cubes/h",
                 "pending",
                 "last seen",
+                "last stop",
             ] {
                 ui.label(RichText::new(h).strong());
             }
@@ -45,6 +46,7 @@ pub fn fleet_ui(ui: &mut egui::Ui, v: &View) {
                 ui.label(rate.unwrap_or_else(|| "–".into()));
                 ui.label(s.pending.to_string());
                 ui.label(&s.last_seen);
+                ui.label(s.last_stop.as_deref().unwrap_or("–"));
                 ui.end_row();
             }
         });

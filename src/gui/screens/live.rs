@@ -15,6 +15,8 @@ use std::sync::Arc;
 pub struct LiveState {
     textures: [Option<(Arc<Preview>, egui::TextureHandle)>; 6],
     magnifier: Option<egui::TextureHandle>,
+    /// The unattended station's panel.
+    pub unattended: super::unattended::UnattendedState,
 }
 
 pub fn live_ui(ui: &mut egui::Ui, v: &View, s: &mut LiveState, out: &mut Outbox) {
@@ -24,6 +26,8 @@ pub fn live_ui(ui: &mut egui::Ui, v: &View, s: &mut LiveState, out: &mut Outbox)
             verdict_ui(ui, v);
             ui.separator();
             controls_ui(ui, v, out);
+            ui.separator();
+            super::unattended::unattended_ui(ui, v, &mut s.unattended, out);
             ui.separator();
             carousel_ui(ui, v);
             ui.separator();

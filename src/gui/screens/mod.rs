@@ -14,6 +14,7 @@ pub mod history;
 pub mod live;
 pub mod reinspection;
 pub mod settings;
+pub mod unattended;
 
 pub use audit::AuditState;
 pub use calibration::{CalibrationView, HeatMetric};

@@ -151,5 +151,14 @@ impl Controller {
             Ok(()) => self.log("slot_cleared", &format!("slot {slot} cleared by {}", by.name)),
             Err(e) => self.send(Event::Refused { why: format!("clear slot {slot}: {e}") }),
         }
+        self.send_blocked_slots();
+    }
+
+    /// The blocked slots to the clients.
+    pub(super) fn send_blocked_slots(&self) {
+        match self.db.blocked_slots() {
+            Ok(b) => self.send(Event::BlockedSlots(b)),
+            Err(e) => tracing::warn!("cannot read the blocked slots: {e}"),
+        }
     }
 }

@@ -157,6 +157,9 @@ impl Controller {
             self.send(Event::CubeFlagged { label, note: note.to_string() });
         }
         self.dev.loader.clear_carousel();
+        if let Some(s) = self.dev.sim.as_ref() {
+            s.carousel_cleared();
+        }
         if self.sorting.half_done {
             // Robot mode, stopped at the pick position: finish the turn with the carousel empty.
             let _ = self.wait_ready();
@@ -218,6 +221,9 @@ impl Controller {
         }
         if self.carousel.occupied() > 0 {
             self.dev.loader.clear_carousel();
+            if let Some(s) = self.dev.sim.as_ref() {
+                s.carousel_cleared();
+            }
         }
         self.carousel.clear();
         let ended = if left_on == 0 { self.db.end_run(self.run).err() } else { None };

@@ -218,8 +218,17 @@ impl Controller {
     /// The input box's counts to the clients.
     pub(super) fn send_input_counts(&self) {
         let Some((b, shape)) = self.dev.loader.input_box() else { return };
-        match self.db.input_counts(&b, shape) {
-            Ok(counts) => self.send(Event::InputBox { id: b, shape, counts }),
+        let read = self.db.input_counts(&b, shape).and_then(|c| Ok((c, self.db.input_positions(&b)?)));
+        match read {
+            Ok((counts, rows)) => {
+                let mut states = vec![None; shape.len()];
+                for r in rows {
+                    if let Some(i) = shape.index(r.position) {
+                        states[i] = Some(r.state);
+                    }
+                }
+                self.send(Event::InputBox { id: b, shape, counts, states })
+            }
             Err(e) => tracing::warn!("cannot count the input box: {e}"),
         }
     }

@@ -317,6 +317,9 @@ impl Controller {
         self.status();
         self.send_counts();
         self.send_input_counts();
+        if self.dev.arm.is_some() {
+            self.send_blocked_slots();
+        }
         if let Some((_, position)) = self.load.question.clone() {
             self.send(Event::LoaderCubeQuestion { position });
         }
@@ -420,6 +423,7 @@ impl Controller {
         if load {
             self.load_cube()?;
         }
+        let t_loaded = Instant::now();
         let (frames, truths) = self.capture()?;
         let t_captured = Instant::now();
         let point2 = self.classify_point2(&frames, &truths)?;
@@ -444,10 +448,13 @@ impl Controller {
         } else {
             None
         };
+        let t_robot = Instant::now();
         self.account_for_drop(placed)?;
         Ok(CycleTiming {
+            load_ms: ms(t_loaded - t0),
+            robot_ms: ms(t_robot - t_moved),
             trigger_to_motion_ms: ms(t_motion - t0),
-            capture_ms: ms(t_captured - t0),
+            capture_ms: ms(t_captured - t_loaded),
             capture_to_verdict_ms: ms(t_motion - t_captured),
             move_ms: ms(t_moved - t_motion),
             cycle_ms: ms(t0.elapsed()),

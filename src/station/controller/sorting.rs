@@ -128,6 +128,7 @@ impl Controller {
                 o.planned = Some(to);
             }
             self.log("jam", &format!("{label}: {note}; a lead clears it (Clear slot)"));
+            self.send_blocked_slots();
             return Ok(None);
         }
         Ok(held)

@@ -1,0 +1,117 @@
+//! Soak: an unattended station empties a large input box through random faults on about 1 % of
+//! its cycles — a loading miss, a jammed slot, a camera timeout, a pulled serial cable, an arm
+//! collision — and `kill -9` of the process followed by a restart on the same database (the real
+//! binary, the same flags). At the end every position of the box and every cube is accounted for
+//! exactly once.
+//!
+//! `cargo bench --bench soak [-- CUBES]` (default 2000 positions, ×32); under `cargo test` 24
+//! positions with one fault of each kind and one kill.
+
+use cubeqc::station::db::Database;
+use cubeqc::station::input_box::PositionState;
+use cubeqc::station::CubeState;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::collections::HashSet;
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+const FAULTS: [&str; 5] = ["loader-miss", "jam", "camera", "serial", "arm-collision"];
+
+fn picked(db: &Path) -> usize {
+    Database::open_read_only(db)
+        .and_then(|d| d.input_positions("B1"))
+        .map(|rows| rows.iter().filter(|r| r.state.is_final()).count())
+        .unwrap_or(0)
+}
+
+fn main() {
+    let benching = std::env::args().any(|a| a == "--bench");
+    let positions: u32 =
+        std::env::args().skip(1).find_map(|a| a.parse().ok()).unwrap_or(if benching { 2000 } else { 24 });
+    let columns = 20.min(positions);
+    let shape = format!("{columns}x{}x1", positions.div_ceil(columns));
+    let total = (columns * positions.div_ceil(columns)) as usize;
+    let dir = tempfile::tempdir().expect("temporary folder");
+    let db = dir.path().join("soak.sqlite");
+    let mut rng = ChaCha8Rng::seed_from_u64(2026);
+    // About 1 % of the cycles get a fault (each kind equally often), and about as many kills.
+    let faults = (total / 100).max(FAULTS.len());
+    let kills = (total / 200).max(1);
+    let mut kill_at: Vec<usize> = (0..kills).map(|_| rng.random_range(total / 10..total * 9 / 10)).collect();
+    kill_at.sort_unstable();
+    let started = Instant::now();
+    let mut segments = 0;
+    let mut killed = 0;
+    loop {
+        segments += 1;
+        // The faults of this segment, spread over the cycles it may still run.
+        let left = total.saturating_sub(picked(&db)).max(1);
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_cubeqc"));
+        cmd.current_dir(env!("CARGO_MANIFEST_DIR"));
+        cmd.args(["run", "--sim", "--robot", "--loader", "--input-box", &shape, "--empty", "0.02"]);
+        cmd.args(["--uncatchable", "0.005", "--speed", "32", "-q", "--db"]).arg(&db);
+        cmd.arg("--images").arg(dir.path().join("images"));
+        // This segment's share of the faults, the kinds in turn.
+        let share = faults.div_ceil(kills + 1);
+        for k in 0..share {
+            let at = rng.random_range(2..left as u64 + 3);
+            let kind = FAULTS[(k + segments * share) % FAULTS.len()];
+            cmd.args(["--inject", &format!("{kind}@{at}")]);
+        }
+        let next_kill = kill_at.get(killed).copied();
+        let mut child = cmd.stdout(Stdio::piped()).stderr(Stdio::null()).spawn().expect("the binary");
+        if let Some(at) = next_kill {
+            while picked(&db) < at {
+                std::thread::sleep(Duration::from_millis(100));
+                if child.try_wait().ok().flatten().is_some() {
+                    break;
+                }
+            }
+            if child.try_wait().ok().flatten().is_none() {
+                child.kill().expect("kill -9"); // SIGKILL
+                child.wait().ok();
+                killed += 1;
+                println!("  kill -9 at {} of {total} positions accounted for", picked(&db));
+                continue;
+            }
+        }
+        let out = child.wait_with_output().expect("the run");
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert_eq!(out.status.code(), Some(0), "segment {segments}: {stdout}");
+        assert!(stdout.contains(" 0 unaccounted"), "{stdout}");
+        if picked(&db) >= total {
+            break;
+        }
+        assert!(segments < kills + 20, "the box does not get done: {stdout}");
+    }
+    let wall = started.elapsed();
+    let d = Database::open_read_only(&db).expect("the record");
+    let rows = d.input_positions("B1").expect("positions");
+    let distinct: HashSet<_> = rows.iter().map(|r| r.position).collect();
+    assert_eq!((rows.len(), distinct.len()), (total, total), "every position once");
+    assert!(rows.iter().all(|r| r.state != PositionState::Picking));
+    let cubes = d.cubes(None).expect("cubes");
+    let labels: HashSet<_> = rows.iter().filter_map(|r| r.label.clone()).collect();
+    assert_eq!(labels.len(), cubes.len(), "every cube from one position, every picked position one cube");
+    let unaccounted = cubes.iter().filter(|c| !matches!(c.state, CubeState::Sorted | CubeState::Flagged)).count();
+    assert_eq!(unaccounted, 0);
+    let count = |s: PositionState| rows.iter().filter(|r| r.state == s).count();
+    let faults_seen: usize = Database::open_read_only(&db)
+        .ok()
+        .and_then(|d| d.runs().ok())
+        .map(|runs| runs.iter().map(|r| d.faults(r.id).map(|f| f.len()).unwrap_or(0)).sum())
+        .unwrap_or(0);
+    let flagged = cubes.iter().filter(|c| c.state == CubeState::Flagged).count();
+    println!(
+        "soak: {total} positions ({} picked, {} empty, {} failed) in {segments} runs, {killed} kill -9, {faults_seen} faults, \
+         {} cubes: {} sorted, {flagged} flagged, 0 unaccounted; {:.1} min wall at ×32",
+        count(PositionState::Picked),
+        count(PositionState::Empty),
+        count(PositionState::Failed),
+        cubes.len(),
+        cubes.len() - flagged,
+        wall.as_secs_f64() / 60.0
+    );
+}
