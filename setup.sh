@@ -5,6 +5,7 @@
 #   bash setup.sh          install only (idempotent: installs just what is missing)
 #   bash setup.sh start    install, build, start the operator application (simulated station)
 #   bash setup.sh test     install, then formatting check, clippy and every test
+#   bash setup.sh package  install, then build the Debian package (cargo deb) in target/debian
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")"
 
@@ -106,5 +107,14 @@ case "${1:-}" in
     log "cargo test"
     cargo test --all-targets --quiet
     ;;
-  *) echo "usage: bash setup.sh [start|test]" >&2; exit 2 ;;
+  package)
+    build_simboard
+    if ! cargo deb --version >/dev/null 2>&1; then
+      log "installing cargo-deb"
+      cargo install --quiet --locked cargo-deb
+    fi
+    log "building the Debian package (release build, stripped)"
+    cargo deb
+    ;;
+  *) echo "usage: bash setup.sh [start|test|package]" >&2; exit 2 ;;
 esac

@@ -382,3 +382,46 @@ fn the_station_form_refuses_what_the_loader_refuses_and_a_save_reloads_the_runni
         ("valve.acceptable_deg = 30; sim.speed = 4.0", "valve.acceptable_deg = 35; sim.speed = 2.0")
     );
 }
+
+/// The unattended station in the window: Start automatic runs the loading arm without any trigger,
+/// the input box's map and counts follow the record, Stop automatic finishes the carousel and
+/// leaves the rest of the box to go; an operator may not put in a new box.
+#[test]
+fn start_automatic_empties_the_box_without_a_trigger_and_stop_automatic_finishes_the_carousel() {
+    let dir = tempfile::tempdir().unwrap();
+    std::env::set_current_dir(env!("CARGO_MANIFEST_DIR")).unwrap();
+    let mut config = StationConfig::load(Path::new("config/station.toml")).unwrap();
+    config.sim.speed = 8.0;
+    config.storage.images = dir.path().join("images");
+    config.robot.enabled = true;
+    config.loader.enabled = true;
+    config.loader.set_shape("8x5x1".parse().unwrap());
+    let db = dir.path().join("auto.sqlite");
+    let opts = AppOptions { config, config_path: "config/station.toml".into(), db: db.clone(), sim_cubes: None };
+    let mut h = harness(CubeqcApp::new(opts, Prefs::default(), None));
+    wait(&mut h, "the station", |a| a.link.ready() && a.link.input.is_some());
+    assert_eq!(h.state().link.input.as_ref().unwrap().counts.to_go, 40);
+    h.get_by_label("Start automatic").click();
+    wait(&mut h, "automatic mode", |a| a.link.automatic);
+    wait(&mut h, "the first cube from the box", |a| a.link.input.as_ref().is_some_and(|b| b.counts.picked >= 1));
+    let b = h.state().link.input.clone().unwrap();
+    let picked = b.states.iter().filter(|s| **s == Some(cubeqc::station::input_box::PositionState::Picked)).count();
+    assert_eq!(picked, b.counts.picked, "the map shows what the counts say");
+    h.get_by_label("Stop automatic").click();
+    wait(&mut h, "automatic mode off", |a| !a.link.automatic);
+    wait(&mut h, "the carousel finished", |a| a.link.carousel.iter().all(|c| c.is_none()));
+    let left = h.state().link.input.as_ref().unwrap().counts.to_go;
+    assert!(left > 0 && left < 40, "{left} to go; log: {:#?}", h.state().link.log);
+    // Replace input box is a lead's: the operator is told so.
+    h.get_by_label("Replace input box").click();
+    h.step();
+    h.state_mut().live.unattended.new_box_id = "B2".into();
+    h.state_mut().live.unattended.new_box_shape = "8x6x2".into();
+    h.get_all_by_label("Replace input box").last().unwrap().click();
+    h.step();
+    let m = h.state().live.unattended.message.clone().unwrap_or_default();
+    assert!(m.contains("lead"), "{m}");
+    drop(h);
+    let d = Database::open_read_only(&db).unwrap();
+    assert!(d.cubes(None).unwrap().iter().all(|c| c.state == CubeState::Sorted));
+}

@@ -258,3 +258,107 @@ fn the_reference_cube_is_checked_periodically_and_a_drift_stops_the_station() {
     assert!(checks.lines().last().unwrap().ends_with(",true"), "{checks}");
     assert_eq!(numbers(&String::from_utf8_lossy(&out.stdout), "run ").last(), Some(&0), "{all}");
 }
+
+#[test]
+fn the_service_stops_cleanly_on_sigterm_with_nothing_left_on_the_carousel() {
+    use toml_edit::value;
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config_with(
+        dir.path(),
+        "service.toml",
+        &[
+            ("loader", "enabled", value(true)),
+            ("robot", "enabled", value(true)),
+            ("loader", "columns", value(6)),
+            ("loader", "rows", value(4)),
+            ("sim", "speed", value(16.0)),
+        ],
+    );
+    let db = dir.path().join("svc.sqlite");
+    let child = cubeqc()
+        .args(["service", "--config"])
+        .arg(&cfg)
+        .arg("--db")
+        .arg(&db)
+        .arg("--images")
+        .arg(dir.path().join("images"))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(300);
+    loop {
+        std::thread::sleep(Duration::from_millis(200));
+        let picked = Database::open_read_only(&db)
+            .and_then(|d| d.input_positions("B1"))
+            .map(|rows| rows.iter().filter(|r| r.state == PositionState::Picked).count())
+            .unwrap_or(0);
+        if picked >= 5 {
+            break;
+        }
+        assert!(Instant::now() < deadline, "the service did not get going");
+    }
+    let term = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
+    assert!(term.success());
+    let t = Instant::now();
+    let out = child.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out));
+    assert!(t.elapsed() < Duration::from_secs(120));
+    assert!(stdout.contains("SIGTERM: no more loading"), "{stdout}");
+    assert_eq!(numbers(&stdout, "run 1: ").last(), Some(&0), "0 unaccounted: {stdout}");
+    let d = Database::open_read_only(&db).unwrap();
+    let runs = d.runs().unwrap();
+    assert_eq!(runs.len(), 1);
+    assert_eq!(runs[0].status, cubeqc::station::RunStatus::Ended, "the run was ended, not interrupted");
+    let cubes = d.cubes(None).unwrap();
+    assert!(cubes.iter().all(|c| c.state == CubeState::Sorted), "finished, not flagged: {cubes:#?}");
+    let status = cubeqc().args(["input", "status", "--db"]).arg(&db).output().unwrap();
+    assert!(!String::from_utf8_lossy(&status.stdout).contains(" 0 to go"), "stopped before the box was done");
+}
+
+/// A station that stopped while the loading arm was taking a cube leaves that position `picking`
+/// in the record (written before the grip). The next start asks where the cube is; the simulated
+/// operator finds it back in its position, the answer is audited, and the position is picked later.
+#[test]
+fn a_position_left_being_picked_is_resolved_by_the_operators_answer() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("q.sqlite");
+    let args = ["--input-box", "6x1x1"];
+    let mut child = unattended(&db, &args).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while Database::open_read_only(&db)
+        .and_then(|d| d.input_positions("B1"))
+        .map(|rows| rows.iter().filter(|r| r.state == PositionState::Picked).count() < 2)
+        .unwrap_or(true)
+    {
+        assert!(Instant::now() < deadline, "the run did not get going");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    // What a crash between the write-ahead and the grip leaves: the last position not yet
+    // accounted for, recorded as being picked.
+    let conn = rusqlite::Connection::open(&db).unwrap();
+    conn.execute("DELETE FROM input_positions WHERE state = 'picking'", []).unwrap();
+    conn.execute(
+        "INSERT INTO input_positions (box, layer, row, col, state, note, utc) VALUES ('B1', 0, 0, 5, 'picking', '', 't')",
+        [],
+    )
+    .unwrap();
+    drop(conn);
+    let out = unattended(&db, &args).output().unwrap();
+    let all = text(&out);
+    assert_eq!(out.status.code(), Some(0), "{all}");
+    let (p, e, f) = check_box(&db, 6);
+    assert_eq!(p + e + f, 6);
+    let d = Database::open_read_only(&db).unwrap();
+    let rows = d.input_positions("B1").unwrap();
+    let last = rows.iter().find(|r| r.position.column == 5).unwrap();
+    assert_eq!(last.state, PositionState::Picked, "back in the box, then picked: {rows:#?}");
+    let audit = d.audit_rows().unwrap();
+    assert!(
+        audit.iter().any(|a| a.action == "loader cube answered" && a.after == "back in its position"),
+        "{audit:#?}"
+    );
+}

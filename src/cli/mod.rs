@@ -8,6 +8,7 @@ mod fleet;
 mod gui;
 mod input;
 mod run;
+mod service;
 mod simulate;
 mod users;
 
@@ -18,6 +19,7 @@ pub use fleet::FleetCommand;
 pub use gui::{GuiArgs, ScreenshotArgs};
 pub use input::InputCommand;
 pub use run::{ArmCommand, RemeasureArgs, RunArgs, SimArmArgs};
+pub use service::ServiceArgs;
 pub use simulate::SimulateArgs;
 pub use users::{AuditCommand, UserCommand};
 
@@ -28,6 +30,7 @@ use fleet::run_fleet;
 use gui::{run_gui, run_screenshots};
 use input::run_input;
 use run::{run_arm_check, run_remeasure, run_sim_arm, run_station};
+use service::run_service;
 use simulate::run_simulate;
 use users::{run_audit, run_user};
 
@@ -77,6 +80,9 @@ pub enum Command {
     Reproducibility(ReproArgs),
     /// Run the station headless: triggers itself, prints a line per cube and a summary line.
     Run(RunArgs),
+    /// The unattended station as a service (systemd): automatic mode until the input box is done;
+    /// SIGTERM finishes the carousel and exits 0.
+    Service(ServiceArgs),
     /// Run the simulated xArm alone on 127.0.0.1 until stopped (the SDK expects reports on 30002).
     SimArm(SimArmArgs),
     /// The robot arm.
@@ -129,6 +135,7 @@ pub fn main() -> ExitCode {
         (Some(Command::Compare(a)), None) => run_compare(a),
         (Some(Command::Cuts(a)), None) => run_cuts(a),
         (Some(Command::Run(args)), None) => run_station(args),
+        (Some(Command::Service(a)), None) => run_service(a),
         (Some(Command::SimArm(a)), None) => run_sim_arm(a),
         (Some(Command::Fleet(f)), None) => run_fleet(f),
         (Some(Command::Assembly(a)), None) => run_assembly(a),

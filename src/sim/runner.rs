@@ -243,6 +243,13 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                     // The simulated operator puts in an empty sorting box.
                     station.send(Command::ReplaceBox { by: crate::station::access::Actor::simulated_lead() });
                 }
+                if kind == crate::station::FaultKind::RejectBoxFull {
+                    // … or empties the reject boxes.
+                    for verdict in [Verdict::Reinspect, Verdict::Defective] {
+                        station
+                            .send(Command::EmptyBox { verdict, by: crate::station::access::Actor::simulated_lead() });
+                    }
+                }
                 after_fault = true;
             }
             Event::Status { mode, acknowledged, .. } if acknowledged == acks_sent => match mode {

@@ -87,6 +87,11 @@ pub enum Command {
         shape: input_box::BoxShape,
         by: access::Actor,
     },
+    /// Someone emptied the reinspection or defective box under the stage (audited).
+    EmptyBox {
+        verdict: Verdict,
+        by: access::Actor,
+    },
     /// A lead cleared a slot that was blocked after a jam (audited).
     ClearSlot {
         slot: u8,

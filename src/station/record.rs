@@ -251,6 +251,7 @@ pub enum AuditAction {
     InputBoxReplaced,
     SlotCleared,
     LoaderCubeAnswered,
+    BoxEmptied,
 }
 text_enum!(AuditAction, "audit action", {
     UserAdded => "user added",
@@ -268,6 +269,7 @@ text_enum!(AuditAction, "audit action", {
     InputBoxReplaced => "input box replaced",
     SlotCleared => "slot cleared",
     LoaderCubeAnswered => "loader cube answered",
+    BoxEmptied => "box emptied",
 });
 
 /// Why a cube's destination differs from what its verdict alone would give.

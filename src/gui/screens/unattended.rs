@@ -151,7 +151,8 @@ fn box_map_ui(ui: &mut egui::Ui, shape: BoxShape, states: &[Option<PositionState
             (Some(PositionState::Empty), "empty"),
             (Some(PositionState::Failed), "failed"),
         ] {
-            ui.label(RichText::new("■").color(position_colour(s)));
+            let (r, _) = ui.allocate_exact_size(Vec2::splat(10.0), Sense::hover());
+            ui.painter().rect_filled(r, 1.0, position_colour(s));
             ui.label(name);
         }
     });

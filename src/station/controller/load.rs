@@ -132,6 +132,9 @@ impl Controller {
                     reference: false,
                 };
                 self.load.since_reference += 1;
+                if l.position.is_some() {
+                    self.send_input_counts();
+                }
                 let occupant = Occupant { cube, point1: Vec::new(), frames: Vec::new(), planned: None };
                 if !self.carousel.put(LOAD_POSITION, occupant) {
                     return Err(self.stop(FaultKind::Carousel, "load platform already occupied", true));

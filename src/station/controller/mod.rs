@@ -387,6 +387,10 @@ impl Controller {
                 Command::LoaderCubeWas(answer, by) => self.loader_cube_was(answer, &by),
                 Command::ReplaceInputBox { id, shape, by } => self.replace_input_box(&id, shape, &by),
                 Command::ClearSlot { slot, by } => self.clear_slot(slot, &by),
+                Command::EmptyBox { verdict, by } => match self.db.empty_box(&by, verdict) {
+                    Ok(()) => self.log("box_emptied", &format!("the {verdict} box was emptied ({})", by.name)),
+                    Err(e) => self.fault(FaultKind::Database, &e.to_string(), true),
+                },
                 Command::Stop => break,
             }
             self.status();

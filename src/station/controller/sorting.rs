@@ -161,12 +161,30 @@ impl Controller {
         match self.db.mark_sorted(id) {
             Ok(()) => {
                 self.send(Event::CubeSorted { label, destination });
-                Ok(())
+                self.check_box_capacity(destination)
             }
             Err(e) => {
                 self.unsorted.push((id, label, destination));
                 Err(self.db_stop(e, true))
             }
+        }
+    }
+
+    /// A reject box (reinspection or defective) holding `robot.box_capacity` cubes stops the
+    /// station until someone empties it (Empty box).
+    fn check_box_capacity(&mut self, destination: Destination) -> Step<()> {
+        let capacity = self.cfg.robot.box_capacity;
+        let Destination::Box(v @ (Verdict::Reinspect | Verdict::Defective)) = destination else { return Ok(()) };
+        if capacity == 0 {
+            return Ok(());
+        }
+        match self.db.box_count(v) {
+            Ok(n) if n >= capacity => {
+                let text = format!("the {v} box holds {n} cubes, its capacity: empty it (Empty box), then acknowledge");
+                Err(self.stop(FaultKind::RejectBoxFull, &text, true))
+            }
+            Ok(_) => Ok(()),
+            Err(e) => Err(self.db_stop(e, true)),
         }
     }
 

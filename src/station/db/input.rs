@@ -168,13 +168,7 @@ impl Database {
         let e = |source| DbError::Sql { path: path.clone(), source };
         let tx = self.conn.transaction().map_err(e)?;
         let now = now_utc();
-        tx.execute(
-            "INSERT INTO cubes (run_id, seq, label, platform, tag, truth_verdict, state, loaded_utc)
-             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)",
-            params![run, seq as i64, label, platform as i64, tag, truth, CubeState::OnCarousel, now],
-        )
-        .map_err(e)?;
-        let id = tx.last_insert_rowid();
+        let id = super::runs::insert_cube_row(&tx, run, seq, label, platform, tag, truth).map_err(e)?;
         let (b, p) = from;
         tx.execute(
             "INSERT INTO input_positions (box, layer, row, col, state, cube_id, note, utc)

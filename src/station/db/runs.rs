@@ -139,14 +139,7 @@ impl Database {
         tag: Option<&str>,
         truth: Option<Verdict>,
     ) -> Result<i64, DbError> {
-        self.conn
-            .execute(
-                "INSERT INTO cubes (run_id, seq, label, platform, tag, truth_verdict, state, loaded_utc)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)",
-                params![run, seq as i64, label, platform as i64, tag, truth, CubeState::OnCarousel, now_utc()],
-            )
-            .map_err(self.err())?;
-        Ok(self.conn.last_insert_rowid())
+        insert_cube_row(&self.conn, run, seq, label, platform, tag, truth).map_err(self.err())
     }
 
     /// Commits a cube's faces and verdict in one transaction (before its valve moves).
@@ -361,4 +354,22 @@ impl Database {
             .map(|o| o.flatten())
             .map_err(self.err())
     }
+}
+
+/// The row of a cube put on the carousel (on the connection or inside a transaction); its id.
+pub(super) fn insert_cube_row(
+    conn: &Connection,
+    run: i64,
+    seq: u64,
+    label: &str,
+    platform: usize,
+    tag: Option<&str>,
+    truth: Option<Verdict>,
+) -> rusqlite::Result<i64> {
+    conn.execute(
+        "INSERT INTO cubes (run_id, seq, label, platform, tag, truth_verdict, state, loaded_utc)
+         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)",
+        params![run, seq as i64, label, platform as i64, tag, truth, CubeState::OnCarousel, now_utc()],
+    )?;
+    Ok(conn.last_insert_rowid())
 }

@@ -116,14 +116,32 @@ impl Database {
         tx.commit().map_err(e)
     }
 
-    /// Cubes that went into a box under the stage since its last replacement (for its capacity).
-    pub fn cubes_in_box(&self, verdict: Verdict) -> Result<u32, DbError> {
+    /// Cubes that went into a box under the stage since it was last emptied (for its capacity).
+    pub fn box_count(&self, verdict: Verdict) -> Result<u32, DbError> {
+        let key = format!("box_emptied:{verdict}");
         self.conn
             .query_row(
-                "SELECT COUNT(*) FROM cubes WHERE state = ?1 AND destination = ?2",
-                params![CubeState::Sorted, Destination::Box(verdict)],
+                "SELECT COUNT(*) FROM cubes WHERE state = ?1 AND destination = ?2
+                   AND sorted_utc > COALESCE((SELECT value FROM meta WHERE key = ?3), '')",
+                params![CubeState::Sorted, Destination::Box(verdict), key],
                 |r| r.get(0),
             )
             .map_err(self.err())
+    }
+
+    /// Someone emptied a box under the stage (audited in the same transaction).
+    pub fn empty_box(&mut self, by: &Actor, verdict: Verdict) -> Result<(), DbError> {
+        let before = self.box_count(verdict)?;
+        let path = self.path.clone();
+        let e = |source| DbError::Sql { path: path.clone(), source };
+        let tx = self.conn.transaction().map_err(e)?;
+        tx.execute(
+            "INSERT INTO meta (key, value) VALUES (?1, ?2) ON CONFLICT(key) DO UPDATE SET value = ?2",
+            params![format!("box_emptied:{verdict}"), now_utc()],
+        )
+        .map_err(e)?;
+        let object = format!("{verdict} box");
+        append_audit(&tx, by, AuditAction::BoxEmptied, &object, &format!("{before} cubes"), "empty").map_err(e)?;
+        tx.commit().map_err(e)
     }
 }

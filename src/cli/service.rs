@@ -1,0 +1,107 @@
+//! `service`: the unattended station headless, as systemd runs it (`assets/cubeqc.service`): the
+//! station of the configuration (hardware, or the simulated station) in automatic mode until the
+//! input box is done. Events go to standard output (the journal). SIGTERM stops it cleanly: no
+//! more loading, the cubes on the carousel are finished (or, when the station is faulted, flagged
+//! for reinspection), the run ended, exit 0. A fault waits for a person: it is recorded and the
+//! notify command called; `systemctl restart cubeqc` after the cause is fixed carries on where the
+//! record says.
+
+use super::*;
+use crate::station::{Command as StationCommand, Event, Mode};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct ServiceArgs {
+    /// The station configuration.
+    #[arg(long, default_value = "config/station.toml")]
+    pub config: PathBuf,
+    /// Results database (default: storage.database of the configuration).
+    #[arg(long)]
+    pub db: Option<PathBuf>,
+    /// Folder for archived images (default: storage.images).
+    #[arg(long)]
+    pub images: Option<PathBuf>,
+    /// How long SIGTERM waits for the carousel to be finished before the rest is flagged.
+    #[arg(long, default_value_t = 90)]
+    pub finish_s: u64,
+}
+
+pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
+    let mut cfg = station_config(&a.config)?;
+    if let Some(i) = a.images {
+        cfg.storage.images = i;
+    }
+    anyhow::ensure!(
+        cfg.loader.enabled,
+        "{}: the service runs the unattended station: set [loader] enabled = true (and [robot])",
+        a.config.display()
+    );
+    let db = a.db.unwrap_or_else(|| cfg.storage.database.clone());
+    let term = Arc::new(AtomicBool::new(false));
+    for signal in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+        signal_hook::flag::register(signal, term.clone()).context("installing the SIGTERM handler")?;
+    }
+    let sim = crate::sim::station::SimOptions { cubes: None, db: Some(db.clone()) };
+    let (devices, _world) = crate::sim::station::open_devices(&cfg, &sim)?;
+    let station = crate::station::controller::spawn(cfg.clone(), devices, &db)?;
+    println!(
+        "cubeqc {} service: station {}, database {}, {}",
+        crate::VERSION,
+        cfg.station.name,
+        db.display(),
+        if cfg.simulate { "simulated devices" } else { "hardware" }
+    );
+    station.send(StationCommand::Automatic(true));
+    let mut finishing_since: Option<Instant> = None;
+    let mut faulted = false;
+    let counts = loop {
+        if term.load(Ordering::SeqCst) && finishing_since.is_none() {
+            println!("SIGTERM: no more loading; finishing the cubes on the carousel");
+            finishing_since = Some(Instant::now());
+            if faulted {
+                station.send(StationCommand::Stop);
+            } else {
+                station.send(StationCommand::Automatic(false));
+            }
+        }
+        if finishing_since.is_some_and(|t| t.elapsed() > Duration::from_secs(a.finish_s)) {
+            println!("the carousel was not finished in {} s: the rest is flagged for reinspection", a.finish_s);
+            station.send(StationCommand::Stop);
+            finishing_since = Some(Instant::now() + Duration::from_secs(3600));
+        }
+        let Ok(ev) = station.events.recv_timeout(Duration::from_millis(200)) else { continue };
+        match ev {
+            Event::CubeSorted { label, destination } => println!("{label} → {destination}"),
+            Event::CubeFlagged { label, note } => println!("{label} flagged: {note}"),
+            Event::Fault { cycle, kind, text, .. } => {
+                faulted = true;
+                println!(
+                    "fault at cycle {cycle}: {kind}: {text} (waiting for a person: fix it, then restart the service)"
+                );
+            }
+            Event::Status { mode: Mode::Faulted { .. }, .. } => faulted = true,
+            // The log line says why.
+            Event::Automatic { on: false, .. } => station.send(StationCommand::Stop),
+            Event::InputBox { id, counts, .. } if counts.to_go == 0 => println!("{}", counts.line(&id)),
+            Event::Notified { kind, outcome, .. } => println!("notify ({kind}): {outcome}"),
+            Event::LoaderCubeQuestion { position } => println!(
+                "the loading arm was taking the cube at {position}: answer where it is in the window, then restart"
+            ),
+            Event::Log { text } => println!("{text}"),
+            Event::Stopped { run, counts } => break (run, counts),
+            _ => {}
+        }
+    };
+    station.join();
+    let (run, counts) = counts;
+    match counts {
+        Some(c) => println!(
+            "run {run}: {} cubes, {} acceptable, {} reinspect, {} defective, {} unaccounted",
+            c.cubes, c.acceptable, c.reinspect, c.defective, c.unaccounted
+        ),
+        None => println!("run {run} ended; its database could not count its cubes"),
+    }
+    Ok(ExitCode::SUCCESS)
+}
