@@ -228,6 +228,13 @@ fn the_reference_cube_is_checked_periodically_and_a_drift_stops_the_station() {
     let checks: Vec<String> = std::fs::read_to_string(&log).unwrap().lines().skip(1).map(String::from).collect();
     assert!(checks.len() >= 4, "{checks:#?}");
     assert!(checks.iter().all(|c| c.ends_with(",false")), "no drift on the simulated station: {checks:#?}");
+    // Every face of the reference cube within the 3 µm limit of its calibrated values (the
+    // calibration's 0.4 µm reproducibility, plus the cube's placement): each face compared with its
+    // own die label, whatever way it lies.
+    for c in &checks {
+        let max_abs_um: f64 = c.split(',').nth(7).unwrap().parse().unwrap();
+        assert!(max_abs_um < 3.0, "{c}");
+    }
     // Never production: no row, no slot, no box.
     let d = Database::open_read_only(&db).unwrap();
     let cubes = d.cubes(None).unwrap();

@@ -98,6 +98,10 @@ pub trait Loader: Send {
     fn skip(&mut self, _accounted: &[crate::station::input_box::InputPosition]) {}
     /// A new input box was put in: every position is to go again.
     fn new_box(&mut self, _id: &str, _shape: crate::station::input_box::BoxShape) {}
+    /// A connection of its own for EMERGENCY STOP, when the loader is an arm.
+    fn emergency_connection(&self) -> Option<Result<crate::hardware::xarm::XArm, crate::hardware::xarm::ArmError>> {
+        None
+    }
     /// After a fault: clear the loader's error and make it ready again.
     fn recover(&mut self) -> Result<(), String> {
         Ok(())

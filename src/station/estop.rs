@@ -22,6 +22,9 @@ pub struct EstopReport {
     pub arm_stopped_ms: Option<f64>,
     /// Why the arm could not be confirmed stopped (its connection is down, …).
     pub arm_error: Option<String>,
+    /// The same for the loading arm (unattended station).
+    pub loader_stopped_ms: Option<f64>,
+    pub loader_error: Option<String>,
     /// Time from the press until everything above was done.
     pub total_ms: f64,
 }
@@ -30,10 +33,15 @@ impl EstopReport {
     /// `emergency stop: board stopped, arm stopped in N ms`.
     pub fn line(&self) -> String {
         let board = if self.board_stopped { "board stopped" } else { "board not reached" };
+        let loader = match (&self.loader_stopped_ms, &self.loader_error) {
+            (Some(ms), _) => format!(", loading arm stopped in {ms:.2} ms"),
+            (None, Some(e)) => format!(", loading arm NOT confirmed stopped: {e}"),
+            (None, None) => String::new(),
+        };
         match (&self.arm_stopped_ms, &self.arm_error) {
-            (Some(ms), _) => format!("emergency stop: {board}, arm stopped in {ms:.2} ms"),
-            (None, Some(e)) => format!("emergency stop: {board}, arm NOT confirmed stopped: {e}"),
-            (None, None) => format!("emergency stop: {board} (no arm)"),
+            (Some(ms), _) => format!("emergency stop: {board}, arm stopped in {ms:.2} ms{loader}"),
+            (None, Some(e)) => format!("emergency stop: {board}, arm NOT confirmed stopped: {e}{loader}"),
+            (None, None) => format!("emergency stop: {board} (no arm){loader}"),
         }
     }
 }
@@ -43,33 +51,38 @@ impl EstopReport {
 pub struct EmergencyStop {
     pub(super) board_abort: Arc<AtomicBool>,
     pub(super) arm: Option<Arc<Mutex<XArm>>>,
+    /// The loading arm's own emergency-stop connection (unattended station).
+    pub(super) loader_arm: Option<Arc<Mutex<XArm>>>,
     pub(super) commands: Sender<Command>,
+}
+
+/// Stops one arm on its emergency connection (connecting again when the link was lost); the time
+/// from `t0` to its confirmation, or why it could not be confirmed.
+fn stop_arm(arm: &Mutex<XArm>, t0: Instant) -> (Option<f64>, Option<String>) {
+    let mut a = arm.lock().unwrap_or_else(|p| p.into_inner());
+    let mut r = a.stop_now();
+    if matches!(r, Err(crate::hardware::xarm::ArmError::Io(_) | crate::hardware::xarm::ArmError::Timeout { .. })) {
+        // Its connection was lost (a dropped link): connect again and stop.
+        r = a.reconnect().and_then(|_| a.stop_now());
+    }
+    match r {
+        Ok(_) => (Some(t0.elapsed().as_secs_f64() * 1000.0), None),
+        Err(e) => (None, Some(e.to_string())),
+    }
 }
 
 impl EmergencyStop {
     pub fn press(&self) -> EstopReport {
         let t0 = Instant::now();
         self.board_abort.store(true, Ordering::SeqCst);
-        let (mut arm_stopped_ms, mut arm_error) = (None, None);
-        if let Some(arm) = &self.arm {
-            let mut a = arm.lock().unwrap_or_else(|p| p.into_inner());
-            let mut r = a.stop_now();
-            if matches!(
-                r,
-                Err(crate::hardware::xarm::ArmError::Io(_) | crate::hardware::xarm::ArmError::Timeout { .. })
-            ) {
-                // Its connection was lost (a dropped link): connect again and stop.
-                r = a.reconnect().and_then(|_| a.stop_now());
-            }
-            match r {
-                Ok(_) => arm_stopped_ms = Some(t0.elapsed().as_secs_f64() * 1000.0),
-                Err(e) => arm_error = Some(e.to_string()),
-            }
-        }
+        let (arm_stopped_ms, arm_error) = self.arm.as_deref().map(|a| stop_arm(a, t0)).unwrap_or_default();
+        let (loader_stopped_ms, loader_error) = self.loader_arm.as_deref().map(|a| stop_arm(a, t0)).unwrap_or_default();
         let report = EstopReport {
             board_stopped: true,
             arm_stopped_ms,
             arm_error,
+            loader_stopped_ms,
+            loader_error,
             total_ms: t0.elapsed().as_secs_f64() * 1000.0,
         };
         let _ = self.commands.send(Command::EmergencyStop(report.clone()));

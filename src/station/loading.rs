@@ -169,6 +169,10 @@ impl Loader for ArmLoader {
         self.done.clear();
     }
 
+    fn emergency_connection(&self) -> Option<Result<XArm, ArmError>> {
+        Some(self.arm.second_connection())
+    }
+
     fn recover(&mut self) -> Result<(), String> {
         let mut r = self.arm.clean_error().and_then(|_| self.arm.enable());
         if matches!(r, Err(ArmError::Io(_) | ArmError::Timeout { .. })) {

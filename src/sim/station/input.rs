@@ -125,9 +125,10 @@ impl World {
 
     /// The loading arm let go at `pose`: onto the load platform, back into the nest, or the floor.
     pub fn loader_released(&mut self, pose: [f32; 6]) {
-        let Some(c) = self.loader.held.take() else { return };
+        let Some(mut c) = self.loader.held.take() else { return };
         let Some(input) = self.loader.input.as_ref() else { return };
         if near(pose, input.cfg.place_pose) {
+            c.rolled = None; // a new trip past the imaging points
             let platform = self.platform_at(LOAD_POSITION);
             self.loader.just_loaded = Some(c.spec.id.clone());
             self.sampled.insert(c.spec.id.clone(), (c.index, c.spec.clone()));
@@ -181,7 +182,7 @@ pub(super) fn start_loading_arm(
         // The reference cube in the nest is the calibration campaign's reference cube.
         let spec = crate::calibration::campaign::reference_cube(reference_seed(cfg), &w.cfg);
         let mut rng = ChaCha8Rng::seed_from_u64(mix_seed(&[cfg.sim.seed, 0x4EF]));
-        let views = place_cube(1, &mut rng);
+        let views = nest_pose_views(&mut rng);
         w.loader.reference = Some(SimCube { index: REFERENCE_INDEX, pass: 0, spec, views, rolled: None });
     }
     let (w0, w1, w2, w3) = (world.clone(), world.clone(), world.clone(), world.clone());
@@ -213,4 +214,18 @@ fn reference_seed(cfg: &StationConfig) -> u64 {
         .and_then(|c| c.reference_cube)
         .and_then(|r| r.cube_id.strip_prefix("ref").and_then(|s| s.parse().ok()))
         .unwrap_or(1)
+}
+
+/// How the reference cube lies in its nest, and so on the platform: its die label `f` toward the
+/// camera the station labels `f` (faces 1‥3 to cameras 1‥3 at point 1; after the roll 6, 5, 4 to
+/// cameras 4, 5, 6), each face turned as it happened to be put in the nest.
+fn nest_pose_views(rng: &mut ChaCha8Rng) -> [View; 6] {
+    let mut views = [View { camera: 0, platform: 1, orientation: 0 }; 6];
+    for f in 1..=3u8 {
+        views[f as usize - 1] = View { camera: f as usize, platform: 1, orientation: rng.random_range(0..4) };
+        let opposite = 7 - f;
+        views[opposite as usize - 1] =
+            View { camera: f as usize + 3, platform: 1, orientation: rng.random_range(0..4) };
+    }
+    views
 }

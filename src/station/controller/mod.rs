@@ -56,6 +56,8 @@ pub enum StationError {
     Lease(#[from] crate::station::lease::LeaseError),
     #[error("robot arm: cannot open the emergency-stop connection: {0}")]
     Arm(#[from] crate::hardware::xarm::ArmError),
+    #[error("loading arm: cannot open the emergency-stop connection: {0}")]
+    LoaderArm(crate::hardware::xarm::ArmError),
     #[error("cannot start the controller thread: {0}")]
     Thread(std::io::Error),
 }
@@ -163,7 +165,16 @@ pub fn spawn_with_waker(
         Some(a) => Some(Arc::new(Mutex::new(a.second_connection()?))),
         None => None,
     };
-    let estop = EmergencyStop { board_abort: board_abort.clone(), arm: arm_stop, commands: cmd_tx.clone() };
+    let loader_stop = match devices.loader.emergency_connection() {
+        Some(c) => Some(Arc::new(Mutex::new(c.map_err(StationError::LoaderArm)?))),
+        None => None,
+    };
+    let estop = EmergencyStop {
+        board_abort: board_abort.clone(),
+        arm: arm_stop,
+        loader_arm: loader_stop,
+        commands: cmd_tx.clone(),
+    };
     let controller = Controller {
         cfg,
         analysis,
