@@ -114,7 +114,7 @@ case "${1:-}" in
       cargo install --quiet --locked cargo-deb
     fi
     log "building the Debian package (release build, stripped)"
-    cargo deb
+    cargo deb --strip
     ;;
   *) echo "usage: bash setup.sh [start|test|package]" >&2; exit 2 ;;
 esac
