@@ -36,6 +36,22 @@ fn numbers(stdout: &str, prefix: &str) -> Vec<usize> {
     line.split([' ', ',', ':']).filter_map(|w| w.parse().ok()).collect()
 }
 
+/// Waits until the record has `n` picked positions of box B1 (the run is under way).
+fn wait_picked(db: &Path, n: usize) {
+    let deadline = Instant::now() + Duration::from_secs(300);
+    loop {
+        let picked = Database::open_read_only(db)
+            .and_then(|d| d.input_positions("B1"))
+            .map(|rows| rows.iter().filter(|r| r.state == PositionState::Picked).count())
+            .unwrap_or(0);
+        if picked >= n {
+            return;
+        }
+        assert!(Instant::now() < deadline, "the run did not get going");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
 /// Every position of the box is in the record once, every picked one names a cube of its own, and
 /// every cube loaded from the box is sorted or flagged.
 fn check_box(db: &Path, positions: usize) -> (usize, usize, usize) {
@@ -95,18 +111,7 @@ fn kill_minus_nine_and_a_restart_finish_the_box_with_no_position_twice() {
     let db = dir.path().join("k.sqlite");
     let args = ["--input-box", "4x3x2", "--empty", "0.05"];
     let mut child = unattended(&db, &args).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
-    let deadline = Instant::now() + Duration::from_secs(300);
-    loop {
-        std::thread::sleep(Duration::from_millis(200));
-        let picked = Database::open_read_only(&db)
-            .and_then(|d| d.input_positions("B1"))
-            .map(|rows| rows.iter().filter(|r| r.state == PositionState::Picked).count())
-            .unwrap_or(0);
-        if picked >= 7 {
-            break;
-        }
-        assert!(Instant::now() < deadline, "the run did not get going");
-    }
+    wait_picked(&db, 7);
     child.kill().unwrap(); // SIGKILL, mid-run
     child.wait().unwrap();
     let mid = cubeqc().args(["input", "status", "--db"]).arg(&db).output().unwrap();
@@ -293,18 +298,7 @@ fn the_service_stops_cleanly_on_sigterm_with_nothing_left_on_the_carousel() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    let deadline = Instant::now() + Duration::from_secs(300);
-    loop {
-        std::thread::sleep(Duration::from_millis(200));
-        let picked = Database::open_read_only(&db)
-            .and_then(|d| d.input_positions("B1"))
-            .map(|rows| rows.iter().filter(|r| r.state == PositionState::Picked).count())
-            .unwrap_or(0);
-        if picked >= 5 {
-            break;
-        }
-        assert!(Instant::now() < deadline, "the service did not get going");
-    }
+    wait_picked(&db, 5);
     let term = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
     assert!(term.success());
     let t = Instant::now();
@@ -333,15 +327,7 @@ fn a_position_left_being_picked_is_resolved_by_the_operators_answer() {
     let db = dir.path().join("q.sqlite");
     let args = ["--input-box", "6x1x1"];
     let mut child = unattended(&db, &args).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
-    let deadline = Instant::now() + Duration::from_secs(300);
-    while Database::open_read_only(&db)
-        .and_then(|d| d.input_positions("B1"))
-        .map(|rows| rows.iter().filter(|r| r.state == PositionState::Picked).count() < 2)
-        .unwrap_or(true)
-    {
-        assert!(Instant::now() < deadline, "the run did not get going");
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    wait_picked(&db, 2);
     child.kill().unwrap();
     child.wait().unwrap();
     // What a crash between the write-ahead and the grip leaves: the last position not yet

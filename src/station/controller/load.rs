@@ -2,6 +2,7 @@
 //! put back for its second look, recorded at once.
 
 use super::*;
+use crate::station::db::NewCube;
 use crate::station::input_box::{BoxShape, InputPosition, PositionState};
 use crate::station::record::AuditAction;
 use crate::station::LoaderCube;
@@ -113,7 +114,9 @@ impl Controller {
         let label = cube_label(self.run, seq);
         let inserted = match (l.position, self.dev.loader.input_box()) {
             (Some(p), Some((box_id, _))) => {
-                self.db.insert_cube_from(self.run, seq, &label, platform, l.tag.as_deref(), l.truth, (&box_id, p))
+                let cube =
+                    NewCube { run: self.run, seq, label: &label, platform, tag: l.tag.as_deref(), truth: l.truth };
+                self.db.insert_cube_from(&cube, (&box_id, p))
             }
             _ => self.db.insert_cube(self.run, seq, &label, platform, l.tag.as_deref(), l.truth),
         };

@@ -153,22 +153,12 @@ impl Database {
 
     /// A cube loaded from an input position: its row and the position's `picked` in one
     /// transaction, so that a crash leaves both or neither.
-    #[allow(clippy::too_many_arguments)]
-    pub fn insert_cube_from(
-        &mut self,
-        run: i64,
-        seq: u64,
-        label: &str,
-        platform: usize,
-        tag: Option<&str>,
-        truth: Option<Verdict>,
-        from: (&str, InputPosition),
-    ) -> Result<i64, DbError> {
+    pub fn insert_cube_from(&mut self, cube: &NewCube, from: (&str, InputPosition)) -> Result<i64, DbError> {
         let path = self.path.clone();
         let e = |source| DbError::Sql { path: path.clone(), source };
         let tx = self.conn.transaction().map_err(e)?;
         let now = now_utc();
-        let id = super::runs::insert_cube_row(&tx, run, seq, label, platform, tag, truth).map_err(e)?;
+        let id = super::runs::insert_cube_row(&tx, cube).map_err(e)?;
         let (b, p) = from;
         tx.execute(
             "INSERT INTO input_positions (box, layer, row, col, state, cube_id, note, utc)

@@ -33,7 +33,7 @@ pub use decisions::{QueueRow, SecondLook};
 pub use faces::{FaceRow, StoredFace};
 pub use input::{InputBoxRow, PositionRow};
 pub use migrations::REPLICATED_TABLES;
-pub use runs::{Classification, CubeRow, RunCounts, RunRow};
+pub use runs::{Classification, CubeRow, NewCube, RunCounts, RunRow};
 
 use super::access::{self, Actor};
 use super::lease::Lease;

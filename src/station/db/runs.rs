@@ -139,7 +139,7 @@ impl Database {
         tag: Option<&str>,
         truth: Option<Verdict>,
     ) -> Result<i64, DbError> {
-        insert_cube_row(&self.conn, run, seq, label, platform, tag, truth).map_err(self.err())
+        insert_cube_row(&self.conn, &NewCube { run, seq, label, platform, tag, truth }).map_err(self.err())
     }
 
     /// Commits a cube's faces and verdict in one transaction (before its valve moves).
@@ -356,20 +356,25 @@ impl Database {
     }
 }
 
+/// A cube put on the carousel, as its row is written.
+#[derive(Clone, Copy, Debug)]
+pub struct NewCube<'a> {
+    pub run: i64,
+    pub seq: u64,
+    pub label: &'a str,
+    pub platform: usize,
+    /// The physical cube's identifier when the loader knows one.
+    pub tag: Option<&'a str>,
+    /// The true verdict (simulation only).
+    pub truth: Option<Verdict>,
+}
+
 /// The row of a cube put on the carousel (on the connection or inside a transaction); its id.
-pub(super) fn insert_cube_row(
-    conn: &Connection,
-    run: i64,
-    seq: u64,
-    label: &str,
-    platform: usize,
-    tag: Option<&str>,
-    truth: Option<Verdict>,
-) -> rusqlite::Result<i64> {
+pub(super) fn insert_cube_row(conn: &Connection, c: &NewCube) -> rusqlite::Result<i64> {
     conn.execute(
         "INSERT INTO cubes (run_id, seq, label, platform, tag, truth_verdict, state, loaded_utc)
          VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)",
-        params![run, seq as i64, label, platform as i64, tag, truth, CubeState::OnCarousel, now_utc()],
+        params![c.run, c.seq as i64, c.label, c.platform as i64, c.tag, c.truth, CubeState::OnCarousel, now_utc()],
     )?;
     Ok(conn.last_insert_rowid())
 }
