@@ -109,6 +109,18 @@ pub fn unattended_ui(ui: &mut egui::Ui, v: &View, s: &mut UnattendedState, out: 
             };
         }
     });
+    if v.cfg.robot.box_capacity > 0 {
+        ui.horizontal(|ui| {
+            for verdict in [Verdict::Reinspect, Verdict::Defective] {
+                if ui.button(format!("Emptied the {verdict} box")).clicked() {
+                    match v.session.refuse(Role::Lead, "Emptying a box") {
+                        Some(why) => s.message = Some(why),
+                        None => out.station(Command::EmptyBox { verdict, by: v.session.actor.clone() }),
+                    }
+                }
+            }
+        });
+    }
     for (slot, why) in &v.link.blocked_slots {
         ui.horizontal(|ui| {
             ui.label(RichText::new(format!("slot {slot} blocked: {why}")).color(verdict_colour(Verdict::Reinspect)));
