@@ -104,6 +104,22 @@ pub struct BoxCounts {
 }
 
 impl BoxCounts {
+    /// The counts of a box of `shape` whose recorded positions have these states (a position being
+    /// picked counts as to go).
+    pub fn of(shape: BoxShape, states: impl IntoIterator<Item = PositionState>) -> Self {
+        let mut c = BoxCounts::default();
+        for s in states {
+            match s {
+                PositionState::Picked => c.picked += 1,
+                PositionState::Empty => c.empty += 1,
+                PositionState::Failed => c.failed += 1,
+                PositionState::Picking => {}
+            }
+        }
+        c.to_go = shape.len().saturating_sub(c.picked + c.empty + c.failed);
+        c
+    }
+
     /// `input box B: P picked, E empty, F failed, R to go`.
     pub fn line(&self, id: &str) -> String {
         format!(
@@ -158,6 +174,14 @@ mod tests {
         }
         assert!("gone".parse::<PositionState>().is_err());
         assert!(!PositionState::Picking.is_final() && PositionState::Empty.is_final());
+        // 96 positions, of which 3 picked, 1 empty, 1 failed and 1 being picked: 91 to go.
+        let states = [PositionState::Picked; 3].into_iter().chain([
+            PositionState::Empty,
+            PositionState::Failed,
+            PositionState::Picking,
+        ]);
+        let shape: BoxShape = "8x6x2".parse().unwrap();
+        assert_eq!(BoxCounts::of(shape, states), BoxCounts { picked: 3, empty: 1, failed: 1, to_go: 91 });
         let c = BoxCounts { picked: 90, empty: 5, failed: 1, to_go: 0 };
         assert_eq!(c.line("B1"), "input box B1: 90 picked, 5 empty, 1 failed, 0 to go");
     }

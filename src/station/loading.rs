@@ -113,6 +113,12 @@ impl ArmLoader {
         Ok(())
     }
 
+    /// The first position not accounted for, with its picking index.
+    fn next(&self) -> Option<(usize, InputPosition)> {
+        let i = (0..self.shape.len()).find(|i| !self.done.contains(i))?;
+        Some((i, self.shape.position(i)?))
+    }
+
     fn load_position(&mut self, i: usize, p: InputPosition) -> Result<LoadAttempt, LoadError> {
         let outcome =
             |state, note: &str| LoadAttempt::Skipped(PositionOutcome { position: p, state, note: note.to_string() });
@@ -131,11 +137,7 @@ impl ArmLoader {
 
 impl Loader for ArmLoader {
     fn load(&mut self, _platform: usize) -> LoadAttempt {
-        let Some((i, p)) =
-            (0..self.shape.len()).find(|i| !self.done.contains(i)).and_then(|i| Some((i, self.shape.position(i)?)))
-        else {
-            return LoadAttempt::Done;
-        };
+        let Some((i, p)) = self.next() else { return LoadAttempt::Done };
         self.load_position(i, p).unwrap_or_else(|e| LoadAttempt::Failed(e.to_string()))
     }
 
@@ -156,7 +158,7 @@ impl Loader for ArmLoader {
     }
 
     fn next_position(&self) -> Option<InputPosition> {
-        (0..self.shape.len()).find(|i| !self.done.contains(i)).and_then(|i| self.shape.position(i))
+        self.next().map(|(_, p)| p)
     }
 
     fn skip(&mut self, accounted: &[InputPosition]) {

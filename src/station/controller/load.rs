@@ -3,7 +3,7 @@
 
 use super::*;
 use crate::station::db::NewCube;
-use crate::station::input_box::{BoxShape, InputPosition, PositionState};
+use crate::station::input_box::{BoxCounts, BoxShape, InputPosition, PositionState};
 use crate::station::record::AuditAction;
 use crate::station::LoaderCube;
 
@@ -103,10 +103,7 @@ impl Controller {
                 remeasures: None,
                 reference: true,
             };
-            let occupant = Occupant { cube, point1: Vec::new(), frames: Vec::new(), planned: None };
-            if !self.carousel.put(LOAD_POSITION, occupant) {
-                return Err(self.stop(FaultKind::Carousel, "load platform already occupied", true));
-            }
+            self.onto_load_platform(cube)?;
             self.log("reference", &format!("{label}: the reference cube is on the carousel for its check"));
             return Ok(());
         }
@@ -138,17 +135,22 @@ impl Controller {
                 if l.position.is_some() {
                     self.send_input_counts();
                 }
-                let occupant = Occupant { cube, point1: Vec::new(), frames: Vec::new(), planned: None };
-                if !self.carousel.put(LOAD_POSITION, occupant) {
-                    return Err(self.stop(FaultKind::Carousel, "load platform already occupied", true));
-                }
-                Ok(())
+                self.onto_load_platform(cube)
             }
             Err(e) => {
                 self.load.pending = Some((l, remeasures));
                 Err(self.db_stop(e, true))
             }
         }
+    }
+
+    /// The carousel model takes the cube just put on the load platform.
+    fn onto_load_platform(&mut self, cube: CubeRef) -> Step<()> {
+        let occupant = Occupant { cube, point1: Vec::new(), frames: Vec::new(), planned: None };
+        if !self.carousel.put(LOAD_POSITION, occupant) {
+            return Err(self.stop(FaultKind::Carousel, "load platform already occupied", true));
+        }
+        Ok(())
     }
 
     /// The loader's next cube, recording every position of the input box it passes: `picking`
@@ -224,9 +226,9 @@ impl Controller {
     /// The input box's counts to the clients.
     pub(super) fn send_input_counts(&self) {
         let Some((b, shape)) = self.dev.loader.input_box() else { return };
-        let read = self.db.input_counts(&b, shape).and_then(|c| Ok((c, self.db.input_positions(&b)?)));
-        match read {
-            Ok((counts, rows)) => {
+        match self.db.input_positions(&b) {
+            Ok(rows) => {
+                let counts = BoxCounts::of(shape, rows.iter().map(|r| r.state));
                 let mut states = vec![None; shape.len()];
                 for r in rows {
                     if let Some(i) = shape.index(r.position) {

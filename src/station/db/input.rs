@@ -46,42 +46,7 @@ impl Database {
     /// Makes `id` the box in use: a box of that id already recorded is resumed (its shape must be
     /// the same), otherwise it is added. Returns the box.
     pub fn use_input_box(&self, id: &str, shape: BoxShape) -> Result<InputBoxRow, DbError> {
-        let known: Option<(u32, u32, u32)> = self
-            .conn
-            .query_row("SELECT columns, rows, layers FROM input_boxes WHERE id = ?1", [id], |r| {
-                Ok((r.get(0)?, r.get(1)?, r.get(2)?))
-            })
-            .optional()
-            .map_err(self.err())?;
-        match known {
-            Some((c, r, l)) if (c, r, l) != (shape.columns, shape.rows, shape.layers) => {
-                return Err(DbError::InputBox {
-                    path: self.path.clone(),
-                    message: format!(
-                        "input box {id} is recorded as {c}x{r}x{l}, not {shape}: give a new box a new name (loader.box_id)"
-                    ),
-                })
-            }
-            Some(_) => {
-                self.conn
-                    .execute("UPDATE input_boxes SET replaced_utc = NULL WHERE id = ?1", [id])
-                    .map_err(self.err())?;
-            }
-            None => {
-                self.conn
-                    .execute(
-                        "INSERT INTO input_boxes (id, columns, rows, layers, created_utc) VALUES (?1, ?2, ?3, ?4, ?5)",
-                        params![id, shape.columns, shape.rows, shape.layers, now_utc()],
-                    )
-                    .map_err(self.err())?;
-            }
-        }
-        self.conn
-            .execute(
-                "UPDATE input_boxes SET replaced_utc = ?2 WHERE id <> ?1 AND replaced_utc IS NULL",
-                params![id, now_utc()],
-            )
-            .map_err(self.err())?;
+        switch_box(&self.conn, &self.path, id, shape)?;
         self.input_box()?
             .ok_or_else(|| DbError::NoSuchCube { path: self.path.clone(), what: format!("input box {id}") })
     }
@@ -89,14 +54,14 @@ impl Database {
     /// A lead put in a new box (audited in the same transaction).
     pub fn replace_input_box(&mut self, by: &Actor, id: &str, shape: BoxShape) -> Result<InputBoxRow, DbError> {
         let before = self.input_box()?.map(|b| format!("{} {}", b.id, b.shape)).unwrap_or_default();
-        let row = self.use_input_box(id, shape)?;
         let path = self.path.clone();
         let e = |source| DbError::Sql { path: path.clone(), source };
         let tx = self.conn.transaction().map_err(e)?;
+        switch_box(&tx, &path, id, shape)?;
         append_audit(&tx, by, AuditAction::InputBoxReplaced, "input box", &before, &format!("{id} {shape}"))
             .map_err(e)?;
         tx.commit().map_err(e)?;
-        Ok(row)
+        self.input_box()?.ok_or_else(|| DbError::NoSuchCube { path, what: format!("input box {id}") })
     }
 
     /// Every recorded position of a box.
@@ -174,17 +139,7 @@ impl Database {
     /// The counts of a box: picked, empty, failed, and to go (a position being picked counts as
     /// to go).
     pub fn input_counts(&self, box_id: &str, shape: BoxShape) -> Result<BoxCounts, DbError> {
-        let mut c = BoxCounts::default();
-        for r in self.input_positions(box_id)? {
-            match r.state {
-                PositionState::Picked => c.picked += 1,
-                PositionState::Empty => c.empty += 1,
-                PositionState::Failed => c.failed += 1,
-                PositionState::Picking => {}
-            }
-        }
-        c.to_go = shape.len().saturating_sub(c.picked + c.empty + c.failed);
-        Ok(c)
+        Ok(BoxCounts::of(shape, self.input_positions(box_id)?.into_iter().map(|r| r.state)))
     }
 
     /// The input position a cube came from.
@@ -199,4 +154,40 @@ impl Database {
             .optional()
             .map_err(self.err())
     }
+}
+
+/// Makes `id` the box in use on `conn` (the connection, or inside a transaction): a box of that id
+/// already recorded is resumed (its shape must be the same), otherwise it is added; every other box
+/// is marked replaced.
+fn switch_box(conn: &Connection, path: &str, id: &str, shape: BoxShape) -> Result<(), DbError> {
+    let e = |source| DbError::Sql { path: path.to_string(), source };
+    let known: Option<(u32, u32, u32)> = conn
+        .query_row("SELECT columns, rows, layers FROM input_boxes WHERE id = ?1", [id], |r| {
+            Ok((r.get(0)?, r.get(1)?, r.get(2)?))
+        })
+        .optional()
+        .map_err(e)?;
+    match known {
+        Some((c, r, l)) if (c, r, l) != (shape.columns, shape.rows, shape.layers) => {
+            return Err(DbError::InputBox {
+                path: path.to_string(),
+                message: format!(
+                    "input box {id} is recorded as {c}x{r}x{l}, not {shape}: give a new box a new name (loader.box_id)"
+                ),
+            })
+        }
+        Some(_) => conn.execute("UPDATE input_boxes SET replaced_utc = NULL WHERE id = ?1", [id]).map_err(e)?,
+        None => conn
+            .execute(
+                "INSERT INTO input_boxes (id, columns, rows, layers, created_utc) VALUES (?1, ?2, ?3, ?4, ?5)",
+                params![id, shape.columns, shape.rows, shape.layers, now_utc()],
+            )
+            .map_err(e)?,
+    };
+    conn.execute(
+        "UPDATE input_boxes SET replaced_utc = ?2 WHERE id <> ?1 AND replaced_utc IS NULL",
+        params![id, now_utc()],
+    )
+    .map_err(e)?;
+    Ok(())
 }
