@@ -316,3 +316,38 @@ fn changes_are_numbered_in_commit_order_and_batches_are_complete_up_to_their_mar
     let e = db.claim_station("st2").unwrap_err().to_string();
     assert!(e.contains("belongs to station st1, not st2"), "{e}");
 }
+
+/// A database of the release before the unattended station (schema 8) with a sorted cube in a slot:
+/// migration 9 keeps the cube and the slot count, and the input box and blocked slots work on it.
+#[test]
+fn a_version_8_database_gains_the_input_box_and_keeps_its_cubes_and_slots() {
+    use crate::station::input_box::{BoxShape, InputPosition};
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("v8.sqlite");
+    {
+        let conn = database_at_version(&path, 8);
+        conn.execute_batch(
+            "INSERT INTO runs (id, started_utc, ended_utc, status, mode, software, config)
+               VALUES (1, 't', 't', 'ended', 'simulated', 'cubeqc 0.1.0', '{}');
+             INSERT INTO cubes (id, run_id, seq, label, platform, state, verdict, no_roll, destination, loaded_utc, sorted_utc)
+               VALUES (1, 1, 1, '1-00001', 1, 'sorted', 'acceptable', 0, 'slot 7', 't', 't');
+             INSERT INTO slots (category, count) VALUES (7, 1);",
+        )
+        .unwrap();
+    }
+    let mut db = Database::open(&path).unwrap();
+    assert_eq!(db.schema_version().unwrap(), 9);
+    assert_eq!(db.cubes(None).unwrap().len(), 1);
+    assert_eq!(db.slot_counts().unwrap()[6], 1);
+    assert_eq!(db.input_box().unwrap(), None);
+    let shape: BoxShape = "2x1x1".parse().unwrap();
+    db.use_input_box("B1", shape).unwrap();
+    let run = db.start_run("simulated", "{}", "test").unwrap();
+    let cube = NewCube { run, seq: 1, label: "2-00001", platform: 1, tag: None, truth: None };
+    db.insert_cube_from(&cube, ("B1", InputPosition { layer: 0, row: 0, column: 0 })).unwrap();
+    let c = db.input_counts("B1", shape).unwrap();
+    assert_eq!((c.picked, c.to_go), (1, 1));
+    db.block_slot(7, "jammed").unwrap();
+    assert_eq!(db.blocked_slots().unwrap(), vec![(7, "jammed".to_string())]);
+    assert_eq!(db.slot_counts().unwrap()[6], 1, "blocking keeps the count");
+}
