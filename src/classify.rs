@@ -1,5 +1,5 @@
 //! Cube verdicts from face measurements: the paper's criteria (§3.8), the reinspection rule (§5.2) and
-//! the 48 categories of the robot sorting (§6.1). Pure functions over [`FaceRecord`]s.
+//! the categories of the robot sorting (§6.1; 48 with the paper's quadrants). Pure functions over [`FaceRecord`]s.
 //!
 //! Face frame of a measured face: `(u, v)` are the hole's distances from the two edges it is near,
 //! independent of how the face lay on the platform: for orientations 0 and 2 `u = x_hole`,
@@ -36,13 +36,172 @@ pub struct BumpCriteria {
     pub defect: f64,
 }
 
+/// The robot categories (§6.1): the Z hole's axis (3) × the X face's hole group × the Y face's hole
+/// group. A face's group is the cell of its hole's `(u, v)` among the cuts along `u` and along `v`:
+/// `n` cuts along an axis give `n + 1` groups there. One cut on each axis (the paper's quadrants)
+/// gives 4 groups per face and 3 × 4 × 4 = 48 categories; two cuts give 9 per face and 243.
+///
+/// Categories are numbered `axis × (Gx·Gy) + gx × Gy + gy + 1` with `Gx`, `Gy` the groups per
+/// face and `gx = iu × (cuts_v + 1) + iv` the group of the X face's hole (the same for `gy`); the
+/// slot of the robot's box a category goes to has the same number. At most 255 categories.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
+#[serde(try_from = "CategoryCutsFile")]
 pub struct CategoryCuts {
-    /// (u, v) cuts of the X face's hole and of the Y face's hole.
-    pub x_face_cuts_mm: [f64; 2],
-    pub y_face_cuts_mm: [f64; 2],
+    /// Cuts along `u` and along `v` of the X face's hole, ascending.
+    pub x_face_u_cuts_mm: Vec<f64>,
+    pub x_face_v_cuts_mm: Vec<f64>,
+    /// Cuts along `u` and along `v` of the Y face's hole, ascending.
+    pub y_face_u_cuts_mm: Vec<f64>,
+    pub y_face_v_cuts_mm: Vec<f64>,
     pub xy_limit_mm: f64,
+}
+
+/// `[categories]` as written: the four cut lists, or the older `x_face_cuts_mm = [u, v]` form (one
+/// cut per axis) that files from before any number of cuts still use.
+#[derive(Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+struct CategoryCutsFile {
+    x_face_u_cuts_mm: Option<Vec<f64>>,
+    x_face_v_cuts_mm: Option<Vec<f64>>,
+    y_face_u_cuts_mm: Option<Vec<f64>>,
+    y_face_v_cuts_mm: Option<Vec<f64>>,
+    x_face_cuts_mm: Option<[f64; 2]>,
+    y_face_cuts_mm: Option<[f64; 2]>,
+    xy_limit_mm: Option<f64>,
+}
+
+impl TryFrom<CategoryCutsFile> for CategoryCuts {
+    type Error = String;
+    fn try_from(f: CategoryCutsFile) -> Result<Self, String> {
+        let d = CategoryCuts::default();
+        let face = |name: &str,
+                    pair: Option<[f64; 2]>,
+                    u: Option<Vec<f64>>,
+                    v: Option<Vec<f64>>,
+                    du: Vec<f64>,
+                    dv: Vec<f64>| {
+            match (pair, u.is_some() || v.is_some()) {
+                (Some(_), true) => Err(format!(
+                    "categories: {name}_face_cuts_mm and {name}_face_u_cuts_mm / {name}_face_v_cuts_mm both given: keep one form"
+                )),
+                (Some([cu, cv]), false) => Ok((vec![cu], vec![cv])),
+                (None, _) => Ok((u.unwrap_or(du), v.unwrap_or(dv))),
+            }
+        };
+        let (xu, xv) = face(
+            "x",
+            f.x_face_cuts_mm,
+            f.x_face_u_cuts_mm,
+            f.x_face_v_cuts_mm,
+            d.x_face_u_cuts_mm,
+            d.x_face_v_cuts_mm,
+        )?;
+        let (yu, yv) = face(
+            "y",
+            f.y_face_cuts_mm,
+            f.y_face_u_cuts_mm,
+            f.y_face_v_cuts_mm,
+            d.y_face_u_cuts_mm,
+            d.y_face_v_cuts_mm,
+        )?;
+        Ok(CategoryCuts {
+            x_face_u_cuts_mm: xu,
+            x_face_v_cuts_mm: xv,
+            y_face_u_cuts_mm: yu,
+            y_face_v_cuts_mm: yv,
+            xy_limit_mm: f.xy_limit_mm.unwrap_or(d.xy_limit_mm),
+        })
+    }
+}
+
+/// The most categories a station can sort into: a slot number is one byte in the record.
+pub const MAX_CATEGORIES: usize = 255;
+
+impl CategoryCuts {
+    /// The paper's quadrants with every cut at `cut_mm`.
+    pub fn quadrants(cut_mm: f64) -> Self {
+        Self {
+            x_face_u_cuts_mm: vec![cut_mm],
+            x_face_v_cuts_mm: vec![cut_mm],
+            y_face_u_cuts_mm: vec![cut_mm],
+            y_face_v_cuts_mm: vec![cut_mm],
+            xy_limit_mm: 0.35,
+        }
+    }
+
+    /// Hole groups on the X face and on the Y face.
+    pub fn groups_per_face(&self) -> (usize, usize) {
+        (
+            (self.x_face_u_cuts_mm.len() + 1) * (self.x_face_v_cuts_mm.len() + 1),
+            (self.y_face_u_cuts_mm.len() + 1) * (self.y_face_v_cuts_mm.len() + 1),
+        )
+    }
+
+    /// Categories: 3 axes × X groups × Y groups.
+    pub fn count(&self) -> usize {
+        let (gx, gy) = self.groups_per_face();
+        3 * gx * gy
+    }
+
+    /// Group of the X face's hole at `uv` (0 ‥ X groups − 1).
+    pub fn x_group(&self, uv: [f64; 2]) -> usize {
+        cell(uv, &self.x_face_u_cuts_mm, &self.x_face_v_cuts_mm)
+    }
+
+    /// Group of the Y face's hole at `uv` (0 ‥ Y groups − 1).
+    pub fn y_group(&self, uv: [f64; 2]) -> usize {
+        cell(uv, &self.y_face_u_cuts_mm, &self.y_face_v_cuts_mm)
+    }
+
+    /// The category (1 ‥ [`Self::count`]) of a cube whose Z hole is along `axis` (0‥2) with its X
+    /// and Y faces' holes in groups `gx` and `gy`.
+    pub fn category(&self, axis: usize, gx: usize, gy: usize) -> usize {
+        let (nx, ny) = self.groups_per_face();
+        axis * nx * ny + gx * ny + gy + 1
+    }
+
+    /// What a category number stands for: `(axis, gx, gy)`, or none outside 1 ‥ [`Self::count`].
+    pub fn decompose(&self, category: usize) -> Option<(usize, usize, usize)> {
+        let (nx, ny) = self.groups_per_face();
+        (1..=self.count()).contains(&category).then(|| {
+            let i = category - 1;
+            (i / (nx * ny), (i % (nx * ny)) / ny, i % ny)
+        })
+    }
+
+    fn check(&self, bad: &dyn Fn(&'static str, String, &'static str) -> ConfigError) -> Result<(), ConfigError> {
+        for (key, cuts) in [
+            ("categories.x_face_u_cuts_mm", &self.x_face_u_cuts_mm),
+            ("categories.x_face_v_cuts_mm", &self.x_face_v_cuts_mm),
+            ("categories.y_face_u_cuts_mm", &self.y_face_u_cuts_mm),
+            ("categories.y_face_v_cuts_mm", &self.y_face_v_cuts_mm),
+        ] {
+            let shown = || format!("{cuts:?}");
+            if !cuts.iter().all(|v| v.is_finite() && *v > 0.0) {
+                return Err(bad(key, shown(), "every cut must be a positive number of mm"));
+            }
+            if cuts.windows(2).any(|w| w[0] >= w[1]) {
+                return Err(bad(key, shown(), "cuts must be in ascending order, each once"));
+            }
+        }
+        if self.count() > MAX_CATEGORIES {
+            let (gx, gy) = self.groups_per_face();
+            return Err(bad(
+                "categories",
+                format!("3 axes × {gx} × {gy} groups = {} categories", self.count()),
+                "a station sorts into at most 255 categories: use fewer cuts",
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Cell of `uv` among ascending cuts along u and along v: `iu × (v cuts + 1) + iv`, where `iu` is
+/// the number of u cuts below `u` (a value on a cut belongs to the lower cell).
+fn cell(uv: [f64; 2], u_cuts: &[f64], v_cuts: &[f64]) -> usize {
+    let iu = u_cuts.iter().filter(|&&c| uv[0] > c).count();
+    let iv = v_cuts.iter().filter(|&&c| uv[1] > c).count();
+    iu * (v_cuts.len() + 1) + iv
 }
 
 /// All classification criteria (`config/criteria.toml`).
@@ -72,7 +231,7 @@ impl Default for BumpCriteria {
 }
 impl Default for CategoryCuts {
     fn default() -> Self {
-        Self { x_face_cuts_mm: [2.92, 2.92], y_face_cuts_mm: [2.92, 2.92], xy_limit_mm: 0.35 }
+        Self::quadrants(2.92)
     }
 }
 
@@ -112,7 +271,13 @@ impl Criteria {
                 return Err(bad(key, v, "must be a positive number"));
             }
         }
-        Ok(())
+        let bad_cuts = |key: &'static str, value: String, why: &'static str| ConfigError::Invalid {
+            path: origin.to_string(),
+            key,
+            value,
+            why,
+        };
+        c.categories.check(&bad_cuts)
     }
 }
 
@@ -201,7 +366,7 @@ pub struct CubeResult {
     pub reasons: Vec<Reason>,
     /// Die label of the Z face (the one whose hole is closest to nominal).
     pub z_face: Option<u8>,
-    /// Robot category 1‥48 when the arm takes the cube.
+    /// Robot category (1‥48 with the paper's quadrants) when the arm takes the cube.
     pub category: Option<u8>,
 }
 
@@ -347,21 +512,19 @@ fn eligible(faces: &[FaceRecord], axes: &CubeAxes, c: &Criteria) -> bool {
     sized_ok && z_ok && xy_ok
 }
 
-/// Group 0‥3 of a hole position: quadrant against the (u, v) cuts.
-fn group(uv: [f64; 2], cuts: [f64; 2]) -> u8 {
-    (uv[0] > cuts[0]) as u8 * 2 + (uv[1] > cuts[1]) as u8
-}
-
-/// The Z face and the robot category (1‥48), or no category when the arm must leave the cube.
+/// The Z face and the robot category (1 ‥ [`CategoryCuts::count`]), or no category when the arm
+/// must leave the cube.
 pub fn categorize(faces: &[FaceRecord], c: &Criteria) -> (Option<u8>, Option<u8>) {
     let Some(axes) = cube_axes(faces, c.hole.nominal_mm) else { return (None, None) };
     let z_face = Some(axes.z.0.face);
     if !eligible(faces, &axes, c) {
         return (z_face, None);
     }
-    let gx = group(face_frame_hole(axes.x.1), c.categories.x_face_cuts_mm);
-    let gy = group(face_frame_hole(axes.y.1), c.categories.y_face_cuts_mm);
-    (z_face, Some(axes.axis * 16 + gx * 4 + gy + 1))
+    let k = &c.categories;
+    let category =
+        k.category(axes.axis as usize, k.x_group(face_frame_hole(axes.x.1)), k.y_group(face_frame_hole(axes.y.1)));
+    // `validate` keeps the count within a byte.
+    (z_face, u8::try_from(category).ok())
 }
 
 /// Count and positional spread of one group.
@@ -376,48 +539,70 @@ pub struct GroupStat {
 /// Cuts derived from measured data.
 #[derive(Clone, Debug, Serialize)]
 pub struct CutsReport {
-    pub x_face_cuts_mm: [f64; 2],
-    pub y_face_cuts_mm: [f64; 2],
-    pub x_groups: [GroupStat; 4],
-    pub y_groups: [GroupStat; 4],
+    /// Groups per face axis the cuts were derived for.
+    pub groups_per_axis: usize,
+    pub cuts: CategoryCuts,
+    /// Each group's count and spread, X face then Y face, by group number.
+    pub x_groups: Vec<GroupStat>,
+    pub y_groups: Vec<GroupStat>,
     pub categories: std::collections::BTreeMap<u8, usize>,
     pub cubes_used: usize,
     pub cubes_left: usize,
 }
 
-fn median_of(mut v: Vec<f64>, fallback: f64) -> f64 {
-    if v.is_empty() {
-        return fallback;
-    }
-    v.sort_by(|a, b| a.total_cmp(b));
-    let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        (v[n / 2 - 1] + v[n / 2]) / 2.0
-    }
-}
-
-fn group_stats(points: &[([f64; 2], u8)]) -> [GroupStat; 4] {
-    let mut out: [GroupStat; 4] = Default::default();
-    for (g, stat) in out.iter_mut().enumerate() {
-        let pts: Vec<[f64; 2]> = points.iter().filter(|(_, k)| *k as usize == g).map(|(p, _)| *p).collect();
-        stat.count = pts.len();
-        if pts.len() > 1 {
-            let range = |k: usize| {
-                let lo = pts.iter().map(|p| p[k]).fold(f64::INFINITY, f64::min);
-                let hi = pts.iter().map(|p| p[k]).fold(f64::NEG_INFINITY, f64::max);
-                hi - lo
-            };
-            stat.spread_um = range(0).hypot(range(1)) * 1000.0;
+/// The `k`-th of `n − 1` cuts that split `values` into `n` groups of nearly equal counts (the
+/// median for `n = 2`); `fallback` for no values.
+fn quantile_cuts(mut values: Vec<f64>, n: usize, fallback: f64) -> Vec<f64> {
+    values.sort_by(|a, b| a.total_cmp(b));
+    let len = values.len();
+    let mut cuts: Vec<f64> = (1..n)
+        .map(|k| {
+            if len == 0 {
+                return fallback;
+            }
+            // Midway between the last value of group k − 1 and the first of group k.
+            let pos = k * len / n;
+            if pos == 0 {
+                values[0]
+            } else if pos >= len {
+                values[len - 1]
+            } else {
+                (values[pos - 1] + values[pos]) / 2.0
+            }
+        })
+        .collect();
+    // Ties leave equal cuts; spread them by a nanometre so that the list stays ascending.
+    for i in 1..cuts.len() {
+        if cuts[i] <= cuts[i - 1] {
+            cuts[i] = cuts[i - 1] + 1e-6;
         }
     }
-    out
+    cuts
 }
 
-/// Derives quadrant cuts at the medians of the X and Y faces' hole coordinates (so each group gets
-/// about a quarter of the cubes, as the paper did), and reports each group's count and spread.
-pub fn derive_cuts(cubes: &[Vec<FaceRecord>], c: &Criteria) -> CutsReport {
+fn group_stats(points: &[([f64; 2], usize)], groups: usize) -> Vec<GroupStat> {
+    (0..groups)
+        .map(|g| {
+            let pts: Vec<[f64; 2]> = points.iter().filter(|(_, k)| *k == g).map(|(p, _)| *p).collect();
+            let mut stat = GroupStat { count: pts.len(), spread_um: 0.0 };
+            if pts.len() > 1 {
+                let range = |k: usize| {
+                    let lo = pts.iter().map(|p| p[k]).fold(f64::INFINITY, f64::min);
+                    let hi = pts.iter().map(|p| p[k]).fold(f64::NEG_INFINITY, f64::max);
+                    hi - lo
+                };
+                stat.spread_um = range(0).hypot(range(1)) * 1000.0;
+            }
+            stat
+        })
+        .collect()
+}
+
+/// Derives cuts that split the X and Y faces' hole coordinates into `groups_per_axis` groups of
+/// nearly equal counts along each face axis (for 2, the medians: a quarter of the cubes per group,
+/// as the paper did), and reports each group's count and spread. The limits other than the cuts
+/// come from `c`. Refused when the categories would not fit a station ([`MAX_CATEGORIES`]).
+pub fn derive_cuts(cubes: &[Vec<FaceRecord>], c: &Criteria, groups_per_axis: usize) -> Result<CutsReport, ConfigError> {
     let mut xs = Vec::new();
     let mut ys = Vec::new();
     let mut left = 0;
@@ -432,30 +617,43 @@ pub fn derive_cuts(cubes: &[Vec<FaceRecord>], c: &Criteria) -> CutsReport {
             _ => left += 1,
         }
     }
-    let n = c.hole.nominal_mm;
-    let cut = |pts: &[[f64; 2]], k: usize| median_of(pts.iter().map(|p| p[k]).collect(), n);
-    let x_cuts = [cut(&xs, 0), cut(&xs, 1)];
-    let y_cuts = [cut(&ys, 0), cut(&ys, 1)];
+    let n = groups_per_axis.max(1);
+    let nominal = c.hole.nominal_mm;
+    let cuts_of = |pts: &[[f64; 2]], k: usize| quantile_cuts(pts.iter().map(|p| p[k]).collect(), n, nominal);
     let mut with_cuts = c.clone();
-    with_cuts.categories.x_face_cuts_mm = x_cuts;
-    with_cuts.categories.y_face_cuts_mm = y_cuts;
+    with_cuts.categories = CategoryCuts {
+        x_face_u_cuts_mm: cuts_of(&xs, 0),
+        x_face_v_cuts_mm: cuts_of(&xs, 1),
+        y_face_u_cuts_mm: cuts_of(&ys, 0),
+        y_face_v_cuts_mm: cuts_of(&ys, 1),
+        xy_limit_mm: c.categories.xy_limit_mm,
+    };
+    with_cuts.validate("the derived cuts")?;
+    let k = &with_cuts.categories;
     let mut categories = std::collections::BTreeMap::new();
     for faces in &eligible_cubes {
         if let (_, Some(cat)) = categorize(faces, &with_cuts) {
             *categories.entry(cat).or_insert(0) += 1;
         }
     }
-    let xg: Vec<([f64; 2], u8)> = xs.iter().map(|p| (*p, group(*p, x_cuts))).collect();
-    let yg: Vec<([f64; 2], u8)> = ys.iter().map(|p| (*p, group(*p, y_cuts))).collect();
-    CutsReport {
-        x_face_cuts_mm: x_cuts,
-        y_face_cuts_mm: y_cuts,
-        x_groups: group_stats(&xg),
-        y_groups: group_stats(&yg),
+    let (gx, gy) = k.groups_per_face();
+    let xg: Vec<([f64; 2], usize)> = xs.iter().map(|p| (*p, k.x_group(*p))).collect();
+    let yg: Vec<([f64; 2], usize)> = ys.iter().map(|p| (*p, k.y_group(*p))).collect();
+    Ok(CutsReport {
+        groups_per_axis: n,
+        x_groups: group_stats(&xg, gx),
+        y_groups: group_stats(&yg, gy),
+        cuts: with_cuts.categories,
         categories,
         cubes_used: xs.len(),
         cubes_left: left,
-    }
+    })
+}
+
+/// `[2.910, 2.935]` with three decimals, as the criteria file takes it.
+fn mm_list(v: &[f64]) -> String {
+    let items: Vec<String> = v.iter().map(|x| format!("{x:.3}")).collect();
+    format!("[{}]", items.join(", "))
 }
 
 impl CutsReport {
@@ -464,26 +662,114 @@ impl CutsReport {
             "{} cubes used, {} left by the arm (defects, unusable faces, or beyond the X/Y limit)\n",
             self.cubes_used, self.cubes_left
         );
-        for (name, cuts, groups) in
-            [("X", self.x_face_cuts_mm, &self.x_groups), ("Y", self.y_face_cuts_mm, &self.y_groups)]
-        {
-            s += &format!("{name} face cuts: u {:.3} mm, v {:.3} mm\n", cuts[0], cuts[1]);
+        let k = &self.cuts;
+        for (name, u, v, groups) in [
+            ("X", &k.x_face_u_cuts_mm, &k.x_face_v_cuts_mm, &self.x_groups),
+            ("Y", &k.y_face_u_cuts_mm, &k.y_face_v_cuts_mm, &self.y_groups),
+        ] {
+            s += &format!("{name} face cuts: u {} mm, v {} mm\n", mm_list(u), mm_list(v));
             for (g, st) in groups.iter().enumerate() {
                 let ok = if st.spread_um < 500.0 { "ok" } else { "TOO WIDE for a fibre" };
+                let (iu, iv) = (g / (v.len() + 1), g % (v.len() + 1));
                 s += &format!(
                     "  group {g} (u {}, v {}): {:>5} cubes, spread {:>5.0} um {ok}\n",
-                    if g >= 2 { ">" } else { "<=" },
-                    if g % 2 == 1 { ">" } else { "<=" },
+                    iu + 1,
+                    iv + 1,
                     st.count,
                     st.spread_um
                 );
             }
         }
-        s += &format!("categories filled: {} of 48\n", self.categories.len());
+        let (gx, gy) = k.groups_per_face();
         s += &format!(
-            "\n[categories]\nx_face_cuts_mm = [{:.3}, {:.3}]\ny_face_cuts_mm = [{:.3}, {:.3}]\n",
-            self.x_face_cuts_mm[0], self.x_face_cuts_mm[1], self.y_face_cuts_mm[0], self.y_face_cuts_mm[1]
+            "categories filled: {} of {} (3 axes × {gx} × {gy}); the robot's box needs robot.box_layout = [3, {gx}, {gy}] or larger\n",
+            self.categories.len(),
+            k.count()
+        );
+        s += &format!(
+            "\n[categories]\nx_face_u_cuts_mm = {}\nx_face_v_cuts_mm = {}\ny_face_u_cuts_mm = {}\ny_face_v_cuts_mm = {}\n",
+            mm_list(&k.x_face_u_cuts_mm),
+            mm_list(&k.x_face_v_cuts_mm),
+            mm_list(&k.y_face_u_cuts_mm),
+            mm_list(&k.y_face_v_cuts_mm)
         );
         s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn one_cut_per_axis_numbers_the_paper_s_48_categories() {
+        let k = CategoryCuts::default();
+        assert_eq!(k.groups_per_face(), (4, 4));
+        assert_eq!(k.count(), 48);
+        // Hand-worked: Z along axis 2, X face's hole beyond the u cut and below the v cut (group 2),
+        // Y face's hole beyond both (group 3): 2·16 + 2·4 + 3 + 1 = 44.
+        assert_eq!(k.x_group([3.0, 2.8]), 2);
+        assert_eq!(k.y_group([3.0, 3.0]), 3);
+        assert_eq!(k.category(2, 2, 3), 44);
+        assert_eq!(k.decompose(44), Some((2, 2, 3)));
+        assert_eq!(k.decompose(49), None);
+        // On a cut: the lower group.
+        assert_eq!(k.x_group([2.92, 2.92]), 0);
+    }
+
+    #[test]
+    fn two_cuts_per_axis_give_243_categories() {
+        let mut k = CategoryCuts::quadrants(2.92);
+        k.x_face_u_cuts_mm = vec![2.85, 2.99];
+        k.x_face_v_cuts_mm = vec![2.85, 2.99];
+        k.y_face_u_cuts_mm = vec![2.85, 2.99];
+        k.y_face_v_cuts_mm = vec![2.85, 2.99];
+        assert_eq!(k.groups_per_face(), (9, 9));
+        assert_eq!(k.count(), 243);
+        // u 3.1 is beyond both cuts (iu 2), v 2.9 between them (iv 1): 2·3 + 1 = 7.
+        assert_eq!(k.x_group([3.1, 2.9]), 7);
+        assert_eq!(k.category(0, 7, 0), 7 * 9 + 1);
+        assert_eq!(k.category(2, 8, 8), 243);
+        for c in 1..=243 {
+            let (a, gx, gy) = k.decompose(c).unwrap();
+            assert_eq!(k.category(a, gx, gy), c);
+        }
+    }
+
+    #[test]
+    fn too_many_categories_and_unordered_cuts_are_refused_with_the_numbers() {
+        let mut c = Criteria::default();
+        c.categories.x_face_u_cuts_mm = vec![2.8, 2.9, 3.0];
+        c.categories.y_face_u_cuts_mm = vec![2.8, 2.9, 3.0];
+        // 3 × 8 × 8 = 192: fits.
+        c.validate("criteria.toml").unwrap();
+        c.categories.x_face_v_cuts_mm = vec![2.8, 2.9, 3.0];
+        // 3 × 16 × 8 = 384: does not.
+        let e = c.validate("criteria.toml").unwrap_err().to_string();
+        assert!(e.contains("3 axes × 16 × 8 groups = 384 categories") && e.contains("at most 255"), "{e}");
+        c.categories.x_face_v_cuts_mm = vec![3.0, 2.9];
+        let e = c.validate("criteria.toml").unwrap_err().to_string();
+        assert!(e.contains("categories.x_face_v_cuts_mm") && e.contains("ascending"), "{e}");
+    }
+
+    #[test]
+    fn the_older_one_cut_form_still_loads_and_both_forms_at_once_do_not() {
+        let old: Criteria = toml::from_str("[categories]\nx_face_cuts_mm = [2.9, 2.95]\n").unwrap();
+        assert_eq!(old.categories.x_face_u_cuts_mm, vec![2.9]);
+        assert_eq!(old.categories.x_face_v_cuts_mm, vec![2.95]);
+        assert_eq!(old.categories.y_face_u_cuts_mm, vec![2.92]);
+        let both = toml::from_str::<Criteria>("[categories]\nx_face_cuts_mm = [2.9, 2.95]\nx_face_u_cuts_mm = [2.9]\n");
+        let e = both.unwrap_err().to_string();
+        assert!(e.contains("keep one form"), "{e}");
+    }
+
+    #[test]
+    fn quantile_cuts_split_into_equal_groups() {
+        let v: Vec<f64> = (0..9).map(|i| i as f64).collect();
+        // 9 values into 3 groups of 3: between 2 and 3, and between 5 and 6.
+        assert_eq!(quantile_cuts(v.clone(), 3, 0.0), vec![2.5, 5.5]);
+        // Into 2: four values below the cut, five above.
+        assert_eq!(quantile_cuts(v, 2, 0.0), vec![3.5]);
+        assert_eq!(quantile_cuts(vec![], 2, 2.92), vec![2.92]);
     }
 }

@@ -227,6 +227,37 @@ fn cuts_fill_groups_evenly() {
     let out = cubeqc().args(["cuts", "--from"]).arg(set.join("results/faces.csv")).output().unwrap();
     assert!(out.status.success());
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(text.contains("x_face_cuts_mm") && text.contains("group 3"), "{text}");
+    assert!(text.contains("x_face_u_cuts_mm = [") && text.contains("group 3"), "{text}");
+    assert!(text.contains("of 48 (3 axes × 4 × 4)"), "{text}");
     assert!(!text.contains("TOO WIDE"), "{text}");
+
+    // Three groups per face axis: two cuts on each, 9 groups per face, 243 categories; the block it
+    // prints is a criteria file the batch takes, and its categories go past 48.
+    let out = cubeqc().args(["cuts", "--groups", "3", "--from"]).arg(set.join("results/faces.csv")).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(text.contains("of 243 (3 axes × 9 × 9)") && text.contains("[3, 9, 9]"), "{text}");
+    assert!(text.contains("group 8 (u 3, v 3)"), "{text}");
+    let block = &text[text.find("[categories]").unwrap()..];
+    let cuts_line = block.lines().find(|l| l.starts_with("x_face_u_cuts_mm")).unwrap();
+    assert_eq!(cuts_line.matches(',').count(), 1, "two cuts: {cuts_line}");
+    let base = std::fs::read_to_string("config/criteria.toml").unwrap();
+    let criteria = dir.path().join("criteria-243.toml");
+    std::fs::write(&criteria, format!("{}\n{block}", &base[..base.find("[categories]").unwrap()])).unwrap();
+    let again = dir.path().join("again");
+    let out =
+        cubeqc().arg("--batch").arg(&set).arg("--criteria").arg(&criteria).arg("--out").arg(&again).output().unwrap();
+    assert!(out.status.code().is_some_and(|c| c <= 1), "{}", String::from_utf8_lossy(&out.stderr));
+    let cubes = std::fs::read_to_string(again.join("cubes.csv")).unwrap();
+    let mut r = csv::Reader::from_reader(cubes.as_bytes());
+    let col = r.headers().unwrap().iter().position(|h| h == "category").unwrap();
+    let cats: Vec<u32> = r.records().filter_map(|x| x.unwrap().get(col).and_then(|v| v.parse().ok())).collect();
+    assert!(!cats.is_empty() && cats.iter().all(|c| (1..=243).contains(c)), "{cats:?}");
+    assert!(cats.iter().any(|c| *c > 48), "{cats:?}");
+
+    // Four groups per axis would make 3 × 16 × 16 = 768 categories: refused with the numbers.
+    let out = cubeqc().args(["cuts", "--groups", "4", "--from"]).arg(set.join("results/faces.csv")).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("3 axes × 16 × 16 groups = 768 categories") && err.contains("at most 255"), "{err}");
 }

@@ -91,6 +91,18 @@ fn trigger_shows_the_new_cube_and_space_triggers_too() {
     h.get_by_label(&format!("{:.4}", m.x_hole_mm));
     h.get_by_label(&format!("{:.4}", m.size_y_mm));
     assert!(h.state().link.frames.iter().all(|f| f.is_some()), "all six cameras delivered");
+    // The fill map follows the criteria's categories: the paper's 48, then 243 with two cuts per axis.
+    h.get_by_label(
+        "48-slot sorting box: categories of acceptable cubes (3 axes × 4 × 4 categories in blocks of 4 × 4)",
+    );
+    let c = &mut h.state_mut().criteria.categories;
+    for k in [&mut c.x_face_u_cuts_mm, &mut c.x_face_v_cuts_mm, &mut c.y_face_u_cuts_mm, &mut c.y_face_v_cuts_mm] {
+        *k = vec![2.90, 2.94];
+    }
+    h.step();
+    h.get_by_label(
+        "243-slot sorting box: categories of acceptable cubes (3 axes × 9 × 9 categories in blocks of 9 × 9)",
+    );
     // The calibration in use as a heat map of its 6 × 8 × 4 configurations, by quantity and parameter.
     h.get_by_label("Calibration").click();
     h.step();
@@ -260,7 +272,7 @@ fn the_criteria_form_checks_on_the_spot_and_an_admin_saves_it_audited() {
     assert!(h.state().settings.criteria.draft.is_some());
     h.step();
     // Every key of the file is a field, the category cuts' elements too.
-    h.get_by_label("x_face_cuts_mm[1]");
+    h.get_by_label("x_face_v_cuts_mm[0]");
     // A value the loader would refuse: refused on the spot with the loader's message.
     set_criteria(&mut h, "reinspect_mm", 0.3);
     h.step();

@@ -512,3 +512,56 @@ fn remeasure_measures_the_stored_images_again_and_links_the_result() {
     assert_ne!(first.verdict, Some(Verdict::Acceptable), "the first result is kept");
     assert_eq!(d.remeasure_queue().unwrap().len(), 1, "the cube without images waits");
 }
+
+/// Two cuts per face axis: 3 × 9 × 9 = 243 categories. The paper's 3 × 4 × 4 box cannot hold them
+/// and the station refuses to start with the numbers; a 3 × 9 × 9 box takes them, and every cube
+/// the arm picks lies (in the simulated world) in the slot of its category, slots past 48 too.
+#[test]
+fn more_cuts_give_more_categories_and_a_box_that_cannot_hold_them_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let criteria = dir.path().join("criteria.toml");
+    let text = std::fs::read_to_string("config/criteria.toml").unwrap();
+    let mut doc: toml_edit::DocumentMut = text.parse().unwrap();
+    for key in ["x_face_u_cuts_mm", "x_face_v_cuts_mm", "y_face_u_cuts_mm", "y_face_v_cuts_mm"] {
+        doc["categories"][key] = toml_edit::value(toml_edit::Array::from_iter([2.90, 2.94]));
+    }
+    std::fs::write(&criteria, doc.to_string()).unwrap();
+    let mut cfg = station_config();
+    cfg.robot.enabled = true;
+    cfg.sim.seed = 11;
+    cfg.sim.speed = 8.0;
+    cfg.analysis.criteria = criteria;
+    let opts = |name: &str| RunOptions {
+        cubes: 14,
+        db: dir.path().join(name),
+        inject: vec![],
+        verbose: false,
+        central: None,
+        automatic: false,
+    };
+    let e = runner::run(&cfg, &opts("small.sqlite")).err().expect("the default box is too small").to_string();
+    assert!(e.contains("robot.box_layout = [3, 4, 4] has 3 blocks of 16 slots"), "{e}");
+    assert!(e.contains("3 axes × 9 × 9 = 243 categories"), "{e}");
+
+    cfg.robot.box_layout = [3, 9, 9];
+    let o = opts("large.sqlite");
+    let r = runner::run(&cfg, &o).unwrap();
+    assert!(r.misplaced.is_empty(), "every cube where the record says: {:#?}", r.misplaced);
+    assert_eq!(r.unaccounted(), 0, "{}", r.line());
+    let d = Database::open_read_only(&o.db).unwrap();
+    let slots: Vec<u8> = d
+        .cubes(Some(r.run))
+        .unwrap()
+        .iter()
+        .filter_map(|c| match c.destination {
+            Some(Destination::Slot(n)) => {
+                assert_eq!(c.category, Some(n), "the slot is the category: {c:?}");
+                Some(n)
+            }
+            _ => None,
+        })
+        .collect();
+    assert!(slots.len() >= 5, "{slots:?}");
+    assert!(slots.iter().all(|n| (1..=243).contains(n)), "{slots:?}");
+    assert!(slots.iter().any(|n| *n > 48), "categories past the paper's 48 are used: {slots:?}");
+}

@@ -28,7 +28,7 @@ pub enum Strategy {
     None,
     /// The prototype's cuts (§3.8): only acceptable cubes.
     Prototype,
-    /// The 48 categories (§6.1): a line is laid from cubes of one category.
+    /// The criteria's categories (48 in the paper, §6.1): a line is laid from cubes of one category.
     Categories,
 }
 
@@ -302,7 +302,7 @@ pub fn run(opts: &McOptions, model: &FibreModel, criteria: &Criteria, pop: &Popu
         accepted: 0,
     };
     let n = opts.fibre_cubes.max(1);
-    let mut pools: Vec<Vec<InventoryCube>> = vec![Vec::new(); 49];
+    let mut pools: Vec<Vec<InventoryCube>> = vec![Vec::new(); criteria.categories.count() + 1];
     let mut passed = 0;
     for _ in 0..opts.lines {
         let (line, below): (Vec<InventoryCube>, Vec<InventoryCube>) = match opts.strategy {

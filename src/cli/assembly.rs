@@ -7,7 +7,7 @@ pub enum AssemblyCommand {
     /// Fibre lines threaded through cubes drawn from the simulated population and screened by a
     /// strategy; prints `strategy S: F of N fibre lines pass (P %), cubes used U %`.
     Mc {
-        /// none, prototype (acceptable cubes only) or categories (a line from one of the 48 categories).
+        /// none, prototype (acceptable cubes only) or categories (a line from one category of the criteria: 48 with the paper's cuts).
         #[arg(long, default_value = "none")]
         strategy: crate::assembly::mc::Strategy,
         /// Cubes in a fibre line (192 along the detector's longest axis).

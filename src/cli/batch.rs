@@ -159,10 +159,14 @@ pub struct CutsArgs {
     /// Criteria the other limits are taken from.
     #[arg(long)]
     pub criteria: Option<PathBuf>,
+    /// Groups per face axis (u and v of the X and Y faces): 2 gives the paper's quadrants and 48
+    /// categories, 3 gives 9 groups per face and 243 categories (a station's most, 255, refuses 4).
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u8).range(1..=16))]
+    pub groups: u8,
 }
 
 pub(super) fn run_cuts(a: CutsArgs) -> anyhow::Result<ExitCode> {
-    let CutsArgs { from, criteria } = a;
+    let CutsArgs { from, criteria, groups } = a;
     let criteria = load_or_default(criteria.as_deref(), "config/criteria.toml", Criteria::load)?;
     let rows: Vec<FaceRow> = csv::Reader::from_path(&from)
         .with_context(|| format!("reading {}", from.display()))?
@@ -170,7 +174,7 @@ pub(super) fn run_cuts(a: CutsArgs) -> anyhow::Result<ExitCode> {
         .collect::<Result<_, _>>()
         .with_context(|| format!("reading {}", from.display()))?;
     let cubes = crate::batch::records_by_cube(&rows);
-    let report = crate::classify::derive_cuts(&cubes, &criteria);
+    let report = crate::classify::derive_cuts(&cubes, &criteria, groups as usize)?;
     print!("{}", report.text());
     Ok(ExitCode::SUCCESS)
 }

@@ -34,7 +34,7 @@ pub enum FleetCommand {
         #[arg(long)]
         passfile: Option<PathBuf>,
     },
-    /// Cubes available for assembly in each of the 48 categories across the fleet.
+    /// Cubes available for assembly in each category across the fleet.
     Inventory {
         #[arg(long, value_name = "URL")]
         central: String,
@@ -101,7 +101,7 @@ pub(super) fn run_fleet(f: FleetCommand) -> anyhow::Result<ExitCode> {
                 println!("category {:2}: {n}", i + 1);
                 csv.push_str(&format!("{},{n}\n", i + 1));
             }
-            println!("inventory: {} cubes in 48 categories", inv.iter().sum::<i64>());
+            println!("inventory: {} cubes in {} categories", inv.iter().sum::<i64>(), inv.len());
             if let Some(p) = out {
                 crate::config::write_atomic(&p, csv.as_bytes()).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
             }

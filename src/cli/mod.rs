@@ -111,7 +111,7 @@ pub enum Command {
     /// Run the simulated station in the window and save a PNG of every screen (under Xvfb when
     /// there is no display).
     Screenshots(ScreenshotArgs),
-    /// Derive hole-position cuts that fill the 48 robot categories evenly.
+    /// Derive hole-position cuts that fill the robot categories evenly (`--groups N` per face axis).
     Cuts(CutsArgs),
 }
 

@@ -49,7 +49,8 @@ pub struct RunArgs {
     /// The station configuration.
     #[arg(long, default_value = "config/station.toml")]
     pub config: PathBuf,
-    /// Sort with the xArm into the 48-slot box instead of the valve (simulated arm on 127.0.0.1).
+    /// Sort with the xArm into the slot box (48 slots with the paper's categories) instead of the
+    /// valve (simulated arm on 127.0.0.1).
     #[arg(long)]
     pub robot: bool,
     /// This station's name in the fleet (default: [station] name).
@@ -238,8 +239,10 @@ pub(super) fn run_station(a: RunArgs) -> anyhow::Result<ExitCode> {
     if cfg.robot.enabled {
         let picked: usize = report.slots.iter().sum();
         let used = report.slots.iter().filter(|n| **n > 0).count();
+        let criteria = crate::config::load_or_default(&cfg.analysis.criteria, Criteria::load)?;
+        let slots = cfg.robot.slot_layout(&criteria.categories)?.categories();
         eprintln!(
-            "robot: {picked} cubes placed into {used} of 48 slots; {} rejected into the defective box ({:.1} %)",
+            "robot: {picked} cubes placed into {used} of {slots} slots; {} rejected into the defective box ({:.1} %)",
             report.counts.in_box[2],
             100.0 * report.counts.in_box[2] as f64 / report.counts.cubes.max(1) as f64
         );

@@ -20,7 +20,7 @@ pub struct Forwarder {
     local: Option<Database>,
     /// The server's mark for this station, once read.
     mark: Option<i64>,
-    last_slots: Option<[u32; 48]>,
+    last_slots: Option<Vec<u32>>,
     batch: usize,
     /// When the server last heard from this station (an idle station reports every 5 s).
     last_push: Option<Instant>,
@@ -98,7 +98,7 @@ impl Forwarder {
         let batch = self.local()?.changes_since(mark, limit)?;
         let slots = self.local()?.slot_counts()?;
         let pending_after = self.local()?.changes_pending(batch.up_to)?;
-        let send_slots = self.last_slots != Some(slots);
+        let send_slots = self.last_slots.as_ref() != Some(&slots);
         let heartbeat_due = self.last_push.is_none_or(|t| t.elapsed() >= Duration::from_secs(5));
         if batch.is_empty() && !send_slots && !heartbeat_due {
             return Ok(Pushed { rows: 0, pending: pending_after });

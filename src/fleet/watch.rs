@@ -55,21 +55,24 @@ pub fn fleet_status(central: &Central) -> Result<Vec<StationStatus>, FleetError>
         .collect())
 }
 
-/// Screened cubes available for assembly per category 1‥48 across the fleet: sorted, not
-/// defective, with a category.
-pub fn fleet_inventory(central: &Central) -> Result<[i64; 48], FleetError> {
+/// Screened cubes available for assembly per category across the fleet (index category − 1, as
+/// far as the highest category any station sorted into): sorted, not defective, with a category.
+pub fn fleet_inventory(central: &Central) -> Result<Vec<i64>, FleetError> {
     let mut c = central.connect()?;
     let rows = c
         .query(
-            "SELECT category, count(*) FROM cubes WHERE state = $1 AND verdict <> $2 AND category BETWEEN 1 AND 48
+            "SELECT category, count(*) FROM cubes WHERE state = $1 AND verdict <> $2 AND category >= 1
              GROUP BY category",
             &[&CubeState::Sorted.as_str(), &Verdict::Defective.as_str()],
         )
         .map_err(|e| central.err(&e))?;
-    let mut out = [0i64; 48];
+    let mut out = vec![0i64; 48];
     for r in rows {
-        let cat: i16 = r.get(0);
-        out[cat as usize - 1] = r.get(1);
+        let i = r.get::<_, i16>(0) as usize - 1;
+        if out.len() <= i {
+            out.resize(i + 1, 0);
+        }
+        out[i] = r.get(1);
     }
     Ok(out)
 }

@@ -75,11 +75,11 @@ pub struct StationLink {
     pub last_cube: Option<CubeView>,
     /// The run's counts as the controller read them from the database after the last cycle.
     pub counts: RunCounts,
-    /// Acceptable cubes per robot category 1‥48 (index category − 1).
-    pub categories: [u32; 48],
+    /// Acceptable cubes per robot category (index category − 1; as long as the highest seen).
+    pub categories: Vec<u32>,
     pub hist: RunHistograms,
-    /// Robot mode: cubes the arm placed per slot (index category − 1).
-    pub slots_placed: [u32; 48],
+    /// Robot mode: cubes the arm placed per slot (index slot − 1), from the run's counts.
+    pub slots_placed: Vec<u32>,
     /// Robot mode: the arm as last reported.
     pub arm: Option<String>,
     /// Steps of the last arm check.
@@ -123,9 +123,9 @@ impl Default for StationLink {
             faces: Default::default(),
             last_cube: None,
             counts: RunCounts::default(),
-            categories: [0; 48],
+            categories: Vec::new(),
             hist: RunHistograms::default(),
-            slots_placed: [0; 48],
+            slots_placed: Vec::new(),
             arm: None,
             arm_check: Vec::new(),
             held_question: None,
@@ -211,8 +211,11 @@ impl StationLink {
                     }
                 }
                 if result.verdict == Verdict::Acceptable {
-                    if let Some(cat) = result.category.filter(|c| (1..=48).contains(c)) {
-                        self.categories[cat as usize - 1] += 1;
+                    if let Some(i) = result.category.filter(|c| *c >= 1).map(|c| c as usize - 1) {
+                        if self.categories.len() <= i {
+                            self.categories.resize(i + 1, 0);
+                        }
+                        self.categories[i] += 1;
                     }
                 }
                 let why = detour.map(|d| format!(" ({d})")).unwrap_or_default();
@@ -290,9 +293,7 @@ impl StationLink {
     }
 
     fn set_counts(&mut self, c: RunCounts) {
-        for (i, n) in self.slots_placed.iter_mut().enumerate() {
-            *n = c.in_slot.get(i).copied().unwrap_or(0) as u32;
-        }
+        self.slots_placed = c.in_slot.iter().map(|n| *n as u32).collect();
         self.counts = c;
     }
 

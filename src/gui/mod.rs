@@ -87,7 +87,7 @@ pub struct Prefs {
     pub magnifier: bool,
     /// Simulation: trigger the next cycle as soon as the station is ready.
     pub auto_trigger: bool,
-    /// Cubes one slot of the 48-slot sorting box holds.
+    /// Cubes one slot of the sorting box holds (valve mode's fill map).
     pub slot_capacity: u32,
     /// Magnification of the face views around the frame centre (the cube fills about a quarter
     /// of the frame width).
@@ -377,7 +377,7 @@ impl CubeqcApp {
                         match &cmd {
                             Command::Trigger { .. } => self.link.mode = crate::station::Mode::Busy,
                             Command::HeldCubeWas(..) => self.link.held_question = None,
-                            Command::ReplaceBox { .. } => self.link.slots_placed = [0; 48],
+                            Command::ReplaceBox { .. } => self.link.slots_placed.clear(),
                             _ => {}
                         }
                         s.send(cmd);

@@ -124,6 +124,8 @@ pub struct World {
     pub last_released_slot: Option<u8>,
     /// The arm's geometry (robot mode).
     pub robot: Option<crate::station::config::RobotConfig>,
+    /// Where each category's slot lies in the arm's box (robot mode).
+    pub slot_layout: crate::station::geometry::SlotLayout,
     /// Cubes that did not roll between the imaging points (ids).
     pub not_rolled: Vec<String>,
     loaded: usize,
@@ -166,6 +168,7 @@ impl World {
             held: None,
             last_released_slot: None,
             robot: None,
+            slot_layout: Default::default(),
             last_truth: [None; 7],
             loaded: 0,
             sampled: BTreeMap::new(),
@@ -294,7 +297,7 @@ impl World {
     /// The arm let go at `pose`: into the slot there, into the reinspection box, or onto the floor.
     pub fn released(&mut self, pose: [f32; 6]) {
         if let Some(c) = self.held.take() {
-            let slot = self.robot.as_ref().and_then(|r| r.slot_at(pose));
+            let slot = self.robot.as_ref().and_then(|r| r.slot_at(&self.slot_layout, pose));
             self.last_released_slot = slot;
             let at = |p: [f32; 6]| (0..3).all(|i| (p[i] - pose[i]).abs() < 3.0);
             let reinspect = self.robot.as_ref().is_some_and(|r| at(r.reinspect_pose));
@@ -620,8 +623,10 @@ pub fn open_devices(cfg: &StationConfig, sim: &SimOptions) -> Result<(Devices, O
     let mut world = World::new(world_cfg, cfg.sim.seed, cfg.sim.station_seed, cfg.valve_geometry());
     world.no_roll_fraction = cfg.sim.no_roll_fraction;
     world.drift_ppm_per_1000_cubes = cfg.sim.drift_ppm_per_1000_cubes;
+    let criteria = load_or_default(&cfg.analysis.criteria, crate::classify::Criteria::load)?;
     if cfg.robot.enabled {
         world.robot = Some(cfg.robot.clone());
+        world.slot_layout = cfg.robot.slot_layout(&criteria.categories)?;
     }
     world.limit = sim.cubes.unwrap_or(usize::MAX);
     let world = Arc::new(Mutex::new(world));
@@ -639,7 +644,6 @@ pub fn open_devices(cfg: &StationConfig, sim: &SimOptions) -> Result<(Devices, O
             cameras.push(Box::new(OpenCvCamera::open(i + 1, src, timeout)?));
         }
     }
-    let criteria = load_or_default(&cfg.analysis.criteria, crate::classify::Criteria::load)?;
     let (arm, sim_arm) = if cfg.robot.enabled {
         let w = world.clone();
         let presence: crate::sim::arm::Presence =

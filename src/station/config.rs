@@ -3,6 +3,7 @@
 
 use crate::config::{load_toml, ConfigError};
 use crate::hardware::CameraSource;
+use crate::station::geometry::{BoxTooSmall, SlotLayout};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -178,7 +179,8 @@ pub struct CentralConfig {
     pub passfile: std::path::PathBuf,
 }
 
-/// The xArm 6 that picks good cubes at the stage and places them into the 48-slot box.
+/// The xArm 6 that picks good cubes at the stage and places them into the slot box (48 slots with
+/// the paper's categories).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct RobotConfig {
@@ -197,8 +199,11 @@ pub struct RobotConfig {
     pub standby_pose: [f32; 6],
     pub grip_timeout_ms: u64,
     pub motion_timeout_ms: u64,
-    /// Sorting box: pose of slot 1 (category 1); slots in 3 blocks (the Z hole's axis) of 4 × 4.
+    /// Sorting box: pose of slot 1 (category 1).
     pub box_origin_mm: [f32; 3],
+    /// The box's slots: blocks (one per axis of the Z hole, at least 3), rows and columns in a
+    /// block. It must hold the criteria's categories (3 × 4 × 4 = 48 with the paper's cuts).
+    pub box_layout: [u32; 3],
     /// Distance between slots along x and y within a block, and between blocks along x.
     pub slot_pitch_mm: [f32; 2],
     pub block_gap_mm: f32,
@@ -228,6 +233,7 @@ impl Default for RobotConfig {
             grip_timeout_ms: 1500,
             motion_timeout_ms: 10_000,
             box_origin_mm: [150.0, 200.0, 40.0],
+            box_layout: [3, 4, 4],
             slot_pitch_mm: [14.0, 14.0],
             block_gap_mm: 20.0,
             slot_capacity: 50,
@@ -239,22 +245,33 @@ impl Default for RobotConfig {
 }
 
 impl RobotConfig {
-    /// Tool pose over slot `category` (1‥48).
-    pub fn slot_pose(&self, category: u8) -> [f32; 6] {
-        let i = (category.clamp(1, 48) - 1) as usize;
-        let (block, row, col) = (i / 16, (i % 16) / 4, i % 4);
+    /// How the criteria's categories lie in this box, or why they do not fit. Valve sorting uses
+    /// no box: its categories are laid out as the box they would need.
+    pub fn slot_layout(&self, cuts: &crate::classify::CategoryCuts) -> Result<SlotLayout, BoxTooSmall> {
+        let (gx, gy) = cuts.groups_per_face();
+        if self.enabled {
+            SlotLayout::new(self.box_layout, gx, gy)
+        } else {
+            Ok(SlotLayout::fitted(gx, gy))
+        }
+    }
+
+    /// Tool pose over the slot of `category`; none for a category the layout does not have.
+    /// Columns run along x, rows along y; blocks follow along x with `block_gap_mm` between them.
+    pub fn slot_pose(&self, layout: &SlotLayout, category: u8) -> Option<[f32; 6]> {
+        let (block, row, col) = layout.cell(category)?;
         let [px, py] = self.slot_pitch_mm;
-        let x = self.box_origin_mm[0] + block as f32 * (4.0 * px + self.block_gap_mm) + col as f32 * px;
+        let block_width = layout.columns as f32 * px + self.block_gap_mm;
+        let x = self.box_origin_mm[0] + block as f32 * block_width + col as f32 * px;
         let y = self.box_origin_mm[1] + row as f32 * py;
         let [_, _, _, r, p, w] = self.pick_pose;
-        [x, y, self.box_origin_mm[2], r, p, w]
+        Some([x, y, self.box_origin_mm[2], r, p, w])
     }
 
     /// The slot under a pose (within 3 mm in x and y), if any.
-    pub fn slot_at(&self, pose: [f32; 6]) -> Option<u8> {
-        (1..=48u8).find(|&c| {
-            let s = self.slot_pose(c);
-            (s[0] - pose[0]).abs() < 3.0 && (s[1] - pose[1]).abs() < 3.0
+    pub fn slot_at(&self, layout: &SlotLayout, pose: [f32; 6]) -> Option<u8> {
+        (1..=layout.categories()).filter_map(|c| u8::try_from(c).ok()).find(|&c| {
+            self.slot_pose(layout, c).is_some_and(|s| (s[0] - pose[0]).abs() < 3.0 && (s[1] - pose[1]).abs() < 3.0)
         })
     }
 
@@ -605,10 +622,35 @@ mod tests {
     #[test]
     fn slots_have_distinct_poses_and_are_found_again() {
         let r = RobotConfig::default();
+        let l = SlotLayout::default();
         for c in 1..=48u8 {
-            assert_eq!(r.slot_at(r.slot_pose(c)), Some(c));
+            assert_eq!(r.slot_at(&l, r.slot_pose(&l, c).unwrap()), Some(c));
         }
-        assert_eq!(r.slot_at(r.pick_pose), None);
+        assert_eq!(r.slot_pose(&l, 49), None);
+        assert_eq!(r.slot_at(&l, r.pick_pose), None);
+        // Hand-worked: slot 17 opens block 2, one block (4 × 14 mm + 20 mm gap) along x from slot 1;
+        // slot 8 is row 2, column 4 of block 1.
+        assert_eq!(r.slot_pose(&l, 17).unwrap()[..3], [226.0, 200.0, 40.0]);
+        assert_eq!(r.slot_pose(&l, 8).unwrap()[..3], [192.0, 214.0, 40.0]);
+        // 243 categories need a box of 3 × 9 × 9: the default box refuses them, a larger one holds them.
+        let cuts = vec![2.85, 2.99];
+        let two_cuts = crate::classify::CategoryCuts {
+            x_face_u_cuts_mm: cuts.clone(),
+            x_face_v_cuts_mm: cuts.clone(),
+            y_face_u_cuts_mm: cuts.clone(),
+            y_face_v_cuts_mm: cuts,
+            ..Default::default()
+        };
+        let mut r = RobotConfig { enabled: true, ..RobotConfig::default() };
+        assert!(r.slot_layout(&two_cuts).is_err());
+        r.box_layout = [3, 9, 9];
+        let l = r.slot_layout(&two_cuts).unwrap();
+        assert_eq!(l.categories(), 243);
+        let poses: std::collections::BTreeSet<(i64, i64)> = (1..=243u8)
+            .map(|c| r.slot_pose(&l, c).unwrap())
+            .map(|p| ((p[0] * 10.0) as i64, (p[1] * 10.0) as i64))
+            .collect();
+        assert_eq!(poses.len(), 243, "every slot its own place");
         assert!(r.at_pick(r.pick_pose));
     }
 }

@@ -31,6 +31,8 @@ pub enum DeviceError {
     SimArm(std::io::Error),
     #[error("{0}")]
     Simulation(String),
+    #[error(transparent)]
+    SlotBox(#[from] crate::station::geometry::BoxTooSmall),
 }
 
 /// Everything the controller owns.

@@ -54,7 +54,7 @@ pub enum Command {
     Home,
     /// Arm a simulated fault (simulated station only; arm faults in robot mode only).
     Inject(Injection),
-    /// A lead put in an empty 48-slot sorting box: every slot count back to zero (audited).
+    /// A lead put in an empty sorting box: every slot count back to zero (audited).
     ReplaceBox {
         by: access::Actor,
     },

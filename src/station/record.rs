@@ -302,8 +302,8 @@ text_enum!(Detour, "destination reason", {
     SlotBlocked => "slot blocked",
 });
 
-/// Where a cube went (or goes): a box under the sorting valve, or a slot 1‥48 of the robot's
-/// sorting box.
+/// Where a cube went (or goes): a box under the sorting valve, or a slot of the robot's sorting box
+/// (1‥48 with the paper's categories, at most 255; slot `n` holds category `n`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize)]
 pub enum Destination {
     Box(Verdict),
@@ -311,11 +311,9 @@ pub enum Destination {
 }
 
 impl Destination {
-    pub const SLOTS: u8 = 48;
-
-    /// A slot, checked to lie in 1‥48.
+    /// A slot, checked to be numbered from 1.
     pub fn slot(n: u8) -> Option<Self> {
-        (1..=Self::SLOTS).contains(&n).then_some(Destination::Slot(n))
+        (n >= 1).then_some(Destination::Slot(n))
     }
 
     pub fn slot_number(self) -> Option<u8> {
@@ -341,7 +339,7 @@ impl FromStr for Destination {
         let bad = || ParseError {
             what: "destination",
             value: s.to_string(),
-            expected: "acceptable, reinspect, defective, slot 1 … slot 48".into(),
+            expected: "acceptable, reinspect, defective, slot 1 … slot 255".into(),
         };
         match s.strip_prefix("slot ") {
             Some(n) => n.parse::<u8>().ok().and_then(Destination::slot).ok_or_else(bad),
@@ -412,10 +410,12 @@ mod tests {
         }
         assert_eq!("slot 48".parse::<Destination>().unwrap(), Destination::Slot(48));
         assert_eq!("slot 1".parse::<Destination>().unwrap(), Destination::Slot(1));
+        // Two cuts per face axis: 243 categories and slots.
+        assert_eq!("slot 243".parse::<Destination>().unwrap(), Destination::Slot(243));
         assert_eq!("defective".parse::<Destination>().unwrap(), Destination::Box(Verdict::Defective));
-        for bad in ["slot 0", "slot 49", "slot", "box", "Acceptable", ""] {
+        for bad in ["slot 0", "slot 256", "slot -1", "slot", "box", "Acceptable", ""] {
             let e = bad.parse::<Destination>().unwrap_err().to_string();
-            assert!(e.contains("destination") && e.contains("slot 48"), "{bad}: {e}");
+            assert!(e.contains("destination") && e.contains("slot 255"), "{bad}: {e}");
         }
         assert!("slot 5".parse::<Verdict>().is_err(), "a slot is not a verdict");
         assert!("sorted ".parse::<CubeState>().is_err());

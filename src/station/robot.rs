@@ -48,10 +48,10 @@ pub enum Placed {
     Jammed,
 }
 
-/// Places the held cube into slot `category`, orientation kept, and returns to standby. A cube
-/// still on the cup after the release goes into the reinspection box.
-pub fn place(arm: &mut XArm, r: &RobotConfig, category: u8) -> Result<Placed, ArmError> {
-    let slot = r.slot_pose(category);
+/// Places the held cube into the slot of `category` at `slot` ([`RobotConfig::slot_pose`]),
+/// orientation kept, and returns to standby. A cube still on the cup after the release goes into
+/// the reinspection box.
+pub fn place(arm: &mut XArm, r: &RobotConfig, slot: [f32; 6], category: u8) -> Result<Placed, ArmError> {
     go(arm, r, above(slot, r.approach_mm))?;
     go(arm, r, slot)?;
     arm.set_vacuum(false)?;

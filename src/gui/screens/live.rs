@@ -1,5 +1,5 @@
 //! The live station view: six face views with overlays and a magnifier, per-face readouts, the
-//! cube's verdict, the controls, the carousel, box counters, the 48-slot fill map and the run
+//! cube's verdict, the controls, the carousel, box counters, the slot box's fill map and the run
 //! histograms.
 
 use super::{colour_image, image_options, verdict_colour, Outbox, UiCommand, View};
@@ -448,7 +448,7 @@ fn controls_ui(ui: &mut egui::Ui, v: &View, out: &mut Outbox) {
         if v.cfg.robot.enabled
             && ui
                 .button("Replace box")
-                .on_hover_text("An empty 48-slot sorting box was put in: reset the slot counts")
+                .on_hover_text("An empty sorting box was put in: reset the slot counts")
                 .clicked()
         {
             match v.session.refuse(crate::station::record::Role::Lead, "Replace box") {
@@ -561,36 +561,48 @@ fn boxes_ui(ui: &mut egui::Ui, v: &View) {
 
 fn fill_map_ui(ui: &mut egui::Ui, v: &View) {
     let robot = v.cfg.robot.enabled;
-    let counts = if robot { v.link.slots_placed } else { v.link.categories };
+    let counts = if robot { &v.link.slots_placed } else { &v.link.categories };
+    let k = &v.criteria.categories;
+    let (gx, gy) = k.groups_per_face();
+    // The station refuses a box that cannot hold the categories; a draft that does not fit is drawn
+    // as the box it would need.
+    let layout = v.cfg.robot.slot_layout(k).unwrap_or(crate::station::geometry::SlotLayout::fitted(gx, gy));
+    let what = if robot { "cubes placed by the arm" } else { "categories of acceptable cubes" };
     ui.label(
-        RichText::new(if robot {
-            "48-slot sorting box: cubes placed by the arm (3 axes × 4 × 4)"
-        } else {
-            "48-slot sorting box: categories of acceptable cubes (3 axes × 4 × 4)"
-        })
+        RichText::new(format!(
+            "{}-slot sorting box: {what} (3 axes × {gx} × {gy} categories in blocks of {} × {})",
+            layout.categories(),
+            layout.rows,
+            layout.columns
+        ))
         .strong(),
     );
     let cap = if robot { v.cfg.robot.slot_capacity } else { v.prefs.slot_capacity }.max(1);
-    let cell = 18.0;
+    // 18 px cells for the paper's 4 × 4 blocks, smaller for larger blocks (numbers from 14 px).
+    let cell = (72.0 / layout.rows.max(layout.columns).max(4) as f32).max(8.0);
     ui.horizontal(|ui| {
-        for axis in 0..3 {
-            let (rect, _) = ui.allocate_exact_size(Vec2::splat(cell * 4.0 + 2.0), Sense::hover());
+        for block in 0..3 {
+            let size = Vec2::new(cell * layout.columns as f32 + 2.0, cell * layout.rows as f32 + 2.0);
+            let (rect, _) = ui.allocate_exact_size(size, Sense::hover());
             let p = ui.painter_at(rect);
-            for i in 0..16 {
-                let cat = axis * 16 + i;
-                let n = counts[cat];
+            for (row, col) in (0..layout.rows).flat_map(|r| (0..layout.columns).map(move |c| (r, c))) {
+                let r = Rect::from_min_size(
+                    rect.min + Vec2::new(col as f32 * cell, row as f32 * cell),
+                    Vec2::splat(cell - 1.0),
+                );
+                let Some(cat) = layout.category_at(block, row, col) else {
+                    p.rect_stroke(r, 1.0, egui::Stroke::new(1.0, Color32::from_gray(70)), egui::StrokeKind::Inside);
+                    continue;
+                };
+                let n = counts.get(cat as usize - 1).copied().unwrap_or(0);
                 let frac = (n as f32 / cap as f32).min(1.0);
                 let fill = if frac >= 0.9 {
                     Color32::from_rgb(215, 60, 50)
                 } else {
                     Color32::from_rgb((40.0 + 180.0 * frac) as u8, (60.0 + 140.0 * frac) as u8, 60)
                 };
-                let r = Rect::from_min_size(
-                    rect.min + Vec2::new((i % 4) as f32 * cell, (i / 4) as f32 * cell),
-                    Vec2::splat(cell - 1.0),
-                );
                 p.rect_filled(r, 1.0, fill);
-                if n > 0 {
+                if n > 0 && cell >= 14.0 {
                     p.text(
                         r.center(),
                         egui::Align2::CENTER_CENTER,

@@ -121,13 +121,19 @@ fn criteria_ui(ui: &mut egui::Ui, v: &View, s: &mut SettingsState) {
             ),
             ("size", format!("nominal {} mm; reinspect beyond ±{} mm", c.size.nominal_mm, c.size.reinspect_mm)),
             ("protrusion P_bump", format!("reinspect above {}, defective above {}", c.bump.reinspect, c.bump.defect)),
-            (
-                "category cuts",
+            ("category cuts", {
+                let k = &c.categories;
+                let (gx, gy) = k.groups_per_face();
                 format!(
-                    "X face {:?} mm, Y face {:?} mm, limit ±{} mm",
-                    c.categories.x_face_cuts_mm, c.categories.y_face_cuts_mm, c.categories.xy_limit_mm
-                ),
-            ),
+                    "X face u {:?} v {:?} mm, Y face u {:?} v {:?} mm ({} categories: 3 × {gx} × {gy}), limit ±{} mm",
+                    k.x_face_u_cuts_mm,
+                    k.x_face_v_cuts_mm,
+                    k.y_face_u_cuts_mm,
+                    k.y_face_v_cuts_mm,
+                    k.count(),
+                    k.xy_limit_mm
+                )
+            }),
         ];
         for (k, v) in rows {
             ui.label(RichText::new(k).strong());

@@ -54,10 +54,15 @@ impl Controller {
             Ok(files) => files,
             Err(e) => return self.send(Event::Refused { why: format!("reload refused, nothing changed: {e}") }),
         };
+        // The box in the station now must hold the new criteria's categories.
+        let slots = match self.cfg.robot.slot_layout(&criteria.categories) {
+            Ok(l) => l,
+            Err(e) => return self.send(Event::Refused { why: format!("reload refused, nothing changed: {e}") }),
+        };
         let (applied, restart): (Vec<String>, Vec<String>) =
             changes.into_iter().map(|c| c.key).partition(|k| StationConfig::is_live_key(k));
         self.cfg.apply_live(&new);
-        (self.analysis, self.criteria, self.calibration) = (analysis, criteria, calibration);
+        (self.analysis, self.criteria, self.calibration, self.slots) = (analysis, criteria, calibration, slots);
         let text = format!(
             "configuration reloaded: analysis files read again{}{}",
             if applied.is_empty() { String::new() } else { format!("; applied {}", applied.join(", ")) },

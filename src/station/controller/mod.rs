@@ -60,6 +60,8 @@ pub enum StationError {
     LoaderArm(crate::hardware::xarm::ArmError),
     #[error("cannot start the controller thread: {0}")]
     Thread(std::io::Error),
+    #[error(transparent)]
+    SlotBox(#[from] crate::station::geometry::BoxTooSmall),
 }
 
 /// A running station: its command and event channels and its thread.
@@ -135,6 +137,7 @@ pub fn spawn_with_waker(
     waker: Option<Waker>,
 ) -> Result<Station, StationError> {
     let (analysis, criteria, calibration) = load_analysis_files(&cfg.analysis)?;
+    let slots = cfg.robot.slot_layout(&criteria.categories)?;
     let lease = Lease::acquire(db_path)?;
     let mut db = Database::open_with_timeout(db_path, Duration::from_millis(cfg.storage.busy_timeout_ms))?;
     db.claim_station(&cfg.station.name)?;
@@ -180,6 +183,7 @@ pub fn spawn_with_waker(
         analysis,
         criteria,
         calibration,
+        slots,
         dev: devices,
         db,
         _lease: lease,
@@ -238,6 +242,8 @@ struct Controller {
     analysis: AnalysisConfig,
     criteria: Criteria,
     calibration: Option<Calibration>,
+    /// How the criteria's categories lie in the robot's slot box.
+    slots: crate::station::geometry::SlotLayout,
     dev: Devices,
     db: Database,
     /// Held for the controller's life: no other station writes this database.
@@ -372,7 +378,7 @@ impl Controller {
                         self.db.audit(
                             &by,
                             crate::station::record::AuditAction::BoxReplaced,
-                            "48-slot box",
+                            "sorting box",
                             &format!("{n} cubes in the slots"),
                             "empty",
                         )
@@ -380,7 +386,7 @@ impl Controller {
                     match r {
                         Ok(()) => {
                             self.sorting.box_full_for = None;
-                            self.log("box_replaced", "an empty 48-slot sorting box was put in: slot counts reset")
+                            self.log("box_replaced", "an empty sorting box was put in: slot counts reset")
                         }
                         Err(e) => self.fault(FaultKind::Database, &e.to_string(), true),
                     }

@@ -77,14 +77,19 @@ impl Controller {
         if let Err(e) = self.dev.interlock.begin_turn() {
             return Err(self.stop(FaultKind::Interlock, &e.to_string(), true));
         }
-        let (board, arm) = (&mut self.dev.board, self.dev.arm.as_mut());
+        let (board, arm, slots) = (&mut self.dev.board, self.dev.arm.as_mut(), self.slots);
         let (moved, placed) = std::thread::scope(|s| {
             let mover = s.spawn(move || board.move_op(half_op, timeout_ms));
             let placed = match (&held, arm) {
                 (Some(_), Some(arm)) if reference => {
                     Some(crate::station::robot::place_at(arm, &r, r.nest_pose).map(|()| Placed::InSlot))
                 }
-                (Some((_, _, cat)), Some(arm)) => Some(crate::station::robot::place(arm, &r, *cat)),
+                (Some((_, _, cat)), Some(arm)) => Some(match r.slot_pose(&slots, *cat) {
+                    Some(pose) => crate::station::robot::place(arm, &r, pose, *cat),
+                    None => Err(crate::hardware::xarm::ArmError::Protocol(format!(
+                        "category {cat} has no slot in robot.box_layout"
+                    ))),
+                }),
                 _ => None,
             };
             let moved = mover

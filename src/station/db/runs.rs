@@ -79,10 +79,11 @@ impl RunCounts {
             match destination {
                 Some(Destination::Box(v)) => self.in_box[v as usize] += n,
                 Some(Destination::Slot(k)) => {
-                    if self.in_slot.len() < Destination::SLOTS as usize {
-                        self.in_slot.resize(Destination::SLOTS as usize, 0);
+                    let i = (k as usize).saturating_sub(1);
+                    if self.in_slot.len() <= i {
+                        self.in_slot.resize(i + 1, 0);
                     }
-                    self.in_slot[k as usize - 1] += n;
+                    self.in_slot[i] += n;
                 }
                 None => {}
             }
@@ -280,7 +281,7 @@ impl Database {
                 ))
             })
             .map_err(self.err())?;
-        let mut c = RunCounts { in_slot: vec![0; Destination::SLOTS as usize], ..Default::default() };
+        let mut c = RunCounts::default();
         for row in rows {
             let (state, verdict, destination, n) = row.map_err(self.err())?;
             c.add(state, verdict, destination, n as usize);

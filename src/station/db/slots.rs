@@ -54,14 +54,20 @@ impl Database {
         Ok(())
     }
 
-    pub fn slot_counts(&self) -> Result<[u32; 48], DbError> {
-        let mut out = [0u32; 48];
+    /// Cubes in each slot now, by slot number (index slot − 1), as far as the highest slot the
+    /// record knows: 48 entries with the paper's box once every slot was used.
+    pub fn slot_counts(&self) -> Result<Vec<u32>, DbError> {
+        let mut out = Vec::new();
         let mut st = self.conn.prepare("SELECT category, count FROM slots").map_err(self.err())?;
         let rows = st.query_map([], |r| Ok((r.get::<_, u8>(0)?, r.get::<_, u32>(1)?))).map_err(self.err())?;
         for row in rows {
             let (c, n) = row.map_err(self.err())?;
-            if (1..=48).contains(&c) {
-                out[c as usize - 1] = n;
+            if c >= 1 {
+                let i = c as usize - 1;
+                if out.len() <= i {
+                    out.resize(i + 1, 0);
+                }
+                out[i] = n;
             }
         }
         Ok(out)

@@ -68,8 +68,8 @@ fn cube_lifecycle_counts_and_recovery() {
     let flagged = db.recover(&lease).unwrap();
     assert_eq!(flagged, ["1-00002", "1-00003"]);
     let counts = db.counts(Some(run)).unwrap();
-    let mut in_slot = vec![0; 48];
-    in_slot[6] = 1;
+    // One cube in slot 7: the counts reach as far as slot 7.
+    let in_slot = vec![0, 0, 0, 0, 0, 0, 1];
     let expected = RunCounts {
         cubes: 4,
         acceptable: 1,
