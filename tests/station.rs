@@ -539,7 +539,7 @@ fn more_cuts_give_more_categories_and_a_box_that_cannot_hold_them_is_refused() {
         central: None,
         automatic: false,
     };
-    let e = runner::run(&cfg, &opts("small.sqlite")).err().expect("the default box is too small").to_string();
+    let e = runner::run(&cfg, &opts("small.sqlite")).expect_err("the default box is too small").to_string();
     assert!(e.contains("robot.box_layout = [3, 4, 4] has 3 blocks of 16 slots"), "{e}");
     assert!(e.contains("3 axes × 9 × 9 = 243 categories"), "{e}");
 
