@@ -26,6 +26,8 @@ SYSTEM_PACKAGES=(
   postgresql      # the fleet's central database; the tests start throwaway clusters of it
   cmake           # turbojpeg-sys builds libjpeg-turbo 3 from its bundled source
   nasm            # … with its SIMD decoders
+  dpkg-dev        # cargo deb: dpkg-shlibdeps finds the package's library dependencies
+  binutils        # readelf: the package test checks that the installed binary is stripped
 )
 
 log() { printf '\033[1;34m[setup]\033[0m %s\n' "$*" >&2; }
@@ -67,6 +69,15 @@ build_simboard() {
   export CUBEQC_SIMBOARD="${CARGO_TARGET_DIR:-$PWD/assets/firmware/simtest/target}/release/cubeqc-simboard"
 }
 
+# cargo-deb, which builds the Debian package (pinned: the package test relies on its options).
+CARGO_DEB_VERSION=3.8.0
+install_cargo_deb() {
+  if ! cargo deb --version 2>/dev/null | grep -q " $CARGO_DEB_VERSION"; then
+    log "installing cargo-deb $CARGO_DEB_VERSION"
+    cargo install --quiet --locked cargo-deb --version "$CARGO_DEB_VERSION"
+  fi
+}
+
 # The official xArm Python SDK, used by the tests as a protocol client of the simulated arm.
 setup_xarm_sdk() {
   if [ ! -x .venv-xarm/bin/python ] || ! .venv-xarm/bin/python -c "import xarm" 2>/dev/null; then
@@ -81,7 +92,10 @@ install_system_packages
 check_rust
 
 case "${1:-}" in
-  "") log "setup done" ;;
+  "")
+    build_simboard
+    log "setup done"
+    ;;
   start)
     shift
     build_simboard
@@ -104,15 +118,13 @@ case "${1:-}" in
     cargo test --manifest-path "$fw" --quiet
     build_simboard
     setup_xarm_sdk
+    install_cargo_deb
     log "cargo test"
     cargo test --all-targets --quiet
     ;;
   package)
     build_simboard
-    if ! cargo deb --version >/dev/null 2>&1; then
-      log "installing cargo-deb"
-      cargo install --quiet --locked cargo-deb
-    fi
+    install_cargo_deb
     log "building the Debian package (release build, stripped)"
     cargo deb --strip
     ;;
