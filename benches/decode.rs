@@ -101,7 +101,7 @@ fn main() {
             imread_only(p, ImreadMode::Unchanged).expect("OpenCV decodes the face");
         });
         let codec = rate(&files, |p| {
-            let f = cubeqc::codec::read_gray(p).expect("the codec decodes the face");
+            let f = cubeqc::codec::read_gray(p, &Default::default()).expect("the codec decodes the face");
             cubeqc::codec::recycle(f);
         });
         let opts = BatchOptions {

@@ -23,6 +23,8 @@ pub enum BatchError {
     Manifest { path: PathBuf, line: u64, message: String },
     #[error("cannot start worker threads: {0}")]
     Threads(String),
+    #[error(transparent)]
+    File(#[from] crate::files::FileError),
 }
 
 /// Where a face was imaged, from `manifest.csv`.
@@ -41,6 +43,9 @@ pub struct FaceInput {
     /// Path relative to the batch folder, as written to the outputs.
     pub file: String,
     pub placement: Placement,
+    /// Why this face cannot be measured as found (two files for it, a path that is not a regular
+    /// file), named in its row instead of a measurement; nothing is chosen silently.
+    pub problem: Option<String>,
 }
 
 /// One cube folder.
@@ -48,16 +53,17 @@ pub struct FaceInput {
 pub struct CubeInput {
     pub id: String,
     pub faces: Vec<FaceInput>,
+    /// What is wrong with the cube's input as a whole (a face number outside 1–6, a manifest row
+    /// for a face without a file, a camera outside 1–6): each flags the cube with its text.
+    pub problems: Vec<String>,
 }
 
-/// Parses `faceN` (any case) with N in 1‥6 from a file stem.
-fn face_label(stem: &str) -> Option<u8> {
+/// Parses `faceN` (any case) from a file stem: the number, whatever it is (a face outside 1‥6 is
+/// reported, not skipped).
+fn face_number(stem: &str) -> Option<u64> {
     let s = stem.to_ascii_lowercase();
     let n = s.strip_prefix("face")?;
-    match n.parse::<u8>() {
-        Ok(k @ 1..=6) => Some(k),
-        _ => None,
-    }
+    (!n.is_empty() && n.bytes().all(|b| b.is_ascii_digit())).then(|| n.parse().unwrap_or(u64::MAX))
 }
 
 #[derive(Debug, Deserialize)]
@@ -72,30 +78,73 @@ struct ManifestRow {
     orientation: Option<u8>,
 }
 
-/// Reads `manifest.csv` when present: placement per (cube, face).
-pub fn read_manifest(dir: &Path) -> Result<HashMap<(String, u8), Placement>, BatchError> {
+/// `manifest.csv` as read: placement per (cube, face), the line of each row, and the rows' problems
+/// per cube (values outside their range: the cube is flagged, the value not used).
+#[derive(Debug, Default)]
+pub struct Manifest {
+    pub placements: HashMap<(String, u8), Placement>,
+    pub lines: HashMap<(String, u8), u64>,
+    pub problems: BTreeMap<String, Vec<String>>,
+}
+
+/// Reads `manifest.csv` when present. A row that does not parse refuses the batch (with its line);
+/// a row whose face, camera, platform or orientation is out of range flags its cube.
+pub fn read_manifest(dir: &Path) -> Result<Manifest, BatchError> {
     let path = dir.join("manifest.csv");
-    let mut out = HashMap::new();
-    if !path.is_file() {
+    let mut out = Manifest::default();
+    if std::fs::symlink_metadata(&path).is_err() {
         return Ok(out);
     }
-    let mut r = csv::Reader::from_path(&path).map_err(|source| BatchError::Csv { path: path.clone(), source })?;
-    for rec in r.deserialize::<ManifestRow>() {
-        let row = rec.map_err(|e| BatchError::Manifest {
+    let text = crate::files::read_text(&path)?;
+    let mut r = csv::Reader::from_reader(text.as_bytes());
+    let refused = |e: csv::Error| BatchError::Manifest {
+        path: path.clone(),
+        line: e.position().map(|p| p.line()).unwrap_or(0),
+        message: e.to_string(),
+    };
+    let headers = r.headers().map_err(refused)?.clone();
+    let mut rec = csv::StringRecord::new();
+    while r.read_record(&mut rec).map_err(refused)? {
+        let line = rec.position().map(|p| p.line()).unwrap_or(0);
+        let row: ManifestRow = rec.deserialize(Some(&headers)).map_err(|e| BatchError::Manifest {
             path: path.clone(),
-            line: e.position().map(|p| p.line()).unwrap_or(0),
+            line,
             message: e.to_string(),
         })?;
-        out.insert(
-            (row.cube_id, row.face),
-            Placement { camera: row.camera, platform: row.platform, orientation: row.orientation },
-        );
+        let mut bad = |what: String| {
+            out.problems.entry(row.cube_id.clone()).or_default().push(format!("manifest.csv line {line}: {what}"))
+        };
+        let checks = [
+            (!(1..=6).contains(&row.face)).then(|| format!("face {} outside 1–6", row.face)),
+            row.camera.filter(|c| !(1..=6).contains(c)).map(|c| format!("face {}: camera {c} outside 1–6", row.face)),
+            row.platform
+                .filter(|p| !(1..=8).contains(p))
+                .map(|p| format!("face {}: platform {p} outside 1–8", row.face)),
+            row.orientation.filter(|o| *o > 3).map(|o| format!("face {}: orientation {o} outside 0–3", row.face)),
+        ];
+        let mut ok = true;
+        for what in checks.into_iter().flatten() {
+            bad(what);
+            ok = false;
+        }
+        let key = (row.cube_id.clone(), row.face);
+        if out.lines.contains_key(&key) {
+            bad(format!("a second row for face {}", row.face));
+            continue;
+        }
+        out.lines.insert(key.clone(), line);
+        if ok {
+            out.placements
+                .insert(key, Placement { camera: row.camera, platform: row.platform, orientation: row.orientation });
+        }
     }
     Ok(out)
 }
 
 /// Lists the cube folders of `dir` (sorted), each with its face files. `skip` is left out (the
-/// output folder when it lies inside).
+/// output folder when it lies inside). Every entry named `faceN.*` counts, whatever it is: a
+/// folder, a FIFO or a dangling link in a face's place is refused by its kind when it is read,
+/// two files for one face are both named, and a face number outside 1–6 flags the cube.
 pub fn discover(dir: &Path, skip: Option<&Path>) -> Result<Vec<CubeInput>, BatchError> {
     if !dir.is_dir() {
         return Err(BatchError::NotAFolder { path: dir.to_path_buf() });
@@ -104,7 +153,7 @@ pub fn discover(dir: &Path, skip: Option<&Path>) -> Result<Vec<CubeInput>, Batch
         let path = path.to_path_buf();
         move |source| BatchError::Io { path: path.clone(), source }
     };
-    let manifest = read_manifest(dir)?;
+    let mut manifest = read_manifest(dir)?;
     let skip = skip.and_then(|s| s.canonicalize().ok());
     let mut dirs: Vec<PathBuf> = std::fs::read_dir(dir)
         .map_err(io(dir))?
@@ -116,26 +165,59 @@ pub fn discover(dir: &Path, skip: Option<&Path>) -> Result<Vec<CubeInput>, Batch
     let mut cubes = Vec::with_capacity(dirs.len());
     for d in dirs {
         let id = d.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        let mut files: Vec<PathBuf> = std::fs::read_dir(&d)
-            .map_err(io(&d))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.is_file())
-            .collect();
+        let mut files: Vec<PathBuf> =
+            std::fs::read_dir(&d).map_err(io(&d))?.filter_map(|e| e.ok().map(|e| e.path())).collect();
         files.sort();
-        let mut faces: Vec<FaceInput> = Vec::new();
+        let name_of = |p: &Path| format!("{id}/{}", p.file_name().map(|n| n.to_string_lossy()).unwrap_or_default());
+        let mut by_face: BTreeMap<u8, Vec<PathBuf>> = BTreeMap::new();
+        let mut problems = manifest.problems.remove(&id).unwrap_or_default();
         for path in files {
-            let Some(face) = path.file_stem().and_then(|s| s.to_str()).and_then(face_label) else { continue };
-            if faces.iter().any(|f| f.face == face) {
-                continue; // the first file of a label (in name order) is used
+            let Some(n) = path.file_stem().and_then(|s| s.to_str()).and_then(face_number) else { continue };
+            match u8::try_from(n).ok().filter(|k| (1..=6).contains(k)) {
+                Some(face) => by_face.entry(face).or_default().push(path),
+                None => problems.push(format!("{}: face number {n} outside 1–6", name_of(&path))),
             }
-            let file = format!("{id}/{}", path.file_name().map(|n| n.to_string_lossy()).unwrap_or_default());
-            let placement = manifest.get(&(id.clone(), face)).copied().unwrap_or_default();
-            faces.push(FaceInput { face, path, file, placement });
         }
-        if faces.is_empty() && (d.join("cubes.csv").is_file() || d.join("summary.json").is_file()) {
+        let mut faces: Vec<FaceInput> = Vec::new();
+        for (face, paths) in by_face {
+            let problem = (paths.len() > 1).then(|| {
+                let names: Vec<String> = paths.iter().map(|p| name_of(p)).collect();
+                format!("{} files for face {face}: {}; keep one", paths.len(), names.join(", "))
+            });
+            let path = paths[0].clone();
+            let placement = manifest.placements.get(&(id.clone(), face)).copied().unwrap_or_default();
+            faces.push(FaceInput { face, file: name_of(&path), path, placement, problem });
+        }
+        if faces.is_empty()
+            && problems.is_empty()
+            && (d.join("cubes.csv").is_file() || d.join("summary.json").is_file())
+        {
             continue; // an earlier run's output folder
         }
-        cubes.push(CubeInput { id, faces });
+        for ((cube, face), line) in &manifest.lines {
+            if *cube == id && (1..=6).contains(face) && !faces.iter().any(|f| f.face == *face) {
+                problems.push(format!("manifest.csv line {line} names face {face}, which has no face{face}.* file"));
+            }
+        }
+        problems.sort();
+        cubes.push(CubeInput { id, faces, problems });
+    }
+    // Manifest rows for cubes that have no folder: each such cube is reported, none is dropped.
+    let mut orphans: BTreeMap<String, Vec<String>> = BTreeMap::new();
+    for ((cube, face), line) in &manifest.lines {
+        if !cubes.iter().any(|c| c.id == *cube) {
+            orphans
+                .entry(cube.clone())
+                .or_default()
+                .push(format!("manifest.csv line {line} names face {face} of {cube}, which has no folder"));
+        }
+    }
+    for (cube, problems) in manifest.problems {
+        orphans.entry(cube).or_default().extend(problems);
+    }
+    for (id, mut problems) in orphans {
+        problems.sort();
+        cubes.push(CubeInput { id, faces: Vec::new(), problems });
     }
     Ok(cubes)
 }
@@ -185,7 +267,10 @@ pub fn apply_calibration(
 
 /// Loads and analyses one face; every failure becomes a message naming the problem.
 pub fn analyze_file(input: &FaceInput, cfg: &AnalysisConfig) -> Result<FaceMeasurement, String> {
-    let frame = crate::codec::read_gray(&input.path).map_err(|e| format!("{e:#}"))?;
+    if let Some(p) = &input.problem {
+        return Err(p.clone());
+    }
+    let frame = crate::codec::read_gray(&input.path, &cfg.limits).map_err(|e| e.to_string())?;
     let result = analyze_face(&frame, cfg).map_err(|e| e.to_string());
     crate::codec::recycle(frame);
     result
@@ -293,6 +378,8 @@ pub struct BatchSummary {
     pub categories: BTreeMap<u8, usize>,
     pub elapsed_s: f64,
     pub faces_per_s: f64,
+    /// The process's peak resident memory at the end of the batch (Linux), MB.
+    pub peak_memory_mb: Option<f64>,
     pub settings: BatchOptions,
     /// Header of the calibration applied, if any.
     pub calibration: Option<crate::calibration::CalibrationInfo>,
@@ -330,6 +417,28 @@ impl BatchSummary {
             0
         }
     }
+}
+
+/// The process's peak resident set (`VmHWM` of `/proc/self/status`), MB.
+pub fn peak_memory_mb() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let kb: f64 =
+        status.lines().find_map(|l| l.strip_prefix("VmHWM:"))?.trim().trim_end_matches("kB").trim().parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+/// A cube whose input has problems is not judged on what was found: each problem becomes a reason
+/// (`input`) and the cube goes to reinspection (defective in the second look), without a category.
+fn flag_input_problems(result: &mut CubeResult, problems: &[String], second_look: bool) {
+    if problems.is_empty() {
+        return;
+    }
+    let verdict = if second_look { Verdict::Defective } else { Verdict::Reinspect };
+    for p in problems {
+        result.reasons.push(crate::classify::Reason { verdict, key: "input".into(), text: p.clone() });
+    }
+    result.verdict = result.verdict.max(verdict);
+    result.category = None;
 }
 
 /// Cubes analysed together before their rows are written. Frames live only inside a worker (one
@@ -371,6 +480,7 @@ pub fn run(opts: &BatchOptions, progress: &(dyn Fn(usize, usize) + Sync)) -> Res
         categories: BTreeMap::new(),
         elapsed_s: 0.0,
         faces_per_s: 0.0,
+        peak_memory_mb: None,
         settings: opts.clone(),
         calibration: opts.calibration.as_ref().map(|c| c.calibration.clone()),
     };
@@ -424,7 +534,8 @@ pub fn run(opts: &BatchOptions, progress: &(dyn Fn(usize, usize) + Sync)) -> Res
                 .iter()
                 .map(|o| FaceRecord { face: o.input.face, camera: o.input.placement.camera, result: o.result.clone() })
                 .collect();
-            let result = classify(&cube.id, &records, &opts.criteria, opts.reinspection_pass);
+            let mut result = classify(&cube.id, &records, &opts.criteria, opts.reinspection_pass);
+            flag_input_problems(&mut result, &cube.problems, opts.reinspection_pass);
             *summary.verdicts.entry(result.verdict.to_string()).or_insert(0) += 1;
             for r in &result.reasons {
                 *summary.reasons.entry(r.key.clone()).or_insert(0) += 1;
@@ -439,6 +550,7 @@ pub fn run(opts: &BatchOptions, progress: &(dyn Fn(usize, usize) + Sync)) -> Res
     }
     summary.elapsed_s = started.elapsed().as_secs_f64();
     summary.faces_per_s = total as f64 / summary.elapsed_s.max(1e-9);
+    summary.peak_memory_mb = peak_memory_mb();
     let json_path = opts.out.join("summary.json");
     let json = serde_json::to_string_pretty(&summary).unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"));
     crate::config::write_atomic(&json_path, json.as_bytes())

@@ -18,15 +18,70 @@
 //! entropy-decode every row above the region too; the two together cost more than one full decode
 //! (`cargo bench --bench decode`). For PNG every row must be inflated and unfiltered to reach the
 //! next, and the face is found on the whole frame, so nothing can be skipped either.
+//!
+//! Hostile files: every route checks the size the file's header claims against [`Limits`] before
+//! it allocates anything for the pixels (a PNG of a few MB may claim 60 000 × 60 000 pixels, a
+//! JPEG of a few hundred bytes 65 000 × 65 000), and only regular files within the byte limit are
+//! read ([`crate::files`]). A decode then holds at most the file, the grey frame and, for
+//! interlaced or colour PNG, one converted copy: about `max_file_bytes + 10 × max_pixels` bytes.
 
 use crate::frame::{Frame, FrameData};
+use serde::{Deserialize, Serialize};
 use std::path::Path;
 use thiserror::Error;
 
+/// What an image may claim before anything is allocated for it (`[limits]` of
+/// `config/analysis.toml`). The defaults hold the paper's 8-megapixel faces (3264 × 2448) four
+/// times over, and keep a decode under about 450 MB.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Limits {
+    /// Width × height.
+    pub max_pixels: u64,
+    /// Bytes of an image file.
+    pub max_file_bytes: u64,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self { max_pixels: 32_000_000, max_file_bytes: 128 << 20 }
+    }
+}
+
+impl Limits {
+    /// Refuses a claimed size beyond `max_pixels`, naming the format, the size and the limit.
+    fn check(&self, width: u64, height: u64, format: &str, name: &str) -> Result<(), CodecError> {
+        let pixels = width.saturating_mul(height);
+        if pixels > self.max_pixels {
+            return Err(CodecError::TooLarge {
+                path: name.to_string(),
+                message: format!(
+                    "the {format} header claims {width} × {height} pixels ({:.1} megapixels), more than \
+                     limits.max_pixels = {:.1} megapixels: refused before decoding",
+                    pixels as f64 / 1e6,
+                    self.max_pixels as f64 / 1e6
+                ),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// The limit OpenCV's decoders keep themselves (`OPENCV_IO_MAX_IMAGE_PIXELS`, read once when OpenCV
+/// first decodes): the default [`Limits::max_pixels`]. Called by the command line before any thread
+/// starts; the product's own header check runs first for every format it can read the size of.
+pub fn set_opencv_limit() {
+    if std::env::var_os("OPENCV_IO_MAX_IMAGE_PIXELS").is_none() {
+        std::env::set_var("OPENCV_IO_MAX_IMAGE_PIXELS", Limits::default().max_pixels.to_string());
+    }
+}
+
 #[derive(Debug, Error)]
 pub enum CodecError {
-    #[error("cannot read {path}: {source}")]
-    Io { path: String, source: std::io::Error },
+    #[error("{0}")]
+    File(#[from] crate::files::FileError),
+    #[error("cannot read {path}: {message}")]
+    TooLarge { path: String, message: String },
     #[error("cannot read {path}: {message}")]
     Corrupt { path: String, message: String },
     #[error("cannot read {path}: {message}")]
@@ -56,24 +111,45 @@ impl Format {
 }
 
 /// Reads an image file as one grey channel (8-bit, or 16-bit for 16-bit PNG and other deep
-/// formats).
-pub fn read_gray(path: &Path) -> Result<Frame, CodecError> {
-    use std::io::Read;
+/// formats). Only a regular file within `limits.max_file_bytes` is read.
+pub fn read_gray(path: &Path, limits: &Limits) -> Result<Frame, CodecError> {
     let name = path.display().to_string();
-    let io = |source| CodecError::Io { path: name.clone(), source };
     let mut bytes = FILE_BUFFER.with(|b| std::mem::take(&mut *b.borrow_mut()));
-    bytes.clear();
-    std::fs::File::open(path).and_then(|mut f| f.read_to_end(&mut bytes)).map_err(io)?;
-    let result = match Format::sniff(&bytes) {
-        Format::Png => decode_png_gray(&bytes, &name),
-        Format::Jpeg => decode_jpeg_gray(&bytes, &name),
-        // The bytes are in memory already: OpenCV decodes them there instead of reading the file again.
-        Format::Other => {
-            crate::analysis::cv::imdecode(&bytes, &name).map(|f| gray_of_frame(&f)).map_err(CodecError::from)
-        }
-    };
+    let result = crate::files::read_limited(path, limits.max_file_bytes, "limits.max_file_bytes", &mut bytes)
+        .map_err(CodecError::from)
+        .and_then(|()| match Format::sniff(&bytes) {
+            Format::Png => decode_png_gray(&bytes, &name, limits),
+            Format::Jpeg => decode_jpeg_gray(&bytes, &name, limits),
+            // The bytes are in memory already: OpenCV decodes them there instead of reading the
+            // file again, once the header's size is within the limit.
+            Format::Other => {
+                other_dimensions(&bytes).map_or(Ok(()), |(f, w, h)| limits.check(w, h, f, &name))?;
+                crate::analysis::cv::imdecode(&bytes, &name).map(|f| gray_of_frame(&f)).map_err(CodecError::from)
+            }
+        });
+    if bytes.capacity() > 2 * limits.max_pixels.min(64 << 20) as usize {
+        // A large file's buffer is not kept for the next one.
+        bytes = Vec::new();
+    }
     FILE_BUFFER.with(|b| *b.borrow_mut() = bytes);
     result
+}
+
+/// The size a TIFF or BMP header claims (formats OpenCV decodes), without decoding; none for a
+/// format whose header is not known here (OpenCV's own limit applies to it).
+fn other_dimensions(bytes: &[u8]) -> Option<(&'static str, u64, u64)> {
+    if bytes.starts_with(b"BM") && bytes.len() >= 26 {
+        // BITMAPINFOHEADER: width and height (signed; negative height: top-down) at 18 and 22.
+        let w = i32::from_le_bytes(bytes[18..22].try_into().ok()?).unsigned_abs() as u64;
+        let h = i32::from_le_bytes(bytes[22..26].try_into().ok()?).unsigned_abs() as u64;
+        return Some(("BMP", w, h));
+    }
+    if bytes.starts_with(b"II*\0") || bytes.starts_with(b"MM\0*") {
+        let d = image::codecs::tiff::TiffDecoder::new(std::io::Cursor::new(bytes)).ok()?;
+        let (w, h) = image::ImageDecoder::dimensions(&d);
+        return Some(("TIFF", w as u64, h as u64));
+    }
+    None
 }
 
 thread_local! {
@@ -108,10 +184,10 @@ fn sample_buffer(n: usize) -> Vec<u8> {
 }
 
 /// Decodes an encoded image held in memory (a file's bytes, a camera's MJPEG frame).
-pub fn decode_gray(bytes: &[u8], name: &str) -> Result<Frame, CodecError> {
+pub fn decode_gray(bytes: &[u8], name: &str, limits: &Limits) -> Result<Frame, CodecError> {
     match Format::sniff(bytes) {
-        Format::Png => decode_png_gray(bytes, name),
-        Format::Jpeg => decode_jpeg_gray(bytes, name),
+        Format::Png => decode_png_gray(bytes, name, limits),
+        Format::Jpeg => decode_jpeg_gray(bytes, name, limits),
         Format::Other => Err(CodecError::Unsupported {
             path: name.to_string(),
             message: "neither PNG nor JPEG data (a file of another format is read through its path)".into(),
@@ -159,11 +235,14 @@ fn png_error(name: &str, e: png::DecodingError) -> CodecError {
 
 /// Decodes a PNG to one grey channel. Palette and low bit depths are expanded to 8 bits, 16-bit
 /// samples stay 16-bit, colour is converted row by row, alpha is dropped.
-pub fn decode_png_gray(bytes: &[u8], name: &str) -> Result<Frame, CodecError> {
-    let mut decoder = png::Decoder::new(std::io::Cursor::new(bytes));
+pub fn decode_png_gray(bytes: &[u8], name: &str, limits: &Limits) -> Result<Frame, CodecError> {
+    // The decoder's own buffers (rows, chunks) stay within the file limit too.
+    let png_limits = png::Limits { bytes: limits.max_file_bytes.max(1 << 20) as usize };
+    let mut decoder = png::Decoder::new_with_limits(std::io::Cursor::new(bytes), png_limits);
     decoder.set_transformations(png::Transformations::EXPAND);
     let mut reader = decoder.read_info().map_err(|e| png_error(name, e))?;
     let (width, height) = (reader.info().width as usize, reader.info().height as usize);
+    limits.check(width as u64, height as u64, "PNG", name)?;
     let interlaced = reader.info().interlaced;
     let (color, depth) = reader.output_color_type();
     let channels = color.samples();
@@ -254,7 +333,7 @@ impl Decompressor {
         }
     }
 
-    fn decode_gray(&mut self, bytes: &[u8], name: &str) -> Result<Frame, CodecError> {
+    fn decode_gray(&mut self, bytes: &[u8], name: &str, limits: &Limits) -> Result<Frame, CodecError> {
         use turbojpeg_sys as tj;
         let corrupt = |message: String| CodecError::Corrupt { path: name.to_string(), message };
         // SAFETY: `bytes` outlives each call and its length is passed with it; the destination
@@ -270,6 +349,14 @@ impl Decompressor {
             if w <= 0 || h <= 0 {
                 return Err(corrupt(format!("JPEG of size {w}×{h}")));
             }
+            limits.check(w as u64, h as u64, "JPEG", name)?;
+            // TurboJPEG's own guards: the same pixel limit, the memory of a progressive image's
+            // coefficients, and the number of scans (a crafted progressive file can have thousands).
+            let set = |p: tj::TJPARAM, v: i32| tj::tj3Set(self.0, p as i32, v);
+            set(tj::TJPARAM_TJPARAM_MAXPIXELS, limits.max_pixels.min(i32::MAX as u64) as i32);
+            set(tj::TJPARAM_TJPARAM_MAXMEMORY, ((limits.max_pixels * 8) >> 20).clamp(64, i32::MAX as u64) as i32);
+            set(tj::TJPARAM_TJPARAM_SCANLIMIT, 500);
+            let colorspace = get(tj::TJPARAM_TJPARAM_COLORSPACE);
             if precision != 8 {
                 return Err(CodecError::Unsupported {
                     path: name.to_string(),
@@ -281,6 +368,27 @@ impl Decompressor {
             tj::tj3SetScalingFactor(self.0, tj::tjscalingfactor { num: 1, denom: 1 });
             tj::tj3SetCroppingRegion(self.0, tj::tjregion { x: 0, y: 0, w: 0, h: 0 });
             let (wu, hu) = (w as usize, h as usize);
+            if colorspace == tj::TJCS_TJCS_CMYK as i32 || colorspace == tj::TJCS_TJCS_YCCK as i32 {
+                // TurboJPEG has no CMYK → grey conversion: decode the four inks and take the luma of
+                // the colour they print.
+                let mut cmyk = vec![0u8; wu * hu * 4];
+                let r = tj::tj3Decompress8(
+                    self.0,
+                    bytes.as_ptr(),
+                    bytes.len() as _,
+                    cmyk.as_mut_ptr(),
+                    w * 4,
+                    tj::TJPF_TJPF_CMYK,
+                );
+                if r != 0 {
+                    let (msg, fatal) = self.error();
+                    let what = if fatal { "corrupt JPEG" } else { "damaged or truncated JPEG" };
+                    return Err(corrupt(format!("{what} ({msg})")));
+                }
+                let inverted = adobe_inverted(bytes);
+                let data = cmyk.chunks_exact(4).map(|p| grey_of_cmyk(p, inverted)).collect();
+                return Frame::gray8(wu, hu, data).map_err(|e| corrupt(e.to_string()));
+            }
             let mut data = sample_buffer(wu * hu);
             let r =
                 tj::tj3Decompress8(self.0, bytes.as_ptr(), bytes.len() as _, data.as_mut_ptr(), w, tj::TJPF_TJPF_GRAY);
@@ -307,15 +415,29 @@ thread_local! {
     static DECOMPRESSOR: std::cell::RefCell<Option<Decompressor>> = const { std::cell::RefCell::new(None) };
 }
 
-/// Decodes a baseline or progressive 8-bit JPEG (grey or colour) to its luma plane.
-pub fn decode_jpeg_gray(bytes: &[u8], name: &str) -> Result<Frame, CodecError> {
+/// Whether a CMYK JPEG stores its inks inverted (0 = full ink), as Adobe applications and most
+/// other writers do: marked by an Adobe APP14 segment.
+fn adobe_inverted(bytes: &[u8]) -> bool {
+    bytes.windows(9).take(64 * 1024).any(|w| w[0] == 0xFF && w[1] == 0xEE && &w[4..9] == b"Adobe")
+}
+
+/// Grey of a CMYK pixel: R = (1 − C)(1 − K) and likewise G, B, then OpenCV's luma weights.
+fn grey_of_cmyk(p: &[u8], inverted: bool) -> u8 {
+    let ink = |v: u8| if inverted { 255 - v as u32 } else { v as u32 };
+    let (c, m, y, k) = (ink(p[0]), ink(p[1]), ink(p[2]), ink(p[3]));
+    let channel = |x: u32| (255 - x) * (255 - k) / 255;
+    luma(channel(c), channel(m), channel(y)) as u8
+}
+
+/// Decodes a baseline or progressive 8-bit JPEG (grey, colour or CMYK) to its luma plane.
+pub fn decode_jpeg_gray(bytes: &[u8], name: &str, limits: &Limits) -> Result<Frame, CodecError> {
     DECOMPRESSOR.with(|cell| {
         let mut slot = cell.borrow_mut();
         if slot.is_none() {
             *slot = Decompressor::new();
         }
         match slot.as_mut() {
-            Some(d) => d.decode_gray(bytes, name),
+            Some(d) => d.decode_gray(bytes, name, limits),
             None => Err(CodecError::Unsupported {
                 path: name.to_string(),
                 message: "the JPEG decoder could not be initialised".into(),
@@ -345,7 +467,7 @@ mod tests {
     #[test]
     fn grey_png_decodes_to_the_same_samples() {
         let img = gradient(37, 23);
-        let f = decode_gray(&png_bytes(&img), "g.png").unwrap();
+        let f = decode_gray(&png_bytes(&img), "g.png", &Limits::default()).unwrap();
         assert_eq!((f.width(), f.height(), f.channels()), (37, 23, 1));
         assert_eq!(f.as_gray8().unwrap(), img.as_raw().as_slice());
     }
@@ -355,7 +477,7 @@ mod tests {
         // Hand-worked: (R, G, B) = (200, 100, 50): 0.299·200 + 0.587·100 + 0.114·50 = 124.2, and
         // OpenCV's fixed point gives (979_800 + 961_700 + 93_400 + 8_192) >> 14 = 124.
         let img: ImageBuffer<Rgb<u8>, Vec<u8>> = ImageBuffer::from_pixel(5, 4, Rgb([200, 100, 50]));
-        let f = decode_gray(&png_bytes(&img), "c.png").unwrap();
+        let f = decode_gray(&png_bytes(&img), "c.png", &Limits::default()).unwrap();
         assert!(f.as_gray8().unwrap().iter().all(|&v| v == 124), "{:?}", f.as_gray8());
     }
 
@@ -363,7 +485,7 @@ mod tests {
     fn sixteen_bit_png_stays_sixteen_bit() {
         let img: ImageBuffer<Luma<u16>, Vec<u16>> =
             ImageBuffer::from_fn(9, 6, |x, y| Luma([(x * 1000 + y * 7) as u16]));
-        let f = decode_gray(&png_bytes(&img), "d.png").unwrap();
+        let f = decode_gray(&png_bytes(&img), "d.png", &Limits::default()).unwrap();
         match f.data() {
             FrameData::U16(v) => assert_eq!(v, img.as_raw()),
             other => panic!("{other:?}"),
@@ -376,20 +498,20 @@ mod tests {
         let img = gradient(31, 17);
         let tif = dir.path().join("g.tif");
         img.save_with_format(&tif, image::ImageFormat::Tiff).unwrap();
-        let f = read_gray(&tif).unwrap();
+        let f = read_gray(&tif, &Limits::default()).unwrap();
         assert_eq!(f.as_gray8().unwrap(), img.as_raw().as_slice());
         let txt = dir.path().join("n.png");
         std::fs::write(&txt, "this is not an image\n").unwrap();
-        let e = read_gray(&txt).unwrap_err().to_string();
+        let e = read_gray(&txt, &Limits::default()).unwrap_err().to_string();
         assert!(e.contains("cannot read") && e.contains("n.png"), "{e}");
     }
 
     #[test]
     fn truncated_and_foreign_data_are_refused_with_a_reason() {
         let bytes = png_bytes(&gradient(300, 200));
-        let e = decode_gray(&bytes[..bytes.len() / 2], "t.png").unwrap_err().to_string();
+        let e = decode_gray(&bytes[..bytes.len() / 2], "t.png", &Limits::default()).unwrap_err().to_string();
         assert!(e.contains("t.png") && e.contains("truncated"), "{e}");
-        let e = decode_gray(b"not an image", "n.txt").unwrap_err().to_string();
+        let e = decode_gray(b"not an image", "n.txt", &Limits::default()).unwrap_err().to_string();
         assert!(e.contains("neither PNG nor JPEG"), "{e}");
     }
 
@@ -399,12 +521,98 @@ mod tests {
         let mut out = std::io::Cursor::new(Vec::new());
         image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 95).encode_image(&img).unwrap();
         let bytes = out.into_inner();
-        let f = decode_gray(&bytes, "j.jpg").unwrap();
+        let f = decode_gray(&bytes, "j.jpg", &Limits::default()).unwrap();
         assert_eq!((f.width(), f.height()), (64, 48));
         // Flat areas away from the step come back within a few grey levels at quality 95.
         let g = f.as_gray8().unwrap();
         assert!((g[10 * 64 + 5] as i32 - 40).abs() <= 3 && (g[10 * 64 + 60] as i32 - 200).abs() <= 3);
-        let e = decode_gray(&bytes[..bytes.len() / 2], "j.jpg").unwrap_err().to_string();
+        let e = decode_gray(&bytes[..bytes.len() / 2], "j.jpg", &Limits::default()).unwrap_err().to_string();
         assert!(e.contains("truncated") || e.contains("corrupt"), "{e}");
+    }
+
+    /// A PNG chunk with its CRC (ISO 3309 CRC-32, computed bit by bit).
+    fn chunk(kind: &[u8; 4], data: &[u8]) -> Vec<u8> {
+        let mut crc = 0xFFFF_FFFFu32;
+        for &b in kind.iter().chain(data) {
+            crc ^= b as u32;
+            for _ in 0..8 {
+                crc = if crc & 1 == 1 { (crc >> 1) ^ 0xEDB8_8320 } else { crc >> 1 };
+            }
+        }
+        let mut out = (data.len() as u32).to_be_bytes().to_vec();
+        out.extend_from_slice(kind);
+        out.extend_from_slice(data);
+        out.extend_from_slice(&(!crc).to_be_bytes());
+        out
+    }
+
+    #[test]
+    fn a_png_header_claiming_60000_by_60000_pixels_is_refused_before_decoding() {
+        // Signature, IHDR (60 000 × 60 000, 8-bit grey), a few bytes of IDAT, IEND: 60 bytes that
+        // would need 3.6 GB.
+        let mut ihdr = Vec::new();
+        ihdr.extend_from_slice(&60_000u32.to_be_bytes());
+        ihdr.extend_from_slice(&60_000u32.to_be_bytes());
+        ihdr.extend_from_slice(&[8, 0, 0, 0, 0]);
+        let mut bytes = b"\x89PNG\r\n\x1a\n".to_vec();
+        bytes.extend(chunk(b"IHDR", &ihdr));
+        bytes.extend(chunk(b"IDAT", &[0x78, 0x9C, 0x03, 0x00, 0x00, 0x00, 0x00, 0x01]));
+        bytes.extend(chunk(b"IEND", &[]));
+        let e = decode_gray(&bytes, "huge.png", &Limits::default()).unwrap_err().to_string();
+        assert_eq!(
+            e,
+            "cannot read huge.png: the PNG header claims 60000 × 60000 pixels (3600.0 megapixels), more than \
+             limits.max_pixels = 32.0 megapixels: refused before decoding"
+        );
+        // The same with a limit of the caller's.
+        let small = Limits { max_pixels: 100, ..Limits::default() };
+        let e = decode_gray(&png_bytes(&gradient(11, 10)), "g.png", &small).unwrap_err().to_string();
+        assert!(e.contains("11 × 10 pixels"), "{e}");
+    }
+
+    #[test]
+    fn a_jpeg_frame_header_claiming_65000_by_65000_pixels_is_refused_before_decoding() {
+        let mut jpeg = std::io::Cursor::new(Vec::new());
+        gradient(16, 16).write_to(&mut jpeg, image::ImageFormat::Jpeg).unwrap();
+        let mut bytes = jpeg.into_inner();
+        // The frame header (SOF0 or SOF2): FF C0/C2, length, precision, then height and width.
+        let sof = bytes.windows(2).position(|w| w[0] == 0xFF && (w[1] == 0xC0 || w[1] == 0xC2)).unwrap();
+        bytes[sof + 5..sof + 7].copy_from_slice(&65_000u16.to_be_bytes());
+        bytes[sof + 7..sof + 9].copy_from_slice(&65_000u16.to_be_bytes());
+        bytes.truncate(900);
+        let e = decode_gray(&bytes, "huge.jpg", &Limits::default()).unwrap_err().to_string();
+        assert!(e.contains("the JPEG header claims 65000 × 65000 pixels (4225.0 megapixels)"), "{e}");
+    }
+
+    #[test]
+    fn a_bmp_header_claiming_too_many_pixels_is_refused_before_opencv_sees_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("huge.bmp");
+        let mut bmp = std::io::Cursor::new(Vec::new());
+        gradient(8, 8).write_to(&mut bmp, image::ImageFormat::Bmp).ok();
+        let mut bytes = bmp.into_inner();
+        if bytes.len() < 26 {
+            // Without the image crate's BMP encoder: a hand-written 54-byte header is enough.
+            bytes = b"BM".to_vec();
+            bytes.resize(54, 0);
+        }
+        bytes[18..22].copy_from_slice(&50_000i32.to_le_bytes());
+        bytes[22..26].copy_from_slice(&(-50_000i32).to_le_bytes());
+        std::fs::write(&path, &bytes).unwrap();
+        let e = read_gray(&path, &Limits::default()).unwrap_err().to_string();
+        assert!(e.contains("the BMP header claims 50000 × 50000 pixels"), "{e}");
+    }
+
+    #[test]
+    fn a_cmyk_pixel_prints_the_grey_of_its_inks() {
+        // Hand-worked: no ink is white; full black is black; cyan 128 alone leaves R at
+        // 127·255/255 = 127, G and B at 255: (622 173 + 2 452 335 + 476 340 + 8 192) >> 14
+        // = 3 559 040 / 16 384 = 217.2 → 217.
+        assert_eq!(grey_of_cmyk(&[0, 0, 0, 0], false), 255);
+        assert_eq!(grey_of_cmyk(&[0, 0, 0, 255], false), 0);
+        assert_eq!(grey_of_cmyk(&[128, 0, 0, 0], false), 217);
+        // Adobe's inverted inks: 255 means none.
+        assert_eq!(grey_of_cmyk(&[255, 255, 255, 255], true), 255);
+        assert_eq!(grey_of_cmyk(&[127, 255, 255, 255], true), 217);
     }
 }

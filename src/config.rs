@@ -6,8 +6,8 @@ use thiserror::Error;
 
 #[derive(Debug, Error)]
 pub enum ConfigError {
-    #[error("cannot read {path}: {source}")]
-    Read { path: String, source: std::io::Error },
+    #[error(transparent)]
+    File(#[from] crate::files::FileError),
     #[error("{path}: {message}")]
     Parse { path: String, message: String },
     #[error("{path}: {key} = {value}: {why}")]
@@ -44,17 +44,19 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
 
 /// Reads a TOML file into `T`, with the file, line and key in the message on failure.
 pub fn load_toml<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, ConfigError> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|source| ConfigError::Read { path: path.display().to_string(), source })?;
+    // Only a regular file: a FIFO or a device in a configuration's place is refused by its kind.
+    let text = crate::files::read_text(path)?;
     parse_toml(&text, &path.display().to_string())
 }
 
-/// Loads `path` with `load` when the file exists; a missing file means the built-in defaults.
+/// Loads `path` with `load` when something is there; nothing at all means the built-in defaults.
+/// Anything that is not a regular file (a folder, a FIFO, a dangling link) is refused by `load`
+/// by its kind, never taken for "no file".
 pub fn load_or_default<T: Default>(
     path: &Path,
     load: impl Fn(&Path) -> Result<T, ConfigError>,
 ) -> Result<T, ConfigError> {
-    if path.is_file() {
+    if std::fs::symlink_metadata(path).is_ok() {
         load(path)
     } else {
         Ok(T::default())

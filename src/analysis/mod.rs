@@ -80,6 +80,8 @@ pub struct AnalysisConfig {
     /// Robust fits drop points beyond this many robust sigmas (and beyond the floor, px).
     pub reject_sigmas: f64,
     pub reject_floor_px: f64,
+    /// What an image file may claim before it is decoded (`[limits]`).
+    pub limits: crate::codec::Limits,
 }
 
 impl Default for AnalysisConfig {
@@ -100,6 +102,7 @@ impl Default for AnalysisConfig {
             bright_level: 0.6,
             reject_sigmas: 3.5,
             reject_floor_px: 0.15,
+            limits: Default::default(),
         }
     }
 }

@@ -214,6 +214,7 @@ pub fn measure_images(
                 path: dir.join(&r.file),
                 file: r.file.clone(),
                 placement: Default::default(),
+                problem: None,
             };
             let m = crate::batch::analyze_file(&input, analysis);
             progress();

@@ -104,10 +104,11 @@ pub struct AnalyzeArgs {
 pub(super) fn run_analyze(a: AnalyzeArgs) -> anyhow::Result<ExitCode> {
     let AnalyzeArgs { file, um_per_px, method, overlay } = a;
     let cfg = analysis_config(&BatchFlags { um_per_px, method, ..Default::default() })?;
-    let frame = match crate::codec::read_gray(&file) {
+    let frame = match crate::codec::read_gray(&file, &cfg.limits) {
         Ok(f) => f,
         Err(e) => {
-            eprintln!("cubeqc: {}: {e}", file.display());
+            // The message names the file.
+            eprintln!("cubeqc: {e}");
             return Ok(ExitCode::from(1));
         }
     };

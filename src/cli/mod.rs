@@ -125,6 +125,8 @@ pub fn main() -> ExitCode {
             return ExitCode::from(e.exit_code().clamp(0, 255) as u8);
         }
     };
+    // Before any thread starts (the environment is read by OpenCV on its first decode).
+    crate::codec::set_opencv_limit();
     init_tracing();
     let result = match (cli.command, cli.batch) {
         (Some(_), Some(_)) => Err(anyhow::anyhow!("--batch cannot be combined with a subcommand")),
@@ -158,7 +160,7 @@ pub fn main() -> ExitCode {
     match result {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("cubeqc: error: {e:#}");
+            eprintln!("cubeqc: error: {}", crate::error_text(e.chain()));
             ExitCode::from(2)
         }
     }

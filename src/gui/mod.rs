@@ -290,7 +290,7 @@ impl CubeqcApp {
             controller::spawn_with_waker(opts.config.clone(), d, &opts.db, waker).map_err(Into::into)
         }) {
             Ok(s) => app.station = Some(s),
-            Err(e) => app.start_error = Some(format!("{e:#}")),
+            Err(e) => app.start_error = Some(crate::error_text(e.chain())),
         }
         if !opts.config.central.url.is_empty() {
             let passfile = (!opts.config.central.passfile.as_os_str().is_empty())
@@ -314,7 +314,7 @@ impl CubeqcApp {
                     app.fleet = Some(watch);
                     app.replication = repl;
                 }
-                Err(e) => app.link.log.push_back(format!("central database: {e:#}")),
+                Err(e) => app.link.log.push_back(format!("central database: {}", crate::error_text(e.chain()))),
             }
         }
         app

@@ -116,9 +116,8 @@ impl OpenCvCamera {
                 for reply in req_rx {
                     let frame = match video.read() {
                         Ok(Captured::Frame(f)) => Ok(f),
-                        Ok(Captured::Jpeg(bytes)) => {
-                            crate::codec::decode_jpeg_gray(&bytes, &name).map_err(|e| e.to_string())
-                        }
+                        Ok(Captured::Jpeg(bytes)) => crate::codec::decode_jpeg_gray(&bytes, &name, &Default::default())
+                            .map_err(|e| e.to_string()),
                         Err(e) => Err(e.to_string()),
                     };
                     let _ = reply.send(frame);

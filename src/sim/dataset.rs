@@ -251,5 +251,5 @@ pub fn jpeg_round_trip(frame: &Frame, quality: u8) -> Frame {
         return frame.clone();
     }
     // Decoded by the same codec that decodes a real MJPG camera's frames.
-    crate::codec::decode_jpeg_gray(&buf, "simulated MJPG frame").unwrap_or_else(|_| frame.clone())
+    crate::codec::decode_jpeg_gray(&buf, "simulated MJPG frame", &Default::default()).unwrap_or_else(|_| frame.clone())
 }

@@ -58,8 +58,8 @@ pub fn measure_queue(
             .iter()
             .map(|f| {
                 let path = f.image.clone().unwrap_or_default();
-                let result = crate::codec::read_gray(std::path::Path::new(&path))
-                    .map_err(|e| format!("{e:#}"))
+                let result = crate::codec::read_gray(std::path::Path::new(&path), &analysis.limits)
+                    .map_err(|e| e.to_string())
                     .and_then(|frame| analyze_face(&frame, analysis).map_err(|e| e.to_string()))
                     .and_then(|mut m| {
                         if let Some(cal) = calibration {

@@ -170,7 +170,7 @@ impl ReviewState {
                             "no image stored (acceptable cubes are not archived unless storage.save_all_images)".into(),
                         ),
                     },
-                    Some(p) => match crate::codec::read_gray(std::path::Path::new(&p)) {
+                    Some(p) => match crate::codec::read_gray(std::path::Path::new(&p), &analysis.limits) {
                         Ok(frame) => LoadedImage {
                             camera,
                             preview: Some(frame.preview(640)),
