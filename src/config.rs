@@ -231,9 +231,37 @@ pub fn edit_document<T: serde::Serialize>(text: &str, old: &T, new: &T, origin: 
     Ok(doc.to_string())
 }
 
+/// A URL without the password of its user part (`scheme://user:secret@host/…` →
+/// `scheme://user@host/…`); text that is not a `scheme://` URL may hold a secret anywhere (a
+/// key=value connection string), so it is replaced as a whole.
+pub fn redact_url(url: &str) -> String {
+    if url.is_empty() {
+        return String::new();
+    }
+    let Some((scheme, rest)) = url.split_once("://") else { return "(not a URL; not shown)".into() };
+    let (authority, path) = rest.split_at(rest.find('/').unwrap_or(rest.len()));
+    match authority.rsplit_once('@') {
+        Some((userinfo, host)) => {
+            let user = userinfo.split(':').next().unwrap_or("");
+            format!("{scheme}://{user}@{host}{path}")
+        }
+        None => url.to_string(),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_url_loses_its_password_and_other_text_is_not_shown() {
+        assert_eq!(redact_url("postgres://st1:pw-one@10.0.0.5:5432/cubeqc"), "postgres://st1@10.0.0.5:5432/cubeqc");
+        assert_eq!(redact_url("postgres://st1@host/cubeqc"), "postgres://st1@host/cubeqc");
+        // A password with '@' in it (written raw): everything before the last '@' is user info.
+        assert_eq!(redact_url("postgres://st1:p@ss@host/db"), "postgres://st1@host/db");
+        assert_eq!(redact_url("host=h password=secret dbname=cubeqc"), "(not a URL; not shown)");
+        assert_eq!(redact_url(""), "");
+    }
 
     #[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
     #[serde(default)]

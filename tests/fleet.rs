@@ -19,12 +19,12 @@ fn output(c: &mut Command) -> (Option<i32>, String, String) {
     (o.status.code(), String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())
 }
 
-/// A cluster with the fleet's database made by `cubeqc fleet init` for stations st1‥st3 (passwords
-/// from a pass file) and a dashboard role `dash` in `cubeqc_reader`.
+/// A cluster with the fleet's database made by `cubeqc fleet init` for stations st1‥st3 and the
+/// dashboard login `dash` in `cubeqc_reader` (passwords from a pass file).
 fn fleet(dir: &Path) -> Cluster {
     let pg = Cluster::start_new().expect("a throwaway PostgreSQL cluster");
     let passfile = dir.join("pgpass");
-    std::fs::write(&passfile, "*:*:*:st1:pw-one\n*:*:*:st2:pw-two\n*:*:*:st3:pw-three\n").unwrap();
+    std::fs::write(&passfile, "*:*:*:st1:pw-one\n*:*:*:st2:pw-two\n*:*:*:st3:p@ss:w/rd\n*:*:*:dash:dash-pw\n").unwrap();
     let (code, out, err) = output(
         cubeqc().args(["fleet", "init", "--central", &pg.admin_url("cubeqc"), "--passfile"]).arg(&passfile).args([
             "--station",
@@ -33,14 +33,15 @@ fn fleet(dir: &Path) -> Cluster {
             "st2",
             "--station",
             "st3",
+            "--reader",
+            "dash",
         ]),
     );
     assert_eq!(code, Some(0), "{out}{err}");
     assert!(out.contains("GRANT cubeqc_station TO \"st2\";"), "{out}");
     assert!(out.contains("CREATE POLICY own_rows ON cubes TO cubeqc_station"), "{out}");
+    assert!(out.contains("GRANT cubeqc_reader TO \"dash\";"), "{out}");
     assert!(!out.contains("pw-one") && !err.contains("pw-one"), "no password is printed");
-    let mut admin = postgres::Client::connect(&pg.admin_url("cubeqc"), postgres::NoTls).unwrap();
-    admin.batch_execute("CREATE ROLE dash LOGIN PASSWORD 'dash-pw' IN ROLE cubeqc_reader").unwrap();
     pg
 }
 
@@ -48,7 +49,7 @@ fn fleet(dir: &Path) -> Cluster {
 fn three_stations_forward_through_an_outage_and_the_fleet_adds_up() {
     let dir = tempfile::tempdir().unwrap();
     let pg = fleet(dir.path());
-    let pw = ["pw-one", "pw-two", "pw-three"];
+    let pw = ["pw-one", "pw-two", "p%40ss%3Aw%2Frd"];
     let started = Instant::now();
     let children: Vec<_> = (1..=3)
         .map(|k| {
@@ -227,4 +228,91 @@ fn the_window_forwards_and_shows_the_fleet_screen() {
     h.step();
     h.get_by_label("fleet: 1 stations, 2 cubes");
     h.get_by_label_contains("central: ");
+}
+
+/// A station that misbehaves: a station login tries every way round its row-level security, and
+/// `fleet init` is asked to make a station of a reader, a group or the server's administrator.
+#[test]
+fn a_station_login_can_neither_create_a_station_nor_write_as_another_nor_make_a_reader_write() {
+    let dir = tempfile::tempdir().unwrap();
+    let pg = fleet(dir.path());
+    let db1 = dir.path().join("st1.sqlite");
+    let (code, out, err) = output(
+        cubeqc()
+            .args(["run", "--sim", "--cubes", "2", "--speed", "4", "-q", "--station", "st1", "--db"])
+            .arg(&db1)
+            .arg("--images")
+            .arg(dir.path().join("img"))
+            .args(["--central", &pg.url("st1", "pw-one", "cubeqc")]),
+    );
+    assert_eq!(code, Some(0), "{out}{err}");
+
+    let mut st1 = postgres::Client::connect(&pg.url("st1", "pw-one", "cubeqc"), postgres::NoTls).unwrap();
+    // SET ROLE into the group: the rows are still bound to the login.
+    st1.batch_execute("SET ROLE cubeqc_station").unwrap();
+    let phantom = st1.execute("INSERT INTO stations (name) VALUES ('cubeqc_station')", &[]);
+    assert!(phantom.is_err(), "a phantom station named after the group");
+    let forged = st1.execute("INSERT INTO slots (station, category, count) VALUES ('cubeqc_station', 1, 500)", &[]);
+    assert!(forged.is_err(), "500 phantom cubes");
+    st1.batch_execute("RESET ROLE").unwrap();
+    for station in ["st2", "cubeqc_reader", "postgres"] {
+        let e = st1.execute("INSERT INTO slots (station, category, count) VALUES ($1, 1, 5)", &[&station]);
+        assert!(e.is_err(), "writing as {station}");
+    }
+    assert!(st1.batch_execute("CREATE ROLE st9 LOGIN").is_err(), "a station cannot make roles");
+    assert!(st1.batch_execute("GRANT cubeqc_station TO dash").is_err(), "nor hand its group to a reader");
+    let (code, out, err) =
+        output(cubeqc().args(["fleet", "status", "--central", &pg.url("dash", "dash-pw", "cubeqc")]));
+    assert_eq!(code, Some(0), "{out}{err}");
+    assert!(out.contains("fleet: 1 stations, 2 cubes"), "nothing phantom is counted: {out}");
+
+    // fleet init refuses names that are not stations' to take.
+    let admin = pg.admin_url("cubeqc");
+    for (name, why) in [
+        ("cubeqc_reader", "the name of a group role"),
+        ("cubeqc_station", "the name of a group role"),
+        ("postgres", "an existing role of this server that is not one of the fleet's"),
+        ("dash", "already a dashboard reader's role"),
+    ] {
+        let (code, out, err) = output(cubeqc().args(["fleet", "init", "--central", &admin, "--station", name]));
+        assert_eq!(code, Some(2), "{name}: {out}{err}");
+        assert!(err.contains(&format!("role name \"{name}\" refused: {why}")), "{name}: {err}");
+    }
+    let (code, _, err) = output(cubeqc().args(["fleet", "init", "--central", &admin, "--reader", "st2"]));
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("already a station's role"), "{err}");
+    let mut su = postgres::Client::connect(&admin, postgres::NoTls).unwrap();
+    let dash_groups: i64 = su
+        .query_one(
+            "SELECT count(*) FROM pg_auth_members m JOIN pg_roles r ON r.oid = m.member
+             JOIN pg_roles g ON g.oid = m.roleid WHERE r.rolname = 'dash' AND g.rolname = 'cubeqc_station'",
+            &[],
+        )
+        .unwrap()
+        .get(0);
+    assert_eq!(dash_groups, 0, "the reader did not become a station");
+
+    // No password anywhere: not in the local record, not in the central tables, not in the
+    // server's statement log (passwords went as SCRAM verifiers), not in an error message.
+    let local = rusqlite::Connection::open_with_flags(&db1, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY).unwrap();
+    let config: String = local.query_row("SELECT config FROM runs", [], |r| r.get(0)).unwrap();
+    assert!(config.contains("postgres://st1@127.0.0.1") && !config.contains("pw-one"), "{config}");
+    let central_configs: Vec<String> =
+        su.query("SELECT config FROM runs", &[]).unwrap().iter().map(|r| r.get(0)).collect();
+    assert!(!central_configs.is_empty() && central_configs.iter().all(|c| !c.contains("pw-one")));
+    let log = pg.log();
+    assert!(log.contains("ALTER ROLE \"st1\" LOGIN"), "the statement log holds the DDL");
+    for secret in ["pw-one", "pw-two", "p@ss:w/rd", "dash-pw"] {
+        assert!(!log.contains(secret), "{secret} in the server's log");
+    }
+    let stored: String = su.query_one("SELECT rolpassword FROM pg_authid WHERE rolname = 'st1'", &[]).unwrap().get(0);
+    assert!(stored.starts_with("SCRAM-SHA-256$"), "{stored}");
+    let keyvalue = format!("host=127.0.0.1 port={} user=st1 password=pw-one dbname=cubeqc", pg.port);
+    let (code, out, err) = output(cubeqc().args(["fleet", "status", "--central", &keyvalue]));
+    assert_eq!(code, Some(2));
+    assert!(!err.contains("pw-one") && !out.contains("pw-one"), "{err}");
+    // A password with '@', ':' and '/' reaches the server percent-encoded.
+    let url = format!("postgres://st3:p%40ss%3Aw%2Frd@127.0.0.1:{}/cubeqc", pg.port);
+    let (code, out, err) = output(cubeqc().args(["fleet", "status", "--central", &url]));
+    assert_eq!(code, Some(0), "{out}{err}");
 }

@@ -13,6 +13,9 @@ pub enum FleetCommand {
         /// A station to create a role for. Repeatable.
         #[arg(long)]
         station: Vec<String>,
+        /// A dashboard login to create in cubeqc_reader (reads every station's rows). Repeatable.
+        #[arg(long)]
+        reader: Vec<String>,
         /// host:port:database:user:password lines: the URL's password and each station role's.
         #[arg(long)]
         passfile: Option<PathBuf>,
@@ -49,9 +52,9 @@ pub enum FleetCommand {
 pub(super) fn run_fleet(f: FleetCommand) -> anyhow::Result<ExitCode> {
     use crate::fleet::{Central, Forwarder};
     match f {
-        FleetCommand::Init { central, station, passfile } => {
+        FleetCommand::Init { central, station, reader, passfile } => {
             let c = Central::parse(&central, passfile.as_deref())?;
-            let grants = crate::fleet::init(&c, &station, passfile.as_deref())?;
+            let grants = crate::fleet::init(&c, &station, &reader, passfile.as_deref())?;
             println!("central database {} ready: schema, roles cubeqc_station and cubeqc_reader", c.shown);
             for g in grants {
                 println!("{};", g.split_whitespace().collect::<Vec<_>>().join(" "));

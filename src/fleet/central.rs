@@ -18,17 +18,37 @@ impl std::fmt::Debug for Central {
     }
 }
 
+/// Percent-decoding of a URL part (`p%40ss` is `p@ss`); none for a malformed escape or text that
+/// is not UTF-8.
+fn percent_decode(s: &str) -> Option<String> {
+    let b = s.as_bytes();
+    let mut out = Vec::with_capacity(b.len());
+    let mut i = 0;
+    while i < b.len() {
+        if b[i] == b'%' {
+            let hex = std::str::from_utf8(b.get(i + 1..i + 3)?).ok()?;
+            out.push(u8::from_str_radix(hex, 16).ok()?);
+            i += 3;
+        } else {
+            out.push(b[i]);
+            i += 1;
+        }
+    }
+    String::from_utf8(out).ok()
+}
+
 /// `postgres://user[:password]@host[:port]/database[?...]`, split by hand so that the password is
-/// known to be there or not (for the pass file) and never ends up in a message.
+/// known to be there or not (for the pass file) and never ends up in a message. User, password and
+/// database are percent-decoded (a password with `@`, `:` or `/` is written `%40`, `%3A`, `%2F`).
 pub(super) fn split_url(url: &str) -> Option<(String, Option<String>, String, u16, String)> {
     let rest = url.strip_prefix("postgres://").or_else(|| url.strip_prefix("postgresql://"))?;
     let (auth, hostpart) = rest.rsplit_once('@')?;
     let (user, password) = match auth.split_once(':') {
-        Some((u, p)) => (u.to_string(), Some(p.to_string())),
-        None => (auth.to_string(), None),
+        Some((u, p)) => (percent_decode(u)?, Some(percent_decode(p)?)),
+        None => (percent_decode(auth)?, None),
     };
     let (hostport, db) = hostpart.split_once('/')?;
-    let db = db.split('?').next().unwrap_or("").to_string();
+    let db = percent_decode(db.split('?').next().unwrap_or(""))?;
     let (host, port) = match hostport.rsplit_once(':') {
         Some((h, p)) => (h.to_string(), p.parse().ok()?),
         None => (hostport.to_string(), 5432),
@@ -68,7 +88,7 @@ impl Central {
     /// From a URL; without a password in it, the pass file (`passfile`, else `$PGPASSFILE`)
     /// supplies one when it has a matching line.
     pub fn parse(url: &str, passfile: Option<&Path>) -> Result<Self, FleetError> {
-        let (user, password, host, port, db) = split_url(url).ok_or_else(|| FleetError::Url(redact(url)))?;
+        let (user, password, host, port, db) = split_url(url).ok_or(FleetError::Url)?;
         let password = match password {
             Some(p) => Some(p),
             None => {
@@ -105,11 +125,13 @@ impl Central {
     }
 }
 
-/// A URL for messages: the password, if any, replaced.
+/// A URL for messages and records: without its password. Text that is not a postgres:// URL (a
+/// key=value connection string, say) may hold a password anywhere, so none of it is shown.
 pub fn redact(url: &str) -> String {
     match split_url(url) {
         Some((user, _, host, port, db)) => format!("postgres://{user}@{host}:{port}/{db}"),
-        None => url.split('@').next_back().unwrap_or("").to_string(),
+        None if url.is_empty() => String::new(),
+        None => "(not a postgres:// URL; not shown)".into(),
     }
 }
 
@@ -166,12 +188,71 @@ pub(super) const CENTRAL_MIGRATIONS: &[&str] = &["
 pub(super) const STATION_TABLES: &[&str] =
     &["stations", "sync_state", "runs", "cubes", "faces", "decisions", "events", "slots"];
 
+/// The group roles `init` makes; no station or reader may be named after them.
+const GROUP_ROLES: [&str; 2] = ["cubeqc_station", "cubeqc_reader"];
+
+/// What a role of the name a station or a reader is to get already is on the server.
+#[derive(Debug, PartialEq, Eq)]
+enum Existing {
+    None,
+    Station,
+    Reader,
+    /// Any other role: a superuser, an administrator, a group, a login of something else.
+    Other,
+}
+
+fn existing_role(tx: &mut postgres::Transaction, name: &str) -> Result<Existing, postgres::Error> {
+    let row = tx.query_opt(
+        "SELECT r.rolsuper OR r.rolcreaterole OR r.rolcreatedb OR r.rolreplication OR r.rolbypassrls,
+                EXISTS (SELECT 1 FROM pg_auth_members m JOIN pg_roles g ON g.oid = m.roleid
+                        WHERE m.member = r.oid AND g.rolname = 'cubeqc_station'),
+                EXISTS (SELECT 1 FROM pg_auth_members m JOIN pg_roles g ON g.oid = m.roleid
+                        WHERE m.member = r.oid AND g.rolname = 'cubeqc_reader'),
+                (SELECT count(*) FROM pg_auth_members m WHERE m.member = r.oid),
+                EXISTS (SELECT 1 FROM pg_auth_members m WHERE m.roleid = r.oid)
+         FROM pg_roles r WHERE r.rolname = $1",
+        &[&name],
+    )?;
+    Ok(match row {
+        None => Existing::None,
+        Some(r) => {
+            let (privileged, station, reader, groups, has_members): (bool, bool, bool, i64, bool) =
+                (r.get(0), r.get(1), r.get(2), r.get(3), r.get(4));
+            match (privileged || has_members || groups != 1, station, reader) {
+                (false, true, false) => Existing::Station,
+                (false, false, true) => Existing::Reader,
+                _ => Existing::Other,
+            }
+        }
+    })
+}
+
+/// A SCRAM-SHA-256 verifier of `password` (salted and hashed here): what the server stores, so
+/// that the password itself never travels in a statement (nor lands in a statement log).
+pub(super) fn scram_verifier(password: &str) -> String {
+    postgres_protocol::password::scram_sha_256(password.as_bytes())
+}
+
 /// Creates the fleet's database (if missing), migrates its schema, creates the group roles
-/// `cubeqc_station` and `cubeqc_reader` and a login role per station with row-level security.
-/// Station passwords come from `passfile` (its line for the station's user). Returns the grants.
-pub fn init(central: &Central, stations: &[String], passfile: Option<&Path>) -> Result<Vec<String>, FleetError> {
-    for s in stations {
+/// `cubeqc_station` and `cubeqc_reader`, a login role per station with row-level security bound to
+/// the login (`session_user`, which a `SET ROLE` does not change), and a login per dashboard
+/// reader. Passwords come from `passfile` (its line for the role) and are sent as SCRAM verifiers.
+/// A name that is a group role, or an existing role that is not already a station (or a reader,
+/// for `readers`), is refused before anything is changed. Returns the grants.
+pub fn init(
+    central: &Central,
+    stations: &[String],
+    readers: &[String],
+    passfile: Option<&Path>,
+) -> Result<Vec<String>, FleetError> {
+    for s in stations.iter().chain(readers) {
         check_station_name(s)?;
+        if GROUP_ROLES.contains(&s.as_str()) || s.starts_with("pg_") {
+            return Err(FleetError::RoleName { name: s.clone(), why: "the name of a group role".into() });
+        }
+    }
+    if let Some(s) = stations.iter().find(|s| readers.contains(s)) {
+        return Err(FleetError::RoleName { name: s.clone(), why: "given as both a station and a reader".into() });
     }
     let mut client = match central.connect() {
         Ok(c) => c,
@@ -193,6 +274,22 @@ pub fn init(central: &Central, stations: &[String], passfile: Option<&Path>) -> 
         tx.batch_execute(sql).map_err(e)?;
         tx.execute("DELETE FROM cubeqc_schema", &[]).map_err(e)?;
         tx.execute("INSERT INTO cubeqc_schema VALUES ($1)", &[&(i as i32 + 1)]).map_err(e)?;
+    }
+    for (names, want) in [(stations, Existing::Station), (readers, Existing::Reader)] {
+        for s in names {
+            match existing_role(&mut tx, s).map_err(e)? {
+                Existing::None => {}
+                found if found == want => {}
+                found => {
+                    let why = match found {
+                        Existing::Station => "already a station's role",
+                        Existing::Reader => "already a dashboard reader's role",
+                        _ => "an existing role of this server that is not one of the fleet's (an administrator, a group or another login)",
+                    };
+                    return Err(FleetError::RoleName { name: s.clone(), why: why.into() });
+                }
+            }
+        }
     }
     let mut grants = Vec::new();
     let mut run = |tx: &mut postgres::Transaction, sql: String, show: bool| -> Result<(), FleetError> {
@@ -223,7 +320,7 @@ pub fn init(central: &Central, stations: &[String], passfile: Option<&Path>) -> 
         run(
             &mut tx,
             format!(
-                "CREATE POLICY own_rows ON {t} TO cubeqc_station USING ({key} = current_user) WITH CHECK ({key} = current_user)"
+                "CREATE POLICY own_rows ON {t} TO cubeqc_station USING ({key} = session_user) WITH CHECK ({key} = session_user)"
             ),
             true,
         )?;
@@ -234,12 +331,13 @@ pub fn init(central: &Central, stations: &[String], passfile: Option<&Path>) -> 
         central.config.get_ports().first().copied().unwrap_or(5432),
         central.config.get_dbname().unwrap_or("").to_string(),
     );
-    for s in stations {
+    for (s, group) in stations.iter().map(|s| (s, "cubeqc_station")).chain(readers.iter().map(|r| (r, "cubeqc_reader")))
+    {
         let password = match passfile {
             Some(f) => password_from_file(f, &host, port, &db, s)?,
             None => None,
         };
-        let pw = password.map(|p| format!(" PASSWORD {}", literal(&p))).unwrap_or_default();
+        let pw = password.map(|p| format!(" PASSWORD {}", literal(&scram_verifier(&p)))).unwrap_or_default();
         run(
             &mut tx,
             format!(
@@ -251,8 +349,9 @@ pub fn init(central: &Central, stations: &[String], passfile: Option<&Path>) -> 
             ),
             false,
         )?;
-        tx.batch_execute(&format!("ALTER ROLE {} LOGIN{pw}", ident(s))).map_err(e)?;
-        run(&mut tx, format!("GRANT cubeqc_station TO {}", ident(s)), true)?;
+        tx.batch_execute(&format!("ALTER ROLE {} LOGIN NOSUPERUSER NOCREATEDB NOCREATEROLE{pw}", ident(s)))
+            .map_err(e)?;
+        run(&mut tx, format!("GRANT {group} TO {}", ident(s)), true)?;
     }
     tx.commit().map_err(e)?;
     Ok(grants)

@@ -50,16 +50,20 @@ impl Forwarder {
     }
 
     pub(super) fn local(&mut self) -> Result<&Database, FleetError> {
-        if self.local.is_none() {
-            self.local = Some(Database::open_read_only(&self.db_path)?);
-        }
-        self.local.as_ref().ok_or_else(|| FleetError::Url("unreachable".into()))
+        let db = match self.local.take() {
+            Some(d) => d,
+            None => Database::open_read_only(&self.db_path)?,
+        };
+        Ok(self.local.insert(db))
     }
 
     pub(super) fn client(&mut self) -> Result<&mut Client, FleetError> {
-        if self.client.is_none() {
+        if let Some(c) = self.client.take() {
+            return Ok(self.client.insert(c));
+        }
+        {
             let mut c = self.central.connect()?;
-            let role: String = c.query_one("SELECT current_user::text", &[]).map_err(|e| self.central.err(&e))?.get(0);
+            let role: String = c.query_one("SELECT session_user::text", &[]).map_err(|e| self.central.err(&e))?.get(0);
             if role != self.station {
                 return Err(FleetError::WrongRole {
                     url: self.central.shown.clone(),
@@ -73,9 +77,8 @@ impl Forwarder {
                 .map(|r| r.get(0));
             self.mark = Some(mark.unwrap_or(0));
             self.last_slots = None;
-            self.client = Some(c);
+            Ok(self.client.insert(c))
         }
-        self.client.as_mut().ok_or_else(|| FleetError::Url("unreachable".into()))
     }
 
     /// Sends one batch (or a heartbeat when nothing is new). On a server error the connection is

@@ -11,9 +11,12 @@
 //! transaction. A cube's faces travel with the cube; slot counts travel as a snapshot.
 //!
 //! Least privilege: `cubeqc fleet init` makes a login role per station, member of
-//! `cubeqc_station`, that may insert and update only rows whose `station` is its own name
-//! (row-level security), and `cubeqc_reader`, which may read everything. Passwords come from the URL
-//! or a `PGPASSFILE`-style file and are never printed: URLs are shown without them.
+//! `cubeqc_station`, that may insert and update only rows whose `station` is its login's name
+//! (row-level security on `session_user`: a `SET ROLE cubeqc_station` gains nothing), and
+//! dashboard logins in `cubeqc_reader`, which may read everything. A station or reader named after
+//! a group role or an existing role of another kind is refused. Passwords come from the URL or a
+//! `PGPASSFILE`-style file, are sent to the server as SCRAM verifiers, never printed, never stored:
+//! URLs are shown and recorded without them, and text that is not a URL is not shown at all.
 
 mod central;
 mod forward;
@@ -38,8 +41,10 @@ use thiserror::Error;
 pub enum FleetError {
     #[error("central database {url}: {message}")]
     Server { url: String, message: String },
-    #[error("central database URL {0:?}: not a postgres://user[:password]@host[:port]/database URL")]
-    Url(String),
+    #[error("the central database's URL is not a postgres://ROLE[:PASSWORD]@HOST[:PORT]/DATABASE URL (it is not repeated here: it may hold a password)")]
+    Url,
+    #[error("role name {name:?} refused: {why}")]
+    RoleName { name: String, why: String },
     #[error("{path}: {message}")]
     PassFile { path: String, message: String },
     #[error(

@@ -32,3 +32,24 @@ fn station_names_are_plain_identifiers() {
         assert!(check_station_name(bad).is_err(), "{bad}");
     }
 }
+
+#[test]
+fn percent_encoded_parts_are_decoded_and_a_connection_string_is_never_echoed() {
+    let c = Central::parse("postgres://st%31:p%40ss%3Aw%2Frd@127.0.0.1:5544/cube%71c", None).unwrap();
+    assert_eq!(c.shown, "postgres://st1@127.0.0.1:5544/cubeqc");
+    assert_eq!(c.user, "st1");
+    let e = Central::parse("host=127.0.0.1 user=st1 password=secret-x dbname=cubeqc", None).unwrap_err().to_string();
+    assert!(!e.contains("secret-x") && e.contains("not a postgres://ROLE"), "{e}");
+    assert_eq!(redact("host=h password=secret-x"), "(not a postgres:// URL; not shown)");
+    assert!(Central::parse("postgres://st1:bad%zz@h/db", None).is_err(), "a malformed escape");
+}
+
+#[test]
+fn a_scram_verifier_is_what_reaches_the_server() {
+    let v = super::central::scram_verifier("pw-one");
+    // SCRAM-SHA-256$<iterations>:<salt>$<StoredKey>:<ServerKey> (RFC 5803), the password nowhere in it.
+    assert!(v.starts_with("SCRAM-SHA-256$4096:"), "{v}");
+    assert_eq!(v.matches('$').count(), 2);
+    assert!(!v.contains("pw-one"));
+    assert_ne!(v, super::central::scram_verifier("pw-one"), "a fresh salt each time");
+}

@@ -1,7 +1,7 @@
 //! A throwaway PostgreSQL cluster for the tests and benchmarks: Debian's server binaries,
 //! `initdb` into a temporary folder (as the `postgres` user when this process is root, since
 //! `initdb` refuses root), listening on a free port on 127.0.0.1 only, password (SCRAM)
-//! authentication over TCP; stopped and removed when dropped. `kill` stops it as a crash would
+//! authentication over TCP, DDL statements logged; stopped and removed when dropped. `kill` stops it as a crash would
 //! (`pg_ctl -m immediate`), `start` brings it back on the same port.
 
 use std::path::{Path, PathBuf};
@@ -86,7 +86,7 @@ impl Cluster {
     /// Starts (again) on the same port.
     pub fn start(&self) -> Result<(), String> {
         let opts = format!(
-            "-p {} -k {} -c listen_addresses=127.0.0.1 -c fsync=off -c max_connections=60",
+            "-p {} -k {} -c listen_addresses=127.0.0.1 -c fsync=off -c max_connections=60 -c log_statement=ddl",
             self.port,
             self.dir.path().display()
         );
@@ -110,6 +110,11 @@ impl Cluster {
 
     pub fn path(&self) -> &Path {
         self.dir.path()
+    }
+
+    /// The server's log (every DDL statement is logged: `log_statement = ddl`).
+    pub fn log(&self) -> String {
+        std::fs::read_to_string(self.dir.path().join("log")).unwrap_or_default()
     }
 }
 

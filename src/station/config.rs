@@ -573,6 +573,16 @@ impl StationConfig {
     }
 }
 
+impl StationConfig {
+    /// The configuration as the record keeps it: the central database's password removed from its
+    /// URL (the record travels to the central database, where every reader sees it).
+    pub fn for_record(&self) -> StationConfig {
+        let mut c = self.clone();
+        c.central.url = crate::config::redact_url(&self.central.url);
+        c
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -142,7 +142,8 @@ pub fn spawn_with_waker(
     let mut db = Database::open_with_timeout(db_path, Duration::from_millis(cfg.storage.busy_timeout_ms))?;
     db.claim_station(&cfg.station.name)?;
     let recovered = db.recover(&lease)?;
-    let config_json = serde_json::to_string(&cfg).unwrap_or_default();
+    // The record keeps the configuration the run used, its secrets left out.
+    let config_json = serde_json::to_string(&cfg.for_record()).unwrap_or_default();
     let run = db.start_run(devices.mode, &config_json, &lease.owner.to_string())?;
     // A loader with an input box resumes at the first position the record does not account for;
     // a position left being picked waits for a lead's answer.
