@@ -91,11 +91,17 @@ pub struct Manifest {
 /// a row whose face, camera, platform or orientation is out of range flags its cube.
 pub fn read_manifest(dir: &Path) -> Result<Manifest, BatchError> {
     let path = dir.join("manifest.csv");
-    let mut out = Manifest::default();
     if std::fs::symlink_metadata(&path).is_err() {
-        return Ok(out);
+        return Ok(Manifest::default());
     }
     let text = crate::files::read_text(&path)?;
+    parse_manifest(&text, &path)
+}
+
+/// `manifest.csv` from its text; `path` names it in messages.
+pub fn parse_manifest(text: &str, path: &Path) -> Result<Manifest, BatchError> {
+    let path = path.to_path_buf();
+    let mut out = Manifest::default();
     let mut r = csv::Reader::from_reader(text.as_bytes());
     let refused = |e: csv::Error| BatchError::Manifest {
         path: path.clone(),

@@ -117,22 +117,27 @@ pub fn read_gray(path: &Path, limits: &Limits) -> Result<Frame, CodecError> {
     let mut bytes = FILE_BUFFER.with(|b| std::mem::take(&mut *b.borrow_mut()));
     let result = crate::files::read_limited(path, limits.max_file_bytes, "limits.max_file_bytes", &mut bytes)
         .map_err(CodecError::from)
-        .and_then(|()| match Format::sniff(&bytes) {
-            Format::Png => decode_png_gray(&bytes, &name, limits),
-            Format::Jpeg => decode_jpeg_gray(&bytes, &name, limits),
-            // The bytes are in memory already: OpenCV decodes them there instead of reading the
-            // file again, once the header's size is within the limit.
-            Format::Other => {
-                other_dimensions(&bytes).map_or(Ok(()), |(f, w, h)| limits.check(w, h, f, &name))?;
-                crate::analysis::cv::imdecode(&bytes, &name).map(|f| gray_of_frame(&f)).map_err(CodecError::from)
-            }
-        });
+        .and_then(|()| decode_file_bytes(&bytes, &name, limits));
     if bytes.capacity() > 2 * limits.max_pixels.min(64 << 20) as usize {
         // A large file's buffer is not kept for the next one.
         bytes = Vec::new();
     }
     FILE_BUFFER.with(|b| *b.borrow_mut() = bytes);
     result
+}
+
+/// Decodes an image file's bytes, whatever its format: PNG and JPEG by the product's decoders,
+/// anything else by OpenCV from the bytes in memory (not read again), once the size its header
+/// claims is within the limits.
+pub fn decode_file_bytes(bytes: &[u8], name: &str, limits: &Limits) -> Result<Frame, CodecError> {
+    match Format::sniff(bytes) {
+        Format::Png => decode_png_gray(bytes, name, limits),
+        Format::Jpeg => decode_jpeg_gray(bytes, name, limits),
+        Format::Other => {
+            other_dimensions(bytes).map_or(Ok(()), |(f, w, h)| limits.check(w, h, f, name))?;
+            crate::analysis::cv::imdecode(bytes, name).map(|f| gray_of_frame(&f)).map_err(CodecError::from)
+        }
+    }
 }
 
 /// The size a TIFF or BMP header claims (formats OpenCV decodes), without decoding; none for a

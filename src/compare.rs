@@ -11,6 +11,8 @@ use thiserror::Error;
 
 #[derive(Debug, Error)]
 pub enum CompareError {
+    #[error(transparent)]
+    File(#[from] crate::files::FileError),
     #[error("{path}: {source}")]
     Csv { path: PathBuf, source: csv::Error },
     #[error("{path}: no column cube_id (and face)")]
@@ -40,14 +42,21 @@ pub struct QuantityStats {
 }
 
 /// A table keyed by (cube_id, face) with numeric columns.
-struct Table {
-    columns: Vec<String>,
-    rows: HashMap<(String, String), HashMap<String, f64>>,
+pub struct ReferenceTable {
+    pub columns: Vec<String>,
+    pub rows: HashMap<(String, String), HashMap<String, f64>>,
 }
 
-fn read_table(path: &Path) -> Result<Table, CompareError> {
+fn read_table(path: &Path) -> Result<ReferenceTable, CompareError> {
+    let mut bytes = Vec::new();
+    crate::files::read_limited(path, crate::files::TEXT_FILE_LIMIT_BYTES, "text files", &mut bytes)?;
+    parse_table(&bytes, path)
+}
+
+/// A reference or faces table from its bytes; `path` names it in messages.
+pub fn parse_table(bytes: &[u8], path: &Path) -> Result<ReferenceTable, CompareError> {
     let err = |source| CompareError::Csv { path: path.to_path_buf(), source };
-    let mut r = csv::ReaderBuilder::new().flexible(true).trim(csv::Trim::All).from_path(path).map_err(err)?;
+    let mut r = csv::ReaderBuilder::new().flexible(true).trim(csv::Trim::All).from_reader(bytes);
     let header: Vec<String> = r.headers().map_err(err)?.iter().map(|h| h.to_string()).collect();
     let id =
         header.iter().position(|h| h == "cube_id").ok_or_else(|| CompareError::NoKey { path: path.to_path_buf() })?;
@@ -67,7 +76,7 @@ fn read_table(path: &Path) -> Result<Table, CompareError> {
             .collect();
         rows.insert(key, values);
     }
-    Ok(Table { columns: header, rows })
+    Ok(ReferenceTable { columns: header, rows })
 }
 
 /// Compares every common quantity of `faces` (a `faces.csv`) with `reference`.

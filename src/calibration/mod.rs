@@ -17,7 +17,7 @@ use check::sd;
 pub use check::{append_drift_log, drift_check, reproducibility, DriftReport, Reproducibility};
 pub use reference::{load_reference_values, ReferenceCube, ReferenceValues};
 
-use crate::config::{load_toml, ConfigError};
+use crate::config::ConfigError;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -303,8 +303,14 @@ impl Calibration {
 
     /// Loads and checks a calibration file; `layout` (cameras, platforms) is the station's when known.
     pub fn load(path: &Path, layout: Option<(usize, usize)>) -> Result<Self, CalibrationError> {
-        let c: Self = load_toml(path)?;
-        let p = path.display().to_string();
+        let text = crate::files::read_text(path).map_err(crate::config::ConfigError::from)?;
+        Self::parse(&text, &path.display().to_string(), layout)
+    }
+
+    /// [`Calibration::load`] on text already read; `origin` names it in messages.
+    pub fn parse(text: &str, origin: &str, layout: Option<(usize, usize)>) -> Result<Self, CalibrationError> {
+        let c: Self = crate::config::parse_toml(text, origin)?;
+        let p = origin.to_string();
         if c.calibration.version != FORMAT_VERSION {
             return Err(CalibrationError::Version { path: p, found: c.calibration.version, expected: FORMAT_VERSION });
         }

@@ -47,7 +47,9 @@ impl Query {
 
 #[derive(Debug)]
 pub enum Answer {
-    ReviewQueue(Result<(Vec<QueueRow>, usize, Vec<SecondLook>), String>),
+    /// The queue's first page, the queue's size under the filter, the second-pass queue's length
+    /// and the selected cube's second looks.
+    ReviewQueue(Result<(Vec<QueueRow>, usize, usize, Vec<SecondLook>), String>),
     Cube {
         label: String,
         result: Result<(Vec<StoredFace>, Vec<DecisionRow>), String>,
@@ -162,18 +164,22 @@ fn answer(path: &std::path::Path, db: &mut Option<Database>, q: Query) -> Answer
     }
 }
 
+/// Rows of the reinspection queue the screen lists (newest first): a year's queue holds tens of
+/// thousands, a lead works from the newest and narrows with the filter.
+pub const REVIEW_PAGE: usize = 500;
+
 /// A query answered from the database; Err is the database's message.
 fn ask(d: &Database, q: &Query) -> Result<Answer, String> {
     let s = |e: crate::station::db::DbError| e.to_string();
     Ok(match q {
         Query::ReviewQueue { filter, selected } => {
-            let rows = d.reinspection_queue(filter).map_err(s)?;
+            let (rows, total) = d.reinspection_queue_page(filter, 0, REVIEW_PAGE).map_err(s)?;
             let waiting = d.remeasure_queue().map_err(s)?.len();
             let looks = match selected {
                 Some(label) => d.remeasurements(label).map_err(s)?,
                 None => Vec::new(),
             };
-            Answer::ReviewQueue(Ok((rows, waiting, looks)))
+            Answer::ReviewQueue(Ok((rows, total, waiting, looks)))
         }
         Query::Cube { label } => Answer::Cube {
             label: label.clone(),

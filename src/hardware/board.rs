@@ -29,6 +29,9 @@ pub fn checksum(body: &str) -> u8 {
     body.bytes().fold(0, |a, b| a ^ b)
 }
 
+/// The longest line the board sends is under 100 bytes; anything far longer is refused.
+pub const MAX_LINE_BYTES: usize = 4096;
+
 /// A framed line: `body*XX\n`.
 pub fn frame(body: &str) -> String {
     format!("{body}*{:02X}\n", checksum(body))
@@ -118,6 +121,14 @@ impl<P: Read + Write> BoardClient<P> {
             }
             if Instant::now() >= deadline {
                 return Ok(None);
+            }
+            if self.buf.len() > MAX_LINE_BYTES {
+                // A board that talks without ever ending a line: never an unbounded buffer.
+                let n = self.buf.len();
+                self.buf.clear();
+                return Err(BoardError::Malformed(format!(
+                    "{n} bytes without a line end (a line is at most {MAX_LINE_BYTES})"
+                )));
             }
             let mut chunk = [0u8; 256];
             match self.port.read(&mut chunk) {

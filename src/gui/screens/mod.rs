@@ -99,8 +99,9 @@ impl Outbox {
 /// analysis parameters the reinspection screen measures stored images again with.
 pub fn apply_answer(review: &mut ReviewState, history: &mut HistoryState, analysis_file: &Path, answer: Answer) {
     match answer {
-        Answer::ReviewQueue(Ok((rows, waiting, looks))) => {
+        Answer::ReviewQueue(Ok((rows, total, waiting, looks))) => {
             review.rows = rows;
+            review.total = total;
             review.second_pass_waiting = waiting;
             review.second_looks = looks;
         }

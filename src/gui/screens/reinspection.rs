@@ -15,7 +15,10 @@ pub struct LoadedImage {
 #[derive(Default)]
 pub struct ReviewState {
     pub filter: String,
+    /// The newest rows of the queue under the filter (at most `db_worker::REVIEW_PAGE`).
     pub rows: Vec<QueueRow>,
+    /// How many cubes the queue holds under the filter.
+    pub total: usize,
     pub selected: Option<String>,
     pub faces: Vec<StoredFace>,
     /// The cube whose faces `faces` holds (the worker's answer for the selection has arrived).
@@ -224,7 +227,14 @@ pub fn reinspection_ui(ui: &mut egui::Ui, v: &View, s: &mut ReviewState, out: &m
                 s.refresh(out);
             }
         });
-        ui.label(format!("{} cubes", s.rows.len()));
+        if s.total > crate::station::db::REVIEW_COUNT_CAP {
+            let cap = crate::station::db::REVIEW_COUNT_CAP;
+            ui.label(format!("more than {cap} cubes (the newest {} listed: narrow with the filter)", s.rows.len()));
+        } else if s.total > s.rows.len() {
+            ui.label(format!("{} cubes (the newest {} listed: narrow with the filter)", s.total, s.rows.len()));
+        } else {
+            ui.label(format!("{} cubes", s.rows.len()));
+        }
         second_pass_ui(ui, v, s);
         egui::ScrollArea::vertical().show(ui, |ui| {
             let rows = s.rows.clone();

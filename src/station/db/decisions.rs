@@ -32,40 +32,75 @@ pub struct SecondLook {
     pub measured_as: Option<String>,
 }
 
+/// The reinspection queue is counted this far; beyond it a screen says "more than".
+pub const REVIEW_COUNT_CAP: usize = 10_000;
+
 impl Database {
-    /// Cubes for the shift lead, newest first; `filter` matches reasons and notes (empty: all).
+    /// Every cube of the reinspection queue under `filter` (see [`Self::reinspection_queue_page`]).
     pub fn reinspection_queue(&self, filter: &str) -> Result<Vec<QueueRow>, DbError> {
+        Ok(self.reinspection_queue_page(filter, 0, i64::MAX as usize)?.0)
+    }
+
+    /// One page of the reinspection queue, newest first: flagged cubes and cubes sorted into the
+    /// reinspection box whose reasons or note contain `filter` (any case; empty: all), `limit` rows
+    /// from `offset`, and how many the queue holds under the filter — counted up to
+    /// [`REVIEW_COUNT_CAP`] + 1, which stands for "more". The queue's partial index (`cubes_review`)
+    /// keeps this to the queue's own rows, whatever the size of the record.
+    pub fn reinspection_queue_page(
+        &self,
+        filter: &str,
+        offset: usize,
+        limit: usize,
+    ) -> Result<(Vec<QueueRow>, usize), DbError> {
+        // The condition is the index's own, as literal texts of the enums, so that the planner
+        // can use it.
+        let queued = format!(
+            "(c.state = '{}' OR (c.state = '{}' AND c.destination = '{}'))",
+            CubeState::Flagged.as_str(),
+            CubeState::Sorted.as_str(),
+            Destination::Box(Verdict::Reinspect)
+        );
+        let matches =
+            "(?1 = '' OR instr(lower(COALESCE(c.reasons, '') || ' ' || COALESCE(c.note, '')), lower(?1)) > 0)";
+        let total: i64 = self
+            .conn
+            .prepare_cached(&format!(
+                "SELECT COUNT(*) FROM (SELECT 1 FROM cubes c INDEXED BY cubes_review WHERE {queued} AND {matches}
+                 LIMIT {})",
+                REVIEW_COUNT_CAP + 1
+            ))
+            .and_then(|mut st| st.query_row([filter], |r| r.get(0)))
+            .map_err(self.err())?;
         let mut st = self
             .conn
-            .prepare(
+            .prepare_cached(&format!(
                 "SELECT c.label, c.run_id, c.state, c.verdict, COALESCE(c.reasons, ''), c.note, c.loaded_utc,
                    (SELECT d.decision || ' by ' || d.user || ' at ' || d.utc || ': ' || d.note FROM decisions d
                      WHERE d.cube_id = c.id ORDER BY d.id DESC LIMIT 1), c.destination
-                 FROM cubes c
-                 WHERE (c.state = ?2 OR (c.state = ?3 AND c.destination = ?4))
-                   AND (?1 = '' OR instr(lower(COALESCE(c.reasons, '') || ' ' || COALESCE(c.note, '')), lower(?1)) > 0)
-                 ORDER BY c.id DESC",
-            )
+                 FROM cubes c INDEXED BY cubes_review
+                 WHERE {queued} AND {matches}
+                 ORDER BY c.id DESC LIMIT ?2 OFFSET ?3"
+            ))
             .map_err(self.err())?;
+        let limit = i64::try_from(limit).unwrap_or(i64::MAX);
+        let offset = i64::try_from(offset).unwrap_or(i64::MAX);
         let rows = st
-            .query_map(
-                params![filter, CubeState::Flagged, CubeState::Sorted, Destination::Box(Verdict::Reinspect)],
-                |r| {
-                    Ok(QueueRow {
-                        label: r.get(0)?,
-                        run: r.get(1)?,
-                        state: r.get(2)?,
-                        verdict: r.get(3)?,
-                        reasons: r.get(4)?,
-                        note: r.get(5)?,
-                        loaded_utc: r.get(6)?,
-                        decision: r.get(7)?,
-                        destination: r.get(8)?,
-                    })
-                },
-            )
+            .query_map(params![filter, limit, offset], |r| {
+                Ok(QueueRow {
+                    label: r.get(0)?,
+                    run: r.get(1)?,
+                    state: r.get(2)?,
+                    verdict: r.get(3)?,
+                    reasons: r.get(4)?,
+                    note: r.get(5)?,
+                    loaded_utc: r.get(6)?,
+                    decision: r.get(7)?,
+                    destination: r.get(8)?,
+                })
+            })
             .map_err(self.err())?;
-        rows.collect::<Result<_, _>>().map_err(self.err())
+        let rows = rows.collect::<Result<_, _>>().map_err(self.err())?;
+        Ok((rows, total as usize))
     }
 
     /// The second-pass queue: (queue row, cube label) of every cube waiting to be measured again.

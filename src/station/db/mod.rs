@@ -29,7 +29,7 @@ mod tests;
 mod users;
 
 pub use changes::{SyncBatch, SyncCube, SyncDecision, SyncEvent, SyncRun};
-pub use decisions::{QueueRow, SecondLook};
+pub use decisions::{QueueRow, SecondLook, REVIEW_COUNT_CAP};
 pub use faces::{FaceRow, StoredFace};
 pub use input::{InputBoxRow, PositionRow};
 pub use migrations::REPLICATED_TABLES;

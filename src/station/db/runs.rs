@@ -262,31 +262,40 @@ impl Database {
         self.one_cube(n, cube)
     }
 
-    /// The counts of one run, or of every run with `None` (see [`RunCounts`]).
+    /// The counts of one run, or of every run with `None` (see [`RunCounts`]), from the counts
+    /// the record keeps as it goes (`run_counts`, written by triggers in each cube's transaction):
+    /// a read of a few rows, whatever the size of the record.
     pub fn counts(&self, run: Option<i64>) -> Result<RunCounts, DbError> {
-        let mut st = self
-            .conn
-            .prepare(
-                "SELECT state, verdict, destination, COUNT(*) FROM cubes WHERE ?1 IS NULL OR run_id = ?1
-                 GROUP BY state, verdict, destination",
-            )
-            .map_err(self.err())?;
-        let rows = st
-            .query_map([run], |r| {
-                Ok((
-                    r.get::<_, CubeState>(0)?,
-                    r.get::<_, Option<Verdict>>(1)?,
-                    r.get::<_, Option<Destination>>(2)?,
-                    r.get::<_, i64>(3)?,
-                ))
-            })
-            .map_err(self.err())?;
+        let sql = match run {
+            Some(_) => "SELECT state, verdict, destination, n FROM run_counts WHERE run_id = ?1 AND n > 0",
+            None => {
+                "SELECT state, verdict, destination, SUM(n) FROM run_counts WHERE n > 0 AND ?1 IS NULL
+                     GROUP BY state, verdict, destination"
+            }
+        };
+        let mut st = self.conn.prepare_cached(sql).map_err(self.err())?;
+        let rows = st.query_map([run], counts_row).map_err(self.err())?;
         let mut c = RunCounts::default();
         for row in rows {
             let (state, verdict, destination, n) = row.map_err(self.err())?;
             c.add(state, verdict, destination, n as usize);
         }
         Ok(c)
+    }
+
+    /// The counts of every run at once (History).
+    pub fn counts_by_run(&self) -> Result<std::collections::HashMap<i64, RunCounts>, DbError> {
+        let mut st = self
+            .conn
+            .prepare("SELECT run_id, state, verdict, destination, n FROM run_counts WHERE n > 0")
+            .map_err(self.err())?;
+        let rows = st.query_map([], |r| Ok((r.get::<_, i64>(0)?, counts_row_at(r, 1)?))).map_err(self.err())?;
+        let mut out: std::collections::HashMap<i64, RunCounts> = std::collections::HashMap::new();
+        for row in rows {
+            let (run, (state, verdict, destination, n)) = row.map_err(self.err())?;
+            out.entry(run).or_default().add(state, verdict, destination, n as usize);
+        }
+        Ok(out)
     }
 
     pub fn cubes(&self, run: Option<i64>) -> Result<Vec<CubeRow>, DbError> {
@@ -341,11 +350,19 @@ impl Database {
             .map_err(self.err())?
             .collect::<Result<_, _>>()
             .map_err(self.err())?;
-        rows.into_iter()
-            .map(|(id, started_utc, ended_utc, status, mode, owner)| {
-                Ok(RunRow { id, started_utc, ended_utc, status, mode, owner, counts: self.counts(Some(id))? })
+        let mut counts = self.counts_by_run()?;
+        Ok(rows
+            .into_iter()
+            .map(|(id, started_utc, ended_utc, status, mode, owner)| RunRow {
+                id,
+                started_utc,
+                ended_utc,
+                status,
+                mode,
+                owner,
+                counts: counts.remove(&id).unwrap_or_default(),
             })
-            .collect()
+            .collect())
     }
 
     pub fn last_run(&self) -> Result<Option<i64>, DbError> {
@@ -355,6 +372,25 @@ impl Database {
             .map(|o| o.flatten())
             .map_err(self.err())
     }
+}
+
+type CountsRow = (CubeState, Option<Verdict>, Option<Destination>, i64);
+
+/// A `run_counts` row from column `at` on: '' stands for no verdict or destination.
+fn counts_row_at(r: &rusqlite::Row, at: usize) -> rusqlite::Result<CountsRow> {
+    let opt =
+        |i: usize| -> rusqlite::Result<Option<String>> { Ok(Some(r.get::<_, String>(i)?).filter(|s| !s.is_empty())) };
+    let bad = |i: usize, what: &str| {
+        rusqlite::Error::FromSqlConversionFailure(i, rusqlite::types::Type::Text, format!("run_counts: {what}").into())
+    };
+    let verdict = opt(at + 1)?.map(|s| s.parse::<Verdict>().map_err(|e| bad(at + 1, &e.to_string()))).transpose()?;
+    let destination =
+        opt(at + 2)?.map(|s| s.parse::<Destination>().map_err(|e| bad(at + 2, &e.to_string()))).transpose()?;
+    Ok((r.get::<_, CubeState>(at)?, verdict, destination, r.get::<_, i64>(at + 3)?))
+}
+
+fn counts_row(r: &rusqlite::Row) -> rusqlite::Result<CountsRow> {
+    counts_row_at(r, 0)
 }
 
 /// A cube put on the carousel, as its row is written.

@@ -336,7 +336,7 @@ fn a_version_8_database_gains_the_input_box_and_keeps_its_cubes_and_slots() {
         .unwrap();
     }
     let mut db = Database::open(&path).unwrap();
-    assert_eq!(db.schema_version().unwrap(), 9);
+    assert_eq!(db.schema_version().unwrap(), MIGRATIONS.len() as i64);
     assert_eq!(db.cubes(None).unwrap().len(), 1);
     assert_eq!(db.slot_counts().unwrap()[6], 1);
     assert_eq!(db.input_box().unwrap(), None);
@@ -350,4 +350,48 @@ fn a_version_8_database_gains_the_input_box_and_keeps_its_cubes_and_slots() {
     db.block_slot(7, "jammed").unwrap();
     assert_eq!(db.blocked_slots().unwrap(), vec![(7, "jammed".to_string())]);
     assert_eq!(db.slot_counts().unwrap()[6], 1, "blocking keeps the count");
+}
+
+/// Schema 9 → 10: the counts per run are backfilled from the cubes already recorded, then kept by
+/// the triggers through inserts, updates and the queue's index.
+#[test]
+fn a_version_9_database_gains_counts_kept_as_it_goes() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("v9.sqlite");
+    {
+        let conn = database_at_version(&path, 9);
+        conn.execute_batch(
+            "INSERT INTO runs (id, started_utc, ended_utc, status, mode, software, config)
+               VALUES (1, 't', NULL, 'running', 'simulated', 'cubeqc 0.1.0', '{}');
+             INSERT INTO cubes (id, run_id, seq, label, platform, state, verdict, no_roll, destination, loaded_utc)
+               VALUES (1, 1, 1, '1-00001', 1, 'sorted', 'acceptable', 0, 'acceptable', 't'),
+                      (2, 1, 2, '1-00002', 2, 'sorted', 'reinspect', 0, 'reinspect', 't'),
+                      (3, 1, 3, '1-00003', 3, 'sorted', 'defective', 0, 'defective', 't'),
+                      (4, 1, 4, '1-00004', 4, 'on_carousel', NULL, 0, NULL, 't');",
+        )
+        .unwrap();
+    }
+    let mut db = Database::open(&path).unwrap();
+    let c = db.counts(Some(1)).unwrap();
+    // Hand count: 4 cubes, one of each verdict sorted, one still on the carousel (unaccounted).
+    assert_eq!((c.cubes, c.acceptable, c.reinspect, c.defective, c.unaccounted), (4, 1, 1, 1, 1));
+    assert_eq!(c.in_box, [1, 1, 1]);
+    // A crash leaves cube 4 on the carousel: the restart flags it, and the counts follow.
+    let lease = Lease::acquire(&path).unwrap();
+    assert_eq!(db.recover(&lease).unwrap(), ["1-00004"]);
+    let c = db.counts(Some(1)).unwrap();
+    assert_eq!((c.cubes, c.reinspect, c.flagged, c.unaccounted), (4, 2, 1, 0));
+    assert_eq!(db.counts(None).unwrap(), c, "one run: the record's counts are the run's");
+    let run = db.start_run("simulated", "{}", "test").unwrap();
+    db.insert_cube(run, 1, "2-00001", 1, None, None).unwrap();
+    assert_eq!(db.counts(Some(run)).unwrap().cubes, 1);
+    assert_eq!(db.counts(None).unwrap().cubes, 5);
+    let history = db.runs().unwrap();
+    assert_eq!(history.iter().map(|r| r.counts.cubes).collect::<Vec<_>>(), [1, 4], "newest first");
+    // The queue: the reinspect box's cube and the flagged one, newest first, paged.
+    let (page, total) = db.reinspection_queue_page("", 0, 1).unwrap();
+    assert_eq!((page.len(), total), (1, 2));
+    assert_eq!(page[0].label, "1-00004");
+    let (page, _) = db.reinspection_queue_page("", 1, 10).unwrap();
+    assert_eq!(page[0].label, "1-00002");
 }
