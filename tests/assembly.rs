@@ -150,12 +150,40 @@ fn a_plan_of_a_batch_folder_places_every_good_cube_once() {
     cfg.camera.um_per_px = 25.0; // coarser than the station: the planner needs positions, not 0.3 µm
     let opts = SimulateOptions { cubes: 200, seed: 8, out: set.clone(), jpeg_quality: Some(92) };
     simulate(&opts, &cfg, &|| {}).unwrap();
+    // Names that travel: cube folders named with commas, quotes, a line break and non-ASCII
+    // letters keep their exact text through faces.csv, cubes.csv and every file of the plan.
+    let odd = ["Würfel, \"A\" 1", "x\ny;z", " lead space, tail "];
+    for (i, name) in odd.iter().enumerate() {
+        std::fs::rename(set.join(format!("cube{:05}", i + 1)), set.join(name)).unwrap();
+    }
+    let manifest = set.join("manifest.csv");
+    let mut r = csv::Reader::from_path(&manifest).unwrap();
+    let header = r.headers().unwrap().clone();
+    let mut w = csv::Writer::from_writer(Vec::new());
+    w.write_record(&header).unwrap();
+    for rec in r.records() {
+        let mut rec: Vec<String> = rec.unwrap().iter().map(String::from).collect();
+        if let Some(i) = (1..=odd.len()).find(|i| rec[0] == format!("cube{i:05}")) {
+            rec[0] = odd[i - 1].to_string();
+        }
+        w.write_record(&rec).unwrap();
+    }
+    std::fs::write(&manifest, w.into_inner().unwrap()).unwrap();
     let results = dir.path().join("results");
     let out = cubeqc().arg("--batch").arg(&set).args(["--um-per-px", "25", "--out"]).arg(&results).output().unwrap();
     assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stderr));
     let verdicts: HashMap<String, String> =
         rows(&results.join("cubes.csv")).into_iter().map(|r| (r["cube_id"].clone(), r["verdict"].clone())).collect();
     assert_eq!(verdicts.len(), 200);
+    for name in odd {
+        assert!(
+            verdicts.contains_key(name),
+            "{name:?} in cubes.csv: {:?}",
+            verdicts.keys().take(5).collect::<Vec<_>>()
+        );
+        let faces = rows(&results.join("faces.csv"));
+        assert_eq!(faces.iter().filter(|f| f["cube_id"] == name).count(), 6, "{name:?} in faces.csv");
+    }
     let plan_dir = dir.path().join("plan");
     let out = cubeqc()
         .args(["assembly", "plan", "--plane", "10x10", "--inventory"])
@@ -167,6 +195,14 @@ fn a_plan_of_a_batch_folder_places_every_good_cube_once() {
     let stdout = String::from_utf8_lossy(&out.stdout).to_string();
     assert_eq!(out.status.code(), Some(0), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
     check_plan(&plan_dir, &stdout, &verdicts, 1, 10, 10);
+    let placed: Vec<String> = rows(&plan_dir.join("placement.csv")).into_iter().map(|r| r["cube_id"].clone()).collect();
+    let listed: Vec<String> = rows(&plan_dir.join("unplaced.csv")).into_iter().map(|r| r["cube_id"].clone()).collect();
+    let picked: Vec<String> =
+        rows(&plan_dir.join("picking_plane_00.csv")).into_iter().map(|r| r["cube_id"].clone()).collect();
+    for name in odd {
+        assert!(placed.contains(&name.to_string()) || listed.contains(&name.to_string()), "{name:?} in the plan");
+        assert_eq!(placed.contains(&name.to_string()), picked.contains(&name.to_string()), "{name:?} picked as placed");
+    }
 
     // Two planes need 200 placeable cubes; the defective ones are not.
     let out = cubeqc()

@@ -24,12 +24,16 @@ fn write_text(path: &Path, text: &str) -> Result<(), OutputError> {
 }
 
 /// A CSV field: quoted when it holds a separator, a quote or a line break.
-fn field(s: &str) -> String {
-    if s.contains([',', '"', '\n']) {
-        format!("\"{}\"", s.replace('"', "\"\""))
-    } else {
-        s.to_string()
+/// A CSV file's text from its header and rows, quoted by the `csv` crate (a cube id or folder name
+/// with commas, quotes, line breaks or non-ASCII letters comes back as it was).
+fn csv_text(header: &[&str], rows: impl IntoIterator<Item = Vec<String>>) -> String {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    // Writing into memory cannot fail; a row of another length than the header is a bug here.
+    let _ = w.write_record(header);
+    for r in rows {
+        let _ = w.write_record(&r);
     }
+    String::from_utf8(w.into_inner().unwrap_or_default()).unwrap_or_default()
 }
 
 fn opt(v: Option<usize>) -> String {
@@ -48,23 +52,24 @@ pub fn write_plan(
     let mut written = Vec::new();
     let (cols, rows) = (plan.shape.cols, plan.shape.rows);
 
-    let mut placement = String::from("cube_id,plane,row,col,z_face,x_face,verdict,category,from\n");
-    for k in 0..plan.planes {
-        for r in 0..rows {
-            for c in 0..cols {
-                let cube = &inv[plan.at(k, r, c) as usize];
-                placement += &format!(
-                    "{},{k},{r},{c},{},{},{},{},{}\n",
-                    field(&cube.id),
-                    cube.z_face,
-                    cube.x_face,
-                    cube.verdict,
-                    cube.category.map(|v| v.to_string()).unwrap_or_default(),
-                    field(&cube.origin.text())
-                );
-            }
-        }
-    }
+    let cells = |k: usize| (0..rows).flat_map(move |r| (0..cols).map(move |c| (k, r, c)));
+    let placement = csv_text(
+        &["cube_id", "plane", "row", "col", "z_face", "x_face", "verdict", "category", "from"],
+        (0..plan.planes).flat_map(cells).map(|(k, r, c)| {
+            let cube = &inv[plan.at(k, r, c) as usize];
+            vec![
+                cube.id.clone(),
+                k.to_string(),
+                r.to_string(),
+                c.to_string(),
+                cube.z_face.to_string(),
+                cube.x_face.to_string(),
+                cube.verdict.to_string(),
+                cube.category.map(|v| v.to_string()).unwrap_or_default(),
+                cube.origin.text(),
+            ]
+        }),
+    );
     let p = dir.join("placement.csv");
     write_text(&p, &placement)?;
     written.push(p);
@@ -86,30 +91,31 @@ pub fn write_plan(
     write_text(&p, &fibres)?;
     written.push(p);
 
-    let mut unplaced = String::from("cube_id,reason\n");
-    for u in refused.iter().chain(&plan.left_out) {
-        unplaced += &format!("{},{}\n", field(&u.id), field(&u.reason));
-    }
+    let unplaced = csv_text(
+        &["cube_id", "reason"],
+        refused.iter().chain(&plan.left_out).map(|u| vec![u.id.clone(), u.reason.clone()]),
+    );
     let p = dir.join("unplaced.csv");
     write_text(&p, &unplaced)?;
     written.push(p);
 
     for k in 0..plan.planes {
         // Laying order: row by row from the base, each row from column 0.
-        let mut pick = String::from("order,row,col,cube_id,from,z_face,x_face\n");
-        for r in 0..rows {
-            for c in 0..cols {
+        let pick = csv_text(
+            &["order", "row", "col", "cube_id", "from", "z_face", "x_face"],
+            cells(k).map(|(k, r, c)| {
                 let cube = &inv[plan.at(k, r, c) as usize];
-                pick += &format!(
-                    "{},{r},{c},{},{},{},{}\n",
-                    r * cols + c + 1,
-                    field(&cube.id),
-                    field(&cube.origin.text()),
-                    cube.z_face,
-                    cube.x_face
-                );
-            }
-        }
+                vec![
+                    (r * cols + c + 1).to_string(),
+                    r.to_string(),
+                    c.to_string(),
+                    cube.id.clone(),
+                    cube.origin.text(),
+                    cube.z_face.to_string(),
+                    cube.x_face.to_string(),
+                ]
+            }),
+        );
         let p = dir.join(format!("picking_plane_{k:02}.csv"));
         write_text(&p, &pick)?;
         written.push(p);
