@@ -130,6 +130,21 @@ pub fn read_gray(path: &Path, limits: &Limits) -> Result<Frame, CodecError> {
 /// anything else by OpenCV from the bytes in memory (not read again), once the size its header
 /// claims is within the limits.
 pub fn decode_file_bytes(bytes: &[u8], name: &str, limits: &Limits) -> Result<Frame, CodecError> {
+    // A decoder that panics on a file it should have refused (a bug of a library) costs that face,
+    // never the batch.
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| decode_unguarded(bytes, name, limits))).unwrap_or_else(
+        |_| {
+            Err(CodecError::Corrupt {
+                path: name.to_string(),
+                message: "the image decoder failed on this file (a damaged or crafted file)".into(),
+            })
+        },
+    )
+}
+
+/// [`decode_file_bytes`] without its guard against a decoder's panic: what the fuzz target and the
+/// regression tests call, so that such a panic shows.
+pub fn decode_unguarded(bytes: &[u8], name: &str, limits: &Limits) -> Result<Frame, CodecError> {
     match Format::sniff(bytes) {
         Format::Png => decode_png_gray(bytes, name, limits),
         Format::Jpeg => decode_jpeg_gray(bytes, name, limits),
@@ -248,6 +263,16 @@ pub fn decode_png_gray(bytes: &[u8], name: &str, limits: &Limits) -> Result<Fram
     let mut reader = decoder.read_info().map_err(|e| png_error(name, e))?;
     let (width, height) = (reader.info().width as usize, reader.info().height as usize);
     limits.check(width as u64, height as u64, "PNG", name)?;
+    // The decoder expands a palette that is not whole RGB entries by indexing past its end (found
+    // by fuzzing): such a file is refused here.
+    if let Some(p) = reader.info().palette.as_deref() {
+        if p.is_empty() || p.len() % 3 != 0 || p.len() > 768 {
+            return Err(CodecError::Corrupt {
+                path: name.to_string(),
+                message: format!("corrupt PNG (a palette of {} bytes is not 1 to 256 RGB entries)", p.len()),
+            });
+        }
+    }
     let interlaced = reader.info().interlaced;
     let (color, depth) = reader.output_color_type();
     let channels = color.samples();
@@ -619,5 +644,24 @@ mod tests {
         // Adobe's inverted inks: 255 means none.
         assert_eq!(grey_of_cmyk(&[255, 255, 255, 255], true), 255);
         assert_eq!(grey_of_cmyk(&[127, 255, 255, 255], true), 217);
+    }
+
+    #[test]
+    fn a_palette_that_is_not_whole_rgb_entries_is_refused_not_a_panic() {
+        // Found by fuzzing (`fuzz/run.sh`, target codec): a palette PNG whose PLTE holds 4 bytes.
+        let mut ihdr = 2u32.to_be_bytes().to_vec();
+        ihdr.extend_from_slice(&1u32.to_be_bytes());
+        ihdr.extend_from_slice(&[8, 3, 0, 0, 0]);
+        let mut bytes = b"\x89PNG\r\n\x1a\n".to_vec();
+        bytes.extend(chunk(b"IHDR", &ihdr));
+        bytes.extend(chunk(b"PLTE", &[10, 20, 30, 40]));
+        // zlib of the one row: filter 0, indices 0 and 1.
+        bytes.extend(chunk(
+            b"IDAT",
+            &[0x78, 0x01, 0x01, 0x03, 0x00, 0xFC, 0xFF, 0x00, 0x00, 0x01, 0x00, 0x02, 0x00, 0x02],
+        ));
+        bytes.extend(chunk(b"IEND", &[]));
+        let e = decode_file_bytes(&bytes, "pal.png", &Limits::default()).unwrap_err().to_string();
+        assert_eq!(e, "cannot read pal.png: corrupt PNG (a palette of 4 bytes is not 1 to 256 RGB entries)");
     }
 }

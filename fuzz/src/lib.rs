@@ -5,7 +5,7 @@
 /// The image decoding path of a batch face (PNG, JPEG, anything else through OpenCV), with the
 /// default limits.
 pub fn codec(data: &[u8]) {
-    let _ = cubeqc::codec::decode_file_bytes(data, "fuzz", &cubeqc::codec::Limits::default());
+    let _ = cubeqc::codec::decode_unguarded(data, "fuzz", &cubeqc::codec::Limits::default());
 }
 
 /// The board protocol: one line as it arrives, with its checksum.
