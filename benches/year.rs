@@ -3,7 +3,9 @@
 //! for on it, each answer timed as the window's worker asks it: opening the record, the Live
 //! screen's counters, the reinspection queue (first page, a filter), a cube's details, History
 //! (the runs with their counts) and a run's export, the Calibration screen's control chart, the
-//! slot counts and the assembly inventory.
+//! slot counts and the assembly inventory; then the window itself on that record (opened as a
+//! viewer, since the benchmark holds the record's lease): the time to open it and the frame time of
+//! the Live, Reinspection and History screens once their data has arrived.
 //!
 //! `cargo bench --bench year [-- CUBES]` (default 2 000 000; the database is built once in
 //! `target/year-CUBES.sqlite` and reused); under `cargo test` 20 000 cubes.
@@ -119,6 +121,59 @@ fn time<T>(f: impl Fn() -> T) -> (f64, T) {
     (best, out.expect("ran"))
 }
 
+fn frame(ctx: &egui::Context, app: &mut cubeqc::gui::CubeqcApp) {
+    let input = egui::RawInput {
+        screen_rect: Some(egui::Rect::from_min_size(egui::Pos2::ZERO, egui::vec2(1600.0, 1000.0))),
+        ..Default::default()
+    };
+    let mut out = ctx.run_ui(input, |ui| app.show(ui));
+    out.textures_delta.clear();
+    std::hint::black_box(ctx.tessellate(out.shapes, out.pixels_per_point).len());
+}
+
+/// The window on the record: (open ms, [(screen, mean frame ms, worst frame ms)]).
+fn window(path: &Path) -> (f64, Vec<(&'static str, f64, f64)>) {
+    use cubeqc::gui::{AppOptions, CubeqcApp, Prefs, Screen};
+    std::env::set_current_dir(env!("CARGO_MANIFEST_DIR")).expect("project folder");
+    // Holding the lease makes the window a viewer of the record: no station starts on it.
+    let _lease = cubeqc::station::lease::Lease::acquire(path).expect("the record's lease");
+    let config = cubeqc::station::StationConfig::load(Path::new("config/station.toml")).expect("configuration");
+    let opts =
+        AppOptions { config, config_path: "config/station.toml".into(), db: path.to_path_buf(), sim_cubes: Some(0) };
+    let ctx = egui::Context::default();
+    let t = Instant::now();
+    let mut app = CubeqcApp::new(opts, Prefs::default(), None);
+    frame(&ctx, &mut app);
+    let open_ms = t.elapsed().as_secs_f64() * 1000.0;
+    assert!(app.read_only.is_some(), "opened as a viewer");
+    let mut out = Vec::new();
+    for (name, screen) in [("Live", Screen::Live), ("Reinspection", Screen::Reinspection), ("History", Screen::History)]
+    {
+        app.prefs.screen = screen;
+        // Until the worker's answer is on screen.
+        let deadline = Instant::now() + std::time::Duration::from_secs(30);
+        while Instant::now() < deadline
+            && match screen {
+                Screen::Reinspection => app.review.rows.is_empty(),
+                Screen::History => app.history.runs.is_empty(),
+                _ => false,
+            }
+        {
+            frame(&ctx, &mut app);
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+        let mut times = Vec::new();
+        for _ in 0..40 {
+            let t = Instant::now();
+            frame(&ctx, &mut app);
+            times.push(t.elapsed().as_secs_f64() * 1000.0);
+        }
+        let mean = times.iter().sum::<f64>() / times.len() as f64;
+        out.push((name, mean, times.iter().copied().fold(0.0, f64::max)));
+    }
+    (open_ms, out)
+}
+
 fn main() {
     let benching = std::env::args().any(|a| a == "--bench");
     let cubes: usize =
@@ -201,6 +256,12 @@ fn main() {
         println!("| {what} | {ms:.1}{mark} | {note} |");
     }
     println!("| assembly inventory (every cube with its faces) | {inv_ms:.0} | {inv} cubes; peak memory {peak} |");
+    drop(db);
+    let (open_window_ms, frames) = window(&path);
+    println!("| opening the window on the record (first frame) | {open_window_ms:.0} | |");
+    for (screen, mean, worst) in frames {
+        println!("| {screen} screen frame | {mean:.2} (worst {worst:.2}) | budget 5 ms |");
+    }
     if benching && !slow.is_empty() {
         println!("over 200 ms: {}", slow.join(", "));
     }
