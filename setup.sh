@@ -62,11 +62,14 @@ check_rust() {
 
 # The simulated station board: the firmware in simavr behind a pseudo-terminal (a program of the
 # firmware test crate, see assets/firmware/README.md).
+# It is always built into that crate's own target/ (whatever CARGO_TARGET_DIR says), where the
+# package takes it from and where no build of the product can put another one.
 FW=assets/firmware/simtest/Cargo.toml
+FW_TARGET="$PWD/assets/firmware/simtest/target"
 build_simboard() {
   log "building the simulated station board (firmware in simavr)"
-  cargo build --release --quiet --manifest-path "$FW" --bin cubeqc-simboard
-  export CUBEQC_SIMBOARD="${CARGO_TARGET_DIR:-$PWD/assets/firmware/simtest/target}/release/cubeqc-simboard"
+  cargo build --release --quiet --manifest-path "$FW" --target-dir "$FW_TARGET" --bin cubeqc-simboard
+  export CUBEQC_SIMBOARD="$FW_TARGET/release/cubeqc-simboard"
 }
 
 # cargo-deb, which builds the Debian package (pinned: the package test relies on its options).
@@ -113,9 +116,9 @@ case "${1:-}" in
     cargo fmt --manifest-path "$fw" -- --check
     log "cargo clippy --all-targets -- -D warnings"
     cargo clippy --all-targets --quiet -- -D warnings
-    cargo clippy --manifest-path "$fw" --all-targets --quiet -- -D warnings
+    cargo clippy --manifest-path "$fw" --target-dir "$FW_TARGET" --all-targets --quiet -- -D warnings
     log "firmware tests in simavr"
-    cargo test --manifest-path "$fw" --quiet
+    cargo test --manifest-path "$fw" --target-dir "$FW_TARGET" --quiet
     build_simboard
     setup_xarm_sdk
     install_cargo_deb
