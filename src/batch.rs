@@ -200,18 +200,22 @@ pub fn discover(dir: &Path, skip: Option<&Path>) -> Result<Vec<CubeInput>, Batch
         {
             continue; // an earlier run's output folder
         }
-        for ((cube, face), line) in &manifest.lines {
-            if *cube == id && (1..=6).contains(face) && !faces.iter().any(|f| f.face == *face) {
-                problems.push(format!("manifest.csv line {line} names face {face}, which has no face{face}.* file"));
+        for face in 1..=6u8 {
+            if let Some(line) = manifest.lines.get(&(id.clone(), face)) {
+                if !faces.iter().any(|f| f.face == face) {
+                    problems
+                        .push(format!("manifest.csv line {line} names face {face}, which has no face{face}.* file"));
+                }
             }
         }
         problems.sort();
         cubes.push(CubeInput { id, faces, problems });
     }
     // Manifest rows for cubes that have no folder: each such cube is reported, none is dropped.
+    let found: std::collections::HashSet<&str> = cubes.iter().map(|c| c.id.as_str()).collect();
     let mut orphans: BTreeMap<String, Vec<String>> = BTreeMap::new();
     for ((cube, face), line) in &manifest.lines {
-        if !cubes.iter().any(|c| c.id == *cube) {
+        if !found.contains(cube.as_str()) {
             orphans
                 .entry(cube.clone())
                 .or_default()

@@ -118,7 +118,7 @@ pub fn read_gray(path: &Path, limits: &Limits) -> Result<Frame, CodecError> {
     let result = crate::files::read_limited(path, limits.max_file_bytes, "limits.max_file_bytes", &mut bytes)
         .map_err(CodecError::from)
         .and_then(|()| decode_file_bytes(&bytes, &name, limits));
-    if bytes.capacity() > 2 * limits.max_pixels.min(64 << 20) as usize {
+    if bytes.capacity() > KEEP_FILE_BUFFER_BYTES {
         // A large file's buffer is not kept for the next one.
         bytes = Vec::new();
     }
@@ -154,6 +154,10 @@ pub fn decode_unguarded(bytes: &[u8], name: &str, limits: &Limits) -> Result<Fra
         }
     }
 }
+
+/// A file buffer up to this size is kept for the next file on the thread (the standard faces are
+/// a few MB); a larger one is freed.
+const KEEP_FILE_BUFFER_BYTES: usize = 64_000_000;
 
 /// The size a TIFF or BMP header claims (formats OpenCV decodes), without decoding; none for a
 /// format whose header is not known here (OpenCV's own limit applies to it).

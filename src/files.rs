@@ -83,6 +83,15 @@ pub fn regular_file(path: &Path) -> Result<std::fs::Metadata, FileError> {
 /// Reads a regular file of at most `limit` bytes (`key` names the setting in the message) into
 /// `buf` (cleared first). An empty file is refused: no decoder or parser has anything to say of it.
 pub fn read_limited(path: &Path, limit: u64, key: &'static str, buf: &mut Vec<u8>) -> Result<(), FileError> {
+    read_regular(path, limit, key, buf)?;
+    if buf.is_empty() {
+        return Err(FileError::Empty { path: path.display().to_string() });
+    }
+    Ok(())
+}
+
+/// A regular file of at most `limit` bytes into `buf` (cleared first); an empty one is read as empty.
+fn read_regular(path: &Path, limit: u64, key: &'static str, buf: &mut Vec<u8>) -> Result<(), FileError> {
     use std::io::Read;
     let name = || path.display().to_string();
     let meta = regular_file(path)?;
@@ -96,9 +105,6 @@ pub fn read_limited(path: &Path, limit: u64, key: &'static str, buf: &mut Vec<u8
     if buf.len() as u64 > limit {
         return Err(FileError::TooLarge { path: name(), bytes: buf.len() as u64, limit, key });
     }
-    if buf.is_empty() {
-        return Err(FileError::Empty { path: name() });
-    }
     Ok(())
 }
 
@@ -106,14 +112,10 @@ pub fn read_limited(path: &Path, limit: u64, key: &'static str, buf: &mut Vec<u8
 /// values): far larger than any real one, far below the machine's memory.
 pub const TEXT_FILE_LIMIT_BYTES: u64 = 256 << 20;
 
-/// Reads a regular text file of at most [`TEXT_FILE_LIMIT_BYTES`].
+/// Reads a regular text file of at most [`TEXT_FILE_LIMIT_BYTES`] (an empty one is empty text).
 pub fn read_text(path: &Path) -> Result<String, FileError> {
     let mut buf = Vec::new();
-    let meta = regular_file(path)?;
-    if meta.len() == 0 {
-        return Ok(String::new());
-    }
-    read_limited(path, TEXT_FILE_LIMIT_BYTES, "text files", &mut buf)?;
+    read_regular(path, TEXT_FILE_LIMIT_BYTES, "text files", &mut buf)?;
     String::from_utf8(buf).map_err(|e| FileError::Io {
         path: path.display().to_string(),
         source: std::io::Error::new(

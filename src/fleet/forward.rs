@@ -61,24 +61,18 @@ impl Forwarder {
         if let Some(c) = self.client.take() {
             return Ok(self.client.insert(c));
         }
-        {
-            let mut c = self.central.connect()?;
-            let role: String = c.query_one("SELECT session_user::text", &[]).map_err(|e| self.central.err(&e))?.get(0);
-            if role != self.station {
-                return Err(FleetError::WrongRole {
-                    url: self.central.shown.clone(),
-                    role,
-                    station: self.station.clone(),
-                });
-            }
-            let mark: Option<i64> = c
-                .query_opt("SELECT last_seq FROM sync_state WHERE station = $1", &[&self.station])
-                .map_err(|e| self.central.err(&e))?
-                .map(|r| r.get(0));
-            self.mark = Some(mark.unwrap_or(0));
-            self.last_slots = None;
-            Ok(self.client.insert(c))
+        let mut c = self.central.connect()?;
+        let role: String = c.query_one("SELECT session_user::text", &[]).map_err(|e| self.central.err(&e))?.get(0);
+        if role != self.station {
+            return Err(FleetError::WrongRole { url: self.central.shown.clone(), role, station: self.station.clone() });
         }
+        let mark: Option<i64> = c
+            .query_opt("SELECT last_seq FROM sync_state WHERE station = $1", &[&self.station])
+            .map_err(|e| self.central.err(&e))?
+            .map(|r| r.get(0));
+        self.mark = Some(mark.unwrap_or(0));
+        self.last_slots = None;
+        Ok(self.client.insert(c))
     }
 
     /// Sends one batch (or a heartbeat when nothing is new). On a server error the connection is
