@@ -58,6 +58,7 @@ fn station(dir: &std::path::Path) -> controller::Station {
             criteria: Default::default(),
             db: None,
             db_lock_hold: Duration::ZERO,
+            db_locker: Default::default(),
         })),
         mode: "simulated",
     };

@@ -92,7 +92,8 @@ fn a_run_sorts_every_cube_as_its_truth_says() {
 fn every_fault_stops_safely_and_no_cube_is_lost_or_missorted() {
     let dir = tempfile::tempdir().unwrap();
     let mut cfg = station_config();
-    // The `db` fault: another connection holds the write lock 1.5 s past this busy timeout.
+    // The `db` fault: another connection holds the write lock until the station has met it and
+    // raised its database fault; each write waits this busy timeout first.
     cfg.storage.busy_timeout_ms = 1000;
     let inject = vec![
         device(Injection::Serial, 5),

@@ -525,8 +525,12 @@ pub struct SimHooks {
     /// For the true verdict of a cube the loading arm put on the carousel.
     pub criteria: Criteria,
     pub db: Option<PathBuf>,
-    /// How long the `db` fault holds the write lock (beyond the station's busy timeout).
+    /// The longest the `db` fault holds the write lock (wall time) if the station never reports
+    /// the database fault.
     pub db_lock_hold: Duration,
+    /// The other connection holding the write lock: told to let go once the station has raised
+    /// its database fault (so the fault does not depend on how fast the machine is).
+    pub db_locker: Mutex<Option<std::sync::mpsc::Sender<()>>>,
 }
 
 impl SimulationHooks for SimHooks {
@@ -541,7 +545,9 @@ impl SimulationHooks for SimHooks {
             },
             Injection::DatabaseLocked => {
                 let db = self.db.clone().ok_or("no results database to lock")?;
-                hold_write_lock(&db, self.db_lock_hold)
+                let release = hold_write_lock(&db, self.db_lock_hold)?;
+                *lock(&self.db_locker) = Some(release);
+                Ok(())
             }
             Injection::Jam => match &self.arm {
                 Some(arm) => {
@@ -577,6 +583,14 @@ impl SimulationHooks for SimHooks {
         }
     }
 
+    fn fault_raised(&self, kind: crate::station::FaultKind) {
+        if kind == crate::station::FaultKind::Database {
+            if let Some(release) = lock(&self.db_locker).take() {
+                let _ = release.send(());
+            }
+        }
+    }
+
     fn cube_loaded(&self, platform: usize) -> Option<(String, Option<Verdict>)> {
         let mut w = lock(&self.world);
         let id = w.loader.just_loaded.take()?;
@@ -589,19 +603,21 @@ impl SimulationHooks for SimHooks {
 }
 
 /// Another connection (a backup tool, a careless reader) takes the database's write lock and
-/// holds it for `hold` on a thread of its own; returns once the lock is taken.
-pub fn hold_write_lock(db: &std::path::Path, hold: Duration) -> Result<(), String> {
+/// holds it on a thread of its own until told to let go through the returned sender (or the
+/// sender is dropped), at most `hold`; returns once the lock is taken.
+pub fn hold_write_lock(db: &std::path::Path, hold: Duration) -> Result<std::sync::mpsc::Sender<()>, String> {
     let conn = rusqlite::Connection::open(db).map_err(|e| format!("{}: {e}", db.display()))?;
     conn.busy_timeout(Duration::from_secs(10)).map_err(|e| e.to_string())?;
     conn.execute_batch("BEGIN IMMEDIATE").map_err(|e| format!("{}: cannot take the write lock: {e}", db.display()))?;
+    let (release, released) = std::sync::mpsc::channel::<()>();
     std::thread::Builder::new()
         .name("sim-db-locker".into())
         .spawn(move || {
-            std::thread::sleep(hold);
+            let _ = released.recv_timeout(hold);
             let _ = conn.execute_batch("ROLLBACK");
         })
         .map_err(|e| e.to_string())?;
-    Ok(())
+    Ok(release)
 }
 
 /// A pose over the carousel: within `radius` in x and y of `at` and below `height` above it.
@@ -689,7 +705,8 @@ pub fn open_devices(cfg: &StationConfig, sim: &SimOptions) -> Result<(Devices, O
         loader_arm,
         criteria,
         db: sim.db.clone(),
-        db_lock_hold: Duration::from_millis(cfg.storage.busy_timeout_ms) + Duration::from_millis(1500),
+        db_lock_hold: Duration::from_secs(120),
+        db_locker: Mutex::new(None),
     };
     let devices = Devices {
         board: Box::new(board),

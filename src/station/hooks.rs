@@ -145,6 +145,9 @@ pub trait SimulationHooks: Send {
     fn cube_loaded(&self, _platform: usize) -> Option<(String, Option<crate::classify::Verdict>)> {
         None
     }
+    /// The station raised a fault of `kind` (after trying to record it): the simulated world
+    /// may react, e.g. the connection that held the database's write lock lets go.
+    fn fault_raised(&self, _kind: crate::station::FaultKind) {}
 }
 
 #[cfg(test)]

@@ -10,6 +10,9 @@ impl Controller {
             // A database that refuses writes cannot record its own fault; the clients are told.
             tracing::warn!("cannot record the {kind} fault: {e}");
         }
+        if let Some(s) = self.dev.sim.as_ref() {
+            s.fault_raised(kind);
+        }
         self.mode = Mode::Faulted { kind, text: text.into(), state_known };
         tracing::info!("cycle {}: {kind} fault: {text}", self.cycle + 1);
         self.send(Event::Fault { cycle: self.cycle + 1, kind, text: text.into(), state_known });
