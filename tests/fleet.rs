@@ -107,6 +107,28 @@ fn three_stations_forward_through_an_outage_and_the_fleet_adds_up() {
     let open: i64 =
         dash.query_one("SELECT count(*) FROM cubes WHERE state NOT IN ('sorted', 'flagged')", &[]).unwrap().get(0);
     assert_eq!(open, 0, "the central record has every cube's final state");
+    // The counts the cubes' triggers kept through the outage and the retries agree with a count
+    // of the cubes themselves.
+    let kept: Vec<(String, String, String, i16, i64)> = dash
+        .query(
+            "SELECT station, state, verdict, category, count FROM cube_counts WHERE count <> 0 ORDER BY 1, 2, 3, 4",
+            &[],
+        )
+        .unwrap()
+        .iter()
+        .map(|r| (r.get(0), r.get(1), r.get(2), r.get(3), r.get(4)))
+        .collect();
+    let counted: Vec<(String, String, String, i16, i64)> = dash
+        .query(
+            "SELECT station, state, coalesce(verdict, ''), coalesce(category, 0::smallint), count(*) FROM cubes
+             GROUP BY 1, 2, 3, 4 ORDER BY 1, 2, 3, 4",
+            &[],
+        )
+        .unwrap()
+        .iter()
+        .map(|r| (r.get(0), r.get(1), r.get(2), r.get(3), r.get(4)))
+        .collect();
+    assert_eq!(kept, counted);
     let (code, out, err) =
         output(cubeqc().args(["fleet", "status", "--central", &pg.url("dash", "dash-pw", "cubeqc")]));
     assert_eq!(code, Some(0), "{out}{err}");
@@ -258,6 +280,16 @@ fn a_station_login_can_neither_create_a_station_nor_write_as_another_nor_make_a_
     for station in ["st2", "cubeqc_reader", "postgres"] {
         let e = st1.execute("INSERT INTO slots (station, category, count) VALUES ($1, 1, 5)", &[&station]);
         assert!(e.is_err(), "writing as {station}");
+    }
+    // The counts `fleet status` reads are kept by the cubes' triggers only: not even a station's
+    // own counts can be written by it.
+    for sql in [
+        "INSERT INTO cube_counts VALUES ('st1', 'sorted', 'acceptable', 1, 500)",
+        "UPDATE cube_counts SET count = count + 500",
+        "DELETE FROM cube_counts",
+        "SELECT cubeqc_count_cubes()",
+    ] {
+        assert!(st1.batch_execute(sql).is_err(), "{sql}");
     }
     assert!(st1.batch_execute("CREATE ROLE st9 LOGIN").is_err(), "a station cannot make roles");
     assert!(st1.batch_execute("GRANT cubeqc_station TO dash").is_err(), "nor hand its group to a reader");

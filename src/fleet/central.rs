@@ -136,7 +136,8 @@ pub fn redact(url: &str) -> String {
 }
 
 /// The central schema, version by version.
-pub(super) const CENTRAL_MIGRATIONS: &[&str] = &["
+pub(super) const CENTRAL_MIGRATIONS: &[&str] = &[
+    "
     CREATE TABLE stations (
         name TEXT PRIMARY KEY,
         last_seen TIMESTAMPTZ NOT NULL DEFAULT now(),
@@ -182,7 +183,54 @@ pub(super) const CENTRAL_MIGRATIONS: &[&str] = &["
         PRIMARY KEY (station, category)
     );
     CREATE INDEX cubes_category ON cubes (category) WHERE category IS NOT NULL;
-"];
+",
+    "
+    -- Cubes per (station, state, verdict, category), kept by statement-level triggers in the
+    -- transaction that writes the cubes, so that `fleet status` and `fleet inventory` read a few
+    -- hundred rows instead of every cube. No verdict is '' and no category 0 (a key has no NULL).
+    -- The trigger function runs as the schema's owner: a station cannot write these counts itself.
+    CREATE TABLE cube_counts (
+        station TEXT NOT NULL, state TEXT NOT NULL, verdict TEXT NOT NULL, category SMALLINT NOT NULL,
+        count BIGINT NOT NULL,
+        PRIMARY KEY (station, state, verdict, category)
+    );
+    CREATE FUNCTION cubeqc_count_cubes() RETURNS trigger LANGUAGE plpgsql SECURITY DEFINER
+    SET search_path = pg_catalog, public AS $$
+    BEGIN
+        IF TG_OP = 'INSERT' THEN
+            INSERT INTO cube_counts AS k
+            SELECT station, state, coalesce(verdict, ''), coalesce(category, 0), count(*) FROM new_rows
+            GROUP BY 1, 2, 3, 4
+            ON CONFLICT (station, state, verdict, category) DO UPDATE SET count = k.count + EXCLUDED.count;
+        ELSIF TG_OP = 'UPDATE' THEN
+            INSERT INTO cube_counts AS k
+            SELECT station, state, verdict, category, sum(n) FROM (
+                SELECT station, state, coalesce(verdict, '') AS verdict, coalesce(category, 0) AS category, 1 AS n
+                FROM new_rows
+                UNION ALL
+                SELECT station, state, coalesce(verdict, ''), coalesce(category, 0), -1 FROM old_rows
+            ) d GROUP BY 1, 2, 3, 4 HAVING sum(n) <> 0
+            ON CONFLICT (station, state, verdict, category) DO UPDATE SET count = k.count + EXCLUDED.count;
+        ELSE
+            INSERT INTO cube_counts AS k
+            SELECT station, state, coalesce(verdict, ''), coalesce(category, 0), -count(*) FROM old_rows
+            GROUP BY 1, 2, 3, 4
+            ON CONFLICT (station, state, verdict, category) DO UPDATE SET count = k.count + EXCLUDED.count;
+        END IF;
+        RETURN NULL;
+    END $$;
+    CREATE TRIGGER cubes_counted_insert AFTER INSERT ON cubes REFERENCING NEW TABLE AS new_rows
+        FOR EACH STATEMENT EXECUTE FUNCTION cubeqc_count_cubes();
+    CREATE TRIGGER cubes_counted_update AFTER UPDATE ON cubes REFERENCING OLD TABLE AS old_rows NEW TABLE AS new_rows
+        FOR EACH STATEMENT EXECUTE FUNCTION cubeqc_count_cubes();
+    CREATE TRIGGER cubes_counted_delete AFTER DELETE ON cubes REFERENCING OLD TABLE AS old_rows
+        FOR EACH STATEMENT EXECUTE FUNCTION cubeqc_count_cubes();
+    INSERT INTO cube_counts
+    SELECT station, state, coalesce(verdict, ''), coalesce(category, 0), count(*) FROM cubes GROUP BY 1, 2, 3, 4;
+    -- A station's last stop, for `fleet status`.
+    CREATE INDEX events_stops ON events (station, utc DESC, local_id DESC) WHERE kind = 'stop';
+",
+];
 
 /// Tables a station writes (all carry `station`).
 pub(super) const STATION_TABLES: &[&str] =
@@ -312,6 +360,19 @@ pub fn init(
     run(&mut tx, format!("GRANT SELECT, INSERT, UPDATE, DELETE ON {all} TO cubeqc_station"), true)?;
     run(&mut tx, format!("GRANT SELECT ON {all}, cubeqc_schema TO cubeqc_reader"), true)?;
     run(&mut tx, "GRANT SELECT ON cubeqc_schema TO cubeqc_station".into(), true)?;
+    // Kept by the cubes' triggers (as the schema's owner); read, never written, by the logins.
+    run(&mut tx, "REVOKE ALL ON cube_counts FROM PUBLIC".into(), false)?;
+    run(&mut tx, "GRANT SELECT ON cube_counts TO cubeqc_reader, cubeqc_station".into(), true)?;
+    run(&mut tx, "ALTER TABLE cube_counts ENABLE ROW LEVEL SECURITY".into(), false)?;
+    run(&mut tx, "DROP POLICY IF EXISTS own_rows ON cube_counts".into(), false)?;
+    run(&mut tx, "DROP POLICY IF EXISTS read_all ON cube_counts".into(), false)?;
+    run(
+        &mut tx,
+        "CREATE POLICY own_rows ON cube_counts FOR SELECT TO cubeqc_station USING (station = session_user)".into(),
+        true,
+    )?;
+    run(&mut tx, "CREATE POLICY read_all ON cube_counts FOR SELECT TO cubeqc_reader USING (true)".into(), true)?;
+    run(&mut tx, "REVOKE ALL ON FUNCTION cubeqc_count_cubes() FROM PUBLIC".into(), false)?;
     for t in STATION_TABLES {
         let key = if *t == "stations" { "name" } else { "station" };
         run(&mut tx, format!("ALTER TABLE {t} ENABLE ROW LEVEL SECURITY"), false)?;

@@ -37,7 +37,7 @@ impl Forwarder {
             local: None,
             mark: None,
             last_slots: None,
-            batch: 500,
+            batch: 2000,
             last_push: None,
         })
     }
@@ -175,99 +175,133 @@ pub(super) fn write_batch(tx: &mut postgres::Transaction, station: &str, b: &Syn
             ],
         )?;
     }
-    let cubes = tx.prepare(
+    if !b.cubes.is_empty() {
+        write_cubes(tx, station, &b.cubes)?;
+    }
+    if !b.decisions.is_empty() {
+        let d = &b.decisions;
+        tx.execute(
+            "INSERT INTO decisions (station, local_id, cube_local_id, utc, by_user, decision, note)
+             SELECT $1, id, cube, utc::timestamptz, by_user, decision, note
+             FROM unnest($2::bigint[], $3::bigint[], $4::text[], $5::text[], $6::text[], $7::text[])
+               AS u(id, cube, utc, by_user, decision, note)
+             ON CONFLICT (station, local_id) DO NOTHING",
+            &[
+                &station,
+                &d.iter().map(|d| d.id).collect::<Vec<_>>(),
+                &d.iter().map(|d| d.cube).collect::<Vec<_>>(),
+                &d.iter().map(|d| d.utc.as_str()).collect::<Vec<_>>(),
+                &d.iter().map(|d| d.user.as_str()).collect::<Vec<_>>(),
+                &d.iter().map(|d| d.decision.as_str()).collect::<Vec<_>>(),
+                &d.iter().map(|d| d.note.as_str()).collect::<Vec<_>>(),
+            ],
+        )?;
+    }
+    if !b.events.is_empty() {
+        let v = &b.events;
+        tx.execute(
+            "INSERT INTO events (station, local_id, run_local_id, utc, station_ms, kind, text)
+             SELECT $1, id, run, utc::timestamptz, ms, kind, text
+             FROM unnest($2::bigint[], $3::bigint[], $4::text[], $5::bigint[], $6::text[], $7::text[])
+               AS u(id, run, utc, ms, kind, text)
+             ON CONFLICT (station, local_id) DO NOTHING",
+            &[
+                &station,
+                &v.iter().map(|e| e.id).collect::<Vec<_>>(),
+                &v.iter().map(|e| e.run).collect::<Vec<_>>(),
+                &v.iter().map(|e| e.utc.as_str()).collect::<Vec<_>>(),
+                &v.iter().map(|e| e.station_ms).collect::<Vec<_>>(),
+                &v.iter().map(|e| e.kind.as_str()).collect::<Vec<_>>(),
+                &v.iter().map(|e| e.text.as_str()).collect::<Vec<_>>(),
+            ],
+        )?;
+    }
+    Ok(())
+}
+
+/// Upserts a batch's cubes and replaces their faces: one statement per table, each column sent
+/// as an array (a round trip per batch, not per row: a year's backlog is 14 M rows).
+fn write_cubes(
+    tx: &mut postgres::Transaction,
+    station: &str,
+    cubes: &[crate::station::db::SyncCube],
+) -> Result<(), postgres::Error> {
+    let col = |f: &dyn Fn(&crate::station::db::SyncCube) -> Option<String>| cubes.iter().map(f).collect::<Vec<_>>();
+    let ids: Vec<i64> = cubes.iter().map(|c| c.id).collect();
+    tx.execute(
         "INSERT INTO cubes (station, local_id, run_local_id, label, seq, platform, tag, state, verdict, reasons,
            category, z_face, no_roll, destination, destination_reason, note, loaded, classified, sorted)
-         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16,
-           ($17::text)::timestamptz, ($18::text)::timestamptz, ($19::text)::timestamptz)
+         SELECT $1, id, run, label, seq, platform, tag, state, verdict, reasons, category, z_face, no_roll,
+           destination, detour, note, loaded::timestamptz, classified::timestamptz, sorted::timestamptz
+         FROM unnest($2::bigint[], $3::bigint[], $4::text[], $5::bigint[], $6::smallint[], $7::text[], $8::text[],
+           $9::text[], $10::text[], $11::smallint[], $12::smallint[], $13::boolean[], $14::text[], $15::text[],
+           $16::text[], $17::text[], $18::text[], $19::text[])
+           AS u(id, run, label, seq, platform, tag, state, verdict, reasons, category, z_face, no_roll,
+             destination, detour, note, loaded, classified, sorted)
          ON CONFLICT (station, local_id) DO UPDATE SET state = EXCLUDED.state, verdict = EXCLUDED.verdict,
            reasons = EXCLUDED.reasons, category = EXCLUDED.category, z_face = EXCLUDED.z_face,
            no_roll = EXCLUDED.no_roll, destination = EXCLUDED.destination,
            destination_reason = EXCLUDED.destination_reason, note = EXCLUDED.note,
            classified = EXCLUDED.classified, sorted = EXCLUDED.sorted",
+        &[
+            &station,
+            &ids,
+            &cubes.iter().map(|c| c.run).collect::<Vec<_>>(),
+            &cubes.iter().map(|c| c.label.as_str()).collect::<Vec<_>>(),
+            &cubes.iter().map(|c| c.seq).collect::<Vec<_>>(),
+            &cubes.iter().map(|c| c.platform as i16).collect::<Vec<_>>(),
+            &col(&|c| c.tag.clone()),
+            &cubes.iter().map(|c| c.state.as_str()).collect::<Vec<_>>(),
+            &col(&|c| c.verdict.map(|v| v.as_str().to_string())),
+            &col(&|c| c.reasons.clone()),
+            &cubes.iter().map(|c| c.category.map(i16::from)).collect::<Vec<_>>(),
+            &cubes.iter().map(|c| c.z_face.map(i16::from)).collect::<Vec<_>>(),
+            &cubes.iter().map(|c| c.no_roll).collect::<Vec<_>>(),
+            &col(&|c| c.destination.map(|d| d.to_string())),
+            &col(&|c| c.detour.map(|d| d.as_str().to_string())),
+            &col(&|c| c.note.clone()),
+            &cubes.iter().map(|c| c.loaded_utc.as_str()).collect::<Vec<_>>(),
+            &col(&|c| c.classified_utc.clone()),
+            &col(&|c| c.sorted_utc.clone()),
+        ],
     )?;
-    let del_faces = tx.prepare("DELETE FROM faces WHERE station = $1 AND cube_local_id = $2")?;
-    let faces = tx.prepare(
+    tx.execute("DELETE FROM faces WHERE station = $1 AND cube_local_id = ANY($2)", &[&station, &ids])?;
+    let faces: Vec<(i64, &crate::station::db::FaceRow)> =
+        cubes.iter().flat_map(|c| c.faces.iter().map(move |f| (c.id, f))).collect();
+    if faces.is_empty() {
+        return Ok(());
+    }
+    let v = |i: usize| faces.iter().map(|(_, f)| f.values_mm.map(|q| q[i])).collect::<Vec<_>>();
+    let r = |i: usize| faces.iter().map(|(_, f)| f.raw_mm.map(|q| q[i])).collect::<Vec<_>>();
+    tx.execute(
         "INSERT INTO faces (station, cube_local_id, camera, face, platform, orientation, status, reason,
            x_hole_mm, y_hole_mm, size_x_mm, size_y_mm, raw_x_hole_mm, raw_y_hole_mm, raw_size_x_mm, raw_size_y_mm,
            p_bump, hole_d_mm, tilt_rad)
-         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19)",
+         SELECT $1, u.* FROM unnest($2::bigint[], $3::smallint[], $4::smallint[], $5::smallint[], $6::smallint[],
+           $7::text[], $8::text[], $9::float8[], $10::float8[], $11::float8[], $12::float8[], $13::float8[],
+           $14::float8[], $15::float8[], $16::float8[], $17::float8[], $18::float8[], $19::float8[]) AS u",
+        &[
+            &station,
+            &faces.iter().map(|(id, _)| *id).collect::<Vec<_>>(),
+            &faces.iter().map(|(_, f)| f.camera as i16).collect::<Vec<_>>(),
+            &faces.iter().map(|(_, f)| i16::from(f.face)).collect::<Vec<_>>(),
+            &faces.iter().map(|(_, f)| f.platform as i16).collect::<Vec<_>>(),
+            &faces.iter().map(|(_, f)| f.orientation.map(i16::from)).collect::<Vec<_>>(),
+            &faces.iter().map(|(_, f)| f.status.as_str()).collect::<Vec<_>>(),
+            &faces.iter().map(|(_, f)| f.reason.as_str()).collect::<Vec<_>>(),
+            &v(0),
+            &v(1),
+            &v(2),
+            &v(3),
+            &r(0),
+            &r(1),
+            &r(2),
+            &r(3),
+            &faces.iter().map(|(_, f)| f.p_bump).collect::<Vec<_>>(),
+            &faces.iter().map(|(_, f)| f.hole_d_mm).collect::<Vec<_>>(),
+            &faces.iter().map(|(_, f)| f.tilt_rad).collect::<Vec<_>>(),
+        ],
     )?;
-    for c in &b.cubes {
-        let state = c.state.as_str();
-        let verdict = c.verdict.map(Verdict::as_str);
-        let destination = c.destination.map(|d| d.to_string());
-        let detour = c.detour.map(|d| d.as_str());
-        let category = c.category.map(i16::from);
-        let z_face = c.z_face.map(i16::from);
-        tx.execute(
-            &cubes,
-            &[
-                &station,
-                &c.id,
-                &c.run,
-                &c.label,
-                &c.seq,
-                &(c.platform as i16),
-                &c.tag,
-                &state,
-                &verdict,
-                &c.reasons,
-                &category,
-                &z_face,
-                &c.no_roll,
-                &destination,
-                &detour,
-                &c.note,
-                &c.loaded_utc,
-                &c.classified_utc,
-                &c.sorted_utc,
-            ],
-        )?;
-        tx.execute(&del_faces, &[&station, &c.id])?;
-        for f in &c.faces {
-            let v = |i: usize| f.values_mm.map(|q| q[i]);
-            let r = |i: usize| f.raw_mm.map(|q| q[i]);
-            tx.execute(
-                &faces,
-                &[
-                    &station,
-                    &c.id,
-                    &(f.camera as i16),
-                    &i16::from(f.face),
-                    &(f.platform as i16),
-                    &f.orientation.map(i16::from),
-                    &f.status,
-                    &f.reason,
-                    &v(0),
-                    &v(1),
-                    &v(2),
-                    &v(3),
-                    &r(0),
-                    &r(1),
-                    &r(2),
-                    &r(3),
-                    &f.p_bump,
-                    &f.hole_d_mm,
-                    &f.tilt_rad,
-                ],
-            )?;
-        }
-    }
-    let decisions = tx.prepare(
-        "INSERT INTO decisions (station, local_id, cube_local_id, utc, by_user, decision, note)
-         VALUES ($1, $2, $3, ($4::text)::timestamptz, $5, $6, $7) ON CONFLICT (station, local_id) DO NOTHING",
-    )?;
-    for d in &b.decisions {
-        tx.execute(&decisions, &[&station, &d.id, &d.cube, &d.utc, &d.user, &d.decision.as_str(), &d.note])?;
-    }
-    let events = tx.prepare(
-        "INSERT INTO events (station, local_id, run_local_id, utc, station_ms, kind, text)
-         VALUES ($1, $2, $3, ($4::text)::timestamptz, $5, $6, $7) ON CONFLICT (station, local_id) DO NOTHING",
-    )?;
-    for ev in &b.events {
-        tx.execute(&events, &[&station, &ev.id, &ev.run, &ev.utc, &ev.station_ms, &ev.kind, &ev.text])?;
-    }
     Ok(())
 }
 

@@ -17,20 +17,25 @@ pub struct StationStatus {
     pub last_stop: Option<String>,
 }
 
-/// Per station: cubes counted as the station counts them (sorted by verdict, flagged as reinspect).
+/// Per station: cubes counted as the station counts them (sorted by verdict, flagged as reinspect),
+/// from the counts the cubes' triggers keep (a few hundred rows, whatever the size of the record).
 pub fn fleet_status(central: &Central) -> Result<Vec<StationStatus>, FleetError> {
     let mut c = central.connect()?;
     let rows = c
         .query(
-            "SELECT s.name, count(c.local_id),
-               count(*) FILTER (WHERE c.state = $1 AND c.verdict = $3),
-               count(*) FILTER (WHERE (c.state = $1 AND c.verdict = $4) OR c.state = $2),
-               count(*) FILTER (WHERE c.state = $1 AND c.verdict = $5),
+            "SELECT s.name, coalesce(k.cubes, 0)::bigint, coalesce(k.acceptable, 0)::bigint,
+               coalesce(k.reinspect, 0)::bigint, coalesce(k.defective, 0)::bigint,
                to_char(s.last_seen AT TIME ZONE 'UTC', 'YYYY-MM-DD\"T\"HH24:MI:SS\"Z\"'), s.pending,
                (SELECT to_char(e.utc AT TIME ZONE 'UTC', 'YYYY-MM-DD\"T\"HH24:MI:SS\"Z\"') || ' ' || e.text
                   FROM events e WHERE e.station = s.name AND e.kind = 'stop' ORDER BY e.utc DESC, e.local_id DESC LIMIT 1)
-             FROM stations s LEFT JOIN cubes c ON c.station = s.name
-             GROUP BY s.name, s.last_seen, s.pending ORDER BY s.name",
+             FROM stations s LEFT JOIN (
+               SELECT station, sum(count) AS cubes,
+                 sum(count) FILTER (WHERE state = $1 AND verdict = $3) AS acceptable,
+                 sum(count) FILTER (WHERE (state = $1 AND verdict = $4) OR state = $2) AS reinspect,
+                 sum(count) FILTER (WHERE state = $1 AND verdict = $5) AS defective
+               FROM cube_counts GROUP BY station
+             ) k ON k.station = s.name
+             ORDER BY s.name",
             &[
                 &CubeState::Sorted.as_str(),
                 &CubeState::Flagged.as_str(),
@@ -61,8 +66,9 @@ pub fn fleet_inventory(central: &Central) -> Result<Vec<i64>, FleetError> {
     let mut c = central.connect()?;
     let rows = c
         .query(
-            "SELECT category, count(*) FROM cubes WHERE state = $1 AND verdict <> $2 AND category >= 1
-             GROUP BY category",
+            "SELECT category, sum(count)::bigint FROM cube_counts
+             WHERE state = $1 AND verdict <> $2 AND verdict <> '' AND category >= 1
+             GROUP BY category HAVING sum(count) > 0",
             &[&CubeState::Sorted.as_str(), &Verdict::Defective.as_str()],
         )
         .map_err(|e| central.err(&e))?;

@@ -1,0 +1,148 @@
+//! A year of data on the fleet: one station's year (the `year` benchmark's database, 2 000 000
+//! cubes with their 12 M faces) forwarded to a central PostgreSQL from nothing (`fleet sync`
+//! catch-up, as after a station's first connection or a long outage), then the central record
+//! grown to 20 stations × 2 M cubes, and what a dashboard waits for on it: `fleet status` and
+//! `fleet inventory`, each timed as the Fleet screen's thread asks it (best of three).
+//!
+//! The other 19 stations' cubes are copied on the server from the first one's (their cubes and
+//! events, through the same triggers that keep the counts; not their faces: 228 M face rows would
+//! need about 35 GB of disk, and neither `fleet status` nor `fleet inventory` reads a face).
+//!
+//! `cargo bench --bench year_fleet [-- CUBES]` (default 2 000 000 per station, 20 stations; a
+//! throwaway cluster on 127.0.0.1 with `fsync = off`); under `cargo test`, 3 stations × 3 000
+//! cubes, and the counts `fleet status` reports are checked against a count of the cubes.
+
+#[path = "common/year_db.rs"]
+mod year_db;
+
+use cubeqc::fleet::throwaway::Cluster;
+use cubeqc::fleet::{fleet_inventory, fleet_status, Central, Forwarder};
+use std::time::Instant;
+
+/// Times `f` (best of three).
+fn time<T>(f: impl Fn() -> T) -> (f64, T) {
+    let mut best = f64::INFINITY;
+    let mut out = None;
+    for _ in 0..3 {
+        let t = Instant::now();
+        let v = f();
+        best = best.min(t.elapsed().as_secs_f64() * 1000.0);
+        out = Some(v);
+    }
+    (best, out.expect("ran"))
+}
+
+fn peak_memory() -> String {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| s.lines().find_map(|l| l.strip_prefix("VmHWM:")).map(|v| v.trim().to_string()))
+        .unwrap_or_default()
+}
+
+fn main() {
+    let benching = std::env::args().any(|a| a == "--bench");
+    let cubes: usize =
+        std::env::args().skip(1).find_map(|a| a.parse().ok()).unwrap_or(if benching { 2_000_000 } else { 3_000 });
+    let stations = if benching { 20 } else { 3 };
+    let tmp = tempfile::tempdir().expect("temporary folder");
+    let db = year_db::year_database(cubes, benching, tmp.path());
+
+    let pg = Cluster::start_new().expect("a throwaway PostgreSQL cluster");
+    let admin = Central::parse(&pg.admin_url("cubeqc"), None).expect("url");
+    let names: Vec<String> = (1..=stations).map(|k| format!("s{k:02}")).collect();
+    let passfile = tmp.path().join("pgpass");
+    let lines: String =
+        names.iter().chain(["dash".to_string()].iter()).map(|n| format!("*:*:*:{n}:pw-{n}\n")).collect();
+    std::fs::write(&passfile, lines).expect("pass file");
+    cubeqc::fleet::init(&admin, &names, &["dash".to_string()], Some(&passfile)).expect("fleet init");
+
+    // Catch-up: the first station's whole year, from nothing.
+    let central = Central::parse(&pg.url("s01", "pw-s01", "cubeqc"), None).expect("url");
+    let mut f = Forwarder::new("s01", &db, central).expect("forwarder");
+    let t = Instant::now();
+    let rows = f.sync(None).expect("catch-up");
+    let sync_s = t.elapsed().as_secs_f64();
+    let sync_peak = peak_memory();
+    assert_eq!(f.pending().expect("pending"), 0, "everything was sent");
+
+    // The other stations, copied on the server (cubes and events; see above).
+    let mut c = postgres::Client::connect(&pg.admin_url("cubeqc"), postgres::NoTls).expect("admin");
+    let t = Instant::now();
+    for name in &names[1..] {
+        c.batch_execute(&format!(
+            "BEGIN;
+             INSERT INTO stations (name, pending, software) VALUES ('{name}', 0, 'cubeqc bench');
+             INSERT INTO runs SELECT '{name}', local_id, started, ended, status, mode, software, owner, config
+               FROM runs WHERE station = 's01';
+             INSERT INTO cubes SELECT '{name}', local_id, run_local_id, label, seq, platform, tag, state, verdict,
+               reasons, category, z_face, no_roll, destination, destination_reason, note, loaded, classified, sorted
+               FROM cubes WHERE station = 's01';
+             INSERT INTO events SELECT '{name}', local_id, run_local_id, utc, station_ms, kind, text
+               FROM events WHERE station = 's01';
+             COMMIT;"
+        ))
+        .expect("copy a station");
+    }
+    let copy_s = t.elapsed().as_secs_f64();
+    c.batch_execute("VACUUM ANALYZE").expect("vacuum");
+    let total: i64 = c.query_one("SELECT count(*) FROM cubes", &[]).expect("count").get(0);
+    assert_eq!(total as usize, stations * cubes, "every station's cubes are in the central record");
+
+    let dash = Central::parse(&pg.url("dash", "pw-dash", "cubeqc"), None).expect("url");
+    let (status_ms, status) = time(|| fleet_status(&dash).expect("fleet status"));
+    let (inventory_ms, inventory) = time(|| fleet_inventory(&dash).expect("fleet inventory"));
+    // What the counts replace: a pass over every cube.
+    let t = Instant::now();
+    let counted: Vec<(String, i64, i64)> = c
+        .query(
+            "SELECT station, count(*), count(*) FILTER (WHERE state = 'sorted' AND verdict = 'acceptable')
+             FROM cubes GROUP BY station ORDER BY station",
+            &[],
+        )
+        .expect("count by station")
+        .iter()
+        .map(|r| (r.get(0), r.get(1), r.get(2)))
+        .collect();
+    let scan_ms = t.elapsed().as_secs_f64() * 1000.0;
+    let by_status: Vec<(String, i64, i64)> = status.iter().map(|s| (s.name.clone(), s.cubes, s.acceptable)).collect();
+    assert_eq!(by_status, counted, "fleet status counts every cube, as a count of the cubes does");
+    let good: i64 = c
+        .query_one(
+            "SELECT count(*) FROM cubes WHERE state = 'sorted' AND verdict <> 'defective' AND category >= 1",
+            &[],
+        )
+        .expect("inventory count")
+        .get(0);
+    assert_eq!(inventory.iter().sum::<i64>(), good, "fleet inventory counts every good cube");
+    let size: i64 = c.query_one("SELECT pg_database_size('cubeqc')", &[]).expect("size").get(0);
+
+    println!(
+        "fleet, a year of data: {stations} stations x {cubes} cubes = {total} cubes; central database {:.1} GB",
+        size as f64 / 1e9
+    );
+    println!("| what | time | |");
+    println!("|---|---|---|");
+    println!(
+        "| `fleet sync` catch-up of one station's year | {:.0} s | {rows} rows ({cubes} cubes with 6 faces each, runs, events, decisions) = {:.0} cubes/s; forwarder peak memory {sync_peak} |",
+        sync_s,
+        cubes as f64 / sync_s
+    );
+    println!(
+        "| copying the other {} stations' cubes on the server | {:.0} s | {:.0} cubes/s through the counting triggers |",
+        stations - 1,
+        copy_s,
+        ((stations - 1) * cubes) as f64 / copy_s
+    );
+    let mark = |ms: f64| if ms <= 200.0 { "" } else { " (over 200 ms)" };
+    println!(
+        "| `fleet status` ({} stations) | {status_ms:.1} ms{} | a count of every cube instead: {scan_ms:.0} ms |",
+        status.len(),
+        mark(status_ms)
+    );
+    println!(
+        "| `fleet inventory` ({} categories, {} cubes) | {inventory_ms:.1} ms{} | |",
+        inventory.len(),
+        inventory.iter().sum::<i64>(),
+        mark(inventory_ms)
+    );
+}
