@@ -112,6 +112,7 @@ fn main() {
             reinspection_pass: false,
             jobs: threads,
             calibration: None,
+            lenses: Default::default(),
         };
         let batch = (0..3)
             .map(|_| {

@@ -244,12 +244,29 @@ pub struct BatchOptions {
     /// Correction applied to every face whose camera and platform the manifest gives.
     #[serde(skip)]
     pub calibration: Option<crate::calibration::Calibration>,
+    /// The cameras' lenses (`--lens`): each face is measured through its camera's.
+    #[serde(serialize_with = "lens_names")]
+    pub lenses: crate::lens::Lenses,
+}
+
+/// The lens files of a batch, as `summary.json` names them: camera (or "all") → file.
+fn lens_names<S: serde::Serializer>(l: &crate::lens::Lenses, s: S) -> Result<S::Ok, S::Error> {
+    let mut map = BTreeMap::new();
+    if let Some(a) = &l.all {
+        map.insert("all".to_string(), a.name.clone());
+    }
+    for (c, lens) in &l.cameras {
+        map.insert(format!("camera {c}"), lens.name.clone());
+    }
+    serde::Serialize::serialize(&map, s)
 }
 
 /// The analysis of one face file.
 #[derive(Clone, Debug)]
 pub struct FaceOutcome {
     pub input: FaceInput,
+    /// The lens file it was measured through ("" for none).
+    pub lens: String,
     /// The measurement, corrected when a calibration is in force.
     pub result: Result<FaceMeasurement, String>,
     /// Raw `[x_hole, y_hole, size_x, size_y]` when a calibration corrected them.
@@ -313,11 +330,15 @@ pub struct FaceRow {
     pub y_hole_raw_mm: Option<f64>,
     pub size_x_raw_mm: Option<f64>,
     pub size_y_raw_mm: Option<f64>,
+    /// The lens file the face was measured through (empty: none).
+    #[serde(default)]
+    pub lens: String,
 }
 
 impl FaceRow {
     fn of(cube_id: &str, o: &FaceOutcome) -> Self {
         let base = FaceRow {
+            lens: o.lens.clone(),
             cube_id: cube_id.to_string(),
             face: o.input.face,
             file: o.input.file.clone(),
@@ -497,13 +518,21 @@ pub fn run(opts: &BatchOptions, progress: &(dyn Fn(usize, usize) + Sync)) -> Res
     for verdict in [Verdict::Acceptable, Verdict::Reinspect, Verdict::Defective] {
         summary.verdicts.insert(verdict.to_string(), 0);
     }
+    // The analysis of each camera's faces (index 0: camera unknown), through its lens.
+    let analysis: Vec<AnalysisConfig> = (0..=6)
+        .map(|c| {
+            let camera = (c > 0).then_some(c);
+            opts.analysis.clone().with_lens(opts.lenses.for_camera(camera).cloned())
+        })
+        .collect();
     for chunk in cubes.chunks(CHUNK_CUBES) {
         let jobs: Vec<(usize, &FaceInput)> =
             chunk.iter().enumerate().flat_map(|(i, c)| c.faces.iter().map(move |f| (i, f))).collect();
         let outcomes: Vec<(usize, FaceOutcome)> = pool.install(|| {
             jobs.par_iter()
                 .map(|(i, f)| {
-                    let mut result = analyze_file(f, &opts.analysis);
+                    let cfg = &analysis[f.placement.camera.filter(|c| (1..=6).contains(c)).unwrap_or(0)];
+                    let mut result = analyze_file(f, cfg);
                     let mut raw = None;
                     if let (Ok(m), Some(cal)) = (&mut result, &opts.calibration) {
                         match apply_calibration(m, f.placement, cal) {
@@ -513,7 +542,7 @@ pub fn run(opts: &BatchOptions, progress: &(dyn Fn(usize, usize) + Sync)) -> Res
                     }
                     let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
                     progress(n, total);
-                    (*i, FaceOutcome { input: (*f).clone(), result, raw })
+                    (*i, FaceOutcome { input: (*f).clone(), lens: cfg.lens_name().to_string(), result, raw })
                 })
                 .collect()
         });

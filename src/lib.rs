@@ -18,6 +18,7 @@ pub mod fleet;
 pub mod frame;
 pub mod gui;
 pub mod hardware;
+pub mod lens;
 pub mod plot;
 pub mod sim;
 pub mod spc;

@@ -32,6 +32,7 @@ fn scene(orientation: u8, tilt_deg: f64, centre_px: [f64; 2]) -> FaceScene {
         centre_px,
         dust: vec![],
         systematics: Systematics::none(),
+        lens: None,
         texture_seed: 11,
         noise_seed: 12,
     }

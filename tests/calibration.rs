@@ -15,6 +15,7 @@ fn station() -> SimConfig {
 
 fn campaign(cubes: usize, seed: u64, configs_per_face: Option<usize>) -> Vec<cubeqc::calibration::CampaignRow> {
     let opts = AcquireOptions {
+        lenses: Default::default(),
         cubes,
         seed,
         station_seed: 3,
@@ -84,6 +85,7 @@ fn correction_removes_the_station_systematics() {
     assert!(!d.recalibrate, "{}", d.text());
     // On another station (different systematics), recalibration is due.
     let opts = AcquireOptions {
+        lenses: Default::default(),
         cubes: 1,
         seed: 5,
         station_seed: 4,

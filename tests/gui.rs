@@ -437,3 +437,57 @@ fn start_automatic_empties_the_box_without_a_trigger_and_stop_automatic_finishes
     let d = Database::open_read_only(&db).unwrap();
     assert!(d.cubes(None).unwrap().iter().all(|c| c.state == CubeState::Sorted));
 }
+
+#[test]
+fn the_calibration_screen_shows_each_cameras_lens_with_its_fit_and_distortion_map() {
+    let dir = tempfile::tempdir().unwrap();
+    // A lens file as `cubeqc lens fit` writes it, with the figures written by hand.
+    let lens = cubeqc::lens::LensFile {
+        lens: cubeqc::lens::LensModel {
+            centre_px: [1640.0, 1210.0],
+            radius_px: 2040.0,
+            k1: -0.0040,
+            k2: -0.0005,
+            p1: 0.0,
+            p2: 0.0,
+        },
+        um_per_px: 15.0021,
+        frame: cubeqc::lens::FrameSize { width_px: 3264, height_px: 2448 },
+        fit: cubeqc::lens::FitReport {
+            fitted_utc: "2026-12-01T08:00:00Z".into(),
+            rms_px: 0.031,
+            worst_px: 0.09,
+            worst_image: "plate-03.png".into(),
+            corners: 768,
+            corner_distortion_pct: -0.45,
+            images_used: (1..=8).map(|k| format!("plate-{k:02}.png")).collect(),
+            refused: vec![],
+        },
+    };
+    let path = dir.path().join("lens-cam2.toml");
+    std::fs::write(&path, lens.to_toml()).unwrap();
+    let (mut app, _) = app(dir.path(), 2);
+    let mut files = vec![PathBuf::new(); 6];
+    files[1] = path.clone();
+    app.cfg.analysis.lenses = files.clone();
+    app.lenses = cubeqc::gui::screens::load_lenses(&app.cfg.analysis);
+    let mut h = harness(app);
+    h.get_by_label("Calibration").click();
+    h.step();
+    h.step();
+    h.get_by_label("Lenses");
+    h.get_by_label(&path.display().to_string());
+    h.get_by_label_contains("2026-12-01T08:00:00Z (");
+    h.get_by_label("0.031 px rms, worst 0.090 px (8 images)");
+    h.get_by_label("-0.450 %");
+    h.get_by_label("15.0021 µm/px");
+    assert_eq!(h.state().cal_view.lens_maps_drawn(), 1, "camera 2's distortion map");
+    // A lens file that does not load is named with its reason.
+    std::fs::write(&path, "um_per_px = 400\n").unwrap();
+    let analysis = h.state().cfg.analysis.clone();
+    h.state_mut().lenses = cubeqc::gui::screens::load_lenses(&analysis);
+    h.step();
+    // The file's name, and the error that names it again.
+    assert_eq!(h.get_all_by_label_contains("lens-cam2.toml").count(), 2);
+    assert!(matches!(&h.state().lenses[0].2, Err(e) if e.contains("lens-cam2.toml")));
+}

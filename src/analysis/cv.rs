@@ -444,3 +444,52 @@ mod tests {
         }
     }
 }
+
+/// The inner corners of a chessboard plate found in an image, and how sharp its edges are.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Chessboard {
+    /// Row-major over the inner corners (pixel-centre convention), refined to sub-pixel.
+    pub corners_px: Vec<[f64; 2]>,
+    /// The average width of the edges' rise from 10 % to 90 % of the contrast, px.
+    pub edge_width_px: f64,
+}
+
+/// Finds the `cols` × `rows` inner corners of a chessboard: located on a copy reduced 4× (a
+/// full frame of 8 megapixels is slow to search), then refined at full resolution with
+/// `cornerSubPix`. None when the whole board is not found (a blank frame, a plate cut off by the
+/// frame's border).
+pub fn find_chessboard(img: GrayRef<'_>, cols: usize, rows: usize) -> Result<Option<Chessboard>> {
+    use opencv::calib3d;
+    let full = mat_of(img.data, img.width, img.height)?;
+    let factor = if img.width >= 1600 { 4 } else { 1 };
+    let small = if factor > 1 {
+        downscale(img, factor)?
+    } else {
+        Gray8 { width: img.width, height: img.height, data: img.data.to_vec() }
+    };
+    let small_mat = mat_of(&small.data, small.width, small.height)?;
+    let pattern = Size::new(cols as i32, rows as i32);
+    let mut found = Vector::<core::Point2f>::new();
+    let flags = calib3d::CALIB_CB_ADAPTIVE_THRESH | calib3d::CALIB_CB_NORMALIZE_IMAGE;
+    if !calib3d::find_chessboard_corners(&small_mat, pattern, &mut found, flags)? || found.len() != cols * rows {
+        return Ok(None);
+    }
+    // Back to full-resolution pixel centres: a reduced pixel k covers full pixels k·f … k·f + f − 1.
+    let f = factor as f32;
+    let mut corners = Vector::<core::Point2f>::new();
+    for p in found.iter() {
+        corners.push(core::Point2f::new((p.x + 0.5) * f - 0.5, (p.y + 0.5) * f - 0.5));
+    }
+    // A search window well inside one square: a quarter of the corners' spacing.
+    let spacing = {
+        let a = corners.get(0)?;
+        let b = corners.get(1)?;
+        ((a.x - b.x).hypot(a.y - b.y) as f64).max(8.0)
+    };
+    let half = ((spacing / 4.0) as i32).clamp(3, 40);
+    let criteria = core::TermCriteria::new(core::TermCriteria_COUNT + core::TermCriteria_EPS, 100, 1e-4)?;
+    imgproc::corner_sub_pix(&full, &mut corners, Size::new(half, half), Size::new(-1, -1), criteria)?;
+    let mut sharpness = Mat::default();
+    let s = calib3d::estimate_chessboard_sharpness(&full, pattern, &corners, 0.8, false, &mut sharpness)?;
+    Ok(Some(Chessboard { corners_px: corners.iter().map(|p| [p.x as f64, p.y as f64]).collect(), edge_width_px: s[0] }))
+}

@@ -82,6 +82,11 @@ pub struct AnalysisConfig {
     pub reject_floor_px: f64,
     /// What an image file may claim before it is decoded (`[limits]`).
     pub limits: crate::codec::Limits,
+    /// The camera's lens, when a lens file is given (`--lens`, or per camera in the station's
+    /// configuration): edge and rim points are undistorted before the fits, and the scale is the
+    /// lens file's. Not a key of the file.
+    #[serde(skip)]
+    pub lens: Option<crate::lens::LensInUse>,
 }
 
 impl Default for AnalysisConfig {
@@ -103,6 +108,7 @@ impl Default for AnalysisConfig {
             reject_sigmas: 3.5,
             reject_floor_px: 0.15,
             limits: Default::default(),
+            lens: None,
         }
     }
 }
@@ -126,6 +132,20 @@ impl AnalysisConfig {
             return Err(bad("binarize_level", c.binarize_level, "levels must lie in 0.05–0.95"));
         }
         Ok(c)
+    }
+
+    /// The same analysis through `lens`: its scale replaces `um_per_px`.
+    pub fn with_lens(mut self, lens: Option<crate::lens::LensInUse>) -> Self {
+        if let Some(l) = &lens {
+            self.um_per_px = l.um_per_px;
+        }
+        self.lens = lens;
+        self
+    }
+
+    /// The lens file's name, or "" (for `faces.csv` and the record).
+    pub fn lens_name(&self) -> &str {
+        self.lens.as_ref().map(|l| l.name.as_str()).unwrap_or("")
     }
 
     fn mm_per_px(&self) -> f64 {
@@ -158,6 +178,8 @@ pub enum FaceError {
     #[error("{0} fit failed: too few usable points")]
     FitFailed(&'static str),
     #[error(transparent)]
+    Lens(#[from] crate::lens::LensError),
+    #[error(transparent)]
     Image(#[from] CvError),
 }
 
@@ -174,6 +196,7 @@ impl FaceError {
             FaceError::ImplausibleSize { .. } => "implausible_size",
             FaceError::EdgeNotFound(_) => "no_edge",
             FaceError::FitFailed(_) => "fit_failed",
+            FaceError::Lens(_) => "lens",
             FaceError::Image(_) => "unreadable",
         }
     }
@@ -490,6 +513,23 @@ pub fn analyze_face(frame: &Frame, cfg: &AnalysisConfig) -> Result<FaceMeasureme
     if frame.width() < min_px || frame.height() < min_px {
         return Err(FaceError::ImageTooSmall { width: frame.width(), height: frame.height(), min_px });
     }
+    let lens = cfg.lens.as_ref().map(|l| l.model).filter(|m| !m.is_ideal());
+    if let Some(l) = &cfg.lens {
+        l.check_frame(frame.width(), frame.height())?;
+    }
+    // Image px → ideal px (the lens undone), and a line of the image into the ideal image.
+    let undistort = |p: [f64; 2]| lens.as_ref().map(|l| l.undistort(p)).unwrap_or(p);
+    let undistort_line = |l: &Line| -> Line {
+        match &lens {
+            None => *l,
+            Some(_) => {
+                let a = undistort(l.point);
+                let b = undistort([l.point[0] + 100.0 * l.dir[0], l.point[1] + 100.0 * l.dir[1]]);
+                let n = (b[0] - a[0]).hypot(b[1] - a[1]);
+                Line { point: a, dir: [(b[0] - a[0]) / n, (b[1] - a[1]) / n] }
+            }
+        }
+    };
     // 1. Preprocessing and coarse location.
     let samples = cv::gray8_samples(frame)?;
     let gray = GrayRef { width: frame.width(), height: frame.height(), data: &samples };
@@ -574,8 +614,9 @@ pub fn analyze_face(frame: &Frame, cfg: &AnalysisConfig) -> Result<FaceMeasureme
     let mut quality = FitQuality::default();
     let (edges, hole_fit, edge_sigma) = match cfg.method {
         Method::Paper => {
-            let fit = sixteen_point_circle(hole, hough_circle).ok_or(FaceError::FitFailed("hole circle"))?;
-            (hough, fit, f64::NAN)
+            let mut fit = sixteen_point_circle(hole, hough_circle).ok_or(FaceError::FitFailed("hole circle"))?;
+            fit.model.centre = undistort(fit.model.centre);
+            (hough.map(|l| undistort_line(&l)), fit, f64::NAN)
         }
         Method::Subpixel => {
             let cands = protrusion_candidates(outer, &hough, &hough_corners, min_beyond);
@@ -586,8 +627,10 @@ pub fn analyze_face(frame: &Frame, cfg: &AnalysisConfig) -> Result<FaceMeasureme
                 let skip: Vec<[f64; 2]> =
                     cands.iter().filter(|c| c.side == side).map(|c| [c.along[0] - 6.0, c.along[1] + 6.0]).collect();
                 let (pts, widths) = edge_points(&img, side, &hough[side], &hough_corners, &skip, corner_px, params);
+                let pts: Vec<[f64; 2]> = pts.into_iter().map(undistort).collect();
                 widths_all.extend(widths);
-                let f = fit::fit_line_robust(&pts, Some(hough[side]), cfg.reject_sigmas, cfg.reject_floor_px)
+                let prior = undistort_line(&hough[side]);
+                let f = fit::fit_line_robust(&pts, Some(prior), cfg.reject_sigmas, cfg.reject_floor_px)
                     .filter(|f| f.used >= 20)
                     .ok_or(FaceError::FitFailed(SIDES[side]))?;
                 let mut l = f.model;
@@ -601,8 +644,9 @@ pub fn analyze_face(frame: &Frame, cfg: &AnalysisConfig) -> Result<FaceMeasureme
             }
             widths_all.sort_by(|a, b| a.total_cmp(b));
             let sigma = widths_all.get(widths_all.len() / 2).map(|w| w / 1.349).unwrap_or(sigma0);
-            let pts = hole_points(&img, hough_circle, params);
-            let mut fit = fit::fit_circle_robust(&pts, Some(hough_circle), cfg.reject_sigmas, cfg.reject_floor_px)
+            let pts: Vec<[f64; 2]> = hole_points(&img, hough_circle, params).into_iter().map(undistort).collect();
+            let prior = Circle { centre: undistort(hough_circle.centre), r: hough_circle.r };
+            let mut fit = fit::fit_circle_robust(&pts, Some(prior), cfg.reject_sigmas, cfg.reject_floor_px)
                 .filter(|f| f.used >= 24)
                 .ok_or(FaceError::FitFailed("hole circle"))?;
             // The blurred rim's midpoint contour lies σ²/2r inside the true rim.
@@ -648,14 +692,39 @@ pub fn analyze_face(frame: &Frame, cfg: &AnalysisConfig) -> Result<FaceMeasureme
         }
     };
 
-    // 7. Protrusions against the final edges.
-    let cands = protrusion_candidates(outer, &edges, &cs, min_beyond);
+    // 7. Protrusions against the final edges, in the image (the contour's space): through a lens,
+    // each edge is the straight line closest to its image between the corners.
+    let distort = |p: [f64; 2]| lens.as_ref().map(|l| l.distort(p)).unwrap_or(p);
+    let (image_edges, image_cs) = match &lens {
+        None => (edges, cs),
+        Some(_) => {
+            let mut out = edges;
+            for (i, e) in out.iter_mut().enumerate() {
+                let (a, b) = (cs[i], cs[(i + 1) % 4]);
+                let pts: Vec<[f64; 2]> = (0..=32)
+                    .map(|k| {
+                        let f = k as f64 / 32.0;
+                        distort([a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1])])
+                    })
+                    .collect();
+                if let Some(mut l) = fit::fit_line(&pts) {
+                    if l.dir[0] * e.dir[0] + l.dir[1] * e.dir[1] < 0.0 {
+                        l.dir = [-l.dir[0], -l.dir[1]];
+                    }
+                    *e = l;
+                }
+            }
+            (out, corners(&out)?)
+        }
+    };
+    let cands = protrusion_candidates(outer, &image_edges, &image_cs, min_beyond);
     let protrusions: Vec<Protrusion> =
-        cands.iter().map(|c| protrusion(c, &edges[c.side], &img, fg_level, bright_level, mm)).collect();
+        cands.iter().map(|c| protrusion(c, &image_edges[c.side], &img, fg_level, bright_level, mm)).collect();
     let p_bump = protrusions.iter().map(|p| p.p_bump).fold(0.0, f64::max);
+    let hole_image_px = distort(hc);
     let hole_level = {
         let r = (hole_fit.model.r * 0.5) as i64;
-        let (hcx, hcy) = (hc[0].round() as i64, hc[1].round() as i64);
+        let (hcx, hcy) = (hole_image_px[0].round() as i64, hole_image_px[1].round() as i64);
         let v: Vec<f64> = (-r..=r)
             .step_by(2)
             .flat_map(|dy| (-r..=r).step_by(2).map(move |dx| (dx, dy)))
@@ -671,8 +740,8 @@ pub fn analyze_face(frame: &Frame, cfg: &AnalysisConfig) -> Result<FaceMeasureme
         hole_contour: to_f32(&hole.points),
         hough_lines: (0..4).map(|i| segment_of(&hough[i], hough_corners[i], hough_corners[(i + 1) % 4])).collect(),
         hough_circle: Some(hough_circle),
-        edge_lines: (0..4).map(|i| segment_of(&edges[i], cs[i], cs[(i + 1) % 4])).collect(),
-        hole_circle: Some(hole_fit.model),
+        edge_lines: (0..4).map(|i| segment_of(&image_edges[i], image_cs[i], image_cs[(i + 1) % 4])).collect(),
+        hole_circle: Some(Circle { centre: hole_image_px, r: hole_fit.model.r }),
         protrusions: protrusions.iter().map(|p| p.region.clone()).collect(),
     };
     Ok(FaceMeasurement {
@@ -687,8 +756,8 @@ pub fn analyze_face(frame: &Frame, cfg: &AnalysisConfig) -> Result<FaceMeasureme
         hole_d_mm: 2.0 * hole_fit.model.r * mm,
         tilt_rad,
         orientation,
-        hole_centre_px: hc,
-        face_centre_px: centre,
+        hole_centre_px: hole_image_px,
+        face_centre_px: distort(centre),
         protrusions,
         quality,
         overlay,

@@ -29,6 +29,8 @@ pub struct AcquireOptions {
     pub configs_per_face: Option<usize>,
     /// Also write the images (JPEG at the camera's quality, or PNG) and a manifest into `out`.
     pub images_dir: Option<PathBuf>,
+    /// The cameras' lens files: each face is measured through its camera's.
+    pub lenses: crate::lens::Lenses,
 }
 
 /// The name of a simulated station.
@@ -99,6 +101,8 @@ pub fn acquire(
     progress: &(dyn Fn() + Sync),
 ) -> Result<Vec<CampaignRow>, CalibrationError> {
     let systematics = StationSystematics::draw(sim, opts.station_seed);
+    let analysis: Vec<AnalysisConfig> =
+        (0..=6).map(|c| analysis.clone().with_lens(opts.lenses.for_camera(Some(c)).cloned())).collect();
     let mut rng = ChaCha8Rng::seed_from_u64(mix_seed(&[opts.seed, 0xCA1]));
     let mut jobs = Vec::new();
     let mut all_views = Vec::new();
@@ -173,7 +177,7 @@ pub fn acquire(
                             message: e.to_string(),
                         })?;
                 }
-                let m = analyze_face(&frame, analysis).map_err(|e| e.to_string());
+                let m = analyze_face(&frame, &analysis[view.camera.min(6)]).map_err(|e| e.to_string());
                 progress();
                 Ok(row_of(&cube.id, *face, *view, file, Some(&FaceTruth::of(&scene)), &m))
             })
@@ -190,8 +194,12 @@ pub fn acquire(
 pub fn measure_images(
     dir: &Path,
     analysis: &AnalysisConfig,
+    lenses: &crate::lens::Lenses,
     progress: &(dyn Fn() + Sync),
 ) -> Result<Vec<CampaignRow>, CalibrationError> {
+    // Each camera's analysis through its lens (index 0 unused).
+    let analysis: Vec<AnalysisConfig> =
+        (0..=6).map(|c| analysis.clone().with_lens(lenses.for_camera(Some(c)).cloned())).collect();
     #[derive(serde::Deserialize)]
     struct Row {
         cube_id: String,
@@ -216,7 +224,7 @@ pub fn measure_images(
                 placement: Default::default(),
                 problem: None,
             };
-            let m = crate::batch::analyze_file(&input, analysis);
+            let m = crate::batch::analyze_file(&input, &analysis[r.camera.min(6)]);
             progress();
             let view = View { camera: r.camera, platform: r.platform, orientation: r.orientation.unwrap_or(0) };
             let mut row = row_of(&r.cube_id, r.face, view, r.file.clone(), None, &m);

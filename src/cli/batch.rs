@@ -29,6 +29,10 @@ pub struct BatchFlags {
     /// Worker threads (default: all cores).
     #[arg(long, value_name = "N")]
     pub jobs: Option<usize>,
+    /// Lens file (`cubeqc lens fit`) to measure through, for every camera (`--lens FILE`) or one
+    /// (`--lens 3=FILE`, by the manifest's camera); its scale replaces --um-per-px.
+    #[arg(long, value_name = "[CAMERA=]FILE")]
+    pub lens: Vec<String>,
 }
 
 impl BatchFlags {
@@ -41,12 +45,17 @@ impl BatchFlags {
             || self.reinspection_pass
             || self.jobs.is_some()
             || self.calibration.is_some()
+            || !self.lens.is_empty()
     }
 }
 
 pub(super) fn analysis_config(flags: &BatchFlags) -> anyhow::Result<AnalysisConfig> {
     let mut cfg = load_or_default(flags.analysis_config.as_deref(), "config/analysis.toml", AnalysisConfig::load)?;
     if let Some(s) = flags.um_per_px {
+        anyhow::ensure!(
+            flags.lens.is_empty(),
+            "--um-per-px {s} and --lens: the lens file gives the scale, give one of them"
+        );
         anyhow::ensure!((0.5..=100.0).contains(&s), "--um-per-px {s}: must lie in 0.5–100");
         cfg.um_per_px = s;
     }
@@ -75,6 +84,7 @@ pub(super) fn run_batch(dir: PathBuf, flags: BatchFlags) -> anyhow::Result<ExitC
         reinspection_pass: flags.reinspection_pass,
         jobs,
         calibration,
+        lenses: crate::lens::Lenses::from_args(&flags.lens)?,
     };
     let bar = progress_bar(0, "analysing");
     let summary = crate::batch::run(&opts, &|done, total| {
@@ -99,11 +109,16 @@ pub struct AnalyzeArgs {
     /// Include the overlay geometry.
     #[arg(long)]
     pub overlay: bool,
+    /// Lens file (`cubeqc lens fit`) to measure through; its scale replaces --um-per-px.
+    #[arg(long, value_name = "FILE")]
+    pub lens: Option<PathBuf>,
 }
 
 pub(super) fn run_analyze(a: AnalyzeArgs) -> anyhow::Result<ExitCode> {
-    let AnalyzeArgs { file, um_per_px, method, overlay } = a;
-    let cfg = analysis_config(&BatchFlags { um_per_px, method, ..Default::default() })?;
+    let AnalyzeArgs { file, um_per_px, method, overlay, lens } = a;
+    let lens: Vec<String> = lens.iter().map(|p| p.display().to_string()).collect();
+    let cfg = analysis_config(&BatchFlags { um_per_px, method, lens: lens.clone(), ..Default::default() })?
+        .with_lens(crate::lens::Lenses::from_args(&lens)?.all);
     let frame = match crate::codec::read_gray(&file, &cfg.limits) {
         Ok(f) => f,
         Err(e) => {

@@ -11,6 +11,9 @@ pub enum CalibrateCommand {
         dir: PathBuf,
         #[arg(long)]
         um_per_px: Option<f64>,
+        /// Lens file to measure through, for every camera (`--lens FILE`) or one (`--lens 3=FILE`).
+        #[arg(long, value_name = "[CAMERA=]FILE")]
+        lens: Vec<String>,
     },
     /// Fit the per-configuration correction on DIR/campaign.csv.
     Fit {
@@ -87,6 +90,12 @@ pub struct AcquireArgs {
     /// Also write the images and a manifest.
     #[arg(long)]
     pub images: bool,
+    /// Distorting lenses on the simulated cameras (`[lens]` of the configuration).
+    #[arg(long)]
+    pub lenses: bool,
+    /// Lens file to measure through, for every camera (`--lens FILE`) or one (`--lens 3=FILE`).
+    #[arg(long, value_name = "[CAMERA=]FILE")]
+    pub lens: Vec<String>,
     /// Simulation parameters (TOML); systematics are always on in a campaign.
     #[arg(long, default_value = "config/sim.toml")]
     pub config: PathBuf,
@@ -112,14 +121,21 @@ pub struct ReproArgs {
     /// Folder for the table and the histogram (default: current folder).
     #[arg(long, default_value = ".")]
     pub out: PathBuf,
+    /// Distorting lenses on the simulated cameras (`[lens]` of the configuration).
+    #[arg(long)]
+    pub lenses: bool,
+    /// Lens file to measure through, for every camera (`--lens FILE`) or one (`--lens 3=FILE`).
+    #[arg(long, value_name = "[CAMERA=]FILE")]
+    pub lens: Vec<String>,
     #[arg(long, default_value = "config/sim.toml")]
     pub config: PathBuf,
 }
 
 /// The simulated station of a campaign (systematics always on) and the analysis at its pixel scale.
-pub(super) fn campaign_config(path: &std::path::Path) -> anyhow::Result<(SimConfig, AnalysisConfig)> {
+pub(super) fn campaign_config(path: &std::path::Path, lenses: bool) -> anyhow::Result<(SimConfig, AnalysisConfig)> {
     let mut sim = load_sim_config(path)?;
     sim.systematics.enabled = true;
+    sim.lens.enabled |= lenses;
     let analysis = analysis_config(&BatchFlags { um_per_px: Some(sim.camera.um_per_px), ..Default::default() })?;
     Ok((sim, analysis))
 }
@@ -128,8 +144,9 @@ pub(super) fn run_calibrate(cmd: CalibrateCommand) -> anyhow::Result<ExitCode> {
     use crate::calibration::{self as cal, campaign};
     match cmd {
         CalibrateCommand::Acquire(a) => {
-            let (sim, analysis) = campaign_config(&a.config)?;
+            let (sim, analysis) = campaign_config(&a.config, a.lenses)?;
             let opts = campaign::AcquireOptions {
+                lenses: crate::lens::Lenses::from_args(&a.lens)?,
                 cubes: a.cubes,
                 seed: a.seed,
                 station_seed: a.station_seed,
@@ -171,9 +188,10 @@ pub(super) fn run_calibrate(cmd: CalibrateCommand) -> anyhow::Result<ExitCode> {
             );
             Ok(ExitCode::from(u8::from(failed > 0)))
         }
-        CalibrateCommand::Measure { dir, um_per_px } => {
-            let analysis = analysis_config(&BatchFlags { um_per_px, ..Default::default() })?;
-            let rows = campaign::measure_images(&dir, &analysis, &|| {})?;
+        CalibrateCommand::Measure { dir, um_per_px, lens } => {
+            let analysis = analysis_config(&BatchFlags { um_per_px, lens: lens.clone(), ..Default::default() })?;
+            let lenses = crate::lens::Lenses::from_args(&lens)?;
+            let rows = campaign::measure_images(&dir, &analysis, &lenses, &|| {})?;
             campaign::write_rows(&dir.join("campaign.csv"), &rows)?;
             let failed = rows.iter().filter(|r| r.status != "ok").count();
             eprintln!(
@@ -266,8 +284,9 @@ pub(super) fn run_reproducibility(a: ReproArgs) -> anyhow::Result<ExitCode> {
     let rows = match &a.campaign {
         Some(p) => campaign::read_rows(p)?,
         None => {
-            let (sim, analysis) = campaign_config(&a.config)?;
+            let (sim, analysis) = campaign_config(&a.config, a.lenses)?;
             let opts = campaign::AcquireOptions {
+                lenses: crate::lens::Lenses::from_args(&a.lens)?,
                 cubes: a.cubes,
                 seed: a.seed,
                 station_seed: a.station_seed,

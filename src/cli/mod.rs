@@ -7,6 +7,7 @@ mod calibrate;
 mod fleet;
 mod gui;
 mod input;
+mod lens;
 mod run;
 mod service;
 mod simulate;
@@ -18,6 +19,7 @@ pub use calibrate::{AcquireArgs, CalibrateCommand, ReproArgs};
 pub use fleet::FleetCommand;
 pub use gui::{GuiArgs, ScreenshotArgs};
 pub use input::InputCommand;
+pub use lens::LensCommand;
 pub use run::{ArmCommand, RemeasureArgs, RunArgs, SimArmArgs};
 pub use service::ServiceArgs;
 pub use simulate::SimulateArgs;
@@ -76,6 +78,9 @@ pub enum Command {
     /// Calibration per camera × platform × orientation: acquire a campaign, fit, check drift.
     #[command(subcommand)]
     Calibrate(CalibrateCommand),
+    /// The cameras' lenses: fit a lens model from chessboard plate images (`lens fit DIR --out FILE`).
+    #[command(subcommand)]
+    Lens(LensCommand),
     /// Spread of repeated measurements of the same cubes over configurations, before and after correction.
     Reproducibility(ReproArgs),
     /// Run the station headless: triggers itself, prints a line per cube and a summary line.
@@ -151,6 +156,7 @@ pub fn main() -> ExitCode {
         (Some(Command::Gui(a)), None) => run_gui(a),
         (Some(Command::Screenshots(a)), None) => run_screenshots(a),
         (Some(Command::Calibrate(c)), None) => run_calibrate(c),
+        (Some(Command::Lens(c)), None) => lens::run_lens(c),
         (Some(Command::Reproducibility(a)), None) => run_reproducibility(a),
         (None, None) if cli.batch_flags.is_set() => {
             Err(anyhow::anyhow!("batch options (--out, --criteria, …) need --batch DIR"))

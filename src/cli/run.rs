@@ -279,7 +279,7 @@ pub(super) fn run_remeasure(a: RemeasureArgs) -> anyhow::Result<ExitCode> {
     let config = config.as_path();
     use crate::station::StationConfig;
     let cfg = crate::config::load_or_default(config, StationConfig::load)?;
-    let analysis = crate::config::load_or_default(&cfg.analysis.analysis, AnalysisConfig::load)?;
+    let analysis = crate::station::controller::camera_analyses(&cfg.analysis)?;
     let criteria = crate::config::load_or_default(&cfg.analysis.criteria, Criteria::load)?;
     let calibration = if cfg.analysis.calibration.as_os_str().is_empty() {
         None

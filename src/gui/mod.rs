@@ -132,6 +132,7 @@ pub struct TakeOn {
     pub station: Option<StationConfig>,
     pub criteria: Criteria,
     pub calibration: Option<(PathBuf, Calibration)>,
+    pub lenses: screens::Lenses,
     /// The configuration the running station is told to reload.
     pub running: StationConfig,
 }
@@ -218,6 +219,8 @@ pub struct CubeqcApp {
     pub config_path: PathBuf,
     pub criteria: Criteria,
     pub calibration: Option<(PathBuf, Calibration)>,
+    /// Each camera's lens file as loaded (the Calibration screen shows them).
+    pub lenses: screens::Lenses,
     pub db_path: PathBuf,
     pub start_error: Option<String>,
     /// Another process holds the database's lease (named here): the window shows it read-only and
@@ -256,7 +259,9 @@ impl CubeqcApp {
                     .map(|c| (cfg.analysis.calibration.clone(), c))
             })
             .flatten();
+        let lenses = screens::load_lenses(&cfg.analysis);
         let mut app = Self {
+            lenses,
             prefs,
             link: StationLink::default(),
             cfg,
@@ -354,6 +359,7 @@ impl CubeqcApp {
                     }
                     self.criteria = t.criteria;
                     self.calibration = t.calibration;
+                    self.lenses = t.lenses;
                     self.link.reloaded = None;
                     if let Some(s) = &self.station {
                         s.send(Command::Reload(Box::new(t.running)));
@@ -398,7 +404,7 @@ impl CubeqcApp {
         self.fps.tick();
         self.poll_events();
         for answer in self.db.answers(ui.ctx()) {
-            screens::apply_answer(&mut self.review, &mut self.history, &self.cfg.analysis.analysis, answer);
+            screens::apply_answer(&mut self.review, &mut self.history, &self.cfg.analysis, answer);
         }
         session::update(self, ui.ctx());
         if self.prefs.auto_trigger && self.simulated() && self.link.ready() && !self.link.stopped {
@@ -434,6 +440,7 @@ impl CubeqcApp {
             config_path: &self.config_path,
             criteria: &self.criteria,
             calibration: self.calibration.as_ref(),
+            lenses: &self.lenses,
             db_path: &self.db_path,
             read_only: self.read_only.as_deref(),
             fleet: self.fleet.as_ref(),

@@ -17,6 +17,7 @@ pub struct SimConfig {
     pub defects: DefectConfig,
     pub camera: CameraConfig,
     pub systematics: SystematicsConfig,
+    pub lens: LensSimConfig,
 }
 
 impl SimConfig {
@@ -42,6 +43,17 @@ impl SimConfig {
         }
         if !(0.0..=20.0).contains(&c.max_tilt_deg) {
             return Err(bad("camera.max_tilt_deg", c.max_tilt_deg, "must lie in 0–20"));
+        }
+        let l = &self.lens;
+        let [lo, hi] = l.corner_distortion_pct;
+        if !(lo <= hi && lo >= -10.0 && hi <= 10.0) {
+            return Err(bad("lens.corner_distortion_pct", lo, "must be [low, high] within ±10 %"));
+        }
+        if !(0.0..=1.0).contains(&l.k2_share) {
+            return Err(bad("lens.k2_share", l.k2_share, "a fraction must lie in 0–1"));
+        }
+        if !(0.0..=0.01).contains(&l.tangential_max) || l.principal_offset_px < 0.0 {
+            return Err(bad("lens.tangential_max", l.tangential_max, "must lie in 0–0.01"));
         }
         let p = &self.population;
         if p.size_mean_mm <= 0.0 || p.hole_d_mean_mm <= 0.0 || p.hole_d_mean_mm >= p.size_mean_mm / 2.0 {
@@ -164,6 +176,8 @@ pub struct CameraConfig {
     /// Tilt drawn uniformly in ±max_tilt_deg, face centre jittered uniformly in ±position_jitter_mm.
     pub max_tilt_deg: f64,
     pub position_jitter_mm: f64,
+    /// Where the face centre lies from the frame centre (x right, y down), before the jitter.
+    pub face_offset_mm: [f64; 2],
     /// JPEG quality of the camera's MJPEG stream; 0 stores raw frames.
     pub jpeg_quality: u8,
 }
@@ -184,7 +198,40 @@ impl Default for CameraConfig {
             grain_sd: 0.04,
             max_tilt_deg: 1.5,
             position_jitter_mm: 0.3,
+            face_offset_mm: [0.0, 0.0],
             jpeg_quality: 0,
+        }
+    }
+}
+
+/// The simulated cameras' lenses (module [`crate::lens`]): one per camera, drawn from the station
+/// seed within these bounds. Off: ideal lenses (every pixel the same size, edges straight).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LensSimConfig {
+    pub enabled: bool,
+    /// Radial distortion at the frame corner, percent (negative: barrel), drawn uniformly in this range.
+    pub corner_distortion_pct: [f64; 2],
+    /// The part of the corner distortion carried by k2 (the rest by k1).
+    pub k2_share: f64,
+    /// The principal point lies uniformly within this distance of the frame centre in x and in y, px.
+    pub principal_offset_px: f64,
+    /// Tangential coefficients p1, p2 drawn uniformly within ± this.
+    pub tangential_max: f64,
+    /// The station whose lenses these are (its seed); by default the seed of the data set, so a
+    /// plate set and a face set of one station give the same `station_seed`.
+    pub station_seed: Option<u64>,
+}
+
+impl Default for LensSimConfig {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            corner_distortion_pct: [-0.7, -0.3],
+            k2_share: 0.15,
+            principal_offset_px: 40.0,
+            tangential_max: 2e-4,
+            station_seed: None,
         }
     }
 }

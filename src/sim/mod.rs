@@ -5,6 +5,7 @@ pub mod arm;
 pub mod config;
 pub mod cube;
 pub mod dataset;
+pub mod plate;
 pub mod render;
 pub mod runner;
 pub mod station;
@@ -127,6 +128,9 @@ pub struct StationSystematics {
     pub rim_width_mm: f64,
     #[serde(default)]
     pub hole_shift_mm: f64,
+    /// Each camera's lens (empty: ideal lenses). Drawn whether or not the other systematics are on.
+    #[serde(default)]
+    pub lenses: Vec<crate::lens::LensModel>,
 }
 
 impl StationSystematics {
@@ -144,7 +148,9 @@ impl StationSystematics {
         };
         let cameras = (0..CAMERAS).map(|_| draw(s.camera_scale_sd, s.camera_anisotropy_sd)).collect();
         let platforms = (0..PLATFORMS).map(|_| draw(s.platform_scale_sd, s.platform_anisotropy_sd)).collect();
+        let lenses = if cfg.lens.enabled { draw_lenses(cfg, seed) } else { Vec::new() };
         Self {
+            lenses,
             enabled: s.enabled,
             cameras,
             platforms,
@@ -159,6 +165,11 @@ impl StationSystematics {
     pub fn unlit_sides(camera: usize) -> [bool; 4] {
         let lit = [(camera + 3) % 4, camera % 4];
         [0, 1, 2, 3].map(|i| !lit.contains(&i))
+    }
+
+    /// Camera `camera`'s (1‥6) lens; none for an ideal one.
+    pub fn lens(&self, camera: usize) -> Option<crate::lens::LensModel> {
+        self.lenses.get(camera.max(1) - 1).copied()
     }
 
     /// The systematics of a view by camera `camera` (1‥6) of platform `platform` (1‥8).
@@ -194,6 +205,29 @@ impl StationSystematics {
     }
 }
 
+/// One lens per camera within `cfg.lens`'s bounds, from a stream of the station seed of its own
+/// (so that turning lenses on changes no other draw).
+pub fn draw_lenses(cfg: &SimConfig, seed: u64) -> Vec<crate::lens::LensModel> {
+    let l = &cfg.lens;
+    let cam = &cfg.camera;
+    let mut rng = ChaCha8Rng::seed_from_u64(mix_seed(&[l.station_seed.unwrap_or(seed), 0x1e45]));
+    (0..CAMERAS)
+        .map(|_| {
+            let mut m = crate::lens::LensModel::ideal(cam.width_px, cam.height_px);
+            let [lo, hi] = l.corner_distortion_pct;
+            let corner = if hi > lo { rng.random_range(lo..=hi) } else { lo } / 100.0;
+            let uniform = |r: &mut ChaCha8Rng, a: f64| if a > 0.0 { r.random_range(-a..=a) } else { 0.0 };
+            m.centre_px[0] += uniform(&mut rng, l.principal_offset_px);
+            m.centre_px[1] += uniform(&mut rng, l.principal_offset_px);
+            m.k2 = corner * l.k2_share;
+            m.k1 = corner - m.k2;
+            m.p1 = uniform(&mut rng, l.tangential_max);
+            m.p2 = uniform(&mut rng, l.tangential_max);
+            m
+        })
+        .collect()
+}
+
 /// Where a face is imaged: camera (1‥6), platform (1‥8), orientation (0‥3).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct View {
@@ -226,7 +260,11 @@ pub fn scene_for<R: Rng>(
     let tilt_rad = if max_tilt > 0.0 { rng.random_range(-max_tilt..=max_tilt) } else { 0.0 };
     let jitter_px = cam.position_jitter_mm * 1000.0 / cam.um_per_px;
     let mut jitter = || if jitter_px > 0.0 { rng.random_range(-jitter_px..=jitter_px) } else { 0.0 };
-    let centre_px = [(cam.width_px as f64 - 1.0) / 2.0 + jitter(), (cam.height_px as f64 - 1.0) / 2.0 + jitter()];
+    let offset_px = cam.face_offset_mm.map(|o| o * 1000.0 / cam.um_per_px);
+    let centre_px = [
+        (cam.width_px as f64 - 1.0) / 2.0 + offset_px[0] + jitter(),
+        (cam.height_px as f64 - 1.0) / 2.0 + offset_px[1] + jitter(),
+    ];
     let dust = sample_dust(&layout, cfg, rng);
     FaceScene {
         layout,
@@ -234,6 +272,7 @@ pub fn scene_for<R: Rng>(
         centre_px,
         dust,
         systematics: systematics.view(view.camera, view.platform),
+        lens: systematics.lens(view.camera),
         texture_seed: seeds.texture,
         noise_seed: seeds.noise,
     }

@@ -16,6 +16,7 @@
 use super::config::CameraConfig;
 use super::cube::{FaceLayout, LayoutBump, Side};
 use crate::frame::Frame;
+use crate::lens::LensModel;
 use rand::{Rng, RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -110,6 +111,10 @@ pub struct FaceScene {
     pub centre_px: [f64; 2],
     pub dust: Vec<Dust>,
     pub systematics: Systematics,
+    /// The camera's lens (none: ideal). The layout maps to ideal image px through
+    /// [`FaceTransform`], then through the lens to the image.
+    #[serde(default)]
+    pub lens: Option<crate::lens::LensModel>,
     /// Seed of the face's surface texture (a property of the cube face).
     pub texture_seed: u64,
     /// Seed of the sensor noise (new for every exposure).
@@ -207,6 +212,8 @@ pub struct Coverage {
     /// Fraction covered by dust, and the dust's relative grey level there.
     pub dust: Roi,
     pub dust_level: Roi,
+    /// Through a lens: the ideal image position of every pixel centre of the region (row-major).
+    pub ideal_px: Option<Vec<[f64; 2]>>,
 }
 
 const HALF_DIAG: f64 = std::f64::consts::FRAC_1_SQRT_2 + 1e-9;
@@ -303,8 +310,16 @@ fn bump_bbox_mm(b: &LayoutBump, layout: &FaceLayout) -> [f64; 4] {
 }
 
 /// Pixel bounding box (inclusive) of a layout-space box, clamped to the region.
-fn px_box(t: &FaceTransform, bb: [f64; 4], roi: &Roi) -> Option<(usize, usize, usize, usize)> {
-    let corners = [[bb[0], bb[1]], [bb[2], bb[1]], [bb[2], bb[3]], [bb[0], bb[3]]].map(|c| t.image_from_layout(c));
+fn px_box(
+    t: &FaceTransform,
+    lens: Option<&LensModel>,
+    bb: [f64; 4],
+    roi: &Roi,
+) -> Option<(usize, usize, usize, usize)> {
+    let corners = [[bb[0], bb[1]], [bb[2], bb[1]], [bb[2], bb[3]], [bb[0], bb[3]]].map(|c| {
+        let q = t.image_from_layout(c);
+        lens.map(|l| l.distort(q)).unwrap_or(q)
+    });
     let xmin = corners.iter().map(|c| c[0]).fold(f64::INFINITY, f64::min).floor() - 1.0;
     let xmax = corners.iter().map(|c| c[0]).fold(f64::NEG_INFINITY, f64::max).ceil() + 1.0;
     let ymin = corners.iter().map(|c| c[1]).fold(f64::INFINITY, f64::min).floor() - 1.0;
@@ -357,11 +372,27 @@ pub fn coverage(scene: &FaceScene, cam: &CameraConfig) -> Coverage {
         extra_mm = extra_mm.max(-bb[0]).max(-bb[1]).max(bb[2] - l.size_x_mm).max(bb[3] - l.size_y_mm);
     }
     let margin = (4.0 * sigma_px).ceil() + 4.0 + extra_mm / t.mm_per_px * 1.1;
-    let xmin = (corners.iter().map(|c| c[0]).fold(f64::INFINITY, f64::min) - margin).floor().max(0.0);
-    let ymin = (corners.iter().map(|c| c[1]).fold(f64::INFINITY, f64::min) - margin).floor().max(0.0);
-    let xmax =
-        (corners.iter().map(|c| c[0]).fold(f64::NEG_INFINITY, f64::max) + margin).ceil().min(cam.width_px as f64 - 1.0);
-    let ymax = (corners.iter().map(|c| c[1]).fold(f64::NEG_INFINITY, f64::max) + margin)
+    let lens = scene.lens.filter(|l| !l.is_ideal());
+    // Through a lens an edge bows: its image is bounded by points along it, not by the corners.
+    let outline_px: Vec<[f64; 2]> = match &lens {
+        None => corners.to_vec(),
+        Some(lm) => (0..4)
+            .flat_map(|i| {
+                let (a, b) = (corners[i], corners[(i + 1) % 4]);
+                (0..16).map(move |k| {
+                    let f = k as f64 / 16.0;
+                    [a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1])]
+                })
+            })
+            .map(|q| lm.distort(q))
+            .collect(),
+    };
+    let xmin = (outline_px.iter().map(|c| c[0]).fold(f64::INFINITY, f64::min) - margin).floor().max(0.0);
+    let ymin = (outline_px.iter().map(|c| c[1]).fold(f64::INFINITY, f64::min) - margin).floor().max(0.0);
+    let xmax = (outline_px.iter().map(|c| c[0]).fold(f64::NEG_INFINITY, f64::max) + margin)
+        .ceil()
+        .min(cam.width_px as f64 - 1.0);
+    let ymax = (outline_px.iter().map(|c| c[1]).fold(f64::NEG_INFINITY, f64::max) + margin)
         .ceil()
         .min(cam.height_px as f64 - 1.0);
     let (x0, y0) = (xmin.max(0.0) as usize, ymin.max(0.0) as usize);
@@ -377,57 +408,76 @@ pub fn coverage(scene: &FaceScene, cam: &CameraConfig) -> Coverage {
 
     let mut outline = Roi::zeros(x0, y0, width, height);
     let mut hole = Roi::zeros(x0, y0, width, height);
-    outline.data.par_chunks_mut(width).zip(hole.data.par_chunks_mut(width)).enumerate().for_each(
-        |(j, (orow, hrow))| {
-            let cy = (y0 + j) as f64;
-            let mut near: Vec<([f64; 2], f64)> = Vec::with_capacity(4);
-            for i in 0..width {
-                let cx = (x0 + i) as f64;
-                near.clear();
-                let mut outside = false;
-                for &(n, d) in &planes {
-                    let s = n[0] * cx + n[1] * cy - d; // > 0 outside
-                    if s >= HALF_DIAG {
-                        outside = true;
-                        break;
-                    }
-                    if s > -HALF_DIAG {
-                        near.push((n, d));
-                    }
-                }
-                orow[i] = if outside {
-                    0.0
-                } else {
-                    match near.len() {
-                        0 => 1.0,
-                        1 => {
-                            let (n, d) = near[0];
-                            halfplane_coverage(n[0], n[1], d - (n[0] * cx + n[1] * cy)) as f32
+    let ideal_px = lens.as_ref().map(|lm| {
+        let (outline, hole) = (&mut outline, &mut hole);
+        lens_coverage(lm, (x0, y0, width), &planes, (hole_c, hole_r, curvature), outline, hole)
+    });
+    if lens.is_none() {
+        outline.data.par_chunks_mut(width).zip(hole.data.par_chunks_mut(width)).enumerate().for_each(
+            |(j, (orow, hrow))| {
+                let cy = (y0 + j) as f64;
+                let mut near: Vec<([f64; 2], f64)> = Vec::with_capacity(4);
+                for i in 0..width {
+                    let cx = (x0 + i) as f64;
+                    near.clear();
+                    let mut outside = false;
+                    for &(n, d) in &planes {
+                        let s = n[0] * cx + n[1] * cy - d; // > 0 outside
+                        if s >= HALF_DIAG {
+                            outside = true;
+                            break;
                         }
-                        _ => clipped_square_area(cx, cy, &near) as f32,
+                        if s > -HALF_DIAG {
+                            near.push((n, d));
+                        }
                     }
-                };
-                let (dx, dy) = (cx - hole_c[0], cy - hole_c[1]);
-                let rho = dx.hypot(dy);
-                let dist = rho - hole_r;
-                hrow[i] = if dist >= HALF_DIAG {
-                    0.0
-                } else if dist <= -HALF_DIAG {
-                    1.0
-                } else {
-                    halfplane_coverage(dx / rho, dy / rho, -dist - curvature) as f32
-                };
+                    orow[i] = if outside {
+                        0.0
+                    } else {
+                        match near.len() {
+                            0 => 1.0,
+                            1 => {
+                                let (n, d) = near[0];
+                                halfplane_coverage(n[0], n[1], d - (n[0] * cx + n[1] * cy)) as f32
+                            }
+                            _ => clipped_square_area(cx, cy, &near) as f32,
+                        }
+                    };
+                    let (dx, dy) = (cx - hole_c[0], cy - hole_c[1]);
+                    let rho = dx.hypot(dy);
+                    let dist = rho - hole_r;
+                    hrow[i] = if dist >= HALF_DIAG {
+                        0.0
+                    } else if dist <= -HALF_DIAG {
+                        1.0
+                    } else {
+                        halfplane_coverage(dx / rho, dy / rho, -dist - curvature) as f32
+                    };
+                }
+            },
+        );
+    }
+    // Image px of a sample → layout mm: through the pixel's local inverse of the lens.
+    let to_layout = |col: usize, row: usize, q: [f64; 2]| -> [f64; 2] {
+        match (&lens, &ideal_px) {
+            (Some(lm), Some(map)) => {
+                let k = (row - y0) * width + (col - x0);
+                let c = map[k];
+                let a = inverse_jacobian(lm, c);
+                let (dx, dy) = (q[0] - col as f64, q[1] - row as f64);
+                t.layout_from_image([c[0] + a[0][0] * dx + a[0][1] * dy, c[1] + a[1][0] * dx + a[1][1] * dy])
             }
-        },
-    );
+            _ => t.layout_from_image(q),
+        }
+    };
 
     // Protrusions: supersample the union of face and bump inside each bump's box.
     for b in &l.bumps {
-        if let Some((i0, j0, i1, j1)) = px_box(&t, bump_bbox_mm(b, l), &outline) {
+        if let Some((i0, j0, i1, j1)) = px_box(&t, lens.as_ref(), bump_bbox_mm(b, l), &outline) {
             for j in j0..=j1 {
                 for i in i0..=i1 {
                     let frac = supersample(x0 + i, y0 + j, |q| {
-                        let p = t.layout_from_image(q);
+                        let p = to_layout(x0 + i, y0 + j, q);
                         in_bump(b, l, p) || (p[0] >= 0.0 && p[1] >= 0.0 && p[0] <= l.size_x_mm && p[1] <= l.size_y_mm)
                     });
                     let k = j * width + i;
@@ -440,10 +490,10 @@ pub fn coverage(scene: &FaceScene, cam: &CameraConfig) -> Coverage {
     let mut dust = Roi::zeros(x0, y0, width, height);
     let mut dust_level = Roi::zeros(x0, y0, width, height);
     for d in &scene.dust {
-        if let Some((i0, j0, i1, j1)) = px_box(&t, d.bbox_mm(), &dust) {
+        if let Some((i0, j0, i1, j1)) = px_box(&t, lens.as_ref(), d.bbox_mm(), &dust) {
             for j in j0..=j1 {
                 for i in i0..=i1 {
-                    let frac = supersample(x0 + i, y0 + j, |q| d.contains(t.layout_from_image(q)));
+                    let frac = supersample(x0 + i, y0 + j, |q| d.contains(to_layout(x0 + i, y0 + j, q)));
                     let k = j * width + i;
                     if frac > 0.0 {
                         dust.data[k] = (dust.data[k] + frac).min(1.0);
@@ -453,7 +503,89 @@ pub fn coverage(scene: &FaceScene, cam: &CameraConfig) -> Coverage {
             }
         }
     }
-    Coverage { outline, hole, dust, dust_level }
+    Coverage { outline, hole, dust, dust_level, ideal_px }
+}
+
+/// d ideal px / d image px at the ideal point `q`: the inverse of the lens's Jacobian.
+pub(crate) fn inverse_jacobian(lens: &LensModel, q: [f64; 2]) -> [[f64; 2]; 2] {
+    let j = lens.jacobian(q);
+    let det = j[0][0] * j[1][1] - j[0][1] * j[1][0];
+    [[j[1][1] / det, -j[0][1] / det], [-j[1][0] / det, j[0][0] / det]]
+}
+
+/// The outline and hole coverage of every pixel of the region through a lens. Each pixel's square
+/// is carried into the ideal image by the lens's local inverse (its Jacobian at the pixel: over one
+/// pixel the lens departs from that affine map by less than 1e-6 px), and the half-planes of the
+/// edges and of the rim's tangent are brought into the pixel's own frame, so that the coverage is
+/// computed in the distorted geometry, not resampled from an ideal image. Returns the ideal
+/// position of every pixel centre.
+fn lens_coverage(
+    lens: &LensModel,
+    (x0, y0, width): (usize, usize, usize),
+    planes: &[HalfPlane; 4],
+    (hole_c, hole_r, curvature): ([f64; 2], f64, f64),
+    outline: &mut Roi,
+    hole: &mut Roi,
+) -> Vec<[f64; 2]> {
+    let mut ideal = vec![[0.0f64; 2]; outline.data.len()];
+    outline
+        .data
+        .par_chunks_mut(width)
+        .zip(hole.data.par_chunks_mut(width))
+        .zip(ideal.par_chunks_mut(width))
+        .enumerate()
+        .for_each(|(j, ((orow, hrow), irow))| {
+            let cy = (y0 + j) as f64;
+            let mut guess = lens.undistort([x0 as f64, cy]);
+            let mut near: Vec<HalfPlane> = Vec::with_capacity(4);
+            for i in 0..width {
+                let c = [(x0 + i) as f64, cy];
+                let q = lens.undistort_from(c, guess);
+                guess = [q[0] + 1.0, q[1]];
+                irow[i] = q;
+                let a = inverse_jacobian(lens, q);
+                // A half-plane n·p ≤ d of the ideal image, in the pixel's frame s (p = q + A s).
+                let local = |n: [f64; 2], d: f64| -> HalfPlane {
+                    let m = [a[0][0] * n[0] + a[1][0] * n[1], a[0][1] * n[0] + a[1][1] * n[1]];
+                    let len = m[0].hypot(m[1]);
+                    ([m[0] / len, m[1] / len], (d - (n[0] * q[0] + n[1] * q[1])) / len)
+                };
+                near.clear();
+                let mut outside = false;
+                for &(n, d) in planes {
+                    let (m, off) = local(n, d);
+                    if -off >= HALF_DIAG {
+                        outside = true;
+                        break;
+                    }
+                    if -off > -HALF_DIAG {
+                        near.push((m, off));
+                    }
+                }
+                orow[i] = if outside {
+                    0.0
+                } else {
+                    match near.len() {
+                        0 => 1.0,
+                        1 => halfplane_coverage(near[0].0[0], near[0].0[1], near[0].1) as f32,
+                        _ => clipped_square_area(0.0, 0.0, &near) as f32,
+                    }
+                };
+                let (dx, dy) = (q[0] - hole_c[0], q[1] - hole_c[1]);
+                let rho = dx.hypot(dy).max(1e-12);
+                // Inside the rim: u·(p − q) ≤ r − ρ along the outward radial direction u.
+                let (m, off) = local([dx / rho, dy / rho], hole_r - rho + dx / rho * q[0] + dy / rho * q[1]);
+                let off = off - curvature;
+                hrow[i] = if off <= -HALF_DIAG {
+                    0.0
+                } else if off >= HALF_DIAG {
+                    1.0
+                } else {
+                    halfplane_coverage(m[0], m[1], off) as f32
+                };
+            }
+        });
+    ideal
 }
 
 fn supersample(col: usize, row: usize, inside: impl Fn([f64; 2]) -> bool) -> f32 {
@@ -473,7 +605,7 @@ fn supersample(col: usize, row: usize, inside: impl Fn([f64; 2]) -> bool) -> f32
 }
 
 /// Standard normal quantiles of 65536 equiprobable bins, indexed by 16 random bits.
-fn normal_table() -> &'static [f32] {
+pub(crate) fn normal_table() -> &'static [f32] {
     static TABLE: OnceLock<Vec<f32>> = OnceLock::new();
     TABLE.get_or_init(|| (0..65536).map(|k| inverse_normal_cdf((k as f64 + 0.5) / 65536.0) as f32).collect())
 }
@@ -560,6 +692,10 @@ pub fn render_face(scene: &FaceScene, cam: &CameraConfig, opts: RenderOptions) -
     let grid: Vec<f32> = (0..gw * gh)
         .map(|k| {
             let q = [(x0 + (k % gw) * STEP) as f64, (y0 + (k / gw) * STEP) as f64];
+            let q = match &scene.lens {
+                Some(l) => l.undistort(q),
+                None => q,
+            };
             (1.0 + amp * tex.at(t.layout_from_image(q))) as f32
         })
         .collect();
@@ -594,8 +730,9 @@ pub fn render_face(scene: &FaceScene, cam: &CameraConfig, opts: RenderOptions) -
                 let grain =
                     if grain_sd > 0.0 { 1.0 + grain_sd * table[(rng.next_u32() & 0xffff) as usize] } else { 1.0 };
                 let mut rim = 1.0f32;
+                let p = cov.ideal_px.as_ref().map(|m| m[k]).unwrap_or([(x0 + i) as f64, cy]);
                 for &(n, d) in &rim_edges {
-                    let inside_px = d - (n[0] * (x0 + i) as f64 + n[1] * cy);
+                    let inside_px = d - (n[0] * p[0] + n[1] * p[1]);
                     if inside_px > -1.0 && inside_px < 8.0 * rim_width_px {
                         rim *= 1.0 - (s.rim_depth * (-inside_px.max(0.0) / rim_width_px).exp()) as f32;
                     }

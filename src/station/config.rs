@@ -333,6 +333,9 @@ pub struct AnalysisFiles {
     pub criteria: PathBuf,
     /// Calibration per camera × platform × orientation (empty: none).
     pub calibration: PathBuf,
+    /// The lens file of each camera 1‥6 (`cubeqc lens fit`; "" for none): that camera's edge
+    /// and rim points are undistorted through it and its scale replaces `um_per_px`. Empty: none.
+    pub lenses: Vec<PathBuf>,
     /// Two faces of a pair within this (µm, every quantity) are the same face seen twice: the cube
     /// did not roll between the imaging points.
     pub same_face_um: f64,
@@ -422,6 +425,7 @@ impl Default for AnalysisFiles {
             analysis: "config/analysis.toml".into(),
             criteria: "config/criteria.toml".into(),
             calibration: "calibration/sim-station-1.toml".into(),
+            lenses: Vec::new(),
             same_face_um: 12.0,
         }
     }
@@ -465,6 +469,13 @@ impl StationConfig {
         };
         if self.platforms != 8 {
             return bad("platforms", self.platforms.to_string(), "the carousel has 8 platforms");
+        }
+        if !(self.analysis.lenses.is_empty() || self.analysis.lenses.len() == 6) {
+            return bad(
+                "analysis.lenses",
+                self.analysis.lenses.len().to_string(),
+                "six lens files, one per camera (\"\" for none), or none",
+            );
         }
         if self.cameras.sources.len() != 6 {
             return bad("cameras.sources", self.cameras.sources.len().to_string(), "six cameras, 1–3 then 4–6");

@@ -33,11 +33,12 @@ impl SecondPassReport {
 /// Measures every queued cube's stored images again.
 pub fn measure_queue(
     db: &Database,
-    analysis: &AnalysisConfig,
+    analyses: &[AnalysisConfig],
     criteria: &Criteria,
     calibration: Option<&Calibration>,
 ) -> Result<SecondPassReport, DbError> {
     let mut report = SecondPassReport::default();
+    let fallback = AnalysisConfig::default();
     for (queue_id, label) in db.remeasure_queue()? {
         let faces = db.cube_faces(&label)?;
         let missing: Vec<String> = faces
@@ -57,6 +58,8 @@ pub fn measure_queue(
         let records: Vec<FaceRecord> = faces
             .iter()
             .map(|f| {
+                // The camera's analysis, through its lens (index 0: the file alone).
+                let analysis = analyses.get(f.camera).or(analyses.first()).unwrap_or(&fallback);
                 let path = f.image.clone().unwrap_or_default();
                 let result = crate::codec::read_gray(std::path::Path::new(&path), &analysis.limits)
                     .map_err(|e| e.to_string())

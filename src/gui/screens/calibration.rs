@@ -67,6 +67,8 @@ fn calibration_contents_ui(ui: &mut egui::Ui, v: &View, s: &mut CalibrationView)
                 });
             }
         }
+        ui.separator();
+        lenses_ui(ui, v, s);
         if let Some((_, c)) = v.calibration {
             ui.separator();
             heat_map_ui(ui, c, s);
@@ -147,6 +149,93 @@ pub struct CalibrationView {
     drift: Option<Result<Vec<[f64; 4]>, String>>,
     drift_loaded: Option<Instant>,
     drift_loading: Option<mpsc::Receiver<Result<Vec<[f64; 4]>, String>>>,
+    /// Each lens's distortion map, drawn once per lens file: (camera, file) → texture.
+    lens_maps: std::collections::HashMap<(usize, String), (egui::TextureHandle, f64)>,
+}
+
+impl CalibrationView {
+    /// How many lens distortion maps have been drawn (one per camera and lens file).
+    pub fn lens_maps_drawn(&self) -> usize {
+        self.lens_maps.len()
+    }
+}
+
+/// Cells of a lens's distortion map (across, down).
+const LENS_MAP_CELLS: [usize; 2] = [64, 48];
+
+/// How far the lens moves the image over the frame, as a picture: dark where it moves nothing,
+/// bright yellow at the largest displacement of this lens.
+fn lens_map_image(l: &crate::lens::LensInUse) -> (egui::ColorImage, f64) {
+    let [cols, rows] = LENS_MAP_CELLS;
+    let d = l.model.displacement_grid(l.frame.width_px, l.frame.height_px, cols, rows);
+    let max = d.iter().copied().fold(0.0, f64::max).max(1e-9);
+    let pixels = d
+        .iter()
+        .map(|v| {
+            let t = (v / max).clamp(0.0, 1.0) as f32;
+            // Dark blue → teal → yellow.
+            let (r, g, b) = if t < 0.5 {
+                let u = t * 2.0;
+                (20.0 + 10.0 * u, 30.0 + 120.0 * u, 80.0 + 50.0 * u)
+            } else {
+                let u = (t - 0.5) * 2.0;
+                (30.0 + 220.0 * u, 150.0 + 80.0 * u, 130.0 - 100.0 * u)
+            };
+            Color32::from_rgb(r as u8, g as u8, b as u8)
+        })
+        .collect();
+    (egui::ColorImage::new([cols, rows], pixels), max)
+}
+
+/// Each camera's lens file: its fit, its age, and its distortion map.
+fn lenses_ui(ui: &mut egui::Ui, v: &View, s: &mut CalibrationView) {
+    ui.heading("Lenses");
+    if v.lenses.is_empty() {
+        ui.label(
+            "No lens files: every camera is measured as an ideal lens at the analysis file's um_per_px \
+             (analysis.lenses in config/station.toml, one file per camera from `cubeqc lens fit`).",
+        );
+        return;
+    }
+    egui::Grid::new("lenses").striped(true).show(ui, |ui| {
+        for h in ["camera", "file", "fitted", "reprojection", "distortion at the corner", "scale", "map"] {
+            ui.label(RichText::new(h).strong());
+        }
+        ui.end_row();
+        for (camera, path, lens) in v.lenses {
+            ui.label(camera.to_string());
+            ui.label(path.display().to_string());
+            match lens {
+                Err(e) => {
+                    ui.label(RichText::new(e).color(Color32::from_rgb(230, 80, 60)));
+                    ui.end_row();
+                    continue;
+                }
+                Ok(l) => {
+                    let age = crate::gui::calibration_age_days(&l.fit.fitted_utc)
+                        .map(|d| format!(" ({d:.1} days ago)"))
+                        .unwrap_or_default();
+                    ui.label(format!("{}{age}", l.fit.fitted_utc));
+                    ui.label(format!(
+                        "{:.3} px rms, worst {:.3} px ({} images)",
+                        l.fit.rms_px,
+                        l.fit.worst_px,
+                        l.fit.images_used.len()
+                    ));
+                    ui.label(format!("{:.3} %", l.fit.corner_distortion_pct));
+                    ui.label(format!("{:.4} µm/px", l.um_per_px));
+                    let key = (*camera, l.name.clone());
+                    let (tex, max) = s.lens_maps.entry(key).or_insert_with(|| {
+                        let (img, max) = lens_map_image(l);
+                        (ui.ctx().load_texture(format!("lens{camera}"), img, egui::TextureOptions::LINEAR), max)
+                    });
+                    ui.add(egui::Image::new(&*tex).fit_to_exact_size(egui::vec2(128.0, 96.0)))
+                        .on_hover_text(format!("how far the lens moves the image: 0 (dark) to {max:.1} px (yellow)"));
+                }
+            }
+            ui.end_row();
+        }
+    });
 }
 
 /// Faces per subgroup of the control chart, and subgroups that set its limits.

@@ -48,6 +48,7 @@ pub struct View<'a> {
     pub config_path: &'a Path,
     pub criteria: &'a Criteria,
     pub calibration: Option<&'a (PathBuf, Calibration)>,
+    pub lenses: &'a Lenses,
     pub db_path: &'a Path,
     /// Another process holds the database's lease (named here): the window is read-only.
     pub read_only: Option<&'a str>,
@@ -60,6 +61,30 @@ impl View<'_> {
     pub fn simulated(&self) -> bool {
         self.cfg.simulate
     }
+}
+
+/// Each configured camera's lens file: (camera, file, the lens or why it did not load).
+pub type Lenses = Vec<(usize, PathBuf, Result<crate::lens::LensInUse, String>)>;
+
+/// The lens files `files` name, loaded (at the window's start; a save reloads them on its worker).
+pub fn load_lenses(files: &crate::station::config::AnalysisFiles) -> Lenses {
+    files
+        .lenses
+        .iter()
+        .enumerate()
+        .filter(|(_, p)| !p.as_os_str().is_empty())
+        .map(|(i, p)| (i + 1, p.clone(), crate::lens::LensInUse::load(p).map_err(|e| e.to_string())))
+        .collect()
+}
+
+/// The lenses of loaded camera analyses.
+pub fn lenses_of(analyses: &[crate::analysis::AnalysisConfig]) -> Lenses {
+    analyses
+        .iter()
+        .enumerate()
+        .skip(1)
+        .filter_map(|(c, a)| a.lens.as_ref().map(|l| (c, PathBuf::from(&l.name), Ok(l.clone()))))
+        .collect()
 }
 
 /// What the screens asked for during a frame, applied by the window at its end.
@@ -95,9 +120,14 @@ impl Outbox {
     }
 }
 
-/// Applies an answer of the database worker to the screen that asked. `analysis_file` is the
-/// analysis parameters the reinspection screen measures stored images again with.
-pub fn apply_answer(review: &mut ReviewState, history: &mut HistoryState, analysis_file: &Path, answer: Answer) {
+/// Applies an answer of the database worker to the screen that asked. `analysis_files` name the
+/// analysis parameters and lenses the reinspection screen measures stored images again with.
+pub fn apply_answer(
+    review: &mut ReviewState,
+    history: &mut HistoryState,
+    analysis_files: &crate::station::config::AnalysisFiles,
+    answer: Answer,
+) {
     match answer {
         Answer::ReviewQueue(Ok((rows, total, waiting, looks))) => {
             review.rows = rows;
@@ -117,7 +147,7 @@ pub fn apply_answer(review: &mut ReviewState, history: &mut HistoryState, analys
                     if first {
                         review.faces = faces;
                         review.faces_of = Some(label);
-                        review.load_images(analysis_file.to_path_buf());
+                        review.load_images(analysis_files.clone());
                     }
                 }
                 Err(e) => review.message = Some(e),

@@ -63,17 +63,19 @@ fn second_pass_ui(ui: &mut egui::Ui, v: &View, s: &mut ReviewState) {
             return;
         }
         let (tx, rx) = mpsc::channel();
-        let (path, analysis_file, criteria) =
-            (v.db_path.to_path_buf(), v.cfg.analysis.analysis.clone(), v.criteria.clone());
+        let (path, files, criteria) = (v.db_path.to_path_buf(), v.cfg.analysis.clone(), v.criteria.clone());
         let calibration = v.calibration.map(|(_, c)| c.clone());
         let spawned = std::thread::Builder::new().name("gui-second-pass".into()).spawn(move || {
-            let analysis = analysis_config(&analysis_file);
-            let r = Database::open(&path)
-                .and_then(|db| {
-                    crate::station::second_pass::measure_queue(&db, &analysis, &criteria, calibration.as_ref())
+            let r = crate::station::controller::camera_analyses(&files)
+                .map_err(|e| e.to_string())
+                .and_then(|analysis| {
+                    Database::open(&path)
+                        .and_then(|db| {
+                            crate::station::second_pass::measure_queue(&db, &analysis, &criteria, calibration.as_ref())
+                        })
+                        .map_err(|e| e.to_string())
                 })
-                .map(|report| report.line())
-                .map_err(|e| e.to_string());
+                .map(|report| report.line());
             let _ = tx.send(r); // the window may have closed meanwhile
         });
         if spawned.is_ok() {
@@ -157,13 +159,16 @@ impl ReviewState {
     }
 
     /// Starts loading the images of the faces read for the selected cube.
-    pub(super) fn load_images(&mut self, analysis_file: PathBuf) {
+    pub(super) fn load_images(&mut self, files: crate::station::config::AnalysisFiles) {
         self.images.clear();
         let (tx, rx) = mpsc::channel();
         let jobs: Vec<(usize, Option<String>)> = self.faces.iter().map(|f| (f.camera, f.image.clone())).collect();
         let spawned = std::thread::Builder::new().name("review-loader".into()).spawn(move || {
-            let analysis = analysis_config(&analysis_file);
+            // Each camera's analysis through its lens; the analysis file alone if a lens file fails.
+            let analyses = crate::station::controller::camera_analyses(&files)
+                .unwrap_or_else(|_| vec![analysis_config(&files.analysis); 7]);
             for (camera, image) in jobs {
+                let analysis = &analyses[camera.min(6)];
                 let loaded = match image {
                     None => LoadedImage {
                         camera,
@@ -177,7 +182,7 @@ impl ReviewState {
                         Ok(frame) => LoadedImage {
                             camera,
                             preview: Some(frame.preview(640)),
-                            measurement: crate::analysis::analyze_face(&frame, &analysis).ok(),
+                            measurement: crate::analysis::analyze_face(&frame, analysis).ok(),
                             error: None,
                         },
                         Err(e) => LoadedImage { camera, preview: None, measurement: None, error: Some(e.to_string()) },

@@ -3,7 +3,7 @@
 //! write that keeps the file's comments, an audit row, and the running station told to reload (it
 //! names what waits for a restart); the operator's preferences, the arm check and a batch runner.
 
-use super::{verdict_colour, Outbox, View};
+use super::{lenses_of, verdict_colour, Lenses, Outbox, View};
 use crate::calibration::Calibration;
 use crate::classify::{Criteria, Verdict};
 use crate::config::{Change, ConfigError, Leaf};
@@ -81,6 +81,7 @@ struct Saved {
     station: Option<StationConfig>,
     criteria: Criteria,
     calibration: Option<(PathBuf, Calibration)>,
+    lenses: Lenses,
     message: String,
 }
 
@@ -408,7 +409,7 @@ where
             };
             crate::config::write_atomic(&path, edited.as_bytes()).map_err(|e| format!("{origin}: {e}"))?;
             // The criteria file just written is one of the analysis files: read after the write.
-            let (_, criteria, calibration) = match checked {
+            let (analyses, criteria, calibration) = match checked {
                 Some(files) => files,
                 None => load().map_err(|e| format!("saved, but the analysis files do not load: {e}"))?,
             };
@@ -425,6 +426,7 @@ where
                 station,
                 criteria,
                 calibration: calibration.map(|c| (files.calibration.clone(), c)),
+                lenses: lenses_of(&analyses),
                 message: format!("saved to {origin}"),
             })
         })();
@@ -486,6 +488,7 @@ fn poll_save(v: &View, s: &mut SettingsState, out: &mut Outbox) {
                 station: saved.station,
                 criteria: saved.criteria,
                 calibration: saved.calibration,
+                lenses: saved.lenses,
                 running,
             })));
             message
@@ -557,6 +560,7 @@ fn start_batch(v: &View, s: &mut SettingsState) {
             reinspection_pass: false,
             jobs: 0,
             calibration,
+            lenses: Default::default(),
         };
         let r = crate::batch::run(&opts, &|n, of| {
             d.store(n, Ordering::Relaxed);

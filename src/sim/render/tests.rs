@@ -18,6 +18,7 @@ fn scene(tilt_deg: f64, centre_px: [f64; 2]) -> FaceScene {
         tilt_rad: tilt_deg.to_radians(),
         centre_px,
         dust: vec![],
+        lens: None,
         systematics: Systematics::none(),
         texture_seed: 3,
         noise_seed: 4,

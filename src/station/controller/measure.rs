@@ -156,7 +156,7 @@ impl Controller {
             .par_iter()
             .filter(|(c, _)| *c >= 4)
             .map(|(c, f)| {
-                let mut r = analyse_frame(f, *c, platform, &self.analysis, self.calibration.as_ref());
+                let mut r = analyse_frame(f, *c, platform, &self.analysis[(*c).min(6)], self.calibration.as_ref());
                 r.truth_mm = truths[*c];
                 r
             })
@@ -281,7 +281,7 @@ impl Controller {
                 .par_iter()
                 .filter(|(c, _)| *c <= 3 && p1.is_some())
                 .map(|(c, f)| {
-                    let mut r = analyse_frame(f, *c, p1_platform, analysis, calibration);
+                    let mut r = analyse_frame(f, *c, p1_platform, &analysis[(*c).min(6)], calibration);
                     r.truth_mm = truths[*c];
                     r
                 })

@@ -62,6 +62,8 @@ pub enum StationError {
     Thread(std::io::Error),
     #[error(transparent)]
     SlotBox(#[from] crate::station::geometry::BoxTooSmall),
+    #[error(transparent)]
+    Lens(#[from] crate::lens::LensError),
 }
 
 /// A running station: its command and event channels and its thread.
@@ -212,10 +214,24 @@ pub fn spawn_with_waker(
 
 /// The analysis parameters, the criteria and the calibration (none when its path is empty) the
 /// configuration names.
+/// The analysis file, and through it each camera's analysis with its lens file (if any).
+pub fn camera_analyses(files: &crate::station::config::AnalysisFiles) -> Result<CameraAnalyses, StationError> {
+    let base = load_or_default(&files.analysis, AnalysisConfig::load)?;
+    let mut analysis = vec![base.clone()];
+    for camera in 1..=6 {
+        let lens = match files.lenses.get(camera - 1).filter(|p| !p.as_os_str().is_empty()) {
+            Some(p) => Some(crate::lens::LensInUse::load(p)?),
+            None => None,
+        };
+        analysis.push(base.clone().with_lens(lens));
+    }
+    Ok(analysis)
+}
+
 pub fn load_analysis_files(
     files: &crate::station::config::AnalysisFiles,
-) -> Result<(AnalysisConfig, Criteria, Option<Calibration>), StationError> {
-    let analysis = load_or_default(&files.analysis, AnalysisConfig::load)?;
+) -> Result<(CameraAnalyses, Criteria, Option<Calibration>), StationError> {
+    let analysis = camera_analyses(files)?;
     let criteria = load_or_default(&files.criteria, Criteria::load)?;
     let calibration = if files.calibration.as_os_str().is_empty() {
         None
@@ -224,6 +240,10 @@ pub fn load_analysis_files(
     };
     Ok((analysis, criteria, calibration))
 }
+
+/// The analysis of each camera's faces, through its lens: index 1‥6 by camera (0: no camera,
+/// the analysis file alone).
+pub type CameraAnalyses = Vec<AnalysisConfig>;
 
 /// Automatic mode: the station cycles by itself while it is ready.
 #[derive(Default)]
@@ -240,7 +260,7 @@ type Step<T> = Result<T, Stop>;
 
 struct Controller {
     cfg: StationConfig,
-    analysis: AnalysisConfig,
+    analysis: CameraAnalyses,
     criteria: Criteria,
     calibration: Option<Calibration>,
     /// How the criteria's categories lie in the robot's slot box.

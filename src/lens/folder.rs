@@ -1,0 +1,148 @@
+//! `cubeqc lens fit DIR`: a folder of plate images with its `targets.csv` to a lens file.
+//!
+//! Every image named in `targets.csv` is read (with the analysis's file limits), its chessboard
+//! searched (`analysis::cv::find_chessboard`) and refused with a reason when it cannot serve:
+//! unreadable, another frame size than the first image, no whole board (blank, or cut off by the
+//! frame's border), blurred (edges wider than [`MAX_EDGE_WIDTH_PX`]). The others go to
+//! [`super::fit::fit_plate`].
+
+use super::fit::{fit_plate, FitError, PlateView};
+use super::{FitReport, FrameSize, LensFile, RefusedImage};
+use crate::analysis::cv;
+use rayon::prelude::*;
+use std::path::Path;
+
+/// The widest edge rise (10 → 90 %) of a usable plate image, px: the camera's own blur gives about
+/// 3 px; an image out of focus blurs the corners' positions with its noise.
+pub const MAX_EDGE_WIDTH_PX: f64 = 6.0;
+
+#[derive(Debug, thiserror::Error)]
+pub enum FolderError {
+    #[error("{path}: {message}")]
+    Targets { path: String, message: String },
+    #[error("{path} lists no images")]
+    NoImages { path: String },
+    #[error("{usable} usable plate images in {dir} (the fit needs at least 3); refused: {refused}")]
+    TooFew { dir: String, usable: usize, refused: String },
+    #[error("the lens fit on {dir}: {source}")]
+    Fit { dir: String, source: FitError },
+}
+
+/// One image's outcome.
+enum Found {
+    Used(PlateView, [usize; 2]),
+    Refused(RefusedImage),
+}
+
+fn find(dir: &Path, row: &super::TargetRow, limits: &crate::codec::Limits) -> Found {
+    let refuse = |reason: String| Found::Refused(RefusedImage { file: row.file.clone(), reason });
+    if row.cols < 3 || row.rows < 3 || row.square_mm.is_nan() || row.square_mm <= 0.0 {
+        return refuse(format!(
+            "targets.csv: a plate of {} × {} squares of {} mm cannot be fitted (at least 3 × 3 squares)",
+            row.cols, row.rows, row.square_mm
+        ));
+    }
+    let path = dir.join(&row.file);
+    let frame = match crate::codec::read_gray(&path, limits) {
+        Ok(f) => f,
+        Err(e) => return refuse(e.to_string()),
+    };
+    let samples = match cv::gray8_samples(&frame) {
+        Ok(s) => s,
+        Err(e) => return refuse(e.to_string()),
+    };
+    let img = cv::GrayRef { width: frame.width(), height: frame.height(), data: &samples };
+    let (cols, rows) = (row.cols - 1, row.rows - 1);
+    match cv::find_chessboard(img, cols, rows) {
+        Err(e) => refuse(e.to_string()),
+        Ok(None) => refuse(format!(
+            "no whole chessboard of {cols} × {rows} inner corners found (a blank image, or the plate cut off by the frame's border)"
+        )),
+        Ok(Some(b)) if b.edge_width_px.is_nan() || b.edge_width_px > MAX_EDGE_WIDTH_PX => refuse(format!(
+            "blurred: the board's edges rise over {:.1} px (at most {MAX_EDGE_WIDTH_PX} px)",
+            b.edge_width_px
+        )),
+        Ok(Some(b)) => Found::Used(
+            PlateView { name: row.file.clone(), cols, rows, square_mm: row.square_mm, corners_px: b.corners_px },
+            [frame.width(), frame.height()],
+        ),
+    }
+}
+
+/// Reads `dir/targets.csv`, finds the boards and fits the lens; `fitted_utc` goes into the report.
+pub fn fit_folder(dir: &Path, limits: &crate::codec::Limits, fitted_utc: &str) -> Result<LensFile, FolderError> {
+    let path = dir.join("targets.csv");
+    let shown = path.display().to_string();
+    let text = crate::files::read_text(&path)
+        .map_err(|e| FolderError::Targets { path: shown.clone(), message: e.to_string() })?;
+    let rows: Vec<super::TargetRow> = csv::Reader::from_reader(text.as_bytes())
+        .deserialize()
+        .collect::<Result<_, _>>()
+        .map_err(|e| FolderError::Targets {
+            path: shown.clone(),
+            message: format!(
+                "{e} (the columns are file,cols,rows,square_mm: squares per row and column, and their size)"
+            ),
+        })?;
+    if rows.is_empty() {
+        return Err(FolderError::NoImages { path: shown });
+    }
+    let found: Vec<Found> = rows.par_iter().map(|r| find(dir, r, limits)).collect();
+    let mut refused = Vec::new();
+    let mut views = Vec::new();
+    let mut size: Option<[usize; 2]> = None;
+    for f in found {
+        match f {
+            Found::Refused(r) => refused.push(r),
+            Found::Used(v, s) => match size {
+                Some(first) if first != s => refused.push(RefusedImage {
+                    file: v.name.clone(),
+                    reason: format!(
+                        "a {}×{} frame, but the first usable image is {}×{}",
+                        s[0], s[1], first[0], first[1]
+                    ),
+                }),
+                _ => {
+                    size = Some(s);
+                    views.push(v);
+                }
+            },
+        }
+    }
+    let dir_shown = dir.display().to_string();
+    let too_few = |usable: usize, refused: &[RefusedImage]| FolderError::TooFew {
+        dir: dir_shown.clone(),
+        usable,
+        refused: if refused.is_empty() {
+            "none".into()
+        } else {
+            refused.iter().map(|r| format!("{} ({})", r.file, r.reason)).collect::<Vec<_>>().join("; ")
+        },
+    };
+    let [width_px, height_px] = match size {
+        Some(s) if views.len() >= 3 => s,
+        _ => return Err(too_few(views.len(), &refused)),
+    };
+    let fit = match fit_plate(views, width_px, height_px) {
+        Ok(f) => f,
+        Err(FitError::TooFew(n)) => return Err(too_few(n, &refused)),
+        Err(source) => return Err(FolderError::Fit { dir: dir_shown, source }),
+    };
+    refused
+        .extend(fit.refused.iter().map(|(file, reason)| RefusedImage { file: file.clone(), reason: reason.clone() }));
+    Ok(LensFile {
+        lens: fit.lens,
+        um_per_px: fit.mm_per_px * 1000.0,
+        frame: FrameSize { width_px, height_px },
+        fit: FitReport {
+            fitted_utc: fitted_utc.to_string(),
+            rms_px: fit.rms_px,
+            worst_px: fit.worst_px,
+            worst_image: fit.worst_image,
+            corners: fit.corners,
+            corner_distortion_pct: fit.lens.corner_distortion_pct(width_px, height_px),
+            images_used: fit.used,
+            refused,
+        },
+    })
+}

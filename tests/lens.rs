@@ -1,0 +1,235 @@
+//! Real optics, through the binary: simulated cameras with distorting lenses, chessboard plate
+//! images of each, `cubeqc lens fit` on them (with a blank, a cut-off and a blurred image among
+//! them, made by ImageMagick), and faces measured through the fitted lenses against the renderer's
+//! truth. Needs ImageMagick's `convert` (`bash setup.sh test` installs it).
+
+use std::collections::HashMap;
+use std::path::Path;
+use std::process::Command;
+
+fn cubeqc() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_cubeqc"));
+    c.current_dir(env!("CARGO_MANIFEST_DIR"));
+    c
+}
+
+fn run(c: &mut Command) -> (Option<i32>, String, String) {
+    let o = c.output().unwrap();
+    (o.status.code(), String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())
+}
+
+fn convert(args: &[&str]) {
+    let o = Command::new("convert").args(args).output().expect("ImageMagick's convert (bash setup.sh test)");
+    assert!(o.status.success(), "convert {args:?}: {}", String::from_utf8_lossy(&o.stderr));
+}
+
+fn rows(path: &Path) -> Vec<HashMap<String, String>> {
+    let mut r = csv::Reader::from_path(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    r.deserialize().map(|x| x.unwrap()).collect()
+}
+
+/// Plate images of `camera` of the simulated station `station` (its lenses) into `dir`.
+fn plates(dir: &Path, station: u64, camera: u8, count: usize) {
+    let (code, out, err) = run(cubeqc()
+        .args(["simulate", "--plate", "--lenses", "--station-seed", &station.to_string(), "--seed", "5"])
+        .args(["--camera", &camera.to_string(), "--count", &count.to_string(), "--out"])
+        .arg(dir));
+    assert_eq!(code, Some(0), "{out}{err}");
+}
+
+/// (rms, worst) in µm of the measured hole positions (x, y) and sizes (x, y) against the truth,
+/// and the number of faces measured.
+fn errors(set: &Path, results: &Path) -> ([f64; 2], [f64; 2], usize, usize) {
+    let truth: HashMap<(String, String), HashMap<String, String>> =
+        rows(&set.join("truth.csv")).into_iter().map(|r| ((r["cube_id"].clone(), r["face"].clone()), r)).collect();
+    let faces = rows(&results.join("faces.csv"));
+    let (mut pos, mut size) = (Vec::new(), Vec::new());
+    let mut ok = 0;
+    for f in &faces {
+        if f["status"] != "ok" {
+            continue;
+        }
+        ok += 1;
+        let t = &truth[&(f["cube_id"].clone(), f["face"].clone())];
+        let d = |k: &str| 1000.0 * (f[k].parse::<f64>().unwrap() - t[k].parse::<f64>().unwrap());
+        pos.extend([d("x_hole_mm"), d("y_hole_mm")]);
+        size.extend([d("size_x_mm"), d("size_y_mm")]);
+    }
+    let rms = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len().max(1) as f64).sqrt();
+    let worst = |v: &[f64]| v.iter().map(|x| x.abs()).fold(0.0, f64::max);
+    ([rms(&pos), worst(&pos)], [rms(&size), worst(&size)], ok, faces.len())
+}
+
+#[test]
+fn lens_fit_finds_the_simulated_lens_and_refuses_unusable_images_by_name() {
+    let dir = tempfile::tempdir().unwrap();
+    let set = dir.path().join("plates");
+    plates(&set, 11, 2, 6);
+    // Three images that cannot serve, made outside the product: blank, cut off, blurred.
+    let p = |f: &str| set.join(f).display().to_string();
+    convert(&["-size", "3264x2448", "xc:black", "-depth", "8", "-type", "Grayscale", &p("blank.png")]);
+    convert(&[&p("plate-01.png"), "-blur", "0x6", &p("blurred.png")]);
+    convert(&[
+        &p("plate-02.png"),
+        "-background",
+        "black",
+        "-gravity",
+        "west",
+        "-splice",
+        "1500x0",
+        "+gravity",
+        "-crop",
+        "3264x2448+0+0",
+        "+repage",
+        &p("cut-off.png"),
+    ]);
+    let mut targets = std::fs::read_to_string(set.join("targets.csv")).unwrap();
+    for f in ["blank.png", "blurred.png", "cut-off.png"] {
+        targets.push_str(&format!("{f},13,9,2.5\n"));
+    }
+    std::fs::write(set.join("targets.csv"), targets).unwrap();
+
+    let lens = dir.path().join("lens-cam2.toml");
+    let (code, out, err) = run(cubeqc().args(["lens", "fit"]).arg(&set).arg("--out").arg(&lens));
+    assert_eq!(code, Some(0), "{out}{err}");
+    let line = out.lines().next().unwrap_or("");
+    assert!(line.starts_with("lens: reprojection rms ") && line.contains(" px on 6 images, scale "), "{out}");
+    assert!(line.contains(" um/px, distortion at the corner "), "{line}");
+    for (f, why) in
+        [("blank.png", "no whole chessboard"), ("cut-off.png", "no whole chessboard"), ("blurred.png", "blurred")]
+    {
+        assert!(err.lines().any(|l| l.starts_with(&format!("refused {f}: ")) && l.contains(why)), "{f}: {err}");
+    }
+    let fitted = cubeqc::lens::LensFile::load(&lens).unwrap();
+    assert_eq!(fitted.fit.images_used.len(), 6);
+    assert_eq!(fitted.fit.refused.len(), 3, "{:?}", fitted.fit.refused);
+    assert!(fitted.fit.rms_px < 0.1, "{}", fitted.fit.rms_px);
+    // Against the simulated camera's true lens: what a measurement sees is the map from the image
+    // to the plane, up to where the plane's origin and axes are put (a similarity: the centre and
+    // the tangential terms trade off against it). Over the part of the frame the plates covered,
+    // the two maps agree to 0.06 px (0.9 µm; an ideal lens is 0.2 px off) after the best similarity
+    // between them, and the
+    // scale to 1e-4.
+    let truth_text = std::fs::read_to_string(set.join("lens-truth.toml")).unwrap();
+    #[derive(serde::Deserialize)]
+    struct Truth {
+        um_per_px: f64,
+        lens: cubeqc::lens::LensModel,
+    }
+    let truth: Truth = toml::from_str(&truth_text).unwrap();
+    assert!((fitted.um_per_px / truth.um_per_px - 1.0).abs() < 1e-4, "{} vs {}", fitted.um_per_px, truth.um_per_px);
+    let mut a = Vec::new();
+    let mut b = Vec::new();
+    for j in 0..=10 {
+        for i in 0..=10 {
+            let q = [326.0 + i as f64 * 2611.0 / 10.0, 245.0 + j as f64 * 1958.0 / 10.0];
+            a.push(fitted.lens.undistort(q));
+            b.push(truth.lens.undistort(q));
+        }
+    }
+    let mean = |v: &[[f64; 2]]| {
+        let n = v.len() as f64;
+        [v.iter().map(|p| p[0]).sum::<f64>() / n, v.iter().map(|p| p[1]).sum::<f64>() / n]
+    };
+    let (ma, mb) = (mean(&a), mean(&b));
+    // b − mb ≈ z (a − ma) with z complex (rotation and scale).
+    let (mut re, mut im, mut norm) = (0.0, 0.0, 0.0);
+    for (p, q) in a.iter().zip(&b) {
+        let (x, y) = (p[0] - ma[0], p[1] - ma[1]);
+        let (u, v) = (q[0] - mb[0], q[1] - mb[1]);
+        re += x * u + y * v;
+        im += x * v - y * u;
+        norm += x * x + y * y;
+    }
+    let (zr, zi) = (re / norm, im / norm);
+    let worst = a
+        .iter()
+        .zip(&b)
+        .map(|(p, q)| {
+            let (x, y) = (p[0] - ma[0], p[1] - ma[1]);
+            (mb[0] + zr * x - zi * y - q[0]).hypot(mb[1] + zi * x + zr * y - q[1])
+        })
+        .fold(0.0, f64::max);
+    assert!(worst < 0.06, "fitted and true lens differ by {worst:.3} px somewhere on the covered frame");
+    let corner = truth.lens.corner_distortion_pct(3264, 2448);
+    assert!(
+        (fitted.fit.corner_distortion_pct - corner).abs() < 0.01,
+        "{} vs {corner}",
+        fitted.fit.corner_distortion_pct
+    );
+
+    // Fewer than three usable images: exit 1, each refusal named.
+    std::fs::write(
+        set.join("targets.csv"),
+        "file,cols,rows,square_mm\nplate-03.png,13,9,2.5\nplate-04.png,13,9,2.5\nblank.png,13,9,2.5\nmissing.png,13,9,2.5\n",
+    )
+    .unwrap();
+    let (code, out, err) = run(cubeqc().args(["lens", "fit"]).arg(&set).arg("--out").arg(dir.path().join("x.toml")));
+    assert_eq!(code, Some(1), "{out}{err}");
+    assert!(
+        err.contains("2 usable plate images") && err.contains("blank.png (") && err.contains("missing.png ("),
+        "{err}"
+    );
+    assert!(!dir.path().join("x.toml").exists());
+}
+
+#[test]
+fn faces_measured_through_fitted_lenses_match_the_truth_wherever_the_face_lies() {
+    let dir = tempfile::tempdir().unwrap();
+    let station = 7u64;
+    let mut lens_args = Vec::new();
+    for camera in 1..=6u8 {
+        let set = dir.path().join(format!("plates{camera}"));
+        plates(&set, station, camera, 5);
+        let lens = dir.path().join(format!("lens-cam{camera}.toml"));
+        let (code, out, err) = run(cubeqc().args(["lens", "fit"]).arg(&set).arg("--out").arg(&lens));
+        assert_eq!(code, Some(0), "camera {camera}: {out}{err}");
+        lens_args.push(format!("{camera}={}", lens.display()));
+    }
+    // Faces 5 mm off the frame centre, where the lens moves an edge most.
+    let set = dir.path().join("faces");
+    let (code, out, err) = run(cubeqc()
+        .args(["simulate", "--lenses", "--station-seed", &station.to_string(), "--cubes", "6", "--seed", "3"])
+        .args(["--face-offset-mm", "5,0", "--out"])
+        .arg(&set));
+    assert_eq!(code, Some(0), "{out}{err}");
+    let plain = dir.path().join("plain");
+    let (code, out, err) = run(cubeqc().arg("--batch").arg(&set).arg("--out").arg(&plain));
+    assert!(code == Some(0) || code == Some(1), "{out}{err}");
+    let through = dir.path().join("through");
+    let mut c = cubeqc();
+    c.arg("--batch").arg(&set).arg("--out").arg(&through);
+    for l in &lens_args {
+        c.args(["--lens", l]);
+    }
+    let (code, out, err) = run(&mut c);
+    assert!(code == Some(0) || code == Some(1), "{out}{err}");
+
+    let (pos, size, ok, n) = errors(&set, &through);
+    assert_eq!((ok, n), (36, 36), "every face measured through the lens");
+    assert!(pos[0] <= 2.0 && size[0] <= 2.0, "through the lens: holes {pos:?} µm, sizes {size:?} µm (rms, worst)");
+    let (pos_plain, size_plain, ok, n) = errors(&set, &plain);
+    assert_eq!((ok, n), (36, 36), "every face measured without the lens file too");
+    // Without it the bent, shrunk image of a face 5 mm off centre is measured several µm small.
+    assert!(size_plain[0] > 2.0 * size[0] && size_plain[0] > 2.0, "sizes without {size_plain:?}, with {size:?}");
+    eprintln!("5 mm off centre: holes {pos_plain:?} -> {pos:?} µm, sizes {size_plain:?} -> {size:?} µm (rms, worst)");
+    // faces.csv says which lens each face went through.
+    let faces = rows(&through.join("faces.csv"));
+    for f in &faces {
+        let cam = &f["camera"];
+        assert!(f["lens"].ends_with(&format!("lens-cam{cam}.toml")), "{f:?}");
+    }
+    assert!(rows(&plain.join("faces.csv")).iter().all(|f| f["lens"].is_empty()));
+    // A lens fitted on another frame size is refused by name, the face recorded as failed.
+    let text = std::fs::read_to_string(dir.path().join("lens-cam1.toml")).unwrap();
+    let wrong = dir.path().join("lens-wrong.toml");
+    std::fs::write(&wrong, text.replace("width_px = 3264", "width_px = 4000")).unwrap();
+    let face = set.join("cube00001/face1.png");
+    let (code, out, err) = run(cubeqc().arg("analyze").arg(&face).arg("--lens").arg(&wrong));
+    assert_ne!(code, Some(0), "{out}");
+    assert!(err.contains("lens-wrong.toml") && err.contains("4000×2448") && err.contains("3264×2448"), "{err}");
+    // And --um-per-px beside --lens is refused: the lens gives the scale.
+    let (code, _, err) = run(cubeqc().arg("analyze").arg(&face).arg("--lens").arg(&wrong).args(["--um-per-px", "15"]));
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("the lens file gives the scale"), "{err}");
+}
