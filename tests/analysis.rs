@@ -292,3 +292,59 @@ fn faces_that_fill_the_frame_are_measured_or_cut_off() {
     assert!(measured >= 6 && cut >= 4, "{measured} measured, {cut} cut off");
     assert!(rms.iter().all(|&v| v <= 0.5), "RMS {rms:?} µm");
 }
+
+/// A lens file's content for the analysis, built from a known model (no fit involved).
+fn lens_in_use(model: cubeqc::lens::LensModel) -> cubeqc::lens::LensInUse {
+    cubeqc::lens::LensInUse {
+        name: "known.toml".into(),
+        model,
+        um_per_px: 15.0,
+        frame: cubeqc::lens::FrameSize { width_px: 3264, height_px: 2448 },
+        fit: cubeqc::lens::FitReport {
+            fitted_utc: String::new(),
+            rms_px: 0.0,
+            worst_px: 0.0,
+            worst_image: String::new(),
+            corners: 0,
+            corner_distortion_pct: 0.0,
+            images_used: vec![],
+            refused: vec![],
+        },
+    }
+}
+
+#[test]
+fn a_bent_face_is_measured_with_or_without_its_lens_and_the_lens_removes_the_error() {
+    let c = cam(15.0);
+    // −1.5 % barrel at the corner, the face 5 mm right of the principal point.
+    let model = cubeqc::lens::LensModel {
+        centre_px: [1631.5, 1223.5],
+        radius_px: 2040.0,
+        k1: -0.013,
+        k2: -0.002,
+        p1: 0.0,
+        p2: 0.0,
+    };
+    for (o, tilt) in [(0u8, 0.4), (2, -1.1)] {
+        let mut s = scene(o, tilt, [1631.5 + 333.3, 1223.5 + 40.0]);
+        s.lens = Some(model);
+        let frame = render_face(&s, &c, RenderOptions::default());
+        // Without the lens file: measured (the bend does not make the line fits refuse the
+        // edges), but the image of the face is shrunk and bent.
+        let plain = analyze_face(&frame, &analysis(15.0)).expect("measured without its lens file");
+        let e_plain = errors_um(&s, &plain);
+        assert!(e_plain[2] < -8.0 && e_plain[3] < -8.0, "barrel shrinks the image: {e_plain:?} µm");
+        // Through the lens: back to the accuracy of an ideal camera.
+        let cfg = analysis(15.0).with_lens(Some(lens_in_use(model)));
+        let m = analyze_face(&frame, &cfg).unwrap();
+        let e = errors_um(&s, &m);
+        assert!(e.iter().all(|v| v.abs() < 1.5), "orientation {o}: errors through the lens {e:?} µm");
+        // The bend shows in the edge residuals without the lens, and goes with it.
+        let worst = |m: &cubeqc::analysis::FaceMeasurement| m.quality.edge_rms_px.iter().copied().fold(0.0, f64::max);
+        assert!(worst(&plain) > 1.25 * worst(&m), "edge rms {} without, {} through the lens", worst(&plain), worst(&m));
+        // The overlay stays on the image: the hole's centre where the image has it.
+        assert!(
+            (plain.hole_centre_px[0] - m.hole_centre_px[0]).hypot(plain.hole_centre_px[1] - m.hole_centre_px[1]) < 0.5
+        );
+    }
+}

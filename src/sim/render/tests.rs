@@ -120,3 +120,48 @@ fn inverse_normal_cdf_is_accurate() {
     assert!((inverse_normal_cdf(0.975) - 1.959963985).abs() < 1e-6);
     assert!((inverse_normal_cdf(0.001) + 3.090232306).abs() < 1e-6);
 }
+
+/// The area (px²) inside a closed polygon (shoelace).
+fn polygon_area(p: &[[f64; 2]]) -> f64 {
+    (0..p.len()).map(|i| p[i][0] * p[(i + 1) % p.len()][1] - p[(i + 1) % p.len()][0] * p[i][1]).sum::<f64>().abs() / 2.0
+}
+
+#[test]
+fn through_a_lens_the_coverage_is_the_area_of_the_distorted_face() {
+    let cam = CameraConfig::default();
+    // A strong barrel lens (−2 % at the corner) with its centre off the face: the face lies 5 mm
+    // right of the principal point, where the lens shrinks and bends its image most.
+    let lens =
+        LensModel { centre_px: [1300.0, 1200.0], radius_px: 2040.0, k1: -0.018, k2: -0.002, p1: 1e-4, p2: -2e-4 };
+    for &tilt in &[0.0, 0.9] {
+        let mut s = scene(tilt, [1631.3 + 333.3, 1223.8]);
+        s.lens = Some(lens);
+        let cov = coverage(&s, &cam);
+        // The face's outline through the lens, independently: its edges sampled finely in the
+        // ideal image, each point carried through the lens, the polygon's area.
+        let t = FaceTransform::new(&s, &cam);
+        let l = &s.layout;
+        let corners = [[0.0, 0.0], [l.size_x_mm, 0.0], [l.size_x_mm, l.size_y_mm], [0.0, l.size_y_mm]];
+        let mut outline = Vec::new();
+        for i in 0..4 {
+            let (a, b) = (corners[i], corners[(i + 1) % 4]);
+            for k in 0..2000 {
+                let f = k as f64 / 2000.0;
+                let q = t.image_from_layout([a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1])]);
+                outline.push(lens.distort(q));
+            }
+        }
+        let expected = polygon_area(&outline);
+        let ideal = l.size_x_mm * l.size_y_mm / (0.015 * 0.015);
+        assert!(ideal - expected > 1000.0, "the lens shrinks the face's image: {ideal} → {expected} px²");
+        let err = cov.outline.sum() - expected;
+        assert!(err.abs() < 0.5, "tilt {tilt}: outline {} px², distorted face {expected} px²", cov.outline.sum());
+        assert!(cov.ideal_px.is_some());
+    }
+    // An ideal lens renders the very bytes of no lens.
+    let plain = scene(0.3, [1631.3, 1223.8]);
+    let mut ideal = plain.clone();
+    ideal.lens = Some(LensModel::ideal(cam.width_px, cam.height_px));
+    let opts = RenderOptions::default();
+    assert_eq!(render_face(&plain, &cam, opts).as_gray8(), render_face(&ideal, &cam, opts).as_gray8());
+}
