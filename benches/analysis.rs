@@ -66,22 +66,7 @@ fn bench(c: &mut Criterion) {
         let scene = scene_for(&cube, 1, view, &cfg_sim, &sys, seeds, &mut rng);
         render_face(&scene, &cfg_sim.camera, RenderOptions::default())
     };
-    let in_use = cubeqc::lens::LensInUse {
-        name: "bench".into(),
-        model: lens,
-        um_per_px: 15.0,
-        frame: cubeqc::lens::FrameSize { width_px: 3264, height_px: 2448 },
-        fit: cubeqc::lens::FitReport {
-            fitted_utc: String::new(),
-            rms_px: 0.0,
-            worst_px: 0.0,
-            worst_image: String::new(),
-            corners: 0,
-            corner_distortion_pct: -0.5,
-            images_used: vec![],
-            refused: vec![],
-        },
-    };
+    let in_use = cubeqc::lens::LensInUse::known("bench", lens, 15.0, 3264, 2448);
     let through = AnalysisConfig::default().with_lens(Some(in_use));
     assert!(analyze_face(&bent, &through).is_ok(), "the bent face is measured");
     g.throughput(Throughput::Elements(1));

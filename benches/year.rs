@@ -17,19 +17,6 @@ use cubeqc::station::db::Database;
 use std::path::Path;
 use std::time::Instant;
 
-/// Times `f` (best of three: the first also warms the page cache, as a window kept open does).
-fn time<T>(f: impl Fn() -> T) -> (f64, T) {
-    let mut best = f64::INFINITY;
-    let mut out = None;
-    for _ in 0..3 {
-        let t = Instant::now();
-        let v = f();
-        best = best.min(t.elapsed().as_secs_f64() * 1000.0);
-        out = Some(v);
-    }
-    (best, out.expect("ran"))
-}
-
 fn frame(ctx: &egui::Context, app: &mut cubeqc::gui::CubeqcApp) {
     let input = egui::RawInput {
         screen_rect: Some(egui::Rect::from_min_size(egui::Pos2::ZERO, egui::vec2(1600.0, 1000.0))),
@@ -90,53 +77,54 @@ fn main() {
     let tmp = tempfile::tempdir().expect("temporary folder");
     let path = year_db::year_database(cubes, benching, tmp.path());
     let size_mb = std::fs::metadata(&path).map(|m| m.len() as f64 / 1e6).unwrap_or(0.0);
-    let (open_ms, db) = time(|| Database::open_read_only(&path).expect("open"));
+    let (open_ms, db) = year_db::time(|| Database::open_read_only(&path).expect("open"));
     let last_run = db.last_run().expect("runs").expect("a run");
     let label = format!("{}-00777", last_run / 2);
     let export = tmp.path().join("run.csv");
     let mut rows: Vec<(&str, f64, String)> = vec![("open the record", open_ms, String::new())];
     let mut add = |what: &'static str, (ms, note): (f64, String)| rows.push((what, ms, note));
     add("Live counters (this run)", {
-        let (ms, c) = time(|| db.counts(Some(last_run)).expect("counts"));
+        let (ms, c) = year_db::time(|| db.counts(Some(last_run)).expect("counts"));
         (ms, format!("{} cubes", c.cubes))
     });
     add("counts of the whole record", {
-        let (ms, c) = time(|| db.counts(None).expect("counts"));
+        let (ms, c) = year_db::time(|| db.counts(None).expect("counts"));
         (ms, format!("{} cubes", c.cubes))
     });
     add("reinspection queue, first page", {
-        let (ms, q) = time(|| db.reinspection_queue_page("", 0, 200).expect("queue"));
+        let (ms, q) = year_db::time(|| db.reinspection_queue_page("", 0, 200).expect("queue"));
         (ms, format!("{} rows, counted to {}", q.0.len(), q.1))
     });
     add("reinspection queue, filter x_hole", {
-        let (ms, q) = time(|| db.reinspection_queue_page("x_hole", 0, 200).expect("queue"));
+        let (ms, q) = year_db::time(|| db.reinspection_queue_page("x_hole", 0, 200).expect("queue"));
         (ms, format!("{} rows, counted to {}", q.0.len(), q.1))
     });
     add("second-pass queue", {
-        let (ms, q) = time(|| db.remeasure_queue().expect("queue"));
+        let (ms, q) = year_db::time(|| db.remeasure_queue().expect("queue"));
         (ms, format!("{} waiting", q.len()))
     });
     add("a cube's details", {
-        let (ms, (f, d)) = time(|| (db.cube_faces(&label).expect("faces"), db.decisions(&label).expect("decisions")));
+        let (ms, (f, d)) =
+            year_db::time(|| (db.cube_faces(&label).expect("faces"), db.decisions(&label).expect("decisions")));
         (ms, format!("{} faces, {} decisions", f.len(), d.len()))
     });
     add("History: runs with counts", {
-        let (ms, r) = time(|| db.runs().expect("runs"));
+        let (ms, r) = year_db::time(|| db.runs().expect("runs"));
         (ms, format!("{} runs", r.len()))
     });
     add("History: export of a run", {
-        let (ms, n) = time(|| db.export_run_csv(last_run, &export).expect("export"));
+        let (ms, n) = year_db::time(|| db.export_run_csv(last_run, &export).expect("export"));
         (ms, format!("{n} rows"))
     });
     add("control chart (camera 1, 2000 values)", {
-        let (ms, v) = time(|| db.camera_values(1, 2000).expect("values"));
+        let (ms, v) = year_db::time(|| db.camera_values(1, 2000).expect("values"));
         (ms, format!("{} values", v.len()))
     });
     add("slot counts", {
-        let (ms, s) = time(|| db.slot_counts().expect("slots"));
+        let (ms, s) = year_db::time(|| db.slot_counts().expect("slots"));
         (ms, format!("{} slots", s.len()))
     });
-    let (inv_ms, inv) = time(|| db.inventory_faces().expect("inventory").len());
+    let (inv_ms, inv) = year_db::time(|| db.inventory_faces().expect("inventory").len());
     let peak = std::fs::read_to_string("/proc/self/status")
         .ok()
         .and_then(|s| s.lines().find_map(|l| l.strip_prefix("VmHWM:")).map(|v| v.trim().to_string()))

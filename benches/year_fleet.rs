@@ -19,19 +19,6 @@ use cubeqc::fleet::throwaway::Cluster;
 use cubeqc::fleet::{fleet_inventory, fleet_status, Central, Forwarder};
 use std::time::Instant;
 
-/// Times `f` (best of three).
-fn time<T>(f: impl Fn() -> T) -> (f64, T) {
-    let mut best = f64::INFINITY;
-    let mut out = None;
-    for _ in 0..3 {
-        let t = Instant::now();
-        let v = f();
-        best = best.min(t.elapsed().as_secs_f64() * 1000.0);
-        out = Some(v);
-    }
-    (best, out.expect("ran"))
-}
-
 fn peak_memory() -> String {
     std::fs::read_to_string("/proc/self/status")
         .ok()
@@ -89,8 +76,8 @@ fn main() {
     assert_eq!(total as usize, stations * cubes, "every station's cubes are in the central record");
 
     let dash = Central::parse(&pg.url("dash", "pw-dash", "cubeqc"), None).expect("url");
-    let (status_ms, status) = time(|| fleet_status(&dash).expect("fleet status"));
-    let (inventory_ms, inventory) = time(|| fleet_inventory(&dash).expect("fleet inventory"));
+    let (status_ms, status) = year_db::time(|| fleet_status(&dash).expect("fleet status"));
+    let (inventory_ms, inventory) = year_db::time(|| fleet_inventory(&dash).expect("fleet inventory"));
     // What the counts replace: a pass over every cube.
     let t = Instant::now();
     let counted: Vec<(String, i64, i64)> = c

@@ -276,6 +276,26 @@ pub struct LensInUse {
 }
 
 impl LensInUse {
+    /// A lens known by its model (a simulated camera's, a test's), named `name`, without a fit.
+    pub fn known(name: &str, model: LensModel, um_per_px: f64, width_px: usize, height_px: usize) -> Self {
+        Self {
+            name: name.to_string(),
+            model,
+            um_per_px,
+            frame: FrameSize { width_px, height_px },
+            fit: FitReport {
+                fitted_utc: String::new(),
+                rms_px: 0.0,
+                worst_px: 0.0,
+                worst_image: String::new(),
+                corners: 0,
+                corner_distortion_pct: model.corner_distortion_pct(width_px, height_px),
+                images_used: Vec::new(),
+                refused: Vec::new(),
+            },
+        }
+    }
+
     /// Loads `path` as the lens of a measurement.
     pub fn load(path: &Path) -> Result<Self, LensError> {
         Ok(LensFile::load(path)?.in_use(&path.display().to_string()))

@@ -293,26 +293,6 @@ fn faces_that_fill_the_frame_are_measured_or_cut_off() {
     assert!(rms.iter().all(|&v| v <= 0.5), "RMS {rms:?} µm");
 }
 
-/// A lens file's content for the analysis, built from a known model (no fit involved).
-fn lens_in_use(model: cubeqc::lens::LensModel) -> cubeqc::lens::LensInUse {
-    cubeqc::lens::LensInUse {
-        name: "known.toml".into(),
-        model,
-        um_per_px: 15.0,
-        frame: cubeqc::lens::FrameSize { width_px: 3264, height_px: 2448 },
-        fit: cubeqc::lens::FitReport {
-            fitted_utc: String::new(),
-            rms_px: 0.0,
-            worst_px: 0.0,
-            worst_image: String::new(),
-            corners: 0,
-            corner_distortion_pct: 0.0,
-            images_used: vec![],
-            refused: vec![],
-        },
-    }
-}
-
 #[test]
 fn a_bent_face_is_measured_with_or_without_its_lens_and_the_lens_removes_the_error() {
     let c = cam(15.0);
@@ -335,7 +315,7 @@ fn a_bent_face_is_measured_with_or_without_its_lens_and_the_lens_removes_the_err
         let e_plain = errors_um(&s, &plain);
         assert!(e_plain[2] < -8.0 && e_plain[3] < -8.0, "barrel shrinks the image: {e_plain:?} µm");
         // Through the lens: back to the accuracy of an ideal camera.
-        let cfg = analysis(15.0).with_lens(Some(lens_in_use(model)));
+        let cfg = analysis(15.0).with_lens(Some(cubeqc::lens::LensInUse::known("known.toml", model, 15.0, 3264, 2448)));
         let m = analyze_face(&frame, &cfg).unwrap();
         let e = errors_um(&s, &m);
         assert!(e.iter().all(|v| v.abs() < 1.5), "orientation {o}: errors through the lens {e:?} µm");

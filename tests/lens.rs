@@ -151,9 +151,11 @@ fn lens_fit_finds_the_simulated_lens_and_refuses_unusable_images_by_name() {
         })
         .fold(0.0, f64::max);
     assert!(worst < 0.06, "fitted and true lens differ by {worst:.3} px somewhere on the covered frame");
+    // The frame's corners lie beyond the plates' reach: the corner distortion is an extrapolation,
+    // within 0.03 % (0.6 px at the corner) of the true lens's.
     let corner = truth.lens.corner_distortion_pct(3264, 2448);
     assert!(
-        (fitted.fit.corner_distortion_pct - corner).abs() < 0.01,
+        (fitted.fit.corner_distortion_pct - corner).abs() < 0.03,
         "{} vs {corner}",
         fitted.fit.corner_distortion_pct
     );

@@ -1,5 +1,6 @@
 //! The station database of a year (2 000 000 cubes by default): built once by the year benchmarks
-//! (`year` and `year_fleet`) and kept in `target/year-CUBES.sqlite`. Included with `#[path]`.
+//! (`year` and `year_fleet`) and kept in `target/year-CUBES.sqlite`, and their best-of-three timer.
+//! Included with `#[path]`.
 
 use cubeqc::station::db::Database;
 use rand::{Rng, SeedableRng};
@@ -116,4 +117,17 @@ pub fn year_database(cubes: usize, benching: bool, tmp: &Path) -> PathBuf {
         eprintln!("built {} ({cubes} cubes) in {:.0} s", path.display(), t.elapsed().as_secs_f64());
     }
     path
+}
+
+/// Times `f` (best of three: the first also warms the page cache, as a window kept open does).
+pub fn time<T>(f: impl Fn() -> T) -> (f64, T) {
+    let mut best = f64::INFINITY;
+    let mut out = None;
+    for _ in 0..3 {
+        let t = Instant::now();
+        let v = f();
+        best = best.min(t.elapsed().as_secs_f64() * 1000.0);
+        out = Some(v);
+    }
+    (best, out.expect("ran"))
 }
