@@ -8,7 +8,7 @@
 //! pair is swapped back before it serves as the hole's exit.
 
 use super::{Axis, Hole};
-use crate::batch::{records_by_cube, CubeRow as BatchCubeRow, FaceRow};
+use crate::batch::{CubeRow as BatchCubeRow, FaceRow};
 use crate::classify::{cube_axes, face_frame_hole, Criteria, FaceRecord, Verdict};
 use crate::station::record::Destination;
 use std::collections::HashMap;
@@ -215,49 +215,87 @@ pub fn load(source: &Source, passfile: Option<&Path>, criteria: &Criteria) -> Re
     }
 }
 
-fn read_csv<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Vec<T>, InventoryError> {
+/// The rows of a CSV file one at a time (a batch folder's `faces.csv` holds six rows per cube: a
+/// year's would not fit in memory as rows).
+fn csv_rows<T: serde::de::DeserializeOwned>(
+    path: &Path,
+) -> Result<impl Iterator<Item = Result<T, InventoryError>>, InventoryError> {
     let shown = path.display().to_string();
-    let mut r = csv::Reader::from_path(path)
+    let r = csv::Reader::from_path(path)
         .map_err(|e| InventoryError::Format { path: shown.clone(), message: e.to_string() })?;
-    r.deserialize()
-        .collect::<Result<Vec<T>, _>>()
-        .map_err(|e| InventoryError::Format { path: shown, message: e.to_string() })
+    Ok(r.into_deserialize::<T>()
+        .map(move |x| x.map_err(|e| InventoryError::Format { path: shown.clone(), message: e.to_string() })))
 }
 
-/// A batch results folder: verdict and category from `cubes.csv`, faces from `faces.csv`.
+/// A batch results folder: verdict and category from `cubes.csv`, faces from `faces.csv`. Both are
+/// read a row at a time: a cube's inventory entry is built as soon as its last face row is read
+/// (a first pass counts each cube's rows, so rows of one cube need not be together), and only the
+/// entries are kept — about 300 bytes a cube instead of the rows' several kilobytes.
 pub fn load_batch(dir: &Path, criteria: &Criteria) -> Result<Inventory, InventoryError> {
-    let faces: Vec<FaceRow> = read_csv(&dir.join("faces.csv"))?;
-    let cubes: Vec<BatchCubeRow> = read_csv(&dir.join("cubes.csv"))?;
-    let mut by_id: HashMap<String, Vec<FaceRecord>> = HashMap::new();
+    let cubes_path = dir.join("cubes.csv");
+    let faces_path = dir.join("faces.csv");
     let mut order: Vec<String> = Vec::new();
-    for rows in records_by_cube(&faces).into_iter().zip(unique_ids(&faces)) {
-        order.push(rows.1.clone());
-        by_id.insert(rows.1, rows.0);
-    }
-    let mut inv = Inventory::default();
-    let cubes_path = dir.join("cubes.csv").display().to_string();
-    for c in cubes {
+    let mut wanted: HashMap<String, (Verdict, Option<u8>)> = HashMap::new();
+    for c in csv_rows::<BatchCubeRow>(&cubes_path)? {
+        let c = c?;
         let verdict: Verdict = c.verdict.parse().map_err(|_| InventoryError::Format {
-            path: cubes_path.clone(),
+            path: cubes_path.display().to_string(),
             message: format!("cube {}: unknown verdict '{}'", c.cube_id, c.verdict),
         })?;
-        let faces = by_id.remove(&c.cube_id).unwrap_or_default();
-        inv.push(
-            InventoryCube::from_faces(&c.cube_id, verdict, c.category, Origin::Batch, &faces, criteria),
-            &c.cube_id,
-        );
+        wanted.insert(c.cube_id.clone(), (verdict, c.category));
+        order.push(c.cube_id);
     }
+    #[derive(serde::Deserialize)]
+    struct Id {
+        cube_id: String,
+    }
+    let mut rows_left: HashMap<String, usize> = HashMap::new();
+    let mut faces_order: Vec<String> = Vec::new();
+    for r in csv_rows::<Id>(&faces_path)? {
+        let id = r?.cube_id;
+        match rows_left.get_mut(&id) {
+            Some(n) => *n += 1,
+            None => {
+                faces_order.push(id.clone());
+                rows_left.insert(id, 1);
+            }
+        }
+    }
+    let mut open: HashMap<String, Vec<FaceRecord>> = HashMap::new();
+    let mut built: HashMap<String, Result<InventoryCube, String>> = HashMap::new();
+    for r in csv_rows::<FaceRow>(&faces_path)? {
+        let r = r?;
+        let records = open.entry(r.cube_id.clone()).or_default();
+        if r.status != "missing" {
+            records.push(r.to_record());
+        }
+        let left = rows_left.get_mut(&r.cube_id).map(|n| {
+            *n = n.saturating_sub(1);
+            *n
+        });
+        if left == Some(0) {
+            let faces = open.remove(&r.cube_id).unwrap_or_default();
+            if let Some(&(verdict, category)) = wanted.get(&r.cube_id) {
+                let cube = InventoryCube::from_faces(&r.cube_id, verdict, category, Origin::Batch, &faces, criteria);
+                built.insert(r.cube_id.clone(), cube);
+            }
+        }
+    }
+    let mut inv = Inventory::default();
     for id in order {
-        if by_id.contains_key(&id) {
+        let Some(&(verdict, category)) = wanted.get(&id) else { continue };
+        // A cube without face rows (or listed twice in cubes.csv) is refused by `from_faces`.
+        let cube = built
+            .remove(&id)
+            .unwrap_or_else(|| InventoryCube::from_faces(&id, verdict, category, Origin::Batch, &[], criteria));
+        inv.push(cube, &id);
+    }
+    for id in faces_order {
+        if !wanted.contains_key(&id) {
             inv.unplaced.push(Unplaced { id, reason: "in faces.csv but not in cubes.csv".into() });
         }
     }
     Ok(inv)
-}
-
-fn unique_ids(rows: &[FaceRow]) -> Vec<String> {
-    let mut seen = std::collections::HashSet::new();
-    rows.iter().filter(|r| seen.insert(r.cube_id.as_str())).map(|r| r.cube_id.clone()).collect()
 }
 
 /// A station database: the cubes sorted into a box or slot with a verdict.
@@ -323,5 +361,37 @@ mod tests {
         faces[4].result = Err("no hole found".into());
         let r = InventoryCube::from_faces("m", Verdict::Reinspect, None, Origin::Batch, &faces, &Criteria::default());
         assert_eq!(r, Err("not all six faces measured".to_string()));
+    }
+
+    #[test]
+    fn a_batch_folder_is_read_a_row_at_a_time_whatever_the_order_of_its_rows() {
+        let dir = tempfile::tempdir().unwrap();
+        let row = |id: &str, face: u8| {
+            format!("{id},{face},{id}/face{face}.png,ok,,2.92,2.93,10.2,10.3,10.22,10.32,0.01,1.5,0.1,0,{face},1,0.05,0.05,,,,,\n")
+        };
+        let mut faces = String::from(
+            "cube_id,face,file,status,reason,x_hole_mm,y_hole_mm,size_x_mm,size_y_mm,extent_x_mm,extent_y_mm,\
+             p_bump,hole_d_mm,tilt_deg,orientation,camera,platform,edge_rms_px,circle_rms_px,x_hole_raw_mm,\
+             y_hole_raw_mm,size_x_raw_mm,size_y_raw_mm,lens\n",
+        );
+        // Cube a's rows interleaved with b's; c only in faces.csv; d only in cubes.csv.
+        for f in 1..=6 {
+            faces.push_str(&row("a", f));
+            faces.push_str(&row("b", f));
+        }
+        faces.push_str(&row("c", 1));
+        std::fs::write(dir.path().join("faces.csv"), faces).unwrap();
+        std::fs::write(
+            dir.path().join("cubes.csv"),
+            "cube_id,verdict,reasons,z_face,category\nb,acceptable,,1,5\na,reinspect,x,1,\nd,acceptable,,,\n",
+        )
+        .unwrap();
+        let inv = load_batch(dir.path(), &Criteria::default()).unwrap();
+        let ids: Vec<&str> = inv.cubes.iter().map(|c| c.id.as_str()).collect();
+        assert_eq!(ids, ["b", "a"], "in cubes.csv's order");
+        assert_eq!(inv.cubes[0].category, Some(5));
+        assert!(inv.cubes.iter().all(|c| (c.hole(Axis::X).d_mm - 1.5).abs() < 1e-6));
+        let unplaced: Vec<(&str, &str)> = inv.unplaced.iter().map(|u| (u.id.as_str(), u.reason.as_str())).collect();
+        assert_eq!(unplaced, [("d", "not all six faces measured"), ("c", "in faces.csv but not in cubes.csv")]);
     }
 }
