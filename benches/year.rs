@@ -124,7 +124,10 @@ fn main() {
         let (ms, s) = year_db::time(|| db.slot_counts().expect("slots"));
         (ms, format!("{} slots", s.len()))
     });
-    let (inv_ms, inv) = year_db::time(|| db.inventory_faces().expect("inventory").len());
+    // What `assembly plan --inventory DB` builds, a cube at a time.
+    let criteria = cubeqc::classify::Criteria::default();
+    let (inv_ms, inv) =
+        year_db::time(|| cubeqc::assembly::inventory::load_station(&path, &criteria).expect("inventory").cubes.len());
     let peak = std::fs::read_to_string("/proc/self/status")
         .ok()
         .and_then(|s| s.lines().find_map(|l| l.strip_prefix("VmHWM:")).map(|v| v.trim().to_string()))
@@ -140,7 +143,7 @@ fn main() {
         }
         println!("| {what} | {ms:.1}{mark} | {note} |");
     }
-    println!("| assembly inventory (every cube with its faces) | {inv_ms:.0} | {inv} cubes; peak memory {peak} |");
+    println!("| assembly inventory (`assembly plan --inventory DB`) | {inv_ms:.0} | {inv} cubes; peak memory {peak} |");
     drop(db);
     let (open_window_ms, frames) = window(&path);
     println!("| opening the window on the record (first frame) | {open_window_ms:.0} | |");

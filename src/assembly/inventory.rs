@@ -303,10 +303,11 @@ pub fn load_station(path: &Path, criteria: &Criteria) -> Result<Inventory, Inven
     let db = crate::station::db::Database::open_read_only(path)?;
     let station = db.station_name()?;
     let mut inv = Inventory::default();
-    for (label, verdict, category, destination, faces) in db.inventory_faces()? {
+    // A cube at a time: only its entry is kept.
+    db.for_each_inventory_cube(|label, verdict, category, destination, faces| {
         let origin = Origin::Station { station: station.clone(), destination };
         inv.push(InventoryCube::from_faces(&label, verdict, category, origin, &faces, criteria), &label);
-    }
+    })?;
     Ok(inv)
 }
 

@@ -75,13 +75,24 @@ impl Database {
             .map(|n| n as usize)
             .map_err(self.err())
     }
-
     /// The cubes waiting for assembly: sorted into a box or slot, with a verdict, with their faces
-    /// (corrected values), in the order they were loaded.
+    /// (corrected values), in the order they were loaded — all at once.
     #[allow(clippy::type_complexity)]
     pub fn inventory_faces(
         &self,
     ) -> Result<Vec<(String, Verdict, Option<u8>, Option<Destination>, Vec<FaceRecord>)>, DbError> {
+        let mut out = Vec::new();
+        self.for_each_inventory_cube(|label, verdict, category, destination, faces| {
+            out.push((label, verdict, category, destination, faces))
+        })?;
+        Ok(out)
+    }
+
+    /// The same, one cube at a time (a year's cubes with their faces would not fit in memory).
+    pub fn for_each_inventory_cube(
+        &self,
+        mut each: impl FnMut(String, Verdict, Option<u8>, Option<Destination>, Vec<FaceRecord>),
+    ) -> Result<(), DbError> {
         let mut st = self
             .conn
             .prepare(
@@ -92,8 +103,8 @@ impl Database {
             )
             .map_err(self.err())?;
         let mut rows = st.query([CubeState::Sorted]).map_err(self.err())?;
-        let mut out: Vec<(String, Verdict, Option<u8>, Option<Destination>, Vec<FaceRecord>)> = Vec::new();
-        let mut last_id = None;
+        type Cube = (String, Verdict, Option<u8>, Option<Destination>, Vec<FaceRecord>);
+        let mut current: Option<(i64, Cube)> = None;
         while let Some(r) = rows.next().map_err(self.err())? {
             let id: i64 = r.get(0).map_err(self.err())?;
             let face = (|| -> rusqlite::Result<FaceRecord> {
@@ -110,21 +121,29 @@ impl Database {
                 ))
             })()
             .map_err(self.err())?;
-            if last_id != Some(id) {
-                last_id = Some(id);
-                out.push((
-                    r.get(1).map_err(self.err())?,
-                    r.get(2).map_err(self.err())?,
-                    r.get(3).map_err(self.err())?,
-                    r.get(4).map_err(self.err())?,
-                    Vec::new(),
+            if current.as_ref().map(|c| c.0) != Some(id) {
+                if let Some((_, (label, verdict, category, destination, faces))) = current.take() {
+                    each(label, verdict, category, destination, faces);
+                }
+                current = Some((
+                    id,
+                    (
+                        r.get(1).map_err(self.err())?,
+                        r.get(2).map_err(self.err())?,
+                        r.get(3).map_err(self.err())?,
+                        r.get(4).map_err(self.err())?,
+                        Vec::with_capacity(6),
+                    ),
                 ));
             }
-            if let Some(last) = out.last_mut() {
-                last.4.push(face);
+            if let Some((_, c)) = current.as_mut() {
+                c.4.push(face);
             }
         }
-        Ok(out)
+        if let Some((_, (label, verdict, category, destination, faces))) = current {
+            each(label, verdict, category, destination, faces);
+        }
+        Ok(())
     }
 
     /// The last `limit` measurements of one camera (corrected x_hole, y_hole, size_x, size_y, mm),
