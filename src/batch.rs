@@ -519,12 +519,7 @@ pub fn run(opts: &BatchOptions, progress: &(dyn Fn(usize, usize) + Sync)) -> Res
         summary.verdicts.insert(verdict.to_string(), 0);
     }
     // The analysis of each camera's faces (index 0: camera unknown), through its lens.
-    let analysis: Vec<AnalysisConfig> = (0..=6)
-        .map(|c| {
-            let camera = (c > 0).then_some(c);
-            opts.analysis.clone().with_lens(opts.lenses.for_camera(camera).cloned())
-        })
-        .collect();
+    let analysis = opts.lenses.analyses(&opts.analysis);
     for chunk in cubes.chunks(CHUNK_CUBES) {
         let jobs: Vec<(usize, &FaceInput)> =
             chunk.iter().enumerate().flat_map(|(i, c)| c.faces.iter().map(move |f| (i, f))).collect();

@@ -101,8 +101,7 @@ pub fn acquire(
     progress: &(dyn Fn() + Sync),
 ) -> Result<Vec<CampaignRow>, CalibrationError> {
     let systematics = StationSystematics::draw(sim, opts.station_seed);
-    let analysis: Vec<AnalysisConfig> =
-        (0..=6).map(|c| analysis.clone().with_lens(opts.lenses.for_camera(Some(c)).cloned())).collect();
+    let analysis = opts.lenses.analyses(analysis);
     let mut rng = ChaCha8Rng::seed_from_u64(mix_seed(&[opts.seed, 0xCA1]));
     let mut jobs = Vec::new();
     let mut all_views = Vec::new();
@@ -198,8 +197,7 @@ pub fn measure_images(
     progress: &(dyn Fn() + Sync),
 ) -> Result<Vec<CampaignRow>, CalibrationError> {
     // Each camera's analysis through its lens (index 0 unused).
-    let analysis: Vec<AnalysisConfig> =
-        (0..=6).map(|c| analysis.clone().with_lens(lenses.for_camera(Some(c)).cloned())).collect();
+    let analysis = lenses.analyses(analysis);
     #[derive(serde::Deserialize)]
     struct Row {
         cube_id: String,

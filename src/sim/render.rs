@@ -457,17 +457,24 @@ pub fn coverage(scene: &FaceScene, cam: &CameraConfig) -> Coverage {
             },
         );
     }
-    // Image px of a sample → layout mm: through the pixel's local inverse of the lens.
-    let to_layout = |col: usize, row: usize, q: [f64; 2]| -> [f64; 2] {
+    // A sample of pixel (col, row) at image px q → layout mm: through the pixel's local inverse of
+    // the lens, found once per pixel (`pixel_map`) and applied to each of its sub-samples.
+    let pixel_map = |col: usize, row: usize| -> Option<([f64; 2], [[f64; 2]; 2])> {
         match (&lens, &ideal_px) {
             (Some(lm), Some(map)) => {
-                let k = (row - y0) * width + (col - x0);
-                let c = map[k];
-                let a = inverse_jacobian(lm, c);
+                let c = map[(row - y0) * width + (col - x0)];
+                Some((c, inverse_jacobian(lm, c)))
+            }
+            _ => None,
+        }
+    };
+    let to_layout = |col: usize, row: usize, local: &Option<([f64; 2], [[f64; 2]; 2])>, q: [f64; 2]| -> [f64; 2] {
+        match local {
+            Some((c, a)) => {
                 let (dx, dy) = (q[0] - col as f64, q[1] - row as f64);
                 t.layout_from_image([c[0] + a[0][0] * dx + a[0][1] * dy, c[1] + a[1][0] * dx + a[1][1] * dy])
             }
-            _ => t.layout_from_image(q),
+            None => t.layout_from_image(q),
         }
     };
 
@@ -476,8 +483,9 @@ pub fn coverage(scene: &FaceScene, cam: &CameraConfig) -> Coverage {
         if let Some((i0, j0, i1, j1)) = px_box(&t, lens.as_ref(), bump_bbox_mm(b, l), &outline) {
             for j in j0..=j1 {
                 for i in i0..=i1 {
+                    let local = pixel_map(x0 + i, y0 + j);
                     let frac = supersample(x0 + i, y0 + j, |q| {
-                        let p = to_layout(x0 + i, y0 + j, q);
+                        let p = to_layout(x0 + i, y0 + j, &local, q);
                         in_bump(b, l, p) || (p[0] >= 0.0 && p[1] >= 0.0 && p[0] <= l.size_x_mm && p[1] <= l.size_y_mm)
                     });
                     let k = j * width + i;
@@ -493,7 +501,8 @@ pub fn coverage(scene: &FaceScene, cam: &CameraConfig) -> Coverage {
         if let Some((i0, j0, i1, j1)) = px_box(&t, lens.as_ref(), d.bbox_mm(), &dust) {
             for j in j0..=j1 {
                 for i in i0..=i1 {
-                    let frac = supersample(x0 + i, y0 + j, |q| d.contains(to_layout(x0 + i, y0 + j, q)));
+                    let local = pixel_map(x0 + i, y0 + j);
+                    let frac = supersample(x0 + i, y0 + j, |q| d.contains(to_layout(x0 + i, y0 + j, &local, q)));
                     let k = j * width + i;
                     if frac > 0.0 {
                         dust.data[k] = (dust.data[k] + frac).min(1.0);

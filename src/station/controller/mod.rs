@@ -217,15 +217,11 @@ pub fn spawn_with_waker(
 /// The analysis file, and through it each camera's analysis with its lens file (if any).
 pub fn camera_analyses(files: &crate::station::config::AnalysisFiles) -> Result<CameraAnalyses, StationError> {
     let base = load_or_default(&files.analysis, AnalysisConfig::load)?;
-    let mut analysis = vec![base.clone()];
-    for camera in 1..=6 {
-        let lens = match files.lenses.get(camera - 1).filter(|p| !p.as_os_str().is_empty()) {
-            Some(p) => Some(crate::lens::LensInUse::load(p)?),
-            None => None,
-        };
-        analysis.push(base.clone().with_lens(lens));
+    let mut lenses = crate::lens::Lenses::default();
+    for (i, p) in files.lenses.iter().enumerate().filter(|(_, p)| !p.as_os_str().is_empty()) {
+        lenses.cameras.insert(i + 1, crate::lens::LensInUse::load(p)?);
     }
-    Ok(analysis)
+    Ok(lenses.analyses(&base))
 }
 
 pub fn load_analysis_files(
