@@ -6,7 +6,7 @@
 //! Not a criterion loop: one planning of 2 M cubes takes seconds to minutes, and what matters is
 //! that it is done within a shift on the station's 2-core computer, with bounded memory.
 
-use cubeqc::assembly::plan::{self, PlaneShape};
+use cubeqc::assembly::plan::{self, PlaneShape, Use};
 use cubeqc::assembly::{mc, FibreModel};
 use cubeqc::classify::Criteria;
 use cubeqc::sim::config::PopulationConfig;
@@ -40,7 +40,7 @@ fn main() {
     let mem_inventory = peak_rss_mib().unwrap_or(f64::NAN);
 
     let t = Instant::now();
-    let p = plan::plan(&inv, shape, planes, model.cube_nominal_mm).expect("enough cubes for the planes");
+    let p = plan::plan(&inv, shape, planes, &model, Use::All).expect("enough cubes for the planes");
     let t_plan = t.elapsed().as_secs_f64();
     let t = Instant::now();
     let lines = plan::check(&p, &inv, &model);
@@ -58,6 +58,5 @@ fn main() {
     println!("  plan                 {t_plan:>7.1} s");
     println!("  check {:>8} lines {t_check:>7.1} s", lines.len());
     println!("  peak resident memory {mem_peak:>7.0} MiB");
-    println!("  plan: {} of {} fibre lines pass", plan::passing(&lines), lines.len());
-    println!("  random fill: {} of {} fibre lines pass", plan::passing(&random_lines), random_lines.len());
+    print!("{}", cubeqc::assembly::output::summary(&p, &lines, &random, &random_lines));
 }

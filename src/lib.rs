@@ -13,6 +13,7 @@ pub mod cli;
 pub mod codec;
 pub mod compare;
 pub mod config;
+pub mod cube_frame;
 pub mod files;
 pub mod fleet;
 pub mod frame;

@@ -19,38 +19,56 @@ fn rows(path: &Path) -> Vec<HashMap<String, String>> {
     r.records().map(|rec| header.iter().cloned().zip(rec.unwrap().iter().map(String::from)).collect()).collect()
 }
 
-/// `strategy S: F of N fibre lines pass (P %), cubes used U %` → (F, N, U).
-fn mc(strategy: &str, lines: usize) -> (usize, usize, f64) {
-    let out = cubeqc()
-        .args(["assembly", "mc", "--strategy", strategy, "--lines", &lines.to_string(), "--seed", "2"])
-        .output()
-        .unwrap();
+/// The Monte Carlo on two planes of 96 × 96 (seed 2): `strategy S: F of N fibre lines pass (X a/b,
+/// Y c/d, Z e/f), smallest margin M um, cubes used U %` → ([(a, b), (c, d), (e, f)], M, U).
+fn mc(strategy: &str, planner: bool) -> ([(usize, usize); 3], f64, f64) {
+    let mut cmd = cubeqc();
+    cmd.args(["assembly", "mc", "--strategy", strategy, "--plane", "96x96", "--planes", "2", "--seed", "2"]);
+    if planner {
+        cmd.arg("--planner");
+    }
+    let out = cmd.output().unwrap();
     assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stderr));
-    let text = String::from_utf8_lossy(&out.stdout).trim().to_string();
-    let prefix = format!("strategy {strategy}: ");
-    let rest = text.strip_prefix(&prefix).unwrap_or_else(|| panic!("{text}"));
-    let words: Vec<&str> = rest.split_whitespace().collect();
-    let passed: usize = words[0].parse().unwrap();
-    let of: usize = words[2].parse().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout).lines().next().unwrap_or_default().to_string();
+    let prefix = format!("strategy {strategy}{}: ", if planner { " + planner" } else { "" });
+    assert!(text.starts_with(&prefix), "{text}");
+    let axes = ["X ", "Y ", "Z "].map(|a| {
+        let at = text.find(a).unwrap_or_else(|| panic!("{text}")) + 2;
+        let frac = text[at..].split([',', ')']).next().unwrap();
+        let (p, n) = frac.split_once('/').unwrap();
+        (p.parse().unwrap(), n.parse().unwrap())
+    });
+    let words: Vec<&str> = text.split_whitespace().collect();
+    let margin_at = words.iter().position(|w| *w == "margin").unwrap() + 1;
+    let margin: f64 = words[margin_at].parse().unwrap();
     let used: f64 = words[words.len() - 2].parse().unwrap();
-    assert_eq!(of, lines, "{text}");
-    (passed, of, used)
+    (axes, margin, used)
 }
 
 #[test]
-fn the_monte_carlo_reproduces_the_papers_statements() {
-    // §1: without dimensional quality control more than half of the fibre holes are unusable.
-    let (none, n, none_used) = mc("none", 300);
-    assert!((none as f64) < 0.5 * n as f64, "without screening {none} of {n} lines pass");
+fn the_monte_carlo_reproduces_the_papers_statements_and_the_planner_earns_its_keep() {
+    // 2 planes × 96 X lines, 2 × 96 Y lines, 96 × 96 Z lines.
+    let (none, _, none_used) = mc("none", false);
+    assert_eq!(none.map(|a| a.1), [192, 192, 9216]);
     assert_eq!(none_used, 100.0);
+    // §1: without dimensional quality control more than half of the fibre holes are unusable —
+    // of the long lines (the Z lines through two planes are two cubes long).
+    let long = (none[0].0 + none[1].0, none[0].1 + none[1].1);
+    assert!((long.0 as f64) < 0.5 * long.1 as f64, "without screening {long:?} X and Y lines pass");
     // §6.1: the prototype's cuts reject about 20 % of the cubes, the 48 categories 3.1 %.
-    let (proto, _, proto_used) = mc("prototype", 300);
-    let (cats, _, cats_used) = mc("categories", 300);
+    let (_, _, proto_used) = mc("prototype", false);
+    let (_, _, cats_used) = mc("categories", false);
     assert!((75.0..=85.0).contains(&proto_used), "prototype uses {proto_used} %");
-    assert!(cats_used >= 95.0, "categories use {cats_used} %");
-    // Categories let the fibre through as well as the prototype's cuts (within 2 points).
-    assert!(cats as f64 >= proto as f64 - 0.02 * 300.0, "categories {cats}, prototype {proto}");
-    assert!(proto > 2 * none, "screening must matter: prototype {proto}, none {none}");
+    assert!((95.0..=98.5).contains(&cats_used), "categories use {cats_used} %");
+    // The planner lays the arm's cubes so that every line passes, and does at least three times
+    // as well as a random fill on every cube.
+    let (cats, margin, _) = mc("categories", true);
+    assert!(cats.iter().all(|a| a.0 == a.1), "categories + planner: {cats:?}");
+    assert!(margin > 0.0, "{margin}");
+    let (planned, _, _) = mc("none", true);
+    for axis in 0..2 {
+        assert!(planned[axis].0 >= 3 * none[axis].0.max(1), "axis {axis}: plan {planned:?}, random {none:?}");
+    }
 }
 
 #[test]
@@ -114,13 +132,15 @@ fn check_plan(
     );
     assert!(stdout.contains(&summary), "{stdout}\nexpected: {summary}");
     let random_line = stdout.lines().find(|l| l.starts_with("random fill: ")).expect("random fill line");
-    let random_pass: usize = random_line["random fill: ".len()..].split_whitespace().next().unwrap().parse().unwrap();
+    let after = random_line.split("cubes placed, ").nth(1).expect("the random fill's count");
+    let random_pass: usize = after.split_whitespace().next().unwrap().parse().unwrap();
     assert!(passing >= random_pass, "plan {passing}, random fill {random_pass}");
-    // Every line that failed names its worst step; a passing one's step is within 0.5 mm + spread.
+    // Every line that failed names its worst step, or its row's excess over the box.
     for f in &fibres {
         let worst: f64 = f["worst_um"].parse().unwrap();
+        let too_long: f64 = f["too_long_um"].parse().unwrap();
         if f["pass"] == "false" {
-            assert!(worst > 400.0, "{f:?}");
+            assert!(worst > 400.0 || too_long > 0.0, "{f:?}");
         }
     }
     // Everything in the inventory is either placed or listed with a reason.
@@ -129,7 +149,7 @@ fn check_plan(
         assert!(!u["reason"].is_empty());
         assert!(!cubes.contains(&u["cube_id"]), "{} placed and unplaced", u["cube_id"]);
         if verdicts.get(&u["cube_id"]).map(String::as_str) == Some("defective") {
-            assert_eq!(u["reason"], "defective");
+            assert_eq!(u["reason"], "not acceptable (--use acceptable)");
         }
     }
     assert_eq!(placement.len() + unplaced.len(), verdicts.len(), "every cube accounted for");
@@ -204,7 +224,7 @@ fn a_plan_of_a_batch_folder_places_every_good_cube_once() {
         assert_eq!(placed.contains(&name.to_string()), picked.contains(&name.to_string()), "{name:?} picked as placed");
     }
 
-    // Two planes need 200 placeable cubes; the defective ones are not.
+    // Two planes need 200 acceptable cubes.
     let out = cubeqc()
         .args(["assembly", "plan", "--plane", "10x10", "--planes", "2", "--inventory"])
         .arg(&results)
@@ -214,7 +234,7 @@ fn a_plan_of_a_batch_folder_places_every_good_cube_once() {
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("placeable cubes: 2 plane(s) of 10x10 need 200"), "{err}");
+    assert!(err.contains("usable cubes: 2 plane(s) of 10x10 need 200"), "{err}");
     // Two planes of 9x9 fit: Z lines appear.
     let out = cubeqc()
         .args(["assembly", "plan", "--plane", "9x9", "--planes", "2", "--inventory"])
@@ -259,4 +279,79 @@ fn a_plan_reads_a_station_database_and_names_each_cubes_box() {
         let expected = format!("box {}", verdicts[&p["cube_id"]]);
         assert!(p["from"].ends_with(&expected), "{p:?}: from {expected}");
     }
+}
+
+/// A batch results folder written by hand: 16 cubes, every face nominal (hole 2.92 mm from both
+/// edges, 10.215 mm sides), except that cube `bad`'s X pair (faces 2 and 5) has its hole 1.0 mm
+/// further from the edge.
+fn hand_made_folder(dir: &Path) {
+    let mut faces = String::from(
+        "cube_id,face,file,status,reason,x_hole_mm,y_hole_mm,size_x_mm,size_y_mm,extent_x_mm,extent_y_mm,\
+         p_bump,hole_d_mm,tilt_deg,orientation,camera,platform,edge_rms_px,circle_rms_px,x_hole_raw_mm,\
+         y_hole_raw_mm,size_x_raw_mm,size_y_raw_mm,lens\n",
+    );
+    let mut cubes = String::from("cube_id,verdict,reasons,z_face,category\n");
+    for i in 0..16 {
+        let id = if i == 9 { "bad".to_string() } else { format!("c{i:02}") };
+        for face in 1..=6 {
+            let x = if id == "bad" && (face == 2 || face == 5) { 3.92 } else { 2.92 };
+            faces.push_str(&format!(
+                "{id},{face},{id}/face{face}.png,ok,,{x},2.92,10.215,10.215,10.215,10.215,0.01,1.5,0.1,0,{face},1,0.05,0.05,,,,,\n"
+            ));
+        }
+        if id == "bad" {
+            cubes.push_str("bad,defective,x_hole,1,\n");
+        } else {
+            cubes.push_str(&format!("{id},acceptable,,1,1\n"));
+        }
+    }
+    std::fs::create_dir_all(dir).unwrap();
+    std::fs::write(dir.join("faces.csv"), faces).unwrap();
+    std::fs::write(dir.join("cubes.csv"), cubes).unwrap();
+}
+
+#[test]
+fn a_planted_bad_cube_is_found_on_the_line_the_picking_list_puts_it_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let inventory = dir.path().join("inventory");
+    hand_made_folder(&inventory);
+    // Acceptable cubes only: 15, one short of a 4 × 4 plane.
+    let out = cubeqc()
+        .args(["assembly", "plan", "--plane", "4x4", "--inventory"])
+        .arg(&inventory)
+        .arg("--out")
+        .arg(dir.path().join("refused"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("15 usable cubes: 1 plane(s) of 4x4 need 16"));
+    // Every cube: the bad one must be laid.
+    let plan_dir = dir.path().join("plan");
+    let out = cubeqc()
+        .args(["assembly", "plan", "--plane", "4x4", "--use", "all", "--inventory"])
+        .arg(&inventory)
+        .arg("--out")
+        .arg(&plan_dir)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert_eq!(out.status.code(), Some(0), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    let pick = rows(&plan_dir.join("picking_plane_00.csv"));
+    let bad = pick.iter().find(|p| p["cube_id"] == "bad").expect("the bad cube is laid");
+    // Faces 1 and 6 tie at nominal, so the classifier's Z pair is 1/6 and its next pair, 2/5 (the
+    // bad hole), goes along X.
+    assert!(["2", "5"].contains(&bad["x_face"].as_str()), "{bad:?}");
+    let failing: Vec<HashMap<String, String>> =
+        rows(&plan_dir.join("fibres.csv")).into_iter().filter(|f| f["pass"] == "false").collect();
+    assert_eq!(failing.len(), 1, "only the bad cube's X line fails: {failing:?}");
+    let f = &failing[0];
+    assert_eq!((f["axis"].as_str(), f["plane"].as_str(), f["row"].as_str()), ("x", "0", bad["row"].as_str()), "{f:?}");
+    // The fibre is blocked entering the bad cube (1.0 mm off its neighbour or the box's wall).
+    assert_eq!(f["blocked_at"], bad["col"], "{f:?} {bad:?}");
+    let worst: f64 = f["worst_um"].parse().unwrap();
+    assert!((worst - 1000.0).abs() < 1.0, "{worst}");
+    assert!(
+        stdout.contains("plan: 1 planes, 16 cubes placed, 7 of 8 fibre lines pass (X 3/4, Y 4/4, Z 0/0)"),
+        "{stdout}"
+    );
 }

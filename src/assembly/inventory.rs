@@ -2,14 +2,17 @@
 //! its face records by [`InventoryCube::from_faces`], whatever the source — a batch results folder
 //! (`faces.csv` + `cubes.csv`), a station database, or the fleet's central database.
 //!
-//! A hole's two ends come from the two faces of its pair. The face frame of a face gives the hole's
-//! distances from its two near edges ([`face_frame_hole`]); the face of the higher die label (4–6) of
-//! a pair sees them swapped (it looks at the hole from the other side, its frame mirrored), so its
-//! pair is swapped back before it serves as the hole's exit.
+//! A cube's pose is a rotation of its frame ([`crate::cube_frame`]): the Z hole the classifier
+//! chose goes along the detector's Z and the classifier's X pair along X, in the one pose of
+//! [`POSES`] that does so. Every hole end is put into the cube frame through the frame of the face
+//! that measured it, turned into the detector by the pose, and read off as the two detector
+//! coordinates across the hole — so which face a fibre enters and which coordinate is which come
+//! from the rotation, with its handedness, not from the faces' labels.
 
 use super::{Axis, Hole};
 use crate::batch::{CubeRow as BatchCubeRow, FaceRow};
 use crate::classify::{cube_axes, face_frame_hole, Criteria, FaceRecord, Verdict};
+use crate::cube_frame::{face_frame, hole_axis_of_face, AxisDir, Rotation, POSES};
 use crate::station::record::Destination;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -32,7 +35,7 @@ pub enum InventoryError {
 #[derive(Clone, Debug, PartialEq)]
 pub enum Origin {
     /// A station's box or slot.
-    Station { station: Option<String>, destination: Option<Destination> },
+    Station { station: Option<std::sync::Arc<str>>, destination: Option<Destination> },
     /// A batch results folder: the cube is where the batch's images were taken.
     Batch,
 }
@@ -57,19 +60,21 @@ impl Origin {
     }
 }
 
-/// A measured cube ready for planning. Holes and sizes are indexed by detector axis (X, Y, Z).
+/// A measured cube ready for planning. Holes and sizes are indexed by detector axis (X, Y, Z), in
+/// the cube's pose.
 #[derive(Clone, Debug, PartialEq)]
 pub struct InventoryCube {
     pub id: String,
     pub verdict: Verdict,
     pub category: Option<u8>,
     pub origin: Origin,
-    /// Die labels of the faces that face −Z and −X when placed (the entry faces of the Z and X holes).
-    pub z_face: u8,
-    pub x_face: u8,
+    /// The pose: detector ← cube.
+    pub pose: Rotation,
+    /// Each hole's ends across its fibre, from the turned cube's lowest corner: for the X hole
+    /// `(y, z)`, the Y hole `(x, z)`, the Z hole `(x, y)`.
     pub holes: [Hole; 3],
-    /// Edge lengths along each hole's two transverse coordinates `(a, b)`, mm.
-    pub size_mm: [[f32; 2]; 3],
+    /// The turned cube's extent along X, Y and Z, mm.
+    pub size_mm: [f32; 3],
 }
 
 /// Why a cube cannot be placed.
@@ -79,8 +84,91 @@ pub struct Unplaced {
     pub reason: String,
 }
 
+/// A measured cube in its own frame: edge lengths and each hole's two ends (cube frame, mm).
+#[derive(Clone, Debug, PartialEq)]
+pub struct MeasuredSolid {
+    pub lengths_mm: [f64; 3],
+    /// Per cube axis: the hole's end on the low face and on the high face.
+    pub hole_ends_mm: [[[f64; 3]; 2]; 3],
+    pub hole_d_mm: [f64; 3],
+}
+
+impl MeasuredSolid {
+    /// The solid from six measured faces (each edge length the mean of the four faces that show
+    /// it); the reason when a face is missing or unusable.
+    pub fn from_faces(faces: &[FaceRecord]) -> Result<Self, String> {
+        let mut measured: [Option<&crate::analysis::FaceMeasurement>; 6] = [None; 6];
+        for f in faces {
+            if let (Some(slot), Ok(m)) = (measured.get_mut(usize::from(f.face).wrapping_sub(1)), f.result.as_ref()) {
+                slot.get_or_insert(m);
+            }
+        }
+        let mut sums = [0.0f64; 3];
+        let mut counts = [0u32; 3];
+        for (i, m) in measured.iter().enumerate() {
+            let m = m.ok_or_else(|| format!("face {} not measured", i + 1))?;
+            let frame = face_frame(i as u8 + 1).ok_or("face label")?;
+            let size = face_frame_size(m);
+            for (dir, len) in [(frame.u, size[0]), (frame.v, size[1])] {
+                sums[dir.axis as usize] += len;
+                counts[dir.axis as usize] += 1;
+            }
+        }
+        let lengths_mm = [0, 1, 2].map(|j| sums[j] / f64::from(counts[j].max(1)));
+        let mut hole_ends_mm = [[[0.0; 3]; 2]; 3];
+        let mut hole_d_mm = [0.0; 3];
+        for low in 1..=3u8 {
+            let j = hole_axis_of_face(low) as usize;
+            let high = mate_of(low);
+            let ends = [low, high].map(|label| {
+                let m = measured[usize::from(label) - 1];
+                let frame = face_frame(label);
+                match (m, frame) {
+                    (Some(m), Some(f)) => (f.point(face_frame_hole(m), lengths_mm), m.hole_d_mm),
+                    _ => ([0.0; 3], 0.0),
+                }
+            });
+            hole_ends_mm[j] = [ends[0].0, ends[1].0];
+            let (dl, dh) = (ends[0].1, ends[1].1);
+            hole_d_mm[j] = if dl > 0.0 && dh > 0.0 { (dl + dh) / 2.0 } else { dl.max(dh) };
+            if hole_d_mm[j] <= 0.0 {
+                return Err(format!("faces {low}/{high}: no hole diameter"));
+            }
+        }
+        Ok(Self { lengths_mm, hole_ends_mm, hole_d_mm })
+    }
+
+    /// The holes and extents in the detector frame of a cube turned by `pose`.
+    pub fn placed(&self, pose: Rotation) -> ([Hole; 3], [f32; 3]) {
+        let ext = pose.extents(self.lengths_mm);
+        let mut holes = [Hole::straight(0.0, 0.0, 0.0); 3];
+        for j in 0..3u8 {
+            let axis = pose.turn(AxisDir::new(j, true)).axis as usize;
+            let ends = self.hole_ends_mm[j as usize].map(|p| pose.place(p, self.lengths_mm));
+            // The fibre runs along +axis: it enters through the end with the lower coordinate.
+            let (entry, exit) = if ends[0][axis] <= ends[1][axis] { (ends[0], ends[1]) } else { (ends[1], ends[0]) };
+            let across = |p: [f64; 3]| {
+                let mut t = (0..3).filter(|&i| i != axis).map(|i| p[i] as f32);
+                [t.next().unwrap_or(0.0), t.next().unwrap_or(0.0)]
+            };
+            holes[axis] =
+                Hole { entry_mm: across(entry), exit_mm: across(exit), d_mm: self.hole_d_mm[j as usize] as f32 };
+        }
+        (holes, ext.map(|v| v as f32))
+    }
+}
+
+/// The pose of [`POSES`] that turns cube axis `z_axis` to the detector's Z and `x_axis` to X.
+pub fn pose_for(z_axis: u8, x_axis: u8) -> Option<Rotation> {
+    POSES
+        .iter()
+        .copied()
+        .find(|r| r.turn(AxisDir::new(z_axis, true)).axis == 2 && r.turn(AxisDir::new(x_axis, true)).axis == 0)
+}
+
 impl InventoryCube {
-    /// Builds the planner's view of one cube from its measured faces; the reason when it cannot.
+    /// Builds the planner's view of one cube from its measured faces (every verdict: which cubes a
+    /// plan uses is the planner's choice); the reason when it cannot.
     pub fn from_faces(
         id: &str,
         verdict: Verdict,
@@ -89,57 +177,27 @@ impl InventoryCube {
         faces: &[FaceRecord],
         criteria: &Criteria,
     ) -> Result<Self, String> {
-        if verdict == Verdict::Defective {
-            return Err("defective".into());
-        }
         let axes =
             cube_axes(faces, criteria.hole.nominal_mm).ok_or_else(|| "not all six faces measured".to_string())?;
-        let pair_hole = |reading: &FaceRecord| -> Result<(Hole, [f32; 2]), String> {
-            let mate = mate_of(reading.face);
-            let other = faces
-                .iter()
-                .find(|f| f.face == mate)
-                .and_then(|f| f.result.as_ref().ok())
-                .ok_or_else(|| format!("face {mate} not measured"))?;
-            let this = reading.result.as_ref().map_err(|e| format!("face {}: {e}", reading.face))?;
-            let (low, high) = if reading.face < mate { (this, other) } else { (other, this) };
-            let entry = face_frame_hole(low);
-            let exit = face_frame_hole(high);
-            let size = face_frame_size(low);
-            let d = if low.hole_d_mm > 0.0 && high.hole_d_mm > 0.0 {
-                (low.hole_d_mm + high.hole_d_mm) / 2.0
-            } else {
-                low.hole_d_mm.max(high.hole_d_mm)
-            };
-            if d <= 0.0 {
-                return Err(format!("face {}: no hole diameter", reading.face));
-            }
-            Ok((
-                Hole {
-                    entry_mm: [entry[0] as f32, entry[1] as f32],
-                    exit_mm: [exit[1] as f32, exit[0] as f32],
-                    d_mm: d as f32,
-                },
-                [size[0] as f32, size[1] as f32],
-            ))
-        };
-        let (hx, sx) = pair_hole(axes.x.0)?;
-        let (hy, sy) = pair_hole(axes.y.0)?;
-        let (hz, sz) = pair_hole(axes.z.0)?;
-        Ok(Self {
-            id: id.to_string(),
-            verdict,
-            category,
-            origin,
-            z_face: axes.z.0.face.min(mate_of(axes.z.0.face)),
-            x_face: axes.x.0.face.min(mate_of(axes.x.0.face)),
-            holes: [hx, hy, hz],
-            size_mm: [sx, sy, sz],
-        })
+        let solid = MeasuredSolid::from_faces(faces)?;
+        let pose = pose_for(hole_axis_of_face(axes.z.0.face), hole_axis_of_face(axes.x.0.face))
+            .ok_or("no pose puts its holes on the fibres")?;
+        let (holes, size_mm) = solid.placed(pose);
+        Ok(Self { id: id.to_string(), verdict, category, origin, pose, holes, size_mm })
     }
 
     pub fn hole(&self, axis: Axis) -> &Hole {
         &self.holes[axis.index()]
+    }
+
+    /// The die label that looks down −axis: the entry face of that axis's fibre.
+    pub fn entry_face(&self, axis: Axis) -> u8 {
+        self.pose.face_towards(AxisDir::new(axis.index() as u8, false))
+    }
+
+    /// Whether the station's arm keeps the cube (it has a category).
+    pub fn eligible(&self) -> bool {
+        self.category.is_some()
     }
 }
 
@@ -205,8 +263,10 @@ pub fn load(source: &Source, passfile: Option<&Path>, criteria: &Criteria) -> Re
         Source::Central(url) => {
             let central = crate::fleet::Central::parse(url, passfile)?;
             let mut inv = Inventory::default();
+            let mut names: HashMap<String, std::sync::Arc<str>> = HashMap::new();
             for (station, label, verdict, category, destination, faces) in crate::fleet::inventory_faces(&central)? {
-                let origin = Origin::Station { station: Some(station.clone()), destination };
+                let name = names.entry(station.clone()).or_insert_with(|| station.as_str().into()).clone();
+                let origin = Origin::Station { station: Some(name), destination };
                 let id = format!("{station}/{label}");
                 inv.push(InventoryCube::from_faces(&id, verdict, category, origin, &faces, criteria), &id);
             }
@@ -301,7 +361,7 @@ pub fn load_batch(dir: &Path, criteria: &Criteria) -> Result<Inventory, Inventor
 /// A station database: the cubes sorted into a box or slot with a verdict.
 pub fn load_station(path: &Path, criteria: &Criteria) -> Result<Inventory, InventoryError> {
     let db = crate::station::db::Database::open_read_only(path)?;
-    let station = db.station_name()?;
+    let station: Option<std::sync::Arc<str>> = db.station_name()?.map(Into::into);
     let mut inv = Inventory::default();
     // A cube at a time: only its entry is kept.
     db.for_each_inventory_cube(|label, verdict, category, destination, faces| {
@@ -314,51 +374,118 @@ pub fn load_station(path: &Path, criteria: &Criteria) -> Result<Inventory, Inven
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::analysis::FaceMeasurement;
 
-    fn face(label: u8, x: f64, y: f64, orientation: u8) -> FaceRecord {
-        FaceRecord {
-            face: label,
-            camera: None,
-            result: Ok(FaceMeasurement {
-                x_hole_mm: x,
-                y_hole_mm: y,
-                size_x_mm: 10.2,
-                size_y_mm: 10.3,
-                hole_d_mm: 1.5,
-                orientation,
-                ..Default::default()
-            }),
+    /// A simulated cube with every size and hole nominal and no wander.
+    fn nominal_spec() -> crate::sim::cube::CubeSpec {
+        use crate::sim::cube::{CubeSpec, HoleSpec};
+        let hole = HoleSpec { diameter_mm: 1.5, entry_mm: [2.92, 2.92], exit_mm: [2.92, 2.92], machine: 0 };
+        CubeSpec { id: "n".into(), lengths_mm: [10.215; 3], holes: [hole.clone(), hole.clone(), hole], bumps: vec![] }
+    }
+
+    #[test]
+    fn a_hole_offset_towards_a_face_stays_on_that_faces_side_in_every_pose() {
+        // The X hole (cube axis X) runs at y = Ly − a: 0.2 mm more of `a` on face 2 moves it 0.2 mm
+        // towards face 3 (the −Y face, y = 0), the whole way through.
+        let mut spec = nominal_spec();
+        spec.holes[0].entry_mm[0] += 0.2;
+        spec.holes[0].exit_mm[0] += 0.2;
+        let offset = MeasuredSolid::from_faces(&crate::assembly::mc::measured_faces(&spec)).unwrap();
+        let nominal = MeasuredSolid::from_faces(&crate::assembly::mc::measured_faces(&nominal_spec())).unwrap();
+        for &pose in POSES.iter() {
+            let along = pose.turn(AxisDir::new(0, true)).axis as usize;
+            // Where face 3 ends up: its outward normal turned into the detector.
+            let towards = pose.turn(AxisDir::new(1, false));
+            let k = (towards.axis as usize) - usize::from(towards.axis as usize > along);
+            let (h, _) = offset.placed(pose);
+            let (n, _) = nominal.placed(pose);
+            for (end, (got, was)) in
+                [(h[along].entry_mm, n[along].entry_mm), (h[along].exit_mm, n[along].exit_mm)].into_iter().enumerate()
+            {
+                // Face 3 on the low side: the hole is 0.2 mm lower there; on the high side, higher.
+                let expect = if towards.positive { 0.2 } else { -0.2 };
+                assert!((got[k] - was[k] - expect).abs() < 1e-5, "{pose:?} end {end}: {got:?} vs {was:?}");
+                assert!((got[1 - k] - was[1 - k]).abs() < 1e-5, "{pose:?}: the other coordinate stays");
+            }
         }
     }
 
     #[test]
-    fn holes_come_from_both_faces_of_a_pair_with_the_high_face_swapped_back() {
-        // Pair 3/4 closest to nominal: the Z hole. Face 4 sees (v, u) of the exit.
-        let faces = vec![
-            face(1, 3.00, 2.80, 0),
-            face(6, 2.81, 3.02, 0),
-            face(2, 3.10, 2.90, 0),
-            face(5, 2.90, 3.10, 0),
-            face(3, 2.93, 2.91, 1), // orientation 1: face frame (u, v) = (y, x) = (2.91, 2.93)
-            face(4, 2.92, 2.95, 0),
-        ];
-        let c =
-            InventoryCube::from_faces("c1", Verdict::Acceptable, Some(1), Origin::Batch, &faces, &Criteria::default())
-                .expect("placeable");
-        assert_eq!(c.z_face, 3);
-        let z = c.hole(Axis::Z);
-        assert!((z.entry_mm[0] - 2.91).abs() < 1e-6 && (z.entry_mm[1] - 2.93).abs() < 1e-6, "{z:?}");
-        assert!((z.exit_mm[0] - 2.95).abs() < 1e-6 && (z.exit_mm[1] - 2.92).abs() < 1e-6, "{z:?}");
-        // Sizes in the face frame of the low face: orientation 1 swaps them.
-        assert_eq!(c.size_mm[2], [10.3, 10.2]);
+    fn every_pose_of_a_measured_cube_maps_back_to_its_six_faces() {
+        use rand::SeedableRng;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let pop = crate::sim::config::PopulationConfig::paper_with_tails();
+        let spec = crate::sim::cube::CubeSpec::sample(
+            "s".into(),
+            &pop,
+            &crate::sim::config::DefectConfig::default(),
+            &mut rng,
+        );
+        let faces = crate::assembly::mc::measured_faces(&spec);
+        let solid = MeasuredSolid::from_faces(&faces).unwrap();
+        for &pose in POSES.iter() {
+            let (holes, ext) = solid.placed(pose);
+            for f in &faces {
+                let frame = face_frame(f.face).unwrap();
+                let m = f.result.as_ref().unwrap();
+                // The face in the detector: the side its normal turns to, and the hole end there.
+                let dir = pose.turn(frame.normal);
+                let axis = dir.axis as usize;
+                let h = &holes[axis];
+                let end = if dir.positive { h.exit_mm } else { h.entry_mm };
+                let mut q = [0.0f64; 3];
+                let mut across = end.iter();
+                for (i, c) in q.iter_mut().enumerate() {
+                    *c = if i == axis {
+                        if dir.positive {
+                            ext[i] as f64
+                        } else {
+                            0.0
+                        }
+                    } else {
+                        *across.next().unwrap() as f64
+                    };
+                }
+                let uv = frame.uv(pose.unplace(q, solid.lengths_mm), solid.lengths_mm);
+                assert!(
+                    (uv[0] - m.x_hole_mm).abs() < 1e-4 && (uv[1] - m.y_hole_mm).abs() < 1e-4,
+                    "{pose:?} face {}: {uv:?} vs ({}, {})",
+                    f.face,
+                    m.x_hole_mm,
+                    m.y_hole_mm
+                );
+            }
+        }
     }
 
     #[test]
-    fn defective_or_incomplete_cubes_are_refused_with_a_reason() {
-        let mut faces: Vec<FaceRecord> = (1..=6).map(|l| face(l, 2.92, 2.92, 0)).collect();
-        let r = InventoryCube::from_faces("d", Verdict::Defective, None, Origin::Batch, &faces, &Criteria::default());
-        assert_eq!(r, Err("defective".to_string()));
+    fn the_fibres_enter_the_faces_the_rotation_turns_towards_them() {
+        // Worked by hand: with the X pair's hole closest to nominal it goes along Z and the
+        // classifier's next pair (1/6, the cube's Z hole) along X. The pose that keeps the holes on
+        // the fibres turns cube +X to −Z, cube +Z to −X and so (handedness) cube +Y to −Y: the Z
+        // fibre enters face 5, the X fibre face 6, the Y fibre face 4.
+        let mut spec = nominal_spec();
+        spec.holes[2].entry_mm = [3.05, 2.92];
+        spec.holes[2].exit_mm = [3.05, 2.92];
+        spec.holes[1].entry_mm = [3.10, 2.92];
+        spec.holes[1].exit_mm = [3.10, 2.92];
+        let faces = crate::assembly::mc::measured_faces(&spec);
+        let c = InventoryCube::from_faces("c", Verdict::Acceptable, None, Origin::Batch, &faces, &Criteria::default())
+            .unwrap();
+        assert_eq!([Axis::Z, Axis::X, Axis::Y].map(|a| c.entry_face(a)), [5, 6, 4]);
+        // The cube's Z hole is 0.13 mm off along the cube's x, towards face 5 (+X) — which looks
+        // down −Z: along X in the detector its hole stays at the nominal (L − s, ·), now 0.13 mm
+        // lower in z (towards face 5 at the bottom).
+        let x = c.hole(Axis::X);
+        assert!((x.entry_mm[0] - (10.215 - 2.92)).abs() < 1e-4, "{x:?}");
+        assert!((x.entry_mm[1] - (10.215 - 2.92 - 0.13)).abs() < 1e-4, "{x:?}");
+    }
+
+    #[test]
+    fn incomplete_cubes_are_refused_and_defective_ones_kept_with_their_verdict() {
+        let faces = crate::assembly::mc::measured_faces(&nominal_spec());
+        let d = InventoryCube::from_faces("d", Verdict::Defective, None, Origin::Batch, &faces, &Criteria::default());
+        assert_eq!(d.map(|c| c.verdict), Ok(Verdict::Defective));
+        let mut faces = faces;
         faces[4].result = Err("no hole found".into());
         let r = InventoryCube::from_faces("m", Verdict::Reinspect, None, Origin::Batch, &faces, &Criteria::default());
         assert_eq!(r, Err("not all six faces measured".to_string()));

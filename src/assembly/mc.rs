@@ -1,16 +1,23 @@
-//! The fibre-insertion Monte Carlo: cubes drawn from the simulated population, screened by a
-//! [`Strategy`], laid into fibre lines and threaded under the [`FibreModel`](super::FibreModel).
+//! The fibre-insertion Monte Carlo: cubes drawn from the simulated population, classified by the
+//! station's own rules ([`classify`]), kept by a [`Strategy`], laid into planes and threaded along
+//! X, Y and Z under the [`FibreModel`](super::FibreModel) — the same packing, poses and line check
+//! as the planner's ([`super::plan::Layout`]).
 //!
-//! Each line is an interior X line of a plane: every cube is pressed against a neighbour of the
-//! previous row (drawn from the same screened stream) and rests on the base plate. Cubes are
-//! "measured" at their true values: the Monte Carlo asks what screening does, not how well the
-//! station measures (that is the station's own tests).
+//! A strategy keeps what the station keeps: `prototype` the acceptable cubes, `categories` those
+//! the arm picks (a category), `none` every cube with six measured faces — the planner's `--use`
+//! `acceptable`, `eligible` and `all`. It then lays them as a builder without the planner would:
+//! at random (`none`, `prototype`) or row by row in category order (`categories`, the paper's
+//! "cubes with similarly displaced holes in the same direction are grouped together in a row",
+//! §6.1). With `--planner` the planner lays the same cubes instead. Cubes are "measured" at their
+//! true values: the Monte Carlo asks what screening and laying do, not how well the station
+//! measures (that is the station's own tests).
 //!
 //! Every cube `i` is drawn with its own generator seeded from `(seed, i)`, so a run is the same on
 //! any number of threads.
 
 use super::inventory::{InventoryCube, Origin};
-use super::{Axis, FibreModel, LineCube};
+use super::plan::{self, FibreLine, Plan, PlaneShape, Use};
+use super::{FibreModel, Term};
 use crate::classify::{classify, Criteria, FaceRecord, Verdict};
 use crate::sim::config::{DefectConfig, PopulationConfig};
 use crate::sim::cube::CubeSpec;
@@ -18,9 +25,8 @@ use crate::sim::mix_seed;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
-use std::collections::VecDeque;
 
-/// How cubes are screened before they are laid into a line.
+/// How cubes are screened and laid.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
 pub enum Strategy {
     /// Every cube as it comes.
@@ -28,7 +34,7 @@ pub enum Strategy {
     None,
     /// The prototype's cuts (§3.8): only acceptable cubes.
     Prototype,
-    /// The criteria's categories (48 in the paper, §6.1): a line is laid from cubes of one category.
+    /// What the arm keeps, a row from one category where it can (48 in the paper, §6.1).
     Categories,
 }
 
@@ -40,6 +46,15 @@ impl Strategy {
             Strategy::None => "none",
             Strategy::Prototype => "prototype",
             Strategy::Categories => "categories",
+        }
+    }
+
+    /// The planner's rule for the same cubes.
+    pub fn rule(self) -> Use {
+        match self {
+            Strategy::None => Use::All,
+            Strategy::Prototype => Use::Acceptable,
+            Strategy::Categories => Use::Eligible,
         }
     }
 }
@@ -60,104 +75,95 @@ impl std::str::FromStr for Strategy {
     }
 }
 
-/// A part of the model left out, to show what each part contributes.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum Without {
-    /// No shift from the pressed neighbour's size.
-    Size,
-    /// The paper's double peak without its tail.
-    Tails,
-    /// Entry and exit of a hole at the same place.
-    Wander,
-}
-
-impl Without {
-    pub const ALL: [Without; 3] = [Without::Size, Without::Tails, Without::Wander];
-
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Without::Size => "size",
-            Without::Tails => "tails",
-            Without::Wander => "wander",
-        }
+/// The population with the [`Term::Tails`] part left out: the double peak alone.
+pub fn population_without(terms: &[Term], pop: &PopulationConfig) -> PopulationConfig {
+    let mut p = pop.clone();
+    if terms.contains(&Term::Tails) {
+        let d = PopulationConfig::default();
+        p.hole_machine_offsets_mm = d.hole_machine_offsets_mm;
+        p.hole_machine_sd_mm = d.hole_machine_sd_mm;
+        p.hole_wide_fraction = 0.0;
     }
-
-    /// The population with this part left out.
-    pub fn population(parts: &[Without], pop: &PopulationConfig) -> PopulationConfig {
-        let mut p = pop.clone();
-        if parts.contains(&Without::Tails) {
-            let d = PopulationConfig::default();
-            p.hole_machine_offsets_mm = d.hole_machine_offsets_mm;
-            p.hole_machine_sd_mm = d.hole_machine_sd_mm;
-            p.hole_wide_fraction = 0.0;
-        }
-        if parts.contains(&Without::Wander) {
-            p.hole_wander_sd_mm = 0.0;
-        }
-        p
-    }
-}
-
-impl std::str::FromStr for Without {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        Without::ALL
-            .into_iter()
-            .find(|k| k.as_str() == s)
-            .ok_or_else(|| format!("unknown part '{s}': size, tails or wander"))
-    }
+    p
 }
 
 /// What a Monte Carlo run is asked.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug)]
 pub struct McOptions {
     pub strategy: Strategy,
-    pub fibre_cubes: usize,
-    pub lines: usize,
+    /// Lay with the planner instead of the strategy's own laying.
+    pub planner: bool,
+    pub shape: PlaneShape,
+    pub planes: usize,
     pub seed: u64,
-    pub without: Vec<Without>,
+}
+
+impl Default for McOptions {
+    fn default() -> Self {
+        Self {
+            strategy: Strategy::None,
+            planner: false,
+            shape: PlaneShape { cols: 192, rows: 182 },
+            planes: 4,
+            seed: 1,
+        }
+    }
 }
 
 /// What it found.
 #[derive(Clone, Debug, PartialEq)]
 pub struct McReport {
     pub strategy: Strategy,
-    pub fibre_cubes: usize,
-    pub lines: usize,
-    pub passed: usize,
-    /// Cubes drawn from the population and how many the strategy accepted.
+    pub planner: bool,
+    /// Lines passing and lines in all, per axis X, Y, Z.
+    pub by_axis: [(usize, usize); 3],
+    pub smallest_margin_um: f64,
+    /// Cubes drawn from the population and how many the strategy kept.
     pub drawn: usize,
-    pub accepted: usize,
+    pub kept: usize,
+    /// The verdicts of the drawn cubes: acceptable, reinspect, defective; and how many had a category.
+    pub verdicts: [usize; 3],
+    pub with_category: usize,
 }
 
 impl McReport {
-    pub fn pass_percent(&self) -> f64 {
-        100.0 * self.passed as f64 / self.lines.max(1) as f64
+    pub fn passed(&self) -> usize {
+        self.by_axis.iter().map(|a| a.0).sum()
+    }
+
+    pub fn lines(&self) -> usize {
+        self.by_axis.iter().map(|a| a.1).sum()
+    }
+
+    /// Percent of the lines of one axis that pass.
+    pub fn axis_percent(&self, axis: super::Axis) -> f64 {
+        let (p, n) = self.by_axis[axis.index()];
+        100.0 * p as f64 / n.max(1) as f64
     }
 
     pub fn used_percent(&self) -> f64 {
-        100.0 * self.accepted as f64 / self.drawn.max(1) as f64
+        100.0 * self.kept as f64 / self.drawn.max(1) as f64
     }
 
     /// The line scripts read.
     pub fn line(&self) -> String {
+        let [x, y, z] = self.by_axis;
         format!(
-            "strategy {}: {} of {} fibre lines pass ({:.1} %), cubes used {:.1} %",
+            "strategy {}{}: {} of {} fibre lines pass (X {}/{}, Y {}/{}, Z {}/{}), smallest margin {:.0} um, cubes used {:.1} %",
             self.strategy,
-            self.passed,
-            self.lines,
-            self.pass_percent(),
+            if self.planner { " + planner" } else { "" },
+            self.passed(),
+            self.lines(),
+            x.0,
+            x.1,
+            y.0,
+            y.1,
+            z.0,
+            z.1,
+            self.smallest_margin_um,
             self.used_percent()
         )
     }
-}
-
-/// A simulated cube after screening: its planner view and its category.
-struct Screened {
-    cube: InventoryCube,
-    accepted: bool,
-    category: Option<u8>,
-    verdict: Verdict,
 }
 
 /// The faces of a simulated cube as an ideal station measures them.
@@ -184,218 +190,170 @@ pub fn measured_faces(spec: &CubeSpec) -> Vec<FaceRecord> {
         .collect()
 }
 
-/// Draws cube `index` of the stream and screens it.
-fn draw(index: u64, seed: u64, pop: &PopulationConfig, criteria: &Criteria, strategy: Strategy) -> Option<Screened> {
+/// Draws cube `index` of the population and classifies it: its planner view (when it has six
+/// measured faces) and its verdict.
+fn draw(index: u64, seed: u64, pop: &PopulationConfig, criteria: &Criteria) -> (Verdict, Option<InventoryCube>) {
     let mut rng = ChaCha8Rng::seed_from_u64(mix_seed(&[seed, index, 0xA55E]));
     let defects = DefectConfig { bump_cube_fraction: 0.0, ..DefectConfig::default() };
     let spec = CubeSpec::sample(format!("mc-{index}"), pop, &defects, &mut rng);
     let faces = measured_faces(&spec);
     let result = classify(&spec.id, &faces, criteria, false);
-    let accepted = match strategy {
-        Strategy::None => true,
-        Strategy::Prototype => result.verdict == Verdict::Acceptable,
-        Strategy::Categories => result.category.is_some(),
-    };
-    // The model reads holes and sizes; a verdict of defective would refuse the cube, so the planner
-    // view is built as if it were acceptable and the strategy decides.
     let cube =
-        InventoryCube::from_faces(&spec.id, Verdict::Acceptable, result.category, Origin::Batch, &faces, criteria)
-            .ok()?;
-    Some(Screened { cube, accepted, category: result.category, verdict: result.verdict })
+        InventoryCube::from_faces(&spec.id, result.verdict, result.category, Origin::Batch, &faces, criteria).ok();
+    (result.verdict, cube)
 }
 
-/// A simulated screened inventory of `n` non-defective cubes as the planner sees them, with their
-/// real verdicts and categories: cubes drawn in order (in parallel chunks, seeded per cube) and
-/// classified, the defective ones left aside.
-pub fn simulated_inventory(n: usize, seed: u64, pop: &PopulationConfig, criteria: &Criteria) -> Vec<InventoryCube> {
+/// A simulated inventory of `n` cubes of the population that `rule` keeps, as the planner sees
+/// them, with their real verdicts and categories; and how many were drawn and their verdicts.
+pub fn drawn_inventory(
+    n: usize,
+    seed: u64,
+    pop: &PopulationConfig,
+    criteria: &Criteria,
+    rule: Use,
+) -> (Vec<InventoryCube>, usize, [usize; 3], usize) {
     const CHUNK: u64 = 65_536;
     let mut out = Vec::with_capacity(n);
     let mut next = 0u64;
+    let (mut drawn, mut verdicts, mut with_category) = (0usize, [0usize; 3], 0usize);
     while out.len() < n {
-        let chunk: Vec<InventoryCube> = (next..next + CHUNK)
-            .into_par_iter()
-            .filter_map(|i| draw(i, seed, pop, criteria, Strategy::None))
-            .filter(|s| s.verdict != Verdict::Defective)
-            .map(|mut s| {
-                s.cube.verdict = s.verdict;
-                s.cube
-            })
-            .collect();
+        let chunk: Vec<(Verdict, Option<InventoryCube>)> =
+            (next..next + CHUNK).into_par_iter().map(|i| draw(i, seed, pop, criteria)).collect();
         next += CHUNK;
-        let room = n - out.len();
-        out.extend(chunk.into_iter().take(room));
-    }
-    out
-}
-
-/// A stream of screened cubes, drawn in parallel chunks, consumed in order.
-struct Stream<'a> {
-    next: u64,
-    buffer: VecDeque<Screened>,
-    seed: u64,
-    pop: &'a PopulationConfig,
-    criteria: &'a Criteria,
-    strategy: Strategy,
-    drawn: usize,
-    accepted: usize,
-}
-
-impl Stream<'_> {
-    const CHUNK: u64 = 4096;
-
-    /// The next cube the strategy accepts.
-    fn next_accepted(&mut self) -> Screened {
-        loop {
-            if self.buffer.is_empty() {
-                let start = self.next;
-                self.next += Self::CHUNK;
-                let (seed, pop, criteria, strategy) = (self.seed, self.pop, self.criteria, self.strategy);
-                let chunk: Vec<Option<Screened>> = (start..start + Self::CHUNK)
-                    .into_par_iter()
-                    .map(|i| draw(i, seed, pop, criteria, strategy))
-                    .collect();
-                self.buffer.extend(chunk.into_iter().flatten());
+        for (verdict, cube) in chunk {
+            if out.len() == n {
+                break;
             }
-            if let Some(s) = self.buffer.pop_front() {
-                self.drawn += 1;
-                if s.accepted {
-                    self.accepted += 1;
-                    return s;
-                }
+            drawn += 1;
+            verdicts[match verdict {
+                Verdict::Acceptable => 0,
+                Verdict::Reinspect => 1,
+                Verdict::Defective => 2,
+            }] += 1;
+            if cube.as_ref().is_some_and(|c| c.category.is_some()) {
+                with_category += 1;
+            }
+            if let Some(c) = cube.filter(|c| rule.admits(c)) {
+                out.push(c);
             }
         }
     }
+    (out, drawn, verdicts, with_category)
 }
 
-/// The cubes of one line with the shifts their neighbours give them.
-pub fn x_line(
-    model: &FibreModel,
-    cubes: &[&InventoryCube],
-    below: &[&InventoryCube],
-    size_shift: bool,
-) -> Vec<LineCube> {
-    cubes
-        .iter()
-        .zip(below)
-        .map(|(c, n)| LineCube {
-            hole: *c.hole(Axis::X),
-            shift_mm: [
-                if size_shift { n.size_mm[Axis::X.index()][0] - model.cube_nominal_mm as f32 } else { 0.0 },
-                0.0,
-            ],
-        })
-        .collect()
+/// A simulated screened inventory of `n` non-defective cubes (the benchmark's).
+pub fn simulated_inventory(n: usize, seed: u64, pop: &PopulationConfig, criteria: &Criteria) -> Vec<InventoryCube> {
+    let mut inv = Vec::with_capacity(n);
+    let mut next_seed = seed;
+    while inv.len() < n {
+        let (more, _, _, _) = drawn_inventory(n - inv.len(), next_seed, pop, criteria, Use::All);
+        inv.extend(more.into_iter().filter(|c| c.verdict != Verdict::Defective));
+        next_seed = next_seed.wrapping_add(0x9E37_79B9);
+    }
+    inv
+}
+
+/// The strategy's own laying: at random, or in category order row by row.
+fn laid_without_planner(
+    strategy: Strategy,
+    inv: &[InventoryCube],
+    shape: PlaneShape,
+    planes: usize,
+    seed: u64,
+) -> Plan {
+    let grid: Vec<u32> = (0..inv.len() as u32).collect();
+    let plan = Plan { shape, planes, grid, left_out: Vec::new() };
+    match strategy {
+        Strategy::Categories => {
+            // Row-major by category: a row from one category wherever the category fills it.
+            let mut grid = plan.grid.clone();
+            grid.sort_by_key(|&i| (inv[i as usize].category.unwrap_or(u8::MAX), i));
+            // Rows of successive planes first, as the planner does: row r of every plane, then r + 1.
+            let PlaneShape { cols, rows } = shape;
+            let mut out = vec![0u32; grid.len()];
+            for (g, row) in grid.chunks(cols).enumerate() {
+                let (k, r) = (g % planes, g / planes);
+                out[(k * rows + r) * cols..(k * rows + r + 1) * cols].copy_from_slice(row);
+            }
+            Plan { grid: out, ..plan }
+        }
+        Strategy::None | Strategy::Prototype => plan::random_fill(&plan, seed),
+    }
 }
 
 /// Runs the Monte Carlo.
-pub fn run(opts: &McOptions, model: &FibreModel, criteria: &Criteria, pop: &PopulationConfig) -> McReport {
-    let pop = &Without::population(&opts.without, pop);
-    let size_shift = !opts.without.contains(&Without::Size);
-    let mut stream = Stream {
-        next: 0,
-        buffer: VecDeque::new(),
-        seed: opts.seed,
-        pop,
-        criteria,
-        strategy: opts.strategy,
-        drawn: 0,
-        accepted: 0,
-    };
-    let n = opts.fibre_cubes.max(1);
-    let mut pools: Vec<Vec<InventoryCube>> = vec![Vec::new(); criteria.categories.count() + 1];
-    let mut passed = 0;
-    for _ in 0..opts.lines {
-        let (line, below): (Vec<InventoryCube>, Vec<InventoryCube>) = match opts.strategy {
-            Strategy::None | Strategy::Prototype => {
-                let line = (0..n).map(|_| stream.next_accepted().cube).collect();
-                let below = (0..n).map(|_| stream.next_accepted().cube).collect();
-                (line, below)
-            }
-            Strategy::Categories => {
-                // The line's category: that of the next accepted cube; the row below is a line of its own.
-                let line = fill_from_category(&mut stream, &mut pools, n);
-                let below = fill_from_category(&mut stream, &mut pools, n);
-                (line, below)
-            }
-        };
-        let refs: Vec<&InventoryCube> = line.iter().collect();
-        let below_refs: Vec<&InventoryCube> = below.iter().collect();
-        if model.check_line(&x_line(model, &refs, &below_refs, size_shift)).pass {
-            passed += 1;
-        }
-    }
-    McReport {
-        strategy: opts.strategy,
-        fibre_cubes: n,
-        lines: opts.lines,
-        passed,
-        drawn: stream.drawn,
-        accepted: stream.accepted,
-    }
-}
-
-/// `n` cubes of one category: the category of the next accepted cube, completed from what earlier
-/// draws left in that category's slot and from new draws (cubes of other categories go to their slots).
-fn fill_from_category(stream: &mut Stream, pools: &mut [Vec<InventoryCube>], n: usize) -> Vec<InventoryCube> {
-    let first = stream.next_accepted();
-    let cat = first.category.unwrap_or(0) as usize;
-    let mut line = vec![first.cube];
-    while line.len() < n {
-        if let Some(c) = pools[cat].pop() {
-            line.push(c);
-            continue;
-        }
-        let s = stream.next_accepted();
-        let k = s.category.unwrap_or(0) as usize;
-        if k == cat {
-            line.push(s.cube);
-        } else {
-            pools[k].push(s.cube);
-        }
-    }
-    line
-}
-
-/// Pass fraction against line length for every strategy: rows of (length, [reports per strategy]).
-pub fn sweep(
-    lengths: &[usize],
-    lines: usize,
-    seed: u64,
+pub fn run(
+    opts: &McOptions,
     model: &FibreModel,
     criteria: &Criteria,
     pop: &PopulationConfig,
-) -> Vec<(usize, Vec<McReport>)> {
-    lengths
+) -> Result<McReport, plan::PlanError> {
+    let pop = population_without(&model.without, pop);
+    let needed = opts.planes.max(1) * opts.shape.cols * opts.shape.rows;
+    let rule = opts.strategy.rule();
+    let (inv, drawn, verdicts, with_category) = drawn_inventory(needed, opts.seed, &pop, criteria, rule);
+    let p = if opts.planner {
+        plan::plan(&inv, opts.shape, opts.planes.max(1), model, rule)?
+    } else {
+        laid_without_planner(opts.strategy, &inv, opts.shape, opts.planes.max(1), opts.seed)
+    };
+    let lines: Vec<FibreLine> = plan::check(&p, &inv, model);
+    Ok(McReport {
+        strategy: opts.strategy,
+        planner: opts.planner,
+        by_axis: plan::passing_by_axis(&lines),
+        smallest_margin_um: plan::smallest_margin_um(&lines),
+        drawn,
+        kept: inv.len(),
+        verdicts,
+        with_category,
+    })
+}
+
+/// Pass fraction against the allowance for every strategy, without and with the planner: rows of
+/// (allowance mm, [reports: each strategy, then each strategy with the planner]).
+pub fn sweep(
+    allowances_mm: &[f64],
+    opts: &McOptions,
+    model: &FibreModel,
+    criteria: &Criteria,
+    pop: &PopulationConfig,
+) -> Result<Vec<(f64, Vec<McReport>)>, plan::PlanError> {
+    allowances_mm
         .iter()
-        .map(|&len| {
-            let reports = Strategy::ALL
-                .iter()
-                .map(|&strategy| {
-                    run(&McOptions { strategy, fibre_cubes: len, lines, seed, without: vec![] }, model, criteria, pop)
-                })
-                .collect();
-            (len, reports)
+        .map(|&allowance_mm| {
+            let model = FibreModel { allowance_mm, ..model.clone() };
+            let reports = [false, true]
+                .into_iter()
+                .flat_map(|planner| Strategy::ALL.map(|strategy| McOptions { strategy, planner, ..opts.clone() }))
+                .map(|o| run(&o, &model, criteria, pop))
+                .collect::<Result<Vec<_>, _>>()?;
+            Ok((allowance_mm, reports))
         })
         .collect()
 }
 
-/// The chart of a [`sweep`]: pass fraction (%) against line length (cubes), one line a strategy,
-/// as SVG or PNG by the path's extension.
-pub fn sweep_chart(rows: &[(usize, Vec<McReport>)], path: &std::path::Path) -> Result<(), crate::plot::PlotError> {
-    let series: Vec<crate::plot::Series> = Strategy::ALL
-        .iter()
-        .enumerate()
-        .map(|(k, s)| crate::plot::Series {
-            name: format!("screening: {s}"),
-            points: rows
-                .iter()
-                .filter_map(|(len, reps)| reps.get(k).map(|r| (*len as f64, r.pass_percent())))
-                .collect(),
+/// The chart of a [`sweep`]: lines passing (%, all three axes) against the allowance, one line a
+/// strategy with and without the planner, as SVG or PNG by the path's extension.
+pub fn sweep_chart(rows: &[(f64, Vec<McReport>)], path: &std::path::Path) -> Result<(), crate::plot::PlotError> {
+    let n = rows.first().map(|r| r.1.len()).unwrap_or(0);
+    let series: Vec<crate::plot::Series> = (0..n)
+        .map(|k| {
+            let first = &rows[0].1[k];
+            crate::plot::Series {
+                name: format!("{}{}", first.strategy, if first.planner { " + planner" } else { "" }),
+                points: rows
+                    .iter()
+                    .filter_map(|(a, reps)| {
+                        reps.get(k).map(|r| (*a, 100.0 * r.passed() as f64 / r.lines().max(1) as f64))
+                    })
+                    .collect(),
+            }
         })
         .collect();
     crate::plot::lines(
-        "Fibre lines that pass, by screening strategy",
-        ("cubes per fibre line", "lines passing [%]"),
+        "Fibre lines that pass (X, Y and Z), by screening and laying",
+        ("allowance: hole minus fibre diameter [mm]", "lines passing [%]"),
         Some((0.0, 102.0)),
         &series,
         path,
@@ -415,12 +373,13 @@ mod tests {
     }
 
     #[test]
-    fn the_same_seed_gives_the_same_answer() {
-        let o = McOptions { strategy: Strategy::None, fibre_cubes: 24, lines: 30, seed: 7, without: vec![] };
+    fn the_same_seed_gives_the_same_answer_and_no_screening_keeps_every_cube() {
+        let o = McOptions { shape: PlaneShape { cols: 12, rows: 10 }, planes: 3, seed: 7, ..McOptions::default() };
         let pop = PopulationConfig::paper_with_tails();
-        let a = run(&o, &FibreModel::default(), &Criteria::default(), &pop);
-        let b = run(&o, &FibreModel::default(), &Criteria::default(), &pop);
+        let a = run(&o, &FibreModel::default(), &Criteria::default(), &pop).unwrap();
+        let b = run(&o, &FibreModel::default(), &Criteria::default(), &pop).unwrap();
         assert_eq!(a, b);
-        assert_eq!(a.drawn, 2 * 24 * 30, "no screening: every cube drawn is laid");
+        assert_eq!((a.drawn, a.kept), (360, 360), "no screening: every cube drawn is laid");
+        assert_eq!(a.by_axis.map(|x| x.1), [30, 36, 120], "3 × 10 X lines, 3 × 12 Y lines, 10 × 12 Z lines");
     }
 }

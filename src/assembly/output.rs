@@ -54,7 +54,7 @@ pub fn write_plan(
 
     let cells = |k: usize| (0..rows).flat_map(move |r| (0..cols).map(move |c| (k, r, c)));
     let placement = csv_text(
-        &["cube_id", "plane", "row", "col", "z_face", "x_face", "verdict", "category", "from"],
+        &["cube_id", "plane", "row", "col", "z_face", "x_face", "y_face", "verdict", "category", "from"],
         (0..plan.planes).flat_map(cells).map(|(k, r, c)| {
             let cube = &inv[plan.at(k, r, c) as usize];
             vec![
@@ -62,8 +62,9 @@ pub fn write_plan(
                 k.to_string(),
                 r.to_string(),
                 c.to_string(),
-                cube.z_face.to_string(),
-                cube.x_face.to_string(),
+                cube.entry_face(Axis::Z).to_string(),
+                cube.entry_face(Axis::X).to_string(),
+                cube.entry_face(Axis::Y).to_string(),
                 cube.verdict.to_string(),
                 cube.category.map(|v| v.to_string()).unwrap_or_default(),
                 cube.origin.text(),
@@ -74,17 +75,19 @@ pub fn write_plan(
     write_text(&p, &placement)?;
     written.push(p);
 
-    let mut fibres = String::from("line,axis,plane,row,col,pass,worst_um,margin_um\n");
+    let mut fibres = String::from("line,axis,plane,row,col,pass,worst_um,margin_um,blocked_at,too_long_um\n");
     for (i, l) in lines.iter().enumerate() {
         fibres += &format!(
-            "{i},{},{},{},{},{},{:.1},{:.1}\n",
+            "{i},{},{},{},{},{},{:.1},{:.1},{},{:.1}\n",
             l.axis,
             opt(l.plane),
             opt(l.row),
             opt(l.col),
             l.check.pass,
             l.check.worst_um,
-            l.check.margin_um
+            l.check.margin_um,
+            opt(l.check.blocked_at),
+            l.check.too_long_um
         );
     }
     let p = dir.join("fibres.csv");
@@ -102,7 +105,7 @@ pub fn write_plan(
     for k in 0..plan.planes {
         // Laying order: row by row from the base, each row from column 0.
         let pick = csv_text(
-            &["order", "row", "col", "cube_id", "from", "z_face", "x_face"],
+            &["order", "row", "col", "cube_id", "from", "z_face", "x_face", "y_face"],
             cells(k).map(|(k, r, c)| {
                 let cube = &inv[plan.at(k, r, c) as usize];
                 vec![
@@ -111,8 +114,9 @@ pub fn write_plan(
                     c.to_string(),
                     cube.id.clone(),
                     cube.origin.text(),
-                    cube.z_face.to_string(),
-                    cube.x_face.to_string(),
+                    cube.entry_face(Axis::Z).to_string(),
+                    cube.entry_face(Axis::X).to_string(),
+                    cube.entry_face(Axis::Y).to_string(),
                 ]
             }),
         );
@@ -164,15 +168,27 @@ fn write_map(path: &Path, plan: &Plan, k: usize, lines: &[FibreLine]) -> Result<
     crate::config::write_atomic(path, png.get_ref()).map_err(io(path))
 }
 
-/// The summary lines of a plan.
-pub fn summary(plan: &Plan, lines: &[FibreLine], random: &[FibreLine]) -> String {
+/// The summary line of a checked plan, e.g. `plan: 4 planes, 139776 cubes placed, 1482 of 36512
+/// fibre lines pass (X 728/728, Y 768/768, Z …), smallest margin 102 um`.
+pub fn summary_line(label: &str, plan: &Plan, lines: &[FibreLine]) -> String {
+    let [x, y, z] = super::plan::passing_by_axis(lines);
     format!(
-        "plan: {} planes, {} cubes placed, {} of {} fibre lines pass\nrandom fill: {} of {} fibre lines pass\n",
+        "{label}: {} planes, {} cubes placed, {} of {} fibre lines pass (X {}/{}, Y {}/{}, Z {}/{}), smallest margin {:.0} um",
         plan.planes,
         plan.grid.len(),
         super::plan::passing(lines),
         lines.len(),
-        super::plan::passing(random),
-        random.len()
+        x.0,
+        x.1,
+        y.0,
+        y.1,
+        z.0,
+        z.1,
+        super::plan::smallest_margin_um(lines)
     )
+}
+
+/// The summary lines of a plan and of the random fill of the same cubes.
+pub fn summary(plan: &Plan, lines: &[FibreLine], random: &Plan, random_lines: &[FibreLine]) -> String {
+    format!("{}\n{}\n", summary_line("plan", plan, lines), summary_line("random fill", random, random_lines))
 }

@@ -1,39 +1,98 @@
-//! The assembly planner: places screened cubes into detector planes so that their X, Y and Z fibre
+//! The assembly planner: places measured cubes into detector planes so that their X, Y and Z fibre
 //! lines pass under the [`FibreModel`], and checks every line of the result.
 //!
 //! Positions are `(plane, row, col)`; `row` runs along Y, `col` along X; plane 0 lies on the base.
+//! The method:
 //!
-//! The method, `O(n log n)` in the number of cubes and a few words of memory per cube beyond the
-//! inventory itself:
-//!
-//! 1. **Choose** the cubes: non-defective cubes with six measured faces; acceptable ones first, then
-//!    by their largest hole offset from nominal; those the planes do not need are listed as such.
+//! 1. **Choose** the cubes the `--use` rule admits ([`Use`]): those with the smallest hole offsets
+//!    from nominal first; the others are kept as spares for step 4.
 //! 2. **Rows from similar X holes.** The chosen cubes are ordered by the X hole's measured position
 //!    along a serpentine through `(a, b)` (strips in `a`, alternating direction in `b`), so
 //!    neighbours in the order have nearby holes, and cut into groups of `cols` cubes: one row each.
 //!    Group `g` becomes row `g / planes` of plane `g % planes`, so that consecutive groups — the most
 //!    alike — lie at the same row of successive planes.
-//! 3. **Columns from similar Y holes.** Within a row, cubes are ordered the same way by their Y
-//!    hole: the cube at column `c` of every row is then the `c`-th of similar distributions.
-//! 4. **Z lines from similar Z holes.** At every `(row, col)` the cubes of the successive planes
-//!    (which came from consecutive, alike groups) are ordered once more by their Z hole.
+//! 3. **Lay each row as the assembly does**, from the base up and from column 0: at each place the
+//!    row's next cube is the one whose three hole entries best meet the exits of the cubes already
+//!    laid before it (left in the row, below in the column, below in the stack — both coordinates,
+//!    where the packing puts them) and whose sizes keep the row, the column and the stack closest
+//!    to the nominal pitch.
+//! 4. **Repair.** Every place with a junction whose margin is below the target (100 µm) swaps its
+//!    cube for the best of the cubes of nearly the same size (within 8 µm on each axis, so the
+//!    packing hardly moves), placed or spare, when that lowers the penalty of both places' junctions.
+//!    A few passes, the packing recomputed between them.
 //!
-//! The categories (1–48) are the coarse form of step 2–4; the planner uses the measured values
-//! themselves, which the categories' 500 µm groups would blur.
+//! Memory: the inventory and a few words per place.
 
 use super::inventory::{InventoryCube, Unplaced};
-use super::{Axis, FibreModel, LineCheck, LineCube};
+use super::{Axis, FibreModel, LineCheck, LineCube, Term, Walls};
 use crate::classify::Verdict;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use std::collections::HashMap;
 
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum PlanError {
     #[error("plane {0:?}: give COLSxROWS, e.g. 192x182")]
     Shape(String),
-    #[error("{available} placeable cubes: {planes} plane(s) of {cols}x{rows} need {needed}")]
+    #[error("{available} usable cubes: {planes} plane(s) of {cols}x{rows} need {needed}")]
     TooFew { available: usize, planes: usize, cols: usize, rows: usize, needed: usize },
+}
+
+/// Which cubes a plan may use.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
+pub enum Use {
+    /// Acceptable cubes only (the prototype's screening, §3.8).
+    #[default]
+    Acceptable,
+    /// What the station's arm keeps: cubes with a category (§6.1).
+    Eligible,
+    /// Every cube with six measured faces, defective ones included.
+    All,
+}
+
+impl Use {
+    pub const ALL: [Use; 3] = [Use::Acceptable, Use::Eligible, Use::All];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Use::Acceptable => "acceptable",
+            Use::Eligible => "eligible",
+            Use::All => "all",
+        }
+    }
+
+    pub fn admits(self, c: &InventoryCube) -> bool {
+        match self {
+            Use::Acceptable => c.verdict == Verdict::Acceptable,
+            Use::Eligible => c.eligible(),
+            Use::All => true,
+        }
+    }
+
+    fn refusal(self) -> &'static str {
+        match self {
+            Use::Acceptable => "not acceptable (--use acceptable)",
+            Use::Eligible => "not kept by the arm: no category (--use eligible)",
+            Use::All => "",
+        }
+    }
+}
+
+impl std::fmt::Display for Use {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.pad(self.as_str())
+    }
+}
+
+impl std::str::FromStr for Use {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Use::ALL
+            .into_iter()
+            .find(|k| k.as_str() == s)
+            .ok_or_else(|| format!("unknown use '{s}': acceptable, eligible or all"))
+    }
 }
 
 /// The size of a plane in cubes.
@@ -70,11 +129,17 @@ pub struct Plan {
 
 impl Plan {
     pub fn at(&self, plane: usize, row: usize, col: usize) -> u32 {
-        self.grid[(plane * self.shape.rows + row) * self.shape.cols + col]
+        self.grid[self.index(plane, row, col)]
     }
 
-    fn index(&self, plane: usize, row: usize, col: usize) -> usize {
+    pub fn index(&self, plane: usize, row: usize, col: usize) -> usize {
         (plane * self.shape.rows + row) * self.shape.cols + col
+    }
+
+    /// `(plane, row, col)` of a position index.
+    pub fn position(&self, index: usize) -> (usize, usize, usize) {
+        let PlaneShape { cols, rows } = self.shape;
+        (index / (rows * cols), (index / cols) % rows, index % cols)
     }
 
     /// Number of X, Y and Z lines (Z lines form only where planes are stacked: two or more).
@@ -94,13 +159,44 @@ pub struct FibreLine {
     pub check: LineCheck,
 }
 
+/// The nominal hole ends across each detector axis's fibre (X `(y, z)`, Y `(x, z)`, Z `(x, y)`).
+fn nominal_holes(model: &FibreModel) -> [[f32; 2]; 3] {
+    [0u8, 1, 2]
+        .map(|a| crate::cube_frame::nominal_hole(a, model.cube_nominal_mm, model.hole_offset_mm).map(|v| v as f32))
+}
+
+/// The box's wall hole of the line along `axis` (0 = X, 1 = Y, 2 = Z) through position
+/// `(k, r, c)`, across the fibre: the nominal grid of the box.
+fn wall_hole(nominal: &[[f32; 2]; 3], l0: f32, axis: usize, (k, r, c): (usize, usize, usize)) -> [f32; 2] {
+    let n = nominal[axis];
+    match axis {
+        0 => [r as f32 * l0 + n[0], k as f32 * l0 + n[1]],
+        1 => [c as f32 * l0 + n[0], k as f32 * l0 + n[1]],
+        _ => [c as f32 * l0 + n[0], r as f32 * l0 + n[1]],
+    }
+}
+
 /// The largest offset of any hole end from nominal, mm: the chooser's measure of a cube.
-fn worst_offset_mm(c: &InventoryCube, nominal_mm: f32) -> f32 {
+fn worst_offset_mm(c: &InventoryCube, nominal: &[[f32; 2]; 3]) -> f32 {
     c.holes
         .iter()
-        .flat_map(|h| h.entry_mm.into_iter().chain(h.exit_mm))
-        .map(|v| (v - nominal_mm).abs())
+        .zip(nominal)
+        .flat_map(|(h, n)| (0..2).flat_map(move |k| [(h.entry_mm[k] - n[k]).abs(), (h.exit_mm[k] - n[k]).abs()]))
         .fold(0.0, f32::max)
+}
+
+/// The cubes a rule admits, and why the others are refused.
+pub fn usable(inv: &[InventoryCube], rule: Use) -> (Vec<u32>, Vec<Unplaced>) {
+    let mut ok = Vec::new();
+    let mut refused = Vec::new();
+    for (i, c) in inv.iter().enumerate() {
+        if rule.admits(c) {
+            ok.push(i as u32);
+        } else {
+            refused.push(Unplaced { id: c.id.clone(), reason: rule.refusal().to_string() });
+        }
+    }
+    (ok, refused)
 }
 
 /// How many planes an inventory fills: `requested`, or as many whole planes as it has cubes for.
@@ -117,24 +213,6 @@ pub fn planes_for(available: usize, shape: PlaneShape, requested: Option<usize>)
         });
     }
     Ok(planes)
-}
-
-/// Step 1: the cubes the planes take, best first, and those they leave.
-fn choose(inv: &[InventoryCube], needed: usize, nominal_mm: f32) -> (Vec<u32>, Vec<Unplaced>) {
-    let mut order: Vec<(bool, f32, u32)> = inv
-        .iter()
-        .enumerate()
-        .map(|(i, c)| (c.verdict != Verdict::Acceptable, worst_offset_mm(c, nominal_mm), i as u32))
-        .collect();
-    order.sort_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2)));
-    let left = order[needed.min(order.len())..]
-        .iter()
-        .map(|&(_, _, i)| Unplaced {
-            id: inv[i as usize].id.clone(),
-            reason: format!("not needed: the planes hold {needed} cubes"),
-        })
-        .collect();
-    (order.into_iter().take(needed).map(|t| t.2).collect(), left)
 }
 
 /// Orders cubes along a serpentine through the hole's mean `(a, b)`: `strips` strips in `a`,
@@ -156,42 +234,589 @@ fn serpentine(ids: &mut [u32], inv: &[InventoryCube], axis: Axis, strips: usize)
     }
 }
 
-/// Plans `planes` planes of `shape` from the inventory (see the module's method).
-pub fn plan(inv: &[InventoryCube], shape: PlaneShape, planes: usize, nominal_mm: f64) -> Result<Plan, PlanError> {
-    let needed = planes * shape.cols * shape.rows;
-    if inv.len() < needed {
-        return Err(PlanError::TooFew { available: inv.len(), planes, cols: shape.cols, rows: shape.rows, needed });
+/// The margin the repair aims at, mm.
+const TARGET_MARGIN_MM: f64 = 0.100;
+
+/// The planner's penalty for a junction: the step's square, and steeply more past the allowance
+/// less the target margin.
+fn penalty((step, allowed): (f64, f64)) -> f64 {
+    let over = (step - (allowed - TARGET_MARGIN_MM)).max(0.0);
+    step * step + 50.0 * over * over
+}
+
+/// Where everything of a plan lies: each position's lowest corner under the model's terms.
+pub struct Layout<'a> {
+    pub plan: &'a Plan,
+    inv: &'a [InventoryCube],
+    model: &'a FibreModel,
+    nominal: [[f32; 2]; 3],
+    l0: f32,
+    /// Lowest corner `(x, y, z)` per position.
+    pub corner_mm: Vec<[f32; 3]>,
+}
+
+impl<'a> Layout<'a> {
+    /// The packing of a plan: each corner the sum of the sizes before it (see the model).
+    pub fn new(plan: &'a Plan, inv: &'a [InventoryCube], model: &'a FibreModel) -> Self {
+        let mut l = Layout {
+            plan,
+            inv,
+            model,
+            nominal: nominal_holes(model),
+            l0: model.cube_nominal_mm as f32,
+            corner_mm: Vec::new(),
+        };
+        l.corner_mm = l.pack(&plan.grid);
+        l
     }
-    let (mut chosen, left_out) = choose(inv, needed, nominal_mm as f32);
-    // Step 2: rows. Strips so that a strip holds about as many rows as there are strips.
-    let groups = planes * shape.rows;
-    serpentine(&mut chosen, inv, Axis::X, (groups as f64).sqrt().ceil() as usize);
-    let mut grid = vec![0u32; needed];
-    for (g, row_cubes) in chosen.chunks_mut(shape.cols).enumerate() {
-        // Step 3: columns.
-        serpentine(row_cubes, inv, Axis::Y, ((shape.cols as f64).sqrt() / 2.0).ceil() as usize);
-        let (plane, row) = (g % planes, g / planes);
-        for (col, &id) in row_cubes.iter().enumerate() {
-            grid[(plane * shape.rows + row) * shape.cols + col] = id;
+
+    fn pack(&self, grid: &[u32]) -> Vec<[f32; 3]> {
+        let PlaneShape { cols, rows } = self.plan.shape;
+        let planes = self.plan.planes;
+        let (size, height) = (self.model.with(Term::Size), self.model.with(Term::Height));
+        let mut corner = vec![[0.0f32; 3]; grid.len()];
+        if grid.len() < planes * rows * cols {
+            return corner;
         }
-    }
-    let mut plan = Plan { shape, planes, grid, left_out };
-    // Step 4: Z lines.
-    if planes > 1 {
-        let mut stack = Vec::with_capacity(planes);
-        for row in 0..shape.rows {
-            for col in 0..shape.cols {
-                stack.clear();
-                stack.extend((0..planes).map(|k| plan.at(k, row, col)));
-                serpentine(&mut stack, inv, Axis::Z, 1);
-                for (k, &id) in stack.iter().enumerate() {
-                    let i = plan.index(k, row, col);
-                    plan.grid[i] = id;
+        let mut stack = vec![0.0f32; rows * cols];
+        for k in 0..planes {
+            let mut column = vec![0.0f32; cols];
+            for r in 0..rows {
+                let mut x = 0.0f32;
+                for c in 0..cols {
+                    let i = (k * rows + r) * cols + c;
+                    let s = self.inv[grid[i] as usize].size_mm;
+                    corner[i] = [
+                        if size { x } else { c as f32 * self.l0 },
+                        if size { column[c] } else { r as f32 * self.l0 },
+                        if height { stack[r * cols + c] } else { k as f32 * self.l0 },
+                    ];
+                    x += s[0];
+                    column[c] += s[1];
+                    stack[r * cols + c] += s[2];
                 }
             }
         }
+        corner
     }
+
+    /// The cube `cube` at position `p` as the fibre along `axis` meets it.
+    fn line_cube(&self, cube: u32, p: usize, axis: Axis) -> LineCube {
+        let c = self.corner_mm[p];
+        let place_mm = match axis {
+            Axis::X => [c[1], c[2]],
+            Axis::Y => [c[0], c[2]],
+            Axis::Z => [c[0], c[1]],
+        };
+        LineCube { hole: *self.inv[cube as usize].hole(axis), place_mm }
+    }
+
+    /// The box's wall holes of the line along `axis` through position `(k, r, c)`.
+    fn walls(&self, axis: Axis, k: usize, r: usize, c: usize) -> Walls {
+        let at = wall_hole(&self.nominal, self.l0, axis.index(), (k, r, c));
+        Walls { entry_mm: at, exit_mm: at }
+    }
+
+    /// The positions before and after `p` along `axis`, if any.
+    fn neighbours(&self, p: usize, axis: Axis) -> (Option<usize>, Option<usize>) {
+        let PlaneShape { cols, rows } = self.plan.shape;
+        let (k, r, c) = self.plan.position(p);
+        let (at, len, stride) = match axis {
+            Axis::X => (c, cols, 1),
+            Axis::Y => (r, rows, cols),
+            Axis::Z => (k, self.plan.planes, rows * cols),
+        };
+        (if at > 0 { Some(p - stride) } else { None }, if at + 1 < len { Some(p + stride) } else { None })
+    }
+
+    /// Visits the junctions of position `p` holding `cube` — with the cubes `grid` puts before
+    /// it along each axis, and after it unless `laid_only` (while laying, nothing after is laid
+    /// yet), and the box's walls at a line's ends — as `(step, allowed)` in mm. Z junctions only
+    /// where planes are stacked.
+    fn junctions(&self, grid: &[u32], p: usize, cube: u32, laid_only: bool, mut visit: impl FnMut((f64, f64))) {
+        let (k, r, c) = self.plan.position(p);
+        let wall_d = self.model.hole_nominal_d_mm as f32;
+        let ends = self.model.with(Term::Ends);
+        for axis in Axis::ALL {
+            if axis == Axis::Z && self.plan.planes < 2 {
+                continue;
+            }
+            let me = self.line_cube(cube, p, axis);
+            let (entry, exit) = self.model.ends(&me);
+            let d = me.hole.d_mm;
+            let (before, after) = self.neighbours(p, axis);
+            let walls = self.walls(axis, k, r, c);
+            let other = |q: usize| {
+                (self.model.ends(&self.line_cube(grid[q], q, axis)), self.inv[grid[q] as usize].hole(axis).d_mm)
+            };
+            match before {
+                Some(b) => {
+                    let ((_, their_exit), their_d) = other(b);
+                    visit(self.model.step(their_exit, their_d, entry, d));
+                }
+                None if ends => visit(self.model.step(walls.entry_mm, wall_d, entry, d)),
+                None => {}
+            }
+            match after {
+                Some(_) if laid_only => {}
+                Some(a) => {
+                    let ((their_entry, _), their_d) = other(a);
+                    visit(self.model.step(exit, d, their_entry, their_d));
+                }
+                None if ends => visit(self.model.step(exit, d, walls.exit_mm, wall_d)),
+                None => {}
+            }
+        }
+    }
+
+    /// The planner's penalty of the junctions of position `p` holding `cube`.
+    fn place_penalty(&self, grid: &[u32], p: usize, cube: u32) -> f64 {
+        let mut total = 0.0;
+        self.junctions(grid, p, cube, false, |j| total += penalty(j));
+        total
+    }
+
+    /// The smallest margin of the junctions of `p` holding `cube`, mm.
+    fn place_margin(&self, grid: &[u32], p: usize, cube: u32) -> f64 {
+        let mut worst = f64::INFINITY;
+        self.junctions(grid, p, cube, false, |(step, allowed)| worst = worst.min(allowed - step));
+        worst
+    }
+
+    /// Whether two positions share a junction.
+    fn adjacent(&self, p: usize, q: usize) -> bool {
+        Axis::ALL.iter().any(|&a| {
+            let (b, n) = self.neighbours(p, a);
+            b == Some(q) || n == Some(q)
+        })
+    }
+
+    /// Every fibre line, checked: X lines (plane, row), then Y lines (plane, col), then Z lines
+    /// (row, col) when there are two planes or more.
+    pub fn check(&self) -> Vec<FibreLine> {
+        let plan = self.plan;
+        let PlaneShape { cols, rows } = plan.shape;
+        let size = |p: usize, axis: Axis| self.inv[plan.grid[p] as usize].size_mm[axis.index()] as f64;
+        let box_len = |n: usize| n as f64 * self.model.cube_nominal_mm + self.model.box_clearance_mm;
+        let mut out = Vec::with_capacity(plan.line_count());
+        let mut buf: Vec<LineCube> = Vec::with_capacity(cols.max(rows).max(plan.planes));
+        let mut line = |axis: Axis, ps: &mut dyn Iterator<Item = usize>, (k, r, c): (usize, usize, usize)| {
+            buf.clear();
+            let mut length = 0.0;
+            for p in ps {
+                buf.push(self.line_cube(plan.grid[p], p, axis));
+                length += size(p, axis);
+            }
+            let too_long = length - box_len(buf.len());
+            let check = self.model.check_line(&buf, Some(self.walls(axis, k, r, c)), too_long);
+            let (plane, row, col) = match axis {
+                Axis::X => (Some(k), Some(r), None),
+                Axis::Y => (Some(k), None, Some(c)),
+                Axis::Z => (None, Some(r), Some(c)),
+            };
+            FibreLine { axis, plane, row, col, check }
+        };
+        for k in 0..plan.planes {
+            for r in 0..rows {
+                out.push(line(Axis::X, &mut (0..cols).map(|c| plan.index(k, r, c)), (k, r, 0)));
+            }
+        }
+        for k in 0..plan.planes {
+            for c in 0..cols {
+                out.push(line(Axis::Y, &mut (0..rows).map(|r| plan.index(k, r, c)), (k, 0, c)));
+            }
+        }
+        if plan.planes > 1 {
+            for r in 0..rows {
+                for c in 0..cols {
+                    out.push(line(Axis::Z, &mut (0..plan.planes).map(|k| plan.index(k, r, c)), (0, r, c)));
+                }
+            }
+        }
+        out
+    }
+}
+
+/// Plans `planes` planes of `shape` from the cubes of the inventory that `rule` admits (see the
+/// module's method).
+pub fn plan(
+    inv: &[InventoryCube],
+    shape: PlaneShape,
+    planes: usize,
+    model: &FibreModel,
+    rule: Use,
+) -> Result<Plan, PlanError> {
+    let needed = planes * shape.cols * shape.rows;
+    let (admitted, mut left_out) = usable(inv, rule);
+    if admitted.len() < needed {
+        return Err(PlanError::TooFew {
+            available: admitted.len(),
+            planes,
+            cols: shape.cols,
+            rows: shape.rows,
+            needed,
+        });
+    }
+    // Step 1: the best cubes; the rest are spares.
+    let nominal = nominal_holes(model);
+    let mut order: Vec<(f32, u32)> =
+        admitted.iter().map(|&i| (worst_offset_mm(&inv[i as usize], &nominal), i)).collect();
+    order.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    let mut chosen: Vec<u32> = order.iter().take(needed).map(|t| t.1).collect();
+    let mut spares: Vec<u32> = order.iter().skip(needed).map(|t| t.1).collect();
+    drop(order);
+    // Step 2: rows. Strips so that a strip holds about as many rows as there are strips.
+    let groups = planes * shape.rows;
+    serpentine(&mut chosen, inv, Axis::X, (groups as f64).sqrt().ceil() as usize);
+    let mut plan = Plan { shape, planes, grid: vec![u32::MAX; needed], left_out: Vec::new() };
+    balance_rows(&mut chosen, inv, shape.cols);
+    // Step 3: lay the rows, base first, each plane's row `r` after the row below it and after the
+    // same row of the plane below.
+    lay(&mut plan, &chosen, inv, model);
+    drop(chosen);
+    // Step 4: repair.
+    repair(&mut plan, &mut spares, inv, model);
+    left_out.extend(spares.iter().map(|&i| Unplaced {
+        id: inv[i as usize].id.clone(),
+        reason: format!("not needed: the planes hold {needed} cubes"),
+    }));
+    plan.left_out = left_out;
     Ok(plan)
+}
+
+/// Step 2's rows made equally long: from the first group on, each group exchanges cubes with the
+/// next (the most alike in X hole) until its length along X is the mean of all groups', so every
+/// row is within a few µm of the mean and the mean within `√n × 23 µm / rows` of nominal.
+fn balance_rows(chosen: &mut [u32], inv: &[InventoryCube], cols: usize) {
+    let sx = |i: u32| inv[i as usize].size_mm[0] as f64;
+    let groups = chosen.len() / cols;
+    if groups < 2 {
+        return;
+    }
+    let mean = chosen.iter().map(|&i| sx(i)).sum::<f64>() / groups as f64;
+    for g in 0..groups - 1 {
+        let (this, rest) = chosen[g * cols..].split_at_mut(cols);
+        let next = &mut rest[..cols];
+        for _ in 0..BALANCE_EXCHANGES {
+            let excess = this.iter().map(|&i| sx(i)).sum::<f64>() - mean;
+            if excess.abs() < BALANCE_TOLERANCE_MM {
+                break;
+            }
+            // The exchange whose difference in length is closest to the excess.
+            next.sort_by(|&a, &b| sx(a).total_cmp(&sx(b)).then(a.cmp(&b)));
+            let mut best: Option<(f64, usize, usize)> = None;
+            for (n, &i) in this.iter().enumerate() {
+                let want = sx(i) - excess;
+                let at = next.partition_point(|&j| sx(j) < want);
+                for m in [at.saturating_sub(1), at.min(cols - 1)] {
+                    let left = (excess - (sx(i) - sx(next[m]))).abs();
+                    if best.is_none_or(|b| left < b.0) {
+                        best = Some((left, n, m));
+                    }
+                }
+            }
+            match best {
+                Some((left, n, m)) if left < excess.abs() => std::mem::swap(&mut this[n], &mut next[m]),
+                _ => break,
+            }
+        }
+    }
+}
+
+const BALANCE_EXCHANGES: usize = 64;
+const BALANCE_TOLERANCE_MM: f64 = 0.002;
+
+/// An order of values that starts and ends near zero and steps little: down through every other
+/// value below zero to the lowest, back up through the rest, then the same above zero. Used to
+/// order rows by their length's deviation from nominal, so that neighbouring rows (and the first
+/// and last rows, which meet the box's walls) are alike.
+fn zigzag(deviation: &[f64]) -> Vec<usize> {
+    let mut sorted: Vec<usize> = (0..deviation.len()).collect();
+    sorted.sort_by(|&a, &b| deviation[a].total_cmp(&deviation[b]).then(a.cmp(&b)));
+    let m = sorted.partition_point(|&i| deviation[i] < 0.0);
+    let (low, high) = sorted.split_at(m);
+    let mut out = Vec::with_capacity(sorted.len());
+    // Below zero, from the value nearest zero down and back.
+    let down: Vec<usize> = low.iter().rev().copied().collect();
+    out.extend(down.iter().step_by(2));
+    out.extend(down.iter().skip(1).step_by(2).rev());
+    // Above zero, up and back.
+    out.extend(high.iter().skip(1).step_by(2));
+    out.extend(high.iter().step_by(2).rev());
+    out
+}
+
+/// Weights of the laying's pull towards the nominal packing: the row's running length towards its
+/// share of the row's total, each column's and stack's height towards the nominal (per mm²,
+/// against the junctions' mm² of step).
+const PULL_ROW: f64 = 30.0;
+const PULL_COLUMN: f64 = 30.0;
+const PULL_STACK: f64 = 30.0;
+
+/// Step 3 of the method: each row's cubes laid one place at a time.
+fn lay(plan: &mut Plan, chosen: &[u32], inv: &[InventoryCube], model: &FibreModel) {
+    let PlaneShape { cols, rows } = plan.shape;
+    let planes = plan.planes;
+    let l0 = model.cube_nominal_mm as f32;
+    let (size, height, wander, ends) =
+        (model.with(Term::Size), model.with(Term::Height), model.with(Term::Wander), model.with(Term::Ends));
+    let (pull_row, pull_column, pull_stack) = (PULL_ROW, PULL_COLUMN, PULL_STACK);
+    // Rows by length: the groups in zigzag order of their total length, `planes` at a time.
+    let groups: Vec<&[u32]> = chosen.chunks(cols).collect();
+    let total = |g: &[u32]| g.iter().map(|&i| inv[i as usize].size_mm[0] as f64).sum::<f64>();
+    let deviation: Vec<f64> = groups.iter().map(|g| total(g) - cols as f64 * l0 as f64).collect();
+    let order = zigzag(&deviation);
+
+    let mut grid = std::mem::take(&mut plan.grid);
+    let mut corner = vec![[0.0f32; 3]; grid.len()];
+    let mut column = vec![0.0f32; planes * cols];
+    let mut stack = vec![0.0f32; rows * cols];
+    let nominal = nominal_holes(model);
+    let wall_d = model.hole_nominal_d_mm as f32;
+    let ends_of = |h: &super::Hole| {
+        if wander {
+            (h.entry_mm, h.exit_mm)
+        } else {
+            let m = [(h.entry_mm[0] + h.exit_mm[0]) / 2.0, (h.entry_mm[1] + h.exit_mm[1]) / 2.0];
+            (m, m)
+        }
+    };
+    let across = |c: [f32; 3], axis: usize| match axis {
+        0 => [c[1], c[2]],
+        1 => [c[0], c[2]],
+        _ => [c[0], c[1]],
+    };
+    let add = |a: [f32; 2], b: [f32; 2]| [a[0] + b[0], a[1] + b[1]];
+    for r in 0..rows {
+        for k in 0..planes {
+            let g = order[r * planes + k];
+            let mut left: Vec<u32> = groups[g].to_vec();
+            let row_total = (deviation[g] + cols as f64 * l0 as f64) as f32;
+            let mut x = 0.0f32;
+            for c in 0..cols {
+                let p = (k * rows + r) * cols + c;
+                let here = [
+                    if size { x } else { c as f32 * l0 },
+                    if size { column[k * cols + c] } else { r as f32 * l0 },
+                    if height { stack[r * cols + c] } else { k as f32 * l0 },
+                ];
+                corner[p] = here;
+                // What each fibre comes from at this place, and the far wall if the line ends here.
+                let wall = |axis: usize| (wall_hole(&nominal, l0, axis, (k, r, c)), wall_d);
+                let previous = [
+                    if c > 0 { Some(p - 1) } else { None },
+                    if r > 0 { Some(p - cols) } else { None },
+                    if k > 0 { Some(p - rows * cols) } else { None },
+                ];
+                let mut from: [Option<([f32; 2], f32)>; 3] = [None; 3];
+                let mut to: [Option<([f32; 2], f32)>; 3] = [None; 3];
+                let last = [c + 1 == cols, r + 1 == rows, k + 1 == planes];
+                for axis in 0..3 {
+                    if axis == 2 && planes < 2 {
+                        continue;
+                    }
+                    from[axis] = match previous[axis] {
+                        Some(q) => {
+                            let h = &inv[grid[q] as usize].holes[axis];
+                            Some((add(across(corner[q], axis), ends_of(h).1), h.d_mm))
+                        }
+                        None if ends => Some(wall(axis)),
+                        None => None,
+                    };
+                    if last[axis] && ends {
+                        to[axis] = Some(wall(axis));
+                    }
+                }
+                let goal = [x_goal(c + 1, row_total, cols), (r + 1) as f32 * l0, (k + 1) as f32 * l0];
+                let mut best = (f64::INFINITY, 0usize);
+                for (n, &cube) in left.iter().enumerate() {
+                    let cube = &inv[cube as usize];
+                    let mut cost = 0.0;
+                    for axis in 0..3 {
+                        let h = &cube.holes[axis];
+                        let (entry, exit) = ends_of(h);
+                        let place = across(here, axis);
+                        if let Some((at, d)) = from[axis] {
+                            cost += penalty(model.step(at, d, add(place, entry), h.d_mm));
+                        }
+                        if let Some((at, d)) = to[axis] {
+                            cost += penalty(model.step(add(place, exit), h.d_mm, at, d));
+                        }
+                    }
+                    let s = cube.size_mm;
+                    let drift = |a: usize| ((here[a] + s[a] - goal[a]) as f64).powi(2);
+                    cost += pull_row * drift(0) + pull_column * drift(1) + pull_stack * drift(2);
+                    if cost < best.0 {
+                        best = (cost, n);
+                    }
+                }
+                let cube = left.swap_remove(best.1);
+                grid[p] = cube;
+                x += inv[cube as usize].size_mm[0];
+            }
+            // The row's exchanges: the greedy leaves the cubes nobody wanted to the last places.
+            let p0 = (k * rows + r) * cols;
+            let row_cost = |grid: &[u32], c: usize| -> f64 {
+                // Everything of place `c` that does not depend on its neighbours in the row.
+                let p = p0 + c;
+                let cube = &inv[grid[p] as usize];
+                let here = corner[p];
+                let mut cost = 0.0;
+                for axis in 0..3 {
+                    if axis == 2 && planes < 2 {
+                        continue;
+                    }
+                    let h = &cube.holes[axis];
+                    let (entry, exit) = ends_of(h);
+                    let place = across(here, axis);
+                    let wall_at = wall_hole(&nominal, l0, axis, (k, r, c));
+                    let (first, last) = match axis {
+                        0 => (c == 0, c + 1 == cols),
+                        1 => (r == 0, r + 1 == rows),
+                        _ => (k == 0, k + 1 == planes),
+                    };
+                    if axis > 0 && !first {
+                        let q = if axis == 1 { p - cols } else { p - rows * cols };
+                        let hq = &inv[grid[q] as usize].holes[axis];
+                        cost += penalty(model.step(
+                            add(across(corner[q], axis), ends_of(hq).1),
+                            hq.d_mm,
+                            add(place, entry),
+                            h.d_mm,
+                        ));
+                    }
+                    if first && ends {
+                        cost += penalty(model.step(wall_at, wall_d, add(place, entry), h.d_mm));
+                    }
+                    if last && ends {
+                        cost += penalty(model.step(add(place, exit), h.d_mm, wall_at, wall_d));
+                    }
+                }
+                let s = cube.size_mm;
+                let drift = |a: usize, goal: f32| ((here[a] + s[a] - goal) as f64).powi(2);
+                cost + pull_column * drift(1, (r + 1) as f32 * l0) + pull_stack * drift(2, (k + 1) as f32 * l0)
+            };
+            let x_junction = |grid: &[u32], c: usize| -> f64 {
+                // Between places c − 1 and c of the row.
+                let (a, b) = (&inv[grid[p0 + c - 1] as usize].holes[0], &inv[grid[p0 + c] as usize].holes[0]);
+                let from = add(across(corner[p0 + c - 1], 0), ends_of(a).1);
+                let to = add(across(corner[p0 + c], 0), ends_of(b).0);
+                penalty(model.step(from, a.d_mm, to, b.d_mm))
+            };
+            for _ in 0..EXCHANGE_SWEEPS {
+                let mut swapped = false;
+                for c1 in 0..cols {
+                    for c2 in c1 + 1..cols {
+                        let (i1, i2) = (grid[p0 + c1] as usize, grid[p0 + c2] as usize);
+                        if (inv[i1].size_mm[0] - inv[i2].size_mm[0]).abs() > EXCHANGE_SIZE_MM {
+                            continue;
+                        }
+                        let mut touched: Vec<usize> =
+                            [c1, c1 + 1, c2, c2 + 1].into_iter().filter(|&j| j > 0 && j < cols).collect();
+                        touched.dedup();
+                        let cost = |g: &[u32]| {
+                            row_cost(g, c1) + row_cost(g, c2) + touched.iter().map(|&j| x_junction(g, j)).sum::<f64>()
+                        };
+                        let before = cost(&grid);
+                        grid.swap(p0 + c1, p0 + c2);
+                        if cost(&grid) < before - 1e-12 {
+                            swapped = true;
+                        } else {
+                            grid.swap(p0 + c1, p0 + c2);
+                        }
+                    }
+                }
+                if !swapped {
+                    break;
+                }
+            }
+            for c in 0..cols {
+                let s = inv[grid[p0 + c] as usize].size_mm;
+                column[k * cols + c] += s[1];
+                stack[r * cols + c] += s[2];
+            }
+        }
+    }
+    plan.grid = grid;
+}
+
+/// Sweeps of the row's exchanges, and how alike in length along the row two cubes must be to be
+/// exchanged (so that the places after them hardly move).
+const EXCHANGE_SWEEPS: usize = 2;
+const EXCHANGE_SIZE_MM: f32 = 0.005;
+
+/// Where a row's running length should be after `n` cubes: its share of the row's total.
+fn x_goal(n: usize, row_total: f32, cols: usize) -> f32 {
+    row_total * n as f32 / cols as f32
+}
+
+/// Step 4 of the method: swaps of nearly equal-sized cubes where a junction is thin or blocked.
+fn repair(plan: &mut Plan, spares: &mut [u32], inv: &[InventoryCube], model: &FibreModel) {
+    const CELL_MM: f32 = 0.008;
+    const PASSES: usize = 4;
+    const TRIES: usize = 256;
+    let cell = |cube: u32| {
+        let s = inv[cube as usize].size_mm;
+        s.map(|v| (v / CELL_MM).round() as i32)
+    };
+    // Slots of nearly equal size: a position (placed) or a spare (index into `spares`, high bit).
+    const SPARE: u32 = 1 << 31;
+    let mut cells: HashMap<[i32; 3], Vec<u32>> = HashMap::new();
+    for (p, &cube) in plan.grid.iter().enumerate() {
+        cells.entry(cell(cube)).or_default().push(p as u32);
+    }
+    for (n, &cube) in spares.iter().enumerate() {
+        cells.entry(cell(cube)).or_default().push(n as u32 | SPARE);
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(0x5EED);
+    for _ in 0..PASSES {
+        let layout = Layout::new(plan, inv, model);
+        let mut grid = plan.grid.clone();
+        let mut swaps = 0usize;
+        for p in 0..grid.len() {
+            if layout.place_margin(&grid, p, grid[p]) >= TARGET_MARGIN_MM {
+                continue;
+            }
+            let here = grid[p];
+            let Some(slots) = cells.get(&cell(here)) else { continue };
+            let before = layout.place_penalty(&grid, p, here);
+            let mut best: Option<(f64, u32)> = None;
+            let start = if slots.len() > TRIES { rand::Rng::random_range(&mut rng, 0..slots.len()) } else { 0 };
+            for t in 0..slots.len().min(TRIES) {
+                let slot = slots[(start + t) % slots.len()];
+                let delta = if slot & SPARE != 0 {
+                    let other = spares[(slot & !SPARE) as usize];
+                    layout.place_penalty(&grid, p, other) - before
+                } else {
+                    let q = slot as usize;
+                    if q == p || layout.adjacent(p, q) {
+                        continue;
+                    }
+                    let other = grid[q];
+                    layout.place_penalty(&grid, p, other) + layout.place_penalty(&grid, q, here)
+                        - before
+                        - layout.place_penalty(&grid, q, other)
+                };
+                if delta < -1e-12 && best.is_none_or(|b| delta < b.0) {
+                    best = Some((delta, slot));
+                }
+            }
+            if let Some((_, slot)) = best {
+                if slot & SPARE != 0 {
+                    let n = (slot & !SPARE) as usize;
+                    grid[p] = spares[n];
+                    spares[n] = here;
+                } else {
+                    grid.swap(p, slot as usize);
+                }
+                swaps += 1;
+            }
+        }
+        plan.grid = grid;
+        if swaps == 0 {
+            break;
+        }
+    }
 }
 
 /// The cubes a plan chose, placed at random (seeded): the comparison the plan must beat.
@@ -201,68 +826,9 @@ pub fn random_fill(plan: &Plan, seed: u64) -> Plan {
     Plan { grid, ..plan.clone() }
 }
 
-/// Every fibre line of a plan, checked: X lines (plane, row), then Y lines (plane, col), then Z
-/// lines (row, col) when there are two planes or more.
+/// Every fibre line of a plan, checked (see [`Layout::check`]).
 pub fn check(plan: &Plan, inv: &[InventoryCube], model: &FibreModel) -> Vec<FibreLine> {
-    let PlaneShape { cols, rows } = plan.shape;
-    let nominal = model.cube_nominal_mm as f32;
-    let cube = |k: usize, r: usize, c: usize| &inv[plan.at(k, r, c) as usize];
-    // Size deviation along a hole's transverse coordinate `t` of the neighbour a cube is pressed against.
-    let dev = |n: &InventoryCube, axis: Axis, t: usize| n.size_mm[axis.index()][t] - nominal;
-    let mut out = Vec::with_capacity(plan.line_count());
-    let mut buf: Vec<LineCube> = Vec::with_capacity(cols.max(rows).max(plan.planes));
-    for k in 0..plan.planes {
-        for r in 0..rows {
-            buf.clear();
-            buf.extend((0..cols).map(|c| LineCube {
-                hole: *cube(k, r, c).hole(Axis::X),
-                shift_mm: [if r > 0 { dev(cube(k, r - 1, c), Axis::X, 0) } else { 0.0 }, 0.0],
-            }));
-            out.push(FibreLine {
-                axis: Axis::X,
-                plane: Some(k),
-                row: Some(r),
-                col: None,
-                check: model.check_line(&buf),
-            });
-        }
-    }
-    for k in 0..plan.planes {
-        for c in 0..cols {
-            buf.clear();
-            buf.extend((0..rows).map(|r| LineCube {
-                hole: *cube(k, r, c).hole(Axis::Y),
-                shift_mm: [if c > 0 { dev(cube(k, r, c - 1), Axis::Y, 0) } else { 0.0 }, 0.0],
-            }));
-            out.push(FibreLine {
-                axis: Axis::Y,
-                plane: Some(k),
-                row: None,
-                col: Some(c),
-                check: model.check_line(&buf),
-            });
-        }
-    }
-    for r in (0..rows).filter(|_| plan.planes > 1) {
-        for c in 0..cols {
-            buf.clear();
-            buf.extend((0..plan.planes).map(|k| LineCube {
-                hole: *cube(k, r, c).hole(Axis::Z),
-                shift_mm: [
-                    if c > 0 { dev(cube(k, r, c - 1), Axis::Z, 0) } else { 0.0 },
-                    if r > 0 { dev(cube(k, r - 1, c), Axis::Z, 1) } else { 0.0 },
-                ],
-            }));
-            out.push(FibreLine {
-                axis: Axis::Z,
-                plane: None,
-                row: Some(r),
-                col: Some(c),
-                check: model.check_line(&buf),
-            });
-        }
-    }
-    out
+    Layout::new(plan, inv, model).check()
 }
 
 /// How many lines pass.
@@ -270,41 +836,69 @@ pub fn passing(lines: &[FibreLine]) -> usize {
     lines.iter().filter(|l| l.check.pass).count()
 }
 
+/// Lines passing and lines in all, per axis (X, Y, Z).
+pub fn passing_by_axis(lines: &[FibreLine]) -> [(usize, usize); 3] {
+    let mut out = [(0, 0); 3];
+    for l in lines {
+        let e = &mut out[l.axis.index()];
+        e.1 += 1;
+        if l.check.pass {
+            e.0 += 1;
+        }
+    }
+    out
+}
+
+/// The smallest margin of any line, µm.
+pub fn smallest_margin_um(lines: &[FibreLine]) -> f64 {
+    lines.iter().map(|l| l.check.margin_um).fold(f64::INFINITY, f64::min)
+}
+
 #[cfg(test)]
 mod tests {
     use super::super::inventory::Origin;
     use super::super::Hole;
     use super::*;
+    use crate::cube_frame::Rotation;
 
+    /// A cube of nominal size with its holes `d` mm off the nominal places, both ends.
     fn cube(i: usize, x: [f32; 2], y: [f32; 2], z: [f32; 2]) -> InventoryCube {
+        let n = nominal_holes(&FibreModel::default());
+        let h = |a: usize, d: [f32; 2]| Hole::straight(n[a][0] + d[0], n[a][1] + d[1], 1.5);
         InventoryCube {
             id: format!("c{i}"),
             verdict: Verdict::Acceptable,
-            category: None,
+            category: Some(1),
             origin: Origin::Batch,
-            z_face: 1,
-            x_face: 2,
-            holes: [Hole::straight(x[0], x[1], 1.5), Hole::straight(y[0], y[1], 1.5), Hole::straight(z[0], z[1], 1.5)],
-            size_mm: [[10.215; 2]; 3],
+            pose: Rotation::IDENTITY,
+            holes: [h(0, x), h(1, y), h(2, z)],
+            size_mm: [10.215; 3],
         }
     }
 
     #[test]
-    fn shapes_parse_as_cols_by_rows() {
+    fn shapes_and_rules_parse_from_their_names() {
         assert_eq!("192x182".parse::<PlaneShape>(), Ok(PlaneShape { cols: 192, rows: 182 }));
         assert!("192".parse::<PlaneShape>().is_err());
         assert!("0x5".parse::<PlaneShape>().is_err());
+        for u in Use::ALL {
+            assert_eq!(u.as_str().parse::<Use>(), Ok(u));
+        }
+        assert!("good".parse::<Use>().is_err());
     }
 
     #[test]
     fn perfect_cubes_pass_every_line_and_the_count_is_the_geometry() {
-        let inv: Vec<InventoryCube> = (0..2 * 3 * 4).map(|i| cube(i, [2.92; 2], [2.92; 2], [2.92; 2])).collect();
+        let inv: Vec<InventoryCube> = (0..2 * 3 * 4).map(|i| cube(i, [0.0; 2], [0.0; 2], [0.0; 2])).collect();
         let shape = PlaneShape { cols: 4, rows: 3 };
-        let p = plan(&inv, shape, 2, 10.215).expect("plan");
-        let lines = check(&p, &inv, &FibreModel::default());
+        let model = FibreModel::default();
+        let p = plan(&inv, shape, 2, &model, Use::Acceptable).expect("plan");
+        let lines = check(&p, &inv, &model);
         // 2 planes × 3 rows of X lines, 2 × 4 columns of Y lines, 3 × 4 Z lines.
         assert_eq!(lines.len(), 6 + 8 + 12);
         assert_eq!(passing(&lines), lines.len());
+        // Nominal cubes meet the box's wall holes exactly: the whole 0.5 mm allowance is left.
+        assert!((smallest_margin_um(&lines) - 500.0).abs() < 0.01, "{}", smallest_margin_um(&lines));
         let mut seen = p.grid.clone();
         seen.sort();
         assert_eq!(seen, (0..24).collect::<Vec<u32>>(), "every cube once");
@@ -312,43 +906,83 @@ mod tests {
 
     #[test]
     fn two_families_of_holes_are_kept_apart_where_random_fill_mixes_them() {
-        // Half the cubes have their X hole 0.6 mm high: one such step in a row blocks the X fibre.
+        // Half the cubes have their X hole 0.3 mm high, half 0.3 mm low: neighbours of different
+        // families are 0.6 mm apart, which blocks the X fibre. Without the box's walls (which sit
+        // at nominal, 0.3 mm from either family) a row of one family passes.
         let inv: Vec<InventoryCube> = (0..64)
             .map(|i| {
-                let a = if i % 2 == 0 { 2.92 } else { 3.52 };
-                cube(i, [a, 2.92], [2.92; 2], [2.92; 2])
+                let a = if i % 2 == 0 { 0.3 } else { -0.3 };
+                cube(i, [a, 0.0], [0.0; 2], [0.0; 2])
             })
             .collect();
         let shape = PlaneShape { cols: 8, rows: 8 };
-        let p = plan(&inv, shape, 1, 10.215).expect("plan");
-        let lines = check(&p, &inv, &FibreModel::default());
+        let model = FibreModel { without: vec![Term::Ends], ..FibreModel::default() };
+        let p = plan(&inv, shape, 1, &model, Use::All).expect("plan");
+        let lines = check(&p, &inv, &model);
         assert_eq!(passing(&lines), lines.len(), "rows of one family each");
         let r = random_fill(&p, 3);
         let (mut a, mut b) = (r.grid.clone(), p.grid.clone());
         a.sort_unstable();
         b.sort_unstable();
         assert_eq!(a, b, "the plan's cubes, placed elsewhere");
-        let x_failing =
-            check(&r, &inv, &FibreModel::default()).iter().filter(|l| l.axis == Axis::X && !l.check.pass).count();
+        let x_failing = check(&r, &inv, &model).iter().filter(|l| l.axis == Axis::X && !l.check.pass).count();
         assert!(x_failing >= 6, "random fill mixes the families in most rows: {x_failing} of 8 fail");
     }
 
     #[test]
     fn too_small_an_inventory_is_refused_with_the_numbers() {
-        let inv: Vec<InventoryCube> = (0..5).map(|i| cube(i, [2.92; 2], [2.92; 2], [2.92; 2])).collect();
-        let e = planes_for(inv.len(), PlaneShape { cols: 3, rows: 2 }, None).unwrap_err();
-        assert_eq!(e.to_string(), "5 placeable cubes: 1 plane(s) of 3x2 need 6");
+        let e = planes_for(5, PlaneShape { cols: 3, rows: 2 }, None).unwrap_err();
+        assert_eq!(e.to_string(), "5 usable cubes: 1 plane(s) of 3x2 need 6");
+        let mut inv: Vec<InventoryCube> = (0..6).map(|i| cube(i, [0.0; 2], [0.0; 2], [0.0; 2])).collect();
+        inv[2].verdict = Verdict::Reinspect;
+        let e = plan(&inv, PlaneShape { cols: 3, rows: 2 }, 1, &FibreModel::default(), Use::Acceptable).unwrap_err();
+        assert_eq!(e.to_string(), "5 usable cubes: 1 plane(s) of 3x2 need 6");
+        assert!(plan(&inv, PlaneShape { cols: 3, rows: 2 }, 1, &FibreModel::default(), Use::All).is_ok());
     }
 
     #[test]
-    fn a_pressed_neighbour_shifts_the_next_row() {
-        // A cube 0.6 mm oversize in row 0 pushes the cube above it by 0.6 mm: the X line of row 1
-        // steps there, the X line of row 0 does not.
-        let mut inv: Vec<InventoryCube> = (0..4).map(|i| cube(i, [2.92; 2], [2.92; 2], [2.92; 2])).collect();
-        inv[1].size_mm[0][0] = 10.815;
-        let p = Plan { shape: PlaneShape { cols: 2, rows: 2 }, planes: 1, grid: vec![0, 1, 2, 3], left_out: vec![] };
-        let lines = check(&p, &inv, &FibreModel::default());
-        let x: Vec<bool> = lines.iter().filter(|l| l.axis == Axis::X).map(|l| l.check.pass).collect();
-        assert_eq!(x, vec![true, false]);
+    fn sizes_build_up_along_a_column_and_shift_the_rows_above() {
+        // Hand-worked: column 1 of a 2 × 3 plane holds two cubes 0.3 mm tall over nominal, so the
+        // cube of row 2 in column 1 sits 0.6 mm higher than its neighbour in column 0: the X line of
+        // row 2 steps 0.6 mm there; row 1's steps 0.3 mm and passes; row 0 sits on the frame.
+        let mut inv: Vec<InventoryCube> = (0..6).map(|i| cube(i, [0.0; 2], [0.0; 2], [0.0; 2])).collect();
+        inv[1].size_mm[1] += 0.3;
+        inv[3].size_mm[1] += 0.3;
+        let p = Plan { shape: PlaneShape { cols: 2, rows: 3 }, planes: 1, grid: (0..6).collect(), left_out: vec![] };
+        let model = FibreModel { without: vec![Term::Ends], ..FibreModel::default() };
+        let lines = check(&p, &inv, &model);
+        let x: Vec<(bool, i64)> = lines
+            .iter()
+            .filter(|l| l.axis == Axis::X)
+            .map(|l| (l.check.pass, l.check.worst_um.round() as i64))
+            .collect();
+        assert_eq!(x, vec![(true, 0), (true, 300), (false, 600)]);
+        // Without the build-up every cube sits at the nominal pitch: all pass.
+        let flat = FibreModel { without: vec![Term::Ends, Term::Size], ..FibreModel::default() };
+        assert_eq!(passing(&check(&p, &inv, &flat)), 5);
+        // The taller column is 0.6 mm over its nominal length: inside the 1 mm box clearance.
+        assert!(lines.iter().all(|l| l.check.too_long_um == 0.0));
+        inv[5].size_mm[1] += 0.5;
+        let lines = check(&p, &inv, &model);
+        let y1 = lines.iter().find(|l| l.axis == Axis::Y && l.col == Some(1)).unwrap();
+        assert!((y1.check.too_long_um - 100.0).abs() < 0.5, "{:?}", y1.check);
+        assert!(!y1.check.pass);
+    }
+
+    #[test]
+    fn the_planner_mends_what_a_random_fill_breaks() {
+        // 4 × 4 × 3 cubes with holes spread ±0.3 mm: the plan passes every line, a random fill
+        // of the same cubes does not.
+        let mut inv = Vec::new();
+        for i in 0..48 {
+            let t = |k: usize| ((i * 7 + k * 13) % 11) as f32 / 10.0 * 0.6 - 0.3;
+            inv.push(cube(i, [t(0), t(1)], [t(2), t(3)], [t(4), t(5)]));
+        }
+        let model = FibreModel { without: vec![Term::Ends], ..FibreModel::default() };
+        let shape = PlaneShape { cols: 4, rows: 4 };
+        let p = plan(&inv, shape, 3, &model, Use::All).unwrap();
+        let lines = check(&p, &inv, &model);
+        let random = check(&random_fill(&p, 1), &inv, &model);
+        assert!(passing(&lines) > passing(&random), "{} vs {}", passing(&lines), passing(&random));
     }
 }

@@ -2,34 +2,76 @@
 
 use super::*;
 
+/// The fibre model's options, shared by `mc` and `plan`.
+#[derive(Debug, clap::Args)]
+pub struct ModelArgs {
+    /// Hole diameter minus fibre diameter (the paper's 1.5 mm holes and 1.0 mm fibres: 0.5).
+    #[arg(long, default_value_t = 0.5, value_name = "MM")]
+    allowance_mm: f64,
+    /// How much longer than n nominal cubes the mechanical box is along each line.
+    #[arg(long, default_value_t = 1.0, value_name = "MM")]
+    box_clearance_mm: f64,
+    /// Leave a part of the model out to see what it contributes (size, height, wander, ends, box;
+    /// tails for the simulated population). Repeatable.
+    #[arg(long, value_name = "TERM")]
+    without: Vec<crate::assembly::Term>,
+}
+
+impl ModelArgs {
+    fn model(&self) -> anyhow::Result<crate::assembly::FibreModel> {
+        if !(0.0..1.5).contains(&self.allowance_mm) {
+            anyhow::bail!("--allowance-mm {}: give 0 to 1.5 mm (the hole's diameter)", self.allowance_mm);
+        }
+        if !self.box_clearance_mm.is_finite() || self.box_clearance_mm < 0.0 {
+            anyhow::bail!("--box-clearance-mm {}: give 0 or more", self.box_clearance_mm);
+        }
+        Ok(crate::assembly::FibreModel {
+            allowance_mm: self.allowance_mm,
+            box_clearance_mm: self.box_clearance_mm,
+            without: self.without.clone(),
+            ..Default::default()
+        })
+    }
+}
+
 #[derive(Debug, Subcommand)]
 pub enum AssemblyCommand {
-    /// Fibre lines threaded through cubes drawn from the simulated population and screened by a
-    /// strategy; prints `strategy S: F of N fibre lines pass (P %), cubes used U %`.
+    /// Planes of cubes drawn from the simulated population, classified by the station's rules,
+    /// kept and laid by a strategy, every X, Y and Z fibre line threaded; prints `strategy S: F of
+    /// N fibre lines pass (X a/b, Y c/d, Z e/f), smallest margin M um, cubes used U %`.
     Mc {
-        /// none, prototype (acceptable cubes only) or categories (a line from one category of the criteria: 48 with the paper's cuts).
+        /// none (every cube with six measured faces, at random), prototype (acceptable cubes, at
+        /// random) or categories (what the arm keeps, rows by category).
         #[arg(long, default_value = "none")]
         strategy: crate::assembly::mc::Strategy,
-        /// Cubes in a fibre line (192 along the detector's longest axis).
-        #[arg(long, default_value_t = 192)]
-        fibre_cubes: usize,
-        #[arg(long, default_value_t = 1000)]
-        lines: usize,
+        /// Lay the strategy's cubes with the planner instead.
+        #[arg(long)]
+        planner: bool,
+        /// Plane size in cubes, COLSxROWS.
+        #[arg(long, value_name = "COLSxROWS", default_value = "192x182")]
+        plane: crate::assembly::plan::PlaneShape,
+        #[arg(long, default_value_t = 4)]
+        planes: usize,
         #[arg(long, default_value_t = 1)]
         seed: u64,
-        /// Instead: every strategy at several line lengths, as a table and an SVG chart of the pass
-        /// fraction against line length.
+        #[command(flatten)]
+        model: ModelArgs,
+        /// The population's tail: standard deviation of the wide component of the hole positions.
+        #[arg(long, value_name = "MM")]
+        tail_sd_mm: Option<f64>,
+        /// The population's tail: the share of hole coordinates drawn from it.
+        #[arg(long, value_name = "FRACTION")]
+        tail_fraction: Option<f64>,
+        /// Instead: every strategy, without and with the planner, at several allowances, as a
+        /// table and a chart of the lines passing against the allowance.
         #[arg(long, value_name = "FILE.svg")]
         plot: Option<PathBuf>,
-        /// Line lengths of the chart.
-        #[arg(long, value_delimiter = ',', default_value = "12,24,48,96,144,192")]
-        lengths: Vec<usize>,
-        /// Leave a part of the model out (size, tails, wander) to see what it contributes. Repeatable.
-        #[arg(long)]
-        without: Vec<crate::assembly::mc::Without>,
+        /// The allowances of the chart, mm.
+        #[arg(long, value_delimiter = ',', default_value = "0.30,0.35,0.40,0.45,0.50")]
+        allowances: Vec<f64>,
     },
-    /// Place the measured, non-defective cubes of an inventory into planes so that their fibre
-    /// lines pass; writes placement.csv, fibres.csv, unplaced.csv, a picking list and a map per plane.
+    /// Place the measured cubes of an inventory into planes so that their fibre lines pass;
+    /// writes placement.csv, fibres.csv, unplaced.csv, a picking list and a map per plane.
     Plan {
         /// A batch results folder (faces.csv + cubes.csv), a station database, or the central
         /// database's postgres:// URL.
@@ -38,9 +80,13 @@ pub enum AssemblyCommand {
         /// Plane size in cubes, COLSxROWS (the detector: 192x182).
         #[arg(long, value_name = "COLSxROWS")]
         plane: crate::assembly::plan::PlaneShape,
-        /// Number of planes (default: as many whole planes as the inventory fills).
+        /// Number of planes (default: as many whole planes as the usable cubes fill).
         #[arg(long)]
         planes: Option<usize>,
+        /// Which cubes: acceptable, eligible (what the arm keeps) or all (every cube with six
+        /// measured faces, defective ones included).
+        #[arg(long = "use", default_value = "acceptable", value_name = "RULE")]
+        rule: crate::assembly::plan::Use,
         #[arg(long)]
         out: PathBuf,
         /// Password file for a postgres:// inventory (host:port:database:user:password lines).
@@ -49,6 +95,8 @@ pub enum AssemblyCommand {
         /// Criteria the Z hole is chosen with (the nominal hole position).
         #[arg(long)]
         criteria: Option<PathBuf>,
+        #[command(flatten)]
+        model: ModelArgs,
         /// Seed of the random fill the plan is compared with.
         #[arg(long, default_value_t = 1)]
         seed: u64,
@@ -56,24 +104,59 @@ pub enum AssemblyCommand {
 }
 
 pub(super) fn run_assembly(cmd: AssemblyCommand) -> anyhow::Result<ExitCode> {
-    use crate::assembly::{inventory, mc, output, plan, FibreModel};
-    let model = FibreModel::default();
+    use crate::assembly::{inventory, mc, output, plan, Term};
     match cmd {
-        AssemblyCommand::Mc { strategy, fibre_cubes, lines, seed, plot, lengths, without } => {
+        AssemblyCommand::Mc {
+            strategy,
+            planner,
+            plane,
+            planes,
+            seed,
+            model,
+            tail_sd_mm,
+            tail_fraction,
+            plot,
+            allowances,
+        } => {
+            let model = model.model()?;
             let criteria = Criteria::default();
-            let pop = crate::sim::config::PopulationConfig::paper_with_tails();
-            if lines == 0 || fibre_cubes < 2 {
-                anyhow::bail!("--lines must be at least 1 and --fibre-cubes at least 2");
-            }
-            if let Some(path) = plot {
-                if lengths.iter().any(|&l| l < 2) {
-                    anyhow::bail!("--lengths: every line needs at least 2 cubes");
+            let mut pop = crate::sim::config::PopulationConfig::paper_with_tails();
+            if let Some(sd) = tail_sd_mm {
+                if !(sd.is_finite() && sd >= 0.0) {
+                    anyhow::bail!("--tail-sd-mm {sd}: give 0 or more");
                 }
-                let rows = mc::sweep(&lengths, lines, seed, &model, &criteria, &pop);
-                println!("cubes  {}", mc::Strategy::ALL.map(|s| format!("{s:>12}")).join(""));
-                for (len, reps) in &rows {
-                    let cells: Vec<String> = reps.iter().map(|r| format!("{:>10.1} %", r.pass_percent())).collect();
-                    println!("{len:>5}  {}", cells.join(" "));
+                pop.hole_wide_sd_mm = sd;
+            }
+            if let Some(f) = tail_fraction {
+                if !(0.0..=1.0).contains(&f) {
+                    anyhow::bail!("--tail-fraction {f}: give 0 to 1");
+                }
+                pop.hole_wide_fraction = f;
+            }
+            if planes == 0 {
+                anyhow::bail!("--planes must be at least 1");
+            }
+            let opts = mc::McOptions { strategy, planner, shape: plane, planes, seed };
+            if let Some(path) = plot {
+                if let Some(a) = allowances.iter().find(|a| !(0.0..1.5).contains(*a)) {
+                    anyhow::bail!("--allowances: {a} mm is not between 0 and 1.5 mm");
+                }
+                let rows = mc::sweep(&allowances, &opts, &model, &criteria, &pop)?;
+                if let Some((_, reps)) = rows.first() {
+                    let names: Vec<String> = reps
+                        .iter()
+                        .map(|r| {
+                            format!("{:>22}", format!("{}{}", r.strategy, if r.planner { "+planner" } else { "" }))
+                        })
+                        .collect();
+                    println!("allowance {}", names.join(""));
+                }
+                for (a, reps) in &rows {
+                    let cells: Vec<String> = reps
+                        .iter()
+                        .map(|r| format!("{:>20.1} %", 100.0 * r.passed() as f64 / r.lines().max(1) as f64))
+                        .collect();
+                    println!("{a:>9.2} {}", cells.join(""));
                 }
                 if let Some((_, reps)) = rows.last() {
                     for r in reps {
@@ -84,26 +167,40 @@ pub(super) fn run_assembly(cmd: AssemblyCommand) -> anyhow::Result<ExitCode> {
                 println!("chart: {}", path.display());
                 return Ok(ExitCode::SUCCESS);
             }
-            let report =
-                mc::run(&mc::McOptions { strategy, fibre_cubes, lines, seed, without }, &model, &criteria, &pop);
+            let report = mc::run(&opts, &model, &criteria, &pop)?;
             println!("{}", report.line());
+            let [a, r, d] = report.verdicts;
+            let n = report.drawn.max(1) as f64;
+            println!(
+                "drawn {}: acceptable {:.1} %, reinspect {:.1} %, defective {:.1} %, with a category {:.1} %",
+                report.drawn,
+                100.0 * a as f64 / n,
+                100.0 * r as f64 / n,
+                100.0 * d as f64 / n,
+                100.0 * report.with_category as f64 / n
+            );
             Ok(ExitCode::SUCCESS)
         }
-        AssemblyCommand::Plan { inventory: source, plane, planes, out, passfile, criteria, seed } => {
+        AssemblyCommand::Plan { inventory: source, plane, planes, rule, out, passfile, criteria, model, seed } => {
+            let model = model.model()?;
+            if model.without.contains(&Term::Tails) {
+                anyhow::bail!("--without tails: the tail is a part of the simulated population; assembly plan reads measured cubes");
+            }
             let criteria = load_or_default(criteria.as_deref(), "config/criteria.toml", Criteria::load)?;
             let src = inventory::Source::parse(&source)?;
             let inv = inventory::load(&src, passfile.as_deref(), &criteria)?;
-            let k = plan::planes_for(inv.cubes.len(), plane, planes)?;
-            let p = plan::plan(&inv.cubes, plane, k, model.cube_nominal_mm)?;
+            let usable = inv.cubes.iter().filter(|c| rule.admits(c)).count();
+            let k = plan::planes_for(usable, plane, planes)?;
+            let p = plan::plan(&inv.cubes, plane, k, &model, rule)?;
             let lines = plan::check(&p, &inv.cubes, &model);
             let random = plan::random_fill(&p, seed);
             let random_lines = plan::check(&random, &inv.cubes, &model);
             output::write_plan(&out, &p, &inv.cubes, &lines, &inv.unplaced)?;
-            print!("{}", output::summary(&p, &lines, &random_lines));
+            print!("{}", output::summary(&p, &lines, &random, &random_lines));
             let refused = inv.unplaced.len();
             if refused + p.left_out.len() > 0 {
                 println!(
-                    "not placed: {refused} cubes the planner cannot use, {} not needed (reasons in {})",
+                    "not placed: {refused} cubes the planner cannot use, {} left out (reasons in {})",
                     p.left_out.len(),
                     out.join("unplaced.csv").display()
                 );

@@ -1,13 +1,9 @@
 //! Simulated cubes: the population of the paper and the layout of each face as a camera sees it.
 //!
-//! Cube frame: the cube spans `[0, Lx] × [0, Ly] × [0, Lz]` (mm). Three through-holes run along the
-//! axes; they sit near different edges so that they do not cross (Z hole at x ≈ 2.92, y ≈ 2.92; X hole
-//! at y ≈ Ly − 2.92, z ≈ 2.92; Y hole at x ≈ Lx − 2.92, z ≈ Lz − 2.92). Faces carry die labels:
-//! 1 and 6 are normal to Z, 2 and 5 to X, 3 and 4 to Y.
-//!
-//! Face frame: each face has its own `(u, v)` frame in mm, `u` along its first edge, `v` along the
-//! second, chosen so that the hole of that face sits nominally at `(2.92, 2.92)`, i.e. in the corner
-//! `u = 0, v = 0`. A face lies on the platform in one of four orientations `o`; the image shows the
+//! Cube frame and face frames: [`crate::cube_frame`] (the cube spans `[0, Lx] × [0, Ly] × [0, Lz]`;
+//! faces 1 and 6 are normal to Z, 2 and 5 to X, 3 and 4 to Y; each face has its own `(u, v)` frame
+//! in mm with the hole of that face nominally at `(2.92, 2.92)`, i.e. near the corner `u = 0, v = 0`).
+//! [`CubeSpec::face`] gives each face in that frame; a test checks it against the solid. A face lies on the platform in one of four orientations `o`; the image shows the
 //! face turned by `o × 90°` clockwise, so the hole lands in image corner `o`
 //! (0 top-left, 1 top-right, 2 bottom-right, 3 bottom-left).
 
@@ -265,6 +261,31 @@ mod tests {
                 // Distances to the nearer edges are invariant under turning.
                 let l0 = c.face(face);
                 assert!((l.x_hole_mm().min(l.y_hole_mm()) - l0.x_hole_mm().min(l0.y_hole_mm())).abs() < 1e-12);
+            }
+        }
+    }
+
+    #[test]
+    fn the_faces_are_those_of_the_solid_in_the_cube_frame() {
+        // Each face's hole, put into the cube frame through the face's frame, lies on one straight
+        // line with its pair's (a straight hole: no wander), and each face's sides are the solid's.
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let pop = PopulationConfig { hole_wander_sd_mm: 0.0, ..PopulationConfig::default() };
+        for i in 0..20 {
+            let c = CubeSpec::sample(i.to_string(), &pop, &DefectConfig::default(), &mut rng);
+            for low in 1..=3u8 {
+                let high = opposite_face(low);
+                let point = |label: u8| {
+                    let l = c.face(label);
+                    let f = crate::cube_frame::face_frame(label).unwrap();
+                    assert_eq!(f.size(c.lengths_mm), [l.size_x_mm, l.size_y_mm], "face {label}");
+                    f.point(l.hole_centre_mm, c.lengths_mm)
+                };
+                let (p, q) = (point(low), point(high));
+                let axis = face_axis(low);
+                for k in (0..3).filter(|&k| k != axis) {
+                    assert!((p[k] - q[k]).abs() < 1e-9, "cube {i} faces {low}/{high}: {p:?} {q:?}");
+                }
             }
         }
     }
