@@ -17,9 +17,9 @@
 //!    where the packing puts them) and whose sizes keep the row, the column and the stack closest
 //!    to the nominal pitch.
 //! 4. **Repair.** Every place with a junction whose margin is below the target (100 µm) swaps its
-//!    cube for the best of the cubes of nearly the same size (within 8 µm on each axis, so the
+//!    cube for the best of the cubes of nearly the same size (within 12 µm on each axis, so the
 //!    packing hardly moves), placed or spare, when that lowers the penalty of both places' junctions.
-//!    A few passes, the packing recomputed between them.
+//!    Up to twelve passes, the packing recomputed between them.
 //!
 //! Memory: the inventory and a few words per place.
 
@@ -241,7 +241,7 @@ const TARGET_MARGIN_MM: f64 = 0.100;
 /// less the target margin.
 fn penalty((step, allowed): (f64, f64)) -> f64 {
     let over = (step - (allowed - TARGET_MARGIN_MM)).max(0.0);
-    step * step + 50.0 * over * over
+    step * step + 500.0 * over * over
 }
 
 /// Where everything of a plan lies: each position's lowest corner under the model's terms.
@@ -752,9 +752,9 @@ fn x_goal(n: usize, row_total: f32, cols: usize) -> f32 {
 
 /// Step 4 of the method: swaps of nearly equal-sized cubes where a junction is thin or blocked.
 fn repair(plan: &mut Plan, spares: &mut [u32], inv: &[InventoryCube], model: &FibreModel) {
-    const CELL_MM: f32 = 0.008;
-    const PASSES: usize = 4;
-    const TRIES: usize = 256;
+    const CELL_MM: f32 = 0.012;
+    const PASSES: usize = 12;
+    const TRIES: usize = 1024;
     let cell = |cube: u32| {
         let s = inv[cube as usize].size_mm;
         s.map(|v| (v / CELL_MM).round() as i32)
