@@ -75,7 +75,7 @@ fn the_monte_carlo_reproduces_the_papers_statements_and_the_planner_earns_its_ke
 fn a_bad_strategy_or_shape_is_refused_with_exit_2() {
     let out = cubeqc().args(["assembly", "mc", "--strategy", "all"]).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("none, prototype or categories"));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("none, rods, prototype or categories"));
     let dir = tempfile::tempdir().unwrap();
     let out = cubeqc()
         .args(["assembly", "plan", "--plane", "10by10", "--inventory"])

@@ -143,16 +143,16 @@ fn three_stations_forward_through_an_outage_and_the_fleet_adds_up() {
     assert_eq!(text.lines().count(), 49, "{text}");
     let total: i64 = text.lines().skip(1).map(|l| l.split(',').nth(1).unwrap().parse::<i64>().unwrap()).sum();
     assert!(total > 30 && total <= 60, "{text}");
-    // The assembly planner reads the same record: the fleet's good cubes, named by station and box.
-    let good: i64 = dash
-        .query_one("SELECT count(*) FROM cubes WHERE state = 'sorted' AND verdict <> 'defective'", &[])
-        .unwrap()
-        .get(0);
-    assert!(good >= 36, "{good} good cubes in the fleet");
+    // The assembly planner reads the same record: the fleet's sorted cubes (every verdict, with
+    // `--use all`), named by station and box.
+    let sorted: i64 = dash.query_one("SELECT count(*) FROM cubes WHERE state = 'sorted'", &[]).unwrap().get(0);
+    assert!(sorted >= 36, "{sorted} sorted cubes in the fleet");
     let plan = dir.path().join("plan");
     let (code, out, err) = output(
         cubeqc()
-            .args(["assembly", "plan", "--plane", "6x6", "--inventory", &pg.url("dash", "dash-pw", "cubeqc"), "--out"])
+            .args(["assembly", "plan", "--plane", "6x6", "--use", "all", "--inventory"])
+            .arg(pg.url("dash", "dash-pw", "cubeqc"))
+            .arg("--out")
             .arg(&plan),
     );
     assert_eq!(code, Some(0), "{out}{err}");

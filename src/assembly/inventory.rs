@@ -264,12 +264,16 @@ pub fn load(source: &Source, passfile: Option<&Path>, criteria: &Criteria) -> Re
             let central = crate::fleet::Central::parse(url, passfile)?;
             let mut inv = Inventory::default();
             let mut names: HashMap<String, std::sync::Arc<str>> = HashMap::new();
-            for (station, label, verdict, category, destination, faces) in crate::fleet::inventory_faces(&central)? {
-                let name = names.entry(station.clone()).or_insert_with(|| station.as_str().into()).clone();
-                let origin = Origin::Station { station: Some(name), destination };
-                let id = format!("{station}/{label}");
-                inv.push(InventoryCube::from_faces(&id, verdict, category, origin, &faces, criteria), &id);
-            }
+            // A cube at a time, as the server's rows stream in.
+            crate::fleet::for_each_inventory_cube(
+                &central,
+                |(station, label, verdict, category, destination, faces)| {
+                    let name = names.entry(station.clone()).or_insert_with(|| station.as_str().into()).clone();
+                    let origin = Origin::Station { station: Some(name), destination };
+                    let id = format!("{station}/{label}");
+                    inv.push(InventoryCube::from_faces(&id, verdict, category, origin, &faces, criteria), &id);
+                },
+            )?;
             Ok(inv)
         }
     }
@@ -288,71 +292,81 @@ fn csv_rows<T: serde::de::DeserializeOwned>(
 }
 
 /// A batch results folder: verdict and category from `cubes.csv`, faces from `faces.csv`. Both are
-/// read a row at a time: a cube's inventory entry is built as soon as its last face row is read
-/// (a first pass counts each cube's rows, so rows of one cube need not be together), and only the
-/// entries are kept — about 300 bytes a cube instead of the rows' several kilobytes.
+/// read a row at a time: a first pass counts each cube's face rows (so the rows of one cube need
+/// not be together), and a cube's entry is built as soon as its last face row is read — so the
+/// inventory is in the order the cubes' last rows come. What is kept per cube is its entry and one
+/// map entry from its id to a few bytes of state.
 pub fn load_batch(dir: &Path, criteria: &Criteria) -> Result<Inventory, InventoryError> {
+    /// What the loader knows of a cube while reading (its faces wait in `open` while its rows come).
+    struct Slot {
+        listed: Option<(Verdict, Option<u8>)>,
+        rows_left: u32,
+    }
     let cubes_path = dir.join("cubes.csv");
     let faces_path = dir.join("faces.csv");
-    let mut order: Vec<String> = Vec::new();
-    let mut wanted: HashMap<String, (Verdict, Option<u8>)> = HashMap::new();
+    let mut slots: HashMap<String, Slot> = HashMap::new();
+    let mut listed = 0usize;
     for c in csv_rows::<BatchCubeRow>(&cubes_path)? {
         let c = c?;
         let verdict: Verdict = c.verdict.parse().map_err(|_| InventoryError::Format {
             path: cubes_path.display().to_string(),
             message: format!("cube {}: unknown verdict '{}'", c.cube_id, c.verdict),
         })?;
-        wanted.insert(c.cube_id.clone(), (verdict, c.category));
-        order.push(c.cube_id);
+        slots.insert(c.cube_id, Slot { listed: Some((verdict, c.category)), rows_left: 0 });
+        listed += 1;
     }
     #[derive(serde::Deserialize)]
     struct Id {
         cube_id: String,
     }
-    let mut rows_left: HashMap<String, usize> = HashMap::new();
-    let mut faces_order: Vec<String> = Vec::new();
     for r in csv_rows::<Id>(&faces_path)? {
         let id = r?.cube_id;
-        match rows_left.get_mut(&id) {
-            Some(n) => *n += 1,
+        match slots.get_mut(&id) {
+            Some(slot) => slot.rows_left += 1,
             None => {
-                faces_order.push(id.clone());
-                rows_left.insert(id, 1);
+                slots.insert(id, Slot { listed: None, rows_left: 1 });
             }
         }
     }
+    let mut inv = Inventory { cubes: Vec::with_capacity(listed), unplaced: Vec::new() };
     let mut open: HashMap<String, Vec<FaceRecord>> = HashMap::new();
-    let mut built: HashMap<String, Result<InventoryCube, String>> = HashMap::new();
     for r in csv_rows::<FaceRow>(&faces_path)? {
         let r = r?;
-        let records = open.entry(r.cube_id.clone()).or_default();
-        if r.status != "missing" {
-            records.push(r.to_record());
+        let Some(slot) = slots.get_mut(&r.cube_id) else { continue };
+        if slot.rows_left == u32::MAX {
+            continue;
         }
-        let left = rows_left.get_mut(&r.cube_id).map(|n| {
-            *n = n.saturating_sub(1);
-            *n
-        });
-        if left == Some(0) {
-            let faces = open.remove(&r.cube_id).unwrap_or_default();
-            if let Some(&(verdict, category)) = wanted.get(&r.cube_id) {
-                let cube = InventoryCube::from_faces(&r.cube_id, verdict, category, Origin::Batch, &faces, criteria);
-                built.insert(r.cube_id.clone(), cube);
+        slot.rows_left = slot.rows_left.saturating_sub(1);
+        let done = slot.rows_left == 0;
+        let mut faces = if done { open.remove(&r.cube_id).unwrap_or_default() } else { Vec::new() };
+        if r.status != "missing" {
+            let record = r.to_record();
+            if done {
+                faces.push(record);
+            } else {
+                open.entry(r.cube_id.clone()).or_default().push(record);
             }
         }
+        if done {
+            match slot.listed {
+                Some((verdict, category)) => {
+                    let cube =
+                        InventoryCube::from_faces(&r.cube_id, verdict, category, Origin::Batch, &faces, criteria);
+                    inv.push(cube, &r.cube_id);
+                }
+                None => inv
+                    .unplaced
+                    .push(Unplaced { id: r.cube_id.clone(), reason: "in faces.csv but not in cubes.csv".into() }),
+            }
+            // Done: a second row set of the same id is not read again.
+            slot.listed = None;
+            slot.rows_left = u32::MAX;
+        }
     }
-    let mut inv = Inventory::default();
-    for id in order {
-        let Some(&(verdict, category)) = wanted.get(&id) else { continue };
-        // A cube without face rows (or listed twice in cubes.csv) is refused by `from_faces`.
-        let cube = built
-            .remove(&id)
-            .unwrap_or_else(|| InventoryCube::from_faces(&id, verdict, category, Origin::Batch, &[], criteria));
-        inv.push(cube, &id);
-    }
-    for id in faces_order {
-        if !wanted.contains_key(&id) {
-            inv.unplaced.push(Unplaced { id, reason: "in faces.csv but not in cubes.csv".into() });
+    // Cubes listed without any face row.
+    for (id, slot) in slots {
+        if let (Some((verdict, category)), 0) = (slot.listed, slot.rows_left) {
+            inv.push(InventoryCube::from_faces(&id, verdict, category, Origin::Batch, &[], criteria), &id);
         }
     }
     Ok(inv)
@@ -516,10 +530,10 @@ mod tests {
         .unwrap();
         let inv = load_batch(dir.path(), &Criteria::default()).unwrap();
         let ids: Vec<&str> = inv.cubes.iter().map(|c| c.id.as_str()).collect();
-        assert_eq!(ids, ["b", "a"], "in cubes.csv's order");
-        assert_eq!(inv.cubes[0].category, Some(5));
+        assert_eq!(ids, ["a", "b"], "in the order each cube's last face row comes");
+        assert_eq!(inv.cubes[1].category, Some(5));
         assert!(inv.cubes.iter().all(|c| (c.hole(Axis::X).d_mm - 1.5).abs() < 1e-6));
         let unplaced: Vec<(&str, &str)> = inv.unplaced.iter().map(|u| (u.id.as_str(), u.reason.as_str())).collect();
-        assert_eq!(unplaced, [("d", "not all six faces measured"), ("c", "in faces.csv but not in cubes.csv")]);
+        assert_eq!(unplaced, [("c", "in faces.csv but not in cubes.csv"), ("d", "not all six faces measured")]);
     }
 }

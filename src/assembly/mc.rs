@@ -8,7 +8,7 @@
 //! `acceptable`, `eligible` and `all`. It then lays them as a builder without the planner would:
 //! at random (`none`, `prototype`) or row by row in category order (`categories`, the paper's
 //! "cubes with similarly displaced holes in the same direction are grouped together in a row",
-//! §6.1). With `--planner` the planner lays the same cubes instead. Cubes are "measured" at their
+//! §5.1). With `--planner` the planner lays the same cubes instead. Cubes are "measured" at their
 //! true values: the Monte Carlo asks what screening and laying do, not how well the station
 //! measures (that is the station's own tests).
 //!
@@ -34,25 +34,32 @@ pub enum Strategy {
     None,
     /// The prototype's cuts (§3.8): only acceptable cubes.
     Prototype,
-    /// What the arm keeps, a row from one category where it can (48 in the paper, §6.1).
+    /// What the arm keeps, a row from one category where it can (48 in the paper, §5.1).
     Categories,
+    /// SuperFGD's screening with steel rods (§1): the 5 % of the cubes with the largest hole
+    /// offset removed, the rest at random.
+    Rods,
 }
 
 impl Strategy {
-    pub const ALL: [Strategy; 3] = [Strategy::None, Strategy::Prototype, Strategy::Categories];
+    pub const ALL: [Strategy; 4] = [Strategy::None, Strategy::Rods, Strategy::Prototype, Strategy::Categories];
+
+    /// The share of the cubes SuperFGD's rods removed (§1: "approximately 5 %").
+    pub const RODS_REMOVED: f64 = 0.05;
 
     pub fn as_str(self) -> &'static str {
         match self {
             Strategy::None => "none",
             Strategy::Prototype => "prototype",
             Strategy::Categories => "categories",
+            Strategy::Rods => "rods",
         }
     }
 
     /// The planner's rule for the same cubes.
     pub fn rule(self) -> Use {
         match self {
-            Strategy::None => Use::All,
+            Strategy::None | Strategy::Rods => Use::All,
             Strategy::Prototype => Use::Acceptable,
             Strategy::Categories => Use::Eligible,
         }
@@ -71,7 +78,7 @@ impl std::str::FromStr for Strategy {
         Strategy::ALL
             .into_iter()
             .find(|k| k.as_str() == s)
-            .ok_or_else(|| format!("unknown strategy '{s}': none, prototype or categories"))
+            .ok_or_else(|| format!("unknown strategy '{s}': none, rods, prototype or categories"))
     }
 }
 
@@ -277,7 +284,7 @@ fn laid_without_planner(
             }
             Plan { grid: out, ..plan }
         }
-        Strategy::None | Strategy::Prototype => plan::random_fill(&plan, seed),
+        Strategy::None | Strategy::Rods | Strategy::Prototype => plan::random_fill(&plan, seed),
     }
 }
 
@@ -291,7 +298,23 @@ pub fn run(
     let pop = population_without(&model.without, pop);
     let needed = opts.planes.max(1) * opts.shape.cols * opts.shape.rows;
     let rule = opts.strategy.rule();
-    let (inv, drawn, verdicts, with_category) = drawn_inventory(needed, opts.seed, &pop, criteria, rule);
+    let (inv, drawn, verdicts, with_category) = if opts.strategy == Strategy::Rods {
+        // Draw enough that the rods leave the planes' cubes; remove the worst.
+        let n = (needed as f64 / (1.0 - Strategy::RODS_REMOVED)).ceil() as usize;
+        let (mut inv, drawn, verdicts, with_category) = drawn_inventory(n, opts.seed, &pop, criteria, rule);
+        let offset: Vec<f32> = inv.iter().map(|c| plan::worst_offset_mm(c, model)).collect();
+        let mut order: Vec<usize> = (0..inv.len()).collect();
+        order.sort_by(|&a, &b| offset[a].total_cmp(&offset[b]).then(a.cmp(&b)));
+        let keep: std::collections::HashSet<usize> = order.into_iter().take(needed).collect();
+        let mut i = 0;
+        inv.retain(|_| {
+            i += 1;
+            keep.contains(&(i - 1))
+        });
+        (inv, drawn, verdicts, with_category)
+    } else {
+        drawn_inventory(needed, opts.seed, &pop, criteria, rule)
+    };
     let p = if opts.planner {
         plan::plan(&inv, opts.shape, opts.planes.max(1), model, rule)?
     } else {
@@ -333,8 +356,9 @@ pub fn sweep(
         .collect()
 }
 
-/// The chart of a [`sweep`]: lines passing (%, all three axes) against the allowance, one line a
-/// strategy with and without the planner, as SVG or PNG by the path's extension.
+/// The chart of a [`sweep`]: X lines passing (%: 192 cubes with the detector's planes, the
+/// longest) against the allowance, one line a strategy with and without the planner, as SVG or PNG
+/// by the path's extension.
 pub fn sweep_chart(rows: &[(f64, Vec<McReport>)], path: &std::path::Path) -> Result<(), crate::plot::PlotError> {
     let n = rows.first().map(|r| r.1.len()).unwrap_or(0);
     let series: Vec<crate::plot::Series> = (0..n)
@@ -344,16 +368,14 @@ pub fn sweep_chart(rows: &[(f64, Vec<McReport>)], path: &std::path::Path) -> Res
                 name: format!("{}{}", first.strategy, if first.planner { " + planner" } else { "" }),
                 points: rows
                     .iter()
-                    .filter_map(|(a, reps)| {
-                        reps.get(k).map(|r| (*a, 100.0 * r.passed() as f64 / r.lines().max(1) as f64))
-                    })
+                    .filter_map(|(a, reps)| reps.get(k).map(|r| (*a, r.axis_percent(super::Axis::X))))
                     .collect(),
             }
         })
         .collect();
     crate::plot::lines(
-        "Fibre lines that pass (X, Y and Z), by screening and laying",
-        ("allowance: hole minus fibre diameter [mm]", "lines passing [%]"),
+        "X fibre lines that pass, by screening and laying",
+        ("allowance: hole minus fibre diameter [mm]", "X lines passing [%]"),
         Some((0.0, 102.0)),
         &series,
         path,

@@ -17,7 +17,7 @@
 //! assembly frame, and the planes are stacked on one another in the mechanical box, each cube on
 //! the cube below it. So a cube's lowest corner is the sum of the sizes of the cubes between it and
 //! the frame: along X the cubes before it in its row, along Y those before it in its column, along
-//! Z those below it in its stack. The fishing lines the paper threads through each plane (§2) go
+//! Z those below it in its stack. The fishing lines the paper threads through each plane (§1) go
 //! through the holes where the packing puts them; they hold the cubes, they cannot move a packed
 //! cube. (The small overlaps this allows between diagonal neighbours, tens of µm, are ignored.)
 //!
@@ -49,6 +49,21 @@
 //!
 //! Parameters ([`FibreModel`]): hole 1.5 mm and fibre 1.0 mm (Kuraray Y11, §1), nominal cube size
 //! 10.215 mm and hole position 2.92 mm (the simulated population's, [`crate::sim::config`]).
+//!
+//! # The population ([`crate::sim::config::PopulationConfig::paper_with_tails`])
+//!
+//! Each parameter from a figure of the paper, each other figure a check (README, "From inventory
+//! to detector", has the measured checks and the sensitivity to the tail):
+//!
+//! - sizes: sd 23 µm (§1, "the standard deviations in cube size and hole position were about 23 µm
+//!   and 80 µm");
+//! - hole positions: two drilling machines 80 µm apart, each with sd 34 µm (§4.2, the double peak of
+//!   the hole-position histograms), and a tail — 14 % of the coordinates from a component of sd
+//!   170 µm — which brings the overall sd to the 80 µm of §1 and is set from the prototype's
+//!   rejection of about 20 % of the cubes (§5.1);
+//! - checks: the categories' 3.1 % rejection (§5.2), "more than half of the fiber holes would become
+//!   unusable" without screening (§1), and SuperFGD's "removal of approximately 5 %" after which
+//!   every fibre went in (§1) — which this tail does not meet: it needs a tail of 100 µm or less.
 
 pub mod inventory;
 pub mod mc;

@@ -18,22 +18,19 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> OutputError + '_ {
     move |source| OutputError::Io { path: path.display().to_string(), source }
 }
 
-/// Writes `text` through a temporary file and a rename.
-fn write_text(path: &Path, text: &str) -> Result<(), OutputError> {
-    crate::config::write_atomic(path, text.as_bytes()).map_err(io(path))
-}
-
-/// A CSV field: quoted when it holds a separator, a quote or a line break.
-/// A CSV file's text from its header and rows, quoted by the `csv` crate (a cube id or folder name
-/// with commas, quotes, line breaks or non-ASCII letters comes back as it was).
-fn csv_text(header: &[&str], rows: impl IntoIterator<Item = Vec<String>>) -> String {
-    let mut w = csv::Writer::from_writer(Vec::new());
-    // Writing into memory cannot fail; a row of another length than the header is a bug here.
-    let _ = w.write_record(header);
-    for r in rows {
-        let _ = w.write_record(&r);
-    }
-    String::from_utf8(w.into_inner().unwrap_or_default()).unwrap_or_default()
+/// Writes a CSV file from its header and rows, a row at a time, through a temporary file and a
+/// rename; quoted by the `csv` crate (a cube id or folder name with commas, quotes, line breaks or
+/// non-ASCII letters comes back as it was).
+fn write_csv(path: &Path, header: &[&str], rows: impl IntoIterator<Item = Vec<String>>) -> Result<(), OutputError> {
+    crate::config::write_atomic_with(path, |f| {
+        let mut w = csv::Writer::from_writer(f);
+        w.write_record(header)?;
+        for r in rows {
+            w.write_record(&r)?;
+        }
+        w.flush()
+    })
+    .map_err(io(path))
 }
 
 fn opt(v: Option<usize>) -> String {
@@ -53,7 +50,9 @@ pub fn write_plan(
     let (cols, rows) = (plan.shape.cols, plan.shape.rows);
 
     let cells = |k: usize| (0..rows).flat_map(move |r| (0..cols).map(move |c| (k, r, c)));
-    let placement = csv_text(
+    let p = dir.join("placement.csv");
+    write_csv(
+        &p,
         &["cube_id", "plane", "row", "col", "z_face", "x_face", "y_face", "verdict", "category", "from"],
         (0..plan.planes).flat_map(cells).map(|(k, r, c)| {
             let cube = &inv[plan.at(k, r, c) as usize];
@@ -70,41 +69,43 @@ pub fn write_plan(
                 cube.origin.text(),
             ]
         }),
-    );
-    let p = dir.join("placement.csv");
-    write_text(&p, &placement)?;
+    )?;
     written.push(p);
 
-    let mut fibres = String::from("line,axis,plane,row,col,pass,worst_um,margin_um,blocked_at,too_long_um\n");
-    for (i, l) in lines.iter().enumerate() {
-        fibres += &format!(
-            "{i},{},{},{},{},{},{:.1},{:.1},{},{:.1}\n",
-            l.axis,
-            opt(l.plane),
-            opt(l.row),
-            opt(l.col),
-            l.check.pass,
-            l.check.worst_um,
-            l.check.margin_um,
-            opt(l.check.blocked_at),
-            l.check.too_long_um
-        );
-    }
     let p = dir.join("fibres.csv");
-    write_text(&p, &fibres)?;
+    write_csv(
+        &p,
+        &["line", "axis", "plane", "row", "col", "pass", "worst_um", "margin_um", "blocked_at", "too_long_um"],
+        lines.iter().enumerate().map(|(i, l)| {
+            vec![
+                i.to_string(),
+                l.axis.to_string(),
+                opt(l.plane),
+                opt(l.row),
+                opt(l.col),
+                l.check.pass.to_string(),
+                format!("{:.1}", l.check.worst_um),
+                format!("{:.1}", l.check.margin_um),
+                opt(l.check.blocked_at),
+                format!("{:.1}", l.check.too_long_um),
+            ]
+        }),
+    )?;
     written.push(p);
 
-    let unplaced = csv_text(
+    let p = dir.join("unplaced.csv");
+    write_csv(
+        &p,
         &["cube_id", "reason"],
         refused.iter().chain(&plan.left_out).map(|u| vec![u.id.clone(), u.reason.clone()]),
-    );
-    let p = dir.join("unplaced.csv");
-    write_text(&p, &unplaced)?;
+    )?;
     written.push(p);
 
     for k in 0..plan.planes {
         // Laying order: row by row from the base, each row from column 0.
-        let pick = csv_text(
+        let p = dir.join(format!("picking_plane_{k:02}.csv"));
+        write_csv(
+            &p,
             &["order", "row", "col", "cube_id", "from", "z_face", "x_face", "y_face"],
             cells(k).map(|(k, r, c)| {
                 let cube = &inv[plan.at(k, r, c) as usize];
@@ -119,9 +120,7 @@ pub fn write_plan(
                     cube.entry_face(Axis::Y).to_string(),
                 ]
             }),
-        );
-        let p = dir.join(format!("picking_plane_{k:02}.csv"));
-        write_text(&p, &pick)?;
+        )?;
         written.push(p);
         let p = dir.join(format!("plane_{k:02}.png"));
         write_map(&p, plan, k, lines)?;

@@ -45,7 +45,7 @@ pub enum Use {
     /// Acceptable cubes only (the prototype's screening, §3.8).
     #[default]
     Acceptable,
-    /// What the station's arm keeps: cubes with a category (§6.1).
+    /// What the station's arm keeps: cubes with a category (§5.1).
     Eligible,
     /// Every cube with six measured faces, defective ones included.
     All,
@@ -176,8 +176,13 @@ fn wall_hole(nominal: &[[f32; 2]; 3], l0: f32, axis: usize, (k, r, c): (usize, u
     }
 }
 
-/// The largest offset of any hole end from nominal, mm: the chooser's measure of a cube.
-fn worst_offset_mm(c: &InventoryCube, nominal: &[[f32; 2]; 3]) -> f32 {
+/// The largest offset of any hole end from nominal, mm.
+pub fn worst_offset_mm(c: &InventoryCube, model: &FibreModel) -> f32 {
+    offset_from(c, &nominal_holes(model))
+}
+
+/// The largest offset of any hole end from `nominal`, mm: the chooser's measure of a cube.
+fn offset_from(c: &InventoryCube, nominal: &[[f32; 2]; 3]) -> f32 {
     c.holes
         .iter()
         .zip(nominal)
@@ -459,8 +464,7 @@ pub fn plan(
     }
     // Step 1: the best cubes; the rest are spares.
     let nominal = nominal_holes(model);
-    let mut order: Vec<(f32, u32)> =
-        admitted.iter().map(|&i| (worst_offset_mm(&inv[i as usize], &nominal), i)).collect();
+    let mut order: Vec<(f32, u32)> = admitted.iter().map(|&i| (offset_from(&inv[i as usize], &nominal), i)).collect();
     order.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
     let mut chosen: Vec<u32> = order.iter().take(needed).map(|t| t.1).collect();
     let mut spares: Vec<u32> = order.iter().skip(needed).map(|t| t.1).collect();

@@ -40,7 +40,8 @@ pub enum AssemblyCommand {
     /// kept and laid by a strategy, every X, Y and Z fibre line threaded; prints `strategy S: F of
     /// N fibre lines pass (X a/b, Y c/d, Z e/f), smallest margin M um, cubes used U %`.
     Mc {
-        /// none (every cube with six measured faces, at random), prototype (acceptable cubes, at
+        /// none (every cube with six measured faces, at random), rods (SuperFGD's screening: the
+        /// 5 % with the largest hole offset removed, at random), prototype (acceptable cubes, at
         /// random) or categories (what the arm keeps, rows by category).
         #[arg(long, default_value = "none")]
         strategy: crate::assembly::mc::Strategy,
@@ -62,8 +63,8 @@ pub enum AssemblyCommand {
         /// The population's tail: the share of hole coordinates drawn from it.
         #[arg(long, value_name = "FRACTION")]
         tail_fraction: Option<f64>,
-        /// Instead: every strategy, without and with the planner, at several allowances, as a
-        /// table and a chart of the lines passing against the allowance.
+        /// Instead: every strategy, without and with the planner, at several allowances: a line
+        /// each, and a chart of the X lines passing against the allowance.
         #[arg(long, value_name = "FILE.svg")]
         plot: Option<PathBuf>,
         /// The allowances of the chart, mm.
@@ -142,26 +143,13 @@ pub(super) fn run_assembly(cmd: AssemblyCommand) -> anyhow::Result<ExitCode> {
                     anyhow::bail!("--allowances: {a} mm is not between 0 and 1.5 mm");
                 }
                 let rows = mc::sweep(&allowances, &opts, &model, &criteria, &pop)?;
-                if let Some((_, reps)) = rows.first() {
-                    let names: Vec<String> = reps
-                        .iter()
-                        .map(|r| {
-                            format!("{:>22}", format!("{}{}", r.strategy, if r.planner { "+planner" } else { "" }))
-                        })
-                        .collect();
-                    println!("allowance {}", names.join(""));
-                }
                 for (a, reps) in &rows {
-                    let cells: Vec<String> = reps
-                        .iter()
-                        .map(|r| format!("{:>20.1} %", 100.0 * r.passed() as f64 / r.lines().max(1) as f64))
-                        .collect();
-                    println!("{a:>9.2} {}", cells.join(""));
-                }
-                if let Some((_, reps)) = rows.last() {
                     for r in reps {
-                        println!("{}", r.line());
+                        println!("allowance {a:.2} mm: {}", r.line());
                     }
+                }
+                if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+                    std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
                 }
                 mc::sweep_chart(&rows, &path)?;
                 println!("chart: {}", path.display());

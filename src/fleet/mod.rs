@@ -25,7 +25,9 @@ mod watch;
 
 pub use central::{init, redact, Central};
 pub use forward::{Forwarder, Pushed, Replication, ReplicationStatus};
-pub use watch::{fleet_inventory, fleet_status, inventory_faces, FleetSnapshot, FleetWatch, StationStatus};
+pub use watch::{
+    fleet_inventory, fleet_status, for_each_inventory_cube, FleetSnapshot, FleetWatch, InventoryRow, StationStatus,
+};
 
 use crate::classify::{FaceRecord, Verdict};
 use crate::station::db::{Database, DbError, SyncBatch};

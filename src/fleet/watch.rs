@@ -83,33 +83,39 @@ pub fn fleet_inventory(central: &Central) -> Result<Vec<i64>, FleetError> {
     Ok(out)
 }
 
+/// One cube waiting for assembly: station, label, verdict, category, destination, faces.
+pub type InventoryRow = (String, String, Verdict, Option<u8>, Option<Destination>, Vec<FaceRecord>);
+
 /// Every station's cubes waiting for assembly (sorted, with a verdict), with their faces, for the
-/// assembly planner: station, label, verdict, category, destination, faces.
-#[allow(clippy::type_complexity)]
-pub fn inventory_faces(
-    central: &Central,
-) -> Result<Vec<(String, String, Verdict, Option<u8>, Option<Destination>, Vec<FaceRecord>)>, FleetError> {
+/// assembly planner, handed to `each` a cube at a time as the rows stream in (the server's rows are
+/// never all in memory: 2 M cubes are 12 M face rows).
+pub fn for_each_inventory_cube(central: &Central, mut each: impl FnMut(InventoryRow)) -> Result<(), FleetError> {
+    use postgres::fallible_iterator::FallibleIterator;
     let mut c = central.connect()?;
-    let rows = c
-        .query(
+    let sorted = CubeState::Sorted.as_str();
+    let mut rows = c
+        .query_raw(
             "SELECT c.station, c.label, c.verdict, c.category, c.destination, f.face, f.camera, f.status, f.reason,
                f.orientation, f.x_hole_mm, f.y_hole_mm, f.size_x_mm, f.size_y_mm, f.p_bump, f.hole_d_mm, c.local_id
              FROM cubes c JOIN faces f ON f.station = c.station AND f.cube_local_id = c.local_id
              WHERE c.state = $1 AND c.verdict IS NOT NULL ORDER BY c.station, c.local_id, f.camera",
-            &[&CubeState::Sorted.as_str()],
+            [&sorted],
         )
         .map_err(|e| central.err(&e))?;
-    let mut out: Vec<(String, String, Verdict, Option<u8>, Option<Destination>, Vec<FaceRecord>)> = Vec::new();
+    let mut open: Option<InventoryRow> = None;
     let mut last: Option<(String, i64)> = None;
-    for r in rows {
+    while let Some(r) = rows.next().map_err(|e| central.err(&e))? {
         let key = (r.get::<_, String>(0), r.get::<_, i64>(16));
         if last.as_ref() != Some(&key) {
+            if let Some(done) = open.take() {
+                each(done);
+            }
             let verdict_text: String = r.get(2);
             let verdict = verdict_text.parse::<Verdict>().map_err(|_| FleetError::Data {
                 what: format!("cube {}/{}: verdict '{verdict_text}'", key.0, r.get::<_, String>(1)),
             })?;
             let destination = r.get::<_, Option<String>>(4).as_deref().and_then(parse_destination);
-            out.push((
+            open = Some((
                 key.0.clone(),
                 r.get(1),
                 verdict,
@@ -133,11 +139,14 @@ pub fn inventory_faces(
             r.get(14),
             r.get(15),
         );
-        if let Some(l) = out.last_mut() {
+        if let Some(l) = open.as_mut() {
             l.5.push(face);
         }
     }
-    Ok(out)
+    if let Some(done) = open.take() {
+        each(done);
+    }
+    Ok(())
 }
 
 /// What a fleet overview shows, refreshed in the background.

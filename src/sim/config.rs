@@ -96,9 +96,10 @@ pub struct PopulationConfig {
 
 impl PopulationConfig {
     /// The population the fibre-insertion Monte Carlo draws from: the paper's spreads (size sd 23 µm,
-    /// hole positions double-peaked with an overall sd of 80 µm) with the tail that makes the
-    /// prototype's cuts reject 20 % of the cubes, as the paper reports (§6.1); the double peak alone
-    /// would reject 8 %.
+    /// hole positions double-peaked with an overall sd of 80 µm, §1 and §4.2) with the tail set from
+    /// the prototype's rejection of about 20 % of the cubes (§5.1). Where each figure comes from and
+    /// what the result's sensitivity to the tail is: [`crate::assembly`]'s documentation and the
+    /// README.
     pub fn paper_with_tails() -> Self {
         Self {
             hole_machine_offsets_mm: vec![-0.04, 0.04],
