@@ -9,13 +9,16 @@
 //! 2. **Rows from similar X holes.** The chosen cubes are ordered by the X hole's measured position
 //!    along a serpentine through `(a, b)` (strips in `a`, alternating direction in `b`), so
 //!    neighbours in the order have nearby holes, and cut into groups of `cols` cubes: one row each.
-//!    Group `g` becomes row `g / planes` of plane `g % planes`, so that consecutive groups — the most
-//!    alike — lie at the same row of successive planes.
+//!    Each group's length is brought to the mean of the groups around it by exchanges with the next
+//!    group (`balance_rows`); the groups are then ordered by length in a zigzag (rows of alike
+//!    length side by side, the rows at the box's walls nearest nominal), `planes` at a time: row `r`
+//!    of every plane.
 //! 3. **Lay each row as the assembly does**, from the base up and from column 0: at each place the
 //!    row's next cube is the one whose three hole entries best meet the exits of the cubes already
 //!    laid before it (left in the row, below in the column, below in the stack — both coordinates,
-//!    where the packing puts them) and whose sizes keep the row, the column and the stack closest
-//!    to the nominal pitch.
+//!    where the packing puts them) and whose sizes keep the row at its share of its length and the
+//!    column and the stack at the nominal height (steeply past 50 µm). Exchanges within the row
+//!    then undo what the greedy leaves to the last places.
 //! 4. **Repair.** Every place with a junction whose margin is below the target (100 µm) swaps its
 //!    cube for the best of the cubes of nearly the same size (within 12 µm on each axis, so the
 //!    packing hardly moves), placed or spare, when that lowers the penalty of both places' junctions.
@@ -488,26 +491,41 @@ pub fn plan(
     Ok(plan)
 }
 
-/// Step 2's rows made equally long: from the first group on, each group exchanges cubes with the
-/// next (the most alike in X hole) until its length along X is the mean of all groups', so every
-/// row is within a few µm of the mean and the mean within `√n × 23 µm / rows` of nominal.
+/// Step 2's rows made alike in length. A group's natural length wanders from the next by
+/// √cols × 23 µm, and the sum over many groups like a random walk; so each group is brought, by
+/// exchanges with the next group (the most alike in X hole), to the mean length of the groups
+/// around it (±[`BALANCE_WINDOW`]), the targets adding up to the whole. What is passed on from group
+/// to group stays bounded, every group ends within a few µm of its target, and the targets vary
+/// slowly — within tens of µm of the overall mean.
 fn balance_rows(chosen: &mut [u32], inv: &[InventoryCube], cols: usize) {
     let sx = |i: u32| inv[i as usize].size_mm[0] as f64;
     let groups = chosen.len() / cols;
     if groups < 2 {
         return;
     }
-    let mean = chosen.iter().map(|&i| sx(i)).sum::<f64>() / groups as f64;
+    let natural: Vec<f64> = chosen.chunks(cols).take(groups).map(|g| g.iter().map(|&i| sx(i)).sum()).collect();
+    let mut prefix = vec![0.0f64; groups + 1];
+    for g in 0..groups {
+        prefix[g + 1] = prefix[g] + natural[g];
+    }
+    let mut target: Vec<f64> = (0..groups)
+        .map(|g| {
+            let (a, b) = (g.saturating_sub(BALANCE_WINDOW), (g + BALANCE_WINDOW + 1).min(groups));
+            (prefix[b] - prefix[a]) / (b - a) as f64
+        })
+        .collect();
+    let correction = (prefix[groups] - target.iter().sum::<f64>()) / groups as f64;
+    target.iter_mut().for_each(|t| *t += correction);
     for g in 0..groups - 1 {
         let (this, rest) = chosen[g * cols..].split_at_mut(cols);
         let next = &mut rest[..cols];
+        next.sort_by(|&a, &b| sx(a).total_cmp(&sx(b)).then(a.cmp(&b)));
         for _ in 0..BALANCE_EXCHANGES {
-            let excess = this.iter().map(|&i| sx(i)).sum::<f64>() - mean;
+            let excess = this.iter().map(|&i| sx(i)).sum::<f64>() - target[g];
             if excess.abs() < BALANCE_TOLERANCE_MM {
                 break;
             }
             // The exchange whose difference in length is closest to the excess.
-            next.sort_by(|&a, &b| sx(a).total_cmp(&sx(b)).then(a.cmp(&b)));
             let mut best: Option<(f64, usize, usize)> = None;
             for (n, &i) in this.iter().enumerate() {
                 let want = sx(i) - excess;
@@ -520,14 +538,19 @@ fn balance_rows(chosen: &mut [u32], inv: &[InventoryCube], cols: usize) {
                 }
             }
             match best {
-                Some((left, n, m)) if left < excess.abs() => std::mem::swap(&mut this[n], &mut next[m]),
+                Some((left, n, m)) if left < excess.abs() => {
+                    std::mem::swap(&mut this[n], &mut next[m]);
+                    next.sort_by(|&a, &b| sx(a).total_cmp(&sx(b)).then(a.cmp(&b)));
+                }
                 _ => break,
             }
         }
     }
 }
 
-const BALANCE_EXCHANGES: usize = 64;
+/// Groups on either side whose mean length a group is brought to.
+const BALANCE_WINDOW: usize = 32;
+const BALANCE_EXCHANGES: usize = 256;
 const BALANCE_TOLERANCE_MM: f64 = 0.002;
 
 /// An order of values that starts and ends near zero and steps little: down through every other
@@ -648,7 +671,7 @@ fn lay(plan: &mut Plan, chosen: &[u32], inv: &[InventoryCube], model: &FibreMode
                         }
                     }
                     let s = cube.size_mm;
-                    let drift = |a: usize| ((here[a] + s[a] - goal[a]) as f64).powi(2);
+                    let drift = |a: usize| drift_penalty((here[a] + s[a] - goal[a]) as f64);
                     cost += pull_row * drift(0) + pull_column * drift(1) + pull_stack * drift(2);
                     if cost < best.0 {
                         best = (cost, n);
@@ -697,7 +720,7 @@ fn lay(plan: &mut Plan, chosen: &[u32], inv: &[InventoryCube], model: &FibreMode
                     }
                 }
                 let s = cube.size_mm;
-                let drift = |a: usize, goal: f32| ((here[a] + s[a] - goal) as f64).powi(2);
+                let drift = |a: usize, goal: f32| drift_penalty((here[a] + s[a] - goal) as f64);
                 cost + pull_column * drift(1, (r + 1) as f32 * l0) + pull_stack * drift(2, (k + 1) as f32 * l0)
             };
             let x_junction = |grid: &[u32], c: usize| -> f64 {
@@ -748,6 +771,16 @@ fn lay(plan: &mut Plan, chosen: &[u32], inv: &[InventoryCube], model: &FibreMode
 /// exchanged (so that the places after them hardly move).
 const EXCHANGE_SWEEPS: usize = 2;
 const EXCHANGE_SIZE_MM: f32 = 0.005;
+
+/// The pull's penalty of a drift from the nominal packing (mm): its square, and steeply more past
+/// [`DRIFT_FREE_MM`], where the drift would start to cost junctions of the lines across it.
+fn drift_penalty(d_mm: f64) -> f64 {
+    let over = (d_mm.abs() - DRIFT_FREE_MM).max(0.0);
+    d_mm * d_mm + DRIFT_STEEP * over * over
+}
+
+const DRIFT_FREE_MM: f64 = 0.05;
+const DRIFT_STEEP: f64 = 1000.0;
 
 /// Where a row's running length should be after `n` cubes: its share of the row's total.
 fn x_goal(n: usize, row_total: f32, cols: usize) -> f32 {

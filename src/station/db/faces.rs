@@ -76,19 +76,8 @@ impl Database {
             .map_err(self.err())
     }
     /// The cubes waiting for assembly: sorted into a box or slot, with a verdict, with their faces
-    /// (corrected values), in the order they were loaded — all at once.
-    #[allow(clippy::type_complexity)]
-    pub fn inventory_faces(
-        &self,
-    ) -> Result<Vec<(String, Verdict, Option<u8>, Option<Destination>, Vec<FaceRecord>)>, DbError> {
-        let mut out = Vec::new();
-        self.for_each_inventory_cube(|label, verdict, category, destination, faces| {
-            out.push((label, verdict, category, destination, faces))
-        })?;
-        Ok(out)
-    }
-
-    /// The same, one cube at a time (a year's cubes with their faces would not fit in memory).
+    /// (corrected values), in the order they were loaded, one cube at a time (a year's cubes with
+    /// their faces would not fit in memory).
     pub fn for_each_inventory_cube(
         &self,
         mut each: impl FnMut(String, Verdict, Option<u8>, Option<Destination>, Vec<FaceRecord>),
