@@ -13,6 +13,19 @@ fn cubeqc() -> Command {
     c
 }
 
+/// `cubeqc assembly plan ARGS --inventory SOURCE --out DIR`.
+fn plan(args: &[&str], inventory: &Path, out: &Path) -> std::process::Output {
+    cubeqc()
+        .args(["assembly", "plan"])
+        .args(args)
+        .arg("--inventory")
+        .arg(inventory)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .unwrap()
+}
+
 fn rows(path: &Path) -> Vec<HashMap<String, String>> {
     let mut r = csv::Reader::from_path(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let header: Vec<String> = r.headers().unwrap().iter().map(String::from).collect();
@@ -77,23 +90,11 @@ fn a_bad_strategy_or_shape_is_refused_with_exit_2() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("none, rods, prototype or categories"));
     let dir = tempfile::tempdir().unwrap();
-    let out = cubeqc()
-        .args(["assembly", "plan", "--plane", "10by10", "--inventory"])
-        .arg(dir.path())
-        .arg("--out")
-        .arg(dir.path().join("plan"))
-        .output()
-        .unwrap();
+    let out = plan(&["--plane", "10by10"], dir.path(), &dir.path().join("plan"));
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("COLSxROWS"), "{}", String::from_utf8_lossy(&out.stderr));
     // A folder without faces.csv and cubes.csv is not an inventory.
-    let out = cubeqc()
-        .args(["assembly", "plan", "--plane", "10x10", "--inventory"])
-        .arg(dir.path())
-        .arg("--out")
-        .arg(dir.path().join("plan"))
-        .output()
-        .unwrap();
+    let out = plan(&["--plane", "10x10"], dir.path(), &dir.path().join("plan"));
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("not a batch results folder"));
 }
@@ -205,13 +206,7 @@ fn a_plan_of_a_batch_folder_places_every_good_cube_once() {
         assert_eq!(faces.iter().filter(|f| f["cube_id"] == name).count(), 6, "{name:?} in faces.csv");
     }
     let plan_dir = dir.path().join("plan");
-    let out = cubeqc()
-        .args(["assembly", "plan", "--plane", "10x10", "--inventory"])
-        .arg(&results)
-        .arg("--out")
-        .arg(&plan_dir)
-        .output()
-        .unwrap();
+    let out = plan(&["--plane", "10x10"], &results, &plan_dir);
     let stdout = String::from_utf8_lossy(&out.stdout).to_string();
     assert_eq!(out.status.code(), Some(0), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
     check_plan(&plan_dir, &stdout, &verdicts, 1, 10, 10);
@@ -225,24 +220,12 @@ fn a_plan_of_a_batch_folder_places_every_good_cube_once() {
     }
 
     // Two planes need 200 acceptable cubes.
-    let out = cubeqc()
-        .args(["assembly", "plan", "--plane", "10x10", "--planes", "2", "--inventory"])
-        .arg(&results)
-        .arg("--out")
-        .arg(dir.path().join("plan2"))
-        .output()
-        .unwrap();
+    let out = plan(&["--plane", "10x10", "--planes", "2"], &results, &dir.path().join("plan2"));
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("usable cubes: 2 plane(s) of 10x10 need 200"), "{err}");
     // Two planes of 9x9 fit: Z lines appear.
-    let out = cubeqc()
-        .args(["assembly", "plan", "--plane", "9x9", "--planes", "2", "--inventory"])
-        .arg(&results)
-        .arg("--out")
-        .arg(dir.path().join("plan3"))
-        .output()
-        .unwrap();
+    let out = plan(&["--plane", "9x9", "--planes", "2"], &results, &dir.path().join("plan3"));
     let stdout = String::from_utf8_lossy(&out.stdout).to_string();
     assert_eq!(out.status.code(), Some(0), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
     check_plan(&dir.path().join("plan3"), &stdout, &verdicts, 2, 9, 9);
@@ -265,13 +248,7 @@ fn a_plan_reads_a_station_database_and_names_each_cubes_box() {
     let good = verdicts.values().filter(|v| *v != "defective").count();
     assert!(good >= 9, "{good} good cubes");
     let plan_dir = dir.path().join("plan");
-    let out = cubeqc()
-        .args(["assembly", "plan", "--plane", "3x3", "--planes", "1", "--inventory"])
-        .arg(&db)
-        .arg("--out")
-        .arg(&plan_dir)
-        .output()
-        .unwrap();
+    let out = plan(&["--plane", "3x3", "--planes", "1"], &db, &plan_dir);
     let stdout = String::from_utf8_lossy(&out.stdout).to_string();
     assert_eq!(out.status.code(), Some(0), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
     check_plan(&plan_dir, &stdout, &verdicts, 1, 3, 3);
@@ -316,24 +293,12 @@ fn a_planted_bad_cube_is_found_on_the_line_the_picking_list_puts_it_on() {
     let inventory = dir.path().join("inventory");
     hand_made_folder(&inventory);
     // Acceptable cubes only: 15, one short of a 4 × 4 plane.
-    let out = cubeqc()
-        .args(["assembly", "plan", "--plane", "4x4", "--inventory"])
-        .arg(&inventory)
-        .arg("--out")
-        .arg(dir.path().join("refused"))
-        .output()
-        .unwrap();
+    let out = plan(&["--plane", "4x4"], &inventory, &dir.path().join("refused"));
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("15 usable cubes: 1 plane(s) of 4x4 need 16"));
     // Every cube: the bad one must be laid.
     let plan_dir = dir.path().join("plan");
-    let out = cubeqc()
-        .args(["assembly", "plan", "--plane", "4x4", "--use", "all", "--inventory"])
-        .arg(&inventory)
-        .arg("--out")
-        .arg(&plan_dir)
-        .output()
-        .unwrap();
+    let out = plan(&["--plane", "4x4", "--use", "all"], &inventory, &plan_dir);
     let stdout = String::from_utf8_lossy(&out.stdout).to_string();
     assert_eq!(out.status.code(), Some(0), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
     let pick = rows(&plan_dir.join("picking_plane_00.csv"));

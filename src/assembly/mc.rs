@@ -154,19 +154,13 @@ impl McReport {
 
     /// The line scripts read.
     pub fn line(&self) -> String {
-        let [x, y, z] = self.by_axis;
         format!(
-            "strategy {}{}: {} of {} fibre lines pass (X {}/{}, Y {}/{}, Z {}/{}), smallest margin {:.0} um, cubes used {:.1} %",
+            "strategy {}{}: {} of {} fibre lines pass ({}), smallest margin {:.0} um, cubes used {:.1} %",
             self.strategy,
             if self.planner { " + planner" } else { "" },
             self.passed(),
             self.lines(),
-            x.0,
-            x.1,
-            y.0,
-            y.1,
-            z.0,
-            z.1,
+            plan::axes_text(self.by_axis),
             self.smallest_margin_um,
             self.used_percent()
         )

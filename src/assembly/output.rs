@@ -170,19 +170,13 @@ fn write_map(path: &Path, plan: &Plan, k: usize, lines: &[FibreLine]) -> Result<
 /// The summary line of a checked plan, e.g. `plan: 4 planes, 139776 cubes placed, 1482 of 36512
 /// fibre lines pass (X 728/728, Y 768/768, Z …), smallest margin 102 um`.
 pub fn summary_line(label: &str, plan: &Plan, lines: &[FibreLine]) -> String {
-    let [x, y, z] = super::plan::passing_by_axis(lines);
     format!(
-        "{label}: {} planes, {} cubes placed, {} of {} fibre lines pass (X {}/{}, Y {}/{}, Z {}/{}), smallest margin {:.0} um",
+        "{label}: {} planes, {} cubes placed, {} of {} fibre lines pass ({}), smallest margin {:.0} um",
         plan.planes,
         plan.grid.len(),
         super::plan::passing(lines),
         lines.len(),
-        x.0,
-        x.1,
-        y.0,
-        y.1,
-        z.0,
-        z.1,
+        super::plan::axes_text(super::plan::passing_by_axis(lines)),
         super::plan::smallest_margin_um(lines)
     )
 }

@@ -886,6 +886,12 @@ pub fn passing_by_axis(lines: &[FibreLine]) -> [(usize, usize); 3] {
     out
 }
 
+/// Lines passing per axis as the summary lines print them: `X a/b, Y c/d, Z e/f`.
+pub fn axes_text(by_axis: [(usize, usize); 3]) -> String {
+    let [x, y, z] = by_axis;
+    format!("X {}/{}, Y {}/{}, Z {}/{}", x.0, x.1, y.0, y.1, z.0, z.1)
+}
+
 /// The smallest margin of any line, µm.
 pub fn smallest_margin_um(lines: &[FibreLine]) -> f64 {
     lines.iter().map(|l| l.check.margin_um).fold(f64::INFINITY, f64::min)
