@@ -299,12 +299,10 @@ pub fn run(
         let offset: Vec<f32> = inv.iter().map(|c| plan::worst_offset_mm(c, model)).collect();
         let mut order: Vec<usize> = (0..inv.len()).collect();
         order.sort_by(|&a, &b| offset[a].total_cmp(&offset[b]).then(a.cmp(&b)));
-        let keep: std::collections::HashSet<usize> = order.into_iter().take(needed).collect();
-        let mut i = 0;
-        inv.retain(|_| {
-            i += 1;
-            keep.contains(&(i - 1))
-        });
+        let mut keep = vec![false; inv.len()];
+        order.into_iter().take(needed).for_each(|i| keep[i] = true);
+        let mut kept = keep.into_iter();
+        inv.retain(|_| kept.next().unwrap_or(false));
         (inv, drawn, verdicts, with_category)
     } else {
         drawn_inventory(needed, opts.seed, &pop, criteria, rule)

@@ -157,6 +157,19 @@ impl Hole {
     pub fn straight(a_mm: f32, b_mm: f32, d_mm: f32) -> Self {
         Self { entry_mm: [a_mm, b_mm], exit_mm: [a_mm, b_mm], d_mm }
     }
+
+    /// The hole's `(entry, exit)` across the fibre, from a cube at `place_mm`; without `wander`
+    /// ([`Term::Wander`] left out) both are their mean.
+    pub fn ends(&self, place_mm: [f32; 2], wander: bool) -> ([f32; 2], [f32; 2]) {
+        let (entry, exit) = if wander {
+            (self.entry_mm, self.exit_mm)
+        } else {
+            let m = [(self.entry_mm[0] + self.exit_mm[0]) / 2.0, (self.entry_mm[1] + self.exit_mm[1]) / 2.0];
+            (m, m)
+        };
+        let at = |p: [f32; 2]| [p[0] + place_mm[0], p[1] + place_mm[1]];
+        (at(entry), at(exit))
+    }
 }
 
 /// The fibre, the box and which terms of the model are on.
@@ -232,15 +245,7 @@ impl FibreModel {
 
     /// The ends of a cube's hole where the fibre meets them: `(entry, exit)` across the fibre.
     pub fn ends(&self, c: &LineCube) -> ([f32; 2], [f32; 2]) {
-        let h = &c.hole;
-        let (entry, exit) = if self.with(Term::Wander) {
-            (h.entry_mm, h.exit_mm)
-        } else {
-            let m = [(h.entry_mm[0] + h.exit_mm[0]) / 2.0, (h.entry_mm[1] + h.exit_mm[1]) / 2.0];
-            (m, m)
-        };
-        let at = |p: [f32; 2]| [p[0] + c.place_mm[0], p[1] + c.place_mm[1]];
-        (at(entry), at(exit))
+        c.hole.ends(c.place_mm, self.with(Term::Wander))
     }
 
     /// Whether the fibre passes the whole line, in order, between its walls (when the

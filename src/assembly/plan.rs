@@ -179,6 +179,29 @@ fn wall_hole(nominal: &[[f32; 2]; 3], l0: f32, axis: usize, (k, r, c): (usize, u
     }
 }
 
+/// A corner of the packing (see the model): the running sums `(x, y, z)` of the sizes before the
+/// place `(k, r, c)` along its row, column and stack, or the nominal pitch where the build-up
+/// ([`Term::Size`], [`Term::Height`]) is left out.
+fn packed_corner(model: &FibreModel, (k, r, c): (usize, usize, usize), running: [f32; 3]) -> [f32; 3] {
+    let l0 = model.cube_nominal_mm as f32;
+    let size = model.with(Term::Size);
+    [
+        if size { running[0] } else { c as f32 * l0 },
+        if size { running[1] } else { r as f32 * l0 },
+        if model.with(Term::Height) { running[2] } else { k as f32 * l0 },
+    ]
+}
+
+/// A corner's two coordinates across the fibre along `axis` (0 = X: `(y, z)`, 1 = Y: `(x, z)`,
+/// 2 = Z: `(x, y)`), the order of a [`super::Hole`]'s ends.
+fn across(corner: [f32; 3], axis: usize) -> [f32; 2] {
+    match axis {
+        0 => [corner[1], corner[2]],
+        1 => [corner[0], corner[2]],
+        _ => [corner[0], corner[1]],
+    }
+}
+
 /// The largest offset of any hole end from nominal, mm.
 pub fn worst_offset_mm(c: &InventoryCube, model: &FibreModel) -> f32 {
     offset_from(c, &nominal_holes(model))
@@ -281,7 +304,6 @@ impl<'a> Layout<'a> {
     fn pack(&self, grid: &[u32]) -> Vec<[f32; 3]> {
         let PlaneShape { cols, rows } = self.plan.shape;
         let planes = self.plan.planes;
-        let (size, height) = (self.model.with(Term::Size), self.model.with(Term::Height));
         let mut corner = vec![[0.0f32; 3]; grid.len()];
         if grid.len() < planes * rows * cols {
             return corner;
@@ -294,11 +316,7 @@ impl<'a> Layout<'a> {
                 for c in 0..cols {
                     let i = (k * rows + r) * cols + c;
                     let s = self.inv[grid[i] as usize].size_mm;
-                    corner[i] = [
-                        if size { x } else { c as f32 * self.l0 },
-                        if size { column[c] } else { r as f32 * self.l0 },
-                        if height { stack[r * cols + c] } else { k as f32 * self.l0 },
-                    ];
+                    corner[i] = packed_corner(self.model, (k, r, c), [x, column[c], stack[r * cols + c]]);
                     x += s[0];
                     column[c] += s[1];
                     stack[r * cols + c] += s[2];
@@ -310,13 +328,7 @@ impl<'a> Layout<'a> {
 
     /// The cube `cube` at position `p` as the fibre along `axis` meets it.
     fn line_cube(&self, cube: u32, p: usize, axis: Axis) -> LineCube {
-        let c = self.corner_mm[p];
-        let place_mm = match axis {
-            Axis::X => [c[1], c[2]],
-            Axis::Y => [c[0], c[2]],
-            Axis::Z => [c[0], c[1]],
-        };
-        LineCube { hole: *self.inv[cube as usize].hole(axis), place_mm }
+        LineCube { hole: *self.inv[cube as usize].hole(axis), place_mm: across(self.corner_mm[p], axis.index()) }
     }
 
     /// The box's wall holes of the line along `axis` through position `(k, r, c)`.
@@ -337,11 +349,10 @@ impl<'a> Layout<'a> {
         (if at > 0 { Some(p - stride) } else { None }, if at + 1 < len { Some(p + stride) } else { None })
     }
 
-    /// Visits the junctions of position `p` holding `cube` — with the cubes `grid` puts before
-    /// it along each axis, and after it unless `laid_only` (while laying, nothing after is laid
-    /// yet), and the box's walls at a line's ends — as `(step, allowed)` in mm. Z junctions only
-    /// where planes are stacked.
-    fn junctions(&self, grid: &[u32], p: usize, cube: u32, laid_only: bool, mut visit: impl FnMut((f64, f64))) {
+    /// Visits the junctions of position `p` holding `cube` — with the cubes `grid` puts before and
+    /// after it along each axis, and the box's walls at a line's ends — as `(step, allowed)` in mm.
+    /// Z junctions only where planes are stacked.
+    fn junctions(&self, grid: &[u32], p: usize, cube: u32, mut visit: impl FnMut((f64, f64))) {
         let (k, r, c) = self.plan.position(p);
         let wall_d = self.model.hole_nominal_d_mm as f32;
         let ends = self.model.with(Term::Ends);
@@ -366,7 +377,6 @@ impl<'a> Layout<'a> {
                 None => {}
             }
             match after {
-                Some(_) if laid_only => {}
                 Some(a) => {
                     let ((their_entry, _), their_d) = other(a);
                     visit(self.model.step(exit, d, their_entry, their_d));
@@ -380,14 +390,14 @@ impl<'a> Layout<'a> {
     /// The planner's penalty of the junctions of position `p` holding `cube`.
     fn place_penalty(&self, grid: &[u32], p: usize, cube: u32) -> f64 {
         let mut total = 0.0;
-        self.junctions(grid, p, cube, false, |j| total += penalty(j));
+        self.junctions(grid, p, cube, |j| total += penalty(j));
         total
     }
 
     /// The smallest margin of the junctions of `p` holding `cube`, mm.
     fn place_margin(&self, grid: &[u32], p: usize, cube: u32) -> f64 {
         let mut worst = f64::INFINITY;
-        self.junctions(grid, p, cube, false, |(step, allowed)| worst = worst.min(allowed - step));
+        self.junctions(grid, p, cube, |(step, allowed)| worst = worst.min(allowed - step));
         worst
     }
 
@@ -585,9 +595,7 @@ fn lay(plan: &mut Plan, chosen: &[u32], inv: &[InventoryCube], model: &FibreMode
     let PlaneShape { cols, rows } = plan.shape;
     let planes = plan.planes;
     let l0 = model.cube_nominal_mm as f32;
-    let (size, height, wander, ends) =
-        (model.with(Term::Size), model.with(Term::Height), model.with(Term::Wander), model.with(Term::Ends));
-    let (pull_row, pull_column, pull_stack) = (PULL_ROW, PULL_COLUMN, PULL_STACK);
+    let (wander, ends) = (model.with(Term::Wander), model.with(Term::Ends));
     // Rows by length: the groups in zigzag order of their total length, `planes` at a time.
     let groups: Vec<&[u32]> = chosen.chunks(cols).collect();
     let total = |g: &[u32]| g.iter().map(|&i| inv[i as usize].size_mm[0] as f64).sum::<f64>();
@@ -600,20 +608,6 @@ fn lay(plan: &mut Plan, chosen: &[u32], inv: &[InventoryCube], model: &FibreMode
     let mut stack = vec![0.0f32; rows * cols];
     let nominal = nominal_holes(model);
     let wall_d = model.hole_nominal_d_mm as f32;
-    let ends_of = |h: &super::Hole| {
-        if wander {
-            (h.entry_mm, h.exit_mm)
-        } else {
-            let m = [(h.entry_mm[0] + h.exit_mm[0]) / 2.0, (h.entry_mm[1] + h.exit_mm[1]) / 2.0];
-            (m, m)
-        }
-    };
-    let across = |c: [f32; 3], axis: usize| match axis {
-        0 => [c[1], c[2]],
-        1 => [c[0], c[2]],
-        _ => [c[0], c[1]],
-    };
-    let add = |a: [f32; 2], b: [f32; 2]| [a[0] + b[0], a[1] + b[1]];
     for r in 0..rows {
         for k in 0..planes {
             let g = order[r * planes + k];
@@ -622,11 +616,7 @@ fn lay(plan: &mut Plan, chosen: &[u32], inv: &[InventoryCube], model: &FibreMode
             let mut x = 0.0f32;
             for c in 0..cols {
                 let p = (k * rows + r) * cols + c;
-                let here = [
-                    if size { x } else { c as f32 * l0 },
-                    if size { column[k * cols + c] } else { r as f32 * l0 },
-                    if height { stack[r * cols + c] } else { k as f32 * l0 },
-                ];
+                let here = packed_corner(model, (k, r, c), [x, column[k * cols + c], stack[r * cols + c]]);
                 corner[p] = here;
                 // What each fibre comes from at this place, and the far wall if the line ends here.
                 let wall = |axis: usize| (wall_hole(&nominal, l0, axis, (k, r, c)), wall_d);
@@ -645,7 +635,7 @@ fn lay(plan: &mut Plan, chosen: &[u32], inv: &[InventoryCube], model: &FibreMode
                     from[axis] = match previous[axis] {
                         Some(q) => {
                             let h = &inv[grid[q] as usize].holes[axis];
-                            Some((add(across(corner[q], axis), ends_of(h).1), h.d_mm))
+                            Some((h.ends(across(corner[q], axis), wander).1, h.d_mm))
                         }
                         None if ends => Some(wall(axis)),
                         None => None,
@@ -661,18 +651,17 @@ fn lay(plan: &mut Plan, chosen: &[u32], inv: &[InventoryCube], model: &FibreMode
                     let mut cost = 0.0;
                     for axis in 0..3 {
                         let h = &cube.holes[axis];
-                        let (entry, exit) = ends_of(h);
-                        let place = across(here, axis);
+                        let (entry, exit) = h.ends(across(here, axis), wander);
                         if let Some((at, d)) = from[axis] {
-                            cost += penalty(model.step(at, d, add(place, entry), h.d_mm));
+                            cost += penalty(model.step(at, d, entry, h.d_mm));
                         }
                         if let Some((at, d)) = to[axis] {
-                            cost += penalty(model.step(add(place, exit), h.d_mm, at, d));
+                            cost += penalty(model.step(exit, h.d_mm, at, d));
                         }
                     }
                     let s = cube.size_mm;
                     let drift = |a: usize| drift_penalty((here[a] + s[a] - goal[a]) as f64);
-                    cost += pull_row * drift(0) + pull_column * drift(1) + pull_stack * drift(2);
+                    cost += PULL_ROW * drift(0) + PULL_COLUMN * drift(1) + PULL_STACK * drift(2);
                     if cost < best.0 {
                         best = (cost, n);
                     }
@@ -694,8 +683,7 @@ fn lay(plan: &mut Plan, chosen: &[u32], inv: &[InventoryCube], model: &FibreMode
                         continue;
                     }
                     let h = &cube.holes[axis];
-                    let (entry, exit) = ends_of(h);
-                    let place = across(here, axis);
+                    let (entry, exit) = h.ends(across(here, axis), wander);
                     let wall_at = wall_hole(&nominal, l0, axis, (k, r, c));
                     let (first, last) = match axis {
                         0 => (c == 0, c + 1 == cols),
@@ -705,29 +693,24 @@ fn lay(plan: &mut Plan, chosen: &[u32], inv: &[InventoryCube], model: &FibreMode
                     if axis > 0 && !first {
                         let q = if axis == 1 { p - cols } else { p - rows * cols };
                         let hq = &inv[grid[q] as usize].holes[axis];
-                        cost += penalty(model.step(
-                            add(across(corner[q], axis), ends_of(hq).1),
-                            hq.d_mm,
-                            add(place, entry),
-                            h.d_mm,
-                        ));
+                        cost += penalty(model.step(hq.ends(across(corner[q], axis), wander).1, hq.d_mm, entry, h.d_mm));
                     }
                     if first && ends {
-                        cost += penalty(model.step(wall_at, wall_d, add(place, entry), h.d_mm));
+                        cost += penalty(model.step(wall_at, wall_d, entry, h.d_mm));
                     }
                     if last && ends {
-                        cost += penalty(model.step(add(place, exit), h.d_mm, wall_at, wall_d));
+                        cost += penalty(model.step(exit, h.d_mm, wall_at, wall_d));
                     }
                 }
                 let s = cube.size_mm;
                 let drift = |a: usize, goal: f32| drift_penalty((here[a] + s[a] - goal) as f64);
-                cost + pull_column * drift(1, (r + 1) as f32 * l0) + pull_stack * drift(2, (k + 1) as f32 * l0)
+                cost + PULL_COLUMN * drift(1, (r + 1) as f32 * l0) + PULL_STACK * drift(2, (k + 1) as f32 * l0)
             };
             let x_junction = |grid: &[u32], c: usize| -> f64 {
                 // Between places c − 1 and c of the row.
                 let (a, b) = (&inv[grid[p0 + c - 1] as usize].holes[0], &inv[grid[p0 + c] as usize].holes[0]);
-                let from = add(across(corner[p0 + c - 1], 0), ends_of(a).1);
-                let to = add(across(corner[p0 + c], 0), ends_of(b).0);
+                let from = a.ends(across(corner[p0 + c - 1], 0), wander).1;
+                let to = b.ends(across(corner[p0 + c], 0), wander).0;
                 penalty(model.step(from, a.d_mm, to, b.d_mm))
             };
             for _ in 0..EXCHANGE_SWEEPS {
