@@ -4,6 +4,7 @@
 use cubeqc::analysis::cv::{self, Gray8};
 use cubeqc::analysis::{analyze_face, AnalysisConfig};
 use cubeqc::hardware::camera::OpenCvCamera;
+use cubeqc::hardware::clock::Clock;
 use cubeqc::hardware::{Board, BoardError, Camera, CameraError, CameraSource};
 use cubeqc::sim::station::{SimBoard, SimFaults, ValveGeometry, World};
 use cubeqc::sim::{render_face, scene_for, ExposureSeeds, RenderOptions, SimConfig, StationSystematics, View};
@@ -19,7 +20,8 @@ fn valve() -> ValveGeometry {
 fn sim_board(speed: f64) -> (SimBoard, Arc<Mutex<World>>, Arc<SimFaults>) {
     let world = Arc::new(Mutex::new(World::new(SimConfig::default(), 1, 1, valve())));
     let faults = Arc::new(SimFaults::default());
-    let board = SimBoard::start(world.clone(), faults.clone(), speed, [400, 250, 400, 400]).unwrap();
+    let board =
+        SimBoard::start(world.clone(), faults.clone(), speed, [400, 250, 400, 400], [250, 125, 250, 250]).unwrap();
     (board, world, faults)
 }
 
@@ -27,35 +29,46 @@ fn sim_board(speed: f64) -> (SimBoard, Arc<Mutex<World>>, Arc<SimFaults>) {
 fn serial_board_drives_the_simulated_firmware_over_a_pty() {
     let (mut board, world, _) = sim_board(1.0);
     let v = board.version().unwrap();
-    assert!(v.starts_with("cubeqc-fw 1.0.0"), "{v}");
-    // The servo: the pulse the firmware generates is measured by the valve model.
+    assert!(v.starts_with("cubeqc-fw 2.0.0"), "{v}");
+    // The servo: the pulse the firmware generates is measured by the valve model (one pulse every
+    // 200 ms of board time: wait for the board's own time, not the wall's).
     board.set_servo(150).unwrap();
-    std::thread::sleep(Duration::from_millis(400));
+    let clock = board.clock();
+    clock.sleep(Duration::from_millis(450));
     let us = world.lock().unwrap().servo_pulse_us;
     assert!(us.abs_diff(2167) <= 5, "150° → {us} µs (expected 2167)");
     assert_eq!(valve().box_at(us).as_deref(), Some("d"));
     // A 45° move: the driver model takes 400 ms; the world turns one step.
     let t = Instant::now();
-    let board_ms = board.move_op(0, 3000).unwrap();
+    let m = board.move_op(0, 3000).unwrap();
     let wall = t.elapsed();
-    assert!((395..=430).contains(&board_ms), "board says {board_ms} ms");
+    assert!((395..=430).contains(&m.board_ms), "board says {} ms", m.board_ms);
+    assert_eq!((m.steps, m.moves), (250, 1), "{m:?}");
     assert!(wall >= Duration::from_millis(390), "{wall:?}");
     assert_eq!(world.lock().unwrap().moves(), 1);
     assert_eq!(world.lock().unwrap().platform_at(0), 8, "platform 8 now at the load position");
     // 22.5°: half a step.
-    assert!((245..=280).contains(&board.move_op(1, 3000).unwrap()));
+    let m = board.move_op(1, 3000).unwrap();
+    assert!((245..=280).contains(&m.board_ms) && m.steps == 125, "{m:?}");
     let inputs = board.inputs().unwrap();
     assert!(inputs.ready && !inputs.alarm && inputs.servo_deg == 150, "{inputs:?}");
+    assert!(!inputs.chain_open && !inputs.at_index && inputs.moves == 2, "{inputs:?}");
     assert!(board.silent_for().unwrap() < Duration::from_secs(2), "heartbeats keep it fresh");
+    // Back to the index: 16 − 3 half-steps of 125 steps.
+    let m = board.home(10_000).unwrap();
+    assert_eq!(m.steps, 13 * 125, "{m:?}");
+    assert!(board.inputs().unwrap().at_index);
+    assert_eq!(world.lock().unwrap().platform_at(0), 1, "platform 1 at the load position");
 }
 
 #[test]
 fn simulated_board_faults_surface_as_errors_and_reconnect_recovers() {
     let (mut board, world, faults) = sim_board(4.0);
-    // Stalled move: the firmware reports its timeout; the world did not turn.
+    // Stalled move: the firmware stops the driver at its limit and reports the timeout; the world
+    // did not turn.
     faults.arm(FaultKind::Stall);
     match board.move_op(0, 1000) {
-        Err(BoardError::Refused { code: 4, .. }) => {}
+        Err(BoardError::Refused { code: 4, ref text, .. }) if text == "TIMEOUT 0" => {}
         other => panic!("expected a move timeout, got {other:?}"),
     }
     assert_eq!(world.lock().unwrap().moves(), 0);
@@ -73,14 +86,67 @@ fn simulated_board_faults_surface_as_errors_and_reconnect_recovers() {
     assert!(matches!(board.inputs(), Err(BoardError::Io(_))), "the closed port fails fast");
     let v = board.reconnect().unwrap();
     assert!(v.contains("cubeqc-fw"), "{v}");
-    // Wait for the stalled driver to give up (5 s of board time), then move normally.
-    let deadline = Instant::now() + Duration::from_secs(5);
-    while !board.inputs().unwrap().ready {
-        assert!(Instant::now() < deadline, "driver never ready again");
-        std::thread::sleep(Duration::from_millis(50));
-    }
     board.move_op(0, 1000).unwrap();
     assert_eq!(world.lock().unwrap().moves(), 1);
+    // A move whose reply is lost on the cable: the station gives up, the driver completes it, and
+    // the board's count says so: no move until the stage is homed.
+    faults.arm(FaultKind::MoveLost);
+    assert!(matches!(board.move_op(0, 1000), Err(BoardError::Timeout { .. })));
+    board.reconnect().unwrap();
+    match board.move_op(0, 1000) {
+        Err(BoardError::PositionLost { board: 2, station: 1 }) => {}
+        other => panic!("expected the position lost, got {other:?}"),
+    }
+    assert_eq!(world.lock().unwrap().moves(), 2, "the refused move did not turn the stage");
+    board.home(10_000).unwrap();
+    board.move_op(0, 1000).unwrap();
+}
+
+#[test]
+fn stop_mid_move_is_confirmed_with_the_steps_and_the_latch_refuses_moves() {
+    let (mut board, world, _) = sim_board(2.0);
+    let stopper = board.stopper();
+    let clock = board.clock();
+    let presser = std::thread::spawn(move || {
+        // A third of the way into the 400 ms move (board time).
+        clock.sleep(Duration::from_millis(140));
+        stopper.stop(Duration::from_millis(1000))
+    });
+    let moved = board.move_op(0, 3000);
+    let (op, stop) = presser.join().unwrap();
+    assert_eq!(op, Some(Some(0)), "the press saw the move under way");
+    let stop = stop.unwrap();
+    assert!(stop.was_moving && (60..=200).contains(&stop.steps), "{stop:?}");
+    match moved {
+        Err(BoardError::Refused { code: 8, text, .. }) => assert_eq!(text, format!("STOPPED {}", stop.steps)),
+        other => panic!("expected the move stopped, got {other:?}"),
+    }
+    let w = world.lock().unwrap();
+    assert!(!w.aligned(), "the stage stands between platforms ({} steps)", w.stage_steps);
+    assert_eq!(w.stage_steps, stop.steps, "the world turned what the board reports");
+    drop(w);
+    assert!(matches!(board.move_op(0, 3000), Err(BoardError::Latched { .. })));
+    assert!(matches!(board.set_servo(30), Err(BoardError::Latched { .. })));
+    board.release_latch();
+    board.home(10_000).unwrap();
+    assert!(world.lock().unwrap().aligned());
+}
+
+#[test]
+fn the_stop_chain_opening_stops_the_driver_and_is_reported() {
+    let (mut board, _world, _) = sim_board(2.0);
+    let (tx, rx) = std::sync::mpsc::channel();
+    board.watch_chain(tx);
+    board.set_chain(true);
+    assert_eq!(rx.recv_timeout(Duration::from_secs(10)), Ok(true));
+    assert!(board.inputs().unwrap().chain_open);
+    match board.move_op(0, 3000) {
+        Err(BoardError::Refused { code: 12, .. }) => {}
+        other => panic!("expected the move refused while the chain is open, got {other:?}"),
+    }
+    board.set_chain(false);
+    assert_eq!(rx.recv_timeout(Duration::from_secs(10)), Ok(false));
+    board.move_op(0, 3000).unwrap();
 }
 
 fn rendered_face(seed: u64) -> (cubeqc::Frame, cubeqc::sim::FaceLayout) {

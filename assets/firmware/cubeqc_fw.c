@@ -2,8 +2,11 @@
  * cubeqc station board firmware for the Arduino Uno (ATmega328P, 16 MHz), plain C on avr-libc.
  *
  * Drives the stepping-motor driver (START pulse with the stored operation selected on M0/M1, waits
- * for READY) and the sorting servo (50 Hz PWM on OC1A), and speaks protocol version 1 with the PC
- * over the USB serial port at 115200 baud. See README.md beside this file for the protocol and pins.
+ * for READY; STOP to its stop input; HOME to its return-to-home operation), counts the driver's
+ * ASG position pulses and its completed moves, watches the emergency-stop chain and the platform
+ * index sensor, drives the sorting servo (50 Hz PWM on OC1A), and speaks protocol version 2 with
+ * the PC over the USB serial port at 115200 baud. See README.md beside this file for the protocol,
+ * the pins and the wiring of the stop chain.
  */
 #include <avr/interrupt.h>
 #include <avr/io.h>
@@ -13,8 +16,8 @@
 #include <string.h>
 
 #define FW_NAME "cubeqc-fw"
-#define FW_VERSION "1.0.0"
-#define PROTOCOL_VERSION 1
+#define FW_VERSION "2.0.0"
+#define PROTOCOL_VERSION 2
 
 #define BAUD_UBRR 16 /* 115200 baud with U2X at 16 MHz */
 #define LINE_MAX 64
@@ -26,13 +29,23 @@
 #define PIN_M1 PD4    /* out: operation select bit 1 */
 #define PIN_READY PD5 /* in: driver READY (high when ready) */
 #define PIN_ALARM PD6 /* in: driver ALARM (high on alarm) */
+#define PIN_STOP PD7  /* out: STOP to the driver (high: decelerate and stop) */
+#define PIN_HOME PB0  /* out: HOME to the driver (a pulse starts its return to the home sensor) */
+/* Port C pins (A0..A2). */
+#define PIN_ASG PC0   /* in: the driver's ASG position pulse output, one pulse per step */
+#define PIN_CHAIN PC1 /* in: emergency-stop chain, LOW while closed (fail-safe: a broken wire is open) */
+#define PIN_INDEX PC2 /* in: platform-index sensor, HIGH while platform 1 stands at the load position */
 
 #define START_PULSE_MS 10
 #define MOVE_START_MS 100 /* READY must drop within this after the START pulse */
 #define DEFAULT_MOVE_TIMEOUT_MS 3000
-#define HEARTBEAT_MS 1000
+#define HEARTBEAT_MS 250
+#define STOP_CONFIRM_MS 500 /* READY must be back this long after STOP, or the stop is not confirmed */
 
-enum state { IDLE, PULSING, WAIT_BUSY, MOVING };
+/* What the PC waits for. STOPPING: STOP is on the driver's input, READY not back yet. */
+enum state { IDLE, PULSING, WAIT_BUSY, MOVING, STOPPING };
+/* Why a move was stopped. */
+enum stop_cause { BY_NONE, BY_COMMAND, BY_CHAIN, BY_TIMEOUT };
 
 static volatile uint8_t rx_buf[RX_SIZE];
 static volatile uint8_t rx_head, rx_tail, rx_overflow;
@@ -42,7 +55,22 @@ static enum state state = IDLE;
 static uint32_t state_since, move_timeout_ms, move_started;
 static uint16_t move_seq;
 static uint8_t move_op;
+static uint8_t move_is_home;
 static uint8_t servo_angle = 90;
+/* ASG pulses since the last START (written by the pin-change interrupt). */
+static volatile uint16_t asg_steps;
+static volatile uint8_t asg_was_high;
+/* Completed moves: READY back after a START or HOME with no STOP during the move, whether or not
+ * the PC was still waiting for it. */
+static uint32_t moves_done;
+/* The driver is in a move we started (READY dropped or about to drop). */
+static uint8_t drv_moving;
+static enum stop_cause stop_cause = BY_NONE;
+/* A STOP command waiting for READY: its sequence number and when it came. */
+static uint16_t stop_seq;
+static uint8_t stop_pending;
+static uint32_t stop_since;
+static uint8_t chain_was_open;
 
 ISR(USART_RX_vect) {
   uint8_t c = UDR0;
@@ -56,6 +84,21 @@ ISR(USART_RX_vect) {
 }
 
 ISR(TIMER0_COMPA_vect) { ms_ticks++; }
+
+ISR(PCINT1_vect) {
+  uint8_t high = (PINC & _BV(PIN_ASG)) != 0;
+  if (high && !asg_was_high) asg_steps++;
+  asg_was_high = high;
+}
+
+static uint16_t steps_now(void) {
+  uint16_t n;
+  uint8_t s = SREG;
+  cli();
+  n = asg_steps;
+  SREG = s;
+  return n;
+}
 
 static uint32_t millis(void) {
   uint32_t m;
@@ -111,6 +154,16 @@ static void error(uint16_t seq, uint8_t code, const char *text) {
 
 static uint8_t ready(void) { return (PIND & _BV(PIN_READY)) != 0; }
 static uint8_t alarm(void) { return (PIND & _BV(PIN_ALARM)) != 0; }
+static uint8_t chain_open(void) { return (PINC & _BV(PIN_CHAIN)) != 0; }
+static uint8_t at_index(void) { return (PINC & _BV(PIN_INDEX)) != 0; }
+
+/* STOP on the driver's input, START and HOME low. */
+static void driver_stop(enum stop_cause why) {
+  PORTD &= (uint8_t)~_BV(PIN_START);
+  PORTB &= (uint8_t)~_BV(PIN_HOME);
+  PORTD |= _BV(PIN_STOP);
+  if (drv_moving && stop_cause == BY_NONE) stop_cause = why;
+}
 
 static void servo_set(uint8_t angle) {
   servo_angle = angle;
@@ -123,6 +176,7 @@ static const char *state_name(void) {
     case IDLE: return "IDLE";
     case PULSING: return "PULSE";
     case WAIT_BUSY: return "START";
+    case STOPPING: return "STOPPING";
     default: return "MOVING";
   }
 }
@@ -156,89 +210,202 @@ static void handle(char *line) {
   } else if (!strcmp(cmd, "PING")) {
     reply(seq, "DONE", "PING");
   } else if (!strcmp(cmd, "IN")) {
-    snprintf(text, sizeof text, "IN READY=%u ALARM=%u SERVO=%u %s", ready(), alarm(), servo_angle, state_name());
-    reply(seq, "DONE", text);
+    char in[96];
+    snprintf(in, sizeof in, "%u DONE IN READY=%u ALARM=%u SERVO=%u MOVES=%lu CHAIN=%s INDEX=%u STEPS=%u %s", seq,
+             ready(), alarm(), servo_angle, (unsigned long)moves_done, chain_open() ? "OPEN" : "CLOSED", at_index(),
+             steps_now(), state_name());
+    send_line(in);
   } else if (!strcmp(cmd, "SERVO")) {
     long a = arg1 ? strtol(arg1, NULL, 10) : -1;
     if (a < 0 || a > 180) {
       error(seq, 5, "RANGE angle 0..180");
       return;
     }
+    if (chain_open()) {
+      error(seq, 12, "ESTOP chain open");
+      return;
+    }
     servo_set((uint8_t)a);
     snprintf(text, sizeof text, "SERVO %ld", a);
     reply(seq, "DONE", text);
-  } else if (!strcmp(cmd, "MOVE")) {
-    long op = arg1 ? strtol(arg1, NULL, 10) : -1;
-    long timeout = arg2 ? strtol(arg2, NULL, 10) : DEFAULT_MOVE_TIMEOUT_MS;
-    if (state != IDLE) {
+  } else if (!strcmp(cmd, "MOVE") || !strcmp(cmd, "HOME")) {
+    uint8_t home = !strcmp(cmd, "HOME");
+    long op = home ? 0 : (arg1 ? strtol(arg1, NULL, 10) : -1);
+    char *targ = home ? arg1 : arg2;
+    long timeout = targ ? strtol(targ, NULL, 10) : DEFAULT_MOVE_TIMEOUT_MS;
+    if (state != IDLE || drv_moving) {
       error(seq, 3, "BUSY");
     } else if (op < 0 || op > 3 || timeout < 1 || timeout > 60000) {
       error(seq, 5, "RANGE op 0..3 timeout 1..60000");
+    } else if (chain_open()) {
+      error(seq, 12, "ESTOP chain open");
     } else if (alarm()) {
       error(seq, 6, "ALARM");
     } else if (!ready()) {
       error(seq, 7, "NOTREADY");
     } else {
       move_op = (uint8_t)op;
+      move_is_home = home;
       move_seq = seq;
       move_timeout_ms = (uint32_t)timeout;
-      PORTD = (uint8_t)((PORTD & ~(_BV(PIN_M0) | _BV(PIN_M1))) | ((op & 1) ? _BV(PIN_M0) : 0) | ((op & 2) ? _BV(PIN_M1) : 0));
-      PORTD |= _BV(PIN_START);
+      stop_cause = BY_NONE;
+      uint8_t s = SREG;
+      cli();
+      asg_steps = 0;
+      SREG = s;
+      /* STOP off first: the driver ignores START while its STOP input is on. */
+      PORTD &= (uint8_t)~_BV(PIN_STOP);
+      if (home) {
+        PORTB |= _BV(PIN_HOME);
+      } else {
+        PORTD = (uint8_t)((PORTD & ~(_BV(PIN_M0) | _BV(PIN_M1))) | ((op & 1) ? _BV(PIN_M0) : 0) |
+                          ((op & 2) ? _BV(PIN_M1) : 0));
+        PORTD |= _BV(PIN_START);
+      }
+      drv_moving = 1;
       state = PULSING;
       state_since = move_started = millis();
-      reply(seq, "ACK", "MOVE");
+      reply(seq, "ACK", cmd);
     }
   } else if (!strcmp(cmd, "STOP")) {
-    PORTD &= (uint8_t)~_BV(PIN_START);
-    if (state != IDLE) error(move_seq, 8, "ABORTED");
-    state = IDLE;
-    reply(seq, "DONE", "STOP");
+    driver_stop(BY_COMMAND);
+    if (drv_moving) {
+      /* Confirmed once the driver reports READY again (it decelerates first). */
+      stop_seq = seq;
+      stop_pending = 1;
+      stop_since = millis();
+      if (state != IDLE) {
+        state = STOPPING;
+        state_since = stop_since;
+      }
+    } else {
+      reply(seq, "DONE", "STOP 0 IDLE");
+    }
   } else {
     error(seq, 2, "UNKNOWN");
   }
 }
 
+static const char *cause_name(void) {
+  switch (stop_cause) {
+    case BY_CHAIN: return "ESTOP";
+    case BY_TIMEOUT: return "TIMEOUT";
+    default: return "STOPPED";
+  }
+}
+
+/* The driver's READY came back after a move we started: completed, or stopped part way. */
+static void move_ended(uint32_t now) {
+  char text[48];
+  uint16_t steps = steps_now();
+  drv_moving = 0;
+  PORTB &= (uint8_t)~_BV(PIN_HOME);
+  if (stop_cause == BY_NONE) {
+    moves_done++;
+    if (state == MOVING) {
+      if (move_is_home && !at_index()) {
+        snprintf(text, sizeof text, "10 NOINDEX %u", steps);
+        reply(move_seq, "ERR", text);
+      } else {
+        snprintf(text, sizeof text, "%s %u %lu %u %lu", move_is_home ? "HOME" : "MOVE", move_op,
+                 (unsigned long)(now - move_started), steps, (unsigned long)moves_done);
+        reply(move_seq, "DONE", text);
+      }
+    }
+  } else if (state == MOVING || state == STOPPING) {
+    /* The PC still waits for this move: it ends with the cause and the steps made. */
+    uint8_t code = stop_cause == BY_CHAIN ? 12 : (stop_cause == BY_TIMEOUT ? 4 : 8);
+    snprintf(text, sizeof text, "%u %s %u", code, cause_name(), steps);
+    reply(move_seq, "ERR", text);
+  }
+  if (stop_pending) {
+    stop_pending = 0;
+    snprintf(text, sizeof text, "STOP %u %s", steps, cause_name());
+    reply(stop_seq, "DONE", text);
+  }
+  state = IDLE;
+}
+
 static void step_motion(uint32_t now) {
-  char text[32];
+  uint8_t open = chain_open();
+  if (open && !chain_was_open) {
+    driver_stop(BY_CHAIN);
+    if (state != IDLE && drv_moving) {
+      state = STOPPING;
+      state_since = now;
+    }
+    send_line("0 ESTOP OPEN");
+  } else if (!open && chain_was_open) {
+    send_line("0 ESTOP CLOSED");
+  }
+  chain_was_open = open;
+  if (open) PORTD |= _BV(PIN_STOP);
+  if (stop_pending && now - stop_since >= STOP_CONFIRM_MS) {
+    /* READY never came back after STOP: the stop is not confirmed. */
+    stop_pending = 0;
+    reply(stop_seq, "ERR", "11 NOTSTOPPED no READY after STOP");
+  }
   switch (state) {
     case PULSING:
       if (now - state_since >= START_PULSE_MS) {
         PORTD &= (uint8_t)~_BV(PIN_START);
+        PORTB &= (uint8_t)~_BV(PIN_HOME);
         state = WAIT_BUSY;
         state_since = now;
       }
-      break;
+      return;
     case WAIT_BUSY:
       if (!ready()) {
         state = MOVING;
         state_since = now;
       } else if (now - state_since >= MOVE_START_MS) {
         state = IDLE;
+        drv_moving = 0;
         error(move_seq, 4, "TIMEOUT no start");
       }
-      break;
+      return;
     case MOVING:
       if (alarm()) {
         state = IDLE;
+        drv_moving = 0;
         error(move_seq, 6, "ALARM");
-      } else if (ready()) {
+        return;
+      }
+      if (now - move_started >= move_timeout_ms && stop_cause == BY_NONE) {
+        /* Longer than its limit: the board stops the driver and reports when it has stopped. */
+        driver_stop(BY_TIMEOUT);
+        state = STOPPING;
+        state_since = now;
+      }
+      break;
+    case STOPPING:
+      if (!ready() && now - state_since >= STOP_CONFIRM_MS) {
+        /* STOP is on but the driver never reported READY: the move ends unconfirmed (the driver
+         * stays busy for the firmware until READY comes back). */
+        char text[40];
+        uint8_t code = stop_cause == BY_CHAIN ? 12 : (stop_cause == BY_TIMEOUT ? 4 : 8);
+        snprintf(text, sizeof text, "%u %s %u NOREADY", code, cause_name(), steps_now());
+        reply(move_seq, "ERR", text);
         state = IDLE;
-        snprintf(text, sizeof text, "MOVE %u %lu", move_op, (unsigned long)(now - move_started));
-        reply(move_seq, "DONE", text);
-      } else if (now - move_started >= move_timeout_ms) {
-        state = IDLE;
-        error(move_seq, 4, "TIMEOUT");
+        return;
       }
       break;
     default:
       break;
   }
+  if (drv_moving && state != PULSING && state != WAIT_BUSY && ready()) move_ended(now);
 }
 
 int main(void) {
-  DDRD |= _BV(PIN_START) | _BV(PIN_M0) | _BV(PIN_M1);
+  DDRD |= _BV(PIN_START) | _BV(PIN_M0) | _BV(PIN_M1) | _BV(PIN_STOP);
   PORTD &= (uint8_t)~(_BV(PIN_START) | _BV(PIN_M0) | _BV(PIN_M1));
-  DDRB |= _BV(PB1); /* OC1A, Arduino D9: servo */
+  PORTD |= _BV(PIN_STOP); /* the stage stays stopped until the first MOVE */
+  DDRB |= _BV(PB1) | _BV(PIN_HOME); /* OC1A, Arduino D9: servo; D8: HOME */
+  PORTB &= (uint8_t)~_BV(PIN_HOME);
+  DDRC &= (uint8_t)~(_BV(PIN_ASG) | _BV(PIN_CHAIN) | _BV(PIN_INDEX));
+  /* The chain input has an external 10 k pull-up to 5 V (README): an unconnected input reads open. */
+  PCMSK1 = _BV(PCINT8);    /* ASG on A0 */
+  PCICR = _BV(PCIE1);
 
   UCSR0A = _BV(U2X0);
   UBRR0H = 0;
@@ -287,9 +454,10 @@ int main(void) {
     uint32_t now = millis();
     step_motion(now);
     if (now - last_hb >= HEARTBEAT_MS) {
-      char hb[32];
+      char hb[48];
       last_hb = now;
-      snprintf(hb, sizeof hb, "0 HB %lu %s", (unsigned long)now, state_name());
+      snprintf(hb, sizeof hb, "0 HB %lu %s %lu %s", (unsigned long)now, state_name(), (unsigned long)moves_done,
+               chain_open() ? "OPEN" : "CLOSED");
       send_line(hb);
     }
   }

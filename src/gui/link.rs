@@ -237,6 +237,7 @@ impl StationLink {
                 self.note(format!("{label} flagged: {note}"));
             }
             Event::Counts(c) => self.set_counts(c),
+            Event::StageTurning { .. } => {}
             Event::ArmMoving { label, .. } => self.arm_moving = Some(label),
             Event::EmergencyStopped(r) => self.note(r.line()),
             Event::CycleDone { timing, .. } => {

@@ -1,14 +1,24 @@
-//! The PC side of the station board protocol, version 1 (see `assets/firmware/README.md`):
+//! The PC side of the station board protocol, version 2 (see `assets/firmware/README.md`):
 //! `<seq> <COMMAND> [args]*<XX>\n` with `XX` the XOR of the bytes before `*`; replies `ACK`, `DONE`,
-//! `ERR`; unsolicited `HELLO` and `HB` with sequence number 0. Pure framing functions and a client
-//! over any `Read + Write` port (a `serialport` port, a pseudo-terminal, a socket).
+//! `ERR`; unsolicited `HELLO`, `HB` and `ESTOP` with sequence number 0. Pure framing functions, and
+//! [`BoardLink`]: a reader thread that owns the port's incoming side, so that a reply reaches the
+//! thread that waits for it whichever thread sent its command (the controller a MOVE, EMERGENCY
+//! STOP a STOP at the same time).
+//!
+//! Every wait is judged in station time ([`Clock`]): on hardware that is wall time; on the
+//! simulated station it is the simulated board's own clock, so a starved simulator slows the
+//! station down instead of tripping its timeouts.
 
+use super::clock::Clock;
+use std::collections::HashMap;
 use std::io::{Read, Write};
-use std::time::{Duration, Instant};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::Duration;
 use thiserror::Error;
 
 /// Protocol version this client speaks.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 
 #[derive(Debug, Error)]
 pub enum BoardError {
@@ -20,8 +30,23 @@ pub enum BoardError {
     Refused { command: String, code: u32, text: String },
     #[error("malformed line from the board: {0:?}")]
     Malformed(String),
-    #[error("board speaks protocol {found}, this software {expected}")]
+    #[error("board speaks protocol {found}, this software {expected}: flash the firmware of this version (assets/firmware, make flash)")]
     Version { found: u32, expected: u32 },
+    #[error("{command} refused: an emergency stop is latched (acknowledge it first)")]
+    Latched { command: String },
+    #[error(
+        "stage position lost: the board counts {board} completed moves, the station {station} (a move completed \
+         that the station did not wait for, or one it waited for did not)"
+    )]
+    PositionLost { board: u64, station: u64 },
+}
+
+impl BoardError {
+    /// The board stopped the move part way (STOP, the stop chain, its own time limit): the stage
+    /// stands between platforms.
+    pub fn stopped_part_way(&self) -> bool {
+        matches!(self, BoardError::Refused { code: 4 | 8 | 12, text, .. } if text != "TIMEOUT no start")
+    }
 }
 
 /// XOR checksum of a line body.
@@ -40,11 +65,35 @@ pub fn frame(body: &str) -> String {
 /// One line from the board.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum Message {
-    Ack { seq: u32, command: String },
-    Done { seq: u32, command: String, data: Vec<String> },
-    Err { seq: u32, code: u32, text: String },
-    Hello { firmware: String },
-    Heartbeat { uptime_ms: u64, state: String },
+    Ack {
+        seq: u32,
+        command: String,
+    },
+    Done {
+        seq: u32,
+        command: String,
+        data: Vec<String>,
+    },
+    Err {
+        seq: u32,
+        code: u32,
+        text: String,
+    },
+    Hello {
+        firmware: String,
+    },
+    /// Every 250 ms: the board's uptime, its state, the moves it completed (protocol 2) and
+    /// whether the stop chain is open.
+    Heartbeat {
+        uptime_ms: u64,
+        state: String,
+        moves: Option<u64>,
+        chain_open: Option<bool>,
+    },
+    /// The emergency-stop chain opened (true) or closed again.
+    Chain {
+        open: bool,
+    },
 }
 
 /// Parses one line (without the newline); checks the checksum.
@@ -73,7 +122,10 @@ pub fn parse(line: &str) -> Result<Message, BoardError> {
         "HB" => Message::Heartbeat {
             uptime_ms: rest.first().and_then(|s| s.parse().ok()).ok_or_else(bad)?,
             state: rest.get(1).cloned().unwrap_or_default(),
+            moves: rest.get(2).and_then(|s| s.parse().ok()),
+            chain_open: rest.get(3).map(|s| s == "OPEN"),
         },
+        "ESTOP" => Message::Chain { open: rest.first().ok_or_else(bad)? == "OPEN" },
         _ => return Err(bad()),
     })
 }
@@ -84,110 +136,184 @@ pub struct Inputs {
     pub ready: bool,
     pub alarm: bool,
     pub servo_deg: u32,
+    /// Moves the board counted complete (READY back after START or HOME, no STOP during it).
+    pub moves: u64,
+    /// The emergency-stop chain is open.
+    pub chain_open: bool,
+    /// The platform-index sensor sees platform 1 at the load position.
+    pub at_index: bool,
     pub state: String,
 }
 
-/// A client of the board over a byte stream with a read timeout.
-pub struct BoardClient<P: Read + Write> {
-    port: P,
-    /// When set while a MOVE is awaited, the client sends STOP once (emergency stop).
-    pub abort: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
-    seq: u32,
-    buf: Vec<u8>,
-    /// When the last line (any line, heartbeats included) arrived.
-    pub last_heard: Option<Instant>,
+impl Inputs {
+    fn parse(d: &[String]) -> Self {
+        let field = |k: &str| d.iter().find_map(|w| w.strip_prefix(k));
+        let num = |k: &str| field(k).and_then(|v| v.parse::<u64>().ok());
+        Inputs {
+            ready: num("READY=") == Some(1),
+            alarm: num("ALARM=") == Some(1),
+            servo_deg: num("SERVO=").unwrap_or(0) as u32,
+            moves: num("MOVES=").unwrap_or(0),
+            // An answer without the field is a board that cannot say: taken as open.
+            chain_open: field("CHAIN=") != Some("CLOSED"),
+            at_index: num("INDEX=") == Some(1),
+            state: d.last().cloned().unwrap_or_default(),
+        }
+    }
 }
 
-impl<P: Read + Write> BoardClient<P> {
-    pub fn new(port: P) -> Self {
-        Self { port, abort: None, seq: 0, buf: Vec::new(), last_heard: None }
+/// A completed move: `DONE MOVE op ms steps moves` (or `HOME`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct MoveDone {
+    pub op: u8,
+    pub board_ms: u64,
+    /// ASG pulses the driver gave during the move.
+    pub steps: u64,
+    /// The board's count of completed moves after it.
+    pub moves: u64,
+}
+
+impl MoveDone {
+    fn parse(d: &[String]) -> Result<Self, BoardError> {
+        let n =
+            |i: usize| d.get(i).and_then(|v| v.parse::<u64>().ok()).ok_or_else(|| BoardError::Malformed(d.join(" ")));
+        Ok(MoveDone { op: n(0)? as u8, board_ms: n(1)?, steps: n(2)?, moves: n(3)? })
+    }
+}
+
+/// The board's confirmation of STOP: `DONE STOP steps STOPPED|ESTOP|TIMEOUT|IDLE`.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct StopDone {
+    /// A move was under way and the driver reported READY after decelerating.
+    pub was_moving: bool,
+    /// ASG pulses of the interrupted move.
+    pub steps: u64,
+}
+
+/// What the reader thread keeps for the waiting threads.
+#[derive(Default)]
+struct LinkState {
+    seq: u32,
+    /// Final replies (DONE data, or ERR code and text) of commands being waited for.
+    finals: HashMap<u32, Result<Vec<String>, (u32, String)>>,
+    waiting: std::collections::HashSet<u32>,
+    /// Station time when the last line (any line) arrived.
+    last_heard: Option<Duration>,
+    /// The last heartbeat's move count and chain state, and the last ESTOP line's.
+    moves: Option<u64>,
+    chain_open: Option<bool>,
+    /// Why the reader stopped (the port closed).
+    closed: Option<String>,
+    quit: bool,
+}
+
+struct Shared {
+    state: Mutex<LinkState>,
+    cv: Condvar,
+}
+
+impl Shared {
+    fn lock(&self) -> std::sync::MutexGuard<'_, LinkState> {
+        self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+}
+
+/// Where the stop chain's changes go (the station presses EMERGENCY STOP when it opens); shared by
+/// every link a board opens, so that a listener set once follows reconnections.
+pub type ChainListener = Arc<Mutex<Option<std::sync::mpsc::Sender<bool>>>>;
+
+fn tell_chain(chain: Option<&ChainListener>, open: bool) {
+    if let Some(tx) = chain.and_then(|c| c.lock().ok().and_then(|g| g.clone())) {
+        let _ = tx.send(open);
+    }
+}
+
+/// One open connection to the board: the writing half behind a lock (any thread may send) and a
+/// reader thread that hands each final reply to the thread waiting for its sequence number.
+pub struct BoardLink {
+    writer: Mutex<Box<dyn Write + Send>>,
+    shared: Arc<Shared>,
+    clock: Arc<dyn Clock>,
+    reader: Option<std::thread::JoinHandle<()>>,
+}
+
+impl BoardLink {
+    /// Starts the reader thread on `reader`; `reader` must return from `read` regularly (a read
+    /// timeout) so that the thread can end when the link is dropped.
+    pub fn new(
+        reader: Box<dyn Read + Send>,
+        writer: Box<dyn Write + Send>,
+        clock: Arc<dyn Clock>,
+        chain: Option<ChainListener>,
+    ) -> Result<Self, BoardError> {
+        let shared = Arc::new(Shared { state: Mutex::new(LinkState::default()), cv: Condvar::new() });
+        let (sh, ck) = (shared.clone(), clock.clone());
+        let reader = std::thread::Builder::new()
+            .name("board-reader".into())
+            .spawn(move || read_lines(reader, &sh, ck.as_ref(), chain))
+            .map_err(BoardError::Io)?;
+        Ok(Self { writer: Mutex::new(writer), shared, clock, reader: Some(reader) })
     }
 
-    /// Sends a command, returns its sequence number.
-    pub fn send(&mut self, command: &str) -> Result<u32, BoardError> {
-        self.seq = self.seq % 65_000 + 1;
-        self.port.write_all(frame(&format!("{} {command}", self.seq)).as_bytes())?;
-        self.port.flush()?;
-        Ok(self.seq)
+    /// Sends a command; returns its sequence number (registered for its final reply).
+    pub fn send(&self, command: &str) -> Result<u32, BoardError> {
+        let seq = {
+            let mut st = self.shared.lock();
+            if let Some(why) = &st.closed {
+                return Err(BoardError::Io(std::io::Error::new(std::io::ErrorKind::NotConnected, why.clone())));
+            }
+            st.seq = st.seq % 65_000 + 1;
+            let seq = st.seq;
+            st.waiting.insert(seq);
+            seq
+        };
+        let mut w = self.writer.lock().unwrap_or_else(|p| p.into_inner());
+        let r = w.write_all(frame(&format!("{seq} {command}")).as_bytes()).and_then(|()| w.flush());
+        if let Err(e) = r {
+            self.shared.lock().waiting.remove(&seq);
+            return Err(e.into());
+        }
+        Ok(seq)
     }
 
-    /// The next complete line within `timeout` (None when none came).
-    fn next_line(&mut self, deadline: Instant) -> Result<Option<String>, BoardError> {
+    /// Waits up to `timeout` of station time for the final reply to `seq`.
+    pub fn wait(&self, seq: u32, command: &str, timeout: Duration) -> Result<Vec<String>, BoardError> {
+        let deadline = self.clock.elapsed() + timeout;
+        let mut st = self.shared.lock();
         loop {
-            if let Some(i) = self.buf.iter().position(|&b| b == b'\n') {
-                let line: Vec<u8> = self.buf.drain(..=i).collect();
-                self.last_heard = Some(Instant::now());
-                return Ok(Some(String::from_utf8_lossy(&line[..line.len() - 1]).into_owned()));
+            if let Some(r) = st.finals.remove(&seq) {
+                st.waiting.remove(&seq);
+                return r.map_err(|(code, text)| BoardError::Refused { command: command.to_string(), code, text });
             }
-            if Instant::now() >= deadline {
-                return Ok(None);
+            if let Some(why) = st.closed.clone() {
+                st.waiting.remove(&seq);
+                return Err(BoardError::Io(std::io::Error::new(std::io::ErrorKind::BrokenPipe, why)));
             }
-            if self.buf.len() > MAX_LINE_BYTES {
-                // A board that talks without ever ending a line: never an unbounded buffer.
-                let n = self.buf.len();
-                self.buf.clear();
-                return Err(BoardError::Malformed(format!(
-                    "{n} bytes without a line end (a line is at most {MAX_LINE_BYTES})"
-                )));
+            if self.clock.elapsed() >= deadline {
+                st.waiting.remove(&seq);
+                return Err(BoardError::Timeout {
+                    command: command.to_string(),
+                    timeout_ms: timeout.as_millis() as u64,
+                });
             }
-            let mut chunk = [0u8; 256];
-            match self.port.read(&mut chunk) {
-                Ok(0) => std::thread::sleep(Duration::from_millis(1)),
-                Ok(n) => self.buf.extend_from_slice(&chunk[..n]),
-                Err(e)
-                    if matches!(
-                        e.kind(),
-                        std::io::ErrorKind::TimedOut | std::io::ErrorKind::WouldBlock | std::io::ErrorKind::Interrupted
-                    ) => {}
-                Err(e) => return Err(e.into()),
-            }
+            // Station time may run slower than wall time: look again every few milliseconds.
+            st = self
+                .shared
+                .cv
+                .wait_timeout(st, Duration::from_millis(5))
+                .map(|r| r.0)
+                .unwrap_or_else(|p| p.into_inner().0);
         }
     }
 
-    /// Waits for the final reply (DONE or ERR) to `seq`; ACKs and heartbeats are passed over.
-    pub fn wait(&mut self, seq: u32, command: &str, timeout: Duration) -> Result<Vec<String>, BoardError> {
-        let deadline = Instant::now() + timeout;
-        let mut stop_sent = false;
-        loop {
-            if command.starts_with("MOVE") && !stop_sent {
-                if let Some(a) = &self.abort {
-                    if a.load(std::sync::atomic::Ordering::SeqCst) {
-                        stop_sent = true;
-                        self.send("STOP")?;
-                    }
-                }
-            }
-            let step = (Instant::now() + Duration::from_millis(20)).min(deadline);
-            let Some(line) = self.next_line(step)? else {
-                if Instant::now() >= deadline {
-                    break;
-                }
-                continue;
-            };
-            match parse(&line) {
-                Ok(Message::Done { seq: s, data, .. }) if s == seq => return Ok(data),
-                Ok(Message::Err { seq: s, code, text }) if s == seq || s == 0 => {
-                    return Err(BoardError::Refused { command: command.to_string(), code, text })
-                }
-                Ok(_) => {}
-                Err(e) => tracing::warn!("{e}"),
-            }
-        }
-        Err(BoardError::Timeout { command: command.to_string(), timeout_ms: timeout.as_millis() as u64 })
-    }
-
-    /// Sends a command and waits for its final reply.
-    pub fn call(&mut self, command: &str, timeout: Duration) -> Result<Vec<String>, BoardError> {
+    /// Sends a command and waits up to `timeout` (station time) for its final reply.
+    pub fn call(&self, command: &str, timeout: Duration) -> Result<Vec<String>, BoardError> {
         let seq = self.send(command)?;
         self.wait(seq, command, timeout)
     }
 
     /// Firmware name and version; fails unless the board speaks this protocol version.
-    pub fn version(&mut self) -> Result<String, BoardError> {
-        self.version_within(Duration::from_millis(500))
-    }
-
-    pub fn version_within(&mut self, timeout: Duration) -> Result<String, BoardError> {
+    pub fn version(&self, timeout: Duration) -> Result<String, BoardError> {
         let d = self.call("VER", timeout)?;
         let found: u32 = d.get(2).and_then(|v| v.parse().ok()).ok_or_else(|| BoardError::Malformed(d.join(" ")))?;
         if found != PROTOCOL_VERSION {
@@ -196,42 +322,149 @@ impl<P: Read + Write> BoardClient<P> {
         Ok(format!("{} {}", d[0], d[1]))
     }
 
-    /// Runs stored motor operation `op` and waits for it to finish; returns the move time in ms.
-    pub fn move_op(&mut self, op: u8, timeout: Duration) -> Result<u64, BoardError> {
-        let board_ms = timeout.as_millis().max(1) as u64;
-        self.move_op_within(op, board_ms, timeout + Duration::from_millis(500))
+    /// Runs stored operation `op` with the board's own limit `board_ms`; `wait` is how long to
+    /// wait for its reply (station time).
+    pub fn move_op(&self, op: u8, board_ms: u64, wait: Duration) -> Result<MoveDone, BoardError> {
+        MoveDone::parse(&self.call(&format!("MOVE {op} {board_ms}"), wait)?)
     }
 
-    /// As [`Self::move_op`] with the board's own limit `board_ms` (board time) and the wall time to
-    /// wait for its reply given separately (they differ on a sped-up simulated board).
-    pub fn move_op_within(&mut self, op: u8, board_ms: u64, wait: Duration) -> Result<u64, BoardError> {
-        let d = self.call(&format!("MOVE {op} {board_ms}"), wait)?;
-        d.get(1).and_then(|v| v.parse().ok()).ok_or_else(|| BoardError::Malformed(d.join(" ")))
+    /// The driver's return to the platform index.
+    pub fn home(&self, board_ms: u64, wait: Duration) -> Result<MoveDone, BoardError> {
+        MoveDone::parse(&self.call(&format!("HOME {board_ms}"), wait)?)
     }
 
-    pub fn servo(&mut self, angle_deg: u32) -> Result<(), BoardError> {
-        self.call(&format!("SERVO {angle_deg}"), Duration::from_millis(500)).map(|_| ())
+    /// STOP: confirmed once the driver has stopped (the board waits for READY).
+    pub fn stop(&self, wait: Duration) -> Result<StopDone, BoardError> {
+        let d = self.call("STOP", wait)?;
+        let steps = d.first().and_then(|v| v.parse().ok()).ok_or_else(|| BoardError::Malformed(d.join(" ")))?;
+        Ok(StopDone { was_moving: d.get(1).is_some_and(|w| w != "IDLE"), steps })
     }
 
-    pub fn inputs(&mut self) -> Result<Inputs, BoardError> {
-        self.inputs_within(Duration::from_millis(500))
+    pub fn inputs(&self, timeout: Duration) -> Result<Inputs, BoardError> {
+        Ok(Inputs::parse(&self.call("IN", timeout)?))
     }
 
-    pub fn inputs_within(&mut self, timeout: Duration) -> Result<Inputs, BoardError> {
-        let d = self.call("IN", timeout)?;
-        let field = |k: &str| d.iter().find_map(|w| w.strip_prefix(k)).and_then(|v| v.parse::<u32>().ok());
-        Ok(Inputs {
-            ready: field("READY=") == Some(1),
-            alarm: field("ALARM=") == Some(1),
-            servo_deg: field("SERVO=").unwrap_or(0),
-            state: d.last().cloned().unwrap_or_default(),
-        })
+    /// Station time since the last line arrived.
+    pub fn silent_for(&self) -> Option<Duration> {
+        let heard = self.shared.lock().last_heard?;
+        Some(self.clock.elapsed().saturating_sub(heard))
+    }
+
+    /// The last heartbeat's move count.
+    pub fn heartbeat_moves(&self) -> Option<u64> {
+        self.shared.lock().moves
+    }
+
+    /// The stop chain as the board last reported it.
+    pub fn chain_open(&self) -> Option<bool> {
+        self.shared.lock().chain_open
+    }
+}
+
+impl Drop for BoardLink {
+    fn drop(&mut self) {
+        self.shared.lock().quit = true;
+        if let Some(t) = self.reader.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// The reader thread: lines in, replies handed to their waiters.
+fn read_lines(mut port: Box<dyn Read + Send>, sh: &Shared, clock: &dyn Clock, chain: Option<ChainListener>) {
+    let mut buf: Vec<u8> = Vec::new();
+    let mut chunk = [0u8; 256];
+    let closed = loop {
+        if sh.lock().quit {
+            break "the link was closed".to_string();
+        }
+        match port.read(&mut chunk) {
+            Ok(0) => std::thread::sleep(Duration::from_millis(1)),
+            Ok(n) => buf.extend_from_slice(&chunk[..n]),
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::TimedOut | std::io::ErrorKind::WouldBlock | std::io::ErrorKind::Interrupted
+                ) => {}
+            Err(e) => break format!("serial port: {e}"),
+        }
+        while let Some(i) = buf.iter().position(|&b| b == b'\n') {
+            let line: Vec<u8> = buf.drain(..=i).collect();
+            let line = String::from_utf8_lossy(&line[..line.len() - 1]).into_owned();
+            take_line(&line, sh, clock, chain.as_ref());
+        }
+        if buf.len() > MAX_LINE_BYTES {
+            // A board that talks without ever ending a line: never an unbounded buffer.
+            tracing::warn!(
+                "{} bytes from the board without a line end (a line is at most {MAX_LINE_BYTES})",
+                buf.len()
+            );
+            buf.clear();
+        }
+    };
+    sh.lock().closed = Some(closed);
+    sh.cv.notify_all();
+}
+
+fn take_line(line: &str, sh: &Shared, clock: &dyn Clock, chain: Option<&ChainListener>) {
+    let mut st = sh.lock();
+    st.last_heard = Some(clock.elapsed());
+    match parse(line) {
+        Ok(Message::Done { seq, data, .. }) if st.waiting.contains(&seq) => {
+            st.finals.insert(seq, Ok(data));
+        }
+        Ok(Message::Err { seq, code, text }) if st.waiting.contains(&seq) => {
+            st.finals.insert(seq, Err((code, text)));
+        }
+        Ok(Message::Err { seq: 0, code, text }) => tracing::warn!("the board reports error {code} {text}"),
+        Ok(Message::Heartbeat { moves, chain_open, .. }) => {
+            st.moves = moves.or(st.moves);
+            if let Some(open) = chain_open {
+                if st.chain_open != Some(open) {
+                    tell_chain(chain, open);
+                }
+                st.chain_open = Some(open);
+            }
+        }
+        Ok(Message::Chain { open }) => {
+            st.chain_open = Some(open);
+            tell_chain(chain, open);
+        }
+        Ok(_) => {}
+        Err(e) => tracing::warn!("{e}"),
+    }
+    drop(st);
+    sh.cv.notify_all();
+}
+
+/// A latch shared by the board and EMERGENCY STOP: while it is set, no MOVE, HOME or SERVO is sent.
+#[derive(Clone, Default)]
+pub struct StopLatch(Arc<AtomicBool>);
+
+impl StopLatch {
+    pub fn set(&self) {
+        self.0.store(true, Ordering::SeqCst)
+    }
+    pub fn release(&self) {
+        self.0.store(false, Ordering::SeqCst)
+    }
+    pub fn is_set(&self) -> bool {
+        self.0.load(Ordering::SeqCst)
+    }
+    /// Refuses `command` when the latch is set and the command moves something.
+    pub fn check(&self, command: &str) -> Result<(), BoardError> {
+        let moves = ["MOVE", "HOME", "SERVO"].iter().any(|c| command.starts_with(c));
+        if moves && self.is_set() {
+            return Err(BoardError::Latched { command: command.to_string() });
+        }
+        Ok(())
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::hardware::clock::SystemClock;
 
     #[test]
     fn framing_round_trips() {
@@ -246,33 +479,33 @@ mod tests {
         let l = frame("0 ERR 1 CHECKSUM");
         assert_eq!(parse(l.trim_end()).unwrap(), Message::Err { seq: 0, code: 1, text: "CHECKSUM".into() });
         let l = frame("0 HB 1000 IDLE");
-        assert_eq!(parse(l.trim_end()).unwrap(), Message::Heartbeat { uptime_ms: 1000, state: "IDLE".into() });
+        assert_eq!(
+            parse(l.trim_end()).unwrap(),
+            Message::Heartbeat { uptime_ms: 1000, state: "IDLE".into(), moves: None, chain_open: None }
+        );
+        let l = frame("0 HB 1250 MOVING 17 OPEN");
+        assert_eq!(
+            parse(l.trim_end()).unwrap(),
+            Message::Heartbeat { uptime_ms: 1250, state: "MOVING".into(), moves: Some(17), chain_open: Some(true) }
+        );
+        assert_eq!(parse(frame("0 ESTOP CLOSED").trim_end()).unwrap(), Message::Chain { open: false });
         assert!(parse("7 DONE MOVE 1 321*00").is_err(), "bad checksum");
         assert!(parse("garbage").is_err());
     }
 
-    /// A port that plays back scripted board output and records what the client wrote.
-    struct Script {
-        input: std::collections::VecDeque<u8>,
-        written: Vec<u8>,
-    }
+    /// What the client wrote.
+    #[derive(Clone, Default)]
+    struct Written(Arc<Mutex<Vec<u8>>>);
 
-    impl Read for Script {
-        fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
-            let n = buf.len().min(self.input.len()).min(7);
-            for b in buf.iter_mut().take(n) {
-                *b = self.input.pop_front().unwrap_or(0);
-            }
-            if n == 0 {
-                return Err(std::io::Error::new(std::io::ErrorKind::TimedOut, "no data"));
-            }
-            Ok(n)
+    impl Written {
+        fn commands(&self) -> usize {
+            self.0.lock().unwrap().iter().filter(|&&b| b == b'\n').count()
         }
     }
 
-    impl Write for Script {
+    impl Write for Written {
         fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-            self.written.extend_from_slice(buf);
+            self.0.lock().unwrap().extend_from_slice(buf);
             Ok(buf.len())
         }
         fn flush(&mut self) -> std::io::Result<()> {
@@ -280,34 +513,82 @@ mod tests {
         }
     }
 
-    fn client(lines: &[&str]) -> BoardClient<Script> {
-        let input = lines.iter().map(|l| frame(l)).collect::<String>().into_bytes().into();
-        BoardClient::new(Script { input, written: Vec::new() })
+    /// Scripted board output: each line is given once the client has written that many commands
+    /// (as a board answers only what it was asked), a few bytes at a time; otherwise read timeouts.
+    struct Script {
+        lines: std::collections::VecDeque<(usize, Vec<u8>)>,
+        written: Written,
+    }
+
+    impl Read for Script {
+        fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+            let asked = self.written.commands();
+            match self.lines.front_mut() {
+                Some((after, bytes)) if *after <= asked => {
+                    let n = buf.len().min(bytes.len()).min(7);
+                    buf[..n].copy_from_slice(&bytes[..n]);
+                    bytes.drain(..n);
+                    if bytes.is_empty() {
+                        self.lines.pop_front();
+                    }
+                    Ok(n)
+                }
+                _ => {
+                    std::thread::sleep(Duration::from_millis(1));
+                    Err(std::io::Error::new(std::io::ErrorKind::TimedOut, "no data"))
+                }
+            }
+        }
+    }
+
+    fn link(lines: &[(usize, &str)]) -> (BoardLink, Written) {
+        let written = Written::default();
+        let lines = lines.iter().map(|(n, l)| (*n, frame(l).into_bytes())).collect();
+        let script = Script { lines, written: written.clone() };
+        let l =
+            BoardLink::new(Box::new(script), Box::new(written.clone()), Arc::new(SystemClock::new()), None).unwrap();
+        (l, written)
     }
 
     #[test]
-    fn client_skips_acks_and_heartbeats_and_reports_errors() {
-        let mut c = client(&[
-            "0 HELLO cubeqc-fw 1.0.0",
-            "1 DONE VER cubeqc-fw 1.0.0 1",
-            "0 HB 10 IDLE",
-            "2 ACK MOVE",
-            "2 DONE MOVE 0 812",
-            "3 ERR 5 RANGE angle 0..180",
+    fn link_hands_each_final_reply_to_its_waiter_and_reports_errors() {
+        let (l, written) = link(&[
+            (0, "0 HELLO cubeqc-fw 2.0.0"),
+            (1, "1 DONE VER cubeqc-fw 2.0.0 2"),
+            (1, "0 HB 10 IDLE 0 CLOSED"),
+            (2, "2 ACK MOVE"),
+            (2, "2 DONE MOVE 0 812 250 1"),
+            (3, "3 ERR 5 RANGE angle 0..180"),
         ]);
-        assert_eq!(c.version().unwrap(), "cubeqc-fw 1.0.0");
-        assert_eq!(c.move_op(0, Duration::from_millis(2000)).unwrap(), 812);
-        let e = c.servo(200).unwrap_err().to_string();
+        assert_eq!(l.version(Duration::from_millis(500)).unwrap(), "cubeqc-fw 2.0.0");
+        let m = l.move_op(0, 2000, Duration::from_millis(2500)).unwrap();
+        assert_eq!(m, MoveDone { op: 0, board_ms: 812, steps: 250, moves: 1 });
+        let e = l.call("SERVO 200", Duration::from_millis(500)).unwrap_err().to_string();
         assert!(e.contains("SERVO 200") && e.contains("RANGE"), "{e}");
-        let sent = String::from_utf8(c.port.written.clone()).unwrap();
+        assert_eq!(l.heartbeat_moves(), Some(0));
+        assert_eq!(l.chain_open(), Some(false));
+        let sent = String::from_utf8(written.0.lock().unwrap().clone()).unwrap();
         assert_eq!(sent, [frame("1 VER"), frame("2 MOVE 0 2000"), frame("3 SERVO 200")].concat());
-        let e = c.inputs().unwrap_err();
+        let e = l.inputs(Duration::from_millis(50)).unwrap_err();
         assert!(matches!(e, BoardError::Timeout { .. }), "{e}");
     }
 
     #[test]
     fn wrong_protocol_version_is_refused() {
-        let mut c = client(&["1 DONE VER cubeqc-fw 9.0.0 2"]);
-        assert!(matches!(c.version(), Err(BoardError::Version { found: 2, expected: 1 })));
+        let (l, _) = link(&[(1, "1 DONE VER cubeqc-fw 1.0.0 1")]);
+        assert!(matches!(l.version(Duration::from_millis(500)), Err(BoardError::Version { found: 1, expected: 2 })));
+    }
+
+    #[test]
+    fn the_latch_refuses_what_moves() {
+        let latch = StopLatch::default();
+        latch.check("MOVE 0 3000").unwrap();
+        latch.set();
+        assert!(matches!(latch.check("MOVE 0 3000"), Err(BoardError::Latched { .. })));
+        assert!(matches!(latch.check("SERVO 90"), Err(BoardError::Latched { .. })));
+        latch.check("STOP").unwrap();
+        latch.check("IN").unwrap();
+        latch.release();
+        latch.check("HOME 5000").unwrap();
     }
 }

@@ -14,30 +14,41 @@ pub mod clock;
 pub mod serial;
 pub mod xarm;
 
-pub use board::{BoardError, Inputs};
+pub use board::{BoardError, Inputs, MoveDone, StopDone};
 pub use camera::{CameraError, CameraSource};
+pub use serial::BoardStopper;
 
 use crate::frame::Frame;
 use std::time::Duration;
 
-/// The station board: stored stepper operations and the sorting servo.
+/// The station board: stored stepper operations, the driver's STOP and return to the platform
+/// index, the stop chain and the sorting servo.
 pub trait Board: Send {
     /// Firmware name and version (checks the protocol version).
     fn version(&mut self) -> Result<String, BoardError>;
     /// Runs stored operation `op` (0 = 45°, 1 = 22.5°) and waits until the driver reports READY;
-    /// `timeout_ms` is the board's own limit in board (simulated) time. Returns the move time in ms.
-    fn move_op(&mut self, op: u8, timeout_ms: u64) -> Result<u64, BoardError>;
+    /// `timeout_ms` is the board's own limit in board time. [`BoardError::PositionLost`] when the
+    /// board's count of completed moves disagrees with the station's.
+    fn move_op(&mut self, op: u8, timeout_ms: u64) -> Result<MoveDone, BoardError>;
+    /// The driver's return to the platform index (platform 1 at the load position); the station's
+    /// move count is set from the board's.
+    fn home(&mut self, timeout_ms: u64) -> Result<MoveDone, BoardError>;
     /// Turns the sorting valve.
     fn set_servo(&mut self, angle_deg: u32) -> Result<(), BoardError>;
     fn inputs(&mut self) -> Result<Inputs, BoardError>;
-    /// Abandons any move and drops START.
-    fn stop(&mut self) -> Result<(), BoardError>;
+    /// STOP on the driver's input; confirmed once the driver has stopped.
+    fn stop(&mut self) -> Result<StopDone, BoardError>;
     /// Reopens the connection after a fault (cable pulled, board reset) and checks the version.
     fn reconnect(&mut self) -> Result<String, BoardError>;
-    /// Wall time since the board was last heard (any line, heartbeats included).
+    /// Station time since the board was last heard (any line, heartbeats included).
     fn silent_for(&self) -> Option<Duration>;
-    /// A flag that, once set, makes a move in progress stop at once (emergency stop).
-    fn set_abort(&mut self, _flag: std::sync::Arc<std::sync::atomic::AtomicBool>) {}
+    /// EMERGENCY STOP's handle: STOP from another thread, and the latch it sets.
+    fn stopper(&self) -> BoardStopper;
+    /// The latch set by the stopper is released (a lead acknowledged the emergency stop).
+    fn release_latch(&mut self);
+    fn latched(&self) -> bool;
+    /// The stop chain's openings (true) and closings go to `listener`.
+    fn watch_chain(&mut self, listener: std::sync::mpsc::Sender<bool>);
 }
 
 /// One camera: a fresh frame per call.
@@ -101,6 +112,11 @@ pub trait Loader: Send {
     /// A connection of its own for EMERGENCY STOP, when the loader is an arm.
     fn emergency_connection(&self) -> Option<Result<crate::hardware::xarm::XArm, crate::hardware::xarm::ArmError>> {
         None
+    }
+    /// Whether the loading arm's own position says it is out of the carousel zone (then the
+    /// interlock lets the zone go); Err with the reason otherwise. A loader without an arm is.
+    fn check_out_of_zone(&mut self) -> Result<(), String> {
+        Ok(())
     }
     /// After a fault: clear the loader's error and make it ready again.
     fn recover(&mut self) -> Result<(), String> {

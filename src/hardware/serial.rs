@@ -1,39 +1,92 @@
 //! The real station board: an Arduino on a serial port (USB CDC or a pseudo-terminal), reached with
-//! `serialport` and spoken to with the protocol of [`super::board`].
+//! `serialport` and spoken to through a [`BoardLink`] (protocol of [`super::board`]).
+//!
+//! The board keeps the station's count of completed moves beside the firmware's: every completed
+//! move, every reconnection and every heartbeat compares the two, and a difference is
+//! [`BoardError::PositionLost`] until the stage is homed to its index. It never guesses where the
+//! stage stands.
 
-use super::board::{BoardClient, BoardError, Inputs};
+use super::board::{BoardError, BoardLink, ChainListener, Inputs, MoveDone, StopDone, StopLatch};
+use super::clock::Clock;
 use super::Board;
-use serialport::SerialPort;
-use std::time::{Duration, Instant};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+/// The link in use, shared with [`BoardStopper`]s (replaced at every reconnection).
+type CurrentLink = Arc<Mutex<Option<Arc<BoardLink>>>>;
 
 /// A board on a serial port.
 pub struct SerialBoard {
     path: String,
     baud: u32,
-    client: Option<BoardClient<Box<dyn SerialPort>>>,
-    /// Wall seconds per board second (1 on hardware; 1/speed for a sped-up simulated board).
-    time_scale: f64,
-    /// Extra wall time allowed on every reply.
+    link: CurrentLink,
+    clock: Arc<dyn Clock>,
+    latch: StopLatch,
+    chain: ChainListener,
+    /// Extra station time allowed on every reply beyond the board's own limit.
     reply_margin: Duration,
-    abort: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
+    /// Completed moves the station knows of (the board's count when they agree).
+    moves: u64,
+    /// The board's count differs from the station's: no move until the stage is homed.
+    lost: Option<(u64, u64)>,
+    /// The operation under way (None: homing), for EMERGENCY STOP's "S of N steps".
+    moving: Arc<Mutex<Option<Option<u8>>>>,
+}
+
+/// Presses STOP on the board from any thread, on the board's current link, and sets the latch
+/// that refuses every later MOVE, HOME and SERVO until the station releases it.
+#[derive(Clone)]
+pub struct BoardStopper {
+    link: CurrentLink,
+    latch: StopLatch,
+    clock: Arc<dyn Clock>,
+    moving: Arc<Mutex<Option<Option<u8>>>>,
+}
+
+impl BoardStopper {
+    /// Latches, sends STOP and waits (at most `within`, station time) for the board's
+    /// confirmation that the driver has stopped. Also returns the operation that was under way
+    /// at the press (None: none, Some(None): the return to the index).
+    pub fn stop(&self, within: Duration) -> (Option<Option<u8>>, Result<StopDone, BoardError>) {
+        self.latch.set();
+        let op = *self.moving.lock().unwrap_or_else(|p| p.into_inner());
+        (op, self.send_stop(within))
+    }
+
+    fn send_stop(&self, within: Duration) -> Result<StopDone, BoardError> {
+        let link = self.link.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        let link = link.ok_or_else(|| {
+            BoardError::Io(std::io::Error::new(std::io::ErrorKind::NotConnected, "serial port is closed"))
+        })?;
+        link.stop(within)
+    }
+
+    pub fn clock(&self) -> &Arc<dyn Clock> {
+        &self.clock
+    }
 }
 
 impl SerialBoard {
-    /// Opens the port and checks the firmware's protocol version.
-    pub fn open(path: &str, baud: u32, time_scale: f64) -> Result<Self, BoardError> {
+    /// Opens the port and checks the firmware's protocol version; waits are judged by `clock`.
+    pub fn open(path: &str, baud: u32, clock: Arc<dyn Clock>) -> Result<Self, BoardError> {
         let mut b = Self {
             path: path.to_string(),
             baud,
-            client: None,
-            time_scale: time_scale.clamp(1e-3, 1.0),
+            link: Arc::new(Mutex::new(None)),
+            clock,
+            latch: StopLatch::default(),
+            chain: Arc::new(Mutex::new(None)),
             reply_margin: Duration::from_millis(500),
-            abort: None,
+            moves: 0,
+            lost: None,
+            moving: Arc::new(Mutex::new(None)),
         };
         b.reconnect()?;
+        b.moves = b.lost.take().map_or(b.moves, |(board, _)| board);
         Ok(b)
     }
 
-    /// Extra wall time allowed on every reply beyond the board's own time (default 0.5 s).
+    /// Extra station time allowed on every reply beyond the board's own limit (default 0.5 s).
     pub fn set_reply_margin(&mut self, margin: Duration) {
         self.reply_margin = margin;
     }
@@ -47,79 +100,153 @@ impl SerialBoard {
         self.path = path.to_string();
     }
 
-    fn board_time(&self, board_ms: u64) -> Duration {
-        Duration::from_millis(board_ms).mul_f64(self.time_scale) + self.reply_margin
+    fn current(&self) -> Result<Arc<BoardLink>, BoardError> {
+        self.link.lock().unwrap_or_else(|p| p.into_inner()).clone().ok_or_else(|| {
+            BoardError::Io(std::io::Error::new(std::io::ErrorKind::NotConnected, "serial port is closed"))
+        })
     }
 
-    /// Runs `f` on the open client with a reply wait of `board_ms` board time; an I/O error closes
-    /// the port, so that the next command fails fast and `reconnect` reopens it.
-    fn with_client<T>(
-        &mut self,
-        board_ms: u64,
-        f: impl FnOnce(&mut BoardClient<Box<dyn SerialPort>>, Duration) -> Result<T, BoardError>,
-    ) -> Result<T, BoardError> {
-        let wait = self.board_time(board_ms);
-        let client = self.client.as_mut().ok_or_else(|| {
-            BoardError::Io(std::io::Error::new(std::io::ErrorKind::NotConnected, "serial port is closed"))
-        })?;
-        let r = f(client, wait);
+    /// Runs `f` on the link; an I/O error closes it, so that the next command fails fast and
+    /// `reconnect` reopens it.
+    fn with_link<T>(&mut self, f: impl FnOnce(&BoardLink) -> Result<T, BoardError>) -> Result<T, BoardError> {
+        let link = self.current()?;
+        let r = f(&link);
         if let Err(BoardError::Io(_)) = &r {
-            self.client = None;
+            *self.link.lock().unwrap_or_else(|p| p.into_inner()) = None;
         }
         r
+    }
+
+    fn set_moving(&self, op: Option<Option<u8>>) {
+        *self.moving.lock().unwrap_or_else(|p| p.into_inner()) = op;
+    }
+
+    fn wait(&self, board_ms: u64) -> Duration {
+        Duration::from_millis(board_ms) + self.reply_margin
+    }
+
+    /// Refuses to move while the position is lost or a heartbeat counted a move the station did
+    /// not wait for.
+    fn check_position(&mut self) -> Result<(), BoardError> {
+        if let Some(hb) = self.current().ok().and_then(|l| l.heartbeat_moves()) {
+            if hb > self.moves && self.lost.is_none() {
+                self.lost = Some((hb, self.moves));
+            }
+        }
+        match self.lost {
+            Some((board, station)) => Err(BoardError::PositionLost { board, station }),
+            None => Ok(()),
+        }
+    }
+
+    /// A completed move: the counts must agree.
+    fn completed(&mut self, m: MoveDone) -> Result<MoveDone, BoardError> {
+        self.moves += 1;
+        if m.moves != self.moves {
+            self.lost = Some((m.moves, self.moves));
+            return Err(BoardError::PositionLost { board: m.moves, station: self.moves });
+        }
+        Ok(m)
     }
 }
 
 impl Board for SerialBoard {
     fn version(&mut self) -> Result<String, BoardError> {
-        self.with_client(500, |c, t| c.version_within(t))
+        let t = self.wait(500);
+        self.with_link(|l| l.version(t))
     }
 
-    fn move_op(&mut self, op: u8, timeout_ms: u64) -> Result<u64, BoardError> {
-        self.with_client(timeout_ms + 200, |c, t| c.move_op_within(op, timeout_ms, t))
+    fn move_op(&mut self, op: u8, timeout_ms: u64) -> Result<MoveDone, BoardError> {
+        let command = format!("MOVE {op}");
+        self.latch.check(&command)?;
+        self.check_position()?;
+        let t = self.wait(timeout_ms + 200);
+        self.set_moving(Some(Some(op)));
+        let m = self.with_link(|l| l.move_op(op, timeout_ms, t));
+        self.set_moving(None);
+        self.completed(m?)
+    }
+
+    fn home(&mut self, timeout_ms: u64) -> Result<MoveDone, BoardError> {
+        self.latch.check("HOME")?;
+        let t = self.wait(timeout_ms + 200);
+        self.set_moving(Some(None));
+        let m = self.with_link(|l| l.home(timeout_ms, t));
+        self.set_moving(None);
+        let m = m?;
+        // The stage stands at its index: the counts start again from the board's.
+        self.moves = m.moves;
+        self.lost = None;
+        Ok(m)
     }
 
     fn set_servo(&mut self, angle_deg: u32) -> Result<(), BoardError> {
-        self.with_client(200, |c, t| c.call(&format!("SERVO {angle_deg}"), t).map(|_| ()))
+        let command = format!("SERVO {angle_deg}");
+        self.latch.check(&command)?;
+        let t = self.wait(200);
+        self.with_link(|l| l.call(&command, t).map(|_| ()))
     }
 
     fn inputs(&mut self) -> Result<Inputs, BoardError> {
-        self.with_client(200, |c, t| c.inputs_within(t))
+        let t = self.wait(200);
+        self.with_link(|l| l.inputs(t))
     }
 
-    fn stop(&mut self) -> Result<(), BoardError> {
-        self.with_client(200, |c, t| c.call("STOP", t).map(|_| ()))
+    fn stop(&mut self) -> Result<StopDone, BoardError> {
+        let t = self.wait(600);
+        self.with_link(|l| l.stop(t))
     }
 
     fn reconnect(&mut self) -> Result<String, BoardError> {
-        self.client = None;
+        *self.link.lock().unwrap_or_else(|p| p.into_inner()) = None;
         let port = serialport::new(&self.path, self.baud)
             .timeout(Duration::from_millis(5))
             .open()
             .map_err(|e| BoardError::Io(std::io::Error::other(format!("{}: {e}", self.path))))?;
-        let mut client = BoardClient::new(port);
-        client.abort = self.abort.clone();
-        self.client = Some(client);
+        let writer =
+            port.try_clone().map_err(|e| BoardError::Io(std::io::Error::other(format!("{}: {e}", self.path))))?;
+        let link = BoardLink::new(Box::new(port), Box::new(writer), self.clock.clone(), Some(self.chain.clone()))?;
+        *self.link.lock().unwrap_or_else(|p| p.into_inner()) = Some(Arc::new(link));
         // A USB Arduino resets when the port opens; its bootloader needs up to 2 s before the
         // firmware greets. Ask until it answers.
-        let deadline = Instant::now() + Duration::from_secs(3);
-        loop {
+        let deadline = self.clock.elapsed() + Duration::from_secs(3);
+        let version = loop {
             match self.version() {
-                Ok(v) => return Ok(v),
-                Err(BoardError::Timeout { .. }) if Instant::now() < deadline && self.client.is_some() => {}
+                Ok(v) => break v,
+                Err(BoardError::Timeout { .. }) if self.clock.elapsed() < deadline => {}
                 Err(e) => return Err(e),
             }
+        };
+        // Moves the board completed while the station did not listen.
+        let inputs = self.inputs()?;
+        if inputs.moves != self.moves && self.lost.is_none() {
+            self.lost = Some((inputs.moves, self.moves));
         }
+        Ok(version)
     }
 
     fn silent_for(&self) -> Option<Duration> {
-        self.client.as_ref().and_then(|c| c.last_heard).map(|t| t.elapsed())
+        self.current().ok().and_then(|l| l.silent_for())
     }
 
-    fn set_abort(&mut self, flag: std::sync::Arc<std::sync::atomic::AtomicBool>) {
-        if let Some(c) = self.client.as_mut() {
-            c.abort = Some(flag.clone());
+    fn stopper(&self) -> BoardStopper {
+        BoardStopper {
+            link: self.link.clone(),
+            latch: self.latch.clone(),
+            clock: self.clock.clone(),
+            moving: self.moving.clone(),
         }
-        self.abort = Some(flag);
+    }
+
+    fn release_latch(&mut self) {
+        self.latch.release();
+    }
+
+    fn latched(&self) -> bool {
+        self.latch.is_set()
+    }
+
+    fn watch_chain(&mut self, listener: std::sync::mpsc::Sender<bool>) {
+        *self.chain.lock().unwrap_or_else(|p| p.into_inner()) = Some(listener);
     }
 }

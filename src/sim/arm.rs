@@ -60,6 +60,11 @@ impl SharedZone {
         self.collisions.load(Ordering::SeqCst)
     }
 
+    /// Whether arm `k` (0: the first to join, the sorting arm; 1: the loading arm) is in the zone.
+    pub fn arm_inside(&self, k: usize) -> bool {
+        lock(&self.arms).get(k).is_some_and(|o| o.inside(Instant::now()))
+    }
+
     /// Whether any arm is in the zone now.
     pub fn occupied(&self) -> bool {
         let now = Instant::now();

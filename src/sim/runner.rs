@@ -18,17 +18,82 @@ use std::time::{Duration, Instant};
 pub enum RunInjection {
     /// A device fault, armed before the cycle's trigger.
     Device(Injection),
-    /// The operator presses EMERGENCY STOP during the cycle: while the arm moves (robot mode) or
-    /// while the stage turns.
-    EmergencyStop,
+    /// The operator presses EMERGENCY STOP during the cycle, at the moment named.
+    EmergencyStop(EstopMoment),
 }
 
-/// `FAULT@CYCLE` of `cubeqc run --inject`: a device fault or `estop`.
+/// When the simulated operator presses EMERGENCY STOP.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum EstopMoment {
+    /// `estop`: while the sorting arm moves (robot mode), else while the stage turns.
+    ArmOrTurn,
+    /// `estop-turn`: while the stage turns.
+    Turn,
+    /// `estop-load`: while the loading arm is over the carousel.
+    Load,
+    /// `estop-pick`: while the loading arm holds a cube outside the carousel zone (over the box).
+    Pick,
+    /// `estop-idle`: between cycles.
+    Idle,
+}
+
+impl EstopMoment {
+    pub const ALL: [(EstopMoment, &'static str); 5] = [
+        (EstopMoment::ArmOrTurn, "estop"),
+        (EstopMoment::Turn, "estop-turn"),
+        (EstopMoment::Load, "estop-load"),
+        (EstopMoment::Pick, "estop-pick"),
+        (EstopMoment::Idle, "estop-idle"),
+    ];
+}
+
+/// `FAULT@CYCLE` of `cubeqc run --inject`: a device fault or an emergency stop.
 pub fn parse_run_injection(s: &str) -> Result<(RunInjection, u64), String> {
     let (k, c) = s.split_once('@').ok_or_else(|| format!("{s:?}: expected FAULT@CYCLE, e.g. stall@12"))?;
     let cycle = c.parse().map_err(|_| format!("{s:?}: the cycle must be a number"))?;
-    let kind = if k == "estop" { RunInjection::EmergencyStop } else { RunInjection::Device(k.parse()?) };
+    let kind = match EstopMoment::ALL.iter().find(|(_, name)| *name == k) {
+        Some((m, _)) => RunInjection::EmergencyStop(*m),
+        None => RunInjection::Device(k.parse()?),
+    };
     Ok((kind, cycle))
+}
+
+/// Every name `--inject` takes.
+pub fn injection_names() -> Vec<String> {
+    let mut names: Vec<String> = Injection::all().map(|k| k.to_string()).collect();
+    names.extend(EstopMoment::ALL.iter().map(|(_, n)| n.to_string()));
+    names
+}
+
+/// Presses EMERGENCY STOP from a thread of its own once the simulated world shows the loading arm
+/// in the moment asked for (polled every millisecond of wall time); the line comes back on `tx`.
+fn press_when(
+    world: super::station::SharedWorld,
+    moment: EstopMoment,
+    estop: crate::station::EmergencyStop,
+    tx: std::sync::mpsc::Sender<String>,
+) {
+    let _ = std::thread::Builder::new().name("sim-operator-estop".into()).spawn(move || {
+        let deadline = Instant::now() + Duration::from_secs(120);
+        loop {
+            let now = {
+                let Ok(w) = world.lock() else { return };
+                let in_zone = w.zone.as_ref().is_some_and(|z| z.arm_inside(1));
+                match moment {
+                    EstopMoment::Load => in_zone,
+                    _ => w.loader.held.is_some() && !in_zone,
+                }
+            };
+            if now {
+                let _ = tx.send(estop.press().line());
+                return;
+            }
+            if Instant::now() > deadline {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    });
 }
 
 #[derive(Clone, Debug)]
@@ -114,6 +179,7 @@ fn out(verbose: bool, s: &str) {
 pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> {
     let started = Instant::now();
     let (devices, world) = open_devices(cfg, &SimOptions { cubes: Some(opts.cubes), db: Some(opts.db.clone()) })?;
+    let clock = devices.clock.clone();
     let station = controller::spawn(cfg.clone(), devices, &opts.db)?;
     let replication = match &opts.central {
         Some(c) => Some(crate::fleet::Replication::start(crate::fleet::Forwarder::new(
@@ -127,12 +193,27 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
     let mut report = RunReport::default();
     let mut inject: BTreeMap<u64, Vec<Injection>> = BTreeMap::new();
     let mut estop_at: Vec<u64> = Vec::new();
+    let mut estop_later: Vec<(EstopMoment, u64)> = Vec::new();
     for (k, c) in &opts.inject {
         match k {
             RunInjection::Device(d) => inject.entry(*c).or_default().push(*d),
-            RunInjection::EmergencyStop => estop_at.push(*c),
+            RunInjection::EmergencyStop(EstopMoment::ArmOrTurn) => estop_at.push(*c),
+            RunInjection::EmergencyStop(m) => estop_later.push((*m, *c)),
         }
     }
+    let (estop_tx, estop_rx) = std::sync::mpsc::channel::<String>();
+    // Presses watched in the world start with their cycle.
+    let arm_watchers = |done: u64, later: &mut Vec<(EstopMoment, u64)>| {
+        let Some(w) = world.clone() else { return };
+        later.retain(|(m, c)| {
+            let start = matches!(m, EstopMoment::Load | EstopMoment::Pick) && *c == done + 1;
+            if start {
+                press_when(w.clone(), *m, station.emergency_stop_handle(), estop_tx.clone());
+            }
+            !start
+        });
+    };
+    arm_watchers(0, &mut estop_later);
     let robot = cfg.robot.enabled;
     // The last cube needs three more cycles to reach the drop.
     let cycles = if opts.cubes == 0 { 0 } else { opts.cubes as u64 + 3 };
@@ -177,7 +258,21 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                 out(opts.verbose, &format!("central: {} rows pending{why}", s.pending));
             }
         }
+        while let Ok(line) = estop_rx.try_recv() {
+            out(true, &line);
+            report.estops.push(line);
+        }
         match ev {
+            Event::StageTurning { cycle: c }
+                if estop_later.iter().any(|(m, at)| *m == EstopMoment::Turn && *at <= c) =>
+            {
+                estop_later.retain(|(m, at)| !(*m == EstopMoment::Turn && *at <= c));
+                // Well into the turn (station time: the board's own clock).
+                clock.sleep(Duration::from_millis(cfg.sim.move_ms[0] / 3));
+                let line = station.emergency_stop().line();
+                out(true, &line);
+                report.estops.push(line);
+            }
             // The operator presses EMERGENCY STOP while the arm moves (in that cycle, or the first
             // one after it in which the arm picks) …
             Event::ArmMoving { cycle: c, .. } if estop_at.iter().any(|at| *at <= c) => {
@@ -200,6 +295,13 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                 retries = 0;
                 report.timings.push(timing);
                 ready_for_trigger = true;
+                arm_watchers(cycle, &mut estop_later);
+                if estop_later.iter().any(|(m, at)| *m == EstopMoment::Idle && *at == cycle) {
+                    estop_later.retain(|(m, at)| !(*m == EstopMoment::Idle && *at == cycle));
+                    let line = station.emergency_stop().line();
+                    out(true, &line);
+                    report.estops.push(line);
+                }
                 if opts.automatic {
                     // Faults armed for a cycle go in before it starts.
                     for k in inject.remove(&(cycle + 1)).unwrap_or_default() {

@@ -30,7 +30,6 @@ use crate::classify::{classify, Criteria, FaceRecord, Verdict};
 use crate::config::load_or_default;
 use crate::frame::Frame;
 use crate::hardware::camera::OpenCvCamera;
-use crate::hardware::clock::ScaledClock;
 use crate::hardware::serial::SerialBoard;
 use crate::hardware::{Board, BoardError, Camera, CameraError, Inputs, LoadAttempt, Loader};
 use crate::station::devices::{DeviceError, Devices};
@@ -109,8 +108,15 @@ pub struct World {
     pub no_roll_fraction: f64,
     /// Cube on each platform (index 0‥7 = platform 1‥8).
     pub platforms: [Option<SimCube>; PLATFORMS],
-    /// Stage position in 22.5° half-steps since start.
+    /// Stage position in 22.5° half-steps since start (whole ones passed).
     pub half_steps: u64,
+    /// Stage position in the driver's steps (ASG pulses) since start, and the steps of one
+    /// half-step: a stage stopped part way stands between platforms.
+    pub stage_steps: u64,
+    pub steps_per_half_step: u64,
+    /// Cubes the controller said it loaded on another platform than the one the world has at the
+    /// load position: (cube, controller's platform, world's platform).
+    pub load_mismatches: Vec<(String, usize, usize)>,
     pub servo_pulse_us: u64,
     pub valve: ValveGeometry,
     /// Where every cube that left the carousel ended up, by simulated cube id.
@@ -161,6 +167,9 @@ impl World {
             no_roll_fraction: 0.004,
             platforms: Default::default(),
             half_steps: 0,
+            stage_steps: 0,
+            steps_per_half_step: 125,
+            load_mismatches: Vec::new(),
             servo_pulse_us: 1500,
             valve,
             places: BTreeMap::new(),
@@ -253,10 +262,28 @@ impl World {
         slot.as_ref()
     }
 
-    /// The stage finished operation `op` (0 = 45°, 1 = 22.5°).
-    pub fn moved(&mut self, op: u8) {
-        self.moves += 1;
-        self.half_steps += if op == 1 { 1 } else { 2 };
+    /// The stage turned `steps` driver steps (a whole move when `complete`, or one stopped part
+    /// way); every half-step it passes acts on the cubes.
+    pub fn turned(&mut self, steps: u64, complete: bool) {
+        if complete {
+            self.moves += 1;
+        }
+        let per = self.steps_per_half_step.max(1);
+        let before = self.stage_steps / per;
+        self.stage_steps += steps;
+        for _ in before..self.stage_steps / per {
+            self.half_step();
+        }
+    }
+
+    /// The stage stands on a half-step (not stopped between two).
+    pub fn aligned(&self) -> bool {
+        self.stage_steps.is_multiple_of(self.steps_per_half_step.max(1))
+    }
+
+    /// The stage passed one 22.5° half-step.
+    fn half_step(&mut self) {
+        self.half_steps += 1;
         if !self.half_steps.is_multiple_of(2) {
             return;
         }
@@ -439,7 +466,14 @@ pub struct SimLoader {
 impl Loader for SimLoader {
     fn load(&mut self, platform: usize) -> LoadAttempt {
         let mut w = lock(&self.world);
-        match w.load(platform) {
+        // The cube goes onto the platform that physically stands at the load position.
+        let here = w.platform_at(LOAD_POSITION);
+        match w.load(here) {
+            Some(c) if here != platform => {
+                let id = c.spec.id.clone();
+                w.load_mismatches.push((id.clone(), platform, here));
+                LoadAttempt::Cube(crate::hardware::Loaded { tag: Some(id), ..Default::default() })
+            }
             Some(c) => LoadAttempt::Cube(crate::hardware::Loaded {
                 tag: Some(c.spec.id.clone()),
                 truth: Some(truth_verdict(c, &self.criteria)),
@@ -650,7 +684,9 @@ pub fn open_devices(cfg: &StationConfig, sim: &SimOptions) -> Result<(Devices, O
     let speed = cfg.sim.speed;
     let zone = Arc::new(crate::sim::arm::SharedZone::default());
     lock(&world).zone = Some(zone.clone());
-    let board = SimBoard::start(world.clone(), faults.clone(), speed, cfg.sim.move_ms)?;
+    lock(&world).steps_per_half_step = cfg.board.op_steps[1];
+    let board = SimBoard::start(world.clone(), faults.clone(), speed, cfg.sim.move_ms, cfg.board.op_steps)?;
+    let clock = board.clock();
     let timeout = Duration::from_millis(cfg.cameras.timeout_ms).div_f64(speed.max(1.0));
     let mut cameras: Vec<Box<dyn Camera>> = Vec::new();
     for (i, src) in cfg.cameras.sources.iter().enumerate() {
@@ -713,7 +749,7 @@ pub fn open_devices(cfg: &StationConfig, sim: &SimOptions) -> Result<(Devices, O
         cameras,
         interlock,
         loader,
-        clock: Arc::new(ScaledClock::new(speed)),
+        clock,
         arm,
         sim: Some(Box::new(hooks)),
         mode: "simulated",

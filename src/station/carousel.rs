@@ -99,6 +99,13 @@ impl Carousel {
         self.platforms[p - 1].take()
     }
 
+    /// The stage was homed to its index: platform 1 stands at the load position. Only for an empty
+    /// carousel (the cubes are taken off before homing).
+    pub fn set_at_index(&mut self) {
+        debug_assert!(self.occupied() == 0, "homing with cubes on the carousel");
+        self.steps = 0;
+    }
+
     /// Takes every cube off (the operator clears the carousel).
     pub fn clear(&mut self) -> Vec<Occupant> {
         self.platforms.iter_mut().filter_map(Option::take).collect()

@@ -292,6 +292,13 @@ pub struct BoardConfig {
     pub half_step_op: u8,
     /// The board reports a timeout when READY is not back within this (board time).
     pub move_timeout_ms: u64,
+    /// The driver's steps (ASG pulses) per stored operation: a stopped move reports how many of
+    /// them it made. 2000 pulses per carousel revolution: 250 per 45°, 125 per 22.5°.
+    pub op_steps: [u64; 4],
+    /// The longest the driver's return to the platform index may take (board time).
+    pub home_timeout_ms: u64,
+    /// EMERGENCY STOP waits this long (station time) for each mover's confirmation.
+    pub stop_confirm_ms: u64,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -391,7 +398,16 @@ impl Default for StationConfig {
 
 impl Default for BoardConfig {
     fn default() -> Self {
-        Self { port: "/dev/ttyACM0".into(), baud: 115_200, step_op: 0, half_step_op: 1, move_timeout_ms: 3000 }
+        Self {
+            port: "/dev/ttyACM0".into(),
+            baud: 115_200,
+            step_op: 0,
+            half_step_op: 1,
+            move_timeout_ms: 3000,
+            op_steps: [250, 125, 250, 250],
+            home_timeout_ms: 10_000,
+            stop_confirm_ms: 1000,
+        }
     }
 }
 
@@ -533,6 +549,14 @@ impl StationConfig {
         }
         if self.board.move_timeout_ms < 100 {
             return bad("board.move_timeout_ms", self.board.move_timeout_ms.to_string(), "at least 100 ms");
+        }
+        let steps = self.board.op_steps;
+        if steps[0] == 0 || steps[0] != 2 * steps[1] {
+            return bad(
+                "board.op_steps",
+                format!("{steps:?}"),
+                "operation 0 (45°) makes twice the steps of operation 1 (22.5°), e.g. [250, 125, 250, 250]",
+            );
         }
         Ok(())
     }

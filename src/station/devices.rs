@@ -58,7 +58,8 @@ pub fn open(cfg: &StationConfig) -> Result<Devices, DeviceError> {
         ));
     }
     let timeout = Duration::from_millis(cfg.cameras.timeout_ms);
-    let board: Box<dyn Board> = Box::new(SerialBoard::open(&cfg.board.port, cfg.board.baud, 1.0)?);
+    let clock: Arc<dyn Clock> = Arc::new(SystemClock::new());
+    let board: Box<dyn Board> = Box::new(SerialBoard::open(&cfg.board.port, cfg.board.baud, clock.clone())?);
     let arm = if cfg.robot.enabled {
         let r = &cfg.robot;
         Some(crate::hardware::xarm::XArm::connect(
@@ -83,14 +84,5 @@ pub fn open(cfg: &StationConfig) -> Result<Devices, DeviceError> {
     } else {
         Box::new(ManualLoader)
     };
-    Ok(Devices {
-        board,
-        cameras,
-        interlock,
-        loader,
-        clock: Arc::new(SystemClock::new()),
-        arm,
-        sim: None,
-        mode: "hardware",
-    })
+    Ok(Devices { board, cameras, interlock, loader, clock, arm, sim: None, mode: "hardware" })
 }

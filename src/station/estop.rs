@@ -1,91 +1,173 @@
 //! EMERGENCY STOP. [`EmergencyStop::press`] acts from the thread that calls it (the window's, the
-//! runner's), never through the controller's command queue, which may be busy with a cycle: it
-//! raises the board's abort flag (a move being awaited gets the firmware's STOP within one 20 ms
-//! poll, and no new move starts), sends the arm the controller's emergency stop (state 4) on a
-//! connection of its own and waits until the arm reports it stopped; then it tells the controller,
-//! which faults the station with the stage position unknown. The cube in the gripper and those on
-//! the carousel are then accounted for as after any arm fault.
+//! runner's, the service's stop input), never through the controller's command queue, which may be
+//! busy with a cycle. It commands every mover at the same time, each on a connection and a thread
+//! of its own: the board (STOP on the motor driver's stop input, and a latch that refuses every
+//! later MOVE, HOME and SERVO), the sorting arm and the loading arm (the xArm controller's
+//! emergency stop, state 4). It then waits, bounded, for each confirmation, and reports only what
+//! was confirmed. Then it tells the controller, which faults the station with the stage position
+//! unknown: the stage is homed to its index before it turns again.
+//!
+//! This is the software's stop (IEC 60204-1 category 1: the drives decelerate under control, then
+//! their power goes). The station's emergency-stop chain (the mushroom buttons and a safety relay
+//! that cuts the drives' power) works without the PC; the board watches it on an input, stops the
+//! driver at once when it opens, and the station presses this same stop when the board reports it.
 
 use super::Command;
 use crate::hardware::xarm::XArm;
-use std::sync::atomic::{AtomicBool, Ordering};
+use crate::hardware::BoardStopper;
 use std::sync::mpsc::Sender;
 use std::sync::{Arc, Mutex};
-use std::time::Instant;
+use std::time::Duration;
+
+/// What one mover's stop came to.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub enum StopPart {
+    /// The mover confirmed it stopped, this long after the press (station time).
+    Confirmed { ms: f64, detail: String },
+    /// It could not be confirmed: why.
+    NotConfirmed { why: String },
+    /// The station has no such mover.
+    Absent,
+}
+
+impl StopPart {
+    fn text(&self, name: &str) -> Option<String> {
+        match self {
+            StopPart::Confirmed { ms, detail } => Some(format!("{name} stopped{detail} in {ms:.0} ms")),
+            StopPart::NotConfirmed { why } => Some(format!("{name} NOT confirmed stopped: {why}")),
+            StopPart::Absent => None,
+        }
+    }
+
+    pub fn confirmed(&self) -> bool {
+        !matches!(self, StopPart::NotConfirmed { .. })
+    }
+}
 
 /// What an emergency stop did.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct EstopReport {
-    /// The board's abort flag is raised: a move in progress is stopped, none starts.
-    pub board_stopped: bool,
-    /// Time from the press to the arm reporting itself stopped (robot mode).
-    pub arm_stopped_ms: Option<f64>,
-    /// Why the arm could not be confirmed stopped (its connection is down, …).
-    pub arm_error: Option<String>,
-    /// The same for the loading arm (unattended station).
-    pub loader_stopped_ms: Option<f64>,
-    pub loader_error: Option<String>,
-    /// Time from the press until everything above was done.
+    pub stage: StopPart,
+    pub sorting_arm: StopPart,
+    pub loading_arm: StopPart,
+    /// Time from the press until every confirmation came or was given up (station time).
     pub total_ms: f64,
 }
 
 impl EstopReport {
-    /// `emergency stop: board stopped, arm stopped in N ms`.
+    /// `emergency stop: stage stopped after S of N steps in X ms, sorting arm stopped in Y ms, …`
     pub fn line(&self) -> String {
-        let board = if self.board_stopped { "board stopped" } else { "board not reached" };
-        let loader = match (&self.loader_stopped_ms, &self.loader_error) {
-            (Some(ms), _) => format!(", loading arm stopped in {ms:.2} ms"),
-            (None, Some(e)) => format!(", loading arm NOT confirmed stopped: {e}"),
-            (None, None) => String::new(),
-        };
-        match (&self.arm_stopped_ms, &self.arm_error) {
-            (Some(ms), _) => format!("emergency stop: {board}, arm stopped in {ms:.2} ms{loader}"),
-            (None, Some(e)) => format!("emergency stop: {board}, arm NOT confirmed stopped: {e}{loader}"),
-            (None, None) => format!("emergency stop: {board} (no arm){loader}"),
-        }
+        let parts: Vec<String> =
+            [(&self.stage, "stage"), (&self.sorting_arm, "sorting arm"), (&self.loading_arm, "loading arm")]
+                .into_iter()
+                .filter_map(|(p, name)| p.text(name))
+                .collect();
+        format!("emergency stop: {}", parts.join(", "))
+    }
+
+    /// Every mover the station has confirmed it stopped.
+    pub fn all_confirmed(&self) -> bool {
+        self.stage.confirmed() && self.sorting_arm.confirmed() && self.loading_arm.confirmed()
     }
 }
 
 /// A handle that any thread may hold and press.
 #[derive(Clone)]
 pub struct EmergencyStop {
-    pub(super) board_abort: Arc<AtomicBool>,
+    pub(super) board: BoardStopper,
+    /// The driver's steps per stored operation (for "S of N steps").
+    pub(super) op_steps: [u64; 4],
+    /// How long each confirmation is waited for (station time).
+    pub(super) within: Duration,
     pub(super) arm: Option<Arc<Mutex<XArm>>>,
     /// The loading arm's own emergency-stop connection (unattended station).
     pub(super) loader_arm: Option<Arc<Mutex<XArm>>>,
     pub(super) commands: Sender<Command>,
 }
 
-/// Stops one arm on its emergency connection (connecting again when the link was lost); the time
-/// from `t0` to its confirmation, or why it could not be confirmed.
-fn stop_arm(arm: &Mutex<XArm>, t0: Instant) -> (Option<f64>, Option<String>) {
+/// Stops one arm on its emergency connection (connecting again when the link was lost).
+fn stop_arm(arm: &Mutex<XArm>) -> Result<(), String> {
     let mut a = arm.lock().unwrap_or_else(|p| p.into_inner());
     let mut r = a.stop_now();
     if matches!(r, Err(crate::hardware::xarm::ArmError::Io(_) | crate::hardware::xarm::ArmError::Timeout { .. })) {
         // Its connection was lost (a dropped link): connect again and stop.
         r = a.reconnect().and_then(|_| a.stop_now());
     }
-    match r {
-        Ok(_) => (Some(t0.elapsed().as_secs_f64() * 1000.0), None),
-        Err(e) => (None, Some(e.to_string())),
-    }
+    r.map(|_| ()).map_err(|e| e.to_string())
 }
 
 impl EmergencyStop {
     pub fn press(&self) -> EstopReport {
-        let t0 = Instant::now();
-        self.board_abort.store(true, Ordering::SeqCst);
-        let (arm_stopped_ms, arm_error) = self.arm.as_deref().map(|a| stop_arm(a, t0)).unwrap_or_default();
-        let (loader_stopped_ms, loader_error) = self.loader_arm.as_deref().map(|a| stop_arm(a, t0)).unwrap_or_default();
-        let report = EstopReport {
-            board_stopped: true,
-            arm_stopped_ms,
-            arm_error,
-            loader_stopped_ms,
-            loader_error,
-            total_ms: t0.elapsed().as_secs_f64() * 1000.0,
-        };
+        let clock = self.board.clock().clone();
+        let t0 = clock.elapsed();
+        let since =
+            move |c: &dyn crate::hardware::clock::Clock| (c.elapsed().saturating_sub(t0)).as_secs_f64() * 1000.0;
+        let report = std::thread::scope(|s| {
+            let board = s.spawn(|| {
+                let (op, r) = self.board.stop(self.within);
+                let ms = since(clock.as_ref());
+                match r {
+                    Ok(d) if d.was_moving => {
+                        let detail = match op {
+                            Some(Some(op)) => {
+                                format!(" after {} of {} steps", d.steps, self.op_steps[(op as usize).min(3)])
+                            }
+                            Some(None) => format!(" after {} steps of its return to the index", d.steps),
+                            None => format!(" after {} steps of a move the station no longer waited for", d.steps),
+                        };
+                        StopPart::Confirmed { ms, detail }
+                    }
+                    Ok(_) => StopPart::Confirmed { ms, detail: " at rest".into() },
+                    Err(e) => StopPart::NotConfirmed { why: e.to_string() },
+                }
+            });
+            let arm = |a: Option<Arc<Mutex<XArm>>>| {
+                let clock = clock.clone();
+                s.spawn(move || match a {
+                    None => StopPart::Absent,
+                    Some(a) => match stop_arm(&a) {
+                        Ok(()) => StopPart::Confirmed { ms: since(clock.as_ref()), detail: String::new() },
+                        Err(why) => StopPart::NotConfirmed { why },
+                    },
+                })
+            };
+            let sorting = arm(self.arm.clone());
+            let loading = arm(self.loader_arm.clone());
+            let join = |h: std::thread::ScopedJoinHandle<'_, StopPart>| {
+                h.join().unwrap_or_else(|_| StopPart::NotConfirmed { why: "its stop thread failed".into() })
+            };
+            EstopReport {
+                stage: join(board),
+                sorting_arm: join(sorting),
+                loading_arm: join(loading),
+                total_ms: since(clock.as_ref()),
+            }
+        });
         let _ = self.commands.send(Command::EmergencyStop(report.clone()));
         report
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_line_says_only_what_was_confirmed() {
+        let r = EstopReport {
+            stage: StopPart::Confirmed { ms: 41.6, detail: " after 132 of 250 steps".into() },
+            sorting_arm: StopPart::NotConfirmed { why: "no reply from 127.0.0.1:502".into() },
+            loading_arm: StopPart::Confirmed { ms: 12.0, detail: String::new() },
+            total_ms: 1000.0,
+        };
+        assert_eq!(
+            r.line(),
+            "emergency stop: stage stopped after 132 of 250 steps in 42 ms, sorting arm NOT confirmed stopped: \
+             no reply from 127.0.0.1:502, loading arm stopped in 12 ms"
+        );
+        assert!(!r.all_confirmed());
+        let r = EstopReport { sorting_arm: StopPart::Absent, loading_arm: StopPart::Absent, ..r };
+        assert_eq!(r.line(), "emergency stop: stage stopped after 132 of 250 steps in 42 ms");
+        assert!(r.all_confirmed());
     }
 }

@@ -81,14 +81,18 @@ pub enum Injection {
     /// The loading arm's next grip is not held twice (a cube the cup cannot hold): the position
     /// is recorded `failed`.
     LoaderMiss,
+    /// The board's replies are lost on the cable during the next move: the station gives up on a
+    /// move that the driver completes.
+    MoveLost,
 }
 
 impl Injection {
     /// The station's injections (the arm's come from [`ArmFault::ALL`]).
-    pub const STATION: [Injection; 6] = [
+    pub const STATION: [Injection; 7] = [
         Injection::Serial,
         Injection::Silent,
         Injection::Stall,
+        Injection::MoveLost,
         Injection::CameraTimeout,
         Injection::BlackFrame,
         Injection::DatabaseLocked,
@@ -115,6 +119,7 @@ impl fmt::Display for Injection {
             Injection::Arm(a) => write!(f, "arm-{}", a.name()),
             Injection::Jam => f.write_str("jam"),
             Injection::LoaderMiss => f.write_str("loader-miss"),
+            Injection::MoveLost => f.write_str("move-lost"),
         }
     }
 }

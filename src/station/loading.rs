@@ -146,11 +146,27 @@ impl Loader for ArmLoader {
     }
 
     fn clear_carousel(&mut self) {
-        // A person clears the carousel; the arm waits at standby, out of the way.
+        // A person clears the carousel; the arm waits at standby, out of the way. The zone is left
+        // only when the arm's own position says it is out.
         if let Err(e) = self.go(self.cfg.standby_pose) {
             tracing::warn!("loading arm: cannot go to standby: {e}");
         }
+        if let Err(why) = self.check_out_of_zone() {
+            tracing::warn!("{why}");
+        }
+    }
+
+    fn check_out_of_zone(&mut self) -> Result<(), String> {
+        let pose = self.arm.pose().map_err(|e| format!("the loading arm cannot say where it is: {e}"))?;
+        if !super::robot::near(pose, self.cfg.standby_pose) {
+            return Err(format!(
+                "the loading arm is not at its standby pose (at x {:.0}, y {:.0}, z {:.0} mm): move it out of the \
+                 carousel zone, then acknowledge",
+                pose[0], pose[1], pose[2]
+            ));
+        }
         self.interlock.leave(Mover::LoadingArm);
+        Ok(())
     }
 
     fn input_box(&self) -> Option<(String, BoxShape)> {

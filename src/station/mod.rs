@@ -188,6 +188,10 @@ pub enum Event {
         label: String,
         destination: Destination,
     },
+    /// The stage starts to turn (the first turn of the cycle).
+    StageTurning {
+        cycle: u64,
+    },
     /// Robot mode: the arm starts to pick the cube at the pick position.
     ArmMoving {
         cycle: u64,

@@ -159,6 +159,11 @@ pub enum FaultKind {
     RecalibrationDue,
     /// The reinspection or defective box under the stage is full.
     RejectBoxFull,
+    /// The board's count of completed moves disagrees with the station's: the stage is homed to
+    /// its index before it turns again.
+    PositionLost,
+    /// The loading arm's cup still holds the cube after the release over the platform.
+    LoaderHeldCube,
 }
 text_enum!(FaultKind, "fault kind", {
     Board => "board",
@@ -174,6 +179,8 @@ text_enum!(FaultKind, "fault kind", {
     Interlock => "interlock",
     RecalibrationDue => "recalibration due",
     RejectBoxFull => "reject box full",
+    PositionLost => "stage position lost",
+    LoaderHeldCube => "loader held cube",
 });
 
 /// What became of a position of the input box.

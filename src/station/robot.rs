@@ -150,3 +150,9 @@ pub fn check(arm: &mut XArm) -> Vec<(String, Result<String, String>)> {
     step("report stream", report);
     out
 }
+
+/// Whether an arm's reported pose is at `target` (within 5 mm in x, y and z): what "the arm's own
+/// position says it left the zone" means when the target is its standby pose.
+pub fn near(pose: [f32; 6], target: [f32; 6]) -> bool {
+    (0..3).all(|i| (pose[i] - target[i]).abs() <= 5.0)
+}

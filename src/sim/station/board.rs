@@ -3,6 +3,7 @@
 //! turned into carousel motion.
 
 use super::*;
+use crate::hardware::clock::FollowedClock;
 
 /// Where to find the simulated board's executable: `$CUBEQC_SIMBOARD`, next to this executable, or
 /// in the firmware crate's build folder.
@@ -26,8 +27,11 @@ pub fn simboard_path() -> Option<PathBuf> {
 }
 
 pub(super) struct BridgeState {
+    /// Moves the driver completed (MOVED lines).
     moves: u64,
     ptys: Vec<String>,
+    /// stdin commands the simulated board has acted on (`DONE <command>` lines).
+    done: Vec<String>,
     exited: bool,
 }
 
@@ -41,17 +45,21 @@ pub struct SimBoard {
     unplugged: bool,
     silenced: bool,
     speed: f64,
+    /// The station's clock: the simulated board's own time.
+    clock: Arc<FollowedClock>,
     /// The space over the carousel the simulated arms share: the stage turning hits an arm in it.
     zone: Option<Arc<crate::sim::arm::SharedZone>>,
 }
 
 impl SimBoard {
-    /// Starts the simulated board; `move_ms` are the driver's move times per operation (board time).
+    /// Starts the simulated board; `move_ms` are the driver's move times per operation (board time),
+    /// `op_steps` its steps (ASG pulses) per operation.
     pub fn start(
         world: Arc<Mutex<World>>,
         faults: Arc<SimFaults>,
         speed: f64,
         move_ms: [u64; 4],
+        op_steps: [u64; 4],
     ) -> Result<Self, BoardError> {
         let missing = || {
             BoardError::Io(std::io::Error::new(
@@ -61,9 +69,9 @@ impl SimBoard {
             ))
         };
         let path = simboard_path().ok_or_else(missing)?;
-        let moves: Vec<String> = move_ms.iter().map(|m| m.to_string()).collect();
+        let list = |v: &[u64; 4]| v.iter().map(|m| m.to_string()).collect::<Vec<_>>().join(",");
         let mut child = Command::new(&path)
-            .args(["--speed", &speed.to_string(), "--move-ms", &moves.join(",")])
+            .args(["--speed", &speed.to_string(), "--move-ms", &list(&move_ms), "--op-steps", &list(&op_steps)])
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
@@ -71,9 +79,14 @@ impl SimBoard {
             .map_err(|e| BoardError::Io(std::io::Error::other(format!("{}: {e}", path.display()))))?;
         let stdin = child.stdin.take().ok_or_else(missing)?;
         let stdout = child.stdout.take().ok_or_else(missing)?;
-        let state = Arc::new((Mutex::new(BridgeState { moves: 0, ptys: Vec::new(), exited: false }), Condvar::new()));
+        let state = Arc::new((
+            Mutex::new(BridgeState { moves: 0, ptys: Vec::new(), done: Vec::new(), exited: false }),
+            Condvar::new(),
+        ));
+        // The simulated board reports its time every 20 ms of board time.
+        let clock = Arc::new(FollowedClock::new(speed, Duration::from_millis(20)));
         let (tx, rx) = mpsc::channel::<String>();
-        let st = state.clone();
+        let (st, ck) = (state.clone(), clock.clone());
         let zone = lock(&world).zone.clone();
         std::thread::Builder::new()
             .name("simboard-events".into())
@@ -81,20 +94,33 @@ impl SimBoard {
                 for line in BufReader::new(stdout).lines() {
                     let Ok(line) = line else { break };
                     let mut w = line.split(' ');
-                    match (w.next(), w.next()) {
-                        (Some("PTY"), Some(p)) => {
-                            lock(&st.0).ptys.push(p.to_string());
-                            let _ = tx.send(p.to_string());
+                    let num = |s: Option<&str>| s.and_then(|s| s.parse::<u64>().ok()).unwrap_or(0);
+                    match w.next() {
+                        Some("T") => {
+                            ck.advance_to(Duration::from_millis(num(w.next())));
+                            continue;
                         }
-                        (Some("MOVED"), Some(op)) => {
-                            lock(&world).moved(op.parse().unwrap_or(0));
+                        Some("PTY") => {
+                            let p = w.next().unwrap_or_default().to_string();
+                            lock(&st.0).ptys.push(p.clone());
+                            let _ = tx.send(p);
+                        }
+                        Some("MOVED") => {
+                            let _op = w.next();
+                            lock(&world).turned(num(w.next()), true);
                             lock(&st.0).moves += 1;
                         }
-                        (Some("SERVO"), Some(us)) => {
-                            if let Ok(us) = us.parse() {
+                        Some("HOMED") => lock(&world).turned(num(w.next()), true),
+                        Some("STOPPED") => {
+                            let _op = w.next();
+                            lock(&world).turned(num(w.next()), false);
+                        }
+                        Some("SERVO") => {
+                            if let Some(us) = w.next().and_then(|s| s.parse().ok()) {
                                 lock(&world).servo_pulse_us = us;
                             }
                         }
+                        Some("DONE") => lock(&st.0).done.push(w.collect::<Vec<_>>().join(" ")),
                         _ => {}
                     }
                     st.1.notify_all();
@@ -106,29 +132,48 @@ impl SimBoard {
         let pty = rx.recv_timeout(Duration::from_secs(20)).map_err(|_| {
             BoardError::Io(std::io::Error::other("the simulated board did not open its pseudo-terminal"))
         })?;
-        let mut inner = SerialBoard::open(&pty, 115_200, 1.0 / speed.max(1.0))?;
-        // simavr reaches about 4× real time on one core; on a loaded machine the board's time can
-        // fall behind the requested speed, so replies get a generous wall-time margin.
-        inner.set_reply_margin(Duration::from_secs(2));
-        Ok(Self { inner, child, stdin, state, faults, unplugged: false, silenced: false, speed, zone })
+        let inner = SerialBoard::open(&pty, 115_200, clock.clone())?;
+        Ok(Self { inner, child, stdin, state, faults, unplugged: false, silenced: false, speed, clock, zone })
     }
 
-    fn tell(&mut self, cmd: &str) {
+    /// The simulated board's clock, which the simulated station's clock follows.
+    pub fn clock(&self) -> Arc<FollowedClock> {
+        self.clock.clone()
+    }
+
+    /// Gives the simulated board a stdin command and waits until it reports having acted on it
+    /// (so a fault is in place before the next command, whatever the machine's load).
+    pub fn tell(&mut self, cmd: &str) {
         let _ = writeln!(self.stdin, "{cmd}");
         let _ = self.stdin.flush();
+        self.wait_for(|s| s.done.iter().any(|d| d == cmd));
+        lock(&self.state.0).done.retain(|d| d != cmd);
     }
 
-    /// Waits until the bridge reported `n` completed moves (so the world has moved).
-    fn wait_moves(&self, n: u64) {
+    /// Waits until `f` holds for the bridge's state (or the simulated board exited).
+    fn wait_for(&self, f: impl Fn(&BridgeState) -> bool) {
         let (m, cv) = &*self.state;
         let mut g = lock(m);
-        let deadline = std::time::Instant::now() + Duration::from_secs(2);
-        while g.moves < n && !g.exited {
-            let left = deadline.saturating_duration_since(std::time::Instant::now());
-            if left.is_zero() {
-                break;
-            }
-            g = cv.wait_timeout(g, left).map(|r| r.0).unwrap_or_else(|p| p.into_inner().0);
+        while !f(&g) && !g.exited {
+            g = cv.wait_timeout(g, Duration::from_millis(50)).map(|r| r.0).unwrap_or_else(|p| p.into_inner().0);
+        }
+    }
+
+    /// Arms the faults that act on the next move.
+    fn arm_move_faults(&mut self) {
+        if self.faults.take(Injection::Serial) {
+            self.tell("unplug");
+            self.unplugged = true;
+        }
+        if self.faults.take(Injection::Stall) {
+            self.tell("stall");
+        }
+        if self.faults.take(Injection::MoveLost) {
+            self.tell("lose");
+        }
+        // An arm still over the carousel is hit as the stage starts to turn.
+        if let Some(z) = &self.zone {
+            z.stage_turns();
         }
     }
 }
@@ -138,25 +183,22 @@ impl Board for SimBoard {
         self.inner.version().map(|v| format!("{v} (simulated in simavr, ×{} time)", self.speed))
     }
 
-    fn move_op(&mut self, op: u8, timeout_ms: u64) -> Result<u64, BoardError> {
-        if self.faults.take(Injection::Serial) {
-            self.tell("unplug");
-            self.unplugged = true;
-            std::thread::sleep(Duration::from_millis(50));
-        }
-        if self.faults.take(Injection::Stall) {
-            self.tell("stall");
-        }
-        // An arm still over the carousel is hit as the stage starts to turn.
-        if let Some(z) = &self.zone {
-            z.stage_turns();
-        }
+    fn move_op(&mut self, op: u8, timeout_ms: u64) -> Result<crate::hardware::MoveDone, BoardError> {
+        self.arm_move_faults();
         let before = lock(&self.state.0).moves;
         let r = self.inner.move_op(op, timeout_ms);
         if r.is_ok() {
-            self.wait_moves(before + 1);
+            // The driver's MOVED line (and so the world's turn) comes before the firmware's reply.
+            self.wait_for(|s| s.moves > before);
         }
         r
+    }
+
+    fn home(&mut self, timeout_ms: u64) -> Result<crate::hardware::MoveDone, BoardError> {
+        if let Some(z) = &self.zone {
+            z.stage_turns();
+        }
+        self.inner.home(timeout_ms)
     }
 
     fn set_servo(&mut self, angle_deg: u32) -> Result<(), BoardError> {
@@ -171,7 +213,7 @@ impl Board for SimBoard {
         self.inner.inputs()
     }
 
-    fn stop(&mut self) -> Result<(), BoardError> {
+    fn stop(&mut self) -> Result<crate::hardware::StopDone, BoardError> {
         self.inner.stop()
     }
 
@@ -180,14 +222,8 @@ impl Board for SimBoard {
             // The operator plugs the cable back in: a new pseudo-terminal appears.
             let known = lock(&self.state.0).ptys.len();
             self.tell("replug");
-            let (m, cv) = &*self.state;
-            let mut g = lock(m);
-            let deadline = std::time::Instant::now() + Duration::from_secs(5);
-            while g.ptys.len() <= known && std::time::Instant::now() < deadline {
-                g = cv.wait_timeout(g, Duration::from_millis(100)).map(|r| r.0).unwrap_or_else(|p| p.into_inner().0);
-            }
-            if let Some(p) = g.ptys.last().cloned() {
-                drop(g);
+            self.wait_for(|s| s.ptys.len() > known);
+            if let Some(p) = lock(&self.state.0).ptys.last().cloned() {
                 self.inner.set_path(&p);
             }
             self.unplugged = false;
@@ -204,15 +240,34 @@ impl Board for SimBoard {
         self.inner.silent_for()
     }
 
-    fn set_abort(&mut self, flag: Arc<std::sync::atomic::AtomicBool>) {
-        self.inner.set_abort(flag);
+    fn stopper(&self) -> crate::hardware::BoardStopper {
+        self.inner.stopper()
+    }
+
+    fn release_latch(&mut self) {
+        self.inner.release_latch()
+    }
+
+    fn latched(&self) -> bool {
+        self.inner.latched()
+    }
+
+    fn watch_chain(&mut self, listener: std::sync::mpsc::Sender<bool>) {
+        self.inner.watch_chain(listener)
+    }
+}
+
+impl SimBoard {
+    /// The emergency-stop chain opens (true: a mushroom button pressed) or closes again.
+    pub fn set_chain(&mut self, open: bool) {
+        self.tell(if open { "chain-open" } else { "chain-close" });
     }
 }
 
 impl Drop for SimBoard {
     fn drop(&mut self) {
-        self.tell("quit");
-        std::thread::sleep(Duration::from_millis(20));
+        let _ = writeln!(self.stdin, "quit");
+        let _ = self.stdin.flush();
         let _ = self.child.kill();
         let _ = self.child.wait();
     }

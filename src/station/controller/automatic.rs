@@ -41,6 +41,12 @@ impl Controller {
     pub(super) fn set_automatic(&mut self, on: bool) {
         match (on, self.auto.on) {
             (true, _) => {
+                if self.dev.board.latched() {
+                    return self.refuse("Start automatic refused: an emergency stop is latched");
+                }
+                if let Mode::Faulted { kind, .. } = &self.mode {
+                    return self.refuse(&format!("Start automatic refused: {kind} fault: acknowledge it first"));
+                }
                 if self.dev.loader.input_box().is_none() {
                     return self.send(Event::Refused { why: "automatic mode needs the loading arm ([loader])".into() });
                 }

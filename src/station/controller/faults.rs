@@ -31,18 +31,44 @@ impl Controller {
     }
 
     pub(super) fn emergency_stopped(&mut self, report: EstopReport) {
-        // A move in progress was already stopped through the abort flag, the arm by the press.
-        let board = self.dev.board.stop();
-        self.estop.store(false, Ordering::SeqCst);
-        let mut text = format!("the operator pressed EMERGENCY STOP: {}", report.line());
-        if let Err(e) = board {
-            text.push_str(&format!("; the board did not confirm STOP: {e}"));
-        }
+        // Every mover was already commanded by the press; the board's latch holds until a lead
+        // acknowledges with the stop chain closed and both arms out of the carousel zone.
+        let text = report.line();
         self.log("emergency_stop", &text);
         self.send(Event::EmergencyStopped(report));
         // Whatever fault the stop caused in the cycle in progress, the station now stands in an
         // emergency stop with the stage position unknown.
         self.fault(FaultKind::EmergencyStop, &text, false);
+    }
+
+    /// Before an emergency stop is let go: the stop chain is closed again and each arm's own
+    /// position says it is out of the carousel zone (at its standby pose). The reason otherwise.
+    fn safe_to_release(&mut self) -> Result<(), String> {
+        let inputs = self
+            .dev
+            .board
+            .inputs()
+            .map_err(|e| format!("the board cannot say whether the stop chain is closed: {e}"))?;
+        if inputs.chain_open {
+            return Err(
+                "the emergency-stop chain is still open: release the button, reset the safety relay, then acknowledge"
+                    .into(),
+            );
+        }
+        if let Some(arm) = self.dev.arm.as_mut() {
+            let pose = arm.pose().map_err(|e| format!("the sorting arm cannot say where it is: {e}"))?;
+            if !crate::station::robot::near(pose, self.cfg.robot.standby_pose) {
+                return Err(format!(
+                    "the sorting arm is not at its standby pose (at x {:.0}, y {:.0}, z {:.0} mm): move it out of the carousel zone, then acknowledge",
+                    pose[0], pose[1], pose[2]
+                ));
+            }
+            self.dev.interlock.leave(crate::station::interlock::Mover::SortingArm);
+        }
+        if self.dev.loader.input_box().is_some() {
+            self.dev.loader.check_out_of_zone()?;
+        }
+        Ok(())
     }
 
     /// A saved configuration: the live keys (and the analysis files, read again) are taken on
@@ -100,10 +126,15 @@ impl Controller {
             }
         }
         if matches!(kind, FaultKind::Interlock) || !state_known {
-            // The operator has looked: nothing is left in the zone over the carousel.
-            self.dev.interlock.reset();
+            // Each arm leaves the zone over the carousel only when its own position says so.
+            if let Err(why) = self.safe_to_release() {
+                return self.fault(kind, &format!("not acknowledged: {why}"), state_known);
+            }
         }
-        if matches!(kind, FaultKind::Board | FaultKind::Move | FaultKind::EmergencyStop) {
+        if kind == FaultKind::EmergencyStop {
+            self.dev.board.release_latch();
+        }
+        if matches!(kind, FaultKind::Board | FaultKind::Move | FaultKind::EmergencyStop | FaultKind::PositionLost) {
             match self.dev.board.reconnect() {
                 Ok(v) => self.board_version = v,
                 Err(e) => return self.fault(FaultKind::Board, &format!("still not answering: {e}"), state_known),
@@ -137,13 +168,12 @@ impl Controller {
         self.send_counts();
     }
 
-    /// Clears the carousel (every cube flagged for reinspection) and waits for the driver's READY.
-    /// Each cube is flagged in the database before the operator is told to take it off; a database
-    /// error leaves the rest on the carousel and faults the station.
+    /// Clears the carousel (every cube flagged for reinspection) and homes the stage to its
+    /// platform index: the carousel model then starts again from the index (platform 1 at the
+    /// load position), never from a guess. Each cube is flagged in the database before the
+    /// operator is told to take it off; a database error leaves the rest on the carousel and
+    /// faults the station.
     pub(super) fn home(&mut self, note: &str) {
-        if let Err(e) = self.dev.board.stop() {
-            tracing::info!("STOP before homing: {e}");
-        }
         self.take_off_reference();
         if let Some((id, label)) = self.sorting.arm_cube.clone().filter(|(id, _)| *id != 0) {
             let n = "in the arm's gripper (or dropped) at an arm fault: the operator took it for reinspection";
@@ -168,40 +198,45 @@ impl Controller {
         if let Some(s) = self.dev.sim.as_ref() {
             s.carousel_cleared();
         }
-        if self.sorting.half_done {
-            // Robot mode, stopped at the pick position: finish the turn with the carousel empty.
-            let _ = self.wait_ready();
-            match self.dev.board.move_op(self.cfg.board.half_step_op, self.cfg.board.move_timeout_ms) {
-                Ok(_) => {
-                    self.sorting.half_done = false;
-                    let _ = self.carousel.advance();
-                }
-                Err(e) => return self.fault(FaultKind::Move, &format!("finishing the half turn: {e}"), false),
-            }
-        }
         if let Some(arm) = self.dev.arm.as_mut() {
             if let Err(e) = arm.set_vacuum(false) {
                 return self.fault(FaultKind::Arm, &format!("switching the vacuum off: {e}"), true);
             }
         }
         if let Err((kind, why)) = self.wait_ready() {
-            let text = if kind == FaultKind::Move { format!("after homing: {why}") } else { why };
-            return self.fault(kind, &text, true);
+            let text = if kind == FaultKind::Move { format!("before homing: {why}") } else { why };
+            return self.fault(kind, &text, false);
+        }
+        if let Err(e) = self.home_stage() {
+            return self.fault(FaultKind::Move, &format!("homing the stage to its index: {e}"), false);
         }
         if let Err(e) = self.dev.board.set_servo(self.rest_deg()) {
             return self.fault(FaultKind::Board, &e.to_string(), true);
         }
-        self.log("home", "carousel cleared, driver ready");
+        self.log("home", "carousel cleared, stage at its index (platform 1 at the load position)");
+    }
+
+    /// The driver's return to the platform index, under the interlock; the carousel model and
+    /// the move count start again from it.
+    pub(super) fn home_stage(&mut self) -> Result<(), String> {
+        self.dev.interlock.begin_turn().map_err(|e| e.to_string())?;
+        let r = self.dev.board.home(self.cfg.board.home_timeout_ms);
+        self.dev.interlock.end_turn();
+        let m = r.map_err(|e| e.to_string())?;
+        self.carousel.set_at_index();
+        self.sorting.half_done = false;
+        tracing::info!("stage homed: {} steps to the index", m.steps);
+        Ok(())
     }
 
     /// Waits (up to 10 s of station time) for the driver's READY without ALARM; otherwise the
     /// fault kind and why.
     pub(super) fn wait_ready(&mut self) -> Result<(), (FaultKind, String)> {
-        let deadline = Instant::now() + self.dev.clock.to_wall(Duration::from_secs(10)) + Duration::from_secs(1);
+        let deadline = self.dev.clock.elapsed() + Duration::from_secs(10);
         loop {
             match self.dev.board.inputs() {
                 Ok(i) if i.ready && !i.alarm => return Ok(()),
-                Ok(_) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(10)),
+                Ok(_) if self.dev.clock.elapsed() < deadline => self.dev.clock.sleep(Duration::from_millis(20)),
                 Ok(i) => {
                     let why = if i.alarm { "the driver signals ALARM" } else { "the driver is not READY" };
                     return Err((FaultKind::Move, why.to_string()));

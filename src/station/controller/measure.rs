@@ -269,12 +269,13 @@ impl Controller {
         frames: &[(usize, Arc<Frame>)],
         truths: &Truths,
         archive: Option<Archive>,
-    ) -> Result<u64, crate::hardware::BoardError> {
+    ) -> Result<crate::hardware::MoveDone, crate::hardware::BoardError> {
         let timeout_ms = self.cfg.board.move_timeout_ms;
         let p1 = self.carousel.at(POINT1_POSITION).map(|o| o.cube.platform);
         let p1_platform = p1.unwrap_or(0);
         let (board, analysis, calibration) = (&mut self.dev.board, &self.analysis, self.calibration.as_ref());
         let images_root = self.cfg.storage.images.join(format!("run-{}", self.run));
+        self.events.send(Event::StageTurning { cycle: self.cycle + 1 });
         let (moved, p1_faces, saved) = std::thread::scope(|s| {
             let mover = s.spawn(move || board.move_op(op, timeout_ms));
             let p1_faces: Vec<FaceResult> = frames

@@ -37,7 +37,6 @@ use crate::station::lease::Lease;
 use crate::station::record::{plan_destination, Destination, Detour, FaultKind};
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{self, Receiver, Sender};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
@@ -165,8 +164,6 @@ pub fn spawn_with_waker(
     if !recovered.is_empty() {
         ev_tx.send(Event::Recovered { labels: recovered });
     }
-    let board_abort = Arc::new(AtomicBool::new(false));
-    devices.board.set_abort(board_abort.clone());
     let arm_stop = match devices.arm.as_ref() {
         Some(a) => Some(Arc::new(Mutex::new(a.second_connection()?))),
         None => None,
@@ -176,11 +173,28 @@ pub fn spawn_with_waker(
         None => None,
     };
     let estop = EmergencyStop {
-        board_abort: board_abort.clone(),
+        board: devices.board.stopper(),
+        op_steps: cfg.board.op_steps,
+        within: Duration::from_millis(cfg.board.stop_confirm_ms),
         arm: arm_stop,
         loader_arm: loader_stop,
         commands: cmd_tx.clone(),
     };
+    // The stop chain opening (a mushroom button, the safety relay) presses EMERGENCY STOP for
+    // the arms and the record; the board has already stopped the driver by itself.
+    let (chain_tx, chain_rx) = mpsc::channel::<bool>();
+    devices.board.watch_chain(chain_tx);
+    let chain_estop = estop.clone();
+    std::thread::Builder::new()
+        .name("stop-chain".into())
+        .spawn(move || {
+            while let Ok(open) = chain_rx.recv() {
+                if open {
+                    tracing::warn!("the emergency-stop chain opened: {}", chain_estop.press().line());
+                }
+            }
+        })
+        .map_err(StationError::Thread)?;
     let controller = Controller {
         cfg,
         analysis,
@@ -199,7 +213,6 @@ pub fn spawn_with_waker(
         board_version: String::new(),
         unsorted: Vec::new(),
         load,
-        estop: board_abort,
         sorting: SortingState::default(),
         acknowledged: 0,
         auto: AutoState::default(),
@@ -276,8 +289,6 @@ struct Controller {
     unsorted: Vec<(i64, String, Destination)>,
     /// What the next load puts on the platform.
     load: LoadState,
-    /// The board's abort flag, raised by EMERGENCY STOP.
-    estop: Arc<AtomicBool>,
     /// Where cubes go after point 2: the sorting arm's part of the cycle.
     sorting: SortingState,
     /// Automatic mode.
@@ -288,6 +299,17 @@ struct Controller {
     acknowledged: u64,
 }
 
+/// The fault a failed move raises.
+pub(super) fn move_fault(e: &crate::hardware::BoardError) -> FaultKind {
+    use crate::hardware::BoardError as E;
+    match e {
+        E::PositionLost { .. } => FaultKind::PositionLost,
+        E::Latched { .. } | E::Refused { code: 12, .. } => FaultKind::EmergencyStop,
+        E::Refused { code: 4 | 6 | 7 | 8 | 10, .. } => FaultKind::Move,
+        _ => FaultKind::Board,
+    }
+}
+
 fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1000.0
 }
@@ -295,6 +317,14 @@ fn ms(d: Duration) -> f64 {
 impl Controller {
     fn send(&self, e: Event) {
         self.events.send(e);
+    }
+
+    /// A command refused: its reason on screen and in the record.
+    fn refuse(&self, why: &str) {
+        if let Err(e) = self.db.event(Some(self.run), self.dev.clock.elapsed().as_millis() as u64, "refused", why) {
+            tracing::warn!("cannot record a refusal: {e}");
+        }
+        self.send(Event::Refused { why: why.to_string() });
     }
 
     /// An event for the record and the clients. Events are the station's log, not its accounting:
@@ -339,6 +369,17 @@ impl Controller {
                 self.fault(FaultKind::Board, &e.to_string(), true);
             }
         }
+        // Where the stage stands is read, never assumed: off its index, it is homed first.
+        if !matches!(self.mode, Mode::Faulted { .. }) {
+            match self.dev.board.inputs() {
+                Ok(i) if i.at_index => {}
+                Ok(_) => match self.home_stage() {
+                    Ok(()) => self.log("home", "the stage was off its index at start: homed"),
+                    Err(e) => self.fault(FaultKind::Move, &format!("homing the stage to its index: {e}"), false),
+                },
+                Err(e) => self.fault(FaultKind::Board, &e.to_string(), false),
+            }
+        }
         if let Some(arm) = self.dev.arm.as_mut() {
             match crate::station::robot::prepare(arm, &self.cfg.robot) {
                 Ok(()) => {
@@ -375,9 +416,14 @@ impl Controller {
                     self.acknowledge()
                 }
                 Command::EmergencyStop(report) => self.emergency_stopped(report),
-                Command::Home => {
-                    self.home("taken off the carousel at a Home command: reinspect");
-                }
+                Command::Home => match &self.mode {
+                    _ if self.dev.board.latched() => self.refuse("Home refused: an emergency stop is latched"),
+                    Mode::Ready | Mode::Paused => self.home("taken off the carousel at a Home command: reinspect"),
+                    Mode::Faulted { kind, .. } => {
+                        self.refuse(&format!("Home refused: {kind} fault: acknowledge it first"))
+                    }
+                    m => self.refuse(&format!("Home refused: not idle ({m:?})")),
+                },
                 Command::CheckArm => match (&self.mode, self.dev.arm.as_mut()) {
                     (Mode::Ready | Mode::Paused, Some(arm)) => {
                         for (step, result) in crate::station::robot::check(arm) {
@@ -443,8 +489,8 @@ impl Controller {
     /// One cycle; on a fault the mode becomes Faulted and the cycle can be triggered again after
     /// acknowledgement (what was done is not redone: the loaded cube stays loaded).
     fn cycle(&mut self, load: bool) {
-        if self.estop.load(Ordering::SeqCst) {
-            return;
+        if self.dev.board.latched() {
+            return self.refuse("an emergency stop is latched: acknowledge it first");
         }
         self.mode = Mode::Busy;
         // `cycle` counts completed cycles; events of this one carry the next number, also when it
@@ -474,11 +520,7 @@ impl Controller {
         let moved = self.turn_and_analyse_point1(op, &frames, &truths, point2.archive);
         let t_moved = Instant::now();
         if let Err(e) = moved {
-            let kind = match e {
-                crate::hardware::BoardError::Refused { code: 4, .. } => FaultKind::Move,
-                _ => FaultKind::Board,
-            };
-            return Err(self.stop(kind, &format!("during the move: {e}"), false));
+            return Err(self.stop(move_fault(&e), &format!("during the move: {e}"), false));
         }
         let placed = if robot_mode {
             self.sorting.half_done = true;

@@ -99,7 +99,7 @@ impl Controller {
         });
         self.dev.interlock.end_turn();
         if let Err(e) = moved {
-            return Err(self.stop(FaultKind::Move, &format!("during the second half of the turn: {e}"), false));
+            return Err(self.stop(move_fault(&e), &format!("during the second half of the turn: {e}"), false));
         }
         self.sorting.half_done = false;
         if let Some(Err(e)) = placed {
