@@ -275,12 +275,15 @@ fn a_robot_run_records_verdicts_and_destinations_and_survives_an_emergency_stop(
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(0), "{stdout}\n{stderr}");
     let estop = stdout.lines().find(|l| l.starts_with("emergency stop: ")).unwrap_or_else(|| panic!("{stdout}"));
+    // Both movers confirmed, each with its time (station time).
+    assert!(estop.starts_with("emergency stop: stage stopped "), "{estop}");
     let ms: f64 = estop
-        .strip_prefix("emergency stop: board stopped, arm stopped in ")
-        .and_then(|r| r.strip_suffix(" ms"))
+        .split_once(", sorting arm stopped in ")
+        .and_then(|(_, r)| r.strip_suffix(" ms"))
         .and_then(|n| n.parse().ok())
         .unwrap_or_else(|| panic!("{estop}"));
     assert!(ms < 1000.0, "{estop}");
+    assert!(!estop.contains("NOT confirmed"), "{estop}");
     let n = summary(&stdout);
     assert_eq!((n[1], n[5]), (40, 0), "40 cubes, 0 unaccounted: {stdout}");
     assert_eq!(n[2] + n[3] + n[4], 40);

@@ -88,6 +88,9 @@ pub enum Command {
     /// The unattended station as a service (systemd): automatic mode until the input box is done;
     /// SIGTERM finishes the carousel and exits 0.
     Service(ServiceArgs),
+    /// EMERGENCY STOP of the service owning a database (`cubeqc estop --db PATH`): prints what
+    /// each mover confirmed; exit 1 when one did not confirm.
+    Estop(service::EstopArgs),
     /// Run the simulated xArm alone on 127.0.0.1 until stopped (the SDK expects reports on 30002).
     SimArm(SimArmArgs),
     /// The robot arm.
@@ -143,6 +146,7 @@ pub fn main() -> ExitCode {
         (Some(Command::Cuts(a)), None) => run_cuts(a),
         (Some(Command::Run(args)), None) => run_station(args),
         (Some(Command::Service(a)), None) => run_service(a),
+        (Some(Command::Estop(a)), None) => service::run_estop(a),
         (Some(Command::SimArm(a)), None) => run_sim_arm(a),
         (Some(Command::Fleet(f)), None) => run_fleet(f),
         (Some(Command::Assembly(a)), None) => run_assembly(a),

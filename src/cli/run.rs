@@ -35,9 +35,12 @@ pub struct RunArgs {
     #[arg(long)]
     pub images: Option<PathBuf>,
     /// Inject a simulated fault before a cycle: FAULT@CYCLE with FAULT one of serial, silent, stall,
-    /// camera, black, db (another connection holds the database's write lock past the busy
-    /// timeout), estop (the operator presses EMERGENCY STOP while the arm or the stage moves), or
-    /// (with --robot) arm-collision, arm-estop, arm-suction, arm-drop. Repeatable.
+    /// move-lost (the board's replies are lost during a move the driver completes), camera, black,
+    /// db (another connection holds the database's write lock past the busy timeout); with --robot
+    /// arm-collision, arm-estop, arm-joint-limit, arm-suction, arm-drop, arm-jam, jam; with
+    /// --loader loader-miss; or an EMERGENCY STOP: estop (while the arm or the stage moves),
+    /// estop-turn (while the stage turns), estop-load (while the loading arm is over the carousel),
+    /// estop-pick (while it holds a cube over the box), estop-idle (between cycles). Repeatable.
     #[arg(long, value_name = "FAULT@CYCLE")]
     pub inject: Vec<String>,
     /// Seed of the simulated cubes.

@@ -46,6 +46,8 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
     let sim = crate::sim::station::SimOptions { cubes: None, db: Some(db.clone()) };
     let (devices, _world) = crate::sim::station::open_devices(&cfg, &sim)?;
     let station = crate::station::controller::spawn(cfg.clone(), devices, &db)?;
+    // `cubeqc estop --db DB` from another process; the board's stop chain presses the same stop.
+    let stop_socket = crate::station::stop_socket::StopSocket::start(&db, station.emergency_stop_handle())?;
     println!(
         "cubeqc {} service: station {}, database {}, {}",
         crate::VERSION,
@@ -53,6 +55,7 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
         db.display(),
         if cfg.simulate { "simulated devices" } else { "hardware" }
     );
+    println!("emergency stop: `cubeqc estop --db {}` ({})", db.display(), stop_socket.path().display());
     station.send(StationCommand::Automatic(true));
     let mut finishing_since: Option<Instant> = None;
     let mut faulted = false;
@@ -89,12 +92,14 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
             Event::LoaderCubeQuestion { position } => println!(
                 "the loading arm was taking the cube at {position}: answer where it is in the window, then restart"
             ),
+            Event::EmergencyStopped(report) => println!("{}", report.line()),
             Event::Log { text } => println!("{text}"),
             Event::Stopped { run, counts } => break (run, counts),
             _ => {}
         }
     };
     station.join();
+    drop(stop_socket);
     let (run, counts) = counts;
     match counts {
         Some(c) => println!(
@@ -104,4 +109,19 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
         None => println!("run {run} ended; its database could not count its cubes"),
     }
     Ok(ExitCode::SUCCESS)
+}
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct EstopArgs {
+    /// The results database of the running service to stop.
+    #[arg(long)]
+    pub db: PathBuf,
+}
+
+/// `cubeqc estop --db PATH`: the service owning PATH presses EMERGENCY STOP; prints its report.
+/// Exit 0 when every mover confirmed it stopped, 1 when one did not, 2 when no service answered.
+pub(super) fn run_estop(a: EstopArgs) -> anyhow::Result<ExitCode> {
+    let (line, confirmed) = crate::station::stop_socket::request(&a.db)?;
+    println!("{line}");
+    Ok(if confirmed { ExitCode::SUCCESS } else { ExitCode::from(1) })
 }

@@ -386,7 +386,7 @@ fn read_lines(mut port: Box<dyn Read + Send>, sh: &Shared, clock: &dyn Clock, ch
                     e.kind(),
                     std::io::ErrorKind::TimedOut | std::io::ErrorKind::WouldBlock | std::io::ErrorKind::Interrupted
                 ) => {}
-            Err(e) => break format!("serial port: {e}"),
+            Err(e) => break e.to_string(),
         }
         while let Some(i) = buf.iter().position(|&b| b == b'\n') {
             let line: Vec<u8> = buf.drain(..=i).collect();

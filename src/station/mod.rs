@@ -26,6 +26,7 @@ pub mod notify;
 pub mod record;
 pub mod robot;
 pub mod second_pass;
+pub mod stop_socket;
 
 pub use carousel::{Carousel, CubeRef, FaceResult, Occupant};
 pub use config::StationConfig;

@@ -125,6 +125,12 @@ impl Controller {
                 return self.fault(FaultKind::Loader, &format!("still in error: {e}"), state_known);
             }
         }
+        if matches!(kind, FaultKind::Board | FaultKind::Move | FaultKind::EmergencyStop | FaultKind::PositionLost) {
+            match self.dev.board.reconnect() {
+                Ok(v) => self.board_version = v,
+                Err(e) => return self.fault(FaultKind::Board, &format!("still not answering: {e}"), state_known),
+            }
+        }
         if matches!(kind, FaultKind::Interlock) || !state_known {
             // Each arm leaves the zone over the carousel only when its own position says so.
             if let Err(why) = self.safe_to_release() {
@@ -133,12 +139,6 @@ impl Controller {
         }
         if kind == FaultKind::EmergencyStop {
             self.dev.board.release_latch();
-        }
-        if matches!(kind, FaultKind::Board | FaultKind::Move | FaultKind::EmergencyStop | FaultKind::PositionLost) {
-            match self.dev.board.reconnect() {
-                Ok(v) => self.board_version = v,
-                Err(e) => return self.fault(FaultKind::Board, &format!("still not answering: {e}"), state_known),
-            }
         }
         let pending = std::mem::take(&mut self.unsorted);
         for (i, (id, label, destination)) in pending.iter().enumerate() {
