@@ -355,3 +355,119 @@ fn a_position_left_being_picked_is_resolved_by_the_operators_answer() {
         "{audit:#?}"
     );
 }
+
+/// The texts of the record's events, read as any SQLite client would.
+fn event_texts(db: &Path) -> Vec<String> {
+    let c = rusqlite::Connection::open_with_flags(db, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY).unwrap();
+    let mut q = c.prepare("SELECT text FROM events ORDER BY id").unwrap();
+    q.query_map([], |r| r.get(0)).unwrap().map(|r| r.unwrap()).collect()
+}
+
+/// `emergency stop: stage stopped …, sorting arm stopped in N ms, loading arm stopped in N ms`:
+/// three confirmed parts; the times of the parts (station time).
+fn three_confirmed(line: &str) -> [f64; 3] {
+    assert!(line.starts_with("emergency stop: stage stopped"), "{line}");
+    assert!(!line.contains("NOT confirmed"), "{line}");
+    let ms = |part: &str| -> f64 {
+        let rest = line.split_once(part).unwrap_or_else(|| panic!("no {part:?} in {line}")).1;
+        let n = rest.split(" ms").next().unwrap();
+        n.rsplit(' ').next().unwrap().parse().unwrap_or_else(|_| panic!("{line}"))
+    };
+    [ms("stage stopped"), ms("sorting arm stopped in "), ms("loading arm stopped in ")]
+}
+
+/// EMERGENCY STOP at each moment of the unattended cycle (the stage turning, the loading arm over
+/// the carousel, the loading arm holding a cube over the box, between cycles): every mover
+/// confirmed, every position of the box accounted for, nothing lost, and the stage never turned
+/// under an arm (the simulated zone counts no collision).
+#[test]
+fn an_emergency_stop_at_any_moment_stops_every_mover_and_loses_nothing() {
+    for (inject, stage) in
+        [("estop-turn@3", " after "), ("estop-load@5", " at rest"), ("estop-pick@4", ""), ("estop-idle@2", " at rest")]
+    {
+        let dir = tempfile::tempdir().unwrap();
+        let db = dir.path().join("e.sqlite");
+        let out = unattended(&db, &["--input-box", "4x3x1", "--inject", inject]).output().unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+        assert_eq!(out.status.code(), Some(0), "{inject}: {}", text(&out));
+        let line =
+            stdout.lines().find(|l| l.starts_with("emergency stop: ")).unwrap_or_else(|| panic!("{inject}: {stdout}"));
+        three_confirmed(line);
+        assert!(line.starts_with(&format!("emergency stop: stage stopped{stage}")), "{inject}: {line}");
+        if inject.starts_with("estop-turn") {
+            // Stopped part way through the 250 steps of a 45° turn.
+            let s: Vec<u64> = line.split([' ', ',']).filter_map(|w| w.parse().ok()).collect();
+            assert!(s[0] > 0 && s[0] < s[1] && s[1] == 125, "{line}");
+        }
+        assert_eq!(numbers(&stdout, "run 1: ").last(), Some(&0), "{inject}: 0 unaccounted: {stdout}");
+        assert_eq!(numbers(&stdout, "zone over the carousel"), vec![0], "{inject}: {stdout}");
+        let (picked, empty, failed) = check_box(&db, 12);
+        assert_eq!(picked + empty + failed, 12, "{inject}");
+        // The record keeps the same line.
+        assert!(event_texts(&db).iter().any(|t| t == line), "{inject}: the record's event");
+    }
+}
+
+/// The board's replies lost during a move the driver completes: the station gives up on it, and
+/// the board's move count, not a guess, puts the stage back: homed to its index, nothing misplaced.
+#[test]
+fn a_move_the_station_gave_up_on_is_found_by_the_move_count_and_nothing_is_misplaced() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("m.sqlite");
+    let out = unattended(&db, &["--input-box", "4x3x1", "--inject", "move-lost@4"]).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out));
+    assert_eq!(numbers(&stdout, "run 1: ").last(), Some(&0), "0 unaccounted (and 0 misplaced): {stdout}");
+    assert!(event_texts(&db).iter().any(|t| t.contains("stage at its index")), "homed after the lost move");
+    let (picked, empty, failed) = check_box(&db, 12);
+    assert_eq!(picked + empty + failed, 12);
+}
+
+/// `cubeqc estop --db` stops a running service within a second and prints the service's line.
+#[test]
+fn the_service_stops_on_cubeqc_estop() {
+    use toml_edit::value;
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config_with(
+        dir.path(),
+        "service.toml",
+        &[
+            ("loader", "enabled", value(true)),
+            ("robot", "enabled", value(true)),
+            ("loader", "columns", value(6)),
+            ("loader", "rows", value(4)),
+            ("sim", "speed", value(4.0)),
+        ],
+    );
+    let db = dir.path().join("svc.sqlite");
+    let child = cubeqc()
+        .args(["service", "--config"])
+        .arg(&cfg)
+        .arg("--db")
+        .arg(&db)
+        .arg("--images")
+        .arg(dir.path().join("images"))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    wait_picked(&db, 3);
+    let t = Instant::now();
+    let estop = cubeqc().args(["estop", "--db"]).arg(&db).output().unwrap();
+    let took = t.elapsed();
+    let line = String::from_utf8_lossy(&estop.stdout).trim().to_string();
+    assert_eq!(estop.status.code(), Some(0), "{}", text(&estop));
+    three_confirmed(&line);
+    assert!(took < Duration::from_secs(1), "{took:?}: {line}");
+    let term = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
+    assert!(term.success());
+    let out = child.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out));
+    assert!(stdout.lines().any(|l| l == line), "the service prints the same line: {stdout}");
+    assert_eq!(numbers(&stdout, "run 1: ").last(), Some(&0), "0 unaccounted: {stdout}");
+    // No service: a clear refusal naming the database.
+    let none = cubeqc().args(["estop", "--db"]).arg(dir.path().join("other.sqlite")).output().unwrap();
+    assert_eq!(none.status.code(), Some(2), "{}", text(&none));
+    assert!(text(&none).contains("no station service owns"), "{}", text(&none));
+}
