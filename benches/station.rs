@@ -5,7 +5,6 @@
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use cubeqc::hardware::camera::StillCamera;
-use cubeqc::hardware::clock::ScaledClock;
 use cubeqc::hardware::Camera;
 use cubeqc::sim::station::{SimBoard, SimFaults, SimLoader, World};
 use cubeqc::sim::{mix_seed, render_face, scene_for, CubeSpec, ExposureSeeds, RenderOptions, SimConfig};
@@ -41,13 +40,17 @@ fn station(dir: &std::path::Path) -> controller::Station {
         cameras.push(Box::new(StillCamera::new(camera, vec![frame])));
     }
     let faults = Arc::new(SimFaults::default());
-    let board =
-        SimBoard::start(world.clone(), faults.clone(), cfg.sim.speed, [20, 10, 20, 20]).expect("simulated board");
+    // Short moves of few steps: the benchmark times the station's own work around them.
+    world.lock().expect("world").steps_per_half_step = 10;
+    cfg.board.op_steps = [20, 10, 20, 20];
+    let board = SimBoard::start(world.clone(), faults.clone(), cfg.sim.speed, [20, 10, 20, 20], cfg.board.op_steps)
+        .expect("simulated board");
+    let clock = board.clock();
     let devices = Devices {
         board: Box::new(board),
         cameras,
         loader: Box::new(SimLoader { world: world.clone(), criteria: Default::default() }),
-        clock: Arc::new(ScaledClock::new(cfg.sim.speed)),
+        clock,
         arm: None,
         interlock: Default::default(),
         sim: Some(Box::new(cubeqc::sim::station::SimHooks {

@@ -448,6 +448,11 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
     if let Some(world) = world {
         let (places, not_rolled) = world.lock().map(|w| (w.places.clone(), w.not_rolled.clone())).unwrap_or_default();
         report.collisions = world.lock().ok().and_then(|w| w.zone.as_ref().map(|z| z.collisions())).unwrap_or(0);
+        // A cube the station believes on another platform than the one it physically went onto.
+        let mismatches = world.lock().map(|w| w.load_mismatches.clone()).unwrap_or_default();
+        for (id, said, physically) in mismatches {
+            report.misplaced.push(format!("{id}: loaded onto platform {physically}, the station says {said}"));
+        }
         let db = Database::open_read_only(&opts.db)?;
         for c in db.cubes(Some(run))? {
             let Some(tag) = &c.tag else { continue };

@@ -632,6 +632,13 @@ impl SimulationHooks for SimHooks {
             .as_ref()
             .filter(|c| c.spec.id == id)
             .map(|c| truth_verdict(c, &self.criteria));
+        if truth.is_none() {
+            // The loading arm put it on the platform at the load position: not the station's.
+            let here = w.platform_at(LOAD_POSITION);
+            if here != platform {
+                w.load_mismatches.push((id.clone(), platform, here));
+            }
+        }
         Some((id, truth))
     }
 }

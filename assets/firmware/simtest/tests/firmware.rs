@@ -164,10 +164,7 @@ fn heartbeat_every_second_and_inputs() {
     assert_eq!(text.lines().filter(|l| l.starts_with("0 HB ") && l.contains(" IDLE 0 CLOSED*")).count(), 4, "{text}");
     send(&mut avr, "5 IN");
     avr.run_for_ms(10);
-    assert_eq!(
-        replies(&mut avr),
-        ["5 DONE IN READY=1 ALARM=0 SERVO=90 MOVES=0 CHAIN=CLOSED INDEX=0 STEPS=0 IDLE"]
-    );
+    assert_eq!(replies(&mut avr), ["5 DONE IN READY=1 ALARM=0 SERVO=90 MOVES=0 CHAIN=CLOSED INDEX=0 STEPS=0 IDLE"]);
 }
 
 /// Starts `MOVE op` and lets the driver begin: READY low, `steps` ASG pulses.
@@ -248,7 +245,10 @@ fn the_stop_chain_stops_a_move_at_once_and_refuses_moves_while_open() {
     send(&mut avr, "3 HOME");
     send(&mut avr, "4 SERVO 10");
     avr.run_for_ms(20);
-    assert_eq!(replies(&mut avr), ["2 ERR 12 ESTOP chain open", "3 ERR 12 ESTOP chain open", "4 ERR 12 ESTOP chain open"]);
+    assert_eq!(
+        replies(&mut avr),
+        ["2 ERR 12 ESTOP chain open", "3 ERR 12 ESTOP chain open", "4 ERR 12 ESTOP chain open"]
+    );
     avr.pins().pd2().assert_low();
     avr.pins().pc1().set_low();
     avr.run_for_ms(5);

@@ -118,9 +118,19 @@ const DECELERATION_STEPS: u64 = 4;
 enum DriverState {
     Idle,
     /// START or HOME seen; READY drops 2 ms later.
-    Starting { op: Option<u8>, ready_low_at_us: u64 },
+    Starting {
+        op: Option<u8>,
+        ready_low_at_us: u64,
+    },
     /// Turning: `total` steps from `t0_us`, one every `us_per_step`; `op` None for homing.
-    Moving { op: Option<u8>, t0_us: u64, us_per_step: u64, total: u64, done: u64, stall: bool },
+    Moving {
+        op: Option<u8>,
+        t0_us: u64,
+        us_per_step: u64,
+        total: u64,
+        done: u64,
+        stall: bool,
+    },
 }
 
 /// The stepping-motor driver and the stage it turns.
@@ -211,7 +221,7 @@ impl Driver {
                     let done = *done;
                     avr.pins().pd5().set_high();
                     let rev = self.revolution();
-                    if self.position % rev == 0 {
+                    if self.position.is_multiple_of(rev) {
                         avr.pins().pc2().set_high();
                     }
                     match (op, self.stop_at.is_some() && done < total) {
