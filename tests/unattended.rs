@@ -471,3 +471,29 @@ fn the_service_stops_on_cubeqc_estop() {
     assert_eq!(none.status.code(), Some(2), "{}", text(&none));
     assert!(text(&none).contains("no station service owns"), "{}", text(&none));
 }
+
+/// The loading arm reads its cup before and after the release: a cube stuck on the cup is a
+/// `loader held cube` fault with the stage state unknown and the operator's question (never a
+/// cube riding away or a second one on the platform); a cube lost on the way is recorded
+/// `dropped` and the cycle goes on.
+#[test]
+fn the_loading_arm_checks_its_cup_before_and_after_the_release() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("c.sqlite");
+    let out = unattended(&db, &["--input-box", "4x3x1", "--inject", "loader-jam@4", "--inject", "loader-drop@8"])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out));
+    let d = Database::open_read_only(&db).unwrap();
+    let faults = d.faults(1).unwrap();
+    assert!(faults.iter().any(|f| f.1 == cubeqc::station::FaultKind::LoaderHeldCube), "{faults:?}");
+    let rows = d.input_positions("B1").unwrap();
+    let dropped = rows.iter().filter(|r| r.state == PositionState::Dropped).count();
+    assert_eq!(dropped, 1, "{rows:?}");
+    assert_eq!(numbers(&stdout, "run 1: ").last(), Some(&0), "0 unaccounted: {stdout}");
+    assert_eq!(numbers(&stdout, "zone over the carousel"), vec![0], "{stdout}");
+    let status = cubeqc().args(["input", "status", "--db"]).arg(&db).output().unwrap();
+    let line = String::from_utf8_lossy(&status.stdout);
+    assert!(line.contains(", 1 dropped, 0 to go"), "{line}");
+}

@@ -83,6 +83,9 @@ pub enum LoadAttempt {
     Done,
     /// The loader failed (the loading arm's error): a fault.
     Failed(String),
+    /// The cube stayed on the cup after its release over the platform: a fault with the stage
+    /// state unknown (never a silent second cube on the platform), and the operator's question.
+    HeldAfterRelease(String),
 }
 
 /// Puts the next cube on the platform at the load position, and takes cubes off the carousel.

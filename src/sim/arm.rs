@@ -287,6 +287,15 @@ impl SimArm {
         lock(&self.state).faults.insert(f);
     }
 
+    /// A person takes off what stayed stuck on the cup.
+    pub fn clear_cup(&self) {
+        let mut a = lock(&self.state);
+        if a.stuck {
+            a.stuck = false;
+            a.sensor_on_at = None;
+        }
+    }
+
     /// The next `n` grips do not reach suction (a cube the cup cannot hold).
     pub fn fail_suction(&self, n: u32) {
         lock(&self.state).suction_fails += n;
@@ -493,6 +502,13 @@ fn handle(st: &Mutex<ArmState>, register: u8, p: &[u8], presence: &Presence, spe
             } else if register == reg::MOVE_JOINT && a.faults.remove(&ArmFault::JointLimit) {
                 a.fail(23);
             } else {
+                if a.sensor_on_at.is_some() && !a.stuck && a.faults.remove(&ArmFault::LoseGrip) {
+                    // The cube falls off the cup as the move starts.
+                    a.sensor_on_at = None;
+                    if let Some(h) = &a.hooks {
+                        (h.released)(a.pose);
+                    }
+                }
                 let from = a.pose;
                 let (to, joints_to, secs) = match register {
                     reg::MOVE_LINE => {

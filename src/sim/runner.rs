@@ -148,11 +148,12 @@ impl RunReport {
         self.counts.unaccounted + self.misplaced.len()
     }
 
-    /// `input box: P picked, E empty, F failed` (unattended station).
+    /// `input box: P picked, E empty, F failed[, D dropped]` (unattended station).
     pub fn input_line(&self) -> Option<String> {
-        self.input
-            .as_ref()
-            .map(|(_, c)| format!("input box: {} picked, {} empty, {} failed", c.picked, c.empty, c.failed))
+        self.input.as_ref().map(|(_, c)| {
+            let dropped = if c.dropped > 0 { format!(", {} dropped", c.dropped) } else { String::new() };
+            format!("input box: {} picked, {} empty, {} failed{dropped}", c.picked, c.empty, c.failed)
+        })
     }
 
     /// The line for scripts.

@@ -590,6 +590,17 @@ impl SimulationHooks for SimHooks {
                 }
                 None => Err("no simulated sorting arm (robot mode on the simulated station)".into()),
             },
+            Injection::LoaderJam | Injection::LoaderDrop => match &self.loader_arm {
+                Some(arm) => {
+                    arm.inject(if fault == Injection::LoaderJam {
+                        crate::station::hooks::ArmFault::Jam
+                    } else {
+                        crate::station::hooks::ArmFault::LoseGrip
+                    });
+                    Ok(())
+                }
+                None => Err("no simulated loading arm ([loader] enabled on the simulated station)".into()),
+            },
             Injection::LoaderMiss => match &self.loader_arm {
                 Some(arm) => {
                     // A cube the cup cannot hold: the grip and its retry.
@@ -610,6 +621,10 @@ impl SimulationHooks for SimHooks {
     }
 
     fn carousel_cleared(&self) {
+        // The person also takes off whatever stayed stuck on a cup.
+        for arm in [&self.arm, &self.loader_arm].into_iter().flatten() {
+            arm.clear_cup();
+        }
         let mut w = lock(&self.world);
         w.clear_carousel();
         if let Some(c) = w.loader.held.take() {

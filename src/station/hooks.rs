@@ -24,16 +24,19 @@ pub enum ArmFault {
     Drop,
     /// The next release does not let go: the cube stays on the cup, the suction sensor on.
     Jam,
+    /// The cup loses the cube it holds at the next move (the suction sensor goes off on the way).
+    LoseGrip,
 }
 
 impl ArmFault {
-    pub const ALL: [ArmFault; 6] = [
+    pub const ALL: [ArmFault; 7] = [
         ArmFault::Collision,
         ArmFault::EmergencyStop,
         ArmFault::JointLimit,
         ArmFault::SuctionFail,
         ArmFault::Drop,
         ArmFault::Jam,
+        ArmFault::LoseGrip,
     ];
     pub fn name(self) -> &'static str {
         match self {
@@ -43,6 +46,7 @@ impl ArmFault {
             ArmFault::SuctionFail => "suction",
             ArmFault::Drop => "drop",
             ArmFault::Jam => "jam",
+            ArmFault::LoseGrip => "lose-grip",
         }
     }
 }
@@ -84,6 +88,10 @@ pub enum Injection {
     /// The board's replies are lost on the cable during the next move: the station gives up on a
     /// move that the driver completes.
     MoveLost,
+    /// The loading arm's next release over the platform does not let go: the cube stays on the cup.
+    LoaderJam,
+    /// The loading arm's cup loses its next cube on the way to the platform.
+    LoaderDrop,
 }
 
 impl Injection {
@@ -99,7 +107,8 @@ impl Injection {
     ];
 
     /// The unattended station's injections.
-    pub const UNATTENDED: [Injection; 2] = [Injection::Jam, Injection::LoaderMiss];
+    pub const UNATTENDED: [Injection; 4] =
+        [Injection::Jam, Injection::LoaderMiss, Injection::LoaderJam, Injection::LoaderDrop];
 
     /// Every injection.
     pub fn all() -> impl Iterator<Item = Injection> {
@@ -120,6 +129,8 @@ impl fmt::Display for Injection {
             Injection::Jam => f.write_str("jam"),
             Injection::LoaderMiss => f.write_str("loader-miss"),
             Injection::MoveLost => f.write_str("move-lost"),
+            Injection::LoaderJam => f.write_str("loader-jam"),
+            Injection::LoaderDrop => f.write_str("loader-drop"),
         }
     }
 }

@@ -99,6 +99,8 @@ pub struct BoxCounts {
     pub picked: usize,
     pub empty: usize,
     pub failed: usize,
+    /// Cubes the cup lost on the way to the platform.
+    pub dropped: usize,
     /// Positions not yet accounted for (a position being picked included).
     pub to_go: usize,
 }
@@ -113,17 +115,19 @@ impl BoxCounts {
                 PositionState::Picked => c.picked += 1,
                 PositionState::Empty => c.empty += 1,
                 PositionState::Failed => c.failed += 1,
+                PositionState::Dropped => c.dropped += 1,
                 PositionState::Picking => {}
             }
         }
-        c.to_go = shape.len().saturating_sub(c.picked + c.empty + c.failed);
+        c.to_go = shape.len().saturating_sub(c.picked + c.empty + c.failed + c.dropped);
         c
     }
 
-    /// `input box B: P picked, E empty, F failed, R to go`.
+    /// `input box B: P picked, E empty, F failed[, D dropped], R to go`.
     pub fn line(&self, id: &str) -> String {
+        let dropped = if self.dropped > 0 { format!(", {} dropped", self.dropped) } else { String::new() };
         format!(
-            "input box {id}: {} picked, {} empty, {} failed, {} to go",
+            "input box {id}: {} picked, {} empty, {} failed{dropped}, {} to go",
             self.picked, self.empty, self.failed, self.to_go
         )
     }
@@ -181,8 +185,8 @@ mod tests {
             PositionState::Picking,
         ]);
         let shape: BoxShape = "8x6x2".parse().unwrap();
-        assert_eq!(BoxCounts::of(shape, states), BoxCounts { picked: 3, empty: 1, failed: 1, to_go: 91 });
-        let c = BoxCounts { picked: 90, empty: 5, failed: 1, to_go: 0 };
+        assert_eq!(BoxCounts::of(shape, states), BoxCounts { picked: 3, empty: 1, failed: 1, dropped: 0, to_go: 91 });
+        let c = BoxCounts { picked: 90, empty: 5, failed: 1, dropped: 0, to_go: 0 };
         assert_eq!(c.line("B1"), "input box B1: 90 picked, 5 empty, 1 failed, 0 to go");
     }
 }

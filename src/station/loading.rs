@@ -47,6 +47,15 @@ enum LoadError {
     Arm(#[from] ArmError),
     #[error("{0}")]
     Interlock(#[from] super::interlock::InterlockError),
+    #[error("loading arm: the cube is still on the cup after its release over the load platform")]
+    HeldAfterRelease,
+}
+
+/// What became of a held cube taken to the platform.
+enum Placed {
+    OnPlatform,
+    /// The suction sensor went off on the way: the cup lost it.
+    DroppedOnTheWay,
 }
 
 impl ArmLoader {
@@ -93,24 +102,36 @@ impl ArmLoader {
         Ok(Pick::NotHeld)
     }
 
-    /// The held cube onto the load platform, and out of the zone over the carousel again.
-    fn put_on_platform(&mut self) -> Result<(), LoadError> {
+    /// The held cube onto the load platform, and out of the zone over the carousel again. The
+    /// cup is read before the release (a cube lost on the way is not released onto the platform)
+    /// and after it (a cube stuck on the cup does not ride away).
+    fn put_on_platform(&mut self) -> Result<Placed, LoadError> {
         let place = self.cfg.place_pose;
         let up = above(place, self.cfg.approach_mm);
         // Over the box and the approach height the arm is clear of the carousel.
         self.interlock.enter(Mover::LoadingArm)?;
-        let inside = (|| -> Result<(), ArmError> {
+        let inside = (|| -> Result<Placed, LoadError> {
             self.go(up)?;
             self.go(place)?;
+            if !self.arm.suction()? {
+                self.arm.set_vacuum(false)?;
+                self.go(up)?;
+                return Ok(Placed::DroppedOnTheWay);
+            }
             self.arm.set_vacuum(false)?;
             std::thread::sleep(Duration::from_millis(50));
-            self.go(up)
+            if self.arm.cup_sensor()? {
+                // Still on the cup: the arm stays where it is, in the zone, for a person.
+                return Err(LoadError::HeldAfterRelease);
+            }
+            self.go(up)?;
+            Ok(Placed::OnPlatform)
         })();
         // Only a completed retreat leaves the zone: after an error the arm may still be in it.
-        inside?;
+        let placed = inside?;
         self.interlock.leave(Mover::LoadingArm);
         self.go(self.cfg.standby_pose)?;
-        Ok(())
+        Ok(placed)
     }
 
     /// The first position not accounted for, with its picking index.
@@ -125,10 +146,14 @@ impl ArmLoader {
         let r = match self.take(self.cfg.pick_pose(p))? {
             Pick::Empty => outcome(PositionState::Empty, "the cup found nothing there"),
             Pick::NotHeld => outcome(PositionState::Failed, "suction not reached twice: the cube stays for a person"),
-            Pick::Held => {
-                self.put_on_platform()?;
-                LoadAttempt::Cube(Loaded { position: Some(p), ..Default::default() })
-            }
+            Pick::Held => match self.put_on_platform()? {
+                Placed::OnPlatform => LoadAttempt::Cube(Loaded { position: Some(p), ..Default::default() }),
+                Placed::DroppedOnTheWay => outcome(
+                    PositionState::Dropped,
+                    "the suction sensor went off on the way to the platform: the cube lies between the box and the \
+                     carousel",
+                ),
+            },
         };
         self.done.insert(i);
         Ok(r)
@@ -138,7 +163,10 @@ impl ArmLoader {
 impl Loader for ArmLoader {
     fn load(&mut self, _platform: usize) -> LoadAttempt {
         let Some((i, p)) = self.next() else { return LoadAttempt::Done };
-        self.load_position(i, p).unwrap_or_else(|e| LoadAttempt::Failed(e.to_string()))
+        self.load_position(i, p).unwrap_or_else(|e| match e {
+            LoadError::HeldAfterRelease => LoadAttempt::HeldAfterRelease(e.to_string()),
+            e => LoadAttempt::Failed(e.to_string()),
+        })
     }
 
     fn load_again(&mut self, _platform: usize, _tag: Option<&str>) -> Option<Loaded> {
@@ -204,10 +232,12 @@ impl Loader for ArmLoader {
     fn load_reference(&mut self, _platform: usize) -> Option<LoadAttempt> {
         let r = (|| -> Result<LoadAttempt, LoadError> {
             match self.take(self.cfg.nest_pose)? {
-                Pick::Held => {
-                    self.put_on_platform()?;
-                    Ok(LoadAttempt::Cube(Loaded { reference: true, ..Default::default() }))
-                }
+                Pick::Held => match self.put_on_platform()? {
+                    Placed::OnPlatform => Ok(LoadAttempt::Cube(Loaded { reference: true, ..Default::default() })),
+                    Placed::DroppedOnTheWay => {
+                        Ok(LoadAttempt::Failed("loading arm: the reference cube was lost on the way".into()))
+                    }
+                },
                 Pick::Empty => Ok(LoadAttempt::Failed("loading arm: the reference cube's nest is empty".into())),
                 Pick::NotHeld => Ok(LoadAttempt::Failed("loading arm: the reference cube could not be held".into())),
             }

@@ -196,12 +196,16 @@ pub enum PositionState {
     /// A cube is there but suction was not reached twice, or the operator took it out: it stays
     /// for a person.
     Failed,
+    /// The cup lost its cube between the box and the platform (the suction sensor went off in
+    /// transit): the cube lies somewhere on the way, for a person to find.
+    Dropped,
 }
 text_enum!(PositionState, "input position state", {
     Picking => "picking",
     Picked => "picked",
     Empty => "empty",
     Failed => "failed",
+    Dropped => "dropped",
 });
 
 impl PositionState {

@@ -25,13 +25,14 @@ pub fn position_colour(s: Option<PositionState>) -> Color32 {
         Some(PositionState::Picked) => Color32::from_gray(70),
         Some(PositionState::Empty) => Color32::from_gray(150),
         Some(PositionState::Failed) => verdict_colour(Verdict::Defective),
+        Some(PositionState::Dropped) => Color32::from_rgb(200, 120, 40),
     }
 }
 
 /// Minutes to empty the box: the positions to go, at the share of them that gave a cube so far,
 /// one cycle each.
 pub fn minutes_to_finish(counts: &crate::station::input_box::BoxCounts, mean_cycle_ms: f64) -> f64 {
-    let accounted = counts.picked + counts.empty + counts.failed;
+    let accounted = counts.picked + counts.empty + counts.failed + counts.dropped;
     let share = if accounted == 0 { 1.0 } else { counts.picked as f64 / accounted as f64 };
     counts.to_go as f64 * share * mean_cycle_ms / 60_000.0
 }
@@ -178,7 +179,7 @@ mod tests {
     #[test]
     fn the_time_to_finish_counts_only_the_positions_that_will_give_a_cube() {
         // 40 to go; 9 of the first 10 positions gave a cube: 36 cycles of 2 s = 1.2 min.
-        let c = BoxCounts { picked: 9, empty: 1, failed: 0, to_go: 40 };
+        let c = BoxCounts { picked: 9, empty: 1, failed: 0, dropped: 0, to_go: 40 };
         assert!((minutes_to_finish(&c, 2000.0) - 1.2).abs() < 1e-9);
         let fresh = BoxCounts { to_go: 96, ..Default::default() };
         assert!((minutes_to_finish(&fresh, 1000.0) - 1.6).abs() < 1e-9);

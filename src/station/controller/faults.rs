@@ -120,7 +120,10 @@ impl Controller {
                 }
             }
         }
-        if matches!(kind, FaultKind::Loader | FaultKind::Interlock | FaultKind::EmergencyStop) {
+        if matches!(
+            kind,
+            FaultKind::Loader | FaultKind::LoaderHeldCube | FaultKind::Interlock | FaultKind::EmergencyStop
+        ) {
             if let Err(e) = self.dev.loader.recover() {
                 return self.fault(FaultKind::Loader, &format!("still in error: {e}"), state_known);
             }

@@ -171,6 +171,9 @@ impl Controller {
                 match attempt {
                     LoadAttempt::Cube(l) => return Ok(Some(l)),
                     LoadAttempt::Failed(why) => return Err(self.stop(FaultKind::Loader, &why, true)),
+                    LoadAttempt::HeldAfterRelease(why) => {
+                        return Err(self.stop(FaultKind::LoaderHeldCube, &why, false))
+                    }
                     LoadAttempt::Skipped(_) | LoadAttempt::Done => {}
                 }
             }
@@ -218,6 +221,15 @@ impl Controller {
                         self.send(Event::LoaderCubeQuestion { position: p });
                     }
                     return Err(self.stop(FaultKind::Loader, &why, true));
+                }
+                LoadAttempt::HeldAfterRelease(why) => {
+                    // Where that cube is now is the operator's answer; the platform and the arm's
+                    // place over it are not known: the carousel is cleared and the stage homed.
+                    if let (Some((b, _)), Some(p)) = (input, next) {
+                        self.load.question = Some((b, p));
+                        self.send(Event::LoaderCubeQuestion { position: p });
+                    }
+                    return Err(self.stop(FaultKind::LoaderHeldCube, &why, false));
                 }
             }
         }
