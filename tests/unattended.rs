@@ -271,33 +271,40 @@ fn the_reference_cube_is_checked_periodically_and_a_drift_stops_the_station() {
     assert_eq!(numbers(&String::from_utf8_lossy(&out.stdout), "run ").last(), Some(&0), "{all}");
 }
 
-#[test]
-fn the_service_stops_cleanly_on_sigterm_with_nothing_left_on_the_carousel() {
+/// `cubeqc service` on the simulated unattended station (a 6 × 4 box) at `speed`, writing `svc.sqlite`
+/// in `dir`.
+fn start_service(dir: &Path, speed: f64) -> (std::process::Child, std::path::PathBuf) {
     use toml_edit::value;
-    let dir = tempfile::tempdir().unwrap();
     let cfg = config_with(
-        dir.path(),
+        dir,
         "service.toml",
         &[
             ("loader", "enabled", value(true)),
             ("robot", "enabled", value(true)),
             ("loader", "columns", value(6)),
             ("loader", "rows", value(4)),
-            ("sim", "speed", value(16.0)),
+            ("sim", "speed", value(speed)),
         ],
     );
-    let db = dir.path().join("svc.sqlite");
+    let db = dir.join("svc.sqlite");
     let child = cubeqc()
         .args(["service", "--config"])
         .arg(&cfg)
         .arg("--db")
         .arg(&db)
         .arg("--images")
-        .arg(dir.path().join("images"))
+        .arg(dir.join("images"))
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
+    (child, db)
+}
+
+#[test]
+fn the_service_stops_cleanly_on_sigterm_with_nothing_left_on_the_carousel() {
+    let dir = tempfile::tempdir().unwrap();
+    let (child, db) = start_service(dir.path(), 16.0);
     wait_picked(&db, 5);
     let term = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
     assert!(term.success());
@@ -426,31 +433,8 @@ fn a_move_the_station_gave_up_on_is_found_by_the_move_count_and_nothing_is_mispl
 /// `cubeqc estop --db` stops a running service within a second and prints the service's line.
 #[test]
 fn the_service_stops_on_cubeqc_estop() {
-    use toml_edit::value;
     let dir = tempfile::tempdir().unwrap();
-    let cfg = config_with(
-        dir.path(),
-        "service.toml",
-        &[
-            ("loader", "enabled", value(true)),
-            ("robot", "enabled", value(true)),
-            ("loader", "columns", value(6)),
-            ("loader", "rows", value(4)),
-            ("sim", "speed", value(4.0)),
-        ],
-    );
-    let db = dir.path().join("svc.sqlite");
-    let child = cubeqc()
-        .args(["service", "--config"])
-        .arg(&cfg)
-        .arg("--db")
-        .arg(&db)
-        .arg("--images")
-        .arg(dir.path().join("images"))
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let (child, db) = start_service(dir.path(), 4.0);
     wait_picked(&db, 3);
     let t = Instant::now();
     let estop = cubeqc().args(["estop", "--db"]).arg(&db).output().unwrap();

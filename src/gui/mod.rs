@@ -231,6 +231,8 @@ pub struct CubeqcApp {
     /// The fleet overview, polled in the background.
     pub fleet: Option<crate::fleet::FleetWatch>,
     pub station: Option<controller::Station>,
+    /// A viewer's EMERGENCY STOP sent to the service owning the record: its answer.
+    remote_estop: Option<std::sync::mpsc::Receiver<String>>,
     commands: screens::Outbox,
     pub live: screens::LiveState,
     pub review: screens::ReviewState,
@@ -274,6 +276,7 @@ impl CubeqcApp {
             replication: None,
             fleet: None,
             station: None,
+            remote_estop: None,
             commands: screens::Outbox::default(),
             live: screens::LiveState::default(),
             review: screens::ReviewState::default(),
@@ -334,6 +337,10 @@ impl CubeqcApp {
     }
 
     fn poll_events(&mut self) {
+        if let Some(line) = self.remote_estop.as_ref().and_then(|rx| rx.try_recv().ok()) {
+            self.link.refused = Some(line);
+            self.remote_estop = None;
+        }
         let Some(s) = &self.station else { return };
         for _ in 0..500 {
             match s.events.try_recv() {
@@ -363,6 +370,23 @@ impl CubeqcApp {
                     self.link.reloaded = None;
                     if let Some(s) = &self.station {
                         s.send(Command::Reload(Box::new(t.running)));
+                    }
+                }
+                UiCommand::EmergencyStop if self.station.is_none() && self.read_only.is_some() => {
+                    // A viewer on a service's record: the service owning it stops, through the
+                    // socket beside its database, on a thread of its own.
+                    let db = self.db_path.clone();
+                    let (tx, rx) = std::sync::mpsc::channel();
+                    self.remote_estop = Some(rx);
+                    let pressed = std::thread::Builder::new().name("emergency-stop".into()).spawn(move || {
+                        let line = match crate::station::stop_socket::request(&db) {
+                            Ok((line, _)) => line,
+                            Err(e) => format!("EMERGENCY STOP not sent: {e}"),
+                        };
+                        let _ = tx.send(line);
+                    });
+                    if let Err(e) = pressed {
+                        self.link.refused = Some(format!("EMERGENCY STOP could not start its thread: {e}"));
                     }
                 }
                 UiCommand::EmergencyStop => {

@@ -6,7 +6,7 @@
 //! | [`Board`] (stepper driver + sorting servo) | [`serial::SerialBoard`] over `serialport` | the firmware in simavr behind a pseudo-terminal, reached through the same `SerialBoard` |
 //! | [`Camera`] | [`camera::OpenCvCamera`] (device index, device path, video file or image sequence) | renders the cube on the platform at the camera's imaging point |
 //! | [`Loader`] (puts a cube on the load platform) | [`ManualLoader`]: the operator did it before pressing Trigger | takes the next cube of the simulated population |
-//! | [`clock::Clock`] | [`clock::SystemClock`] | [`clock::ScaledClock`] (simulated time faster than wall time) |
+//! | [`clock::Clock`] | [`clock::SystemClock`] | [`clock::FollowedClock`] (the simulated board's own time, faster than wall time) |
 
 pub mod board;
 pub mod camera;
