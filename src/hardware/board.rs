@@ -41,13 +41,6 @@ pub enum BoardError {
     PositionLost { board: u64, station: u64 },
 }
 
-impl BoardError {
-    /// The board stopped the move part way (STOP, the stop chain, its own time limit): the stage
-    /// stands between platforms.
-    pub fn stopped_part_way(&self) -> bool {
-        matches!(self, BoardError::Refused { code: 4 | 8 | 12, text, .. } if text != "TIMEOUT no start")
-    }
-}
 
 /// XOR checksum of a line body.
 pub fn checksum(body: &str) -> u8 {
