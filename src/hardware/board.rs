@@ -41,7 +41,6 @@ pub enum BoardError {
     PositionLost { board: u64, station: u64 },
 }
 
-
 /// XOR checksum of a line body.
 pub fn checksum(body: &str) -> u8 {
     body.bytes().fold(0, |a, b| a ^ b)
