@@ -92,11 +92,6 @@ impl Interlock {
     pub fn occupant(&self) -> Option<Mover> {
         self.with(|z| z.occupant)
     }
-
-    /// After a fault that left the arms' positions unknown, the operator has cleared the zone.
-    pub fn reset(&self) {
-        self.with(|z| *z = ZoneState::default())
-    }
 }
 
 #[cfg(test)]

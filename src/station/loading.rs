@@ -185,14 +185,7 @@ impl Loader for ArmLoader {
     }
 
     fn check_out_of_zone(&mut self) -> Result<(), String> {
-        let pose = self.arm.pose().map_err(|e| format!("the loading arm cannot say where it is: {e}"))?;
-        if !super::robot::near(pose, self.cfg.standby_pose) {
-            return Err(format!(
-                "the loading arm is not at its standby pose (at x {:.0}, y {:.0}, z {:.0} mm): move it out of the \
-                 carousel zone, then acknowledge",
-                pose[0], pose[1], pose[2]
-            ));
-        }
+        super::robot::check_at_standby(&mut self.arm, self.cfg.standby_pose, Mover::LoadingArm)?;
         self.interlock.leave(Mover::LoadingArm);
         Ok(())
     }

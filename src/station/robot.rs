@@ -2,6 +2,7 @@
 //! not reached), and place it into its slot. Moves are linear, with an approach above each pose.
 
 use super::config::RobotConfig;
+use super::interlock::Mover;
 use crate::hardware::xarm::{ArmError, XArm};
 use std::time::Duration;
 
@@ -151,8 +152,21 @@ pub fn check(arm: &mut XArm) -> Vec<(String, Result<String, String>)> {
     out
 }
 
-/// Whether an arm's reported pose is at `target` (within 5 mm in x, y and z): what "the arm's own
-/// position says it left the zone" means when the target is its standby pose.
-pub fn near(pose: [f32; 6], target: [f32; 6]) -> bool {
+/// Whether an arm's reported pose is at `target` (within 5 mm in x, y and z).
+fn near(pose: [f32; 6], target: [f32; 6]) -> bool {
     (0..3).all(|i| (pose[i] - target[i]).abs() <= 5.0)
+}
+
+/// What "the arm's own position says it left the carousel zone" means: its reported pose is its
+/// standby pose. `who` names the arm in the reason given otherwise.
+pub fn check_at_standby(arm: &mut XArm, standby: [f32; 6], who: Mover) -> Result<(), String> {
+    let pose = arm.pose().map_err(|e| format!("{who} cannot say where it is: {e}"))?;
+    if !near(pose, standby) {
+        return Err(format!(
+            "{who} is not at its standby pose (at x {:.0}, y {:.0}, z {:.0} mm): move it out of the carousel zone, \
+             then acknowledge",
+            pose[0], pose[1], pose[2]
+        ));
+    }
+    Ok(())
 }

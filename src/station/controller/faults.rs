@@ -56,14 +56,9 @@ impl Controller {
             );
         }
         if let Some(arm) = self.dev.arm.as_mut() {
-            let pose = arm.pose().map_err(|e| format!("the sorting arm cannot say where it is: {e}"))?;
-            if !crate::station::robot::near(pose, self.cfg.robot.standby_pose) {
-                return Err(format!(
-                    "the sorting arm is not at its standby pose (at x {:.0}, y {:.0}, z {:.0} mm): move it out of the carousel zone, then acknowledge",
-                    pose[0], pose[1], pose[2]
-                ));
-            }
-            self.dev.interlock.leave(crate::station::interlock::Mover::SortingArm);
+            use crate::station::interlock::Mover;
+            crate::station::robot::check_at_standby(arm, self.cfg.robot.standby_pose, Mover::SortingArm)?;
+            self.dev.interlock.leave(Mover::SortingArm);
         }
         if self.dev.loader.input_box().is_some() {
             self.dev.loader.check_out_of_zone()?;
