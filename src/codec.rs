@@ -480,10 +480,68 @@ pub fn decode_jpeg_gray(bytes: &[u8], name: &str, limits: &Limits) -> Result<Fra
     })
 }
 
+/// Encodes an 8-bit grey plane as a baseline grey JPEG (what an MJPG camera delivers; the
+/// simulation's fake cameras use it). libjpeg-turbo's compressor, several times faster than a
+/// pure-Rust encoder on 8 Mpx frames.
+pub fn encode_jpeg_gray(pixels: &[u8], width: usize, height: usize, quality: u8) -> Result<Vec<u8>, String> {
+    if pixels.len() != width * height || width == 0 || height == 0 {
+        return Err(format!("{} samples do not make a {width}×{height} grey frame", pixels.len()));
+    }
+    // SAFETY: the handle is created and destroyed here; the source buffer holds width × height
+    // samples (checked above) with a pitch of width; tj3Compress8 allocates the output buffer,
+    // which is copied and then freed with tj3Free.
+    unsafe {
+        let h = turbojpeg_sys::tj3Init(turbojpeg_sys::TJINIT_TJINIT_COMPRESS as i32);
+        if h.is_null() {
+            return Err("the JPEG encoder could not be initialised".into());
+        }
+        turbojpeg_sys::tj3Set(h, turbojpeg_sys::TJPARAM_TJPARAM_QUALITY as i32, quality.clamp(1, 100) as i32);
+        turbojpeg_sys::tj3Set(
+            h,
+            turbojpeg_sys::TJPARAM_TJPARAM_SUBSAMP as i32,
+            turbojpeg_sys::TJSAMP_TJSAMP_GRAY as i32,
+        );
+        let mut out: *mut u8 = std::ptr::null_mut();
+        let mut size: turbojpeg_sys::size_t = 0;
+        let rc = turbojpeg_sys::tj3Compress8(
+            h,
+            pixels.as_ptr(),
+            width as i32,
+            width as i32,
+            height as i32,
+            turbojpeg_sys::TJPF_TJPF_GRAY as i32,
+            &mut out,
+            &mut size,
+        );
+        let result = if rc == 0 && !out.is_null() {
+            Ok(std::slice::from_raw_parts(out, size as usize).to_vec())
+        } else {
+            Err(std::ffi::CStr::from_ptr(turbojpeg_sys::tj3GetErrorStr(h)).to_string_lossy().into_owned())
+        };
+        if !out.is_null() {
+            turbojpeg_sys::tj3Free(out as *mut std::ffi::c_void);
+        }
+        turbojpeg_sys::tj3Destroy(h);
+        result
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use image::{ImageBuffer, Luma, Rgb};
+
+    #[test]
+    fn a_grey_jpeg_encodes_and_decodes_within_a_few_levels() {
+        let img = gradient(64, 48);
+        let bytes = encode_jpeg_gray(img.as_raw(), 64, 48, 95).unwrap();
+        assert_eq!(&bytes[..2], &[0xFF, 0xD8], "a JPEG starts with SOI");
+        let f = decode_jpeg_gray(&bytes, "enc.jpg", &Limits::default()).unwrap();
+        let worst = f.as_gray8().unwrap().iter().zip(img.as_raw()).map(|(a, b)| (*a as i32 - *b as i32).abs()).max();
+        // A sharp sawtooth pattern at quality 95: a few grey levels at its steps.
+        assert!(worst.unwrap() <= 40, "{worst:?}");
+        assert!(encode_jpeg_gray(&[0; 10], 4, 4, 90).unwrap_err().contains("4×4"));
+    }
 
     fn gradient(w: u32, h: u32) -> ImageBuffer<Luma<u8>, Vec<u8>> {
         ImageBuffer::from_fn(w, h, |x, y| Luma([((x * 7 + y * 3) % 251) as u8]))

@@ -263,6 +263,7 @@ pub(super) fn run_station(a: RunArgs) -> anyhow::Result<ExitCode> {
     if let Some(line) = report.input_line() {
         println!("{line}");
     }
+    println!("{}", report.cameras_line());
     println!("{}", report.line());
     Ok(ExitCode::from(if report.unaccounted() == 0 { 0 } else { 1 }))
 }

@@ -343,6 +343,7 @@ mod tests {
             raw_mm: None,
             status: "ok".into(),
             truth_mm: None,
+            frame: None,
         }
     }
 

@@ -4,7 +4,7 @@
 //! | trait | real | simulated |
 //! |---|---|---|
 //! | [`Board`] (stepper driver + sorting servo) | [`serial::SerialBoard`] over `serialport` | the firmware in simavr behind a pseudo-terminal, reached through the same `SerialBoard` |
-//! | [`Camera`] | [`camera::OpenCvCamera`] (device index, device path, video file or image sequence) | renders the cube on the platform at the camera's imaging point |
+//! | [`Camera`] | [`camera::streamed::StreamedCamera`] over a V4L2 node ([`camera::v4l2::V4l2Device`]); [`camera::OpenCvCamera`] for video files and image sequences | renders the cube on the platform at the camera's imaging point; `fake:` devices from a scenario file through the same `StreamedCamera` |
 //! | [`Loader`] (puts a cube on the load platform) | [`ManualLoader`]: the operator did it before pressing Trigger | takes the next cube of the simulated population |
 //! | [`clock::Clock`] | [`clock::SystemClock`] | [`clock::FollowedClock`] (the simulated board's own time, faster than wall time) |
 
@@ -15,10 +15,9 @@ pub mod serial;
 pub mod xarm;
 
 pub use board::{BoardError, Inputs, MoveDone, StopDone};
-pub use camera::{CameraError, CameraSource};
+pub use camera::{CameraError, CameraSource, FrameInfo, Shot};
 pub use serial::BoardStopper;
 
-use crate::frame::Frame;
 use std::time::Duration;
 
 /// The station board: stored stepper operations, the driver's STOP and return to the platform
@@ -53,9 +52,20 @@ pub trait Board: Send {
 
 /// One camera: a fresh frame per call.
 pub trait Camera: Send {
-    fn capture(&mut self) -> Result<Frame, CameraError>;
+    /// A frame exposed after the stage's READY at `ready_at` (station time) and the camera's
+    /// settle time.
+    fn capture(&mut self, ready_at: Duration) -> Result<camera::Shot, CameraError>;
     /// Where frames come from, for messages.
     fn describe(&self) -> String;
+    /// Reads the camera's controls again: a value other than the one set is
+    /// [`CameraError::Settings`].
+    fn verify_settings(&mut self) -> Result<(), CameraError> {
+        Ok(())
+    }
+    /// The settings as proven (identity, backend, mode, controls, hash); None: a source without.
+    fn settings(&mut self) -> Option<camera::streamed::CameraSettings> {
+        None
+    }
 }
 
 /// A cube just put on the load platform.

@@ -5,6 +5,7 @@ pub mod arm;
 pub mod config;
 pub mod cube;
 pub mod dataset;
+pub mod fake_camera;
 pub mod plate;
 pub mod render;
 pub mod runner;

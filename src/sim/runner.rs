@@ -140,6 +140,12 @@ pub struct RunReport {
     pub input: Option<(String, crate::station::input_box::BoxCounts)>,
     /// Collisions in the zone over the carousel (arm against arm, stage against arm).
     pub collisions: u64,
+    /// Frames measured (one per analysed face).
+    pub frames_measured: u64,
+    /// Buffers the cameras discarded as exposed before the stage's stop.
+    pub stale_discarded: u64,
+    /// Frames measured that the fake cameras' own truth says were exposed before the stop.
+    pub exposed_before_stop: u64,
 }
 
 impl RunReport {
@@ -154,6 +160,14 @@ impl RunReport {
             let dropped = if c.dropped > 0 { format!(", {} dropped", c.dropped) } else { String::new() };
             format!("input box: {} picked, {} empty, {} failed{dropped}", c.picked, c.empty, c.failed)
         })
+    }
+
+    /// `cameras: F frames measured, S stale frames discarded, E exposed before the stop`.
+    pub fn cameras_line(&self) -> String {
+        format!(
+            "cameras: {} frames measured, {} stale frames discarded, {} exposed before the stop",
+            self.frames_measured, self.stale_discarded, self.exposed_before_stop
+        )
     }
 
     /// The line for scripts.
@@ -290,6 +304,20 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                 let line = station.emergency_stop().line();
                 out(true, &line);
                 report.estops.push(line);
+            }
+            Event::FaceAnalysed { face, .. } => {
+                if let Some(info) = face.frame {
+                    report.frames_measured += 1;
+                    report.stale_discarded += info.stale_discarded as u64;
+                    let stale = |w: &super::station::SharedWorld, seq| {
+                        w.lock().is_ok_and(|w| w.fake_truth.exposed_before_stop(face.camera, seq))
+                    };
+                    if let (Some(seq), Some(w)) = (info.sequence, world.as_ref()) {
+                        if stale(w, seq) {
+                            report.exposed_before_stop += 1;
+                        }
+                    }
+                }
             }
             Event::CycleDone { timing, .. } => {
                 cycle += 1;

@@ -29,9 +29,9 @@ use crate::analysis::FaceMeasurement;
 use crate::classify::{classify, Criteria, FaceRecord, Verdict};
 use crate::config::load_or_default;
 use crate::frame::Frame;
-use crate::hardware::camera::OpenCvCamera;
 use crate::hardware::serial::SerialBoard;
 use crate::hardware::{Board, BoardError, Camera, CameraError, Inputs, LoadAttempt, Loader};
+use crate::sim::fake_camera::{FakeOpener, FakeScene};
 use crate::station::devices::{DeviceError, Devices};
 pub use crate::station::geometry::{
     station_face, ValveGeometry, DROP_POSITION, LOAD_POSITION, POINT1_POSITION, POINT2_POSITION,
@@ -153,6 +153,11 @@ pub struct World {
     /// carousel (`cubes_on`).
     pub drift_ppm_per_1000_cubes: f64,
     pub cubes_on: u64,
+    /// Station time at which the stage last came to rest (the simulated driver's own report):
+    /// the truth a fake camera's frames are judged by.
+    pub stopped_at: Duration,
+    /// The fake cameras' truth: which of their frames were exposed before a stop.
+    pub fake_truth: Arc<crate::sim::fake_camera::FakeTruth>,
 }
 
 impl World {
@@ -189,6 +194,8 @@ impl World {
             zone: None,
             drift_ppm_per_1000_cubes: 0.0,
             cubes_on: 0,
+            stopped_at: Duration::ZERO,
+            fake_truth: Arc::default(),
         }
     }
 
@@ -498,6 +505,18 @@ impl Loader for SimLoader {
     }
 }
 
+/// The world as the fake cameras see it.
+pub struct WorldScene(pub SharedWorld);
+
+impl FakeScene for WorldScene {
+    fn render(&self, camera: usize) -> Result<Frame, String> {
+        World::render(&self.0, camera)
+    }
+    fn stopped_at(&self) -> Duration {
+        lock(&self.0).stopped_at
+    }
+}
+
 /// A simulated camera.
 pub struct SimCamera {
     pub camera: usize,
@@ -508,7 +527,7 @@ pub struct SimCamera {
 }
 
 impl Camera for SimCamera {
-    fn capture(&mut self) -> Result<Frame, CameraError> {
+    fn capture(&mut self, _ready_at: Duration) -> Result<crate::hardware::Shot, CameraError> {
         let name = "simulated".to_string();
         if self.camera == 2 && self.faults.take(Injection::CameraTimeout) {
             std::thread::sleep(self.timeout);
@@ -528,7 +547,7 @@ impl Camera for SimCamera {
         } else {
             frame
         };
-        crate::hardware::camera::check_frame(self.camera, &name, frame)
+        crate::hardware::camera::check_frame(self.camera, &name, frame).map(crate::hardware::Shot::plain)
     }
 
     fn describe(&self) -> String {
@@ -710,12 +729,17 @@ pub fn open_devices(cfg: &StationConfig, sim: &SimOptions) -> Result<(Devices, O
     let board = SimBoard::start(world.clone(), faults.clone(), speed, cfg.sim.move_ms, cfg.board.op_steps)?;
     let clock = board.clock();
     let timeout = Duration::from_millis(cfg.cameras.timeout_ms).div_f64(speed.max(1.0));
+    // Devices, files and fake devices are opened by the station's own camera code; the
+    // simulation adds its fakes (rendering this world on the board's clock) and the `sim` renders.
+    let mut fakes = FakeOpener::new(Arc::new(WorldScene(world.clone())), clock.clone());
+    fakes.truth = lock(&world).fake_truth.clone();
+    let mut opened = crate::station::cameras::open_cameras(&cfg.cameras, clock.clone(), Some(&fakes)).into_iter();
     let mut cameras: Vec<Box<dyn Camera>> = Vec::new();
     for (i, src) in cfg.cameras.sources.iter().enumerate() {
         if src.is_sim() {
             cameras.push(Box::new(SimCamera { camera: i + 1, world: world.clone(), faults: faults.clone(), timeout }));
-        } else {
-            cameras.push(Box::new(OpenCvCamera::open(i + 1, src, timeout)?));
+        } else if let Some(o) = opened.next() {
+            cameras.push(o.result?);
         }
     }
     let (arm, sim_arm) = if cfg.robot.enabled {

@@ -47,6 +47,9 @@ pub struct FaceResult {
     pub status: String,
     /// The true `[x_hole, y_hole, size_x, size_y, hole_d]` (mm) of the simulated face.
     pub truth_mm: Option<[f64; 5]>,
+    /// The frame it was measured on: sequence, exposure after the stage's READY, buffers
+    /// discarded before it, clipped pixels.
+    pub frame: Option<crate::hardware::FrameInfo>,
 }
 
 /// A cube on a platform of the carousel with what is known of it so far.
@@ -225,7 +228,16 @@ mod tests {
             orientation,
             ..Default::default()
         };
-        FaceResult { face: 0, camera, platform: 1, result: Ok(m), raw_mm: None, status: "ok".into(), truth_mm: None }
+        FaceResult {
+            face: 0,
+            camera,
+            platform: 1,
+            result: Ok(m),
+            raw_mm: None,
+            status: "ok".into(),
+            truth_mm: None,
+            frame: None,
+        }
     }
 
     #[test]

@@ -317,6 +317,22 @@ pub struct CamerasConfig {
     /// Cameras 1‥6 in order: 1‥3 at imaging point 1, 4‥6 at point 2.
     pub sources: Vec<CameraSource>,
     pub timeout_ms: u64,
+    /// A capture takes the first frame whose exposure began at least this long after the
+    /// stage's READY (the carousel's ring-out); older buffers are discarded.
+    pub settle_ms: u64,
+    /// `continuous` (every camera streams from open) or `per_capture` (a camera streams only
+    /// while it captures, at most `streams_per_bus` of one bus at once).
+    pub streaming: crate::hardware::camera::streamed::Streaming,
+    /// Streams one USB bus carries at once in `per_capture` streaming.
+    pub streams_per_bus: usize,
+    /// The controls are read back every this many cycles (and at each run's start); a change is
+    /// a `camera settings` fault. 0: only at the start.
+    pub check_every_cycles: u64,
+    /// A face with more of its frame at full scale than this is not measured: the cube is sent
+    /// to reinspection with the reason.
+    pub max_clipped_fraction: f64,
+    /// Refuse to start when the cameras' settings differ from the calibration's (else a warning).
+    pub require_calibrated_settings: bool,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -419,7 +435,16 @@ impl Default for ValveConfig {
 
 impl Default for CamerasConfig {
     fn default() -> Self {
-        Self { sources: vec![CameraSource::sim(); 6], timeout_ms: 2000 }
+        Self {
+            sources: vec![CameraSource::sim(); 6],
+            timeout_ms: 2000,
+            settle_ms: 30,
+            streaming: Default::default(),
+            streams_per_bus: 2,
+            check_every_cycles: 200,
+            max_clipped_fraction: 0.01,
+            require_calibrated_settings: false,
+        }
     }
 }
 

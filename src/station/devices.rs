@@ -6,7 +6,6 @@ use super::config::StationConfig;
 use super::hooks::SimulationHooks;
 use super::interlock::Interlock;
 use super::loading::ArmLoader;
-use crate::hardware::camera::OpenCvCamera;
 use crate::hardware::clock::{Clock, SystemClock};
 use crate::hardware::serial::SerialBoard;
 use crate::hardware::xarm::XArm;
@@ -50,6 +49,11 @@ pub struct Devices {
     pub mode: &'static str,
 }
 
+/// The opened cameras in order, or the first refusal.
+pub fn take_cameras(opened: Vec<super::cameras::Opened>) -> Result<Vec<Box<dyn Camera>>, DeviceError> {
+    opened.into_iter().map(|o| o.result.map_err(DeviceError::Camera)).collect()
+}
+
 /// Opens the hardware the configuration names.
 pub fn open(cfg: &StationConfig) -> Result<Devices, DeviceError> {
     if cfg.simulate {
@@ -57,7 +61,6 @@ pub fn open(cfg: &StationConfig) -> Result<Devices, DeviceError> {
             "the configuration asks for the simulated station: open it with sim::station::open_devices".into(),
         ));
     }
-    let timeout = Duration::from_millis(cfg.cameras.timeout_ms);
     let clock: Arc<dyn Clock> = Arc::new(SystemClock::new());
     let board: Box<dyn Board> = Box::new(SerialBoard::open(&cfg.board.port, cfg.board.baud, clock.clone())?);
     let arm = if cfg.robot.enabled {
@@ -71,10 +74,12 @@ pub fn open(cfg: &StationConfig) -> Result<Devices, DeviceError> {
     } else {
         None
     };
-    let mut cameras: Vec<Box<dyn Camera>> = Vec::new();
-    for (i, src) in cfg.cameras.sources.iter().enumerate() {
-        cameras.push(Box::new(OpenCvCamera::open(i + 1, src, timeout)?));
+    if let Some(i) = cfg.cameras.sources.iter().position(|s| s.is_sim()) {
+        return Err(DeviceError::Simulation(format!(
+            "cameras.sources[{i}] is `sim`: a station on hardware names each camera's device (/dev/v4l/by-path/…)"
+        )));
     }
+    let cameras = take_cameras(super::cameras::open_cameras(&cfg.cameras, clock.clone(), None))?;
     let interlock = Interlock::default();
     let loader: Box<dyn Loader> = if cfg.loader.enabled {
         let l = &cfg.loader;

@@ -164,6 +164,8 @@ pub enum FaultKind {
     PositionLost,
     /// The loading arm's cup still holds the cube after the release over the platform.
     LoaderHeldCube,
+    /// A camera's control read back with another value than the one set (or changed since).
+    CameraSettings,
 }
 text_enum!(FaultKind, "fault kind", {
     Board => "board",
@@ -181,6 +183,7 @@ text_enum!(FaultKind, "fault kind", {
     RejectBoxFull => "reject box full",
     PositionLost => "stage position lost",
     LoaderHeldCube => "loader held cube",
+    CameraSettings => "camera settings",
 });
 
 /// What became of a position of the input box.

@@ -3,7 +3,7 @@
 //! turned into carousel motion.
 
 use super::*;
-use crate::hardware::clock::FollowedClock;
+use crate::hardware::clock::{Clock as _, FollowedClock};
 
 /// Where to find the simulated board's executable: `$CUBEQC_SIMBOARD`, next to this executable, or
 /// in the firmware crate's build folder.
@@ -107,13 +107,22 @@ impl SimBoard {
                         }
                         Some("MOVED") => {
                             let _op = w.next();
-                            lock(&world).turned(num(w.next()), true);
+                            let mut wd = lock(&world);
+                            wd.turned(num(w.next()), true);
+                            wd.stopped_at = ck.elapsed();
+                            drop(wd);
                             lock(&st.0).moves += 1;
                         }
-                        Some("HOMED") => lock(&world).turned(num(w.next()), true),
+                        Some("HOMED") => {
+                            let mut wd = lock(&world);
+                            wd.turned(num(w.next()), true);
+                            wd.stopped_at = ck.elapsed();
+                        }
                         Some("STOPPED") => {
                             let _op = w.next();
-                            lock(&world).turned(num(w.next()), false);
+                            let mut wd = lock(&world);
+                            wd.turned(num(w.next()), false);
+                            wd.stopped_at = ck.elapsed();
                         }
                         Some("SERVO") => {
                             if let Some(us) = w.next().and_then(|s| s.parse().ok()) {

@@ -221,6 +221,7 @@ impl Controller {
         let r = self.dev.board.home(self.cfg.board.home_timeout_ms);
         self.dev.interlock.end_turn();
         let m = r.map_err(|e| e.to_string())?;
+        self.cameras.ready_at = self.dev.clock.elapsed();
         self.carousel.set_at_index();
         self.sorting.half_done = false;
         tracing::info!("stage homed: {} steps to the index", m.steps);

@@ -32,7 +32,7 @@ pub fn analyse_frame(
                     }
                 }
             };
-            FaceResult { face, camera, platform, result, raw_mm, status, truth_mm: None }
+            FaceResult { face, camera, platform, result, raw_mm, status, truth_mm: None, frame: None }
         }
         Err(e) => FaceResult {
             face,
@@ -42,7 +42,24 @@ pub fn analyse_frame(
             raw_mm: None,
             status: e.kind().into(),
             truth_mm: None,
+            frame: None,
         },
+    }
+}
+
+/// Attaches a face's frame information; a face whose frame is clipped beyond `max_clipped` is not
+/// measured (its cube goes to reinspection with the reason), never measured silently.
+pub fn flag_light(r: &mut FaceResult, info: Option<crate::hardware::FrameInfo>, max_clipped: f64) {
+    r.frame = info;
+    let Some(info) = info else { return };
+    if info.clipped_fraction > max_clipped && r.result.is_ok() {
+        r.result = Err(format!(
+            "clipped: {:.1} % of the frame at full scale (limit {:.1} %): light or exposure",
+            info.clipped_fraction * 100.0,
+            max_clipped * 100.0
+        ));
+        r.status = "clipped".into();
+        r.raw_mm = None;
     }
 }
 
@@ -50,7 +67,8 @@ pub fn analyse_frame(
 pub const PREVIEW_SIDE_PX: usize = 480;
 
 /// One camera's capture: the frame and its preview, or the error.
-pub(super) type Shot = (usize, Result<(Frame, crate::frame::Preview), crate::hardware::CameraError>);
+pub(super) type Shot =
+    (usize, Result<(Frame, crate::frame::Preview, crate::hardware::FrameInfo), crate::hardware::CameraError>);
 
 /// The frames of one capture, by camera.
 pub(super) type Frames = Vec<(usize, Arc<Frame>)>;
@@ -89,6 +107,7 @@ impl Controller {
         let mut frames: Vec<(usize, Arc<Frame>)> = Vec::new();
         if p1 || p2 {
             let want = |camera: usize| if camera <= 3 { p1 } else { p2 };
+            let ready_at = self.cameras.ready_at;
             let shots: Vec<Shot> = std::thread::scope(|s| {
                 let handles: Vec<_> = self
                     .dev
@@ -100,9 +119,9 @@ impl Controller {
                         (
                             i + 1,
                             s.spawn(move || {
-                                cam.capture().map(|f| {
-                                    let p = f.preview(PREVIEW_SIDE_PX);
-                                    (f, p)
+                                cam.capture(ready_at).map(|shot| {
+                                    let p = shot.frame.preview(PREVIEW_SIDE_PX);
+                                    (shot.frame, p, shot.info)
                                 })
                             }),
                         )
@@ -125,15 +144,16 @@ impl Controller {
             let mut previews = Vec::new();
             for (camera, r) in shots {
                 match r {
-                    Ok((f, p)) => {
+                    Ok((f, p, info)) => {
                         frames.push((camera, Arc::new(f)));
                         previews.push((camera, Arc::new(p)));
+                        self.cameras.infos[camera.min(6)] = Some(info);
                     }
                     Err(e) => {
-                        let kind = if matches!(e, crate::hardware::CameraError::Black { .. }) {
-                            FaultKind::BlackFrame
-                        } else {
-                            FaultKind::Camera
+                        let kind = match e {
+                            crate::hardware::CameraError::Black { .. } => FaultKind::BlackFrame,
+                            crate::hardware::CameraError::Settings { .. } => FaultKind::CameraSettings,
+                            _ => FaultKind::Camera,
                         };
                         return Err(self.stop(kind, &e.to_string(), true));
                     }
@@ -152,12 +172,14 @@ impl Controller {
             return Ok(Point2 { archive: None, pick: None });
         };
         let platform = occ.cube.platform;
+        let (infos, max_clipped) = (self.cameras.infos, self.cfg.cameras.max_clipped_fraction);
         let p2_faces: Vec<FaceResult> = frames
             .par_iter()
             .filter(|(c, _)| *c >= 4)
             .map(|(c, f)| {
                 let mut r = analyse_frame(f, *c, platform, &self.analysis[(*c).min(6)], self.calibration.as_ref());
                 r.truth_mm = truths[*c];
+                flag_light(&mut r, infos[(*c).min(6)], max_clipped);
                 r
             })
             .collect();
@@ -274,6 +296,7 @@ impl Controller {
         let p1 = self.carousel.at(POINT1_POSITION).map(|o| o.cube.platform);
         let p1_platform = p1.unwrap_or(0);
         let (board, analysis, calibration) = (&mut self.dev.board, &self.analysis, self.calibration.as_ref());
+        let (infos, max_clipped) = (self.cameras.infos, self.cfg.cameras.max_clipped_fraction);
         let images_root = self.cfg.storage.images.join(format!("run-{}", self.run));
         self.events.send(Event::StageTurning { cycle: self.cycle + 1 });
         let (moved, p1_faces, saved) = std::thread::scope(|s| {
@@ -284,6 +307,7 @@ impl Controller {
                 .map(|(c, f)| {
                     let mut r = analyse_frame(f, *c, p1_platform, &analysis[(*c).min(6)], calibration);
                     r.truth_mm = truths[*c];
+                    flag_light(&mut r, infos[(*c).min(6)], max_clipped);
                     r
                 })
                 .collect();
@@ -294,6 +318,9 @@ impl Controller {
             (moved, p1_faces, saved)
         });
         self.dev.interlock.end_turn();
+        if moved.is_ok() {
+            self.cameras.ready_at = self.dev.clock.elapsed();
+        }
         if let Some((id, saved)) = saved {
             for (camera, r) in saved {
                 let r = r.and_then(|path| self.db.set_face_image(id, camera, &path).map_err(|e| e.to_string()));

@@ -215,6 +215,7 @@ pub fn spawn_with_waker(
         load,
         sorting: SortingState::default(),
         acknowledged: 0,
+        cameras: CameraState::default(),
         auto: AutoState::default(),
         notifier,
     };
@@ -297,6 +298,20 @@ struct Controller {
     notifier: crate::station::notify::Notifier,
     /// AcknowledgeFault commands processed.
     acknowledged: u64,
+    /// The cameras' side of the cycle.
+    cameras: CameraState,
+}
+
+/// What the controller keeps of its cameras between cycles.
+#[derive(Clone, Copy, Debug, Default)]
+pub(super) struct CameraState {
+    /// Station time of the stage's last READY: frames exposed before it (plus the settle time)
+    /// are not measured.
+    pub(super) ready_at: Duration,
+    /// The last capture's frame information, by camera.
+    pub(super) infos: [Option<crate::hardware::FrameInfo>; 7],
+    /// Cycles since the cameras' controls were last read back.
+    pub(super) cycles_since_check: u64,
 }
 
 /// The fault a failed move raises.
@@ -503,7 +518,26 @@ impl Controller {
         self.send_counts();
     }
 
+    /// The cameras' controls read back at the run's first cycle and every
+    /// `cameras.check_every_cycles`: a change is a `camera settings` fault before anything is
+    /// measured with it.
+    fn check_camera_settings(&mut self) -> Step<()> {
+        let every = self.cfg.cameras.check_every_cycles;
+        let since = self.cameras.cycles_since_check;
+        if since != 0 && (every == 0 || since < every) {
+            self.cameras.cycles_since_check += 1;
+            return Ok(());
+        }
+        let failed = self.dev.cameras.iter_mut().find_map(|c| c.verify_settings().err());
+        if let Some(e) = failed {
+            return Err(self.stop(FaultKind::CameraSettings, &e.to_string(), true));
+        }
+        self.cameras.cycles_since_check = 1;
+        Ok(())
+    }
+
     fn cycle_steps(&mut self, load: bool, t0: Instant) -> Step<CycleTiming> {
+        self.check_camera_settings()?;
         if load {
             self.load_cube()?;
         }

@@ -98,6 +98,9 @@ impl Controller {
             (moved, placed)
         });
         self.dev.interlock.end_turn();
+        if moved.is_ok() {
+            self.cameras.ready_at = self.dev.clock.elapsed();
+        }
         if let Err(e) = moved {
             return Err(self.stop(move_fault(&e), &format!("during the second half of the turn: {e}"), false));
         }

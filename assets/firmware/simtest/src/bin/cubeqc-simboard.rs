@@ -224,6 +224,9 @@ impl Driver {
                     if self.position.is_multiple_of(rev) {
                         avr.pins().pc2().set_high();
                     }
+                    // The board's time of the stop first: whoever follows this clock reads
+                    // the stop's moment before the line that says it happened.
+                    say(&format!("T {}", now_us / 1000));
                     match (op, self.stop_at.is_some() && done < total) {
                         (_, true) => say(&format!("STOPPED {} {done} {total}", op.map_or(9, |o| o))),
                         (Some(op), false) => say(&format!("MOVED {op} {done}")),
