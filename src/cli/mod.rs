@@ -4,6 +4,7 @@
 mod assembly;
 mod batch;
 mod calibrate;
+mod cameras;
 mod fleet;
 mod gui;
 mod input;
@@ -16,6 +17,7 @@ mod users;
 pub use assembly::AssemblyCommand;
 pub use batch::{AnalyzeArgs, BatchFlags, CompareArgs, CutsArgs};
 pub use calibrate::{AcquireArgs, CalibrateCommand, ReproArgs};
+pub use cameras::CamerasCommand;
 pub use fleet::FleetCommand;
 pub use gui::{GuiArgs, ScreenshotArgs};
 pub use input::InputCommand;
@@ -78,6 +80,10 @@ pub enum Command {
     /// Calibration per camera × platform × orientation: acquire a campaign, fit, check drift.
     #[command(subcommand)]
     Calibrate(CalibrateCommand),
+    /// The six cameras: list the video nodes, check the configured cameras (identity, mode,
+    /// controls, bandwidth, a frame), identify one by covering its lens, focus one.
+    #[command(subcommand)]
+    Cameras(CamerasCommand),
     /// The cameras' lenses: fit a lens model from chessboard plate images (`lens fit DIR --out FILE`).
     #[command(subcommand)]
     Lens(LensCommand),
@@ -161,6 +167,7 @@ pub fn main() -> ExitCode {
         (Some(Command::Screenshots(a)), None) => run_screenshots(a),
         (Some(Command::Calibrate(c)), None) => run_calibrate(c),
         (Some(Command::Lens(c)), None) => lens::run_lens(c),
+        (Some(Command::Cameras(c)), None) => cameras::run_cameras(c),
         (Some(Command::Reproducibility(a)), None) => run_reproducibility(a),
         (None, None) if cli.batch_flags.is_set() => {
             Err(anyhow::anyhow!("batch options (--out, --criteria, …) need --batch DIR"))

@@ -517,6 +517,18 @@ impl FakeScene for WorldScene {
     }
 }
 
+/// The world of the station's configuration with a cube at each imaging point and the stage at
+/// rest: what fake cameras show to `cubeqc cameras` outside a running station.
+pub fn still_scene(cfg: &StationConfig) -> Result<WorldScene, DeviceError> {
+    let world_cfg = load_or_default(&cfg.sim.world, SimConfig::load)?;
+    let mut world = World::new(world_cfg, cfg.sim.seed, cfg.sim.station_seed, cfg.valve_geometry());
+    for position in [crate::station::carousel::POINT1_POSITION, crate::station::carousel::POINT2_POSITION] {
+        let platform = world.platform_at(position);
+        world.load(platform);
+    }
+    Ok(WorldScene(Arc::new(Mutex::new(world))))
+}
+
 /// A simulated camera.
 pub struct SimCamera {
     pub camera: usize,

@@ -5,7 +5,7 @@
 //! through the same [`open_cameras`].
 
 use crate::hardware::camera::device::{CameraDevice, DeviceError, Identity};
-use crate::hardware::camera::streamed::{BusPermits, CaptureOptions, StreamedCamera, Streaming};
+use crate::hardware::camera::streamed::{check_identity, BusPermits, CaptureOptions, StreamedCamera, Streaming};
 use crate::hardware::camera::v4l2::V4l2Device;
 use crate::hardware::camera::{CameraError, CameraSource, OpenCvCamera, SourceKind};
 use crate::hardware::clock::Clock;
@@ -89,11 +89,16 @@ pub fn open_cameras(cfg: &CamerasConfig, clock: Arc<dyn Clock>, extra: Option<&d
             SourceKind::Device(_) | SourceKind::Fake(_) => devices.push((camera, src, open_device(camera, src, extra))),
         }
     }
-    // Two cameras on one device: the later one is refused by name.
+    // A device other than the one expected is refused first; then, of two cameras on one
+    // device, the later one.
     let mut seen: Vec<(usize, Identity)> = Vec::new();
-    for (camera, _, r) in devices.iter_mut() {
+    for (camera, src, r) in devices.iter_mut() {
         let Ok(d) = r else { continue };
         let id = d.identity().clone();
+        if let Err(e) = check_identity(*camera, src, &id) {
+            *r = Err(e);
+            continue;
+        }
         if let Some((other, _)) = seen.iter().find(|(_, s)| same_device(s, &id)) {
             *r = Err(CameraError::Failed {
                 camera: *camera,

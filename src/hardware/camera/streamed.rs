@@ -121,6 +121,28 @@ pub fn settings_hash(mode: &Mode, controls: &[(String, i64)]) -> String {
     digest.iter().take(6).map(|b| format!("{b:02x}")).collect()
 }
 
+/// Whether `id` is the device `source` expects: a video-capture node, at the expected by-path
+/// link, with the expected serial.
+pub fn check_identity(camera: usize, source: &CameraSource, id: &Identity) -> Result<(), CameraError> {
+    let failed = |message: String| CameraError::Failed { camera, source_name: source.source.clone(), message };
+    if !id.capture {
+        return Err(failed(format!("{} is not a video-capture node", id.node)));
+    }
+    if let Some(want) = &source.expect_path {
+        let got = id.by_path.as_deref().unwrap_or("no by-path link");
+        if got != want.as_str() {
+            return Err(failed(format!("identity: expected path {want}, this device is at {got}")));
+        }
+    }
+    if let Some(want) = &source.expect_serial {
+        let got = id.serial.as_deref().unwrap_or("no serial");
+        if got != want.as_str() {
+            return Err(failed(format!("identity: expected serial {want}, this device has {got}")));
+        }
+    }
+    Ok(())
+}
+
 /// A camera on a device, set up and proven.
 pub struct StreamedCamera {
     camera: usize,
@@ -162,23 +184,7 @@ impl StreamedCamera {
     }
 
     fn check_identity(&self) -> Result<(), CameraError> {
-        let id = self.device.identity();
-        if !id.capture {
-            return Err(self.failed(format!("{} is not a video-capture node", id.node)));
-        }
-        if let Some(want) = &self.source.expect_path {
-            let got = id.by_path.as_deref().unwrap_or("no by-path link");
-            if got != want.as_str() {
-                return Err(self.failed(format!("identity: expected path {want}, this device is at {got}")));
-            }
-        }
-        if let Some(want) = &self.source.expect_serial {
-            let got = id.serial.as_deref().unwrap_or("no serial");
-            if got != want.as_str() {
-                return Err(self.failed(format!("identity: expected serial {want}, this device has {got}")));
-            }
-        }
-        Ok(())
+        check_identity(self.camera, &self.source, self.device.identity())
     }
 
     fn apply_mode(&mut self) -> Result<(), CameraError> {

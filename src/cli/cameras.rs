@@ -1,0 +1,313 @@
+//! `cubeqc cameras list|check|identify|focus`: commissioning the six cameras. Each works on real
+//! V4L2 devices and on `fake:` scenario sources (which render the simulated cube).
+
+use super::*;
+use crate::hardware::camera::device::{CameraDevice, Identity, Mode};
+use crate::hardware::camera::streamed::CameraSettings;
+use crate::hardware::camera::{v4l2, CameraError, SourceKind};
+use crate::hardware::clock::{Clock, SystemClock};
+use crate::hardware::Camera;
+use crate::station::cameras::{open_cameras, Opened};
+use crate::station::StationConfig;
+use std::path::Path;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+#[derive(Debug, Subcommand)]
+pub enum CamerasCommand {
+    /// Every video node (by-path, by-id, serial, card, bus, whether it captures, its MJPG
+    /// 3264×2448 frame rates), grouped by bus; then the configuration's fake: sources.
+    List {
+        #[arg(long, default_value = "config/station.toml")]
+        config: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Open every configured camera as the station does (identity, mode, controls set and read
+    /// back, streaming within the bus's bandwidth, one frame decoded): one line per camera,
+    /// `camera N: ready …` or `camera N: FAIL why`, then `cameras: K of 6 ready`. Exit 0 only when
+    /// all are ready.
+    Check {
+        #[arg(long, default_value = "config/station.toml")]
+        config: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Cover one lens: names the camera and the node that went dark (exit 1 when none did).
+    Identify {
+        #[arg(long, default_value = "config/station.toml")]
+        config: PathBuf,
+        /// Give up after this many seconds.
+        #[arg(long, default_value_t = 30.0)]
+        timeout_s: f64,
+    },
+    /// Live edge width of camera N's face (the Gaussian sigma of its edges, px: smaller is
+    /// sharper) with the best value held, for turning the varifocal ring.
+    Focus {
+        /// The camera, 1‥6.
+        camera: usize,
+        #[arg(long, default_value = "config/station.toml")]
+        config: PathBuf,
+        /// Stop after this many frames (0: until interrupted).
+        #[arg(long, default_value_t = 0)]
+        frames: u64,
+    },
+}
+
+fn load_config(config: &Path) -> anyhow::Result<StationConfig> {
+    Ok(crate::config::load_or_default(config, StationConfig::load)?)
+}
+
+/// Opens the configured cameras as the station does, with fakes rendering a still scene.
+fn open_all(cfg: &StationConfig, clock: Arc<dyn Clock>) -> anyhow::Result<Vec<Opened>> {
+    let scene = crate::sim::station::still_scene(cfg)?;
+    let fakes = crate::sim::fake_camera::FakeOpener::new(Arc::new(scene), clock.clone());
+    Ok(open_cameras(&cfg.cameras, clock, Some(&fakes)))
+}
+
+fn identity_text(id: &Identity) -> String {
+    let mut parts = vec![id.by_path.as_ref().map_or_else(|| id.node.clone(), |p| format!("by-path {p}"))];
+    if let Some(s) = &id.serial {
+        parts.push(format!("serial {s}"));
+    }
+    if let Some(b) = &id.bus {
+        parts.push(format!("bus {b}"));
+    }
+    parts.join(", ")
+}
+
+pub(super) fn run_cameras(c: CamerasCommand) -> anyhow::Result<ExitCode> {
+    match c {
+        CamerasCommand::List { config, json } => list(&config, json),
+        CamerasCommand::Check { config, json } => check(&config, json),
+        CamerasCommand::Identify { config, timeout_s } => identify(&config, timeout_s),
+        CamerasCommand::Focus { camera, config, frames } => focus(&config, camera, frames),
+    }
+}
+
+#[derive(serde::Serialize)]
+struct ListedNode {
+    identity: Identity,
+    /// Why it cannot be opened as a camera (None: it captures).
+    refused: Option<String>,
+    /// Frame rates of MJPG 3264×2448.
+    full_mode_fps: Vec<u32>,
+}
+
+fn listed(mut device: Result<Box<dyn CameraDevice>, String>, fallback: Identity) -> ListedNode {
+    match device.as_mut() {
+        Ok(d) => {
+            let full = Mode { fourcc: "MJPG".into(), width_px: 3264, height_px: 2448, fps: 0 };
+            let mut fps: Vec<u32> =
+                d.modes().unwrap_or_default().iter().filter(|m| m.same_size(&full)).map(|m| m.fps).collect();
+            fps.sort_unstable();
+            fps.dedup();
+            ListedNode { identity: d.identity().clone(), refused: None, full_mode_fps: fps }
+        }
+        Err(e) => ListedNode { identity: fallback, refused: Some(e.clone()), full_mode_fps: Vec::new() },
+    }
+}
+
+fn list(config: &Path, json: bool) -> anyhow::Result<ExitCode> {
+    let mut nodes: Vec<ListedNode> = Vec::new();
+    for node in v4l2::nodes() {
+        let id = v4l2::identify(&node);
+        let d = v4l2::V4l2Device::open(&node).map(|d| Box::new(d) as Box<dyn CameraDevice>).map_err(|e| e.to_string());
+        nodes.push(listed(d, id));
+    }
+    let cfg = load_config(config)?;
+    let clock: Arc<dyn Clock> = Arc::new(SystemClock::new());
+    let scene = crate::sim::station::still_scene(&cfg)?;
+    let fakes = crate::sim::fake_camera::FakeOpener::new(Arc::new(scene), clock);
+    for (i, s) in cfg.cameras.sources.iter().enumerate() {
+        if let SourceKind::Fake(p) = s.kind() {
+            let node = Identity { node: s.source.clone(), ..Default::default() };
+            nodes.push(listed(fakes.open(i + 1, &p).map_err(|e| e.to_string()), node));
+        }
+    }
+    if json {
+        println!("{}", serde_json::to_string_pretty(&nodes)?);
+        return Ok(ExitCode::SUCCESS);
+    }
+    if nodes.is_empty() {
+        println!("no video nodes (/sys/class/video4linux is empty) and no fake: sources in {}", config.display());
+    }
+    let mut buses: std::collections::BTreeMap<String, Vec<&ListedNode>> = Default::default();
+    for n in &nodes {
+        buses.entry(n.identity.bus.clone().unwrap_or_else(|| "unknown".into())).or_default().push(n);
+    }
+    for (bus, ns) in buses {
+        println!("bus {bus}: {} node{}", ns.len(), if ns.len() == 1 { "" } else { "s" });
+        for n in ns {
+            let id = &n.identity;
+            let what = match &n.refused {
+                Some(why) => format!("no capture: {why}"),
+                None if n.full_mode_fps.is_empty() => "captures; no MJPG 3264×2448 mode".into(),
+                None => format!(
+                    "captures; MJPG 3264×2448 at {} fps",
+                    n.full_mode_fps.iter().map(u32::to_string).collect::<Vec<_>>().join(", ")
+                ),
+            };
+            println!("  {}  {}", id.node, what);
+            println!(
+                "    by-path {}  by-id {}  serial {}  card {}",
+                id.by_path.as_deref().unwrap_or("-"),
+                id.by_id.as_deref().unwrap_or("-"),
+                id.serial.as_deref().unwrap_or("-"),
+                if id.card.is_empty() { "-" } else { &id.card },
+            );
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+#[derive(serde::Serialize)]
+struct CheckLine {
+    camera: usize,
+    ready: bool,
+    /// Why it is not ready.
+    cause: Option<String>,
+    settings: Option<CameraSettings>,
+    /// The frame decoded: sequence, exposure after the check began (ms).
+    frame: Option<crate::hardware::FrameInfo>,
+}
+
+fn check(config: &Path, json: bool) -> anyhow::Result<ExitCode> {
+    let cfg = load_config(config)?;
+    let clock: Arc<dyn Clock> = Arc::new(SystemClock::new());
+    let opened = open_all(&cfg, clock.clone())?;
+    let mut lines: Vec<CheckLine> = Vec::new();
+    for (i, src) in cfg.cameras.sources.iter().enumerate() {
+        if src.is_sim() {
+            lines.push(CheckLine {
+                camera: i + 1,
+                ready: false,
+                cause: Some("source `sim`: rendered by the simulated station, no device to check".into()),
+                settings: None,
+                frame: None,
+            });
+        }
+    }
+    for o in opened {
+        let line = match o.result {
+            Err(e) => CheckLine { camera: o.camera, ready: false, cause: Some(e.cause()), settings: None, frame: None },
+            Ok(mut cam) => match cam.capture(clock.elapsed()) {
+                Err(e) => CheckLine { camera: o.camera, ready: false, cause: Some(e.cause()), settings: None, frame: None },
+                Ok(shot) => {
+                    CheckLine { camera: o.camera, ready: true, cause: None, settings: cam.settings(), frame: Some(shot.info) }
+                }
+            },
+        };
+        lines.push(line);
+    }
+    lines.sort_by_key(|l| l.camera);
+    let ready = lines.iter().filter(|l| l.ready).count();
+    if json {
+        println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "cameras": lines, "ready": ready }))?);
+    } else {
+        for l in &lines {
+            match (&l.cause, &l.settings) {
+                (Some(why), _) => println!("camera {}: FAIL {why}", l.camera),
+                (None, Some(s)) => println!(
+                    "camera {}: ready {}, {}, {}, {} controls proven, settings {}",
+                    l.camera,
+                    identity_text(&s.identity),
+                    s.backend,
+                    s.mode,
+                    cfg.cameras.sources.get(l.camera - 1).map_or(0, |src| src.controls.len()),
+                    s.hash
+                ),
+                (None, None) => println!("camera {}: ready (a file source)", l.camera),
+            }
+        }
+        println!("cameras: {ready} of {} ready", lines.len());
+    }
+    Ok(ExitCode::from(if ready == lines.len() && !lines.is_empty() { 0 } else { 1 }))
+}
+
+fn mean_of(cam: &mut Box<dyn Camera>, clock: &Arc<dyn Clock>) -> Result<f64, CameraError> {
+    match cam.capture(clock.elapsed()) {
+        Ok(shot) => Ok(crate::hardware::camera::mean_grey(&shot.frame)),
+        Err(CameraError::Black { mean, .. }) => Ok(mean),
+        Err(e) => Err(e),
+    }
+}
+
+fn identify(config: &Path, timeout_s: f64) -> anyhow::Result<ExitCode> {
+    let cfg = load_config(config)?;
+    let clock: Arc<dyn Clock> = Arc::new(SystemClock::new());
+    let mut cams: Vec<(usize, Option<Identity>, Box<dyn Camera>, f64)> = Vec::new();
+    for o in open_all(&cfg, clock.clone())? {
+        match o.result {
+            Ok(mut c) => {
+                let base = mean_of(&mut c, &clock)?;
+                cams.push((o.camera, o.identity, c, base));
+            }
+            Err(e) => eprintln!("{e}"),
+        }
+    }
+    if cams.is_empty() {
+        anyhow::bail!("no configured camera could be opened: run `cubeqc cameras check` for the causes");
+    }
+    println!("cover one lens now ({} cameras watched, {timeout_s:.0} s)", cams.len());
+    let deadline = Instant::now() + Duration::from_secs_f64(timeout_s.max(0.0));
+    while Instant::now() < deadline {
+        for (camera, id, cam, base) in cams.iter_mut() {
+            let now = mean_of(cam, &clock)?;
+            if now < 0.4 * *base {
+                let node = id.as_ref().map_or_else(|| "a file source".into(), identity_text);
+                println!("camera {camera} went dark (mean grey {base:.0} → {now:.0}): {node}");
+                return Ok(ExitCode::SUCCESS);
+            }
+        }
+    }
+    println!("no camera went dark within {timeout_s:.0} s");
+    Ok(ExitCode::from(1))
+}
+
+fn focus(config: &Path, camera: usize, frames: u64) -> anyhow::Result<ExitCode> {
+    let mut cfg = load_config(config)?;
+    if !(1..=cfg.cameras.sources.len()).contains(&camera) {
+        anyhow::bail!("camera {camera}: the configuration has cameras 1‥{}", cfg.cameras.sources.len());
+    }
+    // Only this camera is opened (the others stay free for their own focusing).
+    for (i, s) in cfg.cameras.sources.iter_mut().enumerate() {
+        if i + 1 != camera {
+            *s = crate::hardware::CameraSource::sim();
+        }
+    }
+    if cfg.cameras.sources[camera - 1].is_sim() {
+        anyhow::bail!("camera {camera}: source `sim` has no lens to focus; name its device in [cameras]");
+    }
+    let analysis = crate::station::controller::camera_analyses(&cfg.analysis)?;
+    let clock: Arc<dyn Clock> = Arc::new(SystemClock::new());
+    let mut opened = open_all(&cfg, clock.clone())?;
+    let o = opened.pop().ok_or_else(|| anyhow::anyhow!("camera {camera} was not opened"))?;
+    let mut cam = o.result?;
+    let mut best: Option<f64> = None;
+    let live = std::io::stdout().is_terminal();
+    let mut n = 0u64;
+    while frames == 0 || n < frames {
+        n += 1;
+        let shot = cam.capture(clock.elapsed())?;
+        let line = match crate::analysis::analyze_face(&shot.frame, &analysis[camera.min(6)]) {
+            Ok(m) => {
+                let w = m.quality.blur_sigma_px;
+                let b = best.map_or(w, |b: f64| b.min(w));
+                best = Some(b);
+                format!("camera {camera}: edge width {w:.2} px (best {b:.2} px)")
+            }
+            Err(e) => format!("camera {camera}: no face measured ({e})"),
+        };
+        if live {
+            print!("\r{line}    ");
+            let _ = std::io::Write::flush(&mut std::io::stdout());
+        } else {
+            println!("{line}");
+        }
+    }
+    if live {
+        println!();
+    }
+    Ok(ExitCode::SUCCESS)
+}
