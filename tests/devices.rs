@@ -176,7 +176,7 @@ fn opencv_camera_reads_an_mjpg_file_and_the_frames_measure_right() {
     let cfg = AnalysisConfig::default();
     // Two frames in order, then the file starts again.
     for l in layouts.iter().chain(layouts.iter().take(1)) {
-        let frame = cam.capture().unwrap();
+        let frame = cam.capture(Duration::ZERO).unwrap().frame;
         assert_eq!((frame.width(), frame.height()), (3264, 2448));
         let m = analyze_face(&frame, &cfg).unwrap();
         // MJPG at OpenCV's default quality: a few µm.
@@ -197,7 +197,7 @@ fn camera_errors_name_the_camera_and_the_cause() {
     cv::write_mjpg(&path, &[Gray8 { width: 640, height: 480, data: vec![0; 640 * 480] }], 5.0).unwrap();
     let src = CameraSource { source: path.display().to_string(), ..CameraSource::sim() };
     let mut cam = OpenCvCamera::open(5, &src, Duration::from_secs(5)).unwrap();
-    match cam.capture() {
+    match cam.capture(Duration::ZERO) {
         Err(CameraError::Black { camera: 5, .. }) => {}
         other => panic!("expected a black frame error, got {other:?}"),
     }

@@ -201,6 +201,11 @@ pub struct Calibration {
     /// kept.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub baseline: Vec<CameraBaseline>,
+    /// Per camera ("1"‥"6"), the settings hash its campaign was taken with (`cubeqc cameras check
+    /// --stamp FILE`): a station whose cameras' settings differ is warned, or refused with
+    /// `cameras.require_calibrated_settings`.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub camera_settings: BTreeMap<String, String>,
 }
 
 /// What one camera measured on the calibration campaign after correction (image frame, as the
@@ -298,6 +303,7 @@ impl Calibration {
             configs,
             spread_per_face_um: Vec::new(),
             baseline: Vec::new(),
+            camera_settings: BTreeMap::new(),
         }
     }
 
@@ -608,6 +614,7 @@ pub fn fit(rows: &[CampaignRow], opts: &FitOptions) -> Result<Calibration, Calib
         configs,
         spread_per_face_um: Vec::new(),
         baseline: Vec::new(),
+        camera_settings: BTreeMap::new(),
     };
     cal.baseline = camera_baselines(rows, &cal);
     let spread = reproducibility(rows, &cal);

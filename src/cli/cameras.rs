@@ -32,6 +32,10 @@ pub enum CamerasCommand {
         config: PathBuf,
         #[arg(long)]
         json: bool,
+        /// When every camera is ready, write their settings hashes into this calibration file
+        /// (`[camera_settings]`): the settings its campaign was taken with.
+        #[arg(long)]
+        stamp: Option<PathBuf>,
     },
     /// Cover one lens: names the camera and the node that went dark (exit 1 when none did).
     Identify {
@@ -79,7 +83,7 @@ fn identity_text(id: &Identity) -> String {
 pub(super) fn run_cameras(c: CamerasCommand) -> anyhow::Result<ExitCode> {
     match c {
         CamerasCommand::List { config, json } => list(&config, json),
-        CamerasCommand::Check { config, json } => check(&config, json),
+        CamerasCommand::Check { config, json, stamp } => check(&config, json, stamp.as_deref()),
         CamerasCommand::Identify { config, timeout_s } => identify(&config, timeout_s),
         CamerasCommand::Focus { camera, config, frames } => focus(&config, camera, frames),
     }
@@ -172,7 +176,7 @@ struct CheckLine {
     frame: Option<crate::hardware::FrameInfo>,
 }
 
-fn check(config: &Path, json: bool) -> anyhow::Result<ExitCode> {
+fn check(config: &Path, json: bool, stamp: Option<&Path>) -> anyhow::Result<ExitCode> {
     let cfg = load_config(config)?;
     let clock: Arc<dyn Clock> = Arc::new(SystemClock::new());
     let opened = open_all(&cfg, clock.clone())?;
@@ -192,10 +196,16 @@ fn check(config: &Path, json: bool) -> anyhow::Result<ExitCode> {
         let line = match o.result {
             Err(e) => CheckLine { camera: o.camera, ready: false, cause: Some(e.cause()), settings: None, frame: None },
             Ok(mut cam) => match cam.capture(clock.elapsed()) {
-                Err(e) => CheckLine { camera: o.camera, ready: false, cause: Some(e.cause()), settings: None, frame: None },
-                Ok(shot) => {
-                    CheckLine { camera: o.camera, ready: true, cause: None, settings: cam.settings(), frame: Some(shot.info) }
+                Err(e) => {
+                    CheckLine { camera: o.camera, ready: false, cause: Some(e.cause()), settings: None, frame: None }
                 }
+                Ok(shot) => CheckLine {
+                    camera: o.camera,
+                    ready: true,
+                    cause: None,
+                    settings: cam.settings(),
+                    frame: Some(shot.info),
+                },
             },
         };
         lines.push(line);
@@ -222,7 +232,35 @@ fn check(config: &Path, json: bool) -> anyhow::Result<ExitCode> {
         }
         println!("cameras: {ready} of {} ready", lines.len());
     }
-    Ok(ExitCode::from(if ready == lines.len() && !lines.is_empty() { 0 } else { 1 }))
+    let all = ready == lines.len() && !lines.is_empty();
+    if let Some(path) = stamp {
+        if !all {
+            eprintln!("cubeqc: {} not stamped: not every camera is ready", path.display());
+            return Ok(ExitCode::from(1));
+        }
+        let hashes: Vec<(usize, String)> =
+            lines.iter().filter_map(|l| l.settings.as_ref().map(|s| (l.camera, s.hash.clone()))).collect();
+        stamp_calibration(path, &hashes)?;
+        eprintln!("stamped the settings of {} cameras into {}", hashes.len(), path.display());
+    }
+    Ok(ExitCode::from(if all { 0 } else { 1 }))
+}
+
+/// Writes `[camera_settings]` into a calibration file, keeping the rest of it as it is.
+fn stamp_calibration(path: &Path, hashes: &[(usize, String)]) -> anyhow::Result<()> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let mut doc: toml_edit::DocumentMut =
+        text.parse().with_context(|| format!("{} is not a calibration file (TOML)", path.display()))?;
+    let mut table = toml_edit::Table::new();
+    for (camera, hash) in hashes {
+        table.insert(&camera.to_string(), toml_edit::value(hash.as_str()));
+    }
+    doc.insert("camera_settings", toml_edit::Item::Table(table));
+    crate::config::write_atomic(path, doc.to_string().as_bytes())
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    // The stamped file must still load as a calibration.
+    crate::calibration::Calibration::load(path, None)?;
+    Ok(())
 }
 
 fn mean_of(cam: &mut Box<dyn Camera>, clock: &Arc<dyn Clock>) -> Result<f64, CameraError> {

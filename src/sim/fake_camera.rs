@@ -201,6 +201,8 @@ pub struct FakeDevice {
     queue: VecDeque<u64>,
     /// The last frame rendered after a stop: what a frame exposed before the next stop shows.
     previous: Option<Vec<u8>>,
+    /// Frames delivered since the device was opened (the light drifts with them).
+    delivered: u64,
 }
 
 impl FakeDevice {
@@ -232,6 +234,7 @@ impl FakeDevice {
             next_k: 0,
             queue: VecDeque::new(),
             previous: None,
+            delivered: 0,
         }
     }
 
@@ -269,7 +272,7 @@ impl FakeDevice {
         let mut frame = self.opener.scene.render(self.camera).map_err(DeviceError::Io)?;
         let exposure = self.controls.get("exposure_time_absolute").map_or(NOMINAL_EXPOSURE, |c| c.value);
         let mut gain = exposure as f64 / NOMINAL_EXPOSURE as f64;
-        gain *= 1.0 + self.scenario.exposure_drift_per_frame * k as f64;
+        gain *= 1.0 + self.scenario.exposure_drift_per_frame * self.delivered as f64;
         if self.scenario.covered_after_frames.is_some_and(|c| k >= c) {
             gain = 0.02;
         }
@@ -431,6 +434,7 @@ impl CameraDevice for FakeDevice {
         let now = clock.elapsed();
         self.next_k = self.next_k.max(self.frame_at(now) + 1);
         let bytes = self.render(k)?;
+        self.delivered += 1;
         let timestamp = if self.scenario.frozen_timestamps { self.exposure_start(0) } else { self.exposure_start(k) };
         Ok(Buffer { bytes, sequence: k, timestamp })
     }
@@ -447,5 +451,109 @@ impl CameraDevice for FakeDevice {
 impl crate::station::cameras::ExtraDevices for FakeOpener {
     fn open_fake(&self, camera: usize, path: &Path) -> Option<Result<Box<dyn CameraDevice>, DeviceError>> {
         Some(self.open(camera, path))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Station time that moves only when slept through.
+    #[derive(Default)]
+    struct ManualClock(Mutex<Duration>);
+
+    impl Clock for ManualClock {
+        fn elapsed(&self) -> Duration {
+            *self.0.lock().unwrap()
+        }
+        fn speed(&self) -> f64 {
+            1.0
+        }
+        fn sleep(&self, d: Duration) {
+            *self.0.lock().unwrap() += d;
+        }
+    }
+
+    /// Each render is one grey level higher than the one before.
+    struct Counting(Mutex<u8>, Mutex<Duration>);
+
+    impl FakeScene for Counting {
+        fn render(&self, _camera: usize) -> Result<Frame, String> {
+            let mut n = self.0.lock().unwrap();
+            *n += 10;
+            Frame::gray8(8, 8, vec![*n; 64]).map_err(|e| e.to_string())
+        }
+        fn stopped_at(&self) -> Duration {
+            *self.1.lock().unwrap()
+        }
+    }
+
+    fn device(extra: &str) -> (FakeDevice, Arc<ManualClock>, Arc<Counting>, Arc<FakeTruth>) {
+        let clock = Arc::new(ManualClock::default());
+        let scene = Arc::new(Counting(Mutex::new(0), Mutex::new(Duration::ZERO)));
+        let opener = FakeOpener::new(scene.clone(), clock.clone());
+        let truth = opener.truth.clone();
+        let text = format!("by_path = \"p\"\nformats = [\"GREY 8x8 10\"]\n{extra}");
+        let scenario: Scenario = toml::from_str(&text).unwrap();
+        (FakeDevice::new(1, "fake:t".into(), scenario, opener), clock, scene, truth)
+    }
+
+    #[test]
+    fn queued_buffers_hold_the_frames_exposed_right_after_the_last_dequeue_and_show_the_view_before_the_stop() {
+        let (mut d, clock, scene, truth) = device("queued_frames = 3");
+        d.set_mode(&Mode::parse("GREY 8x8 10").unwrap()).unwrap();
+        d.stream_on().unwrap();
+        // A fresh frame at rest: frame 0 completes at 100 ms.
+        let first = d.dequeue(Duration::from_secs(1)).unwrap();
+        assert_eq!((first.sequence, first.timestamp), (0, Duration::ZERO));
+        assert_eq!(first.bytes[0], 10);
+        // The stage turns; nobody dequeues for 1 s; it stops at 900 ms.
+        clock.sleep(Duration::from_millis(1000));
+        *scene.1.lock().unwrap() = Duration::from_millis(900);
+        let ms = |b: &Buffer| b.timestamp.as_millis();
+        let got: Vec<Buffer> = (0..4).map(|_| d.dequeue(Duration::from_secs(1)).unwrap()).collect();
+        // The buffer came back at 100 ms, as frame 1 began: the driver filled three buffers with
+        // frames 2‥4 and dropped the rest; once a buffer was free again (at 1100 ms) the next frame
+        // to start was frame 12 (from 1200 ms).
+        assert_eq!(got.iter().map(|b| b.sequence).collect::<Vec<_>>(), [2, 3, 4, 12]);
+        assert_eq!(got.iter().map(ms).collect::<Vec<_>>(), [200, 300, 400, 1200]);
+        for b in &got[..3] {
+            assert!(truth.exposed_before_stop(1, b.sequence));
+            assert_eq!(b.bytes[0], 10, "a frame exposed before the stop shows the view before it");
+        }
+        assert!(!truth.exposed_before_stop(1, 12));
+        assert_eq!(got[3].bytes[0], 20, "the frame after the stop is rendered now");
+    }
+
+    #[test]
+    fn a_bus_refuses_the_stream_beyond_its_limit_and_frozen_timestamps_stay_at_the_start() {
+        let (mut a, clock, _, _) = device("bus_streams_max = 1\nfrozen_timestamps = true");
+        let opener = a.opener.clone();
+        let scenario: Scenario = toml::from_str("by_path = \"q\"\nbus_streams_max = 1").unwrap();
+        let mut b = FakeDevice::new(2, "fake:u".into(), scenario, opener);
+        a.stream_on().unwrap();
+        assert_eq!(b.stream_on(), Err(DeviceError::Bandwidth));
+        a.stream_off().unwrap();
+        b.stream_on().unwrap();
+        b.stream_off().unwrap();
+        a.stream_on().unwrap();
+        clock.sleep(Duration::from_millis(500));
+        let t: Vec<Duration> = (0..3).map(|_| a.dequeue(Duration::from_secs(1)).unwrap().timestamp).collect();
+        assert!(t.iter().all(|&x| x == t[0]), "{t:?}");
+    }
+
+    #[test]
+    fn writes_are_dropped_clamped_or_refused_as_the_scenario_says() {
+        let (mut d, _, _, _) = device("ignores = [\"gain\"]\nclamps = { sharpness = [0, 2] }");
+        d.set_control("gain", 50).unwrap();
+        assert_eq!(d.get_control("gain").unwrap(), 0);
+        d.set_control("sharpness", 5).unwrap();
+        assert_eq!(d.get_control("sharpness").unwrap(), 2);
+        assert!(matches!(d.set_control("contrast", 900), Err(DeviceError::Control { .. })));
+        match d.set_control("zoom", 1) {
+            Err(DeviceError::UnknownControl { offered, .. }) => assert!(offered.contains("exposure_time_absolute")),
+            other => panic!("{other:?}"),
+        }
+        assert!(toml::from_str::<Scenario>("by_path = \"p\"\nqueued = 1").is_err());
     }
 }

@@ -436,7 +436,14 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                         report.truth_agree += 1;
                     }
                 }
-                let first = result.reasons.first().map(|r| format!(" ({})", r.text)).unwrap_or_default();
+                // The first reason that gave the verdict (a reinspect reason beside a defect is not it).
+                let first = result
+                    .reasons
+                    .iter()
+                    .find(|r| r.verdict == result.verdict)
+                    .or(result.reasons.first())
+                    .map(|r| format!(" ({})", r.text))
+                    .unwrap_or_default();
                 let to = match (destination, detour) {
                     (Destination::Box(v), None) if v == result.verdict => String::new(),
                     (d, None) => format!(", sent to {d}"),

@@ -164,7 +164,8 @@ mod tests {
         let m = Mode::parse("MJPG 3264x2448 15").unwrap();
         assert_eq!((m.fourcc.as_str(), m.width_px, m.height_px, m.fps), ("MJPG", 3264, 2448, 15));
         assert_eq!(Mode::parse("YUYV 640x480").unwrap().fps, 0);
-        assert!(Mode::parse("MJPG 3264").unwrap_err().contains("expected"));
+        assert!(Mode::parse("MJPG").unwrap_err().contains("expected `FOURCC WIDTHxHEIGHT [FPS]`"));
+        assert!(Mode::parse("MJPG 3264").unwrap_err().contains("size `3264` is not WIDTHxHEIGHT"));
         assert!(Mode::parse("MJPEG 10x10").unwrap_err().contains("four-character"));
         assert_eq!(m.to_string(), "MJPG 3264×2448 at 15 fps");
     }

@@ -110,9 +110,6 @@ pub struct CameraSource {
     /// The serial number this camera must report.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub expect_serial: Option<String>,
-    /// Frames per second asked (0: the device's default).
-    #[serde(default = "default_fps")]
-    pub fps: u32,
     /// Controls by their kernel names (`v4l2-ctl --list-ctrls`), set at open and proven.
     #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
     pub controls: std::collections::BTreeMap<String, i64>,
@@ -122,6 +119,9 @@ pub struct CameraSource {
     pub height_px: u32,
     #[serde(default = "default_fourcc")]
     pub fourcc: String,
+    /// Frames per second asked (0: the device's default).
+    #[serde(default = "default_fps")]
+    pub fps: u32,
 }
 
 fn default_width() -> u32 {

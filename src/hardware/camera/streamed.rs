@@ -362,7 +362,11 @@ impl crate::hardware::Camera for StreamedCamera {
         if !self.device.streaming() {
             self.start_stream()?;
             if self.opts.streaming == Streaming::PerCapture {
-                self.verify("after streaming started")?;
+                if let Err(e) = self.verify("after streaming started") {
+                    // Nothing is measured with settings other than those proven.
+                    let _ = self.device.stream_off();
+                    return Err(e);
+                }
             }
         }
         let taken = self.fresh_buffer(threshold);

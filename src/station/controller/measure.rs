@@ -94,6 +94,10 @@ pub(super) fn face_rows<'a>(faces: impl Iterator<Item = &'a FaceResult>) -> Vec<
                 hole_d_mm: m.map(|m| m.hole_d_mm),
                 tilt_rad: m.map(|m| m.tilt_rad),
                 image: None,
+                frame_sequence: f.frame.and_then(|i| i.sequence),
+                exposed_after_ready_ms: f.frame.and_then(|i| i.exposed_after_ready_ms),
+                stale_discarded: f.frame.map(|i| i.stale_discarded),
+                edge_sigma_px: m.map(|m| m.quality.blur_sigma_px),
             }
         })
         .collect()

@@ -63,6 +63,40 @@ pub enum StationError {
     SlotBox(#[from] crate::station::geometry::BoxTooSmall),
     #[error(transparent)]
     Lens(#[from] crate::lens::LensError),
+    #[error("{0} (cameras.require_calibrated_settings)")]
+    CameraSettings(String),
+}
+
+/// Differences between the cameras' settings and those the calibration was taken with, one text
+/// each (none without a calibration; a camera the calibration records nothing for counts only
+/// when `strict`).
+pub fn settings_against_calibration(
+    settings: &[crate::hardware::camera::streamed::CameraSettings],
+    calibration: Option<&Calibration>,
+    calibration_path: &Path,
+    strict: bool,
+) -> Vec<String> {
+    let Some(cal) = calibration else { return Vec::new() };
+    let mut out = Vec::new();
+    for s in settings {
+        match cal.camera_settings.get(&s.camera.to_string()) {
+            Some(h) if *h == s.hash => {}
+            Some(h) => out.push(format!(
+                "camera {}: settings {} differ from those its calibration was taken with ({h}, {})",
+                s.camera,
+                s.hash,
+                calibration_path.display()
+            )),
+            None if strict => out.push(format!(
+                "camera {}: {} records no settings for it (stamp them with `cubeqc cameras check --stamp {}`)",
+                s.camera,
+                calibration_path.display(),
+                calibration_path.display()
+            )),
+            None => {}
+        }
+    }
+    out
 }
 
 /// A running station: its command and event channels and its thread.
@@ -146,6 +180,22 @@ pub fn spawn_with_waker(
     // The record keeps the configuration the run used, its secrets left out.
     let config_json = serde_json::to_string(&cfg.for_record()).unwrap_or_default();
     let run = db.start_run(devices.mode, &config_json, &lease.owner.to_string())?;
+    // The settings travel with the numbers: each camera's identity, backend, mode and controls.
+    let settings: Vec<_> = devices.cameras.iter_mut().filter_map(|c| c.settings()).collect();
+    db.record_run_cameras(run, &settings)?;
+    for s in &settings {
+        tracing::info!("run {run}: camera {} settings {} ({}, {})", s.camera, s.hash, s.backend, s.mode);
+    }
+    let strict = cfg.cameras.require_calibrated_settings;
+    let differ = settings_against_calibration(&settings, calibration.as_ref(), &cfg.analysis.calibration, strict);
+    if strict && !differ.is_empty() {
+        db.end_run(run)?;
+        return Err(StationError::CameraSettings(differ.join("; ")));
+    }
+    for d in &differ {
+        tracing::warn!("{d}");
+        db.event(Some(run), 0, "camera settings", d)?;
+    }
     // A loader with an input box resumes at the first position the record does not account for;
     // a position left being picked waits for a lead's answer.
     let mut load = LoadState::default();

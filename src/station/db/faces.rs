@@ -52,6 +52,14 @@ pub struct FaceRow {
     pub hole_d_mm: Option<f64>,
     pub tilt_rad: Option<f64>,
     pub image: Option<String>,
+    /// The driver's sequence number of the frame the face was measured on.
+    pub frame_sequence: Option<u64>,
+    /// Start of that frame's exposure after the stage's READY.
+    pub exposed_after_ready_ms: Option<f64>,
+    /// Buffers discarded before it as exposed before the stop.
+    pub stale_discarded: Option<u32>,
+    /// The face's edge width (Gaussian sigma of its edge profiles): the focus.
+    pub edge_sigma_px: Option<f64>,
 }
 
 impl Database {
@@ -175,7 +183,8 @@ impl Database {
             .prepare(
                 "SELECT face, camera, platform, orientation, status, COALESCE(reason, ''), x_hole_mm, y_hole_mm,
                    size_x_mm, size_y_mm, raw_x_hole_mm, raw_y_hole_mm, raw_size_x_mm, raw_size_y_mm, p_bump,
-                   hole_d_mm, tilt_rad, image
+                   hole_d_mm, tilt_rad, image, frame_sequence, exposed_after_ready_ms, stale_discarded,
+                   edge_sigma_px
                  FROM faces WHERE cube_id = ?1 ORDER BY camera",
             )
             .map_err(self.err())?;
@@ -194,6 +203,10 @@ impl Database {
                     hole_d_mm: r.get(15)?,
                     tilt_rad: r.get(16)?,
                     image: r.get(17)?,
+                    frame_sequence: r.get::<_, Option<i64>>(18)?.map(|v| v.max(0) as u64),
+                    exposed_after_ready_ms: r.get(19)?,
+                    stale_discarded: r.get::<_, Option<i64>>(20)?.map(|v| v.clamp(0, u32::MAX as i64) as u32),
+                    edge_sigma_px: r.get(21)?,
                 })
             })
             .map_err(self.err())?;

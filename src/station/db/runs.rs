@@ -120,6 +120,34 @@ impl Database {
         Ok(self.conn.last_insert_rowid())
     }
 
+    /// The proven settings of a run's cameras (identity, backend, mode, every control, hash).
+    pub fn record_run_cameras(
+        &self,
+        run: i64,
+        cameras: &[crate::hardware::camera::streamed::CameraSettings],
+    ) -> Result<(), DbError> {
+        for c in cameras {
+            let json = serde_json::to_string(c).unwrap_or_default();
+            self.conn
+                .execute(
+                    "INSERT OR REPLACE INTO run_cameras (run_id, camera, settings_hash, settings) VALUES (?1, ?2, ?3, ?4)",
+                    params![run, c.camera as i64, c.hash, json],
+                )
+                .map_err(self.err())?;
+        }
+        Ok(())
+    }
+
+    /// Camera and settings hash of each camera a run recorded.
+    pub fn run_camera_hashes(&self, run: i64) -> Result<Vec<(usize, String)>, DbError> {
+        let mut st = self
+            .conn
+            .prepare("SELECT camera, settings_hash FROM run_cameras WHERE run_id = ?1 ORDER BY camera")
+            .map_err(self.err())?;
+        let rows = st.query_map([run], |r| Ok((r.get::<_, i64>(0)? as usize, r.get(1)?))).map_err(self.err())?;
+        rows.collect::<Result<_, _>>().map_err(self.err())
+    }
+
     pub fn end_run(&self, run: i64) -> Result<(), DbError> {
         self.conn
             .execute(
@@ -154,8 +182,10 @@ impl Database {
                 .prepare(
                     "INSERT INTO faces (cube_id, face, camera, platform, orientation, status, reason,
                        x_hole_mm, y_hole_mm, size_x_mm, size_y_mm,
-                       raw_x_hole_mm, raw_y_hole_mm, raw_size_x_mm, raw_size_y_mm, p_bump, hole_d_mm, tilt_rad, image)
-                     VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16, ?17, ?18, ?19)",
+                       raw_x_hole_mm, raw_y_hole_mm, raw_size_x_mm, raw_size_y_mm, p_bump, hole_d_mm, tilt_rad, image,
+                       frame_sequence, exposed_after_ready_ms, stale_discarded, edge_sigma_px)
+                     VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16, ?17, ?18, ?19,
+                       ?20, ?21, ?22, ?23)",
                 )
                 .map_err(e)?;
             for f in faces {
@@ -180,7 +210,11 @@ impl Database {
                     f.p_bump,
                     f.hole_d_mm,
                     f.tilt_rad,
-                    f.image
+                    f.image,
+                    f.frame_sequence.map(|v| v as i64),
+                    f.exposed_after_ready_ms,
+                    f.stale_discarded,
+                    f.edge_sigma_px
                 ])
                 .map_err(e)?;
             }

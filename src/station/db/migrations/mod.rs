@@ -24,6 +24,7 @@ pub(super) const MIGRATIONS: &[&str] = &[
     include_str!("0008_second_look_on_station.sql"),
     include_str!("0009_input_box.sql"),
     include_str!("0010_counts_and_review_index.sql"),
+    include_str!("0011_camera_frames.sql"),
 ];
 
 /// The schema version this software writes.

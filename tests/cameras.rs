@@ -1,0 +1,356 @@
+//! Cameras through the binary with fake devices (`fake:SCENARIO.toml`): `cubeqc cameras check`
+//! names each misbehaving camera and its cause, alone and in pairs; a swapped replug, two sources
+//! on one device and a bus beyond its streams are caught; `per_capture` streaming runs six cameras
+//! on a bus limited to two; a run whose cameras hold queued frames measures none of them.
+//! The expected texts are the product's own words, written out here by hand.
+
+use cubeqc::station::StationConfig;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn cubeqc() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_cubeqc"));
+    c.current_dir(env!("CARGO_MANIFEST_DIR"));
+    c
+}
+
+/// The by-path link of the camera plugged into port `i` of the hub.
+fn port(i: usize) -> String {
+    format!("pci-0000:00:14.0-usb-0:{i}.1:1.0-video-index0")
+}
+
+/// Six fake cameras and a station configuration naming them.
+struct Rig {
+    dir: tempfile::TempDir,
+    cfg: StationConfig,
+}
+
+impl Rig {
+    /// Camera `i` is at port `i`, on bus 3-1 (cameras 1‥3) or 3-2, with `extra(i)` appended to its
+    /// scenario; the configuration expects each at its port and sets the ELP's automatic modes off.
+    fn new(extra: impl Fn(usize) -> String) -> Self {
+        std::env::set_current_dir(env!("CARGO_MANIFEST_DIR")).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let mut cfg = StationConfig::load(Path::new("config/station.toml")).unwrap();
+        cfg.sim.speed = 4.0;
+        for i in 1..=6 {
+            let bus = if i <= 3 { "3-1" } else { "3-2" };
+            let text = format!("by_path = \"{}\"\nserial = \"ELP000{i}\"\nbus = \"{bus}\"\n{}\n", port(i), extra(i));
+            let path = dir.path().join(format!("cam{i}.toml"));
+            std::fs::write(&path, text).unwrap();
+            let src = &mut cfg.cameras.sources[i - 1];
+            src.source = format!("fake:{}", path.display());
+            src.expect_path = Some(port(i));
+            src.controls = [
+                ("auto_exposure", 1),
+                ("exposure_time_absolute", 150),
+                ("white_balance_automatic", 0),
+                ("white_balance_temperature", 4600),
+                ("sharpness", 0),
+            ]
+            .into_iter()
+            .map(|(n, v)| (n.to_string(), v))
+            .collect();
+        }
+        Self { dir, cfg }
+    }
+
+    fn scenario(&self, i: usize) -> PathBuf {
+        self.dir.path().join(format!("cam{i}.toml"))
+    }
+
+    fn write(&self) -> PathBuf {
+        let path = self.dir.path().join("station.toml");
+        std::fs::write(&path, toml::to_string(&self.cfg).unwrap()).unwrap();
+        path
+    }
+
+    /// `cubeqc cameras check`: its lines and exit code.
+    fn check(&self) -> (Vec<String>, i32) {
+        let out = cubeqc().args(["cameras", "check", "--config"]).arg(self.write()).output().unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+        assert!(out.stderr.is_empty() || out.status.code() != Some(2), "{}", String::from_utf8_lossy(&out.stderr));
+        (stdout.lines().map(str::to_string).collect(), out.status.code().unwrap_or(-1))
+    }
+
+    fn run(&self, cubes: usize) -> (String, i32) {
+        let db = self.dir.path().join("station.sqlite");
+        let out = cubeqc()
+            .args(["run", "--sim", "--cubes", &cubes.to_string(), "--speed", "4", "--config"])
+            .arg(self.write())
+            .arg("--db")
+            .arg(&db)
+            .arg("--images")
+            .arg(self.dir.path().join("images"))
+            .output()
+            .unwrap();
+        let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+        (text, out.status.code().unwrap_or(-1))
+    }
+}
+
+fn line(lines: &[String], camera: usize) -> &str {
+    let prefix = format!("camera {camera}: ");
+    lines.iter().find(|l| l.starts_with(&prefix)).unwrap_or_else(|| panic!("no line for camera {camera}: {lines:#?}"))
+}
+
+fn assert_fails(lines: &[String], camera: usize, cause: &str) {
+    let l = line(lines, camera);
+    assert!(
+        l.starts_with(&format!("camera {camera}: FAIL ")) && l.contains(cause),
+        "camera {camera}: expected `{cause}` in `{l}`"
+    );
+}
+
+fn assert_ready(lines: &[String], camera: usize) {
+    let l = line(lines, camera);
+    assert!(l.starts_with(&format!("camera {camera}: ready ")), "{l}");
+}
+
+#[test]
+fn six_good_cameras_are_ready_and_three_bad_ones_are_named_with_their_causes() {
+    let rig = Rig::new(|_| String::new());
+    let (lines, code) = rig.check();
+    for c in 1..=6 {
+        assert_ready(&lines, c);
+        assert!(
+            line(&lines, c).contains(&port(c)) && line(&lines, c).contains("MJPG 3264×2448 at 15 fps"),
+            "{lines:#?}"
+        );
+    }
+    assert_eq!(lines.last().map(String::as_str), Some("cameras: 6 of 6 ready"));
+    assert_eq!(code, 0);
+
+    // Camera 2 drops its exposure write, camera 3 falls back to 1600 × 1200, camera 5's port
+    // holds camera 6 (its scenario says so).
+    let rig = Rig::new(|i| match i {
+        2 => "ignores = [\"exposure_time_absolute\"]".into(),
+        3 => "delivers = \"MJPG 1600x1200 30\"".into(),
+        _ => String::new(),
+    });
+    let text = std::fs::read_to_string(rig.scenario(5)).unwrap().replace(&port(5), &port(6));
+    std::fs::write(rig.scenario(5), text).unwrap();
+    let (lines, code) = rig.check();
+    // The fake's exposure stays at its power-up value, 156 (100 µs units).
+    assert_fails(&lines, 2, "control exposure_time_absolute: asked 150, got 156");
+    assert_fails(&lines, 3, "mode: asked MJPG 3264×2448 at 15 fps, the camera delivers MJPG 1600×1200 at 30 fps");
+    assert_fails(&lines, 5, &format!("identity: expected path {}, this device is at {}", port(5), port(6)));
+    for c in [1, 4, 6] {
+        assert_ready(&lines, c);
+    }
+    assert_eq!(lines.last().map(String::as_str), Some("cameras: 3 of 6 ready"));
+    assert_eq!(code, 1);
+}
+
+#[test]
+fn each_misbehaviour_alone_gives_its_named_refusal() {
+    let rig = Rig::new(|i| match i {
+        1 => "capture = false".into(),
+        2 => "clamps = { exposure_time_absolute = [1, 100] }".into(),
+        3 => "auto_exposure_after_streamon = true".into(),
+        4 => "frozen_timestamps = true".into(),
+        5 => "formats = [\"MJPG 1600x1200 30\", \"YUYV 640x480 30\"]".into(),
+        _ => String::new(),
+    });
+    let mut rig = rig;
+    rig.cfg.cameras.sources[5].controls.insert("focus_absolute".into(), 3);
+    let (lines, code) = rig.check();
+    assert_fails(&lines, 1, "is not a video-capture node");
+    assert_fails(&lines, 2, "control exposure_time_absolute: asked 150, got 100");
+    assert_fails(&lines, 3, "control auto_exposure: asked 1, got 3 after streaming started");
+    assert_fails(&lines, 4, "frame timestamps do not advance");
+    assert_fails(&lines, 5, "the camera delivers MJPG 1600×1200");
+    // The list the device offers, in its own names.
+    assert_fails(&lines, 6, "no control `focus_absolute`; this camera offers: auto_exposure, backlight_compensation");
+    assert_eq!(lines.last().map(String::as_str), Some("cameras: 0 of 6 ready"));
+    assert_eq!(code, 1);
+
+    // A serial other than the one expected, a scenario key the format does not have.
+    let mut rig = Rig::new(|i| if i == 2 { "queued_frame = 3".into() } else { String::new() });
+    rig.cfg.cameras.sources[0].expect_serial = Some("ELP0009".into());
+    let (lines, _) = rig.check();
+    assert_fails(&lines, 1, "identity: expected serial ELP0009, this device has ELP0001");
+    assert_fails(&lines, 2, "unknown field `queued_frame`");
+    assert_eq!(lines.last().map(String::as_str), Some("cameras: 4 of 6 ready"));
+}
+
+#[test]
+fn misbehaviours_in_pairs_give_the_first_cause_the_station_meets() {
+    let rig = Rig::new(|i| match i {
+        // Mode before controls.
+        1 => "ignores = [\"exposure_time_absolute\"]\ndelivers = \"MJPG 1600x1200 30\"".into(),
+        // Controls read back before streaming starts.
+        2 => "clamps = { exposure_time_absolute = [1, 100] }\nauto_exposure_after_streamon = true".into(),
+        // Queued frames do not hide timestamps that never advance.
+        3 => "queued_frames = 3\nfrozen_timestamps = true".into(),
+        // A metadata node is refused before its path is compared.
+        4 => "capture = false\nby_id = \"usb-ELP_HD_USB_Camera-video-index1\"".into(),
+        _ => String::new(),
+    });
+    let (lines, code) = rig.check();
+    assert_fails(&lines, 1, "the camera delivers MJPG 1600×1200");
+    assert_fails(&lines, 2, "control exposure_time_absolute: asked 150, got 100");
+    assert_fails(&lines, 3, "frame timestamps do not advance");
+    assert_fails(&lines, 4, "is not a video-capture node");
+    assert_ready(&lines, 5);
+    assert_ready(&lines, 6);
+    assert_eq!(code, 1);
+}
+
+#[test]
+fn a_swapped_replug_and_two_sources_on_one_device_are_caught() {
+    let rig = Rig::new(|_| String::new());
+    // Cameras 1 and 2 were plugged into each other's ports.
+    let (one, two) =
+        (std::fs::read_to_string(rig.scenario(1)).unwrap(), std::fs::read_to_string(rig.scenario(2)).unwrap());
+    std::fs::write(rig.scenario(1), one.replace(&port(1), &port(2))).unwrap();
+    std::fs::write(rig.scenario(2), two.replace(&port(2), &port(1))).unwrap();
+    let (lines, code) = rig.check();
+    assert_fails(&lines, 1, &format!("expected path {}, this device is at {}", port(1), port(2)));
+    assert_fails(&lines, 2, &format!("expected path {}, this device is at {}", port(2), port(1)));
+    assert_eq!(code, 1);
+
+    // Camera 4's source names camera 3's device, with no expected path to catch it.
+    let mut rig = Rig::new(|_| String::new());
+    rig.cfg.cameras.sources[3].source = rig.cfg.cameras.sources[2].source.clone();
+    rig.cfg.cameras.sources[3].expect_path = None;
+    let (lines, code) = rig.check();
+    assert_ready(&lines, 3);
+    assert_fails(&lines, 4, &format!("resolves to the same device as camera 3 ({})", port(3)));
+    assert_eq!(code, 1);
+}
+
+#[test]
+fn a_bus_beyond_its_streams_is_named_and_per_capture_streaming_shares_it() {
+    // Six cameras on one hub that carries two 8 MP streams.
+    let mut rig = Rig::new(|_| "bus_streams_max = 2".into());
+    for i in 1..=6 {
+        let text = std::fs::read_to_string(rig.scenario(i)).unwrap().replace("bus = \"3-2\"", "bus = \"3-1\"");
+        std::fs::write(rig.scenario(i), text).unwrap();
+    }
+    let (lines, code) = rig.check();
+    assert_ready(&lines, 1);
+    assert_ready(&lines, 2);
+    for c in 3..=6 {
+        assert_fails(&lines, c, "USB bandwidth exhausted (stream refused), shares bus 3-1 with cameras 1, 2");
+    }
+    assert_eq!(code, 1);
+
+    rig.cfg.cameras.streaming = cubeqc::hardware::camera::streamed::Streaming::PerCapture;
+    rig.cfg.cameras.streams_per_bus = 2;
+    let (lines, code) = rig.check();
+    assert_eq!(lines.last().map(String::as_str), Some("cameras: 6 of 6 ready"), "{lines:#?}");
+    assert_eq!(code, 0);
+    let (text, code) = rig.run(3);
+    assert!(text.contains(", 0 exposed before the stop"), "{text}");
+    assert!(text.contains("run 1: 3 cubes") && text.contains(" 0 unaccounted"), "{text}");
+    assert_eq!(code, 0, "{text}");
+}
+
+/// `cameras: F frames measured, S stale frames discarded, E exposed before the stop`.
+fn cameras_line(text: &str) -> [u64; 3] {
+    let l = text.lines().find(|l| l.starts_with("cameras: ")).unwrap_or_else(|| panic!("no cameras line: {text}"));
+    let n: Vec<u64> = l.split([' ', ',']).filter_map(|w| w.parse().ok()).collect();
+    [n[0], n[1], n[2]]
+}
+
+#[test]
+fn frames_queued_before_the_stop_are_discarded_never_measured() {
+    let rig = Rig::new(|_| "queued_frames = 3".into());
+    let (text, code) = rig.run(4);
+    let [measured, discarded, before] = cameras_line(&text);
+    // 4 cubes, 6 faces each.
+    assert_eq!(measured, 24, "{text}");
+    // Each capture finds at least the three buffers the driver filled while the stage turned.
+    assert!(discarded >= 3 * measured, "{text}");
+    assert_eq!(before, 0, "{text}");
+    assert!(text.contains("run 1: 4 cubes") && text.contains(" 0 unaccounted"), "{text}");
+    assert_eq!(code, 0, "{text}");
+}
+
+#[test]
+fn a_camera_that_turns_automatic_exposure_back_on_stops_the_run_before_a_face_is_measured_with_it() {
+    let mut rig = Rig::new(|i| if i == 4 { "auto_exposure_after_streamon = true".into() } else { String::new() });
+    rig.cfg.cameras.streaming = cubeqc::hardware::camera::streamed::Streaming::PerCapture;
+    let (text, code) = rig.run(2);
+    assert!(
+        text.contains("camera settings: camera 4 (fake:")
+            && text.contains("control auto_exposure: asked 1, got 3 after streaming started"),
+        "{text}"
+    );
+    assert_ne!(code, 0, "{text}");
+    let db = cubeqc::station::db::Database::open_read_only(&rig.dir.path().join("station.sqlite")).unwrap();
+    for c in db.cubes(None).unwrap() {
+        assert!(c.verdict.is_none(), "a cube was classified with camera 4's faces: {c:?}");
+    }
+}
+
+#[test]
+fn a_clipped_face_sends_its_cube_to_reinspection_with_the_reason() {
+    // Camera 1's light rises 5 % per frame: its frames clip within a few cubes.
+    let rig = Rig::new(|i| if i == 1 { "exposure_drift_per_frame = 0.05".into() } else { String::new() });
+    let (text, _) = rig.run(5);
+    assert!(text.contains("clipped: ") && text.contains("% of the frame at full scale"), "{text}");
+    let db = cubeqc::station::db::Database::open_read_only(&rig.dir.path().join("station.sqlite")).unwrap();
+    let cubes = db.cubes(None).unwrap();
+    let clipped: Vec<_> =
+        cubes.iter().filter(|c| c.reasons.as_deref().is_some_and(|n| n.contains("clipped"))).collect();
+    assert!(!clipped.is_empty(), "{cubes:#?}");
+    for c in clipped {
+        assert_ne!(c.verdict, Some(cubeqc::classify::Verdict::Acceptable), "{c:?}");
+    }
+}
+
+#[test]
+fn a_node_that_is_no_camera_is_refused_by_name() {
+    let mut rig = Rig::new(|_| String::new());
+    rig.cfg.cameras.sources[0].source = "/dev/null".into();
+    let (lines, code) = rig.check();
+    assert_fails(&lines, 1, "/dev/null is not a video-capture node (it does not answer VIDIOC_QUERYCAP");
+    assert_eq!(code, 1);
+}
+
+#[test]
+fn the_settings_travel_with_the_run_and_a_calibration_taken_with_other_settings_is_refused() {
+    let mut rig = Rig::new(|_| String::new());
+    let calibration = rig.dir.path().join("calibration.toml");
+    std::fs::copy("calibration/sim-station-1.toml", &calibration).unwrap();
+    rig.cfg.analysis.calibration = calibration.clone();
+    let out = cubeqc()
+        .args(["cameras", "check", "--config"])
+        .arg(rig.write())
+        .arg("--stamp")
+        .arg(&calibration)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    let printed: Vec<String> = stdout
+        .lines()
+        .filter(|l| l.contains(": ready "))
+        .map(|l| l.rsplit("settings ").next().unwrap().to_string())
+        .collect();
+    assert_eq!(printed.len(), 6);
+    assert!(printed.iter().all(|h| h.len() == 12 && h.chars().all(|c| c.is_ascii_hexdigit())), "{printed:?}");
+    let stamped = std::fs::read_to_string(&calibration).unwrap();
+    assert!(stamped.contains("[camera_settings]") && stamped.contains(&format!("1 = \"{}\"", printed[0])), "{stamped}");
+
+    rig.cfg.cameras.require_calibrated_settings = true;
+    let (text, code) = rig.run(1);
+    assert_eq!(code, 0, "{text}");
+    let db = cubeqc::station::db::Database::open_read_only(&rig.dir.path().join("station.sqlite")).unwrap();
+    let recorded: Vec<String> = db.run_camera_hashes(1).unwrap().into_iter().map(|(_, h)| h).collect();
+    assert_eq!(recorded, printed, "the run records the settings check proved");
+    drop(db);
+
+    // Camera 2's exposure changed since the calibration: refused with both hashes.
+    rig.cfg.cameras.sources[1].controls.insert("exposure_time_absolute".into(), 140);
+    let (text, code) = rig.run(1);
+    assert!(
+        text.contains("camera 2: settings ")
+            && text.contains(&format!("differ from those its calibration was taken with ({}", printed[1])),
+        "{text}"
+    );
+    assert!(text.contains("(cameras.require_calibrated_settings)"), "{text}");
+    assert_eq!(code, 2, "{text}");
+}
