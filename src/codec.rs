@@ -496,11 +496,7 @@ pub fn encode_jpeg_gray(pixels: &[u8], width: usize, height: usize, quality: u8)
             return Err("the JPEG encoder could not be initialised".into());
         }
         turbojpeg_sys::tj3Set(h, turbojpeg_sys::TJPARAM_TJPARAM_QUALITY as i32, quality.clamp(1, 100) as i32);
-        turbojpeg_sys::tj3Set(
-            h,
-            turbojpeg_sys::TJPARAM_TJPARAM_SUBSAMP as i32,
-            turbojpeg_sys::TJSAMP_TJSAMP_GRAY as i32,
-        );
+        turbojpeg_sys::tj3Set(h, turbojpeg_sys::TJPARAM_TJPARAM_SUBSAMP as i32, turbojpeg_sys::TJSAMP_TJSAMP_GRAY);
         let mut out: *mut u8 = std::ptr::null_mut();
         let mut size: turbojpeg_sys::size_t = 0;
         let rc = turbojpeg_sys::tj3Compress8(
@@ -509,7 +505,7 @@ pub fn encode_jpeg_gray(pixels: &[u8], width: usize, height: usize, quality: u8)
             width as i32,
             width as i32,
             height as i32,
-            turbojpeg_sys::TJPF_TJPF_GRAY as i32,
+            turbojpeg_sys::TJPF_TJPF_GRAY,
             &mut out,
             &mut size,
         );

@@ -271,10 +271,13 @@ fn mean_of(cam: &mut Box<dyn Camera>, clock: &Arc<dyn Clock>) -> Result<f64, Cam
     }
 }
 
+/// A camera watched by `identify`: its number, identity, the camera and its mean grey uncovered.
+type Watched = (usize, Option<Identity>, Box<dyn Camera>, f64);
+
 fn identify(config: &Path, timeout_s: f64) -> anyhow::Result<ExitCode> {
     let cfg = load_config(config)?;
     let clock: Arc<dyn Clock> = Arc::new(SystemClock::new());
-    let mut cams: Vec<(usize, Option<Identity>, Box<dyn Camera>, f64)> = Vec::new();
+    let mut cams: Vec<Watched> = Vec::new();
     for o in open_all(&cfg, clock.clone())? {
         match o.result {
             Ok(mut c) => {

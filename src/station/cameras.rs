@@ -70,12 +70,15 @@ fn same_device(a: &Identity, b: &Identity) -> bool {
     a.node == b.node || (a.by_path.is_some() && a.by_path == b.by_path)
 }
 
+/// A configured camera's device as opened, before it is set up.
+type OpenedDevice<'a> = (usize, &'a CameraSource, Result<Box<dyn CameraDevice>, CameraError>);
+
 /// Opens every camera whose source is not `sim` (those the simulated station renders itself):
 /// devices, fakes and files. Each camera's result is returned, in camera order, so that a check
 /// reports all of them; the station stops at the first refusal.
 pub fn open_cameras(cfg: &CamerasConfig, clock: Arc<dyn Clock>, extra: Option<&dyn ExtraDevices>) -> Vec<Opened> {
     let timeout = Duration::from_millis(cfg.timeout_ms);
-    let mut devices: Vec<(usize, &CameraSource, Result<Box<dyn CameraDevice>, CameraError>)> = Vec::new();
+    let mut devices: Vec<OpenedDevice> = Vec::new();
     let mut out = Vec::new();
     for (i, src) in cfg.sources.iter().enumerate() {
         let camera = i + 1;
