@@ -14,6 +14,7 @@ SYSTEM_PACKAGES=(
   libopencv-dev   # the opencv crate links OpenCV 4.6
   clang           # the opencv crate generates its bindings with libclang
   libclang-dev
+  linux-libc-dev  # linux/videodev2.h: the v4l crate generates its V4L2 bindings from it
   pkg-config
   xvfb            # headless window for screenshots
   xauth

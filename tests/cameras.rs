@@ -354,3 +354,73 @@ fn the_settings_travel_with_the_run_and_a_calibration_taken_with_other_settings_
     assert!(text.contains("(cameras.require_calibrated_settings)"), "{text}");
     assert_eq!(code, 2, "{text}");
 }
+
+#[test]
+fn list_groups_the_nodes_by_bus_identify_names_the_covered_camera_and_focus_holds_the_best_width() {
+    let rig = Rig::new(|i| if i == 5 { "covered_after_frames = 12".into() } else { String::new() });
+    let out = cubeqc().args(["cameras", "list", "--config"]).arg(rig.write()).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(text.contains("bus 3-1: 3 nodes") && text.contains("bus 3-2: 3 nodes"), "{text}");
+    assert!(
+        text.contains("captures; MJPG 3264×2448 at 15 fps") && text.contains(&format!("by-path {}", port(4))),
+        "{text}"
+    );
+
+    let out =
+        cubeqc().args(["cameras", "identify", "--timeout-s", "20", "--config"]).arg(rig.write()).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(text.contains("camera 5 went dark") && text.contains(&port(5)), "{text}");
+    assert_eq!(out.status.code(), Some(0));
+    // Nobody covers a lens: nothing goes dark, exit 1.
+    let rig = Rig::new(|_| String::new());
+    let out = cubeqc().args(["cameras", "identify", "--timeout-s", "1", "--config"]).arg(rig.write()).output().unwrap();
+    assert!(String::from_utf8_lossy(&out.stdout).contains("no camera went dark within 1 s"));
+    assert_eq!(out.status.code(), Some(1));
+
+    let out = cubeqc().args(["cameras", "focus", "2", "--frames", "3", "--config"]).arg(rig.write()).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout).to_string();
+    let widths: Vec<(f64, f64)> = text
+        .lines()
+        .map(|l| {
+            let n: Vec<f64> = l.split([' ', '(']).filter_map(|w| w.parse().ok()).collect();
+            (n[0], n[1])
+        })
+        .collect();
+    assert_eq!(widths.len(), 3, "{text}");
+    let mut best = f64::INFINITY;
+    for (w, b) in widths {
+        best = best.min(w);
+        // The simulated lens blurs its edges by about 1–3 px (sigma); the best is held.
+        assert!((0.5..4.0).contains(&w) && (b - best).abs() < 0.006, "{text}");
+    }
+}
+
+#[test]
+fn a_face_whose_light_left_the_band_around_the_calibration_levels_is_not_measured() {
+    let mut rig = Rig::new(|_| String::new());
+    let calibration = rig.dir.path().join("calibration.toml");
+    std::fs::copy("calibration/sim-station-1.toml", &calibration).unwrap();
+    rig.cfg.analysis.calibration = calibration.clone();
+    let out = cubeqc()
+        .args(["cameras", "check", "--config"])
+        .arg(rig.write())
+        .arg("--stamp")
+        .arg(&calibration)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(0));
+    assert!(std::fs::read_to_string(&calibration).unwrap().contains("[camera_levels]"));
+    // Camera 2's exposure is shortened by 30 % after the calibration: its faces are darker.
+    rig.cfg.cameras.sources[1].controls.insert("exposure_time_absolute".into(), 110);
+    let (text, _) = rig.run(3);
+    assert!(text.contains("camera 2: settings "), "the changed settings are warned of: {text}");
+    let db = cubeqc::station::db::Database::open_read_only(&rig.dir.path().join("station.sqlite")).unwrap();
+    let cubes = db.cubes(None).unwrap();
+    let dark: Vec<_> =
+        cubes.iter().filter(|c| c.reasons.as_deref().is_some_and(|r| r.contains("light: platform grey"))).collect();
+    assert!(!dark.is_empty(), "{cubes:#?}");
+    for c in &dark {
+        assert!(c.reasons.as_deref().unwrap().contains("(band ±25)"), "{c:?}");
+        assert_ne!(c.verdict, Some(cubeqc::classify::Verdict::Acceptable), "{c:?}");
+    }
+}

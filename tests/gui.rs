@@ -116,6 +116,18 @@ fn trigger_shows_the_new_cube_and_space_triggers_too() {
     // The control chart reads camera 1's measurements off the UI thread: three cycles are too few.
     wait(&mut h, "the control chart's data", |a| !a.cal_view.spc_values.is_empty());
     h.get_by_label_contains("measurements; the chart needs at least 5 (1 subgroup of 5)");
+    // The focus readout: each camera's last edge width (the simulated lens: about 1–3 px) and
+    // the best held.
+    h.get_by_label("Focus");
+    let widths: Vec<f64> = h
+        .get_all_by_label_contains(" px")
+        .filter_map(|n| {
+            use egui_kittest::kittest::NodeT as _;
+            let text = n.accesskit_node().label().or_else(|| n.value()).unwrap_or_default();
+            text.strip_suffix(" px").and_then(|v| v.parse().ok())
+        })
+        .collect();
+    assert!(!widths.is_empty() && widths.iter().all(|w| (0.5..4.0).contains(w)), "edge widths shown: {widths:?}");
     // The audit trail is for leads and admins.
     h.get_by_label("Audit trail").click();
     h.step();

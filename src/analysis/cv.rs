@@ -160,14 +160,25 @@ impl VideoSource {
     pub fn open(source: &str, width: u32, height: u32, fourcc: &str) -> Result<Self> {
         let live_index = source.parse::<i32>().ok();
         let live = live_index.is_some() || source.starts_with("/dev/");
+        // The backend is pinned, never CAP_ANY (which on some builds picks GStreamer, where most
+        // settings are ignored): V4L2 for a device, the image-sequence reader for a `%` pattern,
+        // FFmpeg for a video file.
+        let backend = if live {
+            videoio::CAP_V4L2
+        } else if source.contains('%') {
+            videoio::CAP_IMAGES
+        } else {
+            videoio::CAP_FFMPEG
+        };
         let cap = match live_index {
-            Some(i) => videoio::VideoCapture::new(i, videoio::CAP_ANY)?,
-            None => videoio::VideoCapture::from_file(source, videoio::CAP_ANY)?,
+            Some(i) => videoio::VideoCapture::new(i, backend)?,
+            None => videoio::VideoCapture::from_file(source, backend)?,
         };
         let mut v = Self { cap, live, buffered: 4, name: source.to_string() };
         if !v.cap.is_opened()? {
             return Err(CvError::Unreadable { path: format!("{source} (no such camera, video or image sequence)") });
         }
+        tracing::info!("{source}: OpenCV backend {}", v.cap.get_backend_name().unwrap_or_default());
         if live {
             let code: Vec<char> = fourcc.chars().chain("    ".chars()).take(4).collect();
             let f = videoio::VideoWriter::fourcc(code[0], code[1], code[2], code[3])?;

@@ -206,6 +206,10 @@ pub struct Calibration {
     /// `cameras.require_calibrated_settings`.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub camera_settings: BTreeMap<String, String>,
+    /// Per camera ("1"‥"6"), the platform and face grey levels at calibration (`cameras check
+    /// --stamp`): a face whose levels leave `cameras.level_band` around them is not measured.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub camera_levels: BTreeMap<String, [f64; 2]>,
 }
 
 /// What one camera measured on the calibration campaign after correction (image frame, as the
@@ -304,6 +308,7 @@ impl Calibration {
             spread_per_face_um: Vec::new(),
             baseline: Vec::new(),
             camera_settings: BTreeMap::new(),
+            camera_levels: BTreeMap::new(),
         }
     }
 
@@ -615,6 +620,7 @@ pub fn fit(rows: &[CampaignRow], opts: &FitOptions) -> Result<Calibration, Calib
         spread_per_face_um: Vec::new(),
         baseline: Vec::new(),
         camera_settings: BTreeMap::new(),
+        camera_levels: BTreeMap::new(),
     };
     cal.baseline = camera_baselines(rows, &cal);
     let spread = reproducibility(rows, &cal);

@@ -64,7 +64,7 @@ fn load_config(config: &Path) -> anyhow::Result<StationConfig> {
 
 /// Opens the configured cameras as the station does, with fakes rendering a still scene.
 fn open_all(cfg: &StationConfig, clock: Arc<dyn Clock>) -> anyhow::Result<Vec<Opened>> {
-    let scene = crate::sim::station::still_scene(cfg)?;
+    let scene = crate::sim::fake_camera::still_scene(cfg)?;
     let fakes = crate::sim::fake_camera::FakeOpener::new(Arc::new(scene), clock.clone());
     Ok(open_cameras(&cfg.cameras, clock, Some(&fakes)))
 }
@@ -121,7 +121,7 @@ fn list(config: &Path, json: bool) -> anyhow::Result<ExitCode> {
     }
     let cfg = load_config(config)?;
     let clock: Arc<dyn Clock> = Arc::new(SystemClock::new());
-    let scene = crate::sim::station::still_scene(&cfg)?;
+    let scene = crate::sim::fake_camera::still_scene(&cfg)?;
     let fakes = crate::sim::fake_camera::FakeOpener::new(Arc::new(scene), clock);
     for (i, s) in cfg.cameras.sources.iter().enumerate() {
         if let SourceKind::Fake(p) = s.kind() {
@@ -174,12 +174,19 @@ struct CheckLine {
     settings: Option<CameraSettings>,
     /// The frame decoded: sequence, exposure after the check began (ms).
     frame: Option<crate::hardware::FrameInfo>,
+    /// Platform and face grey of that frame (None: no face found in it).
+    levels: Option<[f64; 2]>,
+}
+
+fn failed_line(camera: usize, e: CameraError) -> CheckLine {
+    CheckLine { camera, ready: false, cause: Some(e.cause()), settings: None, frame: None, levels: None }
 }
 
 fn check(config: &Path, json: bool, stamp: Option<&Path>) -> anyhow::Result<ExitCode> {
     let cfg = load_config(config)?;
     let clock: Arc<dyn Clock> = Arc::new(SystemClock::new());
     let opened = open_all(&cfg, clock.clone())?;
+    let analysis = crate::station::controller::camera_analyses(&cfg.analysis)?;
     let mut lines: Vec<CheckLine> = Vec::new();
     for (i, src) in cfg.cameras.sources.iter().enumerate() {
         if src.is_sim() {
@@ -189,23 +196,28 @@ fn check(config: &Path, json: bool, stamp: Option<&Path>) -> anyhow::Result<Exit
                 cause: Some("source `sim`: rendered by the simulated station, no device to check".into()),
                 settings: None,
                 frame: None,
+                levels: None,
             });
         }
     }
     for o in opened {
         let line = match o.result {
-            Err(e) => CheckLine { camera: o.camera, ready: false, cause: Some(e.cause()), settings: None, frame: None },
+            Err(e) => failed_line(o.camera, e),
             Ok(mut cam) => match cam.capture(clock.elapsed()) {
-                Err(e) => {
-                    CheckLine { camera: o.camera, ready: false, cause: Some(e.cause()), settings: None, frame: None }
+                Err(e) => failed_line(o.camera, e),
+                Ok(shot) => {
+                    let levels = crate::analysis::analyze_face(&shot.frame, &analysis[o.camera.min(6)])
+                        .ok()
+                        .map(|m| [m.quality.levels[0], m.quality.levels[1]]);
+                    CheckLine {
+                        camera: o.camera,
+                        ready: true,
+                        cause: None,
+                        settings: cam.settings(),
+                        frame: Some(shot.info),
+                        levels,
+                    }
                 }
-                Ok(shot) => CheckLine {
-                    camera: o.camera,
-                    ready: true,
-                    cause: None,
-                    settings: cam.settings(),
-                    frame: Some(shot.info),
-                },
             },
         };
         lines.push(line);
@@ -219,12 +231,13 @@ fn check(config: &Path, json: bool, stamp: Option<&Path>) -> anyhow::Result<Exit
             match (&l.cause, &l.settings) {
                 (Some(why), _) => println!("camera {}: FAIL {why}", l.camera),
                 (None, Some(s)) => println!(
-                    "camera {}: ready {}, {}, {}, {} controls proven, settings {}",
+                    "camera {}: ready {}, {}, {}, {} controls proven,{} settings {}",
                     l.camera,
                     identity_text(&s.identity),
                     s.backend,
                     s.mode,
                     cfg.cameras.sources.get(l.camera - 1).map_or(0, |src| src.controls.len()),
+                    l.levels.map_or(String::new(), |[p, f]| format!(" grey platform {p:.0} face {f:.0},")),
                     s.hash
                 ),
                 (None, None) => println!("camera {}: ready (a file source)", l.camera),
@@ -240,14 +253,15 @@ fn check(config: &Path, json: bool, stamp: Option<&Path>) -> anyhow::Result<Exit
         }
         let hashes: Vec<(usize, String)> =
             lines.iter().filter_map(|l| l.settings.as_ref().map(|s| (l.camera, s.hash.clone()))).collect();
-        stamp_calibration(path, &hashes)?;
+        let levels: Vec<(usize, [f64; 2])> = lines.iter().filter_map(|l| l.levels.map(|v| (l.camera, v))).collect();
+        stamp_calibration(path, &hashes, &levels)?;
         eprintln!("stamped the settings of {} cameras into {}", hashes.len(), path.display());
     }
     Ok(ExitCode::from(if all { 0 } else { 1 }))
 }
 
 /// Writes `[camera_settings]` into a calibration file, keeping the rest of it as it is.
-fn stamp_calibration(path: &Path, hashes: &[(usize, String)]) -> anyhow::Result<()> {
+fn stamp_calibration(path: &Path, hashes: &[(usize, String)], levels: &[(usize, [f64; 2])]) -> anyhow::Result<()> {
     let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
     let mut doc: toml_edit::DocumentMut =
         text.parse().with_context(|| format!("{} is not a calibration file (TOML)", path.display()))?;
@@ -256,6 +270,13 @@ fn stamp_calibration(path: &Path, hashes: &[(usize, String)]) -> anyhow::Result<
         table.insert(&camera.to_string(), toml_edit::value(hash.as_str()));
     }
     doc.insert("camera_settings", toml_edit::Item::Table(table));
+    let mut table = toml_edit::Table::new();
+    for (camera, [platform, face]) in levels {
+        let round = |v: f64| (v * 10.0).round() / 10.0;
+        let arr: toml_edit::Array = [round(*platform), round(*face)].into_iter().collect();
+        table.insert(&camera.to_string(), toml_edit::value(arr));
+    }
+    doc.insert("camera_levels", toml_edit::Item::Table(table));
     crate::config::write_atomic(path, doc.to_string().as_bytes())
         .with_context(|| format!("cannot write {}", path.display()))?;
     // The stamped file must still load as a calibration.

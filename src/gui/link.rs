@@ -72,6 +72,9 @@ pub struct StationLink {
     pub frame_cycle: [u64; 6],
     /// Latest analysis per camera: cube label, result and the cycle of the frame it measured.
     pub faces: [Option<(String, FaceResult, u64)>; 6],
+    /// Per camera, the last face's edge width and the best since the window opened (px): the
+    /// focus readout of the Calibration screen.
+    pub focus_px: [Option<(f64, f64)>; 6],
     pub last_cube: Option<CubeView>,
     /// The run's counts as the controller read them from the database after the last cycle.
     pub counts: RunCounts,
@@ -121,6 +124,7 @@ impl Default for StationLink {
             previews: Default::default(),
             frame_cycle: [0; 6],
             faces: Default::default(),
+            focus_px: Default::default(),
             last_cube: None,
             counts: RunCounts::default(),
             categories: Vec::new(),
@@ -200,6 +204,11 @@ impl StationLink {
                 let c = face.camera;
                 self.pending.entry(label.clone()).or_default().push((*face).clone());
                 if (1..=6).contains(&c) {
+                    if let Ok(m) = &face.result {
+                        let w = m.quality.blur_sigma_px;
+                        let best = self.focus_px[c - 1].map_or(w, |(_, b)| b.min(w));
+                        self.focus_px[c - 1] = Some((w, best));
+                    }
                     self.faces[c - 1] = Some((label, *face, cycle));
                 }
             }

@@ -20,7 +20,7 @@
 //! | `frozen_timestamps` | every buffer carries the stream's start time |
 //! | `bus_streams_max` | streams its bus carries at once (one more: ENOSPC at stream start) |
 //! | `exposure_drift_per_frame` | relative change of the light level per frame |
-//! | `covered_after_frames` | from this frame on the lens is covered (`cameras identify`) |
+//! | `covered_after_frames` | the lens is covered once this many frames were delivered (`cameras identify`) |
 //!
 //! Time is the station clock: a frame `k` is exposed from `t_on + k / fps` for one frame period,
 //! and its timestamp is that start (as uvcvideo stamps the start of exposure). Frames exposed before
@@ -273,7 +273,7 @@ impl FakeDevice {
         let exposure = self.controls.get("exposure_time_absolute").map_or(NOMINAL_EXPOSURE, |c| c.value);
         let mut gain = exposure as f64 / NOMINAL_EXPOSURE as f64;
         gain *= 1.0 + self.scenario.exposure_drift_per_frame * self.delivered as f64;
-        if self.scenario.covered_after_frames.is_some_and(|c| k >= c) {
+        if self.scenario.covered_after_frames.is_some_and(|c| self.delivered >= c) {
             gain = 0.02;
         }
         if (gain - 1.0).abs() > 1e-9 {
@@ -446,6 +446,31 @@ impl CameraDevice for FakeDevice {
     fn backend(&self) -> String {
         "fake device".into()
     }
+}
+
+/// The world as the fake cameras see it.
+pub struct WorldScene(pub crate::sim::station::SharedWorld);
+
+impl FakeScene for WorldScene {
+    fn render(&self, camera: usize) -> Result<Frame, String> {
+        crate::sim::station::World::render(&self.0, camera)
+    }
+    fn stopped_at(&self) -> Duration {
+        self.0.lock().map(|w| w.stopped_at).unwrap_or_default()
+    }
+}
+
+/// The world of the station's configuration with a cube at each imaging point and the stage at
+/// rest: what fake cameras show to `cubeqc cameras` outside a running station.
+pub fn still_scene(cfg: &crate::station::StationConfig) -> Result<WorldScene, crate::station::devices::DeviceError> {
+    let world_cfg = crate::config::load_or_default(&cfg.sim.world, crate::sim::SimConfig::load)?;
+    let mut world =
+        crate::sim::station::World::new(world_cfg, cfg.sim.seed, cfg.sim.station_seed, cfg.valve_geometry());
+    for position in [crate::station::carousel::POINT1_POSITION, crate::station::carousel::POINT2_POSITION] {
+        let platform = world.platform_at(position);
+        world.load(platform);
+    }
+    Ok(WorldScene(Arc::new(Mutex::new(world))))
 }
 
 impl crate::station::cameras::ExtraDevices for FakeOpener {

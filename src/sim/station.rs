@@ -31,7 +31,7 @@ use crate::config::load_or_default;
 use crate::frame::Frame;
 use crate::hardware::serial::SerialBoard;
 use crate::hardware::{Board, BoardError, Camera, CameraError, Inputs, LoadAttempt, Loader};
-use crate::sim::fake_camera::{FakeOpener, FakeScene};
+use crate::sim::fake_camera::{FakeOpener, WorldScene};
 use crate::station::devices::{DeviceError, Devices};
 pub use crate::station::geometry::{
     station_face, ValveGeometry, DROP_POSITION, LOAD_POSITION, POINT1_POSITION, POINT2_POSITION,
@@ -503,30 +503,6 @@ impl Loader for SimLoader {
     fn clear_carousel(&mut self) {
         lock(&self.world).clear_carousel();
     }
-}
-
-/// The world as the fake cameras see it.
-pub struct WorldScene(pub SharedWorld);
-
-impl FakeScene for WorldScene {
-    fn render(&self, camera: usize) -> Result<Frame, String> {
-        World::render(&self.0, camera)
-    }
-    fn stopped_at(&self) -> Duration {
-        lock(&self.0).stopped_at
-    }
-}
-
-/// The world of the station's configuration with a cube at each imaging point and the stage at
-/// rest: what fake cameras show to `cubeqc cameras` outside a running station.
-pub fn still_scene(cfg: &StationConfig) -> Result<WorldScene, DeviceError> {
-    let world_cfg = load_or_default(&cfg.sim.world, SimConfig::load)?;
-    let mut world = World::new(world_cfg, cfg.sim.seed, cfg.sim.station_seed, cfg.valve_geometry());
-    for position in [crate::station::carousel::POINT1_POSITION, crate::station::carousel::POINT2_POSITION] {
-        let platform = world.platform_at(position);
-        world.load(platform);
-    }
-    Ok(WorldScene(Arc::new(Mutex::new(world))))
 }
 
 /// A simulated camera.

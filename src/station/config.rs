@@ -331,6 +331,9 @@ pub struct CamerasConfig {
     /// A face with more of its frame at full scale than this is not measured: the cube is sent
     /// to reinspection with the reason.
     pub max_clipped_fraction: f64,
+    /// A face whose platform or face grey level differs from the calibration's (`cameras check
+    /// --stamp`) by more than this is not measured: reinspection with the reason.
+    pub level_band: f64,
     /// Refuse to start when the cameras' settings differ from the calibration's (else a warning).
     pub require_calibrated_settings: bool,
 }
@@ -443,6 +446,7 @@ impl Default for CamerasConfig {
             streams_per_bus: 2,
             check_every_cycles: 200,
             max_clipped_fraction: 0.01,
+            level_band: 25.0,
             require_calibrated_settings: false,
         }
     }

@@ -5,7 +5,48 @@ use super::*;
 
 pub fn calibration_ui(ui: &mut egui::Ui, v: &View, s: &mut CalibrationView) {
     egui::CentralPanel::default_margins().show(ui, |ui| {
-        egui::ScrollArea::vertical().show(ui, |ui| calibration_contents_ui(ui, v, s));
+        egui::ScrollArea::vertical().show(ui, |ui| {
+            calibration_contents_ui(ui, v, s);
+            ui.separator();
+            focus_ui(ui, v);
+        });
+    });
+}
+
+/// Per camera: the edge width of its last face and the best since the window opened, for
+/// focusing the varifocal lenses with the station running (or `cubeqc cameras focus N`).
+fn focus_ui(ui: &mut egui::Ui, v: &View) {
+    ui.heading("Focus");
+    ui.label("Edge width of each camera's last face (Gaussian sigma of its edges, px: smaller is sharper) and the best since the window opened. Turn the ring to the best value, lock it, then run `cubeqc cameras check`.");
+    egui::Grid::new("focus").striped(true).show(ui, |ui| {
+        for h in ["camera", "edge width", "best", "frame"] {
+            ui.strong(h);
+        }
+        ui.end_row();
+        for c in 1..=6 {
+            ui.label(c.to_string());
+            match v.link.focus_px[c - 1] {
+                Some((w, b)) => {
+                    ui.label(format!("{w:.2} px"));
+                    ui.label(format!("{b:.2} px"));
+                }
+                None => {
+                    ui.label("–");
+                    ui.label("–");
+                }
+            }
+            let frame = v.link.faces[c - 1].as_ref().and_then(|(_, f, _)| f.frame);
+            ui.label(match frame {
+                Some(i) => match (i.sequence, i.exposed_after_ready_ms) {
+                    (Some(seq), Some(ms)) => {
+                        format!("#{seq}, exposed {ms:.0} ms after READY, {} older discarded", i.stale_discarded)
+                    }
+                    _ => "rendered".into(),
+                },
+                None => "–".into(),
+            });
+            ui.end_row();
+        }
     });
 }
 

@@ -47,18 +47,41 @@ pub fn analyse_frame(
     }
 }
 
-/// Attaches a face's frame information; a face whose frame is clipped beyond `max_clipped` is not
-/// measured (its cube goes to reinspection with the reason), never measured silently.
-pub fn flag_light(r: &mut FaceResult, info: Option<crate::hardware::FrameInfo>, max_clipped: f64) {
+/// What a face's light is judged by: the clipped-pixel limit, and per camera the platform and
+/// face grey levels stored with the calibration with the band allowed around them.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct LightLimits {
+    pub max_clipped: f64,
+    pub band: f64,
+    /// By camera (index 1‥6): `[platform, face]` grey at calibration.
+    pub reference: [Option<[f64; 2]>; 7],
+}
+
+/// Attaches a face's frame information. A face whose frame is clipped beyond the limit, or whose
+/// platform or face grey left the band around the calibration's levels, is not measured: its cube
+/// goes to reinspection with the reason, never measured silently.
+pub fn flag_light(r: &mut FaceResult, info: Option<crate::hardware::FrameInfo>, light: &LightLimits) {
     r.frame = info;
-    let Some(info) = info else { return };
-    if info.clipped_fraction > max_clipped && r.result.is_ok() {
-        r.result = Err(format!(
+    let why = match (&r.result, info) {
+        (Ok(_), Some(i)) if i.clipped_fraction > light.max_clipped => Some(format!(
             "clipped: {:.1} % of the frame at full scale (limit {:.1} %): light or exposure",
-            info.clipped_fraction * 100.0,
-            max_clipped * 100.0
-        ));
-        r.status = "clipped".into();
+            i.clipped_fraction * 100.0,
+            light.max_clipped * 100.0
+        )),
+        (Ok(m), _) => light.reference[r.camera.min(6)].and_then(|[p0, f0]| {
+            let [p, f, _] = m.quality.levels;
+            ((p - p0).abs() > light.band || (f - f0).abs() > light.band).then(|| {
+                format!(
+                    "light: platform grey {p:.0}, face grey {f:.0}; at calibration {p0:.0} and {f0:.0} (band ±{:.0})",
+                    light.band
+                )
+            })
+        }),
+        _ => None,
+    };
+    if let Some(why) = why {
+        r.status = if why.starts_with("clipped") { "clipped" } else { "light" }.into();
+        r.result = Err(why);
         r.raw_mm = None;
     }
 }
@@ -176,14 +199,14 @@ impl Controller {
             return Ok(Point2 { archive: None, pick: None });
         };
         let platform = occ.cube.platform;
-        let (infos, max_clipped) = (self.cameras.infos, self.cfg.cameras.max_clipped_fraction);
+        let (infos, light) = (self.cameras.infos, self.light_limits());
         let p2_faces: Vec<FaceResult> = frames
             .par_iter()
             .filter(|(c, _)| *c >= 4)
             .map(|(c, f)| {
                 let mut r = analyse_frame(f, *c, platform, &self.analysis[(*c).min(6)], self.calibration.as_ref());
                 r.truth_mm = truths[*c];
-                flag_light(&mut r, infos[(*c).min(6)], max_clipped);
+                flag_light(&mut r, infos[(*c).min(6)], &light);
                 r
             })
             .collect();
@@ -299,8 +322,8 @@ impl Controller {
         let timeout_ms = self.cfg.board.move_timeout_ms;
         let p1 = self.carousel.at(POINT1_POSITION).map(|o| o.cube.platform);
         let p1_platform = p1.unwrap_or(0);
+        let (infos, light) = (self.cameras.infos, self.light_limits());
         let (board, analysis, calibration) = (&mut self.dev.board, &self.analysis, self.calibration.as_ref());
-        let (infos, max_clipped) = (self.cameras.infos, self.cfg.cameras.max_clipped_fraction);
         let images_root = self.cfg.storage.images.join(format!("run-{}", self.run));
         self.events.send(Event::StageTurning { cycle: self.cycle + 1 });
         let (moved, p1_faces, saved) = std::thread::scope(|s| {
@@ -311,7 +334,7 @@ impl Controller {
                 .map(|(c, f)| {
                     let mut r = analyse_frame(f, *c, p1_platform, &analysis[(*c).min(6)], calibration);
                     r.truth_mm = truths[*c];
-                    flag_light(&mut r, infos[(*c).min(6)], max_clipped);
+                    flag_light(&mut r, infos[(*c).min(6)], &light);
                     r
                 })
                 .collect();

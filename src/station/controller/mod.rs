@@ -568,6 +568,25 @@ impl Controller {
         self.send_counts();
     }
 
+    /// The light limits of the faces from the configuration and the calibration's levels.
+    pub(super) fn light_limits(&self) -> measure::LightLimits {
+        let mut reference = [None; 7];
+        if let Some(cal) = &self.calibration {
+            for (k, v) in &cal.camera_levels {
+                if let Ok(c) = k.parse::<usize>() {
+                    if (1..=6).contains(&c) {
+                        reference[c] = Some(*v);
+                    }
+                }
+            }
+        }
+        measure::LightLimits {
+            max_clipped: self.cfg.cameras.max_clipped_fraction,
+            band: self.cfg.cameras.level_band,
+            reference,
+        }
+    }
+
     /// The cameras' controls read back at the run's first cycle and every
     /// `cameras.check_every_cycles`: a change is a `camera settings` fault before anything is
     /// measured with it.
