@@ -73,6 +73,23 @@ impl Rig {
         (stdout.lines().map(str::to_string).collect(), out.status.code().unwrap_or(-1))
     }
 
+    /// A copy of the station's calibration in use, stamped by `cameras check --stamp`; its path
+    /// and what check printed.
+    fn stamped_calibration(&mut self) -> (PathBuf, String) {
+        let calibration = self.dir.path().join("calibration.toml");
+        std::fs::copy("calibration/sim-station-1.toml", &calibration).unwrap();
+        self.cfg.analysis.calibration = calibration.clone();
+        let out = cubeqc()
+            .args(["cameras", "check", "--config"])
+            .arg(self.write())
+            .arg("--stamp")
+            .arg(&calibration)
+            .output()
+            .unwrap();
+        assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stderr));
+        (calibration, String::from_utf8_lossy(&out.stdout).to_string())
+    }
+
     fn run(&self, cubes: usize) -> (String, i32) {
         let db = self.dir.path().join("station.sqlite");
         let out = cubeqc()
@@ -313,18 +330,7 @@ fn a_node_that_is_no_camera_is_refused_by_name() {
 #[test]
 fn the_settings_travel_with_the_run_and_a_calibration_taken_with_other_settings_is_refused() {
     let mut rig = Rig::new(|_| String::new());
-    let calibration = rig.dir.path().join("calibration.toml");
-    std::fs::copy("calibration/sim-station-1.toml", &calibration).unwrap();
-    rig.cfg.analysis.calibration = calibration.clone();
-    let out = cubeqc()
-        .args(["cameras", "check", "--config"])
-        .arg(rig.write())
-        .arg("--stamp")
-        .arg(&calibration)
-        .output()
-        .unwrap();
-    assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stderr));
-    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    let (calibration, stdout) = rig.stamped_calibration();
     let printed: Vec<String> = stdout
         .lines()
         .filter(|l| l.contains(": ready "))
@@ -398,17 +404,7 @@ fn list_groups_the_nodes_by_bus_identify_names_the_covered_camera_and_focus_hold
 #[test]
 fn a_face_whose_light_left_the_band_around_the_calibration_levels_is_not_measured() {
     let mut rig = Rig::new(|_| String::new());
-    let calibration = rig.dir.path().join("calibration.toml");
-    std::fs::copy("calibration/sim-station-1.toml", &calibration).unwrap();
-    rig.cfg.analysis.calibration = calibration.clone();
-    let out = cubeqc()
-        .args(["cameras", "check", "--config"])
-        .arg(rig.write())
-        .arg("--stamp")
-        .arg(&calibration)
-        .output()
-        .unwrap();
-    assert_eq!(out.status.code(), Some(0));
+    let (calibration, _) = rig.stamped_calibration();
     assert!(std::fs::read_to_string(&calibration).unwrap().contains("[camera_levels]"));
     // Camera 2's exposure is shortened by 30 % after the calibration: its faces are darker.
     rig.cfg.cameras.sources[1].controls.insert("exposure_time_absolute".into(), 110);

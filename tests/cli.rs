@@ -142,3 +142,23 @@ fn simulate_is_deterministic() {
         assert!(a == b, "{f} differs between runs with the same seed");
     }
 }
+
+#[test]
+fn a_closed_pipe_ends_a_printing_command_quietly() {
+    use std::os::unix::process::ExitStatusExt;
+    // `cubeqc … | head -1` once head has gone: the reading end is closed before anything is printed.
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let child = Command::new(env!("CARGO_BIN_EXE_cubeqc"))
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .args(["cameras", "list"])
+        .stdout(writer)
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    // Ended by SIGPIPE, as `ls | head -1` ends ls (status 141 in a shell).
+    assert_eq!(out.status.signal(), Some(libc::SIGPIPE), "{:?} {stderr}", out.status);
+}

@@ -129,6 +129,41 @@ pub enum Command {
     Cuts(CutsArgs),
 }
 
+/// Commands that only read and print: a closed stdout (`cubeqc … | head -1`) ends them as it ends
+/// any Unix tool. Commands that run a station, a window, a server or talk over sockets are left
+/// out: a peer that closes a socket or pipe must be an error they handle, never a signal that
+/// kills a station with cubes on its carousel.
+fn prints_only(command: &Option<Command>, batch: bool) -> bool {
+    match command {
+        None => batch,
+        Some(c) => matches!(
+            c,
+            Command::Batch { .. }
+                | Command::Simulate(_)
+                | Command::Analyze(_)
+                | Command::Compare(_)
+                | Command::Calibrate(_)
+                | Command::Lens(_)
+                | Command::Cameras(_)
+                | Command::Reproducibility(_)
+                | Command::Input(_)
+                | Command::Audit(_)
+                | Command::User(_)
+                | Command::Assembly(_)
+                | Command::Cuts(_)
+        ),
+    }
+}
+
+/// The default action of SIGPIPE (Rust's runtime ignores it, so that every `println!` to a
+/// closed pipe would panic instead): the process ends with the signal, status 141 in a shell.
+fn closed_pipe_ends_quietly() {
+    // SAFETY: called before any other thread exists; SIG_DFL is a valid disposition for SIGPIPE.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 /// Runs the command line and maps errors to exit codes.
 pub fn main() -> ExitCode {
     let cli = match Cli::try_parse() {
@@ -141,6 +176,9 @@ pub fn main() -> ExitCode {
     };
     // Before any thread starts (the environment is read by OpenCV on its first decode).
     crate::codec::set_opencv_limit();
+    if prints_only(&cli.command, cli.batch.is_some()) {
+        closed_pipe_ends_quietly();
+    }
     init_tracing();
     let result = match (cli.command, cli.batch) {
         (Some(_), Some(_)) => Err(anyhow::anyhow!("--batch cannot be combined with a subcommand")),

@@ -132,21 +132,23 @@ impl Scenario {
     }
 }
 
-/// Which delivered frames were exposed before the stage's stop, per camera and sequence.
+/// Which delivered frames were exposed before the stage's stop, per camera and buffer timestamp
+/// (µs; sequence numbers start again at every stream start, timestamps do not).
 #[derive(Default)]
 pub struct FakeTruth {
     stale: Mutex<HashMap<usize, HashSet<u64>>>,
 }
 
 impl FakeTruth {
-    fn mark(&self, camera: usize, sequence: u64) {
+    fn mark(&self, camera: usize, timestamp: Duration) {
         if let Ok(mut m) = self.stale.lock() {
-            m.entry(camera).or_default().insert(sequence);
+            m.entry(camera).or_default().insert(timestamp.as_micros() as u64);
         }
     }
-    /// Whether frame `sequence` of camera `camera` was exposed before the stage's last stop.
-    pub fn exposed_before_stop(&self, camera: usize, sequence: u64) -> bool {
-        self.stale.lock().map(|m| m.get(&camera).is_some_and(|s| s.contains(&sequence))).unwrap_or(false)
+    /// Whether camera `camera`'s frame stamped `timestamp_us` was exposed before the stage's
+    /// stop that preceded its delivery.
+    pub fn exposed_before_stop(&self, camera: usize, timestamp_us: u64) -> bool {
+        self.stale.lock().map(|m| m.get(&camera).is_some_and(|s| s.contains(&timestamp_us))).unwrap_or(false)
     }
 }
 
@@ -261,10 +263,11 @@ impl FakeDevice {
         (since.as_secs_f64() / self.period().as_secs_f64()).floor() as u64
     }
 
-    fn render(&mut self, k: u64) -> Result<Vec<u8>, DeviceError> {
+    /// The bytes of frame `k`, delivered with `timestamp`.
+    fn render(&mut self, k: u64, timestamp: Duration) -> Result<Vec<u8>, DeviceError> {
         let start = self.exposure_start(k);
         if start < self.opener.scene.stopped_at() {
-            self.opener.truth.mark(self.camera, k);
+            self.opener.truth.mark(self.camera, timestamp);
             if let Some(p) = &self.previous {
                 return Ok(p.clone());
             }
@@ -433,9 +436,9 @@ impl CameraDevice for FakeDevice {
         // A buffer is free again: the driver fills it with the next frame to start.
         let now = clock.elapsed();
         self.next_k = self.next_k.max(self.frame_at(now) + 1);
-        let bytes = self.render(k)?;
-        self.delivered += 1;
         let timestamp = if self.scenario.frozen_timestamps { self.exposure_start(0) } else { self.exposure_start(k) };
+        let bytes = self.render(k, timestamp)?;
+        self.delivered += 1;
         Ok(Buffer { bytes, sequence: k, timestamp })
     }
 
@@ -542,11 +545,12 @@ mod tests {
         // to start was frame 12 (from 1200 ms).
         assert_eq!(got.iter().map(|b| b.sequence).collect::<Vec<_>>(), [2, 3, 4, 12]);
         assert_eq!(got.iter().map(ms).collect::<Vec<_>>(), [200, 300, 400, 1200]);
+        let us = |b: &Buffer| b.timestamp.as_micros() as u64;
         for b in &got[..3] {
-            assert!(truth.exposed_before_stop(1, b.sequence));
+            assert!(truth.exposed_before_stop(1, us(b)));
             assert_eq!(b.bytes[0], 10, "a frame exposed before the stop shows the view before it");
         }
-        assert!(!truth.exposed_before_stop(1, 12));
+        assert!(!truth.exposed_before_stop(1, us(&got[3])));
         assert_eq!(got[3].bytes[0], 20, "the frame after the stop is rendered now");
     }
 

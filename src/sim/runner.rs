@@ -312,8 +312,8 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                     let stale = |w: &super::station::SharedWorld, seq| {
                         w.lock().is_ok_and(|w| w.fake_truth.exposed_before_stop(face.camera, seq))
                     };
-                    if let (Some(seq), Some(w)) = (info.sequence, world.as_ref()) {
-                        if stale(w, seq) {
+                    if let (Some(ts), Some(w)) = (info.timestamp_us, world.as_ref()) {
+                        if stale(w, ts) {
                             report.exposed_before_stop += 1;
                         }
                     }

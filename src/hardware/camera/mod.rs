@@ -72,8 +72,12 @@ impl CameraError {
 /// What is known of a captured frame besides its pixels.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct FrameInfo {
-    /// The driver's sequence number (None: a source without one).
+    /// The driver's sequence number (None: a source without one). Drivers start counting again
+    /// at every stream start.
     pub sequence: Option<u64>,
+    /// The buffer's start of exposure on the device's clock, µs (unique per camera, unlike the
+    /// sequence in per-capture streaming).
+    pub timestamp_us: Option<u64>,
     /// Start of the frame's exposure after the stage's READY (None: unknown).
     pub exposed_after_ready_ms: Option<f64>,
     /// Buffers discarded as exposed before READY + settle.

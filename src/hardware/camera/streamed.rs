@@ -382,6 +382,7 @@ impl crate::hardware::Camera for StreamedCamera {
             frame,
             info: FrameInfo {
                 sequence: Some(b.sequence),
+                timestamp_us: Some(b.timestamp.as_micros() as u64),
                 exposed_after_ready_ms: Some(b.timestamp.saturating_sub(ready_dev).as_secs_f64() * 1000.0),
                 stale_discarded: discarded,
                 clipped_fraction: clipped,
