@@ -395,3 +395,30 @@ fn a_version_9_database_gains_counts_kept_as_it_goes() {
     let (page, _) = db.reinspection_queue_page("", 1, 10).unwrap();
     assert_eq!(page[0].label, "1-00002");
 }
+
+/// A database of schema 10 (before real cameras): its faces keep their values and gain the frame
+/// they were measured on as unknown; runs gain their cameras' settings.
+#[test]
+fn a_version_10_database_gains_frames_and_camera_settings_and_keeps_its_faces() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("v10.sqlite");
+    {
+        let conn = database_at_version(&path, 10);
+        conn.execute_batch(
+            "INSERT INTO runs (id, started_utc, ended_utc, status, mode, software, config)
+               VALUES (1, 't', 't', 'ended', 'simulated', 'cubeqc 0.1.0', '{}');
+             INSERT INTO cubes (id, run_id, seq, label, platform, state, verdict, no_roll, destination, loaded_utc)
+               VALUES (1, 1, 1, '1-00001', 1, 'sorted', 'acceptable', 0, 'acceptable', 't');
+             INSERT INTO faces (cube_id, face, camera, platform, orientation, status, x_hole_mm, y_hole_mm, size_x_mm, size_y_mm, p_bump)
+               VALUES (1, 1, 1, 1, 0, 'ok', 2.92, 2.95, 10.215, 10.21, 0.0);",
+        )
+        .unwrap();
+    }
+    let db = Database::open(&path).unwrap();
+    assert_eq!(db.schema_version().unwrap(), 11);
+    let rows = db.face_rows(1).unwrap();
+    assert_eq!(rows.len(), 1);
+    assert_eq!(rows[0].values_mm, Some([2.92, 2.95, 10.215, 10.21]));
+    assert_eq!((rows[0].frame_sequence, rows[0].exposed_after_ready_ms, rows[0].edge_sigma_px), (None, None, None));
+    assert!(db.run_camera_hashes(1).unwrap().is_empty(), "an old run recorded no camera settings");
+}
