@@ -43,6 +43,7 @@ fn fill(db: &Path, station: &str, cubes: u64) {
             destination: Destination::Box(Verdict::Acceptable),
             detour: None,
             remeasures: None,
+            criteria: "0123456789ab".into(),
         };
         d.commit_classification(id, &faces, &cls).expect("commit");
         d.mark_sorted(id).expect("sorted");

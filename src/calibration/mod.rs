@@ -633,7 +633,12 @@ pub fn fit(rows: &[CampaignRow], opts: &FitOptions) -> Result<Calibration, Calib
 
 /// UTC date and time as `YYYY-MM-DDTHH:MM:SSZ`.
 pub fn now_utc() -> String {
-    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    utc_text(std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0))
+}
+
+/// Seconds since the Unix epoch as `YYYY-MM-DDTHH:MM:SSZ` (the record's time stamps, which sort
+/// as text).
+pub fn utc_text(secs: u64) -> String {
     let days = (secs / 86400) as i64;
     let rem = secs % 86400;
     // Civil from days (Howard Hinnant's algorithm).

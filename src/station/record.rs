@@ -231,6 +231,18 @@ text_enum!(Decision, "decision", {
     Reject => "reject",
 });
 
+impl Decision {
+    /// The effective verdict a decision gives its cube: accepted is acceptable, rejected is
+    /// defective; a re-measure leaves it to the second look.
+    pub fn verdict(self) -> Option<crate::classify::Verdict> {
+        match self {
+            Decision::Accept => Some(crate::classify::Verdict::Acceptable),
+            Decision::Reject => Some(crate::classify::Verdict::Defective),
+            Decision::Remeasure => None,
+        }
+    }
+}
+
 /// What a signed-in person may do. Ordered: a lead may do what an operator may, an admin what a lead may.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize)]
 pub enum Role {
@@ -266,6 +278,7 @@ pub enum AuditAction {
     SlotCleared,
     LoaderCubeAnswered,
     BoxEmptied,
+    InstanceAdopted,
 }
 text_enum!(AuditAction, "audit action", {
     UserAdded => "user added",
@@ -284,6 +297,7 @@ text_enum!(AuditAction, "audit action", {
     SlotCleared => "slot cleared",
     LoaderCubeAnswered => "loader cube answered",
     BoxEmptied => "box emptied",
+    InstanceAdopted => "database adopted",
 });
 
 /// Why a cube's destination differs from what its verdict alone would give.

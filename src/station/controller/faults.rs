@@ -83,10 +83,38 @@ impl Controller {
             Ok(l) => l,
             Err(e) => return self.send(Event::Refused { why: format!("reload refused, nothing changed: {e}") }),
         };
+        // One slot never holds cubes of two definitions: new categories need an empty box.
+        let new_id = criteria.identity();
+        if criteria.categories != self.criteria.categories {
+            let held = match self.db.box_contents() {
+                Ok(b) => b,
+                Err(e) => return self.send(Event::Refused { why: format!("reload refused, nothing changed: {e}") }),
+            };
+            if held.cubes > 0 {
+                return self.send(Event::Refused {
+                    why: format!(
+                        "reload refused, nothing changed: the categories change (criteria {} with {} categories → {} with {}) \
+                         but the sorting box holds {} cubes in {} slots: replace or empty the box first",
+                        self.criteria_id.fingerprint,
+                        self.criteria_id.categories,
+                        new_id.fingerprint,
+                        new_id.categories,
+                        held.cubes,
+                        held.slots
+                    ),
+                });
+            }
+        }
+        if new_id != self.criteria_id {
+            if let Err(e) = self.db.record_criteria(self.run, &new_id, "reload") {
+                return self.send(Event::Refused { why: format!("reload refused, nothing changed: {e}") });
+            }
+        }
         let (applied, restart): (Vec<String>, Vec<String>) =
             changes.into_iter().map(|c| c.key).partition(|k| StationConfig::is_live_key(k));
         self.cfg.apply_live(&new);
         (self.analysis, self.criteria, self.calibration, self.slots) = (analysis, criteria, calibration, slots);
+        self.criteria_id = new_id;
         let text = format!(
             "configuration reloaded: analysis files read again{}{}",
             if applied.is_empty() { String::new() } else { format!("; applied {}", applied.join(", ")) },

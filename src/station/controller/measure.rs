@@ -283,6 +283,7 @@ impl Controller {
             destination,
             detour,
             remeasures: occ.cube.remeasures,
+            criteria: self.criteria_id.fingerprint.clone(),
         };
         if let Err(e) = self.db.commit_classification(occ.cube.db_id, &rows, &cls) {
             return Err(self.db_stop(e, true));

@@ -180,6 +180,9 @@ pub fn spawn_with_waker(
     // The record keeps the configuration the run used, its secrets left out.
     let config_json = serde_json::to_string(&cfg.for_record()).unwrap_or_default();
     let run = db.start_run(devices.mode, &config_json, &lease.owner.to_string())?;
+    let criteria_id = criteria.identity();
+    db.record_criteria(run, &criteria_id, "start")?;
+    tracing::info!("run {run}: criteria {} ({} categories)", criteria_id.fingerprint, criteria_id.categories);
     // The settings travel with the numbers: each camera's identity, backend, mode and controls.
     let settings: Vec<_> = devices.cameras.iter_mut().filter_map(|c| c.settings()).collect();
     db.record_run_cameras(run, &settings)?;
@@ -249,6 +252,7 @@ pub fn spawn_with_waker(
         cfg,
         analysis,
         criteria,
+        criteria_id,
         calibration,
         slots,
         dev: devices,
@@ -322,6 +326,8 @@ struct Controller {
     cfg: StationConfig,
     analysis: CameraAnalyses,
     criteria: Criteria,
+    /// The criteria's fingerprint and text, written with every classification.
+    criteria_id: crate::classify::CriteriaIdentity,
     calibration: Option<Calibration>,
     /// How the criteria's categories lie in the robot's slot box.
     slots: crate::station::geometry::SlotLayout,

@@ -130,6 +130,13 @@ impl Database {
                 params![queue_id, now_utc(), verdict, reasons, faces as i64],
             )
             .map_err(self.err())?;
+        // The second look from the stored images is the cube's verdict from now on.
+        self.conn
+            .execute(
+                "UPDATE cubes SET effective_verdict = ?2 WHERE id = (SELECT cube_id FROM remeasurements WHERE id = ?1)",
+                params![queue_id, verdict],
+            )
+            .map_err(self.err())?;
         Ok(())
     }
 
@@ -185,7 +192,7 @@ impl Database {
         if n == 0 {
             return Err(DbError::NoSuchCube { path: self.path.clone(), what: format!("labelled {label}") });
         }
-        Ok(())
+        set_effective_verdict(&self.conn, label, decision).map_err(self.err())
     }
 
     /// Records a decision on a cube and its audit row in one transaction; only a lead or admin may.
@@ -219,6 +226,7 @@ impl Database {
             .map_err(&e)?;
         let after = if note.is_empty() { decision.to_string() } else { format!("{decision}: {note}") };
         append_audit(&tx, by, AuditAction::Decision, label, &before, &after).map_err(&e)?;
+        set_effective_verdict(&tx, label, decision).map_err(&e)?;
         if decision == Decision::Remeasure {
             tx.execute(
                 "INSERT INTO remeasurements (cube_id, queued_utc, queued_by)
@@ -242,4 +250,12 @@ impl Database {
         let rows = st.query_map([label], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?))).map_err(self.err())?;
         rows.collect::<Result<_, _>>().map_err(self.err())
     }
+}
+
+/// A decision's effect on its cube's effective verdict, in the decision's transaction.
+fn set_effective_verdict(conn: &Connection, label: &str, decision: Decision) -> rusqlite::Result<()> {
+    if let Some(v) = decision.verdict() {
+        conn.execute("UPDATE cubes SET effective_verdict = ?2 WHERE label = ?1", params![label, v])?;
+    }
+    Ok(())
 }

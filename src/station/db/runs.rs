@@ -29,6 +29,8 @@ pub struct Classification {
     /// The second-pass queue row this cube's measurement answers (a cube loaded again for its
     /// second look): committed with it.
     pub remeasures: Option<i64>,
+    /// The fingerprint of the criteria that gave the verdict and the category.
+    pub criteria: String,
 }
 
 /// Counts of cubes, the one place every summary (run line, window, history, export) takes them
@@ -222,7 +224,8 @@ impl Database {
         let n = tx
             .execute(
                 "UPDATE cubes SET state = ?9, verdict = ?2, reasons = ?3, category = ?4, z_face = ?5,
-                   no_roll = ?6, destination = ?7, destination_reason = ?10, classified_utc = ?8 WHERE id = ?1",
+                   no_roll = ?6, destination = ?7, destination_reason = ?10, classified_utc = ?8,
+                   criteria = ?11, effective_verdict = ?2 WHERE id = ?1",
                 params![
                     cube,
                     c.verdict,
@@ -233,7 +236,8 @@ impl Database {
                     c.destination,
                     now_utc(),
                     CubeState::Classified,
-                    c.detour
+                    c.detour,
+                    c.criteria
                 ],
             )
             .map_err(e)?;
@@ -248,6 +252,12 @@ impl Database {
                    faces = (SELECT COUNT(*) FROM faces WHERE cube_id = ?5), new_cube_id = ?5
                  WHERE id = ?1 AND measured_utc IS NULL",
                 params![queue_id, now_utc(), c.verdict, c.reasons, cube],
+            )
+            .map_err(e)?;
+            // The second look stands for the cube: the first row is superseded, counted once.
+            tx.execute(
+                "UPDATE cubes SET superseded_by = ?2 WHERE id = (SELECT cube_id FROM remeasurements WHERE id = ?1)",
+                params![queue_id, cube],
             )
             .map_err(e)?;
         }

@@ -32,6 +32,7 @@ fn classification(verdict: Verdict, destination: Destination) -> Classification 
         destination,
         detour: None,
         remeasures: None,
+        criteria: "0123456789ab".into(),
     }
 }
 

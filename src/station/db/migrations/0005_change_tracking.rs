@@ -2,12 +2,13 @@
 //! in id order, then a trigger per insert and update that takes the next number of `sync_counter`
 //! inside the writing transaction).
 
-/// Tables whose rows the fleet replicates, numbered by `change_seq`.
+/// Tables whose rows the fleet replicates, numbered by `change_seq` (migration 12 adds
+/// `remeasurements`).
 pub const REPLICATED_TABLES: [&str; 4] = ["runs", "cubes", "decisions", "events"];
 
-pub(super) fn change_tracking_sql() -> String {
+pub(super) fn change_tracking_sql(tables: &[&str]) -> String {
     let mut sql = String::new();
-    for t in REPLICATED_TABLES {
+    for t in tables {
         let bump = format!(
             "UPDATE sync_counter SET n = n + 1;
              UPDATE {t} SET change_seq = (SELECT n FROM sync_counter) WHERE id = NEW.id;"

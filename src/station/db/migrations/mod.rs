@@ -1,7 +1,8 @@
 //! The schema's forward migrations: `NNNN_name.sql` takes the schema from version `NNNN − 1` to
-//! `NNNN` (`PRAGMA user_version`), included at compile time. Two migrations have a Rust side beside
+//! `NNNN` (`PRAGMA user_version`), included at compile time. Three migrations have a Rust side beside
 //! their SQL: 0005 writes the change-tracking triggers of every replicated table, 0004 computes
-//! robot-mode verdicts again from the stored faces.
+//! robot-mode verdicts again from the stored faces, 0012 gives the database its instance id and
+//! old cubes their criteria and effective verdicts.
 
 use rusqlite::Transaction;
 
@@ -9,6 +10,8 @@ use rusqlite::Transaction;
 mod m0004;
 #[path = "0005_change_tracking.rs"]
 mod m0005;
+#[path = "0012_criteria_and_instance.rs"]
+mod m0012;
 
 pub use m0005::REPLICATED_TABLES;
 
@@ -25,6 +28,7 @@ pub(super) const MIGRATIONS: &[&str] = &[
     include_str!("0009_input_box.sql"),
     include_str!("0010_counts_and_review_index.sql"),
     include_str!("0011_camera_frames.sql"),
+    include_str!("0012_criteria_and_instance.sql"),
 ];
 
 /// The schema version this software writes.
@@ -37,7 +41,11 @@ pub(super) fn latest() -> i64 {
 pub(super) fn migration_sql(i: usize) -> String {
     let mut sql = MIGRATIONS[i].to_string();
     if i + 1 == 5 {
-        sql.push_str(&m0005::change_tracking_sql());
+        sql.push_str(&m0005::change_tracking_sql(&m0005::REPLICATED_TABLES));
+    }
+    if i + 1 == 12 {
+        // The second-pass queue is forwarded from now on.
+        sql.push_str(&m0005::change_tracking_sql(&["remeasurements"]));
     }
     sql
 }
@@ -46,6 +54,7 @@ pub(super) fn migration_sql(i: usize) -> String {
 pub(super) fn migration_fixup(version: i64, tx: &Transaction) -> rusqlite::Result<()> {
     match version {
         4 => m0004::fix_robot_verdicts(tx),
+        12 => m0012::identify(tx),
         _ => Ok(()),
     }
 }

@@ -9,6 +9,9 @@
 //! imaging point 2 (cameras 4–6, from the manifest; without a manifest the higher die label, 4–6),
 //! because that is the pose in which the arm picks the cube and keeps its orientation into the slot.
 
+mod identity;
+pub use identity::{CriteriaIdentity, UNKNOWN_CRITERIA};
+
 use crate::analysis::FaceMeasurement;
 use crate::config::{load_toml, ConfigError};
 use serde::{Deserialize, Serialize};

@@ -1,0 +1,180 @@
+//! What the record's numbers mean and whose they are: the criteria in force (each text once, by
+//! fingerprint, and every change a run saw), and the database's instance id (made at creation; a
+//! database restored from a backup keeps it until a lead adopts it as a new instance).
+
+use super::*;
+use crate::classify::CriteriaIdentity;
+
+/// A new instance id: 16 hex digits of a hash of the moment, the process and the host. Not a
+/// random draw that a seed could repeat: two databases made on one machine in one nanosecond by
+/// one process are the only collision.
+pub fn new_instance_id() -> String {
+    use sha2::{Digest, Sha256};
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
+    let host = std::fs::read_to_string("/etc/machine-id").unwrap_or_default();
+    let text = format!("{nanos} {} {} {}", std::process::id(), host.trim(), crate::station::lease::host_name());
+    Sha256::digest(text.as_bytes()).iter().take(8).map(|b| format!("{b:02x}")).collect()
+}
+
+/// Cubes a reload would mix under one slot number: what the sorting box holds.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct BoxContents {
+    pub cubes: u64,
+    pub slots: usize,
+}
+
+impl Database {
+    /// This database's instance id.
+    pub fn instance(&self) -> Result<String, DbError> {
+        self.conn
+            .query_row("SELECT value FROM meta WHERE key = 'instance'", [], |r| r.get(0))
+            .map_err(self.err())
+    }
+
+    /// Records the criteria `run` classifies under from now on (`why`: start or reload), keeping
+    /// their text once.
+    pub fn record_criteria(&self, run: i64, id: &CriteriaIdentity, why: &str) -> Result<(), DbError> {
+        let now = now_utc();
+        self.conn
+            .execute(
+                "INSERT OR IGNORE INTO criteria (fingerprint, categories, text, first_utc) VALUES (?1, ?2, ?3, ?4)",
+                params![id.fingerprint, id.categories as i64, id.text, now],
+            )
+            .map_err(self.err())?;
+        self.conn
+            .execute(
+                "INSERT INTO run_criteria (run_id, utc, fingerprint, why) VALUES (?1, ?2, ?3, ?4)",
+                params![run, now, id.fingerprint, why],
+            )
+            .map_err(self.err())?;
+        Ok(())
+    }
+
+    /// The criteria a run started with and every change: (utc, fingerprint, why).
+    pub fn run_criteria(&self, run: i64) -> Result<Vec<(String, String, String)>, DbError> {
+        let mut st = self
+            .conn
+            .prepare("SELECT utc, fingerprint, why FROM run_criteria WHERE run_id = ?1 ORDER BY id")
+            .map_err(self.err())?;
+        let rows = st.query_map([run], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?))).map_err(self.err())?;
+        rows.collect::<Result<_, _>>().map_err(self.err())
+    }
+
+    /// The canonical text and category count of a fingerprint the record holds.
+    pub fn criteria_text(&self, fingerprint: &str) -> Result<Option<(usize, String)>, DbError> {
+        self.conn
+            .query_row("SELECT categories, text FROM criteria WHERE fingerprint = ?1", [fingerprint], |r| {
+                Ok((r.get::<_, i64>(0)? as usize, r.get(1)?))
+            })
+            .optional()
+            .map_err(self.err())
+    }
+
+    /// Every criteria text the record holds: (fingerprint, categories, text).
+    pub fn all_criteria(&self) -> Result<Vec<(String, usize, String)>, DbError> {
+        let mut st =
+            self.conn.prepare("SELECT fingerprint, categories, text FROM criteria ORDER BY first_utc").map_err(self.err())?;
+        let rows = st.query_map([], |r| Ok((r.get(0)?, r.get::<_, i64>(1)? as usize, r.get(2)?))).map_err(self.err())?;
+        rows.collect::<Result<_, _>>().map_err(self.err())
+    }
+
+    /// What the sorting box holds now.
+    pub fn box_contents(&self) -> Result<BoxContents, DbError> {
+        let counts = self.slot_counts()?;
+        Ok(BoxContents {
+            cubes: counts.iter().map(|&n| n as u64).sum(),
+            slots: counts.iter().filter(|&&n| n > 0).count(),
+        })
+    }
+
+    /// Cubes by (criteria, effective verdict, category) as the station counts them: sorted or
+    /// flagged, not superseded by a second look (`unknown` criteria where unproven).
+    pub fn counts_by_criteria(&self) -> Result<Vec<(String, Verdict, Option<u8>, u64)>, DbError> {
+        let mut st = self
+            .conn
+            .prepare(
+                "SELECT COALESCE(criteria, 'unknown'), effective_verdict, category, COUNT(*) FROM cubes
+                 WHERE state IN (?1, ?2) AND superseded_by IS NULL AND effective_verdict IS NOT NULL
+                 GROUP BY 1, 2, 3 ORDER BY 1, 2, 3",
+            )
+            .map_err(self.err())?;
+        let rows = st
+            .query_map(params![CubeState::Sorted, CubeState::Flagged], |r| {
+                Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get::<_, i64>(3)? as u64))
+            })
+            .map_err(self.err())?;
+        rows.collect::<Result<_, _>>().map_err(self.err())
+    }
+
+    /// Gives this database a new instance id after the central record refused it (restored from
+    /// a backup, re-initialised, a second machine with the station's name). `sent_earlier` lists
+    /// the rows (table, local id) the central record already holds under `previous`: they keep the
+    /// rows they have there and are not sent again. Audited; a lead's or administrator's act.
+    pub fn adopt_instance(
+        &mut self,
+        by: &Actor,
+        previous: &str,
+        new: &str,
+        sent_earlier: &[(&str, i64)],
+        why: &str,
+    ) -> Result<(), DbError> {
+        let path = self.path.clone();
+        access::require(by, Role::Lead, "adopt the database as a new instance")
+            .map_err(|e| DbError::Users { path: path.clone(), message: e.to_string() })?;
+        let e = move |source| DbError::Sql { path: path.clone(), source };
+        let tx = self.conn.transaction().map_err(&e)?;
+        {
+            let mut st = tx
+                .prepare("INSERT OR IGNORE INTO forwarded_elsewhere (tbl, local_id, instance) VALUES (?1, ?2, ?3)")
+                .map_err(&e)?;
+            for (t, id) in sent_earlier {
+                st.execute(params![t, id, previous]).map_err(&e)?;
+            }
+        }
+        tx.execute("UPDATE meta SET value = ?1 WHERE key = 'instance'", [new]).map_err(&e)?;
+        append_audit(&tx, by, AuditAction::InstanceAdopted, new, previous, why).map_err(&e)?;
+        tx.commit().map_err(&e)
+    }
+
+    /// The rows (table, local id) the central record holds under an earlier instance.
+    pub fn forwarded_elsewhere(&self) -> Result<std::collections::HashSet<(String, i64)>, DbError> {
+        let mut st = self.conn.prepare("SELECT tbl, local_id FROM forwarded_elsewhere").map_err(self.err())?;
+        let rows = st.query_map([], |r| Ok((r.get(0)?, r.get(1)?))).map_err(self.err())?;
+        rows.collect::<Result<_, _>>().map_err(self.err())
+    }
+
+    /// The change counter: the number the next committed change goes past.
+    pub fn change_counter(&self) -> Result<i64, DbError> {
+        self.conn.query_row("SELECT n FROM sync_counter", [], |r| r.get(0)).map_err(self.err())
+    }
+
+    /// A cube's identity as the central record can check it: (label, loaded_utc) by local id.
+    pub fn cube_identity(&self, id: i64) -> Result<Option<(String, String)>, DbError> {
+        self.conn
+            .query_row("SELECT label, loaded_utc FROM cubes WHERE id = ?1", [id], |r| Ok((r.get(0)?, r.get(1)?)))
+            .optional()
+            .map_err(self.err())
+    }
+
+    /// Every row's identity, for matching against the central record: (table, local id, key),
+    /// the key being what a row of another history cannot share (a cube's label and load time, a
+    /// run's start, a decision's or an event's time and text).
+    pub fn row_keys(&self) -> Result<Vec<(&'static str, i64, String)>, DbError> {
+        let mut out = Vec::new();
+        for (table, sql) in [
+            ("runs", "SELECT id, started_utc FROM runs"),
+            ("cubes", "SELECT id, label || ' ' || loaded_utc FROM cubes"),
+            ("decisions", "SELECT id, utc || ' ' || user || ' ' || decision FROM decisions"),
+            ("events", "SELECT id, utc || ' ' || station_ms || ' ' || kind FROM events"),
+            ("remeasurements", "SELECT id, queued_utc || ' ' || queued_by FROM remeasurements"),
+        ] {
+            let mut st = self.conn.prepare(sql).map_err(self.err())?;
+            let rows = st.query_map([], |r| Ok((r.get::<_, i64>(0)?, r.get::<_, String>(1)?))).map_err(self.err())?;
+            for row in rows {
+                let (id, key) = row.map_err(self.err())?;
+                out.push((table, id, key));
+            }
+        }
+        Ok(out)
+    }
+}
