@@ -38,7 +38,7 @@ impl Criteria {
                 CategoryCuts { x_face_u_cuts_mm, x_face_v_cuts_mm, y_face_u_cuts_mm, y_face_v_cuts_mm, xy_limit_mm },
         } = self;
         let text = format!(
-            "cubeqc criteria 1\n\
+            "# cubeqc criteria 1\n\
              hole.nominal_mm = {hole_nominal:?}\n\
              hole.reinspect_mm = {hole_reinspect:?}\n\
              hole.defect_mm = {hole_defect:?}\n\
@@ -59,6 +59,14 @@ impl Criteria {
         let digest = Sha256::digest(text.as_bytes());
         let fingerprint: String = digest.iter().take(6).map(|b| format!("{b:02x}")).collect();
         CriteriaIdentity { fingerprint, categories: self.categories.count(), text }
+    }
+
+    /// Criteria from their canonical text (it is TOML: a comment line, then dotted keys), as
+    /// the record and the central database keep them.
+    pub fn from_canonical(text: &str) -> Result<Self, String> {
+        let c: Criteria = toml::from_str(text).map_err(|e| e.message().to_string())?;
+        c.validate("the recorded criteria").map_err(|e| e.to_string())?;
+        Ok(c)
     }
 
     /// The fingerprint alone.
@@ -117,6 +125,8 @@ mod tests {
         size.size.reinspect_mm = 0.116;
         assert_ne!(size.fingerprint(), id.fingerprint);
         assert_eq!(paper.clone().fingerprint(), id.fingerprint, "the same values, the same fingerprint");
+        // The text reads back as the same criteria.
+        assert_eq!(Criteria::from_canonical(&other.identity().text).unwrap(), other);
     }
 
     #[test]

@@ -37,16 +37,47 @@ pub enum FleetCommand {
         #[arg(long)]
         passfile: Option<PathBuf>,
     },
-    /// Cubes available for assembly in each category across the fleet.
+    /// Cubes available for assembly in each category across the fleet, one block per criteria
+    /// set (a category number means something only under its criteria's fingerprint).
     Inventory {
         #[arg(long, value_name = "URL")]
         central: String,
         #[arg(long)]
         passfile: Option<PathBuf>,
-        /// Also write category,cubes as CSV.
+        /// Only the block of this criteria fingerprint (12 hex digits, or `unknown`).
+        #[arg(long, value_name = "FP")]
+        criteria: Option<String>,
+        /// Count every sorted cube again under these criteria from its stored faces instead.
+        #[arg(long, value_name = "CRITERIA.toml", conflicts_with = "criteria")]
+        reclassify: Option<PathBuf>,
+        /// Also write criteria,category,cubes,meaning as CSV.
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Continue a station database that the central record refused (restored from a backup,
+    /// re-initialised, copied to a second machine) as a new instance of its station: rows sent
+    /// earlier keep their central rows, new rows get rows of their own. Audited; stop the station
+    /// (and its window) first.
+    Adopt {
+        #[arg(long)]
+        db: PathBuf,
+        #[arg(long, value_name = "URL")]
+        central: String,
+        #[arg(long)]
+        passfile: Option<PathBuf>,
+        /// Why (kept in the audit trail and the central record): "restored from the backup of 12 May".
+        #[arg(long)]
+        reason: String,
+    },
+}
+
+/// A CSV field: quoted when it holds a comma or a quote.
+fn csv_field(s: &str) -> String {
+    if s.contains([',', '"']) {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_string()
+    }
 }
 
 pub(super) fn run_fleet(f: FleetCommand) -> anyhow::Result<ExitCode> {
@@ -74,7 +105,12 @@ pub(super) fn run_fleet(f: FleetCommand) -> anyhow::Result<ExitCode> {
                     println!("station {station}: {rows} rows pushed, 0 pending");
                     Ok(ExitCode::SUCCESS)
                 }
-                Err(e @ (crate::fleet::FleetError::Server { .. } | crate::fleet::FleetError::WrongRole { .. })) => {
+                Err(
+                    e @ (crate::fleet::FleetError::Server { .. }
+                    | crate::fleet::FleetError::WrongRole { .. }
+                    | crate::fleet::FleetError::Instance { .. }
+                    | crate::fleet::FleetError::Busy { .. }),
+                ) => {
                     let pending = fw.pending().unwrap_or(0);
                     eprintln!("cubeqc: {e}");
                     println!("station {station}: {pending} rows pending");
@@ -96,18 +132,68 @@ pub(super) fn run_fleet(f: FleetCommand) -> anyhow::Result<ExitCode> {
             println!("fleet: {} stations, {} cubes", rows.len(), rows.iter().map(|s| s.cubes).sum::<i64>());
             Ok(ExitCode::SUCCESS)
         }
-        FleetCommand::Inventory { central, passfile, out } => {
+        FleetCommand::Inventory { central, passfile, criteria, reclassify, out } => {
             let c = Central::parse(&central, passfile.as_deref())?;
-            let inv = crate::fleet::fleet_inventory(&c)?;
-            let mut csv = String::from("category,cubes\n");
-            for (i, n) in inv.iter().enumerate() {
-                println!("category {:2}: {n}", i + 1);
-                csv.push_str(&format!("{},{n}\n", i + 1));
+            let mut csv = String::from("criteria,category,cubes,meaning\n");
+            if let Some(file) = reclassify {
+                let crit = crate::classify::Criteria::load(&file)?;
+                let id = crit.identity();
+                let r = crate::fleet::fleet_reclassify(&c, &crit)?;
+                println!(
+                    "reclassified under criteria {} ({} categories, {}): {} cubes from their stored faces",
+                    id.fingerprint,
+                    id.categories,
+                    file.display(),
+                    r.cubes
+                );
+                for (i, n) in r.per_category.iter().enumerate() {
+                    let meaning = crit.categories.describe(i + 1).unwrap_or_default();
+                    println!("  category {:3}: {n:6}  {meaning}", i + 1);
+                    csv.push_str(&format!("{},{},{n},{}\n", id.fingerprint, i + 1, csv_field(&meaning)));
+                }
+                println!(
+                    "reclassified: {} usable, {} defective, {} without a category, {} unknown (no stored faces)",
+                    r.per_category.iter().sum::<i64>(),
+                    r.defective,
+                    r.no_category,
+                    r.unknown
+                );
+            } else {
+                let blocks = crate::fleet::fleet_inventory(&c, criteria.as_deref())?;
+                for b in &blocks {
+                    println!(
+                        "criteria {} ({} categories): {} stations, {} cubes",
+                        b.fingerprint,
+                        b.categories(),
+                        b.stations,
+                        b.cubes
+                    );
+                    for (i, n) in b.per_category.iter().enumerate() {
+                        let meaning = b.meaning(i + 1);
+                        println!("  category {:3}: {n:6}  {meaning}", i + 1);
+                        csv.push_str(&format!("{},{},{n},{}\n", b.fingerprint, i + 1, csv_field(&meaning)));
+                    }
+                }
+                println!(
+                    "inventory: {} cubes under {} criteria sets",
+                    blocks.iter().map(|b| b.cubes).sum::<i64>(),
+                    blocks.len()
+                );
             }
-            println!("inventory: {} cubes in {} categories", inv.iter().sum::<i64>(), inv.len());
             if let Some(p) = out {
                 crate::config::write_atomic(&p, csv.as_bytes()).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
             }
+            Ok(ExitCode::SUCCESS)
+        }
+        FleetCommand::Adopt { db, central, passfile, reason } => {
+            let c = Central::parse(&central, passfile.as_deref())?;
+            let by = crate::station::access::Actor::command_line();
+            let a = crate::fleet::adopt(&db, &c, &by, &reason)?;
+            println!(
+                "station {}: database adopted as instance {} (after {}); {} rows the central record holds stay as they are, \
+                 {} rows to send: run `cubeqc fleet sync`",
+                a.station, a.new, a.previous, a.kept, a.to_send
+            );
             Ok(ExitCode::SUCCESS)
         }
     }

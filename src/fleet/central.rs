@@ -230,11 +230,116 @@ pub(super) const CENTRAL_MIGRATIONS: &[&str] = &[
     -- A station's last stop, for `fleet status`.
     CREATE INDEX events_stops ON events (station, utc DESC, local_id DESC) WHERE kind = 'stop';
 ",
+    "
+    -- Version 3: one truth across stations and years.
+    -- Criteria by fingerprint, each text once; the server checks that a text is its fingerprint's.
+    CREATE TABLE criteria (
+        fingerprint TEXT PRIMARY KEY, categories INTEGER NOT NULL, text TEXT NOT NULL,
+        CHECK (fingerprint = left(encode(sha256(convert_to(text, 'UTF8')), 'hex'), 12))
+    );
+    -- A station's databases: made at creation, or adopted by a lead after a restore.
+    CREATE TABLE instances (
+        station TEXT NOT NULL, instance TEXT NOT NULL, parent TEXT, adopted_by TEXT, reason TEXT,
+        first_seen TIMESTAMPTZ NOT NULL DEFAULT now(),
+        PRIMARY KEY (station, instance)
+    );
+    -- The instance that forwards now ('' for rows sent before instances existed, until the
+    -- station's database claims them).
+    ALTER TABLE stations ADD COLUMN instance TEXT NOT NULL DEFAULT '';
+    ALTER TABLE sync_state ADD COLUMN instance TEXT NOT NULL DEFAULT '';
+    ALTER TABLE sync_state ADD COLUMN last_cube BIGINT;
+    ALTER TABLE sync_state ADD COLUMN last_cube_key TEXT;
+    ALTER TABLE sync_state DROP CONSTRAINT sync_state_pkey, ADD PRIMARY KEY (station, instance);
+    UPDATE sync_state s SET last_cube = c.local_id,
+        last_cube_key = c.label || ' ' || to_char(c.loaded AT TIME ZONE 'UTC', 'YYYY-MM-DD\"T\"HH24:MI:SS\"Z\"')
+      FROM (SELECT DISTINCT ON (station) station, local_id, label, loaded FROM cubes ORDER BY station, local_id DESC) c
+      WHERE c.station = s.station;
+    ALTER TABLE runs ADD COLUMN instance TEXT NOT NULL DEFAULT '';
+    ALTER TABLE runs DROP CONSTRAINT runs_pkey, ADD PRIMARY KEY (station, instance, local_id);
+    ALTER TABLE cubes ADD COLUMN instance TEXT NOT NULL DEFAULT '';
+    ALTER TABLE cubes DROP CONSTRAINT cubes_pkey, ADD PRIMARY KEY (station, instance, local_id);
+    ALTER TABLE cubes DROP CONSTRAINT cubes_station_label_key, ADD UNIQUE (station, instance, label);
+    ALTER TABLE cubes ADD COLUMN criteria TEXT;
+    ALTER TABLE cubes ADD COLUMN effective_verdict TEXT;
+    ALTER TABLE cubes ADD COLUMN superseded BOOLEAN NOT NULL DEFAULT false;
+    ALTER TABLE faces ADD COLUMN instance TEXT NOT NULL DEFAULT '';
+    ALTER TABLE faces DROP CONSTRAINT faces_pkey, ADD PRIMARY KEY (station, instance, cube_local_id, camera);
+    ALTER TABLE decisions ADD COLUMN instance TEXT NOT NULL DEFAULT '';
+    ALTER TABLE decisions ADD COLUMN cube_instance TEXT NOT NULL DEFAULT '';
+    ALTER TABLE decisions DROP CONSTRAINT decisions_pkey, ADD PRIMARY KEY (station, instance, local_id);
+    ALTER TABLE events ADD COLUMN instance TEXT NOT NULL DEFAULT '';
+    ALTER TABLE events DROP CONSTRAINT events_pkey, ADD PRIMARY KEY (station, instance, local_id);
+    ALTER TABLE slots ADD COLUMN criteria TEXT;
+    CREATE TABLE remeasurements (
+        station TEXT NOT NULL, instance TEXT NOT NULL, local_id BIGINT NOT NULL, cube_local_id BIGINT NOT NULL,
+        queued TIMESTAMPTZ NOT NULL, queued_by TEXT NOT NULL, measured TIMESTAMPTZ, verdict TEXT, reasons TEXT,
+        new_cube_local_id BIGINT,
+        PRIMARY KEY (station, instance, local_id)
+    );
+    -- Cubes sent before this version: criteria unproven; effective verdict from the decisions
+    -- the server has.
+    UPDATE cubes SET criteria = 'unknown' WHERE verdict IS NOT NULL;
+    UPDATE cubes c SET effective_verdict = coalesce(
+        (SELECT CASE d.decision WHEN 'accept' THEN 'acceptable' ELSE 'defective' END FROM decisions d
+          WHERE d.station = c.station AND d.cube_local_id = c.local_id AND d.decision IN ('accept', 'reject')
+          ORDER BY d.utc DESC, d.local_id DESC LIMIT 1),
+        c.verdict);
+    -- The counts, again: per criteria and by effective verdict; a superseded cube is counted under
+    -- state 'superseded' (never sorted, never in an inventory).
+    DROP TRIGGER cubes_counted_insert ON cubes;
+    DROP TRIGGER cubes_counted_update ON cubes;
+    DROP TRIGGER cubes_counted_delete ON cubes;
+    DROP FUNCTION cubeqc_count_cubes();
+    DROP TABLE cube_counts;
+    CREATE TABLE cube_counts (
+        station TEXT NOT NULL, criteria TEXT NOT NULL, state TEXT NOT NULL, verdict TEXT NOT NULL,
+        category SMALLINT NOT NULL, count BIGINT NOT NULL,
+        PRIMARY KEY (station, criteria, state, verdict, category)
+    );
+    CREATE FUNCTION cubeqc_count_cubes() RETURNS trigger LANGUAGE plpgsql SECURITY DEFINER
+    SET search_path = pg_catalog, public AS $$
+    BEGIN
+        IF TG_OP = 'INSERT' THEN
+            INSERT INTO cube_counts AS k
+            SELECT station, criteria, state, verdict, category, sum(n) FROM (SELECT station, coalesce(criteria, '') AS criteria, CASE WHEN superseded THEN 'superseded' ELSE state END AS state,
+                    coalesce(effective_verdict, '') AS verdict, coalesce(category, 0) AS category, 1 AS n FROM new_rows) d
+            GROUP BY 1, 2, 3, 4, 5
+            ON CONFLICT (station, criteria, state, verdict, category) DO UPDATE SET count = k.count + EXCLUDED.count;
+        ELSIF TG_OP = 'UPDATE' THEN
+            INSERT INTO cube_counts AS k
+            SELECT station, criteria, state, verdict, category, sum(n) FROM (
+                SELECT station, coalesce(criteria, '') AS criteria, CASE WHEN superseded THEN 'superseded' ELSE state END AS state,
+                    coalesce(effective_verdict, '') AS verdict, coalesce(category, 0) AS category, 1 AS n FROM new_rows
+                UNION ALL
+                SELECT station, coalesce(criteria, '') AS criteria, CASE WHEN superseded THEN 'superseded' ELSE state END AS state,
+                    coalesce(effective_verdict, '') AS verdict, coalesce(category, 0) AS category, -1 AS n FROM old_rows
+            ) d GROUP BY 1, 2, 3, 4, 5 HAVING sum(n) <> 0
+            ON CONFLICT (station, criteria, state, verdict, category) DO UPDATE SET count = k.count + EXCLUDED.count;
+        ELSE
+            INSERT INTO cube_counts AS k
+            SELECT station, criteria, state, verdict, category, sum(n) FROM (SELECT station, coalesce(criteria, '') AS criteria, CASE WHEN superseded THEN 'superseded' ELSE state END AS state,
+                    coalesce(effective_verdict, '') AS verdict, coalesce(category, 0) AS category, -1 AS n FROM old_rows) d
+            GROUP BY 1, 2, 3, 4, 5
+            ON CONFLICT (station, criteria, state, verdict, category) DO UPDATE SET count = k.count + EXCLUDED.count;
+        END IF;
+        RETURN NULL;
+    END $$;
+    CREATE TRIGGER cubes_counted_insert AFTER INSERT ON cubes REFERENCING NEW TABLE AS new_rows
+        FOR EACH STATEMENT EXECUTE FUNCTION cubeqc_count_cubes();
+    CREATE TRIGGER cubes_counted_update AFTER UPDATE ON cubes REFERENCING OLD TABLE AS old_rows NEW TABLE AS new_rows
+        FOR EACH STATEMENT EXECUTE FUNCTION cubeqc_count_cubes();
+    CREATE TRIGGER cubes_counted_delete AFTER DELETE ON cubes REFERENCING OLD TABLE AS old_rows
+        FOR EACH STATEMENT EXECUTE FUNCTION cubeqc_count_cubes();
+    INSERT INTO cube_counts
+    SELECT station, coalesce(criteria, ''), CASE WHEN superseded THEN 'superseded' ELSE state END,
+        coalesce(effective_verdict, ''), coalesce(category, 0), count(*)
+    FROM cubes GROUP BY 1, 2, 3, 4, 5;
+",
 ];
 
 /// Tables a station writes (all carry `station`).
 pub(super) const STATION_TABLES: &[&str] =
-    &["stations", "sync_state", "runs", "cubes", "faces", "decisions", "events", "slots"];
+    &["stations", "sync_state", "runs", "cubes", "faces", "decisions", "events", "slots", "instances", "remeasurements"];
 
 /// The group roles `init` makes; no station or reader may be named after them.
 const GROUP_ROLES: [&str; 2] = ["cubeqc_station", "cubeqc_reader"];
@@ -360,6 +465,10 @@ pub fn init(
     run(&mut tx, format!("GRANT SELECT, INSERT, UPDATE, DELETE ON {all} TO cubeqc_station"), true)?;
     run(&mut tx, format!("GRANT SELECT ON {all}, cubeqc_schema TO cubeqc_reader"), true)?;
     run(&mut tx, "GRANT SELECT ON cubeqc_schema TO cubeqc_station".into(), true)?;
+    // Criteria texts are shared: any station may add one (the server checks its fingerprint),
+    // none may change one.
+    run(&mut tx, "GRANT SELECT, INSERT ON criteria TO cubeqc_station".into(), true)?;
+    run(&mut tx, "GRANT SELECT ON criteria TO cubeqc_reader".into(), true)?;
     // Kept by the cubes' triggers (as the schema's owner); read, never written, by the logins.
     run(&mut tx, "REVOKE ALL ON cube_counts FROM PUBLIC".into(), false)?;
     run(&mut tx, "GRANT SELECT ON cube_counts TO cubeqc_reader, cubeqc_station".into(), true)?;

@@ -24,6 +24,10 @@ pub struct Forwarder {
     batch: usize,
     /// When the server last heard from this station (an idle station reports every 5 s).
     last_push: Option<Instant>,
+    /// The local database's instance, once the server accepted it.
+    instance: Option<String>,
+    /// Criteria texts the server has (sent or found there) on this connection.
+    sent_criteria: std::collections::HashSet<String>,
 }
 
 impl Forwarder {
@@ -39,6 +43,8 @@ impl Forwarder {
             last_slots: None,
             batch: 2000,
             last_push: None,
+            instance: None,
+            sent_criteria: Default::default(),
         })
     }
 
@@ -66,12 +72,24 @@ impl Forwarder {
         if role != self.station {
             return Err(FleetError::WrongRole { url: self.central.shown.clone(), role, station: self.station.clone() });
         }
-        let mark: Option<i64> = c
-            .query_opt("SELECT last_seq FROM sync_state WHERE station = $1", &[&self.station])
+        // One forwarder per station: the lock lives as long as this connection.
+        let locked: bool = c
+            .query_one("SELECT pg_try_advisory_lock(hashtextextended('cubeqc forwarder ' || $1, 0))", &[&self.station])
             .map_err(|e| self.central.err(&e))?
-            .map(|r| r.get(0));
-        self.mark = Some(mark.unwrap_or(0));
+            .get(0);
+        if !locked {
+            return Err(FleetError::Busy { station: self.station.clone() });
+        }
+        let instance = self.local()?.instance()?;
+        let counter = self.local()?.change_counter()?;
+        let central = self.central.clone();
+        let mark = continuation(&mut c, &central, &self.station, &instance, counter, &mut |id| {
+            self.local.as_ref().map(|d| d.cube_identity(id)).transpose().map(Option::flatten)
+        })?;
+        self.instance = Some(instance);
+        self.mark = Some(mark);
         self.last_slots = None;
+        self.sent_criteria.clear();
         Ok(self.client.insert(c))
     }
 
@@ -91,13 +109,22 @@ impl Forwarder {
     pub(super) fn push_inner(&mut self) -> Result<Pushed, FleetError> {
         self.client()?;
         let mark = self.mark.unwrap_or(0);
+        let instance = self.instance.clone().unwrap_or_default();
         let limit = self.batch;
-        let batch = self.local()?.changes_since(mark, limit)?;
-        let slots = self.local()?.slot_counts()?;
-        let pending_after = self.local()?.changes_pending(batch.up_to)?;
+        let local = self.local()?;
+        let mut batch = local.changes_since(mark, limit)?;
+        batch.without(&local.forwarded_elsewhere()?);
+        let elsewhere_cubes: std::collections::HashMap<i64, String> = local.forwarded_elsewhere_cubes()?;
+        let slots = local.slot_counts()?;
+        let pending_after = local.changes_pending(batch.up_to)?;
+        let all_criteria = local.all_criteria()?;
+        let box_criteria = local.current_criteria()?;
+        let criteria: Vec<(String, usize, String)> =
+            all_criteria.into_iter().filter(|(f, _, _)| !self.sent_criteria.contains(f)).collect();
+        let last_cube = batch.cubes.iter().max_by_key(|c| c.id).map(|c| (c.id, format!("{} {}", c.label, c.loaded_utc)));
         let send_slots = self.last_slots.as_ref() != Some(&slots);
         let heartbeat_due = self.last_push.is_none_or(|t| t.elapsed() >= Duration::from_secs(5));
-        if batch.is_empty() && !send_slots && !heartbeat_due {
+        if batch.is_empty() && batch.up_to == mark && !send_slots && !heartbeat_due && criteria.is_empty() {
             return Ok(Pushed { rows: 0, pending: pending_after });
         }
         let station = self.station.clone();
@@ -105,33 +132,44 @@ impl Forwarder {
         let e = |x: postgres::Error| central.err(&x);
         let client = self.client()?;
         let mut tx = client.transaction().map_err(e)?;
-        write_batch(&mut tx, &station, &batch).map_err(e)?;
+        for (fingerprint, categories, text) in &criteria {
+            tx.execute(
+                "INSERT INTO criteria (fingerprint, categories, text) VALUES ($1, $2, $3) ON CONFLICT DO NOTHING",
+                &[fingerprint, &(*categories as i32), text],
+            )
+            .map_err(e)?;
+        }
+        let ids = Ids { station: &station, instance: &instance, elsewhere_cubes: &elsewhere_cubes };
+        write_batch(&mut tx, &ids, &batch).map_err(e)?;
         if send_slots {
             let st = tx
                 .prepare(
-                    "INSERT INTO slots (station, category, count) VALUES ($1, $2, $3)
-                     ON CONFLICT (station, category) DO UPDATE SET count = EXCLUDED.count",
+                    "INSERT INTO slots (station, category, count, criteria) VALUES ($1, $2, $3, $4)
+                     ON CONFLICT (station, category) DO UPDATE SET count = EXCLUDED.count, criteria = EXCLUDED.criteria",
                 )
                 .map_err(e)?;
             for (i, n) in slots.iter().enumerate() {
-                tx.execute(&st, &[&station, &(i as i16 + 1), &(*n as i32)]).map_err(e)?;
+                tx.execute(&st, &[&station, &(i as i16 + 1), &(*n as i32), &box_criteria]).map_err(e)?;
             }
         }
         tx.execute(
-            "INSERT INTO sync_state (station, last_seq) VALUES ($1, $2)
-             ON CONFLICT (station) DO UPDATE SET last_seq = GREATEST(sync_state.last_seq, EXCLUDED.last_seq)",
-            &[&station, &batch.up_to],
+            "UPDATE sync_state SET last_seq = GREATEST(last_seq, $3),
+               last_cube = CASE WHEN $4::bigint IS NULL THEN last_cube ELSE $4 END,
+               last_cube_key = CASE WHEN $4::bigint IS NULL THEN last_cube_key ELSE $5 END
+             WHERE station = $1 AND instance = $2",
+            &[&station, &instance, &batch.up_to, &last_cube.as_ref().map(|c| c.0), &last_cube.as_ref().map(|c| c.1.clone())],
         )
         .map_err(e)?;
         tx.execute(
-            "INSERT INTO stations (name, last_seen, pending, software) VALUES ($1, now(), $2, $3)
+            "INSERT INTO stations (name, last_seen, pending, software, instance) VALUES ($1, now(), $2, $3, $4)
              ON CONFLICT (name) DO UPDATE SET last_seen = now(), pending = EXCLUDED.pending, software = EXCLUDED.software",
-            &[&station, &(pending_after as i64), &format!("cubeqc {}", crate::VERSION)],
+            &[&station, &(pending_after as i64), &format!("cubeqc {}", crate::VERSION), &instance],
         )
         .map_err(e)?;
         tx.commit().map_err(e)?;
         self.last_push = Some(Instant::now());
         self.mark = Some(batch.up_to);
+        self.sent_criteria.extend(criteria.into_iter().map(|c| c.0));
         if send_slots {
             self.last_slots = Some(slots);
         }
@@ -151,12 +189,127 @@ impl Forwarder {
     }
 }
 
-/// Upserts one batch of a station's rows (a cube's faces are replaced with the cube).
-pub(super) fn write_batch(tx: &mut postgres::Transaction, station: &str, b: &SyncBatch) -> Result<(), postgres::Error> {
+/// Whose rows a batch holds: the station, its database's instance, and the cubes the central
+/// record holds under an earlier instance (a decision on one of those names that instance).
+pub(super) struct Ids<'a> {
+    pub station: &'a str,
+    pub instance: &'a str,
+    pub elsewhere_cubes: &'a std::collections::HashMap<i64, String>,
+}
+
+/// Where the central record continues this database, proven before anything is sent: its mark
+/// for (station, instance), when the server's last cube of that instance is this database's
+/// cube of that id and the local counter has reached the mark. A station's first database is
+/// registered; rows sent before instances existed are claimed by the database that continues
+/// them. Anything else is refused (a database restored from a backup, re-initialised, or a
+/// second machine with the station's name): `fleet adopt` continues it.
+pub(super) fn continuation(
+    c: &mut Client,
+    central: &Central,
+    station: &str,
+    instance: &str,
+    counter: i64,
+    cube: &mut dyn FnMut(i64) -> Result<Option<(String, String)>, DbError>,
+) -> Result<i64, FleetError> {
+    let e = |x: postgres::Error| central.err(&x);
+    let marks: Vec<(String, i64, Option<i64>, Option<String>)> = c
+        .query("SELECT instance, last_seq, last_cube, last_cube_key FROM sync_state WHERE station = $1", &[&station])
+        .map_err(e)?
+        .iter()
+        .map(|r| (r.get(0), r.get(1), r.get(2), r.get(3)))
+        .collect();
+    let current: Option<String> =
+        c.query_opt("SELECT instance FROM stations WHERE name = $1", &[&station]).map_err(e)?.map(|r| r.get(0));
+    let refuse = |central_instance: &str, central_mark: i64, why: String| FleetError::Instance {
+        station: station.to_string(),
+        local: instance.to_string(),
+        counter,
+        central: central_instance.to_string(),
+        mark: central_mark,
+        why,
+    };
+    let mut proven = |mark: i64, last: &Option<i64>, key: &Option<String>| -> Result<Option<String>, FleetError> {
+        if counter < mark {
+            return Ok(Some(format!("its change counter ({counter}) is below the central mark ({mark})")));
+        }
+        if let (Some(id), Some(key)) = (last, key) {
+            let here = cube(*id)?.map(|(label, loaded)| format!("{label} {loaded}"));
+            if here.as_deref() != Some(key.as_str()) {
+                return Ok(Some(format!(
+                    "the central record's last cube from it, local id {id} ({key}), is {} here",
+                    here.map(|h| format!("another cube ({h})")).unwrap_or_else(|| "missing".into())
+                )));
+            }
+        }
+        Ok(None)
+    };
+    if let Some((_, mark, last, key)) = marks.iter().find(|m| m.0 == instance) {
+        if let Some(cur) = current.as_deref().filter(|c| !c.is_empty() && *c != instance) {
+            let cur_mark = marks.iter().find(|m| m.0 == cur).map(|m| m.1).unwrap_or(0);
+            return Err(refuse(cur, cur_mark, "another database of this station was adopted after it".into()));
+        }
+        if let Some(why) = proven(*mark, last, key)? {
+            return Err(refuse(instance, *mark, why));
+        }
+        return Ok(*mark);
+    }
+    let mut tx = c.transaction().map_err(e)?;
+    let mark = match marks.as_slice() {
+        [] => 0,
+        [(legacy, mark, last, key)] if legacy.is_empty() => {
+            if let Some(why) = proven(*mark, last, key)? {
+                return Err(refuse("(from before instances)", *mark, why));
+            }
+            for t in ["runs", "cubes", "faces", "decisions", "events"] {
+                tx.execute(&format!("UPDATE {t} SET instance = $2 WHERE station = $1 AND instance = ''"), &[
+                    &station, &instance,
+                ])
+                .map_err(e)?;
+            }
+            tx.execute("UPDATE decisions SET cube_instance = $2 WHERE station = $1 AND cube_instance = ''", &[
+                &station, &instance,
+            ])
+            .map_err(e)?;
+            tx.execute("DELETE FROM sync_state WHERE station = $1 AND instance = ''", &[&station]).map_err(e)?;
+            *mark
+        }
+        _ => {
+            let (cur, cur_mark) = current
+                .as_deref()
+                .and_then(|cur| marks.iter().find(|m| m.0 == cur))
+                .or_else(|| marks.iter().max_by_key(|m| m.1))
+                .map(|m| (m.0.clone(), m.1))
+                .unwrap_or_default();
+            return Err(refuse(&cur, cur_mark, "the central record has another database for this station".into()));
+        }
+    };
+    tx.execute(
+        "INSERT INTO instances (station, instance) VALUES ($1, $2) ON CONFLICT DO NOTHING",
+        &[&station, &instance],
+    )
+    .map_err(e)?;
+    tx.execute(
+        "INSERT INTO sync_state (station, instance, last_seq) VALUES ($1, $2, $3)",
+        &[&station, &instance, &mark],
+    )
+    .map_err(e)?;
+    tx.execute(
+        "INSERT INTO stations (name, instance) VALUES ($1, $2) ON CONFLICT (name) DO UPDATE SET instance = EXCLUDED.instance",
+        &[&station, &instance],
+    )
+    .map_err(e)?;
+    tx.commit().map_err(e)?;
+    Ok(mark)
+}
+
+/// Upserts one batch of a station's rows (a cube's faces are replaced with the cube). Decisions,
+/// events and second looks are rows of their own: a row sent again is the same row, updated.
+pub(super) fn write_batch(tx: &mut postgres::Transaction, ids: &Ids, b: &SyncBatch) -> Result<(), postgres::Error> {
+    let (station, instance) = (ids.station, ids.instance);
     let runs = tx.prepare(
-        "INSERT INTO runs (station, local_id, started, ended, status, mode, software, owner, config)
-         VALUES ($1, $2, ($3::text)::timestamptz, ($4::text)::timestamptz, $5, $6, $7, $8, $9)
-         ON CONFLICT (station, local_id) DO UPDATE SET ended = EXCLUDED.ended, status = EXCLUDED.status,
+        "INSERT INTO runs (station, instance, local_id, started, ended, status, mode, software, owner, config)
+         VALUES ($1, $2, $3, ($4::text)::timestamptz, ($5::text)::timestamptz, $6, $7, $8, $9, $10)
+         ON CONFLICT (station, instance, local_id) DO UPDATE SET ended = EXCLUDED.ended, status = EXCLUDED.status,
            owner = EXCLUDED.owner",
     )?;
     for r in &b.runs {
@@ -164,6 +317,7 @@ pub(super) fn write_batch(tx: &mut postgres::Transaction, station: &str, b: &Syn
             &runs,
             &[
                 &station,
+                &instance,
                 &r.id,
                 &r.started_utc,
                 &r.ended_utc,
@@ -176,20 +330,24 @@ pub(super) fn write_batch(tx: &mut postgres::Transaction, station: &str, b: &Syn
         )?;
     }
     if !b.cubes.is_empty() {
-        write_cubes(tx, station, &b.cubes)?;
+        write_cubes(tx, ids, &b.cubes)?;
     }
     if !b.decisions.is_empty() {
         let d = &b.decisions;
+        let cube_instance: Vec<&str> =
+            d.iter().map(|d| ids.elsewhere_cubes.get(&d.cube).map(String::as_str).unwrap_or(instance)).collect();
         tx.execute(
-            "INSERT INTO decisions (station, local_id, cube_local_id, utc, by_user, decision, note)
-             SELECT $1, id, cube, utc::timestamptz, by_user, decision, note
-             FROM unnest($2::bigint[], $3::bigint[], $4::text[], $5::text[], $6::text[], $7::text[])
-               AS u(id, cube, utc, by_user, decision, note)
-             ON CONFLICT (station, local_id) DO NOTHING",
+            "INSERT INTO decisions (station, instance, local_id, cube_local_id, cube_instance, utc, by_user, decision, note)
+             SELECT $1, $2, id, cube, cube_instance, utc::timestamptz, by_user, decision, note
+             FROM unnest($3::bigint[], $4::bigint[], $5::text[], $6::text[], $7::text[], $8::text[], $9::text[])
+               AS u(id, cube, cube_instance, utc, by_user, decision, note)
+             ON CONFLICT (station, instance, local_id) DO UPDATE SET decision = EXCLUDED.decision, note = EXCLUDED.note",
             &[
                 &station,
+                &instance,
                 &d.iter().map(|d| d.id).collect::<Vec<_>>(),
                 &d.iter().map(|d| d.cube).collect::<Vec<_>>(),
+                &cube_instance,
                 &d.iter().map(|d| d.utc.as_str()).collect::<Vec<_>>(),
                 &d.iter().map(|d| d.user.as_str()).collect::<Vec<_>>(),
                 &d.iter().map(|d| d.decision.as_str()).collect::<Vec<_>>(),
@@ -200,19 +358,44 @@ pub(super) fn write_batch(tx: &mut postgres::Transaction, station: &str, b: &Syn
     if !b.events.is_empty() {
         let v = &b.events;
         tx.execute(
-            "INSERT INTO events (station, local_id, run_local_id, utc, station_ms, kind, text)
-             SELECT $1, id, run, utc::timestamptz, ms, kind, text
-             FROM unnest($2::bigint[], $3::bigint[], $4::text[], $5::bigint[], $6::text[], $7::text[])
+            "INSERT INTO events (station, instance, local_id, run_local_id, utc, station_ms, kind, text)
+             SELECT $1, $2, id, run, utc::timestamptz, ms, kind, text
+             FROM unnest($3::bigint[], $4::bigint[], $5::text[], $6::bigint[], $7::text[], $8::text[])
                AS u(id, run, utc, ms, kind, text)
-             ON CONFLICT (station, local_id) DO NOTHING",
+             ON CONFLICT (station, instance, local_id) DO NOTHING",
             &[
                 &station,
+                &instance,
                 &v.iter().map(|e| e.id).collect::<Vec<_>>(),
                 &v.iter().map(|e| e.run).collect::<Vec<_>>(),
                 &v.iter().map(|e| e.utc.as_str()).collect::<Vec<_>>(),
                 &v.iter().map(|e| e.station_ms).collect::<Vec<_>>(),
                 &v.iter().map(|e| e.kind.as_str()).collect::<Vec<_>>(),
                 &v.iter().map(|e| e.text.as_str()).collect::<Vec<_>>(),
+            ],
+        )?;
+    }
+    if !b.remeasurements.is_empty() {
+        let m = &b.remeasurements;
+        tx.execute(
+            "INSERT INTO remeasurements (station, instance, local_id, cube_local_id, queued, queued_by, measured,
+               verdict, reasons, new_cube_local_id)
+             SELECT $1, $2, id, cube, queued::timestamptz, queued_by, measured::timestamptz, verdict, reasons, new_cube
+             FROM unnest($3::bigint[], $4::bigint[], $5::text[], $6::text[], $7::text[], $8::text[], $9::text[],
+               $10::bigint[]) AS u(id, cube, queued, queued_by, measured, verdict, reasons, new_cube)
+             ON CONFLICT (station, instance, local_id) DO UPDATE SET measured = EXCLUDED.measured,
+               verdict = EXCLUDED.verdict, reasons = EXCLUDED.reasons, new_cube_local_id = EXCLUDED.new_cube_local_id",
+            &[
+                &station,
+                &instance,
+                &m.iter().map(|m| m.id).collect::<Vec<_>>(),
+                &m.iter().map(|m| m.cube).collect::<Vec<_>>(),
+                &m.iter().map(|m| m.queued_utc.as_str()).collect::<Vec<_>>(),
+                &m.iter().map(|m| m.queued_by.as_str()).collect::<Vec<_>>(),
+                &m.iter().map(|m| m.measured_utc.clone()).collect::<Vec<_>>(),
+                &m.iter().map(|m| m.verdict.map(|v| v.as_str().to_string())).collect::<Vec<_>>(),
+                &m.iter().map(|m| m.reasons.clone()).collect::<Vec<_>>(),
+                &m.iter().map(|m| m.new_cube).collect::<Vec<_>>(),
             ],
         )?;
     }
@@ -223,29 +406,34 @@ pub(super) fn write_batch(tx: &mut postgres::Transaction, station: &str, b: &Syn
 /// as an array (a round trip per batch, not per row: a year's backlog is 14 M rows).
 fn write_cubes(
     tx: &mut postgres::Transaction,
-    station: &str,
+    ids: &Ids,
     cubes: &[crate::station::db::SyncCube],
 ) -> Result<(), postgres::Error> {
+    let (station, instance) = (ids.station, ids.instance);
     let col = |f: &dyn Fn(&crate::station::db::SyncCube) -> Option<String>| cubes.iter().map(f).collect::<Vec<_>>();
-    let ids: Vec<i64> = cubes.iter().map(|c| c.id).collect();
+    let local_ids: Vec<i64> = cubes.iter().map(|c| c.id).collect();
     tx.execute(
-        "INSERT INTO cubes (station, local_id, run_local_id, label, seq, platform, tag, state, verdict, reasons,
-           category, z_face, no_roll, destination, destination_reason, note, loaded, classified, sorted)
-         SELECT $1, id, run, label, seq, platform, tag, state, verdict, reasons, category, z_face, no_roll,
-           destination, detour, note, loaded::timestamptz, classified::timestamptz, sorted::timestamptz
-         FROM unnest($2::bigint[], $3::bigint[], $4::text[], $5::bigint[], $6::smallint[], $7::text[], $8::text[],
-           $9::text[], $10::text[], $11::smallint[], $12::smallint[], $13::boolean[], $14::text[], $15::text[],
-           $16::text[], $17::text[], $18::text[], $19::text[])
+        "INSERT INTO cubes (station, instance, local_id, run_local_id, label, seq, platform, tag, state, verdict, reasons,
+           category, z_face, no_roll, destination, destination_reason, note, loaded, classified, sorted,
+           criteria, effective_verdict, superseded)
+         SELECT $1, $2, id, run, label, seq, platform, tag, state, verdict, reasons, category, z_face, no_roll,
+           destination, detour, note, loaded::timestamptz, classified::timestamptz, sorted::timestamptz,
+           criteria, effective, superseded
+         FROM unnest($3::bigint[], $4::bigint[], $5::text[], $6::bigint[], $7::smallint[], $8::text[], $9::text[],
+           $10::text[], $11::text[], $12::smallint[], $13::smallint[], $14::boolean[], $15::text[], $16::text[],
+           $17::text[], $18::text[], $19::text[], $20::text[], $21::text[], $22::text[], $23::boolean[])
            AS u(id, run, label, seq, platform, tag, state, verdict, reasons, category, z_face, no_roll,
-             destination, detour, note, loaded, classified, sorted)
-         ON CONFLICT (station, local_id) DO UPDATE SET state = EXCLUDED.state, verdict = EXCLUDED.verdict,
+             destination, detour, note, loaded, classified, sorted, criteria, effective, superseded)
+         ON CONFLICT (station, instance, local_id) DO UPDATE SET state = EXCLUDED.state, verdict = EXCLUDED.verdict,
            reasons = EXCLUDED.reasons, category = EXCLUDED.category, z_face = EXCLUDED.z_face,
            no_roll = EXCLUDED.no_roll, destination = EXCLUDED.destination,
            destination_reason = EXCLUDED.destination_reason, note = EXCLUDED.note,
-           classified = EXCLUDED.classified, sorted = EXCLUDED.sorted",
+           classified = EXCLUDED.classified, sorted = EXCLUDED.sorted, criteria = EXCLUDED.criteria,
+           effective_verdict = EXCLUDED.effective_verdict, superseded = EXCLUDED.superseded",
         &[
             &station,
-            &ids,
+            &instance,
+            &local_ids,
             &cubes.iter().map(|c| c.run).collect::<Vec<_>>(),
             &cubes.iter().map(|c| c.label.as_str()).collect::<Vec<_>>(),
             &cubes.iter().map(|c| c.seq).collect::<Vec<_>>(),
@@ -263,9 +451,14 @@ fn write_cubes(
             &cubes.iter().map(|c| c.loaded_utc.as_str()).collect::<Vec<_>>(),
             &col(&|c| c.classified_utc.clone()),
             &col(&|c| c.sorted_utc.clone()),
+            &col(&|c| c.criteria.clone()),
+            &col(&|c| c.effective_verdict.map(|v| v.as_str().to_string())),
+            &cubes.iter().map(|c| c.superseded).collect::<Vec<_>>(),
         ],
     )?;
-    tx.execute("DELETE FROM faces WHERE station = $1 AND cube_local_id = ANY($2)", &[&station, &ids])?;
+    tx.execute("DELETE FROM faces WHERE station = $1 AND instance = $2 AND cube_local_id = ANY($3)", &[
+        &station, &instance, &local_ids,
+    ])?;
     let faces: Vec<(i64, &crate::station::db::FaceRow)> =
         cubes.iter().flat_map(|c| c.faces.iter().map(move |f| (c.id, f))).collect();
     if faces.is_empty() {
@@ -274,14 +467,15 @@ fn write_cubes(
     let v = |i: usize| faces.iter().map(|(_, f)| f.values_mm.map(|q| q[i])).collect::<Vec<_>>();
     let r = |i: usize| faces.iter().map(|(_, f)| f.raw_mm.map(|q| q[i])).collect::<Vec<_>>();
     tx.execute(
-        "INSERT INTO faces (station, cube_local_id, camera, face, platform, orientation, status, reason,
+        "INSERT INTO faces (station, instance, cube_local_id, camera, face, platform, orientation, status, reason,
            x_hole_mm, y_hole_mm, size_x_mm, size_y_mm, raw_x_hole_mm, raw_y_hole_mm, raw_size_x_mm, raw_size_y_mm,
            p_bump, hole_d_mm, tilt_rad)
-         SELECT $1, u.* FROM unnest($2::bigint[], $3::smallint[], $4::smallint[], $5::smallint[], $6::smallint[],
-           $7::text[], $8::text[], $9::float8[], $10::float8[], $11::float8[], $12::float8[], $13::float8[],
-           $14::float8[], $15::float8[], $16::float8[], $17::float8[], $18::float8[], $19::float8[]) AS u",
+         SELECT $1, $2, u.* FROM unnest($3::bigint[], $4::smallint[], $5::smallint[], $6::smallint[], $7::smallint[],
+           $8::text[], $9::text[], $10::float8[], $11::float8[], $12::float8[], $13::float8[], $14::float8[],
+           $15::float8[], $16::float8[], $17::float8[], $18::float8[], $19::float8[], $20::float8[]) AS u",
         &[
             &station,
+            &instance,
             &faces.iter().map(|(id, _)| *id).collect::<Vec<_>>(),
             &faces.iter().map(|(_, f)| f.camera as i16).collect::<Vec<_>>(),
             &faces.iter().map(|(_, f)| i16::from(f.face)).collect::<Vec<_>>(),

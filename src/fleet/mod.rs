@@ -18,15 +18,17 @@
 //! `PGPASSFILE`-style file, are sent to the server as SCRAM verifiers, never printed, never stored:
 //! URLs are shown and recorded without them, and text that is not a URL is not shown at all.
 
+mod adopt;
 mod central;
 mod forward;
 pub mod throwaway;
 mod watch;
 
+pub use adopt::{adopt, Adopted};
 pub use central::{init, redact, Central};
 pub use forward::{Forwarder, Pushed, Replication, ReplicationStatus};
 pub use watch::{
-    fleet_inventory, fleet_status, for_each_inventory_cube, FleetSnapshot, FleetWatch, InventoryRow, StationStatus,
+    fleet_inventory, fleet_reclassify, fleet_status, for_each_inventory_cube, CriteriaBlock, FleetSnapshot, FleetWatch, InventoryRow, Reclassified, StationStatus,
 };
 
 use crate::classify::{FaceRecord, Verdict};
@@ -58,6 +60,18 @@ pub enum FleetError {
     StationName(String),
     #[error("central database: {what}")]
     Data { what: String },
+    #[error(
+        "station {station}: another forwarder of this station is connected to the central database (the window's \
+         or a fleet sync); one at a time"
+    )]
+    Busy { station: String },
+    #[error(
+        "station {station}: the central record continues database instance {central} (mark {mark}), but this \
+         database is instance {local} (change counter {counter}): {why}. A database restored from a backup, \
+         re-initialised or copied to a second machine is continued by a lead with \
+         `cubeqc fleet adopt --db FILE --central URL --reason TEXT`"
+    )]
+    Instance { station: String, local: String, counter: i64, central: String, mark: i64, why: String },
     #[error(transparent)]
     Local(#[from] DbError),
 }

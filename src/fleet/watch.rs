@@ -17,7 +17,8 @@ pub struct StationStatus {
     pub last_stop: Option<String>,
 }
 
-/// Per station: cubes counted as the station counts them (sorted by verdict, flagged as reinspect),
+/// Per station: cubes counted as the station counts them (sorted by effective verdict, flagged as
+/// reinspect, a cube superseded by its second look not at all),
 /// from the counts the cubes' triggers keep (a few hundred rows, whatever the size of the record).
 pub fn fleet_status(central: &Central) -> Result<Vec<StationStatus>, FleetError> {
     let mut c = central.connect()?;
@@ -29,7 +30,7 @@ pub fn fleet_status(central: &Central) -> Result<Vec<StationStatus>, FleetError>
                (SELECT to_char(e.utc AT TIME ZONE 'UTC', 'YYYY-MM-DD\"T\"HH24:MI:SS\"Z\"') || ' ' || e.text
                   FROM events e WHERE e.station = s.name AND e.kind = 'stop' ORDER BY e.utc DESC, e.local_id DESC LIMIT 1)
              FROM stations s LEFT JOIN (
-               SELECT station, sum(count) AS cubes,
+               SELECT station, sum(count) FILTER (WHERE state <> 'superseded') AS cubes,
                  sum(count) FILTER (WHERE state = $1 AND verdict = $3) AS acceptable,
                  sum(count) FILTER (WHERE (state = $1 AND verdict = $4) OR state = $2) AS reinspect,
                  sum(count) FILTER (WHERE state = $1 AND verdict = $5) AS defective
@@ -60,33 +61,130 @@ pub fn fleet_status(central: &Central) -> Result<Vec<StationStatus>, FleetError>
         .collect())
 }
 
-/// Screened cubes available for assembly per category across the fleet (index category − 1, as
-/// far as the highest category any station sorted into): sorted, not defective, with a category.
-pub fn fleet_inventory(central: &Central) -> Result<Vec<i64>, FleetError> {
+/// The fleet's cubes under one set of criteria: a category number means something only here.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct CriteriaBlock {
+    /// 12 hex digits, or `unknown` for cubes whose criteria were never proven.
+    pub fingerprint: String,
+    /// The criteria themselves (none for `unknown`, or a text the server lacks).
+    pub criteria: Option<crate::classify::Criteria>,
+    pub stations: usize,
+    /// Sorted cubes, not defective, with a category, by effective verdict.
+    pub cubes: i64,
+    /// Cubes per category (index category − 1), as many as the criteria have categories.
+    pub per_category: Vec<i64>,
+}
+
+impl CriteriaBlock {
+    pub fn categories(&self) -> usize {
+        self.criteria.as_ref().map(|c| c.categories.count()).unwrap_or(self.per_category.len())
+    }
+
+    /// What category `n` stands for under these criteria.
+    pub fn meaning(&self, n: usize) -> String {
+        self.criteria.as_ref().and_then(|c| c.categories.describe(n)).unwrap_or_else(|| "criteria unknown".into())
+    }
+}
+
+/// Screened cubes available for assembly, one block per criteria set (never summed across
+/// them): sorted, with an effective verdict that is not defective, with a category, not
+/// superseded; `only` selects one fingerprint.
+pub fn fleet_inventory(central: &Central, only: Option<&str>) -> Result<Vec<CriteriaBlock>, FleetError> {
     let mut c = central.connect()?;
     let rows = c
         .query(
-            "SELECT category, sum(count)::bigint FROM cube_counts
-             WHERE state = $1 AND verdict <> $2 AND verdict <> '' AND category >= 1
-             GROUP BY category HAVING sum(count) > 0",
+            "SELECT k.criteria, k.category, sum(k.count)::bigint, count(DISTINCT k.station)::bigint, min(t.text)
+             FROM cube_counts k LEFT JOIN criteria t ON t.fingerprint = k.criteria
+             WHERE k.state = $1 AND k.verdict <> $2 AND k.verdict <> '' AND k.category >= 1
+               AND ($3::text IS NULL OR k.criteria = $3)
+             GROUP BY k.criteria, k.category HAVING sum(k.count) > 0 ORDER BY k.criteria, k.category",
+            &[&CubeState::Sorted.as_str(), &Verdict::Defective.as_str(), &only],
+        )
+        .map_err(|e| central.err(&e))?;
+    let stations = c
+        .query(
+            "SELECT criteria, count(DISTINCT station)::bigint FROM cube_counts
+             WHERE state = $1 AND verdict <> $2 AND verdict <> '' AND category >= 1 AND count > 0
+             GROUP BY criteria",
             &[&CubeState::Sorted.as_str(), &Verdict::Defective.as_str()],
         )
         .map_err(|e| central.err(&e))?;
-    let mut out = vec![0i64; 48];
+    let mut blocks: Vec<CriteriaBlock> = Vec::new();
     for r in rows {
-        let i = r.get::<_, i16>(0) as usize - 1;
-        if out.len() <= i {
-            out.resize(i + 1, 0);
+        let fingerprint: String = r.get(0);
+        let fp = if fingerprint.is_empty() { crate::classify::UNKNOWN_CRITERIA.to_string() } else { fingerprint };
+        if blocks.last().map(|b| &b.fingerprint) != Some(&fp) {
+            let text: Option<String> = r.get(4);
+            let criteria = text.and_then(|t| crate::classify::Criteria::from_canonical(&t).ok());
+            let per_category = vec![0; criteria.as_ref().map(|c| c.categories.count()).unwrap_or(0)];
+            blocks.push(CriteriaBlock { fingerprint: fp.clone(), criteria, per_category, ..Default::default() });
         }
-        out[i] = r.get(1);
+        if let Some(b) = blocks.last_mut() {
+            let i = r.get::<_, i16>(1) as usize - 1;
+            if b.per_category.len() <= i {
+                b.per_category.resize(i + 1, 0);
+            }
+            let n: i64 = r.get(2);
+            b.per_category[i] = n;
+            b.cubes += n;
+        }
     }
+    for r in stations {
+        let fp: String = r.get(0);
+        if let Some(b) = blocks.iter_mut().find(|b| b.fingerprint == fp) {
+            b.stations = r.get::<_, i64>(1) as usize;
+        }
+    }
+    Ok(blocks)
+}
+
+/// The fleet's sorted cubes counted again under one set of criteria, from their stored faces:
+/// per category the cubes that are not defective under them; cubes without stored faces are
+/// `unknown` (never guessed).
+pub fn fleet_reclassify(
+    central: &Central,
+    criteria: &crate::classify::Criteria,
+) -> Result<Reclassified, FleetError> {
+    let mut out = Reclassified { per_category: vec![0; criteria.categories.count()], ..Default::default() };
+    for_each_inventory_cube(central, |(_, label, _, _, _, faces)| {
+        out.cubes += 1;
+        let r = crate::classify::classify(&label, &faces, criteria, false);
+        match (r.verdict, r.category) {
+            (Verdict::Defective, _) => out.defective += 1,
+            (_, Some(c)) if (1..=out.per_category.len()).contains(&(c as usize)) => out.per_category[c as usize - 1] += 1,
+            _ => out.no_category += 1,
+        }
+    })?;
+    let mut c = central.connect()?;
+    out.unknown = c
+        .query_one(
+            "SELECT count(*) FROM cubes c WHERE c.state = $1 AND NOT c.superseded AND NOT EXISTS
+               (SELECT 1 FROM faces f WHERE f.station = c.station AND f.instance = c.instance AND f.cube_local_id = c.local_id)",
+            &[&CubeState::Sorted.as_str()],
+        )
+        .map_err(|e| central.err(&e))?
+        .get(0);
     Ok(out)
+}
+
+/// What [`fleet_reclassify`] counted.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Reclassified {
+    /// Sorted cubes with stored faces, classified again.
+    pub cubes: i64,
+    /// Not defective under the criteria, per category (index category − 1).
+    pub per_category: Vec<i64>,
+    pub defective: i64,
+    /// Not defective but without a category (a face missing for the category).
+    pub no_category: i64,
+    /// Sorted cubes without stored faces.
+    pub unknown: i64,
 }
 
 /// One cube waiting for assembly: station, label, verdict, category, destination, faces.
 pub type InventoryRow = (String, String, Verdict, Option<u8>, Option<Destination>, Vec<FaceRecord>);
 
-/// Every station's cubes waiting for assembly (sorted, with a verdict), with their faces, for the
+/// Every station's cubes waiting for assembly (sorted, by effective verdict, not superseded), with their faces, for the
 /// assembly planner, handed to `each` a cube at a time as the rows stream in (the server's rows are
 /// never all in memory: 2 M cubes are 12 M face rows).
 pub fn for_each_inventory_cube(central: &Central, mut each: impl FnMut(InventoryRow)) -> Result<(), FleetError> {
@@ -95,17 +193,20 @@ pub fn for_each_inventory_cube(central: &Central, mut each: impl FnMut(Inventory
     let sorted = CubeState::Sorted.as_str();
     let mut rows = c
         .query_raw(
-            "SELECT c.station, c.label, c.verdict, c.category, c.destination, f.face, f.camera, f.status, f.reason,
-               f.orientation, f.x_hole_mm, f.y_hole_mm, f.size_x_mm, f.size_y_mm, f.p_bump, f.hole_d_mm, c.local_id
-             FROM cubes c JOIN faces f ON f.station = c.station AND f.cube_local_id = c.local_id
-             WHERE c.state = $1 AND c.verdict IS NOT NULL ORDER BY c.station, c.local_id, f.camera",
+            "SELECT c.station, c.label, coalesce(c.effective_verdict, c.verdict), c.category, c.destination, f.face,
+               f.camera, f.status, f.reason, f.orientation, f.x_hole_mm, f.y_hole_mm, f.size_x_mm, f.size_y_mm,
+               f.p_bump, f.hole_d_mm, c.local_id, c.instance
+             FROM cubes c JOIN faces f
+               ON f.station = c.station AND f.instance = c.instance AND f.cube_local_id = c.local_id
+             WHERE c.state = $1 AND c.verdict IS NOT NULL AND NOT c.superseded
+             ORDER BY c.station, c.instance, c.local_id, f.camera",
             [&sorted],
         )
         .map_err(|e| central.err(&e))?;
     let mut open: Option<InventoryRow> = None;
-    let mut last: Option<(String, i64)> = None;
+    let mut last: Option<(String, String, i64)> = None;
     while let Some(r) = rows.next().map_err(|e| central.err(&e))? {
-        let key = (r.get::<_, String>(0), r.get::<_, i64>(16));
+        let key = (r.get::<_, String>(0), r.get::<_, String>(17), r.get::<_, i64>(16));
         if last.as_ref() != Some(&key) {
             if let Some(done) = open.take() {
                 each(done);
@@ -153,7 +254,7 @@ pub fn for_each_inventory_cube(central: &Central, mut each: impl FnMut(Inventory
 #[derive(Clone, Debug, Default)]
 pub struct FleetSnapshot {
     pub stations: Vec<StationStatus>,
-    pub inventory: Vec<i64>,
+    pub inventory: Vec<CriteriaBlock>,
     /// Cubes per hour per station between the last two refreshes.
     pub throughput_per_h: Vec<(String, f64)>,
     pub error: Option<String>,
@@ -177,7 +278,7 @@ impl FleetWatch {
             let mut last: Option<(Instant, Vec<StationStatus>)> = None;
             while !sp.load(Ordering::SeqCst) {
                 let now = Instant::now();
-                let r = fleet_status(&central).and_then(|s| fleet_inventory(&central).map(|i| (s, i)));
+                let r = fleet_status(&central).and_then(|s| fleet_inventory(&central, None).map(|i| (s, i)));
                 let mut g = snap.lock().unwrap_or_else(|p| p.into_inner());
                 match r {
                     Ok((stations, inventory)) => {
@@ -194,7 +295,7 @@ impl FleetWatch {
                         };
                         last = Some((now, stations.clone()));
                         g.stations = stations;
-                        g.inventory = inventory.to_vec();
+                        g.inventory = inventory;
                         g.error = None;
                     }
                     Err(e) => g.error = Some(e.to_string()),

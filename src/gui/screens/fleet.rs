@@ -53,19 +53,34 @@ pub fn fleet_ui(ui: &mut egui::Ui, v: &View) {
         let total: i64 = snap.stations.iter().map(|s| s.cubes).sum();
         ui.label(format!("fleet: {} stations, {total} cubes", snap.stations.len()));
         ui.separator();
-        ui.label(RichText::new("Inventory per category (sorted, not defective)").strong());
-        let bars: Vec<egui_plot::Bar> = snap
-            .inventory
-            .iter()
-            .enumerate()
-            .map(|(i, n)| egui_plot::Bar::new((i + 1) as f64, *n as f64).width(0.8))
-            .collect();
-        egui_plot::Plot::new("fleet_inventory")
-            .height(260.0)
-            .x_axis_label("category")
-            .y_axis_label("cubes")
-            .allow_drag(false)
-            .allow_zoom(false)
-            .show(ui, |p| p.bar_chart(egui_plot::BarChart::new("cubes", bars)));
+        // One chart per criteria set: a category number means something only under its criteria.
+        for (k, block) in snap.inventory.iter().enumerate() {
+            ui.label(
+                RichText::new(format!(
+                    "Inventory per category under criteria {} ({} categories; sorted, not defective): {} stations, {} cubes",
+                    block.fingerprint,
+                    block.categories(),
+                    block.stations,
+                    block.cubes
+                ))
+                .strong(),
+            );
+            let bars: Vec<egui_plot::Bar> = block
+                .per_category
+                .iter()
+                .enumerate()
+                .map(|(i, n)| egui_plot::Bar::new((i + 1) as f64, *n as f64).width(0.8).name(block.meaning(i + 1)))
+                .collect();
+            egui_plot::Plot::new(("fleet_inventory", k))
+                .height(if snap.inventory.len() > 1 { 180.0 } else { 260.0 })
+                .x_axis_label("category")
+                .y_axis_label("cubes")
+                .allow_drag(false)
+                .allow_zoom(false)
+                .show(ui, |p| p.bar_chart(egui_plot::BarChart::new("cubes", bars)));
+        }
+        if snap.inventory.is_empty() {
+            ui.label("Inventory: no sorted cubes in the fleet yet.");
+        }
     });
 }

@@ -37,7 +37,25 @@ pub struct SyncCube {
     pub loaded_utc: String,
     pub classified_utc: Option<String>,
     pub sorted_utc: Option<String>,
+    /// The criteria's fingerprint the classification was given under.
+    pub criteria: Option<String>,
+    pub effective_verdict: Option<Verdict>,
+    /// A second look's cube row stands for this one.
+    pub superseded: bool,
     pub faces: Vec<FaceRow>,
+}
+
+/// A second-pass queue row as replicated.
+#[derive(Clone, Debug)]
+pub struct SyncRemeasurement {
+    pub id: i64,
+    pub cube: i64,
+    pub queued_utc: String,
+    pub queued_by: String,
+    pub measured_utc: Option<String>,
+    pub verdict: Option<Verdict>,
+    pub reasons: Option<String>,
+    pub new_cube: Option<i64>,
 }
 
 #[derive(Clone, Debug)]
@@ -68,12 +86,27 @@ pub struct SyncBatch {
     pub cubes: Vec<SyncCube>,
     pub decisions: Vec<SyncDecision>,
     pub events: Vec<SyncEvent>,
+    pub remeasurements: Vec<SyncRemeasurement>,
     pub up_to: i64,
 }
 
 impl SyncBatch {
     pub fn len(&self) -> usize {
-        self.runs.len() + self.cubes.len() + self.decisions.len() + self.events.len()
+        self.runs.len() + self.cubes.len() + self.decisions.len() + self.events.len() + self.remeasurements.len()
+    }
+
+    /// Leaves out the rows the central record holds under an earlier instance (a database
+    /// adopted after a restore): those keep the rows they have there.
+    pub fn without(&mut self, elsewhere: &std::collections::HashSet<(String, i64)>) {
+        if elsewhere.is_empty() {
+            return;
+        }
+        let out = |t: &str, id: i64| elsewhere.contains(&(t.to_string(), id));
+        self.runs.retain(|r| !out("runs", r.id));
+        self.cubes.retain(|c| !out("cubes", c.id));
+        self.decisions.retain(|d| !out("decisions", d.id));
+        self.events.retain(|e| !out("events", e.id));
+        self.remeasurements.retain(|m| !out("remeasurements", m.id));
     }
 
     pub fn is_empty(&self) -> bool {
@@ -158,7 +191,8 @@ impl Database {
         let cubes = self.changed(
             "cubes",
             "id, run_id, label, seq, platform, tag, state, verdict, reasons, category, z_face, no_roll,
-             destination, destination_reason, note, loaded_utc, classified_utc, sorted_utc",
+             destination, destination_reason, note, loaded_utc, classified_utc, sorted_utc,
+             criteria, effective_verdict, superseded_by IS NOT NULL",
             window,
             &mut seqs,
             |r| {
@@ -181,6 +215,9 @@ impl Database {
                     loaded_utc: r.get(15)?,
                     classified_utc: r.get(16)?,
                     sorted_utc: r.get(17)?,
+                    criteria: r.get(18)?,
+                    effective_verdict: r.get(19)?,
+                    superseded: r.get(20)?,
                     faces: Vec::new(),
                 })
             },
@@ -206,6 +243,24 @@ impl Database {
                 text: r.get(5)?,
             })
         })?;
+        let remeasurements = self.changed(
+            "remeasurements",
+            "id, cube_id, queued_utc, queued_by, measured_utc, verdict, reasons, new_cube_id",
+            window,
+            &mut seqs,
+            |r| {
+                Ok(SyncRemeasurement {
+                    id: r.get(0)?,
+                    cube: r.get(1)?,
+                    queued_utc: r.get(2)?,
+                    queued_by: r.get(3)?,
+                    measured_utc: r.get(4)?,
+                    verdict: r.get(5)?,
+                    reasons: r.get(6)?,
+                    new_cube: r.get(7)?,
+                })
+            },
+        )?;
         // Complete up to the smallest last sequence of a table that hit its limit, else everything.
         let up_to = seqs
             .iter()
@@ -217,6 +272,7 @@ impl Database {
         b.cubes = cubes.into_iter().filter(|(_, s)| *s <= up_to).map(|(c, _)| c).collect();
         b.decisions = decisions.into_iter().filter(|(_, s)| *s <= up_to).map(|(d, _)| d).collect();
         b.events = events.into_iter().filter(|(_, s)| *s <= up_to).map(|(v, _)| v).collect();
+        b.remeasurements = remeasurements.into_iter().filter(|(_, s)| *s <= up_to).map(|(v, _)| v).collect();
         b.up_to = up_to;
         for c in b.cubes.iter_mut() {
             c.faces = self.face_rows(c.id)?;
@@ -229,7 +285,8 @@ impl Database {
         self.conn
             .query_row(
                 "SELECT (SELECT COUNT(*) FROM runs WHERE change_seq > ?1) + (SELECT COUNT(*) FROM cubes WHERE change_seq > ?1)
-                   + (SELECT COUNT(*) FROM decisions WHERE change_seq > ?1) + (SELECT COUNT(*) FROM events WHERE change_seq > ?1)",
+                   + (SELECT COUNT(*) FROM decisions WHERE change_seq > ?1) + (SELECT COUNT(*) FROM events WHERE change_seq > ?1)
+                   + (SELECT COUNT(*) FROM remeasurements WHERE change_seq > ?1)",
                 [mark],
                 |r| r.get::<_, i64>(0),
             )

@@ -83,7 +83,8 @@ impl Database {
             .map(|n| n as usize)
             .map_err(self.err())
     }
-    /// The cubes waiting for assembly: sorted into a box or slot, with a verdict, with their faces
+    /// The cubes waiting for assembly: sorted into a box or slot, with their effective verdict (a
+    /// lead's decision or a second look where there is one), not superseded by a second look, with their faces
     /// (corrected values), in the order they were loaded, one cube at a time (a year's cubes with
     /// their faces would not fit in memory).
     pub fn for_each_inventory_cube(
@@ -93,10 +94,11 @@ impl Database {
         let mut st = self
             .conn
             .prepare(
-                "SELECT c.id, c.label, c.verdict, c.category, c.destination, f.face, f.camera, f.status, f.reason,
+                "SELECT c.id, c.label, COALESCE(c.effective_verdict, c.verdict), c.category, c.destination, f.face,
+                   f.camera, f.status, f.reason,
                    f.orientation, f.x_hole_mm, f.y_hole_mm, f.size_x_mm, f.size_y_mm, f.p_bump, f.hole_d_mm
                  FROM cubes c JOIN faces f ON f.cube_id = c.id
-                 WHERE c.state = ?1 AND c.verdict IS NOT NULL ORDER BY c.id, f.camera",
+                 WHERE c.state = ?1 AND c.verdict IS NOT NULL AND c.superseded_by IS NULL ORDER BY c.id, f.camera",
             )
             .map_err(self.err())?;
         let mut rows = st.query([CubeState::Sorted]).map_err(self.err())?;

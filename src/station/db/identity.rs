@@ -108,14 +108,15 @@ impl Database {
 
     /// Gives this database a new instance id after the central record refused it (restored from
     /// a backup, re-initialised, a second machine with the station's name). `sent_earlier` lists
-    /// the rows (table, local id) the central record already holds under `previous`: they keep the
-    /// rows they have there and are not sent again. Audited; a lead's or administrator's act.
+    /// the rows (table, local id, instance) the central record already holds under an earlier
+    /// instance: they keep the rows they have there and are not sent again. Audited; a lead's or
+    /// administrator's act.
     pub fn adopt_instance(
         &mut self,
         by: &Actor,
         previous: &str,
         new: &str,
-        sent_earlier: &[(&str, i64)],
+        sent_earlier: &[(&str, i64, String)],
         why: &str,
     ) -> Result<(), DbError> {
         let path = self.path.clone();
@@ -127,8 +128,8 @@ impl Database {
             let mut st = tx
                 .prepare("INSERT OR IGNORE INTO forwarded_elsewhere (tbl, local_id, instance) VALUES (?1, ?2, ?3)")
                 .map_err(&e)?;
-            for (t, id) in sent_earlier {
-                st.execute(params![t, id, previous]).map_err(&e)?;
+            for (t, id, instance) in sent_earlier {
+                st.execute(params![t, id, instance]).map_err(&e)?;
             }
         }
         tx.execute("UPDATE meta SET value = ?1 WHERE key = 'instance'", [new]).map_err(&e)?;
@@ -141,6 +142,24 @@ impl Database {
         let mut st = self.conn.prepare("SELECT tbl, local_id FROM forwarded_elsewhere").map_err(self.err())?;
         let rows = st.query_map([], |r| Ok((r.get(0)?, r.get(1)?))).map_err(self.err())?;
         rows.collect::<Result<_, _>>().map_err(self.err())
+    }
+
+    /// The cubes the central record holds under an earlier instance, with that instance.
+    pub fn forwarded_elsewhere_cubes(&self) -> Result<std::collections::HashMap<i64, String>, DbError> {
+        let mut st = self
+            .conn
+            .prepare("SELECT local_id, instance FROM forwarded_elsewhere WHERE tbl = 'cubes'")
+            .map_err(self.err())?;
+        let rows = st.query_map([], |r| Ok((r.get(0)?, r.get(1)?))).map_err(self.err())?;
+        rows.collect::<Result<_, _>>().map_err(self.err())
+    }
+
+    /// The fingerprint in force at the last run's latest start or reload (none before any run).
+    pub fn current_criteria(&self) -> Result<Option<String>, DbError> {
+        self.conn
+            .query_row("SELECT fingerprint FROM run_criteria ORDER BY id DESC LIMIT 1", [], |r| r.get(0))
+            .optional()
+            .map_err(self.err())
     }
 
     /// The change counter: the number the next committed change goes past.

@@ -29,7 +29,7 @@ mod slots;
 mod tests;
 mod users;
 
-pub use changes::{SyncBatch, SyncCube, SyncDecision, SyncEvent, SyncRun};
+pub use changes::{SyncBatch, SyncCube, SyncDecision, SyncEvent, SyncRemeasurement, SyncRun};
 pub use decisions::{QueueRow, SecondLook, REVIEW_COUNT_CAP};
 pub use faces::{FaceRow, StoredFace};
 pub use identity::{new_instance_id, BoxContents};

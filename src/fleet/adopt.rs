@@ -1,0 +1,112 @@
+//! `fleet adopt`: a station database that the central record refused (restored from a backup,
+//! re-initialised, copied to a second machine) continues as a new instance of its station,
+//! without overwriting anything: rows the central record already holds from it keep their rows
+//! (and are not sent again), every other row is sent as a row of the new instance.
+
+use super::forward::continuation;
+use super::*;
+use crate::station::access::Actor;
+use crate::station::lease::Lease;
+use std::collections::HashMap;
+
+/// What an adoption did.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Adopted {
+    pub station: String,
+    pub previous: String,
+    pub new: String,
+    /// Rows of this database the central record already held (left where they are).
+    pub kept: usize,
+    /// Rows still to send as the new instance's.
+    pub to_send: usize,
+}
+
+/// Each row's identity as the central record holds it, by (table, local id, key) → instance; the
+/// key is the one `Database::row_keys` gives.
+fn central_keys(
+    c: &mut Client,
+    central: &Central,
+    station: &str,
+) -> Result<HashMap<(String, i64, String), String>, FleetError> {
+    const UTC: &str = "'YYYY-MM-DD\"T\"HH24:MI:SS\"Z\"'";
+    let mut out = HashMap::new();
+    for (table, key) in [
+        ("runs", format!("to_char(started AT TIME ZONE 'UTC', {UTC})")),
+        ("cubes", format!("label || ' ' || to_char(loaded AT TIME ZONE 'UTC', {UTC})")),
+        ("decisions", format!("to_char(utc AT TIME ZONE 'UTC', {UTC}) || ' ' || by_user || ' ' || decision")),
+        ("events", format!("to_char(utc AT TIME ZONE 'UTC', {UTC}) || ' ' || station_ms || ' ' || kind")),
+        ("remeasurements", format!("to_char(queued AT TIME ZONE 'UTC', {UTC}) || ' ' || queued_by")),
+    ] {
+        let rows = c
+            .query(&format!("SELECT local_id, {key}, instance FROM {table} WHERE station = $1"), &[&station])
+            .map_err(|e| central.err(&e))?;
+        for r in rows {
+            out.insert((table.to_string(), r.get(0), r.get(1)), r.get(2));
+        }
+    }
+    Ok(out)
+}
+
+/// Adopts the database at `db` as a new instance of its station (see the module). Refuses while
+/// a station writes the database or a forwarder of the station is connected, and when the
+/// central record accepts the database as it is (nothing to adopt). Audited in the station's
+/// record, and in the central `instances` table (by whom, why, from which instance).
+pub fn adopt(db: &Path, central: &Central, by: &Actor, reason: &str) -> Result<Adopted, FleetError> {
+    let lease = Lease::acquire(db).map_err(|e| FleetError::Data { what: e.to_string() })?;
+    let mut local = Database::open(db)?;
+    let station = local.station_name()?.ok_or_else(|| FleetError::Data {
+        what: format!("{}: no station has run on this database yet: nothing to adopt", db.display()),
+    })?;
+    check_station_name(&station)?;
+    let e = |x: postgres::Error| central.err(&x);
+    let mut c = central.connect()?;
+    let role: String = c.query_one("SELECT session_user::text", &[]).map_err(e)?.get(0);
+    if role != station {
+        return Err(FleetError::WrongRole { url: central.shown.clone(), role, station });
+    }
+    let locked: bool = c
+        .query_one("SELECT pg_try_advisory_lock(hashtextextended('cubeqc forwarder ' || $1, 0))", &[&station])
+        .map_err(e)?
+        .get(0);
+    if !locked {
+        return Err(FleetError::Busy { station });
+    }
+    let instance = local.instance()?;
+    let counter = local.change_counter()?;
+    let previous = match continuation(&mut c, central, &station, &instance, counter, &mut |id| local.cube_identity(id))
+    {
+        Ok(mark) => {
+            return Err(FleetError::Data {
+                what: format!(
+                    "station {station}: the central record continues this database (instance {instance}, mark {mark}): \
+                     nothing to adopt; `cubeqc fleet sync` sends what it holds"
+                ),
+            })
+        }
+        Err(FleetError::Instance { central: previous, .. }) => previous,
+        Err(other) => return Err(other),
+    };
+    let known = central_keys(&mut c, central, &station)?;
+    let mut kept: Vec<(&'static str, i64, String)> = Vec::new();
+    let mut to_send = 0;
+    for (table, id, key) in local.row_keys()? {
+        match known.get(&(table.to_string(), id, key)) {
+            Some(inst) => kept.push((table, id, inst.clone())),
+            None => to_send += 1,
+        }
+    }
+    let new = crate::station::db::new_instance_id();
+    local.adopt_instance(by, &previous, &new, &kept, reason)?;
+    drop(lease);
+    let mut tx = c.transaction().map_err(e)?;
+    tx.execute(
+        "INSERT INTO instances (station, instance, parent, adopted_by, reason) VALUES ($1, $2, $3, $4, $5)",
+        &[&station, &new, &previous, &by.name, &reason],
+    )
+    .map_err(e)?;
+    tx.execute("INSERT INTO sync_state (station, instance, last_seq) VALUES ($1, $2, 0)", &[&station, &new])
+        .map_err(e)?;
+    tx.execute("UPDATE stations SET instance = $2 WHERE name = $1", &[&station, &new]).map_err(e)?;
+    tx.commit().map_err(e)?;
+    Ok(Adopted { station, previous, new, kept: kept.len(), to_send })
+}
