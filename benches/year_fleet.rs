@@ -59,12 +59,13 @@ fn main() {
         c.batch_execute(&format!(
             "BEGIN;
              INSERT INTO stations (name, pending, software) VALUES ('{name}', 0, 'cubeqc bench');
-             INSERT INTO runs SELECT '{name}', local_id, started, ended, status, mode, software, owner, config
-               FROM runs WHERE station = 's01';
+             INSERT INTO runs SELECT '{name}', local_id, started, ended, status, mode, software, owner, config,
+               instance FROM runs WHERE station = 's01';
              INSERT INTO cubes SELECT '{name}', local_id, run_local_id, label, seq, platform, tag, state, verdict,
-               reasons, category, z_face, no_roll, destination, destination_reason, note, loaded, classified, sorted
+               reasons, category, z_face, no_roll, destination, destination_reason, note, loaded, classified, sorted,
+               instance, criteria, effective_verdict, superseded
                FROM cubes WHERE station = 's01';
-             INSERT INTO events SELECT '{name}', local_id, run_local_id, utc, station_ms, kind, text
+             INSERT INTO events SELECT '{name}', local_id, run_local_id, utc, station_ms, kind, text, instance
                FROM events WHERE station = 's01';
              COMMIT;"
         ))
@@ -77,7 +78,8 @@ fn main() {
 
     let dash = Central::parse(&pg.url("dash", "pw-dash", "cubeqc"), None).expect("url");
     let (status_ms, status) = year_db::time(|| fleet_status(&dash).expect("fleet status"));
-    let (inventory_ms, inventory) = year_db::time(|| fleet_inventory(&dash).expect("fleet inventory"));
+    let (inventory_ms, blocks) = year_db::time(|| fleet_inventory(&dash, None).expect("fleet inventory"));
+    let inventory: Vec<i64> = blocks.iter().flat_map(|b| b.per_category.iter().copied()).collect();
     // What the counts replace: a pass over every cube.
     let t = Instant::now();
     let counted: Vec<(String, i64, i64)> = c
@@ -95,7 +97,7 @@ fn main() {
     assert_eq!(by_status, counted, "fleet status counts every cube, as a count of the cubes does");
     let good: i64 = c
         .query_one(
-            "SELECT count(*) FROM cubes WHERE state = 'sorted' AND verdict <> 'defective' AND category >= 1",
+            "SELECT count(*) FROM cubes WHERE state = 'sorted' AND effective_verdict = 'acceptable' AND category >= 1",
             &[],
         )
         .expect("inventory count")
@@ -127,7 +129,8 @@ fn main() {
         mark(status_ms)
     );
     println!(
-        "| `fleet inventory` ({} categories, {} cubes) | {inventory_ms:.1} ms{} | |",
+        "| `fleet inventory` ({} criteria sets, {} categories, {} cubes) | {inventory_ms:.1} ms{} | |",
+        blocks.len(),
         inventory.len(),
         inventory.iter().sum::<i64>(),
         mark(inventory_ms)

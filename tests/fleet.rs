@@ -45,6 +45,31 @@ fn fleet(dir: &Path) -> Cluster {
     pg
 }
 
+/// The counts the cubes' triggers kept agree with a count of the cubes themselves (by station,
+/// criteria, state — `superseded` for a cube a second look stands for — effective verdict and
+/// category).
+fn assert_counts_agree(c: &mut postgres::Client) {
+    type Key = (String, String, String, String, i16, i64);
+    let rows = |c: &mut postgres::Client, sql: &str| -> Vec<Key> {
+        c.query(sql, &[])
+            .unwrap()
+            .iter()
+            .map(|r| (r.get(0), r.get(1), r.get(2), r.get(3), r.get(4), r.get(5)))
+            .collect()
+    };
+    let kept = rows(
+        c,
+        "SELECT station, criteria, state, verdict, category, count FROM cube_counts WHERE count <> 0 ORDER BY 1, 2, 3, 4, 5",
+    );
+    let counted = rows(
+        c,
+        "SELECT station, coalesce(criteria, ''), CASE WHEN superseded THEN 'superseded' ELSE state END,
+           coalesce(effective_verdict, ''), coalesce(category, 0::smallint), count(*) FROM cubes
+         GROUP BY 1, 2, 3, 4, 5 ORDER BY 1, 2, 3, 4, 5",
+    );
+    assert_eq!(kept, counted);
+}
+
 #[test]
 fn three_stations_forward_through_an_outage_and_the_fleet_adds_up() {
     let dir = tempfile::tempdir().unwrap();
@@ -109,26 +134,7 @@ fn three_stations_forward_through_an_outage_and_the_fleet_adds_up() {
     assert_eq!(open, 0, "the central record has every cube's final state");
     // The counts the cubes' triggers kept through the outage and the retries agree with a count
     // of the cubes themselves.
-    let kept: Vec<(String, String, String, i16, i64)> = dash
-        .query(
-            "SELECT station, state, verdict, category, count FROM cube_counts WHERE count <> 0 ORDER BY 1, 2, 3, 4",
-            &[],
-        )
-        .unwrap()
-        .iter()
-        .map(|r| (r.get(0), r.get(1), r.get(2), r.get(3), r.get(4)))
-        .collect();
-    let counted: Vec<(String, String, String, i16, i64)> = dash
-        .query(
-            "SELECT station, state, coalesce(verdict, ''), coalesce(category, 0::smallint), count(*) FROM cubes
-             GROUP BY 1, 2, 3, 4 ORDER BY 1, 2, 3, 4",
-            &[],
-        )
-        .unwrap()
-        .iter()
-        .map(|r| (r.get(0), r.get(1), r.get(2), r.get(3), r.get(4)))
-        .collect();
-    assert_eq!(kept, counted);
+    assert_counts_agree(&mut dash);
     let (code, out, err) =
         output(cubeqc().args(["fleet", "status", "--central", &pg.url("dash", "dash-pw", "cubeqc")]));
     assert_eq!(code, Some(0), "{out}{err}");
@@ -140,8 +146,8 @@ fn three_stations_forward_through_an_outage_and_the_fleet_adds_up() {
     );
     assert_eq!(code, Some(0), "{out}");
     let text = std::fs::read_to_string(&csv).unwrap();
-    assert_eq!(text.lines().count(), 49, "{text}");
-    let total: i64 = text.lines().skip(1).map(|l| l.split(',').nth(1).unwrap().parse::<i64>().unwrap()).sum();
+    assert_eq!(text.lines().count(), 49, "one criteria set, 48 categories: {text}");
+    let total: i64 = text.lines().skip(1).map(|l| l.split(',').nth(2).unwrap().parse::<i64>().unwrap()).sum();
     assert!(total > 30 && total <= 60, "{text}");
     // The assembly planner reads the same record: the fleet's sorted cubes (every verdict, with
     // `--use all`), named by station and box.
@@ -347,4 +353,273 @@ fn a_station_login_can_neither_create_a_station_nor_write_as_another_nor_make_a_
     let url = format!("postgres://st3:p%40ss%3Aw%2Frd@127.0.0.1:{}/cubeqc", pg.port);
     let (code, out, err) = output(cubeqc().args(["fleet", "status", "--central", &url]));
     assert_eq!(code, Some(0), "{out}{err}");
+}
+
+/// A station configuration like the shipped one with another criteria file.
+fn station_config(dir: &Path, name: &str, criteria: &Path) -> std::path::PathBuf {
+    let shipped = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/station.toml")).unwrap();
+    let text = shipped.replace(
+        "criteria = \"config/criteria.toml\"",
+        &format!("criteria = \"{}\"", criteria.display().to_string().replace('\\', "/")),
+    );
+    assert!(shipped.contains("criteria = \"config/criteria.toml\""), "the shipped configuration names its criteria");
+    let p = dir.join(name);
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+/// `fleet inventory`'s block headers: (fingerprint, categories, stations, cubes).
+fn blocks(out: &str) -> Vec<(String, usize, usize, i64)> {
+    out.lines()
+        .filter_map(|l| {
+            let rest = l.strip_prefix("criteria ")?;
+            let (fp, rest) = rest.split_once(" (")?;
+            let (cats, rest) = rest.split_once(" categories): ")?;
+            let (st, rest) = rest.split_once(" stations, ")?;
+            let cubes = rest.strip_suffix(" cubes")?;
+            Some((fp.to_string(), cats.parse().ok()?, st.parse().ok()?, cubes.parse().ok()?))
+        })
+        .collect()
+}
+
+fn inventory(url: &str) -> String {
+    let (code, out, err) = output(cubeqc().args(["fleet", "inventory", "--central", url]));
+    assert_eq!(code, Some(0), "{out}{err}");
+    out
+}
+
+#[test]
+fn two_criteria_sets_stay_apart_and_a_leads_decisions_move_the_inventory() {
+    let dir = tempfile::tempdir().unwrap();
+    let pg = fleet(dir.path());
+    // st2 sorts into 243 categories: two cuts on every face axis (what `cuts --groups 3` writes).
+    let nine = dir.path().join("criteria-243.toml");
+    std::fs::write(
+        &nine,
+        "[categories]\nx_face_u_cuts_mm = [2.6, 3.2]\nx_face_v_cuts_mm = [2.6, 3.2]\n\
+         y_face_u_cuts_mm = [2.6, 3.2]\ny_face_v_cuts_mm = [2.6, 3.2]\n",
+    )
+    .unwrap();
+    let configs = [
+        station_config(dir.path(), "st1.toml", Path::new("config/criteria.toml")),
+        station_config(dir.path(), "st2.toml", &nine),
+    ];
+    let pw = ["pw-one", "pw-two"];
+    for (k, config) in configs.iter().enumerate() {
+        let name = format!("st{}", k + 1);
+        let (code, out, err) = output(
+            cubeqc()
+                .args(["run", "--sim", "--cubes", "20", "--speed", "4", "-q", "--seed", &(k + 3).to_string()])
+                .arg("--config")
+                .arg(config)
+                .args(["--station", &name, "--central", &pg.url(&name, pw[k], "cubeqc"), "--db"])
+                .arg(dir.path().join(format!("{name}.sqlite")))
+                .arg("--images")
+                .arg(dir.path().join(format!("img{k}"))),
+        );
+        assert_eq!(code, Some(0), "{out}{err}");
+        let (code, out, err) = output(
+            cubeqc()
+                .args(["fleet", "sync", "--central", &pg.url(&name, pw[k], "cubeqc"), "--db"])
+                .arg(dir.path().join(format!("{name}.sqlite"))),
+        );
+        assert_eq!(code, Some(0), "{out}{err}");
+    }
+    let dash = pg.url("dash", "dash-pw", "cubeqc");
+    let out = inventory(&dash);
+    let b = blocks(&out);
+    assert_eq!(b.len(), 2, "two criteria sets, two blocks: {out}");
+    let paper = b.iter().find(|b| b.1 == 48).expect("the paper's 48 categories");
+    let fine = b.iter().find(|b| b.1 == 243).expect("243 categories");
+    assert_ne!(paper.0, fine.0);
+    assert_eq!((paper.2, fine.2), (1, 1), "one station each: {out}");
+    assert!(paper.3 > 0 && fine.3 > 0, "{out}");
+    // What a category means is printed with it: 44 under each.
+    assert!(
+        out.contains("category  44:") && out.contains("Z hole along axis 2; X face u > 2.92 mm, v ≤ 2.92 mm"),
+        "{out}"
+    );
+    assert!(out.contains("Z hole along axis 0; X face u 2.6–3.2 mm, v 2.6–3.2 mm; Y face u > 3.2 mm, v 2.6–3.2 mm"));
+    // --criteria selects one block.
+    let (code, only, _) = output(cubeqc().args(["fleet", "inventory", "--central", &dash, "--criteria", &fine.0]));
+    assert_eq!(code, Some(0));
+    assert_eq!(blocks(&only).iter().map(|b| b.0.clone()).collect::<Vec<_>>(), vec![fine.0.clone()], "{only}");
+    // The station kept the criteria text once and gave every classified cube its fingerprint.
+    let local1 = rusqlite::Connection::open(dir.path().join("st1.sqlite")).unwrap();
+    let (texts, fps): (i64, Vec<String>) = (
+        local1.query_row("SELECT count(*) FROM criteria", [], |r| r.get(0)).unwrap(),
+        local1
+            .prepare("SELECT DISTINCT criteria FROM cubes WHERE verdict IS NOT NULL")
+            .unwrap()
+            .query_map([], |r| r.get(0))
+            .unwrap()
+            .collect::<Result<_, _>>()
+            .unwrap(),
+    );
+    assert_eq!((texts, fps), (1, vec![paper.0.clone()]));
+    // A lead accepts a reinspect cube with a category and rejects an acceptable one.
+    let pick = |verdict: &str| -> String {
+        local1
+            .query_row(
+                "SELECT label FROM cubes WHERE state = 'sorted' AND verdict = ?1 AND category IS NOT NULL ORDER BY id LIMIT 1",
+                [verdict],
+                |r| r.get(0),
+            )
+            .unwrap_or_else(|e| panic!("a sorted {verdict} cube with a category: {e}"))
+    };
+    let (reinspect, acceptable) = (pick("reinspect"), pick("acceptable"));
+    let category_of = |label: &str| -> i64 {
+        local1.query_row("SELECT category FROM cubes WHERE label = ?1", [label], |r| r.get(0)).unwrap()
+    };
+    let (cat_in, cat_out) = (category_of(&reinspect), category_of(&acceptable));
+    drop(local1);
+    let count_in = |out: &str, fp: &str, cat: i64| -> i64 {
+        let block = out.split("criteria ").find(|b| b.starts_with(fp)).unwrap();
+        let line = block.lines().find(|l| l.trim_start().starts_with(&format!("category {cat:3}:"))).unwrap();
+        line.split(':').nth(1).unwrap().split_whitespace().next().unwrap().parse().unwrap()
+    };
+    let before = (count_in(&out, &paper.0, cat_in), count_in(&out, &paper.0, cat_out));
+    {
+        use cubeqc::station::access::Actor;
+        use cubeqc::station::record::{Decision, Role};
+        let mut db = cubeqc::station::db::Database::open(&dir.path().join("st1.sqlite")).unwrap();
+        let lead = Actor { name: "lead1".into(), role: Role::Lead };
+        db.record_decision_by(&lead, &reinspect, Decision::Accept, "fine on the bench").unwrap();
+        db.record_decision_by(&lead, &acceptable, Decision::Reject, "chipped corner").unwrap();
+    }
+    let (code, synced, err) = output(
+        cubeqc()
+            .args(["fleet", "sync", "--central", &pg.url("st1", "pw-one", "cubeqc"), "--db"])
+            .arg(dir.path().join("st1.sqlite")),
+    );
+    assert_eq!(code, Some(0), "{synced}{err}");
+    let after_out = inventory(&dash);
+    let after = (count_in(&after_out, &paper.0, cat_in), count_in(&after_out, &paper.0, cat_out));
+    if cat_in == cat_out {
+        assert_eq!(after, before, "one in and one out of the same category");
+    } else {
+        assert_eq!(after, (before.0 + 1, before.1 - 1), "{out}\n{after_out}");
+    }
+    let total = |o: &str| blocks(o).iter().find(|b| b.0 == paper.0).unwrap().3;
+    assert_eq!(total(&after_out), total(&out), "one cube in, one out");
+    // The decisions reached the server as rows of their own.
+    let mut reader = postgres::Client::connect(&dash, postgres::NoTls).unwrap();
+    let n: i64 = reader.query_one("SELECT count(*) FROM decisions WHERE station = 'st1'", &[]).unwrap().get(0);
+    assert_eq!(n, 2);
+    assert_counts_agree(&mut reader);
+    // Counting every cube again under the 243 categories from their faces: one block, every
+    // cube of both stations with faces.
+    let (code, re, err) = output(cubeqc().args(["fleet", "inventory", "--central", &dash, "--reclassify"]).arg(&nine));
+    assert_eq!(code, Some(0), "{re}{err}");
+    assert!(re.contains(&format!("reclassified under criteria {} (243 categories", fine.0)), "{re}");
+    assert!(re.contains(", 0 unknown (no stored faces)"), "{re}");
+}
+
+#[test]
+fn a_station_database_restored_from_a_backup_is_refused_then_adopted_and_nothing_sent_before_changes() {
+    let dir = tempfile::tempdir().unwrap();
+    let pg = fleet(dir.path());
+    let url = pg.url("st1", "pw-one", "cubeqc");
+    let db = dir.path().join("st1.sqlite");
+    let run = |seed: &str, central: bool| {
+        let mut c = cubeqc();
+        c.args(["run", "--sim", "--cubes", "20", "--speed", "4", "-q", "--seed", seed, "--station", "st1", "--db"])
+            .arg(&db)
+            .arg("--images")
+            .arg(dir.path().join("img"));
+        if central {
+            c.args(["--central", &url]);
+        }
+        let (code, out, err) = output(&mut c);
+        assert_eq!(code, Some(0), "{out}{err}");
+    };
+    let sync = || output(cubeqc().args(["fleet", "sync", "--central", &url, "--db"]).arg(&db));
+    run("1", true);
+    // The backup: the database's files copied while no station writes it.
+    let backup = dir.path().join("backup");
+    std::fs::create_dir(&backup).unwrap();
+    let files = ["st1.sqlite", "st1.sqlite-wal"];
+    for f in files {
+        if dir.path().join(f).exists() {
+            std::fs::copy(dir.path().join(f), backup.join(f)).unwrap();
+        }
+    }
+    run("2", true);
+    let (code, out, err) = sync();
+    assert_eq!(code, Some(0), "{out}{err}");
+    let mut admin = postgres::Client::connect(&pg.admin_url("cubeqc"), postgres::NoTls).unwrap();
+    let snapshot = |c: &mut postgres::Client| -> Vec<String> {
+        let mut rows = Vec::new();
+        for t in ["runs", "cubes", "faces", "decisions", "events"] {
+            for r in c
+                .query(&format!("SELECT row_to_json(x)::text FROM {t} x WHERE station = 'st1' ORDER BY 1"), &[])
+                .unwrap()
+            {
+                rows.push(format!("{t} {}", r.get::<_, String>(0)));
+            }
+        }
+        rows
+    };
+    let first_40 = snapshot(&mut admin);
+    let cubes = |c: &mut postgres::Client| -> i64 {
+        c.query_one("SELECT count(*) FROM cubes WHERE station = 'st1'", &[]).unwrap().get(0)
+    };
+    assert_eq!(cubes(&mut admin), 40);
+    let instance: String = admin.query_one("SELECT instance FROM stations WHERE name = 'st1'", &[]).unwrap().get(0);
+    // Restored from the backup, and run again without the server.
+    for f in ["st1.sqlite", "st1.sqlite-wal", "st1.sqlite-shm"] {
+        let _ = std::fs::remove_file(dir.path().join(f));
+    }
+    for f in files {
+        if backup.join(f).exists() {
+            std::fs::copy(backup.join(f), dir.path().join(f)).unwrap();
+        }
+    }
+    run("3", false);
+    let (code, out, err) = sync();
+    assert_eq!(code, Some(1), "the restored database is refused: {out}{err}");
+    assert!(
+        err.contains(&format!("the central record continues database instance {instance} (mark "))
+            && err.contains(&format!("but this database is instance {instance} (change counter "))
+            && err.contains("cubeqc fleet adopt"),
+        "{err}"
+    );
+    assert_eq!(snapshot(&mut admin), first_40, "nothing was written");
+    // A lead adopts it; the sync sends the new cubes as rows of their own.
+    let (code, out, err) = output(
+        cubeqc()
+            .args(["fleet", "adopt", "--central", &url, "--reason", "restored from the backup after 20 cubes", "--db"])
+            .arg(&db),
+    );
+    assert_eq!(code, Some(0), "{out}{err}");
+    assert!(out.starts_with("station st1: database adopted as instance "), "{out}");
+    let (code, out, err) = sync();
+    assert_eq!(code, Some(0), "{out}{err}");
+    assert!(out.trim_end().ends_with("0 pending"), "{out}");
+    assert_eq!(cubes(&mut admin), 60, "20 + 20 + the 20 new cubes, each once");
+    let now = snapshot(&mut admin);
+    for row in &first_40 {
+        assert!(now.contains(row), "a row of the first 40 cubes changed or went: {row}");
+    }
+    let new_instance: String = admin.query_one("SELECT instance FROM stations WHERE name = 'st1'", &[]).unwrap().get(0);
+    assert_ne!(new_instance, instance);
+    let per_instance: Vec<(String, i64)> = admin
+        .query("SELECT instance, count(*) FROM cubes WHERE station = 'st1' GROUP BY 1 ORDER BY 2 DESC", &[])
+        .unwrap()
+        .iter()
+        .map(|r| (r.get(0), r.get(1)))
+        .collect();
+    assert_eq!(per_instance, vec![(instance.clone(), 40), (new_instance.clone(), 20)]);
+    let (parent, by): (Option<String>, Option<String>) = {
+        let r =
+            admin.query_one("SELECT parent, adopted_by FROM instances WHERE instance = $1", &[&new_instance]).unwrap();
+        (r.get(0), r.get(1))
+    };
+    assert_eq!(parent.as_deref(), Some(instance.as_str()));
+    assert!(by.is_some_and(|b| !b.is_empty()));
+    // The adoption is in the station's audit trail.
+    let (code, out, err) = output(cubeqc().args(["audit", "export", "--db"]).arg(&db));
+    assert_eq!(code, Some(0), "{out}{err}");
+    assert!(out.contains("database adopted"), "{out}");
+    assert_counts_agree(&mut admin);
 }

@@ -152,8 +152,9 @@ pub(super) fn run_fleet(f: FleetCommand) -> anyhow::Result<ExitCode> {
                     csv.push_str(&format!("{},{},{n},{}\n", id.fingerprint, i + 1, csv_field(&meaning)));
                 }
                 println!(
-                    "reclassified: {} usable, {} defective, {} without a category, {} unknown (no stored faces)",
+                    "reclassified: {} acceptable, {} reinspect, {} defective, {} without a category, {} unknown (no stored faces)",
                     r.per_category.iter().sum::<i64>(),
+                    r.reinspect,
                     r.defective,
                     r.no_category,
                     r.unknown
@@ -167,6 +168,10 @@ pub(super) fn run_fleet(f: FleetCommand) -> anyhow::Result<ExitCode> {
                         b.categories(),
                         b.stations,
                         b.cubes
+                    );
+                    println!(
+                        "  awaiting review: {} cubes (reinspect or taken off; not counted above)",
+                        b.awaiting_review
                     );
                     for (i, n) in b.per_category.iter().enumerate() {
                         let meaning = b.meaning(i + 1);

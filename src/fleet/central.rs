@@ -338,8 +338,18 @@ pub(super) const CENTRAL_MIGRATIONS: &[&str] = &[
 ];
 
 /// Tables a station writes (all carry `station`).
-pub(super) const STATION_TABLES: &[&str] =
-    &["stations", "sync_state", "runs", "cubes", "faces", "decisions", "events", "slots", "instances", "remeasurements"];
+pub(super) const STATION_TABLES: &[&str] = &[
+    "stations",
+    "sync_state",
+    "runs",
+    "cubes",
+    "faces",
+    "decisions",
+    "events",
+    "slots",
+    "instances",
+    "remeasurements",
+];
 
 /// The group roles `init` makes; no station or reader may be named after them.
 const GROUP_ROLES: [&str; 2] = ["cubeqc_station", "cubeqc_reader"];

@@ -121,7 +121,8 @@ impl Forwarder {
         let box_criteria = local.current_criteria()?;
         let criteria: Vec<(String, usize, String)> =
             all_criteria.into_iter().filter(|(f, _, _)| !self.sent_criteria.contains(f)).collect();
-        let last_cube = batch.cubes.iter().max_by_key(|c| c.id).map(|c| (c.id, format!("{} {}", c.label, c.loaded_utc)));
+        let last_cube =
+            batch.cubes.iter().max_by_key(|c| c.id).map(|c| (c.id, format!("{} {}", c.label, c.loaded_utc)));
         let send_slots = self.last_slots.as_ref() != Some(&slots);
         let heartbeat_due = self.last_push.is_none_or(|t| t.elapsed() >= Duration::from_secs(5));
         if batch.is_empty() && batch.up_to == mark && !send_slots && !heartbeat_due && criteria.is_empty() {
@@ -157,7 +158,13 @@ impl Forwarder {
                last_cube = CASE WHEN $4::bigint IS NULL THEN last_cube ELSE $4 END,
                last_cube_key = CASE WHEN $4::bigint IS NULL THEN last_cube_key ELSE $5 END
              WHERE station = $1 AND instance = $2",
-            &[&station, &instance, &batch.up_to, &last_cube.as_ref().map(|c| c.0), &last_cube.as_ref().map(|c| c.1.clone())],
+            &[
+                &station,
+                &instance,
+                &batch.up_to,
+                &last_cube.as_ref().map(|c| c.0),
+                &last_cube.as_ref().map(|c| c.1.clone()),
+            ],
         )
         .map_err(e)?;
         tx.execute(
@@ -261,14 +268,16 @@ pub(super) fn continuation(
                 return Err(refuse("(from before instances)", *mark, why));
             }
             for t in ["runs", "cubes", "faces", "decisions", "events"] {
-                tx.execute(&format!("UPDATE {t} SET instance = $2 WHERE station = $1 AND instance = ''"), &[
-                    &station, &instance,
-                ])
+                tx.execute(
+                    &format!("UPDATE {t} SET instance = $2 WHERE station = $1 AND instance = ''"),
+                    &[&station, &instance],
+                )
                 .map_err(e)?;
             }
-            tx.execute("UPDATE decisions SET cube_instance = $2 WHERE station = $1 AND cube_instance = ''", &[
-                &station, &instance,
-            ])
+            tx.execute(
+                "UPDATE decisions SET cube_instance = $2 WHERE station = $1 AND cube_instance = ''",
+                &[&station, &instance],
+            )
             .map_err(e)?;
             tx.execute("DELETE FROM sync_state WHERE station = $1 AND instance = ''", &[&station]).map_err(e)?;
             *mark
@@ -456,9 +465,10 @@ fn write_cubes(
             &cubes.iter().map(|c| c.superseded).collect::<Vec<_>>(),
         ],
     )?;
-    tx.execute("DELETE FROM faces WHERE station = $1 AND instance = $2 AND cube_local_id = ANY($3)", &[
-        &station, &instance, &local_ids,
-    ])?;
+    tx.execute(
+        "DELETE FROM faces WHERE station = $1 AND instance = $2 AND cube_local_id = ANY($3)",
+        &[&station, &instance, &local_ids],
+    )?;
     let faces: Vec<(i64, &crate::station::db::FaceRow)> =
         cubes.iter().flat_map(|c| c.faces.iter().map(move |f| (c.id, f))).collect();
     if faces.is_empty() {

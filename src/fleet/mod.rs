@@ -28,7 +28,8 @@ pub use adopt::{adopt, Adopted};
 pub use central::{init, redact, Central};
 pub use forward::{Forwarder, Pushed, Replication, ReplicationStatus};
 pub use watch::{
-    fleet_inventory, fleet_reclassify, fleet_status, for_each_inventory_cube, CriteriaBlock, FleetSnapshot, FleetWatch, InventoryRow, Reclassified, StationStatus,
+    fleet_inventory, fleet_reclassify, fleet_status, for_each_inventory_cube, CriteriaBlock, FleetSnapshot, FleetWatch,
+    InventoryRow, Reclassified, StationStatus,
 };
 
 use crate::classify::{FaceRecord, Verdict};

@@ -69,8 +69,12 @@ pub struct CriteriaBlock {
     /// The criteria themselves (none for `unknown`, or a text the server lacks).
     pub criteria: Option<crate::classify::Criteria>,
     pub stations: usize,
-    /// Sorted cubes, not defective, with a category, by effective verdict.
+    /// Cubes available for assembly: sorted, effectively acceptable (by classification, a lead's
+    /// accept or a second look), with a category.
     pub cubes: i64,
+    /// Cubes still in doubt under these criteria (reinspect, or taken off): not available until
+    /// a lead or a second look decides.
+    pub awaiting_review: i64,
     /// Cubes per category (index category − 1), as many as the criteria have categories.
     pub per_category: Vec<i64>,
 }
@@ -87,26 +91,32 @@ impl CriteriaBlock {
 }
 
 /// Screened cubes available for assembly, one block per criteria set (never summed across
-/// them): sorted, with an effective verdict that is not defective, with a category, not
-/// superseded; `only` selects one fingerprint.
+/// them): sorted, effectively acceptable, with a category, not superseded; `only` selects one
+/// fingerprint.
 pub fn fleet_inventory(central: &Central, only: Option<&str>) -> Result<Vec<CriteriaBlock>, FleetError> {
     let mut c = central.connect()?;
     let rows = c
         .query(
-            "SELECT k.criteria, k.category, sum(k.count)::bigint, count(DISTINCT k.station)::bigint, min(t.text)
+            "SELECT k.criteria, k.category, sum(k.count)::bigint, min(t.text)
              FROM cube_counts k LEFT JOIN criteria t ON t.fingerprint = k.criteria
-             WHERE k.state = $1 AND k.verdict <> $2 AND k.verdict <> '' AND k.category >= 1
+             WHERE k.state = $1 AND k.verdict = $2 AND k.category >= 1
                AND ($3::text IS NULL OR k.criteria = $3)
              GROUP BY k.criteria, k.category HAVING sum(k.count) > 0 ORDER BY k.criteria, k.category",
-            &[&CubeState::Sorted.as_str(), &Verdict::Defective.as_str(), &only],
+            &[&CubeState::Sorted.as_str(), &Verdict::Acceptable.as_str(), &only],
         )
         .map_err(|e| central.err(&e))?;
     let stations = c
         .query(
-            "SELECT criteria, count(DISTINCT station)::bigint FROM cube_counts
-             WHERE state = $1 AND verdict <> $2 AND verdict <> '' AND category >= 1 AND count > 0
+            "SELECT criteria, count(DISTINCT station) FILTER (WHERE verdict = $2 AND category >= 1)::bigint,
+               coalesce(sum(count) FILTER (WHERE verdict = $3 OR state = $4), 0)::bigint
+             FROM cube_counts WHERE (state = $1 OR state = $4) AND count > 0
              GROUP BY criteria",
-            &[&CubeState::Sorted.as_str(), &Verdict::Defective.as_str()],
+            &[
+                &CubeState::Sorted.as_str(),
+                &Verdict::Acceptable.as_str(),
+                &Verdict::Reinspect.as_str(),
+                &CubeState::Flagged.as_str(),
+            ],
         )
         .map_err(|e| central.err(&e))?;
     let mut blocks: Vec<CriteriaBlock> = Vec::new();
@@ -114,7 +124,7 @@ pub fn fleet_inventory(central: &Central, only: Option<&str>) -> Result<Vec<Crit
         let fingerprint: String = r.get(0);
         let fp = if fingerprint.is_empty() { crate::classify::UNKNOWN_CRITERIA.to_string() } else { fingerprint };
         if blocks.last().map(|b| &b.fingerprint) != Some(&fp) {
-            let text: Option<String> = r.get(4);
+            let text: Option<String> = r.get(3);
             let criteria = text.and_then(|t| crate::classify::Criteria::from_canonical(&t).ok());
             let per_category = vec![0; criteria.as_ref().map(|c| c.categories.count()).unwrap_or(0)];
             blocks.push(CriteriaBlock { fingerprint: fp.clone(), criteria, per_category, ..Default::default() });
@@ -131,27 +141,29 @@ pub fn fleet_inventory(central: &Central, only: Option<&str>) -> Result<Vec<Crit
     }
     for r in stations {
         let fp: String = r.get(0);
+        let fp = if fp.is_empty() { crate::classify::UNKNOWN_CRITERIA.to_string() } else { fp };
         if let Some(b) = blocks.iter_mut().find(|b| b.fingerprint == fp) {
             b.stations = r.get::<_, i64>(1) as usize;
+            b.awaiting_review = r.get(2);
         }
     }
     Ok(blocks)
 }
 
 /// The fleet's sorted cubes counted again under one set of criteria, from their stored faces:
-/// per category the cubes that are not defective under them; cubes without stored faces are
+/// per category the cubes that are acceptable under them; cubes without stored faces are
 /// `unknown` (never guessed).
-pub fn fleet_reclassify(
-    central: &Central,
-    criteria: &crate::classify::Criteria,
-) -> Result<Reclassified, FleetError> {
+pub fn fleet_reclassify(central: &Central, criteria: &crate::classify::Criteria) -> Result<Reclassified, FleetError> {
     let mut out = Reclassified { per_category: vec![0; criteria.categories.count()], ..Default::default() };
     for_each_inventory_cube(central, |(_, label, _, _, _, faces)| {
         out.cubes += 1;
         let r = crate::classify::classify(&label, &faces, criteria, false);
         match (r.verdict, r.category) {
             (Verdict::Defective, _) => out.defective += 1,
-            (_, Some(c)) if (1..=out.per_category.len()).contains(&(c as usize)) => out.per_category[c as usize - 1] += 1,
+            (Verdict::Reinspect, _) => out.reinspect += 1,
+            (_, Some(c)) if (1..=out.per_category.len()).contains(&(c as usize)) => {
+                out.per_category[c as usize - 1] += 1
+            }
             _ => out.no_category += 1,
         }
     })?;
@@ -172,10 +184,11 @@ pub fn fleet_reclassify(
 pub struct Reclassified {
     /// Sorted cubes with stored faces, classified again.
     pub cubes: i64,
-    /// Not defective under the criteria, per category (index category − 1).
+    /// Acceptable under the criteria, per category (index category − 1).
     pub per_category: Vec<i64>,
+    pub reinspect: i64,
     pub defective: i64,
-    /// Not defective but without a category (a face missing for the category).
+    /// Acceptable but without a category (a face missing for the category).
     pub no_category: i64,
     /// Sorted cubes without stored faces.
     pub unknown: i64,

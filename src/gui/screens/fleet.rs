@@ -57,11 +57,12 @@ pub fn fleet_ui(ui: &mut egui::Ui, v: &View) {
         for (k, block) in snap.inventory.iter().enumerate() {
             ui.label(
                 RichText::new(format!(
-                    "Inventory per category under criteria {} ({} categories; sorted, not defective): {} stations, {} cubes",
+                    "Inventory per category under criteria {} ({} categories; sorted, acceptable): {} stations, {} cubes, {} awaiting review",
                     block.fingerprint,
                     block.categories(),
                     block.stations,
-                    block.cubes
+                    block.cubes,
+                    block.awaiting_review
                 ))
                 .strong(),
             );

@@ -3,7 +3,9 @@
 use super::*;
 
 impl Database {
-    /// Writes a run's cubes with their faces as CSV (one row per face).
+    /// Writes a run's cubes with their faces as CSV (one row per face), each cube with its
+    /// effective verdict, its criteria's fingerprint and the label of the second look that
+    /// supersedes it.
     pub fn export_run_csv(&self, run: i64, path: &Path) -> Result<usize, DbError> {
         let io = |e: std::io::Error| DbError::Folder { path: path.display().to_string(), source: e };
         let mut st = self
@@ -13,7 +15,8 @@ impl Database {
                    COALESCE(c.reasons, ''), c.no_roll, c.category,
                    f.face, f.camera, f.orientation, f.status, f.x_hole_mm, f.y_hole_mm, f.size_x_mm, f.size_y_mm,
                    f.raw_x_hole_mm, f.raw_y_hole_mm, f.raw_size_x_mm, f.raw_size_y_mm, f.p_bump, f.hole_d_mm,
-                   COALESCE(f.image, '')
+                   COALESCE(f.image, ''), c.effective_verdict, COALESCE(c.criteria, ''),
+                   (SELECT s.label FROM cubes s WHERE s.id = c.superseded_by)
                  FROM cubes c LEFT JOIN faces f ON f.cube_id = c.id WHERE c.run_id = ?1 ORDER BY c.id, f.camera",
             )
             .map_err(self.err())?;
@@ -43,6 +46,9 @@ impl Database {
             "p_bump",
             "hole_d_mm",
             "image",
+            "effective_verdict",
+            "criteria",
+            "superseded_by",
         ];
         w.write_record(header).map_err(|e| io(std::io::Error::other(e.to_string())))?;
         let mut rows = st.query([run]).map_err(self.err())?;

@@ -23,12 +23,19 @@ pub struct BoxContents {
     pub slots: usize,
 }
 
+/// Cubes of one (criteria, effective verdict, category) in the station's record.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct CriteriaCount {
+    pub criteria: String,
+    pub verdict: Verdict,
+    pub category: Option<u8>,
+    pub cubes: u64,
+}
+
 impl Database {
     /// This database's instance id.
     pub fn instance(&self) -> Result<String, DbError> {
-        self.conn
-            .query_row("SELECT value FROM meta WHERE key = 'instance'", [], |r| r.get(0))
-            .map_err(self.err())
+        self.conn.query_row("SELECT value FROM meta WHERE key = 'instance'", [], |r| r.get(0)).map_err(self.err())
     }
 
     /// Records the criteria `run` classifies under from now on (`why`: start or reload), keeping
@@ -72,9 +79,12 @@ impl Database {
 
     /// Every criteria text the record holds: (fingerprint, categories, text).
     pub fn all_criteria(&self) -> Result<Vec<(String, usize, String)>, DbError> {
-        let mut st =
-            self.conn.prepare("SELECT fingerprint, categories, text FROM criteria ORDER BY first_utc").map_err(self.err())?;
-        let rows = st.query_map([], |r| Ok((r.get(0)?, r.get::<_, i64>(1)? as usize, r.get(2)?))).map_err(self.err())?;
+        let mut st = self
+            .conn
+            .prepare("SELECT fingerprint, categories, text FROM criteria ORDER BY first_utc")
+            .map_err(self.err())?;
+        let rows =
+            st.query_map([], |r| Ok((r.get(0)?, r.get::<_, i64>(1)? as usize, r.get(2)?))).map_err(self.err())?;
         rows.collect::<Result<_, _>>().map_err(self.err())
     }
 
@@ -89,7 +99,7 @@ impl Database {
 
     /// Cubes by (criteria, effective verdict, category) as the station counts them: sorted or
     /// flagged, not superseded by a second look (`unknown` criteria where unproven).
-    pub fn counts_by_criteria(&self) -> Result<Vec<(String, Verdict, Option<u8>, u64)>, DbError> {
+    pub fn counts_by_criteria(&self) -> Result<Vec<CriteriaCount>, DbError> {
         let mut st = self
             .conn
             .prepare(
@@ -100,7 +110,12 @@ impl Database {
             .map_err(self.err())?;
         let rows = st
             .query_map(params![CubeState::Sorted, CubeState::Flagged], |r| {
-                Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get::<_, i64>(3)? as u64))
+                Ok(CriteriaCount {
+                    criteria: r.get(0)?,
+                    verdict: r.get(1)?,
+                    category: r.get(2)?,
+                    cubes: r.get::<_, i64>(3)? as u64,
+                })
             })
             .map_err(self.err())?;
         rows.collect::<Result<_, _>>().map_err(self.err())

@@ -32,7 +32,7 @@ mod users;
 pub use changes::{SyncBatch, SyncCube, SyncDecision, SyncEvent, SyncRemeasurement, SyncRun};
 pub use decisions::{QueueRow, SecondLook, REVIEW_COUNT_CAP};
 pub use faces::{FaceRow, StoredFace};
-pub use identity::{new_instance_id, BoxContents};
+pub use identity::{new_instance_id, BoxContents, CriteriaCount};
 pub use input::{InputBoxRow, PositionRow};
 pub use migrations::REPLICATED_TABLES;
 pub use runs::{Classification, CubeRow, NewCube, RunCounts, RunRow};

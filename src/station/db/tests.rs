@@ -2,6 +2,7 @@
 
 use super::migrations::{migration_sql, MIGRATIONS};
 use super::*;
+use crate::classify::Criteria;
 
 #[test]
 fn concurrent_opens_of_a_new_database_migrate_once() {
@@ -416,10 +417,84 @@ fn a_version_10_database_gains_frames_and_camera_settings_and_keeps_its_faces() 
         .unwrap();
     }
     let db = Database::open(&path).unwrap();
-    assert_eq!(db.schema_version().unwrap(), 11);
+    assert_eq!(db.schema_version().unwrap(), MIGRATIONS.len() as i64);
     let rows = db.face_rows(1).unwrap();
     assert_eq!(rows.len(), 1);
     assert_eq!(rows[0].values_mm, Some([2.92, 2.95, 10.215, 10.21]));
     assert_eq!((rows[0].frame_sequence, rows[0].exposed_after_ready_ms, rows[0].edge_sigma_px), (None, None, None));
     assert!(db.run_camera_hashes(1).unwrap().is_empty(), "an old run recorded no camera settings");
+}
+
+#[test]
+fn a_version_11_database_learns_the_criteria_its_runs_can_prove_and_its_cubes_effective_verdicts() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("v11.sqlite");
+    // Run 1 named a criteria file that has not changed since before it started (proven); run 2
+    // named one written after it started (it may have held anything then: unknown).
+    let paper = dir.path().join("paper.toml");
+    std::fs::write(&paper, "[hole]\nnominal_mm = 2.92\n").unwrap();
+    let later = dir.path().join("later.toml");
+    std::fs::write(&later, "[size]\nreinspect_mm = 0.2\n").unwrap();
+    let config = |p: &Path| serde_json::json!({ "analysis": { "criteria": p.display().to_string() } }).to_string();
+    {
+        let conn = database_at_version(&path, 11);
+        conn.execute(
+            "INSERT INTO runs (id, started_utc, ended_utc, status, mode, software, config)
+               VALUES (1, '2099-01-01T00:00:00Z', '2099-01-01T01:00:00Z', 'ended', 'simulated', 'cubeqc 0.1.0', ?1),
+                      (2, '2000-01-01T00:00:00Z', '2000-01-01T01:00:00Z', 'ended', 'simulated', 'cubeqc 0.1.0', ?2)",
+            rusqlite::params![config(&paper), config(&later)],
+        )
+        .unwrap();
+        conn.execute_batch(
+            "INSERT INTO cubes (id, run_id, seq, label, platform, state, verdict, category, no_roll, destination, loaded_utc)
+               VALUES (1, 1, 1, '1-00001', 1, 'sorted', 'reinspect', 7, 0, 'reinspect', 't'),
+                      (2, 1, 2, '1-00002', 2, 'sorted', 'acceptable', 9, 0, 'acceptable', 't'),
+                      (3, 1, 3, '1-00003', 3, 'sorted', 'reinspect', NULL, 0, 'reinspect', 't'),
+                      (4, 2, 1, '2-00001', 1, 'sorted', 'defective', NULL, 0, 'defective', 't');
+             INSERT INTO decisions (cube_id, utc, user, decision, note) VALUES
+               (1, '2099-01-02T00:00:00Z', 'lead1', 'accept', ''),
+               (2, '2099-01-02T00:00:01Z', 'lead1', 'reject', 'chipped'),
+               (2, '2099-01-02T00:00:02Z', 'lead1', 'remeasure', ''),
+               (3, '2099-01-02T00:00:03Z', 'lead1', 'remeasure', '');
+             INSERT INTO remeasurements (cube_id, queued_utc, queued_by, measured_utc, verdict, new_cube_id)
+               VALUES (3, '2099-01-02T00:00:03Z', 'lead1', '2099-01-03T00:00:00Z', 'acceptable', 4);",
+        )
+        .unwrap();
+    }
+    let db = Database::open(&path).unwrap();
+    assert_eq!(db.schema_version().unwrap(), MIGRATIONS.len() as i64);
+    let instance = db.instance().unwrap();
+    assert_eq!(instance.len(), 16, "an instance id of 16 hex digits: {instance}");
+    // The paper's criteria with the one key the file sets (the paper's value): the built-in
+    // criteria's fingerprint, worked out here from the canonical text the criteria give.
+    let proven = Criteria::default().fingerprint();
+    type Row = (String, Option<String>, Option<String>, Option<i64>);
+    let cubes: Vec<Row> = db
+        .conn
+        .prepare("SELECT label, criteria, effective_verdict, superseded_by FROM cubes ORDER BY id")
+        .unwrap()
+        .query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?)))
+        .unwrap()
+        .collect::<Result<_, _>>()
+        .unwrap();
+    assert_eq!(
+        cubes,
+        vec![
+            ("1-00001".into(), Some(proven.clone()), Some("acceptable".into()), None),
+            // Rejected, then sent to be re-measured: the rejection stands until a second look.
+            ("1-00002".into(), Some(proven.clone()), Some("defective".into()), None),
+            // Its second look on the station is cube 4: superseded, counted once.
+            ("1-00003".into(), Some(proven.clone()), Some("reinspect".into()), Some(4)),
+            ("2-00001".into(), Some("unknown".into()), Some("defective".into()), None),
+        ]
+    );
+    let runs: Vec<String> = [1, 2].iter().map(|r| db.run_criteria(*r).unwrap()[0].1.clone()).collect();
+    assert_eq!(runs, vec![proven.clone(), "unknown".to_string()]);
+    let (categories, text) = db.criteria_text(&proven).unwrap().unwrap();
+    assert_eq!(categories, 48);
+    assert_eq!(Criteria::from_canonical(&text).unwrap(), Criteria::default());
+    // The counts by criteria: the superseded row is not counted.
+    let counts = db.counts_by_criteria().unwrap();
+    assert_eq!(counts.iter().map(|c| c.cubes).sum::<u64>(), 3, "{counts:?}");
+    assert!(counts.iter().any(|c| c.criteria == "unknown" && c.verdict == Verdict::Defective), "{counts:?}");
 }

@@ -53,7 +53,10 @@ fn criteria_of_earlier_runs(tx: &Transaction) -> rusqlite::Result<()> {
             "INSERT INTO run_criteria (run_id, utc, fingerprint, why) VALUES (?1, ?2, ?3, 'migrated')",
             params![run, started, fingerprint],
         )?;
-        tx.execute("UPDATE cubes SET criteria = ?2 WHERE run_id = ?1 AND verdict IS NOT NULL", params![run, fingerprint])?;
+        tx.execute(
+            "UPDATE cubes SET criteria = ?2 WHERE run_id = ?1 AND verdict IS NOT NULL",
+            params![run, fingerprint],
+        )?;
     }
     Ok(())
 }
