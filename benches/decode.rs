@@ -12,10 +12,10 @@
 //!
 //! `cargo bench --bench decode [-- CUBES]` (default 12 cubes, 72 faces per format).
 
-use cubeqc::analysis::cv::{imread_only, ImreadMode};
 use cubeqc::analysis::AnalysisConfig;
 use cubeqc::batch::{self, BatchOptions};
 use cubeqc::classify::Criteria;
+use cubeqc::cv::{imread_only, ImreadMode};
 use cubeqc::sim::dataset::{simulate, SimulateOptions};
 use cubeqc::sim::SimConfig;
 use rayon::prelude::*;

@@ -491,7 +491,7 @@ pub fn run(opts: &BatchOptions, progress: &(dyn Fn(usize, usize) + Sync)) -> Res
     if pool.current_num_threads() > 1 {
         // One face per worker keeps the cores busy (`jobs` 0 means one worker per core); OpenCV's
         // own threads would compete with them.
-        crate::analysis::cv::set_threads(1).map_err(|e| BatchError::Threads(e.to_string()))?;
+        crate::cv::set_threads(1).map_err(|e| BatchError::Threads(e.to_string()))?;
     }
     let csv_err = |path: PathBuf| move |source| BatchError::Csv { path: path.clone(), source };
     let faces_path = opts.out.join("faces.csv");
@@ -519,7 +519,7 @@ pub fn run(opts: &BatchOptions, progress: &(dyn Fn(usize, usize) + Sync)) -> Res
         summary.verdicts.insert(verdict.to_string(), 0);
     }
     // The analysis of each camera's faces (index 0: camera unknown), through its lens.
-    let analysis = opts.lenses.analyses(&opts.analysis);
+    let analysis = opts.analysis.through_lenses(&opts.lenses);
     for chunk in cubes.chunks(CHUNK_CUBES) {
         let jobs: Vec<(usize, &FaceInput)> =
             chunk.iter().enumerate().flat_map(|(i, c)| c.faces.iter().map(move |f| (i, f))).collect();

@@ -10,7 +10,7 @@
 //! - **JPEG** with libjpeg-turbo's TurboJPEG 3 API, to the luma plane directly (`TJPF_GRAY`: a colour
 //!   JPEG's chroma is never upsampled or converted). This is the same library OpenCV uses, minus the
 //!   colour conversion and the copies.
-//! - anything else (TIFF, BMP, …) through OpenCV ([`crate::analysis::cv::imdecode`] of the bytes read).
+//! - anything else (TIFF, BMP, …) through OpenCV ([`crate::cv::imdecode`] of the bytes read).
 //!
 //! Decoding only a region was measured and rejected for JPEG: on the standard faces (quality 95,
 //! sensor noise) a 1/8-scaled decode still costs two thirds of a full one (the entropy decoding of
@@ -87,7 +87,7 @@ pub enum CodecError {
     #[error("cannot read {path}: {message}")]
     Unsupported { path: String, message: String },
     #[error("{0}")]
-    Cv(#[from] crate::analysis::cv::CvError),
+    Cv(#[from] crate::cv::CvError),
 }
 
 /// The formats recognised by their first bytes.
@@ -150,7 +150,7 @@ pub fn decode_unguarded(bytes: &[u8], name: &str, limits: &Limits) -> Result<Fra
         Format::Jpeg => decode_jpeg_gray(bytes, name, limits),
         Format::Other => {
             other_dimensions(bytes).map_or(Ok(()), |(f, w, h)| limits.check(w, h, f, name))?;
-            crate::analysis::cv::imdecode(bytes, name).map(|f| gray_of_frame(&f)).map_err(CodecError::from)
+            crate::cv::imdecode(bytes, name).map(|f| gray_of_frame(&f)).map_err(CodecError::from)
         }
     }
 }

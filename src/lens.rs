@@ -363,12 +363,6 @@ impl Lenses {
     pub fn for_camera(&self, camera: Option<usize>) -> Option<&LensInUse> {
         camera.and_then(|c| self.cameras.get(&c)).or(self.all.as_ref())
     }
-
-    /// `base` through each camera's lens: index 1‥6 by camera, index 0 for a face whose camera
-    /// is unknown (the lens for every camera, if any).
-    pub fn analyses(&self, base: &crate::analysis::AnalysisConfig) -> Vec<crate::analysis::AnalysisConfig> {
-        (0..=6).map(|c| base.clone().with_lens(self.for_camera((c > 0).then_some(c)).cloned())).collect()
-    }
 }
 
 pub mod fit;

@@ -14,6 +14,7 @@ pub mod codec;
 pub mod compare;
 pub mod config;
 pub mod cube_frame;
+pub mod cv;
 pub mod files;
 pub mod fleet;
 pub mod frame;

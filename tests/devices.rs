@@ -1,8 +1,8 @@
 //! The device layer against the simulated devices over real channels: the serial board client
 //! through a real pseudo-terminal to the firmware in simavr, and the OpenCV camera on an MJPG file.
 
-use cubeqc::analysis::cv::{self, Gray8};
 use cubeqc::analysis::{analyze_face, AnalysisConfig};
+use cubeqc::cv::{self, Gray8};
 use cubeqc::hardware::camera::OpenCvCamera;
 use cubeqc::hardware::clock::Clock;
 use cubeqc::hardware::{Board, BoardError, Camera, CameraError, CameraSource};

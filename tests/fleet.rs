@@ -440,6 +440,17 @@ fn two_criteria_sets_stay_apart_and_a_leads_decisions_move_the_inventory() {
         "{out}"
     );
     assert!(out.contains("Z hole along axis 0; X face u 2.6–3.2 mm, v 2.6–3.2 mm; Y face u > 3.2 mm, v 2.6–3.2 mm"));
+    // fleet status names the criteria each station's cubes were classified under.
+    let (code, status, _) = output(cubeqc().args(["fleet", "status", "--central", &dash]));
+    assert_eq!(code, Some(0));
+    assert!(
+        status.lines().any(|l| l.starts_with("station st1: ") && l.contains(&format!(", criteria {}", paper.0))),
+        "{status}"
+    );
+    assert!(
+        status.lines().any(|l| l.starts_with("station st2: ") && l.contains(&format!(", criteria {}", fine.0))),
+        "{status}"
+    );
     // --criteria selects one block.
     let (code, only, _) = output(cubeqc().args(["fleet", "inventory", "--central", &dash, "--criteria", &fine.0]));
     assert_eq!(code, Some(0));

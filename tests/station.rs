@@ -569,3 +569,74 @@ fn more_cuts_give_more_categories_and_a_box_that_cannot_hold_them_is_refused() {
     assert!(slots.iter().all(|n| (1..=243).contains(n)), "{slots:?}");
     assert!(slots.iter().any(|n| *n > 48), "categories past the paper's 48 are used: {slots:?}");
 }
+
+/// A reload that changes the categories would put cubes of two definitions under one slot
+/// number: refused with the numbers while the sorting box holds cubes. A reload that keeps the
+/// categories but changes a limit is taken on and recorded with the run.
+#[test]
+fn a_reload_that_changes_the_categories_waits_for_an_empty_box_and_every_change_is_recorded() {
+    use cubeqc::station::{Command as StationCommand, Event};
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = station_config();
+    cfg.robot.enabled = true;
+    cfg.sim.speed = 8.0;
+    cfg.sim.seed = 11;
+    let db = dir.path().join("reload.sqlite");
+    let (devices, _world) = cubeqc::sim::station::open_devices(
+        &cfg,
+        &cubeqc::sim::station::SimOptions { cubes: Some(6), db: Some(db.clone()) },
+    )
+    .unwrap();
+    let station = cubeqc::station::controller::spawn(cfg.clone(), devices, &db).unwrap();
+    let next = |what: &str, want: &mut dyn FnMut(&Event) -> bool| loop {
+        let ev = station.events.recv_timeout(Duration::from_secs(60)).unwrap_or_else(|_| panic!("no event: {what}"));
+        if want(&ev) {
+            return ev;
+        }
+    };
+    // Cycles until a cube is in a slot of the box.
+    let mut in_slot = false;
+    for _ in 0..12 {
+        station.send(StationCommand::Trigger { load: true });
+        next("the cycle's end", &mut |e| {
+            if let Event::CubeSorted { destination: Destination::Slot(_), .. } = e {
+                in_slot = true;
+            }
+            matches!(e, Event::CycleDone { .. } | Event::Fault { .. })
+        });
+        if in_slot {
+            break;
+        }
+    }
+    assert!(in_slot, "a cube went into a slot");
+    let write = |name: &str, text: &str| {
+        let p = dir.path().join(name);
+        std::fs::write(&p, text).unwrap();
+        p
+    };
+    // Other cuts, the same number of categories.
+    let mut moved = cfg.clone();
+    moved.analysis.criteria = write(
+        "moved.toml",
+        "[categories]\nx_face_u_cuts_mm = [2.8]\nx_face_v_cuts_mm = [2.8]\ny_face_u_cuts_mm = [2.8]\ny_face_v_cuts_mm = [2.8]\n",
+    );
+    station.send(StationCommand::Reload(Box::new(moved)));
+    let refused = next("the refusal", &mut |e| matches!(e, Event::Refused { .. } | Event::Reloaded { .. }));
+    let Event::Refused { why } = refused else { panic!("the reload was taken on: {refused:?}") };
+    assert!(why.contains("the categories change") && why.contains("48 categories"), "{why}");
+    assert!(why.contains("the sorting box holds 1 cubes in 1 slots: replace or empty the box first"), "{why}");
+    // A limit, the paper's categories: taken on, and recorded.
+    let mut stricter = cfg.clone();
+    stricter.analysis.criteria = write("stricter.toml", "[size]\nreinspect_mm = 0.1\n");
+    station.send(StationCommand::Reload(Box::new(stricter)));
+    let done = next("the reload", &mut |e| matches!(e, Event::Refused { .. } | Event::Reloaded { .. }));
+    assert!(matches!(done, Event::Reloaded { .. }), "{done:?}");
+    station.send(StationCommand::Stop);
+    next("the stop", &mut |e| matches!(e, Event::Stopped { .. }));
+    let d = Database::open_read_only(&db).unwrap();
+    let changes = d.run_criteria(1).unwrap();
+    let whys: Vec<&str> = changes.iter().map(|c| c.2.as_str()).collect();
+    assert_eq!(whys, vec!["start", "reload"], "{changes:?}");
+    assert_ne!(changes[0].1, changes[1].1, "the stricter criteria have a fingerprint of their own");
+    assert_eq!(d.all_criteria().unwrap().len(), 2);
+}

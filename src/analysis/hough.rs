@@ -203,7 +203,7 @@ mod tests {
             let mut compared = 0;
             for (lo, hi) in [(0.0, r(20.0)), (r(160.0), std::f64::consts::PI), (r(70.0), r(110.0))] {
                 let ours = lines(&pts, w, h, step, votes, lo, hi);
-                let theirs = crate::analysis::cv::hough_lines(&pts, w, h, step, votes, &[(lo, hi)]).unwrap();
+                let theirs = crate::cv::hough_lines(&pts, w, h, step, votes, &[(lo, hi)]).unwrap();
                 assert_eq!(ours.len(), theirs.len(), "case {case}, range {lo}..{hi}");
                 compared += theirs.len();
                 for (a, b) in ours.iter().zip(&theirs) {

@@ -11,7 +11,6 @@
 //! on the region of interest around it. All coordinates are frame pixels in the pixel-centre convention
 //! of [`crate::frame`].
 
-pub mod cv;
 pub mod fit;
 pub mod hough;
 mod locate;
@@ -21,8 +20,8 @@ pub mod subpixel;
 use locate::{class_levels, locate, mean};
 use protrusion::{protrusion, protrusion_candidates};
 
+use crate::cv::{self, Contour, CvError, Gray8, GrayRef};
 use crate::frame::Frame;
-use cv::{Contour, CvError, Gray8, GrayRef};
 use fit::{Circle, Fit, Line};
 use serde::{Deserialize, Serialize};
 use subpixel::{crossing, Axis, GrayRoi, ProfileParams};
@@ -141,6 +140,12 @@ impl AnalysisConfig {
         }
         self.lens = lens;
         self
+    }
+
+    /// This analysis through each camera's lens: index 1‥6 by camera, index 0 for a face whose
+    /// camera is unknown (the lens for every camera, if any).
+    pub fn through_lenses(&self, lenses: &crate::lens::Lenses) -> Vec<Self> {
+        (0..=6).map(|c| self.clone().with_lens(lenses.for_camera((c > 0).then_some(c)).cloned())).collect()
     }
 
     /// The lens file's name, or "" (for `faces.csv` and the record).

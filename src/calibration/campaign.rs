@@ -101,7 +101,7 @@ pub fn acquire(
     progress: &(dyn Fn() + Sync),
 ) -> Result<Vec<CampaignRow>, CalibrationError> {
     let systematics = StationSystematics::draw(sim, opts.station_seed);
-    let analysis = opts.lenses.analyses(analysis);
+    let analysis = analysis.through_lenses(&opts.lenses);
     let mut rng = ChaCha8Rng::seed_from_u64(mix_seed(&[opts.seed, 0xCA1]));
     let mut jobs = Vec::new();
     let mut all_views = Vec::new();
@@ -197,7 +197,7 @@ pub fn measure_images(
     progress: &(dyn Fn() + Sync),
 ) -> Result<Vec<CampaignRow>, CalibrationError> {
     // Each camera's analysis through its lens (index 0 unused).
-    let analysis = lenses.analyses(analysis);
+    let analysis = analysis.through_lenses(lenses);
     #[derive(serde::Deserialize)]
     struct Row {
         cube_id: String,

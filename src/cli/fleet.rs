@@ -124,8 +124,10 @@ pub(super) fn run_fleet(f: FleetCommand) -> anyhow::Result<ExitCode> {
             let rows = crate::fleet::fleet_status(&c)?;
             for s in &rows {
                 let stop = s.last_stop.as_deref().map(|t| format!(", last stop {t}")).unwrap_or_default();
+                let criteria =
+                    if s.criteria.is_empty() { String::new() } else { format!(", criteria {}", s.criteria.join(" ")) };
                 println!(
-                    "station {}: {} cubes, {} acceptable, {} reinspect, {} defective, last seen {}, pending {}{stop}",
+                    "station {}: {} cubes, {} acceptable, {} reinspect, {} defective, last seen {}, pending {}{criteria}{stop}",
                     s.name, s.cubes, s.acceptable, s.reinspect, s.defective, s.last_seen, s.pending
                 );
             }

@@ -15,6 +15,8 @@ pub struct StationStatus {
     pub pending: i64,
     /// The station's last stop (an unattended station's `stop` event): when and why.
     pub last_stop: Option<String>,
+    /// The criteria its classified cubes were given under (fingerprints, `unknown` for unproven).
+    pub criteria: Vec<String>,
 }
 
 /// Per station: cubes counted as the station counts them (sorted by effective verdict, flagged as
@@ -46,9 +48,21 @@ pub fn fleet_status(central: &Central) -> Result<Vec<StationStatus>, FleetError>
             ],
         )
         .map_err(|e| central.err(&e))?;
+    let mut criteria: std::collections::BTreeMap<String, Vec<String>> = Default::default();
+    for r in c
+        .query(
+            "SELECT station, criteria FROM cube_counts WHERE criteria <> '' AND count > 0
+             GROUP BY 1, 2 ORDER BY 1, 2",
+            &[],
+        )
+        .map_err(|e| central.err(&e))?
+    {
+        criteria.entry(r.get(0)).or_default().push(r.get(1));
+    }
     Ok(rows
         .iter()
         .map(|r| StationStatus {
+            criteria: criteria.get(&r.get::<_, String>(0)).cloned().unwrap_or_default(),
             name: r.get(0),
             cubes: r.get(1),
             acceptable: r.get(2),

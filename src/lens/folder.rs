@@ -1,14 +1,14 @@
 //! `cubeqc lens fit DIR`: a folder of plate images with its `targets.csv` to a lens file.
 //!
 //! Every image named in `targets.csv` is read (with the analysis's file limits), its chessboard
-//! searched (`analysis::cv::find_chessboard`) and refused with a reason when it cannot serve:
+//! searched (`cv::find_chessboard`) and refused with a reason when it cannot serve:
 //! unreadable, another frame size than the first image, no whole board (blank, or cut off by the
 //! frame's border), blurred (edges wider than [`MAX_EDGE_WIDTH_PX`]). The others go to
 //! [`super::fit::fit_plate`].
 
 use super::fit::{fit_plate, FitError, PlateView};
 use super::{FitReport, FrameSize, LensFile, RefusedImage};
-use crate::analysis::cv;
+use crate::cv;
 use rayon::prelude::*;
 use std::path::Path;
 

@@ -10,7 +10,7 @@ pub mod streamed;
 pub mod v4l2;
 
 use super::Camera;
-use crate::analysis::cv::{Captured, VideoSource};
+use crate::cv::{Captured, VideoSource};
 use crate::frame::Frame;
 use serde::{Deserialize, Serialize};
 use std::sync::mpsc;

@@ -289,7 +289,7 @@ pub fn camera_analyses(files: &crate::station::config::AnalysisFiles) -> Result<
     for (i, p) in files.lenses.iter().enumerate().filter(|(_, p)| !p.as_os_str().is_empty()) {
         lenses.cameras.insert(i + 1, crate::lens::LensInUse::load(p)?);
     }
-    Ok(lenses.analyses(&base))
+    Ok(base.through_lenses(&lenses))
 }
 
 pub fn load_analysis_files(
