@@ -5,6 +5,7 @@
 #   bash setup.sh          install only (idempotent: installs just what is missing)
 #   bash setup.sh start    install, build, start the operator application (simulated station)
 #   bash setup.sh test     install, then formatting check, clippy and every test
+#   bash setup.sh install  install, then build cubeqc and put it on the PATH (/usr/local/bin)
 #   bash setup.sh package  install, then build the Debian package (cargo deb) in target/debian
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")"
@@ -22,6 +23,7 @@ SYSTEM_PACKAGES=(
   mesa-vulkan-drivers # software Vulkan for egui_kittest GUI tests
   gcc-avr         # Arduino (ATmega328P) firmware
   avr-libc
+  avrdude         # make -C assets/firmware flash: writes the firmware to the Arduino
   libelf-dev      # simavr, which runs the firmware in tests
   python3-venv    # venv for the official xArm SDK used as a protocol test client
   postgresql      # the fleet's central database; the tests start throwaway clusters of it
@@ -132,5 +134,15 @@ case "${1:-}" in
     log "building the Debian package (release build, stripped)"
     cargo deb --strip
     ;;
-  *) echo "usage: bash setup.sh [start|test|package]" >&2; exit 2 ;;
+  install)
+    build_simboard
+    log "building cubeqc (release) and installing it as /usr/local/bin/cubeqc"
+    cargo build --release --quiet
+    sudo=""
+    [ "$(id -u)" -eq 0 ] || sudo="sudo"
+    $sudo install -m 0755 target/release/cubeqc /usr/local/bin/cubeqc
+    $sudo install -m 0755 assets/firmware/simtest/target/release/cubeqc-simboard /usr/local/bin/cubeqc-simboard
+    log "installed: $(/usr/local/bin/cubeqc --version)"
+    ;;
+  *) echo "usage: bash setup.sh [start|test|install|package]" >&2; exit 2 ;;
 esac

@@ -1,4 +1,4 @@
-//! Headless batch analysis of a folder in the batch input layout (see the README): every face
+//! Headless batch analysis of a folder in the batch input layout (see docs/reference.md): every face
 //! analysed on all cores, every cube classified, results streamed to `faces.csv`, `cubes.csv` and
 //! `summary.json`. A bad input never stops the batch: it becomes a flagged row.
 

@@ -367,6 +367,7 @@ impl Lenses {
 
 pub mod fit;
 pub mod folder;
+pub mod plate;
 
 #[cfg(test)]
 mod tests {

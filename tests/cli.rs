@@ -162,3 +162,32 @@ fn a_closed_pipe_ends_a_printing_command_quietly() {
     // Ended by SIGPIPE, as `ls | head -1` ends ls (status 141 in a shell).
     assert_eq!(out.status.signal(), Some(libc::SIGPIPE), "{:?} {stderr}", out.status);
 }
+
+/// `plate print` writes the chessboard at true scale: an SVG in mm whose squares measure what
+/// the command says (checked on the file, with the numbers the user asked for), and a PDF.
+#[test]
+fn plate_print_writes_squares_of_their_stated_size() {
+    let dir = tempfile::tempdir().unwrap();
+    let svg = dir.path().join("plate.svg");
+    let out = cubeqc()
+        .args(["plate", "print", "--cols", "11", "--rows", "8", "--square-mm", "4", "--out"])
+        .arg(&svg)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let said = String::from_utf8_lossy(&out.stdout);
+    assert!(said.contains("11 x 8 squares of 4 mm, 10 x 7 inner corners") && said.contains("FILE,11,8,4"), "{said}");
+    let text = std::fs::read_to_string(&svg).unwrap();
+    assert!(text.contains("width=\"") && text.contains("mm\" height=\""), "a page in mm");
+    let squares = text
+        .lines()
+        .filter(|l| l.starts_with("<rect") && l.contains("#000000") && l.contains("width=\"4\" height=\"4\""))
+        .count();
+    assert_eq!(squares, 44, "11 × 8 squares, half of them black");
+    let pdf = dir.path().join("plate.pdf");
+    let out = cubeqc().args(["plate", "print", "--out"]).arg(&pdf).output().unwrap();
+    assert!(out.status.success());
+    assert!(std::fs::read(&pdf).unwrap().starts_with(b"%PDF-1.4"));
+    let out = cubeqc().args(["plate", "print", "--out"]).arg(dir.path().join("plate.png")).output().unwrap();
+    assert_eq!(out.status.code(), Some(2), "a usage error names the file: {}", String::from_utf8_lossy(&out.stderr));
+}

@@ -273,7 +273,30 @@ fn the_reference_cube_is_checked_periodically_and_a_drift_stops_the_station() {
 
 /// `cubeqc service` on the simulated unattended station (a 6 × 4 box) at `speed`, writing `svc.sqlite`
 /// in `dir`.
-fn start_service(dir: &Path, speed: f64) -> (std::process::Child, std::path::PathBuf) {
+/// A running `cubeqc service`: a test that ends early (a failed assertion) stops it with SIGTERM
+/// and waits, so that neither the service nor its simulated board outlives the test.
+struct Service(Option<std::process::Child>);
+
+impl Service {
+    fn id(&self) -> u32 {
+        self.0.as_ref().map(|c| c.id()).unwrap_or(0)
+    }
+
+    fn wait_with_output(mut self) -> std::process::Output {
+        self.0.take().expect("the service").wait_with_output().unwrap()
+    }
+}
+
+impl Drop for Service {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.0.take() {
+            let _ = Command::new("kill").args(["-TERM", &c.id().to_string()]).status();
+            let _ = c.wait();
+        }
+    }
+}
+
+fn start_service(dir: &Path, speed: f64) -> (Service, std::path::PathBuf) {
     use toml_edit::value;
     let cfg = config_with(
         dir,
@@ -298,7 +321,7 @@ fn start_service(dir: &Path, speed: f64) -> (std::process::Child, std::path::Pat
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    (child, db)
+    (Service(Some(child)), db)
 }
 
 #[test]
@@ -309,7 +332,7 @@ fn the_service_stops_cleanly_on_sigterm_with_nothing_left_on_the_carousel() {
     let term = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
     assert!(term.success());
     let t = Instant::now();
-    let out = child.wait_with_output().unwrap();
+    let out = child.wait_with_output();
     let stdout = String::from_utf8_lossy(&out.stdout).to_string();
     assert_eq!(out.status.code(), Some(0), "{}", text(&out));
     assert!(t.elapsed() < Duration::from_secs(120));
@@ -446,7 +469,7 @@ fn the_service_stops_on_cubeqc_estop() {
     assert!(confirmed_ms.iter().all(|ms| *ms < 1000.0), "every mover within stop_confirm_ms: {line}");
     let term = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
     assert!(term.success());
-    let out = child.wait_with_output().unwrap();
+    let out = child.wait_with_output();
     let stdout = String::from_utf8_lossy(&out.stdout).to_string();
     assert_eq!(out.status.code(), Some(0), "{}", text(&out));
     assert!(stdout.lines().any(|l| l == line), "the service prints the same line: {stdout}");

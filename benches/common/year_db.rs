@@ -19,6 +19,13 @@ pub fn build(path: &Path, cubes: usize) -> rusqlite::Result<()> {
     let mut rng = ChaCha8Rng::seed_from_u64(2026);
     let runs = cubes.div_ceil(RUN_CUBES);
     let mut cube_id: i64 = 0;
+    // Every cube classified under the paper's criteria, as a station writes them.
+    let criteria = cubeqc::classify::Criteria::default().identity();
+    let fingerprint = criteria.fingerprint.as_str();
+    c.execute(
+        "INSERT OR IGNORE INTO criteria (fingerprint, categories, text, first_utc) VALUES (?1, 48, ?2, '2026-01-01T00:00:00Z')",
+        rusqlite::params![fingerprint, criteria.text],
+    )?;
     for run in 1..=runs as i64 {
         let tx = c.transaction()?;
         let day = run / 3;
@@ -31,8 +38,9 @@ pub fn build(path: &Path, cubes: usize) -> rusqlite::Result<()> {
         {
             let mut cube = tx.prepare(
                 "INSERT INTO cubes (id, run_id, seq, label, platform, state, verdict, reasons, category, z_face,
-                   no_roll, destination, destination_reason, loaded_utc, classified_utc, sorted_utc)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, 0, ?11, NULL, ?12, ?12, ?12)",
+                   no_roll, destination, destination_reason, loaded_utc, classified_utc, sorted_utc,
+                   effective_verdict, criteria)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, 0, ?11, NULL, ?12, ?12, ?12, ?7, ?13)",
             )?;
             let mut face = tx.prepare(
                 "INSERT INTO faces (cube_id, face, camera, platform, orientation, status, x_hole_mm, y_hole_mm,
@@ -67,7 +75,8 @@ pub fn build(path: &Path, cubes: usize) -> rusqlite::Result<()> {
                     category,
                     (seq % 6 + 1),
                     destination,
-                    started
+                    started,
+                    fingerprint
                 ])?;
                 for f in 1..=6i64 {
                     let v = |r: &mut ChaCha8Rng, nominal: f64| nominal + r.random_range(-0.1..0.1);

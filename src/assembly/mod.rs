@@ -52,7 +52,7 @@
 //!
 //! # The population ([`crate::sim::config::PopulationConfig::paper_with_tails`])
 //!
-//! Each parameter from a figure of the paper, each other figure a check (README, "From inventory
+//! Each parameter from a figure of the paper, each other figure a check (docs/production.md, "From inventory
 //! to detector", has the measured checks and the sensitivity to the tail):
 //!
 //! - sizes: sd 23 µm (§1, "the standard deviations in cube size and hole position were about 23 µm

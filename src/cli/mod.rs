@@ -9,6 +9,7 @@ mod fleet;
 mod gui;
 mod input;
 mod lens;
+mod plate;
 mod run;
 mod service;
 mod simulate;
@@ -87,6 +88,9 @@ pub enum Command {
     /// The cameras' lenses: fit a lens model from chessboard plate images (`lens fit DIR --out FILE`).
     #[command(subcommand)]
     Lens(LensCommand),
+    /// The chessboard plate for `lens fit`: print it at true scale (`plate print --out plate.svg|pdf`).
+    #[command(subcommand)]
+    Plate(plate::PlateCommand),
     /// Spread of repeated measurements of the same cubes over configurations, before and after correction.
     Reproducibility(ReproArgs),
     /// Run the station headless: triggers itself, prints a line per cube and a summary line.
@@ -205,6 +209,7 @@ pub fn main() -> ExitCode {
         (Some(Command::Screenshots(a)), None) => run_screenshots(a),
         (Some(Command::Calibrate(c)), None) => run_calibrate(c),
         (Some(Command::Lens(c)), None) => lens::run_lens(c),
+        (Some(Command::Plate(c)), None) => plate::run_plate(c),
         (Some(Command::Cameras(c)), None) => cameras::run_cameras(c),
         (Some(Command::Reproducibility(a)), None) => run_reproducibility(a),
         (None, None) if cli.batch_flags.is_set() => {

@@ -99,7 +99,7 @@ impl PopulationConfig {
     /// hole positions double-peaked with an overall sd of 80 µm, §1 and §4.2) with the tail set from
     /// the prototype's rejection of about 20 % of the cubes (§5.1). Where each figure comes from and
     /// what the result's sensitivity to the tail is: [`crate::assembly`]'s documentation and the
-    /// README.
+    /// docs/production.md.
     pub fn paper_with_tails() -> Self {
         Self {
             hole_machine_offsets_mm: vec![-0.04, 0.04],
