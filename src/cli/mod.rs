@@ -3,6 +3,7 @@
 
 mod assembly;
 mod batch;
+mod board;
 mod calibrate;
 mod cameras;
 mod fleet;
@@ -88,6 +89,9 @@ pub enum Command {
     /// The cameras' lenses: fit a lens model from chessboard plate images (`lens fit DIR --out FILE`).
     #[command(subcommand)]
     Lens(LensCommand),
+    /// The station board: prove a flashed board answers (`board check`, `board check --sim`).
+    #[command(subcommand)]
+    Board(board::BoardCommand),
     /// The chessboard plate for `lens fit`: print it at true scale (`plate print --out plate.svg|pdf`).
     #[command(subcommand)]
     Plate(plate::PlateCommand),
@@ -210,6 +214,7 @@ pub fn main() -> ExitCode {
         (Some(Command::Calibrate(c)), None) => run_calibrate(c),
         (Some(Command::Lens(c)), None) => lens::run_lens(c),
         (Some(Command::Plate(c)), None) => plate::run_plate(c),
+        (Some(Command::Board(c)), None) => board::run_board(c),
         (Some(Command::Cameras(c)), None) => cameras::run_cameras(c),
         (Some(Command::Reproducibility(a)), None) => run_reproducibility(a),
         (None, None) if cli.batch_flags.is_set() => {

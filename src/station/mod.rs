@@ -10,6 +10,7 @@
 //! move; only its three point-2 faces stand between the trigger and the motion command.
 
 pub mod access;
+pub mod board_check;
 pub mod cameras;
 pub mod carousel;
 pub mod config;
