@@ -465,27 +465,156 @@ pub struct Chessboard {
     pub edge_width_px: f64,
 }
 
-/// Finds the `cols` × `rows` inner corners of a chessboard: located on a copy reduced 4× (a
-/// full frame of 8 megapixels is slow to search), then refined at full resolution with
-/// `cornerSubPix`. None when the whole board is not found (a blank frame, a plate cut off by the
-/// frame's border).
-pub fn find_chessboard(img: GrayRef<'_>, cols: usize, rows: usize) -> Result<Option<Chessboard>> {
+/// Which of OpenCV's chessboard detectors found a board.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Detector {
+    /// `findChessboardCorners`: quads from an adaptive threshold (fast on clean plates).
+    Quads,
+    /// `findChessboardCornersSB`: the localized Radon transform (robust to blur, noise,
+    /// uneven light and strong perspective, as in hand-held photographs).
+    Sector,
+}
+
+impl Detector {
+    pub fn opencv_name(self) -> &'static str {
+        match self {
+            Detector::Quads => "findChessboardCorners",
+            Detector::Sector => "findChessboardCornersSB",
+        }
+    }
+}
+
+/// What a search for a `cols` × `rows` board found.
+#[derive(Clone, Debug, PartialEq)]
+pub enum BoardSearch {
+    Found(Chessboard, Detector),
+    /// Next to no contrast: a covered lens, no light, an empty field. The spread of grey levels.
+    Blank {
+        spread: f64,
+    },
+    /// A chessboard runs over the frame's border: `seen` inner corners (across, down) are
+    /// visible, and the side(s) it touches.
+    CutOff {
+        seen: [usize; 2],
+        sides: Vec<&'static str>,
+    },
+    /// A whole chessboard larger than asked: `seen` inner corners (across, down), as when
+    /// targets.csv counts inner corners where it should count squares.
+    OtherSize {
+        seen: [usize; 2],
+    },
+    /// Only part of the board found, away from the frame's border: `seen` inner corners of it
+    /// (the rest too dark, blurred, glaring or covered).
+    Partial {
+        seen: [usize; 2],
+    },
+    /// Contrast but no chessboard either detector can find.
+    NotFound,
+}
+
+/// Grey-level spread (10th to 90th percentile) under which a frame is taken as blank.
+pub const BLANK_SPREAD: f64 = 12.0;
+
+/// Searches the `cols` × `rows` inner corners of a chessboard with both of OpenCV's detectors
+/// (on a copy reduced 4× for frames 1600 px wide or more), refines them at full resolution with
+/// `cornerSubPix`, and when neither finds the board tells a blank frame, a board cut off by the
+/// frame's border and a board of another size from no board at all.
+pub fn search_chessboard(img: GrayRef<'_>, cols: usize, rows: usize) -> Result<BoardSearch> {
     use opencv::calib3d;
-    let full = mat_of(img.data, img.width, img.height)?;
     let factor = if img.width >= 1600 { 4 } else { 1 };
     let small = if factor > 1 {
         downscale(img, factor)?
     } else {
         Gray8 { width: img.width, height: img.height, data: img.data.to_vec() }
     };
+    let spread = {
+        let mut hist = [0usize; 256];
+        small.data.iter().for_each(|&v| hist[v as usize] += 1);
+        let at = |q: f64| {
+            let want = (q * small.data.len() as f64) as usize;
+            let mut sum = 0;
+            hist.iter().position(|&n| {
+                sum += n;
+                sum > want
+            })
+        };
+        at(0.9).unwrap_or(0) as f64 - at(0.1).unwrap_or(0) as f64
+    };
+    if spread < BLANK_SPREAD {
+        return Ok(BoardSearch::Blank { spread });
+    }
     let small_mat = mat_of(&small.data, small.width, small.height)?;
     let pattern = Size::new(cols as i32, rows as i32);
     let mut found = Vector::<core::Point2f>::new();
-    let flags = calib3d::CALIB_CB_ADAPTIVE_THRESH | calib3d::CALIB_CB_NORMALIZE_IMAGE;
-    if !calib3d::find_chessboard_corners(&small_mat, pattern, &mut found, flags)? || found.len() != cols * rows {
-        return Ok(None);
+    let quads = calib3d::CALIB_CB_ADAPTIVE_THRESH | calib3d::CALIB_CB_NORMALIZE_IMAGE;
+    let sector = calib3d::CALIB_CB_NORMALIZE_IMAGE | calib3d::CALIB_CB_EXHAUSTIVE | calib3d::CALIB_CB_ACCURACY;
+    let detector =
+        if calib3d::find_chessboard_corners(&small_mat, pattern, &mut found, quads)? && found.len() == cols * rows {
+            Detector::Quads
+        } else if calib3d::find_chessboard_corners_sb(&small_mat, pattern, &mut found, sector)?
+            && found.len() == cols * rows
+        {
+            Detector::Sector
+        } else {
+            return what_is_there(&small_mat, small.width, small.height, [cols, rows]);
+        };
+    let board = refine(img, &found, factor, pattern)?;
+    Ok(BoardSearch::Found(board, detector))
+}
+
+/// Neither detector found the board asked for: the largest board the sector detector sees.
+fn what_is_there(
+    small: &impl core::ToInputArray,
+    width: usize,
+    height: usize,
+    asked: [usize; 2],
+) -> Result<BoardSearch> {
+    use opencv::calib3d;
+    let mut corners = Vector::<core::Point2f>::new();
+    let mut meta = Mat::default();
+    let flags = calib3d::CALIB_CB_NORMALIZE_IMAGE | calib3d::CALIB_CB_EXHAUSTIVE | calib3d::CALIB_CB_LARGER;
+    if !calib3d::find_chessboard_corners_sb_with_meta(small, Size::new(3, 3), &mut corners, flags, &mut meta)?
+        || corners.len() < 9
+    {
+        return Ok(BoardSearch::NotFound);
     }
-    // Back to full-resolution pixel centres: a reduced pixel k covers full pixels k·f … k·f + f − 1.
+    // The meta array has one element per inner corner of the board found, rows × cols.
+    let seen = [meta.cols().max(0) as usize, meta.rows().max(0) as usize];
+    let (mut x0, mut y0, mut x1, mut y1) = (f32::MAX, f32::MAX, f32::MIN, f32::MIN);
+    for p in corners.iter() {
+        (x0, y0, x1, y1) = (x0.min(p.x), y0.min(p.y), x1.max(p.x), y1.max(p.y));
+    }
+    // A whole board keeps one square of white around its outer corners inside the frame.
+    let square = ((x1 - x0) / (seen[0].max(2) - 1) as f32).min((y1 - y0) / (seen[1].max(2) - 1) as f32).max(2.0);
+    let (w, h) = (width as f32, height as f32);
+    let sides: Vec<&'static str> = [
+        (x0 < 1.5 * square, "left"),
+        (x1 > w - 1.5 * square, "right"),
+        (y0 < 1.5 * square, "top"),
+        (y1 > h - 1.5 * square, "bottom"),
+    ]
+    .into_iter()
+    .filter_map(|(t, s)| t.then_some(s))
+    .collect();
+    // Either orientation: the detectors find a board turned by 90° too.
+    let sorted = |v: [usize; 2]| [v[0].min(v[1]), v[0].max(v[1])];
+    let (s, a) = (sorted(seen), sorted(asked));
+    // Said the way round it was asked for (across the longer side first when it was).
+    let seen = if (asked[0] >= asked[1]) == (seen[0] >= seen[1]) { seen } else { [seen[1], seen[0]] };
+    Ok(if !sides.is_empty() {
+        BoardSearch::CutOff { seen, sides }
+    } else if s[0] >= a[0] && s[1] >= a[1] {
+        BoardSearch::OtherSize { seen }
+    } else {
+        BoardSearch::Partial { seen }
+    })
+}
+
+/// Back to full-resolution pixel centres (a reduced pixel k covers full pixels k·f … k·f + f − 1),
+/// then `cornerSubPix` and the edges' sharpness at full resolution.
+fn refine(img: GrayRef<'_>, found: &Vector<core::Point2f>, factor: usize, pattern: Size) -> Result<Chessboard> {
+    use opencv::calib3d;
+    let full = mat_of(img.data, img.width, img.height)?;
     let f = factor as f32;
     let mut corners = Vector::<core::Point2f>::new();
     for p in found.iter() {
@@ -502,5 +631,13 @@ pub fn find_chessboard(img: GrayRef<'_>, cols: usize, rows: usize) -> Result<Opt
     imgproc::corner_sub_pix(&full, &mut corners, Size::new(half, half), Size::new(-1, -1), criteria)?;
     let mut sharpness = Mat::default();
     let s = calib3d::estimate_chessboard_sharpness(&full, pattern, &corners, 0.8, false, &mut sharpness)?;
-    Ok(Some(Chessboard { corners_px: corners.iter().map(|p| [p.x as f64, p.y as f64]).collect(), edge_width_px: s[0] }))
+    Ok(Chessboard { corners_px: corners.iter().map(|p| [p.x as f64, p.y as f64]).collect(), edge_width_px: s[0] })
+}
+
+/// The board when [`search_chessboard`] finds it, None otherwise.
+pub fn find_chessboard(img: GrayRef<'_>, cols: usize, rows: usize) -> Result<Option<Chessboard>> {
+    Ok(match search_chessboard(img, cols, rows)? {
+        BoardSearch::Found(b, _) => Some(b),
+        _ => None,
+    })
 }

@@ -182,6 +182,10 @@ pub struct FitReport {
     /// The radial distortion at the frame corners, percent (negative: barrel).
     pub corner_distortion_pct: f64,
     pub images_used: Vec<String>,
+    /// Images used whose board only `findChessboardCornersSB` found (`findChessboardCorners`
+    /// did not): hand-held, unevenly lit or noisy photographs.
+    #[serde(default)]
+    pub found_by_sector: Vec<String>,
     #[serde(default)]
     pub refused: Vec<RefusedImage>,
 }
@@ -291,6 +295,7 @@ impl LensInUse {
                 corners: 0,
                 corner_distortion_pct: model.corner_distortion_pct(width_px, height_px),
                 images_used: Vec::new(),
+                found_by_sector: Vec::new(),
                 refused: Vec::new(),
             },
         }

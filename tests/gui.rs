@@ -473,6 +473,7 @@ fn the_calibration_screen_shows_each_cameras_lens_with_its_fit_and_distortion_ma
             corners: 768,
             corner_distortion_pct: -0.45,
             images_used: (1..=8).map(|k| format!("plate-{k:02}.png")).collect(),
+            found_by_sector: vec![],
             refused: vec![],
         },
     };

@@ -65,7 +65,8 @@ fn lens_fit_finds_the_simulated_lens_and_refuses_unusable_images_by_name() {
     let dir = tempfile::tempdir().unwrap();
     let set = dir.path().join("plates");
     plates(&set, 11, 2, 6);
-    // Three images that cannot serve, made outside the product: blank, cut off, blurred.
+    // Three images that cannot serve, made outside the product: blank, cut off (the picture moved
+    // 1500 px to the right, so that the board's right part leaves the frame), blurred.
     let p = |f: &str| set.join(f).display().to_string();
     convert(&["-size", "3264x2448", "xc:black", "-depth", "8", "-type", "Grayscale", &p("blank.png")]);
     convert(&[&p("plate-01.png"), "-blur", "0x6", &p("blurred.png")]);
@@ -95,9 +96,11 @@ fn lens_fit_finds_the_simulated_lens_and_refuses_unusable_images_by_name() {
     let line = out.lines().next().unwrap_or("");
     assert!(line.starts_with("lens: reprojection rms ") && line.contains(" px on 6 images, scale "), "{out}");
     assert!(line.contains(" um/px, distortion at the corner "), "{line}");
-    for (f, why) in
-        [("blank.png", "no whole chessboard"), ("cut-off.png", "no whole chessboard"), ("blurred.png", "blurred")]
-    {
+    for (f, why) in [
+        ("blank.png", "blank: "),
+        ("cut-off.png", "cut off: the board runs over the frame's right border"),
+        ("blurred.png", "blurred"),
+    ] {
         assert!(err.lines().any(|l| l.starts_with(&format!("refused {f}: ")) && l.contains(why)), "{f}: {err}");
     }
     let fitted = cubeqc::lens::LensFile::load(&lens).unwrap();
@@ -234,4 +237,80 @@ fn faces_measured_through_fitted_lenses_match_the_truth_wherever_the_face_lies()
     let (code, _, err) = run(cubeqc().arg("analyze").arg(&face).arg("--lens").arg(&wrong).args(["--um-per-px", "15"]));
     assert_eq!(code, Some(2), "{err}");
     assert!(err.contains("the lens file gives the scale"), "{err}");
+}
+
+/// Hand-held photographs of the plate, made outside the product from a simulated plate image:
+/// 640 × 512, a perspective of the board held at a slant, light falling off across it and sensor
+/// noise (ImageMagick, seeded). `findChessboardCorners` alone misses boards in such images;
+/// `lens fit` tries `findChessboardCornersSB` too, and says why the others cannot serve.
+#[test]
+fn lens_fit_finds_boards_in_hand_held_photographs_and_names_a_wrong_size() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("src");
+    plates(&src, 11, 1, 4);
+    let set = dir.path().join("photos");
+    std::fs::create_dir_all(&set).unwrap();
+    let mut targets = String::from("file,cols,rows,square_mm\n");
+    for k in 1..=3 {
+        let f = format!("photo-{k}.png");
+        let persp = format!("0,0 {},40  640,0 560,{}  0,512 20,490  640,512 630,{}", 40 + k * 10, 10 * k, 400 + k * 20);
+        let rot = (k * 30).to_string();
+        let (from, to) = (src.join(format!("plate-0{k}.png")), set.join(&f));
+        let (from, to) = (from.display().to_string(), to.display().to_string());
+        convert(&[
+            "-seed",
+            &k.to_string(),
+            &from,
+            "-resize",
+            "640x512!",
+            "-virtual-pixel",
+            "white",
+            "-distort",
+            "Perspective",
+            &persp,
+            "(",
+            "-size",
+            "640x512",
+            "gradient:gray99-gray40",
+            "-rotate",
+            &rot,
+            "-resize",
+            "640x512!",
+            ")",
+            "-compose",
+            "multiply",
+            "-composite",
+            "-blur",
+            "0x0.6",
+            "-attenuate",
+            "1.0",
+            "+noise",
+            "Gaussian",
+            "-depth",
+            "8",
+            "-type",
+            "Grayscale",
+            &to,
+        ]);
+        targets.push_str(&format!("{f},13,9,2.5\n"));
+    }
+    // Inner corners where targets.csv wants squares: the search is for 11 × 7, the board has 12 × 8.
+    std::fs::copy(src.join("plate-04.png"), set.join("counted-wrong.png")).unwrap();
+    targets.push_str("counted-wrong.png,12,8,2.5\n");
+    std::fs::write(set.join("targets.csv"), targets).unwrap();
+
+    let (code, out, err) = run(cubeqc().args(["lens", "fit"]).arg(&set).arg("--out").arg(dir.path().join("l.toml")));
+    assert_eq!(code, Some(0), "{out}{err}");
+    assert!(out.contains(" px on 3 images"), "every photograph used: {out}{err}");
+    let by_sb: usize = out
+        .split(" only by findChessboardCornersSB")
+        .next()
+        .and_then(|t| t.rsplit(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("{out}"));
+    assert!(by_sb >= 1, "at least one board only the second detector finds: {out}");
+    assert!(
+        err.contains("refused counted-wrong.png: a board of 12 × 8 inner corners, not 11 × 7: targets.csv counts squares, 13 × 9"),
+        "{err}"
+    );
 }

@@ -48,6 +48,13 @@ pub(super) fn run_lens(c: LensCommand) -> anyhow::Result<ExitCode> {
                 file.um_per_px,
                 file.fit.corner_distortion_pct
             );
+            let used = file.fit.images_used.len();
+            let sector = file.fit.found_by_sector.len();
+            println!(
+                "boards: {} found by findChessboardCorners, {sector} only by findChessboardCornersSB, {} images refused",
+                used - sector,
+                file.fit.refused.len()
+            );
             Ok(ExitCode::SUCCESS)
         }
     }

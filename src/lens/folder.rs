@@ -1,9 +1,9 @@
 //! `cubeqc lens fit DIR`: a folder of plate images with its `targets.csv` to a lens file.
 //!
 //! Every image named in `targets.csv` is read (with the analysis's file limits), its chessboard
-//! searched (`cv::find_chessboard`) and refused with a reason when it cannot serve:
-//! unreadable, another frame size than the first image, no whole board (blank, or cut off by the
-//! frame's border), blurred (edges wider than [`MAX_EDGE_WIDTH_PX`]). The others go to
+//! searched with both of OpenCV's detectors (`cv::search_chessboard`) and refused with a reason
+//! when it cannot serve: unreadable, another frame size than the first image, blank, the board cut
+//! off by the frame's border, a board of another size than targets.csv says, no board, blurred (edges wider than [`MAX_EDGE_WIDTH_PX`]). The others go to
 //! [`super::fit::fit_plate`].
 
 use super::fit::{fit_plate, FitError, PlateView};
@@ -30,7 +30,7 @@ pub enum FolderError {
 
 /// One image's outcome.
 enum Found {
-    Used(PlateView, [usize; 2]),
+    Used(PlateView, [usize; 2], cv::Detector),
     Refused(RefusedImage),
 }
 
@@ -53,18 +53,42 @@ fn find(dir: &Path, row: &super::TargetRow, limits: &crate::codec::Limits) -> Fo
     };
     let img = cv::GrayRef { width: frame.width(), height: frame.height(), data: &samples };
     let (cols, rows) = (row.cols - 1, row.rows - 1);
-    match cv::find_chessboard(img, cols, rows) {
+    use cv::BoardSearch;
+    match cv::search_chessboard(img, cols, rows) {
         Err(e) => refuse(e.to_string()),
-        Ok(None) => refuse(format!(
-            "no whole chessboard of {cols} × {rows} inner corners found (a blank image, or the plate cut off by the frame's border)"
+        Ok(BoardSearch::Blank { spread }) => refuse(format!(
+            "blank: grey levels spread over {spread:.0} of 255 (a covered lens, no light, or no plate in the field)"
         )),
-        Ok(Some(b)) if b.edge_width_px.is_nan() || b.edge_width_px > MAX_EDGE_WIDTH_PX => refuse(format!(
-            "blurred: the board's edges rise over {:.1} px (at most {MAX_EDGE_WIDTH_PX} px)",
-            b.edge_width_px
+        Ok(BoardSearch::CutOff { seen, sides }) => refuse(format!(
+            "cut off: the board runs over the frame's {} border ({} × {} inner corners visible of {cols} × {rows}); \
+             move the plate inward",
+            sides.join(" and "),
+            seen[0],
+            seen[1]
         )),
-        Ok(Some(b)) => Found::Used(
+        Ok(BoardSearch::OtherSize { seen }) => refuse(format!(
+            "a board of {} × {} inner corners, not {cols} × {rows}: targets.csv counts squares, {} × {} for this board",
+            seen[0],
+            seen[1],
+            seen[0] + 1,
+            seen[1] + 1
+        )),
+        Ok(BoardSearch::Partial { seen }) => refuse(format!(
+            "only part of the board found: {} × {} of its {cols} × {rows} inner corners, away from the frame's border \
+             (the rest too dark, blurred, glaring or covered)",
+            seen[0], seen[1]
+        )),
+        Ok(BoardSearch::NotFound) => refuse(format!(
+            "no board found: neither findChessboardCorners nor findChessboardCornersSB sees a chessboard of \
+             {cols} × {rows} inner corners (the plate needs a white margin of one square around it)"
+        )),
+        Ok(BoardSearch::Found(b, _)) if b.edge_width_px.is_nan() || b.edge_width_px > MAX_EDGE_WIDTH_PX => refuse(
+            format!("blurred: the board's edges rise over {:.1} px (at most {MAX_EDGE_WIDTH_PX} px)", b.edge_width_px),
+        ),
+        Ok(BoardSearch::Found(b, detector)) => Found::Used(
             PlateView { name: row.file.clone(), cols, rows, square_mm: row.square_mm, corners_px: b.corners_px },
             [frame.width(), frame.height()],
+            detector,
         ),
     }
 }
@@ -91,10 +115,11 @@ pub fn fit_folder(dir: &Path, limits: &crate::codec::Limits, fitted_utc: &str) -
     let mut refused = Vec::new();
     let mut views = Vec::new();
     let mut size: Option<[usize; 2]> = None;
+    let mut by_sector = Vec::new();
     for f in found {
         match f {
             Found::Refused(r) => refused.push(r),
-            Found::Used(v, s) => match size {
+            Found::Used(v, s, detector) => match size {
                 Some(first) if first != s => refused.push(RefusedImage {
                     file: v.name.clone(),
                     reason: format!(
@@ -104,6 +129,9 @@ pub fn fit_folder(dir: &Path, limits: &crate::codec::Limits, fitted_utc: &str) -
                 }),
                 _ => {
                     size = Some(s);
+                    if detector == cv::Detector::Sector {
+                        by_sector.push(v.name.clone());
+                    }
                     views.push(v);
                 }
             },
@@ -141,6 +169,7 @@ pub fn fit_folder(dir: &Path, limits: &crate::codec::Limits, fitted_utc: &str) -
             worst_image: fit.worst_image,
             corners: fit.corners,
             corner_distortion_pct: fit.lens.corner_distortion_pct(width_px, height_px),
+            found_by_sector: by_sector.into_iter().filter(|n| fit.used.contains(n)).collect(),
             images_used: fit.used,
             refused,
         },
