@@ -314,3 +314,43 @@ fn lens_fit_finds_boards_in_hand_held_photographs_and_names_a_wrong_size() {
         "{err}"
     );
 }
+
+/// A station configuration whose camera `camera` is a fake device (the others simulated), in `dir`.
+fn fake_camera_config(dir: &Path, camera: usize) -> std::path::PathBuf {
+    let mut cfg =
+        cubeqc::station::StationConfig::load(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/config/station.toml")))
+            .unwrap();
+    let scenario = dir.join(format!("cam{camera}.toml"));
+    std::fs::write(&scenario, format!("by_path = \"pci-0000:00:14.0-usb-0:{camera}.1:1.0-video-index0\"\n")).unwrap();
+    cfg.cameras.sources[camera - 1].source = format!("fake:{}", scenario.display());
+    let path = dir.join("station.toml");
+    std::fs::write(&path, toml::to_string(&cfg).unwrap()).unwrap();
+    path
+}
+
+#[test]
+fn lens_capture_checks_each_image_and_lens_fit_takes_its_folder() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = fake_camera_config(dir.path(), 3);
+    let plates = dir.path().join("plates");
+    // The simulated hand puts the plate half out of the field at its second placement.
+    let (code, out, err) = run(cubeqc()
+        .args(["lens", "capture", "--camera", "3", "--count", "4", "--sim-miss", "2", "--config"])
+        .arg(&config)
+        .arg("--out")
+        .arg(&plates));
+    assert_eq!(code, Some(0), "{out}{err}");
+    assert!(out.contains("placement 2: not kept, cut off: the board runs over the frame's right"), "{out}");
+    assert!(out.ends_with("(5 placements)\n") && out.contains("lens capture: 4 of 4 images kept"), "{out}");
+    // 13 × 9 squares: 12 × 8 = 96 inner corners in each image kept.
+    assert_eq!(out.matches(": 96 corners (findChessboard").count(), 4, "{out}");
+    let rows = rows(&plates.join("targets.csv"));
+    assert_eq!(rows.len(), 4);
+    assert!(rows.iter().all(|r| r["cols"] == "13" && r["rows"] == "9"), "{rows:?}");
+
+    let (code, out, err) = run(cubeqc().args(["lens", "fit"]).arg(&plates).arg("--out").arg(dir.path().join("l.toml")));
+    assert_eq!(code, Some(0), "{out}{err}");
+    // The simulated camera's scale: 15 µm/px (config/sim.toml), an ideal lens.
+    let um: f64 = out.split("scale ").nth(1).and_then(|t| t.split(' ').next()).and_then(|v| v.parse().ok()).unwrap();
+    assert!((um - 15.0).abs() < 0.01, "{out}");
+}

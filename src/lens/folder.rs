@@ -47,49 +47,60 @@ fn find(dir: &Path, row: &super::TargetRow, limits: &crate::codec::Limits) -> Fo
         Ok(f) => f,
         Err(e) => return refuse(e.to_string()),
     };
-    let samples = match cv::gray8_samples(&frame) {
-        Ok(s) => s,
-        Err(e) => return refuse(e.to_string()),
-    };
-    let img = cv::GrayRef { width: frame.width(), height: frame.height(), data: &samples };
     let (cols, rows) = (row.cols - 1, row.rows - 1);
+    match board_in(&frame, cols, rows) {
+        Err(reason) => refuse(reason),
+        Ok((b, detector)) => Found::Used(
+            PlateView { name: row.file.clone(), cols, rows, square_mm: row.square_mm, corners_px: b.corners_px },
+            [frame.width(), frame.height()],
+            detector,
+        ),
+    }
+}
+
+/// The board of `cols` × `rows` inner corners in one plate image, sharp enough to fit on, and
+/// the detector that found it; otherwise why the image cannot serve (the words `lens fit` and
+/// `lens capture` print).
+pub fn board_in(
+    frame: &crate::frame::Frame,
+    cols: usize,
+    rows: usize,
+) -> Result<(cv::Chessboard, cv::Detector), String> {
+    let samples = cv::gray8_samples(frame).map_err(|e| e.to_string())?;
+    let img = cv::GrayRef { width: frame.width(), height: frame.height(), data: &samples };
     use cv::BoardSearch;
     match cv::search_chessboard(img, cols, rows) {
-        Err(e) => refuse(e.to_string()),
-        Ok(BoardSearch::Blank { spread }) => refuse(format!(
+        Err(e) => Err(e.to_string()),
+        Ok(BoardSearch::Blank { spread }) => Err(format!(
             "blank: grey levels spread over {spread:.0} of 255 (a covered lens, no light, or no plate in the field)"
         )),
-        Ok(BoardSearch::CutOff { seen, sides }) => refuse(format!(
+        Ok(BoardSearch::CutOff { seen, sides }) => Err(format!(
             "cut off: the board runs over the frame's {} border ({} × {} inner corners visible of {cols} × {rows}); \
              move the plate inward",
             sides.join(" and "),
             seen[0],
             seen[1]
         )),
-        Ok(BoardSearch::OtherSize { seen }) => refuse(format!(
+        Ok(BoardSearch::OtherSize { seen }) => Err(format!(
             "a board of {} × {} inner corners, not {cols} × {rows}: targets.csv counts squares, {} × {} for this board",
             seen[0],
             seen[1],
             seen[0] + 1,
             seen[1] + 1
         )),
-        Ok(BoardSearch::Partial { seen }) => refuse(format!(
+        Ok(BoardSearch::Partial { seen }) => Err(format!(
             "only part of the board found: {} × {} of its {cols} × {rows} inner corners, away from the frame's border \
              (the rest too dark, blurred, glaring or covered)",
             seen[0], seen[1]
         )),
-        Ok(BoardSearch::NotFound) => refuse(format!(
+        Ok(BoardSearch::NotFound) => Err(format!(
             "no board found: neither findChessboardCorners nor findChessboardCornersSB sees a chessboard of \
              {cols} × {rows} inner corners (the plate needs a white margin of one square around it)"
         )),
-        Ok(BoardSearch::Found(b, _)) if b.edge_width_px.is_nan() || b.edge_width_px > MAX_EDGE_WIDTH_PX => refuse(
+        Ok(BoardSearch::Found(b, _)) if b.edge_width_px.is_nan() || b.edge_width_px > MAX_EDGE_WIDTH_PX => Err(
             format!("blurred: the board's edges rise over {:.1} px (at most {MAX_EDGE_WIDTH_PX} px)", b.edge_width_px),
         ),
-        Ok(BoardSearch::Found(b, detector)) => Found::Used(
-            PlateView { name: row.file.clone(), cols, rows, square_mm: row.square_mm, corners_px: b.corners_px },
-            [frame.width(), frame.height()],
-            detector,
-        ),
+        Ok(BoardSearch::Found(b, detector)) => Ok((b, detector)),
     }
 }
 

@@ -221,6 +221,94 @@ pub fn simulate_plates(
     Ok(PlateSet { images: count, lens, square_mm })
 }
 
+/// A plate held in front of one fake camera by the simulation's hand (what `cubeqc lens capture`
+/// sees through a `fake:` camera): each [`HeldPlate::move_plate`] puts it in a new place drawn
+/// from the seed as [`simulate_plates`] draws them, or partly out of the field when asked; frames
+/// exposed before the move show the plate where it was.
+pub struct HeldPlate {
+    cam: CameraConfig,
+    lens: LensModel,
+    clock: std::sync::Arc<dyn crate::hardware::clock::Clock>,
+    rng: std::sync::Mutex<ChaCha8Rng>,
+    /// The plate's pose now and the station time it was put there.
+    pose: std::sync::Mutex<(PlateScene, std::time::Duration)>,
+    seed: u64,
+}
+
+impl HeldPlate {
+    /// The plate of [`plate_for`] in front of station camera `camera` (1‥6), its lens drawn from
+    /// `seed` as the simulated station's are (when `cfg.lens` is on).
+    pub fn new(
+        cfg: &super::SimConfig,
+        camera: usize,
+        seed: u64,
+        clock: std::sync::Arc<dyn crate::hardware::clock::Clock>,
+    ) -> Self {
+        let cam = cfg.camera.clone();
+        let lens = if cfg.lens.enabled {
+            super::draw_lenses(cfg, seed)[(camera.max(1) - 1) % super::CAMERAS]
+        } else {
+            LensModel::ideal(cam.width_px, cam.height_px)
+        };
+        let (cols, rows, square_mm) = plate_for(&cam);
+        let scene = PlateScene {
+            cols,
+            rows,
+            square_mm,
+            centre_mm: [0.0, 0.0],
+            angle_rad: 0.0,
+            lens: Some(lens),
+            extra_blur_um: 0.0,
+            noise_seed: seed,
+        };
+        let rng = ChaCha8Rng::seed_from_u64(super::mix_seed(&[seed, camera as u64, 0x4e1d]));
+        let at = clock.elapsed();
+        Self { cam, lens, clock, rng: std::sync::Mutex::new(rng), pose: std::sync::Mutex::new((scene, at)), seed }
+    }
+
+    /// The plate's squares across and down and their side (mm).
+    pub fn plate(&self) -> (usize, usize, f64) {
+        plate_for(&self.cam)
+    }
+
+    /// Moves the plate to its next place; `off_field`: so far that its right part leaves the
+    /// frame (a careless hand).
+    pub fn move_plate(&self, off_field: bool) {
+        use rand::Rng;
+        let fov = [
+            self.cam.width_px as f64 * self.cam.um_per_px / 1000.0,
+            self.cam.height_px as f64 * self.cam.um_per_px / 1000.0,
+        ];
+        let reach = [(fov[0] * 0.08).min(4.0), (fov[1] * 0.07).min(2.5)];
+        let mut rng = self.rng.lock().unwrap_or_else(|p| p.into_inner());
+        let mut g = self.pose.lock().unwrap_or_else(|p| p.into_inner());
+        let k: u64 = rng.random();
+        g.0.centre_mm = if off_field {
+            [fov[0] * 0.3, 0.0]
+        } else {
+            [rng.random_range(-reach[0]..=reach[0]), rng.random_range(-reach[1]..=reach[1])]
+        };
+        g.0.angle_rad = rng.random_range(-5.0f64..=5.0).to_radians();
+        g.0.noise_seed = super::mix_seed(&[self.seed, k]);
+        g.1 = self.clock.elapsed();
+    }
+
+    /// The camera's true lens (for checks).
+    pub fn lens(&self) -> LensModel {
+        self.lens
+    }
+}
+
+impl super::fake_camera::FakeScene for HeldPlate {
+    fn render(&self, _camera: usize) -> Result<Frame, String> {
+        let scene = self.pose.lock().unwrap_or_else(|p| p.into_inner()).0.clone();
+        Ok(render_plate(&scene, &self.cam))
+    }
+    fn stopped_at(&self) -> std::time::Duration {
+        self.pose.lock().unwrap_or_else(|p| p.into_inner()).1
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
