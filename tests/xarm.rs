@@ -216,3 +216,58 @@ fn the_official_python_sdk_drives_the_simulated_arm() {
 }
 
 use std::path::Path;
+
+/// `cubeqc arm teach`: the arm is moved (here by a client, as a hand would in manual mode), the
+/// command writes its pose under the key and every other line of the configuration stays.
+#[test]
+fn arm_teach_writes_the_pose_under_its_key_and_keeps_the_comments() {
+    use std::io::Write as _;
+    let (sim, mut hand) = arm(8.0);
+    hand.enable().unwrap();
+    let target = [312.5, -101.25, 58.0, std::f32::consts::PI, 0.0, 0.25];
+    hand.move_line(target, 400.0, 4000.0).unwrap();
+    hand.wait_motion(Duration::from_secs(10)).unwrap();
+
+    let dir = tempfile::tempdir().unwrap();
+    let shipped = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/station.toml")).unwrap();
+    let text = shipped
+        .replace(
+            "control_port = 502             # the simulated arm uses a free port of its own",
+            &format!("control_port = {}             # the simulated arm uses a free port of its own", sim.control_port),
+        )
+        .replacen("report_port = 30002", &format!("report_port = {}", sim.report_port), 1);
+    assert_ne!(text, shipped, "the [robot] ports were found");
+    let config = dir.path().join("station.toml");
+    std::fs::write(&config, &text).unwrap();
+
+    let mut child = Command::new(env!("CARGO_BIN_EXE_cubeqc"))
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .args(["arm", "teach", "robot.pick_pose", "--config"])
+        .arg(&config)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    child.stdin.take().unwrap().write_all(b"\n").unwrap();
+    let out = child.wait_with_output().unwrap();
+    let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "{stdout}{stderr}");
+    assert!(stderr.contains("robot.pick_pose: move the arm by hand"), "{stderr}");
+    assert!(
+        stdout.starts_with("robot.pick_pose = [312.50, -101.25, 58.00, 3.14, 0.00, 0.25] written to ")
+            && stdout.contains("(was [330.0, -120.0, 60.0, 3.14159265, 0.0, 0.0])"),
+        "{stdout}"
+    );
+    let taught = std::fs::read_to_string(&config).unwrap();
+    let want = "pick_pose = [312.5, -101.25, 58.0, 3.1416, 0.0, 0.25]   # over the cube at the pick position (22.5 deg after point 2)\n";
+    assert!(taught.contains(want), "{taught}");
+    // Every other line as it was.
+    let others = |t: &str| t.lines().filter(|l| !l.starts_with("pick_pose")).map(str::to_string).collect::<Vec<_>>();
+    assert_eq!(others(&taught), others(&text));
+    let cfg = cubeqc::station::StationConfig::load(&config).unwrap();
+    assert_eq!(cfg.robot.pick_pose[1], -101.25);
+    // The arm is back in position mode (0), out of manual mode (2).
+    std::thread::sleep(Duration::from_millis(300));
+    assert_eq!(hand.report().map(|(r, _)| r.mode), Some(0));
+}

@@ -206,6 +206,9 @@ pub fn main() -> ExitCode {
         (Some(Command::Remeasure(a)), None) => run_remeasure(a),
         (Some(Command::Audit(a)), None) => run_audit(a),
         (Some(Command::Input(c)), None) => run_input(c),
+        (Some(Command::Arm(ArmCommand::Teach { name, config, no_manual })), None) => {
+            run::run_arm_teach(&name, &config, no_manual)
+        }
         (Some(Command::Arm(ArmCommand::Check { host, control_port, report_port })), None) => {
             run_arm_check(&host, control_port, report_port)
         }

@@ -14,6 +14,19 @@ pub enum ArmCommand {
         #[arg(long, default_value_t = crate::hardware::xarm::REPORT_PORT)]
         report_port: u16,
     },
+    /// Record the pose an arm stands in under a configuration key (robot.pick_pose,
+    /// robot.box_origin_mm, loader.place_pose, loader.origin_mm, loader.layer_pick_z_mm.N, …),
+    /// keeping the file's comments. The arm is put in manual mode: move it by hand with its
+    /// end's button pressed, then press Enter.
+    Teach {
+        /// The key, e.g. robot.pick_pose.
+        name: String,
+        #[arg(long, default_value = "config/station.toml")]
+        config: PathBuf,
+        /// Read the pose the arm stands in now, without manual mode (it was moved there already).
+        #[arg(long)]
+        no_manual: bool,
+    },
 }
 
 /// Options of `cubeqc run`.
@@ -135,6 +148,53 @@ pub(super) fn run_arm_check(host: &str, control_port: u16, report_port: u16) -> 
         }
     }
     Ok(ExitCode::from(if ok { 0 } else { 1 }))
+}
+
+pub(super) fn run_arm_teach(name: &str, config: &std::path::Path, no_manual: bool) -> anyhow::Result<ExitCode> {
+    use crate::hardware::xarm::XArm;
+    use crate::station::teach::{apply, Arm, Target};
+    let target = Target::parse(name)?;
+    let text = crate::files::read_text(config)?;
+    let cfg = crate::station::StationConfig::load(config)?;
+    let (host, control, report) = match target.arm {
+        Arm::Sorting => (cfg.robot.host.clone(), cfg.robot.control_port, cfg.robot.report_port),
+        Arm::Loading => (cfg.loader.host.clone(), cfg.loader.control_port, cfg.loader.report_port),
+    };
+    let mut arm =
+        XArm::connect(&host, control, Some(report), std::time::Duration::from_secs(2)).with_context(|| {
+            format!("the {} arm at {host}:{control} ([{}] host)", target.arm.section(), target.arm.section())
+        })?;
+    if !no_manual {
+        arm.clean_error()?;
+        arm.enable()?;
+        arm.manual_mode(true)?;
+        eprint!("{}: move the arm by hand (its end's button pressed) to the pose, then press Enter ", target.name());
+        let mut line = String::new();
+        let answered = std::io::stdin().read_line(&mut line).map(|n| n > 0).unwrap_or(false);
+        arm.manual_mode(false)?;
+        if !answered {
+            anyhow::bail!("{}: the input ended before Enter; nothing written", target.name());
+        }
+    }
+    let pose = arm.pose()?;
+    let shown = config.display().to_string();
+    let (new_text, before) = apply(&text, &shown, &target, pose)?;
+    // The file must still load as a station configuration before it replaces the old one.
+    let tmp = config.with_extension("toml.teach");
+    std::fs::write(&tmp, &new_text).with_context(|| format!("writing {}", tmp.display()))?;
+    if let Err(e) = crate::station::StationConfig::load(&tmp) {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(anyhow::anyhow!("{}: the taught pose makes the configuration invalid: {e}", target.name()));
+    }
+    std::fs::rename(&tmp, config).with_context(|| format!("replacing {shown}"))?;
+    let values: Vec<String> = target.values(pose).iter().map(|v| format!("{v:.2}")).collect();
+    println!(
+        "{} = [{}] written to {shown} (was {})",
+        target.name(),
+        values.join(", "),
+        before.as_deref().unwrap_or("not set")
+    );
+    Ok(ExitCode::SUCCESS)
 }
 
 pub(super) fn run_station(a: RunArgs) -> anyhow::Result<ExitCode> {

@@ -29,6 +29,7 @@ pub mod record;
 pub mod robot;
 pub mod second_pass;
 pub mod stop_socket;
+pub mod teach;
 
 pub use carousel::{Carousel, CubeRef, FaceResult, Occupant};
 pub use config::StationConfig;

@@ -224,6 +224,14 @@ impl XArm {
         Ok(())
     }
 
+    /// Manual mode (the controller's mode 2, "freedrive"): the arm can be moved by hand with its
+    /// end's button pressed. `false`: back to position mode, ready to move.
+    pub fn manual_mode(&mut self, on: bool) -> Result<(), ArmError> {
+        self.command(reg::SET_MODE, vec![if on { 2 } else { 0 }, 0])?;
+        self.command(reg::SET_STATE, vec![0])?;
+        Ok(())
+    }
+
     pub fn disable(&mut self) -> Result<(), ArmError> {
         let t = self.timeout;
         self.call(reg::MOTION_EN, vec![8, 0], t).map(|_| ())
