@@ -174,7 +174,8 @@ mod tests {
     #[test]
     fn a_taught_pose_replaces_its_key_and_keeps_every_comment() {
         let t = Target::parse("robot.pick_pose").unwrap();
-        let (text, before) = apply(TEXT, "s.toml", &t, [330.256, -120.0, 61.5, 3.1415927, 0.001, -0.5]).unwrap();
+        let (text, before) =
+            apply(TEXT, "s.toml", &t, [330.256, -120.0, 61.5, std::f32::consts::PI, 0.001, -0.5]).unwrap();
         assert_eq!(before.as_deref(), Some("[1.0, 2.0, 3.0, 3.14159265, 0.0, 0.0]"));
         assert!(text.contains("pick_pose = [330.26, -120.0, 61.5, 3.1416, 0.001, -0.5]   # over the pick\n"), "{text}");
         assert!(text.starts_with("# the station\n[robot]\nenabled = true\n"), "{text}");
