@@ -407,3 +407,72 @@ fn calibrate_measure_of_images_then_fit_with_certified_values() {
         assert!(err.contains(expected), "{name}: {err}");
     }
 }
+
+fn csv_rows(path: &std::path::Path) -> Vec<std::collections::HashMap<String, String>> {
+    let mut r = csv::Reader::from_path(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    r.deserialize().map(|x| x.unwrap()).collect()
+}
+
+/// `calibrate capture` on the simulated station: the instructions name the platform the stage
+/// brings round (one per load: platform 1, then 8, 7, …), every image lands in manifest.csv with
+/// its camera, platform and orientation, and `calibrate measure` takes the folder.
+#[test]
+fn calibrate_capture_walks_the_campaign_and_calibrate_measure_takes_its_folder() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = cubeqc::station::StationConfig::load(std::path::Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/config/station.toml"
+    )))
+    .unwrap();
+    cfg.sim.speed = 4.0;
+    let config = dir.path().join("station.toml");
+    std::fs::write(&config, toml::to_string(&cfg).unwrap()).unwrap();
+    let out = dir.path().join("campaign");
+    let o = Command::new(env!("CARGO_BIN_EXE_cubeqc"))
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .args(["calibrate", "capture", "--cubes", "ref1,cal02,cal03", "--loads", "9", "--config"])
+        .arg(&config)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let said = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{said}{}", String::from_utf8_lossy(&o.stderr));
+    assert!(said.contains("load 1 of 9: cube ref1 on platform 1, face 1 toward camera 1"), "{said}");
+    assert!(said.contains("load 2 of 9: cube cal02 on platform 8,"), "{said}");
+    assert!(said.contains("load 9 of 9: cube cal03 on platform 1, face 1 toward camera 1, face 2 toward camera 2, face 3 toward camera 3, turned 1 quarter (orientation 1)"), "{said}");
+    assert!(said.contains("calibrate capture: 54 images of 9 loads"), "{said}");
+
+    let manifest = csv_rows(&out.join("manifest.csv"));
+    assert_eq!(manifest.len(), 54);
+    let platforms: std::collections::BTreeSet<&str> = manifest.iter().map(|r| r["platform"].as_str()).collect();
+    assert_eq!(platforms.len(), 8, "every platform: {platforms:?}");
+    // Cameras 4‥6 see the faces opposite those of cameras 1‥3 (die faces sum to 7).
+    for r in manifest.iter().filter(|r| r["cube_id"] == "cal02") {
+        let want = ["1", "2", "3", "6", "5", "4"][r["camera"].parse::<usize>().unwrap() - 1];
+        assert_eq!(r["face"], want, "{r:?}");
+    }
+
+    let o = Command::new(env!("CARGO_BIN_EXE_cubeqc"))
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .args(["calibrate", "measure"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success() && err.contains("54 images measured, 0 failed"), "{err}");
+    // Each face the manifest names is that face of the reference cube: its hole within 60 µm of
+    // the certified value (the station's systematics are not corrected yet).
+    let certified: std::collections::HashMap<String, (f64, f64)> = csv_rows(&out.join("reference-values.csv"))
+        .into_iter()
+        .map(|r| (r["face"].clone(), (r["x_hole_mm"].parse().unwrap(), r["y_hole_mm"].parse().unwrap())))
+        .collect();
+    let campaign = csv_rows(&out.join("campaign.csv"));
+    let ref_rows: Vec<_> = campaign.iter().filter(|r| r["cube_id"] == "ref1" && r["orientation"] == "0").collect();
+    assert!(ref_rows.len() >= 12, "{}", ref_rows.len());
+    for r in ref_rows {
+        let (x, y) = certified[&r["face"]];
+        let (mx, my): (f64, f64) = (r["x_hole_mm"].parse().unwrap(), r["y_hole_mm"].parse().unwrap());
+        assert!((mx - x).abs() < 0.06 && (my - y).abs() < 0.06, "face {}: {mx},{my} vs {x},{y}", r["face"]);
+    }
+}

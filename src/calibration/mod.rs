@@ -11,6 +11,7 @@
 
 pub mod campaign;
 mod check;
+pub mod plan;
 mod reference;
 
 use check::sd;

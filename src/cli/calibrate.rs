@@ -6,6 +6,10 @@ use super::*;
 pub enum CalibrateCommand {
     /// Render and measure a calibration campaign on the simulated station (campaign.csv in OUT).
     Acquire(AcquireArgs),
+    /// The calibration campaign on the station: says which cube to load on which platform and how
+    /// it is turned, moves the stage, captures both imaging points and writes the images and
+    /// DIR/manifest.csv for `calibrate measure` (on the simulated station, the simulation loads).
+    Capture(CaptureArgs),
     /// Measure a campaign from images listed in DIR/manifest.csv (cube_id,face,file,camera,platform).
     Measure {
         dir: PathBuf,
@@ -63,6 +67,21 @@ pub enum CalibrateCommand {
         #[arg(long)]
         log: Option<PathBuf>,
     },
+}
+
+#[derive(Debug, clap::Args)]
+pub struct CaptureArgs {
+    /// The folder to write (one folder per cube, manifest.csv).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The calibration cubes' ids, the reference cube first (at least 3).
+    #[arg(long, value_delimiter = ',', default_value = "ref1,cal02,cal03,cal04,cal05,cal06,cal07,cal08")]
+    pub cubes: Vec<String>,
+    /// Loads: 32 see every camera × platform × orientation once, 96 every face in each.
+    #[arg(long, default_value_t = 96)]
+    pub loads: usize,
+    #[arg(long, default_value = "config/station.toml")]
+    pub config: PathBuf,
 }
 
 #[derive(Debug, clap::Args)]
@@ -188,6 +207,7 @@ pub(super) fn run_calibrate(cmd: CalibrateCommand) -> anyhow::Result<ExitCode> {
             );
             Ok(ExitCode::from(u8::from(failed > 0)))
         }
+        CalibrateCommand::Capture(a) => capture(a),
         CalibrateCommand::Measure { dir, um_per_px, lens } => {
             let analysis = analysis_config(&BatchFlags { um_per_px, lens: lens.clone(), ..Default::default() })?;
             let lenses = crate::lens::Lenses::from_args(&lens)?;
@@ -327,5 +347,141 @@ pub(super) fn run_reproducibility(a: ReproArgs) -> anyhow::Result<ExitCode> {
         "hole-position sd: before {:.1} um, after {:.1} um ({} cubes, {} configurations)",
         r.mean_before_um, r.mean_after_um, r.cubes, r.configurations
     );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `calibrate capture`: the campaign on the station's own board and cameras.
+fn capture(a: CaptureArgs) -> anyhow::Result<ExitCode> {
+    use crate::calibration::plan::{plan, Load};
+    use crate::station::geometry::{CAMERAS, LOAD_POSITION, POINT1_POSITION, POINT2_POSITION};
+    let cfg = crate::config::load_or_default(&a.config, crate::station::StationConfig::load)?;
+    if a.cubes.len() < 3 || a.cubes.iter().any(|c| c.is_empty() || c.contains(['/', ',', '.'])) {
+        anyhow::bail!("--cubes: at least 3 calibration cubes, by ids without '/', ',' or '.'");
+    }
+    if a.loads == 0 {
+        anyhow::bail!("--loads 0: a campaign takes at least one load (32 see every configuration once)");
+    }
+    let plan = plan(&a.cubes, a.loads);
+    let sim = crate::sim::station::SimOptions { cubes: Some(0), db: None };
+    let (mut dev, world) = crate::sim::station::open_devices(&cfg, &sim)?;
+    let clock = dev.clock.clone();
+    println!("calibration campaign: {} loads of {} cubes on the {} station", plan.len(), a.cubes.len(), dev.mode);
+    // The stage from its index, the valve at its rest box (the cubes fall there after point 2).
+    let inputs = dev.board.inputs()?;
+    if !inputs.at_index {
+        dev.board.home(cfg.board.home_timeout_ms)?;
+    }
+    dev.board.set_servo(cfg.valve_deg(match cfg.valve.rest.as_str() {
+        "acceptable" => crate::classify::Verdict::Acceptable,
+        "defective" => crate::classify::Verdict::Defective,
+        _ => crate::classify::Verdict::Reinspect,
+    }))?;
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let mut manifest = csv::Writer::from_writer(Vec::new());
+    manifest.write_record(["cube_id", "face", "file", "camera", "platform", "orientation"])?;
+    // What stands on each platform (index 0‥7): the load and its platform.
+    let mut on: [Option<(Load, usize)>; 8] = Default::default();
+    let mut carousel = crate::station::Carousel::default();
+    let mut reference: Option<crate::sim::cube::CubeSpec> = None;
+    let (mut images, mut next) = (0usize, 0usize);
+    let stdin = std::io::stdin();
+    loop {
+        let at = |c: &crate::station::Carousel, position: usize| c.platform_at(position);
+        // Load the next cube, when there is one.
+        if let Some(load) = plan.get(next) {
+            let platform = at(&carousel, LOAD_POSITION);
+            let text = load.instruction(plan.len(), platform);
+            match &world {
+                Some(w) => {
+                    let views = std::array::from_fn(|f| {
+                        let face = f as u8 + 1;
+                        let camera = (1..=CAMERAS).find(|&c| load.face_seen_by(c) == face).unwrap_or(1);
+                        crate::sim::View { camera, platform, orientation: load.orientation }
+                    });
+                    let spec = w.lock().unwrap_or_else(|p| p.into_inner()).place_calibration_cube(
+                        platform,
+                        &load.cube_id,
+                        views,
+                    );
+                    if load.cube_id == a.cubes[0] && reference.is_none() {
+                        reference = Some(spec);
+                    }
+                    println!("{text}");
+                }
+                None => {
+                    eprint!("{text}; then press Enter ");
+                    let mut line = String::new();
+                    if stdin.read_line(&mut line).map(|n| n == 0).unwrap_or(true) {
+                        anyhow::bail!(
+                            "the input ended at load {}: the campaign stops; the images so far are in {}",
+                            next + 1,
+                            a.out.display()
+                        );
+                    }
+                }
+            }
+            on[platform - 1] = Some((load.clone(), platform));
+            next += 1;
+        }
+        // Capture both imaging points (after the stage's last stop).
+        let ready_at = clock.elapsed();
+        for camera in 1..=CAMERAS {
+            let position = if camera <= 3 { POINT1_POSITION } else { POINT2_POSITION };
+            let platform = at(&carousel, position);
+            let Some((load, _)) = &on[platform - 1] else { continue };
+            let shot = dev.cameras[camera - 1].capture(ready_at)?;
+            let face = load.face_seen_by(camera);
+            let file = format!("{}/load{:03}-cam{camera}.png", load.cube_id, load.index + 1);
+            let path = a.out.join(&file);
+            if let Some(parent) = path.parent() {
+                std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+            }
+            crate::frame::write_image(&shot.frame, &path, None)
+                .map_err(|e| anyhow::anyhow!("writing {}: {e:?}", path.display()))?;
+            manifest.write_record([
+                load.cube_id.clone(),
+                face.to_string(),
+                file,
+                camera.to_string(),
+                platform.to_string(),
+                load.orientation.to_string(),
+            ])?;
+            images += 1;
+        }
+        if next >= plan.len() && on.iter().all(Option::is_none) {
+            break;
+        }
+        // One 45° turn: the cube at point 2 falls into the rest box.
+        dev.board.move_op(cfg.board.step_op, cfg.board.move_timeout_ms)?;
+        carousel.advance();
+        let dropped = at(&carousel, crate::station::geometry::DROP_POSITION);
+        on[dropped - 1] = None;
+        if next >= plan.len() && on.iter().all(Option::is_none) {
+            break;
+        }
+    }
+    let bytes = manifest.into_inner().map_err(|e| anyhow::anyhow!("manifest.csv: {e}"))?;
+    let path = a.out.join("manifest.csv");
+    std::fs::write(&path, bytes).with_context(|| format!("writing {}", path.display()))?;
+    if let Some(spec) = reference {
+        // What a coordinate-measuring machine certifies of the simulated reference cube.
+        let mut w = csv::Writer::from_writer(Vec::new());
+        w.write_record(["cube_id", "face", "x_hole_mm", "y_hole_mm", "size_x_mm", "size_y_mm"])?;
+        for face in 1..=6u8 {
+            let l = spec.face_in_orientation(face, 0);
+            let v = [l.x_hole_mm(), l.y_hole_mm(), l.size_x_mm, l.size_y_mm].map(|v| format!("{v:.6}"));
+            w.write_record([
+                spec.id.clone(),
+                face.to_string(),
+                v[0].clone(),
+                v[1].clone(),
+                v[2].clone(),
+                v[3].clone(),
+            ])?;
+        }
+        let bytes = w.into_inner().map_err(|e| anyhow::anyhow!("reference-values.csv: {e}"))?;
+        std::fs::write(a.out.join("reference-values.csv"), bytes)?;
+    }
+    println!("calibrate capture: {images} images of {} loads in {} (manifest.csv)", plan.len(), a.out.display());
     Ok(ExitCode::SUCCESS)
 }

@@ -144,6 +144,8 @@ pub enum Command {
 fn prints_only(command: &Option<Command>, batch: bool) -> bool {
     match command {
         None => batch,
+        // `calibrate capture` moves the stage: not among them.
+        Some(Command::Calibrate(CalibrateCommand::Capture(_))) => false,
         Some(c) => matches!(
             c,
             Command::Batch { .. }
