@@ -91,6 +91,39 @@ fn the_package_installs_the_station_and_it_runs_from_etc_cubeqc() {
     assert!(etc.join(config).is_file(), "{config} under /etc/cubeqc");
     let desktop = std::fs::read_to_string(root.join("usr/share/applications/cubeqc.desktop")).unwrap();
     assert!(desktop.contains("cd /etc/cubeqc && exec /usr/bin/cubeqc gui --config config/station.toml"), "{desktop}");
+    // One record for the station: the window opens the database the service writes.
+    let arg = |text: &str, key: &str| {
+        text.split_whitespace().skip_while(|w| *w != key).nth(1).map(|w| w.trim_end_matches('\'').to_string())
+    };
+    assert_eq!(arg(&exec, "--db").as_deref(), Some("/var/lib/cubeqc/station.sqlite"), "{exec}");
+    assert_eq!(arg(&desktop, "--db"), arg(&exec, "--db"), "the window's record is the service's: {desktop}");
+    assert_eq!(arg(&desktop, "--images"), arg(&exec, "--images"), "{desktop}");
+    // The service runs as the station's system user, and a configuration that cannot run is not
+    // restarted for ever.
+    assert_eq!(value("User"), "cubeqc");
+    assert_eq!(value("SupplementaryGroups"), "dialout video");
+    assert_eq!(value("RestartPreventExitStatus"), "78");
+    let control = dir.path().join("control");
+    run(Command::new("dpkg-deb").arg("-e").arg(&deb).arg(&control));
+    let postinst = std::fs::read_to_string(control.join("postinst")).expect("a postinst script");
+    run(Command::new("sh").arg("-n").arg(control.join("postinst")));
+    assert!(postinst.contains("useradd --system --user-group") && postinst.contains(" cubeqc\n"), "{postinst}");
+    assert!(
+        postinst.contains("for group in dialout video") && postinst.contains("usermod --append --groups"),
+        "{postinst}"
+    );
+    assert!(postinst.contains("install -d -o cubeqc -g cubeqc -m 2770 /var/lib/cubeqc"), "{postinst}");
+    assert!(!postinst.contains("#DEBHELPER#"), "the systemd snippets were put in: {postinst}");
+    // The installed configuration is simulated: the service refuses it with 78, naming the key.
+    let refused = Command::new(root.join("usr/bin/cubeqc"))
+        .current_dir(root.join("etc/cubeqc"))
+        .args(["service", "--config", config, "--db"])
+        .arg(dir.path().join("refused.sqlite"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert_eq!(refused.status.code(), Some(78), "{err}");
+    assert!(err.contains("simulate = true") && err.contains("set simulate = false"), "{err}");
 
     // The installed station, run as the unit runs it (from /etc/cubeqc, the installed board found
     // next to the installed binary), screens cubes: nothing of the source tree is needed.

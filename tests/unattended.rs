@@ -311,7 +311,7 @@ fn start_service(dir: &Path, speed: f64) -> (Service, std::path::PathBuf) {
     );
     let db = dir.join("svc.sqlite");
     let child = cubeqc()
-        .args(["service", "--config"])
+        .args(["service", "--sim", "--config"])
         .arg(&cfg)
         .arg("--db")
         .arg(&db)
@@ -504,4 +504,24 @@ fn the_loading_arm_checks_its_cup_before_and_after_the_release() {
     let status = cubeqc().args(["input", "status", "--db"]).arg(&db).output().unwrap();
     let line = String::from_utf8_lossy(&status.stdout);
     assert!(line.contains(", 1 dropped, 0 to go"), "{line}");
+}
+
+/// A service whose configuration cannot run exits 78, which the unit does not restart
+/// (`RestartPreventExitStatus=78`), naming the key to set: the shipped configuration is simulated,
+/// and with --sim it still lacks the two arms.
+#[test]
+fn a_service_that_cannot_run_exits_78_naming_the_key() {
+    let out = cubeqc().args(["service", "--config", "config/station.toml"]).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(78), "{err}");
+    assert!(
+        err.contains(
+            "config/station.toml: simulate = true: the service runs the station's hardware; set simulate = false"
+        ),
+        "{err}"
+    );
+    let out = cubeqc().args(["service", "--sim", "--config", "config/station.toml"]).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(78), "{err}");
+    assert!(err.contains("set [loader] enabled = true and [robot] enabled = true"), "{err}");
 }

@@ -11,17 +11,23 @@ pub struct GuiArgs {
     /// Results database (default: storage.database of the configuration).
     #[arg(long)]
     pub db: Option<PathBuf>,
+    /// Folder for archived images (default: storage.images of the configuration).
+    #[arg(long)]
+    pub images: Option<PathBuf>,
     /// Simulation: trigger continuously from the start.
     #[arg(long)]
     pub auto_trigger: bool,
 }
 
 pub(super) fn run_gui(a: GuiArgs) -> anyhow::Result<ExitCode> {
-    let GuiArgs { config, db, auto_trigger } = a;
+    let GuiArgs { config, db, images, auto_trigger } = a;
     let config = config.as_path();
     let mut opts = crate::gui::AppOptions::from_config_file(config)?;
     if let Some(db) = db {
         opts.db = db;
+    }
+    if let Some(images) = images {
+        opts.config.storage.images = images;
     }
     if opts.config.simulate {
         eprintln!("cubeqc {}: no hardware configured, running the simulated station.", crate::VERSION);

@@ -1,5 +1,6 @@
 //! The command line: subcommands over the library. Exit codes follow ripgrep: 0 success, 1 some
-//! inputs failed, 2 usage or configuration error.
+//! inputs failed, 2 usage or configuration error; and [`EXIT_CANNOT_RUN`] for a service whose
+//! configuration cannot run.
 
 mod assembly;
 mod batch;
@@ -137,6 +138,10 @@ pub enum Command {
     Cuts(CutsArgs),
 }
 
+/// `cubeqc service`'s configuration cannot run (EX_CONFIG of sysexits.h): the unit's
+/// `RestartPreventExitStatus` keeps systemd from restarting it until the file is fixed.
+pub const EXIT_CANNOT_RUN: u8 = 78;
+
 /// Commands that only read and print: a closed stdout (`cubeqc … | head -1`) ends them as it ends
 /// any Unix tool. Commands that run a station, a window, a server or talk over sockets are left
 /// out: a peer that closes a socket or pipe must be an error they handle, never a signal that
@@ -225,7 +230,9 @@ pub fn main() -> ExitCode {
         (None, None) if cli.batch_flags.is_set() => {
             Err(anyhow::anyhow!("batch options (--out, --criteria, …) need --batch DIR"))
         }
-        (None, None) => run_gui(GuiArgs { config: "config/station.toml".into(), db: None, auto_trigger: false }),
+        (None, None) => {
+            run_gui(GuiArgs { config: "config/station.toml".into(), db: None, images: None, auto_trigger: false })
+        }
     };
     match result {
         Ok(code) => code,

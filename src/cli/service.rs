@@ -26,6 +26,34 @@ pub struct ServiceArgs {
     /// How long SIGTERM waits for the carousel to be finished before the rest is flagged.
     #[arg(long, default_value_t = 90)]
     pub finish_s: u64,
+    /// Run the simulated station (`simulate = true`); without it such a configuration is refused,
+    /// so that an installed service never screens simulated cubes into a production record.
+    #[arg(long)]
+    pub sim: bool,
+}
+
+/// Why a configuration cannot run as the service: the key to set, in the product's words.
+fn cannot_run(cfg: &crate::station::StationConfig, path: &std::path::Path, sim: bool) -> Option<String> {
+    let file = path.display();
+    if cfg.simulate && !sim {
+        return Some(format!(
+            "{file}: simulate = true: the service runs the station's hardware; set simulate = false with \
+             [board] port and the six [cameras] sources (docs/commissioning.md), or pass --sim for the simulated station"
+        ));
+    }
+    if !cfg.loader.enabled || !cfg.robot.enabled {
+        let missing: Vec<&str> =
+            [(!cfg.loader.enabled, "[loader] enabled = true"), (!cfg.robot.enabled, "[robot] enabled = true")]
+                .into_iter()
+                .filter_map(|(m, k)| m.then_some(k))
+                .collect();
+        return Some(format!(
+            "{file}: the service runs the unattended station, which loads with the loading arm and sorts with the \
+             sorting arm: set {}",
+            missing.join(" and ")
+        ));
+    }
+    None
 }
 
 pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
@@ -33,11 +61,10 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
     if let Some(i) = a.images {
         cfg.storage.images = i;
     }
-    anyhow::ensure!(
-        cfg.loader.enabled,
-        "{}: the service runs the unattended station: set [loader] enabled = true (and [robot])",
-        a.config.display()
-    );
+    if let Some(why) = cannot_run(&cfg, &a.config, a.sim) {
+        eprintln!("cubeqc: error: {why} (not restarted until the file is fixed)");
+        return Ok(ExitCode::from(EXIT_CANNOT_RUN));
+    }
     let db = a.db.unwrap_or_else(|| cfg.storage.database.clone());
     let term = Arc::new(AtomicBool::new(false));
     for signal in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
