@@ -431,6 +431,17 @@ fn start_automatic_empties_the_box_without_a_trigger_and_stop_automatic_finishes
     let b = h.state().link.input.clone().unwrap();
     let picked = b.states.iter().filter(|s| **s == Some(cubeqc::station::input_box::PositionState::Picked)).count();
     assert_eq!(picked, b.counts.picked, "the map shows what the counts say");
+    // While automatic mode runs, its state stands where TRIGGER stood, and at 1600 × 1000 with
+    // both arms on the six cameras share the window beside the panel: each view at least 300 px
+    // wide (a third of the 1600 px less a panel of at most a third) and wholly in the window.
+    h.step();
+    assert!(h.query_by_label("TRIGGER").is_none(), "no TRIGGER in automatic mode");
+    h.get_by_label("AUTOMATIC");
+    h.get_by_label_contains(&format!("input box {}: ", b.id));
+    for camera in 1..=6 {
+        let r = h.get_by_label(&format!("camera {camera} view")).rect();
+        assert!(r.width() >= 300.0 && r.right() <= 1600.0, "camera {camera}: {r:?}");
+    }
     h.get_by_label("Stop automatic").click();
     wait(&mut h, "automatic mode off", |a| !a.link.automatic);
     wait(&mut h, "the carousel finished", |a| a.link.carousel.iter().all(|c| c.is_none()));

@@ -21,7 +21,9 @@ pub struct LiveState {
 
 pub fn live_ui(ui: &mut egui::Ui, v: &View, s: &mut LiveState, out: &mut Outbox) {
     upload_textures(ui.ctx(), v, s);
-    egui::Panel::right("station_panel").default_size(380.0).show(ui, |ui| {
+    // At most a third of the window: the six cameras, the readouts and the histograms keep the rest.
+    let max_panel = (ui.available_width() / 3.0).max(300.0);
+    egui::Panel::right("station_panel").default_size(380.0).max_size(max_panel).show(ui, |ui| {
         egui::ScrollArea::vertical().show(ui, |ui| {
             verdict_ui(ui, v);
             ui.separator();
@@ -131,6 +133,7 @@ pub fn bump_band(p: f64, c: &Criteria) -> Band {
 
 fn face_view_ui(ui: &mut egui::Ui, v: &View, s: &mut LiveState, camera: usize, size: Vec2) {
     let (rect, resp) = ui.allocate_exact_size(size, Sense::hover());
+    resp.widget_info(|| egui::WidgetInfo::labeled(egui::Role::Image, true, format!("camera {camera} view")));
     let painter = ui.painter_at(rect);
     painter.rect_filled(rect, 2.0, Color32::from_gray(16));
     // Only the analysis of the frame on screen is drawn (point 1 is analysed while the stage turns).
@@ -400,28 +403,33 @@ fn controls_ui(ui: &mut egui::Ui, v: &View, out: &mut Outbox) {
         });
     }
     let ready = v.link.ready();
-    let trigger =
-        egui::Button::new(RichText::new("TRIGGER").size(30.0).strong()).min_size(Vec2::new(ui.available_width(), 64.0));
-    let resp = ui.add_enabled(ready, trigger);
-    let space = ui.input(|i| i.key_pressed(egui::Key::Space)) && ui.ctx().memory(|m| m.focused().is_none());
-    if (resp.clicked() || space) && ready {
-        out.station(Command::Trigger { load: true });
-    }
-    match (v.link.not_ready_reason(), v.link.second_pass_next.clone()) {
-        (Some(why), _) => {
-            ui.label(RichText::new(format!("Trigger unavailable: {why}")).weak());
+    if v.link.automatic {
+        // Automatic mode: the station cycles by itself; its state stands where TRIGGER stood.
+        automatic_banner_ui(ui, v, out);
+    } else {
+        let trigger = egui::Button::new(RichText::new("TRIGGER").size(30.0).strong())
+            .min_size(Vec2::new(ui.available_width(), 64.0));
+        let resp = ui.add_enabled(ready, trigger);
+        let space = ui.input(|i| i.key_pressed(egui::Key::Space)) && ui.ctx().memory(|m| m.focused().is_none());
+        if (resp.clicked() || space) && ready {
+            out.station(Command::Trigger { load: true });
         }
-        (None, Some(label)) => {
-            ui.horizontal(|ui| {
-                let text = format!("Put cube {label} back on the load platform, then Trigger: its second look");
-                ui.label(RichText::new(text).strong().color(verdict_colour(Verdict::Reinspect)));
-                if ui.small_button("Cancel").clicked() {
-                    out.station(Command::SecondPassNext { label: None });
-                }
-            });
-        }
-        (None, None) => {
-            ui.label(RichText::new("Load a cube, then Trigger (or press space)").weak());
+        match (v.link.not_ready_reason(), v.link.second_pass_next.clone()) {
+            (Some(why), _) => {
+                ui.label(RichText::new(format!("Trigger unavailable: {why}")).weak());
+            }
+            (None, Some(label)) => {
+                ui.horizontal(|ui| {
+                    let text = format!("Put cube {label} back on the load platform, then Trigger: its second look");
+                    ui.label(RichText::new(text).strong().color(verdict_colour(Verdict::Reinspect)));
+                    if ui.small_button("Cancel").clicked() {
+                        out.station(Command::SecondPassNext { label: None });
+                    }
+                });
+            }
+            (None, None) => {
+                ui.label(RichText::new("Load a cube, then Trigger (or press space)").weak());
+            }
         }
     }
     if let Some(r) = &v.link.refused {
@@ -461,20 +469,51 @@ fn controls_ui(ui: &mut egui::Ui, v: &View, out: &mut Outbox) {
         let mut p = v.prefs.clone();
         ui.checkbox(&mut p.auto_trigger, "simulation: trigger continuously");
         out.prefs(v.prefs, p);
-        ui.horizontal(|ui| {
-            ui.label("inject:");
+        // A menu, not a row of buttons: the row set the panel's width and pushed the cameras out.
+        ui.menu_button("Inject a simulated fault…", |ui| {
             let arm = v.cfg.robot.enabled.then_some(crate::station::hooks::ArmFault::ALL).into_iter().flatten();
             let all = crate::station::hooks::Injection::STATION
                 .into_iter()
                 .chain(arm.map(crate::station::hooks::Injection::Arm));
             for k in all {
-                if ui.small_button(k.to_string()).on_hover_text("arm this simulated fault for the next cycle").clicked()
-                {
+                if ui.button(k.to_string()).on_hover_text("armed for the next cycle").clicked() {
                     out.station(Command::Inject(k));
+                    ui.close();
                 }
             }
         });
     }
+}
+
+/// Automatic mode's state where TRIGGER stands: what the station does and when the box is done.
+fn automatic_banner_ui(ui: &mut egui::Ui, v: &View, out: &mut Outbox) {
+    let green = verdict_colour(Verdict::Acceptable);
+    egui::Frame::new().stroke(egui::Stroke::new(2.0, green)).inner_margin(8.0).corner_radius(4.0).show(ui, |ui| {
+        ui.set_width(ui.available_width());
+        ui.label(RichText::new("AUTOMATIC").size(30.0).strong().color(green));
+        let state = match &v.link.input {
+            Some(b) if b.counts.to_go == 0 => format!("input box {}: every position accounted for", b.id),
+            Some(b) => format!("input box {}: {} picked, {} to go", b.id, b.counts.picked, b.counts.to_go),
+            None => "the loading arm loads each cube".into(),
+        };
+        ui.label(RichText::new(state).size(16.0));
+        let finish = match (&v.link.input, v.link.mean_cycle_ms()) {
+            (Some(b), Some(ms)) if b.counts.to_go > 0 => format!(
+                "about {:.0} min to finish at {:.1} s a cycle",
+                super::unattended::minutes_to_finish(&b.counts, ms),
+                ms / 1000.0
+            ),
+            _ => "time to finish: after the first cycles".into(),
+        };
+        ui.label(finish);
+        if ui
+            .button(RichText::new("Stop automatic").size(16.0))
+            .on_hover_text("No more loading: the cubes on the carousel are finished first")
+            .clicked()
+        {
+            out.station(Command::Automatic(false));
+        }
+    });
 }
 
 fn carousel_ui(ui: &mut egui::Ui, v: &View) {

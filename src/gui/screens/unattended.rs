@@ -44,13 +44,7 @@ pub fn unattended_ui(ui: &mut egui::Ui, v: &View, s: &mut UnattendedState, out: 
     ui.heading("Unattended");
     ui.horizontal(|ui| {
         if v.link.automatic {
-            if ui
-                .button(RichText::new("Stop automatic").size(16.0))
-                .on_hover_text("No more loading: the cubes on the carousel are finished first")
-                .clicked()
-            {
-                out.station(Command::Automatic(false));
-            }
+            // Its state and its Stop stand above, where TRIGGER stands otherwise.
             ui.label(RichText::new("automatic").strong().color(verdict_colour(Verdict::Acceptable)));
         } else if ui
             .add_enabled(v.link.ready(), egui::Button::new(RichText::new("Start automatic").size(16.0)))
