@@ -43,10 +43,14 @@ pub struct ScreenshotArgs {
     pub out: PathBuf,
     #[arg(long, default_value = "config/station.toml")]
     pub config: PathBuf,
+    /// Only the unattended station's Live screen (`unattended.png`), with both arms on in
+    /// automatic mode (the tour runs it as a second window of its own).
+    #[arg(long, hide = true)]
+    pub unattended: bool,
 }
 
 pub(super) fn run_screenshots(a: ScreenshotArgs) -> anyhow::Result<ExitCode> {
-    let ScreenshotArgs { out, config } = a;
+    let ScreenshotArgs { out, config, unattended } = a;
     let config = config.as_path();
     if std::env::var_os("DISPLAY").is_none() {
         // No display: run again inside a virtual one.
@@ -59,6 +63,7 @@ pub(super) fn run_screenshots(a: ScreenshotArgs) -> anyhow::Result<ExitCode> {
             .arg(&out)
             .arg("--config")
             .arg(config)
+            .args(unattended.then_some("--unattended"))
             .status()
             .context("xvfb-run (package xvfb, installed by setup.sh)")?;
         return Ok(ExitCode::from(status.code().unwrap_or(2).clamp(0, 255) as u8));
@@ -71,11 +76,32 @@ pub(super) fn run_screenshots(a: ScreenshotArgs) -> anyhow::Result<ExitCode> {
     opts.config.sim.speed = opts.config.sim.speed.max(4.0);
     opts.config.storage.images = std::env::temp_dir().join(format!("cubeqc-screenshots-{}", std::process::id()));
     opts.config.storage.save_all_images = true;
-    crate::gui::run_native(opts, Some(out.clone()))?;
+    if unattended {
+        opts.config.robot.enabled = true;
+        opts.config.loader.enabled = true;
+        crate::gui::run_native_with(opts, Some(crate::gui::tour::Tour::unattended(out.clone())), false)?;
+    } else {
+        crate::gui::run_native(opts, Some(out.clone()))?;
+    }
     for ext in ["", "-wal", "-shm"] {
         let _ = std::fs::remove_file(format!("{}{ext}", db.display()));
     }
-    let shots = ["live", "reinspection", "history", "calibration", "settings", "audit"];
+    if unattended {
+        anyhow::ensure!(out.join("unattended.png").is_file(), "screenshot not written: unattended");
+        return Ok(ExitCode::SUCCESS);
+    }
+    // The unattended station in a window of its own (one window per process).
+    let status = std::process::Command::new(std::env::current_exe()?)
+        .arg("screenshots")
+        .arg("--out")
+        .arg(&out)
+        .arg("--config")
+        .arg(config)
+        .arg("--unattended")
+        .status()
+        .context("the unattended station's screenshot")?;
+    anyhow::ensure!(status.success(), "the unattended station's screenshot failed");
+    let shots = ["live", "reinspection", "history", "calibration", "settings", "audit", "unattended"];
     let missing: Vec<&str> = shots.iter().copied().filter(|s| !out.join(format!("{s}.png")).is_file()).collect();
     anyhow::ensure!(missing.is_empty(), "screenshots not written: {}", missing.join(", "));
     Ok(ExitCode::SUCCESS)

@@ -644,11 +644,11 @@ impl eframe::App for EframeApp {
 /// Opens the window. With `tour`, runs the simulated station, saves a screenshot of every screen
 /// into the folder and closes.
 pub fn run_native(opts: AppOptions, tour: Option<PathBuf>) -> anyhow::Result<()> {
-    run_native_with(opts, tour, false)
+    run_native_with(opts, tour.map(tour::Tour::new), false)
 }
 
 /// As [`run_native`]; `auto_trigger` starts the simulated station triggering continuously.
-pub fn run_native_with(opts: AppOptions, tour: Option<PathBuf>, auto_trigger: bool) -> anyhow::Result<()> {
+pub fn run_native_with(opts: AppOptions, tour: Option<tour::Tour>, auto_trigger: bool) -> anyhow::Result<()> {
     let native = eframe::NativeOptions {
         renderer: eframe::Renderer::Glow,
         viewport: egui::ViewportBuilder::default().with_inner_size([1600.0, 1000.0]).with_title("cubeqc"),
@@ -668,13 +668,15 @@ pub fn run_native_with(opts: AppOptions, tour: Option<PathBuf>, auto_trigger: bo
             if auto_trigger {
                 prefs.auto_trigger = true;
             }
-            let tour = tour.map(|dir| {
+            let tour = tour.map(|t| {
                 cc.egui_ctx.memory_mut(|m| *m = egui::Memory::default());
-                prefs.auto_trigger = true;
+                prefs.auto_trigger = t.triggers();
                 prefs.show_truth = true;
                 prefs.magnifier = false;
-                opts.sim_cubes = Some(tour::TOUR_CUBES);
-                tour::Tour::new(dir)
+                if t.triggers() {
+                    opts.sim_cubes = Some(tour::TOUR_CUBES);
+                }
+                t
             });
             let ctx = cc.egui_ctx.clone();
             let waker: controller::Waker = Box::new(move || ctx.request_repaint());

@@ -15,6 +15,11 @@ pub const TOUR_CUBES: usize = 40;
 /// The screenshot tour: runs the simulated station, then saves each screen as PNG and closes.
 pub struct Tour {
     dir: PathBuf,
+    /// The screens to photograph, in order.
+    screens: Vec<(Screen, &'static str)>,
+    /// The unattended station's tour: automatic mode runs, and goes on running in the picture.
+    unattended: bool,
+    automatic_sent: bool,
     step: usize,
     wait_until: Option<Instant>,
     started: Instant,
@@ -86,6 +91,9 @@ impl Tour {
     pub fn new(dir: PathBuf) -> Self {
         Self {
             dir,
+            screens: TOUR_SCREENS.to_vec(),
+            unattended: false,
+            automatic_sent: false,
             step: 0,
             wait_until: None,
             started: Instant::now(),
@@ -95,8 +103,32 @@ impl Tour {
         }
     }
 
+    /// The unattended station's Live screen (`unattended.png`), photographed while automatic mode
+    /// empties the input box.
+    pub fn unattended(dir: PathBuf) -> Self {
+        Self { screens: vec![(Screen::Live, "unattended")], unattended: true, ..Self::new(dir) }
+    }
+
+    /// Whether the tour drives the station by triggering (the attended tour) or in automatic mode.
+    pub fn triggers(&self) -> bool {
+        !self.unattended
+    }
+
     pub fn step(&mut self, app: &mut CubeqcApp, ctx: &egui::Context) {
         ctx.request_repaint();
+        if self.unattended && self.step == 0 {
+            if !self.automatic_sent && app.link.ready() {
+                app.push(UiCommand::Station(crate::station::Command::Automatic(true)));
+                self.automatic_sent = true;
+            }
+            let enough = app.link.counts.cubes >= 8;
+            if !enough && self.started.elapsed() < Duration::from_secs(150) {
+                return;
+            }
+            app.prefs.magnifier = false;
+            // Automatic mode goes on: the picture shows it running.
+            self.step = 2;
+        }
         // Phase 1: let the station sort a few cubes (or give up waiting after two minutes).
         if self.step == 0 {
             // Enough cubes, and one in the reinspection box to show with its six faces.
@@ -116,14 +148,14 @@ impl Tour {
         {
             return;
         }
-        let k = self.step - 1;
-        if k >= TOUR_SCREENS.len() {
+        let k = self.step - 1 - usize::from(self.unattended);
+        if k >= self.screens.len() {
             if self.pending.load(Ordering::SeqCst) == 0 {
                 ctx.send_viewport_cmd(egui::ViewportCommand::Close);
             }
             return;
         }
-        let (screen, name) = TOUR_SCREENS[k];
+        let (screen, name) = self.screens[k];
         if self.select_pending && !app.review.rows.is_empty() {
             // A cube with its six faces in the reinspection box, else the first of the queue.
             self.select_pending = false;

@@ -31,18 +31,20 @@ pub fn live_ui(ui: &mut egui::Ui, v: &View, s: &mut LiveState, out: &mut Outbox)
             ui.separator();
             super::unattended::unattended_ui(ui, v, &mut s.unattended, out);
             ui.separator();
-            carousel_ui(ui, v);
+            // The fill map and the boxes before the carousel's diagram: at 1600 × 1000 they stay
+            // above the fold with both arms' panels open.
+            fill_map_ui(ui, v);
             ui.separator();
             boxes_ui(ui, v);
             ui.separator();
-            fill_map_ui(ui, v);
+            carousel_ui(ui, v);
         });
     });
     egui::CentralPanel::default_margins().show(ui, |ui| {
         egui::ScrollArea::vertical().show(ui, |ui| {
             overlay_toggles_ui(ui, v, out);
             let w = ((ui.available_width() - 16.0) / 3.0).max(120.0);
-            let size = Vec2::new(w, w * 0.62);
+            let size = Vec2::new(w, w * 0.53);
             for row in 0..2 {
                 ui.horizontal(|ui| {
                     for k in 0..3 {
@@ -695,7 +697,7 @@ fn histograms_ui(ui: &mut egui::Ui, v: &View) {
                     }
                     charts.push(chart);
                 }
-                Plot::new(format!("hist_{q}")).width(w).height(150.0).allow_scroll(false).show(ui, |p| {
+                Plot::new(format!("hist_{q}")).width(w).height(110.0).allow_scroll(false).show(ui, |p| {
                     for ch in charts {
                         p.bar_chart(ch);
                     }
