@@ -668,7 +668,7 @@ pub fn run_native_with(opts: AppOptions, tour: Option<tour::Tour>, auto_trigger:
             if auto_trigger {
                 prefs.auto_trigger = true;
             }
-            let tour = tour.map(|t| {
+            if let Some(t) = &tour {
                 cc.egui_ctx.memory_mut(|m| *m = egui::Memory::default());
                 prefs.auto_trigger = t.triggers();
                 prefs.show_truth = true;
@@ -676,8 +676,7 @@ pub fn run_native_with(opts: AppOptions, tour: Option<tour::Tour>, auto_trigger:
                 if t.triggers() {
                     opts.sim_cubes = Some(tour::TOUR_CUBES);
                 }
-                t
-            });
+            }
             let ctx = cc.egui_ctx.clone();
             let waker: controller::Waker = Box::new(move || ctx.request_repaint());
             Ok(Box::new(EframeApp { app: CubeqcApp::new(opts, prefs, Some(waker)), tour }))
