@@ -413,9 +413,10 @@ fn csv_rows(path: &std::path::Path) -> Vec<std::collections::HashMap<String, Str
     r.deserialize().map(|x| x.unwrap()).collect()
 }
 
-/// `calibrate capture` on the simulated station: the instructions name the platform the stage
-/// brings round (one per load: platform 1, then 8, 7, …), every image lands in manifest.csv with
-/// its camera, platform and orientation, and `calibrate measure` takes the folder.
+/// `calibrate capture` on the simulated station with six `fake:` cameras (devices opened through
+/// the station's own camera code): the instructions name the platform the stage brings round (one
+/// per load: platform 1, then 8, 7, …), every image lands in manifest.csv with its camera,
+/// platform and orientation, and `calibrate measure` takes the folder.
 #[test]
 fn calibrate_capture_walks_the_campaign_and_calibrate_measure_takes_its_folder() {
     let dir = tempfile::tempdir().unwrap();
@@ -425,6 +426,13 @@ fn calibrate_capture_walks_the_campaign_and_calibrate_measure_takes_its_folder()
     )))
     .unwrap();
     cfg.sim.speed = 4.0;
+    for (i, src) in cfg.cameras.sources.iter_mut().enumerate() {
+        let by_path = format!("pci-0000:00:14.0-usb-0:{}.1:1.0-video-index0", i + 1);
+        let scenario = dir.path().join(format!("cam{}.toml", i + 1));
+        std::fs::write(&scenario, format!("by_path = \"{by_path}\"\nserial = \"ELP000{}\"\n", i + 1)).unwrap();
+        src.source = format!("fake:{}", scenario.display());
+        src.expect_path = Some(by_path);
+    }
     let config = dir.path().join("station.toml");
     std::fs::write(&config, toml::to_string(&cfg).unwrap()).unwrap();
     let out = dir.path().join("campaign");

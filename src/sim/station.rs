@@ -16,6 +16,7 @@
 //!   configuration asks for it).
 
 mod board;
+mod calibration;
 mod input;
 
 pub use board::{simboard_path, SimBoard};
@@ -221,19 +222,6 @@ impl World {
         let views = place_cube(platform, &mut self.population);
         self.sampled.insert(spec.id.clone(), (index, spec.clone()));
         self.put(platform, SimCube { index, pass: 0, spec, views, rolled: None })
-    }
-
-    /// The simulated operator puts calibration cube `id` on `platform` as the campaign's
-    /// instruction says (`views[face - 1]`). The cube is drawn from its id (one id is the same cube
-    /// every time), clean (no protrusions), and it rolls between the imaging points as it should.
-    pub fn place_calibration_cube(&mut self, platform: usize, id: &str, views: [View; 6]) -> CubeSpec {
-        let key = id.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3));
-        let mut rng = ChaCha8Rng::seed_from_u64(mix_seed(&[self.seed, key, 0xCA1C]));
-        let spec = CubeSpec::sample(id.to_string(), &self.cfg.population, &self.cfg.defects, &mut rng);
-        let spec = CubeSpec { bumps: vec![], ..spec };
-        let index = 10_000_000 + (key % 1_000_000) as usize;
-        self.put(platform, SimCube { index, pass: 0, spec: spec.clone(), views, rolled: Some(true) });
-        spec
     }
 
     /// The simulated operator puts cube `id` back on `platform` for its second look, in a new
