@@ -10,8 +10,6 @@
 //! that 32 loads see every camera × platform × orientation once and 96 loads every face of the
 //! cubes in each.
 
-use crate::station::geometry::PLATFORMS;
-
 /// The point-1 face triples, turning the faces round the cameras (no two opposite in one).
 const TRIPLES: [[u8; 3]; 3] = [[1, 2, 3], [2, 3, 1], [3, 1, 2]];
 
@@ -52,14 +50,15 @@ impl Load {
 }
 
 /// `loads` loads cycling through `cubes` (at least 3: a cube falls off during the third turn after
-/// it was loaded, so it can be loaded again one load later).
-pub fn plan(cubes: &[String], loads: usize) -> Vec<Load> {
+/// it was loaded, so it can be loaded again one load later) on a carousel of `platforms`.
+pub fn plan(cubes: &[String], loads: usize, platforms: usize) -> Vec<Load> {
+    let platforms = platforms.max(1);
     (0..loads)
         .map(|n| Load {
             index: n,
             cube_id: cubes[n % cubes.len().max(1)].clone(),
-            point1_faces: TRIPLES[(n / (PLATFORMS * 4)) % TRIPLES.len()],
-            orientation: ((n / PLATFORMS) % 4) as u8,
+            point1_faces: TRIPLES[(n / (platforms * 4)) % TRIPLES.len()],
+            orientation: ((n / platforms) % 4) as u8,
         })
         .collect()
 }
@@ -71,12 +70,12 @@ mod tests {
     #[test]
     fn thirty_two_loads_see_every_camera_platform_and_orientation_once() {
         let cubes: Vec<String> = ["a", "b", "c"].iter().map(|s| s.to_string()).collect();
-        let p = plan(&cubes, 32);
+        let p = plan(&cubes, 32, 8);
         // The stage turns one platform per load: load n lands on the n-th platform round.
         let mut seen = std::collections::BTreeSet::new();
         for l in &p {
             for camera in 1..=6 {
-                seen.insert((camera, l.index % PLATFORMS, l.orientation));
+                seen.insert((camera, l.index % 8, l.orientation));
             }
         }
         assert_eq!(seen.len(), 6 * 8 * 4);

@@ -361,7 +361,7 @@ fn capture(a: CaptureArgs) -> anyhow::Result<ExitCode> {
     if a.loads == 0 {
         anyhow::bail!("--loads 0: a campaign takes at least one load (32 see every configuration once)");
     }
-    let plan = plan(&a.cubes, a.loads);
+    let plan = plan(&a.cubes, a.loads, crate::station::geometry::PLATFORMS);
     let sim = crate::sim::station::SimOptions { cubes: Some(0), db: None };
     let (mut dev, world) = crate::sim::station::open_devices(&cfg, &sim)?;
     let clock = dev.clock.clone();
