@@ -507,8 +507,7 @@ fn the_loading_arm_checks_its_cup_before_and_after_the_release() {
 }
 
 /// A service whose configuration cannot run exits 78, which the unit does not restart
-/// (`RestartPreventExitStatus=78`), naming the key to set: the shipped configuration is simulated,
-/// and with --sim it still lacks the two arms.
+/// (`RestartPreventExitStatus=78`), naming the key to set: the shipped configuration is simulated.
 #[test]
 fn a_service_that_cannot_run_exits_78_naming_the_key() {
     let out = cubeqc().args(["service", "--config", "config/station.toml"]).output().unwrap();
@@ -520,8 +519,54 @@ fn a_service_that_cannot_run_exits_78_naming_the_key() {
         ),
         "{err}"
     );
-    let out = cubeqc().args(["service", "--sim", "--config", "config/station.toml"]).output().unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(78), "{err}");
-    assert!(err.contains("set [loader] enabled = true and [robot] enabled = true"), "{err}");
+}
+
+/// A station without the loading arm (here the valve only) runs headless too: each cycle is one
+/// `cubeqc trigger`, whose answer says what the cycle sorted; SIGTERM ends it with exit 0.
+#[test]
+fn a_valve_station_runs_as_a_service_one_cycle_per_cubeqc_trigger() {
+    use toml_edit::value;
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config_with(dir.path(), "valve.toml", &[("sim", "speed", value(8.0))]);
+    let db = dir.path().join("valve.sqlite");
+    let trigger = |db: &Path| cubeqc().args(["trigger", "--db"]).arg(db).output().unwrap();
+    // Nothing listens yet: no service owns the database.
+    let none = trigger(&db);
+    assert_eq!(none.status.code(), Some(2), "{}", text(&none));
+    assert!(text(&none).contains("no station service owns"), "{}", text(&none));
+    let child = cubeqc()
+        .args(["service", "--sim", "--config"])
+        .arg(&cfg)
+        .arg("--db")
+        .arg(&db)
+        .arg("--images")
+        .arg(dir.path().join("images"))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let service = Service(Some(child));
+    // The socket appears once the station is up (the service binds it before it reports ready).
+    let socket = dir.path().join("valve.sqlite.trigger.sock");
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    while !socket.exists() {
+        assert!(std::time::Instant::now() < deadline, "the service never listened on {}", socket.display());
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let mut answers = Vec::new();
+    for _ in 0..4 {
+        let o = trigger(&db);
+        assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+        answers.push(String::from_utf8_lossy(&o.stdout).trim().to_string());
+    }
+    // A cube is sorted in the cycle that brings it from point 2 to the drop: the third after its load.
+    assert!(answers[0].starts_with("cycle 1: no cube reached a box yet"), "{answers:?}");
+    assert!(answers[2].starts_with("cycle 3: 1-00001 → "), "{answers:?}");
+    assert!(answers[3].starts_with("cycle 4: 1-00002 → "), "{answers:?}");
+    let _ = Command::new("kill").args(["-TERM", &service.id().to_string()]).status();
+    let out = service.wait_with_output();
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out));
+    let said = String::from_utf8_lossy(&out.stdout);
+    assert!(said.contains("trigger: load a cube, then `cubeqc trigger --db "), "{said}");
+    assert!(said.lines().any(|l| l.starts_with("run ") && l.ends_with("0 unaccounted")), "{said}");
 }

@@ -100,9 +100,13 @@ pub enum Command {
     Reproducibility(ReproArgs),
     /// Run the station headless: triggers itself, prints a line per cube and a summary line.
     Run(RunArgs),
-    /// The unattended station as a service (systemd): automatic mode until the input box is done;
-    /// SIGTERM finishes the carousel and exits 0.
+    /// The station as a service (systemd): the unattended station in automatic mode until the
+    /// input box is done, or a station loaded by hand one cycle per `cubeqc trigger`; SIGTERM
+    /// finishes the carousel and exits 0.
     Service(ServiceArgs),
+    /// One cycle of the headless service owning a database (`cubeqc trigger --db PATH`): a
+    /// valve-only or sorting-arm-only station loaded by hand; prints what the cycle did.
+    Trigger(service::TriggerArgs),
     /// EMERGENCY STOP of the service owning a database (`cubeqc estop --db PATH`): prints what
     /// each mover confirmed; exit 1 when one did not confirm.
     Estop(service::EstopArgs),
@@ -206,6 +210,7 @@ pub fn main() -> ExitCode {
         (Some(Command::Run(args)), None) => run_station(args),
         (Some(Command::Service(a)), None) => run_service(a),
         (Some(Command::Estop(a)), None) => service::run_estop(a),
+        (Some(Command::Trigger(a)), None) => service::run_trigger(a),
         (Some(Command::SimArm(a)), None) => run_sim_arm(a),
         (Some(Command::Fleet(f)), None) => run_fleet(f),
         (Some(Command::Assembly(a)), None) => run_assembly(a),

@@ -7,6 +7,7 @@
 //! record says.
 
 use super::*;
+use crate::station::trigger_socket::{TriggerReply, TriggerRequest, TriggerSocket};
 use crate::station::{Command as StationCommand, Event, Mode};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -41,18 +42,6 @@ fn cannot_run(cfg: &crate::station::StationConfig, path: &std::path::Path, sim: 
              [board] port and the six [cameras] sources (docs/commissioning.md), or pass --sim for the simulated station"
         ));
     }
-    if !cfg.loader.enabled || !cfg.robot.enabled {
-        let missing: Vec<&str> =
-            [(!cfg.loader.enabled, "[loader] enabled = true"), (!cfg.robot.enabled, "[robot] enabled = true")]
-                .into_iter()
-                .filter_map(|(m, k)| m.then_some(k))
-                .collect();
-        return Some(format!(
-            "{file}: the service runs the unattended station, which loads with the loading arm and sorts with the \
-             sorting arm: set {}",
-            missing.join(" and ")
-        ));
-    }
     None
 }
 
@@ -83,14 +72,25 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
         if cfg.simulate { "simulated devices" } else { "hardware" }
     );
     println!("emergency stop: `cubeqc estop --db {}` ({})", db.display(), stop_socket.path().display());
-    station.send(StationCommand::Automatic(true));
+    // With the loading arm the station runs in automatic mode; without it (a valve-only or a
+    // sorting-arm-only station, loaded by hand) each cycle waits for `cubeqc trigger`.
+    let automatic = cfg.loader.enabled;
+    let (trigger_tx, triggers) = std::sync::mpsc::channel::<TriggerRequest>();
+    // The trigger socket opens once the station first reports ready: a trigger is never sent to
+    // a station still starting.
+    let mut trigger_socket: Option<TriggerSocket> = None;
+    if automatic {
+        station.send(StationCommand::Automatic(true));
+    }
+    // The trigger waiting for its cycle's end, and what that cycle sorted.
+    let mut pending: Option<(TriggerRequest, Vec<String>)> = None;
     let mut finishing_since: Option<Instant> = None;
     let mut faulted = false;
     let counts = loop {
         if term.load(Ordering::SeqCst) && finishing_since.is_none() {
             println!("SIGTERM: no more loading; finishing the cubes on the carousel");
             finishing_since = Some(Instant::now());
-            if faulted {
+            if faulted || !automatic {
                 station.send(StationCommand::Stop);
             } else {
                 station.send(StationCommand::Automatic(false));
@@ -101,19 +101,58 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
             station.send(StationCommand::Stop);
             finishing_since = Some(Instant::now() + Duration::from_secs(3600));
         }
-        let Ok(ev) = station.events.recv_timeout(Duration::from_millis(200)) else { continue };
+        while let Ok(reply) = triggers.try_recv() {
+            if pending.is_some() {
+                let _ = reply.send(TriggerReply::Refused("a cycle is running".into()));
+            } else if finishing_since.is_some() {
+                let _ = reply.send(TriggerReply::Refused("the service is stopping".into()));
+            } else {
+                station.send(StationCommand::Trigger { load: true });
+                pending = Some((reply, Vec::new()));
+            }
+        }
+        let Ok(ev) = station.events.recv_timeout(Duration::from_millis(50)) else { continue };
         match ev {
-            Event::CubeSorted { label, destination } => println!("{label} → {destination}"),
+            Event::CubeSorted { label, destination } => {
+                println!("{label} → {destination}");
+                if let Some((_, lines)) = pending.as_mut() {
+                    lines.push(format!("{label} → {destination}"));
+                }
+            }
+            Event::CycleDone { cycle, .. } => {
+                if let Some((reply, lines)) = pending.take() {
+                    let what = if lines.is_empty() {
+                        "no cube reached a box yet (a cube is sorted two cycles after its load)".to_string()
+                    } else {
+                        lines.join("; ")
+                    };
+                    let _ = reply.send(TriggerReply::Done(format!("cycle {cycle}: {what}")));
+                }
+            }
+            Event::Refused { why } => {
+                println!("refused: {why}");
+                if let Some((reply, _)) = pending.take() {
+                    let _ = reply.send(TriggerReply::Refused(why));
+                }
+            }
             Event::CubeFlagged { label, note } => println!("{label} flagged: {note}"),
             Event::Fault { cycle, kind, text, .. } => {
                 faulted = true;
+                if let Some((reply, _)) = pending.take() {
+                    let _ = reply.send(TriggerReply::Refused(format!("fault at cycle {cycle}: {kind}: {text}")));
+                }
                 println!(
                     "fault at cycle {cycle}: {kind}: {text} (waiting for a person: fix it, then restart the service)"
                 );
             }
             Event::Status { mode: Mode::Faulted { .. }, .. } => faulted = true,
+            Event::Status { mode: Mode::Ready, .. } if !automatic && trigger_socket.is_none() => {
+                let s = TriggerSocket::start(&db, trigger_tx.clone(), Duration::from_secs(120))?;
+                println!("trigger: load a cube, then `cubeqc trigger --db {}` ({})", db.display(), s.path().display());
+                trigger_socket = Some(s);
+            }
             // The log line says why.
-            Event::Automatic { on: false, .. } => station.send(StationCommand::Stop),
+            Event::Automatic { on: false, .. } if automatic => station.send(StationCommand::Stop),
             Event::InputBox { id, counts, .. } if counts.to_go == 0 => println!("{}", counts.line(&id)),
             Event::Notified { kind, outcome, .. } => println!("notify ({kind}): {outcome}"),
             Event::LoaderCubeQuestion { position } => println!(
@@ -126,6 +165,7 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
         }
     };
     station.join();
+    drop(trigger_socket);
     drop(stop_socket);
     let (run, counts) = counts;
     match counts {
@@ -151,4 +191,30 @@ pub(super) fn run_estop(a: EstopArgs) -> anyhow::Result<ExitCode> {
     let (line, confirmed) = crate::station::stop_socket::request(&a.db)?;
     println!("{line}");
     Ok(if confirmed { ExitCode::SUCCESS } else { ExitCode::from(1) })
+}
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct TriggerArgs {
+    /// The results database of the running service to trigger.
+    #[arg(long)]
+    pub db: PathBuf,
+    /// How long to wait for the cycle to end.
+    #[arg(long, default_value_t = 120)]
+    pub wait_s: u64,
+}
+
+/// `cubeqc trigger --db PATH`: one cycle of the headless service owning PATH (the operator loaded
+/// a cube); prints what the cycle did. Exit 0 when it ran, 1 when it was refused or faulted, 2 when
+/// no service answered.
+pub(super) fn run_trigger(a: TriggerArgs) -> anyhow::Result<ExitCode> {
+    match crate::station::trigger_socket::request(&a.db, Duration::from_secs(a.wait_s))? {
+        TriggerReply::Done(text) => {
+            println!("{text}");
+            Ok(ExitCode::SUCCESS)
+        }
+        TriggerReply::Refused(why) => {
+            println!("refused: {why}");
+            Ok(ExitCode::from(1))
+        }
+    }
 }

@@ -30,6 +30,7 @@ pub mod robot;
 pub mod second_pass;
 pub mod stop_socket;
 pub mod teach;
+pub mod trigger_socket;
 
 pub use carousel::{Carousel, CubeRef, FaceResult, Occupant};
 pub use config::StationConfig;

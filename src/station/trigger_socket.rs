@@ -1,0 +1,147 @@
+//! A headless station's Trigger from another process: `cubeqc trigger --db PATH` asks the service
+//! that owns that database (a valve-only or sorting-arm-only station, loaded by hand) to run one
+//! cycle, over a Unix socket beside it (`PATH.trigger.sock`, mode 0660 as the stop socket); the
+//! reply is what the cycle did, once it is done. The service decides what to answer: this module
+//! only carries the request to it and its line back.
+
+use std::io::{BufRead, BufReader, Write};
+use std::os::unix::fs::PermissionsExt;
+use std::os::unix::net::{UnixListener, UnixStream};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{mpsc, Arc};
+use std::time::Duration;
+
+const REQUEST: &str = "TRIGGER";
+const DONE: &str = "DONE";
+const REFUSED: &str = "REFUSED";
+
+/// The service's answer to one trigger.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum TriggerReply {
+    /// The cycle ran: what it did.
+    Done(String),
+    /// It did not run, or it faulted: why.
+    Refused(String),
+}
+
+/// One trigger waiting for the service's answer.
+pub type TriggerRequest = mpsc::Sender<TriggerReply>;
+
+#[derive(Debug, thiserror::Error)]
+pub enum TriggerSocketError {
+    #[error("{path}: cannot open the trigger socket: {source}")]
+    Bind { path: PathBuf, source: std::io::Error },
+    #[error("no station service owns {db} (nothing listens on {path}: {source}); start it with `cubeqc service`")]
+    NoService { db: PathBuf, path: PathBuf, source: std::io::Error },
+    #[error("{path}: the trigger request failed: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: the service gave no answer")]
+    NoAnswer { path: PathBuf },
+}
+
+/// Where the trigger socket of the station owning `db` is.
+pub fn socket_path(db: &Path) -> PathBuf {
+    let mut p = db.as_os_str().to_owned();
+    p.push(".trigger.sock");
+    PathBuf::from(p)
+}
+
+/// The listening side, in the service; removes its socket when dropped.
+pub struct TriggerSocket {
+    path: PathBuf,
+    quit: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl TriggerSocket {
+    /// Listens beside `db`; each request goes to `service` with a channel for its answer, and the
+    /// connection waits (at most `patience`) for that answer.
+    pub fn start(
+        db: &Path,
+        service: mpsc::Sender<TriggerRequest>,
+        patience: Duration,
+    ) -> Result<Self, TriggerSocketError> {
+        let path = socket_path(db);
+        let bind_err = |source| TriggerSocketError::Bind { path: path.clone(), source };
+        if path.exists() && UnixStream::connect(&path).is_err() {
+            std::fs::remove_file(&path).map_err(bind_err)?;
+        }
+        let listener = UnixListener::bind(&path).map_err(bind_err)?;
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o660)).map_err(bind_err)?;
+        listener.set_nonblocking(true).map_err(bind_err)?;
+        let quit = Arc::new(AtomicBool::new(false));
+        let q = quit.clone();
+        let thread = std::thread::Builder::new()
+            .name("trigger-socket".into())
+            .spawn(move || {
+                while !q.load(Ordering::SeqCst) {
+                    match listener.accept() {
+                        Ok((stream, _)) => answer(stream, &service, patience),
+                        Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                            std::thread::sleep(Duration::from_millis(5))
+                        }
+                        Err(e) => tracing::warn!("trigger socket: {e}"),
+                    }
+                }
+            })
+            .map_err(bind_err)?;
+        Ok(Self { path, quit, thread: Some(thread) })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+}
+
+fn answer(stream: UnixStream, service: &mpsc::Sender<TriggerRequest>, patience: Duration) {
+    let _ = stream.set_nonblocking(false);
+    let _ = stream.set_read_timeout(Some(Duration::from_secs(2)));
+    let mut line = String::new();
+    if BufReader::new(&stream).read_line(&mut line).is_err() || line.trim() != REQUEST {
+        return;
+    }
+    let (tx, rx) = mpsc::channel();
+    let reply = match service.send(tx) {
+        Err(_) => TriggerReply::Refused("the station is shutting down".into()),
+        Ok(()) => rx.recv_timeout(patience).unwrap_or_else(|_| {
+            TriggerReply::Refused(format!("the cycle did not end within {} s", patience.as_secs()))
+        }),
+    };
+    let mut w = &stream;
+    let _ = match reply {
+        TriggerReply::Done(text) => writeln!(w, "{DONE} {text}"),
+        TriggerReply::Refused(text) => writeln!(w, "{REFUSED} {text}"),
+    };
+}
+
+impl Drop for TriggerSocket {
+    fn drop(&mut self) {
+        self.quit.store(true, Ordering::SeqCst);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+        let _ = std::fs::remove_file(&self.path);
+    }
+}
+
+/// Triggers one cycle of the service owning `db` and waits for its answer.
+pub fn request(db: &Path, wait: Duration) -> Result<TriggerReply, TriggerSocketError> {
+    let path = socket_path(db);
+    let stream = UnixStream::connect(&path).map_err(|source| TriggerSocketError::NoService {
+        db: db.to_path_buf(),
+        path: path.clone(),
+        source,
+    })?;
+    let io = |source| TriggerSocketError::Io { path: path.clone(), source };
+    stream.set_read_timeout(Some(wait)).map_err(io)?;
+    let mut w = &stream;
+    writeln!(w, "{REQUEST}").map_err(io)?;
+    let mut line = String::new();
+    BufReader::new(&stream).read_line(&mut line).map_err(io)?;
+    match line.trim_end().split_once(' ') {
+        Some((DONE, text)) => Ok(TriggerReply::Done(text.to_string())),
+        Some((REFUSED, text)) => Ok(TriggerReply::Refused(text.to_string())),
+        _ => Err(TriggerSocketError::NoAnswer { path }),
+    }
+}
