@@ -310,18 +310,23 @@ fn start_service(dir: &Path, speed: f64) -> (Service, std::path::PathBuf) {
         ],
     );
     let db = dir.join("svc.sqlite");
+    (spawn_service(&cfg, &db, &dir.join("images")), db)
+}
+
+/// `cubeqc service --sim` on `cfg`, writing `db` and archiving into `images`.
+fn spawn_service(cfg: &Path, db: &Path, images: &Path) -> Service {
     let child = cubeqc()
         .args(["service", "--sim", "--config"])
-        .arg(&cfg)
+        .arg(cfg)
         .arg("--db")
-        .arg(&db)
+        .arg(db)
         .arg("--images")
-        .arg(dir.join("images"))
+        .arg(images)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    (Service(Some(child)), db)
+    Service(Some(child))
 }
 
 #[test]
@@ -534,18 +539,7 @@ fn a_valve_station_runs_as_a_service_one_cycle_per_cubeqc_trigger() {
     let none = trigger(&db);
     assert_eq!(none.status.code(), Some(2), "{}", text(&none));
     assert!(text(&none).contains("no station service owns"), "{}", text(&none));
-    let child = cubeqc()
-        .args(["service", "--sim", "--config"])
-        .arg(&cfg)
-        .arg("--db")
-        .arg(&db)
-        .arg("--images")
-        .arg(dir.path().join("images"))
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let service = Service(Some(child));
+    let service = spawn_service(&cfg, &db, &dir.path().join("images"));
     // The socket appears once the station is up (the service binds it before it reports ready).
     let socket = dir.path().join("valve.sqlite.trigger.sock");
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);

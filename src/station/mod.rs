@@ -24,6 +24,7 @@ pub mod input_box;
 pub mod interlock;
 pub mod lease;
 pub mod loading;
+pub mod local_socket;
 pub mod notify;
 pub mod record;
 pub mod robot;

@@ -6,11 +6,8 @@
 
 use super::estop::EmergencyStop;
 use std::io::{BufRead, BufReader, Write};
-use std::os::unix::fs::PermissionsExt;
-use std::os::unix::net::{UnixListener, UnixStream};
+use std::os::unix::net::UnixStream;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
 use std::time::Duration;
 
 /// The request, and the two first words of a reply.
@@ -35,56 +32,27 @@ pub enum StopSocketError {
 
 /// Where the stop socket of the station owning `db` is.
 pub fn socket_path(db: &Path) -> PathBuf {
-    let mut p = db.as_os_str().to_owned();
-    p.push(".estop.sock");
-    PathBuf::from(p)
+    super::local_socket::beside(db, ".estop.sock")
 }
 
 /// The listening side, in the service; removes its socket when dropped.
-pub struct StopSocket {
-    path: PathBuf,
-    quit: Arc<AtomicBool>,
-    thread: Option<std::thread::JoinHandle<()>>,
-}
+pub struct StopSocket(super::local_socket::LocalSocket);
 
 impl StopSocket {
     /// Listens beside `db`; each request presses `estop` and answers with its line.
     pub fn start(db: &Path, estop: EmergencyStop) -> Result<Self, StopSocketError> {
         let path = socket_path(db);
-        let bind_err = |source| StopSocketError::Bind { path: path.clone(), source };
-        // A socket left by a service that died: nobody answers on it.
-        if path.exists() && UnixStream::connect(&path).is_err() {
-            std::fs::remove_file(&path).map_err(bind_err)?;
-        }
-        let listener = UnixListener::bind(&path).map_err(bind_err)?;
-        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o660)).map_err(bind_err)?;
-        listener.set_nonblocking(true).map_err(bind_err)?;
-        let quit = Arc::new(AtomicBool::new(false));
-        let q = quit.clone();
-        let thread = std::thread::Builder::new()
-            .name("estop-socket".into())
-            .spawn(move || {
-                while !q.load(Ordering::SeqCst) {
-                    match listener.accept() {
-                        Ok((stream, _)) => answer(stream, &estop),
-                        Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
-                            std::thread::sleep(Duration::from_millis(5))
-                        }
-                        Err(e) => tracing::warn!("emergency-stop socket: {e}"),
-                    }
-                }
-            })
-            .map_err(bind_err)?;
-        Ok(Self { path, quit, thread: Some(thread) })
+        super::local_socket::LocalSocket::start(path.clone(), "estop-socket", move |stream| answer(stream, &estop))
+            .map(Self)
+            .map_err(|source| StopSocketError::Bind { path, source })
     }
 
     pub fn path(&self) -> &Path {
-        &self.path
+        self.0.path()
     }
 }
 
 fn answer(stream: UnixStream, estop: &EmergencyStop) {
-    let _ = stream.set_nonblocking(false);
     let _ = stream.set_read_timeout(Some(Duration::from_secs(2)));
     let mut line = String::new();
     let mut reader = BufReader::new(&stream);
@@ -95,16 +63,6 @@ fn answer(stream: UnixStream, estop: &EmergencyStop) {
     let word = if report.all_confirmed() { CONFIRMED } else { NOT_CONFIRMED };
     let mut w = &stream;
     let _ = writeln!(w, "{word} {}", report.line());
-}
-
-impl Drop for StopSocket {
-    fn drop(&mut self) {
-        self.quit.store(true, Ordering::SeqCst);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-        let _ = std::fs::remove_file(&self.path);
-    }
 }
 
 /// Asks the service owning `db` to stop; its report line, and whether every mover confirmed.

@@ -5,11 +5,9 @@
 //! only carries the request to it and its line back.
 
 use std::io::{BufRead, BufReader, Write};
-use std::os::unix::fs::PermissionsExt;
-use std::os::unix::net::{UnixListener, UnixStream};
+use std::os::unix::net::UnixStream;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{mpsc, Arc};
+use std::sync::mpsc;
 use std::time::Duration;
 
 const REQUEST: &str = "TRIGGER";
@@ -42,17 +40,11 @@ pub enum TriggerSocketError {
 
 /// Where the trigger socket of the station owning `db` is.
 pub fn socket_path(db: &Path) -> PathBuf {
-    let mut p = db.as_os_str().to_owned();
-    p.push(".trigger.sock");
-    PathBuf::from(p)
+    super::local_socket::beside(db, ".trigger.sock")
 }
 
 /// The listening side, in the service; removes its socket when dropped.
-pub struct TriggerSocket {
-    path: PathBuf,
-    quit: Arc<AtomicBool>,
-    thread: Option<std::thread::JoinHandle<()>>,
-}
+pub struct TriggerSocket(super::local_socket::LocalSocket);
 
 impl TriggerSocket {
     /// Listens beside `db`; each request goes to `service` with a channel for its answer, and the
@@ -63,39 +55,19 @@ impl TriggerSocket {
         patience: Duration,
     ) -> Result<Self, TriggerSocketError> {
         let path = socket_path(db);
-        let bind_err = |source| TriggerSocketError::Bind { path: path.clone(), source };
-        if path.exists() && UnixStream::connect(&path).is_err() {
-            std::fs::remove_file(&path).map_err(bind_err)?;
-        }
-        let listener = UnixListener::bind(&path).map_err(bind_err)?;
-        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o660)).map_err(bind_err)?;
-        listener.set_nonblocking(true).map_err(bind_err)?;
-        let quit = Arc::new(AtomicBool::new(false));
-        let q = quit.clone();
-        let thread = std::thread::Builder::new()
-            .name("trigger-socket".into())
-            .spawn(move || {
-                while !q.load(Ordering::SeqCst) {
-                    match listener.accept() {
-                        Ok((stream, _)) => answer(stream, &service, patience),
-                        Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
-                            std::thread::sleep(Duration::from_millis(5))
-                        }
-                        Err(e) => tracing::warn!("trigger socket: {e}"),
-                    }
-                }
-            })
-            .map_err(bind_err)?;
-        Ok(Self { path, quit, thread: Some(thread) })
+        super::local_socket::LocalSocket::start(path.clone(), "trigger-socket", move |stream| {
+            answer(stream, &service, patience)
+        })
+        .map(Self)
+        .map_err(|source| TriggerSocketError::Bind { path, source })
     }
 
     pub fn path(&self) -> &Path {
-        &self.path
+        self.0.path()
     }
 }
 
 fn answer(stream: UnixStream, service: &mpsc::Sender<TriggerRequest>, patience: Duration) {
-    let _ = stream.set_nonblocking(false);
     let _ = stream.set_read_timeout(Some(Duration::from_secs(2)));
     let mut line = String::new();
     if BufReader::new(&stream).read_line(&mut line).is_err() || line.trim() != REQUEST {
@@ -113,16 +85,6 @@ fn answer(stream: UnixStream, service: &mpsc::Sender<TriggerRequest>, patience: 
         TriggerReply::Done(text) => writeln!(w, "{DONE} {text}"),
         TriggerReply::Refused(text) => writeln!(w, "{REFUSED} {text}"),
     };
-}
-
-impl Drop for TriggerSocket {
-    fn drop(&mut self) {
-        self.quit.store(true, Ordering::SeqCst);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-        let _ = std::fs::remove_file(&self.path);
-    }
 }
 
 /// Triggers one cycle of the service owning `db` and waits for its answer.
