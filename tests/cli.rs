@@ -194,7 +194,7 @@ fn plate_print_writes_squares_of_their_stated_size() {
 
 #[test]
 fn board_check_passes_on_the_simulated_board_and_names_a_missing_port() {
-    let out = cubeqc().args(["board", "check", "--sim", "--speed", "3"]).output().unwrap();
+    let out = cubeqc().args(["board", "check", "--sim", "--speed", "1.5"]).output().unwrap();
     let said = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{said}{}", String::from_utf8_lossy(&out.stderr));
     assert!(said.ends_with("board check: 9 of 9 passed\n"), "{said}");

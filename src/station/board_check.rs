@@ -21,6 +21,10 @@ use crate::hardware::{Board, BoardError};
 use std::sync::mpsc;
 use std::time::Duration;
 
+/// The longest the station waits for an answer to `IN`, ms of station time: the board's 200 ms
+/// and `SerialBoard`'s default reply margin of 0.5 s.
+pub const IN_ALLOWANCE_MS: f64 = 700.0;
+
 /// One check's outcome, in words for the screen.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Check {
@@ -283,10 +287,13 @@ fn round_trip<B: Board + ?Sized>(board: &mut B, clock: &dyn crate::hardware::clo
     ms.sort_by(f64::total_cmp);
     let (median, max) = (ms[ms.len() / 2], ms[ms.len() - 1]);
     let text = format!("IN answered in {median:.1} ms median, {max:.1} ms longest of 20");
-    // The controller allows 200 ms for an IN; a link that needs half of it is a bad cable or hub.
-    if max < 100.0 {
+    // What the station itself allows an IN (the board's 200 ms and the link's 0.5 s margin): a
+    // link slower than that would fault the running station (a bad cable, hub or a busy port).
+    if max < IN_ALLOWANCE_MS {
         Ok(text)
     } else {
-        Err(format!("{text}: over 100 ms (a bad cable, hub or a busy port)"))
+        Err(format!(
+            "{text}: over the {IN_ALLOWANCE_MS} ms the station waits for an IN (a bad cable, hub or a busy port)"
+        ))
     }
 }
