@@ -371,11 +371,7 @@ fn capture(a: CaptureArgs) -> anyhow::Result<ExitCode> {
     if !inputs.at_index {
         dev.board.home(cfg.board.home_timeout_ms)?;
     }
-    dev.board.set_servo(cfg.valve_deg(match cfg.valve.rest.as_str() {
-        "acceptable" => crate::classify::Verdict::Acceptable,
-        "defective" => crate::classify::Verdict::Defective,
-        _ => crate::classify::Verdict::Reinspect,
-    }))?;
+    dev.board.set_servo(cfg.rest_deg())?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let mut manifest = csv::Writer::from_writer(Vec::new());
     manifest.write_record(["cube_id", "face", "file", "camera", "platform", "orientation"])?;

@@ -327,17 +327,22 @@ fn identify(config: &Path, timeout_s: f64) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::from(1))
 }
 
+/// Every camera but `camera` (1‥6) set to `sim`, so that only its device is opened.
+pub(super) fn only_camera(cfg: &mut StationConfig, camera: usize) {
+    for (i, s) in cfg.cameras.sources.iter_mut().enumerate() {
+        if i + 1 != camera {
+            *s = crate::hardware::CameraSource::sim();
+        }
+    }
+}
+
 fn focus(config: &Path, camera: usize, frames: u64) -> anyhow::Result<ExitCode> {
     let mut cfg = load_config(config)?;
     if !(1..=cfg.cameras.sources.len()).contains(&camera) {
         anyhow::bail!("camera {camera}: the configuration has cameras 1‥{}", cfg.cameras.sources.len());
     }
     // Only this camera is opened (the others stay free for their own focusing).
-    for (i, s) in cfg.cameras.sources.iter_mut().enumerate() {
-        if i + 1 != camera {
-            *s = crate::hardware::CameraSource::sim();
-        }
-    }
+    only_camera(&mut cfg, camera);
     if cfg.cameras.sources[camera - 1].is_sim() {
         anyhow::bail!("camera {camera}: source `sim` has no lens to focus; name its device in [cameras]");
     }

@@ -139,12 +139,7 @@ fn capture(
     if !(3..=200).contains(&count) {
         anyhow::bail!("--count {count}: a lens fit takes 3 to 200 images (12 to 20 serve well)");
     }
-    // Only this camera is opened.
-    for (i, s) in cfg.cameras.sources.iter_mut().enumerate() {
-        if i + 1 != camera {
-            *s = crate::hardware::CameraSource::sim();
-        }
-    }
+    super::cameras::only_camera(&mut cfg, camera);
     let source = &cfg.cameras.sources[camera - 1];
     let clock: Arc<dyn Clock> = Arc::new(SystemClock::new());
     let world = crate::config::load_or_default(&cfg.sim.world, crate::sim::SimConfig::load)?;

@@ -150,6 +150,21 @@ pub fn plate_for(cam: &CameraConfig) -> (usize, usize, f64) {
 
 pub use crate::lens::TargetRow;
 
+/// How far from the frame centre a plate of [`plate_for`] may lie and stay whole in the frame
+/// (x, y mm): within ±4 mm × ±2.5 mm, less for a small field.
+fn plate_reach(cam: &CameraConfig) -> [f64; 2] {
+    let fov = [cam.width_px as f64 * cam.um_per_px / 1000.0, cam.height_px as f64 * cam.um_per_px / 1000.0];
+    [(fov[0] * 0.08).min(4.0), (fov[1] * 0.07).min(2.5)]
+}
+
+/// A plate's centre (mm from the frame centre) and angle drawn within [`plate_reach`] and ±5°.
+fn draw_pose(cam: &CameraConfig, rng: &mut ChaCha8Rng) -> ([f64; 2], f64) {
+    use rand::Rng;
+    let reach = plate_reach(cam);
+    let centre = [rng.random_range(-reach[0]..=reach[0]), rng.random_range(-reach[1]..=reach[1])];
+    (centre, rng.random_range(-5.0f64..=5.0).to_radians())
+}
+
 /// What [`simulate_plates`] wrote.
 #[derive(Clone, Debug)]
 pub struct PlateSet {
@@ -170,7 +185,6 @@ pub fn simulate_plates(
     out: &std::path::Path,
 ) -> Result<PlateSet, super::dataset::DatasetError> {
     use super::dataset::DatasetError;
-    use rand::Rng;
     let io = |path: &std::path::Path| {
         let path = path.to_path_buf();
         move |source| DatasetError::Io { path: path.clone(), source }
@@ -183,17 +197,16 @@ pub fn simulate_plates(
         LensModel::ideal(cam.width_px, cam.height_px)
     };
     let (cols, rows, square_mm) = plate_for(cam);
-    let fov = [cam.width_px as f64 * cam.um_per_px / 1000.0, cam.height_px as f64 * cam.um_per_px / 1000.0];
-    let reach = [(fov[0] * 0.08).min(4.0), (fov[1] * 0.07).min(2.5)];
     let mut rng = ChaCha8Rng::seed_from_u64(super::mix_seed(&[seed, camera as u64, 0x91a7e]));
     let mut targets = Vec::new();
     for k in 0..count {
+        let (centre_mm, angle_rad) = draw_pose(cam, &mut rng);
         let scene = PlateScene {
             cols,
             rows,
             square_mm,
-            centre_mm: [rng.random_range(-reach[0]..=reach[0]), rng.random_range(-reach[1]..=reach[1])],
-            angle_rad: rng.random_range(-5.0f64..=5.0).to_radians(),
+            centre_mm,
+            angle_rad,
             lens: Some(lens),
             extra_blur_um: 0.0,
             noise_seed: super::mix_seed(&[seed, camera as u64, k as u64, 0x9a7e]),
@@ -275,20 +288,13 @@ impl HeldPlate {
     /// frame (a careless hand).
     pub fn move_plate(&self, off_field: bool) {
         use rand::Rng;
-        let fov = [
-            self.cam.width_px as f64 * self.cam.um_per_px / 1000.0,
-            self.cam.height_px as f64 * self.cam.um_per_px / 1000.0,
-        ];
-        let reach = [(fov[0] * 0.08).min(4.0), (fov[1] * 0.07).min(2.5)];
         let mut rng = self.rng.lock().unwrap_or_else(|p| p.into_inner());
         let mut g = self.pose.lock().unwrap_or_else(|p| p.into_inner());
         let k: u64 = rng.random();
-        g.0.centre_mm = if off_field {
-            [fov[0] * 0.3, 0.0]
-        } else {
-            [rng.random_range(-reach[0]..=reach[0]), rng.random_range(-reach[1]..=reach[1])]
-        };
-        g.0.angle_rad = rng.random_range(-5.0f64..=5.0).to_radians();
+        let (centre, angle) = draw_pose(&self.cam, &mut rng);
+        let fov_x_mm = self.cam.width_px as f64 * self.cam.um_per_px / 1000.0;
+        g.0.centre_mm = if off_field { [fov_x_mm * 0.3, 0.0] } else { centre };
+        g.0.angle_rad = angle;
         g.0.noise_seed = super::mix_seed(&[self.seed, k]);
         g.1 = self.clock.elapsed();
     }

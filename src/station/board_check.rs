@@ -263,10 +263,9 @@ fn stop_chain<B: Board + ?Sized>(
 }
 
 fn servo_sweep<B: Board + ?Sized>(board: &mut B, cfg: &StationConfig) -> Result<String, String> {
-    let boxes = cfg.valve_geometry().boxes;
-    let rest = boxes.iter().find(|(n, _)| *n == cfg.valve.rest).map(|(n, d)| (format!("rest ({n})"), *d));
+    let rest = (format!("rest ({})", cfg.valve.rest), cfg.rest_deg());
     let mut seen = Vec::new();
-    for (name, deg) in boxes.iter().cloned().chain(rest) {
+    for (name, deg) in cfg.valve_geometry().boxes.into_iter().chain([rest]) {
         board.set_servo(deg).map_err(|e| format!("{name} ({deg}°): {e}"))?;
         let read = board.inputs().map_err(|e| e.to_string())?.servo_deg;
         if read != deg {

@@ -625,6 +625,15 @@ impl StationConfig {
         }
     }
 
+    /// Servo angle of the box the valve rests at between cubes (`valve.rest`).
+    pub fn rest_deg(&self) -> u32 {
+        match self.valve.rest.as_str() {
+            "acceptable" => self.valve.acceptable_deg,
+            "defective" => self.valve.defective_deg,
+            _ => self.valve.reinspect_deg,
+        }
+    }
+
     pub fn valve_geometry(&self) -> super::geometry::ValveGeometry {
         super::geometry::ValveGeometry {
             boxes: vec![

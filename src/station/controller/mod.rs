@@ -550,11 +550,7 @@ impl Controller {
     }
 
     fn rest_deg(&self) -> u32 {
-        match self.cfg.valve.rest.as_str() {
-            "acceptable" => self.cfg.valve.acceptable_deg,
-            "defective" => self.cfg.valve.defective_deg,
-            _ => self.cfg.valve.reinspect_deg,
-        }
+        self.cfg.rest_deg()
     }
 
     /// One cycle; on a fault the mode becomes Faulted and the cycle can be triggered again after
