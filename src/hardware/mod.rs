@@ -79,6 +79,19 @@ pub struct Loaded {
     pub position: Option<crate::station::input_box::InputPosition>,
     /// The reference cube, from its nest: measured for the drift check, never production.
     pub reference: bool,
+    /// How long a loading arm took to fetch and place it (wall time).
+    pub timing: Option<LoadTiming>,
+}
+
+/// A loading arm's work on one cube, in wall milliseconds.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct LoadTiming {
+    /// From the box to the hover pose, the cup checked (none for a fetch in the load step itself).
+    pub fetch_ms: f64,
+    /// The fetched cube's wait at the hover pose for the stage.
+    pub held_ms: f64,
+    /// Into the load zone, release, cup checked, out.
+    pub place_ms: f64,
 }
 
 /// What one load did.
@@ -139,6 +152,43 @@ pub trait Loader: Send {
     fn load_reference(&mut self, _platform: usize) -> Option<LoadAttempt> {
         None
     }
+    /// Starts fetching the next position's cube in the background (a loading arm: box → cup
+    /// checked → its hover pose outside the load zone), so that the next [`Loader::load`] only
+    /// places it. False when this loader does not fetch ahead, or nothing is left, or a fetch is
+    /// under way or held already. The controller records the position as being picked first.
+    fn fetch_next(&mut self) -> bool {
+        false
+    }
+    /// A fetch that ended without a cube in the cup (the position was empty, or the cup could not
+    /// hold it): its outcome, once. A fetched cube, a fetch still under way and a fetch that failed
+    /// stay for the next load.
+    fn fetch_skipped(&mut self) -> Option<LoadAttempt> {
+        None
+    }
+    /// The position whose cube is in the cup or being fetched.
+    fn in_cup(&self) -> Option<crate::station::input_box::InputPosition> {
+        None
+    }
+    /// The station is to stop, home or go on after a fault with a fetched cube in the cup (or a
+    /// fetch under way): the cube goes back into its position when the arm can prove it, or a
+    /// person is asked where it is.
+    fn account_for_cup(&mut self) -> CupAccount {
+        CupAccount::Nothing
+    }
+}
+
+/// What became of the cube a loading arm had fetched ([`Loader::account_for_cup`]).
+#[derive(Clone, Debug, PartialEq)]
+pub enum CupAccount {
+    /// The cup held nothing and no fetch was under way.
+    Nothing,
+    /// Back in its position, which is to go again: the cup held it, it was released there and the
+    /// cup was clear after.
+    PutBack(crate::station::input_box::InputPosition),
+    /// The position gave no cube after all (empty, or not held).
+    Skipped(crate::station::input_box::PositionOutcome),
+    /// The arm cannot say where the position's cube is: a person answers, and why.
+    Question(crate::station::input_box::InputPosition, String),
 }
 
 /// The operator loads by hand before pressing Trigger and clears the carousel when told to.

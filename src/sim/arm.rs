@@ -18,9 +18,10 @@ pub use crate::station::hooks::ArmFault;
 /// Whether a cube is under the cup at a pose (the station's world answers; standalone: always).
 pub type Presence = Arc<dyn Fn([f32; 6]) -> bool + Send + Sync>;
 
-/// The space over the carousel that the simulated arms and the stage share. An arm that moves into
-/// it while the other arm is in it collides (error 31), and so does an arm the stage turns under:
-/// a broken interlock fails loudly instead of passing.
+/// The spaces over the carousel that the simulated arms and the stage share: the load zone and the
+/// pick zone, or one zone when the station's geometry makes them overlap. An arm that moves into its
+/// zone while another arm is in that zone collides (error 31), and so does an arm the stage turns
+/// under: a broken interlock fails loudly instead of passing.
 #[derive(Default)]
 pub struct SharedZone {
     arms: Mutex<Vec<Occupancy>>,
@@ -29,6 +30,8 @@ pub struct SharedZone {
 
 #[derive(Clone, Copy)]
 struct Occupancy {
+    /// The zone this arm works in.
+    zone: usize,
     /// In the zone where the current (or last) move started and where it ends.
     from_in: bool,
     to_in: bool,
@@ -49,9 +52,9 @@ impl Occupancy {
 }
 
 impl SharedZone {
-    fn register(&self) -> usize {
+    fn register(&self, zone: usize) -> usize {
         let mut a = lock(&self.arms);
-        a.push(Occupancy { from_in: false, to_in: false, until: Instant::now(), hit: false });
+        a.push(Occupancy { zone, from_in: false, to_in: false, until: Instant::now(), hit: false });
         a.len() - 1
     }
 
@@ -83,17 +86,18 @@ impl SharedZone {
     }
 
     /// Arm `k` moves from `from_in` to `to_in` until `until`; false (a collision) when another arm
-    /// is in the zone and this move is in it too.
+    /// is in the same zone and this move is in it too.
     fn moves(&self, k: usize, from_in: bool, to_in: bool, until: Instant) -> bool {
         let now = Instant::now();
         let mut a = lock(&self.arms);
-        let other = a.iter().enumerate().any(|(i, o)| i != k && o.inside(now));
+        let zone = a.get(k).map(|o| o.zone);
+        let other = a.iter().enumerate().any(|(i, o)| i != k && Some(o.zone) == zone && o.inside(now));
         if (from_in || to_in) && other {
             self.collisions.fetch_add(1, Ordering::SeqCst);
             return false;
         }
         if let Some(o) = a.get_mut(k) {
-            *o = Occupancy { from_in, to_in, until, hit: o.hit };
+            *o = Occupancy { from_in, to_in, until, ..*o };
         }
         true
     }
@@ -105,7 +109,7 @@ impl SharedZone {
     /// Arm `k` stopped where it is (an error ended its move).
     fn halted(&self, k: usize, inside: bool) {
         if let Some(o) = lock(&self.arms).get_mut(k) {
-            *o = Occupancy { from_in: inside, to_in: inside, until: Instant::now(), hit: o.hit };
+            *o = Occupancy { from_in: inside, to_in: inside, until: Instant::now(), ..*o };
         }
     }
 }
@@ -306,9 +310,10 @@ impl SimArm {
         lock(&self.state).proximity = Some(p);
     }
 
-    /// Joins the zone shared with the other arm and the stage; `inside` says which poses lie in it.
-    pub fn join_zone(&self, zone: Arc<SharedZone>, inside: Presence) {
-        let index = zone.register();
+    /// Joins zone `which` of the spaces shared with the other arm and the stage (arms of the same
+    /// `which` share one zone); `inside` says which poses lie in it.
+    pub fn join_zone(&self, zone: Arc<SharedZone>, which: usize, inside: Presence) {
+        let index = zone.register(which);
         lock(&self.state).zone = Some(ZoneLink { zone, index, inside });
     }
 

@@ -684,9 +684,13 @@ pub fn hold_write_lock(db: &std::path::Path, hold: Duration) -> Result<std::sync
     Ok(release)
 }
 
-/// A pose over the carousel: within `radius` in x and y of `at` and below `height` above it.
-pub fn over(pose: [f32; 6], at: [f32; 6], radius: f32, height: f32) -> bool {
-    (pose[0] - at[0]).hypot(pose[1] - at[1]) < radius && pose[2] < at[2] + height
+/// The simulated zone of each arm: the load zone is 0; the pick zone is 1, or the same zone when
+/// the station's geometry makes the two overlap (whatever the configuration declares).
+pub fn sim_zone(cfg: &StationConfig, who: crate::station::interlock::Mover) -> usize {
+    match who {
+        crate::station::interlock::Mover::LoadingArm => 0,
+        crate::station::interlock::Mover::SortingArm => usize::from(!cfg.zones.overlap()),
+    }
 }
 
 /// The population index of the reference cube of the unattended station's nest.
@@ -749,9 +753,9 @@ pub fn open_devices(cfg: &StationConfig, sim: &SimOptions) -> Result<(Devices, O
                 }
             }),
         });
-        let pick_pose = cfg.robot.pick_pose;
-        let (r, h) = (cfg.sim.zone_radius_mm, cfg.sim.zone_height_mm);
-        sim.join_zone(zone.clone(), Arc::new(move |p| over(p, pick_pose, r, h)));
+        let (pick_pose, zones) = (cfg.robot.pick_pose, cfg.zones.clone());
+        let which = sim_zone(cfg, crate::station::interlock::Mover::SortingArm);
+        sim.join_zone(zone.clone(), which, Arc::new(move |p| zones.contains(p, pick_pose)));
         let client = crate::hardware::xarm::XArm::connect(
             "127.0.0.1",
             sim.control_port,
@@ -762,7 +766,7 @@ pub fn open_devices(cfg: &StationConfig, sim: &SimOptions) -> Result<(Devices, O
     } else {
         (None, None)
     };
-    let interlock = crate::station::interlock::Interlock::default();
+    let interlock = crate::station::interlock::Interlock::new(cfg.zones.separate);
     let (loader, loader_arm): (Box<dyn Loader>, _) = if cfg.loader.enabled {
         let (l, arm) = input::start_loading_arm(cfg, &world, &zone, &interlock, sim.db.as_deref())?;
         (l, Some(arm))

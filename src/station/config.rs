@@ -24,6 +24,52 @@ pub struct StationConfig {
     pub central: CentralConfig,
     pub loader: LoaderConfig,
     pub notify: NotifyConfig,
+    pub zones: ZonesConfig,
+}
+
+/// The spaces over the carousel where the arms work, as the interlock knows them: the load zone
+/// over the platform at the load position (the loading arm's) and the pick zone over the platform
+/// at the pick position, 22.5° after imaging point 2 (the sorting arm's). Each is a cylinder of
+/// `radius_mm` around the platform's centre, reaching `height_mm` above the arm's pose over the
+/// platform; a pose higher up (the approach height) is out of it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ZonesConfig {
+    /// The two zones lie apart: each arm may work in its own while the other is in its own. False:
+    /// they are one zone, and one arm at a time is over the carousel.
+    pub separate: bool,
+    /// The platforms' centres from the stage's axis (the paper: an octagon of 120 mm sides with
+    /// spokes of 160 mm, about 305 mm).
+    pub platform_radius_mm: f32,
+    pub radius_mm: f32,
+    pub height_mm: f32,
+}
+
+impl Default for ZonesConfig {
+    fn default() -> Self {
+        Self { separate: true, platform_radius_mm: 305.0, radius_mm: 60.0, height_mm: 30.0 }
+    }
+}
+
+impl ZonesConfig {
+    /// Distance between the load zone's and the pick zone's centres: the chord between the load
+    /// position and the pick position on the platforms' circle.
+    pub fn centres_apart_mm(&self) -> f32 {
+        let angle = super::geometry::PICK_POSITION_DEG.to_radians();
+        2.0 * self.platform_radius_mm * (angle / 2.0).sin()
+    }
+
+    /// Whether the two zones overlap (then they are one zone, whatever `separate` says).
+    pub fn overlap(&self) -> bool {
+        self.centres_apart_mm() < 2.0 * self.radius_mm
+    }
+
+    /// Whether an arm's tool `pose` lies in the zone around `over_platform`, its pose over the
+    /// zone's platform (both in the arm's base frame).
+    pub fn contains(&self, pose: [f32; 6], over_platform: [f32; 6]) -> bool {
+        (pose[0] - over_platform[0]).hypot(pose[1] - over_platform[1]) < self.radius_mm
+            && pose[2] < over_platform[2] + self.height_mm
+    }
 }
 
 /// The unattended station's second xArm 6: it takes cubes from the input box and puts them on the
@@ -57,6 +103,9 @@ pub struct LoaderConfig {
     pub place_pose: [f32; 6],
     /// Where the arm waits, clear of the stage.
     pub standby_pose: [f32; 6],
+    /// Where a fetched cube waits in the cup for the stage, outside the load zone (by default the
+    /// approach height over `place_pose`).
+    pub hover_pose: [f32; 6],
     /// The reference cube's nest (the sorting arm puts it back there: `robot.nest_pose`).
     pub nest_pose: [f32; 6],
     /// Measure the reference cube every this many production cubes (0: never).
@@ -90,6 +139,7 @@ impl Default for LoaderConfig {
             layer_pick_z_mm: vec![60.0, 49.5],
             place_pose: [300.0, 0.0, 60.0, pi, 0.0, 0.0],
             standby_pose: [0.0, 250.0, 200.0, pi, 0.0, 0.0],
+            hover_pose: [300.0, 0.0, 100.0, pi, 0.0, 0.0],
             nest_pose: [-250.0, 0.0, 60.0, pi, 0.0, 0.0],
             reference_every_cubes: 0,
             reference_every_hours: 0.0,
@@ -389,10 +439,6 @@ pub struct SimStationConfig {
     /// A slow drift of every camera's scale, in parts per million per 1000 cubes loaded (the
     /// periodic reference check finds it).
     pub drift_ppm_per_1000_cubes: f64,
-    /// The space over the carousel that the arms share (the zone of the interlock): within this
-    /// distance in x and y of an arm's pose over the carousel, and below this height above it.
-    pub zone_radius_mm: f32,
-    pub zone_height_mm: f32,
 }
 
 impl Default for StationConfig {
@@ -411,6 +457,7 @@ impl Default for StationConfig {
             central: CentralConfig::default(),
             loader: LoaderConfig::default(),
             notify: NotifyConfig::default(),
+            zones: ZonesConfig::default(),
         }
     }
 }
@@ -488,8 +535,6 @@ impl Default for SimStationConfig {
             input_empty_fraction: 0.0,
             input_uncatchable_fraction: 0.0,
             drift_ppm_per_1000_cubes: 0.0,
-            zone_radius_mm: 60.0,
-            zone_height_mm: 30.0,
         }
     }
 }
@@ -575,6 +620,27 @@ impl StationConfig {
         }
         if !(l.reference_every_hours >= 0.0 && l.reference_every_hours.is_finite()) {
             return bad("loader.reference_every_hours", l.reference_every_hours.to_string(), "0 (never) or more hours");
+        }
+        let z = &self.zones;
+        if !(z.radius_mm > 0.0 && z.height_mm > 0.0 && z.platform_radius_mm > 0.0) {
+            let v = format!("radius {} mm, height {} mm, platforms at {} mm", z.radius_mm, z.height_mm, z.platform_radius_mm);
+            return bad("zones", v, "positive lengths");
+        }
+        if self.robot.enabled && l.enabled && z.separate && z.overlap() {
+            let v = format!(
+                "true, but the zones' centres are {:.0} mm apart, less than 2 × zones.radius_mm = {:.0} mm",
+                z.centres_apart_mm(),
+                2.0 * z.radius_mm
+            );
+            return bad("zones.separate", v, "overlapping zones are one zone: set zones.separate = false");
+        }
+        if l.enabled && z.contains(l.hover_pose, l.place_pose) {
+            let v = format!("{:?}", l.hover_pose);
+            return bad("loader.hover_pose", v, "the pose a fetched cube waits at lies outside the load zone");
+        }
+        if self.robot.enabled && self.robot.approach_mm <= z.height_mm {
+            let v = format!("{} (zones.height_mm = {})", self.robot.approach_mm, z.height_mm);
+            return bad("robot.approach_mm", v, "the approach height over the pick lies above the pick zone");
         }
         if self.board.move_timeout_ms < 100 {
             return bad("board.move_timeout_ms", self.board.move_timeout_ms.to_string(), "at least 100 ms");

@@ -80,12 +80,12 @@ pub fn open(cfg: &StationConfig) -> Result<Devices, DeviceError> {
         )));
     }
     let cameras = take_cameras(super::cameras::open_cameras(&cfg.cameras, clock.clone(), None))?;
-    let interlock = Interlock::default();
+    let interlock = Interlock::new(cfg.zones.separate);
     let loader: Box<dyn Loader> = if cfg.loader.enabled {
         let l = &cfg.loader;
         let arm = XArm::connect(&l.host, l.control_port, Some(l.report_port), Duration::from_secs(3))
             .map_err(DeviceError::LoaderArm)?;
-        Box::new(ArmLoader::new(arm, l.clone(), interlock.clone()).map_err(DeviceError::LoaderArm)?)
+        Box::new(ArmLoader::new(arm, l.clone(), cfg.zones.clone(), interlock.clone()).map_err(DeviceError::LoaderArm)?)
     } else {
         Box::new(ManualLoader)
     };

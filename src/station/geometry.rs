@@ -13,6 +13,9 @@ pub const CAMERAS: usize = 6;
 pub const LOAD_POSITION: usize = 0;
 pub const POINT1_POSITION: usize = 1;
 pub const POINT2_POSITION: usize = 2;
+/// Where the sorting arm picks in robot mode, in degrees from the load position: half way between
+/// imaging point 2 and the drop.
+pub const PICK_POSITION_DEG: f32 = 112.5;
 /// A cube arriving here falls off its platform into the funnel of the sorting valve.
 pub const DROP_POSITION: usize = 3;
 

@@ -154,6 +154,36 @@ pub struct CycleTiming {
     pub load_ms: f64,
     /// Robot mode: the pick at the pick position and the second half-turn with the place.
     pub robot_ms: f64,
+    /// The parts of the cycle, each arm's work and the waits (wall milliseconds; zero when a
+    /// part did not happen in this cycle).
+    pub parts: CycleParts,
+}
+
+/// One cycle's steps split into work and waiting, wall milliseconds. The stage's chain is load →
+/// capture → classify → first turn → pick → second turn; the loading arm's fetch and the sorting
+/// arm's place run beside it.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct CycleParts {
+    /// The loading arm: the fetch of the cube placed this cycle (beside the previous cycle's
+    /// steps), its wait at the hover pose for the stage, and the place.
+    pub fetch_ms: f64,
+    pub fetch_held_ms: f64,
+    pub place_ms: f64,
+    /// The load step beyond the place: the stage waiting for the loading arm's fetch.
+    pub stage_waits_for_loader_ms: f64,
+    /// The first half-turn's move, and the sorting arm's move to the hover pose beside it.
+    pub turn1_ms: f64,
+    pub hover_ms: f64,
+    /// The first-turn step beyond the move: the stage waiting for the point-1 analysis, the
+    /// images or the sorting arm's hover.
+    pub turn1_wait_ms: f64,
+    /// The sorting arm's pick from the hover pose (the stage at rest half way).
+    pub pick_ms: f64,
+    /// The second half-turn's move, and the sorting arm's place beside it.
+    pub turn2_ms: f64,
+    pub sort_place_ms: f64,
+    /// The second-turn step beyond the move: the stage waiting for the sorting arm's place.
+    pub stage_waits_for_place_ms: f64,
 }
 
 /// What the controller reports.

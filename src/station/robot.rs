@@ -1,7 +1,7 @@
 //! The arm's part of a robot cycle: pick the cube at the pick position (one retry when suction is
 //! not reached), and place it into its slot. Moves are linear, with an approach above each pose.
 
-use super::config::RobotConfig;
+use super::config::{RobotConfig, ZonesConfig};
 use super::interlock::Mover;
 use crate::hardware::xarm::{ArmError, XArm};
 use std::time::Duration;
@@ -17,10 +17,20 @@ fn go(arm: &mut XArm, r: &RobotConfig, pose: [f32; 6]) -> Result<(), ArmError> {
     arm.wait_motion(Duration::from_millis(r.motion_timeout_ms))
 }
 
-/// Picks the cube at the pick position; Ok(false) when suction was not reached twice (the cube
-/// stays on the platform and drops into the defective box).
+/// Where the sorting arm waits for the stage's half step: the approach height over the pick, out
+/// of the pick zone.
+pub fn hover_pose(r: &RobotConfig) -> [f32; 6] {
+    above(r.pick_pose, r.approach_mm)
+}
+
+/// To the hover pose over the pick (during the first half-turn).
+pub fn to_hover(arm: &mut XArm, r: &RobotConfig) -> Result<(), ArmError> {
+    go(arm, r, hover_pose(r))
+}
+
+/// Picks the cube at the pick position, from the hover pose; Ok(false) when suction was not
+/// reached twice (the cube stays on the platform and drops into the defective box).
 pub fn pick(arm: &mut XArm, r: &RobotConfig) -> Result<bool, ArmError> {
-    go(arm, r, above(r.pick_pose, r.approach_mm))?;
     for attempt in 0..2 {
         go(arm, r, r.pick_pose)?;
         match arm.grip(Duration::from_millis(r.grip_timeout_ms)) {
@@ -50,8 +60,9 @@ pub enum Placed {
 }
 
 /// Places the held cube into the slot of `category` at `slot` ([`RobotConfig::slot_pose`]),
-/// orientation kept, and returns to standby. A cube still on the cup after the release goes into
-/// the reinspection box.
+/// orientation kept, and heads back for the hover pose (the move is commanded, not waited for:
+/// the next [`to_hover`] waits). A cube still on the cup after the release goes into the
+/// reinspection box.
 pub fn place(arm: &mut XArm, r: &RobotConfig, slot: [f32; 6], category: u8) -> Result<Placed, ArmError> {
     go(arm, r, above(slot, r.approach_mm))?;
     go(arm, r, slot)?;
@@ -74,21 +85,22 @@ pub fn place(arm: &mut XArm, r: &RobotConfig, slot: [f32; 6], category: u8) -> R
             )));
         }
         go(arm, r, above(bin, r.approach_mm))?;
-        go(arm, r, r.standby_pose)?;
+        arm.move_line(hover_pose(r), r.speed_mm_s, r.acc_mm_s2)?;
         return Ok(Placed::Jammed);
     }
-    go(arm, r, r.standby_pose)?;
+    arm.move_line(hover_pose(r), r.speed_mm_s, r.acc_mm_s2)?;
     Ok(Placed::InSlot)
 }
 
-/// Puts the held cube down at `pose` (the reference cube into its nest) and returns to standby.
+/// Puts the held cube down at `pose` (the reference cube into its nest) and heads back for the
+/// hover pose, as [`place`].
 pub fn place_at(arm: &mut XArm, r: &RobotConfig, pose: [f32; 6]) -> Result<(), ArmError> {
     go(arm, r, above(pose, r.approach_mm))?;
     go(arm, r, pose)?;
     arm.set_vacuum(false)?;
     std::thread::sleep(Duration::from_millis(50));
     go(arm, r, above(pose, r.approach_mm))?;
-    go(arm, r, r.standby_pose)
+    arm.move_line(hover_pose(r), r.speed_mm_s, r.acc_mm_s2)
 }
 
 /// Enables the arm and sends it to standby.
@@ -152,19 +164,19 @@ pub fn check(arm: &mut XArm) -> Vec<(String, Result<String, String>)> {
     out
 }
 
-/// Whether an arm's reported pose is at `target` (within 5 mm in x, y and z).
-fn near(pose: [f32; 6], target: [f32; 6]) -> bool {
-    (0..3).all(|i| (pose[i] - target[i]).abs() <= 5.0)
-}
-
-/// What "the arm's own position says it left the carousel zone" means: its reported pose is its
-/// standby pose. `who` names the arm in the reason given otherwise.
-pub fn check_at_standby(arm: &mut XArm, standby: [f32; 6], who: Mover) -> Result<(), String> {
+/// What "the arm's own position says it left its zone over the carousel" means: its reported pose
+/// lies outside the zone ([`ZonesConfig::contains`]) around `over_platform`, its pose over the
+/// zone's platform. `who` names the arm in the reason given otherwise.
+pub fn check_out_of_zone(
+    arm: &mut XArm,
+    zones: &ZonesConfig,
+    over_platform: [f32; 6],
+    who: Mover,
+) -> Result<(), String> {
     let pose = arm.pose().map_err(|e| format!("{who} cannot say where it is: {e}"))?;
-    if !near(pose, standby) {
+    if zones.contains(pose, over_platform) {
         return Err(format!(
-            "{who} is not at its standby pose (at x {:.0}, y {:.0}, z {:.0} mm): move it out of the carousel zone, \
-             then acknowledge",
+            "{who} is over the carousel (at x {:.0}, y {:.0}, z {:.0} mm): move it out of its zone, then acknowledge",
             pose[0], pose[1], pose[2]
         ));
     }

@@ -193,9 +193,9 @@ pub(super) fn start_loading_arm(
         gripped: Arc::new(move |pose| lock(&w2).loader_gripped(pose)),
         released: Arc::new(move |pose| lock(&w3).loader_released(pose)),
     });
-    let place = l.place_pose;
-    let (r, h) = (cfg.sim.zone_radius_mm, cfg.sim.zone_height_mm);
-    sim.join_zone(zone.clone(), Arc::new(move |p| over(p, place, r, h)));
+    let (place, zones) = (l.place_pose, cfg.zones.clone());
+    let which = super::sim_zone(cfg, crate::station::interlock::Mover::LoadingArm);
+    sim.join_zone(zone.clone(), which, Arc::new(move |p| zones.contains(p, place)));
     let client = crate::hardware::xarm::XArm::connect(
         "127.0.0.1",
         sim.control_port,
@@ -203,7 +203,7 @@ pub(super) fn start_loading_arm(
         Duration::from_secs(3),
     )
     .map_err(DeviceError::LoaderArm)?;
-    let loader = ArmLoader::new(client, l.clone(), interlock.clone()).map_err(DeviceError::LoaderArm)?;
+    let loader = ArmLoader::new(client, l.clone(), cfg.zones.clone(), interlock.clone()).map_err(DeviceError::LoaderArm)?;
     Ok((Box::new(loader), sim))
 }
 

@@ -57,7 +57,7 @@ impl Controller {
         }
         if let Some(arm) = self.dev.arm.as_mut() {
             use crate::station::interlock::Mover;
-            crate::station::robot::check_at_standby(arm, self.cfg.robot.standby_pose, Mover::SortingArm)?;
+            crate::station::robot::check_out_of_zone(arm, &self.cfg.zones, self.cfg.robot.pick_pose, Mover::SortingArm)?;
             self.dev.interlock.leave(Mover::SortingArm);
         }
         if self.dev.loader.input_box().is_some() {
@@ -166,6 +166,11 @@ impl Controller {
         if kind == FaultKind::EmergencyStop {
             self.dev.board.release_latch();
         }
+        // A cube the loading arm fetched ahead goes back into its position (or is asked about).
+        self.sorting.at_hover = false;
+        if !self.account_for_cup() {
+            return;
+        }
         let pending = std::mem::take(&mut self.unsorted);
         for (i, (id, label, destination)) in pending.iter().enumerate() {
             let r = match destination {
@@ -220,6 +225,9 @@ impl Controller {
             self.carousel.clear_where(|o| o.cube.db_id == id);
             self.send(Event::CubeFlagged { label, note: note.to_string() });
         }
+        if !self.account_for_cup() {
+            return;
+        }
         self.dev.loader.clear_carousel();
         if let Some(s) = self.dev.sim.as_ref() {
             s.carousel_cleared();
@@ -245,9 +253,10 @@ impl Controller {
     /// The driver's return to the platform index, under the interlock; the carousel model and
     /// the move count start again from it.
     pub(super) fn home_stage(&mut self) -> Result<(), String> {
+        use crate::station::interlock::Phase;
         self.dev.interlock.begin_turn().map_err(|e| e.to_string())?;
         let r = self.dev.board.home(self.cfg.board.home_timeout_ms);
-        self.dev.interlock.end_turn();
+        self.dev.interlock.end_turn(if r.is_ok() { Phase::FullStep } else { Phase::Unknown });
         let m = r.map_err(|e| e.to_string())?;
         self.cameras.ready_at = self.dev.clock.elapsed();
         self.carousel.set_at_index();
@@ -275,6 +284,8 @@ impl Controller {
 
     pub(super) fn finish(&mut self) {
         self.wait_for_notifications();
+        // A fault raised here is in the record; the run ends all the same.
+        self.account_for_cup();
         self.take_off_reference();
         let note = "on the carousel when the run was stopped: reinspect";
         let ids: Vec<(i64, String)> = self.carousel.occupants().map(|o| (o.cube.db_id, o.cube.label.clone())).collect();

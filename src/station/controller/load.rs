@@ -28,6 +28,10 @@ pub(super) struct LoadState {
     /// A drift check found the calibration out of its limit: the station finishes its carousel,
     /// then stops with `recalibration due`.
     pub(super) recalibration_due: Option<String>,
+    /// The position whose cube the loading arm fetches ahead or holds in its cup, across cycles
+    /// (recorded `picking`): the next load places it, and a stop, a Home or an acknowledged fault
+    /// accounts for it first.
+    pub(super) in_cup: Option<(String, InputPosition)>,
 }
 
 /// A queued cube the operator puts back on the load platform for its second look.
@@ -164,7 +168,7 @@ impl Controller {
             return Ok(None);
         }
         let input = self.dev.loader.input_box();
-        if self.reference_due() {
+        if self.reference_due() && self.dev.loader.in_cup().is_none() {
             if let Some(attempt) = self.dev.loader.load_reference(platform) {
                 self.load.since_reference = 0;
                 self.load.last_reference = Some(self.dev.clock.elapsed());
@@ -185,8 +189,14 @@ impl Controller {
                     return Err(self.db_stop(e, true));
                 }
             }
-            match self.dev.loader.load(platform) {
+            let attempt = self.dev.loader.load(platform);
+            self.load.in_cup = None;
+            match attempt {
                 LoadAttempt::Cube(mut l) => {
+                    if let Some(t) = l.timing {
+                        (self.parts.fetch_ms, self.parts.fetch_held_ms) = (t.fetch_ms, t.held_ms);
+                        self.parts.place_ms = t.place_ms;
+                    }
                     if l.tag.is_none() {
                         if let Some((tag, truth)) = self.dev.sim.as_ref().and_then(|s| s.cube_loaded(platform)) {
                             (l.tag, l.truth) = (Some(tag), truth);
@@ -231,6 +241,82 @@ impl Controller {
                     }
                     return Err(self.stop(FaultKind::LoaderHeldCube, &why, false));
                 }
+            }
+        }
+    }
+
+    /// Automatic mode: the loading arm fetches the next position's cube while the stage works,
+    /// that position recorded `picking` first. Not while a cube is in question, the box is done,
+    /// the operator stopped automatic mode, or the reference cube is due next.
+    pub(super) fn fetch_ahead(&mut self) {
+        let Some((b, _)) = self.dev.loader.input_box() else { return };
+        let can = self.auto.on && !self.auto.finishing && self.mode == Mode::Busy;
+        if !can || self.load.question.is_some() || self.load.box_done || self.load.in_cup.is_some() {
+            return;
+        }
+        if self.reference_due() || self.dev.loader.in_cup().is_some() {
+            return;
+        }
+        let Some(p) = self.dev.loader.next_position() else { return };
+        if let Err(e) = self.db.set_position(&b, p, PositionState::Picking, "") {
+            // Not fetched ahead: the load step records it again, and faults if it cannot.
+            tracing::warn!("input position {p}: cannot record it being picked: {e}");
+            return;
+        }
+        if self.dev.loader.fetch_next() {
+            self.load.in_cup = Some((b, p));
+        }
+    }
+
+    /// Between the cycle's steps: a fetch that found its position empty (or could not hold its
+    /// cube) is recorded, and the next position is fetched.
+    pub(super) fn poll_fetch(&mut self) -> Step<()> {
+        while let Some(crate::hardware::LoadAttempt::Skipped(o)) = self.dev.loader.fetch_skipped() {
+            self.load.in_cup = None;
+            if let Some((b, _)) = self.dev.loader.input_box() {
+                if let Err(e) = self.db.set_position(&b, o.position, o.state, &o.note) {
+                    return Err(self.db_stop(e, true));
+                }
+            }
+            self.log("input", &format!("input position {}: {}: {}", o.position, o.state, o.note));
+            self.send_input_counts();
+            self.fetch_ahead();
+        }
+        Ok(())
+    }
+
+    /// The cube the loading arm fetched ahead (or was fetching) is accounted for before the
+    /// station stops, homes or goes on after a fault: back into its position (to go again) when
+    /// the arm proves it, its position's outcome, or the operator's question. False when the
+    /// record could not take it (a database fault was raised).
+    pub(super) fn account_for_cup(&mut self) -> bool {
+        use crate::hardware::CupAccount;
+        let account = self.dev.loader.account_for_cup();
+        let Some((b, _)) = self.dev.loader.input_box() else { return true };
+        let r = match &account {
+            CupAccount::Nothing => Ok(()),
+            CupAccount::PutBack(p) => self.db.forget_position(&b, *p).map(|()| {
+                self.log("input", &format!("input position {p}: the fetched cube is back in its position"));
+            }),
+            CupAccount::Skipped(o) => self.db.set_position(&b, o.position, o.state, &o.note).map(|()| {
+                self.log("input", &format!("input position {}: {}: {}", o.position, o.state, o.note));
+            }),
+            CupAccount::Question(p, why) => {
+                self.load.question = Some((b.clone(), *p));
+                self.log("input", &format!("input position {p}: {why}; where is its cube?"));
+                self.send(Event::LoaderCubeQuestion { position: *p });
+                Ok(())
+            }
+        };
+        self.load.in_cup = None;
+        if account != CupAccount::Nothing {
+            self.send_input_counts();
+        }
+        match r {
+            Ok(()) => true,
+            Err(e) => {
+                self.fault(FaultKind::Database, &e.to_string(), true);
+                false
             }
         }
     }
@@ -285,6 +371,9 @@ impl Controller {
 
     /// A lead put in a new input box (audited): every position is to go.
     pub(super) fn replace_input_box(&mut self, id: &str, shape: BoxShape, by: &crate::station::access::Actor) {
+        if !self.account_for_cup() {
+            return;
+        }
         match self.db.replace_input_box(by, id, shape) {
             Ok(_) => {
                 self.dev.loader.new_box(id, shape);

@@ -326,9 +326,22 @@ impl Controller {
         let (infos, light) = (self.cameras.infos, self.light_limits());
         let (board, analysis, calibration) = (&mut self.dev.board, &self.analysis, self.calibration.as_ref());
         let images_root = self.cfg.storage.images.join(format!("run-{}", self.run));
+        // Robot mode: the sorting arm waits over the pick while the stage turns there.
+        let hover = (op == self.cfg.board.half_step_op).then_some(()).and(self.dev.arm.as_mut());
+        let robot = &self.cfg.robot;
         self.events.send(Event::StageTurning { cycle: self.cycle + 1 });
-        let (moved, p1_faces, saved) = std::thread::scope(|s| {
-            let mover = s.spawn(move || board.move_op(op, timeout_ms));
+        let t0 = Instant::now();
+        let (moved, turned, p1_faces, saved, hovered) = std::thread::scope(|s| {
+            let mover = s.spawn(move || {
+                let r = board.move_op(op, timeout_ms);
+                (r, t0.elapsed())
+            });
+            let hoverer = hover.map(|arm| {
+                s.spawn(move || {
+                    let r = crate::station::robot::to_hover(arm, robot);
+                    (r, t0.elapsed())
+                })
+            });
             let p1_faces: Vec<FaceResult> = frames
                 .par_iter()
                 .filter(|(c, _)| *c <= 3 && p1.is_some())
@@ -340,12 +353,37 @@ impl Controller {
                 })
                 .collect();
             let saved = archive.as_ref().map(|(id, label, fr)| (*id, save_images(&images_root, label, fr)));
-            let moved = mover
-                .join()
-                .unwrap_or_else(|_| Err(crate::hardware::BoardError::Malformed("the move thread panicked".into())));
-            (moved, p1_faces, saved)
+            let (moved, turned) = mover.join().unwrap_or_else(|_| {
+                (Err(crate::hardware::BoardError::Malformed("the move thread panicked".into())), Duration::ZERO)
+            });
+            let hovered = hoverer.map(|h| {
+                h.join().unwrap_or_else(|_| {
+                    (Err(crate::hardware::xarm::ArmError::Protocol("the hover thread panicked".into())), Duration::ZERO)
+                })
+            });
+            (moved, turned, p1_faces, saved, hovered)
         });
-        self.dev.interlock.end_turn();
+        self.parts.turn1_ms = ms(turned);
+        use crate::station::interlock::Phase;
+        let half = op == self.cfg.board.half_step_op;
+        self.dev.interlock.end_turn(match (&moved, half) {
+            (Err(_), _) => Phase::Unknown,
+            (Ok(_), true) => Phase::HalfStep,
+            (Ok(_), false) => Phase::FullStep,
+        });
+        self.parts.turn1_wait_ms = (ms(t0.elapsed()) - self.parts.turn1_ms).max(0.0);
+        match hovered {
+            Some((Ok(()), took)) => {
+                self.parts.hover_ms = ms(took);
+                self.sorting.at_hover = true;
+            }
+            Some((Err(e), _)) => {
+                // The pick then starts from where the arm is, and meets the error again there.
+                tracing::warn!("sorting arm: to the hover pose over the pick: {e}");
+                self.sorting.at_hover = false;
+            }
+            None => {}
+        }
         if moved.is_ok() {
             self.cameras.ready_at = self.dev.clock.elapsed();
         }

@@ -18,7 +18,7 @@ use load::LoadState;
 pub use measure::{analyse_frame, PREVIEW_SIDE_PX};
 use sorting::SortingState;
 
-use super::{Command, CycleTiming, Event, Mode};
+use super::{Command, CycleParts, CycleTiming, Event, Mode};
 use crate::analysis::{analyze_face, AnalysisConfig};
 use crate::batch::{apply_calibration, Placement};
 use crate::calibration::Calibration;
@@ -270,6 +270,7 @@ pub fn spawn_with_waker(
         sorting: SortingState::default(),
         acknowledged: 0,
         cameras: CameraState::default(),
+        parts: CycleParts::default(),
         auto: AutoState::default(),
         notifier,
     };
@@ -356,6 +357,8 @@ struct Controller {
     acknowledged: u64,
     /// The cameras' side of the cycle.
     cameras: CameraState,
+    /// The cycle in progress split into work and waits.
+    parts: CycleParts,
 }
 
 /// What the controller keeps of its cameras between cycles.
@@ -608,13 +611,18 @@ impl Controller {
     }
 
     fn cycle_steps(&mut self, load: bool, t0: Instant) -> Step<CycleTiming> {
+        self.parts = CycleParts::default();
         self.check_camera_settings()?;
         if load {
             self.load_cube()?;
+            // The loading arm fetches the next cube while this one is measured.
+            self.fetch_ahead();
         }
         let t_loaded = Instant::now();
+        self.parts.stage_waits_for_loader_ms = (ms(t_loaded - t0) - self.parts.place_ms).max(0.0);
         let (frames, truths) = self.capture()?;
         let t_captured = Instant::now();
+        self.poll_fetch()?;
         let point2 = self.classify_point2(&frames, &truths)?;
         let t_motion = Instant::now();
         let robot_mode = self.dev.arm.is_some();
@@ -627,6 +635,7 @@ impl Controller {
         if let Err(e) = moved {
             return Err(self.stop(move_fault(&e), &format!("during the move: {e}"), false));
         }
+        self.poll_fetch()?;
         let placed = if robot_mode {
             self.sorting.half_done = true;
             self.robot_half(point2.pick)?
@@ -635,7 +644,9 @@ impl Controller {
         };
         let t_robot = Instant::now();
         self.account_for_drop(placed)?;
+        self.poll_fetch()?;
         Ok(CycleTiming {
+            parts: self.parts,
             load_ms: ms(t_loaded - t0),
             robot_ms: ms(t_robot - t_moved),
             trigger_to_motion_ms: ms(t_motion - t0),

@@ -15,6 +15,8 @@ pub(super) struct SortingState {
     pub(super) arm_slot: Option<u8>,
     /// The cube whose slot was full at the last try (a second try sends it to the defective box).
     pub(super) box_full_for: Option<i64>,
+    /// The arm reached the hover pose over the pick in this cycle's first half-turn.
+    pub(super) at_hover: bool,
 }
 
 impl Controller {
@@ -36,7 +38,14 @@ impl Controller {
                 self.sorting.arm_slot = None;
                 return Err(self.stop(FaultKind::Interlock, &e.to_string(), true));
             }
-            let picked = crate::station::robot::pick(arm, &r);
+            let t = Instant::now();
+            let from_hover = std::mem::take(&mut self.sorting.at_hover);
+            let picked = if from_hover {
+                crate::station::robot::pick(arm, &r)
+            } else {
+                crate::station::robot::to_hover(arm, &r).and_then(|()| crate::station::robot::pick(arm, &r))
+            };
+            self.parts.pick_ms = ms(t.elapsed());
             if picked.is_ok() {
                 // The pick ends at the approach height, out of the zone.
                 self.dev.interlock.leave(Mover::SortingArm);
@@ -78,8 +87,12 @@ impl Controller {
             return Err(self.stop(FaultKind::Interlock, &e.to_string(), true));
         }
         let (board, arm, slots) = (&mut self.dev.board, self.dev.arm.as_mut(), self.slots);
-        let (moved, placed) = std::thread::scope(|s| {
-            let mover = s.spawn(move || board.move_op(half_op, timeout_ms));
+        let t0 = Instant::now();
+        let (moved, turned, placed, place_took) = std::thread::scope(|s| {
+            let mover = s.spawn(move || {
+                let r = board.move_op(half_op, timeout_ms);
+                (r, t0.elapsed())
+            });
             let placed = match (&held, arm) {
                 (Some(_), Some(arm)) if reference => {
                     Some(crate::station::robot::place_at(arm, &r, r.nest_pose).map(|()| Placed::InSlot))
@@ -92,12 +105,19 @@ impl Controller {
                 }),
                 _ => None,
             };
-            let moved = mover
-                .join()
-                .unwrap_or_else(|_| Err(crate::hardware::BoardError::Malformed("the move thread panicked".into())));
-            (moved, placed)
+            let place_took = t0.elapsed();
+            let (moved, turned) = mover.join().unwrap_or_else(|_| {
+                (Err(crate::hardware::BoardError::Malformed("the move thread panicked".into())), Duration::ZERO)
+            });
+            (moved, turned, placed, place_took)
         });
-        self.dev.interlock.end_turn();
+        self.parts.turn2_ms = ms(turned);
+        if placed.is_some() {
+            self.parts.sort_place_ms = ms(place_took);
+        }
+        self.parts.stage_waits_for_place_ms = (ms(t0.elapsed()) - self.parts.turn2_ms).max(0.0);
+        use crate::station::interlock::Phase;
+        self.dev.interlock.end_turn(if moved.is_ok() { Phase::FullStep } else { Phase::Unknown });
         if moved.is_ok() {
             self.cameras.ready_at = self.dev.clock.elapsed();
         }
