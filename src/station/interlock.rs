@@ -133,16 +133,15 @@ impl Interlock {
                 Mover::LoadingArm => Phase::FullStep,
                 Mover::SortingArm => Phase::HalfStep,
             };
-            match s.phase {
-                Phase::Turning => return Err(InterlockError::Turning(who, zone)),
-                p if p != needs => return Err(InterlockError::Phase { who, zone, phase: p }),
-                _ => {}
+            // The other arm in the zone first: that refusal names the collision it prevents.
+            if let Some(holder) = s.occupants[index(zone)].filter(|h| *h != who) {
+                return Err(InterlockError::Occupied { wants: who, holder, zone });
             }
-            let slot = &mut s.occupants[index(zone)];
-            match *slot {
-                Some(holder) if holder != who => Err(InterlockError::Occupied { wants: who, holder, zone }),
+            match s.phase {
+                Phase::Turning => Err(InterlockError::Turning(who, zone)),
+                p if p != needs => Err(InterlockError::Phase { who, zone, phase: p }),
                 _ => {
-                    *slot = Some(who);
+                    s.occupants[index(zone)] = Some(who);
                     Ok(())
                 }
             }

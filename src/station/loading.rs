@@ -180,7 +180,10 @@ impl ArmLoader {
         let mut guard = self.arm();
         let arm = &mut *guard;
         let inside = (|| -> Result<Placed, LoadError> {
-            go(arm, &cfg, up)?;
+            // From the hover pose straight down when it is the approach over the platform.
+            if !arm.pose().is_ok_and(|p| super::robot::near(p, up)) {
+                go(arm, &cfg, up)?;
+            }
             go(arm, &cfg, cfg.place_pose)?;
             if !arm.suction()? {
                 arm.set_vacuum(false)?;

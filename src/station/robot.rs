@@ -164,6 +164,11 @@ pub fn check(arm: &mut XArm) -> Vec<(String, Result<String, String>)> {
     out
 }
 
+/// Whether an arm's reported pose is at `target` (within 1 mm in x, y and z).
+pub fn near(pose: [f32; 6], target: [f32; 6]) -> bool {
+    (0..3).all(|i| (pose[i] - target[i]).abs() <= 1.0)
+}
+
 /// What "the arm's own position says it left its zone over the carousel" means: its reported pose
 /// lies outside the zone ([`ZonesConfig::contains`]) around `over_platform`, its pose over the
 /// zone's platform. `who` names the arm in the reason given otherwise.

@@ -167,7 +167,7 @@ impl Controller {
             self.dev.board.release_latch();
         }
         // A cube the loading arm fetched ahead goes back into its position (or is asked about).
-        self.sorting.at_hover = false;
+        (self.sorting.at_hover, self.sorting.place_ended) = (false, None);
         if !self.account_for_cup() {
             return;
         }

@@ -374,7 +374,11 @@ impl Controller {
         self.parts.turn1_wait_ms = (ms(t0.elapsed()) - self.parts.turn1_ms).max(0.0);
         match hovered {
             Some((Ok(()), took)) => {
-                self.parts.hover_ms = ms(took);
+                // The way back from the last place (commanded at its end), until this step found
+                // the arm over the pick: its travel, or more when it arrived before the turn.
+                let arrived = t0 + took;
+                let from = self.sorting.place_ended.take().filter(|&e| e <= arrived).unwrap_or(t0);
+                self.parts.hover_ms = ms(arrived - from);
                 self.sorting.at_hover = true;
             }
             Some((Err(e), _)) => {

@@ -17,6 +17,8 @@ pub(super) struct SortingState {
     pub(super) box_full_for: Option<i64>,
     /// The arm reached the hover pose over the pick in this cycle's first half-turn.
     pub(super) at_hover: bool,
+    /// When its last place ended and it headed back for the hover pose.
+    pub(super) place_ended: Option<Instant>,
 }
 
 impl Controller {
@@ -114,6 +116,7 @@ impl Controller {
         self.parts.turn2_ms = ms(turned);
         if placed.is_some() {
             self.parts.sort_place_ms = ms(place_took);
+            self.sorting.place_ended = Some(t0 + place_took);
         }
         self.parts.stage_waits_for_place_ms = (ms(t0.elapsed()) - self.parts.turn2_ms).max(0.0);
         use crate::station::interlock::Phase;
