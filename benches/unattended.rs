@@ -81,7 +81,12 @@ fn main() {
     }
     let on_path: f64 = path.iter().map(|p| p.1).sum();
     let rest = (cycle_s - on_path).max(0.0);
-    println!("    {:<66} {:>6.2} s  {:>5.1} %", "between the steps (records, events, the fetch's bookkeeping)", rest, 100.0 * rest / cycle_s);
+    println!(
+        "    {:<66} {:>6.2} s  {:>5.1} %",
+        "between the steps (records, events, the fetch's bookkeeping)",
+        rest,
+        100.0 * rest / cycle_s
+    );
     println!("    {:<66} {:>6.2} s", "cycle", cycle_s);
     let (fetch, held) = (part(|p| p.fetch_ms), part(|p| p.fetch_held_ms));
     let (hover, sort_place) = (part(|p| p.hover_ms), part(|p| p.sort_place_ms));
@@ -91,14 +96,21 @@ fn main() {
         "    sorting arm: hover {hover:.2} s + pick {pick:.2} s + place {sort_place:.2} s; the stage waits for it {:.2} s",
         place_wait
     );
-    println!("    stage: capture {capture:.2} s + turns {:.2} s; it waits for the arms {:.2} s", turn1 + turn2, load_wait + place_wait);
+    println!(
+        "    stage: capture {capture:.2} s + turns {:.2} s; it waits for the arms {:.2} s",
+        turn1 + turn2,
+        load_wait + place_wait
+    );
     let bounds = [
         ("the loading arm's fetch + place", fetch + place),
         ("the sorting arm's cycle", hover + pick + sort_place),
         ("the stage's capture + turns", capture + turn1 + turn2),
     ];
     let (bound_name, bound) = bounds.iter().fold(("", 0.0f64), |a, b| if b.1 > a.1 { *b } else { a });
-    println!("  bound {bound:.2} s: {bound_name} (the longest of {})", bounds.map(|b| format!("{:.2} s", b.1)).join(", "));
+    println!(
+        "  bound {bound:.2} s: {bound_name} (the longest of {})",
+        bounds.map(|b| format!("{:.2} s", b.1)).join(", ")
+    );
     let per_hour = 3600.0 / cycle_s;
     for stations in [1u32, 5, 20] {
         let hours = 2.0e6 / (per_hour * stations as f64);

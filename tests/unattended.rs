@@ -391,6 +391,44 @@ fn a_position_left_being_picked_is_resolved_by_the_operators_answer() {
     );
 }
 
+/// The positions the record has `picking` (a cube the loading arm fetched, or was placing).
+fn picking(db: &Path) -> Vec<String> {
+    let d = Database::open_read_only(db).unwrap();
+    let rows = d.input_positions("B1").unwrap();
+    rows.iter().filter(|r| r.state == PositionState::Picking).map(|r| r.position.to_string()).collect()
+}
+
+/// The process killed (SIGKILL, as kill -9) while the loading arm holds a cube it fetched ahead,
+/// then again while it places one: each time the record has that one position `picking`, the
+/// restart asks where its cube is (the simulated lead finds it back in the box), and the box is
+/// finished with every position once and every cube sorted or flagged.
+#[test]
+fn killed_while_the_loading_arm_holds_a_fetched_cube_or_places_it_nothing_is_lost() {
+    use std::os::unix::process::ExitStatusExt;
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("kf.sqlite");
+    let args = ["--input-box", "4x3x2", "--empty", "0.05"];
+    for inject in ["kill-fetch@5", "kill-place@4"] {
+        let out = unattended(&db, &[&args[..], &["--inject", inject]].concat()).output().unwrap();
+        assert_eq!(out.status.signal(), Some(9), "{inject}: killed by SIGKILL: {}", text(&out));
+        assert_eq!(picking(&db).len(), 1, "{inject}: the cube in the cup is the one position picking");
+    }
+    let out = unattended(&db, &args).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out));
+    assert_eq!(numbers(&stdout, "run 3").last(), Some(&0), "0 unaccounted: {stdout}");
+    assert_eq!(numbers(&stdout, "zone over the carousel"), vec![0], "{stdout}");
+    assert!(picking(&db).is_empty());
+    let (p, e, f) = check_box(&db, 24);
+    assert_eq!(p + e + f, 24);
+    // Each killed run's cube in the cup was asked about and found back in its position.
+    let answers = event_texts(&db).iter().filter(|t| t.contains("back in its position")).count();
+    assert_eq!(answers, 2, "{:#?}", event_texts(&db));
+    let d = Database::open_read_only(&db).unwrap();
+    let cubes = d.cubes(None).unwrap();
+    assert!(cubes.iter().all(|c| matches!(c.state, CubeState::Sorted | CubeState::Flagged)), "{cubes:#?}");
+}
+
 /// The texts of the record's events, read as any SQLite client would.
 fn event_texts(db: &Path) -> Vec<String> {
     let c = rusqlite::Connection::open_with_flags(db, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY).unwrap();
@@ -412,13 +450,16 @@ fn three_confirmed(line: &str) -> [f64; 3] {
 }
 
 /// EMERGENCY STOP at each moment of the unattended cycle (the stage turning, the loading arm over
-/// the carousel, the loading arm holding a cube over the box, between cycles): every mover
+/// the carousel, the loading arm holding a cube over the box, the loading arm holding a fetched
+/// cube while the sorting arm carries one to its slot and the stage turns, between cycles): every mover
 /// confirmed, every position of the box accounted for, nothing lost, and the stage never turned
 /// under an arm (the simulated zone counts no collision).
 #[test]
 fn an_emergency_stop_at_any_moment_stops_every_mover_and_loses_nothing() {
     for (inject, stage) in
         [("estop-turn@3", " after "), ("estop-load@5", " at rest"), ("estop-pick@4", ""), ("estop-idle@2", " at rest")]
+            .into_iter()
+            .chain([("estop-fetch@4", " after ")])
     {
         let dir = tempfile::tempdir().unwrap();
         let db = dir.path().join("e.sqlite");
@@ -440,6 +481,11 @@ fn an_emergency_stop_at_any_moment_stops_every_mover_and_loses_nothing() {
         assert_eq!(picked + empty + failed, 12, "{inject}");
         // The record keeps the same line.
         assert!(event_texts(&db).iter().any(|t| t == line), "{inject}: the record's event");
+        if inject.starts_with("estop-fetch") {
+            // The cube the loading arm held went back into its position, proved by its own cup.
+            let back = event_texts(&db).iter().any(|t| t.ends_with("the fetched cube is back in its position"));
+            assert!(back, "{inject}: {:#?}", event_texts(&db));
+        }
     }
 }
 

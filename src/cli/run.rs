@@ -53,7 +53,10 @@ pub struct RunArgs {
     /// arm-collision, arm-estop, arm-joint-limit, arm-suction, arm-drop, arm-jam, jam; with
     /// --loader loader-miss; or an EMERGENCY STOP: estop (while the arm or the stage moves),
     /// estop-turn (while the stage turns), estop-load (while the loading arm is over the carousel),
-    /// estop-pick (while it holds a cube over the box), estop-idle (between cycles). Repeatable.
+    /// estop-pick (while it holds a cube over the box), estop-fetch (while it holds a fetched cube
+    /// and the sorting arm carries one to its slot), estop-idle (between cycles); or SIGKILL of the
+    /// run itself, as kill -9 or a power cut: kill-fetch (while the loading arm holds a fetched
+    /// cube), kill-place (while it places it). Repeatable.
     #[arg(long, value_name = "FAULT@CYCLE")]
     pub inject: Vec<String>,
     /// Seed of the simulated cubes.

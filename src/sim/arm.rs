@@ -26,6 +26,8 @@ pub type Presence = Arc<dyn Fn([f32; 6]) -> bool + Send + Sync>;
 pub struct SharedZone {
     arms: Mutex<Vec<Occupancy>>,
     collisions: std::sync::atomic::AtomicU64,
+    /// The stage is turning (from the move's start to its end).
+    turning: AtomicBool,
 }
 
 #[derive(Clone, Copy)]
@@ -74,8 +76,19 @@ impl SharedZone {
         lock(&self.arms).iter().any(|o| o.inside(now))
     }
 
+    /// Whether the stage is turning now.
+    pub fn stage_turning(&self) -> bool {
+        self.turning.load(Ordering::SeqCst)
+    }
+
+    /// The stage's move ended.
+    pub fn stage_stopped(&self) {
+        self.turning.store(false, Ordering::SeqCst);
+    }
+
     /// The stage starts to turn: every arm in the zone is hit.
     pub fn stage_turns(&self) {
+        self.turning.store(true, Ordering::SeqCst);
         let now = Instant::now();
         let mut hit = 0;
         for o in lock(&self.arms).iter_mut().filter(|o| o.inside(now)) {

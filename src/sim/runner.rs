@@ -20,7 +20,15 @@ pub enum RunInjection {
     Device(Injection),
     /// The operator presses EMERGENCY STOP during the cycle, at the moment named.
     EmergencyStop(EstopMoment),
+    /// The process is killed (SIGKILL, as `kill -9` or a power cut would end it) during the
+    /// cycle, at the moment named: `kill-fetch` (the loading arm holds a fetched cube outside its
+    /// zone, as `estop-pick`) or `kill-place` (it is over the carousel placing it, as `estop-load`).
+    Kill(EstopMoment),
 }
+
+/// The names of the kill moments.
+pub const KILL_MOMENTS: [(EstopMoment, &str); 2] =
+    [(EstopMoment::Pick, "kill-fetch"), (EstopMoment::Load, "kill-place")];
 
 /// When the simulated operator presses EMERGENCY STOP.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -33,16 +41,20 @@ pub enum EstopMoment {
     Load,
     /// `estop-pick`: while the loading arm holds a cube outside the carousel zone (over the box).
     Pick,
+    /// `estop-fetch`: while the loading arm holds a fetched cube outside its zone and the sorting
+    /// arm carries a cube to its slot as the stage turns: every mover moving, a cube in each cup.
+    Fetch,
     /// `estop-idle`: between cycles.
     Idle,
 }
 
 impl EstopMoment {
-    pub const ALL: [(EstopMoment, &'static str); 5] = [
+    pub const ALL: [(EstopMoment, &'static str); 6] = [
         (EstopMoment::ArmOrTurn, "estop"),
         (EstopMoment::Turn, "estop-turn"),
         (EstopMoment::Load, "estop-load"),
         (EstopMoment::Pick, "estop-pick"),
+        (EstopMoment::Fetch, "estop-fetch"),
         (EstopMoment::Idle, "estop-idle"),
     ];
 }
@@ -51,9 +63,11 @@ impl EstopMoment {
 pub fn parse_run_injection(s: &str) -> Result<(RunInjection, u64), String> {
     let (k, c) = s.split_once('@').ok_or_else(|| format!("{s:?}: expected FAULT@CYCLE, e.g. stall@12"))?;
     let cycle = c.parse().map_err(|_| format!("{s:?}: the cycle must be a number"))?;
-    let kind = match EstopMoment::ALL.iter().find(|(_, name)| *name == k) {
-        Some((m, _)) => RunInjection::EmergencyStop(*m),
-        None => RunInjection::Device(k.parse()?),
+    let kind = match (EstopMoment::ALL.iter().find(|(_, name)| *name == k), KILL_MOMENTS.iter().find(|(_, n)| *n == k))
+    {
+        (Some((m, _)), _) => RunInjection::EmergencyStop(*m),
+        (None, Some((m, _))) => RunInjection::Kill(*m),
+        (None, None) => RunInjection::Device(k.parse()?),
     };
     Ok((kind, cycle))
 }
@@ -62,30 +76,50 @@ pub fn parse_run_injection(s: &str) -> Result<(RunInjection, u64), String> {
 pub fn injection_names() -> Vec<String> {
     let mut names: Vec<String> = Injection::all().map(|k| k.to_string()).collect();
     names.extend(EstopMoment::ALL.iter().map(|(_, n)| n.to_string()));
+    names.extend(KILL_MOMENTS.iter().map(|(_, n)| n.to_string()));
     names
 }
 
-/// Presses EMERGENCY STOP from a thread of its own once the simulated world shows the loading arm
-/// in the moment asked for (polled every millisecond of wall time); the line comes back on `tx`.
-fn press_when(
-    world: super::station::SharedWorld,
-    moment: EstopMoment,
-    estop: crate::station::EmergencyStop,
-    tx: std::sync::mpsc::Sender<String>,
-) {
+/// What the watcher does when the moment comes.
+#[derive(Clone)]
+enum AtMoment {
+    Press(crate::station::EmergencyStop, std::sync::mpsc::Sender<String>),
+    /// SIGKILL to this process: nothing of it runs after.
+    Kill,
+}
+
+/// Presses EMERGENCY STOP (the line comes back on the sender) or kills the process, from a
+/// thread of its own, once the simulated world shows the arms in the moment asked for (polled
+/// every millisecond of wall time).
+fn press_when(world: super::station::SharedWorld, moment: EstopMoment, action: AtMoment) {
     let _ = std::thread::Builder::new().name("sim-operator-estop".into()).spawn(move || {
         let deadline = Instant::now() + Duration::from_secs(120);
         loop {
             let now = {
                 let Ok(w) = world.lock() else { return };
                 let in_zone = w.zone.as_ref().is_some_and(|z| z.arm_inside(1));
+                let sorting_in_zone = w.zone.as_ref().is_some_and(|z| z.arm_inside(0));
                 match moment {
                     EstopMoment::Load => in_zone,
+                    EstopMoment::Fetch => {
+                        let turning = w.zone.as_ref().is_some_and(|z| z.stage_turning());
+                        w.loader.held.is_some() && !in_zone && w.held.is_some() && !sorting_in_zone && turning
+                    }
                     _ => w.loader.held.is_some() && !in_zone,
                 }
             };
             if now {
-                let _ = tx.send(estop.press().line());
+                match action {
+                    AtMoment::Press(estop, tx) => {
+                        let _ = tx.send(estop.press().line());
+                    }
+                    AtMoment::Kill => {
+                        // SAFETY: kill(2) on this process's own id; it takes no pointers.
+                        unsafe {
+                            libc::kill(libc::getpid(), libc::SIGKILL);
+                        }
+                    }
+                }
                 return;
             }
             if Instant::now() > deadline {
@@ -208,22 +242,28 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
     let mut report = RunReport::default();
     let mut inject: BTreeMap<u64, Vec<Injection>> = BTreeMap::new();
     let mut estop_at: Vec<u64> = Vec::new();
-    let mut estop_later: Vec<(EstopMoment, u64)> = Vec::new();
+    let mut estop_later: Vec<(EstopMoment, u64, bool)> = Vec::new();
     for (k, c) in &opts.inject {
         match k {
             RunInjection::Device(d) => inject.entry(*c).or_default().push(*d),
             RunInjection::EmergencyStop(EstopMoment::ArmOrTurn) => estop_at.push(*c),
-            RunInjection::EmergencyStop(m) => estop_later.push((*m, *c)),
+            RunInjection::EmergencyStop(m) => estop_later.push((*m, *c, false)),
+            RunInjection::Kill(m) => estop_later.push((*m, *c, true)),
         }
     }
     let (estop_tx, estop_rx) = std::sync::mpsc::channel::<String>();
     // Presses watched in the world start with their cycle.
-    let arm_watchers = |done: u64, later: &mut Vec<(EstopMoment, u64)>| {
+    let arm_watchers = |done: u64, later: &mut Vec<(EstopMoment, u64, bool)>| {
         let Some(w) = world.clone() else { return };
-        later.retain(|(m, c)| {
-            let start = matches!(m, EstopMoment::Load | EstopMoment::Pick) && *c == done + 1;
+        later.retain(|(m, c, kill)| {
+            let start = matches!(m, EstopMoment::Load | EstopMoment::Pick | EstopMoment::Fetch) && *c == done + 1;
             if start {
-                press_when(w.clone(), *m, station.emergency_stop_handle(), estop_tx.clone());
+                let action = if *kill {
+                    AtMoment::Kill
+                } else {
+                    AtMoment::Press(station.emergency_stop_handle(), estop_tx.clone())
+                };
+                press_when(w.clone(), *m, action);
             }
             !start
         });
@@ -279,9 +319,9 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
         }
         match ev {
             Event::StageTurning { cycle: c }
-                if estop_later.iter().any(|(m, at)| *m == EstopMoment::Turn && *at <= c) =>
+                if estop_later.iter().any(|(m, at, _)| *m == EstopMoment::Turn && *at <= c) =>
             {
-                estop_later.retain(|(m, at)| !(*m == EstopMoment::Turn && *at <= c));
+                estop_later.retain(|(m, at, _)| !(*m == EstopMoment::Turn && *at <= c));
                 // Well into the turn (station time: the board's own clock).
                 clock.sleep(Duration::from_millis(cfg.sim.move_ms[0] / 3));
                 let line = station.emergency_stop().line();
@@ -325,8 +365,8 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                 report.timings.push(timing);
                 ready_for_trigger = true;
                 arm_watchers(cycle, &mut estop_later);
-                if estop_later.iter().any(|(m, at)| *m == EstopMoment::Idle && *at == cycle) {
-                    estop_later.retain(|(m, at)| !(*m == EstopMoment::Idle && *at == cycle));
+                if estop_later.iter().any(|(m, at, _)| *m == EstopMoment::Idle && *at == cycle) {
+                    estop_later.retain(|(m, at, _)| !(*m == EstopMoment::Idle && *at == cycle));
                     let line = station.emergency_stop().line();
                     out(true, &line);
                     report.estops.push(line);
@@ -407,10 +447,15 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                     .ok()
                     .and_then(|rows| rows.into_iter().find(|c| c.label == label))
                     .and_then(|c| c.tag);
-                let in_slot = match (&world, tag) {
-                    (Some(w), Some(tag)) => w.lock().is_ok_and(|w| w.places.get(&tag) == Some(&Place::Slot(slot))),
+                let in_slot = match (&world, &tag) {
+                    (Some(w), Some(tag)) => w.lock().is_ok_and(|w| w.places.get(tag) == Some(&Place::Slot(slot))),
                     _ => false,
                 };
+                if let (false, Some(w), Some(tag)) = (in_slot, &world, &tag) {
+                    if let Ok(mut w) = w.lock() {
+                        w.operator_takes_out(tag);
+                    }
+                }
                 let answer = if in_slot { crate::station::HeldCube::InSlot } else { crate::station::HeldCube::Removed };
                 out(
                     opts.verbose,

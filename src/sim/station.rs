@@ -349,6 +349,17 @@ impl World {
         }
     }
 
+    /// The operator, asked where the sorting arm's cube is, takes it out of the gripper (or off the
+    /// floor, when it fell) for reinspection.
+    pub fn operator_takes_out(&mut self, tag: &str) {
+        if self.held.as_ref().is_some_and(|c| c.spec.id == tag) {
+            self.held = None;
+        }
+        if !matches!(self.places.get(tag), Some(Place::Slot(_) | Place::Box(_))) {
+            self.places.insert(tag.to_string(), Place::ClearedForReinspection);
+        }
+    }
+
     /// The operator takes every cube off the carousel (after a fault left its state unknown).
     pub fn clear_carousel(&mut self) {
         if let Some(c) = self.held.take() {

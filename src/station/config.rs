@@ -623,7 +623,10 @@ impl StationConfig {
         }
         let z = &self.zones;
         if !(z.radius_mm > 0.0 && z.height_mm > 0.0 && z.platform_radius_mm > 0.0) {
-            let v = format!("radius {} mm, height {} mm, platforms at {} mm", z.radius_mm, z.height_mm, z.platform_radius_mm);
+            let v = format!(
+                "radius {} mm, height {} mm, platforms at {} mm",
+                z.radius_mm, z.height_mm, z.platform_radius_mm
+            );
             return bad("zones", v, "positive lengths");
         }
         if self.robot.enabled && l.enabled && z.separate && z.overlap() {

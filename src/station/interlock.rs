@@ -162,7 +162,13 @@ impl Interlock {
         self.with(|s| {
             for (i, o) in s.occupants.iter().enumerate() {
                 if let Some(a) = o {
-                    let zone = if !s.separate { Zone::Carousel } else if i == 0 { Zone::Load } else { Zone::Pick };
+                    let zone = if !s.separate {
+                        Zone::Carousel
+                    } else if i == 0 {
+                        Zone::Load
+                    } else {
+                        Zone::Pick
+                    };
                     return Err(InterlockError::ArmInZone(*a, zone));
                 }
             }

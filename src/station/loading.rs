@@ -217,11 +217,9 @@ impl ArmLoader {
         match pick {
             Pick::Held => None,
             Pick::Empty => Some(Self::skipped(p, PositionState::Empty, "the cup found nothing there")),
-            Pick::NotHeld => Some(Self::skipped(
-                p,
-                PositionState::Failed,
-                "suction not reached twice: the cube stays for a person",
-            )),
+            Pick::NotHeld => {
+                Some(Self::skipped(p, PositionState::Failed, "suction not reached twice: the cube stays for a person"))
+            }
         }
     }
 

@@ -103,11 +103,15 @@ pub fn place_at(arm: &mut XArm, r: &RobotConfig, pose: [f32; 6]) -> Result<(), A
     arm.move_line(hover_pose(r), r.speed_mm_s, r.acc_mm_s2)
 }
 
-/// Enables the arm and sends it to standby.
+/// Enables the arm and sends it to standby. A cube still held on the cup (after an emergency stop
+/// or an error on its way) stays held, to be taken off at standby by the person told where it is,
+/// never let go of over the carousel.
 pub fn prepare(arm: &mut XArm, r: &RobotConfig) -> Result<(), ArmError> {
     arm.clean_error()?;
     arm.enable()?;
-    arm.set_vacuum(false)?;
+    if !arm.suction()? {
+        arm.set_vacuum(false)?;
+    }
     go(arm, r, r.standby_pose)
 }
 

@@ -196,6 +196,9 @@ impl Board for SimBoard {
         self.arm_move_faults();
         let before = lock(&self.state.0).moves;
         let r = self.inner.move_op(op, timeout_ms);
+        if let Some(z) = &self.zone {
+            z.stage_stopped();
+        }
         if r.is_ok() {
             // The driver's MOVED line (and so the world's turn) comes before the firmware's reply.
             self.wait_for(|s| s.moves > before);
@@ -207,7 +210,11 @@ impl Board for SimBoard {
         if let Some(z) = &self.zone {
             z.stage_turns();
         }
-        self.inner.home(timeout_ms)
+        let r = self.inner.home(timeout_ms);
+        if let Some(z) = &self.zone {
+            z.stage_stopped();
+        }
+        r
     }
 
     fn set_servo(&mut self, angle_deg: u32) -> Result<(), BoardError> {

@@ -82,6 +82,18 @@ impl SimInputBox {
         self.cfg.shape().index(p).is_some_and(|i| matches!(self.cells[i], Cell::Cube { .. }))
     }
 
+    /// A cube let go of at `pose` over an empty position lies in it again (given back when the
+    /// pose is over no position, or over one holding a cube).
+    fn put(&mut self, pose: [f32; 6], c: SimCube) -> Result<(), SimCube> {
+        match self.at(pose) {
+            Some(i) if matches!(self.cells[i], Cell::Empty) => {
+                self.cells[i] = Cell::Cube { spec: Box::new(c.spec), index: c.index, holdable: true };
+                Ok(())
+            }
+            _ => Err(c),
+        }
+    }
+
     /// The cup takes the cube at `pose`.
     fn take(&mut self, pose: [f32; 6], platform: usize) -> Option<SimCube> {
         let i = self.at(pose)?;
@@ -123,10 +135,15 @@ impl World {
         }
     }
 
-    /// The loading arm let go at `pose`: onto the load platform, back into the nest, or the floor.
+    /// The loading arm let go at `pose`: onto the load platform, back into the nest or into an
+    /// empty position of the box, or the floor.
     pub fn loader_released(&mut self, pose: [f32; 6]) {
-        let Some(mut c) = self.loader.held.take() else { return };
-        let Some(input) = self.loader.input.as_ref() else { return };
+        let Some(c) = self.loader.held.take() else { return };
+        let Some(input) = self.loader.input.as_mut() else { return };
+        let mut c = match input.put(pose, c) {
+            Ok(()) => return,
+            Err(c) => c,
+        };
         if near(pose, input.cfg.place_pose) {
             c.rolled = None; // a new trip past the imaging points
             let platform = self.platform_at(LOAD_POSITION);
@@ -203,7 +220,8 @@ pub(super) fn start_loading_arm(
         Duration::from_secs(3),
     )
     .map_err(DeviceError::LoaderArm)?;
-    let loader = ArmLoader::new(client, l.clone(), cfg.zones.clone(), interlock.clone()).map_err(DeviceError::LoaderArm)?;
+    let loader =
+        ArmLoader::new(client, l.clone(), cfg.zones.clone(), interlock.clone()).map_err(DeviceError::LoaderArm)?;
     Ok((Box::new(loader), sim))
 }
 

@@ -35,7 +35,8 @@ impl Controller {
     }
 
     fn auto_can_cycle(&self) -> bool {
-        self.auto.on && self.mode == Mode::Ready && self.load.question.is_none()
+        // A latched emergency stop waits for its own command (the press sends it), not a cycle.
+        self.auto.on && self.mode == Mode::Ready && self.load.question.is_none() && !self.dev.board.latched()
     }
 
     pub(super) fn set_automatic(&mut self, on: bool) {

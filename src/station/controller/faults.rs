@@ -57,7 +57,12 @@ impl Controller {
         }
         if let Some(arm) = self.dev.arm.as_mut() {
             use crate::station::interlock::Mover;
-            crate::station::robot::check_out_of_zone(arm, &self.cfg.zones, self.cfg.robot.pick_pose, Mover::SortingArm)?;
+            crate::station::robot::check_out_of_zone(
+                arm,
+                &self.cfg.zones,
+                self.cfg.robot.pick_pose,
+                Mover::SortingArm,
+            )?;
             self.dev.interlock.leave(Mover::SortingArm);
         }
         if self.dev.loader.input_box().is_some() {
