@@ -88,8 +88,8 @@ fn two_arms_in_the_shared_zone_collide_and_the_stage_hits_an_arm_in_it() {
     let over = |p: [f32; 6]| (p[0] - 300.0).hypot(p[1]) < 60.0 && p[2] < 100.0;
     let (sa, mut a) = arm(20.0);
     let (sb, mut b) = arm(20.0);
-    sa.join_zone(zone.clone(), Arc::new(over));
-    sb.join_zone(zone.clone(), Arc::new(over));
+    sa.join_zone(zone.clone(), 0, Arc::new(over));
+    sb.join_zone(zone.clone(), 0, Arc::new(over));
     a.enable().unwrap();
     b.enable().unwrap();
     let pi = std::f32::consts::PI;
@@ -119,6 +119,30 @@ fn two_arms_in_the_shared_zone_collide_and_the_stage_hits_an_arm_in_it() {
     assert_eq!(zone.collisions(), 2);
     b.move_line(outside, 400.0, 4000.0).ok();
     assert!(matches!(b.wait_motion(Duration::from_secs(5)), Err(ArmError::Controller { code: 31, .. })));
+}
+
+/// The same two arms in zones of their own (the load zone and the pick zone lying apart): both may
+/// be in their zones at once, and the stage turning hits each arm still in its zone.
+#[test]
+fn arms_in_separate_zones_do_not_collide_but_the_stage_hits_both() {
+    use cubeqc::sim::arm::SharedZone;
+    let zone = Arc::new(SharedZone::default());
+    let over = |p: [f32; 6]| (p[0] - 300.0).hypot(p[1]) < 60.0 && p[2] < 100.0;
+    let (sa, mut a) = arm(20.0);
+    let (sb, mut b) = arm(20.0);
+    sa.join_zone(zone.clone(), 0, Arc::new(over));
+    sb.join_zone(zone.clone(), 1, Arc::new(over));
+    let pi = std::f32::consts::PI;
+    let inside = [300.0, 0.0, 60.0, pi, 0.0, 0.0];
+    for arm in [&mut a, &mut b] {
+        arm.enable().unwrap();
+        arm.move_line(inside, 400.0, 4000.0).unwrap();
+        arm.wait_motion(Duration::from_secs(10)).unwrap();
+    }
+    assert!(zone.arm_inside(0) && zone.arm_inside(1));
+    assert_eq!(zone.collisions(), 0, "each arm in its own zone");
+    zone.stage_turns();
+    assert_eq!(zone.collisions(), 2, "the turn hits both");
 }
 
 /// The cup's proximity sensor sees a cube the suction cannot hold; a jammed release leaves the

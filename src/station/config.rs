@@ -745,6 +745,30 @@ mod tests {
     }
 
     #[test]
+    fn zones_declared_apart_must_lie_apart() {
+        let mut c = StationConfig::default();
+        (c.robot.enabled, c.loader.enabled) = (true, true);
+        // The paper's carousel: platforms about 305 mm from the axis, the pick 112.5° after the
+        // load position: 2 × 305 × sin(56.25°) = 507.2 mm between the zones' centres.
+        assert!((c.zones.centres_apart_mm() - 507.2).abs() < 0.1, "{}", c.zones.centres_apart_mm());
+        c.validate("s.toml").unwrap();
+        // A small carousel: 2 × 50 × sin(56.25°) = 83.1 mm, less than two 60 mm radii.
+        c.zones.platform_radius_mm = 50.0;
+        let e = c.validate("s.toml").unwrap_err().to_string();
+        assert_eq!(
+            e,
+            "s.toml: zones.separate = true, but the zones' centres are 83 mm apart, less than 2 × zones.radius_mm = \
+             120 mm: overlapping zones are one zone: set zones.separate = false"
+        );
+        c.zones.separate = false;
+        c.validate("s.toml").unwrap();
+        // The approach height over the pick must clear the pick zone.
+        c.robot.approach_mm = 20.0;
+        let e = c.validate("s.toml").unwrap_err().to_string();
+        assert!(e.contains("robot.approach_mm = 20 (zones.height_mm = 30)"), "{e}");
+    }
+
+    #[test]
     fn live_keys_are_applied_and_the_others_wait_for_a_restart() {
         let path = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/config/station.toml"));
         let text = std::fs::read_to_string(path).unwrap();
