@@ -1,11 +1,14 @@
-//! Soak: an unattended station empties a large input box through random faults on about 1 % of
-//! its cycles — a loading miss, a jammed slot, a camera timeout, a pulled serial cable, an arm
-//! collision — and `kill -9` of the process followed by a restart on the same database (the real
-//! binary, the same flags). At the end every position of the box and every cube is accounted for
-//! exactly once.
+//! Soak: an unattended station, its loading arm fetching ahead while the stage and the sorting
+//! arm work, empties a large input box through random faults on about 1 % of its cycles — a
+//! loading miss, a jammed slot, a camera timeout, a pulled serial cable, an arm collision — and
+//! SIGKILL of the process followed by a restart on the same database (the real binary, the same
+//! flags). The kills alternate between `kill -9` from outside at a random moment, the run killed
+//! while the loading arm holds a fetched cube (`kill-fetch`), and while it places one
+//! (`kill-place`). At the end every position of the box and every cube is accounted for exactly
+//! once.
 //!
-//! `cargo bench --bench soak [-- CUBES]` (default 2000 positions, ×32); under `cargo test` 24
-//! positions with one fault of each kind and one kill.
+//! `cargo bench --bench soak [-- CUBES]` (default 2000 positions, ×32; `-- 96` for the 8 × 6 × 2
+//! box); under `cargo test` 24 positions with one fault of each kind and one kill of each kind.
 
 use cubeqc::station::db::Database;
 use cubeqc::station::input_box::PositionState;
@@ -38,7 +41,7 @@ fn main() {
     let mut rng = ChaCha8Rng::seed_from_u64(2026);
     // About 1 % of the cycles get a fault (each kind equally often), and about as many kills.
     let faults = (total / 100).max(FAULTS.len());
-    let kills = (total / 200).max(1);
+    let kills = (total / 200).max(3);
     let mut kill_at: Vec<usize> = (0..kills).map(|_| rng.random_range(total / 10..total * 9 / 10)).collect();
     kill_at.sort_unstable();
     let started = Instant::now();
@@ -61,23 +64,40 @@ fn main() {
             cmd.args(["--inject", &format!("{kind}@{at}")]);
         }
         let next_kill = kill_at.get(killed).copied();
+        // Every third kill from outside; the others at the loading arm's moments, from inside.
+        let inside = ["kill-fetch", "kill-place"].get(killed % 3).filter(|_| next_kill.is_some());
+        if let Some(k) = inside {
+            let at = rng.random_range(2..(left as u64).clamp(3, 12));
+            cmd.args(["--inject", &format!("{k}@{at}")]);
+        }
         let mut child = cmd.stdout(Stdio::piped()).stderr(Stdio::null()).spawn().expect("the binary");
-        if let Some(at) = next_kill {
-            while picked(&db) < at {
-                std::thread::sleep(Duration::from_millis(100));
-                if child.try_wait().ok().flatten().is_some() {
-                    break;
+        if inside.is_none() {
+            if let Some(at) = next_kill {
+                while picked(&db) < at {
+                    std::thread::sleep(Duration::from_millis(100));
+                    if child.try_wait().ok().flatten().is_some() {
+                        break;
+                    }
                 }
-            }
-            if child.try_wait().ok().flatten().is_none() {
-                child.kill().expect("kill -9"); // SIGKILL
-                child.wait().ok();
-                killed += 1;
-                println!("  kill -9 at {} of {total} positions accounted for", picked(&db));
-                continue;
+                if child.try_wait().ok().flatten().is_none() {
+                    child.kill().expect("kill -9"); // SIGKILL
+                    child.wait().ok();
+                    killed += 1;
+                    println!("  kill -9 at {} of {total} positions accounted for", picked(&db));
+                    continue;
+                }
             }
         }
         let out = child.wait_with_output().expect("the run");
+        if let Some(k) = inside {
+            use std::os::unix::process::ExitStatusExt;
+            killed += 1;
+            if out.status.signal() == Some(9) {
+                println!("  {k}: killed at {} of {total} positions accounted for", picked(&db));
+                continue;
+            }
+            // Otherwise the box ran out before the moment came, and the run ended by itself.
+        }
         let stdout = String::from_utf8_lossy(&out.stdout);
         assert_eq!(out.status.code(), Some(0), "segment {segments}: {stdout}");
         assert!(stdout.contains(" 0 unaccounted"), "{stdout}");
