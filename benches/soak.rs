@@ -7,11 +7,12 @@
 //! (`kill-place`). At the end every position of the box and every cube is accounted for exactly
 //! once.
 //!
-//! `cargo bench --bench soak [-- CUBES]` (default 2000 positions, ×32; `-- 96` for the 8 × 6 × 2
-//! box); under `cargo test` 24 positions with one fault of each kind and one kill of each kind.
+//! `cargo bench --bench soak [-- POSITIONS | -- COLSxROWSxLAYERS]` (default 2000 positions in 20
+//! columns, ×32; `-- 8x6x2` for the 96-position box); under `cargo test` 40 positions with one kill
+//! of each kind.
 
 use cubeqc::station::db::Database;
-use cubeqc::station::input_box::PositionState;
+use cubeqc::station::input_box::{BoxShape, PositionState};
 use cubeqc::station::CubeState;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -31,11 +32,16 @@ fn picked(db: &Path) -> usize {
 
 fn main() {
     let benching = std::env::args().any(|a| a == "--bench");
-    let positions: u32 =
-        std::env::args().skip(1).find_map(|a| a.parse().ok()).unwrap_or(if benching { 2000 } else { 24 });
-    let columns = 20.min(positions);
-    let shape = format!("{columns}x{}x1", positions.div_ceil(columns));
-    let total = (columns * positions.div_ceil(columns)) as usize;
+    // A number of positions (20 columns), or a box's shape COLSxROWSxLAYERS.
+    let arg = std::env::args().skip(1).find(|a| !a.starts_with('-'));
+    let shape: BoxShape = match arg.as_deref().map(|a| (a.parse::<u32>(), a.parse::<BoxShape>())) {
+        Some((_, Ok(shape))) => shape,
+        Some((Ok(n), _)) => BoxShape { columns: 20.min(n), rows: n.div_ceil(20.min(n)), layers: 1 },
+        _ if benching => BoxShape { columns: 20, rows: 100, layers: 1 },
+        _ => BoxShape { columns: 20, rows: 2, layers: 1 },
+    };
+    let total = shape.len();
+    let shape = shape.to_string();
     let dir = tempfile::tempdir().expect("temporary folder");
     let db = dir.path().join("soak.sqlite");
     let mut rng = ChaCha8Rng::seed_from_u64(2026);

@@ -82,15 +82,15 @@ impl SimInputBox {
         self.cfg.shape().index(p).is_some_and(|i| matches!(self.cells[i], Cell::Cube { .. }))
     }
 
-    /// A cube let go of at `pose` over an empty position lies in it again (given back when the
-    /// pose is over no position, or over one holding a cube).
-    fn put(&mut self, pose: [f32; 6], c: SimCube) -> Result<(), SimCube> {
+    /// A cube let go of at `pose` over an empty position lies in it again; it is given back when
+    /// the pose is over no position, or over one holding a cube.
+    fn put(&mut self, pose: [f32; 6], c: SimCube) -> Option<SimCube> {
         match self.at(pose) {
             Some(i) if matches!(self.cells[i], Cell::Empty) => {
                 self.cells[i] = Cell::Cube { spec: Box::new(c.spec), index: c.index, holdable: true };
-                Ok(())
+                None
             }
-            _ => Err(c),
+            _ => Some(c),
         }
     }
 
@@ -140,10 +140,7 @@ impl World {
     pub fn loader_released(&mut self, pose: [f32; 6]) {
         let Some(c) = self.loader.held.take() else { return };
         let Some(input) = self.loader.input.as_mut() else { return };
-        let mut c = match input.put(pose, c) {
-            Ok(()) => return,
-            Err(c) => c,
-        };
+        let Some(mut c) = input.put(pose, c) else { return };
         if near(pose, input.cfg.place_pose) {
             c.rolled = None; // a new trip past the imaging points
             let platform = self.platform_at(LOAD_POSITION);
