@@ -351,6 +351,10 @@ fn the_service_stops_cleanly_on_sigterm_with_nothing_left_on_the_carousel() {
     assert!(cubes.iter().all(|c| c.state == CubeState::Sorted), "finished, not flagged: {cubes:#?}");
     let status = cubeqc().args(["input", "status", "--db"]).arg(&db).output().unwrap();
     assert!(!String::from_utf8_lossy(&status.stdout).contains(" 0 to go"), "stopped before the box was done");
+    // The cube the loading arm had fetched ahead went back into its position: none left picking.
+    assert!(picking(&db).is_empty(), "{:?}", picking(&db));
+    let back = event_texts(&db).iter().any(|t| t.ends_with("the fetched cube is back in its position"));
+    assert!(back, "{:#?}", event_texts(&db));
 }
 
 /// A station that stopped while the loading arm was taking a cube leaves that position `picking`
