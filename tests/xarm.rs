@@ -78,20 +78,26 @@ fn every_arm_fault_is_an_error_with_its_code_and_recovers() {
     );
 }
 
+/// Two enabled simulated arms in zones `which` of one set of zones, each zone over (300, 0) below
+/// z = 100 mm in its arm's frame.
+fn two_arms_in_zones(which: [usize; 2]) -> (Arc<cubeqc::sim::arm::SharedZone>, [(SimArm, XArm); 2]) {
+    let zone = Arc::new(cubeqc::sim::arm::SharedZone::default());
+    let over = |p: [f32; 6]| (p[0] - 300.0).hypot(p[1]) < 60.0 && p[2] < 100.0;
+    let arms = which.map(|k| {
+        let (sim, mut client) = arm(20.0);
+        sim.join_zone(zone.clone(), k, Arc::new(over));
+        client.enable().unwrap();
+        (sim, client)
+    });
+    (zone, arms)
+}
+
 /// Two simulated arms that share the zone over the carousel, each over it below z = 100 mm near
 /// (300, 0): the second arm that moves in while the first is there collides (error 31), and the
 /// stage turning under an arm hits it; outside the zone both move freely.
 #[test]
 fn two_arms_in_the_shared_zone_collide_and_the_stage_hits_an_arm_in_it() {
-    use cubeqc::sim::arm::SharedZone;
-    let zone = Arc::new(SharedZone::default());
-    let over = |p: [f32; 6]| (p[0] - 300.0).hypot(p[1]) < 60.0 && p[2] < 100.0;
-    let (sa, mut a) = arm(20.0);
-    let (sb, mut b) = arm(20.0);
-    sa.join_zone(zone.clone(), 0, Arc::new(over));
-    sb.join_zone(zone.clone(), 0, Arc::new(over));
-    a.enable().unwrap();
-    b.enable().unwrap();
+    let (zone, [(_sa, mut a), (_sb, mut b)]) = two_arms_in_zones([0, 0]);
     let pi = std::f32::consts::PI;
     let (inside, outside) = ([300.0, 0.0, 60.0, pi, 0.0, 0.0], [100.0, 250.0, 200.0, pi, 0.0, 0.0]);
     for arm in [&mut a, &mut b] {
@@ -125,17 +131,10 @@ fn two_arms_in_the_shared_zone_collide_and_the_stage_hits_an_arm_in_it() {
 /// be in their zones at once, and the stage turning hits each arm still in its zone.
 #[test]
 fn arms_in_separate_zones_do_not_collide_but_the_stage_hits_both() {
-    use cubeqc::sim::arm::SharedZone;
-    let zone = Arc::new(SharedZone::default());
-    let over = |p: [f32; 6]| (p[0] - 300.0).hypot(p[1]) < 60.0 && p[2] < 100.0;
-    let (sa, mut a) = arm(20.0);
-    let (sb, mut b) = arm(20.0);
-    sa.join_zone(zone.clone(), 0, Arc::new(over));
-    sb.join_zone(zone.clone(), 1, Arc::new(over));
+    let (zone, [(_sa, mut a), (_sb, mut b)]) = two_arms_in_zones([0, 1]);
     let pi = std::f32::consts::PI;
     let inside = [300.0, 0.0, 60.0, pi, 0.0, 0.0];
     for arm in [&mut a, &mut b] {
-        arm.enable().unwrap();
         arm.move_line(inside, 400.0, 4000.0).unwrap();
         arm.wait_motion(Duration::from_secs(10)).unwrap();
     }

@@ -1,7 +1,7 @@
 //! The simulated xArm 6: a server on 127.0.0.1 speaking the controller's private protocol on a
 //! control port and streaming rich reports (587-byte frames, 10 Hz) on a report port, with a motion
 //! model (moves take time; the state is 1 while moving, then 2), the vacuum gripper (the suction
-//! sensor TI0 comes on 100 ms after TO0 = 1, TO1 = 0 when a cube is under the cup) and injectable
+//! sensor TI0 comes on 100 ms of arm time after TO0 = 1, TO1 = 0 when a cube is under the cup) and injectable
 //! faults. The official Python SDK connects to it (see `tests/sdk/`).
 
 use crate::hardware::xarm::protocol::{self, reg, state, Report, Response};
@@ -597,7 +597,8 @@ fn handle(st: &Mutex<ArmState>, register: u8, p: &[u8], presence: &Presence, spe
                         // The cube stuck on the cup is held again.
                         a.stuck = false;
                     } else {
-                        a.sensor_on_at = (!fail && presence(a.pose)).then(|| now + Duration::from_millis(100));
+                        let delay = Duration::from_millis(100).div_f64(speed.max(1e-3));
+                        a.sensor_on_at = (!fail && presence(a.pose)).then(|| now + delay);
                         if a.sensor_on_at.is_some() {
                             if let Some(h) = &a.hooks {
                                 (h.gripped)(a.pose);

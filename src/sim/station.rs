@@ -779,7 +779,7 @@ pub fn open_devices(cfg: &StationConfig, sim: &SimOptions) -> Result<(Devices, O
     };
     let interlock = crate::station::interlock::Interlock::new(cfg.zones.separate);
     let (loader, loader_arm): (Box<dyn Loader>, _) = if cfg.loader.enabled {
-        let (l, arm) = input::start_loading_arm(cfg, &world, &zone, &interlock, sim.db.as_deref())?;
+        let (l, arm) = input::start_loading_arm(cfg, &world, &zone, &interlock, sim.db.as_deref(), clock.clone())?;
         (l, Some(arm))
     } else {
         (Box::new(SimLoader { world: world.clone(), criteria: criteria.clone() }), None)

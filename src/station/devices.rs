@@ -85,7 +85,10 @@ pub fn open(cfg: &StationConfig) -> Result<Devices, DeviceError> {
         let l = &cfg.loader;
         let arm = XArm::connect(&l.host, l.control_port, Some(l.report_port), Duration::from_secs(3))
             .map_err(DeviceError::LoaderArm)?;
-        Box::new(ArmLoader::new(arm, l.clone(), cfg.zones.clone(), interlock.clone()).map_err(DeviceError::LoaderArm)?)
+        Box::new(
+            ArmLoader::new(arm, l.clone(), cfg.zones.clone(), interlock.clone(), clock.clone())
+                .map_err(DeviceError::LoaderArm)?,
+        )
     } else {
         Box::new(ManualLoader)
     };

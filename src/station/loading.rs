@@ -21,6 +21,7 @@
 use super::config::{LoaderConfig, ZonesConfig};
 use super::input_box::{BoxShape, InputPosition, PositionOutcome, PositionState};
 use super::interlock::{Interlock, Mover};
+use crate::hardware::clock::Clock;
 use crate::hardware::xarm::{ArmError, XArm};
 use crate::hardware::{CupAccount, LoadAttempt, LoadTiming, Loaded, Loader};
 use std::collections::BTreeSet;
@@ -113,6 +114,8 @@ pub struct ArmLoader {
     cfg: LoaderConfig,
     /// Where the load zone lies around `cfg.place_pose`.
     zones: ZonesConfig,
+    /// The station's clock (the vacuum's release is waited for in station time).
+    clock: Arc<dyn Clock>,
     interlock: Interlock,
     box_id: String,
     shape: BoxShape,
@@ -142,7 +145,13 @@ enum Placed {
 
 impl ArmLoader {
     /// Takes the connected arm, enables it and sends it to standby.
-    pub fn new(mut arm: XArm, cfg: LoaderConfig, zones: ZonesConfig, interlock: Interlock) -> Result<Self, ArmError> {
+    pub fn new(
+        mut arm: XArm,
+        cfg: LoaderConfig,
+        zones: ZonesConfig,
+        interlock: Interlock,
+        clock: Arc<dyn Clock>,
+    ) -> Result<Self, ArmError> {
         arm.clean_error()?;
         arm.enable()?;
         arm.set_vacuum(false)?;
@@ -150,7 +159,18 @@ impl ArmLoader {
         let shape = cfg.shape();
         let box_id = cfg.box_id.clone();
         let arm = Arc::new(Mutex::new(arm));
-        Ok(Self { arm, cfg, zones, interlock, box_id, shape, done: BTreeSet::new(), fetching: None, fetched: None })
+        Ok(Self {
+            arm,
+            cfg,
+            zones,
+            clock,
+            interlock,
+            box_id,
+            shape,
+            done: BTreeSet::new(),
+            fetching: None,
+            fetched: None,
+        })
     }
 
     /// The arm, once a fetch under way has ended (waiting for it).
@@ -172,7 +192,7 @@ impl ArmLoader {
 
     /// The held cube onto the load platform, and out of the load zone again, back at the hover pose.
     fn put_on_platform(&mut self) -> Result<Placed, LoadError> {
-        let cfg = self.cfg.clone();
+        let (cfg, clock) = (self.cfg.clone(), self.clock.clone());
         let up = above(cfg.place_pose, cfg.approach_mm);
         // At the hover pose (or standby) the arm is clear of the carousel.
         let interlock = self.interlock.clone();
@@ -191,7 +211,7 @@ impl ArmLoader {
                 return Ok(Placed::DroppedOnTheWay);
             }
             arm.set_vacuum(false)?;
-            std::thread::sleep(Duration::from_millis(50));
+            clock.sleep(Duration::from_millis(super::robot::RELEASE_MS));
             if arm.cup_sensor()? {
                 // Still on the cup: the arm stays where it is, in the zone, for a person.
                 return Err(LoadError::HeldAfterRelease);
@@ -262,7 +282,7 @@ impl ArmLoader {
     /// The held cube from `p` back into its position: proved by the cup holding it before, and
     /// being clear after its release there.
     fn put_back(&mut self, p: InputPosition) -> Result<(), String> {
-        let cfg = self.cfg.clone();
+        let (cfg, clock) = (self.cfg.clone(), self.clock.clone());
         let mut guard = self.arm();
         let arm = &mut *guard;
         let err = |e: ArmError| format!("loading arm: putting the cube back into {p}: {e}");
@@ -273,7 +293,7 @@ impl ArmLoader {
         go(arm, &cfg, above(pose, cfg.approach_mm)).map_err(err)?;
         go(arm, &cfg, pose).map_err(err)?;
         arm.set_vacuum(false).map_err(err)?;
-        std::thread::sleep(Duration::from_millis(50));
+        clock.sleep(Duration::from_millis(super::robot::RELEASE_MS));
         if arm.cup_sensor().map_err(err)? {
             return Err(format!("loading arm: the cube from {p} is still on the cup after its release there"));
         }

@@ -3,6 +3,7 @@
 
 use super::config::{RobotConfig, ZonesConfig};
 use super::interlock::Mover;
+use crate::hardware::clock::Clock;
 use crate::hardware::xarm::{ArmError, XArm};
 use std::time::Duration;
 
@@ -11,6 +12,9 @@ fn above(p: [f32; 6], dz: f32) -> [f32; 6] {
     q[2] += dz;
     q
 }
+
+/// How long the cup's vacuum takes to let go after suction stops (station time).
+pub const RELEASE_MS: u64 = 50;
 
 fn go(arm: &mut XArm, r: &RobotConfig, pose: [f32; 6]) -> Result<(), ArmError> {
     arm.move_line(pose, r.speed_mm_s, r.acc_mm_s2)?;
@@ -63,11 +67,17 @@ pub enum Placed {
 /// orientation kept, and heads back for the hover pose (the move is commanded, not waited for:
 /// the next [`to_hover`] waits). A cube still on the cup after the release goes into the
 /// reinspection box.
-pub fn place(arm: &mut XArm, r: &RobotConfig, slot: [f32; 6], category: u8) -> Result<Placed, ArmError> {
+pub fn place(
+    arm: &mut XArm,
+    r: &RobotConfig,
+    clock: &dyn Clock,
+    slot: [f32; 6],
+    category: u8,
+) -> Result<Placed, ArmError> {
     go(arm, r, above(slot, r.approach_mm))?;
     go(arm, r, slot)?;
     arm.set_vacuum(false)?;
-    std::thread::sleep(Duration::from_millis(50));
+    clock.sleep(Duration::from_millis(RELEASE_MS));
     let stuck = arm.cup_sensor()?;
     go(arm, r, above(slot, r.approach_mm))?;
     if stuck {
@@ -76,9 +86,9 @@ pub fn place(arm: &mut XArm, r: &RobotConfig, slot: [f32; 6], category: u8) -> R
         go(arm, r, bin)?;
         // Suction on and off again: the cube is let go of over the box.
         arm.set_vacuum(true)?;
-        std::thread::sleep(Duration::from_millis(50));
+        clock.sleep(Duration::from_millis(RELEASE_MS));
         arm.set_vacuum(false)?;
-        std::thread::sleep(Duration::from_millis(50));
+        clock.sleep(Duration::from_millis(RELEASE_MS));
         if arm.cup_sensor()? {
             return Err(ArmError::Protocol(format!(
                 "the cube slot {category} did not take is still on the cup over the reinspection box"
@@ -94,11 +104,11 @@ pub fn place(arm: &mut XArm, r: &RobotConfig, slot: [f32; 6], category: u8) -> R
 
 /// Puts the held cube down at `pose` (the reference cube into its nest) and heads back for the
 /// hover pose, as [`place`].
-pub fn place_at(arm: &mut XArm, r: &RobotConfig, pose: [f32; 6]) -> Result<(), ArmError> {
+pub fn place_at(arm: &mut XArm, r: &RobotConfig, clock: &dyn Clock, pose: [f32; 6]) -> Result<(), ArmError> {
     go(arm, r, above(pose, r.approach_mm))?;
     go(arm, r, pose)?;
     arm.set_vacuum(false)?;
-    std::thread::sleep(Duration::from_millis(50));
+    clock.sleep(Duration::from_millis(RELEASE_MS));
     go(arm, r, above(pose, r.approach_mm))?;
     arm.move_line(hover_pose(r), r.speed_mm_s, r.acc_mm_s2)
 }

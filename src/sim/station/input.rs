@@ -174,6 +174,7 @@ pub(super) fn start_loading_arm(
     zone: &Arc<crate::sim::arm::SharedZone>,
     interlock: &crate::station::interlock::Interlock,
     db: Option<&std::path::Path>,
+    clock: Arc<dyn crate::hardware::clock::Clock>,
 ) -> Result<(Box<dyn Loader>, crate::sim::arm::SimArm), DeviceError> {
     use crate::station::loading::ArmLoader;
     let l = &cfg.loader;
@@ -217,8 +218,8 @@ pub(super) fn start_loading_arm(
         Duration::from_secs(3),
     )
     .map_err(DeviceError::LoaderArm)?;
-    let loader =
-        ArmLoader::new(client, l.clone(), cfg.zones.clone(), interlock.clone()).map_err(DeviceError::LoaderArm)?;
+    let loader = ArmLoader::new(client, l.clone(), cfg.zones.clone(), interlock.clone(), clock)
+        .map_err(DeviceError::LoaderArm)?;
     Ok((Box::new(loader), sim))
 }
 

@@ -88,7 +88,7 @@ impl Controller {
         if let Err(e) = self.dev.interlock.begin_turn() {
             return Err(self.stop(FaultKind::Interlock, &e.to_string(), true));
         }
-        let (board, arm, slots) = (&mut self.dev.board, self.dev.arm.as_mut(), self.slots);
+        let (board, arm, slots, clock) = (&mut self.dev.board, self.dev.arm.as_mut(), self.slots, &*self.dev.clock);
         let t0 = Instant::now();
         let (moved, turned, placed, place_took) = std::thread::scope(|s| {
             let mover = s.spawn(move || {
@@ -97,10 +97,10 @@ impl Controller {
             });
             let placed = match (&held, arm) {
                 (Some(_), Some(arm)) if reference => {
-                    Some(crate::station::robot::place_at(arm, &r, r.nest_pose).map(|()| Placed::InSlot))
+                    Some(crate::station::robot::place_at(arm, &r, clock, r.nest_pose).map(|()| Placed::InSlot))
                 }
                 (Some((_, _, cat)), Some(arm)) => Some(match r.slot_pose(&slots, *cat) {
-                    Some(pose) => crate::station::robot::place(arm, &r, pose, *cat),
+                    Some(pose) => crate::station::robot::place(arm, &r, clock, pose, *cat),
                     None => Err(crate::hardware::xarm::ArmError::Protocol(format!(
                         "category {cat} has no slot in robot.box_layout"
                     ))),
