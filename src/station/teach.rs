@@ -3,7 +3,7 @@
 //!
 //! Names are the configuration's keys: `robot.pick_pose`, `robot.standby_pose`,
 //! `robot.reinspect_pose`, `robot.nest_pose` and `loader.place_pose`, `loader.standby_pose`,
-//! `loader.nest_pose` take the whole tool pose (x, y, z mm; roll, pitch, yaw rad);
+//! `loader.hover_pose`, `loader.nest_pose` take the whole tool pose (x, y, z mm; roll, pitch, yaw rad);
 //! `robot.box_origin_mm` the position (x, y, z) of slot 1; `loader.origin_mm` the centre (x, y)
 //! of the input box's column 1, row 1; `loader.layer_pick_z_mm.N` the pick height (z) of layer N,
 //! the top layer 1.
@@ -49,7 +49,7 @@ pub struct Target {
     pub part: Part,
 }
 
-const KEYS: [(Arm, &str, Part); 9] = [
+const KEYS: [(Arm, &str, Part); 10] = [
     (Arm::Sorting, "pick_pose", Part::Pose),
     (Arm::Sorting, "standby_pose", Part::Pose),
     (Arm::Sorting, "reinspect_pose", Part::Pose),
@@ -57,6 +57,7 @@ const KEYS: [(Arm, &str, Part); 9] = [
     (Arm::Sorting, "box_origin_mm", Part::Position),
     (Arm::Loading, "place_pose", Part::Pose),
     (Arm::Loading, "standby_pose", Part::Pose),
+    (Arm::Loading, "hover_pose", Part::Pose),
     (Arm::Loading, "nest_pose", Part::Pose),
     (Arm::Loading, "origin_mm", Part::Plane),
 ];
