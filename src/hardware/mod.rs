@@ -165,10 +165,6 @@ pub trait Loader: Send {
     fn fetch_skipped(&mut self) -> Option<LoadAttempt> {
         None
     }
-    /// The position whose cube is in the cup or being fetched.
-    fn in_cup(&self) -> Option<crate::station::input_box::InputPosition> {
-        None
-    }
     /// The station is to stop, home or go on after a fault with a fetched cube in the cup (or a
     /// fetch under way): the cube goes back into its position when the arm can prove it, or a
     /// person is asked where it is.

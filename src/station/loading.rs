@@ -21,6 +21,7 @@
 use super::config::{LoaderConfig, ZonesConfig};
 use super::input_box::{BoxShape, InputPosition, PositionOutcome, PositionState};
 use super::interlock::{Interlock, Mover};
+use super::robot::above;
 use crate::hardware::clock::Clock;
 use crate::hardware::xarm::{ArmError, XArm};
 use crate::hardware::{CupAccount, LoadAttempt, LoadTiming, Loaded, Loader};
@@ -28,12 +29,6 @@ use std::collections::BTreeSet;
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
-
-fn above(p: [f32; 6], dz: f32) -> [f32; 6] {
-    let mut q = p;
-    q[2] += dz;
-    q
-}
 
 fn go(arm: &mut XArm, cfg: &LoaderConfig, pose: [f32; 6]) -> Result<(), ArmError> {
     arm.move_line(pose, cfg.speed_mm_s, cfg.acc_mm_s2)?;
@@ -182,6 +177,11 @@ impl ArmLoader {
             self.fetched = Some(Fetched { index: f.index, position: f.position, result, took, at: Instant::now() });
         }
         lock(&self.arm)
+    }
+
+    /// The position whose cube is in the cup or being fetched.
+    fn in_cup(&self) -> Option<InputPosition> {
+        self.fetching.as_ref().map(|f| f.position).or(self.fetched.as_ref().map(|f| f.position))
     }
 
     /// The first position not accounted for, with its picking index.
@@ -357,10 +357,6 @@ impl Loader for ArmLoader {
         self.fetched = None;
         self.done.insert(index);
         Some(LoadAttempt::Skipped(o))
-    }
-
-    fn in_cup(&self) -> Option<InputPosition> {
-        self.fetching.as_ref().map(|f| f.position).or(self.fetched.as_ref().map(|f| f.position))
     }
 
     fn account_for_cup(&mut self) -> CupAccount {

@@ -7,7 +7,8 @@ use crate::hardware::clock::Clock;
 use crate::hardware::xarm::{ArmError, XArm};
 use std::time::Duration;
 
-fn above(p: [f32; 6], dz: f32) -> [f32; 6] {
+/// `p` raised by `dz` (its approach pose).
+pub fn above(p: [f32; 6], dz: f32) -> [f32; 6] {
     let mut q = p;
     q[2] += dz;
     q

@@ -168,7 +168,7 @@ impl Controller {
             return Ok(None);
         }
         let input = self.dev.loader.input_box();
-        if self.reference_due() && self.dev.loader.in_cup().is_none() {
+        if self.reference_due() && self.load.in_cup.is_none() {
             if let Some(attempt) = self.dev.loader.load_reference(platform) {
                 self.load.since_reference = 0;
                 self.load.last_reference = Some(self.dev.clock.elapsed());
@@ -254,7 +254,7 @@ impl Controller {
         if !can || self.load.question.is_some() || self.load.box_done || self.load.in_cup.is_some() {
             return;
         }
-        if self.reference_due() || self.dev.loader.in_cup().is_some() {
+        if self.reference_due() {
             return;
         }
         let Some(p) = self.dev.loader.next_position() else { return };
