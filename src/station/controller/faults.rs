@@ -42,7 +42,7 @@ impl Controller {
     }
 
     /// Before an emergency stop is let go: the stop chain is closed again and each arm's own
-    /// position says it is out of the carousel zone (at its standby pose). The reason otherwise.
+    /// position says it is out of its zone over the carousel. The reason otherwise.
     fn safe_to_release(&mut self) -> Result<(), String> {
         let inputs = self
             .dev
