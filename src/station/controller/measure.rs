@@ -332,10 +332,7 @@ impl Controller {
         self.events.send(Event::StageTurning { cycle: self.cycle + 1 });
         let t0 = Instant::now();
         let (moved, turned, p1_faces, saved, hovered) = std::thread::scope(|s| {
-            let mover = s.spawn(move || {
-                let r = board.move_op(op, timeout_ms);
-                (r, t0.elapsed())
-            });
+            let mover = s.spawn(move || timed_move(board.as_mut(), op, timeout_ms, t0));
             let hoverer = hover.map(|arm| {
                 s.spawn(move || {
                     let r = crate::station::robot::to_hover(arm, robot);
@@ -353,9 +350,7 @@ impl Controller {
                 })
                 .collect();
             let saved = archive.as_ref().map(|(id, label, fr)| (*id, save_images(&images_root, label, fr)));
-            let (moved, turned) = mover.join().unwrap_or_else(|_| {
-                (Err(crate::hardware::BoardError::Malformed("the move thread panicked".into())), Duration::ZERO)
-            });
+            let (moved, turned) = joined_move(mover.join());
             let hovered = hoverer.map(|h| {
                 h.join().unwrap_or_else(|_| {
                     (Err(crate::hardware::xarm::ArmError::Protocol("the hover thread panicked".into())), Duration::ZERO)
@@ -415,6 +410,23 @@ impl Controller {
         }
         moved
     }
+}
+
+/// A move's result and its time since `t0`, on the move thread of a turn.
+pub(super) type TimedMove = (Result<crate::hardware::MoveDone, crate::hardware::BoardError>, Duration);
+
+/// The stage's stored operation `op`, timed from `t0` (run on a scoped thread beside the turn's
+/// other work).
+pub(super) fn timed_move(board: &mut dyn crate::hardware::Board, op: u8, timeout_ms: u64, t0: Instant) -> TimedMove {
+    let r = board.move_op(op, timeout_ms);
+    (r, t0.elapsed())
+}
+
+/// The move thread's result (a thread that panicked is a failed move).
+pub(super) fn joined_move(r: std::thread::Result<TimedMove>) -> TimedMove {
+    r.unwrap_or_else(|_| {
+        (Err(crate::hardware::BoardError::Malformed("the move thread panicked".into())), Duration::ZERO)
+    })
 }
 
 /// Writes a cube's frames as PNG under `root/LABEL/`; returns the path per camera.

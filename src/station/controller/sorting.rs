@@ -91,10 +91,7 @@ impl Controller {
         let (board, arm, slots, clock) = (&mut self.dev.board, self.dev.arm.as_mut(), self.slots, &*self.dev.clock);
         let t0 = Instant::now();
         let (moved, turned, placed, place_took) = std::thread::scope(|s| {
-            let mover = s.spawn(move || {
-                let r = board.move_op(half_op, timeout_ms);
-                (r, t0.elapsed())
-            });
+            let mover = s.spawn(move || super::measure::timed_move(board.as_mut(), half_op, timeout_ms, t0));
             let placed = match (&held, arm) {
                 (Some(_), Some(arm)) if reference => {
                     Some(crate::station::robot::place_at(arm, &r, clock, r.nest_pose).map(|()| Placed::InSlot))
@@ -108,9 +105,7 @@ impl Controller {
                 _ => None,
             };
             let place_took = t0.elapsed();
-            let (moved, turned) = mover.join().unwrap_or_else(|_| {
-                (Err(crate::hardware::BoardError::Malformed("the move thread panicked".into())), Duration::ZERO)
-            });
+            let (moved, turned) = super::measure::joined_move(mover.join());
             (moved, turned, placed, place_took)
         });
         self.parts.turn2_ms = ms(turned);
