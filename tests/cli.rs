@@ -197,10 +197,10 @@ fn board_check_passes_on_the_simulated_board_and_names_a_missing_port() {
     let out = cubeqc().args(["board", "check", "--sim", "--speed", "1.5"]).output().unwrap();
     let said = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{said}{}", String::from_utf8_lossy(&out.stderr));
-    assert!(said.ends_with("board check: 9 of 9 passed\n"), "{said}");
+    assert!(said.ends_with("board check: 10 of 10 passed\n"), "{said}");
     // The firmware's protocol, the driver's steps per stored operation (250 per 45°, 125 per
     // 22.5° at 2000 per revolution) and a stop before the end of the move.
-    assert!(said.contains("protocol 2"), "{said}");
+    assert!(said.contains("protocol 3"), "{said}");
     assert!(said.contains("operation 0: 250 steps") && said.contains("operation 1: 125 steps"), "{said}");
     let stopped: u64 = said
         .split("driver stopped after ")
@@ -209,7 +209,11 @@ fn board_check_passes_on_the_simulated_board_and_names_a_missing_port() {
         .and_then(|n| n.parse().ok())
         .unwrap_or_else(|| panic!("{said}"));
     assert!(stopped > 0 && stopped < 250, "stopped within the move: {stopped} steps");
-    assert!(said.contains("MOVE refused (error 12); closed: reported"), "{said}");
+    assert!(
+        said.contains("MOVE refused (error 12); closed: reported, MOVE refused (latched), RESET released it"),
+        "{said}"
+    );
+    assert!(said.contains("RESET released the board's latch (set by POWERUP)"), "{said}");
 
     let out = cubeqc().args(["board", "check", "--port", "/dev/cubeqc-no-such-port"]).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);

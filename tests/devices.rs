@@ -20,8 +20,10 @@ fn valve() -> ValveGeometry {
 fn sim_board(speed: f64) -> (SimBoard, Arc<Mutex<World>>, Arc<SimFaults>) {
     let world = Arc::new(Mutex::new(World::new(SimConfig::default(), 1, 1, valve())));
     let faults = Arc::new(SimFaults::default());
-    let board =
+    let mut board =
         SimBoard::start(world.clone(), faults.clone(), speed, [400, 250, 400, 400], [250, 125, 250, 250]).unwrap();
+    // The board comes up latched; with the chain closed, RESET releases it (and moves nothing).
+    assert_eq!(board.reset().unwrap(), "POWERUP");
     (board, world, faults)
 }
 
@@ -29,7 +31,7 @@ fn sim_board(speed: f64) -> (SimBoard, Arc<Mutex<World>>, Arc<SimFaults>) {
 fn serial_board_drives_the_simulated_firmware_over_a_pty() {
     let (mut board, world, _) = sim_board(1.0);
     let v = board.version().unwrap();
-    assert!(v.starts_with("cubeqc-fw 2.0.0"), "{v}");
+    assert!(v.starts_with("cubeqc-fw 3.0.0"), "{v}");
     // The servo: the pulse the firmware generates is measured by the valve model (one pulse every
     // 200 ms of board time: wait for the board's own time, not the wall's).
     board.set_servo(150).unwrap();
@@ -125,9 +127,12 @@ fn stop_mid_move_is_confirmed_with_the_steps_and_the_latch_refuses_moves() {
     assert!(!w.aligned(), "the stage stands between platforms ({} steps)", w.stage_steps);
     assert_eq!(w.stage_steps, stop.steps, "the world turned what the board reports");
     drop(w);
+    // The station's gate refuses, and behind it the board's own latch.
+    assert!(matches!(board.move_op(0, 3000), Err(BoardError::Gate(_))));
+    assert!(matches!(board.set_servo(30), Err(BoardError::Gate(_))));
+    board.gate().clear();
     assert!(matches!(board.move_op(0, 3000), Err(BoardError::Latched { .. })));
-    assert!(matches!(board.set_servo(30), Err(BoardError::Latched { .. })));
-    board.release_latch();
+    assert_eq!(board.reset().unwrap(), "COMMAND");
     board.home(10_000).unwrap();
     assert!(world.lock().unwrap().aligned());
 }
@@ -146,6 +151,9 @@ fn the_stop_chain_opening_stops_the_driver_and_is_reported() {
     }
     board.set_chain(false);
     assert_eq!(rx.recv_timeout(Duration::from_secs(10)), Ok(false));
+    // Closed again, the chain's stop still holds in the board until RESET.
+    assert!(matches!(board.move_op(0, 3000), Err(BoardError::Latched { .. })));
+    assert_eq!(board.reset().unwrap(), "CHAIN");
     board.move_op(0, 3000).unwrap();
 }
 

@@ -110,6 +110,17 @@ pub enum Command {
     /// EMERGENCY STOP of the service owning a database (`cubeqc estop --db PATH`): prints what
     /// each mover confirmed; exit 1 when one did not confirm.
     Estop(service::EstopArgs),
+    /// The station service's state (`cubeqc status --db PATH`): the emergency stop (latched,
+    /// reset, none), the mode, and the motion commands since the service started.
+    Status(service::StopActArgs),
+    /// Reset the service's emergency stop (a lead; the chain closed): releases the latch, moves
+    /// nothing.
+    Reset(service::StopActArgs),
+    /// Recover after a reset emergency stop: prints what will move, moves it at
+    /// `[stop] recovery_speed_fraction`, returns when done.
+    Recover(service::StopActArgs),
+    /// Start the recovered service again (automatic mode on an unattended station).
+    Start(service::StopActArgs),
     /// Run the simulated xArm alone on 127.0.0.1 until stopped (the SDK expects reports on 30002).
     SimArm(SimArmArgs),
     /// The robot arm.
@@ -211,6 +222,10 @@ pub fn main() -> ExitCode {
         (Some(Command::Service(a)), None) => run_service(a),
         (Some(Command::Estop(a)), None) => service::run_estop(a),
         (Some(Command::Trigger(a)), None) => service::run_trigger(a),
+        (Some(Command::Status(a)), None) => service::run_status(a),
+        (Some(Command::Reset(a)), None) => service::run_stop_act(crate::station::stop_socket::Act::Reset, a),
+        (Some(Command::Recover(a)), None) => service::run_stop_act(crate::station::stop_socket::Act::Recover, a),
+        (Some(Command::Start(a)), None) => service::run_stop_act(crate::station::stop_socket::Act::Start, a),
         (Some(Command::SimArm(a)), None) => run_sim_arm(a),
         (Some(Command::Fleet(f)), None) => run_fleet(f),
         (Some(Command::Assembly(a)), None) => run_assembly(a),

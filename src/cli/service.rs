@@ -7,6 +7,10 @@
 //! record says.
 
 use super::*;
+use crate::station::access::Actor;
+use crate::station::local_socket::Peer;
+use crate::station::record::{FaultKind, Role};
+use crate::station::stop_socket::{Act, ControlReply, ControlRequest};
 use crate::station::trigger_socket::{TriggerReply, TriggerRequest, TriggerSocket};
 use crate::station::{Command as StationCommand, Event, Mode};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -62,8 +66,16 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
     let sim = crate::sim::station::SimOptions { cubes: None, db: Some(db.clone()) };
     let (devices, _world) = crate::sim::station::open_devices(&cfg, &sim)?;
     let station = crate::station::controller::spawn(cfg.clone(), devices, &db)?;
-    // `cubeqc estop --db DB` from another process; the board's stop chain presses the same stop.
-    let stop_socket = crate::station::stop_socket::StopSocket::start(&db, station.emergency_stop_handle())?;
+    // `cubeqc estop --db DB` (and status, reset, recover, start) from another process; the
+    // board's stop chain presses the same stop.
+    let (control_tx, controls) = std::sync::mpsc::channel::<ControlRequest>();
+    let stop_socket = crate::station::stop_socket::StopSocket::start(
+        &db,
+        station.emergency_stop_handle(),
+        control_tx,
+        Duration::from_secs(600),
+    )?;
+    let reset_role = cfg.stop.reset_role();
     println!(
         "cubeqc {} service: station {}, database {}, {}",
         crate::VERSION,
@@ -83,9 +95,14 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
         station.send(StationCommand::Automatic(true));
     }
     // The trigger waiting for its cycle's end, and what that cycle sorted.
-    let mut pending: Option<(TriggerRequest, Vec<String>)> = None;
+    let mut pending: Option<(std::sync::mpsc::Sender<TriggerReply>, Vec<String>)> = None;
     let mut finishing_since: Option<Instant> = None;
     let mut faulted = false;
+    // What the station last said, for STATUS; a reset or recover waiting for its command's end
+    // (the controller's count of them), with a refusal seen meanwhile; a start waiting.
+    let mut state = Seen::default();
+    let mut acting: Option<(u64, std::sync::mpsc::Sender<ControlReply>, Option<String>)> = None;
+    let mut starting: Option<std::sync::mpsc::Sender<ControlReply>> = None;
     let counts = loop {
         if term.load(Ordering::SeqCst) && finishing_since.is_none() {
             println!("SIGTERM: no more loading; finishing the cubes on the carousel");
@@ -101,12 +118,63 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
             station.send(StationCommand::Stop);
             finishing_since = Some(Instant::now() + Duration::from_secs(3600));
         }
-        while let Ok(reply) = triggers.try_recv() {
-            if pending.is_some() {
+        while let Ok(req) = controls.try_recv() {
+            let who = req.peer.login();
+            match req.act {
+                Act::Status => {
+                    let _ = req.reply.send(ControlReply::Done(state.lines()));
+                }
+                Act::Reset | Act::Recover if acting.is_some() => {
+                    let _ = req.reply.send(ControlReply::Refused("a reset or recover is under way".into()));
+                }
+                Act::Reset | Act::Recover => match actor_for(&db, &req.peer, reset_role) {
+                    Ok(by) => {
+                        println!("{} requested by Unix user {who} ({})", req.act.word_lower(), by.name);
+                        let cmd = if req.act == Act::Reset {
+                            StationCommand::ResetStop { by }
+                        } else {
+                            StationCommand::Recover { by }
+                        };
+                        station.send(cmd);
+                        state.acks_asked += 1;
+                        acting = Some((state.acks_asked, req.reply, None));
+                    }
+                    Err(why) => {
+                        println!("{} refused for Unix user {who}: {why}", req.act.word_lower());
+                        let _ = req.reply.send(ControlReply::Refused(why));
+                    }
+                },
+                Act::Start => match actor_for(&db, &req.peer, reset_role) {
+                    Err(why) => {
+                        let _ = req.reply.send(ControlReply::Refused(why));
+                    }
+                    Ok(by) if automatic => {
+                        println!("start requested by Unix user {who} ({})", by.name);
+                        station.send(StationCommand::Automatic(true));
+                        starting = Some(req.reply);
+                    }
+                    Ok(_) => {
+                        let _ = req.reply.send(match &state.mode {
+                            Some(Mode::Ready) => ControlReply::Done(vec![format!(
+                                "ready: load a cube, then `cubeqc trigger --db {}`",
+                                db.display()
+                            )]),
+                            m => ControlReply::Refused(format!("not ready: {}", mode_words(m.as_ref()))),
+                        });
+                    }
+                },
+            }
+        }
+        while let Ok(TriggerRequest { peer, reply }) = triggers.try_recv() {
+            if let Err(why) = actor_for(&db, &peer, Role::Operator) {
+                println!("trigger refused for Unix user {}: {why}", peer.login());
+                let _ = reply.send(TriggerReply::Refused(why));
+            } else if pending.is_some() {
                 let _ = reply.send(TriggerReply::Refused("a cycle is running".into()));
             } else if finishing_since.is_some() {
                 let _ = reply.send(TriggerReply::Refused("the service is stopping".into()));
             } else {
+                println!("trigger by Unix user {}", peer.login());
                 station.send(StationCommand::Trigger { load: true });
                 pending = Some((reply, Vec::new()));
             }
@@ -131,9 +199,21 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
             }
             Event::Refused { why } => {
                 println!("refused: {why}");
+                if let Some((_, _, seen)) = acting.as_mut() {
+                    seen.get_or_insert(why.clone());
+                }
+                if let Some(reply) = starting.take() {
+                    let _ = reply.send(ControlReply::Refused(why.clone()));
+                }
                 if let Some((reply, _)) = pending.take() {
                     let _ = reply.send(TriggerReply::Refused(why));
                 }
+            }
+            Event::Stop(view) => {
+                if state.stop.as_ref().map(|v| &v.line) != Some(&view.line) {
+                    println!("{}", view.line);
+                }
+                state.stop = Some(view);
             }
             Event::CubeFlagged { label, note } => println!("{label} flagged: {note}"),
             Event::Fault { cycle, kind, text, .. } => {
@@ -141,16 +221,48 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
                 if let Some((reply, _)) = pending.take() {
                     let _ = reply.send(TriggerReply::Refused(format!("fault at cycle {cycle}: {kind}: {text}")));
                 }
-                println!(
-                    "fault at cycle {cycle}: {kind}: {text} (waiting for a person: fix it, then restart the service)"
-                );
+                if let Some((_, _, seen)) = acting.as_mut() {
+                    seen.get_or_insert(format!("{kind}: {text}"));
+                }
+                if kind == FaultKind::EmergencyStop {
+                    println!(
+                        "fault at cycle {cycle}: {kind}: {text} (waiting for a person: `cubeqc reset --db {0}`,                          then `cubeqc recover --db {0}`, then `cubeqc start --db {0}`)",
+                        db.display()
+                    );
+                } else {
+                    println!(
+                        "fault at cycle {cycle}: {kind}: {text} (waiting for a person: fix it, then restart the service)"
+                    );
+                }
             }
-            Event::Status { mode: Mode::Faulted { .. }, .. } => faulted = true,
-            Event::Status { mode: Mode::Ready, .. } if !automatic && trigger_socket.is_none() => {
-                let s = TriggerSocket::start(&db, trigger_tx.clone(), Duration::from_secs(120))?;
-                println!("trigger: load a cube, then `cubeqc trigger --db {}` ({})", db.display(), s.path().display());
-                trigger_socket = Some(s);
+            Event::Status { mode, acknowledged, .. } => {
+                faulted = matches!(mode, Mode::Faulted { .. });
+                state.mode = Some(mode.clone());
+                if acting.as_ref().is_some_and(|(n, _, _)| acknowledged >= *n) {
+                    if let Some((_, reply, seen)) = acting.take() {
+                        let _ = reply.send(match (seen, &mode) {
+                            (Some(why), _) => ControlReply::Refused(why),
+                            (None, _) => ControlReply::Done(state.lines()),
+                        });
+                    }
+                }
+                if matches!(mode, Mode::Ready) && !automatic && trigger_socket.is_none() {
+                    let s = TriggerSocket::start(&db, trigger_tx.clone(), Duration::from_secs(120))?;
+                    println!(
+                        "trigger: load a cube, then `cubeqc trigger --db {}` ({})",
+                        db.display(),
+                        s.path().display()
+                    );
+                    trigger_socket = Some(s);
+                }
             }
+            Event::Automatic { on: true, .. } => {
+                if let Some(reply) = starting.take() {
+                    let _ = reply.send(ControlReply::Done(vec!["automatic mode on".into()]));
+                }
+            }
+            // An emergency stop ended automatic mode: the service waits for `cubeqc start`.
+            Event::Automatic { on: false, why } if why.as_deref() == Some(FaultKind::EmergencyStop.as_str()) => {}
             // The log line says why.
             Event::Automatic { on: false, .. } if automatic => station.send(StationCommand::Stop),
             Event::InputBox { id, counts, .. } if counts.to_go == 0 => println!("{}", counts.line(&id)),
@@ -176,6 +288,53 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
         None => println!("run {run} ended; its database could not count its cubes"),
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// What the service last heard from its station, for `cubeqc status`.
+#[derive(Default)]
+struct Seen {
+    mode: Option<Mode>,
+    stop: Option<crate::station::StopView>,
+    /// Resets and recovers sent to the controller (its `acknowledged` count follows them).
+    acks_asked: u64,
+}
+
+impl Seen {
+    fn lines(&self) -> Vec<String> {
+        let stop = self.stop.as_ref();
+        vec![
+            stop.map_or_else(|| "stop: not yet known".to_string(), |v| v.line.clone()),
+            format!("mode: {}", mode_words(self.mode.as_ref())),
+            format!("motion since start: {} commands", stop.map_or(0, |v| v.motion_commands)),
+            format!("recovery moves: {}", stop.map_or_else(String::new, |v| v.recovery.clone())),
+        ]
+    }
+}
+
+fn mode_words(mode: Option<&Mode>) -> String {
+    match mode {
+        None => "starting".into(),
+        Some(Mode::Ready) => "ready".into(),
+        Some(Mode::Busy) => "busy".into(),
+        Some(Mode::Paused) => "paused".into(),
+        Some(Mode::Stopped) => "stopped".into(),
+        Some(Mode::Faulted { kind, text, .. }) => format!("{kind} fault: {text}"),
+    }
+}
+
+/// The station user a Unix user acts as at the sockets, refused without the role `needed`. Root
+/// and the service's own user act as admin.
+fn actor_for(db: &std::path::Path, peer: &Peer, needed: Role) -> Result<Actor, String> {
+    let login = peer.login();
+    if peer.uid == 0 || peer.uid == crate::station::local_socket::own_uid() {
+        return Ok(Actor { name: format!("{login} (service user)"), role: Role::Admin });
+    }
+    let record = crate::station::db::Database::open_read_only(db).map_err(|e| e.to_string())?;
+    let actor = record.user_for_unix(&login).map_err(|e| e.to_string())?.ok_or_else(|| {
+        format!("the Unix user {login} is linked to no station user (`cubeqc user link NAME --unix {login}`)")
+    })?;
+    crate::station::access::require(&actor, needed, "this").map_err(|e| format!("{} ({login}): {e}", actor.name))?;
+    Ok(actor)
 }
 
 #[derive(Debug, Clone, clap::Args)]
@@ -214,6 +373,66 @@ pub(super) fn run_trigger(a: TriggerArgs) -> anyhow::Result<ExitCode> {
         }
         TriggerReply::Refused(why) => {
             println!("refused: {why}");
+            Ok(ExitCode::from(1))
+        }
+    }
+}
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct StopActArgs {
+    /// The results database of the station service.
+    #[arg(long)]
+    pub db: PathBuf,
+    /// How long to wait for the service's answer (a recovery moves at reduced speed).
+    #[arg(long, default_value_t = 600)]
+    pub wait_s: u64,
+}
+
+/// `cubeqc status --db PATH`: the stop state, the mode and the motion commands since start, from
+/// the service (or from the record when none runs). Exit 0.
+pub(super) fn run_status(a: StopActArgs) -> anyhow::Result<ExitCode> {
+    use crate::station::stop_socket::{control, StopSocketError};
+    match control(&a.db, Act::Status, Duration::from_secs(a.wait_s.min(30))) {
+        Ok(ControlReply::Done(lines)) => {
+            for l in lines.iter().filter(|l| !l.starts_with("recovery moves: ") || !l.ends_with(": ")) {
+                println!("{l}");
+            }
+        }
+        Ok(ControlReply::Refused(why)) => println!("refused: {why}"),
+        Err(StopSocketError::NoService { .. }) => {
+            let record = crate::station::db::Database::open_read_only(&a.db)?;
+            println!("{}", record.stop_status()?.line());
+            println!("mode: no service running");
+            println!("motion since start: no service running");
+        }
+        Err(e) => return Err(e.into()),
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `cubeqc reset`, `recover`, `start --db PATH`: one act of leaving an emergency stop, asked of
+/// the service under the Unix user who runs it. Exit 0 when done, 1 when refused, 2 without a
+/// service.
+pub(super) fn run_stop_act(act: Act, a: StopActArgs) -> anyhow::Result<ExitCode> {
+    use crate::station::stop_socket::control;
+    let wait = Duration::from_secs(a.wait_s);
+    if act == Act::Recover {
+        // What will move, before it moves.
+        if let ControlReply::Done(lines) = control(&a.db, Act::Status, wait)? {
+            if let Some(plan) = lines.iter().find_map(|l| l.strip_prefix("recovery moves: ")) {
+                println!("recover: {plan}");
+            }
+        }
+    }
+    match control(&a.db, act, wait)? {
+        ControlReply::Done(lines) => {
+            for l in lines.iter().filter(|l| !l.starts_with("recovery moves: ")) {
+                println!("{l}");
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        ControlReply::Refused(why) => {
+            println!("{} refused: {why}", act.word_lower());
             Ok(ExitCode::from(1))
         }
     }

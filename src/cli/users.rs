@@ -33,6 +33,16 @@ pub enum UserCommand {
         #[arg(long, default_value = "out/station.sqlite")]
         db: PathBuf,
     },
+    /// Link a user to a Unix login: that login acts as the user at the service's sockets
+    /// (`cubeqc reset`, `recover`, `start`, `trigger`), with the user's role.
+    Link {
+        name: String,
+        /// The Unix login (as `id -un` prints it).
+        #[arg(long)]
+        unix: String,
+        #[arg(long, default_value = "out/station.sqlite")]
+        db: PathBuf,
+    },
     /// Give a user another role.
     Role {
         name: String,
@@ -92,6 +102,13 @@ pub(super) fn run_user(cmd: UserCommand) -> anyhow::Result<ExitCode> {
         UserCommand::Enable { name, db } => {
             Database::open(&db)?.set_user_disabled(&by, &name, false)?;
             println!("user {name} enabled");
+        }
+        UserCommand::Link { name, unix, db } => {
+            if unix.is_empty() || !unix.chars().all(|c| c.is_alphanumeric() || "._-".contains(c)) {
+                anyhow::bail!("Unix login {unix:?}: use letters, digits, '.', '_' and '-'");
+            }
+            Database::open(&db)?.link_unix(&name, &unix, &by)?;
+            println!("user {name} is Unix login {unix} at the service's sockets");
         }
         UserCommand::Role { name, role, db } => {
             Database::open(&db)?.set_user_role(&by, &name, role)?;

@@ -108,6 +108,8 @@ pub struct StationLink {
     pub loader_question: Option<crate::station::input_box::InputPosition>,
     /// Automatic mode is on.
     pub automatic: bool,
+    /// Where the station stands with respect to an emergency stop.
+    pub stop: Option<crate::station::StopView>,
     sorted_at: VecDeque<Instant>,
     pending: BTreeMap<String, Vec<FaceResult>>,
 }
@@ -145,6 +147,7 @@ impl Default for StationLink {
             blocked_slots: Vec::new(),
             loader_question: None,
             automatic: false,
+            stop: None,
             sorted_at: VecDeque::new(),
             pending: BTreeMap::new(),
         }
@@ -249,6 +252,7 @@ impl StationLink {
             Event::StageTurning { .. } => {}
             Event::ArmMoving { label, .. } => self.arm_moving = Some(label),
             Event::EmergencyStopped(r) => self.note(r.line()),
+            Event::Stop(view) => self.stop = Some(view),
             Event::CycleDone { timing, .. } => {
                 self.timings.push_back(timing);
                 while self.timings.len() > 50 {

@@ -12,13 +12,12 @@
 use super::clock::Clock;
 use std::collections::HashMap;
 use std::io::{Read, Write};
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::Duration;
 use thiserror::Error;
 
 /// Protocol version this client speaks.
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
 
 #[derive(Debug, Error)]
 pub enum BoardError {
@@ -32,8 +31,12 @@ pub enum BoardError {
     Malformed(String),
     #[error("board speaks protocol {found}, this software {expected}: flash the firmware of this version (assets/firmware, make flash)")]
     Version { found: u32, expected: u32 },
-    #[error("{command} refused: an emergency stop is latched (acknowledge it first)")]
+    /// The firmware's own latch (`ERR 13 LATCHED`): set by a stop, the chain, the STOP input or the
+    /// board's own restart; only a reset releases it.
+    #[error("{command} refused by the board: its stop latch is set (a stop, or the board restarted): reset needed")]
     Latched { command: String },
+    #[error(transparent)]
+    Gate(#[from] super::gate::GateRefusal),
     #[error(
         "stage position lost: the board counts {board} completed moves, the station {station} (a move completed \
          that the station did not wait for, or one it waited for did not)"
@@ -74,13 +77,18 @@ pub enum Message {
     Hello {
         firmware: String,
     },
-    /// Every 250 ms: the board's uptime, its state, the moves it completed (protocol 2) and
-    /// whether the stop chain is open.
+    /// Every 250 ms: the board's uptime, its state, the moves it completed, whether the stop
+    /// chain is open and whether the board's stop latch is set (protocol 3).
     Heartbeat {
         uptime_ms: u64,
         state: String,
         moves: Option<u64>,
         chain_open: Option<bool>,
+        latched: Option<bool>,
+    },
+    /// The STOP input (the stop button wired to the board) was pressed (true) or released.
+    StopInput {
+        pressed: bool,
     },
     /// The emergency-stop chain opened (true) or closed again.
     Chain {
@@ -116,8 +124,10 @@ pub fn parse(line: &str) -> Result<Message, BoardError> {
             state: rest.get(1).cloned().unwrap_or_default(),
             moves: rest.get(2).and_then(|s| s.parse().ok()),
             chain_open: rest.get(3).map(|s| s == "OPEN"),
+            latched: rest.get(4).map(|s| s == "LATCHED"),
         },
         "ESTOP" => Message::Chain { open: rest.first().ok_or_else(bad)? == "OPEN" },
+        "STOPIN" => Message::StopInput { pressed: rest.first().ok_or_else(bad)? == "PRESSED" },
         _ => return Err(bad()),
     })
 }
@@ -134,6 +144,11 @@ pub struct Inputs {
     pub chain_open: bool,
     /// The platform-index sensor sees platform 1 at the load position.
     pub at_index: bool,
+    /// The STOP input (the stop button on the board) is pressed.
+    pub stop_input_pressed: bool,
+    /// The board's stop latch and what set it (`POWERUP`, `COMMAND`, `CHAIN`, `STOPIN`,
+    /// `WATCHDOG`); None when released.
+    pub latch: Option<String>,
     pub state: String,
 }
 
@@ -149,6 +164,13 @@ impl Inputs {
             // An answer without the field is a board that cannot say: taken as open.
             chain_open: field("CHAIN=") != Some("CLOSED"),
             at_index: num("INDEX=") == Some(1),
+            // Taken as pressed and latched when the board does not say.
+            stop_input_pressed: num("STOPIN=") != Some(0),
+            latch: match field("LATCH=") {
+                Some("NONE") => None,
+                Some(cause) => Some(cause.to_string()),
+                None => Some("UNKNOWN".into()),
+            },
             state: d.last().cloned().unwrap_or_default(),
         }
     }
@@ -275,7 +297,10 @@ impl BoardLink {
         loop {
             if let Some(r) = st.finals.remove(&seq) {
                 st.waiting.remove(&seq);
-                return r.map_err(|(code, text)| BoardError::Refused { command: command.to_string(), code, text });
+                return r.map_err(|(code, text)| match code {
+                    13 => BoardError::Latched { command: command.to_string() },
+                    _ => BoardError::Refused { command: command.to_string(), code, text },
+                });
             }
             if let Some(why) = st.closed.clone() {
                 st.waiting.remove(&seq);
@@ -330,6 +355,12 @@ impl BoardLink {
         let d = self.call("STOP", wait)?;
         let steps = d.first().and_then(|v| v.parse().ok()).ok_or_else(|| BoardError::Malformed(d.join(" ")))?;
         Ok(StopDone { was_moving: d.get(1).is_some_and(|w| w != "IDLE"), steps })
+    }
+
+    /// RESET: releases the board's stop latch (refused while the chain is open or the STOP input
+    /// pressed); moves nothing. Returns what had set the latch (`NONE` when it was not set).
+    pub fn reset(&self, timeout: Duration) -> Result<String, BoardError> {
+        Ok(self.call("RESET", timeout)?.first().cloned().unwrap_or_default())
     }
 
     pub fn inputs(&self, timeout: Duration) -> Result<Inputs, BoardError> {
@@ -422,35 +453,13 @@ fn take_line(line: &str, sh: &Shared, clock: &dyn Clock, chain: Option<&ChainLis
             st.chain_open = Some(open);
             tell_chain(chain, open);
         }
+        // The board's stop button: the board stopped the driver; the arms and the record follow.
+        Ok(Message::StopInput { pressed: true }) => tell_chain(chain, true),
         Ok(_) => {}
         Err(e) => tracing::warn!("{e}"),
     }
     drop(st);
     sh.cv.notify_all();
-}
-
-/// A latch shared by the board and EMERGENCY STOP: while it is set, no MOVE, HOME or SERVO is sent.
-#[derive(Clone, Default)]
-pub struct StopLatch(Arc<AtomicBool>);
-
-impl StopLatch {
-    pub fn set(&self) {
-        self.0.store(true, Ordering::SeqCst)
-    }
-    pub fn release(&self) {
-        self.0.store(false, Ordering::SeqCst)
-    }
-    pub fn is_set(&self) -> bool {
-        self.0.load(Ordering::SeqCst)
-    }
-    /// Refuses `command` when the latch is set and the command moves something.
-    pub fn check(&self, command: &str) -> Result<(), BoardError> {
-        let moves = ["MOVE", "HOME", "SERVO"].iter().any(|c| command.starts_with(c));
-        if moves && self.is_set() {
-            return Err(BoardError::Latched { command: command.to_string() });
-        }
-        Ok(())
-    }
 }
 
 #[cfg(test)]
@@ -473,13 +482,20 @@ mod tests {
         let l = frame("0 HB 1000 IDLE");
         assert_eq!(
             parse(l.trim_end()).unwrap(),
-            Message::Heartbeat { uptime_ms: 1000, state: "IDLE".into(), moves: None, chain_open: None }
+            Message::Heartbeat { uptime_ms: 1000, state: "IDLE".into(), moves: None, chain_open: None, latched: None }
         );
-        let l = frame("0 HB 1250 MOVING 17 OPEN");
+        let l = frame("0 HB 1250 MOVING 17 OPEN LATCHED");
         assert_eq!(
             parse(l.trim_end()).unwrap(),
-            Message::Heartbeat { uptime_ms: 1250, state: "MOVING".into(), moves: Some(17), chain_open: Some(true) }
+            Message::Heartbeat {
+                uptime_ms: 1250,
+                state: "MOVING".into(),
+                moves: Some(17),
+                chain_open: Some(true),
+                latched: Some(true)
+            }
         );
+        assert_eq!(parse(frame("0 STOPIN PRESSED").trim_end()).unwrap(), Message::StopInput { pressed: true });
         assert_eq!(parse(frame("0 ESTOP CLOSED").trim_end()).unwrap(), Message::Chain { open: false });
         assert!(parse("7 DONE MOVE 1 321*00").is_err(), "bad checksum");
         assert!(parse("garbage").is_err());
@@ -545,14 +561,14 @@ mod tests {
     #[test]
     fn link_hands_each_final_reply_to_its_waiter_and_reports_errors() {
         let (l, written) = link(&[
-            (0, "0 HELLO cubeqc-fw 2.0.0"),
-            (1, "1 DONE VER cubeqc-fw 2.0.0 2"),
+            (0, "0 HELLO cubeqc-fw 3.0.0 LATCHED POWERUP"),
+            (1, "1 DONE VER cubeqc-fw 3.0.0 3"),
             (1, "0 HB 10 IDLE 0 CLOSED"),
             (2, "2 ACK MOVE"),
             (2, "2 DONE MOVE 0 812 250 1"),
             (3, "3 ERR 5 RANGE angle 0..180"),
         ]);
-        assert_eq!(l.version(Duration::from_millis(500)).unwrap(), "cubeqc-fw 2.0.0");
+        assert_eq!(l.version(Duration::from_millis(500)).unwrap(), "cubeqc-fw 3.0.0");
         let m = l.move_op(0, 2000, Duration::from_millis(2500)).unwrap();
         assert_eq!(m, MoveDone { op: 0, board_ms: 812, steps: 250, moves: 1 });
         let e = l.call("SERVO 200", Duration::from_millis(500)).unwrap_err().to_string();
@@ -568,19 +584,6 @@ mod tests {
     #[test]
     fn wrong_protocol_version_is_refused() {
         let (l, _) = link(&[(1, "1 DONE VER cubeqc-fw 1.0.0 1")]);
-        assert!(matches!(l.version(Duration::from_millis(500)), Err(BoardError::Version { found: 1, expected: 2 })));
-    }
-
-    #[test]
-    fn the_latch_refuses_what_moves() {
-        let latch = StopLatch::default();
-        latch.check("MOVE 0 3000").unwrap();
-        latch.set();
-        assert!(matches!(latch.check("MOVE 0 3000"), Err(BoardError::Latched { .. })));
-        assert!(matches!(latch.check("SERVO 90"), Err(BoardError::Latched { .. })));
-        latch.check("STOP").unwrap();
-        latch.check("IN").unwrap();
-        latch.release();
-        latch.check("HOME 5000").unwrap();
+        assert!(matches!(l.version(Duration::from_millis(500)), Err(BoardError::Version { found: 1, expected: 3 })));
     }
 }

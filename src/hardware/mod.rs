@@ -11,11 +11,13 @@
 pub mod board;
 pub mod camera;
 pub mod clock;
+pub mod gate;
 pub mod serial;
 pub mod xarm;
 
 pub use board::{BoardError, Inputs, MoveDone, StopDone};
 pub use camera::{CameraError, CameraSource, FrameInfo, Shot};
+pub use gate::{GateRefusal, GateState, MotionGate};
 pub use serial::BoardStopper;
 
 use std::time::Duration;
@@ -35,17 +37,26 @@ pub trait Board: Send {
     /// Turns the sorting valve.
     fn set_servo(&mut self, angle_deg: u32) -> Result<(), BoardError>;
     fn inputs(&mut self) -> Result<Inputs, BoardError>;
-    /// STOP on the driver's input; confirmed once the driver has stopped.
+    /// STOP on the driver's input (latching the gate and the firmware); confirmed once the
+    /// driver's READY says it has stopped.
     fn stop(&mut self) -> Result<StopDone, BoardError>;
+    /// RESET: releases the firmware's stop latch, refused while the chain is open or the STOP input
+    /// pressed; moves nothing. What had set the latch (`NONE`: it was not set).
+    fn reset(&mut self) -> Result<String, BoardError>;
     /// Reopens the connection after a fault (cable pulled, board reset) and checks the version.
     fn reconnect(&mut self) -> Result<String, BoardError>;
     /// Station time since the board was last heard (any line, heartbeats included).
     fn silent_for(&self) -> Option<Duration>;
-    /// EMERGENCY STOP's handle: STOP from another thread, and the latch it sets.
+    /// EMERGENCY STOP's handle: STOP from another thread, and the gate it latches.
     fn stopper(&self) -> BoardStopper;
-    /// The latch set by the stopper is released (a lead acknowledged the emergency stop).
-    fn release_latch(&mut self);
-    fn latched(&self) -> bool;
+    /// The motion gate the board's MOVE, HOME and SERVO pass.
+    fn gate(&self) -> MotionGate;
+    /// Shares the station's gate.
+    fn set_gate(&mut self, gate: MotionGate);
+    /// The gate holds a stop (latched, or reset but not recovered).
+    fn latched(&self) -> bool {
+        self.gate().state() != GateState::Clear
+    }
     /// The stop chain's openings (true) and closings go to `listener`.
     fn watch_chain(&mut self, listener: std::sync::mpsc::Sender<bool>);
 }
@@ -135,6 +146,8 @@ pub trait Loader: Send {
     fn skip(&mut self, _accounted: &[crate::station::input_box::InputPosition]) {}
     /// A new input box was put in: every position is to go again.
     fn new_box(&mut self, _id: &str, _shape: crate::station::input_box::BoxShape) {}
+    /// Shares the station's motion gate with the loading arm (a loader without an arm has none).
+    fn set_gate(&mut self, _gate: MotionGate) {}
     /// A connection of its own for EMERGENCY STOP, when the loader is an arm.
     fn emergency_connection(&self) -> Option<Result<crate::hardware::xarm::XArm, crate::hardware::xarm::ArmError>> {
         None
@@ -144,8 +157,9 @@ pub trait Loader: Send {
     fn check_out_of_zone(&mut self) -> Result<(), String> {
         Ok(())
     }
-    /// After a fault: clear the loader's error and make it ready again.
-    fn recover(&mut self) -> Result<(), String> {
+    /// At start and after a fault: clear the loader's error and make it ready again (a loading
+    /// arm: enabled and at its standby pose, moved at `speed_fraction` of its speed).
+    fn recover(&mut self, _speed_fraction: f64) -> Result<(), String> {
         Ok(())
     }
     /// Puts the reference cube from its nest on `platform` (None: this loader cannot).

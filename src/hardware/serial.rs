@@ -6,8 +6,9 @@
 //! [`BoardError::PositionLost`] until the stage is homed to its index. It never guesses where the
 //! stage stands.
 
-use super::board::{BoardError, BoardLink, ChainListener, Inputs, MoveDone, StopDone, StopLatch};
+use super::board::{BoardError, BoardLink, ChainListener, Inputs, MoveDone, StopDone};
 use super::clock::Clock;
+use super::gate::MotionGate;
 use super::Board;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -21,7 +22,7 @@ pub struct SerialBoard {
     baud: u32,
     link: CurrentLink,
     clock: Arc<dyn Clock>,
-    latch: StopLatch,
+    gate: MotionGate,
     chain: ChainListener,
     /// Extra station time allowed on every reply beyond the board's own limit.
     reply_margin: Duration,
@@ -33,12 +34,12 @@ pub struct SerialBoard {
     moving: Arc<Mutex<Option<Option<u8>>>>,
 }
 
-/// Presses STOP on the board from any thread, on the board's current link, and sets the latch
-/// that refuses every later MOVE, HOME and SERVO until the station releases it.
+/// Presses STOP on the board from any thread, on the board's current link, and latches the
+/// station's motion gate (and, by the STOP itself, the firmware's own latch).
 #[derive(Clone)]
 pub struct BoardStopper {
     link: CurrentLink,
-    latch: StopLatch,
+    gate: MotionGate,
     clock: Arc<dyn Clock>,
     moving: Arc<Mutex<Option<Option<u8>>>>,
 }
@@ -48,7 +49,7 @@ impl BoardStopper {
     /// confirmation that the driver has stopped. Also returns the operation that was under way
     /// at the press (None: none, Some(None): the return to the index).
     pub fn stop(&self, within: Duration) -> (Option<Option<u8>>, Result<StopDone, BoardError>) {
-        self.latch.set();
+        self.gate.latch();
         let op = *self.moving.lock().unwrap_or_else(|p| p.into_inner());
         (op, self.send_stop(within))
     }
@@ -64,6 +65,11 @@ impl BoardStopper {
     pub fn clock(&self) -> &Arc<dyn Clock> {
         &self.clock
     }
+
+    /// The gate this stopper latches.
+    pub fn gate(&self) -> &MotionGate {
+        &self.gate
+    }
 }
 
 impl SerialBoard {
@@ -74,7 +80,7 @@ impl SerialBoard {
             baud,
             link: Arc::new(Mutex::new(None)),
             clock,
-            latch: StopLatch::default(),
+            gate: MotionGate::default(),
             chain: Arc::new(Mutex::new(None)),
             reply_margin: Duration::from_millis(500),
             moves: 0,
@@ -84,6 +90,11 @@ impl SerialBoard {
         b.reconnect()?;
         b.moves = b.lost.take().map_or(b.moves, |(board, _)| board);
         Ok(b)
+    }
+
+    /// Shares `gate` with the station's other movers (the board makes a gate of its own otherwise).
+    pub fn set_gate(&mut self, gate: MotionGate) {
+        self.gate = gate;
     }
 
     /// Extra station time allowed on every reply beyond the board's own limit (default 0.5 s).
@@ -158,8 +169,8 @@ impl Board for SerialBoard {
 
     fn move_op(&mut self, op: u8, timeout_ms: u64) -> Result<MoveDone, BoardError> {
         let command = format!("MOVE {op}");
-        self.latch.check(&command)?;
         self.check_position()?;
+        self.gate.pass(&format!("stage {command}"))?;
         let t = self.wait(timeout_ms + 200);
         self.set_moving(Some(Some(op)));
         let m = self.with_link(|l| l.move_op(op, timeout_ms, t));
@@ -168,7 +179,7 @@ impl Board for SerialBoard {
     }
 
     fn home(&mut self, timeout_ms: u64) -> Result<MoveDone, BoardError> {
-        self.latch.check("HOME")?;
+        self.gate.pass("stage HOME")?;
         let t = self.wait(timeout_ms + 200);
         self.set_moving(Some(None));
         let m = self.with_link(|l| l.home(timeout_ms, t));
@@ -182,7 +193,7 @@ impl Board for SerialBoard {
 
     fn set_servo(&mut self, angle_deg: u32) -> Result<(), BoardError> {
         let command = format!("SERVO {angle_deg}");
-        self.latch.check(&command)?;
+        self.gate.pass(&format!("sorting valve {command}"))?;
         let t = self.wait(200);
         self.with_link(|l| l.call(&command, t).map(|_| ()))
     }
@@ -193,8 +204,14 @@ impl Board for SerialBoard {
     }
 
     fn stop(&mut self) -> Result<StopDone, BoardError> {
+        self.gate.latch();
         let t = self.wait(600);
         self.with_link(|l| l.stop(t))
+    }
+
+    fn reset(&mut self) -> Result<String, BoardError> {
+        let t = self.wait(200);
+        self.with_link(|l| l.reset(t))
     }
 
     fn reconnect(&mut self) -> Result<String, BoardError> {
@@ -232,18 +249,18 @@ impl Board for SerialBoard {
     fn stopper(&self) -> BoardStopper {
         BoardStopper {
             link: self.link.clone(),
-            latch: self.latch.clone(),
+            gate: self.gate.clone(),
             clock: self.clock.clone(),
             moving: self.moving.clone(),
         }
     }
 
-    fn release_latch(&mut self) {
-        self.latch.release();
+    fn gate(&self) -> MotionGate {
+        self.gate.clone()
     }
 
-    fn latched(&self) -> bool {
-        self.latch.is_set()
+    fn set_gate(&mut self, gate: MotionGate) {
+        SerialBoard::set_gate(self, gate)
     }
 
     fn watch_chain(&mut self, listener: std::sync::mpsc::Sender<bool>) {

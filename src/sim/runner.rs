@@ -111,7 +111,7 @@ fn press_when(world: super::station::SharedWorld, moment: EstopMoment, action: A
             if now {
                 match action {
                     AtMoment::Press(estop, tx) => {
-                        let _ = tx.send(estop.press().line());
+                        let _ = tx.send(estop.press_from(crate::station::record::StopSource::Simulation, None).line());
                     }
                     AtMoment::Kill => {
                         // SAFETY: kill(2) on this process's own id; it takes no pointers.
@@ -281,6 +281,8 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
     // one cycle (an arm error and the EMERGENCY STOP that caused it) cost one retry, not two.
     let mut acks_sent = 0u64;
     let mut after_fault = false;
+    // Automatic mode was ended by an emergency stop: started again after the recovery.
+    let mut restart_automatic = false;
     if opts.automatic {
         station.send(Command::Automatic(true));
         ready_for_trigger = false;
@@ -378,6 +380,12 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                     }
                 }
             }
+            Event::Automatic { on: false, why }
+                if why.as_deref() == Some(crate::station::FaultKind::EmergencyStop.as_str()) =>
+            {
+                out(opts.verbose, "automatic mode off: emergency stop");
+                restart_automatic = true;
+            }
             Event::Automatic { on: false, why } => {
                 out(true, &format!("automatic mode off: {}", why.unwrap_or_default()));
                 station.send(Command::Stop);
@@ -424,6 +432,13 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                 after_fault = true;
             }
             Event::Status { mode, acknowledged, .. } if acknowledged == acks_sent => match mode {
+                crate::station::Mode::Faulted { kind: crate::station::FaultKind::EmergencyStop, .. } => {
+                    // The simulated lead leaves the stop in its two acts: reset, then recover.
+                    let by = crate::station::access::Actor::simulated_lead();
+                    station.send(Command::ResetStop { by: by.clone() });
+                    station.send(Command::Recover { by });
+                    acks_sent += 2;
+                }
                 crate::station::Mode::Faulted { .. } => {
                     station.send(Command::AcknowledgeFault);
                     acks_sent += 1;
@@ -431,6 +446,10 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                 crate::station::Mode::Ready if after_fault => {
                     after_fault = false;
                     ready_for_trigger = true;
+                    if std::mem::take(&mut restart_automatic) {
+                        // The third act: start.
+                        station.send(Command::Automatic(true));
+                    }
                 }
                 crate::station::Mode::Ready if opts.automatic && cycle == 0 && retries == 0 => {
                     // The first cycle's faults, once the station is up.

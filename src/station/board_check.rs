@@ -100,6 +100,13 @@ pub fn check<B: Board + ?Sized>(board: &mut B, cfg: &StationConfig, hand: &mut d
         }),
     );
 
+    // The board comes up latched (every power-up and port open resets it): released here, with the
+    // chain closed, as the station does at start.
+    report.push(
+        "reset",
+        board.reset().map(|was| format!("RESET released the board's latch (set by {was})")).map_err(|e| e.to_string()),
+    );
+
     let home = |board: &mut B| -> Result<String, String> {
         let m = board.home(b.home_timeout_ms).map_err(|e| e.to_string())?;
         let i = board.inputs().map_err(|e| e.to_string())?;
@@ -132,7 +139,9 @@ pub fn check<B: Board + ?Sized>(board: &mut B, cfg: &StationConfig, hand: &mut d
         None => Err("not tried: no move completed".into()),
     };
     report.push("STOP during a move", r);
-    board.release_latch();
+    // The check's own reset of that stop (the station's is a person's: `cubeqc reset`).
+    let _ = board.reset();
+    board.gate().clear();
     let back = home(board);
     report.push(if at_index { "return to the index" } else { "return to the index again" }, back);
 
@@ -206,8 +215,17 @@ fn stop_during_move<B: Board + ?Sized>(
         Ok(m) => return Err(format!("the move ran to its end ({} steps) though STOP was pressed", m.steps)),
         Err(e) => return Err(format!("the move ended with {e}, not as stopped")),
     }
+    // Refused twice: by the station's gate, and — with the gate let go — by the firmware's own
+    // latch, as a MOVE that slipped past the PC's check would be.
     let refused = match board.move_op(op, timeout_ms) {
-        Err(BoardError::Latched { .. }) => true,
+        Err(BoardError::Gate(_)) => {
+            board.gate().clear();
+            match board.move_op(op, timeout_ms) {
+                Err(BoardError::Latched { .. }) => true,
+                Ok(_) => return Err("a MOVE after STOP ran: the board's latch did not hold".into()),
+                Err(e) => return Err(format!("a MOVE after STOP failed otherwise: {e}")),
+            }
+        }
         Ok(_) => return Err("a MOVE after STOP ran: the latch did not hold".into()),
         Err(e) => return Err(format!("a MOVE after STOP failed otherwise: {e}")),
     };
@@ -216,7 +234,7 @@ fn stop_during_move<B: Board + ?Sized>(
         press_after.as_millis(),
         done.steps,
         took.as_millis(),
-        if refused { "refused" } else { "ran" }
+        if refused { "refused by the station's gate and by the board's latch" } else { "ran" }
     ))
 }
 
@@ -249,13 +267,18 @@ fn stop_chain<B: Board + ?Sized>(
     hand.set(board, false);
     let closed = wait_for(false);
     let seen_closed = board.inputs().map(|i| !i.chain_open).unwrap_or(false);
+    // Closed again, the board's latch still holds until RESET.
+    let latched = matches!(board.move_op(op, 1000), Err(BoardError::Latched { .. }));
+    let reset = board.reset().is_ok();
     let text = format!(
-        "opened: reported, IN says {}, MOVE {}; closed: {}",
+        "opened: reported, IN says {}, MOVE {}; closed: {}, MOVE {}, RESET {}",
         if seen_open { "open" } else { "closed" },
         if refused { "refused (error 12)" } else { "NOT refused" },
-        if closed && seen_closed { "reported" } else { "NOT reported" }
+        if closed && seen_closed { "reported" } else { "NOT reported" },
+        if latched { "refused (latched)" } else { "NOT refused" },
+        if reset { "released it" } else { "refused" }
     );
-    if seen_open && refused && closed && seen_closed {
+    if seen_open && refused && closed && seen_closed && latched && reset {
         Ok(text)
     } else {
         Err(text)

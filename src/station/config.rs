@@ -25,6 +25,35 @@ pub struct StationConfig {
     pub loader: LoaderConfig,
     pub notify: NotifyConfig,
     pub zones: ZonesConfig,
+    pub stop: StopConfig,
+}
+
+/// Leaving an emergency stop: reset (releases the latch, moves nothing), recover (the recovery
+/// motions), start.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct StopConfig {
+    /// The recovery moves the arms at this fraction of their configured speed (0 < f ≤ 1).
+    pub recovery_speed_fraction: f64,
+    /// An operator may reset and recover (otherwise a lead or an admin).
+    pub operator_may_reset: bool,
+}
+
+impl Default for StopConfig {
+    fn default() -> Self {
+        Self { recovery_speed_fraction: 0.25, operator_may_reset: false }
+    }
+}
+
+impl StopConfig {
+    /// Who may reset and recover.
+    pub fn reset_role(&self) -> super::record::Role {
+        if self.operator_may_reset {
+            super::record::Role::Operator
+        } else {
+            super::record::Role::Lead
+        }
+    }
 }
 
 /// The spaces over the carousel where the arms work, as the interlock knows them: the load zone
@@ -458,6 +487,7 @@ impl Default for StationConfig {
             loader: LoaderConfig::default(),
             notify: NotifyConfig::default(),
             zones: ZonesConfig::default(),
+            stop: StopConfig::default(),
         }
     }
 }
@@ -584,6 +614,10 @@ impl StationConfig {
         }
         if !(0.0..=1.0).contains(&self.sim.no_roll_fraction) {
             return bad("sim.no_roll_fraction", self.sim.no_roll_fraction.to_string(), "a fraction 0–1");
+        }
+        let f = self.stop.recovery_speed_fraction;
+        if !(f > 0.0 && f <= 1.0) {
+            return bad("stop.recovery_speed_fraction", f.to_string(), "a fraction above 0, at most 1");
         }
         if self.sim.speed <= 0.0 || !self.sim.speed.is_finite() {
             return bad("sim.speed", self.sim.speed.to_string(), "a positive factor");

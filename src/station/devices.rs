@@ -49,6 +49,18 @@ pub struct Devices {
     pub mode: &'static str,
 }
 
+impl Devices {
+    /// One motion gate for every mover: the board's, shared with both arms.
+    pub fn share_gate(&mut self) -> crate::hardware::MotionGate {
+        let gate = self.board.gate();
+        if let Some(arm) = self.arm.as_mut() {
+            arm.set_gate(gate.clone());
+        }
+        self.loader.set_gate(gate.clone());
+        gate
+    }
+}
+
 /// The opened cameras in order, or the first refusal.
 pub fn take_cameras(opened: Vec<super::cameras::Opened>) -> Result<Vec<Box<dyn Camera>>, DeviceError> {
     opened.into_iter().map(|o| o.result.map_err(DeviceError::Camera)).collect()

@@ -12,9 +12,11 @@
 //! that cuts the drives' power) works without the PC; the board watches it on an input, stops the
 //! driver at once when it opens, and the station presses this same stop when the board reports it.
 
+use super::db::Database;
+use super::record::StopSource;
 use super::Command;
 use crate::hardware::xarm::XArm;
-use crate::hardware::BoardStopper;
+use crate::hardware::{BoardStopper, GateState};
 use std::sync::mpsc::Sender;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -71,6 +73,31 @@ impl EstopReport {
     }
 }
 
+/// Where the station stands with respect to an emergency stop, for the window, `cubeqc status`
+/// and the service's log.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct StopView {
+    pub gate: GateState,
+    /// `stop: latched since T (how)`, `stop: reset by NAME at T, recovery needed`, `stop: none`.
+    pub line: String,
+    /// What Recover moves, in order (`the sorting arm goes to standby at 25 % speed, then the
+    /// stage homes`).
+    pub recovery: String,
+    /// Motion commands that passed the gate since this station started.
+    pub motion_commands: u64,
+}
+
+impl StopView {
+    /// The window's words for it: `stopped — reset; press Recover to move …`.
+    pub fn headline(&self) -> Option<String> {
+        match self.gate {
+            GateState::Clear => None,
+            GateState::Latched => Some(format!("{}: reset needed", self.line.trim_start_matches("stop: "))),
+            GateState::ResetPending => Some(format!("stopped — reset; press Recover to move: {}", self.recovery)),
+        }
+    }
+}
+
 /// A handle that any thread may hold and press.
 #[derive(Clone)]
 pub struct EmergencyStop {
@@ -83,6 +110,9 @@ pub struct EmergencyStop {
     /// The loading arm's own emergency-stop connection (unattended station).
     pub(super) loader_arm: Option<Arc<Mutex<XArm>>>,
     pub(super) commands: Sender<Command>,
+    /// A connection of the stop's own to the station's record: the stop is written there before
+    /// its report is given.
+    pub(super) record: Option<Arc<Mutex<Database>>>,
 }
 
 /// Stops one arm on its emergency connection (connecting again when the link was lost).
@@ -97,7 +127,15 @@ fn stop_arm(arm: &Mutex<XArm>) -> Result<(), String> {
 }
 
 impl EmergencyStop {
+    /// EMERGENCY STOP from the window's button.
     pub fn press(&self) -> EstopReport {
+        self.press_from(StopSource::Button, None)
+    }
+
+    /// EMERGENCY STOP from `source` (`unix_user`: who, when the stop socket knows): every mover
+    /// commanded at once, each confirmation waited for (bounded), the stop written into the record,
+    /// then the controller told.
+    pub fn press_from(&self, source: StopSource, unix_user: Option<&str>) -> EstopReport {
         let clock = self.board.clock().clone();
         let t0 = clock.elapsed();
         let since =
@@ -143,7 +181,13 @@ impl EmergencyStop {
                 total_ms: since(clock.as_ref()),
             }
         });
-        let _ = self.commands.send(Command::EmergencyStop(report.clone()));
+        let id = self.record.as_ref().and_then(|db| {
+            let db = db.lock().unwrap_or_else(|p| p.into_inner());
+            db.record_stop(source, unix_user, &report.line())
+                .map_err(|e| tracing::warn!("the stop could not be written into the record: {e}"))
+                .ok()
+        });
+        let _ = self.commands.send(Command::EmergencyStop(report.clone(), id, source));
         report
     }
 }

@@ -139,18 +139,15 @@ enum Placed {
 }
 
 impl ArmLoader {
-    /// Takes the connected arm, enables it and sends it to standby.
+    /// Takes the connected arm; moves nothing (the station enables it and sends it to standby
+    /// with [`Loader::recover`] once its record holds no emergency stop).
     pub fn new(
-        mut arm: XArm,
+        arm: XArm,
         cfg: LoaderConfig,
         zones: ZonesConfig,
         interlock: Interlock,
         clock: Arc<dyn Clock>,
     ) -> Result<Self, ArmError> {
-        arm.clean_error()?;
-        arm.enable()?;
-        arm.set_vacuum(false)?;
-        go(&mut arm, &cfg, cfg.standby_pose)?;
         let shape = cfg.shape();
         let box_id = cfg.box_id.clone();
         let arm = Arc::new(Mutex::new(arm));
@@ -303,6 +300,9 @@ impl ArmLoader {
 }
 
 impl Loader for ArmLoader {
+    fn set_gate(&mut self, gate: crate::hardware::MotionGate) {
+        self.arm.lock().unwrap_or_else(|p| p.into_inner()).set_gate(gate);
+    }
     fn load(&mut self, _platform: usize) -> LoadAttempt {
         if self.fetched.is_none() && self.fetching.is_none() {
             let Some((index, position)) = self.next() else { return LoadAttempt::Done };
@@ -430,8 +430,11 @@ impl Loader for ArmLoader {
         Some(lock(&self.arm).second_connection())
     }
 
-    fn recover(&mut self) -> Result<(), String> {
-        let cfg = self.cfg.clone();
+    fn recover(&mut self, speed_fraction: f64) -> Result<(), String> {
+        let mut cfg = self.cfg.clone();
+        let f = speed_fraction.clamp(0.01, 1.0);
+        cfg.speed_mm_s *= f as f32;
+        cfg.motion_timeout_ms = (cfg.motion_timeout_ms as f64 / f).ceil() as u64;
         let mut guard = self.arm();
         let arm = &mut *guard;
         let mut r = arm.clean_error().and_then(|_| arm.enable());

@@ -36,7 +36,7 @@ pub mod trigger_socket;
 pub use carousel::{Carousel, CubeRef, FaceResult, Occupant};
 pub use config::StationConfig;
 pub use controller::{spawn, spawn_with_waker, Station};
-pub use estop::{EmergencyStop, EstopReport};
+pub use estop::{EmergencyStop, EstopReport, StopView};
 pub use record::{CubeState, Decision, Destination, Detour, FaultKind, RunStatus};
 
 use crate::classify::{CubeResult, Verdict};
@@ -70,8 +70,19 @@ pub enum Command {
     /// After an arm fault: where a lead found the cube the arm was handling (audited).
     HeldCubeWas(HeldCube, access::Actor),
     /// The operator pressed EMERGENCY STOP: [`EmergencyStop::press`] already stopped the board's
-    /// move and the arm from the pressing thread; the controller faults the station.
-    EmergencyStop(EstopReport),
+    /// move and the arm from the pressing thread and wrote the stop into the record (its row id,
+    /// None when that write failed); the controller faults the station.
+    EmergencyStop(EstopReport, Option<i64>, record::StopSource),
+    /// The first act of leaving an emergency stop: releases the latch (board and record) when the
+    /// stop chain is closed and the STOP input released; moves nothing.
+    ResetStop {
+        by: access::Actor,
+    },
+    /// The second act: the recovery motions, one mover at a time at
+    /// `[stop] recovery_speed_fraction`, under the interlock.
+    Recover {
+        by: access::Actor,
+    },
     /// The next cube loaded is queued cube `label`, put back from the reinspection bin for its
     /// second look: measured as a second pass, and its result linked to the queue row. None goes
     /// back to loading new cubes.
@@ -237,6 +248,8 @@ pub enum Event {
     Counts(db::RunCounts),
     /// EMERGENCY STOP was pressed and acted on.
     EmergencyStopped(EstopReport),
+    /// Where the station stands with respect to an emergency stop (after every change).
+    Stop(StopView),
     CubeFlagged {
         label: String,
         note: String,

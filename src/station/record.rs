@@ -279,6 +279,9 @@ pub enum AuditAction {
     LoaderCubeAnswered,
     BoxEmptied,
     InstanceAdopted,
+    StopReset,
+    StopRecovered,
+    UnixLinked,
 }
 text_enum!(AuditAction, "audit action", {
     UserAdded => "user added",
@@ -298,6 +301,9 @@ text_enum!(AuditAction, "audit action", {
     LoaderCubeAnswered => "loader cube answered",
     BoxEmptied => "box emptied",
     InstanceAdopted => "database adopted",
+    StopReset => "emergency stop reset",
+    StopRecovered => "emergency stop recovered",
+    UnixLinked => "unix login linked",
 });
 
 /// Why a cube's destination differs from what its verdict alone would give.
@@ -462,5 +468,48 @@ mod tests {
         assert_eq!((v, d), (Verdict::Reinspect, Destination::Slot(7)));
         c.execute("UPDATE t SET v = 'slot 7'", []).unwrap();
         assert!(c.query_row("SELECT v FROM t", [], |r| r.get::<_, Verdict>(0)).is_err());
+    }
+}
+
+/// Where an emergency stop came from (the `stops` table's `how`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize)]
+pub enum StopSource {
+    /// The window's EMERGENCY STOP button.
+    Button,
+    /// The stop chain opened (a mushroom button, the safety relay).
+    Chain,
+    /// The stop button wired to the board's STOP input.
+    StopInput,
+    /// `cubeqc estop` through the service's stop socket.
+    Socket,
+    /// The board's own latch, found set while the record held no stop (the board restarted).
+    Board,
+    /// The simulated runner's operator.
+    Simulation,
+}
+text_enum!(StopSource, "stop source", {
+    Button => "button",
+    Chain => "chain",
+    StopInput => "stop input",
+    Socket => "socket",
+    Board => "board",
+    Simulation => "simulation",
+});
+
+impl StopSource {
+    /// `emergency stop from the button`, `… through the socket by alice`.
+    pub fn describe(self, unix_user: Option<&str>) -> String {
+        let base = match self {
+            StopSource::Button => "emergency stop from the button".to_string(),
+            StopSource::Chain => "the stop chain opened".to_string(),
+            StopSource::StopInput => "the board's stop input".to_string(),
+            StopSource::Socket => "emergency stop through the stop socket".to_string(),
+            StopSource::Board => "the board's own stop latch (it restarted)".to_string(),
+            StopSource::Simulation => "emergency stop by the simulated operator".to_string(),
+        };
+        match unix_user {
+            Some(u) => format!("{base} by {u}"),
+            None => base,
+        }
     }
 }

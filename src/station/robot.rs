@@ -114,6 +114,15 @@ pub fn place_at(arm: &mut XArm, r: &RobotConfig, clock: &dyn Clock, pose: [f32; 
     arm.move_line(hover_pose(r), r.speed_mm_s, r.acc_mm_s2)
 }
 
+/// `r` with its speed at `fraction` (the recovery after an emergency stop), timeouts stretched.
+pub fn slowed(r: &RobotConfig, fraction: f64) -> RobotConfig {
+    let f = fraction.clamp(0.01, 1.0);
+    let mut s = r.clone();
+    s.speed_mm_s *= f as f32;
+    s.motion_timeout_ms = (s.motion_timeout_ms as f64 / f).ceil() as u64;
+    s
+}
+
 /// Enables the arm and sends it to standby. A cube still held on the cup (after an emergency stop
 /// or an error on its way) stays held, to be taken off at standby by the person told where it is,
 /// never let go of over the carousel.

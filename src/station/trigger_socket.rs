@@ -1,9 +1,11 @@
 //! A headless station's Trigger from another process: `cubeqc trigger --db PATH` asks the service
 //! that owns that database (a valve-only or sorting-arm-only station, loaded by hand) to run one
-//! cycle, over a Unix socket beside it (`PATH.trigger.sock`, mode 0660 as the stop socket); the
-//! reply is what the cycle did, once it is done. The service decides what to answer: this module
-//! only carries the request to it and its line back.
+//! cycle, over a Unix socket in the service's socket folder (`PATH.sockets/trigger.sock`, see
+//! [`super::local_socket`]); the reply is what the cycle did, once it is done. The service decides
+//! what to answer (and whether the Unix user who asked may trigger): this module only carries the
+//! request to it, with who asked, and its line back.
 
+use super::local_socket::{check_server, socket_dir, LocalSocket, Peer};
 use std::io::{BufRead, BufReader, Write};
 use std::os::unix::net::UnixStream;
 use std::path::{Path, PathBuf};
@@ -23,8 +25,11 @@ pub enum TriggerReply {
     Refused(String),
 }
 
-/// One trigger waiting for the service's answer.
-pub type TriggerRequest = mpsc::Sender<TriggerReply>;
+/// One trigger waiting for the service's answer, and who asked.
+pub struct TriggerRequest {
+    pub peer: Peer,
+    pub reply: mpsc::Sender<TriggerReply>,
+}
 
 #[derive(Debug, thiserror::Error)]
 pub enum TriggerSocketError {
@@ -36,15 +41,17 @@ pub enum TriggerSocketError {
     Io { path: PathBuf, source: std::io::Error },
     #[error("{path}: the service gave no answer")]
     NoAnswer { path: PathBuf },
+    #[error("{0}")]
+    Untrusted(String),
 }
 
 /// Where the trigger socket of the station owning `db` is.
 pub fn socket_path(db: &Path) -> PathBuf {
-    super::local_socket::beside(db, ".trigger.sock")
+    socket_dir(db).join("trigger.sock")
 }
 
 /// The listening side, in the service; removes its socket when dropped.
-pub struct TriggerSocket(super::local_socket::LocalSocket);
+pub struct TriggerSocket(LocalSocket);
 
 impl TriggerSocket {
     /// Listens beside `db`; each request goes to `service` with a channel for its answer, and the
@@ -55,8 +62,11 @@ impl TriggerSocket {
         patience: Duration,
     ) -> Result<Self, TriggerSocketError> {
         let path = socket_path(db);
-        super::local_socket::LocalSocket::start(path.clone(), "trigger-socket", move |stream| {
-            answer(stream, &service, patience)
+        let service = std::sync::Mutex::new(service);
+        LocalSocket::start(path.clone(), "trigger-socket", move |stream, peer, line| {
+            if let Ok(service) = service.lock().map(|s| s.clone()) {
+                answer(stream, peer, &line, &service, patience)
+            }
         })
         .map(Self)
         .map_err(|source| TriggerSocketError::Bind { path, source })
@@ -67,14 +77,12 @@ impl TriggerSocket {
     }
 }
 
-fn answer(stream: UnixStream, service: &mpsc::Sender<TriggerRequest>, patience: Duration) {
-    let _ = stream.set_read_timeout(Some(Duration::from_secs(2)));
-    let mut line = String::new();
-    if BufReader::new(&stream).read_line(&mut line).is_err() || line.trim() != REQUEST {
+fn answer(stream: UnixStream, peer: Peer, line: &str, service: &mpsc::Sender<TriggerRequest>, patience: Duration) {
+    if line != REQUEST {
         return;
     }
     let (tx, rx) = mpsc::channel();
-    let reply = match service.send(tx) {
+    let reply = match service.send(TriggerRequest { peer, reply: tx }) {
         Err(_) => TriggerReply::Refused("the station is shutting down".into()),
         Ok(()) => rx.recv_timeout(patience).unwrap_or_else(|_| {
             TriggerReply::Refused(format!("the cycle did not end within {} s", patience.as_secs()))
@@ -95,6 +103,7 @@ pub fn request(db: &Path, wait: Duration) -> Result<TriggerReply, TriggerSocketE
         path: path.clone(),
         source,
     })?;
+    check_server(db, &stream, &path).map_err(TriggerSocketError::Untrusted)?;
     let io = |source| TriggerSocketError::Io { path: path.clone(), source };
     stream.set_read_timeout(Some(wait)).map_err(io)?;
     let mut w = &stream;

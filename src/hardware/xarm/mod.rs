@@ -28,6 +28,8 @@ pub enum ArmError {
     MotionTimeout(u64),
     #[error("vacuum gripper: suction not reached within {0} ms")]
     Suction(u64),
+    #[error(transparent)]
+    Gate(#[from] crate::hardware::gate::GateRefusal),
 }
 
 /// The xArm 6's home pose (mm, rad), where `MOVE_HOME` takes it.
@@ -49,6 +51,8 @@ pub struct XArm {
     report: Arc<Mutex<Option<(Report, Instant)>>>,
     report_stop: Arc<AtomicBool>,
     endpoint: (String, u16, Option<u16>),
+    /// The station's motion gate: enable, motion, manual mode and vacuum pass it.
+    gate: crate::hardware::gate::MotionGate,
 }
 
 impl Drop for XArm {
@@ -93,6 +97,7 @@ impl XArm {
             report,
             report_stop,
             endpoint: (host.to_string(), control_port, report_port),
+            gate: Default::default(),
         };
         arm.version = arm.read_version()?;
         // Firmware 1.8.6 and later: protocol id 3 for every later request.
@@ -105,8 +110,24 @@ impl XArm {
     /// Connects again to the same controller (after a dropped connection).
     pub fn reconnect(&mut self) -> Result<(), ArmError> {
         let (host, control, report) = self.endpoint.clone();
+        let gate = self.gate.clone();
         *self = Self::connect(&host, control, report, self.timeout)?;
+        self.gate = gate;
         Ok(())
+    }
+
+    /// Shares the station's motion gate (the arm makes a gate of its own otherwise).
+    pub fn set_gate(&mut self, gate: crate::hardware::gate::MotionGate) {
+        self.gate = gate;
+    }
+
+    pub fn gate(&self) -> &crate::hardware::gate::MotionGate {
+        &self.gate
+    }
+
+    fn pass(&self, what: &str) -> Result<(), ArmError> {
+        let (host, port, _) = &self.endpoint;
+        Ok(self.gate.pass(&format!("arm {host}:{port} {what}"))?)
     }
 
     /// A second control connection to the same controller, without a report stream: the
@@ -217,6 +238,7 @@ impl XArm {
 
     /// Enable the motors, position mode, state 0: ready to move.
     pub fn enable(&mut self) -> Result<(), ArmError> {
+        self.pass("enable")?;
         let t = self.timeout.max(Duration::from_secs(5));
         self.call(reg::MOTION_EN, vec![8, 1], t)?;
         self.command(reg::SET_MODE, vec![0, 0])?;
@@ -227,6 +249,7 @@ impl XArm {
     /// Manual mode (the controller's mode 2, "freedrive"): the arm can be moved by hand with its
     /// end's button pressed. `false`: back to position mode, ready to move.
     pub fn manual_mode(&mut self, on: bool) -> Result<(), ArmError> {
+        self.pass(if on { "manual mode" } else { "position mode" })?;
         self.command(reg::SET_MODE, vec![if on { 2 } else { 0 }, 0])?;
         self.command(reg::SET_STATE, vec![0])?;
         Ok(())
@@ -244,6 +267,7 @@ impl XArm {
     }
 
     fn motion(&mut self, register: u8, params: Vec<u8>) -> Result<(), ArmError> {
+        self.pass(if register == reg::MOVE_LINE { "linear move" } else { "joint move" })?;
         let r = self.command(register, params)?;
         if r.status & protocol::STATUS_NOT_READY != 0 {
             let state = self.state().unwrap_or(0);
@@ -322,6 +346,7 @@ impl XArm {
 
     /// Vacuum gripper (plug-in connector): on = TO0 high, TO1 low; off = TO0 low, TO1 high.
     pub fn set_vacuum(&mut self, on: bool) -> Result<(), ArmError> {
+        self.pass(if on { "vacuum on" } else { "vacuum off" })?;
         self.tool_write(protocol::tool_output_word(0, on))?;
         self.tool_write(protocol::tool_output_word(1, !on))
     }

@@ -260,12 +260,16 @@ impl Board for SimBoard {
         self.inner.stopper()
     }
 
-    fn release_latch(&mut self) {
-        self.inner.release_latch()
+    fn gate(&self) -> crate::hardware::MotionGate {
+        self.inner.gate()
     }
 
-    fn latched(&self) -> bool {
-        self.inner.latched()
+    fn set_gate(&mut self, gate: crate::hardware::MotionGate) {
+        self.inner.set_gate(gate)
+    }
+
+    fn reset(&mut self) -> Result<String, BoardError> {
+        self.inner.reset()
     }
 
     fn watch_chain(&mut self, listener: std::sync::mpsc::Sender<bool>) {

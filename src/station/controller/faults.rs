@@ -6,6 +6,9 @@ use super::*;
 
 impl Controller {
     pub(super) fn fault(&mut self, kind: FaultKind, text: &str, state_known: bool) {
+        if kind == FaultKind::EmergencyStop {
+            self.latch_found(text);
+        }
         if let Err(e) = self.db.fault(Some(self.run), self.cycle + 1, kind, text, state_known) {
             // A database that refuses writes cannot record its own fault; the clients are told.
             tracing::warn!("cannot record the {kind} fault: {e}");
@@ -30,20 +33,9 @@ impl Controller {
         self.stop(FaultKind::Database, &e.to_string(), state_known)
     }
 
-    pub(super) fn emergency_stopped(&mut self, report: EstopReport) {
-        // Every mover was already commanded by the press; the board's latch holds until a lead
-        // acknowledges with the stop chain closed and both arms out of the carousel zone.
-        let text = report.line();
-        self.log("emergency_stop", &text);
-        self.send(Event::EmergencyStopped(report));
-        // Whatever fault the stop caused in the cycle in progress, the station now stands in an
-        // emergency stop with the stage position unknown.
-        self.fault(FaultKind::EmergencyStop, &text, false);
-    }
-
     /// Before an emergency stop is let go: the stop chain is closed again and each arm's own
     /// position says it is out of its zone over the carousel. The reason otherwise.
-    fn safe_to_release(&mut self) -> Result<(), String> {
+    pub(super) fn safe_to_release(&mut self) -> Result<(), String> {
         let inputs = self
             .dev
             .board
@@ -133,7 +125,13 @@ impl Controller {
         let Mode::Faulted { kind, state_known, .. } = self.mode.clone() else {
             return;
         };
-        if matches!(kind, FaultKind::Arm | FaultKind::EmergencyStop) {
+        if kind == FaultKind::EmergencyStop || self.gate.state() != crate::hardware::GateState::Clear {
+            return self.refuse(&format!(
+                "an emergency stop is not acknowledged: Reset releases it (moves nothing), then Recover moves: {}",
+                self.recovery_plan()
+            ));
+        }
+        if kind == FaultKind::Arm {
             if let Some(arm) = self.dev.arm.as_mut() {
                 let mut r = crate::station::robot::prepare(arm, &self.cfg.robot);
                 if matches!(
@@ -148,17 +146,26 @@ impl Controller {
                 }
             }
         }
-        if matches!(
-            kind,
-            FaultKind::Loader | FaultKind::LoaderHeldCube | FaultKind::Interlock | FaultKind::EmergencyStop
-        ) {
-            if let Err(e) = self.dev.loader.recover() {
+        if matches!(kind, FaultKind::Loader | FaultKind::LoaderHeldCube | FaultKind::Interlock) {
+            if let Err(e) = self.dev.loader.recover(1.0) {
                 return self.fault(FaultKind::Loader, &format!("still in error: {e}"), state_known);
             }
         }
-        if matches!(kind, FaultKind::Board | FaultKind::Move | FaultKind::EmergencyStop | FaultKind::PositionLost) {
+        if matches!(kind, FaultKind::Board | FaultKind::Move | FaultKind::PositionLost) {
             match self.dev.board.reconnect() {
                 Ok(v) => self.board_version = v,
+                Err(e) => return self.fault(FaultKind::Board, &format!("still not answering: {e}"), state_known),
+            }
+            // A board that restarted (unplugged, its own watchdog) comes up latched; the record
+            // holds no stop, and a person acknowledged the board's fault: its latch is reset.
+            match self.dev.board.inputs() {
+                Ok(i) if i.latch.is_some() => match self.dev.board.reset() {
+                    Ok(was) => self.log("stop", &format!("board stop latch reset at acknowledgement (it was {was})")),
+                    Err(e) => {
+                        return self.fault(FaultKind::EmergencyStop, &format!("the board kept its latch: {e}"), false)
+                    }
+                },
+                Ok(_) => {}
                 Err(e) => return self.fault(FaultKind::Board, &format!("still not answering: {e}"), state_known),
             }
         }
@@ -168,14 +175,18 @@ impl Controller {
                 return self.fault(kind, &format!("not acknowledged: {why}"), state_known);
             }
         }
-        if kind == FaultKind::EmergencyStop {
-            self.dev.board.release_latch();
-        }
         // A cube the loading arm fetched ahead goes back into its position (or is asked about).
         (self.sorting.at_hover, self.sorting.place_ended) = (false, None);
         if !self.account_for_cup() {
             return;
         }
+        self.after_acknowledge(kind, state_known);
+    }
+
+    /// The end of an acknowledgement (or a recovery): the cubes sorted while the record could not
+    /// say so, the faults acknowledged, the station ready, and homed when its position is unknown.
+    /// False when a fault stopped it before it was ready.
+    pub(super) fn after_acknowledge(&mut self, kind: FaultKind, state_known: bool) -> bool {
         let pending = std::mem::take(&mut self.unsorted);
         for (i, (id, label, destination)) in pending.iter().enumerate() {
             let r = match destination {
@@ -186,12 +197,14 @@ impl Controller {
                 Ok(()) => self.send(Event::CubeSorted { label: label.clone(), destination: *destination }),
                 Err(e) => {
                     self.unsorted.extend(pending[i..].iter().cloned());
-                    return self.fault(FaultKind::Database, &e.to_string(), state_known);
+                    self.fault(FaultKind::Database, &e.to_string(), state_known);
+                    return false;
                 }
             }
         }
         if let Err(e) = self.db.acknowledge_faults(Some(self.run)) {
-            return self.fault(FaultKind::Database, &e.to_string(), state_known);
+            self.fault(FaultKind::Database, &e.to_string(), state_known);
+            return false;
         }
         self.log("acknowledge", &format!("{kind} fault acknowledged"));
         self.mode = Mode::Ready;
@@ -202,6 +215,7 @@ impl Controller {
             self.home(&format!("on the carousel when the {kind} fault left the stage position unknown: reinspect"));
         }
         self.send_counts();
+        true
     }
 
     /// Clears the carousel (every cube flagged for reinspection) and homes the stage to its

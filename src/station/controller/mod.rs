@@ -13,6 +13,7 @@ mod load;
 mod measure;
 mod reference;
 mod sorting;
+mod stop;
 
 use load::LoadState;
 pub use measure::{analyse_frame, PREVIEW_SIDE_PX};
@@ -175,6 +176,11 @@ pub fn spawn_with_waker(
     let slots = cfg.robot.slot_layout(&criteria.categories)?;
     let lease = Lease::acquire(db_path)?;
     let mut db = Database::open_with_timeout(db_path, Duration::from_millis(cfg.storage.busy_timeout_ms))?;
+    // One gate for every mover; it holds until the record says no stop does (`run`).
+    let gate = devices.share_gate();
+    if !db.stop_status()?.is_none() {
+        gate.latch();
+    }
     db.claim_station(&cfg.station.name)?;
     let recovered = db.recover(&lease)?;
     // The record keeps the configuration the run used, its secrets left out.
@@ -225,7 +231,10 @@ pub fn spawn_with_waker(
         Some(c) => Some(Arc::new(Mutex::new(c.map_err(StationError::LoaderArm)?))),
         None => None,
     };
+    // The stop writes itself into the record on a connection of its own.
+    let stop_record = Database::open_with_timeout(db_path, Duration::from_millis(cfg.storage.busy_timeout_ms))?;
     let estop = EmergencyStop {
+        record: Some(Arc::new(Mutex::new(stop_record))),
         board: devices.board.stopper(),
         op_steps: cfg.board.op_steps,
         within: Duration::from_millis(cfg.board.stop_confirm_ms),
@@ -273,6 +282,8 @@ pub fn spawn_with_waker(
         parts: CycleParts::default(),
         auto: AutoState::default(),
         notifier,
+        gate,
+        stop_id: None,
     };
     let thread = std::thread::Builder::new()
         .name("station-controller".into())
@@ -359,6 +370,10 @@ struct Controller {
     cameras: CameraState,
     /// The cycle in progress split into work and waits.
     parts: CycleParts,
+    /// The motion gate every mover passes (shared with the board and both arms).
+    gate: crate::hardware::MotionGate,
+    /// The record's row of the stop that holds (latched, or reset and not recovered).
+    stop_id: Option<i64>,
 }
 
 /// What the controller keeps of its cameras between cycles.
@@ -378,7 +393,7 @@ pub(super) fn move_fault(e: &crate::hardware::BoardError) -> FaultKind {
     use crate::hardware::BoardError as E;
     match e {
         E::PositionLost { .. } => FaultKind::PositionLost,
-        E::Latched { .. } | E::Refused { code: 12, .. } => FaultKind::EmergencyStop,
+        E::Latched { .. } | E::Gate(_) | E::Refused { code: 12, .. } => FaultKind::EmergencyStop,
         E::Refused { code: 4 | 6 | 7 | 8 | 10, .. } => FaultKind::Move,
         _ => FaultKind::Board,
     }
@@ -420,6 +435,7 @@ impl Controller {
             acknowledged: self.acknowledged,
             second_pass_next: self.load.second_pass_next.as_ref().map(|s| s.label.clone()),
         });
+        self.send_stop_view();
     }
 
     fn send_counts(&self) {
@@ -438,13 +454,15 @@ impl Controller {
             }
             Err(e) => self.fault(FaultKind::Board, &e.to_string(), true),
         }
-        if let Err(e) = self.dev.board.set_servo(self.rest_deg()) {
-            if !matches!(self.mode, Mode::Faulted { .. }) {
+        // The record decides whether anything may move: a stop that holds there holds here.
+        let may_move = !matches!(self.mode, Mode::Faulted { .. }) && self.start_from_record();
+        if may_move {
+            if let Err(e) = self.dev.board.set_servo(self.rest_deg()) {
                 self.fault(FaultKind::Board, &e.to_string(), true);
             }
         }
         // Where the stage stands is read, never assumed: off its index, it is homed first.
-        if !matches!(self.mode, Mode::Faulted { .. }) {
+        if may_move && !matches!(self.mode, Mode::Faulted { .. }) {
             match self.dev.board.inputs() {
                 Ok(i) if i.at_index => {}
                 Ok(_) => match self.home_stage() {
@@ -454,13 +472,18 @@ impl Controller {
                 Err(e) => self.fault(FaultKind::Board, &e.to_string(), false),
             }
         }
-        if let Some(arm) = self.dev.arm.as_mut() {
+        if let Some(arm) = self.dev.arm.as_mut().filter(|_| may_move) {
             match crate::station::robot::prepare(arm, &self.cfg.robot) {
                 Ok(()) => {
                     let v = arm.version.clone();
                     self.log("arm", &format!("arm ready: {v}"));
                 }
                 Err(e) => self.fault(FaultKind::Arm, &e.to_string(), true),
+            }
+        }
+        if may_move && self.dev.loader.input_box().is_some() {
+            if let Err(e) = self.dev.loader.recover(1.0) {
+                self.fault(FaultKind::Loader, &e, true);
             }
         }
         self.status();
@@ -489,7 +512,15 @@ impl Controller {
                     self.acknowledged += 1;
                     self.acknowledge()
                 }
-                Command::EmergencyStop(report) => self.emergency_stopped(report),
+                Command::EmergencyStop(report, id, how) => self.emergency_stopped(report, id, how),
+                Command::ResetStop { by } => {
+                    self.acknowledged += 1;
+                    self.reset_stop(&by)
+                }
+                Command::Recover { by } => {
+                    self.acknowledged += 1;
+                    self.recover(&by)
+                }
                 Command::Home => match &self.mode {
                     _ if self.dev.board.latched() => self.refuse("Home refused: an emergency stop is latched"),
                     Mode::Ready | Mode::Paused => self.home("taken off the carousel at a Home command: reinspect"),

@@ -25,6 +25,7 @@ mod input;
 mod migrations;
 mod runs;
 mod slots;
+mod stops;
 #[cfg(test)]
 mod tests;
 mod users;
@@ -36,6 +37,7 @@ pub use identity::{new_instance_id, BoxContents, CriteriaCount};
 pub use input::{InputBoxRow, PositionRow};
 pub use migrations::REPLICATED_TABLES;
 pub use runs::{Classification, CubeRow, NewCube, RunCounts, RunRow};
+pub use stops::{StopRow, StopStatus};
 
 use super::access::{self, Actor};
 use super::lease::Lease;

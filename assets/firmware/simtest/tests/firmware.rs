@@ -1,14 +1,34 @@
 //! The station board firmware running in simavr: protocol round trips, START pulse and operation
 //! bits, READY handshake and timeouts, servo pulse widths, heartbeat, behaviour on garbage, STOP
-//! mid-move, the emergency-stop chain, the move count and homing to the platform index.
+//! mid-move, the emergency-stop chain, the move count and homing to the platform index, and the stop
+//! latch: set by STOP, the chain and the STOP input, kept across the board's own resets (the
+//! watchdog's too), released only by RESET with the chain closed; the chain stopping the driver
+//! from its interrupt while the serial port is flooded.
+//!
+//! The driver's STOP input is active-low: `pd7` low is STOP on.
 
 use avr_tester::AvrTester;
 
-fn avr() -> AvrTester {
-    let elf = env!("CUBEQC_FIRMWARE_ELF");
+fn load(elf: &str) -> AvrTester {
     assert!(!elf.is_empty(), "firmware not built: avr-gcc missing (run setup.sh)");
     let mut avr = AvrTester::atmega328p().with_clock_of_16_mhz().load(elf);
     avr.pins().pc1().set_low(); // the emergency-stop chain is closed
+    avr.pins().pc3().set_low(); // the STOP input is released
+    avr
+}
+
+/// A board just powered up: latched.
+fn avr() -> AvrTester {
+    load(env!("CUBEQC_FIRMWARE_ELF"))
+}
+
+/// A board whose power-up latch was reset, its greeting and reply read.
+fn reset_board() -> AvrTester {
+    let mut avr = avr();
+    avr.run_for_ms(5);
+    send(&mut avr, "99 RESET");
+    avr.run_for_ms(10);
+    assert_eq!(replies(&mut avr), ["0 HELLO cubeqc-fw 3.0.0 LATCHED POWERUP", "99 DONE RESET POWERUP"]);
     avr
 }
 
@@ -41,10 +61,10 @@ fn greets_answers_version_and_survives_garbage() {
     let mut avr = avr();
     avr.run_for_ms(10);
     let hello = replies(&mut avr);
-    assert_eq!(hello, ["0 HELLO cubeqc-fw 2.0.0"]);
+    assert_eq!(hello, ["0 HELLO cubeqc-fw 3.0.0 LATCHED POWERUP"]);
     send(&mut avr, "1 VER");
     avr.run_for_ms(10);
-    assert_eq!(replies(&mut avr), ["1 DONE VER cubeqc-fw 2.0.0 2"]);
+    assert_eq!(replies(&mut avr), ["1 DONE VER cubeqc-fw 3.0.0 3"]);
     avr.uart0().write("2 PING*00\n");
     avr.uart0().write("hello\n");
     avr.run_for_ms(20);
@@ -62,7 +82,7 @@ fn greets_answers_version_and_survives_garbage() {
 
 #[test]
 fn move_pulses_start_with_the_operation_and_waits_for_ready() {
-    let mut avr = avr();
+    let mut avr = reset_board();
     avr.pins().pd5().set_high(); // driver READY
     avr.run_for_ms(5);
     replies(&mut avr);
@@ -92,7 +112,7 @@ fn move_pulses_start_with_the_operation_and_waits_for_ready() {
 
 #[test]
 fn move_timeouts_and_alarm_are_reported() {
-    let mut avr = avr();
+    let mut avr = reset_board();
     avr.pins().pd5().set_high();
     avr.run_for_ms(5);
     replies(&mut avr);
@@ -107,7 +127,7 @@ fn move_timeouts_and_alarm_are_reported() {
     avr.pins().pd5().set_low();
     avr.run_for_ms(600);
     // Past its limit the board puts STOP on the driver's input …
-    avr.pins().pd7().assert_high();
+    avr.pins().pd7().assert_low();
     avr.run_for_ms(500);
     // … and, READY never coming back, reports the move as not confirmed stopped.
     assert_eq!(replies(&mut avr), ["2 ACK MOVE", "2 ERR 4 TIMEOUT 0 NOREADY"]);
@@ -135,7 +155,7 @@ fn servo_pulse_us(avr: &mut AvrTester) -> u64 {
 
 #[test]
 fn servo_pulse_widths_follow_the_angle() {
-    let mut avr = avr();
+    let mut avr = reset_board();
     avr.run_for_ms(5);
     replies(&mut avr);
     for (angle, us) in [(0u32, 500u64), (90, 1500), (180, 2500)] {
@@ -160,18 +180,26 @@ fn heartbeat_every_second_and_inputs() {
     avr.pins().pd5().set_high();
     avr.run_for_ms(1100);
     let text: String = avr.uart0().read();
-    // Every 250 ms: uptime, state, completed moves, the stop chain.
-    assert_eq!(text.lines().filter(|l| l.starts_with("0 HB ") && l.contains(" IDLE 0 CLOSED*")).count(), 4, "{text}");
+    // Every 250 ms: uptime, state, completed moves, the stop chain, the latch.
+    let beats = |text: &str, tail: &str| text.lines().filter(|l| l.starts_with("0 HB ") && l.contains(tail)).count();
+    assert_eq!(beats(&text, " IDLE 0 CLOSED LATCHED*"), 4, "{text}");
     send(&mut avr, "5 IN");
-    avr.run_for_ms(10);
-    assert_eq!(replies(&mut avr), ["5 DONE IN READY=1 ALARM=0 SERVO=90 MOVES=0 CHAIN=CLOSED INDEX=0 STEPS=0 IDLE"]);
+    avr.run_for_ms(20);
+    assert_eq!(
+        replies(&mut avr),
+        ["5 DONE IN READY=1 ALARM=0 SERVO=90 MOVES=0 CHAIN=CLOSED INDEX=0 STEPS=0 STOPIN=0 LATCH=POWERUP IDLE"]
+    );
+    send(&mut avr, "6 RESET");
+    avr.run_for_ms(600);
+    let text: String = avr.uart0().read();
+    assert_eq!(beats(&text, " IDLE 0 CLOSED RELEASED*"), 2, "{text}");
 }
 
 /// Starts `MOVE op` and lets the driver begin: READY low, `steps` ASG pulses.
 fn start_move(avr: &mut AvrTester, seq: u32, op: u8, steps: u32) {
     send(avr, &format!("{seq} MOVE {op} 3000"));
     avr.pins().pd2().wait_while_low();
-    avr.pins().pd7().assert_low(); // STOP is off while the driver moves
+    avr.pins().pd7().assert_high(); // STOP is off while the driver moves
     avr.run_for_ms(12);
     avr.pins().pd5().set_low();
     avr.run_for_ms(2);
@@ -188,7 +216,7 @@ fn asg_pulses(avr: &mut AvrTester, steps: u32) {
 }
 
 fn ready_board() -> AvrTester {
-    let mut avr = avr();
+    let mut avr = reset_board();
     avr.pins().pd5().set_high();
     avr.run_for_ms(5);
     replies(&mut avr);
@@ -201,7 +229,7 @@ fn stop_mid_move_puts_stop_on_the_driver_and_confirms_once_it_has_stopped() {
     start_move(&mut avr, 3, 0, 40);
     send(&mut avr, "4 STOP");
     avr.run_for_ms(5);
-    avr.pins().pd7().assert_high();
+    avr.pins().pd7().assert_low();
     avr.pins().pd2().assert_low();
     // The driver decelerates: a few more steps, then READY.
     asg_pulses(&mut avr, 6);
@@ -211,13 +239,32 @@ fn stop_mid_move_puts_stop_on_the_driver_and_confirms_once_it_has_stopped() {
     assert_eq!(replies(&mut avr), ["3 ERR 8 STOPPED 46", "4 DONE STOP 46 STOPPED"]);
     // A stopped move is not a completed one.
     send(&mut avr, "5 IN");
-    avr.run_for_ms(10);
+    avr.run_for_ms(20);
     assert!(replies(&mut avr)[0].contains("MOVES=0 "), "a stopped move counted");
-    // STOP while idle is confirmed at once and keeps STOP on.
+    // STOP while idle is confirmed at once (the driver is READY) and keeps STOP on.
     send(&mut avr, "6 STOP");
     avr.run_for_ms(5);
     assert_eq!(replies(&mut avr), ["6 DONE STOP 0 IDLE"]);
-    avr.pins().pd7().assert_high();
+    avr.pins().pd7().assert_low();
+}
+
+#[test]
+fn stop_while_idle_is_confirmed_by_the_ready_pin_not_by_bookkeeping() {
+    let mut avr = ready_board();
+    // The driver turns without the board having started it (a move the board lost track of):
+    // READY is low, and STOP waits for it.
+    avr.pins().pd5().set_low();
+    send(&mut avr, "1 STOP");
+    avr.run_for_ms(50);
+    assert_eq!(replies(&mut avr), Vec::<String>::new(), "confirmed while READY was low");
+    avr.pins().pd5().set_high();
+    avr.run_for_ms(5);
+    assert_eq!(replies(&mut avr), ["1 DONE STOP 0 IDLE"]);
+    // READY never back: not confirmed.
+    avr.pins().pd5().set_low();
+    send(&mut avr, "2 STOP");
+    avr.run_for_ms(600);
+    assert_eq!(replies(&mut avr), ["2 ERR 11 NOTSTOPPED no READY after STOP"]);
 }
 
 #[test]
@@ -236,7 +283,7 @@ fn the_stop_chain_stops_a_move_at_once_and_refuses_moves_while_open() {
     start_move(&mut avr, 1, 0, 20);
     avr.pins().pc1().set_high(); // the emergency-stop chain opens
     avr.run_for_ms(2);
-    avr.pins().pd7().assert_high();
+    avr.pins().pd7().assert_low();
     asg_pulses(&mut avr, 3);
     avr.pins().pd5().set_high();
     avr.run_for_ms(5);
@@ -253,7 +300,13 @@ fn the_stop_chain_stops_a_move_at_once_and_refuses_moves_while_open() {
     avr.pins().pc1().set_low();
     avr.run_for_ms(5);
     assert_eq!(replies(&mut avr), ["0 ESTOP CLOSED"]);
-    // Closed again: a move is taken, STOP released.
+    // Closed again, the latch still holds: nothing moves until RESET.
+    send(&mut avr, "6 MOVE 0");
+    avr.run_for_ms(10);
+    assert_eq!(replies(&mut avr), ["6 ERR 13 LATCHED"]);
+    send(&mut avr, "7 RESET");
+    avr.run_for_ms(10);
+    assert_eq!(replies(&mut avr), ["7 DONE RESET CHAIN"]);
     start_move(&mut avr, 5, 0, 0);
     avr.pins().pd5().set_high();
     avr.run_for_ms(5);
@@ -267,9 +320,9 @@ fn the_stop_chain_opening_while_idle_is_reported_and_keeps_stop_on() {
     avr.pins().pc1().set_high();
     avr.run_for_ms(5);
     assert_eq!(replies(&mut avr), ["0 ESTOP OPEN"]);
-    avr.pins().pd7().assert_high();
+    avr.pins().pd7().assert_low();
     send(&mut avr, "1 IN");
-    avr.run_for_ms(10);
+    avr.run_for_ms(20);
     assert!(replies(&mut avr)[0].contains("CHAIN=OPEN"));
 }
 
@@ -306,4 +359,123 @@ fn moves_are_counted_and_homing_ends_at_the_index() {
     avr.pins().pd5().set_high();
     avr.run_for_ms(5);
     assert_eq!(replies(&mut avr), ["4 ACK HOME", "4 ERR 10 NOINDEX 0"]);
+}
+
+#[test]
+fn a_stop_between_the_pcs_latch_check_and_its_move_leaves_the_stage_still() {
+    let mut avr = ready_board();
+    // The PC checked its own latch, then a stop was pressed: STOP reaches the idle board first,
+    // the MOVE after it.
+    send(&mut avr, "1 STOP");
+    send(&mut avr, "2 MOVE 0 3000");
+    avr.run_for_ms(30);
+    assert_eq!(replies(&mut avr), ["1 DONE STOP 0 IDLE", "2 ERR 13 LATCHED"]);
+    avr.pins().pd2().assert_low();
+    avr.pins().pd7().assert_low();
+}
+
+#[test]
+fn move_home_and_servo_answer_latched_until_reset() {
+    let mut avr = avr();
+    avr.pins().pd5().set_high();
+    avr.run_for_ms(5);
+    replies(&mut avr);
+    for (seq, cmd) in [(1, "MOVE 0"), (2, "HOME"), (3, "SERVO 10")] {
+        send(&mut avr, &format!("{seq} {cmd}"));
+    }
+    avr.run_for_ms(30);
+    assert_eq!(replies(&mut avr), ["1 ERR 13 LATCHED", "2 ERR 13 LATCHED", "3 ERR 13 LATCHED"]);
+    avr.pins().pd2().assert_low();
+    avr.pins().pb0().assert_low();
+    avr.pins().pd7().assert_low();
+    // RESET moves nothing: STOP stays on the driver until a MOVE releases it.
+    send(&mut avr, "4 RESET");
+    avr.run_for_ms(20);
+    assert_eq!(replies(&mut avr), ["4 DONE RESET POWERUP"]);
+    avr.pins().pd2().assert_low();
+    avr.pins().pd7().assert_low();
+    send(&mut avr, "5 SERVO 10");
+    avr.run_for_ms(10);
+    assert_eq!(replies(&mut avr), ["5 DONE SERVO 10"]);
+    // A STOP command latches again.
+    send(&mut avr, "6 STOP");
+    send(&mut avr, "7 SERVO 20");
+    avr.run_for_ms(20);
+    assert_eq!(replies(&mut avr), ["6 DONE STOP 0 IDLE", "7 ERR 13 LATCHED"]);
+    send(&mut avr, "8 RESET");
+    avr.run_for_ms(10);
+    assert_eq!(replies(&mut avr), ["8 DONE RESET COMMAND"]);
+}
+
+#[test]
+fn reset_is_refused_while_the_chain_is_open_or_the_stop_input_pressed() {
+    let mut avr = avr();
+    avr.run_for_ms(5);
+    replies(&mut avr);
+    avr.pins().pc1().set_high();
+    avr.run_for_ms(2);
+    send(&mut avr, "1 RESET");
+    avr.run_for_ms(10);
+    assert_eq!(replies(&mut avr), ["0 ESTOP OPEN", "1 ERR 12 ESTOP chain open"]);
+    avr.pins().pc1().set_low();
+    avr.pins().pc3().set_high(); // the STOP button pressed
+    avr.run_for_ms(2);
+    send(&mut avr, "2 RESET");
+    avr.run_for_ms(10);
+    assert_eq!(replies(&mut avr), ["0 ESTOP CLOSED", "0 STOPIN PRESSED", "2 ERR 14 STOPIN stop input pressed"]);
+    avr.pins().pc3().set_low();
+    avr.run_for_ms(2);
+    send(&mut avr, "3 RESET");
+    send(&mut avr, "4 MOVE 0");
+    avr.run_for_ms(10);
+    // The latch records the first cause after power-up: the chain.
+    let r = replies(&mut avr);
+    assert_eq!(r[..2], ["0 STOPIN RELEASED", "3 DONE RESET CHAIN"], "{r:?}");
+}
+
+#[test]
+fn a_watchdog_reset_comes_up_latched() {
+    let mut avr = load(env!("CUBEQC_FIRMWARE_TEST_ELF"));
+    avr.pins().pd5().set_high();
+    avr.run_for_ms(5);
+    send(&mut avr, "1 RESET");
+    avr.run_for_ms(10);
+    assert_eq!(replies(&mut avr), ["0 HELLO cubeqc-fw 3.0.0 LATCHED POWERUP", "1 DONE RESET POWERUP"]);
+    // The main loop hangs: no heartbeat, no reply, until the watchdog resets the board. (The
+    // simulator's clock jumps at that reset, so the wait is counted in rounds, not milliseconds.)
+    send(&mut avr, "2 HANG");
+    let mut seen = Vec::new();
+    for _ in 0..100 {
+        avr.run_for_ms(10);
+        seen.extend(replies(&mut avr));
+        if !seen.is_empty() {
+            break;
+        }
+    }
+    assert_eq!(seen, ["0 HELLO cubeqc-fw 3.0.0 LATCHED WATCHDOG"]);
+    avr.pins().pd7().assert_low();
+    send(&mut avr, "3 MOVE 0");
+    avr.run_for_ms(10);
+    assert_eq!(replies(&mut avr), ["3 ERR 13 LATCHED"]);
+}
+
+#[test]
+fn the_chain_stops_the_driver_within_a_millisecond_while_the_port_is_flooded() {
+    let mut avr = ready_board();
+    start_move(&mut avr, 1, 0, 5);
+    // A stream of 100 IN requests: the board's loop is busy with them and its transmit buffer full.
+    let flood: String = (0..100).map(|i| framed(&format!("{} IN", 100 + i))).collect();
+    avr.uart0().write(flood.as_str());
+    avr.run_for_ms(40);
+    avr.pins().pd7().assert_high(); // still moving
+    avr.pins().pc1().set_high(); // the chain opens
+    avr.run_for_us(1000);
+    avr.pins().pd7().assert_low();
+    avr.pins().pd2().assert_low();
+    // The move ends with the chain's cause once the driver is READY again, among the replies.
+    avr.pins().pd5().set_high();
+    avr.run_for_ms(2000);
+    let r = replies(&mut avr);
+    assert!(r.iter().any(|l| l == "1 ERR 12 ESTOP 5"), "{r:?}");
+    assert!(r.iter().filter(|l| l.contains(" DONE IN ")).count() > 5, "{r:?}");
 }

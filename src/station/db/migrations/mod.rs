@@ -29,6 +29,7 @@ pub(super) const MIGRATIONS: &[&str] = &[
     include_str!("0010_counts_and_review_index.sql"),
     include_str!("0011_camera_frames.sql"),
     include_str!("0012_criteria_and_instance.sql"),
+    include_str!("0013_stops.sql"),
 ];
 
 /// The schema version this software writes.

@@ -14,7 +14,7 @@
 //! board), `stall` (the next move never starts turning: READY stays low until STOP), `lose` (the
 //! board's replies are lost on the cable from now until the next move has ended: the PC gives up on
 //! a move the driver completes), `alarm` / `clear` (driver ALARM input), `chain-open` /
-//! `chain-close` (the emergency-stop chain), `unplug` (close the pty: the cable is pulled), `replug`
+//! `chain-close` (the emergency-stop chain), `stop-press` / `stop-release` (the STOP input), `unplug` (close the pty: the cable is pulled), `replug`
 //! (a new pty), `quit`.
 //!
 //! Driver model (a stored-data driver with START, M0/M1, HOME, STOP, READY, ALARM and the ASG
@@ -160,7 +160,8 @@ impl Driver {
 
     /// Looks at the pins at simulated time `now_us`.
     fn tick(&mut self, avr: &mut AvrTester, now_us: u64) {
-        let stop_on = avr.pins().pd7().is_high();
+        // The driver's STOP input is active-low: a board that drives D7 low, or none at all, stops it.
+        let stop_on = avr.pins().pd7().is_low();
         let start_high = avr.pins().pd2().is_high();
         let home_high = avr.pins().pb0().is_high();
         let idle = matches!(self.state, DriverState::Idle);
@@ -291,6 +292,7 @@ fn main() {
     avr.pins().pd5().set_high(); // the driver is ready
     avr.pins().pd6().set_low();
     avr.pins().pc1().set_low(); // the emergency-stop chain is closed
+    avr.pins().pc3().set_low(); // the STOP input is released
     avr.pins().pc2().set_high(); // the stage starts at its index
     let mut pty = match open_pty() {
         Ok(p) => Some(p),
@@ -335,6 +337,8 @@ fn main() {
                 "clear" => avr.pins().pd6().set_low(),
                 "chain-open" => avr.pins().pc1().set_high(),
                 "chain-close" => avr.pins().pc1().set_low(),
+                "stop-press" => avr.pins().pc3().set_high(),
+                "stop-release" => avr.pins().pc3().set_low(),
                 "unplug" => pty = None,
                 "replug" => match open_pty() {
                     Ok(p) => pty = Some(p),
