@@ -210,3 +210,59 @@ fn camera_errors_name_the_camera_and_the_cause() {
         other => panic!("expected a black frame error, got {other:?}"),
     }
 }
+
+/// One gate for every mover: each command that can move something — the stage's MOVE and HOME,
+/// the valve, either arm's enable, manual mode, linear and joint moves, the vacuum — is refused
+/// while a stop is latched and between its reset and the recovery, whichever device it goes to;
+/// nothing refused reaches a device or is counted; the recovery's motions pass.
+#[test]
+fn every_motion_path_is_refused_at_the_gate_while_latched_and_before_recovery() {
+    use cubeqc::hardware::xarm::{ArmError, XArm};
+    use cubeqc::hardware::{GateRefusal, GateState};
+    let (mut board, world, _) = sim_board(2.0);
+    let sim = cubeqc::sim::arm::SimArm::start(0, 0, 10.0, Arc::new(|_| true)).unwrap();
+    let mut arm = XArm::connect("127.0.0.1", sim.control_port, None, Duration::from_secs(2)).unwrap();
+    let gate = board.gate();
+    arm.set_gate(gate.clone());
+    type Path<'a> = (&'a str, Box<dyn Fn(&mut dyn Board, &mut XArm) -> Option<GateRefusal> + 'a>);
+    let board_err = |e: BoardError| match e {
+        BoardError::Gate(g) => Some(g),
+        other => panic!("not refused at the gate: {other}"),
+    };
+    let arm_err = |e: ArmError| match e {
+        ArmError::Gate(g) => Some(g),
+        other => panic!("not refused at the gate: {other}"),
+    };
+    let pose = [250.0, 0.0, 150.0, std::f32::consts::PI, 0.0, 0.0];
+    let paths: Vec<Path> = vec![
+        ("stage MOVE", Box::new(|b, _| b.move_op(0, 3000).err().and_then(board_err))),
+        ("stage HOME", Box::new(|b, _| b.home(5000).err().and_then(board_err))),
+        ("sorting valve", Box::new(|b, _| b.set_servo(30).err().and_then(board_err))),
+        ("arm enable", Box::new(|_, a| a.enable().err().and_then(arm_err))),
+        ("arm manual mode", Box::new(|_, a| a.manual_mode(true).err().and_then(arm_err))),
+        ("arm linear move", Box::new(move |_, a| a.move_line(pose, 100.0, 1000.0).err().and_then(arm_err))),
+        ("arm joint move", Box::new(|_, a| a.move_joint([0.0; 6], 1.0, 10.0).err().and_then(arm_err))),
+        ("arm vacuum", Box::new(|_, a| a.set_vacuum(true).err().and_then(arm_err))),
+    ];
+    gate.latch();
+    for (name, path) in &paths {
+        assert!(matches!(path(&mut board, &mut arm), Some(GateRefusal::Latched { .. })), "{name} while latched");
+    }
+    gate.reset();
+    assert_eq!(gate.state(), GateState::ResetPending);
+    for (name, path) in &paths {
+        assert!(
+            matches!(path(&mut board, &mut arm), Some(GateRefusal::NotRecovered { .. })),
+            "{name} between reset and recovery"
+        );
+    }
+    assert_eq!(gate.passed(), 0, "nothing refused was counted");
+    assert_eq!(world.lock().unwrap().moves(), 0, "the stage never turned");
+    assert_eq!(sim.moves(), 0, "the arm never moved");
+    // The recovery's own motions pass, and are counted.
+    let recovery = gate.recovering().unwrap();
+    arm.enable().unwrap();
+    board.set_servo(90).unwrap();
+    recovery.complete();
+    assert_eq!((gate.state(), gate.passed()), (GateState::Clear, 2));
+}

@@ -3,6 +3,7 @@
 //! the controller, and a decision recorded in the reinspection queue.
 
 use cubeqc::gui::{AppOptions, CubeqcApp, Prefs};
+use cubeqc::hardware::GateState;
 use cubeqc::station::access::Actor;
 use cubeqc::station::db::Database;
 use cubeqc::station::record::Role;
@@ -153,10 +154,44 @@ fn emergency_stop_reaches_the_controller_and_review_records_a_decision() {
         matches!(&a.link.mode, Mode::Faulted { kind: FaultKind::EmergencyStop, state_known: false, .. })
     });
     assert_eq!(h.state().link.cycle, 2, "the stopped cycle did not complete");
-    h.get_by_label("Trigger unavailable: emergency stop fault: acknowledge it");
-    // Acknowledging clears the carousel: the three cubes on it go to reinspection.
-    h.get_by_label("Acknowledge fault").click();
+    h.get_by_label("Trigger unavailable: emergency stop: reset, then recover");
+    h.get_by_label_contains("(emergency stop from the button): reset needed");
+    // The operator at the keyboard may not reset it.
+    h.get_by_label("Reset stop").click();
+    wait(&mut h, "the refusal of the operator's reset", |a| {
+        a.link.refused.as_deref() == Some("Resetting an emergency stop needs a lead (or higher): sign in as one")
+    });
+    // A lead, added from the command line's side, signs in through the dialog.
+    let phc = cubeqc::station::access::hash_password("lead-one-pw").unwrap();
+    Database::open(&db).unwrap().add_user(&Actor::command_line(), "lead1", Role::Lead, &phc).unwrap();
+    let sign_in = |h: &mut Harness<'_, CubeqcApp>, password: &str| {
+        h.get_by_label("Sign in").click();
+        wait(h, "the sign-in dialog", |a| a.session.dialog_open);
+        for _ in 0..3 {
+            h.step(); // a new window is sized on its first frames before it takes clicks
+        }
+        assert_eq!(h.get_all_by_label("Sign in").count(), 2, "the top bar's button and the dialog's");
+        h.state_mut().session.name = "lead1".into();
+        h.state_mut().session.password = password.into();
+        h.get_all_by_label("Sign in").last().unwrap().click();
+    };
+    sign_in(&mut h, "wrong");
+    wait(&mut h, "the refusal of a wrong password", |a| {
+        a.session.message.as_deref() == Some("unknown user or wrong password")
+    });
+    h.state_mut().session.password = "lead-one-pw".into();
+    h.get_all_by_label("Sign in").last().unwrap().click();
+    wait(&mut h, "the lead's session", |a| a.session.actor.role == Role::Lead);
+    // Reset releases the stop and moves nothing: the carousel keeps its cubes until Recover.
+    h.get_by_label("Reset stop").click();
+    wait(&mut h, "the reset", |a| a.link.stop.as_ref().is_some_and(|s| s.gate == GateState::ResetPending));
+    h.get_by_label_contains("stopped — reset; press Recover to move: the stage homes to its index");
+    assert_eq!(h.state().link.counts.flagged, 0, "the reset cleared nothing");
+    // Recover homes the stage: the three cubes on the carousel go to reinspection.
+    h.get_by_label("Recover").click();
     wait(&mut h, "the station to be ready again", |a| a.link.ready() && a.link.counts.flagged == 3);
+    h.get_by_label("Sign out").click();
+    wait(&mut h, "the operator again", |a| a.session.actor.role == Role::Operator);
 
     h.get_by_label("Reinspection queue").click();
     wait(&mut h, "the queue", |a| a.review.rows.len() == 3);
@@ -168,23 +203,7 @@ fn emergency_stop_reaches_the_controller_and_review_records_a_decision() {
     wait(&mut h, "the refusal", |a| a.review.message.is_some());
     assert_eq!(h.state().review.message.as_deref(), Some("Accept needs a lead (or higher): sign in as one"));
     assert!(Database::open_read_only(&db).unwrap().decisions(&first).unwrap().is_empty());
-    // A lead, added from the command line's side, signs in through the dialog.
-    let phc = cubeqc::station::access::hash_password("lead-one-pw").unwrap();
-    Database::open(&db).unwrap().add_user(&Actor::command_line(), "lead1", Role::Lead, &phc).unwrap();
-    h.get_by_label("Sign in").click();
-    wait(&mut h, "the sign-in dialog", |a| a.session.dialog_open);
-    for _ in 0..3 {
-        h.step(); // a new window is sized on its first frames before it takes clicks
-    }
-    assert_eq!(h.get_all_by_label("Sign in").count(), 2, "the top bar's button and the dialog's");
-    h.state_mut().session.name = "lead1".into();
-    h.state_mut().session.password = "wrong".into();
-    h.get_all_by_label("Sign in").last().unwrap().click();
-    wait(&mut h, "the refusal of a wrong password", |a| {
-        a.session.message.as_deref() == Some("unknown user or wrong password")
-    });
-    h.state_mut().session.password = "lead-one-pw".into();
-    h.get_all_by_label("Sign in").last().unwrap().click();
+    sign_in(&mut h, "lead-one-pw");
     wait(&mut h, "the lead's session", |a| a.session.actor.role == Role::Lead);
     h.get_by_label("lead1 (lead)");
     h.get_by_label("Accept").click();
@@ -198,16 +217,24 @@ fn emergency_stop_reaches_the_controller_and_review_records_a_decision() {
     let actions: Vec<(&str, &str)> = trail.iter().map(|r| (r.action.as_str(), r.user.as_str())).collect();
     assert_eq!(
         actions[1..],
-        [("sign in refused", "lead1"), ("sign in", "lead1"), ("decision", "lead1")],
+        [
+            ("sign in refused", "lead1"),
+            ("sign in", "lead1"),
+            ("emergency stop reset", "lead1"),
+            ("emergency stop recovered", "lead1"),
+            ("sign out", "lead1"),
+            ("sign in", "lead1"),
+            ("decision", "lead1")
+        ],
         "{actions:?}"
     );
     assert_eq!(actions[0].0, "user added");
-    assert_eq!(trail[3].object, first);
+    assert_eq!(trail[7].object, first);
     assert!(cubeqc::station::access::verify_chain(&trail).is_ok());
     // The audit screen shows it to the lead.
     h.get_by_label("Audit trail").click();
-    wait(&mut h, "the audit view", |a| a.audit.rows.len() == 4);
-    h.get_by_label_contains("hash chain intact: 4 rows");
+    wait(&mut h, "the audit view", |a| a.audit.rows.len() == 8);
+    h.get_by_label_contains("hash chain intact: 8 rows");
     let c = d.cubes(None).unwrap().into_iter().find(|c| c.label == first).unwrap();
     assert_eq!(c.state, CubeState::Flagged, "the original result is kept");
     let faults = d.faults(1).unwrap();

@@ -591,7 +591,7 @@ fn a_valve_station_runs_as_a_service_one_cycle_per_cubeqc_trigger() {
     assert!(text(&none).contains("no station service owns"), "{}", text(&none));
     let service = spawn_service(&cfg, &db, &dir.path().join("images"));
     // The socket appears once the station is up (the service binds it before it reports ready).
-    let socket = dir.path().join("valve.sqlite.trigger.sock");
+    let socket = dir.path().join("valve.sqlite.sockets/trigger.sock");
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
     while !socket.exists() {
         assert!(std::time::Instant::now() < deadline, "the service never listened on {}", socket.display());
@@ -613,4 +613,127 @@ fn a_valve_station_runs_as_a_service_one_cycle_per_cubeqc_trigger() {
     let said = String::from_utf8_lossy(&out.stdout);
     assert!(said.contains("trigger: load a cube, then `cubeqc trigger --db "), "{said}");
     assert!(said.lines().any(|l| l.starts_with("run ") && l.ends_with("0 unaccounted")), "{said}");
+}
+
+/// `cubeqc status --db`'s lines, once the service answers (not the record's "no service running").
+fn service_status(db: &Path) -> String {
+    let deadline = Instant::now() + Duration::from_secs(300);
+    loop {
+        let o = cubeqc().args(["status", "--db"]).arg(db).output().unwrap();
+        let said = String::from_utf8_lossy(&o.stdout).to_string();
+        if o.status.success() && !said.contains("no service running") && !said.contains("not yet known") {
+            return said;
+        }
+        assert!(Instant::now() < deadline, "the service never answered: {}", text(&o));
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// The stop holds: stopped through the socket (past 20 silent connections), killed with -9 and
+/// started again, the station comes up latched from its record and moves nothing; a reset by a
+/// linked lead moves nothing either; only `recover` moves, and `start` resumes the box, with every
+/// position accounted for.
+#[test]
+fn a_stop_holds_across_kill_minus_nine_and_only_recover_moves() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("svc.sqlite");
+    // A lead of the station, acting as the Unix user `nobody` at the service's sockets.
+    let mut add = cubeqc()
+        .args(["user", "add", "lead1", "--role", "lead", "--password-stdin", "--db"])
+        .arg(&db)
+        .stdin(Stdio::piped())
+        .spawn()
+        .unwrap();
+    use std::io::Write;
+    add.stdin.take().unwrap().write_all(b"correct horse\n").unwrap();
+    assert!(add.wait().unwrap().success());
+    let link = cubeqc().args(["user", "link", "lead1", "--unix", "nobody", "--db"]).arg(&db).output().unwrap();
+    assert!(link.status.success(), "{}", text(&link));
+
+    let (child, _) = start_service(dir.path(), 4.0);
+    wait_picked(&db, 3);
+    // Twenty clients that connect and say nothing delay no stop.
+    let socket = dir.path().join("svc.sqlite.sockets/estop.sock");
+    let silent: Vec<_> = (0..20).map(|_| std::os::unix::net::UnixStream::connect(&socket).unwrap()).collect();
+    let t0 = Instant::now();
+    let estop = cubeqc().args(["estop", "--db"]).arg(&db).output().unwrap();
+    let took = t0.elapsed();
+    drop(silent);
+    let line = String::from_utf8_lossy(&estop.stdout).trim().to_string();
+    assert_eq!(estop.status.code(), Some(0), "{}", text(&estop));
+    assert!(three_confirmed(&line).iter().all(|ms| *ms < 1000.0), "{line}");
+    // A serial accept loop with a 2 s read timeout per silent client took 40 s here.
+    assert!(took < Duration::from_secs(10), "estop behind 20 silent connections took {took:?}");
+
+    // Killed at once: the service's memory is gone, the record keeps the stop.
+    let kill = Command::new("kill").args(["-KILL", &child.id().to_string()]).status().unwrap();
+    assert!(kill.success());
+    let _ = child.wait_with_output();
+    let picked_before = picking_counts(&db);
+    let cfg = dir.path().join("service.toml");
+    let service = spawn_service(&cfg, &db, &dir.path().join("images"));
+    let said = service_status(&db);
+    assert!(said.contains("stop: latched since ") && said.contains("stop through the stop socket by root"), "{said}");
+    assert!(said.contains("motion since start: 0 commands"), "{said}");
+
+    // Recover before reset: refused, nothing moves.
+    let early = cubeqc().args(["recover", "--db"]).arg(&db).output().unwrap();
+    assert_eq!(early.status.code(), Some(1), "{}", text(&early));
+    assert!(text(&early).contains("recover refused: the emergency stop is not reset"), "{}", text(&early));
+    // The lead resets, as the Unix user linked to them: released, and still nothing moved.
+    let sockets = dir.path().join("svc.sqlite.sockets");
+    let nogroup = Command::new("chgrp").arg("-R").arg("nogroup").arg(&sockets).status().unwrap();
+    assert!(nogroup.success());
+    let open_dir = Command::new("chmod").arg("o+x").arg(dir.path()).status().unwrap();
+    assert!(open_dir.success());
+    let reset = Command::new("runuser")
+        .args(["-u", "nobody", "--", env!("CARGO_BIN_EXE_cubeqc"), "reset", "--db"])
+        .arg(&db)
+        .output()
+        .unwrap();
+    assert_eq!(reset.status.code(), Some(0), "{}", text(&reset));
+    let said = service_status(&db);
+    assert!(said.contains("stop: reset by lead1 at ") && said.contains(", recovery needed"), "{said}");
+    assert!(said.contains("motion since start: 0 commands"), "{said}");
+    assert_eq!(picking_counts(&db), picked_before, "nothing was loaded between the restart and the recovery");
+
+    // Only recover moves: it says what first, then moves it.
+    let recover = cubeqc().args(["recover", "--db"]).arg(&db).output().unwrap();
+    let said = String::from_utf8_lossy(&recover.stdout).to_string();
+    assert_eq!(recover.status.code(), Some(0), "{}", text(&recover));
+    assert!(
+        said.starts_with(
+            "recover: the sorting arm goes to standby at 25 % speed, then the loading arm goes to standby at 25 % \
+             speed, then the stage homes to its index\n"
+        ),
+        "{said}"
+    );
+    let status = service_status(&db);
+    assert!(status.contains("stop: none"), "{status}");
+    let moved: usize = numbers(&status, "motion since start: ")[0];
+    assert!(moved > 0, "{status}");
+    let start = cubeqc().args(["start", "--db"]).arg(&db).output().unwrap();
+    assert_eq!(start.status.code(), Some(0), "{}", text(&start));
+    // The cube the loading arm held when the service was killed: the lead says where it went.
+    if !picking(&db).is_empty() {
+        let answer = cubeqc().args(["input", "answer", "removed", "--db"]).arg(&db).output().unwrap();
+        assert_eq!(answer.status.code(), Some(0), "{}", text(&answer));
+    }
+    // The box goes on: more cubes picked, then SIGTERM finishes the carousel.
+    wait_picked(&db, picked_before + 2);
+    let term = Command::new("kill").args(["-TERM", &service.id().to_string()]).status().unwrap();
+    assert!(term.success());
+    let out = service.wait_with_output();
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out));
+    assert!(stdout.lines().any(|l| l.starts_with("stop: latched since ")), "the service says so too: {stdout}");
+    assert_eq!(numbers(&stdout, "run 2: ").last(), Some(&0), "0 unaccounted: {stdout}");
+}
+
+/// Picked positions of box B1.
+fn picking_counts(db: &Path) -> usize {
+    Database::open_read_only(db)
+        .and_then(|d| d.input_positions("B1"))
+        .map(|rows| rows.iter().filter(|r| r.state == PositionState::Picked).count())
+        .unwrap_or(0)
 }

@@ -294,3 +294,28 @@ fn arm_teach_writes_the_pose_under_its_key_and_keeps_the_comments() {
     std::thread::sleep(Duration::from_millis(300));
     assert_eq!(hand.report().map(|(r, _)| r.mode), Some(0));
 }
+
+/// An arm's stop is confirmed by stillness, not by the state echoing the command: the simulated
+/// arm says "stopped" at once but brakes for 120 ms along its path, and `stop_now` confirms only
+/// when two joint readings 50 ms apart agree within 0.01°; an arm that no longer answers is
+/// "no answer within 1000 ms", within that bound.
+#[test]
+fn a_stop_is_confirmed_by_two_joint_readings_that_agree_not_by_the_state_echo() {
+    let (sim, mut a) = arm(1.0);
+    a.enable().unwrap();
+    // 300 mm at 100 mm/s: three seconds of motion.
+    a.move_line([207.0, 300.0, 112.0, std::f32::consts::PI, 0.0, 0.0], 100.0, 1000.0).unwrap();
+    while a.pose().unwrap()[1] < 20.0 {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let mut stop = a.second_connection().unwrap();
+    let took = stop.stop_now(Duration::from_millis(1000)).unwrap();
+    // The braking (120 ms) and then two readings 50 ms apart: never sooner.
+    assert!(took >= Duration::from_millis(160), "confirmed after {took:?}, before the arm stood still");
+    let (p0, j0) = (a.pose().unwrap(), a.joints().unwrap());
+    std::thread::sleep(Duration::from_millis(60));
+    assert_eq!((a.pose().unwrap(), a.joints().unwrap()), (p0, j0), "still after the confirmation");
+    sim.inject(ArmFault::Drop);
+    let e = stop.stop_now(Duration::from_millis(1000)).unwrap_err();
+    assert_eq!(e.to_string(), "no answer within 1000 ms");
+}

@@ -1,4 +1,5 @@
-//! `input status`: the input box of the unattended station, as the record has it.
+//! `input status`: the input box of the unattended station, as the record has it; `input answer`:
+//! a lead's answer to the running service's question about the loading arm's cube.
 
 use super::*;
 
@@ -15,10 +16,41 @@ pub enum InputCommand {
         #[arg(long)]
         positions: bool,
     },
+    /// Where the cube the loading arm was taking is (the service asks after a restart): `back` in
+    /// its position (it goes again) or `removed` (the position is failed). A linked lead's act.
+    Answer {
+        /// The results database of the running service.
+        #[arg(long)]
+        db: PathBuf,
+        #[arg(value_enum)]
+        where_: CubeWhere,
+    },
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum CubeWhere {
+    Back,
+    Removed,
 }
 
 pub(super) fn run_input(cmd: InputCommand) -> anyhow::Result<ExitCode> {
-    let InputCommand::Status { db, config, positions } = cmd;
+    let (db, config, positions) = match cmd {
+        InputCommand::Status { db, config, positions } => (db, config, positions),
+        InputCommand::Answer { db, where_ } => {
+            use crate::station::stop_socket::{control, Act, ControlReply};
+            let act = Act::Answer(matches!(where_, CubeWhere::Back));
+            return Ok(match control(&db, act, std::time::Duration::from_secs(60))? {
+                ControlReply::Done(lines) => {
+                    lines.iter().for_each(|l| println!("{l}"));
+                    ExitCode::SUCCESS
+                }
+                ControlReply::Refused(why) => {
+                    println!("answer refused: {why}");
+                    ExitCode::from(1)
+                }
+            });
+        }
+    };
     let db = match db {
         Some(p) => p,
         None => station_config(&config)?.storage.database,

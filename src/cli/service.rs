@@ -103,6 +103,7 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
     let mut state = Seen::default();
     let mut acting: Option<(u64, std::sync::mpsc::Sender<ControlReply>, Option<String>)> = None;
     let mut starting: Option<std::sync::mpsc::Sender<ControlReply>> = None;
+    let mut answering: Option<(std::sync::mpsc::Sender<ControlReply>, Option<String>)> = None;
     let counts = loop {
         if term.load(Ordering::SeqCst) && finishing_since.is_none() {
             println!("SIGTERM: no more loading; finishing the cubes on the carousel");
@@ -141,6 +142,21 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
                     }
                     Err(why) => {
                         println!("{} refused for Unix user {who}: {why}", req.act.word_lower());
+                        let _ = req.reply.send(ControlReply::Refused(why));
+                    }
+                },
+                Act::Answer(back) => match actor_for(&db, &req.peer, Role::Lead) {
+                    Ok(by) => {
+                        println!("the loading arm's cube answered by Unix user {who} ({})", by.name);
+                        let answer = if back {
+                            crate::station::LoaderCube::BackInBox
+                        } else {
+                            crate::station::LoaderCube::Removed
+                        };
+                        station.send(StationCommand::LoaderCubeWas(answer, by));
+                        answering = Some((req.reply, None));
+                    }
+                    Err(why) => {
                         let _ = req.reply.send(ControlReply::Refused(why));
                     }
                 },
@@ -202,6 +218,9 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
                 if let Some((_, _, seen)) = acting.as_mut() {
                     seen.get_or_insert(why.clone());
                 }
+                if let Some((_, seen)) = answering.as_mut() {
+                    seen.get_or_insert(why.clone());
+                }
                 if let Some(reply) = starting.take() {
                     let _ = reply.send(ControlReply::Refused(why.clone()));
                 }
@@ -218,6 +237,11 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
             Event::CubeFlagged { label, note } => println!("{label} flagged: {note}"),
             Event::Fault { cycle, kind, text, .. } => {
                 faulted = true;
+                if finishing_since.is_some() {
+                    // Stopping already (SIGTERM came before the fault reached this loop): the
+                    // carousel is not finished by a faulted station; the rest is flagged.
+                    station.send(StationCommand::Stop);
+                }
                 if let Some((reply, _)) = pending.take() {
                     let _ = reply.send(TriggerReply::Refused(format!("fault at cycle {cycle}: {kind}: {text}")));
                 }
@@ -226,7 +250,8 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
                 }
                 if kind == FaultKind::EmergencyStop {
                     println!(
-                        "fault at cycle {cycle}: {kind}: {text} (waiting for a person: `cubeqc reset --db {0}`,                          then `cubeqc recover --db {0}`, then `cubeqc start --db {0}`)",
+                        "fault at cycle {cycle}: {kind}: {text} (waiting for a person: `cubeqc reset --db {0}`, then \
+                         `cubeqc recover --db {0}`, then `cubeqc start --db {0}`)",
                         db.display()
                     );
                 } else {
@@ -238,6 +263,12 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
             Event::Status { mode, acknowledged, .. } => {
                 faulted = matches!(mode, Mode::Faulted { .. });
                 state.mode = Some(mode.clone());
+                if let Some((reply, seen)) = answering.take() {
+                    let _ = reply.send(match seen {
+                        Some(why) => ControlReply::Refused(why),
+                        None => ControlReply::Done(vec!["answer recorded".into()]),
+                    });
+                }
                 if acting.as_ref().is_some_and(|(n, _, _)| acknowledged >= *n) {
                     if let Some((_, reply, seen)) = acting.take() {
                         let _ = reply.send(match (seen, &mode) {
@@ -268,7 +299,9 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
             Event::InputBox { id, counts, .. } if counts.to_go == 0 => println!("{}", counts.line(&id)),
             Event::Notified { kind, outcome, .. } => println!("notify ({kind}): {outcome}"),
             Event::LoaderCubeQuestion { position } => println!(
-                "the loading arm was taking the cube at {position}: answer where it is in the window, then restart"
+                "the loading arm was taking the cube at {position}: a lead answers where it is \
+                 (`cubeqc input answer --db {} back|removed`, or in the window)",
+                db.display()
             ),
             Event::EmergencyStopped(report) => println!("{}", report.line()),
             Event::Log { text } => println!("{text}"),

@@ -334,6 +334,7 @@ impl StationLink {
             Mode::Ready => None,
             Mode::Busy => Some("cycle in progress".into()),
             Mode::Paused => Some("paused".into()),
+            Mode::Faulted { kind: FaultKind::EmergencyStop, .. } => Some("emergency stop: reset, then recover".into()),
             Mode::Faulted { kind, .. } => Some(format!("{kind} fault: acknowledge it")),
             Mode::Stopped => Some("run stopped".into()),
         }

@@ -138,6 +138,7 @@ struct ZoneLink {
 struct Motion {
     from: [f32; 6],
     to: [f32; 6],
+    joints_from: [f32; 7],
     joints_to: [f32; 7],
     start: Instant,
     duration: Duration,
@@ -180,6 +181,9 @@ impl ArmState {
             let f = (now.duration_since(m.start).as_secs_f32() / m.duration.as_secs_f32().max(1e-6)).min(1.0);
             for i in 0..6 {
                 self.pose[i] = m.from[i] + (m.to[i] - m.from[i]) * f;
+            }
+            for i in 0..7 {
+                self.joints[i] = m.joints_from[i] + (m.joints_to[i] - m.joints_from[i]) * f;
             }
             if f >= 1.0 {
                 self.pose = m.to;
@@ -224,6 +228,16 @@ impl ArmState {
         self.state = state::STOPPED;
         self.motion = None;
     }
+}
+
+/// How long the simulated arm brakes after a stop (simulated time).
+const STOP_TIME: Duration = Duration::from_millis(120);
+
+/// Joint angles (rad) that follow a tool pose: not the xArm's kinematics, but every joint moves
+/// when the tool does, so that joint readings show motion as a real arm's do.
+fn joints_of(pose: [f32; 6]) -> [f32; 7] {
+    let r = (pose[0].powi(2) + pose[1].powi(2)).sqrt();
+    [pose[1].atan2(pose[0]), (pose[2] - 112.0) / 400.0, (r - 207.0) / 400.0, pose[3], pose[4], pose[5], 0.0]
 }
 
 /// A running simulated arm.
@@ -475,8 +489,35 @@ fn handle(st: &Mutex<ArmState>, register: u8, p: &[u8], presence: &Presence, spe
                 }
                 3 => a.state = state::PAUSED,
                 4 | 6 => {
+                    // The state says stopped at once; the arm itself decelerates over its stop
+                    // time (the controller brakes along the path), so readings taken during it
+                    // differ and only two that agree show it still.
                     a.state = state::STOPPED;
-                    a.motion = None;
+                    if let Some(m) = a.motion.take() {
+                        let left = m.duration.saturating_sub(now.duration_since(m.start));
+                        let brake = STOP_TIME.div_f64(speed.max(1e-3)).min(left);
+                        if !brake.is_zero() {
+                            // Half the remaining speed's worth of path over the braking time.
+                            let f = (brake.as_secs_f32() / 2.0) / left.as_secs_f32().max(1e-6);
+                            let (pose, joints) = (a.pose, a.joints);
+                            let mut to = pose;
+                            let mut joints_to = joints;
+                            for i in 0..6 {
+                                to[i] += (m.to[i] - pose[i]) * f;
+                            }
+                            for i in 0..7 {
+                                joints_to[i] += (m.joints_to[i] - joints[i]) * f;
+                            }
+                            a.motion = Some(Motion {
+                                from: pose,
+                                to,
+                                joints_from: joints,
+                                joints_to,
+                                start: now,
+                                duration: brake,
+                            });
+                        }
+                    }
                 }
                 _ => {}
             }
@@ -540,7 +581,7 @@ fn handle(st: &Mutex<ArmState>, register: u8, p: &[u8], presence: &Presence, spe
                         let v = f32_at(p, 6).max(1.0);
                         let d =
                             ((to[0] - from[0]).powi(2) + (to[1] - from[1]).powi(2) + (to[2] - from[2]).powi(2)).sqrt();
-                        (to, a.joints, (d / v) as f64)
+                        (to, joints_of(to), (d / v) as f64)
                     }
                     reg::MOVE_JOINT => {
                         let mut j = [0.0f32; 7];
@@ -559,7 +600,7 @@ fn handle(st: &Mutex<ArmState>, register: u8, p: &[u8], presence: &Presence, spe
                     None => true,
                 };
                 if clear {
-                    a.motion = Some(Motion { from, to, joints_to, start: now, duration });
+                    a.motion = Some(Motion { from, to, joints_from: a.joints, joints_to, start: now, duration });
                     a.state = state::MOVING;
                 } else {
                     // It moves into the other arm.

@@ -115,13 +115,16 @@ pub struct EmergencyStop {
     pub(super) record: Option<Arc<Mutex<Database>>>,
 }
 
-/// Stops one arm on its emergency connection (connecting again when the link was lost).
-fn stop_arm(arm: &Mutex<XArm>) -> Result<(), String> {
+/// Stops one arm on its emergency connection (connecting again when the link was lost), and waits
+/// until it is still, all within `within`.
+fn stop_arm(arm: &Mutex<XArm>, within: Duration) -> Result<(), String> {
+    let t0 = std::time::Instant::now();
     let mut a = arm.lock().unwrap_or_else(|p| p.into_inner());
-    let mut r = a.stop_now();
-    if matches!(r, Err(crate::hardware::xarm::ArmError::Io(_) | crate::hardware::xarm::ArmError::Timeout { .. })) {
+    let mut r = a.stop_now(within);
+    let left = within.saturating_sub(t0.elapsed());
+    if matches!(r, Err(crate::hardware::xarm::ArmError::NoStopAnswer(_))) && left > Duration::from_millis(50) {
         // Its connection was lost (a dropped link): connect again and stop.
-        r = a.reconnect().and_then(|_| a.stop_now());
+        r = a.reconnect().and_then(|_| a.stop_now(within.saturating_sub(t0.elapsed())));
     }
     r.map(|_| ()).map_err(|e| e.to_string())
 }
@@ -163,7 +166,7 @@ impl EmergencyStop {
                 let clock = clock.clone();
                 s.spawn(move || match a {
                     None => StopPart::Absent,
-                    Some(a) => match stop_arm(&a) {
+                    Some(a) => match stop_arm(&a, self.within) {
                         Ok(()) => StopPart::Confirmed { ms: since(clock.as_ref()), detail: String::new() },
                         Err(why) => StopPart::NotConfirmed { why },
                     },

@@ -6,6 +6,7 @@
 //! | `ESTOP` | anyone who can reach the socket | presses the service's [`EmergencyStop`]; the reply is its line |
 //! | `STATUS` | anyone | the stop state, the mode, the motion commands since start |
 //! | `RESET`, `RECOVER`, `START` | a Unix user linked to a station user of the role `[stop]` asks for (`cubeqc user link NAME --unix LOGIN`); root and the service's own user act as admin | the three acts of leaving a stop |
+//! | `ANSWER BACK`, `ANSWER REMOVED` | a linked lead | where the loading arm's cube in question is |
 //!
 //! The service records the Unix user of every request (the kernel says who it is), and a client
 //! believes an answer only from a process of the service's user.
@@ -31,6 +32,9 @@ pub enum Act {
     Reset,
     Recover,
     Start,
+    /// A lead's answer to the loading arm's question: its cube is back in its position (true) or
+    /// was taken out.
+    Answer(bool),
 }
 
 impl Act {
@@ -40,6 +44,8 @@ impl Act {
             Act::Reset => "RESET",
             Act::Recover => "RECOVER",
             Act::Start => "START",
+            Act::Answer(true) => "ANSWER BACK",
+            Act::Answer(false) => "ANSWER REMOVED",
         }
     }
 
@@ -49,7 +55,9 @@ impl Act {
     }
 
     fn parse(w: &str) -> Option<Self> {
-        [Act::Status, Act::Reset, Act::Recover, Act::Start].into_iter().find(|a| a.word() == w)
+        [Act::Status, Act::Reset, Act::Recover, Act::Start, Act::Answer(true), Act::Answer(false)]
+            .into_iter()
+            .find(|a| a.word() == w)
     }
 }
 

@@ -399,6 +399,28 @@ fn controls_ui(ui: &mut egui::Ui, v: &View, out: &mut Outbox) {
                         }
                     }
                 });
+            } else if let Some(stop) = v.link.stop.clone().filter(|s| s.gate != crate::hardware::GateState::Clear) {
+                // An emergency stop is left in acts of its own: reset (moves nothing), then recover.
+                if let Some(head) = stop.headline() {
+                    ui.label(RichText::new(head).strong().color(Color32::WHITE));
+                }
+                ui.horizontal(|ui| {
+                    let latched = stop.gate == crate::hardware::GateState::Latched;
+                    let role = crate::station::record::Role::Lead;
+                    if ui.add_enabled(latched, egui::Button::new(RichText::new("Reset stop").size(16.0))).clicked() {
+                        match v.session.refuse(role, "Resetting an emergency stop") {
+                            Some(why) => out.push(UiCommand::Refused(why)),
+                            None => out.station(Command::ResetStop { by: v.session.actor.clone() }),
+                        }
+                    }
+                    let recover = egui::Button::new(RichText::new("Recover").size(16.0));
+                    if ui.add_enabled(!latched, recover).on_hover_text(&stop.recovery).clicked() {
+                        match v.session.refuse(role, "Recovering after an emergency stop") {
+                            Some(why) => out.push(UiCommand::Refused(why)),
+                            None => out.station(Command::Recover { by: v.session.actor.clone() }),
+                        }
+                    }
+                });
             } else if ui.button(RichText::new("Acknowledge fault").size(16.0)).clicked() {
                 out.station(Command::AcknowledgeFault);
             }

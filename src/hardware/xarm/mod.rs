@@ -30,6 +30,10 @@ pub enum ArmError {
     Suction(u64),
     #[error(transparent)]
     Gate(#[from] crate::hardware::gate::GateRefusal),
+    #[error("no answer within {0} ms")]
+    NoStopAnswer(u64),
+    #[error("still moving {0} ms after the stop (two joint readings 50 ms apart differ by more than 0.01°)")]
+    NotStill(u64),
 }
 
 /// The xArm 6's home pose (mm, rad), where `MOVE_HOME` takes it.
@@ -137,24 +141,66 @@ impl XArm {
         Self::connect(host, *control, None, self.timeout)
     }
 
-    /// Sends the emergency stop (state 4) and waits until the controller reports the arm stopped;
-    /// returns how long that took.
-    pub fn stop_now(&mut self) -> Result<Duration, ArmError> {
+    /// Sends the emergency stop (state 4) and waits, at most `within`, until the arm is still: the
+    /// controller's state says stopped (an echo of the command, not proof) *and* two joint
+    /// readings at least 50 ms apart agree within 0.01°. Returns how long that took.
+    pub fn stop_now(&mut self, within: Duration) -> Result<Duration, ArmError> {
         let t0 = Instant::now();
+        let deadline = t0 + within;
+        let saved = self.timeout;
+        self.timeout = within;
+        let r = self.stop_and_wait_still(t0, deadline);
+        self.timeout = saved;
+        r.map_err(|e| match e {
+            ArmError::Timeout { .. } | ArmError::Io(_) => ArmError::NoStopAnswer(within.as_millis() as u64),
+            e => e,
+        })
+    }
+
+    fn stop_and_wait_still(&mut self, t0: Instant, deadline: Instant) -> Result<Duration, ArmError> {
+        const APART: Duration = Duration::from_millis(50);
+        const AGREE_RAD: f32 = 0.01 * std::f32::consts::PI / 180.0;
         self.emergency_stop()?;
-        let deadline = t0 + self.timeout;
+        let mut last: Option<([f32; 7], Instant)> = None;
         loop {
             if self.state()? >= protocol::state::STOPPED {
-                return Ok(t0.elapsed());
+                let now = Instant::now();
+                match last {
+                    Some((j0, at)) if now.duration_since(at) >= APART => {
+                        let j1 = self.joints()?;
+                        let moved = j0.iter().zip(&j1).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+                        if moved <= AGREE_RAD {
+                            return Ok(t0.elapsed());
+                        }
+                        last = Some((j1, Instant::now()));
+                    }
+                    Some(_) => {}
+                    None => last = Some((self.joints()?, Instant::now())),
+                }
             }
             if Instant::now() >= deadline {
-                return Err(ArmError::MotionTimeout(self.timeout.as_millis() as u64));
+                let ms = t0.elapsed().as_millis() as u64;
+                return Err(ArmError::NotStill(ms));
             }
-            std::thread::sleep(Duration::from_millis(2));
+            std::thread::sleep(Duration::from_millis(5));
         }
     }
 
-    /// The latest report frame and its age.
+    /// The joint angles (rad), as the controller reads them.
+    pub fn joints(&mut self) -> Result<[f32; 7], ArmError> {
+        let t = self.timeout;
+        let r = self.call(reg::GET_JOINT_POS, vec![], t)?;
+        let v = protocol::parse_f32s_le(&r.params);
+        if v.len() < 6 {
+            return Err(ArmError::Protocol("short joint reply".into()));
+        }
+        let mut j = [0.0; 7];
+        for (o, x) in j.iter_mut().zip(v) {
+            *o = x;
+        }
+        Ok(j)
+    }
+
     pub fn report(&self) -> Option<(Report, Duration)> {
         self.report.lock().ok().and_then(|r| r.as_ref().map(|(rep, t)| (rep.clone(), t.elapsed())))
     }

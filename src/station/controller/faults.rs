@@ -273,6 +273,15 @@ impl Controller {
     /// the move count start again from it.
     pub(super) fn home_stage(&mut self) -> Result<(), String> {
         use crate::station::interlock::Phase;
+        // At its index already (the sensor says so): the driver's return has nothing to seek.
+        if self.dev.board.inputs().map_err(|e| e.to_string())?.at_index {
+            self.cameras.ready_at = self.dev.clock.elapsed();
+            self.carousel.set_at_index();
+            self.sorting.half_done = false;
+            self.dev.interlock.end_turn(Phase::FullStep);
+            tracing::info!("stage at its index: not homed again");
+            return Ok(());
+        }
         self.dev.interlock.begin_turn().map_err(|e| e.to_string())?;
         let r = self.dev.board.home(self.cfg.board.home_timeout_ms);
         self.dev.interlock.end_turn(if r.is_ok() { Phase::FullStep } else { Phase::Unknown });
