@@ -640,3 +640,74 @@ fn a_reload_that_changes_the_categories_waits_for_an_empty_box_and_every_change_
     assert_ne!(changes[0].1, changes[1].1, "the stricter criteria have a fingerprint of their own");
     assert_eq!(d.all_criteria().unwrap().len(), 2);
 }
+
+/// Leaving an emergency stop: Reset releases it and moves nothing; Recover moves. When the
+/// sorting arm cannot be enabled during the recovery (the safety relay still cuts its own
+/// emergency-stop input), the stop stays reset — never latched for good — and the station stays
+/// stopped naming the arm; a second Recover, once the input is restored, brings it back.
+#[test]
+fn a_recovery_whose_arm_cannot_be_enabled_stays_reset_and_a_second_recover_succeeds() {
+    use cubeqc::hardware::GateState;
+    use cubeqc::station::access::Actor;
+    use cubeqc::station::{Command as StationCommand, Event, Mode};
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = station_config();
+    cfg.robot.enabled = true;
+    cfg.sim.speed = 8.0;
+    let db = dir.path().join("recover.sqlite");
+    let (devices, _world) = cubeqc::sim::station::open_devices(
+        &cfg,
+        &cubeqc::sim::station::SimOptions { cubes: Some(6), db: Some(db.clone()) },
+    )
+    .unwrap();
+    let station = cubeqc::station::controller::spawn(cfg.clone(), devices, &db).unwrap();
+    let next = |what: &str, want: &mut dyn FnMut(&Event) -> bool| loop {
+        let ev = station.events.recv_timeout(Duration::from_secs(60)).unwrap_or_else(|_| panic!("no event: {what}"));
+        if want(&ev) {
+            return ev;
+        }
+    };
+    let gate_is = |want: GateState| move |e: &Event| matches!(e, Event::Stop(v) if v.gate == want);
+    for _ in 0..2 {
+        station.send(StationCommand::Trigger { load: true });
+        next("the cycle's end", &mut |e| matches!(e, Event::CycleDone { .. }));
+    }
+    let report = station.emergency_stop();
+    assert!(report.all_confirmed(), "{}", report.line());
+    next("the latch", &mut gate_is(GateState::Latched));
+    let lead = Actor { name: "lead1".into(), role: cubeqc::station::record::Role::Lead };
+    // An operator may not reset; a recover before the reset is refused.
+    station.send(StationCommand::ResetStop { by: Actor::operator() });
+    let Event::Refused { why } = next("the operator's refusal", &mut |e| matches!(e, Event::Refused { .. })) else {
+        unreachable!()
+    };
+    assert_eq!(why, "reset refused: resetting an emergency stop needs a lead (or higher): sign in as one");
+    station.send(StationCommand::Recover { by: lead.clone() });
+    let Event::Refused { why } = next("the early recover", &mut |e| matches!(e, Event::Refused { .. })) else {
+        unreachable!()
+    };
+    assert!(why.starts_with("recover refused: the emergency stop is not reset"), "{why}");
+    // The relay still cuts the sorting arm's own stop input.
+    station.send(StationCommand::Inject(Injection::Arm(ArmFault::EstopCut)));
+    station.send(StationCommand::ResetStop { by: lead.clone() });
+    next("the reset", &mut gate_is(GateState::ResetPending));
+    station.send(StationCommand::Recover { by: lead.clone() });
+    let Event::Fault { kind, text, .. } = next("the failed recovery", &mut |e| matches!(e, Event::Fault { .. })) else {
+        unreachable!()
+    };
+    assert_eq!(kind, FaultKind::EmergencyStop);
+    assert!(text.starts_with("recovery stopped: sorting arm: arm error 1"), "{text}");
+    assert!(text.ends_with("the stop stays reset: recover again once it is fixed"), "{text}");
+    next("still reset", &mut gate_is(GateState::ResetPending));
+    station.send(StationCommand::Inject(Injection::Arm(ArmFault::EstopRestored)));
+    station.send(StationCommand::Recover { by: lead.clone() });
+    next("the recovery", &mut gate_is(GateState::Clear));
+    next("ready", &mut |e| matches!(e, Event::Status { mode: Mode::Ready, .. }));
+    station.send(StationCommand::Trigger { load: true });
+    next("a cycle after the recovery", &mut |e| matches!(e, Event::CycleDone { .. }));
+    station.send(StationCommand::Stop);
+    next("the stop", &mut |e| matches!(e, Event::Stopped { .. }));
+    let d = Database::open_read_only(&db).unwrap();
+    let trail: Vec<String> = d.audit_rows().unwrap().into_iter().map(|r| format!("{} {}", r.action, r.user)).collect();
+    assert_eq!(trail, ["emergency stop reset lead1", "emergency stop recovered lead1"], "{trail:?}");
+}

@@ -165,6 +165,8 @@ struct ArmState {
     hooks: Option<Hooks>,
     /// The cup's proximity sensor (TI1): something under the cup, held or not.
     proximity: Option<Presence>,
+    /// The arm's emergency-stop input is cut (by the safety relay): it cannot be enabled.
+    estop_cut: bool,
     zone: Option<ZoneLink>,
 }
 
@@ -277,6 +279,7 @@ impl SimArm {
             moves: 0,
             hooks: None,
             proximity: None,
+            estop_cut: false,
             zone: None,
         }));
         let stop = Arc::new(AtomicBool::new(false));
@@ -315,7 +318,15 @@ impl SimArm {
     }
 
     pub fn inject(&self, f: ArmFault) {
-        lock(&self.state).faults.insert(f);
+        let mut a = lock(&self.state);
+        match f {
+            // A condition, not a one-shot fault: the relay's contact on the arm's E-stop input.
+            ArmFault::EstopCut => a.estop_cut = true,
+            ArmFault::EstopRestored => a.estop_cut = false,
+            f => {
+                a.faults.insert(f);
+            }
+        }
     }
 
     /// A person takes off what stayed stuck on the cup.
@@ -475,6 +486,12 @@ fn handle(st: &Mutex<ArmState>, register: u8, p: &[u8], presence: &Presence, spe
         }
         reg::MOTION_EN => {
             let on = p.get(1).copied().unwrap_or(0) == 1;
+            if on && a.estop_cut {
+                // Its emergency-stop input is cut: the controller stays in error 1.
+                a.fail(1);
+                a.enabled = false;
+                return (a.status(), vec![]);
+            }
             a.enabled = on;
             a.motion = None;
             if !on {

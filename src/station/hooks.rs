@@ -26,10 +26,15 @@ pub enum ArmFault {
     Jam,
     /// The cup loses the cube it holds at the next move (the suction sensor goes off on the way).
     LoseGrip,
+    /// The safety relay keeps the arm's own emergency-stop input cut: the controller refuses to
+    /// enable (error 1) until it is restored.
+    EstopCut,
+    /// The arm's emergency-stop input is closed again.
+    EstopRestored,
 }
 
 impl ArmFault {
-    pub const ALL: [ArmFault; 7] = [
+    pub const ALL: [ArmFault; 9] = [
         ArmFault::Collision,
         ArmFault::EmergencyStop,
         ArmFault::JointLimit,
@@ -37,6 +42,8 @@ impl ArmFault {
         ArmFault::Drop,
         ArmFault::Jam,
         ArmFault::LoseGrip,
+        ArmFault::EstopCut,
+        ArmFault::EstopRestored,
     ];
     pub fn name(self) -> &'static str {
         match self {
@@ -47,6 +54,8 @@ impl ArmFault {
             ArmFault::Drop => "drop",
             ArmFault::Jam => "jam",
             ArmFault::LoseGrip => "lose-grip",
+            ArmFault::EstopCut => "estop-cut",
+            ArmFault::EstopRestored => "estop-restored",
         }
     }
 }
