@@ -582,18 +582,8 @@ fn a_reload_that_changes_the_categories_waits_for_an_empty_box_and_every_change_
     cfg.sim.speed = 8.0;
     cfg.sim.seed = 11;
     let db = dir.path().join("reload.sqlite");
-    let (devices, _world) = cubeqc::sim::station::open_devices(
-        &cfg,
-        &cubeqc::sim::station::SimOptions { cubes: Some(6), db: Some(db.clone()) },
-    )
-    .unwrap();
-    let station = cubeqc::station::controller::spawn(cfg.clone(), devices, &db).unwrap();
-    let next = |what: &str, want: &mut dyn FnMut(&Event) -> bool| loop {
-        let ev = station.events.recv_timeout(Duration::from_secs(60)).unwrap_or_else(|_| panic!("no event: {what}"));
-        if want(&ev) {
-            return ev;
-        }
-    };
+    let station = in_process(&cfg, &db);
+    let next = |what: &str, want: &mut dyn FnMut(&Event) -> bool| next_event(&station, what, want);
     // Cycles until a cube is in a slot of the box.
     let mut in_slot = false;
     for _ in 0..12 {
@@ -655,18 +645,8 @@ fn a_recovery_whose_arm_cannot_be_enabled_stays_reset_and_a_second_recover_succe
     cfg.robot.enabled = true;
     cfg.sim.speed = 8.0;
     let db = dir.path().join("recover.sqlite");
-    let (devices, _world) = cubeqc::sim::station::open_devices(
-        &cfg,
-        &cubeqc::sim::station::SimOptions { cubes: Some(6), db: Some(db.clone()) },
-    )
-    .unwrap();
-    let station = cubeqc::station::controller::spawn(cfg.clone(), devices, &db).unwrap();
-    let next = |what: &str, want: &mut dyn FnMut(&Event) -> bool| loop {
-        let ev = station.events.recv_timeout(Duration::from_secs(60)).unwrap_or_else(|_| panic!("no event: {what}"));
-        if want(&ev) {
-            return ev;
-        }
-    };
+    let station = in_process(&cfg, &db);
+    let next = |what: &str, want: &mut dyn FnMut(&Event) -> bool| next_event(&station, what, want);
     let gate_is = |want: GateState| move |e: &Event| matches!(e, Event::Stop(v) if v.gate == want);
     for _ in 0..2 {
         station.send(StationCommand::Trigger { load: true });
@@ -710,4 +690,25 @@ fn a_recovery_whose_arm_cannot_be_enabled_stays_reset_and_a_second_recover_succe
     let d = Database::open_read_only(&db).unwrap();
     let trail: Vec<String> = d.audit_rows().unwrap().into_iter().map(|r| format!("{} {}", r.action, r.user)).collect();
     assert_eq!(trail, ["emergency stop reset lead1", "emergency stop recovered lead1"], "{trail:?}");
+}
+
+/// The simulated station of `cfg` on `db` in this process (six cubes), its controller spawned.
+fn in_process(cfg: &StationConfig, db: &Path) -> cubeqc::station::Station {
+    let opts = cubeqc::sim::station::SimOptions { cubes: Some(6), db: Some(db.to_path_buf()) };
+    let (devices, _world) = cubeqc::sim::station::open_devices(cfg, &opts).unwrap();
+    cubeqc::station::controller::spawn(cfg.clone(), devices, db).unwrap()
+}
+
+/// The next event that `want` takes, at most a minute away (`what` names it when none comes).
+fn next_event(
+    station: &cubeqc::station::Station,
+    what: &str,
+    want: &mut dyn FnMut(&cubeqc::station::Event) -> bool,
+) -> cubeqc::station::Event {
+    loop {
+        let ev = station.events.recv_timeout(Duration::from_secs(60)).unwrap_or_else(|_| panic!("no event: {what}"));
+        if want(&ev) {
+            return ev;
+        }
+    }
 }

@@ -686,8 +686,13 @@ fn a_stop_holds_across_kill_minus_nine_and_only_recover_moves() {
     assert!(nogroup.success());
     let open_dir = Command::new("chmod").arg("o+x").arg(dir.path()).status().unwrap();
     assert!(open_dir.success());
+    // The client as `nobody` runs from a copy it can reach, wherever the build lies.
+    let client = dir.path().join("cubeqc-client");
+    std::fs::copy(env!("CARGO_BIN_EXE_cubeqc"), &client).unwrap();
     let reset = Command::new("runuser")
-        .args(["-u", "nobody", "--", env!("CARGO_BIN_EXE_cubeqc"), "reset", "--db"])
+        .args(["-u", "nobody", "--"])
+        .arg(&client)
+        .args(["reset", "--db"])
         .arg(&db)
         .output()
         .unwrap();

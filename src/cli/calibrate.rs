@@ -364,6 +364,7 @@ fn capture(a: CaptureArgs) -> anyhow::Result<ExitCode> {
     let plan = plan(&a.cubes, a.loads, crate::station::geometry::PLATFORMS);
     let sim = crate::sim::station::SimOptions { cubes: Some(0), db: None };
     let (mut dev, world) = crate::sim::station::open_devices(&cfg, &sim)?;
+    crate::station::devices::release_for_tool(&mut dev, &cfg.storage.database)?;
     let clock = dev.clock.clone();
     println!("calibration campaign: {} loads of {} cubes on the {} station", plan.len(), a.cubes.len(), dev.mode);
     // The stage from its index, the valve at its rest box (the cubes fall there after point 2).

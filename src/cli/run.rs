@@ -167,6 +167,8 @@ pub(super) fn run_arm_teach(name: &str, config: &std::path::Path, no_manual: boo
         XArm::connect(&host, control, Some(report), std::time::Duration::from_secs(2)).with_context(|| {
             format!("the {} arm at {host}:{control} ([{}] host)", target.arm.section(), target.arm.section())
         })?;
+    // A stop that holds in the station's record holds here too: the gate refuses the enable.
+    arm.set_gate(crate::station::devices::gate_from_record(&cfg.storage.database)?);
     if !no_manual {
         arm.clean_error()?;
         arm.enable()?;

@@ -32,6 +32,10 @@ pub enum DeviceError {
     Simulation(String),
     #[error(transparent)]
     SlotBox(#[from] crate::station::geometry::BoxTooSmall),
+    #[error("{record}: {line}: nothing moves until the stop is reset and recovered (`cubeqc reset --db {record}`, or the window's Reset stop)")]
+    StopHolds { record: String, line: String },
+    #[error(transparent)]
+    Record(#[from] crate::station::db::DbError),
 }
 
 /// Everything the controller owns.
@@ -59,6 +63,38 @@ impl Devices {
         self.loader.set_gate(gate.clone());
         gate
     }
+}
+
+/// For a tool that moves the station outside its controller (`calibrate capture`): the station's
+/// record decides as it does for the station itself. A stop that holds there refuses the tool;
+/// otherwise the board's own power-up latch is reset (refused while the chain is open).
+pub fn release_for_tool(dev: &mut Devices, record: &std::path::Path) -> Result<(), DeviceError> {
+    if record.is_file() {
+        let status = crate::station::db::Database::open_read_only(record)?.stop_status()?;
+        if !status.is_none() {
+            return Err(DeviceError::StopHolds { record: record.display().to_string(), line: status.line() });
+        }
+    }
+    dev.board.reset()?;
+    Ok(())
+}
+
+/// The motion gate as the station's record has it, for a tool that opens a mover of its own (`arm
+/// teach`): latched while the record's last stop is not reset, reset-pending until it is recovered.
+pub fn gate_from_record(record: &std::path::Path) -> Result<crate::hardware::MotionGate, DeviceError> {
+    use crate::station::db::StopStatus;
+    let gate = crate::hardware::MotionGate::default();
+    if record.is_file() {
+        match crate::station::db::Database::open_read_only(record)?.stop_status()? {
+            StopStatus::None => {}
+            StopStatus::Latched(_) => gate.latch(),
+            StopStatus::ResetNotRecovered(_) => {
+                gate.latch();
+                gate.reset();
+            }
+        }
+    }
+    Ok(gate)
 }
 
 /// The opened cameras in order, or the first refusal.

@@ -95,25 +95,31 @@ impl Database {
 
     /// A person reset stop `id` (audited).
     pub fn reset_stop(&mut self, id: i64, by: &Actor) -> Result<(), DbError> {
-        let utc = now_utc();
-        let path = self.path.clone();
-        let e = |source| DbError::Sql { path: path.clone(), source };
-        let tx = self.conn.transaction().map_err(&e)?;
-        tx.execute("UPDATE stops SET reset_utc = ?1, reset_by = ?2 WHERE id = ?3", params![utc, by.name, id])
-            .map_err(&e)?;
-        append_audit(&tx, by, AuditAction::StopReset, &format!("stop {id}"), "latched", "reset").map_err(&e)?;
-        tx.commit().map_err(&e)
+        self.mark_stop(id, by, "reset", AuditAction::StopReset, ("latched", "reset"))
     }
 
     /// A person recovered the station after stop `id` (audited).
     pub fn recovered_stop(&mut self, id: i64, by: &Actor) -> Result<(), DbError> {
+        self.mark_stop(id, by, "recovered", AuditAction::StopRecovered, ("reset", "recovered"))
+    }
+
+    /// Writes who did `act` (`reset`, `recovered`: the columns `act_utc`, `act_by`) to stop `id`
+    /// and the audit trail, in one transaction.
+    fn mark_stop(
+        &mut self,
+        id: i64,
+        by: &Actor,
+        act: &str,
+        action: AuditAction,
+        (before, after): (&str, &str),
+    ) -> Result<(), DbError> {
         let utc = now_utc();
         let path = self.path.clone();
         let e = |source| DbError::Sql { path: path.clone(), source };
         let tx = self.conn.transaction().map_err(&e)?;
-        tx.execute("UPDATE stops SET recovered_utc = ?1, recovered_by = ?2 WHERE id = ?3", params![utc, by.name, id])
-            .map_err(&e)?;
-        append_audit(&tx, by, AuditAction::StopRecovered, &format!("stop {id}"), "reset", "recovered").map_err(&e)?;
+        let sql = format!("UPDATE stops SET {act}_utc = ?1, {act}_by = ?2 WHERE id = ?3");
+        tx.execute(&sql, params![utc, by.name, id]).map_err(&e)?;
+        append_audit(&tx, by, action, &format!("stop {id}"), before, after).map_err(&e)?;
         tx.commit().map_err(&e)
     }
 
