@@ -309,13 +309,14 @@ fn a_stop_is_confirmed_by_two_joint_readings_that_agree_not_by_the_state_echo() 
         std::thread::sleep(Duration::from_millis(5));
     }
     let mut stop = a.second_connection().unwrap();
-    let took = stop.stop_now(Duration::from_millis(1000)).unwrap();
+    let clock = cubeqc::hardware::clock::SystemClock::new();
+    let took = stop.stop_now(Duration::from_millis(1000), &clock).unwrap();
     // The braking (120 ms) and then two readings 50 ms apart: never sooner.
     assert!(took >= Duration::from_millis(160), "confirmed after {took:?}, before the arm stood still");
     let (p0, j0) = (a.pose().unwrap(), a.joints().unwrap());
     std::thread::sleep(Duration::from_millis(60));
     assert_eq!((a.pose().unwrap(), a.joints().unwrap()), (p0, j0), "still after the confirmation");
     sim.inject(ArmFault::Drop);
-    let e = stop.stop_now(Duration::from_millis(1000)).unwrap_err();
+    let e = stop.stop_now(Duration::from_millis(1000), &clock).unwrap_err();
     assert_eq!(e.to_string(), "no answer within 1000 ms");
 }

@@ -116,15 +116,15 @@ pub struct EmergencyStop {
 }
 
 /// Stops one arm on its emergency connection (connecting again when the link was lost), and waits
-/// until it is still, all within `within`.
-fn stop_arm(arm: &Mutex<XArm>, within: Duration) -> Result<(), String> {
-    let t0 = std::time::Instant::now();
+/// until it is still, all within `within` of station time.
+fn stop_arm(arm: &Mutex<XArm>, within: Duration, clock: &dyn crate::hardware::clock::Clock) -> Result<(), String> {
+    let t0 = clock.elapsed();
     let mut a = arm.lock().unwrap_or_else(|p| p.into_inner());
-    let mut r = a.stop_now(within);
-    let left = within.saturating_sub(t0.elapsed());
+    let mut r = a.stop_now(within, clock);
+    let left = within.saturating_sub(clock.elapsed().saturating_sub(t0));
     if matches!(r, Err(crate::hardware::xarm::ArmError::NoStopAnswer(_))) && left > Duration::from_millis(50) {
         // Its connection was lost (a dropped link): connect again and stop.
-        r = a.reconnect().and_then(|_| a.stop_now(within.saturating_sub(t0.elapsed())));
+        r = a.reconnect().and_then(|_| a.stop_now(left, clock));
     }
     r.map(|_| ()).map_err(|e| e.to_string())
 }
@@ -166,7 +166,7 @@ impl EmergencyStop {
                 let clock = clock.clone();
                 s.spawn(move || match a {
                     None => StopPart::Absent,
-                    Some(a) => match stop_arm(&a, self.within) {
+                    Some(a) => match stop_arm(&a, self.within, clock.as_ref()) {
                         Ok(()) => StopPart::Confirmed { ms: since(clock.as_ref()), detail: String::new() },
                         Err(why) => StopPart::NotConfirmed { why },
                     },

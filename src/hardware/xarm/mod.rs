@@ -4,6 +4,7 @@
 
 pub mod protocol;
 
+use crate::hardware::clock::Clock;
 use protocol::{reg, Report, Request, Response};
 use std::io::{Read, Write};
 use std::net::{TcpStream, ToSocketAddrs};
@@ -143,13 +144,13 @@ impl XArm {
 
     /// Sends the emergency stop (state 4) and waits, at most `within`, until the arm is still: the
     /// controller's state says stopped (an echo of the command, not proof) *and* two joint
-    /// readings at least 50 ms apart agree within 0.01°. Returns how long that took.
-    pub fn stop_now(&mut self, within: Duration) -> Result<Duration, ArmError> {
-        let t0 = Instant::now();
-        let deadline = t0 + within;
+    /// readings at least 50 ms apart agree within 0.01°. Times are the station's (`clock`: wall
+    /// time on hardware, the simulated arm's time in simulation). Returns how long that took.
+    pub fn stop_now(&mut self, within: Duration, clock: &dyn Clock) -> Result<Duration, ArmError> {
+        let t0 = clock.elapsed();
         let saved = self.timeout;
         self.timeout = within;
-        let r = self.stop_and_wait_still(t0, deadline);
+        let r = self.stop_and_wait_still(t0, t0 + within, clock);
         self.timeout = saved;
         r.map_err(|e| match e {
             ArmError::Timeout { .. } | ArmError::Io(_) => ArmError::NoStopAnswer(within.as_millis() as u64),
@@ -157,32 +158,36 @@ impl XArm {
         })
     }
 
-    fn stop_and_wait_still(&mut self, t0: Instant, deadline: Instant) -> Result<Duration, ArmError> {
+    fn stop_and_wait_still(
+        &mut self,
+        t0: Duration,
+        deadline: Duration,
+        clock: &dyn Clock,
+    ) -> Result<Duration, ArmError> {
         const APART: Duration = Duration::from_millis(50);
         const AGREE_RAD: f32 = 0.01 * std::f32::consts::PI / 180.0;
         self.emergency_stop()?;
-        let mut last: Option<([f32; 7], Instant)> = None;
+        let mut last: Option<([f32; 7], Duration)> = None;
         loop {
             if self.state()? >= protocol::state::STOPPED {
-                let now = Instant::now();
+                let now = clock.elapsed();
                 match last {
-                    Some((j0, at)) if now.duration_since(at) >= APART => {
+                    Some((j0, at)) if now.saturating_sub(at) >= APART => {
                         let j1 = self.joints()?;
                         let moved = j0.iter().zip(&j1).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
                         if moved <= AGREE_RAD {
-                            return Ok(t0.elapsed());
+                            return Ok(clock.elapsed().saturating_sub(t0));
                         }
-                        last = Some((j1, Instant::now()));
+                        last = Some((j1, clock.elapsed()));
                     }
                     Some(_) => {}
-                    None => last = Some((self.joints()?, Instant::now())),
+                    None => last = Some((self.joints()?, clock.elapsed())),
                 }
             }
-            if Instant::now() >= deadline {
-                let ms = t0.elapsed().as_millis() as u64;
-                return Err(ArmError::NotStill(ms));
+            if clock.elapsed() >= deadline {
+                return Err(ArmError::NotStill(clock.elapsed().saturating_sub(t0).as_millis() as u64));
             }
-            std::thread::sleep(Duration::from_millis(5));
+            clock.sleep(Duration::from_millis(5));
         }
     }
 
