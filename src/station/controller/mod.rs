@@ -178,9 +178,18 @@ pub fn spawn_with_waker(
     let mut db = Database::open_with_timeout(db_path, Duration::from_millis(cfg.storage.busy_timeout_ms))?;
     // One gate for every mover; it holds until the record says no stop does (`run`).
     let gate = devices.share_gate();
-    if !db.stop_status()?.is_none() {
-        gate.latch();
-    }
+    let stop_id = match db.stop_status()? {
+        crate::station::db::StopStatus::None => None,
+        crate::station::db::StopStatus::Latched(r) => {
+            gate.latch();
+            Some(r.id)
+        }
+        crate::station::db::StopStatus::ResetNotRecovered(r) => {
+            gate.latch();
+            gate.reset();
+            Some(r.id)
+        }
+    };
     db.claim_station(&cfg.station.name)?;
     let recovered = db.recover(&lease)?;
     // The record keeps the configuration the run used, its secrets left out.
@@ -283,7 +292,7 @@ pub fn spawn_with_waker(
         auto: AutoState::default(),
         notifier,
         gate,
-        stop_id: None,
+        stop_id,
     };
     let thread = std::thread::Builder::new()
         .name("station-controller".into())

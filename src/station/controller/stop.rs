@@ -74,17 +74,13 @@ impl Controller {
                     false
                 }
             },
-            StopStatus::Latched(ref row) => {
-                self.gate.latch();
-                self.stop_id = Some(row.id);
+            // The gate and the stop's row were taken from the record when the station started.
+            StopStatus::Latched(_) => {
                 let text = format!("{}: reset needed", status.line().trim_start_matches("stop: "));
                 self.fault(FaultKind::EmergencyStop, &text, false);
                 false
             }
-            StopStatus::ResetNotRecovered(ref row) => {
-                self.gate.latch();
-                self.gate.reset();
-                self.stop_id = Some(row.id);
+            StopStatus::ResetNotRecovered(_) => {
                 let text = format!("stopped — reset; press Recover to move: {}", self.recovery_plan());
                 self.fault(FaultKind::EmergencyStop, &text, false);
                 false
