@@ -178,7 +178,9 @@ pub fn spawn_with_waker(
     let mut db = Database::open_with_timeout(db_path, Duration::from_millis(cfg.storage.busy_timeout_ms))?;
     // One gate for every mover; it holds until the record says no stop does (`run`).
     let gate = devices.share_gate();
-    let stop_id = match db.stop_status()? {
+    let held = db.stop_status()?;
+    let stop_line = held.line();
+    let stop_id = match held {
         crate::station::db::StopStatus::None => None,
         crate::station::db::StopStatus::Latched(r) => {
             gate.latch();
@@ -293,6 +295,7 @@ pub fn spawn_with_waker(
         notifier,
         gate,
         stop_id,
+        stop_line,
     };
     let thread = std::thread::Builder::new()
         .name("station-controller".into())
@@ -383,6 +386,8 @@ struct Controller {
     gate: crate::hardware::MotionGate,
     /// The record's row of the stop that holds (latched, or reset and not recovered).
     stop_id: Option<i64>,
+    /// The record's stop line (`stop: …`), read again whenever the controller changes `stops`.
+    stop_line: String,
 }
 
 /// What the controller keeps of its cameras between cycles.

@@ -33,12 +33,21 @@ impl Controller {
         steps.join(", then ")
     }
 
-    pub(super) fn stop_view(&self) -> StopView {
-        let line = match self.db.stop_status() {
+    /// Reads the record's stop line again (after `stops` was written).
+    fn refresh_stop_line(&mut self) {
+        self.stop_line = match self.db.stop_status() {
             Ok(s) => s.line(),
             Err(e) => format!("stop: the record cannot say ({e})"),
         };
-        StopView { gate: self.gate.state(), line, recovery: self.recovery_plan(), motion_commands: self.gate.passed() }
+    }
+
+    pub(super) fn stop_view(&self) -> StopView {
+        StopView {
+            gate: self.gate.state(),
+            line: self.stop_line.clone(),
+            recovery: self.recovery_plan(),
+            motion_commands: self.gate.passed(),
+        }
     }
 
     pub(super) fn send_stop_view(&self) {
@@ -95,6 +104,7 @@ impl Controller {
             Ok(id) => self.stop_id = Some(id),
             Err(e) => tracing::warn!("cannot record the stop: {e}"),
         }
+        self.refresh_stop_line();
     }
 
     pub(super) fn emergency_stopped(&mut self, report: EstopReport, id: Option<i64>, how: StopSource) {
@@ -102,7 +112,11 @@ impl Controller {
         let text = report.line();
         self.gate.latch();
         match id {
-            Some(id) => self.stop_id = Some(id),
+            Some(id) => {
+                // Written by the press, on its own connection.
+                self.stop_id = Some(id);
+                self.refresh_stop_line();
+            }
             None => self.latch_in_record(how, &text),
         }
         self.log("emergency_stop", &text);
@@ -182,6 +196,7 @@ impl Controller {
             return self.refuse(&format!("reset refused, the stop holds: {e}"));
         }
         self.gate.reset();
+        self.refresh_stop_line();
         let plan = self.recovery_plan();
         self.log("reset", &format!("emergency stop reset by {}: nothing moved; Recover moves: {plan}", by.name));
         if let Mode::Faulted { kind, state_known, .. } = self.mode.clone() {
@@ -250,6 +265,7 @@ impl Controller {
             if let Err(e) = self.db.recovered_stop(id, by) {
                 tracing::warn!("cannot record the recovery: {e}");
             }
+            self.refresh_stop_line();
         }
         self.log("recover", &format!("recovered by {}: the station is ready (start it again)", by.name));
         self.send_stop_view();
