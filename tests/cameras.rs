@@ -164,7 +164,8 @@ fn each_misbehaviour_alone_gives_its_named_refusal() {
     let rig = Rig::new(|i| match i {
         1 => "capture = false".into(),
         2 => "clamps = { exposure_time_absolute = [1, 100] }".into(),
-        3 => "auto_exposure_after_streamon = true".into(),
+        // A camera that reads its controls back live (not through uvcvideo's cache).
+        3 => "auto_exposure_after_streamon = true\nreadback = \"live\"".into(),
         4 => "frozen_timestamps = true".into(),
         5 => "formats = [\"MJPG 1600x1200 30\", \"YUYV 640x480 30\"]".into(),
         _ => String::new(),
@@ -197,7 +198,8 @@ fn misbehaviours_in_pairs_give_the_first_cause_the_station_meets() {
         // Mode before controls.
         1 => "ignores = [\"exposure_time_absolute\"]\ndelivers = \"MJPG 1600x1200 30\"".into(),
         // Controls read back before streaming starts.
-        2 => "clamps = { exposure_time_absolute = [1, 100] }\nauto_exposure_after_streamon = true".into(),
+        2 => "clamps = { exposure_time_absolute = [1, 100] }\nauto_exposure_after_streamon = true\nreadback = \"live\""
+            .into(),
         // Queued frames do not hide timestamps that never advance.
         3 => "queued_frames = 3\nfrozen_timestamps = true".into(),
         // A metadata node is refused before its path is compared.
@@ -264,18 +266,90 @@ fn a_bus_beyond_its_streams_is_named_and_per_capture_streaming_shares_it() {
     assert_eq!(code, 0, "{text}");
 }
 
-/// `cameras: F frames measured, S stale frames discarded, E exposed before the stop`.
-fn cameras_line(text: &str) -> [u64; 3] {
+/// `cameras: F frames measured, S stale frames discarded, M moving frames discarded, D damaged
+/// frames skipped, E exposed before the stop (simulation truth)`.
+fn cameras_line(text: &str) -> [u64; 5] {
     let l = text.lines().find(|l| l.starts_with("cameras: ")).unwrap_or_else(|| panic!("no cameras line: {text}"));
+    assert!(l.ends_with(" exposed before the stop (simulation truth)"), "{l}");
     let n: Vec<u64> = l.split([' ', ',']).filter_map(|w| w.parse().ok()).collect();
-    [n[0], n[1], n[2]]
+    [n[0], n[1], n[2], n[3], n[4]]
+}
+
+/// The verdict of every cube of a run's database, by the simulated cube it was.
+fn verdicts(db: &Path) -> std::collections::BTreeMap<String, Option<cubeqc::classify::Verdict>> {
+    let db = cubeqc::station::db::Database::open_read_only(db).unwrap();
+    db.cubes(None).unwrap().into_iter().map(|c| (c.tag.unwrap_or(c.label), c.verdict)).collect()
+}
+
+#[test]
+fn cameras_that_stamp_the_first_packet_late_and_answer_from_a_cache_measure_only_frames_exposed_at_rest() {
+    // uvcvideo's stamp: the first packet's arrival, 90 ms after the exposure; three buffers
+    // filled while the stage turns; controls read back from the cache.
+    let rig =
+        Rig::new(|_| "stamp = \"first_packet\"\nstamp_lag_ms = 90\nqueued_frames = 3\nreadback = \"cached\"".into());
+    let (text, code) = rig.run(20);
+    assert_eq!(code, 0, "{text}");
+    let [measured, stale, _moving, damaged, before] = cameras_line(&text);
+    println!("{}", text.lines().find(|l| l.starts_with("cameras: ")).unwrap_or_default());
+    assert_eq!(measured, 20 * 6, "{text}");
+    assert!(stale >= 3 * measured, "the queued buffers are stale by their stamps: {text}");
+    assert_eq!((damaged, before), (0, 0), "{text}");
+    assert!(text.contains("run 1: 20 cubes") && text.contains(" 0 unaccounted"), "{text}");
+    // The same cubes through the simulation's own cameras: the same verdicts.
+    let fakes = verdicts(&rig.dir.path().join("station.sqlite"));
+    let mut sim = Rig::new(|_| String::new());
+    for s in sim.cfg.cameras.sources.iter_mut() {
+        *s = cubeqc::hardware::camera::CameraSource::sim();
+    }
+    let (text, code) = sim.run(20);
+    assert_eq!(code, 0, "{text}");
+    assert_eq!(fakes, verdicts(&sim.dir.path().join("station.sqlite")));
+}
+
+#[test]
+fn a_frame_whose_late_stamp_passes_for_fresh_is_caught_moving_by_its_image() {
+    // A lag of 150 ms, 80 ms beyond what the station assumes without a measured latency, and no
+    // queued buffers: the frame being exposed as the stage stops has a stamp after READY +
+    // settle. Its image is displaced along the platform's path and is never measured.
+    let rig = Rig::new(|_| "stamp_lag_ms = 150".into());
+    let (text, code) = rig.run(4);
+    assert_eq!(code, 0, "{text}");
+    println!("{}", text.lines().find(|l| l.starts_with("cameras: ")).unwrap_or_default());
+    let [measured, _, moving, _, before] = cameras_line(&text);
+    assert_eq!(measured, 4 * 6, "{text}");
+    assert!(moving > 0, "no frame was caught moving: {text}");
+    assert_eq!(before, 0, "{text}");
+}
+
+#[test]
+fn damaged_frames_are_skipped_and_counted_and_the_run_completes() {
+    // Camera 2 truncates every 7th JPEG, camera 5 flags every 11th buffer in error (every
+    // second of them empty).
+    let rig = Rig::new(|i| match i {
+        2 => "corrupt_every = 7".into(),
+        5 => "error_every = 11".into(),
+        _ => String::new(),
+    });
+    let (text, code) = rig.run(6);
+    assert_eq!(code, 0, "{text}");
+    let [measured, _, _, damaged, before] = cameras_line(&text);
+    assert_eq!(measured, 6 * 6, "{text}");
+    assert!(damaged > 0 && before == 0, "{text}");
+    assert!(text.contains("run 1: 6 cubes") && text.contains(" 0 unaccounted"), "{text}");
+
+    // A camera whose every frame is damaged faults after `max_damaged_in_row`.
+    let mut rig = Rig::new(|i| if i == 3 { "error_every = 1".into() } else { String::new() });
+    rig.cfg.cameras.max_damaged_in_row = 4;
+    let (lines, code) = rig.check();
+    assert_fails(&lines, 3, "4 damaged frames in a row (cameras.max_damaged_in_row), the last frame ");
+    assert_eq!(code, 1);
 }
 
 #[test]
 fn frames_queued_before_the_stop_are_discarded_never_measured() {
     let rig = Rig::new(|_| "queued_frames = 3".into());
     let (text, code) = rig.run(4);
-    let [measured, discarded, before] = cameras_line(&text);
+    let [measured, discarded, _, _, before] = cameras_line(&text);
     // 4 cubes, 6 faces each.
     assert_eq!(measured, 24, "{text}");
     // Each capture finds at least the three buffers the driver filled while the stage turned.
@@ -287,7 +361,14 @@ fn frames_queued_before_the_stop_are_discarded_never_measured() {
 
 #[test]
 fn a_camera_that_turns_automatic_exposure_back_on_stops_the_run_before_a_face_is_measured_with_it() {
-    let mut rig = Rig::new(|i| if i == 4 { "auto_exposure_after_streamon = true".into() } else { String::new() });
+    // Read back live, the control itself shows it.
+    let mut rig = Rig::new(|i| {
+        if i == 4 {
+            "auto_exposure_after_streamon = true\nreadback = \"live\"".into()
+        } else {
+            String::new()
+        }
+    });
     rig.cfg.cameras.streaming = cubeqc::hardware::camera::streamed::Streaming::PerCapture;
     let (text, code) = rig.run(2);
     assert!(
@@ -296,10 +377,49 @@ fn a_camera_that_turns_automatic_exposure_back_on_stops_the_run_before_a_face_is
         "{text}"
     );
     assert_ne!(code, 0, "{text}");
-    let db = cubeqc::station::db::Database::open_read_only(&rig.dir.path().join("station.sqlite")).unwrap();
-    for c in db.cubes(None).unwrap() {
-        assert!(c.verdict.is_none(), "a cube was classified with camera 4's faces: {c:?}");
+    let no_verdicts = |rig: &Rig| {
+        let db = cubeqc::station::db::Database::open_read_only(&rig.dir.path().join("station.sqlite")).unwrap();
+        for c in db.cubes(None).unwrap() {
+            assert!(c.verdict.is_none(), "a cube was classified with camera 4's faces: {c:?}");
+        }
+    };
+    no_verdicts(&rig);
+
+    // Through uvcvideo's cache the control reads back 1 whatever the camera does: the image
+    // level, stamped at commissioning, shows the camera's own exposure.
+    let mut rig = Rig::new(|_| String::new());
+    rig.stamped_calibration();
+    let scenario = std::fs::read_to_string(rig.scenario(4)).unwrap() + "firmware_sets = { auto_exposure = 3 }\n";
+    std::fs::write(rig.scenario(4), scenario).unwrap();
+    let (text, code) = rig.run(2);
+    assert!(
+        text.contains("camera settings: camera 4 (fake:")
+            && text.contains("image level moved from ")
+            && text.contains("automatic exposure on again?"),
+        "{text}"
+    );
+    assert!(!text.contains("control auto_exposure: asked 1, got 3"), "the cache answered 1: {text}");
+    assert_ne!(code, 0, "{text}");
+    no_verdicts(&rig);
+}
+
+#[test]
+fn two_cameras_of_one_serial_plugged_into_each_others_cables_are_caught_by_their_views() {
+    // Identical cameras: one serial, each at its port (the by-path links are right).
+    let mut rig = Rig::new(|_| String::new());
+    rig.stamped_calibration();
+    for (i, sees) in [(2, 5), (5, 2)] {
+        let text = std::fs::read_to_string(rig.scenario(i)).unwrap().replace(&format!("ELP000{i}"), "ELP0000");
+        std::fs::write(rig.scenario(i), format!("{text}sees = {sees}\n")).unwrap();
     }
+    let (lines, code) = rig.check();
+    assert_fails(&lines, 2, "sees camera 5's view (score ");
+    assert_fails(&lines, 5, "sees camera 2's view (score ");
+    assert!(line(&lines, 2).ends_with("for its own): cables swapped?"), "{lines:#?}");
+    for c in [1, 3, 4, 6] {
+        assert_ready(&lines, c);
+    }
+    assert_eq!(code, 1);
 }
 
 #[test]
@@ -402,21 +522,19 @@ fn list_groups_the_nodes_by_bus_identify_names_the_covered_camera_and_focus_hold
 }
 
 #[test]
-fn a_face_whose_light_left_the_band_around_the_calibration_levels_is_not_measured() {
+fn a_camera_whose_image_level_left_the_band_around_its_stamp_stops_the_station() {
     let mut rig = Rig::new(|_| String::new());
     let (calibration, _) = rig.stamped_calibration();
-    assert!(std::fs::read_to_string(&calibration).unwrap().contains("[camera_levels]"));
+    let stamped = std::fs::read_to_string(&calibration).unwrap();
+    assert!(stamped.contains("[camera_levels]") && stamped.contains("[camera_stamps.2]"), "{stamped}");
     // Camera 2's exposure is shortened by 30 % after the calibration: its faces are darker.
     rig.cfg.cameras.sources[1].controls.insert("exposure_time_absolute".into(), 110);
-    let (text, _) = rig.run(3);
+    let (text, code) = rig.run(3);
     assert!(text.contains("camera 2: settings "), "the changed settings are warned of: {text}");
-    let db = cubeqc::station::db::Database::open_read_only(&rig.dir.path().join("station.sqlite")).unwrap();
-    let cubes = db.cubes(None).unwrap();
-    let dark: Vec<_> =
-        cubes.iter().filter(|c| c.reasons.as_deref().is_some_and(|r| r.contains("light: platform grey"))).collect();
-    assert!(!dark.is_empty(), "{cubes:#?}");
-    for c in &dark {
-        assert!(c.reasons.as_deref().unwrap().contains("(band ±25)"), "{c:?}");
-        assert_ne!(c.verdict, Some(cubeqc::classify::Verdict::Acceptable), "{c:?}");
-    }
+    assert!(
+        text.contains("camera settings: camera 2 (fake:") && text.contains("face image level moved from "),
+        "{text}"
+    );
+    assert!(text.contains("(band ±25): automatic exposure on again?"), "{text}");
+    assert_ne!(code, 0, "{text}");
 }

@@ -211,6 +211,10 @@ pub struct Calibration {
     /// --stamp`): a face whose levels leave `cameras.level_band` around them is not measured.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub camera_levels: BTreeMap<String, [f64; 2]>,
+    /// Per camera ("1"‥"6"), what commissioning proved of it (`cameras check --stamp`, `cameras
+    /// latency`): its image levels, focus band, view and latency.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub camera_stamps: BTreeMap<String, crate::hardware::camera::still::CameraStamp>,
 }
 
 /// What one camera measured on the calibration campaign after correction (image frame, as the
@@ -310,6 +314,7 @@ impl Calibration {
             baseline: Vec::new(),
             camera_settings: BTreeMap::new(),
             camera_levels: BTreeMap::new(),
+            camera_stamps: BTreeMap::new(),
         }
     }
 
@@ -622,6 +627,7 @@ pub fn fit(rows: &[CampaignRow], opts: &FitOptions) -> Result<Calibration, Calib
         baseline: Vec::new(),
         camera_settings: BTreeMap::new(),
         camera_levels: BTreeMap::new(),
+        camera_stamps: BTreeMap::new(),
     };
     cal.baseline = camera_baselines(rows, &cal);
     let spread = reproducibility(rows, &cal);

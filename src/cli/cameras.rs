@@ -3,12 +3,14 @@
 
 use super::*;
 use crate::hardware::camera::device::{CameraDevice, Identity, Mode};
+use crate::hardware::camera::still::{self, CameraStamp};
 use crate::hardware::camera::streamed::CameraSettings;
 use crate::hardware::camera::{v4l2, CameraError, SourceKind};
 use crate::hardware::clock::{Clock, SystemClock};
 use crate::hardware::Camera;
 use crate::station::cameras::{open_cameras, Opened};
 use crate::station::StationConfig;
+use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -64,9 +66,18 @@ fn load_config(config: &Path) -> anyhow::Result<StationConfig> {
 
 /// Opens the configured cameras as the station does, with fakes rendering a still scene.
 fn open_all(cfg: &StationConfig, clock: Arc<dyn Clock>) -> anyhow::Result<Vec<Opened>> {
-    let scene = crate::sim::fake_camera::still_scene(cfg)?;
-    let fakes = crate::sim::fake_camera::FakeOpener::new(Arc::new(scene), clock.clone());
-    Ok(open_cameras(&cfg.cameras, clock, Some(&fakes)))
+    Ok(open_all_with_scene(cfg, clock)?.0)
+}
+
+/// [`open_all`], and the still scene the fakes render (None: no fake camera configured).
+fn open_all_with_scene(
+    cfg: &StationConfig,
+    clock: Arc<dyn Clock>,
+) -> anyhow::Result<(Vec<Opened>, Option<Arc<crate::sim::station::WorldScene>>)> {
+    let any_fake = cfg.cameras.sources.iter().any(|s| matches!(s.kind(), SourceKind::Fake(_)));
+    let scene = Arc::new(crate::sim::station::still_scene(cfg)?);
+    let fakes = crate::sim::fake_camera::FakeOpener::new(scene.clone(), clock.clone());
+    Ok((open_cameras(&cfg.cameras, clock, Some(&fakes)), any_fake.then_some(scene)))
 }
 
 fn identity_text(id: &Identity) -> String {
@@ -121,7 +132,7 @@ fn list(config: &Path, json: bool) -> anyhow::Result<ExitCode> {
     }
     let cfg = load_config(config)?;
     let clock: Arc<dyn Clock> = Arc::new(SystemClock::new());
-    let scene = crate::sim::fake_camera::still_scene(&cfg)?;
+    let scene = crate::sim::station::still_scene(&cfg)?;
     let fakes = crate::sim::fake_camera::FakeOpener::new(Arc::new(scene), clock);
     for (i, s) in cfg.cameras.sources.iter().enumerate() {
         if let SourceKind::Fake(p) = s.kind() {
@@ -176,52 +187,86 @@ struct CheckLine {
     frame: Option<crate::hardware::FrameInfo>,
     /// Platform and face grey of that frame (None: no face found in it).
     levels: Option<[f64; 2]>,
+    /// The coarse look at it (outline, edge width, levels).
+    #[serde(skip)]
+    look: Option<still::Look>,
+    /// The thumbnail of its empty imaging point.
+    #[serde(skip)]
+    view: Option<Vec<u8>>,
+}
+
+impl CheckLine {
+    fn new(camera: usize) -> Self {
+        Self { camera, ready: false, cause: None, settings: None, frame: None, levels: None, look: None, view: None }
+    }
 }
 
 fn failed_line(camera: usize, e: CameraError) -> CheckLine {
-    CheckLine { camera, ready: false, cause: Some(e.cause()), settings: None, frame: None, levels: None }
+    CheckLine { cause: Some(e.cause()), ..CheckLine::new(camera) }
 }
 
 fn check(config: &Path, json: bool, stamp: Option<&Path>) -> anyhow::Result<ExitCode> {
     let cfg = load_config(config)?;
     let clock: Arc<dyn Clock> = Arc::new(SystemClock::new());
-    let opened = open_all(&cfg, clock.clone())?;
+    let (opened, scene) = open_all_with_scene(&cfg, clock.clone())?;
     let analysis = crate::station::controller::camera_analyses(&cfg.analysis)?;
+    // The views stamped before, from the calibration the configuration names (none: not compared).
+    let stored: BTreeMap<usize, Vec<u8>> = crate::calibration::Calibration::load(&cfg.analysis.calibration, None)
+        .map(|c| {
+            c.camera_stamps.iter().filter_map(|(k, s)| Some((k.parse::<usize>().ok()?, s.view_bytes()?))).collect()
+        })
+        .unwrap_or_default();
     let mut lines: Vec<CheckLine> = Vec::new();
     for (i, src) in cfg.cameras.sources.iter().enumerate() {
         if src.is_sim() {
             lines.push(CheckLine {
-                camera: i + 1,
-                ready: false,
                 cause: Some("source `sim`: rendered by the simulated station, no device to check".into()),
-                settings: None,
-                frame: None,
-                levels: None,
+                ..CheckLine::new(i + 1)
             });
         }
     }
+    let mut cams: Vec<(Box<dyn Camera>, CheckLine)> = Vec::new();
     for o in opened {
-        let line = match o.result {
-            Err(e) => failed_line(o.camera, e),
+        match o.result {
+            Err(e) => lines.push(failed_line(o.camera, e)),
             Ok(mut cam) => match cam.capture(clock.elapsed()) {
-                Err(e) => failed_line(o.camera, e),
+                Err(e) => lines.push(failed_line(o.camera, e)),
                 Ok(shot) => {
                     let levels = crate::analysis::analyze_face(&shot.frame, &analysis[o.camera.min(6)])
                         .ok()
                         .map(|m| [m.quality.levels[0], m.quality.levels[1]]);
-                    CheckLine {
-                        camera: o.camera,
+                    let look = still::look(&shot.frame);
+                    let line = CheckLine {
                         ready: true,
-                        cause: None,
                         settings: cam.settings(),
                         frame: Some(shot.info),
                         levels,
-                    }
+                        look: Some(look),
+                        ..CheckLine::new(o.camera)
+                    };
+                    cams.push((cam, line));
                 }
             },
-        };
-        lines.push(line);
+        }
     }
+    // Each camera's view of its empty imaging point (on the simulated still scene the cubes are
+    // taken off; on the station the points are as they are).
+    if let Some(scene) = &scene {
+        scene.empty_imaging_points();
+    }
+    for (cam, line) in cams.iter_mut() {
+        match cam.capture(clock.elapsed()) {
+            Ok(shot) => line.view = Some(still::thumbnail(&shot.frame)),
+            Err(e) => *line = failed_line(line.camera, e),
+        }
+    }
+    for (_, line) in cams.iter_mut() {
+        if let Some(why) = line.view.as_ref().and_then(|v| swapped(line.camera, v, &stored)) {
+            line.ready = false;
+            line.cause = Some(why);
+        }
+    }
+    lines.extend(cams.into_iter().map(|(_, l)| l));
     lines.sort_by_key(|l| l.camera);
     let ready = lines.iter().filter(|l| l.ready).count();
     if json {
@@ -251,32 +296,75 @@ fn check(config: &Path, json: bool, stamp: Option<&Path>) -> anyhow::Result<Exit
             eprintln!("cubeqc: {} not stamped: not every camera is ready", path.display());
             return Ok(ExitCode::from(1));
         }
-        let hashes: Vec<(usize, String)> =
-            lines.iter().filter_map(|l| l.settings.as_ref().map(|s| (l.camera, s.hash.clone()))).collect();
-        let levels: Vec<(usize, [f64; 2])> = lines.iter().filter_map(|l| l.levels.map(|v| (l.camera, v))).collect();
-        stamp_calibration(path, &hashes, &levels)?;
-        eprintln!("stamped the settings of {} cameras into {}", hashes.len(), path.display());
+        stamp_calibration(path, &lines)?;
+        eprintln!("stamped the settings, levels and views of {} cameras into {}", lines.len(), path.display());
     }
     Ok(ExitCode::from(if all { 0 } else { 1 }))
 }
 
-/// Writes `[camera_settings]` into a calibration file, keeping the rest of it as it is.
-fn stamp_calibration(path: &Path, hashes: &[(usize, String)], levels: &[(usize, [f64; 2])]) -> anyhow::Result<()> {
+/// A view matches another camera's stamp better than its own by this much: the cables are
+/// swapped (two thumbnails of one view score about 1, of two views about 0).
+pub const SWAP_MARGIN: f64 = 0.2;
+
+/// Why camera `camera` is not who its cable says, by its view: it matches another position's
+/// stamped view better than its own.
+fn swapped(camera: usize, view: &[u8], stored: &BTreeMap<usize, Vec<u8>>) -> Option<String> {
+    let own = stored.get(&camera).map(|s| still::view_score(view, s))?;
+    tracing::debug!(
+        "camera {camera}: view scores {:?}",
+        stored.iter().map(|(c, s)| (*c, still::view_score(view, s))).collect::<Vec<_>>()
+    );
+    let (other, best) = stored
+        .iter()
+        .filter(|(c, _)| **c != camera)
+        .map(|(c, s)| (*c, still::view_score(view, s)))
+        .max_by(|a, b| a.1.total_cmp(&b.1))?;
+    (best > own + SWAP_MARGIN)
+        .then(|| format!("sees camera {other}'s view (score {best:.2} vs {own:.2} for its own): cables swapped?"))
+}
+
+/// Writes `[camera_settings]`, `[camera_levels]` and `[camera_stamps]` into a calibration file,
+/// keeping the rest of it as it is.
+fn stamp_calibration(path: &Path, lines: &[CheckLine]) -> anyhow::Result<()> {
     let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
     let mut doc: toml_edit::DocumentMut =
         text.parse().with_context(|| format!("{} is not a calibration file (TOML)", path.display()))?;
-    let mut table = toml_edit::Table::new();
-    for (camera, hash) in hashes {
-        table.insert(&camera.to_string(), toml_edit::value(hash.as_str()));
+    let old = crate::calibration::Calibration::load(path, None).ok();
+    let round = |v: f64| (v * 10.0).round() / 10.0;
+    let mut hashes = toml_edit::Table::new();
+    let mut levels = toml_edit::Table::new();
+    let mut stamps: BTreeMap<String, CameraStamp> = BTreeMap::new();
+    for l in lines {
+        let key = l.camera.to_string();
+        if let Some(s) = &l.settings {
+            hashes.insert(&key, toml_edit::value(s.hash.as_str()));
+        }
+        if let Some([platform, face]) = l.levels {
+            let arr: toml_edit::Array = [round(platform), round(face)].into_iter().collect();
+            levels.insert(&key, toml_edit::value(arr));
+        }
+        // A latency measured before with the same settings stays.
+        let mut st = old.as_ref().and_then(|c| c.camera_stamps.get(&key)).cloned().unwrap_or_default();
+        if st.latency_settings.as_deref() != l.settings.as_ref().map(|s| s.hash.as_str()) {
+            st.latency_ms = None;
+            st.latency_settings = None;
+        }
+        if let Some(look) = &l.look {
+            st.levels = Some([round(look.background), round(look.face.unwrap_or(look.background))]);
+            st.edge_px = look.outline.map(|o| [round(o.edge_px * 0.5), round(o.edge_px * 2.0 + 1.0)]);
+        }
+        if let Some(v) = &l.view {
+            st.set_view(v);
+        }
+        stamps.insert(key, st);
     }
-    doc.insert("camera_settings", toml_edit::Item::Table(table));
-    let mut table = toml_edit::Table::new();
-    for (camera, [platform, face]) in levels {
-        let round = |v: f64| (v * 10.0).round() / 10.0;
-        let arr: toml_edit::Array = [round(*platform), round(*face)].into_iter().collect();
-        table.insert(&camera.to_string(), toml_edit::value(arr));
+    doc.insert("camera_settings", toml_edit::Item::Table(hashes));
+    doc.insert("camera_levels", toml_edit::Item::Table(levels));
+    let stamps_text = toml::to_string(&serde_json::json!({ "camera_stamps": stamps }))?;
+    let stamps_doc: toml_edit::DocumentMut = stamps_text.parse()?;
+    if let Some(item) = stamps_doc.get("camera_stamps") {
+        doc.insert("camera_stamps", item.clone());
     }
-    doc.insert("camera_levels", toml_edit::Item::Table(table));
     crate::config::write_atomic(path, doc.to_string().as_bytes())
         .with_context(|| format!("cannot write {}", path.display()))?;
     // The stamped file must still load as a calibration.

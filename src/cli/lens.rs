@@ -163,7 +163,7 @@ fn capture(
     }
     let scene: Arc<dyn crate::sim::fake_camera::FakeScene> = match &hand {
         Hand::Simulated { plate, .. } => plate.clone(),
-        Hand::Operator => Arc::new(crate::sim::fake_camera::still_scene(&cfg)?),
+        Hand::Operator => Arc::new(crate::sim::station::still_scene(&cfg)?),
     };
     let fakes = crate::sim::fake_camera::FakeOpener::new(scene, clock.clone());
     let mut opened = crate::station::cameras::open_cameras(&cfg.cameras, clock.clone(), Some(&fakes));

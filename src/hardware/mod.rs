@@ -77,6 +77,13 @@ pub trait Camera: Send {
     fn settings(&mut self) -> Option<camera::streamed::CameraSettings> {
         None
     }
+    /// What commissioning stamped for this camera (its levels, focus band, view, latency).
+    fn set_stamp(&mut self, _stamp: camera::still::CameraStamp) {}
+    /// A camera that was gone ([`CameraError::Gone`]) opened again at its by-path link and
+    /// proven: Ok(Some(line)) when it is back, Ok(None) while it is not (or was never gone).
+    fn reconnect(&mut self) -> Result<Option<String>, CameraError> {
+        Ok(None)
+    }
 }
 
 /// A cube just put on the load platform.

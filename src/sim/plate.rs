@@ -310,8 +310,9 @@ impl super::fake_camera::FakeScene for HeldPlate {
         let scene = self.pose.lock().unwrap_or_else(|p| p.into_inner()).0.clone();
         Ok(render_plate(&scene, &self.cam))
     }
-    fn stopped_at(&self) -> std::time::Duration {
-        self.pose.lock().unwrap_or_else(|p| p.into_inner()).1
+    fn motion(&self) -> super::fake_camera::Motion {
+        let at = self.pose.lock().unwrap_or_else(|p| p.into_inner()).1;
+        super::fake_camera::Motion { start: at, end: at, travel_px: 0.0 }
     }
 }
 

@@ -180,6 +180,12 @@ pub struct RunReport {
     pub stale_discarded: u64,
     /// Frames measured that the fake cameras' own truth says were exposed before the stop.
     pub exposed_before_stop: u64,
+    /// Frames discarded as not agreeing with the frame before (the cube moving).
+    pub moving_discarded: u64,
+    /// Damaged frames skipped.
+    pub damaged_skipped: u64,
+    /// Whether any camera is a fake device (the simulation's truth of its frames is known).
+    pub fake_cameras: bool,
 }
 
 impl RunReport {
@@ -196,11 +202,17 @@ impl RunReport {
         })
     }
 
-    /// `cameras: F frames measured, S stale frames discarded, E exposed before the stop`.
+    /// `cameras: F frames measured, S stale frames discarded, M moving frames discarded, D damaged
+    /// frames skipped`, and with fake cameras `, E exposed before the stop (simulation truth)`.
     pub fn cameras_line(&self) -> String {
+        let truth = if self.fake_cameras {
+            format!(", {} exposed before the stop (simulation truth)", self.exposed_before_stop)
+        } else {
+            String::new()
+        };
         format!(
-            "cameras: {} frames measured, {} stale frames discarded, {} exposed before the stop",
-            self.frames_measured, self.stale_discarded, self.exposed_before_stop
+            "cameras: {} frames measured, {} stale frames discarded, {} moving frames discarded, {} damaged frames skipped{truth}",
+            self.frames_measured, self.stale_discarded, self.moving_discarded, self.damaged_skipped
         )
     }
 
@@ -239,7 +251,14 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
         None => None,
     };
     let mut last_pending_shown = Instant::now();
-    let mut report = RunReport::default();
+    let mut report = RunReport {
+        fake_cameras: cfg
+            .cameras
+            .sources
+            .iter()
+            .any(|s| matches!(s.kind(), crate::hardware::camera::SourceKind::Fake(_))),
+        ..Default::default()
+    };
     let mut inject: BTreeMap<u64, Vec<Injection>> = BTreeMap::new();
     let mut estop_at: Vec<u64> = Vec::new();
     let mut estop_later: Vec<(EstopMoment, u64, bool)> = Vec::new();
@@ -351,6 +370,8 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                 if let Some(info) = face.frame {
                     report.frames_measured += 1;
                     report.stale_discarded += info.stale_discarded as u64;
+                    report.moving_discarded += info.moving_discarded as u64;
+                    report.damaged_skipped += info.damaged_skipped as u64;
                     let stale = |w: &super::station::SharedWorld, seq| {
                         w.lock().is_ok_and(|w| w.fake_truth.exposed_before_stop(face.camera, seq))
                     };

@@ -17,7 +17,12 @@
 
 mod board;
 mod calibration;
+mod devices;
 mod input;
+mod scene;
+
+pub use devices::{open_devices, sim_zone, REFERENCE_INDEX};
+pub use scene::{still_scene, WorldScene};
 
 pub use board::{simboard_path, SimBoard};
 pub use input::{box_cube_id, LoaderWorld, SimInputBox};
@@ -28,12 +33,10 @@ use super::render::{render_face, RenderOptions};
 use super::{mix_seed, scene_for, ExposureSeeds, SimConfig, StationSystematics, View, PLATFORMS};
 use crate::analysis::FaceMeasurement;
 use crate::classify::{classify, Criteria, FaceRecord, Verdict};
-use crate::config::load_or_default;
 use crate::frame::Frame;
 use crate::hardware::serial::SerialBoard;
 use crate::hardware::{Board, BoardError, Camera, CameraError, Inputs, LoadAttempt, Loader};
-use crate::sim::fake_camera::{FakeOpener, WorldScene};
-use crate::station::devices::{DeviceError, Devices};
+use crate::station::devices::DeviceError;
 pub use crate::station::geometry::{
     station_face, ValveGeometry, DROP_POSITION, LOAD_POSITION, POINT1_POSITION, POINT2_POSITION,
 };
@@ -157,6 +160,11 @@ pub struct World {
     /// Station time at which the stage last came to rest (the simulated driver's own report):
     /// the truth a fake camera's frames are judged by.
     pub stopped_at: Duration,
+    /// When that move began, and the driver's steps it took.
+    pub moved_from: Duration,
+    pub moved_steps: u64,
+    /// The board's indicator LED (`cubeqc cameras latency`).
+    pub indicator: scene::Indicator,
     /// The fake cameras' truth: which of their frames were exposed before a stop.
     pub fake_truth: Arc<crate::sim::fake_camera::FakeTruth>,
 }
@@ -196,6 +204,9 @@ impl World {
             drift_ppm_per_1000_cubes: 0.0,
             cubes_on: 0,
             stopped_at: Duration::ZERO,
+            moved_from: Duration::ZERO,
+            moved_steps: 0,
+            indicator: Default::default(),
             fake_truth: Arc::default(),
         }
     }
@@ -282,6 +293,13 @@ impl World {
         for _ in before..self.stage_steps / per {
             self.half_step();
         }
+    }
+
+    /// The stage came to rest at `at` after turning `steps` for `took` (station time).
+    pub fn rested(&mut self, at: Duration, took: Duration, steps: u64) {
+        self.stopped_at = at;
+        self.moved_from = at.saturating_sub(took);
+        self.moved_steps = steps;
     }
 
     /// The stage stands on a half-step (not stopped between two).
@@ -400,7 +418,7 @@ impl World {
 
     /// Renders the frame camera `camera` (1‥6) takes now.
     pub fn render(world: &Mutex<World>, camera: usize) -> Result<Frame, String> {
-        let (shot, cfg, systematics, seed) = {
+        let (shot, cfg, systematics, seed, visit) = {
             let mut w = lock(world);
             let shot = w.shot(camera);
             w.last_truth[camera.min(6)] = shot.as_ref().map(|(spec, _, face, view, _)| {
@@ -410,14 +428,16 @@ impl World {
             let mut cfg = w.cfg.clone();
             // The slow drift: the lens' scale creeps with the cubes the station has seen.
             cfg.camera.um_per_px /= 1.0 + w.drift_ppm_per_1000_cubes * 1e-6 * w.cubes_on as f64 / 1000.0;
-            (shot, cfg, w.systematics.clone(), w.seed)
+            (shot, cfg, w.systematics.clone(), w.seed, w.half_steps)
         };
         let Some((spec, index, face, view, exposure)) = shot else {
-            let (wd, ht) = (cfg.camera.width_px, cfg.camera.height_px);
-            let level = cfg.camera.background_level.round().clamp(0.0, 255.0) as u8;
-            return Frame::gray8(wd, ht, vec![level; wd * ht]).map_err(|e| e.to_string());
+            return empty_view(&cfg, camera);
         };
-        let mut rng = ChaCha8Rng::seed_from_u64(mix_seed(&[seed, exposure, 0x5407]));
+        // The cube lies where it was put for the whole stop: its tilt, offset and dust are drawn
+        // once per visit (cube, face, camera, stage position); only the sensor noise is new with
+        // every exposure, so two frames of a cube at rest agree as a camera's would.
+        let mut rng =
+            ChaCha8Rng::seed_from_u64(mix_seed(&[seed, index as u64, face as u64, view.camera as u64, visit, 0x5407]));
         let seeds = ExposureSeeds {
             texture: mix_seed(&[seed, index as u64, face as u64, 3]),
             noise: mix_seed(&[seed, exposure, 4]),
@@ -429,6 +449,27 @@ impl World {
             _ => frame,
         })
     }
+}
+
+/// What camera `camera` sees of its imaging point with no cube on it: the black platform and,
+/// beyond the platform's edge, the station's frame, each camera at its own angle and distance
+/// (what `cameras check` tells the cameras apart by).
+fn empty_view(cfg: &SimConfig, camera: usize) -> Result<Frame, String> {
+    let (wd, ht) = (cfg.camera.width_px, cfg.camera.height_px);
+    let level = cfg.camera.background_level;
+    let angle = (camera as f64 * 53.0).to_radians();
+    let (nx, ny) = (angle.cos(), angle.sin());
+    let reach = 0.08 + 0.02 * camera as f64;
+    let (cx, cy) = (wd as f64 / 2.0, ht as f64 / 2.0);
+    let far = level + 30.0 + 6.0 * camera as f64;
+    let mut px = Vec::with_capacity(wd * ht);
+    for y in 0..ht {
+        for x in 0..wd {
+            let d = ((x as f64 - cx) * nx + (y as f64 - cy) * ny) / wd as f64;
+            px.push(if d > reach { far } else { level }.round().clamp(0.0, 255.0) as u8);
+        }
+    }
+    Frame::gray8(wd, ht, px).map_err(|e| e.to_string())
 }
 
 /// Whether cube `index` of the population of `seed` rolls between the imaging points: one draw per
@@ -697,115 +738,5 @@ pub fn hold_write_lock(db: &std::path::Path, hold: Duration) -> Result<std::sync
 
 /// The simulated zone of each arm: the load zone is 0; the pick zone is 1, or the same zone when
 /// the station's geometry makes the two overlap (whatever the configuration declares).
-pub fn sim_zone(cfg: &StationConfig, who: crate::station::interlock::Mover) -> usize {
-    match who {
-        crate::station::interlock::Mover::LoadingArm => 0,
-        crate::station::interlock::Mover::SortingArm => usize::from(!cfg.zones.overlap()),
-    }
-}
-
-/// The population index of the reference cube of the unattended station's nest.
-pub const REFERENCE_INDEX: usize = 2_000_000;
-
-/// The station's devices: the simulated station when the configuration says `simulate = true`,
-/// otherwise the hardware (`station::devices::open`). The world comes back for checks of where
-/// the cubes physically went.
-pub fn open_devices(cfg: &StationConfig, sim: &SimOptions) -> Result<(Devices, Option<SharedWorld>), DeviceError> {
-    if !cfg.simulate {
-        return crate::station::devices::open(cfg).map(|d| (d, None));
-    }
-    let world_cfg = load_or_default(&cfg.sim.world, SimConfig::load)?;
-    let mut world = World::new(world_cfg, cfg.sim.seed, cfg.sim.station_seed, cfg.valve_geometry());
-    world.no_roll_fraction = cfg.sim.no_roll_fraction;
-    world.drift_ppm_per_1000_cubes = cfg.sim.drift_ppm_per_1000_cubes;
-    let criteria = load_or_default(&cfg.analysis.criteria, crate::classify::Criteria::load)?;
-    if cfg.robot.enabled {
-        world.robot = Some(cfg.robot.clone());
-        world.slot_layout = cfg.robot.slot_layout(&criteria.categories)?;
-    }
-    world.limit = sim.cubes.unwrap_or(usize::MAX);
-    let world = Arc::new(Mutex::new(world));
-    let faults = Arc::new(SimFaults::default());
-    let speed = cfg.sim.speed;
-    let zone = Arc::new(crate::sim::arm::SharedZone::default());
-    lock(&world).zone = Some(zone.clone());
-    lock(&world).steps_per_half_step = cfg.board.op_steps[1];
-    let board = SimBoard::start(world.clone(), faults.clone(), speed, cfg.sim.move_ms, cfg.board.op_steps)?;
-    let clock = board.clock();
-    let timeout = Duration::from_millis(cfg.cameras.timeout_ms).div_f64(speed.max(1.0));
-    // Devices, files and fake devices are opened by the station's own camera code; the
-    // simulation adds its fakes (rendering this world on the board's clock) and the `sim` renders.
-    let mut fakes = FakeOpener::new(Arc::new(WorldScene(world.clone())), clock.clone());
-    fakes.truth = lock(&world).fake_truth.clone();
-    let mut opened = crate::station::cameras::open_cameras(&cfg.cameras, clock.clone(), Some(&fakes)).into_iter();
-    let mut cameras: Vec<Box<dyn Camera>> = Vec::new();
-    for (i, src) in cfg.cameras.sources.iter().enumerate() {
-        if src.is_sim() {
-            cameras.push(Box::new(SimCamera { camera: i + 1, world: world.clone(), faults: faults.clone(), timeout }));
-        } else if let Some(o) = opened.next() {
-            cameras.push(o.result?);
-        }
-    }
-    let (arm, sim_arm) = if cfg.robot.enabled {
-        let w = world.clone();
-        let presence: crate::sim::arm::Presence =
-            Arc::new(move |pose| w.lock().map(|w| w.cube_under(pose)).unwrap_or(false));
-        let sim = crate::sim::arm::SimArm::start(0, 0, speed, presence).map_err(DeviceError::SimArm)?;
-        let (w1, w2) = (world.clone(), world.clone());
-        sim.set_hooks(crate::sim::arm::Hooks {
-            gripped: Arc::new(move |_| {
-                if let Ok(mut w) = w1.lock() {
-                    w.gripped();
-                }
-            }),
-            released: Arc::new(move |pose| {
-                if let Ok(mut w) = w2.lock() {
-                    w.released(pose);
-                }
-            }),
-        });
-        let (pick_pose, zones) = (cfg.robot.pick_pose, cfg.zones.clone());
-        let which = sim_zone(cfg, crate::station::interlock::Mover::SortingArm);
-        sim.join_zone(zone.clone(), which, Arc::new(move |p| zones.contains(p, pick_pose)));
-        let client = crate::hardware::xarm::XArm::connect(
-            "127.0.0.1",
-            sim.control_port,
-            Some(sim.report_port),
-            Duration::from_secs(3),
-        )?;
-        (Some(client), Some(sim))
-    } else {
-        (None, None)
-    };
-    let interlock = crate::station::interlock::Interlock::new(cfg.zones.separate);
-    let (loader, loader_arm): (Box<dyn Loader>, _) = if cfg.loader.enabled {
-        let (l, arm) = input::start_loading_arm(cfg, &world, &zone, &interlock, sim.db.as_deref(), clock.clone())?;
-        (l, Some(arm))
-    } else {
-        (Box::new(SimLoader { world: world.clone(), criteria: criteria.clone() }), None)
-    };
-    let hooks = SimHooks {
-        faults,
-        world: world.clone(),
-        arm: sim_arm,
-        loader_arm,
-        criteria,
-        db: sim.db.clone(),
-        db_lock_hold: Duration::from_secs(120),
-        db_locker: Mutex::new(None),
-    };
-    let devices = Devices {
-        board: Box::new(board),
-        cameras,
-        interlock,
-        loader,
-        clock,
-        arm,
-        sim: Some(Box::new(hooks)),
-        mode: "simulated",
-    };
-    Ok((devices, Some(world)))
-}
-
 #[cfg(test)]
 mod tests;

@@ -5,7 +5,9 @@
 //! through the same [`open_cameras`].
 
 use crate::hardware::camera::device::{CameraDevice, DeviceError, Identity};
-use crate::hardware::camera::streamed::{check_identity, BusPermits, CaptureOptions, StreamedCamera, Streaming};
+use crate::hardware::camera::streamed::{
+    check_identity, BusPermits, CaptureOptions, Reopen, StreamedCamera, Streaming,
+};
 use crate::hardware::camera::v4l2::V4l2Device;
 use crate::hardware::camera::{CameraError, CameraSource, OpenCvCamera, SourceKind};
 use crate::hardware::clock::Clock;
@@ -20,6 +22,21 @@ use std::time::Duration;
 pub trait ExtraDevices {
     /// Opens `path` of a `fake:` source as camera `camera`; None when this opener has none.
     fn open_fake(&self, camera: usize, path: &Path) -> Option<Result<Box<dyn CameraDevice>, DeviceError>>;
+    /// What opens it again after it was unplugged.
+    fn reopen_fake(&self, camera: usize, path: &Path) -> Option<Reopen>;
+}
+
+/// What opens a source's device again once it is back: a V4L2 node at the by-path link it was
+/// found at (a replug gives it a new `/dev/videoN`, the link follows), a fake through its opener.
+fn reopener(camera: usize, source: &CameraSource, id: &Identity, extra: Option<&dyn ExtraDevices>) -> Option<Reopen> {
+    match source.kind() {
+        SourceKind::Device(p) => {
+            let link = id.by_path.as_ref().map(|l| Path::new("/dev/v4l/by-path").join(l)).unwrap_or(p);
+            Some(Box::new(move || V4l2Device::open(&resolve(&link)).map(|d| Box::new(d) as Box<dyn CameraDevice>)))
+        }
+        SourceKind::Fake(p) => extra.and_then(|x| x.reopen_fake(camera, &p)),
+        _ => None,
+    }
 }
 
 /// The node a device source names: by-path links resolved (the recommended name), the node
@@ -116,7 +133,8 @@ pub fn open_cameras(cfg: &CamerasConfig, clock: Arc<dyn Clock>, extra: Option<&d
         seen.push((*camera, id));
     }
     let mut permits: BTreeMap<String, Arc<BusPermits>> = BTreeMap::new();
-    let bus_of = |id: &Identity| id.bus.clone().unwrap_or_else(|| id.node.clone());
+    // Cameras share the bandwidth of the USB link up to the root port, whatever hubs lie below.
+    let bus_of = |id: &Identity| id.upstream_link().unwrap_or_else(|| id.node.clone());
     let mut streaming_on: BTreeMap<String, Vec<usize>> = BTreeMap::new();
     for (camera, src, r) in devices {
         let (result, identity) = match r {
@@ -125,15 +143,18 @@ pub fn open_cameras(cfg: &CamerasConfig, clock: Arc<dyn Clock>, extra: Option<&d
                 let id = d.identity().clone();
                 let bus = bus_of(&id);
                 let opts = CaptureOptions {
-                    settle: Duration::from_millis(cfg.settle_ms),
                     timeout,
-                    streaming: cfg.streaming,
                     permits: (cfg.streaming == Streaming::PerCapture).then(|| {
                         permits.entry(bus.clone()).or_insert_with(|| BusPermits::new(cfg.streams_per_bus)).clone()
                     }),
-                    clock: clock.clone(),
+                    ..CaptureOptions::from_config(cfg, clock.clone())
                 };
-                let r = match StreamedCamera::open(camera, src, d, opts) {
+                let reopen = reopener(camera, src, &id, extra);
+                let opened = StreamedCamera::open(camera, src, d, opts).map(|c| match reopen {
+                    Some(r) => c.with_reopen(r),
+                    None => c,
+                });
+                let r = match opened {
                     Err(CameraError::Bandwidth { camera, bus, .. }) => Err(CameraError::Bandwidth {
                         camera,
                         others: streaming_on.get(&bus).cloned().unwrap_or_default(),

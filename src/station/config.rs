@@ -415,6 +415,12 @@ pub struct CamerasConfig {
     pub level_band: f64,
     /// Refuse to start when the cameras' settings differ from the calibration's (else a warning).
     pub require_calibrated_settings: bool,
+    /// Two consecutive frames of a cube at rest agree within this (px at full scale); a frame is
+    /// measured only when it and the frame before do.
+    pub still_px: f64,
+    /// Damaged frames (ERROR flag, empty, a JPEG that does not decode cleanly) in a row that make
+    /// a camera fault; fewer are skipped and counted.
+    pub max_damaged_in_row: u32,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -525,6 +531,8 @@ impl Default for CamerasConfig {
             max_clipped_fraction: 0.01,
             level_band: 25.0,
             require_calibrated_settings: false,
+            still_px: 0.3,
+            max_damaged_in_row: 5,
         }
     }
 }

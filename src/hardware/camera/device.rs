@@ -4,9 +4,14 @@
 //! simulation's fake devices (`sim::fake_camera`), which read a TOML scenario. The station's own
 //! camera ([`super::streamed::StreamedCamera`]) drives either through the same calls.
 //!
-//! Time: a buffer's `timestamp` is the start of its exposure on the device's clock, and
-//! [`CameraDevice::now`] reads that clock. For V4L2 it is `CLOCK_MONOTONIC` (the clock of Rust's
-//! `Instant` on Linux); a fake device uses the station clock.
+//! Time: a buffer's `timestamp` is on the device's clock, and [`CameraDevice::now`] reads that
+//! clock. For V4L2 it is `CLOCK_MONOTONIC` (the clock of Rust's `Instant` on Linux); a fake device
+//! uses the station clock. What the stamp marks is the driver's business: uvcvideo flags it
+//! start-of-exposure, but with its default `hwtimestamps=0` it is the host's time when the
+//! frame's first USB packet arrived (`uvc_video_clock_decode`/`uvc_video_decode_start` in
+//! `drivers/media/usb/uvc/uvc_video.c`): after the exposure, the sensor's readout and the camera's
+//! encoder. The station therefore never takes a stamp as the start of exposure: it subtracts the
+//! camera's measured latency (`cubeqc cameras latency`) and proves stillness by the image.
 
 use serde::{Deserialize, Serialize};
 use std::fmt;
@@ -73,6 +78,22 @@ pub struct Identity {
     pub bus: Option<String>,
     /// A video-capture node (a UVC camera's second node carries metadata only).
     pub capture: bool,
+    /// The chain of USB hubs from the root port down to the camera's own hub (`3-1/3-1.4`):
+    /// cameras whose chains share a link share that link's bandwidth.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hub: Option<String>,
+}
+
+impl Identity {
+    /// The USB link this camera's stream travels through up to the root port: the first hub
+    /// below the root port (`3-1` of `3-1/3-1.4`), or the root port itself for a camera plugged
+    /// straight into the PC. Cameras of one link share its bandwidth, whatever hubs lie below.
+    pub fn upstream_link(&self) -> Option<String> {
+        match &self.hub {
+            Some(chain) => chain.split('/').next().filter(|s| !s.is_empty()).map(str::to_string),
+            None => self.bus.clone(),
+        }
+    }
 }
 
 /// One control as the device describes it.
@@ -83,6 +104,13 @@ pub struct ControlInfo {
     pub value: i64,
     pub min: i64,
     pub max: i64,
+    /// The step written values are rounded to (`VIDIOC_QUERYCTRL`'s `step`; 1 for most).
+    #[serde(default = "one")]
+    pub step: i64,
+}
+
+fn one() -> i64 {
+    1
 }
 
 /// One dequeued buffer.
@@ -91,8 +119,11 @@ pub struct Buffer {
     pub bytes: Vec<u8>,
     /// The driver's frame counter since the stream started (gaps: frames it dropped).
     pub sequence: u64,
-    /// Start of exposure on the device's clock.
+    /// The driver's stamp on the device's clock (see the module's docs for what it marks).
     pub timestamp: Duration,
+    /// The driver flagged the buffer as damaged (`V4L2_BUF_FLAG_ERROR`: uvcvideo sets it when a
+    /// packet of the frame was lost or flagged in error, `uvc_video_decode_start`).
+    pub error: bool,
 }
 
 /// What a device call can fail with. The station adds the camera's number and source.
@@ -110,6 +141,7 @@ pub enum DeviceError {
     Control { name: String, cause: String },
     #[error("no frame within {0} ms")]
     Timeout(u64),
+    /// ENODEV (unplugged) or EIO (the camera stopped answering) from a queue call.
     #[error("the device is gone ({0})")]
     Gone(String),
     #[error("{0}")]

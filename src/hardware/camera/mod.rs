@@ -6,6 +6,7 @@
 //! off, sensor dead).
 
 pub mod device;
+pub mod still;
 pub mod streamed;
 pub mod v4l2;
 
@@ -31,6 +32,9 @@ pub enum CameraError {
     /// The bus refused the stream (ENOSPC at stream start).
     #[error("camera {camera}: USB bandwidth exhausted (stream refused), {}", sharing(bus, others))]
     Bandwidth { camera: usize, bus: String, others: Vec<usize> },
+    /// The device answered ENODEV or EIO: unplugged, or it stopped answering.
+    #[error("camera {camera} ({source_name}): gone from {by_path} ({cause}): plug it in again; the station reopens it when it is back")]
+    Gone { camera: usize, source_name: String, by_path: String, cause: String },
     /// No frame can be proven to have been exposed after the stage's stop.
     #[error("camera {camera} ({source_name}): {message}")]
     Stale { camera: usize, source_name: String, message: String },
@@ -52,7 +56,8 @@ impl CameraError {
             | CameraError::Failed { camera, .. }
             | CameraError::Settings { camera, .. }
             | CameraError::Bandwidth { camera, .. }
-            | CameraError::Stale { camera, .. } => *camera,
+            | CameraError::Stale { camera, .. }
+            | CameraError::Gone { camera, .. } => *camera,
         }
     }
 
@@ -78,10 +83,17 @@ pub struct FrameInfo {
     /// The buffer's start of exposure on the device's clock, µs (unique per camera, unlike the
     /// sequence in per-capture streaming).
     pub timestamp_us: Option<u64>,
-    /// Start of the frame's exposure after the stage's READY (None: unknown).
+    /// Start of the frame's exposure after the stage's READY (its stamp less the camera's
+    /// latency; None: unknown).
     pub exposed_after_ready_ms: Option<f64>,
-    /// Buffers discarded as exposed before READY + settle.
+    /// Buffers discarded as exposed before READY + settle (their stamp less the latency).
     pub stale_discarded: u32,
+    /// Frames discarded because they did not agree with the frame before (the cube moving).
+    #[serde(default)]
+    pub moving_discarded: u32,
+    /// Damaged buffers skipped (ERROR flag, empty, a JPEG that does not decode cleanly).
+    #[serde(default)]
+    pub damaged_skipped: u32,
     /// Fraction of pixels at full scale.
     pub clipped_fraction: f64,
 }

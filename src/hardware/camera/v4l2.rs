@@ -7,7 +7,9 @@
 //! - `/sys/class/video4linux/videoN/name`: the card name; `…/device` leads to the USB interface,
 //!   whose parent holds the camera's `serial` and whose grandparent is the hub (the shared bus).
 //!
-//! Buffer timestamps are `CLOCK_MONOTONIC`; uvcvideo stamps the start of exposure.
+//! Buffer timestamps are `CLOCK_MONOTONIC`. uvcvideo flags them start-of-exposure but, with its
+//! default `hwtimestamps=0`, stamps the arrival of the frame's first USB packet (see
+//! [`super::device`]).
 
 use super::device::{Buffer, CameraDevice, ControlInfo, DeviceError, Identity, Mode};
 use std::path::{Path, PathBuf};
@@ -70,7 +72,9 @@ pub fn identify(node: &Path) -> Identity {
         // A camera straight on a root hub (`usb3`) shares bus 3.
         Some(hub.strip_prefix("usb").map(str::to_string).unwrap_or(hub))
     });
+    let hub = usb_device.as_deref().and_then(hub_chain);
     Identity {
+        hub,
         node: canonical.display().to_string(),
         by_path: links_to(Path::new("/dev/v4l/by-path"), &canonical),
         by_id: links_to(Path::new("/dev/v4l/by-id"), &canonical),
@@ -79,6 +83,17 @@ pub fn identify(node: &Path) -> Identity {
         bus,
         capture: false,
     }
+}
+
+/// The chain of USB ports from the root port down to the device, from the device's sysfs path
+/// (`/sys/devices/pci0000:00/0000:00:14.0/usb3/3-1/3-1.4` → `3-1/3-1.4`): every component after
+/// the root hub (`usbN`). Its first element is the link up to the root port that the device's
+/// stream shares with every device below it.
+pub fn hub_chain(usb_device: &Path) -> Option<String> {
+    let parts: Vec<String> = usb_device.components().map(|c| c.as_os_str().to_string_lossy().into_owned()).collect();
+    let root = parts.iter().rposition(|p| p.strip_prefix("usb").is_some_and(|n| n.parse::<u32>().is_ok()))?;
+    let chain: Vec<&str> = parts[root + 1..].iter().map(String::as_str).filter(|p| !p.contains(':')).collect();
+    (!chain.is_empty()).then(|| chain.join("/"))
 }
 
 /// Every video node the kernel has (`/dev/videoN`), in number order.
@@ -158,7 +173,13 @@ impl V4l2Device {
             if k == name {
                 found = Some(d.id);
             }
-            offered.push(ControlInfo { name: k, value: d.default, min: d.minimum, max: d.maximum });
+            offered.push(ControlInfo {
+                name: k,
+                value: d.default,
+                min: d.minimum,
+                max: d.maximum,
+                step: d.step.max(1) as i64,
+            });
         }
         match found {
             Some(id) => Ok((id, offered)),
@@ -172,22 +193,46 @@ impl V4l2Device {
     fn take(&mut self, timeout: Duration) -> Result<Buffer, DeviceError> {
         let stream = self.stream.as_mut().ok_or_else(|| DeviceError::Io("not streaming".into()))?;
         stream.set_timeout(timeout);
-        let (bytes, meta) = CaptureStream::next(stream).map_err(|e| match e.kind() {
-            std::io::ErrorKind::TimedOut => DeviceError::Timeout(timeout.as_millis() as u64),
-            _ if e.raw_os_error() == Some(libc::ENODEV) => DeviceError::Gone(e.to_string()),
-            _ if e.raw_os_error() == Some(libc::ENOSPC) => DeviceError::Bandwidth,
-            _ => io(e),
-        })?;
-        let used = (meta.bytesused as usize).min(bytes.len());
-        Ok(Buffer {
-            bytes: bytes[..used].to_vec(),
-            sequence: meta.sequence as u64,
-            timestamp: Duration::new(
-                meta.timestamp.sec.max(0) as u64,
-                (meta.timestamp.usec.clamp(0, 999_999) * 1000) as u32,
-            ),
-        })
+        let timeout_ms = timeout.as_millis() as u64;
+        let queue_error = |e| match queue_error(e) {
+            DeviceError::Timeout(_) => DeviceError::Timeout(timeout_ms),
+            other => other,
+        };
+        let (bytes, meta) = CaptureStream::next(stream).map_err(queue_error)?;
+        Ok(buffer_from(bytes, meta))
     }
+}
+
+/// What a failed queue call means: ENODEV (unplugged) and EIO (uvcvideo's answer once the
+/// camera stopped answering, `uvc_queue.c`) are a camera gone; ENOSPC the bus refusing the stream.
+pub fn queue_error(e: std::io::Error) -> DeviceError {
+    match (e.kind(), e.raw_os_error()) {
+        (std::io::ErrorKind::TimedOut, _) => DeviceError::Timeout(0),
+        (_, Some(libc::ENODEV)) => DeviceError::Gone("ENODEV: unplugged".into()),
+        (_, Some(libc::EIO)) => DeviceError::Gone("EIO: the camera stopped answering".into()),
+        (_, Some(libc::ENOSPC)) => DeviceError::Bandwidth,
+        _ => io(e),
+    }
+}
+
+/// A dequeued buffer as the station keeps it: the bytes the driver says it used, the sequence,
+/// the stamp and the ERROR flag.
+pub fn buffer_from(bytes: &[u8], meta: &v4l::buffer::Metadata) -> Buffer {
+    let used = (meta.bytesused as usize).min(bytes.len());
+    Buffer {
+        bytes: bytes[..used].to_vec(),
+        sequence: meta.sequence as u64,
+        timestamp: Duration::new(
+            meta.timestamp.sec.max(0) as u64,
+            (meta.timestamp.usec.clamp(0, 999_999) * 1000) as u32,
+        ),
+        error: meta.flags.contains(v4l::buffer::Flags::ERROR),
+    }
+}
+
+/// What a buffer's stamp marks, from its flags (`V4L2_BUF_FLAG_TSTAMP_SRC_*`).
+pub fn stamps_start_of_exposure(flags: v4l::buffer::Flags) -> bool {
+    (flags & v4l::buffer::Flags::TSTAMP_SRC_MASK) == v4l::buffer::Flags::TSTAMP_SRC_SOE
 }
 
 impl CameraDevice for V4l2Device {
@@ -264,7 +309,13 @@ impl CameraDevice for V4l2Device {
                 },
                 Err(_) => continue,
             };
-            out.push(ControlInfo { name: kernel_name(&d.name), value, min: d.minimum, max: d.maximum });
+            out.push(ControlInfo {
+                name: kernel_name(&d.name),
+                value,
+                min: d.minimum,
+                max: d.maximum,
+                step: d.step.max(1) as i64,
+            });
         }
         Ok(out)
     }

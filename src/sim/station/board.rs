@@ -88,6 +88,8 @@ impl SimBoard {
         let (tx, rx) = mpsc::channel::<String>();
         let (st, ck) = (state.clone(), clock.clone());
         let zone = lock(&world).zone.clone();
+        // The driver's time per step (board time), to date each move's start from its end.
+        let step_time = Duration::from_millis(move_ms[0]).div_f64(op_steps[0].max(1) as f64);
         std::thread::Builder::new()
             .name("simboard-events".into())
             .spawn(move || {
@@ -106,23 +108,27 @@ impl SimBoard {
                             let _ = tx.send(p);
                         }
                         Some("MOVED") => {
-                            let _op = w.next();
+                            let op = num(w.next()) as usize;
+                            let steps = num(w.next());
+                            let took = Duration::from_millis(move_ms.get(op).copied().unwrap_or(move_ms[0]));
                             let mut wd = lock(&world);
-                            wd.turned(num(w.next()), true);
-                            wd.stopped_at = ck.elapsed();
+                            wd.turned(steps, true);
+                            wd.rested(ck.elapsed(), took, steps);
                             drop(wd);
                             lock(&st.0).moves += 1;
                         }
                         Some("HOMED") => {
+                            let steps = num(w.next());
                             let mut wd = lock(&world);
-                            wd.turned(num(w.next()), true);
-                            wd.stopped_at = ck.elapsed();
+                            wd.turned(steps, true);
+                            wd.rested(ck.elapsed(), step_time.mul_f64(steps as f64), steps);
                         }
                         Some("STOPPED") => {
                             let _op = w.next();
+                            let steps = num(w.next());
                             let mut wd = lock(&world);
-                            wd.turned(num(w.next()), false);
-                            wd.stopped_at = ck.elapsed();
+                            wd.turned(steps, false);
+                            wd.rested(ck.elapsed(), step_time.mul_f64(steps as f64), steps);
                         }
                         Some("SERVO") => {
                             if let Some(us) = w.next().and_then(|s| s.parse().ok()) {

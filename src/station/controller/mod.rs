@@ -216,6 +216,31 @@ pub fn spawn_with_waker(
         tracing::warn!("{d}");
         db.event(Some(run), 0, "camera settings", d)?;
     }
+    // What commissioning stamped per camera: its levels, focus band, view and latency.
+    let mut unstamped = Vec::new();
+    for s in &settings {
+        let stamp = calibration.as_ref().and_then(|c| c.camera_stamps.get(&s.camera.to_string())).cloned();
+        match stamp {
+            Some(st) if !st.is_empty() => {
+                if let Some(c) = devices.cameras.get_mut(s.camera - 1) {
+                    c.set_stamp(st);
+                }
+            }
+            _ => unstamped.push(format!(
+                "camera {}: nothing stamped: run cubeqc cameras check --stamp {}",
+                s.camera,
+                cfg.analysis.calibration.display()
+            )),
+        }
+    }
+    if strict && !unstamped.is_empty() {
+        db.end_run(run)?;
+        return Err(StationError::CameraSettings(unstamped.join("; ")));
+    }
+    for u in &unstamped {
+        tracing::warn!("{u}");
+        db.event(Some(run), 0, "camera settings", u)?;
+    }
     // A loader with an input box resumes at the first position the record does not account for;
     // a position left being picked waits for a lead's answer.
     let mut load = LoadState::default();

@@ -1,136 +1,37 @@
-//! Fake camera devices: a [`CameraDevice`] driven by a TOML scenario that renders the simulated
-//! cube as the `sim` source does, and misbehaves as real UVC cameras do. A camera source
+//! Fake camera devices: a [`CameraDevice`] driven by a TOML scenario ([`scenario`]) that renders
+//! what the simulated world shows (through the narrow [`FakeScene`], never the world itself) and
+//! behaves as a cheap UVC camera under uvcvideo does, unkind parts included. A camera source
 //! `fake:PATH` opens one; the station drives it through the same
 //! [`StreamedCamera`](crate::hardware::camera::streamed::StreamedCamera) as a V4L2 node.
 //!
-//! The scenario (every key but `by_path` optional; unknown keys are refused):
-//!
-//! | key | meaning |
-//! |---|---|
-//! | `by_path` | the link's name under `/dev/v4l/by-path/` (what `expect_path` names) |
-//! | `by_id`, `serial`, `card`, `bus` | identity; cameras with one `bus` share its bandwidth |
-//! | `capture` | false: a metadata node (refused as no video-capture node) |
-//! | `formats` | modes offered, `"MJPG 3264x2448 15"` |
-//! | `delivers` | a mode it falls back to whatever is asked |
-//! | `controls` | name → `{ value, min, max }` (default: an ELP 8 MP camera's) |
-//! | `ignores` | controls whose writes it drops |
-//! | `clamps` | name → `[min, max]` it silently clamps writes to |
-//! | `auto_exposure_after_streamon` | turns automatic exposure back on when streaming starts |
-//! | `queued_frames` | buffers the driver fills and holds while nobody dequeues (frames exposed before the stop) |
-//! | `frozen_timestamps` | every buffer carries the stream's start time |
-//! | `bus_streams_max` | streams its bus carries at once (one more: ENOSPC at stream start) |
-//! | `exposure_drift_per_frame` | relative change of the light level per frame |
-//! | `covered_after_frames` | the lens is covered once this many frames were delivered (`cameras identify`) |
-//!
-//! Time is the station clock: a frame `k` is exposed from `t_on + k / fps` for one frame period,
-//! and its timestamp is that start (as uvcvideo stamps the start of exposure). Frames exposed before
-//! the stage's last stop show what the camera saw before it (its previous frame): measuring one
-//! would measure the cube that was there before. Which frames were such is kept as the fakes'
-//! own truth ([`FakeTruth`]).
+//! Time is the station clock. Frame `k` is exposed from `t_on + k / fps` for the exposure time
+//! (`exposure_time_absolute`, 100 µs units, at most one frame period). Its buffer is stamped, as
+//! uvcvideo stamps it with `hwtimestamps=0`, when its first packet reaches the host: the
+//! exposure's start plus the exposure plus `stamp_lag_ms` (or the exposure's start for
+//! `stamp = "exposure_start"`), and can be dequeued from then, no sooner than a frame period after
+//! its start. A frame exposed entirely before the stage's last move shows the view before it; one
+//! whose exposure overlaps the move is rendered displaced and smeared along the platform's path
+//! ([`picture::smeared`]). Which delivered frames began before the stop is kept as the fakes' own
+//! truth ([`FakeTruth`]), for the simulation's report only: the station never reads it.
+
+pub mod picture;
+pub mod scenario;
+
+pub use picture::Motion;
+pub use scenario::{elp_controls, FakeControl, Readback, Scenario, StampKind, UnplugError, NOMINAL_EXPOSURE};
 
 use crate::frame::Frame;
 use crate::hardware::camera::device::{Buffer, CameraDevice, ControlInfo, DeviceError, Identity, Mode};
 use crate::hardware::clock::Clock;
-use serde::Deserialize;
+use rand::{Rng, SeedableRng};
 use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 use std::path::Path;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-fn default_true() -> bool {
-    true
-}
-fn default_card() -> String {
-    "HD USB Camera".into()
-}
-fn default_bus() -> String {
-    "1-1".into()
-}
-fn default_formats() -> Vec<String> {
-    vec!["MJPG 3264x2448 15".into(), "MJPG 1600x1200 30".into(), "YUYV 640x480 30".into()]
-}
-
-/// One control of a scenario.
-#[derive(Clone, Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct FakeControl {
-    pub value: i64,
-    pub min: i64,
-    pub max: i64,
-}
-
-/// What a fake device is and how it misbehaves.
-#[derive(Clone, Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Scenario {
-    pub by_path: String,
-    #[serde(default)]
-    pub by_id: Option<String>,
-    #[serde(default)]
-    pub serial: Option<String>,
-    #[serde(default = "default_card")]
-    pub card: String,
-    #[serde(default = "default_bus")]
-    pub bus: String,
-    #[serde(default = "default_true")]
-    pub capture: bool,
-    #[serde(default = "default_formats")]
-    pub formats: Vec<String>,
-    #[serde(default)]
-    pub delivers: Option<String>,
-    #[serde(default)]
-    pub controls: Option<BTreeMap<String, FakeControl>>,
-    #[serde(default)]
-    pub ignores: Vec<String>,
-    #[serde(default)]
-    pub clamps: BTreeMap<String, [i64; 2]>,
-    #[serde(default)]
-    pub auto_exposure_after_streamon: bool,
-    #[serde(default)]
-    pub queued_frames: u32,
-    #[serde(default)]
-    pub frozen_timestamps: bool,
-    #[serde(default)]
-    pub bus_streams_max: Option<usize>,
-    #[serde(default)]
-    pub exposure_drift_per_frame: f64,
-    #[serde(default)]
-    pub covered_after_frames: Option<u64>,
-}
-
-/// The controls of an ELP 8 MP camera as `v4l2-ctl --list-ctrls` shows them after power-up:
-/// automatic exposure and white balance on.
-pub fn elp_controls() -> BTreeMap<String, FakeControl> {
-    let c = |value, min, max| FakeControl { value, min, max };
-    BTreeMap::from([
-        ("brightness".into(), c(0, -64, 64)),
-        ("contrast".into(), c(32, 0, 64)),
-        ("gain".into(), c(0, 0, 100)),
-        ("white_balance_automatic".into(), c(1, 0, 1)),
-        ("white_balance_temperature".into(), c(4600, 2800, 6500)),
-        ("power_line_frequency".into(), c(1, 0, 2)),
-        ("sharpness".into(), c(3, 0, 6)),
-        ("backlight_compensation".into(), c(1, 0, 2)),
-        ("auto_exposure".into(), c(3, 0, 3)),
-        ("exposure_time_absolute".into(), c(156, 1, 5000)),
-    ])
-}
-
-/// The exposure time a frame's grey levels are rendered for (100 µs units).
-pub const NOMINAL_EXPOSURE: i64 = 156;
-
-impl Scenario {
-    pub fn load(path: &Path) -> Result<Self, String> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| format!("cannot read camera scenario {}: {e}", path.display()))?;
-        let s: Scenario =
-            toml::from_str(&text).map_err(|e| format!("camera scenario {}: {}", path.display(), e.message()))?;
-        for f in s.formats.iter().chain(s.delivers.iter()) {
-            Mode::parse(f).map_err(|e| format!("camera scenario {}: {e}", path.display()))?;
-        }
-        Ok(s)
-    }
-}
+/// The light level automatic exposure drives a frame to, relative to the nominal exposure: the
+/// camera's firmware brightens the dark platform scene (what `firmware_sets` shows in the image).
+pub const AUTO_EXPOSURE_GAIN: f64 = 1.45;
 
 /// Which delivered frames were exposed before the stage's stop, per camera and buffer timestamp
 /// (µs; sequence numbers start again at every stream start, timestamps do not).
@@ -145,8 +46,8 @@ impl FakeTruth {
             m.entry(camera).or_default().insert(timestamp.as_micros() as u64);
         }
     }
-    /// Whether camera `camera`'s frame stamped `timestamp_us` was exposed before the stage's
-    /// stop that preceded its delivery.
+    /// Whether camera `camera`'s frame stamped `timestamp_us` began its exposure before the
+    /// stage's stop that preceded its delivery.
     pub fn exposed_before_stop(&self, camera: usize, timestamp_us: u64) -> bool {
         self.stale.lock().map(|m| m.get(&camera).is_some_and(|s| s.contains(&timestamp_us))).unwrap_or(false)
     }
@@ -158,12 +59,29 @@ pub struct FakeBuses {
     streams: Mutex<HashMap<String, usize>>,
 }
 
+/// A camera's plug, by its by-path link: whether it is there, and the frames it delivered over
+/// every opening (an unplug counts from the station's first stream start, across reopenings).
+#[derive(Clone, Copy, Debug, Default)]
+struct Plug {
+    delivered: u64,
+    gone_at: Option<Duration>,
+    returns_at: Option<Duration>,
+    unplugged: bool,
+    /// Times the node was created again (a replug gives a new `/dev/videoN`).
+    generation: u32,
+}
+
 /// What renders a fake device's frames.
 pub trait FakeScene: Send + Sync {
     /// The frame station camera `camera` sees now.
     fn render(&self, camera: usize) -> Result<Frame, String>;
-    /// Station time of the stage's last stop (frames exposed before show the previous view).
-    fn stopped_at(&self) -> Duration;
+    /// The stage's last move (frames exposed before its end show it).
+    fn motion(&self) -> Motion;
+    /// The fraction of the time from `from` to `to` (station time) that the board's indicator LED
+    /// in the cameras' view was lit (`cubeqc cameras latency`); 0 where there is none.
+    fn indicator(&self, _from: Duration, _to: Duration) -> f64 {
+        0.0
+    }
 }
 
 /// Opens `fake:` scenarios for the station's cameras, with one set of buses and one truth.
@@ -173,18 +91,51 @@ pub struct FakeOpener {
     pub clock: Arc<dyn Clock>,
     pub buses: Arc<FakeBuses>,
     pub truth: Arc<FakeTruth>,
+    plugs: Arc<Mutex<HashMap<String, Plug>>>,
 }
 
 impl FakeOpener {
     pub fn new(scene: Arc<dyn FakeScene>, clock: Arc<dyn Clock>) -> Self {
-        Self { scene, clock, buses: Arc::default(), truth: Arc::default() }
+        Self { scene, clock, buses: Arc::default(), truth: Arc::default(), plugs: Arc::default() }
     }
 
-    /// Opens scenario `path` as station camera `camera`.
+    /// Opens scenario `path` as station camera `camera`; a camera that is unplugged and not back
+    /// yet is not there (ENOENT, as its node is gone).
     pub fn open(&self, camera: usize, path: &Path) -> Result<Box<dyn CameraDevice>, DeviceError> {
         let node = format!("fake:{}", path.display());
         let scenario = Scenario::load(path).map_err(|cause| DeviceError::Open { node: node.clone(), cause })?;
+        let plug = self.plug(&scenario.by_path);
+        let now = self.clock.elapsed();
+        let node = match plug {
+            p if p.gone_at.is_some() && p.returns_at.is_none_or(|r| now < r) => {
+                return Err(DeviceError::Open {
+                    node,
+                    cause: "No such file or directory (the camera is unplugged)".into(),
+                })
+            }
+            p if p.gone_at.is_some() => {
+                let generation = p.generation + 1;
+                self.update_plug(&scenario.by_path, |p| {
+                    p.gone_at = None;
+                    p.returns_at = None;
+                    p.generation = generation;
+                });
+                format!("{node} (video{})", 2 * (camera + 5 * generation as usize))
+            }
+            p if p.generation > 0 => format!("{node} (video{})", 2 * (camera + 5 * p.generation as usize)),
+            _ => node,
+        };
         Ok(Box::new(FakeDevice::new(camera, node, scenario, self.clone())))
+    }
+
+    fn plug(&self, by_path: &str) -> Plug {
+        self.plugs.lock().map(|m| m.get(by_path).copied().unwrap_or_default()).unwrap_or_default()
+    }
+
+    fn update_plug(&self, by_path: &str, f: impl FnOnce(&mut Plug)) {
+        if let Ok(mut m) = self.plugs.lock() {
+            f(m.entry(by_path.to_string()).or_default());
+        }
     }
 }
 
@@ -194,7 +145,10 @@ pub struct FakeDevice {
     identity: Identity,
     scenario: Scenario,
     opener: FakeOpener,
+    /// The camera's own values.
     controls: BTreeMap<String, FakeControl>,
+    /// uvcvideo's cache: the last value written or read of each control.
+    cache: BTreeMap<String, i64>,
     mode: Mode,
     /// Station time the stream started, None while not streaming.
     stream_on_at: Option<Duration>,
@@ -205,6 +159,10 @@ pub struct FakeDevice {
     previous: Option<Vec<u8>>,
     /// Frames delivered since the device was opened (the light drifts with them).
     delivered: u64,
+    /// Frames delivered since the last stream start.
+    since_stream_on: u64,
+    /// The first stamp of the stream (frozen timestamps).
+    first_stamp: Option<Duration>,
 }
 
 impl FakeDevice {
@@ -217,6 +175,7 @@ impl FakeDevice {
             card: scenario.card.clone(),
             bus: Some(scenario.bus.clone()),
             capture: scenario.capture,
+            hub: scenario.hub.clone(),
         };
         let controls = scenario.controls.clone().unwrap_or_else(elp_controls);
         let mode = scenario.formats.first().and_then(|f| Mode::parse(f).ok()).unwrap_or(Mode {
@@ -231,12 +190,15 @@ impl FakeDevice {
             scenario,
             opener,
             controls,
+            cache: BTreeMap::new(),
             mode,
             stream_on_at: None,
             next_k: 0,
             queue: VecDeque::new(),
             previous: None,
             delivered: 0,
+            since_stream_on: 0,
+            first_stamp: None,
         }
     }
 
@@ -244,14 +206,38 @@ impl FakeDevice {
         Duration::from_secs_f64(1.0 / self.mode.fps.max(1) as f64)
     }
 
+    /// The exposure time, at most one frame period.
+    fn exposure(&self) -> Duration {
+        let units = self.controls.get("exposure_time_absolute").map_or(NOMINAL_EXPOSURE, |c| c.value);
+        Duration::from_micros(units.max(1) as u64 * 100).min(self.period())
+    }
+
+    fn lag(&self) -> Duration {
+        Duration::from_secs_f64(self.scenario.stamp_lag_ms / 1000.0)
+    }
+
     fn exposure_start(&self, k: u64) -> Duration {
         self.stream_on_at.unwrap_or_default() + self.period().mul_f64(k as f64)
+    }
+
+    /// When frame `k`'s buffer is complete: its first packet after the exposure and the lag, and
+    /// no sooner than a frame period after its start (the sensor reads out over the period).
+    fn available(&self, k: u64) -> Duration {
+        self.exposure_start(k) + self.period().max(self.exposure() + self.lag())
+    }
+
+    /// The stamp of frame `k`.
+    fn stamp(&self, k: u64) -> Duration {
+        match self.scenario.stamp {
+            StampKind::ExposureStart => self.exposure_start(k),
+            StampKind::FirstPacket => self.exposure_start(k) + self.exposure() + self.lag(),
+        }
     }
 
     /// The driver fills free buffers with the frames completed by `now`; beyond its buffers it
     /// drops frames.
     fn fill(&mut self, now: Duration) {
-        while self.queue.len() < self.scenario.queued_frames as usize && self.exposure_start(self.next_k + 1) <= now {
+        while self.queue.len() < self.scenario.queued_frames as usize && self.available(self.next_k) <= now {
             self.queue.push_back(self.next_k);
             self.next_k += 1;
         }
@@ -263,47 +249,74 @@ impl FakeDevice {
         (since.as_secs_f64() / self.period().as_secs_f64()).floor() as u64
     }
 
+    fn auto_exposure_on(&self) -> bool {
+        // V4L2_EXPOSURE_MANUAL is 1; every other mode lets the camera choose.
+        self.controls.get("auto_exposure").is_some_and(|c| c.value != 1)
+    }
+
     /// The bytes of frame `k`, delivered with `timestamp`.
     fn render(&mut self, k: u64, timestamp: Duration) -> Result<Vec<u8>, DeviceError> {
         let start = self.exposure_start(k);
-        if start < self.opener.scene.stopped_at() {
+        let exposure = self.exposure();
+        let motion = self.opener.scene.motion();
+        if start < motion.end {
             self.opener.truth.mark(self.camera, timestamp);
+        }
+        if start + exposure <= motion.start {
             if let Some(p) = &self.previous {
                 return Ok(p.clone());
             }
         }
-        let mut frame = self.opener.scene.render(self.camera).map_err(DeviceError::Io)?;
-        let exposure = self.controls.get("exposure_time_absolute").map_or(NOMINAL_EXPOSURE, |c| c.value);
-        let mut gain = exposure as f64 / NOMINAL_EXPOSURE as f64;
+        let seen = self.scenario.sees.unwrap_or(self.camera);
+        let mut frame = self.opener.scene.render(seen).map_err(DeviceError::Io)?;
+        if start < motion.end {
+            frame = picture::smeared(&frame, &motion, start, exposure);
+        }
+        let exposure_units = self.controls.get("exposure_time_absolute").map_or(NOMINAL_EXPOSURE, |c| c.value);
+        let mut gain =
+            if self.auto_exposure_on() { AUTO_EXPOSURE_GAIN } else { exposure_units as f64 / NOMINAL_EXPOSURE as f64 };
         gain *= 1.0 + self.scenario.exposure_drift_per_frame * self.delivered as f64;
+        let lit = self.opener.scene.indicator(start, start + exposure);
+        gain *= 1.0 + 0.6 * lit;
         if self.scenario.covered_after_frames.is_some_and(|c| self.delivered >= c) {
             gain = 0.02;
         }
         if (gain - 1.0).abs() > 1e-9 {
-            frame = scale(&frame, gain);
+            frame = picture::scale(&frame, gain);
         }
-        let bytes = encode(&frame, &self.mode)?;
-        if start >= self.opener.scene.stopped_at() {
+        let bytes = picture::encode(&frame, &self.mode)?;
+        if start >= motion.end {
             self.previous = Some(bytes.clone());
         }
         Ok(bytes)
     }
-}
 
-fn scale(frame: &Frame, gain: f64) -> Frame {
-    let Some(px) = frame.as_gray8() else { return frame.clone() };
-    let lut: Vec<u8> = (0..256).map(|v| (v as f64 * gain).round().clamp(0.0, 255.0) as u8).collect();
-    let out: Vec<u8> = px.iter().map(|&v| lut[v as usize]).collect();
-    Frame::gray8(frame.width(), frame.height(), out).unwrap_or_else(|_| frame.clone())
-}
+    /// Whether the `n`th delivery (1-based) hits a period `every` (0: never).
+    fn hits(n: u64, every: u64) -> bool {
+        every > 0 && n.is_multiple_of(every)
+    }
 
-/// The bytes a camera in `mode` delivers for `frame`.
-fn encode(frame: &Frame, mode: &Mode) -> Result<Vec<u8>, DeviceError> {
-    let px = frame.as_gray8().ok_or_else(|| DeviceError::Io("the rendered frame is not 8-bit grey".into()))?;
-    match mode.fourcc.as_str() {
-        "GREY" => Ok(px.to_vec()),
-        "YUYV" => Ok(px.iter().flat_map(|&y| [y, 128]).collect()),
-        _ => crate::codec::encode_jpeg_gray(px, frame.width(), frame.height(), 92).map_err(DeviceError::Io),
+    /// The camera went at `now`: its plug says until when.
+    fn unplug(&mut self, now: Duration) -> DeviceError {
+        let returns_at = self.scenario.replug_after_ms.map(|ms| now + Duration::from_millis(ms));
+        self.opener.update_plug(&self.scenario.by_path, |p| {
+            p.gone_at = Some(now);
+            p.returns_at = returns_at;
+            p.unplugged = true;
+        });
+        self.stream_on_at = None;
+        self.gone()
+    }
+
+    fn gone(&self) -> DeviceError {
+        match self.scenario.unplug_error {
+            UnplugError::Enodev => DeviceError::Gone("ENODEV: unplugged".into()),
+            UnplugError::Eio => DeviceError::Gone("EIO: the camera stopped answering".into()),
+        }
+    }
+
+    fn is_gone(&self) -> bool {
+        self.opener.plug(&self.scenario.by_path).gone_at.is_some()
     }
 }
 
@@ -333,24 +346,31 @@ impl CameraDevice for FakeDevice {
     }
 
     fn controls(&mut self) -> Result<Vec<ControlInfo>, DeviceError> {
-        Ok(self
-            .controls
-            .iter()
-            .map(|(n, c)| ControlInfo { name: n.clone(), value: c.value, min: c.min, max: c.max })
-            .collect())
+        let names: Vec<String> = self.controls.keys().cloned().collect();
+        let mut out = Vec::new();
+        for n in names {
+            let value = self.get_control(&n)?;
+            let c = &self.controls[&n];
+            let step = self.scenario.rounds.get(&n).copied().unwrap_or(1);
+            out.push(ControlInfo { name: n, value, min: c.min, max: c.max, step });
+        }
+        Ok(out)
     }
 
     fn get_control(&mut self, name: &str) -> Result<i64, DeviceError> {
-        self.controls.get(name).map(|c| c.value).ok_or_else(|| DeviceError::UnknownControl {
+        let live = self.controls.get(name).map(|c| c.value).ok_or_else(|| DeviceError::UnknownControl {
             name: name.into(),
             offered: self.controls.keys().cloned().collect::<Vec<_>>().join(", "),
-        })
+        })?;
+        if self.scenario.readback == Readback::Live || scenario::AUTO_UPDATE.contains(&name) {
+            return Ok(live);
+        }
+        Ok(*self.cache.entry(name.to_string()).or_insert(live))
     }
 
     fn set_control(&mut self, name: &str, value: i64) -> Result<(), DeviceError> {
         let offered = self.controls.keys().cloned().collect::<Vec<_>>().join(", ");
         let ignored = self.scenario.ignores.iter().any(|i| i == name);
-        let clamp = self.scenario.clamps.get(name).copied();
         let c = self.controls.get_mut(name).ok_or(DeviceError::UnknownControl { name: name.into(), offered })?;
         if value < c.min || value > c.max {
             // The kernel answers ERANGE.
@@ -362,14 +382,18 @@ impl CameraDevice for FakeDevice {
         if ignored {
             return Ok(());
         }
-        c.value = match clamp {
-            Some([lo, hi]) => value.clamp(lo, hi),
-            None => value,
-        };
+        let kept = self.scenario.kept(name, value, c.min);
+        c.value = kept;
+        // uvcvideo caches what the camera accepted (it reads the value back after a write of a
+        // rounded control) or, for a plain write, what was written.
+        self.cache.insert(name.to_string(), kept);
         Ok(())
     }
 
     fn stream_on(&mut self) -> Result<(), DeviceError> {
+        if self.is_gone() {
+            return Err(self.gone());
+        }
         if self.stream_on_at.is_some() {
             return Ok(());
         }
@@ -383,13 +407,14 @@ impl CameraDevice for FakeDevice {
         } else if let Ok(mut s) = self.opener.buses.streams.lock() {
             *s.entry(self.scenario.bus.clone()).or_default() += 1;
         }
-        if self.scenario.auto_exposure_after_streamon {
-            if let Some(c) = self.controls.get_mut("auto_exposure") {
-                c.value = c.max;
+        for (name, value) in self.scenario.firmware_sets.clone() {
+            if let Some(c) = self.controls.get_mut(&name) {
+                c.value = value.clamp(c.min, c.max);
             }
         }
         self.stream_on_at = Some(self.opener.clock.elapsed());
         self.next_k = 0;
+        self.since_stream_on = 0;
         self.queue.clear();
         Ok(())
     }
@@ -411,18 +436,25 @@ impl CameraDevice for FakeDevice {
     }
 
     fn dequeue(&mut self, timeout: Duration) -> Result<Buffer, DeviceError> {
+        if self.is_gone() {
+            return Err(self.gone());
+        }
         if self.stream_on_at.is_none() {
             return Err(DeviceError::Io("not streaming".into()));
         }
         let clock = self.opener.clock.clone();
         let now = clock.elapsed();
+        let plug = self.opener.plug(&self.scenario.by_path);
+        if !plug.unplugged && self.scenario.unplug_after_frames.is_some_and(|n| plug.delivered >= n) {
+            return Err(self.unplug(now));
+        }
         self.fill(now);
         let k = match self.queue.pop_front() {
             Some(k) => k,
             None => {
                 // No buffer filled: the next frame the driver captures is the first to complete.
                 let k = self.next_k.max(self.frame_at(now));
-                let done = self.exposure_start(k + 1);
+                let done = self.available(k);
                 let wait = done.saturating_sub(now);
                 if wait > timeout {
                     clock.sleep(timeout);
@@ -436,10 +468,29 @@ impl CameraDevice for FakeDevice {
         // A buffer is free again: the driver fills it with the next frame to start.
         let now = clock.elapsed();
         self.next_k = self.next_k.max(self.frame_at(now) + 1);
-        let timestamp = if self.scenario.frozen_timestamps { self.exposure_start(0) } else { self.exposure_start(k) };
-        let bytes = self.render(k, timestamp)?;
+        let stamp = self.stamp(k);
+        let timestamp = if self.scenario.frozen_timestamps { *self.first_stamp.get_or_insert(stamp) } else { stamp };
+        self.since_stream_on += 1;
         self.delivered += 1;
-        Ok(Buffer { bytes, sequence: k, timestamp })
+        self.opener.update_plug(&self.scenario.by_path, |p| p.delivered += 1);
+        let n = self.delivered;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(crate::sim::mix_seed(&[self.camera as u64, n, 0xBAD]));
+        if self.scenario.first_frame_bad && self.since_stream_on == 1 {
+            return Ok(Buffer { bytes: picture::stripes(&self.mode)?, sequence: k, timestamp, error: false });
+        }
+        if Self::hits(n, self.scenario.error_every) {
+            // uvcvideo marks a frame with a lost packet ERROR and still hands it over; some
+            // cameras end a frame early and the buffer carries nothing.
+            let empty = (n / self.scenario.error_every).is_multiple_of(2);
+            let bytes = if empty { Vec::new() } else { self.render(k, timestamp)? };
+            return Ok(Buffer { bytes, sequence: k, timestamp, error: !empty });
+        }
+        let mut bytes = self.render(k, timestamp)?;
+        if Self::hits(n, self.scenario.corrupt_every) && bytes.len() > 16 {
+            let at = rng.random_range(bytes.len() / 8..bytes.len() * 7 / 8);
+            bytes = picture::truncated(bytes, at);
+        }
+        Ok(Buffer { bytes, sequence: k, timestamp, error: false })
     }
 
     fn now(&self) -> Duration {
@@ -447,38 +498,17 @@ impl CameraDevice for FakeDevice {
     }
 
     fn backend(&self) -> String {
-        "fake device".into()
+        "fake device (uvcvideo-like)".into()
     }
-}
-
-/// The world as the fake cameras see it.
-pub struct WorldScene(pub crate::sim::station::SharedWorld);
-
-impl FakeScene for WorldScene {
-    fn render(&self, camera: usize) -> Result<Frame, String> {
-        crate::sim::station::World::render(&self.0, camera)
-    }
-    fn stopped_at(&self) -> Duration {
-        self.0.lock().map(|w| w.stopped_at).unwrap_or_default()
-    }
-}
-
-/// The world of the station's configuration with a cube at each imaging point and the stage at
-/// rest: what fake cameras show to `cubeqc cameras` outside a running station.
-pub fn still_scene(cfg: &crate::station::StationConfig) -> Result<WorldScene, crate::station::devices::DeviceError> {
-    let world_cfg = crate::config::load_or_default(&cfg.sim.world, crate::sim::SimConfig::load)?;
-    let mut world =
-        crate::sim::station::World::new(world_cfg, cfg.sim.seed, cfg.sim.station_seed, cfg.valve_geometry());
-    for position in [crate::station::carousel::POINT1_POSITION, crate::station::carousel::POINT2_POSITION] {
-        let platform = world.platform_at(position);
-        world.load(platform);
-    }
-    Ok(WorldScene(Arc::new(Mutex::new(world))))
 }
 
 impl crate::station::cameras::ExtraDevices for FakeOpener {
     fn open_fake(&self, camera: usize, path: &Path) -> Option<Result<Box<dyn CameraDevice>, DeviceError>> {
         Some(self.open(camera, path))
+    }
+    fn reopen_fake(&self, camera: usize, path: &Path) -> Option<crate::hardware::camera::streamed::Reopen> {
+        let (opener, path) = (self.clone(), path.to_path_buf());
+        Some(Box::new(move || opener.open(camera, &path)))
     }
 }
 
@@ -511,8 +541,9 @@ mod tests {
             *n += 10;
             Frame::gray8(8, 8, vec![*n; 64]).map_err(|e| e.to_string())
         }
-        fn stopped_at(&self) -> Duration {
-            *self.1.lock().unwrap()
+        fn motion(&self) -> Motion {
+            let at = *self.1.lock().unwrap();
+            Motion { start: at, end: at, travel_px: 0.0 }
         }
     }
 
@@ -528,7 +559,8 @@ mod tests {
 
     #[test]
     fn queued_buffers_hold_the_frames_exposed_right_after_the_last_dequeue_and_show_the_view_before_the_stop() {
-        let (mut d, clock, scene, truth) = device("queued_frames = 3");
+        let (mut d, clock, scene, truth) = device("queued_frames = 3\nstamp = \"exposure_start\"");
+        d.set_control("auto_exposure", 1).unwrap();
         d.set_mode(&Mode::parse("GREY 8x8 10").unwrap()).unwrap();
         d.stream_on().unwrap();
         // A fresh frame at rest: frame 0 completes at 100 ms.
