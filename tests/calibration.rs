@@ -432,6 +432,8 @@ fn calibrate_capture_walks_the_campaign_and_calibrate_measure_takes_its_folder()
         std::fs::write(&scenario, format!("by_path = \"{by_path}\"\nserial = \"ELP000{}\"\n", i + 1)).unwrap();
         src.source = format!("fake:{}", scenario.display());
         src.expect_path = Some(by_path);
+        // The ELP's automatic exposure off, as the shipped configuration's hardware block sets it.
+        src.controls = [("auto_exposure".to_string(), 1), ("exposure_time_absolute".to_string(), 156)].into();
     }
     let config = dir.path().join("station.toml");
     std::fs::write(&config, toml::to_string(&cfg).unwrap()).unwrap();

@@ -538,3 +538,125 @@ fn a_camera_whose_image_level_left_the_band_around_its_stamp_stops_the_station()
     assert!(text.contains("(band ±25): automatic exposure on again?"), "{text}");
     assert_ne!(code, 0, "{text}");
 }
+
+#[test]
+fn a_camera_unplugged_mid_run_is_reopened_at_its_port_when_it_returns_and_the_run_completes() {
+    // Camera 4 is gone after 12 frames (ENODEV), in its fourth capture, and back 2 s later under a
+    // new node.
+    let rig =
+        Rig::new(|i| if i == 4 { "unplug_after_frames = 12\nreplug_after_ms = 2000".into() } else { String::new() });
+    let (text, code) = rig.run(8);
+    assert_eq!(code, 0, "{text}");
+    assert!(text.contains("camera fault") || text.contains(": camera: "), "the unplug faults the station: {text}");
+    assert!(text.contains(&format!("gone from {} (ENODEV: unplugged)", port(4))), "{text}");
+    let back = format!("camera 4: back at {} (fake:", port(4));
+    assert!(text.contains(&back) && text.contains("(video"), "{text}");
+    assert!(text.contains("), proven"), "{text}");
+    assert!(text.contains("run 1: 8 cubes") && text.contains(" 0 unaccounted"), "no restart, every cube: {text}");
+
+    // EIO (the camera stopped answering) is the same fault; one that never returns stays one.
+    let rig =
+        Rig::new(|i| if i == 4 { "unplug_after_frames = 12\nunplug_error = \"eio\"".into() } else { String::new() });
+    let (text, code) = rig.run(8);
+    assert!(text.contains("(EIO: the camera stopped answering)"), "{text}");
+    assert_ne!(code, 0, "{text}");
+}
+
+#[test]
+fn latency_is_measured_with_the_boards_led_and_written_into_the_calibration() {
+    // Cameras 1 and 2 stamp their first packet 40 and 90 ms after their exposures.
+    let mut rig = Rig::new(|i| match i {
+        1 => "stamp_lag_ms = 40".into(),
+        2 => "stamp_lag_ms = 90".into(),
+        _ => String::new(),
+    });
+    let calibration = rig.dir.path().join("calibration.toml");
+    std::fs::copy("calibration/sim-station-1.toml", &calibration).unwrap();
+    rig.cfg.analysis.calibration = calibration.clone();
+    for i in 3..=6 {
+        rig.cfg.cameras.sources[i - 1] = cubeqc::hardware::camera::CameraSource::sim();
+    }
+    let out = cubeqc().args(["cameras", "latency", "--flashes", "40", "--config"]).arg(rig.write()).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout).to_string();
+    assert_eq!(out.status.code(), Some(0), "{text}{}", String::from_utf8_lossy(&out.stderr));
+    let latency = |camera: usize| -> f64 {
+        let l = line(&text.lines().map(str::to_string).collect::<Vec<_>>(), camera).to_string();
+        assert!(l.contains(" ms (± ") && l.contains(" flashes), exposure 15.0 ms"), "{l}");
+        l.split_whitespace().nth(3).unwrap().parse().unwrap()
+    };
+    let (l1, l2) = (latency(1), latency(2));
+    println!("{text}");
+    // The configured exposure is 150 (15 ms): the latency is the exposure plus the lag.
+    assert!((l2 - l1 - 50.0).abs() <= 5.0, "{l1} and {l2} ms differ by {} ms, not 50", l2 - l1);
+    assert!((l1 - 55.0).abs() <= 10.0, "{l1}");
+    let cal = cubeqc::calibration::Calibration::load(&calibration, None).unwrap();
+    for (c, l) in [(1, l1), (2, l2)] {
+        let st = &cal.camera_stamps[&c.to_string()];
+        assert!((st.latency_ms.unwrap() - l).abs() < 0.6, "{st:?}");
+        assert_eq!(st.latency_settings.as_ref().map(String::len), Some(12));
+    }
+}
+
+/// A JPEG without its Huffman tables (`DHT` segments removed), as UVC cameras send MJPG.
+fn without_dht(jpeg: &[u8]) -> Vec<u8> {
+    let mut out = jpeg[..2].to_vec();
+    let mut i = 2;
+    while i + 4 <= jpeg.len() {
+        assert_eq!(jpeg[i], 0xFF, "a marker at byte {i}");
+        let marker = jpeg[i + 1];
+        if marker == 0xDA {
+            // Start of scan: the entropy-coded data and the end follow.
+            out.extend_from_slice(&jpeg[i..]);
+            return out;
+        }
+        let len = u16::from_be_bytes([jpeg[i + 2], jpeg[i + 3]]) as usize;
+        if marker != 0xC4 {
+            out.extend_from_slice(&jpeg[i..i + 2 + len]);
+        }
+        i += 2 + len;
+    }
+    panic!("no start of scan");
+}
+
+#[test]
+fn mjpg_frames_without_huffman_tables_decode_in_422_and_420() {
+    // A colour test picture: a bright square on a dark platform with a hole, as a camera sees it.
+    let dir = tempfile::tempdir().unwrap();
+    let (w, h) = (320usize, 240usize);
+    let mut ppm = format!("P6\n{w} {h}\n255\n").into_bytes();
+    let mut luma = Vec::with_capacity(w * h);
+    for y in 0..h {
+        for x in 0..w {
+            let inside = (80..240).contains(&x) && (40..200).contains(&y);
+            let hole = (x as i64 - 160).pow(2) + (y as i64 - 120).pow(2) < 400;
+            let (r, g, b) = if inside && !hole { (200u8, 190u8, 170u8) } else { (14, 12, 12) };
+            ppm.extend_from_slice(&[r, g, b]);
+            luma.push(0.299 * r as f64 + 0.587 * g as f64 + 0.114 * b as f64);
+        }
+    }
+    let src = dir.path().join("face.ppm");
+    std::fs::write(&src, &ppm).unwrap();
+    for (name, factor) in [("4:2:2", "2x1"), ("4:2:0", "2x2")] {
+        let jpg = dir.path().join(format!("face-{factor}.jpg"));
+        // ImageMagick's encoder is libjpeg: baseline, the standard Huffman tables (UVC cameras use
+        // them and leave them out of the stream).
+        let status = Command::new("convert")
+            .arg(&src)
+            .args(["-sampling-factor", factor, "-quality", "92", "-define", "jpeg:optimize-coding=false"])
+            .arg(&jpg)
+            .status()
+            .expect("ImageMagick's convert (setup.sh installs imagemagick)");
+        assert!(status.success());
+        let full = std::fs::read(&jpg).unwrap();
+        let bare = without_dht(&full);
+        assert!(bare.len() < full.len() && !bare.windows(2).any(|p| p == [0xFF, 0xC4]), "{name}: DHT left in");
+        let frame = cubeqc::codec::decode_jpeg_gray(&bare, "mjpg", &Default::default())
+            .unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert_eq!((frame.width(), frame.height()), (w, h));
+        let got = frame.as_gray8().unwrap();
+        let worst = got.iter().zip(&luma).map(|(&g, &l)| (g as f64 - l).abs()).fold(0.0, f64::max);
+        let mean = got.iter().zip(&luma).map(|(&g, &l)| (g as f64 - l).abs()).sum::<f64>() / luma.len() as f64;
+        // Quality 92: the luma within a few grey levels (the worst at the square's edges).
+        assert!(mean < 2.0 && worst < 40.0, "{name}: mean error {mean:.2}, worst {worst:.0}");
+    }
+}

@@ -31,7 +31,7 @@ fn sim_board(speed: f64) -> (SimBoard, Arc<Mutex<World>>, Arc<SimFaults>) {
 fn serial_board_drives_the_simulated_firmware_over_a_pty() {
     let (mut board, world, _) = sim_board(1.0);
     let v = board.version().unwrap();
-    assert!(v.starts_with("cubeqc-fw 3.0.0"), "{v}");
+    assert!(v.starts_with("cubeqc-fw 3.1.0"), "{v}");
     // The servo: the pulse the firmware generates is measured by the valve model (one pulse every
     // 200 ms of board time: wait for the board's own time, not the wall's).
     board.set_servo(150).unwrap();

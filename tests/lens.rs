@@ -323,6 +323,9 @@ fn fake_camera_config(dir: &Path, camera: usize) -> std::path::PathBuf {
     let scenario = dir.join(format!("cam{camera}.toml"));
     std::fs::write(&scenario, format!("by_path = \"pci-0000:00:14.0-usb-0:{camera}.1:1.0-video-index0\"\n")).unwrap();
     cfg.cameras.sources[camera - 1].source = format!("fake:{}", scenario.display());
+    // The ELP's automatic exposure off, as the shipped configuration's hardware block sets it.
+    cfg.cameras.sources[camera - 1].controls =
+        [("auto_exposure".to_string(), 1), ("exposure_time_absolute".to_string(), 156)].into();
     let path = dir.join("station.toml");
     std::fs::write(&path, toml::to_string(&cfg).unwrap()).unwrap();
     path

@@ -25,7 +25,7 @@
 #include <string.h>
 
 #define FW_NAME "cubeqc-fw"
-#define FW_VERSION "3.0.0"
+#define FW_VERSION "3.1.0"
 #define PROTOCOL_VERSION 3
 
 #define BAUD_UBRR 16 /* 115200 baud with U2X at 16 MHz */
@@ -44,6 +44,7 @@
 #define PIN_ALARM PD6 /* in: driver ALARM (high on alarm) */
 #define PIN_STOP PD7  /* out: STOP to the driver, active-low (low or unpowered: decelerate and stop) */
 #define PIN_HOME PB0  /* out: HOME to the driver (a pulse starts its return to the home sensor) */
+#define PIN_LED PB4   /* out: indicator LED in the cameras' view, D12 (`cubeqc cameras latency`) */
 /* Port C pins (A0..A2). */
 #define PIN_ASG PC0   /* in: the driver's ASG position pulse output, one pulse per step */
 #define PIN_CHAIN PC1 /* in: emergency-stop chain, LOW while closed (pulled up: a broken wire is open) */
@@ -302,6 +303,19 @@ static void handle(char *line) {
              ready(), alarm(), servo_angle, (unsigned long)moves_done, chain_open() ? "OPEN" : "CLOSED", at_index(),
              steps_now(), stopin_pressed(), latched ? latch_name() : "NONE", state_name());
     send_line(in);
+  } else if (!strcmp(cmd, "LED")) {
+    /* A light, not a motion: allowed while latched. */
+    long on = arg1 ? strtol(arg1, NULL, 10) : -1;
+    if (on != 0 && on != 1) {
+      error(seq, 5, "RANGE 0|1");
+      return;
+    }
+    if (on)
+      PORTB |= _BV(PIN_LED);
+    else
+      PORTB &= (uint8_t)~_BV(PIN_LED);
+    snprintf(text, sizeof text, "LED %ld", on);
+    reply(seq, "DONE", text);
   } else if (!strcmp(cmd, "SERVO")) {
     long a = arg1 ? strtol(arg1, NULL, 10) : -1;
     if (a < 0 || a > 180) {
@@ -550,8 +564,8 @@ int main(void) {
   /* STOP active (low) until a MOVE after a RESET: the stage stays stopped. */
   PORTD &= (uint8_t)~(_BV(PIN_START) | _BV(PIN_M0) | _BV(PIN_M1) | _BV(PIN_STOP));
   DDRD |= _BV(PIN_START) | _BV(PIN_M0) | _BV(PIN_M1) | _BV(PIN_STOP);
-  DDRB |= _BV(PB1) | _BV(PIN_HOME); /* OC1A, Arduino D9: servo; D8: HOME */
-  PORTB &= (uint8_t)~_BV(PIN_HOME);
+  DDRB |= _BV(PB1) | _BV(PIN_HOME) | _BV(PIN_LED); /* OC1A, Arduino D9: servo; D8: HOME; D12: LED */
+  PORTB &= (uint8_t)~(_BV(PIN_HOME) | _BV(PIN_LED));
   DDRC &= (uint8_t)~(_BV(PIN_ASG) | _BV(PIN_CHAIN) | _BV(PIN_INDEX) | _BV(PIN_STOPIN));
   /* The chain and STOP inputs have external 10 k pull-ups to 5 V (README: stiffer than the internal
    * ones on a long cable): an unconnected input reads open, a broken wire stops. */

@@ -47,6 +47,20 @@ pub enum CamerasCommand {
         #[arg(long, default_value_t = 30.0)]
         timeout_s: f64,
     },
+    /// Each camera's delay from a change of light to the buffer stamp that first shows it: the
+    /// board's indicator LED (D12) flashes at random phases; `camera N: latency L ms (± J ms over
+    /// K flashes), exposure E ms`, written into the configuration's calibration with the settings
+    /// hash. Captures then take a frame's stamp less its latency as its start of exposure.
+    Latency {
+        #[arg(long, default_value = "config/station.toml")]
+        config: PathBuf,
+        /// Only this camera (1‥6).
+        #[arg(long)]
+        camera: Option<usize>,
+        /// Flashes (about a quarter fall inside an exposure and place it).
+        #[arg(long, default_value_t = 40)]
+        flashes: usize,
+    },
     /// Live edge width of camera N's face (the Gaussian sigma of its edges, px: smaller is
     /// sharper) with the best value held, for turning the varifocal ring.
     Focus {
@@ -97,6 +111,7 @@ pub(super) fn run_cameras(c: CamerasCommand) -> anyhow::Result<ExitCode> {
         CamerasCommand::Check { config, json, stamp } => check(&config, json, stamp.as_deref()),
         CamerasCommand::Identify { config, timeout_s } => identify(&config, timeout_s),
         CamerasCommand::Focus { camera, config, frames } => focus(&config, camera, frames),
+        CamerasCommand::Latency { config, camera, flashes } => super::latency::latency(&config, camera, flashes),
     }
 }
 

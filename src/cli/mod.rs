@@ -10,6 +10,7 @@ mod cameras;
 mod fleet;
 mod gui;
 mod input;
+mod latency;
 mod lens;
 mod plate;
 mod run;

@@ -561,14 +561,14 @@ mod tests {
     #[test]
     fn link_hands_each_final_reply_to_its_waiter_and_reports_errors() {
         let (l, written) = link(&[
-            (0, "0 HELLO cubeqc-fw 3.0.0 LATCHED POWERUP"),
-            (1, "1 DONE VER cubeqc-fw 3.0.0 3"),
+            (0, "0 HELLO cubeqc-fw 3.1.0 LATCHED POWERUP"),
+            (1, "1 DONE VER cubeqc-fw 3.1.0 3"),
             (1, "0 HB 10 IDLE 0 CLOSED"),
             (2, "2 ACK MOVE"),
             (2, "2 DONE MOVE 0 812 250 1"),
             (3, "3 ERR 5 RANGE angle 0..180"),
         ]);
-        assert_eq!(l.version(Duration::from_millis(500)).unwrap(), "cubeqc-fw 3.0.0");
+        assert_eq!(l.version(Duration::from_millis(500)).unwrap(), "cubeqc-fw 3.1.0");
         let m = l.move_op(0, 2000, Duration::from_millis(2500)).unwrap();
         assert_eq!(m, MoveDone { op: 0, board_ms: 812, steps: 250, moves: 1 });
         let e = l.call("SERVO 200", Duration::from_millis(500)).unwrap_err().to_string();

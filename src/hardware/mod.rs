@@ -59,6 +59,8 @@ pub trait Board: Send {
     }
     /// The stop chain's openings (true) and closings go to `listener`.
     fn watch_chain(&mut self, listener: std::sync::mpsc::Sender<bool>);
+    /// Switches the indicator LED in the cameras' view (`cubeqc cameras latency`).
+    fn set_indicator(&mut self, on: bool) -> Result<(), BoardError>;
 }
 
 /// One camera: a fresh frame per call.
@@ -79,6 +81,15 @@ pub trait Camera: Send {
     }
     /// What commissioning stamped for this camera (its levels, focus band, view, latency).
     fn set_stamp(&mut self, _stamp: camera::still::CameraStamp) {}
+    /// `n` consecutive buffers as they come, damaged ones left out: each one's stamp on the
+    /// station clock and its mean grey (`cubeqc cameras latency`).
+    fn probe(&mut self, _n: usize) -> Result<Vec<(Duration, f64)>, CameraError> {
+        Err(CameraError::Failed {
+            camera: 0,
+            source_name: self.describe(),
+            message: "gives no buffer stamps (a file or a rendered source)".into(),
+        })
+    }
     /// A camera that was gone ([`CameraError::Gone`]) opened again at its by-path link and
     /// proven: Ok(Some(line)) when it is back, Ok(None) while it is not (or was never gone).
     fn reconnect(&mut self) -> Result<Option<String>, CameraError> {

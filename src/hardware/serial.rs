@@ -198,6 +198,12 @@ impl Board for SerialBoard {
         self.with_link(|l| l.call(&command, t).map(|_| ()))
     }
 
+    fn set_indicator(&mut self, on: bool) -> Result<(), BoardError> {
+        let command = format!("LED {}", u8::from(on));
+        let t = self.wait(200);
+        self.with_link(|l| l.call(&command, t).map(|_| ()))
+    }
+
     fn inputs(&mut self) -> Result<Inputs, BoardError> {
         let t = self.wait(200);
         self.with_link(|l| l.inputs(t))

@@ -300,6 +300,10 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
     // one cycle (an arm error and the EMERGENCY STOP that caused it) cost one retry, not two.
     let mut acks_sent = 0u64;
     let mut after_fault = false;
+    // A camera is gone: the simulated operator acknowledges once the station says it is back, and
+    // gives up after a minute of station time (a camera gone for good).
+    let mut camera_gone: Option<Instant> = None;
+    let gone_for_good = Duration::from_secs(60).div_f64(cfg.sim.speed.max(1.0));
     // Automatic mode was ended by an emergency stop: started again after the recovery.
     let mut restart_automatic = false;
     if opts.automatic {
@@ -322,10 +326,16 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                 ready_for_trigger = false;
             }
         }
-        let ev = match station.events.recv_timeout(wait) {
-            Ok(e) => e,
-            Err(_) => anyhow::bail!("the station sent nothing for {} s (cycle {})", wait.as_secs(), cycle + 1),
-        };
+        if camera_gone.is_some_and(|t| t.elapsed() > gone_for_good) {
+            station.send(Command::Stop);
+            anyhow::bail!("a camera is gone for good: it did not come back within 60 s (see the fault above)");
+        }
+        let ev =
+            match station.events.recv_timeout(if camera_gone.is_some() { Duration::from_millis(500) } else { wait }) {
+                Ok(e) => e,
+                Err(_) if camera_gone.is_some() => continue,
+                Err(_) => anyhow::bail!("the station sent nothing for {} s (cycle {})", wait.as_secs(), cycle + 1),
+            };
         if let Some(r) = replication.as_ref().filter(|_| last_pending_shown.elapsed() > Duration::from_secs(5)) {
             last_pending_shown = Instant::now();
             let s = r.status();
@@ -433,6 +443,9 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                     if state_known { "" } else { " (stage position unknown: the carousel is cleared)" }
                 );
                 out(opts.verbose, &line);
+                if text.contains("): gone from ") {
+                    camera_gone = Some(Instant::now());
+                }
                 report.faults.push(line);
                 retries += 1;
                 if retries > 4 {
@@ -460,6 +473,7 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                     station.send(Command::Recover { by });
                     acks_sent += 2;
                 }
+                crate::station::Mode::Faulted { .. } if camera_gone.is_some() => {}
                 crate::station::Mode::Faulted { .. } => {
                     station.send(Command::AcknowledgeFault);
                     acks_sent += 1;
@@ -557,6 +571,10 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                 anyhow::bail!("run {run} ended but its database could not count its cubes (see the messages above)")
             }
             Event::Log { text } if text.starts_with("cannot ") => out(true, &text),
+            Event::Log { text } if text.starts_with("camera ") && text.contains(": back at ") => {
+                out(true, &text);
+                camera_gone = None;
+            }
             _ => {}
         }
     };

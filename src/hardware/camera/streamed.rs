@@ -692,6 +692,30 @@ impl crate::hardware::Camera for StreamedCamera {
         StreamedCamera::set_stamp(self, stamp)
     }
 
+    fn probe(&mut self, n: usize) -> Result<Vec<(Duration, f64)>, CameraError> {
+        if !self.device.streaming() {
+            self.start_stream()?;
+        }
+        let mut out = Vec::with_capacity(n);
+        for _ in 0..n * 2 {
+            if out.len() >= n {
+                break;
+            }
+            let b = self.next_buffer()?;
+            if b.error || b.bytes.is_empty() {
+                continue;
+            }
+            let Ok(frame) = self.decode(&b) else { continue };
+            // The device's clock to the station's.
+            let station = (b.timestamp + self.opts.clock.elapsed()).saturating_sub(self.device.now());
+            out.push((station, super::mean_grey(&frame)));
+        }
+        if self.opts.streaming == Streaming::PerCapture {
+            let _ = self.device.stream_off();
+        }
+        Ok(out)
+    }
+
     fn reconnect(&mut self) -> Result<Option<String>, CameraError> {
         self.reopen()
     }

@@ -130,6 +130,11 @@ impl SimBoard {
                             wd.turned(steps, false);
                             wd.rested(ck.elapsed(), step_time.mul_f64(steps as f64), steps);
                         }
+                        Some("LED") => {
+                            let on = w.next() == Some("1");
+                            let at = Duration::from_micros(num(w.next()));
+                            lock(&world).indicator.switch(at, on);
+                        }
                         Some("SERVO") => {
                             if let Some(us) = w.next().and_then(|s| s.parse().ok()) {
                                 lock(&world).servo_pulse_us = us;
@@ -229,6 +234,10 @@ impl Board for SimBoard {
             self.silenced = true;
         }
         self.inner.set_servo(angle_deg)
+    }
+
+    fn set_indicator(&mut self, on: bool) -> Result<(), BoardError> {
+        self.inner.set_indicator(on)
     }
 
     fn inputs(&mut self) -> Result<Inputs, BoardError> {

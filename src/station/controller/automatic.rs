@@ -23,6 +23,17 @@ impl Controller {
                     }
                 }
             }
+            if !self.cameras.gone.is_empty() {
+                // A camera is gone: it is looked for at its by-path link while commands wait.
+                match rx.recv_timeout(Duration::from_millis(200)) {
+                    Ok(c) => return Some(c),
+                    Err(RecvTimeoutError::Timeout) => {
+                        self.watch_cameras();
+                        continue;
+                    }
+                    Err(RecvTimeoutError::Disconnected) => return None,
+                }
+            }
             if self.notifier.pending > 0 {
                 match rx.recv_timeout(Duration::from_millis(100)) {
                     Ok(c) => return Some(c),

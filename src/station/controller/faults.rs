@@ -131,6 +131,16 @@ impl Controller {
                 self.recovery_plan()
             ));
         }
+        if kind == FaultKind::Camera {
+            self.watch_cameras();
+            if !self.cameras.gone.is_empty() {
+                let list: Vec<String> = self.cameras.gone.iter().map(usize::to_string).collect();
+                return self.refuse(&format!(
+                    "camera {} still gone: plug it in again; the station reopens it when it is back",
+                    list.join(", ")
+                ));
+            }
+        }
         if kind == FaultKind::Arm {
             if let Some(arm) = self.dev.arm.as_mut() {
                 let mut r = crate::station::robot::prepare(arm, &self.cfg.robot);

@@ -127,6 +127,28 @@ pub(super) fn face_rows<'a>(faces: impl Iterator<Item = &'a FaceResult>) -> Vec<
 }
 
 impl Controller {
+    /// Looks for every gone camera at its by-path link: one that is back is opened again and
+    /// proven (identity, mode, controls, stream; its level on its next capture), and said so.
+    pub(super) fn watch_cameras(&mut self) {
+        let gone: Vec<usize> = self.cameras.gone.iter().copied().collect();
+        for camera in gone {
+            let Some(cam) = self.dev.cameras.get_mut(camera - 1) else { continue };
+            match cam.reconnect() {
+                Ok(Some(line)) => {
+                    self.cameras.gone.remove(&camera);
+                    self.log("camera", &line);
+                    self.status();
+                }
+                Ok(None) => {}
+                Err(e) => {
+                    // Back, but not the camera it was: it stays out, and says why once.
+                    self.cameras.gone.remove(&camera);
+                    self.log("camera", &format!("{e}: acknowledge once it is put right"));
+                }
+            }
+        }
+    }
+
     /// Step 2: both imaging points at once (only the cameras whose point has a cube).
     pub(super) fn capture(&mut self) -> Step<(Frames, Truths)> {
         let p1 = self.carousel.at(POINT1_POSITION).is_some();
@@ -180,6 +202,11 @@ impl Controller {
                         let kind = match e {
                             crate::hardware::CameraError::Black { .. } => FaultKind::BlackFrame,
                             crate::hardware::CameraError::Settings { .. } => FaultKind::CameraSettings,
+                            crate::hardware::CameraError::Gone { camera, .. } => {
+                                // Watched for at its by-path link from now on (`watch_cameras`).
+                                self.cameras.gone.insert(camera);
+                                FaultKind::Camera
+                            }
                             _ => FaultKind::Camera,
                         };
                         return Err(self.stop(kind, &e.to_string(), true));

@@ -416,7 +416,7 @@ struct Controller {
 }
 
 /// What the controller keeps of its cameras between cycles.
-#[derive(Clone, Copy, Debug, Default)]
+#[derive(Clone, Debug, Default)]
 pub(super) struct CameraState {
     /// Station time of the stage's last READY: frames exposed before it (plus the settle time)
     /// are not measured.
@@ -425,6 +425,8 @@ pub(super) struct CameraState {
     pub(super) infos: [Option<crate::hardware::FrameInfo>; 7],
     /// Cycles since the cameras' controls were last read back.
     pub(super) cycles_since_check: u64,
+    /// Cameras that answered ENODEV or EIO, watched for at their by-path link until they are back.
+    pub(super) gone: std::collections::BTreeSet<usize>,
 }
 
 /// The fault a failed move raises.
@@ -674,7 +676,13 @@ impl Controller {
         }
         let failed = self.dev.cameras.iter_mut().find_map(|c| c.verify_settings().err());
         if let Some(e) = failed {
-            return Err(self.stop(FaultKind::CameraSettings, &e.to_string(), true));
+            let kind = if let crate::hardware::CameraError::Gone { camera, .. } = &e {
+                self.cameras.gone.insert(*camera);
+                FaultKind::Camera
+            } else {
+                FaultKind::CameraSettings
+            };
+            return Err(self.stop(kind, &e.to_string(), true));
         }
         self.cameras.cycles_since_check = 1;
         Ok(())

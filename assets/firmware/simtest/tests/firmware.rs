@@ -28,7 +28,7 @@ fn reset_board() -> AvrTester {
     avr.run_for_ms(5);
     send(&mut avr, "99 RESET");
     avr.run_for_ms(10);
-    assert_eq!(replies(&mut avr), ["0 HELLO cubeqc-fw 3.0.0 LATCHED POWERUP", "99 DONE RESET POWERUP"]);
+    assert_eq!(replies(&mut avr), ["0 HELLO cubeqc-fw 3.1.0 LATCHED POWERUP", "99 DONE RESET POWERUP"]);
     avr
 }
 
@@ -61,10 +61,10 @@ fn greets_answers_version_and_survives_garbage() {
     let mut avr = avr();
     avr.run_for_ms(10);
     let hello = replies(&mut avr);
-    assert_eq!(hello, ["0 HELLO cubeqc-fw 3.0.0 LATCHED POWERUP"]);
+    assert_eq!(hello, ["0 HELLO cubeqc-fw 3.1.0 LATCHED POWERUP"]);
     send(&mut avr, "1 VER");
     avr.run_for_ms(10);
-    assert_eq!(replies(&mut avr), ["1 DONE VER cubeqc-fw 3.0.0 3"]);
+    assert_eq!(replies(&mut avr), ["1 DONE VER cubeqc-fw 3.1.0 3"]);
     avr.uart0().write("2 PING*00\n");
     avr.uart0().write("hello\n");
     avr.run_for_ms(20);
@@ -440,7 +440,7 @@ fn a_watchdog_reset_comes_up_latched() {
     avr.run_for_ms(5);
     send(&mut avr, "1 RESET");
     avr.run_for_ms(10);
-    assert_eq!(replies(&mut avr), ["0 HELLO cubeqc-fw 3.0.0 LATCHED POWERUP", "1 DONE RESET POWERUP"]);
+    assert_eq!(replies(&mut avr), ["0 HELLO cubeqc-fw 3.1.0 LATCHED POWERUP", "1 DONE RESET POWERUP"]);
     // The main loop hangs: no heartbeat, no reply, until the watchdog resets the board. (The
     // simulator's clock jumps at that reset, so the wait is counted in rounds, not milliseconds.)
     send(&mut avr, "2 HANG");
@@ -452,7 +452,7 @@ fn a_watchdog_reset_comes_up_latched() {
             break;
         }
     }
-    assert_eq!(seen, ["0 HELLO cubeqc-fw 3.0.0 LATCHED WATCHDOG"]);
+    assert_eq!(seen, ["0 HELLO cubeqc-fw 3.1.0 LATCHED WATCHDOG"]);
     avr.pins().pd7().assert_low();
     send(&mut avr, "3 MOVE 0");
     avr.run_for_ms(10);
@@ -478,4 +478,25 @@ fn the_chain_stops_the_driver_within_a_millisecond_while_the_port_is_flooded() {
     let r = replies(&mut avr);
     assert!(r.iter().any(|l| l == "1 ERR 12 ESTOP 5"), "{r:?}");
     assert!(r.iter().filter(|l| l.contains(" DONE IN ")).count() > 5, "{r:?}");
+}
+
+#[test]
+fn the_indicator_led_switches_on_d12_even_while_latched_and_refuses_other_values() {
+    // Just powered up: latched, and a light is no motion.
+    let mut avr = avr();
+    avr.run_for_ms(5);
+    let _ = replies(&mut avr);
+    assert!(avr.pins().pb4().is_low());
+    send(&mut avr, "7 LED 1");
+    avr.run_for_ms(10);
+    assert_eq!(replies(&mut avr), ["7 DONE LED 1"]);
+    assert!(avr.pins().pb4().is_high());
+    send(&mut avr, "8 LED 2");
+    avr.run_for_ms(10);
+    assert_eq!(replies(&mut avr), ["8 ERR 5 RANGE 0|1"]);
+    assert!(avr.pins().pb4().is_high(), "a refused value changes nothing");
+    send(&mut avr, "9 LED 0");
+    avr.run_for_ms(10);
+    assert_eq!(replies(&mut avr), ["9 DONE LED 0"]);
+    assert!(avr.pins().pb4().is_low());
 }

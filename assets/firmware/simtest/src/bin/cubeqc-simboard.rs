@@ -8,7 +8,8 @@
 //! stdout, one line each:  `PTY <path>` (again after `replug`), `T <board_ms>` (every 20 ms of board
 //! time: the board's clock, which the simulated station's clock follows), `START <op>`,
 //! `MOVED <op> <steps>`, `HOMED <steps>`, `STOPPED <op> <steps> <of>` (a move stopped part way),
-//! `SERVO <pulse_us>` (when the measured pulse width changes), `DONE <command>` (a stdin command
+//! `SERVO <pulse_us>` (when the measured pulse width changes), `LED <0|1> <board_us>` (the indicator
+//! LED on D12 switched), `DONE <command>` (a stdin command
 //! acted on), `EXIT`.
 //! stdin commands (fault injection): `silent` / `talk` (stop / resume forwarding bytes: a hung
 //! board), `stall` (the next move never starts turning: READY stays low until STOP), `lose` (the
@@ -321,6 +322,7 @@ fn main() {
     let step_us = 250;
     let mut silent = false;
     let mut last_servo_us: Option<u64> = None;
+    let mut led = false;
     let mut next_servo_check_us = 0;
     let mut buf = [0u8; 256];
 
@@ -368,6 +370,10 @@ fn main() {
         avr.run_for_us(step_us);
         sim_us += step_us;
         driver.tick(&mut avr, sim_us);
+        if avr.pins().pb4().is_high() != led {
+            led = !led;
+            say(&format!("LED {} {sim_us}", u8::from(led)));
+        }
         // The servo: one pulse measured every 200 ms of simulated time (the valve itself needs about
         // that long to turn).
         if sim_us >= next_servo_check_us {
