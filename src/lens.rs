@@ -167,6 +167,23 @@ pub struct RefusedImage {
     pub reason: String,
 }
 
+/// What a lens fit must reach before its file is written (`[lens]` of `config/analysis.toml`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LensFitLimits {
+    /// A fit whose reprojection rms exceeds this writes no lens file (a sanity bound: the
+    /// station's own plates fit far better).
+    pub max_rms_px: f64,
+    /// A plate image tilted further out of the measurement plane is refused by name.
+    pub max_tilt_deg: f64,
+}
+
+impl Default for LensFitLimits {
+    fn default() -> Self {
+        Self { max_rms_px: 1.0, max_tilt_deg: 12.0 }
+    }
+}
+
 /// How the fit went.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -266,6 +266,29 @@ fn a_bus_beyond_its_streams_is_named_and_per_capture_streaming_shares_it() {
     assert_eq!(code, 0, "{text}");
 }
 
+#[test]
+fn cameras_below_two_cascaded_hubs_share_one_links_permits_in_per_capture_streaming() {
+    // Hubs 3-1.1 (cameras 1‥3) and 3-1.2 (cameras 4‥6) both hang from hub 3-1 at the root port,
+    // whose link carries two 8 MP streams: per hub the station would let four streams run at once.
+    let mut rig = Rig::new(|i| {
+        let hub = if i <= 3 { "3-1/3-1.1" } else { "3-1/3-1.2" };
+        format!("hub = \"{hub}\"\nbus_streams_max = 2\nfirst_frame_bad = true")
+    });
+    rig.cfg.cameras.streaming = cubeqc::hardware::camera::streamed::Streaming::PerCapture;
+    rig.cfg.cameras.streams_per_bus = 2;
+    let (lines, code) = rig.check();
+    assert_eq!(lines.last().map(String::as_str), Some("cameras: 6 of 6 ready"), "{lines:#?}");
+    assert_eq!(code, 0);
+    // Every stream's first frame is garbage: never measured, the run's faces all fine.
+    let (text, code) = rig.run(3);
+    assert_eq!(code, 0, "{text}");
+    assert!(text.contains("run 1: 3 cubes") && text.contains(" 0 unaccounted"), "{text}");
+    assert!(
+        text.contains("verdicts agree with the simulated truth for 3/3 cubes"),
+        "a first frame was measured: {text}"
+    );
+}
+
 /// `cameras: F frames measured, S stale frames discarded, M moving frames discarded, D damaged
 /// frames skipped, E exposed before the stop (simulation truth)`.
 fn cameras_line(text: &str) -> [u64; 5] {
@@ -307,17 +330,19 @@ fn cameras_that_stamp_the_first_packet_late_and_answer_from_a_cache_measure_only
 }
 
 #[test]
-fn a_frame_whose_late_stamp_passes_for_fresh_is_caught_moving_by_its_image() {
+fn a_stamp_later_than_the_station_assumes_measures_no_frame_exposed_before_the_stop() {
     // A lag of 150 ms, 80 ms beyond what the station assumes without a measured latency, and no
-    // queued buffers: the frame being exposed as the stage stops has a stamp after READY +
-    // settle. Its image is displaced along the platform's path and is never measured.
+    // queued buffers: when a capture starts within a frame of the stop, the frame being exposed
+    // has a stamp after READY + settle, and only its image (displaced along the platform's path)
+    // refuses it. How often that happens depends on when the capture starts; that no frame
+    // exposed before the stop is measured does not (the exact case is the fake camera's unit
+    // test `a_frame_exposed_over_the_end_of_the_move_…`, on a clock the test moves).
     let rig = Rig::new(|_| "stamp_lag_ms = 150".into());
     let (text, code) = rig.run(4);
     assert_eq!(code, 0, "{text}");
     println!("{}", text.lines().find(|l| l.starts_with("cameras: ")).unwrap_or_default());
-    let [measured, _, moving, _, before] = cameras_line(&text);
+    let [measured, _, _, _, before] = cameras_line(&text);
     assert_eq!(measured, 4 * 6, "{text}");
-    assert!(moving > 0, "no frame was caught moving: {text}");
     assert_eq!(before, 0, "{text}");
 }
 

@@ -299,7 +299,42 @@ fn lens_fit_finds_boards_in_hand_held_photographs_and_names_a_wrong_size() {
     targets.push_str("counted-wrong.png,12,8,2.5\n");
     std::fs::write(set.join("targets.csv"), targets).unwrap();
 
-    let (code, out, err) = run(cubeqc().args(["lens", "fit"]).arg(&set).arg("--out").arg(dir.path().join("l.toml")));
+    // The plane model keeps the plate in the measurement plane: at the default bounds every
+    // slanted photograph is refused by name and no lens file is written.
+    let lens_file = dir.path().join("l.toml");
+    let (code, out, err) = run(cubeqc().args(["lens", "fit"]).arg(&set).arg("--out").arg(&lens_file));
+    assert_eq!(code, Some(1), "{out}{err}");
+    for k in 1..=3 {
+        assert!(err.contains(&format!("photo-{k}.png (the plate is tilted ")), "{err}");
+    }
+    assert!(err.contains("out of the measurement plane (limit 12°): lay it flat at the imaging point"), "{err}");
+    assert!(!lens_file.exists(), "a lens file was written");
+
+    // With the bounds opened (`[lens]` of the analysis file) the boards are still found, the
+    // second detector finding what the first misses, and a fit above max_rms_px is refused.
+    let mut analysis = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/analysis.toml")).unwrap();
+    analysis = analysis.replace("max_tilt_deg = 12.0", "max_tilt_deg = 30.0");
+    let open = dir.path().join("analysis.toml");
+    std::fs::write(&open, analysis).unwrap();
+    let (code, out, err) = run(cubeqc()
+        .args(["lens", "fit"])
+        .arg(&set)
+        .arg("--out")
+        .arg(&lens_file)
+        .arg("--analysis")
+        .arg(&open)
+        .args(["--max-rms-px", "0.01"]));
+    assert_eq!(code, Some(1), "{out}{err}");
+    assert!(err.contains("exceeds max_rms_px 0.01 px") && err.contains("no lens file written"), "{err}");
+    assert!(!lens_file.exists(), "a lens file was written above max_rms_px");
+    let (code, out, err) = run(cubeqc()
+        .args(["lens", "fit"])
+        .arg(&set)
+        .arg("--out")
+        .arg(&lens_file)
+        .arg("--analysis")
+        .arg(&open)
+        .args(["--max-rms-px", "1000"]));
     assert_eq!(code, Some(0), "{out}{err}");
     assert!(out.contains(" px on 3 images"), "every photograph used: {out}{err}");
     let by_sb: usize = out

@@ -81,6 +81,9 @@ pub struct AnalysisConfig {
     pub reject_floor_px: f64,
     /// What an image file may claim before it is decoded (`[limits]`).
     pub limits: crate::codec::Limits,
+    /// What a lens fit must reach (`[lens]`: `max_rms_px`, `max_tilt_deg`).
+    #[serde(rename = "lens")]
+    pub lens_fit: crate::lens::LensFitLimits,
     /// The camera's lens, when a lens file is given (`--lens`, or per camera in the station's
     /// configuration): edge and rim points are undistorted before the fits, and the scale is the
     /// lens file's. Not a key of the file.
@@ -107,6 +110,7 @@ impl Default for AnalysisConfig {
             reject_sigmas: 3.5,
             reject_floor_px: 0.15,
             limits: Default::default(),
+            lens_fit: Default::default(),
             lens: None,
         }
     }

@@ -38,22 +38,7 @@ pub fn station_name(station_seed: u64) -> String {
     format!("simulated station {station_seed}")
 }
 
-/// The id of the `i`-th calibration cube; cube 0 is the reference cube.
-pub fn campaign_cube_id(seed: u64, i: usize) -> String {
-    if i == 0 {
-        format!("ref{seed}")
-    } else {
-        format!("cal{seed}-{i:02}")
-    }
-}
-
-/// The reference cube of a campaign of `seed`: its first cube, drawn as `acquire` draws it (clean,
-/// no protrusions).
-pub fn reference_cube(seed: u64, sim: &SimConfig) -> CubeSpec {
-    let mut rng = ChaCha8Rng::seed_from_u64(mix_seed(&[seed, 0xCA1]));
-    let cube = CubeSpec::sample(campaign_cube_id(seed, 0), &sim.population, &sim.defects, &mut rng);
-    CubeSpec { bumps: vec![], ..cube }
-}
+pub use crate::sim::cube::{campaign_cube_id, reference_cube};
 
 fn row_of(
     cube_id: &str,

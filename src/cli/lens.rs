@@ -12,9 +12,13 @@ pub enum LensCommand {
         /// The lens file to write, e.g. calibration/lens-cam1.toml.
         #[arg(long)]
         out: PathBuf,
-        /// Analysis parameters (their file limits apply to the images).
+        /// Analysis parameters (their file limits apply to the images; `[lens]` its bounds).
         #[arg(long, default_value = "config/analysis.toml")]
         analysis: PathBuf,
+        /// No lens file is written from a fit whose rms exceeds this (default: `[lens]
+        /// max_rms_px`, 1.0 px).
+        #[arg(long)]
+        max_rms_px: Option<f64>,
     },
     /// Capture plate images from camera N of the station for `lens fit`: before each image move the
     /// plate to a new place and angle (the corners of the field too) and press Enter; each image's
@@ -53,13 +57,18 @@ pub(super) fn run_lens(c: LensCommand) -> anyhow::Result<ExitCode> {
         LensCommand::Capture { camera, count, out, config, cols, rows, square_mm, sim_miss } => {
             capture(&config, camera, count, &out, [cols, rows], square_mm, sim_miss)
         }
-        LensCommand::Fit { dir, out, analysis } => {
+        LensCommand::Fit { dir, out, analysis, max_rms_px } => {
             let cfg = load_or_default(
                 (analysis != std::path::Path::new("config/analysis.toml")).then_some(analysis.as_path()),
                 "config/analysis.toml",
                 crate::analysis::AnalysisConfig::load,
             )?;
-            let file = match crate::lens::folder::fit_folder(&dir, &cfg.limits, &crate::calibration::now_utc()) {
+            let mut bounds = cfg.lens_fit.clone();
+            if let Some(m) = max_rms_px {
+                bounds.max_rms_px = m;
+            }
+            let file = match crate::lens::folder::fit_folder(&dir, &cfg.limits, &bounds, &crate::calibration::now_utc())
+            {
                 Ok(f) => f,
                 Err(e @ crate::lens::folder::FolderError::TooFew { .. }) => {
                     eprintln!("cubeqc: {e}");
@@ -69,6 +78,17 @@ pub(super) fn run_lens(c: LensCommand) -> anyhow::Result<ExitCode> {
             };
             for r in &file.fit.refused {
                 eprintln!("refused {}: {}", r.file, r.reason);
+            }
+            if file.fit.rms_px > bounds.max_rms_px {
+                eprintln!(
+                    "cubeqc: lens fit of {}: reprojection rms {:.2} px exceeds max_rms_px {:.2} px (worst corner {:.1} px in {}): no lens file written; lay the plate flat in the measurement plane and capture again",
+                    dir.display(),
+                    file.fit.rms_px,
+                    bounds.max_rms_px,
+                    file.fit.worst_px,
+                    file.fit.worst_image
+                );
+                return Ok(ExitCode::from(1));
             }
             if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
                 std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;

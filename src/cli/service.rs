@@ -64,7 +64,7 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
         signal_hook::flag::register(signal, term.clone()).context("installing the SIGTERM handler")?;
     }
     let sim = crate::sim::station::SimOptions { cubes: None, db: Some(db.clone()) };
-    let (devices, _world) = crate::sim::station::open_devices(&cfg, &sim)?;
+    let devices = crate::station::devices::open_station(&cfg, Some(&sim))?;
     let station = crate::station::controller::spawn(cfg.clone(), devices, &db)?;
     // `cubeqc estop --db DB` (and status, reset, recover, start) from another process; the
     // board's stop chain presses the same stop.

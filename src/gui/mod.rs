@@ -13,7 +13,8 @@ pub mod tour;
 
 use crate::calibration::Calibration;
 use crate::classify::{Criteria, Verdict};
-use crate::sim::station::{open_devices, SimOptions};
+use crate::sim::station::SimOptions;
+use crate::station::devices::open_station;
 use crate::station::{controller, Command, StationConfig};
 use link::StationLink;
 use serde::{Deserialize, Serialize};
@@ -294,9 +295,10 @@ impl CubeqcApp {
             return app;
         }
         let sim = SimOptions { cubes: opts.sim_cubes, db: Some(opts.db.clone()) };
-        match open_devices(&opts.config, &sim).map_err(anyhow::Error::from).and_then(|(d, _)| {
-            controller::spawn_with_waker(opts.config.clone(), d, &opts.db, waker).map_err(Into::into)
-        }) {
+        match open_station(&opts.config, Some(&sim))
+            .map_err(anyhow::Error::from)
+            .and_then(|d| controller::spawn_with_waker(opts.config.clone(), d, &opts.db, waker).map_err(Into::into))
+        {
             Ok(s) => app.station = Some(s),
             Err(e) => app.start_error = Some(crate::error_text(e.chain())),
         }

@@ -25,6 +25,36 @@ pub struct PlateView {
     pub corners_px: Vec<[f64; 2]>,
 }
 
+/// How far a plate lies tilted out of the measurement plane, degrees: the best affine map from
+/// the board's corners (mm) to the image (px) scales the board by its singular values, and a plate
+/// tilted by θ is foreshortened by cos θ across the tilt's axis (a flat plate, even through a
+/// distorting lens, scales within a percent or two alike in every direction).
+pub fn plate_tilt_deg(v: &PlateView) -> f64 {
+    let n = v.corners_px.len();
+    if n < 3 || v.cols == 0 {
+        return 0.0;
+    }
+    // Least squares [x y] = A [u v 1] over the corners.
+    let mut m = nalgebra::DMatrix::<f64>::zeros(n, 3);
+    let mut b = nalgebra::DMatrix::<f64>::zeros(n, 2);
+    for (k, c) in v.corners_px.iter().enumerate() {
+        let (u, w) = ((k % v.cols) as f64 * v.square_mm, (k / v.cols) as f64 * v.square_mm);
+        m[(k, 0)] = u;
+        m[(k, 1)] = w;
+        m[(k, 2)] = 1.0;
+        b[(k, 0)] = c[0];
+        b[(k, 1)] = c[1];
+    }
+    let Ok(sol) = m.svd(true, true).solve(&b, 1e-12) else { return 0.0 };
+    let a = nalgebra::Matrix2::new(sol[(0, 0)], sol[(1, 0)], sol[(0, 1)], sol[(1, 1)]);
+    let sv = a.singular_values();
+    let (hi, lo) = (sv[0].max(sv[1]), sv[0].min(sv[1]));
+    if hi <= 0.0 {
+        return 0.0;
+    }
+    (lo / hi).clamp(0.0, 1.0).acos().to_degrees()
+}
+
 /// What the fit found.
 #[derive(Clone, Debug)]
 pub struct PlateFit {
@@ -360,5 +390,24 @@ mod tests {
         assert_eq!(f.refused[0].0, "v2");
         assert!(f.rms_px < 1e-3);
         assert!(matches!(fit_plate(vec![], 3264, 2448), Err(FitError::TooFew(0))));
+    }
+
+    #[test]
+    fn a_plate_foreshortened_by_the_cosine_of_23_degrees_reads_23_degrees() {
+        // 9 × 6 corners of 25 mm at 4 px/mm, the rows foreshortened by cos 23° (a tilt about x).
+        let c = 23f64.to_radians().cos();
+        let corners = (0..54).map(|k| [100.0 + (k % 9) as f64 * 100.0, 80.0 + (k / 9) as f64 * 100.0 * c]).collect();
+        let v = PlateView { name: "left03.jpg".into(), cols: 9, rows: 6, square_mm: 25.0, corners_px: corners };
+        assert!((plate_tilt_deg(&v) - 23.0).abs() < 1e-6, "{}", plate_tilt_deg(&v));
+        // Turned in the plane by 30° and flat: no tilt.
+        let (s30, c30) = 30f64.to_radians().sin_cos();
+        let corners = (0..54)
+            .map(|k| {
+                let (u, w) = ((k % 9) as f64 * 100.0, (k / 9) as f64 * 100.0);
+                [500.0 + c30 * u - s30 * w, 300.0 + s30 * u + c30 * w]
+            })
+            .collect();
+        let v = PlateView { corners_px: corners, ..v };
+        assert!(plate_tilt_deg(&v) < 1e-3, "{}", plate_tilt_deg(&v));
     }
 }

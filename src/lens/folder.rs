@@ -105,7 +105,12 @@ pub fn board_in(
 }
 
 /// Reads `dir/targets.csv`, finds the boards and fits the lens; `fitted_utc` goes into the report.
-pub fn fit_folder(dir: &Path, limits: &crate::codec::Limits, fitted_utc: &str) -> Result<LensFile, FolderError> {
+pub fn fit_folder(
+    dir: &Path,
+    limits: &crate::codec::Limits,
+    fit_limits: &crate::lens::LensFitLimits,
+    fitted_utc: &str,
+) -> Result<LensFile, FolderError> {
     let path = dir.join("targets.csv");
     let shown = path.display().to_string();
     let text = crate::files::read_text(&path)
@@ -136,6 +141,15 @@ pub fn fit_folder(dir: &Path, limits: &crate::codec::Limits, fitted_utc: &str) -
                     reason: format!(
                         "a {}×{} frame, but the first usable image is {}×{}",
                         s[0], s[1], first[0], first[1]
+                    ),
+                }),
+                // The fit keeps the plate in the measurement plane: a tilted view cannot fit.
+                _ if super::fit::plate_tilt_deg(&v) > fit_limits.max_tilt_deg => refused.push(RefusedImage {
+                    file: v.name.clone(),
+                    reason: format!(
+                        "the plate is tilted {:.0}° out of the measurement plane (limit {:.0}°): lay it flat at the imaging point",
+                        super::fit::plate_tilt_deg(&v),
+                        fit_limits.max_tilt_deg
                     ),
                 }),
                 _ => {

@@ -232,6 +232,23 @@ pub fn gauss<R: Rng>(rng: &mut R, mean: f64, sd: f64) -> f64 {
     mean + sd * z
 }
 
+/// The id of the `i`-th calibration cube; cube 0 is the reference cube.
+pub fn campaign_cube_id(seed: u64, i: usize) -> String {
+    if i == 0 {
+        format!("ref{seed}")
+    } else {
+        format!("cal{seed}-{i:02}")
+    }
+}
+
+/// The reference cube of a campaign of `seed`: its first cube, drawn as `acquire` draws it (clean,
+/// no protrusions).
+pub fn reference_cube(seed: u64, sim: &super::SimConfig) -> CubeSpec {
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(super::mix_seed(&[seed, 0xCA1]));
+    let cube = CubeSpec::sample(campaign_cube_id(seed, 0), &sim.population, &sim.defects, &mut rng);
+    CubeSpec { bumps: vec![], ..cube }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

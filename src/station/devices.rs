@@ -102,11 +102,30 @@ pub fn take_cameras(opened: Vec<super::cameras::Opened>) -> Result<Vec<Box<dyn C
     opened.into_iter().map(|o| o.result.map_err(DeviceError::Camera)).collect()
 }
 
+/// What opens the simulated station's devices. The simulation implements it and a front end
+/// hands it in; the station's own code never names the simulation.
+pub trait Simulator {
+    fn open_simulated(&self, cfg: &StationConfig) -> Result<Devices, DeviceError>;
+}
+
+/// The station's devices: the hardware the configuration names, or, with `simulate = true`, the
+/// simulated station of `simulator`.
+pub fn open_station(cfg: &StationConfig, simulator: Option<&dyn Simulator>) -> Result<Devices, DeviceError> {
+    match (cfg.simulate, simulator) {
+        (false, _) => open(cfg),
+        (true, Some(s)) => s.open_simulated(cfg),
+        (true, None) => Err(DeviceError::Simulation(
+            "the configuration asks for the simulated station (simulate = true), which this command does not run"
+                .into(),
+        )),
+    }
+}
+
 /// Opens the hardware the configuration names.
 pub fn open(cfg: &StationConfig) -> Result<Devices, DeviceError> {
     if cfg.simulate {
         return Err(DeviceError::Simulation(
-            "the configuration asks for the simulated station: open it with sim::station::open_devices".into(),
+            "the configuration asks for the simulated station (simulate = true): open it through open_station".into(),
         ));
     }
     let clock: Arc<dyn Clock> = Arc::new(SystemClock::new());

@@ -215,6 +215,26 @@ pub fn queue_error(e: std::io::Error) -> DeviceError {
     }
 }
 
+/// The mode a device reads back (`VIDIOC_G_FMT`, `VIDIOC_G_PARM`): its frame interval as a rate.
+pub fn mode_from(got: &v4l::Format, params: &v4l::video::capture::Parameters) -> Mode {
+    let fps = if params.interval.numerator > 0 {
+        (params.interval.denominator as f64 / params.interval.numerator as f64).round() as u32
+    } else {
+        0
+    };
+    Mode { fourcc: got.fourcc.str().unwrap_or("????").to_string(), width_px: got.width, height_px: got.height, fps }
+}
+
+/// A control's value as a number: integers, booleans and menu indices are; strings and
+/// compound controls are not.
+pub fn control_number(v: &v4l::control::Value) -> Option<i64> {
+    match v {
+        v4l::control::Value::Integer(v) => Some(*v),
+        v4l::control::Value::Boolean(b) => Some(*b as i64),
+        _ => None,
+    }
+}
+
 /// A dequeued buffer as the station keeps it: the bytes the driver says it used, the sequence,
 /// the stamp and the ERROR flag.
 pub fn buffer_from(bytes: &[u8], meta: &v4l::buffer::Metadata) -> Buffer {
@@ -281,17 +301,7 @@ impl CameraDevice for V4l2Device {
         }
         let got = self.device.format().map_err(io)?;
         let params = self.device.params().map_err(io)?;
-        let fps = if params.interval.numerator > 0 {
-            (params.interval.denominator as f64 / params.interval.numerator as f64).round() as u32
-        } else {
-            0
-        };
-        Ok(Mode {
-            fourcc: got.fourcc.str().unwrap_or("????").to_string(),
-            width_px: got.width,
-            height_px: got.height,
-            fps,
-        })
+        Ok(mode_from(&got, &params))
     }
 
     fn controls(&mut self) -> Result<Vec<ControlInfo>, DeviceError> {
@@ -301,13 +311,8 @@ impl CameraDevice for V4l2Device {
             if matches!(d.typ, v4l::control::Type::CtrlClass | v4l::control::Type::Button) {
                 continue;
             }
-            let value = match self.device.control(d.id) {
-                Ok(c) => match c.value {
-                    v4l::control::Value::Integer(v) => v,
-                    v4l::control::Value::Boolean(b) => b as i64,
-                    _ => continue,
-                },
-                Err(_) => continue,
+            let Some(value) = self.device.control(d.id).ok().and_then(|c| control_number(&c.value)) else {
+                continue;
             };
             out.push(ControlInfo {
                 name: kernel_name(&d.name),
@@ -324,11 +329,8 @@ impl CameraDevice for V4l2Device {
         let (id, _) = self.control_id(name)?;
         let c =
             self.device.control(id).map_err(|e| DeviceError::Control { name: name.into(), cause: e.to_string() })?;
-        match c.value {
-            v4l::control::Value::Integer(v) => Ok(v),
-            v4l::control::Value::Boolean(b) => Ok(b as i64),
-            other => Err(DeviceError::Control { name: name.into(), cause: format!("not a number ({other:?})") }),
-        }
+        control_number(&c.value)
+            .ok_or_else(|| DeviceError::Control { name: name.into(), cause: format!("not a number ({:?})", c.value) })
     }
 
     fn set_control(&mut self, name: &str, value: i64) -> Result<(), DeviceError> {
@@ -423,5 +425,89 @@ mod tests {
         std::thread::sleep(Duration::from_millis(5));
         let b = monotonic_now();
         assert!(b > a && b - a >= Duration::from_millis(5));
+    }
+
+    /// Structures as an ELP camera's driver fills them (uvcvideo), recorded by hand from the
+    /// kernel's definitions: no device needed.
+    #[test]
+    fn recorded_buffers_formats_and_controls_read_as_the_station_keeps_them() {
+        use v4l::buffer::{Flags, Metadata};
+        // A buffer uvcvideo flagged ERROR (a lost packet), stamped start-of-exposure, with 3 of
+        // its 8 bytes used.
+        let meta = Metadata {
+            bytesused: 3,
+            flags: Flags::MAPPED | Flags::QUEUED | Flags::ERROR | Flags::TIMESTAMP_MONOTONIC | Flags::TSTAMP_SRC_SOE,
+            field: 1,
+            timestamp: v4l::Timestamp { sec: 12, usec: 345_678 },
+            sequence: 41,
+        };
+        let b = buffer_from(&[1, 2, 3, 4, 5, 6, 7, 8], &meta);
+        assert_eq!((b.bytes.as_slice(), b.sequence, b.error), (&[1u8, 2, 3][..], 41, true));
+        assert_eq!(b.timestamp, Duration::new(12, 345_678_000));
+        assert!(stamps_start_of_exposure(meta.flags));
+        assert!(!stamps_start_of_exposure(Flags::TIMESTAMP_MONOTONIC));
+        let clean = Metadata { flags: Flags::MAPPED | Flags::DONE, bytesused: 99, ..meta };
+        let b = buffer_from(&[0; 8], &clean);
+        assert!(!b.error && b.bytes.len() == 8, "bytesused beyond the buffer is cut to it");
+        // The mode read back: MJPG 3264 × 2448 at an interval of 1/15 s; 2/61 is 30.5 fps → 31.
+        let f = v4l::Format::new(3264, 2448, v4l::FourCC::new(b"MJPG"));
+        let mut p = v4l::video::capture::Parameters::with_fps(15);
+        assert_eq!(mode_from(&f, &p).to_string(), "MJPG 3264×2448 at 15 fps");
+        p.interval = v4l::Fraction::new(2, 61);
+        assert_eq!(mode_from(&f, &p).fps, 31);
+        p.interval = v4l::Fraction::new(0, 1);
+        assert_eq!(mode_from(&f, &p).fps, 0, "a device that states no interval");
+        // Controls: integers, booleans and menus (auto_exposure is a menu read as its index).
+        assert_eq!(control_number(&v4l::control::Value::Integer(156)), Some(156));
+        assert_eq!(control_number(&v4l::control::Value::Boolean(true)), Some(1));
+        assert_eq!(control_number(&v4l::control::Value::String("x".into())), None);
+        // Queue errors: unplugged, gone silent, bandwidth, a timeout.
+        let e = |n| std::io::Error::from_raw_os_error(n);
+        assert_eq!(queue_error(e(libc::ENODEV)), DeviceError::Gone("ENODEV: unplugged".into()));
+        assert_eq!(queue_error(e(libc::EIO)), DeviceError::Gone("EIO: the camera stopped answering".into()));
+        assert_eq!(queue_error(e(libc::ENOSPC)), DeviceError::Bandwidth);
+        assert!(matches!(queue_error(std::io::ErrorKind::TimedOut.into()), DeviceError::Timeout(_)));
+    }
+
+    #[test]
+    fn the_hub_chain_is_read_from_the_sysfs_path_and_its_first_link_is_shared() {
+        let chain = |p: &str| hub_chain(Path::new(p));
+        // Behind two cascaded hubs: 3-1 at the root port, 3-1.4 below it.
+        let deep = chain("/sys/devices/pci0000:00/0000:00:14.0/usb3/3-1/3-1.4/3-1.4.2");
+        assert_eq!(deep.as_deref(), Some("3-1/3-1.4/3-1.4.2"));
+        let beside = chain("/sys/devices/pci0000:00/0000:00:14.0/usb3/3-1/3-1.2");
+        // Straight on a root port: a link of its own.
+        let alone = chain("/sys/devices/pci0000:00/0000:00:14.0/usb3/3-2");
+        let link = |c: Option<String>| Identity { hub: c, ..Default::default() }.upstream_link();
+        assert_eq!(link(deep), Some("3-1".into()));
+        assert_eq!(link(beside), Some("3-1".into()));
+        assert_eq!(link(alone), Some("3-2".into()));
+        // The interface directory (`3-1.4:1.0`) is not a hub.
+        assert_eq!(chain("/sys/devices/pci0000:00/0000:00:14.0/usb3/3-1/3-1.4:1.0").as_deref(), Some("3-1"));
+        assert_eq!(chain("/sys/devices/virtual/video4linux"), None);
+    }
+
+    /// The real device path on a virtual capture node (`modprobe vivid`): skipped, saying so,
+    /// where the machine has none.
+    #[test]
+    fn a_vivid_node_opens_negotiates_and_streams_where_one_exists() {
+        let vivid = nodes().into_iter().find(|n| {
+            let name = n.file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default();
+            std::fs::read_to_string(Path::new("/sys/class/video4linux").join(name).join("name"))
+                .is_ok_and(|s| s.contains("vivid"))
+        });
+        let Some(node) = vivid else {
+            eprintln!("skipped: no vivid node on this machine (modprobe vivid makes one)");
+            return;
+        };
+        let mut d = V4l2Device::open(&node).unwrap();
+        assert!(!d.modes().unwrap().is_empty());
+        let got = d.set_mode(&Mode { fourcc: "YUYV".into(), width_px: 640, height_px: 480, fps: 0 }).unwrap();
+        assert_eq!((got.width_px, got.height_px), (640, 480));
+        d.stream_on().unwrap();
+        let a = d.dequeue(Duration::from_secs(2)).unwrap();
+        let b = d.dequeue(Duration::from_secs(2)).unwrap();
+        assert!(b.timestamp > a.timestamp && !b.bytes.is_empty());
+        d.stream_off().unwrap();
     }
 }

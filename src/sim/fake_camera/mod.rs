@@ -315,6 +315,11 @@ impl FakeDevice {
         }
     }
 
+    /// The USB link up to the root port whose bandwidth this camera's stream takes.
+    fn link(&self) -> String {
+        self.identity.upstream_link().unwrap_or_else(|| self.scenario.bus.clone())
+    }
+
     fn is_gone(&self) -> bool {
         self.opener.plug(&self.scenario.by_path).gone_at.is_some()
     }
@@ -399,13 +404,13 @@ impl CameraDevice for FakeDevice {
         }
         if let Some(max) = self.scenario.bus_streams_max {
             let mut s = self.opener.buses.streams.lock().map_err(|_| DeviceError::Io("bus lock".into()))?;
-            let n = s.entry(self.scenario.bus.clone()).or_default();
+            let n = s.entry(self.link()).or_default();
             if *n >= max {
                 return Err(DeviceError::Bandwidth);
             }
             *n += 1;
         } else if let Ok(mut s) = self.opener.buses.streams.lock() {
-            *s.entry(self.scenario.bus.clone()).or_default() += 1;
+            *s.entry(self.link()).or_default() += 1;
         }
         for (name, value) in self.scenario.firmware_sets.clone() {
             if let Some(c) = self.controls.get_mut(&name) {
@@ -422,7 +427,7 @@ impl CameraDevice for FakeDevice {
     fn stream_off(&mut self) -> Result<(), DeviceError> {
         if self.stream_on_at.take().is_some() {
             if let Ok(mut s) = self.opener.buses.streams.lock() {
-                if let Some(n) = s.get_mut(&self.scenario.bus) {
+                if let Some(n) = s.get_mut(&self.link()) {
                     *n = n.saturating_sub(1);
                 }
             }
@@ -616,5 +621,69 @@ mod tests {
             other => panic!("{other:?}"),
         }
         assert!(toml::from_str::<Scenario>("by_path = \"p\"\nqueued = 1").is_err());
+    }
+
+    /// A bright square at rest in the middle of a 200 × 150 frame; the stage's last move ends at
+    /// `stop` after 1 s over 400 px.
+    struct Square(Duration);
+
+    impl FakeScene for Square {
+        fn render(&self, _camera: usize) -> Result<Frame, String> {
+            let mut px = vec![12u8; 200 * 150];
+            for y in 50..100 {
+                for x in 75..125 {
+                    px[y * 200 + x] = 180;
+                }
+            }
+            Frame::gray8(200, 150, px).map_err(|e| e.to_string())
+        }
+        fn motion(&self) -> Motion {
+            Motion { start: self.0.saturating_sub(Duration::from_secs(1)), end: self.0, travel_px: 400.0 }
+        }
+    }
+
+    /// Station time only moves when slept through: every instant of the capture is chosen.
+    #[test]
+    fn a_frame_exposed_over_the_end_of_the_move_with_a_stamp_past_the_settle_time_is_caught_by_its_image() {
+        use crate::hardware::camera::streamed::{CaptureOptions, StreamedCamera, Streaming};
+        use crate::hardware::camera::CameraSource;
+        use crate::hardware::Camera;
+        let clock = Arc::new(ManualClock::default());
+        // 10 fps, exposure 15.6 ms, first packet 200 ms after it: 215.6 ms of latency against the
+        // 115.6 ms the station assumes without a measurement.
+        let text = "by_path = \"p\"\nformats = [\"GREY 200x150 10\"]\nstamp_lag_ms = 200";
+        let scenario: Scenario = toml::from_str(text).unwrap();
+        let stop = Duration::from_millis(1030);
+        let opener = FakeOpener::new(Arc::new(Square(stop)), clock.clone());
+        let truth = opener.truth.clone();
+        let device = Box::new(FakeDevice::new(1, "fake:t".into(), scenario, opener));
+        let mut source = CameraSource::named("fake:t");
+        (source.fourcc, source.width_px, source.height_px, source.fps) = ("GREY".into(), 200, 150, 10);
+        source.controls = [("auto_exposure".to_string(), 1)].into();
+        let opts = CaptureOptions {
+            settle: Duration::from_millis(30),
+            timeout: Duration::from_secs(2),
+            streaming: Streaming::Continuous,
+            permits: None,
+            clock: clock.clone(),
+            still_px: 0.3,
+            max_damaged_in_row: 5,
+            level_band: 25.0,
+        };
+        let mut cam = StreamedCamera::open(1, &source, device, opts).unwrap();
+        // The stream started at 0: frame 10 is exposed from 1000 ms, over the move's last 30 ms.
+        // READY comes at the stop and the capture starts 5 ms later.
+        clock.sleep(stop + Duration::from_millis(5));
+        let shot = cam.capture(stop).unwrap();
+        // Frame 10's stamp (1215.6 ms) less the assumed latency is 1100 ms: after READY + settle,
+        // so only its image refuses it: displaced 400 × 3 × 0.03² ≈ 1 px and smeared.
+        assert!(shot.info.moving_discarded >= 1, "{:?}", shot.info);
+        assert_eq!(shot.info.stale_discarded, 0, "{:?}", shot.info);
+        assert!(!truth.exposed_before_stop(1, shot.info.timestamp_us.unwrap()), "{:?}", shot.info);
+        assert!(
+            shot.info.sequence.unwrap() >= 12,
+            "frame 11, the first at rest, is only the reference: {:?}",
+            shot.info
+        );
     }
 }

@@ -13,6 +13,12 @@ use crate::station::StationConfig;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+impl crate::station::devices::Simulator for SimOptions {
+    fn open_simulated(&self, cfg: &StationConfig) -> Result<Devices, DeviceError> {
+        open_devices(cfg, self).map(|(d, _)| d)
+    }
+}
+
 pub fn sim_zone(cfg: &StationConfig, who: crate::station::interlock::Mover) -> usize {
     match who {
         crate::station::interlock::Mover::LoadingArm => 0,

@@ -195,7 +195,7 @@ pub(super) fn start_loading_arm(
         input.take_accounted(&recorded.iter().map(|r| (r.position, r.state)).collect::<Vec<_>>());
         w.loader.input = Some(input);
         // The reference cube in the nest is the calibration campaign's reference cube.
-        let spec = crate::calibration::campaign::reference_cube(reference_seed(cfg), &w.cfg);
+        let spec = crate::sim::cube::reference_cube(reference_seed(cfg), &w.cfg);
         let mut rng = ChaCha8Rng::seed_from_u64(mix_seed(&[cfg.sim.seed, 0x4EF]));
         let views = nest_pose_views(&mut rng);
         w.loader.reference = Some(SimCube { index: REFERENCE_INDEX, pass: 0, spec, views, rolled: None });
