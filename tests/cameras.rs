@@ -241,12 +241,14 @@ fn a_swapped_replug_and_two_sources_on_one_device_are_caught() {
 
 #[test]
 fn a_bus_beyond_its_streams_is_named_and_per_capture_streaming_shares_it() {
-    // Six cameras on one hub that carries two 8 MP streams.
-    let mut rig = Rig::new(|_| "bus_streams_max = 2".into());
-    for i in 1..=6 {
-        let text = std::fs::read_to_string(rig.scenario(i)).unwrap().replace("bus = \"3-2\"", "bus = \"3-1\"");
-        std::fs::write(rig.scenario(i), text).unwrap();
-    }
+    // Six cameras below two cascaded hubs, 3-1.1 (cameras 1‥3) and 3-1.2 (cameras 4‥6), both on
+    // hub 3-1 at the root port, whose link carries two 8 MP streams: the link is what they share,
+    // not their own hubs (per hub the station would let four streams run at once). Every stream's
+    // first frame is garbage.
+    let mut rig = Rig::new(|i| {
+        let hub = if i <= 3 { "3-1/3-1.1" } else { "3-1/3-1.2" };
+        format!("hub = \"{hub}\"\nbus_streams_max = 2\nfirst_frame_bad = true")
+    });
     let (lines, code) = rig.check();
     assert_ready(&lines, 1);
     assert_ready(&lines, 2);
@@ -260,33 +262,12 @@ fn a_bus_beyond_its_streams_is_named_and_per_capture_streaming_shares_it() {
     let (lines, code) = rig.check();
     assert_eq!(lines.last().map(String::as_str), Some("cameras: 6 of 6 ready"), "{lines:#?}");
     assert_eq!(code, 0);
+    // The first frame after each stream start is never measured: every verdict as the truth says.
     let (text, code) = rig.run(3);
     assert!(text.contains(", 0 exposed before the stop"), "{text}");
     assert!(text.contains("run 1: 3 cubes") && text.contains(" 0 unaccounted"), "{text}");
+    assert!(text.contains("verdicts agree with the simulated truth for 3/3 cubes"), "{text}");
     assert_eq!(code, 0, "{text}");
-}
-
-#[test]
-fn cameras_below_two_cascaded_hubs_share_one_links_permits_in_per_capture_streaming() {
-    // Hubs 3-1.1 (cameras 1‥3) and 3-1.2 (cameras 4‥6) both hang from hub 3-1 at the root port,
-    // whose link carries two 8 MP streams: per hub the station would let four streams run at once.
-    let mut rig = Rig::new(|i| {
-        let hub = if i <= 3 { "3-1/3-1.1" } else { "3-1/3-1.2" };
-        format!("hub = \"{hub}\"\nbus_streams_max = 2\nfirst_frame_bad = true")
-    });
-    rig.cfg.cameras.streaming = cubeqc::hardware::camera::streamed::Streaming::PerCapture;
-    rig.cfg.cameras.streams_per_bus = 2;
-    let (lines, code) = rig.check();
-    assert_eq!(lines.last().map(String::as_str), Some("cameras: 6 of 6 ready"), "{lines:#?}");
-    assert_eq!(code, 0);
-    // Every stream's first frame is garbage: never measured, the run's faces all fine.
-    let (text, code) = rig.run(3);
-    assert_eq!(code, 0, "{text}");
-    assert!(text.contains("run 1: 3 cubes") && text.contains(" 0 unaccounted"), "{text}");
-    assert!(
-        text.contains("verdicts agree with the simulated truth for 3/3 cubes"),
-        "a first frame was measured: {text}"
-    );
 }
 
 /// `cameras: F frames measured, S stale frames discarded, M moving frames discarded, D damaged

@@ -316,25 +316,21 @@ fn lens_fit_finds_boards_in_hand_held_photographs_and_names_a_wrong_size() {
     analysis = analysis.replace("max_tilt_deg = 12.0", "max_tilt_deg = 30.0");
     let open = dir.path().join("analysis.toml");
     std::fs::write(&open, analysis).unwrap();
-    let (code, out, err) = run(cubeqc()
-        .args(["lens", "fit"])
-        .arg(&set)
-        .arg("--out")
-        .arg(&lens_file)
-        .arg("--analysis")
-        .arg(&open)
-        .args(["--max-rms-px", "0.01"]));
+    let fit = |max_rms: &str| {
+        run(cubeqc()
+            .args(["lens", "fit"])
+            .arg(&set)
+            .arg("--out")
+            .arg(&lens_file)
+            .arg("--analysis")
+            .arg(&open)
+            .args(["--max-rms-px", max_rms]))
+    };
+    let (code, out, err) = fit("0.01");
     assert_eq!(code, Some(1), "{out}{err}");
     assert!(err.contains("exceeds max_rms_px 0.01 px") && err.contains("no lens file written"), "{err}");
     assert!(!lens_file.exists(), "a lens file was written above max_rms_px");
-    let (code, out, err) = run(cubeqc()
-        .args(["lens", "fit"])
-        .arg(&set)
-        .arg("--out")
-        .arg(&lens_file)
-        .arg("--analysis")
-        .arg(&open)
-        .args(["--max-rms-px", "1000"]));
+    let (code, out, err) = fit("1000");
     assert_eq!(code, Some(0), "{out}{err}");
     assert!(out.contains(" px on 3 images"), "every photograph used: {out}{err}");
     let by_sb: usize = out

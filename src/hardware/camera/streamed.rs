@@ -350,7 +350,7 @@ impl StreamedCamera {
         self.device.stream_on().map_err(|e| match e {
             DeviceError::Bandwidth => CameraError::Bandwidth {
                 camera: self.camera,
-                bus: self.device.identity().bus.clone().unwrap_or_else(|| "unknown".into()),
+                bus: self.device.identity().upstream_link().unwrap_or_else(|| "unknown".into()),
                 others: Vec::new(),
             },
             DeviceError::Gone(why) => self.gone_error(&why),
