@@ -556,19 +556,15 @@ pub fn search_chessboard(img: GrayRef<'_>, cols: usize, rows: usize) -> Result<B
         {
             Detector::Sector
         } else {
-            return what_is_there(&small_mat, small.width, small.height, [cols, rows]);
+            return what_is_there(&small_mat, &small, [cols, rows]);
         };
     let board = refine(img, &found, factor, pattern)?;
     Ok(BoardSearch::Found(board, detector))
 }
 
 /// Neither detector found the board asked for: the largest board the sector detector sees.
-fn what_is_there(
-    small: &impl core::ToInputArray,
-    width: usize,
-    height: usize,
-    asked: [usize; 2],
-) -> Result<BoardSearch> {
+fn what_is_there(small: &impl core::ToInputArray, pixels: &Gray8, asked: [usize; 2]) -> Result<BoardSearch> {
+    let (width, height) = (pixels.width, pixels.height);
     use opencv::calib3d;
     let mut corners = Vector::<core::Point2f>::new();
     let mut meta = Mat::default();
@@ -586,6 +582,12 @@ fn what_is_there(
     }
     // A whole board keeps one square of white around its outer corners inside the frame.
     let square = ((x1 - x0) / (seen[0].max(2) - 1) as f32).min((y1 - y0) / (seen[1].max(2) - 1) as f32).max(2.0);
+    // What the detector took for corners must be a chessboard's: at each, the diagonal quadrants
+    // alike and the two diagonals apart (a saddle). A grid of circles or dots gives points whose
+    // surroundings are alike all round.
+    if !saddles(pixels, &corners, square) {
+        return Ok(BoardSearch::NotFound);
+    }
     let (w, h) = (width as f32, height as f32);
     let sides: Vec<&'static str> = [
         (x0 < 1.5 * square, "left"),
@@ -608,6 +610,36 @@ fn what_is_there(
     } else {
         BoardSearch::Partial { seen }
     })
+}
+
+/// Whether most of `corners` are chessboard corners: the grey at a third of a square along each
+/// diagonal is light on one diagonal and dark on the other, by at least a quarter of the frame's
+/// spread of grey.
+fn saddles(img: &Gray8, corners: &Vector<core::Point2f>, square: f32) -> bool {
+    let at = |x: f32, y: f32| -> f64 {
+        let (c, r) = (x.round() as i64, y.round() as i64);
+        if c < 0 || r < 0 || c >= img.width as i64 || r >= img.height as i64 {
+            return f64::NAN;
+        }
+        img.data[r as usize * img.width + c as usize] as f64
+    };
+    let mut sorted = img.data.clone();
+    sorted.sort_unstable();
+    let q = |f: f64| sorted[((sorted.len() - 1) as f64 * f) as usize] as f64;
+    let spread = q(0.95) - q(0.05);
+    let o = square / 3.0;
+    let (mut good, mut n) = (0usize, 0usize);
+    for p in corners.iter() {
+        let (a, b) = (at(p.x + o, p.y + o) + at(p.x - o, p.y - o), at(p.x + o, p.y - o) + at(p.x - o, p.y + o));
+        if a.is_nan() || b.is_nan() {
+            continue;
+        }
+        n += 1;
+        if (a - b).abs() / 2.0 > 0.25 * spread {
+            good += 1;
+        }
+    }
+    n > 0 && good * 2 > n
 }
 
 /// Back to full-resolution pixel centres (a reduced pixel k covers full pixels k·f … k·f + f − 1),

@@ -426,6 +426,11 @@ fn two_cameras_of_one_serial_plugged_into_each_others_cables_are_caught_by_their
         assert_ready(&lines, c);
     }
     assert_eq!(code, 1);
+    // A run's first cycle, with both imaging points empty, compares the views too: nothing is
+    // measured through swapped cables.
+    let (text, code) = rig.run(2);
+    assert!(text.contains("camera settings: camera 2: sees camera 5's view (score "), "{text}");
+    assert_ne!(code, 0, "{text}");
 }
 
 #[test]

@@ -388,3 +388,32 @@ fn lens_capture_checks_each_image_and_lens_fit_takes_its_folder() {
     let um: f64 = out.split("scale ").nth(1).and_then(|t| t.split(' ').next()).and_then(|v| v.parse().ok()).unwrap();
     assert!((um - 15.0).abs() < 0.01, "{out}");
 }
+
+/// Photographs with no chessboard in them: a grid of 7 × 5 dots (which the sector detector's
+/// search for any board takes for corners) and an empty grey frame, made by ImageMagick.
+#[test]
+fn a_circle_grid_and_an_empty_frame_are_no_chessboard() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut draw = String::new();
+    for r in 0..5 {
+        for c in 0..7 {
+            let (x, y) = (120 + c * 60, 120 + r * 60);
+            draw.push_str(&format!(" circle {x},{y} {},{y}", x + 18));
+        }
+    }
+    let (circles, empty) = (dir.path().join("circles.png"), dir.path().join("empty.png"));
+    let shown = |p: &Path| p.display().to_string();
+    convert(&["-size", "640x480", "xc:white", "-fill", "black", "-draw", &draw, "-blur", "0x1", &shown(&circles)]);
+    convert(&["-size", "640x480", "xc:gray50", "+noise", "Gaussian", "-type", "Grayscale", &shown(&empty)]);
+    std::fs::write(
+        dir.path().join("targets.csv"),
+        "file,cols,rows,square_mm\ncircles.png,10,7,25\nempty.png,10,7,25\n",
+    )
+    .unwrap();
+    let (code, out, err) =
+        run(cubeqc().args(["lens", "fit"]).arg(dir.path()).arg("--out").arg(dir.path().join("l.toml")));
+    assert_eq!(code, Some(1), "{out}{err}");
+    assert!(err.contains("circles.png (no chessboard found: "), "{err}");
+    assert!(err.contains("empty.png (no chessboard found: ") || err.contains("empty.png (blank: "), "{err}");
+    assert!(!err.contains("only part of the board") && !err.contains("cut off"), "{err}");
+}

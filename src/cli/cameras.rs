@@ -276,7 +276,7 @@ fn check(config: &Path, json: bool, stamp: Option<&Path>) -> anyhow::Result<Exit
         }
     }
     for (_, line) in cams.iter_mut() {
-        if let Some(why) = line.view.as_ref().and_then(|v| swapped(line.camera, v, &stored)) {
+        if let Some(why) = line.view.as_ref().and_then(|v| still::swapped_view(line.camera, v, &stored)) {
             line.ready = false;
             line.cause = Some(why);
         }
@@ -315,27 +315,6 @@ fn check(config: &Path, json: bool, stamp: Option<&Path>) -> anyhow::Result<Exit
         eprintln!("stamped the settings, levels and views of {} cameras into {}", lines.len(), path.display());
     }
     Ok(ExitCode::from(if all { 0 } else { 1 }))
-}
-
-/// A view matches another camera's stamp better than its own by this much: the cables are
-/// swapped (two thumbnails of one view score about 1, of two views about 0).
-pub const SWAP_MARGIN: f64 = 0.2;
-
-/// Why camera `camera` is not who its cable says, by its view: it matches another position's
-/// stamped view better than its own.
-fn swapped(camera: usize, view: &[u8], stored: &BTreeMap<usize, Vec<u8>>) -> Option<String> {
-    let own = stored.get(&camera).map(|s| still::view_score(view, s))?;
-    tracing::debug!(
-        "camera {camera}: view scores {:?}",
-        stored.iter().map(|(c, s)| (*c, still::view_score(view, s))).collect::<Vec<_>>()
-    );
-    let (other, best) = stored
-        .iter()
-        .filter(|(c, _)| **c != camera)
-        .map(|(c, s)| (*c, still::view_score(view, s)))
-        .max_by(|a, b| a.1.total_cmp(&b.1))?;
-    (best > own + SWAP_MARGIN)
-        .then(|| format!("sees camera {other}'s view (score {best:.2} vs {own:.2} for its own): cables swapped?"))
 }
 
 /// Writes `[camera_settings]`, `[camera_levels]` and `[camera_stamps]` into a calibration file,

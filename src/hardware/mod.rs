@@ -81,6 +81,11 @@ pub trait Camera: Send {
     }
     /// What commissioning stamped for this camera (its levels, focus band, view, latency).
     fn set_stamp(&mut self, _stamp: camera::still::CameraStamp) {}
+    /// A thumbnail of what the camera sees now (its empty imaging point, at a run's start);
+    /// None: a source without views.
+    fn view(&mut self) -> Result<Option<Vec<u8>>, CameraError> {
+        Ok(None)
+    }
     /// `n` consecutive buffers as they come, damaged ones left out: each one's stamp on the
     /// station clock and its mean grey (`cubeqc cameras latency`).
     fn probe(&mut self, _n: usize) -> Result<Vec<(Duration, f64)>, CameraError> {

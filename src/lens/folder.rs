@@ -94,7 +94,7 @@ pub fn board_in(
             seen[0], seen[1]
         )),
         Ok(BoardSearch::NotFound) => Err(format!(
-            "no board found: neither findChessboardCorners nor findChessboardCornersSB sees a chessboard of \
+            "no chessboard found: neither findChessboardCorners nor findChessboardCornersSB sees one of \
              {cols} × {rows} inner corners (the plate needs a white margin of one square around it)"
         )),
         Ok(BoardSearch::Found(b, _)) if b.edge_width_px.is_nan() || b.edge_width_px > MAX_EDGE_WIDTH_PX => Err(

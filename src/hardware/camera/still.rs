@@ -179,6 +179,24 @@ pub fn view_score(a: &[u8], b: &[u8]) -> f64 {
     sab / (saa * sbb).sqrt()
 }
 
+/// A view matches another camera's stamp better than its own by this much: the cables are
+/// swapped (two thumbnails of one view score about 1, of two views about 0).
+pub const SWAP_MARGIN: f64 = 0.2;
+
+/// Why camera `camera` is not who its cable says, by its view of its empty imaging point: it
+/// matches another position's stamped view better than its own. None: it is (or nothing was
+/// stamped for it).
+pub fn swapped_view(camera: usize, view: &[u8], stored: &std::collections::BTreeMap<usize, Vec<u8>>) -> Option<String> {
+    let own = stored.get(&camera).map(|s| view_score(view, s))?;
+    let (other, best) = stored
+        .iter()
+        .filter(|(c, _)| **c != camera)
+        .map(|(c, s)| (*c, view_score(view, s)))
+        .max_by(|a, b| a.1.total_cmp(&b.1))?;
+    (best > own + SWAP_MARGIN)
+        .then(|| format!("sees camera {other}'s view (score {best:.2} vs {own:.2} for its own): cables swapped?"))
+}
+
 /// What commissioning stamped for one camera (`cubeqc cameras check --stamp`, `cubeqc cameras
 /// latency`): kept in the calibration under `[camera_stamps.N]`.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]

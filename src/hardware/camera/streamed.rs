@@ -424,7 +424,7 @@ impl StreamedCamera {
 
     /// The first frame proven fresh after `threshold` (device clock): its stamp less the
     /// latency after it, damaged buffers skipped, and its image agreeing with the frame before.
-    fn fresh_frame(&mut self, threshold: Duration, skip_first: bool) -> Result<Fresh, CameraError> {
+    fn fresh_frame(&mut self, threshold: Duration, skip_first: bool, of_a_face: bool) -> Result<Fresh, CameraError> {
         let latency = self.latency();
         let mut info = FrameInfo::default();
         let (mut frozen, mut damaged_in_row, mut unmatched) = (0u32, 0u32, 0u32);
@@ -495,7 +495,7 @@ impl StreamedCamera {
             }
             let look = still::look(&frame);
             let in_focus = match (self.stamp.edge_px, look.outline) {
-                (Some([lo, hi]), Some(o)) => (lo..=hi).contains(&o.edge_px),
+                (Some([lo, hi]), Some(o)) if of_a_face => (lo..=hi).contains(&o.edge_px),
                 _ => true,
             };
             match previous {
@@ -567,8 +567,9 @@ impl StreamedCamera {
         }
     }
 
-    /// A capture after READY at `ready_at` (station time), every proof held.
-    fn capture_proven(&mut self, ready_at: Duration) -> Result<Shot, CameraError> {
+    /// A capture after READY at `ready_at` (station time), every proof held; `of_a_face`: the
+    /// frame shows a cube, and its focus and levels are held to their stamps too.
+    fn capture_proven(&mut self, ready_at: Duration, of_a_face: bool) -> Result<Shot, CameraError> {
         let since_ready = self.opts.clock.elapsed().saturating_sub(ready_at);
         let ready_dev = self.device.now().saturating_sub(since_ready);
         let permit = match (&self.opts.streaming, &self.opts.permits) {
@@ -593,13 +594,15 @@ impl StreamedCamera {
         if started_now {
             threshold = threshold.max(self.device.now());
         }
-        let taken = self.fresh_frame(threshold, started_now);
+        let taken = self.fresh_frame(threshold, started_now, of_a_face);
         if self.opts.streaming == Streaming::PerCapture {
             let _ = self.device.stream_off();
         }
         drop(permit);
         let Fresh { buffer: b, frame, look, mut info } = taken?;
-        self.check_level(&look)?;
+        if of_a_face {
+            self.check_level(&look)?;
+        }
         let clipped = clipped_fraction(&frame);
         let frame = super::check_frame(self.camera, &self.source.source, frame)?;
         let started = b.timestamp.saturating_sub(self.latency());
@@ -615,9 +618,10 @@ impl StreamedCamera {
         self.stamp = stamp;
     }
 
-    /// A coarse look at one fresh frame now (commissioning: the view and levels to stamp).
+    /// A coarse look at one fresh frame now, of whatever is in view (its empty imaging point:
+    /// no focus or level held to a face's stamps).
     pub fn look_now(&mut self) -> Result<(Frame, Look), CameraError> {
-        let shot = self.capture_proven(self.opts.clock.elapsed())?;
+        let shot = self.capture_proven(self.opts.clock.elapsed(), false)?;
         let look = still::look(&shot.frame);
         Ok((shot.frame, look))
     }
@@ -669,7 +673,7 @@ impl crate::hardware::Camera for StreamedCamera {
         if let Some(why) = self.gone.clone() {
             return Err(self.gone_error(&why));
         }
-        let shot = self.capture_proven(ready_at);
+        let shot = self.capture_proven(ready_at, true);
         if let Err(CameraError::Gone { cause, .. }) = &shot {
             self.gone = Some(cause.clone());
             let _ = self.device.stream_off();
@@ -718,6 +722,14 @@ impl crate::hardware::Camera for StreamedCamera {
 
     fn reconnect(&mut self) -> Result<Option<String>, CameraError> {
         self.reopen()
+    }
+
+    fn view(&mut self) -> Result<Option<Vec<u8>>, CameraError> {
+        if self.stamp.view.is_none() {
+            return Ok(None);
+        }
+        let (frame, _) = self.look_now()?;
+        Ok(Some(still::thumbnail(&frame)))
     }
 
     fn settings(&mut self) -> Option<CameraSettings> {

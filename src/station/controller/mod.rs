@@ -664,6 +664,41 @@ impl Controller {
         }
     }
 
+    /// At the run's first cycle, with both imaging points empty: each camera's view against every
+    /// view stamped at commissioning. A camera that sees another position's view better than its
+    /// own is plugged into another's cable: a `camera settings` fault before anything is measured.
+    fn check_views(&mut self) -> Step<()> {
+        if self.carousel.at(POINT1_POSITION).is_some() || self.carousel.at(POINT2_POSITION).is_some() {
+            return Ok(());
+        }
+        let Some(cal) = self.calibration.as_ref() else { return Ok(()) };
+        let stored: std::collections::BTreeMap<usize, Vec<u8>> =
+            cal.camera_stamps.iter().filter_map(|(k, s)| Some((k.parse::<usize>().ok()?, s.view_bytes()?))).collect();
+        if stored.is_empty() {
+            return Ok(());
+        }
+        let mut why = None;
+        for (i, cam) in self.dev.cameras.iter_mut().enumerate() {
+            match cam.view() {
+                Ok(Some(v)) => {
+                    if let Some(w) = crate::hardware::camera::still::swapped_view(i + 1, &v, &stored) {
+                        why = Some(format!("camera {}: {w}", i + 1));
+                        break;
+                    }
+                }
+                Ok(None) => {}
+                Err(e) => {
+                    why = Some(e.to_string());
+                    break;
+                }
+            }
+        }
+        match why {
+            Some(w) => Err(self.stop(FaultKind::CameraSettings, &w, true)),
+            None => Ok(()),
+        }
+    }
+
     /// The cameras' controls read back at the run's first cycle and every
     /// `cameras.check_every_cycles`: a change is a `camera settings` fault before anything is
     /// measured with it.
@@ -673,6 +708,9 @@ impl Controller {
         if since != 0 && (every == 0 || since < every) {
             self.cameras.cycles_since_check += 1;
             return Ok(());
+        }
+        if since == 0 {
+            self.check_views()?;
         }
         let failed = self.dev.cameras.iter_mut().find_map(|c| c.verify_settings().err());
         if let Some(e) = failed {
