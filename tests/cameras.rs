@@ -552,18 +552,18 @@ fn a_camera_whose_image_level_left_the_band_around_its_stamp_stops_the_station()
 
 #[test]
 fn a_camera_unplugged_mid_run_is_reopened_at_its_port_when_it_returns_and_the_run_completes() {
-    // Camera 4 is gone after 12 frames (ENODEV), in its fourth capture, and back 2 s later under a
-    // new node.
+    // Camera 4 is gone after 30 frames (ENODEV), about its tenth capture of 14, and back 2 s later
+    // under a new node.
     let rig =
-        Rig::new(|i| if i == 4 { "unplug_after_frames = 12\nreplug_after_ms = 2000".into() } else { String::new() });
-    let (text, code) = rig.run(8);
+        Rig::new(|i| if i == 4 { "unplug_after_frames = 30\nreplug_after_ms = 2000".into() } else { String::new() });
+    let (text, code) = rig.run(14);
     assert_eq!(code, 0, "{text}");
     assert!(text.contains("camera fault") || text.contains(": camera: "), "the unplug faults the station: {text}");
     assert!(text.contains(&format!("gone from {} (ENODEV: unplugged)", port(4))), "{text}");
     let back = format!("camera 4: back at {} (fake:", port(4));
     assert!(text.contains(&back) && text.contains("(video"), "{text}");
     assert!(text.contains("), proven"), "{text}");
-    assert!(text.contains("run 1: 8 cubes") && text.contains(" 0 unaccounted"), "no restart, every cube: {text}");
+    assert!(text.contains("run 1: 14 cubes") && text.contains(" 0 unaccounted"), "no restart, every cube: {text}");
 
     // EIO (the camera stopped answering) is the same fault; one that never returns stays one.
     let rig =
