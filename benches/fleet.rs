@@ -62,7 +62,7 @@ fn main() {
     let passfile = dir.path().join("pgpass");
     let names: Vec<String> = (1..=8).map(|k| format!("b{k}")).collect();
     std::fs::write(&passfile, names.iter().map(|n| format!("*:*:*:{n}:pw-{n}\n")).collect::<String>()).expect("pass");
-    cubeqc::fleet::init(&admin, &names, &[], Some(&passfile)).expect("fleet init");
+    cubeqc::fleet::init(&admin, &names, &[], Some(&passfile), &mut |l| eprintln!("{l}")).expect("fleet init");
     let per_station = 2000u64;
     let mut rates = Vec::new();
     // The first round warms the server's caches and plans; it is not reported.

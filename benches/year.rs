@@ -126,8 +126,9 @@ fn main() {
     });
     // What `assembly plan --inventory DB` builds, a cube at a time.
     let criteria = cubeqc::classify::Criteria::default();
-    let (inv_ms, inv) =
-        year_db::time(|| cubeqc::assembly::inventory::load_station(&path, &criteria).expect("inventory").cubes.len());
+    let (inv_ms, inv) = year_db::time(|| {
+        cubeqc::assembly::inventory::load_station(&path, &criteria, None).expect("inventory").cubes.len()
+    });
     let peak = std::fs::read_to_string("/proc/self/status")
         .ok()
         .and_then(|s| s.lines().find_map(|l| l.strip_prefix("VmHWM:")).map(|v| v.trim().to_string()))

@@ -41,7 +41,8 @@ fn main() {
     let lines: String =
         names.iter().chain(["dash".to_string()].iter()).map(|n| format!("*:*:*:{n}:pw-{n}\n")).collect();
     std::fs::write(&passfile, lines).expect("pass file");
-    cubeqc::fleet::init(&admin, &names, &["dash".to_string()], Some(&passfile)).expect("fleet init");
+    cubeqc::fleet::init(&admin, &names, &["dash".to_string()], Some(&passfile), &mut |l| eprintln!("{l}"))
+        .expect("fleet init");
 
     // Catch-up: the first station's whole year, from nothing.
     let central = Central::parse(&pg.url("s01", "pw-s01", "cubeqc"), None).expect("url");

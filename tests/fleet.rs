@@ -14,6 +14,15 @@ fn cubeqc() -> Command {
     c
 }
 
+/// Runs with `stdin` on standard input.
+fn input(c: &mut Command, stdin: &str) -> (Option<i32>, String, String) {
+    use std::io::Write;
+    let mut child = c.stdin(Stdio::piped()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    child.stdin.take().unwrap().write_all(stdin.as_bytes()).unwrap();
+    let o = child.wait_with_output().unwrap();
+    (o.status.code(), String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())
+}
+
 fn output(c: &mut Command) -> (Option<i32>, String, String) {
     let o = c.output().unwrap();
     (o.status.code(), String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())
@@ -164,9 +173,13 @@ fn three_stations_forward_through_an_outage_and_the_fleet_adds_up() {
     assert_eq!(code, Some(0), "{out}{err}");
     assert!(out.starts_with("plan: 1 planes, 36 cubes placed, "), "{out}");
     let placement = std::fs::read_to_string(plan.join("placement.csv")).unwrap();
-    let stations: std::collections::BTreeSet<&str> =
-        placement.lines().skip(1).filter_map(|l| l.split(',').next()?.split('/').next()).collect();
+    // Each cube by its uid (a UUID), found by station, box and label.
+    let rows: Vec<Vec<&str>> = placement.lines().skip(1).map(|l| l.split(',').collect()).collect();
+    let stations: std::collections::BTreeSet<&str> = rows.iter().filter_map(|f| f.last()?.split(' ').next()).collect();
     assert_eq!(stations.len(), 3, "cubes from every station: {stations:?}");
+    let uids: std::collections::BTreeSet<&str> = rows.iter().map(|f| f[0]).collect();
+    assert_eq!(uids.len(), 36, "{placement}");
+    assert!(uids.iter().all(|u| u.len() == 36 && u.as_bytes()[14] == b'7'), "UUIDv7 ids: {uids:?}");
     assert!(placement
         .lines()
         .skip(1)
@@ -405,11 +418,12 @@ fn two_criteria_sets_stay_apart_and_a_leads_decisions_move_the_inventory() {
         station_config(dir.path(), "st2.toml", &nine),
     ];
     let pw = ["pw-one", "pw-two"];
+    // Seed 5 gives st1 five sorted reinspect cubes with a category (a lead decides one below).
     for (k, config) in configs.iter().enumerate() {
         let name = format!("st{}", k + 1);
         let (code, out, err) = output(
             cubeqc()
-                .args(["run", "--sim", "--cubes", "20", "--speed", "4", "-q", "--seed", &(k + 3).to_string()])
+                .args(["run", "--sim", "--cubes", "20", "--speed", "4", "-q", "--seed", ["5", "4"][k]])
                 .arg("--config")
                 .arg(config)
                 .args(["--station", &name, "--central", &pg.url(&name, pw[k], "cubeqc"), "--db"])
@@ -524,17 +538,74 @@ fn two_criteria_sets_stay_apart_and_a_leads_decisions_move_the_inventory() {
     assert_eq!(code, Some(0), "{re}{err}");
     assert!(re.contains(&format!("reclassified under criteria {} (243 categories", fine.0)), "{re}");
     assert!(re.contains(", 0 unknown (no stored faces)"), "{re}");
+    // The planner plans one criteria set: refused without --criteria, listing both.
+    let plan = |criteria: Option<&str>, out: &Path| {
+        let mut c = cubeqc();
+        c.args(["assembly", "plan", "--plane", "2x2", "--planes", "1", "--inventory", &dash, "--out"]).arg(out);
+        if let Some(fp) = criteria {
+            c.args(["--criteria", fp]);
+        }
+        output(&mut c)
+    };
+    let (code, out, err) = plan(None, &dir.path().join("plan-any"));
+    assert_eq!(code, Some(2), "{out}{err}");
+    assert!(
+        err.contains("cubes of 2 criteria sets (")
+            && err.contains(&paper.0)
+            && err.contains(&fine.0)
+            && err.contains("plan one with --criteria FP"),
+        "{err}"
+    );
+    // With it: only that set's cubes, those whose effective verdict is acceptable, by uid.
+    let (code, out, err) = plan(Some(&paper.0), &dir.path().join("plan-paper"));
+    assert_eq!(code, Some(0), "{out}{err}");
+    let placement = std::fs::read_to_string(dir.path().join("plan-paper/placement.csv")).unwrap();
+    let mut reader = postgres::Client::connect(&dash, postgres::NoTls).unwrap();
+    let acceptable_uids: std::collections::BTreeSet<String> = reader
+        .query(
+            "SELECT uid FROM cubes WHERE station = 'st1' AND criteria = $1 AND effective_verdict = 'acceptable'
+               AND state = 'sorted'",
+            &[&paper.0],
+        )
+        .unwrap()
+        .iter()
+        .map(|r| r.get(0))
+        .collect();
+    let placed: Vec<&str> = placement.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
+    assert_eq!(placed.len(), 4, "{placement}");
+    for uid in &placed {
+        assert!(acceptable_uids.contains(*uid), "{uid} is not an effective-acceptable cube of {}", paper.0);
+    }
+    let rejected_uid: String =
+        reader.query_one("SELECT uid FROM cubes WHERE station = 'st1' AND label = $1", &[&acceptable]).unwrap().get(0);
+    let unplaced = std::fs::read_to_string(dir.path().join("plan-paper/unplaced.csv")).unwrap();
+    assert!(!placed.contains(&rejected_uid.as_str()), "the cube a lead rejected is not placed");
+    assert!(
+        unplaced.lines().any(|l| l.starts_with(&format!("{rejected_uid},"))),
+        "the rejected cube is listed as left out, by its uid: {unplaced}"
+    );
 }
 
+/// The case of the issue, as a new user would meet it: two runs synced, a backup taken after
+/// the first, a lead's note on two old cubes synced (re-sending them), the backup restored and
+/// run for 25 cubes (more than the 20 it lost). The server refuses the restored database at its
+/// first connect and again later, and records it; not one central row changes; `fleet status`
+/// shows the refusal; after a lead's `fleet adopt` every cube from before and after the restore
+/// is held centrally once, with distinct uids.
 #[test]
-fn a_station_database_restored_from_a_backup_is_refused_then_adopted_and_nothing_sent_before_changes() {
+fn a_station_database_restored_from_a_backup_is_refused_for_good_then_adopted_and_nothing_sent_before_changes() {
+    use cubeqc::station::access::Actor;
+    use cubeqc::station::record::{Decision, Role};
     let dir = tempfile::tempdir().unwrap();
     let pg = fleet(dir.path());
     let url = pg.url("st1", "pw-one", "cubeqc");
     let db = dir.path().join("st1.sqlite");
-    let run = |seed: &str, central: bool| {
+    let mut add = cubeqc();
+    add.args(["user", "add", "lead1", "--role", "lead", "--password-stdin", "--db"]).arg(&db);
+    assert_eq!(input(&mut add, "tulip-Anvil-42\n").0, Some(0));
+    let run = |seed: &str, cubes: &str, central: bool| {
         let mut c = cubeqc();
-        c.args(["run", "--sim", "--cubes", "20", "--speed", "4", "-q", "--seed", seed, "--station", "st1", "--db"])
+        c.args(["run", "--sim", "--cubes", cubes, "--speed", "4", "-q", "--seed", seed, "--station", "st1", "--db"])
             .arg(&db)
             .arg("--images")
             .arg(dir.path().join("img"));
@@ -545,7 +616,7 @@ fn a_station_database_restored_from_a_backup_is_refused_then_adopted_and_nothing
         assert_eq!(code, Some(0), "{out}{err}");
     };
     let sync = || output(cubeqc().args(["fleet", "sync", "--central", &url, "--db"]).arg(&db));
-    run("1", true);
+    run("1", "20", true);
     // The backup: the database's files copied while no station writes it.
     let backup = dir.path().join("backup");
     std::fs::create_dir(&backup).unwrap();
@@ -555,13 +626,21 @@ fn a_station_database_restored_from_a_backup_is_refused_then_adopted_and_nothing
             std::fs::copy(dir.path().join(f), backup.join(f)).unwrap();
         }
     }
-    run("2", true);
+    run("2", "20", true);
+    // A lead's note on two cubes of the first run: they travel again, after the second run's.
+    {
+        let mut d = cubeqc::station::db::Database::open(&db).unwrap();
+        let lead = Actor { name: "lead1".into(), role: Role::Lead };
+        for label in ["1-00003", "1-00004"] {
+            d.record_decision_by(&lead, label, Decision::Reject, "chipped corner, seen on the bench").unwrap();
+        }
+    }
     let (code, out, err) = sync();
     assert_eq!(code, Some(0), "{out}{err}");
     let mut admin = postgres::Client::connect(&pg.admin_url("cubeqc"), postgres::NoTls).unwrap();
     let snapshot = |c: &mut postgres::Client| -> Vec<String> {
         let mut rows = Vec::new();
-        for t in ["runs", "cubes", "faces", "decisions", "events"] {
+        for t in ["runs", "cubes", "faces", "decisions", "events", "sync_state", "instances"] {
             for r in c
                 .query(&format!("SELECT row_to_json(x)::text FROM {t} x WHERE station = 'st1' ORDER BY 1"), &[])
                 .unwrap()
@@ -571,13 +650,13 @@ fn a_station_database_restored_from_a_backup_is_refused_then_adopted_and_nothing
         }
         rows
     };
-    let first_40 = snapshot(&mut admin);
+    let before = snapshot(&mut admin);
     let cubes = |c: &mut postgres::Client| -> i64 {
         c.query_one("SELECT count(*) FROM cubes WHERE station = 'st1'", &[]).unwrap().get(0)
     };
     assert_eq!(cubes(&mut admin), 40);
     let instance: String = admin.query_one("SELECT instance FROM stations WHERE name = 'st1'", &[]).unwrap().get(0);
-    // Restored from the backup, and run again without the server.
+    // Restored from the backup, and run again without the server: 25 cubes, more than it lost.
     for f in ["st1.sqlite", "st1.sqlite-wal", "st1.sqlite-shm"] {
         let _ = std::fs::remove_file(dir.path().join(f));
     }
@@ -586,30 +665,74 @@ fn a_station_database_restored_from_a_backup_is_refused_then_adopted_and_nothing
             std::fs::copy(backup.join(f), dir.path().join(f)).unwrap();
         }
     }
-    run("3", false);
+    run("3", "25", false);
+    let refused = |err: &str| {
+        assert!(
+            err.contains(&format!("the central record continues database instance {instance} (mark "))
+                && err.contains("its push token is not the one of the last push the server committed")
+                && err.contains("cubeqc fleet adopt"),
+            "{err}"
+        );
+    };
     let (code, out, err) = sync();
     assert_eq!(code, Some(1), "the restored database is refused: {out}{err}");
+    refused(&err);
+    assert_eq!(snapshot(&mut admin), before, "nothing was written");
+    // Later, after more work: refused again, the attempts counted on the server.
+    run("4", "5", false);
+    let (code, out, err) = sync();
+    assert_eq!(code, Some(1), "{out}{err}");
+    refused(&err);
+    assert_eq!(snapshot(&mut admin), before, "still nothing written");
+    let (attempts, why): (i64, String) = {
+        let r = admin
+            .query_one("SELECT attempts, why FROM refusals WHERE station = 'st1' AND resolved IS NULL", &[])
+            .unwrap();
+        (r.get(0), r.get(1))
+    };
+    assert_eq!(attempts, 2);
+    assert!(why.contains("push token"), "{why}");
+    let (code, out, err) = output(cubeqc().args(["fleet", "status", "--central", &url]));
+    assert_eq!(code, Some(0), "{out}{err}");
     assert!(
-        err.contains(&format!("the central record continues database instance {instance} (mark "))
-            && err.contains(&format!("but this database is instance {instance} (change counter "))
-            && err.contains("cubeqc fleet adopt"),
-        "{err}"
+        out.lines().any(|l| l.starts_with("st1: REFUSED since 20")
+            && l.contains(&format!("restored or copied database, instance {instance}"))
+            && l.ends_with("adopt needed")),
+        "{out}"
     );
-    assert_eq!(snapshot(&mut admin), first_40, "nothing was written");
-    // A lead adopts it; the sync sends the new cubes as rows of their own.
-    let (code, out, err) = output(
-        cubeqc()
-            .args(["fleet", "adopt", "--central", &url, "--reason", "restored from the backup after 20 cubes", "--db"])
-            .arg(&db),
-    );
+    // Adoption is a lead's act, proven by the lead's password in the station's record.
+    let adopt = |who: &str, password: &str| {
+        let mut c = cubeqc();
+        c.args([
+            "fleet",
+            "adopt",
+            "--central",
+            &url,
+            "--reason",
+            "restored from the backup after 20 cubes",
+            "--as",
+            who,
+        ])
+        .args(["--password-stdin", "--db"])
+        .arg(&db);
+        input(&mut c, password)
+    };
+    let (code, _, err) = adopt("lead1", "not-the-password\n");
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("st1.sqlite: unknown user or wrong password"), "{err}");
+    assert_eq!(snapshot(&mut admin), before, "a wrong password changes nothing");
+    let (code, out, err) = adopt("lead1", "tulip-Anvil-42\n");
     assert_eq!(code, Some(0), "{out}{err}");
     assert!(out.starts_with("station st1: database adopted as instance "), "{out}");
     let (code, out, err) = sync();
     assert_eq!(code, Some(0), "{out}{err}");
     assert!(out.trim_end().ends_with("0 pending"), "{out}");
-    assert_eq!(cubes(&mut admin), 60, "20 + 20 + the 20 new cubes, each once");
+    assert_eq!(cubes(&mut admin), 70, "20 + 20 + the 30 new cubes, each once");
+    let distinct: i64 =
+        admin.query_one("SELECT count(DISTINCT uid) FROM cubes WHERE station = 'st1'", &[]).unwrap().get(0);
+    assert_eq!(distinct, 70, "every cube its own uid");
     let now = snapshot(&mut admin);
-    for row in &first_40 {
+    for row in before.iter().filter(|r| !r.starts_with("sync_state ") && !r.starts_with("instances ")) {
         assert!(now.contains(row), "a row of the first 40 cubes changed or went: {row}");
     }
     let new_instance: String = admin.query_one("SELECT instance FROM stations WHERE name = 'st1'", &[]).unwrap().get(0);
@@ -620,17 +743,141 @@ fn a_station_database_restored_from_a_backup_is_refused_then_adopted_and_nothing
         .iter()
         .map(|r| (r.get(0), r.get(1)))
         .collect();
-    assert_eq!(per_instance, vec![(instance.clone(), 40), (new_instance.clone(), 20)]);
-    let (parent, by): (Option<String>, Option<String>) = {
+    assert_eq!(per_instance, vec![(instance.clone(), 40), (new_instance.clone(), 30)]);
+    let (parent, by, resolved): (Option<String>, Option<String>, i64) = {
         let r =
             admin.query_one("SELECT parent, adopted_by FROM instances WHERE instance = $1", &[&new_instance]).unwrap();
-        (r.get(0), r.get(1))
+        let n: i64 = admin
+            .query_one("SELECT count(*) FROM refusals WHERE station = 'st1' AND resolved_by = 'lead1'", &[])
+            .unwrap()
+            .get(0);
+        (r.get(0), r.get(1), n)
     };
     assert_eq!(parent.as_deref(), Some(instance.as_str()));
-    assert!(by.is_some_and(|b| !b.is_empty()));
+    assert_eq!(by.as_deref(), Some("lead1"));
+    assert_eq!(resolved, 1, "the refusal is resolved by the adoption");
     // The adoption is in the station's audit trail.
     let (code, out, err) = output(cubeqc().args(["audit", "export", "--db"]).arg(&db));
     assert_eq!(code, Some(0), "{out}{err}");
-    assert!(out.contains("database adopted"), "{out}");
+    assert!(out.contains("database adopted") && out.contains("lead1"), "{out}");
     assert_counts_agree(&mut admin);
+}
+
+/// The station's login cannot make itself an adoption: the tables of its place in the record
+/// are read-only to it, and the adoption function refuses a database the server never refused.
+#[test]
+fn an_adoption_forged_with_the_station_login_is_refused_by_the_server() {
+    let dir = tempfile::tempdir().unwrap();
+    let pg = fleet(dir.path());
+    let url = pg.url("st1", "pw-one", "cubeqc");
+    let db = dir.path().join("st1.sqlite");
+    let (code, out, err) = output(
+        cubeqc()
+            .args(["run", "--sim", "--cubes", "4", "--speed", "4", "-q", "--seed", "1", "--station", "st1"])
+            .args(["--central", &url, "--db"])
+            .arg(&db)
+            .arg("--images")
+            .arg(dir.path().join("img")),
+    );
+    assert_eq!(code, Some(0), "{out}{err}");
+    let mut admin = postgres::Client::connect(&pg.admin_url("cubeqc"), postgres::NoTls).unwrap();
+    let place = |c: &mut postgres::Client| -> Vec<String> {
+        let mut rows = Vec::new();
+        for t in ["stations", "sync_state", "instances", "refusals"] {
+            for r in c.query(&format!("SELECT row_to_json(x)::text FROM {t} x ORDER BY 1"), &[]).unwrap() {
+                rows.push(format!("{t} {}", r.get::<_, String>(0)));
+            }
+        }
+        rows
+    };
+    let before = place(&mut admin);
+    let instance: String = admin.query_one("SELECT instance FROM stations WHERE name = 'st1'", &[]).unwrap().get(0);
+    let mut st1 = postgres::Client::connect(&url, postgres::NoTls).unwrap();
+    for forged in [
+        "INSERT INTO instances (station, instance, parent, adopted_by, reason) VALUES ('st1', 'f0f0f0f0f0f0f0f0', NULL, 'lead1', 'forged')",
+        "UPDATE stations SET instance = 'f0f0f0f0f0f0f0f0' WHERE name = 'st1'",
+        "UPDATE sync_state SET token = NULL WHERE station = 'st1'",
+        "INSERT INTO sync_state (station, instance, last_seq) VALUES ('st1', 'f0f0f0f0f0f0f0f0', 0)",
+        "DELETE FROM refusals WHERE station = 'st1'",
+        "DELETE FROM cubes WHERE station = 'st1'",
+    ] {
+        let e = st1.batch_execute(forged).unwrap_err();
+        let code = e.code().cloned();
+        assert_eq!(code, Some(postgres::error::SqlState::INSUFFICIENT_PRIVILEGE), "{forged}: {e}");
+    }
+    let e = st1
+        .query_one("SELECT cubeqc_adopt($1, 'f0f0f0f0f0f0f0f0', repeat('a', 32), 'lead1', 'forged')", &[&instance])
+        .unwrap_err();
+    let message = e.as_db_error().map(|d| d.message().to_string()).unwrap_or_default();
+    assert_eq!(
+        message,
+        format!("station st1: the server has not refused database instance {instance}: nothing to adopt")
+    );
+    assert_eq!(place(&mut admin), before, "nothing of the station's place in the record changed");
+}
+
+/// A central schema of another version than this software's: the version's message, exit 2, and
+/// no retry loop (the forwarding thread stops on it).
+#[test]
+fn a_central_schema_of_another_version_is_named_and_not_retried() {
+    let dir = tempfile::tempdir().unwrap();
+    let pg = Cluster::start_new().expect("a throwaway PostgreSQL cluster");
+    pg.central_at_schema("cubeqc", 2).unwrap();
+    let pass = dir.path().join("pgpass");
+    std::fs::write(&pass, "*:*:*:st1:pw-one\n").unwrap();
+    {
+        // The station's login, as an administrator of a schema-2 server would have made it.
+        let mut admin = postgres::Client::connect(&pg.admin_url("cubeqc"), postgres::NoTls).unwrap();
+        admin
+            .batch_execute(
+                "CREATE ROLE cubeqc_station NOLOGIN; CREATE ROLE st1 LOGIN PASSWORD 'pw-one' IN ROLE cubeqc_station;
+                 GRANT SELECT ON cubeqc_schema TO cubeqc_station",
+            )
+            .unwrap();
+    }
+    let url = pg.url("st1", "pw-one", "cubeqc");
+    let db = dir.path().join("st1.sqlite");
+    let (code, out, err) = output(
+        cubeqc()
+            .args(["run", "--sim", "--cubes", "2", "--speed", "4", "-q", "--seed", "1", "--station", "st1", "--db"])
+            .arg(&db)
+            .arg("--images")
+            .arg(dir.path().join("img")),
+    );
+    assert_eq!(code, Some(0), "{out}{err}");
+    let (code, out, err) = output(cubeqc().args(["fleet", "sync", "--central", &url, "--db"]).arg(&db));
+    assert_eq!(code, Some(2), "{out}{err}");
+    assert!(err.contains("central schema 2, this cubeqc needs 4: run cubeqc fleet init --central ADMIN-URL"), "{err}");
+    let (code, out, err) = output(cubeqc().args(["fleet", "status", "--central", &url]));
+    assert_eq!(code, Some(2), "{out}{err}");
+    // The forwarding thread of a station stops on it instead of trying every 2 s.
+    let fw = cubeqc::fleet::Forwarder::new("st1", &db, cubeqc::fleet::Central::parse(&url, None).unwrap()).unwrap();
+    let r = cubeqc::fleet::Replication::start(fw).unwrap();
+    let t0 = Instant::now();
+    while r.status().halted.is_none() {
+        assert!(t0.elapsed() < Duration::from_secs(60), "the forwarder never stopped: {:?}", r.status());
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let st = r.finish();
+    assert!(st.halted.unwrap().contains("central schema 2, this cubeqc needs 4"));
+    // The server migrated past this software (a newer cubeqc ran `fleet init`): named as such.
+    let mut admin = postgres::Client::connect(&pg.admin_url("cubeqc"), postgres::NoTls).unwrap();
+    let (code, out, err) = output(
+        cubeqc()
+            .args(["fleet", "init", "--central", &pg.admin_url("cubeqc"), "--station", "st1", "--passfile"])
+            .arg(&pass),
+    );
+    assert_eq!(code, Some(0), "{out}{err}");
+    assert!(out.contains("central schema 2 → 3: migrating") && out.contains("central schema 4: done in"), "{out}");
+    admin.batch_execute("UPDATE cubeqc_schema SET version = 5").unwrap();
+    let (code, out, err) = output(cubeqc().args(["fleet", "sync", "--central", &url, "--db"]).arg(&db));
+    assert_eq!(code, Some(2), "{out}{err}");
+    assert!(err.contains("central schema 5 is newer than this cubeqc (4): upgrade cubeqc on this station"), "{err}");
+    let (code, out, err) = output(
+        cubeqc()
+            .args(["fleet", "init", "--central", &pg.admin_url("cubeqc"), "--station", "st1", "--passfile"])
+            .arg(&pass),
+    );
+    assert_eq!(code, Some(2), "init does not touch a newer schema: {out}{err}");
+    assert!(err.contains("central schema 5 is newer than this cubeqc (4)"), "{err}");
 }

@@ -25,6 +25,13 @@ pub enum InventoryError {
     Format { path: String, message: String },
     #[error("{path}: not a batch results folder (faces.csv and cubes.csv), a station database or a postgres:// URL")]
     UnknownSource { path: String },
+    #[error(
+        "{source_name}: cubes of {} criteria sets ({}): a category means something only under its criteria; plan one with --criteria FP",
+        .fingerprints.len(), .fingerprints.join(", ")
+    )]
+    SeveralCriteria { source_name: String, fingerprints: Vec<String> },
+    #[error("{source_name}: no cubes under criteria {wanted}; the inventory holds {}", if .fingerprints.is_empty() { "none".to_string() } else { .fingerprints.join(", ") })]
+    NoSuchCriteria { source_name: String, wanted: String, fingerprints: Vec<String> },
     #[error(transparent)]
     Database(#[from] crate::station::db::DbError),
     #[error(transparent)]
@@ -34,8 +41,8 @@ pub enum InventoryError {
 /// Where a cube waits for assembly.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Origin {
-    /// A station's box or slot.
-    Station { station: Option<std::sync::Arc<str>>, destination: Option<Destination> },
+    /// A station's box or slot, and the cube's label there (its human name; the id is its uid).
+    Station { station: Option<std::sync::Arc<str>>, destination: Option<Destination>, label: String },
     /// A batch results folder: the cube is where the batch's images were taken.
     Batch,
 }
@@ -44,15 +51,15 @@ impl Origin {
     /// Text for the picking list.
     pub fn text(&self) -> String {
         match self {
-            Origin::Station { station, destination } => {
+            Origin::Station { station, destination, label } => {
                 let place = match destination {
                     Some(Destination::Box(v)) => format!("box {v}"),
                     Some(Destination::Slot(n)) => format!("slot {n}"),
                     None => "not sorted".into(),
                 };
                 match station {
-                    Some(s) => format!("{s} {place}"),
-                    None => place,
+                    Some(s) => format!("{s} {place} label {label}"),
+                    None => format!("{place} label {label}"),
                 }
             }
             Origin::Batch => "batch".into(),
@@ -195,9 +202,10 @@ impl InventoryCube {
         self.pose.face_towards(AxisDir::new(axis.index() as u8, false))
     }
 
-    /// Whether the station's arm keeps the cube (it has a category).
+    /// Whether the station's arm keeps the cube: it has a category, and no lead rejected it
+    /// (its effective verdict is not defective).
     pub fn eligible(&self) -> bool {
-        self.category.is_some()
+        self.category.is_some() && self.verdict != Verdict::Defective
     }
 }
 
@@ -220,6 +228,8 @@ fn face_frame_size(m: &crate::analysis::FaceMeasurement) -> [f64; 2] {
 pub struct Inventory {
     pub cubes: Vec<InventoryCube>,
     pub unplaced: Vec<Unplaced>,
+    /// The criteria fingerprints the source's cubes were classified under, with their cubes.
+    pub criteria: std::collections::BTreeMap<String, u64>,
 }
 
 impl Inventory {
@@ -255,27 +265,43 @@ impl Source {
     }
 }
 
-/// Loads the inventory from any source.
-pub fn load(source: &Source, passfile: Option<&Path>, criteria: &Criteria) -> Result<Inventory, InventoryError> {
-    match source {
-        Source::BatchFolder(dir) => load_batch(dir, criteria),
-        Source::StationDatabase(path) => load_station(path, criteria),
+/// Loads the inventory from any source: of a station's or the fleet's cubes, those classified
+/// under criteria `only` (a fingerprint); without it, a source holding cubes of several criteria
+/// sets is refused with their list (a category number means something only under its criteria).
+pub fn load(
+    source: &Source,
+    passfile: Option<&Path>,
+    criteria: &Criteria,
+    only: Option<&str>,
+) -> Result<Inventory, InventoryError> {
+    let (name, inv) = match source {
+        Source::BatchFolder(dir) => return load_batch(dir, criteria),
+        Source::StationDatabase(path) => (path.display().to_string(), load_station(path, criteria, only)?),
         Source::Central(url) => {
             let central = crate::fleet::Central::parse(url, passfile)?;
             let mut inv = Inventory::default();
             let mut names: HashMap<String, std::sync::Arc<str>> = HashMap::new();
             // A cube at a time, as the server's rows stream in.
-            crate::fleet::for_each_inventory_cube(
-                &central,
-                |(station, label, verdict, category, destination, faces)| {
-                    let name = names.entry(station.clone()).or_insert_with(|| station.as_str().into()).clone();
-                    let origin = Origin::Station { station: Some(name), destination };
-                    let id = format!("{station}/{label}");
-                    inv.push(InventoryCube::from_faces(&id, verdict, category, origin, &faces, criteria), &id);
-                },
-            )?;
-            Ok(inv)
+            crate::fleet::for_each_inventory_cube(&central, only, |row| {
+                *inv.criteria.entry(row.criteria.clone()).or_default() += 1;
+                if only.is_some_and(|o| o != row.criteria) {
+                    return;
+                }
+                let name = names.entry(row.station.clone()).or_insert_with(|| row.station.as_str().into()).clone();
+                let origin = Origin::Station { station: Some(name), destination: row.destination, label: row.label };
+                let r = InventoryCube::from_faces(&row.uid, row.verdict, row.category, origin, &row.faces, criteria);
+                inv.push(r, &row.uid);
+            })?;
+            (central.shown.clone(), inv)
         }
+    };
+    let fingerprints: Vec<String> = inv.criteria.keys().cloned().collect();
+    match only {
+        None if fingerprints.len() > 1 => Err(InventoryError::SeveralCriteria { source_name: name, fingerprints }),
+        Some(w) if !inv.criteria.contains_key(w) && !fingerprints.is_empty() => {
+            Err(InventoryError::NoSuchCriteria { source_name: name, wanted: w.to_string(), fingerprints })
+        }
+        _ => Ok(inv),
     }
 }
 
@@ -328,7 +354,7 @@ pub fn load_batch(dir: &Path, criteria: &Criteria) -> Result<Inventory, Inventor
             }
         }
     }
-    let mut inv = Inventory { cubes: Vec::with_capacity(listed), unplaced: Vec::new() };
+    let mut inv = Inventory { cubes: Vec::with_capacity(listed), unplaced: Vec::new(), criteria: Default::default() };
     let mut open: HashMap<String, Vec<FaceRecord>> = HashMap::new();
     for r in csv_rows::<FaceRow>(&faces_path)? {
         let r = r?;
@@ -372,15 +398,20 @@ pub fn load_batch(dir: &Path, criteria: &Criteria) -> Result<Inventory, Inventor
     Ok(inv)
 }
 
-/// A station database: the cubes sorted into a box or slot with a verdict.
-pub fn load_station(path: &Path, criteria: &Criteria) -> Result<Inventory, InventoryError> {
+/// A station database: the cubes sorted into a box or slot with a verdict (those of criteria
+/// `only` where given), each by its uid.
+pub fn load_station(path: &Path, criteria: &Criteria, only: Option<&str>) -> Result<Inventory, InventoryError> {
     let db = crate::station::db::Database::open_read_only(path)?;
     let station: Option<std::sync::Arc<str>> = db.station_name()?.map(Into::into);
     let mut inv = Inventory::default();
     // A cube at a time: only its entry is kept.
-    db.for_each_inventory_cube(|label, verdict, category, destination, faces| {
-        let origin = Origin::Station { station: station.clone(), destination };
-        inv.push(InventoryCube::from_faces(&label, verdict, category, origin, &faces, criteria), &label);
+    db.for_each_inventory_cube(|c| {
+        *inv.criteria.entry(c.criteria.clone()).or_default() += 1;
+        if only.is_some_and(|o| o != c.criteria) {
+            return;
+        }
+        let origin = Origin::Station { station: station.clone(), destination: c.destination, label: c.label };
+        inv.push(InventoryCube::from_faces(&c.uid, c.verdict, c.category, origin, &c.faces, criteria), &c.uid);
     })?;
     Ok(inv)
 }

@@ -94,8 +94,13 @@ pub enum AssemblyCommand {
         #[arg(long)]
         passfile: Option<PathBuf>,
         /// Criteria the Z hole is chosen with (the nominal hole position).
-        #[arg(long)]
-        criteria: Option<PathBuf>,
+        #[arg(long, value_name = "CRITERIA.toml")]
+        criteria_file: Option<PathBuf>,
+        /// Plan the cubes classified under this criteria fingerprint (12 hex digits, or `unknown`):
+        /// needed when the inventory holds several (a category means something only under its
+        /// criteria).
+        #[arg(long, value_name = "FP")]
+        criteria: Option<String>,
         #[command(flatten)]
         model: ModelArgs,
         /// Seed of the random fill the plan is compared with.
@@ -169,14 +174,25 @@ pub(super) fn run_assembly(cmd: AssemblyCommand) -> anyhow::Result<ExitCode> {
             );
             Ok(ExitCode::SUCCESS)
         }
-        AssemblyCommand::Plan { inventory: source, plane, planes, rule, out, passfile, criteria, model, seed } => {
+        AssemblyCommand::Plan {
+            inventory: source,
+            plane,
+            planes,
+            rule,
+            out,
+            passfile,
+            criteria_file,
+            criteria: fingerprint,
+            model,
+            seed,
+        } => {
             let model = model.model()?;
             if model.without.contains(&Term::Tails) {
                 anyhow::bail!("--without tails: the tail is a part of the simulated population; assembly plan reads measured cubes");
             }
-            let criteria = load_or_default(criteria.as_deref(), "config/criteria.toml", Criteria::load)?;
+            let criteria = load_or_default(criteria_file.as_deref(), "config/criteria.toml", Criteria::load)?;
             let src = inventory::Source::parse(&source)?;
-            let inv = inventory::load(&src, passfile.as_deref(), &criteria)?;
+            let inv = inventory::load(&src, passfile.as_deref(), &criteria, fingerprint.as_deref())?;
             let usable = inv.cubes.iter().filter(|c| rule.admits(c)).count();
             let k = plan::planes_for(usable, plane, planes)?;
             let p = plan::plan(&inv.cubes, plane, k, &model, rule)?;

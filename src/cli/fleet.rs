@@ -68,6 +68,12 @@ pub enum FleetCommand {
         /// Why (kept in the audit trail and the central record): "restored from the backup of 12 May".
         #[arg(long)]
         reason: String,
+        /// The lead (a user of the station's record) who adopts it.
+        #[arg(long = "as", value_name = "NAME")]
+        as_user: String,
+        /// Read that user's password from standard input (the only way to give it).
+        #[arg(long)]
+        password_stdin: bool,
     },
 }
 
@@ -85,7 +91,15 @@ pub(super) fn run_fleet(f: FleetCommand) -> anyhow::Result<ExitCode> {
     match f {
         FleetCommand::Init { central, station, reader, passfile } => {
             let c = Central::parse(&central, passfile.as_deref())?;
-            let grants = crate::fleet::init(&c, &station, &reader, passfile.as_deref())?;
+            let grants =
+                match crate::fleet::init(&c, &station, &reader, passfile.as_deref(), &mut |line| println!("{line}")) {
+                    Ok(g) => g,
+                    Err(e @ crate::fleet::FleetError::Schema { .. }) => {
+                        eprintln!("cubeqc: {e}");
+                        return Ok(ExitCode::from(2));
+                    }
+                    Err(e) => return Err(e.into()),
+                };
             println!("central database {} ready: schema, roles cubeqc_station and cubeqc_reader", c.shown);
             for g in grants {
                 println!("{};", g.split_whitespace().collect::<Vec<_>>().join(" "));
@@ -101,6 +115,10 @@ pub(super) fn run_fleet(f: FleetCommand) -> anyhow::Result<ExitCode> {
             drop(local);
             let mut fw = Forwarder::new(&station, &db, c)?;
             match fw.sync(None) {
+                Err(e @ crate::fleet::FleetError::Schema { .. }) => {
+                    eprintln!("cubeqc: {e}");
+                    Ok(ExitCode::from(2))
+                }
                 Ok(rows) => {
                     println!("station {station}: {rows} rows pushed, 0 pending");
                     Ok(ExitCode::SUCCESS)
@@ -109,6 +127,7 @@ pub(super) fn run_fleet(f: FleetCommand) -> anyhow::Result<ExitCode> {
                     e @ (crate::fleet::FleetError::Server { .. }
                     | crate::fleet::FleetError::WrongRole { .. }
                     | crate::fleet::FleetError::Instance { .. }
+                    | crate::fleet::FleetError::Conflict { .. }
                     | crate::fleet::FleetError::Busy { .. }),
                 ) => {
                     let pending = fw.pending().unwrap_or(0);
@@ -121,7 +140,14 @@ pub(super) fn run_fleet(f: FleetCommand) -> anyhow::Result<ExitCode> {
         }
         FleetCommand::Status { central, passfile } => {
             let c = Central::parse(&central, passfile.as_deref())?;
-            let rows = crate::fleet::fleet_status(&c)?;
+            let rows = match crate::fleet::fleet_status(&c) {
+                Ok(r) => r,
+                Err(e @ crate::fleet::FleetError::Schema { .. }) => {
+                    eprintln!("cubeqc: {e}");
+                    return Ok(ExitCode::from(2));
+                }
+                Err(e) => return Err(e.into()),
+            };
             for s in &rows {
                 let stop = s.last_stop.as_deref().map(|t| format!(", last stop {t}")).unwrap_or_default();
                 let criteria =
@@ -130,6 +156,14 @@ pub(super) fn run_fleet(f: FleetCommand) -> anyhow::Result<ExitCode> {
                     "station {}: {} cubes, {} acceptable, {} reinspect, {} defective, last seen {}, pending {}{criteria}{stop}",
                     s.name, s.cubes, s.acceptable, s.reinspect, s.defective, s.last_seen, s.pending
                 );
+            }
+            for s in &rows {
+                if let Some(r) = &s.refused {
+                    println!(
+                        "{}: REFUSED since {}: restored or copied database, instance {} ({}, {} attempts): adopt needed",
+                        s.name, r.since, r.instance, r.why, r.attempts
+                    );
+                }
             }
             println!("fleet: {} stations, {} cubes", rows.len(), rows.iter().map(|s| s.cubes).sum::<i64>());
             Ok(ExitCode::SUCCESS)
@@ -192,9 +226,25 @@ pub(super) fn run_fleet(f: FleetCommand) -> anyhow::Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        FleetCommand::Adopt { db, central, passfile, reason } => {
+        FleetCommand::Adopt { db, central, passfile, reason, as_user, password_stdin } => {
             let c = Central::parse(&central, passfile.as_deref())?;
-            let by = crate::station::access::Actor::command_line();
+            if !password_stdin {
+                anyhow::bail!(
+                    "give {as_user}'s password on standard input with --password-stdin (never on the command line)"
+                );
+            }
+            let mut line = String::new();
+            std::io::stdin().read_line(&mut line).context("reading the password from standard input")?;
+            let password = line.trim_end_matches(['\r', '\n']);
+            let by = crate::station::db::Database::open(&db)?
+                .sign_in(&as_user, password)?
+                .map_err(|e| anyhow::anyhow!("{}: {e}", db.display()))?;
+            crate::station::access::require(
+                &by,
+                crate::station::record::Role::Lead,
+                "adopt the database as a new instance",
+            )
+            .map_err(|e| anyhow::anyhow!("{}: {e}", db.display()))?;
             let a = crate::fleet::adopt(&db, &c, &by, &reason)?;
             println!(
                 "station {}: database adopted as instance {} (after {}); {} rows the central record holds stay as they are, \

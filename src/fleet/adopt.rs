@@ -73,19 +73,21 @@ pub fn adopt(db: &Path, central: &Central, by: &Actor, reason: &str) -> Result<A
     }
     let instance = local.instance()?;
     let counter = local.change_counter()?;
-    let previous = match continuation(&mut c, central, &station, &instance, counter, &mut |id| local.cube_identity(id))
-    {
-        Ok(mark) => {
-            return Err(FleetError::Data {
-                what: format!(
-                    "station {station}: the central record continues this database (instance {instance}, mark {mark}): \
-                     nothing to adopt; `cubeqc fleet sync` sends what it holds"
-                ),
-            })
-        }
-        Err(FleetError::Instance { central: previous, .. }) => previous,
-        Err(other) => return Err(other),
-    };
+    let held = local.push_tokens()?;
+    let previous =
+        match continuation(&mut c, central, &station, &instance, counter, &held, &mut |id| local.cube_identity(id)) {
+            Ok(accepted) => {
+                return Err(FleetError::Data {
+                    what: format!(
+                        "station {station}: the central record continues this database (instance {instance}, mark {}): \
+                         nothing to adopt; `cubeqc fleet sync` sends what it holds",
+                        accepted.mark
+                    ),
+                })
+            }
+            Err(FleetError::Instance { central: previous, .. }) => previous,
+            Err(other) => return Err(other),
+        };
     let known = central_keys(&mut c, central, &station)?;
     let mut kept: Vec<(&'static str, i64, String)> = Vec::new();
     let mut to_send = 0;
@@ -96,17 +98,11 @@ pub fn adopt(db: &Path, central: &Central, by: &Actor, reason: &str) -> Result<A
         }
     }
     let new = crate::station::db::new_instance_id();
-    local.adopt_instance(by, &previous, &new, &kept, reason)?;
+    let token = crate::station::db::new_push_token();
+    // Here first, then on the server: a server that fails to record it refuses the new instance
+    // at its next connect, and the adoption is made again.
+    local.adopt_instance(by, &previous, &new, &token, &kept, reason)?;
     drop(lease);
-    let mut tx = c.transaction().map_err(e)?;
-    tx.execute(
-        "INSERT INTO instances (station, instance, parent, adopted_by, reason) VALUES ($1, $2, $3, $4, $5)",
-        &[&station, &new, &previous, &by.name, &reason],
-    )
-    .map_err(e)?;
-    tx.execute("INSERT INTO sync_state (station, instance, last_seq) VALUES ($1, $2, 0)", &[&station, &new])
-        .map_err(e)?;
-    tx.execute("UPDATE stations SET instance = $2 WHERE name = $1", &[&station, &new]).map_err(e)?;
-    tx.commit().map_err(e)?;
+    c.query_one("SELECT cubeqc_adopt($1, $2, $3, $4, $5)", &[&instance, &new, &token, &by.name, &reason]).map_err(e)?;
     Ok(Adopted { station, previous, new, kept: kept.len(), to_send })
 }

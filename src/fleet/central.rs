@@ -116,12 +116,35 @@ impl Central {
         c
     }
 
+    /// A connection to a central database whose schema is this software's (see [`check_schema`]).
     pub fn connect(&self) -> Result<Client, FleetError> {
+        let mut c = self.connect_unchecked()?;
+        check_schema(&mut c, self)?;
+        Ok(c)
+    }
+
+    /// A connection, whatever the schema (for `fleet init`, which migrates it).
+    pub(super) fn connect_unchecked(&self) -> Result<Client, FleetError> {
         self.config.connect(NoTls).map_err(|e| self.err(&e))
     }
 
     pub(super) fn err(&self, e: &postgres::Error) -> FleetError {
         FleetError::Server { url: self.shown.clone(), message: pg_message(e) }
+    }
+}
+
+/// The central schema's version, read first at every connect: an older one is migrated by
+/// `fleet init` with an administrator's URL, a newer one needs newer software here.
+pub fn check_schema(c: &mut Client, central: &Central) -> Result<(), FleetError> {
+    let found: i32 = match c.query_opt("SELECT version FROM cubeqc_schema", &[]) {
+        Ok(row) => row.map(|r| r.get(0)).unwrap_or(0),
+        Err(x) if x.code() == Some(&postgres::error::SqlState::UNDEFINED_TABLE) => 0,
+        Err(x) => return Err(central.err(&x)),
+    };
+    if found == CENTRAL_SCHEMA {
+        Ok(())
+    } else {
+        Err(FleetError::Schema { url: central.shown.clone(), found, known: CENTRAL_SCHEMA })
     }
 }
 
@@ -276,6 +299,9 @@ pub(super) const CENTRAL_MIGRATIONS: &[&str] = &[
         new_cube_local_id BIGINT,
         PRIMARY KEY (station, instance, local_id)
     );
+    -- The index the backfill below looks decisions up by, made first (a year's record is 40 M
+    -- cubes: without it each cube's lookup reads every decision).
+    CREATE INDEX decisions_cube ON decisions (station, cube_local_id, utc DESC, local_id DESC);
     -- Cubes sent before this version: criteria unproven; effective verdict from the decisions
     -- the server has.
     UPDATE cubes SET criteria = 'unknown' WHERE verdict IS NOT NULL;
@@ -335,7 +361,180 @@ pub(super) const CENTRAL_MIGRATIONS: &[&str] = &[
         coalesce(effective_verdict, ''), coalesce(category, 0), count(*)
     FROM cubes GROUP BY 1, 2, 3, 4, 5;
 ",
+    "
+    -- Version 4: a push token, refusals on the record, a uid per cube, and a station that only
+    -- appends its own rows: its place in the record (its instances, the instance that forwards,
+    -- its mark and token) changes only through the functions below, which check the caller
+    -- (`session_user`) and record what they did. Written to be run again after an interruption.
+    ALTER TABLE cubes ADD COLUMN IF NOT EXISTS uid TEXT;
+    ALTER TABLE sync_state ADD COLUMN IF NOT EXISTS token TEXT;
+    ALTER TABLE sync_state ADD COLUMN IF NOT EXISTS token_utc TIMESTAMPTZ;
+    ALTER TABLE instances ADD COLUMN IF NOT EXISTS called_by TEXT;
+    ALTER TABLE instances ADD COLUMN IF NOT EXISTS client TEXT;
+    CREATE TABLE IF NOT EXISTS refusals (
+        id BIGSERIAL PRIMARY KEY,
+        station TEXT NOT NULL, instance TEXT NOT NULL,
+        since TIMESTAMPTZ NOT NULL DEFAULT now(), last TIMESTAMPTZ NOT NULL DEFAULT now(),
+        attempts BIGINT NOT NULL DEFAULT 1, why TEXT NOT NULL,
+        resolved TIMESTAMPTZ, resolved_by TEXT
+    );
+    CREATE UNIQUE INDEX IF NOT EXISTS refusals_open ON refusals (station, instance) WHERE resolved IS NULL;
+
+    -- The uid of a cube sent before cubes had uids: the station's migration derives the same one
+    -- (`legacy_cube_uid`: SHA-256 of \"instance id label loaded\", a UUIDv8).
+    CREATE OR REPLACE FUNCTION cubeqc_legacy_uid(p_instance TEXT, p_id BIGINT, p_label TEXT, p_loaded TIMESTAMPTZ)
+    RETURNS TEXT LANGUAGE sql STABLE SET search_path = pg_catalog, pg_temp AS $$
+        SELECT substr(h, 1, 8) || '-' || substr(h, 9, 4) || '-8' || substr(h, 14, 3) || '-'
+            || to_hex((get_byte(decode(substr(h, 17, 2), 'hex'), 0) & 63) | 128) || substr(h, 19, 2) || '-'
+            || substr(h, 21, 12)
+        FROM (SELECT encode(sha256(convert_to(p_instance || ' ' || p_id || ' ' || p_label || ' '
+              || to_char(p_loaded AT TIME ZONE 'UTC', 'YYYY-MM-DD\"T\"HH24:MI:SS\"Z\"'), 'UTF8')), 'hex') AS h) x
+    $$;
+
+    -- A refusal, kept (one open row per station and instance, its attempts counted).
+    CREATE OR REPLACE FUNCTION cubeqc_refuse(p_station TEXT, p_instance TEXT, p_why TEXT) RETURNS VOID
+    LANGUAGE sql SECURITY DEFINER SET search_path = pg_catalog, public, pg_temp AS $$
+        INSERT INTO refusals AS r (station, instance, why) VALUES (p_station, p_instance, p_why)
+        ON CONFLICT (station, instance) WHERE resolved IS NULL
+        DO UPDATE SET last = now(), attempts = r.attempts + 1, why = EXCLUDED.why;
+    $$;
+
+    -- Connect: may database `p_instance`, holding push tokens `p_committed` and `p_pending`,
+    -- continue the caller's record? Where the server holds a token for the instance, only that
+    -- token is accepted; before tokens (a record of schema 3) the station's own proof stands
+    -- (`p_proof` is NULL when its change counter reached the mark and the last cube matched,
+    -- else why not). A station's first database is registered; rows sent before instances
+    -- existed are claimed (and given uids). Every refusal is recorded.
+    CREATE OR REPLACE FUNCTION cubeqc_connect(p_instance TEXT, p_committed TEXT, p_pending TEXT, p_proof TEXT)
+    RETURNS TABLE (accepted BOOLEAN, mark BIGINT, token TEXT, central_instance TEXT, why TEXT)
+    LANGUAGE plpgsql SECURITY DEFINER SET search_path = pg_catalog, public, pg_temp AS $$
+    DECLARE
+        me TEXT := session_user;
+        cur TEXT;
+        st RECORD;
+        marks INTEGER;
+        reason TEXT;
+    BEGIN
+        PERFORM 1 FROM stations WHERE name = me FOR UPDATE;
+        SELECT s.instance INTO cur FROM stations s WHERE s.name = me;
+        SELECT * INTO st FROM sync_state s WHERE s.station = me AND s.instance = p_instance FOR UPDATE;
+        IF FOUND THEN
+            IF coalesce(cur, '') NOT IN ('', p_instance) THEN
+                reason := 'another database of this station was adopted after it';
+            ELSIF st.token IS NOT NULL THEN
+                IF st.token = p_committed OR st.token = p_pending THEN
+                    RETURN QUERY SELECT true, st.last_seq, st.token, p_instance, NULL::TEXT;
+                    RETURN;
+                END IF;
+                reason := 'its push token is not the one of the last push the server committed: a database restored '
+                    || 'from a backup, or a copy of it that another copy has pushed past';
+            ELSIF p_proof IS NULL THEN
+                RETURN QUERY SELECT true, st.last_seq, NULL::TEXT, p_instance, NULL::TEXT;
+                RETURN;
+            ELSE
+                reason := p_proof;
+            END IF;
+            PERFORM cubeqc_refuse(me, p_instance, reason);
+            RETURN QUERY SELECT false, (SELECT s.last_seq FROM sync_state s WHERE s.station = me
+                AND s.instance = coalesce(nullif(cur, ''), p_instance)), NULL::TEXT, coalesce(nullif(cur, ''), p_instance), reason;
+            RETURN;
+        END IF;
+        SELECT count(*) INTO marks FROM sync_state s WHERE s.station = me;
+        SELECT * INTO st FROM sync_state s WHERE s.station = me AND s.instance = '';
+        IF marks = 0 OR (marks = 1 AND FOUND AND p_proof IS NULL) THEN
+            IF marks = 1 THEN
+                UPDATE runs SET instance = p_instance WHERE station = me AND instance = '';
+                UPDATE cubes SET instance = p_instance, uid = cubeqc_legacy_uid(p_instance, local_id, label, loaded)
+                    WHERE station = me AND instance = '';
+                UPDATE faces SET instance = p_instance WHERE station = me AND instance = '';
+                UPDATE decisions SET instance = p_instance WHERE station = me AND instance = '';
+                UPDATE decisions SET cube_instance = p_instance WHERE station = me AND cube_instance = '';
+                UPDATE events SET instance = p_instance WHERE station = me AND instance = '';
+                DELETE FROM sync_state WHERE station = me AND instance = '';
+            END IF;
+            INSERT INTO instances (station, instance, called_by, client)
+                VALUES (me, p_instance, session_user, inet_client_addr()::TEXT) ON CONFLICT DO NOTHING;
+            INSERT INTO sync_state (station, instance, last_seq) VALUES (me, p_instance, coalesce(st.last_seq, 0));
+            INSERT INTO stations (name, instance) VALUES (me, p_instance)
+                ON CONFLICT (name) DO UPDATE SET instance = EXCLUDED.instance;
+            RETURN QUERY SELECT true, coalesce(st.last_seq, 0::BIGINT), NULL::TEXT, p_instance, NULL::TEXT;
+            RETURN;
+        END IF;
+        reason := CASE WHEN marks = 1 AND FOUND THEN p_proof
+            ELSE 'the central record has another database for this station' END;
+        PERFORM cubeqc_refuse(me, p_instance, reason);
+        RETURN QUERY SELECT false, (SELECT s.last_seq FROM sync_state s WHERE s.station = me
+                AND s.instance = coalesce(nullif(cur, ''), '')),
+            NULL::TEXT, coalesce(nullif(cur, ''), '(from before instances)'), reason;
+    END $$;
+
+    -- The end of a push, in its transaction: the mark moves and the token changes, only when the
+    -- token is still the one this connection was accepted with (else another copy of the
+    -- database pushed meanwhile, and the whole batch is rolled back).
+    CREATE OR REPLACE FUNCTION cubeqc_push(p_instance TEXT, p_token TEXT, p_new_token TEXT, p_up_to BIGINT,
+        p_last_cube BIGINT, p_last_cube_key TEXT, p_pending BIGINT, p_software TEXT)
+    RETURNS VOID LANGUAGE plpgsql SECURITY DEFINER SET search_path = pg_catalog, public, pg_temp AS $$
+    DECLARE
+        me TEXT := session_user;
+        st RECORD;
+    BEGIN
+        SELECT * INTO st FROM sync_state s WHERE s.station = me AND s.instance = p_instance FOR UPDATE;
+        IF NOT FOUND OR (SELECT instance FROM stations WHERE name = me) IS DISTINCT FROM p_instance THEN
+            RAISE EXCEPTION 'station %: database instance % does not continue the central record: nothing of this batch was written', me, p_instance
+                USING ERRCODE = 'P0001', HINT = 'cubeqc-refused';
+        END IF;
+        IF st.token IS DISTINCT FROM p_token THEN
+            RAISE EXCEPTION 'station %: another copy of database instance % pushed while this one was connected: nothing of this batch was written', me, p_instance
+                USING ERRCODE = 'P0001', HINT = 'cubeqc-refused';
+        END IF;
+        IF length(coalesce(p_new_token, '')) < 32 THEN
+            RAISE EXCEPTION 'station %: a push carries a new token of 32 hex digits', me;
+        END IF;
+        UPDATE sync_state SET last_seq = GREATEST(last_seq, p_up_to),
+            last_cube = coalesce(p_last_cube, last_cube), last_cube_key = coalesce(p_last_cube_key, last_cube_key),
+            token = p_new_token, token_utc = now()
+        WHERE station = me AND instance = p_instance;
+        UPDATE stations SET last_seen = now(), pending = p_pending, software = p_software WHERE name = me;
+    END $$;
+
+    -- Adoption: a database the server refused continues as a new instance, by a lead's act
+    -- (`p_by`, checked by the station's own record) with a reason. Refused when the server has
+    -- no open refusal of that database: an adoption cannot be made up for a database in use.
+    CREATE OR REPLACE FUNCTION cubeqc_adopt(p_refused TEXT, p_new TEXT, p_token TEXT, p_by TEXT, p_reason TEXT)
+    RETURNS TEXT LANGUAGE plpgsql SECURITY DEFINER SET search_path = pg_catalog, public, pg_temp AS $$
+    DECLARE
+        me TEXT := session_user;
+        prev TEXT;
+    BEGIN
+        SELECT instance INTO prev FROM stations WHERE name = me FOR UPDATE;
+        IF NOT FOUND THEN
+            RAISE EXCEPTION 'station %: not in the central record: nothing to adopt', me;
+        END IF;
+        IF NOT EXISTS (SELECT 1 FROM refusals WHERE station = me AND instance = p_refused AND resolved IS NULL) THEN
+            RAISE EXCEPTION 'station %: the server has not refused database instance %: nothing to adopt', me, p_refused;
+        END IF;
+        IF length(trim(coalesce(p_by, ''))) = 0 OR length(trim(coalesce(p_reason, ''))) = 0 THEN
+            RAISE EXCEPTION 'station %: an adoption names the lead and the reason', me;
+        END IF;
+        IF length(coalesce(p_token, '')) < 32 OR EXISTS (SELECT 1 FROM instances WHERE instance = p_new) THEN
+            RAISE EXCEPTION 'station %: instance % is not a new instance with a push token', me, p_new;
+        END IF;
+        INSERT INTO instances (station, instance, parent, adopted_by, reason, called_by, client)
+            VALUES (me, p_new, prev, p_by, p_reason, session_user, inet_client_addr()::TEXT);
+        INSERT INTO sync_state (station, instance, last_seq, token, token_utc) VALUES (me, p_new, 0, p_token, now());
+        UPDATE stations SET instance = p_new WHERE name = me;
+        UPDATE refusals SET resolved = now(), resolved_by = p_by WHERE station = me AND resolved IS NULL;
+        RETURN prev;
+    END $$;
+",
 ];
+
+/// The central schema this software writes and reads.
+pub const CENTRAL_SCHEMA: i32 = CENTRAL_MIGRATIONS.len() as i32;
+
+/// After migration 4's SQL: the uids of cubes it holds, in batches of this many (each its own
+/// transaction, so that a year's record is neither held in one nor locked while it runs).
+const UID_BATCH: i64 = 50_000;
 
 /// Tables a station writes (all carry `station`).
 pub(super) const STATION_TABLES: &[&str] = &[
@@ -349,6 +548,31 @@ pub(super) const STATION_TABLES: &[&str] = &[
     "slots",
     "instances",
     "remeasurements",
+    "refusals",
+];
+
+/// What a station's login may do with each of its tables (its own rows only, by row-level
+/// security): append and update its record; its place in the record (`stations`, `sync_state`,
+/// `instances`, `refusals`) it reads and changes only through the functions of migration 4.
+const STATION_PRIVILEGES: &[(&str, &str)] = &[
+    ("stations", "SELECT"),
+    ("sync_state", "SELECT"),
+    ("instances", "SELECT"),
+    ("refusals", "SELECT"),
+    ("runs", "SELECT, INSERT, UPDATE"),
+    ("cubes", "SELECT, INSERT, UPDATE"),
+    ("faces", "SELECT, INSERT, DELETE"),
+    ("decisions", "SELECT, INSERT, UPDATE"),
+    ("events", "SELECT, INSERT, UPDATE"),
+    ("slots", "SELECT, INSERT, UPDATE"),
+    ("remeasurements", "SELECT, INSERT, UPDATE"),
+];
+
+/// The functions a station calls (as their owner, checking `session_user`).
+const STATION_FUNCTIONS: &[&str] = &[
+    "cubeqc_connect(TEXT, TEXT, TEXT, TEXT)",
+    "cubeqc_push(TEXT, TEXT, TEXT, BIGINT, BIGINT, TEXT, BIGINT, TEXT)",
+    "cubeqc_adopt(TEXT, TEXT, TEXT, TEXT, TEXT)",
 ];
 
 /// The group roles `init` makes; no station or reader may be named after them.
@@ -407,6 +631,7 @@ pub fn init(
     stations: &[String],
     readers: &[String],
     passfile: Option<&Path>,
+    progress: &mut dyn FnMut(&str),
 ) -> Result<Vec<String>, FleetError> {
     for s in stations.iter().chain(readers) {
         check_station_name(s)?;
@@ -417,27 +642,19 @@ pub fn init(
     if let Some(s) = stations.iter().find(|s| readers.contains(s)) {
         return Err(FleetError::RoleName { name: s.clone(), why: "given as both a station and a reader".into() });
     }
-    let mut client = match central.connect() {
+    let mut client = match central.connect_unchecked() {
         Ok(c) => c,
         Err(FleetError::Server { message, .. }) if message.contains("does not exist") => {
             let db = central.config.get_dbname().unwrap_or("cubeqc").to_string();
-            let mut admin = central.with_db("postgres").connect()?;
+            let mut admin = central.with_db("postgres").connect_unchecked()?;
             admin.batch_execute(&format!("CREATE DATABASE {}", ident(&db))).map_err(|e| central.err(&e))?;
-            central.connect()?
+            central.connect_unchecked()?
         }
         Err(e) => return Err(e),
     };
     let e = |x: postgres::Error| central.err(&x);
-    client.batch_execute("CREATE TABLE IF NOT EXISTS cubeqc_schema (version INTEGER NOT NULL)").map_err(e)?;
+    migrate(&mut client, central, progress)?;
     let mut tx = client.transaction().map_err(e)?;
-    tx.batch_execute("LOCK TABLE cubeqc_schema IN EXCLUSIVE MODE").map_err(e)?;
-    let version: i32 =
-        tx.query_opt("SELECT version FROM cubeqc_schema", &[]).map_err(e)?.map(|r| r.get(0)).unwrap_or(0);
-    for (i, sql) in CENTRAL_MIGRATIONS.iter().enumerate().skip(version.max(0) as usize) {
-        tx.batch_execute(sql).map_err(e)?;
-        tx.execute("DELETE FROM cubeqc_schema", &[]).map_err(e)?;
-        tx.execute("INSERT INTO cubeqc_schema VALUES ($1)", &[&(i as i32 + 1)]).map_err(e)?;
-    }
     for (names, want) in [(stations, Existing::Station), (readers, Existing::Reader)] {
         for s in names {
             match existing_role(&mut tx, s).map_err(e)? {
@@ -472,7 +689,17 @@ pub fn init(
         false,
     )?;
     let all = STATION_TABLES.join(", ");
-    run(&mut tx, format!("GRANT SELECT, INSERT, UPDATE, DELETE ON {all} TO cubeqc_station"), true)?;
+    // What earlier versions granted goes first: a station no longer writes its place in the record.
+    run(&mut tx, format!("REVOKE ALL ON {all} FROM cubeqc_station"), false)?;
+    for (table, privileges) in STATION_PRIVILEGES {
+        run(&mut tx, format!("GRANT {privileges} ON {table} TO cubeqc_station"), true)?;
+    }
+    for f in STATION_FUNCTIONS {
+        run(&mut tx, format!("REVOKE ALL ON FUNCTION {f} FROM PUBLIC"), false)?;
+        run(&mut tx, format!("GRANT EXECUTE ON FUNCTION {f} TO cubeqc_station"), true)?;
+    }
+    run(&mut tx, "REVOKE ALL ON FUNCTION cubeqc_refuse(TEXT, TEXT, TEXT) FROM PUBLIC".into(), false)?;
+    run(&mut tx, "GRANT USAGE ON SEQUENCE refusals_id_seq TO cubeqc_station".into(), false)?;
     run(&mut tx, format!("GRANT SELECT ON {all}, cubeqc_schema TO cubeqc_reader"), true)?;
     run(&mut tx, "GRANT SELECT ON cubeqc_schema TO cubeqc_station".into(), true)?;
     // Criteria texts are shared: any station may add one (the server checks its fingerprint),
@@ -535,6 +762,76 @@ pub fn init(
     }
     tx.commit().map_err(e)?;
     Ok(grants)
+}
+
+/// Takes the central schema to [`CENTRAL_SCHEMA`], version by version, printing its progress: each
+/// migration's SQL in a transaction of its own, then (for version 4) the uids of the cubes it
+/// holds in batches, each committed, and the version number last, so that an interrupted
+/// migration is run again from where it stopped. A schema newer than this software is refused
+/// before anything is changed.
+fn migrate(client: &mut Client, central: &Central, progress: &mut dyn FnMut(&str)) -> Result<(), FleetError> {
+    let e = |x: postgres::Error| central.err(&x);
+    client.batch_execute("CREATE TABLE IF NOT EXISTS cubeqc_schema (version INTEGER NOT NULL)").map_err(e)?;
+    loop {
+        let mut tx = client.transaction().map_err(e)?;
+        tx.batch_execute("LOCK TABLE cubeqc_schema IN EXCLUSIVE MODE").map_err(e)?;
+        let version: i32 =
+            tx.query_opt("SELECT version FROM cubeqc_schema", &[]).map_err(e)?.map(|r| r.get(0)).unwrap_or(0);
+        if version > CENTRAL_SCHEMA {
+            return Err(FleetError::Schema { url: central.shown.clone(), found: version, known: CENTRAL_SCHEMA });
+        }
+        if version == CENTRAL_SCHEMA {
+            return Ok(());
+        }
+        let next = version + 1;
+        let started = Instant::now();
+        progress(&format!("central schema {version} → {next}: migrating"));
+        tx.batch_execute(CENTRAL_MIGRATIONS[version as usize]).map_err(e)?;
+        if next != 4 {
+            tx.execute("DELETE FROM cubeqc_schema", &[]).map_err(e)?;
+            tx.execute("INSERT INTO cubeqc_schema VALUES ($1)", &[&next]).map_err(e)?;
+            tx.commit().map_err(e)?;
+        } else {
+            tx.commit().map_err(e)?;
+            give_uids(client, central, progress)?;
+            let mut tx = client.transaction().map_err(e)?;
+            tx.execute("DELETE FROM cubeqc_schema", &[]).map_err(e)?;
+            tx.execute("INSERT INTO cubeqc_schema VALUES ($1)", &[&next]).map_err(e)?;
+            tx.commit().map_err(e)?;
+        }
+        progress(&format!("central schema {next}: done in {:.1} s", started.elapsed().as_secs_f64()));
+    }
+}
+
+/// Migration 4's uids for the cubes the record holds (those sent before instances existed get
+/// theirs when their database claims them), `UID_BATCH` at a time, then the unique index.
+fn give_uids(client: &mut Client, central: &Central, progress: &mut dyn FnMut(&str)) -> Result<(), FleetError> {
+    let e = |x: postgres::Error| central.err(&x);
+    let total: i64 =
+        client.query_one("SELECT count(*) FROM cubes WHERE uid IS NULL AND instance <> ''", &[]).map_err(e)?.get(0);
+    let mut done = 0i64;
+    let mut last_shown = Instant::now();
+    loop {
+        let n = client
+            .execute(
+                "UPDATE cubes c SET uid = cubeqc_legacy_uid(c.instance, c.local_id, c.label, c.loaded)
+                 FROM (SELECT station, instance, local_id FROM cubes WHERE uid IS NULL AND instance <> '' LIMIT $1) b
+                 WHERE c.station = b.station AND c.instance = b.instance AND c.local_id = b.local_id",
+                &[&UID_BATCH],
+            )
+            .map_err(e)? as i64;
+        done += n;
+        if n == 0 {
+            break;
+        }
+        if last_shown.elapsed() >= Duration::from_secs(2) {
+            progress(&format!("central schema 4: uids for {done} of {total} cubes"));
+            last_shown = Instant::now();
+        }
+    }
+    progress(&format!("central schema 4: uids for {done} cubes; the unique index on them"));
+    client.batch_execute("CREATE UNIQUE INDEX IF NOT EXISTS cubes_uid ON cubes (uid)").map_err(e)?;
+    Ok(())
 }
 
 pub(super) fn host_text(h: &postgres::config::Host) -> String {

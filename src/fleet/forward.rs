@@ -28,6 +28,11 @@ pub struct Forwarder {
     instance: Option<String>,
     /// Criteria texts the server has (sent or found there) on this connection.
     sent_criteria: std::collections::HashSet<String>,
+    /// The push token the server holds for this database, as accepted at connect or set by the
+    /// last push (none on a record of schema 3 until the first push).
+    token: Option<String>,
+    /// A writing connection to the station database, for its push tokens only.
+    tokens: Option<Database>,
 }
 
 impl Forwarder {
@@ -45,6 +50,8 @@ impl Forwarder {
             last_push: None,
             instance: None,
             sent_criteria: Default::default(),
+            token: None,
+            tokens: None,
         })
     }
 
@@ -82,26 +89,41 @@ impl Forwarder {
         }
         let instance = self.local()?.instance()?;
         let counter = self.local()?.change_counter()?;
+        let held = self.tokens()?.push_tokens()?;
         let central = self.central.clone();
-        let mark = continuation(&mut c, &central, &self.station, &instance, counter, &mut |id| {
+        let accepted = continuation(&mut c, &central, &self.station, &instance, counter, &held, &mut |id| {
             self.local.as_ref().map(|d| d.cube_identity(id)).transpose().map(Option::flatten)
         })?;
+        // The server holds the token of a push whose commit this database never heard of.
+        if let Some(t) = accepted.token.as_deref().filter(|t| held.pending.as_deref() == Some(*t)) {
+            self.tokens()?.commit_push_token(t)?;
+        }
         self.instance = Some(instance);
-        self.mark = Some(mark);
+        self.mark = Some(accepted.mark);
+        self.token = accepted.token;
         self.last_slots = None;
         self.sent_criteria.clear();
         Ok(self.client.insert(c))
+    }
+
+    fn tokens(&mut self) -> Result<&mut Database, FleetError> {
+        let db = match self.tokens.take() {
+            Some(d) => d,
+            None => Database::open(&self.db_path)?,
+        };
+        Ok(self.tokens.insert(db))
     }
 
     /// Sends one batch (or a heartbeat when nothing is new). On a server error the connection is
     /// dropped, to be made again by the next call.
     pub fn push_once(&mut self) -> Result<Pushed, FleetError> {
         let r = self.push_inner();
-        if matches!(r, Err(FleetError::Server { .. })) {
+        if matches!(r, Err(FleetError::Server { .. } | FleetError::Conflict { .. } | FleetError::Instance { .. })) {
             self.client = None;
         }
         if matches!(r, Err(FleetError::Local(_))) {
             self.local = None;
+            self.tokens = None;
         }
         r
     }
@@ -131,6 +153,12 @@ impl Forwarder {
         let station = self.station.clone();
         let central = self.central.clone();
         let e = |x: postgres::Error| central.err(&x);
+        // The push's token is written here before it goes, and committed here after the server
+        // committed it: whichever way a crash falls, the server holds one this database holds.
+        let token = crate::station::db::new_push_token();
+        self.tokens()?.set_pending_push_token(&token)?;
+        let expected = self.token.clone();
+        let counter_now = self.local()?.change_counter()?;
         let client = self.client()?;
         let mut tx = client.transaction().map_err(e)?;
         for (fingerprint, categories, text) in &criteria {
@@ -141,7 +169,7 @@ impl Forwarder {
             .map_err(e)?;
         }
         let ids = Ids { station: &station, instance: &instance, elsewhere_cubes: &elsewhere_cubes };
-        write_batch(&mut tx, &ids, &batch).map_err(e)?;
+        write_batch(&mut tx, &central, &ids, &batch)?;
         if send_slots {
             let st = tx
                 .prepare(
@@ -153,27 +181,34 @@ impl Forwarder {
                 tx.execute(&st, &[&station, &(i as i16 + 1), &(*n as i32), &box_criteria]).map_err(e)?;
             }
         }
-        tx.execute(
-            "UPDATE sync_state SET last_seq = GREATEST(last_seq, $3),
-               last_cube = CASE WHEN $4::bigint IS NULL THEN last_cube ELSE $4 END,
-               last_cube_key = CASE WHEN $4::bigint IS NULL THEN last_cube_key ELSE $5 END
-             WHERE station = $1 AND instance = $2",
+        if let Err(x) = tx.execute(
+            "SELECT cubeqc_push($1, $2, $3, $4, $5, $6, $7, $8)",
             &[
-                &station,
                 &instance,
+                &expected,
+                &token,
                 &batch.up_to,
                 &last_cube.as_ref().map(|c| c.0),
                 &last_cube.as_ref().map(|c| c.1.clone()),
+                &(pending_after as i64),
+                &format!("cubeqc {}", crate::VERSION),
             ],
-        )
-        .map_err(e)?;
-        tx.execute(
-            "INSERT INTO stations (name, last_seen, pending, software, instance) VALUES ($1, now(), $2, $3, $4)
-             ON CONFLICT (name) DO UPDATE SET last_seen = now(), pending = EXCLUDED.pending, software = EXCLUDED.software",
-            &[&station, &(pending_after as i64), &format!("cubeqc {}", crate::VERSION), &instance],
-        )
-        .map_err(e)?;
+        ) {
+            if x.as_db_error().and_then(|d| d.hint()) == Some("cubeqc-refused") {
+                return Err(FleetError::Instance {
+                    station: station.clone(),
+                    local: instance.clone(),
+                    counter: counter_now,
+                    central: instance.clone(),
+                    mark,
+                    why: x.as_db_error().map(|d| d.message().to_string()).unwrap_or_default(),
+                });
+            }
+            return Err(e(x));
+        }
         tx.commit().map_err(e)?;
+        self.token = Some(token.clone());
+        self.tokens()?.commit_push_token(&token)?;
         self.last_push = Some(Instant::now());
         self.mark = Some(batch.up_to);
         self.sent_criteria.extend(criteria.into_iter().map(|c| c.0));
@@ -204,20 +239,30 @@ pub(super) struct Ids<'a> {
     pub elsewhere_cubes: &'a std::collections::HashMap<i64, String>,
 }
 
-/// Where the central record continues this database, proven before anything is sent: its mark
-/// for (station, instance), when the server's last cube of that instance is this database's
-/// cube of that id and the local counter has reached the mark. A station's first database is
-/// registered; rows sent before instances existed are claimed by the database that continues
-/// them. Anything else is refused (a database restored from a backup, re-initialised, or a
-/// second machine with the station's name): `fleet adopt` continues it.
+/// What the server answered at connect: where the record continues this database, and the push
+/// token it holds for it.
+pub(super) struct Accepted {
+    pub mark: i64,
+    pub token: Option<String>,
+}
+
+/// Where the central record continues this database, decided by the server before anything is
+/// sent (`cubeqc_connect`): where it holds a push token for the instance, the database must hold
+/// that token (committed, or pending from a push whose commit it never heard of); before tokens,
+/// the database's own proof — its change counter reached the mark and the server's last cube of
+/// the instance is this database's cube of that id. A station's first database is registered;
+/// rows sent before instances existed are claimed by the database that continues them. Anything
+/// else is refused, and the refusal recorded on the server: a database restored from a backup,
+/// re-initialised, or a second machine with the station's name. `fleet adopt` continues it.
 pub(super) fn continuation(
     c: &mut Client,
     central: &Central,
     station: &str,
     instance: &str,
     counter: i64,
+    held: &crate::station::db::PushTokens,
     cube: &mut dyn FnMut(i64) -> Result<Option<(String, String)>, DbError>,
-) -> Result<i64, FleetError> {
+) -> Result<Accepted, FleetError> {
     let e = |x: postgres::Error| central.err(&x);
     let marks: Vec<(String, i64, Option<i64>, Option<String>)> = c
         .query("SELECT instance, last_seq, last_cube, last_cube_key FROM sync_state WHERE station = $1", &[&station])
@@ -225,16 +270,6 @@ pub(super) fn continuation(
         .iter()
         .map(|r| (r.get(0), r.get(1), r.get(2), r.get(3)))
         .collect();
-    let current: Option<String> =
-        c.query_opt("SELECT instance FROM stations WHERE name = $1", &[&station]).map_err(e)?.map(|r| r.get(0));
-    let refuse = |central_instance: &str, central_mark: i64, why: String| FleetError::Instance {
-        station: station.to_string(),
-        local: instance.to_string(),
-        counter,
-        central: central_instance.to_string(),
-        mark: central_mark,
-        why,
-    };
     let mut proven = |mark: i64, last: &Option<i64>, key: &Option<String>| -> Result<Option<String>, FleetError> {
         if counter < mark {
             return Ok(Some(format!("its change counter ({counter}) is below the central mark ({mark})")));
@@ -250,107 +285,99 @@ pub(super) fn continuation(
         }
         Ok(None)
     };
-    if let Some((_, mark, last, key)) = marks.iter().find(|m| m.0 == instance) {
-        if let Some(cur) = current.as_deref().filter(|c| !c.is_empty() && *c != instance) {
-            let cur_mark = marks.iter().find(|m| m.0 == cur).map(|m| m.1).unwrap_or(0);
-            return Err(refuse(cur, cur_mark, "another database of this station was adopted after it".into()));
-        }
-        if let Some(why) = proven(*mark, last, key)? {
-            return Err(refuse(instance, *mark, why));
-        }
-        return Ok(*mark);
-    }
-    let mut tx = c.transaction().map_err(e)?;
-    let mark = match marks.as_slice() {
-        [] => 0,
-        [(legacy, mark, last, key)] if legacy.is_empty() => {
-            if let Some(why) = proven(*mark, last, key)? {
-                return Err(refuse("(from before instances)", *mark, why));
-            }
-            for t in ["runs", "cubes", "faces", "decisions", "events"] {
-                tx.execute(
-                    &format!("UPDATE {t} SET instance = $2 WHERE station = $1 AND instance = ''"),
-                    &[&station, &instance],
-                )
-                .map_err(e)?;
-            }
-            tx.execute(
-                "UPDATE decisions SET cube_instance = $2 WHERE station = $1 AND cube_instance = ''",
-                &[&station, &instance],
-            )
-            .map_err(e)?;
-            tx.execute("DELETE FROM sync_state WHERE station = $1 AND instance = ''", &[&station]).map_err(e)?;
-            *mark
-        }
-        _ => {
-            let (cur, cur_mark) = current
-                .as_deref()
-                .and_then(|cur| marks.iter().find(|m| m.0 == cur))
-                .or_else(|| marks.iter().max_by_key(|m| m.1))
-                .map(|m| (m.0.clone(), m.1))
-                .unwrap_or_default();
-            return Err(refuse(&cur, cur_mark, "the central record has another database for this station".into()));
-        }
+    let proof = match marks.iter().find(|m| m.0 == instance) {
+        Some((_, mark, last, key)) => proven(*mark, last, key)?,
+        None => match marks.as_slice() {
+            [(legacy, mark, last, key)] if legacy.is_empty() => proven(*mark, last, key)?,
+            _ => None,
+        },
     };
-    tx.execute(
-        "INSERT INTO instances (station, instance) VALUES ($1, $2) ON CONFLICT DO NOTHING",
-        &[&station, &instance],
-    )
-    .map_err(e)?;
-    tx.execute(
-        "INSERT INTO sync_state (station, instance, last_seq) VALUES ($1, $2, $3)",
-        &[&station, &instance, &mark],
-    )
-    .map_err(e)?;
-    tx.execute(
-        "INSERT INTO stations (name, instance) VALUES ($1, $2) ON CONFLICT (name) DO UPDATE SET instance = EXCLUDED.instance",
-        &[&station, &instance],
-    )
-    .map_err(e)?;
-    tx.commit().map_err(e)?;
-    Ok(mark)
+    let r = c
+        .query_one(
+            "SELECT accepted, mark, token, central_instance, why FROM cubeqc_connect($1, $2, $3, $4)",
+            &[&instance, &held.committed, &held.pending, &proof],
+        )
+        .map_err(e)?;
+    let (accepted, mark, token, central_instance, why): (bool, Option<i64>, Option<String>, String, Option<String>) =
+        (r.get(0), r.get(1), r.get(2), r.get(3), r.get(4));
+    if accepted {
+        return Ok(Accepted { mark: mark.unwrap_or(0), token });
+    }
+    Err(FleetError::Instance {
+        station: station.to_string(),
+        local: instance.to_string(),
+        counter,
+        central: central_instance,
+        mark: mark.unwrap_or(0),
+        why: why.unwrap_or_default(),
+    })
 }
 
 /// Upserts one batch of a station's rows (a cube's faces are replaced with the cube). Decisions,
 /// events and second looks are rows of their own: a row sent again is the same row, updated.
-pub(super) fn write_batch(tx: &mut postgres::Transaction, ids: &Ids, b: &SyncBatch) -> Result<(), postgres::Error> {
+pub(super) fn write_batch(
+    tx: &mut postgres::Transaction,
+    central: &Central,
+    ids: &Ids,
+    b: &SyncBatch,
+) -> Result<(), FleetError> {
     let (station, instance) = (ids.station, ids.instance);
-    let runs = tx.prepare(
-        "INSERT INTO runs (station, instance, local_id, started, ended, status, mode, software, owner, config)
+    let e = |x: postgres::Error| central.err(&x);
+    let runs = tx
+        .prepare(
+            "INSERT INTO runs (station, instance, local_id, started, ended, status, mode, software, owner, config)
          VALUES ($1, $2, $3, ($4::text)::timestamptz, ($5::text)::timestamptz, $6, $7, $8, $9, $10)
          ON CONFLICT (station, instance, local_id) DO UPDATE SET ended = EXCLUDED.ended, status = EXCLUDED.status,
-           owner = EXCLUDED.owner",
-    )?;
+           owner = EXCLUDED.owner
+         WHERE runs.started = EXCLUDED.started
+         RETURNING local_id",
+        )
+        .map_err(e)?;
     for r in &b.runs {
-        tx.execute(
-            &runs,
-            &[
-                &station,
-                &instance,
-                &r.id,
-                &r.started_utc,
-                &r.ended_utc,
-                &r.status.as_str(),
-                &r.mode,
-                &r.software,
-                &r.owner,
-                &r.config,
-            ],
+        let back = tx
+            .query(
+                &runs,
+                &[
+                    &station,
+                    &instance,
+                    &r.id,
+                    &r.started_utc,
+                    &r.ended_utc,
+                    &r.status.as_str(),
+                    &r.mode,
+                    &r.software,
+                    &r.owner,
+                    &r.config,
+                ],
+            )
+            .map_err(e)?;
+        matched(
+            tx,
+            central,
+            ids,
+            "runs",
+            &[r.id],
+            &back,
+            "to_char(started AT TIME ZONE 'UTC', 'YYYY-MM-DD\"T\"HH24:MI:SS\"Z\"')",
+            &|_| format!("started {}", r.started_utc),
         )?;
     }
     if !b.cubes.is_empty() {
-        write_cubes(tx, ids, &b.cubes)?;
+        write_cubes(tx, central, ids, &b.cubes)?;
     }
     if !b.decisions.is_empty() {
         let d = &b.decisions;
         let cube_instance: Vec<&str> =
             d.iter().map(|d| ids.elsewhere_cubes.get(&d.cube).map(String::as_str).unwrap_or(instance)).collect();
-        tx.execute(
+        let back = tx.query(
             "INSERT INTO decisions (station, instance, local_id, cube_local_id, cube_instance, utc, by_user, decision, note)
              SELECT $1, $2, id, cube, cube_instance, utc::timestamptz, by_user, decision, note
              FROM unnest($3::bigint[], $4::bigint[], $5::text[], $6::text[], $7::text[], $8::text[], $9::text[])
                AS u(id, cube, cube_instance, utc, by_user, decision, note)
-             ON CONFLICT (station, instance, local_id) DO UPDATE SET decision = EXCLUDED.decision, note = EXCLUDED.note",
+             ON CONFLICT (station, instance, local_id) DO UPDATE SET decision = EXCLUDED.decision, note = EXCLUDED.note
+             WHERE decisions.utc = EXCLUDED.utc AND decisions.by_user = EXCLUDED.by_user
+               AND decisions.cube_local_id = EXCLUDED.cube_local_id
+             RETURNING local_id",
             &[
                 &station,
                 &instance,
@@ -362,83 +389,168 @@ pub(super) fn write_batch(tx: &mut postgres::Transaction, ids: &Ids, b: &SyncBat
                 &d.iter().map(|d| d.decision.as_str()).collect::<Vec<_>>(),
                 &d.iter().map(|d| d.note.as_str()).collect::<Vec<_>>(),
             ],
+        ).map_err(e)?;
+        let sent: Vec<i64> = d.iter().map(|d| d.id).collect();
+        matched(
+            tx,
+            central,
+            ids,
+            "decisions",
+            &sent,
+            &back,
+            "'on cube ' || cube_local_id || ' at ' || utc || ' by ' || by_user",
+            &|id| {
+                d.iter()
+                    .find(|d| d.id == id)
+                    .map(|d| format!("on cube {} at {} by {}", d.cube, d.utc, d.user))
+                    .unwrap_or_default()
+            },
         )?;
     }
     if !b.events.is_empty() {
         let v = &b.events;
-        tx.execute(
-            "INSERT INTO events (station, instance, local_id, run_local_id, utc, station_ms, kind, text)
+        let back = tx
+            .query(
+                "INSERT INTO events (station, instance, local_id, run_local_id, utc, station_ms, kind, text)
              SELECT $1, $2, id, run, utc::timestamptz, ms, kind, text
              FROM unnest($3::bigint[], $4::bigint[], $5::text[], $6::bigint[], $7::text[], $8::text[])
                AS u(id, run, utc, ms, kind, text)
-             ON CONFLICT (station, instance, local_id) DO NOTHING",
-            &[
-                &station,
-                &instance,
-                &v.iter().map(|e| e.id).collect::<Vec<_>>(),
-                &v.iter().map(|e| e.run).collect::<Vec<_>>(),
-                &v.iter().map(|e| e.utc.as_str()).collect::<Vec<_>>(),
-                &v.iter().map(|e| e.station_ms).collect::<Vec<_>>(),
-                &v.iter().map(|e| e.kind.as_str()).collect::<Vec<_>>(),
-                &v.iter().map(|e| e.text.as_str()).collect::<Vec<_>>(),
-            ],
-        )?;
+             ON CONFLICT (station, instance, local_id) DO UPDATE SET text = EXCLUDED.text
+             WHERE events.utc = EXCLUDED.utc AND events.station_ms = EXCLUDED.station_ms AND events.kind = EXCLUDED.kind
+             RETURNING local_id",
+                &[
+                    &station,
+                    &instance,
+                    &v.iter().map(|e| e.id).collect::<Vec<_>>(),
+                    &v.iter().map(|e| e.run).collect::<Vec<_>>(),
+                    &v.iter().map(|e| e.utc.as_str()).collect::<Vec<_>>(),
+                    &v.iter().map(|e| e.station_ms).collect::<Vec<_>>(),
+                    &v.iter().map(|e| e.kind.as_str()).collect::<Vec<_>>(),
+                    &v.iter().map(|e| e.text.as_str()).collect::<Vec<_>>(),
+                ],
+            )
+            .map_err(e)?;
+        let sent: Vec<i64> = v.iter().map(|x| x.id).collect();
+        matched(tx, central, ids, "events", &sent, &back, "kind || ' at ' || utc", &|id| {
+            v.iter().find(|x| x.id == id).map(|x| format!("{} at {}", x.kind, x.utc)).unwrap_or_default()
+        })?;
     }
     if !b.remeasurements.is_empty() {
         let m = &b.remeasurements;
-        tx.execute(
-            "INSERT INTO remeasurements (station, instance, local_id, cube_local_id, queued, queued_by, measured,
+        let back = tx
+            .query(
+                "INSERT INTO remeasurements (station, instance, local_id, cube_local_id, queued, queued_by, measured,
                verdict, reasons, new_cube_local_id)
              SELECT $1, $2, id, cube, queued::timestamptz, queued_by, measured::timestamptz, verdict, reasons, new_cube
              FROM unnest($3::bigint[], $4::bigint[], $5::text[], $6::text[], $7::text[], $8::text[], $9::text[],
                $10::bigint[]) AS u(id, cube, queued, queued_by, measured, verdict, reasons, new_cube)
              ON CONFLICT (station, instance, local_id) DO UPDATE SET measured = EXCLUDED.measured,
-               verdict = EXCLUDED.verdict, reasons = EXCLUDED.reasons, new_cube_local_id = EXCLUDED.new_cube_local_id",
-            &[
-                &station,
-                &instance,
-                &m.iter().map(|m| m.id).collect::<Vec<_>>(),
-                &m.iter().map(|m| m.cube).collect::<Vec<_>>(),
-                &m.iter().map(|m| m.queued_utc.as_str()).collect::<Vec<_>>(),
-                &m.iter().map(|m| m.queued_by.as_str()).collect::<Vec<_>>(),
-                &m.iter().map(|m| m.measured_utc.clone()).collect::<Vec<_>>(),
-                &m.iter().map(|m| m.verdict.map(|v| v.as_str().to_string())).collect::<Vec<_>>(),
-                &m.iter().map(|m| m.reasons.clone()).collect::<Vec<_>>(),
-                &m.iter().map(|m| m.new_cube).collect::<Vec<_>>(),
-            ],
+               verdict = EXCLUDED.verdict, reasons = EXCLUDED.reasons, new_cube_local_id = EXCLUDED.new_cube_local_id
+             WHERE remeasurements.queued = EXCLUDED.queued AND remeasurements.queued_by = EXCLUDED.queued_by
+               AND remeasurements.cube_local_id = EXCLUDED.cube_local_id
+             RETURNING local_id",
+                &[
+                    &station,
+                    &instance,
+                    &m.iter().map(|m| m.id).collect::<Vec<_>>(),
+                    &m.iter().map(|m| m.cube).collect::<Vec<_>>(),
+                    &m.iter().map(|m| m.queued_utc.as_str()).collect::<Vec<_>>(),
+                    &m.iter().map(|m| m.queued_by.as_str()).collect::<Vec<_>>(),
+                    &m.iter().map(|m| m.measured_utc.clone()).collect::<Vec<_>>(),
+                    &m.iter().map(|m| m.verdict.map(|v| v.as_str().to_string())).collect::<Vec<_>>(),
+                    &m.iter().map(|m| m.reasons.clone()).collect::<Vec<_>>(),
+                    &m.iter().map(|m| m.new_cube).collect::<Vec<_>>(),
+                ],
+            )
+            .map_err(e)?;
+        let sent: Vec<i64> = m.iter().map(|x| x.id).collect();
+        matched(
+            tx,
+            central,
+            ids,
+            "remeasurements",
+            &sent,
+            &back,
+            "'cube ' || cube_local_id || ' queued ' || queued || ' by ' || queued_by",
+            &|id| {
+                m.iter()
+                    .find(|x| x.id == id)
+                    .map(|x| format!("cube {} queued {} by {}", x.cube, x.queued_utc, x.queued_by))
+                    .unwrap_or_default()
+            },
         )?;
     }
     Ok(())
+}
+
+/// Every row an upsert sent came back: one that did not is a row of another history that the
+/// server holds under the same (station, instance, local id) — the push fails, naming it, and
+/// the transaction (the whole batch) is rolled back by the caller.
+#[allow(clippy::too_many_arguments)]
+fn matched(
+    tx: &mut postgres::Transaction,
+    central: &Central,
+    ids: &Ids,
+    table: &'static str,
+    sent: &[i64],
+    back: &[postgres::Row],
+    central_key: &str,
+    here: &dyn Fn(i64) -> String,
+) -> Result<(), FleetError> {
+    let got: std::collections::HashSet<i64> = back.iter().map(|r| r.get(0)).collect();
+    let Some(&id) = sent.iter().find(|i| !got.contains(i)) else { return Ok(()) };
+    let there: Option<String> = tx
+        .query_opt(
+            &format!(
+                "SELECT ({central_key})::text FROM {table} WHERE station = $1 AND instance = $2 AND local_id = $3"
+            ),
+            &[&ids.station, &ids.instance, &id],
+        )
+        .map_err(|x| central.err(&x))?
+        .map(|r| r.get(0));
+    Err(FleetError::Conflict {
+        station: ids.station.to_string(),
+        instance: ids.instance.to_string(),
+        table,
+        id,
+        central: there.unwrap_or_else(|| "(none)".into()),
+        here: here(id),
+    })
 }
 
 /// Upserts a batch's cubes and replaces their faces: one statement per table, each column sent
 /// as an array (a round trip per batch, not per row: a year's backlog is 14 M rows).
 fn write_cubes(
     tx: &mut postgres::Transaction,
+    central: &Central,
     ids: &Ids,
     cubes: &[crate::station::db::SyncCube],
-) -> Result<(), postgres::Error> {
+) -> Result<(), FleetError> {
     let (station, instance) = (ids.station, ids.instance);
+    let e = |x: postgres::Error| central.err(&x);
     let col = |f: &dyn Fn(&crate::station::db::SyncCube) -> Option<String>| cubes.iter().map(f).collect::<Vec<_>>();
     let local_ids: Vec<i64> = cubes.iter().map(|c| c.id).collect();
-    tx.execute(
+    let back = tx.query(
         "INSERT INTO cubes (station, instance, local_id, run_local_id, label, seq, platform, tag, state, verdict, reasons,
            category, z_face, no_roll, destination, destination_reason, note, loaded, classified, sorted,
-           criteria, effective_verdict, superseded)
+           criteria, effective_verdict, superseded, uid)
          SELECT $1, $2, id, run, label, seq, platform, tag, state, verdict, reasons, category, z_face, no_roll,
            destination, detour, note, loaded::timestamptz, classified::timestamptz, sorted::timestamptz,
-           criteria, effective, superseded
+           criteria, effective, superseded, uid
          FROM unnest($3::bigint[], $4::bigint[], $5::text[], $6::bigint[], $7::smallint[], $8::text[], $9::text[],
            $10::text[], $11::text[], $12::smallint[], $13::smallint[], $14::boolean[], $15::text[], $16::text[],
-           $17::text[], $18::text[], $19::text[], $20::text[], $21::text[], $22::text[], $23::boolean[])
+           $17::text[], $18::text[], $19::text[], $20::text[], $21::text[], $22::text[], $23::boolean[], $24::text[])
            AS u(id, run, label, seq, platform, tag, state, verdict, reasons, category, z_face, no_roll,
-             destination, detour, note, loaded, classified, sorted, criteria, effective, superseded)
+             destination, detour, note, loaded, classified, sorted, criteria, effective, superseded, uid)
          ON CONFLICT (station, instance, local_id) DO UPDATE SET state = EXCLUDED.state, verdict = EXCLUDED.verdict,
            reasons = EXCLUDED.reasons, category = EXCLUDED.category, z_face = EXCLUDED.z_face,
            no_roll = EXCLUDED.no_roll, destination = EXCLUDED.destination,
            destination_reason = EXCLUDED.destination_reason, note = EXCLUDED.note,
            classified = EXCLUDED.classified, sorted = EXCLUDED.sorted, criteria = EXCLUDED.criteria,
-           effective_verdict = EXCLUDED.effective_verdict, superseded = EXCLUDED.superseded",
+           effective_verdict = EXCLUDED.effective_verdict, superseded = EXCLUDED.superseded, uid = EXCLUDED.uid
+         WHERE cubes.uid = EXCLUDED.uid
+            OR (cubes.uid IS NULL AND cubes.label = EXCLUDED.label AND cubes.loaded = EXCLUDED.loaded)
+         RETURNING local_id",
         &[
             &station,
             &instance,
@@ -463,12 +575,30 @@ fn write_cubes(
             &col(&|c| c.criteria.clone()),
             &col(&|c| c.effective_verdict.map(|v| v.as_str().to_string())),
             &cubes.iter().map(|c| c.superseded).collect::<Vec<_>>(),
+            &cubes.iter().map(|c| c.uid.as_str()).collect::<Vec<_>>(),
         ],
+    ).map_err(e)?;
+    matched(
+        tx,
+        central,
+        ids,
+        "cubes",
+        &local_ids,
+        &back,
+        "label || ' loaded ' || loaded || ' uid ' || coalesce(uid, '-')",
+        &|id| {
+            cubes
+                .iter()
+                .find(|c| c.id == id)
+                .map(|c| format!("{} loaded {} uid {}", c.label, c.loaded_utc, c.uid))
+                .unwrap_or_default()
+        },
     )?;
     tx.execute(
         "DELETE FROM faces WHERE station = $1 AND instance = $2 AND cube_local_id = ANY($3)",
         &[&station, &instance, &local_ids],
-    )?;
+    )
+    .map_err(e)?;
     let faces: Vec<(i64, &crate::station::db::FaceRow)> =
         cubes.iter().flat_map(|c| c.faces.iter().map(move |f| (c.id, f))).collect();
     if faces.is_empty() {
@@ -505,7 +635,8 @@ fn write_cubes(
             &faces.iter().map(|(_, f)| f.hole_d_mm).collect::<Vec<_>>(),
             &faces.iter().map(|(_, f)| f.tilt_rad).collect::<Vec<_>>(),
         ],
-    )?;
+    )
+    .map_err(e)?;
     Ok(())
 }
 
@@ -518,27 +649,64 @@ pub struct ReplicationStatus {
     pub last_error: Option<String>,
     /// The largest pending count seen (the queue during an outage).
     pub max_pending: u64,
+    /// The server refuses this database (restored, copied, re-initialised): the refusal, until
+    /// a lead adopts it. The thread then tries only every few minutes.
+    pub refused: Option<String>,
+    /// The central schema is not this software's: the thread stopped (until a restart).
+    pub halted: Option<String>,
+}
+
+/// Waits between attempts: after a refusal this long at first, then twice as long up to
+/// [`REFUSED_BACKOFF_MAX`] (a refused database stays refused until a lead acts).
+pub const REFUSED_BACKOFF: Duration = Duration::from_secs(60);
+pub const REFUSED_BACKOFF_MAX: Duration = Duration::from_secs(600);
+
+/// A stop request that wakes a waiting thread at once.
+#[derive(Default)]
+struct StopSignal {
+    stopped: Mutex<bool>,
+    changed: std::sync::Condvar,
+}
+
+impl StopSignal {
+    fn stop(&self) {
+        *self.stopped.lock().unwrap_or_else(|p| p.into_inner()) = true;
+        self.changed.notify_all();
+    }
+
+    fn is_stopped(&self) -> bool {
+        *self.stopped.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Waits `d` or until stopped; true when stopped.
+    fn wait(&self, d: Duration) -> bool {
+        let g = self.stopped.lock().unwrap_or_else(|p| p.into_inner());
+        let (g, _) = self.changed.wait_timeout_while(g, d, |s| !*s).unwrap_or_else(|p| p.into_inner());
+        *g
+    }
 }
 
 /// The `central-replicator` thread of a station.
 pub struct Replication {
     status: Arc<Mutex<ReplicationStatus>>,
-    stop: Arc<AtomicBool>,
+    stop: Arc<StopSignal>,
     thread: Option<std::thread::JoinHandle<()>>,
 }
 
 impl Replication {
     /// Starts forwarding `db_path`'s committed rows. Backs off from 0.2 s to 2 s while the server
-    /// cannot be reached.
+    /// cannot be reached, from one minute to ten while it refuses this database, and stops on a
+    /// central schema of another version.
     pub fn start(mut forwarder: Forwarder) -> std::io::Result<Self> {
         let status = Arc::new(Mutex::new(ReplicationStatus::default()));
-        let stop = Arc::new(AtomicBool::new(false));
+        let stop = Arc::new(StopSignal::default());
         let (st, sp) = (status.clone(), stop.clone());
         let thread = std::thread::Builder::new().name("central-replicator".into()).spawn(move || {
             let mut backoff = Duration::from_millis(200);
+            let mut refused_backoff = REFUSED_BACKOFF;
             let mut stop_deadline: Option<Instant> = None;
             loop {
-                if sp.load(Ordering::SeqCst) && stop_deadline.is_none() {
+                if sp.is_stopped() && stop_deadline.is_none() {
                     // A last chance to send what the run committed.
                     stop_deadline = Some(Instant::now() + Duration::from_secs(3));
                 }
@@ -549,32 +717,50 @@ impl Replication {
                     s.pending = p;
                     s.max_pending = s.max_pending.max(p);
                 }
-                let idle = match &r {
+                let wait = match &r {
                     Ok(p) => {
                         s.connected = true;
                         s.rows_sent += p.rows as u64;
                         s.last_error = None;
+                        s.refused = None;
                         backoff = Duration::from_millis(200);
-                        p.pending == 0
+                        refused_backoff = REFUSED_BACKOFF;
+                        (p.pending == 0).then_some(Duration::from_millis(200))
                     }
                     Err(e) => {
                         s.connected = false;
                         s.last_error = Some(e.to_string());
-                        true
+                        if e.is_schema() {
+                            s.halted = Some(e.to_string());
+                            break;
+                        }
+                        if matches!(e, FleetError::Instance { .. }) {
+                            s.refused = Some(e.to_string());
+                            let w = refused_backoff;
+                            refused_backoff = (refused_backoff * 2).min(REFUSED_BACKOFF_MAX);
+                            Some(w)
+                        } else {
+                            let w = backoff;
+                            backoff = (backoff * 2).min(Duration::from_secs(2));
+                            Some(w)
+                        }
                     }
                 };
-                let done = s.pending == 0;
+                let done = s.pending == 0 || s.refused.is_some();
                 drop(s);
                 if let Some(d) = stop_deadline {
                     if done || Instant::now() >= d {
                         break;
                     }
                 }
-                if r.is_err() {
-                    std::thread::sleep(backoff);
-                    backoff = (backoff * 2).min(Duration::from_secs(2));
-                } else if idle {
-                    std::thread::sleep(Duration::from_millis(200));
+                match wait {
+                    // Stopping: the last attempts, paced.
+                    Some(w) if stop_deadline.is_some() => std::thread::sleep(w.min(Duration::from_millis(200))),
+                    // A stop wakes the wait at once (for the last attempt above).
+                    Some(w) => {
+                        sp.wait(w);
+                    }
+                    None => {}
                 }
             }
         })?;
@@ -587,7 +773,7 @@ impl Replication {
 
     /// Stops after a last attempt (up to 3 s) to send what is pending; returns the final status.
     pub fn finish(mut self) -> ReplicationStatus {
-        self.stop.store(true, Ordering::SeqCst);
+        self.stop.stop();
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
@@ -597,7 +783,7 @@ impl Replication {
 
 impl Drop for Replication {
     fn drop(&mut self) {
-        self.stop.store(true, Ordering::SeqCst);
+        self.stop.stop();
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }

@@ -25,11 +25,11 @@ pub mod throwaway;
 mod watch;
 
 pub use adopt::{adopt, Adopted};
-pub use central::{init, redact, Central};
+pub use central::{check_schema, init, redact, Central, CENTRAL_SCHEMA};
 pub use forward::{Forwarder, Pushed, Replication, ReplicationStatus};
 pub use watch::{
     fleet_inventory, fleet_reclassify, fleet_status, for_each_inventory_cube, CriteriaBlock, FleetSnapshot, FleetWatch,
-    InventoryRow, Reclassified, StationStatus,
+    InventoryRow, Reclassified, Refusal, StationStatus,
 };
 
 use crate::classify::{FaceRecord, Verdict};
@@ -73,8 +73,31 @@ pub enum FleetError {
          `cubeqc fleet adopt --db FILE --central URL --reason TEXT`"
     )]
     Instance { station: String, local: String, counter: i64, central: String, mark: i64, why: String },
+    #[error("central database {url}: {}", schema_text(*found, *known))]
+    Schema { url: String, found: i32, known: i32 },
+    #[error(
+        "station {station}: the central {table} row {id} of instance {instance} is another row than this database's \
+         ({central} there, {here} here): nothing of this batch was written"
+    )]
+    Conflict { station: String, instance: String, table: &'static str, id: i64, central: String, here: String },
     #[error(transparent)]
     Local(#[from] DbError),
+}
+
+fn schema_text(found: i32, known: i32) -> String {
+    if found < known {
+        format!("central schema {found}, this cubeqc needs {known}: run cubeqc fleet init --central ADMIN-URL")
+    } else {
+        format!("central schema {found} is newer than this cubeqc ({known}): upgrade cubeqc on this station")
+    }
+}
+
+impl FleetError {
+    /// A refusal that retrying does not change: a schema of another version (until the server or
+    /// this software is upgraded), a database the record does not continue (until `fleet adopt`).
+    pub fn is_schema(&self) -> bool {
+        matches!(self, FleetError::Schema { .. })
+    }
 }
 
 /// A station's name: also its PostgreSQL role, so it must be a plain identifier.

@@ -151,10 +151,16 @@ fn a_schema_2_record_of_two_stations_migrates_and_each_database_claims_only_its_
     drop((st1, st2));
     let pass = dir.path().join("pass");
     std::fs::write(&pass, "*:*:*:st1:one\n*:*:*:st2:two\n").unwrap();
-    init(&Central::parse(&pg.admin_url("cubeqc"), None).unwrap(), &["st1".into(), "st2".into()], &[], Some(&pass))
-        .unwrap();
+    init(
+        &Central::parse(&pg.admin_url("cubeqc"), None).unwrap(),
+        &["st1".into(), "st2".into()],
+        &[],
+        Some(&pass),
+        &mut |_| {},
+    )
+    .unwrap();
     let version: i32 = c.query_one("SELECT version FROM cubeqc_schema", &[]).unwrap().get(0);
-    assert_eq!(version, 3);
+    assert_eq!(version, CENTRAL_SCHEMA);
     // st1's reinspect cube was accepted: it counts as acceptable, under criteria nobody proved.
     let counts: Vec<(String, String, String, i64)> = c
         .query("SELECT station, criteria, verdict, count FROM cube_counts WHERE count <> 0 ORDER BY 1, 2, 3", &[])
@@ -180,7 +186,21 @@ fn a_schema_2_record_of_two_stations_migrates_and_each_database_claims_only_its_
         .iter()
         .map(|r| (r.get(0), r.get(1)))
         .collect();
-    assert_eq!(claimed, vec![(instance, 4)]);
+    assert_eq!(claimed, vec![(instance.clone(), 4)]);
+    // Claimed, its cubes got the uids the station's own migration gives cubes of before uids.
+    let uids: Vec<(i64, String, String, String)> = c
+        .query(
+            "SELECT local_id, label, to_char(loaded AT TIME ZONE 'UTC', 'YYYY-MM-DD\"T\"HH24:MI:SS\"Z\"'), uid
+             FROM cubes WHERE station = 'st1' ORDER BY 1",
+            &[],
+        )
+        .unwrap()
+        .iter()
+        .map(|r| (r.get(0), r.get(1), r.get(2), r.get(3)))
+        .collect();
+    for (id, label, loaded, uid) in &uids {
+        assert_eq!(uid, &crate::station::db::legacy_cube_uid(&instance, *id, label, loaded));
+    }
     // A new database under st2's name (a second machine, a re-initialised station) is refused:
     // its cube 3 is not the cube the central record has.
     for f in ["st2.sqlite", "st2.sqlite-wal", "st2.sqlite-shm"] {
@@ -194,4 +214,167 @@ fn a_schema_2_record_of_two_stations_migrates_and_each_database_claims_only_its_
     let unclaimed: i64 =
         c.query_one("SELECT count(*) FROM cubes WHERE station = 'st2' AND instance = ''", &[]).unwrap().get(0);
     assert_eq!(unclaimed, 3, "st2's rows stay as they were");
+}
+
+/// The server's legacy uid is the station's: the hand-worked case of the station's migration test
+/// (SHA-256 of "0123456789abcdef 1 1-00001 2026-01-02T03:04:05Z", version 8).
+#[test]
+fn the_central_legacy_uid_is_the_stations() {
+    let pg = throwaway::Cluster::start_new().unwrap();
+    pg.central_at_schema("cubeqc", CENTRAL_SCHEMA as usize).unwrap();
+    let mut c = Client::connect(&pg.admin_url("cubeqc"), NoTls).unwrap();
+    let uid: String = c
+        .query_one(
+            "SELECT cubeqc_legacy_uid('0123456789abcdef', 1, '1-00001', '2026-01-02T03:04:05Z'::timestamptz)",
+            &[],
+        )
+        .unwrap()
+        .get(0);
+    assert_eq!(uid, "35f6592e-d29b-8a9e-a27c-ea461a981cba");
+    assert_eq!(uid, crate::station::db::legacy_cube_uid("0123456789abcdef", 1, "1-00001", "2026-01-02T03:04:05Z"));
+}
+
+/// A record of schema 3 with a station's cubes migrates: every cube gets its legacy uid, in
+/// batches, the counts stay, and the station's database (forwarded by schema-3 software: no push
+/// token yet) is continued by its own proof and gets a token at its first push.
+#[test]
+fn a_schema_3_record_migrates_to_uids_and_tokens_and_its_station_continues() {
+    let pg = throwaway::Cluster::start_new().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    pg.central_at_schema("cubeqc", 3).unwrap();
+    let mut c = Client::connect(&pg.admin_url("cubeqc"), NoTls).unwrap();
+    let path = dir.path().join("st1.sqlite");
+    let st1 = station_database(&path, "st1", 5, 1);
+    let instance = st1.instance().unwrap();
+    // Its cubes as a database of schema 13 left them after migration 14: uids derived from
+    // instance, id, label and load time.
+    for i in 1..=5 {
+        st1.give_legacy_uid_for_tests(&format!("1-{i:05}")).unwrap();
+    }
+    // What a schema-3 forwarder wrote: the rows under the instance, and its mark.
+    let b = st1.changes_since(0, 10_000).unwrap();
+    for k in &b.cubes {
+        c.execute(
+            "INSERT INTO cubes (station, instance, local_id, run_local_id, label, seq, platform, state, verdict,
+               category, no_roll, loaded, criteria, effective_verdict)
+             VALUES ('st1', $1, $2, $3, $4, $5, $6, $7, $8, $9, false, $10::text::timestamptz, $11, $12)",
+            &[
+                &instance,
+                &k.id,
+                &k.run,
+                &k.label,
+                &k.seq,
+                &(k.platform as i16),
+                &k.state.as_str(),
+                &k.verdict.map(|v| v.as_str()),
+                &k.category.map(i16::from),
+                &k.loaded_utc,
+                &k.criteria,
+                &k.effective_verdict.map(|v| v.as_str()),
+            ],
+        )
+        .unwrap();
+    }
+    c.batch_execute(&format!(
+        "INSERT INTO instances (station, instance) VALUES ('st1', '{instance}');
+         INSERT INTO stations (name, instance) VALUES ('st1', '{instance}');
+         INSERT INTO sync_state (station, instance, last_seq) VALUES ('st1', '{instance}', {});",
+        b.up_to
+    ))
+    .unwrap();
+    let counts = |c: &mut Client| -> Vec<(String, i64)> {
+        c.query("SELECT verdict, count FROM cube_counts WHERE station = 'st1' AND count <> 0 ORDER BY 1", &[])
+            .unwrap()
+            .iter()
+            .map(|r| (r.get(0), r.get(1)))
+            .collect()
+    };
+    let before = counts(&mut c);
+    drop(st1);
+    let pass = dir.path().join("pass");
+    std::fs::write(&pass, "*:*:*:st1:one\n").unwrap();
+    let mut lines = Vec::new();
+    init(&Central::parse(&pg.admin_url("cubeqc"), None).unwrap(), &["st1".into()], &[], Some(&pass), &mut |l| {
+        lines.push(l.to_string())
+    })
+    .unwrap();
+    assert_eq!(lines.first().map(String::as_str), Some("central schema 3 → 4: migrating"), "{lines:?}");
+    assert!(lines.iter().any(|l| l == "central schema 4: uids for 5 cubes; the unique index on them"), "{lines:?}");
+    assert_eq!(counts(&mut c), before, "the counts stay");
+    let without: i64 = c.query_one("SELECT count(*) FROM cubes WHERE uid IS NULL", &[]).unwrap().get(0);
+    assert_eq!(without, 0);
+    // The station re-sends a cube (a lead's decision): the central row is the same cube by uid.
+    let mut db = Database::open(&path).unwrap();
+    let lead = crate::station::access::Actor { name: "lead1".into(), role: crate::station::record::Role::Lead };
+    db.record_decision_by(&lead, "1-00002", crate::station::record::Decision::Reject, "chipped").unwrap();
+    let uid = db.cube_uid("1-00002").unwrap().unwrap();
+    drop(db);
+    let mut fw = Forwarder::new("st1", &path, Central::parse(&pg.url("st1", "one", "cubeqc"), None).unwrap()).unwrap();
+    fw.sync(None).unwrap();
+    let (central_uid, verdict): (String, String) = {
+        let r = c
+            .query_one("SELECT uid, effective_verdict FROM cubes WHERE station = 'st1' AND label = '1-00002'", &[])
+            .unwrap();
+        (r.get(0), r.get(1))
+    };
+    assert_eq!((central_uid, verdict.as_str()), (uid, "defective"));
+    let token: Option<String> = c.query_one("SELECT token FROM sync_state WHERE station = 'st1'", &[]).unwrap().get(0);
+    let held = Database::open_read_only(&path).unwrap().push_tokens().unwrap();
+    assert_eq!(token.as_ref().map(String::len), Some(32));
+    assert_eq!(held.committed, token, "the station holds the token of the push the server committed");
+    assert_eq!(held.pending, None);
+}
+
+/// An upsert that meets another cube under the same (station, instance, local id) fails the
+/// push naming the row, and nothing of that batch is written.
+#[test]
+fn a_push_that_meets_another_cube_under_its_key_writes_nothing() {
+    let pg = throwaway::Cluster::start_new().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let pass = dir.path().join("pass");
+    std::fs::write(&pass, "*:*:*:st1:one\n").unwrap();
+    init(&Central::parse(&pg.admin_url("cubeqc"), None).unwrap(), &["st1".into()], &[], Some(&pass), &mut |_| {})
+        .unwrap();
+    let path = dir.path().join("st1.sqlite");
+    let db = station_database(&path, "st1", 3, 1);
+    let central = Central::parse(&pg.url("st1", "one", "cubeqc"), None).unwrap();
+    Forwarder::new("st1", &path, central.clone()).unwrap().sync(None).unwrap();
+    let mut admin = Client::connect(&pg.admin_url("cubeqc"), NoTls).unwrap();
+    let rows = |c: &mut Client| -> Vec<String> {
+        c.query("SELECT row_to_json(x)::text FROM cubes x ORDER BY local_id", &[])
+            .unwrap()
+            .iter()
+            .map(|r| r.get(0))
+            .collect()
+    };
+    let before = rows(&mut admin);
+    // Cube 2 of another history (another uid, another label), and a new cube 4, in one batch.
+    let mut batch = db.changes_since(0, 10_000).unwrap();
+    batch.runs.clear();
+    batch.decisions.clear();
+    batch.events.clear();
+    batch.remeasurements.clear();
+    batch.cubes.retain(|k| k.id == 2 || k.id == 3);
+    batch.cubes[0].uid = "00000000-0000-7000-8000-000000000002".into();
+    batch.cubes[0].label = "9-00002".into();
+    batch.cubes[1].id = 4;
+    batch.cubes[1].uid = "00000000-0000-7000-8000-000000000004".into();
+    batch.cubes[1].label = "9-00004".into();
+    let instance = db.instance().unwrap();
+    let mut c = central.connect().unwrap();
+    let mut tx = c.transaction().unwrap();
+    let elsewhere = Default::default();
+    let ids = super::forward::Ids { station: "st1", instance: &instance, elsewhere_cubes: &elsewhere };
+    let e = super::forward::write_batch(&mut tx, &central, &ids, &batch).unwrap_err();
+    drop(tx);
+    assert!(matches!(e, FleetError::Conflict { table: "cubes", id: 2, .. }), "{e}");
+    let text = e.to_string();
+    assert!(
+        text.starts_with(&format!("station st1: the central cubes row 2 of instance {instance} is another row"))
+            && text.contains("1-00002 loaded")
+            && text.contains("9-00002 loaded")
+            && text.ends_with("nothing of this batch was written"),
+        "{text}"
+    );
+    assert_eq!(rows(&mut admin), before, "not cube 2, not cube 4: nothing of the batch");
 }

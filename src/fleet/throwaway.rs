@@ -112,6 +112,22 @@ impl Cluster {
         self.dir.path()
     }
 
+    /// Creates database `db` holding the central schema as the software of schema `version` left
+    /// it (that version's migrations, and nothing of later ones): the server an older cubeqc made.
+    pub fn central_at_schema(&self, db: &str, version: usize) -> Result<(), String> {
+        use postgres::{Client, NoTls};
+        let e = |x: postgres::Error| x.to_string();
+        let mut admin = Client::connect(&self.admin_url("postgres"), NoTls).map_err(e)?;
+        admin.batch_execute(&format!("CREATE DATABASE {db}")).map_err(e)?;
+        let mut c = Client::connect(&self.admin_url(db), NoTls).map_err(e)?;
+        c.batch_execute("CREATE TABLE cubeqc_schema (version INTEGER NOT NULL)").map_err(e)?;
+        for sql in &super::central::CENTRAL_MIGRATIONS[..version] {
+            c.batch_execute(sql).map_err(e)?;
+        }
+        c.execute("INSERT INTO cubeqc_schema VALUES ($1)", &[&(version as i32)]).map_err(e)?;
+        Ok(())
+    }
+
     /// The server's log (every DDL statement is logged: `log_statement = ddl`).
     pub fn log(&self) -> String {
         std::fs::read_to_string(self.dir.path().join("log")).unwrap_or_default()

@@ -17,6 +17,18 @@ pub struct StationStatus {
     pub last_stop: Option<String>,
     /// The criteria its classified cubes were given under (fingerprints, `unknown` for unproven).
     pub criteria: Vec<String>,
+    /// The server refuses a database of this station (open until a lead adopts it).
+    pub refused: Option<Refusal>,
+}
+
+/// An open refusal on the server: a database of the station that the record does not continue.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Refusal {
+    pub instance: String,
+    /// First refused (UTC).
+    pub since: String,
+    pub attempts: i64,
+    pub why: String,
 }
 
 /// Per station: cubes counted as the station counts them (sorted by effective verdict, flagged as
@@ -59,10 +71,22 @@ pub fn fleet_status(central: &Central) -> Result<Vec<StationStatus>, FleetError>
     {
         criteria.entry(r.get(0)).or_default().push(r.get(1));
     }
+    let mut refused: std::collections::BTreeMap<String, Refusal> = Default::default();
+    for r in c
+        .query(
+            "SELECT station, instance, to_char(since AT TIME ZONE 'UTC', 'YYYY-MM-DD\"T\"HH24:MI:SS\"Z\"'), attempts, why
+             FROM refusals WHERE resolved IS NULL ORDER BY since",
+            &[],
+        )
+        .map_err(|e| central.err(&e))?
+    {
+        refused.entry(r.get(0)).or_insert(Refusal { instance: r.get(1), since: r.get(2), attempts: r.get(3), why: r.get(4) });
+    }
     Ok(rows
         .iter()
         .map(|r| StationStatus {
             criteria: criteria.get(&r.get::<_, String>(0)).cloned().unwrap_or_default(),
+            refused: refused.get(&r.get::<_, String>(0)).cloned(),
             name: r.get(0),
             cubes: r.get(1),
             acceptable: r.get(2),
@@ -169,9 +193,9 @@ pub fn fleet_inventory(central: &Central, only: Option<&str>) -> Result<Vec<Crit
 /// `unknown` (never guessed).
 pub fn fleet_reclassify(central: &Central, criteria: &crate::classify::Criteria) -> Result<Reclassified, FleetError> {
     let mut out = Reclassified { per_category: vec![0; criteria.categories.count()], ..Default::default() };
-    for_each_inventory_cube(central, |(_, label, _, _, _, faces)| {
+    for_each_inventory_cube(central, None, |row| {
         out.cubes += 1;
-        let r = crate::classify::classify(&label, &faces, criteria, false);
+        let r = crate::classify::classify(&row.label, &row.faces, criteria, false);
         match (r.verdict, r.category) {
             (Verdict::Defective, _) => out.defective += 1,
             (Verdict::Reinspect, _) => out.reinspect += 1,
@@ -208,13 +232,31 @@ pub struct Reclassified {
     pub unknown: i64,
 }
 
-/// One cube waiting for assembly: station, label, verdict, category, destination, faces.
-pub type InventoryRow = (String, String, Verdict, Option<u8>, Option<Destination>, Vec<FaceRecord>);
+/// One cube of the fleet waiting for assembly: its station, uid (its key), label (its human
+/// name), criteria fingerprint (`unknown` where unproven), effective verdict, category, where it
+/// went, and its faces.
+#[derive(Clone, Debug)]
+pub struct InventoryRow {
+    pub station: String,
+    pub uid: String,
+    pub label: String,
+    pub criteria: String,
+    pub verdict: Verdict,
+    pub category: Option<u8>,
+    pub destination: Option<Destination>,
+    pub faces: Vec<FaceRecord>,
+}
 
 /// Every station's cubes waiting for assembly (sorted, by effective verdict, not superseded), with their faces, for the
 /// assembly planner, handed to `each` a cube at a time as the rows stream in (the server's rows are
 /// never all in memory: 2 M cubes are 12 M face rows).
-pub fn for_each_inventory_cube(central: &Central, mut each: impl FnMut(InventoryRow)) -> Result<(), FleetError> {
+///
+/// `only` keeps the cubes of one criteria fingerprint on the server's side (all of them without).
+pub fn for_each_inventory_cube(
+    central: &Central,
+    only: Option<&str>,
+    mut each: impl FnMut(InventoryRow),
+) -> Result<(), FleetError> {
     use postgres::fallible_iterator::FallibleIterator;
     let mut c = central.connect()?;
     let sorted = CubeState::Sorted.as_str();
@@ -222,12 +264,14 @@ pub fn for_each_inventory_cube(central: &Central, mut each: impl FnMut(Inventory
         .query_raw(
             "SELECT c.station, c.label, coalesce(c.effective_verdict, c.verdict), c.category, c.destination, f.face,
                f.camera, f.status, f.reason, f.orientation, f.x_hole_mm, f.y_hole_mm, f.size_x_mm, f.size_y_mm,
-               f.p_bump, f.hole_d_mm, c.local_id, c.instance
+               f.p_bump, f.hole_d_mm, c.local_id, c.instance, coalesce(c.uid, ''),
+               coalesce(nullif(c.criteria, ''), $2)
              FROM cubes c JOIN faces f
                ON f.station = c.station AND f.instance = c.instance AND f.cube_local_id = c.local_id
              WHERE c.state = $1 AND c.verdict IS NOT NULL AND NOT c.superseded
+               AND ($3::text IS NULL OR coalesce(nullif(c.criteria, ''), $2) = $3)
              ORDER BY c.station, c.instance, c.local_id, f.camera",
-            [&sorted],
+            [Some(sorted), Some(crate::classify::UNKNOWN_CRITERIA), only],
         )
         .map_err(|e| central.err(&e))?;
     let mut open: Option<InventoryRow> = None;
@@ -243,14 +287,16 @@ pub fn for_each_inventory_cube(central: &Central, mut each: impl FnMut(Inventory
                 what: format!("cube {}/{}: verdict '{verdict_text}'", key.0, r.get::<_, String>(1)),
             })?;
             let destination = r.get::<_, Option<String>>(4).as_deref().and_then(parse_destination);
-            open = Some((
-                key.0.clone(),
-                r.get(1),
+            open = Some(InventoryRow {
+                station: key.0.clone(),
+                uid: r.get(18),
+                label: r.get(1),
+                criteria: r.get(19),
                 verdict,
-                r.get::<_, Option<i16>>(3).map(|v| v as u8),
+                category: r.get::<_, Option<i16>>(3).map(|v| v as u8),
                 destination,
-                Vec::new(),
-            ));
+                faces: Vec::with_capacity(6),
+            });
             last = Some(key);
         }
         let quad = match [r.get(10), r.get(11), r.get(12), r.get(13)] {
@@ -268,7 +314,7 @@ pub fn for_each_inventory_cube(central: &Central, mut each: impl FnMut(Inventory
             r.get(15),
         );
         if let Some(l) = open.as_mut() {
-            l.5.push(face);
+            l.faces.push(face);
         }
     }
     if let Some(done) = open.take() {
@@ -325,7 +371,14 @@ impl FleetWatch {
                         g.inventory = inventory;
                         g.error = None;
                     }
-                    Err(e) => g.error = Some(e.to_string()),
+                    Err(e) => {
+                        g.error = Some(e.to_string());
+                        if e.is_schema() {
+                            // Another schema stays another schema: nothing to retry until a restart.
+                            g.refreshed = Some(now);
+                            break;
+                        }
+                    }
                 }
                 g.refreshed = Some(now);
                 drop(g);

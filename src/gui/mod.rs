@@ -437,6 +437,7 @@ impl CubeqcApp {
             self.push(UiCommand::Station(Command::Trigger { load: true }));
         }
         self.top_bar_ui(ui);
+        self.central_banner_ui(ui);
         self.status_bar_ui(ui);
         if let Some(e) = self.start_error.clone() {
             egui::CentralPanel::default_margins().show(ui, |ui| {
@@ -507,6 +508,31 @@ impl CubeqcApp {
                     ui.separator();
                     session::session_ui(self, ui);
                 });
+            });
+        });
+    }
+
+    /// A fault-coloured banner under the top bar while the central record refuses this station's
+    /// database or the forwarding stopped on a schema of another version: what it means and what
+    /// to do, not a tooltip.
+    fn central_banner_ui(&mut self, ui: &mut egui::Ui) {
+        let Some(st) = self.replication.as_ref().map(|r| r.status()) else { return };
+        let (head, text) = match (&st.halted, &st.refused) {
+            (Some(h), _) => ("CENTRAL RECORD: FORWARDING STOPPED", h.clone()),
+            (None, Some(r)) => {
+                ("CENTRAL RECORD REFUSES THIS DATABASE — a lead adopts it with `cubeqc fleet adopt`", r.clone())
+            }
+            (None, None) => return,
+        };
+        egui::Panel::top("central_banner").show(ui, |ui| {
+            egui::Frame::new().fill(egui::Color32::from_rgb(170, 30, 30)).inner_margin(6.0).show(ui, |ui| {
+                ui.set_width(ui.available_width());
+                ui.label(egui::RichText::new(head).strong().color(egui::Color32::WHITE));
+                ui.label(egui::RichText::new(text).color(egui::Color32::WHITE));
+                ui.label(
+                    egui::RichText::new(format!("{} rows wait here; the station goes on recording", st.pending))
+                        .color(egui::Color32::WHITE),
+                );
             });
         });
     }

@@ -22,6 +22,8 @@ pub struct SyncCube {
     pub id: i64,
     pub run: i64,
     pub label: String,
+    /// The cube's uid: its key everywhere beyond this database.
+    pub uid: String,
     pub seq: i64,
     pub platform: i64,
     pub tag: Option<String>,
@@ -192,7 +194,7 @@ impl Database {
             "cubes",
             "id, run_id, label, seq, platform, tag, state, verdict, reasons, category, z_face, no_roll,
              destination, destination_reason, note, loaded_utc, classified_utc, sorted_utc,
-             criteria, effective_verdict, superseded_by IS NOT NULL",
+             criteria, effective_verdict, superseded_by IS NOT NULL, uid",
             window,
             &mut seqs,
             |r| {
@@ -218,6 +220,7 @@ impl Database {
                     criteria: r.get(18)?,
                     effective_verdict: r.get(19)?,
                     superseded: r.get(20)?,
+                    uid: r.get(21)?,
                     faces: Vec::new(),
                 })
             },

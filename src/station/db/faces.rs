@@ -62,6 +62,20 @@ pub struct FaceRow {
     pub edge_sigma_px: Option<f64>,
 }
 
+/// A cube waiting for assembly, as the record holds it: its uid (its key beyond this record),
+/// label (its human name), the criteria it was classified under (`unknown` where unproven), its
+/// effective verdict, category, where it went, and its faces.
+#[derive(Clone, Debug)]
+pub struct InventoryEntry {
+    pub uid: String,
+    pub label: String,
+    pub criteria: String,
+    pub verdict: Verdict,
+    pub category: Option<u8>,
+    pub destination: Option<Destination>,
+    pub faces: Vec<FaceRecord>,
+}
+
 impl Database {
     pub fn set_face_image(&self, cube: i64, camera: usize, image: &str) -> Result<(), DbError> {
         self.conn
@@ -87,23 +101,20 @@ impl Database {
     /// lead's decision or a second look where there is one), not superseded by a second look, with their faces
     /// (corrected values), in the order they were loaded, one cube at a time (a year's cubes with
     /// their faces would not fit in memory).
-    pub fn for_each_inventory_cube(
-        &self,
-        mut each: impl FnMut(String, Verdict, Option<u8>, Option<Destination>, Vec<FaceRecord>),
-    ) -> Result<(), DbError> {
+    pub fn for_each_inventory_cube(&self, mut each: impl FnMut(InventoryEntry)) -> Result<(), DbError> {
         let mut st = self
             .conn
             .prepare(
                 "SELECT c.id, c.label, COALESCE(c.effective_verdict, c.verdict), c.category, c.destination, f.face,
                    f.camera, f.status, f.reason,
-                   f.orientation, f.x_hole_mm, f.y_hole_mm, f.size_x_mm, f.size_y_mm, f.p_bump, f.hole_d_mm
+                   f.orientation, f.x_hole_mm, f.y_hole_mm, f.size_x_mm, f.size_y_mm, f.p_bump, f.hole_d_mm,
+                   COALESCE(c.uid, ''), COALESCE(c.criteria, ?2)
                  FROM cubes c JOIN faces f ON f.cube_id = c.id
                  WHERE c.state = ?1 AND c.verdict IS NOT NULL AND c.superseded_by IS NULL ORDER BY c.id, f.camera",
             )
             .map_err(self.err())?;
-        let mut rows = st.query([CubeState::Sorted]).map_err(self.err())?;
-        type Cube = (String, Verdict, Option<u8>, Option<Destination>, Vec<FaceRecord>);
-        let mut current: Option<(i64, Cube)> = None;
+        let mut rows = st.query(params![CubeState::Sorted, crate::classify::UNKNOWN_CRITERIA]).map_err(self.err())?;
+        let mut current: Option<(i64, InventoryEntry)> = None;
         while let Some(r) = rows.next().map_err(self.err())? {
             let id: i64 = r.get(0).map_err(self.err())?;
             let face = (|| -> rusqlite::Result<FaceRecord> {
@@ -121,26 +132,29 @@ impl Database {
             })()
             .map_err(self.err())?;
             if current.as_ref().map(|c| c.0) != Some(id) {
-                if let Some((_, (label, verdict, category, destination, faces))) = current.take() {
-                    each(label, verdict, category, destination, faces);
+                if let Some((_, done)) = current.take() {
+                    each(done);
                 }
-                current = Some((
-                    id,
-                    (
-                        r.get(1).map_err(self.err())?,
-                        r.get(2).map_err(self.err())?,
-                        r.get(3).map_err(self.err())?,
-                        r.get(4).map_err(self.err())?,
-                        Vec::with_capacity(6),
-                    ),
-                ));
+                let entry = (|| -> rusqlite::Result<InventoryEntry> {
+                    Ok(InventoryEntry {
+                        uid: r.get(16)?,
+                        label: r.get(1)?,
+                        criteria: r.get(17)?,
+                        verdict: r.get(2)?,
+                        category: r.get(3)?,
+                        destination: r.get(4)?,
+                        faces: Vec::with_capacity(6),
+                    })
+                })()
+                .map_err(self.err())?;
+                current = Some((id, entry));
             }
             if let Some((_, c)) = current.as_mut() {
-                c.4.push(face);
+                c.faces.push(face);
             }
         }
-        if let Some((_, (label, verdict, category, destination, faces))) = current {
-            each(label, verdict, category, destination, faces);
+        if let Some((_, done)) = current {
+            each(done);
         }
         Ok(())
     }

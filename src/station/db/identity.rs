@@ -16,6 +16,65 @@ pub fn new_instance_id() -> String {
     Sha256::digest(text.as_bytes()).iter().take(8).map(|b| format!("{b:02x}")).collect()
 }
 
+/// 128 bits as a UUID's text, with its version nibble and the RFC 9562 variant set.
+fn uuid_text(mut b: [u8; 16], version: u8) -> String {
+    b[6] = (b[6] & 0x0f) | (version << 4);
+    b[8] = (b[8] & 0x3f) | 0x80;
+    let h: String = b.iter().map(|x| format!("{x:02x}")).collect();
+    format!("{}-{}-{}-{}-{}", &h[0..8], &h[8..12], &h[12..16], &h[16..20], &h[20..32])
+}
+
+/// The uid of a cube recorded before cubes had uids (schema 13 and earlier): a UUIDv8 whose bits
+/// are the first 128 of SHA-256 of `"{instance} {id} {label} {loaded_utc}"`, so that the station's
+/// migration and the central one give one cube one uid. The central migration computes the same
+/// text in SQL (`cubeqc_legacy_uid`); the test `legacy_uids_are_the_hand_worked_ones` pins it.
+pub fn legacy_cube_uid(instance: &str, id: i64, label: &str, loaded_utc: &str) -> String {
+    use sha2::{Digest, Sha256};
+    let d = Sha256::digest(format!("{instance} {id} {label} {loaded_utc}").as_bytes());
+    let mut b = [0u8; 16];
+    b.copy_from_slice(&d[..16]);
+    uuid_text(b, 8)
+}
+
+/// 128 bits that no other call of this program, or of another on this machine or another, gives:
+/// SHA-256 of the moment in nanoseconds, the process, a per-process counter, the machine and
+/// `salt`. Not a random draw that a seed could repeat (a seeded simulation makes the same cubes
+/// twice; their uids still differ).
+fn unique_bits(salt: &str) -> [u8; 32] {
+    use sha2::{Digest, Sha256};
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static CALLS: AtomicU64 = AtomicU64::new(0);
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
+    let host = std::fs::read_to_string("/etc/machine-id").unwrap_or_default();
+    let n = CALLS.fetch_add(1, Ordering::Relaxed);
+    Sha256::digest(format!("{nanos} {} {n} {} {salt}", std::process::id(), host.trim()).as_bytes()).into()
+}
+
+/// A new cube's uid: a UUIDv7 (RFC 9562: 48 bits of Unix milliseconds, then 74 unique bits), so
+/// that uids sort by the time the cubes were loaded.
+pub fn new_cube_uid(salt: &str) -> String {
+    let ms =
+        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_millis()).unwrap_or(0) as u64;
+    let bits = unique_bits(salt);
+    let mut b = [0u8; 16];
+    b[..6].copy_from_slice(&ms.to_be_bytes()[2..8]);
+    b[6..].copy_from_slice(&bits[..10]);
+    uuid_text(b, 7)
+}
+
+/// A new push token: 32 hex digits no other push gives.
+pub fn new_push_token() -> String {
+    unique_bits("push token").iter().take(16).map(|b| format!("{b:02x}")).collect()
+}
+
+/// The push tokens a database holds: the one of the last push the server committed, and the one
+/// of a push that was under way (written before it was sent, not yet known to be committed).
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct PushTokens {
+    pub committed: Option<String>,
+    pub pending: Option<String>,
+}
+
 /// Cubes a reload would mix under one slot number: what the sorting box holds.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct BoxContents {
@@ -122,7 +181,8 @@ impl Database {
     }
 
     /// Gives this database a new instance id after the central record refused it (restored from
-    /// a backup, re-initialised, a second machine with the station's name). `sent_earlier` lists
+    /// a backup, re-initialised, a second machine with the station's name), holding `token` as the
+    /// push token the server is given for it. `sent_earlier` lists
     /// the rows (table, local id, instance) the central record already holds under an earlier
     /// instance: they keep the rows they have there and are not sent again. Audited; a lead's or
     /// administrator's act.
@@ -131,6 +191,7 @@ impl Database {
         by: &Actor,
         previous: &str,
         new: &str,
+        token: &str,
         sent_earlier: &[(&str, i64, String)],
         why: &str,
     ) -> Result<(), DbError> {
@@ -148,6 +209,8 @@ impl Database {
             }
         }
         tx.execute("UPDATE meta SET value = ?1 WHERE key = 'instance'", [new]).map_err(&e)?;
+        tx.execute("INSERT OR REPLACE INTO meta (key, value) VALUES ('push_token', ?1)", [token]).map_err(&e)?;
+        tx.execute("DELETE FROM meta WHERE key = 'push_token_pending'", []).map_err(&e)?;
         append_audit(&tx, by, AuditAction::InstanceAdopted, new, previous, why).map_err(&e)?;
         tx.commit().map_err(&e)
     }
@@ -177,9 +240,59 @@ impl Database {
             .map_err(self.err())
     }
 
+    /// The push tokens this database holds (none before its first push that carried one).
+    pub fn push_tokens(&self) -> Result<PushTokens, DbError> {
+        let get = |key: &str| {
+            self.conn
+                .query_row("SELECT value FROM meta WHERE key = ?1", [key], |r| r.get::<_, String>(0))
+                .optional()
+                .map_err(self.err())
+        };
+        Ok(PushTokens { committed: get("push_token")?, pending: get("push_token_pending")? })
+    }
+
+    /// Writes the token of a push about to be sent, as pending (committed before the push goes).
+    pub fn set_pending_push_token(&self, token: &str) -> Result<(), DbError> {
+        self.conn
+            .execute("INSERT OR REPLACE INTO meta (key, value) VALUES ('push_token_pending', ?1)", [token])
+            .map_err(self.err())?;
+        Ok(())
+    }
+
+    /// The server committed the push of `token`: it becomes the committed token.
+    pub fn commit_push_token(&mut self, token: &str) -> Result<(), DbError> {
+        let path = self.path.clone();
+        let e = move |source| DbError::Sql { path: path.clone(), source };
+        let tx = self.conn.transaction().map_err(&e)?;
+        tx.execute("INSERT OR REPLACE INTO meta (key, value) VALUES ('push_token', ?1)", [token]).map_err(&e)?;
+        tx.execute("DELETE FROM meta WHERE key = 'push_token_pending'", []).map_err(&e)?;
+        tx.commit().map_err(&e)
+    }
+
     /// The change counter: the number the next committed change goes past.
     pub fn change_counter(&self) -> Result<i64, DbError> {
         self.conn.query_row("SELECT n FROM sync_counter", [], |r| r.get(0)).map_err(self.err())
+    }
+
+    /// Gives the cube `label` the uid migration 14 gives a cube of before uids (for tests that
+    /// stand for a database which sent its cubes before it had uids).
+    #[cfg(test)]
+    pub(crate) fn give_legacy_uid_for_tests(&self, label: &str) -> Result<String, DbError> {
+        let (id, loaded): (i64, String) = self
+            .conn
+            .query_row("SELECT id, loaded_utc FROM cubes WHERE label = ?1", [label], |r| Ok((r.get(0)?, r.get(1)?)))
+            .map_err(self.err())?;
+        let uid = legacy_cube_uid(&self.instance()?, id, label, &loaded);
+        self.conn.execute("UPDATE cubes SET uid = ?2 WHERE id = ?1", params![id, uid]).map_err(self.err())?;
+        Ok(uid)
+    }
+
+    /// A cube's uid by its label (none for a label the record does not hold).
+    pub fn cube_uid(&self, label: &str) -> Result<Option<String>, DbError> {
+        self.conn
+            .query_row("SELECT uid FROM cubes WHERE label = ?1", [label], |r| r.get(0))
+            .optional()
+            .map_err(self.err())
     }
 
     /// A cube's identity as the central record can check it: (label, loaded_utc) by local id.

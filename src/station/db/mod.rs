@@ -32,8 +32,10 @@ mod users;
 
 pub use changes::{SyncBatch, SyncCube, SyncDecision, SyncEvent, SyncRemeasurement, SyncRun};
 pub use decisions::{QueueRow, SecondLook, REVIEW_COUNT_CAP};
-pub use faces::{FaceRow, StoredFace};
-pub use identity::{new_instance_id, BoxContents, CriteriaCount};
+pub use faces::{FaceRow, InventoryEntry, StoredFace};
+pub use identity::{
+    legacy_cube_uid, new_cube_uid, new_instance_id, new_push_token, BoxContents, CriteriaCount, PushTokens,
+};
 pub use input::{InputBoxRow, PositionRow};
 pub use migrations::REPLICATED_TABLES;
 pub use runs::{Classification, CubeRow, NewCube, RunCounts, RunRow};

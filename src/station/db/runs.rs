@@ -453,9 +453,19 @@ pub struct NewCube<'a> {
 /// The row of a cube put on the carousel (on the connection or inside a transaction); its id.
 pub(super) fn insert_cube_row(conn: &Connection, c: &NewCube) -> rusqlite::Result<i64> {
     conn.execute(
-        "INSERT INTO cubes (run_id, seq, label, platform, tag, truth_verdict, state, loaded_utc)
-         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)",
-        params![c.run, c.seq as i64, c.label, c.platform as i64, c.tag, c.truth, CubeState::OnCarousel, now_utc()],
+        "INSERT INTO cubes (run_id, seq, label, platform, tag, truth_verdict, state, loaded_utc, uid)
+         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)",
+        params![
+            c.run,
+            c.seq as i64,
+            c.label,
+            c.platform as i64,
+            c.tag,
+            c.truth,
+            CubeState::OnCarousel,
+            now_utc(),
+            super::new_cube_uid(c.label)
+        ],
     )?;
     Ok(conn.last_insert_rowid())
 }

@@ -498,3 +498,59 @@ fn a_version_11_database_learns_the_criteria_its_runs_can_prove_and_its_cubes_ef
     assert_eq!(counts.iter().map(|c| c.cubes).sum::<u64>(), 3, "{counts:?}");
     assert!(counts.iter().any(|c| c.criteria == "unknown" && c.verdict == Verdict::Defective), "{counts:?}");
 }
+
+/// A database of schema 13 holding cubes: each gets the uid derived from its instance, id, label
+/// and load time (worked out by hand: the first 128 bits of SHA-256 of
+/// "0123456789abcdef 1 1-00001 2026-01-02T03:04:05Z", version 8, RFC 9562 variant), its change
+/// number stays (nothing is sent again), and a cube loaded afterwards gets a UUIDv7.
+#[test]
+fn a_version_13_database_gives_its_cubes_uids_without_sending_them_again() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("v13.sqlite");
+    {
+        let conn = database_at_version(&path, 13);
+        conn.execute_batch(
+            "INSERT INTO meta (key, value) VALUES ('instance', '0123456789abcdef');
+             INSERT INTO runs (id, started_utc, status, mode, software, config)
+               VALUES (1, '2026-01-02T03:00:00Z', 'ended', 'simulated', 'cubeqc 0.1.0', '{}');
+             INSERT INTO cubes (id, run_id, seq, label, platform, state, verdict, no_roll, destination, loaded_utc)
+               VALUES (1, 1, 1, '1-00001', 1, 'sorted', 'acceptable', 0, 'acceptable', '2026-01-02T03:04:05Z'),
+                      (2, 1, 2, '1-00002', 2, 'sorted', 'acceptable', 0, 'acceptable', '2026-01-02T03:04:09Z');",
+        )
+        .unwrap();
+    }
+    let seqs = |db: &Database| -> Vec<(i64, i64)> {
+        db.conn
+            .prepare("SELECT id, change_seq FROM cubes ORDER BY id")
+            .unwrap()
+            .query_map([], |r| Ok((r.get(0)?, r.get(1)?)))
+            .unwrap()
+            .map(Result::unwrap)
+            .collect()
+    };
+    let before = {
+        let conn = Connection::open(&path).unwrap();
+        let mut st = conn.prepare("SELECT id, change_seq FROM cubes ORDER BY id").unwrap();
+        st.query_map([], |r| Ok((r.get::<_, i64>(0)?, r.get::<_, i64>(1)?)))
+            .unwrap()
+            .map(Result::unwrap)
+            .collect::<Vec<_>>()
+    };
+    let db = Database::open(&path).unwrap();
+    assert_eq!(db.schema_version().unwrap(), MIGRATIONS.len() as i64);
+    assert_eq!(db.cube_uid("1-00001").unwrap().as_deref(), Some("35f6592e-d29b-8a9e-a27c-ea461a981cba"));
+    let second = db.cube_uid("1-00002").unwrap().unwrap();
+    assert_ne!(second, "35f6592e-d29b-8a9e-a27c-ea461a981cba");
+    assert_eq!(seqs(&db), before, "no change number moved");
+    // A change after the migration still moves the cube's number.
+    db.conn.execute("UPDATE cubes SET note = 'x' WHERE id = 1", []).unwrap();
+    assert!(seqs(&db)[0].1 > before[0].1);
+    let id = db.insert_cube(1, 3, "1-00003", 3, None, None).unwrap();
+    let uid: String = db.conn.query_row("SELECT uid FROM cubes WHERE id = ?1", [id], |r| r.get(0)).unwrap();
+    let (hex, parts): (String, Vec<usize>) = (uid.replace('-', ""), uid.split('-').map(str::len).collect());
+    assert_eq!(parts, vec![8, 4, 4, 4, 12], "{uid}");
+    assert_eq!(&hex[12..13], "7", "a UUIDv7: {uid}");
+    let ms = u64::from_str_radix(&hex[..12], 16).unwrap();
+    let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_millis() as u64;
+    assert!(now.abs_diff(ms) < 60_000, "its first 48 bits are the time it was loaded: {uid}");
+}

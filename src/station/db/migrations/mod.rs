@@ -1,8 +1,8 @@
 //! The schema's forward migrations: `NNNN_name.sql` takes the schema from version `NNNN − 1` to
-//! `NNNN` (`PRAGMA user_version`), included at compile time. Three migrations have a Rust side beside
+//! `NNNN` (`PRAGMA user_version`), included at compile time. Four migrations have a Rust side beside
 //! their SQL: 0005 writes the change-tracking triggers of every replicated table, 0004 computes
 //! robot-mode verdicts again from the stored faces, 0012 gives the database its instance id and
-//! old cubes their criteria and effective verdicts.
+//! old cubes their criteria and effective verdicts, 0014 gives old cubes their uids.
 
 use rusqlite::Transaction;
 
@@ -12,6 +12,8 @@ mod m0004;
 mod m0005;
 #[path = "0012_criteria_and_instance.rs"]
 mod m0012;
+#[path = "0014_cube_uid.rs"]
+mod m0014;
 
 pub use m0005::REPLICATED_TABLES;
 
@@ -30,6 +32,7 @@ pub(super) const MIGRATIONS: &[&str] = &[
     include_str!("0011_camera_frames.sql"),
     include_str!("0012_criteria_and_instance.sql"),
     include_str!("0013_stops.sql"),
+    include_str!("0014_cube_uid.sql"),
 ];
 
 /// The schema version this software writes.
@@ -56,6 +59,7 @@ pub(super) fn migration_fixup(version: i64, tx: &Transaction) -> rusqlite::Resul
     match version {
         4 => m0004::fix_robot_verdicts(tx),
         12 => m0012::identify(tx),
+        14 => m0014::give_uids(tx),
         _ => Ok(()),
     }
 }
