@@ -8,6 +8,9 @@
 //! events, through the same triggers that keep the counts; not their faces: 228 M face rows would
 //! need about 35 GB of disk, and neither `fleet status` nor `fleet inventory` reads a face).
 //!
+//! Last, a record of schema 3 holding as many cubes (generated on the server) is migrated to this
+//! schema by `fleet init`, and its time printed.
+//!
 //! `cargo bench --bench year_fleet [-- CUBES]` (default 2 000 000 per station, 20 stations; a
 //! throwaway cluster on 127.0.0.1 with `fsync = off`); under `cargo test`, 3 stations × 3 000
 //! cubes, and the counts `fleet status` reports are checked against a count of the cubes.
@@ -135,5 +138,37 @@ fn main() {
         inventory.len(),
         inventory.iter().sum::<i64>(),
         mark(inventory_ms)
+    );
+
+    // The migration of a year's record from schema 3 (before uids and tokens) to this schema: the
+    // record made by schema-3 software, its cubes generated on the server, then `fleet init`.
+    let year = stations * cubes;
+    pg.central_at_schema("cubeqc_v3", 3).expect("a schema-3 record");
+    let mut v3 = postgres::Client::connect(&pg.admin_url("cubeqc_v3"), postgres::NoTls).expect("admin");
+    let t = Instant::now();
+    v3.batch_execute(&format!(
+        "INSERT INTO instances (station, instance) SELECT 's' || lpad(k::text, 2, '0'), 'i' || k FROM generate_series(1, {stations}) k;
+         INSERT INTO cubes (station, instance, local_id, run_local_id, label, seq, platform, state, verdict, category,
+           no_roll, loaded, criteria, effective_verdict, superseded)
+         SELECT 's' || lpad((1 + n / {cubes})::text, 2, '0'), 'i' || (1 + n / {cubes}), n % {cubes} + 1, 1,
+           '1-' || lpad((n % {cubes} + 1)::text, 7, '0'), n % {cubes} + 1, n % 8 + 1, 'sorted', 'acceptable', n % 48 + 1,
+           false, timestamptz '2026-01-01' + (n % {cubes}) * interval '15 s', 'unknown', 'acceptable', false
+         FROM generate_series(0, {year} - 1) n;"
+    ))
+    .expect("a year of schema-3 cubes");
+    v3.batch_execute("VACUUM ANALYZE cubes").expect("vacuum");
+    let fill_s = t.elapsed().as_secs_f64();
+    let admin_v3 = Central::parse(&pg.admin_url("cubeqc_v3"), None).expect("url");
+    let t = Instant::now();
+    let mut progress = Vec::new();
+    cubeqc::fleet::init(&admin_v3, &names, &[], Some(&passfile), &mut |l| progress.push(l.to_string()))
+        .expect("migration 3 → 4");
+    let migrate_s = t.elapsed().as_secs_f64();
+    let without: i64 = v3.query_one("SELECT count(*) FROM cubes WHERE uid IS NULL", &[]).expect("count").get(0);
+    assert_eq!(without, 0, "every cube got its uid: {progress:?}");
+    println!(
+        "| `fleet init`: central schema 3 → {} of {year} cubes | {migrate_s:.0} s | {:.0} cubes/s, uids in committed batches; filling the record took {fill_s:.0} s |",
+        cubeqc::fleet::CENTRAL_SCHEMA,
+        year as f64 / migrate_s.max(1e-9)
     );
 }

@@ -39,8 +39,8 @@ pub fn build(path: &Path, cubes: usize) -> rusqlite::Result<()> {
             let mut cube = tx.prepare(
                 "INSERT INTO cubes (id, run_id, seq, label, platform, state, verdict, reasons, category, z_face,
                    no_roll, destination, destination_reason, loaded_utc, classified_utc, sorted_utc,
-                   effective_verdict, criteria)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, 0, ?11, NULL, ?12, ?12, ?12, ?7, ?13)",
+                   effective_verdict, criteria, uid)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, 0, ?11, NULL, ?12, ?12, ?12, ?7, ?13, ?14)",
             )?;
             let mut face = tx.prepare(
                 "INSERT INTO faces (cube_id, face, camera, platform, orientation, status, x_hole_mm, y_hole_mm,
@@ -76,7 +76,8 @@ pub fn build(path: &Path, cubes: usize) -> rusqlite::Result<()> {
                     (seq % 6 + 1),
                     destination,
                     started,
-                    fingerprint
+                    fingerprint,
+                    cubeqc::station::db::new_cube_uid(&label)
                 ])?;
                 for f in 1..=6i64 {
                     let v = |r: &mut ChaCha8Rng, nominal: f64| nominal + r.random_range(-0.1..0.1);

@@ -554,3 +554,33 @@ fn a_version_13_database_gives_its_cubes_uids_without_sending_them_again() {
     let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_millis() as u64;
     assert!(now.abs_diff(ms) < 60_000, "its first 48 bits are the time it was loaded: {uid}");
 }
+
+/// One count: a sorted reinspect cube that a lead accepts is counted as acceptable from then on
+/// (it still lies in the reinspection box), one a lead rejects as defective; the run's cube count
+/// stays. Worked by hand: 3 acceptable + 2 reinspect, one accepted and one rejected → 4, 0, 1.
+#[test]
+fn a_leads_decision_moves_the_run_counts_to_the_effective_verdict() {
+    use crate::station::access::Actor;
+    use crate::station::record::{Decision, Role};
+    let dir = tempfile::tempdir().unwrap();
+    let mut db = Database::open(&dir.path().join("s.sqlite")).unwrap();
+    let run = db.start_run("simulated", "{}", "test").unwrap();
+    for (i, v) in
+        [Verdict::Acceptable, Verdict::Acceptable, Verdict::Acceptable, Verdict::Reinspect, Verdict::Reinspect]
+            .into_iter()
+            .enumerate()
+    {
+        let id = db.insert_cube(run, i as u64 + 1, &format!("1-{:05}", i + 1), i + 1, None, None).unwrap();
+        db.commit_classification(id, &[], &classification(v, Destination::Box(v))).unwrap();
+        db.mark_sorted(id).unwrap();
+    }
+    let before = db.counts(Some(run)).unwrap();
+    assert_eq!((before.cubes, before.acceptable, before.reinspect, before.defective), (5, 3, 2, 0));
+    let lead = Actor { name: "lead1".into(), role: Role::Lead };
+    db.record_decision_by(&lead, "1-00004", Decision::Accept, "").unwrap();
+    db.record_decision_by(&lead, "1-00005", Decision::Reject, "chipped").unwrap();
+    let after = db.counts(Some(run)).unwrap();
+    assert_eq!((after.cubes, after.acceptable, after.reinspect, after.defective), (5, 4, 0, 1));
+    assert_eq!(after.in_box, before.in_box, "the cubes stay where they lie");
+    assert_eq!(db.counts(None).unwrap(), after);
+}

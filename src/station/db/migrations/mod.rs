@@ -33,6 +33,7 @@ pub(super) const MIGRATIONS: &[&str] = &[
     include_str!("0012_criteria_and_instance.sql"),
     include_str!("0013_stops.sql"),
     include_str!("0014_cube_uid.sql"),
+    include_str!("0015_effective_counts.sql"),
 ];
 
 /// The schema version this software writes.
