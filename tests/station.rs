@@ -436,12 +436,13 @@ fn a_full_disk_stops_the_station_and_nothing_is_lost() {
         return;
     };
     let db = small.join("full.sqlite");
-    // Leave about 160 kB free: enough for the schema and a few cubes' rows.
+    // Leave about 256 kB free: enough for the schema and a few cubes' rows (each cube's row, its
+    // uid's index entry and six faces, through the write-ahead log), far from 40 cubes' worth.
     let filler = small.join("filler");
     let out = cubeqc().args(["run", "--sim", "--cubes", "0", "--db"]).arg(&db).output().unwrap();
     assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stderr));
     let used: u64 = std::fs::read_dir(&small).unwrap().map(|e| e.unwrap().metadata().unwrap().len()).sum();
-    std::fs::write(&filler, vec![0u8; (2 * 1024 * 1024usize).saturating_sub(160 * 1024 + used as usize)]).unwrap();
+    std::fs::write(&filler, vec![0u8; (2 * 1024 * 1024usize).saturating_sub(256 * 1024 + used as usize)]).unwrap();
     let out = cubeqc()
         .args(["run", "--sim", "--cubes", "40", "--speed", "4", "--db"])
         .arg(&db)

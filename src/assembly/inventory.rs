@@ -233,6 +233,22 @@ pub struct Inventory {
 }
 
 impl Inventory {
+    /// A station's cube, by its uid, counted under its criteria; kept when of criteria `only`.
+    fn add(
+        &mut self,
+        c: crate::station::db::InventoryEntry,
+        station: Option<std::sync::Arc<str>>,
+        only: Option<&str>,
+        criteria: &Criteria,
+    ) {
+        *self.criteria.entry(c.criteria.clone()).or_default() += 1;
+        if only.is_some_and(|o| o != c.criteria) {
+            return;
+        }
+        let origin = Origin::Station { station, destination: c.destination, label: c.label };
+        self.push(InventoryCube::from_faces(&c.uid, c.verdict, c.category, origin, &c.faces, criteria), &c.uid);
+    }
+
     fn push(&mut self, r: Result<InventoryCube, String>, id: &str) {
         match r {
             Ok(c) => self.cubes.push(c),
@@ -283,14 +299,8 @@ pub fn load(
             let mut names: HashMap<String, std::sync::Arc<str>> = HashMap::new();
             // A cube at a time, as the server's rows stream in.
             crate::fleet::for_each_inventory_cube(&central, only, |row| {
-                *inv.criteria.entry(row.criteria.clone()).or_default() += 1;
-                if only.is_some_and(|o| o != row.criteria) {
-                    return;
-                }
                 let name = names.entry(row.station.clone()).or_insert_with(|| row.station.as_str().into()).clone();
-                let origin = Origin::Station { station: Some(name), destination: row.destination, label: row.label };
-                let r = InventoryCube::from_faces(&row.uid, row.verdict, row.category, origin, &row.faces, criteria);
-                inv.push(r, &row.uid);
+                inv.add(row.cube, Some(name), only, criteria);
             })?;
             (central.shown.clone(), inv)
         }
@@ -405,14 +415,7 @@ pub fn load_station(path: &Path, criteria: &Criteria, only: Option<&str>) -> Res
     let station: Option<std::sync::Arc<str>> = db.station_name()?.map(Into::into);
     let mut inv = Inventory::default();
     // A cube at a time: only its entry is kept.
-    db.for_each_inventory_cube(|c| {
-        *inv.criteria.entry(c.criteria.clone()).or_default() += 1;
-        if only.is_some_and(|o| o != c.criteria) {
-            return;
-        }
-        let origin = Origin::Station { station: station.clone(), destination: c.destination, label: c.label };
-        inv.push(InventoryCube::from_faces(&c.uid, c.verdict, c.category, origin, &c.faces, criteria), &c.uid);
-    })?;
+    db.for_each_inventory_cube(|c| inv.add(c, station.clone(), only, criteria))?;
     Ok(inv)
 }
 

@@ -195,7 +195,7 @@ pub fn fleet_reclassify(central: &Central, criteria: &crate::classify::Criteria)
     let mut out = Reclassified { per_category: vec![0; criteria.categories.count()], ..Default::default() };
     for_each_inventory_cube(central, None, |row| {
         out.cubes += 1;
-        let r = crate::classify::classify(&row.label, &row.faces, criteria, false);
+        let r = crate::classify::classify(&row.cube.label, &row.cube.faces, criteria, false);
         match (r.verdict, r.category) {
             (Verdict::Defective, _) => out.defective += 1,
             (Verdict::Reinspect, _) => out.reinspect += 1,
@@ -232,19 +232,12 @@ pub struct Reclassified {
     pub unknown: i64,
 }
 
-/// One cube of the fleet waiting for assembly: its station, uid (its key), label (its human
-/// name), criteria fingerprint (`unknown` where unproven), effective verdict, category, where it
-/// went, and its faces.
+/// One cube of the fleet waiting for assembly: its station, and the cube as the station's record
+/// holds it (uid, label, criteria, effective verdict, category, where it went, faces).
 #[derive(Clone, Debug)]
 pub struct InventoryRow {
     pub station: String,
-    pub uid: String,
-    pub label: String,
-    pub criteria: String,
-    pub verdict: Verdict,
-    pub category: Option<u8>,
-    pub destination: Option<Destination>,
-    pub faces: Vec<FaceRecord>,
+    pub cube: crate::station::db::InventoryEntry,
 }
 
 /// Every station's cubes waiting for assembly (sorted, by effective verdict, not superseded), with their faces, for the
@@ -289,13 +282,15 @@ pub fn for_each_inventory_cube(
             let destination = r.get::<_, Option<String>>(4).as_deref().and_then(parse_destination);
             open = Some(InventoryRow {
                 station: key.0.clone(),
-                uid: r.get(18),
-                label: r.get(1),
-                criteria: r.get(19),
-                verdict,
-                category: r.get::<_, Option<i16>>(3).map(|v| v as u8),
-                destination,
-                faces: Vec::with_capacity(6),
+                cube: crate::station::db::InventoryEntry {
+                    uid: r.get(18),
+                    label: r.get(1),
+                    criteria: r.get(19),
+                    verdict,
+                    category: r.get::<_, Option<i16>>(3).map(|v| v as u8),
+                    destination,
+                    faces: Vec::with_capacity(6),
+                },
             });
             last = Some(key);
         }
@@ -314,7 +309,7 @@ pub fn for_each_inventory_cube(
             r.get(15),
         );
         if let Some(l) = open.as_mut() {
-            l.faces.push(face);
+            l.cube.faces.push(face);
         }
     }
     if let Some(done) = open.take() {
