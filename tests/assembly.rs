@@ -242,7 +242,8 @@ fn a_plan_reads_a_station_database_and_names_each_cubes_box() {
         .unwrap();
     assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stderr));
     let conn = rusqlite::Connection::open(&db).unwrap();
-    let mut st = conn.prepare("SELECT label, verdict FROM cubes WHERE state = 'sorted'").unwrap();
+    // The planner names a station's cubes by their uids (the label is in the `from` column).
+    let mut st = conn.prepare("SELECT uid, verdict FROM cubes WHERE state = 'sorted'").unwrap();
     let verdicts: HashMap<String, String> =
         st.query_map([], |r| Ok((r.get(0)?, r.get(1)?))).unwrap().map(|r| r.unwrap()).collect();
     let good = verdicts.values().filter(|v| *v != "defective").count();
@@ -253,8 +254,8 @@ fn a_plan_reads_a_station_database_and_names_each_cubes_box() {
     assert_eq!(out.status.code(), Some(0), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
     check_plan(&plan_dir, &stdout, &verdicts, 1, 3, 3);
     for p in rows(&plan_dir.join("picking_plane_00.csv")) {
-        let expected = format!("box {}", verdicts[&p["cube_id"]]);
-        assert!(p["from"].ends_with(&expected), "{p:?}: from {expected}");
+        let expected = format!("box {} label ", verdicts[&p["cube_id"]]);
+        assert!(p["from"].contains(&expected), "{p:?}: from {expected}");
     }
 }
 

@@ -202,10 +202,9 @@ impl InventoryCube {
         self.pose.face_towards(AxisDir::new(axis.index() as u8, false))
     }
 
-    /// Whether the station's arm keeps the cube: it has a category, and no lead rejected it
-    /// (its effective verdict is not defective).
+    /// Whether the station's arm keeps the cube (it has a category).
     pub fn eligible(&self) -> bool {
-        self.category.is_some() && self.verdict != Verdict::Defective
+        self.category.is_some()
     }
 }
 
