@@ -415,8 +415,7 @@ pub(super) const CENTRAL_MIGRATIONS: &[&str] = &[
         marks INTEGER;
         reason TEXT;
     BEGIN
-        PERFORM 1 FROM stations WHERE name = me FOR UPDATE;
-        SELECT s.instance INTO cur FROM stations s WHERE s.name = me;
+        SELECT s.instance INTO cur FROM stations s WHERE s.name = me FOR UPDATE;
         SELECT * INTO st FROM sync_state s WHERE s.station = me AND s.instance = p_instance FOR UPDATE;
         IF FOUND THEN
             IF coalesce(cur, '') NOT IN ('', p_instance) THEN
@@ -787,43 +786,54 @@ fn migrate(client: &mut Client, central: &Central, progress: &mut dyn FnMut(&str
         let started = Instant::now();
         progress(&format!("central schema {version} → {next}: migrating"));
         tx.batch_execute(CENTRAL_MIGRATIONS[version as usize]).map_err(e)?;
-        if next != 4 {
-            tx.execute("DELETE FROM cubeqc_schema", &[]).map_err(e)?;
-            tx.execute("INSERT INTO cubeqc_schema VALUES ($1)", &[&next]).map_err(e)?;
-            tx.commit().map_err(e)?;
-        } else {
+        // Version 4's uids go in committed batches of their own, between its SQL and its number.
+        let mut tx = if next == 4 {
             tx.commit().map_err(e)?;
             give_uids(client, central, progress)?;
-            let mut tx = client.transaction().map_err(e)?;
-            tx.execute("DELETE FROM cubeqc_schema", &[]).map_err(e)?;
-            tx.execute("INSERT INTO cubeqc_schema VALUES ($1)", &[&next]).map_err(e)?;
-            tx.commit().map_err(e)?;
-        }
+            client.transaction().map_err(e)?
+        } else {
+            tx
+        };
+        tx.execute("DELETE FROM cubeqc_schema", &[]).map_err(e)?;
+        tx.execute("INSERT INTO cubeqc_schema VALUES ($1)", &[&next]).map_err(e)?;
+        tx.commit().map_err(e)?;
         progress(&format!("central schema {next}: done in {:.1} s", started.elapsed().as_secs_f64()));
     }
 }
 
 /// Migration 4's uids for the cubes the record holds (those sent before instances existed get
-/// theirs when their database claims them), `UID_BATCH` at a time, then the unique index.
+/// theirs when their database claims them), `UID_BATCH` at a time in primary-key order (each
+/// batch starts where the last ended, by the key's index: a batch costs its own rows, not a scan
+/// past the rows done before it), then the unique index.
 fn give_uids(client: &mut Client, central: &Central, progress: &mut dyn FnMut(&str)) -> Result<(), FleetError> {
     let e = |x: postgres::Error| central.err(&x);
     let total: i64 =
         client.query_one("SELECT count(*) FROM cubes WHERE uid IS NULL AND instance <> ''", &[]).map_err(e)?.get(0);
     let mut done = 0i64;
+    let mut after = (String::new(), String::new(), i64::MIN);
     let mut last_shown = Instant::now();
     loop {
-        let n = client
-            .execute(
-                "UPDATE cubes c SET uid = cubeqc_legacy_uid(c.instance, c.local_id, c.label, c.loaded)
-                 FROM (SELECT station, instance, local_id FROM cubes WHERE uid IS NULL AND instance <> '' LIMIT $1) b
-                 WHERE c.station = b.station AND c.instance = b.instance AND c.local_id = b.local_id",
-                &[&UID_BATCH],
+        let Some(r) = client
+            .query_opt(
+                "WITH b AS (
+                   SELECT station, instance, local_id FROM cubes WHERE (station, instance, local_id) > ($1, $2, $3)
+                   ORDER BY station, instance, local_id LIMIT $4
+                 ), u AS (
+                   UPDATE cubes c SET uid = cubeqc_legacy_uid(c.instance, c.local_id, c.label, c.loaded) FROM b
+                   WHERE c.station = b.station AND c.instance = b.instance AND c.local_id = b.local_id
+                     AND c.uid IS NULL AND c.instance <> ''
+                   RETURNING 1
+                 )
+                 SELECT station, instance, local_id, (SELECT count(*) FROM u) FROM b
+                 ORDER BY station DESC, instance DESC, local_id DESC LIMIT 1",
+                &[&after.0, &after.1, &after.2, &UID_BATCH],
             )
-            .map_err(e)? as i64;
-        done += n;
-        if n == 0 {
+            .map_err(e)?
+        else {
             break;
-        }
+        };
+        after = (r.get(0), r.get(1), r.get(2));
+        done += r.get::<_, i64>(3);
         if last_shown.elapsed() >= Duration::from_secs(2) {
             progress(&format!("central schema 4: uids for {done} of {total} cubes"));
             last_shown = Instant::now();

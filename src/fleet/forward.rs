@@ -158,7 +158,6 @@ impl Forwarder {
         let token = crate::station::db::new_push_token();
         self.tokens()?.set_pending_push_token(&token)?;
         let expected = self.token.clone();
-        let counter_now = self.local()?.change_counter()?;
         let client = self.client()?;
         let mut tx = client.transaction().map_err(e)?;
         for (fingerprint, categories, text) in &criteria {
@@ -181,7 +180,7 @@ impl Forwarder {
                 tx.execute(&st, &[&station, &(i as i16 + 1), &(*n as i32), &box_criteria]).map_err(e)?;
             }
         }
-        if let Err(x) = tx.execute(
+        let pushed = tx.execute(
             "SELECT cubeqc_push($1, $2, $3, $4, $5, $6, $7, $8)",
             &[
                 &instance,
@@ -193,18 +192,22 @@ impl Forwarder {
                 &(pending_after as i64),
                 &format!("cubeqc {}", crate::VERSION),
             ],
-        ) {
-            if x.as_db_error().and_then(|d| d.hint()) == Some("cubeqc-refused") {
-                return Err(FleetError::Instance {
-                    station: station.clone(),
-                    local: instance.clone(),
-                    counter: counter_now,
-                    central: instance.clone(),
-                    mark,
-                    why: x.as_db_error().map(|d| d.message().to_string()).unwrap_or_default(),
-                });
-            }
-            return Err(e(x));
+        );
+        if let Err(x) = pushed {
+            let refused =
+                x.as_db_error().filter(|d| d.hint() == Some("cubeqc-refused")).map(|d| d.message().to_string());
+            let Some(why) = refused else { return Err(e(x)) };
+            // The batch is rolled back with the transaction; the counter is read only for the message.
+            drop(tx);
+            let counter = self.local()?.change_counter()?;
+            return Err(FleetError::Instance {
+                station: station.clone(),
+                local: instance.clone(),
+                counter,
+                central: instance.clone(),
+                mark,
+                why,
+            });
         }
         tx.commit().map_err(e)?;
         self.token = Some(token.clone());
