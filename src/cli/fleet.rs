@@ -91,15 +91,9 @@ pub(super) fn run_fleet(f: FleetCommand) -> anyhow::Result<ExitCode> {
     match f {
         FleetCommand::Init { central, station, reader, passfile } => {
             let c = Central::parse(&central, passfile.as_deref())?;
+            // A schema of another version is an error like any other here: exit 2.
             let grants =
-                match crate::fleet::init(&c, &station, &reader, passfile.as_deref(), &mut |line| println!("{line}")) {
-                    Ok(g) => g,
-                    Err(e @ crate::fleet::FleetError::Schema { .. }) => {
-                        eprintln!("cubeqc: {e}");
-                        return Ok(ExitCode::from(2));
-                    }
-                    Err(e) => return Err(e.into()),
-                };
+                crate::fleet::init(&c, &station, &reader, passfile.as_deref(), &mut |line| println!("{line}"))?;
             println!("central database {} ready: schema, roles cubeqc_station and cubeqc_reader", c.shown);
             for g in grants {
                 println!("{};", g.split_whitespace().collect::<Vec<_>>().join(" "));
@@ -115,10 +109,6 @@ pub(super) fn run_fleet(f: FleetCommand) -> anyhow::Result<ExitCode> {
             drop(local);
             let mut fw = Forwarder::new(&station, &db, c)?;
             match fw.sync(None) {
-                Err(e @ crate::fleet::FleetError::Schema { .. }) => {
-                    eprintln!("cubeqc: {e}");
-                    Ok(ExitCode::from(2))
-                }
                 Ok(rows) => {
                     println!("station {station}: {rows} rows pushed, 0 pending");
                     Ok(ExitCode::SUCCESS)
@@ -140,14 +130,7 @@ pub(super) fn run_fleet(f: FleetCommand) -> anyhow::Result<ExitCode> {
         }
         FleetCommand::Status { central, passfile } => {
             let c = Central::parse(&central, passfile.as_deref())?;
-            let rows = match crate::fleet::fleet_status(&c) {
-                Ok(r) => r,
-                Err(e @ crate::fleet::FleetError::Schema { .. }) => {
-                    eprintln!("cubeqc: {e}");
-                    return Ok(ExitCode::from(2));
-                }
-                Err(e) => return Err(e.into()),
-            };
+            let rows = crate::fleet::fleet_status(&c)?;
             for s in &rows {
                 let stop = s.last_stop.as_deref().map(|t| format!(", last stop {t}")).unwrap_or_default();
                 let criteria =

@@ -698,7 +698,6 @@ pub fn init(
         run(&mut tx, format!("GRANT EXECUTE ON FUNCTION {f} TO cubeqc_station"), true)?;
     }
     run(&mut tx, "REVOKE ALL ON FUNCTION cubeqc_refuse(TEXT, TEXT, TEXT) FROM PUBLIC".into(), false)?;
-    run(&mut tx, "GRANT USAGE ON SEQUENCE refusals_id_seq TO cubeqc_station".into(), false)?;
     run(&mut tx, format!("GRANT SELECT ON {all}, cubeqc_schema TO cubeqc_reader"), true)?;
     run(&mut tx, "GRANT SELECT ON cubeqc_schema TO cubeqc_station".into(), true)?;
     // Criteria texts are shared: any station may add one (the server checks its fingerprint),

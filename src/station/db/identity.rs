@@ -5,15 +5,10 @@
 use super::*;
 use crate::classify::CriteriaIdentity;
 
-/// A new instance id: 16 hex digits of a hash of the moment, the process and the host. Not a
-/// random draw that a seed could repeat: two databases made on one machine in one nanosecond by
-/// one process are the only collision.
+/// A new instance id: 16 hex digits of [`unique_bits`] (the moment, the process, the machine):
+/// not a random draw that a seed could repeat.
 pub fn new_instance_id() -> String {
-    use sha2::{Digest, Sha256};
-    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
-    let host = std::fs::read_to_string("/etc/machine-id").unwrap_or_default();
-    let text = format!("{nanos} {} {} {}", std::process::id(), host.trim(), crate::station::lease::host_name());
-    Sha256::digest(text.as_bytes()).iter().take(8).map(|b| format!("{b:02x}")).collect()
+    unique_bits(&crate::station::lease::host_name()).iter().take(8).map(|b| format!("{b:02x}")).collect()
 }
 
 /// 128 bits as a UUID's text, with its version nibble and the RFC 9562 variant set.
@@ -27,7 +22,8 @@ fn uuid_text(mut b: [u8; 16], version: u8) -> String {
 /// The uid of a cube recorded before cubes had uids (schema 13 and earlier): a UUIDv8 whose bits
 /// are the first 128 of SHA-256 of `"{instance} {id} {label} {loaded_utc}"`, so that the station's
 /// migration and the central one give one cube one uid. The central migration computes the same
-/// text in SQL (`cubeqc_legacy_uid`); the test `legacy_uids_are_the_hand_worked_ones` pins it.
+/// text in SQL (`cubeqc_legacy_uid`); `a_version_13_database_gives_its_cubes_uids_without_sending_them_again`
+/// and `the_central_legacy_uid_is_the_stations` pin both to one hand-worked uid.
 pub fn legacy_cube_uid(instance: &str, id: i64, label: &str, loaded_utc: &str) -> String {
     use sha2::{Digest, Sha256};
     let d = Sha256::digest(format!("{instance} {id} {label} {loaded_utc}").as_bytes());
@@ -44,10 +40,13 @@ fn unique_bits(salt: &str) -> [u8; 32] {
     use sha2::{Digest, Sha256};
     use std::sync::atomic::{AtomicU64, Ordering};
     static CALLS: AtomicU64 = AtomicU64::new(0);
+    // Read once: a uid is made at every cube's load, inside the cycle.
+    static MACHINE: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    let machine =
+        MACHINE.get_or_init(|| std::fs::read_to_string("/etc/machine-id").unwrap_or_default().trim().to_string());
     let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
-    let host = std::fs::read_to_string("/etc/machine-id").unwrap_or_default();
     let n = CALLS.fetch_add(1, Ordering::Relaxed);
-    Sha256::digest(format!("{nanos} {} {n} {} {salt}", std::process::id(), host.trim()).as_bytes()).into()
+    Sha256::digest(format!("{nanos} {} {n} {machine} {salt}", std::process::id()).as_bytes()).into()
 }
 
 /// A new cube's uid: a UUIDv7 (RFC 9562: 48 bits of Unix milliseconds, then 74 unique bits), so
