@@ -584,3 +584,34 @@ fn a_leads_decision_moves_the_run_counts_to_the_effective_verdict() {
     assert_eq!(after.in_box, before.in_box, "the cubes stay where they lie");
     assert_eq!(db.counts(None).unwrap(), after);
 }
+
+/// A database of schema 14 holding a run whose reinspect cube a lead accepted and a cube a second
+/// look stands for: migration 15 counts them again by effective verdict, the superseded cube not
+/// at all. Worked by hand: cubes 1 (acceptable), 2 (reinspect, accepted → acceptable), 3
+/// (reinspect, superseded by 4), 4 (acceptable) → 3 cubes, 3 acceptable, 0 reinspect.
+#[test]
+fn a_version_14_database_counts_its_runs_again_by_effective_verdict() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("v14.sqlite");
+    {
+        let conn = database_at_version(&path, 14);
+        conn.execute_batch(
+            "INSERT INTO meta (key, value) VALUES ('instance', '0123456789abcdef');
+             INSERT INTO runs (id, started_utc, status, mode, software, config)
+               VALUES (1, '2026-01-02T03:00:00Z', 'ended', 'simulated', 'cubeqc 0.1.0', '{}');
+             INSERT INTO cubes (id, run_id, seq, label, platform, state, verdict, effective_verdict, no_roll,
+                 destination, loaded_utc, uid)
+               VALUES (1, 1, 1, '1-00001', 1, 'sorted', 'acceptable', 'acceptable', 0, 'acceptable', 't', 'u1'),
+                      (2, 1, 2, '1-00002', 2, 'sorted', 'reinspect', 'acceptable', 0, 'reinspect', 't', 'u2'),
+                      (3, 1, 3, '1-00003', 3, 'sorted', 'reinspect', 'reinspect', 0, 'reinspect', 't', 'u3'),
+                      (4, 1, 4, '1-00004', 3, 'sorted', 'acceptable', 'acceptable', 0, 'acceptable', 't', 'u4');
+             UPDATE cubes SET superseded_by = 4 WHERE id = 3;",
+        )
+        .unwrap();
+    }
+    let db = Database::open(&path).unwrap();
+    assert_eq!(db.schema_version().unwrap(), MIGRATIONS.len() as i64);
+    let c = db.counts(Some(1)).unwrap();
+    assert_eq!((c.cubes, c.acceptable, c.reinspect, c.defective), (3, 3, 0, 0), "{c:?}");
+    assert_eq!(c.in_box, [2, 1, 0], "the accepted cube still lies in the reinspection box");
+}
