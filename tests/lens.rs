@@ -404,7 +404,20 @@ fn a_circle_grid_and_an_empty_frame_are_no_chessboard() {
     let (circles, empty) = (dir.path().join("circles.png"), dir.path().join("empty.png"));
     let shown = |p: &Path| p.display().to_string();
     convert(&["-size", "640x480", "xc:white", "-fill", "black", "-draw", &draw, "-blur", "0x1", &shown(&circles)]);
-    convert(&["-size", "640x480", "xc:gray50", "+noise", "Gaussian", "-type", "Grayscale", &shown(&empty)]);
+    // Seeded: unseeded noise is another image each run (and one of them in a clean CI run had a
+    // 3 × 3 corner pattern findChessboardCornersSB took for a board cut off at the border).
+    convert(&[
+        "-seed",
+        "1",
+        "-size",
+        "640x480",
+        "xc:gray50",
+        "+noise",
+        "Gaussian",
+        "-type",
+        "Grayscale",
+        &shown(&empty),
+    ]);
     std::fs::write(
         dir.path().join("targets.csv"),
         "file,cols,rows,square_mm\ncircles.png,10,7,25\nempty.png,10,7,25\n",
