@@ -542,3 +542,116 @@ fn the_calibration_screen_shows_each_cameras_lens_with_its_fit_and_distortion_ma
     assert_eq!(h.get_all_by_label_contains("lens-cam2.toml").count(), 2);
     assert!(matches!(&h.state().lenses[0].2, Err(e) if e.contains("lens-cam2.toml")));
 }
+
+/// A `cubeqc service` on the simulated valve station, stopped with SIGTERM when the test ends
+/// (however it ends).
+struct Service(std::process::Child, PathBuf);
+
+impl Drop for Service {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("kill").args(["-TERM", &self.0.id().to_string()]).status();
+        let _ = self.0.wait();
+    }
+}
+
+impl Service {
+    fn said(&self) -> String {
+        std::fs::read_to_string(&self.1).unwrap_or_default()
+    }
+}
+
+#[test]
+fn a_window_viewing_a_service_shows_its_stop_and_resets_and_recovers_it_as_the_signed_in_lead() {
+    use cubeqc::station::stop_socket::Act;
+    let dir = tempfile::tempdir().unwrap();
+    std::env::set_current_dir(env!("CARGO_MANIFEST_DIR")).unwrap();
+    let mut doc: toml_edit::DocumentMut = std::fs::read_to_string("config/station.toml").unwrap().parse().unwrap();
+    doc["sim"]["speed"] = toml_edit::value(4.0);
+    let cfg = dir.path().join("service.toml");
+    std::fs::write(&cfg, doc.to_string()).unwrap();
+    let db = dir.path().join("svc.sqlite");
+    let log = dir.path().join("service.log");
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_cubeqc"))
+        .args(["service", "--sim", "--config"])
+        .arg(&cfg)
+        .arg("--db")
+        .arg(&db)
+        .arg("--images")
+        .arg(dir.path().join("images"))
+        .stdout(std::fs::File::create(&log).unwrap())
+        .stderr(std::process::Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let service = Service(child, log);
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while cubeqc::station::lease::Lease::holder(&db).is_none() {
+        assert!(Instant::now() < deadline, "the service never took the record: {}", service.said());
+        std::thread::sleep(Duration::from_millis(50));
+    }
+
+    // The window on the service's record views the service: no station of its own.
+    let mut config = StationConfig::load(Path::new(&cfg)).unwrap();
+    config.storage.images = dir.path().join("window-images");
+    let opts = AppOptions { config, config_path: cfg.clone(), db: db.clone(), sim_cubes: Some(1) };
+    let app = CubeqcApp::new(opts, Prefs::default(), None);
+    assert!(app.station.is_none() && app.read_only.is_some());
+    let mut h = harness(app);
+    let gate = |a: &CubeqcApp| a.service.as_ref().and_then(|v| v.state.gate);
+    wait(&mut h, "the service's state", |a| gate(a) == Some(GateState::Clear));
+    h.get_by_label("station service");
+    h.get_by_label("stop: none");
+
+    // EMERGENCY STOP goes to the service; the window shows the latch in `cubeqc status`'s words.
+    h.get_by_label("EMERGENCY STOP").click();
+    wait(&mut h, "the latch", |a| gate(a) == Some(GateState::Latched));
+    h.get_by_label_contains("stop: latched since ");
+    let motion = |h: &Harness<'_, CubeqcApp>| {
+        let lines = h.state().service.as_ref().unwrap().state.lines.clone();
+        lines.into_iter().find(|l| l.starts_with("motion since start: ")).unwrap()
+    };
+    let at_stop = motion(&h);
+    h.get_by_label(&at_stop);
+
+    // An operator's Reset is refused in the window and never reaches the service.
+    h.get_by_label("Reset stop").click();
+    h.step();
+    let refused = h.state().link.refused.clone().unwrap_or_default();
+    assert!(refused.contains("needs a lead"), "{refused}");
+    assert!(h.state().service.as_ref().unwrap().acting().is_none());
+
+    // The lead signs in at the service (it checks the password and holds the session) and resets:
+    // released under the lead's name, and still nothing moved.
+    sign_in(&mut h, &db, "lena", Role::Lead, "correct horse");
+    assert!(h.state().session.service_token.is_some(), "{:?}", h.state().session.message);
+    h.get_by_label("Reset stop").click();
+    wait(&mut h, "the reset", |a| gate(a) == Some(GateState::ResetPending));
+    let stop_line = h.state().service.as_ref().unwrap().state.lines[0].clone();
+    assert!(
+        stop_line.starts_with("stop: reset by lena at ") && stop_line.ends_with(", recovery needed"),
+        "{stop_line}"
+    );
+    h.get_by_label(&stop_line);
+    assert_eq!(motion(&h), at_stop, "a reset moves nothing");
+    let headline = "stopped — reset; press Recover to move: the stage homes to its index";
+    assert!(h.get_all_by_label(headline).count() >= 1, "the window says what Recover moves");
+    let answer = h.state().service.as_ref().unwrap().answer.clone().unwrap_or_default();
+    assert!(answer.starts_with("reset: done"), "{answer}");
+
+    // Recover moves, and the stop is over.
+    h.get_by_label("Recover").click();
+    wait(&mut h, "the recovery", |a| gate(a) == Some(GateState::Clear));
+    h.get_by_label("stop: none");
+    assert_ne!(motion(&h), at_stop, "the recovery moved");
+    assert_eq!(h.state().service.as_ref().unwrap().acting(), None::<Act>);
+
+    // The service acted as the session's user, and the record says so.
+    let said = service.said();
+    assert!(said.contains("reset requested by lena (signed in at a window of Unix user "), "{said}");
+    let record = rusqlite::Connection::open(&db).unwrap();
+    let by: (String, String) = record
+        .query_row("SELECT reset_by, recovered_by FROM stops ORDER BY id DESC LIMIT 1", [], |r| {
+            Ok((r.get(0)?, r.get(1)?))
+        })
+        .unwrap();
+    assert_eq!(by, ("lena".to_string(), "lena".to_string()));
+}

@@ -120,7 +120,10 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
             finishing_since = Some(Instant::now() + Duration::from_secs(3600));
         }
         while let Ok(req) = controls.try_recv() {
-            let who = req.peer.login();
+            let who = match &req.session {
+                Some(s) => format!("{} (signed in at a window of Unix user {})", s.name, req.peer.login()),
+                None => format!("Unix user {}", req.peer.login()),
+            };
             match req.act {
                 Act::Status => {
                     let _ = req.reply.send(ControlReply::Done(state.lines()));
@@ -128,9 +131,9 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
                 Act::Reset | Act::Recover if acting.is_some() => {
                     let _ = req.reply.send(ControlReply::Refused("a reset or recover is under way".into()));
                 }
-                Act::Reset | Act::Recover => match actor_for(&db, &req.peer, reset_role) {
+                Act::Reset | Act::Recover => match actor_for(&db, &req.peer, req.session.as_ref(), reset_role) {
                     Ok(by) => {
-                        println!("{} requested by Unix user {who} ({})", req.act.word_lower(), by.name);
+                        println!("{} requested by {who}, acting as {}", req.act.word_lower(), by.name);
                         let cmd = if req.act == Act::Reset {
                             StationCommand::ResetStop { by }
                         } else {
@@ -141,13 +144,13 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
                         acting = Some((state.acks_asked, req.reply, None));
                     }
                     Err(why) => {
-                        println!("{} refused for Unix user {who}: {why}", req.act.word_lower());
+                        println!("{} refused for {who}: {why}", req.act.word_lower());
                         let _ = req.reply.send(ControlReply::Refused(why));
                     }
                 },
-                Act::Answer(back) => match actor_for(&db, &req.peer, Role::Lead) {
+                Act::Answer(back) => match actor_for(&db, &req.peer, req.session.as_ref(), Role::Lead) {
                     Ok(by) => {
-                        println!("the loading arm's cube answered by Unix user {who} ({})", by.name);
+                        println!("the loading arm's cube answered by {who}, acting as {}", by.name);
                         let answer = if back {
                             crate::station::LoaderCube::BackInBox
                         } else {
@@ -160,12 +163,12 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
                         let _ = req.reply.send(ControlReply::Refused(why));
                     }
                 },
-                Act::Start => match actor_for(&db, &req.peer, reset_role) {
+                Act::Start => match actor_for(&db, &req.peer, req.session.as_ref(), reset_role) {
                     Err(why) => {
                         let _ = req.reply.send(ControlReply::Refused(why));
                     }
                     Ok(by) if automatic => {
-                        println!("start requested by Unix user {who} ({})", by.name);
+                        println!("start requested by {who}, acting as {}", by.name);
                         station.send(StationCommand::Automatic(true));
                         starting = Some(req.reply);
                     }
@@ -182,7 +185,7 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
             }
         }
         while let Ok(TriggerRequest { peer, reply }) = triggers.try_recv() {
-            if let Err(why) = actor_for(&db, &peer, Role::Operator) {
+            if let Err(why) = actor_for(&db, &peer, None, Role::Operator) {
                 println!("trigger refused for Unix user {}: {why}", peer.login());
                 let _ = reply.send(TriggerReply::Refused(why));
             } else if pending.is_some() {
@@ -340,6 +343,7 @@ impl Seen {
             format!("mode: {}", mode_words(self.mode.as_ref())),
             format!("motion since start: {} commands", stop.map_or(0, |v| v.motion_commands)),
             format!("recovery moves: {}", stop.map_or_else(String::new, |v| v.recovery.clone())),
+            format!("gate: {}", stop.map_or("unknown", |v| v.gate.as_str())),
         ]
     }
 }
@@ -355,10 +359,15 @@ fn mode_words(mode: Option<&Mode>) -> String {
     }
 }
 
-/// The station user a Unix user acts as at the sockets, refused without the role `needed`. Root
+/// The station user a request acts as, refused without the role `needed`: the user of its session
+/// (checked by this service at sign-in), else the station user the Unix user is linked to. Root
 /// and the service's own user act as admin.
-fn actor_for(db: &std::path::Path, peer: &Peer, needed: Role) -> Result<Actor, String> {
+fn actor_for(db: &std::path::Path, peer: &Peer, session: Option<&Actor>, needed: Role) -> Result<Actor, String> {
     let login = peer.login();
+    if let Some(actor) = session {
+        crate::station::access::require(actor, needed, "this").map_err(|e| format!("{}: {e}", actor.name))?;
+        return Ok(actor.clone());
+    }
     if peer.uid == 0 || peer.uid == crate::station::local_socket::own_uid() {
         return Ok(Actor { name: format!("{login} (service user)"), role: Role::Admin });
     }
@@ -427,7 +436,11 @@ pub(super) fn run_status(a: StopActArgs) -> anyhow::Result<ExitCode> {
     use crate::station::stop_socket::{control, StopSocketError};
     match control(&a.db, Act::Status, Duration::from_secs(a.wait_s.min(30))) {
         Ok(ControlReply::Done(lines)) => {
-            for l in lines.iter().filter(|l| !l.starts_with("recovery moves: ") || !l.ends_with(": ")) {
+            // The gate's word is for the window; the stop line says the same in words.
+            for l in lines.iter().filter(|l| !l.starts_with("gate: ")) {
+                if l.starts_with("recovery moves: ") && l.ends_with(": ") {
+                    continue;
+                }
                 println!("{l}");
             }
         }
@@ -459,7 +472,7 @@ pub(super) fn run_stop_act(act: Act, a: StopActArgs) -> anyhow::Result<ExitCode>
     }
     match control(&a.db, act, wait)? {
         ControlReply::Done(lines) => {
-            for l in lines.iter().filter(|l| !l.starts_with("recovery moves: ")) {
+            for l in lines.iter().filter(|l| !l.starts_with("recovery moves: ") && !l.starts_with("gate: ")) {
                 println!("{l}");
             }
             Ok(ExitCode::SUCCESS)

@@ -8,6 +8,7 @@
 pub mod db_worker;
 pub mod link;
 pub mod screens;
+pub mod service_view;
 pub mod session;
 pub mod tour;
 
@@ -232,6 +233,8 @@ pub struct CubeqcApp {
     /// The fleet overview, polled in the background.
     pub fleet: Option<crate::fleet::FleetWatch>,
     pub station: Option<controller::Station>,
+    /// The station service owning the record, when this window views one.
+    pub service: Option<service_view::ServiceView>,
     /// A viewer's EMERGENCY STOP sent to the service owning the record: its answer.
     remote_estop: Option<std::sync::mpsc::Receiver<String>>,
     commands: screens::Outbox,
@@ -277,6 +280,7 @@ impl CubeqcApp {
             replication: None,
             fleet: None,
             station: None,
+            service: None,
             remote_estop: None,
             commands: screens::Outbox::default(),
             live: screens::LiveState::default(),
@@ -292,6 +296,10 @@ impl CubeqcApp {
         };
         if let Some(owner) = crate::station::lease::Lease::holder(&opts.db) {
             app.read_only = Some(owner.to_string());
+            match service_view::ServiceView::start(&opts.db) {
+                Ok(v) => app.service = Some(v),
+                Err(e) => app.link.log.push_back(format!("the service's state cannot be polled: {e}")),
+            }
             return app;
         }
         let sim = SimOptions { cubes: opts.sim_cubes, db: Some(opts.db.clone()) };
@@ -437,6 +445,7 @@ impl CubeqcApp {
             self.push(UiCommand::Station(Command::Trigger { load: true }));
         }
         self.top_bar_ui(ui);
+        service_view::panel_ui(self, ui);
         self.central_banner_ui(ui);
         self.status_bar_ui(ui);
         if let Some(e) = self.start_error.clone() {

@@ -1,7 +1,9 @@
 //! Who is at the keyboard: the window starts as an operator (trigger, pause, emergency stop); a lead
 //! or an admin signs in for what their role allows and is signed out after a spell without input.
 //! Checking a password (Argon2, deliberately slow) and writing the audit row happen on a `sign-in`
-//! thread; the UI thread only polls the answer.
+//! thread; the UI thread only polls the answer. A window viewing a station service signs in at
+//! the service: the service checks the password against its record and holds the session, and
+//! the window's Reset, Recover and Start go to it under that session.
 
 use super::CubeqcApp;
 use crate::station::access::{AccessError, Actor};
@@ -21,8 +23,13 @@ pub struct Session {
     pub name: String,
     pub password: String,
     pub message: Option<String>,
-    pending: Option<mpsc::Receiver<Result<Actor, String>>>,
+    /// The session token the station service holds for this user (a window viewing a service).
+    pub service_token: Option<String>,
+    pending: Option<mpsc::Receiver<SignedIn>>,
 }
+
+/// A sign-in's answer: the user and the service's session token (when a service checked it).
+type SignedIn = Result<(Actor, Option<String>), String>;
 
 impl Default for Session {
     fn default() -> Self {
@@ -34,6 +41,7 @@ impl Default for Session {
             name: String::new(),
             password: String::new(),
             message: None,
+            service_token: None,
             pending: None,
         }
     }
@@ -74,9 +82,11 @@ pub fn update(app: &mut CubeqcApp, ctx: &egui::Context) {
     }
     if let Some(rx) = &app.session.pending {
         match rx.try_recv() {
-            Ok(Ok(actor)) => {
-                app.session.message = Some(format!("signed in as {} ({})", actor.name, actor.role));
+            Ok(Ok((actor, token))) => {
+                let at = if token.is_some() { " at the station service" } else { "" };
+                app.session.message = Some(format!("signed in as {} ({}){at}", actor.name, actor.role));
                 app.session.actor = actor;
+                app.session.service_token = token;
                 app.session.dialog_open = false;
                 app.session.pending = None;
                 app.session.last_input = Instant::now();
@@ -99,6 +109,17 @@ pub fn update(app: &mut CubeqcApp, ctx: &egui::Context) {
 
 pub fn sign_out(app: &mut CubeqcApp, why: &str) {
     let who = std::mem::replace(&mut app.session.actor, Actor::operator());
+    if let Some(token) = app.session.service_token.take() {
+        let db = app.db_path.clone();
+        let spawned = std::thread::Builder::new().name("sign-out".into()).spawn(move || {
+            if let Err(e) = crate::station::stop_socket::sign_out(&db, &token) {
+                tracing::warn!("the service's session was not ended: {e}");
+            }
+        });
+        if let Err(e) = spawned {
+            tracing::warn!("sign-out thread did not start: {e}");
+        }
+    }
     app.session.message = Some(format!("{} signed out ({why})", who.name));
     audit_in_background(app, who.clone(), AuditAction::SignOut, who.name.clone(), why.to_string());
 }
@@ -111,11 +132,22 @@ fn start_sign_in(app: &mut CubeqcApp) {
     let path = app.db_path.clone();
     let read_only = app.read_only.is_some();
     let spawned = std::thread::Builder::new().name("sign-in".into()).spawn(move || {
-        let db = if read_only { Database::open_read_only(&path) } else { Database::open(&path) };
-        let answer = db
-            .and_then(|mut db| db.sign_in(&name, &password))
-            .map_err(|e| e.to_string())
-            .and_then(|r| r.map_err(|e| e.to_string()));
+        use crate::station::stop_socket::{sign_in, StopSocketError};
+        // Viewing a service: the service checks the password and holds the session. Without one
+        // (another window owns the record) the record read here checks it.
+        let at_service = if read_only { Some(sign_in(&path, &name, &password)) } else { None };
+        let answer = match at_service {
+            Some(Ok(Ok((token, actor)))) => Ok((actor, Some(token))),
+            Some(Ok(Err(why))) => Err(why),
+            Some(Err(e)) if !matches!(e, StopSocketError::NoService { .. }) => Err(e.to_string()),
+            _ => {
+                let db = if read_only { Database::open_read_only(&path) } else { Database::open(&path) };
+                db.and_then(|mut db| db.sign_in(&name, &password))
+                    .map_err(|e| e.to_string())
+                    .and_then(|r| r.map_err(|e| e.to_string()))
+                    .map(|actor| (actor, None))
+            }
+        };
         let _ = tx.send(answer); // the window may have closed meanwhile
     });
     match spawned {

@@ -29,6 +29,21 @@ pub enum GateState {
     ResetPending,
 }
 
+impl GateState {
+    /// Its word in the stop socket's `STATUS` answer (`gate: latched`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            GateState::Clear => "clear",
+            GateState::Latched => "latched",
+            GateState::ResetPending => "reset-pending",
+        }
+    }
+
+    pub fn parse(word: &str) -> Option<Self> {
+        [GateState::Clear, GateState::Latched, GateState::ResetPending].into_iter().find(|g| g.as_str() == word)
+    }
+}
+
 /// Why the gate refused a command.
 #[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum GateRefusal {

@@ -219,7 +219,7 @@ fn serve(stream: UnixStream, handle: &(impl Fn(UnixStream, Peer, String) + ?Size
         }
         match reader.read(&mut byte) {
             Ok(1) if byte[0] == b'\n' => break,
-            Ok(1) if line.len() < 256 => line.push(byte[0]),
+            Ok(1) if line.len() < 1024 => line.push(byte[0]),
             _ => return,
         }
     }
