@@ -535,10 +535,12 @@ fn the_service_stops_on_cubeqc_estop() {
     assert!(text(&none).contains("no station service owns"), "{}", text(&none));
 }
 
-/// The loading arm reads its cup before and after the release: a cube stuck on the cup is a
-/// `loader held cube` fault with the stage state unknown and the operator's question (never a
-/// cube riding away or a second one on the platform); a cube lost on the way is recorded
-/// `dropped` and the cycle goes on.
+/// The loading arm reads its cup before and after the release: a cube stuck on the cup (seen by
+/// the proximity sensor once the cup is lifted; the vacuum switch reads off with the vacuum off)
+/// is a `loader held cube` fault with the stage state unknown and the operator's question (never
+/// a cube riding away or a second one on the platform). A cube lost on the way down falls onto
+/// the platform: it is recorded `dropped`, nothing more is loaded onto that platform, and imaging
+/// point 1 sees it there (a fault until a person takes it off), then sees the platform empty.
 #[test]
 fn the_loading_arm_checks_its_cup_before_and_after_the_release() {
     let dir = tempfile::tempdir().unwrap();
@@ -559,6 +561,16 @@ fn the_loading_arm_checks_its_cup_before_and_after_the_release() {
     let status = cubeqc().args(["input", "status", "--db"]).arg(&db).output().unwrap();
     let line = String::from_utf8_lossy(&status.stdout);
     assert!(line.contains(", 1 dropped, 0 to go"), "{line}");
+    // The dropped cube lay on its platform: seen there by the cameras of point 1, once.
+    let stray: Vec<_> = faults.iter().filter(|f| f.2.contains("holds a cube the station did not load")).collect();
+    assert_eq!(stray.len(), 1, "{faults:?}");
+    assert_eq!(stray[0].1, cubeqc::station::FaultKind::Loader);
+    let events = event_texts(&db);
+    let platform = stray[0].2.split(' ').nth(1).unwrap().to_string();
+    assert!(
+        events.iter().any(|e| e == &format!("platform {platform} is empty at imaging point 1: it is loaded again")),
+        "{events:?}"
+    );
 }
 
 /// A service whose configuration cannot run exits 78, which the unit does not restart

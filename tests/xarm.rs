@@ -144,12 +144,38 @@ fn arms_in_separate_zones_do_not_collide_but_the_stage_hits_both() {
     assert_eq!(zone.collisions(), 2, "the turn hits both");
 }
 
+/// The zone is watched through the whole turn: an arm that moves into it after the turn began is
+/// hit (error 31), one that waits for the turn's end is not.
+#[test]
+fn an_arm_entering_the_zone_during_a_turn_is_hit() {
+    let (zone, [(_sa, mut a), (_sb, _b)]) = two_arms_in_zones([0, 1]);
+    let pi = std::f32::consts::PI;
+    let (inside, outside) = ([300.0, 0.0, 60.0, pi, 0.0, 0.0], [100.0, 250.0, 200.0, pi, 0.0, 0.0]);
+    a.move_line(outside, 400.0, 4000.0).unwrap();
+    a.wait_motion(Duration::from_secs(10)).unwrap();
+    zone.stage_turns();
+    assert_eq!(zone.collisions(), 0, "nothing in the zone as the turn starts");
+    a.move_line(inside, 400.0, 4000.0).ok();
+    assert!(matches!(a.wait_motion(Duration::from_secs(5)), Err(ArmError::Controller { code: 31, .. })));
+    assert_eq!(zone.collisions(), 1, "into the zone while the stage turns");
+    zone.stage_stopped();
+    a.clean_error().unwrap();
+    a.enable().unwrap();
+    a.move_line(inside, 400.0, 4000.0).unwrap();
+    a.wait_motion(Duration::from_secs(10)).unwrap();
+    assert_eq!(zone.collisions(), 1, "after the turn's end the zone is free");
+}
+
 /// The cup's proximity sensor sees a cube the suction cannot hold; a jammed release leaves the
-/// cube on the cup with the suction sensor still on, and the next release lets it go.
+/// cube on the cup, where the proximity sensor sees it once the world under the cup is out of its
+/// range, while the vacuum switch reads off as a real one does with the vacuum off; the next
+/// release lets it go.
 #[test]
 fn the_cup_senses_what_it_cannot_hold_and_a_jam_keeps_the_cube_on_the_cup() {
     let (sim, mut a) = arm(20.0);
-    sim.set_proximity(Arc::new(|_| true));
+    let under_cup = Arc::new(std::sync::atomic::AtomicBool::new(true));
+    let seen = under_cup.clone();
+    sim.set_proximity(Arc::new(move |_| seen.load(std::sync::atomic::Ordering::SeqCst)));
     a.enable().unwrap();
     assert!(a.proximity().unwrap());
     sim.fail_suction(2);
@@ -158,12 +184,18 @@ fn the_cup_senses_what_it_cannot_hold_and_a_jam_keeps_the_cube_on_the_cup() {
         a.set_vacuum(false).unwrap();
     }
     a.grip(Duration::from_secs(1)).unwrap();
+    assert!(a.vacuum_switch().unwrap() && a.suction().unwrap(), "held under vacuum");
+    // Lifted away from the box: nothing of the world is under the cup any more.
+    under_cup.store(false, std::sync::atomic::Ordering::SeqCst);
+    assert!(a.proximity().unwrap(), "the held cube is on the cup");
     sim.inject(ArmFault::Jam);
     a.set_vacuum(false).unwrap();
-    assert!(a.cup_sensor().unwrap(), "the jammed cube is still on the cup");
+    assert!(!a.vacuum_switch().unwrap(), "no vacuum, no vacuum switch, whatever stays on the cup");
+    assert!(a.proximity().unwrap(), "the jammed cube is still on the cup");
     a.set_vacuum(true).unwrap();
     a.set_vacuum(false).unwrap();
-    assert!(!a.cup_sensor().unwrap(), "let go of the second time");
+    assert!(!a.proximity().unwrap(), "let go of the second time");
+    assert!(!a.vacuum_switch().unwrap());
 }
 
 fn cubeqc() -> Command {

@@ -157,7 +157,7 @@ impl AnalysisConfig {
         self.lens.as_ref().map(|l| l.name.as_str()).unwrap_or("")
     }
 
-    fn mm_per_px(&self) -> f64 {
+    pub fn mm_per_px(&self) -> f64 {
         self.um_per_px / 1000.0
     }
     fn blur_px(&self) -> f64 {

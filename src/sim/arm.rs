@@ -70,6 +70,11 @@ impl SharedZone {
         lock(&self.arms).get(k).is_some_and(|o| o.inside(Instant::now()))
     }
 
+    /// Whether arm `k`'s last move is still under way.
+    pub fn arm_moving(&self, k: usize) -> bool {
+        lock(&self.arms).get(k).is_some_and(|o| Instant::now() < o.until)
+    }
+
     /// Whether any arm is in the zone now.
     pub fn occupied(&self) -> bool {
         let now = Instant::now();
@@ -98,14 +103,15 @@ impl SharedZone {
         self.collisions.fetch_add(hit, Ordering::SeqCst);
     }
 
-    /// Arm `k` moves from `from_in` to `to_in` until `until`; false (a collision) when another arm
-    /// is in the same zone and this move is in it too.
+    /// Arm `k` moves from `from_in` to `to_in` until `until`; false (a collision) when this move is
+    /// in the zone while another arm is in it too, or while the stage turns (the zone is watched
+    /// for the whole turn, not only at its start).
     fn moves(&self, k: usize, from_in: bool, to_in: bool, until: Instant) -> bool {
         let now = Instant::now();
         let mut a = lock(&self.arms);
         let zone = a.get(k).map(|o| o.zone);
         let other = a.iter().enumerate().any(|(i, o)| i != k && Some(o.zone) == zone && o.inside(now));
-        if (from_in || to_in) && other {
+        if (from_in || to_in) && (other || self.turning.load(Ordering::SeqCst)) {
             self.collisions.fetch_add(1, Ordering::SeqCst);
             return false;
         }
@@ -159,7 +165,8 @@ struct ArmState {
     faults: HashSet<ArmFault>,
     /// Grips still to fail (a cube the cup cannot hold).
     suction_fails: u32,
-    /// A cube stuck on the cup after its release (a jam): the sensor stays on.
+    /// A cube stuck on the cup after its release (a jam): it rides with the cup, seen by the
+    /// proximity sensor; the vacuum switch reads off.
     stuck: bool,
     moves: u64,
     hooks: Option<Hooks>,
@@ -664,7 +671,7 @@ fn handle(st: &Mutex<ArmState>, register: u8, p: &[u8], presence: &Presence, spe
                         }
                     }
                 } else if !sucking && was_sucking && a.sensor_on_at.is_some() && a.faults.remove(&ArmFault::Jam) {
-                    // The slot does not take it: it stays on the cup, the sensor still on.
+                    // The slot does not take it: it stays on the cup.
                     a.stuck = true;
                 } else if !sucking && !a.stuck && a.sensor_on_at.take().is_some() {
                     if let Some(h) = &a.hooks {
@@ -678,8 +685,13 @@ fn handle(st: &Mutex<ArmState>, register: u8, p: &[u8], presence: &Presence, spe
             let addr = u16::from_be_bytes([p.get(1).copied().unwrap_or(0), p.get(2).copied().unwrap_or(0)]) & 0x0FFF;
             let v: i32 = match addr {
                 protocol::TOOL_DIGITAL_IN => {
-                    let held = a.sensor_on_at.is_some_and(|t| now >= t);
-                    let near = held || a.proximity.as_ref().is_some_and(|p| p(a.pose));
+                    // The vacuum switch (TI0) measures the cup's vacuum: with the vacuum off it
+                    // reads off, whatever is on the cup. The proximity sensor (TI1) sees what is
+                    // under the cup, a cube stuck on it included.
+                    let sucking = a.to0 && !a.to1;
+                    let on_cup = a.sensor_on_at.is_some_and(|t| now >= t);
+                    let held = sucking && on_cup;
+                    let near = on_cup || a.proximity.as_ref().is_some_and(|p| p(a.pose));
                     i32::from(held) | (i32::from(near) << 1)
                 }
                 protocol::TOOL_DIGITAL_OUT_READBACK => i32::from(a.to0) | (i32::from(a.to1) << 1),

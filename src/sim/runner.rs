@@ -363,15 +363,24 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
             // one after it in which the arm picks) …
             Event::ArmMoving { cycle: c, .. } if estop_at.iter().any(|at| *at <= c) => {
                 estop_at.retain(|at| *at > c);
-                std::thread::sleep(Duration::from_millis(20));
+                // Pressed once the simulated arm is in motion, by its own state (not after a
+                // guessed wall-clock delay, which a loaded machine turns into a press at rest).
+                let moving = world.as_ref().and_then(|w| w.lock().ok().and_then(|w| w.zone.clone()));
+                let until = Instant::now() + Duration::from_secs(5);
+                while let Some(z) = &moving {
+                    if z.arm_moving(0) || Instant::now() > until {
+                        break;
+                    }
+                    std::thread::sleep(Duration::from_millis(1));
+                }
                 let line = station.emergency_stop().line();
                 out(true, &line);
                 report.estops.push(line);
             }
-            // … or, without an arm, while the stage turns (the frames are in: the move is next).
-            Event::FramesCaptured { cycle: c, .. } if !robot && estop_at.iter().any(|at| *at <= c) => {
+            // … or, without an arm, well into the stage's turn, in the board's own time.
+            Event::StageTurning { cycle: c } if !robot && estop_at.iter().any(|at| *at <= c) => {
                 estop_at.retain(|at| *at > c);
-                std::thread::sleep(Duration::from_millis(60));
+                clock.sleep(Duration::from_millis(cfg.sim.move_ms[0] / 3));
                 let line = station.emergency_stop().line();
                 out(true, &line);
                 report.estops.push(line);
@@ -591,6 +600,10 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
         let mismatches = world.lock().map(|w| w.load_mismatches.clone()).unwrap_or_default();
         for (id, said, physically) in mismatches {
             report.misplaced.push(format!("{id}: loaded onto platform {physically}, the station says {said}"));
+        }
+        let doubles = world.lock().map(|w| w.double_loads.clone()).unwrap_or_default();
+        for (id, platform) in doubles {
+            report.misplaced.push(format!("{id}: lay on platform {platform} when another cube was put onto it"));
         }
         let db = Database::open_read_only(&opts.db)?;
         for c in db.cubes(Some(run))? {

@@ -121,6 +121,9 @@ pub struct World {
     /// Cubes the controller said it loaded on another platform than the one the world has at the
     /// load position: (cube, controller's platform, world's platform).
     pub load_mismatches: Vec<(String, usize, usize)>,
+    /// Cubes that lay on a platform when another was put onto it (never, with a correct
+    /// controller): (the cube underneath, platform).
+    pub double_loads: Vec<(String, usize)>,
     pub servo_pulse_us: u64,
     pub valve: ValveGeometry,
     /// Where every cube that left the carousel ended up, by simulated cube id.
@@ -184,6 +187,7 @@ impl World {
             stage_steps: 0,
             steps_per_half_step: 125,
             load_mismatches: Vec::new(),
+            double_loads: Vec::new(),
             servo_pulse_us: 1500,
             valve,
             places: BTreeMap::new(),
@@ -274,6 +278,7 @@ impl World {
         let slot = &mut self.platforms[(platform.max(1) - 1) % PLATFORMS];
         if let Some(old) = slot.take() {
             // Never happens with a correct controller: a second cube on an occupied platform.
+            self.double_loads.push((old.spec.id.clone(), platform));
             self.places.insert(old.spec.id.clone(), Place::Floor);
         }
         *slot = Some(cube);
@@ -678,6 +683,13 @@ impl SimulationHooks for SimHooks {
 
     fn last_truths(&self) -> Truths {
         lock(&self.world).last_truth
+    }
+
+    fn stray_taken_off(&self, platform: usize) {
+        let mut w = lock(&self.world);
+        if let Some(c) = w.platforms[(platform.max(1) - 1) % PLATFORMS].take() {
+            w.places.insert(c.spec.id, Place::ClearedForReinspection);
+        }
     }
 
     fn carousel_cleared(&self) {

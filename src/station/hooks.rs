@@ -166,6 +166,9 @@ pub trait SimulationHooks: Send {
     /// The operator took every cube off the carousel (and out of the arms' cups): the simulated
     /// person does it in the world, whatever the loader.
     fn carousel_cleared(&self) {}
+    /// The operator took a cube the station did not load off `platform` (one the loading arm
+    /// dropped there), acknowledging the fault that showed it.
+    fn stray_taken_off(&self, _platform: usize) {}
     /// The simulated cube a loading arm just put on `platform`: its id and true verdict.
     fn cube_loaded(&self, _platform: usize) -> Option<(String, Option<crate::classify::Verdict>)> {
         None

@@ -10,9 +10,11 @@
 //!   `loading-arm-fetch`) that takes the arm along and gives it back, while the stage captures and
 //!   turns and the sorting arm works.
 //! - **place**, the cycle's load step: into the load zone only with the [`Interlock`]'s leave (the
-//!   stage at rest on a full step, no other arm in the zone), down, the cup read before the
-//!   release (a cube lost on the way is not released) and after it (a cube stuck on the cup does
-//!   not ride away), up and out of the zone, back at the hover pose.
+//!   stage at rest on a full step, no other arm in the zone), down, the vacuum switch read before
+//!   the release (a cube lost on the way is not released), up by the approach height and the
+//!   proximity sensor read there (a cube stuck on the cup does not ride away: the vacuum switch
+//!   reads off once the vacuum is off, whatever is on the cup), out of the zone, back at the hover
+//!   pose.
 //!
 //! A cube in the cup is accounted for when the station stops, homes or goes on after a fault
 //! ([`Loader::account_for_cup`]): back into its position when the arm can prove it (the cup held
@@ -209,11 +211,14 @@ impl ArmLoader {
             }
             arm.set_vacuum(false)?;
             clock.sleep(Duration::from_millis(super::robot::RELEASE_MS));
-            if arm.cup_sensor()? {
-                // Still on the cup: the arm stays where it is, in the zone, for a person.
+            // Lifted clear of the platform, the proximity sensor (TI1) sees only a cube that
+            // stayed on the cup; the vacuum switch reads off with the vacuum off, cube or not.
+            go(arm, &cfg, up)?;
+            if arm.proximity()? {
+                // Still on the cup: the arm stays where it is, over the platform in the zone, for
+                // a person.
                 return Err(LoadError::HeldAfterRelease);
             }
-            go(arm, &cfg, up)?;
             Ok(Placed::OnPlatform)
         })();
         // Only a completed retreat leaves the zone: after an error the arm may still be in it.
@@ -291,10 +296,10 @@ impl ArmLoader {
         go(arm, &cfg, pose).map_err(err)?;
         arm.set_vacuum(false).map_err(err)?;
         clock.sleep(Duration::from_millis(super::robot::RELEASE_MS));
-        if arm.cup_sensor().map_err(err)? {
+        go(arm, &cfg, above(pose, cfg.approach_mm)).map_err(err)?;
+        if arm.proximity().map_err(err)? {
             return Err(format!("loading arm: the cube from {p} is still on the cup after its release there"));
         }
-        go(arm, &cfg, above(pose, cfg.approach_mm)).map_err(err)?;
         Ok(())
     }
 }

@@ -59,7 +59,7 @@ pub fn pick(arm: &mut XArm, r: &RobotConfig) -> Result<bool, ArmError> {
 pub enum Placed {
     /// Into its slot.
     InSlot,
-    /// The slot did not take it (the suction sensor still showed it on the cup after release):
+    /// The slot did not take it (the proximity sensor still saw it on the lifted cup):
     /// it was put into the reinspection box instead.
     Jammed,
 }
@@ -79,9 +79,10 @@ pub fn place(
     go(arm, r, slot)?;
     arm.set_vacuum(false)?;
     clock.sleep(Duration::from_millis(RELEASE_MS));
-    let stuck = arm.cup_sensor()?;
+    // Lifted clear of the slot, the proximity sensor sees only what stayed on the cup (the vacuum
+    // switch reads off once the vacuum is off, cube or not).
     go(arm, r, above(slot, r.approach_mm))?;
-    if stuck {
+    if arm.proximity()? {
         let bin = r.reinspect_pose;
         go(arm, r, above(bin, r.approach_mm))?;
         go(arm, r, bin)?;
@@ -90,12 +91,12 @@ pub fn place(
         clock.sleep(Duration::from_millis(RELEASE_MS));
         arm.set_vacuum(false)?;
         clock.sleep(Duration::from_millis(RELEASE_MS));
-        if arm.cup_sensor()? {
+        go(arm, r, above(bin, r.approach_mm))?;
+        if arm.proximity()? {
             return Err(ArmError::Protocol(format!(
                 "the cube slot {category} did not take is still on the cup over the reinspection box"
             )));
         }
-        go(arm, r, above(bin, r.approach_mm))?;
         arm.move_line(hover_pose(r), r.speed_mm_s, r.acc_mm_s2)?;
         return Ok(Placed::Jammed);
     }

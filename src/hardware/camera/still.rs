@@ -133,6 +133,13 @@ pub fn look(frame: &Frame) -> Look {
     Look { outline: Some(outline), background, face: (face_n > 0).then(|| face_sum / face_n as f64) }
 }
 
+/// Whether a coarse look shows a cube face: a bright region of about a face's side
+/// (`face_side_px`, from the nominal size and pixel scale). A lit empty platform gives a region
+/// far larger than a face, or none.
+pub fn holds_cube(look: &Look, face_side_px: f64) -> bool {
+    look.outline.is_some_and(|o| (o.side_px / face_side_px - 1.0).abs() <= 0.4)
+}
+
 /// A camera's view as stamped at commissioning: a thumbnail of its imaging point.
 pub const THUMB_W: usize = 32;
 pub const THUMB_H: usize = 24;
@@ -270,6 +277,21 @@ mod tests {
         assert!(agree(&a, &b, 0.3) && !agree(&a, &look(&square(141.0, 90.0, 3)), 0.3));
         // The levels: platform 12, face 180 (± the noise).
         assert!((a.background - 12.0).abs() <= 2.0 && (a.face.unwrap() - 180.0).abs() < 2.0, "{a:?}");
+    }
+
+    #[test]
+    fn a_cube_is_a_face_sized_bright_region_and_a_lit_platform_is_not() {
+        // A 120 px face at grey 180 on 12: a cube for a face side of 120 px.
+        assert!(holds_cube(&look(&square(140.0, 90.0, 3)), 120.0));
+        // The same face where 300 px faces are expected (a wrong scale by 2.5) is not one.
+        assert!(!holds_cube(&look(&square(140.0, 90.0, 3)), 300.0));
+        // A lit platform edge: grey 50 over the lowest 100 of 300 rows on 12 (a region of side
+        // √(400 × 100) = 200 px), no face.
+        let px: Vec<u8> = (0..300 * 400).map(|i| if i / 400 >= 200 { 50 } else { 12 }).collect();
+        let platform = look(&Frame::gray8(400, 300, px).unwrap());
+        assert!(platform.outline.is_some(), "bright enough to be seen: {platform:?}");
+        assert!(!holds_cube(&platform, 120.0), "{platform:?}");
+        assert!(!holds_cube(&look(&Frame::gray8(400, 300, vec![12; 120_000]).unwrap()), 120.0));
     }
 
     #[test]

@@ -411,13 +411,16 @@ impl XArm {
         Ok(self.tool_read(protocol::TOOL_DIGITAL_IN)? & 0x01 != 0)
     }
 
-    /// The suction sensor (TI0) as it reads, whatever the outputs: after a release it is still on
-    /// when the cube stayed on the cup.
-    pub fn cup_sensor(&mut self) -> Result<bool, ArmError> {
+    /// The vacuum switch (TI0) as it reads, whatever the outputs. It measures the cup's vacuum:
+    /// with the vacuum off it reads off even when a cube stayed on the cup, so what stayed is
+    /// asked of [`Self::proximity`] once the cup is lifted clear.
+    pub fn vacuum_switch(&mut self) -> Result<bool, ArmError> {
         Ok(self.tool_read(protocol::TOOL_DIGITAL_IN)? & 0x01 != 0)
     }
 
-    /// The cup's proximity sensor (TI1): true when something lies under the cup, held or not.
+    /// The cup's proximity sensor (TI1): true when something lies under the cup, held or not
+    /// (its range is a few millimetres: lifted by the approach height, it sees only what is on
+    /// the cup).
     pub fn proximity(&mut self) -> Result<bool, ArmError> {
         Ok(self.tool_read(protocol::TOOL_DIGITAL_IN)? & 0x02 != 0)
     }

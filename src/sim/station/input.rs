@@ -118,6 +118,9 @@ pub struct LoaderWorld {
     pub just_loaded: Option<String>,
 }
 
+/// A cube let go of at most this high over the load platform falls onto it.
+const DROP_ONTO_PLATFORM_MM: f32 = 150.0;
+
 fn near(a: [f32; 6], b: [f32; 6]) -> bool {
     (0..3).all(|i| (a[i] - b[i]).abs() < 3.0)
 }
@@ -135,13 +138,22 @@ impl World {
         }
     }
 
-    /// The loading arm let go at `pose`: onto the load platform, back into the nest or into an
-    /// empty position of the box, or the floor.
+    /// The loading arm let go at `pose`: onto the load platform (put there, or dropped from over
+    /// it), back into the nest or into an empty position of the box, or the floor.
     pub fn loader_released(&mut self, pose: [f32; 6]) {
         let Some(c) = self.loader.held.take() else { return };
         let Some(input) = self.loader.input.as_mut() else { return };
         let Some(mut c) = input.put(pose, c) else { return };
-        if near(pose, input.cfg.place_pose) {
+        let place = input.cfg.place_pose;
+        let over_platform = (0..2).all(|i| (pose[i] - place[i]).abs() < 3.0) && pose[2] > place[2] + 3.0;
+        if over_platform && pose[2] < place[2] + DROP_ONTO_PLATFORM_MM {
+            // Let go of over the platform (the suction lost on the way down): it falls onto it,
+            // where no one put it.
+            c.rolled = None;
+            let platform = self.platform_at(LOAD_POSITION);
+            self.sampled.insert(c.spec.id.clone(), (c.index, c.spec.clone()));
+            self.put(platform, c);
+        } else if near(pose, place) {
             c.rolled = None; // a new trip past the imaging points
             let platform = self.platform_at(LOAD_POSITION);
             self.loader.just_loaded = Some(c.spec.id.clone());

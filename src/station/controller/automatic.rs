@@ -76,7 +76,8 @@ impl Controller {
 
     /// One automatic cycle, or the end of automatic mode when there is nothing left to do.
     fn auto_cycle(&mut self) {
-        let empty = self.carousel.occupants().next().is_none();
+        // A platform a cube was dropped over counts until imaging point 1 has shown it empty.
+        let empty = self.carousel.occupants().next().is_none() && self.load.suspect.is_empty();
         let done = self.load.box_done || self.auto.finishing;
         if done && empty {
             let finishing = self.auto.finishing;

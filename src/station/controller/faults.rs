@@ -217,6 +217,13 @@ impl Controller {
             return false;
         }
         self.log("acknowledge", &format!("{kind} fault acknowledged"));
+        // A cube seen on a platform the station did not load was taken off by the person who
+        // acknowledged; the platform stays unloaded until imaging point 1 shows it empty.
+        for platform in std::mem::take(&mut self.load.stray_seen) {
+            if let Some(s) = self.dev.sim.as_ref() {
+                s.stray_taken_off(platform);
+            }
+        }
         self.mode = Mode::Ready;
         if let Some((_, position)) = self.load.question.clone() {
             self.send(Event::LoaderCubeQuestion { position });

@@ -32,6 +32,12 @@ pub(super) struct LoadState {
     /// (recorded `picking`): the next load places it, and a stop, a Home or an acknowledged fault
     /// accounts for it first.
     pub(super) in_cup: Option<(String, InputPosition)>,
+    /// Platforms the loading arm dropped a cube over (the cube may lie on it): not loaded again
+    /// until imaging point 1 shows them empty; with what was dropped, for the messages.
+    pub(super) suspect: std::collections::BTreeMap<usize, String>,
+    /// Suspect platforms imaging point 1 showed a cube on: the fault's acknowledgement says a
+    /// person took it off (and the next look proves it).
+    pub(super) stray_seen: std::collections::BTreeSet<usize>,
 }
 
 /// A queued cube the operator puts back on the load platform for its second look.
@@ -70,6 +76,13 @@ impl Controller {
             return Ok(());
         }
         let platform = self.carousel.platform_at(LOAD_POSITION);
+        if let Some(what) = self.load.suspect.get(&platform) {
+            let text = format!(
+                "platform {platform} is not loaded: it has not been seen empty since {what} was dropped over it"
+            );
+            self.log("input", &text);
+            return Ok(());
+        }
         // A cube loaded in a cycle whose database write failed is still on the platform.
         let (l, remeasures) = match self.load.pending.take() {
             Some(pending) => pending,
@@ -212,6 +225,12 @@ impl Controller {
                     }
                     self.log("input", &format!("input position {}: {}: {}", o.position, o.state, o.note));
                     self.send_input_counts();
+                    if o.state == PositionState::Dropped {
+                        // It may lie on this platform: nothing more goes onto it until imaging
+                        // point 1 shows it empty.
+                        self.load.suspect.insert(platform, format!("the cube from {}", o.position));
+                        return Ok(None);
+                    }
                 }
                 LoadAttempt::Done => {
                     if !self.load.box_done {

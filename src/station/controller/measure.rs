@@ -151,7 +151,11 @@ impl Controller {
 
     /// Step 2: both imaging points at once (only the cameras whose point has a cube).
     pub(super) fn capture(&mut self) -> Step<(Frames, Truths)> {
-        let p1 = self.carousel.at(POINT1_POSITION).is_some();
+        // A platform the loading arm dropped a cube over is imaged at point 1 though the model
+        // holds nothing there: the image says whether it is empty.
+        let suspect = Some(self.carousel.platform_at(POINT1_POSITION))
+            .filter(|p| self.carousel.at(POINT1_POSITION).is_none() && self.load.suspect.contains_key(p));
+        let p1 = self.carousel.at(POINT1_POSITION).is_some() || suspect.is_some();
         let p2 = self.carousel.at(POINT2_POSITION).is_some();
         let mut frames: Vec<(usize, Arc<Frame>)> = Vec::new();
         if p1 || p2 {
@@ -215,8 +219,39 @@ impl Controller {
             }
             self.send(Event::FramesCaptured { cycle: self.cycle + 1, frames: frames.clone(), previews });
         }
+        if let Some(platform) = suspect {
+            self.judge_suspect(platform, &frames)?;
+        }
         let truths = self.dev.sim.as_ref().map(|s| s.last_truths()).unwrap_or([None; 7]);
         Ok((frames, truths))
+    }
+
+    /// A platform the loading arm dropped a cube over, at imaging point 1: loaded again when no
+    /// camera there sees a cube on it, else a fault until a person has taken it off.
+    fn judge_suspect(&mut self, platform: usize, frames: &Frames) -> Step<()> {
+        use crate::hardware::camera::still;
+        let seen: Vec<usize> = frames
+            .iter()
+            .filter(|(camera, f)| {
+                let a = &self.analysis[(*camera).min(6)];
+                *camera <= 3 && still::holds_cube(&still::look(f), a.nominal_size_mm / a.mm_per_px())
+            })
+            .map(|(camera, _)| *camera)
+            .collect();
+        let what = self.load.suspect.get(&platform).cloned().unwrap_or_default();
+        if seen.is_empty() {
+            self.load.suspect.remove(&platform);
+            self.log("input", &format!("platform {platform} is empty at imaging point 1: it is loaded again"));
+            return Ok(());
+        }
+        self.load.stray_seen.insert(platform);
+        let cameras: Vec<String> = seen.iter().map(|c| c.to_string()).collect();
+        let text = format!(
+            "platform {platform} at imaging point 1 holds a cube the station did not load (cameras {} see it): \
+             {what}, dropped by the loading arm, lies there: take it off, then acknowledge",
+            cameras.join(", ")
+        );
+        Err(self.stop(FaultKind::Loader, &text, true))
     }
 
     /// Step 3: the cube at point 2 — analyse its three faces, classify it with its point-1 faces,
