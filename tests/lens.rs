@@ -430,3 +430,50 @@ fn a_circle_grid_and_an_empty_frame_are_no_chessboard() {
     assert!(err.contains("empty.png (no chessboard found: ") || err.contains("empty.png (blank: "), "{err}");
     assert!(!err.contains("only part of the board") && !err.contains("cut off"), "{err}");
 }
+
+/// OpenCV's own sample photographs (tests/data/opencv-left): every board is found (OpenCV's
+/// calibration sample finds all twelve), each view tilted out of the measurement plane is refused
+/// by name with its tilt, and no lens file is written — with the tilt bound opened, the plane
+/// model's fit exceeds max_rms_px and is refused too.
+#[test]
+fn lens_fit_on_opencvs_sample_photographs_finds_every_board_and_writes_no_bad_lens_file() {
+    let set = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/opencv-left");
+    let dir = tempfile::tempdir().unwrap();
+    let lens_file = dir.path().join("l.toml");
+    let (code, out, err) = run(cubeqc().args(["lens", "fit"]).arg(&set).arg("--out").arg(&lens_file));
+    assert_eq!(code, Some(1), "{out}{err}");
+    let names: Vec<String> =
+        [1, 2, 3, 4, 5, 6, 7, 8, 9, 11, 12, 13].iter().map(|k| format!("left{k:02}.jpg")).collect();
+    for name in &names {
+        let said = err.split(&format!("{name} (")).nth(1).unwrap_or_else(|| panic!("{name} not named: {err}"));
+        let tilt: f64 = said
+            .strip_prefix("the plate is tilted ")
+            .and_then(|t| t.split('°').next())
+            .and_then(|t| t.parse().ok())
+            .unwrap_or_else(|| panic!("{name}: not refused for its tilt: {said}"));
+        // The photographs are held at an angle: the plate model measures every one beyond 12°.
+        assert!((12.0..60.0).contains(&tilt), "{name}: {tilt}°");
+    }
+    for wrong in ["no chessboard found", "cut off", "part of the board", "blurred"] {
+        assert!(!err.contains(wrong), "a board OpenCV finds was missed ({wrong}): {err}");
+    }
+    assert!(!lens_file.exists(), "a lens file was written from tilted views");
+
+    // The tilt bound opened: all twelve boards go into the fit, whose rms is far above
+    // max_rms_px (a plane cannot model tilted views), and nothing is written.
+    let analysis = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/analysis.toml")).unwrap();
+    let open = dir.path().join("analysis.toml");
+    std::fs::write(&open, analysis.replace("max_tilt_deg = 12.0", "max_tilt_deg = 60.0")).unwrap();
+    let (code, out, err) =
+        run(cubeqc().args(["lens", "fit"]).arg(&set).arg("--out").arg(&lens_file).arg("--analysis").arg(&open));
+    assert_eq!(code, Some(1), "{out}{err}");
+    let rms: f64 = err
+        .split("reprojection rms ")
+        .nth(1)
+        .and_then(|t| t.split(' ').next())
+        .and_then(|t| t.parse().ok())
+        .unwrap_or_else(|| panic!("{err}"));
+    assert!(rms > 1.0 && err.contains("exceeds max_rms_px 1.00 px"), "{err}");
+    assert!(err.contains("no lens file written"), "{err}");
+    assert!(!lens_file.exists(), "a lens file was written above max_rms_px");
+}

@@ -147,7 +147,7 @@ pub fn fit_folder(
                 _ if super::fit::plate_tilt_deg(&v) > fit_limits.max_tilt_deg => refused.push(RefusedImage {
                     file: v.name.clone(),
                     reason: format!(
-                        "the plate is tilted {:.0}° out of the measurement plane (limit {:.0}°): lay it flat at the imaging point",
+                        "the plate is tilted {:.1}° out of the measurement plane (limit {:.0}°): lay it flat at the imaging point",
                         super::fit::plate_tilt_deg(&v),
                         fit_limits.max_tilt_deg
                     ),
