@@ -532,6 +532,50 @@ fn list_groups_the_nodes_by_bus_identify_names_the_covered_camera_and_focus_hold
     }
 }
 
+/// `cameras focus N --frames K --stamp CAL` writes camera N's focus band from its sharpest frame
+/// and leaves every other stamp as `cameras check --stamp` wrote it; the station then measures
+/// through that band.
+#[test]
+fn focus_stamps_the_cameras_focus_band_and_nothing_else() {
+    let mut rig = Rig::new(|_| String::new());
+    let (calibration, _) = rig.stamped_calibration();
+    let before = cubeqc::calibration::Calibration::load(&calibration, None).unwrap().camera_stamps;
+    let focus = |extra: &[&str]| {
+        cubeqc()
+            .args(["cameras", "focus", "2"])
+            .args(extra)
+            .arg("--config")
+            .arg(rig.write())
+            .arg("--stamp")
+            .arg(&calibration)
+            .output()
+            .unwrap()
+    };
+    let refused = focus(&[]);
+    assert_eq!(refused.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("--stamp needs --frames N"));
+    let out = focus(&["--frames", "4"]);
+    let said = String::from_utf8_lossy(&out.stdout).to_string();
+    assert_eq!(out.status.code(), Some(0), "{said}{}", String::from_utf8_lossy(&out.stderr));
+    let line = said.lines().last().unwrap();
+    assert!(
+        line.starts_with("camera 2: focus band ") && line.ends_with(&format!("stamped into {}", calibration.display())),
+        "{line}"
+    );
+    let after = cubeqc::calibration::Calibration::load(&calibration, None).unwrap().camera_stamps;
+    for c in ["1", "3", "4", "5", "6"] {
+        assert_eq!(after[c], before[c], "camera {c}'s stamp unchanged");
+    }
+    let (two, was) = (&after["2"], &before["2"]);
+    assert_eq!((&two.levels, &two.view, two.latency_ms), (&was.levels, &was.view, was.latency_ms));
+    let [lo, hi] = two.edge_px.expect("a focus band");
+    assert!(0.0 < lo && lo < hi, "{lo}‥{hi}");
+    // The station's own captures of camera 2 lie inside the band focus stamped.
+    let (text, code) = rig.run(3);
+    assert_eq!(code, 0, "{text}");
+    assert!(text.contains("run 1: 3 cubes") && text.contains(" 0 unaccounted"), "{text}");
+}
+
 #[test]
 fn a_camera_whose_image_level_left_the_band_around_its_stamp_stops_the_station() {
     let mut rig = Rig::new(|_| String::new());

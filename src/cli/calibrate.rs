@@ -363,7 +363,13 @@ fn capture(a: CaptureArgs) -> anyhow::Result<ExitCode> {
     }
     let plan = plan(&a.cubes, a.loads, crate::station::geometry::PLATFORMS);
     let sim = crate::sim::station::SimOptions { cubes: Some(0), db: None };
-    let (mut dev, world) = crate::sim::station::open_devices(&cfg, &sim)?;
+    // Hardware through the station's own opening; the simulated station also gives its world,
+    // where the simulated person lays each cube.
+    let (mut dev, world) = if cfg.simulate {
+        crate::sim::station::open_devices(&cfg, &sim)?
+    } else {
+        (crate::station::devices::open(&cfg)?, None)
+    };
     crate::station::devices::release_for_tool(&mut dev, &cfg.storage.database)?;
     let clock = dev.clock.clone();
     println!("calibration campaign: {} loads of {} cubes on the {} station", plan.len(), a.cubes.len(), dev.mode);

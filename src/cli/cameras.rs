@@ -71,6 +71,10 @@ pub enum CamerasCommand {
         /// Stop after this many frames (0: until interrupted).
         #[arg(long, default_value_t = 0)]
         frames: u64,
+        /// At the end, stamp the camera's focus band (the edge width of its sharpest frame, as the
+        /// capture's coarse look measures it) into this calibration file; needs --frames.
+        #[arg(long)]
+        stamp: Option<PathBuf>,
     },
 }
 
@@ -110,7 +114,7 @@ pub(super) fn run_cameras(c: CamerasCommand) -> anyhow::Result<ExitCode> {
         CamerasCommand::List { config, json } => list(&config, json),
         CamerasCommand::Check { config, json, stamp } => check(&config, json, stamp.as_deref()),
         CamerasCommand::Identify { config, timeout_s } => identify(&config, timeout_s),
-        CamerasCommand::Focus { camera, config, frames } => focus(&config, camera, frames),
+        CamerasCommand::Focus { camera, config, frames, stamp } => focus(&config, camera, frames, stamp.as_deref()),
         CamerasCommand::Latency { config, camera, flashes } => super::latency::latency(&config, camera, flashes),
     }
 }
@@ -345,7 +349,7 @@ fn stamp_calibration(path: &Path, lines: &[CheckLine]) -> anyhow::Result<()> {
         }
         if let Some(look) = &l.look {
             st.levels = Some([round(look.background), round(look.face.unwrap_or(look.background))]);
-            st.edge_px = look.outline.map(|o| [round(o.edge_px * 0.5), round(o.edge_px * 2.0 + 1.0)]);
+            st.edge_px = look.outline.map(|o| crate::hardware::camera::still::focus_band(o.edge_px));
         }
         if let Some(v) = &l.view {
             st.set_view(v);
@@ -418,7 +422,10 @@ pub(super) fn only_camera(cfg: &mut StationConfig, camera: usize) {
     }
 }
 
-fn focus(config: &Path, camera: usize, frames: u64) -> anyhow::Result<ExitCode> {
+fn focus(config: &Path, camera: usize, frames: u64, stamp: Option<&Path>) -> anyhow::Result<ExitCode> {
+    if stamp.is_some() && frames == 0 {
+        anyhow::bail!("--stamp needs --frames N: the band is stamped when the focusing ends");
+    }
     let mut cfg = load_config(config)?;
     if !(1..=cfg.cameras.sources.len()).contains(&camera) {
         anyhow::bail!("camera {camera}: the configuration has cameras 1‥{}", cfg.cameras.sources.len());
@@ -434,6 +441,8 @@ fn focus(config: &Path, camera: usize, frames: u64) -> anyhow::Result<ExitCode> 
     let o = opened.pop().ok_or_else(|| anyhow::anyhow!("camera {camera} was not opened"))?;
     let mut cam = o.result?;
     let mut best: Option<f64> = None;
+    // The coarse look's edge width of the sharpest frame: what a capture's focus band is judged on.
+    let mut best_look: Option<f64> = None;
     let live = std::io::stdout().is_terminal();
     let mut n = 0u64;
     while frames == 0 || n < frames {
@@ -442,6 +451,9 @@ fn focus(config: &Path, camera: usize, frames: u64) -> anyhow::Result<ExitCode> 
         let line = match crate::analysis::analyze_face(&shot.frame, &analysis[camera.min(6)]) {
             Ok(m) => {
                 let w = m.quality.blur_sigma_px;
+                if best.is_none_or(|b| w < b) {
+                    best_look = crate::hardware::camera::still::look(&shot.frame).outline.map(|o| o.edge_px);
+                }
                 let b = best.map_or(w, |b: f64| b.min(w));
                 best = Some(b);
                 format!("camera {camera}: edge width {w:.2} px (best {b:.2} px)")
@@ -458,5 +470,40 @@ fn focus(config: &Path, camera: usize, frames: u64) -> anyhow::Result<ExitCode> 
     if live {
         println!();
     }
+    if let Some(path) = stamp {
+        let Some(edge) = best_look else {
+            eprintln!("cubeqc: {}: camera {camera}'s focus band not stamped: no face was measured", path.display());
+            return Ok(ExitCode::from(1));
+        };
+        let band = stamp_focus(path, camera, edge)?;
+        println!(
+            "camera {camera}: focus band {:.1}‥{:.1} px (coarse edge width {edge:.2} px) stamped into {}",
+            band[0],
+            band[1],
+            path.display()
+        );
+    }
     Ok(ExitCode::SUCCESS)
+}
+
+/// The focus band of `camera` around the coarse edge width `edge_px` of its sharpest frame, the
+/// same band `cameras check --stamp` sets, written into the calibration's `[camera_stamps.N]`;
+/// every other stamp stays as it was.
+fn stamp_focus(path: &Path, camera: usize, edge_px: f64) -> anyhow::Result<[f64; 2]> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let mut doc: toml_edit::DocumentMut =
+        text.parse().with_context(|| format!("{} is not a calibration file (TOML)", path.display()))?;
+    let cal = crate::calibration::Calibration::load(path, None)?;
+    let mut stamps = cal.camera_stamps.clone();
+    let band = crate::hardware::camera::still::focus_band(edge_px);
+    stamps.entry(camera.to_string()).or_default().edge_px = Some(band);
+    let stamps_text = toml::to_string(&serde_json::json!({ "camera_stamps": stamps }))?;
+    let stamps_doc: toml_edit::DocumentMut = stamps_text.parse()?;
+    if let Some(item) = stamps_doc.get("camera_stamps") {
+        doc.insert("camera_stamps", item.clone());
+    }
+    crate::config::write_atomic(path, doc.to_string().as_bytes())
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    crate::calibration::Calibration::load(path, None)?;
+    Ok(band)
 }

@@ -61,7 +61,10 @@ pub(super) fn latency(config: &Path, only: Option<usize>, flashes: usize) -> any
             *s = crate::hardware::camera::CameraSource::sim();
         }
     }
-    let (mut dev, _world) = crate::sim::station::open_devices(&cfg, &Default::default())?;
+    // The station's own opening: hardware as configured; only a simulated configuration goes to
+    // the simulation.
+    let sim = crate::sim::station::SimOptions::default();
+    let mut dev = crate::station::devices::open_station(&cfg, Some(&sim))?;
     let clock = dev.clock.clone();
     let mut cams: Vec<(usize, &mut Box<dyn Camera>)> = dev
         .cameras

@@ -140,6 +140,14 @@ pub fn holds_cube(look: &Look, face_side_px: f64) -> bool {
     look.outline.is_some_and(|o| (o.side_px / face_side_px - 1.0).abs() <= 0.4)
 }
 
+/// The focus band stamped for a camera whose sharp frames show a coarse edge width of
+/// `edge_px`: half of it to twice it plus a pixel (a frame outside is out of focus, or smeared by
+/// motion), to a tenth of a pixel.
+pub fn focus_band(edge_px: f64) -> [f64; 2] {
+    let round = |v: f64| (v * 10.0).round() / 10.0;
+    [round(edge_px * 0.5), round(edge_px * 2.0 + 1.0)]
+}
+
 /// A camera's view as stamped at commissioning: a thumbnail of its imaging point.
 pub const THUMB_W: usize = 32;
 pub const THUMB_H: usize = 24;
