@@ -8,6 +8,11 @@
 //! events, through the same triggers that keep the counts; not their faces: 228 M face rows would
 //! need about 35 GB of disk, and neither `fleet status` nor `fleet inventory` reads a face).
 //!
+//! Then the push rate of new work before and after an adoption of that year-old database: a copy
+//! of it sends new cubes; a backup of it, restored and run further, is refused, adopted as a new
+//! instance (its whole year compared with the central record, both sides streamed), and sends its
+//! new cubes at the rate before.
+//!
 //! Last, a record of schema 3 holding as many cubes (generated on the server) is migrated to this
 //! schema by `fleet init`, and its time printed.
 //!
@@ -19,8 +24,25 @@
 mod year_db;
 
 use cubeqc::fleet::throwaway::Cluster;
-use cubeqc::fleet::{fleet_inventory, fleet_status, Central, Forwarder};
+use cubeqc::fleet::{fleet_inventory, fleet_status, Central, FleetError, Forwarder};
+use std::path::Path;
 use std::time::Instant;
+
+/// `n` new cubes in a new run of the station database at `path`, as the station records them.
+fn new_cubes(path: &Path, n: usize) {
+    let db = cubeqc::station::db::Database::open(path).expect("the station database");
+    db.claim_station("s01").expect("the station's name");
+    let run = db.start_run("simulated", "{}", "bench").expect("a run");
+    for i in 1..=n {
+        db.insert_cube(run, i as u64, &format!("{run}-{i:05}"), i % 8 + 1, None, None).expect("a cube");
+    }
+}
+
+/// A copy of the SQLite database at `from`, made by SQLite itself (with what its log holds).
+fn copy_db(from: &Path, to: &Path) {
+    let c = rusqlite::Connection::open(from).expect("open");
+    c.execute("VACUUM INTO ?1", [to.display().to_string()]).expect("VACUUM INTO");
+}
 
 fn peak_memory() -> String {
     std::fs::read_to_string("/proc/self/status")
@@ -138,6 +160,51 @@ fn main() {
         inventory.len(),
         inventory.iter().sum::<i64>(),
         mark(inventory_ms)
+    );
+
+    // New work at the central record's pace, before and after adopting the year-old database.
+    drop(f);
+    let new_work = if benching { 20_000 } else { 2_000 };
+    let (live, backup) = (tmp.path().join("live.sqlite"), tmp.path().join("backup.sqlite"));
+    copy_db(&db, &live);
+    copy_db(&live, &backup);
+    new_cubes(&live, new_work);
+    let s01 = || Central::parse(&pg.url("s01", "pw-s01", "cubeqc"), None).expect("url");
+    let mut f = Forwarder::new("s01", &live, s01()).expect("forwarder");
+    let t = Instant::now();
+    f.sync(None).expect("new work");
+    let before_s = t.elapsed().as_secs_f64();
+    drop(f);
+    // The backup restored and run further (later than the lost work: its run starts another
+    // second), refused at its first connect, then adopted by a lead.
+    std::thread::sleep(std::time::Duration::from_millis(1100));
+    new_cubes(&backup, new_work);
+    let mut f = Forwarder::new("s01", &backup, s01()).expect("forwarder");
+    assert!(matches!(f.sync(None), Err(FleetError::Instance { .. })), "a restored database is refused");
+    drop(f);
+    let lead = cubeqc::station::access::Actor { name: "lead".into(), role: cubeqc::station::record::Role::Lead };
+    let t = Instant::now();
+    let adopted = cubeqc::fleet::adopt(&backup, &s01(), &lead, "restored from a backup").expect("adoption");
+    let adopt_s = t.elapsed().as_secs_f64();
+    let adopt_peak = peak_memory();
+    assert!(adopted.kept >= rows.min(cubes), "the year is kept where it is: {adopted:?}");
+    let mut f = Forwarder::new("s01", &backup, s01()).expect("forwarder");
+    let t = Instant::now();
+    f.sync(None).expect("new work after the adoption");
+    let after_s = t.elapsed().as_secs_f64();
+    assert_eq!(f.pending().expect("pending"), 0);
+    drop(f);
+    println!(
+        "| push of {new_work} new cubes before an adoption | {before_s:.1} s | {:.0} cubes/s |",
+        new_work as f64 / before_s
+    );
+    println!(
+        "| `fleet adopt` of the year-old database ({} rows kept, {} to send) | {adopt_s:.1} s | both sides streamed; process peak memory {adopt_peak} |",
+        adopted.kept, adopted.to_send
+    );
+    println!(
+        "| push of {new_work} new cubes after the adoption | {after_s:.1} s | {:.0} cubes/s |",
+        new_work as f64 / after_s
     );
 
     // The migration of a year's record from schema 3 (before uids and tokens) to this schema: the

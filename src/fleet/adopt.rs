@@ -7,7 +7,7 @@ use super::forward::continuation;
 use super::*;
 use crate::station::access::Actor;
 use crate::station::lease::Lease;
-use std::collections::HashMap;
+use postgres::fallible_iterator::FallibleIterator;
 
 /// What an adoption did.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -21,30 +21,20 @@ pub struct Adopted {
     pub to_send: usize,
 }
 
-/// Each row's identity as the central record holds it, by (table, local id, key) → instance; the
-/// key is the one `Database::row_keys` gives.
-fn central_keys(
-    c: &mut Client,
-    central: &Central,
-    station: &str,
-) -> Result<HashMap<(String, i64, String), String>, FleetError> {
+/// The central record's rows of `table` from `station` as (local id, key, instance), streamed
+/// from the server in local id order (never the whole table in memory); the key is the one
+/// [`crate::station::db::ROW_KEYS`] gives.
+fn central_key_sql(table: &str) -> Option<String> {
     const UTC: &str = "'YYYY-MM-DD\"T\"HH24:MI:SS\"Z\"'";
-    let mut out = HashMap::new();
-    for (table, key) in [
-        ("runs", format!("to_char(started AT TIME ZONE 'UTC', {UTC})")),
-        ("cubes", format!("label || ' ' || to_char(loaded AT TIME ZONE 'UTC', {UTC})")),
-        ("decisions", format!("to_char(utc AT TIME ZONE 'UTC', {UTC}) || ' ' || by_user || ' ' || decision")),
-        ("events", format!("to_char(utc AT TIME ZONE 'UTC', {UTC}) || ' ' || station_ms || ' ' || kind")),
-        ("remeasurements", format!("to_char(queued AT TIME ZONE 'UTC', {UTC}) || ' ' || queued_by")),
-    ] {
-        let rows = c
-            .query(&format!("SELECT local_id, {key}, instance FROM {table} WHERE station = $1"), &[&station])
-            .map_err(|e| central.err(&e))?;
-        for r in rows {
-            out.insert((table.to_string(), r.get(0), r.get(1)), r.get(2));
-        }
-    }
-    Ok(out)
+    let key = match table {
+        "runs" => format!("to_char(started AT TIME ZONE 'UTC', {UTC})"),
+        "cubes" => format!("COALESCE(uid, label || ' ' || to_char(loaded AT TIME ZONE 'UTC', {UTC}))"),
+        "decisions" => format!("to_char(utc AT TIME ZONE 'UTC', {UTC}) || ' ' || by_user || ' ' || decision"),
+        "events" => format!("to_char(utc AT TIME ZONE 'UTC', {UTC}) || ' ' || station_ms || ' ' || kind"),
+        "remeasurements" => format!("to_char(queued AT TIME ZONE 'UTC', {UTC}) || ' ' || queued_by"),
+        _ => return None,
+    };
+    Some(format!("SELECT local_id, {key}, instance FROM {table} WHERE station = $1 ORDER BY local_id"))
 }
 
 /// Adopts the database at `db` as a new instance of its station (see the module). Refuses while
@@ -88,21 +78,36 @@ pub fn adopt(db: &Path, central: &Central, by: &Actor, reason: &str) -> Result<A
             Err(FleetError::Instance { central: previous, .. }) => previous,
             Err(other) => return Err(other),
         };
-    let known = central_keys(&mut c, central, &station)?;
-    let mut kept: Vec<(&'static str, i64, String)> = Vec::new();
-    let mut to_send = 0;
-    for (table, id, key) in local.row_keys()? {
-        match known.get(&(table.to_string(), id, key)) {
-            Some(inst) => kept.push((table, id, inst.clone())),
-            None => to_send += 1,
+    // Both sides walked in id order, a row of each at a time: the central rows streamed from the
+    // server, the station's read from its database, the kept ones recorded as they are found.
+    let mut adoption = local.begin_adoption(by)?;
+    for (table, _) in crate::station::db::ROW_KEYS {
+        let sql =
+            central_key_sql(table).ok_or_else(|| FleetError::Data { what: format!("no central table {table}") })?;
+        let params: [&(dyn postgres::types::ToSql + Sync); 1] = [&station];
+        let rows = c.query_raw(sql.as_str(), params).map_err(e)?;
+        let mut failed: Option<postgres::Error> = None;
+        let mut stream = rows.iterator().map_while(|r| match r {
+            Ok(row) => Some((row.get::<_, i64>(0), row.get::<_, String>(1), row.get::<_, String>(2))),
+            Err(x) => {
+                failed = Some(x);
+                None
+            }
+        });
+        adoption.compare(table, &mut stream)?;
+        drop(stream);
+        if let Some(x) = failed {
+            return Err(e(x));
         }
     }
+    let (kept, to_send) = (adoption.kept, adoption.to_send);
     let new = crate::station::db::new_instance_id();
     let token = crate::station::db::new_push_token();
     // Here first, then on the server: a server that fails to record it refuses the new instance
     // at its next connect, and the adoption is made again.
-    local.adopt_instance(by, &previous, &new, &token, &kept, reason)?;
+    adoption.finish(by, &previous, &new, &token, reason)?;
+    drop(local);
     drop(lease);
     c.query_one("SELECT cubeqc_adopt($1, $2, $3, $4, $5)", &[&instance, &new, &token, &by.name, &reason]).map_err(e)?;
-    Ok(Adopted { station, previous, new, kept: kept.len(), to_send })
+    Ok(Adopted { station, previous, new, kept, to_send })
 }

@@ -98,8 +98,10 @@ impl Forwarder {
         if let Some(t) = accepted.token.as_deref().filter(|t| held.pending.as_deref() == Some(*t)) {
             self.tokens()?.commit_push_token(t)?;
         }
+        // An adopted instance starts past what the central record holds under the earlier one.
+        let start = self.local()?.adopted_start(&instance)?;
         self.instance = Some(instance);
-        self.mark = Some(accepted.mark);
+        self.mark = Some(accepted.mark.max(start));
         self.token = accepted.token;
         self.last_slots = None;
         self.sent_criteria.clear();
@@ -135,8 +137,10 @@ impl Forwarder {
         let limit = self.batch;
         let local = self.local()?;
         let mut batch = local.changes_since(mark, limit)?;
-        batch.without(&local.forwarded_elsewhere()?);
-        let elsewhere_cubes: std::collections::HashMap<i64, String> = local.forwarded_elsewhere_cubes()?;
+        // Only this batch's ids are looked up: an adopted year holds millions of such rows.
+        let elsewhere = local.elsewhere_in(&batch)?;
+        batch.without(&elsewhere.rows);
+        let elsewhere_cubes = elsewhere.cubes;
         let slots = local.slot_counts()?;
         let pending_after = local.changes_pending(batch.up_to)?;
         let all_criteria = local.all_criteria()?;

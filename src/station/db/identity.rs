@@ -179,56 +179,55 @@ impl Database {
         rows.collect::<Result<_, _>>().map_err(self.err())
     }
 
-    /// Gives this database a new instance id after the central record refused it (restored from
-    /// a backup, re-initialised, a second machine with the station's name), holding `token` as the
-    /// push token the server is given for it. `sent_earlier` lists
-    /// the rows (table, local id, instance) the central record already holds under an earlier
-    /// instance: they keep the rows they have there and are not sent again. Audited; a lead's or
-    /// administrator's act.
-    pub fn adopt_instance(
-        &mut self,
-        by: &Actor,
-        previous: &str,
-        new: &str,
-        token: &str,
-        sent_earlier: &[(&str, i64, String)],
-        why: &str,
-    ) -> Result<(), DbError> {
+    /// Starts adopting this database as a new instance of its station (a lead's act): the rows
+    /// the central record already holds are recorded as they are compared
+    /// ([`Adoption::compare`]), and [`Adoption::finish`] switches the instance. Dropped before it
+    /// finishes, nothing has changed.
+    pub fn begin_adoption(&mut self, by: &Actor) -> Result<Adoption<'_>, DbError> {
         let path = self.path.clone();
         access::require(by, Role::Lead, "adopt the database as a new instance")
             .map_err(|e| DbError::Users { path: path.clone(), message: e.to_string() })?;
-        let e = move |source| DbError::Sql { path: path.clone(), source };
-        let tx = self.conn.transaction().map_err(&e)?;
-        {
-            let mut st = tx
-                .prepare("INSERT OR IGNORE INTO forwarded_elsewhere (tbl, local_id, instance) VALUES (?1, ?2, ?3)")
-                .map_err(&e)?;
-            for (t, id, instance) in sent_earlier {
-                st.execute(params![t, id, instance]).map_err(&e)?;
-            }
-        }
-        tx.execute("UPDATE meta SET value = ?1 WHERE key = 'instance'", [new]).map_err(&e)?;
-        tx.execute("INSERT OR REPLACE INTO meta (key, value) VALUES ('push_token', ?1)", [token]).map_err(&e)?;
-        tx.execute("DELETE FROM meta WHERE key = 'push_token_pending'", []).map_err(&e)?;
-        append_audit(&tx, by, AuditAction::InstanceAdopted, new, previous, why).map_err(&e)?;
-        tx.commit().map_err(&e)
+        let tx = self.conn.transaction().map_err(|source| DbError::Sql { path: path.clone(), source })?;
+        Ok(Adoption { tx, path, kept: 0, to_send: 0, first_to_send: None })
     }
 
-    /// The rows (table, local id) the central record holds under an earlier instance.
-    pub fn forwarded_elsewhere(&self) -> Result<std::collections::HashSet<(String, i64)>, DbError> {
-        let mut st = self.conn.prepare("SELECT tbl, local_id FROM forwarded_elsewhere").map_err(self.err())?;
-        let rows = st.query_map([], |r| Ok((r.get(0)?, r.get(1)?))).map_err(self.err())?;
-        rows.collect::<Result<_, _>>().map_err(self.err())
-    }
-
-    /// The cubes the central record holds under an earlier instance, with that instance.
-    pub fn forwarded_elsewhere_cubes(&self) -> Result<std::collections::HashMap<i64, String>, DbError> {
+    /// Of the rows of `batch`, those the central record holds under an earlier instance (a
+    /// database adopted after a restore), and the earlier instance of every cube its decisions
+    /// name that is held there: looked up for the batch's ids only, never the whole table.
+    pub fn elsewhere_in(&self, batch: &SyncBatch) -> Result<Elsewhere, DbError> {
+        let mut out = Elsewhere::default();
         let mut st = self
             .conn
-            .prepare("SELECT local_id, instance FROM forwarded_elsewhere WHERE tbl = 'cubes'")
+            .prepare_cached(
+                // CROSS JOIN keeps the ids as the outer loop: one primary-key lookup each, whatever
+                // the size of the table.
+                "SELECT f.local_id, f.instance FROM json_each(?2) j CROSS JOIN forwarded_elsewhere f \
+                 ON f.tbl = ?1 AND f.local_id = j.value",
+            )
             .map_err(self.err())?;
-        let rows = st.query_map([], |r| Ok((r.get(0)?, r.get(1)?))).map_err(self.err())?;
-        rows.collect::<Result<_, _>>().map_err(self.err())
+        let mut look = |table: &str, ids: Vec<i64>| -> Result<Vec<(i64, String)>, DbError> {
+            if ids.is_empty() {
+                return Ok(Vec::new());
+            }
+            let json = serde_json::to_string(&ids).unwrap_or_else(|_| "[]".into());
+            let rows = st.query_map(params![table, json], |r| Ok((r.get(0)?, r.get(1)?))).map_err(self.err())?;
+            rows.collect::<Result<_, _>>().map_err(self.err())
+        };
+        let tables: [(&str, Vec<i64>); 5] = [
+            ("runs", batch.runs.iter().map(|r| r.id).collect()),
+            ("cubes", batch.cubes.iter().map(|c| c.id).collect()),
+            ("decisions", batch.decisions.iter().map(|d| d.id).collect()),
+            ("events", batch.events.iter().map(|e| e.id).collect()),
+            ("remeasurements", batch.remeasurements.iter().map(|m| m.id).collect()),
+        ];
+        for (table, ids) in tables {
+            for (id, _) in look(table, ids)? {
+                out.rows.insert((table.to_string(), id));
+            }
+        }
+        let named: Vec<i64> = batch.decisions.iter().map(|d| d.cube).collect();
+        out.cubes = look("cubes", named)?.into_iter().collect();
+        Ok(out)
     }
 
     /// The fingerprint in force at the last run's latest start or reload (none before any run).
@@ -294,6 +293,21 @@ impl Database {
             .map_err(self.err())
     }
 
+    /// Where forwarding of `instance` starts when it was made by an adoption: every change up to
+    /// this number is held centrally under an earlier instance (0 otherwise).
+    pub fn adopted_start(&self, instance: &str) -> Result<i64, DbError> {
+        let v: Option<String> = self
+            .conn
+            .query_row("SELECT value FROM meta WHERE key = 'adopted_start'", [], |r| r.get(0))
+            .optional()
+            .map_err(self.err())?;
+        Ok(v.and_then(|v| {
+            let (inst, n) = v.split_once(' ')?;
+            (inst == instance).then(|| n.parse().ok()).flatten()
+        })
+        .unwrap_or(0))
+    }
+
     /// A cube's identity as the central record can check it: (label, loaded_utc) by local id.
     pub fn cube_identity(&self, id: i64) -> Result<Option<(String, String)>, DbError> {
         self.conn
@@ -301,26 +315,113 @@ impl Database {
             .optional()
             .map_err(self.err())
     }
+}
 
-    /// Every row's identity, for matching against the central record: (table, local id, key),
-    /// the key being what a row of another history cannot share (a cube's label and load time, a
-    /// run's start, a decision's or an event's time and text).
-    pub fn row_keys(&self) -> Result<Vec<(&'static str, i64, String)>, DbError> {
-        let mut out = Vec::new();
-        for (table, sql) in [
-            ("runs", "SELECT id, started_utc FROM runs"),
-            ("cubes", "SELECT id, label || ' ' || loaded_utc FROM cubes"),
-            ("decisions", "SELECT id, utc || ' ' || user || ' ' || decision FROM decisions"),
-            ("events", "SELECT id, utc || ' ' || station_ms || ' ' || kind FROM events"),
-            ("remeasurements", "SELECT id, queued_utc || ' ' || queued_by FROM remeasurements"),
-        ] {
-            let mut st = self.conn.prepare(sql).map_err(self.err())?;
-            let rows = st.query_map([], |r| Ok((r.get::<_, i64>(0)?, r.get::<_, String>(1)?))).map_err(self.err())?;
-            for row in rows {
-                let (id, key) = row.map_err(self.err())?;
-                out.push((table, id, key));
+/// Each forwarded table's rows with their identity key and change number, in id order, for
+/// matching against the central record: the key is what a row of another history cannot share (a
+/// cube's uid, a run's start, a decision's or an event's time and text).
+pub const ROW_KEYS: [(&str, &str); 5] = [
+    ("runs", "SELECT id, started_utc, change_seq FROM runs ORDER BY id"),
+    ("cubes", "SELECT id, COALESCE(uid, label || ' ' || loaded_utc), change_seq FROM cubes ORDER BY id"),
+    ("decisions", "SELECT id, utc || ' ' || user || ' ' || decision, change_seq FROM decisions ORDER BY id"),
+    ("events", "SELECT id, utc || ' ' || station_ms || ' ' || kind, change_seq FROM events ORDER BY id"),
+    ("remeasurements", "SELECT id, queued_utc || ' ' || queued_by, change_seq FROM remeasurements ORDER BY id"),
+];
+
+/// What of a batch the central record holds under an earlier instance ([`Database::elsewhere_in`]).
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Elsewhere {
+    /// (table, local id) of the batch's rows held there: not sent again.
+    pub rows: std::collections::HashSet<(String, i64)>,
+    /// The earlier instance of each cube (by local id) the batch's decisions name.
+    pub cubes: std::collections::HashMap<i64, String>,
+}
+
+/// An adoption under way ([`Database::begin_adoption`]): one transaction of the station's
+/// database, holding no more than one row of each side at a time.
+pub struct Adoption<'a> {
+    tx: rusqlite::Transaction<'a>,
+    path: String,
+    /// Rows the central record already holds (recorded in `forwarded_elsewhere`).
+    pub kept: usize,
+    /// Rows still to send as the new instance's.
+    pub to_send: usize,
+    /// The lowest change number of a row to send: every change before it is held centrally.
+    first_to_send: Option<i64>,
+}
+
+impl Adoption<'_> {
+    /// Walks `table`'s rows in id order beside `central`: the central record's rows of that
+    /// table as (local id, key, instance) in local id order. A row the central record holds under
+    /// the same local id with the same key is kept there under its instance; any other is to be
+    /// sent. `central` ends early (None) on an error its caller keeps.
+    pub fn compare(
+        &mut self,
+        table: &str,
+        central: &mut dyn Iterator<Item = (i64, String, String)>,
+    ) -> Result<(), DbError> {
+        let Some((_, sql)) = ROW_KEYS.iter().find(|(t, _)| *t == table) else {
+            return Err(DbError::Sql {
+                path: self.path.clone(),
+                source: rusqlite::Error::InvalidParameterName(format!("no forwarded table {table}")),
+            });
+        };
+        let path = self.path.clone();
+        let e = move |source| DbError::Sql { path: path.clone(), source };
+        let mut keep = self
+            .tx
+            .prepare("INSERT OR IGNORE INTO forwarded_elsewhere (tbl, local_id, instance) VALUES (?1, ?2, ?3)")
+            .map_err(&e)?;
+        let mut st = self.tx.prepare(sql).map_err(&e)?;
+        let mut rows = st.query([]).map_err(&e)?;
+        let mut next = central.next();
+        let (mut kept, mut to_send) = (0usize, 0usize);
+        let mut group: Vec<(String, String)> = Vec::new();
+        while let Some(r) = rows.next().map_err(&e)? {
+            let (id, key): (i64, String) = (r.get(0).map_err(&e)?, r.get(1).map_err(&e)?);
+            let seq: i64 = r.get(2).map_err(&e)?;
+            while next.as_ref().is_some_and(|c| c.0 < id) {
+                next = central.next();
+            }
+            group.clear();
+            while let Some((_, k, inst)) = next.take_if(|c| c.0 == id) {
+                group.push((k, inst));
+                next = central.next();
+            }
+            match group.iter().find(|(k, _)| *k == key) {
+                Some((_, inst)) => {
+                    keep.execute(params![table, id, inst]).map_err(&e)?;
+                    kept += 1;
+                }
+                None => {
+                    to_send += 1;
+                    self.first_to_send = Some(self.first_to_send.map_or(seq, |f| f.min(seq)));
+                }
             }
         }
-        Ok(out)
+        drop(rows);
+        drop(st);
+        drop(keep);
+        self.kept += kept;
+        self.to_send += to_send;
+        Ok(())
+    }
+
+    /// Switches the database to the instance `new` with its first push token, audited.
+    pub fn finish(self, by: &Actor, previous: &str, new: &str, token: &str, why: &str) -> Result<(), DbError> {
+        let path = self.path.clone();
+        let e = move |source| DbError::Sql { path: path.clone(), source };
+        let tx = self.tx;
+        tx.execute("UPDATE meta SET value = ?1 WHERE key = 'instance'", [new]).map_err(&e)?;
+        tx.execute("INSERT OR REPLACE INTO meta (key, value) VALUES ('push_token', ?1)", [token]).map_err(&e)?;
+        tx.execute("DELETE FROM meta WHERE key = 'push_token_pending'", []).map_err(&e)?;
+        // The new instance's forwarding starts where the first row to send lies: what comes before
+        // is held centrally, and a year is not read again to find that out.
+        let counter: i64 = tx.query_row("SELECT n FROM sync_counter", [], |r| r.get(0)).map_err(&e)?;
+        let start = self.first_to_send.map_or(counter, |f| f - 1);
+        tx.execute("INSERT OR REPLACE INTO meta (key, value) VALUES ('adopted_start', ?1)", [format!("{new} {start}")])
+            .map_err(&e)?;
+        append_audit(&tx, by, AuditAction::InstanceAdopted, new, previous, why).map_err(&e)?;
+        tx.commit().map_err(&e)
     }
 }

@@ -34,7 +34,8 @@ pub use changes::{SyncBatch, SyncCube, SyncDecision, SyncEvent, SyncRemeasuremen
 pub use decisions::{QueueRow, SecondLook, REVIEW_COUNT_CAP};
 pub use faces::{FaceRow, InventoryEntry, StoredFace};
 pub use identity::{
-    legacy_cube_uid, new_cube_uid, new_instance_id, new_push_token, BoxContents, CriteriaCount, PushTokens,
+    legacy_cube_uid, new_cube_uid, new_instance_id, new_push_token, Adoption, BoxContents, CriteriaCount, Elsewhere,
+    PushTokens, ROW_KEYS,
 };
 pub use input::{InputBoxRow, PositionRow};
 pub use migrations::REPLICATED_TABLES;

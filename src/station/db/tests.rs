@@ -615,3 +615,56 @@ fn a_version_14_database_counts_its_runs_again_by_effective_verdict() {
     assert_eq!((c.cubes, c.acceptable, c.reinspect, c.defective), (3, 3, 0, 0), "{c:?}");
     assert_eq!(c.in_box, [2, 1, 0], "the accepted cube still lies in the reinspection box");
 }
+
+/// An adoption walks the station's rows beside the central record's in id order: a row is kept
+/// where the central record holds its id with its key (under whichever instance holds it, one id
+/// possibly under two), sent otherwise; afterwards a batch's lookup finds exactly the kept rows
+/// and the earlier instance of a cube a decision names.
+#[test]
+fn an_adoption_keeps_the_rows_the_central_record_holds_by_id_and_key_and_a_batch_finds_them() {
+    let mut db = Database::in_memory().unwrap();
+    let run = db.start_run("simulated", "{}", "me").unwrap();
+    for i in 1..=5u64 {
+        db.insert_cube(run, i, &format!("1-{i:05}"), i as usize, None, None).unwrap();
+    }
+    db.record_decision("1-00002", "lena", Decision::Accept, "fine").unwrap();
+    // A cube's key is its uid; a run's its start.
+    let key = |id: i64| db.cube_uid(&format!("1-{id:05}")).unwrap().unwrap();
+    let started = db.changes_since(0, 100).unwrap().runs[0].started_utc.clone();
+    let central_cubes = vec![
+        (1, key(1), "A".to_string()),
+        // Id 2 twice: another history's cube under A, this one under B.
+        (2, "0190a0b0-0000-7000-8000-000000000000".to_string(), "A".to_string()),
+        (2, key(2), "B".to_string()),
+        // Id 3 with another cube's key: not this cube.
+        (3, key(4), "A".to_string()),
+        (4, key(4), "A".to_string()),
+        (9, "0190a0b0-0000-7000-8000-000000000009".to_string(), "A".to_string()),
+    ];
+    let by = crate::station::access::Actor { name: "lena".into(), role: Role::Lead };
+    let refused = db.begin_adoption(&crate::station::access::Actor::operator()).err().unwrap();
+    assert!(refused.to_string().contains("needs a lead"), "{refused}");
+    let mut a = db.begin_adoption(&by).unwrap();
+    a.compare("cubes", &mut central_cubes.into_iter()).unwrap();
+    a.compare("runs", &mut vec![(run, started, "A".to_string())].into_iter()).unwrap();
+    a.compare("decisions", &mut std::iter::empty()).unwrap();
+    assert_eq!((a.kept, a.to_send), (4, 3), "the run and cubes 1, 2, 4 kept; cubes 3, 5 and the decision sent");
+    a.finish(&by, "old", "new1", "tok", "restored").unwrap();
+    assert_eq!(db.instance().unwrap(), "new1");
+    // Changes 1‥6 are the run and cubes 1‥5 in their insert order: forwarding starts before
+    // cube 3's change, number 4.
+    assert_eq!(db.adopted_start("new1").unwrap(), 3);
+    assert_eq!(db.adopted_start("old").unwrap(), 0, "only for the instance the adoption made");
+
+    let batch = db.changes_since(0, 100).unwrap();
+    let found = db.elsewhere_in(&batch).unwrap();
+    let rows: std::collections::BTreeSet<_> = found.rows.iter().cloned().collect();
+    let mut want: std::collections::BTreeSet<_> = [1, 2, 4].iter().map(|&id| ("cubes".to_string(), id)).collect();
+    want.insert(("runs".to_string(), run));
+    assert_eq!(rows, want);
+    assert_eq!(found.cubes.get(&2).map(String::as_str), Some("B"), "the decision names cube 2 of instance B");
+    assert_eq!(found.cubes.len(), 1);
+    let mut left = batch.clone();
+    left.without(&found.rows);
+    assert_eq!(left.cubes.iter().map(|c| c.id).collect::<Vec<_>>(), vec![3, 5]);
+}
