@@ -847,7 +847,7 @@ fn a_central_schema_of_another_version_is_named_and_not_retried() {
     assert_eq!(code, Some(0), "{out}{err}");
     let (code, out, err) = output(cubeqc().args(["fleet", "sync", "--central", &url, "--db"]).arg(&db));
     assert_eq!(code, Some(2), "{out}{err}");
-    assert!(err.contains("central schema 2, this cubeqc needs 4: run cubeqc fleet init --central ADMIN-URL"), "{err}");
+    assert!(err.contains("central schema 2, this cubeqc needs 5: run cubeqc fleet init --central ADMIN-URL"), "{err}");
     let (code, out, err) = output(cubeqc().args(["fleet", "status", "--central", &url]));
     assert_eq!(code, Some(2), "{out}{err}");
     // The forwarding thread of a station stops on it instead of trying every 2 s.
@@ -859,7 +859,7 @@ fn a_central_schema_of_another_version_is_named_and_not_retried() {
         std::thread::sleep(Duration::from_millis(50));
     }
     let st = r.finish();
-    assert!(st.halted.unwrap().contains("central schema 2, this cubeqc needs 4"));
+    assert!(st.halted.unwrap().contains("central schema 2, this cubeqc needs 5"));
     // The server migrated past this software (a newer cubeqc ran `fleet init`): named as such.
     let mut admin = postgres::Client::connect(&pg.admin_url("cubeqc"), postgres::NoTls).unwrap();
     let (code, out, err) = output(
@@ -868,16 +868,16 @@ fn a_central_schema_of_another_version_is_named_and_not_retried() {
             .arg(&pass),
     );
     assert_eq!(code, Some(0), "{out}{err}");
-    assert!(out.contains("central schema 2 → 3: migrating") && out.contains("central schema 4: done in"), "{out}");
-    admin.batch_execute("UPDATE cubeqc_schema SET version = 5").unwrap();
+    assert!(out.contains("central schema 2 → 3: migrating") && out.contains("central schema 5: done in"), "{out}");
+    admin.batch_execute("UPDATE cubeqc_schema SET version = 6").unwrap();
     let (code, out, err) = output(cubeqc().args(["fleet", "sync", "--central", &url, "--db"]).arg(&db));
     assert_eq!(code, Some(2), "{out}{err}");
-    assert!(err.contains("central schema 5 is newer than this cubeqc (4): upgrade cubeqc on this station"), "{err}");
+    assert!(err.contains("central schema 6 is newer than this cubeqc (5): upgrade cubeqc on this station"), "{err}");
     let (code, out, err) = output(
         cubeqc()
             .args(["fleet", "init", "--central", &pg.admin_url("cubeqc"), "--station", "st1", "--passfile"])
             .arg(&pass),
     );
     assert_eq!(code, Some(2), "init does not touch a newer schema: {out}{err}");
-    assert!(err.contains("central schema 5 is newer than this cubeqc (4)"), "{err}");
+    assert!(err.contains("central schema 6 is newer than this cubeqc (5)"), "{err}");
 }

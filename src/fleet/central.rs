@@ -526,6 +526,46 @@ pub(super) const CENTRAL_MIGRATIONS: &[&str] = &[
         RETURN prev;
     END $$;
 ",
+    "
+    -- Version 5: a criteria text's category count is the one it is sent with. The count follows
+    -- from the text's four cut lists (3 axes x (u cuts + 1)(v cuts + 1) per face, both faces);
+    -- NULL when a list is missing.
+    CREATE OR REPLACE FUNCTION cubeqc_cut_count(p_text TEXT, p_key TEXT) RETURNS INTEGER
+    LANGUAGE sql IMMUTABLE SET search_path = pg_catalog, pg_temp AS $$
+        SELECT CASE WHEN m IS NULL THEN NULL WHEN btrim(m[1]) = '' THEN 0
+                    ELSE cardinality(string_to_array(m[1], ',')) END
+        FROM (SELECT regexp_match(p_text, '(?n)^categories\\.' || p_key || '_cuts_mm = \\[([^]]*)\\]$') AS m) s
+    $$;
+    CREATE OR REPLACE FUNCTION cubeqc_criteria_categories(p_text TEXT) RETURNS INTEGER
+    LANGUAGE sql IMMUTABLE SET search_path = pg_catalog, public, pg_temp AS $$
+        SELECT 3 * (cubeqc_cut_count(p_text, 'x_face_u') + 1) * (cubeqc_cut_count(p_text, 'x_face_v') + 1)
+                 * (cubeqc_cut_count(p_text, 'y_face_u') + 1) * (cubeqc_cut_count(p_text, 'y_face_v') + 1)
+    $$;
+    CREATE OR REPLACE FUNCTION cubeqc_check_criteria() RETURNS trigger
+    LANGUAGE plpgsql SET search_path = pg_catalog, public, pg_temp AS $$
+    DECLARE
+        n INTEGER := cubeqc_criteria_categories(NEW.text);
+    BEGIN
+        IF n IS DISTINCT FROM NEW.categories THEN
+            RAISE EXCEPTION 'criteria %: the text has % categories, not the % it was sent with', NEW.fingerprint,
+                coalesce(n::TEXT, 'no readable count of'), NEW.categories USING ERRCODE = 'check_violation';
+        END IF;
+        RETURN NEW;
+    END $$;
+    DO $$
+    DECLARE
+        bad TEXT;
+    BEGIN
+        SELECT string_agg(fingerprint, ', ') INTO bad FROM criteria
+            WHERE categories IS DISTINCT FROM cubeqc_criteria_categories(text);
+        IF bad IS NOT NULL THEN
+            RAISE EXCEPTION 'criteria % in the record: the category count is not the text''s', bad;
+        END IF;
+    END $$;
+    DROP TRIGGER IF EXISTS criteria_categories ON criteria;
+    CREATE TRIGGER criteria_categories BEFORE INSERT OR UPDATE ON criteria
+        FOR EACH ROW EXECUTE FUNCTION cubeqc_check_criteria();
+",
 ];
 
 /// The central schema this software writes and reads.

@@ -378,3 +378,31 @@ fn a_push_that_meets_another_cube_under_its_key_writes_nothing() {
     );
     assert_eq!(rows(&mut admin), before, "not cube 2, not cube 4: nothing of the batch");
 }
+
+/// The server checks a criteria text against the category count it is sent with (schema 5): the
+/// paper's criteria (48 categories) go in with 48 and are refused with 47, naming the fingerprint;
+/// a text without its cut lists is refused too.
+#[test]
+fn the_server_refuses_criteria_whose_text_has_another_category_count() {
+    let pg = throwaway::Cluster::start_new().unwrap();
+    pg.central_at_schema("cubeqc", CENTRAL_SCHEMA as usize).unwrap();
+    let mut c = Client::connect(&pg.admin_url("cubeqc"), NoTls).unwrap();
+    let id = crate::classify::Criteria::default().identity();
+    assert_eq!(id.categories, 48, "the paper's 48 hole-position categories");
+    let insert = |c: &mut Client, fp: &str, n: i32, text: &str| {
+        c.execute("INSERT INTO criteria (fingerprint, categories, text) VALUES ($1, $2, $3)", &[&fp, &n, &text])
+    };
+    let e = insert(&mut c, &id.fingerprint, 47, &id.text).unwrap_err();
+    let msg = e.as_db_error().map(|d| d.message().to_string()).unwrap_or_default();
+    assert_eq!(msg, format!("criteria {}: the text has 48 categories, not the 47 it was sent with", id.fingerprint));
+    insert(&mut c, &id.fingerprint, 48, &id.text).unwrap();
+    // A text without the cut lists: no count can be read from it (its fingerprint is its own).
+    let text = "# cubeqc criteria 1\nhole.nominal_mm = 1.5\n";
+    let fp: String = c
+        .query_one("SELECT left(encode(sha256(convert_to($1, 'UTF8')), 'hex'), 12)", &[&text])
+        .unwrap()
+        .get(0);
+    let e = insert(&mut c, &fp, 48, text).unwrap_err();
+    let msg = e.as_db_error().map(|d| d.message().to_string()).unwrap_or_default();
+    assert!(msg.contains("the text has no readable count of categories"), "{msg}");
+}
