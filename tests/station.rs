@@ -646,7 +646,8 @@ fn a_recovery_whose_arm_cannot_be_enabled_stays_reset_and_a_second_recover_succe
     cfg.robot.enabled = true;
     cfg.sim.speed = 8.0;
     let db = dir.path().join("recover.sqlite");
-    let station = in_process(&cfg, &db);
+    let (station, world) = in_process_with_world(&cfg, &db);
+    let zone = world.lock().unwrap().zone.clone().expect("the simulated zone");
     let next = |what: &str, want: &mut dyn FnMut(&Event) -> bool| next_event(&station, what, want);
     let gate_is = |want: GateState| move |e: &Event| matches!(e, Event::Stop(v) if v.gate == want);
     for _ in 0..2 {
@@ -681,11 +682,20 @@ fn a_recovery_whose_arm_cannot_be_enabled_stays_reset_and_a_second_recover_succe
     assert!(text.ends_with("the stop stays reset: recover again once it is fixed"), "{text}");
     next("still reset", &mut gate_is(GateState::ResetPending));
     station.send(StationCommand::Inject(Injection::Arm(ArmFault::EstopRestored)));
+    let before = zone.line_speeds(0).len();
     station.send(StationCommand::Recover { by: lead.clone() });
     next("the recovery", &mut gate_is(GateState::Clear));
     next("ready", &mut |e| matches!(e, Event::Status { mode: Mode::Ready, .. }));
+    // The arm's own record of what it was told: the recovery's moves at 25 % of the configured
+    // 400 mm/s (`[stop] recovery_speed_fraction` = 0.25, `[robot] speed_mm_s` = 400).
+    let recovery: Vec<f32> = zone.line_speeds(0)[before..].to_vec();
+    assert!(!recovery.is_empty(), "the sorting arm went to standby");
+    assert!(recovery.iter().all(|v| (v - 100.0).abs() < 1e-3), "{recovery:?}");
+    let before = zone.line_speeds(0).len();
     station.send(StationCommand::Trigger { load: true });
     next("a cycle after the recovery", &mut |e| matches!(e, Event::CycleDone { .. }));
+    let cycle: Vec<f32> = zone.line_speeds(0)[before..].to_vec();
+    assert!(cycle.iter().all(|v| (v - 400.0).abs() < 1e-3), "full speed again after the recovery: {cycle:?}");
     station.send(StationCommand::Stop);
     next("the stop", &mut |e| matches!(e, Event::Stopped { .. }));
     let d = Database::open_read_only(&db).unwrap();
@@ -695,9 +705,17 @@ fn a_recovery_whose_arm_cannot_be_enabled_stays_reset_and_a_second_recover_succe
 
 /// The simulated station of `cfg` on `db` in this process (six cubes), its controller spawned.
 fn in_process(cfg: &StationConfig, db: &Path) -> cubeqc::station::Station {
+    in_process_with_world(cfg, db).0
+}
+
+/// [`in_process`], with the simulated world (the arms' zone and what they were told).
+fn in_process_with_world(
+    cfg: &StationConfig,
+    db: &Path,
+) -> (cubeqc::station::Station, cubeqc::sim::station::SharedWorld) {
     let opts = cubeqc::sim::station::SimOptions { cubes: Some(6), db: Some(db.to_path_buf()) };
-    let (devices, _world) = cubeqc::sim::station::open_devices(cfg, &opts).unwrap();
-    cubeqc::station::controller::spawn(cfg.clone(), devices, db).unwrap()
+    let (devices, world) = cubeqc::sim::station::open_devices(cfg, &opts).unwrap();
+    (cubeqc::station::controller::spawn(cfg.clone(), devices, db).unwrap(), world.expect("a simulated world"))
 }
 
 /// The next event that `want` takes, at most a minute away (`what` names it when none comes).

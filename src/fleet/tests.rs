@@ -398,10 +398,8 @@ fn the_server_refuses_criteria_whose_text_has_another_category_count() {
     insert(&mut c, &id.fingerprint, 48, &id.text).unwrap();
     // A text without the cut lists: no count can be read from it (its fingerprint is its own).
     let text = "# cubeqc criteria 1\nhole.nominal_mm = 1.5\n";
-    let fp: String = c
-        .query_one("SELECT left(encode(sha256(convert_to($1, 'UTF8')), 'hex'), 12)", &[&text])
-        .unwrap()
-        .get(0);
+    let fp: String =
+        c.query_one("SELECT left(encode(sha256(convert_to($1, 'UTF8')), 'hex'), 12)", &[&text]).unwrap().get(0);
     let e = insert(&mut c, &fp, 48, text).unwrap_err();
     let msg = e.as_db_error().map(|d| d.message().to_string()).unwrap_or_default();
     assert!(msg.contains("the text has no readable count of categories"), "{msg}");

@@ -28,7 +28,13 @@ pub struct SharedZone {
     collisions: std::sync::atomic::AtomicU64,
     /// The stage is turning (from the move's start to its end).
     turning: AtomicBool,
+    /// The speed (mm/s) each arm's linear moves were commanded at, as the controller received
+    /// them: (arm, speed), the last [`SPEEDS_KEPT`].
+    line_speeds: Mutex<std::collections::VecDeque<(usize, f32)>>,
 }
+
+/// Linear-move speeds kept by a [`SharedZone`].
+const SPEEDS_KEPT: usize = 4096;
 
 #[derive(Clone, Copy)]
 struct Occupancy {
@@ -68,6 +74,20 @@ impl SharedZone {
     /// Whether arm `k` (0: the first to join, the sorting arm; 1: the loading arm) is in the zone.
     pub fn arm_inside(&self, k: usize) -> bool {
         lock(&self.arms).get(k).is_some_and(|o| o.inside(Instant::now()))
+    }
+
+    fn record_line_speed(&self, k: usize, speed_mm_s: f32) {
+        let mut l = lock(&self.line_speeds);
+        if l.len() >= SPEEDS_KEPT {
+            l.pop_front();
+        }
+        l.push_back((k, speed_mm_s));
+    }
+
+    /// The speeds (mm/s) arm `k`'s linear moves were commanded at, oldest first (the last few
+    /// thousand of all arms).
+    pub fn line_speeds(&self, k: usize) -> Vec<f32> {
+        lock(&self.line_speeds).iter().filter(|(a, _)| *a == k).map(|(_, v)| *v).collect()
     }
 
     /// Whether arm `k`'s last move is still under way.
@@ -603,6 +623,9 @@ fn handle(st: &Mutex<ArmState>, register: u8, p: &[u8], presence: &Presence, spe
                             }
                         }
                         let v = f32_at(p, 6).max(1.0);
+                        if let Some(z) = &a.zone {
+                            z.zone.record_line_speed(z.index, f32_at(p, 6));
+                        }
                         let d =
                             ((to[0] - from[0]).powi(2) + (to[1] - from[1]).powi(2) + (to[2] - from[2]).powi(2)).sqrt();
                         (to, joints_of(to), (d / v) as f64)
