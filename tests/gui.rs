@@ -648,10 +648,14 @@ fn a_window_viewing_a_service_shows_its_stop_and_resets_and_recovers_it_as_the_s
     let said = service.said();
     assert!(said.contains("reset requested by lena (signed in at a window of Unix user "), "{said}");
     let record = rusqlite::Connection::open(&db).unwrap();
-    let by: (String, String) = record
-        .query_row("SELECT reset_by, recovered_by FROM stops ORDER BY id DESC LIMIT 1", [], |r| {
-            Ok((r.get(0)?, r.get(1)?))
-        })
+    let by: (String, String, String, String) = record
+        .query_row(
+            "SELECT reset_by, recovered_by, reset_unix, recovered_unix FROM stops ORDER BY id DESC LIMIT 1",
+            [],
+            |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?)),
+        )
         .unwrap();
-    assert_eq!(by, ("lena".to_string(), "lena".to_string()));
+    // Beside the station user, the Unix user of the window's process, as the service's socket saw it.
+    let me = cubeqc::station::local_socket::user_name(cubeqc::station::local_socket::own_uid()).unwrap();
+    assert_eq!(by, ("lena".to_string(), "lena".to_string(), me.clone(), me));
 }

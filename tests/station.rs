@@ -659,21 +659,21 @@ fn a_recovery_whose_arm_cannot_be_enabled_stays_reset_and_a_second_recover_succe
     next("the latch", &mut gate_is(GateState::Latched));
     let lead = Actor { name: "lead1".into(), role: cubeqc::station::record::Role::Lead };
     // An operator may not reset; a recover before the reset is refused.
-    station.send(StationCommand::ResetStop { by: Actor::operator() });
+    station.send(StationCommand::ResetStop { by: Actor::operator(), unix: None });
     let Event::Refused { why } = next("the operator's refusal", &mut |e| matches!(e, Event::Refused { .. })) else {
         unreachable!()
     };
     assert_eq!(why, "reset refused: resetting an emergency stop needs a lead (or higher): sign in as one");
-    station.send(StationCommand::Recover { by: lead.clone() });
+    station.send(StationCommand::Recover { by: lead.clone(), unix: None });
     let Event::Refused { why } = next("the early recover", &mut |e| matches!(e, Event::Refused { .. })) else {
         unreachable!()
     };
     assert!(why.starts_with("recover refused: the emergency stop is not reset"), "{why}");
     // The relay still cuts the sorting arm's own stop input.
     station.send(StationCommand::Inject(Injection::Arm(ArmFault::EstopCut)));
-    station.send(StationCommand::ResetStop { by: lead.clone() });
+    station.send(StationCommand::ResetStop { by: lead.clone(), unix: None });
     next("the reset", &mut gate_is(GateState::ResetPending));
-    station.send(StationCommand::Recover { by: lead.clone() });
+    station.send(StationCommand::Recover { by: lead.clone(), unix: None });
     let Event::Fault { kind, text, .. } = next("the failed recovery", &mut |e| matches!(e, Event::Fault { .. })) else {
         unreachable!()
     };
@@ -683,7 +683,7 @@ fn a_recovery_whose_arm_cannot_be_enabled_stays_reset_and_a_second_recover_succe
     next("still reset", &mut gate_is(GateState::ResetPending));
     station.send(StationCommand::Inject(Injection::Arm(ArmFault::EstopRestored)));
     let before = zone.line_speeds(0).len();
-    station.send(StationCommand::Recover { by: lead.clone() });
+    station.send(StationCommand::Recover { by: lead.clone(), unix: None });
     next("the recovery", &mut gate_is(GateState::Clear));
     next("ready", &mut |e| matches!(e, Event::Status { mode: Mode::Ready, .. }));
     // The arm's own record of what it was told: the recovery's moves at 25 % of the configured

@@ -711,6 +711,15 @@ fn a_stop_holds_across_kill_minus_nine_and_only_recover_moves() {
     assert_eq!(reset.status.code(), Some(0), "{}", text(&reset));
     let said = service_status(&db);
     assert!(said.contains("stop: reset by lead1 at ") && said.contains(", recovery needed"), "{said}");
+    // The record keeps who asked as the kernel named them, beside the station user.
+    let c = rusqlite::Connection::open_with_flags(&db, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY).unwrap();
+    let (by, unix): (String, String) = c
+        .query_row("SELECT reset_by, reset_unix FROM stops ORDER BY id DESC LIMIT 1", [], |r| {
+            Ok((r.get(0)?, r.get(1)?))
+        })
+        .unwrap();
+    assert_eq!((by.as_str(), unix.as_str()), ("lead1", "nobody"));
+    drop(c);
     assert!(said.contains("motion since start: 0 commands"), "{said}");
     assert_eq!(picking_counts(&db), picked_before, "nothing was loaded between the restart and the recovery");
 

@@ -134,10 +134,11 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
                 Act::Reset | Act::Recover => match actor_for(&db, &req.peer, req.session.as_ref(), reset_role) {
                     Ok(by) => {
                         println!("{} requested by {who}, acting as {}", req.act.word_lower(), by.name);
+                        let unix = Some(req.peer.login());
                         let cmd = if req.act == Act::Reset {
-                            StationCommand::ResetStop { by }
+                            StationCommand::ResetStop { by, unix }
                         } else {
-                            StationCommand::Recover { by }
+                            StationCommand::Recover { by, unix }
                         };
                         station.send(cmd);
                         state.acks_asked += 1;

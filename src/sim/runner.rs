@@ -478,8 +478,8 @@ pub fn run(cfg: &StationConfig, opts: &RunOptions) -> anyhow::Result<RunReport> 
                 crate::station::Mode::Faulted { kind: crate::station::FaultKind::EmergencyStop, .. } => {
                     // The simulated lead leaves the stop in its two acts: reset, then recover.
                     let by = crate::station::access::Actor::simulated_lead();
-                    station.send(Command::ResetStop { by: by.clone() });
-                    station.send(Command::Recover { by });
+                    station.send(Command::ResetStop { by: by.clone(), unix: None });
+                    station.send(Command::Recover { by, unix: None });
                     acks_sent += 2;
                 }
                 crate::station::Mode::Faulted { .. } if camera_gone.is_some() => {}

@@ -77,11 +77,15 @@ pub enum Command {
     /// stop chain is closed and the STOP input released; moves nothing.
     ResetStop {
         by: access::Actor,
+        /// The Unix login of the process that asked (recorded beside `by`).
+        unix: Option<String>,
     },
     /// The second act: the recovery motions, one mover at a time at
     /// `[stop] recovery_speed_fraction`, under the interlock.
     Recover {
         by: access::Actor,
+        /// The Unix login of the process that asked (recorded beside `by`).
+        unix: Option<String>,
     },
     /// The next cube loaded is queued cube `label`, put back from the reinspection bin for its
     /// second look: measured as a second pass, and its result linked to the queue row. None goes

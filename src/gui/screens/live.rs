@@ -410,14 +410,14 @@ fn controls_ui(ui: &mut egui::Ui, v: &View, out: &mut Outbox) {
                     if ui.add_enabled(latched, egui::Button::new(RichText::new("Reset stop").size(16.0))).clicked() {
                         match v.session.refuse(role, "Resetting an emergency stop") {
                             Some(why) => out.push(UiCommand::Refused(why)),
-                            None => out.station(Command::ResetStop { by: v.session.actor.clone() }),
+                            None => out.station(Command::ResetStop { by: v.session.actor.clone(), unix: own_login() }),
                         }
                     }
                     let recover = egui::Button::new(RichText::new("Recover").size(16.0));
                     if ui.add_enabled(!latched, recover).on_hover_text(&stop.recovery).clicked() {
                         match v.session.refuse(role, "Recovering after an emergency stop") {
                             Some(why) => out.push(UiCommand::Refused(why)),
-                            None => out.station(Command::Recover { by: v.session.actor.clone() }),
+                            None => out.station(Command::Recover { by: v.session.actor.clone(), unix: own_login() }),
                         }
                     }
                 });
@@ -739,4 +739,9 @@ fn histograms_ui(ui: &mut egui::Ui, v: &View) {
             });
         }
     });
+}
+
+/// The Unix login this window runs as (recorded beside the station user of a reset or recovery).
+fn own_login() -> Option<String> {
+    crate::station::local_socket::user_name(crate::station::local_socket::own_uid())
 }

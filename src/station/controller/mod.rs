@@ -554,13 +554,13 @@ impl Controller {
                     self.acknowledge()
                 }
                 Command::EmergencyStop(report, id, how) => self.emergency_stopped(report, id, how),
-                Command::ResetStop { by } => {
+                Command::ResetStop { by, unix } => {
                     self.acknowledged += 1;
-                    self.reset_stop(&by)
+                    self.reset_stop(&by, unix.as_deref())
                 }
-                Command::Recover { by } => {
+                Command::Recover { by, unix } => {
                     self.acknowledged += 1;
-                    self.recover(&by)
+                    self.recover(&by, unix.as_deref())
                 }
                 Command::Home => match &self.mode {
                     _ if self.dev.board.latched() => self.refuse("Home refused: an emergency stop is latched"),

@@ -147,7 +147,7 @@ impl Controller {
 
     /// The first act: releases the latch when the chain is closed and the STOP input released.
     /// Moves nothing.
-    pub(super) fn reset_stop(&mut self, by: &Actor) {
+    pub(super) fn reset_stop(&mut self, by: &Actor, unix: Option<&str>) {
         if let Err(why) = self.may_reset(by, "resetting an emergency stop") {
             return self.refuse(&format!("reset refused: {why}"));
         }
@@ -190,7 +190,7 @@ impl Controller {
         let Some(id) = self.stop_id else {
             return self.refuse("reset refused: the record holds no stop to reset");
         };
-        if let Err(e) = self.db.reset_stop(id, by) {
+        if let Err(e) = self.db.reset_stop(id, by, unix) {
             // The record still says latched: so does the board again.
             let _ = self.dev.board.stop();
             return self.refuse(&format!("reset refused, the stop holds: {e}"));
@@ -208,7 +208,7 @@ impl Controller {
 
     /// The second act: the recovery motions, one mover at a time at the reduced speed. A mover
     /// that fails leaves the stop reset and the station stopped with its error; Recover again.
-    pub(super) fn recover(&mut self, by: &Actor) {
+    pub(super) fn recover(&mut self, by: &Actor, unix: Option<&str>) {
         if let Err(why) = self.may_reset(by, "recovering after an emergency stop") {
             return self.refuse(&format!("recover refused: {why}"));
         }
@@ -262,7 +262,7 @@ impl Controller {
         }
         guard.complete();
         if let Some(id) = self.stop_id.take() {
-            if let Err(e) = self.db.recovered_stop(id, by) {
+            if let Err(e) = self.db.recovered_stop(id, by, unix) {
                 tracing::warn!("cannot record the recovery: {e}");
             }
             self.refresh_stop_line();

@@ -94,21 +94,21 @@ impl Database {
     }
 
     /// A person reset stop `id` (audited).
-    pub fn reset_stop(&mut self, id: i64, by: &Actor) -> Result<(), DbError> {
-        self.mark_stop(id, by, "reset", AuditAction::StopReset, ("latched", "reset"))
+    pub fn reset_stop(&mut self, id: i64, by: &Actor, unix: Option<&str>) -> Result<(), DbError> {
+        self.mark_stop(id, (by, unix), "reset", AuditAction::StopReset, ("latched", "reset"))
     }
 
     /// A person recovered the station after stop `id` (audited).
-    pub fn recovered_stop(&mut self, id: i64, by: &Actor) -> Result<(), DbError> {
-        self.mark_stop(id, by, "recovered", AuditAction::StopRecovered, ("reset", "recovered"))
+    pub fn recovered_stop(&mut self, id: i64, by: &Actor, unix: Option<&str>) -> Result<(), DbError> {
+        self.mark_stop(id, (by, unix), "recovered", AuditAction::StopRecovered, ("reset", "recovered"))
     }
 
-    /// Writes who did `act` (`reset`, `recovered`: the columns `act_utc`, `act_by`) to stop `id`
-    /// and the audit trail, in one transaction.
+    /// Writes who did `act` (`reset`, `recovered`: the columns `act_utc`, `act_by`, `act_unix`) to
+    /// stop `id` and the audit trail, in one transaction.
     fn mark_stop(
         &mut self,
         id: i64,
-        by: &Actor,
+        (by, unix): (&Actor, Option<&str>),
         act: &str,
         action: AuditAction,
         (before, after): (&str, &str),
@@ -117,9 +117,13 @@ impl Database {
         let path = self.path.clone();
         let e = |source| DbError::Sql { path: path.clone(), source };
         let tx = self.conn.transaction().map_err(&e)?;
-        let sql = format!("UPDATE stops SET {act}_utc = ?1, {act}_by = ?2 WHERE id = ?3");
-        tx.execute(&sql, params![utc, by.name, id]).map_err(&e)?;
-        append_audit(&tx, by, action, &format!("stop {id}"), before, after).map_err(&e)?;
+        let sql = format!("UPDATE stops SET {act}_utc = ?1, {act}_by = ?2, {act}_unix = ?3 WHERE id = ?4");
+        tx.execute(&sql, params![utc, by.name, unix, id]).map_err(&e)?;
+        let after = match unix {
+            Some(login) => format!("{after} (Unix user {login})"),
+            None => after.to_string(),
+        };
+        append_audit(&tx, by, action, &format!("stop {id}"), before, &after).map_err(&e)?;
         tx.commit().map_err(&e)
     }
 

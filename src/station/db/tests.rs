@@ -668,3 +668,40 @@ fn an_adoption_keeps_the_rows_the_central_record_holds_by_id_and_key_and_a_batch
     left.without(&found.rows);
     assert_eq!(left.cubes.iter().map(|c| c.id).collect::<Vec<_>>(), vec![3, 5]);
 }
+
+/// A version-15 database keeps its stops through migration 16, the latched one still latched; its
+/// reset then records the Unix login beside the station user, and the audit trail says it too.
+#[test]
+fn a_version_15_database_keeps_its_latched_stop_and_records_who_reset_it_by_unix_login() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("v15.sqlite");
+    {
+        let conn = database_at_version(&path, 15);
+        conn.execute_batch(
+            "INSERT INTO stops (id, utc, how, unix_user, report, reset_utc, reset_by, recovered_utc, recovered_by)
+               VALUES (1, '2026-12-01T08:00:00Z', 'socket', 'nobody', 'emergency stop: stage stopped at rest in 9 ms',
+                       '2026-12-01T08:05:00Z', 'lead1', '2026-12-01T08:06:00Z', 'lead1'),
+                      (2, '2026-12-02T09:00:00Z', 'button', NULL, 'emergency stop: stage stopped at rest in 8 ms',
+                       NULL, NULL, NULL, NULL);",
+        )
+        .unwrap();
+    }
+    let mut db = Database::open(&path).unwrap();
+    assert_eq!(db.schema_version().unwrap(), MIGRATIONS.len() as i64);
+    let status = db.stop_status().unwrap();
+    assert_eq!(status.line(), "stop: latched since 2026-12-02T09:00:00Z (emergency stop from the button)");
+    let lead = crate::station::access::Actor { name: "lena".into(), role: Role::Lead };
+    db.reset_stop(2, &lead, Some("lena-login")).unwrap();
+    let row: (String, String, Option<String>) = db
+        .conn
+        .query_row("SELECT reset_by, reset_unix, recovered_unix FROM stops WHERE id = 2", [], |r| {
+            Ok((r.get(0)?, r.get(1)?, r.get(2)?))
+        })
+        .unwrap();
+    assert_eq!(row, ("lena".to_string(), "lena-login".to_string(), None));
+    let earlier: Option<String> =
+        db.conn.query_row("SELECT reset_unix FROM stops WHERE id = 1", [], |r| r.get(0)).unwrap();
+    assert_eq!(earlier, None, "not known for a reset before migration 16");
+    let last = db.audit_rows().unwrap().pop().unwrap();
+    assert_eq!((last.user.as_str(), last.after.as_str()), ("lena", "reset (Unix user lena-login)"));
+}

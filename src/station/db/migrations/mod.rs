@@ -34,6 +34,7 @@ pub(super) const MIGRATIONS: &[&str] = &[
     include_str!("0013_stops.sql"),
     include_str!("0014_cube_uid.sql"),
     include_str!("0015_effective_counts.sql"),
+    include_str!("0016_stop_acts_unix.sql"),
 ];
 
 /// The schema version this software writes.
