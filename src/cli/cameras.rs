@@ -324,9 +324,7 @@ fn check(config: &Path, json: bool, stamp: Option<&Path>) -> anyhow::Result<Exit
 /// Writes `[camera_settings]`, `[camera_levels]` and `[camera_stamps]` into a calibration file,
 /// keeping the rest of it as it is.
 fn stamp_calibration(path: &Path, lines: &[CheckLine]) -> anyhow::Result<()> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    let mut doc: toml_edit::DocumentMut =
-        text.parse().with_context(|| format!("{} is not a calibration file (TOML)", path.display()))?;
+    let mut doc = calibration_doc(path)?;
     let old = crate::calibration::Calibration::load(path, None).ok();
     let round = |v: f64| (v * 10.0).round() / 10.0;
     let mut hashes = toml_edit::Table::new();
@@ -358,6 +356,22 @@ fn stamp_calibration(path: &Path, lines: &[CheckLine]) -> anyhow::Result<()> {
     }
     doc.insert("camera_settings", toml_edit::Item::Table(hashes));
     doc.insert("camera_levels", toml_edit::Item::Table(levels));
+    write_stamps(path, doc, &stamps)
+}
+
+/// The calibration file at `path` as an editable document (its comments and layout kept).
+fn calibration_doc(path: &Path) -> anyhow::Result<toml_edit::DocumentMut> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    text.parse().with_context(|| format!("{} is not a calibration file (TOML)", path.display()))
+}
+
+/// `stamps` as the `[camera_stamps]` of `doc`, written to `path` at once; the written file must
+/// still load as a calibration.
+fn write_stamps(
+    path: &Path,
+    mut doc: toml_edit::DocumentMut,
+    stamps: &BTreeMap<String, CameraStamp>,
+) -> anyhow::Result<()> {
     let stamps_text = toml::to_string(&serde_json::json!({ "camera_stamps": stamps }))?;
     let stamps_doc: toml_edit::DocumentMut = stamps_text.parse()?;
     if let Some(item) = stamps_doc.get("camera_stamps") {
@@ -365,7 +379,6 @@ fn stamp_calibration(path: &Path, lines: &[CheckLine]) -> anyhow::Result<()> {
     }
     crate::config::write_atomic(path, doc.to_string().as_bytes())
         .with_context(|| format!("cannot write {}", path.display()))?;
-    // The stamped file must still load as a calibration.
     crate::calibration::Calibration::load(path, None)?;
     Ok(())
 }
@@ -490,20 +503,10 @@ fn focus(config: &Path, camera: usize, frames: u64, stamp: Option<&Path>) -> any
 /// same band `cameras check --stamp` sets, written into the calibration's `[camera_stamps.N]`;
 /// every other stamp stays as it was.
 fn stamp_focus(path: &Path, camera: usize, edge_px: f64) -> anyhow::Result<[f64; 2]> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    let mut doc: toml_edit::DocumentMut =
-        text.parse().with_context(|| format!("{} is not a calibration file (TOML)", path.display()))?;
-    let cal = crate::calibration::Calibration::load(path, None)?;
-    let mut stamps = cal.camera_stamps.clone();
+    let doc = calibration_doc(path)?;
+    let mut stamps = crate::calibration::Calibration::load(path, None)?.camera_stamps;
     let band = crate::hardware::camera::still::focus_band(edge_px);
     stamps.entry(camera.to_string()).or_default().edge_px = Some(band);
-    let stamps_text = toml::to_string(&serde_json::json!({ "camera_stamps": stamps }))?;
-    let stamps_doc: toml_edit::DocumentMut = stamps_text.parse()?;
-    if let Some(item) = stamps_doc.get("camera_stamps") {
-        doc.insert("camera_stamps", item.clone());
-    }
-    crate::config::write_atomic(path, doc.to_string().as_bytes())
-        .with_context(|| format!("cannot write {}", path.display()))?;
-    crate::calibration::Calibration::load(path, None)?;
+    write_stamps(path, doc, &stamps)?;
     Ok(band)
 }
