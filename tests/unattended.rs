@@ -619,6 +619,10 @@ fn a_valve_station_runs_as_a_service_one_cycle_per_cubeqc_trigger() {
     assert!(answers[0].starts_with("cycle 1: no cube reached a box yet"), "{answers:?}");
     assert!(answers[2].starts_with("cycle 3: 1-00001 → "), "{answers:?}");
     assert!(answers[3].starts_with("cycle 4: 1-00002 → "), "{answers:?}");
+    // Each trigger is in the record with who asked, as the kernel named them.
+    let me = cubeqc::station::local_socket::user_name(cubeqc::station::local_socket::own_uid()).unwrap();
+    let asked = format!("trigger by Unix user {me}, acting as {me} (service user)");
+    assert_eq!(event_texts(&db).iter().filter(|t| **t == asked).count(), 4, "{:#?}", event_texts(&db));
     let _ = Command::new("kill").args(["-TERM", &service.id().to_string()]).status();
     let out = service.wait_with_output();
     assert_eq!(out.status.code(), Some(0), "{}", text(&out));

@@ -186,7 +186,9 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
             }
         }
         while let Ok(TriggerRequest { peer, reply }) = triggers.try_recv() {
-            if let Err(why) = actor_for(&db, &peer, None, Role::Operator) {
+            let acting = actor_for(&db, &peer, None, Role::Operator);
+            if let Err(why) = &acting {
+                let why = why.clone();
                 println!("trigger refused for Unix user {}: {why}", peer.login());
                 let _ = reply.send(TriggerReply::Refused(why));
             } else if pending.is_some() {
@@ -195,7 +197,8 @@ pub(super) fn run_service(a: ServiceArgs) -> anyhow::Result<ExitCode> {
                 let _ = reply.send(TriggerReply::Refused("the service is stopping".into()));
             } else {
                 println!("trigger by Unix user {}", peer.login());
-                station.send(StationCommand::Trigger { load: true });
+                let by = acting.map(|a| a.name).unwrap_or_default();
+                station.send(StationCommand::TriggerBy { unix: peer.login(), by });
                 pending = Some((reply, Vec::new()));
             }
         }

@@ -51,6 +51,12 @@ pub enum Command {
     Trigger {
         load: bool,
     },
+    /// [`Command::Trigger`] from another process (`cubeqc trigger`): who asked goes into the
+    /// record with the cycle — the Unix login the kernel named and the station user it acts as.
+    TriggerBy {
+        unix: String,
+        by: String,
+    },
     /// Refuse triggers until Resume.
     Pause,
     Resume,

@@ -538,13 +538,14 @@ impl Controller {
         }
         while let Some(cmd) = self.next_command(&rx) {
             match cmd {
+                Command::TriggerBy { unix, by } if self.mode == Mode::Ready => {
+                    self.log("trigger", &format!("trigger by Unix user {unix}, acting as {by}"));
+                    self.cycle(true)
+                }
+                Command::TriggerBy { .. } => self.next_trigger_refused(),
                 Command::Trigger { load } => match &self.mode {
                     Mode::Ready => self.cycle(load),
-                    Mode::Paused => self.send(Event::Refused { why: "paused: resume first".into() }),
-                    Mode::Faulted { kind, .. } => {
-                        self.send(Event::Refused { why: format!("{kind} fault: acknowledge it first") })
-                    }
-                    m => self.send(Event::Refused { why: format!("not ready ({m:?})") }),
+                    _ => self.next_trigger_refused(),
                 },
                 Command::Pause if self.mode == Mode::Ready => self.mode = Mode::Paused,
                 Command::Resume if self.mode == Mode::Paused => self.mode = Mode::Ready,
@@ -630,6 +631,16 @@ impl Controller {
 
     /// One cycle; on a fault the mode becomes Faulted and the cycle can be triggered again after
     /// acknowledgement (what was done is not redone: the loaded cube stays loaded).
+    /// A trigger while the station is not ready: why not.
+    fn next_trigger_refused(&mut self) {
+        let why = match &self.mode {
+            Mode::Paused => "paused: resume first".to_string(),
+            Mode::Faulted { kind, .. } => format!("{kind} fault: acknowledge it first"),
+            m => format!("not ready ({m:?})"),
+        };
+        self.send(Event::Refused { why });
+    }
+
     fn cycle(&mut self, load: bool) {
         if self.dev.board.latched() {
             return self.refuse("an emergency stop is latched: acknowledge it first");
