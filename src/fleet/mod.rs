@@ -21,6 +21,7 @@
 mod adopt;
 mod central;
 mod forward;
+mod schema;
 pub mod throwaway;
 mod watch;
 
