@@ -10,7 +10,7 @@ use super::*;
 use crate::station::access::Actor;
 use crate::station::local_socket::Peer;
 use crate::station::record::{FaultKind, Role};
-use crate::station::stop_socket::{Act, ControlReply, ControlRequest};
+use crate::station::stop_socket::{Act, ControlReply, ControlRequest, GATE_LINE};
 use crate::station::trigger_socket::{TriggerReply, TriggerRequest, TriggerSocket};
 use crate::station::{Command as StationCommand, Event, Mode};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -347,7 +347,7 @@ impl Seen {
             format!("mode: {}", mode_words(self.mode.as_ref())),
             format!("motion since start: {} commands", stop.map_or(0, |v| v.motion_commands)),
             format!("recovery moves: {}", stop.map_or_else(String::new, |v| v.recovery.clone())),
-            format!("gate: {}", stop.map_or("unknown", |v| v.gate.as_str())),
+            format!("{GATE_LINE}{}", stop.map_or("unknown", |v| v.gate.as_str())),
         ]
     }
 }
@@ -441,7 +441,7 @@ pub(super) fn run_status(a: StopActArgs) -> anyhow::Result<ExitCode> {
     match control(&a.db, Act::Status, Duration::from_secs(a.wait_s.min(30))) {
         Ok(ControlReply::Done(lines)) => {
             // The gate's word is for the window; the stop line says the same in words.
-            for l in lines.iter().filter(|l| !l.starts_with("gate: ")) {
+            for l in lines.iter().filter(|l| !l.starts_with(GATE_LINE)) {
                 if l.starts_with("recovery moves: ") && l.ends_with(": ") {
                     continue;
                 }
@@ -476,7 +476,7 @@ pub(super) fn run_stop_act(act: Act, a: StopActArgs) -> anyhow::Result<ExitCode>
     }
     match control(&a.db, act, wait)? {
         ControlReply::Done(lines) => {
-            for l in lines.iter().filter(|l| !l.starts_with("recovery moves: ") && !l.starts_with("gate: ")) {
+            for l in lines.iter().filter(|l| !l.starts_with("recovery moves: ") && !l.starts_with(GATE_LINE)) {
                 println!("{l}");
             }
             Ok(ExitCode::SUCCESS)

@@ -90,7 +90,7 @@ impl ServiceView {
             let word = act.word_lower();
             let line = match stop_socket::control_as(&db, act, token.as_deref(), Duration::from_secs(600)) {
                 Ok(ControlReply::Done(lines)) => {
-                    let said: Vec<_> = lines.into_iter().filter(|l| !l.starts_with("gate: ")).collect();
+                    let said: Vec<_> = lines.into_iter().filter(|l| !l.starts_with(stop_socket::GATE_LINE)).collect();
                     if said.is_empty() {
                         format!("{word}: done")
                     } else {
@@ -122,7 +122,7 @@ fn poll(db: &Path) -> ServiceState {
         Ok(ControlReply::Done(lines)) => {
             let mut s = ServiceState { answering: true, ..Default::default() };
             for l in lines {
-                if let Some(g) = l.strip_prefix("gate: ") {
+                if let Some(g) = l.strip_prefix(stop_socket::GATE_LINE) {
                     s.gate = GateState::parse(g);
                 } else if let Some(r) = l.strip_prefix("recovery moves: ") {
                     s.recovery = r.to_string();

@@ -31,6 +31,10 @@ const NOT_CONFIRMED: &str = "NOT-CONFIRMED";
 const DONE: &str = "DONE";
 const REFUSED: &str = "REFUSED";
 
+/// The line of a `STATUS` answer that gives the stop's [`crate::hardware::GateState`] as its word,
+/// for a window; the other lines are for people.
+pub const GATE_LINE: &str = "gate: ";
+
 /// A request to the service's controller, with who asked.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Act {
