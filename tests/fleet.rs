@@ -584,6 +584,25 @@ fn two_criteria_sets_stay_apart_and_a_leads_decisions_move_the_inventory() {
         unplaced.lines().any(|l| l.starts_with(&format!("{rejected_uid},"))),
         "the rejected cube is listed as left out, by its uid: {unplaced}"
     );
+    // What the arm kept (`--use eligible`) takes the reinspect-band cubes in slots, not the one a
+    // lead rejected after the arm had put it into its slot.
+    let out_dir = dir.path().join("plan-eligible");
+    let (code, out, err) = output(
+        cubeqc()
+            .args(["assembly", "plan", "--plane", "2x2", "--planes", "1", "--use", "eligible", "--criteria", &paper.0])
+            .args(["--inventory", &dash, "--out"])
+            .arg(&out_dir),
+    );
+    assert_eq!(code, Some(0), "{out}{err}");
+    let unplaced = std::fs::read_to_string(out_dir.join("unplaced.csv")).unwrap();
+    assert!(
+        unplaced
+            .lines()
+            .any(|l| l.starts_with(&format!("{rejected_uid},")) && l.contains("rejected after its classification")),
+        "{unplaced}"
+    );
+    let placement = std::fs::read_to_string(out_dir.join("placement.csv")).unwrap();
+    assert!(!placement.contains(&rejected_uid), "{placement}");
 }
 
 /// The case of the issue, as a new user would meet it: two runs synced, a backup taken after
@@ -761,6 +780,59 @@ fn a_station_database_restored_from_a_backup_is_refused_for_good_then_adopted_an
     assert_eq!(code, Some(0), "{out}{err}");
     assert!(out.contains("database adopted") && out.contains("lead1"), "{out}");
     assert_counts_agree(&mut admin);
+
+    // After the adoption a lead rejects an acceptable cube of the first run (held under the earlier
+    // instance) and has one it doubted measured again from its stored images (the station keeps
+    // the images of every cube that is not acceptable): their own central rows change, under the
+    // earlier instance; no copy appears under the new one.
+    let mut first_run = |verdict: &str| -> String {
+        admin
+            .query_one(
+                &format!(
+                    "SELECT label FROM cubes WHERE station = 'st1' AND instance = $1 AND label LIKE '1-%'
+                       AND label NOT IN ('1-00003', '1-00004') AND effective_verdict {verdict} ORDER BY label LIMIT 1"
+                ),
+                &[&instance],
+            )
+            .unwrap()
+            .get(0)
+    };
+    let rejected = &first_run("= 'acceptable'");
+    let looked_at = &first_run("<> 'acceptable'");
+    {
+        let mut d = cubeqc::station::db::Database::open(&db).unwrap();
+        let lead = Actor { name: "lead1".into(), role: Role::Lead };
+        d.record_decision_by(&lead, rejected, Decision::Reject, "crack seen under the lamp").unwrap();
+        d.record_decision_by(&lead, looked_at, Decision::Remeasure, "hole looks off").unwrap();
+    }
+    let (code, out, err) = output(cubeqc().args(["remeasure", "--db"]).arg(&db));
+    assert_eq!(code, Some(0), "{out}{err}");
+    let second =
+        out.lines().find_map(|l| l.strip_prefix(&format!("{looked_at}: "))).expect("the second look").to_string();
+    let (code, out, err) = sync();
+    assert_eq!(code, Some(0), "{out}{err}");
+    let central_cube = |c: &mut postgres::Client, label: &str| -> (String, String) {
+        let r = c
+            .query_one("SELECT instance, effective_verdict FROM cubes WHERE station = 'st1' AND label = $1", &[&label])
+            .unwrap();
+        (r.get(0), r.get(1))
+    };
+    assert_eq!(central_cube(&mut admin, rejected), (instance.clone(), "defective".to_string()));
+    assert_eq!(central_cube(&mut admin, looked_at), (instance.clone(), second.clone()));
+    assert_eq!(cubes(&mut admin), 70, "still each cube once");
+    let named: Vec<(String, String, String)> = admin
+        .query(
+            "SELECT 'decision', instance, cube_instance FROM decisions WHERE station = 'st1' AND instance = $1
+             UNION ALL SELECT 'second look', instance, cube_instance FROM remeasurements WHERE station = 'st1'",
+            &[&new_instance],
+        )
+        .unwrap()
+        .iter()
+        .map(|r| (r.get(0), r.get(1), r.get(2)))
+        .collect();
+    assert_eq!(named.len(), 3, "{named:?}");
+    assert!(named.iter().all(|(_, by, of)| by == &new_instance && of == &instance), "{named:?}");
+    assert_counts_agree(&mut admin);
 }
 
 /// The station's login cannot make itself an adoption: the tables of its place in the record
@@ -847,7 +919,7 @@ fn a_central_schema_of_another_version_is_named_and_not_retried() {
     assert_eq!(code, Some(0), "{out}{err}");
     let (code, out, err) = output(cubeqc().args(["fleet", "sync", "--central", &url, "--db"]).arg(&db));
     assert_eq!(code, Some(2), "{out}{err}");
-    assert!(err.contains("central schema 2, this cubeqc needs 5: run cubeqc fleet init --central ADMIN-URL"), "{err}");
+    assert!(err.contains("central schema 2, this cubeqc needs 6: run cubeqc fleet init --central ADMIN-URL"), "{err}");
     let (code, out, err) = output(cubeqc().args(["fleet", "status", "--central", &url]));
     assert_eq!(code, Some(2), "{out}{err}");
     // The forwarding thread of a station stops on it instead of trying every 2 s.
@@ -859,7 +931,7 @@ fn a_central_schema_of_another_version_is_named_and_not_retried() {
         std::thread::sleep(Duration::from_millis(50));
     }
     let st = r.finish();
-    assert!(st.halted.unwrap().contains("central schema 2, this cubeqc needs 5"));
+    assert!(st.halted.unwrap().contains("central schema 2, this cubeqc needs 6"));
     // The server migrated past this software (a newer cubeqc ran `fleet init`): named as such.
     let mut admin = postgres::Client::connect(&pg.admin_url("cubeqc"), postgres::NoTls).unwrap();
     let (code, out, err) = output(
@@ -868,16 +940,16 @@ fn a_central_schema_of_another_version_is_named_and_not_retried() {
             .arg(&pass),
     );
     assert_eq!(code, Some(0), "{out}{err}");
-    assert!(out.contains("central schema 2 → 3: migrating") && out.contains("central schema 5: done in"), "{out}");
-    admin.batch_execute("UPDATE cubeqc_schema SET version = 6").unwrap();
+    assert!(out.contains("central schema 2 → 3: migrating") && out.contains("central schema 6: done in"), "{out}");
+    admin.batch_execute("UPDATE cubeqc_schema SET version = 7").unwrap();
     let (code, out, err) = output(cubeqc().args(["fleet", "sync", "--central", &url, "--db"]).arg(&db));
     assert_eq!(code, Some(2), "{out}{err}");
-    assert!(err.contains("central schema 6 is newer than this cubeqc (5): upgrade cubeqc on this station"), "{err}");
+    assert!(err.contains("central schema 7 is newer than this cubeqc (6): upgrade cubeqc on this station"), "{err}");
     let (code, out, err) = output(
         cubeqc()
             .args(["fleet", "init", "--central", &pg.admin_url("cubeqc"), "--station", "st1", "--passfile"])
             .arg(&pass),
     );
     assert_eq!(code, Some(2), "init does not touch a newer schema: {out}{err}");
-    assert!(err.contains("central schema 6 is newer than this cubeqc (5)"), "{err}");
+    assert!(err.contains("central schema 7 is newer than this cubeqc (6)"), "{err}");
 }

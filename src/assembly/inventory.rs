@@ -72,7 +72,11 @@ impl Origin {
 #[derive(Clone, Debug, PartialEq)]
 pub struct InventoryCube {
     pub id: String,
+    /// The effective verdict: a lead's decision or a second look where there is one.
     pub verdict: Verdict,
+    /// A lead or a second look found it defective after the station classified it (the arm may
+    /// have kept it in a slot all the same).
+    pub rejected: bool,
     pub category: Option<u8>,
     pub origin: Origin,
     /// The pose: detector ← cube.
@@ -190,7 +194,7 @@ impl InventoryCube {
         let pose = pose_for(hole_axis_of_face(axes.z.0.face), hole_axis_of_face(axes.x.0.face))
             .ok_or("no pose puts its holes on the fibres")?;
         let (holes, size_mm) = solid.placed(pose);
-        Ok(Self { id: id.to_string(), verdict, category, origin, pose, holes, size_mm })
+        Ok(Self { id: id.to_string(), verdict, rejected: false, category, origin, pose, holes, size_mm })
     }
 
     pub fn hole(&self, axis: Axis) -> &Hole {
@@ -245,7 +249,10 @@ impl Inventory {
             return;
         }
         let origin = Origin::Station { station, destination: c.destination, label: c.label };
-        self.push(InventoryCube::from_faces(&c.uid, c.verdict, c.category, origin, &c.faces, criteria), &c.uid);
+        let rejected = c.decided && c.verdict == Verdict::Defective;
+        let cube = InventoryCube::from_faces(&c.uid, c.verdict, c.category, origin, &c.faces, criteria)
+            .map(|cube| InventoryCube { rejected, ..cube });
+        self.push(cube, &c.uid);
     }
 
     fn push(&mut self, r: Result<InventoryCube, String>, id: &str) {

@@ -139,7 +139,7 @@ impl Forwarder {
         let mut batch = local.changes_since(mark, limit)?;
         // Only this batch's ids are looked up: an adopted year holds millions of such rows.
         let elsewhere = local.elsewhere_in(&batch)?;
-        batch.without(&elsewhere.rows);
+        let earlier = batch.split_elsewhere(&elsewhere.rows);
         let elsewhere_cubes = elsewhere.cubes;
         let slots = local.slot_counts()?;
         let pending_after = local.changes_pending(batch.up_to)?;
@@ -151,7 +151,8 @@ impl Forwarder {
             batch.cubes.iter().max_by_key(|c| c.id).map(|c| (c.id, format!("{} {}", c.label, c.loaded_utc)));
         let send_slots = self.last_slots.as_ref() != Some(&slots);
         let heartbeat_due = self.last_push.is_none_or(|t| t.elapsed() >= Duration::from_secs(5));
-        if batch.is_empty() && batch.up_to == mark && !send_slots && !heartbeat_due && criteria.is_empty() {
+        let rows = batch.len() + earlier.values().map(SyncBatch::len).sum::<usize>();
+        if rows == 0 && batch.up_to == mark && !send_slots && !heartbeat_due && criteria.is_empty() {
             return Ok(Pushed { rows: 0, pending: pending_after });
         }
         let station = self.station.clone();
@@ -173,6 +174,9 @@ impl Forwarder {
         }
         let ids = Ids { station: &station, instance: &instance, elsewhere_cubes: &elsewhere_cubes };
         write_batch(&mut tx, &central, &ids, &batch)?;
+        for (held_by, rows) in &earlier {
+            write_batch(&mut tx, &central, &Ids { instance: held_by, ..ids }, rows)?;
+        }
         if send_slots {
             let st = tx
                 .prepare(
@@ -222,7 +226,7 @@ impl Forwarder {
         if send_slots {
             self.last_slots = Some(slots);
         }
-        Ok(Pushed { rows: batch.len(), pending: pending_after })
+        Ok(Pushed { rows, pending: pending_after })
     }
 
     /// Pushes until nothing is left (or `deadline`); Err when the server cannot be reached.
@@ -330,6 +334,8 @@ pub(super) fn write_batch(
 ) -> Result<(), FleetError> {
     let (station, instance) = (ids.station, ids.instance);
     let e = |x: postgres::Error| central.err(&x);
+    // The instance a named cube is held under: an earlier one for a cube of the adopted history.
+    let cube_instance = |cube: i64| ids.elsewhere_cubes.get(&cube).map(String::as_str).unwrap_or(instance);
     let runs = tx
         .prepare(
             "INSERT INTO runs (station, instance, local_id, started, ended, status, mode, software, owner, config)
@@ -374,8 +380,7 @@ pub(super) fn write_batch(
     }
     if !b.decisions.is_empty() {
         let d = &b.decisions;
-        let cube_instance: Vec<&str> =
-            d.iter().map(|d| ids.elsewhere_cubes.get(&d.cube).map(String::as_str).unwrap_or(instance)).collect();
+        let cube_instance: Vec<&str> = d.iter().map(|d| cube_instance(d.cube)).collect();
         let back = tx.query(
             "INSERT INTO decisions (station, instance, local_id, cube_local_id, cube_instance, utc, by_user, decision, note)
              SELECT $1, $2, id, cube, cube_instance, utc::timestamptz, by_user, decision, note
@@ -446,13 +451,16 @@ pub(super) fn write_batch(
         let m = &b.remeasurements;
         let back = tx
             .query(
-                "INSERT INTO remeasurements (station, instance, local_id, cube_local_id, queued, queued_by, measured,
-               verdict, reasons, new_cube_local_id)
-             SELECT $1, $2, id, cube, queued::timestamptz, queued_by, measured::timestamptz, verdict, reasons, new_cube
+                "INSERT INTO remeasurements (station, instance, local_id, cube_local_id, cube_instance, queued, queued_by,
+               measured, verdict, reasons, new_cube_local_id, new_cube_instance)
+             SELECT $1, $2, id, cube, cube_instance, queued::timestamptz, queued_by, measured::timestamptz, verdict,
+               reasons, new_cube, new_cube_instance
              FROM unnest($3::bigint[], $4::bigint[], $5::text[], $6::text[], $7::text[], $8::text[], $9::text[],
-               $10::bigint[]) AS u(id, cube, queued, queued_by, measured, verdict, reasons, new_cube)
+               $10::bigint[], $11::text[], $12::text[])
+               AS u(id, cube, queued, queued_by, measured, verdict, reasons, new_cube, cube_instance, new_cube_instance)
              ON CONFLICT (station, instance, local_id) DO UPDATE SET measured = EXCLUDED.measured,
-               verdict = EXCLUDED.verdict, reasons = EXCLUDED.reasons, new_cube_local_id = EXCLUDED.new_cube_local_id
+               verdict = EXCLUDED.verdict, reasons = EXCLUDED.reasons, new_cube_local_id = EXCLUDED.new_cube_local_id,
+               cube_instance = EXCLUDED.cube_instance, new_cube_instance = EXCLUDED.new_cube_instance
              WHERE remeasurements.queued = EXCLUDED.queued AND remeasurements.queued_by = EXCLUDED.queued_by
                AND remeasurements.cube_local_id = EXCLUDED.cube_local_id
              RETURNING local_id",
@@ -467,6 +475,8 @@ pub(super) fn write_batch(
                     &m.iter().map(|m| m.verdict.map(|v| v.as_str().to_string())).collect::<Vec<_>>(),
                     &m.iter().map(|m| m.reasons.clone()).collect::<Vec<_>>(),
                     &m.iter().map(|m| m.new_cube).collect::<Vec<_>>(),
+                    &m.iter().map(|m| cube_instance(m.cube)).collect::<Vec<_>>(),
+                    &m.iter().map(|m| m.new_cube.map(cube_instance)).collect::<Vec<_>>(),
                 ],
             )
             .map_err(e)?;

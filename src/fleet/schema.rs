@@ -410,4 +410,22 @@ pub(super) const CENTRAL_MIGRATIONS: &[&str] = &[
     CREATE TRIGGER criteria_categories BEFORE INSERT OR UPDATE ON criteria
         FOR EACH ROW EXECUTE FUNCTION cubeqc_check_criteria();
 ",
+    "
+    -- Version 6: a second look names the instance of its cube and of the cube it made, as a
+    -- decision does: an adopted database's second looks are of cubes the record may hold under
+    -- the earlier instance. Rows from before: the writer's own cube where it had one of that id
+    -- loaded by then, else the cube of the instance it was adopted from.
+    ALTER TABLE remeasurements ADD COLUMN IF NOT EXISTS cube_instance TEXT;
+    ALTER TABLE remeasurements ADD COLUMN IF NOT EXISTS new_cube_instance TEXT;
+    UPDATE remeasurements r SET cube_instance = CASE
+        WHEN EXISTS (SELECT 1 FROM cubes c WHERE c.station = r.station AND c.instance = r.instance
+                       AND c.local_id = r.cube_local_id AND c.loaded <= r.queued) THEN r.instance
+        ELSE coalesce((SELECT i.parent FROM instances i WHERE i.station = r.station AND i.instance = r.instance),
+                      r.instance)
+        END
+    WHERE r.cube_instance IS NULL;
+    UPDATE remeasurements SET new_cube_instance = instance
+        WHERE new_cube_local_id IS NOT NULL AND new_cube_instance IS NULL;
+    ALTER TABLE remeasurements ALTER COLUMN cube_instance SET NOT NULL;
+",
 ];

@@ -404,3 +404,97 @@ fn the_server_refuses_criteria_whose_text_has_another_category_count() {
     let msg = e.as_db_error().map(|d| d.message().to_string()).unwrap_or_default();
     assert!(msg.contains("the text has no readable count of categories"), "{msg}");
 }
+
+/// A record of schema 5 holding second looks of an adopted station migrates: each names the
+/// instance of its cube — the writer's own where it had a cube of that id loaded by then, the
+/// instance it was adopted from before that — and the cube a second look made is the writer's.
+#[test]
+fn a_schema_5_record_learns_which_instances_cubes_its_second_looks_name() {
+    let pg = throwaway::Cluster::start_new().unwrap();
+    pg.central_at_schema("cubeqc", 5).unwrap();
+    let mut c = Client::connect(&pg.admin_url("cubeqc"), NoTls).unwrap();
+    // Instance B was adopted from A on 1 March; both hold a cube of local id 1.
+    c.batch_execute(
+        "INSERT INTO instances (station, instance) VALUES ('st1', 'A');
+         INSERT INTO instances (station, instance, parent, adopted_by) VALUES ('st1', 'B', 'A', 'lena');
+         INSERT INTO cubes (station, instance, local_id, run_local_id, label, seq, platform, state, no_roll, loaded, uid)
+           VALUES ('st1', 'A', 1, 1, '1-00001', 1, 1, 'flagged', false, '2026-01-01T08:00:00Z', 'uid-a1'),
+                  ('st1', 'B', 1, 2, '2-00001', 1, 1, 'sorted', false, '2026-03-02T08:00:00Z', 'uid-b1'),
+                  ('st1', 'B', 2, 2, '2-00002', 2, 2, 'sorted', false, '2026-03-10T08:00:00Z', 'uid-b2');
+         INSERT INTO remeasurements (station, instance, local_id, cube_local_id, queued, queued_by, measured,
+             verdict, new_cube_local_id)
+           VALUES ('st1', 'A', 1, 1, '2026-01-02T08:00:00Z', 'lena', NULL, NULL, NULL),
+                  ('st1', 'B', 1, 1, '2026-03-01T09:00:00Z', 'lena', '2026-03-10T08:00:00Z', 'acceptable', 2),
+                  ('st1', 'B', 2, 1, '2026-03-05T09:00:00Z', 'lena', NULL, NULL, NULL);",
+    )
+    .unwrap();
+    let mut lines = Vec::new();
+    init(&Central::parse(&pg.admin_url("cubeqc"), None).unwrap(), &[], &[], None, &mut |l| lines.push(l.to_string()))
+        .unwrap();
+    assert_eq!(lines.first().map(String::as_str), Some("central schema 5 → 6: migrating"), "{lines:?}");
+    let named: Vec<(String, i64, String, Option<String>)> = c
+        .query("SELECT instance, local_id, cube_instance, new_cube_instance FROM remeasurements ORDER BY 1, 2", &[])
+        .unwrap()
+        .iter()
+        .map(|r| (r.get(0), r.get(1), r.get(2), r.get(3)))
+        .collect();
+    let row =
+        |i: &str, id: i64, of: &str, made: Option<&str>| (i.to_string(), id, of.to_string(), made.map(String::from));
+    assert_eq!(
+        named,
+        vec![
+            row("A", 1, "A", None),
+            // Queued on 1 March, before B loaded a cube 1 of its own: A's cube; it made B's cube 2.
+            row("B", 1, "A", Some("B")),
+            // Queued on 5 March: B's own cube 1.
+            row("B", 2, "B", None),
+        ]
+    );
+}
+
+/// What awaits review centrally is what a lead has still to decide: cubes in the reinspect band
+/// and cubes taken off, less those a lead accepted or rejected or a second look measured. Hand-
+/// worked: of the seven cubes below, the reinspect one in a slot and the undecided taken-off one.
+#[test]
+fn awaiting_review_leaves_out_the_cubes_a_lead_or_a_second_look_decided() {
+    let pg = throwaway::Cluster::start_new().unwrap();
+    pg.central_at_schema("cubeqc", CENTRAL_SCHEMA as usize).unwrap();
+    let mut c = Client::connect(&pg.admin_url("cubeqc"), NoTls).unwrap();
+    c.batch_execute(
+        "INSERT INTO instances (station, instance) VALUES ('st1', 'A'), ('st1', 'B');
+         INSERT INTO cubes (station, instance, local_id, run_local_id, label, seq, platform, state, verdict,
+             effective_verdict, category, no_roll, loaded, uid, criteria)
+           VALUES
+             -- available: sorted, acceptable, category 3
+             ('st1', 'A', 1, 1, '1-00001', 1, 1, 'sorted', 'acceptable', 'acceptable', 3, false, now(), 'u1', 'fp'),
+             -- awaiting: reinspect, in a slot
+             ('st1', 'A', 2, 1, '1-00002', 2, 2, 'sorted', 'reinspect', 'reinspect', 4, false, now(), 'u2', 'fp'),
+             -- decided: reinspect, accepted by a lead
+             ('st1', 'A', 3, 1, '1-00003', 3, 3, 'sorted', 'reinspect', 'acceptable', 5, false, now(), 'u3', 'fp'),
+             -- awaiting: taken off, classified acceptable, nobody decided
+             ('st1', 'A', 4, 1, '1-00004', 4, 4, 'flagged', 'acceptable', 'acceptable', 6, false, now(), 'u4', 'fp'),
+             -- decided: taken off, rejected by a lead
+             ('st1', 'A', 5, 1, '1-00005', 5, 5, 'flagged', 'acceptable', 'defective', 7, false, now(), 'u5', 'fp'),
+             -- decided: taken off, accepted by a lead of the adopted instance B
+             ('st1', 'A', 6, 1, '1-00006', 6, 6, 'flagged', 'defective', 'acceptable', 8, false, now(), 'u6', 'fp'),
+             -- decided: taken off, measured again from its images
+             ('st1', 'A', 7, 1, '1-00007', 7, 7, 'flagged', 'acceptable', 'defective', 9, false, now(), 'u7', 'fp');
+         INSERT INTO decisions (station, instance, local_id, cube_local_id, cube_instance, utc, by_user, decision, note)
+           VALUES ('st1', 'A', 1, 3, 'A', now(), 'lena', 'accept', ''),
+                  ('st1', 'A', 2, 5, 'A', now(), 'lena', 'reject', ''),
+                  ('st1', 'B', 1, 6, 'A', now(), 'lena', 'accept', ''),
+                  -- a second look queued for the undecided one decides nothing yet; nor does a
+                  -- decision on B's cube 4
+                  ('st1', 'A', 3, 4, 'A', now(), 'lena', 'remeasure', 'hole looks off'),
+                  ('st1', 'B', 2, 4, 'B', now(), 'lena', 'reject', '');
+         INSERT INTO remeasurements (station, instance, local_id, cube_local_id, cube_instance, queued, queued_by,
+             measured, verdict)
+           VALUES ('st1', 'A', 1, 7, 'A', now(), 'lena', now(), 'defective'),
+                  ('st1', 'A', 2, 4, 'A', now(), 'lena', NULL, NULL);",
+    )
+    .unwrap();
+    let blocks = super::watch::fleet_inventory(&Central::parse(&pg.admin_url("cubeqc"), None).unwrap(), None).unwrap();
+    assert_eq!(blocks.len(), 1, "{blocks:?}");
+    // Available: cube 1 (category 3), cube 3 (category 5).
+    assert_eq!((blocks[0].cubes, blocks[0].awaiting_review), (2, 2), "{blocks:?}");
+}

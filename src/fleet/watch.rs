@@ -2,6 +2,7 @@
 //! assembly, and the `fleet-view` thread that polls them for the window.
 
 use super::*;
+use crate::station::record::Decision;
 
 /// One line of `cubeqc fleet status`.
 #[derive(Clone, Debug, PartialEq)]
@@ -157,6 +158,24 @@ pub fn fleet_inventory(central: &Central, only: Option<&str>) -> Result<Vec<Crit
             ],
         )
         .map_err(|e| central.err(&e))?;
+    // Of the cubes taken off, those already decided: a lead's accept or reject, or a measured
+    // second look (a cube in the reinspect band that was decided is counted under its new
+    // verdict already). Looked up from the decisions and second looks, which are few.
+    let decided = c
+        .query(
+            "SELECT coalesce(c.criteria, ''), count(*) FROM cubes c
+             WHERE c.state = $1 AND NOT c.superseded AND coalesce(c.effective_verdict, '') <> $2
+               AND (c.station, c.instance, c.local_id) IN (
+                 SELECT station, cube_instance, cube_local_id FROM decisions WHERE decision = ANY($3)
+                 UNION SELECT station, cube_instance, cube_local_id FROM remeasurements WHERE measured IS NOT NULL)
+             GROUP BY 1",
+            &[
+                &CubeState::Flagged.as_str(),
+                &Verdict::Reinspect.as_str(),
+                &[Decision::Accept.as_str(), Decision::Reject.as_str()].as_slice(),
+            ],
+        )
+        .map_err(|e| central.err(&e))?;
     let mut blocks: Vec<CriteriaBlock> = Vec::new();
     for r in rows {
         let fingerprint: String = r.get(0);
@@ -183,6 +202,13 @@ pub fn fleet_inventory(central: &Central, only: Option<&str>) -> Result<Vec<Crit
         if let Some(b) = blocks.iter_mut().find(|b| b.fingerprint == fp) {
             b.stations = r.get::<_, i64>(1) as usize;
             b.awaiting_review = r.get(2);
+        }
+    }
+    for r in decided {
+        let fp: String = r.get(0);
+        let fp = if fp.is_empty() { crate::classify::UNKNOWN_CRITERIA.to_string() } else { fp };
+        if let Some(b) = blocks.iter_mut().find(|b| b.fingerprint == fp) {
+            b.awaiting_review -= r.get::<_, i64>(1);
         }
     }
     Ok(blocks)
@@ -258,13 +284,23 @@ pub fn for_each_inventory_cube(
             "SELECT c.station, c.label, coalesce(c.effective_verdict, c.verdict), c.category, c.destination, f.face,
                f.camera, f.status, f.reason, f.orientation, f.x_hole_mm, f.y_hole_mm, f.size_x_mm, f.size_y_mm,
                f.p_bump, f.hole_d_mm, c.local_id, c.instance, coalesce(c.uid, ''),
-               coalesce(nullif(c.criteria, ''), $2)
+               coalesce(nullif(c.criteria, ''), $2),
+               EXISTS (SELECT 1 FROM decisions d WHERE d.station = c.station AND d.cube_instance = c.instance
+                         AND d.cube_local_id = c.local_id AND d.decision IN ($4, $5))
+                 OR EXISTS (SELECT 1 FROM remeasurements r WHERE r.station = c.station
+                         AND r.cube_instance = c.instance AND r.cube_local_id = c.local_id AND r.measured IS NOT NULL)
              FROM cubes c JOIN faces f
                ON f.station = c.station AND f.instance = c.instance AND f.cube_local_id = c.local_id
              WHERE c.state = $1 AND c.verdict IS NOT NULL AND NOT c.superseded
                AND ($3::text IS NULL OR coalesce(nullif(c.criteria, ''), $2) = $3)
              ORDER BY c.station, c.instance, c.local_id, f.camera",
-            [Some(sorted), Some(crate::classify::UNKNOWN_CRITERIA), only],
+            [
+                Some(sorted),
+                Some(crate::classify::UNKNOWN_CRITERIA),
+                only,
+                Some(Decision::Accept.as_str()),
+                Some(Decision::Reject.as_str()),
+            ],
         )
         .map_err(|e| central.err(&e))?;
     let mut open: Option<InventoryRow> = None;
@@ -287,6 +323,7 @@ pub fn for_each_inventory_cube(
                     label: r.get(1),
                     criteria: r.get(19),
                     verdict,
+                    decided: r.get(20),
                     category: r.get::<_, Option<i16>>(3).map(|v| v as u8),
                     destination,
                     faces: Vec::with_capacity(6),

@@ -54,7 +54,8 @@ pub enum Use {
     /// Acceptable cubes only (the prototype's screening, §3.8).
     #[default]
     Acceptable,
-    /// What the station's arm keeps: cubes with a category (§5.1).
+    /// What the station's arm keeps: cubes with a category (§5.1), less those a lead rejected
+    /// or a second look found defective afterwards.
     Eligible,
     /// Every cube with six measured faces, defective ones included.
     All,
@@ -71,19 +72,21 @@ impl Use {
         }
     }
 
+    /// Whether the plan may use the cube, by its *effective* verdict (a lead's decision or a
+    /// second look where there is one).
     pub fn admits(self, c: &InventoryCube) -> bool {
-        match self {
-            Use::Acceptable => c.verdict == Verdict::Acceptable,
-            Use::Eligible => c.eligible(),
-            Use::All => true,
-        }
+        self.refusal(c).is_none()
     }
 
-    fn refusal(self) -> &'static str {
+    /// Why the plan leaves the cube out (none when it is admitted).
+    fn refusal(self, c: &InventoryCube) -> Option<&'static str> {
         match self {
-            Use::Acceptable => "not acceptable (--use acceptable)",
-            Use::Eligible => "not kept by the arm: no category (--use eligible)",
-            Use::All => "",
+            Use::Acceptable if c.verdict != Verdict::Acceptable => Some("not acceptable (--use acceptable)"),
+            // The arm keeps what its category limits allow; a lead's reject or a second look's
+            // defective verdict after that takes the cube out.
+            Use::Eligible if c.rejected => Some("rejected after its classification (--use eligible)"),
+            Use::Eligible if !c.eligible() => Some("not kept by the arm: no category (--use eligible)"),
+            _ => None,
         }
     }
 }
@@ -227,10 +230,9 @@ pub fn usable(inv: &[InventoryCube], rule: Use) -> (Vec<u32>, Vec<Unplaced>) {
     let mut ok = Vec::new();
     let mut refused = Vec::new();
     for (i, c) in inv.iter().enumerate() {
-        if rule.admits(c) {
-            ok.push(i as u32);
-        } else {
-            refused.push(Unplaced { id: c.id.clone(), reason: rule.refusal().to_string() });
+        match rule.refusal(c) {
+            None => ok.push(i as u32),
+            Some(why) => refused.push(Unplaced { id: c.id.clone(), reason: why.to_string() }),
         }
     }
     (ok, refused)
@@ -464,6 +466,7 @@ mod tests {
         InventoryCube {
             id: format!("c{i}"),
             verdict: Verdict::Acceptable,
+            rejected: false,
             category: Some(1),
             origin: Origin::Batch,
             pose: Rotation::IDENTITY,
@@ -481,6 +484,55 @@ mod tests {
             assert_eq!(u.as_str().parse::<Use>(), Ok(u));
         }
         assert!("good".parse::<Use>().is_err());
+    }
+
+    /// Each rule by the effective verdict: a cube of the reinspect band or beyond the prototype's
+    /// cuts that the arm kept is eligible, not acceptable; one a lead rejected afterwards is
+    /// neither, whatever its category.
+    #[test]
+    fn the_rules_admit_cubes_by_their_effective_verdict() {
+        let with = |i: usize, verdict: Verdict, rejected: bool, category: Option<u8>| InventoryCube {
+            verdict,
+            rejected,
+            category,
+            ..cube(i, [0.0; 2], [0.0; 2], [0.0; 2])
+        };
+        let inv = [
+            with(0, Verdict::Acceptable, false, Some(7)),
+            with(1, Verdict::Reinspect, false, Some(7)),
+            with(2, Verdict::Defective, true, Some(7)),
+            with(3, Verdict::Acceptable, false, None),
+            with(4, Verdict::Defective, false, Some(7)),
+        ];
+        let reasons = |rule: Use| -> Vec<(String, String)> {
+            let (ok, refused) = usable(&inv, rule);
+            ok.iter()
+                .map(|&i| (inv[i as usize].id.clone(), "used".to_string()))
+                .chain(refused.into_iter().map(|u| (u.id, u.reason)))
+                .collect()
+        };
+        let pairs = |v: &[(&str, &str)]| v.iter().map(|(a, b)| (a.to_string(), b.to_string())).collect::<Vec<_>>();
+        assert_eq!(
+            reasons(Use::Eligible),
+            pairs(&[
+                ("c0", "used"),
+                ("c1", "used"),
+                ("c4", "used"),
+                ("c2", "rejected after its classification (--use eligible)"),
+                ("c3", "not kept by the arm: no category (--use eligible)"),
+            ])
+        );
+        assert_eq!(
+            reasons(Use::Acceptable),
+            pairs(&[
+                ("c0", "used"),
+                ("c3", "used"),
+                ("c1", "not acceptable (--use acceptable)"),
+                ("c2", "not acceptable (--use acceptable)"),
+                ("c4", "not acceptable (--use acceptable)"),
+            ])
+        );
+        assert_eq!(usable(&inv, Use::All).0, vec![0, 1, 2, 3, 4]);
     }
 
     #[test]

@@ -97,18 +97,55 @@ impl SyncBatch {
         self.runs.len() + self.cubes.len() + self.decisions.len() + self.events.len() + self.remeasurements.len()
     }
 
-    /// Leaves out the rows the central record holds under an earlier instance (a database
-    /// adopted after a restore): those keep the rows they have there.
-    pub fn without(&mut self, elsewhere: &std::collections::HashSet<(String, i64)>) {
+    /// Takes out the rows the central record holds under an earlier instance (a database
+    /// adopted after a restore), one batch per instance, to be written there: a cube of the
+    /// earlier history that a lead decides on or a second look supersedes changes its own row,
+    /// not a copy under this instance. Each batch keeps this one's `up_to`.
+    pub fn split_elsewhere(
+        &mut self,
+        elsewhere: &std::collections::HashMap<(String, i64), String>,
+    ) -> std::collections::BTreeMap<String, SyncBatch> {
+        let mut out: std::collections::BTreeMap<String, SyncBatch> = std::collections::BTreeMap::new();
         if elsewhere.is_empty() {
-            return;
+            return out;
         }
-        let out = |t: &str, id: i64| elsewhere.contains(&(t.to_string(), id));
-        self.runs.retain(|r| !out("runs", r.id));
-        self.cubes.retain(|c| !out("cubes", c.id));
-        self.decisions.retain(|d| !out("decisions", d.id));
-        self.events.retain(|e| !out("events", e.id));
-        self.remeasurements.retain(|m| !out("remeasurements", m.id));
+        type Part<T> = fn(&mut SyncBatch) -> &mut Vec<T>;
+        fn split<T>(
+            rows: &mut Vec<T>,
+            table: &str,
+            id: impl Fn(&T) -> i64,
+            part: Part<T>,
+            elsewhere: &std::collections::HashMap<(String, i64), String>,
+            out: &mut std::collections::BTreeMap<String, SyncBatch>,
+            up_to: i64,
+        ) {
+            let mut kept = Vec::with_capacity(rows.len());
+            for r in rows.drain(..) {
+                match elsewhere.get(&(table.to_string(), id(&r))) {
+                    Some(instance) => {
+                        part(out.entry(instance.clone()).or_insert_with(|| SyncBatch { up_to, ..Default::default() }))
+                            .push(r)
+                    }
+                    None => kept.push(r),
+                }
+            }
+            *rows = kept;
+        }
+        let up_to = self.up_to;
+        split(&mut self.runs, "runs", |r| r.id, |b| &mut b.runs, elsewhere, &mut out, up_to);
+        split(&mut self.cubes, "cubes", |c| c.id, |b| &mut b.cubes, elsewhere, &mut out, up_to);
+        split(&mut self.decisions, "decisions", |d| d.id, |b| &mut b.decisions, elsewhere, &mut out, up_to);
+        split(&mut self.events, "events", |e| e.id, |b| &mut b.events, elsewhere, &mut out, up_to);
+        split(
+            &mut self.remeasurements,
+            "remeasurements",
+            |m| m.id,
+            |b| &mut b.remeasurements,
+            elsewhere,
+            &mut out,
+            up_to,
+        );
+        out
     }
 
     pub fn is_empty(&self) -> bool {

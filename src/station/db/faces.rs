@@ -71,6 +71,8 @@ pub struct InventoryEntry {
     pub label: String,
     pub criteria: String,
     pub verdict: Verdict,
+    /// A lead accepted or rejected it, or a second look measured it: its verdict is theirs.
+    pub decided: bool,
     pub category: Option<u8>,
     pub destination: Option<Destination>,
     pub faces: Vec<FaceRecord>,
@@ -108,12 +110,16 @@ impl Database {
                 "SELECT c.id, c.label, COALESCE(c.effective_verdict, c.verdict), c.category, c.destination, f.face,
                    f.camera, f.status, f.reason,
                    f.orientation, f.x_hole_mm, f.y_hole_mm, f.size_x_mm, f.size_y_mm, f.p_bump, f.hole_d_mm,
-                   COALESCE(c.uid, ''), COALESCE(c.criteria, ?2)
+                   COALESCE(c.uid, ''), COALESCE(c.criteria, ?2),
+                   EXISTS (SELECT 1 FROM decisions d WHERE d.cube_id = c.id AND d.decision IN (?3, ?4))
+                     OR EXISTS (SELECT 1 FROM remeasurements r WHERE r.cube_id = c.id AND r.measured_utc IS NOT NULL)
                  FROM cubes c JOIN faces f ON f.cube_id = c.id
                  WHERE c.state = ?1 AND c.verdict IS NOT NULL AND c.superseded_by IS NULL ORDER BY c.id, f.camera",
             )
             .map_err(self.err())?;
-        let mut rows = st.query(params![CubeState::Sorted, crate::classify::UNKNOWN_CRITERIA]).map_err(self.err())?;
+        let mut rows = st
+            .query(params![CubeState::Sorted, crate::classify::UNKNOWN_CRITERIA, Decision::Accept, Decision::Reject])
+            .map_err(self.err())?;
         let mut current: Option<(i64, InventoryEntry)> = None;
         while let Some(r) = rows.next().map_err(self.err())? {
             let id: i64 = r.get(0).map_err(self.err())?;
@@ -141,6 +147,7 @@ impl Database {
                         label: r.get(1)?,
                         criteria: r.get(17)?,
                         verdict: r.get(2)?,
+                        decided: r.get(18)?,
                         category: r.get(3)?,
                         destination: r.get(4)?,
                         faces: Vec::with_capacity(6),

@@ -192,8 +192,9 @@ impl Database {
     }
 
     /// Of the rows of `batch`, those the central record holds under an earlier instance (a
-    /// database adopted after a restore), and the earlier instance of every cube its decisions
-    /// name that is held there: looked up for the batch's ids only, never the whole table.
+    /// database adopted after a restore), with that instance, and the earlier instance of every
+    /// cube its decisions and second looks name that is held there: looked up for the batch's ids
+    /// only, never the whole table.
     pub fn elsewhere_in(&self, batch: &SyncBatch) -> Result<Elsewhere, DbError> {
         let mut out = Elsewhere::default();
         let mut st = self
@@ -221,11 +222,16 @@ impl Database {
             ("remeasurements", batch.remeasurements.iter().map(|m| m.id).collect()),
         ];
         for (table, ids) in tables {
-            for (id, _) in look(table, ids)? {
-                out.rows.insert((table.to_string(), id));
+            for (id, instance) in look(table, ids)? {
+                out.rows.insert((table.to_string(), id), instance);
             }
         }
-        let named: Vec<i64> = batch.decisions.iter().map(|d| d.cube).collect();
+        let named: Vec<i64> = batch
+            .decisions
+            .iter()
+            .map(|d| d.cube)
+            .chain(batch.remeasurements.iter().flat_map(|m| std::iter::once(m.cube).chain(m.new_cube)))
+            .collect();
         out.cubes = look("cubes", named)?.into_iter().collect();
         Ok(out)
     }
@@ -331,9 +337,11 @@ pub const ROW_KEYS: [(&str, &str); 5] = [
 /// What of a batch the central record holds under an earlier instance ([`Database::elsewhere_in`]).
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct Elsewhere {
-    /// (table, local id) of the batch's rows held there: not sent again.
-    pub rows: std::collections::HashSet<(String, i64)>,
-    /// The earlier instance of each cube (by local id) the batch's decisions name.
+    /// (table, local id) of the batch's rows held there, and the instance that holds each: sent
+    /// under that instance (a row's later changes, such as a lead's decision on a cube, reach
+    /// the row the central record holds).
+    pub rows: std::collections::HashMap<(String, i64), String>,
+    /// The earlier instance of each cube (by local id) the batch's decisions and second looks name.
     pub cubes: std::collections::HashMap<i64, String>,
 }
 

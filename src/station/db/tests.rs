@@ -658,14 +658,25 @@ fn an_adoption_keeps_the_rows_the_central_record_holds_by_id_and_key_and_a_batch
 
     let batch = db.changes_since(0, 100).unwrap();
     let found = db.elsewhere_in(&batch).unwrap();
-    let rows: std::collections::BTreeSet<_> = found.rows.iter().cloned().collect();
-    let mut want: std::collections::BTreeSet<_> = [1, 2, 4].iter().map(|&id| ("cubes".to_string(), id)).collect();
-    want.insert(("runs".to_string(), run));
-    assert_eq!(rows, want);
+    let rows: std::collections::BTreeMap<_, _> = found.rows.iter().map(|(k, v)| (k.clone(), v.as_str())).collect();
+    let want: std::collections::BTreeMap<_, _> = [
+        (("cubes".to_string(), 1), "A"),
+        (("cubes".to_string(), 2), "B"),
+        (("cubes".to_string(), 4), "A"),
+        (("runs".to_string(), run), "A"),
+    ]
+    .into_iter()
+    .collect();
+    assert_eq!(rows, want, "each kept row with the instance that holds it");
     assert_eq!(found.cubes.get(&2).map(String::as_str), Some("B"), "the decision names cube 2 of instance B");
     assert_eq!(found.cubes.len(), 1);
     let mut left = batch.clone();
-    left.without(&found.rows);
+    let earlier = left.split_elsewhere(&found.rows);
+    let ids = |b: &SyncBatch| b.cubes.iter().map(|c| c.id).collect::<Vec<_>>();
+    assert_eq!(earlier.keys().collect::<Vec<_>>(), ["A", "B"]);
+    assert_eq!((ids(&earlier["A"]), earlier["A"].runs.len(), ids(&earlier["B"])), (vec![1, 4], 1, vec![2]));
+    assert!(earlier.values().all(|b| b.up_to == batch.up_to));
+    assert_eq!(left.decisions.len(), 1, "the decision is this instance's own row");
     assert_eq!(left.cubes.iter().map(|c| c.id).collect::<Vec<_>>(), vec![3, 5]);
 }
 
