@@ -286,6 +286,8 @@ fn emergency_stop_reaches_the_controller_and_review_records_a_decision() {
     let mut h2 = harness(second);
     h2.step();
     h2.get_by_label_contains("READ-ONLY: in use by pid");
+    h2.get_by_label("No station runs in this window");
+    assert!(h2.query_by_label("TRIGGER").is_none());
 }
 
 #[test]
@@ -600,6 +602,10 @@ fn a_window_viewing_a_service_shows_its_stop_and_resets_and_recovers_it_as_the_s
     wait(&mut h, "the service's state", |a| gate(a) == Some(GateState::Clear));
     h.get_by_label("station service");
     h.get_by_label("stop: none");
+    // Nothing of a station of its own: no TRIGGER, but the commands that reach the service.
+    h.get_by_label("No station runs in this window");
+    assert!(h.query_by_label("TRIGGER").is_none() && h.query_by_label("Stop run").is_none());
+    h.get_by_label(&format!("Trigger a cycle of the service: cubeqc trigger --db {}", db.display()));
 
     // EMERGENCY STOP goes to the service; the window shows the latch in `cubeqc status`'s words.
     h.get_by_label("EMERGENCY STOP").click();

@@ -19,6 +19,8 @@ pub struct Tour {
     screens: Vec<(Screen, &'static str)>,
     /// The unattended station's tour: automatic mode runs, and goes on running in the picture.
     unattended: bool,
+    /// The window viewing a service: photographed once it shows the service's latched stop.
+    viewer: bool,
     automatic_sent: bool,
     step: usize,
     wait_until: Option<Instant>,
@@ -93,6 +95,7 @@ impl Tour {
             dir,
             screens: TOUR_SCREENS.to_vec(),
             unattended: false,
+            viewer: false,
             automatic_sent: false,
             step: 0,
             wait_until: None,
@@ -109,9 +112,15 @@ impl Tour {
         Self { screens: vec![(Screen::Live, "unattended")], unattended: true, ..Self::new(dir) }
     }
 
-    /// Whether the tour drives the station by triggering (the attended tour) or in automatic mode.
+    /// The window viewing `cubeqc service` (`viewer.png`), once the service's stop is latched.
+    pub fn viewer(dir: PathBuf) -> Self {
+        Self { screens: vec![(Screen::Live, "viewer")], viewer: true, ..Self::new(dir) }
+    }
+
+    /// Whether the tour drives the station by triggering (the attended tour); not in automatic
+    /// mode, nor when the window views a service.
     pub fn triggers(&self) -> bool {
-        !self.unattended
+        !self.unattended && !self.viewer
     }
 
     pub fn step(&mut self, app: &mut CubeqcApp, ctx: &egui::Context) {
@@ -127,6 +136,13 @@ impl Tour {
             }
             app.prefs.magnifier = false;
             // Automatic mode goes on: the picture shows it running.
+            self.step = 2;
+        }
+        if self.viewer && self.step == 0 {
+            let latched = app.service.as_ref().and_then(|v| v.state.gate) == Some(crate::hardware::GateState::Latched);
+            if !latched && self.started.elapsed() < Duration::from_secs(60) {
+                return;
+            }
             self.step = 2;
         }
         // Phase 1: let the station sort a few cubes (or give up waiting after two minutes).
@@ -148,7 +164,7 @@ impl Tour {
         {
             return;
         }
-        let k = self.step - 1 - usize::from(self.unattended);
+        let k = self.step - 1 - usize::from(self.unattended || self.viewer);
         if k >= self.screens.len() {
             if self.pending.load(Ordering::SeqCst) == 0 {
                 ctx.send_viewport_cmd(egui::ViewportCommand::Close);

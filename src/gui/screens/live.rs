@@ -25,6 +25,12 @@ pub fn live_ui(ui: &mut egui::Ui, v: &View, s: &mut LiveState, out: &mut Outbox)
     let max_panel = (ui.available_width() / 3.0).max(300.0);
     egui::Panel::right("station_panel").default_size(380.0).max_size(max_panel).show(ui, |ui| {
         egui::ScrollArea::vertical().show(ui, |ui| {
+            if !v.station_running {
+                // Another process (a service, another window) runs the station: nothing here
+                // would reach it but the stop and its acts, which have their panel above.
+                elsewhere_ui(ui, v);
+                return;
+            }
             verdict_ui(ui, v);
             ui.separator();
             controls_ui(ui, v, out);
@@ -339,6 +345,18 @@ fn readouts_ui(ui: &mut egui::Ui, v: &View) {
             ui.end_row();
         }
     });
+}
+
+/// The station panel of a window that runs no station: who does, and the commands that reach it.
+fn elsewhere_ui(ui: &mut egui::Ui, v: &View) {
+    ui.label(RichText::new("No station runs in this window").size(20.0).weak());
+    if let Some(owner) = v.read_only {
+        ui.label(format!("The record is {owner}."));
+    }
+    let db = v.db_path.display();
+    ui.label(format!("Trigger a cycle of the service: cubeqc trigger --db {db}"));
+    ui.label(format!("Its state: cubeqc status --db {db}"));
+    ui.label("The history, the reinspection queue and the audit trail of the record are in the screens above.");
 }
 
 fn verdict_ui(ui: &mut egui::Ui, v: &View) {
