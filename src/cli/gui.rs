@@ -104,28 +104,20 @@ pub(super) fn run_screenshots(a: ScreenshotArgs) -> anyhow::Result<ExitCode> {
         anyhow::ensure!(out.join("unattended.png").is_file(), "screenshot not written: unattended");
         return Ok(ExitCode::SUCCESS);
     }
-    // The unattended station in a window of its own (one window per process).
-    let status = std::process::Command::new(std::env::current_exe()?)
-        .arg("screenshots")
-        .arg("--out")
-        .arg(&out)
-        .arg("--config")
-        .arg(config)
-        .arg("--unattended")
-        .status()
-        .context("the unattended station's screenshot")?;
-    anyhow::ensure!(status.success(), "the unattended station's screenshot failed");
-    // The window viewing a service, again a window of its own.
-    let status = std::process::Command::new(std::env::current_exe()?)
-        .arg("screenshots")
-        .arg("--out")
-        .arg(&out)
-        .arg("--config")
-        .arg(config)
-        .arg("--viewer")
-        .status()
-        .context("the viewer's screenshot")?;
-    anyhow::ensure!(status.success(), "the viewer's screenshot failed");
+    // The unattended station and the window viewing a service, each in a window of its own (one
+    // window per process).
+    for (flag, what) in [("--unattended", "the unattended station's"), ("--viewer", "the viewer's")] {
+        let status = std::process::Command::new(std::env::current_exe()?)
+            .arg("screenshots")
+            .arg("--out")
+            .arg(&out)
+            .arg("--config")
+            .arg(config)
+            .arg(flag)
+            .status()
+            .with_context(|| format!("{what} screenshot"))?;
+        anyhow::ensure!(status.success(), "{what} screenshot failed");
+    }
     let shots = ["live", "reinspection", "history", "calibration", "settings", "audit", "unattended", "viewer"];
     let missing: Vec<&str> = shots.iter().copied().filter(|s| !out.join(format!("{s}.png")).is_file()).collect();
     anyhow::ensure!(missing.is_empty(), "screenshots not written: {}", missing.join(", "));
