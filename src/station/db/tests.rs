@@ -716,3 +716,53 @@ fn a_version_15_database_keeps_its_latched_stop_and_records_who_reset_it_by_unix
     let last = db.audit_rows().unwrap().pop().unwrap();
     assert_eq!((last.user.as_str(), last.after.as_str()), ("lena", "reset (Unix user lena-login)"));
 }
+
+/// A version-12 database with its users migrates to 13: the users keep their roles and
+/// passwords, no stop is on record, a user can be linked to a Unix login (one login names one
+/// user: linking it again moves it), and a stop is recorded and latched.
+#[test]
+fn a_version_12_database_keeps_its_users_and_gains_stops_and_unix_logins() {
+    use crate::station::access::{hash_password, Actor};
+    use crate::station::record::StopSource;
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("v12.sqlite");
+    {
+        let conn = database_at_version(&path, 12);
+        // What migration 12's own step left in such a database: its instance.
+        conn.execute("INSERT INTO meta (key, value) VALUES ('instance', '0123456789abcdef')", []).unwrap();
+        let phc = hash_password("correct horse").unwrap();
+        conn.execute(
+            "INSERT INTO users (name, role, password_phc, disabled, created_utc) VALUES
+               ('lena', 'lead', ?1, 0, '2026-10-01T08:00:00Z'),
+               ('otto', 'operator', ?1, 0, '2026-10-01T08:00:00Z'),
+               ('gone', 'operator', ?1, 1, '2026-10-01T08:00:00Z')",
+            [&phc],
+        )
+        .unwrap();
+    }
+    let mut db = Database::open(&path).unwrap();
+    assert_eq!(db.schema_version().unwrap(), MIGRATIONS.len() as i64);
+    let users: Vec<(String, Role, bool)> = db.users().unwrap().into_iter().map(|(n, r, d, _)| (n, r, d)).collect();
+    assert_eq!(
+        users,
+        vec![
+            ("gone".to_string(), Role::Operator, true),
+            ("lena".to_string(), Role::Lead, false),
+            ("otto".to_string(), Role::Operator, false)
+        ]
+    );
+    let lena = db.sign_in("lena", "correct horse").unwrap().unwrap();
+    assert_eq!((lena.name.as_str(), lena.role), ("lena", Role::Lead));
+    assert!(db.stop_status().unwrap().is_none());
+    let admin = Actor::command_line();
+    assert_eq!(db.user_for_unix("lpiet").unwrap(), None, "no login is linked by the migration");
+    db.link_unix("lena", "lpiet", &admin).unwrap();
+    assert_eq!(db.user_for_unix("lpiet").unwrap().map(|a| a.name), Some("lena".to_string()));
+    db.link_unix("otto", "lpiet", &admin).unwrap();
+    assert_eq!(db.user_for_unix("lpiet").unwrap().map(|a| a.name), Some("otto".to_string()), "moved, not shared");
+    db.link_unix("gone", "old", &admin).unwrap();
+    assert_eq!(db.user_for_unix("old").unwrap(), None, "a disabled user acts for nobody");
+    db.record_stop(StopSource::Socket, Some("lpiet"), "emergency stop: stage stopped at rest in 9 ms").unwrap();
+    let line = db.stop_status().unwrap().line();
+    assert!(line.starts_with("stop: latched since 20") && line.contains("lpiet"), "{line}");
+}
