@@ -81,27 +81,29 @@ pub(super) fn run_screenshots(a: ScreenshotArgs) -> anyhow::Result<ExitCode> {
     opts.config.sim.speed = opts.config.sim.speed.max(4.0);
     opts.config.storage.images = std::env::temp_dir().join(format!("cubeqc-screenshots-{}", std::process::id()));
     opts.config.storage.save_all_images = true;
-    if viewer {
-        let shot = viewer_screenshot(opts, config, &out);
-        for ext in ["", "-wal", "-shm"] {
-            let _ = std::fs::remove_file(format!("{}{ext}", db.display()));
-        }
-        shot?;
-        anyhow::ensure!(out.join("viewer.png").is_file(), "screenshot not written: viewer");
-        return Ok(ExitCode::SUCCESS);
-    }
-    if unattended {
+    let shot = if viewer {
+        viewer_screenshot(opts, config, &out)
+    } else if unattended {
         opts.config.robot.enabled = true;
         opts.config.loader.enabled = true;
-        crate::gui::run_native_with(opts, Some(crate::gui::tour::Tour::unattended(out.clone())), false)?;
+        crate::gui::run_native_with(opts, Some(crate::gui::tour::Tour::unattended(out.clone())), false)
     } else {
-        crate::gui::run_native(opts, Some(out.clone()))?;
-    }
+        crate::gui::run_native(opts, Some(out.clone()))
+    };
     for ext in ["", "-wal", "-shm"] {
         let _ = std::fs::remove_file(format!("{}{ext}", db.display()));
     }
-    if unattended {
-        anyhow::ensure!(out.join("unattended.png").is_file(), "screenshot not written: unattended");
+    shot?;
+    // A window of its own photographs one screen.
+    let single = if viewer {
+        Some("viewer")
+    } else if unattended {
+        Some("unattended")
+    } else {
+        None
+    };
+    if let Some(name) = single {
+        anyhow::ensure!(out.join(format!("{name}.png")).is_file(), "screenshot not written: {name}");
         return Ok(ExitCode::SUCCESS);
     }
     // The unattended station and the window viewing a service, each in a window of its own (one

@@ -129,6 +129,28 @@ impl CriteriaBlock {
     }
 }
 
+/// The cubes a lead accepted or rejected or a second look measured, as `(station, instance,
+/// local id)` rows of the central record: the one definition of "decided" for the fleet's counts
+/// and its inventory (decisions and second looks are few, so the set is small).
+fn decided_cubes_sql() -> String {
+    format!(
+        "SELECT station, cube_instance, cube_local_id FROM decisions WHERE decision IN ('{}', '{}')
+         UNION SELECT station, cube_instance, cube_local_id FROM remeasurements WHERE measured IS NOT NULL",
+        Decision::Accept.as_str(),
+        Decision::Reject.as_str()
+    )
+}
+
+/// A criteria fingerprint as the counts hold it (empty for cubes whose criteria were never
+/// proven) in the words of the inventory.
+fn shown_fingerprint(fp: String) -> String {
+    if fp.is_empty() {
+        crate::classify::UNKNOWN_CRITERIA.to_string()
+    } else {
+        fp
+    }
+}
+
 /// Screened cubes available for assembly, one block per criteria set (never summed across
 /// them): sorted, effectively acceptable, with a category, not superseded; `only` selects one
 /// fingerprint.
@@ -163,23 +185,19 @@ pub fn fleet_inventory(central: &Central, only: Option<&str>) -> Result<Vec<Crit
     // verdict already). Looked up from the decisions and second looks, which are few.
     let decided = c
         .query(
-            "SELECT coalesce(c.criteria, ''), count(*) FROM cubes c
-             WHERE c.state = $1 AND NOT c.superseded AND coalesce(c.effective_verdict, '') <> $2
-               AND (c.station, c.instance, c.local_id) IN (
-                 SELECT station, cube_instance, cube_local_id FROM decisions WHERE decision = ANY($3)
-                 UNION SELECT station, cube_instance, cube_local_id FROM remeasurements WHERE measured IS NOT NULL)
-             GROUP BY 1",
-            &[
-                &CubeState::Flagged.as_str(),
-                &Verdict::Reinspect.as_str(),
-                &[Decision::Accept.as_str(), Decision::Reject.as_str()].as_slice(),
-            ],
+            &format!(
+                "SELECT coalesce(c.criteria, ''), count(*) FROM cubes c
+                 WHERE c.state = $1 AND NOT c.superseded AND coalesce(c.effective_verdict, '') <> $2
+                   AND (c.station, c.instance, c.local_id) IN ({})
+                 GROUP BY 1",
+                decided_cubes_sql()
+            ),
+            &[&CubeState::Flagged.as_str(), &Verdict::Reinspect.as_str()],
         )
         .map_err(|e| central.err(&e))?;
     let mut blocks: Vec<CriteriaBlock> = Vec::new();
     for r in rows {
-        let fingerprint: String = r.get(0);
-        let fp = if fingerprint.is_empty() { crate::classify::UNKNOWN_CRITERIA.to_string() } else { fingerprint };
+        let fp = shown_fingerprint(r.get(0));
         if blocks.last().map(|b| &b.fingerprint) != Some(&fp) {
             let text: Option<String> = r.get(3);
             let criteria = text.and_then(|t| crate::classify::Criteria::from_canonical(&t).ok());
@@ -197,16 +215,14 @@ pub fn fleet_inventory(central: &Central, only: Option<&str>) -> Result<Vec<Crit
         }
     }
     for r in stations {
-        let fp: String = r.get(0);
-        let fp = if fp.is_empty() { crate::classify::UNKNOWN_CRITERIA.to_string() } else { fp };
+        let fp = shown_fingerprint(r.get(0));
         if let Some(b) = blocks.iter_mut().find(|b| b.fingerprint == fp) {
             b.stations = r.get::<_, i64>(1) as usize;
             b.awaiting_review = r.get(2);
         }
     }
     for r in decided {
-        let fp: String = r.get(0);
-        let fp = if fp.is_empty() { crate::classify::UNKNOWN_CRITERIA.to_string() } else { fp };
+        let fp = shown_fingerprint(r.get(0));
         if let Some(b) = blocks.iter_mut().find(|b| b.fingerprint == fp) {
             b.awaiting_review -= r.get::<_, i64>(1);
         }
@@ -281,26 +297,19 @@ pub fn for_each_inventory_cube(
     let sorted = CubeState::Sorted.as_str();
     let mut rows = c
         .query_raw(
-            "SELECT c.station, c.label, coalesce(c.effective_verdict, c.verdict), c.category, c.destination, f.face,
-               f.camera, f.status, f.reason, f.orientation, f.x_hole_mm, f.y_hole_mm, f.size_x_mm, f.size_y_mm,
-               f.p_bump, f.hole_d_mm, c.local_id, c.instance, coalesce(c.uid, ''),
-               coalesce(nullif(c.criteria, ''), $2),
-               EXISTS (SELECT 1 FROM decisions d WHERE d.station = c.station AND d.cube_instance = c.instance
-                         AND d.cube_local_id = c.local_id AND d.decision IN ($4, $5))
-                 OR EXISTS (SELECT 1 FROM remeasurements r WHERE r.station = c.station
-                         AND r.cube_instance = c.instance AND r.cube_local_id = c.local_id AND r.measured IS NOT NULL)
-             FROM cubes c JOIN faces f
-               ON f.station = c.station AND f.instance = c.instance AND f.cube_local_id = c.local_id
-             WHERE c.state = $1 AND c.verdict IS NOT NULL AND NOT c.superseded
-               AND ($3::text IS NULL OR coalesce(nullif(c.criteria, ''), $2) = $3)
-             ORDER BY c.station, c.instance, c.local_id, f.camera",
-            [
-                Some(sorted),
-                Some(crate::classify::UNKNOWN_CRITERIA),
-                only,
-                Some(Decision::Accept.as_str()),
-                Some(Decision::Reject.as_str()),
-            ],
+            &format!(
+                "SELECT c.station, c.label, coalesce(c.effective_verdict, c.verdict), c.category, c.destination,
+                   f.face, f.camera, f.status, f.reason, f.orientation, f.x_hole_mm, f.y_hole_mm, f.size_x_mm,
+                   f.size_y_mm, f.p_bump, f.hole_d_mm, c.local_id, c.instance, coalesce(c.uid, ''),
+                   coalesce(nullif(c.criteria, ''), $2), (c.station, c.instance, c.local_id) IN ({})
+                 FROM cubes c JOIN faces f
+                   ON f.station = c.station AND f.instance = c.instance AND f.cube_local_id = c.local_id
+                 WHERE c.state = $1 AND c.verdict IS NOT NULL AND NOT c.superseded
+                   AND ($3::text IS NULL OR coalesce(nullif(c.criteria, ''), $2) = $3)
+                 ORDER BY c.station, c.instance, c.local_id, f.camera",
+                decided_cubes_sql()
+            ),
+            [Some(sorted), Some(crate::classify::UNKNOWN_CRITERIA), only],
         )
         .map_err(|e| central.err(&e))?;
     let mut open: Option<InventoryRow> = None;
